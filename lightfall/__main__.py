@@ -1,0 +1,5 @@
+import sys
+
+from lightfall.cli import main
+
+sys.exit(main())

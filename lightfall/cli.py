@@ -1,0 +1,82 @@
+"""The ``lightfall`` command line.
+
+Each subcommand lives in :mod:`lightfall.commands` as a module with ``register(subparsers)``,
+which adds its parser and sets ``func`` to a callable taking the parsed arguments and returning
+an exit code. User mistakes raise :class:`~lightfall.errors.LightfallError`; they are printed as
+one line, ``lightfall: error: ...``, with exit code 2, never as a traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import math
+import pkgutil
+import sys
+
+from lightfall.errors import LightfallError
+
+#: The order subcommands are listed in ``--help``; any other module in commands/ follows.
+COMMAND_ORDER = ["run", "preview", "classify", "db", "wind", "bench"]
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse with one-line errors."""
+
+    def error(self, message):  # noqa: D102 - argparse API
+        raise LightfallError(f"{self.prog}: {message}")
+
+
+def finite_float(text: str) -> float:
+    """argparse type: a finite float."""
+    try:
+        x = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not math.isfinite(x):
+        raise argparse.ArgumentTypeError(f"{text!r} is not a finite number")
+    return x
+
+
+def positive_float(text: str) -> float:
+    """argparse type: a finite float > 0."""
+    x = finite_float(text)
+    if x <= 0:
+        raise argparse.ArgumentTypeError(f"{text!r} must be > 0")
+    return x
+
+
+def build_parser() -> ArgumentParser:
+    from lightfall import __version__, commands
+
+    parser = ArgumentParser(prog="lightfall", description="Falling lightweight bodies for visual effects (Xie & Miyata 2013).")
+    parser.add_argument("--version", action="version", version=f"lightfall {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=ArgumentParser)
+    names = [m.name for m in pkgutil.iter_modules(commands.__path__) if not m.name.startswith("_")]
+    names.sort(key=lambda n: (COMMAND_ORDER.index(n) if n in COMMAND_ORDER else len(COMMAND_ORDER), n))
+    for name in names:
+        importlib.import_module(f"lightfall.commands.{name}").register(sub)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``lightfall`` console script."""
+    try:
+        parser = build_parser()
+        args = parser.parse_args(argv)
+        if not getattr(args, "func", None):
+            parser.print_help()
+            return 2
+        return int(args.func(args) or 0)
+    except LightfallError as e:
+        print(f"lightfall: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("lightfall: interrupted", file=sys.stderr)
+        return 130
+    except BrokenPipeError:
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,1 @@
+"""Subcommands of the ``lightfall`` command line, one module each (see :mod:`lightfall.cli`)."""

@@ -1,0 +1,211 @@
+"""The Re-I* phase diagram (paper Fig. 3, SPEC section 3) and the classifier of the main regime.
+
+The diagram is data: one polygon per regime in x = log10 Re, y = log10 I* (disk convention),
+built from the six boundary constants of :class:`PhaseBoundaries`, each one polygon edge. A
+point is classified by a crossing-number test whose half-open convention matches the table
+(lower and left edges belong to a region, upper and right edges do not), so the regions tile
+the plane without gaps or overlaps. Refine the table by passing other boundaries.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+
+from lightfall.errors import LightfallError, require_positive
+
+
+class Regime(IntEnum):
+    """Primitive motions L1..L6 (paper Sect. 5.1), in the order of the Markov chain."""
+
+    SD = 1  #: steady descent
+    PT = 2  #: periodic tumbling
+    TC = 3  #: transitional chaotic
+    PF = 4  #: periodic fluttering
+    TH = 5  #: transitional helical
+    PS = 6  #: periodic spiral
+
+    @property
+    def long_name(self) -> str:
+        return REGIME_NAMES[self]
+
+    @classmethod
+    def parse(cls, value, name: str = "regime") -> "Regime":
+        """A regime from its code (``"PF"``), its index (4 or ``"L4"``) or its long name."""
+        if isinstance(value, Regime):
+            return value
+        if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
+            if 1 <= int(value) <= 6:
+                return cls(int(value))
+        elif isinstance(value, str):
+            key = value.strip().upper().replace("-", " ").replace("_", " ")
+            if key in cls.__members__:
+                return cls[key]
+            if key.startswith("L") and key[1:].isdigit() and 1 <= int(key[1:]) <= 6:
+                return cls(int(key[1:]))
+            for r, long_name in REGIME_NAMES.items():
+                if key == long_name.upper():
+                    return r
+        allowed = ", ".join(f"{r.name} (L{r.value})" for r in cls)
+        raise LightfallError(f"{name}: {value!r} is not a regime; allowed: {allowed}")
+
+
+REGIME_NAMES = {
+    Regime.SD: "steady descent",
+    Regime.PT: "periodic tumbling",
+    Regime.TC: "transitional chaotic",
+    Regime.PF: "periodic fluttering",
+    Regime.TH: "transitional helical",
+    Regime.PS: "periodic spiral",
+}
+
+
+@dataclass(frozen=True)
+class PhaseBoundaries:
+    """The lines of the phase diagram (SPEC section 3), in log10 units.
+
+    Sources: steady/oscillating at Re ~ 100 (Willmarth 1964, Field et al. 1997); flutter ->
+    chaos -> tumbling as I* rises past ~1e-2 .. 4e-2 (Field et al. 1997); onset of 3D (spiral)
+    motion at Re_cr ~ 2000 for thin disks (Zhong et al. 2011, 2013); fitted to the paper's
+    three examples (coin PF, paper ellipse PS, leaf TH)."""
+
+    #: log10 Re below which every body descends steadily (SD).
+    log_re_steady: float = 2.0
+    #: log10 Re above which three-dimensional motions (TH, PS) appear.
+    log_re_3d: float = 3.3
+    #: log10 I* (disk) at or above which bodies tumble (PT).
+    log_i_tumble: float = -1.4
+    #: log10 I* (disk) at or above which motion is chaotic (TC), below it fluttering.
+    log_i_chaos: float = -1.9
+    #: log10 I* (disk) at or above which high-Re bodies flutter (PF), below it helical.
+    log_i_helix: float = -2.15
+    #: log10 I* (disk) below which high-Re bodies spiral (PS).
+    log_i_spiral: float = -2.45
+
+    # the diagram's frame: points outside are clamped onto it before classification
+    x_min: float = -12.0
+    x_max: float = 12.0
+    y_min: float = -12.0
+    y_max: float = 6.0
+
+
+class PhaseDiagram:
+    """Regions of the Re-I* plane as polygons (x = log10 Re, y = log10 I*)."""
+
+    def __init__(self, boundaries: PhaseBoundaries = PhaseBoundaries()):
+        b = boundaries
+        if not (b.log_i_spiral < b.log_i_helix < b.log_i_chaos < b.log_i_tumble) or not (b.log_re_steady < b.log_re_3d):
+            raise LightfallError("phase boundaries: must satisfy spiral < helix < chaos < tumble and re_steady < re_3d")
+        self.boundaries = b
+        x0, x1, y0, y1 = b.x_min, b.x_max, b.y_min, b.y_max
+        xs, x3 = b.log_re_steady, b.log_re_3d
+        self.regions: dict[Regime, np.ndarray] = {
+            Regime.SD: np.array([[x0, y0], [xs, y0], [xs, y1], [x0, y1]]),
+            Regime.PT: np.array([[xs, b.log_i_tumble], [x1, b.log_i_tumble], [x1, y1], [xs, y1]]),
+            Regime.TC: np.array([[xs, b.log_i_chaos], [x1, b.log_i_chaos], [x1, b.log_i_tumble], [xs, b.log_i_tumble]]),
+            Regime.PF: np.array([[xs, y0], [x3, y0], [x3, b.log_i_helix], [x1, b.log_i_helix],
+                                 [x1, b.log_i_chaos], [xs, b.log_i_chaos]]),
+            Regime.TH: np.array([[x3, b.log_i_spiral], [x1, b.log_i_spiral], [x1, b.log_i_helix], [x3, b.log_i_helix]]),
+            Regime.PS: np.array([[x3, y0], [x1, y0], [x1, b.log_i_spiral], [x3, b.log_i_spiral]]),
+        }
+
+    @staticmethod
+    def _inside(poly: np.ndarray, x: float, y: float) -> bool:
+        """Crossing number with a ray to +x: left/lower edges inclusive, right/upper exclusive."""
+        inside = False
+        n = len(poly)
+        for i in range(n):
+            xi, yi = poly[i]
+            xj, yj = poly[(i + 1) % n]
+            if (yi > y) != (yj > y):
+                x_cross = xi + (y - yi) * (xj - xi) / (yj - yi)
+                if x < x_cross:
+                    inside = not inside
+        return inside
+
+    def locate(self, log_re: float, log_i_star: float) -> Regime:
+        """The regime whose region holds (log10 Re, log10 I*)."""
+        b = self.boundaries
+        span = 1e-9
+        x = min(max(log_re, b.x_min), b.x_max - span)
+        y = min(max(log_i_star, b.y_min), b.y_max - span)
+        for regime, poly in self.regions.items():
+            if self._inside(poly, x, y):
+                return regime
+        raise AssertionError(f"phase diagram has a gap at ({x}, {y})")  # the regions tile the frame
+
+    def classify(self, re: float, i_star: float) -> Regime:
+        """The main regime of a body of Reynolds number ``re`` and disk-convention ``i_star``."""
+        re = require_positive("re", re)
+        i_star = require_positive("i_star", i_star)
+        return self.locate(math.log10(re), math.log10(i_star))
+
+
+#: The default diagram of SPEC section 3.
+PHASE_DIAGRAM = PhaseDiagram()
+
+
+def classify(re: float, i_star: float) -> Regime:
+    """The main regime L1..L6 for Reynolds number ``re`` and disk-convention ``i_star``."""
+    return PHASE_DIAGRAM.classify(re, i_star)
+
+
+@dataclass(frozen=True)
+class Classification:
+    """A body's dimensionless numbers and its main regime, with the overrides applied."""
+
+    #: Terminal descent speed U (m/s); None when only Re and I* were given.
+    U: float | None
+    #: Reynolds number used for classification.
+    re: float | None
+    #: I* in the paper's convention for the shape (None when overridden or not computed).
+    i_star: float | None
+    #: Disk-convention I* used for classification.
+    i_star_disk: float | None
+    #: The main regime.
+    regime: Regime
+    #: What decided the regime: "phase diagram" or "override".
+    source: str
+    #: Chord L (m), when a body was given.
+    chord: float | None = None
+
+    def as_dict(self) -> dict:
+        return {
+            "U": self.U,
+            "re": self.re,
+            "i_star": self.i_star,
+            "i_star_disk": self.i_star_disk,
+            "chord": self.chord,
+            "regime": self.regime.name,
+            "regime_index": int(self.regime),
+            "regime_name": self.regime.long_name,
+            "source": self.source,
+        }
+
+
+def classify_body(body=None, fluid=None, *, re=None, i_star=None, regime=None,
+                  diagram: PhaseDiagram = PHASE_DIAGRAM, prefix: str = "") -> Classification:
+    """Classify a body in a fluid (or given numbers). ``re`` and ``i_star`` (disk convention)
+    override the computed numbers; ``regime`` overrides the phase diagram altogether."""
+    from lightfall.bodies import dimensionless
+
+    U = i_paper = chord = None
+    re_used = None if re is None else require_positive(f"{prefix}re", re)
+    i_used = None if i_star is None else require_positive(f"{prefix}i_star", i_star)
+    if body is not None:
+        d = dimensionless(body, fluid, prefix)
+        U, chord = d.U, d.chord
+        i_paper = d.i_star if i_star is None else i_used
+        re_used = d.re if re_used is None else re_used
+        i_used = d.i_star_disk if i_used is None else i_used
+    if regime is not None:
+        return Classification(U, re_used, i_paper, i_used, Regime.parse(regime, f"{prefix}regime"), "override", chord)
+    if re_used is None or i_used is None:
+        missing = "re" if re_used is None else "i_star"
+        raise LightfallError(f"{prefix}{missing}: missing; give a body, or both re and i_star, or a regime")
+    if i_paper is None:
+        i_paper = i_used
+    return Classification(U, re_used, i_paper, i_used, diagram.classify(re_used, i_used), "phase diagram", chord)
