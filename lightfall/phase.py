@@ -209,3 +209,22 @@ def classify_body(body=None, fluid=None, *, re=None, i_star=None, regime=None,
     if i_paper is None:
         i_paper = i_used
     return Classification(U, re_used, i_paper, i_used, diagram.classify(re_used, i_used), "phase diagram", chord)
+
+
+def classify_many(re: np.ndarray, i_star: np.ndarray, diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarray:
+    """Vectorised :func:`classify`: main regime indices (int32, 1..6) for arrays of Re and
+    disk-convention I* (both > 0). Same half-open convention as :meth:`PhaseDiagram.locate`."""
+    b = diagram.boundaries
+    x = np.log10(np.asarray(re, dtype=np.float64))
+    y = np.log10(np.asarray(i_star, dtype=np.float64))
+    out = np.full(np.broadcast(x, y).shape, int(Regime.SD), dtype=np.int32)
+    hi = x >= b.log_re_steady
+    out[hi & (y >= b.log_i_tumble)] = Regime.PT
+    out[hi & (y >= b.log_i_chaos) & (y < b.log_i_tumble)] = Regime.TC
+    low = hi & (y < b.log_i_chaos)
+    three_d = x >= b.log_re_3d
+    out[low & ~three_d] = Regime.PF
+    out[low & three_d & (y >= b.log_i_helix)] = Regime.PF
+    out[low & three_d & (y >= b.log_i_spiral) & (y < b.log_i_helix)] = Regime.TH
+    out[low & three_d & (y < b.log_i_spiral)] = Regime.PS
+    return out
