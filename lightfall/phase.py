@@ -211,20 +211,22 @@ def classify_body(body=None, fluid=None, *, re=None, i_star=None, regime=None,
     return Classification(U, re_used, i_paper, i_used, diagram.classify(re_used, i_used), "phase diagram", chord)
 
 
-def classify_many(re: np.ndarray, i_star: np.ndarray, diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarray:
+
+def classify_many(re, i_star, diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarray:
     """Vectorised :func:`classify`: main regime indices (int32, 1..6) for arrays of Re and
-    disk-convention I* (both > 0). Same half-open convention as :meth:`PhaseDiagram.locate`."""
+    disk-convention I* (both > 0), by the same polygon test as :meth:`PhaseDiagram.locate`."""
     b = diagram.boundaries
-    x = np.log10(np.asarray(re, dtype=np.float64))
-    y = np.log10(np.asarray(i_star, dtype=np.float64))
-    out = np.full(np.broadcast(x, y).shape, int(Regime.SD), dtype=np.int32)
-    hi = x >= b.log_re_steady
-    out[hi & (y >= b.log_i_tumble)] = Regime.PT
-    out[hi & (y >= b.log_i_chaos) & (y < b.log_i_tumble)] = Regime.TC
-    low = hi & (y < b.log_i_chaos)
-    three_d = x >= b.log_re_3d
-    out[low & ~three_d] = Regime.PF
-    out[low & three_d & (y >= b.log_i_helix)] = Regime.PF
-    out[low & three_d & (y >= b.log_i_spiral) & (y < b.log_i_helix)] = Regime.TH
-    out[low & three_d & (y < b.log_i_spiral)] = Regime.PS
+    x = np.clip(np.log10(np.asarray(re, dtype=np.float64)), b.x_min, b.x_max - 1e-9)
+    y = np.clip(np.log10(np.asarray(i_star, dtype=np.float64)), b.y_min, b.y_max - 1e-9)
+    x, y = np.broadcast_arrays(x, y)
+    out = np.zeros(x.shape, dtype=np.int32)
+    for regime, poly in diagram.regions.items():
+        inside = np.zeros(x.shape, dtype=bool)
+        for (xi, yi), (xj, yj) in zip(poly, np.roll(poly, -1, axis=0)):
+            if yi == yj:
+                continue
+            crosses = (yi > y) != (yj > y)
+            x_cross = xi + (y - yi) * (xj - xi) / (yj - yi)
+            inside ^= crosses & (x < x_cross)
+        out[inside & (out == 0)] = int(regime)
     return out
