@@ -147,11 +147,11 @@ def validate_outline(outline, name: str = "outline") -> np.ndarray:
     edges = np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1)
     if np.any(edges <= 1e-12 * max(float(np.ptp(p)), 1e-300)):
         raise LightfallError(f"{name}: has repeated consecutive vertices; a simple polygon is required")
+    if _segments_intersect(p):
+        raise LightfallError(f"{name}: is not a simple polygon (its edges intersect); a non-self-intersecting outline is required")
     area = polygon_area(p)
     if not abs(area) > 0.0:
         raise LightfallError(f"{name}: has zero area; a simple polygon (non-self-intersecting, area > 0) is required")
-    if _segments_intersect(p):
-        raise LightfallError(f"{name}: is not a simple polygon (its edges intersect); a non-self-intersecting outline is required")
     if area < 0:
         p = p[::-1].copy()
     return p

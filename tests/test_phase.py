@@ -1,0 +1,105 @@
+"""The Re-I* phase diagram (Fig. 3, SPEC section 3) and the classifier."""
+
+import itertools
+
+import numpy as np
+import pytest
+
+from lightfall.bodies import FLUIDS, make_body
+from lightfall.errors import LightfallError
+from lightfall.phase import (PHASE_DIAGRAM, PhaseBoundaries, PhaseDiagram, Regime, classify, classify_body,
+                             classify_many)
+
+
+def test_paper_examples_given_as_overrides():
+    assert classify_body(re=6.8e3, i_star=2.2e-3).regime == Regime.PS  # paper ellipse, Fig. 16
+    assert classify_body(re=1.2e4, i_star=6.3e-3).regime == Regime.TH  # leaf, Fig. 17a
+    assert classify(3.55e3, 9.94e-3) == Regime.PF  # coin, Fig. 15
+
+
+def test_coin_body_is_fluttering():
+    coin = make_body("disk", diameter=0.02, thickness=0.0015, density=2700)
+    c = classify_body(coin, FLUIDS["water"])
+    assert c.regime == Regime.PF and c.source == "phase diagram"
+
+
+@pytest.mark.parametrize("i_star", [1e-6, 1e-3, 1e-2, 0.1, 10.0, 1e4])
+def test_low_reynolds_is_steady_descent(i_star):
+    assert classify(99.0, i_star) == Regime.SD
+    assert classify(1e-3, i_star) == Regime.SD
+
+
+def test_dense_thick_body_at_high_re_tumbles():
+    # a thick steel plate in air: I* of order 10, Re of order 1e4
+    plate = make_body("rectangle", length=0.05, width=0.03, thickness=0.005, density=7800)
+    c = classify_body(plate, FLUIDS["air"])
+    assert c.re > 1e3 and c.i_star_disk > 1
+    assert c.regime == Regime.PT
+
+
+def test_physical_paper_tumbles_as_spec_says():
+    paper = make_body("ellipse", length=0.08, width=0.02, thickness=0.0001, density=800)
+    c = classify_body(paper, FLUIDS["air"])
+    assert 0.05 < c.i_star_disk < 5
+    assert c.regime == Regime.PT
+
+
+def test_boundaries_are_half_open_as_the_table():
+    b = PhaseBoundaries()
+    # each regime's lower/left edges belong to it
+    assert PHASE_DIAGRAM.locate(b.log_re_steady, 0.0) == Regime.PT
+    assert PHASE_DIAGRAM.locate(2.5, b.log_i_tumble) == Regime.PT
+    assert PHASE_DIAGRAM.locate(2.5, b.log_i_chaos) == Regime.TC
+    assert PHASE_DIAGRAM.locate(b.log_re_3d, -2.2) == Regime.TH
+    assert PHASE_DIAGRAM.locate(3.29, -2.2) == Regime.PF
+    assert PHASE_DIAGRAM.locate(4.0, b.log_i_helix) == Regime.PF
+    assert PHASE_DIAGRAM.locate(4.0, b.log_i_spiral) == Regime.TH
+    assert PHASE_DIAGRAM.locate(4.0, b.log_i_spiral - 1e-9) == Regime.PS
+
+
+def test_regions_tile_the_plane_and_match_the_table():
+    """Every point of a fine grid lies in exactly one region, the one SPEC's table names."""
+    b = PhaseBoundaries()
+
+    def table(x, y):
+        if x < 2:
+            return Regime.SD
+        if y >= -1.4:
+            return Regime.PT
+        if y >= -1.9:
+            return Regime.TC
+        if x < 3.3 or y >= -2.15:
+            return Regime.PF
+        return Regime.TH if y >= -2.45 else Regime.PS
+
+    xs = np.linspace(-1, 7, 81) + 1e-6
+    ys = np.linspace(-5, 2, 71) + 1e-6
+    for x, y in itertools.product(xs, ys):
+        hits = [r for r, poly in PHASE_DIAGRAM.regions.items() if PhaseDiagram._inside(poly, x, y)]
+        assert hits == [table(x, y)], (x, y, hits)
+    X, Y = np.meshgrid(xs, ys)
+    many = classify_many(10**X, 10**Y)
+    assert all(many.flat[i] == table(X.flat[i], Y.flat[i]) for i in range(X.size))
+
+
+def test_far_outside_the_frame_is_clamped():
+    assert classify(1e30, 1e-30) == Regime.PS
+    assert classify(1e30, 1e30) == Regime.PT
+
+
+def test_overrides():
+    coin = make_body("disk", diameter=0.02, thickness=0.0015, density=2700)
+    assert classify_body(coin, FLUIDS["water"], regime="TH").regime == Regime.TH
+    assert classify_body(coin, FLUIDS["water"], regime=6).regime == Regime.PS
+    assert classify_body(coin, FLUIDS["water"], i_star=2.2e-3).regime == Regime.PS
+    assert classify_body(coin, FLUIDS["water"], re=50).regime == Regime.SD
+    with pytest.raises(LightfallError, match="regime: 'XX' is not a regime; allowed: SD \\(L1\\)"):
+        classify_body(re=1e3, i_star=1e-2, regime="XX")
+    with pytest.raises(LightfallError, match="re: -5.0 must be > 0"):
+        classify_body(re=-5.0, i_star=1e-2)
+
+
+def test_diagram_is_data():
+    moved = PhaseDiagram(PhaseBoundaries(log_re_3d=4.0))
+    assert moved.classify(6.8e3, 2.2e-3) == Regime.PF
+    assert PHASE_DIAGRAM.classify(6.8e3, 2.2e-3) == Regime.PS
