@@ -1,0 +1,656 @@
+"""Motion synthesis kernels: every body advanced in parallel (paper Sects. 4.3, 5, 6.2).
+
+One thread per body. A body is always inside one *segment* of a primitive motion:
+
+- planar motions (SD excepted: PT, TC, PF) play a trajectory-database segment in the vertical
+  plane of azimuth phi: in-plane offset s -> s (cos phi, sin phi), tilt theta about the
+  horizontal axis normal to that plane;
+- Eq. 7 motions (SD, TH, PS) follow x = A_e cos psi (1 + eps sin k psi), y = A_e sin psi (...),
+  z = h - U t with psi = psi0 + spin tau, banking toward the centre, heading along the path.
+
+tau = Omega t is the segment's own time. At every segment boundary (tau >= duration) the body
+takes one Markov step (Table 1 restricted to its main regime) and the trajectory-search tree
+picks the next segment: PF alternates glide sides, PT keeps its side with tumbling half-turns,
+TC draws side, kind and scale r at random. Splices are C1 in position: the position is
+integrated incrementally (so it is continuous by construction) and the velocity jump between
+the old segment's end and the new one's start is blended out exponentially (blend_velocity).
+Orientation is continuous: a tilt offset that decays for planar -> planar splices, a slerp
+from the splice orientation for changes between planar and Eq. 7 motions.
+
+Wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0), with u sampled bilinearly from the shared
+grid and scaled to the body's height by Eq. 18; the orientation turns by W N(t) (Eq. 19)
+about the horizontal axis normal to the local wind.
+
+Every random draw comes from the body's own PCG state, seeded by (seed, body id): a body's
+path does not depend on the batch it is in or its place in the arrays.
+"""
+
+import warp as wp
+
+from lightfall.kernels.wind import height_scale, sample_wind
+
+# flags bit layout (State.flags)
+FLAG_STATE_MASK = wp.constant(7)  # bits 0-2: Markov state 1..6
+FLAG_SIDE = wp.constant(8)  # bit 3: glide side +1 (set) / -1; spin direction of Eq. 7 motions
+FLAG_LANDED = wp.constant(16)  # bit 4: on the ground, at rest
+FLAG_RELEASED = wp.constant(32)  # bit 5: released
+FLAG_SLERP = wp.constant(64)  # bit 6: orientation blends from splice_orientation
+REGIME_SHIFT = wp.constant(8)  # bits 8-10: main regime k 1..6
+
+KIND_FLUTTER = wp.constant(0)
+KIND_TUMBLE = wp.constant(1)
+
+PI = wp.constant(3.14159265358979)
+MAX_SPLICES_PER_STEP = wp.constant(64)
+
+
+@wp.struct
+class Database:
+    """The packed trajectory database (lightfall.database), as the kernels receive it."""
+
+    samples_per_segment: int
+    segment_count: int
+    class_count: int
+    sample_pos: wp.array(dtype=wp.vec2)  # (T,) (s, z) over the length scale l
+    sample_vel: wp.array(dtype=wp.vec2)  # (T,) d(s, z)/dtau
+    sample_theta: wp.array(dtype=float)  # (T,) rad
+    sample_omega: wp.array(dtype=float)  # (T,) rad per unit tau
+    segment_duration: wp.array(dtype=float)  # (S,) tau
+    segment_descent_rate: wp.array(dtype=float)  # (S,) -dz/dtau
+    segment_kind: wp.array(dtype=wp.int32)  # (S,) 0 flutter, 1 tumble
+    class_member_start: wp.array(dtype=wp.int32)  # (C+1,)
+    class_members: wp.array(dtype=wp.int32)  # (S,)
+    class_centroid: wp.array(dtype=wp.vec2)  # (C,)
+    class_kind: wp.array(dtype=wp.int32)  # (C,)
+    class_side: wp.array(dtype=wp.int32)  # (C,)
+
+
+@wp.struct
+class MotionConstants:
+    """Shared constants (lightfall.primitives.MotionParams plus the Markov tables)."""
+
+    seed: int
+    markov_cdf: wp.array(dtype=float)  # (216,) [k-1][i-1][j-1] cumulative
+    initial_cdf: wp.array(dtype=float)  # (36,) [k-1][j-1] cumulative
+    deviation: wp.array(dtype=float)  # (7,) c_i by regime index (0 unused)
+    helical_epsilon: float
+    helical_k: float
+    max_bank: float
+    blend_fraction: float
+    chaos_sigma: float
+    chaos_min: float
+    chaos_max: float
+    chaos_tumble_probability: float
+    ground_height: float  # m
+    gravity: float  # m/s^2
+
+
+@wp.struct
+class WindInput:
+    """The shared 2D wind grid (lightfall.wind.Wind) and how bodies ride it."""
+
+    enabled: int
+    grid: wp.array2d(dtype=wp.vec3)  # m/s at the reference height
+    origin: wp.vec2  # m
+    cell_size: float  # m
+    reference_height: float  # h0 (m), Eq. 18
+    z0: float  # roughness length (m)
+    mean_speed: float  # |U| at h0 (m/s), Eq. 19's normaliser
+    noise_amplitude: float  # W (rad), Eq. 19
+    response_time: float  # s; 0 = instant response (the paper's model)
+
+
+# ----------------------------------------------------------------------------------------------
+# small helpers
+
+
+@wp.func
+def hermite(p0: float, p1: float, m0: float, m1: float, f: float) -> float:
+    f2 = f * f
+    f3 = f2 * f
+    return (2.0 * f3 - 3.0 * f2 + 1.0) * p0 + (f3 - 2.0 * f2 + f) * m0 + (-2.0 * f3 + 3.0 * f2) * p1 + (f3 - f2) * m1
+
+
+@wp.func
+def hermite_slope(p0: float, p1: float, m0: float, m1: float, f: float) -> float:
+    f2 = f * f
+    return (6.0 * f2 - 6.0 * f) * p0 + (3.0 * f2 - 4.0 * f + 1.0) * m0 + (-6.0 * f2 + 6.0 * f) * p1 + (3.0 * f2 - 2.0 * f) * m1
+
+
+@wp.func
+def smoothstep(x: float) -> float:
+    t = wp.clamp(x, 0.0, 1.0)
+    return t * t * (3.0 - 2.0 * t)
+
+
+@wp.func
+def yaw(angle: float) -> wp.quat:
+    return wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), angle)
+
+
+@wp.func
+def get_state(flags: int) -> int:
+    return flags & FLAG_STATE_MASK
+
+
+@wp.func
+def get_side(flags: int) -> float:
+    if (flags & FLAG_SIDE) != 0:
+        return 1.0
+    return -1.0
+
+
+@wp.func
+def get_regime(flags: int) -> int:
+    return (flags >> REGIME_SHIFT) & 7
+
+
+@wp.func
+def is_planar(state: int) -> bool:
+    return state == 2 or state == 3 or state == 4
+
+
+@wp.func
+def segment_sample(db: Database, seg: int, tau: float) -> wp.vec4:
+    """(s, z, theta, 0) of segment ``seg`` at ``tau`` (cubic Hermite between samples)."""
+    n = db.samples_per_segment
+    dur = db.segment_duration[seg]
+    u = wp.clamp(tau / dur, 0.0, 1.0) * float(n - 1)
+    i0 = wp.clamp(int(wp.floor(u)), 0, n - 2)
+    f = u - float(i0)
+    h = dur / float(n - 1)
+    a = seg * n + i0
+    b = a + 1
+    pa = db.sample_pos[a]
+    pb = db.sample_pos[b]
+    va = db.sample_vel[a]
+    vb = db.sample_vel[b]
+    s = hermite(pa[0], pb[0], va[0] * h, vb[0] * h, f)
+    z = hermite(pa[1], pb[1], va[1] * h, vb[1] * h, f)
+    th = hermite(db.sample_theta[a], db.sample_theta[b], db.sample_omega[a] * h, db.sample_omega[b] * h, f)
+    return wp.vec4(s, z, th, 0.0)
+
+
+@wp.func
+def segment_slope(db: Database, seg: int, tau: float) -> wp.vec4:
+    """(ds, dz, dtheta, 0) per unit tau of segment ``seg`` at ``tau``."""
+    n = db.samples_per_segment
+    dur = db.segment_duration[seg]
+    u = wp.clamp(tau / dur, 0.0, 1.0) * float(n - 1)
+    i0 = wp.clamp(int(wp.floor(u)), 0, n - 2)
+    f = u - float(i0)
+    h = dur / float(n - 1)
+    a = seg * n + i0
+    b = a + 1
+    pa = db.sample_pos[a]
+    pb = db.sample_pos[b]
+    va = db.sample_vel[a]
+    vb = db.sample_vel[b]
+    ds = hermite_slope(pa[0], pb[0], va[0] * h, vb[0] * h, f) / h
+    dz = hermite_slope(pa[1], pb[1], va[1] * h, vb[1] * h, f) / h
+    dth = hermite_slope(db.sample_theta[a], db.sample_theta[b], db.sample_omega[a] * h, db.sample_omega[b] * h, f) / h
+    return wp.vec4(ds, dz, dth, 0.0)
+
+
+@wp.func
+def eq7_offset(psi: float, amplitude: float, eps: float, k: float) -> wp.vec2:
+    r = amplitude * (1.0 + eps * wp.sin(k * psi))
+    return wp.vec2(r * wp.cos(psi), r * wp.sin(psi))
+
+
+@wp.func
+def eq7_slope(psi: float, amplitude: float, eps: float, k: float) -> wp.vec2:
+    """d/dpsi of eq7_offset."""
+    r = amplitude * (1.0 + eps * wp.sin(k * psi))
+    dr = amplitude * eps * k * wp.cos(k * psi)
+    c = wp.cos(psi)
+    s = wp.sin(psi)
+    return wp.vec2(dr * c - r * s, dr * s + r * c)
+
+
+@wp.func
+def eq7_shape(state: int, consts: MotionConstants) -> wp.vec2:
+    """(epsilon_e, k) of Eq. 7 for SD, TH, PS (Eq. 8)."""
+    if state == 5:
+        return wp.vec2(consts.helical_epsilon, consts.helical_k)
+    return wp.vec2(0.0, 1.0)
+
+
+@wp.func
+def planar_position(origin: wp.vec3, phi: float, amp: float, scale_z: float, sz: wp.vec4) -> wp.vec3:
+    return origin + wp.vec3(sz[0] * amp * wp.cos(phi), sz[0] * amp * wp.sin(phi), sz[1] * scale_z)
+
+
+@wp.func
+def planar_orientation(phi: float, theta: float) -> wp.quat:
+    n = wp.vec3(-wp.sin(phi), wp.cos(phi), 0.0)
+    return wp.quat_from_axis_angle(n, theta) * yaw(phi + 0.5 * PI)
+
+
+@wp.func
+def eq7_orientation(state: int, heading: float, tangent: wp.vec3, to_centre: wp.vec3, bank: float) -> wp.quat:
+    if state == 1:
+        return yaw(heading + 0.5 * PI)  # steady descent: flat, steady heading
+    t_len = wp.length(tangent)
+    if t_len < 1.0e-12:
+        return yaw(heading + 0.5 * PI)
+    t = tangent / t_len
+    q_yaw = yaw(wp.atan2(t[1], t[0]) - 0.5 * PI)  # chord (body y) along the path
+    side = wp.cross(t, wp.vec3(0.0, 0.0, 1.0))
+    sgn = 1.0
+    if wp.dot(side, to_centre) < 0.0:
+        sgn = -1.0
+    return wp.quat_from_axis_angle(t, sgn * bank) * q_yaw
+
+
+@wp.func
+def nearest_class(db: Database, kind: int, side: int, key: wp.vec2) -> int:
+    best = int(-1)
+    best_d = float(1.0e30)
+    for c in range(db.class_count):
+        if db.class_kind[c] == kind and db.class_side[c] == side:
+            d = wp.length_sq(db.class_centroid[c] - key)
+            if d < best_d:
+                best_d = d
+                best = c
+    return best
+
+
+@wp.func
+def chaos_scale(u1: float, u2: float, consts: MotionConstants) -> float:
+    """Box-Muller normal -> log-normal r, clipped to [chaos_min, chaos_max] (Sect. 4.3.3)."""
+    n = wp.sqrt(-2.0 * wp.log(u1 + 1.0e-7)) * wp.cos(2.0 * PI * u2)
+    return wp.clamp(wp.exp(consts.chaos_sigma * n), consts.chaos_min, consts.chaos_max)
+
+
+@wp.func
+def markov_next(consts: MotionConstants, k: int, state: int, u: float) -> int:
+    base = ((k - 1) * 6 + (state - 1)) * 6
+    nxt = k
+    for j in range(6):
+        if nxt == k and j + 1 >= state and j + 1 <= k:
+            if u < consts.markov_cdf[base + j]:
+                nxt = j + 1
+    return wp.max(nxt, state)
+
+
+@wp.func
+def initial_state(consts: MotionConstants, k: int, u: float) -> int:
+    base = (k - 1) * 6
+    s = k
+    for j in range(6):
+        if s == k and j + 1 <= k:
+            if u < consts.initial_cdf[base + j]:
+                s = j + 1
+    return s
+
+
+# ----------------------------------------------------------------------------------------------
+# the body's still-air path: position, velocity and orientation inside its current segment
+
+
+@wp.func
+def still_position(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, origin: wp.vec3,
+                   phi: float, amp: float, angle: wp.vec2, spin: float, ell: float) -> wp.vec3:
+    if is_planar(state):
+        sz = segment_sample(db, seg, tau)
+        return planar_position(origin, phi, amp, ell / db.segment_descent_rate[seg], sz)
+    shape = eq7_shape(state, consts)
+    off = eq7_offset(phi + spin * tau, amp, shape[0], shape[1])
+    return wp.vec3(origin[0] + off[0], origin[1] + off[1], origin[2] - ell * tau)
+
+
+@wp.func
+def still_velocity(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, phi: float,
+                   amp: float, spin: float, ell: float, omega: float) -> wp.vec3:
+    """d/dt of still_position (m/s)."""
+    if is_planar(state):
+        d = segment_slope(db, seg, tau)
+        scale_z = ell / db.segment_descent_rate[seg]
+        return wp.vec3(d[0] * amp * wp.cos(phi), d[0] * amp * wp.sin(phi), d[1] * scale_z) * omega
+    shape = eq7_shape(state, consts)
+    sl = eq7_slope(phi + spin * tau, amp, shape[0], shape[1]) * spin
+    return wp.vec3(sl[0], sl[1], -ell) * omega
+
+
+@wp.func
+def still_orientation(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, origin: wp.vec3,
+                      phi: float, amp: float, angle: wp.vec2, spin: float, ell: float, omega: float) -> wp.quat:
+    if is_planar(state):
+        sz = segment_sample(db, seg, tau)
+        window = 3.0 * consts.blend_fraction * PI
+        theta = angle[0] + sz[2] + angle[1] * (1.0 - smoothstep(tau / window))
+        return planar_orientation(phi, theta)
+    shape = eq7_shape(state, consts)
+    psi = phi + spin * tau
+    off = eq7_offset(psi, amp, shape[0], shape[1])
+    tangent2 = eq7_slope(psi, amp, shape[0], shape[1]) * spin
+    tangent = wp.vec3(tangent2[0], tangent2[1], 0.0)
+    to_centre = wp.vec3(-off[0], -off[1], 0.0)
+    bank = wp.min(wp.atan(amp * omega * omega / consts.gravity), consts.max_bank)
+    return eq7_orientation(state, angle[0], tangent, to_centre, bank)
+
+
+@wp.func
+def planar_theta_end(db: Database, seg: int, angle: wp.vec2) -> float:
+    """The tilt at the end of a planar segment (the offset has decayed)."""
+    n = db.samples_per_segment
+    return angle[0] + db.sample_theta[seg * n + n - 1]
+
+
+# ----------------------------------------------------------------------------------------------
+# kernels
+
+
+@wp.kernel
+def begin_bodies(
+    # Model:
+    body_id: wp.array(dtype=wp.int32),
+    body_speed: wp.array(dtype=float),
+    body_omega: wp.array(dtype=float),
+    body_regime: wp.array(dtype=wp.int32),
+    body_release_position: wp.array(dtype=wp.vec3),
+    db: Database,
+    consts: MotionConstants,
+    # State out:
+    position_out: wp.array(dtype=wp.vec3),
+    orientation_out: wp.array(dtype=wp.quat),
+    velocity_out: wp.array(dtype=wp.vec3),
+    angular_velocity_out: wp.array(dtype=wp.vec3),
+    segment_time_out: wp.array(dtype=float),
+    segment_index_out: wp.array(dtype=wp.int32),
+    segment_origin_out: wp.array(dtype=wp.vec3),
+    plane_azimuth_out: wp.array(dtype=float),
+    segment_angle_out: wp.array(dtype=wp.vec2),
+    amplitude_out: wp.array(dtype=float),
+    blend_velocity_out: wp.array(dtype=wp.vec3),
+    splice_orientation_out: wp.array(dtype=wp.quat),
+    flags_out: wp.array(dtype=wp.int32),
+    rng_out: wp.array(dtype=wp.uint32),
+):
+    """Initial state: draw the plane azimuth, glide side and initial Markov state, and start
+    the first segment at the release point (hidden until the release time)."""
+    i = wp.tid()
+    rng = wp.rand_init(consts.seed, body_id[i])
+    k = body_regime[i]
+    phi = 2.0 * PI * wp.randf(rng)
+    side = int(1)
+    if wp.randf(rng) < 0.5:
+        side = -1
+    state = initial_state(consts, k, wp.randf(rng))
+    flags = state | (k << REGIME_SHIFT)
+    if side > 0:
+        flags = flags | FLAG_SIDE
+    p = body_release_position[i]
+    U = body_speed[i]
+    omega = body_omega[i]
+    ell = U / omega
+    # choose the first segment exactly as at a splice, from rest at the release point
+    u0 = wp.randf(rng)
+    u1 = wp.randf(rng)
+    u2 = wp.randf(rng)
+    u3 = wp.randf(rng)
+    u4 = wp.randf(rng)
+    seg = int(-1)
+    amp = float(0.0)
+    angle = wp.vec2(0.0, 0.0)
+    origin = p
+    phase = phi
+    if is_planar(state):
+        kind = KIND_FLUTTER
+        if state == 2 or (state == 3 and u0 < consts.chaos_tumble_probability):
+            kind = KIND_TUMBLE
+        r = float(1.0)
+        if state == 3:
+            r = chaos_scale(u1, u2, consts)
+        key = wp.vec2(float(side) * 2.0 * consts.deviation[state] * r, -PI)
+        c = nearest_class(db, kind, side, key)
+        m0 = db.class_member_start[c]
+        m1 = db.class_member_start[c + 1]
+        seg = db.class_members[m0 + wp.min(int(u3 * float(m1 - m0)), m1 - m0 - 1)]
+        amp = ell * r
+        n = db.samples_per_segment
+        angle = wp.vec2(0.0, 0.0)
+    else:
+        shape = eq7_shape(state, consts)
+        amp = consts.deviation[state] * ell
+        off = eq7_offset(phase, amp, shape[0], shape[1])
+        origin = wp.vec3(p[0] - off[0], p[1] - off[1], p[2])
+        angle = wp.vec2(phi, 0.0)
+    spin = float(side)
+    q = still_orientation(db, consts, state, seg, 0.0, origin, phase, amp, angle, spin, ell, omega)
+    position_out[i] = p
+    orientation_out[i] = q
+    velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
+    angular_velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
+    segment_time_out[i] = 0.0
+    segment_index_out[i] = seg
+    segment_origin_out[i] = origin
+    plane_azimuth_out[i] = phase
+    segment_angle_out[i] = angle
+    amplitude_out[i] = amp
+    # released from rest: blend from zero velocity to the segment's own
+    v0 = still_velocity(db, consts, state, seg, 0.0, phase, amp, spin, ell, omega)
+    blend_velocity_out[i] = -v0
+    splice_orientation_out[i] = q
+    flags_out[i] = flags
+    rng_out[i] = rng
+
+
+@wp.kernel
+def advance_bodies(
+    # Model:
+    body_speed: wp.array(dtype=float),
+    body_omega: wp.array(dtype=float),
+    body_release_time: wp.array(dtype=float),
+    db: Database,
+    consts: MotionConstants,
+    wind: WindInput,
+    time_end: float,
+    dt: float,
+    write_output: int,
+    # State in/out (each body reads and writes only its own entries):
+    position: wp.array(dtype=wp.vec3),
+    orientation: wp.array(dtype=wp.quat),
+    segment_time: wp.array(dtype=float),
+    segment_index: wp.array(dtype=wp.int32),
+    segment_origin: wp.array(dtype=wp.vec3),
+    plane_azimuth: wp.array(dtype=float),
+    segment_angle: wp.array(dtype=wp.vec2),
+    amplitude: wp.array(dtype=float),
+    blend_velocity: wp.array(dtype=wp.vec3),
+    splice_orientation: wp.array(dtype=wp.quat),
+    wind_velocity: wp.array(dtype=wp.vec3),
+    flags_arr: wp.array(dtype=wp.int32),
+    rng_arr: wp.array(dtype=wp.uint32),
+    # State out (written when write_output != 0):
+    velocity_out: wp.array(dtype=wp.vec3),
+    angular_velocity_out: wp.array(dtype=wp.vec3),
+):
+    """Advance every body by one step of ``dt`` seconds ending at ``time_end``."""
+    i = wp.tid()
+    flags = flags_arr[i]
+    if (flags & FLAG_LANDED) != 0:
+        if write_output != 0:
+            velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
+            angular_velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
+        return
+    step = dt
+    if (flags & FLAG_RELEASED) == 0:
+        t_rel = body_release_time[i]
+        if time_end <= t_rel:
+            return
+        step = wp.min(dt, time_end - t_rel)
+        flags = flags | FLAG_RELEASED
+    U = body_speed[i]
+    omega = body_omega[i]
+    ell = U / omega
+    p0 = position[i]
+    tau = segment_time[i]
+    seg = segment_index[i]
+    origin = segment_origin[i]
+    phi = plane_azimuth[i]
+    angle = segment_angle[i]
+    amp = amplitude[i]
+    dv = blend_velocity[i]
+    state = get_state(flags)
+    spin = get_side(flags)
+    b_tau = consts.blend_fraction * PI  # blend time constant in tau
+
+    # still-air increment over the step, across any splices
+    start = still_position(db, consts, state, seg, tau, origin, phi, amp, angle, spin, ell)
+    e0 = wp.exp(-tau / b_tau)
+    tau_new = tau + omega * step
+    increment = wp.vec3(0.0, 0.0, 0.0)
+    rng = rng_arr[i]
+    spliced = int(0)
+    for _splice in range(MAX_SPLICES_PER_STEP):
+        dur = PI
+        if is_planar(state):
+            dur = db.segment_duration[seg]
+        if tau_new < dur:
+            break
+        spliced = 1
+        # end of the current segment
+        end_p = still_position(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell)
+        end_v = still_velocity(db, consts, state, seg, dur, phi, amp, spin, ell, omega)
+        end_q = still_orientation(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell, omega)
+        e_end = wp.exp(-dur / b_tau)
+        increment = increment + (end_p - start) + dv * (b_tau / omega) * (e0 - e_end)
+        v_actual = end_v + dv * e_end
+        theta_end = float(0.0)
+        if is_planar(state):
+            theta_end = planar_theta_end(db, seg, angle)
+        # one Markov step, then the search tree picks the next segment
+        k = get_regime(flags)
+        new_state = markov_next(consts, k, state, wp.randf(rng))
+        u0 = wp.randf(rng)
+        u1 = wp.randf(rng)
+        u2 = wp.randf(rng)
+        u3 = wp.randf(rng)
+        u4 = wp.randf(rng)
+        side = int(spin)
+        if new_state == 4:
+            side = -side  # PF alternates gl, gr, gl, ...
+        elif new_state == 3:
+            side = 1
+            if u4 < 0.5:
+                side = -1  # TC: random child
+        # PT (and Eq. 7 spin) keep their side
+        slerp = int(0)
+        if is_planar(new_state):
+            kind = KIND_FLUTTER
+            if new_state == 2 or (new_state == 3 and u0 < consts.chaos_tumble_probability):
+                kind = KIND_TUMBLE
+            r = float(1.0)
+            if new_state == 3:
+                r = chaos_scale(u1, u2, consts)
+            key = wp.vec2(float(side) * 2.0 * consts.deviation[new_state] * r, -PI)
+            c = nearest_class(db, kind, side, key)
+            m0 = db.class_member_start[c]
+            m1 = db.class_member_start[c + 1]
+            new_seg = db.class_members[m0 + wp.min(int(u3 * float(m1 - m0)), m1 - m0 - 1)]
+            n = db.samples_per_segment
+            th0 = db.sample_theta[new_seg * n]
+            if db.segment_kind[new_seg] == KIND_TUMBLE:
+                angle = wp.vec2(theta_end - th0, 0.0)
+            else:
+                base = PI * wp.round((theta_end - th0) / PI)
+                angle = wp.vec2(base, theta_end - th0 - base)
+            if not is_planar(state):
+                # Eq. 7 (steady descent) -> planar: the plane is along the steady heading
+                slerp = 1
+                phi = angle[0]
+                angle = wp.vec2(0.0, 0.0)
+            seg = new_seg
+            amp = ell * r
+            origin = end_p
+        else:
+            shape = eq7_shape(new_state, consts)
+            new_amp = consts.deviation[new_state] * ell
+            if is_planar(state):
+                slerp = 1
+                heading = phi
+                phi = phi + 0.5 * PI * float(side)  # enter the circle moving along the old plane
+                angle = wp.vec2(heading, 0.0)
+            else:
+                phi = phi + spin * dur
+                if new_state != state:
+                    slerp = 1
+            off = eq7_offset(phi, new_amp, shape[0], shape[1])
+            origin = wp.vec3(end_p[0] - off[0], end_p[1] - off[1], end_p[2])
+            amp = new_amp
+            seg = int(-1)
+        state = new_state
+        spin = float(side)
+        flags = (flags - (flags & (FLAG_STATE_MASK | FLAG_SIDE | FLAG_SLERP))) | state
+        if side > 0:
+            flags = flags | FLAG_SIDE
+        if slerp != 0:
+            flags = flags | FLAG_SLERP
+            splice_orientation[i] = end_q
+        v_start = still_velocity(db, consts, state, seg, 0.0, phi, amp, spin, ell, omega)
+        dv = v_actual - v_start
+        start = end_p
+        tau_new = tau_new - dur
+        tau = 0.0
+        e0 = 1.0
+    if spliced != 0:
+        segment_index[i] = seg
+        segment_origin[i] = origin
+        plane_azimuth[i] = phi
+        segment_angle[i] = angle
+        amplitude[i] = amp
+        blend_velocity[i] = dv
+        rng_arr[i] = rng
+    end = still_position(db, consts, state, seg, tau_new, origin, phi, amp, angle, spin, ell)
+    e1 = wp.exp(-tau_new / b_tau)
+    increment = increment + (end - start) + dv * (b_tau / omega) * (e0 - e1)
+
+    q = still_orientation(db, consts, state, seg, tau_new, origin, phi, amp, angle, spin, ell, omega)
+    if (flags & FLAG_SLERP) != 0:
+        w = smoothstep(tau_new / (3.0 * b_tau))
+        if w >= 1.0:
+            flags = flags - (flags & FLAG_SLERP)
+        else:
+            q = wp.quat_slerp(splice_orientation[i], q, w)
+
+    # wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0); orientation noise W N(t) (Eq. 19)
+    if wind.enabled != 0:
+        u = sample_wind(wind.grid, wind.origin, wind.cell_size, p0) * height_scale(p0[2], wind.reference_height, wind.z0)
+        if wind.response_time > 0.0:
+            a = 1.0 - wp.exp(-step / wind.response_time)
+            u = wind_velocity[i] + (u - wind_velocity[i]) * a
+            wind_velocity[i] = u
+        increment = increment + u * step
+        if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
+            horiz = wp.vec3(u[0], u[1], 0.0)
+            hl = wp.length(horiz)
+            if hl > 1.0e-9:
+                axis = wp.cross(wp.vec3(0.0, 0.0, 1.0), horiz / hl)
+                q = wp.quat_from_axis_angle(axis, wind.noise_amplitude * wp.length(u) / wind.mean_speed) * q
+
+    p1 = p0 + increment
+    if p1[2] <= consts.ground_height:
+        # landed: lies flat at the ground, keeps its heading, stays
+        p1 = wp.vec3(p1[0], p1[1], consts.ground_height)
+        span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+        q = yaw(wp.atan2(span[1], span[0]))
+        flags = flags | FLAG_LANDED
+    if write_output != 0:
+        inv = 1.0 / step
+        velocity_out[i] = (p1 - p0) * inv
+        q_old = orientation[i]
+        dq = q * wp.quat_inverse(q_old)
+        if dq[3] < 0.0:
+            dq = -dq
+        vec = wp.vec3(dq[0], dq[1], dq[2])
+        s = wp.length(vec)
+        w_ang = wp.vec3(0.0, 0.0, 0.0)
+        if s > 1.0e-12:
+            w_ang = vec * (2.0 * wp.atan2(s, dq[3]) / s * inv)
+        angular_velocity_out[i] = w_ang
+    position[i] = p1
+    orientation[i] = q
+    segment_time[i] = tau_new
+    flags_arr[i] = flags

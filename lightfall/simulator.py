@@ -1,0 +1,242 @@
+"""The simulator: per-body constants -> :class:`~lightfall.types.Model`, then ``step()`` per
+frame, each frame ``substeps`` launches of :func:`lightfall.kernels.motion.advance_bodies`
+(captured as one CUDA graph on a GPU). Host code here only allocates and launches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from lightfall import markov
+from lightfall.errors import LightfallError
+from lightfall.kernels import motion as kmotion
+from lightfall.primitives import MotionParams
+from lightfall.types import Model, State
+
+REGIME_CODES = ("SD", "PT", "TC", "PF", "TH", "PS")
+
+
+def _device_database(db, device) -> kmotion.Database:
+    d = kmotion.Database()
+    d.samples_per_segment = int(db.samples_per_segment)
+    d.segment_count = int(len(db.segment_duration))
+    d.class_count = int(len(db.class_centroid))
+
+    def arr(x, dtype):
+        return wp.array(np.ascontiguousarray(x), dtype=dtype, device=device)
+
+    d.sample_pos = arr(db.sample_pos.astype(np.float32), wp.vec2)
+    d.sample_vel = arr(db.sample_vel.astype(np.float32), wp.vec2)
+    d.sample_theta = arr(db.sample_theta.astype(np.float32), float)
+    d.sample_omega = arr(db.sample_omega.astype(np.float32), float)
+    d.segment_duration = arr(db.segment_duration.astype(np.float32), float)
+    d.segment_descent_rate = arr(db.segment_descent_rate.astype(np.float32), float)
+    d.segment_kind = arr(db.segment_kind.astype(np.int32), wp.int32)
+    d.class_member_start = arr(db.class_member_start.astype(np.int32), wp.int32)
+    d.class_members = arr(db.class_members.astype(np.int32), wp.int32)
+    d.class_centroid = arr(db.class_centroid.astype(np.float32), wp.vec2)
+    d.class_kind = arr(db.class_kind.astype(np.int32), wp.int32)
+    d.class_side = arr(db.class_side.astype(np.int32), wp.int32)
+    return d
+
+
+def _check_database(db) -> None:
+    for kind in (0, 1):
+        for side in (-1, 1):
+            if not np.any((db.class_kind == kind) & (db.class_side == side)):
+                raise LightfallError(f"database: no class of kind {kind} and side {side}; rebuild the database")
+
+
+def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
+                seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
+                device="cpu") -> Model:
+    """A :class:`Model` from per-body arrays (SI units).
+
+    ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
+    Omega = C_Omega U / L; ``regime`` main regime k (N,) 1..6; ``release_time`` (N,) s (default
+    0); ``release_position`` (N, 3) m z-up (default origin); ``body_id`` (N,) global ids (default
+    0..N-1); ``matrix`` a 6 x 6 upper-triangular stochastic matrix (default Table 1);
+    ``initial`` the initial distribution over L1..L6 (default SD)."""
+    device = wp.get_device(device)
+    speed = np.asarray(speed, dtype=np.float64).reshape(-1)
+    n = len(speed)
+    if n == 0:
+        raise LightfallError("bodies: none; at least one body is required")
+    if omega is None:
+        if chord is None:
+            raise LightfallError("bodies: give omega or chord")
+        omega = params.c_omega * speed / np.asarray(chord, dtype=np.float64).reshape(-1)
+    omega = np.broadcast_to(np.asarray(omega, dtype=np.float64), (n,))
+    regime = np.broadcast_to(np.asarray(regime, dtype=np.int32), (n,))
+    if not (np.all(np.isfinite(speed)) and np.all(speed > 0) and np.all(np.isfinite(omega)) and np.all(omega > 0)):
+        raise LightfallError("bodies: speed and omega must be finite and > 0")
+    if regime.min() < 1 or regime.max() > 6:
+        raise LightfallError(f"bodies: regime {int(regime.min())}..{int(regime.max())} must be in 1..6")
+    release_time = np.zeros(n) if release_time is None else np.broadcast_to(np.asarray(release_time, float), (n,))
+    release_position = (np.zeros((n, 3)) if release_position is None
+                        else np.broadcast_to(np.asarray(release_position, float), (n, 3)))
+    body_id = np.arange(n) if body_id is None else np.asarray(body_id).reshape(-1)
+    m = markov.validate_matrix(markov.TABLE_1 if matrix is None else matrix)
+    p0 = markov.validate_initial(markov.DEFAULT_INITIAL if initial is None else initial)
+    trans, init = markov.cdf_tables(m, p0)
+    _check_database(database)
+
+    c = kmotion.MotionConstants()
+    c.seed = int(seed) & 0x7FFFFFFF
+    c.markov_cdf = wp.array(trans.reshape(-1), dtype=float, device=device)
+    c.initial_cdf = wp.array(init.reshape(-1), dtype=float, device=device)
+    dev = np.zeros(7, dtype=np.float32)
+    for i, code in enumerate(REGIME_CODES, 1):
+        dev[i] = params.deviation[code]
+    c.deviation = wp.array(dev, dtype=float, device=device)
+    c.helical_epsilon = params.helical_epsilon
+    c.helical_k = params.helical_k
+    c.max_bank = params.max_bank
+    c.blend_fraction = params.blend_fraction
+    c.chaos_sigma = params.chaos_sigma
+    c.chaos_min = params.chaos_min
+    c.chaos_max = params.chaos_max
+    c.chaos_tumble_probability = params.chaos_tumble_probability
+    c.ground_height = params.ground_height
+    c.gravity = params.gravity
+
+    def arr(x, dtype):
+        return wp.array(np.ascontiguousarray(x), dtype=dtype, device=device)
+
+    return Model(
+        body_count=n, device=device,
+        body_id=arr(body_id.astype(np.int32), wp.int32),
+        body_speed=arr(speed.astype(np.float32), float),
+        body_omega=arr(omega.astype(np.float32), float),
+        body_regime=arr(regime.astype(np.int32), wp.int32),
+        body_release_time=arr(release_time.astype(np.float32), float),
+        body_release_position=arr(release_position.astype(np.float32), wp.vec3),
+        database=_device_database(database, device),
+        constants=c,
+        host_database=database,
+    )
+
+
+def _still_air(device) -> kmotion.WindInput:
+    w = kmotion.WindInput()
+    w.enabled = 0
+    w.grid = wp.zeros((1, 1), dtype=wp.vec3, device=device)
+    w.origin = wp.vec2(0.0, 0.0)
+    w.cell_size = 1.0
+    w.reference_height = 1.0
+    w.z0 = 0.3
+    w.mean_speed = 0.0
+    w.noise_amplitude = 0.0
+    w.response_time = 0.0
+    return w
+
+
+def wind_input(wind, noise_amplitude: float = 0.0, response_time: float = 0.0) -> kmotion.WindInput:
+    """The kernel's view of a :class:`lightfall.wind.Wind` (its grid is shared, not copied)."""
+    w = kmotion.WindInput()
+    w.enabled = 1
+    w.grid = wind.grid
+    w.origin = wp.vec2(*[float(x) for x in wind.origin])
+    w.cell_size = float(wind.cell_size)
+    w.reference_height = float(wind.reference_height)
+    w.z0 = float(wind.z0)
+    w.mean_speed = float(wind.mean_speed)
+    w.noise_amplitude = float(noise_amplitude)
+    w.response_time = float(response_time)
+    return w
+
+
+@dataclass
+class FrameArrays:
+    """One frame on the host (numpy), SI units, z up."""
+
+    time: float  # s
+    position: np.ndarray  # (N, 3) float32, m
+    orientation: np.ndarray  # (N, 4) float32, quaternion (x, y, z, w)
+    velocity: np.ndarray  # (N, 3) float32, m/s
+    angular_velocity: np.ndarray  # (N, 3) float32, rad/s
+    released: np.ndarray  # (N,) bool
+    landed: np.ndarray  # (N,) bool
+    motion: np.ndarray  # (N,) int8, primitive motion 1..6
+
+
+class Simulator:
+    """Advances every body of a :class:`Model`, one frame per :meth:`step`.
+
+    ``fps`` frames per second; ``substeps`` kernel steps per frame; ``wind`` an optional
+    :class:`lightfall.wind.Wind` updated at the start of every frame (its ``update(time_s)``);
+    ``noise_amplitude`` W (rad) of Eq. 19; ``response_time`` (s) of the optional lag of bodies
+    behind the wind (0: the paper's instant response). ``use_graph`` captures each frame's
+    launches as a CUDA graph (GPU only; default on there)."""
+
+    def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
+                 response_time: float = 0.0, use_graph: bool | None = None):
+        if not (fps > 0) or substeps < 1:
+            raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
+        self.model = model
+        self.device = model.device
+        self.fps = float(fps)
+        self.substeps = int(substeps)
+        self.dt = 1.0 / (self.fps * self.substeps)
+        self.wind = wind
+        self.wind_input = _still_air(self.device) if wind is None else wind_input(wind, noise_amplitude, response_time)
+        self.state = State.allocate(model.body_count, self.device)
+        self.frame = 0
+        self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
+        self._graphs: dict = {}
+        s = self.state
+        wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device, inputs=[
+            model.body_id, model.body_speed, model.body_omega, model.body_regime, model.body_release_position,
+            model.database, model.constants,
+        ], outputs=[
+            s.position, s.orientation, s.velocity, s.angular_velocity, s.segment_time, s.segment_index,
+            s.segment_origin, s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,
+            s.splice_orientation, s.flags, s.rng,
+        ])
+
+    @property
+    def time(self) -> float:
+        """Simulated time (s) at the end of the last frame."""
+        return self.frame / self.fps
+
+    def _launch_substep(self, time_end: float, write_output: int) -> None:
+        m, s = self.model, self.state
+        wp.launch(kmotion.advance_bodies, dim=m.body_count, device=self.device, inputs=[
+            m.body_speed, m.body_omega, m.body_release_time, m.database, m.constants, self.wind_input,
+            float(time_end), float(self.dt), int(write_output),
+            s.position, s.orientation, s.segment_time, s.segment_index, s.segment_origin, s.plane_azimuth,
+            s.segment_angle, s.amplitude, s.blend_velocity, s.splice_orientation, s.wind_velocity, s.flags, s.rng,
+            s.velocity, s.angular_velocity,
+        ])
+
+    def step(self) -> None:
+        """Advance one frame (``substeps`` kernel steps)."""
+        if self.wind is not None:
+            self.wind.update(self.time)
+        t0 = self.frame / self.fps
+        for k in range(self.substeps):
+            self._launch_substep(t0 + (k + 1) * self.dt, int(k == self.substeps - 1))
+        self.frame += 1
+
+    def run(self, frames: int) -> None:
+        for _ in range(frames):
+            self.step()
+
+    def frame_arrays(self) -> FrameArrays:
+        """The current frame, copied to the host (never a view of device memory, which on the
+        CPU backend ``numpy()`` would return)."""
+        s = self.state
+        flags = s.flags.numpy().copy()
+        return FrameArrays(
+            time=self.time,
+            position=s.position.numpy().copy(),
+            orientation=s.orientation.numpy().copy(),
+            velocity=s.velocity.numpy().copy(),
+            angular_velocity=s.angular_velocity.numpy().copy(),
+            released=(flags & 32) != 0,
+            landed=(flags & 16) != 0,
+            motion=(flags & 7).astype(np.int8),
+        )

@@ -1,0 +1,103 @@
+"""The simulator's data: a static :class:`Model` and a changing :class:`State`, structures of
+Warp arrays (shapes with N = body_count). The shared wind grid is :class:`lightfall.wind.Wind`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from lightfall.kernels.motion import Database, MotionConstants
+
+
+@dataclass
+class Model:
+    """What does not change during a run."""
+
+    #: Number of bodies N.
+    body_count: int
+    #: Warp device the arrays live on.
+    device: object
+    #: Global body id (N,) int32: seeds the body's random stream (scene seed, body id).
+    body_id: wp.array
+    #: Terminal descent speed U (N,) float32, m/s (Eq. 3).
+    body_speed: wp.array
+    #: Angular frequency Omega = C_Omega U / L (N,) float32, rad/s.
+    body_omega: wp.array
+    #: Main regime k (N,) int32, 1..6 (phase diagram or override).
+    body_regime: wp.array
+    #: Release time (N,) float32, s.
+    body_release_time: wp.array
+    #: Release position (N,) vec3, m (z up).
+    body_release_position: wp.array
+    #: The packed trajectory database and the Markov tables, as the kernels receive them.
+    database: Database
+    constants: MotionConstants
+    #: Keeps the host-side database (lightfall.database.TrajectoryDatabase) for reference.
+    host_database: object = None
+
+
+@dataclass
+class State:
+    """What changes every step. Each body reads and writes only its own entries."""
+
+    #: Position (N,) vec3, m (z up).
+    position: wp.array
+    #: Orientation (N,) quat (x, y, z, w), body frame: span x, chord y, broadside normal z.
+    orientation: wp.array
+    #: Velocity (N,) vec3, m/s, written on each frame's last substep.
+    velocity: wp.array
+    #: Angular velocity (N,) vec3, rad/s, written on each frame's last substep.
+    angular_velocity: wp.array
+    #: Segment time tau = Omega t since the segment began (N,) float32, dimensionless.
+    segment_time: wp.array
+    #: Trajectory-database segment index (N,) int32; -1 in Eq. 7 motions (SD, TH, PS).
+    segment_index: wp.array
+    #: Segment origin (N,) vec3, m: still-air start of a planar segment, Eq. 7's centre (x, y)
+    #: and start height z.
+    segment_origin: wp.array
+    #: Plane azimuth phi (N,) float32, rad (planar motions); Eq. 7's phase psi0 at the
+    #: segment start.
+    plane_azimuth: wp.array
+    #: Tilt base and decaying offset (N,) vec2, rad (planar); (heading, 0) in Eq. 7 motions.
+    segment_angle: wp.array
+    #: In-plane scale (N,) float32, m: r l for planar segments, A_e for Eq. 7 motions.
+    amplitude: wp.array
+    #: Splice velocity mismatch still blending out (N,) vec3, m/s (Sect. 5.3).
+    blend_velocity: wp.array
+    #: Orientation at the last planar <-> Eq. 7 splice (N,) quat.
+    splice_orientation: wp.array
+    #: Wind velocity the body follows (N,) vec3, m/s (used with a response time > 0).
+    wind_velocity: wp.array
+    #: Bit field (N,) int32: Markov state (bits 0-2), glide side (3), landed (4), released (5),
+    #: orientation slerp (6), main regime (8-10); see lightfall.kernels.motion.
+    flags: wp.array
+    #: PCG random state (N,) uint32, seeded by (scene seed, body id).
+    rng: wp.array
+
+    @classmethod
+    def allocate(cls, body_count: int, device) -> "State":
+        def z(dtype):
+            return wp.zeros(body_count, dtype=dtype, device=device)
+
+        return cls(
+            position=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3), angular_velocity=z(wp.vec3),
+            segment_time=z(float), segment_index=z(wp.int32), segment_origin=z(wp.vec3), plane_azimuth=z(float),
+            segment_angle=z(wp.vec2), amplitude=z(float), blend_velocity=z(wp.vec3), splice_orientation=z(wp.quat),
+            wind_velocity=z(wp.vec3), flags=z(wp.int32), rng=z(wp.uint32),
+        )
+
+    def markov_state(self) -> np.ndarray:
+        """Current primitive motion per body (N,) int, 1..6."""
+        return self.flags.numpy() & 7
+
+    def landed(self) -> np.ndarray:
+        return (self.flags.numpy() & 16) != 0
+
+    def released(self) -> np.ndarray:
+        return (self.flags.numpy() & 32) != 0
+
+    def side(self) -> np.ndarray:
+        return np.where((self.flags.numpy() & 8) != 0, 1, -1)
