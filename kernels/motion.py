@@ -446,7 +446,9 @@ def advance_bodies(
     db: Database,
     consts: MotionConstants,
     wind: WindInput,
-    time_end: float,
+    clock: wp.array(dtype=wp.int32),
+    substep: int,
+    substeps: int,
     dt: float,
     write_output: int,
     # State in/out (each body reads and writes only its own entries):
@@ -463,12 +465,15 @@ def advance_bodies(
     wind_velocity: wp.array(dtype=wp.vec3),
     flags_arr: wp.array(dtype=wp.int32),
     rng_arr: wp.array(dtype=wp.uint32),
+    segment_count: wp.array(dtype=wp.int32),
     # State out (written when write_output != 0):
     velocity_out: wp.array(dtype=wp.vec3),
     angular_velocity_out: wp.array(dtype=wp.vec3),
 ):
-    """Advance every body by one step of ``dt`` seconds ending at ``time_end``."""
+    """Advance every body by one step of ``dt`` seconds: substep ``substep`` of the frame
+    ``clock[0]`` (so the launches of a frame can be replayed as one CUDA graph)."""
     i = wp.tid()
+    time_end = float(clock[0] * substeps + substep + 1) * dt
     flags = flags_arr[i]
     if (flags & FLAG_LANDED) != 0:
         if write_output != 0:
@@ -510,7 +515,7 @@ def advance_bodies(
             dur = db.segment_duration[seg]
         if tau_new < dur:
             break
-        spliced = 1
+        spliced = spliced + 1
         # end of the current segment
         end_p = still_position(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell)
         end_v = still_velocity(db, consts, state, seg, dur, phi, amp, spin, ell, omega)
@@ -603,6 +608,7 @@ def advance_bodies(
         amplitude[i] = amp
         blend_velocity[i] = dv
         rng_arr[i] = rng
+        segment_count[i] = segment_count[i] + spliced
     end = still_position(db, consts, state, seg, tau_new, origin, phi, amp, angle, spin, ell)
     e1 = wp.exp(-tau_new / b_tau)
     increment = increment + (end - start) + dv * (b_tau / omega) * (e0 - e1)
@@ -654,3 +660,9 @@ def advance_bodies(
     orientation[i] = q
     segment_time[i] = tau_new
     flags_arr[i] = flags
+
+
+@wp.kernel
+def tick(clock: wp.array(dtype=wp.int32)):
+    """Count one frame (the last launch of a frame)."""
+    clock[0] = clock[0] + 1

@@ -186,7 +186,9 @@ class Simulator:
         self.state = State.allocate(model.body_count, self.device)
         self.frame = 0
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
-        self._graphs: dict = {}
+        self._graph = None
+        #: Frames advanced so far (1,) int32, on the device: the kernels' clock.
+        self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
         s = self.state
         wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device, inputs=[
             model.body_id, model.body_speed, model.body_omega, model.body_regime, model.body_release_position,
@@ -202,23 +204,34 @@ class Simulator:
         """Simulated time (s) at the end of the last frame."""
         return self.frame / self.fps
 
-    def _launch_substep(self, time_end: float, write_output: int) -> None:
+    def _launch_frame(self) -> None:
+        m, s = self.model, self.state
+        for k in range(self.substeps):
+            self._launch_substep(k)
+        wp.launch(kmotion.tick, dim=1, device=self.device, inputs=[self.clock])
+
+    def _launch_substep(self, substep: int) -> None:
         m, s = self.model, self.state
         wp.launch(kmotion.advance_bodies, dim=m.body_count, device=self.device, inputs=[
             m.body_speed, m.body_omega, m.body_release_time, m.database, m.constants, self.wind_input,
-            float(time_end), float(self.dt), int(write_output),
+            self.clock, int(substep), self.substeps, float(self.dt), int(substep == self.substeps - 1),
             s.position, s.orientation, s.segment_time, s.segment_index, s.segment_origin, s.plane_azimuth,
             s.segment_angle, s.amplitude, s.blend_velocity, s.splice_orientation, s.wind_velocity, s.flags, s.rng,
-            s.velocity, s.angular_velocity,
+            s.segment_count, s.velocity, s.angular_velocity,
         ])
 
     def step(self) -> None:
         """Advance one frame (``substeps`` kernel steps)."""
         if self.wind is not None:
             self.wind.update(self.time)
-        t0 = self.frame / self.fps
-        for k in range(self.substeps):
-            self._launch_substep(t0 + (k + 1) * self.dt, int(k == self.substeps - 1))
+        if self.use_graph:
+            if self._graph is None:
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._launch_frame()
+                self._graph = capture.graph
+            wp.capture_launch(self._graph)
+        else:
+            self._launch_frame()
         self.frame += 1
 
     def run(self, frames: int) -> None:

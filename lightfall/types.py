@@ -76,6 +76,8 @@ class State:
     flags: wp.array
     #: PCG random state (N,) uint32, seeded by (scene seed, body id).
     rng: wp.array
+    #: Segments completed since release (N,) int32 (one Markov step each).
+    segment_count: wp.array
 
     @classmethod
     def allocate(cls, body_count: int, device) -> "State":
@@ -86,7 +88,7 @@ class State:
             position=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3), angular_velocity=z(wp.vec3),
             segment_time=z(float), segment_index=z(wp.int32), segment_origin=z(wp.vec3), plane_azimuth=z(float),
             segment_angle=z(wp.vec2), amplitude=z(float), blend_velocity=z(wp.vec3), splice_orientation=z(wp.quat),
-            wind_velocity=z(wp.vec3), flags=z(wp.int32), rng=z(wp.uint32),
+            wind_velocity=z(wp.vec3), flags=z(wp.int32), rng=z(wp.uint32), segment_count=z(wp.int32),
         )
 
     def markov_state(self) -> np.ndarray:

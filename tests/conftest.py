@@ -18,3 +18,11 @@ def device(request):
     wp.init()
     name = request.config.getoption("--device")
     return wp.get_device(name)
+
+
+@pytest.fixture(scope="session")
+def database():
+    """The default trajectory database (built once, cached on disk by its parameters' hash)."""
+    from lightfall.database import load_database
+
+    return load_database()

@@ -1,0 +1,285 @@
+"""Motion synthesis (paper Sects. 4.3, 5; SPEC sections 5, 6, 8) on the Warp device of --device."""
+
+import numpy as np
+import pytest
+import warp as wp
+from scipy import stats
+
+from lightfall import markov
+from lightfall.errors import LightfallError
+from lightfall.simulator import Simulator, build_model
+
+U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (SPEC section 2)
+NAMES = {1: "SD", 2: "PT", 3: "TC", 4: "PF", 5: "TH", 6: "PS"}
+
+
+def only(state):
+    """A matrix and initial distribution that keep every body in one primitive motion."""
+    init = np.zeros(6)
+    init[state - 1] = 1.0
+    return np.eye(6), init
+
+
+def simulate(database, device, n, frames, fps=120, regime=4, matrix=None, initial=None, seed=7, height=5.0,
+             body_id=None, release_time=None, record=True):
+    model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=regime,
+                        release_position=np.tile([0.0, 0.0, height], (n, 1)), release_time=release_time,
+                        body_id=body_id, database=database, seed=seed, matrix=matrix, initial=initial, device=device)
+    sim = Simulator(model, fps=fps)
+    out = {"position": [], "orientation": [], "velocity": [], "motion": [], "side": [], "count": [], "landed": []}
+    for _ in range(frames):
+        sim.step()
+        if record:
+            f = sim.frame_arrays()
+            out["position"].append(f.position)
+            out["orientation"].append(f.orientation)
+            out["velocity"].append(f.velocity)
+            out["motion"].append(f.motion)
+            out["landed"].append(f.landed)
+            out["side"].append(sim.state.side())
+            out["count"].append(sim.state.segment_count.numpy().copy())
+    return sim, {k: np.array(v) for k, v in out.items()}
+
+
+# ----------------------------------------------------------------------------------------------
+# Markov chain
+
+
+def test_markov_transition_frequencies_match_table_1(database, device):
+    """Empirical transitions from every state match Table 1 restricted to <= k (chi-square)."""
+    k = 6
+    n = 3000
+    init = np.full(6, 1.0 / 6.0)  # start bodies in every state so every row is visited
+    _, rec = simulate(database, device, n, frames=150, fps=60, regime=k, initial=init, height=1e4)
+    motion, count = rec["motion"].astype(int), rec["count"]
+    step = np.diff(count, axis=0)
+    assert step.max() <= 1, "a step crossed two boundaries; lower the step"
+    frm, to = motion[:-1][step == 1], motion[1:][step == 1]
+    counts = np.zeros((6, 6))
+    np.add.at(counts, (frm - 1, to - 1), 1)
+    assert np.all(np.tril(counts, -1) == 0), "a transition went to a lower state"
+    p_ref = markov.restricted(markov.validate_matrix(markov.TABLE_1), k)
+    wrong = p_ref.copy()
+    wrong[1] = np.roll(wrong[1], 1)  # a plausible mistake: row 2 shifted by one column
+    wrong[1, :1] = 0
+    wrong[1] /= wrong[1].sum()
+    for i in range(5):  # the last state is absorbing
+        row = counts[i]
+        cols = p_ref[i] > 0
+        assert row.sum() > 400, f"too few transitions from L{i + 1}"
+        p = stats.chisquare(row[cols], p_ref[i][cols] * row.sum()).pvalue
+        assert p > 0.001, (NAMES[i + 1], row, p_ref[i])
+    row = counts[1]
+    cols = (wrong[1] > 0) | (p_ref[1] > 0)
+    expected = np.maximum(wrong[1][cols], 1e-6)
+    expected *= row.sum() / expected.sum()
+    assert stats.chisquare(row[cols], expected).pvalue < 0.001  # the test has the power to see it
+
+
+@pytest.mark.parametrize("k", [1, 3, 4, 5])
+def test_markov_sequences_non_decreasing_and_bounded_by_main_regime(database, device, k):
+    _, rec = simulate(database, device, 400, frames=240, fps=30, regime=k, height=1e4)
+    motion = rec["motion"].astype(int)
+    assert motion.max() <= k and motion.min() >= 1
+    assert np.all(np.diff(motion, axis=0) >= 0)
+    if k > 1:
+        assert (motion[-1] == k).mean() > 0.5  # state k is absorbing
+
+
+@pytest.mark.parametrize("matrix, message", [
+    (np.eye(5), "shape (5, 5) must be (6, 6)"),
+    (np.where(np.eye(6) > 0, 1.0, 0.0) + np.diag([0.0] * 5, -1) * 0 + np.tril(np.full((6, 6), 0.1), -1), "must be 0: the matrix must be upper triangular"),
+    (np.eye(6) * 0.5, "row sums to 0.5"),
+    (np.eye(6) - 0.1 * np.eye(6, k=1), "must be >= 0"),
+    (np.full((6, 6), np.nan), "is not a finite number"),
+])
+def test_bad_matrices_are_refused(database, device, matrix, message):
+    with pytest.raises(LightfallError, match="markov.matrix") as e:
+        build_model(speed=[U_COIN], chord=[L_COIN], regime=4, database=database, matrix=matrix, device=device)
+    assert message in str(e.value)
+
+
+def test_any_upper_triangular_stochastic_matrix_is_accepted(database, device):
+    m = np.triu(np.random.default_rng(0).random((6, 6)))
+    m /= m.sum(axis=1, keepdims=True)
+    _, rec = simulate(database, device, 200, frames=120, fps=30, regime=6, matrix=m, height=1e4)
+    assert np.all(np.diff(rec["motion"].astype(int), axis=0) >= 0)
+
+
+# ----------------------------------------------------------------------------------------------
+# shapes of the primitive motions (Fig. 8)
+
+
+def run_primitive(database, device, state, n=12, seconds=4.0, fps=120):
+    matrix, init = only(state)
+    sim, rec = simulate(database, device, n, frames=int(seconds * fps), fps=fps, regime=state, matrix=matrix,
+                        initial=init, height=100.0)
+    assert np.all(rec["motion"] == state)
+    return sim, rec
+
+
+@pytest.mark.parametrize("state", [1, 2, 3, 4, 5, 6])
+def test_mean_descent_speed_is_U(database, device, state):
+    _, rec = run_primitive(database, device, state)
+    z = rec["position"][:, :, 2]
+    t = np.arange(len(z)) / 120.0
+    half = len(z) // 4  # after the release transient
+    speed = -(z[-1] - z[half]) / (t[-1] - t[half])
+    assert np.all(np.abs(speed / U_COIN - 1.0) < 0.15), speed / U_COIN
+
+
+def test_steady_descent_stays_near_a_point(database, device):
+    _, rec = run_primitive(database, device, 1)
+    xy = rec["position"][:, :, :2]
+    assert np.abs(xy).max() < 0.25 * L_COIN  # a body-size fraction while it falls ~30 body sizes
+
+
+@pytest.mark.parametrize("state", [2, 3, 4])
+def test_planar_motions_lie_on_a_line_through_the_release_point(database, device, state):
+    _, rec = run_primitive(database, device, state)
+    for b in range(rec["position"].shape[1]):
+        xy = rec["position"][:, b, :2]  # released at (0, 0)
+        sv = np.linalg.svd(xy, compute_uv=False)
+        assert sv[1] < 1e-3 * sv[0], (state, sv)
+        assert np.ptp(np.linalg.norm(xy, axis=1)) > 0.5 * L_COIN  # it does move sideways
+
+
+def fit_circle(xy):
+    A = np.column_stack([2 * xy, np.ones(len(xy))])
+    sol, *_ = np.linalg.lstsq(A, (xy**2).sum(axis=1), rcond=None)
+    c = sol[:2]
+    return c, np.linalg.norm(xy - c, axis=1)
+
+
+def test_spiral_lies_on_a_circle(database, device):
+    _, rec = run_primitive(database, device, 6)
+    for b in range(rec["position"].shape[1]):
+        xy = rec["position"][60:, b, :2]  # after the release blend
+        c, r = fit_circle(xy)
+        assert r.std() < 0.02 * r.mean()
+        assert np.linalg.norm(c) == pytest.approx(r.mean(), rel=0.1)  # the release point is on it
+
+
+def test_helical_follows_the_rose_of_eq_7(database, device):
+    from lightfall.primitives import MotionParams
+
+    eps, k = MotionParams().helical_epsilon, MotionParams().helical_k
+    _, rec = run_primitive(database, device, 5, seconds=6.0)
+    for b in range(rec["position"].shape[1]):
+        xy = rec["position"][120:, b, :2]
+        c, _ = fit_circle(xy)
+        d = xy - c
+        r = np.linalg.norm(d, axis=1)
+        psi = np.unwrap(np.arctan2(d[:, 1], d[:, 0]))
+        # r = A_e (1 + eps sin(k psi + const)): fit in the basis (1, sin k psi, cos k psi)
+        X = np.column_stack([np.ones_like(psi), np.sin(k * psi), np.cos(k * psi)])
+        coef, *_ = np.linalg.lstsq(X, r, rcond=None)
+        fitted = X @ coef
+        assert np.hypot(coef[1], coef[2]) / coef[0] == pytest.approx(eps, rel=0.15)
+        assert np.abs(r - fitted).max() < 0.08 * coef[0]
+
+
+def test_fluttering_alternates_sides(database, device):
+    _, rec = run_primitive(database, device, 4)
+    side, count = rec["side"], rec["count"]
+    step = np.diff(count, axis=0)
+    changed = np.diff(side, axis=0) != 0
+    assert np.all(changed[step == 1])
+    assert np.all(~changed[step == 0])
+
+
+def test_tumbling_keeps_one_side_while_turning(database, device):
+    _, rec = run_primitive(database, device, 2)
+    assert np.all(rec["side"] == rec["side"][0])
+    # the broadside normal turns over and over about the plane's normal: count the flips
+    q = rec["orientation"]
+    normal_z = 1 - 2 * (q[..., 0] ** 2 + q[..., 1] ** 2)  # z of the rotated body z axis
+    flips = (np.diff(np.sign(normal_z), axis=0) != 0).sum(axis=0)
+    segments = rec["count"][-1]
+    assert np.all(flips >= segments - 2)  # about one flip per half turn
+    # and it drifts to one side: horizontal distance grows steadily
+    dist = np.linalg.norm(rec["position"][:, :, :2], axis=2)
+    assert np.all(dist[-1] > 2 * dist[len(dist) // 2] - 1e-9) or np.all(dist[-1] > 10 * L_COIN)
+
+
+def test_chaotic_mixes_sides(database, device):
+    _, rec = run_primitive(database, device, 3, n=40)
+    side, count = rec["side"], rec["count"]
+    step = np.diff(count, axis=0) == 1
+    changed = (np.diff(side, axis=0) != 0)[step]
+    assert 0.3 < changed.mean() < 0.7  # a fair coin per glide
+
+
+# ----------------------------------------------------------------------------------------------
+# robustness, ground, splices
+
+
+def test_no_nan_after_long_runs_in_every_regime(database, device):
+    for k in range(1, 7):
+        sim, _ = simulate(database, device, 256, frames=600, fps=24, regime=k, height=1e3, record=False)
+        f = sim.frame_arrays()
+        for a in (f.position, f.orientation, f.velocity, f.angular_velocity):
+            assert np.all(np.isfinite(a)), NAMES[k]
+        assert np.allclose(np.linalg.norm(f.orientation, axis=1), 1.0, atol=1e-4)
+
+
+def test_landing_stops_motion_and_lies_flat(database, device):
+    _, rec = simulate(database, device, 64, frames=240, fps=24, regime=6, height=0.5)
+    landed = rec["landed"]
+    assert landed[-1].all()
+    first = landed.argmax(axis=0)
+    for b in range(64):
+        after = rec["position"][first[b]:, b]
+        assert np.all(after == after[0])
+        assert after[0, 2] == 0.0
+        q = rec["orientation"][first[b], b]
+        assert 1 - 2 * (q[0] ** 2 + q[1] ** 2) == pytest.approx(1.0, abs=1e-5)  # broadside normal is up
+    assert np.all(rec["velocity"][-1] == 0.0)
+
+
+def test_release_times_hold_bodies(database, device):
+    n = 8
+    release = np.linspace(0.0, 1.0, n)
+    _, rec = simulate(database, device, n, frames=36, fps=24, release_time=release, height=2.0)
+    for b in range(n):
+        frame = int(np.floor(release[b] * 24 + 1e-6))  # frames ending at or before the release time
+        if frame > 0:
+            assert np.all(rec["position"][:frame, b] == [0.0, 0.0, 2.0])
+        assert rec["position"][-1, b, 2] < 2.0
+
+
+@pytest.mark.parametrize("k", [3, 6])
+def test_splices_have_no_jumps(database, device, k):
+    """Velocity is continuous: its largest frame-to-frame change halves with the frame step
+    (it would stay put at a jump)."""
+    jumps = []
+    for fps in (120, 240):
+        _, rec = simulate(database, device, 200, frames=int(3 * fps), fps=fps, regime=k, height=100.0)
+        v = rec["velocity"][int(0.5 * fps):]
+        jumps.append(np.abs(np.diff(v, axis=0)).max())
+    assert jumps[1] < 0.7 * jumps[0], jumps
+    assert jumps[0] < 0.5 * U_COIN
+
+
+# ----------------------------------------------------------------------------------------------
+# determinism
+
+
+def test_determinism_across_batches_and_orders(database, device):
+    n = 64
+    _, ref = simulate(database, device, n, frames=96, fps=24, regime=6, seed=11)
+    _, again = simulate(database, device, n, frames=96, fps=24, regime=6, seed=11)
+    assert np.array_equal(ref["position"], again["position"])
+    assert np.array_equal(ref["orientation"], again["orientation"])
+    # the same ten bodies inside a shuffled batch of 500 others
+    pick = np.array([0, 3, 7, 12, 20, 33, 41, 50, 58, 63])
+    others = np.arange(1000, 1500)
+    ids = np.concatenate([others, pick])
+    order = np.random.default_rng(5).permutation(len(ids))
+    ids = ids[order]
+    _, big = simulate(database, device, len(ids), frames=96, fps=24, regime=6, seed=11, body_id=ids)
+    where = np.array([np.nonzero(ids == p)[0][0] for p in pick])
+    assert np.array_equal(big["position"][:, where], ref["position"][:, pick])
+    assert np.array_equal(big["orientation"][:, where], ref["orientation"][:, pick])
+    _, other_seed = simulate(database, device, n, frames=96, fps=24, regime=6, seed=12)
+    assert not np.array_equal(other_seed["position"], ref["position"])
