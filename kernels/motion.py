@@ -475,6 +475,7 @@ def advance_bodies(
     i = wp.tid()
     time_end = float(clock[0] * substeps + substep + 1) * dt
     flags = flags_arr[i]
+    flags_in = flags
     if (flags & FLAG_LANDED) != 0:
         if write_output != 0:
             velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
@@ -659,7 +660,8 @@ def advance_bodies(
     position[i] = p1
     orientation[i] = q
     segment_time[i] = tau_new
-    flags_arr[i] = flags
+    if flags != flags_in:
+        flags_arr[i] = flags
 
 
 @wp.kernel

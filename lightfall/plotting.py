@@ -62,6 +62,8 @@ def plot_phase_diagram(path: str | Path, classification=None, label: str | None 
         xs = poly[:, 0].clip(*xlim)
         ys = poly[:, 1].clip(*ylim)
         cx, cy = (xs.min() + xs.max()) / 2, (ys.min() + ys.max()) / 2
+        if regime.name == "PT":
+            cy = ylim[1] - 0.35  # clear of a body marked in the region
         if regime.name == "PF":
             cx, cy = (diagram.boundaries.log_re_steady + diagram.boundaries.log_re_3d) / 2, (ylim[0] + diagram.boundaries.log_i_chaos) / 2
         ax.text(cx, cy, f"L{int(regime)} {regime.name}\n{regime.long_name}", ha="center", va="center", fontsize=8,

@@ -167,7 +167,7 @@ class Simulator:
     """Advances every body of a :class:`Model`, one frame per :meth:`step`.
 
     ``fps`` frames per second; ``substeps`` kernel steps per frame; ``wind`` an optional
-    :class:`lightfall.wind.Wind` updated at the start of every frame (its ``update(time_s)``);
+    :class:`lightfall.wind.Wind` holding time 0 when given, advanced at the end of every frame;
     ``noise_amplitude`` W (rad) of Eq. 19; ``response_time`` (s) of the optional lag of bodies
     behind the wind (0: the paper's instant response). ``use_graph`` captures each frame's
     launches as a CUDA graph (GPU only; default on there)."""
@@ -209,6 +209,8 @@ class Simulator:
         for k in range(self.substeps):
             self._launch_substep(k)
         wp.launch(kmotion.tick, dim=1, device=self.device, inputs=[self.clock])
+        if self.wind is not None:
+            self.wind.advance(1.0 / self.fps)  # the grid of the next frame (device clock: graph-safe)
 
     def _launch_substep(self, substep: int) -> None:
         m, s = self.model, self.state
@@ -222,8 +224,6 @@ class Simulator:
 
     def step(self) -> None:
         """Advance one frame (``substeps`` kernel steps)."""
-        if self.wind is not None:
-            self.wind.update(self.time)
         if self.use_graph:
             if self._graph is None:
                 with wp.ScopedCapture(device=self.device) as capture:

@@ -1,0 +1,102 @@
+"""How bodies ride the wind (paper Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0), Eq. 18, Eq. 19."""
+
+import math
+
+import numpy as np
+import pytest
+import warp as wp
+
+from lightfall.simulator import Simulator, build_model
+from lightfall.wind import Wind, WindSettings, height_scale
+
+U_BODY, L_BODY = 1.2, 0.04  # a leaf-like body in air
+
+
+class UniformWind:
+    """A wind of one constant velocity on the shared grid (duck-types lightfall.wind.Wind)."""
+
+    def __init__(self, velocity, device, reference_height=3.0, z0=0.3, cells=8, cell_size=0.5):
+        self.grid = wp.array(np.tile(np.asarray(velocity, np.float32), (cells, cells, 1)), dtype=wp.vec3, device=device)
+        self.origin = wp.vec2(0.0, 0.0)
+        self.cell_size = cell_size
+        self.reference_height = reference_height
+        self.z0 = z0
+        self.mean_speed = float(np.linalg.norm(velocity))
+
+    def advance(self, dt):
+        pass
+
+
+def bodies(database, device, n=32, regime=4, height=3.0, seed=3):
+    return build_model(speed=np.full(n, U_BODY), chord=np.full(n, L_BODY), regime=regime,
+                       release_position=np.tile([0.0, 0.0, height], (n, 1)), database=database, seed=seed, device=device)
+
+
+def trajectory(sim, frames):
+    out = []
+    for _ in range(frames):
+        sim.step()
+        out.append(sim.frame_arrays())
+    return out
+
+
+@pytest.mark.parametrize("regime", [3, 4, 6])
+def test_uniform_wind_drifts_bodies_downwind_at_the_wind_speed(database, device, regime):
+    wind_v = np.array([3.0, -1.0, 0.0])
+    fps = 60
+    still = trajectory(Simulator(bodies(database, device, regime=regime), fps=fps), 90)
+    windy = trajectory(Simulator(bodies(database, device, regime=regime), fps=fps,
+                                 wind=UniformWind(wind_v, device)), 90)
+    for a, b in zip(still[1:], windy[1:]):
+        # same still-air path underneath (same random choices); the offset is the integrated wind
+        assert np.array_equal(a.motion, b.motion)
+    # the drift velocity is u scaled to the body's height by Eq. 18 (instant response)
+    for f in range(1, 89):
+        drift_v = windy[f + 1].velocity - still[f + 1].velocity
+        z = windy[f].position[:, 2]
+        expect = wind_v[None, :] * height_scale(z, 3.0, 0.3)[:, None]
+        assert np.allclose(drift_v[:, :2], expect[:, :2], atol=0.02 * 3.0)
+    # the wind adds no velocity jumps: the drift velocity changes by little per frame
+    drift = np.array([w.velocity - s.velocity for w, s in zip(windy, still)])
+    assert np.abs(np.diff(drift[2:], axis=0)).max() < 0.05 * np.linalg.norm(wind_v)
+
+
+def test_zero_wind_is_still_air_bit_for_bit(database, device):
+    zero = Wind(WindSettings(speed=0.0, reference_height=3.0, cells=16), device)
+    assert not np.any(zero.numpy())
+    still = trajectory(Simulator(bodies(database, device), fps=24), 48)
+    calm = trajectory(Simulator(bodies(database, device), fps=24, wind=zero, noise_amplitude=0.3), 48)
+    for a, b in zip(still, calm):
+        assert np.array_equal(a.position, b.position)
+        assert np.array_equal(a.orientation, b.orientation)
+
+
+def test_turbulent_wind_orientation_noise_and_c1(database, device):
+    wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=64, seed=4), device)
+    sim = Simulator(bodies(database, device, n=64), fps=60, wind=wind, noise_amplitude=0.4)
+    frames = trajectory(sim, 120)
+    p = np.array([f.position for f in frames])
+    q = np.array([f.orientation for f in frames])
+    v = np.array([f.velocity for f in frames])
+    assert np.all(np.isfinite(p)) and np.all(np.isfinite(q))
+    assert np.allclose(np.linalg.norm(q, axis=2), 1.0, atol=1e-4)
+    # it travels downwind (+x) at about the mean wind speed at its height
+    assert p[-1, :, 0].mean() > 0.5 * wind.mean_speed * 1.0
+    calm = trajectory(Simulator(bodies(database, device, n=64), fps=60), 120)
+    drift = v - np.array([f.velocity for f in calm])
+    # the wind's contribution is continuous: per-frame changes are gust-sized, not jumps
+    assert np.abs(np.diff(drift[2:], axis=0)).max() < 0.5 * wind.mean_speed
+
+
+def test_response_time_lags_behind_the_wind(database, device):
+    wind_v = np.array([3.0, 0.0, 0.0])
+    tau = 0.5
+    sim = Simulator(bodies(database, device, regime=1, height=100.0), fps=60,
+                    wind=UniformWind(wind_v, device, reference_height=100.0), response_time=tau)
+    still = Simulator(bodies(database, device, regime=1, height=100.0), fps=60)
+    a = trajectory(sim, 60)
+    b = trajectory(still, 60)
+    t = 1.0
+    drift_x = (a[-1].position - b[-1].position)[:, 0]
+    expect = 3.0 * (t - tau * (1 - math.exp(-t / tau)))  # integral of u (1 - exp(-t / tau))
+    assert np.allclose(drift_x, expect, rtol=0.03)
