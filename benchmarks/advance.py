@@ -1,0 +1,85 @@
+"""Throughput of the advance kernel (lightfall.kernels.motion.advance_bodies): body-steps/s.
+
+A synthetic population of mixed regimes (k uniform in 1..6, sizes of leaves, coins and paper)
+released high enough not to land while timed. Each figure is the median over ``repeat``
+timings of ``frames`` frames after a warm-up that compiles the kernel and lets every body
+reach its steady state; ``graph`` replays each frame as one CUDA graph (GPU only).
+"""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+import warp as wp
+
+#: Bytes the advance kernel really reads and writes per body-step in steady state (no splice,
+#: released, not landed, no output): see the kernel's State in / State out lists.
+BYTES_READ = {
+    "flags": 4, "body_speed": 4, "body_omega": 4, "position": 12, "segment_time": 4, "segment_index": 4,
+    "segment_origin": 12, "plane_azimuth": 4, "segment_angle": 8, "amplitude": 4, "blend_velocity": 12,
+}
+BYTES_WRITTEN = {"position": 12, "orientation": 16, "segment_time": 4}
+BYTES_PER_STEP = sum(BYTES_READ.values()) + sum(BYTES_WRITTEN.values())
+
+
+def population(n: int, database, device, seed: int = 1):
+    from lightfall.simulator import build_model
+
+    rng = np.random.default_rng(seed)
+    speed = rng.uniform(0.15, 1.5, n)
+    chord = rng.uniform(0.01, 0.06, n)
+    regime = rng.integers(1, 7, n)
+    pos = np.column_stack([rng.uniform(-50, 50, n), rng.uniform(-50, 50, n), np.full(n, 1.0e5)])
+    return build_model(speed=speed, chord=chord, regime=regime, release_position=pos, database=database,
+                       seed=seed, device=device)
+
+
+def _time_frames(sim, frames: int) -> float:
+    wp.synchronize_device(sim.device)
+    t0 = time.perf_counter()
+    for _ in range(frames):
+        sim.step()
+    wp.synchronize_device(sim.device)
+    return time.perf_counter() - t0
+
+
+def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int = 3, frames: int = 20,
+        substeps: int = 1, wind: bool = False, graph: bool = True, database=None, warmup_frames: int = 30) -> list[dict]:
+    from lightfall.database import load_database
+    from lightfall.simulator import Simulator
+
+    device = wp.get_device(device)
+    database = database or load_database()
+    results = []
+    for n in n_values:
+        n = int(n)
+        model = population(n, database, device)
+        wind_obj = None
+        if wind:
+            from lightfall.wind import Wind, WindSettings
+
+            wind_obj = Wind(WindSettings(speed=5.0, reference_height=10.0, cells=128, seed=2), device)
+        sim = Simulator(model, fps=60.0, substeps=substeps, wind=wind_obj, noise_amplitude=0.3 if wind else 0.0,
+                        use_graph=graph and device.is_cuda)
+        _time_frames(sim, warmup_frames)
+        times = [_time_frames(sim, frames) for _ in range(repeat)]
+        rates = sorted(n * frames * substeps / t for t in times)
+        name = f"advance{'_wind' if wind else ''}{'_graph' if graph and device.is_cuda else ''}.{n}"
+        results.append({"name": name, "metric": "body_steps_per_s", "value": rates[len(rates) // 2],
+                        "min": rates[0], "median": rates[len(rates) // 2], "max": rates[-1],
+                        "n": n, "substeps": substeps, "bytes_per_step": BYTES_PER_STEP})
+        del sim, model
+    return results
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--wind", action="store_true")
+    args = ap.parse_args()
+    wp.config.quiet = True
+    for r in run(args.device, wind=args.wind):
+        print(f"{r['name']}.{r['metric']} {r['value']:.4g}")
