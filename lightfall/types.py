@@ -12,6 +12,13 @@ import warp as wp
 from lightfall.kernels.motion import Database, MotionConstants
 
 
+#: dtypes of the Model's per-body arrays (for memory estimates).
+MODEL_BODY_FIELDS = {
+    "body_id": wp.int32, "body_speed": wp.float32, "body_omega": wp.float32, "body_regime": wp.int32,
+    "body_release_time": wp.float32, "body_release_position": wp.vec3,
+}
+
+
 @dataclass
 class Model:
     """What does not change during a run."""

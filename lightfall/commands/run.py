@@ -1,0 +1,79 @@
+"""``lightfall run SCENE -o OUT.usdc``: simulate a scene and stream it to USD."""
+
+from __future__ import annotations
+
+import json
+import sys
+from pathlib import Path
+
+from lightfall.cli import positive_float
+from lightfall.errors import LightfallError
+
+
+def register(sub) -> None:
+    p = sub.add_parser("run", help="simulate a scene and write a USD PointInstancer animation",
+                       description="Simulate every body of a scene file and stream the frames to a USD "
+                       "file (.usdc crate by default) that Houdini, Maya, Blender or Omniverse open.")
+    p.add_argument("scene", help="scene file (.toml), e.g. scenes/leaf_in_air.toml")
+    p.add_argument("-o", "--output", help="output .usdc / .usda (default: the scene's [output] path)")
+    p.add_argument("--frames", type=int, help="number of frames (overrides the scene)")
+    p.add_argument("--seed", type=int, help="random seed (overrides the scene)")
+    p.add_argument("--device", help="cpu or cuda:0 (default: the GPU when there is one)")
+    p.add_argument("--count-scale", type=positive_float, default=1.0, help="multiply every emitter's count")
+    p.add_argument("--format", choices=("usdc", "usda"), help="USD encoding (default: from the file name or scene)")
+    p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=run)
+
+
+def pick_device(name):
+    import warp as wp
+
+    wp.config.quiet = True
+    wp.init()
+    if name is None:
+        return wp.get_device("cuda:0" if wp.is_cuda_available() else "cpu")
+    try:
+        return wp.get_device(name)
+    except (RuntimeError, ValueError) as e:
+        raise LightfallError(f"--device: {name!r} is not available here ({e}); allowed: cpu"
+                             + (", cuda:0" if wp.is_cuda_available() else "")) from None
+
+
+def load(args):
+    from lightfall.scene import load_scene, scaled
+
+    overrides = {}
+    if args.frames is not None:
+        if args.frames < 1:
+            raise LightfallError(f"--frames: {args.frames} must be >= 1")
+        overrides["scene.frames"] = args.frames
+    if args.seed is not None:
+        overrides["scene.seed"] = args.seed
+    scene = load_scene(args.scene, overrides or None)
+    if args.count_scale != 1.0:
+        scene = scaled(scene, args.count_scale)
+    return scene
+
+
+def run(args) -> int:
+    from lightfall.run import Interrupted, run_scene
+
+    scene = load(args)
+    out = Path(args.output) if args.output else Path(scene.output.path)
+    device = pick_device(args.device)
+    try:
+        summary = run_scene(scene, out, device=device, format=args.format, progress=not args.no_progress)
+    except Interrupted as e:
+        print(f"lightfall: interrupted ({e}); nothing was written to {out}", file=sys.stderr)
+        return 130
+    except OSError as e:
+        raise LightfallError(f"output: writing {str(out)!r} failed ({e.strerror or e}); nothing was written there") from None
+    print(f"{summary['bodies']} bodies x {summary['frames']} frames in {summary['wall_s']:.2f} s "
+          f"({summary['body_frames_per_s']:.3g} body-frames/s, {summary['frames_per_s']:.3g} frames/s) on {summary['device']}")
+    print(f"  simulate {summary['simulate_s']:.2f} s, copy {summary['copy_s']:.2f} s, USD write {summary['write_s']:.2f} s, "
+          f"set-up {summary['setup_s']:.2f} s")
+    print(f"  wrote {out} ({summary['file_bytes'] / 2**20:.2f} MiB)")
+    if args.summary_json:
+        Path(args.summary_json).write_text(json.dumps(summary, indent=1))
+    return 0

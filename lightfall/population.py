@@ -1,0 +1,264 @@
+"""The bodies of a scene: one row per body, every random value a pure function of its id.
+
+:func:`sample_population` turns a :class:`~lightfall.scene.Scene` into per-body numpy arrays
+over all emitters concatenated in file order: body ids ``0 .. N-1``, emitter e owning
+``scene.emitter_offsets[e] .. scene.emitter_offsets[e + 1] - 1`` (SPEC section 1).
+
+Determinism. Every random draw of body ``i`` is ``uniform(seed, i, stream)``, a stateless
+counter-based hash of (scene seed, body id, stream) and nothing else, so a body keeps its
+values when other bodies are added or removed after it, when only a subset of ids is sampled
+(``sample_population(scene, ids=...)``), and on any machine. The hash, in uint64 arithmetic
+(wrapping mod 2^64), is splitmix64 (Steele, Lea & Flood 2014; Vigna's constants)::
+
+    G       = 0x9E3779B97F4A7C15                      # the golden-ratio increment
+    mix(z)  = z ^= z >> 30; z *= 0xBF58476D1CE4E5B9;
+              z ^= z >> 27; z *= 0x94D049BB133111EB; z ^ (z >> 31)
+    key     = mix(mix(seed + G) + (stream + 1) * G)    # one per (seed, stream)
+    h       = mix(key + (id + 1) * G)                  # output id+1 of splitmix64 seeded with key
+    uniform = (h >> 11) * 2^-53                        # in [0, 1), 53 random bits
+
+Streams 0 .. 63 are this module's (:data:`STREAMS`); other parts of lightfall that draw per
+body (plane azimuth, Markov steps, ...) use streams >= :data:`FIRST_FREE_STREAM`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from lightfall.scene import Emitter, Scene, Variation
+
+_MASK = (1 << 64) - 1
+GOLDEN = 0x9E3779B97F4A7C15
+_M1 = 0xBF58476D1CE4E5B9
+_M2 = 0x94D049BB133111EB
+
+#: The draw streams of the population (one per random quantity).
+STREAMS = {
+    "position_0": 0,
+    "position_1": 1,
+    "position_2": 2,
+    "release_time": 3,
+    "size_a": 4,  # diameter, length or mesh scale
+    "size_b": 5,  # width
+    "thickness": 6,
+    "density": 7,  # density or mass
+    "color_0": 8,  # red, or the palette entry
+    "color_1": 9,
+    "color_2": 10,
+    "prototype": 11,
+}
+#: First stream other modules may use for their own per-body draws.
+FIRST_FREE_STREAM = 64
+
+
+def _mix_int(z: int) -> int:
+    """splitmix64 finaliser on a Python int (mod 2^64)."""
+    z &= _MASK
+    z = ((z ^ (z >> 30)) * _M1) & _MASK
+    z = ((z ^ (z >> 27)) * _M2) & _MASK
+    return z ^ (z >> 31)
+
+
+def _mix(z: np.ndarray) -> np.ndarray:
+    """splitmix64 finaliser, vectorised over a uint64 array (wraps mod 2^64)."""
+    z = z ^ (z >> np.uint64(30))
+    z = z * np.uint64(_M1)
+    z = z ^ (z >> np.uint64(27))
+    z = z * np.uint64(_M2)
+    return z ^ (z >> np.uint64(31))
+
+
+def stream_key(seed: int, stream: int) -> int:
+    """The 64-bit key of one (seed, stream) pair."""
+    if int(seed) < 0 or int(stream) < 0:
+        raise ValueError(f"seed {seed} and stream {stream} must be >= 0")
+    return _mix_int(_mix_int(int(seed) + GOLDEN) + (int(stream) + 1) * GOLDEN)
+
+
+def hash_u64(seed: int, ids, stream: int) -> np.ndarray:
+    """64 random bits for each body id (uint64 array shaped like ``ids``)."""
+    ids = np.asarray(ids)
+    if ids.size and (not np.issubdtype(ids.dtype, np.integer) or ids.min() < 0):
+        raise ValueError("body ids must be integers >= 0")
+    key = np.uint64(stream_key(seed, stream))
+    with np.errstate(over="ignore"):
+        z = key + (ids.astype(np.uint64) + np.uint64(1)) * np.uint64(GOLDEN)
+        return _mix(np.atleast_1d(z)).reshape(ids.shape)
+
+
+def uniform(seed: int, ids, stream: int) -> np.ndarray:
+    """A uniform float64 in [0, 1) for each body id, from (seed, id, stream) only."""
+    h = hash_u64(seed, ids, stream)
+    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+
+
+@dataclass(frozen=True)
+class Population:
+    """Per-body values (one row per body, in the order of ``ids``)."""
+
+    #: Body ids (int64), unique across the scene.
+    ids: np.ndarray
+    #: Emitter index of each body (int32).
+    emitter: np.ndarray
+    #: Release position (float64 (N, 3), m, internal frame: z up).
+    position: np.ndarray
+    #: Release time (float64, s).
+    release_time: np.ndarray
+    #: Long in-plane size (float64, m): the span along the body's x axis.
+    length: np.ndarray
+    #: Chord L (float64, m): the short in-plane size along y, the length scale of Re and I*.
+    chord: np.ndarray
+    #: Thickness h = V / S (float64, m).
+    thickness: np.ndarray
+    #: Broadside area S (float64, m^2).
+    area: np.ndarray
+    #: Volume V (float64, m^3).
+    volume: np.ndarray
+    #: Density rho_s (float64, kg/m^3).
+    density: np.ndarray
+    #: Display colour (float32 (N, 3), linear RGB in [0, 1]).
+    color: np.ndarray
+    #: Prototype of each body within its emitter's prototypes (int32).
+    proto_index: np.ndarray
+    #: Id ranges of the whole scene: emitter e owns ids offsets[e] .. offsets[e + 1] - 1.
+    offsets: tuple[int, ...] = field(default=())
+
+    @property
+    def count(self) -> int:
+        return int(len(self.ids))
+
+    @property
+    def mass(self) -> np.ndarray:
+        """Mass per body (kg)."""
+        return self.density * self.volume
+
+    @property
+    def scales(self) -> np.ndarray:
+        """Per-instance scales (float32 (N, 3), m) of the unit-size prototypes: (length, chord,
+        thickness) along the body axes x, y, z."""
+        return np.stack([self.length, self.chord, self.thickness], axis=1).astype(np.float32)
+
+    def rows(self, emitter: int) -> np.ndarray:
+        """Indices of the rows that belong to ``emitter``."""
+        return np.flatnonzero(self.emitter == emitter)
+
+
+def _lerp(v: Variation, u: np.ndarray) -> np.ndarray:
+    if v.is_constant:
+        return np.full(u.shape, v.lo)
+    return v.lo + u * (v.hi - v.lo)
+
+
+def _positions(e: Emitter, seed: int, ids: np.ndarray) -> np.ndarray:
+    r = e.region
+    n = len(ids)
+    c = np.asarray(r.center, dtype=np.float64)
+    h = np.asarray(r.half_extents, dtype=np.float64)
+    if r.kind == "point" or n == 0:
+        return np.tile(c, (n, 1))
+    u = [uniform(seed, ids, STREAMS[f"position_{k}"]) for k in range(3)]
+    if r.kind == "box":
+        local = np.stack([(2.0 * uk - 1.0) for uk in u], axis=1) * h
+    elif r.kind == "disc":
+        rad = np.sqrt(u[0])
+        phi = 2.0 * np.pi * u[1]
+        local = np.stack([rad * np.cos(phi), rad * np.sin(phi), np.zeros(n)], axis=1) * h
+    else:  # ellipsoid: uniform in the volume
+        rad = np.cbrt(u[0])
+        cos_t = 2.0 * u[1] - 1.0
+        sin_t = np.sqrt(np.maximum(0.0, 1.0 - cos_t * cos_t))
+        phi = 2.0 * np.pi * u[2]
+        local = np.stack([rad * sin_t * np.cos(phi), rad * sin_t * np.sin(phi), rad * cos_t], axis=1) * h
+    return c + local
+
+
+def _release_times(e: Emitter, seed: int, ids: np.ndarray, local: np.ndarray) -> np.ndarray:
+    r = e.release
+    if r.kind == "at":
+        return np.full(len(ids), r.start)
+    if r.kind == "rate":
+        return r.start + local.astype(np.float64) / r.rate
+    return r.start + uniform(seed, ids, STREAMS["release_time"]) * (r.end - r.start)
+
+
+def _colors(e: Emitter, seed: int, ids: np.ndarray) -> np.ndarray:
+    c = e.color
+    n = len(ids)
+    if c.kind == "constant":
+        return np.tile(np.asarray(c.colors[0], dtype=np.float32), (n, 1))
+    if c.kind == "range":
+        lo, hi = np.asarray(c.colors[0]), np.asarray(c.colors[1])
+        u = np.stack([uniform(seed, ids, STREAMS[f"color_{k}"]) for k in range(3)], axis=1)
+        return (lo + u * (hi - lo)).astype(np.float32)
+    pal = np.asarray(c.colors, dtype=np.float32)
+    w = np.full(len(pal), 1.0 / len(pal)) if c.weights is None else np.asarray(c.weights, dtype=np.float64)
+    cum = np.cumsum(w)
+    cum[-1] = 1.0
+    idx = np.searchsorted(cum, uniform(seed, ids, STREAMS["color_0"]), side="right")
+    return pal[np.minimum(idx, len(pal) - 1)]
+
+
+def _sizes(e: Emitter, seed: int, ids: np.ndarray):
+    """(length, chord, thickness, area, volume) per body (m, m^2, m^3)."""
+    b = e.body
+    ua = uniform(seed, ids, STREAMS["size_a"])
+    if e.shape == "mesh":
+        r = _lerp(e.scale, ua) / e.scale.nominal
+        return b.length * r, b.chord * r, b.thickness * r, b.area * r * r, b.volume * r**3
+    if e.shape == "disk":
+        length = _lerp(e.diameter, ua)
+        chord = length
+    else:
+        length = _lerp(e.length, ua)
+        chord = _lerp(e.width, uniform(seed, ids, STREAMS["size_b"]))
+    thickness = _lerp(e.thickness, uniform(seed, ids, STREAMS["thickness"]))
+    area = (b.area / (b.length * b.chord)) * length * chord  # the outline scaled along x and y
+    return length, chord, thickness, area, area * thickness
+
+
+def sample_population(scene: Scene, ids=None) -> Population:
+    """Per-body values of ``scene`` for every body (``ids=None``) or for the given body ids
+    (any order, each in 0 .. N-1); row i of the result is body ``ids[i]``."""
+    offsets = np.asarray(scene.emitter_offsets, dtype=np.int64)
+    total = int(offsets[-1])
+    if ids is None:
+        ids = np.arange(total, dtype=np.int64)
+    else:
+        ids = np.asarray(ids)
+        if ids.ndim != 1 or (ids.size and not np.issubdtype(ids.dtype, np.integer)):
+            raise ValueError("ids must be a 1-D array of integer body ids")
+        ids = ids.astype(np.int64)
+        if ids.size and (ids.min() < 0 or ids.max() >= total):
+            raise ValueError(f"body ids must be in 0 .. {total - 1}")
+    n = len(ids)
+    emitter = (np.searchsorted(offsets, ids, side="right") - 1).astype(np.int32)
+    out = dict(
+        position=np.zeros((n, 3)), release_time=np.zeros(n), length=np.zeros(n), chord=np.zeros(n),
+        thickness=np.zeros(n), area=np.zeros(n), volume=np.zeros(n), density=np.zeros(n),
+        color=np.zeros((n, 3), dtype=np.float32), proto_index=np.zeros(n, dtype=np.int32),
+    )
+    seed = scene.seed
+    for k, e in enumerate(scene.emitters):
+        rows = np.flatnonzero(emitter == k)
+        if rows.size == 0:
+            continue
+        eid = ids[rows]
+        local = eid - offsets[k]
+        out["position"][rows] = _positions(e, seed, eid)
+        out["release_time"][rows] = _release_times(e, seed, eid, local)
+        length, chord, thickness, area, volume = _sizes(e, seed, eid)
+        out["length"][rows] = length
+        out["chord"][rows] = chord
+        out["thickness"][rows] = thickness
+        out["area"][rows] = area
+        out["volume"][rows] = volume
+        ud = uniform(seed, eid, STREAMS["density"])
+        out["density"][rows] = _lerp(e.density, ud) if e.density is not None else _lerp(e.mass, ud) / volume
+        out["color"][rows] = _colors(e, seed, eid)
+        nproto = e.prototype.count
+        if nproto > 1:
+            pi = np.floor(uniform(seed, eid, STREAMS["prototype"]) * nproto).astype(np.int32)
+            out["proto_index"][rows] = np.minimum(pi, nproto - 1)
+    return Population(ids=ids, emitter=emitter, offsets=tuple(int(o) for o in offsets), **out)

@@ -1,0 +1,189 @@
+"""``lightfall preview``: a picture of a scene or a written USD file, to see at a glance whether
+bodies flutter, tumble or spiral: side and top views of a sample of paths coloured by primitive
+motion, and a strip of frames showing the instances themselves (their tilt, side view).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lightfall.errors import LightfallError
+
+MOTION_COLOURS = {1: "#7f7f7f", 2: "#d62728", 3: "#ff7f0e", 4: "#1f77b4", 5: "#9467bd", 6: "#2ca02c"}
+LANDED_COLOUR = "#bcbd22"
+MOTION_NAMES = {0: "landed / unknown", 1: "SD steady", 2: "PT tumble", 3: "TC chaotic", 4: "PF flutter", 5: "TH helical",
+                6: "PS spiral"}
+
+
+@dataclass
+class Paths:
+    """Sampled trajectories, z up, metres."""
+
+    times: np.ndarray  # (F,) s
+    position: np.ndarray  # (F, B, 3) m
+    orientation: np.ndarray  # (F, B, 4) xyzw
+    motion: np.ndarray  # (F, B) int, 0 = unknown
+    visible: np.ndarray  # (F, B) bool
+    size: np.ndarray  # (B, 2) (length, chord) m
+    title: str
+
+
+def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors v (..., 3) by unit quaternions q (..., 4) xyzw."""
+    u, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def scene_paths(scene, bodies: int = 48, device="cpu", frames: int | None = None) -> Paths:
+    """Simulate ``bodies`` bodies of the scene spread over its ids (each follows exactly the
+    path it has in the full run: draws depend only on seed and id)."""
+    from lightfall.population import sample_population
+    from lightfall.run import scene_simulator
+
+    n = scene.total_count
+    ids = np.unique(np.linspace(0, n - 1, min(bodies, n)).round().astype(np.int64))
+    pop = sample_population(scene, ids)
+    sim = scene_simulator(scene, pop, device=device)
+    frames = frames or scene.frames
+    P, Q, M, V = [], [], [], []
+    for k in range(frames):
+        if k:
+            sim.step()
+        f = sim.frame_arrays()
+        P.append(f.position)
+        Q.append(f.orientation)
+        M.append(np.where(f.landed, 0, f.motion))
+        V.append(f.released)
+    return Paths(np.arange(frames) / scene.fps, np.array(P), np.array(Q), np.array(M), np.array(V),
+                 np.stack([pop.length, pop.chord], axis=1), f"{scene.name}: {len(ids)} of {n} bodies")
+
+
+def usd_paths(path: str | Path, bodies: int = 48) -> Paths:
+    """Read a sample of instances' positions and orientations back from a lightfall USD file."""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(path))
+    if stage is None:
+        raise LightfallError(f"preview: {str(path)!r} is not a USD file lightfall can open")
+    up = UsdGeom.GetStageUpAxis(stage)
+    mpu = UsdGeom.GetStageMetersPerUnit(stage)
+    instancers = [UsdGeom.PointInstancer(p) for p in stage.Traverse() if p.IsA(UsdGeom.PointInstancer)]
+    if not instancers:
+        raise LightfallError(f"preview: {str(path)!r} has no PointInstancer")
+    t0, t1 = stage.GetStartTimeCode(), stage.GetEndTimeCode()
+    codes = np.arange(t0, t1 + 0.5)
+    per = max(1, bodies // len(instancers))
+    P, Q, V, S = [], [], [], []
+    for inst in instancers:
+        ids = np.asarray(inst.GetIdsAttr().Get(codes[0]))
+        pick = np.unique(np.linspace(0, len(ids) - 1, min(per, len(ids))).round().astype(int))
+        scales = np.asarray(inst.GetScalesAttr().Get(codes[0]))[pick]
+        S.append(scales[:, :2] * mpu)
+        p_e, q_e, v_e = [], [], []
+        for t in codes:
+            p = np.asarray(inst.GetPositionsAttr().Get(t))[pick] * mpu
+            q = np.asarray(inst.GetPrim().GetAttribute("orientationsf").Get(t), dtype=np.float64)[pick]  # xyzw
+            hidden = set(np.asarray(inst.GetInvisibleIdsAttr().Get(t) or []).tolist())
+            v_e.append(np.array([ids[i] not in hidden for i in pick]))
+            if up == UsdGeom.Tokens.y:  # back to z up: (x, y, z)_Y -> (x, -z, y)_Z
+                p = np.column_stack([p[:, 0], -p[:, 2], p[:, 1]])
+                c = np.array([np.sin(np.pi / 4), 0.0, 0.0, np.cos(np.pi / 4)])  # +90 deg about x
+                q = _quat_mul(np.broadcast_to(c, q.shape), q)
+            p_e.append(p)
+            q_e.append(q)
+        P.append(np.array(p_e))
+        Q.append(np.array(q_e))
+        V.append(np.array(v_e))
+    fps = stage.GetFramesPerSecond() or 24.0
+    pos = np.concatenate(P, axis=1)
+    return Paths((codes - codes[0]) / fps, pos, np.concatenate(Q, axis=1), np.zeros(pos.shape[:2], dtype=int),
+                 np.concatenate(V, axis=1), np.concatenate(S), f"{Path(path).name}: {pos.shape[1]} instances")
+
+
+def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def draw(paths: Paths, output: str | Path, snapshots: int = 4) -> Path:
+    """Side view, top view, a strip of frames of the instances, and time spent per motion."""
+    from matplotlib.collections import LineCollection, PolyCollection
+    from matplotlib.lines import Line2D
+
+    from lightfall.plotting import pyplot, save_figure
+
+    plt = pyplot()
+    P, M, Vis = paths.position, paths.motion, paths.visible
+    F, B, _ = P.shape
+    # the horizontal axis of the side view: the direction of largest horizontal spread
+    xy = P[..., :2].reshape(-1, 2)[Vis.reshape(-1)] if Vis.any() else P[..., :2].reshape(-1, 2)
+    d = np.linalg.svd(xy - xy.mean(axis=0), full_matrices=False)[2][0] if len(xy) > 2 else np.array([1.0, 0.0])
+    side = P[..., 0] * d[0] + P[..., 1] * d[1]
+
+    fig = plt.figure(figsize=(15, 9))
+    gs = fig.add_gridspec(2, 3, height_ratios=[3, 2])
+    ax_side, ax_top, ax_bar = fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[0, 1]), fig.add_subplot(gs[0, 2])
+    for b in range(B):
+        seg_side = np.stack([np.column_stack([side[:-1, b], P[:-1, b, 2]]), np.column_stack([side[1:, b], P[1:, b, 2]])], 1)
+        seg_top = np.stack([P[:-1, b, :2], P[1:, b, :2]], 1)
+        keep = Vis[1:, b]
+        colours = [MOTION_COLOURS.get(int(m), LANDED_COLOUR) for m in M[1:, b][keep]]
+        ax_side.add_collection(LineCollection(seg_side[keep], colors=colours, linewidths=1.0))
+        ax_top.add_collection(LineCollection(seg_top[keep], colors=colours, linewidths=1.0))
+    for ax, xs, ys, title, xl, yl in ((ax_side, side, P[..., 2], "side view", "horizontal (m)", "height z (m)"),
+                                      (ax_top, P[..., 0], P[..., 1], "top view", "x (m)", "y (m)")):
+        ax.autoscale_view()
+        ax.set_title(title)
+        ax.set_xlabel(xl)
+        ax.set_ylabel(yl)
+        ax.set_aspect("equal", adjustable="datalim")
+    handles = [Line2D([], [], color=c, lw=2, label=MOTION_NAMES[k]) for k, c in MOTION_COLOURS.items()]
+    handles.append(Line2D([], [], color=LANDED_COLOUR, lw=2, label=MOTION_NAMES[0]))
+    ax_side.legend(handles=handles, fontsize=7, loc="lower left")
+    counts = np.array([(M[Vis] == k).sum() for k in range(1, 7)], dtype=float)
+    if counts.sum() > 0:
+        ax_bar.barh([MOTION_NAMES[k] for k in range(1, 7)], counts / counts.sum(),
+                    color=[MOTION_COLOURS[k] for k in range(1, 7)])
+        ax_bar.set_xlabel("fraction of airborne time")
+    else:
+        ax_bar.text(0.5, 0.5, "primitive motions are not stored in USD;\npreview the scene file to see them",
+                    ha="center", va="center", transform=ax_bar.transAxes)
+    ax_bar.set_title("time in each primitive motion")
+
+    # a strip of frames: each instance drawn as its outline under its orientation, side view,
+    # enlarged so that a body is a few percent of the fall height
+    t_idx = np.unique(np.linspace(0, F - 1, snapshots + 2).round().astype(int))[1:-1] if F > 2 else np.arange(F)
+    height = max(float(np.ptp(P[..., 2])), 1e-3)
+    enlarge = max(1.0, 0.05 * height / max(float(paths.size.max()), 1e-9))
+    ring = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    outline = np.stack([np.cos(ring), np.sin(ring)], 1) * 0.5
+    for j, t in enumerate(t_idx):
+        ax = fig.add_subplot(gs[1, :].subgridspec(1, len(t_idx))[0, j])
+        polys, colours = [], []
+        for b in range(B):
+            ax.plot(side[:, b], P[:, b, 2], color="0.85", lw=0.6, zorder=1)
+            if not Vis[t, b]:
+                continue
+            local = np.column_stack([outline[:, 0] * paths.size[b, 0], outline[:, 1] * paths.size[b, 1],
+                                     np.zeros(len(outline))]) * enlarge
+            world = _quat_rotate(np.broadcast_to(paths.orientation[t, b], (len(outline), 4)), local)
+            polys.append(np.column_stack([side[t, b] + world[:, 0] * d[0] + world[:, 1] * d[1], P[t, b, 2] + world[:, 2]]))
+            colours.append(MOTION_COLOURS.get(int(M[t, b]), LANDED_COLOUR))
+        ax.add_collection(PolyCollection(polys, facecolors=colours, edgecolors="k", linewidths=0.3, zorder=2))
+        ax.set_aspect("equal", adjustable="datalim")
+        ax.autoscale_view()
+        ax.set_title(f"t = {paths.times[t]:.2f} s", fontsize=9)
+        ax.tick_params(labelsize=7)
+    fig.text(0.5, 0.02, f"instances at a few frames, side view (shapes enlarged {enlarge:.0f}x)", ha="center")
+    fig.suptitle(paths.title)
+    fig.tight_layout()
+    try:
+        return save_figure(fig, output)
+    finally:
+        plt.close(fig)

@@ -1,0 +1,245 @@
+"""The main job: scene -> bodies -> model -> simulate -> streamed USD (``lightfall run``).
+
+:func:`scene_bodies` turns a scene's population into the per-body numbers of the paper
+(U, Re, I*, the main regime, with the emitters' overrides); :func:`scene_simulator` builds the
+:class:`~lightfall.simulator.Simulator` (and its wind); :func:`run_scene` streams every frame
+into a :class:`~lightfall.usd_writer.InstancerWriter` and returns a summary with where the
+time went (simulate / copy to host / USD write).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import signal
+import time
+from contextlib import contextmanager
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from lightfall.bodies import GRAVITY
+from lightfall.errors import LightfallError
+from lightfall.phase import classify_many
+from lightfall.primitives import MotionParams
+
+
+@dataclass(frozen=True)
+class SceneBodies:
+    """The paper's numbers for every body of a population (N,) float64 unless noted."""
+
+    #: Terminal descent speed U (m/s), Eq. 3.
+    speed: np.ndarray
+    #: Reynolds number U L / nu (Eq. 1).
+    re: np.ndarray
+    #: Disk-equivalent I* (the classifier's convention).
+    i_star: np.ndarray
+    #: Main regime k (int32, 1..6): phase diagram, or the emitter's override.
+    regime: np.ndarray
+
+
+def scene_bodies(scene, population) -> SceneBodies:
+    """U, Re, I* and the main regime of every body (SPEC sections 2-3), overrides applied."""
+    fluid = scene.fluid
+    rho_s = population.density
+    h = population.volume / population.area  # V / S
+    L = population.chord
+    for k, e in enumerate(scene.emitters):
+        rows = population.emitter == k
+        if rows.any() and not np.all(rho_s[rows] > fluid.density):
+            lo = float(rho_s[rows].min())
+            raise LightfallError(
+                f"{scene.source}: emitter[{k}].density: {lo:g} kg/m^3 must be > the fluid's density "
+                f"{fluid.density:g} kg/m^3 ({fluid.name}); a body lighter than the fluid does not fall")
+    speed = np.sqrt(h * (rho_s / fluid.density - 1.0) * GRAVITY)
+    re = speed * L / fluid.kinematic_viscosity
+    i_star = math.pi * rho_s * h / (64.0 * fluid.density * L)
+    for k, e in enumerate(scene.emitters):
+        rows = population.emitter == k
+        if e.re is not None:
+            re[rows] = e.re
+        if e.i_star is not None:
+            i_star[rows] = e.i_star
+    regime = classify_many(re, i_star)
+    for k, e in enumerate(scene.emitters):
+        if e.regime is not None:
+            regime[population.emitter == k] = int(e.regime)
+    return SceneBodies(speed, re, i_star, regime.astype(np.int32))
+
+
+def _scene_markov(scene):
+    """The scene's Markov matrix and initial distribution (one for the whole scene)."""
+    configs = {(e.markov.matrix, e.markov.initial) for e in scene.emitters if e.markov is not None}
+    if len(configs) > 1:
+        raise LightfallError(f"{scene.source}: emitters give different [markov] tables; one table per scene is supported")
+    if not configs:
+        return None, None
+    matrix, initial = configs.pop()
+    return matrix, initial
+
+
+def scene_wind(scene, population, device):
+    """The scene's :class:`lightfall.wind.Wind` (None in still fluid). Unless the scene says
+    otherwise, the grid is centred on the release points and its Eq. 18 height h0 is the mean
+    release height."""
+    if scene.wind is None:
+        return None
+    from lightfall.wind import Wind, WindSettings
+
+    kw = scene.wind.settings_kwargs(scene.seed)
+    nx, ny = kw["cells"] if isinstance(kw["cells"], (tuple, list)) else (kw["cells"], kw["cells"])
+    if kw.get("release_height") is None:
+        kw["release_height"] = max(float(population.position[:, 2].mean()), 1.01 * kw["z0"])
+    if tuple(kw.get("origin", (0.0, 0.0))) == (0.0, 0.0):
+        centre = population.position[:, :2].mean(axis=0)
+        kw["origin"] = (float(centre[0] - nx * kw["cell_size"] / 2), float(centre[1] - ny * kw["cell_size"] / 2))
+    return Wind(WindSettings(**kw), device)
+
+
+def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None):
+    """A :class:`~lightfall.simulator.Simulator` of ``population`` (default: every body)."""
+    import warp as wp
+
+    from lightfall.database import load_database
+    from lightfall.population import sample_population
+    from lightfall.simulator import Simulator, build_model
+
+    device = wp.get_device(device)
+    population = population if population is not None else sample_population(scene)
+    bodies = scene_bodies(scene, population)
+    database = database or load_database()
+    matrix, initial = _scene_markov(scene)
+    params = MotionParams(ground_height=scene.ground_height)
+    model = build_model(speed=bodies.speed, chord=population.chord, regime=bodies.regime,
+                        release_time=population.release_time, release_position=population.position,
+                        body_id=population.ids, seed=scene.seed, database=database, matrix=matrix, initial=initial,
+                        params=params, device=device)
+    wind = scene_wind(scene, population, device)
+    noise = wind.orientation_noise if wind is not None else 0.0
+    return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
+                     use_graph=use_graph)
+
+
+class Interrupted(Exception):
+    """SIGINT or SIGTERM during a run."""
+
+
+@contextmanager
+def _signals_raise():
+    """Turn SIGINT / SIGTERM into :class:`Interrupted` so the writer can clean up."""
+
+    def handler(signum, frame):
+        raise Interrupted(signal.Signals(signum).name)
+
+    old = {}
+    try:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            old[s] = signal.signal(s, handler)
+    except ValueError:  # not the main thread: leave signals alone
+        pass
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
+
+
+def estimate_memory(body_count: int) -> dict:
+    """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
+    Model arrays (measured from their dtypes), on the host the population, one frame and the
+    writer's per-frame arrays."""
+    import warp as wp
+
+    from lightfall.types import MODEL_BODY_FIELDS, State
+
+    probe = State.allocate(1, "cpu")
+    state_bytes = sum(a.capacity for a in vars(probe).values() if isinstance(a, wp.array))
+    device_per_body = state_bytes + sum(wp.types.type_size_in_bytes(t) for t in MODEL_BODY_FIELDS.values())
+    # population (~16 float64 columns), one frame on the host (~17 float32), USD arrays (~30 float32)
+    host_per_body = 16 * 8 + 17 * 4 + 30 * 4
+    return {"device_bytes": device_per_body * body_count, "host_bytes": host_per_body * body_count,
+            "device_bytes_per_body": device_per_body, "host_bytes_per_body": host_per_body}
+
+
+def check_memory(body_count: int, device) -> None:
+    """Refuse, before allocating, a run whose bodies would not fit the device or host memory,
+    with the estimate and the largest count that fits."""
+    est = estimate_memory(body_count)
+    limits = []
+    try:
+        avail_host = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        per = est["host_bytes_per_body"] + (0 if device.is_cuda else est["device_bytes_per_body"])
+        limits.append(("host", per * body_count, avail_host, per))
+    except (ValueError, OSError, AttributeError):
+        pass
+    if device.is_cuda:
+        free_bytes = getattr(device, "free_memory", None) or device.total_memory
+        limits.append((f"device {device}", est["device_bytes"], free_bytes, est["device_bytes_per_body"]))
+    for where, need, have, per_body in limits:
+        if need > 0.8 * have:
+            fits = int(0.8 * have / per_body)
+            raise LightfallError(
+                f"bodies: {body_count} bodies need about {need / 2**30:.2f} GiB of {where} memory, "
+                f"{have / 2**30:.2f} GiB is free; at most about {fits} bodies fit (use --count-scale)")
+
+
+def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True, database=None,
+              writer_hook=None) -> dict:
+    """Simulate every frame of ``scene`` and stream it to ``output`` (.usdc / .usda).
+
+    Frame k = 0 .. frames-1 is the state at t = k / fps, written at time code start_frame + k.
+    Returns the summary (bodies, frames, wall time, body-frames per second, file size and the
+    split simulate / copy / write). On any failure or interruption the output path is left as
+    it was and the temporary file is removed. ``writer_hook(writer, frame)`` is called after
+    each frame (tests inject faults through it)."""
+    import warp as wp
+
+    from lightfall.population import sample_population
+    from lightfall.usd_writer import InstancerWriter
+
+    device = wp.get_device(device)
+    t_start = time.perf_counter()
+    check_memory(scene.total_count, device)
+    population = sample_population(scene)
+    sim = scene_simulator(scene, population, device=device, database=database)
+    n = scene.total_count
+    t_sim = t_copy = t_write = 0.0
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=scene.frames, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
+    try:
+        with _signals_raise(), InstancerWriter.from_scene(output, scene, population, format=format) as writer:
+            for k in range(scene.frames):
+                t0 = time.perf_counter()
+                if k > 0:
+                    sim.step()
+                    wp.synchronize_device(device)
+                t1 = time.perf_counter()
+                frame = sim.frame_arrays()
+                t2 = time.perf_counter()
+                writer.write_frame(scene.start_frame + k, frame.position, frame.orientation, frame.velocity,
+                                   frame.angular_velocity, frame.released)
+                if writer_hook is not None:
+                    writer_hook(writer, k)
+                t3 = time.perf_counter()
+                t_sim += t1 - t0
+                t_copy += t2 - t1
+                t_write += t3 - t2
+                if bar is not None:
+                    bar.update(1)
+            t4 = time.perf_counter()
+        t_write += time.perf_counter() - t4  # the final save and rename
+    finally:
+        if bar is not None:
+            bar.close()
+    wall = time.perf_counter() - t_start
+    size = Path(output).stat().st_size
+    return {
+        "scene": scene.name, "output": str(output), "device": str(device), "bodies": n, "frames": scene.frames,
+        "wall_s": wall, "body_frames_per_s": n * scene.frames / wall, "frames_per_s": scene.frames / wall,
+        "file_bytes": size, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
+        "setup_s": wall - t_sim - t_copy - t_write,
+    }

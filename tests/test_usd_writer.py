@@ -1,0 +1,369 @@
+"""The streamed PointInstancer writer (lightfall.usd_writer), read back with pxr."""
+
+from __future__ import annotations
+
+import gc
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+pxr = pytest.importorskip("pxr")
+from pxr import Sdf, Usd, UsdGeom  # noqa: E402
+
+from lightfall.errors import LightfallError  # noqa: E402
+from lightfall.population import sample_population  # noqa: E402
+from lightfall.prototypes import AssetPrototype, builtin_prototype  # noqa: E402
+from lightfall.scene import load_scene, scaled  # noqa: E402
+from lightfall.usd_writer import EmitterSpec, InstancerWriter, validation_errors  # noqa: E402
+
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
+
+#: z-up -> Y-up: (x, y, z) -> (x, z, -y)
+C = np.array([[1.0, 0, 0], [0, 0, 1], [0, -1, 0]])
+
+PEBBLE = """#usda 1.0
+(
+    defaultPrim = "Pebble"
+)
+def Xform "Pebble" (
+    kind = "component"
+)
+{
+    def Mesh "geo"
+    {
+        float3[] extent = [(-0.5, -0.25, -0.1), (0.5, 0.75, 0.1)]
+        int[] faceVertexCounts = [4, 4]
+        int[] faceVertexIndices = [0, 1, 2, 3, 4, 5, 6, 7]
+        point3f[] points = [(-0.5, -0.25, -0.1), (0.5, -0.25, -0.1), (0.5, 0.75, -0.1), (-0.5, 0.75, -0.1),
+                            (-0.5, -0.25, 0.1), (0.5, -0.25, 0.1), (0.5, 0.75, 0.1), (-0.5, 0.75, 0.1)]
+    }
+}
+"""
+
+
+def rotation(q: np.ndarray) -> np.ndarray:
+    """(N, 3, 3) rotation matrices of xyzw unit quaternions."""
+    x, y, z, w = q.T
+    return np.stack([
+        np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+        np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+        np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+    ], -2)
+
+
+def quats(obj) -> np.ndarray:
+    """xyzw rows of a Vt quaternion array."""
+    return np.array([[*q.GetImaginary(), q.GetReal()] for q in obj], dtype=np.float64)
+
+
+def make_specs(tmp_path: Path, n_leaves: int = 5, n_pebbles: int = 4):
+    (tmp_path / "assets").mkdir(exist_ok=True)
+    (tmp_path / "assets" / "pebble.usda").write_text(PEBBLE)
+    (tmp_path / "assets" / "stone.usda").write_text(PEBBLE.replace('"Pebble"', '"Stone"'))
+    rng = np.random.default_rng(3)
+    leaves = EmitterSpec("leaves", [builtin_prototype("leaf")], n_leaves,
+                         colors=rng.random((n_leaves, 3), dtype=np.float32),
+                         scales=np.column_stack([np.full(n_leaves, 0.07), np.full(n_leaves, 0.04), np.full(n_leaves, 3e-4)]))
+    pebbles = EmitterSpec(
+        "pebbles",
+        [AssetPrototype("pebble", tmp_path / "assets" / "pebble.usda", None, (1.0, 1.0, 2.0)),
+         AssetPrototype("stone", tmp_path / "assets" / "stone.usda", "/Stone")],
+        n_pebbles, colors=rng.random((n_pebbles, 3), dtype=np.float32),
+        proto_indices=np.arange(n_pebbles) % 2, scales=rng.uniform(0.01, 0.03, (n_pebbles, 3)),
+        ids=np.arange(100, 100 + n_pebbles), primvars={"regime": np.arange(n_pebbles, dtype=np.int32)})
+    return [leaves, pebbles]
+
+
+def synthetic_frames(n: int, frames: int, seed: int = 0):
+    rng = np.random.default_rng(seed)
+    out = []
+    release_frame = np.arange(n) % 3
+    for k in range(frames):
+        q = rng.normal(size=(n, 4)).astype(np.float32)
+        q /= np.linalg.norm(q, axis=1, keepdims=True)
+        out.append(dict(positions=rng.uniform(-3, 3, (n, 3)).astype(np.float32) + [0, 0, 5],
+                        orientations=q, velocities=rng.normal(size=(n, 3)).astype(np.float32),
+                        angular_velocities=rng.normal(size=(n, 3)).astype(np.float32),
+                        released=release_frame <= k))
+    return out
+
+
+@pytest.mark.parametrize("fmt,up,mpu", [("usdc", "Y", 0.01), ("usda", "Y", 1.0), ("usdc", "Z", 1.0)])
+def test_written_stage(tmp_path, fmt, up, mpu):
+    specs = make_specs(tmp_path)
+    n = sum(s.count for s in specs)
+    frames = synthetic_frames(n, 4)
+    out = tmp_path / f"out.{fmt}"
+    with InstancerWriter(out, emitters=specs, fps=30, start_frame=10, end_frame=13, up_axis=up,
+                         meters_per_unit=mpu, format=fmt, metadata={"lightfall:scene": "test"}) as w:
+        for k, f in enumerate(frames):
+            w.write_frame(10 + k, **f)
+    assert out.is_file() and not list(tmp_path.glob(".*tmp*"))
+    assert out.read_bytes()[:8] == (b"#usda 1." if fmt == "usda" else b"PXR-USDC")
+    assert validation_errors(out, include_warnings=True) == []
+
+    stage = Usd.Stage.Open(str(out))
+    assert UsdGeom.GetStageUpAxis(stage) == up and UsdGeom.GetStageMetersPerUnit(stage) == mpu
+    assert stage.GetTimeCodesPerSecond() == 30 and stage.GetFramesPerSecond() == 30
+    assert stage.GetStartTimeCode() == 10 and stage.GetEndTimeCode() == 13
+    assert stage.GetDefaultPrim().GetPath() == Sdf.Path("/World")
+    assert stage.GetRootLayer().customLayerData["lightfall:scene"] == "test"
+
+    conv = C if up == "Y" else np.eye(3)
+    start = 0
+    for spec in specs:
+        prim = stage.GetPrimAtPath(f"/World/{spec.name}")
+        pi = UsdGeom.PointInstancer(prim)
+        assert pi and prim.GetTypeName() == "PointInstancer"
+        targets = pi.GetPrototypesRel().GetTargets()
+        assert [str(t) for t in targets] == [f"/World/{spec.name}/Prototypes/{p.name}" for p in spec.prototypes]
+        rows = slice(start, start + spec.count)
+        ids = np.arange(start, start + spec.count) if spec.ids is None else spec.ids
+        # constants: authored once, as defaults
+        for name in ("ids", "protoIndices", "scales", "primvars:displayColor"):
+            assert prim.GetAttribute(name).GetTimeSamples() == [], name
+        assert prim.GetAttribute("ids").GetTypeName() == Sdf.ValueTypeNames.Int64Array
+        assert np.array_equal(np.array(pi.GetIdsAttr().Get()), ids)
+        pidx = np.zeros(spec.count) if spec.proto_indices is None else spec.proto_indices
+        assert np.array_equal(np.array(pi.GetProtoIndicesAttr().Get()), pidx)
+        assert np.allclose(np.array(pi.GetScalesAttr().Get()), np.asarray(spec.scales) / mpu, rtol=1e-6)
+        color = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
+        assert color.GetInterpolation() == UsdGeom.Tokens.vertex
+        assert np.allclose(np.array(color.Get()), spec.colors)
+        # time samples at every frame, positions and velocities at the same times
+        for name in ("positions", "orientations", "orientationsf", "velocities", "angularVelocities",
+                     "invisibleIds", "extent"):
+            assert prim.GetAttribute(name).GetTimeSamples() == [10, 11, 12, 13], name
+        assert prim.GetAttribute("positions").GetTypeName() == Sdf.ValueTypeNames.Point3fArray
+        assert prim.GetAttribute("orientations").GetTypeName() == Sdf.ValueTypeNames.QuathArray
+        assert prim.GetAttribute("orientationsf").GetTypeName() == Sdf.ValueTypeNames.QuatfArray
+        assert prim.GetAttribute("velocities").GetTypeName() == Sdf.ValueTypeNames.Vector3fArray
+        for k, f in enumerate(frames):
+            t = 10 + k
+            p = np.array(pi.GetPositionsAttr().Get(t))
+            assert np.allclose(p, f["positions"][rows] @ conv.T / mpu, rtol=1e-6, atol=1e-6)
+            v = np.array(pi.GetVelocitiesAttr().Get(t))
+            assert np.allclose(v, f["velocities"][rows] @ conv.T / mpu, rtol=1e-6, atol=1e-6)
+            av = np.array(pi.GetAngularVelocitiesAttr().Get(t))
+            assert np.allclose(av, np.degrees(f["angular_velocities"][rows] @ conv.T), rtol=1e-6, atol=1e-4)
+            qf = quats(pi.GetOrientationsfAttr().Get(t))
+            qh = quats(pi.GetOrientationsAttr().Get(t))
+            assert np.allclose(np.linalg.norm(qf, axis=1), 1, atol=1e-6)
+            assert np.allclose(np.linalg.norm(qh, axis=1), 1, atol=2e-3)
+            assert np.allclose(qh, qf, atol=2e-3)
+            assert np.allclose(rotation(qf), conv @ rotation(f["orientations"][rows].astype(np.float64)), atol=1e-6)
+            hidden = ids[~f["released"][rows]]
+            assert np.array_equal(np.array(pi.GetInvisibleIdsAttr().Get(t)), hidden)
+            ext = np.array(pi.GetExtentAttr().Get(t))
+            if len(hidden) < spec.count:
+                ref = np.array(pi.ComputeExtentAtTime(t, t))
+                assert np.allclose(ext, ref, rtol=1e-6, atol=1e-6), (ext, ref)
+            else:  # nothing visible yet: the box of all (hidden) instances
+                assert np.all(ext[0] <= p.min(axis=0)) and np.all(ext[1] >= p.max(axis=0))
+        start += spec.count
+    # built-in prototypes are double-sided unit plates; assets are references
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/leaves/Prototypes/leaf"))
+    assert mesh and mesh.GetDoubleSidedAttr().Get() is True
+    assert np.allclose(np.array(mesh.GetExtentAttr().Get()), [[-0.5, -0.5, 0], [0.5, 0.5, 0]], atol=1e-6)
+    peb = stage.GetPrimAtPath("/World/pebbles/Prototypes/pebble")
+    assert peb.HasAuthoredReferences() and stage.GetPrimAtPath("/World/pebbles/Prototypes/pebble/geo")
+    assert UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/pebbles")).GetPrimvar("regime").Get()[3] == 3
+
+
+def test_y_up_conversion_of_a_flat_body(tmp_path):
+    """A body lying flat in the simulator (normal +z, identity orientation) at (1, 2, 3) m lies
+    flat in a Y-up stage: its normal is +Y, its position (1, 3, -2)."""
+    spec = EmitterSpec("plate", [builtin_prototype("rectangle")], 1, scales=np.array([[0.2, 0.1, 0.001]]))
+    out = tmp_path / "flat.usda"
+    with InstancerWriter(out, emitters=[spec], fps=24, start_frame=1, end_frame=1) as w:
+        w.write_frame(1, [[1.0, 2.0, 3.0]], [[0.0, 0.0, 0.0, 1.0]], [[0.0, 0.0, -1.0]], [[0.0, 0.0, 1.0]], [True])
+    stage = Usd.Stage.Open(str(out))
+    pi = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/plate"))
+    (m,) = pi.ComputeInstanceTransformsAtTime(1, 1)
+    m = np.array(m)  # row-vector convention: p' = p m
+    assert np.allclose(np.array([0, 0, 1, 0]) @ m, [0, 0.001, 0, 0], atol=1e-9)  # normal -> +Y
+    assert np.allclose(np.array([1, 0, 0, 0]) @ m, [0.2, 0, 0, 0], atol=1e-9)  # span stays +x
+    assert np.allclose(m[3, :3], [1, 3, -2])
+    assert np.allclose(np.array(pi.GetVelocitiesAttr().Get(1)), [[0, -1, 0]])  # falling is -Y
+    assert np.allclose(np.array(pi.GetAngularVelocitiesAttr().Get(1)), [[0, math.degrees(1), 0]])
+    ext = np.array(pi.GetExtentAttr().Get(1))
+    assert np.allclose(ext, [[0.9, 3.0, -2.05], [1.1, 3.0, -1.95]], atol=1e-6)
+
+
+def test_from_scene(tmp_path):
+    s = scaled(load_scene(SCENES / "confetti_burst.toml"), 0.0005)
+    pop = sample_population(s)
+    out = tmp_path / "sub" / "confetti.usdc"
+    n = pop.count
+    with InstancerWriter.from_scene(out, s, pop, end_frame=s.start_frame + 2) as w:
+        for k in range(3):
+            w.write_frame(s.start_frame + k, pop.position, np.tile([0, 0, 0, 1.0], (n, 1)), np.zeros((n, 3)),
+                          np.zeros((n, 3)), pop.release_time <= k / s.fps)
+    assert validation_errors(out) == []
+    stage = Usd.Stage.Open(str(out))
+    names = [p.GetName() for p in stage.GetPrimAtPath("/World").GetChildren()]
+    assert names == [e.name for e in s.emitters]
+    assert stage.GetRootLayer().customLayerData["lightfall:seed"] == s.seed
+    pi = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/dots"))
+    a, b = s.emitter_offsets[1], s.emitter_offsets[2]
+    assert np.array_equal(np.array(pi.GetIdsAttr().Get()), np.arange(a, b))
+    assert np.allclose(np.array(pi.GetScalesAttr().Get()), pop.scales[a:b])
+    assert np.allclose(np.array(pi.GetPositionsAttr().Get(s.start_frame)), pop.position[a:b] @ C.T, atol=1e-6)
+    assert np.allclose(np.array(UsdGeom.PrimvarsAPI(pi.GetPrim()).GetPrimvar("displayColor").Get()), pop.color[a:b])
+
+
+def test_time_sample_constants_option(tmp_path):
+    specs = make_specs(tmp_path, 3, 2)
+    out = tmp_path / "c.usda"
+    with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=2, time_sample_constants=True) as w:
+        for k, f in enumerate(synthetic_frames(5, 2)):
+            w.write_frame(1 + k, **f)
+    stage = Usd.Stage.Open(str(out))
+    prim = stage.GetPrimAtPath("/World/leaves")
+    for name in ("ids", "protoIndices", "scales", "primvars:displayColor"):
+        assert prim.GetAttribute(name).GetTimeSamples() == [1, 2], name
+
+
+# ----------------------------------------------------------------------------------------------
+# failures never leave a partial file
+
+
+def temp_files(d: Path) -> list[Path]:
+    return [p for p in d.rglob(".*") if ".tmp" in p.name]
+
+
+@pytest.mark.parametrize("fmt", ["usdc", "usda"])
+def test_exception_mid_write_leaves_nothing(tmp_path, fmt):
+    specs = make_specs(tmp_path)
+    frames = synthetic_frames(9, 3)
+    out = tmp_path / f"fault.{fmt}"
+    with pytest.raises(RuntimeError, match="injected"):
+        with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=3, save_every_bytes=1) as w:
+            w.write_frame(1, **frames[0])
+            w.write_frame(2, **frames[1])
+            assert w.temp_path.is_file() and not out.exists()
+            raise RuntimeError("injected fault")
+    assert not out.exists() and temp_files(tmp_path) == []
+
+
+def test_existing_output_survives_failures(tmp_path, monkeypatch):
+    specs = make_specs(tmp_path)
+    frames = synthetic_frames(9, 2)
+    out = tmp_path / "keep.usdc"
+    out.write_bytes(b"previous result")
+    # a fault inside write_frame (bad data from the simulator)
+    with pytest.raises(ValueError, match="non-finite"):
+        with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=2) as w:
+            w.write_frame(1, **frames[0])
+            bad = dict(frames[1], positions=np.full((9, 3), np.nan, dtype=np.float32))
+            w.write_frame(2, **bad)
+    assert out.read_bytes() == b"previous result" and temp_files(tmp_path) == []
+    # a fault while moving the finished file into place
+    import lightfall.usd_writer as uw
+
+    def fail(src, dst):
+        raise OSError("disk full")
+
+    monkeypatch.setattr(uw.os, "replace", fail)
+    with pytest.raises(OSError, match="disk full"):
+        with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=2) as w:
+            w.write_frame(1, **frames[0])
+    assert out.read_bytes() == b"previous result" and temp_files(tmp_path) == []
+    monkeypatch.undo()
+    # abort() and an unclosed writer that is garbage-collected
+    w = InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=2)
+    w.write_frame(1, **frames[0])
+    w.abort()
+    assert out.read_bytes() == b"previous result" and temp_files(tmp_path) == []
+    w = InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=2)
+    w.write_frame(1, **frames[0])
+    tmp = w.temp_path
+    assert tmp.exists()
+    del w
+    gc.collect()
+    assert not tmp.exists() and out.read_bytes() == b"previous result"
+    # finally a good run replaces it
+    with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=2) as w:
+        for k, f in enumerate(frames):
+            w.write_frame(1 + k, **f)
+    assert out.read_bytes()[:8] == b"PXR-USDC" and temp_files(tmp_path) == []
+
+
+def test_programming_errors(tmp_path):
+    specs = make_specs(tmp_path)
+    f = synthetic_frames(9, 1)[0]
+    with pytest.raises(LightfallError, match="does not match the output file"):
+        InstancerWriter(tmp_path / "a.usda", emitters=specs, fps=24, start_frame=1, end_frame=2, format="usdc")
+    with pytest.raises(LightfallError, match="does not end in"):
+        InstancerWriter(tmp_path / "a.abc", emitters=specs, fps=24, start_frame=1, end_frame=2)
+    (tmp_path / "d.usdc").mkdir()
+    with pytest.raises(LightfallError, match="is a directory"):
+        InstancerWriter(tmp_path / "d.usdc", emitters=specs, fps=24, start_frame=1, end_frame=2)
+    with InstancerWriter(tmp_path / "a.usd", emitters=specs, fps=24, start_frame=1, end_frame=3, format="usda") as w:
+        with pytest.raises(ValueError, match="shape"):
+            w.write_frame(1, **dict(f, velocities=np.zeros((8, 3))))
+        w.write_frame(2, **f)
+        with pytest.raises(ValueError, match="not after"):
+            w.write_frame(2, **f)
+        with pytest.raises(ValueError, match="outside"):
+            w.write_frame(9, **f)
+    assert (tmp_path / "a.usd").read_bytes()[:5] == b"#usda"
+    assert temp_files(tmp_path) == []
+
+
+# ----------------------------------------------------------------------------------------------
+# streaming
+
+
+def _rss_mb() -> float:
+    with open("/proc/self/status") as fh:
+        for line in fh:
+            if line.startswith("VmRSS"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def test_streaming_saves_as_it_goes(tmp_path):
+    """Crate layers are saved while frames are written (incrementally: the temporary file grows
+    frame by frame), and every sample is in the final file."""
+    n = 20_000
+    spec = EmitterSpec("b", [builtin_prototype("disk")], n, scales=np.full((n, 3), 0.02))
+    out = tmp_path / "stream.usdc"
+    rng = np.random.default_rng(0)
+    sizes = []
+    with InstancerWriter(out, emitters=[spec], fps=24, start_frame=1, end_frame=12,
+                         save_every_bytes=2 * n * 60) as w:
+        for k in range(12):
+            q = np.tile(np.float32([0, 0, 0, 1]), (n, 1))
+            w.write_frame(1 + k, rng.random((n, 3), dtype=np.float32), q, rng.random((n, 3), dtype=np.float32),
+                          np.zeros((n, 3), np.float32), np.ones(n, bool))
+            sizes.append(w.temp_path.stat().st_size)
+            assert not out.exists()
+    assert w.saves == 1 + 6 + 1  # the structure, every second frame, and close
+    assert all(b > a for a, b in zip(sizes[1::2], sizes[3::2]))  # grows after each save
+    stage = Usd.Stage.Open(str(out))
+    pos = stage.GetPrimAtPath("/World/b").GetAttribute("positions")
+    assert pos.GetTimeSamples() == list(range(1, 13)) and len(pos.Get(7)) == n
+
+
+@pytest.mark.skipif(not Path("/proc/self/status").exists(), reason="needs /proc for the resident set size")
+def test_memory_is_flat_in_frames(tmp_path):
+    """300 MB of samples (100 000 bodies x 50 frames) go through a bounded amount of memory."""
+    n = 100_000
+    spec = EmitterSpec("b", [builtin_prototype("leaf")], n, scales=np.full((n, 3), 0.05))
+    rng = np.random.default_rng(1)
+    base = [rng.random((n, 3), dtype=np.float32) for _ in range(3)]
+    q = rng.normal(size=(n, 4)).astype(np.float32)
+    rel = np.ones(n, bool)
+    rss = []
+    with InstancerWriter(tmp_path / "m.usdc", emitters=[spec], fps=24, start_frame=1, end_frame=50,
+                         save_every_bytes=16 << 20) as w:
+        for k in range(50):
+            d = np.float32(k * 1e-3)  # new values every frame (crate would share repeated ones)
+            w.write_frame(1 + k, base[0] + d, q + d, base[1] + d, base[2] + d, rel)
+            rss.append(_rss_mb())
+    written = 50 * n * 60 / 2**20
+    growth = max(rss[10:]) - rss[10]
+    assert written > 250 and growth < 80, (written, rss[10], max(rss[10:]))
