@@ -29,6 +29,9 @@ import warp as wp
 
 from lightfall.kernels.wind import height_scale, sample_wind
 
+# forward only (no adjoints: nothing differentiates through motion synthesis): smaller, faster code
+wp.set_module_options({"enable_backward": False})
+
 # flags bit layout (State.flags)
 FLAG_STATE_MASK = wp.constant(7)  # bits 0-2: Markov state 1..6
 FLAG_SIDE = wp.constant(8)  # bit 3: glide side +1 (set) / -1; spin direction of Eq. 7 motions
@@ -76,6 +79,7 @@ class MotionConstants:
     helical_epsilon: float
     helical_k: float
     max_bank: float
+    max_bank_tan: float  # tan(max_bank)
     blend_fraction: float
     chaos_sigma: float
     chaos_min: float
@@ -193,19 +197,18 @@ def segment_slope(db: Database, seg: int, tau: float) -> wp.vec4:
 
 
 @wp.func
-def eq7_offset(psi: float, amplitude: float, eps: float, k: float) -> wp.vec2:
-    r = amplitude * (1.0 + eps * wp.sin(k * psi))
-    return wp.vec2(r * wp.cos(psi), r * wp.sin(psi))
-
-
-@wp.func
-def eq7_slope(psi: float, amplitude: float, eps: float, k: float) -> wp.vec2:
-    """d/dpsi of eq7_offset."""
-    r = amplitude * (1.0 + eps * wp.sin(k * psi))
-    dr = amplitude * eps * k * wp.cos(k * psi)
+def eq7_point(psi: float, amplitude: float, eps: float, k: float) -> wp.vec4:
+    """Eq. 7's horizontal path at psi: (x, y, dx/dpsi, dy/dpsi) about the centre."""
     c = wp.cos(psi)
     s = wp.sin(psi)
-    return wp.vec2(dr * c - r * s, dr * s + r * c)
+    skp = float(0.0)
+    ckp = float(1.0)
+    if eps != 0.0:
+        skp = wp.sin(k * psi)
+        ckp = wp.cos(k * psi)
+    r = amplitude * (1.0 + eps * skp)
+    dr = amplitude * eps * k * ckp
+    return wp.vec4(r * c, r * s, dr * c - r * s, dr * s + r * c)
 
 
 @wp.func
@@ -217,30 +220,60 @@ def eq7_shape(state: int, consts: MotionConstants) -> wp.vec2:
 
 
 @wp.func
-def planar_position(origin: wp.vec3, phi: float, amp: float, scale_z: float, sz: wp.vec4) -> wp.vec3:
-    return origin + wp.vec3(sz[0] * amp * wp.cos(phi), sz[0] * amp * wp.sin(phi), sz[1] * scale_z)
+def plane_of(phi: float) -> wp.vec4:
+    """(cos phi, sin phi, cos phi/2, sin phi/2) of a plane azimuth, from one sincos."""
+    c2 = wp.cos(0.5 * phi)
+    s2 = wp.sin(0.5 * phi)
+    return wp.vec4(1.0 - 2.0 * s2 * s2, 2.0 * s2 * c2, c2, s2)
 
 
 @wp.func
-def planar_orientation(phi: float, theta: float) -> wp.quat:
-    n = wp.vec3(-wp.sin(phi), wp.cos(phi), 0.0)
-    return wp.quat_from_axis_angle(n, theta) * yaw(phi + 0.5 * PI)
+def planar_position(origin: wp.vec3, plane: wp.vec4, amp: float, scale_z: float, sz: wp.vec4) -> wp.vec3:
+    return origin + wp.vec3(sz[0] * amp * plane[0], sz[0] * amp * plane[1], sz[1] * scale_z)
 
 
 @wp.func
-def eq7_orientation(state: int, heading: float, tangent: wp.vec3, to_centre: wp.vec3, bank: float) -> wp.quat:
+def planar_orientation(plane: wp.vec4, theta: float) -> wp.quat:
+    """Tilt theta about the plane's horizontal normal n = (-sin phi, cos phi, 0), after the yaw
+    phi + pi/2 that puts the span (body x) along n and the chord in the plane."""
+    h = 0.70710678118654752
+    q_yaw = wp.quat(0.0, 0.0, (plane[3] + plane[2]) * h, (plane[2] - plane[3]) * h)
+    st = wp.sin(0.5 * theta)
+    q_tilt = wp.quat(-plane[1] * st, plane[0] * st, 0.0, wp.cos(0.5 * theta))
+    return q_tilt * q_yaw
+
+
+@wp.func
+def eq7_orientation(state: int, heading: float, point: wp.vec4, spin: float, omega: float,
+                    consts: MotionConstants) -> wp.quat:
+    """Heading along Eq. 7's path (chord along the tangent), banked toward the centre by
+    atan(A_e Omega^2 / g) (at most max_bank); steady descent lies flat at a steady heading."""
     if state == 1:
-        return yaw(heading + 0.5 * PI)  # steady descent: flat, steady heading
-    t_len = wp.length(tangent)
-    if t_len < 1.0e-12:
         return yaw(heading + 0.5 * PI)
-    t = tangent / t_len
-    q_yaw = yaw(wp.atan2(t[1], t[0]) - 0.5 * PI)  # chord (body y) along the path
-    side = wp.cross(t, wp.vec3(0.0, 0.0, 1.0))
-    sgn = 1.0
-    if wp.dot(side, to_centre) < 0.0:
-        sgn = -1.0
-    return wp.quat_from_axis_angle(t, sgn * bank) * q_yaw
+    tx = point[2] * spin
+    ty = point[3] * spin
+    tl = wp.sqrt(tx * tx + ty * ty)
+    if tl < 1.0e-12:
+        return yaw(heading + 0.5 * PI)
+    tx = tx / tl
+    ty = ty / tl
+    # yaw Y with cos Y = ty, sin Y = -tx (body y along the tangent), by half angles
+    cy2 = wp.sqrt(wp.max(0.5 * (1.0 + ty), 0.0))
+    sy2 = wp.sqrt(wp.max(0.5 * (1.0 - ty), 0.0))
+    if tx > 0.0:
+        sy2 = -sy2
+    q_yaw = wp.quat(0.0, 0.0, sy2, cy2)
+    # bank about the tangent, the broadside normal tilting toward the centre
+    r = wp.sqrt(point[0] * point[0] + point[1] * point[1])
+    x = wp.min(r * omega * omega / consts.gravity, consts.max_bank_tan)
+    cb = 1.0 / wp.sqrt(1.0 + x * x)
+    cb2 = wp.sqrt(0.5 * (1.0 + cb))
+    sb2 = wp.sqrt(wp.max(0.5 * (1.0 - cb), 0.0))
+    # (t x z) . (-point) < 0 means turning the normal toward +(t x z) moves it away from the centre
+    if ty * (-point[0]) - tx * (-point[1]) < 0.0:
+        sb2 = -sb2
+    q_bank = wp.quat(tx * sb2, ty * sb2, 0.0, cb2)
+    return q_bank * q_yaw
 
 
 @wp.func
@@ -294,10 +327,10 @@ def still_position(db: Database, consts: MotionConstants, state: int, seg: int, 
                    phi: float, amp: float, angle: wp.vec2, spin: float, ell: float) -> wp.vec3:
     if is_planar(state):
         sz = segment_sample(db, seg, tau)
-        return planar_position(origin, phi, amp, ell / db.segment_descent_rate[seg], sz)
+        return planar_position(origin, plane_of(phi), amp, ell / db.segment_descent_rate[seg], sz)
     shape = eq7_shape(state, consts)
-    off = eq7_offset(phi + spin * tau, amp, shape[0], shape[1])
-    return wp.vec3(origin[0] + off[0], origin[1] + off[1], origin[2] - ell * tau)
+    pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
+    return wp.vec3(origin[0] + pt[0], origin[1] + pt[1], origin[2] - ell * tau)
 
 
 @wp.func
@@ -306,29 +339,53 @@ def still_velocity(db: Database, consts: MotionConstants, state: int, seg: int, 
     """d/dt of still_position (m/s)."""
     if is_planar(state):
         d = segment_slope(db, seg, tau)
+        plane = plane_of(phi)
         scale_z = ell / db.segment_descent_rate[seg]
-        return wp.vec3(d[0] * amp * wp.cos(phi), d[0] * amp * wp.sin(phi), d[1] * scale_z) * omega
+        return wp.vec3(d[0] * amp * plane[0], d[0] * amp * plane[1], d[1] * scale_z) * omega
     shape = eq7_shape(state, consts)
-    sl = eq7_slope(phi + spin * tau, amp, shape[0], shape[1]) * spin
-    return wp.vec3(sl[0], sl[1], -ell) * omega
+    pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
+    return wp.vec3(pt[2] * spin, pt[3] * spin, -ell) * omega
 
 
 @wp.func
-def still_orientation(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, origin: wp.vec3,
-                      phi: float, amp: float, angle: wp.vec2, spin: float, ell: float, omega: float) -> wp.quat:
+def planar_theta(consts: MotionConstants, angle: wp.vec2, theta_seg: float, tau: float) -> float:
+    """Segment tilt plus the base, plus the splice offset decaying over the blend window."""
+    window = 3.0 * consts.blend_fraction * PI
+    return angle[0] + theta_seg + angle[1] * (1.0 - smoothstep(tau / window))
+
+
+@wp.func
+def still_pose(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, origin: wp.vec3,
+               phi: float, amp: float, angle: wp.vec2, spin: float, ell: float, omega: float) -> wp.transform:
+    """Still-air position and orientation at tau, from one database lookup."""
     if is_planar(state):
         sz = segment_sample(db, seg, tau)
-        window = 3.0 * consts.blend_fraction * PI
-        theta = angle[0] + sz[2] + angle[1] * (1.0 - smoothstep(tau / window))
-        return planar_orientation(phi, theta)
+        plane = plane_of(phi)
+        p = planar_position(origin, plane, amp, ell / db.segment_descent_rate[seg], sz)
+        return wp.transform(p, planar_orientation(plane, planar_theta(consts, angle, sz[2], tau)))
     shape = eq7_shape(state, consts)
-    psi = phi + spin * tau
-    off = eq7_offset(psi, amp, shape[0], shape[1])
-    tangent2 = eq7_slope(psi, amp, shape[0], shape[1]) * spin
-    tangent = wp.vec3(tangent2[0], tangent2[1], 0.0)
-    to_centre = wp.vec3(-off[0], -off[1], 0.0)
-    bank = wp.min(wp.atan(amp * omega * omega / consts.gravity), consts.max_bank)
-    return eq7_orientation(state, angle[0], tangent, to_centre, bank)
+    pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
+    p = wp.vec3(origin[0] + pt[0], origin[1] + pt[1], origin[2] - ell * tau)
+    return wp.transform(p, eq7_orientation(state, angle[0], pt, spin, omega, consts))
+
+
+@wp.func
+def still_step(db: Database, consts: MotionConstants, state: int, seg: int, tau0: float, tau1: float,
+               phi: float, amp: float, angle: wp.vec2, spin: float, ell: float, omega: float) -> wp.transform:
+    """The still-air displacement from tau0 to tau1 inside one segment and the orientation at
+    tau1 (the common step, no splice), sharing the plane's trigonometry."""
+    if is_planar(state):
+        sz0 = segment_sample(db, seg, tau0)
+        sz1 = segment_sample(db, seg, tau1)
+        plane = plane_of(phi)
+        ds = (sz1[0] - sz0[0]) * amp
+        dp = wp.vec3(ds * plane[0], ds * plane[1], (sz1[1] - sz0[1]) * (ell / db.segment_descent_rate[seg]))
+        return wp.transform(dp, planar_orientation(plane, planar_theta(consts, angle, sz1[2], tau1)))
+    shape = eq7_shape(state, consts)
+    pt0 = eq7_point(phi + spin * tau0, amp, shape[0], shape[1])
+    pt1 = eq7_point(phi + spin * tau1, amp, shape[0], shape[1])
+    dp = wp.vec3(pt1[0] - pt0[0], pt1[1] - pt0[1], -ell * (tau1 - tau0))
+    return wp.transform(dp, eq7_orientation(state, angle[0], pt1, spin, omega, consts))
 
 
 @wp.func
@@ -414,11 +471,11 @@ def begin_bodies(
     else:
         shape = eq7_shape(state, consts)
         amp = consts.deviation[state] * ell
-        off = eq7_offset(phase, amp, shape[0], shape[1])
+        off = eq7_point(phase, amp, shape[0], shape[1])
         origin = wp.vec3(p[0] - off[0], p[1] - off[1], p[2])
         angle = wp.vec2(phi, 0.0)
     spin = float(side)
-    q = still_orientation(db, consts, state, seg, 0.0, origin, phase, amp, angle, spin, ell, omega)
+    q = wp.transform_get_rotation(still_pose(db, consts, state, seg, 0.0, origin, phase, amp, angle, spin, ell, omega))
     position_out[i] = p
     orientation_out[i] = q
     velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
@@ -504,12 +561,17 @@ def advance_bodies(
     b_tau = consts.blend_fraction * PI  # blend time constant in tau
 
     # still-air increment over the step, across any splices
-    start = still_position(db, consts, state, seg, tau, origin, phi, amp, angle, spin, ell)
     e0 = wp.exp(-tau / b_tau)
     tau_new = tau + omega * step
     increment = wp.vec3(0.0, 0.0, 0.0)
     rng = rng_arr[i]
     spliced = int(0)
+    dur_now = PI
+    if is_planar(state):
+        dur_now = db.segment_duration[seg]
+    start = wp.vec3(0.0, 0.0, 0.0)
+    if tau_new >= dur_now:
+        start = still_position(db, consts, state, seg, tau, origin, phi, amp, angle, spin, ell)
     for _splice in range(MAX_SPLICES_PER_STEP):
         dur = PI
         if is_planar(state):
@@ -520,7 +582,7 @@ def advance_bodies(
         # end of the current segment
         end_p = still_position(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell)
         end_v = still_velocity(db, consts, state, seg, dur, phi, amp, spin, ell, omega)
-        end_q = still_orientation(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell, omega)
+        end_q = wp.transform_get_rotation(still_pose(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell, omega))
         e_end = wp.exp(-dur / b_tau)
         increment = increment + (end_p - start) + dv * (b_tau / omega) * (e0 - e_end)
         v_actual = end_v + dv * e_end
@@ -583,7 +645,7 @@ def advance_bodies(
                 phi = phi + spin * dur
                 if new_state != state:
                     slerp = 1
-            off = eq7_offset(phi, new_amp, shape[0], shape[1])
+            off = eq7_point(phi, new_amp, shape[0], shape[1])
             origin = wp.vec3(end_p[0] - off[0], end_p[1] - off[1], end_p[2])
             amp = new_amp
             seg = int(-1)
@@ -610,11 +672,18 @@ def advance_bodies(
         blend_velocity[i] = dv
         rng_arr[i] = rng
         segment_count[i] = segment_count[i] + spliced
-    end = still_position(db, consts, state, seg, tau_new, origin, phi, amp, angle, spin, ell)
+    q = wp.quat_identity()
+    if spliced != 0:
+        pose = still_pose(db, consts, state, seg, tau_new, origin, phi, amp, angle, spin, ell, omega)
+        q = wp.transform_get_rotation(pose)
+        increment = increment + (wp.transform_get_translation(pose) - start)
+    else:
+        pose = still_step(db, consts, state, seg, tau, tau_new, phi, amp, angle, spin, ell, omega)
+        q = wp.transform_get_rotation(pose)
+        increment = wp.transform_get_translation(pose)
     e1 = wp.exp(-tau_new / b_tau)
-    increment = increment + (end - start) + dv * (b_tau / omega) * (e0 - e1)
+    increment = increment + dv * (b_tau / omega) * (e0 - e1)
 
-    q = still_orientation(db, consts, state, seg, tau_new, origin, phi, amp, angle, spin, ell, omega)
     if (flags & FLAG_SLERP) != 0:
         w = smoothstep(tau_new / (3.0 * b_tau))
         if w >= 1.0:

@@ -95,6 +95,7 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     c.helical_epsilon = params.helical_epsilon
     c.helical_k = params.helical_k
     c.max_bank = params.max_bank
+    c.max_bank_tan = float(np.tan(params.max_bank))
     c.blend_fraction = params.blend_fraction
     c.chaos_sigma = params.chaos_sigma
     c.chaos_min = params.chaos_min
