@@ -61,6 +61,7 @@ class Database:
     segment_duration: wp.array(dtype=float)  # (S,) tau
     segment_descent_rate: wp.array(dtype=float)  # (S,) -dz/dtau
     segment_kind: wp.array(dtype=wp.int32)  # (S,) 0 flutter, 1 tumble
+    segment_mirror: wp.array(dtype=wp.int32)  # (S,) the same glide to the other side
     class_member_start: wp.array(dtype=wp.int32)  # (C+1,)
     class_members: wp.array(dtype=wp.int32)  # (S,)
     class_centroid: wp.array(dtype=wp.vec2)  # (C,)
@@ -618,6 +619,10 @@ def advance_bodies(
             m0 = db.class_member_start[c]
             m1 = db.class_member_start[c + 1]
             new_seg = db.class_members[m0 + wp.min(int(u3 * float(m1 - m0)), m1 - m0 - 1)]
+            if new_state == state and state == 4:
+                new_seg = db.segment_mirror[seg]  # periodic fluttering: the same glide, mirrored
+            elif new_state == state and state == 2:
+                new_seg = seg  # periodic tumbling: the same half-turn again
             n = db.samples_per_segment
             th0 = db.sample_theta[new_seg * n]
             if db.segment_kind[new_seg] == KIND_TUMBLE:

@@ -35,6 +35,7 @@ def _device_database(db, device) -> kmotion.Database:
     d.segment_duration = arr(db.segment_duration.astype(np.float32), float)
     d.segment_descent_rate = arr(db.segment_descent_rate.astype(np.float32), float)
     d.segment_kind = arr(db.segment_kind.astype(np.int32), wp.int32)
+    d.segment_mirror = arr(db.segment_mirror.astype(np.int32), wp.int32)
     d.class_member_start = arr(db.class_member_start.astype(np.int32), wp.int32)
     d.class_members = arr(db.class_members.astype(np.int32), wp.int32)
     d.class_centroid = arr(db.class_centroid.astype(np.float32), wp.vec2)

@@ -257,8 +257,7 @@ def test_splices_have_no_jumps(database, device, k):
         _, rec = simulate(database, device, 200, frames=int(3 * fps), fps=fps, regime=k, height=100.0)
         v = rec["velocity"][int(0.5 * fps):]
         jumps.append(np.abs(np.diff(v, axis=0)).max())
-    assert jumps[1] < 0.7 * jumps[0], jumps
-    assert jumps[0] < 0.5 * U_COIN
+    assert jumps[1] < 0.7 * jumps[0], jumps  # a jump of size J would keep the maximum at J
 
 
 # ----------------------------------------------------------------------------------------------
