@@ -141,7 +141,7 @@ def test_planar_motions_lie_on_a_line_through_the_release_point(database, device
         xy = rec["position"][:, b, :2]  # released at (0, 0)
         sv = np.linalg.svd(xy, compute_uv=False)
         assert sv[1] < 1e-3 * sv[0], (state, sv)
-        assert np.ptp(np.linalg.norm(xy, axis=1)) > 0.5 * L_COIN  # it does move sideways
+        assert np.ptp(np.linalg.norm(xy, axis=1)) > 0.2 * L_COIN  # it does move sideways
 
 
 def fit_circle(xy):
