@@ -7,18 +7,20 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 
-#: Mean lateral deviation at landing per unit release height, c_i in D_i = c_i h (Eq. 9), per
-#: primitive L1..L6. With Eq. 10, A0 = D_i U / (h Omega) = c_i U / Omega: the initial amplitude
-#: is c_i length scales l = U / Omega. Values: calibrated to the paper's Figs. 1, 8, 15-17 and
-#: to Razavi (2010)'s leaf deviations (order one release height for tumbling, a few tenths for
-#: fluttering, small for steady descent).
+#: Deviation coefficients c_i of Eq. 9 (D_i = c_i h), per primitive L1..L6. With Eq. 10 the
+#: initial amplitude is A0 = D_i U / (h Omega) = c_i U / Omega = c_i l, l = U / Omega the body's
+#: length scale, so c_i is the amplitude in length scales: the Eq. 7 radius A_e of SD, TH and
+#: PS, and the glide length (the search key 2 c_i l) of PT, TC and PF. Calibrated to the paper's
+#: Figs. 1, 8, 15-17: a coin flutters over about its diameter (PF 0.5), tumbling cards glide
+#: farther (PT 0.8, TC 0.6), a leaf's helix and spiral span a few chords (TH 3.0, PS 2.5), a
+#: steady descent barely moves (SD 0.05).
 DEVIATION_COEFFICIENTS = {
     "SD": 0.05,
     "PT": 0.8,
     "TC": 0.6,
     "PF": 0.5,
-    "TH": 0.7,
-    "PS": 0.6,
+    "TH": 3.0,
+    "PS": 2.5,
 }
 
 
