@@ -12,15 +12,16 @@ from dataclasses import dataclass, field
 #: length scale, so c_i is the amplitude in length scales: the Eq. 7 radius A_e of SD, TH and
 #: PS, and the glide length (the search key 2 c_i l) of PT, TC and PF. Calibrated to the paper's
 #: Figs. 1, 8, 15-17: a coin flutters over about its diameter (PF 0.5), tumbling cards glide
-#: farther (PT 0.8, TC 0.6), a leaf's helix and spiral span a few chords (TH 3.0, PS 2.5), a
-#: steady descent barely moves (SD 0.05).
+#: farther (PT 0.8, TC 0.6), a leaf's helix and spiral span a couple of chords (TH 1.5,
+#: PS 1.2: their horizontal speed A_e Omega is then 1.5 U and 1.2 U), a steady descent barely
+#: moves (SD 0.05).
 DEVIATION_COEFFICIENTS = {
     "SD": 0.05,
     "PT": 0.8,
     "TC": 0.6,
     "PF": 0.5,
-    "TH": 3.0,
-    "PS": 2.5,
+    "TH": 1.5,
+    "PS": 1.2,
 }
 
 
