@@ -81,7 +81,7 @@ def main(argv=None) -> int:
 
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     device = wp.get_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
     cases = tomllib.loads((HERE / "cases.toml").read_text())["case"]

@@ -80,6 +80,6 @@ if __name__ == "__main__":
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--wind", action="store_true")
     args = ap.parse_args()
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     for r in run(args.device, wind=args.wind):
         print(f"{r['name']}.{r['metric']} {r['value']:.4g}")

@@ -697,6 +697,7 @@ def advance_bodies(
             q = wp.quat_slerp(splice_orientation[i], q, w)
 
     # wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0); orientation noise W N(t) (Eq. 19)
+    u_wind = wp.vec3(0.0, 0.0, 0.0)
     if wind.enabled != 0:
         u = sample_wind(wind.grid, wind.origin, wind.cell_size, p0) * height_scale(p0[2], wind.reference_height, wind.z0)
         if wind.response_time > 0.0:
@@ -704,6 +705,7 @@ def advance_bodies(
             u = wind_velocity[i] + (u - wind_velocity[i]) * a
             wind_velocity[i] = u
         increment = increment + u * step
+        u_wind = u
         if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
             horiz = wp.vec3(u[0], u[1], 0.0)
             hl = wp.length(horiz)
@@ -720,7 +722,11 @@ def advance_bodies(
         flags = flags | FLAG_LANDED
     if write_output != 0:
         inv = 1.0 / step
-        velocity_out[i] = (p1 - p0) * inv
+        # the instantaneous velocity at the frame time: still-air path, splice blend and wind
+        v_out = wp.vec3(0.0, 0.0, 0.0)
+        if (flags & FLAG_LANDED) == 0:
+            v_out = still_velocity(db, consts, state, seg, tau_new, phi, amp, spin, ell, omega) + dv * e1 + u_wind
+        velocity_out[i] = v_out
         q_old = orientation[i]
         dq = q * wp.quat_inverse(q_old)
         if dq[3] < 0.0:

@@ -67,6 +67,10 @@ def main(argv: list[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.print_help()
             return 2
+        if args.command != "classify":  # the others run Warp kernels: keep its banner off stdout
+            import warp as wp
+
+            wp.config.log_level = wp.LOG_WARNING
         return int(args.func(args) or 0)
     except LightfallError as e:
         print(f"lightfall: error: {e}", file=sys.stderr)

@@ -14,7 +14,7 @@ def pytest_addoption(parser):
 def device(request):
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     name = request.config.getoption("--device")
     return wp.get_device(name)

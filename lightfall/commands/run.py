@@ -29,7 +29,7 @@ def register(sub) -> None:
 def pick_device(name):
     import warp as wp
 
-    wp.config.quiet = True
+    wp.config.log_level = wp.LOG_WARNING
     wp.init()
     if name is None:
         return wp.get_device("cuda:0" if wp.is_cuda_available() else "cpu")

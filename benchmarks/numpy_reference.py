@@ -1,0 +1,840 @@
+"""A vectorised NumPy port of the motion kernels (lightfall.kernels.motion): the CPU baseline
+the benchmarks compare Warp against, and an independent check of the kernels.
+
+:class:`NumpyStepper` runs exactly the per-step algorithm of ``begin_bodies`` (initial state)
+and ``advance_bodies`` (one step), vectorised over bodies with index masks:
+
+- planar segments (PT, TC, PF): cubic Hermite interpolation of the database samples;
+- Eq. 7 motions (SD, TH, PS);
+- at every segment boundary one Markov step with the same cumulative tables
+  (:func:`lightfall.markov.cdf_tables`), the same search-tree choice (nearest class of the
+  wanted kind and side, member picked by a uniform draw), the same blend and slerp logic;
+  bodies that cross a boundary in a step take a masked sub-step, repeated while any body still
+  has tau >= duration (at most ``MAX_SPLICES_PER_STEP`` rounds, as the kernel);
+- optional wind: the grid sampled bilinearly and periodically (``sample_wind``), Eq. 18's
+  height factor, the optional response lag and Eq. 19's orientation noise;
+- landing, release times, velocity / angular velocity written on a frame's last substep.
+
+Warp's PCG generator (warp/native/rand.h) is replicated in uint32 arithmetic, with the
+kernel's draw order, so a body follows the same random choices as on the device. Arithmetic
+is float32 where the kernel's is; results agree with the kernel to float32 rounding (the
+transcendentals of NumPy and of the device may differ in the last bits).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from lightfall import markov
+from lightfall.primitives import MotionParams
+
+F = np.float32
+U32 = np.uint32
+
+# flags bit layout (lightfall.kernels.motion)
+FLAG_STATE_MASK = 7
+FLAG_SIDE = 8
+FLAG_LANDED = 16
+FLAG_RELEASED = 32
+FLAG_SLERP = 64
+REGIME_SHIFT = 8
+KIND_FLUTTER = 0
+KIND_TUMBLE = 1
+PI = F(3.14159265358979)
+HALF_PI = F(0.5) * PI
+MAX_SPLICES_PER_STEP = 64
+REGIME_CODES = ("SD", "PT", "TC", "PF", "TH", "PS")
+
+
+# ----------------------------------------------------------------------------------------------
+# Warp's PCG random numbers (warp/native/rand.h) in numpy uint32 arithmetic
+
+
+def rand_pcg(state: np.ndarray) -> np.ndarray:
+    """``rand_pcg``: one PCG hash of a uint32 array (wrapping arithmetic)."""
+    s = np.asarray(state, dtype=U32)
+    b = s * U32(747796405) + U32(2891336453)
+    c = ((b >> ((b >> U32(28)) + U32(4))) ^ b) * U32(277803737)
+    return (c >> U32(22)) ^ c
+
+
+def rand_init(seed, offset) -> np.ndarray:
+    """``rand_init(seed, offset)`` = pcg(uint32(seed) + pcg(uint32(offset))) (int32 arguments)."""
+    seed_u = np.asarray(seed).astype(np.int64).astype(np.int32).view(U32)
+    off_u = np.atleast_1d(np.asarray(offset).astype(np.int64).astype(np.int32)).view(U32)
+    return rand_pcg(seed_u + rand_pcg(off_u))
+
+
+def randf(state: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """``randf``: (new state, float32 in [0, 1 - 2^-24]) = (pcg(state) >> 8) / 2^24."""
+    s = rand_pcg(state)
+    return s, (s >> U32(8)).astype(F) * F(1.0 / 16777216.0)
+
+
+# ----------------------------------------------------------------------------------------------
+# small helpers (float32, the kernel's operation order)
+
+
+def _hermite(p0, p1, m0, m1, f):
+    f2 = f * f
+    f3 = f2 * f
+    return ((F(2.0) * f3 - F(3.0) * f2 + F(1.0)) * p0 + (f3 - F(2.0) * f2 + f) * m0
+            + (F(-2.0) * f3 + F(3.0) * f2) * p1 + (f3 - f2) * m1)
+
+
+def _hermite_slope(p0, p1, m0, m1, f):
+    f2 = f * f
+    return ((F(6.0) * f2 - F(6.0) * f) * p0 + (F(3.0) * f2 - F(4.0) * f + F(1.0)) * m0
+            + (F(-6.0) * f2 + F(6.0) * f) * p1 + (F(3.0) * f2 - F(2.0) * f) * m1)
+
+
+def _smoothstep(x):
+    t = np.clip(x, F(0.0), F(1.0))
+    return t * t * (F(3.0) - F(2.0) * t)
+
+
+def _round_half_away(x):
+    """C ``roundf`` (wp.round): halves away from zero, exactly."""
+    t = np.trunc(x)
+    frac = x - t
+    return t + np.where(np.abs(frac) >= F(0.5), np.sign(x), F(0.0)).astype(F)
+
+
+def _is_planar(state):
+    return (state == 2) | (state == 3) | (state == 4)
+
+
+def qmul(a, b):
+    """Quaternion product (x, y, z, w), as warp's ``mul``."""
+    ax, ay, az, aw = a[:, 0], a[:, 1], a[:, 2], a[:, 3]
+    bx, by, bz, bw = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
+    return np.stack([
+        aw * bx + bw * ax + ay * bz - by * az,
+        aw * by + bw * ay + az * bx - bz * ax,
+        aw * bz + bw * az + ax * by - bx * ay,
+        aw * bw - ax * bx - ay * by - az * bz,
+    ], axis=1)
+
+
+def quat_from_axis_angle(axis, angle):
+    half = angle * F(0.5)
+    s = np.sin(half)
+    return np.stack([axis[:, 0] * s, axis[:, 1] * s, axis[:, 2] * s, np.cos(half)], axis=1)
+
+
+def yaw(angle):
+    half = angle * F(0.5)
+    s = np.sin(half)
+    z = np.zeros_like(s)
+    return np.stack([z, z, s, np.cos(half)], axis=1)
+
+
+def quat_rotate(q, v):
+    qx, qy, qz, qw = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+    x, y, z = v[:, 0], v[:, 1], v[:, 2]
+    c = F(2.0) * qw * qw - F(1.0)
+    d = F(2.0) * (qx * x + qy * y + qz * z)
+    return np.stack([
+        x * c + qx * d + (qy * z - qz * y) * qw * F(2.0),
+        y * c + qy * d + (qz * x - qx * z) * qw * F(2.0),
+        z * c + qz * d + (qx * y - qy * x) * qw * F(2.0),
+    ], axis=1)
+
+
+def quat_inverse(q):
+    return np.stack([-q[:, 0], -q[:, 1], -q[:, 2], q[:, 3]], axis=1)
+
+
+def quat_slerp(q0, q1, t):
+    """warp's ``quat_slerp``: q0 * axis_angle(axis, t * angle) of q0^-1 q1."""
+    d = qmul(quat_inverse(q0), q1)
+    v = d[:, :3]
+    ln = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
+    with np.errstate(invalid="ignore", divide="ignore"):
+        axis = np.where((ln > F(0.0))[:, None], v / ln[:, None], F(0.0)).astype(F)
+    axis = np.where((d[:, 3] < F(0.0))[:, None], -axis, axis)
+    angle = F(2.0) * np.arctan2(ln, np.abs(d[:, 3]))
+    return qmul(q0, quat_from_axis_angle(axis, t * angle))
+
+
+def _f32(x):
+    return np.ascontiguousarray(np.asarray(x, dtype=np.float64).astype(F))
+
+
+# ----------------------------------------------------------------------------------------------
+# the stepper
+
+
+class NumpyStepper:
+    """The motion kernels on the host, vectorised over bodies with NumPy.
+
+    ``model_inputs``: a dict of :func:`lightfall.simulator.build_model`'s keyword arguments
+    (numpy arrays): ``speed``, ``omega`` or ``chord``, ``regime``, and optionally
+    ``release_time``, ``release_position``, ``body_id``, ``seed``, ``matrix``, ``initial``,
+    ``params`` (:class:`~lightfall.primitives.MotionParams`), plus ``database`` (the host
+    TrajectoryDatabase, or any object with its fields). ``fps`` and ``substeps`` as
+    :class:`~lightfall.simulator.Simulator`. ``wind``: optional, a
+    :class:`lightfall.wind.Wind` or any object with ``grid`` ((nx, ny, 3) numpy array or Warp
+    vec3 array, read every frame), ``origin``, ``cell_size``, ``reference_height``, ``z0``,
+    ``mean_speed``; ``update_wind`` moves it on at the end of every frame like the Simulator
+    does (``advance(1 / fps)``, else ``update(time)``). Leave it off when a Simulator shares the
+    same Wind (it advances it): then step this stepper before the Simulator in each frame, so
+    both read the grid of the frame's start.
+
+    State (numpy, float32 / int32 / uint32 as the kernel's): ``position`` (N, 3),
+    ``orientation`` (N, 4) xyzw, ``velocity``, ``angular_velocity`` (N, 3), ``segment_time``,
+    ``segment_index``, ``segment_origin``, ``plane_azimuth``, ``segment_angle`` (N, 2),
+    ``amplitude``, ``blend_velocity``, ``splice_orientation``, ``wind_velocity``, ``flags``,
+    ``rng``, ``segment_count``; ``frame`` the frames advanced (the kernel's clock)."""
+
+    def __init__(self, model_inputs: dict, fps: float = 24.0, substeps: int = 1, wind=None,
+                 noise_amplitude: float = 0.0, response_time: float = 0.0, update_wind: bool = False):
+        mi = dict(model_inputs)
+        params: MotionParams = mi.get("params") or MotionParams()
+        db = mi["database"]
+        speed = np.asarray(mi["speed"], dtype=np.float64).reshape(-1)
+        n = len(speed)
+        omega = mi.get("omega")
+        if omega is None:
+            omega = params.c_omega * speed / np.asarray(mi["chord"], dtype=np.float64).reshape(-1)
+        omega = np.broadcast_to(np.asarray(omega, dtype=np.float64), (n,))
+        regime = np.broadcast_to(np.asarray(mi["regime"], dtype=np.int32), (n,)).copy()
+        rt = mi.get("release_time")
+        rt = np.zeros(n) if rt is None else np.broadcast_to(np.asarray(rt, float), (n,))
+        rp = mi.get("release_position")
+        rp = np.zeros((n, 3)) if rp is None else np.broadcast_to(np.asarray(rp, float), (n, 3))
+        bid = mi.get("body_id")
+        bid = np.arange(n) if bid is None else np.asarray(bid).reshape(-1)
+        m = markov.validate_matrix(markov.TABLE_1 if mi.get("matrix") is None else mi["matrix"])
+        p0 = markov.validate_initial(markov.DEFAULT_INITIAL if mi.get("initial") is None else mi["initial"])
+        trans, init = markov.cdf_tables(m, p0)
+
+        self.body_count = n
+        self.fps = float(fps)
+        self.substeps = int(substeps)
+        self.dt = F(1.0 / (self.fps * self.substeps))
+        self.frame = 0
+        self.body_id = bid.astype(np.int32)
+        self.body_speed = _f32(speed)
+        self.body_omega = _f32(omega)
+        self.body_regime = regime.astype(np.int32)
+        self.body_release_time = _f32(rt)
+        self.body_release_position = _f32(rp).reshape(n, 3)
+
+        # constants (MotionConstants: float32 fields)
+        self.seed = int(mi.get("seed", 0) or 0) & 0x7FFFFFFF
+        self.markov_cdf = trans.reshape(-1).astype(F)
+        self.initial_cdf = init.reshape(-1).astype(F)
+        dev = np.zeros(7, dtype=F)
+        for i, code in enumerate(REGIME_CODES, 1):
+            dev[i] = params.deviation[code]
+        self.deviation = dev
+        self.helical_epsilon = F(params.helical_epsilon)
+        self.helical_k = F(params.helical_k)
+        self.max_bank = F(params.max_bank)
+        self.blend_fraction = F(params.blend_fraction)
+        self.chaos_sigma = F(params.chaos_sigma)
+        self.chaos_min = F(params.chaos_min)
+        self.chaos_max = F(params.chaos_max)
+        self.chaos_tumble_probability = F(params.chaos_tumble_probability)
+        self.ground_height = F(params.ground_height)
+        self.gravity = F(params.gravity)
+
+        # database (Database struct: float32 / int32)
+        self.n_samples = int(db.samples_per_segment)
+        self.sample_pos = _f32(db.sample_pos).reshape(-1, 2)
+        self.sample_vel = _f32(db.sample_vel).reshape(-1, 2)
+        self.sample_theta = _f32(db.sample_theta).reshape(-1)
+        self.sample_omega = _f32(db.sample_omega).reshape(-1)
+        self.segment_duration = _f32(db.segment_duration).reshape(-1)
+        self.segment_descent_rate = _f32(db.segment_descent_rate).reshape(-1)
+        self.segment_kind = np.asarray(db.segment_kind).astype(np.int32).reshape(-1)
+        self.class_member_start = np.asarray(db.class_member_start).astype(np.int32).reshape(-1)
+        self.class_members = np.asarray(db.class_members).astype(np.int32).reshape(-1)
+        self.class_centroid = _f32(db.class_centroid).reshape(-1, 2)
+        self.class_kind = np.asarray(db.class_kind).astype(np.int32).reshape(-1)
+        self.class_side = np.asarray(db.class_side).astype(np.int32).reshape(-1)
+        # classes of each (kind, side), in index order (nearest_class keeps the first minimum)
+        self._class_groups = {}
+        for kind in (KIND_FLUTTER, KIND_TUMBLE):
+            for side in (-1, 1):
+                ids = np.nonzero((self.class_kind == kind) & (self.class_side == side))[0].astype(np.int32)
+                self._class_groups[(kind, side)] = (ids, self.class_centroid[ids])
+
+        # wind
+        self.wind = wind
+        self.update_wind = bool(update_wind)
+        self.noise_amplitude = F(noise_amplitude)
+        self.response_time = F(response_time)
+
+        # state
+        z3 = lambda: np.zeros((n, 3), dtype=F)  # noqa: E731
+        self.position = z3()
+        self.orientation = np.zeros((n, 4), dtype=F)
+        self.velocity = z3()
+        self.angular_velocity = z3()
+        self.segment_time = np.zeros(n, dtype=F)
+        self.segment_index = np.zeros(n, dtype=np.int32)
+        self.segment_origin = z3()
+        self.plane_azimuth = np.zeros(n, dtype=F)
+        self.segment_angle = np.zeros((n, 2), dtype=F)
+        self.amplitude = np.zeros(n, dtype=F)
+        self.blend_velocity = z3()
+        self.splice_orientation = np.zeros((n, 4), dtype=F)
+        self.wind_velocity = z3()
+        self.flags = np.zeros(n, dtype=np.int32)
+        self.rng = np.zeros(n, dtype=U32)
+        self.segment_count = np.zeros(n, dtype=np.int32)
+        with np.errstate(over="ignore"):
+            self._begin()
+
+    # ------------------------------------------------------------------------------------------
+    # views like lightfall.types.State's helpers
+
+    @property
+    def time(self) -> float:
+        return self.frame / self.fps
+
+    def markov_state(self) -> np.ndarray:
+        return self.flags & FLAG_STATE_MASK
+
+    def landed(self) -> np.ndarray:
+        return (self.flags & FLAG_LANDED) != 0
+
+    def released(self) -> np.ndarray:
+        return (self.flags & FLAG_RELEASED) != 0
+
+    def side(self) -> np.ndarray:
+        return np.where((self.flags & FLAG_SIDE) != 0, 1, -1)
+
+    # ------------------------------------------------------------------------------------------
+    # database sampling and the still-air path (arrays over a subset of bodies)
+
+    def _segment_interp(self, seg, tau, slope: bool):
+        n = self.n_samples
+        dur = self.segment_duration[seg]
+        u = np.clip(tau / dur, F(0.0), F(1.0)) * F(n - 1)
+        i0 = np.clip(np.floor(u).astype(np.int32), 0, n - 2)
+        f = u - i0.astype(F)
+        h = dur / F(n - 1)
+        a = seg * n + i0
+        b = a + 1
+        pa, pb = self.sample_pos[a], self.sample_pos[b]
+        va, vb = self.sample_vel[a], self.sample_vel[b]
+        fn = _hermite_slope if slope else _hermite
+        s = fn(pa[:, 0], pb[:, 0], va[:, 0] * h, vb[:, 0] * h, f)
+        z = fn(pa[:, 1], pb[:, 1], va[:, 1] * h, vb[:, 1] * h, f)
+        th = fn(self.sample_theta[a], self.sample_theta[b], self.sample_omega[a] * h, self.sample_omega[b] * h, f)
+        if slope:
+            return s / h, z / h, th / h
+        return s, z, th
+
+    def _eq7_shape(self, state):
+        five = state == 5
+        return np.where(five, self.helical_epsilon, F(0.0)).astype(F), np.where(five, self.helical_k, F(1.0)).astype(F)
+
+    @staticmethod
+    def _eq7_offset(psi, amp, eps, k):
+        r = amp * (F(1.0) + eps * np.sin(k * psi))
+        return r * np.cos(psi), r * np.sin(psi)
+
+    @staticmethod
+    def _eq7_slope(psi, amp, eps, k):
+        r = amp * (F(1.0) + eps * np.sin(k * psi))
+        dr = amp * eps * k * np.cos(k * psi)
+        c = np.cos(psi)
+        s = np.sin(psi)
+        return dr * c - r * s, dr * s + r * c
+
+    def _still_position(self, state, seg, tau, origin, phi, amp, spin, ell):
+        out = np.empty((len(state), 3), dtype=F)
+        pl = _is_planar(state)
+        ip = np.nonzero(pl)[0]
+        ie = np.nonzero(~pl)[0]
+        if ip.size:
+            sg = seg[ip]
+            s, z, _ = self._segment_interp(sg, tau[ip], False)
+            scale_z = ell[ip] / self.segment_descent_rate[sg]
+            a = amp[ip]
+            p = phi[ip]
+            o = origin[ip]
+            out[ip, 0] = o[:, 0] + s * a * np.cos(p)
+            out[ip, 1] = o[:, 1] + s * a * np.sin(p)
+            out[ip, 2] = o[:, 2] + z * scale_z
+        if ie.size:
+            eps, k = self._eq7_shape(state[ie])
+            ox, oy = self._eq7_offset(phi[ie] + spin[ie] * tau[ie], amp[ie], eps, k)
+            o = origin[ie]
+            out[ie, 0] = o[:, 0] + ox
+            out[ie, 1] = o[:, 1] + oy
+            out[ie, 2] = o[:, 2] - ell[ie] * tau[ie]
+        return out
+
+    def _still_velocity(self, state, seg, tau, phi, amp, spin, ell, omega):
+        out = np.empty((len(state), 3), dtype=F)
+        pl = _is_planar(state)
+        ip = np.nonzero(pl)[0]
+        ie = np.nonzero(~pl)[0]
+        if ip.size:
+            sg = seg[ip]
+            ds, dz, _ = self._segment_interp(sg, tau[ip], True)
+            scale_z = ell[ip] / self.segment_descent_rate[sg]
+            a = amp[ip]
+            p = phi[ip]
+            w = omega[ip]
+            out[ip, 0] = ds * a * np.cos(p) * w
+            out[ip, 1] = ds * a * np.sin(p) * w
+            out[ip, 2] = dz * scale_z * w
+        if ie.size:
+            eps, k = self._eq7_shape(state[ie])
+            sp = spin[ie]
+            sx, sy = self._eq7_slope(phi[ie] + sp * tau[ie], amp[ie], eps, k)
+            w = omega[ie]
+            out[ie, 0] = sx * sp * w
+            out[ie, 1] = sy * sp * w
+            out[ie, 2] = -ell[ie] * w
+        return out
+
+    @staticmethod
+    def _planar_orientation(phi, theta):
+        nrm = np.stack([-np.sin(phi), np.cos(phi), np.zeros_like(phi)], axis=1)
+        return qmul(quat_from_axis_angle(nrm, theta), yaw(phi + HALF_PI))
+
+    def _still_orientation(self, state, seg, tau, phi, amp, angle, spin, omega):
+        out = np.empty((len(state), 4), dtype=F)
+        pl = _is_planar(state)
+        ip = np.nonzero(pl)[0]
+        ie = np.nonzero(~pl)[0]
+        if ip.size:
+            _, _, th = self._segment_interp(seg[ip], tau[ip], False)
+            window = F(3.0) * self.blend_fraction * PI
+            ang = angle[ip]
+            theta = ang[:, 0] + th + ang[:, 1] * (F(1.0) - _smoothstep(tau[ip] / window))
+            out[ip] = self._planar_orientation(phi[ip], theta)
+        if ie.size:
+            st = state[ie]
+            a = amp[ie]
+            w = omega[ie]
+            heading = angle[ie, 0]
+            eps, k = self._eq7_shape(st)
+            psi = phi[ie] + spin[ie] * tau[ie]
+            ox, oy = self._eq7_offset(psi, a, eps, k)
+            tx, ty = self._eq7_slope(psi, a, eps, k)
+            tx = tx * spin[ie]
+            ty = ty * spin[ie]
+            bank = np.minimum(np.arctan(a * w * w / self.gravity), self.max_bank)
+            t_len = np.sqrt(tx * tx + ty * ty + F(0.0) * F(0.0))
+            flat = (st == 1) | (t_len < F(1.0e-12))
+            q = yaw(heading + HALF_PI)
+            ib = np.nonzero(~flat)[0]
+            if ib.size:
+                tl = t_len[ib]
+                ux, uy = tx[ib] / tl, ty[ib] / tl
+                q_yaw = yaw(np.arctan2(uy, ux) - HALF_PI)
+                # side = cross(t, z) = (t.y, -t.x, 0); to_centre = -off
+                dot = uy * (-ox[ib]) + (-ux) * (-oy[ib])
+                sgn = np.where(dot < F(0.0), F(-1.0), F(1.0)).astype(F)
+                axis = np.stack([ux, uy, np.zeros_like(ux)], axis=1)
+                q[ib] = qmul(quat_from_axis_angle(axis, sgn * bank[ib]), q_yaw)
+            out[ie] = q
+        return out
+
+    # ------------------------------------------------------------------------------------------
+    # the search tree and the Markov chain
+
+    def _nearest_class(self, kind, side, key):
+        best = np.full(len(kind), -1, dtype=np.int32)
+        for (kd, sd), (ids, cent) in self._class_groups.items():
+            rows = np.nonzero((kind == kd) & (side == sd))[0]
+            if rows.size == 0 or ids.size == 0:
+                continue
+            for lo in range(0, rows.size, 32768):
+                r = rows[lo:lo + 32768]
+                dx = cent[None, :, 0] - key[r, 0][:, None]
+                dy = cent[None, :, 1] - key[r, 1][:, None]
+                d = dx * dx + dy * dy
+                j = np.argmin(d, axis=1)
+                ok = d[np.arange(r.size), j] < F(1.0e30)
+                best[r] = np.where(ok, ids[j], -1)
+        return best
+
+    def _chaos_scale(self, u1, u2):
+        nrm = np.sqrt(F(-2.0) * np.log(u1 + F(1.0e-7))) * np.cos(F(2.0) * PI * u2)
+        return np.clip(np.exp(self.chaos_sigma * nrm), self.chaos_min, self.chaos_max)
+
+    def _markov_next(self, k, state, u):
+        base = ((k - 1) * 6 + (state - 1)) * 6
+        nxt = k.copy()
+        for j in range(6):
+            c = (nxt == k) & (j + 1 >= state) & (j + 1 <= k)
+            c &= u < self.markov_cdf[np.clip(base + j, 0, 215)]
+            nxt[c] = j + 1
+        return np.maximum(nxt, state)
+
+    def _initial_state(self, k, u):
+        base = (k - 1) * 6
+        s = k.copy()
+        for j in range(6):
+            c = (s == k) & (j + 1 <= k) & (u < self.initial_cdf[np.clip(base + j, 0, 35)])
+            s[c] = j + 1
+        return s
+
+    def _pick_planar(self, new_state, side, u0, u1, u2, u3):
+        """The search tree: kind, scale r, nearest class, member. Returns (segment, r)."""
+        kind = np.where((new_state == 2) | ((new_state == 3) & (u0 < self.chaos_tumble_probability)),
+                        KIND_TUMBLE, KIND_FLUTTER)
+        r = np.ones(len(new_state), dtype=F)
+        tc = new_state == 3
+        if tc.any():
+            r[tc] = self._chaos_scale(u1[tc], u2[tc])
+        key = np.stack([side.astype(F) * F(2.0) * self.deviation[new_state] * r, np.full(len(r), -PI, dtype=F)], axis=1)
+        c = self._nearest_class(kind, side, key)
+        m0 = self.class_member_start[c]
+        m1 = self.class_member_start[c + 1]
+        cnt = m1 - m0
+        pick = np.minimum((u3 * cnt.astype(F)).astype(np.int32), cnt - 1)
+        return self.class_members[m0 + pick], r
+
+    # ------------------------------------------------------------------------------------------
+    # begin_bodies
+
+    def _begin(self):
+        n = self.body_count
+        rng = rand_init(np.full(n, self.seed, dtype=np.int64), self.body_id)
+        k = self.body_regime.copy()
+        rng, u = randf(rng)
+        phi = F(2.0) * PI * u
+        rng, u = randf(rng)
+        side = np.where(u < F(0.5), -1, 1).astype(np.int32)
+        rng, u = randf(rng)
+        state = self._initial_state(k, u)
+        flags = (state | (k << REGIME_SHIFT)).astype(np.int32)
+        flags = np.where(side > 0, flags | FLAG_SIDE, flags).astype(np.int32)
+        p = self.body_release_position.copy()
+        omega = self.body_omega
+        ell = self.body_speed / omega
+        us = []
+        for _ in range(5):
+            rng, u = randf(rng)
+            us.append(u)
+        u0, u1, u2, u3, u4 = us
+        seg = np.full(n, -1, dtype=np.int32)
+        amp = np.zeros(n, dtype=F)
+        angle = np.zeros((n, 2), dtype=F)
+        origin = p.copy()
+        phase = phi.copy()
+        pl = _is_planar(state)
+        ip = np.nonzero(pl)[0]
+        ie = np.nonzero(~pl)[0]
+        if ip.size:
+            sg, r = self._pick_planar(state[ip], side[ip], u0[ip], u1[ip], u2[ip], u3[ip])
+            seg[ip] = sg
+            amp[ip] = ell[ip] * r
+        if ie.size:
+            st = state[ie]
+            eps, kk = self._eq7_shape(st)
+            amp[ie] = self.deviation[st] * ell[ie]
+            ox, oy = self._eq7_offset(phase[ie], amp[ie], eps, kk)
+            origin[ie, 0] = p[ie, 0] - ox
+            origin[ie, 1] = p[ie, 1] - oy
+            angle[ie, 0] = phi[ie]
+        spin = side.astype(F)
+        tau0 = np.zeros(n, dtype=F)
+        q = self._still_orientation(state, seg, tau0, phase, amp, angle, spin, omega)
+        self.position[:] = p
+        self.orientation[:] = q
+        self.velocity[:] = 0.0
+        self.angular_velocity[:] = 0.0
+        self.segment_time[:] = 0.0
+        self.segment_index[:] = seg
+        self.segment_origin[:] = origin
+        self.plane_azimuth[:] = phase
+        self.segment_angle[:] = angle
+        self.amplitude[:] = amp
+        v0 = self._still_velocity(state, seg, tau0, phase, amp, spin, ell, omega)
+        self.blend_velocity[:] = -v0
+        self.splice_orientation[:] = q
+        self.flags[:] = flags
+        self.rng[:] = rng
+
+    # ------------------------------------------------------------------------------------------
+    # advance_bodies
+
+    def _wind_grid(self):
+        g = self.wind.grid
+        if hasattr(g, "numpy"):
+            g = g.numpy()
+        return np.asarray(g, dtype=F)
+
+    def _sample_wind(self, grid, p):
+        nx, ny = grid.shape[0], grid.shape[1]
+        o = self.wind.origin
+        ox, oy = F(o[0]), F(o[1])
+        cs = F(self.wind.cell_size)
+        fnx, fny = F(nx), F(ny)
+        gx = (p[:, 0] - ox) / cs
+        gy = (p[:, 1] - oy) / cs
+        gx = gx - fnx * np.floor(gx / fnx)
+        gy = gy - fny * np.floor(gy / fny)
+        fx = np.floor(gx)
+        fy = np.floor(gy)
+        tx = (gx - fx)[:, None]
+        ty = (gy - fy)[:, None]
+        i0 = np.mod(fx.astype(np.int64), nx)
+        j0 = np.mod(fy.astype(np.int64), ny)
+        i1 = (i0 + 1) % nx
+        j1 = (j0 + 1) % ny
+        a = (F(1.0) - tx) * grid[i0, j0] + tx * grid[i1, j0]
+        b = (F(1.0) - tx) * grid[i0, j1] + tx * grid[i1, j1]
+        return (F(1.0) - ty) * a + ty * b
+
+    def _height_scale(self, z):
+        h0 = F(self.wind.reference_height)
+        z0 = F(self.wind.z0)
+        den = np.log(h0 / z0)
+        if den <= F(0.0):
+            return np.zeros_like(z)
+        out = np.zeros_like(z)
+        above = z > z0
+        out[above] = np.log(z[above] / z0) / den
+        return out
+
+    def _advance(self, substep: int, write_output: bool):
+        dt = self.dt
+        time_end = F(self.frame * self.substeps + substep + 1) * dt
+        flags_all = self.flags
+        landed = (flags_all & FLAG_LANDED) != 0
+        if write_output:
+            self.velocity[landed] = 0.0
+            self.angular_velocity[landed] = 0.0
+        unrel = ~landed & ((flags_all & FLAG_RELEASED) == 0)
+        t_rel_all = self.body_release_time
+        active = ~landed & ~(unrel & (time_end <= t_rel_all))
+        idx = np.nonzero(active)[0]
+        if idx.size == 0:
+            return
+        m = idx.size
+        if m == self.body_count:
+            idx = slice(None)  # every body: views instead of gathers (written back in place)
+        flags = flags_all[idx]
+        step = np.where(unrel[idx], np.minimum(dt, time_end - t_rel_all[idx]), dt).astype(F)
+        flags = flags | FLAG_RELEASED
+        omega = self.body_omega[idx]
+        ell = self.body_speed[idx] / omega
+        p0 = self.position[idx]
+        tau = self.segment_time[idx]
+        seg = self.segment_index[idx]
+        origin = self.segment_origin[idx]
+        phi = self.plane_azimuth[idx]
+        angle = self.segment_angle[idx]
+        amp = self.amplitude[idx]
+        dv = self.blend_velocity[idx]
+        rng = self.rng[idx]
+        splice_q = self.splice_orientation[idx]
+        state = flags & FLAG_STATE_MASK
+        spin = np.where((flags & FLAG_SIDE) != 0, F(1.0), F(-1.0)).astype(F)
+        b_tau = self.blend_fraction * PI
+
+        start = self._still_position(state, seg, tau, origin, phi, amp, spin, ell)
+        e0 = np.exp(-tau / b_tau)
+        tau_new = tau + omega * step
+        increment = np.zeros((m, 3), dtype=F)
+        spliced = np.zeros(m, dtype=np.int32)
+        n = self.n_samples
+        cand = np.arange(m)  # bodies that may still be at a boundary (the others keep tau < dur)
+        for _ in range(MAX_SPLICES_PER_STEP):
+            st = state[cand]
+            sg = seg[cand]
+            pl = _is_planar(st)
+            dur = np.full(cand.size, PI, dtype=F)
+            dur[pl] = self.segment_duration[sg[pl]]
+            hit = tau_new[cand] >= dur
+            c = cand[hit]
+            if c.size == 0:
+                break
+            cand = c
+            st, sg, pl, dur = st[hit], sg[hit], pl[hit], dur[hit]
+            spliced[c] += 1
+            org = origin[c]
+            ph = phi[c]
+            ang = angle[c]
+            am = amp[c]
+            sp = spin[c]
+            el = ell[c]
+            om = omega[c]
+            dvc = dv[c]
+            fl = flags[c]
+            rg = rng[c]
+            # end of the current segment
+            end_p = self._still_position(st, sg, dur, org, ph, am, sp, el)
+            end_v = self._still_velocity(st, sg, dur, ph, am, sp, el, om)
+            end_q = self._still_orientation(st, sg, dur, ph, am, ang, sp, om)
+            e_end = np.exp(-dur / b_tau)
+            increment[c] = (increment[c] + (end_p - start[c])) + (dvc * (b_tau / om)[:, None]) * (e0[c] - e_end)[:, None]
+            v_actual = end_v + dvc * e_end[:, None]
+            theta_end = np.zeros(c.size, dtype=F)
+            theta_end[pl] = ang[pl, 0] + self.sample_theta[sg[pl] * n + n - 1]
+            # one Markov step, then the search tree picks the next segment
+            k = (fl >> REGIME_SHIFT) & 7
+            rg, u = randf(rg)
+            new_state = self._markov_next(k, st, u)
+            us = []
+            for _d in range(5):
+                rg, u = randf(rg)
+                us.append(u)
+            u0, u1, u2, u3, u4 = us
+            side = sp.astype(np.int32)
+            side = np.where(new_state == 4, -side, side)
+            side = np.where(new_state == 3, np.where(u4 < F(0.5), -1, 1), side).astype(np.int32)
+            slerp = np.zeros(c.size, dtype=bool)
+            new_pl = _is_planar(new_state)
+            # planar next segment
+            a_ = np.nonzero(new_pl)[0]
+            if a_.size:
+                ns = new_state[a_]
+                new_seg, r = self._pick_planar(ns, side[a_], u0[a_], u1[a_], u2[a_], u3[a_])
+                th0 = self.sample_theta[new_seg * n]
+                d = theta_end[a_] - th0
+                base = PI * _round_half_away(d / PI)
+                tumble = self.segment_kind[new_seg] == KIND_TUMBLE
+                na = np.stack([np.where(tumble, d, base), np.where(tumble, F(0.0), d - base)], axis=1).astype(F)
+                from_eq7 = ~pl[a_]
+                # Eq. 7 (steady descent) -> planar: phi = angle[0] (the angle just computed)
+                nph = np.where(from_eq7, na[:, 0], ph[a_]).astype(F)
+                na[from_eq7] = 0.0
+                slerp[a_] = from_eq7
+                ph[a_] = nph
+                ang[a_] = na
+                sg[a_] = new_seg
+                am[a_] = el[a_] * r
+                org[a_] = end_p[a_]
+            # Eq. 7 next segment
+            b_ = np.nonzero(~new_pl)[0]
+            if b_.size:
+                ns = new_state[b_]
+                eps, kk = self._eq7_shape(ns)
+                new_amp = self.deviation[ns] * el[b_]
+                from_pl = pl[b_]
+                sd = side[b_].astype(F)
+                php = ph[b_]
+                nph = np.where(from_pl, php + HALF_PI * sd, php + sp[b_] * dur[b_]).astype(F)
+                ab = ang[b_]
+                ab[from_pl, 0] = php[from_pl]
+                ab[from_pl, 1] = 0.0
+                ang[b_] = ab
+                slerp[b_] = from_pl | (ns != st[b_])
+                ox, oy = self._eq7_offset(nph, new_amp, eps, kk)
+                ep = end_p[b_]
+                org[b_] = np.stack([ep[:, 0] - ox, ep[:, 1] - oy, ep[:, 2]], axis=1)
+                ph[b_] = nph
+                am[b_] = new_amp
+                sg[b_] = -1
+            st = new_state
+            sp = side.astype(F)
+            fl = (fl - (fl & (FLAG_STATE_MASK | FLAG_SIDE | FLAG_SLERP))) | st
+            fl = np.where(side > 0, fl | FLAG_SIDE, fl)
+            fl = np.where(slerp, fl | FLAG_SLERP, fl).astype(np.int32)
+            sq = splice_q[c]
+            sq[slerp] = end_q[slerp]
+            splice_q[c] = sq
+            v_start = self._still_velocity(st, sg, np.zeros(c.size, dtype=F), ph, am, sp, el, om)
+            dv[c] = v_actual - v_start
+            start[c] = end_p
+            tau_new[c] = tau_new[c] - dur
+            e0[c] = 1.0
+            state[c] = st
+            seg[c] = sg
+            origin[c] = org
+            phi[c] = ph
+            angle[c] = ang
+            amp[c] = am
+            spin[c] = sp
+            flags[c] = fl
+            rng[c] = rg
+        end = self._still_position(state, seg, tau_new, origin, phi, amp, spin, ell)
+        e1 = np.exp(-tau_new / b_tau)
+        increment = (increment + (end - start)) + (dv * (b_tau / omega)[:, None]) * (e0 - e1)[:, None]
+
+        q = self._still_orientation(state, seg, tau_new, phi, amp, angle, spin, omega)
+        sl = np.nonzero((flags & FLAG_SLERP) != 0)[0]
+        if sl.size:
+            w = _smoothstep(tau_new[sl] / (F(3.0) * b_tau))
+            done = w >= F(1.0)
+            flags[sl[done]] = flags[sl[done]] & ~FLAG_SLERP
+            go = sl[~done]
+            if go.size:
+                q[go] = quat_slerp(splice_q[go], q[go], w[~done])
+
+        # wind (Sect. 6.2)
+        if self.wind is not None:
+            grid = self._wind_grid()
+            u = self._sample_wind(grid, p0) * self._height_scale(p0[:, 2])[:, None]
+            if self.response_time > F(0.0):
+                a = F(1.0) - np.exp(-step / self.response_time)
+                wv = self.wind_velocity[idx]
+                u = wv + (u - wv) * a[:, None]
+                self.wind_velocity[idx] = u
+            increment = increment + u * step[:, None]
+            mean_speed = F(self.wind.mean_speed)
+            if mean_speed > F(0.0) and self.noise_amplitude != F(0.0):
+                hl = np.sqrt(u[:, 0] * u[:, 0] + u[:, 1] * u[:, 1])
+                ok = np.nonzero(hl > F(1.0e-9))[0]
+                if ok.size:
+                    uh = u[ok]
+                    h = hl[ok]
+                    axis = np.stack([-(uh[:, 1] / h), uh[:, 0] / h, np.zeros(ok.size, dtype=F)], axis=1)
+                    ulen = np.sqrt(uh[:, 0] * uh[:, 0] + uh[:, 1] * uh[:, 1] + uh[:, 2] * uh[:, 2])
+                    q[ok] = qmul(quat_from_axis_angle(axis, self.noise_amplitude * ulen / mean_speed), q[ok])
+
+        p1 = p0 + increment
+        down = np.nonzero(p1[:, 2] <= self.ground_height)[0]
+        if down.size:
+            p1[down, 2] = self.ground_height
+            ex = np.zeros((down.size, 3), dtype=F)
+            ex[:, 0] = 1.0
+            span = quat_rotate(q[down], ex)
+            q[down] = yaw(np.arctan2(span[:, 1], span[:, 0]))
+            flags[down] |= FLAG_LANDED
+        if write_output:
+            inv = F(1.0) / step
+            self.velocity[idx] = (p1 - p0) * inv[:, None]
+            dq = qmul(q, quat_inverse(self.orientation[idx]))
+            dq = np.where((dq[:, 3] < F(0.0))[:, None], -dq, dq)
+            vec = dq[:, :3]
+            s = np.sqrt(vec[:, 0] * vec[:, 0] + vec[:, 1] * vec[:, 1] + vec[:, 2] * vec[:, 2])
+            big = s > F(1.0e-12)
+            with np.errstate(invalid="ignore", divide="ignore"):
+                fac = np.where(big, F(2.0) * np.arctan2(s, dq[:, 3]) / s * inv, F(0.0)).astype(F)
+            self.angular_velocity[idx] = vec * fac[:, None]
+        self.position[idx] = p1
+        self.orientation[idx] = q
+        self.segment_time[idx] = tau_new
+        self.flags[idx] = flags
+        sp_i = np.nonzero(spliced)[0]
+        if sp_i.size:
+            j = sp_i if isinstance(idx, slice) else idx[sp_i]
+            self.segment_index[j] = seg[sp_i]
+            self.segment_origin[j] = origin[sp_i]
+            self.plane_azimuth[j] = phi[sp_i]
+            self.segment_angle[j] = angle[sp_i]
+            self.amplitude[j] = amp[sp_i]
+            self.blend_velocity[j] = dv[sp_i]
+            self.rng[j] = rng[sp_i]
+            self.segment_count[j] += spliced[sp_i]
+            self.splice_orientation[j] = splice_q[sp_i]
+
+    def step(self) -> None:
+        """Advance one frame (``substeps`` steps), like :meth:`lightfall.simulator.Simulator.step`."""
+        with np.errstate(over="ignore"):
+            for k in range(self.substeps):
+                self._advance(k, k == self.substeps - 1)
+        self.frame += 1
+        if self.wind is not None and self.update_wind:
+            if hasattr(self.wind, "advance"):
+                self.wind.advance(1.0 / self.fps)  # the grid of the next frame, as the Simulator
+            else:
+                self.wind.update(self.time)
+
+    def run(self, frames: int) -> None:
+        for _ in range(frames):
+            self.step()

@@ -1,0 +1,248 @@
+"""Warp kernels of the wind field (paper Sect. 6, SPEC section 7); host code is :mod:`lightfall.wind`.
+
+Device layout (all float32 unless said):
+
+- ``slices``: ``wp.array3d(dtype=wp.vec3)`` of shape (n_slices, o nx, o ny), o the oversampling
+  (fine nodes per grid cell, a whole number), grid node (i, j) on fine node (o i, o j): the synthesised
+  fluctuation (u', v', w') at the reference height, already rotated into the world frame (m/s),
+  in the frame that moves with the mean wind, at the evolution times k * period / n_slices,
+  stored as cubic B-spline coefficients (prefiltered), so the B-spline taps interpolate it.
+- ``grid``: ``wp.array2d(dtype=wp.vec3)`` of shape (nx, ny): the total wind (mean + fluctuation,
+  m/s, world frame, z up) at the reference height, rewritten every frame by :func:`wind_update`.
+  Node (i, j) sits at ``origin + (i, j) * cell_size``; i runs along world x. The grid is periodic.
+- ``frame``: ``wp.array(dtype=WindFrame)`` of one element: the per-frame constants (time slices,
+  interpolation weights, advection offset, variance gain) written by :func:`wind_prepare` from the
+  device-side clock ``time`` (``wp.array(dtype=wp.float64)``, one element, seconds), so that a
+  whole frame (prepare + update) can be captured in a CUDA graph and replayed.
+
+The body kernel calls :func:`sample_wind` (bilinear, periodic) and :func:`height_scale` (Eq. 18),
+or :func:`wind_at` for both.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+
+@wp.struct
+class WindFrame:
+    """Per-frame constants of the wind update, the same for every grid node."""
+
+    #: Earlier and later time slice (indices into ``slices``).
+    i0: int
+    i1: int
+    #: Weights of the earlier / later slice, the variance gain folded in (dimensionless).
+    c0: float
+    c1: float
+    #: Advection offset: source (fine) node of grid node i is o i + bx (+ fraction), bx in [0, o nx).
+    bx: int
+    by: int
+    #: Cubic B-spline weights of the four source taps along x and y (dimensionless, sum 1).
+    wx: wp.vec4
+    wy: wp.vec4
+
+
+@wp.func
+def _bspline_weights(t: float) -> wp.vec4:
+    """Uniform cubic B-spline weights of taps -1, 0, 1, 2 at fraction t in [0, 1) (sum 1).
+    Applied to prefiltered coefficients (see :mod:`lightfall.wind`), they interpolate the samples."""
+    s = 1.0 - t
+    t2 = t * t
+    t3 = t2 * t
+    return wp.vec4(
+        s * s * s / 6.0,
+        (3.0 * t3 - 6.0 * t2 + 4.0) / 6.0,
+        (-3.0 * t3 + 3.0 * t2 + 3.0 * t + 1.0) / 6.0,
+        t3 / 6.0,
+    )
+
+
+@wp.func
+def _lag_products(w: wp.vec4) -> wp.vec4:
+    """A[d] = sum over tap pairs (m, n) with |m - n| = d of w_m w_n, d = 0..3."""
+    return wp.vec4(
+        w[0] * w[0] + w[1] * w[1] + w[2] * w[2] + w[3] * w[3],
+        2.0 * (w[0] * w[1] + w[1] * w[2] + w[2] * w[3]),
+        2.0 * (w[0] * w[2] + w[1] * w[3]),
+        2.0 * (w[0] * w[3]),
+    )
+
+
+@wp.func
+def _wrap_shift(s: wp.float64, n: int) -> wp.float64:
+    """s reduced to [0, n)."""
+    fn = wp.float64(n)
+    r = s - fn * wp.floor(s / fn)
+    if r >= fn:
+        r = r - fn
+    if r < wp.float64(0.0):
+        r = wp.float64(0.0)
+    return r
+
+
+@wp.kernel
+def wind_prepare(
+    time: wp.array(dtype=wp.float64),
+    set_time: int,
+    time_value: wp.float64,
+    dt: wp.float64,
+    period: wp.float64,
+    n_slices: int,
+    vel_cells_x: wp.float64,
+    vel_cells_y: wp.float64,
+    nx: int,
+    ny: int,
+    lag_cov: wp.mat44,
+    lag_cov_next: wp.mat44,
+    frame: wp.array(dtype=WindFrame),
+):
+    """One thread: advance (or set) the clock, then write this frame's constants.
+
+    ``time`` (s) becomes ``time_value`` if ``set_time`` else ``time + dt``. ``period`` (s) is the
+    evolution period over ``n_slices`` slices; ``vel_cells_*`` the mean wind in (fine) cells/s
+    and ``nx``, ``ny`` the slices' (fine) size. ``lag_cov[d, e]`` is the covariance of the stored
+    slices between fine nodes (d, e) apart over the field's variance, ``lag_cov_next`` the same between one slice and the next; together they give the
+    exact variance of the interpolated field, which the gain restores to the synthesised one."""
+    if set_time != 0:
+        time[0] = time_value
+    else:
+        time[0] = time[0] + dt
+    t = time[0]
+    # time slices, linear in time, periodic with the evolution period
+    tau = t - period * wp.floor(t / period)
+    s = tau * wp.float64(n_slices) / period
+    fs = wp.floor(s)
+    i0 = int(fs)
+    a = wp.float32(s - fs)
+    if i0 >= n_slices:
+        i0 = i0 - n_slices
+    if i0 < 0:
+        i0 = 0
+    i1 = i0 + 1
+    if i1 >= n_slices:
+        i1 = 0
+    # frozen turbulence: the field at world node i is the moving-frame field at i - U t / dx
+    gx = _wrap_shift(-vel_cells_x * t, nx)
+    gy = _wrap_shift(-vel_cells_y * t, ny)
+    bxf = wp.floor(gx)
+    byf = wp.floor(gy)
+    wx = _bspline_weights(wp.float32(gx - bxf))
+    wy = _bspline_weights(wp.float32(gy - byf))
+    # exact variance of the interpolated field (relative to the synthesised one)
+    ax = _lag_products(wx)
+    ay = _lag_products(wy)
+    q_same = wp.dot(ax, lag_cov * ay)
+    q_next = wp.dot(ax, lag_cov_next * ay)
+    var = ((1.0 - a) * (1.0 - a) + a * a) * q_same + 2.0 * a * (1.0 - a) * q_next
+    gain = 1.0
+    if var > 0.0:
+        gain = 1.0 / wp.sqrt(var)
+    f = WindFrame()
+    f.i0 = i0
+    f.i1 = i1
+    f.c0 = gain * (1.0 - a)
+    f.c1 = gain * a
+    f.bx = int(bxf) % nx
+    f.by = int(byf) % ny
+    f.wx = wx
+    f.wy = wy
+    frame[0] = f
+
+
+@wp.kernel
+def wind_update(
+    frame: wp.array(dtype=WindFrame),
+    slices: wp.array3d(dtype=wp.vec3),
+    mean: wp.vec3,
+    grid: wp.array2d(dtype=wp.vec3),
+):
+    """One thread per grid node: grid = mean + gain * lerp_t(bspline_xy(slice i0), bspline_xy(slice i1))."""
+    i, j = wp.tid()
+    f = frame[0]
+    mx = slices.shape[1]
+    my = slices.shape[2]
+    ox = mx // grid.shape[0]
+    oy = my // grid.shape[1]
+    acc0 = wp.vec3(0.0)
+    acc1 = wp.vec3(0.0)
+    for m in range(4):
+        ii = (ox * i + f.bx + m - 1 + mx) % mx
+        row0 = wp.vec3(0.0)
+        row1 = wp.vec3(0.0)
+        for n in range(4):
+            jj = (oy * j + f.by + n - 1 + my) % my
+            row0 += f.wy[n] * slices[f.i0, ii, jj]
+            row1 += f.wy[n] * slices[f.i1, ii, jj]
+        acc0 += f.wx[m] * row0
+        acc1 += f.wx[m] * row1
+    grid[i, j] = mean + f.c0 * acc0 + f.c1 * acc1
+
+
+@wp.func
+def sample_wind(grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: float, p: wp.vec3) -> wp.vec3:
+    """Wind velocity (m/s, world frame, z up) at the grid's reference height above (p.x, p.y) (m).
+
+    Bilinear between the four grid nodes around the point, periodic across the grid's edges
+    (node (i, j) sits at ``origin + (i, j) * cell_size``, i along x). p.z is ignored: scale by
+    :func:`height_scale` (Eq. 18) for other heights, or call :func:`wind_at`."""
+    nx = grid.shape[0]
+    ny = grid.shape[1]
+    fnx = float(nx)
+    fny = float(ny)
+    gx = (p[0] - origin[0]) / cell_size
+    gy = (p[1] - origin[1]) / cell_size
+    gx = gx - fnx * wp.floor(gx / fnx)
+    gy = gy - fny * wp.floor(gy / fny)
+    fx = wp.floor(gx)
+    fy = wp.floor(gy)
+    tx = gx - fx
+    ty = gy - fy
+    i0 = int(fx) % nx
+    j0 = int(fy) % ny
+    if i0 < 0:
+        i0 += nx
+    if j0 < 0:
+        j0 += ny
+    i1 = (i0 + 1) % nx
+    j1 = (j0 + 1) % ny
+    a = (1.0 - tx) * grid[i0, j0] + tx * grid[i1, j0]
+    b = (1.0 - tx) * grid[i0, j1] + tx * grid[i1, j1]
+    return (1.0 - ty) * a + ty * b
+
+
+@wp.func
+def height_scale(z: float, h0: float, z0: float) -> float:
+    """Eq. 18: ln(z / z0) / ln(h0 / z0), the factor taking the wind at the reference (release)
+    height h0 (m) to height z (m) under the log law; 0 at or below the roughness length z0 (m)."""
+    if z <= z0:
+        return 0.0
+    den = wp.log(h0 / z0)
+    if den <= 0.0:
+        return 0.0
+    return wp.log(z / z0) / den
+
+
+@wp.func
+def wind_at(grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: float, h0: float, z0: float, p: wp.vec3) -> wp.vec3:
+    """Wind velocity (m/s, world frame) at point p (m): :func:`sample_wind` times :func:`height_scale` of p.z."""
+    return height_scale(p[2], h0, z0) * sample_wind(grid, origin, cell_size, p)
+
+
+@wp.kernel
+def sample_wind_points(
+    grid: wp.array2d(dtype=wp.vec3),
+    origin: wp.vec2,
+    cell_size: float,
+    h0: float,
+    z0: float,
+    scale_height: int,
+    points: wp.array(dtype=wp.vec3),
+    out: wp.array(dtype=wp.vec3),
+):
+    """Wind at each point (m/s): the bilinear sample, times Eq. 18 when ``scale_height`` != 0."""
+    k = wp.tid()
+    p = points[k]
+    if scale_height != 0:
+        out[k] = wind_at(grid, origin, cell_size, h0, z0, p)
+    else:
+        out[k] = sample_wind(grid, origin, cell_size, p)

@@ -1,0 +1,513 @@
+"""The wind field: log law, fBm spectral synthesis and the shared device grid (paper Sect. 6.1,
+Eqs. 14-18; SPEC section 7).
+
+What is built, and the choices the paper leaves open:
+
+- **Mean wind** (Eq. 14, the log law): u* = kappa U_ref / ln(h_ref / z0), U(h) = (u* / kappa)
+  ln(h / z0), and U = 0 at or below the roughness length z0. kappa = 0.40, z0 = 0.3 m.
+- **Spectrum** (Eqs. 16-17): S_p(f) = A_p / |f|^(beta + n - 1), beta = 5/3, with
+  A_u = u* (U(h) / h)^(2/3), A_v = 0.88 A_u, A_w = 0.55 A_u (:func:`spectral_amplitudes`).
+  Eq. 17 is used with n = 2 over the horizontal plane: every frame is a 2D periodic fBm field
+  whose radially averaged power spectrum falls as |f|^-(beta + 1) = |f|^-8/3 (a 1D cut of it has
+  Kolmogorov's |f|^-5/3). Each Fourier mode has the exact amplitude sqrt(S) and a uniformly random
+  phase (Hermitian-symmetric, so the field is real); the mean (f = 0) mode is zero.
+- **Scaling**: Eq. 16 fixes only the shape of the spectrum: its absolute level (Eq. 15 has
+  u*^2 where Eq. 16 has u*, and drops phi and C) would make the variance depend on the grid. So
+  each component is scaled to the neutral-surface-layer value sigma_u = 2.5 u*, with
+  sigma_v / sigma_u = 0.88 and sigma_w / sigma_u = 0.55 (the paper's ratios applied to the
+  standard deviations, as SPEC section 7 and issue 4 ask; applied to the spectral amplitudes as
+  Eq. 16 prints them they would give sqrt(0.88) = 0.94 and sqrt(0.55) = 0.74). Because the mode
+  amplitudes are exact, every synthesised slice has exactly these deviations, whatever the
+  resolution, and so do the frames in between (see the variance gain below).
+- **Time** (SPEC: "synthesise over (x, y, t), periodic in t"): rather than a 3D (x, y, t) FFT,
+  whose 2D slices have the n = 2 slope only between the time and space resolutions, each spatial
+  mode's phase turns at its own whole number m_k of cycles per evolution period T (a synthesis
+  over (x, y, t) whose temporal spectrum is one line per spatial mode). |m_k| grows like
+  |f|^(2/3) (Kolmogorov's eddy-turnover rate), from 1 at the largest scales to at most about
+  n_slices / 4, so nothing turns more than a quarter cycle between slices. The field is
+  synthesised at ``time_slices`` times k T / n_slices (numpy FFT, once at setup) and is exactly
+  periodic in t with period T.
+- **Frozen turbulence** (Taylor): the slices live in the frame that moves with the mean wind.
+  Each frame, the kernel :func:`lightfall.kernels.wind.wind_update` writes into the one shared
+  grid the field at world node x: mean + F(x - U t, t), linear in time between the two slices
+  around t, and cubic B-spline in space for the sub-cell advection offset. The slices are stored
+  ``oversample`` (default 2) times finer than the grid, band-limited to the grid's own modes, and
+  as B-spline coefficients (prefiltered in Fourier space at setup), so the spline interpolates
+  the field: exact on the grid's nodes at whole-cell offsets, C2 in the offset, and at any offset
+  it keeps the grid's whole band (at most ~5 % of the power lost at the grid's Nyquist frequency
+  with oversample 2; without oversampling the top octave is damped at half-cell offsets and a
+  frame's spectrum steepens to ~|f|^-2.95 over the full range). Both interpolations lower the
+  variance a little; the frame's gain restores it exactly, from the stored field's covariance
+  at lags of 0..3 fine cells and one slice, tabulated at setup. Consecutive frames are therefore
+  strongly correlated (no flicker), and the variance and the spectrum are steady.
+- **Heights** (Eq. 18): the grid holds the wind at the reference height h0, normally the release
+  height; the body kernel scales it by ln(z / z0) / ln(h0 / z0) (0 at or below z0), which takes
+  the mean exactly to the log law at z. It scales the fluctuations by the same factor (the paper's
+  choice; in a real surface layer sigma_u ~ 2.5 u* does not change with height).
+- **Directions**: u is along the mean wind, v across it (90 degrees counter-clockwise), w up.
+  The spectrum is isotropic, so the slices are synthesised on the grid's own axes (periodic in
+  world x and y for any direction) and (u, v) are rotated into world (x, y) at setup.
+
+The body kernel reads :attr:`Wind.grid`, :attr:`Wind.origin`, :attr:`Wind.cell_size`,
+:attr:`Wind.reference_height`, :attr:`Wind.z0` and calls ``sample_wind`` / ``height_scale`` /
+``wind_at`` from :mod:`lightfall.kernels.wind`. Eq. 19's N(t) = |u| / |U| is
+``length(sample_wind(...)) / Wind.mean_speed`` (the height factor cancels).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from lightfall.errors import LightfallError, require_finite
+
+#: von Karman constant kappa (Eq. 14; the paper's k = 0.40).
+KARMAN = 0.40
+#: Default roughness length z0 (m), the paper's choice (Sect. 6.1).
+DEFAULT_Z0 = 0.3
+#: Spectral exponent beta of Eq. 16 (Kolmogorov's 5/3).
+BETA = 5.0 / 3.0
+#: sigma_u / u* in a neutral surface layer (SPEC section 7).
+SIGMA_U_PER_USTAR = 2.5
+#: A_v / A_u and A_w / A_u of Eq. 16, used here as sigma_v / sigma_u and sigma_w / sigma_u.
+RATIO_V = 0.88
+RATIO_W = 0.55
+
+_PREFIX = "wind."
+
+
+# ----------------------------------------------------------------------------------------------
+# Log law and spectrum (Eqs. 14-18), plain numbers
+
+
+def friction_velocity(speed: float, reference_height: float, z0: float = DEFAULT_Z0) -> float:
+    """u* (m/s) from the mean wind ``speed`` (m/s) at ``reference_height`` (m > z0) over
+    roughness length ``z0`` (m): u* = kappa U_ref / ln(h_ref / z0) (Eq. 14 solved for u*)."""
+    if reference_height <= z0:
+        raise LightfallError(f"{_PREFIX}reference_height: {reference_height!r} must be > z0 ({z0!r})")
+    return KARMAN * float(speed) / math.log(reference_height / z0)
+
+
+def log_law(h, u_star: float, z0: float = DEFAULT_Z0):
+    """Mean wind speed U(h) (m/s) at height(s) ``h`` (m), Eq. 14: (u* / kappa) ln(h / z0);
+    0 at or below z0. A float for a scalar ``h``, else a numpy array of its shape."""
+    arr = np.asarray(h, dtype=np.float64)
+    out = np.zeros_like(arr)
+    above = arr > z0
+    out[above] = (u_star / KARMAN) * np.log(arr[above] / z0)
+    return float(out) if out.ndim == 0 else out
+
+
+def height_scale(z, h0: float, z0: float = DEFAULT_Z0):
+    """Eq. 18: the factor ln(z / z0) / ln(h0 / z0) that takes the wind at the reference height
+    h0 (m) to height(s) ``z`` (m); 0 at or below z0. Same as the device ``height_scale``."""
+    if h0 <= z0:
+        raise LightfallError(f"{_PREFIX}reference_height: {h0!r} must be > z0 ({z0!r})")
+    arr = np.asarray(z, dtype=np.float64)
+    out = np.zeros_like(arr)
+    above = arr > z0
+    out[above] = np.log(arr[above] / z0) / math.log(h0 / z0)
+    return float(out) if out.ndim == 0 else out
+
+
+def spectral_amplitudes(u_star: float, mean_speed: float, height: float) -> tuple[float, float, float]:
+    """(A_u, A_v, A_w) of Eq. 16 at ``height`` (m): A_u = u* (U(h) / h)^(2/3), A_v = 0.88 A_u,
+    A_w = 0.55 A_u. As printed, A_u has units m s^-5/3 (Eq. 15 has u*^2 and the factor phi^(2/3)
+    C); only the ratios matter here, since the field is scaled to sigma_u = 2.5 u*."""
+    a_u = u_star * (mean_speed / height) ** (2.0 / 3.0)
+    return a_u, RATIO_V * a_u, RATIO_W * a_u
+
+
+def radial_power_spectrum(field: np.ndarray, cell_size: float) -> tuple[np.ndarray, np.ndarray]:
+    """Radially averaged power spectrum of a periodic 2D field (nx, ny).
+
+    Returns (f, P): the centre of each ring of spatial frequency |f| (cycles/m), one ring per
+    1 / (n * cell_size) up to the axis Nyquist frequency, and the mean |FFT|^2 over the modes in
+    it (arbitrary units). Rings with no modes are dropped."""
+    a = np.asarray(field, dtype=np.float64)
+    nx, ny = a.shape
+    spec = np.abs(np.fft.fft2(a - a.mean())) ** 2
+    fx = np.fft.fftfreq(nx, d=cell_size)
+    fy = np.fft.fftfreq(ny, d=cell_size)
+    fr = np.hypot(*np.meshgrid(fx, fy, indexing="ij"))
+    df = 1.0 / (max(nx, ny) * cell_size)
+    ring = np.rint(fr / df).astype(np.int64)
+    nmax = min(nx, ny) // 2
+    keep = (ring >= 1) & (ring <= nmax)
+    power = np.bincount(ring[keep], weights=spec[keep], minlength=nmax + 1)
+    count = np.bincount(ring[keep], minlength=nmax + 1)
+    idx = np.nonzero(count)[0]
+    idx = idx[idx >= 1]
+    return idx * df, power[idx] / count[idx]
+
+
+# ----------------------------------------------------------------------------------------------
+# Settings
+
+
+def _int(name: str, value, lo: int, hi: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        if isinstance(value, float) and value.is_integer():
+            value = int(value)
+        else:
+            raise LightfallError(f"{_PREFIX}{name}: {value!r} is not a whole number; an integer in {lo}..{hi} is required")
+    v = int(value)
+    if not lo <= v <= hi:
+        raise LightfallError(f"{_PREFIX}{name}: {v!r} must be in {lo}..{hi}")
+    return v
+
+
+@dataclass(frozen=True)
+class WindSettings:
+    """What the scene (or the command line) says about the wind. Every field is validated on
+    construction; a mistake raises :class:`LightfallError` naming ``wind.<field>``."""
+
+    #: Mean wind speed U_ref at ``reference_height`` (m/s), >= 0; 0 is still air (an all-zero grid).
+    speed: float = 0.0
+    #: Height h_ref (m) at which ``speed`` is given, > z0.
+    reference_height: float = 2.0
+    #: Direction the mean wind blows *towards*, in degrees counter-clockwise from world +x.
+    direction: float = 0.0
+    #: Roughness length z0 (m), > 0: the log law's U(z0) = 0 (Eq. 14).
+    z0: float = DEFAULT_Z0
+    #: Grid nodes along x and y (the grid is periodic): an int for a square grid, or (nx, ny); each 4..8192.
+    cells: int | tuple[int, int] = 128
+    #: Spacing of the grid nodes (m), > 0.
+    cell_size: float = 0.5
+    #: Eq. 19's maximum orientation angle W (rad), 0..pi: the body kernel tilts a body by W N(t).
+    orientation_noise: float = 0.0
+    #: Seed of the random phases and turning rates (any integer 0..2**63-1): same seed, same wind.
+    seed: int = 0
+    #: Evolution period T (s), > 0: the turbulence (in the frame moving with the wind) repeats after T.
+    evolution_period: float = 60.0
+    #: Time slices synthesised over one evolution period, 8..1024 (device memory: slices x o^2 nx ny x 12 bytes).
+    time_slices: int = 32
+    #: Fine nodes per grid cell (1..4) of the stored slices, which the advection interpolates:
+    #: 2 keeps the spectrum of every frame up to the grid's Nyquist frequency (memory x o^2).
+    oversample: int = 2
+    #: Height h0 (m) the grid holds the wind at (Eq. 18), normally the release height; None = ``reference_height``.
+    release_height: float | None = None
+    #: World position (x, y) of grid node (0, 0) (m).
+    origin: tuple[float, float] = (0.0, 0.0)
+
+    def __post_init__(self):
+        def put(name, value):
+            object.__setattr__(self, name, value)
+
+        speed = require_finite(f"{_PREFIX}speed", self.speed)
+        if speed < 0:
+            raise LightfallError(f"{_PREFIX}speed: {self.speed!r} must be >= 0")
+        put("speed", speed)
+        z0 = require_finite(f"{_PREFIX}z0", self.z0)
+        if z0 <= 0:
+            raise LightfallError(f"{_PREFIX}z0: {self.z0!r} must be > 0 (the roughness length, m)")
+        put("z0", z0)
+        h = require_finite(f"{_PREFIX}reference_height", self.reference_height)
+        if h <= z0:
+            raise LightfallError(f"{_PREFIX}reference_height: {self.reference_height!r} must be > z0 ({z0!r})")
+        put("reference_height", h)
+        if self.release_height is not None:
+            h0 = require_finite(f"{_PREFIX}release_height", self.release_height)
+            if h0 <= z0:
+                raise LightfallError(f"{_PREFIX}release_height: {self.release_height!r} must be > z0 ({z0!r})")
+            put("release_height", h0)
+        put("direction", require_finite(f"{_PREFIX}direction", self.direction))
+        cells = self.cells
+        if isinstance(cells, (list, tuple, np.ndarray)):
+            if len(cells) != 2:
+                raise LightfallError(f"{_PREFIX}cells: {cells!r} must be one integer or two (nx, ny)")
+            cells = (_int("cells", cells[0], 4, 8192), _int("cells", cells[1], 4, 8192))
+        else:
+            n = _int("cells", cells, 4, 8192)
+            cells = (n, n)
+        put("cells", cells)
+        cs = require_finite(f"{_PREFIX}cell_size", self.cell_size)
+        if cs <= 0:
+            raise LightfallError(f"{_PREFIX}cell_size: {self.cell_size!r} must be > 0 (m)")
+        put("cell_size", cs)
+        w = require_finite(f"{_PREFIX}orientation_noise", self.orientation_noise)
+        if not 0.0 <= w <= math.pi:
+            raise LightfallError(f"{_PREFIX}orientation_noise: {self.orientation_noise!r} must be in 0..pi (rad)")
+        put("orientation_noise", w)
+        put("seed", _int("seed", self.seed, 0, 2**63 - 1))
+        T = require_finite(f"{_PREFIX}evolution_period", self.evolution_period)
+        if T <= 0:
+            raise LightfallError(f"{_PREFIX}evolution_period: {self.evolution_period!r} must be > 0 (s)")
+        put("evolution_period", T)
+        put("time_slices", _int("time_slices", self.time_slices, 8, 1024))
+        put("oversample", _int("oversample", self.oversample, 1, 4))
+        try:
+            ox, oy = self.origin
+        except (TypeError, ValueError):
+            raise LightfallError(f"{_PREFIX}origin: {self.origin!r} must be two numbers (x, y) in m") from None
+        put("origin", (require_finite(f"{_PREFIX}origin", ox), require_finite(f"{_PREFIX}origin", oy)))
+
+    @classmethod
+    def from_mapping(cls, data: dict) -> "WindSettings":
+        """Settings from a scene's ``[wind]`` table; an unknown key raises naming it."""
+        if not isinstance(data, dict):
+            raise LightfallError(f"wind: {data!r} must be a table of settings")
+        names = [f.name for f in fields(cls)]
+        for key in data:
+            if key not in names:
+                raise LightfallError(f"{_PREFIX}{key}: not a wind setting; allowed: {', '.join(names)}")
+        return cls(**data)
+
+    @property
+    def height(self) -> float:
+        """The grid's height h0 (m): ``release_height``, or ``reference_height`` when that is None."""
+        return self.reference_height if self.release_height is None else self.release_height
+
+    @property
+    def friction_velocity(self) -> float:
+        """u* (m/s), Eq. 14."""
+        return friction_velocity(self.speed, self.reference_height, self.z0)
+
+    @property
+    def mean_speed(self) -> float:
+        """U(h0) (m/s), the log law at the grid's height."""
+        return log_law(self.height, self.friction_velocity, self.z0)
+
+    @property
+    def sigmas(self) -> tuple[float, float, float]:
+        """(sigma_u, sigma_v, sigma_w) (m/s): 2.5 u*, 0.88 sigma_u, 0.55 sigma_u."""
+        su = SIGMA_U_PER_USTAR * self.friction_velocity
+        return su, RATIO_V * su, RATIO_W * su
+
+
+# ----------------------------------------------------------------------------------------------
+# Synthesis (numpy, once at setup)
+
+
+@dataclass(frozen=True)
+class Synthesis:
+    """The synthesised fluctuation and the tables the device update needs."""
+
+    #: Fluctuation at the reference height (n_slices, o nx, o ny, 3) float32 (m/s), world frame, in the
+    #: frame moving with the mean wind, at times k * period / n_slices; cubic B-spline coefficients
+    #: (``prefilter=True``) or the field's values at the nodes.
+    slices: np.ndarray
+    #: Covariance of the stored slices between fine nodes (d, e) apart, over the field's variance,
+    #: (4, 4) float64, d, e = 0..3.
+    lag_cov: np.ndarray
+    #: The same between one slice and the next, (4, 4) float64.
+    lag_cov_next: np.ndarray
+    #: Turning rate of each mode in whole cycles per evolution period, (nx, ny) int64 (FFT order).
+    cycles: np.ndarray
+    #: Fine nodes per grid cell along each axis: slices are (n_slices, oversample nx, oversample ny).
+    oversample: int = 1
+
+
+def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int | None = None) -> Synthesis:
+    """Synthesise the fluctuation slices of ``settings`` (deterministic from ``settings.seed``).
+
+    The random numbers are drawn on the grid's own lattice of modes, so the field on the grid's
+    nodes does not depend on the oversampling (apart from the Nyquist lines, left out when
+    oversampling). With ``prefilter`` the slices hold cubic B-spline coefficients (what the
+    device update reads); without, the field's values at the (fine) nodes, for analysis.
+    ``oversample`` overrides ``settings.oversample``."""
+    nx, ny = settings.cells
+    o = settings.oversample if oversample is None else int(oversample)
+    mx, my = o * nx, o * ny
+    ns = settings.time_slices
+    dx = settings.cell_size
+    kx = np.rint(np.fft.fftfreq(nx) * nx).astype(np.int64)  # integer wavenumbers, FFT order
+    ky = np.rint(np.fft.fftfreq(ny) * ny).astype(np.int64)
+    KX, KY = np.meshgrid(kx, ky, indexing="ij")
+    fr = np.hypot(KX / (nx * dx), KY / (ny * dx))  # |f| (cycles/m)
+    ineg = (-np.arange(nx)) % nx
+    jneg = (-np.arange(ny)) % ny
+
+    def mirror(a):
+        """a(-f) for an (..., nx, ny) array in FFT order."""
+        return a[..., ineg, :][..., jneg]
+
+    selfconj = (ineg[:, None] == np.arange(nx)[:, None]) & (jneg[None, :] == np.arange(ny)[None, :])
+    live = (fr > 0) & ~selfconj
+    if o > 1:  # the fine grid tells +f_nyq from -f_nyq; the grid's nodes cannot: leave them out
+        live &= (2 * np.abs(KX) != nx) & (2 * np.abs(KY) != ny)
+    power = np.zeros((nx, ny))
+    power[live] = fr[live] ** -(BETA + 2 - 1)  # Eq. 17, n = 2; A_p cancels in the normalisation
+    weight = power / power.sum()  # each mode's share of the variance (sums to 1)
+    amp = np.sqrt(weight)
+
+    rng = np.random.default_rng(settings.seed)
+    theta = rng.uniform(0.0, 2.0 * np.pi, size=(3, nx, ny))
+    phase = theta - mirror(theta)  # antisymmetric: Hermitian spectrum, real field; uniform mod 2 pi
+    r = rng.uniform(size=(nx, ny))
+    r_sym = 0.5 * (r + mirror(r))
+    q = rng.uniform(size=(nx, ny))
+    sign = np.sign(q - mirror(q))
+    f_nyq = 0.5 / dx
+    top = max(1, ns // 8)
+    mag = np.maximum(1, np.rint(top * (fr / f_nyq) ** (2.0 / 3.0) * (0.5 + r_sym)))
+    cycles = (sign * mag).astype(np.int64)
+    cycles[~live] = 0
+
+    # cubic B-spline prefilter on the fine lattice: coefficient spectrum = field spectrum / (B(kx) B(ky)),
+    # B(k) = (4 + 2 cos k) / 6 the spline's transfer function at the nodes
+    wx = 2 * np.pi * kx / mx  # radians per fine cell
+    wy = 2 * np.pi * ky / my
+    if prefilter:
+        gain = 1.0 / np.outer((4.0 + 2.0 * np.cos(wx)) / 6.0, (4.0 + 2.0 * np.cos(wy)) / 6.0)
+    else:
+        gain = np.ones((nx, ny))
+
+    # covariance tables (of the stored field, lags in fine cells) for the exact variance of the frames
+    stored = weight * gain**2
+    lag = np.arange(4)
+    cx = np.cos(np.outer(lag, wx))  # (4, nx)
+    cy = np.cos(np.outer(lag, wy))  # (4, ny)
+    lag_cov = cx @ stored @ cy.T
+    lag_cov_next = cx @ (stored * np.cos(2 * np.pi * cycles / ns)) @ cy.T
+
+    su, sv, sw = settings.sigmas
+    slices = np.zeros((ns, mx, my, 3), dtype=np.float32)
+    if settings.speed > 0:
+        c, s = math.cos(math.radians(settings.direction)), math.sin(math.radians(settings.direction))
+        coef = amp * gain
+        base_uv = coef * (np.exp(1j * phase[0]) + 1j * np.exp(1j * phase[1]))  # u + i v: two real fields at once
+        base_w = coef * np.exp(1j * phase[2])
+        fi, fj = np.ix_(kx % mx, ky % my)  # where each mode sits on the fine lattice
+        spec = np.zeros((2, mx, my), dtype=np.complex128)
+        scale = float(mx * my)
+        for k in range(ns):
+            turn = np.exp(2j * np.pi * cycles * (k / ns))
+            spec[0][fi, fj] = base_uv * turn
+            spec[1][fi, fj] = base_w * turn
+            field = np.fft.ifft2(spec, axes=(1, 2)) * scale
+            u, v, w = su * field[0].real, sv * field[0].imag, sw * field[1].real
+            slices[k, :, :, 0] = c * u - s * v
+            slices[k, :, :, 1] = s * u + c * v
+            slices[k, :, :, 2] = w
+    return Synthesis(slices, lag_cov, lag_cov_next, cycles, o)
+
+
+# ----------------------------------------------------------------------------------------------
+# The device wind
+
+
+class Wind:
+    """The wind of one scene on one Warp device: the shared grid and its per-frame update.
+
+    ``Wind(settings, device)`` synthesises the field (numpy FFT) and uploads it; every frame,
+    :meth:`update` (``time_s`` from the host) or :meth:`advance` (the clock kept on the device,
+    so the frame can be captured in a CUDA graph) rewrites :attr:`grid`. After construction the
+    grid holds time 0."""
+
+    def __init__(self, settings: WindSettings, device):
+        import warp as wp
+
+        from lightfall.kernels import wind as kw
+
+        self._wp = wp
+        self._kw = kw
+        #: The settings this wind was built from.
+        self.settings = settings
+        #: The Warp device everything lives on.
+        self.device = wp.get_device(device)
+        nx, ny = settings.cells
+        #: Grid nodes (nx, ny).
+        self.shape = (nx, ny)
+        #: Spacing of the grid nodes (m), float.
+        self.cell_size = float(settings.cell_size)
+        #: World position of node (0, 0), ``wp.vec2`` (m); node (i, j) is at origin + (i, j) * cell_size. Fixed.
+        self.origin = wp.vec2(*settings.origin)
+        #: Height h0 (m) of the grid's wind, the release height of Eq. 18, float.
+        self.reference_height = float(settings.height)
+        #: Roughness length z0 (m), float.
+        self.z0 = float(settings.z0)
+        #: Friction velocity u* (m/s), float (Eq. 14).
+        self.friction_velocity = float(settings.friction_velocity)
+        #: Mean wind speed U(h0) (m/s) at the grid's height, float.
+        self.mean_speed = float(settings.mean_speed)
+        d = math.radians(settings.direction)
+        #: Unit vector of the mean wind in world (x, y), (2,) float64.
+        self.direction = np.array([math.cos(d), math.sin(d)])
+        #: Mean wind velocity at h0, ``wp.vec3`` (m/s, world frame, z up; z = 0).
+        self.mean_velocity = wp.vec3(self.mean_speed * self.direction[0], self.mean_speed * self.direction[1], 0.0)
+        #: (sigma_u, sigma_v, sigma_w) of the fluctuation at h0 (m/s).
+        self.sigmas = settings.sigmas
+        #: (A_u, A_v, A_w) of Eq. 16 at h0 (for reference; the field is scaled by ``sigmas``).
+        self.amplitudes = spectral_amplitudes(self.friction_velocity, self.mean_speed, self.reference_height)
+        #: Eq. 19's maximum orientation angle W (rad).
+        self.orientation_noise = float(settings.orientation_noise)
+        #: Evolution period T (s) and slices per period.
+        self.evolution_period = float(settings.evolution_period)
+        self.time_slices = int(settings.time_slices)
+
+        syn = synthesize(settings)
+        #: Fluctuation slices on the device, ``wp.array3d(dtype=wp.vec3)`` (n_slices, o nx, o ny), m/s,
+        #: as cubic B-spline coefficients (see :func:`synthesize`).
+        self.slices = wp.array(syn.slices, dtype=wp.vec3, device=self.device)
+        #: The shared grid: ``wp.array2d(dtype=wp.vec3)`` (nx, ny), total wind at h0 (m/s, world frame).
+        self.grid = wp.zeros((nx, ny), dtype=wp.vec3, device=self.device)
+        #: The device clock, ``wp.array(dtype=wp.float64)`` of one element (s): the time the grid holds.
+        self.time = wp.zeros(1, dtype=wp.float64, device=self.device)
+        self._frame = wp.zeros(1, dtype=kw.WindFrame, device=self.device)
+        self._lag_cov = wp.mat44(*syn.lag_cov.astype(np.float32).ravel())
+        self._lag_cov_next = wp.mat44(*syn.lag_cov_next.astype(np.float32).ravel())
+        #: Fine nodes per grid cell of :attr:`slices`.
+        self.oversample = syn.oversample
+        self._vel_cells = (self.mean_speed * self.direction * syn.oversample / self.cell_size).astype(np.float64)
+        self.update(0.0)
+
+    # -- per frame ------------------------------------------------------------------------------
+
+    def _launch(self, set_time: int, time_value: float, dt: float) -> None:
+        wp, kw = self._wp, self._kw
+        nx, ny = self.shape
+        mx, my = self.slices.shape[1], self.slices.shape[2]
+        wp.launch(
+            kw.wind_prepare, dim=1, device=self.device,
+            inputs=[self.time, int(set_time), wp.float64(time_value), wp.float64(dt),
+                    wp.float64(self.evolution_period), self.time_slices,
+                    wp.float64(self._vel_cells[0]), wp.float64(self._vel_cells[1]), mx, my,
+                    self._lag_cov, self._lag_cov_next, self._frame],
+        )
+        wp.launch(kw.wind_update, dim=(nx, ny), device=self.device,
+                  inputs=[self._frame, self.slices, self.mean_velocity, self.grid])
+
+    def update(self, time_s: float) -> None:
+        """Write the wind at time ``time_s`` (s) into :attr:`grid` (two launches, asynchronous).
+        Inside a CUDA graph the time is frozen at capture; capture :meth:`advance` instead."""
+        self._launch(1, float(time_s), 0.0)
+
+    def advance(self, dt_s: float) -> None:
+        """Move the device clock on by ``dt_s`` (s) and rewrite :attr:`grid` for the new time;
+        safe to capture in a CUDA graph (each replay advances by ``dt_s``)."""
+        self._launch(0, 0.0, float(dt_s))
+
+    # -- reading back -----------------------------------------------------------------------------
+
+    def numpy(self) -> np.ndarray:
+        """A copy of the grid as a (nx, ny, 3) float32 array (m/s, world frame). (On the CPU
+        ``grid.numpy()`` is a view that the next update overwrites.)"""
+        return np.array(self.grid.numpy(), copy=True)
+
+    def fluctuation(self) -> np.ndarray:
+        """The grid minus the mean wind in the wind's own axes: (nx, ny, 3) float64 (u', v', w')
+        (m/s), u' along the mean wind, v' 90 degrees counter-clockwise from it, w' up."""
+        g = self.grid.numpy().astype(np.float64)
+        g[..., 0] -= self.mean_velocity[0]
+        g[..., 1] -= self.mean_velocity[1]
+        c, s = self.direction
+        out = np.empty_like(g)
+        out[..., 0] = c * g[..., 0] + s * g[..., 1]
+        out[..., 1] = -s * g[..., 0] + c * g[..., 1]
+        out[..., 2] = g[..., 2]
+        return out
+
+    def sample(self, points, scale_height: bool = True) -> np.ndarray:
+        """The wind (m/s, world frame) at ``points`` (M, 3) (m) from the current grid, bilinear
+        and periodic as the body kernel sees it; times Eq. 18 of each point's z if ``scale_height``."""
+        wp, kw = self._wp, self._kw
+        p = np.ascontiguousarray(np.asarray(points, dtype=np.float32).reshape(-1, 3))
+        pts = wp.array(p, dtype=wp.vec3, device=self.device)
+        out = wp.zeros(len(p), dtype=wp.vec3, device=self.device)
+        wp.launch(kw.sample_wind_points, dim=len(p), device=self.device,
+                  inputs=[self.grid, self.origin, self.cell_size, self.reference_height, self.z0,
+                          int(bool(scale_height)), pts, out])
+        return out.numpy()

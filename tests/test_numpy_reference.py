@@ -1,0 +1,159 @@
+"""The NumPy reference (benchmarks/numpy_reference.py) against the Warp kernels on --device:
+same random streams (Warp's PCG replicated bit for bit), same Markov sequences, same paths to
+float32 rounding."""
+
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+import warp as wp
+
+from benchmarks.numpy_reference import NumpyStepper, rand_init, randf
+from lightfall.simulator import Simulator, build_model
+
+
+def _fake_database(n=33):
+    """A small synthetic database with the fields of lightfall.database's (fallback while the
+    real one is not available): four flutter glides and one tumble per side."""
+    segs = []
+    tau = np.linspace(0.0, np.pi, n)
+    for ax in (0.3, 0.5, 0.8, 1.0):
+        for side in (1, -1):
+            t = tau + np.pi / 2
+            s = ax * (np.sin(t) - 1.0) * side
+            ds = ax * np.cos(t) * side
+            z = -tau - 0.1 * (np.cos(2 * t) - np.cos(np.pi))
+            dz = -1.0 + 0.2 * np.sin(2 * t)
+            th = -0.4 * np.cos(t) * side
+            om = 0.4 * np.sin(t) * side
+            segs.append((s, z, th, ds, dz, om, 0, side))
+    for side in (1, -1):
+        segs.append((side * 0.8 * tau, -tau, side * tau, np.full(n, side * 0.8), -np.ones(n), np.full(n, float(side)),
+                     1, side))
+    count = len(segs)
+    feat = np.array([[g[0][-1], g[1][-1]] for g in segs], np.float32)
+    kind = np.array([g[6] for g in segs], np.int32)
+    side = np.array([g[7] for g in segs], np.int32)
+    return SimpleNamespace(
+        samples_per_segment=n,
+        sample_pos=np.concatenate([np.stack([g[0], g[1]], 1) for g in segs]).astype(np.float32),
+        sample_vel=np.concatenate([np.stack([g[3], g[4]], 1) for g in segs]).astype(np.float32),
+        sample_theta=np.concatenate([g[2] for g in segs]).astype(np.float32),
+        sample_omega=np.concatenate([g[5] for g in segs]).astype(np.float32),
+        segment_duration=np.full(count, np.pi, np.float32), segment_descent_rate=np.ones(count, np.float32),
+        segment_kind=kind, segment_side=side, class_member_start=np.arange(count + 1, dtype=np.int32),
+        class_members=np.arange(count, dtype=np.int32), class_centroid=feat, class_kind=kind, class_side=side)
+
+
+@pytest.fixture(scope="module")
+def db(request):
+    """The conftest ``database`` fixture; the synthetic one while lightfall.database is missing."""
+    try:
+        return request.getfixturevalue("database")
+    except ModuleNotFoundError as e:
+        if e.name != "lightfall.database":
+            raise
+        return _fake_database()
+
+
+def _inputs(database, per_regime=200, seed=5, initial=None, spread=1.0):
+    rng = np.random.default_rng(seed)
+    n = 6 * per_regime
+    return dict(
+        speed=rng.uniform(0.15, 1.2, n), chord=rng.uniform(0.01, 0.06, n), regime=np.repeat(np.arange(1, 7), per_regime),
+        release_time=rng.uniform(0.0, 0.3, n),
+        release_position=np.column_stack([rng.uniform(-spread, spread, n), rng.uniform(-spread, spread, n),
+                                          rng.uniform(0.5, 3.0, n)]),
+        body_id=rng.permutation(10 * n)[:n], seed=seed, initial=initial, database=database)
+
+
+def _compare(inputs, device, fps, substeps, seconds=2.0, wind=None, noise=0.0, response=0.0):
+    sim = Simulator(build_model(**inputs, device=device), fps=fps, substeps=substeps, wind=wind,
+                    noise_amplitude=noise, response_time=response)
+    ref = NumpyStepper(inputs, fps=fps, substeps=substeps, wind=wind, noise_amplitude=noise, response_time=response)
+    n = ref.body_count
+    s = sim.state
+    same_seq = (s.flags.numpy() & 7) == ref.markov_state()
+    pos_err = np.abs(s.position.numpy() - ref.position).max(axis=1)
+    q_w = s.orientation.numpy()
+    q_err = np.minimum(np.abs(q_w - ref.orientation), np.abs(q_w + ref.orientation)).max(axis=1)
+    vel_err = np.zeros(n)
+    flags_same = s.flags.numpy() == ref.flags
+    for _ in range(int(round(seconds * fps))):
+        ref.step()  # first: a shared Wind is advanced by the Simulator at the end of its frame
+        sim.step()
+        same_seq &= (s.flags.numpy() & 7) == ref.markov_state()
+        flags_same &= s.flags.numpy() == ref.flags
+        pos_err = np.maximum(pos_err, np.abs(s.position.numpy() - ref.position).max(axis=1))
+        q_w = s.orientation.numpy()
+        q_err = np.maximum(q_err, np.minimum(np.abs(q_w - ref.orientation), np.abs(q_w + ref.orientation)).max(axis=1))
+        vel_err = np.maximum(vel_err, np.abs(s.velocity.numpy() - ref.velocity).max(axis=1))
+    same_seq &= s.segment_count.numpy() == ref.segment_count
+    return sim, ref, same_seq, flags_same, pos_err, q_err, vel_err
+
+
+def test_pcg_matches_warp(device):
+    """rand_init(seed, offset) and randf replicate warp/native/rand.h bit for bit."""
+
+    @wp.kernel
+    def draws(seed: int, ids: wp.array(dtype=wp.int32), out: wp.array2d(dtype=float), st: wp.array(dtype=wp.uint32)):
+        i = wp.tid()
+        r = wp.rand_init(seed, ids[i])
+        for j in range(4):
+            out[i, j] = wp.randf(r)
+        st[i] = r
+
+    ids = np.array([0, 1, 2, 77, 123456, 2**31 - 1, -5], dtype=np.int32)
+    for seed in (0, 7, 2**31 - 1):
+        out = wp.zeros((len(ids), 4), dtype=float, device=device)
+        st = wp.zeros(len(ids), dtype=wp.uint32, device=device)
+        wp.launch(draws, dim=len(ids), inputs=[seed, wp.array(ids, dtype=wp.int32, device=device)], outputs=[out, st],
+                  device=device)
+        r = rand_init(np.full(len(ids), seed), ids)
+        ref = []
+        for _ in range(4):
+            r, u = randf(r)
+            ref.append(u)
+        np.testing.assert_array_equal(out.numpy(), np.stack(ref, axis=1))
+        np.testing.assert_array_equal(st.numpy(), r)
+
+
+@pytest.mark.parametrize("fps,substeps,initial", [
+    (24.0, 1, "uniform"),  # every state from the start: planar and Eq. 7 begins
+    (60.0, 1, None),  # the default: released in SD
+    (30.0, 2, "uniform"),
+])
+def test_reference_follows_kernel(db, device, fps, substeps, initial):
+    init = np.full(6, 1.0 / 6.0) if initial == "uniform" else None
+    inputs = _inputs(db, initial=init)
+    sim, ref, same_seq, flags_same, pos_err, q_err, vel_err = _compare(inputs, device, fps, substeps)
+    n = ref.body_count
+    # the run exercises the kernel: splices, every state of every regime, landings, late releases
+    assert ref.segment_count.sum() > 2 * n
+    for k in range(1, 7):
+        assert set(np.unique(ref.markov_state()[ref.body_regime == k])) <= set(range(1, k + 1))
+    assert len(np.unique(ref.markov_state())) == 6
+    assert 0 < ref.landed().sum() < n
+    agree = same_seq & flags_same
+    assert agree.mean() >= 0.99, f"{(~agree).sum()} of {n} bodies took other Markov / flag sequences"
+    assert pos_err[agree].max() < 1e-3, pos_err[agree].max()
+    assert q_err[agree].max() < 1e-3, q_err[agree].max()
+    assert vel_err[agree].max() < 1e-2, vel_err[agree].max()
+    np.testing.assert_array_equal(sim.state.segment_index.numpy()[agree], ref.segment_index[agree])
+
+
+def test_reference_follows_kernel_in_wind(db, device):
+    """Bilinear periodic wind, Eq. 18's height factor, the response lag and Eq. 19's noise."""
+    from lightfall.wind import Wind, WindSettings
+
+    wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=16, cell_size=0.5, seed=2, direction=30.0,
+                             time_slices=8), device)
+    inputs = _inputs(db, per_regime=60, spread=6.0)
+    _, ref, same_seq, flags_same, pos_err, q_err, vel_err = _compare(inputs, device, 30.0, 1, wind=wind, noise=0.3,
+                                                                      response=0.2)
+    agree = same_seq & flags_same
+    assert agree.mean() >= 0.99
+    assert pos_err[agree].max() < 1e-3, pos_err[agree].max()
+    assert q_err[agree].max() < 1e-3, q_err[agree].max()
+    assert vel_err[agree].max() < 1e-2, vel_err[agree].max()
+    assert np.abs(ref.wind_velocity).max() > 0.5  # the wind was felt

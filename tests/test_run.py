@@ -1,0 +1,190 @@
+"""The main job end to end: bundled scenes -> `lightfall run` -> a valid USD stage that reads
+back as the simulator's state; interruptions and bad scenes leave no file and say why."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from lightfall.cli import main
+from lightfall.errors import LightfallError
+from lightfall.run import check_memory, run_scene, scene_simulator
+from lightfall.scene import load_scene, scaled
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENES = sorted((ROOT / "scenes").glob("*.toml"))
+
+
+def small(path, frames=6, bodies=400):
+    scene = load_scene(path, {"scene.frames": frames})
+    if scene.total_count > bodies:
+        scene = scaled(scene, bodies / scene.total_count)
+    return scene
+
+
+def test_every_scene_is_bundled():
+    names = {p.stem for p in SCENES}
+    assert {"coin_in_water", "paper_in_air", "leaf_in_air", "leaf_in_wind_3ms", "leaf_in_wind_5ms", "tree",
+            "confetti_burst", "autumn_forest"} <= names
+
+
+@pytest.mark.parametrize("path", SCENES, ids=[p.stem for p in SCENES])
+def test_bundled_scene_runs_and_validates(path, tmp_path, device, database):
+    from pxr import Usd, UsdGeom
+
+    from lightfall.usd_writer import validation_errors
+
+    scene = small(path)
+    out = tmp_path / f"{path.stem}.usdc"
+    summary = run_scene(scene, out, device=device, progress=False, database=database)
+    assert out.is_file() and summary["file_bytes"] == out.stat().st_size
+    assert validation_errors(out) == []
+    stage = Usd.Stage.Open(str(out))
+    assert stage.GetDefaultPrim().GetPath() == "/World"
+    assert UsdGeom.GetStageUpAxis(stage) == scene.up_axis
+    assert stage.GetTimeCodesPerSecond() == stage.GetFramesPerSecond() == scene.fps
+    assert (stage.GetStartTimeCode(), stage.GetEndTimeCode()) == (scene.start_frame, scene.end_frame)
+    for e in scene.emitters:
+        inst = UsdGeom.PointInstancer(stage.GetPrimAtPath(f"/World/{e.name}"))
+        assert inst
+        for name in ("positions", "orientations", "orientationsf", "velocities", "angularVelocities",
+                     "invisibleIds", "extent"):
+            attr = inst.GetPrim().GetAttribute(name)
+            assert attr.HasAuthoredValue(), name
+            if name not in ("invisibleIds",):
+                assert len(attr.GetTimeSamples()) == scene.frames, name
+        for name in ("ids", "protoIndices", "scales", "primvars:displayColor"):
+            assert inst.GetPrim().GetAttribute(name).HasAuthoredValue(), name
+        assert len(inst.GetPrototypesRel().GetTargets()) >= 1
+        pos = np.asarray(inst.GetPositionsAttr().Get(scene.end_frame))
+        assert pos.shape == (e.count, 3) and np.all(np.isfinite(pos))
+
+
+@pytest.mark.parametrize("name, fps", [("tree", None), ("confetti_burst", 480)])
+def test_read_back_equals_the_simulator(tmp_path, device, database, name, fps):
+    """Positions, orientations, angular velocities and hidden ids read back as simulated; at a
+    frame rate where central differences resolve the motion (Omega dt << 1) so do velocities."""
+    from pxr import Usd, UsdGeom
+
+    scene = small(ROOT / "scenes" / f"{name}.toml", frames=30, bodies=300)
+    if fps:
+        scene = load_scene(ROOT / "scenes" / f"{name}.toml", {"scene.frames": 30, "scene.fps": fps, "scene.substeps": 1})
+        scene = scaled(scene, 300 / scene.total_count)
+    out = tmp_path / f"{name}.usdc"
+    run_scene(scene, out, device=device, progress=False, database=database)
+    sim = scene_simulator(scene, device=device, database=database)
+    frames = [sim.frame_arrays()]
+    for _ in range(scene.frames - 1):
+        sim.step()
+        frames.append(sim.frame_arrays())
+    stage = Usd.Stage.Open(str(out))
+    instancers = [UsdGeom.PointInstancer(stage.GetPrimAtPath(f"/World/{e.name}")) for e in scene.emitters]
+
+    def read(attr, t):
+        return np.concatenate([np.asarray(i.GetPrim().GetAttribute(attr).Get(t), dtype=np.float64) for i in instancers])
+
+    mpu = scene.meters_per_unit
+    assert scene.up_axis == "Y"
+    for k in (0, 7, 15, 29):
+        t = scene.start_frame + k
+        f = frames[k]
+        pos = read("positions", t) * mpu
+        expect = np.column_stack([f.position[:, 0], f.position[:, 2], -f.position[:, 1]])  # z-up -> Y-up
+        assert np.allclose(pos, expect, rtol=1e-6, atol=1e-6)
+        q = read("orientationsf", t)
+        assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
+        ang = read("angularVelocities", t)
+        w = np.degrees(f.angular_velocity)
+        assert np.allclose(ang, np.column_stack([w[:, 0], w[:, 2], -w[:, 1]]), rtol=1e-5, atol=1e-3)
+        hidden = set(np.concatenate([np.asarray(i.GetInvisibleIdsAttr().Get(t), dtype=np.int64) for i in instancers]).tolist())
+        assert hidden == set(np.flatnonzero(~f.released).tolist())
+    if not fps:
+        return
+    # velocities (units/s) agree with central differences of the positions: the difference is
+    # the O((Omega dt)^2) error of the central difference, a small fraction of the speed
+    errors, speeds = [], []
+    for k in range(5, 28):
+        p0, p2 = (read("positions", scene.start_frame + j) for j in (k - 1, k + 1))
+        v1 = read("velocities", scene.start_frame + k)
+        moving = frames[k - 1].released & ~frames[k + 1].landed
+        central = (p2 - p0) * scene.fps / 2
+        errors.append(np.linalg.norm(v1 - central, axis=1)[moving])
+        speeds.append(np.linalg.norm(central, axis=1)[moving])
+    errors, speeds = np.concatenate(errors), np.concatenate(speeds)
+    assert np.median(errors / speeds) < 0.02
+    assert np.percentile(errors / speeds, 95) < 0.1
+
+
+def test_run_cli_summary_and_json(tmp_path, capsys):
+    out = tmp_path / "coin.usda"
+    js = tmp_path / "summary.json"
+    code = main(["run", str(ROOT / "scenes" / "coin_in_water.toml"), "-o", str(out), "--frames", "5",
+                 "--device", "cpu", "--format", "usda", "--summary-json", str(js), "--no-progress"])
+    captured = capsys.readouterr()
+    assert code == 0, captured.err
+    assert "body-frames/s" in captured.out and "wrote" in captured.out
+    summary = json.loads(js.read_text())
+    assert summary["bodies"] == 1 and summary["frames"] == 5 and summary["file_bytes"] > 0
+    assert out.read_text().startswith("#usda")
+
+
+def test_fault_in_the_writer_leaves_nothing(tmp_path, device, database):
+    scene = small(ROOT / "scenes" / "tree.toml", frames=20)
+    out = tmp_path / "tree.usdc"
+    out.write_bytes(b"precious")
+
+    def fault(writer, k):
+        if k == 10:
+            raise OSError(28, "No space left on device")
+
+    with pytest.raises(OSError):
+        run_scene(scene, out, device=device, progress=False, database=database, writer_hook=fault)
+    assert out.read_bytes() == b"precious"
+    assert [p.name for p in tmp_path.iterdir()] == ["tree.usdc"]
+
+
+def test_memory_refused_before_allocation(monkeypatch):
+    import warp as wp
+
+    monkeypatch.setattr(os, "sysconf", lambda name: {"SC_AVPHYS_PAGES": 1 << 18, "SC_PAGE_SIZE": 4096}[name])
+    with pytest.raises(LightfallError, match=r"bodies: 10000000 bodies need about .* GiB of host memory, 1.00 GiB is free; at most about \d+ bodies fit"):
+        check_memory(10_000_000, wp.get_device("cpu"))
+    check_memory(100_000, wp.get_device("cpu"))
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
+def test_signal_mid_run_leaves_no_file(tmp_path, sig):
+    out = tmp_path / "big.usdc"
+    out.write_bytes(b"old")
+    proc = subprocess.Popen([sys.executable, "-m", "lightfall", "run", str(ROOT / "scenes" / "confetti_burst.toml"),
+                             "-o", str(out), "--frames", "100000", "--device", "cpu", "--no-progress"],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    deadline = time.time() + 120
+    while time.time() < deadline and not any(p.name.startswith(".big.usdc") for p in tmp_path.iterdir()):
+        time.sleep(0.2)
+    time.sleep(1.0)  # some frames written
+    proc.send_signal(sig)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode != 0
+    assert "interrupted" in err and "nothing was written" in err and "Traceback" not in err
+    assert out.read_bytes() == b"old"
+    assert [p.name for p in tmp_path.iterdir()] == ["big.usdc"]
+
+
+def test_bad_scene_gives_the_validation_message(tmp_path, capsys):
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[scene]\nfps = 24\nframes = 5\n\n[[emitter]]\nshape = "disk"\ndiameter = 0.02\n'
+                   'thickness = -0.0003\ndensity = 2700\ncount = 3\ncolour = [1, 0, 0]\n'
+                   'region = { kind = "point", center = [0, 0, 1] }\n')
+    code = main(["run", str(bad), "-o", str(tmp_path / "x.usdc"), "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "emitter[0].thickness: -0.0003 must be > 0" in err
+    assert "did you mean 'color'" in err
+    assert "Traceback" not in err and not (tmp_path / "x.usdc").exists()
