@@ -8,12 +8,18 @@ and ``advance_bodies`` (one step), vectorised over bodies with index masks:
 - Eq. 7 motions (SD, TH, PS);
 - at every segment boundary one Markov step with the same cumulative tables
   (:func:`lightfall.markov.cdf_tables`), the same search-tree choice (nearest class of the
-  wanted kind and side, member picked by a uniform draw), the same blend and slerp logic;
+  wanted kind and side, member picked by a uniform draw; PF -> PF plays the mirrored glide,
+  PT -> PT the same half-turn), the same blend and slerp logic;
   bodies that cross a boundary in a step take a masked sub-step, repeated while any body still
   has tau >= duration (at most ``MAX_SPLICES_PER_STEP`` rounds, as the kernel);
 - optional wind: the grid sampled bilinearly and periodically (``sample_wind``), Eq. 18's
   height factor, the optional response lag and Eq. 19's orientation noise;
-- landing, release times, velocity / angular velocity written on a frame's last substep.
+- landing, release times; on a frame's last substep the instantaneous velocity (still-air
+  path + splice blend + wind) and the angular velocity of the step.
+
+The common step (no splice) takes the displacement from the difference of two samples and the
+splice step from the segment end points, as the kernel does (``still_step`` / ``still_pose``),
+so the two round alike.
 
 Warp's PCG generator (warp/native/rand.h) is replicated in uint32 arithmetic, with the
 kernel's draw order, so a body follows the same random choices as on the device. Arithmetic
@@ -165,6 +171,20 @@ def _f32(x):
 # the stepper
 
 
+
+def _half_angle(c, sn):
+    """``half_angle`` of the kernel: (cos a/2, sin a/2) from cos a, sin a, float32-stable."""
+    c = c.astype(F)
+    sn = sn.astype(F)
+    pos = c >= F(0.0)
+    ch = np.sqrt(F(0.5) * (F(1.0) + c))
+    sh = np.sqrt(F(0.5) * (F(1.0) - c))
+    sh = np.where(sn < F(0.0), -sh, sh)
+    with np.errstate(divide="ignore", invalid="ignore"):
+        cos_h = np.where(pos, ch, sn / (F(2.0) * sh))
+        sin_h = np.where(pos, sn / (F(2.0) * ch), sh)
+    return cos_h.astype(F), sin_h.astype(F)
+
 class NumpyStepper:
     """The motion kernels on the host, vectorised over bodies with NumPy.
 
@@ -232,6 +252,7 @@ class NumpyStepper:
         self.helical_epsilon = F(params.helical_epsilon)
         self.helical_k = F(params.helical_k)
         self.max_bank = F(params.max_bank)
+        self.max_bank_tan = F(np.tan(params.max_bank))
         self.blend_fraction = F(params.blend_fraction)
         self.chaos_sigma = F(params.chaos_sigma)
         self.chaos_min = F(params.chaos_min)
@@ -249,6 +270,7 @@ class NumpyStepper:
         self.segment_duration = _f32(db.segment_duration).reshape(-1)
         self.segment_descent_rate = _f32(db.segment_descent_rate).reshape(-1)
         self.segment_kind = np.asarray(db.segment_kind).astype(np.int32).reshape(-1)
+        self.segment_mirror = np.asarray(db.segment_mirror).astype(np.int32).reshape(-1)
         self.class_member_start = np.asarray(db.class_member_start).astype(np.int32).reshape(-1)
         self.class_members = np.asarray(db.class_members).astype(np.int32).reshape(-1)
         self.class_centroid = _f32(db.class_centroid).reshape(-1, 2)
@@ -334,41 +356,138 @@ class NumpyStepper:
         return np.where(five, self.helical_epsilon, F(0.0)).astype(F), np.where(five, self.helical_k, F(1.0)).astype(F)
 
     @staticmethod
-    def _eq7_offset(psi, amp, eps, k):
-        r = amp * (F(1.0) + eps * np.sin(k * psi))
-        return r * np.cos(psi), r * np.sin(psi)
-
-    @staticmethod
-    def _eq7_slope(psi, amp, eps, k):
-        r = amp * (F(1.0) + eps * np.sin(k * psi))
-        dr = amp * eps * k * np.cos(k * psi)
+    def _eq7_point(psi, amp, eps, k):
+        """``eq7_point``: (x, y, dx/dpsi, dy/dpsi) of Eq. 7's horizontal path about the centre."""
         c = np.cos(psi)
         s = np.sin(psi)
-        return dr * c - r * s, dr * s + r * c
+        skp = np.zeros_like(psi)
+        ckp = np.ones_like(psi)
+        h = np.nonzero(eps != F(0.0))[0]
+        if h.size:
+            kp = k[h] * psi[h]
+            skp[h] = np.sin(kp)
+            ckp[h] = np.cos(kp)
+        r = amp * (F(1.0) + eps * skp)
+        dr = amp * eps * k * ckp
+        return r * c, r * s, dr * c - r * s, dr * s + r * c
 
-    def _still_position(self, state, seg, tau, origin, phi, amp, spin, ell):
-        out = np.empty((len(state), 3), dtype=F)
+    @staticmethod
+    def _plane_of(phi):
+        """``plane_of``: (cos phi, sin phi, cos phi/2, sin phi/2) from the half angle."""
+        c2 = np.cos(F(0.5) * phi)
+        s2 = np.sin(F(0.5) * phi)
+        return F(1.0) - F(2.0) * s2 * s2, F(2.0) * s2 * c2, c2, s2
+
+    @staticmethod
+    def _planar_orientation(plane, theta):
+        c, s, c2, s2 = plane
+        h = F(0.70710678118654752)
+        z = np.zeros_like(theta)
+        q_yaw = np.stack([z, z, (s2 + c2) * h, (c2 - s2) * h], axis=1)
+        st = np.sin(F(0.5) * theta)
+        q_tilt = np.stack([-s * st, c * st, z, np.cos(F(0.5) * theta)], axis=1)
+        return qmul(q_tilt, q_yaw)
+
+    def _planar_theta(self, angle, theta_seg, tau):
+        window = F(3.0) * self.blend_fraction * PI
+        return angle[:, 0] + theta_seg + angle[:, 1] * (F(1.0) - _smoothstep(tau / window))
+
+    def _eq7_orientation(self, state, heading, pt, spin, amp, omega):
+        """``eq7_orientation``: heading along the path, banked toward the centre by
+        atan(A_e Omega^2 / g); SD flat."""
+        px, py, dx, dy = pt
+        tx = dx * spin
+        ty = dy * spin
+        tl = np.sqrt(tx * tx + ty * ty)
+        q = yaw(heading + HALF_PI)
+        ib = np.nonzero((state != 1) & ~(tl < F(1.0e-12)))[0]
+        if ib.size:
+            tl = tl[ib]
+            tx = tx[ib] / tl
+            ty = ty[ib] / tl
+            cy2, sy2 = _half_angle(ty, -tx)
+            z = np.zeros_like(tx)
+            q_yaw = np.stack([z, z, sy2, cy2], axis=1)
+            x0, y0 = px[ib], py[ib]
+            w = omega[ib]
+            x = np.minimum(amp[ib] * w * w / self.gravity, self.max_bank_tan)
+            cb = F(1.0) / np.sqrt(F(1.0) + x * x)
+            cb2, sb2 = _half_angle(cb, x * cb)
+            sb2 = np.where(ty * (-x0) - tx * (-y0) < F(0.0), -sb2, sb2)
+            q_bank = np.stack([tx * sb2, ty * sb2, z, cb2], axis=1)
+            q[ib] = qmul(q_bank, q_yaw)
+        return q
+
+    def _still_pose(self, state, seg, tau, origin, phi, amp, angle, spin, ell, omega, want_q=True):
+        """``still_position`` (want_q False) or ``still_pose``: position (M, 3), orientation (M, 4)."""
+        m = len(state)
+        pos = np.empty((m, 3), dtype=F)
+        q = np.empty((m, 4), dtype=F) if want_q else None
         pl = _is_planar(state)
         ip = np.nonzero(pl)[0]
         ie = np.nonzero(~pl)[0]
         if ip.size:
             sg = seg[ip]
-            s, z, _ = self._segment_interp(sg, tau[ip], False)
-            scale_z = ell[ip] / self.segment_descent_rate[sg]
+            t = tau[ip]
+            s, z, th = self._segment_interp(sg, t, False)
+            plane = self._plane_of(phi[ip])
             a = amp[ip]
-            p = phi[ip]
             o = origin[ip]
-            out[ip, 0] = o[:, 0] + s * a * np.cos(p)
-            out[ip, 1] = o[:, 1] + s * a * np.sin(p)
-            out[ip, 2] = o[:, 2] + z * scale_z
+            pos[ip, 0] = o[:, 0] + s * a * plane[0]
+            pos[ip, 1] = o[:, 1] + s * a * plane[1]
+            pos[ip, 2] = o[:, 2] + z * (ell[ip] / self.segment_descent_rate[sg])
+            if want_q:
+                q[ip] = self._planar_orientation(plane, self._planar_theta(angle[ip], th, t))
         if ie.size:
-            eps, k = self._eq7_shape(state[ie])
-            ox, oy = self._eq7_offset(phi[ie] + spin[ie] * tau[ie], amp[ie], eps, k)
+            st = state[ie]
+            t = tau[ie]
+            sp = spin[ie]
+            eps, k = self._eq7_shape(st)
+            pt = self._eq7_point(phi[ie] + sp * t, amp[ie], eps, k)
             o = origin[ie]
-            out[ie, 0] = o[:, 0] + ox
-            out[ie, 1] = o[:, 1] + oy
-            out[ie, 2] = o[:, 2] - ell[ie] * tau[ie]
-        return out
+            pos[ie, 0] = o[:, 0] + pt[0]
+            pos[ie, 1] = o[:, 1] + pt[1]
+            pos[ie, 2] = o[:, 2] - ell[ie] * t
+            if want_q:
+                q[ie] = self._eq7_orientation(st, angle[ie, 0], pt, sp, amp[ie], omega[ie])
+        return pos, q
+
+    def _still_position(self, state, seg, tau, origin, phi, amp, spin, ell):
+        return self._still_pose(state, seg, tau, origin, phi, amp, None, spin, ell, None, want_q=False)[0]
+
+    def _still_step(self, state, seg, tau0, tau1, phi, amp, angle, spin, ell, omega):
+        """``still_step``: the displacement from tau0 to tau1 in one segment, the orientation at tau1."""
+        m = len(state)
+        dp = np.empty((m, 3), dtype=F)
+        q = np.empty((m, 4), dtype=F)
+        pl = _is_planar(state)
+        ip = np.nonzero(pl)[0]
+        ie = np.nonzero(~pl)[0]
+        if ip.size:
+            sg = seg[ip]
+            t1 = tau1[ip]
+            s0, z0, _ = self._segment_interp(sg, tau0[ip], False)
+            s1, z1, th1 = self._segment_interp(sg, t1, False)
+            plane = self._plane_of(phi[ip])
+            ds = (s1 - s0) * amp[ip]
+            dp[ip, 0] = ds * plane[0]
+            dp[ip, 1] = ds * plane[1]
+            dp[ip, 2] = (z1 - z0) * (ell[ip] / self.segment_descent_rate[sg])
+            q[ip] = self._planar_orientation(plane, self._planar_theta(angle[ip], th1, t1))
+        if ie.size:
+            st = state[ie]
+            t0, t1 = tau0[ie], tau1[ie]
+            sp = spin[ie]
+            ph = phi[ie]
+            a = amp[ie]
+            eps, k = self._eq7_shape(st)
+            pt0 = self._eq7_point(ph + sp * t0, a, eps, k)
+            pt1 = self._eq7_point(ph + sp * t1, a, eps, k)
+            dp[ie, 0] = pt1[0] - pt0[0]
+            dp[ie, 1] = pt1[1] - pt0[1]
+            dp[ie, 2] = -ell[ie] * (t1 - t0)
+            q[ie] = self._eq7_orientation(st, angle[ie, 0], pt1, sp, a, omega[ie])
+        return dp, q
 
     def _still_velocity(self, state, seg, tau, phi, amp, spin, ell, omega):
         out = np.empty((len(state), 3), dtype=F)
@@ -378,65 +497,21 @@ class NumpyStepper:
         if ip.size:
             sg = seg[ip]
             ds, dz, _ = self._segment_interp(sg, tau[ip], True)
+            plane = self._plane_of(phi[ip])
             scale_z = ell[ip] / self.segment_descent_rate[sg]
             a = amp[ip]
-            p = phi[ip]
             w = omega[ip]
-            out[ip, 0] = ds * a * np.cos(p) * w
-            out[ip, 1] = ds * a * np.sin(p) * w
+            out[ip, 0] = ds * a * plane[0] * w
+            out[ip, 1] = ds * a * plane[1] * w
             out[ip, 2] = dz * scale_z * w
         if ie.size:
             eps, k = self._eq7_shape(state[ie])
             sp = spin[ie]
-            sx, sy = self._eq7_slope(phi[ie] + sp * tau[ie], amp[ie], eps, k)
+            pt = self._eq7_point(phi[ie] + sp * tau[ie], amp[ie], eps, k)
             w = omega[ie]
-            out[ie, 0] = sx * sp * w
-            out[ie, 1] = sy * sp * w
+            out[ie, 0] = pt[2] * sp * w
+            out[ie, 1] = pt[3] * sp * w
             out[ie, 2] = -ell[ie] * w
-        return out
-
-    @staticmethod
-    def _planar_orientation(phi, theta):
-        nrm = np.stack([-np.sin(phi), np.cos(phi), np.zeros_like(phi)], axis=1)
-        return qmul(quat_from_axis_angle(nrm, theta), yaw(phi + HALF_PI))
-
-    def _still_orientation(self, state, seg, tau, phi, amp, angle, spin, omega):
-        out = np.empty((len(state), 4), dtype=F)
-        pl = _is_planar(state)
-        ip = np.nonzero(pl)[0]
-        ie = np.nonzero(~pl)[0]
-        if ip.size:
-            _, _, th = self._segment_interp(seg[ip], tau[ip], False)
-            window = F(3.0) * self.blend_fraction * PI
-            ang = angle[ip]
-            theta = ang[:, 0] + th + ang[:, 1] * (F(1.0) - _smoothstep(tau[ip] / window))
-            out[ip] = self._planar_orientation(phi[ip], theta)
-        if ie.size:
-            st = state[ie]
-            a = amp[ie]
-            w = omega[ie]
-            heading = angle[ie, 0]
-            eps, k = self._eq7_shape(st)
-            psi = phi[ie] + spin[ie] * tau[ie]
-            ox, oy = self._eq7_offset(psi, a, eps, k)
-            tx, ty = self._eq7_slope(psi, a, eps, k)
-            tx = tx * spin[ie]
-            ty = ty * spin[ie]
-            bank = np.minimum(np.arctan(a * w * w / self.gravity), self.max_bank)
-            t_len = np.sqrt(tx * tx + ty * ty + F(0.0) * F(0.0))
-            flat = (st == 1) | (t_len < F(1.0e-12))
-            q = yaw(heading + HALF_PI)
-            ib = np.nonzero(~flat)[0]
-            if ib.size:
-                tl = t_len[ib]
-                ux, uy = tx[ib] / tl, ty[ib] / tl
-                q_yaw = yaw(np.arctan2(uy, ux) - HALF_PI)
-                # side = cross(t, z) = (t.y, -t.x, 0); to_centre = -off
-                dot = uy * (-ox[ib]) + (-ux) * (-oy[ib])
-                sgn = np.where(dot < F(0.0), F(-1.0), F(1.0)).astype(F)
-                axis = np.stack([ux, uy, np.zeros_like(ux)], axis=1)
-                q[ib] = qmul(quat_from_axis_angle(axis, sgn * bank[ib]), q_yaw)
-            out[ie] = q
         return out
 
     # ------------------------------------------------------------------------------------------
@@ -534,13 +609,13 @@ class NumpyStepper:
             st = state[ie]
             eps, kk = self._eq7_shape(st)
             amp[ie] = self.deviation[st] * ell[ie]
-            ox, oy = self._eq7_offset(phase[ie], amp[ie], eps, kk)
+            ox, oy, _, _ = self._eq7_point(phase[ie], amp[ie], eps, kk)
             origin[ie, 0] = p[ie, 0] - ox
             origin[ie, 1] = p[ie, 1] - oy
             angle[ie, 0] = phi[ie]
         spin = side.astype(F)
         tau0 = np.zeros(n, dtype=F)
-        q = self._still_orientation(state, seg, tau0, phase, amp, angle, spin, omega)
+        q = self._still_pose(state, seg, tau0, origin, phase, amp, angle, spin, ell, omega)[1]
         self.position[:] = p
         self.orientation[:] = q
         self.velocity[:] = 0.0
@@ -635,14 +710,14 @@ class NumpyStepper:
         spin = np.where((flags & FLAG_SIDE) != 0, F(1.0), F(-1.0)).astype(F)
         b_tau = self.blend_fraction * PI
 
-        start = self._still_position(state, seg, tau, origin, phi, amp, spin, ell)
+        start = np.zeros((m, 3), dtype=F)  # the still-air point at tau, needed only at a splice
         e0 = np.exp(-tau / b_tau)
         tau_new = tau + omega * step
         increment = np.zeros((m, 3), dtype=F)
         spliced = np.zeros(m, dtype=np.int32)
         n = self.n_samples
         cand = np.arange(m)  # bodies that may still be at a boundary (the others keep tau < dur)
-        for _ in range(MAX_SPLICES_PER_STEP):
+        for round_ in range(MAX_SPLICES_PER_STEP):
             st = state[cand]
             sg = seg[cand]
             pl = _is_planar(st)
@@ -654,6 +729,8 @@ class NumpyStepper:
                 break
             cand = c
             st, sg, pl, dur = st[hit], sg[hit], pl[hit], dur[hit]
+            if round_ == 0:
+                start[c] = self._still_position(st, sg, tau[c], origin[c], phi[c], amp[c], spin[c], ell[c])
             spliced[c] += 1
             org = origin[c]
             ph = phi[c]
@@ -666,9 +743,8 @@ class NumpyStepper:
             fl = flags[c]
             rg = rng[c]
             # end of the current segment
-            end_p = self._still_position(st, sg, dur, org, ph, am, sp, el)
+            end_p, end_q = self._still_pose(st, sg, dur, org, ph, am, ang, sp, el, om)
             end_v = self._still_velocity(st, sg, dur, ph, am, sp, el, om)
-            end_q = self._still_orientation(st, sg, dur, ph, am, ang, sp, om)
             e_end = np.exp(-dur / b_tau)
             increment[c] = (increment[c] + (end_p - start[c])) + (dvc * (b_tau / om)[:, None]) * (e0[c] - e_end)[:, None]
             v_actual = end_v + dvc * e_end[:, None]
@@ -693,14 +769,19 @@ class NumpyStepper:
             if a_.size:
                 ns = new_state[a_]
                 new_seg, r = self._pick_planar(ns, side[a_], u0[a_], u1[a_], u2[a_], u3[a_])
+                same = ns == st[a_]
+                old = sg[a_]
+                # periodic fluttering: the same glide, mirrored; periodic tumbling: the same half-turn
+                new_seg = np.where(same & (ns == 4), self.segment_mirror[np.maximum(old, 0)], new_seg)
+                new_seg = np.where(same & (ns == 2), old, new_seg).astype(np.int32)
                 th0 = self.sample_theta[new_seg * n]
                 d = theta_end[a_] - th0
                 base = PI * _round_half_away(d / PI)
                 tumble = self.segment_kind[new_seg] == KIND_TUMBLE
                 na = np.stack([np.where(tumble, d, base), np.where(tumble, F(0.0), d - base)], axis=1).astype(F)
                 from_eq7 = ~pl[a_]
-                # Eq. 7 (steady descent) -> planar: phi = angle[0] (the angle just computed)
-                nph = np.where(from_eq7, na[:, 0], ph[a_]).astype(F)
+                # Eq. 7 (steady descent) -> planar: the plane is along the steady heading
+                nph = np.where(from_eq7, ang[a_][:, 0], ph[a_]).astype(F)
                 na[from_eq7] = 0.0
                 slerp[a_] = from_eq7
                 ph[a_] = nph
@@ -717,13 +798,17 @@ class NumpyStepper:
                 from_pl = pl[b_]
                 sd = side[b_].astype(F)
                 php = ph[b_]
-                nph = np.where(from_pl, php + HALF_PI * sd, php + sp[b_] * dur[b_]).astype(F)
+                # enter the circle moving the way the body moves (or along the old plane from rest)
+                vh = v_actual[b_, :2]
+                moving = np.sqrt(vh[:, 0] * vh[:, 0] + vh[:, 1] * vh[:, 1]) > F(1.0e-6) * (el[b_] * om[b_])
+                entry = np.where(moving, np.arctan2(-sd * vh[:, 0], sd * vh[:, 1]), php + HALF_PI * sd)
+                nph = np.where(from_pl, entry, php + sp[b_] * dur[b_]).astype(F)
                 ab = ang[b_]
                 ab[from_pl, 0] = php[from_pl]
                 ab[from_pl, 1] = 0.0
                 ang[b_] = ab
                 slerp[b_] = from_pl | (ns != st[b_])
-                ox, oy = self._eq7_offset(nph, new_amp, eps, kk)
+                ox, oy, _, _ = self._eq7_point(nph, new_amp, eps, kk)
                 ep = end_p[b_]
                 org[b_] = np.stack([ep[:, 0] - ox, ep[:, 1] - oy, ep[:, 2]], axis=1)
                 ph[b_] = nph
@@ -751,11 +836,22 @@ class NumpyStepper:
             spin[c] = sp
             flags[c] = fl
             rng[c] = rg
-        end = self._still_position(state, seg, tau_new, origin, phi, amp, spin, ell)
+        q = np.empty((m, 4), dtype=F)
+        sp_i = np.nonzero(spliced)[0]
+        if sp_i.size:
+            end, q_s = self._still_pose(state[sp_i], seg[sp_i], tau_new[sp_i], origin[sp_i], phi[sp_i], amp[sp_i],
+                                        angle[sp_i], spin[sp_i], ell[sp_i], omega[sp_i])
+            increment[sp_i] = increment[sp_i] + (end - start[sp_i])
+            q[sp_i] = q_s
+        ns_i = np.nonzero(spliced == 0)[0]
+        if ns_i.size == m:
+            increment, q = self._still_step(state, seg, tau, tau_new, phi, amp, angle, spin, ell, omega)
+        elif ns_i.size:
+            increment[ns_i], q[ns_i] = self._still_step(state[ns_i], seg[ns_i], tau[ns_i], tau_new[ns_i], phi[ns_i],
+                                                        amp[ns_i], angle[ns_i], spin[ns_i], ell[ns_i], omega[ns_i])
         e1 = np.exp(-tau_new / b_tau)
-        increment = (increment + (end - start)) + (dv * (b_tau / omega)[:, None]) * (e0 - e1)[:, None]
+        increment = increment + (dv * (b_tau / omega)[:, None]) * (e0 - e1)[:, None]
 
-        q = self._still_orientation(state, seg, tau_new, phi, amp, angle, spin, omega)
         sl = np.nonzero((flags & FLAG_SLERP) != 0)[0]
         if sl.size:
             w = _smoothstep(tau_new[sl] / (F(3.0) * b_tau))
@@ -766,9 +862,11 @@ class NumpyStepper:
                 q[go] = quat_slerp(splice_q[go], q[go], w[~done])
 
         # wind (Sect. 6.2)
+        u = None
         if self.wind is not None:
             grid = self._wind_grid()
-            u = self._sample_wind(grid, p0) * self._height_scale(p0[:, 2])[:, None]
+            u_grid = self._sample_wind(grid, p0)
+            u = u_grid * self._height_scale(p0[:, 2])[:, None]
             if self.response_time > F(0.0):
                 a = F(1.0) - np.exp(-step / self.response_time)
                 wv = self.wind_velocity[idx]
@@ -783,8 +881,10 @@ class NumpyStepper:
                     uh = u[ok]
                     h = hl[ok]
                     axis = np.stack([-(uh[:, 1] / h), uh[:, 0] / h, np.zeros(ok.size, dtype=F)], axis=1)
-                    ulen = np.sqrt(uh[:, 0] * uh[:, 0] + uh[:, 1] * uh[:, 1] + uh[:, 2] * uh[:, 2])
-                    q[ok] = qmul(quat_from_axis_angle(axis, self.noise_amplitude * ulen / mean_speed), q[ok])
+                    ug = u_grid[ok]
+                    ulen = np.sqrt(ug[:, 0] * ug[:, 0] + ug[:, 1] * ug[:, 1] + ug[:, 2] * ug[:, 2])
+                    noise = np.minimum(ulen / mean_speed, F(1.0))
+                    q[ok] = qmul(quat_from_axis_angle(axis, self.noise_amplitude * noise), q[ok])
 
         p1 = p0 + increment
         down = np.nonzero(p1[:, 2] <= self.ground_height)[0]
@@ -797,7 +897,12 @@ class NumpyStepper:
             flags[down] |= FLAG_LANDED
         if write_output:
             inv = F(1.0) / step
-            self.velocity[idx] = (p1 - p0) * inv[:, None]
+            # the instantaneous velocity at the frame time: still-air path, splice blend and wind
+            v_out = self._still_velocity(state, seg, tau_new, phi, amp, spin, ell, omega) + dv * e1[:, None]
+            if u is not None:
+                v_out = v_out + u
+            v_out[(flags & FLAG_LANDED) != 0] = 0.0
+            self.velocity[idx] = v_out
             dq = qmul(q, quat_inverse(self.orientation[idx]))
             dq = np.where((dq[:, 3] < F(0.0))[:, None], -dq, dq)
             vec = dq[:, :3]

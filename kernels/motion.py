@@ -245,10 +245,23 @@ def planar_orientation(plane: wp.vec4, theta: float) -> wp.quat:
 
 
 @wp.func
-def eq7_orientation(state: int, heading: float, point: wp.vec4, spin: float, omega: float,
+def half_angle(c: float, sn: float) -> wp.vec2:
+    """(cos a/2, sin a/2) of the angle a with cos a = c, sin a = sn (|a| <= pi), without the
+    float32 cancellation of sqrt(1 - c) near a = 0."""
+    if c >= 0.0:
+        ch = wp.sqrt(0.5 * (1.0 + c))
+        return wp.vec2(ch, sn / (2.0 * ch))
+    sh = wp.sqrt(0.5 * (1.0 - c))
+    if sn < 0.0:
+        sh = -sh
+    return wp.vec2(sn / (2.0 * sh), sh)
+
+
+@wp.func
+def eq7_orientation(state: int, heading: float, point: wp.vec4, spin: float, amp: float, omega: float,
                     consts: MotionConstants) -> wp.quat:
     """Heading along Eq. 7's path (chord along the tangent), banked toward the centre by
-    atan(A_e Omega^2 / g) (at most max_bank); steady descent lies flat at a steady heading."""
+    atan(A_e Omega^2 / g), at most max_bank; steady descent lies flat at a steady heading."""
     if state == 1:
         return yaw(heading + 0.5 * PI)
     tx = point[2] * spin
@@ -258,22 +271,18 @@ def eq7_orientation(state: int, heading: float, point: wp.vec4, spin: float, ome
         return yaw(heading + 0.5 * PI)
     tx = tx / tl
     ty = ty / tl
-    # yaw Y with cos Y = ty, sin Y = -tx (body y along the tangent), by half angles
-    cy2 = wp.sqrt(wp.max(0.5 * (1.0 + ty), 0.0))
-    sy2 = wp.sqrt(wp.max(0.5 * (1.0 - ty), 0.0))
-    if tx > 0.0:
-        sy2 = -sy2
-    q_yaw = wp.quat(0.0, 0.0, sy2, cy2)
+    # yaw Y with cos Y = ty, sin Y = -tx puts body y (the chord) along the tangent
+    hy = half_angle(ty, -tx)
+    q_yaw = wp.quat(0.0, 0.0, hy[1], hy[0])
     # bank about the tangent, the broadside normal tilting toward the centre
-    r = wp.sqrt(point[0] * point[0] + point[1] * point[1])
-    x = wp.min(r * omega * omega / consts.gravity, consts.max_bank_tan)
+    x = wp.min(amp * omega * omega / consts.gravity, consts.max_bank_tan)
     cb = 1.0 / wp.sqrt(1.0 + x * x)
-    cb2 = wp.sqrt(0.5 * (1.0 + cb))
-    sb2 = wp.sqrt(wp.max(0.5 * (1.0 - cb), 0.0))
-    # (t x z) . (-point) < 0 means turning the normal toward +(t x z) moves it away from the centre
+    hb = half_angle(cb, x * cb)
+    sb2 = hb[1]
+    # (t x z) . (-point) < 0: turning the normal toward +(t x z) would tilt it away from the centre
     if ty * (-point[0]) - tx * (-point[1]) < 0.0:
         sb2 = -sb2
-    q_bank = wp.quat(tx * sb2, ty * sb2, 0.0, cb2)
+    q_bank = wp.quat(tx * sb2, ty * sb2, 0.0, hb[0])
     return q_bank * q_yaw
 
 
@@ -367,7 +376,7 @@ def still_pose(db: Database, consts: MotionConstants, state: int, seg: int, tau:
     shape = eq7_shape(state, consts)
     pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
     p = wp.vec3(origin[0] + pt[0], origin[1] + pt[1], origin[2] - ell * tau)
-    return wp.transform(p, eq7_orientation(state, angle[0], pt, spin, omega, consts))
+    return wp.transform(p, eq7_orientation(state, angle[0], pt, spin, amp, omega, consts))
 
 
 @wp.func
@@ -386,7 +395,7 @@ def still_step(db: Database, consts: MotionConstants, state: int, seg: int, tau0
     pt0 = eq7_point(phi + spin * tau0, amp, shape[0], shape[1])
     pt1 = eq7_point(phi + spin * tau1, amp, shape[0], shape[1])
     dp = wp.vec3(pt1[0] - pt0[0], pt1[1] - pt0[1], -ell * (tau1 - tau0))
-    return wp.transform(dp, eq7_orientation(state, angle[0], pt1, spin, omega, consts))
+    return wp.transform(dp, eq7_orientation(state, angle[0], pt1, spin, amp, omega, consts))
 
 
 @wp.func
@@ -607,6 +616,7 @@ def advance_bodies(
                 side = -1  # TC: random child
         # PT (and Eq. 7 spin) keep their side
         slerp = int(0)
+        heading_prev = angle[0]  # Eq. 7 motions keep their steady heading here
         if is_planar(new_state):
             kind = KIND_FLUTTER
             if new_state == 2 or (new_state == 3 and u0 < consts.chaos_tumble_probability):
@@ -633,7 +643,7 @@ def advance_bodies(
             if not is_planar(state):
                 # Eq. 7 (steady descent) -> planar: the plane is along the steady heading
                 slerp = 1
-                phi = angle[0]
+                phi = heading_prev
                 angle = wp.vec2(0.0, 0.0)
             seg = new_seg
             amp = ell * r
@@ -644,7 +654,13 @@ def advance_bodies(
             if is_planar(state):
                 slerp = 1
                 heading = phi
-                phi = phi + 0.5 * PI * float(side)  # enter the circle moving along the old plane
+                # enter the circle moving the way the body moves: the tangent spin (-sin psi0,
+                # cos psi0) along the horizontal velocity (or along the old plane from rest)
+                vh = wp.vec2(v_actual[0], v_actual[1])
+                if wp.length(vh) > 1.0e-6 * U:
+                    phi = wp.atan2(-float(side) * vh[0], float(side) * vh[1])
+                else:
+                    phi = phi + 0.5 * PI * float(side)
                 angle = wp.vec2(heading, 0.0)
             else:
                 phi = phi + spin * dur
@@ -699,7 +715,8 @@ def advance_bodies(
     # wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0); orientation noise W N(t) (Eq. 19)
     u_wind = wp.vec3(0.0, 0.0, 0.0)
     if wind.enabled != 0:
-        u = sample_wind(wind.grid, wind.origin, wind.cell_size, p0) * height_scale(p0[2], wind.reference_height, wind.z0)
+        u_grid = sample_wind(wind.grid, wind.origin, wind.cell_size, p0)
+        u = u_grid * height_scale(p0[2], wind.reference_height, wind.z0)
         if wind.response_time > 0.0:
             a = 1.0 - wp.exp(-step / wind.response_time)
             u = wind_velocity[i] + (u - wind_velocity[i]) * a
@@ -710,8 +727,11 @@ def advance_bodies(
             horiz = wp.vec3(u[0], u[1], 0.0)
             hl = wp.length(horiz)
             if hl > 1.0e-9:
+                # Eq. 19: theta = W N(t), N = |u| / |U| (the grid's field over its mean: the height
+                # factor of Eq. 18 cancels), at most 1 so that W is the largest angle
+                noise = wp.min(wp.length(u_grid) / wind.mean_speed, 1.0)
                 axis = wp.cross(wp.vec3(0.0, 0.0, 1.0), horiz / hl)
-                q = wp.quat_from_axis_angle(axis, wind.noise_amplitude * wp.length(u) / wind.mean_speed) * q
+                q = wp.quat_from_axis_angle(axis, wind.noise_amplitude * noise) * q
 
     p1 = p0 + increment
     if p1[2] <= consts.ground_height:

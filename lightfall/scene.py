@@ -903,9 +903,7 @@ def _parse_emitter(p: _Problems, t, i: int, base_dir: Path, fluid, ground):
             regime = p.add_raw(str(e))
     markov = _parse_markov(p, t, path)
 
-    if region is not BAD and ground is not BAD and not region.lowest > ground:
-        p.add(f"{path}.region", f"lowest point z = {region.lowest:g} m is not above the ground "
-                                f"(scene.ground_height = {ground:g} m); the whole region must be above it")
+    # a region that reaches below the ground is legal: bodies released at or below it land at once
     parts = [name, shape, count, density, mass, thickness, region, release, prototype, color, re_, i_star,
              regime, markov, *sizes.values()]
     if BAD in parts:

@@ -45,6 +45,9 @@ def _device_database(db, device) -> kmotion.Database:
 
 
 def _check_database(db) -> None:
+    sizes = np.diff(np.asarray(db.class_member_start))
+    if np.any(sizes <= 0):
+        raise LightfallError(f"database: class {int(np.argmax(sizes <= 0))} has no segment; rebuild the database")
     for kind in (0, 1):
         for side in (-1, 1):
             if not np.any((db.class_kind == kind) & (db.class_side == side)):

@@ -2,58 +2,19 @@
 same random streams (Warp's PCG replicated bit for bit), same Markov sequences, same paths to
 float32 rounding."""
 
-from types import SimpleNamespace
+import sys
+from pathlib import Path
 
 import numpy as np
 import pytest
 import warp as wp
 
-from benchmarks.numpy_reference import NumpyStepper, rand_init, randf
+try:
+    from benchmarks.numpy_reference import NumpyStepper, rand_init, randf
+except ModuleNotFoundError:  # benchmarks/ is not installed: plain `pytest` from anywhere
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from benchmarks.numpy_reference import NumpyStepper, rand_init, randf
 from lightfall.simulator import Simulator, build_model
-
-
-def _fake_database(n=33):
-    """A small synthetic database with the fields of lightfall.database's (fallback while the
-    real one is not available): four flutter glides and one tumble per side."""
-    segs = []
-    tau = np.linspace(0.0, np.pi, n)
-    for ax in (0.3, 0.5, 0.8, 1.0):
-        for side in (1, -1):
-            t = tau + np.pi / 2
-            s = ax * (np.sin(t) - 1.0) * side
-            ds = ax * np.cos(t) * side
-            z = -tau - 0.1 * (np.cos(2 * t) - np.cos(np.pi))
-            dz = -1.0 + 0.2 * np.sin(2 * t)
-            th = -0.4 * np.cos(t) * side
-            om = 0.4 * np.sin(t) * side
-            segs.append((s, z, th, ds, dz, om, 0, side))
-    for side in (1, -1):
-        segs.append((side * 0.8 * tau, -tau, side * tau, np.full(n, side * 0.8), -np.ones(n), np.full(n, float(side)),
-                     1, side))
-    count = len(segs)
-    feat = np.array([[g[0][-1], g[1][-1]] for g in segs], np.float32)
-    kind = np.array([g[6] for g in segs], np.int32)
-    side = np.array([g[7] for g in segs], np.int32)
-    return SimpleNamespace(
-        samples_per_segment=n,
-        sample_pos=np.concatenate([np.stack([g[0], g[1]], 1) for g in segs]).astype(np.float32),
-        sample_vel=np.concatenate([np.stack([g[3], g[4]], 1) for g in segs]).astype(np.float32),
-        sample_theta=np.concatenate([g[2] for g in segs]).astype(np.float32),
-        sample_omega=np.concatenate([g[5] for g in segs]).astype(np.float32),
-        segment_duration=np.full(count, np.pi, np.float32), segment_descent_rate=np.ones(count, np.float32),
-        segment_kind=kind, segment_side=side, class_member_start=np.arange(count + 1, dtype=np.int32),
-        class_members=np.arange(count, dtype=np.int32), class_centroid=feat, class_kind=kind, class_side=side)
-
-
-@pytest.fixture(scope="module")
-def db(request):
-    """The conftest ``database`` fixture; the synthetic one while lightfall.database is missing."""
-    try:
-        return request.getfixturevalue("database")
-    except ModuleNotFoundError as e:
-        if e.name != "lightfall.database":
-            raise
-        return _fake_database()
 
 
 def _inputs(database, per_regime=200, seed=5, initial=None, spread=1.0):
@@ -123,9 +84,9 @@ def test_pcg_matches_warp(device):
     (60.0, 1, None),  # the default: released in SD
     (30.0, 2, "uniform"),
 ])
-def test_reference_follows_kernel(db, device, fps, substeps, initial):
+def test_reference_follows_kernel(database, device, fps, substeps, initial):
     init = np.full(6, 1.0 / 6.0) if initial == "uniform" else None
-    inputs = _inputs(db, initial=init)
+    inputs = _inputs(database, initial=init)
     sim, ref, same_seq, flags_same, pos_err, q_err, vel_err = _compare(inputs, device, fps, substeps)
     n = ref.body_count
     # the run exercises the kernel: splices, every state of every regime, landings, late releases
@@ -142,13 +103,13 @@ def test_reference_follows_kernel(db, device, fps, substeps, initial):
     np.testing.assert_array_equal(sim.state.segment_index.numpy()[agree], ref.segment_index[agree])
 
 
-def test_reference_follows_kernel_in_wind(db, device):
+def test_reference_follows_kernel_in_wind(database, device):
     """Bilinear periodic wind, Eq. 18's height factor, the response lag and Eq. 19's noise."""
     from lightfall.wind import Wind, WindSettings
 
     wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=16, cell_size=0.5, seed=2, direction=30.0,
                              time_slices=8), device)
-    inputs = _inputs(db, per_regime=60, spread=6.0)
+    inputs = _inputs(database, per_regime=60, spread=6.0)
     _, ref, same_seq, flags_same, pos_err, q_err, vel_err = _compare(inputs, device, 30.0, 1, wind=wind, noise=0.3,
                                                                       response=0.2)
     agree = same_seq & flags_same

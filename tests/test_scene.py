@@ -377,8 +377,6 @@ def test_region_release_color_prototype_problems(tmp_path):
         f"{src}: emitter[0].regime: 'wobble' is not a regime; allowed: SD (L1), PT (L2), TC (L3), PF (L4), "
         "TH (L5), PS (L6)",
         f"{src}: emitter[0].markov.initial: [1, 0] is not a list of 6 numbers; a list of 6 finite numbers is required",
-        f"{src}: emitter[0].region: lowest point z = -1 m is not above the ground (scene.ground_height = 0 m); "
-        "the whole region must be above it",
     ]
     (msg,) = problems(tmp_path, GOOD.replace('name = "b"', 'name = "a"'))
     assert msg == f"{src}: emitter[1].name: 'a' is already the name of emitter[0]; emitter names must be unique"

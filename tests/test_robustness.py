@@ -1,0 +1,224 @@
+"""Robustness (issue 7): fuzzed scenes, extreme parameters, faults, determinism across processes."""
+
+import math
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
+
+from lightfall.cli import main
+from lightfall.errors import LightfallError
+from lightfall.population import sample_population
+from lightfall.run import scene_simulator
+from lightfall.scene import SceneError, parse_scene
+
+ROOT = Path(__file__).resolve().parents[1]
+CASES = {"valid": 0, "invalid": 0}
+
+finite = dict(allow_nan=False, allow_infinity=False)
+
+
+@st.composite
+def valid_scenes(draw):
+    fluid = draw(st.sampled_from(["air", "water"]))
+    rho_f = 1.204 if fluid == "air" else 997.0
+    emitters = []
+    for i in range(draw(st.integers(1, 3))):
+        shape = draw(st.sampled_from(["disk", "ellipse", "rectangle", "leaf"]))
+        e = {"name": f"e{i}", "shape": shape, "count": draw(st.integers(1, 40)),
+             "thickness": draw(st.floats(1e-5, 5e-3, **finite)),
+             "density": draw(st.floats(rho_f * 1.05 + 1.0, 9000.0, **finite))}
+        if shape == "disk":
+            e["diameter"] = draw(st.floats(0.003, 0.3, **finite))
+        else:
+            length = draw(st.floats(0.005, 0.3, **finite))
+            e["length"] = length
+            e["width"] = draw(st.floats(0.002, 1.0, **finite)) * length * 0.999 + 1e-4 * 0
+            e["width"] = min(e["width"], length)
+        kind = draw(st.sampled_from(["point", "box", "disc", "ellipsoid"]))
+        z = draw(st.floats(-0.5, 30.0, **finite))
+        region = {"kind": kind, "center": [draw(st.floats(-50, 50, **finite)), draw(st.floats(-50, 50, **finite)), z]}
+        if kind == "box":
+            region["size"] = [draw(st.floats(0.0, 5.0, **finite)) for _ in range(3)]
+        elif kind == "disc":
+            region["radius"] = draw(st.floats(0.0, 5.0, **finite))
+        elif kind == "ellipsoid":
+            region["radii"] = [draw(st.floats(0.01, 3.0, **finite)) for _ in range(3)]
+        e["region"] = region
+        release = draw(st.sampled_from(["at", "interval", "none"]))
+        if release == "at":
+            e["release"] = {"at": draw(st.floats(0.0, 0.2, **finite))}
+        elif release == "interval":
+            e["release"] = {"start": 0.0, "end": draw(st.floats(0.0, 0.3, **finite))}
+        override = draw(st.sampled_from([None, "regime", "numbers"]))
+        if override == "regime":
+            e["regime"] = draw(st.sampled_from(["SD", "PT", "TC", "PF", "TH", "PS"]))
+        elif override == "numbers":
+            e["re"] = 10 ** draw(st.floats(1.0, 6.0, **finite))
+            e["i_star"] = 10 ** draw(st.floats(-4.0, 1.0, **finite))
+        emitters.append(e)
+    doc = {"scene": {"fps": draw(st.sampled_from([12, 24, 30, 60, 120])), "frames": draw(st.integers(1, 5)),
+                     "substeps": draw(st.integers(1, 3)), "seed": draw(st.integers(0, 2**31 - 1))},
+           "fluid": fluid, "emitter": emitters}
+    if draw(st.booleans()):
+        doc["wind"] = {"speed": draw(st.sampled_from([0.0, 1.0, 5.0, 30.0])), "cells": 16,
+                       "direction": draw(st.floats(-360, 360, **finite)),
+                       "reference_height": draw(st.floats(0.5, 20.0, **finite))}
+    return doc
+
+
+def simulate_doc(doc, device, database):
+    scene = parse_scene(doc, "<fuzz>")
+    pop = sample_population(scene)
+    sim = scene_simulator(scene, pop, device=device, database=database)
+    frames = [sim.frame_arrays()]
+    for _ in range(scene.frames - 1):
+        sim.step()
+        frames.append(sim.frame_arrays())
+    return scene, pop, frames
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(doc=valid_scenes())
+def test_random_valid_scenes_run_finite(doc, device, database):
+    scene, pop, frames = simulate_doc(doc, device, database)
+    CASES["valid"] += 1
+    for f in frames:
+        for a in (f.position, f.orientation, f.velocity, f.angular_velocity):
+            assert np.all(np.isfinite(a))
+        assert np.allclose(np.linalg.norm(f.orientation, axis=1), 1.0, atol=1e-4)
+    last = frames[-1]
+    # every body is at or below its release height (the wind's vertical gusts may lift a body
+    # by at most their speed times the time) or landed on the ground
+    t = scene.duration
+    lift = 0.0 if scene.wind is None else 3.0 * 0.55 * 2.5 * 0.4 * scene.wind.speed * t
+    below = last.position[:, 2] <= pop.position[:, 2] + lift + 1e-6
+    assert np.all(below | last.landed)
+    assert np.all(last.position[last.released, 2] >= scene.ground_height - 1e-6)  # nothing falls through
+
+
+def mutate(doc, draw):
+    """One random mistake in a valid scene document."""
+    kind = draw(st.sampled_from(["type", "missing", "range", "nonfinite", "empty", "huge", "proto", "unknown"]))
+    e = doc["emitter"][0]
+    if kind == "type":
+        key = draw(st.sampled_from(["thickness", "density", "count", "region"]))
+        e[key] = draw(st.sampled_from(["x", [1, "a"], {"a": 1}, True]))
+    elif kind == "missing":
+        e.pop(draw(st.sampled_from(["thickness", "density", "region", "shape"])))
+    elif kind == "range":
+        key = draw(st.sampled_from(["thickness", "density", "count"]))
+        e[key] = draw(st.sampled_from([0, -1, -1e-3]))
+    elif kind == "nonfinite":
+        e["thickness"] = draw(st.sampled_from([math.nan, math.inf, -math.inf]))
+    elif kind == "empty":
+        doc["emitter"] = []
+    elif kind == "huge":
+        e["count"] = 10**12
+    elif kind == "proto":
+        e["prototype"] = draw(st.sampled_from(["teapot", {"asset": "missing.usd"}, 7]))
+    else:
+        e[draw(st.sampled_from(["colour", "thicknes", "dencity"]))] = 1
+    return kind
+
+
+@settings(max_examples=80, deadline=None)
+@given(doc=valid_scenes(), data=st.data())
+def test_random_invalid_scenes_give_the_validation_message(doc, data):
+    kind = mutate(doc, data.draw)
+    with pytest.raises(SceneError) as e:
+        parse_scene(doc, "<fuzz>")
+    CASES["invalid"] += 1
+    msg = str(e.value)
+    assert msg.startswith("<fuzz>: ")
+    for line in msg.splitlines():
+        assert line.startswith("<fuzz>: ") and len(line) < 400, (kind, line)
+
+
+def test_report_fuzz_case_counts(capsys):
+    with capsys.disabled():
+        print(f"\nfuzzed scenes run: {CASES['valid']} valid, {CASES['invalid']} invalid")
+
+
+BASE = {"scene": {"fps": 24, "frames": 30, "seed": 1}, "fluid": "air",
+        "emitter": [{"name": "e", "shape": "leaf", "length": 0.07, "width": 0.04, "thickness": 3e-4,
+                     "density": 600, "count": 16, "region": {"kind": "box", "center": [0, 0, 3], "size": [1, 1, 1]}}]}
+
+
+def with_(**changes):
+    import copy
+
+    doc = copy.deepcopy(BASE)
+    for path, value in changes.items():
+        node = doc
+        keys = path.split("__")
+        for k in keys[:-1]:
+            node = node[k] if not k.isdigit() else node[int(k)]
+        node[keys[-1]] = value
+    return doc
+
+
+@pytest.mark.parametrize("name, doc", [
+    ("Re=10", with_(emitter__0__re=10.0, emitter__0__i_star=1e-2)),
+    ("Re=1e6, I*=1e-4", with_(emitter__0__re=1e6, emitter__0__i_star=1e-4)),
+    ("I*=10", with_(emitter__0__re=1e4, emitter__0__i_star=10.0)),
+    ("below z0", with_(emitter__0__region={"kind": "point", "center": [0, 0, 0.1]}, wind={"speed": 5.0, "cells": 16})),
+    ("zero wind", with_(wind={"speed": 0.0, "cells": 16})),
+    ("30 m/s wind leaves the grid", with_(wind={"speed": 30.0, "cells": 8, "cell_size": 0.5})),
+    ("released below ground", with_(emitter__0__region={"kind": "point", "center": [0, 0, -2.0]})),
+    ("single body, one frame", with_(emitter__0__count=1, scene__frames=1)),
+    ("tiny and fast", with_(emitter__0__length=0.002, emitter__0__width=0.001, emitter__0__density=8000,
+                            emitter__0__thickness=5e-4, scene__fps=12)),
+])
+def test_extreme_but_legal_parameters_stay_finite(name, doc, device, database):
+    scene, pop, frames = simulate_doc(doc, device, database)
+    for f in frames:
+        for a in (f.position, f.orientation, f.velocity, f.angular_velocity):
+            assert np.all(np.isfinite(a)), name
+    if name == "released below ground":
+        assert frames[-1].landed.all() and np.all(frames[-1].position[:, 2] == 0.0)
+    if name == "30 m/s wind leaves the grid":
+        assert np.ptp(frames[-1].position[:, 0]) > 0 and np.abs(frames[-1].position[:, :2]).max() > 8 * 0.5
+
+
+def test_full_disk_leaves_no_file(tmp_path, monkeypatch, capsys):
+    from lightfall import usd_writer
+
+    original = usd_writer.InstancerWriter.write_frame
+    calls = {"n": 0}
+
+    def failing(self, *a, **k):
+        calls["n"] += 1
+        if calls["n"] == 4:
+            raise OSError(28, "No space left on device")
+        return original(self, *a, **k)
+
+    monkeypatch.setattr(usd_writer.InstancerWriter, "write_frame", failing)
+    out = tmp_path / "tree.usdc"
+    out.write_bytes(b"keep me")
+    code = main(["run", str(ROOT / "scenes" / "tree.toml"), "-o", str(out), "--frames", "10", "--device", "cpu",
+                 "--no-progress"])
+    err = capsys.readouterr().err
+    assert code == 2
+    assert "No space left on device" in err and "nothing was written" in err
+    assert out.read_bytes() == b"keep me"
+    assert [p.name for p in tmp_path.iterdir()] == ["tree.usdc"]
+
+
+def run_process(out, seed):
+    return subprocess.run([sys.executable, "-m", "lightfall", "run", str(ROOT / "scenes" / "tree.toml"), "-o", str(out),
+                           "--frames", "12", "--seed", str(seed), "--device", "cpu", "--no-progress"],
+                          capture_output=True, text=True, timeout=300)
+
+
+def test_same_scene_and_seed_in_two_processes_are_byte_identical(tmp_path):
+    a, b, c = tmp_path / "a.usdc", tmp_path / "b.usdc", tmp_path / "c.usdc"
+    for out, seed in ((a, 5), (b, 5), (c, 6)):
+        r = run_process(out, seed)
+        assert r.returncode == 0, r.stderr
+    assert a.read_bytes() == b.read_bytes()
+    assert a.read_bytes() != c.read_bytes()
