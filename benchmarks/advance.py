@@ -23,16 +23,18 @@ BYTES_WRITTEN = {"position": 12, "orientation": 16, "segment_time": 4}
 BYTES_PER_STEP = sum(BYTES_READ.values()) + sum(BYTES_WRITTEN.values())
 
 
+def population_arrays(n: int, seed: int = 1) -> dict:
+    """The benchmark's bodies as :func:`lightfall.simulator.build_model` keyword arguments:
+    mixed regimes and sizes, released high enough not to land while timed."""
+    rng = np.random.default_rng(seed)
+    return dict(speed=rng.uniform(0.15, 1.5, n), chord=rng.uniform(0.01, 0.06, n), regime=rng.integers(1, 7, n),
+                release_position=np.column_stack([rng.uniform(-50, 50, n), rng.uniform(-50, 50, n), np.full(n, 1.0e5)]))
+
+
 def population(n: int, database, device, seed: int = 1):
     from lightfall.simulator import build_model
 
-    rng = np.random.default_rng(seed)
-    speed = rng.uniform(0.15, 1.5, n)
-    chord = rng.uniform(0.01, 0.06, n)
-    regime = rng.integers(1, 7, n)
-    pos = np.column_stack([rng.uniform(-50, 50, n), rng.uniform(-50, 50, n), np.full(n, 1.0e5)])
-    return build_model(speed=speed, chord=chord, regime=regime, release_position=pos, database=database,
-                       seed=seed, device=device)
+    return build_model(**population_arrays(n, seed), database=database, seed=seed, device=device)
 
 
 def _time_frames(sim, frames: int) -> float:

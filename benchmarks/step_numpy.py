@@ -16,12 +16,9 @@ import numpy as np
 
 def population_inputs(n: int, database, seed: int = 1) -> dict:
     """The keyword arguments of :func:`benchmarks.advance.population` (same bodies)."""
-    rng = np.random.default_rng(seed)
-    speed = rng.uniform(0.15, 1.5, n)
-    chord = rng.uniform(0.01, 0.06, n)
-    regime = rng.integers(1, 7, n)
-    pos = np.column_stack([rng.uniform(-50, 50, n), rng.uniform(-50, 50, n), np.full(n, 1.0e5)])
-    return dict(speed=speed, chord=chord, regime=regime, release_position=pos, database=database, seed=seed)
+    from benchmarks.advance import population_arrays
+
+    return dict(population_arrays(n, seed), database=database, seed=seed)
 
 
 def _default_frames(n: int) -> int:

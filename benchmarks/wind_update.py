@@ -1,6 +1,6 @@
-"""Per-frame cost of the wind update (issue 4): the two launches that rewrite the shared grid
-(:meth:`lightfall.wind.Wind.update`: frame constants + one thread per node, 16 B-spline taps in
-each of two time slices).
+"""Per-frame cost of the wind update (issue 4): rewriting the shared grid, one thread per node,
+16 B-spline taps in each of two time slices (:meth:`lightfall.wind.Wind.update`, one launch;
+:meth:`~lightfall.wind.Wind.advance`, two launches with the clock kept on the device).
 
 The paper's figure to compare with (Xie & Miyata 2013, Sect. 6.1): "the consumed time per
 timestep: a 2D grid, 100 x 100, required 8 ms; a 3D grid, 100 x 100 x 100, required 1,363 ms"
@@ -8,10 +8,10 @@ on a 2013 CPU. Target of issue 4 on one H100: <= 0.05 ms per frame for 256^2.
 
 Each size is timed twice per device:
 
-- ``wind_update.<n>``: ``Wind.update(t)`` then ``wp.synchronize_device``, per frame (host launch
-  overhead and the synchronisation included: an upper bound of what a frame costs);
-- ``wind_update_graph.<n>`` (CUDA only): the frame's launches (``Wind.advance(dt)``, the device
-  clock) captured once in a CUDA graph, then ``wp.capture_launch`` + ``wp.synchronize_device``
+- ``wind_update.<n>``: ``Wind.update(t)`` (one launch) then ``wp.synchronize_device``, per frame
+  (Python launch overhead and the synchronisation included: an upper bound of a frame's cost);
+- ``wind_update_graph.<n>`` (CUDA only): the frame's two launches (``Wind.advance(dt)``, the
+  device clock) captured once in a CUDA graph, then ``wp.capture_launch`` + ``wp.synchronize_device``
   per frame.
 
 Values are milliseconds per frame: ``value`` is the median, with ``min``, ``median`` and ``max``.

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import math
 import os
+import resource
 import signal
 import time
 from contextlib import contextmanager
@@ -242,4 +243,5 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         "wall_s": wall, "body_frames_per_s": n * scene.frames / wall, "frames_per_s": scene.frames / wall,
         "file_bytes": size, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
         "setup_s": wall - t_sim - t_copy - t_write,
+        "peak_host_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
     }

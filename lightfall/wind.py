@@ -452,33 +452,44 @@ class Wind:
         #: Fine nodes per grid cell of :attr:`slices`.
         self.oversample = syn.oversample
         self._vel_cells = (self.mean_speed * self.direction * syn.oversample / self.cell_size).astype(np.float64)
+        #: Whether :meth:`update` is one fused launch (CUDA, where launches cost more than the
+        #: per-thread arithmetic) or two (CPU, where the per-thread arithmetic costs more).
+        self.fused_update = bool(self.device.is_cuda)
         self.update(0.0)
 
     # -- per frame ------------------------------------------------------------------------------
 
-    def _launch(self, set_time: int, time_value: float, dt: float) -> None:
-        wp, kw = self._wp, self._kw
-        nx, ny = self.shape
-        mx, my = self.slices.shape[1], self.slices.shape[2]
-        wp.launch(
-            kw.wind_prepare, dim=1, device=self.device,
-            inputs=[self.time, int(set_time), wp.float64(time_value), wp.float64(dt),
-                    wp.float64(self.evolution_period), self.time_slices,
-                    wp.float64(self._vel_cells[0]), wp.float64(self._vel_cells[1]), mx, my,
-                    self._lag_cov, self._lag_cov_next, self._frame],
-        )
-        wp.launch(kw.wind_update, dim=(nx, ny), device=self.device,
-                  inputs=[self._frame, self.slices, self.mean_velocity, self.grid])
+    def _args(self):
+        wp = self._wp
+        return [wp.float64(self.evolution_period), self.time_slices, wp.float64(self._vel_cells[0]),
+                wp.float64(self._vel_cells[1])]
 
     def update(self, time_s: float) -> None:
-        """Write the wind at time ``time_s`` (s) into :attr:`grid` (two launches, asynchronous).
-        Inside a CUDA graph the time is frozen at capture; capture :meth:`advance` instead."""
-        self._launch(1, float(time_s), 0.0)
+        """Write the wind at time ``time_s`` (s) into :attr:`grid` and set the device clock to it
+        (asynchronous). On CUDA one launch (each thread works out the frame's constants); on the
+        CPU two (the constants once, then the grid). Inside a CUDA graph the time is frozen at
+        capture; capture :meth:`advance` instead."""
+        wp, kw = self._wp, self._kw
+        if self.fused_update:
+            wp.launch(kw.wind_update_at, dim=self.shape, device=self.device,
+                      inputs=[self.time, wp.float64(float(time_s)), *self._args(), self._lag_cov,
+                              self._lag_cov_next, self.slices, self.mean_velocity, self.grid, self._frame])
+        else:
+            self._prepare_and_update(1, float(time_s), 0.0)
 
     def advance(self, dt_s: float) -> None:
-        """Move the device clock on by ``dt_s`` (s) and rewrite :attr:`grid` for the new time;
-        safe to capture in a CUDA graph (each replay advances by ``dt_s``)."""
-        self._launch(0, 0.0, float(dt_s))
+        """Move the device clock on by ``dt_s`` (s) and rewrite :attr:`grid` for the new time
+        (two launches); safe to capture in a CUDA graph: each replay advances by ``dt_s``."""
+        self._prepare_and_update(0, 0.0, float(dt_s))
+
+    def _prepare_and_update(self, set_time: int, time_value: float, dt: float) -> None:
+        wp, kw = self._wp, self._kw
+        mx, my = self.slices.shape[1], self.slices.shape[2]
+        wp.launch(kw.wind_prepare, dim=1, device=self.device,
+                  inputs=[self.time, int(set_time), wp.float64(time_value), wp.float64(dt), *self._args(),
+                          mx, my, self._lag_cov, self._lag_cov_next, self._frame])
+        wp.launch(kw.wind_update, dim=self.shape, device=self.device,
+                  inputs=[self._frame, self.slices, self.mean_velocity, self.grid])
 
     # -- reading back -----------------------------------------------------------------------------
 
