@@ -11,9 +11,10 @@ Device layout (all float32 unless said):
   m/s, world frame, z up) at the reference height, rewritten every frame by :func:`wind_update`.
   Node (i, j) sits at ``origin + (i, j) * cell_size``; i runs along world x. The grid is periodic.
 - ``frame``: ``wp.array(dtype=WindFrame)`` of one element: the per-frame constants (time slices,
-  interpolation weights, advection offset, variance gain) written by :func:`wind_prepare` from the
-  device-side clock ``time`` (``wp.array(dtype=wp.float64)``, one element, seconds), so that a
-  whole frame (prepare + update) can be captured in a CUDA graph and replayed.
+  interpolation weights, advection offset, variance gain) of :func:`frame_at`, written by
+  :func:`wind_prepare` from the device-side clock ``time`` (``wp.array(dtype=wp.float64)``, one
+  element, seconds), so that a whole frame (prepare + update) can be captured in a CUDA graph and
+  replayed. For a frame at a host time, :func:`wind_update_at` does it all in one launch.
 
 The body kernel calls :func:`sample_wind` (bilinear, periodic) and :func:`height_scale` (Eq. 18),
 or :func:`wind_at` for both.
@@ -80,12 +81,9 @@ def _wrap_shift(s: wp.float64, n: int) -> wp.float64:
     return r
 
 
-@wp.kernel
-def wind_prepare(
-    time: wp.array(dtype=wp.float64),
-    set_time: int,
-    time_value: wp.float64,
-    dt: wp.float64,
+@wp.func
+def frame_at(
+    t: wp.float64,
     period: wp.float64,
     n_slices: int,
     vel_cells_x: wp.float64,
@@ -94,20 +92,14 @@ def wind_prepare(
     ny: int,
     lag_cov: wp.mat44,
     lag_cov_next: wp.mat44,
-    frame: wp.array(dtype=WindFrame),
-):
-    """One thread: advance (or set) the clock, then write this frame's constants.
+) -> WindFrame:
+    """The frame constants at time ``t`` (s).
 
-    ``time`` (s) becomes ``time_value`` if ``set_time`` else ``time + dt``. ``period`` (s) is the
-    evolution period over ``n_slices`` slices; ``vel_cells_*`` the mean wind in (fine) cells/s
-    and ``nx``, ``ny`` the slices' (fine) size. ``lag_cov[d, e]`` is the covariance of the stored
-    slices between fine nodes (d, e) apart over the field's variance, ``lag_cov_next`` the same between one slice and the next; together they give the
-    exact variance of the interpolated field, which the gain restores to the synthesised one."""
-    if set_time != 0:
-        time[0] = time_value
-    else:
-        time[0] = time[0] + dt
-    t = time[0]
+    ``period`` (s) is the evolution period over ``n_slices`` slices; ``vel_cells_*`` the mean
+    wind in (fine) cells/s and ``nx``, ``ny`` the slices' (fine) size. ``lag_cov[d, e]`` is the
+    covariance of the stored slices between fine nodes (d, e) apart over the field's variance,
+    ``lag_cov_next`` the same between one slice and the next; together they give the exact
+    variance of the interpolated field, which the gain restores to the synthesised one."""
     # time slices, linear in time, periodic with the evolution period
     tau = t - period * wp.floor(t / period)
     s = tau * wp.float64(n_slices) / period
@@ -146,23 +138,16 @@ def wind_prepare(
     f.by = int(byf) % ny
     f.wx = wx
     f.wy = wy
-    frame[0] = f
+    return f
 
 
-@wp.kernel
-def wind_update(
-    frame: wp.array(dtype=WindFrame),
-    slices: wp.array3d(dtype=wp.vec3),
-    mean: wp.vec3,
-    grid: wp.array2d(dtype=wp.vec3),
-):
-    """One thread per grid node: grid = mean + gain * lerp_t(bspline_xy(slice i0), bspline_xy(slice i1))."""
-    i, j = wp.tid()
-    f = frame[0]
+@wp.func
+def _blend(f: WindFrame, slices: wp.array3d(dtype=wp.vec3), mean: wp.vec3, nx: int, ny: int, i: int, j: int) -> wp.vec3:
+    """Grid node (i, j) of a (nx, ny) grid: mean + gain * lerp_t(bspline_xy(slice i0), bspline_xy(slice i1))."""
     mx = slices.shape[1]
     my = slices.shape[2]
-    ox = mx // grid.shape[0]
-    oy = my // grid.shape[1]
+    ox = mx // nx
+    oy = my // ny
     acc0 = wp.vec3(0.0)
     acc1 = wp.vec3(0.0)
     for m in range(4):
@@ -175,7 +160,71 @@ def wind_update(
             row1 += f.wy[n] * slices[f.i1, ii, jj]
         acc0 += f.wx[m] * row0
         acc1 += f.wx[m] * row1
-    grid[i, j] = mean + f.c0 * acc0 + f.c1 * acc1
+    return mean + f.c0 * acc0 + f.c1 * acc1
+
+
+@wp.kernel
+def wind_prepare(
+    time: wp.array(dtype=wp.float64),
+    set_time: int,
+    time_value: wp.float64,
+    dt: wp.float64,
+    period: wp.float64,
+    n_slices: int,
+    vel_cells_x: wp.float64,
+    vel_cells_y: wp.float64,
+    nx: int,
+    ny: int,
+    lag_cov: wp.mat44,
+    lag_cov_next: wp.mat44,
+    frame: wp.array(dtype=WindFrame),
+):
+    """One thread: set the clock ``time`` (s) to ``time_value`` if ``set_time``, else move it on by
+    ``dt`` (s), and write that time's :func:`frame_at` constants (:func:`wind_update` follows;
+    with ``set_time`` = 0 the pair can be captured in a CUDA graph)."""
+    t = time[0] + dt
+    if set_time != 0:
+        t = time_value
+    time[0] = t
+    frame[0] = frame_at(t, period, n_slices, vel_cells_x, vel_cells_y, nx, ny, lag_cov, lag_cov_next)
+
+
+@wp.kernel
+def wind_update(
+    frame: wp.array(dtype=WindFrame),
+    slices: wp.array3d(dtype=wp.vec3),
+    mean: wp.vec3,
+    grid: wp.array2d(dtype=wp.vec3),
+):
+    """One thread per grid node, the constants from ``frame`` (written by :func:`wind_prepare`)."""
+    i, j = wp.tid()
+    grid[i, j] = _blend(frame[0], slices, mean, grid.shape[0], grid.shape[1], i, j)
+
+
+@wp.kernel
+def wind_update_at(
+    time: wp.array(dtype=wp.float64),
+    time_value: wp.float64,
+    period: wp.float64,
+    n_slices: int,
+    vel_cells_x: wp.float64,
+    vel_cells_y: wp.float64,
+    lag_cov: wp.mat44,
+    lag_cov_next: wp.mat44,
+    slices: wp.array3d(dtype=wp.vec3),
+    mean: wp.vec3,
+    grid: wp.array2d(dtype=wp.vec3),
+    frame: wp.array(dtype=WindFrame),
+):
+    """One launch for a frame at a host time: every thread works out the (uniform) constants of
+    ``time_value`` (s) itself; node (0, 0) also sets the clock and ``frame`` to it."""
+    i, j = wp.tid()
+    f = frame_at(time_value, period, n_slices, vel_cells_x, vel_cells_y, slices.shape[1], slices.shape[2],
+                 lag_cov, lag_cov_next)
+    if i == 0 and j == 0:
+        time[0] = time_value
+        frame[0] = f
+    grid[i, j] = _blend(f, slices, mean, grid.shape[0], grid.shape[1], i, j)
 
 
 @wp.func

@@ -326,6 +326,18 @@ def test_advance_matches_update(device):
     np.testing.assert_allclose(a, w.numpy(), atol=1e-5)
 
 
+def test_fused_update_matches_two_launches(device):
+    """update() is one launch on CUDA and two on the CPU; both give the same grid and clock."""
+    w = Wind(WindSettings(speed=3.0, direction=-20.0, cells=32, time_slices=8), device)
+    out = []
+    for fused in (False, True):
+        w.fused_update = fused
+        w.update(7.77)
+        out.append((w.numpy(), w.time.numpy()[0]))
+    np.testing.assert_allclose(out[0][0], out[1][0], atol=1e-6)
+    assert out[0][1] == out[1][1] == 7.77
+
+
 # ----------------------------------------------------------------------------------------------
 # Zero wind, determinism, settings
 
