@@ -44,6 +44,16 @@ def versions() -> dict:
     return out
 
 
+def cpu_name() -> str:
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or "cpu"
+
+
 def add_derived(results: list[dict]) -> None:
     """Roofline fraction of the advance figures and ratios of baselines to lightfall."""
     bw = next((r["value"] for r in results if r["name"] == "copy_bandwidth"), None)
@@ -107,12 +117,12 @@ def main(argv=None) -> int:
             print(f"{r['name']}.{r['metric']} {r['value']:.4g}", flush=True)
         results.extend(rows)
     add_derived(results)
-    meta = {"device": str(device), "device_name": device.name if device.is_cuda else platform.processor() or "cpu",
+    meta = {"device": str(device), "device_name": device.name if device.is_cuda else cpu_name(),
             "git": git_revision(), "date": datetime.datetime.now().isoformat(timespec="seconds"), "versions": versions(),
             "argv": sys.argv[1:]}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    stem = f"{'gpu' if device.is_cuda else 'cpu'}-{re.sub(r'[^A-Za-z0-9]+', '_', meta['device_name'])}"
+    stem = "gpu" if device.is_cuda else "cpu"
     (out / f"{stem}.json").write_text(json.dumps({"meta": meta, "results": results}, indent=1))
     (out / f"{stem}.md").write_text(markdown(meta, results))
     print(f"results: {out / (stem + '.json')}, {out / (stem + '.md')}")
