@@ -208,7 +208,8 @@ class NumpyStepper:
     ``rng``, ``segment_count``; ``frame`` the frames advanced (the kernel's clock)."""
 
     def __init__(self, model_inputs: dict, fps: float = 24.0, substeps: int = 1, wind=None,
-                 noise_amplitude: float = 0.0, response_time: float = 0.0, update_wind: bool = False):
+                 noise_amplitude: float = 0.0, response_time: float = 0.0, update_wind: bool = False,
+                 wind_now=None):
         mi = dict(model_inputs)
         params: MotionParams = mi.get("params") or MotionParams()
         db = mi["database"]
@@ -286,6 +287,13 @@ class NumpyStepper:
         # wind
         self.wind = wind
         self.update_wind = bool(update_wind)
+        # the grid of each frame's start (the Simulator's WindInput.grid_now when sharing its
+        # wind; else our own copy, and the wind moves on to the frame's end as the Simulator does)
+        self.wind_now = wind_now
+        if wind is not None and wind_now is None:
+            self.wind_now = np.array(self._wind_grid(), copy=True)
+            if update_wind and hasattr(wind, "advance"):
+                wind.advance(1.0 / fps)
         self.noise_amplitude = F(noise_amplitude)
         self.response_time = F(response_time)
 
@@ -864,8 +872,11 @@ class NumpyStepper:
         # wind (Sect. 6.2)
         u = None
         if self.wind is not None:
-            grid = self._wind_grid()
-            u_grid = self._sample_wind(grid, p0)
+            now = self.wind_now.numpy() if hasattr(self.wind_now, "numpy") else self.wind_now
+            u_grid = self._sample_wind(np.asarray(now, dtype=F), p0)
+            w_next = F(substep) / F(self.substeps)
+            if w_next > F(0.0):
+                u_grid = u_grid * (F(1.0) - w_next) + self._sample_wind(self._wind_grid(), p0) * w_next
             u = u_grid * self._height_scale(p0[:, 2])[:, None]
             if self.response_time > F(0.0):
                 a = F(1.0) - np.exp(-step / self.response_time)
@@ -935,10 +946,11 @@ class NumpyStepper:
                 self._advance(k, k == self.substeps - 1)
         self.frame += 1
         if self.wind is not None and self.update_wind:
+            self.wind_now = np.array(self._wind_grid(), copy=True)
             if hasattr(self.wind, "advance"):
-                self.wind.advance(1.0 / self.fps)  # the grid of the next frame, as the Simulator
+                self.wind.advance(1.0 / self.fps)  # the grid of the next frame's end, as the Simulator
             else:
-                self.wind.update(self.time)
+                self.wind.update(self.time + 1.0 / self.fps)
 
     def run(self, frames: int) -> None:
         for _ in range(frames):

@@ -95,7 +95,8 @@ class WindInput:
     """The shared 2D wind grid (lightfall.wind.Wind) and how bodies ride it."""
 
     enabled: int
-    grid: wp.array2d(dtype=wp.vec3)  # m/s at the reference height
+    grid_now: wp.array2d(dtype=wp.vec3)  # m/s at the reference height, at the frame's start
+    grid: wp.array2d(dtype=wp.vec3)  # the same at the frame's end (the shared grid)
     origin: wp.vec2  # m
     cell_size: float  # m
     reference_height: float  # h0 (m), Eq. 18
@@ -715,7 +716,12 @@ def advance_bodies(
     # wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0); orientation noise W N(t) (Eq. 19)
     u_wind = wp.vec3(0.0, 0.0, 0.0)
     if wind.enabled != 0:
-        u_grid = sample_wind(wind.grid, wind.origin, wind.cell_size, p0)
+        # linear in time between the frame's two grids (a streamed linear B-spline through the
+        # per-frame control fields): the wind a body feels is continuous, so its path is C1
+        u_grid = sample_wind(wind.grid_now, wind.origin, wind.cell_size, p0)
+        w_next = float(substep) / float(substeps)
+        if w_next > 0.0:
+            u_grid = u_grid * (1.0 - w_next) + sample_wind(wind.grid, wind.origin, wind.cell_size, p0) * w_next
         u = u_grid * height_scale(p0[2], wind.reference_height, wind.z0)
         if wind.response_time > 0.0:
             a = 1.0 - wp.exp(-step / wind.response_time)

@@ -129,6 +129,7 @@ def _still_air(device) -> kmotion.WindInput:
     w = kmotion.WindInput()
     w.enabled = 0
     w.grid = wp.zeros((1, 1), dtype=wp.vec3, device=device)
+    w.grid_now = w.grid
     w.origin = wp.vec2(0.0, 0.0)
     w.cell_size = 1.0
     w.reference_height = 1.0
@@ -144,6 +145,7 @@ def wind_input(wind, noise_amplitude: float = 0.0, response_time: float = 0.0) -
     w = kmotion.WindInput()
     w.enabled = 1
     w.grid = wind.grid
+    w.grid_now = wp.clone(wind.grid)
     w.origin = wp.vec2(*[float(x) for x in wind.origin])
     w.cell_size = float(wind.cell_size)
     w.reference_height = float(wind.reference_height)
@@ -172,7 +174,8 @@ class Simulator:
     """Advances every body of a :class:`Model`, one frame per :meth:`step`.
 
     ``fps`` frames per second; ``substeps`` kernel steps per frame; ``wind`` an optional
-    :class:`lightfall.wind.Wind` holding time 0 when given, advanced at the end of every frame;
+    :class:`lightfall.wind.Wind` holding time 0 when given: the kernels blend linearly in time
+    between the grids of each frame's start and end, then the wind advances one frame;
     ``noise_amplitude`` W (rad) of Eq. 19; ``response_time`` (s) of the optional lag of bodies
     behind the wind (0: the paper's instant response). ``use_graph`` captures each frame's
     launches as a CUDA graph (GPU only; default on there)."""
@@ -188,6 +191,8 @@ class Simulator:
         self.dt = 1.0 / (self.fps * self.substeps)
         self.wind = wind
         self.wind_input = _still_air(self.device) if wind is None else wind_input(wind, noise_amplitude, response_time)
+        if wind is not None:
+            wind.advance(1.0 / self.fps)  # the shared grid holds each frame's end; grid_now its start
         self.state = State.allocate(model.body_count, self.device)
         self.frame = 0
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
@@ -215,7 +220,9 @@ class Simulator:
             self._launch_substep(k)
         wp.launch(kmotion.tick, dim=1, device=self.device, inputs=[self.clock])
         if self.wind is not None:
-            self.wind.advance(1.0 / self.fps)  # the grid of the next frame (device clock: graph-safe)
+            # the frame's end becomes the next frame's start; the shared grid moves on a frame
+            wp.copy(self.wind_input.grid_now, self.wind.grid)
+            self.wind.advance(1.0 / self.fps)  # device clock: graph-safe
 
     def _launch_substep(self, substep: int) -> None:
         m, s = self.model, self.state

@@ -31,7 +31,8 @@ def _inputs(database, per_regime=200, seed=5, initial=None, spread=1.0):
 def _compare(inputs, device, fps, substeps, seconds=2.0, wind=None, noise=0.0, response=0.0):
     sim = Simulator(build_model(**inputs, device=device), fps=fps, substeps=substeps, wind=wind,
                     noise_amplitude=noise, response_time=response)
-    ref = NumpyStepper(inputs, fps=fps, substeps=substeps, wind=wind, noise_amplitude=noise, response_time=response)
+    ref = NumpyStepper(inputs, fps=fps, substeps=substeps, wind=wind, noise_amplitude=noise, response_time=response,
+                       wind_now=sim.wind_input.grid_now if wind is not None else None)
     n = ref.body_count
     s = sim.state
     same_seq = (s.flags.numpy() & 7) == ref.markov_state()
@@ -110,7 +111,7 @@ def test_reference_follows_kernel_in_wind(database, device):
     wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=16, cell_size=0.5, seed=2, direction=30.0,
                              time_slices=8), device)
     inputs = _inputs(database, per_regime=60, spread=6.0)
-    _, ref, same_seq, flags_same, pos_err, q_err, vel_err = _compare(inputs, device, 30.0, 1, wind=wind, noise=0.3,
+    _, ref, same_seq, flags_same, pos_err, q_err, vel_err = _compare(inputs, device, 30.0, 2, wind=wind, noise=0.3,
                                                                       response=0.2)
     agree = same_seq & flags_same
     assert agree.mean() >= 0.99
