@@ -83,7 +83,7 @@ def _scene_markov(scene):
 def scene_wind(scene, population, device):
     """The scene's :class:`lightfall.wind.Wind` (None in still fluid). Unless the scene says
     otherwise, the grid is centred on the release points and its Eq. 18 height h0 is the mean
-    release height."""
+    release height (or the wind's reference height, if that is higher)."""
     if scene.wind is None:
         return None
     from lightfall.wind import Wind, WindSettings
@@ -91,7 +91,9 @@ def scene_wind(scene, population, device):
     kw = scene.wind.settings_kwargs(scene.seed)
     nx, ny = kw["cells"] if isinstance(kw["cells"], (tuple, list)) else (kw["cells"], kw["cells"])
     if kw.get("release_height") is None:
-        kw["release_height"] = max(float(population.position[:, 2].mean()), 1.01 * kw["z0"])
+        # Eq. 18 scales the grid's wind by ln(z/z0) / ln(h0/z0): singular as h0 -> z0, so the grid
+        # holds the wind at the mean release height or at the reference height, whichever is higher
+        kw["release_height"] = max(float(population.position[:, 2].mean()), float(kw["reference_height"]))
     if tuple(kw.get("origin", (0.0, 0.0))) == (0.0, 0.0):
         centre = population.position[:, :2].mean(axis=0)
         kw["origin"] = (float(centre[0] - nx * kw["cell_size"] / 2), float(centre[1] - ny * kw["cell_size"] / 2))

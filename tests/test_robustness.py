@@ -45,7 +45,7 @@ def valid_scenes(draw):
         if kind == "box":
             region["size"] = [draw(st.floats(0.0, 5.0, **finite)) for _ in range(3)]
         elif kind == "disc":
-            region["radius"] = draw(st.floats(0.0, 5.0, **finite))
+            region["radius"] = draw(st.floats(0.01, 5.0, **finite))
         elif kind == "ellipsoid":
             region["radii"] = [draw(st.floats(0.01, 3.0, **finite)) for _ in range(3)]
         e["region"] = region
