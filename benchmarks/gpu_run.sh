@@ -15,6 +15,6 @@ tail -40 "$OUT/bench_stdout.txt"
 timeout "${T_TEST:-70}" python3 -m pytest -q -p no:cacheprovider --device cuda:0 tests/test_motion.py \
   tests/test_wind_bodies.py > "$OUT/pytest_cuda.txt" 2>&1
 tail -3 "$OUT/pytest_cuda.txt"
-timeout "${T_RUN:-45}" python3 -m lightfall run scenes/autumn_forest.toml -o /tmp/autumn_forest.usdc --frames 24 \
+[ "${T_RUN:-45}" -gt 0 ] && timeout "${T_RUN:-45}" python3 -m lightfall run scenes/autumn_forest.toml -o /tmp/autumn_forest.usdc --frames 24 \
   --device cuda:0 --summary-json "$OUT/autumn_forest.json" --no-progress > "$OUT/autumn_stdout.txt" 2>&1
 cat "$OUT/autumn_stdout.txt"
