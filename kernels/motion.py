@@ -157,44 +157,47 @@ def is_planar(state: int) -> bool:
 
 
 @wp.func
-def segment_sample(db: Database, seg: int, tau: float) -> wp.vec4:
-    """(s, z, theta, 0) of segment ``seg`` at ``tau`` (cubic Hermite between samples)."""
+def segment_locate(db: Database, seg: int, tau: float) -> wp.vec3:
+    """Where ``tau`` falls in segment ``seg``: (global index of the sample before it, as a
+    float; fraction f to the next sample; sample spacing h in tau)."""
     n = db.samples_per_segment
     dur = db.segment_duration[seg]
     u = wp.clamp(tau / dur, 0.0, 1.0) * float(n - 1)
     i0 = wp.clamp(int(wp.floor(u)), 0, n - 2)
-    f = u - float(i0)
-    h = dur / float(n - 1)
-    a = seg * n + i0
-    b = a + 1
+    return wp.vec3(float(seg * n + i0), u - float(i0), dur / float(n - 1))
+
+
+@wp.func
+def segment_sample(db: Database, seg: int, tau: float) -> wp.vec4:
+    """(s, z, theta, 0) of segment ``seg`` at ``tau`` (cubic Hermite between samples)."""
+    loc = segment_locate(db, seg, tau)
+    a = int(loc[0])
+    f = loc[1]
+    h = loc[2]
     pa = db.sample_pos[a]
-    pb = db.sample_pos[b]
+    pb = db.sample_pos[a + 1]
     va = db.sample_vel[a]
-    vb = db.sample_vel[b]
+    vb = db.sample_vel[a + 1]
     s = hermite(pa[0], pb[0], va[0] * h, vb[0] * h, f)
     z = hermite(pa[1], pb[1], va[1] * h, vb[1] * h, f)
-    th = hermite(db.sample_theta[a], db.sample_theta[b], db.sample_omega[a] * h, db.sample_omega[b] * h, f)
+    th = hermite(db.sample_theta[a], db.sample_theta[a + 1], db.sample_omega[a] * h, db.sample_omega[a + 1] * h, f)
     return wp.vec4(s, z, th, 0.0)
 
 
 @wp.func
 def segment_slope(db: Database, seg: int, tau: float) -> wp.vec4:
     """(ds, dz, dtheta, 0) per unit tau of segment ``seg`` at ``tau``."""
-    n = db.samples_per_segment
-    dur = db.segment_duration[seg]
-    u = wp.clamp(tau / dur, 0.0, 1.0) * float(n - 1)
-    i0 = wp.clamp(int(wp.floor(u)), 0, n - 2)
-    f = u - float(i0)
-    h = dur / float(n - 1)
-    a = seg * n + i0
-    b = a + 1
+    loc = segment_locate(db, seg, tau)
+    a = int(loc[0])
+    f = loc[1]
+    h = loc[2]
     pa = db.sample_pos[a]
-    pb = db.sample_pos[b]
+    pb = db.sample_pos[a + 1]
     va = db.sample_vel[a]
-    vb = db.sample_vel[b]
+    vb = db.sample_vel[a + 1]
     ds = hermite_slope(pa[0], pb[0], va[0] * h, vb[0] * h, f) / h
     dz = hermite_slope(pa[1], pb[1], va[1] * h, vb[1] * h, f) / h
-    dth = hermite_slope(db.sample_theta[a], db.sample_theta[b], db.sample_omega[a] * h, db.sample_omega[b] * h, f) / h
+    dth = hermite_slope(db.sample_theta[a], db.sample_theta[a + 1], db.sample_omega[a] * h, db.sample_omega[a + 1] * h, f) / h
     return wp.vec4(ds, dz, dth, 0.0)
 
 
