@@ -839,7 +839,7 @@ def _parse_markov(p: _Problems, t: dict, path: str):
     return MarkovConfig(matrix, initial)
 
 
-def _parse_emitter(p: _Problems, t, i: int, base_dir: Path, fluid, ground):
+def _parse_emitter(p: _Problems, t, i: int, base_dir: Path, fluid):
     path = f"emitter[{i}]"
     if not isinstance(t, dict):
         return p.add(path, f"{_fmt(t)} is not a table; write each emitter as an [[emitter]] table")
@@ -1052,7 +1052,6 @@ def parse_scene(doc: dict, source: str = "<scene>", *, base_dir: str | Path | No
     _check_keys(p, doc, "", "")
     sc = _parse_scene_table(p, doc, source)
     fluid = _parse_fluid(p, doc)
-    ground = sc["ground_height"] if sc is not BAD else BAD
     raw = doc.get("emitter", _MISSING)
     emitters = []
     if raw is _MISSING or (isinstance(raw, list) and not raw):
@@ -1062,7 +1061,7 @@ def parse_scene(doc: dict, source: str = "<scene>", *, base_dir: str | Path | No
     elif not isinstance(raw, list):
         p.add("emitter", f"{_fmt(raw)} is not a list of [[emitter]] tables")
     else:
-        emitters = [_parse_emitter(p, t, i, base_dir, fluid, ground) for i, t in enumerate(raw)]
+        emitters = [_parse_emitter(p, t, i, base_dir, fluid) for i, t in enumerate(raw)]
         seen: dict[str, int] = {}
         for i, e in enumerate(emitters):
             if isinstance(e, Emitter):
