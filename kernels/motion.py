@@ -304,6 +304,26 @@ def nearest_class(db: Database, kind: int, side: int, key: wp.vec2) -> int:
 
 
 @wp.func
+def search_tree_child(db: Database, consts: MotionConstants, state: int, side: int, u0: float, u1: float,
+                      u2: float, u3: float) -> wp.vec2:
+    """The trajectory-search tree's next child (Sect. 4.3.1) for planar state PT, TC or PF
+    gliding to ``side``: (segment id as a float, in-plane scale r). The search key is the
+    feature vector (side 2 c_i r, -pi); PT and PF glide by tumbling / fluttering segments, TC
+    draws its kind and its Box-Muller scale r; a random member of the nearest class is taken."""
+    kind = KIND_FLUTTER
+    if state == 2 or (state == 3 and u0 < consts.chaos_tumble_probability):
+        kind = KIND_TUMBLE
+    r = float(1.0)
+    if state == 3:
+        r = chaos_scale(u1, u2, consts)
+    key = wp.vec2(float(side) * 2.0 * consts.deviation[state] * r, -PI)
+    c = nearest_class(db, kind, side, key)
+    m0 = db.class_member_start[c]
+    m1 = db.class_member_start[c + 1]
+    return wp.vec2(float(db.class_members[m0 + wp.min(int(u3 * float(m1 - m0)), m1 - m0 - 1)]), r)
+
+
+@wp.func
 def chaos_scale(u1: float, u2: float, consts: MotionConstants) -> float:
     """Box-Muller normal -> log-normal r, clipped to [chaos_min, chaos_max] (Sect. 4.3.3)."""
     n = wp.sqrt(-2.0 * wp.log(u1 + 1.0e-7)) * wp.cos(2.0 * PI * u2)
@@ -468,19 +488,9 @@ def begin_bodies(
     origin = p
     phase = phi
     if is_planar(state):
-        kind = KIND_FLUTTER
-        if state == 2 or (state == 3 and u0 < consts.chaos_tumble_probability):
-            kind = KIND_TUMBLE
-        r = float(1.0)
-        if state == 3:
-            r = chaos_scale(u1, u2, consts)
-        key = wp.vec2(float(side) * 2.0 * consts.deviation[state] * r, -PI)
-        c = nearest_class(db, kind, side, key)
-        m0 = db.class_member_start[c]
-        m1 = db.class_member_start[c + 1]
-        seg = db.class_members[m0 + wp.min(int(u3 * float(m1 - m0)), m1 - m0 - 1)]
-        amp = ell * r
-        n = db.samples_per_segment
+        child = search_tree_child(db, consts, state, side, u0, u1, u2, u3)
+        seg = int(child[0])
+        amp = ell * child[1]
         angle = wp.vec2(0.0, 0.0)
     else:
         shape = eq7_shape(state, consts)
@@ -622,17 +632,9 @@ def advance_bodies(
         slerp = int(0)
         heading_prev = angle[0]  # Eq. 7 motions keep their steady heading here
         if is_planar(new_state):
-            kind = KIND_FLUTTER
-            if new_state == 2 or (new_state == 3 and u0 < consts.chaos_tumble_probability):
-                kind = KIND_TUMBLE
-            r = float(1.0)
-            if new_state == 3:
-                r = chaos_scale(u1, u2, consts)
-            key = wp.vec2(float(side) * 2.0 * consts.deviation[new_state] * r, -PI)
-            c = nearest_class(db, kind, side, key)
-            m0 = db.class_member_start[c]
-            m1 = db.class_member_start[c + 1]
-            new_seg = db.class_members[m0 + wp.min(int(u3 * float(m1 - m0)), m1 - m0 - 1)]
+            child = search_tree_child(db, consts, new_state, side, u0, u1, u2, u3)
+            new_seg = int(child[0])
+            r = child[1]
             if new_state == state and state == 4:
                 new_seg = db.segment_mirror[seg]  # periodic fluttering: the same glide, mirrored
             elif new_state == state and state == 2:
