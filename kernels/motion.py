@@ -403,23 +403,42 @@ def still_pose(db: Database, consts: MotionConstants, state: int, seg: int, tau:
     return wp.transform(p, eq7_orientation(state, angle[0], pt, spin, amp, omega, consts))
 
 
+@wp.struct
+class StepPose:
+    """What one common step (no splice) of the still-air path gives."""
+
+    displacement: wp.vec3  # m, from tau0 to tau1
+    orientation: wp.quat  # at tau1
+    velocity: wp.vec3  # m/s at tau1, when asked for
+
+
 @wp.func
 def still_step(db: Database, consts: MotionConstants, state: int, seg: int, tau0: float, tau1: float,
-               phi: float, amp: float, angle: wp.vec2, spin: float, ell: float, omega: float) -> wp.transform:
-    """The still-air displacement from tau0 to tau1 inside one segment and the orientation at
-    tau1 (the common step, no splice), sharing the plane's trigonometry."""
+               phi: float, amp: float, angle: wp.vec2, spin: float, ell: float, omega: float,
+               want_velocity: int) -> StepPose:
+    """The still-air displacement from tau0 to tau1 inside one segment, the orientation and
+    (if ``want_velocity``) the velocity at tau1: the common step, sharing the plane's
+    trigonometry and Eq. 7's point between them."""
+    out = StepPose()
     if is_planar(state):
         sz0 = segment_sample(db, seg, tau0)
         sz1 = segment_sample(db, seg, tau1)
         plane = plane_of(phi)
+        scale_z = ell / db.segment_descent_rate[seg]
         ds = (sz1[0] - sz0[0]) * amp
-        dp = wp.vec3(ds * plane[0], ds * plane[1], (sz1[1] - sz0[1]) * (ell / db.segment_descent_rate[seg]))
-        return wp.transform(dp, planar_orientation(plane, planar_theta(consts, angle, sz1[2], tau1)))
+        out.displacement = wp.vec3(ds * plane[0], ds * plane[1], (sz1[1] - sz0[1]) * scale_z)
+        out.orientation = planar_orientation(plane, planar_theta(consts, angle, sz1[2], tau1))
+        if want_velocity != 0:
+            d = segment_slope(db, seg, tau1)
+            out.velocity = wp.vec3(d[0] * amp * plane[0], d[0] * amp * plane[1], d[1] * scale_z) * omega
+        return out
     shape = eq7_shape(state, consts)
     pt0 = eq7_point(phi + spin * tau0, amp, shape[0], shape[1])
     pt1 = eq7_point(phi + spin * tau1, amp, shape[0], shape[1])
-    dp = wp.vec3(pt1[0] - pt0[0], pt1[1] - pt0[1], -ell * (tau1 - tau0))
-    return wp.transform(dp, eq7_orientation(state, angle[0], pt1, spin, amp, omega, consts))
+    out.displacement = wp.vec3(pt1[0] - pt0[0], pt1[1] - pt0[1], -ell * (tau1 - tau0))
+    out.orientation = eq7_orientation(state, angle[0], pt1, spin, amp, omega, consts)
+    out.velocity = wp.vec3(pt1[2] * spin, pt1[3] * spin, -ell) * omega
+    return out
 
 
 @wp.func
@@ -700,14 +719,18 @@ def advance_bodies(
         rng_arr[i] = rng
         segment_count[i] = segment_count[i] + spliced
     q = wp.quat_identity()
+    v_still = wp.vec3(0.0, 0.0, 0.0)  # still-air velocity at tau_new, for the output
     if spliced != 0:
         pose = still_pose(db, consts, state, seg, tau_new, origin, phi, amp, angle, spin, ell, omega)
         q = wp.transform_get_rotation(pose)
         increment = increment + (wp.transform_get_translation(pose) - start)
+        if write_output != 0:
+            v_still = still_velocity(db, consts, state, seg, tau_new, phi, amp, spin, ell, omega)
     else:
-        pose = still_step(db, consts, state, seg, tau, tau_new, phi, amp, angle, spin, ell, omega)
-        q = wp.transform_get_rotation(pose)
-        increment = wp.transform_get_translation(pose)
+        common = still_step(db, consts, state, seg, tau, tau_new, phi, amp, angle, spin, ell, omega, write_output)
+        q = common.orientation
+        increment = common.displacement
+        v_still = common.velocity
     e1 = wp.exp(-tau_new / b_tau)
     increment = increment + dv * (b_tau / omega) * (e0 - e1)
 
@@ -756,7 +779,7 @@ def advance_bodies(
         # the instantaneous velocity at the frame time: still-air path, splice blend and wind
         v_out = wp.vec3(0.0, 0.0, 0.0)
         if (flags & FLAG_LANDED) == 0:
-            v_out = still_velocity(db, consts, state, seg, tau_new, phi, amp, spin, ell, omega) + dv * e1 + u_wind
+            v_out = v_still + dv * e1 + u_wind
         velocity_out[i] = v_out
         q_old = orientation[i]
         dq = q * wp.quat_inverse(q_old)
