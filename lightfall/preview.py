@@ -64,9 +64,16 @@ def scene_paths(scene, bodies: int = 48, device="cpu", frames: int | None = None
 
 def usd_paths(path: str | Path, bodies: int = 48) -> Paths:
     """Read a sample of instances' positions and orientations back from a lightfall USD file."""
-    from pxr import Usd, UsdGeom
+    try:
+        from pxr import Usd, UsdGeom
+    except ImportError:
+        raise LightfallError("preview: reading USD needs usd-core; install lightfall[usd]") from None
 
-    stage = Usd.Stage.Open(str(path))
+    try:
+        stage = Usd.Stage.Open(str(path))
+    except Exception as e:  # pxr raises Tf errors for unreadable files
+        detail = " ".join(str(e).split())[:200] or type(e).__name__
+        raise LightfallError(f"preview: {str(path)!r} could not be opened as USD ({detail})") from None
     if stage is None:
         raise LightfallError(f"preview: {str(path)!r} is not a USD file lightfall can open")
     up = UsdGeom.GetStageUpAxis(stage)

@@ -199,7 +199,11 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     import warp as wp
 
     from lightfall.population import sample_population
-    from lightfall.usd_writer import InstancerWriter
+
+    try:
+        from lightfall.usd_writer import InstancerWriter
+    except ImportError:
+        raise LightfallError("output: USD support (usd-core) is not installed; install lightfall[usd]") from None
 
     device = wp.get_device(device)
     t_start = time.perf_counter()

@@ -188,3 +188,18 @@ def test_bad_scene_gives_the_validation_message(tmp_path, capsys):
     assert "emitter[0].thickness: -0.0003 must be > 0" in err
     assert "did you mean 'color'" in err
     assert "Traceback" not in err and not (tmp_path / "x.usdc").exists()
+
+
+def test_preview_of_a_scene_and_of_its_usd(tmp_path, capsys):
+    scene = ROOT / "scenes" / "leaf_in_wind_3ms.toml"
+    usd = tmp_path / "leaf.usdc"
+    assert main(["run", str(scene), "-o", str(usd), "--frames", "24", "--device", "cpu", "--no-progress"]) == 0
+    for src, png in ((scene, tmp_path / "scene.png"), (usd, tmp_path / "usd.png")):
+        code = main(["preview", str(src), "-o", str(png), "--frames", "24", "--device", "cpu"])
+        assert code == 0, capsys.readouterr().err
+        data = png.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 30_000
+    bad = tmp_path / "bad.usda"
+    bad.write_text("not usd")
+    assert main(["preview", str(bad), "-o", str(tmp_path / "x.png")]) == 2
+    assert "could not be opened as USD" in capsys.readouterr().err
