@@ -188,14 +188,15 @@ def check_memory(body_count: int, device) -> None:
 
 
 def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True, database=None,
-              writer_hook=None) -> dict:
+              writer_hook=None, writers: int | None = None, frames_per_clip: int | None = None) -> dict:
     """Simulate every frame of ``scene`` and stream it to ``output`` (.usdc / .usda).
 
     Frame k = 0 .. frames-1 is the state at t = k / fps, written at time code start_frame + k.
     Returns the summary (bodies, frames, wall time, body-frames per second, file size and the
     split simulate / copy / write). On any failure or interruption the output path is left as
     it was and the temporary file is removed. ``writer_hook(writer, frame)`` is called after
-    each frame (tests inject faults through it)."""
+    each frame (tests inject faults through it). ``writers`` / ``frames_per_clip`` (default:
+    the scene's [output]) > 1 write value clips in parallel processes."""
     import warp as wp
 
     from lightfall.population import sample_population
@@ -206,10 +207,11 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         raise LightfallError("output: USD support (usd-core) is not installed; install lightfall[usd]") from None
 
     device = wp.get_device(device)
+    writers = scene.output.writers if writers is None else writers
+    frames_per_clip = scene.output.frames_per_clip if frames_per_clip is None else frames_per_clip
     t_start = time.perf_counter()
     check_memory(scene.total_count, device)
     population = sample_population(scene)
-    sim = scene_simulator(scene, population, device=device, database=database)
     n = scene.total_count
     t_sim = t_copy = t_write = 0.0
     bar = None
@@ -218,7 +220,11 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
 
         bar = tqdm(total=scene.frames, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
     try:
-        with _signals_raise(), InstancerWriter.from_scene(output, scene, population, format=format) as writer:
+        with _signals_raise(), InstancerWriter.from_scene(output, scene, population, format=format, writers=writers,
+                                                          frames_per_clip=frames_per_clip) as writer:
+            # the writer processes start while the simulator is built
+            sim = scene_simulator(scene, population, device=device, database=database)
+            t_setup = time.perf_counter()
             for k in range(scene.frames):
                 t0 = time.perf_counter()
                 if k > 0:
@@ -238,16 +244,20 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                 if bar is not None:
                     bar.update(1)
             t4 = time.perf_counter()
-        t_write += time.perf_counter() - t4  # the final save and rename
+        t_write += time.perf_counter() - t4  # the final save and rename (and waiting for the writers)
     finally:
         if bar is not None:
             bar.close()
     wall = time.perf_counter() - t_start
-    size = Path(output).stat().st_size
+    frames_wall = wall - (t_setup - t_start)
     return {
         "scene": scene.name, "output": str(output), "device": str(device), "bodies": n, "frames": scene.frames,
         "wall_s": wall, "body_frames_per_s": n * scene.frames / wall, "frames_per_s": scene.frames / wall,
-        "file_bytes": size, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
-        "setup_s": wall - t_sim - t_copy - t_write,
+        # the frame loop alone (after set-up: population, simulator, writer processes started)
+        "loop_s": frames_wall, "loop_frames_per_s": scene.frames / frames_wall,
+        "loop_body_frames_per_s": n * scene.frames / frames_wall,
+        "file_bytes": writer.bytes_on_disk, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
+        "setup_s": wall - t_sim - t_copy - t_write, "writers": writers, "frames_per_clip": frames_per_clip,
+        "usd_write": writer.stats(),
         "peak_host_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
     }

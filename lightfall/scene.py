@@ -12,7 +12,7 @@ A scene file has five sections; every key, its unit and its default is listed in
     [wind]       (optional; absent, "off" or enabled = false: no wind) speed, reference_height,
                  direction, z0, cells, cell_size, orientation_noise, evolution_period,
                  time_slices, oversample, release_height, origin, seed_offset
-    [output]     format, path
+    [output]     format, path, writers, frames_per_clip
 
 Coordinates in a scene file are lightfall's internal frame (SPEC section 1): metres, **z up**,
 whatever ``up_axis`` says; ``up_axis`` and ``meters_per_unit`` only change how the USD output
@@ -69,7 +69,7 @@ SCHEMA: dict[str, tuple[str, ...]] = {
     "markov": ("matrix", "initial"),
     "wind": ("enabled", "speed", "reference_height", "direction", "z0", "cells", "cell_size", "orientation_noise",
              "evolution_period", "time_slices", "oversample", "release_height", "origin", "seed_offset"),
-    "output": ("format", "path"),
+    "output": ("format", "path", "writers", "frames_per_clip"),
 }
 
 #: Which size keys each shape takes (besides thickness, density | mass).
@@ -315,6 +315,11 @@ class OutputConfig:
     format: str = "usdc"
     #: Output file (relative paths are relative to the current directory).
     path: Path = Path("out.usdc")
+    #: USD writer processes: 1 writes one file; W > 1 writes the frames as value clips in
+    #: parallel into ``<stem>.clips/`` beside the output (see :mod:`lightfall.usd_writer`).
+    writers: int = 1
+    #: Frames per value clip when ``writers > 1``.
+    frames_per_clip: int = 8
 
 
 @dataclass(frozen=True)
@@ -1027,12 +1032,14 @@ def _parse_output(p: _Problems, doc: dict, name):
             fmt = suffix[1:]
         elif isinstance(fmt, str) and suffix in (".usda", ".usdc") and suffix[1:] != fmt:
             path = p.add("output.path", f"{_fmt(path)} does not match output.format {fmt!r}; use a .{fmt} or .usd file")
-    if BAD in (fmt, path):
+    writers = _integer(p, t, "writers", "output", default=1, ge=1, le=64)
+    frames_per_clip = _integer(p, t, "frames_per_clip", "output", default=8, ge=1)
+    if BAD in (fmt, path, writers, frames_per_clip):
         return BAD
     fmt = fmt or "usdc"
     if path is None:
         path = f"{name if isinstance(name, str) else 'out'}.{fmt}"
-    return OutputConfig(fmt, Path(path))
+    return OutputConfig(fmt, Path(path), writers, frames_per_clip)
 
 
 def parse_scene(doc: dict, source: str = "<scene>", *, base_dir: str | Path | None = None,

@@ -16,7 +16,8 @@ ids of the scene), ``protoIndices``, ``scales`` (each body's (length, chord, thi
 metres per unit; the built-in prototypes are unit-sized, see :mod:`lightfall.prototypes`) and
 ``primvars:displayColor`` (color3f[], ``vertex`` interpolation: one colour per instance, the
 PointInstancer rule for per-instance primvars). ``time_sample_constants=True`` also writes
-them at every frame, for readers that want every attribute sampled.
+them at every frame, for readers that want every attribute sampled (with parallel writers they
+are then only time-sampled: a default beside the clips would hide the clips' samples).
 
 Axes and units. The simulator is z-up in metres (SPEC section 1). For ``up_axis="Y"`` every
 point and vector (x, y, z) is written as (x, z, -y), a rotation of -90 degrees about x, and
@@ -43,6 +44,10 @@ from __future__ import annotations
 import math
 import os
 import secrets
+import shutil
+import subprocess
+import sys
+import time
 import weakref
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,6 +62,10 @@ from lightfall.prototypes import AssetPrototype, ProtoMesh, emitter_prototypes
 FORMATS = ("usdc", "usda")
 #: Default amount of new sample data (bytes) after which a crate layer is saved.
 SAVE_EVERY_BYTES = 256 << 20
+#: Default frames per value clip when writing in parallel (``writers > 1``).
+FRAMES_PER_CLIP = 8
+#: Most writer processes.
+MAX_WRITERS = 64
 
 _S = math.sqrt(0.5)
 
@@ -98,11 +107,14 @@ def _output_format(path: Path, fmt: str | None) -> str:
     return fmt
 
 
-def _remove(path: str) -> None:
+def _remove(path: str, folder: str | None = None) -> None:
+    """Remove a temporary file (and a temporary folder), if they are there."""
     try:
         os.remove(path)
     except FileNotFoundError:
         pass
+    if folder:
+        shutil.rmtree(folder, ignore_errors=True)
 
 
 def _z_to_y(v: np.ndarray) -> np.ndarray:
@@ -198,36 +210,183 @@ def _primvar_type(arr: np.ndarray):
 
 
 class _Instancer:
-    """Per-emitter bookkeeping of the writer."""
+    """Per-emitter bookkeeping of the writer (plain numpy data: it is sent to the clip writer
+    processes as it is)."""
 
-    def __init__(self, spec: EmitterSpec, start: int, ids: np.ndarray, scales: np.ndarray,
-                 proto_indices: np.ndarray, colors: np.ndarray | None, path: Sdf.Path):
-        self.spec = spec
+    def __init__(self, name: str, start: int, ids: np.ndarray, scales: np.ndarray,
+                 proto_indices: np.ndarray, colors: np.ndarray | None):
+        self.name = name
         self.start = start
-        self.stop = start + spec.count
+        self.stop = start + len(ids)
         self.ids = ids
         self.scales = scales  # stage units
         self.proto_indices = proto_indices
         self.colors = colors
-        self.path = path
         self.proto_lo: np.ndarray | None = None
         self.proto_hi: np.ndarray | None = None
+
+    @property
+    def path(self) -> Sdf.Path:
+        return Sdf.Path("/World").AppendChild(self.name)
 
     def attr(self, name: str) -> Sdf.Path:
         return self.path.AppendProperty(name)
 
 
+#: The attributes sampled at every frame, with their USD types.
+_SAMPLED = {
+    "positions": Sdf.ValueTypeNames.Point3fArray,
+    "velocities": Sdf.ValueTypeNames.Vector3fArray,
+    "orientationsf": Sdf.ValueTypeNames.QuatfArray,
+    "orientations": Sdf.ValueTypeNames.QuathArray,
+    "angularVelocities": Sdf.ValueTypeNames.Vector3fArray,
+    "invisibleIds": Sdf.ValueTypeNames.Int64Array,
+    "extent": Sdf.ValueTypeNames.Float3Array,
+}
+#: The constant attributes, sampled at every frame too with ``time_sample_constants``.
+_CONSTANT = {
+    "ids": Sdf.ValueTypeNames.Int64Array,
+    "protoIndices": Sdf.ValueTypeNames.IntArray,
+    "scales": Sdf.ValueTypeNames.Float3Array,
+    "primvars:displayColor": Sdf.ValueTypeNames.Color3fArray,
+}
+
+
+def _frame_samples(instancers: Sequence[_Instancer], up_axis: str, meters_per_unit: float, positions: np.ndarray,
+                   orientations: np.ndarray, velocities: np.ndarray, angular_velocities: np.ndarray,
+                   released: np.ndarray, constants: bool) -> list[list[tuple[str, object]]]:
+    """The values of one frame, per instancer a list of (attribute name, Vt array), from
+    checked float32 simulator arrays (z-up, metres, rad/s) and the released flags."""
+    q = _unit_quats(orientations)
+    pos, vel, ang = positions, velocities, angular_velocities
+    if up_axis == "Y":
+        pos, vel, ang, q = _z_to_y(pos), _z_to_y(vel), _z_to_y(ang), _quat_z_to_y(q)
+    k = np.float32(1.0 / meters_per_unit)
+    pos32 = np.ascontiguousarray(pos * k if meters_per_unit != 1.0 else pos)
+    vel32 = np.ascontiguousarray(vel * k if meters_per_unit != 1.0 else vel)
+    ang32 = np.ascontiguousarray(ang * np.float32(180.0 / math.pi))
+    qf = np.ascontiguousarray(q)
+    qh = qf.astype(np.float16)
+    out = []
+    for r in instancers:
+        a, b = r.start, r.stop
+        vis = released[a:b]
+        if vis.all() or not vis.any():  # all visible, or none yet: every instance
+            ext = instance_extent(pos32[a:b], qf[a:b], r.scales, r.proto_indices, r.proto_lo, r.proto_hi)
+        else:
+            ext = instance_extent(pos32[a:b][vis], qf[a:b][vis], r.scales[vis], r.proto_indices[vis],
+                                  r.proto_lo, r.proto_hi)
+        values = [
+            ("positions", Vt.Vec3fArray.FromNumpy(pos32[a:b])),
+            ("velocities", Vt.Vec3fArray.FromNumpy(vel32[a:b])),
+            ("orientationsf", Vt.QuatfArray.FromNumpy(qf[a:b])),
+            ("orientations", Vt.QuathArray.FromNumpy(qh[a:b])),
+            ("angularVelocities", Vt.Vec3fArray.FromNumpy(ang32[a:b])),
+            ("invisibleIds", Vt.Int64Array.FromNumpy(np.ascontiguousarray(r.ids[~vis]))),
+            ("extent", Vt.Vec3fArray.FromNumpy(ext.astype(np.float32))),
+        ]
+        if constants:
+            values += [("ids", Vt.Int64Array.FromNumpy(r.ids)),
+                       ("protoIndices", Vt.IntArray.FromNumpy(r.proto_indices)),
+                       ("scales", Vt.Vec3fArray.FromNumpy(r.scales))]
+            if r.colors is not None:
+                values.append(("primvars:displayColor", Vt.Vec3fArray.FromNumpy(r.colors)))
+        out.append(values)
+    return out
+
+
+def _sample_bytes(samples) -> int:
+    """Bytes of a frame's sample data (what accumulates in a layer until it is saved)."""
+    total = 0
+    for values in samples:
+        for _, v in values:
+            total += len(v) * {Vt.Vec3fArray: 12, Vt.QuatfArray: 16, Vt.QuathArray: 8, Vt.Int64Array: 8,
+                               Vt.IntArray: 4}.get(type(v), 16)
+    return total
+
+
+def _declare_sampled(layer, instancers: Sequence[_Instancer], constants: bool) -> None:
+    """``over`` specs of /World/<emitter> with the sampled attributes (and the constant ones
+    with ``constants``) declared, no values: the skeleton of a clip layer and of the manifest."""
+    Sdf.CreatePrimInLayer(layer, "/World").specifier = Sdf.SpecifierOver
+    for r in instancers:
+        prim = Sdf.CreatePrimInLayer(layer, r.path)
+        prim.specifier = Sdf.SpecifierOver
+        names = dict(_SAMPLED)
+        if constants:
+            names.update(_CONSTANT)
+            if r.colors is None:
+                del names["primvars:displayColor"]
+        for name, type_name in names.items():
+            Sdf.AttributeSpec(prim, name, type_name)
+
+
+class _SampleLayer:
+    """A crate (or text) layer that receives the time samples of frames; a crate layer is saved
+    whenever about ``save_every_bytes`` of new samples accumulated (incremental, memory flat)."""
+
+    def __init__(self, layer, instancers, up_axis: str, meters_per_unit: float, constants: bool,
+                 save_every_bytes: int, what: str):
+        self.layer = layer
+        self.instancers = instancers
+        self.up_axis = up_axis
+        self.meters_per_unit = meters_per_unit
+        self.constants = constants
+        self.save_every_bytes = save_every_bytes
+        self.crate = layer.GetFileFormat().formatId == "usdc"
+        self.what = what
+        self.pending = 0
+        self.saves = 0
+        #: seconds spent preparing the arrays, authoring them and saving
+        self.prepare_s = self.author_s = self.save_s = 0.0
+
+    def write(self, t: float, positions, orientations, velocities, angular_velocities, released) -> None:
+        t0 = time.perf_counter()
+        samples = _frame_samples(self.instancers, self.up_axis, self.meters_per_unit, positions, orientations,
+                                 velocities, angular_velocities, released, self.constants)
+        t1 = time.perf_counter()
+        layer = self.layer
+        with Sdf.ChangeBlock():
+            for r, values in zip(self.instancers, samples):
+                for name, value in values:
+                    layer.SetTimeSample(r.attr(name), t, value)
+        t2 = time.perf_counter()
+        self.prepare_s += t1 - t0
+        self.author_s += t2 - t1
+        self.pending += _sample_bytes(samples)
+        if self.crate and self.pending >= self.save_every_bytes:
+            self.save()
+
+    def save(self) -> None:
+        t0 = time.perf_counter()
+        if not self.layer.Save():
+            raise LightfallError(f"output: could not write {self.what!r}")
+        self.pending = 0
+        self.saves += 1
+        self.save_s += time.perf_counter() - t0
+
+    def stats(self) -> dict:
+        return {"prepare_s": self.prepare_s, "author_s": self.author_s, "save_s": self.save_s, "saves": self.saves}
+
+
 class InstancerWriter:
-    """Writes frames of all bodies to one USD file, one PointInstancer per emitter.
+    """Writes frames of all bodies to USD, one PointInstancer per emitter.
 
     ``emitters`` are :class:`EmitterSpec` (or tuples of its fields in order) whose counts add up
     to the N bodies of each :meth:`write_frame`, in order (emitter e owns a contiguous range).
-    Use as a context manager: a clean exit calls :meth:`close`, an exception :meth:`abort`."""
+    Use as a context manager: a clean exit calls :meth:`close`, an exception :meth:`abort`.
+
+    ``writers=1`` writes one file. ``writers=W > 1`` writes the per-frame samples as value clips:
+    chunks of ``frames_per_clip`` frames (each with the first frame of the next chunk too, so
+    that values interpolate across the chunk boundary), written in parallel by W worker
+    processes into ``<stem>.clips/`` beside the output; the output file holds the scene, the
+    constant attributes and the clip set on ``/World`` (with a manifest), and USD composes the
+    samples back: a reader sees the same values at every time as from one file."""
 
     def __init__(self, path: str | Path, *, emitters: Sequence[EmitterSpec], fps: float, start_frame: int,
                  end_frame: int, up_axis: str = "Y", meters_per_unit: float = 1.0, format: str | None = None,
                  save_every_bytes: int = SAVE_EVERY_BYTES, time_sample_constants: bool = False,
-                 metadata: dict | None = None):
+                 metadata: dict | None = None, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP):
         self.path = Path(path)
         self.format = _output_format(self.path, format)
         if up_axis not in ("Y", "Z"):
@@ -236,6 +395,10 @@ class InstancerWriter:
             raise LightfallError(f"fps: {fps!r} must be > 0")
         if not (math.isfinite(meters_per_unit) and meters_per_unit > 0):
             raise LightfallError(f"meters_per_unit: {meters_per_unit!r} must be > 0")
+        if isinstance(writers, bool) or not isinstance(writers, int) or not 1 <= writers <= MAX_WRITERS:
+            raise LightfallError(f"writers: {writers!r} is not allowed; allowed: an integer 1 .. {MAX_WRITERS}")
+        if isinstance(frames_per_clip, bool) or not isinstance(frames_per_clip, int) or frames_per_clip < 1:
+            raise LightfallError(f"frames_per_clip: {frames_per_clip!r} is not allowed; allowed: an integer >= 1")
         if int(end_frame) < int(start_frame):
             raise ValueError(f"end_frame {end_frame} must be >= start_frame {start_frame}")
         specs = [e if isinstance(e, EmitterSpec) else EmitterSpec(*e) for e in emitters]
@@ -253,23 +416,42 @@ class InstancerWriter:
         self.meters_per_unit = float(meters_per_unit)
         self.time_sample_constants = bool(time_sample_constants)
         self.save_every_bytes = int(save_every_bytes)
+        self.writers = int(writers)
+        self.frames_per_clip = int(frames_per_clip)
         self.frames_written = 0
-        self.saves = 0
         self._last_frame: float | None = None
-        self._pending = 0
         self._closed = False
         self._layer = None
+        self._main_saves = 0
+        self._clip_stats: dict | None = None
+        self._samples: _SampleLayer | None = None
+        self._clips: _ClipWriters | None = None
 
         parent = self.path.parent if str(self.path.parent) else Path(".")
         parent.mkdir(parents=True, exist_ok=True)
-        tmp = parent / f".{self.path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{self.path.suffix}"
+        tag = f"{os.getpid()}-{secrets.token_hex(4)}"
+        tmp = parent / f".{self.path.name}.{tag}.tmp{self.path.suffix}"
         self.temp_path = tmp
-        self._finalizer = weakref.finalize(self, _remove, str(tmp))
+        #: the clip folder (``writers > 1``): where it goes, and where it is written until close
+        self.clip_dir = parent / f"{self.path.stem}.clips" if self.writers > 1 else None
+        self.temp_clip_dir = parent / f".{self.path.stem}.clips.{tag}.tmp" if self.writers > 1 else None
+        self._finalizer = weakref.finalize(self, _remove, str(tmp), self.temp_clip_dir and str(self.temp_clip_dir))
         try:
             self._layer = Sdf.Layer.CreateNew(str(tmp), {"format": self.format})
             if self._layer is None:
                 raise LightfallError(f"output: cannot create {str(tmp)!r}")
             self._build(specs, metadata or {})
+            if self.writers > 1:
+                self.temp_clip_dir.mkdir()
+                self._clips = _ClipWriters(self.writers, self.temp_clip_dir, self.path.stem, self._instancers,
+                                           self.up_axis, self.meters_per_unit, self.fps, self.time_sample_constants,
+                                           self.save_every_bytes, self.frames_per_clip, self.start_frame,
+                                           self.end_frame)
+            else:
+                self._samples = _SampleLayer(self._layer, self._instancers, self.up_axis, self.meters_per_unit,
+                                             self.time_sample_constants, self.save_every_bytes, str(tmp))
+            if self.format == "usdc":
+                self._save()
         except BaseException:
             self.abort()
             raise
@@ -358,14 +540,18 @@ class InstancerWriter:
                 rel.AddTarget(ppath)
                 proto_paths.append(ppath)
 
-            rec = _Instancer(spec, start, ids, scales, pidx, colors, path)
-            inst.CreateIdsAttr(Vt.Int64Array.FromNumpy(ids))
-            inst.CreateProtoIndicesAttr(Vt.IntArray.FromNumpy(pidx))
-            inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy(scales))
+            rec = _Instancer(spec.name, start, ids, scales, pidx, colors)
+            # a default in this layer would hide the clips' samples of the same attribute: with
+            # clips and time-sampled constants, the constants are only in the clips
+            defaults = not (self.writers > 1 and self.time_sample_constants)
+            inst.CreateIdsAttr(Vt.Int64Array.FromNumpy(ids) if defaults else None)
+            inst.CreateProtoIndicesAttr(Vt.IntArray.FromNumpy(pidx) if defaults else None)
+            inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy(scales) if defaults else None)
             pv = UsdGeom.PrimvarsAPI(inst.GetPrim())
             if colors is not None:
-                pv.CreatePrimvar("displayColor", Sdf.ValueTypeNames.Color3fArray, UsdGeom.Tokens.vertex).Set(
-                    Vt.Vec3fArray.FromNumpy(colors))
+                color = pv.CreatePrimvar("displayColor", Sdf.ValueTypeNames.Color3fArray, UsdGeom.Tokens.vertex)
+                if defaults:
+                    color.Set(Vt.Vec3fArray.FromNumpy(colors))
             for pname, parr in spec.primvars.items():
                 parr = np.asarray(parr)
                 if len(parr) != n:
@@ -395,8 +581,6 @@ class InstancerWriter:
             start += n
         self.count = start
         del stage  # the layer is authored directly from now on
-        if self.format == "usdc":
-            self._save()
 
     @staticmethod
     def _define_mesh(stage, path: Sdf.Path, proto: ProtoMesh) -> None:
@@ -458,94 +642,122 @@ class InstancerWriter:
         pos = self._vec(positions, "positions", frame)
         vel = self._vec(velocities, "velocities", frame)
         ang = self._vec(angular_velocities, "angular_velocities", frame)
-        q = np.asarray(orientations, dtype=np.float32)
+        q = np.ascontiguousarray(orientations, dtype=np.float32)
         if q.shape != (self.count, 4) or not np.all(np.isfinite(q)):
             raise ValueError(f"frame {frame}: orientations must be finite, shape ({self.count}, 4); got {q.shape}")
-        rel = np.asarray(released, dtype=bool)
+        rel = np.ascontiguousarray(released, dtype=bool)
         if rel.shape != (self.count,):
             raise ValueError(f"frame {frame}: released has shape {rel.shape}, expected ({self.count},)")
-        q = _unit_quats(q)
-        if self.up_axis == "Y":
-            pos, vel, ang, q = _z_to_y(pos), _z_to_y(vel), _z_to_y(ang), _quat_z_to_y(q)
-        k = np.float32(1.0 / self.meters_per_unit)
-        pos32 = np.ascontiguousarray(pos * k if self.meters_per_unit != 1.0 else pos)
-        vel32 = np.ascontiguousarray(vel * k if self.meters_per_unit != 1.0 else vel)
-        ang32 = np.ascontiguousarray(ang * np.float32(180.0 / math.pi))
-        qf = np.ascontiguousarray(q)
-        qh = qf.astype(np.float16)
-
-        layer = self._layer
-        nbytes = 0
-        with Sdf.ChangeBlock():
-            for r in self._instancers:
-                a, b = r.start, r.stop
-                vis = rel[a:b]
-                if vis.all() or not vis.any():  # all visible, or none yet: every instance
-                    ext = instance_extent(pos32[a:b], qf[a:b], r.scales, r.proto_indices, r.proto_lo, r.proto_hi)
-                else:
-                    ext = instance_extent(pos32[a:b][vis], qf[a:b][vis], r.scales[vis], r.proto_indices[vis],
-                                          r.proto_lo, r.proto_hi)
-                invisible = np.ascontiguousarray(r.ids[~vis])
-                layer.SetTimeSample(r.attr("positions"), t, Vt.Vec3fArray.FromNumpy(pos32[a:b]))
-                layer.SetTimeSample(r.attr("velocities"), t, Vt.Vec3fArray.FromNumpy(vel32[a:b]))
-                layer.SetTimeSample(r.attr("orientationsf"), t, Vt.QuatfArray.FromNumpy(qf[a:b]))
-                layer.SetTimeSample(r.attr("orientations"), t, Vt.QuathArray.FromNumpy(qh[a:b]))
-                layer.SetTimeSample(r.attr("angularVelocities"), t, Vt.Vec3fArray.FromNumpy(ang32[a:b]))
-                layer.SetTimeSample(r.attr("invisibleIds"), t, Vt.Int64Array.FromNumpy(invisible))
-                layer.SetTimeSample(r.attr("extent"), t, Vt.Vec3fArray.FromNumpy(ext.astype(np.float32)))
-                nbytes += (b - a) * (12 + 12 + 16 + 8 + 12) + invisible.nbytes + 24
-                if self.time_sample_constants:
-                    layer.SetTimeSample(r.attr("ids"), t, Vt.Int64Array.FromNumpy(r.ids))
-                    layer.SetTimeSample(r.attr("protoIndices"), t, Vt.IntArray.FromNumpy(r.proto_indices))
-                    layer.SetTimeSample(r.attr("scales"), t, Vt.Vec3fArray.FromNumpy(r.scales))
-                    if r.colors is not None:
-                        layer.SetTimeSample(r.attr("primvars:displayColor"), t, Vt.Vec3fArray.FromNumpy(r.colors))
-                    nbytes += (b - a) * (8 + 4 + 12 + 12)
+        if self._clips is not None:
+            self._clips.write(t, pos, q, vel, ang, rel)
+        else:
+            self._samples.write(t, pos, q, vel, ang, rel)
         self._last_frame = t
         self.frames_written += 1
-        self._pending += nbytes
-        if self.format == "usdc" and self._pending >= self.save_every_bytes:
-            self._save()
 
     def _save(self) -> None:
         if not self._layer.Save():
             raise LightfallError(f"output: could not write {str(self.temp_path)!r}")
-        self._pending = 0
-        self.saves += 1
+        self._main_saves += 1
+
+    @property
+    def saves(self) -> int:
+        """How many times the output layer was saved (its structure, as samples accumulated,
+        and at close)."""
+        return self._main_saves + (self._samples.saves if self._samples is not None else 0)
+
+    def stats(self) -> dict:
+        """Where the writing time went (s): preparing arrays, authoring samples, saving; summed
+        over the worker processes with clips, plus ``wait_s``, the time the caller waited for
+        them (sending frames, back-pressure and the end)."""
+        if self._clips is not None:
+            return self._clips.stats()
+        if self._clip_stats is not None:
+            return dict(self._clip_stats)
+        return {"writers": 1, **self._samples.stats()} if self._samples is not None else {"writers": 1}
 
     @property
     def bytes_on_disk(self) -> int:
-        """Size of the file written so far (the temporary file until close, then the output)."""
-        p = self.path if self._closed else self.temp_path
-        try:
-            return p.stat().st_size
-        except OSError:
-            return 0
+        """Size of what was written so far (s bytes: the file, plus its clip folder with clips;
+        the temporary ones until close)."""
+        main = self.path if self._closed else self.temp_path
+        folder = self.clip_dir if self._closed else self.temp_clip_dir
+        total = 0
+        for p in [main] + (sorted(folder.iterdir()) if folder is not None and folder.is_dir() else []):
+            try:
+                total += p.stat().st_size
+            except OSError:
+                pass
+        return total
 
     # ------------------------------------------------------------------------------------------
     # ending
 
+    def _author_clips(self, chunks: list[int]) -> None:
+        """The clip set on /World: one clip per written chunk, identity time mapping. Authored
+        as layer metadata (no stage: the clip folder is not at its final place yet)."""
+        folder = f"./{self.clip_dir.name}"
+        clip_set = {
+            "assetPaths": Sdf.AssetPathArray([Sdf.AssetPath(f"{folder}/{_clip_name(self.path.stem, c)}")
+                                              for c in chunks]),
+            "primPath": "/World",
+            "active": Vt.Vec2dArray([(self.start_frame + c * self.frames_per_clip, i) for i, c in enumerate(chunks)]),
+            "times": Vt.Vec2dArray([(self.start_frame, self.start_frame), (self.end_frame, self.end_frame)]),
+            "manifestAssetPath": Sdf.AssetPath(f"{folder}/{MANIFEST_NAME}"),
+        }
+        self._layer.GetPrimAtPath("/World").SetInfo("clips", {"default": clip_set})
+
     def close(self) -> Path:
-        """Save and move the file onto the output path; returns it. On failure nothing is left
-        at the output path (an existing file there is untouched) and the error is re-raised."""
+        """Save and move the output into place; returns its path. On failure nothing is left at
+        the output path (an existing file there is untouched) and the error is re-raised."""
         if self._closed:
             return self.path
+        old_dir = None
         try:
+            if self._clips is not None:
+                chunks = self._clips.finish()
+                self._clip_stats = self._clips.stats()
+                self._clips = None
+                manifest = Sdf.Layer.CreateNew(str(self.temp_clip_dir / MANIFEST_NAME))
+                _declare_sampled(manifest, self._instancers, self.time_sample_constants)
+                if not manifest.Save():
+                    raise LightfallError(f"output: could not write {str(self.temp_clip_dir / MANIFEST_NAME)!r}")
+                del manifest
+                if chunks:
+                    self._author_clips(chunks)
             self._save()
             self._layer = None  # release the layer (and the crate file) before the rename
+            if self._samples is not None:
+                self._samples.layer = None
+            if self.temp_clip_dir is not None:
+                if self.clip_dir.exists():
+                    old_dir = self.clip_dir.with_name(f".{self.clip_dir.name}.{secrets.token_hex(4)}.old")
+                    os.replace(self.clip_dir, old_dir)
+                os.replace(self.temp_clip_dir, self.clip_dir)
             os.replace(self.temp_path, self.path)
         except BaseException:
+            if old_dir is not None:  # put the earlier clip folder back
+                shutil.rmtree(self.clip_dir, ignore_errors=True)
+                os.replace(old_dir, self.clip_dir)
             self.abort()
             raise
+        if old_dir is not None:
+            shutil.rmtree(old_dir, ignore_errors=True)
         self._closed = True
         self._finalizer.detach()
         return self.path
 
     def abort(self) -> None:
-        """Discard everything written: the temporary file is removed, the output path untouched."""
+        """Discard everything written: worker processes stopped, the temporary file (and clip
+        folder) removed, the output path untouched."""
+        if self._clips is not None:
+            self._clips.terminate()
+            self._clips = None
         self._layer = None
+        if self._samples is not None:
+            self._samples.layer = None
         self._closed = True
-        _remove(str(self.temp_path))
+        _remove(str(self.temp_path), self.temp_clip_dir and str(self.temp_clip_dir))
         self._finalizer.detach()
 
     def __enter__(self) -> "InstancerWriter":
@@ -557,6 +769,247 @@ class InstancerWriter:
         else:
             self.abort()
         return False
+
+
+# ----------------------------------------------------------------------------------------------
+# parallel clip writers
+
+MANIFEST_NAME = "manifest.usda"
+
+
+def _clip_name(stem: str, chunk: int) -> str:
+    return f"{stem}.{chunk:04d}.usdc"
+
+
+class WriterProcessError(LightfallError):
+    """A clip writer process failed or exited."""
+
+
+class _ClipWriters:
+    """W worker processes that write the value clips; chunk c goes to worker c mod W.
+
+    Frames travel as raw bytes over a pipe per worker; each worker buffers up to one chunk
+    (plus the overlap frame) while it writes, so the caller runs ahead by up to a chunk per
+    worker and then waits for the slowest (back-pressure keeps memory bounded)."""
+
+    def __init__(self, count: int, folder: Path, stem: str, instancers, up_axis: str, meters_per_unit: float,
+                 fps: float, constants: bool, save_every_bytes: int, frames_per_clip: int, start_frame: int,
+                 end_frame: int):
+        from multiprocessing.connection import Connection
+
+        if os.name != "posix":
+            raise LightfallError(f"writers: {count} parallel writers need a POSIX system here; use writers = 1")
+        self.folder = folder
+        self.stem = stem
+        self.frames_per_clip = frames_per_clip
+        self.start_frame = start_frame
+        self.end_frame = end_frame
+        self.count = sum(len(r.ids) for r in instancers)
+        self._init = {"instancers": instancers, "up_axis": up_axis, "meters_per_unit": meters_per_unit,
+                      "fps": fps, "constants": constants, "save_every_bytes": save_every_bytes,
+                      "count": self.count, "queue_frames": frames_per_clip + 1}
+        self._procs, self._data, self._results, self._started = [], [], [], []
+        self._chunks: list[int] = []  # chunks begun, in order
+        self._open: dict[int, int] = {}  # chunk -> worker, for chunks not ended yet
+        self._done: dict[int, dict] = {}
+        self._wait_s = 0.0
+        # Plain child processes (not multiprocessing's spawn, which re-imports the caller's
+        # __main__ in every child) running this module's _clip_worker over two pipes each.
+        package_root = str(Path(__file__).resolve().parent.parent)
+        code = ("import sys; sys.path.insert(0, sys.argv[1]); from lightfall.usd_writer import _clip_worker_main; "
+                "_clip_worker_main(int(sys.argv[2]), int(sys.argv[3]))")
+        try:
+            for w in range(count):
+                data_r, data_w = os.pipe()
+                res_r, res_w = os.pipe()
+                try:
+                    proc = subprocess.Popen([sys.executable, "-c", code, package_root, str(data_r), str(res_w)],
+                                            pass_fds=(data_r, res_w), stdin=subprocess.DEVNULL)
+                finally:
+                    os.close(data_r)
+                    os.close(res_w)
+                self._procs.append(proc)
+                self._data.append(Connection(data_w, readable=False))
+                self._results.append(Connection(res_r, writable=False))
+                self._started.append(False)
+        except BaseException:
+            self.terminate()
+            raise
+
+    # -- messages -------------------------------------------------------------------------------
+
+    def _receive(self, w: int, until_stopped: bool) -> None:
+        """Take worker w's messages: those waiting, or all of them until it says it stopped."""
+        conn = self._results[w]
+        while until_stopped or conn.poll():
+            try:
+                msg = conn.recv()
+            except (EOFError, OSError):
+                code = self._procs[w].poll()
+                raise WriterProcessError(f"output: USD writer process {w} exited unexpectedly (exit code {code})") from None
+            if msg[0] == "error":
+                raise WriterProcessError(f"output: USD writer process {w} failed: {msg[1]}")
+            if msg[0] == "done":
+                self._done[msg[1]] = msg[2]
+            if msg[0] == "stopped":
+                return
+
+    def _check(self) -> None:
+        for w in range(len(self._procs)):
+            self._receive(w, until_stopped=False)
+
+    def _send(self, w: int, message, arrays=()) -> None:
+        t0 = time.perf_counter()
+        try:
+            if not self._started[w]:
+                self._data[w].send(("init", self._init))
+                self._started[w] = True
+            self._data[w].send(message)
+            for arr in arrays:
+                self._data[w].send_bytes(arr.reshape(-1).view(np.uint8))
+        except (BrokenPipeError, ConnectionResetError, EOFError):
+            self._receive(w, until_stopped=True)  # raises with the worker's own message, if it left one
+            raise WriterProcessError(f"output: USD writer process {w} stopped reading") from None
+        finally:
+            self._wait_s += time.perf_counter() - t0
+
+    # -- frames ---------------------------------------------------------------------------------
+
+    def write(self, t: float, pos, q, vel, ang, rel) -> None:
+        self._check()
+        k = int(math.floor(t - self.start_frame))
+        chunk = k // self.frames_per_clip
+        arrays = (pos, q, vel, ang, rel)
+        workers = len(self._procs)
+        for c in sorted(self._open):
+            if c < chunk:
+                if c == chunk - 1 and k % self.frames_per_clip == 0:  # the overlap frame
+                    self._send(self._open[c], ("frame", t), arrays)
+                self._send(self._open.pop(c), ("end", c))
+        if t >= self.end_frame and k % self.frames_per_clip == 0 and chunk - 1 in self._chunks:
+            return  # the last frame, already the overlap of the previous clip, which stays active
+        if chunk not in self._open:
+            w = chunk % workers
+            self._send(w, ("begin", chunk, str(self.folder / _clip_name(self.stem, chunk))))
+            self._open[chunk] = w
+            self._chunks.append(chunk)
+        self._send(self._open[chunk], ("frame", t), arrays)
+
+    def finish(self) -> list[int]:
+        """End every chunk, wait for every worker; returns the chunks written, in order."""
+        for c in sorted(self._open):
+            self._send(self._open.pop(c), ("end", c))
+        t0 = time.perf_counter()
+        for w in range(len(self._procs)):
+            if self._started[w]:
+                self._send(w, ("stop",))
+                self._receive(w, until_stopped=True)
+        for w, proc in enumerate(self._procs):
+            if not self._started[w]:
+                self._data[w].close()  # an idle worker sees EOF and leaves
+            proc.wait()
+        self._wait_s += time.perf_counter() - t0
+        missing = [c for c in self._chunks if c not in self._done]
+        if missing:
+            raise WriterProcessError(f"output: clip chunks {missing} were not written")
+        self._close_pipes()
+        return list(self._chunks)
+
+    def stats(self) -> dict:
+        out = {"writers": len(self._procs), "clips": len(self._chunks), "wait_s": self._wait_s}
+        for key in ("prepare_s", "author_s", "save_s", "saves"):
+            out[key] = sum(d.get(key, 0) for d in self._done.values())
+        return out
+
+    def _close_pipes(self) -> None:
+        for conn in self._data + self._results:
+            try:
+                conn.close()
+            except OSError:
+                pass
+
+    def terminate(self) -> None:
+        for proc in self._procs:
+            if proc.poll() is None:
+                proc.terminate()
+        for proc in self._procs:
+            try:
+                proc.wait(5)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+        self._close_pipes()
+
+
+def _clip_worker_main(data_fd: int, results_fd: int) -> None:
+    """Entry of a clip writer process: the two pipe ends it was given."""
+    from multiprocessing.connection import Connection
+
+    _clip_worker(Connection(data_fd, writable=False), Connection(results_fd, readable=False))
+
+
+def _clip_worker(data, results) -> None:
+    """A clip writer process: receives ``init`` once, then ``begin`` / ``frame`` / ``end`` of
+    its chunks and ``stop``; answers ``done`` per chunk, ``stopped`` at the end, or ``error``."""
+    import queue
+    import signal
+    import threading
+    import traceback
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
+    try:
+        msg = data.recv()
+    except (EOFError, OSError):
+        return  # never used
+    try:
+        init = msg[1]
+        n = init["count"]
+        inbox: queue.Queue = queue.Queue(maxsize=init["queue_frames"])
+
+        def read() -> None:  # a thread, so that frames arrive while the layer is written
+            while True:
+                try:
+                    m = data.recv()
+                except (EOFError, OSError):
+                    inbox.put(("eof",))
+                    return
+                if m[0] == "frame":
+                    arrays = [np.empty((n, 3), np.float32), np.empty((n, 4), np.float32), np.empty((n, 3), np.float32),
+                              np.empty((n, 3), np.float32), np.empty(n, np.bool_)]
+                    for arr in arrays:
+                        data.recv_bytes_into(arr.reshape(-1).view(np.uint8))
+                    m = ("frame", m[1], arrays)
+                inbox.put(m)
+                if m[0] == "stop":
+                    return
+
+        threading.Thread(target=read, daemon=True).start()
+        writer = None
+        while True:
+            m = inbox.get()
+            if m[0] == "begin":
+                chunk, path = m[1], m[2]
+                layer = Sdf.Layer.CreateNew(path, {"format": "usdc"})
+                if layer is None:
+                    raise LightfallError(f"output: cannot create {path!r}")
+                layer.timeCodesPerSecond = layer.framesPerSecond = init["fps"]
+                _declare_sampled(layer, init["instancers"], init["constants"])
+                writer = _SampleLayer(layer, init["instancers"], init["up_axis"], init["meters_per_unit"],
+                                      init["constants"], init["save_every_bytes"], path)
+            elif m[0] == "frame":
+                writer.write(m[1], *m[2])
+            elif m[0] == "end":
+                writer.save()
+                results.send(("done", m[1], writer.stats()))
+                writer = None
+            elif m[0] in ("stop", "eof"):
+                results.send(("stopped",))
+                return
+    except BaseException as e:  # noqa: BLE001 - reported to the parent, which aborts the output
+        try:
+            results.send(("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
+        finally:
+            os._exit(1)
 
 
 def validation_errors(path: str | Path, include_warnings: bool = False) -> list[str]:

@@ -134,6 +134,34 @@ def test_run_cli_summary_and_json(tmp_path, capsys):
     assert out.read_text().startswith("#usda")
 
 
+def test_parallel_writers_give_the_same_animation(tmp_path, capsys):
+    """`--writers 2` (value clips of 3 frames) reads back as the one-file run, frame by frame."""
+    from pxr import Usd
+
+    scene = ROOT / "scenes" / "confetti_burst.toml"
+    outs = []
+    for writers in (1, 2):
+        out = tmp_path / f"w{writers}" / "confetti.usdc"
+        js = tmp_path / f"w{writers}.json"
+        code = main(["run", str(scene), "-o", str(out), "--frames", "8", "--device", "cpu", "--count-scale", "0.002",
+                     "--writers", str(writers), "--frames-per-clip", "3", "--summary-json", str(js), "--no-progress"])
+        assert code == 0, capsys.readouterr().err
+        summary = json.loads(js.read_text())
+        assert summary["writers"] == writers and summary["usd_write"]["writers"] == writers
+        files = [out] + (sorted((out.parent / "confetti.clips").iterdir()) if writers > 1 else [])
+        assert summary["file_bytes"] == sum(p.stat().st_size for p in files)
+        outs.append(Usd.Stage.Open(str(out)))
+    assert sorted(p.name for p in (tmp_path / "w2" / "confetti.clips").iterdir()) == [
+        "confetti.0000.usdc", "confetti.0001.usdc", "confetti.0002.usdc", "manifest.usda"]
+    for prim in outs[0].GetPrimAtPath("/World").GetChildren():
+        other = outs[1].GetPrimAtPath(prim.GetPath())
+        for name in ("positions", "orientationsf", "velocities", "invisibleIds", "extent"):
+            a, b = prim.GetAttribute(name), other.GetAttribute(name)
+            assert a.GetTimeSamples() == b.GetTimeSamples() == list(range(1, 9))
+            assert all(a.Get(t) == b.Get(t) for t in range(1, 9)), name
+    assert "2 writer processes" in capsys.readouterr().out
+
+
 def test_fault_in_the_writer_leaves_nothing(tmp_path, device, database):
     scene = small(ROOT / "scenes" / "tree.toml", frames=20)
     out = tmp_path / "tree.usdc"
@@ -158,12 +186,13 @@ def test_memory_refused_before_allocation(monkeypatch):
     check_memory(100_000, wp.get_device("cpu"))
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM])
-def test_signal_mid_run_leaves_no_file(tmp_path, sig):
+@pytest.mark.parametrize("sig, writers", [(signal.SIGINT, 1), (signal.SIGTERM, 1), (signal.SIGINT, 2)])
+def test_signal_mid_run_leaves_no_file(tmp_path, sig, writers):
     out = tmp_path / "big.usdc"
     out.write_bytes(b"old")
     proc = subprocess.Popen([sys.executable, "-m", "lightfall", "run", str(ROOT / "scenes" / "confetti_burst.toml"),
-                             "-o", str(out), "--frames", "100000", "--device", "cpu", "--no-progress"],
+                             "-o", str(out), "--frames", "100000", "--device", "cpu", "--no-progress",
+                             "--writers", str(writers)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
     while time.time() < deadline and not any(p.name.startswith(".big.usdc") for p in tmp_path.iterdir()):

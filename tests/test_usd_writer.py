@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import gc
 import math
+import os
 from pathlib import Path
 
 import numpy as np
@@ -367,3 +368,115 @@ def test_memory_is_flat_in_frames(tmp_path):
     written = 50 * n * 60 / 2**20
     growth = max(rss[10:]) - rss[10]
     assert written > 250 and growth < 80, (written, rss[10], max(rss[10:]))
+
+
+# ----------------------------------------------------------------------------------------------
+# parallel writers: value clips
+
+
+def _all_values(stage, times):
+    """{attribute path: [value at each time]} of every attribute under /World."""
+    out = {}
+    for prim in stage.Traverse():
+        for a in prim.GetAttributes():
+            out[str(a.GetPath())] = (a.GetTimeSamples(), [a.Get(t) for t in times])
+    return out
+
+
+@pytest.mark.parametrize("constants", [False, True])
+def test_clips_compose_to_the_single_file(tmp_path, constants):
+    """Written by 3 processes as value clips of 2 frames, the stage gives every attribute the
+    same value as the one-file stage at every frame and half-frame (interpolation across clip
+    boundaries included), with the same sample times; nothing else is left beside the output."""
+    specs = make_specs(tmp_path)
+    frames = synthetic_frames(9, 7)
+    outs = {}
+    for writers in (1, 3):
+        out = tmp_path / f"w{writers}.usdc"
+        with InstancerWriter(out, emitters=specs, fps=24, start_frame=10, end_frame=16, writers=writers,
+                             frames_per_clip=2, time_sample_constants=constants) as w:
+            for k, f in enumerate(frames):
+                w.write_frame(10 + k, **f)
+        outs[writers] = out
+        if writers > 1:
+            assert w.stats()["writers"] == 3 and w.stats()["clips"] == 3
+    clips = sorted(p.name for p in (tmp_path / "w3.clips").iterdir())
+    assert clips == ["manifest.usda", "w3.0000.usdc", "w3.0001.usdc", "w3.0002.usdc"]
+    assert temp_files(tmp_path) == []
+    assert validation_errors(outs[3], include_warnings=True) == []
+    times = [Usd.TimeCode.Default()] + [t / 2 for t in range(18, 35)]
+    one = _all_values(Usd.Stage.Open(str(outs[1])), times)
+    many = _all_values(Usd.Stage.Open(str(outs[3])), times)
+    assert one.keys() == many.keys()
+    for name in one:
+        prim_path, attr = name.rsplit(".", 1)
+        if constants and prim_path.count("/") == 2 and attr in ("ids", "protoIndices", "scales",
+                                                                 "primvars:displayColor"):
+            # only time-sampled with clips: the same samples, no default
+            assert one[name][0] == many[name][0] == list(range(10, 17)), name
+            assert one[name][1][1:] == many[name][1][1:] and many[name][1][0] is None, name
+            continue
+        assert one[name] == many[name], name
+    assert one["/World/leaves.positions"][0] == list(range(10, 17))
+    # moved elsewhere together, the output still finds its clips (relative paths)
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    os.replace(outs[3], moved / "w3.usdc")
+    os.replace(tmp_path / "w3.clips", moved / "w3.clips")
+    stage = Usd.Stage.Open(str(moved / "w3.usdc"))
+    assert stage.GetPrimAtPath("/World/leaves").GetAttribute("positions").Get(13.5) == \
+        one["/World/leaves.positions"][1][times.index(13.5)]
+
+
+def test_clip_writers_failures_leave_the_previous_output(tmp_path):
+    """A bad frame, an exception in the caller, or a writer process that dies: the output file
+    and the clip folder of an earlier run stay as they were, no temporary file or process is left."""
+    specs = make_specs(tmp_path)
+    frames = synthetic_frames(9, 4)
+    out = tmp_path / "keep.usdc"
+    with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=4, writers=2,
+                         frames_per_clip=2) as w:
+        for k, f in enumerate(frames):
+            w.write_frame(1 + k, **f)
+    before = {p.name: p.read_bytes() for p in [out, *(tmp_path / "keep.clips").iterdir()]}
+
+    def unchanged():
+        now = {p.name: p.read_bytes() for p in [out, *(tmp_path / "keep.clips").iterdir()]}
+        return now == before and temp_files(tmp_path) == []
+
+    with pytest.raises(ValueError, match="non-finite"):
+        with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=4, writers=2,
+                             frames_per_clip=2) as w:
+            w.write_frame(1, **frames[0])
+            w.write_frame(2, **dict(frames[1], velocities=np.full((9, 3), np.inf, np.float32)))
+    assert unchanged()
+    with pytest.raises(RuntimeError, match="injected"):
+        with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=4, writers=2,
+                             frames_per_clip=2) as w:
+            w.write_frame(1, **frames[0])
+            raise RuntimeError("injected")
+    assert unchanged()
+    from lightfall.usd_writer import WriterProcessError
+
+    with pytest.raises(WriterProcessError, match="writer process"):
+        with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=4, writers=2,
+                             frames_per_clip=2) as w:
+            w.write_frame(1, **frames[0])
+            procs = list(w._clips._procs)
+            for p in procs:
+                p.kill()
+                p.wait()
+            for k, f in enumerate(frames[1:]):
+                w.write_frame(2 + k, **f)
+    assert unchanged() and all(p.poll() is not None for p in procs)
+
+
+def test_writer_options_are_checked(tmp_path):
+    specs = make_specs(tmp_path)
+    for bad in (0, 65, 2.5, True):
+        with pytest.raises(LightfallError, match="writers"):
+            InstancerWriter(tmp_path / "x.usdc", emitters=specs, fps=24, start_frame=1, end_frame=2, writers=bad)
+    with pytest.raises(LightfallError, match="frames_per_clip"):
+        InstancerWriter(tmp_path / "x.usdc", emitters=specs, fps=24, start_frame=1, end_frame=2, writers=2,
+                        frames_per_clip=0)
+    assert temp_files(tmp_path) == [] and not (tmp_path / "x.usdc").exists()

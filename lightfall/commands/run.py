@@ -21,6 +21,9 @@ def register(sub) -> None:
     p.add_argument("--device", help="cpu or cuda:0 (default: the GPU when there is one)")
     p.add_argument("--count-scale", type=positive_float, default=1.0, help="multiply every emitter's count")
     p.add_argument("--format", choices=("usdc", "usda"), help="USD encoding (default: from the file name or scene)")
+    p.add_argument("--writers", type=int, help="USD writer processes: 1 = one file (default: the scene's); "
+                   "W > 1 writes value clips in parallel into <stem>.clips/ beside the output")
+    p.add_argument("--frames-per-clip", type=int, help="frames per value clip with --writers > 1 (default 8)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -63,7 +66,8 @@ def run(args) -> int:
     out = Path(args.output) if args.output else Path(scene.output.path)
     device = pick_device(args.device)
     try:
-        summary = run_scene(scene, out, device=device, format=args.format, progress=not args.no_progress)
+        summary = run_scene(scene, out, device=device, format=args.format, progress=not args.no_progress,
+                            writers=args.writers, frames_per_clip=args.frames_per_clip)
     except Interrupted as e:
         print(f"lightfall: interrupted ({e}); nothing was written to {out}", file=sys.stderr)
         return 130
@@ -73,7 +77,13 @@ def run(args) -> int:
           f"({summary['body_frames_per_s']:.3g} body-frames/s, {summary['frames_per_s']:.3g} frames/s) on {summary['device']}")
     print(f"  simulate {summary['simulate_s']:.2f} s, copy {summary['copy_s']:.2f} s, USD write {summary['write_s']:.2f} s, "
           f"set-up {summary['setup_s']:.2f} s")
-    print(f"  wrote {out} ({summary['file_bytes'] / 2**20:.2f} MiB)")
+    w = summary["usd_write"]
+    if summary["writers"] > 1:
+        print(f"  {summary['writers']} writer processes: prepare {w['prepare_s']:.2f} s, author {w['author_s']:.2f} s, "
+              f"save {w['save_s']:.2f} s (summed); waiting for them {w['wait_s']:.2f} s")
+    print(f"  frame loop {summary['loop_frames_per_s']:.3g} frames/s ({summary['loop_body_frames_per_s']:.3g} body-frames/s)")
+    print(f"  wrote {out}" + (f" + {out.stem}.clips/" if summary["writers"] > 1 else "")
+          + f" ({summary['file_bytes'] / 2**20:.2f} MiB)")
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=1))
     return 0
