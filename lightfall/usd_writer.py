@@ -37,6 +37,21 @@ are no longer held in memory, so memory stays flat however many frames are writt
 an exception inside the ``with`` block, ``abort()``, or a writer that is garbage-collected
 unclosed removes the temporary file, so the output path never holds a partial file and a file
 already there is left untouched.
+
+Parallel writing (``writers=W > 1``). One process writing crate reaches about 2-3 million
+body-frames/s; W child processes (plain ``python -c`` children, so the caller's ``__main__``
+is never re-imported) write the per-frame samples as value clips instead. Frame k belongs to
+chunk k // frames_per_clip, written by process chunk mod W into
+``<stem>.clips/<stem>.<chunk>.usdc``; a chunk also holds the first frame of the next one, so a
+reader interpolates across the boundary exactly as in one file. Frames reach the processes as
+a ring of shared-memory slots (copied once; W x (frames_per_clip + 1) slots, so that each
+process can hold a whole chunk), announced over a pipe each; the caller blocks (and memory
+stays bounded) only when every slot is taken. ``close()`` waits for them, writes
+``manifest.usda`` (the sampled attributes, so readers need not open every clip to find them),
+authors the clip set on ``/World`` (``assetPaths``, ``primPath``, ``active``, identity
+``times``, ``manifestAssetPath``) and moves the folder and then the file into place; any failure
+(a bad frame, an exception, a process that dies) stops the processes and removes both
+temporaries, leaving an earlier output and its clip folder as they were.
 """
 
 from __future__ import annotations
@@ -139,8 +154,11 @@ def _quat_z_to_y(q: np.ndarray) -> np.ndarray:
 
 
 def _unit_quats(q: np.ndarray) -> np.ndarray:
-    """Normalised xyzw quaternions (same float dtype); zero ones become the identity."""
+    """Normalised xyzw quaternions (same float dtype); zero ones become the identity. Rows
+    already unit to float32 rounding (the simulator's) are returned as they are."""
     n2 = np.einsum("ij,ij->i", q, q)
+    if len(n2) and float(np.max(np.abs(n2 - 1.0))) < 4e-7:
+        return q
     bad = ~(n2 > 1e-24)
     if np.any(bad):
         q = q.copy()
@@ -785,16 +803,51 @@ class WriterProcessError(LightfallError):
     """A clip writer process failed or exited."""
 
 
+def _frame_layout(n: int) -> tuple[list[tuple[int, tuple, np.dtype]], int]:
+    """Byte offsets, shapes and dtypes of one frame's arrays in a ring slot, and its size (B)."""
+    fields = [((n, 3), np.float32), ((n, 4), np.float32), ((n, 3), np.float32), ((n, 3), np.float32),
+              ((n,), np.bool_)]
+    out, offset = [], 0
+    for shape, dtype in fields:
+        out.append((offset, shape, np.dtype(dtype)))
+        offset += int(np.prod(shape)) * np.dtype(dtype).itemsize
+        offset = (offset + 63) // 64 * 64
+    return out, offset
+
+
+def _slot_arrays(ring: np.ndarray, slot: int, layout) -> list[np.ndarray]:
+    """Views of (positions, orientations, velocities, angular velocities, released) in a slot."""
+    row = ring[slot]
+    return [row[o:o + int(np.prod(shape)) * dt.itemsize].view(dt).reshape(shape) for o, shape, dt in layout]
+
+
+def _shared_buffer(size: int, folder: Path):
+    """A file descriptor of ``size`` bytes of memory to share with child processes: an
+    anonymous memfd on Linux (not bounded by /dev/shm), else an unlinked file in ``folder``."""
+    if hasattr(os, "memfd_create"):
+        fd = os.memfd_create("lightfall-frames")
+    else:  # pragma: no cover - non-Linux POSIX
+        path = folder / f".frames-{secrets.token_hex(4)}"
+        fd = os.open(path, os.O_RDWR | os.O_CREAT | os.O_EXCL, 0o600)
+        os.unlink(path)
+    os.ftruncate(fd, size)
+    return fd
+
+
 class _ClipWriters:
     """W worker processes that write the value clips; chunk c goes to worker c mod W.
 
-    Frames travel as raw bytes over a pipe per worker; each worker buffers up to one chunk
-    (plus the overlap frame) while it writes, so the caller runs ahead by up to a chunk per
-    worker and then waits for the slowest (back-pressure keeps memory bounded)."""
+    Frames are copied once into a ring of shared-memory slots (a memfd both sides map); a
+    worker is told ("frame", t, slot) over its pipe and answers ("free", slot) once the frame is
+    authored. The ring has W * (frames_per_clip + 1) slots, so every worker can hold a whole
+    chunk while it writes; the caller blocks only when all slots are taken (back-pressure keeps
+    memory bounded: the ring is slots x 53 B per body)."""
 
     def __init__(self, count: int, folder: Path, stem: str, instancers, up_axis: str, meters_per_unit: float,
                  fps: float, constants: bool, save_every_bytes: int, frames_per_clip: int, start_frame: int,
                  end_frame: int):
+        import mmap
+        from collections import deque
         from multiprocessing.connection import Connection
 
         if os.name != "posix":
@@ -805,26 +858,36 @@ class _ClipWriters:
         self.start_frame = start_frame
         self.end_frame = end_frame
         self.count = sum(len(r.ids) for r in instancers)
-        self._init = {"instancers": instancers, "up_axis": up_axis, "meters_per_unit": meters_per_unit,
-                      "fps": fps, "constants": constants, "save_every_bytes": save_every_bytes,
-                      "count": self.count, "queue_frames": frames_per_clip + 1}
+        self._layout, self._slot_bytes = _frame_layout(self.count)
+        self.slots = count * (frames_per_clip + 1)
         self._procs, self._data, self._results, self._started = [], [], [], []
         self._chunks: list[int] = []  # chunks begun, in order
         self._open: dict[int, int] = {}  # chunk -> worker, for chunks not ended yet
         self._done: dict[int, dict] = {}
-        self._wait_s = 0.0
+        self._refs = [0] * self.slots
+        self._free = deque(range(self.slots))
+        self._wait_s = self._copy_s = 0.0
+        self._ring_fd = _shared_buffer(self.slots * self._slot_bytes, folder)
+        # touch every page now (set-up), not at a slot's first frame
+        flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+        self._mmap = mmap.mmap(self._ring_fd, self.slots * self._slot_bytes, flags=flags)
+        self._ring = np.frombuffer(self._mmap, dtype=np.uint8).reshape(self.slots, self._slot_bytes)
+        self._init = {"instancers": instancers, "up_axis": up_axis, "meters_per_unit": meters_per_unit,
+                      "fps": fps, "constants": constants, "save_every_bytes": save_every_bytes,
+                      "count": self.count, "slots": self.slots, "slot_bytes": self._slot_bytes}
         # Plain child processes (not multiprocessing's spawn, which re-imports the caller's
-        # __main__ in every child) running this module's _clip_worker over two pipes each.
+        # __main__ in every child) running _clip_worker over two pipes and the shared ring.
         package_root = str(Path(__file__).resolve().parent.parent)
         code = ("import sys; sys.path.insert(0, sys.argv[1]); from lightfall.usd_writer import _clip_worker_main; "
-                "_clip_worker_main(int(sys.argv[2]), int(sys.argv[3]))")
+                "_clip_worker_main(*map(int, sys.argv[2:5]))")
         try:
             for w in range(count):
                 data_r, data_w = os.pipe()
                 res_r, res_w = os.pipe()
                 try:
-                    proc = subprocess.Popen([sys.executable, "-c", code, package_root, str(data_r), str(res_w)],
-                                            pass_fds=(data_r, res_w), stdin=subprocess.DEVNULL)
+                    proc = subprocess.Popen(
+                        [sys.executable, "-c", code, package_root, str(data_r), str(res_w), str(self._ring_fd)],
+                        pass_fds=(data_r, res_w, self._ring_fd), stdin=subprocess.DEVNULL)
                 finally:
                     os.close(data_r)
                     os.close(res_w)
@@ -838,62 +901,84 @@ class _ClipWriters:
 
     # -- messages -------------------------------------------------------------------------------
 
-    def _receive(self, w: int, until_stopped: bool) -> None:
-        """Take worker w's messages: those waiting, or all of them until it says it stopped."""
-        conn = self._results[w]
-        while until_stopped or conn.poll():
-            try:
-                msg = conn.recv()
-            except (EOFError, OSError):
-                code = self._procs[w].poll()
-                raise WriterProcessError(f"output: USD writer process {w} exited unexpectedly (exit code {code})") from None
-            if msg[0] == "error":
-                raise WriterProcessError(f"output: USD writer process {w} failed: {msg[1]}")
-            if msg[0] == "done":
-                self._done[msg[1]] = msg[2]
-            if msg[0] == "stopped":
-                return
+    def _take(self, w: int, msg) -> bool:
+        """Handle one message of worker w; True when it says it stopped."""
+        if msg[0] == "error":
+            raise WriterProcessError(f"output: USD writer process {w} failed: {msg[1]}")
+        if msg[0] == "free":
+            self._refs[msg[1]] -= 1
+            if self._refs[msg[1]] == 0:
+                self._free.append(msg[1])
+        elif msg[0] == "done":
+            self._done[msg[1]] = msg[2]
+        return msg[0] == "stopped"
+
+    def _recv(self, w: int):
+        try:
+            return self._results[w].recv()
+        except (EOFError, OSError):
+            code = self._procs[w].poll()
+            raise WriterProcessError(f"output: USD writer process {w} exited unexpectedly (exit code {code})") from None
 
     def _check(self) -> None:
-        for w in range(len(self._procs)):
-            self._receive(w, until_stopped=False)
+        """Take every message waiting, without blocking."""
+        for w, conn in enumerate(self._results):
+            while conn.poll():
+                self._take(w, self._recv(w))
 
-    def _send(self, w: int, message, arrays=()) -> None:
-        t0 = time.perf_counter()
+    def _acquire(self) -> int:
+        """A free ring slot, waiting for the workers to free one if none is."""
+        from multiprocessing.connection import wait
+
+        self._check()
+        if not self._free:
+            t0 = time.perf_counter()
+            index = {conn: w for w, conn in enumerate(self._results)}
+            while not self._free:
+                for conn in wait(list(index)):
+                    self._take(index[conn], self._recv(index[conn]))
+            self._wait_s += time.perf_counter() - t0
+        return self._free.popleft()
+
+    def _send(self, w: int, message) -> None:
         try:
             if not self._started[w]:
                 self._data[w].send(("init", self._init))
                 self._started[w] = True
             self._data[w].send(message)
-            for arr in arrays:
-                self._data[w].send_bytes(arr.reshape(-1).view(np.uint8))
         except (BrokenPipeError, ConnectionResetError, EOFError):
-            self._receive(w, until_stopped=True)  # raises with the worker's own message, if it left one
+            self._check()  # raises with the worker's own message, if it left one
             raise WriterProcessError(f"output: USD writer process {w} stopped reading") from None
-        finally:
-            self._wait_s += time.perf_counter() - t0
 
     # -- frames ---------------------------------------------------------------------------------
 
     def write(self, t: float, pos, q, vel, ang, rel) -> None:
-        self._check()
         k = int(math.floor(t - self.start_frame))
         chunk = k // self.frames_per_clip
-        arrays = (pos, q, vel, ang, rel)
-        workers = len(self._procs)
+        slot = self._acquire()
+        t0 = time.perf_counter()
+        for view, arr in zip(_slot_arrays(self._ring, slot, self._layout), (pos, q, vel, ang, rel)):
+            np.copyto(view, arr)
+        self._copy_s += time.perf_counter() - t0
+        targets = []
         for c in sorted(self._open):
             if c < chunk:
                 if c == chunk - 1 and k % self.frames_per_clip == 0:  # the overlap frame
-                    self._send(self._open[c], ("frame", t), arrays)
+                    targets.append(self._open[c])
+                    self._refs[slot] += 1
+                    self._send(self._open[c], ("frame", t, slot))
                 self._send(self._open.pop(c), ("end", c))
-        if t >= self.end_frame and k % self.frames_per_clip == 0 and chunk - 1 in self._chunks:
-            return  # the last frame, already the overlap of the previous clip, which stays active
-        if chunk not in self._open:
-            w = chunk % workers
-            self._send(w, ("begin", chunk, str(self.folder / _clip_name(self.stem, chunk))))
-            self._open[chunk] = w
-            self._chunks.append(chunk)
-        self._send(self._open[chunk], ("frame", t), arrays)
+        last_overlap = t >= self.end_frame and k % self.frames_per_clip == 0 and chunk - 1 in self._chunks
+        if not last_overlap:  # (the last frame, already the previous clip's overlap, needs no clip)
+            if chunk not in self._open:
+                w = chunk % len(self._procs)
+                self._send(w, ("begin", chunk, str(self.folder / _clip_name(self.stem, chunk))))
+                self._open[chunk] = w
+                self._chunks.append(chunk)
+            self._refs[slot] += 1
+            self._send(self._open[chunk], ("frame", t, slot))
+        if self._refs[slot] == 0:
+            self._free.append(slot)
 
     def finish(self) -> list[int]:
         """End every chunk, wait for every worker; returns the chunks written, in order."""
@@ -903,7 +988,8 @@ class _ClipWriters:
         for w in range(len(self._procs)):
             if self._started[w]:
                 self._send(w, ("stop",))
-                self._receive(w, until_stopped=True)
+                while not self._take(w, self._recv(w)):
+                    pass
         for w, proc in enumerate(self._procs):
             if not self._started[w]:
                 self._data[w].close()  # an idle worker sees EOF and leaves
@@ -912,21 +998,29 @@ class _ClipWriters:
         missing = [c for c in self._chunks if c not in self._done]
         if missing:
             raise WriterProcessError(f"output: clip chunks {missing} were not written")
-        self._close_pipes()
+        self._release()
         return list(self._chunks)
 
     def stats(self) -> dict:
-        out = {"writers": len(self._procs), "clips": len(self._chunks), "wait_s": self._wait_s}
+        out = {"writers": len(self._procs), "clips": len(self._chunks), "ring_slots": self.slots,
+               "copy_s": self._copy_s, "wait_s": self._wait_s}
         for key in ("prepare_s", "author_s", "save_s", "saves"):
             out[key] = sum(d.get(key, 0) for d in self._done.values())
         return out
 
-    def _close_pipes(self) -> None:
+    def _release(self) -> None:
         for conn in self._data + self._results:
             try:
                 conn.close()
             except OSError:
                 pass
+        if self._ring is not None:
+            self._ring = None
+            try:
+                self._mmap.close()
+            except BufferError:  # a view still alive: the mapping goes with it
+                pass
+            os.close(self._ring_fd)
 
     def terminate(self) -> None:
         for proc in self._procs:
@@ -938,22 +1032,22 @@ class _ClipWriters:
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-        self._close_pipes()
+        self._release()
 
 
-def _clip_worker_main(data_fd: int, results_fd: int) -> None:
-    """Entry of a clip writer process: the two pipe ends it was given."""
+def _clip_worker_main(data_fd: int, results_fd: int, ring_fd: int) -> None:
+    """Entry of a clip writer process: the two pipe ends and the shared ring it was given."""
     from multiprocessing.connection import Connection
 
-    _clip_worker(Connection(data_fd, writable=False), Connection(results_fd, readable=False))
+    _clip_worker(Connection(data_fd, writable=False), Connection(results_fd, readable=False), ring_fd)
 
 
-def _clip_worker(data, results) -> None:
+def _clip_worker(data, results, ring_fd: int) -> None:
     """A clip writer process: receives ``init`` once, then ``begin`` / ``frame`` / ``end`` of
-    its chunks and ``stop``; answers ``done`` per chunk, ``stopped`` at the end, or ``error``."""
-    import queue
+    its chunks and ``stop``; answers ``free`` per frame, ``done`` per chunk, ``stopped`` at the
+    end, or ``error``."""
+    import mmap
     import signal
-    import threading
     import traceback
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
@@ -963,30 +1057,16 @@ def _clip_worker(data, results) -> None:
         return  # never used
     try:
         init = msg[1]
-        n = init["count"]
-        inbox: queue.Queue = queue.Queue(maxsize=init["queue_frames"])
-
-        def read() -> None:  # a thread, so that frames arrive while the layer is written
-            while True:
-                try:
-                    m = data.recv()
-                except (EOFError, OSError):
-                    inbox.put(("eof",))
-                    return
-                if m[0] == "frame":
-                    arrays = [np.empty((n, 3), np.float32), np.empty((n, 4), np.float32), np.empty((n, 3), np.float32),
-                              np.empty((n, 3), np.float32), np.empty(n, np.bool_)]
-                    for arr in arrays:
-                        data.recv_bytes_into(arr.reshape(-1).view(np.uint8))
-                    m = ("frame", m[1], arrays)
-                inbox.put(m)
-                if m[0] == "stop":
-                    return
-
-        threading.Thread(target=read, daemon=True).start()
+        layout, slot_bytes = _frame_layout(init["count"])
+        assert slot_bytes == init["slot_bytes"]
+        ring = np.frombuffer(mmap.mmap(ring_fd, init["slots"] * slot_bytes), dtype=np.uint8).reshape(
+            init["slots"], slot_bytes)
         writer = None
         while True:
-            m = inbox.get()
+            try:
+                m = data.recv()
+            except (EOFError, OSError):
+                return  # the parent is gone
             if m[0] == "begin":
                 chunk, path = m[1], m[2]
                 layer = Sdf.Layer.CreateNew(path, {"format": "usdc"})
@@ -997,12 +1077,13 @@ def _clip_worker(data, results) -> None:
                 writer = _SampleLayer(layer, init["instancers"], init["up_axis"], init["meters_per_unit"],
                                       init["constants"], init["save_every_bytes"], path)
             elif m[0] == "frame":
-                writer.write(m[1], *m[2])
+                writer.write(m[1], *_slot_arrays(ring, m[2], layout))
+                results.send(("free", m[2]))
             elif m[0] == "end":
                 writer.save()
                 results.send(("done", m[1], writer.stats()))
                 writer = None
-            elif m[0] in ("stop", "eof"):
+            elif m[0] == "stop":
                 results.send(("stopped",))
                 return
     except BaseException as e:  # noqa: BLE001 - reported to the parent, which aborts the output

@@ -80,7 +80,8 @@ def run(args) -> int:
     w = summary["usd_write"]
     if summary["writers"] > 1:
         print(f"  {summary['writers']} writer processes: prepare {w['prepare_s']:.2f} s, author {w['author_s']:.2f} s, "
-              f"save {w['save_s']:.2f} s (summed); waiting for them {w['wait_s']:.2f} s")
+              f"save {w['save_s']:.2f} s (summed over them); here: copy to shared memory {w['copy_s']:.2f} s, "
+              f"waiting for a free slot or the end {w['wait_s']:.2f} s")
     print(f"  frame loop {summary['loop_frames_per_s']:.3g} frames/s ({summary['loop_body_frames_per_s']:.3g} body-frames/s)")
     print(f"  wrote {out}" + (f" + {out.stem}.clips/" if summary["writers"] > 1 else "")
           + f" ({summary['file_bytes'] / 2**20:.2f} MiB)")
