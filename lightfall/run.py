@@ -13,6 +13,7 @@ import math
 import os
 import resource
 import signal
+import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
@@ -122,6 +123,20 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
                      use_graph=use_graph)
+
+
+def peak_host_bytes() -> int:
+    """This process's peak resident memory (bytes): VmHWM of its own address space where /proc
+    has it (ru_maxrss would also count a parent's footprint inherited through fork + exec)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak if sys.platform == "darwin" else peak * 1024  # bytes on macOS, KiB elsewhere
 
 
 class Interrupted(Exception):
@@ -259,5 +274,5 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         "file_bytes": writer.bytes_on_disk, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
         "setup_s": wall - t_sim - t_copy - t_write, "writers": writers, "frames_per_clip": frames_per_clip,
         "usd_write": writer.stats(),
-        "peak_host_bytes": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024,
+        "peak_host_bytes": peak_host_bytes(),
     }
