@@ -5,6 +5,8 @@ frame, each frame ``substeps`` launches of :func:`lightfall.kernels.motion.advan
 
 from __future__ import annotations
 
+import os
+import weakref
 from dataclasses import dataclass
 
 import numpy as np
@@ -156,6 +158,14 @@ def wind_input(wind, noise_amplitude: float = 0.0, response_time: float = 0.0) -
     return w
 
 
+def _available_cores() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 @dataclass
 class FrameArrays:
     """One frame on the host (numpy), SI units, z up."""
@@ -178,10 +188,16 @@ class Simulator:
     between the grids of each frame's start and end, then the wind advances one frame;
     ``noise_amplitude`` W (rad) of Eq. 19; ``response_time`` (s) of the optional lag of bodies
     behind the wind (0: the paper's instant response). ``use_graph`` captures each frame's
-    launches as a CUDA graph (GPU only; default on there)."""
+    launches as a CUDA graph (GPU only; default on there). ``cpu_threads`` (CPU only; default:
+    the cores this process may use) splits the bodies into that many contiguous ranges, each
+    launched from its own thread (Warp's CPU launches run one thread each and release the GIL);
+    every body is computed the same way whatever the split, so results are bit-identical."""
+
+    #: Fewest bodies per CPU thread worth a thread of its own.
+    MIN_BODIES_PER_THREAD = 32768
 
     def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
-                 response_time: float = 0.0, use_graph: bool | None = None):
+                 response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None):
         if not (fps > 0) or substeps < 1:
             raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
         self.model = model
@@ -195,6 +211,20 @@ class Simulator:
             wind.advance(1.0 / self.fps)  # the shared grid holds each frame's end; grid_now its start
         self.state = State.allocate(model.body_count, self.device)
         self.frame = 0
+        self._ranges = [(0, model.body_count)]
+        self._pool = None
+        if self.device.is_cpu:
+            threads = _available_cores() if cpu_threads is None else int(cpu_threads)
+            if threads < 1:
+                raise LightfallError(f"cpu_threads: {cpu_threads!r} must be >= 1")
+            parts = max(1, min(threads, model.body_count // self.MIN_BODIES_PER_THREAD))
+            if parts > 1:
+                from concurrent.futures import ThreadPoolExecutor
+
+                bounds = np.linspace(0, model.body_count, parts + 1).astype(int)
+                self._ranges = list(zip(bounds[:-1].tolist(), bounds[1:].tolist()))
+                self._pool = ThreadPoolExecutor(parts, thread_name_prefix="lightfall-cpu")
+                weakref.finalize(self, self._pool.shutdown, wait=False)
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
         self._graph = None
         #: Frames advanced so far (1,) int32, on the device: the kernels' clock.
@@ -224,15 +254,31 @@ class Simulator:
             wp.copy(self.wind_input.grid_now, self.wind.grid)
             self.wind.advance(1.0 / self.fps)  # device clock: graph-safe
 
-    def _launch_substep(self, substep: int) -> None:
+    def _advance_inputs(self, substep: int, a: int, b: int) -> list:
+        """advance_bodies' inputs for the bodies a .. b-1 (views of the per-body arrays)."""
         m, s = self.model, self.state
-        wp.launch(kmotion.advance_bodies, dim=m.body_count, device=self.device, inputs=[
-            m.body_speed, m.body_omega, m.body_release_time, m.database, m.constants, self.wind_input,
+        whole = a == 0 and b == m.body_count
+
+        def rows(arr):
+            return arr if whole else arr[a:b]
+
+        return [
+            rows(m.body_speed), rows(m.body_omega), rows(m.body_release_time), m.database, m.constants, self.wind_input,
             self.clock, int(substep), self.substeps, float(self.dt), int(substep == self.substeps - 1),
-            s.position, s.orientation, s.segment_time, s.segment_index, s.segment_origin, s.plane_azimuth,
-            s.segment_angle, s.amplitude, s.blend_velocity, s.splice_orientation, s.wind_velocity, s.flags, s.rng,
-            s.segment_count, s.velocity, s.angular_velocity,
-        ])
+            *(rows(x) for x in (s.position, s.orientation, s.segment_time, s.segment_index, s.segment_origin,
+                                s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity, s.splice_orientation,
+                                s.wind_velocity, s.flags, s.rng, s.segment_count, s.velocity, s.angular_velocity)),
+        ]
+
+    def _launch_substep(self, substep: int) -> None:
+        if self._pool is None:
+            wp.launch(kmotion.advance_bodies, dim=self.model.body_count, device=self.device,
+                      inputs=self._advance_inputs(substep, 0, self.model.body_count))
+            return
+        futures = [self._pool.submit(wp.launch, kmotion.advance_bodies, dim=b - a, device=self.device,
+                                     inputs=self._advance_inputs(substep, a, b)) for a, b in self._ranges]
+        for f in futures:
+            f.result()
 
     def step(self) -> None:
         """Advance one frame (``substeps`` kernel steps)."""

@@ -100,3 +100,21 @@ def test_response_time_lags_behind_the_wind(database, device):
     drift_x = (a[-1].position - b[-1].position)[:, 0]
     expect = 3.0 * (t - tau * (1 - math.exp(-t / tau)))  # integral of u (1 - exp(-t / tau))
     assert np.allclose(drift_x, expect, rtol=0.03)
+
+
+def test_cpu_thread_split_is_bit_identical(database, monkeypatch):
+    """On the CPU backend the bodies are split over threads: 1, 2 or 3 ranges give the same
+    state bit for bit, in turbulent wind with substeps (every body computed the same way)."""
+    monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", 50)
+    runs = []
+    for threads in (1, 2, 3):
+        wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=32, seed=4), "cpu")
+        model = build_model(speed=np.linspace(0.3, 1.5, 300), chord=np.full(300, L_BODY), regime=np.arange(300) % 6 + 1,
+                            release_position=np.tile([0.0, 0.0, 4.0], (300, 1)), database=database, seed=9, device="cpu")
+        sim = Simulator(model, fps=24, substeps=2, wind=wind, noise_amplitude=0.3, cpu_threads=threads)
+        assert len(sim._ranges) == threads
+        runs.append(trajectory(sim, 60))
+    for other in runs[1:]:
+        for a, b in zip(runs[0], other):
+            for name in ("position", "orientation", "velocity", "angular_velocity", "motion"):
+                assert np.array_equal(getattr(a, name), getattr(b, name)), name
