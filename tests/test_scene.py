@@ -404,6 +404,13 @@ def test_fluid_wind_output_problems(tmp_path):
     assert load_scene(write(tmp_path, 'wind = "off"\n' + GOOD)).wind is None
     (msg,) = problems(tmp_path, GOOD + "\n[output]\nformat = 'usdc'\npath = 'a.usda'\n")
     assert msg == f"{src}: output.path: 'a.usda' does not match output.format 'usdc'; use a .usdc or .usd file"
+    assert problems(tmp_path, GOOD + "\n[output]\nwriters = 0\nframes_per_clip = 2.5\n") == [
+        f"{src}: output.writers: 0 must be >= 1",
+        f"{src}: output.frames_per_clip: 2.5 is not an integer; an integer >= 1 is required",
+    ]
+    out = load_scene(write(tmp_path, GOOD + "\n[output]\nwriters = 6\nframes_per_clip = 3\n")).output
+    assert (out.writers, out.frames_per_clip) == (6, 3)
+    assert load_scene(write(tmp_path, GOOD)).output.writers == 1
 
 
 def test_parse_scene_directly():
