@@ -163,10 +163,11 @@ def _signals_raise():
             signal.signal(s, h)
 
 
-def estimate_memory(body_count: int) -> dict:
+def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = 8) -> dict:
     """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
     Model arrays (measured from their dtypes), on the host the population, one frame and the
-    writer's per-frame arrays."""
+    writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
+    of 53 B per body) and each writer process's arrays and unsaved samples."""
     import warp as wp
 
     from lightfall.types import MODEL_BODY_FIELDS, State
@@ -176,30 +177,38 @@ def estimate_memory(body_count: int) -> dict:
     device_per_body = state_bytes + sum(wp.types.type_size_in_bytes(t) for t in MODEL_BODY_FIELDS.values())
     # population (~16 float64 columns), one frame on the host (~17 float32), USD arrays (~30 float32)
     host_per_body = 16 * 8 + 17 * 4 + 30 * 4
-    return {"device_bytes": device_per_body * body_count, "host_bytes": host_per_body * body_count,
-            "device_bytes_per_body": device_per_body, "host_bytes_per_body": host_per_body}
+    host_fixed = 0
+    if writers > 1:
+        from lightfall.usd_writer import SAVE_EVERY_BYTES
+
+        host_per_body += 53 * writers * (frames_per_clip + 1) + writers * (30 * 4 + 48)
+        host_fixed = writers * SAVE_EVERY_BYTES
+    return {"device_bytes": device_per_body * body_count, "host_bytes": host_per_body * body_count + host_fixed,
+            "device_bytes_per_body": device_per_body, "host_bytes_per_body": host_per_body, "host_fixed_bytes": host_fixed}
 
 
-def check_memory(body_count: int, device) -> None:
+def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = 8) -> None:
     """Refuse, before allocating, a run whose bodies would not fit the device or host memory,
     with the estimate and the largest count that fits."""
-    est = estimate_memory(body_count)
+    est = estimate_memory(body_count, writers, frames_per_clip)
     limits = []
     try:
         avail_host = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
         per = est["host_bytes_per_body"] + (0 if device.is_cuda else est["device_bytes_per_body"])
-        limits.append(("host", per * body_count, avail_host, per))
+        limits.append(("host", avail_host, per, est["host_fixed_bytes"]))
     except (ValueError, OSError, AttributeError):
         pass
     if device.is_cuda:
         free_bytes = getattr(device, "free_memory", None) or device.total_memory
-        limits.append((f"device {device}", est["device_bytes"], free_bytes, est["device_bytes_per_body"]))
-    for where, need, have, per_body in limits:
+        limits.append((f"device {device}", free_bytes, est["device_bytes_per_body"], 0))
+    hint = "use --count-scale" + (", or fewer --writers / --frames-per-clip" if writers > 1 else "")
+    for where, have, per_body, fixed in limits:
+        need = per_body * body_count + fixed
         if need > 0.8 * have:
-            fits = int(0.8 * have / per_body)
+            fits = max(0, int((0.8 * have - fixed) / per_body))
             raise LightfallError(
                 f"bodies: {body_count} bodies need about {need / 2**30:.2f} GiB of {where} memory, "
-                f"{have / 2**30:.2f} GiB is free; at most about {fits} bodies fit (use --count-scale)")
+                f"{have / 2**30:.2f} GiB is free; at most about {fits} bodies fit ({hint})")
 
 
 def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True, database=None,
@@ -225,7 +234,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     writers = scene.output.writers if writers is None else writers
     frames_per_clip = scene.output.frames_per_clip if frames_per_clip is None else frames_per_clip
     t_start = time.perf_counter()
-    check_memory(scene.total_count, device)
+    check_memory(scene.total_count, device, writers, frames_per_clip)
     population = sample_population(scene)
     n = scene.total_count
     t_sim = t_copy = t_write = 0.0

@@ -184,6 +184,12 @@ def test_memory_refused_before_allocation(monkeypatch):
     with pytest.raises(LightfallError, match=r"bodies: 10000000 bodies need about .* GiB of host memory, 1.00 GiB is free; at most about \d+ bodies fit"):
         check_memory(10_000_000, wp.get_device("cpu"))
     check_memory(100_000, wp.get_device("cpu"))
+    # parallel writers hold a ring of frames: the same bodies need more host memory, and the
+    # message says what to lower
+    monkeypatch.setattr(os, "sysconf", lambda name: {"SC_AVPHYS_PAGES": 1 << 20, "SC_PAGE_SIZE": 4096}[name])
+    check_memory(1_000_000, wp.get_device("cpu"))
+    with pytest.raises(LightfallError, match=r"4.00 GiB is free; at most about \d+ bodies fit .*fewer --writers"):
+        check_memory(1_000_000, wp.get_device("cpu"), writers=12, frames_per_clip=8)
 
 
 @pytest.mark.parametrize("sig, writers", [(signal.SIGINT, 1), (signal.SIGTERM, 1), (signal.SIGINT, 2)])
