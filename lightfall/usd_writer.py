@@ -169,7 +169,7 @@ def _unit_quats(q: np.ndarray) -> np.ndarray:
 
 def instance_extent(positions: np.ndarray, orientations: np.ndarray, scales: np.ndarray,
                     proto_indices: np.ndarray, proto_lo: np.ndarray, proto_hi: np.ndarray,
-                    chunk: int = 1 << 18) -> np.ndarray | None:
+                    chunk: int = 1 << 16) -> np.ndarray | None:
     """The axis-aligned box [[min], [max]] (float64 (2, 3)) of every instance's prototype box
     (``proto_lo``/``proto_hi`` (P, 3)) under scale, rotation (xyzw unit quaternions) and
     translation, as ``UsdGeomPointInstancer.ComputeExtentAtTime`` computes it (here in float32
@@ -185,28 +185,33 @@ def instance_extent(positions: np.ndarray, orientations: np.ndarray, scales: np.
     single = len(pc) == 1
     for a in range(0, n, chunk):
         b = min(n, a + chunk)
-        q = orientations[a:b]
-        x, y, z, w = q[:, 0], q[:, 1], q[:, 2], q[:, 3]
+        x, y, z, w = np.ascontiguousarray(orientations[a:b].T)  # contiguous rows: faster arithmetic
         s = scales[a:b]
-        h = np.abs(s) * (ph[0] if single else ph[proto_indices[a:b]])
-        c = None if centred else s * (pc[0] if single else pc[proto_indices[a:b]])
+        h = np.ascontiguousarray((np.abs(s) * (ph[0] if single else ph[proto_indices[a:b]])).T)
+        c = None if centred else np.ascontiguousarray((s * (pc[0] if single else pc[proto_indices[a:b]])).T)
+        thick = bool(np.any(h[2])) or c is not None  # the third column is needed
         xx, yy, zz = x * x, y * y, z * z
         xy, xz, yz = x * y, x * z, y * z
         wx, wy, wz = w * x, w * y, w * z
         rows = (
-            (1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy)),
-            (2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx)),
-            (2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy)),
+            (1 - 2 * (yy + zz), 2 * (xy - wz), 2 * (xz + wy) if thick else None),
+            (2 * (xy + wz), 1 - 2 * (xx + zz), 2 * (yz - wx) if thick else None),
+            (2 * (xz - wy), 2 * (yz + wx), 1 - 2 * (xx + yy) if thick else None),
         )
-        p = positions[a:b]
+        p = np.ascontiguousarray(positions[a:b].T)
         for i, r in enumerate(rows):
-            half = np.abs(r[0]) * h[:, 0]
-            half += np.abs(r[1]) * h[:, 1]
-            if np.any(h[:, 2]):
-                half += np.abs(r[2]) * h[:, 2]
-            centre = p[:, i]
+            half = np.abs(r[0])
+            half *= h[0]
+            t = np.abs(r[1])
+            t *= h[1]
+            half += t
+            if thick and np.any(h[2]):
+                t = np.abs(r[2])
+                t *= h[2]
+                half += t
+            centre = p[i]
             if c is not None:
-                centre = centre + r[0] * c[:, 0] + r[1] * c[:, 1] + r[2] * c[:, 2]
+                centre = centre + r[0] * c[0] + r[1] * c[1] + r[2] * c[2]
             lo_all[i] = min(lo_all[i], float(np.min(centre - half)))
             hi_all[i] = max(hi_all[i], float(np.max(centre + half)))
     return np.stack([lo_all, hi_all])
