@@ -238,3 +238,12 @@ def test_preview_of_a_scene_and_of_its_usd(tmp_path, capsys):
     bad.write_text("not usd")
     assert main(["preview", str(bad), "-o", str(tmp_path / "x.png")]) == 2
     assert "could not be opened as USD" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("flags, message", [(["--writers", "0"], "--writers: 0 is not allowed; allowed: 1 .. 64"),
+                                            (["--writers", "2", "--frames-per-clip", "0"], "--frames-per-clip: 0 must be >= 1")])
+def test_bad_writer_flags_are_named(tmp_path, capsys, flags, message):
+    code = main(["run", str(ROOT / "scenes" / "tree.toml"), "-o", str(tmp_path / "x.usdc"), "--no-progress", *flags])
+    err = capsys.readouterr().err
+    assert code == 2 and message in err and "Traceback" not in err
+    assert list(tmp_path.iterdir()) == []

@@ -62,6 +62,10 @@ def load(args):
 def run(args) -> int:
     from lightfall.run import Interrupted, run_scene
 
+    if args.writers is not None and not 1 <= args.writers <= 64:
+        raise LightfallError(f"--writers: {args.writers} is not allowed; allowed: 1 .. 64 writer processes")
+    if args.frames_per_clip is not None and args.frames_per_clip < 1:
+        raise LightfallError(f"--frames-per-clip: {args.frames_per_clip} must be >= 1")
     scene = load(args)
     out = Path(args.output) if args.output else Path(scene.output.path)
     device = pick_device(args.device)
