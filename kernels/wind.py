@@ -246,14 +246,24 @@ def sample_wind(grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: flo
     fy = wp.floor(gy)
     tx = gx - fx
     ty = gy - fy
-    i0 = int(fx) % nx
-    j0 = int(fy) % ny
+    # after the wrap gx, gy lie in [0, n), or a rounding step outside (-1 or n as integers):
+    # conditional wraps do what an integer modulo would, more cheaply
+    i0 = int(fx)
+    j0 = int(fy)
+    if i0 >= nx:
+        i0 -= nx
+    if j0 >= ny:
+        j0 -= ny
     if i0 < 0:
         i0 += nx
     if j0 < 0:
         j0 += ny
-    i1 = (i0 + 1) % nx
-    j1 = (j0 + 1) % ny
+    i1 = i0 + 1
+    j1 = j0 + 1
+    if i1 == nx:
+        i1 = 0
+    if j1 == ny:
+        j1 = 0
     a = (1.0 - tx) * grid[i0, j0] + tx * grid[i1, j0]
     b = (1.0 - tx) * grid[i0, j1] + tx * grid[i1, j1]
     return (1.0 - ty) * a + ty * b
