@@ -282,6 +282,6 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         "loop_body_frames_per_s": n * scene.frames / frames_wall,
         "file_bytes": writer.bytes_on_disk, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
         "setup_s": wall - t_sim - t_copy - t_write, "writers": writers, "frames_per_clip": frames_per_clip,
-        "usd_write": writer.stats(),
+        "usd_write": writer.stats(), "clip_folder": str(writer.clip_dir) if writer.clip_dir is not None else None,
         "peak_host_bytes": peak_host_bytes(),
     }

@@ -40,18 +40,21 @@ already there is left untouched.
 
 Parallel writing (``writers=W > 1``). One process writing crate reaches about 2-3 million
 body-frames/s; W child processes (plain ``python -c`` children, so the caller's ``__main__``
-is never re-imported) write the per-frame samples as value clips instead. Frame k belongs to
-chunk k // frames_per_clip, written by process chunk mod W into
-``<stem>.clips/<stem>.<chunk>.usdc``; a chunk also holds the first frame of the next one, so a
-reader interpolates across the boundary exactly as in one file. Frames reach the processes as
-a ring of shared-memory slots (copied once; W x (frames_per_clip + 1) slots, so that each
-process can hold a whole chunk), announced over a pipe each; the caller blocks (and memory
+is never re-imported) write the per-frame samples as value clips instead. The i-th frame
+written belongs to chunk i // frames_per_clip, written by process chunk mod W into
+``<stem>.clips.<tag>/<stem>.<chunk>.usdc``; a chunk also holds the first frame of the next one,
+so a reader interpolates across the boundary exactly as in one file. Frames reach the processes
+through a ring of shared-memory slots (copied once; W x (frames_per_clip + 1) slots, so that
+each process can hold a whole chunk), announced over a pipe each; the caller blocks (and memory
 stays bounded) only when every slot is taken. ``close()`` waits for them, writes
-``manifest.usda`` (the sampled attributes, so readers need not open every clip to find them),
-authors the clip set on ``/World`` (``assetPaths``, ``primPath``, ``active``, identity
-``times``, ``manifestAssetPath``) and moves the folder and then the file into place; any failure
-(a bad frame, an exception, a process that dies) stops the processes and removes both
-temporaries, leaving an earlier output and its clip folder as they were.
+``manifest.usda`` (the sampled attributes, so readers need not open every clip to find them)
+and authors the clip set on ``/World``: ``assetPaths``, ``primPath``, ``active`` (each chunk
+from its first frame), ``times`` (identity over the frames written), ``manifestAssetPath``.
+Every write has a clip folder of its own (``<tag>`` random), named only by its file, so the
+output still changes in one step, the rename of the file; the folder of the output it replaced
+is removed after. Any failure (a bad frame, an exception, a process that dies) or a writer
+garbage-collected unclosed stops the processes and removes both temporaries, leaving an earlier
+output and its clip folder as they were.
 """
 
 from __future__ import annotations
@@ -120,6 +123,35 @@ def _output_format(path: Path, fmt: str | None) -> str:
         raise LightfallError(f"format: {fmt!r} does not match the output file {str(path)!r}; "
                              f"use a .{fmt} or .usd file name")
     return fmt
+
+
+def _cleanup(stop_first: list, path: str, folder: str | None) -> None:
+    """A writer's finalizer: stop its clip writer processes, then remove its temporaries."""
+    for stop in stop_first:
+        stop()
+    _remove(path, folder)
+
+
+def _previous_clip_dir(path: Path) -> Path | None:
+    """The clip folder that the lightfall output now at ``path`` reads (to remove once it is
+    replaced), or None: not ours, not USD, or no clips."""
+    if not path.is_file():
+        return None
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path), metadataOnly=False)
+        prim = layer.GetPrimAtPath("/World") if layer else None
+        clips = prim.GetInfo("clips") if prim and prim.HasInfo("clips") else None
+        assets = list(clips["default"]["assetPaths"]) if clips else []
+    except Exception:  # noqa: BLE001 - whatever is there, it is not a folder of ours to remove
+        return None
+    if not assets:
+        return None
+    parts = Path(assets[0].path).parts  # "./<stem>.clips.<tag>/<stem>.0000.usdc"
+    parts = [q for q in parts if q != "."]
+    if len(parts) != 2 or not parts[0].startswith(f"{path.stem}.clips."):
+        return None
+    folder = path.parent / parts[0]
+    return folder if folder.is_dir() else None
 
 
 def _remove(path: str, folder: str | None = None) -> None:
@@ -456,9 +488,13 @@ class InstancerWriter:
         tmp = parent / f".{self.path.name}.{tag}.tmp{self.path.suffix}"
         self.temp_path = tmp
         #: the clip folder (``writers > 1``): where it goes, and where it is written until close
-        self.clip_dir = parent / f"{self.path.stem}.clips" if self.writers > 1 else None
-        self.temp_clip_dir = parent / f".{self.path.stem}.clips.{tag}.tmp" if self.writers > 1 else None
-        self._finalizer = weakref.finalize(self, _remove, str(tmp), self.temp_clip_dir and str(self.temp_clip_dir))
+        # a clip folder of its own per write (the file names it), so that the output changes
+        # with one atomic rename of the file: an earlier output keeps reading its own clips
+        self.clip_dir = parent / f"{self.path.stem}.clips.{secrets.token_hex(4)}" if self.writers > 1 else None
+        self.temp_clip_dir = parent / f".{self.clip_dir.name}.tmp" if self.writers > 1 else None
+        self._workers_stop: list = []  # the clip writers' own finalizer, run first
+        self._finalizer = weakref.finalize(self, _cleanup, self._workers_stop, str(tmp),
+                                           self.temp_clip_dir and str(self.temp_clip_dir))
         try:
             self._layer = Sdf.Layer.CreateNew(str(tmp), {"format": self.format})
             if self._layer is None:
@@ -470,6 +506,7 @@ class InstancerWriter:
                                            self.up_axis, self.meters_per_unit, self.fps, self.time_sample_constants,
                                            self.save_every_bytes, self.frames_per_clip, self.start_frame,
                                            self.end_frame)
+                self._workers_stop.append(self._clips.finalizer)
             else:
                 self._samples = _SampleLayer(self._layer, self._instancers, self.up_axis, self.meters_per_unit,
                                              self.time_sample_constants, self.save_every_bytes, str(tmp))
@@ -716,16 +753,17 @@ class InstancerWriter:
     # ------------------------------------------------------------------------------------------
     # ending
 
-    def _author_clips(self, chunks: list[int]) -> None:
-        """The clip set on /World: one clip per written chunk, identity time mapping. Authored
-        as layer metadata (no stage: the clip folder is not at its final place yet)."""
+    def _author_clips(self, chunks: list[tuple[int, float]], first: float, last: float) -> None:
+        """The clip set on /World: one clip per chunk (index, time of its first frame), active
+        from that frame on, identity time mapping over the frames written. Authored as layer
+        metadata (no stage: the clip folder is not at its final place yet)."""
         folder = f"./{self.clip_dir.name}"
         clip_set = {
             "assetPaths": Sdf.AssetPathArray([Sdf.AssetPath(f"{folder}/{_clip_name(self.path.stem, c)}")
-                                              for c in chunks]),
+                                              for c, _ in chunks]),
             "primPath": "/World",
-            "active": Vt.Vec2dArray([(self.start_frame + c * self.frames_per_clip, i) for i, c in enumerate(chunks)]),
-            "times": Vt.Vec2dArray([(self.start_frame, self.start_frame), (self.end_frame, self.end_frame)]),
+            "active": Vt.Vec2dArray([(t, i) for i, (_, t) in enumerate(chunks)]),
+            "times": Vt.Vec2dArray([(first, first)] if last == first else [(first, first), (last, last)]),
             "manifestAssetPath": Sdf.AssetPath(f"{folder}/{MANIFEST_NAME}"),
         }
         self._layer.GetPrimAtPath("/World").SetInfo("clips", {"default": clip_set})
@@ -735,10 +773,10 @@ class InstancerWriter:
         the output path (an existing file there is untouched) and the error is re-raised."""
         if self._closed:
             return self.path
-        old_dir = None
+        moved = False
         try:
             if self._clips is not None:
-                chunks = self._clips.finish()
+                chunks, first, last = self._clips.finish()
                 self._clip_stats = self._clips.stats()
                 self._clips = None
                 manifest = Sdf.Layer.CreateNew(str(self.temp_clip_dir / MANIFEST_NAME))
@@ -747,25 +785,23 @@ class InstancerWriter:
                     raise LightfallError(f"output: could not write {str(self.temp_clip_dir / MANIFEST_NAME)!r}")
                 del manifest
                 if chunks:
-                    self._author_clips(chunks)
+                    self._author_clips(chunks, first, last)
             self._save()
             self._layer = None  # release the layer (and the crate file) before the rename
             if self._samples is not None:
                 self._samples.layer = None
+            previous = _previous_clip_dir(self.path)
             if self.temp_clip_dir is not None:
-                if self.clip_dir.exists():
-                    old_dir = self.clip_dir.with_name(f".{self.clip_dir.name}.{secrets.token_hex(4)}.old")
-                    os.replace(self.clip_dir, old_dir)
-                os.replace(self.temp_clip_dir, self.clip_dir)
-            os.replace(self.temp_path, self.path)
+                os.replace(self.temp_clip_dir, self.clip_dir)  # a new name nothing reads yet
+                moved = True
+            os.replace(self.temp_path, self.path)  # the one step that changes the output
         except BaseException:
-            if old_dir is not None:  # put the earlier clip folder back
+            if moved:
                 shutil.rmtree(self.clip_dir, ignore_errors=True)
-                os.replace(old_dir, self.clip_dir)
             self.abort()
             raise
-        if old_dir is not None:
-            shutil.rmtree(old_dir, ignore_errors=True)
+        if previous is not None and previous != self.clip_dir:
+            shutil.rmtree(previous, ignore_errors=True)  # the replaced output's clips
         self._closed = True
         self._finalizer.detach()
         return self.path
@@ -780,8 +816,7 @@ class InstancerWriter:
         if self._samples is not None:
             self._samples.layer = None
         self._closed = True
-        _remove(str(self.temp_path), self.temp_clip_dir and str(self.temp_clip_dir))
-        self._finalizer.detach()
+        self._finalizer()  # stops any clip writers, removes the temporaries
 
     def __enter__(self) -> "InstancerWriter":
         return self
@@ -866,39 +901,48 @@ class _ClipWriters:
         self._layout, self._slot_bytes = _frame_layout(self.count)
         self.slots = count * (frames_per_clip + 1)
         self._procs, self._data, self._results, self._started = [], [], [], []
-        self._chunks: list[int] = []  # chunks begun, in order
-        self._open: dict[int, int] = {}  # chunk -> worker, for chunks not ended yet
+        self._chunks: list[tuple[int, float]] = []  # (chunk, time of its first frame), in order
+        self._open: tuple[int, int] | None = None  # (chunk, worker) of the chunk being filled
+        self._written = 0
+        self._first: float | None = None
+        self._last: float | None = None
         self._done: dict[int, dict] = {}
         self._refs = [0] * self.slots
         self._free = deque(range(self.slots))
         self._wait_s = self._copy_s = 0.0
-        self._ring_fd = _shared_buffer(self.slots * self._slot_bytes, folder)
-        # touch every page now (set-up), not at a slot's first frame
-        flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
-        self._mmap = mmap.mmap(self._ring_fd, self.slots * self._slot_bytes, flags=flags)
-        self._ring = np.frombuffer(self._mmap, dtype=np.uint8).reshape(self.slots, self._slot_bytes)
         self._init = {"instancers": instancers, "up_axis": up_axis, "meters_per_unit": meters_per_unit,
                       "fps": fps, "constants": constants, "save_every_bytes": save_every_bytes,
                       "count": self.count, "slots": self.slots, "slot_bytes": self._slot_bytes}
-        # Plain child processes (not multiprocessing's spawn, which re-imports the caller's
-        # __main__ in every child) running _clip_worker over two pipes and the shared ring.
-        package_root = str(Path(__file__).resolve().parent.parent)
-        code = ("import sys; sys.path.insert(0, sys.argv[1]); from lightfall.usd_writer import _clip_worker_main; "
-                "_clip_worker_main(*map(int, sys.argv[2:5]))")
+        self._fds: list[int] = []  # raw descriptors this side owns (the ring)
+        self._mmap = None
+        self._ring = None
+        # runs once: at terminate(), or when this object is garbage-collected unclosed
+        self.finalizer = weakref.finalize(self, _stop_writers, self._procs, self._data, self._results, self._fds)
         try:
+            ring_fd = _shared_buffer(self.slots * self._slot_bytes, folder)
+            self._fds.append(ring_fd)
+            # touch every page now (set-up), not at a slot's first frame
+            flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+            self._mmap = mmap.mmap(ring_fd, self.slots * self._slot_bytes, flags=flags)
+            self._ring = np.frombuffer(self._mmap, dtype=np.uint8).reshape(self.slots, self._slot_bytes)
+            # Plain child processes (not multiprocessing's spawn, which re-imports the caller's
+            # __main__ in every child) running _clip_worker over two pipes and the shared ring.
+            package_root = str(Path(__file__).resolve().parent.parent)
+            code = ("import sys; sys.path.insert(0, sys.argv[1]); from lightfall.usd_writer import _clip_worker_main; "
+                    "_clip_worker_main(*map(int, sys.argv[2:5]))")
             for w in range(count):
                 data_r, data_w = os.pipe()
                 res_r, res_w = os.pipe()
+                self._data.append(Connection(data_w, readable=False))
+                self._results.append(Connection(res_r, writable=False))
                 try:
                     proc = subprocess.Popen(
-                        [sys.executable, "-c", code, package_root, str(data_r), str(res_w), str(self._ring_fd)],
-                        pass_fds=(data_r, res_w, self._ring_fd), stdin=subprocess.DEVNULL)
+                        [sys.executable, "-c", code, package_root, str(data_r), str(res_w), str(ring_fd)],
+                        pass_fds=(data_r, res_w, ring_fd), stdin=subprocess.DEVNULL)
                 finally:
                     os.close(data_r)
                     os.close(res_w)
                 self._procs.append(proc)
-                self._data.append(Connection(data_w, readable=False))
-                self._results.append(Connection(res_r, writable=False))
                 self._started.append(False)
         except BaseException:
             self.terminate()
@@ -958,37 +1002,43 @@ class _ClipWriters:
     # -- frames ---------------------------------------------------------------------------------
 
     def write(self, t: float, pos, q, vel, ang, rel) -> None:
-        k = int(math.floor(t - self.start_frame))
-        chunk = k // self.frames_per_clip
+        """Frame number i (0-based, in the order written) opens chunk i // frames_per_clip when
+        i is a multiple of it, and is then also the previous chunk's last frame (the overlap)."""
         slot = self._acquire()
         t0 = time.perf_counter()
         for view, arr in zip(_slot_arrays(self._ring, slot, self._layout), (pos, q, vel, ang, rel)):
             np.copyto(view, arr)
         self._copy_s += time.perf_counter() - t0
-        targets = []
-        for c in sorted(self._open):
-            if c < chunk:
-                if c == chunk - 1 and k % self.frames_per_clip == 0:  # the overlap frame
-                    targets.append(self._open[c])
-                    self._refs[slot] += 1
-                    self._send(self._open[c], ("frame", t, slot))
-                self._send(self._open.pop(c), ("end", c))
-        last_overlap = t >= self.end_frame and k % self.frames_per_clip == 0 and chunk - 1 in self._chunks
-        if not last_overlap:  # (the last frame, already the previous clip's overlap, needs no clip)
-            if chunk not in self._open:
+        opens = self._written % self.frames_per_clip == 0
+        if opens and self._open is not None:
+            c, w = self._open
+            self._refs[slot] += 1
+            self._send(w, ("frame", t, slot))  # the overlap frame
+            self._send(w, ("end", c))
+            self._open = None
+            if t >= self.end_frame:  # the last frame: the previous clip, which holds it, stays active
+                opens = False
+        if opens or self._open is not None:
+            if opens:
+                chunk = self._written // self.frames_per_clip
                 w = chunk % len(self._procs)
                 self._send(w, ("begin", chunk, str(self.folder / _clip_name(self.stem, chunk))))
-                self._open[chunk] = w
-                self._chunks.append(chunk)
+                self._open = (chunk, w)
+                self._chunks.append((chunk, t))
             self._refs[slot] += 1
-            self._send(self._open[chunk], ("frame", t, slot))
+            self._send(self._open[1], ("frame", t, slot))
         if self._refs[slot] == 0:
             self._free.append(slot)
+        self._written += 1
+        self._first = t if self._first is None else self._first
+        self._last = t
 
-    def finish(self) -> list[int]:
-        """End every chunk, wait for every worker; returns the chunks written, in order."""
-        for c in sorted(self._open):
-            self._send(self._open.pop(c), ("end", c))
+    def finish(self) -> tuple[list[tuple[int, float]], float | None, float | None]:
+        """End the open chunk, wait for every worker; returns the chunks written (index, time of
+        the first frame), in order, and the first and last frame times."""
+        if self._open is not None:
+            self._send(self._open[1], ("end", self._open[0]))
+            self._open = None
         t0 = time.perf_counter()
         for w in range(len(self._procs)):
             if self._started[w]:
@@ -1000,11 +1050,11 @@ class _ClipWriters:
                 self._data[w].close()  # an idle worker sees EOF and leaves
             proc.wait()
         self._wait_s += time.perf_counter() - t0
-        missing = [c for c in self._chunks if c not in self._done]
+        missing = [c for c, _ in self._chunks if c not in self._done]
         if missing:
             raise WriterProcessError(f"output: clip chunks {missing} were not written")
-        self._release()
-        return list(self._chunks)
+        self.terminate()
+        return list(self._chunks), self._first, self._last
 
     def stats(self) -> dict:
         out = {"writers": len(self._procs), "clips": len(self._chunks), "ring_slots": self.slots,
@@ -1013,31 +1063,40 @@ class _ClipWriters:
             out[key] = sum(d.get(key, 0) for d in self._done.values())
         return out
 
-    def _release(self) -> None:
-        for conn in self._data + self._results:
-            try:
-                conn.close()
-            except OSError:
-                pass
-        if self._ring is not None:
-            self._ring = None
+    def terminate(self) -> None:
+        """Stop every worker (if still running) and release the pipes and the ring."""
+        self._ring = None
+        if self._mmap is not None:
             try:
                 self._mmap.close()
             except BufferError:  # a view still alive: the mapping goes with it
                 pass
-            os.close(self._ring_fd)
+            self._mmap = None
+        self.finalizer()
 
-    def terminate(self) -> None:
-        for proc in self._procs:
-            if proc.poll() is None:
-                proc.terminate()
-        for proc in self._procs:
-            try:
-                proc.wait(5)
-            except subprocess.TimeoutExpired:
-                proc.kill()
-                proc.wait()
-        self._release()
+
+def _stop_writers(procs: list, data: list, results: list, fds: list) -> None:
+    """Stop clip writer processes and close what the parent holds of them (runs once)."""
+    for proc in procs:
+        if proc.poll() is None:
+            proc.terminate()
+    for proc in procs:
+        try:
+            proc.wait(5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.wait()
+    for conn in data + results:
+        try:
+            conn.close()
+        except OSError:
+            pass
+    for fd in fds:
+        try:
+            os.close(fd)
+        except OSError:
+            pass
+    fds.clear()
 
 
 def _clip_worker_main(data_fd: int, results_fd: int, ring_fd: int) -> None:

@@ -148,10 +148,11 @@ def test_parallel_writers_give_the_same_animation(tmp_path, capsys):
         assert code == 0, capsys.readouterr().err
         summary = json.loads(js.read_text())
         assert summary["writers"] == writers and summary["usd_write"]["writers"] == writers
-        files = [out] + (sorted((out.parent / "confetti.clips").iterdir()) if writers > 1 else [])
+        files = [out] + (sorted(Path(summary["clip_folder"]).iterdir()) if writers > 1 else [])
         assert summary["file_bytes"] == sum(p.stat().st_size for p in files)
         outs.append(Usd.Stage.Open(str(out)))
-    assert sorted(p.name for p in (tmp_path / "w2" / "confetti.clips").iterdir()) == [
+    (folder,) = (tmp_path / "w2").glob("confetti.clips.*")
+    assert sorted(p.name for p in folder.iterdir()) == [
         "confetti.0000.usdc", "confetti.0001.usdc", "confetti.0002.usdc", "manifest.usda"]
     for prim in outs[0].GetPrimAtPath("/World").GetChildren():
         other = outs[1].GetPrimAtPath(prim.GetPath())

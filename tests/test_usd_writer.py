@@ -400,7 +400,9 @@ def test_clips_compose_to_the_single_file(tmp_path, constants):
         outs[writers] = out
         if writers > 1:
             assert w.stats()["writers"] == 3 and w.stats()["clips"] == 3
-    clips = sorted(p.name for p in (tmp_path / "w3.clips").iterdir())
+    (folder,) = tmp_path.glob("w3.clips.*")
+    assert folder == w.clip_dir
+    clips = sorted(p.name for p in folder.iterdir())
     assert clips == ["manifest.usda", "w3.0000.usdc", "w3.0001.usdc", "w3.0002.usdc"]
     assert temp_files(tmp_path) == []
     assert validation_errors(outs[3], include_warnings=True) == []
@@ -422,7 +424,7 @@ def test_clips_compose_to_the_single_file(tmp_path, constants):
     moved = tmp_path / "moved"
     moved.mkdir()
     os.replace(outs[3], moved / "w3.usdc")
-    os.replace(tmp_path / "w3.clips", moved / "w3.clips")
+    os.replace(folder, moved / folder.name)
     stage = Usd.Stage.Open(str(moved / "w3.usdc"))
     assert stage.GetPrimAtPath("/World/leaves").GetAttribute("positions").Get(13.5) == \
         one["/World/leaves.positions"][1][times.index(13.5)]
@@ -438,11 +440,12 @@ def test_clip_writers_failures_leave_the_previous_output(tmp_path):
                          frames_per_clip=2) as w:
         for k, f in enumerate(frames):
             w.write_frame(1 + k, **f)
-    before = {p.name: p.read_bytes() for p in [out, *(tmp_path / "keep.clips").iterdir()]}
+    (folder,) = tmp_path.glob("keep.clips.*")
+    before = {p.name: p.read_bytes() for p in [out, *folder.iterdir()]}
 
     def unchanged():
-        now = {p.name: p.read_bytes() for p in [out, *(tmp_path / "keep.clips").iterdir()]}
-        return now == before and temp_files(tmp_path) == []
+        now = {p.name: p.read_bytes() for p in [out, *folder.iterdir()]}
+        return now == before and temp_files(tmp_path) == [] and list(tmp_path.glob("keep.clips.*")) == [folder]
 
     with pytest.raises(ValueError, match="non-finite"):
         with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=4, writers=2,
@@ -480,3 +483,64 @@ def test_writer_options_are_checked(tmp_path):
         InstancerWriter(tmp_path / "x.usdc", emitters=specs, fps=24, start_frame=1, end_frame=2, writers=2,
                         frames_per_clip=0)
     assert temp_files(tmp_path) == [] and not (tmp_path / "x.usdc").exists()
+
+
+@pytest.mark.parametrize("times", [[0, 1, 6, 7], [0, 1, 2, 3.5, 4.5, 5], [5, 6, 7], [0, 1, 2, 3, 4, 5], [8]])
+def test_clips_match_one_file_for_any_frame_times(tmp_path, times):
+    """Frames at any increasing times (gaps, fractions, not starting at start_frame or not
+    reaching end_frame) read back as from one file: the same samples, the same values at
+    every quarter frame."""
+    specs = make_specs(tmp_path)
+    frames = synthetic_frames(9, len(times))
+    stages = []
+    for writers in (1, 3):
+        out = tmp_path / f"t{writers}.usdc"
+        with InstancerWriter(out, emitters=specs, fps=24, start_frame=0, end_frame=8, writers=writers,
+                             frames_per_clip=2) as w:
+            for t, f in zip(times, frames):
+                w.write_frame(t, **f)
+        stages.append(Usd.Stage.Open(str(out)))
+    quarter = [q / 4 for q in range(-2, 36)]
+    one, many = (_all_values(st, quarter) for st in stages)
+    for name in one:
+        assert one[name] == many[name], name
+    assert one["/World/leaves.positions"][0] == times
+
+
+def _our_fds() -> list[str]:
+    return [os.readlink(f"/proc/self/fd/{fd}") for fd in os.listdir("/proc/self/fd")
+            if os.path.exists(f"/proc/self/fd/{fd}")]
+
+
+@pytest.mark.skipif(not Path("/proc/self/fd").exists(), reason="needs /proc")
+def test_clip_folders_are_replaced_with_the_file_and_nothing_leaks(tmp_path):
+    """Each parallel write has a clip folder of its own; the output changes with one rename of
+    the file, and the folder of the output it replaced goes (also when a one-file write
+    replaces it). An unclosed writer that is garbage-collected stops its processes, closes its
+    shared memory and leaves nothing behind."""
+    specs = make_specs(tmp_path)
+    frames = synthetic_frames(9, 3)
+    out = tmp_path / "o.usdc"
+    folders = []
+    for writers in (2, 2, 1):
+        with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=3, writers=writers,
+                             frames_per_clip=1) as w:
+            for k, f in enumerate(frames):
+                w.write_frame(1 + k, **f)
+        folders.append(w.clip_dir)
+        left = sorted(p.name for p in tmp_path.iterdir() if p.name != "assets")
+        assert left == (["o.usdc"] if writers == 1 else sorted(["o.usdc", w.clip_dir.name])), left
+        assert Usd.Stage.Open(str(out)).GetPrimAtPath("/World/leaves").GetAttribute("positions").GetTimeSamples() == [
+            1, 2, 3]
+    assert folders[0] != folders[1]
+    fds_before = _our_fds()
+    w = InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=3, writers=2, frames_per_clip=1)
+    w.write_frame(1, **frames[0])
+    w.write_frame(2, **frames[1])
+    procs = list(w._clips._procs)
+    assert any("lightfall-frames" in f for f in _our_fds())
+    del w
+    gc.collect()
+    assert all(p.poll() is not None for p in procs)
+    assert not any("lightfall-frames" in f for f in _our_fds()) and len(_our_fds()) <= len(fds_before)
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name != "assets") == ["o.usdc"]

@@ -87,7 +87,7 @@ def run(args) -> int:
               f"save {w['save_s']:.2f} s (summed over them); here: copy to shared memory {w['copy_s']:.2f} s, "
               f"waiting for a free slot or the end {w['wait_s']:.2f} s")
     print(f"  frame loop {summary['loop_frames_per_s']:.3g} frames/s ({summary['loop_body_frames_per_s']:.3g} body-frames/s)")
-    print(f"  wrote {out}" + (f" + {out.stem}.clips/" if summary["writers"] > 1 else "")
+    print(f"  wrote {out}" + (f" + {Path(summary['clip_folder']).name}/" if summary["clip_folder"] else "")
           + f" ({summary['file_bytes'] / 2**20:.2f} MiB)")
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=1))
