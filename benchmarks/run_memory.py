@@ -43,6 +43,7 @@ def run(device="cpu", scene: str = "confetti_burst", frame_counts=(50, 200), cou
                 out.append({"name": f"run_end_to_end.{tag}", "metric": "body_frames_per_s", "value": bf,
                             "min": bf, "median": bf, "max": bf, "writers": w, "frames_per_s": s["frames_per_s"],
                             "loop_frames_per_s": s["loop_frames_per_s"], "note": note})
-                shutil.rmtree(Path(tmp) / f"out{w}.clips", ignore_errors=True)
+                for folder in Path(tmp).glob(f"out{w}.clips.*"):
+                    shutil.rmtree(folder, ignore_errors=True)
                 (Path(tmp) / f"out{w}.usdc").unlink(missing_ok=True)
     return out
