@@ -316,7 +316,7 @@ class OutputConfig:
     #: Output file (relative paths are relative to the current directory).
     path: Path = Path("out.usdc")
     #: USD writer processes: 1 writes one file; W > 1 writes the frames as value clips in
-    #: parallel into ``<stem>.clips/`` beside the output (see :mod:`lightfall.usd_writer`).
+    #: parallel into ``<stem>.clips.<tag>/`` beside the output (see :mod:`lightfall.usd_writer`).
     writers: int = 1
     #: Frames per value clip when ``writers > 1``.
     frames_per_clip: int = 8

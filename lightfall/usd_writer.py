@@ -434,7 +434,7 @@ class InstancerWriter:
     ``writers=1`` writes one file. ``writers=W > 1`` writes the per-frame samples as value clips:
     chunks of ``frames_per_clip`` frames (each with the first frame of the next chunk too, so
     that values interpolate across the chunk boundary), written in parallel by W worker
-    processes into ``<stem>.clips/`` beside the output; the output file holds the scene, the
+    processes into ``<stem>.clips.<tag>/`` beside the output; the output file holds the scene, the
     constant attributes and the clip set on ``/World`` (with a manifest), and USD composes the
     samples back: a reader sees the same values at every time as from one file."""
 
@@ -478,7 +478,6 @@ class InstancerWriter:
         self._closed = False
         self._layer = None
         self._main_saves = 0
-        self._clip_stats: dict | None = None
         self._samples: _SampleLayer | None = None
         self._clips: _ClipWriters | None = None
 
@@ -504,8 +503,7 @@ class InstancerWriter:
                 self.temp_clip_dir.mkdir()
                 self._clips = _ClipWriters(self.writers, self.temp_clip_dir, self.path.stem, self._instancers,
                                            self.up_axis, self.meters_per_unit, self.fps, self.time_sample_constants,
-                                           self.save_every_bytes, self.frames_per_clip, self.start_frame,
-                                           self.end_frame)
+                                           self.save_every_bytes, self.frames_per_clip, self.end_frame)
                 self._workers_stop.append(self._clips.finalizer)
             else:
                 self._samples = _SampleLayer(self._layer, self._instancers, self.up_axis, self.meters_per_unit,
@@ -732,8 +730,6 @@ class InstancerWriter:
         them (sending frames, back-pressure and the end)."""
         if self._clips is not None:
             return self._clips.stats()
-        if self._clip_stats is not None:
-            return dict(self._clip_stats)
         return {"writers": 1, **self._samples.stats()} if self._samples is not None else {"writers": 1}
 
     @property
@@ -777,8 +773,6 @@ class InstancerWriter:
         try:
             if self._clips is not None:
                 chunks, first, last = self._clips.finish()
-                self._clip_stats = self._clips.stats()
-                self._clips = None
                 manifest = Sdf.Layer.CreateNew(str(self.temp_clip_dir / MANIFEST_NAME))
                 _declare_sampled(manifest, self._instancers, self.time_sample_constants)
                 if not manifest.Save():
@@ -810,8 +804,7 @@ class InstancerWriter:
         """Discard everything written: worker processes stopped, the temporary file (and clip
         folder) removed, the output path untouched."""
         if self._clips is not None:
-            self._clips.terminate()
-            self._clips = None
+            self._clips.terminate()  # (once: a no-op after close)
         self._layer = None
         if self._samples is not None:
             self._samples.layer = None
@@ -884,8 +877,7 @@ class _ClipWriters:
     memory bounded: the ring is slots x 53 B per body)."""
 
     def __init__(self, count: int, folder: Path, stem: str, instancers, up_axis: str, meters_per_unit: float,
-                 fps: float, constants: bool, save_every_bytes: int, frames_per_clip: int, start_frame: int,
-                 end_frame: int):
+                 fps: float, constants: bool, save_every_bytes: int, frames_per_clip: int, end_frame: int):
         import mmap
         from collections import deque
         from multiprocessing.connection import Connection
@@ -895,7 +887,6 @@ class _ClipWriters:
         self.folder = folder
         self.stem = stem
         self.frames_per_clip = frames_per_clip
-        self.start_frame = start_frame
         self.end_frame = end_frame
         self.count = sum(len(r.ids) for r in instancers)
         self._layout, self._slot_bytes = _frame_layout(self.count)

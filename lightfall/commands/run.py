@@ -22,7 +22,7 @@ def register(sub) -> None:
     p.add_argument("--count-scale", type=positive_float, default=1.0, help="multiply every emitter's count")
     p.add_argument("--format", choices=("usdc", "usda"), help="USD encoding (default: from the file name or scene)")
     p.add_argument("--writers", type=int, help="USD writer processes: 1 = one file (default: the scene's); "
-                   "W > 1 writes value clips in parallel into <stem>.clips/ beside the output")
+                   "W > 1 writes value clips in parallel into <stem>.clips.<tag>/ beside the output")
     p.add_argument("--frames-per-clip", type=int, help="frames per value clip with --writers > 1 (default 8)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
