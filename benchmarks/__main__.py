@@ -16,6 +16,7 @@ import platform
 import re
 import subprocess
 import sys
+import time
 import tomllib
 from pathlib import Path
 
@@ -81,6 +82,13 @@ def markdown(meta: dict, results: list[dict]) -> str:
     return "\n".join(lines) + "\n"
 
 
+def _write(out: Path, stem: str, meta: dict, results: list[dict]) -> None:
+    rows = [dict(r) for r in results]
+    add_derived(rows)
+    (out / f"{stem}.json").write_text(json.dumps({"meta": meta, "results": rows}, indent=1))
+    (out / f"{stem}.md").write_text(markdown(meta, rows))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks", description=__doc__.splitlines()[0])
     ap.add_argument("--device", default=None, help="Warp device (default: cuda:0 when there is one, else cpu)")
@@ -96,9 +104,14 @@ def main(argv=None) -> int:
     device = wp.get_device(args.device or ("cuda:0" if wp.is_cuda_available() else "cpu"))
     cases = tomllib.loads((HERE / "cases.toml").read_text())["case"]
     results: list[dict] = []
-    for case in cases:
-        if args.filter and not re.search(args.filter, case["name"]):
-            continue
+    meta = {"device": str(device), "device_name": device.name if device.is_cuda else cpu_name(),
+            "git": git_revision(), "date": datetime.datetime.now().isoformat(timespec="seconds"), "versions": versions(),
+            "argv": sys.argv[1:]}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = "gpu" if device.is_cuda else "cpu"
+    selected = [c for c in cases if not args.filter or re.search(args.filter, c["name"])]
+    for case in selected:
         kw = dict(case.get("args", {}))
         kw.update(case.get("args_gpu" if device.is_cuda else "args_cpu", {}))
         if args.repeat:
@@ -108,6 +121,7 @@ def main(argv=None) -> int:
         module = importlib.import_module(f"benchmarks.{case['module']}")
         if not case.get("host_only"):
             kw["device"] = device
+        t0 = time.perf_counter()
         try:
             rows = module.run(**kw)
         except Exception as e:  # a failed case is reported, the others still run
@@ -115,16 +129,11 @@ def main(argv=None) -> int:
             continue
         for r in rows:
             print(f"{r['name']}.{r['metric']} {r['value']:.4g}", flush=True)
+        print(f"{case['name']}.case_wall_s {time.perf_counter() - t0:.1f}", file=sys.stderr, flush=True)
         results.extend(rows)
-    add_derived(results)
-    meta = {"device": str(device), "device_name": device.name if device.is_cuda else cpu_name(),
-            "git": git_revision(), "date": datetime.datetime.now().isoformat(timespec="seconds"), "versions": versions(),
-            "argv": sys.argv[1:]}
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
-    stem = "gpu" if device.is_cuda else "cpu"
-    (out / f"{stem}.json").write_text(json.dumps({"meta": meta, "results": results}, indent=1))
-    (out / f"{stem}.md").write_text(markdown(meta, results))
+        # the results so far, rewritten after every case: a run cut short still leaves its figures
+        _write(out, stem, dict(meta, complete=False), results)
+    _write(out, stem, dict(meta, complete=True), results)
     print(f"results: {out / (stem + '.json')}, {out / (stem + '.md')}")
     return 0
 
