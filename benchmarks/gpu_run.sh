@@ -9,7 +9,9 @@ export LIGHTFALL_CACHE="$PWD/.gpu/dbcache"
 work=/tmp/lightfall-work && rm -rf "$work" && mkdir -p "$work"
 cp -r benchmarks tests scenes pyproject.toml "$work/" && cd "$work"
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; nproc; grep -m1 'model name' /proc/cpuinfo;
-  df -h /tmp; free -g; } > "$OUT/gpu.txt" 2>&1
+  df -h /tmp; free -g; echo "disk write /tmp (2 GiB, fdatasync):";
+  dd if=/dev/zero of=/tmp/lightfall-dd bs=1M count=2048 conv=fdatasync 2>&1 | tail -1; rm -f /tmp/lightfall-dd
+} > "$OUT/gpu.txt" 2>&1
 timeout "${T_BENCH:-200}" python3 -m benchmarks --device cuda:0 --repeat 2 \
   --filter "${BENCH_FILTER:-bandwidth|^advance|wind_update|rk4|^memory$|numpy|scalar}" \
   --out "$OUT" > "$OUT/bench_stdout.txt" 2>&1
