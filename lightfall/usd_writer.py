@@ -201,13 +201,14 @@ def _unit_quats(q: np.ndarray) -> np.ndarray:
 
 def instance_extent(positions: np.ndarray, orientations: np.ndarray, scales: np.ndarray,
                     proto_indices: np.ndarray, proto_lo: np.ndarray, proto_hi: np.ndarray,
-                    chunk: int = 1 << 16) -> np.ndarray | None:
+                    visible: np.ndarray | None = None, chunk: int = 1 << 16) -> np.ndarray | None:
     """The axis-aligned box [[min], [max]] (float64 (2, 3)) of every instance's prototype box
     (``proto_lo``/``proto_hi`` (P, 3)) under scale, rotation (xyzw unit quaternions) and
     translation, as ``UsdGeomPointInstancer.ComputeExtentAtTime`` computes it (here in float32
-    arithmetic: equal to it within float32 rounding); None if there are no instances."""
+    arithmetic: equal to it within float32 rounding); only the instances where ``visible``
+    (bool (N,), all if None) is true count, and None if there are none."""
     n = len(positions)
-    if n == 0:
+    if n == 0 or (visible is not None and not visible.any()):
         return None
     lo_all = np.full(3, np.inf)
     hi_all = np.full(3, -np.inf)
@@ -217,6 +218,11 @@ def instance_extent(positions: np.ndarray, orientations: np.ndarray, scales: np.
     single = len(pc) == 1
     for a in range(0, n, chunk):
         b = min(n, a + chunk)
+        m = None if visible is None else visible[a:b]
+        if m is not None and not m.any():
+            continue
+        # hidden instances get a box of half-size -inf: it widens neither min nor max
+        pad = None if m is None or m.all() else np.where(m, np.float32(0), np.float32(-np.inf))
         x, y, z, w = np.ascontiguousarray(orientations[a:b].T)  # contiguous rows: faster arithmetic
         s = scales[a:b]
         h = np.ascontiguousarray((np.abs(s) * (ph[0] if single else ph[proto_indices[a:b]])).T)
@@ -244,6 +250,8 @@ def instance_extent(positions: np.ndarray, orientations: np.ndarray, scales: np.
             centre = p[i]
             if c is not None:
                 centre = centre + r[0] * c[0] + r[1] * c[1] + r[2] * c[2]
+            if pad is not None:
+                half += pad
             lo_all[i] = min(lo_all[i], float(np.min(centre - half)))
             hi_all[i] = max(hi_all[i], float(np.max(centre + half)))
     return np.stack([lo_all, hi_all])
@@ -326,11 +334,9 @@ def _frame_samples(instancers: Sequence[_Instancer], up_axis: str, meters_per_un
     for r in instancers:
         a, b = r.start, r.stop
         vis = released[a:b]
-        if vis.all() or not vis.any():  # all visible, or none yet: every instance
-            ext = instance_extent(pos32[a:b], qf[a:b], r.scales, r.proto_indices, r.proto_lo, r.proto_hi)
-        else:
-            ext = instance_extent(pos32[a:b][vis], qf[a:b][vis], r.scales[vis], r.proto_indices[vis],
-                                  r.proto_lo, r.proto_hi)
+        # the visible instances' box; with none visible yet, the box of all of them
+        ext = instance_extent(pos32[a:b], qf[a:b], r.scales, r.proto_indices, r.proto_lo, r.proto_hi,
+                              None if vis.all() or not vis.any() else vis)
         values = [
             ("positions", Vt.Vec3fArray.FromNumpy(pos32[a:b])),
             ("velocities", Vt.Vec3fArray.FromNumpy(vel32[a:b])),

@@ -17,7 +17,7 @@ from lightfall.errors import LightfallError  # noqa: E402
 from lightfall.population import sample_population  # noqa: E402
 from lightfall.prototypes import AssetPrototype, builtin_prototype  # noqa: E402
 from lightfall.scene import load_scene, scaled  # noqa: E402
-from lightfall.usd_writer import EmitterSpec, InstancerWriter, validation_errors  # noqa: E402
+from lightfall.usd_writer import EmitterSpec, InstancerWriter, instance_extent, validation_errors  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
@@ -171,6 +171,36 @@ def test_written_stage(tmp_path, fmt, up, mpu):
     peb = stage.GetPrimAtPath("/World/pebbles/Prototypes/pebble")
     assert peb.HasAuthoredReferences() and stage.GetPrimAtPath("/World/pebbles/Prototypes/pebble/geo")
     assert UsdGeom.PrimvarsAPI(stage.GetPrimAtPath("/World/pebbles")).GetPrimvar("regime").Get()[3] == 3
+
+
+def test_instance_extent_counts_only_visible_instances():
+    """The box of the visible instances equals the min/max over their transformed prototype
+    corners (float64 reference), across chunks that are all visible, partly or all hidden."""
+    rng = np.random.default_rng(7)
+    n = 1000
+    pos = rng.normal(0, 3, (n, 3)).astype(np.float32)
+    q = rng.normal(size=(n, 4))
+    q = (q / np.linalg.norm(q, axis=1, keepdims=True)).astype(np.float32)
+    scales = rng.uniform(0.05, 0.5, (n, 3)).astype(np.float32)
+    pidx = rng.integers(0, 2, n).astype(np.int32)
+    lo = np.array([[-0.5, -0.5, 0.0], [-0.2, 0.1, -0.3]])  # the second one off-centre
+    hi = np.array([[0.5, 0.5, 0.0], [0.6, 0.4, 0.2]])
+    visible = rng.random(n) < 0.5
+    visible[:100] = True  # a chunk all visible
+    visible[100:200] = False  # a chunk all hidden
+    ext = instance_extent(pos, q, scales, pidx, lo, hi, visible, chunk=100)
+
+    x, y, z, w = q[visible].astype(np.float64).T
+    rot = np.stack([np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+                    np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+                    np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1)], 1)
+    corners = np.array([[i, j, k] for i in (0, 1) for j in (0, 1) for k in (0, 1)], dtype=float)
+    box = lo[pidx[visible]][:, None] + corners[None] * (hi - lo)[pidx[visible]][:, None]  # (m, 8, 3)
+    world = np.einsum("mij,mcj->mci", rot, box * scales[visible][:, None]) + pos[visible][:, None]
+    ref = np.stack([world.min(axis=(0, 1)), world.max(axis=(0, 1))])
+    assert np.allclose(ext, ref, atol=1e-5), (ext, ref)
+    assert not np.allclose(ext, instance_extent(pos, q, scales, pidx, lo, hi), atol=1e-3)  # hidden ones count not
+    assert instance_extent(pos, q, scales, pidx, lo, hi, np.zeros(n, bool)) is None
 
 
 def test_y_up_conversion_of_a_flat_body(tmp_path):
