@@ -25,6 +25,7 @@ from lightfall.bodies import GRAVITY
 from lightfall.errors import LightfallError
 from lightfall.phase import classify_many
 from lightfall.primitives import MotionParams
+from lightfall.scene import FRAMES_PER_CLIP
 
 
 @dataclass(frozen=True)
@@ -163,7 +164,7 @@ def _signals_raise():
             signal.signal(s, h)
 
 
-def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = 8) -> dict:
+def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP) -> dict:
     """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
     Model arrays (measured from their dtypes), on the host the population, one frame and the
     writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
@@ -187,7 +188,7 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = 8)
             "device_bytes_per_body": device_per_body, "host_bytes_per_body": host_per_body, "host_fixed_bytes": host_fixed}
 
 
-def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = 8) -> None:
+def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP) -> None:
     """Refuse, before allocating, a run whose bodies would not fit the device or host memory,
     with the estimate and the largest count that fits."""
     est = estimate_memory(body_count, writers, frames_per_clip)

@@ -307,6 +307,12 @@ class WindConfig:
         return kw
 
 
+#: Most USD writer processes (``[output] writers``, ``--writers``).
+MAX_WRITERS = 64
+#: Default frames per value clip when writing in parallel (``writers > 1``).
+FRAMES_PER_CLIP = 8
+
+
 @dataclass(frozen=True)
 class OutputConfig:
     """Defaults for ``lightfall run`` (the command line overrides them)."""
@@ -319,7 +325,7 @@ class OutputConfig:
     #: parallel into ``<stem>.clips.<tag>/`` beside the output (see :mod:`lightfall.usd_writer`).
     writers: int = 1
     #: Frames per value clip when ``writers > 1``.
-    frames_per_clip: int = 8
+    frames_per_clip: int = FRAMES_PER_CLIP
 
 
 @dataclass(frozen=True)
@@ -1032,8 +1038,8 @@ def _parse_output(p: _Problems, doc: dict, name):
             fmt = suffix[1:]
         elif isinstance(fmt, str) and suffix in (".usda", ".usdc") and suffix[1:] != fmt:
             path = p.add("output.path", f"{_fmt(path)} does not match output.format {fmt!r}; use a .{fmt} or .usd file")
-    writers = _integer(p, t, "writers", "output", default=1, ge=1, le=64)
-    frames_per_clip = _integer(p, t, "frames_per_clip", "output", default=8, ge=1)
+    writers = _integer(p, t, "writers", "output", default=1, ge=1, le=MAX_WRITERS)
+    frames_per_clip = _integer(p, t, "frames_per_clip", "output", default=FRAMES_PER_CLIP, ge=1)
     if BAD in (fmt, path, writers, frames_per_clip):
         return BAD
     fmt = fmt or "usdc"

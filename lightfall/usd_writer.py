@@ -76,14 +76,11 @@ from pxr import Gf, Kind, Sdf, Usd, UsdGeom, Vt
 
 from lightfall.errors import LightfallError
 from lightfall.prototypes import AssetPrototype, ProtoMesh, emitter_prototypes
+from lightfall.scene import FRAMES_PER_CLIP, MAX_WRITERS
 
 FORMATS = ("usdc", "usda")
 #: Default amount of new sample data (bytes) after which a crate layer is saved.
 SAVE_EVERY_BYTES = 256 << 20
-#: Default frames per value clip when writing in parallel (``writers > 1``).
-FRAMES_PER_CLIP = 8
-#: Most writer processes.
-MAX_WRITERS = 64
 
 _S = math.sqrt(0.5)
 

@@ -8,6 +8,7 @@ from pathlib import Path
 
 from lightfall.cli import positive_float
 from lightfall.errors import LightfallError
+from lightfall.scene import MAX_WRITERS
 
 
 def register(sub) -> None:
@@ -62,8 +63,8 @@ def load(args):
 def run(args) -> int:
     from lightfall.run import Interrupted, run_scene
 
-    if args.writers is not None and not 1 <= args.writers <= 64:
-        raise LightfallError(f"--writers: {args.writers} is not allowed; allowed: 1 .. 64 writer processes")
+    if args.writers is not None and not 1 <= args.writers <= MAX_WRITERS:
+        raise LightfallError(f"--writers: {args.writers} is not allowed; allowed: 1 .. {MAX_WRITERS} writer processes")
     if args.frames_per_clip is not None and args.frames_per_clip < 1:
         raise LightfallError(f"--frames-per-clip: {args.frames_per_clip} must be >= 1")
     scene = load(args)
