@@ -3,7 +3,9 @@
 A synthetic population of mixed regimes (k uniform in 1..6, sizes of leaves, coins and paper)
 released high enough not to land while timed. Each figure is the median over ``repeat``
 timings of ``frames`` frames after a warm-up that compiles the kernel and lets every body
-reach its steady state; ``graph`` replays each frame as one CUDA graph (GPU only).
+reach its steady state; ``graph`` replays each frame as one CUDA graph (GPU only);
+``defer_splices=False`` is the GPU baseline of one launch doing the splices inline (names
+``*_single``); ``fps`` other than 60 changes the step, and so how many bodies splice per step.
 """
 
 from __future__ import annotations
@@ -47,7 +49,8 @@ def _time_frames(sim, frames: int) -> float:
 
 
 def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int = 3, frames: int = 20,
-        substeps: int = 1, wind: bool = False, graph: bool = True, database=None, warmup_frames: int = 30) -> list[dict]:
+        substeps: int = 1, wind: bool = False, graph: bool = True, database=None, warmup_frames: int = 30,
+        defer_splices: bool | None = None, fps: float = 60.0) -> list[dict]:
     from lightfall.database import load_database
     from lightfall.simulator import Simulator
 
@@ -62,12 +65,14 @@ def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int 
             from lightfall.wind import Wind, WindSettings
 
             wind_obj = Wind(WindSettings(speed=5.0, reference_height=10.0, cells=128, seed=2), device)
-        sim = Simulator(model, fps=60.0, substeps=substeps, wind=wind_obj, noise_amplitude=0.3 if wind else 0.0,
-                        use_graph=graph and device.is_cuda)
+        sim = Simulator(model, fps=fps, substeps=substeps, wind=wind_obj, noise_amplitude=0.3 if wind else 0.0,
+                        use_graph=graph and device.is_cuda, defer_splices=defer_splices)
         _time_frames(sim, warmup_frames)
         times = [_time_frames(sim, frames) for _ in range(repeat)]
         rates = sorted(n * frames * substeps / t for t in times)
-        name = f"advance{'_wind' if wind else ''}{'_graph' if graph and device.is_cuda else ''}.{n}"
+        single = defer_splices is False and device.is_cuda  # the GPU baseline: one launch, splices inline
+        name = (f"advance{'_wind' if wind else ''}{'_graph' if graph and device.is_cuda else ''}"
+                f"{'_single' if single else ''}{'' if fps == 60.0 else f'_fps{fps:g}'}.{n}")
         results.append({"name": name, "metric": "body_steps_per_s", "value": rates[len(rates) // 2],
                         "min": rates[0], "median": rates[len(rates) // 2], "max": rates[-1],
                         "n": n, "substeps": substeps, "bytes_per_step": BYTES_PER_STEP})

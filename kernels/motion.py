@@ -537,8 +537,11 @@ def begin_bodies(
     rng_out[i] = rng
 
 
-@wp.kernel
-def advance_bodies(
+@wp.func
+def advance_body(
+    i: int,
+    defer_splices: int,
+
     # Model:
     body_speed: wp.array(dtype=float),
     body_omega: wp.array(dtype=float),
@@ -569,10 +572,13 @@ def advance_bodies(
     # State out (written when write_output != 0):
     velocity_out: wp.array(dtype=wp.vec3),
     angular_velocity_out: wp.array(dtype=wp.vec3),
+    # Splices deferred (defer_splices != 0): the bodies left to advance_spliced, and their count:
+    splice_queue: wp.array(dtype=wp.int32),
+    splice_count: wp.array(dtype=wp.int32),
 ):
-    """Advance every body by one step of ``dt`` seconds: substep ``substep`` of the frame
-    ``clock[0]`` (so the launches of a frame can be replayed as one CUDA graph)."""
-    i = wp.tid()
+    """Advance body ``i`` by one step of ``dt`` seconds: substep ``substep`` of the frame
+    ``clock[0]``. With ``defer_splices``, a body whose segment ends in this step is only
+    appended to ``splice_queue`` (its state untouched) for :func:`advance_spliced`."""
     time_end = float(clock[0] * substeps + substep + 1) * dt
     flags = flags_arr[i]
     flags_in = flags
@@ -612,6 +618,12 @@ def advance_bodies(
     dur_now = PI
     if is_planar(state):
         dur_now = db.segment_duration[seg]
+    if defer_splices != 0 and tau_new >= dur_now:
+        # a splice this step: leave the body to advance_spliced (dense warps of splicing bodies;
+        # nothing of its state was written, so it restarts this step from the same input)
+        slot = wp.atomic_add(splice_count, 0, 1)
+        splice_queue[slot] = i
+        return
     start = wp.vec3(0.0, 0.0, 0.0)
     if tau_new >= dur_now:
         start = still_position(db, consts, state, seg, tau, origin, phi, amp, angle, spin, ell)
@@ -796,6 +808,101 @@ def advance_bodies(
     segment_time[i] = tau_new
     if flags != flags_in:
         flags_arr[i] = flags
+
+
+
+
+@wp.kernel
+def advance_bodies(
+
+    # Model:
+    body_speed: wp.array(dtype=float),
+    body_omega: wp.array(dtype=float),
+    body_release_time: wp.array(dtype=float),
+    db: Database,
+    consts: MotionConstants,
+    wind: WindInput,
+    clock: wp.array(dtype=wp.int32),
+    substep: int,
+    substeps: int,
+    dt: float,
+    write_output: int,
+    # State in/out (each body reads and writes only its own entries):
+    position: wp.array(dtype=wp.vec3),
+    orientation: wp.array(dtype=wp.quat),
+    segment_time: wp.array(dtype=float),
+    segment_index: wp.array(dtype=wp.int32),
+    segment_origin: wp.array(dtype=wp.vec3),
+    plane_azimuth: wp.array(dtype=float),
+    segment_angle: wp.array(dtype=wp.vec2),
+    amplitude: wp.array(dtype=float),
+    blend_velocity: wp.array(dtype=wp.vec3),
+    splice_orientation: wp.array(dtype=wp.quat),
+    wind_velocity: wp.array(dtype=wp.vec3),
+    flags_arr: wp.array(dtype=wp.int32),
+    rng_arr: wp.array(dtype=wp.uint32),
+    segment_count: wp.array(dtype=wp.int32),
+    # State out (written when write_output != 0):
+    velocity_out: wp.array(dtype=wp.vec3),
+    angular_velocity_out: wp.array(dtype=wp.vec3),
+    # Splices deferred (defer_splices != 0): the bodies left to advance_spliced, and their count:
+    splice_queue: wp.array(dtype=wp.int32),
+    splice_count: wp.array(dtype=wp.int32),
+    defer_splices: int,
+):
+    """Advance every body by one step of ``dt`` seconds: substep ``substep`` of the frame
+    ``clock[0]`` (so the launches of a frame can be replayed as one CUDA graph). With
+    ``defer_splices`` (on a GPU) the bodies whose segment ends in this step are queued for
+    :func:`advance_spliced` instead: the splice path is long, and a warp with a single splicing
+    body would otherwise run it for all 32."""
+    advance_body(wp.tid(), defer_splices, body_speed, body_omega, body_release_time, db, consts, wind, clock, substep, substeps, dt, write_output, position, orientation, segment_time, segment_index, segment_origin, plane_azimuth, segment_angle, amplitude, blend_velocity, splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out, angular_velocity_out, splice_queue, splice_count)
+
+
+@wp.kernel
+def advance_spliced(
+
+    # Model:
+    body_speed: wp.array(dtype=float),
+    body_omega: wp.array(dtype=float),
+    body_release_time: wp.array(dtype=float),
+    db: Database,
+    consts: MotionConstants,
+    wind: WindInput,
+    clock: wp.array(dtype=wp.int32),
+    substep: int,
+    substeps: int,
+    dt: float,
+    write_output: int,
+    # State in/out (each body reads and writes only its own entries):
+    position: wp.array(dtype=wp.vec3),
+    orientation: wp.array(dtype=wp.quat),
+    segment_time: wp.array(dtype=float),
+    segment_index: wp.array(dtype=wp.int32),
+    segment_origin: wp.array(dtype=wp.vec3),
+    plane_azimuth: wp.array(dtype=float),
+    segment_angle: wp.array(dtype=wp.vec2),
+    amplitude: wp.array(dtype=float),
+    blend_velocity: wp.array(dtype=wp.vec3),
+    splice_orientation: wp.array(dtype=wp.quat),
+    wind_velocity: wp.array(dtype=wp.vec3),
+    flags_arr: wp.array(dtype=wp.int32),
+    rng_arr: wp.array(dtype=wp.uint32),
+    segment_count: wp.array(dtype=wp.int32),
+    # State out (written when write_output != 0):
+    velocity_out: wp.array(dtype=wp.vec3),
+    angular_velocity_out: wp.array(dtype=wp.vec3),
+    # Splices deferred (defer_splices != 0): the bodies left to advance_spliced, and their count:
+    splice_queue: wp.array(dtype=wp.int32),
+    splice_count: wp.array(dtype=wp.int32),
+    threads: int,
+):
+    """The step of the bodies :func:`advance_bodies` queued, ``threads`` (this launch's size)
+    apart: the same arithmetic as an undeferred step, so results do not depend on the split."""
+    j = wp.tid()
+    count = splice_count[0]
+    while j < count:
+        advance_body(splice_queue[j], 0, body_speed, body_omega, body_release_time, db, consts, wind, clock, substep, substeps, dt, write_output, position, orientation, segment_time, segment_index, segment_origin, plane_azimuth, segment_angle, amplitude, blend_velocity, splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out, angular_velocity_out, splice_queue, splice_count)
+        j += threads
 
 
 @wp.kernel

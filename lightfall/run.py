@@ -164,9 +164,11 @@ def _signals_raise():
             signal.signal(s, h)
 
 
-def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP) -> dict:
+def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP,
+                    cuda: bool = False) -> dict:
     """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
-    Model arrays (measured from their dtypes), on the host the population, one frame and the
+    Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 queue of
+    deferred splices), on the host the population, one frame and the
     writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
     of 53 B per body) and each writer process's arrays and unsaved samples."""
     import warp as wp
@@ -176,6 +178,8 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     probe = State.allocate(1, "cpu")
     state_bytes = sum(a.capacity for a in vars(probe).values() if isinstance(a, wp.array))
     device_per_body = state_bytes + sum(wp.types.type_size_in_bytes(t) for t in MODEL_BODY_FIELDS.values())
+    if cuda:
+        device_per_body += 4  # Simulator.splice_queue
     # population (~16 float64 columns), one frame on the host (~17 float32), USD arrays (~30 float32)
     host_per_body = 16 * 8 + 17 * 4 + 30 * 4
     host_fixed = 0
@@ -191,7 +195,7 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
 def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP) -> None:
     """Refuse, before allocating, a run whose bodies would not fit the device or host memory,
     with the estimate and the largest count that fits."""
-    est = estimate_memory(body_count, writers, frames_per_clip)
+    est = estimate_memory(body_count, writers, frames_per_clip, cuda=device.is_cuda)
     limits = []
     try:
         avail_host = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")

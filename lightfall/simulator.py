@@ -191,13 +191,20 @@ class Simulator:
     launches as a CUDA graph (GPU only; default on there). ``cpu_threads`` (CPU only; default:
     the cores this process may use) splits the bodies into that many contiguous ranges, each
     launched from its own thread (Warp's CPU launches run one thread each and release the GIL);
-    every body is computed the same way whatever the split, so results are bit-identical."""
+    every body is computed the same way whatever the split, so results are bit-identical.
+    ``defer_splices`` (default: on a GPU) advances the bodies whose segment ends in a step in a
+    second launch over a queue of them, so that the long splice path runs in dense warps
+    rather than in nearly every warp for one body; results are bit-identical either way."""
 
     #: Fewest bodies per CPU thread worth a thread of its own.
     MIN_BODIES_PER_THREAD = 32768
+    #: Most threads of the GPU's launch over the deferred (splicing) bodies: about what an
+    #: H100 keeps resident (132 multiprocessors x 2048).
+    SPLICE_THREADS = 1 << 18
 
     def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
-                 response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None):
+                 response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None,
+                 defer_splices: bool | None = None):
         if not (fps > 0) or substeps < 1:
             raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
         self.model = model
@@ -226,6 +233,16 @@ class Simulator:
                 self._pool = ThreadPoolExecutor(parts, thread_name_prefix="lightfall-cpu")
                 weakref.finalize(self, self._pool.shutdown, wait=False)
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
+        # On a GPU the bodies whose segment ends in a step are deferred to a second launch over
+        # a queue of them (dense warps for the long splice path); on the CPU there is no warp
+        # to keep together and the single launch does all.
+        self.defer_splices = self.device.is_cuda if defer_splices is None else bool(defer_splices)
+        queue_length = model.body_count if self.defer_splices else 1
+        #: Bodies deferred to advance_spliced in this step (N,) int32 (GPU), and their count (1,).
+        self.splice_queue = wp.zeros(max(1, queue_length), dtype=wp.int32, device=self.device)
+        self.splice_count = wp.zeros(1, dtype=wp.int32, device=self.device)
+        #: Threads of the advance_spliced launch (each takes every threads-th queued body).
+        self.splice_threads = max(1, min(model.body_count, self.SPLICE_THREADS))
         self._graph = None
         #: Frames advanced so far (1,) int32, on the device: the kernels' clock.
         self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
@@ -271,12 +288,20 @@ class Simulator:
         ]
 
     def _launch_substep(self, substep: int) -> None:
+        queue = [self.splice_queue, self.splice_count]
+        if self.defer_splices:
+            inputs = self._advance_inputs(substep, 0, self.model.body_count) + queue
+            self.splice_count.zero_()
+            wp.launch(kmotion.advance_bodies, dim=self.model.body_count, device=self.device, inputs=inputs + [1])
+            wp.launch(kmotion.advance_spliced, dim=self.splice_threads, device=self.device,
+                      inputs=inputs + [self.splice_threads])
+            return
         if self._pool is None:
             wp.launch(kmotion.advance_bodies, dim=self.model.body_count, device=self.device,
-                      inputs=self._advance_inputs(substep, 0, self.model.body_count))
+                      inputs=self._advance_inputs(substep, 0, self.model.body_count) + queue + [0])
             return
         futures = [self._pool.submit(wp.launch, kmotion.advance_bodies, dim=b - a, device=self.device,
-                                     inputs=self._advance_inputs(substep, a, b)) for a, b in self._ranges]
+                                     inputs=self._advance_inputs(substep, a, b) + queue + [0]) for a, b in self._ranges]
         for f in futures:
             f.result()
 

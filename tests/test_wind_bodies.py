@@ -118,3 +118,22 @@ def test_cpu_thread_split_is_bit_identical(database, monkeypatch):
         for a, b in zip(runs[0], other):
             for name in ("position", "orientation", "velocity", "angular_velocity", "motion"):
                 assert np.array_equal(getattr(a, name), getattr(b, name)), name
+
+
+def test_deferred_splices_are_bit_identical(database, device):
+    """Deferring the splicing bodies of each step to a second launch over a queue (the GPU's
+    default) gives the same state bit for bit as one launch doing all, on the test's device, in
+    turbulent wind with substeps and every regime; and the queue did take bodies."""
+    runs = []
+    for defer in (False, True):
+        wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=32, seed=4), device)
+        model = build_model(speed=np.linspace(0.3, 1.5, 300), chord=np.full(300, L_BODY), regime=np.arange(300) % 6 + 1,
+                            release_position=np.tile([0.0, 0.0, 4.0], (300, 1)), database=database, seed=9, device=device)
+        sim = Simulator(model, fps=24, substeps=2, wind=wind, noise_amplitude=0.3, defer_splices=defer)
+        assert sim.defer_splices is defer
+        runs.append(trajectory(sim, 60))
+        if defer:
+            assert sim.splice_count.numpy()[0] > 0  # the last step queued splicing bodies
+    for a, b in zip(*runs):
+        for name in ("position", "orientation", "velocity", "angular_velocity", "motion", "landed"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name

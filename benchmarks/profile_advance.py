@@ -1,0 +1,40 @@
+"""The advance kernels under a profiler: ``python -m benchmarks.profile_advance N DEFER`` builds
+the bench population of N bodies, warms it up (30 frames) and advances ``--frames`` more frames
+without a CUDA graph, so that a profiler (``ncu -k regex:advance --launch-skip ...``) sees each
+launch by name. DEFER 1 queues the splicing bodies for ``advance_spliced`` (the GPU's default);
+0 is the single-launch baseline. Prints the share of bodies that spliced per step."""
+
+from __future__ import annotations
+
+import argparse
+
+import numpy as np
+import warp as wp
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(prog="python -m benchmarks.profile_advance")
+    ap.add_argument("n", type=int)
+    ap.add_argument("defer", type=int, choices=(0, 1))
+    ap.add_argument("--frames", type=int, default=3)
+    ap.add_argument("--device", default="cuda:0")
+    args = ap.parse_args(argv)
+    wp.config.log_level = wp.LOG_WARNING
+    from benchmarks.advance import population
+    from lightfall.database import load_database
+    from lightfall.simulator import Simulator
+
+    device = wp.get_device(args.device)
+    sim = Simulator(population(args.n, load_database(), device), fps=60.0, use_graph=False,
+                    defer_splices=bool(args.defer))
+    sim.run(30)
+    before = sim.state.segment_count.numpy().astype(np.int64)
+    sim.run(args.frames)
+    spliced = (sim.state.segment_count.numpy() - before) / args.frames
+    print(f"profile_advance: {args.n} bodies, defer {args.defer}: {spliced.mean():.4f} splices per body-step, "
+          f"{(spliced > 0).mean():.4f} of bodies spliced at least once in {args.frames} frames")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
