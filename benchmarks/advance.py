@@ -50,7 +50,8 @@ def _time_frames(sim, frames: int) -> float:
 
 def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int = 3, frames: int = 20,
         substeps: int = 1, wind: bool = False, graph: bool = True, database=None, warmup_frames: int = 30,
-        defer_splices: bool | None = None, fps: float = 60.0) -> list[dict]:
+        defer_splices: bool | None = None, fps: float = 60.0, block_dim: int | None = None,
+        prefix: str = "advance") -> list[dict]:
     from lightfall.database import load_database
     from lightfall.simulator import Simulator
 
@@ -66,12 +67,12 @@ def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int 
 
             wind_obj = Wind(WindSettings(speed=5.0, reference_height=10.0, cells=128, seed=2), device)
         sim = Simulator(model, fps=fps, substeps=substeps, wind=wind_obj, noise_amplitude=0.3 if wind else 0.0,
-                        use_graph=graph and device.is_cuda, defer_splices=defer_splices)
+                        use_graph=graph and device.is_cuda, defer_splices=defer_splices, block_dim=block_dim)
         _time_frames(sim, warmup_frames)
         times = [_time_frames(sim, frames) for _ in range(repeat)]
         rates = sorted(n * frames * substeps / t for t in times)
         single = defer_splices is False and device.is_cuda  # the GPU baseline: one launch, splices inline
-        name = (f"advance{'_wind' if wind else ''}{'_graph' if graph and device.is_cuda else ''}"
+        name = (f"{prefix}{'_wind' if wind else ''}{'_graph' if graph and device.is_cuda else ''}"
                 f"{'_single' if single else ''}{'' if fps == 60.0 else f'_fps{fps:g}'}.{n}")
         results.append({"name": name, "metric": "body_steps_per_s", "value": rates[len(rates) // 2],
                         "min": rates[0], "median": rates[len(rates) // 2], "max": rates[-1],

@@ -16,7 +16,7 @@ log="$OUT/log.txt"
   df -h /tmp; free -g; echo "disk write /tmp (2 GiB, fdatasync):";
   dd if=/dev/zero of=/tmp/lightfall-dd bs=1M count=2048 conv=fdatasync 2>&1 | tail -1; rm -f /tmp/lightfall-dd
 } > "$log" 2>&1
-timeout "${T_BENCH:-240}" python3 -m benchmarks --device cuda:0 --repeat 2 \
+timeout "${T_BENCH:-360}" python3 -m benchmarks --device cuda:0 --repeat 2 \
   --filter "${BENCH_FILTER:-bandwidth|^advance|wind_update|rk4|^memory$|numpy|scalar}" \
   --out "$OUT" > "$OUT/bench_stdout.txt" 2>&1
 tail -50 "$OUT/bench_stdout.txt"
@@ -26,8 +26,9 @@ timeout "${T_TEST:-90}" python3 -m pytest -q -p no:cacheprovider --device cuda:0
 tail -3 "$log"
 NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
 if [ "${T_NCU:-150}" -gt 0 ] && [ -n "$NCU" ]; then
-  # frames 31..32 (30 warm-up frames): one advance_bodies per frame, plus advance_spliced when deferred
-  for spec in "0 30 2" "1 60 4"; do
+  # frames 31..32 (30 warm-up frames): advance_bodies per frame (defer 0, the single-launch baseline),
+  # or advance_common + advance_spliced (defer 1); NCU_SPECS="0 30 2" profiles the baseline
+  for spec in ${NCU_SPECS:-"1 60 4"}; do
     set -- $spec
     echo "== ncu: 4e6 bodies, defer $1" >> "$OUT/ncu.txt"
     timeout "${T_NCU:-150}" "$NCU" --clock-control none -k regex:advance --launch-skip "$2" --launch-count "$3" \

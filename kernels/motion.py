@@ -25,6 +25,8 @@ Every random draw comes from the body's own PCG state, seeded by (seed, body id)
 path does not depend on the batch it is in or its place in the arrays.
 """
 
+import os
+
 import warp as wp
 
 from lightfall.kernels.wind import height_scale, sample_wind
@@ -45,6 +47,12 @@ KIND_TUMBLE = wp.constant(1)
 
 PI = wp.constant(3.14159265358979)
 MAX_SPLICES_PER_STEP = wp.constant(64)
+
+#: Register cap (CUDA ``__maxnreg__``) of the GPU's deferring advance kernels, 0 for the
+#: compiler's own choice; the environment's LIGHTFALL_CUDA_MAX_REGISTERS overrides it at import
+#: (``benchmarks/advance_tuning.py`` measures the choices side by side).
+ADVANCE_MAX_REGISTERS = int(os.environ.get("LIGHTFALL_CUDA_MAX_REGISTERS", "0") or 0)
+ADVANCE_CUDA_OPTIONS = {"cuda_max_registers": ADVANCE_MAX_REGISTERS} if ADVANCE_MAX_REGISTERS > 0 else {}
 
 
 @wp.struct
@@ -537,284 +545,292 @@ def begin_bodies(
     rng_out[i] = rng
 
 
-@wp.func
-def advance_body(
-    i: int,
-    defer_splices: int,
+def _advance_body(defer: bool):
+    """The step of one body as a Warp function, in two variants chosen at code generation: the
+    full step (splices inline: the CPU's and the single-launch path), and the deferring step of
+    :func:`advance_common`, whose code ends where a splice would begin (fewer registers)."""
 
-    # Model:
-    body_speed: wp.array(dtype=float),
-    body_omega: wp.array(dtype=float),
-    body_release_time: wp.array(dtype=float),
-    db: Database,
-    consts: MotionConstants,
-    wind: WindInput,
-    clock: wp.array(dtype=wp.int32),
-    substep: int,
-    substeps: int,
-    dt: float,
-    write_output: int,
-    # State in/out (each body reads and writes only its own entries):
-    position: wp.array(dtype=wp.vec3),
-    orientation: wp.array(dtype=wp.quat),
-    segment_time: wp.array(dtype=float),
-    segment_index: wp.array(dtype=wp.int32),
-    segment_origin: wp.array(dtype=wp.vec3),
-    plane_azimuth: wp.array(dtype=float),
-    segment_angle: wp.array(dtype=wp.vec2),
-    amplitude: wp.array(dtype=float),
-    blend_velocity: wp.array(dtype=wp.vec3),
-    splice_orientation: wp.array(dtype=wp.quat),
-    wind_velocity: wp.array(dtype=wp.vec3),
-    flags_arr: wp.array(dtype=wp.int32),
-    rng_arr: wp.array(dtype=wp.uint32),
-    segment_count: wp.array(dtype=wp.int32),
-    # State out (written when write_output != 0):
-    velocity_out: wp.array(dtype=wp.vec3),
-    angular_velocity_out: wp.array(dtype=wp.vec3),
-    # Splices deferred (defer_splices != 0): the bodies left to advance_spliced, and their count:
-    splice_queue: wp.array(dtype=wp.int32),
-    splice_count: wp.array(dtype=wp.int32),
-):
-    """Advance body ``i`` by one step of ``dt`` seconds: substep ``substep`` of the frame
-    ``clock[0]``. With ``defer_splices``, a body whose segment ends in this step is only
-    appended to ``splice_queue`` (its state untouched) for :func:`advance_spliced`."""
-    time_end = float(clock[0] * substeps + substep + 1) * dt
-    flags = flags_arr[i]
-    flags_in = flags
-    if (flags & FLAG_LANDED) != 0:
-        if write_output != 0:
-            velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
-            angular_velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
-        return
-    step = dt
-    if (flags & FLAG_RELEASED) == 0:
-        t_rel = body_release_time[i]
-        if time_end <= t_rel:
+    def advance_body(
+        i: int,
+
+        # Model:
+        body_speed: wp.array(dtype=float),
+        body_omega: wp.array(dtype=float),
+        body_release_time: wp.array(dtype=float),
+        db: Database,
+        consts: MotionConstants,
+        wind: WindInput,
+        clock: wp.array(dtype=wp.int32),
+        substep: int,
+        substeps: int,
+        dt: float,
+        write_output: int,
+        # State in/out (each body reads and writes only its own entries):
+        position: wp.array(dtype=wp.vec3),
+        orientation: wp.array(dtype=wp.quat),
+        segment_time: wp.array(dtype=float),
+        segment_index: wp.array(dtype=wp.int32),
+        segment_origin: wp.array(dtype=wp.vec3),
+        plane_azimuth: wp.array(dtype=float),
+        segment_angle: wp.array(dtype=wp.vec2),
+        amplitude: wp.array(dtype=float),
+        blend_velocity: wp.array(dtype=wp.vec3),
+        splice_orientation: wp.array(dtype=wp.quat),
+        wind_velocity: wp.array(dtype=wp.vec3),
+        flags_arr: wp.array(dtype=wp.int32),
+        rng_arr: wp.array(dtype=wp.uint32),
+        segment_count: wp.array(dtype=wp.int32),
+        # State out (written when write_output != 0):
+        velocity_out: wp.array(dtype=wp.vec3),
+        angular_velocity_out: wp.array(dtype=wp.vec3),
+        # Splices deferred (the deferring variant): the bodies left to advance_spliced, and their count:
+        splice_queue: wp.array(dtype=wp.int32),
+        splice_count: wp.array(dtype=wp.int32),
+    ):
+        """Advance body ``i`` by one step of ``dt`` seconds: substep ``substep`` of the frame
+        ``clock[0]``. The deferring variant only appends a body whose segment ends in this step
+        to ``splice_queue`` (its state untouched) and has no splice code at all."""
+        time_end = float(clock[0] * substeps + substep + 1) * dt
+        flags = flags_arr[i]
+        flags_in = flags
+        if (flags & FLAG_LANDED) != 0:
+            if write_output != 0:
+                velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
+                angular_velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
             return
-        step = wp.min(dt, time_end - t_rel)
-        flags = flags | FLAG_RELEASED
-    U = body_speed[i]
-    omega = body_omega[i]
-    ell = U / omega
-    p0 = position[i]
-    tau = segment_time[i]
-    seg = segment_index[i]
-    origin = segment_origin[i]
-    phi = plane_azimuth[i]
-    angle = segment_angle[i]
-    amp = amplitude[i]
-    dv = blend_velocity[i]
-    state = get_state(flags)
-    spin = get_side(flags)
-    b_tau = consts.blend_fraction * PI  # blend time constant in tau
+        step = dt
+        if (flags & FLAG_RELEASED) == 0:
+            t_rel = body_release_time[i]
+            if time_end <= t_rel:
+                return
+            step = wp.min(dt, time_end - t_rel)
+            flags = flags | FLAG_RELEASED
+        U = body_speed[i]
+        omega = body_omega[i]
+        ell = U / omega
+        p0 = position[i]
+        tau = segment_time[i]
+        seg = segment_index[i]
+        origin = segment_origin[i]
+        phi = plane_azimuth[i]
+        angle = segment_angle[i]
+        amp = amplitude[i]
+        dv = blend_velocity[i]
+        state = get_state(flags)
+        spin = get_side(flags)
+        b_tau = consts.blend_fraction * PI  # blend time constant in tau
 
-    # still-air increment over the step, across any splices
-    e0 = wp.exp(-tau / b_tau)
-    tau_new = tau + omega * step
-    increment = wp.vec3(0.0, 0.0, 0.0)
-    rng = rng_arr[i]
-    spliced = int(0)
-    dur_now = PI
-    if is_planar(state):
-        dur_now = db.segment_duration[seg]
-    if defer_splices != 0 and tau_new >= dur_now:
-        # a splice this step: leave the body to advance_spliced (dense warps of splicing bodies;
-        # nothing of its state was written, so it restarts this step from the same input)
-        slot = wp.atomic_add(splice_count, 0, 1)
-        splice_queue[slot] = i
-        return
-    start = wp.vec3(0.0, 0.0, 0.0)
-    if tau_new >= dur_now:
-        start = still_position(db, consts, state, seg, tau, origin, phi, amp, angle, spin, ell)
-    for _splice in range(MAX_SPLICES_PER_STEP):
-        dur = PI
+        # still-air increment over the step, across any splices
+        e0 = wp.exp(-tau / b_tau)
+        tau_new = tau + omega * step
+        increment = wp.vec3(0.0, 0.0, 0.0)
+        rng = rng_arr[i]
+        spliced = int(0)
+        dur_now = PI
         if is_planar(state):
-            dur = db.segment_duration[seg]
-        if tau_new < dur:
-            break
-        spliced = spliced + 1
-        # end of the current segment
-        end_p = still_position(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell)
-        end_v = still_velocity(db, consts, state, seg, dur, phi, amp, spin, ell, omega)
-        end_q = wp.transform_get_rotation(still_pose(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell, omega))
-        e_end = wp.exp(-dur / b_tau)
-        increment = increment + (end_p - start) + dv * (b_tau / omega) * (e0 - e_end)
-        v_actual = end_v + dv * e_end
-        theta_end = float(0.0)
-        if is_planar(state):
-            theta_end = planar_theta_end(db, seg, angle)
-        # one Markov step, then the search tree picks the next segment
-        k = get_regime(flags)
-        new_state = markov_next(consts, k, state, wp.randf(rng))
-        u0 = wp.randf(rng)
-        u1 = wp.randf(rng)
-        u2 = wp.randf(rng)
-        u3 = wp.randf(rng)
-        u4 = wp.randf(rng)
-        side = int(spin)
-        if new_state == 4:
-            side = -side  # PF alternates gl, gr, gl, ...
-        elif new_state == 3:
-            side = 1
-            if u4 < 0.5:
-                side = -1  # TC: random child
-        # PT (and Eq. 7 spin) keep their side
-        slerp = int(0)
-        heading_prev = angle[0]  # Eq. 7 motions keep their steady heading here
-        if is_planar(new_state):
-            child = search_tree_child(db, consts, new_state, side, u0, u1, u2, u3)
-            new_seg = int(child[0])
-            r = child[1]
-            if new_state == state and state == 4:
-                new_seg = db.segment_mirror[seg]  # periodic fluttering: the same glide, mirrored
-            elif new_state == state and state == 2:
-                new_seg = seg  # periodic tumbling: the same half-turn again
-            n = db.samples_per_segment
-            th0 = db.sample_theta[new_seg * n]
-            if db.segment_kind[new_seg] == KIND_TUMBLE:
-                angle = wp.vec2(theta_end - th0, 0.0)
-            else:
-                base = PI * wp.round((theta_end - th0) / PI)
-                angle = wp.vec2(base, theta_end - th0 - base)
-            if not is_planar(state):
-                # Eq. 7 (steady descent) -> planar: the plane is along the steady heading
-                slerp = 1
-                phi = heading_prev
-                angle = wp.vec2(0.0, 0.0)
-            seg = new_seg
-            amp = ell * r
-            origin = end_p
-        else:
-            shape = eq7_shape(new_state, consts)
-            new_amp = consts.deviation[new_state] * ell
-            if is_planar(state):
-                slerp = 1
-                heading = phi
-                # enter the circle moving the way the body moves: the tangent spin (-sin psi0,
-                # cos psi0) along the horizontal velocity (or along the old plane from rest)
-                vh = wp.vec2(v_actual[0], v_actual[1])
-                if wp.length(vh) > 1.0e-6 * U:
-                    phi = wp.atan2(-float(side) * vh[0], float(side) * vh[1])
+            dur_now = db.segment_duration[seg]
+        start = wp.vec3(0.0, 0.0, 0.0)
+        if wp.static(defer):
+            if tau_new >= dur_now:
+                # a splice this step: leave the body to advance_spliced (dense warps of splicing
+                # bodies; nothing of its state was written, so it restarts this step from its input)
+                slot = wp.atomic_add(splice_count, 0, 1)
+                splice_queue[slot] = i
+                return
+        if wp.static(not defer):
+            if tau_new >= dur_now:
+                start = still_position(db, consts, state, seg, tau, origin, phi, amp, angle, spin, ell)
+            for _splice in range(MAX_SPLICES_PER_STEP):
+                dur = PI
+                if is_planar(state):
+                    dur = db.segment_duration[seg]
+                if tau_new < dur:
+                    break
+                spliced = spliced + 1
+                # end of the current segment
+                end_p = still_position(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell)
+                end_v = still_velocity(db, consts, state, seg, dur, phi, amp, spin, ell, omega)
+                end_q = wp.transform_get_rotation(still_pose(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell, omega))
+                e_end = wp.exp(-dur / b_tau)
+                increment = increment + (end_p - start) + dv * (b_tau / omega) * (e0 - e_end)
+                v_actual = end_v + dv * e_end
+                theta_end = float(0.0)
+                if is_planar(state):
+                    theta_end = planar_theta_end(db, seg, angle)
+                # one Markov step, then the search tree picks the next segment
+                k = get_regime(flags)
+                new_state = markov_next(consts, k, state, wp.randf(rng))
+                u0 = wp.randf(rng)
+                u1 = wp.randf(rng)
+                u2 = wp.randf(rng)
+                u3 = wp.randf(rng)
+                u4 = wp.randf(rng)
+                side = int(spin)
+                if new_state == 4:
+                    side = -side  # PF alternates gl, gr, gl, ...
+                elif new_state == 3:
+                    side = 1
+                    if u4 < 0.5:
+                        side = -1  # TC: random child
+                # PT (and Eq. 7 spin) keep their side
+                slerp = int(0)
+                heading_prev = angle[0]  # Eq. 7 motions keep their steady heading here
+                if is_planar(new_state):
+                    child = search_tree_child(db, consts, new_state, side, u0, u1, u2, u3)
+                    new_seg = int(child[0])
+                    r = child[1]
+                    if new_state == state and state == 4:
+                        new_seg = db.segment_mirror[seg]  # periodic fluttering: the same glide, mirrored
+                    elif new_state == state and state == 2:
+                        new_seg = seg  # periodic tumbling: the same half-turn again
+                    n = db.samples_per_segment
+                    th0 = db.sample_theta[new_seg * n]
+                    if db.segment_kind[new_seg] == KIND_TUMBLE:
+                        angle = wp.vec2(theta_end - th0, 0.0)
+                    else:
+                        base = PI * wp.round((theta_end - th0) / PI)
+                        angle = wp.vec2(base, theta_end - th0 - base)
+                    if not is_planar(state):
+                        # Eq. 7 (steady descent) -> planar: the plane is along the steady heading
+                        slerp = 1
+                        phi = heading_prev
+                        angle = wp.vec2(0.0, 0.0)
+                    seg = new_seg
+                    amp = ell * r
+                    origin = end_p
                 else:
-                    phi = phi + 0.5 * PI * float(side)
-                angle = wp.vec2(heading, 0.0)
-            else:
-                phi = phi + spin * dur
-                if new_state != state:
-                    slerp = 1
-            off = eq7_point(phi, new_amp, shape[0], shape[1])
-            origin = wp.vec3(end_p[0] - off[0], end_p[1] - off[1], end_p[2])
-            amp = new_amp
-            seg = int(-1)
-        state = new_state
-        spin = float(side)
-        flags = (flags - (flags & (FLAG_STATE_MASK | FLAG_SIDE | FLAG_SLERP))) | state
-        if side > 0:
-            flags = flags | FLAG_SIDE
-        if slerp != 0:
-            flags = flags | FLAG_SLERP
-            splice_orientation[i] = end_q
-        v_start = still_velocity(db, consts, state, seg, 0.0, phi, amp, spin, ell, omega)
-        dv = v_actual - v_start
-        start = end_p
-        tau_new = tau_new - dur
-        tau = 0.0
-        e0 = 1.0
-    if spliced != 0:
-        segment_index[i] = seg
-        segment_origin[i] = origin
-        plane_azimuth[i] = phi
-        segment_angle[i] = angle
-        amplitude[i] = amp
-        blend_velocity[i] = dv
-        rng_arr[i] = rng
-        segment_count[i] = segment_count[i] + spliced
-    q = wp.quat_identity()
-    v_still = wp.vec3(0.0, 0.0, 0.0)  # still-air velocity at tau_new, for the output
-    if spliced != 0:
-        pose = still_pose(db, consts, state, seg, tau_new, origin, phi, amp, angle, spin, ell, omega)
-        q = wp.transform_get_rotation(pose)
-        increment = increment + (wp.transform_get_translation(pose) - start)
-        if write_output != 0:
-            v_still = still_velocity(db, consts, state, seg, tau_new, phi, amp, spin, ell, omega)
-    else:
-        common = still_step(db, consts, state, seg, tau, tau_new, phi, amp, angle, spin, ell, omega, write_output)
-        q = common.orientation
-        increment = common.displacement
-        v_still = common.velocity
-    e1 = wp.exp(-tau_new / b_tau)
-    increment = increment + dv * (b_tau / omega) * (e0 - e1)
-
-    if (flags & FLAG_SLERP) != 0:
-        w = smoothstep(tau_new / (3.0 * b_tau))
-        if w >= 1.0:
-            flags = flags - (flags & FLAG_SLERP)
+                    shape = eq7_shape(new_state, consts)
+                    new_amp = consts.deviation[new_state] * ell
+                    if is_planar(state):
+                        slerp = 1
+                        heading = phi
+                        # enter the circle moving the way the body moves: the tangent spin (-sin psi0,
+                        # cos psi0) along the horizontal velocity (or along the old plane from rest)
+                        vh = wp.vec2(v_actual[0], v_actual[1])
+                        if wp.length(vh) > 1.0e-6 * U:
+                            phi = wp.atan2(-float(side) * vh[0], float(side) * vh[1])
+                        else:
+                            phi = phi + 0.5 * PI * float(side)
+                        angle = wp.vec2(heading, 0.0)
+                    else:
+                        phi = phi + spin * dur
+                        if new_state != state:
+                            slerp = 1
+                    off = eq7_point(phi, new_amp, shape[0], shape[1])
+                    origin = wp.vec3(end_p[0] - off[0], end_p[1] - off[1], end_p[2])
+                    amp = new_amp
+                    seg = int(-1)
+                state = new_state
+                spin = float(side)
+                flags = (flags - (flags & (FLAG_STATE_MASK | FLAG_SIDE | FLAG_SLERP))) | state
+                if side > 0:
+                    flags = flags | FLAG_SIDE
+                if slerp != 0:
+                    flags = flags | FLAG_SLERP
+                    splice_orientation[i] = end_q
+                v_start = still_velocity(db, consts, state, seg, 0.0, phi, amp, spin, ell, omega)
+                dv = v_actual - v_start
+                start = end_p
+                tau_new = tau_new - dur
+                tau = 0.0
+                e0 = 1.0
+            if spliced != 0:
+                segment_index[i] = seg
+                segment_origin[i] = origin
+                plane_azimuth[i] = phi
+                segment_angle[i] = angle
+                amplitude[i] = amp
+                blend_velocity[i] = dv
+                rng_arr[i] = rng
+                segment_count[i] = segment_count[i] + spliced
+        q = wp.quat_identity()
+        v_still = wp.vec3(0.0, 0.0, 0.0)  # still-air velocity at tau_new, for the output
+        if spliced != 0:
+            pose = still_pose(db, consts, state, seg, tau_new, origin, phi, amp, angle, spin, ell, omega)
+            q = wp.transform_get_rotation(pose)
+            increment = increment + (wp.transform_get_translation(pose) - start)
+            if write_output != 0:
+                v_still = still_velocity(db, consts, state, seg, tau_new, phi, amp, spin, ell, omega)
         else:
-            q = wp.quat_slerp(splice_orientation[i], q, w)
+            common = still_step(db, consts, state, seg, tau, tau_new, phi, amp, angle, spin, ell, omega, write_output)
+            q = common.orientation
+            increment = common.displacement
+            v_still = common.velocity
+        e1 = wp.exp(-tau_new / b_tau)
+        increment = increment + dv * (b_tau / omega) * (e0 - e1)
 
-    # wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0); orientation noise W N(t) (Eq. 19)
-    u_wind = wp.vec3(0.0, 0.0, 0.0)
-    if wind.enabled != 0:
-        # linear in time between the frame's two grids (a streamed linear B-spline through the
-        # per-frame control fields): the wind a body feels is continuous, so its path is C1
-        u_grid = sample_wind(wind.grid_now, wind.origin, wind.cell_size, p0)
-        w_next = float(substep) / float(substeps)
-        if w_next > 0.0:
-            u_grid = u_grid * (1.0 - w_next) + sample_wind(wind.grid, wind.origin, wind.cell_size, p0) * w_next
-        u = u_grid * height_scale(p0[2], wind.reference_height, wind.z0)
-        if wind.response_time > 0.0:
-            a = 1.0 - wp.exp(-step / wind.response_time)
-            u = wind_velocity[i] + (u - wind_velocity[i]) * a
-            wind_velocity[i] = u
-        increment = increment + u * step
-        u_wind = u
-        if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
-            horiz = wp.vec3(u[0], u[1], 0.0)
-            hl = wp.length(horiz)
-            if hl > 1.0e-9:
-                # Eq. 19: theta = W N(t), N = |u| / |U| (the grid's field over its mean: the height
-                # factor of Eq. 18 cancels), at most 1 so that W is the largest angle
-                noise = wp.min(wp.length(u_grid) / wind.mean_speed, 1.0)
-                axis = wp.cross(wp.vec3(0.0, 0.0, 1.0), horiz / hl)
-                q = wp.quat_from_axis_angle(axis, wind.noise_amplitude * noise) * q
+        if (flags & FLAG_SLERP) != 0:
+            w = smoothstep(tau_new / (3.0 * b_tau))
+            if w >= 1.0:
+                flags = flags - (flags & FLAG_SLERP)
+            else:
+                q = wp.quat_slerp(splice_orientation[i], q, w)
 
-    p1 = p0 + increment
-    if p1[2] <= consts.ground_height:
-        # landed: lies flat at the ground, keeps its heading, stays
-        p1 = wp.vec3(p1[0], p1[1], consts.ground_height)
-        span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
-        q = yaw(wp.atan2(span[1], span[0]))
-        flags = flags | FLAG_LANDED
-    if write_output != 0:
-        inv = 1.0 / step
-        # the instantaneous velocity at the frame time: still-air path, splice blend and wind
-        v_out = wp.vec3(0.0, 0.0, 0.0)
-        if (flags & FLAG_LANDED) == 0:
-            v_out = v_still + dv * e1 + u_wind
-        velocity_out[i] = v_out
-        q_old = orientation[i]
-        dq = q * wp.quat_inverse(q_old)
-        if dq[3] < 0.0:
-            dq = -dq
-        vec = wp.vec3(dq[0], dq[1], dq[2])
-        s = wp.length(vec)
-        w_ang = wp.vec3(0.0, 0.0, 0.0)
-        if s > 1.0e-12:
-            w_ang = vec * (2.0 * wp.atan2(s, dq[3]) / s * inv)
-        angular_velocity_out[i] = w_ang
-    position[i] = p1
-    orientation[i] = q
-    segment_time[i] = tau_new
-    if flags != flags_in:
-        flags_arr[i] = flags
+        # wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0); orientation noise W N(t) (Eq. 19)
+        u_wind = wp.vec3(0.0, 0.0, 0.0)
+        if wind.enabled != 0:
+            # linear in time between the frame's two grids (a streamed linear B-spline through the
+            # per-frame control fields): the wind a body feels is continuous, so its path is C1
+            u_grid = sample_wind(wind.grid_now, wind.origin, wind.cell_size, p0)
+            w_next = float(substep) / float(substeps)
+            if w_next > 0.0:
+                u_grid = u_grid * (1.0 - w_next) + sample_wind(wind.grid, wind.origin, wind.cell_size, p0) * w_next
+            u = u_grid * height_scale(p0[2], wind.reference_height, wind.z0)
+            if wind.response_time > 0.0:
+                a = 1.0 - wp.exp(-step / wind.response_time)
+                u = wind_velocity[i] + (u - wind_velocity[i]) * a
+                wind_velocity[i] = u
+            increment = increment + u * step
+            u_wind = u
+            if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
+                horiz = wp.vec3(u[0], u[1], 0.0)
+                hl = wp.length(horiz)
+                if hl > 1.0e-9:
+                    # Eq. 19: theta = W N(t), N = |u| / |U| (the grid's field over its mean: the height
+                    # factor of Eq. 18 cancels), at most 1 so that W is the largest angle
+                    noise = wp.min(wp.length(u_grid) / wind.mean_speed, 1.0)
+                    axis = wp.cross(wp.vec3(0.0, 0.0, 1.0), horiz / hl)
+                    q = wp.quat_from_axis_angle(axis, wind.noise_amplitude * noise) * q
+
+        p1 = p0 + increment
+        if p1[2] <= consts.ground_height:
+            # landed: lies flat at the ground, keeps its heading, stays
+            p1 = wp.vec3(p1[0], p1[1], consts.ground_height)
+            span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+            q = yaw(wp.atan2(span[1], span[0]))
+            flags = flags | FLAG_LANDED
+        if write_output != 0:
+            inv = 1.0 / step
+            # the instantaneous velocity at the frame time: still-air path, splice blend and wind
+            v_out = wp.vec3(0.0, 0.0, 0.0)
+            if (flags & FLAG_LANDED) == 0:
+                v_out = v_still + dv * e1 + u_wind
+            velocity_out[i] = v_out
+            q_old = orientation[i]
+            dq = q * wp.quat_inverse(q_old)
+            if dq[3] < 0.0:
+                dq = -dq
+            vec = wp.vec3(dq[0], dq[1], dq[2])
+            s = wp.length(vec)
+            w_ang = wp.vec3(0.0, 0.0, 0.0)
+            if s > 1.0e-12:
+                w_ang = vec * (2.0 * wp.atan2(s, dq[3]) / s * inv)
+            angular_velocity_out[i] = w_ang
+        position[i] = p1
+        orientation[i] = q
+        segment_time[i] = tau_new
+        if flags != flags_in:
+            flags_arr[i] = flags
+
+    return wp.func(advance_body, name="advance_body_defer" if defer else "advance_body_full")
 
 
+advance_body_full = _advance_body(False)
+advance_body_defer = _advance_body(True)
 
 
 @wp.kernel
 def advance_bodies(
-
     # Model:
     body_speed: wp.array(dtype=float),
     body_omega: wp.array(dtype=float),
@@ -845,22 +861,22 @@ def advance_bodies(
     # State out (written when write_output != 0):
     velocity_out: wp.array(dtype=wp.vec3),
     angular_velocity_out: wp.array(dtype=wp.vec3),
-    # Splices deferred (defer_splices != 0): the bodies left to advance_spliced, and their count:
+    # Unused here (the deferring kernels' queue):
     splice_queue: wp.array(dtype=wp.int32),
     splice_count: wp.array(dtype=wp.int32),
-    defer_splices: int,
 ):
     """Advance every body by one step of ``dt`` seconds: substep ``substep`` of the frame
-    ``clock[0]`` (so the launches of a frame can be replayed as one CUDA graph). With
-    ``defer_splices`` (on a GPU) the bodies whose segment ends in this step are queued for
-    :func:`advance_spliced` instead: the splice path is long, and a warp with a single splicing
-    body would otherwise run it for all 32."""
-    advance_body(wp.tid(), defer_splices, body_speed, body_omega, body_release_time, db, consts, wind, clock, substep, substeps, dt, write_output, position, orientation, segment_time, segment_index, segment_origin, plane_azimuth, segment_angle, amplitude, blend_velocity, splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out, angular_velocity_out, splice_queue, splice_count)
+    ``clock[0]`` (so the launches of a frame can be replayed as one CUDA graph), splices
+    inline: the CPU backend's step, and the GPU's single-launch baseline (the queue is unused)."""
+    advance_body_full(wp.tid(), body_speed, body_omega, body_release_time, db, consts, wind, clock,
+            substep, substeps, dt, write_output, position, orientation, segment_time, segment_index,
+            segment_origin, plane_azimuth, segment_angle, amplitude, blend_velocity,
+            splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out,
+            angular_velocity_out, splice_queue, splice_count)
 
 
-@wp.kernel
-def advance_spliced(
-
+@wp.kernel(**ADVANCE_CUDA_OPTIONS)
+def advance_common(
     # Model:
     body_speed: wp.array(dtype=float),
     body_omega: wp.array(dtype=float),
@@ -891,17 +907,67 @@ def advance_spliced(
     # State out (written when write_output != 0):
     velocity_out: wp.array(dtype=wp.vec3),
     angular_velocity_out: wp.array(dtype=wp.vec3),
-    # Splices deferred (defer_splices != 0): the bodies left to advance_spliced, and their count:
+    # Splices deferred: the bodies left to advance_spliced, and their count:
+    splice_queue: wp.array(dtype=wp.int32),
+    splice_count: wp.array(dtype=wp.int32),
+):
+    """The GPU's step of every body whose segment goes on through this step; the others are
+    queued for :func:`advance_spliced`. The splice path is long, and a warp with one splicing
+    body would otherwise run it for all 32 (nearly every warp has one at 60 fps)."""
+    advance_body_defer(wp.tid(), body_speed, body_omega, body_release_time, db, consts, wind, clock,
+            substep, substeps, dt, write_output, position, orientation, segment_time, segment_index,
+            segment_origin, plane_azimuth, segment_angle, amplitude, blend_velocity,
+            splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out,
+            angular_velocity_out, splice_queue, splice_count)
+
+
+@wp.kernel(**ADVANCE_CUDA_OPTIONS)
+def advance_spliced(
+    # Model:
+    body_speed: wp.array(dtype=float),
+    body_omega: wp.array(dtype=float),
+    body_release_time: wp.array(dtype=float),
+    db: Database,
+    consts: MotionConstants,
+    wind: WindInput,
+    clock: wp.array(dtype=wp.int32),
+    substep: int,
+    substeps: int,
+    dt: float,
+    write_output: int,
+    # State in/out (each body reads and writes only its own entries):
+    position: wp.array(dtype=wp.vec3),
+    orientation: wp.array(dtype=wp.quat),
+    segment_time: wp.array(dtype=float),
+    segment_index: wp.array(dtype=wp.int32),
+    segment_origin: wp.array(dtype=wp.vec3),
+    plane_azimuth: wp.array(dtype=float),
+    segment_angle: wp.array(dtype=wp.vec2),
+    amplitude: wp.array(dtype=float),
+    blend_velocity: wp.array(dtype=wp.vec3),
+    splice_orientation: wp.array(dtype=wp.quat),
+    wind_velocity: wp.array(dtype=wp.vec3),
+    flags_arr: wp.array(dtype=wp.int32),
+    rng_arr: wp.array(dtype=wp.uint32),
+    segment_count: wp.array(dtype=wp.int32),
+    # State out (written when write_output != 0):
+    velocity_out: wp.array(dtype=wp.vec3),
+    angular_velocity_out: wp.array(dtype=wp.vec3),
+    # Splices deferred: the bodies left to advance_spliced, and their count:
     splice_queue: wp.array(dtype=wp.int32),
     splice_count: wp.array(dtype=wp.int32),
     threads: int,
 ):
-    """The step of the bodies :func:`advance_bodies` queued, ``threads`` (this launch's size)
-    apart: the same arithmetic as an undeferred step, so results do not depend on the split."""
+    """The step of the bodies :func:`advance_common` queued, ``threads`` (this launch's size)
+    apart: the full step's arithmetic, so results do not depend on the split."""
     j = wp.tid()
     count = splice_count[0]
     while j < count:
-        advance_body(splice_queue[j], 0, body_speed, body_omega, body_release_time, db, consts, wind, clock, substep, substeps, dt, write_output, position, orientation, segment_time, segment_index, segment_origin, plane_azimuth, segment_angle, amplitude, blend_velocity, splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out, angular_velocity_out, splice_queue, splice_count)
+        advance_body_full(splice_queue[j], body_speed, body_omega, body_release_time, db, consts, wind,
+                clock, substep, substeps, dt, write_output, position, orientation, segment_time,
+                segment_index, segment_origin, plane_azimuth, segment_angle, amplitude, blend_velocity,
+                splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out,
+                angular_velocity_out, splice_queue, splice_count)
         j += threads
 
 

@@ -194,17 +194,20 @@ class Simulator:
     every body is computed the same way whatever the split, so results are bit-identical.
     ``defer_splices`` (default: on a GPU) advances the bodies whose segment ends in a step in a
     second launch over a queue of them, so that the long splice path runs in dense warps
-    rather than in nearly every warp for one body; results are bit-identical either way."""
+    rather than in nearly every warp for one body; results are bit-identical either way.
+    ``block_dim`` sets the GPU launches' threads per block (default :attr:`BLOCK_DIM`)."""
 
     #: Fewest bodies per CPU thread worth a thread of its own.
     MIN_BODIES_PER_THREAD = 32768
     #: Most threads of the GPU's launch over the deferred (splicing) bodies: about what an
     #: H100 keeps resident (132 multiprocessors x 2048).
     SPLICE_THREADS = 1 << 18
+    #: Threads per block of the GPU's advance launches.
+    BLOCK_DIM = 256
 
     def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
                  response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None,
-                 defer_splices: bool | None = None):
+                 defer_splices: bool | None = None, block_dim: int | None = None):
         if not (fps > 0) or substeps < 1:
             raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
         self.model = model
@@ -237,6 +240,8 @@ class Simulator:
         # a queue of them (dense warps for the long splice path); on the CPU there is no warp
         # to keep together and the single launch does all.
         self.defer_splices = self.device.is_cuda if defer_splices is None else bool(defer_splices)
+        #: Threads per block of the advance launches on a GPU.
+        self.block_dim = self.BLOCK_DIM if block_dim is None else int(block_dim)
         queue_length = model.body_count if self.defer_splices else 1
         #: Bodies deferred to advance_spliced in this step (N,) int32 (GPU), and their count (1,).
         self.splice_queue = wp.zeros(max(1, queue_length), dtype=wp.int32, device=self.device)
@@ -292,16 +297,17 @@ class Simulator:
         if self.defer_splices:
             inputs = self._advance_inputs(substep, 0, self.model.body_count) + queue
             self.splice_count.zero_()
-            wp.launch(kmotion.advance_bodies, dim=self.model.body_count, device=self.device, inputs=inputs + [1])
+            wp.launch(kmotion.advance_common, dim=self.model.body_count, device=self.device, inputs=inputs,
+                      block_dim=self.block_dim)
             wp.launch(kmotion.advance_spliced, dim=self.splice_threads, device=self.device,
-                      inputs=inputs + [self.splice_threads])
+                      inputs=inputs + [self.splice_threads], block_dim=self.block_dim)
             return
         if self._pool is None:
             wp.launch(kmotion.advance_bodies, dim=self.model.body_count, device=self.device,
-                      inputs=self._advance_inputs(substep, 0, self.model.body_count) + queue + [0])
+                      inputs=self._advance_inputs(substep, 0, self.model.body_count) + queue, block_dim=self.block_dim)
             return
         futures = [self._pool.submit(wp.launch, kmotion.advance_bodies, dim=b - a, device=self.device,
-                                     inputs=self._advance_inputs(substep, a, b) + queue + [0]) for a, b in self._ranges]
+                                     inputs=self._advance_inputs(substep, a, b) + queue) for a, b in self._ranges]
         for f in futures:
             f.result()
 
