@@ -50,8 +50,10 @@ MAX_SPLICES_PER_STEP = wp.constant(64)
 
 #: Register cap (CUDA ``__maxnreg__``) of the GPU's deferring advance kernels, 0 for the
 #: compiler's own choice; the environment's LIGHTFALL_CUDA_MAX_REGISTERS overrides it at import
-#: (``benchmarks/advance_tuning.py`` measures the choices side by side).
-ADVANCE_MAX_REGISTERS = int(os.environ.get("LIGHTFALL_CUDA_MAX_REGISTERS", "0") or 0)
+#: (``benchmarks/advance_tuning.py`` measures the choices side by side). 64 registers (from 72
+#: and 150) fit 32 warps per multiprocessor: on an H100 at 4e6 bodies, 4.15e9 body-steps/s
+#: against 3.59e9 uncapped (benchmarks/results/h100.md).
+ADVANCE_MAX_REGISTERS = int(os.environ.get("LIGHTFALL_CUDA_MAX_REGISTERS", "64") or 0)
 ADVANCE_CUDA_OPTIONS = {"cuda_max_registers": ADVANCE_MAX_REGISTERS} if ADVANCE_MAX_REGISTERS > 0 else {}
 
 

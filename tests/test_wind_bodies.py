@@ -120,10 +120,14 @@ def test_cpu_thread_split_is_bit_identical(database, monkeypatch):
                 assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
-def test_deferred_splices_are_bit_identical(database, device):
+def test_deferred_splices_match_one_launch(database, device):
     """Deferring the splicing bodies of each step to a second launch over a queue (the GPU's
-    default) gives the same state bit for bit as one launch doing all, on the test's device, in
-    turbulent wind with substeps and every regime; and the queue did take bodies."""
+    default) gives the same motion as one launch doing all, in turbulent wind with substeps
+    and every regime; and the queue did take bodies. On the CPU the state is the same bit for
+    bit (one compiler context). On a GPU the deferring kernel is compiled on its own (no
+    splice code, a register cap), so the compiler contracts other products into FMAs: the same
+    primitive motions, and poses equal within float32 rounding accumulated over 120 steps
+    (1e-4 m of a 4 m fall, 1e-4 of a unit quaternion)."""
     runs = []
     for defer in (False, True):
         wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=32, seed=4), device)
@@ -134,6 +138,13 @@ def test_deferred_splices_are_bit_identical(database, device):
         runs.append(trajectory(sim, 60))
         if defer:
             assert sim.splice_count.numpy()[0] > 0  # the last step queued splicing bodies
+    exact = wp.get_device(device).is_cpu
+    tolerance = {"position": 1e-4, "orientation": 1e-4, "velocity": 1e-3, "angular_velocity": 1e-2}  # m, 1, m/s, rad/s
     for a, b in zip(*runs):
-        for name in ("position", "orientation", "velocity", "angular_velocity", "motion", "landed"):
+        for name in ("motion", "landed"):
             assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        for name, atol in tolerance.items():
+            if exact:
+                assert np.array_equal(getattr(a, name), getattr(b, name)), name
+            else:
+                np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
