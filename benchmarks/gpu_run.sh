@@ -4,7 +4,7 @@
 # host's CPU), the CUDA pass of the kernel tests, an Nsight Compute profile of the advance
 # kernels (deferred splices against the single-launch baseline), and the end-to-end
 # autumn_forest run into a .usdc on disk, one writer and W parallel clip writers side by side.
-# Results go under $OUT (7 files: log.txt, bench_stdout.txt, gpu.json, gpu.md, ncu.txt,
+# T_BENCH / T_TEST / T_NCU / T_RUN = 0 skip a part. Results go under $OUT (7 files: log.txt, bench_stdout.txt, gpu.json, gpu.md, ncu.txt,
 # autumn_w1.json, autumn_wW.json).
 set -u
 export LIGHTFALL_CACHE="$PWD/.gpu/dbcache"
@@ -16,12 +16,12 @@ log="$OUT/log.txt"
   df -h /tmp; free -g; echo "disk write /tmp (2 GiB, fdatasync):";
   dd if=/dev/zero of=/tmp/lightfall-dd bs=1M count=2048 conv=fdatasync 2>&1 | tail -1; rm -f /tmp/lightfall-dd
 } > "$log" 2>&1
-timeout "${T_BENCH:-360}" python3 -m benchmarks --device cuda:0 --repeat 2 \
+[ "${T_BENCH:-360}" -gt 0 ] && timeout "${T_BENCH:-360}" python3 -m benchmarks --device cuda:0 --repeat 2 \
   --filter "${BENCH_FILTER:-bandwidth|^advance|wind_update|rk4|^memory$|numpy|scalar}" \
   --out "$OUT" > "$OUT/bench_stdout.txt" 2>&1
 tail -50 "$OUT/bench_stdout.txt"
 echo "== pytest --device cuda:0" >> "$log"
-timeout "${T_TEST:-90}" python3 -m pytest -q -p no:cacheprovider --device cuda:0 tests/test_motion.py \
+[ "${T_TEST:-90}" -gt 0 ] && timeout "${T_TEST:-90}" python3 -m pytest -q -p no:cacheprovider --device cuda:0 tests/test_motion.py \
   tests/test_wind_bodies.py >> "$log" 2>&1
 tail -3 "$log"
 NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
@@ -41,6 +41,9 @@ if [ "${T_NCU:-150}" -gt 0 ] && [ -n "$NCU" ]; then
 fi
 W=${WRITERS:-12}
 if [ "${T_RUN:-90}" -gt 0 ]; then
+  # compile the kernels first (a fresh machine has no kernel cache), so that set-up times are the run's own
+  python3 -m lightfall run scenes/autumn_forest.toml -o /tmp/af-warm.usdc --frames 2 --count-scale 0.001 \
+    --device cuda:0 --no-progress > /dev/null 2>&1; rm -f /tmp/af-warm.usdc
   for spec in "1 ${FRAMES_1:-24} 8" "$W ${FRAMES_W:-96} 4"; do
     set -- $spec
     echo "== autumn_forest: $2 frames, writers $1, frames per clip $3" >> "$log"

@@ -260,7 +260,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                     sim.step()
                     wp.synchronize_device(device)
                 t1 = time.perf_counter()
-                frame = sim.frame_arrays()
+                frame = sim.frame_to_host()  # reused (pinned) buffers: the writer copies them
                 t2 = time.perf_counter()
                 writer.write_frame(scene.start_frame + k, frame.position, frame.orientation, frame.velocity,
                                    frame.angular_velocity, frame.released)

@@ -249,6 +249,7 @@ class Simulator:
         #: Threads of the advance_spliced launch (each takes every threads-th queued body).
         self.splice_threads = max(1, min(model.body_count, self.SPLICE_THREADS))
         self._graph = None
+        self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         #: Frames advanced so far (1,) int32, on the device: the kernels' clock.
         self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
         s = self.state
@@ -326,6 +327,27 @@ class Simulator:
     def run(self, frames: int) -> None:
         for _ in range(frames):
             self.step()
+
+    #: The State fields a frame copies to the host.
+    FRAME_FIELDS = ("position", "orientation", "velocity", "angular_velocity", "flags")
+
+    def frame_to_host(self) -> FrameArrays:
+        """The current frame in host buffers that are reused by the next call (pinned memory on
+        a GPU, so the device-to-host copies run at the link's speed, not through pageable
+        staging): for a loop that consumes each frame before the next, as the run loop's
+        writer does (it copies them into USD arrays or its shared-memory ring)."""
+        s = self.state
+        if self._staging is None:
+            self._staging = {name: wp.empty(getattr(s, name).shape, dtype=getattr(s, name).dtype, device="cpu",
+                                            pinned=self.device.is_cuda) for name in self.FRAME_FIELDS}
+        for name in self.FRAME_FIELDS:
+            wp.copy(self._staging[name], getattr(s, name))
+        wp.synchronize_device(self.device)
+        host = {name: a.numpy() for name, a in self._staging.items()}
+        flags = host["flags"]
+        return FrameArrays(time=self.time, position=host["position"], orientation=host["orientation"],
+                           velocity=host["velocity"], angular_velocity=host["angular_velocity"],
+                           released=(flags & 32) != 0, landed=(flags & 16) != 0, motion=(flags & 7).astype(np.int8))
 
     def frame_arrays(self) -> FrameArrays:
         """The current frame, copied to the host (never a view of device memory, which on the

@@ -148,3 +148,15 @@ def test_deferred_splices_match_one_launch(database, device):
                 assert np.array_equal(getattr(a, name), getattr(b, name)), name
             else:
                 np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
+
+
+def test_frame_to_host_matches_frame_arrays(database, device):
+    """The run loop's reused host buffers hold the same frame as the fresh copies, frame after
+    frame (the buffers are rewritten, not stale)."""
+    sim = Simulator(bodies(database, device, n=64), fps=24)
+    for _ in range(3):
+        sim.step()
+        a, b = sim.frame_arrays(), sim.frame_to_host()
+        for name in ("position", "orientation", "velocity", "angular_velocity", "released", "landed", "motion"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        assert a.time == b.time
