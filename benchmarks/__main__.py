@@ -12,6 +12,7 @@ import argparse
 import datetime
 import importlib
 import json
+import os
 import platform
 import re
 import subprocess
@@ -24,11 +25,13 @@ HERE = Path(__file__).resolve().parent
 
 
 def git_revision() -> str:
+    """The checkout's commit, or LIGHTFALL_GIT_REVISION where the tree has no .git (the copy on
+    the GPU machine: benchmarks/gpu_run.sh sets it from .gpu/proj/REVISION)."""
     try:
         return subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE,
                               check=True).stdout.strip()
     except (OSError, subprocess.CalledProcessError):
-        return "unknown"
+        return os.environ.get("LIGHTFALL_GIT_REVISION", "unknown")
 
 
 def versions() -> dict:

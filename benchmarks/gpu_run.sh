@@ -8,6 +8,8 @@
 # autumn_w1.json, autumn_wW.json).
 set -u
 export LIGHTFALL_CACHE="$PWD/.gpu/dbcache"
+# the commit the wheel was built from (written beside it: git rev-parse --short HEAD > .gpu/proj/REVISION)
+[ -f .gpu/proj/REVISION ] && export LIGHTFALL_GIT_REVISION="$(cat .gpu/proj/REVISION)"
 # run outside the source tree, so that `lightfall` is the installed wheel (with lightfall.kernels)
 work=/tmp/lightfall-work && rm -rf "$work" && mkdir -p "$work"
 cp -r benchmarks tests scenes pyproject.toml "$work/" && cd "$work"
