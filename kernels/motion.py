@@ -48,12 +48,16 @@ KIND_TUMBLE = wp.constant(1)
 PI = wp.constant(3.14159265358979)
 MAX_SPLICES_PER_STEP = wp.constant(64)
 
-#: Register cap (CUDA ``__maxnreg__``) of the GPU's deferring advance kernels, 0 for the
+#: Register cap (CUDA ``__maxnreg__``) of the GPU's two advance kernels (advance_common and
+#: advance_spliced, which runs the full path: about 150 registers uncapped), 0 for the
 #: compiler's own choice; the environment's LIGHTFALL_CUDA_MAX_REGISTERS overrides it at import
 #: (``benchmarks/advance_tuning.py`` measures the choices side by side). 64 registers (from 72
 #: and 150) fit 32 warps per multiprocessor: on an H100 at 4e6 bodies, 4.15e9 body-steps/s
 #: against 3.59e9 uncapped (benchmarks/results/h100.md).
-ADVANCE_MAX_REGISTERS = int(os.environ.get("LIGHTFALL_CUDA_MAX_REGISTERS", "64") or 0)
+_cap = os.environ.get("LIGHTFALL_CUDA_MAX_REGISTERS", "64").strip() or "0"
+if not _cap.isdigit():
+    raise ValueError(f"LIGHTFALL_CUDA_MAX_REGISTERS: {_cap!r} is not allowed; allowed: a whole number >= 0 (0: no cap)")
+ADVANCE_MAX_REGISTERS = int(_cap)
 ADVANCE_CUDA_OPTIONS = {"cuda_max_registers": ADVANCE_MAX_REGISTERS} if ADVANCE_MAX_REGISTERS > 0 else {}
 
 
@@ -591,7 +595,7 @@ def _advance_body(defer: bool):
     ):
         """Advance body ``i`` by one step of ``dt`` seconds: substep ``substep`` of the frame
         ``clock[0]``. The deferring variant only appends a body whose segment ends in this step
-        to ``splice_queue`` (its state untouched) and has no splice code at all."""
+        to ``splice_queue`` (its state untouched): its code stops where a splice would begin."""
         time_end = float(clock[0] * substeps + substep + 1) * dt
         flags = flags_arr[i]
         flags_in = flags

@@ -194,7 +194,9 @@ class Simulator:
     every body is computed the same way whatever the split, so results are bit-identical.
     ``defer_splices`` (default: on a GPU) advances the bodies whose segment ends in a step in a
     second launch over a queue of them, so that the long splice path runs in dense warps
-    rather than in nearly every warp for one body; results are bit-identical either way.
+    rather than in nearly every warp for one body (on the CPU it ignores ``cpu_threads``): the
+    same arithmetic, so bit-identical results on the CPU; on a GPU the two kernels are compiled
+    apart (other FMA contractions) and agree within float32 rounding.
     ``block_dim`` sets the GPU launches' threads per block (default :attr:`BLOCK_DIM`)."""
 
     #: Fewest bodies per CPU thread worth a thread of its own.
@@ -332,10 +334,12 @@ class Simulator:
     FRAME_FIELDS = ("position", "orientation", "velocity", "angular_velocity", "flags")
 
     def frame_to_host(self) -> FrameArrays:
-        """The current frame in host buffers that are reused by the next call (pinned memory on
-        a GPU, so the device-to-host copies run at the link's speed, not through pageable
+        """The current frame in host buffers that the next call overwrites (pinned memory on a
+        GPU, so the device-to-host copies run at the link's speed, not through pageable
         staging): for a loop that consumes each frame before the next, as the run loop's
-        writer does (it copies them into USD arrays or its shared-memory ring)."""
+        writer does (it copies them into USD arrays or its shared-memory ring). Position,
+        orientation and velocities are views of those buffers; keep a frame with
+        :meth:`frame_arrays` instead."""
         s = self.state
         if self._staging is None:
             self._staging = {name: wp.empty(getattr(s, name).shape, dtype=getattr(s, name).dtype, device="cpu",
