@@ -241,10 +241,10 @@ class Simulator:
         # On a GPU the bodies whose segment ends in a step are deferred to a second launch over
         # a queue of them (dense warps for the long splice path); on the CPU there is no warp
         # to keep together and the single launch does all.
-        self.defer_splices = self.device.is_cuda if defer_splices is None else bool(defer_splices)
+        self._defer_splices = self.device.is_cuda if defer_splices is None else bool(defer_splices)
         #: Threads per block of the advance launches on a GPU.
         self.block_dim = self.BLOCK_DIM if block_dim is None else int(block_dim)
-        queue_length = model.body_count if self.defer_splices else 1
+        queue_length = model.body_count if self._defer_splices else 1
         #: Bodies deferred to advance_spliced in this step (N,) int32 (GPU), and their count (1,).
         self.splice_queue = wp.zeros(max(1, queue_length), dtype=wp.int32, device=self.device)
         self.splice_count = wp.zeros(1, dtype=wp.int32, device=self.device)
@@ -263,6 +263,12 @@ class Simulator:
             s.segment_origin, s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,
             s.splice_orientation, s.flags, s.rng,
         ])
+
+    @property
+    def defer_splices(self) -> bool:
+        """Whether splicing bodies go to a second launch (fixed at construction: the queue is
+        sized for it)."""
+        return self._defer_splices
 
     @property
     def time(self) -> float:
@@ -297,7 +303,7 @@ class Simulator:
 
     def _launch_substep(self, substep: int) -> None:
         queue = [self.splice_queue, self.splice_count]
-        if self.defer_splices:
+        if self._defer_splices:
             inputs = self._advance_inputs(substep, 0, self.model.body_count) + queue
             self.splice_count.zero_()
             wp.launch(kmotion.advance_common, dim=self.model.body_count, device=self.device, inputs=inputs,
