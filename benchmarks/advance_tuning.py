@@ -24,8 +24,9 @@ def run(device="cuda:0", n_values=(4_000_000,), caps=(0, 128, 96, 64), block_dim
         code = ("import sys, json; import warp as wp; wp.config.log_level = wp.LOG_WARNING; "
                 "from benchmarks.advance import run; rows = []\n"
                 "for b in json.loads(sys.argv[2]):\n"
-                "    rows += run(sys.argv[1], n_values=json.loads(sys.argv[3]), frames=int(sys.argv[4]), "
-                "repeat=int(sys.argv[5]), block_dim=b, prefix=f'advance_tune.r{sys.argv[6]}.b{b}')\n"
+                "    rows += [dict(r, block_dim=b) for r in run(sys.argv[1], n_values=json.loads(sys.argv[3]), "
+                "frames=int(sys.argv[4]), repeat=int(sys.argv[5]), block_dim=b, "
+                "prefix=f'advance_tune.r{sys.argv[6]}.b{b}')]\n"
                 "print(json.dumps(rows))")
         env = dict(os.environ, LIGHTFALL_CUDA_MAX_REGISTERS=str(cap))
         proc = subprocess.run([sys.executable, "-c", code, str(device), json.dumps(list(block_dims)),
@@ -36,6 +37,6 @@ def run(device="cuda:0", n_values=(4_000_000,), caps=(0, 128, 96, 64), block_dim
             continue
         for r in json.loads(proc.stdout.strip().splitlines()[-1]):
             r["name"] = r["name"].replace("_graph", "")
-            r["max_registers"], r["block_dim"] = cap, int(r["name"].split(".b")[1].split(".")[0])
+            r["max_registers"] = cap
             rows.append(r)
     return rows

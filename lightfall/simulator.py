@@ -353,24 +353,16 @@ class Simulator:
         for name in self.FRAME_FIELDS:
             wp.copy(self._staging[name], getattr(s, name))
         wp.synchronize_device(self.device)
-        host = {name: a.numpy() for name, a in self._staging.items()}
-        flags = host["flags"]
-        return FrameArrays(time=self.time, position=host["position"], orientation=host["orientation"],
-                           velocity=host["velocity"], angular_velocity=host["angular_velocity"],
-                           released=(flags & 32) != 0, landed=(flags & 16) != 0, motion=(flags & 7).astype(np.int8))
+        return self._frame({name: a.numpy() for name, a in self._staging.items()})
 
     def frame_arrays(self) -> FrameArrays:
         """The current frame, copied to the host (never a view of device memory, which on the
         CPU backend ``numpy()`` would return)."""
-        s = self.state
-        flags = s.flags.numpy().copy()
-        return FrameArrays(
-            time=self.time,
-            position=s.position.numpy().copy(),
-            orientation=s.orientation.numpy().copy(),
-            velocity=s.velocity.numpy().copy(),
-            angular_velocity=s.angular_velocity.numpy().copy(),
-            released=(flags & 32) != 0,
-            landed=(flags & 16) != 0,
-            motion=(flags & 7).astype(np.int8),
-        )
+        return self._frame({name: getattr(self.state, name).numpy().copy() for name in self.FRAME_FIELDS})
+
+    def _frame(self, host: dict) -> FrameArrays:
+        """FrameArrays of the host copies of :attr:`FRAME_FIELDS` (flags decoded)."""
+        flags = host["flags"]
+        return FrameArrays(time=self.time, position=host["position"], orientation=host["orientation"],
+                           velocity=host["velocity"], angular_velocity=host["angular_velocity"],
+                           released=(flags & 32) != 0, landed=(flags & 16) != 0, motion=(flags & 7).astype(np.int8))

@@ -8,7 +8,7 @@ from pathlib import Path
 
 from lightfall.cli import positive_float
 from lightfall.errors import LightfallError
-from lightfall.scene import MAX_WRITERS
+from lightfall.scene import FRAMES_PER_CLIP, MAX_WRITERS
 
 
 def register(sub) -> None:
@@ -24,7 +24,7 @@ def register(sub) -> None:
     p.add_argument("--format", choices=("usdc", "usda"), help="USD encoding (default: from the file name or scene)")
     p.add_argument("--writers", type=int, help="USD writer processes: 1 = one file (default: the scene's); "
                    "W > 1 writes value clips in parallel into <stem>.clips.<tag>/ beside the output")
-    p.add_argument("--frames-per-clip", type=int, help="frames per value clip with --writers > 1 (default 8)")
+    p.add_argument("--frames-per-clip", type=int, help=f"frames per value clip with --writers > 1 (default {FRAMES_PER_CLIP})")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
