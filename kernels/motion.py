@@ -81,6 +81,7 @@ class Database:
     class_centroid: wp.array(dtype=wp.vec2)  # (C,)
     class_kind: wp.array(dtype=wp.int32)  # (C,)
     class_side: wp.array(dtype=wp.int32)  # (C,)
+    class_group_start: wp.array(dtype=wp.int32)  # (5,) classes of kind k, side s: [2k + (s > 0)] .. [2k + (s > 0) + 1]
 
 
 @wp.struct
@@ -182,40 +183,6 @@ def segment_locate(db: Database, seg: int, tau: float) -> wp.vec3:
 
 
 @wp.func
-def segment_sample(db: Database, seg: int, tau: float) -> wp.vec4:
-    """(s, z, theta, 0) of segment ``seg`` at ``tau`` (cubic Hermite between samples)."""
-    loc = segment_locate(db, seg, tau)
-    a = int(loc[0])
-    f = loc[1]
-    h = loc[2]
-    pa = db.sample_pos[a]
-    pb = db.sample_pos[a + 1]
-    va = db.sample_vel[a]
-    vb = db.sample_vel[a + 1]
-    s = hermite(pa[0], pb[0], va[0] * h, vb[0] * h, f)
-    z = hermite(pa[1], pb[1], va[1] * h, vb[1] * h, f)
-    th = hermite(db.sample_theta[a], db.sample_theta[a + 1], db.sample_omega[a] * h, db.sample_omega[a + 1] * h, f)
-    return wp.vec4(s, z, th, 0.0)
-
-
-@wp.func
-def segment_slope(db: Database, seg: int, tau: float) -> wp.vec4:
-    """(ds, dz, dtheta, 0) per unit tau of segment ``seg`` at ``tau``."""
-    loc = segment_locate(db, seg, tau)
-    a = int(loc[0])
-    f = loc[1]
-    h = loc[2]
-    pa = db.sample_pos[a]
-    pb = db.sample_pos[a + 1]
-    va = db.sample_vel[a]
-    vb = db.sample_vel[a + 1]
-    ds = hermite_slope(pa[0], pb[0], va[0] * h, vb[0] * h, f) / h
-    dz = hermite_slope(pa[1], pb[1], va[1] * h, vb[1] * h, f) / h
-    dth = hermite_slope(db.sample_theta[a], db.sample_theta[a + 1], db.sample_omega[a] * h, db.sample_omega[a + 1] * h, f) / h
-    return wp.vec4(ds, dz, dth, 0.0)
-
-
-@wp.func
 def eq7_point(psi: float, amplitude: float, eps: float, k: float) -> wp.vec4:
     """Eq. 7's horizontal path at psi: (x, y, dx/dpsi, dy/dpsi) about the centre."""
     c = wp.cos(psi)
@@ -244,11 +211,6 @@ def plane_of(phi: float) -> wp.vec4:
     c2 = wp.cos(0.5 * phi)
     s2 = wp.sin(0.5 * phi)
     return wp.vec4(1.0 - 2.0 * s2 * s2, 2.0 * s2 * c2, c2, s2)
-
-
-@wp.func
-def planar_position(origin: wp.vec3, plane: wp.vec4, amp: float, scale_z: float, sz: wp.vec4) -> wp.vec3:
-    return origin + wp.vec3(sz[0] * amp * plane[0], sz[0] * amp * plane[1], sz[1] * scale_z)
 
 
 @wp.func
@@ -306,14 +268,17 @@ def eq7_orientation(state: int, heading: float, point: wp.vec4, spin: float, amp
 
 @wp.func
 def nearest_class(db: Database, kind: int, side: int, key: wp.vec2) -> int:
+    """The class of ``kind`` and ``side`` whose centroid is nearest ``key`` (the first of equals)."""
+    g = kind * 2
+    if side > 0:
+        g = g + 1
     best = int(-1)
     best_d = float(1.0e30)
-    for c in range(db.class_count):
-        if db.class_kind[c] == kind and db.class_side[c] == side:
-            d = wp.length_sq(db.class_centroid[c] - key)
-            if d < best_d:
-                best_d = d
-                best = c
+    for c in range(db.class_group_start[g], db.class_group_start[g + 1]):
+        d = wp.length_sq(db.class_centroid[c] - key)
+        if d < best_d:
+            best_d = d
+            best = c
     return best
 
 
@@ -367,32 +332,18 @@ def initial_state(consts: MotionConstants, k: int, u: float) -> int:
 
 
 # ----------------------------------------------------------------------------------------------
-# the body's still-air path: position, velocity and orientation inside its current segment
+# the body's still-air path inside its current segment, relative to the segment's origin (the
+# position is integrated incrementally, so only differences of these offsets are ever used:
+# exact at any height, where absolute float32 positions would round to centimetres)
 
 
-@wp.func
-def still_position(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, origin: wp.vec3,
-                   phi: float, amp: float, angle: wp.vec2, spin: float, ell: float) -> wp.vec3:
-    if is_planar(state):
-        sz = segment_sample(db, seg, tau)
-        return planar_position(origin, plane_of(phi), amp, ell / db.segment_descent_rate[seg], sz)
-    shape = eq7_shape(state, consts)
-    pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
-    return wp.vec3(origin[0] + pt[0], origin[1] + pt[1], origin[2] - ell * tau)
+@wp.struct
+class StillPose:
+    """The still-air path at one segment time."""
 
-
-@wp.func
-def still_velocity(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, phi: float,
-                   amp: float, spin: float, ell: float, omega: float) -> wp.vec3:
-    """d/dt of still_position (m/s)."""
-    if is_planar(state):
-        d = segment_slope(db, seg, tau)
-        plane = plane_of(phi)
-        scale_z = ell / db.segment_descent_rate[seg]
-        return wp.vec3(d[0] * amp * plane[0], d[0] * amp * plane[1], d[1] * scale_z) * omega
-    shape = eq7_shape(state, consts)
-    pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
-    return wp.vec3(pt[2] * spin, pt[3] * spin, -ell) * omega
+    offset: wp.vec3  # m, from the segment's origin (planar: its start; Eq. 7: the centre at the start height)
+    orientation: wp.quat
+    velocity: wp.vec3  # m/s (still_eval: when asked for)
 
 
 @wp.func
@@ -403,55 +354,81 @@ def planar_theta(consts: MotionConstants, angle: wp.vec2, theta_seg: float, tau:
 
 
 @wp.func
-def still_pose(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, origin: wp.vec3,
-               phi: float, amp: float, angle: wp.vec2, spin: float, ell: float, omega: float) -> wp.transform:
-    """Still-air position and orientation at tau, from one database lookup."""
+def still_offset(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, phi: float, amp: float,
+                 spin: float, ell: float) -> wp.vec3:
+    """Still-air position at tau from the segment origin (m): the position alone."""
     if is_planar(state):
-        sz = segment_sample(db, seg, tau)
+        loc = segment_locate(db, seg, tau)
+        a = int(loc[0])
+        f = loc[1]
+        h = loc[2]
+        pa = db.sample_pos[a]
+        pb = db.sample_pos[a + 1]
+        va = db.sample_vel[a]
+        vb = db.sample_vel[a + 1]
+        s = hermite(pa[0], pb[0], va[0] * h, vb[0] * h, f) * amp
         plane = plane_of(phi)
-        p = planar_position(origin, plane, amp, ell / db.segment_descent_rate[seg], sz)
-        return wp.transform(p, planar_orientation(plane, planar_theta(consts, angle, sz[2], tau)))
+        return wp.vec3(s * plane[0], s * plane[1],
+                       hermite(pa[1], pb[1], va[1] * h, vb[1] * h, f) * ell / db.segment_descent_rate[seg])
     shape = eq7_shape(state, consts)
     pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
-    p = wp.vec3(origin[0] + pt[0], origin[1] + pt[1], origin[2] - ell * tau)
-    return wp.transform(p, eq7_orientation(state, angle[0], pt, spin, amp, omega, consts))
-
-
-@wp.struct
-class StepPose:
-    """What one common step (no splice) of the still-air path gives."""
-
-    displacement: wp.vec3  # m, from tau0 to tau1
-    orientation: wp.quat  # at tau1
-    velocity: wp.vec3  # m/s at tau1, when asked for
+    return wp.vec3(pt[0], pt[1], -ell * tau)
 
 
 @wp.func
-def still_step(db: Database, consts: MotionConstants, state: int, seg: int, tau0: float, tau1: float,
-               phi: float, amp: float, angle: wp.vec2, spin: float, ell: float, omega: float,
-               want_velocity: int) -> StepPose:
-    """The still-air displacement from tau0 to tau1 inside one segment, the orientation and
-    (if ``want_velocity``) the velocity at tau1: the common step, sharing the plane's
-    trigonometry and Eq. 7's point between them."""
-    out = StepPose()
+def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, phi: float, amp: float,
+               angle: wp.vec2, spin: float, ell: float, omega: float, want_velocity: int) -> StillPose:
+    """Still-air offset, orientation and (if ``want_velocity``) velocity at tau, from one
+    database lookup (planar) or one point of Eq. 7."""
+    out = StillPose()
     if is_planar(state):
-        sz0 = segment_sample(db, seg, tau0)
-        sz1 = segment_sample(db, seg, tau1)
+        loc = segment_locate(db, seg, tau)
+        a = int(loc[0])
+        f = loc[1]
+        h = loc[2]
+        pa = db.sample_pos[a]
+        pb = db.sample_pos[a + 1]
+        va = db.sample_vel[a] * h
+        vb = db.sample_vel[a + 1] * h
+        s = hermite(pa[0], pb[0], va[0], vb[0], f)
+        z = hermite(pa[1], pb[1], va[1], vb[1], f)
+        th = hermite(db.sample_theta[a], db.sample_theta[a + 1], db.sample_omega[a] * h, db.sample_omega[a + 1] * h, f)
         plane = plane_of(phi)
         scale_z = ell / db.segment_descent_rate[seg]
-        ds = (sz1[0] - sz0[0]) * amp
-        out.displacement = wp.vec3(ds * plane[0], ds * plane[1], (sz1[1] - sz0[1]) * scale_z)
-        out.orientation = planar_orientation(plane, planar_theta(consts, angle, sz1[2], tau1))
+        out.offset = wp.vec3(s * amp * plane[0], s * amp * plane[1], z * scale_z)
+        out.orientation = planar_orientation(plane, planar_theta(consts, angle, th, tau))
         if want_velocity != 0:
-            d = segment_slope(db, seg, tau1)
-            out.velocity = wp.vec3(d[0] * amp * plane[0], d[0] * amp * plane[1], d[1] * scale_z) * omega
+            ds = hermite_slope(pa[0], pb[0], va[0], vb[0], f) * amp * omega / h
+            dz = hermite_slope(pa[1], pb[1], va[1], vb[1], f) * scale_z * omega / h
+            out.velocity = wp.vec3(ds * plane[0], ds * plane[1], dz)
         return out
     shape = eq7_shape(state, consts)
-    pt0 = eq7_point(phi + spin * tau0, amp, shape[0], shape[1])
-    pt1 = eq7_point(phi + spin * tau1, amp, shape[0], shape[1])
-    out.displacement = wp.vec3(pt1[0] - pt0[0], pt1[1] - pt0[1], -ell * (tau1 - tau0))
-    out.orientation = eq7_orientation(state, angle[0], pt1, spin, amp, omega, consts)
-    out.velocity = wp.vec3(pt1[2] * spin, pt1[3] * spin, -ell) * omega
+    pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
+    out.offset = wp.vec3(pt[0], pt[1], -ell * tau)
+    out.orientation = eq7_orientation(state, angle[0], pt, spin, amp, omega, consts)
+    out.velocity = wp.vec3(pt[2] * spin, pt[3] * spin, -ell) * omega
+    return out
+
+
+@wp.func
+def segment_start(db: Database, consts: MotionConstants, state: int, seg: int, phi: float, amp: float, spin: float,
+                  ell: float, omega: float) -> StillPose:
+    """Offset and velocity at a segment's start (tau = 0), straight from its first sample or
+    Eq. 7's point at the phase phi (the orientation is not set)."""
+    out = StillPose()
+    if is_planar(state):
+        a = seg * db.samples_per_segment
+        p = db.sample_pos[a]
+        v = db.sample_vel[a]
+        plane = plane_of(phi)
+        scale_z = ell / db.segment_descent_rate[seg]
+        out.offset = wp.vec3(p[0] * amp * plane[0], p[0] * amp * plane[1], p[1] * scale_z)
+        out.velocity = wp.vec3(v[0] * amp * plane[0], v[0] * amp * plane[1], v[1] * scale_z) * omega
+        return out
+    shape = eq7_shape(state, consts)
+    pt = eq7_point(phi, amp, shape[0], shape[1])
+    out.offset = wp.vec3(pt[0], pt[1], 0.0)
+    out.velocity = wp.vec3(pt[2] * spin, pt[3] * spin, -ell) * omega
     return out
 
 
@@ -483,7 +460,6 @@ def begin_bodies(
     angular_velocity_out: wp.array(dtype=wp.vec3),
     segment_time_out: wp.array(dtype=float),
     segment_index_out: wp.array(dtype=wp.int32),
-    segment_origin_out: wp.array(dtype=wp.vec3),
     plane_azimuth_out: wp.array(dtype=float),
     segment_angle_out: wp.array(dtype=wp.vec2),
     amplitude_out: wp.array(dtype=float),
@@ -505,7 +481,6 @@ def begin_bodies(
     flags = state | (k << REGIME_SHIFT)
     if side > 0:
         flags = flags | FLAG_SIDE
-    p = body_release_position[i]
     U = body_speed[i]
     omega = body_omega[i]
     ell = U / omega
@@ -518,47 +493,38 @@ def begin_bodies(
     seg = int(-1)
     amp = float(0.0)
     angle = wp.vec2(0.0, 0.0)
-    origin = p
-    phase = phi
     if is_planar(state):
         child = search_tree_child(db, consts, state, side, u0, u1, u2, u3)
         seg = int(child[0])
         amp = ell * child[1]
-        angle = wp.vec2(0.0, 0.0)
     else:
-        shape = eq7_shape(state, consts)
         amp = consts.deviation[state] * ell
-        off = eq7_point(phase, amp, shape[0], shape[1])
-        origin = wp.vec3(p[0] - off[0], p[1] - off[1], p[2])
         angle = wp.vec2(phi, 0.0)
     spin = float(side)
-    q = wp.transform_get_rotation(still_pose(db, consts, state, seg, 0.0, origin, phase, amp, angle, spin, ell, omega))
-    position_out[i] = p
-    orientation_out[i] = q
+    start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, 1)
+    position_out[i] = body_release_position[i]
+    orientation_out[i] = start.orientation
     velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
     angular_velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
     segment_time_out[i] = 0.0
     segment_index_out[i] = seg
-    segment_origin_out[i] = origin
-    plane_azimuth_out[i] = phase
+    plane_azimuth_out[i] = phi
     segment_angle_out[i] = angle
     amplitude_out[i] = amp
     # released from rest: blend from zero velocity to the segment's own
-    v0 = still_velocity(db, consts, state, seg, 0.0, phase, amp, spin, ell, omega)
-    blend_velocity_out[i] = -v0
-    splice_orientation_out[i] = q
+    blend_velocity_out[i] = -start.velocity
+    splice_orientation_out[i] = start.orientation
     flags_out[i] = flags
     rng_out[i] = rng
 
 
 def _advance_body(defer: bool):
     """The step of one body as a Warp function, in two variants chosen at code generation: the
-    full step (splices inline: the CPU's and the single-launch path), and the deferring step of
-    :func:`advance_common`, whose code ends where a splice would begin (fewer registers)."""
+    full step (splices inline: the CPU's path and the GPU's default single launch), and the
+    deferring step of :func:`advance_common`, whose code ends where a splice would begin."""
 
     def advance_body(
         i: int,
-
         # Model:
         body_speed: wp.array(dtype=float),
         body_omega: wp.array(dtype=float),
@@ -576,7 +542,6 @@ def _advance_body(defer: bool):
         orientation: wp.array(dtype=wp.quat),
         segment_time: wp.array(dtype=float),
         segment_index: wp.array(dtype=wp.int32),
-        segment_origin: wp.array(dtype=wp.vec3),
         plane_azimuth: wp.array(dtype=float),
         segment_angle: wp.array(dtype=wp.vec2),
         amplitude: wp.array(dtype=float),
@@ -611,61 +576,70 @@ def _advance_body(defer: bool):
                 return
             step = wp.min(dt, time_end - t_rel)
             flags = flags | FLAG_RELEASED
-        U = body_speed[i]
         omega = body_omega[i]
-        ell = U / omega
-        p0 = position[i]
         tau = segment_time[i]
         seg = segment_index[i]
-        origin = segment_origin[i]
-        phi = plane_azimuth[i]
-        angle = segment_angle[i]
-        amp = amplitude[i]
-        dv = blend_velocity[i]
         state = get_state(flags)
-        spin = get_side(flags)
-        b_tau = consts.blend_fraction * PI  # blend time constant in tau
-
-        # still-air increment over the step, across any splices
-        e0 = wp.exp(-tau / b_tau)
         tau_new = tau + omega * step
-        increment = wp.vec3(0.0, 0.0, 0.0)
-        rng = rng_arr[i]
-        spliced = int(0)
-        dur_now = PI
+        dur = PI
         if is_planar(state):
-            dur_now = db.segment_duration[seg]
-        start = wp.vec3(0.0, 0.0, 0.0)
+            dur = db.segment_duration[seg]
         if wp.static(defer):
-            if tau_new >= dur_now:
+            if tau_new >= dur:
                 # a splice this step: leave the body to advance_spliced (dense warps of splicing
                 # bodies; nothing of its state was written, so it restarts this step from its input)
                 slot = wp.atomic_add(splice_count, 0, 1)
                 splice_queue[slot] = i
                 return
-        if wp.static(not defer):
-            if tau_new >= dur_now:
-                start = still_position(db, consts, state, seg, tau, origin, phi, amp, angle, spin, ell)
-            for _splice in range(MAX_SPLICES_PER_STEP):
-                dur = PI
-                if is_planar(state):
-                    dur = db.segment_duration[seg]
-                if tau_new < dur:
-                    break
+        U = body_speed[i]
+        ell = U / omega
+        p0 = position[i]
+        phi = plane_azimuth[i]
+        angle = segment_angle[i]
+        amp = amplitude[i]
+        dv = blend_velocity[i]
+        spin = get_side(flags)
+        b_tau = consts.blend_fraction * PI  # blend time constant in tau
+
+        # still-air increment over the step: offset differences inside each segment met, across
+        # any splices (the splice velocity mismatch dv blending out as exp(-tau / b_tau))
+        e0 = wp.exp(-tau / b_tau)
+        off_start = still_offset(db, consts, state, seg, tau, phi, amp, spin, ell)
+        increment = wp.vec3(0.0, 0.0, 0.0)
+        spliced = int(0)
+        rng = wp.uint32(0)
+        q = wp.quat_identity()
+        v_still = wp.vec3(0.0, 0.0, 0.0)  # still-air velocity at tau_new, for the output
+        e1 = float(1.0)
+        q_splice = wp.quat_identity()
+        new_splice_q = int(0)
+        for it in range(wp.static(1 if defer else MAX_SPLICES_PER_STEP + 1)):
+            splice = False
+            if wp.static(not defer):
+                splice = tau_new >= dur and it < MAX_SPLICES_PER_STEP
+            t_eval = tau_new
+            want_v = write_output
+            if splice:
+                t_eval = dur
+                want_v = 1
+            ev = still_eval(db, consts, state, seg, t_eval, phi, amp, angle, spin, ell, omega, want_v)
+            e_t = wp.exp(-t_eval / b_tau)
+            increment = increment + (ev.offset - off_start) + dv * (b_tau / omega) * (e0 - e_t)
+            if not splice:
+                q = ev.orientation
+                v_still = ev.velocity
+                e1 = e_t
+                break
+            if wp.static(not defer):
+                # the segment ends: one Markov step, then the search tree picks the next segment
+                if spliced == 0:
+                    rng = rng_arr[i]
                 spliced = spliced + 1
-                # end of the current segment
-                end_p = still_position(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell)
-                end_v = still_velocity(db, consts, state, seg, dur, phi, amp, spin, ell, omega)
-                end_q = wp.transform_get_rotation(still_pose(db, consts, state, seg, dur, origin, phi, amp, angle, spin, ell, omega))
-                e_end = wp.exp(-dur / b_tau)
-                increment = increment + (end_p - start) + dv * (b_tau / omega) * (e0 - e_end)
-                v_actual = end_v + dv * e_end
+                v_actual = ev.velocity + dv * e_t
                 theta_end = float(0.0)
                 if is_planar(state):
                     theta_end = planar_theta_end(db, seg, angle)
-                # one Markov step, then the search tree picks the next segment
-                k = get_regime(flags)
-                new_state = markov_next(consts, k, state, wp.randf(rng))
+                new_state = markov_next(consts, get_regime(flags), state, wp.randf(rng))
                 u0 = wp.randf(rng)
                 u1 = wp.randf(rng)
                 u2 = wp.randf(rng)
@@ -689,8 +663,7 @@ def _advance_body(defer: bool):
                         new_seg = db.segment_mirror[seg]  # periodic fluttering: the same glide, mirrored
                     elif new_state == state and state == 2:
                         new_seg = seg  # periodic tumbling: the same half-turn again
-                    n = db.samples_per_segment
-                    th0 = db.sample_theta[new_seg * n]
+                    th0 = db.sample_theta[new_seg * db.samples_per_segment]
                     if db.segment_kind[new_seg] == KIND_TUMBLE:
                         angle = wp.vec2(theta_end - th0, 0.0)
                     else:
@@ -703,10 +676,7 @@ def _advance_body(defer: bool):
                         angle = wp.vec2(0.0, 0.0)
                     seg = new_seg
                     amp = ell * r
-                    origin = end_p
                 else:
-                    shape = eq7_shape(new_state, consts)
-                    new_amp = consts.deviation[new_state] * ell
                     if is_planar(state):
                         slerp = 1
                         heading = phi
@@ -722,9 +692,7 @@ def _advance_body(defer: bool):
                         phi = phi + spin * dur
                         if new_state != state:
                             slerp = 1
-                    off = eq7_point(phi, new_amp, shape[0], shape[1])
-                    origin = wp.vec3(end_p[0] - off[0], end_p[1] - off[1], end_p[2])
-                    amp = new_amp
+                    amp = consts.deviation[new_state] * ell
                     seg = int(-1)
                 state = new_state
                 spin = float(side)
@@ -733,44 +701,39 @@ def _advance_body(defer: bool):
                     flags = flags | FLAG_SIDE
                 if slerp != 0:
                     flags = flags | FLAG_SLERP
-                    splice_orientation[i] = end_q
-                v_start = still_velocity(db, consts, state, seg, 0.0, phi, amp, spin, ell, omega)
-                dv = v_actual - v_start
-                start = end_p
+                    q_splice = ev.orientation
+                    new_splice_q = 1
+                # the new segment starts where the old one ended: its own offset and velocity at
+                # tau = 0, the velocity mismatch left to blend out
+                start = segment_start(db, consts, state, seg, phi, amp, spin, ell, omega)
+                dv = v_actual - start.velocity
+                off_start = start.offset
                 tau_new = tau_new - dur
-                tau = 0.0
                 e0 = 1.0
+                dur = PI
+                if is_planar(state):
+                    dur = db.segment_duration[seg]
+        if wp.static(not defer):
             if spliced != 0:
                 segment_index[i] = seg
-                segment_origin[i] = origin
                 plane_azimuth[i] = phi
                 segment_angle[i] = angle
                 amplitude[i] = amp
                 blend_velocity[i] = dv
                 rng_arr[i] = rng
                 segment_count[i] = segment_count[i] + spliced
-        q = wp.quat_identity()
-        v_still = wp.vec3(0.0, 0.0, 0.0)  # still-air velocity at tau_new, for the output
-        if spliced != 0:
-            pose = still_pose(db, consts, state, seg, tau_new, origin, phi, amp, angle, spin, ell, omega)
-            q = wp.transform_get_rotation(pose)
-            increment = increment + (wp.transform_get_translation(pose) - start)
-            if write_output != 0:
-                v_still = still_velocity(db, consts, state, seg, tau_new, phi, amp, spin, ell, omega)
-        else:
-            common = still_step(db, consts, state, seg, tau, tau_new, phi, amp, angle, spin, ell, omega, write_output)
-            q = common.orientation
-            increment = common.displacement
-            v_still = common.velocity
-        e1 = wp.exp(-tau_new / b_tau)
-        increment = increment + dv * (b_tau / omega) * (e0 - e1)
+                if new_splice_q != 0:
+                    splice_orientation[i] = q_splice
 
         if (flags & FLAG_SLERP) != 0:
             w = smoothstep(tau_new / (3.0 * b_tau))
             if w >= 1.0:
                 flags = flags - (flags & FLAG_SLERP)
             else:
-                q = wp.quat_slerp(splice_orientation[i], q, w)
+                if new_splice_q == 0:
+                    q_splice = splice_orientation[i]
+                q = wp.quat_slerp(q_splice, q, w)
+
 
         # wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0); orientation noise W N(t) (Eq. 19)
         u_wind = wp.vec3(0.0, 0.0, 0.0)
@@ -854,7 +817,6 @@ def advance_bodies(
     orientation: wp.array(dtype=wp.quat),
     segment_time: wp.array(dtype=float),
     segment_index: wp.array(dtype=wp.int32),
-    segment_origin: wp.array(dtype=wp.vec3),
     plane_azimuth: wp.array(dtype=float),
     segment_angle: wp.array(dtype=wp.vec2),
     amplitude: wp.array(dtype=float),
@@ -876,7 +838,7 @@ def advance_bodies(
     inline: the CPU backend's step, and the GPU's single-launch baseline (the queue is unused)."""
     advance_body_full(wp.tid(), body_speed, body_omega, body_release_time, db, consts, wind, clock,
             substep, substeps, dt, write_output, position, orientation, segment_time, segment_index,
-            segment_origin, plane_azimuth, segment_angle, amplitude, blend_velocity,
+            plane_azimuth, segment_angle, amplitude, blend_velocity,
             splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out,
             angular_velocity_out, splice_queue, splice_count)
 
@@ -900,7 +862,6 @@ def advance_common(
     orientation: wp.array(dtype=wp.quat),
     segment_time: wp.array(dtype=float),
     segment_index: wp.array(dtype=wp.int32),
-    segment_origin: wp.array(dtype=wp.vec3),
     plane_azimuth: wp.array(dtype=float),
     segment_angle: wp.array(dtype=wp.vec2),
     amplitude: wp.array(dtype=float),
@@ -922,7 +883,7 @@ def advance_common(
     body would otherwise run it for all 32 (nearly every warp has one at 60 fps)."""
     advance_body_defer(wp.tid(), body_speed, body_omega, body_release_time, db, consts, wind, clock,
             substep, substeps, dt, write_output, position, orientation, segment_time, segment_index,
-            segment_origin, plane_azimuth, segment_angle, amplitude, blend_velocity,
+            plane_azimuth, segment_angle, amplitude, blend_velocity,
             splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out,
             angular_velocity_out, splice_queue, splice_count)
 
@@ -946,7 +907,6 @@ def advance_spliced(
     orientation: wp.array(dtype=wp.quat),
     segment_time: wp.array(dtype=float),
     segment_index: wp.array(dtype=wp.int32),
-    segment_origin: wp.array(dtype=wp.vec3),
     plane_azimuth: wp.array(dtype=float),
     segment_angle: wp.array(dtype=wp.vec2),
     amplitude: wp.array(dtype=float),
@@ -971,7 +931,7 @@ def advance_spliced(
     while j < count:
         advance_body_full(splice_queue[j], body_speed, body_omega, body_release_time, db, consts, wind,
                 clock, substep, substeps, dt, write_output, position, orientation, segment_time,
-                segment_index, segment_origin, plane_azimuth, segment_angle, amplitude, blend_velocity,
+                segment_index, plane_azimuth, segment_angle, amplitude, blend_velocity,
                 splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out,
                 angular_velocity_out, splice_queue, splice_count)
         j += threads
@@ -981,3 +941,33 @@ def advance_spliced(
 def tick(clock: wp.array(dtype=wp.int32)):
     """Count one frame (the last launch of a frame)."""
     clock[0] = clock[0] + 1
+
+
+@wp.kernel
+def gather_frame(
+    # Model: the slot of each body in the order given (the inverse of Model.body_order), and
+    # the first body of this chunk:
+    body_slot: wp.array(dtype=wp.int32),
+    first: int,
+    # State in (the simulator's body order):
+    position_in: wp.array(dtype=wp.vec3),
+    orientation_in: wp.array(dtype=wp.quat),
+    velocity_in: wp.array(dtype=wp.vec3),
+    angular_velocity_in: wp.array(dtype=wp.vec3),
+    flags_in: wp.array(dtype=wp.int32),
+    # Frame out (the given order, bodies first .. first + launch size - 1):
+    position_out: wp.array(dtype=wp.vec3),
+    orientation_out: wp.array(dtype=wp.quat),
+    velocity_out: wp.array(dtype=wp.vec3),
+    angular_velocity_out: wp.array(dtype=wp.vec3),
+    flags_out: wp.array(dtype=wp.int32),
+):
+    """A chunk of a frame's fields in the order the bodies were given (a grouped model stores
+    them by regime and release time)."""
+    j = wp.tid()
+    i = body_slot[first + j]
+    position_out[j] = position_in[i]
+    orientation_out[j] = orientation_in[i]
+    velocity_out[j] = velocity_in[i]
+    angular_velocity_out[j] = angular_velocity_in[i]
+    flags_out[j] = flags_in[i]

@@ -168,7 +168,7 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
                     cuda: bool = False) -> dict:
     """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
     Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 queue of
-    deferred splices), on the host the population, one frame and the
+    deferred splices and the int32 slots of the grouped bodies), on the host the population, one frame and the
     writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
     of 53 B per body) and each writer process's arrays and unsaved samples."""
     import warp as wp
@@ -179,7 +179,7 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     state_bytes = sum(a.capacity for a in vars(probe).values() if isinstance(a, wp.array))
     device_per_body = state_bytes + sum(wp.types.type_size_in_bytes(t) for t in MODEL_BODY_FIELDS.values())
     if cuda:
-        device_per_body += 4  # Simulator.splice_queue
+        device_per_body += 4 + 4  # Simulator.splice_queue, and the frame gather's slots of a grouped model
     # population (~16 float64 columns), one frame on the host (~17 float32), USD arrays (~30 float32)
     host_per_body = 16 * 8 + 17 * 4 + 30 * 4
     host_fixed = 0

@@ -22,6 +22,8 @@ REGIME_CODES = ("SD", "PT", "TC", "PF", "TH", "PS")
 
 
 def _device_database(db, device) -> kmotion.Database:
+    """The kernels' view of the database, its classes grouped by (kind, side) in their order
+    (class_group_start), so that the search tree scans only the classes it may take."""
     d = kmotion.Database()
     d.samples_per_segment = int(db.samples_per_segment)
     d.segment_count = int(len(db.segment_duration))
@@ -38,11 +40,18 @@ def _device_database(db, device) -> kmotion.Database:
     d.segment_descent_rate = arr(db.segment_descent_rate.astype(np.float32), float)
     d.segment_kind = arr(db.segment_kind.astype(np.int32), wp.int32)
     d.segment_mirror = arr(db.segment_mirror.astype(np.int32), wp.int32)
-    d.class_member_start = arr(db.class_member_start.astype(np.int32), wp.int32)
-    d.class_members = arr(db.class_members.astype(np.int32), wp.int32)
-    d.class_centroid = arr(db.class_centroid.astype(np.float32), wp.vec2)
-    d.class_kind = arr(db.class_kind.astype(np.int32), wp.int32)
-    d.class_side = arr(db.class_side.astype(np.int32), wp.int32)
+    kind = np.asarray(db.class_kind, dtype=np.int64)
+    side = np.asarray(db.class_side, dtype=np.int64)
+    group = 2 * kind + (side > 0)
+    order = np.argsort(group, kind="stable")
+    start = np.asarray(db.class_member_start)
+    members = [np.asarray(db.class_members[start[c]:start[c + 1]]) for c in order]
+    d.class_member_start = arr(np.concatenate([[0], np.cumsum([len(m) for m in members])]).astype(np.int32), wp.int32)
+    d.class_members = arr(np.concatenate(members).astype(np.int32), wp.int32)
+    d.class_centroid = arr(np.asarray(db.class_centroid)[order].astype(np.float32), wp.vec2)
+    d.class_kind = arr(kind[order].astype(np.int32), wp.int32)
+    d.class_side = arr(side[order].astype(np.int32), wp.int32)
+    d.class_group_start = arr(np.searchsorted(group[order], np.arange(5)).astype(np.int32), wp.int32)
     return d
 
 
@@ -58,14 +67,18 @@ def _check_database(db) -> None:
 
 def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
                 seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
-                device="cpu") -> Model:
+                device="cpu", group_bodies: bool | None = None) -> Model:
     """A :class:`Model` from per-body arrays (SI units).
 
     ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
     Omega = C_Omega U / L; ``regime`` main regime k (N,) 1..6; ``release_time`` (N,) s (default
     0); ``release_position`` (N, 3) m z-up (default origin); ``body_id`` (N,) global ids (default
     0..N-1); ``matrix`` a 6 x 6 upper-triangular stochastic matrix (default Table 1);
-    ``initial`` the initial distribution over L1..L6 (default SD)."""
+    ``initial`` the initial distribution over L1..L6 (default SD). ``group_bodies`` (default: on
+    a GPU) stores the bodies grouped by main regime, then release time (stable), so that a
+    warp's 32 bodies mostly run the same primitive's code and are released together; the
+    Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
+    given here. A body's path depends only on its id, never on its slot."""
     device = wp.get_device(device)
     speed = np.asarray(speed, dtype=np.float64).reshape(-1)
     n = len(speed)
@@ -85,6 +98,14 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     release_position = (np.zeros((n, 3)) if release_position is None
                         else np.broadcast_to(np.asarray(release_position, float), (n, 3)))
     body_id = np.arange(n) if body_id is None else np.asarray(body_id).reshape(-1)
+    order = None
+    if device.is_cuda if group_bodies is None else group_bodies:
+        order = np.lexsort((release_time, regime)).astype(np.int64)
+        if np.all(order == np.arange(n)):
+            order = None
+        else:
+            speed, omega, regime, body_id = speed[order], omega[order], regime[order], body_id[order]
+            release_time, release_position = release_time[order], release_position[order]
     m = markov.validate_matrix(markov.TABLE_1 if matrix is None else matrix)
     p0 = markov.validate_initial(markov.DEFAULT_INITIAL if initial is None else initial)
     trans, init = markov.cdf_tables(m, p0)
@@ -124,6 +145,7 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
         database=_device_database(database, device),
         constants=c,
         host_database=database,
+        body_order=order,
     )
 
 
@@ -197,7 +219,10 @@ class Simulator:
     rather than in nearly every warp for one body (on the CPU it ignores ``cpu_threads``): the
     same arithmetic, so bit-identical results on the CPU; on a GPU the two kernels are compiled
     apart (other FMA contractions) and agree within float32 rounding.
-    ``block_dim`` sets the GPU launches' threads per block (default :attr:`BLOCK_DIM`)."""
+    ``block_dim`` sets the GPU launches' threads per block (default :attr:`BLOCK_DIM`).
+    Frames come in the order the bodies were given to :func:`build_model`, which may store them
+    grouped (``model.body_order``); :attr:`state` is in the model's slots, and
+    :meth:`body_values` reads one of its fields in the given order."""
 
     #: Fewest bodies per CPU thread worth a thread of its own.
     MIN_BODIES_PER_THREAD = 32768
@@ -206,6 +231,8 @@ class Simulator:
     SPLICE_THREADS = 1 << 18
     #: Threads per block of the GPU's advance launches.
     BLOCK_DIM = 256
+    #: Bodies per launch of the gather of a grouped model's frame into the given order.
+    GATHER_CHUNK = 1 << 18
 
     def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
                  response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None,
@@ -213,6 +240,12 @@ class Simulator:
         if not (fps > 0) or substeps < 1:
             raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
         self.model = model
+        #: Slot of each body in the order given to build_model (N,) int64 (the inverse of
+        #: ``model.body_order``), or None when the model keeps that order.
+        self.body_slot = None
+        if model.body_order is not None:
+            self.body_slot = np.empty_like(model.body_order)
+            self.body_slot[model.body_order] = np.arange(model.body_count)
         self.device = model.device
         self.fps = float(fps)
         self.substeps = int(substeps)
@@ -252,6 +285,8 @@ class Simulator:
         self.splice_threads = max(1, min(model.body_count, self.SPLICE_THREADS))
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
+        self._gathered = None  # reused device buffers of a frame in the model's order
+        self._slot_array = None
         #: Frames advanced so far (1,) int32, on the device: the kernels' clock.
         self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
         s = self.state
@@ -260,7 +295,7 @@ class Simulator:
             model.database, model.constants,
         ], outputs=[
             s.position, s.orientation, s.velocity, s.angular_velocity, s.segment_time, s.segment_index,
-            s.segment_origin, s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,
+            s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,
             s.splice_orientation, s.flags, s.rng,
         ])
 
@@ -296,7 +331,7 @@ class Simulator:
         return [
             rows(m.body_speed), rows(m.body_omega), rows(m.body_release_time), m.database, m.constants, self.wind_input,
             self.clock, int(substep), self.substeps, float(self.dt), int(substep == self.substeps - 1),
-            *(rows(x) for x in (s.position, s.orientation, s.segment_time, s.segment_index, s.segment_origin,
+            *(rows(x) for x in (s.position, s.orientation, s.segment_time, s.segment_index,
                                 s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity, s.splice_orientation,
                                 s.wind_velocity, s.flags, s.rng, s.segment_count, s.velocity, s.angular_velocity)),
         ]
@@ -339,26 +374,58 @@ class Simulator:
     #: The State fields a frame copies to the host.
     FRAME_FIELDS = ("position", "orientation", "velocity", "angular_velocity", "flags")
 
+    def _copy_frame(self, host: dict) -> None:
+        """Copy :attr:`FRAME_FIELDS` into the host arrays ``host`` (name -> wp.array), in the
+        order the bodies were given: a grouped model's frame is gathered on the device in
+        chunks of :attr:`GATHER_CHUNK` bodies (fixed scratch memory, whatever the count)."""
+        s = self.state
+        fields = {name: getattr(s, name) for name in self.FRAME_FIELDS}
+        if self.body_slot is None:
+            for name, a in fields.items():
+                wp.copy(host[name], a)
+            return
+        n = self.model.body_count
+        chunk = min(n, self.GATHER_CHUNK)
+        if self._gathered is None:
+            self._gathered = {name: wp.empty(chunk, dtype=a.dtype, device=self.device) for name, a in fields.items()}
+            self._slot_array = wp.array(self.body_slot.astype(np.int32), dtype=wp.int32, device=self.device)
+        for j0 in range(0, n, chunk):
+            m = min(chunk, n - j0)
+            wp.launch(kmotion.gather_frame, dim=m, device=self.device, inputs=[self._slot_array, j0, *fields.values()],
+                      outputs=list(self._gathered.values()))
+            for name, a in self._gathered.items():
+                wp.copy(host[name], a, dest_offset=j0, src_offset=0, count=m)
+
+    def _host_arrays(self, pinned: bool) -> dict:
+        s = self.state
+        return {name: wp.empty(getattr(s, name).shape, dtype=getattr(s, name).dtype, device="cpu", pinned=pinned)
+                for name in self.FRAME_FIELDS}
+
     def frame_to_host(self) -> FrameArrays:
         """The current frame in host buffers that the next call overwrites (pinned memory on a
         GPU, so the device-to-host copies run at the link's speed, not through pageable
         staging): for a loop that consumes each frame before the next, as the run loop's
         writer does (it copies them into USD arrays or its shared-memory ring). Position,
         orientation and velocities are views of those buffers; keep a frame with
-        :meth:`frame_arrays` instead."""
-        s = self.state
+        :meth:`frame_arrays` instead. Bodies in the order given to build_model."""
         if self._staging is None:
-            self._staging = {name: wp.empty(getattr(s, name).shape, dtype=getattr(s, name).dtype, device="cpu",
-                                            pinned=self.device.is_cuda) for name in self.FRAME_FIELDS}
-        for name in self.FRAME_FIELDS:
-            wp.copy(self._staging[name], getattr(s, name))
+            self._staging = self._host_arrays(pinned=self.device.is_cuda)
+        self._copy_frame(self._staging)
         wp.synchronize_device(self.device)
         return self._frame({name: a.numpy() for name, a in self._staging.items()})
 
     def frame_arrays(self) -> FrameArrays:
         """The current frame, copied to the host (never a view of device memory, which on the
-        CPU backend ``numpy()`` would return)."""
-        return self._frame({name: getattr(self.state, name).numpy().copy() for name in self.FRAME_FIELDS})
+        CPU backend ``numpy()`` would return). Bodies in the order given to build_model."""
+        host = self._host_arrays(pinned=False)
+        self._copy_frame(host)
+        wp.synchronize_device(self.device)
+        return self._frame({name: a.numpy() for name, a in host.items()})
+
+    def body_values(self, name: str) -> np.ndarray:
+        """A copy of the :class:`State` field ``name`` on the host, in the model's body order."""
+        a = getattr(self.state, name).numpy()
+        return a.copy() if self.body_slot is None else a[self.body_slot]
 
     def _frame(self, host: dict) -> FrameArrays:
         """FrameArrays of the host copies of :attr:`FRAME_FIELDS` (flags decoded)."""

@@ -21,7 +21,8 @@ MODEL_BODY_FIELDS = {
 
 @dataclass
 class Model:
-    """What does not change during a run."""
+    """What does not change during a run. Per-body arrays are in the model's slots (see
+    ``body_order``)."""
 
     #: Number of bodies N.
     body_count: int
@@ -44,6 +45,9 @@ class Model:
     constants: MotionConstants
     #: Keeps the host-side database (lightfall.database.TrajectoryDatabase) for reference.
     host_database: object = None
+    #: Slot i holds the body given at index ``body_order[i]`` to build_model (N,) int64 (host),
+    #: or None when the bodies keep the order they were given in.
+    body_order: object = None
 
 
 @dataclass
@@ -62,9 +66,6 @@ class State:
     segment_time: wp.array
     #: Trajectory-database segment index (N,) int32; -1 in Eq. 7 motions (SD, TH, PS).
     segment_index: wp.array
-    #: Segment origin (N,) vec3, m: still-air start of a planar segment, Eq. 7's centre (x, y)
-    #: and start height z.
-    segment_origin: wp.array
     #: Plane azimuth phi (N,) float32, rad (planar motions); Eq. 7's phase psi0 at the
     #: segment start.
     plane_azimuth: wp.array
@@ -93,7 +94,7 @@ class State:
 
         return cls(
             position=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3), angular_velocity=z(wp.vec3),
-            segment_time=z(float), segment_index=z(wp.int32), segment_origin=z(wp.vec3), plane_azimuth=z(float),
+            segment_time=z(float), segment_index=z(wp.int32), plane_azimuth=z(float),
             segment_angle=z(wp.vec2), amplitude=z(float), blend_velocity=z(wp.vec3), splice_orientation=z(wp.quat),
             wind_velocity=z(wp.vec3), flags=z(wp.int32), rng=z(wp.uint32), segment_count=z(wp.int32),
         )

@@ -36,8 +36,8 @@ def simulate(database, device, n, frames, fps=120, regime=4, matrix=None, initia
             out["velocity"].append(f.velocity)
             out["motion"].append(f.motion)
             out["landed"].append(f.landed)
-            out["side"].append(sim.state.side())
-            out["count"].append(sim.state.segment_count.numpy().copy())
+            out["side"].append(np.where((sim.body_values("flags") & 8) != 0, 1, -1))
+            out["count"].append(sim.body_values("segment_count"))
     return sim, {k: np.array(v) for k, v in out.items()}
 
 

@@ -34,23 +34,23 @@ def _compare(inputs, device, fps, substeps, seconds=2.0, wind=None, noise=0.0, r
     ref = NumpyStepper(inputs, fps=fps, substeps=substeps, wind=wind, noise_amplitude=noise, response_time=response,
                        wind_now=sim.wind_input.grid_now if wind is not None else None)
     n = ref.body_count
-    s = sim.state
-    same_seq = (s.flags.numpy() & 7) == ref.markov_state()
-    pos_err = np.abs(s.position.numpy() - ref.position).max(axis=1)
-    q_w = s.orientation.numpy()
+    s = sim.body_values  # State fields in the model's order
+    same_seq = (s("flags") & 7) == ref.markov_state()
+    pos_err = np.abs(s("position") - ref.position).max(axis=1)
+    q_w = s("orientation")
     q_err = np.minimum(np.abs(q_w - ref.orientation), np.abs(q_w + ref.orientation)).max(axis=1)
     vel_err = np.zeros(n)
-    flags_same = s.flags.numpy() == ref.flags
+    flags_same = s("flags") == ref.flags
     for _ in range(int(round(seconds * fps))):
         ref.step()  # first: a shared Wind is advanced by the Simulator at the end of its frame
         sim.step()
-        same_seq &= (s.flags.numpy() & 7) == ref.markov_state()
-        flags_same &= s.flags.numpy() == ref.flags
-        pos_err = np.maximum(pos_err, np.abs(s.position.numpy() - ref.position).max(axis=1))
-        q_w = s.orientation.numpy()
+        same_seq &= (s("flags") & 7) == ref.markov_state()
+        flags_same &= s("flags") == ref.flags
+        pos_err = np.maximum(pos_err, np.abs(s("position") - ref.position).max(axis=1))
+        q_w = s("orientation")
         q_err = np.maximum(q_err, np.minimum(np.abs(q_w - ref.orientation), np.abs(q_w + ref.orientation)).max(axis=1))
-        vel_err = np.maximum(vel_err, np.abs(s.velocity.numpy() - ref.velocity).max(axis=1))
-    same_seq &= s.segment_count.numpy() == ref.segment_count
+        vel_err = np.maximum(vel_err, np.abs(s("velocity") - ref.velocity).max(axis=1))
+    same_seq &= s("segment_count") == ref.segment_count
     return sim, ref, same_seq, flags_same, pos_err, q_err, vel_err
 
 
@@ -101,7 +101,7 @@ def test_reference_follows_kernel(database, device, fps, substeps, initial):
     assert pos_err[agree].max() < 1e-3, pos_err[agree].max()
     assert q_err[agree].max() < 1e-3, q_err[agree].max()
     assert vel_err[agree].max() < 1e-2, vel_err[agree].max()
-    np.testing.assert_array_equal(sim.state.segment_index.numpy()[agree], ref.segment_index[agree])
+    np.testing.assert_array_equal(sim.body_values("segment_index")[agree], ref.segment_index[agree])
 
 
 def test_reference_follows_kernel_in_wind(database, device):

@@ -150,6 +150,39 @@ def test_deferred_splices_match_one_launch(database, device):
                 np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
 
 
+def test_grouped_bodies_match_model_order(database, device):
+    """Grouping the bodies by main regime and release time (the GPU's default) changes only
+    where a body is stored: frames (fresh and reused buffers) and State fields read through
+    body_values come back in the model's order, the same bit for bit as the ungrouped run."""
+    n = 240
+    speed = np.random.default_rng(3).uniform(0.3, 1.5, n)
+    runs = []
+    for grouped in (False, True):
+        wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=32, seed=4), device)
+        model = build_model(speed=speed, chord=np.full(n, L_BODY),
+                            regime=(np.arange(n) * 7) % 6 + 1, release_time=(np.arange(n) % 5) * 0.05,
+                            release_position=np.tile([0.0, 0.0, 4.0], (n, 1)), database=database, seed=9, device=device,
+                            group_bodies=grouped)
+        sim = Simulator(model, fps=24, substeps=2, wind=wind, noise_amplitude=0.3)
+        sim.GATHER_CHUNK = 100  # three gathers a frame, the last one short
+        assert (model.body_order is not None) is grouped
+        frames = []
+        for _ in range(40):
+            sim.step()
+            a, b = sim.frame_arrays(), sim.frame_to_host()  # b: views that the next call overwrites
+            for name in ("position", "orientation", "velocity", "angular_velocity", "released", "landed", "motion"):
+                assert np.array_equal(getattr(a, name), getattr(b, name)), name
+            frames.append((a, sim.body_values("segment_count"), sim.body_values("flags")))
+        runs.append(frames)
+    if grouped:
+        assert np.array_equal(np.sort(model.body_order), np.arange(n))
+        assert np.all(np.diff(sim.model.body_regime.numpy()) >= 0)  # grouped by regime
+    for (a0, c0, f0), (a1, c1, f1) in zip(*runs):
+        assert np.array_equal(c0, c1) and np.array_equal(f0, f1)
+        for name in ("position", "orientation", "velocity", "angular_velocity", "released", "landed", "motion"):
+            assert np.array_equal(getattr(a0, name), getattr(a1, name)), name
+
+
 def test_frame_to_host_matches_frame_arrays(database, device):
     """The run loop's reused host buffers hold the same frame as the fresh copies, frame after
     frame (the buffers are rewritten, not stale)."""
