@@ -76,7 +76,7 @@ def markdown(meta: dict, results: list[dict]) -> str:
     for r in results:
         notes = []
         if "roofline_fraction" in r:
-            notes.append(f"{r['bytes_per_step']} B/step, {100 * r['roofline_fraction']:.0f} % of copy bandwidth")
+            notes.append(f"{r['bytes_per_step']:g} B/step, {100 * r['roofline_fraction']:.0f} % of copy bandwidth")
         if "lightfall_speedup" in r:
             notes.append(f"lightfall {r['lightfall_speedup']:.3g}x faster")
         if r.get("note"):

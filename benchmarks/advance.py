@@ -4,8 +4,10 @@ A synthetic population of mixed regimes (k uniform in 1..6, sizes of leaves, coi
 released high enough not to land while timed. Each figure is the median over ``repeat``
 timings of ``frames`` frames after a warm-up that compiles the kernel and lets every body
 reach its steady state; ``graph`` replays each frame as one CUDA graph (GPU only);
-``defer_splices=False`` is the GPU baseline of one launch doing the splices inline (names
-``*_single``); ``fps`` other than 60 changes the step, and so how many bodies splice per step.
+``defer_splices`` True / False runs the splicing bodies in a second launch over a queue of
+them / inline in the one launch (names ``*_deferred`` on the CPU, ``*_single`` on the GPU,
+where deferring is the default); ``group_bodies=False`` keeps the bodies in their given
+(mixed) order on a GPU, where they are grouped by regime by default (names ``*_ungrouped``); ``fps`` other than 60 changes the step, and so how many bodies splice per step.
 """
 
 from __future__ import annotations
@@ -16,13 +18,20 @@ import numpy as np
 import warp as wp
 
 #: Bytes the advance kernel really reads and writes per body-step in steady state (no splice,
-#: released, not landed, no output): see the kernel's State in / State out lists.
+#: released, not landed): see the kernel's State in / State out lists; the tables (database,
+#: Markov) stay in the L2 cache. A frame's last substep also writes the outputs.
 BYTES_READ = {
     "flags": 4, "body_speed": 4, "body_omega": 4, "position": 12, "segment_time": 4, "segment_index": 4,
-    "segment_origin": 12, "plane_azimuth": 4, "segment_angle": 8, "amplitude": 4, "blend_velocity": 12,
+    "plane_azimuth": 4, "segment_angle": 8, "amplitude": 4, "blend_velocity": 12,
 }
 BYTES_WRITTEN = {"position": 12, "orientation": 16, "segment_time": 4}
-BYTES_PER_STEP = sum(BYTES_READ.values()) + sum(BYTES_WRITTEN.values())
+#: The outputs of a frame's last substep: the old orientation read for the angular velocity.
+BYTES_OUTPUT = {"orientation (read)": 16, "velocity": 12, "angular_velocity": 12}
+
+
+def bytes_per_step(substeps: int = 1) -> float:
+    """DRAM bytes per body-step with ``substeps`` steps per frame (outputs on the last)."""
+    return sum(BYTES_READ.values()) + sum(BYTES_WRITTEN.values()) + sum(BYTES_OUTPUT.values()) / substeps
 
 
 def population_arrays(n: int, seed: int = 1) -> dict:
@@ -33,10 +42,11 @@ def population_arrays(n: int, seed: int = 1) -> dict:
                 release_position=np.column_stack([rng.uniform(-50, 50, n), rng.uniform(-50, 50, n), np.full(n, 1.0e5)]))
 
 
-def population(n: int, database, device, seed: int = 1):
+def population(n: int, database, device, seed: int = 1, group_bodies: bool | None = None):
     from lightfall.simulator import build_model
 
-    return build_model(**population_arrays(n, seed), database=database, seed=seed, device=device)
+    return build_model(**population_arrays(n, seed), database=database, seed=seed, device=device,
+                       group_bodies=group_bodies)
 
 
 def _time_frames(sim, frames: int) -> float:
@@ -51,7 +61,7 @@ def _time_frames(sim, frames: int) -> float:
 def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int = 3, frames: int = 20,
         substeps: int = 1, wind: bool = False, graph: bool = True, database=None, warmup_frames: int = 30,
         defer_splices: bool | None = None, fps: float = 60.0, block_dim: int | None = None,
-        prefix: str = "advance") -> list[dict]:
+        group_bodies: bool | None = None, prefix: str = "advance") -> list[dict]:
     from lightfall.database import load_database
     from lightfall.simulator import Simulator
 
@@ -60,7 +70,7 @@ def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int 
     results = []
     for n in n_values:
         n = int(n)
-        model = population(n, database, device)
+        model = population(n, database, device, group_bodies=group_bodies)
         wind_obj = None
         if wind:
             from lightfall.wind import Wind, WindSettings
@@ -71,12 +81,16 @@ def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int 
         _time_frames(sim, warmup_frames)
         times = [_time_frames(sim, frames) for _ in range(repeat)]
         rates = sorted(n * frames * substeps / t for t in times)
-        single = defer_splices is False and device.is_cuda  # the GPU baseline: one launch, splices inline
+        single = defer_splices is False and device.is_cuda  # one launch, splices inline
+        deferred = defer_splices is True and device.is_cpu
+        ungrouped = group_bodies is False and device.is_cuda
         name = (f"{prefix}{'_wind' if wind else ''}{'_graph' if graph and device.is_cuda else ''}"
-                f"{'_single' if single else ''}{'' if fps == 60.0 else f'_fps{fps:g}'}.{n}")
+                f"{'_single' if single else ''}{'_deferred' if deferred else ''}{'_ungrouped' if ungrouped else ''}"
+                f"{'' if fps == 60.0 else f'_fps{fps:g}'}.{n}")
         results.append({"name": name, "metric": "body_steps_per_s", "value": rates[len(rates) // 2],
                         "min": rates[0], "median": rates[len(rates) // 2], "max": rates[-1],
-                        "n": n, "substeps": substeps, "bytes_per_step": BYTES_PER_STEP})
+                        "n": n, "substeps": substeps, "bytes_per_step": bytes_per_step(substeps),
+                        "defer_splices": sim.defer_splices, "grouped": model.body_order is not None})
         del sim, model
     return results
 

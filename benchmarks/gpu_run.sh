@@ -23,22 +23,27 @@ log="$OUT/log.txt"
   --out "$OUT" > "$OUT/bench_stdout.txt" 2>&1
 tail -50 "$OUT/bench_stdout.txt"
 echo "== pytest --device cuda:0" >> "$log"
-[ "${T_TEST:-90}" -gt 0 ] && timeout "${T_TEST:-90}" python3 -m pytest -q -p no:cacheprovider --device cuda:0 tests/test_motion.py \
-  tests/test_wind_bodies.py >> "$log" 2>&1
+[ "${T_TEST:-90}" -gt 0 ] && timeout "${T_TEST:-90}" python3 -m pytest -q -p no:cacheprovider --device cuda:0 \
+  ${TESTS:-tests/test_motion.py tests/test_wind_bodies.py} >> "$log" 2>&1
 tail -3 "$log"
 NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
 if [ "${T_NCU:-150}" -gt 0 ] && [ -n "$NCU" ]; then
-  # frames 31..32 (30 warm-up frames): advance_bodies per frame (defer 0, the single-launch baseline),
-  # or advance_common + advance_spliced (defer 1); NCU_SPECS="0 30 2" profiles the baseline
-  for spec in ${NCU_SPECS:-"1 60 4"}; do
+  # after 30 warm-up frames: advance_bodies per frame (defer 0, splices inline), or advance_common
+  # + advance_spliced (defer 1); a spec is "defer launches-to-skip launches-to-profile [--mixed]",
+  # specs apart by commas
+  IFS_OLD=$IFS; IFS=,
+  for spec in ${NCU_SPECS:-"1 60 2,0 30 1"}; do
+    IFS=$IFS_OLD
     set -- $spec
-    echo "== ncu: 4e6 bodies, defer $1" >> "$OUT/ncu.txt"
+    echo "== ncu: 4e6 bodies, defer $1 ${4:-}" >> "$OUT/ncu.txt"
     timeout "${T_NCU:-150}" "$NCU" --clock-control none -k regex:advance --launch-skip "$2" --launch-count "$3" \
       --section SpeedOfLight --section LaunchStats --section Occupancy --section WarpStateStats \
       --section SchedulerStats --section SourceCounters --section MemoryWorkloadAnalysis \
       --metrics smsp__thread_inst_executed_per_inst_executed.ratio,smsp__inst_executed.sum,smsp__thread_inst_executed.sum \
-      python3 -m benchmarks.profile_advance 4000000 "$1" >> "$OUT/ncu.txt" 2>&1
+      python3 -m benchmarks.profile_advance 4000000 "$1" ${4:-} >> "$OUT/ncu.txt" 2>&1
+    IFS=,
   done
+  IFS=$IFS_OLD
   grep -E "^==|profile_advance|advance_|Duration|Registers Per|Achieved Occupancy|Branch Efficiency|Avg. Divergent|thread_inst_executed_per|Memory Throughput|DRAM Throughput|Local" "$OUT/ncu.txt" | head -80
 fi
 W=${WRITERS:-12}

@@ -2,7 +2,7 @@
 the bench population of N bodies, warms it up (30 frames) and advances ``--frames`` more frames
 without a CUDA graph, so that a profiler (``ncu -k regex:advance --launch-skip ...``) sees each
 launch by name. DEFER 1 queues the splicing bodies for ``advance_spliced`` (the GPU's default);
-0 is the single-launch baseline. Prints the share of bodies that spliced per step."""
+0 runs them inline in the one launch; ``--mixed`` keeps the bodies ungrouped. Prints the share of bodies that spliced per step."""
 
 from __future__ import annotations
 
@@ -17,6 +17,7 @@ def main(argv=None) -> int:
     ap.add_argument("n", type=int)
     ap.add_argument("defer", type=int, choices=(0, 1))
     ap.add_argument("--frames", type=int, default=3)
+    ap.add_argument("--mixed", action="store_true", help="keep the bodies in their mixed order (not grouped)")
     ap.add_argument("--device", default="cuda:0")
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
@@ -25,13 +26,13 @@ def main(argv=None) -> int:
     from lightfall.simulator import Simulator
 
     device = wp.get_device(args.device)
-    sim = Simulator(population(args.n, load_database(), device), fps=60.0, use_graph=False,
+    sim = Simulator(population(args.n, load_database(), device, group_bodies=not args.mixed), fps=60.0, use_graph=False,
                     defer_splices=bool(args.defer))
     sim.run(30)
     before = sim.state.segment_count.numpy().astype(np.int64)
     sim.run(args.frames)
     spliced = (sim.state.segment_count.numpy() - before) / args.frames
-    print(f"profile_advance: {args.n} bodies, defer {args.defer}: {spliced.mean():.4f} splices per body-step, "
+    print(f"profile_advance: {args.n} bodies, defer {args.defer}, {'mixed' if args.mixed else 'grouped'}: {spliced.mean():.4f} splices per body-step, "
           f"{(spliced > 0).mean():.4f} of bodies spliced at least once in {args.frames} frames")
     return 0
 

@@ -48,9 +48,9 @@ KIND_TUMBLE = wp.constant(1)
 PI = wp.constant(3.14159265358979)
 MAX_SPLICES_PER_STEP = wp.constant(64)
 
-#: Register cap (CUDA ``__maxnreg__``) of the GPU's two advance kernels (advance_common and
-#: advance_spliced, which runs the full path: about 150 registers uncapped), 0 for the
-#: compiler's own choice; the environment's LIGHTFALL_CUDA_MAX_REGISTERS overrides it at import
+#: Register cap (CUDA ``__maxnreg__``) of the GPU's advance kernels (advance_bodies and
+#: advance_spliced run the full path: about 144 registers uncapped; advance_common 72), 0 for
+#: the compiler's own choice; the environment's LIGHTFALL_CUDA_MAX_REGISTERS overrides it at import
 #: (``benchmarks/advance_tuning.py`` measures the choices side by side). 64 registers (from 72
 #: and 150) fit 32 warps per multiprocessor: on an H100 at 4e6 bodies, 4.15e9 body-steps/s
 #: against 3.59e9 uncapped (benchmarks/results/h100.md).
@@ -689,7 +689,9 @@ def _advance_body(defer: bool):
                             phi = phi + 0.5 * PI * float(side)
                         angle = wp.vec2(heading, 0.0)
                     else:
+                        # the phase goes on; wrapped to [-pi, pi) so that float32 keeps it exact
                         phi = phi + spin * dur
+                        phi = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
                         if new_state != state:
                             slerp = 1
                     amp = consts.deviation[new_state] * ell
@@ -798,7 +800,7 @@ advance_body_full = _advance_body(False)
 advance_body_defer = _advance_body(True)
 
 
-@wp.kernel
+@wp.kernel(**ADVANCE_CUDA_OPTIONS)
 def advance_bodies(
     # Model:
     body_speed: wp.array(dtype=float),
