@@ -787,6 +787,8 @@ class NumpyStepper:
                 base = PI * _round_half_away(d / PI)
                 tumble = self.segment_kind[new_seg] == KIND_TUMBLE
                 na = np.stack([np.where(tumble, d, base), np.where(tumble, F(0.0), d - base)], axis=1).astype(F)
+                # the tilt base wrapped to [-2 pi, 2 pi) (the same quaternion), so that it stays small
+                na[:, 0] = (na[:, 0] - F(4.0 * PI) * np.floor((na[:, 0] + F(2.0 * PI)) / F(4.0 * PI))).astype(F)
                 from_eq7 = ~pl[a_]
                 # Eq. 7 (steady descent) -> planar: the plane is along the steady heading
                 nph = np.where(from_eq7, ang[a_][:, 0], ph[a_]).astype(F)

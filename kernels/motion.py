@@ -58,7 +58,19 @@ _cap = os.environ.get("LIGHTFALL_CUDA_MAX_REGISTERS", "64").strip() or "0"
 if not _cap.isdigit():
     raise ValueError(f"LIGHTFALL_CUDA_MAX_REGISTERS: {_cap!r} is not allowed; allowed: a whole number >= 0 (0: no cap)")
 ADVANCE_MAX_REGISTERS = int(_cap)
+#: Fast math (approximate sin, cos, exp, division) for this module when the environment's
+#: LIGHTFALL_CUDA_FAST_MATH is 1 (default 0: IEEE float32 arithmetic): a tuning knob measured
+#: in ``benchmarks/advance_tuning.py``.
+_fast = os.environ.get("LIGHTFALL_CUDA_FAST_MATH", "0").strip() or "0"
+if _fast not in ("0", "1"):
+    raise ValueError(f"LIGHTFALL_CUDA_FAST_MATH: {_fast!r} is not allowed; allowed: 0 or 1")
+if _fast == "1":
+    wp.set_module_options({"fast_math": True})
 ADVANCE_CUDA_OPTIONS = {"cuda_max_registers": ADVANCE_MAX_REGISTERS} if ADVANCE_MAX_REGISTERS > 0 else {}
+
+
+#: A trajectory-database sample as the kernels read it: (s, z, ds, dz, theta, dtheta, 0, 0).
+SampleRecord = wp.types.vector(length=8, dtype=wp.float32)
 
 
 @wp.struct
@@ -68,12 +80,10 @@ class Database:
     samples_per_segment: int
     segment_count: int
     class_count: int
-    sample_pos: wp.array(dtype=wp.vec2)  # (T,) (s, z) over the length scale l
-    sample_vel: wp.array(dtype=wp.vec2)  # (T,) d(s, z)/dtau
-    sample_theta: wp.array(dtype=float)  # (T,) rad
-    sample_omega: wp.array(dtype=float)  # (T,) rad per unit tau
-    segment_duration: wp.array(dtype=float)  # (S,) tau
-    segment_descent_rate: wp.array(dtype=float)  # (S,) -dz/dtau
+    # (T,) one 32-byte record (one memory sector) per sample: (s, z) over the length scale l,
+    # d(s, z)/dtau, theta (rad), dtheta/dtau (rad per unit tau), 2 unused
+    samples: wp.array(dtype=SampleRecord)
+    segment_scale: wp.array(dtype=wp.vec2)  # (S,) (duration in tau, descent rate -dz/dtau)
     segment_kind: wp.array(dtype=wp.int32)  # (S,) 0 flutter, 1 tumble
     segment_mirror: wp.array(dtype=wp.int32)  # (S,) the same glide to the other side
     class_member_start: wp.array(dtype=wp.int32)  # (C+1,)
@@ -176,7 +186,7 @@ def segment_locate(db: Database, seg: int, tau: float) -> wp.vec3:
     """Where ``tau`` falls in segment ``seg``: (global index of the sample before it, as a
     float; fraction f to the next sample; sample spacing h in tau)."""
     n = db.samples_per_segment
-    dur = db.segment_duration[seg]
+    dur = db.segment_scale[seg][0]
     u = wp.clamp(tau / dur, 0.0, 1.0) * float(n - 1)
     i0 = wp.clamp(int(wp.floor(u)), 0, n - 2)
     return wp.vec3(float(seg * n + i0), u - float(i0), dur / float(n - 1))
@@ -362,14 +372,12 @@ def still_offset(db: Database, consts: MotionConstants, state: int, seg: int, ta
         a = int(loc[0])
         f = loc[1]
         h = loc[2]
-        pa = db.sample_pos[a]
-        pb = db.sample_pos[a + 1]
-        va = db.sample_vel[a]
-        vb = db.sample_vel[a + 1]
-        s = hermite(pa[0], pb[0], va[0] * h, vb[0] * h, f) * amp
+        ra = db.samples[a]
+        rb = db.samples[a + 1]
+        s = hermite(ra[0], rb[0], ra[2] * h, rb[2] * h, f) * amp
         plane = plane_of(phi)
         return wp.vec3(s * plane[0], s * plane[1],
-                       hermite(pa[1], pb[1], va[1] * h, vb[1] * h, f) * ell / db.segment_descent_rate[seg])
+                       hermite(ra[1], rb[1], ra[3] * h, rb[3] * h, f) * ell / db.segment_scale[seg][1])
     shape = eq7_shape(state, consts)
     pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
     return wp.vec3(pt[0], pt[1], -ell * tau)
@@ -386,15 +394,17 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
         a = int(loc[0])
         f = loc[1]
         h = loc[2]
-        pa = db.sample_pos[a]
-        pb = db.sample_pos[a + 1]
-        va = db.sample_vel[a] * h
-        vb = db.sample_vel[a + 1] * h
+        ra = db.samples[a]
+        rb = db.samples[a + 1]
+        pa = wp.vec2(ra[0], ra[1])
+        pb = wp.vec2(rb[0], rb[1])
+        va = wp.vec2(ra[2], ra[3]) * h
+        vb = wp.vec2(rb[2], rb[3]) * h
         s = hermite(pa[0], pb[0], va[0], vb[0], f)
         z = hermite(pa[1], pb[1], va[1], vb[1], f)
-        th = hermite(db.sample_theta[a], db.sample_theta[a + 1], db.sample_omega[a] * h, db.sample_omega[a + 1] * h, f)
+        th = hermite(ra[4], rb[4], ra[5] * h, rb[5] * h, f)
         plane = plane_of(phi)
-        scale_z = ell / db.segment_descent_rate[seg]
+        scale_z = ell / db.segment_scale[seg][1]
         out.offset = wp.vec3(s * amp * plane[0], s * amp * plane[1], z * scale_z)
         out.orientation = planar_orientation(plane, planar_theta(consts, angle, th, tau))
         if want_velocity != 0:
@@ -418,12 +428,11 @@ def segment_start(db: Database, consts: MotionConstants, state: int, seg: int, p
     out = StillPose()
     if is_planar(state):
         a = seg * db.samples_per_segment
-        p = db.sample_pos[a]
-        v = db.sample_vel[a]
+        r = db.samples[a]
         plane = plane_of(phi)
-        scale_z = ell / db.segment_descent_rate[seg]
-        out.offset = wp.vec3(p[0] * amp * plane[0], p[0] * amp * plane[1], p[1] * scale_z)
-        out.velocity = wp.vec3(v[0] * amp * plane[0], v[0] * amp * plane[1], v[1] * scale_z) * omega
+        scale_z = ell / db.segment_scale[seg][1]
+        out.offset = wp.vec3(r[0] * amp * plane[0], r[0] * amp * plane[1], r[1] * scale_z)
+        out.velocity = wp.vec3(r[2] * amp * plane[0], r[2] * amp * plane[1], r[3] * scale_z) * omega
         return out
     shape = eq7_shape(state, consts)
     pt = eq7_point(phi, amp, shape[0], shape[1])
@@ -436,7 +445,7 @@ def segment_start(db: Database, consts: MotionConstants, state: int, seg: int, p
 def planar_theta_end(db: Database, seg: int, angle: wp.vec2) -> float:
     """The tilt at the end of a planar segment (the offset has decayed)."""
     n = db.samples_per_segment
-    return angle[0] + db.sample_theta[seg * n + n - 1]
+    return angle[0] + db.samples[seg * n + n - 1][4]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -583,7 +592,7 @@ def _advance_body(defer: bool):
         tau_new = tau + omega * step
         dur = PI
         if is_planar(state):
-            dur = db.segment_duration[seg]
+            dur = db.segment_scale[seg][0]
         if wp.static(defer):
             if tau_new >= dur:
                 # a splice this step: leave the body to advance_spliced (dense warps of splicing
@@ -663,12 +672,15 @@ def _advance_body(defer: bool):
                         new_seg = db.segment_mirror[seg]  # periodic fluttering: the same glide, mirrored
                     elif new_state == state and state == 2:
                         new_seg = seg  # periodic tumbling: the same half-turn again
-                    th0 = db.sample_theta[new_seg * db.samples_per_segment]
+                    th0 = db.samples[new_seg * db.samples_per_segment][4]
                     if db.segment_kind[new_seg] == KIND_TUMBLE:
                         angle = wp.vec2(theta_end - th0, 0.0)
                     else:
                         base = PI * wp.round((theta_end - th0) / PI)
                         angle = wp.vec2(base, theta_end - th0 - base)
+                    # the tilt base wrapped to [-2 pi, 2 pi) (the same quaternion: its half angle
+                    # moves by whole turns), so that tumbling does not grow it without bound
+                    angle = wp.vec2(angle[0] - 4.0 * PI * wp.floor((angle[0] + 2.0 * PI) / (4.0 * PI)), angle[1])
                     if not is_planar(state):
                         # Eq. 7 (steady descent) -> planar: the plane is along the steady heading
                         slerp = 1
@@ -714,7 +726,7 @@ def _advance_body(defer: bool):
                 e0 = 1.0
                 dur = PI
                 if is_planar(state):
-                    dur = db.segment_duration[seg]
+                    dur = db.segment_scale[seg][0]
         if wp.static(not defer):
             if spliced != 0:
                 segment_index[i] = seg

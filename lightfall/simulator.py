@@ -32,12 +32,13 @@ def _device_database(db, device) -> kmotion.Database:
     def arr(x, dtype):
         return wp.array(np.ascontiguousarray(x), dtype=dtype, device=device)
 
-    d.sample_pos = arr(db.sample_pos.astype(np.float32), wp.vec2)
-    d.sample_vel = arr(db.sample_vel.astype(np.float32), wp.vec2)
-    d.sample_theta = arr(db.sample_theta.astype(np.float32), float)
-    d.sample_omega = arr(db.sample_omega.astype(np.float32), float)
-    d.segment_duration = arr(db.segment_duration.astype(np.float32), float)
-    d.segment_descent_rate = arr(db.segment_descent_rate.astype(np.float32), float)
+    records = np.zeros((len(db.sample_theta), 8), dtype=np.float32)
+    records[:, 0:2] = db.sample_pos
+    records[:, 2:4] = db.sample_vel
+    records[:, 4] = db.sample_theta
+    records[:, 5] = db.sample_omega
+    d.samples = arr(records, kmotion.SampleRecord)
+    d.segment_scale = arr(np.column_stack([db.segment_duration, db.segment_descent_rate]).astype(np.float32), wp.vec2)
     d.segment_kind = arr(db.segment_kind.astype(np.int32), wp.int32)
     d.segment_mirror = arr(db.segment_mirror.astype(np.int32), wp.int32)
     kind = np.asarray(db.class_kind, dtype=np.int64)
