@@ -131,6 +131,34 @@ class WindInput:
     response_time: float  # s; 0 = instant response (the paper's model)
 
 
+@wp.struct
+class Bodies:
+    """The per-body arrays a step reads and writes: the Model's, the State's and its outputs
+    (lightfall.types), N = body_count; each body reads and writes only its own entries."""
+
+    # Model:
+    speed: wp.array(dtype=float)  # (N,) terminal descent speed U, m/s
+    omega: wp.array(dtype=float)  # (N,) angular frequency Omega, rad/s
+    release_time: wp.array(dtype=float)  # (N,) s
+    # State in / out:
+    position: wp.array(dtype=wp.vec3)  # (N,) m, z up
+    orientation: wp.array(dtype=wp.quat)  # (N,) (x, y, z, w)
+    segment_time: wp.array(dtype=float)  # (N,) tau = Omega t since the segment began
+    segment_index: wp.array(dtype=wp.int32)  # (N,) database segment; -1 in Eq. 7 motions
+    plane_azimuth: wp.array(dtype=float)  # (N,) rad: planar phi, Eq. 7's phase at the segment start
+    segment_angle: wp.array(dtype=wp.vec2)  # (N,) rad: tilt base and decaying offset; (heading, 0) in Eq. 7
+    amplitude: wp.array(dtype=float)  # (N,) m: r l (planar), A_e (Eq. 7)
+    blend_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: splice velocity mismatch blending out
+    splice_orientation: wp.array(dtype=wp.quat)  # (N,) at the last planar <-> Eq. 7 splice
+    wind_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: the wind followed (response time > 0)
+    flags: wp.array(dtype=wp.int32)  # (N,) bit field (FLAG_*)
+    rng: wp.array(dtype=wp.uint32)  # (N,) PCG state
+    segment_count: wp.array(dtype=wp.int32)  # (N,) segments completed since release
+    # State out (on a frame's last substep):
+    velocity: wp.array(dtype=wp.vec3)  # (N,) m/s
+    angular_velocity: wp.array(dtype=wp.vec3)  # (N,) rad/s
+
+
 # ----------------------------------------------------------------------------------------------
 # small helpers
 
@@ -534,10 +562,7 @@ def _advance_body(defer: bool):
 
     def advance_body(
         i: int,
-        # Model:
-        body_speed: wp.array(dtype=float),
-        body_omega: wp.array(dtype=float),
-        body_release_time: wp.array(dtype=float),
+        bodies: Bodies,
         db: Database,
         consts: MotionConstants,
         wind: WindInput,
@@ -546,23 +571,6 @@ def _advance_body(defer: bool):
         substeps: int,
         dt: float,
         write_output: int,
-        # State in/out (each body reads and writes only its own entries):
-        position: wp.array(dtype=wp.vec3),
-        orientation: wp.array(dtype=wp.quat),
-        segment_time: wp.array(dtype=float),
-        segment_index: wp.array(dtype=wp.int32),
-        plane_azimuth: wp.array(dtype=float),
-        segment_angle: wp.array(dtype=wp.vec2),
-        amplitude: wp.array(dtype=float),
-        blend_velocity: wp.array(dtype=wp.vec3),
-        splice_orientation: wp.array(dtype=wp.quat),
-        wind_velocity: wp.array(dtype=wp.vec3),
-        flags_arr: wp.array(dtype=wp.int32),
-        rng_arr: wp.array(dtype=wp.uint32),
-        segment_count: wp.array(dtype=wp.int32),
-        # State out (written when write_output != 0):
-        velocity_out: wp.array(dtype=wp.vec3),
-        angular_velocity_out: wp.array(dtype=wp.vec3),
         # Splices deferred (the deferring variant): the bodies left to advance_spliced, and their count:
         splice_queue: wp.array(dtype=wp.int32),
         splice_count: wp.array(dtype=wp.int32),
@@ -571,23 +579,23 @@ def _advance_body(defer: bool):
         ``clock[0]``. The deferring variant only appends a body whose segment ends in this step
         to ``splice_queue`` (its state untouched): its code stops where a splice would begin."""
         time_end = float(clock[0] * substeps + substep + 1) * dt
-        flags = flags_arr[i]
+        flags = bodies.flags[i]
         flags_in = flags
         if (flags & FLAG_LANDED) != 0:
             if write_output != 0:
-                velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
-                angular_velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
+                bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+                bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
             return
         step = dt
         if (flags & FLAG_RELEASED) == 0:
-            t_rel = body_release_time[i]
+            t_rel = bodies.release_time[i]
             if time_end <= t_rel:
                 return
             step = wp.min(dt, time_end - t_rel)
             flags = flags | FLAG_RELEASED
-        omega = body_omega[i]
-        tau = segment_time[i]
-        seg = segment_index[i]
+        omega = bodies.omega[i]
+        tau = bodies.segment_time[i]
+        seg = bodies.segment_index[i]
         state = get_state(flags)
         tau_new = tau + omega * step
         dur = PI
@@ -600,13 +608,13 @@ def _advance_body(defer: bool):
                 slot = wp.atomic_add(splice_count, 0, 1)
                 splice_queue[slot] = i
                 return
-        U = body_speed[i]
+        U = bodies.speed[i]
         ell = U / omega
-        p0 = position[i]
-        phi = plane_azimuth[i]
-        angle = segment_angle[i]
-        amp = amplitude[i]
-        dv = blend_velocity[i]
+        p0 = bodies.position[i]
+        phi = bodies.plane_azimuth[i]
+        angle = bodies.segment_angle[i]
+        amp = bodies.amplitude[i]
+        dv = bodies.blend_velocity[i]
         spin = get_side(flags)
         b_tau = consts.blend_fraction * PI  # blend time constant in tau
 
@@ -642,7 +650,7 @@ def _advance_body(defer: bool):
             if wp.static(not defer):
                 # the segment ends: one Markov step, then the search tree picks the next segment
                 if spliced == 0:
-                    rng = rng_arr[i]
+                    rng = bodies.rng[i]
                 spliced = spliced + 1
                 v_actual = ev.velocity + dv * e_t
                 theta_end = float(0.0)
@@ -729,15 +737,15 @@ def _advance_body(defer: bool):
                     dur = db.segment_scale[seg][0]
         if wp.static(not defer):
             if spliced != 0:
-                segment_index[i] = seg
-                plane_azimuth[i] = phi
-                segment_angle[i] = angle
-                amplitude[i] = amp
-                blend_velocity[i] = dv
-                rng_arr[i] = rng
-                segment_count[i] = segment_count[i] + spliced
+                bodies.segment_index[i] = seg
+                bodies.plane_azimuth[i] = phi
+                bodies.segment_angle[i] = angle
+                bodies.amplitude[i] = amp
+                bodies.blend_velocity[i] = dv
+                bodies.rng[i] = rng
+                bodies.segment_count[i] = bodies.segment_count[i] + spliced
                 if new_splice_q != 0:
-                    splice_orientation[i] = q_splice
+                    bodies.splice_orientation[i] = q_splice
 
         if (flags & FLAG_SLERP) != 0:
             w = smoothstep(tau_new / (3.0 * b_tau))
@@ -745,7 +753,7 @@ def _advance_body(defer: bool):
                 flags = flags - (flags & FLAG_SLERP)
             else:
                 if new_splice_q == 0:
-                    q_splice = splice_orientation[i]
+                    q_splice = bodies.splice_orientation[i]
                 q = wp.quat_slerp(q_splice, q, w)
 
 
@@ -761,8 +769,8 @@ def _advance_body(defer: bool):
             u = u_grid * height_scale(p0[2], wind.reference_height, wind.z0)
             if wind.response_time > 0.0:
                 a = 1.0 - wp.exp(-step / wind.response_time)
-                u = wind_velocity[i] + (u - wind_velocity[i]) * a
-                wind_velocity[i] = u
+                u = bodies.wind_velocity[i] + (u - bodies.wind_velocity[i]) * a
+                bodies.wind_velocity[i] = u
             increment = increment + u * step
             u_wind = u
             if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
@@ -788,8 +796,8 @@ def _advance_body(defer: bool):
             v_out = wp.vec3(0.0, 0.0, 0.0)
             if (flags & FLAG_LANDED) == 0:
                 v_out = v_still + dv * e1 + u_wind
-            velocity_out[i] = v_out
-            q_old = orientation[i]
+            bodies.velocity[i] = v_out
+            q_old = bodies.orientation[i]
             dq = q * wp.quat_inverse(q_old)
             if dq[3] < 0.0:
                 dq = -dq
@@ -798,12 +806,12 @@ def _advance_body(defer: bool):
             w_ang = wp.vec3(0.0, 0.0, 0.0)
             if s > 1.0e-12:
                 w_ang = vec * (2.0 * wp.atan2(s, dq[3]) / s * inv)
-            angular_velocity_out[i] = w_ang
-        position[i] = p1
-        orientation[i] = q
-        segment_time[i] = tau_new
+            bodies.angular_velocity[i] = w_ang
+        bodies.position[i] = p1
+        bodies.orientation[i] = q
+        bodies.segment_time[i] = tau_new
         if flags != flags_in:
-            flags_arr[i] = flags
+            bodies.flags[i] = flags
 
     return wp.func(advance_body, name="advance_body_defer" if defer else "advance_body_full")
 
@@ -814,10 +822,8 @@ advance_body_defer = _advance_body(True)
 
 @wp.kernel(**ADVANCE_CUDA_OPTIONS)
 def advance_bodies(
-    # Model:
-    body_speed: wp.array(dtype=float),
-    body_omega: wp.array(dtype=float),
-    body_release_time: wp.array(dtype=float),
+    bodies: Bodies,  # the per-body Model and State arrays
+    # Model (shared):
     db: Database,
     consts: MotionConstants,
     wind: WindInput,
@@ -826,43 +832,21 @@ def advance_bodies(
     substeps: int,
     dt: float,
     write_output: int,
-    # State in/out (each body reads and writes only its own entries):
-    position: wp.array(dtype=wp.vec3),
-    orientation: wp.array(dtype=wp.quat),
-    segment_time: wp.array(dtype=float),
-    segment_index: wp.array(dtype=wp.int32),
-    plane_azimuth: wp.array(dtype=float),
-    segment_angle: wp.array(dtype=wp.vec2),
-    amplitude: wp.array(dtype=float),
-    blend_velocity: wp.array(dtype=wp.vec3),
-    splice_orientation: wp.array(dtype=wp.quat),
-    wind_velocity: wp.array(dtype=wp.vec3),
-    flags_arr: wp.array(dtype=wp.int32),
-    rng_arr: wp.array(dtype=wp.uint32),
-    segment_count: wp.array(dtype=wp.int32),
-    # State out (written when write_output != 0):
-    velocity_out: wp.array(dtype=wp.vec3),
-    angular_velocity_out: wp.array(dtype=wp.vec3),
     # Unused here (the deferring kernels' queue):
     splice_queue: wp.array(dtype=wp.int32),
     splice_count: wp.array(dtype=wp.int32),
 ):
     """Advance every body by one step of ``dt`` seconds: substep ``substep`` of the frame
     ``clock[0]`` (so the launches of a frame can be replayed as one CUDA graph), splices
-    inline: the CPU backend's step, and the GPU's single-launch baseline (the queue is unused)."""
-    advance_body_full(wp.tid(), body_speed, body_omega, body_release_time, db, consts, wind, clock,
-            substep, substeps, dt, write_output, position, orientation, segment_time, segment_index,
-            plane_azimuth, segment_angle, amplitude, blend_velocity,
-            splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out,
-            angular_velocity_out, splice_queue, splice_count)
+    inline; outputs (velocities) when ``write_output`` != 0 (a frame's last substep)."""
+    advance_body_full(wp.tid(), bodies, db, consts, wind, clock, substep, substeps, dt, write_output, splice_queue,
+                      splice_count)
 
 
 @wp.kernel(**ADVANCE_CUDA_OPTIONS)
 def advance_common(
-    # Model:
-    body_speed: wp.array(dtype=float),
-    body_omega: wp.array(dtype=float),
-    body_release_time: wp.array(dtype=float),
+    bodies: Bodies,  # the per-body Model and State arrays
+    # Model (shared):
     db: Database,
     consts: MotionConstants,
     wind: WindInput,
@@ -871,43 +855,21 @@ def advance_common(
     substeps: int,
     dt: float,
     write_output: int,
-    # State in/out (each body reads and writes only its own entries):
-    position: wp.array(dtype=wp.vec3),
-    orientation: wp.array(dtype=wp.quat),
-    segment_time: wp.array(dtype=float),
-    segment_index: wp.array(dtype=wp.int32),
-    plane_azimuth: wp.array(dtype=float),
-    segment_angle: wp.array(dtype=wp.vec2),
-    amplitude: wp.array(dtype=float),
-    blend_velocity: wp.array(dtype=wp.vec3),
-    splice_orientation: wp.array(dtype=wp.quat),
-    wind_velocity: wp.array(dtype=wp.vec3),
-    flags_arr: wp.array(dtype=wp.int32),
-    rng_arr: wp.array(dtype=wp.uint32),
-    segment_count: wp.array(dtype=wp.int32),
-    # State out (written when write_output != 0):
-    velocity_out: wp.array(dtype=wp.vec3),
-    angular_velocity_out: wp.array(dtype=wp.vec3),
     # Splices deferred: the bodies left to advance_spliced, and their count:
     splice_queue: wp.array(dtype=wp.int32),
     splice_count: wp.array(dtype=wp.int32),
 ):
-    """The GPU's step of every body whose segment goes on through this step; the others are
-    queued for :func:`advance_spliced`. The splice path is long, and a warp with one splicing
-    body would otherwise run it for all 32 (nearly every warp has one at 60 fps)."""
-    advance_body_defer(wp.tid(), body_speed, body_omega, body_release_time, db, consts, wind, clock,
-            substep, substeps, dt, write_output, position, orientation, segment_time, segment_index,
-            plane_azimuth, segment_angle, amplitude, blend_velocity,
-            splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out,
-            angular_velocity_out, splice_queue, splice_count)
+    """The step of every body whose segment goes on through this step; the others are queued
+    for :func:`advance_spliced`, so that the splice path runs in dense warps rather than in
+    nearly every warp for one body (16 % of bodies splice per step at 60 fps)."""
+    advance_body_defer(wp.tid(), bodies, db, consts, wind, clock, substep, substeps, dt, write_output, splice_queue,
+                       splice_count)
 
 
 @wp.kernel(**ADVANCE_CUDA_OPTIONS)
 def advance_spliced(
-    # Model:
-    body_speed: wp.array(dtype=float),
-    body_omega: wp.array(dtype=float),
-    body_release_time: wp.array(dtype=float),
+    bodies: Bodies,  # the per-body Model and State arrays
+    # Model (shared):
     db: Database,
     consts: MotionConstants,
     wind: WindInput,
@@ -916,23 +878,6 @@ def advance_spliced(
     substeps: int,
     dt: float,
     write_output: int,
-    # State in/out (each body reads and writes only its own entries):
-    position: wp.array(dtype=wp.vec3),
-    orientation: wp.array(dtype=wp.quat),
-    segment_time: wp.array(dtype=float),
-    segment_index: wp.array(dtype=wp.int32),
-    plane_azimuth: wp.array(dtype=float),
-    segment_angle: wp.array(dtype=wp.vec2),
-    amplitude: wp.array(dtype=float),
-    blend_velocity: wp.array(dtype=wp.vec3),
-    splice_orientation: wp.array(dtype=wp.quat),
-    wind_velocity: wp.array(dtype=wp.vec3),
-    flags_arr: wp.array(dtype=wp.int32),
-    rng_arr: wp.array(dtype=wp.uint32),
-    segment_count: wp.array(dtype=wp.int32),
-    # State out (written when write_output != 0):
-    velocity_out: wp.array(dtype=wp.vec3),
-    angular_velocity_out: wp.array(dtype=wp.vec3),
     # Splices deferred: the bodies left to advance_spliced, and their count:
     splice_queue: wp.array(dtype=wp.int32),
     splice_count: wp.array(dtype=wp.int32),
@@ -943,11 +888,8 @@ def advance_spliced(
     j = wp.tid()
     count = splice_count[0]
     while j < count:
-        advance_body_full(splice_queue[j], body_speed, body_omega, body_release_time, db, consts, wind,
-                clock, substep, substeps, dt, write_output, position, orientation, segment_time,
-                segment_index, plane_azimuth, segment_angle, amplitude, blend_velocity,
-                splice_orientation, wind_velocity, flags_arr, rng_arr, segment_count, velocity_out,
-                angular_velocity_out, splice_queue, splice_count)
+        advance_body_full(splice_queue[j], bodies, db, consts, wind, clock, substep, substeps, dt, write_output,
+                          splice_queue, splice_count)
         j += threads
 
 

@@ -271,6 +271,9 @@ class Simulator:
                 self._ranges = list(zip(bounds[:-1].tolist(), bounds[1:].tolist()))
                 self._pool = ThreadPoolExecutor(parts, thread_name_prefix="lightfall-cpu")
                 weakref.finalize(self, self._pool.shutdown, wait=False)
+        # the kernels' view of all bodies and of each CPU thread's range (views of the State)
+        self._all_bodies = self._bodies(0, model.body_count)
+        self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
         # On a GPU the bodies whose segment ends in a step are deferred to a second launch over
         # a queue of them (dense warps for the long splice path); on the CPU there is no warp
@@ -321,26 +324,30 @@ class Simulator:
             wp.copy(self.wind_input.grid_now, self.wind.grid)
             self.wind.advance(1.0 / self.fps)  # device clock: graph-safe
 
-    def _advance_inputs(self, substep: int, a: int, b: int) -> list:
-        """advance_bodies' inputs for the bodies a .. b-1 (views of the per-body arrays)."""
+    def _bodies(self, a: int, b: int) -> kmotion.Bodies:
+        """The kernels' view of the bodies a .. b-1 (views of the per-body arrays)."""
         m, s = self.model, self.state
         whole = a == 0 and b == m.body_count
+        bodies = kmotion.Bodies()
+        bodies.speed, bodies.omega, bodies.release_time = m.body_speed, m.body_omega, m.body_release_time
+        for name in ("position", "orientation", "segment_time", "segment_index", "plane_azimuth", "segment_angle",
+                     "amplitude", "blend_velocity", "splice_orientation", "wind_velocity", "flags", "rng",
+                     "segment_count", "velocity", "angular_velocity"):
+            setattr(bodies, name, getattr(s, name))
+        if not whole:
+            for name in kmotion.Bodies.vars:
+                setattr(bodies, name, getattr(bodies, name)[a:b])
+        return bodies
 
-        def rows(arr):
-            return arr if whole else arr[a:b]
-
-        return [
-            rows(m.body_speed), rows(m.body_omega), rows(m.body_release_time), m.database, m.constants, self.wind_input,
-            self.clock, int(substep), self.substeps, float(self.dt), int(substep == self.substeps - 1),
-            *(rows(x) for x in (s.position, s.orientation, s.segment_time, s.segment_index,
-                                s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity, s.splice_orientation,
-                                s.wind_velocity, s.flags, s.rng, s.segment_count, s.velocity, s.angular_velocity)),
-        ]
+    def _advance_inputs(self, substep: int, bodies: kmotion.Bodies) -> list:
+        """The advance kernels' inputs for one substep."""
+        m = self.model
+        return [bodies, m.database, m.constants, self.wind_input, self.clock, int(substep), self.substeps,
+                float(self.dt), int(substep == self.substeps - 1), self.splice_queue, self.splice_count]
 
     def _launch_substep(self, substep: int) -> None:
-        queue = [self.splice_queue, self.splice_count]
         if self._defer_splices:
-            inputs = self._advance_inputs(substep, 0, self.model.body_count) + queue
+            inputs = self._advance_inputs(substep, self._all_bodies)
             self.splice_count.zero_()
             wp.launch(kmotion.advance_common, dim=self.model.body_count, device=self.device, inputs=inputs,
                       block_dim=self.block_dim)
@@ -349,10 +356,11 @@ class Simulator:
             return
         if self._pool is None:
             wp.launch(kmotion.advance_bodies, dim=self.model.body_count, device=self.device,
-                      inputs=self._advance_inputs(substep, 0, self.model.body_count) + queue, block_dim=self.block_dim)
+                      inputs=self._advance_inputs(substep, self._all_bodies), block_dim=self.block_dim)
             return
         futures = [self._pool.submit(wp.launch, kmotion.advance_bodies, dim=b - a, device=self.device,
-                                     inputs=self._advance_inputs(substep, a, b) + queue) for a, b in self._ranges]
+                                     inputs=self._advance_inputs(substep, bodies))
+                   for (a, b), bodies in zip(self._ranges, self._range_bodies)]
         for f in futures:
             f.result()
 
