@@ -12,8 +12,12 @@ tau = Omega t is the segment's own time. At every segment boundary (tau >= durat
 takes one Markov step (Table 1 restricted to its main regime) and the trajectory-search tree
 picks the next segment: PF alternates glide sides, PT keeps its side with tumbling half-turns,
 TC draws side, kind and scale r at random. Splices are C1 in position: the position is
-integrated incrementally (so it is continuous by construction) and the velocity jump between
-the old segment's end and the new one's start is blended out exponentially (blend_velocity).
+integrated incrementally from differences of the still-air offsets from the segment's origin
+(continuous by construction; the increments keep their precision wherever the body is, and no
+origin is stored)
+and the velocity jump between the old segment's end and the new one's start is blended out
+exponentially (blend_velocity). A step evaluates the path once per segment it meets
+(still_eval): the common step at its end, a splicing step also at the old segment's end.
 Orientation is continuous: a tilt offset that decays for planar -> planar splices, a slerp
 from the splice orientation for changes between planar and Eq. 7 motions.
 
@@ -371,8 +375,8 @@ def initial_state(consts: MotionConstants, k: int, u: float) -> int:
 
 # ----------------------------------------------------------------------------------------------
 # the body's still-air path inside its current segment, relative to the segment's origin (the
-# position is integrated incrementally, so only differences of these offsets are ever used:
-# exact at any height, where absolute float32 positions would round to centimetres)
+# position is integrated incrementally, so only differences of these offsets are ever used: no
+# cancellation against a large absolute origin)
 
 
 @wp.struct
