@@ -31,8 +31,9 @@ if [ "${T_NCU:-150}" -gt 0 ] && [ -n "$NCU" ]; then
   # after 30 warm-up frames: advance_bodies per frame (defer 0, splices inline), or advance_common
   # + advance_spliced (defer 1); a spec is "defer launches-to-skip launches-to-profile [--mixed]",
   # specs apart by commas
+  specs=${NCU_SPECS:-1 60 2,0 30 1}
   IFS_OLD=$IFS; IFS=,
-  for spec in ${NCU_SPECS:-"1 60 2,0 30 1"}; do
+  for spec in $specs; do
     IFS=$IFS_OLD
     set -- $spec
     echo "== ncu: 4e6 bodies, defer $1 ${4:-}" >> "$OUT/ncu.txt"

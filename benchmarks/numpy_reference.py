@@ -813,8 +813,9 @@ class NumpyStepper:
                 vh = v_actual[b_, :2]
                 moving = np.sqrt(vh[:, 0] * vh[:, 0] + vh[:, 1] * vh[:, 1]) > F(1.0e-6) * (el[b_] * om[b_])
                 entry = np.where(moving, np.arctan2(-sd * vh[:, 0], sd * vh[:, 1]), php + HALF_PI * sd)
-                goes_on = (php + sp[b_] * dur[b_]).astype(F)  # the phase goes on, wrapped to [-pi, pi)
-                goes_on = (goes_on - F(2.0 * PI) * np.floor((goes_on + F(PI)) / F(2.0 * PI))).astype(F)
+                goes_on = (php + sp[b_] * dur[b_]).astype(F)  # the phase goes on, wrapped to [-pi, pi) for a whole k
+                if self.helical_k == np.floor(self.helical_k):
+                    goes_on = (goes_on - F(2.0 * PI) * np.floor((goes_on + F(PI)) / F(2.0 * PI))).astype(F)
                 nph = np.where(from_pl, entry, goes_on).astype(F)
                 ab = ang[b_]
                 ab[from_pl, 0] = php[from_pl]

@@ -56,8 +56,8 @@ MAX_SPLICES_PER_STEP = wp.constant(64)
 #: advance_spliced run the full path: about 144 registers uncapped; advance_common 72), 0 for
 #: the compiler's own choice; the environment's LIGHTFALL_CUDA_MAX_REGISTERS overrides it at import
 #: (``benchmarks/advance_tuning.py`` measures the choices side by side). 64 registers (from 72
-#: and 150) fit 32 warps per multiprocessor: on an H100 at 4e6 bodies, 4.15e9 body-steps/s
-#: against 3.59e9 uncapped (benchmarks/results/h100.md).
+#: and 144) fit 32 warps per multiprocessor: on an H100 at 4e6 bodies, 4.15e9 body-steps/s
+#: against 3.59e9 uncapped (benchmarks/results/h100.md, before the step's rewrite).
 _cap = os.environ.get("LIGHTFALL_CUDA_MAX_REGISTERS", "64").strip() or "0"
 if not _cap.isdigit():
     raise ValueError(f"LIGHTFALL_CUDA_MAX_REGISTERS: {_cap!r} is not allowed; allowed: a whole number >= 0 (0: no cap)")
@@ -406,10 +406,10 @@ def still_offset(db: Database, consts: MotionConstants, state: int, seg: int, ta
         h = loc[2]
         ra = db.samples[a]
         rb = db.samples[a + 1]
-        s = hermite(ra[0], rb[0], ra[2] * h, rb[2] * h, f) * amp
+        s = hermite(ra[0], rb[0], ra[2] * h, rb[2] * h, f)
         plane = plane_of(phi)
-        return wp.vec3(s * plane[0], s * plane[1],
-                       hermite(ra[1], rb[1], ra[3] * h, rb[3] * h, f) * ell / db.segment_scale[seg][1])
+        scale_z = ell / db.segment_scale[seg][1]
+        return wp.vec3(s * amp * plane[0], s * amp * plane[1], hermite(ra[1], rb[1], ra[3] * h, rb[3] * h, f) * scale_z)
     shape = eq7_shape(state, consts)
     pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
     return wp.vec3(pt[0], pt[1], -ell * tau)
@@ -713,9 +713,11 @@ def _advance_body(defer: bool):
                             phi = phi + 0.5 * PI * float(side)
                         angle = wp.vec2(heading, 0.0)
                     else:
-                        # the phase goes on; wrapped to [-pi, pi) so that float32 keeps it exact
+                        # the phase goes on; wrapped to [-pi, pi) (Eq. 7's rose repeats every turn
+                        # for a whole k) so that float32 keeps it exact
                         phi = phi + spin * dur
-                        phi = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
+                        if consts.helical_k == wp.floor(consts.helical_k):
+                            phi = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
                         if new_state != state:
                             slerp = 1
                     amp = consts.deviation[new_state] * ell

@@ -168,8 +168,8 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
                     cuda: bool = False) -> dict:
     """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
     Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 queue of
-    deferred splices and the int32 slots of the grouped bodies), on the host the population, one frame and the
-    writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
+    deferred splices, the int32 slots of the grouped bodies and the frame gather's scratch), on
+    the host the population, one frame and the writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
     of 53 B per body) and each writer process's arrays and unsaved samples."""
     import warp as wp
 
@@ -178,18 +178,26 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     probe = State.allocate(1, "cpu")
     state_bytes = sum(a.capacity for a in vars(probe).values() if isinstance(a, wp.array))
     device_per_body = state_bytes + sum(wp.types.type_size_in_bytes(t) for t in MODEL_BODY_FIELDS.values())
-    if cuda:
-        device_per_body += 4 + 4  # Simulator.splice_queue, and the frame gather's slots of a grouped model
+    device_fixed = 0
     # population (~16 float64 columns), one frame on the host (~17 float32), USD arrays (~30 float32)
     host_per_body = 16 * 8 + 17 * 4 + 30 * 4
+    if cuda:
+        device_per_body += 4 + 4  # Simulator.splice_queue, and the frame gather's slots of a grouped model
+        # the gather's scratch: one chunk of a frame's fields
+        from lightfall.simulator import Simulator
+
+        device_fixed = min(body_count, Simulator.GATHER_CHUNK) * sum(
+            getattr(probe, name).capacity for name in Simulator.FRAME_FIELDS)
+        host_per_body += 8 + 8  # Model.body_order and Simulator.body_slot (int64)
     host_fixed = 0
     if writers > 1:
         from lightfall.usd_writer import SAVE_EVERY_BYTES
 
         host_per_body += 53 * writers * (frames_per_clip + 1) + writers * (30 * 4 + 48)
         host_fixed = writers * SAVE_EVERY_BYTES
-    return {"device_bytes": device_per_body * body_count, "host_bytes": host_per_body * body_count + host_fixed,
-            "device_bytes_per_body": device_per_body, "host_bytes_per_body": host_per_body, "host_fixed_bytes": host_fixed}
+    return {"device_bytes": device_per_body * body_count + device_fixed, "host_bytes": host_per_body * body_count + host_fixed,
+            "device_bytes_per_body": device_per_body, "host_bytes_per_body": host_per_body, "host_fixed_bytes": host_fixed,
+            "device_fixed_bytes": device_fixed}
 
 
 def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP) -> None:
@@ -205,7 +213,7 @@ def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int
         pass
     if device.is_cuda:
         free_bytes = getattr(device, "free_memory", None) or device.total_memory
-        limits.append((f"device {device}", free_bytes, est["device_bytes_per_body"], 0))
+        limits.append((f"device {device}", free_bytes, est["device_bytes_per_body"], est["device_fixed_bytes"]))
     hint = "use --count-scale" + (", or fewer --writers / --frames-per-clip" if writers > 1 else "")
     for where, have, per_body, fixed in limits:
         need = per_body * body_count + fixed

@@ -394,10 +394,11 @@ class Simulator:
                 wp.copy(host[name], a)
             return
         n = self.model.body_count
-        chunk = min(n, self.GATHER_CHUNK)
         if self._gathered is None:
+            chunk = min(n, self.GATHER_CHUNK)
             self._gathered = {name: wp.empty(chunk, dtype=a.dtype, device=self.device) for name, a in fields.items()}
             self._slot_array = wp.array(self.body_slot.astype(np.int32), dtype=wp.int32, device=self.device)
+        chunk = self._gathered["position"].shape[0]  # the scratch's size, whatever GATHER_CHUNK is now
         for j0 in range(0, n, chunk):
             m = min(chunk, n - j0)
             wp.launch(kmotion.gather_frame, dim=m, device=self.device, inputs=[self._slot_array, j0, *fields.values()],
@@ -432,7 +433,8 @@ class Simulator:
         return self._frame({name: a.numpy() for name, a in host.items()})
 
     def body_values(self, name: str) -> np.ndarray:
-        """A copy of the :class:`State` field ``name`` on the host, in the model's body order."""
+        """A copy of the :class:`State` field ``name`` on the host, bodies in the order given to
+        build_model (:attr:`state` holds them in the model's slots)."""
         a = getattr(self.state, name).numpy()
         return a.copy() if self.body_slot is None else a[self.body_slot]
 

@@ -99,6 +99,9 @@ class State:
             wind_velocity=z(wp.vec3), flags=z(wp.int32), rng=z(wp.uint32), segment_count=z(wp.int32),
         )
 
+    # The helpers below read the bodies in the model's slots (Simulator.body_values reads a
+    # field in the order given to build_model).
+
     def markov_state(self) -> np.ndarray:
         """Current primitive motion per body (N,) int, 1..6."""
         return self.flags.numpy() & 7
