@@ -48,4 +48,5 @@ def run(device="cuda:0", n_values=(4_000_000,), caps=(64, 0, 96), fast_math=(0, 
             r["max_registers"] = cap
             r["fast_math"] = bool(fast)
             rows.append(r)
+            print(f"{r['name']}.{r['metric']} {r['value']:.4g}", file=sys.stderr, flush=True)  # kept if cut short
     return rows

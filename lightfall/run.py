@@ -170,7 +170,8 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 queue of
     deferred splices, the int32 slots of the grouped bodies and the frame gather's scratch), on
     the host the population, one frame and the writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
-    of 53 B per body) and each writer process's arrays and unsaved samples."""
+    of about 53 B per body, usd_writer's slot layout) and each writer process's arrays and
+    unsaved samples."""
     import warp as wp
 
     from lightfall.types import MODEL_BODY_FIELDS, State
@@ -191,9 +192,10 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
         host_per_body += 8 + 8  # Model.body_order and Simulator.body_slot (int64)
     host_fixed = 0
     if writers > 1:
-        from lightfall.usd_writer import SAVE_EVERY_BYTES
+        from lightfall.usd_writer import SAVE_EVERY_BYTES, _frame_layout
 
-        host_per_body += 53 * writers * (frames_per_clip + 1) + writers * (30 * 4 + 48)
+        slot_per_body = _frame_layout(max(1, body_count))[1] / max(1, body_count)  # 53 B and the alignment
+        host_per_body += slot_per_body * writers * (frames_per_clip + 1) + writers * (30 * 4 + 48)
         host_fixed = writers * SAVE_EVERY_BYTES
     return {"device_bytes": device_per_body * body_count + device_fixed, "host_bytes": host_per_body * body_count + host_fixed,
             "device_bytes_per_body": device_per_body, "host_bytes_per_body": host_per_body, "host_fixed_bytes": host_fixed,
