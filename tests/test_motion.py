@@ -260,6 +260,30 @@ def test_splices_have_no_jumps(database, device, k):
     assert jumps[1] < 0.7 * jumps[0], jumps  # a jump of size J would keep the maximum at J
 
 
+def test_path_does_not_depend_on_the_release_height(database, device):
+    """A body's path relative to its release point is the same at 100 m and at 10^5 m, to the
+    float32 rounding of the position there (ulp(10^5) = 0.0078 m, at most half of it a step):
+    the increments never subtract large absolute positions. Long steps (0.5 fps, dozens of
+    splices each) in every regime; the old kernel, which differenced absolute positions built
+    from a stored origin, drifted by up to 1.4 m here."""
+    n, steps = 300, 6
+    paths = []
+    for z in (100.0, 1.0e5):
+        rng = np.random.default_rng(5)
+        model = build_model(speed=rng.uniform(0.3, 1.5, n), chord=rng.uniform(0.01, 0.06, n),
+                            regime=np.arange(n) % 6 + 1, release_position=np.tile([0.0, 0.0, z], (n, 1)),
+                            database=database, seed=11, device=device)
+        sim = Simulator(model, fps=0.5)
+        path = []
+        for _ in range(steps):
+            sim.step()
+            path.append(sim.frame_arrays().position.astype(np.float64) - [0.0, 0.0, z])
+        paths.append(np.array(path))
+    assert -paths[0][-1, :, 2].max() > 0.8 * 0.3 * steps / 0.5  # they fell (U >= 0.3 m/s for 12 s)
+    ulp = np.spacing(np.float32(1.0e5))
+    assert np.abs(paths[1] - paths[0]).max() <= steps * ulp, np.abs(paths[1] - paths[0]).max()
+
+
 # ----------------------------------------------------------------------------------------------
 # determinism
 
