@@ -24,7 +24,7 @@ def run(device="cuda:0", n_values=(4_000_000,), caps=(64, 0, 96), fast_math=(0, 
     if not device.is_cuda:
         return []
     rows = []
-    for cap, fast in [(c, f) for f in fast_math for c in caps]:
+    for cap, fast in [(c, f) for c in caps for f in fast_math]:
         tag = f"r{cap}{'.fast' if fast else ''}"
         code = ("import sys, json; import warp as wp; wp.config.log_level = wp.LOG_WARNING; "
                 "from benchmarks.advance import run; rows = []\n"
