@@ -4,13 +4,15 @@
 # host's CPU), the CUDA pass of the kernel tests, an Nsight Compute profile of the advance
 # kernels (deferred splices against the single-launch baseline), and the end-to-end
 # autumn_forest run into a .usdc on disk, one writer and W parallel clip writers side by side.
-# T_BENCH / T_TEST / T_NCU / T_RUN = 0 skip a part. Results go under $OUT (7 files: log.txt, bench_stdout.txt, gpu.json, gpu.md, ncu.txt,
+# T_OLD / T_BENCH / T_TEST / T_NCU / T_RUN = 0 skip a part (T_OLD: the baseline revision staged by
+# benchmarks/stage_baseline.sh, if any). Results go under $OUT (7 files: log.txt, bench_stdout.txt, gpu.json, gpu.md, ncu.txt,
 # autumn_w1.json, autumn_wW.json).
 set -u
 export LIGHTFALL_CACHE="$PWD/.gpu/dbcache"
 # the commit the wheel was built from (written beside it: git rev-parse --short HEAD > .gpu/proj/REVISION)
 [ -f .gpu/proj/REVISION ] && export LIGHTFALL_GIT_REVISION="$(cat .gpu/proj/REVISION)"
 # run outside the source tree, so that `lightfall` is the installed wheel (with lightfall.kernels)
+root=$PWD
 work=/tmp/lightfall-work && rm -rf "$work" && mkdir -p "$work"
 cp -r benchmarks tests scenes pyproject.toml "$work/" && cd "$work"
 log="$OUT/log.txt"
@@ -18,6 +20,17 @@ log="$OUT/log.txt"
   df -h /tmp; free -g; echo "disk write /tmp (2 GiB, fdatasync):";
   dd if=/dev/zero of=/tmp/lightfall-dd bs=1M count=2048 conv=fdatasync 2>&1 | tail -1; rm -f /tmp/lightfall-dd
 } > "$log" 2>&1
+if [ -d "$root/.gpu/proj/old" ] && [ "${T_OLD:-60}" -gt 0 ]; then
+  # the staged baseline revision (benchmarks/stage_baseline.sh), on this card, in its own process
+  python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/lightfall-old \
+    "$root"/.gpu/proj/old/*.whl && rm -rf /tmp/lightfall-old-run && mkdir -p /tmp/lightfall-old-run \
+    && cp -r "$root/.gpu/proj/old/benchmarks" /tmp/lightfall-old-run/ \
+    && (cd /tmp/lightfall-old-run && PYTHONPATH=/tmp/lightfall-old:/root/site timeout "${T_OLD:-60}" python3 -c \
+      "import warp as wp; wp.config.log_level = wp.LOG_WARNING; from benchmarks.advance import run
+for r in run('cuda:0', n_values=(4_000_000,), frames=50, repeat=3): print('baseline', '$(cat "$root/.gpu/proj/old/REVISION")', r['name'], r['value'])" \
+      >> "$log" 2>&1)
+  grep '^baseline' "$log"
+fi
 [ "${T_BENCH:-360}" -gt 0 ] && timeout "${T_BENCH:-360}" python3 -m benchmarks --device cuda:0 --repeat 2 \
   --filter "${BENCH_FILTER:-bandwidth|^advance|wind_update|rk4|^memory$|numpy|scalar}" \
   --out "$OUT" > "$OUT/bench_stdout.txt" 2>&1
