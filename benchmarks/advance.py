@@ -2,8 +2,12 @@
 
 A synthetic population of mixed regimes (k uniform in 1..6, sizes of leaves, coins and paper)
 released high enough not to land while timed. Each figure is the median over ``repeat``
-timings of ``frames`` frames after a warm-up that compiles the kernel and lets every body
-reach its steady state; ``graph`` replays each frame as one CUDA graph (GPU only);
+timings of ``frames`` frames after ``warmup_frames`` that compile the kernel and let the bodies
+leave their release state: after 30 frames at 60 fps 12 % of the bodies of regimes 2-4 are
+still in SD and most of regimes 5-6 still planar (grouped by regime, 82 % of warps then hold
+both planar and Eq. 7 bodies); after 300 frames nearly all are in their main regime (8 %; the
+steady state of a long shot). The GPU cases warm up 300 frames (a third of a second), the CPU
+ones 30 (no warps there); ``graph`` replays each frame as one CUDA graph (GPU only);
 ``defer_splices`` True / False runs the splicing bodies in a second launch over a queue of
 them / inline in the one launch (names ``*_deferred`` on the CPU, ``*_single`` on the GPU,
 where deferring is the default); ``group_bodies=False`` keeps the bodies in their given

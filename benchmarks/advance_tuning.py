@@ -15,7 +15,7 @@ from pathlib import Path
 
 
 def run(device="cuda:0", n_values=(4_000_000,), caps=(64, 0, 96), fast_math=(0, 1), block_dims=(256,),
-        frames: int = 50, repeat: int = 2,
+        frames: int = 50, repeat: int = 2, warmup_frames: int = 300,
         variants=((True, True), (False, True), (True, False), (False, False))) -> list[dict]:
     """``variants``: (defer_splices, group_bodies) pairs; every cap with every ``fast_math``."""
     import warp as wp
@@ -32,12 +32,13 @@ def run(device="cuda:0", n_values=(4_000_000,), caps=(64, 0, 96), fast_math=(0, 
                 "    for d, g in json.loads(sys.argv[7]):\n"
                 "        rows += [dict(r, block_dim=b) for r in run(sys.argv[1], n_values=json.loads(sys.argv[3]), "
                 "frames=int(sys.argv[4]), repeat=int(sys.argv[5]), block_dim=b, defer_splices=d, group_bodies=g, "
+                "warmup_frames=int(sys.argv[8]), "
                 "prefix=f\"advance_tune.{sys.argv[6]}.b{b}.{'defer' if d else 'single'}.{'grouped' if g else 'mixed'}\")]\n"
                 "print(json.dumps(rows))")
         env = dict(os.environ, LIGHTFALL_CUDA_MAX_REGISTERS=str(cap), LIGHTFALL_CUDA_FAST_MATH=str(int(fast)))
         proc = subprocess.run([sys.executable, "-c", code, str(device), json.dumps(list(block_dims)),
                                json.dumps([int(n) for n in n_values]), str(frames), str(repeat), tag,
-                               json.dumps([[bool(d), bool(g)] for d, g in variants])],
+                               json.dumps([[bool(d), bool(g)] for d, g in variants]), str(warmup_frames)],
                               capture_output=True, text=True, env=env, cwd=Path(__file__).resolve().parent.parent)
         if proc.returncode != 0:
             print(f"advance_tune.{tag}.error {proc.stderr.strip().splitlines()[-1:]}", file=sys.stderr)

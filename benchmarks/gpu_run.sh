@@ -41,10 +41,10 @@ echo "== pytest --device cuda:0" >> "$log"
 tail -3 "$log"
 NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
 if [ "${T_NCU:-150}" -gt 0 ] && [ -n "$NCU" ]; then
-  # after 30 warm-up frames: advance_bodies per frame (defer 0, splices inline), or advance_common
+  # after 300 warm-up frames (profile_advance's default): advance_bodies per frame (defer 0, splices inline), or advance_common
   # + advance_spliced (defer 1); a spec is "defer launches-to-skip launches-to-profile [--mixed]",
   # specs apart by commas
-  specs=${NCU_SPECS:-1 60 2,0 30 1}
+  specs=${NCU_SPECS:-1 600 2,0 300 1}
   IFS_OLD=$IFS; IFS=,
   for spec in $specs; do
     IFS=$IFS_OLD
