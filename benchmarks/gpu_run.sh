@@ -27,7 +27,7 @@ if [ -d "$root/.gpu/proj/old" ] && [ "${T_OLD:-60}" -gt 0 ]; then
     && cp -r "$root/.gpu/proj/old/benchmarks" /tmp/lightfall-old-run/ \
     && (cd /tmp/lightfall-old-run && PYTHONPATH=/tmp/lightfall-old:/root/site timeout "${T_OLD:-60}" python3 -c \
       "import warp as wp; wp.config.log_level = wp.LOG_WARNING; from benchmarks.advance import run
-for r in run('cuda:0', n_values=(4_000_000,), frames=50, repeat=3): print('baseline', '$(cat "$root/.gpu/proj/old/REVISION")', r['name'], r['value'])" \
+for r in run('cuda:0', n_values=(4_000_000,), frames=50, repeat=3, warmup_frames=300): print('baseline', '$(cat "$root/.gpu/proj/old/REVISION")', r['name'], r['value'])" \
       >> "$log" 2>&1)
   grep '^baseline' "$log"
 fi
