@@ -19,7 +19,7 @@ and ``advance_bodies`` (one step), vectorised over bodies with index masks:
 
 The common step (no splice) takes the displacement from the difference of two samples and the
 splice step from the segment end points; the kernel takes the same differences of offsets from
-the segment's origin (``still_offset`` / ``still_eval``; it keeps no origin), so the two agree
+the segment's origin (``still_eval``; it keeps no origin), so the two agree
 to float32 rounding. Eq. 7's phase and the planar tilt base are wrapped at splices as there.
 
 Warp's PCG generator (warp/native/rand.h) is replicated in uint32 arithmetic, with the

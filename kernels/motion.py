@@ -396,29 +396,10 @@ def planar_theta(consts: MotionConstants, angle: wp.vec2, theta_seg: float, tau:
 
 
 @wp.func
-def still_offset(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, phi: float, amp: float,
-                 spin: float, ell: float) -> wp.vec3:
-    """Still-air position at tau from the segment origin (m): the position alone."""
-    if is_planar(state):
-        loc = segment_locate(db, seg, tau)
-        a = int(loc[0])
-        f = loc[1]
-        h = loc[2]
-        ra = db.samples[a]
-        rb = db.samples[a + 1]
-        s = hermite(ra[0], rb[0], ra[2] * h, rb[2] * h, f)
-        plane = plane_of(phi)
-        scale_z = ell / db.segment_scale[seg][1]
-        return wp.vec3(s * amp * plane[0], s * amp * plane[1], hermite(ra[1], rb[1], ra[3] * h, rb[3] * h, f) * scale_z)
-    shape = eq7_shape(state, consts)
-    pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
-    return wp.vec3(pt[0], pt[1], -ell * tau)
-
-
-@wp.func
 def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, phi: float, amp: float,
-               angle: wp.vec2, spin: float, ell: float, omega: float, want_velocity: int) -> StillPose:
-    """Still-air offset, orientation and (if ``want_velocity``) velocity at tau, from one
+               angle: wp.vec2, spin: float, ell: float, omega: float, want_orientation: int,
+               want_velocity: int) -> StillPose:
+    """Still-air offset, and the orientation and velocity when asked for, at tau, from one
     database lookup (planar) or one point of Eq. 7."""
     out = StillPose()
     if is_planar(state):
@@ -438,7 +419,8 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
         plane = plane_of(phi)
         scale_z = ell / db.segment_scale[seg][1]
         out.offset = wp.vec3(s * amp * plane[0], s * amp * plane[1], z * scale_z)
-        out.orientation = planar_orientation(plane, planar_theta(consts, angle, th, tau))
+        if want_orientation != 0:
+            out.orientation = planar_orientation(plane, planar_theta(consts, angle, th, tau))
         if want_velocity != 0:
             ds = hermite_slope(pa[0], pb[0], va[0], vb[0], f) * amp * omega / h
             dz = hermite_slope(pa[1], pb[1], va[1], vb[1], f) * scale_z * omega / h
@@ -447,7 +429,8 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
     shape = eq7_shape(state, consts)
     pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
     out.offset = wp.vec3(pt[0], pt[1], -ell * tau)
-    out.orientation = eq7_orientation(state, angle[0], pt, spin, amp, omega, consts)
+    if want_orientation != 0:
+        out.orientation = eq7_orientation(state, angle[0], pt, spin, amp, omega, consts)
     out.velocity = wp.vec3(pt[2] * spin, pt[3] * spin, -ell) * omega
     return out
 
@@ -542,7 +525,7 @@ def begin_bodies(
         amp = consts.deviation[state] * ell
         angle = wp.vec2(phi, 0.0)
     spin = float(side)
-    start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, 1)
+    start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, 1, 1)
     position_out[i] = body_release_position[i]
     orientation_out[i] = start.orientation
     velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
@@ -625,7 +608,7 @@ def _advance_body(defer: bool):
         # still-air increment over the step: offset differences inside each segment met, across
         # any splices (the splice velocity mismatch dv blending out as exp(-tau / b_tau))
         e0 = wp.exp(-tau / b_tau)
-        off_start = still_offset(db, consts, state, seg, tau, phi, amp, spin, ell)
+        off_start = still_eval(db, consts, state, seg, tau, phi, amp, angle, spin, ell, omega, 0, 0).offset
         increment = wp.vec3(0.0, 0.0, 0.0)
         spliced = int(0)
         rng = wp.uint32(0)
@@ -643,7 +626,7 @@ def _advance_body(defer: bool):
             if splice:
                 t_eval = dur
                 want_v = 1
-            ev = still_eval(db, consts, state, seg, t_eval, phi, amp, angle, spin, ell, omega, want_v)
+            ev = still_eval(db, consts, state, seg, t_eval, phi, amp, angle, spin, ell, omega, 1, want_v)
             e_t = wp.exp(-t_eval / b_tau)
             increment = increment + (ev.offset - off_start) + dv * (b_tau / omega) * (e0 - e_t)
             if not splice:
