@@ -163,6 +163,19 @@ class Bodies:
     angular_velocity: wp.array(dtype=wp.vec3)  # (N,) rad/s
 
 
+@wp.struct
+class Launch:
+    """One advance launch: where it stands in the frame, and the queue of deferred splices."""
+
+    clock: wp.array(dtype=wp.int32)  # (1,) frames advanced so far (so a frame's graph replays)
+    substep: int  # 0 .. substeps - 1
+    substeps: int
+    dt: float  # s, the step
+    write_output: int  # != 0 on a frame's last substep: velocities written
+    splice_queue: wp.array(dtype=wp.int32)  # (N,) bodies left to advance_spliced (GPU)
+    splice_count: wp.array(dtype=wp.int32)  # (1,) how many
+
+
 # ----------------------------------------------------------------------------------------------
 # small helpers
 
@@ -553,32 +566,25 @@ def _advance_body(defer: bool):
         db: Database,
         consts: MotionConstants,
         wind: WindInput,
-        clock: wp.array(dtype=wp.int32),
-        substep: int,
-        substeps: int,
-        dt: float,
-        write_output: int,
-        # Splices deferred (the deferring variant): the bodies left to advance_spliced, and their count:
-        splice_queue: wp.array(dtype=wp.int32),
-        splice_count: wp.array(dtype=wp.int32),
+        launch: Launch,
     ):
-        """Advance body ``i`` by one step of ``dt`` seconds: substep ``substep`` of the frame
-        ``clock[0]``. The deferring variant only appends a body whose segment ends in this step
-        to ``splice_queue`` (its state untouched): its code stops where a splice would begin."""
-        time_end = float(clock[0] * substeps + substep + 1) * dt
+        """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of
+        the frame ``launch.clock[0]``. The deferring variant only appends a body whose segment
+        ends in this step to ``launch.splice_queue`` (its state untouched): its code stops where a splice would begin."""
+        time_end = float(launch.clock[0] * launch.substeps + launch.substep + 1) * launch.dt
         flags = bodies.flags[i]
         flags_in = flags
         if (flags & FLAG_LANDED) != 0:
-            if write_output != 0:
+            if launch.write_output != 0:
                 bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
                 bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
             return
-        step = dt
+        step = launch.dt
         if (flags & FLAG_RELEASED) == 0:
             t_rel = bodies.release_time[i]
             if time_end <= t_rel:
                 return
-            step = wp.min(dt, time_end - t_rel)
+            step = wp.min(launch.dt, time_end - t_rel)
             flags = flags | FLAG_RELEASED
         omega = bodies.omega[i]
         tau = bodies.segment_time[i]
@@ -592,8 +598,8 @@ def _advance_body(defer: bool):
             if tau_new >= dur:
                 # a splice this step: leave the body to advance_spliced (dense warps of splicing
                 # bodies; nothing of its state was written, so it restarts this step from its input)
-                slot = wp.atomic_add(splice_count, 0, 1)
-                splice_queue[slot] = i
+                slot = wp.atomic_add(launch.splice_count, 0, 1)
+                launch.splice_queue[slot] = i
                 return
         U = bodies.speed[i]
         ell = U / omega
@@ -622,7 +628,7 @@ def _advance_body(defer: bool):
             if wp.static(not defer):
                 splice = tau_new >= dur and it < MAX_SPLICES_PER_STEP
             t_eval = tau_new
-            want_v = write_output
+            want_v = launch.write_output
             if splice:
                 t_eval = dur
                 want_v = 1
@@ -752,7 +758,7 @@ def _advance_body(defer: bool):
             # linear in time between the frame's two grids (a streamed linear B-spline through the
             # per-frame control fields): the wind a body feels is continuous, so its path is C1
             u_grid = sample_wind(wind.grid_now, wind.origin, wind.cell_size, p0)
-            w_next = float(substep) / float(substeps)
+            w_next = float(launch.substep) / float(launch.substeps)
             if w_next > 0.0:
                 u_grid = u_grid * (1.0 - w_next) + sample_wind(wind.grid, wind.origin, wind.cell_size, p0) * w_next
             u = u_grid * height_scale(p0[2], wind.reference_height, wind.z0)
@@ -779,7 +785,7 @@ def _advance_body(defer: bool):
             span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
             q = yaw(wp.atan2(span[1], span[0]))
             flags = flags | FLAG_LANDED
-        if write_output != 0:
+        if launch.write_output != 0:
             inv = 1.0 / step
             # the instantaneous velocity at the frame time: still-air path, splice blend and wind
             v_out = wp.vec3(0.0, 0.0, 0.0)
@@ -810,75 +816,29 @@ advance_body_defer = _advance_body(True)
 
 
 @wp.kernel(**ADVANCE_CUDA_OPTIONS)
-def advance_bodies(
-    bodies: Bodies,  # the per-body Model and State arrays
-    # Model (shared):
-    db: Database,
-    consts: MotionConstants,
-    wind: WindInput,
-    clock: wp.array(dtype=wp.int32),
-    substep: int,
-    substeps: int,
-    dt: float,
-    write_output: int,
-    # Unused here (the deferring kernels' queue):
-    splice_queue: wp.array(dtype=wp.int32),
-    splice_count: wp.array(dtype=wp.int32),
-):
-    """Advance every body by one step of ``dt`` seconds: substep ``substep`` of the frame
-    ``clock[0]`` (so the launches of a frame can be replayed as one CUDA graph), splices
-    inline; outputs (velocities) when ``write_output`` != 0 (a frame's last substep)."""
-    advance_body_full(wp.tid(), bodies, db, consts, wind, clock, substep, substeps, dt, write_output, splice_queue,
-                      splice_count)
+def advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
+    """Advance every body by one step (``launch``), splices inline; velocities written on a
+    frame's last substep."""
+    advance_body_full(wp.tid(), bodies, db, consts, wind, launch)
 
 
 @wp.kernel(**ADVANCE_CUDA_OPTIONS)
-def advance_common(
-    bodies: Bodies,  # the per-body Model and State arrays
-    # Model (shared):
-    db: Database,
-    consts: MotionConstants,
-    wind: WindInput,
-    clock: wp.array(dtype=wp.int32),
-    substep: int,
-    substeps: int,
-    dt: float,
-    write_output: int,
-    # Splices deferred: the bodies left to advance_spliced, and their count:
-    splice_queue: wp.array(dtype=wp.int32),
-    splice_count: wp.array(dtype=wp.int32),
-):
+def advance_common(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
     """The step of every body whose segment goes on through this step; the others are queued
     for :func:`advance_spliced`, so that the splice path runs in dense warps rather than in
     nearly every warp for one body (16 % of bodies splice per step at 60 fps)."""
-    advance_body_defer(wp.tid(), bodies, db, consts, wind, clock, substep, substeps, dt, write_output, splice_queue,
-                       splice_count)
+    advance_body_defer(wp.tid(), bodies, db, consts, wind, launch)
 
 
 @wp.kernel(**ADVANCE_CUDA_OPTIONS)
-def advance_spliced(
-    bodies: Bodies,  # the per-body Model and State arrays
-    # Model (shared):
-    db: Database,
-    consts: MotionConstants,
-    wind: WindInput,
-    clock: wp.array(dtype=wp.int32),
-    substep: int,
-    substeps: int,
-    dt: float,
-    write_output: int,
-    # Splices deferred: the bodies left to advance_spliced, and their count:
-    splice_queue: wp.array(dtype=wp.int32),
-    splice_count: wp.array(dtype=wp.int32),
-    threads: int,
-):
+def advance_spliced(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                    threads: int):
     """The step of the bodies :func:`advance_common` queued, ``threads`` (this launch's size)
     apart: the full step's arithmetic, so results do not depend on the split."""
     j = wp.tid()
-    count = splice_count[0]
+    count = launch.splice_count[0]
     while j < count:
-        advance_body_full(splice_queue[j], bodies, db, consts, wind, clock, substep, substeps, dt, write_output,
-                          splice_queue, splice_count)
+        advance_body_full(launch.splice_queue[j], bodies, db, consts, wind, launch)
         j += threads
 
 

@@ -342,8 +342,11 @@ class Simulator:
     def _advance_inputs(self, substep: int, bodies: kmotion.Bodies) -> list:
         """The advance kernels' inputs for one substep."""
         m = self.model
-        return [bodies, m.database, m.constants, self.wind_input, self.clock, int(substep), self.substeps,
-                float(self.dt), int(substep == self.substeps - 1), self.splice_queue, self.splice_count]
+        launch = kmotion.Launch()
+        launch.clock, launch.substep, launch.substeps, launch.dt = self.clock, int(substep), self.substeps, float(self.dt)
+        launch.write_output = int(substep == self.substeps - 1)
+        launch.splice_queue, launch.splice_count = self.splice_queue, self.splice_count
+        return [bodies, m.database, m.constants, self.wind_input, launch]
 
     def _launch_substep(self, substep: int) -> None:
         if self._defer_splices:
