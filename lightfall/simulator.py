@@ -329,14 +329,9 @@ class Simulator:
         m, s = self.model, self.state
         whole = a == 0 and b == m.body_count
         bodies = kmotion.Bodies()
-        bodies.speed, bodies.omega, bodies.release_time = m.body_speed, m.body_omega, m.body_release_time
-        for name in ("position", "orientation", "segment_time", "segment_index", "plane_azimuth", "segment_angle",
-                     "amplitude", "blend_velocity", "splice_orientation", "wind_velocity", "flags", "rng",
-                     "segment_count", "velocity", "angular_velocity"):
-            setattr(bodies, name, getattr(s, name))
-        if not whole:
-            for name in kmotion.Bodies.vars:
-                setattr(bodies, name, getattr(bodies, name)[a:b])
+        for name in kmotion.Bodies.vars:  # the Model's body_<name> arrays, else the State's <name>
+            arr = getattr(m, f"body_{name}") if hasattr(m, f"body_{name}") else getattr(s, name)
+            setattr(bodies, name, arr if whole else arr[a:b])
         return bodies
 
     def _advance_inputs(self, substep: int, bodies: kmotion.Bodies) -> list:
