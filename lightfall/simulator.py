@@ -441,4 +441,5 @@ class Simulator:
         flags = host["flags"]
         return FrameArrays(time=self.time, position=host["position"], orientation=host["orientation"],
                            velocity=host["velocity"], angular_velocity=host["angular_velocity"],
-                           released=(flags & 32) != 0, landed=(flags & 16) != 0, motion=(flags & 7).astype(np.int8))
+                           released=(flags & kmotion.FLAG_RELEASED) != 0, landed=(flags & kmotion.FLAG_LANDED) != 0,
+                           motion=(flags & kmotion.FLAG_STATE_MASK).astype(np.int8))
