@@ -90,7 +90,7 @@ def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int 
         ungrouped = group_bodies is False and device.is_cuda
         name = (f"{prefix}{'_wind' if wind else ''}{'_graph' if graph and device.is_cuda else ''}"
                 f"{'_single' if single else ''}{'_deferred' if deferred else ''}{'_ungrouped' if ungrouped else ''}"
-                f"{'' if fps == 60.0 else f'_fps{fps:g}'}.{n}")
+                f"{'' if fps == 60.0 else f'_fps{fps:g}'}{'' if substeps == 1 else f'_substeps{substeps}'}.{n}")
         results.append({"name": name, "metric": "body_steps_per_s", "value": rates[len(rates) // 2],
                         "min": rates[0], "median": rates[len(rates) // 2], "max": rates[-1],
                         "n": n, "substeps": substeps, "bytes_per_step": bytes_per_step(substeps),
