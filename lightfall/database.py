@@ -403,27 +403,6 @@ class TrajectoryDatabase:
         db.validate()
         return db
 
-    # -- device ---------------------------------------------------------------------------
-    def to_device(self, device="cpu") -> "DeviceDatabase":
-        """Upload every array to a Warp device ([*, 2] float32 as ``wp.vec2``)."""
-        import warp as wp
-
-        from lightfall.orientation import warp_device
-
-        dev = warp_device(device)
-        kw = {}
-        for name, (dtype, tail) in ARRAY_FIELDS.items():
-            a = np.ascontiguousarray(getattr(self, name))
-            if tail == (2,):
-                kw[name] = wp.array(a, dtype=wp.vec2, device=dev)
-            elif tail == (3,):
-                kw[name] = wp.array(a, dtype=wp.vec3, device=dev)
-            else:
-                kw[name] = wp.array(a, dtype=wp.int32 if dtype == np.int32 else wp.float32, device=dev)
-        return DeviceDatabase(version=self.version, content_hash=self.content_hash,
-                              samples_per_segment=self.samples_per_segment, num_segments=self.num_segments,
-                              num_samples=self.num_samples, num_classes=self.num_classes, device=dev, **kw)
-
     # -- summaries ------------------------------------------------------------------------
     def summary(self) -> dict:
         """Counts per kind, side, source and class, and ranges: what ``lightfall db info`` prints."""
@@ -463,40 +442,6 @@ class TrajectoryDatabase:
                 "delta_s": [float(self.segment_feature[members, 0].min()), float(self.segment_feature[members, 0].max())],
             })
         return out
-
-
-@dataclass
-class DeviceDatabase:
-    """A :class:`TrajectoryDatabase` on a Warp device: the same array fields as ``wp.array``
-    (``wp.vec2`` for the [*, 2] ones, ``wp.vec3`` for segment_eq6), plus the sizes as ints."""
-
-    version: int
-    content_hash: str
-    samples_per_segment: int
-    num_segments: int
-    num_samples: int
-    num_classes: int
-    device: object
-    segment_sample_start: object
-    sample_pos: object
-    sample_vel: object
-    sample_theta: object
-    sample_omega: object
-    segment_duration: object
-    segment_descent_rate: object
-    segment_feature: object
-    segment_side: object
-    segment_kind: object
-    segment_source: object
-    segment_class: object
-    segment_mirror: object
-    segment_eq6: object
-    segment_model: object
-    class_member_start: object
-    class_members: object
-    class_centroid: object
-    class_kind: object
-    class_side: object
 
 
 def _content_hash(version: int, params: DatabaseParams, arrays: dict[str, np.ndarray]) -> str:

@@ -21,9 +21,10 @@ from lightfall.types import Model, State
 REGIME_CODES = ("SD", "PT", "TC", "PF", "TH", "PS")
 
 
-def _device_database(db, device) -> kmotion.Database:
-    """The kernels' view of the database, its classes grouped by (kind, side) in their order
-    (class_group_start), so that the search tree scans only the classes it may take."""
+def device_database(db, device) -> kmotion.Database:
+    """The kernels' view of a :class:`lightfall.database.TrajectoryDatabase` on ``device``, the
+    one device copy of it: each sample one 32-byte record, the classes grouped by (kind, side)
+    in their order (class_group_start), so that the search tree scans only the classes it may take."""
     d = kmotion.Database()
     d.samples_per_segment = int(db.samples_per_segment)
     d.segment_count = int(len(db.segment_duration))
@@ -143,7 +144,7 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
         body_regime=arr(regime.astype(np.int32), wp.int32),
         body_release_time=arr(release_time.astype(np.float32), float),
         body_release_position=arr(release_position.astype(np.float32), wp.vec3),
-        database=_device_database(database, device),
+        database=device_database(database, device),
         constants=c,
         host_database=database,
         body_order=order,

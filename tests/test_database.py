@@ -176,16 +176,38 @@ def test_classes_are_kmeans_classes_of_one_kind_and_side(db):
         assert d[same == db.segment_class[i]][0] <= d.min() + 1e-5
 
 
-def test_to_device(db, device):
-    import warp as wp
+def test_device_database_is_the_database_in_the_kernels_layout(db, device):
+    """The one device copy the kernels read: each sample one (s, z, ds, dz, theta, dtheta) record,
+    and the classes regrouped by (kind, side) with their members and centroids, so that the
+    search tree's scan of one group finds the class the host's nearest-centroid rule finds."""
+    from lightfall.simulator import device_database
 
-    d = db.to_device(device)
-    assert d.num_segments == db.num_segments and d.samples_per_segment == 33 and d.num_classes == db.num_classes
-    assert d.sample_pos.dtype == wp.vec2 and d.sample_pos.shape == (db.num_samples,)
-    assert d.segment_class.dtype == wp.int32 and d.sample_theta.dtype == wp.float32
-    np.testing.assert_array_equal(d.sample_pos.numpy(), db.sample_pos)
-    np.testing.assert_array_equal(d.class_member_start.numpy(), db.class_member_start)
-    assert d.content_hash == db.content_hash
+    d = device_database(db, device)
+    assert d.samples_per_segment == db.samples_per_segment and d.segment_count == db.num_segments
+    assert d.class_count == db.num_classes
+    rec = d.samples.numpy()
+    np.testing.assert_array_equal(rec[:, 0:2], db.sample_pos)
+    np.testing.assert_array_equal(rec[:, 2:4], db.sample_vel)
+    np.testing.assert_array_equal(rec[:, 4], db.sample_theta)
+    np.testing.assert_array_equal(rec[:, 5], db.sample_omega)
+    np.testing.assert_array_equal(d.segment_scale.numpy(), np.column_stack([db.segment_duration,
+                                                                           db.segment_descent_rate]).astype(np.float32))
+    np.testing.assert_array_equal(d.segment_mirror.numpy(), db.segment_mirror)
+    group_start = d.class_group_start.numpy()
+    kind, side, centroid = d.class_kind.numpy(), d.class_side.numpy(), d.class_centroid.numpy()
+    start, members = d.class_member_start.numpy(), d.class_members.numpy()
+    assert group_start[0] == 0 and group_start[-1] == db.num_classes and np.all(np.diff(group_start) >= 0)
+    host = {(int(db.class_kind[c]), int(db.class_side[c]), tuple(db.class_centroid[c])):
+            sorted(db.class_members[db.class_member_start[c]:db.class_member_start[c + 1]]) for c in range(db.num_classes)}
+    seen = []
+    for g in range(4):
+        for c in range(group_start[g], group_start[g + 1]):
+            assert 2 * kind[c] + (side[c] > 0) == g  # every class in the group of its kind and side
+            key = (int(kind[c]), int(side[c]), tuple(centroid[c]))
+            assert sorted(members[start[c]:start[c + 1]]) == host[key]
+            assert np.all(db.segment_kind[members[start[c]:start[c + 1]]] == kind[c])
+            seen.append(key)
+    assert sorted(seen) == sorted(host)  # each class once
 
 
 def test_harmonic_segment_sides():
