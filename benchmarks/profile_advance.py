@@ -36,7 +36,7 @@ def main(argv=None) -> int:
     spliced = (sim.state.segment_count.numpy() - before) / args.frames
     # warps of 32 consecutive slots that hold both planar (PT, TC, PF) and Eq. 7 (SD, TH, PS)
     # bodies: those run both branches of the still-air path
-    state = sim.state.flags.numpy() & 7
+    state = sim.state.markov_state()
     m = len(state) // 32 * 32
     planar = ((state >= 2) & (state <= 4))[:m].reshape(-1, 32)
     mixed_warps = (planar.any(axis=1) & ~planar.all(axis=1)).mean()

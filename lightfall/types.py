@@ -9,7 +9,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from lightfall.kernels.motion import Database, MotionConstants
+from lightfall.kernels.motion import FLAG_LANDED, FLAG_RELEASED, FLAG_SIDE, FLAG_STATE_MASK, Database, MotionConstants
 
 
 #: dtypes of the Model's per-body arrays (for memory estimates).
@@ -104,13 +104,13 @@ class State:
 
     def markov_state(self) -> np.ndarray:
         """Current primitive motion per body (N,) int, 1..6."""
-        return self.flags.numpy() & 7
+        return self.flags.numpy() & FLAG_STATE_MASK
 
     def landed(self) -> np.ndarray:
-        return (self.flags.numpy() & 16) != 0
+        return (self.flags.numpy() & FLAG_LANDED) != 0
 
     def released(self) -> np.ndarray:
-        return (self.flags.numpy() & 32) != 0
+        return (self.flags.numpy() & FLAG_RELEASED) != 0
 
     def side(self) -> np.ndarray:
-        return np.where((self.flags.numpy() & 8) != 0, 1, -1)
+        return np.where((self.flags.numpy() & FLAG_SIDE) != 0, 1, -1)

@@ -7,6 +7,7 @@ from scipy import stats
 
 from lightfall import markov
 from lightfall.errors import LightfallError
+from lightfall.kernels.motion import FLAG_SIDE
 from lightfall.simulator import Simulator, build_model
 
 U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (SPEC section 2)
@@ -36,7 +37,7 @@ def simulate(database, device, n, frames, fps=120, regime=4, matrix=None, initia
             out["velocity"].append(f.velocity)
             out["motion"].append(f.motion)
             out["landed"].append(f.landed)
-            out["side"].append(np.where((sim.body_values("flags") & 8) != 0, 1, -1))
+            out["side"].append(np.where((sim.body_values("flags") & FLAG_SIDE) != 0, 1, -1))
             out["count"].append(sim.body_values("segment_count"))
     return sim, {k: np.array(v) for k, v in out.items()}
 
