@@ -29,8 +29,8 @@ BYTES_READ = {
     "plane_azimuth": 4, "segment_angle": 8, "amplitude": 4, "blend_velocity": 12,
 }
 BYTES_WRITTEN = {"position": 12, "orientation": 16, "segment_time": 4}
-#: The outputs of a frame's last substep: the old orientation read for the angular velocity.
-BYTES_OUTPUT = {"orientation (read)": 16, "velocity": 12, "angular_velocity": 12}
+#: The outputs of a frame's last substep (both instantaneous, from the state: nothing more is read).
+BYTES_OUTPUT = {"velocity": 12, "angular_velocity": 12}
 
 
 def bytes_per_step(substeps: int = 1) -> float:

@@ -15,7 +15,8 @@ and ``advance_bodies`` (one step), vectorised over bodies with index masks:
 - optional wind: the grid sampled bilinearly and periodically (``sample_wind``), Eq. 18's
   height factor, the optional response lag and Eq. 19's orientation noise;
 - landing, release times; on a frame's last substep the instantaneous velocity (still-air
-  path + splice blend + wind) and the angular velocity of the step.
+  path + splice blend + wind) and angular velocity (the still-air orientation's rate, with the
+  splice offset's turn, rotated with the wind's tilt).
 
 The common step (no splice) takes the displacement from the difference of two samples and the
 splice step from the segment end points; the kernel takes the same differences of offsets from
@@ -152,16 +153,28 @@ def quat_inverse(q):
     return np.stack([-q[:, 0], -q[:, 1], -q[:, 2], q[:, 3]], axis=1)
 
 
-def quat_slerp(q0, q1, t):
-    """warp's ``quat_slerp``: q0 * axis_angle(axis, t * angle) of q0^-1 q1."""
-    d = qmul(quat_inverse(q0), q1)
-    v = d[:, :3]
-    ln = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
+def rotation_vector(q):
+    """``rotation_vector``: axis times angle (rad) of each rotation, the shorter way round
+    (within 0.1 deg of a half-turn: about the axis that points up)."""
+    near_half_turn = np.abs(q[:, 3]) < F(1.0e-3)
+    flip = np.where(near_half_turn, q[:, 2] < F(0.0), q[:, 3] < F(0.0))
+    q = np.where(flip[:, None], -q, q)
+    v = q[:, :3]
+    s = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
     with np.errstate(invalid="ignore", divide="ignore"):
-        axis = np.where((ln > F(0.0))[:, None], v / ln[:, None], F(0.0)).astype(F)
-    axis = np.where((d[:, 3] < F(0.0))[:, None], -axis, axis)
-    angle = F(2.0) * np.arctan2(ln, np.abs(d[:, 3]))
-    return qmul(q0, quat_from_axis_angle(axis, t * angle))
+        fac = np.where(s > F(1.0e-12), F(2.0) * np.arctan2(s, q[:, 3]) / s, F(0.0)).astype(F)
+    return v * fac[:, None]
+
+
+def rotation_quat(v):
+    """``rotation_quat``: the rotation by |v| rad about v (identity for v = 0)."""
+    a = np.sqrt(v[:, 0] * v[:, 0] + v[:, 1] * v[:, 1] + v[:, 2] * v[:, 2])
+    big = a > F(1.0e-12)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        axis = np.where(big[:, None], v / a[:, None], F(0.0)).astype(F)
+    q = quat_from_axis_angle(axis, a)
+    q[~big] = [0.0, 0.0, 0.0, 1.0]
+    return q
 
 
 def _f32(x):
@@ -523,6 +536,38 @@ class NumpyStepper:
             out[ie, 2] = -ell[ie] * w
         return out
 
+    def _still_angular_velocity(self, state, seg, tau, phi, amp, angle, spin, omega):
+        """The angular velocity of ``still_eval``: the tilt rate about the plane's normal
+        (planar), the heading's turn along Eq. 7's path (TH, PS), none in SD."""
+        out = np.zeros((len(state), 3), dtype=F)
+        pl = _is_planar(state)
+        ip = np.nonzero(pl)[0]
+        ie = np.nonzero(~pl & (state != 1))[0]
+        if ip.size:
+            t = tau[ip]
+            _, _, dth = self._segment_interp(seg[ip], t, True)
+            window = F(3.0) * self.blend_fraction * PI
+            x = t / window
+            inside = (x > F(0.0)) & (x < F(1.0))
+            dth = np.where(inside, dth - angle[ip, 1] * F(6.0) * x * (F(1.0) - x) / window, dth).astype(F)
+            c, sn, _, _ = self._plane_of(phi[ip])
+            r = dth * omega[ip]
+            out[ip, 0] = -sn * r
+            out[ip, 1] = c * r
+        if ie.size:
+            eps, k = self._eq7_shape(state[ie])
+            sp = spin[ie]
+            psi = phi[ie] + sp * tau[ie]
+            _, _, dx, dy = self._eq7_point(psi, amp[ie], eps, k)
+            skp = np.sin(k * psi)
+            r = F(1.0) + eps * skp
+            dr = eps * k * np.cos(k * psi)
+            ddr = -eps * k * k * skp
+            turn = np.where(eps == F(0.0), F(1.0), (r * r + F(2.0) * dr * dr - r * ddr) / (r * r + dr * dr))
+            ok = np.sqrt(dx * dx + dy * dy) >= F(1.0e-12)
+            out[ie, 2] = np.where(ok, turn * sp * omega[ie], F(0.0))
+        return out
+
     # ------------------------------------------------------------------------------------------
     # the search tree and the Markov chain
 
@@ -637,7 +682,7 @@ class NumpyStepper:
         self.amplitude[:] = amp
         v0 = self._still_velocity(state, seg, tau0, phase, amp, spin, ell, omega)
         self.blend_velocity[:] = -v0
-        self.splice_orientation[:] = q
+        self.splice_orientation[:] = [0.0, 0.0, 0.0, 1.0]
         self.flags[:] = flags
         self.rng[:] = rng
 
@@ -816,7 +861,11 @@ class NumpyStepper:
                 goes_on = (php + sp[b_] * dur[b_]).astype(F)  # the phase goes on, wrapped to [-pi, pi) for a whole k
                 if self.helical_k == np.floor(self.helical_k):
                     goes_on = (goes_on - F(2.0 * PI) * np.floor((goes_on + F(PI)) / F(2.0 * PI))).astype(F)
-                nph = np.where(from_pl, entry, goes_on).astype(F)
+                # steady descent -> TH / PS: the tangent along the chord steady descent kept level
+                from_sd = (st[b_] == 1) & (ns != 1)
+                fresh = ((ang[b_][:, 0] + PI) - (sp[b_] * F(0.5)) * PI).astype(F)
+                fresh = (fresh - F(2.0 * PI) * np.floor((fresh + F(PI)) / F(2.0 * PI))).astype(F)
+                nph = np.where(from_pl, entry, np.where(from_sd, fresh, goes_on)).astype(F)
                 ab = ang[b_]
                 ab[from_pl, 0] = php[from_pl]
                 ab[from_pl, 1] = 0.0
@@ -834,7 +883,12 @@ class NumpyStepper:
             fl = np.where(side > 0, fl | FLAG_SIDE, fl)
             fl = np.where(slerp, fl | FLAG_SLERP, fl).astype(np.int32)
             sq = splice_q[c]
-            sq[slerp] = end_q[slerp]
+            if slerp.any():
+                # the orientation at the splice as an offset from the new segment's own at its start
+                j = np.nonzero(slerp)[0]
+                q_start = self._still_pose(st[j], sg[j], np.zeros(j.size, dtype=F), org[j], ph[j], am[j], ang[j],
+                                           sp[j], el[j], om[j])[1]
+                sq[j] = qmul(quat_inverse(q_start), end_q[j])
             splice_q[c] = sq
             v_start = self._still_velocity(st, sg, np.zeros(c.size, dtype=F), ph, am, sp, el, om)
             dv[c] = v_actual - v_start
@@ -866,14 +920,24 @@ class NumpyStepper:
         e1 = np.exp(-tau_new / b_tau)
         increment = increment + (dv * (b_tau / omega)[:, None]) * (e0 - e1)[:, None]
 
+        w_still = None
+        if write_output:
+            w_still = self._still_angular_velocity(state, seg, tau_new, phi, amp, angle, spin, omega)
         sl = np.nonzero((flags & FLAG_SLERP) != 0)[0]
         if sl.size:
-            w = _smoothstep(tau_new[sl] / (F(3.0) * b_tau))
-            done = w >= F(1.0)
+            x = tau_new[sl] / (F(3.0) * b_tau)
+            done = x >= F(1.0)
             flags[sl[done]] = flags[sl[done]] & ~FLAG_SLERP
             go = sl[~done]
             if go.size:
-                q[go] = quat_slerp(splice_q[go], q[go], w[~done])
+                # the splice offset turning out about its fixed axis over the blend window
+                xg = x[~done]
+                rv = rotation_vector(splice_q[go])
+                q_seg = q[go]
+                q[go] = qmul(q_seg, rotation_quat(rv * (F(1.0) - _smoothstep(xg))[:, None]))
+                if write_output:
+                    rate = F(6.0) * xg * (F(1.0) - xg) * omega[go] / (F(3.0) * b_tau)
+                    w_still[go] = w_still[go] - quat_rotate(q_seg, rv) * rate[:, None]
 
         # wind (Sect. 6.2)
         u = None
@@ -901,7 +965,10 @@ class NumpyStepper:
                     ug = u_grid[ok]
                     ulen = np.sqrt(ug[:, 0] * ug[:, 0] + ug[:, 1] * ug[:, 1] + ug[:, 2] * ug[:, 2])
                     noise = np.minimum(ulen / mean_speed, F(1.0))
-                    q[ok] = qmul(quat_from_axis_angle(axis, self.noise_amplitude * noise), q[ok])
+                    q_noise = quat_from_axis_angle(axis, self.noise_amplitude * noise)
+                    q[ok] = qmul(q_noise, q[ok])
+                    if w_still is not None:
+                        w_still[ok] = quat_rotate(q_noise, w_still[ok])
 
         p1 = p0 + increment
         down = np.nonzero(p1[:, 2] <= self.ground_height)[0]
@@ -913,21 +980,14 @@ class NumpyStepper:
             q[down] = yaw(np.arctan2(span[:, 1], span[:, 0]))
             flags[down] |= FLAG_LANDED
         if write_output:
-            inv = F(1.0) / step
             # the instantaneous velocity at the frame time: still-air path, splice blend and wind
             v_out = self._still_velocity(state, seg, tau_new, phi, amp, spin, ell, omega) + dv * e1[:, None]
             if u is not None:
                 v_out = v_out + u
             v_out[(flags & FLAG_LANDED) != 0] = 0.0
             self.velocity[idx] = v_out
-            dq = qmul(q, quat_inverse(self.orientation[idx]))
-            dq = np.where((dq[:, 3] < F(0.0))[:, None], -dq, dq)
-            vec = dq[:, :3]
-            s = np.sqrt(vec[:, 0] * vec[:, 0] + vec[:, 1] * vec[:, 1] + vec[:, 2] * vec[:, 2])
-            big = s > F(1.0e-12)
-            with np.errstate(invalid="ignore", divide="ignore"):
-                fac = np.where(big, F(2.0) * np.arctan2(s, dq[:, 3]) / s * inv, F(0.0)).astype(F)
-            self.angular_velocity[idx] = vec * fac[:, None]
+            w_still[(flags & FLAG_LANDED) != 0] = 0.0
+            self.angular_velocity[idx] = w_still
         self.position[idx] = p1
         self.orientation[idx] = q
         self.segment_time[idx] = tau_new

@@ -18,8 +18,11 @@ origin is stored)
 and the velocity jump between the old segment's end and the new one's start is blended out
 exponentially (blend_velocity). A step evaluates the path once per segment it meets
 (still_eval): the common step at its end, a splicing step also at the old segment's end.
-Orientation is continuous: a tilt offset that decays for planar -> planar splices, a slerp
-from the splice orientation for changes between planar and Eq. 7 motions.
+Orientation is continuous: a tilt offset that decays for planar -> planar splices, and for
+changes between planar and Eq. 7 motions a rotation offset from the new segment's own
+orientation that turns out about a fixed axis over the blend window. A frame's angular velocity
+is the orientation's instantaneous rate, from the same formulas (never a difference over the
+step, which would alias rotations of more than pi a step).
 
 Wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0), with u sampled bilinearly from the shared
 grid and scaled to the body's height by Eq. 18; the orientation turns by W N(t) (Eq. 19)
@@ -43,7 +46,7 @@ FLAG_STATE_MASK = wp.constant(7)  # bits 0-2: Markov state 1..6
 FLAG_SIDE = wp.constant(8)  # bit 3: glide side +1 (set) / -1; spin direction of Eq. 7 motions
 FLAG_LANDED = wp.constant(16)  # bit 4: on the ground, at rest
 FLAG_RELEASED = wp.constant(32)  # bit 5: released
-FLAG_SLERP = wp.constant(64)  # bit 6: orientation blends from splice_orientation
+FLAG_SLERP = wp.constant(64)  # bit 6: the splice_orientation offset is still turning out
 REGIME_SHIFT = wp.constant(8)  # bits 8-10: main regime k 1..6
 
 KIND_FLUTTER = wp.constant(0)
@@ -153,7 +156,7 @@ class Bodies:
     segment_angle: wp.array(dtype=wp.vec2)  # (N,) rad: tilt base and decaying offset; (heading, 0) in Eq. 7
     amplitude: wp.array(dtype=float)  # (N,) m: r l (planar), A_e (Eq. 7)
     blend_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: splice velocity mismatch blending out
-    splice_orientation: wp.array(dtype=wp.quat)  # (N,) at the last planar <-> Eq. 7 splice
+    splice_orientation: wp.array(dtype=wp.quat)  # (N,) offset at the last planar <-> Eq. 7 splice
     wind_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: the wind followed (response time > 0)
     flags: wp.array(dtype=wp.int32)  # (N,) bit field (FLAG_*)
     rng: wp.array(dtype=wp.uint32)  # (N,) PCG state
@@ -250,6 +253,46 @@ def eq7_point(psi: float, amplitude: float, eps: float, k: float) -> wp.vec4:
     r = amplitude * (1.0 + eps * skp)
     dr = amplitude * eps * k * ckp
     return wp.vec4(r * c, r * s, dr * c - r * s, dr * s + r * c)
+
+
+@wp.func
+def eq7_turn_rate(psi: float, eps: float, k: float) -> float:
+    """d(alpha)/d(psi) of the direction alpha of Eq. 7's tangent: (r^2 + 2 r'^2 - r r'') /
+    (r^2 + r'^2) of the polar curve r = A_e (1 + eps sin k psi) (A_e cancels); 1 on a circle."""
+    if eps == 0.0:
+        return 1.0
+    skp = wp.sin(k * psi)
+    r = 1.0 + eps * skp
+    dr = eps * k * wp.cos(k * psi)
+    ddr = -eps * k * k * skp
+    return (r * r + 2.0 * dr * dr - r * ddr) / (r * r + dr * dr)
+
+
+@wp.func
+def rotation_vector(dq: wp.quat) -> wp.vec3:
+    """The rotation of ``dq`` as axis times angle (rad), the shorter way round; within 0.1 deg
+    of a half-turn, which way round is rounding's choice, so there it turns about the axis
+    that points up (a body that tumbled upside down turns over by exactly pi into Eq. 7's
+    flat motion: the same way on every device)."""
+    if wp.abs(dq[3]) < 1.0e-3:
+        if dq[2] < 0.0:
+            dq = -dq
+    elif dq[3] < 0.0:
+        dq = -dq
+    vec = wp.vec3(dq[0], dq[1], dq[2])
+    s = wp.length(vec)
+    if s > 1.0e-12:
+        return vec * (2.0 * wp.atan2(s, dq[3]) / s)
+    return wp.vec3(0.0, 0.0, 0.0)
+
+
+@wp.func
+def rotation_quat(v: wp.vec3) -> wp.quat:
+    """The rotation by |v| rad about v (identity for v = 0): the inverse of rotation_vector."""
+    a = wp.length(v)
+    if a > 1.0e-12:
+        return wp.quat_from_axis_angle(v / a, a)
+    return wp.quat_identity()
 
 
 @wp.func
@@ -399,6 +442,7 @@ class StillPose:
     offset: wp.vec3  # m, from the segment's origin (planar: its start; Eq. 7: the centre at the start height)
     orientation: wp.quat
     velocity: wp.vec3  # m/s (still_eval: when asked for)
+    angular_velocity: wp.vec3  # rad/s, world frame, of the orientation (still_eval: with the velocity)
 
 
 @wp.func
@@ -412,8 +456,10 @@ def planar_theta(consts: MotionConstants, angle: wp.vec2, theta_seg: float, tau:
 def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, phi: float, amp: float,
                angle: wp.vec2, spin: float, ell: float, omega: float, want_orientation: int,
                want_velocity: int) -> StillPose:
-    """Still-air offset, and the orientation and velocity when asked for, at tau, from one
-    database lookup (planar) or one point of Eq. 7."""
+    """Still-air offset, and the orientation and the velocity and angular velocity when asked
+    for, at tau, from one database lookup (planar) or one point of Eq. 7. The angular velocity
+    is the orientation's own rate: the tilt rate about the plane's normal (planar), the turn of
+    the heading along Eq. 7's path (the bank angle is constant in a segment)."""
     out = StillPose()
     if is_planar(state):
         loc = segment_locate(db, seg, tau)
@@ -438,6 +484,13 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
             ds = hermite_slope(pa[0], pb[0], va[0], vb[0], f) * amp * omega / h
             dz = hermite_slope(pa[1], pb[1], va[1], vb[1], f) * scale_z * omega / h
             out.velocity = wp.vec3(ds * plane[0], ds * plane[1], dz)
+            # d theta / d tau: the segment's tilt, and the splice offset decaying (planar_theta)
+            dth = hermite_slope(ra[4], rb[4], ra[5] * h, rb[5] * h, f) / h
+            window = 3.0 * consts.blend_fraction * PI
+            x = tau / window
+            if x > 0.0 and x < 1.0:
+                dth = dth - angle[1] * 6.0 * x * (1.0 - x) / window
+            out.angular_velocity = wp.vec3(-plane[1], plane[0], 0.0) * (dth * omega)
         return out
     shape = eq7_shape(state, consts)
     pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
@@ -445,6 +498,10 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
     if want_orientation != 0:
         out.orientation = eq7_orientation(state, angle[0], pt, spin, amp, omega, consts)
     out.velocity = wp.vec3(pt[2] * spin, pt[3] * spin, -ell) * omega
+    if want_velocity != 0 and state != 1 and wp.sqrt(pt[2] * pt[2] + pt[3] * pt[3]) >= 1.0e-12:
+        # q = yaw(Y) * bank about body y at a constant angle: only the heading Y turns, at the
+        # rate of the tangent's direction (psi = psi0 + spin tau)
+        out.angular_velocity = wp.vec3(0.0, 0.0, eq7_turn_rate(phi + spin * tau, shape[0], shape[1]) * spin * omega)
     return out
 
 
@@ -550,7 +607,7 @@ def begin_bodies(
     amplitude_out[i] = amp
     # released from rest: blend from zero velocity to the segment's own
     blend_velocity_out[i] = -start.velocity
-    splice_orientation_out[i] = start.orientation
+    splice_orientation_out[i] = wp.quat_identity()
     flags_out[i] = flags
     rng_out[i] = rng
 
@@ -620,6 +677,7 @@ def _advance_body(defer: bool):
         rng = wp.uint32(0)
         q = wp.quat_identity()
         v_still = wp.vec3(0.0, 0.0, 0.0)  # still-air velocity at tau_new, for the output
+        w_still = wp.vec3(0.0, 0.0, 0.0)  # the still-air orientation's angular velocity there
         e1 = float(1.0)
         q_splice = wp.quat_identity()
         new_splice_q = int(0)
@@ -638,6 +696,7 @@ def _advance_body(defer: bool):
             if not splice:
                 q = ev.orientation
                 v_still = ev.velocity
+                w_still = ev.angular_velocity
                 e1 = e_t
                 break
             if wp.static(not defer):
@@ -701,6 +760,14 @@ def _advance_body(defer: bool):
                         else:
                             phi = phi + 0.5 * PI * float(side)
                         angle = wp.vec2(heading, 0.0)
+                    elif state == 1 and new_state != 1:
+                        # steady descent -> TH / PS: the path starts with its tangent along the
+                        # chord that steady descent kept level (heading + pi), so that the blend
+                        # only banks the body (from the phase going on, half of them turned half
+                        # a turn about a tilted axis)
+                        phi = angle[0] + PI - spin * 0.5 * PI
+                        phi = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
+                        slerp = 1
                     else:
                         # the phase goes on; wrapped to [-pi, pi) (Eq. 7's rose repeats every turn
                         # for a whole k) so that float32 keeps it exact
@@ -717,8 +784,12 @@ def _advance_body(defer: bool):
                 if side > 0:
                     flags = flags | FLAG_SIDE
                 if slerp != 0:
+                    # the orientation at the splice as an offset from the new segment's own
+                    # orientation at its start (body frame), turned back to nothing over the
+                    # blend window
                     flags = flags | FLAG_SLERP
-                    q_splice = ev.orientation
+                    q_start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, 1, 0).orientation
+                    q_splice = wp.quat_inverse(q_start) * ev.orientation
                     new_splice_q = 1
                 # the new segment starts where the old one ended: its own offset and velocity at
                 # tau = 0, the velocity mismatch left to blend out
@@ -743,13 +814,21 @@ def _advance_body(defer: bool):
                     bodies.splice_orientation[i] = q_splice
 
         if (flags & FLAG_SLERP) != 0:
-            w = smoothstep(tau_new / (3.0 * b_tau))
-            if w >= 1.0:
+            x = tau_new / (3.0 * b_tau)
+            if x >= 1.0:
                 flags = flags - (flags & FLAG_SLERP)
             else:
+                # planar <-> Eq. 7: the segment's own orientation times the splice offset, its
+                # angle shrinking as 1 - smoothstep over the window (a fixed axis: continuous
+                # however fast the segment's own orientation turns)
                 if new_splice_q == 0:
                     q_splice = bodies.splice_orientation[i]
-                q = wp.quat_slerp(q_splice, q, w)
+                rv = rotation_vector(q_splice)
+                w = smoothstep(x)
+                q_seg = q
+                q = q_seg * rotation_quat(rv * (1.0 - w))
+                # its angular velocity: the segment's own, plus the offset's turn about its axis
+                w_still = w_still - wp.quat_rotate(q_seg, rv) * (6.0 * x * (1.0 - x) * omega / (3.0 * b_tau))
 
 
         # wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0); orientation noise W N(t) (Eq. 19)
@@ -776,7 +855,11 @@ def _advance_body(defer: bool):
                     # factor of Eq. 18 cancels), at most 1 so that W is the largest angle
                     noise = wp.min(wp.length(u_grid) / wind.mean_speed, 1.0)
                     axis = wp.cross(wp.vec3(0.0, 0.0, 1.0), horiz / hl)
-                    q = wp.quat_from_axis_angle(axis, wind.noise_amplitude * noise) * q
+                    q_noise = wp.quat_from_axis_angle(axis, wind.noise_amplitude * noise)
+                    q = q_noise * q
+                    # the still-air rotation, turned with the tilt (the tilt's own slow change
+                    # with the wind is left out)
+                    w_still = wp.quat_rotate(q_noise, w_still)
 
         p1 = p0 + increment
         if p1[2] <= consts.ground_height:
@@ -786,22 +869,16 @@ def _advance_body(defer: bool):
             q = yaw(wp.atan2(span[1], span[0]))
             flags = flags | FLAG_LANDED
         if launch.write_output != 0:
-            inv = 1.0 / step
-            # the instantaneous velocity at the frame time: still-air path, splice blend and wind
+            # the instantaneous velocity and angular velocity at the frame time (never a
+            # difference over the step, which would alias rotations beyond pi a step): still-air
+            # path, splice blend and wind; a landed body is at rest
             v_out = wp.vec3(0.0, 0.0, 0.0)
+            w_out = wp.vec3(0.0, 0.0, 0.0)
             if (flags & FLAG_LANDED) == 0:
                 v_out = v_still + dv * e1 + u_wind
+                w_out = w_still
             bodies.velocity[i] = v_out
-            q_old = bodies.orientation[i]
-            dq = q * wp.quat_inverse(q_old)
-            if dq[3] < 0.0:
-                dq = -dq
-            vec = wp.vec3(dq[0], dq[1], dq[2])
-            s = wp.length(vec)
-            w_ang = wp.vec3(0.0, 0.0, 0.0)
-            if s > 1.0e-12:
-                w_ang = vec * (2.0 * wp.atan2(s, dq[3]) / s * inv)
-            bodies.angular_velocity[i] = w_ang
+            bodies.angular_velocity[i] = w_out
         bodies.position[i] = p1
         bodies.orientation[i] = q
         bodies.segment_time[i] = tau_new

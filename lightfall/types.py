@@ -60,7 +60,8 @@ class State:
     orientation: wp.array
     #: Velocity (N,) vec3, m/s, written on each frame's last substep.
     velocity: wp.array
-    #: Angular velocity (N,) vec3, rad/s, written on each frame's last substep.
+    #: Angular velocity (N,) vec3, rad/s, world frame, written on each frame's last substep:
+    #: the orientation's instantaneous rate at the frame time (as the velocity is).
     angular_velocity: wp.array
     #: Segment time tau = Omega t since the segment began (N,) float32, dimensionless.
     segment_time: wp.array
@@ -75,7 +76,9 @@ class State:
     amplitude: wp.array
     #: Splice velocity mismatch still blending out (N,) vec3, m/s (Sect. 5.3).
     blend_velocity: wp.array
-    #: Orientation at the last planar <-> Eq. 7 splice (N,) quat.
+    #: Orientation offset at the last planar <-> Eq. 7 splice (N,) quat, body frame: the
+    #: orientation then, relative to the new segment's own at its start; its angle shrinks to 0
+    #: over the blend window (while the flags' slerp bit is set).
     splice_orientation: wp.array
     #: Wind velocity the body follows (N,) vec3, m/s (used with a response time > 0).
     wind_velocity: wp.array

@@ -7,7 +7,7 @@ from scipy import stats
 
 from lightfall import markov
 from lightfall.errors import LightfallError
-from lightfall.kernels.motion import FLAG_SIDE
+from lightfall.kernels.motion import FLAG_SIDE, FLAG_SLERP
 from lightfall.simulator import Simulator, build_model
 
 U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (SPEC section 2)
@@ -259,6 +259,108 @@ def test_splices_have_no_jumps(database, device, k):
         v = rec["velocity"][int(0.5 * fps):]
         jumps.append(np.abs(np.diff(v, axis=0)).max())
     assert jumps[1] < 0.7 * jumps[0], jumps  # a jump of size J would keep the maximum at J
+
+
+def quat_mul(a, b):
+    ax, ay, az, aw = np.moveaxis(a, -1, 0)
+    bx, by, bz, bw = np.moveaxis(b, -1, 0)
+    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+
+
+def rotation_between(q0, q1):
+    """The rotation vector (rad, world frame) that turns orientation q0 into q1, the shorter way."""
+    dq = quat_mul(q1, q0 * [-1.0, -1.0, -1.0, 1.0])
+    dq = np.where(dq[..., 3:] < 0, -dq, dq)
+    s = np.linalg.norm(dq[..., :3], axis=-1)
+    return dq[..., :3] * np.where(s > 1e-12, 2.0 * np.arctan2(s, dq[..., 3]) / np.maximum(s, 1e-30), 0.0)[..., None]
+
+
+def mixed_bodies(database, device, n=300, seed=4, initial=True, speed=(0.3, 1.5), chord=(0.01, 0.06)):
+    """Bodies of every regime and many sizes, started in every state (planar, Eq. 7 and the
+    blend windows between them within a fraction of a second)."""
+    rng = np.random.default_rng(seed)
+    return build_model(speed=rng.uniform(*speed, n), chord=rng.uniform(*chord, n), regime=np.arange(n) % 6 + 1,
+                       release_position=np.tile([0.0, 0.0, 100.0], (n, 1)),
+                       initial=np.full(6, 1.0 / 6.0) if initial else None, database=database, seed=seed,
+                       device=device)
+
+
+def body_omega(sim):
+    """Omega (rad/s) of the simulator's bodies in the order given to build_model."""
+    omega = sim.model.body_omega.numpy().astype(np.float64)
+    return omega if sim.body_slot is None else omega[sim.body_slot]
+
+
+def test_angular_velocity_is_the_rate_of_the_orientation(database, device):
+    """The angular velocity a frame reports is the orientation's instantaneous rate: the central
+    difference of the orientations of the frames either side agrees with it, in every primitive
+    and blend window, to the difference's own error, which falls as dt^2 (a rate that is not
+    the orientation's would leave an error that does not fall)."""
+    errors = []
+    for fps in (4000, 8000):
+        sim = Simulator(mixed_bodies(database, device), fps=fps)
+        q, w, count, blend = [], [], [], []
+        for _ in range(int(0.15 * fps)):  # long enough for a splice of every kind
+            sim.step()
+            f = sim.frame_arrays()
+            q.append(f.orientation.astype(np.float64))
+            w.append(f.angular_velocity.astype(np.float64))
+            count.append(sim.body_values("segment_count"))
+            blend.append((sim.body_values("flags") & FLAG_SLERP) != 0)
+        q, w, count, blend = map(np.array, (q, w, count, blend))
+        omega = body_omega(sim)
+        central = rotation_between(q[:-2], q[2:]) * fps / 2
+        err = np.linalg.norm(w[1:-1] - central, axis=-1) / omega  # in units of the body's Omega
+        # frames either side in one segment and one side of a blend window's end (the rate is
+        # only continuous there, and a difference across it is first order)
+        smooth = (count[2:] == count[:-2]) & (blend[2:] == blend[:-2])
+        assert (smooth & blend[1:-1]).sum() > 1000  # blend windows are in the sample
+        errors.append(err[smooth])
+    coarse, fine = errors
+    assert np.median(fine) < 1e-4
+    assert np.percentile(fine, 99) < 1e-2
+    assert np.percentile(coarse, 99) > 3.0 * np.percentile(fine, 99)  # second order: 4x
+    assert coarse.max() > 3.0 * fine.max()
+
+
+def test_orientation_has_no_jumps(database, device):
+    """The orientation is continuous through every splice and blend window: the largest turn
+    from one frame to the next halves with the frame step (a jump would keep it; a slerp towards
+    a segment orientation that had turned more than pi away from the splice's flipped the body
+    by up to pi in one frame, in helical motion)."""
+    turns = []
+    for fps in (1000, 2000):
+        sim = Simulator(mixed_bodies(database, device), fps=fps)
+        q = []
+        for _ in range(fps):  # one second
+            sim.step()
+            q.append(sim.frame_arrays().orientation.astype(np.float64))
+        q = np.array(q)
+        turns.append(np.linalg.norm(rotation_between(q[:-1], q[1:]), axis=-1).max())
+    assert turns[1] < 0.7 * turns[0], turns
+
+
+def test_angular_velocity_does_not_depend_on_the_step(database, device):
+    """Confetti-sized bodies turn by more than pi in a 24 fps frame: their angular velocity is
+    still the instantaneous one, the same at one substep as at eight (a difference of the
+    orientations over the step pointed the wrong way for a tenth of them)."""
+    frames = []
+    for substeps in (1, 8):
+        sim = Simulator(mixed_bodies(database, device, n=400, seed=8, initial=False, speed=(0.4, 0.6),
+                                     chord=(0.004, 0.006)), fps=24, substeps=substeps)
+        omega = body_omega(sim)
+        assert np.median(omega) / 24 > np.pi  # most turn by more than pi a frame
+        rec = []
+        for _ in range(24):
+            sim.step()
+            rec.append(sim.frame_arrays())
+        frames.append(rec)
+    for a, b in zip(*frames):
+        moving = a.released & ~a.landed
+        assert moving.all()
+        err = np.linalg.norm(a.angular_velocity - b.angular_velocity, axis=1) / omega
+        assert np.percentile(err, 99) < 1e-3, np.percentile(err, 99)
 
 
 def test_path_does_not_depend_on_the_release_height(database, device):

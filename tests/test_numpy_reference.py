@@ -40,6 +40,7 @@ def _compare(inputs, device, fps, substeps, seconds=2.0, wind=None, noise=0.0, r
     q_w = s("orientation")
     q_err = np.minimum(np.abs(q_w - ref.orientation), np.abs(q_w + ref.orientation)).max(axis=1)
     vel_err = np.zeros(n)
+    ang_err = np.zeros(n)  # in units of the body's Omega
     flags_same = s("flags") == ref.flags
     for _ in range(int(round(seconds * fps))):
         ref.step()  # first: a shared Wind is advanced by the Simulator at the end of its frame
@@ -50,8 +51,9 @@ def _compare(inputs, device, fps, substeps, seconds=2.0, wind=None, noise=0.0, r
         q_w = s("orientation")
         q_err = np.maximum(q_err, np.minimum(np.abs(q_w - ref.orientation), np.abs(q_w + ref.orientation)).max(axis=1))
         vel_err = np.maximum(vel_err, np.abs(s("velocity") - ref.velocity).max(axis=1))
+        ang_err = np.maximum(ang_err, np.abs(s("angular_velocity") - ref.angular_velocity).max(axis=1) / ref.body_omega)
     same_seq &= s("segment_count") == ref.segment_count
-    return sim, ref, same_seq, flags_same, pos_err, q_err, vel_err
+    return sim, ref, same_seq, flags_same, pos_err, q_err, vel_err, ang_err
 
 
 def test_pcg_matches_warp(device):
@@ -88,7 +90,7 @@ def test_pcg_matches_warp(device):
 def test_reference_follows_kernel(database, device, fps, substeps, initial):
     init = np.full(6, 1.0 / 6.0) if initial == "uniform" else None
     inputs = _inputs(database, initial=init)
-    sim, ref, same_seq, flags_same, pos_err, q_err, vel_err = _compare(inputs, device, fps, substeps)
+    sim, ref, same_seq, flags_same, pos_err, q_err, vel_err, ang_err = _compare(inputs, device, fps, substeps)
     n = ref.body_count
     # the run exercises the kernel: splices, every state of every regime, landings, late releases
     assert ref.segment_count.sum() > 2 * n
@@ -101,6 +103,7 @@ def test_reference_follows_kernel(database, device, fps, substeps, initial):
     assert pos_err[agree].max() < 1e-3, pos_err[agree].max()
     assert q_err[agree].max() < 1e-3, q_err[agree].max()
     assert vel_err[agree].max() < 1e-2, vel_err[agree].max()
+    assert ang_err[agree].max() < 1e-3, ang_err[agree].max()
     np.testing.assert_array_equal(sim.body_values("segment_index")[agree], ref.segment_index[agree])
 
 
@@ -111,11 +114,12 @@ def test_reference_follows_kernel_in_wind(database, device):
     wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=16, cell_size=0.5, seed=2, direction=30.0,
                              time_slices=8), device)
     inputs = _inputs(database, per_regime=60, spread=6.0)
-    _, ref, same_seq, flags_same, pos_err, q_err, vel_err = _compare(inputs, device, 30.0, 2, wind=wind, noise=0.3,
-                                                                      response=0.2)
+    _, ref, same_seq, flags_same, pos_err, q_err, vel_err, ang_err = _compare(inputs, device, 30.0, 2, wind=wind,
+                                                                               noise=0.3, response=0.2)
     agree = same_seq & flags_same
     assert agree.mean() >= 0.99
     assert pos_err[agree].max() < 1e-3, pos_err[agree].max()
     assert q_err[agree].max() < 1e-3, q_err[agree].max()
     assert vel_err[agree].max() < 1e-2, vel_err[agree].max()
+    assert ang_err[agree].max() < 1e-3, ang_err[agree].max()
     assert np.abs(ref.wind_velocity).max() > 0.5  # the wind was felt
