@@ -563,7 +563,10 @@ class NumpyStepper:
             r = F(1.0) + eps * skp
             dr = eps * k * np.cos(k * psi)
             ddr = -eps * k * k * skp
-            turn = np.where(eps == F(0.0), F(1.0), (r * r + F(2.0) * dr * dr - r * ddr) / (r * r + dr * dr))
+            d = r * r + dr * dr
+            with np.errstate(invalid="ignore", divide="ignore"):
+                curved = np.where(d < F(1.0e-12), F(0.0), (r * r + F(2.0) * dr * dr - r * ddr) / d)
+            turn = np.where(eps == F(0.0), F(1.0), curved)
             ok = np.sqrt(dx * dx + dy * dy) >= F(1.0e-12)
             out[ie, 2] = np.where(ok, turn * sp * omega[ie], F(0.0))
         return out

@@ -265,7 +265,10 @@ def eq7_turn_rate(psi: float, eps: float, k: float) -> float:
     r = 1.0 + eps * skp
     dr = eps * k * wp.cos(k * psi)
     ddr = -eps * k * k * skp
-    return (r * r + 2.0 * dr * dr - r * ddr) / (r * r + dr * dr)
+    d = r * r + dr * dr
+    if d < 1.0e-12:
+        return 0.0  # a cusp (eps >= 1): the heading is held there
+    return (r * r + 2.0 * dr * dr - r * ddr) / d
 
 
 @wp.func
