@@ -558,7 +558,6 @@ class NumpyStepper:
             eps, k = self._eq7_shape(state[ie])
             sp = spin[ie]
             psi = phi[ie] + sp * tau[ie]
-            _, _, dx, dy = self._eq7_point(psi, amp[ie], eps, k)
             skp = np.sin(k * psi)
             r = F(1.0) + eps * skp
             dr = eps * k * np.cos(k * psi)
@@ -567,7 +566,8 @@ class NumpyStepper:
             with np.errstate(invalid="ignore", divide="ignore"):
                 curved = np.where(d < F(1.0e-12), F(0.0), (r * r + F(2.0) * dr * dr - r * ddr) / d)
             turn = np.where(eps == F(0.0), F(1.0), curved)
-            ok = np.sqrt(dx * dx + dy * dy) >= F(1.0e-12)
+            # the tangent's length |dP/dpsi| = A_e sqrt(r^2 + r'^2), as the kernel tests the point's (dx, dy)
+            ok = amp[ie] * np.sqrt(d) >= F(1.0e-12)
             out[ie, 2] = np.where(ok, turn * sp * omega[ie], F(0.0))
         return out
 

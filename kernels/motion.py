@@ -445,7 +445,7 @@ class StillPose:
     offset: wp.vec3  # m, from the segment's origin (planar: its start; Eq. 7: the centre at the start height)
     orientation: wp.quat
     velocity: wp.vec3  # m/s (still_eval: when asked for)
-    angular_velocity: wp.vec3  # rad/s, world frame, of the orientation (still_eval: with the velocity)
+    angular_velocity: wp.vec3  # rad/s, world frame, of the orientation (still_eval: when asked for)
 
 
 @wp.func
@@ -458,8 +458,8 @@ def planar_theta(consts: MotionConstants, angle: wp.vec2, theta_seg: float, tau:
 @wp.func
 def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, phi: float, amp: float,
                angle: wp.vec2, spin: float, ell: float, omega: float, want_orientation: int,
-               want_velocity: int) -> StillPose:
-    """Still-air offset, and the orientation and the velocity and angular velocity when asked
+               want_velocity: int, want_angular_velocity: int) -> StillPose:
+    """Still-air offset, and the orientation, the velocity and the angular velocity when asked
     for, at tau, from one database lookup (planar) or one point of Eq. 7. The angular velocity
     is the orientation's own rate: the tilt rate about the plane's normal (planar), the turn of
     the heading along Eq. 7's path (the bank angle is constant in a segment)."""
@@ -487,6 +487,7 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
             ds = hermite_slope(pa[0], pb[0], va[0], vb[0], f) * amp * omega / h
             dz = hermite_slope(pa[1], pb[1], va[1], vb[1], f) * scale_z * omega / h
             out.velocity = wp.vec3(ds * plane[0], ds * plane[1], dz)
+        if want_angular_velocity != 0:
             # d theta / d tau: the segment's tilt, and the splice offset decaying (planar_theta)
             dth = hermite_slope(ra[4], rb[4], ra[5] * h, rb[5] * h, f) / h
             window = 3.0 * consts.blend_fraction * PI
@@ -501,7 +502,7 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
     if want_orientation != 0:
         out.orientation = eq7_orientation(state, angle[0], pt, spin, amp, omega, consts)
     out.velocity = wp.vec3(pt[2] * spin, pt[3] * spin, -ell) * omega
-    if want_velocity != 0 and state != 1 and wp.sqrt(pt[2] * pt[2] + pt[3] * pt[3]) >= 1.0e-12:
+    if want_angular_velocity != 0 and state != 1 and wp.sqrt(pt[2] * pt[2] + pt[3] * pt[3]) >= 1.0e-12:
         # q = yaw(Y) * bank about body y at a constant angle: only the heading Y turns, at the
         # rate of the tangent's direction (psi = psi0 + spin tau)
         out.angular_velocity = wp.vec3(0.0, 0.0, eq7_turn_rate(phi + spin * tau, shape[0], shape[1]) * spin * omega)
@@ -598,7 +599,7 @@ def begin_bodies(
         amp = consts.deviation[state] * ell
         angle = wp.vec2(phi, 0.0)
     spin = float(side)
-    start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, 1, 1)
+    start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, 1, 1, 0)
     position_out[i] = body_release_position[i]
     orientation_out[i] = start.orientation
     velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
@@ -674,7 +675,7 @@ def _advance_body(defer: bool):
         # still-air increment over the step: offset differences inside each segment met, across
         # any splices (the splice velocity mismatch dv blending out as exp(-tau / b_tau))
         e0 = wp.exp(-tau / b_tau)
-        off_start = still_eval(db, consts, state, seg, tau, phi, amp, angle, spin, ell, omega, 0, 0).offset
+        off_start = still_eval(db, consts, state, seg, tau, phi, amp, angle, spin, ell, omega, 0, 0, 0).offset
         increment = wp.vec3(0.0, 0.0, 0.0)
         spliced = int(0)
         rng = wp.uint32(0)
@@ -690,10 +691,12 @@ def _advance_body(defer: bool):
                 splice = tau_new >= dur and it < MAX_SPLICES_PER_STEP
             t_eval = tau_new
             want_v = launch.write_output
+            want_w = launch.write_output  # the angular velocity only for the frame's output
             if splice:
                 t_eval = dur
                 want_v = 1
-            ev = still_eval(db, consts, state, seg, t_eval, phi, amp, angle, spin, ell, omega, 1, want_v)
+                want_w = 0
+            ev = still_eval(db, consts, state, seg, t_eval, phi, amp, angle, spin, ell, omega, 1, want_v, want_w)
             e_t = wp.exp(-t_eval / b_tau)
             increment = increment + (ev.offset - off_start) + dv * (b_tau / omega) * (e0 - e_t)
             if not splice:
@@ -791,7 +794,7 @@ def _advance_body(defer: bool):
                     # orientation at its start (body frame), turned back to nothing over the
                     # blend window
                     flags = flags | FLAG_SLERP
-                    q_start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, 1, 0).orientation
+                    q_start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, 1, 0, 0).orientation
                     q_splice = wp.quat_inverse(q_start) * ev.orientation
                     new_splice_q = 1
                 # the new segment starts where the old one ended: its own offset and velocity at
@@ -830,8 +833,9 @@ def _advance_body(defer: bool):
                 w = smoothstep(x)
                 q_seg = q
                 q = q_seg * rotation_quat(rv * (1.0 - w))
-                # its angular velocity: the segment's own, plus the offset's turn about its axis
-                w_still = w_still - wp.quat_rotate(q_seg, rv) * (6.0 * x * (1.0 - x) * omega / (3.0 * b_tau))
+                if launch.write_output != 0:
+                    # its angular velocity: the segment's own, plus the offset's turn about its axis
+                    w_still = w_still - wp.quat_rotate(q_seg, rv) * (6.0 * x * (1.0 - x) * omega / (3.0 * b_tau))
 
 
         # wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0); orientation noise W N(t) (Eq. 19)
