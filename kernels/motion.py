@@ -55,20 +55,24 @@ KIND_TUMBLE = wp.constant(1)
 PI = wp.constant(3.14159265358979)
 MAX_SPLICES_PER_STEP = wp.constant(64)
 
-#: Register cap (CUDA ``__maxnreg__``) of the GPU's advance kernels (advance_bodies and
-#: advance_spliced run the full path: about 144 registers uncapped; advance_common 72), 0 for
-#: the compiler's own choice; the environment's LIGHTFALL_CUDA_MAX_REGISTERS overrides it at import
-#: (``benchmarks/advance_tuning.py`` measures the choices side by side). 64 registers (from 72
-#: and 144) fit 32 warps per multiprocessor: on an H100 at 4e6 bodies, 4.15e9 body-steps/s
-#: against 3.59e9 uncapped (benchmarks/results/h100.md, before the step's rewrite).
-_cap = os.environ.get("LIGHTFALL_CUDA_MAX_REGISTERS", "64").strip() or "0"
+#: Register cap (CUDA ``__maxnreg__``) of the GPU's advance kernels, 0 (the default) for the
+#: compiler's own choice; the environment's LIGHTFALL_CUDA_MAX_REGISTERS overrides it at import.
+#: ``benchmarks/advance_tuning.py`` measures the choices side by side: on an H100 at 4e6 bodies
+#: (60 fps, bodies grouped, one launch, fast math) 9.40e9 body-steps/s uncapped against 6.26e9
+#: at 64 registers, where the full path spills (benchmarks/results/h100.md).
+_cap = os.environ.get("LIGHTFALL_CUDA_MAX_REGISTERS", "0").strip() or "0"
 if not _cap.isdigit():
     raise ValueError(f"LIGHTFALL_CUDA_MAX_REGISTERS: {_cap!r} is not allowed; allowed: a whole number >= 0 (0: no cap)")
 ADVANCE_MAX_REGISTERS = int(_cap)
-#: Fast math (approximate sin, cos, exp, division) for this module when the environment's
-#: LIGHTFALL_CUDA_FAST_MATH is 1 (default 0: IEEE float32 arithmetic): a tuning knob measured
-#: in ``benchmarks/advance_tuning.py``.
-_fast = os.environ.get("LIGHTFALL_CUDA_FAST_MATH", "0").strip() or "0"
+#: Fast math for this module on a GPU (``--use_fast_math``: hardware sin, cos, exp, log,
+#: approximate division and square root, denormals flushed), on unless the environment's
+#: LIGHTFALL_CUDA_FAST_MATH is 0 (IEEE float32 arithmetic). The precise functions' long code
+#: (sin and cos with their large-argument reduction) runs in nearly every warp, where one body
+#: splices; the same H100 case runs 9.40e9 body-steps/s with fast math against 4.41e9 without.
+#: The hardware sin and cos are good to about 1e-6 within +-100 pi and lose about |x| * 6e-8
+#: beyond (Eq. 7's phase is wrapped at splices when k is whole; else it grows by about pi a
+#: segment). The CPU backend ignores the option: its results do not change.
+_fast = os.environ.get("LIGHTFALL_CUDA_FAST_MATH", "1").strip() or "1"
 if _fast not in ("0", "1"):
     raise ValueError(f"LIGHTFALL_CUDA_FAST_MATH: {_fast!r} is not allowed; allowed: 0 or 1")
 if _fast == "1":

@@ -216,11 +216,13 @@ class Simulator:
     the cores this process may use) splits the bodies into that many contiguous ranges, each
     launched from its own thread (Warp's CPU launches run one thread each and release the GIL);
     every body is computed the same way whatever the split, so results are bit-identical.
-    ``defer_splices`` (default: on a GPU) advances the bodies whose segment ends in a step in a
+    ``defer_splices`` (default off) advances the bodies whose segment ends in a step in a
     second launch over a queue of them, so that the long splice path runs in dense warps
     rather than in nearly every warp for one body (on the CPU it ignores ``cpu_threads``): the
     same arithmetic, so bit-identical results on the CPU; on a GPU the two kernels are compiled
-    apart (other FMA contractions) and agree within float32 rounding.
+    apart (other FMA contractions) and agree within float32 rounding. With the kernels' fast
+    math and no register cap (``lightfall.kernels.motion``) one launch is the faster on an H100
+    at 60 fps (9.40e9 against 7.30e9 body-steps/s at 4e6 bodies, benchmarks/results/h100.md).
     ``block_dim`` sets the GPU launches' threads per block (default :attr:`BLOCK_DIM`).
     Frames come in the order the bodies were given to :func:`build_model`, which may store them
     grouped (``model.body_order``); :attr:`state` is in the model's slots, and
@@ -238,7 +240,7 @@ class Simulator:
 
     def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
                  response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None,
-                 defer_splices: bool | None = None, block_dim: int | None = None):
+                 defer_splices: bool = False, block_dim: int | None = None):
         if not (fps > 0) or substeps < 1:
             raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
         self.model = model
@@ -276,10 +278,9 @@ class Simulator:
         self._all_bodies = self._bodies(0, model.body_count)
         self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
-        # On a GPU the bodies whose segment ends in a step are deferred to a second launch over
-        # a queue of them (dense warps for the long splice path); on the CPU there is no warp
-        # to keep together and the single launch does all.
-        self._defer_splices = self.device.is_cuda if defer_splices is None else bool(defer_splices)
+        # Optionally the bodies whose segment ends in a step go to a second launch over a queue
+        # of them (dense warps for the long splice path); by default one launch does all.
+        self._defer_splices = bool(defer_splices)
         #: Threads per block of the advance launches on a GPU.
         self.block_dim = self.BLOCK_DIM if block_dim is None else int(block_dim)
         queue_length = model.body_count if self._defer_splices else 1
