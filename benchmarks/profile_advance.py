@@ -1,8 +1,8 @@
 """The advance kernels under a profiler: ``python -m benchmarks.profile_advance N DEFER`` builds
 the bench population of N bodies, warms it up (``--warmup`` frames, 300) and advances ``--frames`` more frames
 without a CUDA graph, so that a profiler (``ncu -k regex:advance --launch-skip ...``) sees each
-launch by name. DEFER 1 queues the splicing bodies for ``advance_spliced`` (the GPU's default);
-0 runs them inline in the one launch; ``--mixed`` keeps the bodies ungrouped. Prints the share of bodies that spliced per step
+launch by name. DEFER 1 queues the splicing bodies for ``advance_spliced``; 0 runs them inline in the one
+launch (the default); ``--mixed`` keeps the bodies ungrouped. Prints the share of bodies that spliced per step
 and of warps (32 consecutive slots) that hold both planar and Eq. 7 bodies."""
 
 from __future__ import annotations

@@ -121,11 +121,11 @@ def test_cpu_thread_split_is_bit_identical(database, monkeypatch):
 
 
 def test_deferred_splices_match_one_launch(database, device):
-    """Deferring the splicing bodies of each step to a second launch over a queue (the GPU's
-    default) gives the same motion as one launch doing all, in turbulent wind with substeps
+    """Deferring the splicing bodies of each step to a second launch over a queue
+    (``Simulator(defer_splices=True)``) gives the same motion as one launch doing all, in turbulent wind with substeps
     and every regime; and the queue did take bodies. On the CPU the state is the same bit for
     bit (one compiler context). On a GPU the deferring kernel is compiled on its own (no
-    splice code, a register cap), so the compiler contracts other products into FMAs: the same
+    splice code), so the compiler contracts other products into FMAs: the same
     primitive motions, and poses equal within float32 rounding accumulated over 120 steps
     (1e-4 m of a 4 m fall, 1e-4 of a unit quaternion)."""
     runs = []
