@@ -4,7 +4,7 @@ inline and bodies grouped or mixed, side by side: for each (cap, fast math) pair
 LIGHTFALL_CUDA_MAX_REGISTERS and LIGHTFALL_CUDA_FAST_MATH set and times
 :mod:`benchmarks.advance` for each block size, step (``fps_values``) and variant. Names:
 ``advance_tune.r<cap>[.fast].b<block>[.fps<f>].<defer|single>.<grouped|mixed>.<n>`` (fps
-named when not 60). GPU only."""
+named when not 60; ``single``: splices inline, the default). GPU only."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ import sys
 from pathlib import Path
 
 
-def run(device="cuda:0", n_values=(4_000_000,), caps=(64, 0, 96), fast_math=(0, 1), block_dims=(256,),
+def run(device="cuda:0", n_values=(4_000_000,), caps=(0, 64, 96), fast_math=(1, 0), block_dims=(256,),
         frames: int = 50, repeat: int = 2, warmup_frames: int = 300, fps_values=(60.0,),
         variants=((True, True), (False, True), (True, False), (False, False))) -> list[dict]:
     """``variants``: (defer_splices, group_bodies) pairs; every cap with every ``fast_math``."""

@@ -41,7 +41,7 @@ def run(device="cpu", n_values=(1_000_000,), repeat: int = 1) -> list[dict]:
             proc = subprocess.run([sys.executable, "-c", code, str(n), str(device)], capture_output=True, text=True,
                                   cwd=Path(__file__).resolve().parent.parent, check=True)
             used = json.loads(proc.stdout.strip().splitlines()[-1])
-            note = "CUDA mempool high-water mark of a fresh process (Model, State, database, splice queue)"
+            note = "CUDA mempool high-water mark of a fresh process (Model, State, database, gather scratch)"
         else:
             used = estimate_memory(n)["device_bytes"]
             note = "sum of the Model and State array sizes"

@@ -698,7 +698,8 @@ class NumpyStepper:
             g = g.numpy()
         return np.asarray(g, dtype=F)
 
-    def _sample_wind(self, grid, p):
+    def _wind_cell(self, grid, p):
+        """The grid cell above each point: node indices i0, j0, i1, j1 and fractions tx, ty."""
         nx, ny = grid.shape[0], grid.shape[1]
         o = self.wind.origin
         ox, oy = F(o[0]), F(o[1])
@@ -714,11 +715,25 @@ class NumpyStepper:
         ty = (gy - fy)[:, None]
         i0 = np.mod(fx.astype(np.int64), nx)
         j0 = np.mod(fy.astype(np.int64), ny)
-        i1 = (i0 + 1) % nx
-        j1 = (j0 + 1) % ny
+        return i0, j0, (i0 + 1) % nx, (j0 + 1) % ny, tx, ty
+
+    def _bilinear(self, grid, cell):
+        i0, j0, i1, j1, tx, ty = cell
         a = (F(1.0) - tx) * grid[i0, j0] + tx * grid[i1, j0]
         b = (F(1.0) - tx) * grid[i0, j1] + tx * grid[i1, j1]
         return (F(1.0) - ty) * a + ty * b
+
+    def _wind_slope(self, grid, cell, v):
+        """d/dt of the bilinear wind for points moving with horizontal velocity v[:, :2] (m/s^2)."""
+        i0, j0, i1, j1, tx, ty = cell
+        cs = F(self.wind.cell_size)
+        g00, g10, g01, g11 = grid[i0, j0], grid[i1, j0], grid[i0, j1], grid[i1, j1]
+        d_dx = ((F(1.0) - ty) * (g10 - g00) + ty * (g11 - g01)) / cs
+        d_dy = (((F(1.0) - tx) * g01 + tx * g11) - ((F(1.0) - tx) * g00 + tx * g10)) / cs
+        return d_dx * v[:, 0:1] + d_dy * v[:, 1:2]
+
+    def _sample_wind(self, grid, p):
+        return self._bilinear(grid, self._wind_cell(grid, p))
 
     def _height_scale(self, z):
         h0 = F(self.wind.reference_height)
@@ -729,6 +744,18 @@ class NumpyStepper:
         out = np.zeros_like(z)
         above = z > z0
         out[above] = np.log(z[above] / z0) / den
+        return out
+
+    def _height_scale_slope(self, z):
+        """d/dz of the height factor (1/m)."""
+        h0 = F(self.wind.reference_height)
+        z0 = F(self.wind.z0)
+        den = np.log(h0 / z0)
+        out = np.zeros_like(z)
+        if den <= F(0.0):
+            return out
+        above = z > z0
+        out[above] = F(1.0) / (z[above] * den)
         return out
 
     def _advance(self, substep: int, write_output: bool):
@@ -945,12 +972,18 @@ class NumpyStepper:
         # wind (Sect. 6.2)
         u = None
         if self.wind is not None:
-            now = self.wind_now.numpy() if hasattr(self.wind_now, "numpy") else self.wind_now
-            u_grid = self._sample_wind(np.asarray(now, dtype=F), p0)
+            now = np.asarray(self.wind_now.numpy() if hasattr(self.wind_now, "numpy") else self.wind_now, dtype=F)
+            nxt = self._wind_grid()
+            cell = self._wind_cell(now, p0)
+            g_now = self._bilinear(now, cell)
+            g_next = self._bilinear(nxt, cell)
+            u_grid = g_now
             w_next = F(substep) / F(self.substeps)
             if w_next > F(0.0):
-                u_grid = u_grid * (F(1.0) - w_next) + self._sample_wind(self._wind_grid(), p0) * w_next
-            u = u_grid * self._height_scale(p0[:, 2])[:, None]
+                u_grid = g_now * (F(1.0) - w_next) + g_next * w_next
+            hs = self._height_scale(p0[:, 2])[:, None]
+            u_target = u_grid * hs
+            u = u_target
             if self.response_time > F(0.0):
                 a = F(1.0) - np.exp(-step / self.response_time)
                 wv = self.wind_velocity[idx]
@@ -968,10 +1001,31 @@ class NumpyStepper:
                     ug = u_grid[ok]
                     ulen = np.sqrt(ug[:, 0] * ug[:, 0] + ug[:, 1] * ug[:, 1] + ug[:, 2] * ug[:, 2])
                     noise = np.minimum(ulen / mean_speed, F(1.0))
-                    q_noise = quat_from_axis_angle(axis, self.noise_amplitude * noise)
+                    theta = self.noise_amplitude * noise
+                    q_noise = quat_from_axis_angle(axis, theta)
                     q[ok] = qmul(q_noise, q[ok])
                     if w_still is not None:
-                        w_still[ok] = quat_rotate(q_noise, w_still[ok])
+                        # the tilt's own rate along the body's path, plus the still-air rate turned
+                        v_body = (self._still_velocity(state, seg, tau_new, phi, amp, spin, ell, omega)
+                                  + dv * e1[:, None] + u)[ok]
+                        c_ok = tuple(x[ok] for x in cell)
+                        ug_rate = ((g_next - g_now)[ok] / (self.dt * F(self.substeps))
+                                   + self._wind_slope(now, c_ok, v_body) * (F(1.0) - w_next)
+                                   + self._wind_slope(nxt, c_ok, v_body) * w_next)
+                        u_rate = ug_rate * hs[ok] + ug * (self._height_scale_slope(p0[ok, 2]) * v_body[:, 2])[:, None]
+                        if self.response_time > F(0.0):
+                            u_rate = (u_target[ok] - uh) / self.response_time
+                        theta_rate = np.zeros(ok.size, dtype=F)
+                        m = (ulen < mean_speed) & (ulen > F(0.0))
+                        theta_rate[m] = (self.noise_amplitude * np.sum(ug[m] * ug_rate[m], axis=1)
+                                         / (ulen[m] * mean_speed))
+                        h_dir = np.stack([uh[:, 0] / h, uh[:, 1] / h, np.zeros(ok.size, dtype=F)], axis=1)
+                        h_rate = np.stack([u_rate[:, 0], u_rate[:, 1], np.zeros(ok.size, dtype=F)], axis=1)
+                        dir_rate = (h_rate - h_dir * np.sum(h_dir * h_rate, axis=1)[:, None]) / h[:, None]
+                        axis_rate = np.stack([-dir_rate[:, 1], dir_rate[:, 0], np.zeros(ok.size, dtype=F)], axis=1)
+                        w_still[ok] = (axis * theta_rate[:, None] + axis_rate * np.sin(theta)[:, None]
+                                       + np.cross(axis, axis_rate) * (F(1.0) - np.cos(theta))[:, None]
+                                       + quat_rotate(q_noise, w_still[ok]))
 
         p1 = p0 + increment
         down = np.nonzero(p1[:, 2] <= self.ground_height)[0]

@@ -36,7 +36,7 @@ import os
 
 import warp as wp
 
-from lightfall.kernels.wind import height_scale, sample_wind
+from lightfall.kernels.wind import height_scale, height_scale_slope, wind_bilinear, wind_bilinear_slopes, wind_cell
 
 # forward only (no adjoints: nothing differentiates through motion synthesis): smaller, faster code
 wp.set_module_options({"enable_backward": False})
@@ -59,7 +59,7 @@ MAX_SPLICES_PER_STEP = wp.constant(64)
 #: compiler's own choice; the environment's LIGHTFALL_CUDA_MAX_REGISTERS overrides it at import.
 #: ``benchmarks/advance_tuning.py`` measures the choices side by side: on an H100 at 4e6 bodies
 #: (60 fps, bodies grouped, one launch, fast math) 9.40e9 body-steps/s uncapped against 6.26e9
-#: at 64 registers, where the full path spills (benchmarks/results/h100.md).
+#: at 64 registers, where the full path spills (benchmarks/results/h100-dad5bc1-tuning.md).
 _cap = os.environ.get("LIGHTFALL_CUDA_MAX_REGISTERS", "0").strip() or "0"
 if not _cap.isdigit():
     raise ValueError(f"LIGHTFALL_CUDA_MAX_REGISTERS: {_cap!r} is not allowed; allowed: a whole number >= 0 (0: no cap)")
@@ -68,7 +68,9 @@ ADVANCE_MAX_REGISTERS = int(_cap)
 #: approximate division and square root, denormals flushed), on unless the environment's
 #: LIGHTFALL_CUDA_FAST_MATH is 0 (IEEE float32 arithmetic). The precise functions' long code
 #: (sin and cos with their large-argument reduction) runs in nearly every warp, where one body
-#: splices; the same H100 case runs 9.40e9 body-steps/s with fast math against 4.41e9 without.
+#: splices; the same H100 case runs 9.40e9 body-steps/s with fast math against 4.41e9 without
+#: (benchmarks/results/h100-dad5bc1-tuning.md; benchmarks/kernel_build.py shows the code: 44 KB
+#: and no local memory against 124 KB and a 32-byte local frame).
 #: The hardware sin and cos are good to about 1e-6 within +-100 pi and lose about |x| * 6e-8
 #: beyond (Eq. 7's phase is wrapped at splices when k is whole; else it grows by about pi a
 #: segment). The CPU backend ignores the option: its results do not change.
@@ -179,7 +181,7 @@ class Launch:
     substeps: int
     dt: float  # s, the step
     write_output: int  # != 0 on a frame's last substep: velocities written
-    splice_queue: wp.array(dtype=wp.int32)  # (N,) bodies left to advance_spliced (GPU)
+    splice_queue: wp.array(dtype=wp.int32)  # (N,) bodies left to advance_spliced with defer_splices, else (1,) unused
     splice_count: wp.array(dtype=wp.int32)  # (1,) how many
 
 
@@ -847,30 +849,66 @@ def _advance_body(defer: bool):
         if wind.enabled != 0:
             # linear in time between the frame's two grids (a streamed linear B-spline through the
             # per-frame control fields): the wind a body feels is continuous, so its path is C1
-            u_grid = sample_wind(wind.grid_now, wind.origin, wind.cell_size, p0)
+            cell = wind_cell(wind.grid_now, wind.origin, wind.cell_size, p0)  # both grids' shape
             w_next = float(launch.substep) / float(launch.substeps)
+            noisy = wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0
+            tilt_rate = noisy and launch.write_output != 0  # the tilt's rate, for the output
+            g_now = wp.vec3(0.0)
+            g_next = wp.vec3(0.0)
+            slopes = wp.mat33(0.0)  # of the field blended in time: (., du/dx, du/dy), 1/s
+            if tilt_rate:
+                s_now = wind_bilinear_slopes(wind.grid_now, cell, wind.cell_size)
+                s_next = wind_bilinear_slopes(wind.grid, cell, wind.cell_size)
+                g_now = wp.vec3(s_now[0, 0], s_now[1, 0], s_now[2, 0])
+                g_next = wp.vec3(s_next[0, 0], s_next[1, 0], s_next[2, 0])
+                slopes = s_now * (1.0 - w_next) + s_next * w_next
+            else:
+                g_now = wind_bilinear(wind.grid_now, cell)
+                if w_next > 0.0:
+                    g_next = wind_bilinear(wind.grid, cell)
+            u_grid = g_now
             if w_next > 0.0:
-                u_grid = u_grid * (1.0 - w_next) + sample_wind(wind.grid, wind.origin, wind.cell_size, p0) * w_next
-            u = u_grid * height_scale(p0[2], wind.reference_height, wind.z0)
+                u_grid = g_now * (1.0 - w_next) + g_next * w_next
+            hs = height_scale(p0[2], wind.reference_height, wind.z0)
+            u_target = u_grid * hs
+            u = u_target
             if wind.response_time > 0.0:
                 a = 1.0 - wp.exp(-step / wind.response_time)
                 u = bodies.wind_velocity[i] + (u - bodies.wind_velocity[i]) * a
                 bodies.wind_velocity[i] = u
             increment = increment + u * step
             u_wind = u
-            if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
+            if noisy:
                 horiz = wp.vec3(u[0], u[1], 0.0)
                 hl = wp.length(horiz)
                 if hl > 1.0e-9:
                     # Eq. 19: theta = W N(t), N = |u| / |U| (the grid's field over its mean: the height
                     # factor of Eq. 18 cancels), at most 1 so that W is the largest angle
-                    noise = wp.min(wp.length(u_grid) / wind.mean_speed, 1.0)
-                    axis = wp.cross(wp.vec3(0.0, 0.0, 1.0), horiz / hl)
-                    q_noise = wp.quat_from_axis_angle(axis, wind.noise_amplitude * noise)
+                    ug = wp.length(u_grid)
+                    theta = wind.noise_amplitude * wp.min(ug / wind.mean_speed, 1.0)
+                    h_dir = horiz / hl
+                    axis = wp.vec3(-h_dir[1], h_dir[0], 0.0)  # z x h_dir
+                    q_noise = wp.quat_from_axis_angle(axis, theta)
                     q = q_noise * q
-                    # the still-air rotation, turned with the tilt (the tilt's own slow change
-                    # with the wind is left out)
-                    w_still = wp.quat_rotate(q_noise, w_still)
+                    if tilt_rate:
+                        # the angular velocity of q_noise * q_still: the still-air rate turned with
+                        # the tilt, plus the tilt's own, from the rates of the angle and the axis
+                        # along the body's path (the grids' blend in time and the bilinear field's
+                        # slopes along the body's velocity, its height through Eq. 18, the lag)
+                        v_body = v_still + dv * e1 + u
+                        ug_rate = (g_next - g_now) / (launch.dt * float(launch.substeps)) + slopes * wp.vec3(
+                            0.0, v_body[0], v_body[1])
+                        u_rate = ug_rate * hs + u_grid * (height_scale_slope(p0[2], wind.reference_height, wind.z0) * v_body[2])
+                        if wind.response_time > 0.0:
+                            u_rate = (u_target - u) / wind.response_time
+                        theta_rate = float(0.0)
+                        if ug < wind.mean_speed and ug > 0.0:
+                            theta_rate = wind.noise_amplitude * wp.dot(u_grid, ug_rate) / (ug * wind.mean_speed)
+                        h_rate = wp.vec3(u_rate[0], u_rate[1], 0.0)
+                        dir_rate = (h_rate - h_dir * wp.dot(h_dir, h_rate)) / hl
+                        axis_rate = wp.vec3(-dir_rate[1], dir_rate[0], 0.0)
+                        w_still = (axis * theta_rate + axis_rate * wp.sin(theta)
+                                   + wp.cross(axis, axis_rate) * (1.0 - wp.cos(theta)) + wp.quat_rotate(q_noise, w_still))
 
         p1 = p0 + increment
         if p1[2] <= consts.ground_height:

@@ -16,8 +16,10 @@ Device layout (all float32 unless said):
   element, seconds), so that a whole frame (prepare + update) can be captured in a CUDA graph and
   replayed. For a frame at a host time, :func:`wind_update_at` does it all in one launch.
 
-The body kernel calls :func:`sample_wind` (bilinear, periodic) and :func:`height_scale` (Eq. 18),
-or :func:`wind_at` for both.
+The body kernel finds a point's cell once (:func:`wind_cell`) and reads both of a frame's grids
+there (:func:`wind_bilinear`, periodic), with :func:`height_scale` (Eq. 18); for the tilt's rate
+also :func:`wind_bilinear_slopes` and :func:`height_scale_slope`. :func:`sample_wind` is the one-grid sample,
+:func:`wind_at` that times Eq. 18.
 """
 
 from __future__ import annotations
@@ -227,13 +229,23 @@ def wind_update_at(
     grid[i, j] = _blend(f, slices, mean, grid.shape[0], grid.shape[1], i, j)
 
 
-@wp.func
-def sample_wind(grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: float, p: wp.vec3) -> wp.vec3:
-    """Wind velocity (m/s, world frame, z up) at the grid's reference height above (p.x, p.y) (m).
+@wp.struct
+class WindCell:
+    """The grid cell around a point: its four nodes (i0, j0), (i1, j0), (i0, j1), (i1, j1)
+    (periodic across the grid's edges) and the point's fractions tx, ty (0..1) across it."""
 
-    Bilinear between the four grid nodes around the point, periodic across the grid's edges
-    (node (i, j) sits at ``origin + (i, j) * cell_size``, i along x). p.z is ignored: scale by
-    :func:`height_scale` (Eq. 18) for other heights, or call :func:`wind_at`."""
+    i0: int
+    j0: int
+    i1: int
+    j1: int
+    tx: float
+    ty: float
+
+
+@wp.func
+def wind_cell(grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: float, p: wp.vec3) -> WindCell:
+    """The cell of ``grid`` (node (i, j) at ``origin + (i, j) * cell_size``, m) above (p.x, p.y)
+    (m); every grid of the same shape shares it."""
     nx = grid.shape[0]
     ny = grid.shape[1]
     fnx = float(nx)
@@ -244,8 +256,9 @@ def sample_wind(grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: flo
     gy = gy - fny * wp.floor(gy / fny)
     fx = wp.floor(gx)
     fy = wp.floor(gy)
-    tx = gx - fx
-    ty = gy - fy
+    c = WindCell()
+    c.tx = gx - fx
+    c.ty = gy - fy
     # after the wrap gx, gy lie in [0, n), or a rounding step outside (-1 or n as integers):
     # conditional wraps do what an integer modulo would, more cheaply
     i0 = int(fx)
@@ -264,9 +277,45 @@ def sample_wind(grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: flo
         i1 = 0
     if j1 == ny:
         j1 = 0
-    a = (1.0 - tx) * grid[i0, j0] + tx * grid[i1, j0]
-    b = (1.0 - tx) * grid[i0, j1] + tx * grid[i1, j1]
-    return (1.0 - ty) * a + ty * b
+    c.i0 = i0
+    c.j0 = j0
+    c.i1 = i1
+    c.j1 = j1
+    return c
+
+
+@wp.func
+def wind_bilinear(grid: wp.array2d(dtype=wp.vec3), c: WindCell) -> wp.vec3:
+    """The grid's wind (m/s) at the point of cell ``c``: bilinear between its four nodes."""
+    a = (1.0 - c.tx) * grid[c.i0, c.j0] + c.tx * grid[c.i1, c.j0]
+    b = (1.0 - c.tx) * grid[c.i0, c.j1] + c.tx * grid[c.i1, c.j1]
+    return (1.0 - c.ty) * a + c.ty * b
+
+
+@wp.func
+def wind_bilinear_slopes(grid: wp.array2d(dtype=wp.vec3), c: WindCell, cell_size: float) -> wp.mat33:
+    """The grid's wind at the point of cell ``c`` and its slopes there: columns u (m/s),
+    du/dx and du/dy (1/s) of the bilinear field inside the cell."""
+    g00 = grid[c.i0, c.j0]
+    g10 = grid[c.i1, c.j0]
+    g01 = grid[c.i0, c.j1]
+    g11 = grid[c.i1, c.j1]
+    a = (1.0 - c.tx) * g00 + c.tx * g10
+    b = (1.0 - c.tx) * g01 + c.tx * g11
+    u = (1.0 - c.ty) * a + c.ty * b
+    d_dx = ((1.0 - c.ty) * (g10 - g00) + c.ty * (g11 - g01)) / cell_size
+    d_dy = (b - a) / cell_size
+    return wp.matrix_from_cols(u, d_dx, d_dy)
+
+
+@wp.func
+def sample_wind(grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: float, p: wp.vec3) -> wp.vec3:
+    """Wind velocity (m/s, world frame, z up) at the grid's reference height above (p.x, p.y) (m).
+
+    Bilinear between the four grid nodes around the point, periodic across the grid's edges
+    (node (i, j) sits at ``origin + (i, j) * cell_size``, i along x). p.z is ignored: scale by
+    :func:`height_scale` (Eq. 18) for other heights, or call :func:`wind_at`."""
+    return wind_bilinear(grid, wind_cell(grid, origin, cell_size, p))
 
 
 @wp.func
@@ -279,6 +328,17 @@ def height_scale(z: float, h0: float, z0: float) -> float:
     if den <= 0.0:
         return 0.0
     return wp.log(z / z0) / den
+
+
+@wp.func
+def height_scale_slope(z: float, h0: float, z0: float) -> float:
+    """d/dz of :func:`height_scale` (1/m): 1 / (z ln(h0 / z0)) above z0, 0 at or below it."""
+    if z <= z0:
+        return 0.0
+    den = wp.log(h0 / z0)
+    if den <= 0.0:
+        return 0.0
+    return 1.0 / (z * den)
 
 
 @wp.func

@@ -167,8 +167,8 @@ def _signals_raise():
 def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP,
                     cuda: bool = False) -> dict:
     """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
-    Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 queue of
-    deferred splices, the int32 slots of the grouped bodies and the frame gather's scratch), on
+    Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 slots of the
+    grouped bodies and the frame gather's scratch; the run splices inline, so no queue), on
     the host the population, one frame and the writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
     of about 53 B per body, usd_writer's slot layout) and each writer process's arrays and
     unsaved samples."""
@@ -183,7 +183,7 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     # population (~16 float64 columns), one frame on the host (~17 float32), USD arrays (~30 float32)
     host_per_body = 16 * 8 + 17 * 4 + 30 * 4
     if cuda:
-        device_per_body += 4 + 4  # Simulator.splice_queue, and the frame gather's slots of a grouped model
+        device_per_body += 4  # the frame gather's slots of a grouped model
         # the gather's scratch: one chunk of a frame's fields
         from lightfall.simulator import Simulator
 

@@ -222,7 +222,8 @@ class Simulator:
     same arithmetic, so bit-identical results on the CPU; on a GPU the two kernels are compiled
     apart (other FMA contractions) and agree within float32 rounding. With the kernels' fast
     math and no register cap (``lightfall.kernels.motion``) one launch is the faster on an H100
-    at 60 fps (9.40e9 against 7.30e9 body-steps/s at 4e6 bodies, benchmarks/results/h100.md).
+    at 60 fps (9.40e9 against 7.30e9 body-steps/s at 4e6 bodies,
+    benchmarks/results/h100-dad5bc1-tuning.md).
     ``block_dim`` sets the GPU launches' threads per block (default :attr:`BLOCK_DIM`).
     Frames come in the order the bodies were given to :func:`build_model`, which may store them
     grouped (``model.body_order``); :attr:`state` is in the model's slots, and
@@ -284,7 +285,8 @@ class Simulator:
         #: Threads per block of the advance launches on a GPU.
         self.block_dim = self.BLOCK_DIM if block_dim is None else int(block_dim)
         queue_length = model.body_count if self._defer_splices else 1
-        #: Bodies deferred to advance_spliced in this step (N,) int32 (GPU), and their count (1,).
+        #: Bodies deferred to advance_spliced in this step, (N,) int32 with defer_splices (a
+        #: 1-element placeholder without), and their count (1,).
         self.splice_queue = wp.zeros(max(1, queue_length), dtype=wp.int32, device=self.device)
         self.splice_count = wp.zeros(1, dtype=wp.int32, device=self.device)
         #: Threads of the advance_spliced launch (each takes every threads-th queued body).

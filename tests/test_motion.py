@@ -7,8 +7,10 @@ from scipy import stats
 
 from lightfall import markov
 from lightfall.errors import LightfallError
-from lightfall.kernels.motion import FLAG_SIDE, FLAG_SLERP
+from lightfall.kernels.motion import FLAG_SIDE
 from lightfall.simulator import Simulator, build_model
+
+from rotations import rate_against_orientation, rotation_between
 
 U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (SPEC section 2)
 NAMES = {1: "SD", 2: "PT", 3: "TC", 4: "PF", 5: "TH", 6: "PS"}
@@ -261,21 +263,6 @@ def test_splices_have_no_jumps(database, device, k):
     assert jumps[1] < 0.7 * jumps[0], jumps  # a jump of size J would keep the maximum at J
 
 
-def quat_mul(a, b):
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
-
-
-def rotation_between(q0, q1):
-    """The rotation vector (rad, world frame) that turns orientation q0 into q1, the shorter way."""
-    dq = quat_mul(q1, q0 * [-1.0, -1.0, -1.0, 1.0])
-    dq = np.where(dq[..., 3:] < 0, -dq, dq)
-    s = np.linalg.norm(dq[..., :3], axis=-1)
-    return dq[..., :3] * np.where(s > 1e-12, 2.0 * np.arctan2(s, dq[..., 3]) / np.maximum(s, 1e-30), 0.0)[..., None]
-
-
 def mixed_bodies(database, device, n=300, seed=4, initial=True, speed=(0.3, 1.5), chord=(0.01, 0.06)):
     """Bodies of every regime and many sizes, started in every state (planar, Eq. 7 and the
     blend windows between them within a fraction of a second)."""
@@ -300,22 +287,10 @@ def test_angular_velocity_is_the_rate_of_the_orientation(database, device):
     errors = []
     for fps in (4000, 8000):
         sim = Simulator(mixed_bodies(database, device), fps=fps)
-        q, w, count, blend = [], [], [], []
-        for _ in range(int(0.15 * fps)):  # long enough for a splice of every kind
-            sim.step()
-            f = sim.frame_arrays()
-            q.append(f.orientation.astype(np.float64))
-            w.append(f.angular_velocity.astype(np.float64))
-            count.append(sim.body_values("segment_count"))
-            blend.append((sim.body_values("flags") & FLAG_SLERP) != 0)
-        q, w, count, blend = map(np.array, (q, w, count, blend))
-        omega = body_omega(sim)
-        central = rotation_between(q[:-2], q[2:]) * fps / 2
-        err = np.linalg.norm(w[1:-1] - central, axis=-1) / omega  # in units of the body's Omega
-        # frames either side in one segment and one side of a blend window's end (the rate is
-        # only continuous there, and a difference across it is first order)
-        smooth = (count[2:] == count[:-2]) & (blend[2:] == blend[:-2])
-        assert (smooth & blend[1:-1]).sum() > 1000  # blend windows are in the sample
+        # long enough for a splice of every kind
+        diff, _, smooth, blend = rate_against_orientation(sim, fps, 0.15)
+        err = np.linalg.norm(diff, axis=-1) / body_omega(sim)  # in units of the body's Omega
+        assert (smooth & blend).sum() > 1000  # blend windows are in the sample
         errors.append(err[smooth])
     coarse, fine = errors
     assert np.median(fine) < 1e-4

@@ -1,6 +1,6 @@
 """The NumPy reference (benchmarks/numpy_reference.py) against the Warp kernels on --device:
 same random streams (Warp's PCG replicated bit for bit), same Markov sequences, same paths to
-float32 rounding."""
+float32 rounding (on a GPU also the fast-math sin, cos and division, about 1e-6)."""
 
 import sys
 from pathlib import Path

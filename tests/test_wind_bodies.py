@@ -193,3 +193,28 @@ def test_frame_to_host_matches_frame_arrays(database, device):
         for name in ("position", "orientation", "velocity", "angular_velocity", "released", "landed", "motion"):
             assert np.array_equal(getattr(a, name), getattr(b, name)), name
         assert a.time == b.time
+
+
+def test_angular_velocity_includes_the_wind_tilt_rate(database, device):
+    """In turbulent wind the orientation noise of Eq. 19 turns the body as the wind it meets
+    changes (the grid's field in time and along the body's path, and its direction): the
+    angular velocity a frame reports is the rate of the whole orientation, tilt included. The
+    central difference of the orientations of the frames either side agrees with it to the
+    difference's own error, which falls as dt^2; a rate that left the tilt out would be off by
+    the tilt's rate (about 0.13 rad/s here, for every body in steady descent) whatever dt."""
+    from rotations import rate_against_orientation
+
+    errors, rates = [], []
+    for fps in (4000, 8000):
+        n = 240
+        model = build_model(speed=np.linspace(0.3, 1.5, n), chord=np.full(n, L_BODY), regime=np.arange(n) % 6 + 1,
+                            release_position=np.tile([0.0, 0.0, 3.0], (n, 1)), database=database, seed=9, device=device)
+        wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=32, seed=4), device)
+        sim = Simulator(model, fps=fps, wind=wind, noise_amplitude=0.3)
+        diff, central, smooth, _ = rate_against_orientation(sim, fps, 0.15)
+        errors.append(np.linalg.norm(diff, axis=-1)[smooth])
+        rates.append(np.linalg.norm(central, axis=-1)[smooth])
+    (coarse, fine), rate = errors, np.median(rates[1])
+    assert rate > 0.05  # the bodies do turn (most are in steady descent: the tilt alone)
+    assert np.median(fine) < 0.01 * rate
+    assert np.percentile(coarse, 99) > 3.0 * np.percentile(fine, 99)  # second order: 4x
