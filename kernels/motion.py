@@ -69,8 +69,8 @@ ADVANCE_MAX_REGISTERS = int(_cap)
 #: LIGHTFALL_CUDA_FAST_MATH is 0 (IEEE float32 arithmetic). The precise functions' long code
 #: (sin and cos with their large-argument reduction) runs in nearly every warp, where one body
 #: splices; the same H100 case runs 9.40e9 body-steps/s with fast math against 4.41e9 without
-#: (benchmarks/results/h100-dad5bc1-tuning.md; benchmarks/kernel_build.py shows the code: 44 KB
-#: and no local memory against 124 KB and a 32-byte local frame).
+#: (benchmarks/results/h100-dad5bc1-tuning.md; benchmarks/kernel_build.py shows the code: 48 KB
+#: and no local memory against 135 KB and a 32-byte local frame).
 #: The hardware sin and cos are good to about 1e-6 within +-100 pi and lose about |x| * 6e-8
 #: beyond (Eq. 7's phase is wrapped at splices when k is whole; else it grows by about pi a
 #: segment). The CPU backend ignores the option: its results do not change.
