@@ -200,12 +200,14 @@ def test_angular_velocity_includes_the_wind_tilt_rate(database, device):
     changes (the grid's field in time and along the body's path, and its direction): the
     angular velocity a frame reports is the rate of the whole orientation, tilt included. The
     central difference of the orientations of the frames either side agrees with it to the
-    difference's own error, which falls as dt^2; a rate that left the tilt out would be off by
-    the tilt's rate (about 0.13 rad/s here, for every body in steady descent) whatever dt."""
+    difference's own error, which falls faster than dt (as dt^2 where the rate is smooth); a
+    rate that left the tilt out would be off by the tilt's rate (about 0.13 rad/s here, for
+    every body in steady descent) whatever dt. The frame rates keep that error well above
+    float32's (and a GPU's fast-math sin and cos, ~1e-6) in the difference."""
     from rotations import rate_against_orientation
 
     errors, rates = [], []
-    for fps in (4000, 8000):
+    for fps in (2000, 4000):
         n = 240
         model = build_model(speed=np.linspace(0.3, 1.5, n), chord=np.full(n, L_BODY), regime=np.arange(n) % 6 + 1,
                             release_position=np.tile([0.0, 0.0, 3.0], (n, 1)), database=database, seed=9, device=device)
@@ -216,5 +218,5 @@ def test_angular_velocity_includes_the_wind_tilt_rate(database, device):
         rates.append(np.linalg.norm(central, axis=-1)[smooth])
     (coarse, fine), rate = errors, np.median(rates[1])
     assert rate > 0.05  # the bodies do turn (most are in steady descent: the tilt alone)
-    assert np.median(fine) < 0.01 * rate
-    assert np.percentile(coarse, 99) > 3.0 * np.percentile(fine, 99)  # second order: 4x
+    assert np.median(fine) < 0.05 * rate
+    assert np.percentile(coarse, 99) > 2.5 * np.percentile(fine, 99)  # first order would give 2x
