@@ -951,8 +951,10 @@ class NumpyStepper:
         increment = increment + (dv * (b_tau / omega)[:, None]) * (e0 - e1)[:, None]
 
         w_still = None
+        v_still = None  # the still-air velocity plus the splice blend's, at the frame time
         if write_output:
             w_still = self._still_angular_velocity(state, seg, tau_new, phi, amp, angle, spin, omega)
+            v_still = self._still_velocity(state, seg, tau_new, phi, amp, spin, ell, omega) + dv * e1[:, None]
         sl = np.nonzero((flags & FLAG_SLERP) != 0)[0]
         if sl.size:
             x = tau_new[sl] / (F(3.0) * b_tau)
@@ -1006,15 +1008,15 @@ class NumpyStepper:
                     q[ok] = qmul(q_noise, q[ok])
                     if w_still is not None:
                         # the tilt's own rate along the body's path, plus the still-air rate turned
-                        v_body = (self._still_velocity(state, seg, tau_new, phi, amp, spin, ell, omega)
-                                  + dv * e1[:, None] + u)[ok]
+                        v_body = (v_still + u)[ok]
                         c_ok = tuple(x[ok] for x in cell)
                         ug_rate = ((g_next - g_now)[ok] / (self.dt * F(self.substeps))
                                    + self._wind_slope(now, c_ok, v_body) * (F(1.0) - w_next)
                                    + self._wind_slope(nxt, c_ok, v_body) * w_next)
-                        u_rate = ug_rate * hs[ok] + ug * (self._height_scale_slope(p0[ok, 2]) * v_body[:, 2])[:, None]
                         if self.response_time > F(0.0):
                             u_rate = (u_target[ok] - uh) / self.response_time
+                        else:
+                            u_rate = ug_rate * hs[ok] + ug * (self._height_scale_slope(p0[ok, 2]) * v_body[:, 2])[:, None]
                         theta_rate = np.zeros(ok.size, dtype=F)
                         m = (ulen < mean_speed) & (ulen > F(0.0))
                         theta_rate[m] = (self.noise_amplitude * np.sum(ug[m] * ug_rate[m], axis=1)
@@ -1038,7 +1040,7 @@ class NumpyStepper:
             flags[down] |= FLAG_LANDED
         if write_output:
             # the instantaneous velocity at the frame time: still-air path, splice blend and wind
-            v_out = self._still_velocity(state, seg, tau_new, phi, amp, spin, ell, omega) + dv * e1[:, None]
+            v_out = v_still
             if u is not None:
                 v_out = v_out + u
             v_out[(flags & FLAG_LANDED) != 0] = 0.0

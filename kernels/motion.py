@@ -898,9 +898,12 @@ def _advance_body(defer: bool):
                         v_body = v_still + dv * e1 + u
                         ug_rate = (g_next - g_now) / (launch.dt * float(launch.substeps)) + slopes * wp.vec3(
                             0.0, v_body[0], v_body[1])
-                        u_rate = ug_rate * hs + u_grid * (height_scale_slope(p0[2], wind.reference_height, wind.z0) * v_body[2])
+                        u_rate = wp.vec3(0.0)
                         if wind.response_time > 0.0:
-                            u_rate = (u_target - u) / wind.response_time
+                            u_rate = (u_target - u) / wind.response_time  # the lag's ODE
+                        else:
+                            u_rate = ug_rate * hs + u_grid * (
+                                height_scale_slope(p0[2], wind.reference_height, wind.z0) * v_body[2])
                         theta_rate = float(0.0)
                         if ug < wind.mean_speed and ug > 0.0:
                             theta_rate = wind.noise_amplitude * wp.dot(u_grid, ug_rate) / (ug * wind.mean_speed)

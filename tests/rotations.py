@@ -21,9 +21,10 @@ def rotation_between(q0, q1):
 def rate_against_orientation(sim, fps: float, seconds: float):
     """Run ``sim`` (at ``fps`` frames/s) for ``seconds`` and compare each frame's angular
     velocity with the central difference of the orientations of the frames either side.
-    Returns (reported - central, central) (rad/s, frames 1 .. n-2, bodies in the given order)
-    and the mask of the frames whose neighbours lie in one segment and on one side of a blend
-    window's end (the rate is continuous only there, and a difference across it first order)."""
+    Returns reported - central and central (rad/s, frames 1 .. n-2, bodies in the given order),
+    the mask of the frames whose neighbours lie in one segment and on one side of a blend
+    window's end (the rate is continuous only there, and a difference across it first order),
+    and the mask of the frames inside a blend window."""
     from lightfall.kernels.motion import FLAG_SLERP
 
     q, w, count, blend = [], [], [], []
