@@ -8,8 +8,8 @@ still in SD and most of regimes 5-6 still planar (grouped by regime, 82 % of war
 both planar and Eq. 7 bodies); after 300 frames nearly all are in their main regime (8 %; the
 steady state of a long shot). The GPU cases warm up 300 frames (a third of a second), the CPU
 ones 30 (no warps there); ``graph`` replays each frame as one CUDA graph (GPU only);
-``defer_splices`` True runs the splicing bodies in a second launch over a queue of them
-instead of inline in the one launch, the default (names ``*_deferred``); ``group_bodies=False`` keeps the bodies in their given
+``splices`` as :class:`lightfall.simulator.Simulator`'s (None: the device's default; named
+``*_inline``, ``*_deferred``, ``*_compacted`` when given); ``group_bodies=False`` keeps the bodies in their given
 (mixed) order on a GPU, where they are grouped by regime by default (names ``*_ungrouped``); ``fps`` other than 60 changes the step, and so how many bodies splice per step.
 """
 
@@ -63,7 +63,7 @@ def _time_frames(sim, frames: int) -> float:
 
 def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int = 3, frames: int = 20,
         substeps: int = 1, wind: bool = False, graph: bool = True, database=None, warmup_frames: int = 30,
-        defer_splices: bool = False, fps: float = 60.0, block_dim: int | None = None,
+        splices: str | None = None, fps: float = 60.0, block_dim: int | None = None,
         group_bodies: bool | None = None, prefix: str = "advance") -> list[dict]:
     from lightfall.database import load_database
     from lightfall.simulator import Simulator
@@ -80,19 +80,18 @@ def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int 
 
             wind_obj = Wind(WindSettings(speed=5.0, reference_height=10.0, cells=128, seed=2), device)
         sim = Simulator(model, fps=fps, substeps=substeps, wind=wind_obj, noise_amplitude=0.3 if wind else 0.0,
-                        use_graph=graph and device.is_cuda, defer_splices=defer_splices, block_dim=block_dim)
+                        use_graph=graph and device.is_cuda, splices=splices, block_dim=block_dim)
         _time_frames(sim, warmup_frames)
         times = [_time_frames(sim, frames) for _ in range(repeat)]
         rates = sorted(n * frames * substeps / t for t in times)
-        deferred = bool(defer_splices)
         ungrouped = group_bodies is False and device.is_cuda
         name = (f"{prefix}{'_wind' if wind else ''}{'_graph' if graph and device.is_cuda else ''}"
-                f"{'_deferred' if deferred else ''}{'_ungrouped' if ungrouped else ''}"
+                f"{'' if splices is None else '_' + splices}{'_ungrouped' if ungrouped else ''}"
                 f"{'' if fps == 60.0 else f'_fps{fps:g}'}{'' if substeps == 1 else f'_substeps{substeps}'}.{n}")
         results.append({"name": name, "metric": "body_steps_per_s", "value": rates[len(rates) // 2],
                         "min": rates[0], "median": rates[len(rates) // 2], "max": rates[-1],
                         "n": n, "substeps": substeps, "bytes_per_step": bytes_per_step(substeps),
-                        "defer_splices": sim.defer_splices, "grouped": model.body_order is not None})
+                        "splices": sim.splices, "grouped": model.body_order is not None})
         del sim, model
     return results
 

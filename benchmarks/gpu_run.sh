@@ -41,15 +41,15 @@ echo "== pytest --device cuda:0" >> "$log"
 tail -3 "$log"
 NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
 if [ "${T_NCU:-150}" -gt 0 ] && [ -n "$NCU" ]; then
-  # after 300 warm-up frames (profile_advance's default): advance_bodies per frame (defer 0, splices inline), or advance_common
-  # + advance_spliced (defer 1); a spec is "defer launches-to-skip launches-to-profile [--mixed]",
-  # specs apart by commas
-  specs=${NCU_SPECS:-1 600 2,0 300 1}
+  # after 300 warm-up frames (profile_advance's default): advance_bodies per frame (inline), advance_common
+  # + advance_spliced (deferred) or advance_compacted (compacted); a spec is
+  # "splices launches-to-skip launches-to-profile [--mixed]", specs apart by commas
+  specs=${NCU_SPECS:-inline 300 1,compacted 300 1}
   IFS_OLD=$IFS; IFS=,
   for spec in $specs; do
     IFS=$IFS_OLD
     set -- $spec
-    echo "== ncu: 4e6 bodies, defer $1 ${4:-}" >> "$OUT/ncu.txt"
+    echo "== ncu: 4e6 bodies, splices $1 ${4:-}" >> "$OUT/ncu.txt"
     timeout "${T_NCU:-150}" "$NCU" --clock-control none -k regex:advance --launch-skip "$2" --launch-count "$3" \
       --section SpeedOfLight --section LaunchStats --section Occupancy --section WarpStateStats \
       --section SchedulerStats --section SourceCounters --section MemoryWorkloadAnalysis \

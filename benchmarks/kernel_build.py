@@ -25,7 +25,8 @@ EIATTR_FRAME_SIZE = 0x11
 EIFMT_SVAL = 0x04
 
 _COMPILE = ("import sys, warp as wp; wp.config.quiet = True; wp.config.log_level = wp.LOG_WARNING; wp.init(); "
-            "import lightfall.kernels.motion as m; wp.compile_aot_module(m, arch=int(sys.argv[2]), module_dir=sys.argv[1])")
+            "import lightfall.kernels.motion as m, lightfall.kernels.compacted as c; "
+            "[wp.compile_aot_module(x, arch=int(sys.argv[2]), module_dir=sys.argv[1]) for x in (m, c)]")
 
 
 def cubin_kernels(path: Path) -> dict:
@@ -53,7 +54,7 @@ def cubin_kernels(path: Path) -> dict:
     return out
 
 
-def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, kernels=("advance_bodies", "advance_common", "advance_spliced"),
+def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, kernels=("advance_bodies", "advance_common", "advance_spliced", "advance_compacted"),
         repeat: int = 1) -> list[dict]:
     """One row per kernel, metric and (cap, fast math) pair; ``repeat`` is ignored (a build is
     exact)."""

@@ -1,8 +1,9 @@
-"""The advance kernels under a profiler: ``python -m benchmarks.profile_advance N DEFER`` builds
+"""The advance kernels under a profiler: ``python -m benchmarks.profile_advance N SPLICES`` builds
 the bench population of N bodies, warms it up (``--warmup`` frames, 300) and advances ``--frames`` more frames
 without a CUDA graph, so that a profiler (``ncu -k regex:advance --launch-skip ...``) sees each
-launch by name. DEFER 1 queues the splicing bodies for ``advance_spliced``; 0 runs them inline in the one
-launch (the default); ``--mixed`` keeps the bodies ungrouped. Prints the share of bodies that spliced per step
+launch by name. SPLICES as the Simulator's: ``inline`` (the one launch ``advance_bodies``),
+``deferred`` (``advance_common`` queues the splicing bodies for ``advance_spliced``) or
+``compacted`` (``advance_compacted``); ``--mixed`` keeps the bodies ungrouped. Prints the share of bodies that spliced per step
 and of warps (32 consecutive slots) that hold both planar and Eq. 7 bodies."""
 
 from __future__ import annotations
@@ -16,7 +17,7 @@ import warp as wp
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.profile_advance")
     ap.add_argument("n", type=int)
-    ap.add_argument("defer", type=int, choices=(0, 1))
+    ap.add_argument("splices", choices=("inline", "deferred", "compacted"))
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=300, help="frames before the profiled ones (as the GPU benchmarks)")
     ap.add_argument("--mixed", action="store_true", help="keep the bodies in their mixed order (not grouped)")
@@ -29,7 +30,7 @@ def main(argv=None) -> int:
 
     device = wp.get_device(args.device)
     sim = Simulator(population(args.n, load_database(), device, group_bodies=not args.mixed), fps=60.0, use_graph=False,
-                    defer_splices=bool(args.defer))
+                    splices=args.splices)
     sim.run(args.warmup)
     before = sim.state.segment_count.numpy().astype(np.int64)
     sim.run(args.frames)
@@ -40,7 +41,7 @@ def main(argv=None) -> int:
     m = len(state) // 32 * 32
     planar = ((state >= 2) & (state <= 4))[:m].reshape(-1, 32)
     mixed_warps = (planar.any(axis=1) & ~planar.all(axis=1)).mean()
-    print(f"profile_advance: {args.n} bodies, defer {args.defer}, {'mixed' if args.mixed else 'grouped'}: {spliced.mean():.4f} splices per body-step, "
+    print(f"profile_advance: {args.n} bodies, splices {args.splices}, {'mixed' if args.mixed else 'grouped'}: {spliced.mean():.4f} splices per body-step, "
           f"{(spliced > 0).mean():.4f} of bodies spliced at least once in {args.frames} frames, "
           f"{mixed_warps:.4f} of warps hold planar and Eq. 7 bodies")
     return 0

@@ -77,7 +77,8 @@ ADVANCE_MAX_REGISTERS = int(_cap)
 _fast = os.environ.get("LIGHTFALL_CUDA_FAST_MATH", "1").strip() or "1"
 if _fast not in ("0", "1"):
     raise ValueError(f"LIGHTFALL_CUDA_FAST_MATH: {_fast!r} is not allowed; allowed: 0 or 1")
-if _fast == "1":
+ADVANCE_FAST_MATH = _fast == "1"
+if ADVANCE_FAST_MATH:
     wp.set_module_options({"fast_math": True})
 ADVANCE_CUDA_OPTIONS = {"cuda_max_registers": ADVANCE_MAX_REGISTERS} if ADVANCE_MAX_REGISTERS > 0 else {}
 
@@ -634,10 +635,11 @@ def _advance_body(defer: bool):
         consts: MotionConstants,
         wind: WindInput,
         launch: Launch,
-    ):
+    ) -> int:
         """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of
-        the frame ``launch.clock[0]``. The deferring variant only appends a body whose segment
-        ends in this step to ``launch.splice_queue`` (its state untouched): its code stops where a splice would begin."""
+        the frame ``launch.clock[0]``; 0 when done. The deferring variant returns 1, its state
+        untouched, for a body whose segment ends in this step: its code stops where a splice
+        would begin, and the caller leaves the body to the full step."""
         time_end = float(launch.clock[0] * launch.substeps + launch.substep + 1) * launch.dt
         flags = bodies.flags[i]
         flags_in = flags
@@ -645,12 +647,12 @@ def _advance_body(defer: bool):
             if launch.write_output != 0:
                 bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
                 bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
-            return
+            return 0
         step = launch.dt
         if (flags & FLAG_RELEASED) == 0:
             t_rel = bodies.release_time[i]
             if time_end <= t_rel:
-                return
+                return 0
             step = wp.min(launch.dt, time_end - t_rel)
             flags = flags | FLAG_RELEASED
         omega = bodies.omega[i]
@@ -663,11 +665,9 @@ def _advance_body(defer: bool):
             dur = db.segment_scale[seg][0]
         if wp.static(defer):
             if tau_new >= dur:
-                # a splice this step: leave the body to advance_spliced (dense warps of splicing
-                # bodies; nothing of its state was written, so it restarts this step from its input)
-                slot = wp.atomic_add(launch.splice_count, 0, 1)
-                launch.splice_queue[slot] = i
-                return
+                # a splice this step: left to the full step, in dense warps of splicing bodies
+                # (nothing of its state was written, so it restarts this step from its input)
+                return 1
         U = bodies.speed[i]
         ell = U / omega
         p0 = bodies.position[i]
@@ -936,6 +936,7 @@ def _advance_body(defer: bool):
         bodies.segment_time[i] = tau_new
         if flags != flags_in:
             bodies.flags[i] = flags
+        return 0
 
     return wp.func(advance_body, name="advance_body_defer" if defer else "advance_body_full")
 
@@ -956,7 +957,10 @@ def advance_common(bodies: Bodies, db: Database, consts: MotionConstants, wind: 
     """The step of every body whose segment goes on through this step; the others are queued
     for :func:`advance_spliced`, so that the splice path runs in dense warps rather than in
     nearly every warp for one body (16 % of bodies splice per step at 60 fps)."""
-    advance_body_defer(wp.tid(), bodies, db, consts, wind, launch)
+    i = wp.tid()
+    if advance_body_defer(i, bodies, db, consts, wind, launch) != 0:
+        slot = wp.atomic_add(launch.splice_count, 0, 1)
+        launch.splice_queue[slot] = i
 
 
 @wp.kernel(**ADVANCE_CUDA_OPTIONS)

@@ -14,6 +14,7 @@ import warp as wp
 
 from lightfall import markov
 from lightfall.errors import LightfallError
+from lightfall.kernels import compacted as kcompacted
 from lightfall.kernels import motion as kmotion
 from lightfall.primitives import MotionParams
 from lightfall.types import Model, State
@@ -216,14 +217,16 @@ class Simulator:
     the cores this process may use) splits the bodies into that many contiguous ranges, each
     launched from its own thread (Warp's CPU launches run one thread each and release the GIL);
     every body is computed the same way whatever the split, so results are bit-identical.
-    ``defer_splices`` (default off) advances the bodies whose segment ends in a step in a
-    second launch over a queue of them, so that the long splice path runs in dense warps
-    rather than in nearly every warp for one body (on the CPU it ignores ``cpu_threads``): the
-    same arithmetic, so bit-identical results on the CPU; on a GPU the two kernels are compiled
-    apart (other FMA contractions) and agree within float32 rounding. With the kernels' fast
-    math and no register cap (``lightfall.kernels.motion``) one launch is the faster on an H100
-    at 60 fps (9.40e9 against 7.30e9 body-steps/s at 4e6 bodies,
-    benchmarks/results/h100-dad5bc1-tuning.md).
+    ``splices`` says where the bodies whose segment ends in a step take the long splice path,
+    which in one plain launch runs in nearly every warp for the one or few bodies of it that
+    splice: ``"inline"`` (that one launch, :func:`lightfall.kernels.motion.advance_bodies`;
+    the CPU's choice), ``"deferred"`` (a second launch over a queue of them; on the CPU it
+    ignores ``cpu_threads``), ``"compacted"`` (one launch whose blocks list their splicing
+    bodies for their first threads, :mod:`lightfall.kernels.compacted`; GPU only, or the CPU
+    with ``wp.config.enable_cpu_blocks``, else inline). None (the default) is
+    :attr:`GPU_SPLICES` on a GPU and ``"inline"`` on the CPU. The same arithmetic: bit-identical
+    results on the CPU; on a GPU the kernels are compiled apart (other FMA contractions) and
+    agree within float32 rounding.
     ``block_dim`` sets the GPU launches' threads per block (default :attr:`BLOCK_DIM`).
     Frames come in the order the bodies were given to :func:`build_model`, which may store them
     grouped (``model.body_order``); :attr:`state` is in the model's slots, and
@@ -234,6 +237,10 @@ class Simulator:
     #: Most threads of the GPU's launch over the deferred (splicing) bodies: about what an
     #: H100 keeps resident (132 multiprocessors x 2048).
     SPLICE_THREADS = 1 << 18
+    #: The ways a step can take its splicing bodies (``splices``).
+    SPLICES = ("inline", "deferred", "compacted")
+    #: ``splices`` on a GPU by default.
+    GPU_SPLICES = "inline"
     #: Threads per block of the GPU's advance launches.
     BLOCK_DIM = 256
     #: Bodies per launch of the gather of a grouped model's frame into the given order.
@@ -241,7 +248,7 @@ class Simulator:
 
     def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
                  response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None,
-                 defer_splices: bool = False, block_dim: int | None = None):
+                 splices: str | None = None, block_dim: int | None = None):
         if not (fps > 0) or substeps < 1:
             raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
         self.model = model
@@ -281,7 +288,15 @@ class Simulator:
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
         # Optionally the bodies whose segment ends in a step go to a second launch over a queue
         # of them (dense warps for the long splice path); by default one launch does all.
-        self._defer_splices = bool(defer_splices)
+        if splices is None:
+            splices = self.GPU_SPLICES if self.device.is_cuda else "inline"
+        if splices not in self.SPLICES:
+            raise LightfallError(f"simulator: splices {splices!r} is not allowed; allowed: {', '.join(self.SPLICES)}")
+        if splices == "compacted" and not (self.device.is_cuda or wp.config.enable_cpu_blocks):
+            splices = "inline"  # Warp's CPU runs one thread a block: nothing to compact
+        #: Where the splicing bodies take the splice path (:attr:`SPLICES`; fixed at construction).
+        self.splices = splices
+        self._defer_splices = splices == "deferred"
         #: Threads per block of the advance launches on a GPU.
         self.block_dim = self.BLOCK_DIM if block_dim is None else int(block_dim)
         queue_length = model.body_count if self._defer_splices else 1
@@ -306,12 +321,6 @@ class Simulator:
             s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,
             s.splice_orientation, s.flags, s.rng,
         ])
-
-    @property
-    def defer_splices(self) -> bool:
-        """Whether splicing bodies go to a second launch (fixed at construction: the queue is
-        sized for it)."""
-        return self._defer_splices
 
     @property
     def time(self) -> float:
@@ -355,6 +364,13 @@ class Simulator:
                       block_dim=self.block_dim)
             wp.launch(kmotion.advance_spliced, dim=self.splice_threads, device=self.device,
                       inputs=inputs + [self.splice_threads], block_dim=self.block_dim)
+            return
+        if self.splices == "compacted":
+            n = self.model.body_count
+            blocks = (n + kcompacted.COMPACT_BLOCK - 1) // kcompacted.COMPACT_BLOCK
+            wp.launch_tiled(kcompacted.advance_compacted, dim=blocks, device=self.device,
+                            inputs=self._advance_inputs(substep, self._all_bodies) + [n],
+                            block_dim=kcompacted.COMPACT_BLOCK)
             return
         if self._pool is None:
             wp.launch(kmotion.advance_bodies, dim=self.model.body_count, device=self.device,

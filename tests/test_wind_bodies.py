@@ -120,23 +120,29 @@ def test_cpu_thread_split_is_bit_identical(database, monkeypatch):
                 assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
-def test_deferred_splices_match_one_launch(database, device):
-    """Deferring the splicing bodies of each step to a second launch over a queue
-    (``Simulator(defer_splices=True)``) gives the same motion as one launch doing all, in turbulent wind with substeps
-    and every regime; and the queue did take bodies. On the CPU the state is the same bit for
-    bit (one compiler context). On a GPU the deferring kernel is compiled on its own (no
-    splice code), so the compiler contracts other products into FMAs: the same
+@pytest.mark.parametrize("mode", ["deferred", "compacted"])
+def test_splices_apart_match_one_launch(database, device, mode, monkeypatch):
+    """Taking the splicing bodies of each step apart gives the same motion as one launch doing
+    all, in turbulent wind with substeps and every regime: deferred to a second launch over a
+    queue (``Simulator(splices="deferred")``; and the queue did take bodies), or compacted
+    within each block of one launch (``splices="compacted"``; on the CPU with Warp's
+    ``enable_cpu_blocks``, which runs the block's 256 threads as a GPU would). On the CPU the
+    state is the same bit for bit (one compiler context). On a GPU the common step is compiled
+    without the splice code, so the compiler contracts other products into FMAs: the same
     primitive motions, and poses equal within float32 rounding accumulated over 120 steps
     (1e-4 m of a 4 m fall, 1e-4 of a unit quaternion)."""
     runs = []
-    for defer in (False, True):
+    for apart in (False, True):
+        if apart and mode == "compacted" and wp.get_device(device).is_cpu:
+            monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
         wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=32, seed=4), device)
         model = build_model(speed=np.linspace(0.3, 1.5, 300), chord=np.full(300, L_BODY), regime=np.arange(300) % 6 + 1,
                             release_position=np.tile([0.0, 0.0, 4.0], (300, 1)), database=database, seed=9, device=device)
-        sim = Simulator(model, fps=24, substeps=2, wind=wind, noise_amplitude=0.3, defer_splices=defer)
-        assert sim.defer_splices is defer
+        sim = Simulator(model, fps=24, substeps=2, wind=wind, noise_amplitude=0.3,
+                        splices=mode if apart else "inline")
+        assert sim.splices == (mode if apart else "inline")
         runs.append(trajectory(sim, 60))
-        if defer:
+        if apart and mode == "deferred":
             assert sim.splice_count.numpy()[0] > 0  # the last step queued splicing bodies
     exact = wp.get_device(device).is_cpu
     tolerance = {"position": 1e-4, "orientation": 1e-4, "velocity": 1e-3, "angular_velocity": 1e-2}  # m, 1, m/s, rad/s
