@@ -205,6 +205,13 @@ class FrameArrays:
     motion: np.ndarray  # (N,) int8, primitive motion 1..6
 
 
+def _gpu_splices() -> str:
+    value = os.environ.get("LIGHTFALL_CUDA_SPLICES", "compacted").strip() or "compacted"
+    if value not in ("inline", "deferred", "compacted"):
+        raise LightfallError(f"LIGHTFALL_CUDA_SPLICES: {value!r} is not allowed; allowed: inline, deferred, compacted")
+    return value
+
+
 class Simulator:
     """Advances every body of a :class:`Model`, one frame per :meth:`step`.
 
@@ -239,8 +246,9 @@ class Simulator:
     SPLICE_THREADS = 1 << 18
     #: The ways a step can take its splicing bodies (``splices``).
     SPLICES = ("inline", "deferred", "compacted")
-    #: ``splices`` on a GPU by default.
-    GPU_SPLICES = "inline"
+    #: ``splices`` on a GPU by default; the environment's LIGHTFALL_CUDA_SPLICES overrides it at
+    #: import (as the kernels' LIGHTFALL_CUDA_* options).
+    GPU_SPLICES = _gpu_splices()
     #: Threads per block of the GPU's advance launches.
     BLOCK_DIM = 256
     #: Bodies per launch of the gather of a grouped model's frame into the given order.
