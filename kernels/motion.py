@@ -182,7 +182,7 @@ class Launch:
     substeps: int
     dt: float  # s, the step
     write_output: int  # != 0 on a frame's last substep: velocities written
-    splice_queue: wp.array(dtype=wp.int32)  # (N,) bodies left to advance_spliced with defer_splices, else (1,) unused
+    splice_queue: wp.array(dtype=wp.int32)  # (N,) bodies left to advance_spliced (splices "deferred"), else (1,) unused
     splice_count: wp.array(dtype=wp.int32)  # (1,) how many
 
 

@@ -294,8 +294,6 @@ class Simulator:
         self._all_bodies = self._bodies(0, model.body_count)
         self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
-        # Optionally the bodies whose segment ends in a step go to a second launch over a queue
-        # of them (dense warps for the long splice path); by default one launch does all.
         if splices is None:
             splices = self.GPU_SPLICES if self.device.is_cuda else "inline"
         if splices not in self.SPLICES:
@@ -308,7 +306,7 @@ class Simulator:
         #: Threads per block of the advance launches on a GPU.
         self.block_dim = self.BLOCK_DIM if block_dim is None else int(block_dim)
         queue_length = model.body_count if self._defer_splices else 1
-        #: Bodies deferred to advance_spliced in this step, (N,) int32 with defer_splices (a
+        #: Bodies deferred to advance_spliced in this step, (N,) int32 with splices "deferred" (a
         #: 1-element placeholder without), and their count (1,).
         self.splice_queue = wp.zeros(max(1, queue_length), dtype=wp.int32, device=self.device)
         self.splice_count = wp.zeros(1, dtype=wp.int32, device=self.device)
