@@ -3,18 +3,21 @@
 In the single launch of :func:`lightfall.kernels.motion.advance_bodies` nearly every warp
 runs the long splice path for the one or few of its 32 bodies whose segment ends in the step
 (about 16 % of bodies a step at 60 fps: a warp has none in 0.84^32 = 0.4 % of steps). Here each
-thread first takes the common step of its body (the deferring variant, which stops where a
-splice would begin); the block then lists its splicing bodies in order (a prefix sum over the
-block, scattered into shared memory) and its first threads take the full step of one listed
-body each, so that the splice path runs in ceil(m / 32) warps of the block for its m splicing
-bodies. Those bodies' state was read by this block a moment before (in the L1 / L2 caches),
-not scattered over the arrays as a global queue leaves them.
+thread first tests whether its body's segment ends in this step (:func:`segment_ends`, the
+step's own opening test); the block lists its splicing bodies in order (a prefix sum over the
+block, scattered into shared memory); then every thread takes the full step of its body if that
+does not splice, and once more of the listed body its place names, so that the splice path
+runs in ceil(m / 32) warps of the block for its m splicing bodies. Those bodies' state was read
+by this block a moment before (in the L1 / L2 caches), not scattered over the arrays as a global
+queue leaves them. The step is :func:`lightfall.kernels.motion.advance_body_full` at one call
+site (a loop of two passes): the same code as the single launch, so results are bit-identical
+to it on the CPU, and a test that guessed wrong would only cost time, never change a result.
 
 A separate module from :mod:`lightfall.kernels.motion`: the block-wide tile operations need
 the launch's real block width, which Warp's CPU backend only honours with
-``wp.config.enable_cpu_blocks`` (the CPU takes the single launch). The same Warp functions as
-the other launches, so results are bit-identical to theirs on the CPU; on a GPU the kernels are
-compiled apart (other FMA contractions) and agree within float32 rounding.
+``wp.config.enable_cpu_blocks`` (the CPU takes the single launch). On a GPU the kernel is
+compiled apart from the others (other FMA contractions) and agrees with them within float32
+rounding.
 """
 
 import os
@@ -24,13 +27,17 @@ import warp as wp
 from lightfall.kernels.motion import (
     ADVANCE_CUDA_OPTIONS,
     ADVANCE_FAST_MATH,
+    FLAG_LANDED,
+    FLAG_RELEASED,
+    PI,
     Bodies,
     Database,
     Launch,
     MotionConstants,
     WindInput,
-    advance_body_defer,
     advance_body_full,
+    get_state,
+    is_planar,
 )
 
 wp.set_module_options({"enable_backward": False})
@@ -47,21 +54,49 @@ COMPACT_BLOCK = int(_block)
 wp.set_module_options({"block_dim": COMPACT_BLOCK})
 
 
+@wp.func
+def segment_ends(i: int, bodies: Bodies, db: Database, launch: Launch) -> int:
+    """1 if body ``i`` reaches the end of its segment in this step (it will splice), else 0:
+    the test that opens the step (landed and not yet released bodies do not move)."""
+    flags = bodies.flags[i]
+    if (flags & FLAG_LANDED) != 0:
+        return 0
+    step = launch.dt
+    if (flags & FLAG_RELEASED) == 0:
+        time_end = float(launch.clock[0] * launch.substeps + launch.substep + 1) * launch.dt
+        step = wp.min(launch.dt, time_end - bodies.release_time[i])
+        if step <= 0.0:
+            return 0
+    dur = PI
+    if is_planar(get_state(flags)):
+        dur = db.segment_scale[bodies.segment_index[i]][0]
+    if bodies.segment_time[i] + bodies.omega[i] * step >= dur:
+        return 1
+    return 0
+
+
 @wp.kernel(**ADVANCE_CUDA_OPTIONS)
 def advance_compacted(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                       body_count: int):
     """Advance every body by one step (``launch``), launched tiled over ceil(N / COMPACT_BLOCK)
-    blocks of COMPACT_BLOCK threads: the common step of each body, then the full step of the
-    block's splicing bodies in its first threads."""
+    blocks of COMPACT_BLOCK threads: the full step of each body whose segment goes on, then of
+    the block's splicing bodies in its first threads (one call site of the step, run twice)."""
     block, lane = wp.tid()
     i = block * COMPACT_BLOCK + lane
     splice = int(0)
     if i < body_count:
-        splice = advance_body_defer(i, bodies, db, consts, wind, launch)
+        splice = segment_ends(i, bodies, db, launch)
     # the block's splicing bodies, listed in order: thread j takes the j-th (or none: -1)
     position = wp.untile(wp.tile_scan_inclusive(wp.tile(splice))) - splice
     listed = wp.tile_full(shape=COMPACT_BLOCK, value=-1, dtype=int, storage="shared")
     wp.tile_scatter_masked(listed, position, i, splice != 0)
-    j = wp.untile(listed)
-    if j >= 0:
-        advance_body_full(j, bodies, db, consts, wind, launch)
+    body = int(-1)
+    if i < body_count and splice == 0:
+        body = i
+    second = wp.untile(listed)
+    passes = int(0)
+    while passes < 2:  # a loop, not two calls: one copy of the step's code
+        if body >= 0:
+            advance_body_full(body, bodies, db, consts, wind, launch)
+        body = second
+        passes += 1

@@ -206,7 +206,7 @@ class FrameArrays:
 
 
 def _gpu_splices() -> str:
-    value = os.environ.get("LIGHTFALL_CUDA_SPLICES", "compacted").strip() or "compacted"
+    value = os.environ.get("LIGHTFALL_CUDA_SPLICES", "inline").strip() or "inline"
     if value not in ("inline", "deferred", "compacted"):
         raise LightfallError(f"LIGHTFALL_CUDA_SPLICES: {value!r} is not allowed; allowed: inline, deferred, compacted")
     return value
