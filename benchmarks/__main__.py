@@ -1,8 +1,10 @@
-"""The benchmark runner: ``python -m benchmarks [--device D] [--filter REGEX] [--repeat R]``.
+"""The benchmark runner: ``python -m benchmarks [--device D] [--filter REGEX] [--repeat R]
+[--out DIR] [--name STEM]``.
 
 Reads the cases of ``benchmarks/cases.toml``, runs each on the device, prints one line per
-figure (``name.metric value``), and writes ``benchmarks/results/<device>-<date>.json`` (device
-name, versions, git revision, every figure with min/median/max) and a Markdown table beside it.
+figure (``name.metric value``), and writes ``DIR/STEM.json`` (default
+``benchmarks/results/gpu.json`` or ``cpu.json``, by the device: the device name, versions, git
+revision, every figure with min/median/max) and a Markdown table beside it.
 Speed is measured here, never asserted in tests.
 """
 
@@ -98,6 +100,8 @@ def main(argv=None) -> int:
     ap.add_argument("--filter", default=None, help="run only cases whose name matches this regex")
     ap.add_argument("--repeat", type=int, default=None, help="timings per figure (overrides the cases)")
     ap.add_argument("--out", default=str(HERE / "results"), help="folder for the JSON and Markdown results")
+    ap.add_argument("--name", default=None,
+                    help="file name of the results without extension (default: gpu or cpu, by the device)")
     args = ap.parse_args(argv)
 
     import warp as wp
@@ -112,7 +116,7 @@ def main(argv=None) -> int:
             "argv": sys.argv[1:]}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    stem = "gpu" if device.is_cuda else "cpu"
+    stem = args.name or ("gpu" if device.is_cuda else "cpu")
     selected = [c for c in cases if not args.filter or re.search(args.filter, c["name"])]
     for case in selected:
         kw = dict(case.get("args", {}))
