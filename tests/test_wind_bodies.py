@@ -6,6 +6,7 @@ import numpy as np
 import pytest
 import warp as wp
 
+from lightfall.errors import LightfallError
 from lightfall.simulator import Simulator, build_model
 from lightfall.wind import Wind, WindSettings, height_scale
 
@@ -226,3 +227,11 @@ def test_angular_velocity_includes_the_wind_tilt_rate(database, device):
     assert rate > 0.05  # the bodies do turn (most are in steady descent: the tilt alone)
     assert np.median(fine) < 0.05 * rate
     assert np.percentile(coarse, 99) > 2.5 * np.percentile(fine, 99)  # first order would give 2x
+
+
+def test_unknown_splices_are_refused(database, device):
+    """A ``splices`` the simulator does not know is refused with the value and what is allowed."""
+    model = build_model(speed=np.full(4, 0.5), chord=np.full(4, L_BODY), regime=4,
+                        release_position=np.tile([0.0, 0.0, 4.0], (4, 1)), database=database, device=device)
+    with pytest.raises(LightfallError, match=r"splices 'fast' is not allowed; allowed: inline, deferred, compacted"):
+        Simulator(model, splices="fast")
