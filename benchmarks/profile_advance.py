@@ -13,11 +13,13 @@ import argparse
 import numpy as np
 import warp as wp
 
+from lightfall.simulator import SPLICES
+
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.profile_advance")
     ap.add_argument("n", type=int)
-    ap.add_argument("splices", choices=("inline", "deferred", "compacted"))
+    ap.add_argument("splices", choices=SPLICES)
     ap.add_argument("--frames", type=int, default=3)
     ap.add_argument("--warmup", type=int, default=300, help="frames before the profiled ones (as the GPU benchmarks)")
     ap.add_argument("--mixed", action="store_true", help="keep the bodies in their mixed order (not grouped)")

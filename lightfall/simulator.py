@@ -205,10 +205,14 @@ class FrameArrays:
     motion: np.ndarray  # (N,) int8, primitive motion 1..6
 
 
+#: The ways a step can take its splicing bodies (``Simulator(splices=...)``).
+SPLICES = ("inline", "deferred", "compacted")
+
+
 def _gpu_splices() -> str:
     value = os.environ.get("LIGHTFALL_CUDA_SPLICES", "inline").strip() or "inline"
-    if value not in ("inline", "deferred", "compacted"):
-        raise LightfallError(f"LIGHTFALL_CUDA_SPLICES: {value!r} is not allowed; allowed: inline, deferred, compacted")
+    if value not in SPLICES:
+        raise LightfallError(f"LIGHTFALL_CUDA_SPLICES: {value!r} is not allowed; allowed: {', '.join(SPLICES)}")
     return value
 
 
@@ -245,7 +249,7 @@ class Simulator:
     #: H100 keeps resident (132 multiprocessors x 2048).
     SPLICE_THREADS = 1 << 18
     #: The ways a step can take its splicing bodies (``splices``).
-    SPLICES = ("inline", "deferred", "compacted")
+    SPLICES = SPLICES
     #: ``splices`` on a GPU by default; the environment's LIGHTFALL_CUDA_SPLICES overrides it at
     #: import (as the kernels' LIGHTFALL_CUDA_* options).
     GPU_SPLICES = _gpu_splices()
@@ -302,10 +306,9 @@ class Simulator:
             splices = "inline"  # Warp's CPU runs one thread a block: nothing to compact
         #: Where the splicing bodies take the splice path (:attr:`SPLICES`; fixed at construction).
         self.splices = splices
-        self._defer_splices = splices == "deferred"
         #: Threads per block of the advance launches on a GPU.
         self.block_dim = self.BLOCK_DIM if block_dim is None else int(block_dim)
-        queue_length = model.body_count if self._defer_splices else 1
+        queue_length = model.body_count if self.splices == "deferred" else 1
         #: Bodies deferred to advance_spliced in this step, (N,) int32 with splices "deferred" (a
         #: 1-element placeholder without), and their count (1,).
         self.splice_queue = wp.zeros(max(1, queue_length), dtype=wp.int32, device=self.device)
@@ -363,7 +366,7 @@ class Simulator:
         return [bodies, m.database, m.constants, self.wind_input, launch]
 
     def _launch_substep(self, substep: int) -> None:
-        if self._defer_splices:
+        if self.splices == "deferred":
             inputs = self._advance_inputs(substep, self._all_bodies)
             self.splice_count.zero_()
             wp.launch(kmotion.advance_common, dim=self.model.body_count, device=self.device, inputs=inputs,

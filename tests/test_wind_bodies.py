@@ -128,9 +128,9 @@ def test_splices_apart_match_one_launch(database, device, mode, monkeypatch):
     queue (``Simulator(splices="deferred")``; and the queue did take bodies), or compacted
     within each block of one launch (``splices="compacted"``; on the CPU with Warp's
     ``enable_cpu_blocks``, which runs the block's 256 threads as a GPU would). On the CPU the
-    state is the same bit for bit (one compiler context). On a GPU the common step is compiled
-    without the splice code, so the compiler contracts other products into FMAs: the same
-    primitive motions, and poses equal within float32 rounding accumulated over 120 steps
+    state is the same bit for bit (one compiler context). On a GPU each kernel is compiled on
+    its own (the deferred common step without the splice code), so the compiler may contract
+    other products into FMAs: the same primitive motions, and poses equal within float32 rounding accumulated over 120 steps
     (1e-4 m of a 4 m fall, 1e-4 of a unit quaternion)."""
     runs = []
     for apart in (False, True):
