@@ -24,17 +24,21 @@ import warp as wp
 #: released, not landed): see the kernel's State in / State out lists; the tables (database,
 #: Markov) stay in the L2 cache. A frame's last substep also writes the outputs.
 BYTES_READ = {
-    "flags": 4, "body_speed": 4, "body_omega": 4, "position": 12, "segment_time": 4, "segment_index": 4,
+    "flags": 4, "body_speed": 4, "body_omega": 4, "segment_origin": 12, "segment_time": 4, "segment_index": 4,
     "plane_azimuth": 4, "segment_angle": 8, "amplitude": 4, "blend_velocity": 12,
 }
 BYTES_WRITTEN = {"position": 12, "orientation": 16, "segment_time": 4}
 #: The outputs of a frame's last substep (both instantaneous, from the state: nothing more is read).
 BYTES_OUTPUT = {"velocity": 12, "angular_velocity": 12}
+#: In wind: the step's start position read (the wind's sample point), the drifting origin written
+#: (the grid stays in the L2 cache; no response time: the followed wind is not kept).
+BYTES_WIND = {"position": 12, "segment_origin": 12}
 
 
-def bytes_per_step(substeps: int = 1) -> float:
+def bytes_per_step(substeps: int = 1, wind: bool = False) -> float:
     """DRAM bytes per body-step with ``substeps`` steps per frame (outputs on the last)."""
-    return sum(BYTES_READ.values()) + sum(BYTES_WRITTEN.values()) + sum(BYTES_OUTPUT.values()) / substeps
+    return (sum(BYTES_READ.values()) + sum(BYTES_WRITTEN.values()) + sum(BYTES_OUTPUT.values()) / substeps
+            + (sum(BYTES_WIND.values()) if wind else 0))
 
 
 def population_arrays(n: int, seed: int = 1) -> dict:
@@ -90,7 +94,7 @@ def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int 
                 f"{'' if fps == 60.0 else f'_fps{fps:g}'}{'' if substeps == 1 else f'_substeps{substeps}'}.{n}")
         results.append({"name": name, "metric": "body_steps_per_s", "value": rates[len(rates) // 2],
                         "min": rates[0], "median": rates[len(rates) // 2], "max": rates[-1],
-                        "n": n, "substeps": substeps, "bytes_per_step": bytes_per_step(substeps),
+                        "n": n, "substeps": substeps, "bytes_per_step": bytes_per_step(substeps, wind),
                         "splices": sim.splices, "grouped": model.body_order is not None})
         del sim, model
     return results

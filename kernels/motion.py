@@ -11,11 +11,10 @@ One thread per body. A body is always inside one *segment* of a primitive motion
 tau = Omega t is the segment's own time. At every segment boundary (tau >= duration) the body
 takes one Markov step (Table 1 restricted to its main regime) and the trajectory-search tree
 picks the next segment: PF alternates glide sides, PT keeps its side with tumbling half-turns,
-TC draws side, kind and scale r at random. Splices are C1 in position: the position is
-integrated incrementally from differences of the still-air offsets from the segment's origin
-(continuous by construction; the increments keep their precision wherever the body is, and no
-origin is stored)
-and the velocity jump between the old segment's end and the new one's start is blended out
+TC draws side, kind and scale r at random. Splices are C1 in position: the position is the
+segment's origin (segment_origin) plus the still-air offset from it at tau; a segment that ends
+hands the point where it ended on as the next one's origin less that one's own offset at tau = 0
+(continuous by construction; the wind's drift moves the origin), and the velocity jump between the old segment's end and the new one's start is blended out
 exponentially (blend_velocity). A step evaluates the path once per segment it meets
 (still_eval): the common step at its end, a splicing step also at the old segment's end.
 Orientation is continuous: a tilt offset that decays for planar -> planar splices, and for
@@ -24,7 +23,7 @@ orientation that turns out about a fixed axis over the blend window. A frame's a
 is the orientation's instantaneous rate, from the same formulas (never a difference over the
 step, which would alias rotations of more than pi a step).
 
-Wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0), with u sampled bilinearly from the shared
+Wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0), with p0 the step's start, u sampled bilinearly from the shared
 grid and scaled to the body's height by Eq. 18; the orientation turns by W N(t) (Eq. 19)
 about the horizontal axis normal to the local wind.
 
@@ -155,7 +154,8 @@ class Bodies:
     omega: wp.array(dtype=float)  # (N,) angular frequency Omega, rad/s
     release_time: wp.array(dtype=float)  # (N,) s
     # State in / out:
-    position: wp.array(dtype=wp.vec3)  # (N,) m, z up
+    position: wp.array(dtype=wp.vec3)  # (N,) m, z up (read only to sample the wind)
+    segment_origin: wp.array(dtype=wp.vec3)  # (N,) m: the position less the still-air offset and the blend
     orientation: wp.array(dtype=wp.quat)  # (N,) (x, y, z, w)
     segment_time: wp.array(dtype=float)  # (N,) tau = Omega t since the segment began
     segment_index: wp.array(dtype=wp.int32)  # (N,) database segment; -1 in Eq. 7 motions
@@ -440,9 +440,7 @@ def initial_state(consts: MotionConstants, k: int, u: float) -> int:
 
 
 # ----------------------------------------------------------------------------------------------
-# the body's still-air path inside its current segment, relative to the segment's origin (the
-# position is integrated incrementally, so only differences of these offsets are ever used: no
-# cancellation against a large absolute origin)
+# the body's still-air path inside its current segment, relative to the segment's origin
 
 
 @wp.struct
@@ -560,6 +558,7 @@ def begin_bodies(
     consts: MotionConstants,
     # State out:
     position_out: wp.array(dtype=wp.vec3),
+    segment_origin_out: wp.array(dtype=wp.vec3),
     orientation_out: wp.array(dtype=wp.quat),
     velocity_out: wp.array(dtype=wp.vec3),
     angular_velocity_out: wp.array(dtype=wp.vec3),
@@ -608,6 +607,7 @@ def begin_bodies(
     spin = float(side)
     start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, 1, 1, 0)
     position_out[i] = body_release_position[i]
+    segment_origin_out[i] = body_release_position[i] - start.offset  # the blend is 0 at tau = 0
     orientation_out[i] = start.orientation
     velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
     angular_velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
@@ -670,7 +670,7 @@ def _advance_body(defer: bool):
                 return 1
         U = bodies.speed[i]
         ell = U / omega
-        p0 = bodies.position[i]
+        origin = bodies.segment_origin[i]
         phi = bodies.plane_azimuth[i]
         angle = bodies.segment_angle[i]
         amp = bodies.amplitude[i]
@@ -678,11 +678,14 @@ def _advance_body(defer: bool):
         spin = get_side(flags)
         b_tau = consts.blend_fraction * PI  # blend time constant in tau
 
-        # still-air increment over the step: offset differences inside each segment met, across
-        # any splices (the splice velocity mismatch dv blending out as exp(-tau / b_tau))
-        e0 = wp.exp(-tau / b_tau)
-        off_start = still_eval(db, consts, state, seg, tau, phi, amp, angle, spin, ell, omega, 0, 0, 0).offset
-        increment = wp.vec3(0.0, 0.0, 0.0)
+        # the still-air path at the step's end: the segment's origin, its offset there and the
+        # splice velocity mismatch dv blending out as exp(-tau / b_tau) (its integral); a segment
+        # that ends in the step hands its end point on as the next one's origin. Summed relative
+        # to the stored origin (shift: the new origin's), which is moved once a step: one float32
+        # rounding of the absolute position a step, however many splices (a path that does not
+        # depend on where it is)
+        shift = wp.vec3(0.0, 0.0, 0.0)
+        rel = wp.vec3(0.0, 0.0, 0.0)
         spliced = int(0)
         rng = wp.uint32(0)
         q = wp.quat_identity()
@@ -704,7 +707,7 @@ def _advance_body(defer: bool):
                 want_w = 0
             ev = still_eval(db, consts, state, seg, t_eval, phi, amp, angle, spin, ell, omega, 1, want_v, want_w)
             e_t = wp.exp(-t_eval / b_tau)
-            increment = increment + (ev.offset - off_start) + dv * (b_tau / omega) * (e0 - e_t)
+            rel = shift + ev.offset + dv * (b_tau / omega) * (1.0 - e_t)
             if not splice:
                 q = ev.orientation
                 v_still = ev.velocity
@@ -807,9 +810,8 @@ def _advance_body(defer: bool):
                 # tau = 0, the velocity mismatch left to blend out
                 start = segment_start(db, consts, state, seg, phi, amp, spin, ell, omega)
                 dv = v_actual - start.velocity
-                off_start = start.offset
+                shift = rel - start.offset
                 tau_new = tau_new - dur
-                e0 = 1.0
                 dur = PI
                 if is_planar(state):
                     dur = db.segment_scale[seg][0]
@@ -849,6 +851,7 @@ def _advance_body(defer: bool):
         if wind.enabled != 0:
             # linear in time between the frame's two grids (a streamed linear B-spline through the
             # per-frame control fields): the wind a body feels is continuous, so its path is C1
+            p0 = bodies.position[i]  # where the step starts
             cell = wind_cell(wind.grid_now, wind.origin, wind.cell_size, p0)  # both grids' shape
             w_next = float(launch.substep) / float(launch.substeps)
             noisy = wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0
@@ -876,7 +879,9 @@ def _advance_body(defer: bool):
                 a = 1.0 - wp.exp(-step / wind.response_time)
                 u = bodies.wind_velocity[i] + (u - bodies.wind_velocity[i]) * a
                 bodies.wind_velocity[i] = u
-            increment = increment + u * step
+            # the wind's drift moves the path: its origin with it
+            rel = rel + u * step
+            shift = shift + u * step
             u_wind = u
             if noisy:
                 horiz = wp.vec3(u[0], u[1], 0.0)
@@ -913,7 +918,7 @@ def _advance_body(defer: bool):
                         w_still = (axis * theta_rate + axis_rate * wp.sin(theta)
                                    + wp.cross(axis, axis_rate) * (1.0 - wp.cos(theta)) + wp.quat_rotate(q_noise, w_still))
 
-        p1 = p0 + increment
+        p1 = origin + rel
         if p1[2] <= consts.ground_height:
             # landed: lies flat at the ground, keeps its heading, stays
             p1 = wp.vec3(p1[0], p1[1], consts.ground_height)
@@ -932,6 +937,8 @@ def _advance_body(defer: bool):
             bodies.velocity[i] = v_out
             bodies.angular_velocity[i] = w_out
         bodies.position[i] = p1
+        if spliced != 0 or wind.enabled != 0:
+            bodies.segment_origin[i] = origin + shift
         bodies.orientation[i] = q
         bodies.segment_time[i] = tau_new
         if flags != flags_in:

@@ -326,7 +326,7 @@ class Simulator:
             model.body_id, model.body_speed, model.body_omega, model.body_regime, model.body_release_position,
             model.database, model.constants,
         ], outputs=[
-            s.position, s.orientation, s.velocity, s.angular_velocity, s.segment_time, s.segment_index,
+            s.position, s.segment_origin, s.orientation, s.velocity, s.angular_velocity, s.segment_time, s.segment_index,
             s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,
             s.splice_orientation, s.flags, s.rng,
         ])

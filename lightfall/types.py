@@ -56,6 +56,10 @@ class State:
 
     #: Position (N,) vec3, m (z up).
     position: wp.array
+    #: Segment origin (N,) vec3, m (z up): the position less the still-air offset of the
+    #: segment's path at the segment time and the displacement of the splice blend; where a
+    #: segment ends, the next one starts; the wind's drift moves it.
+    segment_origin: wp.array
     #: Orientation (N,) quat (x, y, z, w), body frame: span x, chord y, broadside normal z.
     orientation: wp.array
     #: Velocity (N,) vec3, m/s, written on each frame's last substep.
@@ -96,7 +100,7 @@ class State:
             return wp.zeros(body_count, dtype=dtype, device=device)
 
         return cls(
-            position=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3), angular_velocity=z(wp.vec3),
+            position=z(wp.vec3), segment_origin=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3), angular_velocity=z(wp.vec3),
             segment_time=z(float), segment_index=z(wp.int32), plane_azimuth=z(float),
             segment_angle=z(wp.vec2), amplitude=z(float), blend_velocity=z(wp.vec3), splice_orientation=z(wp.quat),
             wind_velocity=z(wp.vec3), flags=z(wp.int32), rng=z(wp.uint32), segment_count=z(wp.int32),

@@ -341,9 +341,10 @@ def test_angular_velocity_does_not_depend_on_the_step(database, device):
 def test_path_does_not_depend_on_the_release_height(database, device):
     """A body's path relative to its release point is the same at 100 m and at 10^5 m, to the
     float32 rounding of the position there (ulp(10^5) = 0.0078 m, at most half of it a step):
-    the increments never subtract large absolute positions. Long steps (0.5 fps, dozens of
-    splices each) in every regime; the old kernel, which differenced absolute positions built
-    from a stored origin, drifted by up to 1.4 m here."""
+    the segment origin moves once a step, by the sum of the step's splices taken relative to
+    it. Long steps (0.5 fps, dozens of splices each) in every regime; a kernel that moved the
+    stored origin at every splice (or, before, differenced absolute positions) drifted by up
+    to 1.45 m here."""
     n, steps = 300, 6
     paths = []
     for z in (100.0, 1.0e5):
