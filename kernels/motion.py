@@ -642,17 +642,6 @@ def _advance_body(defer: bool):
         would begin, and the caller leaves the body to the full step."""
         time_end = float(launch.clock[0] * launch.substeps + launch.substep + 1) * launch.dt
         flags = bodies.flags[i]
-        # the body's state, loaded at once before any branch: one memory round trip for all of
-        # it, not one for the flags and then one for the rest (a landed body reads it for nothing)
-        omega = bodies.omega[i]
-        tau = bodies.segment_time[i]
-        seg = bodies.segment_index[i]
-        U = bodies.speed[i]
-        origin = bodies.segment_origin[i]
-        phi = bodies.plane_azimuth[i]
-        angle = bodies.segment_angle[i]
-        amp = bodies.amplitude[i]
-        dv = bodies.blend_velocity[i]
         flags_in = flags
         if (flags & FLAG_LANDED) != 0:
             if launch.write_output != 0:
@@ -666,6 +655,9 @@ def _advance_body(defer: bool):
                 return 0
             step = wp.min(launch.dt, time_end - t_rel)
             flags = flags | FLAG_RELEASED
+        omega = bodies.omega[i]
+        tau = bodies.segment_time[i]
+        seg = bodies.segment_index[i]
         state = get_state(flags)
         tau_new = tau + omega * step
         dur = PI
@@ -676,7 +668,13 @@ def _advance_body(defer: bool):
                 # a splice this step: left to the full step, in dense warps of splicing bodies
                 # (nothing of its state was written, so it restarts this step from its input)
                 return 1
+        U = bodies.speed[i]
         ell = U / omega
+        origin = bodies.segment_origin[i]
+        phi = bodies.plane_azimuth[i]
+        angle = bodies.segment_angle[i]
+        amp = bodies.amplitude[i]
+        dv = bodies.blend_velocity[i]
         spin = get_side(flags)
         b_tau = consts.blend_fraction * PI  # blend time constant in tau
 
