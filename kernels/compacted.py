@@ -18,6 +18,13 @@ the launch's real block width, which Warp's CPU backend only honours with
 ``wp.config.enable_cpu_blocks`` (the CPU takes the single launch). On a GPU the kernel is
 compiled apart from the others (other FMA contractions) and agrees with them within float32
 rounding.
+
+Measured on an H200 (benchmarks/results/h200-be3ce95*.md), it does what it was built for (26
+of a warp's 32 threads active against 16, 8 % fewer instructions) yet runs at under half the
+single launch's rate: its 137 registers (sm_90, fast math) leave one 256-thread block a
+multiprocessor (8 % achieved occupancy), and smaller blocks or a 128-register cap recover only
+part of it. So it is not the default (``Simulator(splices="compacted")`` or
+LIGHTFALL_CUDA_SPLICES picks it).
 """
 
 import os

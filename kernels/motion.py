@@ -14,8 +14,8 @@ picks the next segment: PF alternates glide sides, PT keeps its side with tumbli
 TC draws side, kind and scale r at random. Splices are C1 in position: the position is the
 segment's origin (segment_origin) plus the still-air offset from it at tau; a segment that ends
 hands the point where it ended on as the next one's origin less that one's own offset at tau = 0
-(continuous by construction; the wind's drift moves the origin), and the velocity jump between the old segment's end and the new one's start is blended out
-exponentially (blend_velocity). A step evaluates the path once per segment it meets
+(continuous by construction; the wind's drift moves the origin), and the velocity jump between
+the old segment's end and the new one's start is blended out exponentially (blend_velocity). A step evaluates the path once per segment it meets
 (still_eval): the common step at its end, a splicing step also at the old segment's end.
 Orientation is continuous: a tilt offset that decays for planar -> planar splices, and for
 changes between planar and Eq. 7 motions a rotation offset from the new segment's own
@@ -23,8 +23,8 @@ orientation that turns out about a fixed axis over the blend window. A frame's a
 is the orientation's instantaneous rate, from the same formulas (never a difference over the
 step, which would alias rotations of more than pi a step).
 
-Wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0), with p0 the step's start, u sampled bilinearly from the shared
-grid and scaled to the body's height by Eq. 18; the orientation turns by W N(t) (Eq. 19)
+Wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0), with p0 the step's start and u sampled
+bilinearly from the shared grid and scaled to the body's height by Eq. 18; the orientation turns by W N(t) (Eq. 19)
 about the horizontal axis normal to the local wind.
 
 Every random draw comes from the body's own PCG state, seeded by (seed, body id): a body's

@@ -234,7 +234,9 @@ class Simulator:
     the CPU's choice), ``"deferred"`` (a second launch over a queue of them; on the CPU it
     ignores ``cpu_threads``), ``"compacted"`` (one launch whose blocks list their splicing
     bodies for their first threads, :mod:`lightfall.kernels.compacted`; GPU only, or the CPU
-    with ``wp.config.enable_cpu_blocks``, else inline). None (the default) is
+    with ``wp.config.enable_cpu_blocks``, else inline). Measured on an H200 at 4e6 bodies
+    (benchmarks/results/h200-be3ce95.md): inline 1.06e10 body-steps/s, compacted 4.4e9 (its
+    registers leave one block a multiprocessor), hence the default. None (the default) is
     :attr:`GPU_SPLICES` on a GPU and ``"inline"`` on the CPU. The same arithmetic: bit-identical
     results on the CPU; on a GPU the kernels are compiled apart (other FMA contractions) and
     agree within float32 rounding.
@@ -326,8 +328,8 @@ class Simulator:
             model.body_id, model.body_speed, model.body_omega, model.body_regime, model.body_release_position,
             model.database, model.constants,
         ], outputs=[
-            s.position, s.segment_origin, s.orientation, s.velocity, s.angular_velocity, s.segment_time, s.segment_index,
-            s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,
+            s.position, s.segment_origin, s.orientation, s.velocity, s.angular_velocity, s.segment_time,
+            s.segment_index, s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,
             s.splice_orientation, s.flags, s.rng,
         ])
 

@@ -100,7 +100,8 @@ class State:
             return wp.zeros(body_count, dtype=dtype, device=device)
 
         return cls(
-            position=z(wp.vec3), segment_origin=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3), angular_velocity=z(wp.vec3),
+            position=z(wp.vec3), segment_origin=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3),
+            angular_velocity=z(wp.vec3),
             segment_time=z(float), segment_index=z(wp.int32), plane_azimuth=z(float),
             segment_angle=z(wp.vec2), amplitude=z(float), blend_velocity=z(wp.vec3), splice_orientation=z(wp.quat),
             wind_velocity=z(wp.vec3), flags=z(wp.int32), rng=z(wp.uint32), segment_count=z(wp.int32),
