@@ -1,4 +1,4 @@
-"""The precomputed trajectory database (paper Sect. 4.2, Figs. 4-6; SPEC section 4).
+"""The precomputed trajectory database (paper Sect. 4.2, Figs. 4-6; docs/design.md §4).
 
 The paper builds its database in three steps, and so does :func:`build_database`:
 
@@ -6,8 +6,8 @@ The paper builds its database in three steps, and so does :func:`build_database`
    fixed (Fig. 5: Omega = 9.8), cut at the turning points t_k = (2k + 1) pi / (2 Omega), where
    the horizontal velocity vanishes. Each half period is one glide, right or left, with feature
    vector V = P1 - P0 = (+-2 A_x / Omega, -U pi / Omega).
-2. **Orientation from an ODE model** (Eq. 4, or the Andersen-Pesavento-Wang model that SPEC
-   section 4 recommends), integrated by RK4 (:mod:`lightfall.orientation`): a flutter half
+2. **Orientation from an ODE model** (Eq. 4, or the Andersen-Pesavento-Wang model,
+   docs/design.md §4), integrated by RK4 (:mod:`lightfall.orientation`): a flutter half
    period between two turning points of the angle (omega = 0), time-normalised onto the
    segment's samples (Fig. 6). **Tumbling** half-turn segments come from the same models in a
    tumbling regime, positions and angle both, cut where the plate is horizontal.
@@ -25,7 +25,7 @@ Everything is stored **nondimensionally**, so one database serves every body:
   and L = -dy / pi, so it too descends pi in tau = pi (descent rate 1); its lateral drift
   dx / L = pi dx / |dy| keeps the model's glide angle.
 
-At run time a body with its own U and Omega (SPEC section 5) maps tau = Omega t, s -> s U / Omega
+At run time a body with its own U and Omega (docs/design.md §5) maps tau = Omega t, s -> s U / Omega
 (in-plane offset) and z -> z U / (Omega * segment_descent_rate).
 
 The packed :class:`TrajectoryDatabase` is the contract with the motion-synthesis kernels: flat
@@ -116,7 +116,7 @@ class DatabaseParams:
     flutter_ax: tuple = (0.06, 0.12, 0.18, 0.24, 0.30, 0.36, 0.42, 0.48, 0.54, 0.60)
     #: Sweep of Eq. 6: vertical velocity amplitudes A_y (m/s) of the cos 2 Omega t term.
     flutter_ay: tuple = (0.0, 0.05, 0.10, 0.15)
-    #: Eq. 4 flutter orientation profiles: lift parameters K (SPEC section 4's reading) ...
+    #: Eq. 4 flutter orientation profiles: lift parameters K (docs/design.md §4's reading) ...
     eq4_flutter_lift: tuple = (2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0)
     #: ... each with K_theta = this ratio * K (3: the printed 3 pi rho_f).
     eq4_flutter_torque_ratio: float = 3.0
@@ -312,14 +312,6 @@ class TrajectoryDatabase:
     @property
     def num_classes(self) -> int:
         return int(len(self.class_kind))
-
-    def segment_slice(self, i: int) -> slice:
-        """The sample range of segment ``i``."""
-        return slice(int(self.segment_sample_start[i]), int(self.segment_sample_start[i + 1]))
-
-    def segment_tau(self, i: int) -> np.ndarray:
-        """float32[samples_per_segment]: the tau of segment ``i``'s samples (0 .. duration)."""
-        return (np.linspace(0.0, float(self.segment_duration[i]), self.samples_per_segment)).astype(np.float32)
 
     def class_segments(self, c: int) -> np.ndarray:
         """int32 ids of the segments of class ``c``."""
@@ -549,7 +541,7 @@ def _flutter_profile(t, lab, n, source, model_name, p, tol) -> _Profile:
     if summ.kind != "flutter" or not summ.period_spread <= tol:
         raise LightfallError(f"database: {_describe(model_name, p)} does not flutter periodically after the "
                              f"transient (found {summ.kind}, half-period spread {summ.period_spread:.3g}); "
-                             "choose parameters in its flutter range (SPEC section 4)")
+                             "choose parameters in its flutter range (docs/design.md §4)")
     tw, _ = zero_crossings(t, lab[:, 5])
     x = lab[:, 0]
     for j in range(len(tw) - 3, -1, -1):
@@ -581,7 +573,7 @@ def _tumble_segments(t, lab, n, count, source, model_name, p, tol) -> list[_Segm
     what = _describe(model_name, p)
     if summ.kind != "tumble":
         raise LightfallError(f"database: {what} does not tumble after the transient (found {summ.kind}); "
-                             "choose parameters in its tumbling range (SPEC section 4)")
+                             "choose parameters in its tumbling range (docs/design.md §4)")
     th = lab[:, 2]
     idx = np.nonzero(np.diff(np.floor(th / math.pi)) != 0)[0]
     # crossing times of theta = k pi, linear in theta between the bracketing records
@@ -597,7 +589,7 @@ def _tumble_segments(t, lab, n, count, source, model_name, p, tol) -> list[_Segm
     if spread > tol or np.any((tw > tc[0]) & (tw < tc[-1])):
         raise LightfallError(f"database: {what} does not tumble periodically (half-turn spread {spread:.3g}, "
                              f"omega changes sign {int(np.sum((tw > tc[0]) & (tw < tc[-1])))} times); "
-                             "choose parameters in its clean tumbling range (SPEC section 4)")
+                             "choose parameters in its clean tumbling range (docs/design.md §4)")
     segs = []
     model = (p.lift, p.torque) if model_name == "eq4" else (p.i_star, p.beta)
     for ta, tb in zip(tc[:-1], tc[1:]):

@@ -1,4 +1,4 @@
-"""The Markov chain of primitive motions (paper Sect. 5.2, Table 1; SPEC section 6).
+"""The Markov chain of primitive motions (paper Sect. 5.2, Table 1; docs/design.md §6).
 
 States are the primitive motions L1..L6 (SD, PT, TC, PF, TH, PS). A body's sequence of states
 is non-decreasing (the paper's hypothesis, Sect. 5.1), so the transition matrix is upper

@@ -1,7 +1,7 @@
 """Orientation sources of the trajectory database: Eq. 4 and the Andersen-Pesavento-Wang model.
 
 Paper Sect. 4.2 takes the orientation of a falling body from the 2D ODEs of Eq. 4 (the
-Tanabe-Kaneko form, with Eq. 5's sign k), integrated by classical RK4. SPEC section 4 adds the
+Tanabe-Kaneko form, with Eq. 5's sign k), integrated by classical RK4. lightfall adds the
 quasi-steady model of Andersen, Pesavento & Wang (JFM 541, 2005; "APW") as a better founded
 second source. This module holds the host side of both:
 
@@ -19,7 +19,7 @@ lab frame: x horizontal, y vertical (up), theta the tilt of the chord counter-cl
 sqrt(chord / g) (m = g = chord = 1); APW measures lengths in half-chords and time in
 sqrt(a / g'), its velocities in body axes internally (:func:`integrate` returns lab velocities).
 
-What SPEC section 4 found, and this module reproduces (``tests/test_ode.py``):
+What we found (docs/design.md §4, §10), and this module reproduces (``tests/test_ode.py``):
 
 - Eq. 4 *as printed* has the wrong sign on its lift term (:attr:`Eq4Params.lift_sign` = +1):
   the run decays to a steady glide. With the sign flipped (the default, -1), released from rest
@@ -43,14 +43,14 @@ from lightfall.errors import LightfallError, require_finite, require_positive
 
 MODELS = ("eq4", "apw")
 
-#: Release tilt (rad) used when no initial state is given: SPEC section 4's 0.8 for Eq. 4; APW
+#: Release tilt (rad) used when no initial state is given: 0.8 for Eq. 4 (docs/design.md §10); APW
 #: is released slightly tilted (0.3) so it leaves the symmetric steady descent at once.
 DEFAULT_RELEASE_THETA = {"eq4": 0.8, "apw": 0.3}
 
 
 @dataclass(frozen=True)
 class Eq4Params:
-    """One parameter set of Eq. 4 (paper Sect. 4.2) in SPEC section 4's nondimensional reading.
+    """One parameter set of Eq. 4 (paper Sect. 4.2) in our nondimensional reading (docs/design.md §4).
 
     Mass, gravity and chord are 1; lengths are in chords, time in sqrt(chord / g).
     """
@@ -63,7 +63,7 @@ class Eq4Params:
     lift: float = 7.0
     #: Torque coefficient K_theta (the printed 3 pi rho_f would be K_theta = 3 K).
     torque: float = 21.0
-    #: Multiplier on the lift term as printed: -1 is SPEC section 4's correction, +1 the paper.
+    #: Multiplier on the lift term as printed: -1 is our correction (docs/design.md §10), +1 the paper.
     lift_sign: float = -1.0
     #: Gravity added to the vertical acceleration (1 in these units).
     gravity: float = 1.0
@@ -85,7 +85,7 @@ class APWParams:
     """One parameter set of the Andersen-Pesavento-Wang quasi-steady model (JFM 541, 2005).
 
     Lengths are in half-chords a, time in sqrt(a / g'), g' the buoyancy-reduced gravity.
-    Defaults are SPEC section 4's coefficients for a thin plate.
+    Defaults are the published coefficients (docs/design.md §4) for a thin plate.
     """
 
     #: Dimensionless moment of inertia I* = rho_s b / (rho_f a) (b the half-thickness).

@@ -1,4 +1,4 @@
-"""Calibration constants of the primitive motions (paper Sect. 4.3; SPEC section 5), in one place.
+"""Calibration constants of the primitive motions (paper Sect. 4.3; docs/design.md §5), in one place.
 
 Each constant is a documented default; change it here and every body follows.
 """
@@ -29,13 +29,13 @@ DEVIATION_COEFFICIENTS = {
 class MotionParams:
     """Constants of motion synthesis shared by every body."""
 
-    #: C_Omega in Omega = C_Omega U / L (SPEC section 5; 1 matches the paper's coin).
+    #: C_Omega in Omega = C_Omega U / L (docs/design.md §5; 1 matches the paper's coin).
     c_omega: float = 1.0
     #: Eq. 7 aspect term epsilon_e of transitional helical motion (TH); PS and SD use 0.
     helical_epsilon: float = 0.3
     #: Eq. 7 ratio k of the helical rose (TH); PS uses 1 (Eq. 8).
     helical_k: float = 4.0
-    #: Largest bank angle of PS / TH (rad): SPEC section 5 caps it at 45 degrees.
+    #: Largest bank angle of PS / TH (rad): docs/design.md §5 caps it at 45 degrees.
     max_bank: float = 0.7853981633974483
     #: Splice blend time constant as a fraction of a half period pi / Omega (Sect. 5.3).
     blend_fraction: float = 0.12

@@ -1,4 +1,4 @@
-"""The precomputed trajectory database (issue 3; paper Sect. 4.2, SPEC section 4)."""
+"""The precomputed trajectory database (paper Sect. 4.2, docs/design.md §4)."""
 
 from __future__ import annotations
 
