@@ -8,9 +8,10 @@ still in SD and most of regimes 5-6 still planar (grouped by regime, 82 % of war
 both planar and Eq. 7 bodies); after 300 frames nearly all are in their main regime (8 %; the
 steady state of a long shot). The GPU cases warm up 300 frames (a third of a second), the CPU
 ones 30 (no warps there); ``graph`` replays each frame as one CUDA graph (GPU only);
-``splices`` as :class:`lightfall.simulator.Simulator`'s (None: the device's default; named
-``*_inline``, ``*_deferred``, ``*_compacted`` when given); ``group_bodies=False`` keeps the bodies in their given
-(mixed) order on a GPU, where they are grouped by regime by default (names ``*_ungrouped``); ``fps`` other than 60 changes the step, and so how many bodies splice per step.
+``options`` the Simulator's :class:`lightfall.types.LaunchOptions` (default: the defaults);
+``group_bodies=False`` keeps the bodies in their given (mixed) order on a GPU, where they are
+grouped by regime by default (names ``*_ungrouped``); ``fps`` other than 60 changes the step,
+and so how many bodies splice per step.
 """
 
 from __future__ import annotations
@@ -67,10 +68,13 @@ def _time_frames(sim, frames: int) -> float:
 
 def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int = 3, frames: int = 20,
         substeps: int = 1, wind: bool = False, graph: bool = True, database=None, warmup_frames: int = 30,
-        splices: str | None = None, fps: float = 60.0, block_dim: int | None = None,
-        group_bodies: bool | None = None, prefix: str = "advance") -> list[dict]:
+        fps: float = 60.0, options=None, group_bodies: bool | None = None,
+        prefix: str = "advance") -> list[dict]:
     from lightfall.database import load_database
     from lightfall.simulator import Simulator
+    from lightfall.types import LaunchOptions
+
+    options = LaunchOptions() if options is None else options
 
     device = wp.get_device(device)
     database = database or load_database()
@@ -84,18 +88,19 @@ def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int 
 
             wind_obj = Wind(WindSettings(speed=5.0, reference_height=10.0, cells=128, seed=2), device)
         sim = Simulator(model, fps=fps, substeps=substeps, wind=wind_obj, noise_amplitude=0.3 if wind else 0.0,
-                        use_graph=graph and device.is_cuda, splices=splices, block_dim=block_dim)
+                        use_graph=graph and device.is_cuda, options=options)
         _time_frames(sim, warmup_frames)
         times = [_time_frames(sim, frames) for _ in range(repeat)]
         rates = sorted(n * frames * substeps / t for t in times)
         ungrouped = group_bodies is False and device.is_cuda
         name = (f"{prefix}{'_wind' if wind else ''}{'_graph' if graph and device.is_cuda else ''}"
-                f"{'' if splices is None else '_' + splices}{'_ungrouped' if ungrouped else ''}"
+                f"{'_ungrouped' if ungrouped else ''}"
                 f"{'' if fps == 60.0 else f'_fps{fps:g}'}{'' if substeps == 1 else f'_substeps{substeps}'}.{n}")
         results.append({"name": name, "metric": "body_steps_per_s", "value": rates[len(rates) // 2],
                         "min": rates[0], "median": rates[len(rates) // 2], "max": rates[-1],
                         "n": n, "substeps": substeps, "bytes_per_step": bytes_per_step(substeps, wind),
-                        "splices": sim.splices, "grouped": model.body_order is not None})
+                        "grouped": model.body_order is not None, "fast_math": options.fast_math,
+                        "max_registers": options.max_registers, "block_dim": options.block_dim})
         del sim, model
     return results
 

@@ -1,21 +1,19 @@
-"""What the GPU's advance kernels compile to, without a GPU: registers per thread, bytes of
+"""What the GPU's advance kernel compiles to, without a GPU: registers per thread, bytes of
 local memory per thread (the stack frame: spilled registers and local arrays) and bytes of
 machine code, for sm_90 (H100 / H200) through the NVRTC that the warp-lang wheel ships.
 
-For each (register cap, fast math) pair a fresh process imports ``lightfall.kernels.motion``
-with LIGHTFALL_CUDA_MAX_REGISTERS and LIGHTFALL_CUDA_FAST_MATH set (they are read at import)
-and compiles it ahead of time (``wp.compile_aot_module``); the figures come from the cubin's
-``.nv.info`` attributes (EIATTR_REGCOUNT, EIATTR_FRAME_SIZE) and its ``.text`` sections, read
-with pyelftools. Names: ``kernel_build.r<cap>[.fast].<kernel>``, metrics ``registers``,
-``local_bytes``, ``code_bytes``. Explains the GPU tuning figures (``advance_tuning``) where no
-GPU is at hand: a local frame means loads and stores to memory in the kernel's path."""
+For each (register cap, fast math) pair the kernel variant of
+:class:`lightfall.types.LaunchOptions` (``lightfall.kernels.motion.advance_kernel``, a module
+of its own) is compiled ahead of time (``wp.compile_aot_module``); the figures come from the
+cubin's ``.nv.info`` attributes (EIATTR_REGCOUNT, EIATTR_FRAME_SIZE) and its ``.text``
+sections, read with pyelftools. Names: ``kernel_build.r<cap>[.fast].advance_bodies``, metrics
+``registers``, ``local_bytes``, ``code_bytes``. Explains the GPU tuning figures
+(``advance_tuning``) where no GPU is at hand: a local frame means loads and stores to memory in
+the kernel's path."""
 
 from __future__ import annotations
 
-import os
 import struct
-import subprocess
-import sys
 import tempfile
 from pathlib import Path
 
@@ -23,10 +21,6 @@ from pathlib import Path
 EIATTR_REGCOUNT = 0x2F
 EIATTR_FRAME_SIZE = 0x11
 EIFMT_SVAL = 0x04
-
-_COMPILE = ("import sys, warp as wp; wp.config.quiet = True; wp.config.log_level = wp.LOG_WARNING; wp.init(); "
-            "import lightfall.kernels.motion as m, lightfall.kernels.compacted as c; "
-            "[wp.compile_aot_module(x, arch=int(sys.argv[2]), module_dir=sys.argv[1]) for x in (m, c)]")
 
 
 def cubin_kernels(path: Path) -> dict:
@@ -54,33 +48,42 @@ def cubin_kernels(path: Path) -> dict:
     return out
 
 
-def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, kernels=("advance_bodies", "advance_common", "advance_spliced", "advance_compacted"),
-        repeat: int = 1) -> list[dict]:
-    """One row per kernel, metric and (cap, fast math) pair; ``repeat`` is ignored (a build is
-    exact)."""
+def build(options, arch: int = 90) -> dict:
+    """{"registers", "local_bytes", "code_bytes"} of the advance kernel built for ``options``
+    (a :class:`lightfall.types.LaunchOptions`) and sm_<arch>."""
+    import warp as wp
+
+    from lightfall.kernels.motion import advance_kernel
+
+    kernel = advance_kernel(options.fast_math, options.max_registers)
+    with tempfile.TemporaryDirectory(prefix="lightfall-aot-") as tmp:
+        wp.compile_aot_module(kernel.module, arch=arch, module_dir=tmp)
+        found = {}
+        for cubin in Path(tmp).glob("*.cubin"):
+            found.update(cubin_kernels(cubin))
+    # Warp names the entry point <kernel key>_<hash>_cuda_kernel_forward
+    name = next((k for k in found if k.startswith(kernel.key + "_") and k.endswith("_cuda_kernel_forward")), None)
+    if name is None:
+        raise RuntimeError(f"kernel_build {options}: no {kernel.key} in the cubin (found {sorted(found)})")
+    return {metric: float(found[name].get(metric, 0)) for metric in ("registers", "local_bytes", "code_bytes")}
+
+
+def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, repeat: int = 1) -> list[dict]:
+    """One row per metric and (cap, fast math) pair; ``repeat`` is ignored (a build is exact)."""
+    import warp as wp
+
+    from lightfall.types import LaunchOptions
+
+    wp.config.quiet = True
+    wp.init()
     rows = []
-    root = Path(__file__).resolve().parent.parent
     for cap in caps:
         for fast in fast_math:
+            options = LaunchOptions(fast_math=bool(fast), max_registers=int(cap))
             tag = f"r{cap}{'.fast' if fast else ''}"
-            env = dict(os.environ, LIGHTFALL_CUDA_MAX_REGISTERS=str(cap), LIGHTFALL_CUDA_FAST_MATH=str(int(fast)))
-            with tempfile.TemporaryDirectory(prefix="lightfall-aot-") as tmp:
-                proc = subprocess.run([sys.executable, "-c", _COMPILE, tmp, str(arch)], env=env, cwd=root,
-                                      capture_output=True, text=True)
-                if proc.returncode != 0:
-                    raise RuntimeError(f"kernel_build {tag}: {proc.stderr.strip().splitlines()[-1:]}")
-                found = {}
-                for cubin in Path(tmp).glob("*.cubin"):
-                    found.update(cubin_kernels(cubin))
-            for kernel in kernels:
-                # Warp names the kernel <name>_<hash>_cuda_kernel_forward
-                name = next((k for k in found if k.startswith(kernel + "_") and k.endswith("_cuda_kernel_forward")), None)
-                if name is None:
-                    raise RuntimeError(f"kernel_build {tag}: no {kernel} in the cubin (found {sorted(found)})")
-                for metric in ("registers", "local_bytes", "code_bytes"):
-                    v = float(found[name].get(metric, 0))
-                    rows.append({"name": f"kernel_build.{tag}.{kernel}", "metric": metric, "value": v, "min": v,
-                                 "median": v, "max": v, "max_registers": cap, "fast_math": bool(fast), "arch": arch})
+            for metric, v in build(options, arch).items():
+                rows.append({"name": f"kernel_build.{tag}.advance_bodies", "metric": metric, "value": v, "min": v,
+                             "median": v, "max": v, "max_registers": cap, "fast_math": bool(fast), "arch": arch})
     return rows
 
 

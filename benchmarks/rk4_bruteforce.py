@@ -2,8 +2,8 @@
 instead of the trajectory database), in Warp on the same device, one thread per body.
 
 Eq. 4 in its nondimensional reading (m = g = chord = 1) has the time unit sqrt(L / g); for the
-coin of SPEC section 2 (L = 2 cm) that is 45 ms, so one 60 fps frame is 0.37 units and, at the
-step dt = 0.002 the database is built with (RK4 on Eq. 4 needs it: lightfall.database), 185 RK4
+aluminium coin of docs/design.md's example bodies (L = 2 cm) that is 45 ms, so one 60 fps frame
+is 0.37 units and, at the step dt = 0.002 the database is built with (RK4 on Eq. 4 needs it: lightfall.database), 185 RK4
 steps. The figure is body-frames per second (one frame of pose per body), comparable to the
 advance kernel's body-steps at one step per frame.
 """

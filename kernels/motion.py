@@ -15,72 +15,49 @@ TC draws side, kind and scale r at random. Splices are C1 in position: the posit
 segment's origin (segment_origin) plus the still-air offset from it at tau; a segment that ends
 hands the point where it ended on as the next one's origin less that one's own offset at tau = 0
 (continuous by construction; the wind's drift moves the origin), and the velocity jump between
-the old segment's end and the new one's start is blended out exponentially (blend_velocity). A step evaluates the path once per segment it meets
-(still_eval): the common step at its end, a splicing step also at the old segment's end.
-Orientation is continuous: a tilt offset that decays for planar -> planar splices, and for
-changes between planar and Eq. 7 motions a rotation offset from the new segment's own
-orientation that turns out about a fixed axis over the blend window. A frame's angular velocity
-is the orientation's instantaneous rate, from the same formulas (never a difference over the
-step, which would alias rotations of more than pi a step).
+the old segment's end and the new one's start is blended out exponentially (blend_velocity). A
+step evaluates the path once per segment it meets (still_eval): the common step at its end, a
+splicing step also at the old segment's end. Orientation is continuous: a tilt offset that
+decays for planar -> planar splices, and for changes between planar and Eq. 7 motions a
+rotation offset from the new segment's own orientation that turns out about a fixed axis over
+the blend window. A frame's angular velocity is the orientation's instantaneous rate, from the
+same formulas (never a difference over the step, which would alias rotations of more than pi a
+step).
 
 Wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0), with p0 the step's start and u sampled
-bilinearly from the shared grid and scaled to the body's height by Eq. 18; the orientation turns by W N(t) (Eq. 19)
-about the horizontal axis normal to the local wind.
+bilinearly from the shared grid and scaled to the body's height by Eq. 18; the orientation
+turns by W N(t) (Eq. 19) about the horizontal axis normal to the local wind.
 
 Every random draw comes from the body's own PCG state, seeded by (seed, body id): a body's
 path does not depend on the batch it is in or its place in the arrays.
+
+The step is one kernel, :func:`advance_kernel`, built per set of CUDA options (fast math, a
+register cap) in a module of its own; the flag bits are :mod:`lightfall.kernels.flags`.
 """
 
-import os
+import functools
 
 import warp as wp
 
+from lightfall.kernels.flags import (
+    FLAG_LANDED,
+    FLAG_RELEASED,
+    FLAG_SIDE,
+    FLAG_SLERP,
+    FLAG_STATE_MASK,
+    KIND_FLUTTER,
+    KIND_TUMBLE,
+    REGIME_SHIFT,
+)
 from lightfall.kernels.wind import height_scale, height_scale_slope, wind_bilinear, wind_bilinear_slopes, wind_cell
 
 # forward only (no adjoints: nothing differentiates through motion synthesis): smaller, faster code
 wp.set_module_options({"enable_backward": False})
 
-# flags bit layout (State.flags)
-FLAG_STATE_MASK = wp.constant(7)  # bits 0-2: Markov state 1..6
-FLAG_SIDE = wp.constant(8)  # bit 3: glide side +1 (set) / -1; spin direction of Eq. 7 motions
-FLAG_LANDED = wp.constant(16)  # bit 4: on the ground, at rest
-FLAG_RELEASED = wp.constant(32)  # bit 5: released
-FLAG_SLERP = wp.constant(64)  # bit 6: the splice_orientation offset is still turning out
-REGIME_SHIFT = wp.constant(8)  # bits 8-10: main regime k 1..6
-
-KIND_FLUTTER = wp.constant(0)
-KIND_TUMBLE = wp.constant(1)
-
 PI = wp.constant(3.14159265358979)
+#: Most segment boundaries one body crosses in one step (a step longer than that many segments
+#: ends the segment it is in at its duration).
 MAX_SPLICES_PER_STEP = wp.constant(64)
-
-#: Register cap (CUDA ``__maxnreg__``) of the GPU's advance kernels, 0 (the default) for the
-#: compiler's own choice; the environment's LIGHTFALL_CUDA_MAX_REGISTERS overrides it at import.
-#: ``benchmarks/advance_tuning.py`` measures the choices side by side: on an H100 at 4e6 bodies
-#: (60 fps, bodies grouped, one launch, fast math) 9.40e9 body-steps/s uncapped against 6.26e9
-#: at 64 registers, where the full path spills (benchmarks/results/h100-dad5bc1-tuning.md).
-_cap = os.environ.get("LIGHTFALL_CUDA_MAX_REGISTERS", "0").strip() or "0"
-if not _cap.isdigit():
-    raise ValueError(f"LIGHTFALL_CUDA_MAX_REGISTERS: {_cap!r} is not allowed; allowed: a whole number >= 0 (0: no cap)")
-ADVANCE_MAX_REGISTERS = int(_cap)
-#: Fast math for this module on a GPU (``--use_fast_math``: hardware sin, cos, exp, log,
-#: approximate division and square root, denormals flushed), on unless the environment's
-#: LIGHTFALL_CUDA_FAST_MATH is 0 (IEEE float32 arithmetic). The precise functions' long code
-#: (sin and cos with their large-argument reduction) runs in nearly every warp, where one body
-#: splices; the same H100 case runs 9.40e9 body-steps/s with fast math against 4.41e9 without
-#: (benchmarks/results/h100-dad5bc1-tuning.md; benchmarks/kernel_build.py shows the code: 48 KB
-#: and no local memory against 135 KB and a 32-byte local frame).
-#: The hardware sin and cos are good to about 1e-6 within +-100 pi and lose about |x| * 6e-8
-#: beyond (Eq. 7's phase is wrapped at splices when k is whole; else it grows by about pi a
-#: segment). The CPU backend ignores the option: its results do not change.
-_fast = os.environ.get("LIGHTFALL_CUDA_FAST_MATH", "1").strip() or "1"
-if _fast not in ("0", "1"):
-    raise ValueError(f"LIGHTFALL_CUDA_FAST_MATH: {_fast!r} is not allowed; allowed: 0 or 1")
-ADVANCE_FAST_MATH = _fast == "1"
-if ADVANCE_FAST_MATH:
-    wp.set_module_options({"fast_math": True})
-ADVANCE_CUDA_OPTIONS = {"cuda_max_registers": ADVANCE_MAX_REGISTERS} if ADVANCE_MAX_REGISTERS > 0 else {}
-
 
 #: A trajectory-database sample as the kernels read it: (s, z, ds, dz, theta, dtheta, 0, 0).
 SampleRecord = wp.types.vector(length=8, dtype=wp.float32)
@@ -175,15 +152,13 @@ class Bodies:
 
 @wp.struct
 class Launch:
-    """One advance launch: where it stands in the frame, and the queue of deferred splices."""
+    """One advance launch: where it stands in the frame."""
 
     clock: wp.array(dtype=wp.int32)  # (1,) frames advanced so far (so a frame's graph replays)
     substep: int  # 0 .. substeps - 1
     substeps: int
     dt: float  # s, the step
     write_output: int  # != 0 on a frame's last substep: velocities written
-    splice_queue: wp.array(dtype=wp.int32)  # (N,) bodies left to advance_spliced (splices "deferred"), else (1,) unused
-    splice_count: wp.array(dtype=wp.int32)  # (1,) how many
 
 
 # ----------------------------------------------------------------------------------------------
@@ -593,7 +568,9 @@ def begin_bodies(
     u1 = wp.randf(rng)
     u2 = wp.randf(rng)
     u3 = wp.randf(rng)
-    u4 = wp.randf(rng)
+    # a splice's fifth draw (the TC side, drawn above here): drawn and dropped, as every body's
+    # stream has always been started; removing it would change every later random choice
+    wp.randf(rng)
     seg = int(-1)
     amp = float(0.0)
     angle = wp.vec2(0.0, 0.0)
@@ -623,364 +600,472 @@ def begin_bodies(
     rng_out[i] = rng
 
 
-def _advance_body(defer: bool):
-    """The step of one body as a Warp function, in two variants chosen at code generation: the
-    full step (splices inline: the CPU's path and the GPU's default single launch), and the
-    deferring step of :func:`advance_common`, whose code ends where a splice would begin."""
 
-    def advance_body(
-        i: int,
-        bodies: Bodies,
-        db: Database,
-        consts: MotionConstants,
-        wind: WindInput,
-        launch: Launch,
-    ) -> int:
-        """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of
-        the frame ``launch.clock[0]``; 0 when done. The deferring variant returns 1, its state
-        untouched, for a body whose segment ends in this step: its code stops where a splice
-        would begin, and the caller leaves the body to the full step."""
-        time_end = float(launch.clock[0] * launch.substeps + launch.substep + 1) * launch.dt
-        flags = bodies.flags[i]
-        flags_in = flags
-        if (flags & FLAG_LANDED) != 0:
-            if launch.write_output != 0:
-                bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
-                bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
-            return 0
-        step = launch.dt
-        if (flags & FLAG_RELEASED) == 0:
-            t_rel = bodies.release_time[i]
-            if time_end <= t_rel:
-                return 0
-            step = wp.min(launch.dt, time_end - t_rel)
-            flags = flags | FLAG_RELEASED
-        omega = bodies.omega[i]
-        tau = bodies.segment_time[i]
-        seg = bodies.segment_index[i]
-        state = get_state(flags)
-        tau_new = tau + omega * step
-        dur = PI
-        if is_planar(state):
-            dur = db.segment_scale[seg][0]
-        if wp.static(defer):
-            if tau_new >= dur:
-                # a splice this step: left to the full step, in dense warps of splicing bodies
-                # (nothing of its state was written, so it restarts this step from its input)
-                return 1
-        U = bodies.speed[i]
-        ell = U / omega
-        origin = bodies.segment_origin[i]
-        phi = bodies.plane_azimuth[i]
-        angle = bodies.segment_angle[i]
-        amp = bodies.amplitude[i]
-        dv = bodies.blend_velocity[i]
-        spin = get_side(flags)
-        b_tau = consts.blend_fraction * PI  # blend time constant in tau
-
-        # the still-air path at the step's end: the segment's origin, its offset there and the
-        # splice velocity mismatch dv blending out as exp(-tau / b_tau) (its integral); a segment
-        # that ends in the step hands its end point on as the next one's origin. Summed relative
-        # to the stored origin (shift: the new origin's), which is moved once a step: one float32
-        # rounding of the absolute position a step, however many splices (a path that does not
-        # depend on where it is)
-        shift = wp.vec3(0.0, 0.0, 0.0)
-        rel = wp.vec3(0.0, 0.0, 0.0)
-        spliced = int(0)
-        rng = wp.uint32(0)
-        q = wp.quat_identity()
-        v_still = wp.vec3(0.0, 0.0, 0.0)  # still-air velocity at tau_new, for the output
-        w_still = wp.vec3(0.0, 0.0, 0.0)  # the still-air orientation's angular velocity there
-        e1 = float(1.0)
-        q_splice = wp.quat_identity()
-        new_splice_q = int(0)
-        for it in range(wp.static(1 if defer else MAX_SPLICES_PER_STEP + 1)):
-            splice = False
-            if wp.static(not defer):
-                splice = tau_new >= dur and it < MAX_SPLICES_PER_STEP
-            t_eval = tau_new
-            want_v = launch.write_output
-            want_w = launch.write_output  # the angular velocity only for the frame's output
-            if splice:
-                t_eval = dur
-                want_v = 1
-                want_w = 0
-            ev = still_eval(db, consts, state, seg, t_eval, phi, amp, angle, spin, ell, omega, 1, want_v, want_w)
-            e_t = wp.exp(-t_eval / b_tau)
-            rel = shift + ev.offset + dv * (b_tau / omega) * (1.0 - e_t)
-            if not splice:
-                q = ev.orientation
-                v_still = ev.velocity
-                w_still = ev.angular_velocity
-                e1 = e_t
-                break
-            if wp.static(not defer):
-                # the segment ends: one Markov step, then the search tree picks the next segment
-                if spliced == 0:
-                    rng = bodies.rng[i]
-                spliced = spliced + 1
-                v_actual = ev.velocity + dv * e_t
-                theta_end = float(0.0)
-                if is_planar(state):
-                    theta_end = planar_theta_end(db, seg, angle)
-                new_state = markov_next(consts, get_regime(flags), state, wp.randf(rng))
-                u0 = wp.randf(rng)
-                u1 = wp.randf(rng)
-                u2 = wp.randf(rng)
-                u3 = wp.randf(rng)
-                u4 = wp.randf(rng)
-                side = int(spin)
-                if new_state == 4:
-                    side = -side  # PF alternates gl, gr, gl, ...
-                elif new_state == 3:
-                    side = 1
-                    if u4 < 0.5:
-                        side = -1  # TC: random child
-                # PT (and Eq. 7 spin) keep their side
-                slerp = int(0)
-                heading_prev = angle[0]  # Eq. 7 motions keep their steady heading here
-                if is_planar(new_state):
-                    child = search_tree_child(db, consts, new_state, side, u0, u1, u2, u3)
-                    new_seg = int(child[0])
-                    r = child[1]
-                    if new_state == state and state == 4:
-                        new_seg = db.segment_mirror[seg]  # periodic fluttering: the same glide, mirrored
-                    elif new_state == state and state == 2:
-                        new_seg = seg  # periodic tumbling: the same half-turn again
-                    th0 = db.samples[new_seg * db.samples_per_segment][4]
-                    if db.segment_kind[new_seg] == KIND_TUMBLE:
-                        angle = wp.vec2(theta_end - th0, 0.0)
-                    else:
-                        base = PI * wp.round((theta_end - th0) / PI)
-                        angle = wp.vec2(base, theta_end - th0 - base)
-                    # the tilt base wrapped to [-2 pi, 2 pi) (the same quaternion: its half angle
-                    # moves by whole turns), so that tumbling does not grow it without bound
-                    angle = wp.vec2(angle[0] - 4.0 * PI * wp.floor((angle[0] + 2.0 * PI) / (4.0 * PI)), angle[1])
-                    if not is_planar(state):
-                        # Eq. 7 (steady descent) -> planar: the plane is along the steady heading
-                        slerp = 1
-                        phi = heading_prev
-                        angle = wp.vec2(0.0, 0.0)
-                    seg = new_seg
-                    amp = ell * r
-                else:
-                    if is_planar(state):
-                        slerp = 1
-                        heading = phi
-                        # enter the circle moving the way the body moves: the tangent spin (-sin psi0,
-                        # cos psi0) along the horizontal velocity (or along the old plane from rest)
-                        vh = wp.vec2(v_actual[0], v_actual[1])
-                        if wp.length(vh) > 1.0e-6 * U:
-                            phi = wp.atan2(-float(side) * vh[0], float(side) * vh[1])
-                        else:
-                            phi = phi + 0.5 * PI * float(side)
-                        angle = wp.vec2(heading, 0.0)
-                    elif state == 1 and new_state != 1:
-                        # steady descent -> TH / PS: the path starts with its tangent along the
-                        # chord that steady descent kept level (heading + pi), so that the blend
-                        # only banks the body (from the phase going on, half of them turned half
-                        # a turn about a tilted axis)
-                        phi = angle[0] + PI - spin * 0.5 * PI
-                        phi = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
-                        slerp = 1
-                    else:
-                        # the phase goes on; wrapped to [-pi, pi) (Eq. 7's rose repeats every turn
-                        # for a whole k) so that float32 keeps it exact
-                        phi = phi + spin * dur
-                        if consts.helical_k == wp.floor(consts.helical_k):
-                            phi = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
-                        if new_state != state:
-                            slerp = 1
-                    amp = consts.deviation[new_state] * ell
-                    seg = int(-1)
-                state = new_state
-                spin = float(side)
-                flags = (flags - (flags & (FLAG_STATE_MASK | FLAG_SIDE | FLAG_SLERP))) | state
-                if side > 0:
-                    flags = flags | FLAG_SIDE
-                if slerp != 0:
-                    # the orientation at the splice as an offset from the new segment's own
-                    # orientation at its start (body frame), turned back to nothing over the
-                    # blend window
-                    flags = flags | FLAG_SLERP
-                    q_start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, 1, 0, 0).orientation
-                    q_splice = wp.quat_inverse(q_start) * ev.orientation
-                    new_splice_q = 1
-                # the new segment starts where the old one ended: its own offset and velocity at
-                # tau = 0, the velocity mismatch left to blend out
-                start = segment_start(db, consts, state, seg, phi, amp, spin, ell, omega)
-                dv = v_actual - start.velocity
-                shift = rel - start.offset
-                tau_new = tau_new - dur
-                dur = PI
-                if is_planar(state):
-                    dur = db.segment_scale[seg][0]
-        if wp.static(not defer):
-            if spliced != 0:
-                bodies.segment_index[i] = seg
-                bodies.plane_azimuth[i] = phi
-                bodies.segment_angle[i] = angle
-                bodies.amplitude[i] = amp
-                bodies.blend_velocity[i] = dv
-                bodies.rng[i] = rng
-                bodies.segment_count[i] = bodies.segment_count[i] + spliced
-                if new_splice_q != 0:
-                    bodies.splice_orientation[i] = q_splice
-
-        if (flags & FLAG_SLERP) != 0:
-            x = tau_new / (3.0 * b_tau)
-            if x >= 1.0:
-                flags = flags - (flags & FLAG_SLERP)
-            else:
-                # planar <-> Eq. 7: the segment's own orientation times the splice offset, its
-                # angle shrinking as 1 - smoothstep over the window (a fixed axis: continuous
-                # however fast the segment's own orientation turns)
-                if new_splice_q == 0:
-                    q_splice = bodies.splice_orientation[i]
-                rv = rotation_vector(q_splice)
-                w = smoothstep(x)
-                q_seg = q
-                q = q_seg * rotation_quat(rv * (1.0 - w))
-                if launch.write_output != 0:
-                    # its angular velocity: the segment's own, plus the offset's turn about its axis
-                    w_still = w_still - wp.quat_rotate(q_seg, rv) * (6.0 * x * (1.0 - x) * omega / (3.0 * b_tau))
+# ----------------------------------------------------------------------------------------------
+# the step of one body: release gate, still-air path with the splices it meets, splice
+# orientation blend, wind, landing, outputs
 
 
-        # wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0); orientation noise W N(t) (Eq. 19)
-        u_wind = wp.vec3(0.0, 0.0, 0.0)
-        if wind.enabled != 0:
-            # linear in time between the frame's two grids (a streamed linear B-spline through the
-            # per-frame control fields): the wind a body feels is continuous, so its path is C1
-            p0 = bodies.position[i]  # where the step starts
-            cell = wind_cell(wind.grid_now, wind.origin, wind.cell_size, p0)  # both grids' shape
-            w_next = float(launch.substep) / float(launch.substeps)
-            noisy = wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0
-            tilt_rate = noisy and launch.write_output != 0  # the tilt's rate, for the output
-            g_now = wp.vec3(0.0)
-            g_next = wp.vec3(0.0)
-            slopes = wp.mat33(0.0)  # of the field blended in time: (., du/dx, du/dy), 1/s
-            if tilt_rate:
-                s_now = wind_bilinear_slopes(wind.grid_now, cell, wind.cell_size)
-                s_next = wind_bilinear_slopes(wind.grid, cell, wind.cell_size)
-                g_now = wp.vec3(s_now[0, 0], s_now[1, 0], s_now[2, 0])
-                g_next = wp.vec3(s_next[0, 0], s_next[1, 0], s_next[2, 0])
-                slopes = s_now * (1.0 - w_next) + s_next * w_next
-            else:
-                g_now = wind_bilinear(wind.grid_now, cell)
-                if w_next > 0.0:
-                    g_next = wind_bilinear(wind.grid, cell)
-            u_grid = g_now
-            if w_next > 0.0:
-                u_grid = g_now * (1.0 - w_next) + g_next * w_next
-            hs = height_scale(p0[2], wind.reference_height, wind.z0)
-            u_target = u_grid * hs
-            u = u_target
-            if wind.response_time > 0.0:
-                a = 1.0 - wp.exp(-step / wind.response_time)
-                u = bodies.wind_velocity[i] + (u - bodies.wind_velocity[i]) * a
-                bodies.wind_velocity[i] = u
-            # the wind's drift moves the path: its origin with it
-            rel = rel + u * step
-            shift = shift + u * step
-            u_wind = u
-            if noisy:
-                horiz = wp.vec3(u[0], u[1], 0.0)
-                hl = wp.length(horiz)
-                if hl > 1.0e-9:
-                    # Eq. 19: theta = W N(t), N = |u| / |U| (the grid's field over its mean: the height
-                    # factor of Eq. 18 cancels), at most 1 so that W is the largest angle
-                    ug = wp.length(u_grid)
-                    theta = wind.noise_amplitude * wp.min(ug / wind.mean_speed, 1.0)
-                    h_dir = horiz / hl
-                    axis = wp.vec3(-h_dir[1], h_dir[0], 0.0)  # z x h_dir
-                    q_noise = wp.quat_from_axis_angle(axis, theta)
-                    q = q_noise * q
-                    if tilt_rate:
-                        # the angular velocity of q_noise * q_still: the still-air rate turned with
-                        # the tilt, plus the tilt's own, from the rates of the angle and the axis
-                        # along the body's path (the grids' blend in time and the bilinear field's
-                        # slopes along the body's velocity, its height through Eq. 18, the lag)
-                        v_body = v_still + dv * e1 + u
-                        ug_rate = (g_next - g_now) / (launch.dt * float(launch.substeps)) + slopes * wp.vec3(
-                            0.0, v_body[0], v_body[1])
-                        u_rate = wp.vec3(0.0)
-                        if wind.response_time > 0.0:
-                            u_rate = (u_target - u) / wind.response_time  # the lag's ODE
-                        else:
-                            u_rate = ug_rate * hs + u_grid * (
-                                height_scale_slope(p0[2], wind.reference_height, wind.z0) * v_body[2])
-                        theta_rate = float(0.0)
-                        if ug < wind.mean_speed and ug > 0.0:
-                            theta_rate = wind.noise_amplitude * wp.dot(u_grid, ug_rate) / (ug * wind.mean_speed)
-                        h_rate = wp.vec3(u_rate[0], u_rate[1], 0.0)
-                        dir_rate = (h_rate - h_dir * wp.dot(h_dir, h_rate)) / hl
-                        axis_rate = wp.vec3(-dir_rate[1], dir_rate[0], 0.0)
-                        w_still = (axis * theta_rate + axis_rate * wp.sin(theta)
-                                   + wp.cross(axis, axis_rate) * (1.0 - wp.cos(theta)) + wp.quat_rotate(q_noise, w_still))
+@wp.struct
+class BodyStep:
+    """What one body's step carries from one stage to the next (locals, never stored as such)."""
 
-        p1 = origin + rel
-        if p1[2] <= consts.ground_height:
-            # landed: lies flat at the ground, keeps its heading, stays
-            p1 = wp.vec3(p1[0], p1[1], consts.ground_height)
-            span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
-            q = yaw(wp.atan2(span[1], span[0]))
-            flags = flags | FLAG_LANDED
+    flags: int  # State.flags as the step leaves them
+    state: int  # Markov state 1..6
+    seg: int  # database segment; -1 in Eq. 7 motions
+    step: float  # s: the time advanced (the part after the release time in the release step)
+    speed: float  # m/s: terminal descent speed U
+    omega: float  # rad/s: Omega
+    ell: float  # m: U / Omega
+    tau: float  # segment time at the step's end
+    dur: float  # the segment's duration in tau
+    phi: float  # rad: plane azimuth (planar), Eq. 7's phase at the segment start
+    angle: wp.vec2  # rad: tilt base and decaying offset (planar); (heading, 0) in Eq. 7
+    amp: float  # m: r l (planar), A_e (Eq. 7)
+    spin: float  # glide side / spin direction, +-1
+    dv: wp.vec3  # m/s: splice velocity mismatch blending out
+    shift: wp.vec3  # m: the step's new segment origin relative to the stored one
+    rel: wp.vec3  # m: the position at the step's end relative to the stored origin
+    spliced: int  # segments ended in this step
+    rng: wp.uint32  # PCG state (loaded at the first splice)
+    q_splice: wp.quat  # orientation offset of a planar <-> Eq. 7 splice in this step
+    new_splice_q: int  # != 0: q_splice was set in this step
+    q: wp.quat  # orientation at the step's end
+    v_still: wp.vec3  # m/s: still-air velocity at the step's end (for the output)
+    w_still: wp.vec3  # rad/s: the orientation's angular velocity there (for the output)
+    e1: float  # exp(-tau / b_tau): the blend's factor at the step's end
+    u_wind: wp.vec3  # m/s: the wind the body followed
+
+
+@wp.func
+def release_step(i: int, flags: int, bodies: Bodies, launch: Launch) -> float:
+    """The time (s) body ``i`` advances in this step: the whole step once released, the part
+    after its release time in the step that releases it, -1 before that step."""
+    if (flags & FLAG_RELEASED) != 0:
+        return launch.dt
+    time_end = float(launch.clock[0] * launch.substeps + launch.substep + 1) * launch.dt
+    t_rel = bodies.release_time[i]
+    if time_end <= t_rel:
+        return -1.0
+    return wp.min(launch.dt, time_end - t_rel)
+
+
+@wp.func
+def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> BodyStep:
+    """Body ``i``'s segment as the step starts, its segment time moved on by ``step``."""
+    s = BodyStep()
+    s.flags = flags
+    s.step = step
+    s.omega = bodies.omega[i]
+    s.seg = bodies.segment_index[i]
+    s.state = get_state(flags)
+    s.tau = bodies.segment_time[i] + s.omega * step
+    s.dur = PI
+    if is_planar(s.state):
+        s.dur = db.segment_scale[s.seg][0]
+    s.speed = bodies.speed[i]
+    s.ell = s.speed / s.omega
+    s.phi = bodies.plane_azimuth[i]
+    s.angle = bodies.segment_angle[i]
+    s.amp = bodies.amplitude[i]
+    s.dv = bodies.blend_velocity[i]
+    s.spin = get_side(flags)
+    s.shift = wp.vec3(0.0, 0.0, 0.0)
+    s.rel = wp.vec3(0.0, 0.0, 0.0)
+    s.spliced = 0
+    s.rng = wp.uint32(0)
+    s.q_splice = wp.quat_identity()
+    s.new_splice_q = 0
+    s.q = wp.quat_identity()
+    s.v_still = wp.vec3(0.0, 0.0, 0.0)
+    s.w_still = wp.vec3(0.0, 0.0, 0.0)
+    s.e1 = 1.0
+    s.u_wind = wp.vec3(0.0, 0.0, 0.0)
+    return s
+
+
+@wp.func
+def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: MotionConstants,
+                 launch: Launch) -> BodyStep:
+    """The still-air path at the step's end: the segment's origin, its offset there and the
+    splice velocity mismatch dv blending out as exp(-tau / b_tau) (its integral); each segment
+    that ends in the step splices (:func:`splice`), handing its end point on as the next one's
+    origin. Summed relative to the stored origin (shift: the new origin's), which is moved once
+    a step: one float32 rounding of the absolute position a step, however many splices (a path
+    that does not depend on where it is)."""
+    b_tau = consts.blend_fraction * PI  # blend time constant in tau
+    for it in range(wp.static(MAX_SPLICES_PER_STEP + 1)):
+        ends = s.tau >= s.dur and it < MAX_SPLICES_PER_STEP
+        t_eval = s.tau
+        want_v = launch.write_output
+        want_w = launch.write_output  # the angular velocity only for the frame's output
+        if ends:
+            t_eval = s.dur
+            want_v = 1
+            want_w = 0
+        ev = still_eval(db, consts, s.state, s.seg, t_eval, s.phi, s.amp, s.angle, s.spin, s.ell, s.omega, 1, want_v,
+                        want_w)
+        e_t = wp.exp(-t_eval / b_tau)
+        s.rel = s.shift + ev.offset + s.dv * (b_tau / s.omega) * (1.0 - e_t)
+        if not ends:
+            s.q = ev.orientation
+            s.v_still = ev.velocity
+            s.w_still = ev.angular_velocity
+            s.e1 = e_t
+            break
+        if s.spliced == 0:
+            s.rng = bodies.rng[i]
+        s = splice(s, ev, e_t, db, consts)
+    return s
+
+
+@wp.func
+def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionConstants) -> BodyStep:
+    """The segment ends (``ev``: the path at its end, ``e_t`` the blend's factor there): one
+    Markov step, the trajectory-search tree's next segment (Sect. 4.3.1), the orientation
+    offset of a planar <-> Eq. 7 splice, and the new segment started where the old one ended
+    (its own offset and velocity at tau = 0, the velocity mismatch left to blend out)."""
+    s.spliced = s.spliced + 1
+    v_actual = ev.velocity + s.dv * e_t
+    theta_end = float(0.0)
+    if is_planar(s.state):
+        theta_end = planar_theta_end(db, s.seg, s.angle)
+    rng = s.rng
+    new_state = markov_next(consts, get_regime(s.flags), s.state, wp.randf(rng))
+    u0 = wp.randf(rng)
+    u1 = wp.randf(rng)
+    u2 = wp.randf(rng)
+    u3 = wp.randf(rng)
+    u4 = wp.randf(rng)
+    s.rng = rng
+    side = int(s.spin)
+    if new_state == 4:
+        side = -side  # PF alternates gl, gr, gl, ...
+    elif new_state == 3:
+        side = 1
+        if u4 < 0.5:
+            side = -1  # TC: random child
+    # PT (and Eq. 7 spin) keep their side; the next-segment functions set FLAG_SLERP when the
+    # orientation is to turn out from an offset
+    s.flags = s.flags - (s.flags & (FLAG_STATE_MASK | FLAG_SIDE | FLAG_SLERP))
+    if is_planar(new_state):
+        s = next_planar_segment(s, new_state, side, theta_end, u0, u1, u2, u3, db, consts)
+    else:
+        s = next_eq7_segment(s, new_state, side, v_actual, consts)
+    s.state = new_state
+    s.spin = float(side)
+    s.flags = s.flags | new_state
+    if side > 0:
+        s.flags = s.flags | FLAG_SIDE
+    if (s.flags & FLAG_SLERP) != 0:
+        # the orientation at the splice as an offset from the new segment's own orientation at
+        # its start (body frame), turned back to nothing over the blend window
+        q_start = still_eval(db, consts, s.state, s.seg, 0.0, s.phi, s.amp, s.angle, s.spin, s.ell, s.omega, 1, 0,
+                             0).orientation
+        s.q_splice = wp.quat_inverse(q_start) * ev.orientation
+        s.new_splice_q = 1
+    start = segment_start(db, consts, s.state, s.seg, s.phi, s.amp, s.spin, s.ell, s.omega)
+    s.dv = v_actual - start.velocity
+    s.shift = s.rel - start.offset
+    s.tau = s.tau - s.dur
+    s.dur = PI
+    if is_planar(s.state):
+        s.dur = db.segment_scale[s.seg][0]
+    return s
+
+
+@wp.func
+def next_planar_segment(s: BodyStep, new_state: int, side: int, theta_end: float, u0: float, u1: float, u2: float,
+                        u3: float, db: Database, consts: MotionConstants) -> BodyStep:
+    """A splice into planar ``new_state``: the search tree's child (PF -> PF the mirrored glide,
+    PT -> PT the same half-turn), its tilt base continuing the old segment's end tilt
+    ``theta_end``; from an Eq. 7 motion the plane is along the steady heading (FLAG_SLERP)."""
+    heading_prev = s.angle[0]  # Eq. 7 motions keep their steady heading here
+    child = search_tree_child(db, consts, new_state, side, u0, u1, u2, u3)
+    new_seg = int(child[0])
+    if new_state == s.state and s.state == 4:
+        new_seg = db.segment_mirror[s.seg]  # periodic fluttering: the same glide, mirrored
+    elif new_state == s.state and s.state == 2:
+        new_seg = s.seg  # periodic tumbling: the same half-turn again
+    th0 = db.samples[new_seg * db.samples_per_segment][4]
+    angle = wp.vec2(0.0, 0.0)
+    if db.segment_kind[new_seg] == KIND_TUMBLE:
+        angle = wp.vec2(theta_end - th0, 0.0)
+    else:
+        base = PI * wp.round((theta_end - th0) / PI)
+        angle = wp.vec2(base, theta_end - th0 - base)
+    # the tilt base wrapped to [-2 pi, 2 pi) (the same quaternion: its half angle moves by whole
+    # turns), so that tumbling does not grow it without bound
+    angle = wp.vec2(angle[0] - 4.0 * PI * wp.floor((angle[0] + 2.0 * PI) / (4.0 * PI)), angle[1])
+    if not is_planar(s.state):
+        # Eq. 7 (steady descent) -> planar: the plane is along the steady heading
+        s.flags = s.flags | FLAG_SLERP
+        s.phi = heading_prev
+        angle = wp.vec2(0.0, 0.0)
+    s.angle = angle
+    s.seg = new_seg
+    s.amp = s.ell * child[1]
+    return s
+
+
+@wp.func
+def next_eq7_segment(s: BodyStep, new_state: int, side: int, v_actual: wp.vec3, consts: MotionConstants) -> BodyStep:
+    """A splice into Eq. 7 motion ``new_state`` (SD, TH, PS): its phase, amplitude A_e and, for
+    a change of motion, FLAG_SLERP (the orientation turns out from an offset)."""
+    if is_planar(s.state):
+        s.flags = s.flags | FLAG_SLERP
+        heading = s.phi
+        # enter the circle moving the way the body moves: the tangent spin (-sin psi0, cos psi0)
+        # along the horizontal velocity (or along the old plane from rest)
+        vh = wp.vec2(v_actual[0], v_actual[1])
+        if wp.length(vh) > 1.0e-6 * s.speed:
+            s.phi = wp.atan2(-float(side) * vh[0], float(side) * vh[1])
+        else:
+            s.phi = s.phi + 0.5 * PI * float(side)
+        s.angle = wp.vec2(heading, 0.0)
+    elif s.state == 1 and new_state != 1:
+        # steady descent -> TH / PS: the path starts with its tangent along the chord that
+        # steady descent kept level (heading + pi), so that the blend only banks the body (from
+        # the phase going on, half of them turned half a turn about a tilted axis)
+        phi = s.angle[0] + PI - s.spin * 0.5 * PI
+        s.phi = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
+        s.flags = s.flags | FLAG_SLERP
+    else:
+        # the phase goes on; wrapped to [-pi, pi) (Eq. 7's rose repeats every turn for a whole
+        # k) so that float32 keeps it exact
+        phi = s.phi + s.spin * s.dur
+        if consts.helical_k == wp.floor(consts.helical_k):
+            phi = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
+        s.phi = phi
+        if new_state != s.state:
+            s.flags = s.flags | FLAG_SLERP
+    s.amp = consts.deviation[new_state] * s.ell
+    s.seg = -1
+    return s
+
+
+@wp.func
+def store_splices(s: BodyStep, i: int, bodies: Bodies):
+    """The segment the step's splices left body ``i`` in."""
+    bodies.segment_index[i] = s.seg
+    bodies.plane_azimuth[i] = s.phi
+    bodies.segment_angle[i] = s.angle
+    bodies.amplitude[i] = s.amp
+    bodies.blend_velocity[i] = s.dv
+    bodies.rng[i] = s.rng
+    bodies.segment_count[i] = bodies.segment_count[i] + s.spliced
+    if s.new_splice_q != 0:
+        bodies.splice_orientation[i] = s.q_splice
+
+
+@wp.func
+def splice_orientation_blend(s: BodyStep, i: int, bodies: Bodies, consts: MotionConstants,
+                             launch: Launch) -> BodyStep:
+    """Planar <-> Eq. 7: the segment's own orientation times the splice offset, its angle
+    shrinking as 1 - smoothstep over the blend window (a fixed axis: continuous however fast
+    the segment's own orientation turns); FLAG_SLERP cleared once the window is over."""
+    if (s.flags & FLAG_SLERP) == 0:
+        return s
+    b_tau = consts.blend_fraction * PI
+    x = s.tau / (3.0 * b_tau)
+    if x >= 1.0:
+        s.flags = s.flags - (s.flags & FLAG_SLERP)
+        return s
+    q_splice = s.q_splice
+    if s.new_splice_q == 0:
+        q_splice = bodies.splice_orientation[i]
+    rv = rotation_vector(q_splice)
+    w = smoothstep(x)
+    q_seg = s.q
+    s.q = q_seg * rotation_quat(rv * (1.0 - w))
+    if launch.write_output != 0:
+        # its angular velocity: the segment's own, plus the offset's turn about its axis
+        s.w_still = s.w_still - wp.quat_rotate(q_seg, rv) * (6.0 * x * (1.0 - x) * s.omega / (3.0 * b_tau))
+    return s
+
+
+@wp.struct
+class WindSample:
+    """The wind body ``i`` meets in its step (Sect. 6.2), sampled at the step's start p0."""
+
+    u: wp.vec3  # m/s: the wind the body follows (the target, or the lag's state)
+    u_grid: wp.vec3  # m/s: the grids' field at the reference height, blended in time
+    u_target: wp.vec3  # m/s: u_grid at the body's height (Eq. 18)
+    height_scale: float  # Eq. 18's factor at p0
+    height: float  # m: p0's height
+    grid_now: wp.vec3  # m/s: the field of the frame's start grid (with the slopes: for the tilt's rate)
+    grid_next: wp.vec3  # m/s: the same of the frame's end grid
+    slopes: wp.mat33  # (., du/dx, du/dy) of the field blended in time, 1/s (for the tilt's rate)
+
+
+@wp.func
+def wind_sample(i: int, step: float, bodies: Bodies, wind: WindInput, launch: Launch) -> WindSample:
+    """The wind at body ``i``'s step start, linear in time between the frame's two grids (a
+    streamed linear B-spline through the per-frame control fields: the wind a body feels is
+    continuous, so its path is C1), scaled to its height (Eq. 18), followed with the optional
+    response lag (its state stored); with the slopes when the tilt's rate is output."""
+    out = WindSample()
+    p0 = bodies.position[i]  # where the step starts
+    cell = wind_cell(wind.grid_now, wind.origin, wind.cell_size, p0)  # both grids' shape
+    w_next = float(launch.substep) / float(launch.substeps)
+    tilt_rate = wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0 and launch.write_output != 0
+    out.grid_now = wp.vec3(0.0)
+    out.grid_next = wp.vec3(0.0)
+    out.slopes = wp.mat33(0.0)
+    if tilt_rate:
+        s_now = wind_bilinear_slopes(wind.grid_now, cell, wind.cell_size)
+        s_next = wind_bilinear_slopes(wind.grid, cell, wind.cell_size)
+        out.grid_now = wp.vec3(s_now[0, 0], s_now[1, 0], s_now[2, 0])
+        out.grid_next = wp.vec3(s_next[0, 0], s_next[1, 0], s_next[2, 0])
+        out.slopes = s_now * (1.0 - w_next) + s_next * w_next
+    else:
+        out.grid_now = wind_bilinear(wind.grid_now, cell)
+        if w_next > 0.0:
+            out.grid_next = wind_bilinear(wind.grid, cell)
+    out.u_grid = out.grid_now
+    if w_next > 0.0:
+        out.u_grid = out.grid_now * (1.0 - w_next) + out.grid_next * w_next
+    out.height = p0[2]
+    out.height_scale = height_scale(p0[2], wind.reference_height, wind.z0)
+    out.u_target = out.u_grid * out.height_scale
+    out.u = out.u_target
+    if wind.response_time > 0.0:
+        a = 1.0 - wp.exp(-step / wind.response_time)
+        out.u = bodies.wind_velocity[i] + (out.u - bodies.wind_velocity[i]) * a
+        bodies.wind_velocity[i] = out.u
+    return out
+
+
+@wp.func
+def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> BodyStep:
+    """Eq. 19: the orientation turned by theta = W N(t), N = |u| / |U| (the grid's field over its
+    mean: the height factor of Eq. 18 cancels), at most 1 so that W is the largest angle, about
+    the horizontal axis normal to the wind; on a frame's last substep the angular velocity of
+    q_noise * q_still: the still-air rate turned with the tilt, plus the tilt's own."""
+    u = ws.u
+    horiz = wp.vec3(u[0], u[1], 0.0)
+    hl = wp.length(horiz)
+    if hl <= 1.0e-9:
+        return s
+    ug = wp.length(ws.u_grid)
+    theta = wind.noise_amplitude * wp.min(ug / wind.mean_speed, 1.0)
+    h_dir = horiz / hl
+    axis = wp.vec3(-h_dir[1], h_dir[0], 0.0)  # z x h_dir
+    q_noise = wp.quat_from_axis_angle(axis, theta)
+    s.q = q_noise * s.q
+    if launch.write_output == 0:
+        return s
+    # the rates of the angle and the axis along the body's path: the grids' blend in time and
+    # the bilinear field's slopes along the body's velocity, its height through Eq. 18, the lag
+    v_body = s.v_still + s.dv * s.e1 + u
+    ug_rate = (ws.grid_next - ws.grid_now) / (launch.dt * float(launch.substeps)) + ws.slopes * wp.vec3(
+        0.0, v_body[0], v_body[1])
+    u_rate = wp.vec3(0.0)
+    if wind.response_time > 0.0:
+        u_rate = (ws.u_target - u) / wind.response_time  # the lag's ODE
+    else:
+        u_rate = ug_rate * ws.height_scale + ws.u_grid * (
+            height_scale_slope(ws.height, wind.reference_height, wind.z0) * v_body[2])
+    theta_rate = float(0.0)
+    if ug < wind.mean_speed and ug > 0.0:
+        theta_rate = wind.noise_amplitude * wp.dot(ws.u_grid, ug_rate) / (ug * wind.mean_speed)
+    h_rate = wp.vec3(u_rate[0], u_rate[1], 0.0)
+    dir_rate = (h_rate - h_dir * wp.dot(h_dir, h_rate)) / hl
+    axis_rate = wp.vec3(-dir_rate[1], dir_rate[0], 0.0)
+    s.w_still = (axis * theta_rate + axis_rate * wp.sin(theta)
+                 + wp.cross(axis, axis_rate) * (1.0 - wp.cos(theta)) + wp.quat_rotate(q_noise, s.w_still))
+    return s
+
+
+@wp.func
+def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: MotionConstants, wind: WindInput,
+                launch: Launch):
+    """Land (flat on the ground, the heading kept) and write body ``i``'s step: on a frame's
+    last substep the instantaneous velocity and angular velocity at the frame time (never a
+    difference over the step, which would alias rotations beyond pi a step): still-air path,
+    splice blend and wind; a landed body is at rest."""
+    origin = bodies.segment_origin[i]
+    p1 = origin + s.rel
+    q = s.q
+    flags = s.flags
+    if p1[2] <= consts.ground_height:
+        p1 = wp.vec3(p1[0], p1[1], consts.ground_height)
+        span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+        q = yaw(wp.atan2(span[1], span[0]))
+        flags = flags | FLAG_LANDED
+    if launch.write_output != 0:
+        v_out = wp.vec3(0.0, 0.0, 0.0)
+        w_out = wp.vec3(0.0, 0.0, 0.0)
+        if (flags & FLAG_LANDED) == 0:
+            v_out = s.v_still + s.dv * s.e1 + s.u_wind
+            w_out = s.w_still
+        bodies.velocity[i] = v_out
+        bodies.angular_velocity[i] = w_out
+    bodies.position[i] = p1
+    if s.spliced != 0 or wind.enabled != 0:
+        bodies.segment_origin[i] = origin + s.shift
+    bodies.orientation[i] = q
+    bodies.segment_time[i] = s.tau
+    if flags != flags_in:
+        bodies.flags[i] = flags
+
+
+@wp.func
+def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
+    """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of the
+    frame ``launch.clock[0]`` (landed and not yet released bodies do not move)."""
+    flags_in = bodies.flags[i]
+    if (flags_in & FLAG_LANDED) != 0:
         if launch.write_output != 0:
-            # the instantaneous velocity and angular velocity at the frame time (never a
-            # difference over the step, which would alias rotations beyond pi a step): still-air
-            # path, splice blend and wind; a landed body is at rest
-            v_out = wp.vec3(0.0, 0.0, 0.0)
-            w_out = wp.vec3(0.0, 0.0, 0.0)
-            if (flags & FLAG_LANDED) == 0:
-                v_out = v_still + dv * e1 + u_wind
-                w_out = w_still
-            bodies.velocity[i] = v_out
-            bodies.angular_velocity[i] = w_out
-        bodies.position[i] = p1
-        if spliced != 0 or wind.enabled != 0:
-            bodies.segment_origin[i] = origin + shift
-        bodies.orientation[i] = q
-        bodies.segment_time[i] = tau_new
-        if flags != flags_in:
-            bodies.flags[i] = flags
-        return 0
-
-    return wp.func(advance_body, name="advance_body_defer" if defer else "advance_body_full")
-
-
-advance_body_full = _advance_body(False)
-advance_body_defer = _advance_body(True)
+            bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+            bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+        return
+    step = release_step(i, flags_in, bodies, launch)
+    if step < 0.0:
+        return
+    s = load_step(i, flags_in | FLAG_RELEASED, step, bodies, db)
+    s = segment_step(s, i, bodies, db, consts, launch)
+    if s.spliced != 0:
+        store_splices(s, i, bodies)
+    s = splice_orientation_blend(s, i, bodies, consts, launch)
+    if wind.enabled != 0:
+        ws = wind_sample(i, s.step, bodies, wind, launch)
+        # the wind's drift moves the path: its origin with it
+        s.rel = s.rel + ws.u * s.step
+        s.shift = s.shift + ws.u * s.step
+        s.u_wind = ws.u
+        if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
+            s = wind_tilt(s, ws, wind, launch)
+    finish_step(s, i, flags_in, bodies, consts, wind, launch)
 
 
-@wp.kernel(**ADVANCE_CUDA_OPTIONS)
-def advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
+def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
     """Advance every body by one step (``launch``), splices inline; velocities written on a
     frame's last substep."""
-    advance_body_full(wp.tid(), bodies, db, consts, wind, launch)
+    advance_body(wp.tid(), bodies, db, consts, wind, launch)
 
 
-@wp.kernel(**ADVANCE_CUDA_OPTIONS)
-def advance_common(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
-    """The step of every body whose segment goes on through this step; the others are queued
-    for :func:`advance_spliced`, so that the splice path runs in dense warps rather than in
-    nearly every warp for one body (16 % of bodies splice per step at 60 fps)."""
-    i = wp.tid()
-    if advance_body_defer(i, bodies, db, consts, wind, launch) != 0:
-        slot = wp.atomic_add(launch.splice_count, 0, 1)
-        launch.splice_queue[slot] = i
+@functools.cache
+def advance_kernel(fast_math: bool = True, max_registers: int = 0) -> wp.Kernel:
+    """The advance kernel (``advance_bodies``, launched over the bodies with inputs (Bodies,
+    Database, MotionConstants, WindInput, Launch)) built for these CUDA options, in a Warp
+    module of its own (fast math is a module option), once per pair:
 
+    - ``fast_math``: ``--use_fast_math`` on a GPU (hardware sin, cos, exp, log, approximate
+      division and square root, denormals flushed). Nearly every warp runs the splice path for
+      the one or few of its bodies that splice, and the precise functions' long code (sin and
+      cos with their large-argument reduction) would run in it. The hardware sin and cos are
+      good to about 1e-6 within +-100 pi and lose about |x| * 6e-8 beyond (Eq. 7's phase is
+      wrapped at splices when k is whole; else it grows by about pi a segment). The CPU backend
+      ignores it: CPU results are the same either way.
+    - ``max_registers``: CUDA ``__maxnreg__`` of the kernel, 0 for the compiler's own choice.
 
-@wp.kernel(**ADVANCE_CUDA_OPTIONS)
-def advance_spliced(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                    threads: int):
-    """The step of the bodies :func:`advance_common` queued, ``threads`` (this launch's size)
-    apart: the full step's arithmetic, so results do not depend on the split."""
-    j = wp.tid()
-    count = launch.splice_count[0]
-    while j < count:
-        advance_body_full(launch.splice_queue[j], bodies, db, consts, wind, launch)
-        j += threads
-
+    ``lightfall.types.LaunchOptions`` validates and documents them; benchmarks/kernel_build.py
+    shows what each pair compiles to."""
+    name = "advance_bodies" + ("" if fast_math else "_precise") + (f"_r{max_registers}" if max_registers else "")
+    caps = {"cuda_max_registers": int(max_registers)} if max_registers else {}
+    return wp.kernel(_advance_bodies, name=name, enable_backward=False, module="unique",
+                     module_options={"fast_math": bool(fast_math), "enable_backward": False}, **caps)
 
 @wp.kernel
 def tick(clock: wp.array(dtype=wp.int32)):

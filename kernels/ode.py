@@ -3,13 +3,13 @@
 Two models, both in float64 (the RK4 order test needs the round-off far below the truncation
 error). Host code (parameters, launching, analysis) is :mod:`lightfall.orientation`.
 
-**Eq. 4** of Xie & Miyata 2013 (the Tanabe-Kaneko form) in the nondimensional reading of SPEC
-section 4: mass, gravity and chord are 1, gravity ``-gravity`` is added to the vertical
+**Eq. 4** of Xie & Miyata 2013 (the Tanabe-Kaneko form) in the nondimensional reading of
+docs/design.md (Eq. 4 conventions): mass, gravity and chord are 1, gravity ``-gravity`` is added to the vertical
 acceleration, ``lift`` is K = pi rho_f L^2 / m and ``torque`` is K_theta (the paper's 3 pi rho_f).
 State ``(x, y, theta, u, v, omega)``: position (y up), tilt theta counter-clockwise from the +x
 axis, and their rates. alpha = arctan(u / v) (in (-pi/2, pi/2]), beta = alpha + theta, and
 Eq. 5's k = +1 when sign(v) sin(beta) >= 0, else -1. The printed lift term is multiplied by
-``lift_sign``: -1 is SPEC's correction (as printed, +1, the lift pushes the plate along its own
+``lift_sign``: -1 is the sign correction of docs/design.md (as printed, +1, the lift pushes the plate along its own
 normal velocity and every run decays to a steady glide). Note that k makes the right-hand side
 discontinuous (the lift jumps by 2 K V^2 cos(beta) where sin(beta) changes sign), so RK4 is
 fourth order only between such instants.
@@ -63,7 +63,7 @@ def eq4_rhs(
     lift_sign: wp.float64,
     gravity: wp.float64,
 ) -> vec6d:
-    """d/dt (x, y, theta, u, v, omega) of Eq. 4 with Eq. 5's k (nondimensional, SPEC section 4)."""
+    """d/dt (x, y, theta, u, v, omega) of Eq. 4 with Eq. 5's k (nondimensional; docs/design.md, Eq. 4 conventions)."""
     th = s[2]
     u = s[3]
     v = s[4]

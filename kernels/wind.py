@@ -1,4 +1,4 @@
-"""Warp kernels of the wind field (paper Sect. 6, SPEC section 7); host code is :mod:`lightfall.wind`.
+"""Warp kernels of the wind field (paper Sect. 6; docs/design.md, wind); host code is :mod:`lightfall.wind`.
 
 Device layout (all float32 unless said):
 

@@ -1,6 +1,7 @@
 """The simulator: per-body constants -> :class:`~lightfall.types.Model`, then ``step()`` per
-frame, each frame ``substeps`` launches of :func:`lightfall.kernels.motion.advance_bodies`
-(captured as one CUDA graph on a GPU). Host code here only allocates and launches.
+frame, each frame ``substeps`` launches of the advance kernel
+(:func:`lightfall.kernels.motion.advance_kernel`, splices inline; captured as one CUDA graph on
+a GPU). Host code here only allocates and launches.
 """
 
 from __future__ import annotations
@@ -14,10 +15,10 @@ import warp as wp
 
 from lightfall import markov
 from lightfall.errors import LightfallError
-from lightfall.kernels import compacted as kcompacted
 from lightfall.kernels import motion as kmotion
+from lightfall.kernels.flags import BodyFlags
 from lightfall.primitives import MotionParams
-from lightfall.types import Model, State
+from lightfall.types import LaunchOptions, Model, State
 
 REGIME_CODES = ("SD", "PT", "TC", "PF", "TH", "PS")
 
@@ -205,17 +206,6 @@ class FrameArrays:
     motion: np.ndarray  # (N,) int8, primitive motion 1..6
 
 
-#: The ways a step can take its splicing bodies (``Simulator(splices=...)``).
-SPLICES = ("inline", "deferred", "compacted")
-
-
-def _gpu_splices() -> str:
-    value = os.environ.get("LIGHTFALL_CUDA_SPLICES", "inline").strip() or "inline"
-    if value not in SPLICES:
-        raise LightfallError(f"LIGHTFALL_CUDA_SPLICES: {value!r} is not allowed; allowed: {', '.join(SPLICES)}")
-    return value
-
-
 class Simulator:
     """Advances every body of a :class:`Model`, one frame per :meth:`step`.
 
@@ -228,43 +218,25 @@ class Simulator:
     the cores this process may use) splits the bodies into that many contiguous ranges, each
     launched from its own thread (Warp's CPU launches run one thread each and release the GIL);
     every body is computed the same way whatever the split, so results are bit-identical.
-    ``splices`` says where the bodies whose segment ends in a step take the long splice path,
-    which in one plain launch runs in nearly every warp for the one or few bodies of it that
-    splice: ``"inline"`` (that one launch, :func:`lightfall.kernels.motion.advance_bodies`;
-    the CPU's choice), ``"deferred"`` (a second launch over a queue of them; on the CPU it
-    ignores ``cpu_threads``), ``"compacted"`` (one launch whose blocks list their splicing
-    bodies for their first threads, :mod:`lightfall.kernels.compacted`; GPU only, or the CPU
-    with ``wp.config.enable_cpu_blocks``, else inline). Measured on an H200 at 4e6 bodies
-    (benchmarks/results/h200-be3ce95.md): inline 1.06e10 body-steps/s, compacted 4.4e9 (its
-    registers leave one block a multiprocessor), hence the default. None (the default) is
-    :attr:`GPU_SPLICES` on a GPU and ``"inline"`` on the CPU. The same arithmetic: bit-identical
-    results on the CPU; on a GPU the kernels are compiled apart (other FMA contractions) and
-    agree within float32 rounding.
-    ``block_dim`` sets the GPU launches' threads per block (default :attr:`BLOCK_DIM`).
+    ``options`` (keyword only) how the GPU builds and launches the advance kernel
+    (:class:`~lightfall.types.LaunchOptions`: fast math, register cap, threads per block; the
+    CPU ignores them). Each step is one launch over all bodies, the splicing ones included.
     Frames come in the order the bodies were given to :func:`build_model`, which may store them
     grouped (``model.body_order``); :attr:`state` is in the model's slots, and
     :meth:`body_values` reads one of its fields in the given order."""
 
     #: Fewest bodies per CPU thread worth a thread of its own.
     MIN_BODIES_PER_THREAD = 32768
-    #: Most threads of the GPU's launch over the deferred (splicing) bodies: about what an
-    #: H100 keeps resident (132 multiprocessors x 2048).
-    SPLICE_THREADS = 1 << 18
-    #: The ways a step can take its splicing bodies (``splices``).
-    SPLICES = SPLICES
-    #: ``splices`` on a GPU by default; the environment's LIGHTFALL_CUDA_SPLICES overrides it at
-    #: import (as the kernels' LIGHTFALL_CUDA_* options).
-    GPU_SPLICES = _gpu_splices()
-    #: Threads per block of the GPU's advance launches.
-    BLOCK_DIM = 256
     #: Bodies per launch of the gather of a grouped model's frame into the given order.
     GATHER_CHUNK = 1 << 18
 
     def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
-                 response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None,
-                 splices: str | None = None, block_dim: int | None = None):
+                 response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None, *,
+                 options: LaunchOptions = LaunchOptions()):
         if not (fps > 0) or substeps < 1:
             raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
+        if not isinstance(options, LaunchOptions):
+            raise LightfallError(f"simulator: options {options!r} is not allowed; allowed: a LaunchOptions")
         self.model = model
         #: Slot of each body in the order given to build_model (N,) int64 (the inverse of
         #: ``model.body_order``), or None when the model keeps that order.
@@ -300,23 +272,9 @@ class Simulator:
         self._all_bodies = self._bodies(0, model.body_count)
         self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
-        if splices is None:
-            splices = self.GPU_SPLICES if self.device.is_cuda else "inline"
-        if splices not in self.SPLICES:
-            raise LightfallError(f"simulator: splices {splices!r} is not allowed; allowed: {', '.join(self.SPLICES)}")
-        if splices == "compacted" and not (self.device.is_cuda or wp.config.enable_cpu_blocks):
-            splices = "inline"  # Warp's CPU runs one thread a block: nothing to compact
-        #: Where the splicing bodies take the splice path (:attr:`SPLICES`; fixed at construction).
-        self.splices = splices
-        #: Threads per block of the advance launches on a GPU.
-        self.block_dim = self.BLOCK_DIM if block_dim is None else int(block_dim)
-        queue_length = model.body_count if self.splices == "deferred" else 1
-        #: Bodies deferred to advance_spliced in this step, (N,) int32 with splices "deferred" (a
-        #: 1-element placeholder without), and their count (1,).
-        self.splice_queue = wp.zeros(max(1, queue_length), dtype=wp.int32, device=self.device)
-        self.splice_count = wp.zeros(1, dtype=wp.int32, device=self.device)
-        #: Threads of the advance_spliced launch (each takes every threads-th queued body).
-        self.splice_threads = max(1, min(model.body_count, self.SPLICE_THREADS))
+        #: How the GPU builds and launches the advance kernel (fixed at construction).
+        self.options = options
+        self._advance = kmotion.advance_kernel(options.fast_math, options.max_registers)
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order
@@ -339,7 +297,6 @@ class Simulator:
         return self.frame / self.fps
 
     def _launch_frame(self) -> None:
-        m, s = self.model, self.state
         for k in range(self.substeps):
             self._launch_substep(k)
         wp.launch(kmotion.tick, dim=1, device=self.device, inputs=[self.clock])
@@ -364,30 +321,14 @@ class Simulator:
         launch = kmotion.Launch()
         launch.clock, launch.substep, launch.substeps, launch.dt = self.clock, int(substep), self.substeps, float(self.dt)
         launch.write_output = int(substep == self.substeps - 1)
-        launch.splice_queue, launch.splice_count = self.splice_queue, self.splice_count
         return [bodies, m.database, m.constants, self.wind_input, launch]
 
     def _launch_substep(self, substep: int) -> None:
-        if self.splices == "deferred":
-            inputs = self._advance_inputs(substep, self._all_bodies)
-            self.splice_count.zero_()
-            wp.launch(kmotion.advance_common, dim=self.model.body_count, device=self.device, inputs=inputs,
-                      block_dim=self.block_dim)
-            wp.launch(kmotion.advance_spliced, dim=self.splice_threads, device=self.device,
-                      inputs=inputs + [self.splice_threads], block_dim=self.block_dim)
-            return
-        if self.splices == "compacted":
-            n = self.model.body_count
-            blocks = (n + kcompacted.COMPACT_BLOCK - 1) // kcompacted.COMPACT_BLOCK
-            wp.launch_tiled(kcompacted.advance_compacted, dim=blocks, device=self.device,
-                            inputs=self._advance_inputs(substep, self._all_bodies) + [n],
-                            block_dim=kcompacted.COMPACT_BLOCK)
-            return
         if self._pool is None:
-            wp.launch(kmotion.advance_bodies, dim=self.model.body_count, device=self.device,
-                      inputs=self._advance_inputs(substep, self._all_bodies), block_dim=self.block_dim)
+            wp.launch(self._advance, dim=self.model.body_count, device=self.device,
+                      inputs=self._advance_inputs(substep, self._all_bodies), block_dim=self.options.block_dim)
             return
-        futures = [self._pool.submit(wp.launch, kmotion.advance_bodies, dim=b - a, device=self.device,
+        futures = [self._pool.submit(wp.launch, self._advance, dim=b - a, device=self.device,
                                      inputs=self._advance_inputs(substep, bodies))
                    for (a, b), bodies in zip(self._ranges, self._range_bodies)]
         for f in futures:
@@ -472,5 +413,5 @@ class Simulator:
         flags = host["flags"]
         return FrameArrays(time=self.time, position=host["position"], orientation=host["orientation"],
                            velocity=host["velocity"], angular_velocity=host["angular_velocity"],
-                           released=(flags & kmotion.FLAG_RELEASED) != 0, landed=(flags & kmotion.FLAG_LANDED) != 0,
-                           motion=(flags & kmotion.FLAG_STATE_MASK).astype(np.int8))
+                           released=(flags & BodyFlags.RELEASED) != 0, landed=(flags & BodyFlags.LANDED) != 0,
+                           motion=(flags & BodyFlags.STATE_MASK).astype(np.int8))

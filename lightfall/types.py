@@ -1,5 +1,7 @@
 """The simulator's data: a static :class:`Model` and a changing :class:`State`, structures of
-Warp arrays (shapes with N = body_count). The shared wind grid is :class:`lightfall.wind.Wind`.
+Warp arrays (shapes with N = body_count), and the GPU launch's :class:`LaunchOptions`. The
+shared wind grid is :class:`lightfall.wind.Wind`; the bits of ``State.flags`` are
+:class:`lightfall.kernels.flags.BodyFlags`.
 """
 
 from __future__ import annotations
@@ -9,7 +11,9 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from lightfall.kernels.motion import FLAG_LANDED, FLAG_RELEASED, FLAG_SIDE, FLAG_STATE_MASK, Database, MotionConstants
+from lightfall.errors import LightfallError
+from lightfall.kernels.flags import BodyFlags
+from lightfall.kernels.motion import Database, MotionConstants
 
 
 #: dtypes of the Model's per-body arrays (for memory estimates).
@@ -87,7 +91,7 @@ class State:
     #: Wind velocity the body follows (N,) vec3, m/s (used with a response time > 0).
     wind_velocity: wp.array
     #: Bit field (N,) int32: Markov state (bits 0-2), glide side (3), landed (4), released (5),
-    #: orientation slerp (6), main regime (8-10); see lightfall.kernels.motion.
+    #: orientation slerp (6), main regime (8-10); see lightfall.kernels.flags.
     flags: wp.array
     #: PCG random state (N,) uint32, seeded by (scene seed, body id).
     rng: wp.array
@@ -112,13 +116,46 @@ class State:
 
     def markov_state(self) -> np.ndarray:
         """Current primitive motion per body (N,) int, 1..6."""
-        return self.flags.numpy() & FLAG_STATE_MASK
+        return self.flags.numpy() & BodyFlags.STATE_MASK
 
     def landed(self) -> np.ndarray:
-        return (self.flags.numpy() & FLAG_LANDED) != 0
+        return (self.flags.numpy() & BodyFlags.LANDED) != 0
 
     def released(self) -> np.ndarray:
-        return (self.flags.numpy() & FLAG_RELEASED) != 0
+        return (self.flags.numpy() & BodyFlags.RELEASED) != 0
 
     def side(self) -> np.ndarray:
-        return np.where((self.flags.numpy() & FLAG_SIDE) != 0, 1, -1)
+        return np.where((self.flags.numpy() & BodyFlags.SIDE) != 0, 1, -1)
+
+
+#: Threads per block a GPU launch may have (a power of two up to CUDA's limit).
+BLOCK_DIMS = tuple(1 << b for b in range(5, 11))
+
+
+@dataclass(frozen=True)
+class LaunchOptions:
+    """How the GPU builds and launches the advance kernel
+    (:func:`lightfall.kernels.motion.advance_kernel`); the defaults are the fastest measured
+    (benchmarks/advance_tuning.py, docs/performance.md). Each (fast math, register cap) pair is
+    a kernel module of its own, built on first use. The CPU backend ignores all three: its
+    results do not depend on them."""
+
+    #: CUDA fast math (hardware sin, cos, exp, log, approximate division and square root,
+    #: denormals flushed); False for IEEE float32 arithmetic (slower: longer code).
+    fast_math: bool = True
+    #: Register cap per thread (CUDA ``__maxnreg__``), 0 for none (the compiler's choice); a cap
+    #: below what the step needs spills to local memory.
+    max_registers: int = 0
+    #: Threads per block of the advance launch: 32, 64, 128, 256, 512 or 1024.
+    block_dim: int = 256
+
+    def __post_init__(self):
+        if not isinstance(self.fast_math, bool):
+            raise LightfallError(f"options.fast_math: {self.fast_math!r} is not allowed; allowed: True or False")
+        if isinstance(self.max_registers, bool) or not isinstance(self.max_registers, int) or not (
+                0 <= self.max_registers <= 255):
+            raise LightfallError(f"options.max_registers: {self.max_registers!r} is not allowed; "
+                                 "allowed: a whole number 0..255 (0: no cap)")
+        if isinstance(self.block_dim, bool) or self.block_dim not in BLOCK_DIMS:
+            raise LightfallError(f"options.block_dim: {self.block_dim!r} is not allowed; "
+                                 f"allowed: {', '.join(map(str, BLOCK_DIMS))}")

@@ -25,7 +25,7 @@ def rate_against_orientation(sim, fps: float, seconds: float):
     the mask of the frames whose neighbours lie in one segment and on one side of a blend
     window's end (the rate is continuous only there, and a difference across it first order),
     and the mask of the frames inside a blend window."""
-    from lightfall.kernels.motion import FLAG_SLERP
+    from lightfall.kernels.flags import BodyFlags
 
     q, w, count, blend = [], [], [], []
     for _ in range(int(seconds * fps)):
@@ -34,7 +34,7 @@ def rate_against_orientation(sim, fps: float, seconds: float):
         q.append(f.orientation.astype(np.float64))
         w.append(f.angular_velocity.astype(np.float64))
         count.append(sim.body_values("segment_count"))
-        blend.append((sim.body_values("flags") & FLAG_SLERP) != 0)
+        blend.append((sim.body_values("flags") & BodyFlags.SLERP) != 0)
     q, w, count, blend = map(np.array, (q, w, count, blend))
     central = rotation_between(q[:-2], q[2:]) * fps / 2
     smooth = (count[2:] == count[:-2]) & (blend[2:] == blend[:-2])

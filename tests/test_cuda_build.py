@@ -7,6 +7,8 @@ import importlib
 import pytest
 import warp as wp
 
+from lightfall.types import LaunchOptions
+
 
 @pytest.mark.parametrize("name", ["motion", "wind", "ode"])
 def test_kernels_compile_for_sm90(name, tmp_path):
@@ -14,3 +16,20 @@ def test_kernels_compile_for_sm90(name, tmp_path):
     module = importlib.import_module(f"lightfall.kernels.{name}")
     wp.compile_aot_module(module, arch=90, module_dir=str(tmp_path))
     assert any(p.suffix == ".cubin" for p in tmp_path.iterdir())
+
+
+def test_advance_kernel_variants_compile_for_sm90(tmp_path):
+    """The advance kernel of the default launch options and of a precise, register-capped one:
+    each a module of its own (built once per pair), each compiling to its own cubin."""
+    from lightfall.kernels.motion import advance_kernel
+
+    wp.init()
+    kernels = [advance_kernel(o.fast_math, o.max_registers)
+               for o in (LaunchOptions(), LaunchOptions(fast_math=False, max_registers=64))]
+    assert kernels[0] is advance_kernel(True, 0)
+    assert kernels[0].module is not kernels[1].module
+    assert kernels[0].module.options["fast_math"] and not kernels[1].module.options["fast_math"]
+    for i, kernel in enumerate(kernels):
+        out = tmp_path / str(i)
+        wp.compile_aot_module(kernel.module, arch=90, module_dir=str(out))
+        assert any(p.suffix == ".cubin" for p in out.iterdir())

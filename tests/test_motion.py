@@ -1,4 +1,4 @@
-"""Motion synthesis (paper Sects. 4.3, 5; SPEC sections 5, 6, 8) on the Warp device of --device."""
+"""Motion synthesis (paper Sects. 4.3, 5, 6.2) on the Warp device of --device."""
 
 import numpy as np
 import pytest
@@ -7,12 +7,12 @@ from scipy import stats
 
 from lightfall import markov
 from lightfall.errors import LightfallError
-from lightfall.kernels.motion import FLAG_SIDE
+from lightfall.kernels.flags import BodyFlags
 from lightfall.simulator import Simulator, build_model
 
 from rotations import rate_against_orientation, rotation_between
 
-U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (SPEC section 2)
+U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (docs/design.md, example bodies)
 NAMES = {1: "SD", 2: "PT", 3: "TC", 4: "PF", 5: "TH", 6: "PS"}
 
 
@@ -39,7 +39,7 @@ def simulate(database, device, n, frames, fps=120, regime=4, matrix=None, initia
             out["velocity"].append(f.velocity)
             out["motion"].append(f.motion)
             out["landed"].append(f.landed)
-            out["side"].append(np.where((sim.body_values("flags") & FLAG_SIDE) != 0, 1, -1))
+            out["side"].append(np.where((sim.body_values("flags") & BodyFlags.SIDE) != 0, 1, -1))
             out["count"].append(sim.body_values("segment_count"))
     return sim, {k: np.array(v) for k, v in out.items()}
 

@@ -1,4 +1,4 @@
-"""RK4 of Eq. 4 and of the Andersen-Pesavento-Wang model in a Warp kernel (issue 3, SPEC section 4)."""
+"""RK4 of Eq. 4 and of the Andersen-Pesavento-Wang model in a Warp kernel (paper Eq. 4; docs/design.md, Eq. 4 conventions)."""
 
 from __future__ import annotations
 
@@ -95,7 +95,7 @@ def test_rk4_agrees_with_solve_ivp_on_a_flutter(device):
 
 
 def test_eq4_as_printed_glides_and_corrected_flutters_and_tumbles(device):
-    """SPEC section 4: the printed lift sign decays to a steady glide; flipped, K = 7, K_theta = 21
+    """Eq. 4 (docs/design.md, Eq. 4 conventions): the printed lift sign decays to a steady glide; flipped, K = 7, K_theta = 21
     flutters (period 9.124, descent 0.193, |theta| <= 21.7 deg) and K = 10, K_theta = 630 tumbles
     (1.223 per turn, descent 0.329, 55 deg below the horizontal)."""
     ps = [Eq4Params(lift_sign=+1.0), Eq4Params(), Eq4Params(lift=10.0, torque=630.0)]
@@ -123,7 +123,7 @@ def test_eq4_as_printed_glides_and_corrected_flutters_and_tumbles(device):
 
 
 def test_apw_flutters_and_tumbles(device):
-    """SPEC section 4: APW I* = 0.5 flutters (period 6.377, |theta| <= 42.3 deg, lateral +-1.12);
+    """Andersen, Pesavento and Wang (JFM 541, 2005): APW I* = 0.5 flutters (period 6.377, |theta| <= 42.3 deg, lateral +-1.12);
     I* = 1.35 tumbles cleanly (half-turn ~7.30, descent ~0.408, drift ~0.825)."""
     ps = [APWParams(i_star=0.5), APWParams(i_star=1.35)]
     r = integrate(ps, 300.0, 0.005, record_from=200.0, device=device)

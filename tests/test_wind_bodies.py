@@ -8,6 +8,7 @@ import warp as wp
 
 from lightfall.errors import LightfallError
 from lightfall.simulator import Simulator, build_model
+from lightfall.types import LaunchOptions
 from lightfall.wind import Wind, WindSettings, height_scale
 
 U_BODY, L_BODY = 1.2, 0.04  # a leaf-like body in air
@@ -121,42 +122,6 @@ def test_cpu_thread_split_is_bit_identical(database, monkeypatch):
                 assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
-@pytest.mark.parametrize("mode", ["deferred", "compacted"])
-def test_splices_apart_match_one_launch(database, device, mode, monkeypatch):
-    """Taking the splicing bodies of each step apart gives the same motion as one launch doing
-    all, in turbulent wind with substeps and every regime: deferred to a second launch over a
-    queue (``Simulator(splices="deferred")``; and the queue did take bodies), or compacted
-    within each block of one launch (``splices="compacted"``; on the CPU with Warp's
-    ``enable_cpu_blocks``, which runs the block's 256 threads as a GPU would). On the CPU the
-    state is the same bit for bit (one compiler context). On a GPU each kernel is compiled on
-    its own (the deferred common step without the splice code), so the compiler may contract
-    other products into FMAs: the same primitive motions, and poses equal within float32 rounding accumulated over 120 steps
-    (1e-4 m of a 4 m fall, 1e-4 of a unit quaternion)."""
-    runs = []
-    for apart in (False, True):
-        if apart and mode == "compacted" and wp.get_device(device).is_cpu:
-            monkeypatch.setattr(wp.config, "enable_cpu_blocks", True)
-        wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=32, seed=4), device)
-        model = build_model(speed=np.linspace(0.3, 1.5, 300), chord=np.full(300, L_BODY), regime=np.arange(300) % 6 + 1,
-                            release_position=np.tile([0.0, 0.0, 4.0], (300, 1)), database=database, seed=9, device=device)
-        sim = Simulator(model, fps=24, substeps=2, wind=wind, noise_amplitude=0.3,
-                        splices=mode if apart else "inline")
-        assert sim.splices == (mode if apart else "inline")
-        runs.append(trajectory(sim, 60))
-        if apart and mode == "deferred":
-            assert sim.splice_count.numpy()[0] > 0  # the last step queued splicing bodies
-    exact = wp.get_device(device).is_cpu
-    tolerance = {"position": 1e-4, "orientation": 1e-4, "velocity": 1e-3, "angular_velocity": 1e-2}  # m, 1, m/s, rad/s
-    for a, b in zip(*runs):
-        for name in ("motion", "landed"):
-            assert np.array_equal(getattr(a, name), getattr(b, name)), name
-        for name, atol in tolerance.items():
-            if exact:
-                assert np.array_equal(getattr(a, name), getattr(b, name)), name
-            else:
-                np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
-
-
 def test_grouped_bodies_match_model_order(database, device):
     """Grouping the bodies by main regime and release time (the GPU's default) changes only
     where a body is stored: frames (fresh and reused buffers) and State fields read through
@@ -229,9 +194,46 @@ def test_angular_velocity_includes_the_wind_tilt_rate(database, device):
     assert np.percentile(coarse, 99) > 2.5 * np.percentile(fine, 99)  # first order would give 2x
 
 
-def test_unknown_splices_are_refused(database, device):
-    """A ``splices`` the simulator does not know is refused with the value and what is allowed."""
-    model = build_model(speed=np.full(4, 0.5), chord=np.full(4, L_BODY), regime=4,
-                        release_position=np.tile([0.0, 0.0, 4.0], (4, 1)), database=database, device=device)
-    with pytest.raises(LightfallError, match=r"splices 'fast' is not allowed; allowed: inline, deferred, compacted"):
-        Simulator(model, splices="fast")
+@pytest.mark.parametrize("field, value, allowed", [
+    ("fast_math", 1, "allowed: True or False"),
+    ("max_registers", -1, r"allowed: a whole number 0\.\.255 \(0: no cap\)"),
+    ("max_registers", 300, r"allowed: a whole number 0\.\.255"),
+    ("block_dim", 100, "allowed: 32, 64, 128, 256, 512, 1024"),
+])
+def test_bad_launch_options_are_refused(field, value, allowed):
+    """A launch option out of range is refused with one line naming the field, the value and
+    what is allowed."""
+    with pytest.raises(LightfallError, match=rf"^options\.{field}: {value!r} is not allowed; {allowed}"):
+        LaunchOptions(**{field: value})
+
+
+def test_launch_options_do_not_change_cpu_results(database, device):
+    """The Simulator takes its launch options keyword-only; every (fast math, register cap)
+    pair is a kernel module of its own. The CPU backend ignores them: the same motion bit for
+    bit. On a GPU the variants are compiled apart (other FMA contractions, fast or IEEE
+    transcendentals): the same primitive motions, poses within float32 rounding accumulated
+    over 120 steps and fast math's approximate sin and cos (1e-4 m of a 4 m fall, 1e-4 of a
+    unit quaternion)."""
+    runs = []
+    for options in (LaunchOptions(), LaunchOptions(fast_math=False, max_registers=128, block_dim=64)):
+        wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=32, seed=4), device)
+        model = build_model(speed=np.linspace(0.3, 1.5, 300), chord=np.full(300, L_BODY), regime=np.arange(300) % 6 + 1,
+                            release_position=np.tile([0.0, 0.0, 4.0], (300, 1)), database=database, seed=9, device=device)
+        sim = Simulator(model, fps=24, substeps=2, wind=wind, noise_amplitude=0.3, options=options)
+        assert sim.options == options
+        runs.append(trajectory(sim, 60))
+    exact = wp.get_device(device).is_cpu
+    tolerance = {"position": 1e-4, "orientation": 1e-4, "velocity": 1e-3, "angular_velocity": 1e-2}  # m, 1, m/s, rad/s
+    for a, b in zip(*runs):
+        for name in ("motion", "landed"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
+        for name, atol in tolerance.items():
+            if exact:
+                assert np.array_equal(getattr(a, name), getattr(b, name)), name
+            else:
+                np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
+    model = build_model(speed=np.full(4, 0.5), chord=np.full(4, L_BODY), regime=4, database=database, device=device)
+    with pytest.raises(TypeError):
+        Simulator(model, 24.0, 1, None, 0.0, 0.0, None, None, LaunchOptions())  # keyword only
+    with pytest.raises(LightfallError, match=r"^simulator: options 'fast' is not allowed; allowed: a LaunchOptions$"):
+        Simulator(model, options="fast")
