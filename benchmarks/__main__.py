@@ -42,9 +42,9 @@ def versions() -> dict:
 
     out = {"python": platform.python_version(), "warp": warp.config.version, "numpy": numpy.__version__}
     try:
-        from pxr import Usd
+        from lightfall.usd import usd_version
 
-        out["usd"] = ".".join(map(str, Usd.GetVersion()))
+        out["usd"] = usd_version()
     except ImportError:
         pass
     return out

@@ -8,7 +8,7 @@ The pipeline, one module each:
 - :mod:`lightfall.wind`      fBm spectral wind field on a shared 2D grid (Sect. 6)
 - :mod:`lightfall.simulator` Model / State / step: every body advanced in parallel (Sects. 4.3, 5)
 - :mod:`lightfall.scene`     scene files (TOML) -> emitters and bodies
-- :mod:`lightfall.usd_writer` streamed UsdGeom.PointInstancer output
+- :mod:`lightfall.usd`       streamed UsdGeom.PointInstancer output
 
 Warp kernels live in :mod:`lightfall.kernels` (the ``kernels/`` folder of the source tree).
 """

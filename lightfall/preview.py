@@ -65,57 +65,13 @@ def scene_paths(scene, bodies: int = 48, device="cpu", frames: int | None = None
 def usd_paths(path: str | Path, bodies: int = 48) -> Paths:
     """Read a sample of instances' positions and orientations back from a lightfall USD file."""
     try:
-        from pxr import Usd, UsdGeom
+        from lightfall.usd.read import read_instances
     except ImportError:
         raise LightfallError("preview: reading USD needs usd-core; install lightfall[usd]") from None
 
-    try:
-        stage = Usd.Stage.Open(str(path))
-    except Exception as e:  # pxr raises Tf errors for unreadable files
-        detail = " ".join(str(e).split())[:200] or type(e).__name__
-        raise LightfallError(f"preview: {str(path)!r} could not be opened as USD ({detail})") from None
-    if stage is None:
-        raise LightfallError(f"preview: {str(path)!r} is not a USD file lightfall can open")
-    up = UsdGeom.GetStageUpAxis(stage)
-    mpu = UsdGeom.GetStageMetersPerUnit(stage)
-    instancers = [UsdGeom.PointInstancer(p) for p in stage.Traverse() if p.IsA(UsdGeom.PointInstancer)]
-    if not instancers:
-        raise LightfallError(f"preview: {str(path)!r} has no PointInstancer")
-    t0, t1 = stage.GetStartTimeCode(), stage.GetEndTimeCode()
-    codes = np.arange(t0, t1 + 0.5)
-    per = max(1, bodies // len(instancers))
-    P, Q, V, S = [], [], [], []
-    for inst in instancers:
-        ids = np.asarray(inst.GetIdsAttr().Get(codes[0]))
-        pick = np.unique(np.linspace(0, len(ids) - 1, min(per, len(ids))).round().astype(int))
-        scales = np.asarray(inst.GetScalesAttr().Get(codes[0]))[pick]
-        S.append(scales[:, :2] * mpu)
-        p_e, q_e, v_e = [], [], []
-        for t in codes:
-            p = np.asarray(inst.GetPositionsAttr().Get(t))[pick] * mpu
-            q = np.asarray(inst.GetPrim().GetAttribute("orientationsf").Get(t), dtype=np.float64)[pick]  # xyzw
-            hidden = set(np.asarray(inst.GetInvisibleIdsAttr().Get(t) or []).tolist())
-            v_e.append(np.array([ids[i] not in hidden for i in pick]))
-            if up == UsdGeom.Tokens.y:  # back to z up: (x, y, z)_Y -> (x, -z, y)_Z
-                p = np.column_stack([p[:, 0], -p[:, 2], p[:, 1]])
-                c = np.array([np.sin(np.pi / 4), 0.0, 0.0, np.cos(np.pi / 4)])  # +90 deg about x
-                q = _quat_mul(np.broadcast_to(c, q.shape), q)
-            p_e.append(p)
-            q_e.append(q)
-        P.append(np.array(p_e))
-        Q.append(np.array(q_e))
-        V.append(np.array(v_e))
-    fps = stage.GetFramesPerSecond() or 24.0
-    pos = np.concatenate(P, axis=1)
-    return Paths((codes - codes[0]) / fps, pos, np.concatenate(Q, axis=1), np.zeros(pos.shape[:2], dtype=int),
-                 np.concatenate(V, axis=1), np.concatenate(S), f"{Path(path).name}: {pos.shape[1]} instances")
-
-
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    ax, ay, az, aw = np.moveaxis(a, -1, 0)
-    bx, by, bz, bw = np.moveaxis(b, -1, 0)
-    return np.stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                     aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz], axis=-1)
+    s = read_instances(path, bodies)
+    return Paths(s.times, s.position, s.orientation, np.zeros(s.position.shape[:2], dtype=int), s.visible, s.size,
+                 f"{Path(path).name}: {s.position.shape[1]} instances")
 
 
 def draw(paths: Paths, output: str | Path, snapshots: int = 4) -> Path:

@@ -3,7 +3,7 @@
 :func:`scene_bodies` turns a scene's population into the per-body numbers of the paper
 (U, Re, I*, the main regime, with the emitters' overrides); :func:`scene_simulator` builds the
 :class:`~lightfall.simulator.Simulator` (and its wind); :func:`run_scene` streams every frame
-into a :class:`~lightfall.usd_writer.InstancerWriter` and returns a summary with where the
+into a :class:`~lightfall.usd.InstancerWriter` and returns a summary with where the
 time went (simulate / copy to host / USD write).
 """
 
@@ -170,7 +170,7 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 slots of the
     grouped bodies and the frame gather's scratch; the run splices inline, so no queue), on
     the host the population, one frame and the writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
-    of about 53 B per body, usd_writer's slot layout) and each writer process's arrays and
+    of about 53 B per body, lightfall.usd.clips' slot layout) and each writer process's arrays and
     unsaved samples."""
     import warp as wp
 
@@ -192,9 +192,9 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
         host_per_body += 8 + 8  # Model.body_order and Simulator.body_slot (int64)
     host_fixed = 0
     if writers > 1:
-        from lightfall.usd_writer import SAVE_EVERY_BYTES, _frame_layout
+        from lightfall.usd import SAVE_EVERY_BYTES, frame_layout
 
-        slot_per_body = _frame_layout(max(1, body_count))[1] / max(1, body_count)  # 53 B and the alignment
+        slot_per_body = frame_layout(max(1, body_count))[1] / max(1, body_count)  # 53 B and the alignment
         host_per_body += slot_per_body * writers * (frames_per_clip + 1) + writers * (30 * 4 + 48)
         host_fixed = writers * SAVE_EVERY_BYTES
     return {"device_bytes": device_per_body * body_count + device_fixed, "host_bytes": host_per_body * body_count + host_fixed,
@@ -241,7 +241,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     from lightfall.population import sample_population
 
     try:
-        from lightfall.usd_writer import InstancerWriter
+        from lightfall.usd import InstancerWriter
     except ImportError:
         raise LightfallError("output: USD support (usd-core) is not installed; install lightfall[usd]") from None
 

@@ -186,7 +186,7 @@ def test_extreme_but_legal_parameters_stay_finite(name, doc, device, database):
 
 
 def test_full_disk_leaves_no_file(tmp_path, monkeypatch, capsys):
-    from lightfall import usd_writer
+    from lightfall.usd import writer as usd_writer
 
     original = usd_writer.InstancerWriter.write_frame
     calls = {"n": 0}

@@ -38,7 +38,7 @@ def test_every_scene_is_bundled():
 def test_bundled_scene_runs_and_validates(path, tmp_path, device, database):
     from pxr import Usd, UsdGeom
 
-    from lightfall.usd_writer import validation_errors
+    from lightfall.usd import validation_errors
 
     scene = small(path)
     out = tmp_path / f"{path.stem}.usdc"

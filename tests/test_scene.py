@@ -11,7 +11,7 @@ import pytest
 from lightfall.errors import LightfallError
 from lightfall.phase import Regime
 from lightfall.population import GOLDEN, _mix_int, hash_u64, sample_population, stream_key, uniform
-from lightfall.prototypes import builtin_prototype, emitter_prototypes, plate_mesh, prototype_for_body
+from lightfall.usd.prototypes import builtin_prototype, emitter_prototypes, plate_mesh, prototype_for_body
 from lightfall.scene import MAX_COUNT, SceneError, load_scene, parse_scene, scaled
 
 SCENES = sorted((Path(__file__).resolve().parent.parent / "scenes").glob("*.toml"))

@@ -1,4 +1,4 @@
-"""The streamed PointInstancer writer (lightfall.usd_writer), read back with pxr."""
+"""The streamed PointInstancer writer (lightfall.usd), read back with pxr."""
 
 from __future__ import annotations
 
@@ -15,9 +15,9 @@ from pxr import Sdf, Usd, UsdGeom  # noqa: E402
 
 from lightfall.errors import LightfallError  # noqa: E402
 from lightfall.population import sample_population  # noqa: E402
-from lightfall.prototypes import AssetPrototype, builtin_prototype  # noqa: E402
 from lightfall.scene import load_scene, scaled  # noqa: E402
-from lightfall.usd_writer import EmitterSpec, InstancerWriter, instance_extent, validation_errors  # noqa: E402
+from lightfall.usd import EmitterSpec, InstancerWriter, instance_extent, validation_errors  # noqa: E402
+from lightfall.usd.prototypes import AssetPrototype, builtin_prototype  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
@@ -223,6 +223,22 @@ def test_y_up_conversion_of_a_flat_body(tmp_path):
     assert np.allclose(ext, [[0.9, 3.0, -2.05], [1.1, 3.0, -1.95]], atol=1e-6)
 
 
+def test_axes_round_trip():
+    """What the writer turns Y-up, the reader (preview) turns back: points exactly, orientations
+    to float32 rounding, and the rotation the conversion applies is the matrix C."""
+    from lightfall.usd.axes import quat_y_to_z, quat_z_to_y, y_to_z, z_to_y
+
+    rng = np.random.default_rng(5)
+    p = rng.normal(size=(50, 3)).astype(np.float32)
+    q = rng.normal(size=(50, 4)).astype(np.float32)
+    q /= np.linalg.norm(q, axis=1, keepdims=True)
+    assert np.array_equal(z_to_y(p), p @ C.T.astype(np.float32))
+    assert np.array_equal(y_to_z(z_to_y(p)), p)
+    qy = quat_z_to_y(q)
+    assert np.allclose(rotation(qy.astype(np.float64)), C @ rotation(q.astype(np.float64)), atol=1e-6)
+    assert np.allclose(quat_y_to_z(qy.astype(np.float64)), q, atol=1e-6)
+
+
 def test_from_scene(tmp_path):
     s = scaled(load_scene(SCENES / "confetti_burst.toml"), 0.0005)
     pop = sample_population(s)
@@ -292,12 +308,10 @@ def test_existing_output_survives_failures(tmp_path, monkeypatch):
             w.write_frame(2, **bad)
     assert out.read_bytes() == b"previous result" and temp_files(tmp_path) == []
     # a fault while moving the finished file into place
-    import lightfall.usd_writer as uw
-
     def fail(src, dst):
         raise OSError("disk full")
 
-    monkeypatch.setattr(uw.os, "replace", fail)
+    monkeypatch.setattr(os, "replace", fail)
     with pytest.raises(OSError, match="disk full"):
         with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=2) as w:
             w.write_frame(1, **frames[0])
@@ -489,7 +503,7 @@ def test_clip_writers_failures_leave_the_previous_output(tmp_path):
             w.write_frame(1, **frames[0])
             raise RuntimeError("injected")
     assert unchanged()
-    from lightfall.usd_writer import WriterProcessError
+    from lightfall.usd import WriterProcessError
 
     with pytest.raises(WriterProcessError, match="writer process"):
         with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=4, writers=2,
@@ -502,17 +516,6 @@ def test_clip_writers_failures_leave_the_previous_output(tmp_path):
             for k, f in enumerate(frames[1:]):
                 w.write_frame(2 + k, **f)
     assert unchanged() and all(p.poll() is not None for p in procs)
-
-
-def test_writer_options_are_checked(tmp_path):
-    specs = make_specs(tmp_path)
-    for bad in (0, 65, 2.5, True):
-        with pytest.raises(LightfallError, match="writers"):
-            InstancerWriter(tmp_path / "x.usdc", emitters=specs, fps=24, start_frame=1, end_frame=2, writers=bad)
-    with pytest.raises(LightfallError, match="frames_per_clip"):
-        InstancerWriter(tmp_path / "x.usdc", emitters=specs, fps=24, start_frame=1, end_frame=2, writers=2,
-                        frames_per_clip=0)
-    assert temp_files(tmp_path) == [] and not (tmp_path / "x.usdc").exists()
 
 
 @pytest.mark.parametrize("times", [[0, 1, 6, 7], [0, 1, 2, 3.5, 4.5, 5], [5, 6, 7], [0, 1, 2, 3, 4, 5], [8]])

@@ -1,4 +1,4 @@
-"""Prototype geometry of the PointInstancer output (SPEC section 9), without USD.
+"""Prototype geometry of the PointInstancer output (docs/design.md §9), without pxr.
 
 Built-in prototypes are meshes in the body frame of :mod:`lightfall.bodies` (broadside plane
 x-y, span axis x, chord y, normal z) at **unit size**: 1 along x and 1 along y. Each instance's
@@ -9,8 +9,8 @@ ellipse, rectangle, leaf) are one-sided polygons at z = 0 marked double-sided (U
 texture coordinates over the unit square. A ``mesh`` body's prototype is its own closed mesh,
 normalised by its (length, chord, thickness).
 
-Referenced user assets are described by :class:`AssetPrototype`; the USD writer references
-them.
+Referenced user assets are described by :class:`AssetPrototype`; :mod:`lightfall.usd.stage`
+references them.
 """
 
 from __future__ import annotations

@@ -1,0 +1,99 @@
+"""Where the output is written, and how it replaces an earlier one in one step.
+
+A write goes to a temporary file beside the output, ``.<name>.<pid>-<random>.tmp<suffix>``
+(and, with parallel writers, a temporary clip folder ``.<stem>.clips.<random>.tmp``). Closing
+renames the folder to ``<stem>.clips.<random>`` (a new name nothing reads yet) and then the
+file onto the output path (``os.replace``, atomic): the one step that changes the output. Each
+write has a clip folder of its own, named only by its file, so an earlier output keeps reading
+its own clips until the rename; the folder of the output it replaced is removed after. On any
+failure the temporaries are removed, so the output path never holds a partial file and a file
+already there is left untouched.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+import shutil
+from pathlib import Path
+
+from pxr import Sdf
+
+from lightfall.errors import LightfallError
+
+
+def output_format(path: Path, fmt: str | None) -> str:
+    """The USD encoding of ``path``: ``fmt`` ("usdc" or "usda"), else the suffix's (.usd is
+    crate); a suffix that is not USD's, or that names the other encoding, is refused."""
+    suffix = path.suffix.lower()
+    if suffix not in (".usd", ".usda", ".usdc"):
+        raise LightfallError(f"output: {str(path)!r} does not end in .usdc, .usda or .usd")
+    if fmt is None:
+        return "usda" if suffix == ".usda" else "usdc"
+    if suffix != ".usd" and suffix[1:] != fmt:
+        raise LightfallError(f"format: {fmt!r} does not match the output file {str(path)!r}; "
+                             f"use a .{fmt} or .usd file name")
+    return fmt
+
+
+def temp_path(path: Path) -> Path:
+    """A temporary file name beside ``path``, unique to this process and write."""
+    return path.parent / f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}"
+
+
+def clip_dirs(path: Path) -> tuple[Path, Path]:
+    """A new clip folder for the output ``path`` (``<stem>.clips.<random>``) and the temporary
+    name it is written under until the output is closed."""
+    clip_dir = path.parent / f"{path.stem}.clips.{secrets.token_hex(4)}"
+    return clip_dir, path.parent / f".{clip_dir.name}.tmp"
+
+
+def previous_clip_dir(path: Path) -> Path | None:
+    """The clip folder that the lightfall output now at ``path`` reads (to remove once it is
+    replaced), or None: not ours, not USD, or no clips."""
+    if not path.is_file():
+        return None
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path), metadataOnly=False)
+        prim = layer.GetPrimAtPath("/World") if layer else None
+        clips = prim.GetInfo("clips") if prim and prim.HasInfo("clips") else None
+        assets = list(clips["default"]["assetPaths"]) if clips else []
+    except Exception:  # noqa: BLE001 - whatever is there, it is not a folder of ours to remove
+        return None
+    if not assets:
+        return None
+    parts = Path(assets[0].path).parts  # "./<stem>.clips.<tag>/<stem>.0000.usdc"
+    parts = [q for q in parts if q != "."]
+    if len(parts) != 2 or not parts[0].startswith(f"{path.stem}.clips."):
+        return None
+    folder = path.parent / parts[0]
+    return folder if folder.is_dir() else None
+
+
+def remove(path: str, folder: str | None = None) -> None:
+    """Remove a temporary file (and a temporary folder), if they are there."""
+    try:
+        os.remove(path)
+    except FileNotFoundError:
+        pass
+    if folder:
+        shutil.rmtree(folder, ignore_errors=True)
+
+
+def cleanup(stop_first: list, path: str, folder: str | None) -> None:
+    """A writer's finalizer: run ``stop_first`` (its clip writers' own finalizers), then remove
+    its temporaries."""
+    for stop in stop_first:
+        stop()
+    remove(path, folder)
+
+
+def bytes_on_disk(path: Path, folder: Path | None) -> int:
+    """Size (bytes) of the file ``path`` plus the files in ``folder``, of those that are there."""
+    total = 0
+    for p in [path] + (sorted(folder.iterdir()) if folder is not None and folder.is_dir() else []):
+        try:
+            total += p.stat().st_size
+        except OSError:
+            pass
+    return total
