@@ -14,7 +14,7 @@ PAPER_MS_PER_BODY_FRAME = 3.0
 
 def run(n_values=(100,), frames: int = 10, repeat: int = 3, database=None) -> list[dict]:
     from benchmarks.advance import population_arrays
-    from benchmarks.numpy_reference import NumpyStepper
+    from lightfall.reference import NumpyStepper
     from lightfall.database import load_database
     from lightfall.primitives import MotionParams
 

@@ -1,4 +1,4 @@
-"""Throughput of the NumPy reference (benchmarks/numpy_reference.py): body-steps/s of
+"""Throughput of the NumPy reference (lightfall/reference.py): body-steps/s of
 :meth:`NumpyStepper.step` on the host, the CPU baseline the Warp kernel is compared against.
 
 The population is the one of :mod:`benchmarks.advance` (mixed regimes, released high enough
@@ -27,7 +27,7 @@ def _default_frames(n: int) -> int:
 
 def run(n_values=(1e3, 1e4, 1e5, 1e6), repeat: int = 3, frames: int | None = None, substeps: int = 1,
         warmup_frames: int = 10, fps: float = 60.0, database=None) -> list[dict]:
-    from benchmarks.numpy_reference import NumpyStepper
+    from lightfall.reference import NumpyStepper
 
     if database is None:
         from lightfall.database import load_database

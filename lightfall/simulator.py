@@ -18,48 +18,60 @@ from lightfall.errors import LightfallError
 from lightfall.kernels import motion as kmotion
 from lightfall.kernels.flags import BodyFlags
 from lightfall.primitives import MotionParams
-from lightfall.types import LaunchOptions, Model, State
+from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
 
 REGIME_CODES = ("SD", "PT", "TC", "PF", "TH", "PS")
 
 
-def device_database(db, device) -> kmotion.Database:
-    """The kernels' view of a :class:`lightfall.database.TrajectoryDatabase` on ``device``, the
-    one device copy of it: each sample one 32-byte record, the classes grouped by (kind, side)
-    in their order (class_group_start), so that the search tree scans only the classes it may take."""
-    d = kmotion.Database()
-    d.samples_per_segment = int(db.samples_per_segment)
-    d.segment_count = int(len(db.segment_duration))
-    d.class_count = int(len(db.class_centroid))
-
-    def arr(x, dtype):
-        return wp.array(np.ascontiguousarray(x), dtype=dtype, device=device)
-
+def database_arrays(db) -> dict:
+    """The fields of the kernels' :class:`~lightfall.kernels.motion.Database` on the host (numpy)
+    from a :class:`lightfall.database.TrajectoryDatabase` (or any object with its fields): each
+    sample one 32-byte record (s, z, ds, dz, theta, dtheta, 0, 0), the classes grouped by
+    (kind, side) in their order (class_group_start: group 2 kind + (side > 0)), so that the
+    search tree scans only the classes it may take."""
     records = np.zeros((len(db.sample_theta), 8), dtype=np.float32)
-    records[:, 0:2] = db.sample_pos
-    records[:, 2:4] = db.sample_vel
-    records[:, 4] = db.sample_theta
-    records[:, 5] = db.sample_omega
-    d.samples = arr(records, kmotion.SampleRecord)
-    d.segment_scale = arr(np.column_stack([db.segment_duration, db.segment_descent_rate]).astype(np.float32), wp.vec2)
-    d.segment_kind = arr(db.segment_kind.astype(np.int32), wp.int32)
-    d.segment_mirror = arr(db.segment_mirror.astype(np.int32), wp.int32)
+    records[:, 0:2] = np.asarray(db.sample_pos).reshape(-1, 2)
+    records[:, 2:4] = np.asarray(db.sample_vel).reshape(-1, 2)
+    records[:, 4] = np.asarray(db.sample_theta).reshape(-1)
+    records[:, 5] = np.asarray(db.sample_omega).reshape(-1)
     kind = np.asarray(db.class_kind, dtype=np.int64)
     side = np.asarray(db.class_side, dtype=np.int64)
     group = 2 * kind + (side > 0)
     order = np.argsort(group, kind="stable")
     start = np.asarray(db.class_member_start)
     members = [np.asarray(db.class_members[start[c]:start[c + 1]]) for c in order]
-    d.class_member_start = arr(np.concatenate([[0], np.cumsum([len(m) for m in members])]).astype(np.int32), wp.int32)
-    d.class_members = arr(np.concatenate(members).astype(np.int32), wp.int32)
-    d.class_centroid = arr(np.asarray(db.class_centroid)[order].astype(np.float32), wp.vec2)
-    d.class_kind = arr(kind[order].astype(np.int32), wp.int32)
-    d.class_side = arr(side[order].astype(np.int32), wp.int32)
-    d.class_group_start = arr(np.searchsorted(group[order], np.arange(5)).astype(np.int32), wp.int32)
+    return dict(
+        samples_per_segment=int(db.samples_per_segment),
+        segment_count=int(len(db.segment_duration)),
+        class_count=int(len(db.class_centroid)),
+        samples=records,
+        segment_scale=np.column_stack([db.segment_duration, db.segment_descent_rate]).astype(np.float32),
+        segment_kind=np.asarray(db.segment_kind).astype(np.int32),
+        segment_mirror=np.asarray(db.segment_mirror).astype(np.int32),
+        class_member_start=np.concatenate([[0], np.cumsum([len(m) for m in members])]).astype(np.int32),
+        class_members=np.concatenate(members).astype(np.int32),
+        class_centroid=np.asarray(db.class_centroid)[order].astype(np.float32),
+        class_kind=kind[order].astype(np.int32),
+        class_side=side[order].astype(np.int32),
+        class_group_start=np.searchsorted(group[order], np.arange(5)).astype(np.int32),
+    )
+
+
+def device_database(db, device) -> kmotion.Database:
+    """The kernels' view of a :class:`lightfall.database.TrajectoryDatabase` on ``device``, the
+    one device copy of it (:func:`database_arrays`)."""
+    d = kmotion.Database()
+    for name, value in database_arrays(db).items():
+        if isinstance(value, np.ndarray):
+            dtype = {"samples": kmotion.SampleRecord, "segment_scale": wp.vec2, "class_centroid": wp.vec2}.get(name, wp.int32)
+            value = wp.array(np.ascontiguousarray(value), dtype=dtype, device=device)
+        setattr(d, name, value)
     return d
 
 
-def _check_database(db) -> None:
+def check_database(db) -> None:
+    """Refuse a database the search tree cannot use: a class without segments, or no class of
+    some (kind, side)."""
     sizes = np.diff(np.asarray(db.class_member_start))
     if np.any(sizes <= 0):
         raise LightfallError(f"database: class {int(np.argmax(sizes <= 0))} has no segment; rebuild the database")
@@ -69,21 +81,11 @@ def _check_database(db) -> None:
                 raise LightfallError(f"database: no class of kind {kind} and side {side}; rebuild the database")
 
 
-def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
-                seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
-                device="cpu", group_bodies: bool | None = None) -> Model:
-    """A :class:`Model` from per-body arrays (SI units).
-
-    ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
-    Omega = C_Omega U / L; ``regime`` main regime k (N,) 1..6; ``release_time`` (N,) s (default
-    0); ``release_position`` (N, 3) m z-up (default origin); ``body_id`` (N,) global ids (default
-    0..N-1); ``matrix`` a 6 x 6 upper-triangular stochastic matrix (default Table 1);
-    ``initial`` the initial distribution over L1..L6 (default SD). ``group_bodies`` (default: on
-    a GPU) stores the bodies grouped by main regime, then release time (stable), so that a
-    warp's 32 bodies mostly run the same primitive's code and are released together; the
-    Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
-    given here. A body's path depends only on its id, never on its slot."""
-    device = wp.get_device(device)
+def body_inputs(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
+                params: MotionParams = MotionParams()) -> dict:
+    """:func:`build_model`'s per-body arguments checked and broadcast to N bodies, in the order
+    given: ``speed`` (N,) m/s, ``omega`` (N,) rad/s (from ``chord`` when not given), ``regime``
+    (N,) int32, ``release_time`` (N,) s, ``release_position`` (N, 3) m (float64), ``body_id``."""
     speed = np.asarray(speed, dtype=np.float64).reshape(-1)
     n = len(speed)
     if n == 0:
@@ -102,50 +104,88 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     release_position = (np.zeros((n, 3)) if release_position is None
                         else np.broadcast_to(np.asarray(release_position, float), (n, 3)))
     body_id = np.arange(n) if body_id is None else np.asarray(body_id).reshape(-1)
-    order = None
-    if device.is_cuda if group_bodies is None else group_bodies:
-        order = np.lexsort((release_time, regime)).astype(np.int64)
-        if np.all(order == np.arange(n)):
-            order = None
-        else:
-            speed, omega, regime, body_id = speed[order], omega[order], regime[order], body_id[order]
-            release_time, release_position = release_time[order], release_position[order]
+    return dict(speed=speed, omega=omega, regime=regime, release_time=release_time, release_position=release_position,
+                body_id=body_id)
+
+
+def pack_bodies(inputs: dict) -> dict:
+    """The Model's per-body arrays on the host from :func:`body_inputs`: ``body_<name>`` in the
+    dtypes of :data:`lightfall.types.MODEL_BODY_FIELDS` (float32, int32; positions (N, 3))."""
+    return dict(
+        body_id=inputs["body_id"].astype(np.int32),
+        body_speed=inputs["speed"].astype(np.float32),
+        body_omega=inputs["omega"].astype(np.float32),
+        body_regime=inputs["regime"].astype(np.int32),
+        body_release_time=inputs["release_time"].astype(np.float32),
+        body_release_position=inputs["release_position"].astype(np.float32),
+    )
+
+
+def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionParams = MotionParams()) -> dict:
+    """The fields of the kernels' :class:`~lightfall.kernels.motion.MotionConstants` on the
+    host: ``seed`` (int), the Markov tables (``matrix``: 6 x 6 upper-triangular stochastic,
+    default Table 1; ``initial``: over L1..L6, default SD) as float32 cumulative tables, the
+    deviations c_i by regime index (float32, 0 unused) and ``params``' scalars (SI units)."""
     m = markov.validate_matrix(markov.TABLE_1 if matrix is None else matrix)
     p0 = markov.validate_initial(markov.DEFAULT_INITIAL if initial is None else initial)
     trans, init = markov.cdf_tables(m, p0)
-    _check_database(database)
-
-    c = kmotion.MotionConstants()
-    c.seed = int(seed) & 0x7FFFFFFF
-    c.markov_cdf = wp.array(trans.reshape(-1), dtype=float, device=device)
-    c.initial_cdf = wp.array(init.reshape(-1), dtype=float, device=device)
     dev = np.zeros(7, dtype=np.float32)
     for i, code in enumerate(REGIME_CODES, 1):
         dev[i] = params.deviation[code]
-    c.deviation = wp.array(dev, dtype=float, device=device)
-    c.helical_epsilon = params.helical_epsilon
-    c.helical_k = params.helical_k
-    c.max_bank = params.max_bank
-    c.max_bank_tan = float(np.tan(params.max_bank))
-    c.blend_fraction = params.blend_fraction
-    c.chaos_sigma = params.chaos_sigma
-    c.chaos_min = params.chaos_min
-    c.chaos_max = params.chaos_max
-    c.chaos_tumble_probability = params.chaos_tumble_probability
-    c.ground_height = params.ground_height
-    c.gravity = params.gravity
+    return dict(
+        seed=int(seed) & 0x7FFFFFFF,
+        markov_cdf=trans.reshape(-1).astype(np.float32),
+        initial_cdf=init.reshape(-1).astype(np.float32),
+        deviation=dev,
+        helical_epsilon=params.helical_epsilon,
+        helical_k=params.helical_k,
+        max_bank=params.max_bank,
+        max_bank_tan=float(np.tan(params.max_bank)),
+        blend_fraction=params.blend_fraction,
+        chaos_sigma=params.chaos_sigma,
+        chaos_min=params.chaos_min,
+        chaos_max=params.chaos_max,
+        chaos_tumble_probability=params.chaos_tumble_probability,
+        ground_height=params.ground_height,
+        gravity=params.gravity,
+    )
 
-    def arr(x, dtype):
-        return wp.array(np.ascontiguousarray(x), dtype=dtype, device=device)
 
+def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
+                seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
+                device="cpu", group_bodies: bool | None = None) -> Model:
+    """A :class:`Model` from per-body arrays (SI units).
+
+    ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
+    Omega = C_Omega U / L; ``regime`` main regime k (N,) 1..6; ``release_time`` (N,) s (default
+    0); ``release_position`` (N, 3) m z-up (default origin); ``body_id`` (N,) global ids (default
+    0..N-1); ``matrix`` a 6 x 6 upper-triangular stochastic matrix (default Table 1);
+    ``initial`` the initial distribution over L1..L6 (default SD). ``group_bodies`` (default: on
+    a GPU) stores the bodies grouped by main regime, then release time (stable), so that a
+    warp's 32 bodies mostly run the same primitive's code and are released together; the
+    Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
+    given here. A body's path depends only on its id, never on its slot."""
+    device = wp.get_device(device)
+    b = body_inputs(speed=speed, omega=omega, chord=chord, regime=regime, release_time=release_time,
+                    release_position=release_position, body_id=body_id, params=params)
+    n = len(b["speed"])
+    order = None
+    if device.is_cuda if group_bodies is None else group_bodies:
+        order = np.lexsort((b["release_time"], b["regime"])).astype(np.int64)
+        if np.all(order == np.arange(n)):
+            order = None
+        else:
+            b = {name: a[order] for name, a in b.items()}
+    values = constant_values(seed=seed, matrix=matrix, initial=initial, params=params)
+    check_database(database)
+
+    c = kmotion.MotionConstants()
+    for name, value in values.items():
+        setattr(c, name, wp.array(value, dtype=float, device=device) if isinstance(value, np.ndarray) else value)
     return Model(
         body_count=n, device=device,
-        body_id=arr(body_id.astype(np.int32), wp.int32),
-        body_speed=arr(speed.astype(np.float32), float),
-        body_omega=arr(omega.astype(np.float32), float),
-        body_regime=arr(regime.astype(np.int32), wp.int32),
-        body_release_time=arr(release_time.astype(np.float32), float),
-        body_release_position=arr(release_position.astype(np.float32), wp.vec3),
+        **{name: wp.array(np.ascontiguousarray(a), dtype=MODEL_BODY_FIELDS[name], device=device)
+           for name, a in pack_bodies(b).items()},
         database=device_database(database, device),
         constants=c,
         host_database=database,

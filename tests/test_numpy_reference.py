@@ -1,19 +1,12 @@
-"""The NumPy reference (benchmarks/numpy_reference.py) against the Warp kernels on --device:
+"""The NumPy reference (lightfall/reference.py) against the Warp kernels on --device:
 same random streams (Warp's PCG replicated bit for bit), same Markov sequences, same paths to
 float32 rounding (on a GPU also the fast-math sin, cos and division, about 1e-6)."""
-
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import warp as wp
 
-try:
-    from benchmarks.numpy_reference import NumpyStepper, rand_init, randf
-except ModuleNotFoundError:  # benchmarks/ is not installed: plain `pytest` from anywhere
-    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-    from benchmarks.numpy_reference import NumpyStepper, rand_init, randf
+from lightfall.reference import NumpyStepper, rand_init, randf
 from lightfall.simulator import Simulator, build_model
 
 

@@ -1,5 +1,12 @@
 """A vectorised NumPy port of the motion kernels (lightfall.kernels.motion): the CPU baseline
-the benchmarks compare Warp against, and an independent check of the kernels.
+the benchmarks compare Warp against, and an independent check of the kernels (the test oracle of
+tests/test_numpy_reference.py). Host code, installed with the package so that the tests and the
+benchmarks (also where only the wheel is installed) import it the same way.
+
+The inputs are packed by the Simulator's own helpers (:func:`lightfall.simulator.body_inputs`,
+:func:`~lightfall.simulator.pack_bodies`, :func:`~lightfall.simulator.constant_values`,
+:func:`~lightfall.simulator.database_arrays`) and the flag bits are
+:mod:`lightfall.kernels.flags`: only the step itself is written twice.
 
 :class:`NumpyStepper` runs exactly the per-step algorithm of ``begin_bodies`` (initial state)
 and ``advance_bodies`` (one step), vectorised over bodies with index masks:
@@ -33,25 +40,24 @@ from __future__ import annotations
 
 import numpy as np
 
-from lightfall import markov
+from lightfall.kernels.flags import REGIME_SHIFT_BITS, BodyFlags, SegmentKind
 from lightfall.primitives import MotionParams
+from lightfall.simulator import body_inputs, check_database, constant_values, database_arrays, pack_bodies
 
 F = np.float32
 U32 = np.uint32
 
-# flags bit layout (lightfall.kernels.motion)
-FLAG_STATE_MASK = 7
-FLAG_SIDE = 8
-FLAG_LANDED = 16
-FLAG_RELEASED = 32
-FLAG_SLERP = 64
-REGIME_SHIFT = 8
-KIND_FLUTTER = 0
-KIND_TUMBLE = 1
+FLAG_STATE_MASK = int(BodyFlags.STATE_MASK)
+FLAG_SIDE = int(BodyFlags.SIDE)
+FLAG_LANDED = int(BodyFlags.LANDED)
+FLAG_RELEASED = int(BodyFlags.RELEASED)
+FLAG_SLERP = int(BodyFlags.SLERP)
+REGIME_SHIFT = REGIME_SHIFT_BITS
+KIND_FLUTTER = int(SegmentKind.FLUTTER)
+KIND_TUMBLE = int(SegmentKind.TUMBLE)
 PI = F(3.14159265358979)
 HALF_PI = F(0.5) * PI
 MAX_SPLICES_PER_STEP = 64
-REGIME_CODES = ("SD", "PT", "TC", "PF", "TH", "PS")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -177,15 +183,6 @@ def rotation_quat(v):
     return q
 
 
-def _f32(x):
-    return np.ascontiguousarray(np.asarray(x, dtype=np.float64).astype(F))
-
-
-# ----------------------------------------------------------------------------------------------
-# the stepper
-
-
-
 def _half_angle(c, sn):
     """``half_angle`` of the kernel: (cos a/2, sin a/2) from cos a, sin a, float32-stable."""
     c = c.astype(F)
@@ -198,6 +195,11 @@ def _half_angle(c, sn):
         cos_h = np.where(pos, ch, sn / (F(2.0) * sh))
         sin_h = np.where(pos, sn / (F(2.0) * ch), sh)
     return cos_h.astype(F), sin_h.astype(F)
+
+
+# ----------------------------------------------------------------------------------------------
+# the stepper
+
 
 class NumpyStepper:
     """The motion kernels on the host, vectorised over bodies with NumPy.
@@ -226,76 +228,56 @@ class NumpyStepper:
                  wind_now=None):
         mi = dict(model_inputs)
         params: MotionParams = mi.get("params") or MotionParams()
-        db = mi["database"]
-        speed = np.asarray(mi["speed"], dtype=np.float64).reshape(-1)
-        n = len(speed)
-        omega = mi.get("omega")
-        if omega is None:
-            omega = params.c_omega * speed / np.asarray(mi["chord"], dtype=np.float64).reshape(-1)
-        omega = np.broadcast_to(np.asarray(omega, dtype=np.float64), (n,))
-        regime = np.broadcast_to(np.asarray(mi["regime"], dtype=np.int32), (n,)).copy()
-        rt = mi.get("release_time")
-        rt = np.zeros(n) if rt is None else np.broadcast_to(np.asarray(rt, float), (n,))
-        rp = mi.get("release_position")
-        rp = np.zeros((n, 3)) if rp is None else np.broadcast_to(np.asarray(rp, float), (n, 3))
-        bid = mi.get("body_id")
-        bid = np.arange(n) if bid is None else np.asarray(bid).reshape(-1)
-        m = markov.validate_matrix(markov.TABLE_1 if mi.get("matrix") is None else mi["matrix"])
-        p0 = markov.validate_initial(markov.DEFAULT_INITIAL if mi.get("initial") is None else mi["initial"])
-        trans, init = markov.cdf_tables(m, p0)
+        bodies = pack_bodies(body_inputs(**{k: mi.get(k) for k in ("speed", "omega", "chord", "regime", "release_time",
+                                                                   "release_position", "body_id")}, params=params))
+        consts = constant_values(seed=mi.get("seed", 0) or 0, matrix=mi.get("matrix"), initial=mi.get("initial"),
+                                 params=params)
+        check_database(mi["database"])
+        db = database_arrays(mi["database"])
 
+        n = len(bodies["body_speed"])
         self.body_count = n
         self.fps = float(fps)
         self.substeps = int(substeps)
         self.dt = F(1.0 / (self.fps * self.substeps))
         self.frame = 0
-        self.body_id = bid.astype(np.int32)
-        self.body_speed = _f32(speed)
-        self.body_omega = _f32(omega)
-        self.body_regime = regime.astype(np.int32)
-        self.body_release_time = _f32(rt)
-        self.body_release_position = _f32(rp).reshape(n, 3)
+        # Model (the order given: the reference never groups)
+        self.body_id = bodies["body_id"]
+        self.body_speed = bodies["body_speed"]
+        self.body_omega = bodies["body_omega"]
+        self.body_regime = bodies["body_regime"]
+        self.body_release_time = bodies["body_release_time"]
+        self.body_release_position = bodies["body_release_position"]
 
         # constants (MotionConstants: float32 fields)
-        self.seed = int(mi.get("seed", 0) or 0) & 0x7FFFFFFF
-        self.markov_cdf = trans.reshape(-1).astype(F)
-        self.initial_cdf = init.reshape(-1).astype(F)
-        dev = np.zeros(7, dtype=F)
-        for i, code in enumerate(REGIME_CODES, 1):
-            dev[i] = params.deviation[code]
-        self.deviation = dev
-        self.helical_epsilon = F(params.helical_epsilon)
-        self.helical_k = F(params.helical_k)
-        self.max_bank = F(params.max_bank)
-        self.max_bank_tan = F(np.tan(params.max_bank))
-        self.blend_fraction = F(params.blend_fraction)
-        self.chaos_sigma = F(params.chaos_sigma)
-        self.chaos_min = F(params.chaos_min)
-        self.chaos_max = F(params.chaos_max)
-        self.chaos_tumble_probability = F(params.chaos_tumble_probability)
-        self.ground_height = F(params.ground_height)
-        self.gravity = F(params.gravity)
+        self.seed = consts["seed"]
+        self.markov_cdf = consts["markov_cdf"]
+        self.initial_cdf = consts["initial_cdf"]
+        self.deviation = consts["deviation"]
+        for name in ("helical_epsilon", "helical_k", "max_bank", "max_bank_tan", "blend_fraction", "chaos_sigma",
+                     "chaos_min", "chaos_max", "chaos_tumble_probability", "ground_height", "gravity"):
+            setattr(self, name, F(consts[name]))
 
-        # database (Database struct: float32 / int32)
-        self.n_samples = int(db.samples_per_segment)
-        self.sample_pos = _f32(db.sample_pos).reshape(-1, 2)
-        self.sample_vel = _f32(db.sample_vel).reshape(-1, 2)
-        self.sample_theta = _f32(db.sample_theta).reshape(-1)
-        self.sample_omega = _f32(db.sample_omega).reshape(-1)
-        self.segment_duration = _f32(db.segment_duration).reshape(-1)
-        self.segment_descent_rate = _f32(db.segment_descent_rate).reshape(-1)
-        self.segment_kind = np.asarray(db.segment_kind).astype(np.int32).reshape(-1)
-        self.segment_mirror = np.asarray(db.segment_mirror).astype(np.int32).reshape(-1)
-        self.class_member_start = np.asarray(db.class_member_start).astype(np.int32).reshape(-1)
-        self.class_members = np.asarray(db.class_members).astype(np.int32).reshape(-1)
-        self.class_centroid = _f32(db.class_centroid).reshape(-1, 2)
-        self.class_kind = np.asarray(db.class_kind).astype(np.int32).reshape(-1)
-        self.class_side = np.asarray(db.class_side).astype(np.int32).reshape(-1)
-        # classes of each (kind, side), in index order (nearest_class keeps the first minimum)
+        # database (Database struct: float32 / int32; classes grouped by (kind, side))
+        self.n_samples = db["samples_per_segment"]
+        records = db["samples"]
+        self.sample_pos = np.ascontiguousarray(records[:, 0:2])
+        self.sample_vel = np.ascontiguousarray(records[:, 2:4])
+        self.sample_theta = np.ascontiguousarray(records[:, 4])
+        self.sample_omega = np.ascontiguousarray(records[:, 5])
+        self.segment_duration = np.ascontiguousarray(db["segment_scale"][:, 0])
+        self.segment_descent_rate = np.ascontiguousarray(db["segment_scale"][:, 1])
+        self.segment_kind = db["segment_kind"]
+        self.segment_mirror = db["segment_mirror"]
+        self.class_member_start = db["class_member_start"]
+        self.class_members = db["class_members"]
+        self.class_centroid = db["class_centroid"]
+        # the classes of each (kind, side) in order (nearest_class keeps the first minimum)
         self._class_groups = {}
         for kind in (KIND_FLUTTER, KIND_TUMBLE):
             for side in (-1, 1):
-                ids = np.nonzero((self.class_kind == kind) & (self.class_side == side))[0].astype(np.int32)
+                g = 2 * kind + (side > 0)
+                ids = np.arange(db["class_group_start"][g], db["class_group_start"][g + 1], dtype=np.int32)
                 self._class_groups[(kind, side)] = (ids, self.class_centroid[ids])
 
         # wind
