@@ -1,4 +1,4 @@
-"""Bodies and fluids: the paper's input parameters (Sect. 4.1, Eqs. 1-3; SPEC section 2).
+"""Bodies and fluids: the paper's input parameters (Sect. 4.1, Eqs. 1-3; docs/design.md, I* conventions).
 
 A :class:`Body` is a flat lightweight rigid body (disk, ellipse, rectangle, leaf outline or a
 closed triangle mesh) of uniform density. :func:`dimensionless` turns a body in a :class:`Fluid`
@@ -53,7 +53,7 @@ class Fluid:
     kinematic_viscosity: float
 
 
-#: Presets of SPEC section 2: air at 20 C, water at 25 C.
+#: Fluid presets (docs/design.md, fluids): air at 20 C, water at 25 C.
 FLUIDS = {
     "air": Fluid("air", 1.204, 1.516e-5),
     "water": Fluid("water", 997.0, 0.893e-6),
@@ -263,21 +263,6 @@ def validate_mesh(vertices, faces, name: str = "mesh") -> tuple[np.ndarray, np.n
     return v, f
 
 
-def prism_mesh(outline: np.ndarray, thickness: float) -> tuple[np.ndarray, np.ndarray]:
-    """A closed triangle mesh of the outline (M, 2) extruded to z in [-h/2, h/2] (m)."""
-    m = len(outline)
-    bottom = np.column_stack([outline, np.full(m, -thickness / 2)])
-    top = np.column_stack([outline, np.full(m, thickness / 2)])
-    centre = outline.mean(axis=0)
-    v = np.vstack([bottom, top, [[*centre, -thickness / 2], [*centre, thickness / 2]]])
-    cb, ct = 2 * m, 2 * m + 1
-    faces = []
-    for i in range(m):
-        j = (i + 1) % m
-        faces += [[cb, j, i], [ct, m + i, m + j], [i, j, m + j], [i, m + j, m + i]]
-    return v, np.asarray(faces, dtype=np.int64)
-
-
 # ----------------------------------------------------------------------------------------------
 # Bodies
 
@@ -449,11 +434,6 @@ def i_star_closed_form(body: Body, fluid: Fluid) -> float | None:
     return None
 
 
-def i_star_disk_equivalent(body: Body, fluid: Fluid) -> float:
-    """The disk-equivalent I* = pi rho_s h / (64 rho_f L) the phase diagram is stated in."""
-    return math.pi * body.density * body.thickness / (64.0 * fluid.density * body.chord)
-
-
 @dataclass(frozen=True)
 class Dimensionless:
     """The numbers the phase diagram needs, for one body in one fluid."""
@@ -472,29 +452,53 @@ class Dimensionless:
     i_star_convention: str
 
 
-def terminal_speed(body: Body, fluid: Fluid) -> float:
-    """Eq. 3: U = sqrt(V/S (rho_s/rho_f - 1) g) (m/s)."""
-    return math.sqrt(body.thickness * (body.density / fluid.density - 1.0) * GRAVITY)
-
-
-def check_heavier(body: Body, fluid: Fluid, prefix: str = "") -> None:
-    """Raise unless the body is denser than the fluid (otherwise it does not fall)."""
-    if not body.density > fluid.density:
+def check_heavier(density, fluid: Fluid, prefix: str = "") -> None:
+    """Raise unless every ``density`` (kg/m^3, a number or an array) is > the fluid's: a body
+    lighter than the fluid does not fall (Eq. 3 has no real root)."""
+    if not np.all(np.asarray(density) > fluid.density):
+        lo = float(np.min(density))
         raise LightfallError(
-            f"{prefix}density: {body.density:g} kg/m^3 must be > the fluid's density "
+            f"{prefix}density: {lo:g} kg/m^3 must be > the fluid's density "
             f"{fluid.density:g} kg/m^3 ({fluid.name}); a body lighter than the fluid does not fall"
         )
 
 
+def check_heavier_mass(mass: float, volume: float, fluid: Fluid, prefix: str = "") -> None:
+    """Raise unless ``mass`` (kg) in ``volume`` (m^3) is denser than the fluid."""
+    if not mass / volume > fluid.density:
+        raise LightfallError(
+            f"{prefix}mass: {float(mass):g} kg in the largest body ({volume:.4g} m^3) is a density of "
+            f"{mass / volume:.4g} kg/m^3; it must be > the fluid's density {fluid.density:g} kg/m^3 "
+            f"({fluid.name}), or the body does not fall")
+
+
+def terminal_speed(thickness, density, fluid: Fluid):
+    """Eq. 3: U = sqrt(V/S (rho_s/rho_f - 1) g) (m/s) of bodies of ``thickness`` V/S (m) and
+    ``density`` rho_s (kg/m^3): numbers or numpy arrays."""
+    return np.sqrt(thickness * (density / fluid.density - 1.0) * GRAVITY)
+
+
+def reynolds(speed, chord, fluid: Fluid):
+    """Eq. 1: Re = U L / nu of bodies falling at ``speed`` U (m/s) with chord L (m)."""
+    return speed * chord / fluid.kinematic_viscosity
+
+
+def i_star_disk_equivalent(thickness, density, chord, fluid: Fluid):
+    """The disk-equivalent I* = pi rho_s h / (64 rho_f L) the phase diagram is stated in, of
+    bodies of thickness h (m), density rho_s (kg/m^3) and chord L (m); numbers or arrays."""
+    return math.pi * density * thickness / (64.0 * fluid.density * chord)
+
+
 def dimensionless(body: Body, fluid: Fluid, prefix: str = "") -> Dimensionless:
     """U, Re and both I* conventions of a body in a fluid (Eqs. 1-3)."""
-    check_heavier(body, fluid, prefix)
-    U = terminal_speed(body, fluid)
-    re = U * body.chord / fluid.kinematic_viscosity
+    check_heavier(body.density, fluid, prefix)
+    U = float(terminal_speed(body.thickness, body.density, fluid))
+    re = float(reynolds(U, body.chord, fluid))
     closed = i_star_closed_form(body, fluid)
     i_star = closed if closed is not None else i_star_numeric(body, fluid)
     conv = {
         "disk": "disk: I/(rho_f d^5)",
         "rectangle": "2D strip: I per span/(pi rho_f L^4/32)",
     }.get(body.shape, "Eq. 2: I_span/(rho_f L^5)")
-    return Dimensionless(U, re, i_star, i_star_disk_equivalent(body, fluid), body.chord, conv)
+    return Dimensionless(U, re, i_star, i_star_disk_equivalent(body.thickness, body.density, body.chord, fluid),
+                         body.chord, conv)

@@ -9,7 +9,6 @@ time went (simulate / copy to host / USD write).
 
 from __future__ import annotations
 
-import math
 import os
 import resource
 import signal
@@ -21,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lightfall.bodies import GRAVITY
+from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
 from lightfall.errors import LightfallError
 from lightfall.phase import classify_many
 from lightfall.primitives import MotionParams
@@ -43,21 +42,16 @@ class SceneBodies:
 
 
 def scene_bodies(scene, population) -> SceneBodies:
-    """U, Re, I* and the main regime of every body (SPEC sections 2-3), overrides applied."""
+    """U, Re, I* and the main regime of every body (Eqs. 1-3, Fig. 3), overrides applied."""
     fluid = scene.fluid
     rho_s = population.density
     h = population.volume / population.area  # V / S
     L = population.chord
-    for k, e in enumerate(scene.emitters):
-        rows = population.emitter == k
-        if rows.any() and not np.all(rho_s[rows] > fluid.density):
-            lo = float(rho_s[rows].min())
-            raise LightfallError(
-                f"{scene.source}: emitter[{k}].density: {lo:g} kg/m^3 must be > the fluid's density "
-                f"{fluid.density:g} kg/m^3 ({fluid.name}); a body lighter than the fluid does not fall")
-    speed = np.sqrt(h * (rho_s / fluid.density - 1.0) * GRAVITY)
-    re = speed * L / fluid.kinematic_viscosity
-    i_star = math.pi * rho_s * h / (64.0 * fluid.density * L)
+    for k in range(len(scene.emitters)):
+        check_heavier(rho_s[population.emitter == k], fluid, f"{scene.source}: emitter[{k}].")
+    speed = terminal_speed(h, rho_s, fluid)
+    re = reynolds(speed, L, fluid)
+    i_star = i_star_disk_equivalent(h, rho_s, L, fluid)
     for k, e in enumerate(scene.emitters):
         rows = population.emitter == k
         if e.re is not None:
@@ -88,18 +82,20 @@ def scene_wind(scene, population, device):
     release height (or the wind's reference height, if that is higher)."""
     if scene.wind is None:
         return None
-    from lightfall.wind import Wind, WindSettings
+    from lightfall.wind import Wind
 
-    kw = scene.wind.settings_kwargs(scene.seed)
-    nx, ny = kw["cells"] if isinstance(kw["cells"], (tuple, list)) else (kw["cells"], kw["cells"])
-    if kw.get("release_height") is None:
+    settings = scene.wind.settings(scene.seed)
+    changes = {}
+    if settings.release_height is None:
         # Eq. 18 scales the grid's wind by ln(z/z0) / ln(h0/z0): singular as h0 -> z0, so the grid
         # holds the wind at the mean release height or at the reference height, whichever is higher
-        kw["release_height"] = max(float(population.position[:, 2].mean()), float(kw["reference_height"]))
-    if tuple(kw.get("origin", (0.0, 0.0))) == (0.0, 0.0):
+        changes["release_height"] = max(float(population.position[:, 2].mean()), settings.reference_height)
+    if settings.origin == (0.0, 0.0):
+        nx, ny = settings.cells
         centre = population.position[:, :2].mean(axis=0)
-        kw["origin"] = (float(centre[0] - nx * kw["cell_size"] / 2), float(centre[1] - ny * kw["cell_size"] / 2))
-    return Wind(WindSettings(**kw), device)
+        changes["origin"] = (float(centre[0] - nx * settings.cell_size / 2),
+                             float(centre[1] - ny * settings.cell_size / 2))
+    return Wind(scene.wind.settings(scene.seed, **changes), device)
 
 
 def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None):

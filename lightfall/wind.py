@@ -1,5 +1,5 @@
 """The wind field: log law, fBm spectral synthesis and the shared device grid (paper Sect. 6.1,
-Eqs. 14-18; SPEC section 7).
+Eqs. 14-18; docs/design.md, wind).
 
 What is built, and the choices the paper leaves open:
 
@@ -15,11 +15,11 @@ What is built, and the choices the paper leaves open:
   u*^2 where Eq. 16 has u*, and drops phi and C) would make the variance depend on the grid. So
   each component is scaled to the neutral-surface-layer value sigma_u = 2.5 u*, with
   sigma_v / sigma_u = 0.88 and sigma_w / sigma_u = 0.55 (the paper's ratios applied to the
-  standard deviations, as SPEC section 7 and issue 4 ask; applied to the spectral amplitudes as
+  standard deviations, as docs/design.md (wind) and issue 4 ask; applied to the spectral amplitudes as
   Eq. 16 prints them they would give sqrt(0.88) = 0.94 and sqrt(0.55) = 0.74). Because the mode
   amplitudes are exact, every synthesised slice has exactly these deviations, whatever the
   resolution, and so do the frames in between (see the variance gain below).
-- **Time** (SPEC: "synthesise over (x, y, t), periodic in t"): rather than a 3D (x, y, t) FFT,
+- **Time** (docs/design.md, wind: "synthesise over (x, y, t), periodic in t"): rather than a 3D (x, y, t) FFT,
   whose 2D slices have the n = 2 slope only between the time and space resolutions, each spatial
   mode's phase turns at its own whole number m_k of cycles per evolution period T (a synthesis
   over (x, y, t) whose temporal spectrum is one line per spatial mode). |m_k| grows like
@@ -57,11 +57,14 @@ The body kernel reads :attr:`Wind.grid`, :attr:`Wind.origin`, :attr:`Wind.cell_s
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, fields
+from dataclasses import dataclass
+from typing import Annotated
 
 import numpy as np
+from pydantic import BeforeValidator, ConfigDict, Field, ValidationError, field_validator
 
-from lightfall.errors import LightfallError, require_finite
+from lightfall.errors import LightfallError
+from lightfall.validation import Config, Integer, Number, Vector, fail, fmt, problems
 
 #: von Karman constant kappa (Eq. 14; the paper's k = 0.40).
 KARMAN = 0.40
@@ -69,7 +72,7 @@ KARMAN = 0.40
 DEFAULT_Z0 = 0.3
 #: Spectral exponent beta of Eq. 16 (Kolmogorov's 5/3).
 BETA = 5.0 / 3.0
-#: sigma_u / u* in a neutral surface layer (SPEC section 7).
+#: sigma_u / u* in a neutral surface layer (docs/design.md, wind).
 SIGMA_U_PER_USTAR = 2.5
 #: A_v / A_u and A_w / A_u of Eq. 16, used here as sigma_v / sigma_u and sigma_w / sigma_u.
 RATIO_V = 0.88
@@ -147,113 +150,72 @@ def radial_power_spectrum(field: np.ndarray, cell_size: float) -> tuple[np.ndarr
 # Settings
 
 
-def _int(name: str, value, lo: int, hi: int) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        if isinstance(value, float) and value.is_integer():
-            value = int(value)
-        else:
-            raise LightfallError(f"{_PREFIX}{name}: {value!r} is not a whole number; an integer in {lo}..{hi} is required")
-    v = int(value)
-    if not lo <= v <= hi:
-        raise LightfallError(f"{_PREFIX}{name}: {v!r} must be in {lo}..{hi}")
-    return v
+def _cells(v) -> tuple[int, int]:
+    """``cells``: one integer (a square grid) or [nx, ny], each 4 .. 8192 nodes."""
+    pair = list(v) if isinstance(v, (list, tuple, np.ndarray)) else [v, v]
+    whole = [int(x) if isinstance(x, float) and x.is_integer() else x for x in pair]
+    if len(pair) != 2 or not all(isinstance(x, (int, np.integer)) and not isinstance(x, bool) for x in whole):
+        raise fail(f"{fmt(v)} is not allowed; an integer or [nx, ny] integers (grid nodes) are required")
+    if not all(4 <= x <= 8192 for x in whole):
+        raise fail(f"{fmt(v)}{': each' if isinstance(v, (list, tuple)) else ''} must be in 4 .. 8192 nodes")
+    return (int(whole[0]), int(whole[1]))
 
 
-@dataclass(frozen=True)
-class WindSettings:
-    """What the scene (or the command line) says about the wind. Every field is validated on
-    construction; a mistake raises :class:`LightfallError` naming ``wind.<field>``."""
+class WindParameters(Config):
+    """The wind of a scene: every field of a scene's ``[wind]`` table but its own
+    ``enabled`` / ``seed_offset``, with its default and range (the one place they are written)."""
 
-    #: Mean wind speed U_ref at ``reference_height`` (m/s), >= 0; 0 is still air (an all-zero grid).
-    speed: float = 0.0
+    #: Mean wind speed U_ref at ``reference_height`` (m/s); 0 is still air (an all-zero grid).
+    speed: Number = Field(ge=0.0)
+    #: Roughness length z0 (m): the log law's U(z0) = 0 (Eq. 14).
+    z0: Number = Field(DEFAULT_Z0, gt=0.0)
     #: Height h_ref (m) at which ``speed`` is given, > z0.
-    reference_height: float = 2.0
+    reference_height: Number = Field(2.0, gt=0.0)
+    #: Height h0 (m) the grid holds the wind at (Eq. 18), normally the release height, > z0;
+    #: None = ``reference_height``.
+    release_height: Annotated[Number, Field(gt=0.0)] | None = None
     #: Direction the mean wind blows *towards*, in degrees counter-clockwise from world +x.
-    direction: float = 0.0
-    #: Roughness length z0 (m), > 0: the log law's U(z0) = 0 (Eq. 14).
-    z0: float = DEFAULT_Z0
-    #: Grid nodes along x and y (the grid is periodic): an int for a square grid, or (nx, ny); each 4..8192.
-    cells: int | tuple[int, int] = 128
-    #: Spacing of the grid nodes (m), > 0.
-    cell_size: float = 0.5
-    #: Eq. 19's maximum orientation angle W (rad), 0..pi: the body kernel tilts a body by W N(t).
-    orientation_noise: float = 0.0
-    #: Seed of the random phases and turning rates (any integer 0..2**63-1): same seed, same wind.
-    seed: int = 0
-    #: Evolution period T (s), > 0: the turbulence (in the frame moving with the wind) repeats after T.
-    evolution_period: float = 60.0
-    #: Time slices synthesised over one evolution period, 8..1024 (device memory: slices x o^2 nx ny x 12 bytes).
-    time_slices: int = 32
-    #: Fine nodes per grid cell (1..4) of the stored slices, which the advection interpolates:
+    direction: Number = 0.0
+    #: Grid nodes (nx, ny) of the periodic grid; a scene may give one integer for a square grid.
+    cells: Annotated[tuple[int, int], BeforeValidator(_cells)] = (128, 128)
+    #: Spacing of the grid nodes (m).
+    cell_size: Number = Field(0.5, gt=0.0)
+    #: Eq. 19's maximum orientation angle W (rad): the body kernel tilts a body by W N(t).
+    orientation_noise: Number = Field(0.0, ge=0.0, le=math.pi)
+    #: Evolution period T (s): the turbulence (in the frame moving with the wind) repeats after T.
+    evolution_period: Number = Field(60.0, gt=0.0)
+    #: Time slices synthesised over one evolution period (device memory: slices x o^2 nx ny x 12 bytes).
+    time_slices: Integer = Field(32, ge=8, le=1024)
+    #: Fine nodes per grid cell of the stored slices, which the advection interpolates:
     #: 2 keeps the spectrum of every frame up to the grid's Nyquist frequency (memory x o^2).
-    oversample: int = 2
-    #: Height h0 (m) the grid holds the wind at (Eq. 18), normally the release height; None = ``reference_height``.
-    release_height: float | None = None
+    oversample: Integer = Field(2, ge=1, le=4)
     #: World position (x, y) of grid node (0, 0) (m).
-    origin: tuple[float, float] = (0.0, 0.0)
+    origin: Vector(2) = (0.0, 0.0)
 
-    def __post_init__(self):
-        def put(name, value):
-            object.__setattr__(self, name, value)
-
-        speed = require_finite(f"{_PREFIX}speed", self.speed)
-        if speed < 0:
-            raise LightfallError(f"{_PREFIX}speed: {self.speed!r} must be >= 0")
-        put("speed", speed)
-        z0 = require_finite(f"{_PREFIX}z0", self.z0)
-        if z0 <= 0:
-            raise LightfallError(f"{_PREFIX}z0: {self.z0!r} must be > 0 (the roughness length, m)")
-        put("z0", z0)
-        h = require_finite(f"{_PREFIX}reference_height", self.reference_height)
-        if h <= z0:
-            raise LightfallError(f"{_PREFIX}reference_height: {self.reference_height!r} must be > z0 ({z0!r})")
-        put("reference_height", h)
-        if self.release_height is not None:
-            h0 = require_finite(f"{_PREFIX}release_height", self.release_height)
-            if h0 <= z0:
-                raise LightfallError(f"{_PREFIX}release_height: {self.release_height!r} must be > z0 ({z0!r})")
-            put("release_height", h0)
-        put("direction", require_finite(f"{_PREFIX}direction", self.direction))
-        cells = self.cells
-        if isinstance(cells, (list, tuple, np.ndarray)):
-            if len(cells) != 2:
-                raise LightfallError(f"{_PREFIX}cells: {cells!r} must be one integer or two (nx, ny)")
-            cells = (_int("cells", cells[0], 4, 8192), _int("cells", cells[1], 4, 8192))
-        else:
-            n = _int("cells", cells, 4, 8192)
-            cells = (n, n)
-        put("cells", cells)
-        cs = require_finite(f"{_PREFIX}cell_size", self.cell_size)
-        if cs <= 0:
-            raise LightfallError(f"{_PREFIX}cell_size: {self.cell_size!r} must be > 0 (m)")
-        put("cell_size", cs)
-        w = require_finite(f"{_PREFIX}orientation_noise", self.orientation_noise)
-        if not 0.0 <= w <= math.pi:
-            raise LightfallError(f"{_PREFIX}orientation_noise: {self.orientation_noise!r} must be in 0..pi (rad)")
-        put("orientation_noise", w)
-        put("seed", _int("seed", self.seed, 0, 2**63 - 1))
-        T = require_finite(f"{_PREFIX}evolution_period", self.evolution_period)
-        if T <= 0:
-            raise LightfallError(f"{_PREFIX}evolution_period: {self.evolution_period!r} must be > 0 (s)")
-        put("evolution_period", T)
-        put("time_slices", _int("time_slices", self.time_slices, 8, 1024))
-        put("oversample", _int("oversample", self.oversample, 1, 4))
-        try:
-            ox, oy = self.origin
-        except (TypeError, ValueError):
-            raise LightfallError(f"{_PREFIX}origin: {self.origin!r} must be two numbers (x, y) in m") from None
-        put("origin", (require_finite(f"{_PREFIX}origin", ox), require_finite(f"{_PREFIX}origin", oy)))
-
+    @field_validator("reference_height", "release_height")
     @classmethod
-    def from_mapping(cls, data: dict) -> "WindSettings":
-        """Settings from a scene's ``[wind]`` table; an unknown key raises naming it."""
-        if not isinstance(data, dict):
-            raise LightfallError(f"wind: {data!r} must be a table of settings")
-        names = [f.name for f in fields(cls)]
-        for key in data:
-            if key not in names:
-                raise LightfallError(f"{_PREFIX}{key}: not a wind setting; allowed: {', '.join(names)}")
-        return cls(**data)
+    def _above_z0(cls, v, info):
+        z0 = info.data.get("z0")
+        if v is not None and z0 is not None and not v > z0:
+            why = ": the log law is 0 at z0" if info.field_name == "reference_height" else ""
+            raise fail(f"{fmt(v)} must be > wind.z0 ({fmt(z0)}){why}")
+        return v
+
+
+class WindSettings(WindParameters):
+    """The settings a :class:`Wind` is built from: :class:`WindParameters` and the seed.
+    Validated on construction; a mistake raises :class:`LightfallError` naming ``wind.<field>``."""
+
+    model_config = ConfigDict(frozen=True)
+
+    #: Seed of the random phases and turning rates: same seed, same wind.
+    seed: Integer = Field(0, ge=0, le=2**63 - 1)
+
+    def __init__(self, **data):
+        try:
+            super().__init__(**data)
+        except ValidationError as e:
+            raise LightfallError(problems(e, type(self), prefix="wind.")[0]) from None
 
     @property
     def height(self) -> float:

@@ -1,12 +1,13 @@
-"""Bodies and fluids -> U, Re, I* (paper Sect. 4.1, SPEC section 2)."""
+"""Bodies and fluids -> U, Re, I* (paper Sect. 4.1, Eqs. 1-3)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from lightfall.bodies import (FLUIDS, Fluid, i_star_closed_form, i_star_numeric, make_body, make_fluid,
-                              prism_mesh, validate_outline, dimensionless)
+from lightfall.bodies import (FLUIDS, Fluid, check_heavier, i_star_closed_form, i_star_disk_equivalent,
+                              i_star_numeric, make_body, make_fluid, reynolds, terminal_speed, validate_outline,
+                              dimensionless)
 from lightfall.errors import LightfallError
 
 WATER_089 = Fluid("water", 997.0, 0.89e-6)  # the paper's worked example uses nu = 0.89e-6
@@ -60,6 +61,21 @@ def test_numerical_eq2_converges_with_resolution():
     assert errors[-1] / exact < 1e-3
 
 
+def prism_mesh(outline: np.ndarray, thickness: float) -> tuple[np.ndarray, np.ndarray]:
+    """A closed triangle mesh of the outline (M, 2) extruded to z in [-h/2, h/2] (m)."""
+    m = len(outline)
+    bottom = np.column_stack([outline, np.full(m, -thickness / 2)])
+    top = np.column_stack([outline, np.full(m, thickness / 2)])
+    centre = outline.mean(axis=0)
+    v = np.vstack([bottom, top, [[*centre, -thickness / 2], [*centre, thickness / 2]]])
+    cb, ct = 2 * m, 2 * m + 1
+    faces = []
+    for i in range(m):
+        j = (i + 1) % m
+        faces += [[cb, j, i], [ct, m + i, m + j], [i, j, m + j], [i, m + j, m + i]]
+    return v, np.asarray(faces, dtype=np.int64)
+
+
 def test_mesh_body_matches_outline_body():
     outline = make_body("ellipse", length=0.06, width=0.03, thickness=0.001, density=900).outline
     v, f = prism_mesh(outline, 0.001)
@@ -106,6 +122,25 @@ def test_bad_bodies_give_clear_errors(kwargs, message):
 def test_body_lighter_than_fluid_is_refused():
     with pytest.raises(LightfallError, match=r"density: 800 kg/m\^3 must be > the fluid's density 997 kg/m\^3 \(water\)"):
         dimensionless(make_body("disk", diameter=0.02, thickness=0.001, density=800), FLUIDS["water"])
+
+
+def test_array_numbers_equal_the_scalar_ones_bit_for_bit():
+    """The per-body arrays of a population (lightfall.run.scene_bodies) and one body's
+    dimensionless() use the same functions, so they agree exactly."""
+    water = FLUIDS["water"]
+    h = np.array([0.0015, 0.001, 3e-4])
+    rho = np.array([2700.0, 1100.0, 8000.0])
+    L = np.array([0.02, 0.031, 0.005])
+    U = terminal_speed(h, rho, water)
+    re = reynolds(U, L, water)
+    i_disk = i_star_disk_equivalent(h, rho, L, water)
+    for k in range(3):
+        d = dimensionless(make_body("disk", diameter=L[k], thickness=h[k], density=rho[k]), water)
+        assert (d.U, d.re, d.i_star_disk) == (U[k], re[k], i_disk[k])
+    assert U[0] == math.sqrt(0.0015 * (2700 / 997 - 1) * 9.81)
+    check_heavier(rho, water)
+    with pytest.raises(LightfallError, match=r"^e\.density: 990 kg/m\^3 must be > the fluid's density 997"):
+        check_heavier(np.array([2700.0, 990.0]), water, "e.")
 
 
 def test_fluids():

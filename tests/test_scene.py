@@ -209,8 +209,8 @@ format = "usda"
     assert (w.speed, w.reference_height, w.direction, w.z0, w.cells, w.cell_size, w.orientation_noise,
             w.evolution_period, w.time_slices, w.oversample, w.release_height, w.origin, w.seed_offset) == (
         4.0, 5.0, 90.0, 0.1, (64, 32), 1.0, 0.3, 20.0, 16, 1, 3.0, (-10.0, -5.0), 3)
-    kw = w.settings_kwargs(s.seed)
-    assert kw["seed"] == 10 and kw["cells"] == (64, 32) and "seed_offset" not in kw
+    ws = w.settings(s.seed)
+    assert ws.seed == 10 and ws.cells == (64, 32) and ws.release_height == 3.0 and not hasattr(ws, "seed_offset")
     assert s.output.format == "usda" and s.output.path == Path("full.usda")
     names = [p.name for p in emitter_prototypes(e)]
     assert names == ["a", "b"]
@@ -373,7 +373,7 @@ def test_region_release_color_prototype_problems(tmp_path):
         f"{src}: emitter[0].release.end: 1 must be >= release.start (3)",
         f"{src}: emitter[0].prototype.asset: 'nope.usd' is not a readable file (looked for "
         f"{str(tmp_path / 'nope.usd')!r})",
-        f"{src}: emitter[0].color.min: [0, 0, 2]: every element must be <= 1",
+        f"{src}: emitter[0].color.min[2]: 2 must be <= 1",
         f"{src}: emitter[0].regime: 'wobble' is not a regime; allowed: SD (L1), PT (L2), TC (L3), PF (L4), "
         "TH (L5), PS (L6)",
         f"{src}: emitter[0].markov.initial: [1, 0] is not a list of 6 numbers; a list of 6 finite numbers is required",

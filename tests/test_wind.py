@@ -1,4 +1,4 @@
-"""The wind field (issue 4; paper Sect. 6.1, Eqs. 14-18; SPEC section 7).
+"""The wind field (issue 4; paper Sect. 6.1, Eqs. 14-18; docs/design.md, wind).
 
 Where the tolerances come from:
 
@@ -370,33 +370,38 @@ def test_deterministic_from_seed(device):
     [
         (dict(speed=-3), "wind.speed: -3 must be >= 0"),
         (dict(speed=float("nan")), "wind.speed: nan is not a finite number"),
-        (dict(reference_height=0.2), "wind.reference_height: 0.2 must be > z0 (0.3)"),
-        (dict(z0=0.0), "wind.z0: 0.0 must be > 0"),
-        (dict(cells=2), "wind.cells: 2 must be in 4..8192"),
-        (dict(cells=(64, 64, 64)), "wind.cells: (64, 64, 64) must be one integer or two"),
-        (dict(cells=12.5), "wind.cells: 12.5 is not a whole number"),
+        (dict(reference_height=0.2), "wind.reference_height: 0.2 must be > wind.z0 (0.3)"),
+        (dict(z0=0.0), "wind.z0: 0 must be > 0"),
+        (dict(cells=2), "wind.cells: 2 must be in 4 .. 8192 nodes"),
+        (dict(cells=(64, 64, 64)), "wind.cells: [64, 64, 64] is not allowed; an integer or [nx, ny] integers"),
+        (dict(cells=12.5), "wind.cells: 12.5 is not allowed; an integer or [nx, ny] integers"),
         (dict(cell_size=-0.5), "wind.cell_size: -0.5 must be > 0"),
-        (dict(orientation_noise=4.0), "wind.orientation_noise: 4.0 must be in 0..pi"),
-        (dict(seed=-1), "wind.seed: -1 must be in 0.."),
+        (dict(orientation_noise=4.0), "wind.orientation_noise: 4 must be <= 3.14159"),
+        (dict(seed=-1), "wind.seed: -1 must be >= 0"),
         (dict(evolution_period=0), "wind.evolution_period: 0 must be > 0"),
-        (dict(time_slices=4), "wind.time_slices: 4 must be in 8..1024"),
-        (dict(release_height=0.1), "wind.release_height: 0.1 must be > z0 (0.3)"),
+        (dict(time_slices=4), "wind.time_slices: 4 must be >= 8"),
+        (dict(release_height=0.1), "wind.release_height: 0.1 must be > wind.z0 (0.3)"),
         (dict(direction="north"), "wind.direction: 'north' is not a number"),
-        (dict(origin=(1.0,)), "wind.origin: (1.0,) must be two numbers"),
+        (dict(origin=(1.0,)), "wind.origin: [1] is not a list of 2 numbers"),
     ],
 )
 def test_settings_validation(kwargs, message):
     with pytest.raises(LightfallError) as e:
-        WindSettings(**kwargs)
+        WindSettings(**{"speed": 1.0, **kwargs})
     assert str(e.value).startswith(message)
     assert "\n" not in str(e.value)
 
 
-def test_settings_from_mapping():
-    s = WindSettings.from_mapping({"speed": 2, "direction": 90, "cells": [64, 32]})
-    assert s.speed == 2.0 and s.cells == (64, 32) and s.height == 2.0
-    with pytest.raises(LightfallError, match=r"^wind\.sped: not a wind setting"):
-        WindSettings.from_mapping({"sped": 2})
+def test_settings_types_and_unknown_keys():
+    s = WindSettings(speed=2, direction=90, cells=[64, 32], time_slices=16.0)
+    assert s.speed == 2.0 and s.cells == (64, 32) and s.height == 2.0 and s.time_slices == 16
+    assert WindSettings(speed=1.0, cells=48).cells == (48, 48)
+    with pytest.raises(LightfallError, match=r"^wind\.sped: unknown key; did you mean 'speed'\?$"):
+        WindSettings(speed=1.0, sped=2)
+    with pytest.raises(LightfallError, match=r"^wind\.speed: missing; a number is required$"):
+        WindSettings(direction=3.0)
+    with pytest.raises(LightfallError, match=r"^wind\.speed: true is not a number"):
+        WindSettings(speed=True)
 
 
 def test_non_square_grid(device):

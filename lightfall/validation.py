@@ -1,0 +1,378 @@
+"""Typed configuration with lightfall's one-line messages (pydantic v2).
+
+The scene file (:mod:`lightfall.scene`) and the wind settings (:mod:`lightfall.wind`) are
+pydantic models built from :class:`Config`; their fields hold every default and range once
+(``Field(gt=..., ge=..., le=...)``, ``Literal`` choices). The value types here add what pydantic's
+lax mode does not check (a bool or a string is not a number, a whole float is an integer) and
+:func:`problems` turns a :class:`pydantic.ValidationError` into one line per problem::
+
+    <source>: <key path>: <value> <what is allowed>
+
+where the key path numbers list items (``emitter[1].thickness``), an unknown key gets a
+"did you mean" suggestion from the model's own field names, and a key that another kind of
+the same table uses (a disc's ``radius`` in a box region) says so.
+"""
+
+from __future__ import annotations
+
+import difflib
+import math
+import types
+import typing
+from dataclasses import dataclass
+from typing import Annotated, Any, Literal
+
+import annotated_types
+from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainValidator, ValidationError
+from pydantic_core import PydanticCustomError
+
+from lightfall.errors import LightfallError
+
+__all__ = ["Config", "Number", "Integer", "Text", "Vector", "Range", "Variation", "choice", "fail", "fmt",
+           "problems", "validate"]
+
+
+class Config(BaseModel):
+    """Base of every configuration table: unknown keys are errors."""
+
+    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+
+
+def fmt(value) -> str:
+    """A value as the user wrote it (TOML-ish): numbers plain, strings quoted."""
+    if isinstance(value, bool):
+        return "true" if value else "false"
+    if isinstance(value, float):
+        if math.isnan(value):
+            return "nan"
+        if math.isinf(value):
+            return "inf" if value > 0 else "-inf"
+        if value.is_integer() and abs(value) < 1e16:
+            return str(int(value))
+        return repr(value)
+    if isinstance(value, (list, tuple)):
+        return "[" + ", ".join(fmt(v) for v in value) + "]"
+    if isinstance(value, dict):
+        return "{" + ", ".join(f"{k} = {fmt(v)}" for k, v in value.items()) + "}"
+    return repr(value)
+
+
+def fail(message: str, at: str | None = None) -> PydanticCustomError:
+    """An error to raise from a validator: ``message`` is the text after the key path; ``at``
+    (a key, or a dotted path) extends the path of the failing value (for model validators)."""
+    return PydanticCustomError("lightfall", "{message}", {"message": message, "at": at})
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def _finite(v) -> float:
+    if not _is_number(v):
+        raise fail(f"{fmt(v)} is not a number; a finite real number is required")
+    try:
+        x = float(v)
+    except OverflowError:
+        x = math.inf
+    if not math.isfinite(x):
+        raise fail(f"{fmt(v)} is not a finite number; a finite real number is required")
+    return x
+
+
+def _whole(v):
+    if isinstance(v, float) and math.isfinite(v) and v.is_integer():
+        return int(v)
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise PydanticCustomError("lightfall_integer", "not an integer", {"value": fmt(v)})
+    return v
+
+
+def _text(v):
+    if not isinstance(v, str):
+        raise fail(f"{fmt(v)} is not a string; a string is required")
+    return v.strip()
+
+
+#: A finite real number (an int is accepted, a bool or a string is not).
+Number = Annotated[float, BeforeValidator(_finite)]
+#: An integer (a whole float such as 3.0 is accepted).
+Integer = Annotated[int, BeforeValidator(_whole)]
+#: A string, stripped.
+Text = Annotated[str, BeforeValidator(_text)]
+
+
+def choice(*values: str, case=str.lower):
+    """One of ``values``, matched after stripping and ``case`` (lower or upper)."""
+    canon = {case(v): v for v in values}
+
+    def norm(v):
+        return canon.get(case(v.strip()), v) if isinstance(v, str) else v
+
+    return Annotated[Literal[values], BeforeValidator(norm)]
+
+
+def Vector(n: int, *, gt=None, ge=None, le=None):  # noqa: N802 (a type factory)
+    """A list of ``n`` finite numbers (a tuple of floats), each within the bounds."""
+    item = Annotated[float, Field(gt=gt, ge=ge, le=le)]
+
+    def check(v):
+        if isinstance(v, tuple):
+            v = list(v)
+        if not isinstance(v, list) or len(v) != n or not all(_is_number(x) for x in v):
+            raise fail(f"{fmt(v)} is not a list of {n} numbers; a list of {n} finite numbers is required")
+        if not all(math.isfinite(float(x)) for x in v):
+            raise fail(f"{fmt(v)} contains a non-finite number; finite real numbers are required")
+        return tuple(float(x) for x in v)
+
+    return Annotated[tuple[(item,) * n], BeforeValidator(check)]
+
+
+@dataclass(frozen=True)
+class Variation:
+    """A per-body quantity: each body draws ``lo + u (hi - lo)`` with u uniform in [0, 1)."""
+
+    #: Smallest value (SI unit of the quantity).
+    lo: float
+    #: Largest value; equal to ``lo`` for a constant.
+    hi: float
+
+    @property
+    def nominal(self) -> float:
+        """The middle of the range: the emitter's representative value."""
+        return 0.5 * (self.lo + self.hi)
+
+    @property
+    def is_constant(self) -> bool:
+        return self.lo == self.hi
+
+    def scaled(self, factor: float) -> "Variation":
+        return Variation(self.lo * factor, self.hi * factor)
+
+
+def _variation(v) -> Variation:
+    if isinstance(v, Variation):
+        return v
+    if isinstance(v, list):
+        if len(v) != 2 or not all(_is_number(x) for x in v):
+            raise fail(f"{fmt(v)} is not a number or a [min, max] range of two numbers")
+        lo, hi = float(v[0]), float(v[1])
+        if not (math.isfinite(lo) and math.isfinite(hi)):
+            raise fail(f"{fmt(v)} contains a non-finite number; finite real numbers are required")
+        if not (lo > 0 and hi > 0):
+            raise fail(f"{fmt(v)} must be > 0 (both ends of the range)")
+        if lo > hi:
+            raise fail(f"{fmt(v)} is not a range; [min, max] with min <= max is required")
+        return Variation(lo, hi)
+    x = _finite(v)
+    if not x > 0:
+        raise fail(f"{fmt(v)} must be > 0")
+    return Variation(x, x)
+
+
+#: A number > 0 or a ``[min, max]`` range of them, as a :class:`Variation`.
+Range = Annotated[Variation, PlainValidator(_variation)]
+
+
+# ----------------------------------------------------------------------------------------------
+# ValidationError -> one line per problem
+
+
+def _strip(tp):
+    """The model, list or union of models behind an annotation (Annotated and Optional removed)."""
+    while typing.get_origin(tp) is Annotated:
+        tp = typing.get_args(tp)[0]
+    origin = typing.get_origin(tp)
+    if origin in (typing.Union, types.UnionType):
+        args = [_strip(a) for a in typing.get_args(tp) if a is not type(None)]
+        return args[0] if len(args) == 1 else tuple(args)
+    return tp
+
+
+def _fields(model) -> dict:
+    """The keys a model accepts (aliases where given) -> FieldInfo."""
+    return {(f.alias or name): f for name, f in model.model_fields.items()}
+
+
+def _tag_field(members) -> str | None:
+    """The discriminator key of a union of models (the field that is a Literal in every member)."""
+    for name in _fields(members[0]):
+        if all(typing.get_origin(_fields(m).get(name) and _fields(m)[name].annotation) is Literal for m in members):
+            return name
+    return None
+
+
+def _member(members, tag):
+    key = _tag_field(members)
+    for m in members:
+        if tag in typing.get_args(_fields(m)[key].annotation):
+            return m
+    return None
+
+
+def _locate(root, loc):
+    """Walk ``loc`` from the model ``root``: (key path, FieldInfo of the last key or None, the
+    model holding it, the union of models it was chosen from or None)."""
+    path, cursor, info, holder, union = "", root, None, None, None
+    for part in loc:
+        if isinstance(part, int):
+            path += f"[{part}]"
+            if typing.get_origin(cursor) in (list, tuple):
+                cursor = _strip(typing.get_args(cursor)[0])
+            continue
+        if isinstance(cursor, tuple) and all(isinstance(m, type) and issubclass(m, BaseModel) for m in cursor):
+            member = _member(cursor, part)
+            if member is not None:  # the tag pydantic puts in the path of a discriminated union
+                union, cursor = cursor, member
+                continue
+        path = f"{path}.{part}" if path else str(part)
+        if isinstance(cursor, type) and issubclass(cursor, BaseModel):
+            holder = cursor
+            info = _fields(cursor).get(part) or cursor.model_fields.get(part)
+            if info is None:
+                return path, None, holder, union
+            if info.alias and part != info.alias:  # a default's problem is reported under the field name
+                path = path[: len(path) - len(part)] + info.alias
+            union = None
+            cursor = _strip(info.annotation)
+        else:
+            info, holder = None, None
+    return path, info, holder, union
+
+
+def _constraints(tp):
+    """The annotated_types constraints inside an annotation (through Annotated and Optional)."""
+    if typing.get_origin(tp) is Annotated:
+        head, *meta = typing.get_args(tp)
+        for m in meta:
+            yield from getattr(m, "metadata", (m,))
+        yield from _constraints(head)
+    elif typing.get_origin(tp) in (typing.Union, types.UnionType):
+        for a in typing.get_args(tp):
+            yield from _constraints(a)
+
+
+def _bound(info, kind, name):
+    if info is not None:
+        for m in (*info.metadata, *_constraints(info.annotation)):
+            if isinstance(m, kind):
+                return getattr(m, name)
+    return None
+
+
+def _allowed_text(info) -> str:
+    """What a missing value should be, from its type."""
+    tp = _strip(info.annotation) if info is not None else None
+    if typing.get_origin(tp) is Literal:
+        return "allowed: " + ", ".join(typing.get_args(tp))
+    if typing.get_origin(tp) is tuple:
+        return f"a list of {len(typing.get_args(tp))} numbers is required"
+    if tp is float:
+        return "a number is required"
+    if tp is int:
+        return "an integer is required"
+    if isinstance(tp, tuple) or (isinstance(tp, type) and issubclass(tp, BaseModel)):
+        return "a table is required"
+    return "a value is required"
+
+
+def _unknown_key(key: str, path: str, holder, union, top_level) -> str:
+    table = path.rsplit(".", 1)[0] if "." in path else ""
+    if table and key in top_level:
+        return (f"unknown key; {key!r} is a top-level key: in TOML every key after a "
+                f"[{table.split('[')[0].split('.')[0]}] header belongs to that table, so write it "
+                "before the first [table] header (or as its own [table])")
+    allowed = list(_fields(holder)) if holder is not None else []
+    if union is not None:
+        tag = _tag_field(union)
+        for m in union:
+            if key in _fields(m) and key not in allowed:
+                kind = typing.get_args(_fields(holder)[tag].annotation)[0]
+                wants = [k for k in allowed if k not in ("kind", "center")]
+                give = f"give {' or '.join(wants)}" if wants else "a point has no size"
+                return f"not used by region {tag} {kind!r}; {give}"
+    close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.6)
+    return f"unknown key; did you mean {close[0]!r}?" if close else f"unknown key; allowed: {', '.join(allowed)}"
+
+
+def _text_of(err: dict, where: str, info, holder, union, top_level) -> tuple[str, str]:
+    kind, value, ctx = err["type"], err.get("input"), err.get("ctx") or {}
+    if kind == "lightfall":
+        at = ctx.get("at")
+        return (f"{where}.{at}" if where and at else at or where), ctx["message"]
+    if kind == "extra_forbidden":
+        return where, _unknown_key(str(err["loc"][-1]), where, holder, union, top_level)
+    if kind == "missing":
+        return where, f"missing; {_allowed_text(info)}"
+    if kind == "lightfall_integer":
+        ge = _bound(info, annotated_types.Ge, "ge")
+        return where, f"{ctx['value']} is not an integer; an integer{f' >= {ge}' if ge is not None else ''} is required"
+    if kind in ("greater_than", "greater_than_equal", "less_than_equal", "less_than"):
+        op = {"greater_than": ">", "greater_than_equal": ">=", "less_than_equal": "<=", "less_than": "<"}[kind]
+        bound = next(iter(ctx.values()))
+        why = (info.json_schema_extra or {}).get("why") if info is not None else None
+        return where, f"{fmt(value)} must be {op} {fmt(bound)}" + (f" ({why})" if why and op == "<=" else "")
+    if kind == "literal_error":
+        allowed = typing.get_args(_strip(info.annotation)) if info is not None else ()
+        close = difflib.get_close_matches(str(value), allowed, n=1, cutoff=0.6) if isinstance(value, str) else []
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        return where, f"{fmt(value)} is not allowed{hint}; allowed: {', '.join(allowed)}"
+    if kind in ("union_tag_invalid", "union_tag_not_found"):
+        tag = _tag_field(union or _strip(info.annotation))
+        tags = [typing.get_args(_fields(m)[tag].annotation)[0] for m in (union or _strip(info.annotation))]
+        where = f"{where}.{tag}"
+        if kind == "union_tag_not_found":
+            return where, f"missing; allowed: {', '.join(tags)}"
+        got = ctx.get("tag")
+        close = difflib.get_close_matches(got, tags, n=1, cutoff=0.6)
+        hint = f" (did you mean {close[0]!r}?)" if close else ""
+        return where, f"{fmt(value.get(tag) if isinstance(value, dict) else got)} is not allowed{hint}; " \
+                      f"allowed: {', '.join(tags)}"
+    if kind in ("model_type", "model_attributes_type", "dict_type"):
+        return where, f"{fmt(value)} is not a table; a table {{...}} of keys is required"
+    if kind in ("list_type", "tuple_type", "too_short", "too_long"):
+        return where, f"{fmt(value)} is not a list of the required length"
+    if kind == "bool_type":
+        return where, f"{fmt(value)} is not allowed; allowed: true, false"
+    if kind == "string_type":
+        return where, f"{fmt(value)} is not a string; a string is required"
+    return where, f"{fmt(value)}: {err['msg']}"
+
+
+def _reorder(errors: list[dict]) -> list[dict]:
+    """Unknown keys of a table first, before the other problems of that table (pydantic lists
+    them after the fields)."""
+    out: list[dict] = []
+    for e in errors:
+        if e["type"] == "extra_forbidden":
+            table = tuple(e["loc"][:-1])
+            k = next((i for i, o in enumerate(out) if tuple(o["loc"][:len(table)]) == table
+                      and o["type"] != "extra_forbidden"), len(out))
+            out.insert(k, e)
+        else:
+            out.append(e)
+    return out
+
+
+def problems(error: ValidationError, root, source: str = "", overridden=(), prefix: str = "") -> list[str]:
+    """One line per problem of ``error`` (raised validating the model ``root``):
+    ``<source>: <prefix><key path>: <message>``; ``overridden`` key paths are marked."""
+    lines = []
+    top_level = set(_fields(root))
+    for err in _reorder(error.errors()):
+        where, info, holder, union = _locate(root, err["loc"])
+        if err["type"] == "lightfall" and (err.get("ctx") or {}).get("lines"):
+            lines += [f"{source}: {line}" if source else line for line in err["ctx"]["lines"]]
+            continue
+        where, text = _text_of(err, where, info, holder, union, top_level)
+        where = prefix + where if where else prefix.rstrip(".")
+        note = " (given as an override)" if where in overridden else ""
+        lines.append(": ".join(p for p in (source, where) if p) + f": {text}{note}")
+    return lines
+
+
+def validate(model, data: Any, *, prefix: str = "", context: dict | None = None):
+    """``model`` validated from ``data``, or a :class:`LightfallError` of the first problem."""
+    try:
+        return model.model_validate(data, context=context)
+    except ValidationError as e:
+        raise LightfallError(problems(e, model, prefix=prefix)[0]) from None
