@@ -78,7 +78,7 @@ def plot_phase_diagram(path: str | Path, classification=None, label: str | None 
     ax.set_ylim(*ylim)
     ax.set_xlabel("log10 Re")
     ax.set_ylabel("log10 I* (disk convention)")
-    ax.set_title("lightfall phase diagram (Xie & Miyata 2013, Fig. 3; SPEC section 3)")
+    ax.set_title("lightfall phase diagram (after Xie & Miyata 2013, Fig. 3)")
     fig.tight_layout()
     try:
         return save_figure(fig, path)
