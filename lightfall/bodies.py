@@ -1,4 +1,4 @@
-"""Bodies and fluids: the paper's input parameters (Sect. 4.1, Eqs. 1-3; docs/design.md, I* conventions).
+"""Bodies and fluids: the paper's input parameters (Sect. 4.1, Eqs. 1-3; docs/design.md §2, I* conventions).
 
 A :class:`Body` is a flat lightweight rigid body (disk, ellipse, rectangle, leaf outline or a
 closed triangle mesh) of uniform density. :func:`dimensionless` turns a body in a :class:`Fluid`
@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 
-from lightfall.errors import LightfallError, require_finite, require_positive
+from lightfall.errors import LightfallError, require_positive
 
 #: Standard gravity (m/s^2).
 GRAVITY = 9.81
@@ -53,7 +53,7 @@ class Fluid:
     kinematic_viscosity: float
 
 
-#: Fluid presets (docs/design.md, fluids): air at 20 C, water at 25 C.
+#: Fluid presets (docs/design.md §2): air at 20 C, water at 25 C.
 FLUIDS = {
     "air": Fluid("air", 1.204, 1.516e-5),
     "water": Fluid("water", 997.0, 0.893e-6),

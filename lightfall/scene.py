@@ -12,7 +12,7 @@ defaults and ranges (and the bundled ``scenes/*.toml`` show them in use)::
                  lightfall.wind.WindParameters and seed_offset
     [output]     OutputTable: format, path, writers, frames_per_clip
 
-Coordinates in a scene file are lightfall's internal frame (docs/design.md, frames and units):
+Coordinates in a scene file are lightfall's internal frame (docs/design.md §1, conventions):
 metres, **z up**, whatever ``up_axis`` says; ``up_axis`` and ``meters_per_unit`` only change
 how the USD output is written. Every size parameter of an emitter is a number or a
 ``[min, max]`` range from which each body draws its own value uniformly (see
@@ -118,7 +118,7 @@ class SceneTable(Config):
     start_frame: Integer = 1
     #: Simulator steps per frame.
     substeps: Integer = Field(1, ge=1, le=10_000)
-    #: Seed of every random draw (docs/design.md, determinism).
+    #: Seed of every random draw (docs/design.md §1, identity and randomness).
     seed: Integer = Field(0, ge=0)
     #: Up axis of the USD output; the simulation is always z-up.
     up_axis: choice("Y", "Z", case=str.upper) = "Y"
@@ -799,8 +799,8 @@ def parse_scene(doc: dict, source: str = "<scene>", *, base_dir: str | Path | No
 
     ``source`` names the file in messages; relative asset and mesh paths are resolved against
     ``base_dir`` (default: the directory of ``source``). Raises :class:`SceneError` listing
-    every problem, one per line. ``overridden`` lists key paths that came from overrides
-    (their messages say so)."""
+    every problem, one per line. ``overridden`` lists key paths that came from overrides, or
+    maps them to how they were given (``"--frames"``); their messages say so."""
     if base_dir is None:
         base_dir = Path(source).parent if source and not source.startswith("<") else Path.cwd()
     if not isinstance(doc, dict):
@@ -843,9 +843,11 @@ def _apply_overrides(doc: dict, overrides: dict) -> set[str]:
     return done
 
 
-def load_scene(path: str | Path, overrides: dict | None = None) -> Scene:
+def load_scene(path: str | Path, overrides: dict | None = None, *, given_as: dict | None = None) -> Scene:
     """Read and validate a scene file; ``overrides`` (e.g. ``{"scene.frames": 10,
-    "scene.seed": 3, "output.format": "usda"}``) replace keys of the file before validation."""
+    "scene.seed": 3, "output.format": "usda"}``) replace keys of the file before validation.
+    A problem with an override says so, naming it by ``given_as[key]`` (e.g. ``"--frames"``)
+    where given."""
     source = str(path)
     p = Path(path)
     if not p.is_file():
@@ -859,7 +861,9 @@ def load_scene(path: str | Path, overrides: dict | None = None) -> Scene:
     except OSError as e:
         raise SceneError([f"{source}: cannot be read: {e.strerror}"]) from None
     overridden = _apply_overrides(doc, overrides) if overrides else set()
-    return parse_scene(doc, source, base_dir=p.parent, overridden=overridden)
+    names = given_as or {}
+    return parse_scene(doc, source, base_dir=p.parent,
+                       overridden={key: names.get(key, "an override") for key in overridden})
 
 
 def scaled(scene: Scene, factor: float) -> Scene:

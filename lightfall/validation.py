@@ -20,7 +20,7 @@ import math
 import types
 import typing
 from dataclasses import dataclass
-from typing import Annotated, Any, Literal
+from typing import Annotated, Literal
 
 import annotated_types
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainValidator, ValidationError
@@ -29,7 +29,7 @@ from pydantic_core import PydanticCustomError
 from lightfall.errors import LightfallError
 
 __all__ = ["Config", "Number", "Integer", "Text", "Vector", "Range", "Variation", "choice", "fail", "fmt",
-           "problems", "validate"]
+           "problems"]
 
 
 class Config(BaseModel):
@@ -196,7 +196,7 @@ def _fields(model) -> dict:
 def _tag_field(members) -> str | None:
     """The discriminator key of a union of models (the field that is a Literal in every member)."""
     for name in _fields(members[0]):
-        if all(typing.get_origin(_fields(m).get(name) and _fields(m)[name].annotation) is Literal for m in members):
+        if all(name in _fields(m) and typing.get_origin(_fields(m)[name].annotation) is Literal for m in members):
             return name
     return None
 
@@ -282,14 +282,12 @@ def _unknown_key(key: str, path: str, holder, union, top_level) -> str:
                 f"[{table.split('[')[0].split('.')[0]}] header belongs to that table, so write it "
                 "before the first [table] header (or as its own [table])")
     allowed = list(_fields(holder)) if holder is not None else []
-    if union is not None:
+    if union is not None and any(key in _fields(m) for m in union):  # a key of another kind
         tag = _tag_field(union)
-        for m in union:
-            if key in _fields(m) and key not in allowed:
-                kind = typing.get_args(_fields(holder)[tag].annotation)[0]
-                wants = [k for k in allowed if k not in ("kind", "center")]
-                give = f"give {' or '.join(wants)}" if wants else "a point has no size"
-                return f"not used by region {tag} {kind!r}; {give}"
+        kind = typing.get_args(_fields(holder)[tag].annotation)[0]
+        wants = [k for k in allowed if not all(k in _fields(m) for m in union)]
+        give = f"give {' or '.join(wants)}" if wants else f"a {kind} takes only {', '.join(allowed)}"
+        return f"not used by {table.rsplit('.', 1)[-1].split('[')[0]} {tag} {kind!r}; {give}"
     close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.6)
     return f"unknown key; did you mean {close[0]!r}?" if close else f"unknown key; allowed: {', '.join(allowed)}"
 
@@ -355,7 +353,8 @@ def _reorder(errors: list[dict]) -> list[dict]:
 
 def problems(error: ValidationError, root, source: str = "", overridden=(), prefix: str = "") -> list[str]:
     """One line per problem of ``error`` (raised validating the model ``root``):
-    ``<source>: <prefix><key path>: <message>``; ``overridden`` key paths are marked."""
+    ``<source>: <prefix><key path>: <message>``; ``overridden`` key paths (a set, or a dict
+    naming how each was given) are marked."""
     lines = []
     top_level = set(_fields(root))
     for err in _reorder(error.errors()):
@@ -365,14 +364,9 @@ def problems(error: ValidationError, root, source: str = "", overridden=(), pref
             continue
         where, text = _text_of(err, where, info, holder, union, top_level)
         where = prefix + where if where else prefix.rstrip(".")
-        note = " (given as an override)" if where in overridden else ""
+        note = ""
+        if where in overridden:
+            note = f" (given as {overridden[where] if isinstance(overridden, dict) else 'an override'})"
         lines.append(": ".join(p for p in (source, where) if p) + f": {text}{note}")
     return lines
 
-
-def validate(model, data: Any, *, prefix: str = "", context: dict | None = None):
-    """``model`` validated from ``data``, or a :class:`LightfallError` of the first problem."""
-    try:
-        return model.model_validate(data, context=context)
-    except ValidationError as e:
-        raise LightfallError(problems(e, model, prefix=prefix)[0]) from None

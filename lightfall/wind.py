@@ -1,5 +1,5 @@
 """The wind field: log law, fBm spectral synthesis and the shared device grid (paper Sect. 6.1,
-Eqs. 14-18; docs/design.md, wind).
+Eqs. 14-18; docs/design.md §7).
 
 What is built, and the choices the paper leaves open:
 
@@ -15,11 +15,11 @@ What is built, and the choices the paper leaves open:
   u*^2 where Eq. 16 has u*, and drops phi and C) would make the variance depend on the grid. So
   each component is scaled to the neutral-surface-layer value sigma_u = 2.5 u*, with
   sigma_v / sigma_u = 0.88 and sigma_w / sigma_u = 0.55 (the paper's ratios applied to the
-  standard deviations, as docs/design.md (wind) and issue 4 ask; applied to the spectral amplitudes as
+  standard deviations, as docs/design.md §7 and issue 4 ask; applied to the spectral amplitudes as
   Eq. 16 prints them they would give sqrt(0.88) = 0.94 and sqrt(0.55) = 0.74). Because the mode
   amplitudes are exact, every synthesised slice has exactly these deviations, whatever the
   resolution, and so do the frames in between (see the variance gain below).
-- **Time** (docs/design.md, wind: "synthesise over (x, y, t), periodic in t"): rather than a 3D (x, y, t) FFT,
+- **Time** ("synthesise over (x, y, t), periodic in t"; docs/design.md §10): rather than a 3D (x, y, t) FFT,
   whose 2D slices have the n = 2 slope only between the time and space resolutions, each spatial
   mode's phase turns at its own whole number m_k of cycles per evolution period T (a synthesis
   over (x, y, t) whose temporal spectrum is one line per spatial mode). |m_k| grows like
@@ -72,7 +72,7 @@ KARMAN = 0.40
 DEFAULT_Z0 = 0.3
 #: Spectral exponent beta of Eq. 16 (Kolmogorov's 5/3).
 BETA = 5.0 / 3.0
-#: sigma_u / u* in a neutral surface layer (docs/design.md, wind).
+#: sigma_u / u* in a neutral surface layer (docs/design.md §7).
 SIGMA_U_PER_USTAR = 2.5
 #: A_v / A_u and A_w / A_u of Eq. 16, used here as sigma_v / sigma_u and sigma_w / sigma_u.
 RATIO_V = 0.88

@@ -241,8 +241,13 @@ def test_preview_of_a_scene_and_of_its_usd(tmp_path, capsys):
     assert "could not be opened as USD" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("flags, message", [(["--writers", "0"], "--writers: 0 is not allowed; allowed: 1 .. 64"),
-                                            (["--writers", "2", "--frames-per-clip", "0"], "--frames-per-clip: 0 must be >= 1")])
+@pytest.mark.parametrize("flags, message", [
+    (["--writers", "0"], "tree.toml: output.writers: 0 must be >= 1 (given as --writers)\n"),
+    (["--writers", "65"], "tree.toml: output.writers: 65 must be <= 64 (given as --writers)\n"),
+    (["--writers", "2", "--frames-per-clip", "0"], "tree.toml: output.frames_per_clip: 0 must be >= 1 (given as "
+                                                   "--frames-per-clip)\n"),
+    (["--frames", "0"], "tree.toml: scene.frames: 0 must be >= 1 (given as --frames)\n"),
+    (["--seed", "-3"], "tree.toml: scene.seed: -3 must be >= 0 (given as --seed)\n")])
 def test_bad_writer_flags_are_named(tmp_path, capsys, flags, message):
     code = main(["run", str(ROOT / "scenes" / "tree.toml"), "-o", str(tmp_path / "x.usdc"), "--no-progress", *flags])
     err = capsys.readouterr().err

@@ -635,3 +635,48 @@ def test_no_traceback_for_any_odd_value():
                 assert e.problems and all(p.startswith("fuzz.toml: ") for p in e.problems)
             tried += 1
     assert tried > 500
+
+
+def test_one_schema_more_problems(tmp_path):
+    """Problems the models catch, each one line naming the key, the value and what is allowed."""
+    src = tmp_path / "x.toml"
+    cases = {
+        ('count = 3\n', 'count = "3"\n'): "emitter[1].count: '3' is not an integer; an integer >= 1 is required",
+        ('size = [1, 1, 1]', 'size = [1, 1, 1], radii = [1, 1, 1]'):
+            "emitter[1].region.radii: not used by region kind 'box'; give size",
+        ('kind = "point", center = [0, 0, 2]', 'kind = "point", center = [0, 0, 2], radius = 1'):
+            "emitter[0].region.radius: not used by region kind 'point'; a point takes only center, kind",
+        ('kind = "box", center = [0, 0, 2], size = [1, 1, 1]', 'kind = "ellipsoid", center = [0, 0, 2], radius = 1, '
+                                                                'radii = [1, 1, 1]'):
+            "emitter[1].region.radii: both radius and radii given; give one",
+        ('density = 600\ncount = 3', 'density = 600\ncount = 3\nmarkov = { matrix = [[1, 0]] }'):
+            "emitter[1].markov.matrix: [[1, 0]] is not a 6 x 6 matrix (6 rows of 6 numbers, L1..L6)",
+        ('density = 600\ncount = 3', 'density = 600\ncount = 3\ncolor = { palette = [[1, 0, 0]], weights = [1, 2] }'):
+            "emitter[1].color.weights: [1, 2] is not a list of 1 numbers; a weight per palette colour is required",
+        ('density = 600\ncount = 3', 'density = 600\ncount = 3\nprototype = "teapot"'):
+            "emitter[1].prototype: 'teapot' is not allowed; allowed: \"builtin\", or a table {asset = \"file.usd\" | "
+            "[files], prim, scale}",
+        ('fluid = "air"', 'fluid = "air"\nwind = "on"'): "wind: 'on' is not allowed; allowed: \"off\" or a [wind] table",
+        ('fps = 24', 'fps = true'): "scene.fps: true is not a number; a finite real number is required",
+        ('fps = 24', 'up_axis = "x"'): "scene.up_axis: 'x' is not allowed; allowed: Y, Z",
+        ('fluid = "air"', 'fluid = "air"\n[output]\npath = "o.abc"\n'):
+            "output.path: 'o.abc' does not end in .usdc, .usda or .usd",
+    }
+    for (old, new), message in cases.items():
+        assert old in GOOD, old
+        assert problems(tmp_path, GOOD.replace(old, new, 1)) == [f"{src}: {message}"], message
+
+
+def test_wind_defaults_are_the_settings_defaults(tmp_path):
+    from lightfall.wind import WindParameters, WindSettings
+
+    w = load_scene(write(tmp_path, GOOD + "\n[wind]\nspeed = 3\ncells = 64\n")).wind
+    assert w.cells == (64, 64) and w.enabled and w.seed_offset == 0
+    assert w.settings(5) == WindSettings(speed=3.0, cells=64, seed=5)
+    for name, f in WindParameters.model_fields.items():
+        assert getattr(w, name) == (3.0 if name == "speed" else (64, 64) if name == "cells" else f.default), name
+    src = tmp_path / "x.toml"
+    assert problems(tmp_path, GOOD + "\n[wind]\nsped = 3\n") == [
+        f"{src}: wind.sped: unknown key; did you mean 'speed'?", f"{src}: wind.speed: missing; a number is required"]
+    assert problems(tmp_path, GOOD + "\n[wind]\nspeed = 3\nseed = 4\n") == [
+        f"{src}: wind.seed: unknown key; did you mean 'speed'?"]

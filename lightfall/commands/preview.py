@@ -32,7 +32,8 @@ def run(args) -> int:
         from lightfall.commands.run import pick_device
         from lightfall.scene import load_scene
 
-        scene = load_scene(src, {"scene.frames": args.frames} if args.frames else None)
+        scene = load_scene(src, {"scene.frames": args.frames} if args.frames else None,
+                           given_as={"scene.frames": "--frames"})
         paths = preview.scene_paths(scene, args.bodies, device=pick_device(args.device))
     elif src.suffix.lower() in (".usd", ".usdc", ".usda"):
         paths = preview.usd_paths(src, args.bodies)

@@ -22,7 +22,7 @@ def register(sub) -> None:
     p.add_argument("--device", help="cpu or cuda:0 (default: the GPU when there is one)")
     p.add_argument("--count-scale", type=positive_float, default=1.0, help="multiply every emitter's count")
     p.add_argument("--format", choices=("usdc", "usda"), help="USD encoding (default: from the file name or scene)")
-    p.add_argument("--writers", type=int, help="USD writer processes: 1 = one file (default: the scene's); "
+    p.add_argument("--writers", type=int, help=f"USD writer processes, 1 .. {MAX_WRITERS}: 1 = one file (default: the scene's); "
                    "W > 1 writes value clips in parallel into <stem>.clips.<tag>/ beside the output")
     p.add_argument("--frames-per-clip", type=int, help=f"frames per value clip with --writers > 1 (default {FRAMES_PER_CLIP})")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
@@ -45,16 +45,15 @@ def pick_device(name):
 
 
 def load(args):
+    """The scene of ``args``: the command line's --frames, --seed, --writers and
+    --frames-per-clip replace the file's keys and are validated with them."""
     from lightfall.scene import load_scene, scaled
 
-    overrides = {}
-    if args.frames is not None:
-        if args.frames < 1:
-            raise LightfallError(f"--frames: {args.frames} must be >= 1")
-        overrides["scene.frames"] = args.frames
-    if args.seed is not None:
-        overrides["scene.seed"] = args.seed
-    scene = load_scene(args.scene, overrides or None)
+    flags = {"scene.frames": ("--frames", args.frames), "scene.seed": ("--seed", args.seed),
+             "output.writers": ("--writers", args.writers),
+             "output.frames_per_clip": ("--frames-per-clip", args.frames_per_clip)}
+    overrides = {key: value for key, (_, value) in flags.items() if value is not None}
+    scene = load_scene(args.scene, overrides or None, given_as={key: flag for key, (flag, _) in flags.items()})
     if args.count_scale != 1.0:
         scene = scaled(scene, args.count_scale)
     return scene
@@ -63,16 +62,11 @@ def load(args):
 def run(args) -> int:
     from lightfall.run import Interrupted, run_scene
 
-    if args.writers is not None and not 1 <= args.writers <= MAX_WRITERS:
-        raise LightfallError(f"--writers: {args.writers} is not allowed; allowed: 1 .. {MAX_WRITERS} writer processes")
-    if args.frames_per_clip is not None and args.frames_per_clip < 1:
-        raise LightfallError(f"--frames-per-clip: {args.frames_per_clip} must be >= 1")
     scene = load(args)
     out = Path(args.output) if args.output else Path(scene.output.path)
     device = pick_device(args.device)
     try:
-        summary = run_scene(scene, out, device=device, format=args.format, progress=not args.no_progress,
-                            writers=args.writers, frames_per_clip=args.frames_per_clip)
+        summary = run_scene(scene, out, device=device, format=args.format, progress=not args.no_progress)
     except Interrupted as e:
         print(f"lightfall: interrupted ({e}); nothing was written to {out}", file=sys.stderr)
         return 130
