@@ -49,7 +49,7 @@ from lightfall.bodies import (FLUIDS, SHAPES, Body, Fluid, check_heavier, check_
 from lightfall.errors import LightfallError
 from lightfall.phase import Regime
 from lightfall.validation import (Config, Integer, Number, Range, Text, Variation, Vector, choice, fail, fmt,
-                                  problems)
+                                  problems, vector_check)
 from lightfall.wind import WindParameters, WindSettings
 
 __all__ = ["Scene", "SceneError", "Emitter", "Variation", "load_scene", "parse_scene", "scaled", "MAX_COUNT",
@@ -77,7 +77,9 @@ _PRIM_PATH = _re.compile(r"^/[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
 
 Positive = Annotated[Number, Field(gt=0.0)]
 NonNegative = Annotated[Number, Field(ge=0.0)]
-RGB = Vector(3, ge=0.0, le=1.0)
+#: A linear RGB colour, each channel in [0, 1].
+_rgb = vector_check(3, ge=0.0, le=1.0)
+RGB = Annotated[tuple[float, float, float], BeforeValidator(_rgb)]
 
 
 class SceneError(LightfallError):
@@ -93,10 +95,10 @@ def _base_dir(info: ValidationInfo) -> Path:
     return Path((info.context or {}).get("base_dir") or Path.cwd())
 
 
-def _relative(e: LightfallError, at: str = "") -> PydanticCustomError:
+def _relative(e: LightfallError) -> PydanticCustomError:
     """A ``key: message`` LightfallError (no prefix) as an error at that key."""
     key, _, text = str(e).partition(": ")
-    return fail(text, at=f"{at}.{key}" if at else key)
+    return fail(text, at=key)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -421,9 +423,8 @@ class ColorConfig(Config):
 
 def _color(v):
     if isinstance(v, list) and v and all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-        if len(v) == 3 and all(0.0 <= x <= 1.0 for x in v):
-            return {"min": v, "max": v}
-        raise fail(f"{fmt(v)} is not a colour; a list of 3 numbers in 0 .. 1 is required")
+        c = _rgb(v)  # one colour: a range from it to itself
+        return {"min": c, "max": c}
     if isinstance(v, list) and v and all(isinstance(x, list) for x in v):
         return {"palette": v}
     if not isinstance(v, (dict, ColorConfig)):

@@ -29,7 +29,7 @@ from pydantic_core import PydanticCustomError
 from lightfall.errors import LightfallError
 
 __all__ = ["Config", "Number", "Integer", "Text", "Vector", "Range", "Variation", "choice", "fail", "fmt",
-           "problems"]
+           "problems", "vector_check"]
 
 
 class Config(BaseModel):
@@ -111,9 +111,9 @@ def choice(*values: str, case=str.lower):
     return Annotated[Literal[values], BeforeValidator(norm)]
 
 
-def Vector(n: int, *, gt=None, ge=None, le=None):  # noqa: N802 (a type factory)
-    """A list of ``n`` finite numbers (a tuple of floats), each within the bounds."""
-    item = Annotated[float, Field(gt=gt, ge=ge, le=le)]
+def vector_check(n: int, *, gt=None, ge=None, le=None):
+    """The check of a list of ``n`` finite numbers, each within the bounds: a function from the
+    value to a tuple of floats that raises :func:`fail` naming what is wrong."""
 
     def check(v):
         if isinstance(v, tuple):
@@ -122,9 +122,17 @@ def Vector(n: int, *, gt=None, ge=None, le=None):  # noqa: N802 (a type factory)
             raise fail(f"{fmt(v)} is not a list of {n} numbers; a list of {n} finite numbers is required")
         if not all(math.isfinite(float(x)) for x in v):
             raise fail(f"{fmt(v)} contains a non-finite number; finite real numbers are required")
+        for op, bound, ok in ((">", gt, lambda x: x > gt), (">=", ge, lambda x: x >= ge), ("<=", le, lambda x: x <= le)):
+            if bound is not None and not all(ok(float(x)) for x in v):
+                raise fail(f"{fmt(v)}: every element must be {op} {fmt(bound)}")
         return tuple(float(x) for x in v)
 
-    return Annotated[tuple[(item,) * n], BeforeValidator(check)]
+    return check
+
+
+def Vector(n: int, *, gt=None, ge=None, le=None):  # noqa: N802 (a type factory)
+    """A list of ``n`` finite numbers (a tuple of floats), each within the bounds."""
+    return Annotated[tuple[(float,) * n], BeforeValidator(vector_check(n, gt=gt, ge=ge, le=le))]
 
 
 @dataclass(frozen=True)
@@ -327,8 +335,12 @@ def _text_of(err: dict, where: str, info, holder, union, top_level) -> tuple[str
                       f"allowed: {', '.join(tags)}"
     if kind in ("model_type", "model_attributes_type", "dict_type"):
         return where, f"{fmt(value)} is not a table; a table {{...}} of keys is required"
-    if kind in ("list_type", "tuple_type", "too_short", "too_long"):
-        return where, f"{fmt(value)} is not a list of the required length"
+    if kind == "too_short":
+        return where, f"{fmt(value)} has {ctx.get('actual_length')} items; at least {ctx.get('min_length')} are required"
+    if kind == "too_long":
+        return where, f"{fmt(value)} has {ctx.get('actual_length')} items; at most {ctx.get('max_length')} are allowed"
+    if kind in ("list_type", "tuple_type"):
+        return where, f"{fmt(value)} is not a list; a list [...] is required"
     if kind == "bool_type":
         return where, f"{fmt(value)} is not allowed; allowed: true, false"
     if kind == "string_type":

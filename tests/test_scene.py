@@ -373,7 +373,7 @@ def test_region_release_color_prototype_problems(tmp_path):
         f"{src}: emitter[0].release.end: 1 must be >= release.start (3)",
         f"{src}: emitter[0].prototype.asset: 'nope.usd' is not a readable file (looked for "
         f"{str(tmp_path / 'nope.usd')!r})",
-        f"{src}: emitter[0].color.min[2]: 2 must be <= 1",
+        f"{src}: emitter[0].color.min: [0, 0, 2]: every element must be <= 1",
         f"{src}: emitter[0].regime: 'wobble' is not a regime; allowed: SD (L1), PT (L2), TC (L3), PF (L4), "
         "TH (L5), PS (L6)",
         f"{src}: emitter[0].markov.initial: [1, 0] is not a list of 6 numbers; a list of 6 finite numbers is required",
