@@ -340,7 +340,8 @@ class PrototypeConfig(Config):
     """What each instance draws: ``"builtin"`` (the shape's own mesh) or referenced USD assets."""
 
     #: Absolute paths of the referenced assets (one prototype each; bodies pick one uniformly).
-    asset: Annotated[tuple[Path, ...], PlainValidator(_assets)]
+    asset: Annotated[tuple[Path, ...], PlainValidator(_assets)] = Field(
+        json_schema_extra={"missing": "a USD file (or a list of them) is required"})
     #: Prim path inside each asset (None: the asset's defaultPrim).
     prim: Annotated[Text, AfterValidator(_prim)] | None = None
     #: Scale applied to the asset so that it is unit-sized in the body frame (x span, y chord).

@@ -35,7 +35,7 @@ __all__ = ["Config", "Number", "Integer", "Text", "Vector", "Range", "Variation"
 class Config(BaseModel):
     """Base of every configuration table: unknown keys are errors."""
 
-    model_config = ConfigDict(extra="forbid", arbitrary_types_allowed=True)
+    model_config = ConfigDict(extra="forbid")
 
 
 def fmt(value) -> str:
@@ -268,12 +268,19 @@ def _bound(info, kind, name):
 
 
 def _allowed_text(info) -> str:
-    """What a missing value should be, from its type."""
+    """What a missing value should be: the field's own ``json_schema_extra={"missing": ...}``
+    text, else from its type."""
+    extra = (info.json_schema_extra or {}) if info is not None else {}
+    if "missing" in extra:
+        return extra["missing"]
     tp = _strip(info.annotation) if info is not None else None
     if typing.get_origin(tp) is Literal:
         return "allowed: " + ", ".join(typing.get_args(tp))
     if typing.get_origin(tp) is tuple:
-        return f"a list of {len(typing.get_args(tp))} numbers is required"
+        items = typing.get_args(tp)
+        if Ellipsis in items or not all(t is float for t in items):
+            return "a list is required"
+        return f"a list of {len(items)} numbers is required"
     if tp is float:
         return "a number is required"
     if tp is int:

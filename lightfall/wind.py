@@ -166,7 +166,7 @@ class WindParameters(Config):
     ``enabled`` / ``seed_offset``, with its default and range (the one place they are written)."""
 
     #: Mean wind speed U_ref at ``reference_height`` (m/s); 0 is still air (an all-zero grid).
-    speed: Number = Field(ge=0.0)
+    speed: Number = Field(ge=0.0, json_schema_extra={"missing": "a number is required (m/s at wind.reference_height)"})
     #: Roughness length z0 (m): the log law's U(z0) = 0 (Eq. 14).
     z0: Number = Field(DEFAULT_Z0, gt=0.0)
     #: Height h_ref (m) at which ``speed`` is given, > z0.

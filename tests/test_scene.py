@@ -659,6 +659,8 @@ def test_one_schema_more_problems(tmp_path):
         ('fluid = "air"', 'fluid = "air"\nwind = "on"'): "wind: 'on' is not allowed; allowed: \"off\" or a [wind] table",
         ('fps = 24', 'fps = true'): "scene.fps: true is not a number; a finite real number is required",
         ('fps = 24', 'up_axis = "x"'): "scene.up_axis: 'x' is not allowed; allowed: Y, Z",
+        ('density = 600\ncount = 3', 'density = 600\ncount = 3\nprototype = { prim = "/L" }'):
+            "emitter[1].prototype.asset: missing; a USD file (or a list of them) is required",
         ('fluid = "air"', 'fluid = "air"\n[output]\npath = "o.abc"\n'):
             "output.path: 'o.abc' does not end in .usdc, .usda or .usd",
     }
@@ -677,6 +679,7 @@ def test_wind_defaults_are_the_settings_defaults(tmp_path):
         assert getattr(w, name) == (3.0 if name == "speed" else (64, 64) if name == "cells" else f.default), name
     src = tmp_path / "x.toml"
     assert problems(tmp_path, GOOD + "\n[wind]\nsped = 3\n") == [
-        f"{src}: wind.sped: unknown key; did you mean 'speed'?", f"{src}: wind.speed: missing; a number is required"]
+        f"{src}: wind.sped: unknown key; did you mean 'speed'?",
+        f"{src}: wind.speed: missing; a number is required (m/s at wind.reference_height)"]
     assert problems(tmp_path, GOOD + "\n[wind]\nspeed = 3\nseed = 4\n") == [
         f"{src}: wind.seed: unknown key; did you mean 'speed'?"]

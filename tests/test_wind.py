@@ -1,4 +1,4 @@
-"""The wind field (issue 4; paper Sect. 6.1, Eqs. 14-18; docs/design.md, wind).
+"""The wind field (issue 4; paper Sect. 6.1, Eqs. 14-18; docs/design.md §7).
 
 Where the tolerances come from:
 
@@ -398,7 +398,7 @@ def test_settings_types_and_unknown_keys():
     assert WindSettings(speed=1.0, cells=48).cells == (48, 48)
     with pytest.raises(LightfallError, match=r"^wind\.sped: unknown key; did you mean 'speed'\?$"):
         WindSettings(speed=1.0, sped=2)
-    with pytest.raises(LightfallError, match=r"^wind\.speed: missing; a number is required$"):
+    with pytest.raises(LightfallError, match=r"^wind\.speed: missing; a number is required \(m/s at wind"):
         WindSettings(direction=3.0)
     with pytest.raises(LightfallError, match=r"^wind\.speed: true is not a number"):
         WindSettings(speed=True)
