@@ -1,0 +1,698 @@
+"""Motion statistics of a written animation: what a VFX supervisor sees in it (``lightfall stats``).
+
+Pure numpy over the tracks of one emitter's bodies (:class:`Tracks`; :mod:`lightfall.usd.reader`
+reads them from a USD file). Everything is in the simulator's frame: z up, metres, seconds,
+radians inside; the reported numbers carry their unit (``%`` for a coefficient of variation,
+``deg`` for angles, ``mm`` for the lowest outline point, SI otherwise).
+
+Release, landing, airborne frames
+---------------------------------
+A body is *released* at its first visible frame (t_rel, z_rel: time and height there; bodies
+never visible are left out of everything). Its *release point* is where it waited hidden the
+frame before (unreleased bodies wait at their start point), or its first position when it is
+visible from the first frame. It has *landed* once it is at rest for good: from its
+landing frame f_land to the last frame its speed is <= ``REST_SPEED`` (when velocities are given)
+and it moves <= ``REST_STEP`` from frame to frame (without velocities it must also still be there
+one frame later, so a body that arrives at the very last frame is not counted as landed), and at
+f_land it is at its lowest height (within ``LOWEST_TOLERANCE``). The landing time t_land is
+the frame before f_land plus the time its vertical speed there needs to cover the remaining drop
+to the resting height (clipped to that frame interval), so it is not quantised to frames.
+*Airborne frames* are f_rel <= f < f_land (to the last frame for bodies that never land).
+
+Metrics (per emitter; ``n`` says how many bodies each number is over)
+--------------------------------------------------------------------
+- ``descent_speed`` (m/s) per body: (z_rel - z_end) / (t_end - t_rel), where end is the landing
+  (z at rest, t_land) or, for a body still airborne, the last frame. Mean and CV (std / mean,
+  between bodies, %). The CV of the bodies' chord is given beside it (``chord_cv``): for identical
+  bodies it is 0 and the descent CV is the motion's own variety.
+- ``sideways_speed`` (m/s) per body: the mean horizontal speed over its airborne frames;
+  ``sideways_ratio`` = that over its descent speed (p95 over bodies, and the share above 1).
+- Lateral oscillation: the body's horizontal positions over its airborne frames minus their
+  least-squares linear trend in time (a steady drift or glide), projected on the residual's
+  principal axis, give a signal s(t). Its turning points are found with hysteresis: a maximum
+  (minimum) is confirmed once s has come back from it by h = max(0.25 sqrt(2) std(s),
+  0.05 chord); a turning point's time and value are refined by a parabola through the three
+  frames around it. A *cycle period* is the time between every second turning point (t_{k+2} -
+  t_k), a *half-swing amplitude* |s_{k+1} - s_k| / 2. ``period`` (s) and ``amplitude`` (m): the
+  mean over bodies of each body's mean, with the CV between bodies (of those means) and the CV
+  between cycles (each body's own CV over its cycles, mean over bodies with >= 2 cycles). A
+  body falling on a circle of radius r gives period = the circle's period and amplitude r.
+- ``rotation_rate`` (rad/s) per body: the median over airborne frames of |angular velocity| (from
+  the file, else from successive orientations); ``rotation_ratio`` = that over 0.7 U / L, the
+  autorotation rate of a plate (U the body's descent speed, L its chord): mean, median and p95.
+  ``rotation_aliased`` (%): the share of bodies whose median rate is above a quarter turn a frame:
+  at that frame rate their rotation, tumbling period and landing turn are aliased.
+- ``tilt`` (deg): the angle of the body normal (the prototype's thinnest axis) from vertical, 0
+  (flat) to 90 (edge on), over airborne frames: the mean over bodies of each body's median; the
+  mean and the minimum over bodies of each body's std over its fall, and of its *robust* std
+  (1.4826 x the median absolute deviation: a bank locked at one angle for more than half of the
+  fall gives 0, whatever the fall did before); and the share of bodies whose robust std is
+  >= 3 deg.
+- ``phase_coherence``: bodies whose release points coincide to 1 mm (rounded to a 1 mm grid)
+  form a same-point group (groups of >= 2). For the largest group, with P the median of its
+  members' oscillation periods, the phase of a body at time t_rel + kP is the direction of its
+  horizontal velocity minus its drift (the trend's slope), linearly interpolated between frames;
+  the coherence is |mean exp(i phase)| over the group's bodies still airborne then, for k = 1, 2,
+  4: 1 for bodies moving in step, about sqrt(pi / (4 n)) for n independent random phases.
+  Copies of one motion turned about the vertical (each its own heading) have different
+  directions, so they are not coherent here although they move in step; their lockstep shows in
+  the descent speed CV and the landing time spread.
+- ``landing_time_spread`` (%): the CV of the airborne times t_land - t_rel of landed bodies
+  (``airborne_time``, s, their mean).
+- ``landing_turn`` (deg per frame): per landed body, the largest rotation angle between two
+  consecutive frames among those ending in the last 0.25 s up to and including its landing frame;
+  p95 and maximum over bodies. It includes the in-flight rotation of those frames (a body that
+  turns more than ~90 deg a frame is aliased at that frame rate). ``landing_snap`` (deg): the
+  rotation angle of the arrival step alone (the frame before f_land to f_land), p95;
+  ``landing_plane_snap`` (deg): the angle between the body's plane before and at arrival (the
+  normals' angle, sign ignored: a flip of a two-sided plate is not seen), p95.
+- ``lowest_outline`` (mm): per body, the minimum over its visible frames of the height of its
+  lowest prototype outline vertex (after scale and rotation) above the rest plane; the minimum over
+  bodies (negative: below the ground) and the share of bodies ever more than 5 mm below. The rest
+  plane is the ground height when given, else the median resting height of landed bodies.
+- ``heading_change`` (deg) per body: the heading of its horizontal displacement over one of its
+  oscillation periods (its mean; 0.5 s without one), x(t + P) - x(t) with positions linear
+  between frames, so that the swing cancels and the drift remains, over its airborne frames;
+  that direction is unwrapped over the times where the displacement's speed is above
+  max(1 mm/s, 0.2 x the body's median horizontal speed), and the change is the largest minus the
+  smallest of that angle. Bodies without such a drift (a pure flutter or helix in still air)
+  have no heading and are not counted. The median over bodies and the share of bodies turning by
+  more than 60 deg.
+- ``cloud_spread`` at 0.5, 1 and 3 s after the emitter's first release (the nearest frame): the
+  std of the heights (m) and the horizontal radius (RMS distance from the horizontal centroid, m)
+  of the bodies airborne then, and the ratio of the height std at 3 s to that at 0.5 s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+
+#: Speed (m/s) at or below which a body counts as at rest.
+REST_SPEED = 1.0e-6
+#: Frame-to-frame movement (m) at or below which a body counts as at rest.
+REST_STEP = 1.0e-6
+#: How far above its lowest height (m) a body at rest may be and still count as landed.
+LOWEST_TOLERANCE = 1.0e-4
+#: The autorotation rate of a plate is AUTOROTATION * U / L (rad/s): U descent speed, L chord.
+AUTOROTATION = 0.7
+#: Release positions closer than this (m, a grid of this pitch) make a same-point group.
+SAME_POINT = 1.0e-3
+#: Periods after release at which the phase coherence of a same-point group is measured.
+COHERENCE_PERIODS = (1, 2, 4)
+#: Window (s) before landing in which the landing turn is measured.
+LANDING_WINDOW = 0.25
+#: Displacement window (s) whose heading is followed, for bodies without an oscillation period.
+HEADING_WINDOW = 0.5
+#: A heading change above this (deg) counts as a turn.
+HEADING_TURN = 60.0
+#: Times (s) after the first release at which the cloud's spread is measured.
+CLOUD_TIMES = (0.5, 1.0, 3.0)
+#: A per-body robust tilt std of at least this (deg) counts as a varied bank.
+TILT_STD_VARIED = 3.0
+#: An outline point more than this (m) below the rest plane counts as sinking into the ground.
+SINK_DEPTH = 5.0e-3
+
+
+@dataclass
+class Tracks:
+    """One emitter's N bodies at F frames, in the simulator's frame (z up, SI units)."""
+
+    #: Emitter name (the PointInstancer's prim name).
+    name: str
+    #: Frame times (F,), s, increasing.
+    times: np.ndarray
+    #: Body positions (F, N, 3), m.
+    position: np.ndarray
+    #: Body orientations (F, N, 4), xyzw unit quaternions (body frame to world).
+    orientation: np.ndarray
+    #: Whether each body is visible (released) at each frame (F, N) bool.
+    visible: np.ndarray
+    #: Per-body scale of its prototype along the body axes x, y, z (N, 3), m per prototype unit.
+    scale: np.ndarray
+    #: Each prototype's outline (vertices) in the body frame (M_p, 3), prototype units: a body's
+    #: outline in metres is ``outlines[proto_index[i]] * scale[i]``.
+    outlines: list = field(default_factory=list)
+    #: Per-body prototype index (N,) int; None for all 0.
+    proto_index: np.ndarray | None = None
+    #: Body velocities (F, N, 3), m/s; None to difference the positions.
+    velocity: np.ndarray | None = None
+    #: Body angular velocities (F, N, 3), rad/s, world frame; None to difference orientations.
+    angular_velocity: np.ndarray | None = None
+
+    @property
+    def count(self) -> int:
+        """Number of bodies N."""
+        return self.position.shape[1]
+
+
+@dataclass
+class Metric:
+    """One reported number."""
+
+    key: str
+    label: str
+    value: float | None
+    unit: str
+    #: How many bodies (or groups, frames) the number is over.
+    n: int
+
+
+# ----------------------------------------------------------------------------------------------
+# geometry
+
+
+def quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rotate vectors v (..., 3) by xyzw unit quaternions q (..., 4)."""
+    u, w = q[..., :3], q[..., 3:4]
+    t = 2.0 * np.cross(u, v)
+    return v + w * t + np.cross(u, t)
+
+
+def rotation_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Angle (rad) of the rotation between xyzw unit quaternions a and b (..., 4), in [0, pi]."""
+    d = np.abs(np.sum(a * b, axis=-1))
+    return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
+
+
+def body_geometry(tr: Tracks) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Per body: its chord L (N,) m (the smaller in-plane extent of its scaled outline), its
+    length (N,) m (the larger) and its thin axis (N,) int (0, 1, 2: the body axis along which
+    the scaled outline is thinnest, the normal of a plate)."""
+    pidx = _proto_index(tr)
+    ext = np.array([np.ptp(np.asarray(o, dtype=np.float64), axis=0) for o in tr.outlines])
+    e = ext[pidx] * np.abs(np.asarray(tr.scale, dtype=np.float64))
+    order = np.sort(e, axis=1)
+    return order[:, 1], order[:, 2], np.argmin(e, axis=1)
+
+
+def _proto_index(tr: Tracks) -> np.ndarray:
+    return np.zeros(tr.count, dtype=np.int64) if tr.proto_index is None else np.asarray(tr.proto_index, dtype=np.int64)
+
+
+def lowest_outline_heights(tr: Tracks, chunk: int = 64) -> np.ndarray:
+    """Height (F, N), m, of each body's lowest outline vertex at each frame (z of the scaled,
+    rotated prototype outline plus the body's position)."""
+    F, N = tr.visible.shape
+    pidx = _proto_index(tr)
+    scale = np.asarray(tr.scale, dtype=np.float64)
+    out = np.empty((F, N))
+    q = tr.orientation
+    for p, outline in enumerate(tr.outlines):
+        sel = np.flatnonzero(pidx == p)
+        if not len(sel):
+            continue
+        pts = np.asarray(outline, dtype=np.float64)
+        for a in range(0, F, chunk):
+            x, y, z, w = np.moveaxis(np.asarray(q[a:a + chunk, sel], dtype=np.float64), -1, 0)
+            # the third row of the rotation matrix: z of R v is row3 . v
+            row3 = np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1)
+            low = np.min((row3 * scale[sel]) @ pts.T, axis=-1)
+            out[a:a + chunk, sel] = tr.position[a:a + chunk, sel, 2] + low
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# release and landing
+
+
+@dataclass
+class Events:
+    """Release and landing of every body (see the module docstring)."""
+
+    released: np.ndarray  # (N,) bool
+    f_rel: np.ndarray  # (N,) int, first visible frame
+    t_rel: np.ndarray  # (N,) s
+    landed: np.ndarray  # (N,) bool
+    f_land: np.ndarray  # (N,) int, landing frame; F for bodies not landed
+    t_land: np.ndarray  # (N,) s, nan for bodies not landed
+    f_end: np.ndarray  # (N,) int, one past the last airborne frame
+    velocity: np.ndarray  # (F, N, 3) m/s, from the file or differenced
+    start: np.ndarray  # (N, 3) m, the release point (see :func:`events`)
+
+
+def _velocity(tr: Tracks) -> np.ndarray:
+    if tr.velocity is not None:
+        return np.asarray(tr.velocity, dtype=np.float64)
+    if len(tr.times) < 2:
+        return np.zeros(tr.position.shape)
+    return np.gradient(np.asarray(tr.position, dtype=np.float64), tr.times, axis=0)
+
+
+def events(tr: Tracks) -> Events:
+    """Release and landing frames and times of every body, and its release point: where it
+    waited hidden the frame before it appeared (unreleased bodies wait at their start point),
+    or its first visible position when it was visible from the first frame."""
+    t = np.asarray(tr.times, dtype=np.float64)
+    F, N = tr.visible.shape
+    vis = np.asarray(tr.visible, dtype=bool)
+    pos = np.asarray(tr.position, dtype=np.float64)
+    vel = _velocity(tr)
+    released = vis.any(axis=0)
+    f_rel = np.where(released, np.argmax(vis, axis=0), F)
+    step = np.zeros((F, N))
+    if F > 1:
+        step[:-1] = np.linalg.norm(pos[1:] - pos[:-1], axis=2)
+    rest = vis & (step <= REST_STEP)
+    if tr.velocity is not None:
+        rest &= np.linalg.norm(vel, axis=2) <= REST_SPEED
+    elif F > 1:
+        rest[-1] = rest[-2]  # still there one frame later: confirmed only before the last frame
+    else:
+        rest[:] = False
+    # the trailing run of rest frames: rest from f on, to the end
+    tail = np.flip(np.logical_and.accumulate(np.flip(rest, 0), axis=0), 0)
+    landed = released & tail[-1] if F else np.zeros(N, dtype=bool)
+    f_land = np.where(landed, np.argmax(tail, axis=0), F)
+    idx = np.arange(N)
+    if landed.any():
+        zmin = np.min(np.where(vis, pos[..., 2], np.inf), axis=0)
+        z_at = pos[np.minimum(f_land, F - 1), idx, 2]
+        landed &= (z_at <= zmin + LOWEST_TOLERANCE) & (f_land >= f_rel)
+        f_land = np.where(landed, f_land, F)
+    t_land = np.full(N, np.nan)
+    for i in np.flatnonzero(landed):
+        f = f_land[i]
+        if f == f_rel[i]:
+            t_land[i] = t[f]  # at rest from its release
+            continue
+        z_rest = pos[f, i, 2]
+        drop = pos[f - 1, i, 2] - z_rest
+        vz = -vel[f - 1, i, 2]
+        dt = t[f] - t[f - 1]
+        t_land[i] = t[f - 1] + (min(drop / vz, dt) if vz > 0 else dt)
+    f_end = np.where(landed, f_land, np.where(released, F, 0))
+    start = pos[np.clip(np.where(f_rel > 0, f_rel - 1, f_rel), 0, max(F - 1, 0)), idx] if F else np.zeros((N, 3))
+    return Events(released, f_rel, np.where(released, t[np.minimum(f_rel, F - 1)], np.nan), landed, f_land,
+                  t_land, f_end, vel, start)
+
+
+def rest_height(tr_list: list[Tracks], ev_list: list[Events]) -> float | None:
+    """The median resting height (m) of every landed body of the emitters, None if none landed."""
+    z = [tr.position[ev.f_land[ev.landed], np.flatnonzero(ev.landed), 2] for tr, ev in zip(tr_list, ev_list)]
+    z = np.concatenate(z) if z else np.zeros(0)
+    return float(np.median(z)) if len(z) else None
+
+
+# ----------------------------------------------------------------------------------------------
+# per-body signals
+
+
+@dataclass
+class Oscillation:
+    """A body's lateral oscillation (see the module docstring)."""
+
+    turn_times: np.ndarray  # turning-point times, s
+    turn_values: np.ndarray  # s at the turning points, m
+    drift: np.ndarray  # (2,) the horizontal trend's slope, m/s
+
+    @property
+    def periods(self) -> np.ndarray:
+        """Full-cycle periods t_{k+2} - t_k, s."""
+        return self.turn_times[2:] - self.turn_times[:-2]
+
+    @property
+    def amplitudes(self) -> np.ndarray:
+        """Half-swing amplitudes |s_{k+1} - s_k| / 2, m."""
+        return np.abs(np.diff(self.turn_values)) / 2.0
+
+
+def turning_points(s: np.ndarray, h: float) -> list[int]:
+    """Indices of the confirmed interior extrema of s with hysteresis h (an extremum counts once
+    s has come back from it by h; the start and an unconfirmed last extremum do not count)."""
+    out = []
+    direction = 0  # +1 rising (tracking a maximum), -1 falling (tracking a minimum)
+    hi = lo = 0
+    for i in range(1, len(s)):
+        v = s[i]
+        if direction == 0:
+            if v > s[hi]:
+                hi = i
+            if v < s[lo]:
+                lo = i
+            if s[hi] - s[lo] >= h:
+                direction = 1 if hi > lo else -1
+        elif direction > 0:
+            if v > s[hi]:
+                hi = i
+            elif s[hi] - v >= h:
+                out.append(hi)
+                direction, lo = -1, i
+        else:
+            if v < s[lo]:
+                lo = i
+            elif v - s[lo] >= h:
+                out.append(lo)
+                direction, hi = 1, i
+    return out
+
+
+def oscillation(t: np.ndarray, xy: np.ndarray, chord: float) -> Oscillation:
+    """The lateral oscillation of horizontal positions xy (n, 2), m, at times t (n,), s."""
+    n = len(t)
+    if n < 3:
+        return Oscillation(np.zeros(0), np.zeros(0), np.zeros(2))
+    A = np.column_stack([np.ones(n), t - t[0]])
+    coef, *_ = np.linalg.lstsq(A, xy, rcond=None)
+    r = xy - A @ coef
+    _, _, vt = np.linalg.svd(r, full_matrices=False)
+    s = r @ vt[0]
+    h = max(0.25 * math.sqrt(2.0) * float(np.std(s)), 0.05 * chord)
+    idx = turning_points(s, h)
+    times, values = [], []
+    for i in idx:
+        if 0 < i < n - 1:
+            a, b, c = s[i - 1], s[i], s[i + 1]
+            den = a - 2 * b + c
+            d = 0.0 if den == 0 else float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
+            times.append(t[i] + d * 0.5 * (t[i + 1] - t[i - 1]))
+            values.append(b - 0.25 * (a - c) * d)
+        else:
+            times.append(t[i])
+            values.append(s[i])
+    return Oscillation(np.array(times), np.array(values), coef[1])
+
+
+def heading_change(t: np.ndarray, xy: np.ndarray, window: float = HEADING_WINDOW) -> float | None:
+    """Largest change (deg) of the heading of the displacement over ``window`` (s), xy(t + window)
+    - xy(t), of horizontal positions xy (n, 2), m, at times t (n,), s (linear between frames);
+    None when fewer than two displacements are fast enough to have a heading."""
+    n = len(t)
+    if n < 2 or not window > 0 or t[-1] - t[0] < window:
+        return None
+    ts = t[t + window <= t[-1] + 1e-9]
+    ahead = np.column_stack([np.interp(ts + window, t, xy[:, k]) for k in (0, 1)])
+    d = ahead - xy[:len(ts)]
+    speed = np.linalg.norm(d, axis=1) / window
+    raw = np.linalg.norm(np.diff(xy, axis=0), axis=1) / np.diff(t)
+    keep = speed > max(1.0e-3, 0.2 * float(np.median(raw)))
+    if keep.sum() < 2:
+        return None
+    ang = np.unwrap(np.arctan2(d[keep, 1], d[keep, 0]))
+    return math.degrees(float(np.ptp(ang)))
+
+
+def robust_std(x: np.ndarray) -> float:
+    """1.4826 x the median absolute deviation of x from its median: the std of a normal sample,
+    0 when more than half of x has one value."""
+    return 1.4826 * float(np.median(np.abs(x - np.median(x))))
+
+
+def _angular_speed(tr: Tracks) -> np.ndarray:
+    """|angular velocity| (F, N), rad/s: from the file, else from successive orientations."""
+    if tr.angular_velocity is not None:
+        return np.linalg.norm(np.asarray(tr.angular_velocity, dtype=np.float64), axis=2)
+    q = np.asarray(tr.orientation, dtype=np.float64)
+    F = len(tr.times)
+    out = np.zeros(q.shape[:2])
+    if F > 1:
+        rate = rotation_angle(q[1:], q[:-1]) / np.diff(tr.times)[:, None]
+        out[1:] = rate
+        out[0] = rate[0]
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# the metrics
+
+
+def _cv(x) -> float | None:
+    x = np.asarray(x, dtype=np.float64)
+    if len(x) < 2 or not np.mean(x) > 0:
+        return None
+    return 100.0 * float(np.std(x) / np.mean(x))
+
+
+def _mean(x) -> float | None:
+    return float(np.mean(x)) if len(x) else None
+
+
+def _pct(x, q) -> float | None:
+    return float(np.percentile(x, q)) if len(x) else None
+
+
+def _share(mask) -> float | None:
+    return 100.0 * float(np.mean(mask)) if len(mask) else None
+
+
+def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[Metric]]:
+    """The counts ({bodies, released, landed}) and the metrics of one emitter; ``rest`` is the
+    rest plane height (m) for the lowest outline point, None to skip that metric."""
+    t = np.asarray(tr.times, dtype=np.float64)
+    F, N = tr.visible.shape
+    ev = events(tr)
+    pos = np.asarray(tr.position, dtype=np.float64)
+    chord, _, thin = body_geometry(tr)
+    wabs = _angular_speed(tr)
+    rel = np.flatnonzero(ev.released)
+    counts = {"bodies": int(N), "released": int(len(rel)), "landed": int(ev.landed.sum())}
+    out: list[Metric] = []
+
+    def add(key, label, value, unit, n):
+        v = None if value is None or not np.isfinite(value) else float(value)
+        out.append(Metric(key, label, v, unit, int(n)))
+
+    add("chord_mean", "chord mean", _mean(chord[rel]), "m", len(rel))
+    add("chord_cv", "chord CV", _cv(chord[rel]) if len(rel) > 1 else None, "%", len(rel))
+
+    # per-body quantities over the airborne frames
+    U = np.full(N, np.nan)
+    side = np.full(N, np.nan)
+    rot = np.full(N, np.nan)
+    tilt_mean = np.full(N, np.nan)
+    tilt_std = np.full(N, np.nan)
+    tilt_rob = np.full(N, np.nan)
+    heading = np.full(N, np.nan)
+    oscs: dict[int, Oscillation] = {}
+    e_thin = np.eye(3)
+    for i in rel:
+        a, b = ev.f_rel[i], ev.f_end[i]
+        if ev.landed[i]:
+            z_end, t_end = pos[ev.f_land[i], i, 2], ev.t_land[i]
+        else:
+            z_end, t_end = pos[F - 1, i, 2], t[F - 1]
+        if t_end > ev.t_rel[i]:
+            U[i] = (pos[a, i, 2] - z_end) / (t_end - ev.t_rel[i])
+        if b - a < 1:
+            continue
+        ts = t[a:b]
+        vh = ev.velocity[a:b, i, :2]
+        side[i] = np.mean(np.linalg.norm(vh, axis=1))
+        rot[i] = np.median(wabs[a:b, i])
+        nz = quat_rotate(np.asarray(tr.orientation[a:b, i], dtype=np.float64), e_thin[thin[i]])[:, 2]
+        tilt = np.degrees(np.arccos(np.clip(np.abs(nz), 0.0, 1.0)))
+        tilt_mean[i] = np.median(tilt)
+        if b - a >= 2:
+            tilt_std[i] = np.std(tilt)
+            tilt_rob[i] = robust_std(tilt)
+        o = oscs[int(i)] = oscillation(ts, pos[a:b, i, :2], float(chord[i]))
+        h = heading_change(ts, pos[a:b, i, :2], float(np.mean(o.periods)) if len(o.periods) else HEADING_WINDOW)
+        if h is not None:
+            heading[i] = h
+
+    ok = np.isfinite(U)
+    add("descent_speed_mean", "descent speed mean", _mean(U[ok]), "m/s", ok.sum())
+    add("descent_speed_cv", "descent speed CV (between bodies)", _cv(U[ok]), "%", ok.sum())
+    ok_s = np.isfinite(side)
+    add("sideways_speed_mean", "sideways speed mean", _mean(side[ok_s]), "m/s", ok_s.sum())
+    ok_r = ok_s & ok & (U > 0)
+    ratio = side[ok_r] / U[ok_r]
+    add("sideways_ratio_p95", "sideways / descent speed p95", _pct(ratio, 95), "", len(ratio))
+    add("sideways_ratio_over_1", "sideways faster than descent", _share(ratio > 1.0), "%", len(ratio))
+
+    # lateral oscillation
+    per_b, per_cv, amp_b, amp_cv = [], [], [], []
+    for o in oscs.values():
+        p, am = o.periods, o.amplitudes
+        if len(p):
+            per_b.append(np.mean(p))
+            if len(p) >= 2:
+                per_cv.append(_cv(p))
+        if len(am):
+            amp_b.append(np.mean(am))
+            if len(am) >= 2:
+                amp_cv.append(_cv(am))
+    per_cv = [c for c in per_cv if c is not None]
+    amp_cv = [c for c in amp_cv if c is not None]
+    add("period_mean", "oscillation period mean", _mean(per_b), "s", len(per_b))
+    add("period_cv_bodies", "oscillation period CV between bodies", _cv(per_b), "%", len(per_b))
+    add("period_cv_cycles", "oscillation period CV between cycles", _mean(per_cv), "%", len(per_cv))
+    add("amplitude_mean", "oscillation amplitude mean", _mean(amp_b), "m", len(amp_b))
+    add("amplitude_cv_bodies", "oscillation amplitude CV between bodies", _cv(amp_b), "%", len(amp_b))
+    add("amplitude_cv_cycles", "oscillation amplitude CV between cycles", _mean(amp_cv), "%", len(amp_cv))
+
+    # rotation against autorotation
+    ok_w = np.isfinite(rot)
+    add("rotation_rate_mean", "rotation rate mean (median |omega| a body)", _mean(rot[ok_w]), "rad/s", ok_w.sum())
+    ok_q = ok_w & ok & (U > 0) & (chord > 0)
+    rr = rot[ok_q] / (AUTOROTATION * U[ok_q] / chord[ok_q])
+    add("rotation_ratio_mean", "rotation / (0.7 U/L) mean", _mean(rr), "", len(rr))
+    add("rotation_ratio_median", "rotation / (0.7 U/L) median", _pct(rr, 50), "", len(rr))
+    add("rotation_ratio_p95", "rotation / (0.7 U/L) p95", _pct(rr, 95), "", len(rr))
+    dt = float(np.median(np.diff(t))) if F > 1 else 0.0
+    add("rotation_aliased", "bodies turning > 90 deg a frame (aliased)", _share(rot[ok_w] * dt > 0.5 * math.pi), "%",
+        ok_w.sum())
+
+    # tilt
+    ok_t = np.isfinite(tilt_mean)
+    add("tilt_mean", "tilt (median a body), mean", _mean(tilt_mean[ok_t]), "deg", ok_t.sum())
+    ok_ts = np.isfinite(tilt_std)
+    add("tilt_std_mean", "tilt std a body (whole fall), mean", _mean(tilt_std[ok_ts]), "deg", ok_ts.sum())
+    add("tilt_std_min", "tilt std a body (whole fall), min", float(np.min(tilt_std[ok_ts])) if ok_ts.any() else None, "deg",
+        ok_ts.sum())
+    add("tilt_robust_std_mean", "tilt robust std a body, mean", _mean(tilt_rob[ok_ts]), "deg", ok_ts.sum())
+    add("tilt_robust_std_min", "tilt robust std a body, min",
+        float(np.min(tilt_rob[ok_ts])) if ok_ts.any() else None, "deg", ok_ts.sum())
+    add("tilt_std_varied", f"bodies with tilt robust std >= {TILT_STD_VARIED:g} deg",
+        _share(tilt_rob[ok_ts] >= TILT_STD_VARIED), "%", ok_ts.sum())
+
+    # phase coherence of the largest same-point group
+    groups = _same_point_groups(pos, ev)
+    add("same_point_groups", "same-point groups (>= 2 bodies)", len(groups), "", len(groups))
+    g = max(groups, key=len) if groups else np.zeros(0, dtype=np.int64)
+    add("same_point_group_size", "largest same-point group", len(g) if len(g) else None, "bodies", len(g))
+    periods = [np.mean(oscs[int(i)].periods) for i in g if int(i) in oscs and len(oscs[int(i)].periods)]
+    P = float(np.median(periods)) if periods else None
+    add("coherence_period", "coherence period (group median)", P, "s", len(periods))
+    for k in COHERENCE_PERIODS:
+        c, n = (None, 0) if P is None else _coherence(t, ev, oscs, g, k * P)
+        add(f"coherence_{k}p", f"phase coherence after {k} period{'s' if k > 1 else ''}", c, "", n)
+
+    # landing
+    land = np.flatnonzero(ev.landed & (ev.f_land > ev.f_rel))
+    air = ev.t_land[land] - ev.t_rel[land]
+    add("airborne_time_mean", "airborne time mean", _mean(air), "s", len(air))
+    add("landing_time_spread", "landing time spread (CV of airborne time)", _cv(air), "%", len(air))
+    turns, snaps, plane = [], [], []
+    q = np.asarray(tr.orientation, dtype=np.float64)
+    for i in land:
+        f = ev.f_land[i]
+        g0 = max(ev.f_rel[i] + 1, int(np.searchsorted(t, t[f] - LANDING_WINDOW - 1e-9)))
+        turns.append(math.degrees(float(np.max(rotation_angle(q[g0:f + 1, i], q[g0 - 1:f, i])))))
+        snaps.append(math.degrees(float(rotation_angle(q[f, i], q[f - 1, i]))))
+        n0, n1 = (quat_rotate(q[g, i], e_thin[thin[i]]) for g in (f - 1, f))
+        plane.append(math.degrees(math.acos(min(1.0, abs(float(np.dot(n0, n1)))))))
+    add("landing_turn_p95", "landing turn p95 (max in last 0.25 s)", _pct(turns, 95), "deg/frame", len(turns))
+    add("landing_turn_max", "landing turn max", float(np.max(turns)) if turns else None, "deg/frame", len(turns))
+    add("landing_snap_p95", "landing snap p95 (the arrival frame)", _pct(snaps, 95), "deg", len(snaps))
+    add("landing_plane_snap_p95", "landing snap of the plane p95", _pct(plane, 95), "deg", len(plane))
+
+    # lowest outline point
+    if rest is not None and len(rel) and tr.outlines:
+        low = np.where(tr.visible, lowest_outline_heights(tr), np.inf).min(axis=0)[rel] - rest
+        add("lowest_outline", "lowest outline point below rest plane", 1e3 * float(np.min(low)), "mm", len(rel))
+        add("lowest_outline_sunk", f"bodies ever > {SINK_DEPTH * 1e3:g} mm below", _share(low < -SINK_DEPTH), "%",
+            len(rel))
+    else:
+        add("lowest_outline", "lowest outline point below rest plane", None, "mm", 0)
+        add("lowest_outline_sunk", f"bodies ever > {SINK_DEPTH * 1e3:g} mm below", None, "%", 0)
+
+    # heading
+    ok_h = np.isfinite(heading)
+    add("heading_change_median", "heading change median", _pct(heading[ok_h], 50), "deg", ok_h.sum())
+    add("heading_turn_share", f"bodies turning heading > {HEADING_TURN:g} deg", _share(heading[ok_h] > HEADING_TURN),
+        "%", ok_h.sum())
+
+    # cloud spread
+    zstd = {}
+    if len(rel):
+        t0 = float(np.min(ev.t_rel[rel]))
+        for tc in CLOUD_TIMES:
+            lab = f"{tc:g}s"
+            if t0 + tc > t[-1] + 0.5 * (t[1] - t[0] if F > 1 else 0.0):
+                add(f"spread_z_{lab}", f"cloud height std at {tc:g} s", None, "m", 0)
+                add(f"spread_r_{lab}", f"cloud horizontal radius at {tc:g} s", None, "m", 0)
+                continue
+            f = int(np.argmin(np.abs(t - (t0 + tc))))
+            a = ev.released & (ev.f_rel <= f) & (f < ev.f_end)
+            p = pos[f, a]
+            zs = float(np.std(p[:, 2])) if len(p) >= 2 else None
+            rs = float(np.sqrt(np.mean(np.sum((p[:, :2] - p[:, :2].mean(axis=0)) ** 2, axis=1)))) if len(p) >= 2 else None
+            zstd[tc] = zs
+            add(f"spread_z_{lab}", f"cloud height std at {tc:g} s", zs, "m", len(p))
+            add(f"spread_r_{lab}", f"cloud horizontal radius at {tc:g} s", rs, "m", len(p))
+    z0, z3 = zstd.get(CLOUD_TIMES[0]), zstd.get(CLOUD_TIMES[-1])
+    add("spread_z_ratio", f"cloud height std {CLOUD_TIMES[-1]:g} s / {CLOUD_TIMES[0]:g} s",
+        z3 / z0 if z0 and z3 is not None else None, "", 2 if z0 and z3 is not None else 0)
+    return counts, out
+
+
+def _same_point_groups(pos: np.ndarray, ev: Events) -> list[np.ndarray]:
+    """Groups (>= 2 bodies) of released bodies whose release positions round to one 1 mm cell."""
+    rel = np.flatnonzero(ev.released)
+    if len(rel) < 2:
+        return []
+    p0 = ev.start[rel]
+    keys = np.round(p0 / SAME_POINT).astype(np.int64)
+    _, inv, cnt = np.unique(keys, axis=0, return_inverse=True, return_counts=True)
+    inv = inv.reshape(-1)
+    return [rel[inv == k] for k in np.flatnonzero(cnt >= 2)]
+
+
+def _coherence(t: np.ndarray, ev: Events, oscs: dict, group: np.ndarray, lag: float) -> tuple[float | None, int]:
+    """|mean exp(i phase)| over the group's bodies airborne at t_rel + lag (phase: the direction
+    of the horizontal velocity minus the drift), and how many bodies that is."""
+    z = []
+    for i in group:
+        i = int(i)
+        tq = ev.t_rel[i] + lag
+        a, b = ev.f_rel[i], ev.f_end[i]
+        if b - a < 2 or not (t[a] <= tq <= t[b - 1]) or i not in oscs:
+            continue
+        ts = t[a:b]
+        v = np.array([np.interp(tq, ts, ev.velocity[a:b, i, k]) for k in (0, 1)]) - oscs[i].drift
+        if np.hypot(*v) > 0:
+            z.append(np.exp(1j * math.atan2(v[1], v[0])))
+    if len(z) < 2:
+        return None, len(z)
+    return float(abs(np.mean(z))), len(z)
+
+
+def file_metrics(tracks: list[Tracks], ground: float | None = None) -> dict:
+    """Metrics of every emitter of a file: {"rest_height": m or None, "rest_source": "ground" /
+    "landed bodies" / None, "emitters": {name: {"bodies", "released", "landed", "metrics":
+    [Metric, ...]}}}. ``ground`` (m) is the ground height when the file records it."""
+    if ground is not None:
+        rest, source = float(ground), "ground"
+    else:
+        rest = rest_height(tracks, [events(tr) for tr in tracks])
+        source = "landed bodies" if rest is not None else None
+    emitters = {}
+    for tr in tracks:
+        counts, metrics = emitter_metrics(tr, rest)
+        emitters[tr.name] = {**counts, "metrics": metrics}
+    return {"rest_height": rest, "rest_source": source, "emitters": emitters}
+
+
+def to_json(result: dict) -> dict:
+    """:func:`file_metrics`'s result as plain JSON data: each metric {"value", "unit", "n"}."""
+    out = {k: v for k, v in result.items() if k != "emitters"}
+    out["emitters"] = {
+        name: {**{k: v for k, v in e.items() if k != "metrics"},
+               "metrics": {m.key: {"value": m.value, "unit": m.unit, "n": m.n} for m in e["metrics"]}}
+        for name, e in result["emitters"].items()}
+    return out
+
+
+def _fmt(v: float | None) -> str:
+    if v is None:
+        return "-"
+    if v == 0 or 1e-3 <= abs(v) < 1e5:
+        return f"{v:.4g}"
+    return f"{v:.3e}"
+
+
+def format_table(result: dict, header: str = "") -> str:
+    """:func:`file_metrics`'s result as a text table: per emitter one metric a line."""
+    lines = [header] if header else []
+    rest = result["rest_height"]
+    lines.append(f"rest plane: {'-' if rest is None else f'{rest:.4g} m'} ({result['rest_source'] or 'no body landed'})")
+    for name, e in result["emitters"].items():
+        lines.append("")
+        lines.append(f"emitter {name}: {e['bodies']} bodies, {e['released']} released, {e['landed']} landed")
+        width = max(len(m.label) for m in e["metrics"])
+        for m in e["metrics"]:
+            lines.append(f"  {m.label:<{width}}  {_fmt(m.value):>10} {m.unit:<9} n={m.n}")
+    return "\n".join(lines)
