@@ -1,4 +1,4 @@
-"""The Re-I* phase diagram (paper Fig. 3; docs/design.md, phase diagram) and the classifier of the main regime.
+"""The Re-I* phase diagram (paper Fig. 3; docs/design.md §3) and the classifier of the main regime.
 
 The diagram is data: one polygon per regime in x = log10 Re, y = log10 I* (disk convention),
 built from the six boundary constants of :class:`PhaseBoundaries`, each one polygon edge. A
@@ -65,7 +65,7 @@ REGIME_NAMES = {
 
 @dataclass(frozen=True)
 class PhaseBoundaries:
-    """The lines of the phase diagram (paper Fig. 3; docs/design.md, phase diagram), in log10 units.
+    """The lines of the phase diagram (paper Fig. 3; docs/design.md §3), in log10 units.
 
     Sources: steady/oscillating at Re ~ 100 (Willmarth 1964, Field et al. 1997); flutter ->
     chaos -> tumbling as I* rises past ~1e-2 .. 4e-2 (Field et al. 1997); onset of 3D (spiral)
@@ -144,7 +144,7 @@ class PhaseDiagram:
         return self.locate(math.log10(re), math.log10(i_star))
 
 
-#: The default diagram (paper Fig. 3; docs/design.md, phase diagram).
+#: The default diagram (paper Fig. 3; docs/design.md §3).
 PHASE_DIAGRAM = PhaseDiagram()
 
 

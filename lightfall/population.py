@@ -2,7 +2,8 @@
 
 :func:`sample_population` turns a :class:`~lightfall.scene.Scene` into per-body numpy arrays
 over all emitters concatenated in file order: body ids ``0 .. N-1``, emitter e owning
-``scene.emitter_offsets[e] .. scene.emitter_offsets[e + 1] - 1`` (docs/design.md, determinism).
+``scene.emitter_offsets[e] .. scene.emitter_offsets[e + 1] - 1`` (docs/design.md §1, identity and
+randomness).
 
 Determinism. Every random draw of body ``i`` is ``uniform(seed, i, stream)``, a stateless
 counter-based hash of (scene seed, body id, stream) and nothing else, so a body keeps its

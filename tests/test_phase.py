@@ -1,4 +1,4 @@
-"""The Re-I* phase diagram (Fig. 3; docs/design.md, phase diagram) and the classifier."""
+"""The Re-I* phase diagram (Fig. 3; docs/design.md §3) and the classifier."""
 
 import itertools
 
@@ -58,7 +58,8 @@ def test_boundaries_are_half_open_as_the_table():
 
 
 def test_regions_tile_the_plane_and_match_the_table():
-    """Every point of a fine grid lies in exactly one region, the one the design's table names (docs/design.md, phase diagram)."""
+    """Every point of a fine grid lies in exactly one region, the one the design's table names
+    (docs/design.md §3)."""
     b = PhaseBoundaries()
 
     def table(x, y):
