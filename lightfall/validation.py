@@ -319,8 +319,8 @@ def _text_of(err: dict, where: str, info, holder, union, top_level) -> tuple[str
     if kind == "lightfall_integer":
         ge = _bound(info, annotated_types.Ge, "ge")
         return where, f"{ctx['value']} is not an integer; an integer{f' >= {ge}' if ge is not None else ''} is required"
-    if kind in ("greater_than", "greater_than_equal", "less_than_equal", "less_than"):
-        op = {"greater_than": ">", "greater_than_equal": ">=", "less_than_equal": "<=", "less_than": "<"}[kind]
+    if kind in ("greater_than", "greater_than_equal", "less_than_equal"):
+        op = {"greater_than": ">", "greater_than_equal": ">=", "less_than_equal": "<="}[kind]
         bound = next(iter(ctx.values()))
         why = (info.json_schema_extra or {}).get("why") if info is not None else None
         return where, f"{fmt(value)} must be {op} {fmt(bound)}" + (f" ({why})" if why and op == "<=" else "")
@@ -329,29 +329,23 @@ def _text_of(err: dict, where: str, info, holder, union, top_level) -> tuple[str
         close = difflib.get_close_matches(str(value), allowed, n=1, cutoff=0.6) if isinstance(value, str) else []
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         return where, f"{fmt(value)} is not allowed{hint}; allowed: {', '.join(allowed)}"
-    if kind in ("union_tag_invalid", "union_tag_not_found"):
+    if kind == "union_tag_invalid":
         tag = _tag_field(union or _strip(info.annotation))
         tags = [typing.get_args(_fields(m)[tag].annotation)[0] for m in (union or _strip(info.annotation))]
         where = f"{where}.{tag}"
-        if kind == "union_tag_not_found":
-            return where, f"missing; allowed: {', '.join(tags)}"
         got = ctx.get("tag")
         close = difflib.get_close_matches(got, tags, n=1, cutoff=0.6)
         hint = f" (did you mean {close[0]!r}?)" if close else ""
         return where, f"{fmt(value.get(tag) if isinstance(value, dict) else got)} is not allowed{hint}; " \
                       f"allowed: {', '.join(tags)}"
-    if kind in ("model_type", "model_attributes_type", "dict_type"):
+    if kind == "model_type":
         return where, f"{fmt(value)} is not a table; a table {{...}} of keys is required"
     if kind == "too_short":
         return where, f"{fmt(value)} has {ctx.get('actual_length')} items; at least {ctx.get('min_length')} are required"
-    if kind == "too_long":
-        return where, f"{fmt(value)} has {ctx.get('actual_length')} items; at most {ctx.get('max_length')} are allowed"
     if kind in ("list_type", "tuple_type"):
         return where, f"{fmt(value)} is not a list; a list [...] is required"
     if kind == "bool_type":
         return where, f"{fmt(value)} is not allowed; allowed: true, false"
-    if kind == "string_type":
-        return where, f"{fmt(value)} is not a string; a string is required"
     return where, f"{fmt(value)}: {err['msg']}"
 
 
