@@ -1,4 +1,4 @@
-"""Throughput of the advance kernel (lightfall.kernels.motion.advance_bodies): body-steps/s.
+"""Throughput of the advance kernel (lightfall.kernels.motion.advance_kernel): body-steps/s.
 
 A synthetic population of mixed regimes (k uniform in 1..6, sizes of leaves, coins and paper)
 released high enough not to land while timed. Each figure is the median over ``repeat``

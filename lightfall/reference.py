@@ -627,11 +627,13 @@ class NumpyStepper:
         p = self.body_release_position.copy()
         omega = self.body_omega
         ell = self.body_speed / omega
+        # the four draws of a splice's search-tree child, then its fifth (the TC side, drawn above
+        # here) dropped, as begin_bodies does: the stream every body has always started from
         us = []
         for _ in range(5):
             rng, u = randf(rng)
             us.append(u)
-        u0, u1, u2, u3, u4 = us
+        u0, u1, u2, u3 = us[:4]
         seg = np.full(n, -1, dtype=np.int32)
         amp = np.zeros(n, dtype=F)
         angle = np.zeros((n, 2), dtype=F)

@@ -1,8 +1,7 @@
-"""Motion synthesis (paper Sects. 4.3, 5, 6.2) on the Warp device of --device."""
+"""Motion synthesis (paper Sects. 4.3, 5) on the Warp device of --device."""
 
 import numpy as np
 import pytest
-import warp as wp
 from scipy import stats
 
 from lightfall import markov
