@@ -75,14 +75,12 @@ def _scene_markov(scene):
     return matrix, initial
 
 
-def scene_wind(scene, population, device):
-    """The scene's :class:`lightfall.wind.Wind` (None in still fluid). Unless the scene says
-    otherwise, the grid is centred on the release points and its Eq. 18 height h0 is the mean
-    release height (or the wind's reference height, if that is higher)."""
+def scene_wind_settings(scene, population):
+    """The :class:`lightfall.wind.WindSettings` of the scene's wind (None in still fluid). Unless
+    the scene says otherwise, the grid is centred on the release points and its Eq. 18 height h0
+    is the mean release height (or the wind's reference height, if that is higher)."""
     if scene.wind is None:
         return None
-    from lightfall.wind import Wind
-
     settings = scene.wind.settings(scene.seed)
     changes = {}
     if settings.release_height is None:
@@ -94,7 +92,18 @@ def scene_wind(scene, population, device):
         centre = population.position[:, :2].mean(axis=0)
         changes["origin"] = (float(centre[0] - nx * settings.cell_size / 2),
                              float(centre[1] - ny * settings.cell_size / 2))
-    return Wind(scene.wind.settings(scene.seed, **changes), device)
+    return scene.wind.settings(scene.seed, **changes)
+
+
+def scene_wind(scene, population, device):
+    """The scene's :class:`lightfall.wind.Wind` on ``device`` (None in still fluid), from
+    :func:`scene_wind_settings`."""
+    settings = scene_wind_settings(scene, population)
+    if settings is None:
+        return None
+    from lightfall.wind import Wind
+
+    return Wind(settings, device)
 
 
 def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None):

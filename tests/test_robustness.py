@@ -15,6 +15,7 @@ from lightfall.errors import LightfallError
 from lightfall.population import sample_population
 from lightfall.run import scene_simulator
 from lightfall.scene import SceneError, parse_scene
+from lightfall.wind import height_scale
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {"valid": 0, "invalid": 0}
@@ -71,6 +72,13 @@ def valid_scenes(draw):
     return doc
 
 
+def sim_wind_settings(scene, pop):
+    """The wind settings the run uses (lightfall.run.scene_wind's grid height and origin), or None."""
+    from lightfall.run import scene_wind_settings
+
+    return scene_wind_settings(scene, pop)
+
+
 def simulate_doc(doc, device, database):
     scene = parse_scene(doc, "<fuzz>")
     pop = sample_population(scene)
@@ -92,10 +100,18 @@ def test_random_valid_scenes_run_finite(doc, device, database):
             assert np.all(np.isfinite(a))
         assert np.allclose(np.linalg.norm(f.orientation, axis=1), 1.0, atol=1e-4)
     last = frames[-1]
-    # every body is at or below its release height (the wind's vertical gusts may lift a body
-    # by at most their speed times the time) or landed on the ground
+    # every body is at or below its release height or landed on the ground; in wind, a vertical
+    # gust may lift a light body by at most its speed times the time: the field is scaled to
+    # exactly sigma_w at the grid's height h0 (Eq. 16 scaled to the neutral surface layer), so
+    # 5 sigma_w bounds its largest node (a Gaussian tail of 3e-7 a node), times Eq. 18's height
+    # factor at the highest the body could reach
     t = scene.duration
-    lift = 0.0 if scene.wind is None else 3.0 * 0.55 * 2.5 * 0.4 * scene.wind.speed * t
+    lift = np.zeros(len(pop.position))
+    w = sim_wind_settings(scene, pop)
+    if w is not None:
+        reach = 5.0 * w.sigmas[2] * max(1.0, height_scale(w.height * 4.0, w.height, w.z0)) * t
+        top = np.maximum(pop.position[:, 2] + reach, w.height)
+        lift = 5.0 * w.sigmas[2] * np.maximum(1.0, height_scale(top, w.height, w.z0)) * t
     below = last.position[:, 2] <= pop.position[:, 2] + lift + 1e-6
     assert np.all(below | last.landed)
     assert np.all(last.position[last.released, 2] >= scene.ground_height - 1e-6)  # nothing falls through
