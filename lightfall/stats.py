@@ -141,6 +141,8 @@ class Tracks:
     velocity: np.ndarray | None = None
     #: Body angular velocities (F, N, 3), rad/s, world frame; None to difference orientations.
     angular_velocity: np.ndarray | None = None
+    #: Bodies of the emitter when these N are a sample of them; None when they are all.
+    total: int | None = None
 
     @property
     def count(self) -> int:
@@ -192,6 +194,13 @@ def _proto_index(tr: Tracks) -> np.ndarray:
     return np.zeros(tr.count, dtype=np.int64) if tr.proto_index is None else np.asarray(tr.proto_index, dtype=np.int64)
 
 
+def z_row(q: np.ndarray) -> np.ndarray:
+    """The third row of the rotation matrices of xyzw unit quaternions q (..., 4): the world z of
+    R v is z_row . v."""
+    x, y, z, w = np.moveaxis(np.asarray(q, dtype=np.float64), -1, 0)
+    return np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1)
+
+
 def lowest_outline_heights(tr: Tracks, chunk: int = 64) -> np.ndarray:
     """Height (F, N), m, of each body's lowest outline vertex at each frame (z of the scaled,
     rotated prototype outline plus the body's position)."""
@@ -206,10 +215,7 @@ def lowest_outline_heights(tr: Tracks, chunk: int = 64) -> np.ndarray:
             continue
         pts = np.asarray(outline, dtype=np.float64)
         for a in range(0, F, chunk):
-            x, y, z, w = np.moveaxis(np.asarray(q[a:a + chunk, sel], dtype=np.float64), -1, 0)
-            # the third row of the rotation matrix: z of R v is row3 . v
-            row3 = np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], axis=-1)
-            low = np.min((row3 * scale[sel]) @ pts.T, axis=-1)
+            low = np.min((z_row(q[a:a + chunk, sel]) * scale[sel]) @ pts.T, axis=-1)
             out[a:a + chunk, sel] = tr.position[a:a + chunk, sel, 2] + low
     return out
 
@@ -273,16 +279,16 @@ def events(tr: Tracks) -> Events:
         landed &= (z_at <= zmin + LOWEST_TOLERANCE) & (f_land >= f_rel)
         f_land = np.where(landed, f_land, F)
     t_land = np.full(N, np.nan)
-    for i in np.flatnonzero(landed):
-        f = f_land[i]
-        if f == f_rel[i]:
-            t_land[i] = t[f]  # at rest from its release
-            continue
-        z_rest = pos[f, i, 2]
-        drop = pos[f - 1, i, 2] - z_rest
-        vz = -vel[f - 1, i, 2]
-        dt = t[f] - t[f - 1]
-        t_land[i] = t[f - 1] + (min(drop / vz, dt) if vz > 0 else dt)
+    li = np.flatnonzero(landed)
+    f = f_land[li]
+    moved = f > f_rel[li]  # else at rest from its release: it lands there
+    t_land[li] = t[np.minimum(f, F - 1)]
+    li, f = li[moved], f[moved]
+    # from the frame before: the remaining drop at that frame's vertical speed, within the frame
+    drop = pos[f - 1, li, 2] - pos[f, li, 2]
+    vz = -vel[f - 1, li, 2]
+    dt = t[f] - t[f - 1]
+    t_land[li] = t[f - 1] + np.where(vz > 0, np.minimum(drop / np.where(vz > 0, vz, 1.0), dt), dt)
     f_end = np.where(landed, f_land, np.where(released, F, 0))
     start = pos[np.clip(np.where(f_rel > 0, f_rel - 1, f_rel), 0, max(F - 1, 0)), idx] if F else np.zeros((N, 3))
     return Events(released, f_rel, np.where(released, t[np.minimum(f_rel, F - 1)], np.nan), landed, f_land,
@@ -360,19 +366,15 @@ def oscillation(t: np.ndarray, xy: np.ndarray, chord: float) -> Oscillation:
     _, _, vt = np.linalg.svd(r, full_matrices=False)
     s = r @ vt[0]
     h = max(0.25 * math.sqrt(2.0) * float(np.std(s)), 0.05 * chord)
-    idx = turning_points(s, h)
-    times, values = [], []
-    for i in idx:
-        if 0 < i < n - 1:
-            a, b, c = s[i - 1], s[i], s[i + 1]
-            den = a - 2 * b + c
-            d = 0.0 if den == 0 else float(np.clip(0.5 * (a - c) / den, -0.5, 0.5))
-            times.append(t[i] + d * 0.5 * (t[i + 1] - t[i - 1]))
-            values.append(b - 0.25 * (a - c) * d)
-        else:
-            times.append(t[i])
-            values.append(s[i])
-    return Oscillation(np.array(times), np.array(values), coef[1])
+    idx = np.array([i for i in turning_points(s, h) if 0 < i < n - 1], dtype=np.int64)
+    if not len(idx):
+        return Oscillation(np.zeros(0), np.zeros(0), coef[1])
+    # a parabola through the three frames around each turning point: its vertex
+    a, b, c = s[idx - 1], s[idx], s[idx + 1]
+    den = a - 2 * b + c
+    d = np.clip(np.divide(0.5 * (a - c), den, out=np.zeros_like(den), where=den != 0), -0.5, 0.5)
+    times = t[idx] + d * 0.5 * (t[idx + 1] - t[idx - 1])
+    return Oscillation(times, b - 0.25 * (a - c) * d, coef[1])
 
 
 def heading_change(t: np.ndarray, xy: np.ndarray, window: float = HEADING_WINDOW) -> float | None:
@@ -438,8 +440,9 @@ def _share(mask) -> float | None:
 
 
 def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[Metric]]:
-    """The counts ({bodies, released, landed}) and the metrics of one emitter; ``rest`` is the
-    rest plane height (m) for the lowest outline point, None to skip that metric."""
+    """The counts ({bodies, measured, released, landed}: the emitter's bodies, those measured, and
+    of those the released and landed ones) and the metrics of one emitter; ``rest`` is the rest
+    plane height (m) for the lowest outline point, None to skip that metric."""
     t = np.asarray(tr.times, dtype=np.float64)
     F, N = tr.visible.shape
     ev = events(tr)
@@ -447,7 +450,8 @@ def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[M
     chord, _, thin = body_geometry(tr)
     wabs = _angular_speed(tr)
     rel = np.flatnonzero(ev.released)
-    counts = {"bodies": int(N), "released": int(len(rel)), "landed": int(ev.landed.sum())}
+    counts = {"bodies": int(N if tr.total is None else tr.total), "measured": int(N), "released": int(len(rel)),
+              "landed": int(ev.landed.sum())}
     out: list[Metric] = []
 
     def add(key, label, value, unit, n):
@@ -466,7 +470,9 @@ def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[M
     tilt_rob = np.full(N, np.nan)
     heading = np.full(N, np.nan)
     oscs: dict[int, Oscillation] = {}
-    e_thin = np.eye(3)
+    # tilt (deg) of every body at every frame: the world z of its normal is z_row[thin]
+    tilt_all = np.degrees(np.arccos(np.clip(np.abs(np.take_along_axis(
+        z_row(tr.orientation), thin[None, :, None], axis=2)[..., 0]), 0.0, 1.0)))
     for i in rel:
         a, b = ev.f_rel[i], ev.f_end[i]
         if ev.landed[i]:
@@ -481,8 +487,7 @@ def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[M
         vh = ev.velocity[a:b, i, :2]
         side[i] = np.mean(np.linalg.norm(vh, axis=1))
         rot[i] = np.median(wabs[a:b, i])
-        nz = quat_rotate(np.asarray(tr.orientation[a:b, i], dtype=np.float64), e_thin[thin[i]])[:, 2]
-        tilt = np.degrees(np.arccos(np.clip(np.abs(nz), 0.0, 1.0)))
+        tilt = tilt_all[a:b, i]
         tilt_mean[i] = np.median(tilt)
         if b - a >= 2:
             tilt_std[i] = np.std(tilt)
@@ -540,8 +545,8 @@ def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[M
     add("tilt_mean", "tilt (median a body), mean", _mean(tilt_mean[ok_t]), "deg", ok_t.sum())
     ok_ts = np.isfinite(tilt_std)
     add("tilt_std_mean", "tilt std a body (whole fall), mean", _mean(tilt_std[ok_ts]), "deg", ok_ts.sum())
-    add("tilt_std_min", "tilt std a body (whole fall), min", float(np.min(tilt_std[ok_ts])) if ok_ts.any() else None, "deg",
-        ok_ts.sum())
+    add("tilt_std_min", "tilt std a body (whole fall), min",
+        float(np.min(tilt_std[ok_ts])) if ok_ts.any() else None, "deg", ok_ts.sum())
     add("tilt_robust_std_mean", "tilt robust std a body, mean", _mean(tilt_rob[ok_ts]), "deg", ok_ts.sum())
     add("tilt_robust_std_min", "tilt robust std a body, min",
         float(np.min(tilt_rob[ok_ts])) if ok_ts.any() else None, "deg", ok_ts.sum())
@@ -565,17 +570,25 @@ def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[M
     air = ev.t_land[land] - ev.t_rel[land]
     add("airborne_time_mean", "airborne time mean", _mean(air), "s", len(air))
     add("landing_time_spread", "landing time spread (CV of airborne time)", _cv(air), "%", len(air))
-    turns, snaps, plane = [], [], []
     q = np.asarray(tr.orientation, dtype=np.float64)
-    for i in land:
-        f = ev.f_land[i]
-        g0 = max(ev.f_rel[i] + 1, int(np.searchsorted(t, t[f] - LANDING_WINDOW - 1e-9)))
-        turns.append(math.degrees(float(np.max(rotation_angle(q[g0:f + 1, i], q[g0 - 1:f, i])))))
-        snaps.append(math.degrees(float(rotation_angle(q[f, i], q[f - 1, i]))))
-        n0, n1 = (quat_rotate(q[g, i], e_thin[thin[i]]) for g in (f - 1, f))
-        plane.append(math.degrees(math.acos(min(1.0, abs(float(np.dot(n0, n1)))))))
+    f = ev.f_land[land]
+    # the pairs (g - 1, g) with g0 <= g <= f_land: g0 the first frame in the last 0.25 s, after release
+    g0 = np.maximum(ev.f_rel[land] + 1, np.searchsorted(t, t[np.minimum(f, F - 1)] - LANDING_WINDOW - 1e-9))
+    turns = np.zeros(len(land))
+    for j in range(int(np.max(f - g0)) + 1 if len(land) else 0):
+        g = f - j
+        on = g >= g0
+        turns[on] = np.maximum(turns[on], rotation_angle(q[g[on], land[on]], q[g[on] - 1, land[on]]))
+    turns = np.degrees(turns)
+    snaps = np.degrees(rotation_angle(q[f, land], q[f - 1, land])) if len(land) else np.zeros(0)
+    plane = np.zeros(len(land))
+    if len(land):
+        n0 = quat_rotate(q[f - 1, land], np.eye(3)[thin[land]])
+        n1 = quat_rotate(q[f, land], np.eye(3)[thin[land]])
+        plane = np.degrees(np.arccos(np.clip(np.abs(np.sum(n0 * n1, axis=1)), 0.0, 1.0)))
     add("landing_turn_p95", "landing turn p95 (max in last 0.25 s)", _pct(turns, 95), "deg/frame", len(turns))
-    add("landing_turn_max", "landing turn max", float(np.max(turns)) if turns else None, "deg/frame", len(turns))
+    add("landing_turn_max", "landing turn max", float(np.max(turns)) if len(turns) else None, "deg/frame",
+        len(turns))
     add("landing_snap_p95", "landing snap p95 (the arrival frame)", _pct(snaps, 95), "deg", len(snaps))
     add("landing_plane_snap_p95", "landing snap of the plane p95", _pct(plane, 95), "deg", len(plane))
 
@@ -597,22 +610,22 @@ def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[M
 
     # cloud spread
     zstd = {}
-    if len(rel):
-        t0 = float(np.min(ev.t_rel[rel]))
-        for tc in CLOUD_TIMES:
-            lab = f"{tc:g}s"
-            if t0 + tc > t[-1] + 0.5 * (t[1] - t[0] if F > 1 else 0.0):
-                add(f"spread_z_{lab}", f"cloud height std at {tc:g} s", None, "m", 0)
-                add(f"spread_r_{lab}", f"cloud horizontal radius at {tc:g} s", None, "m", 0)
-                continue
+    t0 = float(np.min(ev.t_rel[rel])) if len(rel) else None
+    half = 0.5 * (t[1] - t[0]) if F > 1 else 0.0
+    for tc in CLOUD_TIMES:
+        lab = f"{tc:g}s"
+        zs = rs = None
+        n = 0
+        if t0 is not None and t0 + tc <= t[-1] + half:
             f = int(np.argmin(np.abs(t - (t0 + tc))))
-            a = ev.released & (ev.f_rel <= f) & (f < ev.f_end)
-            p = pos[f, a]
-            zs = float(np.std(p[:, 2])) if len(p) >= 2 else None
-            rs = float(np.sqrt(np.mean(np.sum((p[:, :2] - p[:, :2].mean(axis=0)) ** 2, axis=1)))) if len(p) >= 2 else None
-            zstd[tc] = zs
-            add(f"spread_z_{lab}", f"cloud height std at {tc:g} s", zs, "m", len(p))
-            add(f"spread_r_{lab}", f"cloud horizontal radius at {tc:g} s", rs, "m", len(p))
+            p = pos[f, ev.released & (ev.f_rel <= f) & (f < ev.f_end)]
+            n = len(p)
+            if n >= 2:
+                zs = float(np.std(p[:, 2]))
+                rs = float(np.sqrt(np.mean(np.sum((p[:, :2] - p[:, :2].mean(axis=0)) ** 2, axis=1))))
+        zstd[tc] = zs
+        add(f"spread_z_{lab}", f"cloud height std at {tc:g} s", zs, "m", n)
+        add(f"spread_r_{lab}", f"cloud horizontal radius at {tc:g} s", rs, "m", n)
     z0, z3 = zstd.get(CLOUD_TIMES[0]), zstd.get(CLOUD_TIMES[-1])
     add("spread_z_ratio", f"cloud height std {CLOUD_TIMES[-1]:g} s / {CLOUD_TIMES[0]:g} s",
         z3 / z0 if z0 and z3 is not None else None, "", 2 if z0 and z3 is not None else 0)
@@ -685,13 +698,16 @@ def _fmt(v: float | None) -> str:
 
 
 def format_table(result: dict, header: str = "") -> str:
-    """:func:`file_metrics`'s result as a text table: per emitter one metric a line."""
+    """:func:`file_metrics`'s result as a text table: per emitter one metric a line (released and
+    landed count the measured bodies)."""
     lines = [header] if header else []
     rest = result["rest_height"]
-    lines.append(f"rest plane: {'-' if rest is None else f'{rest:.4g} m'} ({result['rest_source'] or 'no body landed'})")
+    where = "-" if rest is None else f"{rest:.4g} m"
+    lines.append(f"rest plane: {where} ({result['rest_source'] or 'no body landed'})")
     for name, e in result["emitters"].items():
         lines.append("")
-        lines.append(f"emitter {name}: {e['bodies']} bodies, {e['released']} released, {e['landed']} landed")
+        some = "" if e["measured"] == e["bodies"] else f" ({e['measured']} measured, spread over its instances)"
+        lines.append(f"emitter {name}: {e['bodies']} bodies{some}, {e['released']} released, {e['landed']} landed")
         width = max(len(m.label) for m in e["metrics"])
         for m in e["metrics"]:
             lines.append(f"  {m.label:<{width}}  {_fmt(m.value):>10} {m.unit:<9} n={m.n}")

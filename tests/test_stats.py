@@ -50,7 +50,7 @@ def metrics(tr, rest=0.0):
 
 def test_circle_gives_its_period_amplitude_and_descent():
     counts, m = metrics(circle_tracks([0.0]))
-    assert counts == {"bodies": 1, "released": 1, "landed": 1}
+    assert counts == {"bodies": 1, "measured": 1, "released": 1, "landed": 1}
     assert m["descent_speed_mean"].value == pytest.approx(1.0, rel=2e-3)
     assert m["period_mean"].value == pytest.approx(0.5, rel=5e-3)
     assert m["amplitude_mean"].value == pytest.approx(0.1, rel=0.03)
@@ -150,7 +150,7 @@ def test_cloud_spread_and_exclusions():
     tr.visible[:, 3] = False
     tr.position[:, 1, 2] += 0.2  # body 1 starts 0.2 m higher
     counts, m = metrics(tr)
-    assert counts == {"bodies": 4, "released": 3, "landed": 3}
+    assert counts == {"bodies": 4, "measured": 4, "released": 3, "landed": 3}
     assert m["descent_speed_mean"].n == 3
     z = np.array([2.5, 2.7, 2.5])  # at 0.5 s
     assert m["spread_z_0.5s"].value == pytest.approx(z.std(), rel=1e-6) and m["spread_z_0.5s"].n == 3
@@ -203,8 +203,8 @@ def test_reader_undoes_y_up_and_units(tmp_path):
         inst.CreatePositionsAttr().Set(Vt.Vec3fArray.FromNumpy(np.float32(to_y(p_z[k]) / 0.01)), k + 1)
         inst.CreateVelocitiesAttr().Set(Vt.Vec3fArray.FromNumpy(np.float32(to_y(p_z[k]) / 0.01)), k + 1)
         inst.CreateAngularVelocitiesAttr().Set(Vt.Vec3fArray.FromNumpy(np.float32(np.degrees(to_y(w_z[k])))), k + 1)
-        inst.CreateOrientationsfAttr().Set(Vt.QuatfArray.FromNumpy(np.float32(qmul(np.broadcast_to(c, (n, 4)), q_z[k]))),
-                                           k + 1)
+        q_y = qmul(np.broadcast_to(c, (n, 4)), q_z[k])
+        inst.CreateOrientationsfAttr().Set(Vt.QuatfArray.FromNumpy(np.float32(q_y)), k + 1)
         inst.CreateInvisibleIdsAttr().Set(Vt.Int64Array([11] if k == 0 else []), k + 1)
     stage.GetRootLayer().Save()
 
@@ -248,7 +248,7 @@ def test_coin_in_water_end_to_end(tmp_path, capsys):
     report = json.loads(capsys.readouterr().out)
     assert report["up_axis"] == "Y" and report["meters_per_unit"] == 0.01 and report["frames"] == 120
     coin = report["emitters"]["coin"]
-    assert coin["bodies"] == coin["released"] == coin["landed"] == 3
+    assert coin["bodies"] == coin["measured"] == coin["released"] == coin["landed"] == 3
     m = {k: v["value"] for k, v in coin["metrics"].items()}
     assert m["descent_speed_mean"] == pytest.approx(0.158, rel=0.15)
     assert m["airborne_time_mean"] == pytest.approx(0.5 / 0.158, rel=0.15)
@@ -259,6 +259,12 @@ def test_coin_in_water_end_to_end(tmp_path, capsys):
     assert main(["stats", str(out)]) == 0
     text = capsys.readouterr().out
     assert "emitter coin: 3 bodies, 3 released, 3 landed" in text and "descent speed mean" in text
+    # a sample of the bodies: the first and the last
+    assert main(["stats", str(out), "--json", "--bodies", "2"]) == 0
+    sample = json.loads(capsys.readouterr().out)["emitters"]["coin"]
+    assert (sample["bodies"], sample["measured"], sample["released"]) == (3, 2, 2)
+    assert main(["stats", str(out), "--bodies", "-1"]) == 2
+    assert "--bodies: -1 is not allowed" in capsys.readouterr().err
 
 
 def test_locked_bank_has_no_robust_spread():

@@ -100,12 +100,15 @@ def _prototype_points(stage, inst: UsdGeom.PointInstancer, where: str) -> list[n
     return out
 
 
-def read_tracks(path: str | Path) -> tuple[list[Tracks], StageInfo]:
+def read_tracks(path: str | Path, max_bodies: int | None = None) -> tuple[list[Tracks], StageInfo]:
     """Every PointInstancer of the stage at ``path`` as :class:`~lightfall.stats.Tracks` (z up,
-    SI units), and the stage's frame and time. Bad input raises a one-line LightfallError."""
+    SI units), and the stage's frame and time. With ``max_bodies``, an instancer with more
+    instances gives that many, evenly spaced over its instance order (``Tracks.total`` says how
+    many it has). Bad input raises a one-line LightfallError."""
     path = Path(path)
     if not path.is_file():
-        raise LightfallError(f"stats: {str(path)!r} is not a file; a .usdc/.usda/.usd written by lightfall run is required")
+        raise LightfallError(f"stats: {str(path)!r} is not a file; a .usdc/.usda/.usd written by lightfall run "
+                             "is required")
     if path.suffix.lower() not in USD_SUFFIXES:
         raise LightfallError(f"stats: {str(path)!r} is not a USD file; allowed: {', '.join(USD_SUFFIXES)} "
                              "(written by lightfall run)")
@@ -130,7 +133,7 @@ def read_tracks(path: str | Path) -> tuple[list[Tracks], StageInfo]:
     tracks, codes = [], np.zeros(0)
     for inst, name in zip(instancers, names):
         label = name if names.count(name) == 1 else str(inst.GetPrim().GetPath())  # unique labels
-        tr, c = _read_instancer(stage, inst, label, y_up, mpu, tcps, start)
+        tr, c = _read_instancer(stage, inst, label, y_up, mpu, tcps, start, max_bodies)
         tracks.append(tr)
         codes = c if len(c) > len(codes) else codes
     ground = (stage.GetRootLayer().customLayerData or {}).get("lightfall:ground_height")
@@ -139,8 +142,9 @@ def read_tracks(path: str | Path) -> tuple[list[Tracks], StageInfo]:
 
 
 def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool, mpu: float, tcps: float,
-                    start: float | None) -> tuple[Tracks, np.ndarray]:
-    """One instancer's tracks (z up, SI) and the time codes read."""
+                    start: float | None, max_bodies: int | None) -> tuple[Tracks, np.ndarray]:
+    """One instancer's tracks (z up, SI; at most ``max_bodies`` of its instances) and the time
+    codes read."""
     prim = inst.GetPrim()
     where = f"instancer {prim.GetPath()}"
     world = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default()))
@@ -165,6 +169,10 @@ def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool,
         ids = _array(inst.GetIdsAttr().Get(first), np.int64, (), f"{where} ids")
         if len(ids) != n:
             raise LightfallError(f"stats: {where} has {len(ids)} ids and {n} positions")
+    pick = slice(None)
+    if max_bodies is not None and n > max_bodies:
+        pick = np.unique(np.linspace(0, n - 1, max_bodies).round().astype(np.int64))
+    ids = ids[pick]
     P, Q, V, W, VIS = [], [], [], [], []
     for c in codes:
         tc = Usd.TimeCode(float(c))
@@ -172,12 +180,13 @@ def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool,
         if len(p) != n:
             raise LightfallError(f"stats: {where} has {n} positions at time {codes[0]:g} and {len(p)} at {c:g}; "
                                  "a constant instance count is required")
-        P.append(p)
-        Q.append(_sized(orient.Get(tc) if orient.HasAuthoredValue() else None, (4,), n, f"{where} orientations", c))
+        P.append(p[pick])
+        Q.append(_sized(orient.Get(tc) if orient.HasAuthoredValue() else None, (4,), n, f"{where} orientations",
+                        c)[pick])
         if has_vel:
-            V.append(_sized(vel_attr.Get(tc), (3,), n, f"{where} velocities", c))
+            V.append(_sized(vel_attr.Get(tc), (3,), n, f"{where} velocities", c)[pick])
         if has_ang:
-            W.append(_sized(ang_attr.Get(tc), (3,), n, f"{where} angularVelocities", c))
+            W.append(_sized(ang_attr.Get(tc), (3,), n, f"{where} angularVelocities", c)[pick])
         hidden = np.asarray(inst.GetInvisibleIdsAttr().Get(tc) or [], dtype=np.int64)
         VIS.append(~np.isin(ids, hidden))
     pos = np.array(P) * mpu
@@ -201,8 +210,8 @@ def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool,
                              f"{len(outlines)} prototypes")
     base = start if start is not None else float(codes[0])
     return Tracks(name=label, times=(codes - base) / tcps, position=pos, orientation=q, visible=np.array(VIS),
-                  scale=scales * mpu, outlines=outlines, proto_index=pidx, velocity=vel,
-                  angular_velocity=ang), codes
+                  scale=scales[pick] * mpu, outlines=outlines, proto_index=pidx[pick], velocity=vel,
+                  angular_velocity=ang, total=None if len(ids) == n else n), codes
 
 
 def _sized(value, tail: tuple, n: int, what: str, code: float) -> np.ndarray:
