@@ -128,17 +128,23 @@ class State:
         return np.where((self.flags.numpy() & BodyFlags.SIDE) != 0, 1, -1)
 
 
-#: Threads per block a GPU launch may have (a power of two up to CUDA's limit).
+#: Threads per block a GPU launch may have: powers of two from one warp to CUDA's limit.
 BLOCK_DIMS = tuple(1 << b for b in range(5, 11))
+#: Registers of one multiprocessor (sm_70 .. sm_90): a block's threads x registers must fit.
+REGISTERS_PER_MULTIPROCESSOR = 65536
+#: Registers per thread taken for an uncapped advance kernel when checking a block's size: the
+#: step compiles to fewer (benchmarks/kernel_build.py).
+UNCAPPED_REGISTERS = 128
 
 
 @dataclass(frozen=True)
 class LaunchOptions:
     """How the GPU builds and launches the advance kernel
-    (:func:`lightfall.kernels.motion.advance_kernel`); the defaults are the fastest measured
-    (benchmarks/advance_tuning.py, docs/performance.md). Each (fast math, register cap) pair is
-    a kernel module of its own, built on first use. The CPU backend ignores all three: its
-    results do not depend on them."""
+    (:func:`lightfall.kernels.motion.advance_kernel`). Each (fast math, register cap) pair is a
+    kernel module of its own, built on first use. The CPU backend ignores all three: its results
+    do not depend on them. benchmarks/advance_tuning.py times the choices side by side
+    (docs/performance.md has the figures) and benchmarks/kernel_build.py shows what each
+    compiles to."""
 
     #: CUDA fast math (hardware sin, cos, exp, log, approximate division and square root,
     #: denormals flushed); False for IEEE float32 arithmetic (slower: longer code).
@@ -146,7 +152,9 @@ class LaunchOptions:
     #: Register cap per thread (CUDA ``__maxnreg__``), 0 for none (the compiler's choice); a cap
     #: below what the step needs spills to local memory.
     max_registers: int = 0
-    #: Threads per block of the advance launch: 32, 64, 128, 256, 512 or 1024.
+    #: Threads per block of the advance launch: 32, 64, 128, 256, 512 or 1024, with block_dim
+    #: x registers (max_registers, or 128 uncapped; allocated in steps of 8) at most a
+    #: multiprocessor's 65536.
     block_dim: int = 256
 
     def __post_init__(self):
@@ -159,3 +167,9 @@ class LaunchOptions:
         if isinstance(self.block_dim, bool) or self.block_dim not in BLOCK_DIMS:
             raise LightfallError(f"options.block_dim: {self.block_dim!r} is not allowed; "
                                  f"allowed: {', '.join(map(str, BLOCK_DIMS))}")
+        registers = -(-(self.max_registers or UNCAPPED_REGISTERS) // 8) * 8
+        fits = [b for b in BLOCK_DIMS if b * registers <= REGISTERS_PER_MULTIPROCESSOR]
+        if self.block_dim not in fits:
+            raise LightfallError(f"options.block_dim: {self.block_dim} is not allowed with max_registers "
+                                 f"{self.max_registers}; allowed: {', '.join(map(str, fits))} (block_dim x "
+                                 f"{registers} registers at most {REGISTERS_PER_MULTIPROCESSOR})")
