@@ -17,7 +17,7 @@ import sys
 from lightfall.errors import LightfallError
 
 #: The order subcommands are listed in ``--help``; any other module in commands/ follows.
-COMMAND_ORDER = ["run", "preview", "classify", "db", "wind", "bench"]
+COMMAND_ORDER = ["run", "preview", "stats", "classify", "db", "wind"]
 
 
 class ArgumentParser(argparse.ArgumentParser):
@@ -67,7 +67,7 @@ def main(argv: list[str] | None = None) -> int:
         if not getattr(args, "func", None):
             parser.print_help()
             return 2
-        if args.command != "classify":  # the others run Warp kernels: keep its banner off stdout
+        if args.command not in ("classify", "stats"):  # the others run Warp kernels: keep its banner off stdout
             import warp as wp
 
             wp.config.log_level = wp.LOG_WARNING

@@ -65,13 +65,24 @@ def scene_paths(scene, bodies: int = 48, device="cpu", frames: int | None = None
 def usd_paths(path: str | Path, bodies: int = 48) -> Paths:
     """Read a sample of instances' positions and orientations back from a lightfall USD file."""
     try:
-        from lightfall.usd.read import read_instances
+        from lightfall.usd.reader import read_tracks
     except ImportError:
         raise LightfallError("preview: reading USD needs usd-core; install lightfall[usd]") from None
+    from lightfall.stats import body_extent
 
-    s = read_instances(path, bodies)
-    return Paths(s.times, s.position, s.orientation, np.zeros(s.position.shape[:2], dtype=int), s.visible, s.size,
-                 f"{Path(path).name}: {s.position.shape[1]} instances")
+    tracks, _ = read_tracks(path, max_bodies=bodies, who="preview")
+    frames = max(len(t.times) for t in tracks)
+    tracks = [t for t in tracks if len(t.times) == frames]  # the instancers sampled at every frame
+    per = max(1, bodies // len(tracks))
+    picks = [np.unique(np.linspace(0, t.count - 1, min(per, t.count)).round().astype(int)) for t in tracks]
+
+    def cat(values):
+        return np.concatenate([v[:, k] for v, k in zip(values, picks)], axis=1)
+
+    position = cat([t.position for t in tracks])
+    size = np.concatenate([body_extent(t)[k, :2] for t, k in zip(tracks, picks)])
+    return Paths(tracks[0].times, position, cat([t.orientation for t in tracks]), np.zeros(position.shape[:2], dtype=int),
+                 cat([t.visible for t in tracks]), size, f"{Path(path).name}: {position.shape[1]} instances")
 
 
 def draw(paths: Paths, output: str | Path, snapshots: int = 4) -> Path:

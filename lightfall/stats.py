@@ -179,13 +179,17 @@ def rotation_angle(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return 2.0 * np.arccos(np.clip(d, 0.0, 1.0))
 
 
+def body_extent(tr: Tracks) -> np.ndarray:
+    """Per body, the extent of its scaled outline along the body axes x, y, z (N, 3), m."""
+    ext = np.array([np.ptp(np.asarray(o, dtype=np.float64), axis=0) for o in tr.outlines])
+    return ext[_proto_index(tr)] * np.abs(np.asarray(tr.scale, dtype=np.float64))
+
+
 def body_geometry(tr: Tracks) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per body: its chord L (N,) m (the smaller in-plane extent of its scaled outline), its
     length (N,) m (the larger) and its thin axis (N,) int (0, 1, 2: the body axis along which
     the scaled outline is thinnest, the normal of a plate)."""
-    pidx = _proto_index(tr)
-    ext = np.array([np.ptp(np.asarray(o, dtype=np.float64), axis=0) for o in tr.outlines])
-    e = ext[pidx] * np.abs(np.asarray(tr.scale, dtype=np.float64))
+    e = body_extent(tr)
     order = np.sort(e, axis=1)
     return order[:, 1], order[:, 2], np.argmin(e, axis=1)
 

@@ -12,7 +12,8 @@ This package is the only one that imports ``pxr``. Its modules, by concern:
   (no pxr)
 - :mod:`~lightfall.usd.extent`     the instances' extent at a frame (no pxr)
 - :mod:`~lightfall.usd.files`      temporary names, the atomic rename, clean-up
-- :mod:`~lightfall.usd.read`       validation and reading written stages back
+- :mod:`~lightfall.usd.reader`     validation, and written stages read back into the simulator's
+  frame (for stats and preview)
 
 The names below load on first use, so that the modules without pxr (prototypes, axes,
 extent) import where usd-core is not installed.
@@ -30,8 +31,8 @@ _API = {
     "WriterProcessError": "clips",
     "frame_layout": "clips",
     "instance_extent": "extent",
-    "validation_errors": "read",
-    "read_instances": "read",
+    "validation_errors": "reader",
+    "read_tracks": "reader",
 }
 
 __all__ = sorted(_API)

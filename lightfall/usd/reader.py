@@ -1,4 +1,6 @@
-"""Reading a written animation back into the simulator's frame for :mod:`lightfall.stats`.
+"""Reading a written stage back: the ``pxr.UsdValidation`` check (:func:`validation_errors`) and
+the animation in the simulator's frame (:func:`read_tracks`), for ``lightfall stats`` and
+``lightfall preview``.
 
 :func:`read_tracks` reads every ``UsdGeom.PointInstancer`` of a stage at each time sample of its
 ``positions``: ``positions`` (stage units), ``orientationsf`` (else ``orientations``),
@@ -51,31 +53,51 @@ class StageInfo:
     ground: float | None
 
 
+def validation_errors(path: str | Path, include_warnings: bool = False) -> list[str]:
+    """Run every registered ``pxr.UsdValidation`` validator on the stage at ``path``; return
+    one line per error (and per warning when asked), empty when the stage is clean."""
+    from pxr import UsdValidation
+
+    registry = UsdValidation.ValidationRegistry()
+    context = UsdValidation.ValidationContext(registry.GetOrLoadAllValidators())
+    stage = Usd.Stage.Open(str(path))
+    out = []
+    for err in context.Validate(stage):
+        if err.HasNoError():
+            continue
+        kind = err.GetType()
+        if kind == UsdValidation.ValidationErrorType.Error or (
+                include_warnings and kind == UsdValidation.ValidationErrorType.Warn):
+            out.append(f"{err.GetValidator().GetMetadata().name if err.GetValidator() else '?'}: "
+                       f"{err.GetErrorAsString()}")
+    return out
+
+
 def _y_to_z(v: np.ndarray) -> np.ndarray:
     """Points or vectors (F, N, 3) of a Y-up stage into z-up (:func:`~lightfall.usd.axes.y_to_z`)."""
     return y_to_z(v.reshape(-1, 3)).reshape(v.shape)
 
 
-def _array(value, dtype, shape_tail: tuple, what: str) -> np.ndarray:
+def _array(value, dtype, shape_tail: tuple, what: str, who: str) -> np.ndarray:
     a = np.asarray(value if value is not None else [], dtype=dtype)
     if a.size == 0:
         return np.zeros((0, *shape_tail), dtype=dtype)
     if a.shape[1:] != shape_tail:
-        raise LightfallError(f"stats: {what} has shape {a.shape}; expected (n, {', '.join(map(str, shape_tail))})")
+        raise LightfallError(f"{who}: {what} has shape {a.shape}; expected (n, {', '.join(map(str, shape_tail))})")
     return a
 
 
-def _prototype_points(stage, inst: UsdGeom.PointInstancer, where: str) -> list[np.ndarray]:
+def _prototype_points(stage, inst: UsdGeom.PointInstancer, where: str, who: str) -> list[np.ndarray]:
     """Each prototype's points (M, 3), prototype units, in the prototype root's parent space."""
     cache = UsdGeom.XformCache(Usd.TimeCode.EarliestTime())
     out = []
     targets = inst.GetPrototypesRel().GetTargets()
     if not targets:
-        raise LightfallError(f"stats: {where} has no prototypes")
+        raise LightfallError(f"{who}: {where} has no prototypes")
     for target in targets:
         root = stage.GetPrimAtPath(target)
         if not root:
-            raise LightfallError(f"stats: {where}: prototype {target} does not exist")
+            raise LightfallError(f"{who}: {where}: prototype {target} does not exist")
         parent = root.GetParent()
         pts = []
         for prim in Usd.PrimRange(root, Usd.TraverseInstanceProxies()):
@@ -93,24 +115,25 @@ def _prototype_points(stage, inst: UsdGeom.PointInstancer, where: str) -> list[n
                                                                     UsdGeom.Tokens.render])
             rng = bbox.ComputeRelativeBound(root, parent).ComputeAlignedRange()
             if rng.IsEmpty():
-                raise LightfallError(f"stats: {where}: prototype {target} has no geometry (no points, empty bounds)")
+                raise LightfallError(f"{who}: {where}: prototype {target} has no geometry (no points, empty bounds)")
             lo, hi = np.asarray(rng.GetMin()), np.asarray(rng.GetMax())
             pts.append(np.array(list(itertools.product(*zip(lo, hi)))))  # the 8 corners
         out.append(np.concatenate(pts))
     return out
 
 
-def read_tracks(path: str | Path, max_bodies: int | None = None) -> tuple[list[Tracks], StageInfo]:
+def read_tracks(path: str | Path, max_bodies: int | None = None, who: str = "stats") -> tuple[list[Tracks], StageInfo]:
     """Every PointInstancer of the stage at ``path`` as :class:`~lightfall.stats.Tracks` (z up,
     SI units), and the stage's frame and time. With ``max_bodies``, an instancer with more
     instances gives that many, evenly spaced over its instance order (``Tracks.total`` says how
-    many it has). Bad input raises a one-line LightfallError."""
+    many it has). Bad input raises a one-line LightfallError that starts with ``who`` (the
+    command reading the file)."""
     path = Path(path)
     if not path.is_file():
-        raise LightfallError(f"stats: {str(path)!r} is not a file; a .usdc/.usda/.usd written by lightfall run "
+        raise LightfallError(f"{who}: {str(path)!r} is not a file; a .usdc/.usda/.usd written by lightfall run "
                              "is required")
     if path.suffix.lower() not in USD_SUFFIXES:
-        raise LightfallError(f"stats: {str(path)!r} is not a USD file; allowed: {', '.join(USD_SUFFIXES)} "
+        raise LightfallError(f"{who}: {str(path)!r} is not a USD file; allowed: {', '.join(USD_SUFFIXES)} "
                              "(written by lightfall run)")
     try:
         stage = Usd.Stage.Open(str(path))
@@ -119,12 +142,12 @@ def read_tracks(path: str | Path, max_bodies: int | None = None) -> tuple[list[T
         text = " ".join(str(e).split())
         found = re.findall(r" in file \S+ : '(.*?)'(?= Error in |$)", text)
         detail = (found[0] if found else text)[:200] or type(e).__name__
-        raise LightfallError(f"stats: {str(path)!r} could not be opened as USD ({detail})") from None
+        raise LightfallError(f"{who}: {str(path)!r} could not be opened as USD ({detail})") from None
     if stage is None:
-        raise LightfallError(f"stats: {str(path)!r} could not be opened as USD")
+        raise LightfallError(f"{who}: {str(path)!r} could not be opened as USD")
     instancers = [UsdGeom.PointInstancer(p) for p in stage.Traverse() if p.IsA(UsdGeom.PointInstancer)]
     if not instancers:
-        raise LightfallError(f"stats: {str(path)!r} has no PointInstancer; lightfall run writes one per emitter")
+        raise LightfallError(f"{who}: {str(path)!r} has no PointInstancer; lightfall run writes one per emitter")
     y_up = UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y
     mpu = float(UsdGeom.GetStageMetersPerUnit(stage))
     tcps = float(stage.GetTimeCodesPerSecond() or 24.0)
@@ -133,7 +156,7 @@ def read_tracks(path: str | Path, max_bodies: int | None = None) -> tuple[list[T
     tracks, codes = [], np.zeros(0)
     for inst, name in zip(instancers, names):
         label = name if names.count(name) == 1 else str(inst.GetPrim().GetPath())  # unique labels
-        tr, c = _read_instancer(stage, inst, label, y_up, mpu, tcps, start, max_bodies)
+        tr, c = _read_instancer(stage, inst, label, y_up, mpu, tcps, start, max_bodies, who)
         tracks.append(tr)
         codes = c if len(c) > len(codes) else codes
     ground = (stage.GetRootLayer().customLayerData or {}).get("lightfall:ground_height")
@@ -142,20 +165,20 @@ def read_tracks(path: str | Path, max_bodies: int | None = None) -> tuple[list[T
 
 
 def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool, mpu: float, tcps: float,
-                    start: float | None, max_bodies: int | None) -> tuple[Tracks, np.ndarray]:
+                    start: float | None, max_bodies: int | None, who: str) -> tuple[Tracks, np.ndarray]:
     """One instancer's tracks (z up, SI; at most ``max_bodies`` of its instances) and the time
     codes read."""
     prim = inst.GetPrim()
     where = f"instancer {prim.GetPath()}"
     world = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(Usd.TimeCode.Default()))
     if not np.allclose(world, np.eye(4), atol=1e-9):
-        raise LightfallError(f"stats: {where} has a transform of its own; only untransformed instancers "
+        raise LightfallError(f"{who}: {where} has a transform of its own; only untransformed instancers "
                              "(as lightfall writes them) can be measured")
     pos_attr = inst.GetPositionsAttr()
     codes = np.asarray(pos_attr.GetTimeSamples(), dtype=np.float64)
     if not len(codes):
         if not pos_attr.HasAuthoredValue():
-            raise LightfallError(f"stats: {where} has no positions")
+            raise LightfallError(f"{who}: {where} has no positions")
         codes = np.array([stage.GetStartTimeCode()], dtype=np.float64)
     orient = prim.GetAttribute("orientationsf")
     if not orient or not orient.HasAuthoredValue():
@@ -163,12 +186,12 @@ def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool,
     vel_attr, ang_attr = inst.GetVelocitiesAttr(), inst.GetAngularVelocitiesAttr()
     has_vel, has_ang = vel_attr.HasAuthoredValue(), ang_attr.HasAuthoredValue()
     first = Usd.TimeCode(float(codes[0]))
-    n = len(_array(pos_attr.Get(first), np.float64, (3,), f"{where} positions"))
+    n = len(_array(pos_attr.Get(first), np.float64, (3,), f"{where} positions", who))
     ids = np.arange(n)
     if inst.GetIdsAttr().HasAuthoredValue():
-        ids = _array(inst.GetIdsAttr().Get(first), np.int64, (), f"{where} ids")
+        ids = _array(inst.GetIdsAttr().Get(first), np.int64, (), f"{where} ids", who)
         if len(ids) != n:
-            raise LightfallError(f"stats: {where} has {len(ids)} ids and {n} positions")
+            raise LightfallError(f"{who}: {where} has {len(ids)} ids and {n} positions")
     pick = slice(None)
     if max_bodies is not None and n > max_bodies:
         pick = np.unique(np.linspace(0, n - 1, max_bodies).round().astype(np.int64))
@@ -176,17 +199,17 @@ def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool,
     P, Q, V, W, VIS = [], [], [], [], []
     for c in codes:
         tc = Usd.TimeCode(float(c))
-        p = _array(pos_attr.Get(tc), np.float64, (3,), f"{where} positions")
+        p = _array(pos_attr.Get(tc), np.float64, (3,), f"{where} positions", who)
         if len(p) != n:
-            raise LightfallError(f"stats: {where} has {n} positions at time {codes[0]:g} and {len(p)} at {c:g}; "
+            raise LightfallError(f"{who}: {where} has {n} positions at time {codes[0]:g} and {len(p)} at {c:g}; "
                                  "a constant instance count is required")
         P.append(p[pick])
         Q.append(_sized(orient.Get(tc) if orient.HasAuthoredValue() else None, (4,), n, f"{where} orientations",
-                        c)[pick])
+                        c, who)[pick])
         if has_vel:
-            V.append(_sized(vel_attr.Get(tc), (3,), n, f"{where} velocities", c)[pick])
+            V.append(_sized(vel_attr.Get(tc), (3,), n, f"{where} velocities", c, who)[pick])
         if has_ang:
-            W.append(_sized(ang_attr.Get(tc), (3,), n, f"{where} angularVelocities", c)[pick])
+            W.append(_sized(ang_attr.Get(tc), (3,), n, f"{where} angularVelocities", c, who)[pick])
         hidden = np.asarray(inst.GetInvisibleIdsAttr().Get(tc) or [], dtype=np.int64)
         VIS.append(~np.isin(ids, hidden))
     pos = np.array(P) * mpu
@@ -200,13 +223,13 @@ def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool,
         ang = None if ang is None else _y_to_z(ang)
     scales = np.ones((n, 3))
     if inst.GetScalesAttr().HasAuthoredValue():
-        scales = _sized(inst.GetScalesAttr().Get(first), (3,), n, f"{where} scales", codes[0])
+        scales = _sized(inst.GetScalesAttr().Get(first), (3,), n, f"{where} scales", codes[0], who)
     pidx = np.zeros(n, dtype=np.int64)
     if inst.GetProtoIndicesAttr().HasAuthoredValue():
-        pidx = _array(inst.GetProtoIndicesAttr().Get(first), np.int64, (), f"{where} protoIndices")
-    outlines = _prototype_points(stage, inst, where)
+        pidx = _array(inst.GetProtoIndicesAttr().Get(first), np.int64, (), f"{where} protoIndices", who)
+    outlines = _prototype_points(stage, inst, where, who)
     if len(pidx) != n or (n and (pidx.min() < 0 or pidx.max() >= len(outlines))):
-        raise LightfallError(f"stats: {where} protoIndices do not match its {n} positions and "
+        raise LightfallError(f"{who}: {where} protoIndices do not match its {n} positions and "
                              f"{len(outlines)} prototypes")
     base = start if start is not None else float(codes[0])
     return Tracks(name=label, times=(codes - base) / tcps, position=pos, orientation=q, visible=np.array(VIS),
@@ -214,11 +237,11 @@ def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool,
                   angular_velocity=ang, total=None if len(ids) == n else n), codes
 
 
-def _sized(value, tail: tuple, n: int, what: str, code: float) -> np.ndarray:
+def _sized(value, tail: tuple, n: int, what: str, code: float, who: str) -> np.ndarray:
     """A per-instance array of n rows (identity quaternions for a missing orientation)."""
     if value is None and tail == (4,):
         return np.tile([0.0, 0.0, 0.0, 1.0], (n, 1))
-    a = _array(value, np.float64, tail, what)
+    a = _array(value, np.float64, tail, what, who)
     if len(a) != n:
-        raise LightfallError(f"stats: {what} has {len(a)} values at time {code:g} for {n} instances")
+        raise LightfallError(f"{who}: {what} has {len(a)} values at time {code:g} for {n} instances")
     return a
