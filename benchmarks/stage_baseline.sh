@@ -1,6 +1,6 @@
 #!/bin/sh
 # Stage an earlier revision as the baseline of the next GPU run: `sh benchmarks/stage_baseline.sh REV`
-# after ../shared/hooks/gpu/prepare (which empties .gpu/proj). Builds REV's wheel and copies its
+# after the project wheel is staged in .gpu/proj. Builds REV's wheel and copies its
 # benchmarks/ into .gpu/proj/old; benchmarks/gpu_run.sh then times REV's advance step at 4e6
 # bodies on the same card, before the current tree's cases (log.txt, lines "baseline ...").
 set -eu

@@ -1,10 +1,10 @@
-"""Per-frame cost of the wind update (issue 4): rewriting the shared grid, one thread per node,
+"""Per-frame cost of the wind update: rewriting the shared grid, one thread per node,
 16 B-spline taps in each of two time slices (:meth:`lightfall.wind.Wind.update`, one launch;
 :meth:`~lightfall.wind.Wind.advance`, two launches with the clock kept on the device).
 
 The paper's figure to compare with (Xie & Miyata 2013, Sect. 6.1): "the consumed time per
 timestep: a 2D grid, 100 x 100, required 8 ms; a 3D grid, 100 x 100 x 100, required 1,363 ms"
-on a 2013 CPU. Target of issue 4 on one H100: <= 0.05 ms per frame for 256^2.
+on a 2013 CPU. Our target on one H100: <= 0.05 ms per frame for 256^2.
 
 Each size is timed twice per device:
 

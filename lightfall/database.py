@@ -60,13 +60,15 @@ from typing import Callable
 import numpy as np
 
 from lightfall.errors import LightfallError, require_finite, require_positive
+from lightfall.kernels.flags import SegmentKind
 
 #: Format version of the packed database (and of its cache file name). Bump on any change of
 #: meaning or layout. (Version 1 was a pre-release whose sample_theta had the opposite sign.)
 VERSION = 2
 
-KIND_FLUTTER = 0
-KIND_TUMBLE = 1
+#: Segment kinds (the kernels' ``Database.segment_kind``), from the one definition.
+KIND_FLUTTER = int(SegmentKind.FLUTTER)
+KIND_TUMBLE = int(SegmentKind.TUMBLE)
 KIND_NAMES = {KIND_FLUTTER: "flutter", KIND_TUMBLE: "tumble"}
 
 #: ``segment_source``: which model made a segment.

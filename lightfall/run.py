@@ -172,7 +172,7 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
                     cuda: bool = False) -> dict:
     """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
     Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 slots of the
-    grouped bodies and the frame gather's scratch; the run splices inline, so no queue), on
+    grouped bodies and the frame gather's scratch), on
     the host the population, one frame and the writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
     of about 53 B per body, lightfall.usd.clips' slot layout) and each writer process's arrays and
     unsaved samples."""

@@ -15,7 +15,7 @@ What is built, and the choices the paper leaves open:
   u*^2 where Eq. 16 has u*, and drops phi and C) would make the variance depend on the grid. So
   each component is scaled to the neutral-surface-layer value sigma_u = 2.5 u*, with
   sigma_v / sigma_u = 0.88 and sigma_w / sigma_u = 0.55 (the paper's ratios applied to the
-  standard deviations, as docs/design.md §7 and issue 4 ask; applied to the spectral amplitudes as
+  standard deviations, as docs/design.md §7 says; applied to the spectral amplitudes as
   Eq. 16 prints them they would give sqrt(0.88) = 0.94 and sqrt(0.55) = 0.74). Because the mode
   amplitudes are exact, every synthesised slice has exactly these deviations, whatever the
   resolution, and so do the frames in between (see the variance gain below).

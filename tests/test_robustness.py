@@ -1,4 +1,4 @@
-"""Robustness (issue 7): fuzzed scenes, extreme parameters, faults, determinism across processes."""
+"""Robustness: fuzzed scenes, extreme parameters, faults, determinism across processes."""
 
 import math
 import subprocess

@@ -1,4 +1,4 @@
-"""The wind field (issue 4; paper Sect. 6.1, Eqs. 14-18; docs/design.md §7).
+"""The wind field (paper Sect. 6.1, Eqs. 14-18; docs/design.md §7).
 
 Where the tolerances come from:
 
@@ -14,7 +14,7 @@ Where the tolerances come from:
   the time interpolation -2.68). Without oversampling the top octave is damped at half-cell
   offsets, so that case is fitted up to half the Nyquist frequency.
 - Frame-to-frame correlation at 1/24 s and 3 m/s: a shift of 0.25 cell; from the spectrum the
-  expected correlation is ~0.996, the issue asks > 0.95.
+  expected correlation is ~0.996; > 0.95 is required.
 """
 
 from __future__ import annotations
