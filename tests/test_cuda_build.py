@@ -9,6 +9,9 @@ import warp as wp
 
 from lightfall.types import LaunchOptions
 
+#: An ahead-of-time build takes seconds a module: in the full suite, not the quick one.
+pytestmark = pytest.mark.slow
+
 
 @pytest.mark.parametrize("name", ["motion", "wind", "ode"])
 def test_kernels_compile_for_sm90(name, tmp_path):

@@ -290,6 +290,7 @@ def test_bad_model_parameters_are_user_errors(device):
         build_database(p, device=device)
 
 
+@pytest.mark.slow
 def test_cli_db_info_and_plot(tmp_path, capsys):
     from lightfall.cli import main
 

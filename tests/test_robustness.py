@@ -231,6 +231,7 @@ def run_process(out, seed):
                           capture_output=True, text=True, timeout=300)
 
 
+@pytest.mark.slow
 def test_same_scene_and_seed_in_two_processes_are_byte_identical(tmp_path):
     a, b, c = tmp_path / "a.usdc", tmp_path / "b.usdc", tmp_path / "c.usdc"
     for out, seed in ((a, 5), (b, 5), (c, 6)):

@@ -193,6 +193,7 @@ def test_memory_refused_before_allocation(monkeypatch):
         check_memory(1_000_000, wp.get_device("cpu"), writers=12, frames_per_clip=8)
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("sig, writers", [(signal.SIGINT, 1), (signal.SIGTERM, 1), (signal.SIGINT, 2)])
 def test_signal_mid_run_leaves_no_file(tmp_path, sig, writers):
     out = tmp_path / "big.usdc"
