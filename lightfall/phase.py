@@ -230,3 +230,26 @@ def classify_many(re, i_star, diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarr
             inside ^= crosses & (x < x_cross)
         out[inside & (out == 0)] = int(regime)
     return out
+
+
+#: Width of the phase diagram's boundaries (decades, the standard deviation of a Gaussian jitter
+#: of log10 Re and log10 I* before classification; docs/design.md §3). Experiments show no sharp
+#: lines: a strip's flutter -> tumble transition sits at Fr = 0.67 +- 0.05 (Belmonte et al. 1998:
+#: +-7 %, 0.03 decades), bodies of one kind tumble or not by chance near it (Tinklenberg et al.
+#: 2023), and periodic motion turns chaotic through intermittency (Field et al. 1997). 0.05 decades
+#: (+-12 %) makes bodies within about 0.1 decade of a line take either side, and leaves bodies
+#: farther away alone.
+BOUNDARY_WIDTH = 0.05
+
+
+def classify_fuzzy(re, i_star, normal_re, normal_i_star, width: float = BOUNDARY_WIDTH,
+                   diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarray:
+    """Main regimes (int32, 1..6) of bodies near the diagram's lines drawn at random:
+    :func:`classify_many` of log10 Re + width n1 and log10 I* + width n2, with ``normal_re``,
+    ``normal_i_star`` the bodies' standard normal draws (n1, n2) and ``width`` in decades (0: the
+    sharp diagram)."""
+    if not width > 0.0:
+        return classify_many(re, i_star, diagram)
+    x = np.log10(np.asarray(re, dtype=np.float64)) + width * np.asarray(normal_re, dtype=np.float64)
+    y = np.log10(np.asarray(i_star, dtype=np.float64)) + width * np.asarray(normal_i_star, dtype=np.float64)
+    return classify_many(10.0 ** x, 10.0 ** y, diagram)

@@ -49,6 +49,8 @@ STREAMS = {
     "color_1": 9,
     "color_2": 10,
     "prototype": 11,
+    "regime_re": 12,  # the fuzzy phase-diagram boundary (lightfall.phase.classify_fuzzy)
+    "regime_i_star": 13,
 }
 #: First stream other modules may use for their own per-body draws.
 FIRST_FREE_STREAM = 64

@@ -18,10 +18,12 @@ from contextlib import contextmanager
 from dataclasses import dataclass
 
 import numpy as np
+from scipy.special import ndtri
 
 from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
 from lightfall.errors import LightfallError
-from lightfall.phase import classify_many
+from lightfall.phase import classify_fuzzy
+from lightfall.population import STREAMS, uniform
 from lightfall.primitives import MotionParams
 from lightfall.scene import FRAMES_PER_CLIP
 
@@ -57,7 +59,10 @@ def scene_bodies(scene, population) -> SceneBodies:
             re[rows] = e.re
         if e.i_star is not None:
             i_star[rows] = e.i_star
-    regime = classify_many(re, i_star)
+    # near a line of the phase diagram the main regime is drawn (docs/design.md §3)
+    seed, ids = scene.seed, population.ids
+    regime = classify_fuzzy(re, i_star, ndtri(uniform(seed, ids, STREAMS["regime_re"]).clip(1e-16, 1 - 1e-16)),
+                            ndtri(uniform(seed, ids, STREAMS["regime_i_star"]).clip(1e-16, 1 - 1e-16)))
     for k, e in enumerate(scene.emitters):
         if e.regime is not None:
             regime[population.emitter == k] = int(e.regime)

@@ -104,3 +104,27 @@ def test_diagram_is_data():
     moved = PhaseDiagram(PhaseBoundaries(log_re_3d=4.0))
     assert moved.classify(6.8e3, 2.2e-3) == Regime.PF
     assert PHASE_DIAGRAM.classify(6.8e3, 2.2e-3) == Regime.PS
+
+
+
+def test_fuzzy_boundary_draws_the_regime_only_near_a_line():
+    """With the boundary width w (a Gaussian jitter of log10 Re and log10 I*), 4000 bodies:
+    far from every line (PT at I* = 1, 1.4 decades = 28 w away) all keep their regime; in the
+    middle of the TH band (0.15 decades = 3 w from both lines) the expected share that crosses is
+    2 P(n > 3) = 0.27 %, bounded here by 1 %; on the PF / TH line about half take each side (0.5
+    within 4 binomial standard deviations, 0.032); width 0 is the sharp diagram."""
+    from lightfall.phase import BOUNDARY_WIDTH, classify_fuzzy
+
+    assert BOUNDARY_WIDTH == pytest.approx(0.05)
+    rng = np.random.default_rng(3)
+    n = 4000
+    n1, n2 = rng.standard_normal(n), rng.standard_normal(n)
+    re = np.full(n, 1e4)
+    assert np.all(classify_fuzzy(re, np.ones(n), n1, n2) == Regime.PT)
+    mid_th = classify_fuzzy(re, np.full(n, 10 ** -2.3), n1, n2)
+    assert np.mean(mid_th != Regime.TH) < 0.01
+    on_line = classify_fuzzy(re, np.full(n, 10 ** -2.15), n1, n2)
+    assert set(np.unique(on_line).tolist()) <= {int(Regime.PF), int(Regime.TH)}
+    assert abs(np.mean(on_line == Regime.PF) - 0.5) < 4 * np.sqrt(0.25 / n)
+    assert np.array_equal(classify_fuzzy(re, np.full(n, 10 ** -2.15), n1, n2, width=0.0),
+                          classify_many(re, np.full(n, 10 ** -2.15)))
