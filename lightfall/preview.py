@@ -85,8 +85,32 @@ def usd_paths(path: str | Path, bodies: int = 48) -> Paths:
                  cat([t.visible for t in tracks]), size, f"{Path(path).name}: {position.shape[1]} instances")
 
 
-def draw(paths: Paths, output: str | Path, snapshots: int = 4) -> Path:
-    """Side view, top view, a strip of frames of the instances, and time spent per motion."""
+def _outlines(paths: Paths, t: int, bodies, side_dir: np.ndarray, view: str, enlarge: float = 1.0):
+    """The outlines of ``bodies`` at frame ``t`` (each an ellipse of its (length, chord) under its
+    orientation, ``enlarge`` times its size), projected on the side view (along ``side_dir``, z)
+    or the top view (x, y): (polygons, their motion colours)."""
+    ring = np.linspace(0, 2 * np.pi, 24, endpoint=False)
+    unit = np.stack([np.cos(ring), np.sin(ring)], 1) * 0.5
+    polys, colours = [], []
+    for b in bodies:
+        if not paths.visible[t, b]:
+            continue
+        local = np.column_stack([unit[:, 0] * paths.size[b, 0], unit[:, 1] * paths.size[b, 1], np.zeros(len(unit))])
+        world = _quat_rotate(np.broadcast_to(paths.orientation[t, b], (len(unit), 4)), local * enlarge)
+        p = paths.position[t, b]
+        if view == "side":
+            h = p[0] * side_dir[0] + p[1] * side_dir[1]
+            polys.append(np.column_stack([h + world[:, 0] * side_dir[0] + world[:, 1] * side_dir[1], p[2] + world[:, 2]]))
+        else:
+            polys.append(np.column_stack([p[0] + world[:, 0], p[1] + world[:, 1]]))
+        colours.append(MOTION_COLOURS.get(int(paths.motion[t, b]), LANDED_COLOUR))
+    return polys, colours
+
+
+def draw(paths: Paths, output: str | Path, snapshots: int = 4, strobe: int = 2) -> Path:
+    """Side view, top view, time spent per motion; ``strobe`` bodies drawn to scale at every
+    frame (side and top view, as photographs of falling bodies are); a strip of frames of the
+    instances."""
     from matplotlib.collections import LineCollection, PolyCollection
     from matplotlib.lines import Line2D
 
@@ -100,8 +124,9 @@ def draw(paths: Paths, output: str | Path, snapshots: int = 4) -> Path:
     d = np.linalg.svd(xy - xy.mean(axis=0), full_matrices=False)[2][0] if len(xy) > 2 else np.array([1.0, 0.0])
     side = P[..., 0] * d[0] + P[..., 1] * d[1]
 
-    fig = plt.figure(figsize=(15, 9))
-    gs = fig.add_gridspec(2, 3, height_ratios=[3, 2])
+    strobe = max(0, min(int(strobe), B))
+    fig = plt.figure(figsize=(15, 13 if strobe else 9))
+    gs = fig.add_gridspec(3, 3, height_ratios=[3, 3, 2]) if strobe else fig.add_gridspec(2, 3, height_ratios=[3, 2])
     ax_side, ax_top, ax_bar = fig.add_subplot(gs[0, 0]), fig.add_subplot(gs[0, 1]), fig.add_subplot(gs[0, 2])
     for b in range(B):
         seg_side = np.stack([np.column_stack([side[:-1, b], P[:-1, b, 2]]), np.column_stack([side[1:, b], P[1:, b, 2]])], 1)
@@ -130,25 +155,40 @@ def draw(paths: Paths, output: str | Path, snapshots: int = 4) -> Path:
                     ha="center", va="center", transform=ax_bar.transAxes)
     ax_bar.set_title("time in each primitive motion")
 
+    if strobe:
+        # the bodies airborne longest, drawn to scale at every frame: what tumbling, fluttering
+        # and spiralling look like, frame by frame
+        airborne = [(Vis[:, b] & (np.abs(np.diff(P[:, b, 2], prepend=P[0, b, 2])) > 0)).sum() for b in range(B)]
+        chosen = np.argsort(airborne, kind="stable")[::-1][:strobe]
+        ax_ss, ax_st = fig.add_subplot(gs[1, 0:2]), fig.add_subplot(gs[1, 2])
+        for ax, view in ((ax_ss, "side"), (ax_st, "top")):
+            polys, colours = [], []
+            for t in range(F):
+                pt, ct = _outlines(paths, t, chosen, d, view)
+                polys += pt
+                colours += ct
+            ax.add_collection(PolyCollection(polys, facecolors=colours, edgecolors="k", linewidths=0.2, alpha=0.8))
+            ax.set_aspect("equal", adjustable="datalim")
+            ax.autoscale_view()
+            ax.tick_params(labelsize=7)
+        ax_ss.set_title(f"{strobe} {'body' if strobe == 1 else 'bodies'} to scale at every frame ({1.0 / max(np.median(np.diff(paths.times)), 1e-9):.0f} fps), side view",
+                        fontsize=9)
+        ax_ss.set_xlabel("horizontal (m)")
+        ax_ss.set_ylabel("height z (m)")
+        ax_st.set_title("the same, top view", fontsize=9)
+        ax_st.set_xlabel("x (m)")
+        ax_st.set_ylabel("y (m)")
+
     # a strip of frames: each instance drawn as its outline under its orientation, side view,
     # enlarged so that a body is a few percent of the fall height
     t_idx = np.unique(np.linspace(0, F - 1, snapshots + 2).round().astype(int))[1:-1] if F > 2 else np.arange(F)
     height = max(float(np.ptp(P[..., 2])), 1e-3)
     enlarge = max(1.0, 0.05 * height / max(float(paths.size.max()), 1e-9))
-    ring = np.linspace(0, 2 * np.pi, 24, endpoint=False)
-    outline = np.stack([np.cos(ring), np.sin(ring)], 1) * 0.5
     for j, t in enumerate(t_idx):
-        ax = fig.add_subplot(gs[1, :].subgridspec(1, len(t_idx))[0, j])
-        polys, colours = [], []
+        ax = fig.add_subplot(gs[-1, :].subgridspec(1, len(t_idx))[0, j])
         for b in range(B):
             ax.plot(side[:, b], P[:, b, 2], color="0.85", lw=0.6, zorder=1)
-            if not Vis[t, b]:
-                continue
-            local = np.column_stack([outline[:, 0] * paths.size[b, 0], outline[:, 1] * paths.size[b, 1],
-                                     np.zeros(len(outline))]) * enlarge
-            world = _quat_rotate(np.broadcast_to(paths.orientation[t, b], (len(outline), 4)), local)
-            polys.append(np.column_stack([side[t, b] + world[:, 0] * d[0] + world[:, 1] * d[1], P[t, b, 2] + world[:, 2]]))
-            colours.append(MOTION_COLOURS.get(int(M[t, b]), LANDED_COLOUR))
+        polys, colours = _outlines(paths, t, range(B), d, "side", enlarge)
         ax.add_collection(PolyCollection(polys, facecolors=colours, edgecolors="k", linewidths=0.3, zorder=2))
         ax.set_aspect("equal", adjustable="datalim")
         ax.autoscale_view()

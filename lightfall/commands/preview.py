@@ -15,6 +15,8 @@ def register(sub) -> None:
     p.add_argument("input", help="scene .toml or .usdc/.usda")
     p.add_argument("-o", "--output", required=True, help="PNG to write")
     p.add_argument("--bodies", type=int, default=48, help="how many bodies to draw (default 48)")
+    p.add_argument("--strobe", type=int, default=2,
+                   help="how many of them to draw to scale at every frame, side and top view (default 2; 0: none)")
     p.add_argument("--frames", type=int, help="frames to simulate for a scene (default: the scene's)")
     p.add_argument("--device", help="cpu or cuda:0")
     p.set_defaults(func=run)
@@ -28,6 +30,8 @@ def run(args) -> int:
         raise LightfallError(f"input: {str(src)!r} is not a file; a scene .toml or a .usdc/.usda is required")
     if args.bodies < 1:
         raise LightfallError(f"--bodies: {args.bodies} must be >= 1")
+    if args.strobe < 0:
+        raise LightfallError(f"--strobe: {args.strobe} must be >= 0")
     if src.suffix.lower() == ".toml":
         from lightfall.commands.run import pick_device
         from lightfall.scene import load_scene
@@ -39,6 +43,6 @@ def run(args) -> int:
         paths = preview.usd_paths(src, args.bodies)
     else:
         raise LightfallError(f"input: {str(src)!r} must be a .toml scene or a .usd/.usdc/.usda file")
-    out = preview.draw(paths, args.output)
+    out = preview.draw(paths, args.output, strobe=args.strobe)
     print(f"wrote {out}")
     return 0
