@@ -4,7 +4,9 @@ Eqs. 14-18; docs/design.md §7).
 What is built, and the choices the paper leaves open:
 
 - **Mean wind** (Eq. 14, the log law): u* = kappa U_ref / ln(h_ref / z0), U(h) = (u* / kappa)
-  ln(h / z0), and U = 0 at or below the roughness length z0. kappa = 0.40, z0 = 0.3 m.
+  ln(h / z0), and U = 0 at or below the roughness length z0. kappa = 0.40; z0 defaults to
+  0.03 m, open ground with short grass (the paper's 0.3 m is a rough suburb; see
+  :attr:`WindParameters.z0` for the classes).
 - **Spectrum** (Eqs. 16-17): S_p(f) = A_p / |f|^(beta + n - 1), beta = 5/3, with
   A_u = u* (U(h) / h)^(2/3), A_v = 0.88 A_u, A_w = 0.55 A_u (:func:`spectral_amplitudes`).
   Eq. 17 is used with n = 2 over the horizontal plane: every frame is a 2D periodic fBm field
@@ -21,12 +23,22 @@ What is built, and the choices the paper leaves open:
   resolution, and so do the frames in between (see the variance gain below).
 - **Time** ("synthesise over (x, y, t), periodic in t"; docs/design.md §10): rather than a 3D (x, y, t) FFT,
   whose 2D slices have the n = 2 slope only between the time and space resolutions, each spatial
-  mode's phase turns at its own whole number m_k of cycles per evolution period T (a synthesis
-  over (x, y, t) whose temporal spectrum is one line per spatial mode). |m_k| grows like
-  |f|^(2/3) (Kolmogorov's eddy-turnover rate), from 1 at the largest scales to at most about
-  n_slices / 4, so nothing turns more than a quarter cycle between slices. The field is
-  synthesised at ``time_slices`` times k T / n_slices (numpy FFT, once at setup) and is exactly
-  periodic in t with period T.
+  mode's phase turns at its own rate (a synthesis over (x, y, t) whose temporal spectrum is one
+  line per spatial mode), a whole number m_k of cycles per evolution period T, so the field is
+  exactly periodic in t. The rates are the surface layer's (:func:`turning_rates`): a mode whose
+  wavelength is at least the grid's height h0 (the energetic, ground-limited eddies) turns at
+  1 / T_L rad/s, T_L = 0.5 h0 / sigma_w the Lagrangian time scale of a neutral surface layer
+  (Hanna 1982); a smaller eddy of wavelength l faster, by (h0 / l)^(2/3) (Kolmogorov's
+  eddy-turnover time ~ l^(2/3)). Those are the rates' scales: each mode's rate is that scale
+  times sqrt(pi / 2) and a standard normal draw of its own (sign included), so that modes do not
+  turn in step and the gust a point moving with the mean wind meets has the autocorrelation
+  exp(-(pi / 4) (tau / T_L)^2), whose integral time is T_L (below 0.5 after 0.94 T_L; a spread
+  of rates with compact support would leave a negative lobe, an oscillating gust). The field's
+  variance and spectrum at any instant do not depend on the rates. The default T is 6 pi T_L
+  (a mode at 1 / T_L turns 3 whole cycles per period, fine enough that the rounded rates keep
+  their spread; the field, and so the gust, repeats after T = 18.8 T_L); rates are capped at
+  n_slices / 4 cycles per period, so nothing turns more than a quarter cycle between slices.
+  The field is synthesised at ``time_slices`` times k T / n_slices (numpy FFT, once at setup).
 - **Frozen turbulence** (Taylor): the slices live in the frame that moves with the mean wind.
   Each frame, the kernel :func:`lightfall.kernels.wind.wind_update` writes into the one shared
   grid the field at world node x: mean + F(x - U t, t), linear in time between the two slices
@@ -68,8 +80,9 @@ from lightfall.validation import Config, Integer, Number, Vector, fail, fmt, pro
 
 #: von Karman constant kappa (Eq. 14; the paper's k = 0.40).
 KARMAN = 0.40
-#: Default roughness length z0 (m), the paper's choice (Sect. 6.1).
-DEFAULT_Z0 = 0.3
+#: Default roughness length z0 (m): open ground with short grass (Davenport-Wieringa class
+#: "grass", 0.03 m); the paper's 0.3 m (Sect. 6.1) is rough, suburban ground.
+DEFAULT_Z0 = 0.03
 #: Spectral exponent beta of Eq. 16 (Kolmogorov's 5/3).
 BETA = 5.0 / 3.0
 #: sigma_u / u* in a neutral surface layer (docs/design.md §7).
@@ -77,6 +90,12 @@ SIGMA_U_PER_USTAR = 2.5
 #: A_v / A_u and A_w / A_u of Eq. 16, used here as sigma_v / sigma_u and sigma_w / sigma_u.
 RATIO_V = 0.88
 RATIO_W = 0.55
+#: T_L sigma_w / z of a neutral surface layer: the Lagrangian time scale T_L = 0.5 z / sigma_w
+#: of the energetic eddies (Hanna 1982), the time over which a body meets a new gust.
+LAGRANGIAN_TIME_PER_HEIGHT = 0.5
+#: Cycles per default evolution period of a mode turning at 1 / T_L: the default period is
+#: 2 pi x this x T_L.
+DEFAULT_PERIOD_CYCLES = 3
 
 _PREFIX = "wind."
 
@@ -167,7 +186,10 @@ class WindParameters(Config):
 
     #: Mean wind speed U_ref at ``reference_height`` (m/s); 0 is still air (an all-zero grid).
     speed: Number = Field(ge=0.0, json_schema_extra={"missing": "a number is required (m/s at wind.reference_height)"})
-    #: Roughness length z0 (m): the log law's U(z0) = 0 (Eq. 14).
+    #: Roughness length z0 (m): the log law's U(z0) = 0 (Eq. 14); the wind is 0 at or below it.
+    #: Typical values (Davenport-Wieringa classes): open water 0.0002, short grass 0.03 (the
+    #: default), low crops 0.1, high crops and hedges 0.25, suburbs and forest 1.0; the paper's
+    #: figures use 0.3.
     z0: Number = Field(DEFAULT_Z0, gt=0.0)
     #: Height h_ref (m) at which ``speed`` is given, > z0.
     reference_height: Number = Field(2.0, gt=0.0)
@@ -183,7 +205,9 @@ class WindParameters(Config):
     #: Eq. 19's maximum orientation angle W (rad): the body kernel tilts a body by W N(t).
     orientation_noise: Number = Field(0.0, ge=0.0, le=math.pi)
     #: Evolution period T (s): the turbulence (in the frame moving with the wind) repeats after T.
-    evolution_period: Number = Field(60.0, gt=0.0)
+    #: None = 6 pi T_L, T_L = 0.5 h0 / sigma_w (see :attr:`WindSettings.period`); the rates at
+    #: which the gusts change do not depend on T, only their rounding to whole cycles per T.
+    evolution_period: Annotated[Number, Field(gt=0.0)] | None = None
     #: Time slices synthesised over one evolution period (device memory: slices x o^2 nx ny x 12 bytes).
     time_slices: Integer = Field(32, ge=8, le=1024)
     #: Fine nodes per grid cell of the stored slices, which the advection interpolates:
@@ -238,9 +262,49 @@ class WindSettings(WindParameters):
         su = SIGMA_U_PER_USTAR * self.friction_velocity
         return su, RATIO_V * su, RATIO_W * su
 
+    @property
+    def lagrangian_time(self) -> float:
+        """T_L (s) at the grid's height h0: 0.5 h0 / sigma_w (Hanna 1982, neutral surface
+        layer); infinite in still air."""
+        sw = self.sigmas[2]
+        return LAGRANGIAN_TIME_PER_HEIGHT * self.height / sw if sw > 0.0 else math.inf
+
+    @property
+    def period(self) -> float:
+        """The evolution period T (s): ``evolution_period``, or 2 pi x 3 x T_L when that is None
+        (60 s in still air, where the field is zero)."""
+        if self.evolution_period is not None:
+            return float(self.evolution_period)
+        tl = self.lagrangian_time
+        return 2.0 * math.pi * DEFAULT_PERIOD_CYCLES * tl if math.isfinite(tl) else 60.0
+
 
 # ----------------------------------------------------------------------------------------------
 # Synthesis (numpy, once at setup)
+
+
+def turning_rates(settings: WindSettings, f, xi):
+    """Angular rate (rad/s) at which the phase of a mode of spatial frequency ``f`` (cycles/m)
+    turns, for its standard normal draw ``xi``: xi sqrt(pi / 2) max(1, h0 |f|)^(2/3) / T_L.
+
+    Over modes the rates are normal, so a point moving with the mean wind meets a gust whose
+    autocorrelation is exp(-(pi / 4) (tau / T_L)^2) (no negative lobe; integral time T_L, the
+    surface layer's Lagrangian time :attr:`WindSettings.lagrangian_time`) from the eddies of
+    wavelength 1 / |f| >= h0; smaller eddies turn faster as Kolmogorov's eddy-turnover rate
+    (h0 / l)^(2/3). 0 in still air."""
+    tl = settings.lagrangian_time
+    scale = math.sqrt(math.pi / 2.0) / tl if math.isfinite(tl) else 0.0
+    return np.asarray(xi) * scale * np.maximum(1.0, settings.height * np.abs(f)) ** (2.0 / 3.0)
+
+
+def turning_cycles(settings: WindSettings, f, xi):
+    """:func:`turning_rates` as whole cycles per evolution period :attr:`WindSettings.period`
+    (int64, signed): rounded (0, a mode frozen in the moving frame, where the rate is below half
+    a cycle per period) and at most time_slices / 4 in magnitude, so that no mode turns more
+    than a quarter cycle between slices."""
+    per_period = turning_rates(settings, f, xi) * settings.period / (2.0 * math.pi)
+    top = max(1, settings.time_slices // 4)
+    return (np.sign(xi) * np.clip(np.rint(np.abs(per_period)), 0, top)).astype(np.int64)
 
 
 @dataclass(frozen=True)
@@ -256,7 +320,8 @@ class Synthesis:
     lag_cov: np.ndarray
     #: The same between one slice and the next, (4, 4) float64.
     lag_cov_next: np.ndarray
-    #: Turning rate of each mode in whole cycles per evolution period, (nx, ny) int64 (FFT order).
+    #: Turning rate of each mode in whole cycles per evolution period, signed, (nx, ny) int64 (FFT
+    #: order; see :func:`turning_cycles`).
     cycles: np.ndarray
     #: Fine nodes per grid cell along each axis: slices are (n_slices, oversample nx, oversample ny).
     oversample: int = 1
@@ -298,14 +363,9 @@ def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int |
     rng = np.random.default_rng(settings.seed)
     theta = rng.uniform(0.0, 2.0 * np.pi, size=(3, nx, ny))
     phase = theta - mirror(theta)  # antisymmetric: Hermitian spectrum, real field; uniform mod 2 pi
-    r = rng.uniform(size=(nx, ny))
-    r_sym = 0.5 * (r + mirror(r))
-    q = rng.uniform(size=(nx, ny))
-    sign = np.sign(q - mirror(q))
-    f_nyq = 0.5 / dx
-    top = max(1, ns // 8)
-    mag = np.maximum(1, np.rint(top * (fr / f_nyq) ** (2.0 / 3.0) * (0.5 + r_sym)))
-    cycles = (sign * mag).astype(np.int64)
+    g = rng.standard_normal(size=(nx, ny))
+    xi = (g - mirror(g)) / math.sqrt(2.0)  # antisymmetric (a mode and its mirror turn together), N(0, 1)
+    cycles = turning_cycles(settings, fr, xi)
     cycles[~live] = 0
 
     # cubic B-spline prefilter on the fine lattice: coefficient spectrum = field spectrum / (B(kx) B(ky)),
@@ -396,8 +456,10 @@ class Wind:
         self.amplitudes = spectral_amplitudes(self.friction_velocity, self.mean_speed, self.reference_height)
         #: Eq. 19's maximum orientation angle W (rad).
         self.orientation_noise = float(settings.orientation_noise)
-        #: Evolution period T (s) and slices per period.
-        self.evolution_period = float(settings.evolution_period)
+        #: Lagrangian time scale T_L (s) of the gusts at h0 (:attr:`WindSettings.lagrangian_time`).
+        self.lagrangian_time = float(settings.lagrangian_time)
+        #: Evolution period T (s) (:attr:`WindSettings.period`) and slices per period.
+        self.evolution_period = float(settings.period)
         self.time_slices = int(settings.time_slices)
 
         syn = synthesize(settings)

@@ -182,7 +182,7 @@ def with_(**changes):
     ("Re=10", with_(emitter__0__re=10.0, emitter__0__i_star=1e-2)),
     ("Re=1e6, I*=1e-4", with_(emitter__0__re=1e6, emitter__0__i_star=1e-4)),
     ("I*=10", with_(emitter__0__re=1e4, emitter__0__i_star=10.0)),
-    ("below z0", with_(emitter__0__region={"kind": "point", "center": [0, 0, 0.1]}, wind={"speed": 5.0, "cells": 16})),
+    ("below z0", with_(emitter__0__region={"kind": "point", "center": [0, 0, 0.02]}, wind={"speed": 5.0, "cells": 16})),
     ("zero wind", with_(wind={"speed": 0.0, "cells": 16})),
     ("30 m/s wind leaves the grid", with_(wind={"speed": 30.0, "cells": 8, "cell_size": 0.5})),
     ("released below ground", with_(emitter__0__region={"kind": "point", "center": [0, 0, -2.0]})),

@@ -393,10 +393,10 @@ def test_fluid_wind_output_problems(tmp_path):
                    "{preset, density, viscosity}")
     (msg,) = problems(tmp_path, GOOD.replace('fluid = "air"', "[fluid]\ndensity = 1000\n"))
     assert msg.startswith(f"{src}: fluid.viscosity: missing")
-    text = GOOD + "\n[wind]\nspeed = -1\nreference_height = 0.2\ncells = 2\n\n[output]\nformat = 'usdz'\n"
+    text = GOOD + "\n[wind]\nspeed = -1\nreference_height = 0.02\ncells = 2\n\n[output]\nformat = 'usdz'\n"
     assert problems(tmp_path, text) == [
         f"{src}: wind.speed: -1 must be >= 0",
-        f"{src}: wind.reference_height: 0.2 must be > wind.z0 (0.3): the log law is 0 at z0",
+        f"{src}: wind.reference_height: 0.02 must be > wind.z0 (0.03): the log law is 0 at z0",
         f"{src}: wind.cells: 2 must be in 4 .. 8192 nodes",
         f"{src}: output.format: 'usdz' is not allowed (did you mean 'usdc'?); allowed: usdc, usda",
     ]

@@ -15,6 +15,12 @@ Where the tolerances come from:
   offsets, so that case is fitted up to half the Nyquist frequency.
 - Frame-to-frame correlation at 1/24 s and 3 m/s: a shift of 0.25 cell; from the spectrum the
   expected correlation is ~0.996; > 0.95 is required.
+- The gust a point moving with the mean wind meets: the modes' turning rates are normal with
+  integral time T_L (lightfall.wind.turning_rates), so its expected autocorrelation is
+  exp(-(pi/4) (tau/T_L)^2): 0.5 at 0.94 T_L, 0.04 at 2 T_L. A few large modes hold most of the
+  variance, so one seed's estimate scatters by ~0.2; averaged over 4 seeds, crossing 0.5
+  between 0.5 T_L (R = 0.82 expected) and 2 T_L is asked for. (With the rates of the whole
+  field's period instead, 1 cycle per minute at the largest scales, it crossed at ~10 s, 3.8 T_L.)
 """
 
 from __future__ import annotations
@@ -279,7 +285,7 @@ def test_bilinear_sampling_periodic_across_edges(device):
 
 
 def test_consecutive_frames_strongly_correlated(wind):
-    for t in (0.0, 3.21, 59.99):  # 59.99 -> 60.03 crosses the evolution period's wrap
+    for t in (0.0, 3.21, wind.evolution_period - 0.01):  # the last crosses the evolution period's wrap
         wind.update(t)
         a = wind.fluctuation()
         wind.update(t + 1.0 / 24.0)
@@ -302,6 +308,89 @@ def test_field_advects_at_the_mean_speed(wind):
         n = np.array(xc.shape)
         shift = (np.array([i, j]) + n // 2) % n - n // 2
         assert np.all(np.abs(shift - expect) <= 1.0), (shift, expect)
+
+
+def test_lagrangian_time_and_default_period_hand_computed():
+    # 3 m/s at 2 m over the default z0 = 0.03 m: u* = 1.2 / ln(2 / 0.03) = 0.2857343,
+    # sigma_w = 0.55 * 2.5 u* = 0.3928847 m/s, T_L = 0.5 * 2 / sigma_w = 2.545276 s (Hanna 1982),
+    # default period 6 pi T_L = 47.98 s
+    s = WindSettings(speed=3.0, reference_height=2.0)
+    assert s.z0 == 0.03
+    assert s.lagrangian_time == pytest.approx(2.545276, rel=1e-6)
+    assert s.period == pytest.approx(47.97732, rel=1e-6)
+    assert WindSettings(speed=3.0, evolution_period=20.0).period == 20.0
+    assert WindSettings(speed=0.0).period == 60.0  # still air: no rates, any period
+
+
+def test_turning_rates_follow_the_surface_layer_and_kolmogorov():
+    """Large eddies turn at the Lagrangian rate, eddies smaller than h0 faster as l^(-2/3);
+    over the modes the rates are normal with the scale sqrt(pi / 2) / T_L; nothing turns more
+    than a quarter cycle between slices."""
+    s = WindSettings(speed=4.0, reference_height=2.0, cells=128, time_slices=64, seed=5)
+    syn = synthesize(s, prefilter=False, oversample=1)
+    nx, ny = s.cells
+    kx, ky = np.meshgrid(np.fft.fftfreq(nx, s.cell_size), np.fft.fftfreq(ny, s.cell_size), indexing="ij")
+    fr = np.hypot(kx, ky)
+    rate = 2.0 * np.pi * syn.cycles / s.period  # rad/s
+    big = (fr > 0) & (fr <= 1.0 / s.height)
+    expect = math.sqrt(math.pi / 2.0) / s.lagrangian_time
+    # the rms of a normal sample of ~2400 modes, rounded to whole cycles, to a few per cent
+    assert np.sqrt(np.mean(rate[big] ** 2)) == pytest.approx(expect, rel=0.06)
+    assert np.array_equal(syn.cycles, -syn.cycles[(-np.arange(nx)) % nx][:, (-np.arange(ny)) % ny])  # real field
+    assert np.abs(syn.cycles).max() <= s.time_slices // 4
+    # eddies of 1..1.4 m (h0 f = 1.4..2) turn faster by (h0 f)^(2/3) = 1.25..1.59
+    small = (fr >= 0.7) & (fr <= 1.0)
+    ratio = np.sqrt(np.mean(rate[small] ** 2)) / expect
+    assert 1.2 < ratio < 1.65
+
+
+def test_deviation_is_exact_between_slices_at_the_default_rates(device):
+    """With the default 32 slices the energetic modes turn up to a quarter cycle between slices;
+    the frame's gain still restores sigma_u exactly at any time (the Eulerian statistics do not
+    depend on the rates)."""
+    s = WindSettings(speed=5.0, reference_height=2.0, cells=128, seed=2)
+    w = Wind(s, device)
+    step = w.evolution_period / w.time_slices
+    for t in (0.5 * step, 7.25 * step, 20.9 * step):
+        w.update(t)
+        sig = w.fluctuation().std(axis=(0, 1))
+        assert sig[0] == pytest.approx(2.5 * s.friction_velocity, rel=1e-3)
+        assert sig[2] / sig[0] == pytest.approx(0.55, rel=0.05)
+
+
+def follower_autocorrelation(settings, device, duration, dt, points=64):
+    """Autocorrelation of (u', v', w') sampled at points moving with the mean wind at h0: lags
+    (s) and r (lags, 3), averaged over the points and the start times."""
+    w = Wind(settings, device)
+    rng = np.random.default_rng(1)
+    tile = np.array(settings.cells) * settings.cell_size
+    p0 = np.array(settings.origin) + rng.uniform(0.0, 1.0, (points, 2)) * tile
+    mean = w.mean_speed * w.direction
+    ts = np.arange(0.0, duration + 0.5 * dt, dt)
+    rec = np.empty((len(ts), points, 3))
+    for k, t in enumerate(ts):
+        w.update(t)
+        pts = np.zeros((points, 3), np.float32)
+        pts[:, :2] = p0 + mean * t
+        rec[k] = w.sample(pts, scale_height=False) - np.array(w.mean_velocity)
+    lags = np.arange(len(ts) // 2)
+    var = (rec**2).mean(axis=(0, 1))
+    r = np.array([(rec[: len(ts) - n] * rec[n:]).mean(axis=(0, 1)) / var for n in lags])
+    return lags * dt, r
+
+
+@pytest.mark.parametrize("speed", [3.0, 5.0])
+def test_gust_met_along_the_mean_wind_decorrelates_within_a_few_lagrangian_times(device, speed):
+    rs = []
+    for seed in range(4):
+        s = WindSettings(speed=speed, reference_height=2.0, direction=150.0, cells=64, seed=seed)
+        tl = s.lagrangian_time
+        lags, r = follower_autocorrelation(s, device, duration=8.0 * tl, dt=0.1 * tl)
+        rs.append(r)
+    r = np.mean(rs, axis=0)
+    for c in range(3):
+        below = lags[np.nonzero(r[:, c] < 0.5)[0][0]]
+        assert 0.5 * tl < below < 2.0 * tl, (c, below / tl)
 
 
 def test_periodic_in_time(device):
@@ -370,7 +459,7 @@ def test_deterministic_from_seed(device):
     [
         (dict(speed=-3), "wind.speed: -3 must be >= 0"),
         (dict(speed=float("nan")), "wind.speed: nan is not a finite number"),
-        (dict(reference_height=0.2), "wind.reference_height: 0.2 must be > wind.z0 (0.3)"),
+        (dict(reference_height=0.02), "wind.reference_height: 0.02 must be > wind.z0 (0.03)"),
         (dict(z0=0.0), "wind.z0: 0 must be > 0"),
         (dict(cells=2), "wind.cells: 2 must be in 4 .. 8192 nodes"),
         (dict(cells=(64, 64, 64)), "wind.cells: [64, 64, 64] is not allowed; an integer or [nx, ny] integers"),
@@ -380,7 +469,7 @@ def test_deterministic_from_seed(device):
         (dict(seed=-1), "wind.seed: -1 must be >= 0"),
         (dict(evolution_period=0), "wind.evolution_period: 0 must be > 0"),
         (dict(time_slices=4), "wind.time_slices: 4 must be >= 8"),
-        (dict(release_height=0.1), "wind.release_height: 0.1 must be > wind.z0 (0.3)"),
+        (dict(release_height=0.01), "wind.release_height: 0.01 must be > wind.z0 (0.03)"),
         (dict(direction="north"), "wind.direction: 'north' is not a number"),
         (dict(origin=(1.0,)), "wind.origin: [1] is not a list of 2 numbers"),
     ],

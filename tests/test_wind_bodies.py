@@ -1,6 +1,7 @@
 """How bodies ride the wind (paper Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0), Eq. 18, Eq. 19."""
 
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -12,6 +13,7 @@ from lightfall.types import LaunchOptions
 from lightfall.wind import Wind, WindSettings, height_scale
 
 U_BODY, L_BODY = 1.2, 0.04  # a leaf-like body in air
+SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 
 class UniformWind:
@@ -88,6 +90,54 @@ def test_turbulent_wind_orientation_noise_and_c1(database, device):
     drift = v - np.array([f.velocity for f in calm])
     # the wind's contribution is continuous: per-frame changes are gust-sized, not jumps
     assert np.abs(np.diff(drift[2:], axis=0)).max() < 0.5 * wind.mean_speed
+
+
+def test_bodies_released_below_the_papers_roughness_length_drift(database, device):
+    """Released at 0.2 m: under the paper's z0 = 0.3 m the wind there is 0 and they drop
+    straight; over the default open-ground z0 = 0.03 m it is ln(0.2/0.03) / ln(2/0.03) = 0.45 of
+    the wind at 2 m, and they drift. Each step moves a body by its Eq. 18 wind, so the drift is
+    sum(h(z) (U + u') dt) over the fall; all bodies start at one point and meet one gust, whose
+    u' / U = sigma_u / U = 2.5 u* / U = 0.24 here: within 3 sigma the drift is 0.28 .. 1.72 times
+    sum(h(z) U dt)."""
+    fps, frames = 120, 60
+    still = trajectory(Simulator(bodies(database, device, n=16, height=0.2), fps=fps), frames)
+    for z0 in (0.3, None):
+        given = {} if z0 is None else {"z0": z0}
+        wind = Wind(WindSettings(speed=3.0, reference_height=2.0, cells=32, seed=4, **given), device)
+        windy = trajectory(Simulator(bodies(database, device, n=16, height=0.2), fps=fps, wind=wind), frames)
+        drift = windy[-1].position[:, 0] - still[-1].position[:, 0]
+        if z0 == 0.3:
+            assert np.abs(drift).max() < 1e-6
+            continue
+        assert wind.z0 == 0.03
+        z = np.array([f.position[:, 2] for f in windy[:-1]])
+        assert z[-1].max() < 0.05  # landed within the frames
+        expect = (height_scale(z, 2.0, wind.z0) * wind.mean_speed / fps).sum(axis=0)
+        assert np.all(drift > 0.28 * expect) and np.all(drift < 1.72 * expect), (drift, expect)
+
+
+@pytest.mark.slow  # 32 scene runs, ~10 s on the CPU
+def test_stronger_wind_carries_the_leaf_farther_over_seeds(database, device):
+    """The leaf of leaf_in_wind (released at 2 m) at 3 and 5 m/s, 16 seeds each (the same 16:
+    the same phases, paired). A stronger wind must carry it farther on average: the mean of the
+    paired differences more than 3 of its standard errors above 0 (a one-sided t-test, p < 0.5 %).
+    The leaf lands in 1-2.5 s, so 3 s are simulated."""
+    from lightfall.run import scene_simulator
+    from lightfall.scene import load_scene
+
+    travel = {}
+    for speed in (3, 5):
+        out = []
+        for seed in range(16):
+            scene = load_scene(SCENES / f"leaf_in_wind_{speed}ms.toml", {"scene.seed": seed, "scene.frames": 91})
+            sim = scene_simulator(scene, device=device, database=database)
+            sim.run(90)
+            p = sim.state.position.numpy()[0]
+            assert p[2] < 0.05, (speed, seed, p)  # landed
+            out.append(-p[0])  # the wind blows toward -x
+        travel[speed] = np.array(out)
+    d = travel[5] - travel[3]
+    assert d.mean() > 3.0 * d.std(ddof=1) / math.sqrt(len(d)), (travel, d)
 
 
 def test_response_time_lags_behind_the_wind(database, device):

@@ -42,7 +42,8 @@ def register(sub) -> None:
     p.add_argument("--z0", type=positive_float, default=0.3, help="roughness length z0 (m), default 0.3")
     p.add_argument("--cells", type=int, default=128, help="grid nodes per side (periodic), default 128")
     p.add_argument("--cell-size", type=positive_float, default=0.5, help="node spacing (m), default 0.5")
-    p.add_argument("--period", type=positive_float, default=60.0, help="evolution period T (s), default 60")
+    p.add_argument("--period", type=positive_float, default=None,
+                   help="evolution period T (s), default 6 pi T_L (T_L = 0.5 h0 / sigma_w, the gusts' Lagrangian time)")
     p.add_argument("--seed", type=int, default=0, help="random seed, default 0")
     p.add_argument("--time", type=finite_float, default=0.0, help="time of the frame shown (s), default 0")
     p.add_argument("--plot", metavar="FILE.png", help="draw the field like Fig. 12")
