@@ -13,6 +13,7 @@ derived from them that the kernels read.
 - bit 5 (:attr:`BodyFlags.RELEASED`): released (moving);
 - bit 6 (:attr:`BodyFlags.SLERP`): the splice orientation offset of the last planar <-> Eq. 7
   splice is still turning out;
+- bit 7 (:attr:`BodyFlags.SETTLING`): touched the ground, settling flat (LANDED once at rest);
 - bits 8-10 (from :data:`REGIME_SHIFT`): the main regime k, 1..6.
 """
 
@@ -29,6 +30,7 @@ class BodyFlags(IntFlag):
     LANDED = 16
     RELEASED = 32
     SLERP = 64
+    SETTLING = 128
 
 
 #: Shift of the main regime k (bits 8-10) in ``State.flags``.
@@ -48,6 +50,7 @@ FLAG_SIDE = wp.constant(int(BodyFlags.SIDE))
 FLAG_LANDED = wp.constant(int(BodyFlags.LANDED))
 FLAG_RELEASED = wp.constant(int(BodyFlags.RELEASED))
 FLAG_SLERP = wp.constant(int(BodyFlags.SLERP))
+FLAG_SETTLING = wp.constant(int(BodyFlags.SETTLING))
 REGIME_SHIFT = wp.constant(REGIME_SHIFT_BITS)
 KIND_FLUTTER = wp.constant(int(SegmentKind.FLUTTER))
 KIND_TUMBLE = wp.constant(int(SegmentKind.TUMBLE))

@@ -42,6 +42,7 @@ import warp as wp
 from lightfall.kernels.flags import (
     FLAG_LANDED,
     FLAG_RELEASED,
+    FLAG_SETTLING,
     FLAG_SIDE,
     FLAG_SLERP,
     FLAG_STATE_MASK,
@@ -49,6 +50,7 @@ from lightfall.kernels.flags import (
     KIND_TUMBLE,
     REGIME_SHIFT,
 )
+from lightfall.kernels.landing import contact_fraction, heading_turn, outline_depth, settle_pose
 from lightfall.kernels.wind import height_scale, height_scale_slope, wind_bilinear, wind_bilinear_slopes, wind_cell
 
 # forward only (no adjoints: nothing differentiates through motion synthesis): smaller, faster code
@@ -103,7 +105,10 @@ class MotionConstants:
     chaos_tumble_probability: float
     ground_height: float  # m
     gravity: float  # m/s^2
-
+    settle_time: float  # s; 0: the reference point snaps flat on landing
+    settle_slide: float  # share of the contact's horizontal velocity the settle starts with
+    settle_spin: float  # share of the contact's yaw rate the settle starts with
+    settle_spin_max: float  # rad/s: the fastest spin a settle starts with
 
 @wp.struct
 class WindInput:
@@ -130,6 +135,8 @@ class Bodies:
     speed: wp.array(dtype=float)  # (N,) terminal descent speed U, m/s
     omega: wp.array(dtype=float)  # (N,) angular frequency Omega, rad/s
     release_time: wp.array(dtype=float)  # (N,) s
+    half_size: wp.array(dtype=wp.vec2)  # (N,) m: the outline's half extents along body x, y
+    outline: wp.array(dtype=wp.uint8)  # (N,) lightfall.kernels.landing.Outline: box or ellipse
     # State in / out:
     position: wp.array(dtype=wp.vec3)  # (N,) m, z up (read only to sample the wind)
     segment_origin: wp.array(dtype=wp.vec3)  # (N,) m: the position less the still-air offset and the blend
@@ -980,19 +987,29 @@ def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> B
 @wp.func
 def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: MotionConstants, wind: WindInput,
                 launch: Launch):
-    """Land (flat on the ground, the heading kept) and write body ``i``'s step: on a frame's
-    last substep the instantaneous velocity and angular velocity at the frame time (never a
-    difference over the step, which would alias rotations beyond pi a step): still-air path,
-    splice blend and wind; a landed body is at rest."""
+    """Write body ``i``'s step: on a frame's last substep the instantaneous velocity and angular
+    velocity at the frame time (never a difference over the step, which would alias rotations
+    beyond pi a step): still-air path, splice blend and wind. A body whose lowest outline point
+    reaches the ground in the step starts to settle (:func:`touch_down`); with a settle time of
+    0 the reference point's reaching the ground lands it at once, flat and face up, the heading
+    kept, at rest."""
     origin = bodies.segment_origin[i]
     p1 = origin + s.rel
     q = s.q
     flags = s.flags
-    if p1[2] <= consts.ground_height:
-        p1 = wp.vec3(p1[0], p1[1], consts.ground_height)
-        span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
-        q = yaw(wp.atan2(span[1], span[0]))
-        flags = flags | FLAG_LANDED
+    if consts.settle_time <= 0.0:
+        if p1[2] <= consts.ground_height:
+            p1 = wp.vec3(p1[0], p1[1], consts.ground_height)
+            span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+            q = yaw(wp.atan2(span[1], span[0]))
+            flags = flags | FLAG_LANDED
+    else:
+        half_size = bodies.half_size[i]
+        outline = int(bodies.outline[i])
+        clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline)
+        if clearance <= 0.0:
+            touch_down(s, i, flags_in, flags, p1, q, clearance, half_size, outline, bodies, consts, launch)
+            return
     if launch.write_output != 0:
         v_out = wp.vec3(0.0, 0.0, 0.0)
         w_out = wp.vec3(0.0, 0.0, 0.0)
@@ -1011,14 +1028,73 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
 
 
 @wp.func
+def touch_down(s: BodyStep, i: int, flags_in: int, flags: int, p1: wp.vec3, q: wp.quat, clearance: float,
+               half_size: wp.vec2, outline: int, bodies: Bodies, consts: MotionConstants, launch: Launch):
+    """Body ``i``'s lowest outline point reaches the ground in this step (``clearance`` <= 0 m
+    at its end, at position ``p1`` and orientation ``q``): the contact where the clearance,
+    linear over the step from its start, is 0; the settle (lightfall.kernels.landing) starts
+    there from ``q``, with the kept shares of the step's mean horizontal velocity and yaw rate
+    (differences over the step: the still-air rates are only evaluated on output substeps;
+    the yaw rate is the span's heading change, which a tumble about the span leaves alone, at
+    most settle_spin_max), and has run for the rest of the step. A body that starts the step
+    on or below the ground settles from where it is."""
+    ground = consts.ground_height
+    p0 = bodies.position[i]
+    q0 = bodies.orientation[i]
+    f = contact_fraction(p0[2] - ground - outline_depth(q0, half_size, outline), clearance)
+    contact = p0 + (p1 - p0) * f
+    v = (p1 - p0) / s.step
+    yaw_rate = heading_turn(q0, q) / s.step
+    spin = wp.clamp(yaw_rate * consts.settle_spin, -consts.settle_spin_max, consts.settle_spin_max)
+    slide = wp.vec3(v[0] * consts.settle_slide, v[1] * consts.settle_slide, spin)
+    contact = wp.vec3(contact[0], contact[1], ground)
+    bodies.segment_origin[i] = contact
+    bodies.blend_velocity[i] = slide
+    bodies.splice_orientation[i] = q
+    settle_write(i, flags_in, flags | FLAG_SETTLING, (1.0 - f) * s.step, contact, slide, q, bodies, consts, launch)
+
+
+@wp.func
+def settle_step(i: int, flags_in: int, bodies: Bodies, consts: MotionConstants, launch: Launch):
+    """A step of body ``i``'s settle: its state in the fields the flight no longer uses
+    (lightfall.types.State: segment_origin, blend_velocity, splice_orientation, segment_time);
+    no wind moves it."""
+    settle_write(i, flags_in, flags_in, bodies.segment_time[i] + launch.dt, bodies.segment_origin[i],
+                 bodies.blend_velocity[i], bodies.splice_orientation[i], bodies, consts, launch)
+
+
+@wp.func
+def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.vec3, slide: wp.vec3,
+                 q_contact: wp.quat, bodies: Bodies, consts: MotionConstants, launch: Launch):
+    """Body ``i``'s settle pose ``elapsed`` s after contact written (its rates on a frame's last
+    substep); once at rest the body is landed."""
+    pose = settle_pose(elapsed, consts.settle_time, contact, slide, q_contact, bodies.half_size[i],
+                       int(bodies.outline[i]), consts.ground_height)
+    bodies.position[i] = pose.position
+    bodies.orientation[i] = pose.orientation
+    bodies.segment_time[i] = elapsed
+    if launch.write_output != 0:
+        bodies.velocity[i] = pose.velocity
+        bodies.angular_velocity[i] = pose.angular_velocity
+    if pose.at_rest != 0:
+        flags = (flags - (flags & FLAG_SETTLING)) | FLAG_LANDED
+    if flags != flags_in:
+        bodies.flags[i] = flags
+
+
+@wp.func
 def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
     """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of the
-    frame ``launch.clock[0]`` (landed and not yet released bodies do not move)."""
+    frame ``launch.clock[0]`` (landed and not yet released bodies do not move, settling ones
+    settle)."""
     flags_in = bodies.flags[i]
     if (flags_in & FLAG_LANDED) != 0:
         if launch.write_output != 0:
             bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
             bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+        return
+    if (flags_in & FLAG_SETTLING) != 0:
+        settle_step(i, flags_in, bodies, consts, launch)
         return
     step = release_step(i, flags_in, bodies, launch)
     if step < 0.0:

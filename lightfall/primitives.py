@@ -46,8 +46,25 @@ class MotionParams:
     chaos_max: float = 10.0
     #: Probability that a TC segment is a tumbling half-turn (else a flutter glide).
     chaos_tumble_probability: float = 0.5
-    #: Ground height (m); bodies land there, lie flat and stay.
+    #: Ground height (m); bodies land there, lie flat and stay (see settle_time).
     ground_height: float = 0.0
+    #: Landing settle time (s): from the lowest outline point's touchdown the body turns to
+    #: lie flat on the side it lands on, slides and spins down, and is at rest after this long
+    #: (lightfall.kernels.landing). 0.3 s: a plate of a few centimetres toppling about its
+    #: touching edge under gravity takes a few times sqrt(L / g) ~ 0.05-0.1 s, slowed by the air
+    #: squeezed out beneath it; 0.3 s is 7 frames at 24 fps (a per-frame turn of at most about
+    #: 1.5 x 90 deg / 7). 0 snaps the reference point's landing flat and face up in the step
+    #: it reaches the ground, ignoring the outline (the behaviour of lightfall.reference).
+    settle_time: float = 0.3
+    #: Share of the contact's horizontal velocity the settle's slide starts with (0..1); the
+    #: impact's friction takes the rest (Coulomb: about mu times the vertical speed).
+    settle_slide: float = 0.5
+    #: Share of the contact's yaw rate the settle's spin starts with (0..1).
+    settle_spin: float = 0.5
+    #: Fastest spin a settle starts with (rad/s): one turn a second. The yaw rate at contact is
+    #: the span's heading change over the contact step, which a fast tumble (confetti: Omega
+    #: ~ 70 rad/s) can alias; capped, the spin adds at most 15 deg a frame at 24 fps.
+    settle_spin_max: float = 6.283185307179586
     #: Gravity (m/s^2), for the bank angle atan(A_e Omega^2 / g).
     gravity: float = 9.81
     #: c_i per primitive (see :data:`DEVIATION_COEFFICIENTS`).

@@ -111,6 +111,36 @@ def scene_wind(scene, population, device):
     return Wind(settings, device)
 
 
+#: Shapes whose drawn outline is round: contact with their enclosing ellipse.
+ROUND_SHAPES = ("disk", "ellipse", "leaf")
+
+
+def outline_extents(emitter) -> tuple[int, tuple[float, float]]:
+    """The ground-contact outline of an emitter's bodies, from the prototype that is drawn (unit
+    size; a body's half sizes are these factors times its (length, chord)): its
+    :class:`~lightfall.kernels.landing.Outline` kind and the half extents (f_x, f_y) along body
+    x and y. Round shapes: the smallest axis-aligned centred ellipse holding every outline
+    vertex (the leaf's pointed blade reaches beyond the ellipse of its own extents); others: the
+    vertices' bounding box (exact for a rectangle, never inside any outline); a referenced asset:
+    the unit box its scale brings to the body's size. The thickness is neglected."""
+    from lightfall.kernels.landing import Outline
+    from lightfall.usd.prototypes import AssetPrototype, emitter_prototypes
+
+    protos = [p for p in emitter_prototypes(emitter) if not isinstance(p, AssetPrototype)]
+    if not protos:
+        return int(Outline.BOX), (0.5, 0.5)
+    pts = np.concatenate([np.asarray(p.points, dtype=np.float64)[:, :2] for p in protos])
+    if emitter.shape not in ROUND_SHAPES:
+        fx, fy = np.abs(pts).max(axis=0)
+        return int(Outline.BOX), (float(fx), float(fy))
+    # the ellipse of aspect r holding every vertex has x half axis max sqrt(x^2 + (y / r)^2) and
+    # area pi r f_x^2: the least over a fine grid of r, its half axes 1e-4 larger (rounding)
+    r = np.exp(np.linspace(-2.0, 2.0, 8001))
+    fx = np.sqrt((pts[:, 0][None] ** 2 + (pts[:, 1][None] / r[:, None]) ** 2).max(axis=1))
+    k = int(np.argmin(r * fx * fx))
+    return int(Outline.ELLIPSE), (float(fx[k]) * 1.0001, float(fx[k] * r[k]) * 1.0001)
+
+
 def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None):
     """A :class:`~lightfall.simulator.Simulator` of ``population`` (default: every body)."""
     import warp as wp
@@ -125,9 +155,14 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     database = database or load_database()
     matrix, initial = _scene_markov(scene)
     params = MotionParams(ground_height=scene.ground_height)
+    outlines = [outline_extents(e) for e in scene.emitters]
+    factors = np.array([f for _, f in outlines] or np.zeros((0, 2)), dtype=np.float64).reshape(-1, 2)
     model = build_model(speed=bodies.speed, chord=population.chord, regime=bodies.regime,
                         release_time=population.release_time, release_position=population.position,
-                        body_id=population.ids, seed=scene.seed, database=database, matrix=matrix, initial=initial,
+                        body_id=population.ids,
+                        half_size=np.column_stack([population.length, population.chord]) * factors[population.emitter],
+                        outline=np.array([k for k, _ in outlines], dtype=np.int64)[population.emitter],
+                        seed=scene.seed, database=database, matrix=matrix, initial=initial,
                         params=params, device=device)
     wind = scene_wind(scene, population, device)
     noise = wind.orientation_noise if wind is not None else 0.0

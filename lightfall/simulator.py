@@ -17,6 +17,7 @@ from lightfall import markov
 from lightfall.errors import LightfallError
 from lightfall.kernels import motion as kmotion
 from lightfall.kernels.flags import BodyFlags
+from lightfall.kernels.landing import Outline
 from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
 
@@ -82,10 +83,12 @@ def check_database(db) -> None:
 
 
 def body_inputs(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
-                params: MotionParams = MotionParams()) -> dict:
+                half_size=None, outline=None, params: MotionParams = MotionParams()) -> dict:
     """:func:`build_model`'s per-body arguments checked and broadcast to N bodies, in the order
     given: ``speed`` (N,) m/s, ``omega`` (N,) rad/s (from ``chord`` when not given), ``regime``
-    (N,) int32, ``release_time`` (N,) s, ``release_position`` (N, 3) m (float64), ``body_id``."""
+    (N,) int32, ``release_time`` (N,) s, ``release_position`` (N, 3) m (float64), ``body_id``,
+    ``half_size`` (N, 2) m (default 0: a point), ``outline`` (N,)
+    :class:`lightfall.kernels.landing.Outline` (default box)."""
     speed = np.asarray(speed, dtype=np.float64).reshape(-1)
     n = len(speed)
     if n == 0:
@@ -104,8 +107,18 @@ def body_inputs(*, speed, omega=None, chord=None, regime, release_time=None, rel
     release_position = (np.zeros((n, 3)) if release_position is None
                         else np.broadcast_to(np.asarray(release_position, float), (n, 3)))
     body_id = np.arange(n) if body_id is None else np.asarray(body_id).reshape(-1)
+    half_size = np.zeros((n, 2)) if half_size is None else np.broadcast_to(np.asarray(half_size, float), (n, 2))
+    if not np.all(np.isfinite(half_size) & (half_size >= 0)):
+        raise LightfallError(f"bodies: half_size {half_size.min()}..{half_size.max()} is not allowed; "
+                             "allowed: finite and >= 0 (m)")
+    outline = (np.zeros(n, dtype=np.int64) if outline is None
+               else np.broadcast_to(np.asarray(outline, dtype=np.int64), (n,)))
+    kinds = [int(k) for k in Outline]
+    if not np.all(np.isin(outline, kinds)):
+        raise LightfallError(f"bodies: outline {sorted(set(np.unique(outline).tolist()) - set(kinds))} is not allowed; "
+                             f"allowed: {', '.join(f'{int(k)} ({k.name.lower()})' for k in Outline)}")
     return dict(speed=speed, omega=omega, regime=regime, release_time=release_time, release_position=release_position,
-                body_id=body_id)
+                body_id=body_id, half_size=half_size, outline=outline)
 
 
 def pack_bodies(inputs: dict) -> dict:
@@ -118,6 +131,8 @@ def pack_bodies(inputs: dict) -> dict:
         body_regime=inputs["regime"].astype(np.int32),
         body_release_time=inputs["release_time"].astype(np.float32),
         body_release_position=inputs["release_position"].astype(np.float32),
+        body_half_size=inputs["half_size"].astype(np.float32),
+        body_outline=inputs["outline"].astype(np.uint8),
     )
 
 
@@ -129,6 +144,12 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
     m = markov.validate_matrix(markov.TABLE_1 if matrix is None else matrix)
     p0 = markov.validate_initial(markov.DEFAULT_INITIAL if initial is None else initial)
     trans, init = markov.cdf_tables(m, p0)
+    for name, value, top in (("settle_time", params.settle_time, np.inf), ("settle_slide", params.settle_slide, 1.0),
+                             ("settle_spin", params.settle_spin, 1.0),
+                             ("settle_spin_max", params.settle_spin_max, np.inf)):
+        if not (0.0 <= value <= top and np.isfinite(value)):
+            raise LightfallError(f"params.{name}: {value!r} is not allowed; allowed: "
+                                 + ("a finite number >= 0" if top == np.inf else f"0 .. {top:g}"))
     dev = np.zeros(7, dtype=np.float32)
     for i, code in enumerate(REGIME_CODES, 1):
         dev[i] = params.deviation[code]
@@ -148,11 +169,15 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
         chaos_tumble_probability=params.chaos_tumble_probability,
         ground_height=params.ground_height,
         gravity=params.gravity,
+        settle_time=params.settle_time,
+        settle_slide=params.settle_slide,
+        settle_spin=params.settle_spin,
+        settle_spin_max=params.settle_spin_max,
     )
 
 
 def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
-                seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
+                half_size=None, outline=None, seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
                 device="cpu", group_bodies: bool | None = None) -> Model:
     """A :class:`Model` from per-body arrays (SI units).
 
@@ -160,14 +185,18 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     Omega = C_Omega U / L; ``regime`` main regime k (N,) 1..6; ``release_time`` (N,) s (default
     0); ``release_position`` (N, 3) m z-up (default origin); ``body_id`` (N,) global ids (default
     0..N-1); ``matrix`` a 6 x 6 upper-triangular stochastic matrix (default Table 1);
-    ``initial`` the initial distribution over L1..L6 (default SD). ``group_bodies`` (default: on
+    ``initial`` the initial distribution over L1..L6 (default SD); ``half_size`` (N, 2) m the
+    outline's half extents along body x and y (default 0: a point) and ``outline`` (N,) its
+    kind, :class:`lightfall.kernels.landing.Outline` (default box), for the ground contact.
+    ``group_bodies`` (default: on
     a GPU) stores the bodies grouped by main regime, then release time (stable), so that a
     warp's 32 bodies mostly run the same primitive's code and are released together; the
     Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
     given here. A body's path depends only on its id, never on its slot."""
     device = wp.get_device(device)
     b = body_inputs(speed=speed, omega=omega, chord=chord, regime=regime, release_time=release_time,
-                    release_position=release_position, body_id=body_id, params=params)
+                    release_position=release_position, body_id=body_id, half_size=half_size, outline=outline,
+                    params=params)
     n = len(b["speed"])
     order = None
     if device.is_cuda if group_bodies is None else group_bodies:

@@ -19,7 +19,8 @@ from lightfall.kernels.motion import Database, MotionConstants
 #: dtypes of the Model's per-body arrays (for memory estimates).
 MODEL_BODY_FIELDS = {
     "body_id": wp.int32, "body_speed": wp.float32, "body_omega": wp.float32, "body_regime": wp.int32,
-    "body_release_time": wp.float32, "body_release_position": wp.vec3,
+    "body_release_time": wp.float32, "body_release_position": wp.vec3, "body_half_size": wp.vec2,
+    "body_outline": wp.uint8,
 }
 
 
@@ -44,6 +45,13 @@ class Model:
     body_release_time: wp.array
     #: Release position (N,) vec3, m (z up).
     body_release_position: wp.array
+    #: Outline half extents (N,) vec2, m: half the body's extent along body x (the length) and
+    #: body y (the chord) of its flat outline (thickness neglected), for the ground contact at
+    #: its lowest point (lightfall.kernels.landing); (0, 0): a point, the reference point.
+    body_half_size: wp.array
+    #: Outline kind (N,) uint8, :class:`lightfall.kernels.landing.Outline`: 0 a box (rectangle;
+    #: the bounding box of an outline not known to be round), 1 an ellipse (disk, ellipse, leaf).
+    body_outline: wp.array
     #: The packed trajectory database and the Markov tables, as the kernels receive them.
     database: Database
     constants: MotionConstants
@@ -97,6 +105,12 @@ class State:
     rng: wp.array
     #: Segments completed since release (N,) int32 (one Markov step each).
     segment_count: wp.array
+
+    # While a body settles on the ground (the flags' settling bit; lightfall.kernels.landing)
+    # its flight fields hold the settle instead, so that a body's state stays at its size:
+    # segment_origin the reference point's position at contact (m; z unused), blend_velocity
+    # (v_x, v_y (m/s), yaw rate (rad/s)) the settle starts with, splice_orientation the
+    # orientation at contact, segment_time the time since contact (s, not tau).
 
     @classmethod
     def allocate(cls, body_count: int, device) -> "State":

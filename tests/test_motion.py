@@ -235,7 +235,7 @@ def test_landing_stops_motion_and_lies_flat(database, device):
         assert np.all(after == after[0])
         assert after[0, 2] == 0.0
         q = rec["orientation"][first[b], b]
-        assert 1 - 2 * (q[0] ** 2 + q[1] ** 2) == pytest.approx(1.0, abs=1e-5)  # broadside normal is up
+        assert abs(1 - 2 * (q[0] ** 2 + q[1] ** 2)) == pytest.approx(1.0, abs=1e-5)  # flat, on either face
     assert np.all(rec["velocity"][-1] == 0.0)
 
 

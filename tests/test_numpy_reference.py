@@ -6,8 +6,12 @@ import numpy as np
 import pytest
 import warp as wp
 
+from lightfall.primitives import MotionParams
 from lightfall.reference import NumpyStepper, rand_init, randf
 from lightfall.simulator import Simulator, build_model
+
+#: The knobs the reference does not mirror, off: today's arithmetic.
+CLASSIC = MotionParams(settle_time=0.0)
 
 
 def _inputs(database, per_regime=200, seed=5, initial=None, spread=1.0):
@@ -18,7 +22,7 @@ def _inputs(database, per_regime=200, seed=5, initial=None, spread=1.0):
         release_time=rng.uniform(0.0, 0.3, n),
         release_position=np.column_stack([rng.uniform(-spread, spread, n), rng.uniform(-spread, spread, n),
                                           rng.uniform(0.5, 3.0, n)]),
-        body_id=rng.permutation(10 * n)[:n], seed=seed, initial=initial, database=database)
+        body_id=rng.permutation(10 * n)[:n], seed=seed, initial=initial, database=database, params=CLASSIC)
 
 
 def _compare(inputs, device, fps, substeps, seconds=2.0, wind=None, noise=0.0, response=0.0):

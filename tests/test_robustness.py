@@ -112,7 +112,11 @@ def test_random_valid_scenes_run_finite(doc, device, database):
         reach = 5.0 * w.sigmas[2] * max(1.0, height_scale(w.height * 4.0, w.height, w.z0)) * t
         top = np.maximum(pop.position[:, 2] + reach, w.height)
         lift = 5.0 * w.sigmas[2] * np.maximum(1.0, height_scale(top, w.height, w.z0)) * t
-    below = last.position[:, 2] <= pop.position[:, 2] + lift + 1e-6
+    # a body whose outline starts below the ground is lifted onto it while it settles: by at most
+    # its outline's reach from its centre (the box's half diagonal, the leaf's enclosing ellipse:
+    # < 0.75 x hypot(length, chord))
+    rise = scene.ground_height + 0.75 * np.hypot(pop.length, pop.chord)
+    below = last.position[:, 2] <= np.maximum(pop.position[:, 2], rise) + lift + 1e-6
     assert np.all(below | last.landed)
     assert np.all(last.position[last.released, 2] >= scene.ground_height - 1e-6)  # nothing falls through
 
