@@ -88,8 +88,12 @@ def test_turbulent_wind_orientation_noise_and_c1(database, device):
     assert p[-1, :, 0].mean() > 0.5 * wind.mean_speed * 1.0
     calm = trajectory(Simulator(bodies(database, device, n=64), fps=60), 120)
     drift = v - np.array([f.velocity for f in calm])
-    # the wind's contribution is continuous: per-frame changes are gust-sized, not jumps
-    assert np.abs(np.diff(drift[2:], axis=0)).max() < 0.5 * wind.mean_speed
+    # the wind's contribution is continuous: per-frame changes are gust-sized, not jumps, while
+    # both bodies fly (a landing stops a body: a jump that is not the wind's)
+    lowest = np.minimum(p[:, :, 2], np.array([f.position[:, 2] for f in calm]))
+    flying = (lowest[2:-1] > 0.05) & (lowest[3:] > 0.05)
+    jumps = np.abs(np.diff(drift[2:], axis=0)).max(axis=2)
+    assert flying.mean() > 0.5 and jumps[flying].max() < 0.5 * wind.mean_speed
 
 
 def test_bodies_released_below_the_papers_roughness_length_drift(database, device):
@@ -121,7 +125,7 @@ def test_stronger_wind_carries_the_leaf_farther_over_seeds(database, device):
     """The leaf of leaf_in_wind (released at 2 m) at 3 and 5 m/s, 16 seeds each (the same 16:
     the same phases, paired). A stronger wind must carry it farther on average: the mean of the
     paired differences more than 3 of its standard errors above 0 (a one-sided t-test, p < 0.5 %).
-    The leaf lands in 1-2.5 s, so 3 s are simulated."""
+    Each run stops once the leaf has landed (within the scene's 8 s)."""
     from lightfall.run import scene_simulator
     from lightfall.scene import load_scene
 
@@ -129,11 +133,14 @@ def test_stronger_wind_carries_the_leaf_farther_over_seeds(database, device):
     for speed in (3, 5):
         out = []
         for seed in range(16):
-            scene = load_scene(SCENES / f"leaf_in_wind_{speed}ms.toml", {"scene.seed": seed, "scene.frames": 91})
+            scene = load_scene(SCENES / f"leaf_in_wind_{speed}ms.toml", {"scene.seed": seed})
             sim = scene_simulator(scene, device=device, database=database)
-            sim.run(90)
-            p = sim.state.position.numpy()[0]
-            assert p[2] < 0.05, (speed, seed, p)  # landed
+            for _ in range((scene.frames - 1) // 15):
+                sim.run(15)
+                p = sim.state.position.numpy()[0]
+                if p[2] < 0.05:  # landed: it lies on the ground and stays
+                    break
+            assert p[2] < 0.05, (speed, seed, p)
             out.append(-p[0])  # the wind blows toward -x
         travel[speed] = np.array(out)
     d = travel[5] - travel[3]
