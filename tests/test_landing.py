@@ -50,7 +50,7 @@ def outline_points(half, outline, m=64):
     return np.concatenate([pts, np.zeros(pts.shape[:2] + (1,))], axis=2)
 
 
-def simulate(database, *, regime, half, outline, n=50, fps=24.0, substeps=2, seconds=4.0, speed=1.0, chord=None,
+def simulate(database, device, *, regime, half, outline, n=50, fps=24.0, substeps=2, seconds=4.0, speed=1.0, chord=None,
              height=2.0, params=MotionParams(), body_id=None, seed=11):
     """Frames (position, orientation, velocity, angular velocity, flags) of n bodies dropped from
     ``height`` m, each (F, N, ...)."""
@@ -58,7 +58,7 @@ def simulate(database, *, regime, half, outline, n=50, fps=24.0, substeps=2, sec
     m = build_model(speed=np.full(n, speed), chord=np.full(n, chord), regime=np.full(n, regime),
                     release_position=np.column_stack([np.zeros(n), np.zeros(n), np.full(n, height)]),
                     half_size=np.tile(half, (n, 1)), outline=np.full(n, int(outline)), body_id=body_id,
-                    database=database, seed=seed, params=params)
+                    database=database, seed=seed, params=params, device=device)
     sim = Simulator(m, fps=fps, substeps=substeps)
     out = {k: [] for k in ("position", "orientation", "velocity", "angular_velocity", "flags")}
     for _ in range(int(round(seconds * fps))):
@@ -84,8 +84,8 @@ CASES = {
 
 
 @pytest.fixture(scope="module")
-def runs(database):
-    return {name: simulate(database, **case) for name, case in CASES.items()}
+def runs(database, device):
+    return {name: simulate(database, device, **case) for name, case in CASES.items()}
 
 
 @pytest.mark.parametrize("name", list(CASES))
@@ -148,14 +148,14 @@ def test_landing_turn_bounded(runs, name):
         assert turns[f_contact - 1] <= flight + bound + 0.1, (j, turns[f_contact - 1], flight)
 
 
-def test_settle_rates_match_central_differences(database):
+def test_settle_rates_match_central_differences(database, device):
     """The settle's velocities and angular velocities are the rates of its positions and
     orientations: central differences at 480 fps agree to O(dt^2) (the settle's third
     derivatives over (1/480 s)^2 / 6: ~1e-3 relative; 3 % allowed, plus 1 mm/s and 0.05 rad/s
     for float32 positions differenced over 4 ms)."""
     fps = 480.0
     for case in CASES.values():
-        r = simulate(database, **case, n=20, fps=fps, substeps=1, seconds=3.0)
+        r = simulate(database, device, **case, n=20, fps=fps, substeps=1, seconds=3.0)
         settling = (r["flags"] & SETTLING) != 0
         inner = settling[:-2] & settling[1:-1] & settling[2:]  # frames g - 1, g, g + 1 all settling
         assert inner.sum() > 20 * 0.2 * fps  # most of the 0.3 s settle of every body is checked
@@ -171,10 +171,10 @@ def test_settle_rates_match_central_differences(database):
         assert np.abs(v[inner][:, 2]).max() > 0.01 and np.linalg.norm(w[inner], axis=-1).max() > 1.0
 
 
-def test_settle_time_zero_snaps_as_before(database):
+def test_settle_time_zero_snaps_as_before(database, device):
     """settle_time = 0 lands the reference point in the step it reaches the ground: flat, face
     up, at the ground height, the heading kept (the reference's behaviour)."""
-    r = simulate(database, **CASES["card"], n=20, params=MotionParams(settle_time=0.0))
+    r = simulate(database, device, **CASES["card"], n=20, params=MotionParams(settle_time=0.0))
     assert not np.any(r["flags"] & SETTLING)
     assert np.all(r["flags"][-1] & LANDED)
     q = r["orientation"][-1]
@@ -183,11 +183,11 @@ def test_settle_time_zero_snaps_as_before(database):
 
 
 @pytest.mark.parametrize("height", [0.0, -0.5, 0.01])
-def test_release_at_or_below_ground(database, height):
+def test_release_at_or_below_ground(database, device, height):
     """Bodies released at, below, or with their outline reaching below the ground (10 cm leaves
     2 cm ... 0 cm high) land at once: no NaN, lifted onto the ground, flat and at rest after the
     settle."""
-    r = simulate(database, **CASES["leaf"], n=10, height=height, seconds=1.0)
+    r = simulate(database, device, **CASES["leaf"], n=10, height=height, seconds=1.0)
     assert np.all(np.isfinite(r["position"])) and np.all(np.isfinite(r["orientation"]))
     pts = outline_points(CASES["leaf"]["half"][None], Outline.ELLIPSE)[0]
     world = quat_rotate(r["orientation"][:, :, None, :], pts[None, None]) + r["position"][:, :, None, :]
@@ -195,12 +195,12 @@ def test_release_at_or_below_ground(database, height):
     assert np.all(r["flags"][-1] & LANDED)
 
 
-def test_landing_deterministic_in_any_batch(database):
+def test_landing_deterministic_in_any_batch(database, device):
     """A body's landing depends on its id only: the same ids in another order and batch size
     give the same frames, bit for bit."""
     ids = np.arange(100, 124)
-    a = simulate(database, **CASES["card"], n=24, body_id=ids, seconds=3.0)
-    b = simulate(database, **CASES["card"], n=24, body_id=ids[::-1], seconds=3.0)
+    a = simulate(database, device, **CASES["card"], n=24, body_id=ids, seconds=3.0)
+    b = simulate(database, device, **CASES["card"], n=24, body_id=ids[::-1], seconds=3.0)
     for k in ("position", "orientation", "velocity", "angular_velocity", "flags"):
         np.testing.assert_array_equal(a[k], b[k][:, ::-1])
 
