@@ -9,9 +9,14 @@ One thread per body. A body is always inside one *segment* of a primitive motion
   z = h - U t with psi = psi0 + spin tau, banking toward the centre, heading along the path.
 
 tau = Omega t is the segment's own time. At every segment boundary (tau >= duration) the body
-takes one Markov step (Table 1 restricted to its main regime) and the trajectory-search tree
-picks the next segment: PF alternates glide sides, PT keeps its side with tumbling half-turns,
-TC draws side, kind and scale r at random. Splices are C1 in position: the position is the
+takes one Markov step (its main regime's chain, lightfall.markov) and the trajectory-search
+tree picks the next segment: PF alternates glide sides, PT keeps its side with tumbling
+half-turns, TC draws side, kind and scale r at random. Every body has its own motion: the
+Model's per-body U, Omega and factors (Model.body_variety: amplitude, bank, wind lean), and each
+new segment draws its own Omega factor (State.segment_rate; TH and PS also run at
+helical_rate), its own amplitude factor and, between planar segments, a turn of the vertical
+plane (a random walk of phi); a body is released from a random tilt that turns out into its
+first segment (FLAG_SLERP). Splices are C1 in position: the position is the
 segment's origin (segment_origin) plus the still-air offset from it at tau; a segment that ends
 hands the point where it ended on as the next one's origin less that one's own offset at tau = 0
 (continuous by construction; the wind's drift moves the origin), and the velocity jump between
@@ -105,10 +110,19 @@ class MotionConstants:
     chaos_tumble_probability: float
     ground_height: float  # m
     gravity: float  # m/s^2
+    variety: int  # != 0: per-segment draws of the rate and amplitude factors and the plane walk
+    segment_rate_sigma: float  # log-normal sigma of a segment's Omega factor
+    segment_amplitude_sigma: float  # log-normal sigma of a segment's amplitude factor
+    helical_rate: float  # Omega of TH / PS segments over the body's Omega
+    plane_walk: float  # rad: sigma of the planar plane azimuth's turn per segment
+    release_tilt: float  # rad: largest angle of the random release pose (0: released level)
+    bank_limit_tan: float  # tan of the soft bank limit (0: the hard max_bank cap)
+    bank_wobble: float  # relative swing of the bank within a revolution of Eq. 7's path
     settle_time: float  # s; 0: the reference point snaps flat on landing
     settle_slide: float  # share of the contact's horizontal velocity the settle starts with
     settle_spin: float  # share of the contact's yaw rate the settle starts with
     settle_spin_max: float  # rad/s: the fastest spin a settle starts with
+
 
 @wp.struct
 class WindInput:
@@ -135,6 +149,7 @@ class Bodies:
     speed: wp.array(dtype=float)  # (N,) terminal descent speed U, m/s
     omega: wp.array(dtype=float)  # (N,) angular frequency Omega, rad/s
     release_time: wp.array(dtype=float)  # (N,) s
+    variety: wp.array(dtype=wp.vec4)  # (N,) per-body factors (amplitude, bank, wind lean W, lean axis offset rad)
     half_size: wp.array(dtype=wp.vec2)  # (N,) m: the outline's half extents along body x, y
     outline: wp.array(dtype=wp.uint8)  # (N,) lightfall.kernels.landing.Outline: box or ellipse
     # State in / out:
@@ -152,6 +167,7 @@ class Bodies:
     flags: wp.array(dtype=wp.int32)  # (N,) bit field (FLAG_*)
     rng: wp.array(dtype=wp.uint32)  # (N,) PCG state
     segment_count: wp.array(dtype=wp.int32)  # (N,) segments completed since release
+    segment_rate: wp.array(dtype=float)  # (N,) the segment's Omega over the body's
     # State out (on a frame's last substep):
     velocity: wp.array(dtype=wp.vec3)  # (N,) m/s
     angular_velocity: wp.array(dtype=wp.vec3)  # (N,) rad/s
@@ -328,10 +344,26 @@ def half_angle(c: float, sn: float) -> wp.vec2:
 
 
 @wp.func
+def eq7_bank(consts: MotionConstants, amp: float, omega: float, psi: float, k: float, bank: float) -> wp.vec2:
+    """tan of Eq. 7's bank angle and its derivative d/dpsi: atan(A_e Omega^2 / g), at most
+    max_bank (bank_limit_tan 0); else times the body's bank factor, saturating softly at the
+    bank limit (L tanh(x / L): bodies and segments keep their own bank) and swinging by
+    bank_wobble within the path's rose (1 + w sin k psi)."""
+    x = amp * omega * omega / consts.gravity
+    if consts.bank_limit_tan <= 0.0:
+        return wp.vec2(wp.min(x, consts.max_bank_tan), 0.0)
+    lim = consts.bank_limit_tan
+    x = lim * wp.tanh(x * bank / lim)
+    if consts.bank_wobble == 0.0:
+        return wp.vec2(x, 0.0)
+    return wp.vec2(x * (1.0 + consts.bank_wobble * wp.sin(k * psi)), x * consts.bank_wobble * k * wp.cos(k * psi))
+
+
+@wp.func
 def eq7_orientation(state: int, heading: float, point: wp.vec4, spin: float, amp: float, omega: float,
-                    consts: MotionConstants) -> wp.quat:
+                    bank_tan: float, consts: MotionConstants) -> wp.quat:
     """Heading along Eq. 7's path (chord along the tangent), banked toward the centre by
-    atan(A_e Omega^2 / g), at most max_bank; steady descent lies flat at a steady heading."""
+    atan(``bank_tan``) (:func:`eq7_bank`); steady descent lies flat at a steady heading."""
     if state == 1:
         return yaw(heading + 0.5 * PI)
     tx = point[2] * spin
@@ -345,7 +377,7 @@ def eq7_orientation(state: int, heading: float, point: wp.vec4, spin: float, amp
     hy = half_angle(ty, -tx)
     q_yaw = wp.quat(0.0, 0.0, hy[1], hy[0])
     # bank about the tangent, the broadside normal tilting toward the centre
-    x = wp.min(amp * omega * omega / consts.gravity, consts.max_bank_tan)
+    x = bank_tan
     cb = 1.0 / wp.sqrt(1.0 + x * x)
     hb = half_angle(cb, x * cb)
     sb2 = hb[1]
@@ -400,6 +432,24 @@ def chaos_scale(u1: float, u2: float, consts: MotionConstants) -> float:
 
 
 @wp.func
+def segment_variety(consts: MotionConstants, state: int, u5: float, u6: float, u7: float, u8: float) -> wp.vec3:
+    """A new segment's own (Omega factor, amplitude factor, plane turn in rad) from four
+    uniforms: log-normal factors exp(sigma n) (median 1) and a normal turn plane_walk n, the
+    Omega factor times helical_rate in TH and PS; (helical_rate or 1, 1, 0) without variety."""
+    rate = float(1.0)
+    amp = float(1.0)
+    turn = float(0.0)
+    if consts.variety != 0:
+        ra = wp.sqrt(-2.0 * wp.log(u5 + 1.0e-7))
+        rate = wp.exp(consts.segment_rate_sigma * ra * wp.cos(2.0 * PI * u6))
+        amp = wp.exp(consts.segment_amplitude_sigma * ra * wp.sin(2.0 * PI * u6))
+        turn = consts.plane_walk * wp.sqrt(-2.0 * wp.log(u7 + 1.0e-7)) * wp.cos(2.0 * PI * u8)
+    if state == 5 or state == 6:
+        rate = rate * consts.helical_rate
+    return wp.vec3(rate, amp, turn)
+
+
+@wp.func
 def markov_next(consts: MotionConstants, k: int, state: int, u: float) -> int:
     base = ((k - 1) * 6 + (state - 1)) * 6
     nxt = k
@@ -444,12 +494,13 @@ def planar_theta(consts: MotionConstants, angle: wp.vec2, theta_seg: float, tau:
 
 @wp.func
 def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, phi: float, amp: float,
-               angle: wp.vec2, spin: float, ell: float, omega: float, want_orientation: int,
+               angle: wp.vec2, spin: float, ell: float, omega: float, bank: float, want_orientation: int,
                want_velocity: int, want_angular_velocity: int) -> StillPose:
     """Still-air offset, and the orientation, the velocity and the angular velocity when asked
     for, at tau, from one database lookup (planar) or one point of Eq. 7. The angular velocity
     is the orientation's own rate: the tilt rate about the plane's normal (planar), the turn of
-    the heading along Eq. 7's path (the bank angle is constant in a segment)."""
+    the heading along Eq. 7's path and the bank's own rate about the tangent (Eq. 7; ``bank``
+    the body's bank factor, :func:`eq7_bank`)."""
     out = StillPose()
     if is_planar(state):
         loc = segment_locate(db, seg, tau)
@@ -484,15 +535,29 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
             out.angular_velocity = wp.vec3(-plane[1], plane[0], 0.0) * (dth * omega)
         return out
     shape = eq7_shape(state, consts)
-    pt = eq7_point(phi + spin * tau, amp, shape[0], shape[1])
+    psi = phi + spin * tau
+    pt = eq7_point(psi, amp, shape[0], shape[1])
     out.offset = wp.vec3(pt[0], pt[1], -ell * tau)
+    bk = wp.vec2(0.0, 0.0)
+    if state != 1 and (want_orientation != 0 or want_angular_velocity != 0):
+        bk = eq7_bank(consts, amp, omega, psi, shape[1], bank)
     if want_orientation != 0:
-        out.orientation = eq7_orientation(state, angle[0], pt, spin, amp, omega, consts)
+        out.orientation = eq7_orientation(state, angle[0], pt, spin, amp, omega, bk[0], consts)
     out.velocity = wp.vec3(pt[2] * spin, pt[3] * spin, -ell) * omega
-    if want_angular_velocity != 0 and state != 1 and wp.sqrt(pt[2] * pt[2] + pt[3] * pt[3]) >= 1.0e-12:
-        # q = yaw(Y) * bank about body y at a constant angle: only the heading Y turns, at the
-        # rate of the tangent's direction (psi = psi0 + spin tau)
-        out.angular_velocity = wp.vec3(0.0, 0.0, eq7_turn_rate(phi + spin * tau, shape[0], shape[1]) * spin * omega)
+    tl = wp.sqrt(pt[2] * pt[2] + pt[3] * pt[3])
+    if want_angular_velocity != 0 and state != 1 and tl >= 1.0e-12:
+        # q = yaw(Y) * bank about body y: the heading Y turns at the rate of the tangent's
+        # direction (psi = psi0 + spin tau), the bank about the tangent at its own rate
+        out.angular_velocity = wp.vec3(0.0, 0.0, eq7_turn_rate(psi, shape[0], shape[1]) * spin * omega)
+        if bk[1] != 0.0:
+            tx = pt[2] * spin / tl
+            ty = pt[3] * spin / tl
+            # the bank's sign as in eq7_orientation: the normal tilts toward the centre
+            sgn = float(1.0)
+            if ty * (-pt[0]) - tx * (-pt[1]) < 0.0:
+                sgn = -1.0
+            rate = sgn * bk[1] * spin * omega / (1.0 + bk[0] * bk[0])
+            out.angular_velocity = out.angular_velocity + wp.vec3(tx, ty, 0.0) * rate
     return out
 
 
@@ -536,6 +601,8 @@ def begin_bodies(
     body_omega: wp.array(dtype=float),
     body_regime: wp.array(dtype=wp.int32),
     body_release_position: wp.array(dtype=wp.vec3),
+    body_variety: wp.array(dtype=wp.vec4),
+    body_half_size: wp.array(dtype=wp.vec2),
     db: Database,
     consts: MotionConstants,
     # State out:
@@ -553,9 +620,13 @@ def begin_bodies(
     splice_orientation_out: wp.array(dtype=wp.quat),
     flags_out: wp.array(dtype=wp.int32),
     rng_out: wp.array(dtype=wp.uint32),
+    segment_rate_out: wp.array(dtype=float),
 ):
     """Initial state: draw the plane azimuth, glide side and initial Markov state, and start
-    the first segment at the release point (hidden until the release time)."""
+    the first segment at the release point (hidden until the release time); with variety the
+    first segment's own factors (:func:`segment_variety`) and a random release pose, a tilt of
+    up to release_tilt about a random horizontal axis that turns out into the segment's own
+    orientation over the blend window (FLAG_SLERP)."""
     i = wp.tid()
     rng = wp.rand_init(consts.seed, body_id[i])
     k = body_regime[i]
@@ -568,8 +639,6 @@ def begin_bodies(
     if side > 0:
         flags = flags | FLAG_SIDE
     U = body_speed[i]
-    omega = body_omega[i]
-    ell = U / omega
     # choose the first segment exactly as at a splice, from rest at the release point
     u0 = wp.randf(rng)
     u1 = wp.randf(rng)
@@ -578,6 +647,26 @@ def begin_bodies(
     # a splice's fifth draw (the TC side, drawn above here): drawn and dropped, as every body's
     # stream has always been started; removing it would change every later random choice
     wp.randf(rng)
+    var = wp.vec3(1.0, 1.0, 0.0)
+    tilt = wp.quat_identity()
+    if consts.variety != 0:
+        var = segment_variety(consts, state, wp.randf(rng), wp.randf(rng), wp.randf(rng), wp.randf(rng))
+        if consts.release_tilt > 0.0:
+            a = 2.0 * PI * wp.randf(rng)
+            angle_max = consts.release_tilt
+            # no lower than the ground: a body released near it tilts at most so far that its
+            # outline (half extent r) stays above it, sin(tilt) r <= z - ground
+            r = wp.max(body_half_size[i][0], body_half_size[i][1])
+            clearance = body_release_position[i][2] - consts.ground_height
+            if r * wp.sin(angle_max) > clearance:
+                angle_max = wp.asin(wp.clamp(clearance / r, 0.0, 1.0))
+            tilt = wp.quat_from_axis_angle(wp.vec3(wp.cos(a), wp.sin(a), 0.0), angle_max * wp.randf(rng))
+            flags = flags | FLAG_SLERP
+    elif state == 5 or state == 6:
+        var = segment_variety(consts, state, 0.0, 0.0, 0.0, 0.0)
+    omega = body_omega[i] * var[0]
+    ell = U / omega
+    bank = body_variety[i][1]
     seg = int(-1)
     amp = float(0.0)
     angle = wp.vec2(0.0, 0.0)
@@ -588,11 +677,15 @@ def begin_bodies(
     else:
         amp = consts.deviation[state] * ell
         angle = wp.vec2(phi, 0.0)
+    if consts.variety != 0:
+        amp = amp * var[1] * body_variety[i][0]
     spin = float(side)
-    start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, 1, 1, 0)
+    start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, bank, 1, 1, 0)
     position_out[i] = body_release_position[i]
     segment_origin_out[i] = body_release_position[i] - start.offset  # the blend is 0 at tau = 0
     orientation_out[i] = start.orientation
+    if (flags & FLAG_SLERP) != 0:
+        orientation_out[i] = start.orientation * tilt
     velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
     angular_velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
     segment_time_out[i] = 0.0
@@ -602,9 +695,10 @@ def begin_bodies(
     amplitude_out[i] = amp
     # released from rest: blend from zero velocity to the segment's own
     blend_velocity_out[i] = -start.velocity
-    splice_orientation_out[i] = wp.quat_identity()
+    splice_orientation_out[i] = tilt
     flags_out[i] = flags
     rng_out[i] = rng
+    segment_rate_out[i] = var[0]
 
 
 
@@ -622,7 +716,9 @@ class BodyStep:
     seg: int  # database segment; -1 in Eq. 7 motions
     step: float  # s: the time advanced (the part after the release time in the release step)
     speed: float  # m/s: terminal descent speed U
-    omega: float  # rad/s: Omega
+    omega: float  # rad/s: the segment's Omega (the body's times rate)
+    rate: float  # the segment's Omega over the body's
+    variety: wp.vec4  # the body's factors (Model.body_variety)
     ell: float  # m: U / Omega
     tau: float  # segment time at the step's end
     dur: float  # the segment's duration in tau
@@ -663,7 +759,9 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s = BodyStep()
     s.flags = flags
     s.step = step
-    s.omega = bodies.omega[i]
+    s.rate = bodies.segment_rate[i]
+    s.omega = bodies.omega[i] * s.rate
+    s.variety = bodies.variety[i]
     s.seg = bodies.segment_index[i]
     s.state = get_state(flags)
     s.tau = bodies.segment_time[i] + s.omega * step
@@ -710,8 +808,8 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
             t_eval = s.dur
             want_v = 1
             want_w = 0
-        ev = still_eval(db, consts, s.state, s.seg, t_eval, s.phi, s.amp, s.angle, s.spin, s.ell, s.omega, 1, want_v,
-                        want_w)
+        ev = still_eval(db, consts, s.state, s.seg, t_eval, s.phi, s.amp, s.angle, s.spin, s.ell, s.omega,
+                        s.variety[1], 1, want_v, want_w)
         e_t = wp.exp(-t_eval / b_tau)
         s.rel = s.shift + ev.offset + s.dv * (b_tau / s.omega) * (1.0 - e_t)
         if not ends:
@@ -744,7 +842,18 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
     u2 = wp.randf(rng)
     u3 = wp.randf(rng)
     u4 = wp.randf(rng)
+    var = wp.vec3(1.0, 1.0, 0.0)
+    if consts.variety != 0:
+        var = segment_variety(consts, new_state, wp.randf(rng), wp.randf(rng), wp.randf(rng), wp.randf(rng))
+    elif new_state == 5 or new_state == 6:
+        var = segment_variety(consts, new_state, 0.0, 0.0, 0.0, 0.0)
     s.rng = rng
+    # the new segment's own Omega (its path scales with l = U / Omega: the descent keeps U)
+    rate_old = s.rate
+    if var[0] != rate_old:
+        s.omega = s.omega / rate_old * var[0]
+        s.ell = s.speed / s.omega
+        s.rate = var[0]
     side = int(s.spin)
     if new_state == 4:
         side = -side  # PF alternates gl, gr, gl, ...
@@ -755,10 +864,19 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
     # PT (and Eq. 7 spin) keep their side; the next-segment functions set FLAG_SLERP when the
     # orientation is to turn out from an offset
     s.flags = s.flags - (s.flags & (FLAG_STATE_MASK | FLAG_SIDE | FLAG_SLERP))
+    planar_before = is_planar(s.state)
     if is_planar(new_state):
         s = next_planar_segment(s, new_state, side, theta_end, u0, u1, u2, u3, db, consts)
+        if planar_before and var[2] != 0.0:
+            # the vertical plane turns between segments (a random walk of its azimuth): tumbling
+            # and fluttering in 3D; the orientation turns out from the old plane's
+            s.phi = s.phi + var[2]
+            s.phi = s.phi - 2.0 * PI * wp.floor((s.phi + PI) / (2.0 * PI))
+            s.flags = s.flags | FLAG_SLERP
     else:
         s = next_eq7_segment(s, new_state, side, v_actual, consts)
+    if consts.variety != 0:
+        s.amp = s.amp * var[1] * s.variety[0]
     s.state = new_state
     s.spin = float(side)
     s.flags = s.flags | new_state
@@ -767,14 +885,16 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
     if (s.flags & FLAG_SLERP) != 0:
         # the orientation at the splice as an offset from the new segment's own orientation at
         # its start (body frame), turned back to nothing over the blend window
-        q_start = still_eval(db, consts, s.state, s.seg, 0.0, s.phi, s.amp, s.angle, s.spin, s.ell, s.omega, 1, 0,
-                             0).orientation
+        q_start = still_eval(db, consts, s.state, s.seg, 0.0, s.phi, s.amp, s.angle, s.spin, s.ell, s.omega,
+                             s.variety[1], 1, 0, 0).orientation
         s.q_splice = wp.quat_inverse(q_start) * ev.orientation
         s.new_splice_q = 1
     start = segment_start(db, consts, s.state, s.seg, s.phi, s.amp, s.spin, s.ell, s.omega)
     s.dv = v_actual - start.velocity
     s.shift = s.rel - start.offset
     s.tau = s.tau - s.dur
+    if s.rate != rate_old:
+        s.tau = s.tau * (s.rate / rate_old)  # the step's rest in the new segment's own time
     s.dur = PI
     if is_planar(s.state):
         s.dur = db.segment_scale[s.seg][0]
@@ -861,6 +981,7 @@ def store_splices(s: BodyStep, i: int, bodies: Bodies):
     bodies.blend_velocity[i] = s.dv
     bodies.rng[i] = s.rng
     bodies.segment_count[i] = bodies.segment_count[i] + s.spliced
+    bodies.segment_rate[i] = s.rate
     if s.new_splice_q != 0:
         bodies.splice_orientation[i] = s.q_splice
 
@@ -947,17 +1068,28 @@ def wind_sample(i: int, step: float, bodies: Bodies, wind: WindInput, launch: La
 def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> BodyStep:
     """Eq. 19: the orientation turned by theta = W N(t), N = |u| / |U| (the grid's field over its
     mean: the height factor of Eq. 18 cancels), at most 1 so that W is the largest angle, about
-    the horizontal axis normal to the wind; on a frame's last substep the angular velocity of
-    q_noise * q_still: the still-air rate turned with the tilt, plus the tilt's own."""
+    the horizontal axis normal to the wind; W and the axis the body's own (Model.body_variety:
+    W times its lean factor, the axis turned about z by its lean-axis offset); on a frame's last
+    substep the angular velocity of q_noise * q_still: the still-air rate turned with the tilt,
+    plus the tilt's own."""
     u = ws.u
     horiz = wp.vec3(u[0], u[1], 0.0)
     hl = wp.length(horiz)
     if hl <= 1.0e-9:
         return s
     ug = wp.length(ws.u_grid)
-    theta = wind.noise_amplitude * wp.min(ug / wind.mean_speed, 1.0)
+    lean = wind.noise_amplitude * s.variety[2]  # the body's own W
+    theta = lean * wp.min(ug / wind.mean_speed, 1.0)
     h_dir = horiz / hl
     axis = wp.vec3(-h_dir[1], h_dir[0], 0.0)  # z x h_dir
+    # the body's own lean axis: z x h_dir turned about z by its offset (a constant turn: the
+    # axis' rate below turns with it)
+    ca = float(1.0)
+    sa = float(0.0)
+    if s.variety[3] != 0.0:
+        ca = wp.cos(s.variety[3])
+        sa = wp.sin(s.variety[3])
+        axis = wp.vec3(ca * axis[0] - sa * axis[1], sa * axis[0] + ca * axis[1], 0.0)
     q_noise = wp.quat_from_axis_angle(axis, theta)
     s.q = q_noise * s.q
     if launch.write_output == 0:
@@ -975,10 +1107,12 @@ def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> B
             height_scale_slope(ws.height, wind.reference_height, wind.z0) * v_body[2])
     theta_rate = float(0.0)
     if ug < wind.mean_speed and ug > 0.0:
-        theta_rate = wind.noise_amplitude * wp.dot(ws.u_grid, ug_rate) / (ug * wind.mean_speed)
+        theta_rate = lean * wp.dot(ws.u_grid, ug_rate) / (ug * wind.mean_speed)
     h_rate = wp.vec3(u_rate[0], u_rate[1], 0.0)
     dir_rate = (h_rate - h_dir * wp.dot(h_dir, h_rate)) / hl
     axis_rate = wp.vec3(-dir_rate[1], dir_rate[0], 0.0)
+    if s.variety[3] != 0.0:
+        axis_rate = wp.vec3(ca * axis_rate[0] - sa * axis_rate[1], sa * axis_rate[0] + ca * axis_rate[1], 0.0)
     s.w_still = (axis * theta_rate + axis_rate * wp.sin(theta)
                  + wp.cross(axis, axis_rate) * (1.0 - wp.cos(theta)) + wp.quat_rotate(q_noise, s.w_still))
     return s

@@ -1,10 +1,20 @@
 """The Markov chain of primitive motions (paper Sect. 5.2, Table 1; docs/design.md §6).
 
 States are the primitive motions L1..L6 (SD, PT, TC, PF, TH, PS). A body's sequence of states
-is non-decreasing (the paper's hypothesis, Sect. 5.1), so the transition matrix is upper
-triangular. A body whose main regime is k only visits states <= k: each row is renormalised
-over the columns <= k, which makes state k absorbing. One step is taken at every segment
-boundary (a half period pi / Omega).
+is non-decreasing (the paper's hypothesis, Sect. 5.1), so a transition matrix is upper
+triangular, and a body whose main regime is k only visits states <= k (state k absorbing). One
+step is taken at every segment boundary (a half period pi / Omega).
+
+Two sources of chains, one per main regime k (the kernels index a table per k):
+
+- ``"regime"`` (the default, :data:`REGIME_CHAINS`): each regime's own chain over the motions a
+  body of that regime shows in experiments: a short steady descent after release, then its
+  regime's motion (PT, TC, PF), or for TH and PS the flutter that grows into the helix and the
+  helix / flutter that tightens into the spiral (Sect. 5.1's order). A fluttering coin never
+  tumbles: in Table 1 restricted to <= 4 the SD row sends 38 % of the bodies into PT, so a
+  fluttering coin would tumble for a third of its fall and land upside down half the time.
+- ``"paper"``: Table 1 restricted to <= k (each row renormalised over the columns <= k; a row
+  with no mass left there jumps to k), or an explicit 6 x 6 matrix restricted the same way.
 """
 
 from __future__ import annotations
@@ -22,6 +32,26 @@ TABLE_1 = np.array([
     [0.0, 0.0, 0.0, 0.0, 0.9231, 0.0769],
     [0.0, 0.0, 0.0, 0.0, 0.0, 1.0000],
 ])
+
+#: Per main regime k (key 1..6), its chain over L1..L6 (rows above k unused, zero). The first
+#: motion is short: SD stays with probability 0.3 a half period (mean 1.4 half periods of steady
+#: descent after release), then goes to the regime's motion. TH's bodies pass through a flutter
+#: that grows into the helix (PF stays 0.6, 2.5 half periods on average); PS's pass through
+#: flutter and helix before the spiral. The weights are chosen, not measured: Table 1 gives the
+#: order of motions, not their durations per regime.
+REGIME_CHAINS = {
+    1: [[1.0, 0, 0, 0, 0, 0]],
+    2: [[0.3, 0.7, 0, 0, 0, 0], [0, 1.0, 0, 0, 0, 0]],
+    3: [[0.3, 0, 0.7, 0, 0, 0], [0, 0, 1.0, 0, 0, 0], [0, 0, 1.0, 0, 0, 0]],
+    4: [[0.3, 0, 0, 0.7, 0, 0], [0, 0, 0, 1.0, 0, 0], [0, 0, 0, 1.0, 0, 0], [0, 0, 0, 1.0, 0, 0]],
+    5: [[0.2, 0, 0, 0.4, 0.4, 0], [0, 0, 0, 0, 1.0, 0], [0, 0, 0, 0, 1.0, 0], [0, 0, 0, 0.6, 0.4, 0],
+        [0, 0, 0, 0, 1.0, 0]],
+    6: [[0.2, 0, 0, 0.3, 0.2, 0.3], [0, 0, 0, 0, 0, 1.0], [0, 0, 0, 0, 0, 1.0], [0, 0, 0, 0.5, 0.2, 0.3],
+        [0, 0, 0, 0, 0.6, 0.4], [0, 0, 0, 0, 0, 1.0]],
+}
+
+#: Names of the built-in chains a scene's ``[markov] table`` may give.
+TABLE_NAMES = ("regime", "paper")
 
 #: Rows of Table 1 sum to 1 only to its printed 4 digits; sums within this are accepted.
 ROW_SUM_TOLERANCE = 1e-3
@@ -103,13 +133,36 @@ def restricted_initial(initial: np.ndarray, k: int) -> np.ndarray:
     return p
 
 
-def cdf_tables(matrix: np.ndarray, initial: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cumulative tables for the device: transitions (6, 6, 6) indexed [k-1, i-1, j-1] and
-    initial states (6, 6) indexed [k-1, j-1], both float32, the last column of each row 1."""
+def regime_chain(k: int) -> np.ndarray:
+    """:data:`REGIME_CHAINS`' chain of main regime ``k`` as (6, 6); rows above k zero."""
+    m = np.zeros((6, 6))
+    rows = np.asarray(REGIME_CHAINS[k], dtype=np.float64)
+    m[:len(rows)] = rows
+    return m
+
+
+def chains(table="regime") -> np.ndarray:
+    """The chain of every main regime, (6, 6, 6) indexed [k-1, i-1, j-1]: ``table`` is
+    ``"regime"`` (:data:`REGIME_CHAINS`), ``"paper"`` (Table 1 restricted to <= k) or a 6 x 6
+    matrix (validated, restricted to <= k)."""
+    if isinstance(table, str):
+        if table not in TABLE_NAMES:
+            raise LightfallError(f"markov.table: {table!r} is not allowed; allowed: {', '.join(TABLE_NAMES)}")
+        if table == "regime":
+            return np.stack([regime_chain(k) for k in range(1, 7)])
+        table = TABLE_1
+    m = validate_matrix(table)
+    return np.stack([restricted(m, k) for k in range(1, 7)])
+
+
+def cdf_tables(per_regime: np.ndarray, initial: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cumulative tables for the device from the chains of :func:`chains` (6, 6, 6): transitions
+    (6, 6, 6) indexed [k-1, i-1, j-1] and initial states (6, 6) indexed [k-1, j-1], both
+    float32, the last column of each row 1."""
     trans = np.zeros((6, 6, 6))
     init = np.zeros((6, 6))
     for k in range(1, 7):
-        trans[k - 1] = np.cumsum(restricted(matrix, k), axis=1)
+        trans[k - 1] = np.cumsum(per_regime[k - 1], axis=1)
         init[k - 1] = np.cumsum(restricted_initial(initial, k))
     # rows at or below k end exactly at 1 so a draw u < 1 always finds a state
     for k in range(1, 7):

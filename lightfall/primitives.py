@@ -12,17 +12,23 @@ from dataclasses import dataclass, field
 #: length scale, so c_i is the amplitude in length scales: the Eq. 7 radius A_e of SD, TH and
 #: PS, and the glide length (the search key 2 c_i l) of PT, TC and PF. Calibrated to the paper's
 #: Figs. 1, 8, 15-17: a coin flutters over about its diameter (PF 0.5), tumbling cards glide
-#: farther (PT 0.8, TC 0.6), a leaf's helix and spiral span a couple of chords (TH 1.5,
-#: PS 1.2: their horizontal speed A_e Omega is then 1.5 U and 1.2 U), a steady descent barely
-#: moves (SD 0.05).
+#: farther (PT 0.8, TC 0.6), a steady descent barely moves (SD 0.05). A leaf's helix and
+#: spiral (TH 0.55, PS 0.45) move sideways at A_e Omega = c_i U, about half the fall speed, so
+#: that with the per-body and per-segment amplitude factors and the rose's swing the sideways
+#: speed stays below the fall speed; at helical_rate 0.7 their radius is c_i / 0.7 chords
+#: (0.8 and 0.65 L). (The paper's figures were read as TH 1.5, PS 1.2: sideways at 1.5 U.)
 DEVIATION_COEFFICIENTS = {
     "SD": 0.05,
     "PT": 0.8,
     "TC": 0.6,
     "PF": 0.5,
-    "TH": 1.5,
-    "PS": 1.2,
+    "TH": 0.55,
+    "PS": 0.45,
 }
+
+#: The coefficients before the helix was slowed to the autorotation rate (the paper's figures'
+#: reading), for ``MotionParams(deviation=...)`` with the variety knobs off.
+PAPER_DEVIATION_COEFFICIENTS = dict(DEVIATION_COEFFICIENTS, TH=1.5, PS=1.2)
 
 
 @dataclass(frozen=True)
@@ -31,10 +37,15 @@ class MotionParams:
 
     #: C_Omega in Omega = C_Omega U / L (docs/design.md §5; 1 matches the paper's coin).
     c_omega: float = 1.0
-    #: Eq. 7 aspect term epsilon_e of transitional helical motion (TH); PS and SD use 0.
-    helical_epsilon: float = 0.3
-    #: Eq. 7 ratio k of the helical rose (TH); PS uses 1 (Eq. 8).
-    helical_k: float = 4.0
+    #: Eq. 7 aspect term epsilon_e of transitional helical motion (TH); PS and SD use 0. The
+    #: rose r = A_e (1 + eps sin k psi) has no loops, its heading turning forward all the way
+    #: round, while eps < 1 / (1 + k^2) (the curvature's sign: r^2 + 2 r'^2 - r r'' > 0):
+    #: 0.12 with k = 2 (0.3 with k = 4 made the heading spin back and forth several times a
+    #: revolution).
+    helical_epsilon: float = 0.12
+    #: Eq. 7 ratio k of the helical rose (TH), a whole number (the phase is wrapped at splices);
+    #: PS uses 1 (Eq. 8).
+    helical_k: float = 2.0
     #: Largest bank angle of PS / TH (rad): docs/design.md §5 caps it at 45 degrees.
     max_bank: float = 0.7853981633974483
     #: Splice blend time constant as a fraction of a half period pi / Omega (Sect. 5.3).
@@ -69,3 +80,56 @@ class MotionParams:
     gravity: float = 9.81
     #: c_i per primitive (see :data:`DEVIATION_COEFFICIENTS`).
     deviation: dict = field(default_factory=lambda: dict(DEVIATION_COEFFICIENTS))
+
+    # Every body its own motion (docs/design.md §5, variety). Per-body factors are log-normal,
+    # exp(sigma n - sigma^2 / 2) (mean 1: an emitter's mean keeps today's value), drawn on the
+    # host from the population's hash streams of (scene seed, body id)
+    # (lightfall.simulator.body_variety); per-segment factors exp(sigma n) come from the body's
+    # own PCG stream at each splice. Each sigma's "off" value is 0.
+
+    #: Per-body sigma of the descent speed factor on U (dimensionless). Identical bodies differ
+    #: in small asymmetries of shape, mass and release; 0.09 gives a descent CV of about 8 %
+    #: (the spread of real leaves of one tree; same-point drops of identical bodies show at
+    #: least 3 %).
+    speed_sigma: float = 0.09
+    #: The same for bodies whose main regime tumbles (PT, TC): a tumbling plate's descent
+    #: depends strongly on its tumbling rate and glide angle, so that pieces of one burst of
+    #: confetti spread out in height as they fall.
+    tumbling_speed_sigma: float = 0.18
+    #: Per-body sigma of the Omega factor (on top of the speed's, which scales Omega as C_Omega
+    #: U / L does): period CV about 12 % between identical bodies.
+    omega_sigma: float = 0.12
+    #: Per-body sigma of the amplitude factor (glide length of planar motions, A_e of Eq. 7).
+    amplitude_sigma: float = 0.15
+    #: Per-body sigma of the bank factor of TH and PS (on atan's argument A_e Omega^2 / g).
+    bank_sigma: float = 0.2
+    #: Per-body sigma of the wind lean factor on W (Eq. 19).
+    lean_sigma: float = 0.35
+    #: Per-body sigma (rad) of the lean axis' turn about z from the normal to the wind (Eq. 19).
+    lean_axis_sigma: float = 0.5
+    #: Per-segment sigma of the segment's Omega factor: no two cycles alike.
+    segment_rate_sigma: float = 0.1
+    #: Per-segment sigma of the segment's amplitude factor.
+    segment_amplitude_sigma: float = 0.12
+    #: Sigma (rad) of the plane azimuth's turn between planar segments (a random walk): PT, TC
+    #: and PF turn their vertical plane, tumbling and fluttering in 3D.
+    plane_walk: float = 0.5
+    #: Largest tilt (rad) of the random release pose about a random horizontal axis, turning
+    #: out into the first segment's orientation over the blend window; 0: released level.
+    release_tilt: float = 0.6
+    #: Omega of TH and PS segments over the body's Omega (1: the body's). A helix rotates near
+    #: the autorotation rate, |omega| ~ 0.7 U / L (Smith 1970: Omega L / 2U ~ 0.35 for
+    #: autorotating plates), which with Omega = U / L is 0.7.
+    helical_rate: float = 0.7
+    #: Soft bank limit (rad): with variety the bank is L tanh(x / L) (L its tan) of x = A_e
+    #: Omega^2 / g times the body's factor, so that bodies and segments keep their own bank; 0
+    #: for the hard max_bank cap.
+    bank_limit: float = 1.0471975511965976
+    #: Relative swing of the bank within a revolution: tan(bank) (1 + w sin k psi), its rate
+    #: part of the angular velocity. 0: constant within a segment.
+    bank_wobble: float = 0.25
+
+    @property
+    def variety(self) -> bool:
+        """Whether any per-segment draw is on (the splices then draw four more uniforms)."""
+        return bool(self.segment_rate_sigma or self.segment_amplitude_sigma or self.plane_walk or self.release_tilt)

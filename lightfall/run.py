@@ -70,8 +70,10 @@ def scene_bodies(scene, population) -> SceneBodies:
 
 
 def _scene_markov(scene):
-    """The scene's Markov matrix and initial distribution (one for the whole scene)."""
-    configs = {(e.markov.matrix, e.markov.initial) for e in scene.emitters if e.markov is not None}
+    """The scene's Markov chain (a 6 x 6 matrix, or a built-in chain's name: "regime" or
+    "paper", see lightfall.markov.chains) and initial distribution (one for the whole scene)."""
+    configs = {(e.markov.matrix if e.markov.matrix is not None else e.markov.table, e.markov.initial)
+               for e in scene.emitters if e.markov is not None}
     if len(configs) > 1:
         raise LightfallError(f"{scene.source}: emitters give different [markov] tables; one table per scene is supported")
     if not configs:

@@ -447,6 +447,9 @@ class MarkovConfig(Config):
     """A Markov chain of primitive motions replacing the default (paper Sect. 5.2, Table 1);
     stored as given, validated by the simulator."""
 
+    #: The built-in chains: "regime" (each main regime's own chain, lightfall.markov) or
+    #: "paper" (Table 1 restricted to <= k); a ``matrix`` replaces it.
+    table: Literal["regime", "paper"] = "regime"
     #: 6 x 6 transition matrix, rows and columns L1..L6 (SD, PT, TC, PF, TH, PS).
     matrix: Annotated[tuple[Vector(6), ...], BeforeValidator(_matrix)] | None = None
     #: Initial distribution over L1..L6.

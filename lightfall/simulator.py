@@ -17,6 +17,7 @@ from lightfall import markov
 from lightfall.errors import LightfallError
 from lightfall.kernels import motion as kmotion
 from lightfall.kernels.flags import BodyFlags
+from lightfall.population import FIRST_FREE_STREAM, uniform
 from lightfall.kernels.landing import Outline
 from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
@@ -131,19 +132,60 @@ def pack_bodies(inputs: dict) -> dict:
         body_regime=inputs["regime"].astype(np.int32),
         body_release_time=inputs["release_time"].astype(np.float32),
         body_release_position=inputs["release_position"].astype(np.float32),
+        body_variety=(inputs["variety"] if "variety" in inputs
+                      else np.tile(np.float32([1.0, 1.0, 1.0, 0.0]), (len(inputs["speed"]), 1))).astype(np.float32),
         body_half_size=inputs["half_size"].astype(np.float32),
         body_outline=inputs["outline"].astype(np.uint8),
     )
 
 
+#: The population hash streams (lightfall.population) of the per-body variety draws: two
+#: uniforms per normal (Box-Muller), six normals.
+VARIETY_STREAM = FIRST_FREE_STREAM
+
+
+def body_variety(inputs: dict, *, seed: int, params: MotionParams) -> dict:
+    """``inputs`` (:func:`body_inputs`) with every body's own motion drawn from (scene seed,
+    body id) only: U times a log-normal factor of sigma ``speed_sigma`` (``tumbling_speed_sigma``
+    for main regimes PT and TC), Omega times that and
+    one of ``omega_sigma`` (mean-1 factors, exp(sigma n - sigma^2 / 2)), and ``variety`` (N, 4)
+    float32: the amplitude, bank and wind lean (W) factors and the lean axis offset (rad,
+    normal of sigma ``lean_axis_sigma``); all sigmas 0 leave U and Omega as they are and give
+    (1, 1, 1, 0)."""
+    ids = np.asarray(inputs["body_id"]).astype(np.int64)
+    n = len(ids)
+    seed = int(seed) & 0x7FFFFFFF
+
+    def normal(j):
+        u1 = uniform(seed, ids, VARIETY_STREAM + 2 * j)
+        u2 = uniform(seed, ids, VARIETY_STREAM + 2 * j + 1)
+        return np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * np.pi * u2)
+
+    def factor(j, sigma):
+        return np.exp(sigma * normal(j) - 0.5 * sigma * sigma) if sigma else np.ones(n)
+
+    out = dict(inputs)
+    tumbling = np.isin(inputs["regime"], (2, 3))
+    f_speed = np.where(tumbling, factor(0, params.tumbling_speed_sigma), factor(0, params.speed_sigma))
+    out["speed"] = inputs["speed"] * f_speed
+    out["omega"] = inputs["omega"] * f_speed * factor(1, params.omega_sigma)
+    out["variety"] = np.column_stack([
+        factor(2, params.amplitude_sigma), factor(3, params.bank_sigma), factor(4, params.lean_sigma),
+        params.lean_axis_sigma * normal(5) if params.lean_axis_sigma else np.zeros(n),
+    ]).astype(np.float32)
+    return out
+
+
 def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionParams = MotionParams()) -> dict:
     """The fields of the kernels' :class:`~lightfall.kernels.motion.MotionConstants` on the
-    host: ``seed`` (int), the Markov tables (``matrix``: 6 x 6 upper-triangular stochastic,
-    default Table 1; ``initial``: over L1..L6, default SD) as float32 cumulative tables, the
-    deviations c_i by regime index (float32, 0 unused) and ``params``' scalars (SI units)."""
-    m = markov.validate_matrix(markov.TABLE_1 if matrix is None else matrix)
+    host: ``seed`` (int), the Markov tables (``matrix``: a 6 x 6 upper-triangular stochastic
+    matrix restricted to <= k per regime, or the name of a built-in chain, ``"regime"`` (the
+    default: each regime's own chain) or ``"paper"`` (Table 1), see :func:`lightfall.markov.chains`;
+    ``initial``: over L1..L6, default SD) as float32 cumulative tables, the deviations c_i by
+    regime index (float32, 0 unused) and ``params``' scalars (SI units)."""
+    per_regime = markov.chains("regime" if matrix is None else matrix)
     p0 = markov.validate_initial(markov.DEFAULT_INITIAL if initial is None else initial)
-    trans, init = markov.cdf_tables(m, p0)
+    trans, init = markov.cdf_tables(per_regime, p0)
     for name, value, top in (("settle_time", params.settle_time, np.inf), ("settle_slide", params.settle_slide, 1.0),
                              ("settle_spin", params.settle_spin, 1.0),
                              ("settle_spin_max", params.settle_spin_max, np.inf)):
@@ -169,6 +211,14 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
         chaos_tumble_probability=params.chaos_tumble_probability,
         ground_height=params.ground_height,
         gravity=params.gravity,
+        variety=int(params.variety),
+        segment_rate_sigma=params.segment_rate_sigma,
+        segment_amplitude_sigma=params.segment_amplitude_sigma,
+        helical_rate=params.helical_rate,
+        plane_walk=params.plane_walk,
+        release_tilt=params.release_tilt,
+        bank_limit_tan=float(np.tan(params.bank_limit)) if params.bank_limit > 0 else 0.0,
+        bank_wobble=params.bank_wobble,
         settle_time=params.settle_time,
         settle_slide=params.settle_slide,
         settle_spin=params.settle_spin,
@@ -184,7 +234,8 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
     Omega = C_Omega U / L; ``regime`` main regime k (N,) 1..6; ``release_time`` (N,) s (default
     0); ``release_position`` (N, 3) m z-up (default origin); ``body_id`` (N,) global ids (default
-    0..N-1); ``matrix`` a 6 x 6 upper-triangular stochastic matrix (default Table 1);
+    0..N-1); ``matrix`` a 6 x 6 upper-triangular stochastic matrix or a built-in chain's name
+    (``"regime"``, the default, or ``"paper"``: :func:`lightfall.markov.chains`);
     ``initial`` the initial distribution over L1..L6 (default SD); ``half_size`` (N, 2) m the
     outline's half extents along body x and y (default 0: a point) and ``outline`` (N,) its
     kind, :class:`lightfall.kernels.landing.Outline` (default box), for the ground contact.
@@ -197,6 +248,7 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     b = body_inputs(speed=speed, omega=omega, chord=chord, regime=regime, release_time=release_time,
                     release_position=release_position, body_id=body_id, half_size=half_size, outline=outline,
                     params=params)
+    b = body_variety(b, seed=seed, params=params)
     n = len(b["speed"])
     order = None
     if device.is_cuda if group_bodies is None else group_bodies:
@@ -353,11 +405,11 @@ class Simulator:
         s = self.state
         wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device, inputs=[
             model.body_id, model.body_speed, model.body_omega, model.body_regime, model.body_release_position,
-            model.database, model.constants,
+            model.body_variety, model.body_half_size, model.database, model.constants,
         ], outputs=[
             s.position, s.segment_origin, s.orientation, s.velocity, s.angular_velocity, s.segment_time,
             s.segment_index, s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,
-            s.splice_orientation, s.flags, s.rng,
+            s.splice_orientation, s.flags, s.rng, s.segment_rate,
         ])
 
     @property

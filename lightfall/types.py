@@ -20,7 +20,7 @@ from lightfall.kernels.motion import Database, MotionConstants
 MODEL_BODY_FIELDS = {
     "body_id": wp.int32, "body_speed": wp.float32, "body_omega": wp.float32, "body_regime": wp.int32,
     "body_release_time": wp.float32, "body_release_position": wp.vec3, "body_half_size": wp.vec2,
-    "body_outline": wp.uint8,
+    "body_outline": wp.uint8, "body_variety": wp.vec4,
 }
 
 
@@ -52,6 +52,10 @@ class Model:
     #: Outline kind (N,) uint8, :class:`lightfall.kernels.landing.Outline`: 0 a box (rectangle;
     #: the bounding box of an outline not known to be round), 1 an ellipse (disk, ellipse, leaf).
     body_outline: wp.array
+    #: The body's own motion factors (N,) vec4 (lightfall.simulator.body_variety): amplitude
+    #: factor (glide length, Eq. 7's A_e), bank factor (TH, PS), wind lean factor on W (Eq. 19),
+    #: all dimensionless, and the lean axis' turn about z (rad); (1, 1, 1, 0) with variety off.
+    body_variety: wp.array
     #: The packed trajectory database and the Markov tables, as the kernels receive them.
     database: Database
     constants: MotionConstants
@@ -105,6 +109,9 @@ class State:
     rng: wp.array
     #: Segments completed since release (N,) int32 (one Markov step each).
     segment_count: wp.array
+    #: The current segment's Omega over the body's (N,) float32, dimensionless: its own rate
+    #: (lightfall.primitives.MotionParams: segment_rate_sigma, helical_rate); 1 with both off.
+    segment_rate: wp.array
 
     # While a body settles on the ground (the flags' settling bit; lightfall.kernels.landing)
     # its flight fields hold the settle instead, so that a body's state stays at its size:
@@ -123,6 +130,7 @@ class State:
             segment_time=z(float), segment_index=z(wp.int32), plane_azimuth=z(float),
             segment_angle=z(wp.vec2), amplitude=z(float), blend_velocity=z(wp.vec3), splice_orientation=z(wp.quat),
             wind_velocity=z(wp.vec3), flags=z(wp.int32), rng=z(wp.uint32), segment_count=z(wp.int32),
+            segment_rate=z(float),
         )
 
     # The helpers below read the bodies in the model's slots (Simulator.body_values reads a

@@ -7,6 +7,7 @@ from scipy import stats
 from lightfall import markov
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags
+from lightfall.primitives import MotionParams
 from lightfall.simulator import Simulator, build_model
 
 from rotations import rate_against_orientation, rotation_between
@@ -22,11 +23,19 @@ def only(state):
     return np.eye(6), init
 
 
+#: The primitives' own shapes: no per-segment variety (each segment's own rate and amplitude,
+#: the plane's random walk, the release pose) and one descent speed; tests/test_variety.py
+#: tests those.
+SHAPES = MotionParams(speed_sigma=0.0, tumbling_speed_sigma=0.0, segment_rate_sigma=0.0, segment_amplitude_sigma=0.0,
+                      plane_walk=0.0, release_tilt=0.0)
+
+
 def simulate(database, device, n, frames, fps=120, regime=4, matrix=None, initial=None, seed=7, height=5.0,
-             body_id=None, release_time=None, record=True):
+             body_id=None, release_time=None, record=True, params=MotionParams()):
     model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=regime,
                         release_position=np.tile([0.0, 0.0, height], (n, 1)), release_time=release_time,
-                        body_id=body_id, database=database, seed=seed, matrix=matrix, initial=initial, device=device)
+                        body_id=body_id, database=database, seed=seed, matrix=matrix, initial=initial, device=device,
+                        params=params)
     sim = Simulator(model, fps=fps)
     out = {"position": [], "orientation": [], "velocity": [], "motion": [], "side": [], "count": [], "landed": []}
     for _ in range(frames):
@@ -48,11 +57,12 @@ def simulate(database, device, n, frames, fps=120, regime=4, matrix=None, initia
 
 
 def test_markov_transition_frequencies_match_table_1(database, device):
-    """Empirical transitions from every state match Table 1 restricted to <= k (chi-square)."""
+    """Empirical transitions from every state match Table 1 restricted to <= k (chi-square), the
+    chain of ``matrix="paper"``."""
     k = 6
     n = 3000
     init = np.full(6, 1.0 / 6.0)  # start bodies in every state so every row is visited
-    _, rec = simulate(database, device, n, frames=150, fps=60, regime=k, initial=init, height=1e4)
+    _, rec = simulate(database, device, n, frames=150, fps=60, regime=k, matrix="paper", initial=init, height=1e4)
     motion, count = rec["motion"].astype(int), rec["count"]
     step = np.diff(count, axis=0)
     assert step.max() <= 1, "a step crossed two boundaries; lower the step"
@@ -115,7 +125,7 @@ def test_any_upper_triangular_stochastic_matrix_is_accepted(database, device):
 def run_primitive(database, device, state, n=12, seconds=4.0, fps=120):
     matrix, init = only(state)
     sim, rec = simulate(database, device, n, frames=int(seconds * fps), fps=fps, regime=state, matrix=matrix,
-                        initial=init, height=100.0)
+                        initial=init, height=100.0, params=SHAPES)
     assert np.all(rec["motion"] == state)
     return sim, rec
 

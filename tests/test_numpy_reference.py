@@ -6,12 +6,19 @@ import numpy as np
 import pytest
 import warp as wp
 
-from lightfall.primitives import MotionParams
+from lightfall.primitives import PAPER_DEVIATION_COEFFICIENTS, MotionParams
 from lightfall.reference import NumpyStepper, rand_init, randf
 from lightfall.simulator import Simulator, build_model
 
-#: The knobs the reference does not mirror, off: today's arithmetic.
-CLASSIC = MotionParams(settle_time=0.0)
+#: The knobs the reference does not mirror, off: today's arithmetic (Table 1's order of motions
+#: is kept by the reference's tables, which come from the same constant_values).
+CLASSIC = MotionParams(
+    speed_sigma=0.0, tumbling_speed_sigma=0.0, omega_sigma=0.0, amplitude_sigma=0.0, bank_sigma=0.0,
+    lean_sigma=0.0, lean_axis_sigma=0.0,
+    segment_rate_sigma=0.0, segment_amplitude_sigma=0.0, plane_walk=0.0, release_tilt=0.0, helical_rate=1.0,
+    bank_limit=0.0, bank_wobble=0.0, helical_epsilon=0.3, helical_k=4.0, settle_time=0.0,
+    deviation=dict(PAPER_DEVIATION_COEFFICIENTS),
+)
 
 
 def _inputs(database, per_regime=200, seed=5, initial=None, spread=1.0):
