@@ -17,12 +17,16 @@ one frame later, so a body that arrives at the very last frame is not counted as
 f_land it is at its lowest height (within ``LOWEST_TOLERANCE``). The landing time t_land is
 the frame before f_land plus the time its vertical speed there needs to cover the remaining drop
 to the resting height (clipped to that frame interval), so it is not quantised to frames.
-*Airborne frames* are f_rel <= f < f_land (to the last frame for bodies that never land).
+A landed body *touches down* at f_touch, the first frame from its release on at which its lowest
+outline vertex is within ``TOUCH_TOLERANCE`` of where it rests (its lowest vertex at f_land; with
+no outline, its reference point); t_touch is refined within the frame as t_land is. Between
+touchdown and rest it settles on the ground. *Airborne frames* are f_rel <= f < f_touch (to the
+last frame for bodies that never land).
 
 Metrics (per emitter; ``n`` says how many bodies each number is over)
 --------------------------------------------------------------------
-- ``descent_speed`` (m/s) per body: (z_rel - z_end) / (t_end - t_rel), where end is the landing
-  (z at rest, t_land) or, for a body still airborne, the last frame. Mean and CV (std / mean,
+- ``descent_speed`` (m/s) per body: (z_rel - z_end) / (t_end - t_rel), where end is the
+  touchdown (z at f_touch, t_touch) or, for a body still airborne, the last frame. Mean and CV (std / mean,
   between bodies, %). The CV of the bodies' chord is given beside it (``chord_cv``): for identical
   bodies it is 0 and the descent CV is the motion's own variety.
 - ``sideways_speed`` (m/s) per body: the mean horizontal speed over its airborne frames;
@@ -57,12 +61,13 @@ Metrics (per emitter; ``n`` says how many bodies each number is over)
   Copies of one motion turned about the vertical (each its own heading) have different
   directions, so they are not coherent here although they move in step; their lockstep shows in
   the descent speed CV and the landing time spread.
-- ``landing_time_spread`` (%): the CV of the airborne times t_land - t_rel of landed bodies
-  (``airborne_time``, s, their mean).
+- ``landing_time_spread`` (%): the CV of the airborne times t_touch - t_rel of landed bodies
+  (``airborne_time``, s, their mean; ``settle_time``, s, the mean of t_land - t_touch).
 - ``landing_turn`` (deg per frame): per landed body, the largest rotation angle between two
-  consecutive frames among those ending in the last 0.25 s up to and including its landing frame;
-  p95 and maximum over bodies. It includes the in-flight rotation of those frames (a body that
-  turns more than ~90 deg a frame is aliased at that frame rate). ``landing_snap`` (deg): the
+  consecutive frames of its landing: the frames after touchdown up to rest, or, where it comes
+  to rest in the touchdown frame itself, that one step (a one-frame snap); p95 and maximum over
+  bodies. Flight rotation before touchdown is not counted (a body that turns more than ~90 deg a
+  frame in flight is aliased at that frame rate, see ``rotation_aliased``). ``landing_snap`` (deg): the
   rotation angle of the arrival step alone (the frame before f_land to f_land), p95;
   ``landing_plane_snap`` (deg): the angle between the body's plane before and at arrival (the
   normals' angle, sign ignored: a flip of a two-sided plate is not seen), p95.
@@ -96,14 +101,15 @@ REST_SPEED = 1.0e-6
 REST_STEP = 1.0e-6
 #: How far above its lowest height (m) a body at rest may be and still count as landed.
 LOWEST_TOLERANCE = 1.0e-4
+#: A body has touched down once its lowest outline vertex is this close (m) to where it rests.
+TOUCH_TOLERANCE = 1e-3
+
 #: The autorotation rate of a plate is AUTOROTATION * U / L (rad/s): U descent speed, L chord.
 AUTOROTATION = 0.7
 #: Release positions closer than this (m, a grid of this pitch) make a same-point group.
 SAME_POINT = 1.0e-3
 #: Periods after release at which the phase coherence of a same-point group is measured.
 COHERENCE_PERIODS = (1, 2, 4)
-#: Window (s) before landing in which the landing turn is measured.
-LANDING_WINDOW = 0.25
 #: Displacement window (s) whose heading is followed, for bodies without an oscillation period.
 HEADING_WINDOW = 0.5
 #: A heading change above this (deg) counts as a turn.
@@ -236,11 +242,13 @@ class Events:
     f_rel: np.ndarray  # (N,) int, first visible frame
     t_rel: np.ndarray  # (N,) s
     landed: np.ndarray  # (N,) bool
-    f_land: np.ndarray  # (N,) int, landing frame; F for bodies not landed
+    f_land: np.ndarray  # (N,) int, landing frame (at rest from it on); F for bodies not landed
     t_land: np.ndarray  # (N,) s, nan for bodies not landed
-    f_end: np.ndarray  # (N,) int, one past the last airborne frame
+    f_end: np.ndarray  # (N,) int, one past the last airborne frame (the touchdown frame if landed)
     velocity: np.ndarray  # (F, N, 3) m/s, from the file or differenced
     start: np.ndarray  # (N, 3) m, the release point (see :func:`events`)
+    f_touch: np.ndarray = None  # (N,) int, touchdown frame (<= f_land); F for bodies not landed
+    t_touch: np.ndarray = None  # (N,) s, nan for bodies not landed
 
 
 def _velocity(tr: Tracks) -> np.ndarray:
@@ -293,10 +301,27 @@ def events(tr: Tracks) -> Events:
     vz = -vel[f - 1, li, 2]
     dt = t[f] - t[f - 1]
     t_land[li] = t[f - 1] + np.where(vz > 0, np.minimum(drop / np.where(vz > 0, vz, 1.0), dt), dt)
-    f_end = np.where(landed, f_land, np.where(released, F, 0))
+    # touchdown: the first frame from release on with the lowest outline vertex where it rests
+    f_touch = f_land.copy()
+    t_touch = t_land.copy()
+    li = np.flatnonzero(landed & (f_land > f_rel))
+    if len(li):
+        low = lowest_outline_heights(tr) if tr.outlines else pos[..., 2]
+        rest_low = low[f_land[li], li]
+        near = (low[:, li] <= rest_low[None] + TOUCH_TOLERANCE) & (np.arange(F)[:, None] >= f_rel[li][None])
+        f = np.argmax(near, axis=0)
+        f_touch[li] = f
+        t_touch[li] = t[f]
+        m = f > f_rel[li]
+        lm, fm = li[m], f[m]
+        drop = low[fm - 1, lm] - low[fm, lm]
+        vz = -vel[fm - 1, lm, 2]
+        dt = t[fm] - t[fm - 1]
+        t_touch[lm] = t[fm - 1] + np.where(vz > 0, np.minimum(drop / np.where(vz > 0, vz, 1.0), dt), dt)
+    f_end = np.where(landed, f_touch, np.where(released, F, 0))
     start = pos[np.clip(np.where(f_rel > 0, f_rel - 1, f_rel), 0, max(F - 1, 0)), idx] if F else np.zeros((N, 3))
     return Events(released, f_rel, np.where(released, t[np.minimum(f_rel, F - 1)], np.nan), landed, f_land,
-                  t_land, f_end, vel, start)
+                  t_land, f_end, vel, start, f_touch, t_touch)
 
 
 def rest_height(tr_list: list[Tracks], ev_list: list[Events]) -> float | None:
@@ -480,7 +505,7 @@ def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[M
     for i in rel:
         a, b = ev.f_rel[i], ev.f_end[i]
         if ev.landed[i]:
-            z_end, t_end = pos[ev.f_land[i], i, 2], ev.t_land[i]
+            z_end, t_end = pos[ev.f_touch[i], i, 2], ev.t_touch[i]
         else:
             z_end, t_end = pos[F - 1, i, 2], t[F - 1]
         if t_end > ev.t_rel[i]:
@@ -571,13 +596,17 @@ def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[M
 
     # landing
     land = np.flatnonzero(ev.landed & (ev.f_land > ev.f_rel))
-    air = ev.t_land[land] - ev.t_rel[land]
-    add("airborne_time_mean", "airborne time mean", _mean(air), "s", len(air))
+    air = ev.t_touch[land] - ev.t_rel[land]
+    add("airborne_time_mean", "airborne time mean (release to touchdown)", _mean(air), "s", len(air))
     add("landing_time_spread", "landing time spread (CV of airborne time)", _cv(air), "%", len(air))
+    add("settle_time_mean", "settle time mean (touchdown to rest)", _mean(ev.t_land[land] - ev.t_touch[land]), "s",
+        len(land))
     q = np.asarray(tr.orientation, dtype=np.float64)
     f = ev.f_land[land]
-    # the pairs (g - 1, g) with g0 <= g <= f_land: g0 the first frame in the last 0.25 s, after release
-    g0 = np.maximum(ev.f_rel[land] + 1, np.searchsorted(t, t[np.minimum(f, F - 1)] - LANDING_WINDOW - 1e-9))
+    # the pairs (g - 1, g) with g0 <= g <= f_land: g0 the frame after touchdown, or the touchdown
+    # frame itself for a body at rest there (a one-frame snap)
+    ft = ev.f_touch[land]
+    g0 = np.maximum(ev.f_rel[land] + 1, np.where(ft < f, ft + 1, ft))
     turns = np.zeros(len(land))
     for j in range(int(np.max(f - g0)) + 1 if len(land) else 0):
         g = f - j
@@ -590,7 +619,7 @@ def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[M
         n0 = quat_rotate(q[f - 1, land], np.eye(3)[thin[land]])
         n1 = quat_rotate(q[f, land], np.eye(3)[thin[land]])
         plane = np.degrees(np.arccos(np.clip(np.abs(np.sum(n0 * n1, axis=1)), 0.0, 1.0)))
-    add("landing_turn_p95", "landing turn p95 (max in last 0.25 s)", _pct(turns, 95), "deg/frame", len(turns))
+    add("landing_turn_p95", "landing turn p95 (max a frame, touchdown to rest)", _pct(turns, 95), "deg/frame", len(turns))
     add("landing_turn_max", "landing turn max", float(np.max(turns)) if len(turns) else None, "deg/frame",
         len(turns))
     add("landing_snap_p95", "landing snap p95 (the arrival frame)", _pct(snaps, 95), "deg", len(snaps))
