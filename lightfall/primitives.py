@@ -46,7 +46,8 @@ class MotionParams:
     #: Eq. 7 ratio k of the helical rose (TH), a whole number (the phase is wrapped at splices);
     #: PS uses 1 (Eq. 8).
     helical_k: float = 2.0
-    #: Largest bank angle of PS / TH (rad): docs/design.md §5 caps it at 45 degrees.
+    #: Largest bank angle of PS / TH (rad) with the variety knobs off (the hard cap of 45
+    #: degrees); with them on, ``bank_limit`` is the soft limit (docs/design.md §5).
     max_bank: float = 0.7853981633974483
     #: Splice blend time constant as a fraction of a half period pi / Omega (Sect. 5.3).
     blend_fraction: float = 0.12
@@ -88,9 +89,10 @@ class MotionParams:
     # own PCG stream at each splice. Each sigma's "off" value is 0.
 
     #: Per-body sigma of the descent speed factor on U (dimensionless). Identical bodies differ
-    #: in small asymmetries of shape, mass and release; 0.09 gives a descent CV of about 8 %
-    #: (the spread of real leaves of one tree; same-point drops of identical bodies show at
-    #: least 3 %).
+    #: in small asymmetries of shape, mass and release, and drops of one body take different
+    #: paths (docs/design.md §6); no measured spread was found, so 0.09 is our calibration: a
+    #: descent CV of about 9 % between identical bodies (at least 3 % is asked of same-point
+    #: drops, 8 % of real leaves of one emitter).
     speed_sigma: float = 0.09
     #: The same for bodies whose main regime tumbles (PT, TC): a tumbling plate's descent
     #: depends strongly on its tumbling rate and glide angle, so that pieces of one burst of
