@@ -21,3 +21,21 @@ def test_console_script_and_module_entry_point():
     assert out.returncode == 0 and out.stdout.startswith("lightfall ")
     out = subprocess.run([sys.executable, "-m", "lightfall", "--help"], capture_output=True, text=True)
     assert out.returncode == 0 and "classify" in out.stdout
+
+
+def test_readme_scene_example_is_a_valid_scene(tmp_path):
+    """The scene a newcomer copies from the README's front page parses (every key known, every
+    value in range) and describes what it says: 2000 leaves in a 3 m/s wind."""
+    import re
+    from pathlib import Path
+
+    from lightfall.scene import load_scene
+
+    readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
+    block = re.search(r"```toml\n(.*?)```", readme, re.S)
+    assert block, "the README shows a scene"
+    path = tmp_path / "readme.toml"
+    path.write_text(block.group(1))
+    scene = load_scene(path)
+    assert scene.total_count == 2000 and scene.emitters[0].name == "leaves"
+    assert scene.wind is not None and scene.wind.speed == 3.0
