@@ -5,7 +5,10 @@ Each constant is a documented default; change it here and every body follows.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+import math
+from dataclasses import dataclass, field, fields
+
+from lightfall.errors import LightfallError
 
 #: Deviation coefficients c_i of Eq. 9 (D_i = c_i h), per primitive L1..L6. With Eq. 10 the
 #: initial amplitude is A0 = D_i U / (h Omega) = c_i U / Omega = c_i l, l = U / Omega the body's
@@ -131,7 +134,48 @@ class MotionParams:
     #: part of the angular velocity. 0: constant within a segment.
     bank_wobble: float = 0.25
 
+    def __post_init__(self):
+        """Refuse a value the kernels cannot use, with one line naming it (the only check)."""
+        for f in fields(self):
+            value = getattr(self, f.name)
+            if f.name == "deviation":
+                if set(value) != set(DEVIATION_COEFFICIENTS) or not all(
+                        math.isfinite(v) and v >= 0 for v in value.values()):
+                    raise LightfallError(f"params.deviation: {value!r} is not allowed; allowed: a finite c_i >= 0 "
+                                         f"for each of {', '.join(DEVIATION_COEFFICIENTS)}")
+                continue
+            low, high, what = _RANGES.get(f.name, (0.0, math.inf, "a finite number >= 0"))
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and low <= value <= high):
+                raise LightfallError(f"params.{f.name}: {value!r} is not allowed; allowed: {what}")
+        if self.helical_k != math.floor(self.helical_k):
+            raise LightfallError(f"params.helical_k: {self.helical_k!r} is not allowed; allowed: a whole number >= 1 "
+                                 "(Eq. 7's phase is wrapped at splices)")
+        if self.chaos_min > self.chaos_max:
+            raise LightfallError(f"params.chaos_min: {self.chaos_min!r} is not allowed; allowed: <= chaos_max "
+                                 f"({self.chaos_max!r})")
+
     @property
     def variety(self) -> bool:
         """Whether any per-segment draw is on (the splices then draw four more uniforms)."""
         return bool(self.segment_rate_sigma or self.segment_amplitude_sigma or self.plane_walk or self.release_tilt)
+
+
+#: Allowed ranges (low, high, in words) of the MotionParams fields that are not "a finite number
+#: >= 0"; every field is checked against one of them.
+_RANGES = {
+    "c_omega": (1e-6, math.inf, "a finite number > 0"),
+    "helical_k": (1.0, math.inf, "a whole number >= 1"),
+    "max_bank": (0.0, math.pi / 2 - 1e-6, "0 .. pi/2 rad (exclusive)"),
+    "bank_limit": (0.0, math.pi / 2 - 1e-6, "0 .. pi/2 rad (exclusive; 0: the hard max_bank cap)"),
+    "blend_fraction": (1e-6, math.inf, "a finite number > 0"),
+    "chaos_min": (1e-6, math.inf, "a finite number > 0"),
+    "chaos_max": (1e-6, math.inf, "a finite number > 0"),
+    "chaos_tumble_probability": (0.0, 1.0, "0 .. 1"),
+    "ground_height": (-math.inf, math.inf, "a finite number (m)"),
+    "gravity": (1e-6, math.inf, "a finite number > 0 (m/s^2)"),
+    "settle_slide": (0.0, 1.0, "0 .. 1"),
+    "settle_spin": (0.0, 1.0, "0 .. 1"),
+    "helical_rate": (1e-6, math.inf, "a finite number > 0"),
+    "release_tilt": (0.0, math.pi, "0 .. pi rad"),
+    "bank_wobble": (0.0, 0.99, "0 .. 0.99"),
+}

@@ -186,12 +186,6 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
     per_regime = markov.chains("regime" if matrix is None else matrix)
     p0 = markov.validate_initial(markov.DEFAULT_INITIAL if initial is None else initial)
     trans, init = markov.cdf_tables(per_regime, p0)
-    for name, value, top in (("settle_time", params.settle_time, np.inf), ("settle_slide", params.settle_slide, 1.0),
-                             ("settle_spin", params.settle_spin, 1.0),
-                             ("settle_spin_max", params.settle_spin_max, np.inf)):
-        if not (0.0 <= value <= top and np.isfinite(value)):
-            raise LightfallError(f"params.{name}: {value!r} is not allowed; allowed: "
-                                 + ("a finite number >= 0" if top == np.inf else f"0 .. {top:g}"))
     dev = np.zeros(7, dtype=np.float32)
     for i, code in enumerate(REGIME_CODES, 1):
         dev[i] = params.deviation[code]

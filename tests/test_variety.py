@@ -5,6 +5,8 @@ in 3D. Statistical tests on small body counts; each tolerance says why it is wha
 import numpy as np
 import pytest
 
+from lightfall.errors import LightfallError
+from lightfall.primitives import MotionParams
 from lightfall.simulator import Simulator, build_model
 
 U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (docs/design.md, example bodies)
@@ -360,3 +362,15 @@ def test_scene_names_the_chain(tmp_path):
         path = tmp_path / f"s{i}.toml"
         path.write_text(base + extra)
         assert _scene_markov(load_scene(path)) == expected
+
+
+@pytest.mark.parametrize("field, value", [("speed_sigma", -0.1), ("plane_walk", float("nan")), ("helical_rate", 0.0),
+                                          ("helical_k", 2.5), ("bank_limit", 3.0), ("bank_wobble", 1.5),
+                                          ("chaos_tumble_probability", 1.2), ("settle_slide", -0.5)])
+def test_bad_motion_params_are_refused_in_one_line(field, value):
+    """Every MotionParams knob is checked where it is made: one line naming the field, the
+    value and what is allowed."""
+    with pytest.raises(LightfallError) as err:
+        MotionParams(**{field: value})
+    text = str(err.value)
+    assert "\n" not in text and text.startswith(f"params.{field}: {value!r}") and "allowed" in text
