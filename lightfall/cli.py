@@ -12,6 +12,7 @@ import argparse
 import importlib
 import math
 import pkgutil
+import signal
 import sys
 
 from lightfall.errors import LightfallError
@@ -59,8 +60,23 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
+#: Interrupts seen by :func:`_interrupted` (a library may turn the KeyboardInterrupt raised in
+#: its code into an error of its own: pydantic does while it builds the scene's validators).
+_INTERRUPTS: list[int] = []
+
+
+def _interrupted(signum, frame):
+    _INTERRUPTS.append(signum)
+    raise KeyboardInterrupt
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``lightfall`` console script."""
+    try:
+        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
+            signal.signal(signal.SIGINT, _interrupted)
+    except ValueError:  # not the main thread
+        pass
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -78,6 +94,11 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("lightfall: interrupted", file=sys.stderr)
         return 130
+    except Exception:
+        if _INTERRUPTS:  # an interrupt another library reported as its own error
+            print("lightfall: interrupted", file=sys.stderr)
+            return 130
+        raise
     except BrokenPipeError:
         return 1
 
