@@ -33,8 +33,12 @@ Wind (Sect. 6.2): p1 = p0 + u(p0) dt + (p' - p0), with p0 the step's start and u
 bilinearly from the shared grid and scaled to the body's height by Eq. 18; the orientation
 turns by W N(t) (Eq. 19) about the horizontal axis normal to the local wind.
 
-Every random draw comes from the body's own PCG state, seeded by (seed, body id): a body's
-path does not depend on the batch it is in or its place in the arrays.
+Landing (lightfall.kernels.landing): the body touches down when the lowest point of its
+outline reaches the ground, found within the step, then settles flat on the side it lands on.
+
+Every random draw comes from the body's own PCG state, seeded by (seed, body id), or, for the
+Model's per-body factors, from the population's hash of (seed, body id): a body's path does not
+depend on the batch it is in or its place in the arrays.
 
 The step is one kernel, :func:`advance_kernel`, built per set of CUDA options (fast math, a
 register cap) in a module of its own; the flag bits are :mod:`lightfall.kernels.flags`.
