@@ -138,7 +138,9 @@ class InstancerWriter:
         from lightfall import __version__
 
         meta = {"lightfall:version": __version__, "lightfall:scene": scene.name, "lightfall:seed": int(scene.seed),
-                "lightfall:source": str(scene.source)}
+                "lightfall:source": str(scene.source),
+                # where bodies rest (m, the simulator's z up): lightfall stats measures outlines against it
+                "lightfall:ground_height": float(scene.ground_height)}
         meta.update(kwargs.pop("metadata", None) or {})
         return cls(path, emitters=specs, fps=scene.fps,
                    start_frame=scene.start_frame if start_frame is None else start_frame,
