@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from lightfall.errors import LightfallError
+from lightfall.stats import quat_rotate
 
 MOTION_COLOURS = {1: "#7f7f7f", 2: "#d62728", 3: "#ff7f0e", 4: "#1f77b4", 5: "#9467bd", 6: "#2ca02c"}
 LANDED_COLOUR = "#bcbd22"
@@ -29,13 +30,6 @@ class Paths:
     visible: np.ndarray  # (F, B) bool
     size: np.ndarray  # (B, 2) (length, chord) m
     title: str
-
-
-def _quat_rotate(q: np.ndarray, v: np.ndarray) -> np.ndarray:
-    """Rotate vectors v (..., 3) by unit quaternions q (..., 4) xyzw."""
-    u, w = q[..., :3], q[..., 3:4]
-    t = 2.0 * np.cross(u, v)
-    return v + w * t + np.cross(u, t)
 
 
 def scene_paths(scene, bodies: int = 48, device="cpu", frames: int | None = None) -> Paths:
@@ -96,7 +90,7 @@ def _outlines(paths: Paths, t: int, bodies, side_dir: np.ndarray, view: str, enl
         if not paths.visible[t, b]:
             continue
         local = np.column_stack([unit[:, 0] * paths.size[b, 0], unit[:, 1] * paths.size[b, 1], np.zeros(len(unit))])
-        world = _quat_rotate(np.broadcast_to(paths.orientation[t, b], (len(unit), 4)), local * enlarge)
+        world = quat_rotate(np.broadcast_to(paths.orientation[t, b], (len(unit), 4)), local * enlarge)
         p = paths.position[t, b]
         if view == "side":
             h = p[0] * side_dir[0] + p[1] * side_dir[1]

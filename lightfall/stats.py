@@ -249,6 +249,7 @@ class Events:
     start: np.ndarray  # (N, 3) m, the release point (see :func:`events`)
     f_touch: np.ndarray = None  # (N,) int, touchdown frame (<= f_land); F for bodies not landed
     t_touch: np.ndarray = None  # (N,) s, nan for bodies not landed
+    low: np.ndarray | None = None  # (F, N) m, lowest outline vertex heights (None without outlines)
 
 
 def _velocity(tr: Tracks) -> np.ndarray:
@@ -304,9 +305,10 @@ def events(tr: Tracks) -> Events:
     # touchdown: the first frame from release on with the lowest outline vertex where it rests
     f_touch = f_land.copy()
     t_touch = t_land.copy()
+    outline_low = lowest_outline_heights(tr) if tr.outlines else None
     li = np.flatnonzero(landed & (f_land > f_rel))
     if len(li):
-        low = lowest_outline_heights(tr) if tr.outlines else pos[..., 2]
+        low = outline_low if outline_low is not None else pos[..., 2]
         rest_low = low[f_land[li], li]
         near = (low[:, li] <= rest_low[None] + TOUCH_TOLERANCE) & (np.arange(F)[:, None] >= f_rel[li][None])
         f = np.argmax(near, axis=0)
@@ -321,7 +323,7 @@ def events(tr: Tracks) -> Events:
     f_end = np.where(landed, f_touch, np.where(released, F, 0))
     start = pos[np.clip(np.where(f_rel > 0, f_rel - 1, f_rel), 0, max(F - 1, 0)), idx] if F else np.zeros((N, 3))
     return Events(released, f_rel, np.where(released, t[np.minimum(f_rel, F - 1)], np.nan), landed, f_land,
-                  t_land, f_end, vel, start, f_touch, t_touch)
+                  t_land, f_end, vel, start, f_touch, t_touch, outline_low)
 
 
 def rest_height(tr_list: list[Tracks], ev_list: list[Events]) -> float | None:
@@ -468,13 +470,14 @@ def _share(mask) -> float | None:
     return 100.0 * float(np.mean(mask)) if len(mask) else None
 
 
-def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[Metric]]:
+def emitter_metrics(tr: Tracks, rest: float | None = None, ev: Events | None = None) -> tuple[dict, list[Metric]]:
     """The counts ({bodies, measured, released, landed}: the emitter's bodies, those measured, and
     of those the released and landed ones) and the metrics of one emitter; ``rest`` is the rest
-    plane height (m) for the lowest outline point, None to skip that metric."""
+    plane height (m) for the lowest outline point, None to skip that metric; ``ev`` its
+    :func:`events` when already found."""
     t = np.asarray(tr.times, dtype=np.float64)
     F, N = tr.visible.shape
-    ev = events(tr)
+    ev = events(tr) if ev is None else ev
     pos = np.asarray(tr.position, dtype=np.float64)
     chord, _, thin = body_geometry(tr)
     wabs = _angular_speed(tr)
@@ -626,8 +629,8 @@ def emitter_metrics(tr: Tracks, rest: float | None = None) -> tuple[dict, list[M
     add("landing_plane_snap_p95", "landing snap of the plane p95", _pct(plane, 95), "deg", len(plane))
 
     # lowest outline point
-    if rest is not None and len(rel) and tr.outlines:
-        low = np.where(tr.visible, lowest_outline_heights(tr), np.inf).min(axis=0)[rel] - rest
+    if rest is not None and len(rel) and ev.low is not None:
+        low = np.where(tr.visible, ev.low, np.inf).min(axis=0)[rel] - rest
         add("lowest_outline", "lowest outline point below rest plane", 1e3 * float(np.min(low)), "mm", len(rel))
         add("lowest_outline_sunk", f"bodies ever > {SINK_DEPTH * 1e3:g} mm below", _share(low < -SINK_DEPTH), "%",
             len(rel))
@@ -700,14 +703,15 @@ def file_metrics(tracks: list[Tracks], ground: float | None = None) -> dict:
     """Metrics of every emitter of a file: {"rest_height": m or None, "rest_source": "ground" /
     "landed bodies" / None, "emitters": {name: {"bodies", "released", "landed", "metrics":
     [Metric, ...]}}}. ``ground`` (m) is the ground height when the file records it."""
+    evs = [events(tr) for tr in tracks]
     if ground is not None:
         rest, source = float(ground), "ground"
     else:
-        rest = rest_height(tracks, [events(tr) for tr in tracks])
+        rest = rest_height(tracks, evs)
         source = "landed bodies" if rest is not None else None
     emitters = {}
-    for tr in tracks:
-        counts, metrics = emitter_metrics(tr, rest)
+    for tr, ev in zip(tracks, evs):
+        counts, metrics = emitter_metrics(tr, rest, ev)
         emitters[tr.name] = {**counts, "metrics": metrics}
     return {"rest_height": rest, "rest_source": source, "emitters": emitters}
 
