@@ -1122,15 +1122,28 @@ def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> B
     return s
 
 
+@wp.struct
+class SettleStart:
+    """Where a settle's step starts from (:func:`settle_write`): flags != 0 when the body settles
+    in this step, with the time since contact at the step's end, the contact point, the slide
+    (horizontal velocity, yaw rate) and the contact orientation."""
+
+    flags: int
+    elapsed: float  # s
+    contact: wp.vec3  # m
+    slide: wp.vec3  # (m/s, m/s, rad/s)
+    q: wp.quat
+
+
 @wp.func
 def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: MotionConstants, wind: WindInput,
-                launch: Launch):
+                launch: Launch) -> SettleStart:
     """Write body ``i``'s step: on a frame's last substep the instantaneous velocity and angular
     velocity at the frame time (never a difference over the step, which would alias rotations
     beyond pi a step): still-air path, splice blend and wind. A body whose lowest outline point
-    reaches the ground in the step starts to settle (:func:`touch_down`); with a settle time of
-    0 the reference point's reaching the ground lands it at once, flat and face up, the heading
-    kept, at rest."""
+    reaches the ground in the step starts to settle (:func:`touch_down`: returned, for the
+    caller's :func:`settle_write`); with a settle time of 0 the reference point's reaching the
+    ground lands it at once, flat and face up, the heading kept, at rest."""
     origin = bodies.segment_origin[i]
     p1 = origin + s.rel
     q = s.q
@@ -1146,8 +1159,7 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
         outline = int(bodies.outline[i])
         clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline)
         if clearance <= 0.0:
-            touch_down(s, i, flags_in, flags, p1, q, clearance, half_size, outline, bodies, consts, launch)
-            return
+            return touch_down(s, i, flags, p1, q, clearance, half_size, outline, bodies, consts)
     if launch.write_output != 0:
         v_out = wp.vec3(0.0, 0.0, 0.0)
         w_out = wp.vec3(0.0, 0.0, 0.0)
@@ -1163,11 +1175,12 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
     bodies.segment_time[i] = s.tau
     if flags != flags_in:
         bodies.flags[i] = flags
+    return SettleStart()
 
 
 @wp.func
-def touch_down(s: BodyStep, i: int, flags_in: int, flags: int, p1: wp.vec3, q: wp.quat, clearance: float,
-               half_size: wp.vec2, outline: int, bodies: Bodies, consts: MotionConstants, launch: Launch):
+def touch_down(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, clearance: float, half_size: wp.vec2,
+               outline: int, bodies: Bodies, consts: MotionConstants) -> SettleStart:
     """Body ``i``'s lowest outline point reaches the ground in this step (``clearance`` <= 0 m
     at its end, at position ``p1`` and orientation ``q``): the contact where the clearance,
     linear over the step from its start, is 0; the settle (lightfall.kernels.landing) starts
@@ -1175,7 +1188,8 @@ def touch_down(s: BodyStep, i: int, flags_in: int, flags: int, p1: wp.vec3, q: w
     (differences over the step: the still-air rates are only evaluated on output substeps;
     the yaw rate is the span's heading change, which a tumble about the span leaves alone, at
     most settle_spin_max), and has run for the rest of the step. A body that starts the step
-    on or below the ground settles from where it is."""
+    on or below the ground settles from where it is. The settle's state is stored; its pose is
+    the caller's to write."""
     ground = consts.ground_height
     p0 = bodies.position[i]
     q0 = bodies.orientation[i]
@@ -1189,16 +1203,27 @@ def touch_down(s: BodyStep, i: int, flags_in: int, flags: int, p1: wp.vec3, q: w
     bodies.segment_origin[i] = contact
     bodies.blend_velocity[i] = slide
     bodies.splice_orientation[i] = q
-    settle_write(i, flags_in, flags | FLAG_SETTLING, (1.0 - f) * s.step, contact, slide, q, bodies, consts, launch)
+    st = SettleStart()
+    st.flags = flags | FLAG_SETTLING
+    st.elapsed = (1.0 - f) * s.step
+    st.contact = contact
+    st.slide = slide
+    st.q = q
+    return st
 
 
 @wp.func
-def settle_step(i: int, flags_in: int, bodies: Bodies, consts: MotionConstants, launch: Launch):
+def settle_step(i: int, flags_in: int, bodies: Bodies, launch: Launch) -> SettleStart:
     """A step of body ``i``'s settle: its state in the fields the flight no longer uses
     (lightfall.types.State: segment_origin, blend_velocity, splice_orientation, segment_time);
     no wind moves it."""
-    settle_write(i, flags_in, flags_in, bodies.segment_time[i] + launch.dt, bodies.segment_origin[i],
-                 bodies.blend_velocity[i], bodies.splice_orientation[i], bodies, consts, launch)
+    st = SettleStart()
+    st.flags = flags_in
+    st.elapsed = bodies.segment_time[i] + launch.dt
+    st.contact = bodies.segment_origin[i]
+    st.slide = bodies.blend_velocity[i]
+    st.q = bodies.splice_orientation[i]
+    return st
 
 
 @wp.func
@@ -1231,26 +1256,30 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
             bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
             bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
         return
+    st = SettleStart()
     if (flags_in & FLAG_SETTLING) != 0:
-        settle_step(i, flags_in, bodies, consts, launch)
-        return
-    step = release_step(i, flags_in, bodies, launch)
-    if step < 0.0:
-        return
-    s = load_step(i, flags_in | FLAG_RELEASED, step, bodies, db)
-    s = segment_step(s, i, bodies, db, consts, launch)
-    if s.spliced != 0:
-        store_splices(s, i, bodies)
-    s = splice_orientation_blend(s, i, bodies, consts, launch)
-    if wind.enabled != 0:
-        ws = wind_sample(i, s.step, bodies, wind, launch)
-        # the wind's drift moves the path: its origin with it
-        s.rel = s.rel + ws.u * s.step
-        s.shift = s.shift + ws.u * s.step
-        s.u_wind = ws.u
-        if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
-            s = wind_tilt(s, ws, wind, launch)
-    finish_step(s, i, flags_in, bodies, consts, wind, launch)
+        st = settle_step(i, flags_in, bodies, launch)
+    else:
+        step = release_step(i, flags_in, bodies, launch)
+        if step < 0.0:
+            return
+        s = load_step(i, flags_in | FLAG_RELEASED, step, bodies, db)
+        s = segment_step(s, i, bodies, db, consts, launch)
+        if s.spliced != 0:
+            store_splices(s, i, bodies)
+        s = splice_orientation_blend(s, i, bodies, consts, launch)
+        if wind.enabled != 0:
+            ws = wind_sample(i, s.step, bodies, wind, launch)
+            # the wind's drift moves the path: its origin with it
+            s.rel = s.rel + ws.u * s.step
+            s.shift = s.shift + ws.u * s.step
+            s.u_wind = ws.u
+            if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
+                s = wind_tilt(s, ws, wind, launch)
+        st = finish_step(s, i, flags_in, bodies, consts, wind, launch)
+    # a settling body's pose, written at one place (the settle's code is inlined once)
+    if st.flags != 0:
+        settle_write(i, flags_in, st.flags, st.elapsed, st.contact, st.slide, st.q, bodies, consts, launch)
 
 
 def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
