@@ -41,6 +41,7 @@ GOALS = [
     ("period_cv_bodies", ">= 10 %"),
     ("period_cv_cycles", "> 0"),
     ("landing_time_spread", ">= 3 %"),
+    ("landing_scatter", "coin: ~0.11 m (experiments)"),
     ("rotation_ratio_median", "<= 1.5 (helices)"),
     ("sideways_ratio_p95", "<= 1 (still air)"),
     ("tilt_robust_std_mean", ">= 3 deg"),

@@ -122,6 +122,7 @@ class MotionConstants:
     release_tilt: float  # rad: largest angle of the random release pose (0: released level)
     bank_limit_tan: float  # tan of the soft bank limit (0: the hard max_bank cap)
     bank_wobble: float  # relative swing of the bank within a revolution of Eq. 7's path
+    glide_tilt: float  # tan of the glide inclination over (sideways speed / fall speed)
     settle_time: float  # s; 0: the reference point snaps flat on landing
     settle_slide: float  # share of the contact's horizontal velocity the settle starts with
     settle_spin: float  # share of the contact's yaw rate the settle starts with
@@ -348,14 +349,19 @@ def half_angle(c: float, sn: float) -> wp.vec2:
 
 
 @wp.func
-def eq7_bank(consts: MotionConstants, amp: float, omega: float, psi: float, k: float, bank: float) -> wp.vec2:
+def eq7_bank(consts: MotionConstants, amp: float, omega: float, ell: float, psi: float, k: float,
+             bank: float) -> wp.vec2:
     """tan of Eq. 7's bank angle and its derivative d/dpsi: atan(A_e Omega^2 / g), at most
-    max_bank (bank_limit_tan 0); else times the body's bank factor, saturating softly at the
-    bank limit (L tanh(x / L): bodies and segments keep their own bank) and swinging by
-    bank_wobble within the path's rose (1 + w sin k psi)."""
+    max_bank (bank_limit_tan 0); else combined with the glide inclination (tan glide_tilt A_e /
+    l, A_e Omega / U the sideways speed over the fall speed: hypot of the two), times the body's
+    bank factor, saturating softly at the bank limit (L tanh(x / L): bodies and segments keep
+    their own bank) and swinging by bank_wobble within the path's rose (1 + w sin k psi)."""
     x = amp * omega * omega / consts.gravity
     if consts.bank_limit_tan <= 0.0:
         return wp.vec2(wp.min(x, consts.max_bank_tan), 0.0)
+    if consts.glide_tilt > 0.0:
+        glide = consts.glide_tilt * amp / ell
+        x = wp.sqrt(x * x + glide * glide)
     lim = consts.bank_limit_tan
     x = lim * wp.tanh(x * bank / lim)
     if consts.bank_wobble == 0.0:
@@ -546,7 +552,7 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
     out.offset = wp.vec3(pt[0], pt[1], -ell * tau)
     bk = wp.vec2(0.0, 0.0)
     if state != 1 and (want_orientation != 0 or want_angular_velocity != 0):
-        bk = eq7_bank(consts, amp, omega, psi, shape[1], bank)
+        bk = eq7_bank(consts, amp, omega, ell, psi, shape[1], bank)
     if want_orientation != 0:
         out.orientation = eq7_orientation(state, angle[0], pt, spin, amp, omega, bk[0], consts)
     out.velocity = wp.vec3(pt[2] * spin, pt[3] * spin, -ell) * omega

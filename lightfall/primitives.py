@@ -133,6 +133,14 @@ class MotionParams:
     #: Relative swing of the bank within a revolution: tan(bank) (1 + w sin k psi), its rate
     #: part of the angular velocity. 0: constant within a segment.
     bank_wobble: float = 0.25
+    #: Inclination of an Eq. 7 body along its path (TH, PS; with the soft bank limit only): a
+    #: plate that moves sideways glides, inclined toward its motion, tan = glide_tilt x its
+    #: sideways speed over its fall speed (A_e Omega / U), combined with the centripetal bank
+    #: (tan = hypot of the two) before the body's factor and the soft limit. It is what tilts a
+    #: slow spiral in water, whose centripetal bank A_e Omega^2 / g is under a degree; a leaf
+    #: in air banks by tens of degrees and barely changes. 0.5: a spiral moving sideways at half
+    #: its fall speed is inclined by about 13 degrees (docs/design.md §5).
+    glide_tilt: float = 0.5
 
     def __post_init__(self):
         """Refuse a value the kernels cannot use, with one line naming it (the only check)."""
@@ -178,4 +186,5 @@ _RANGES = {
     "helical_rate": (1e-6, math.inf, "a finite number > 0"),
     "release_tilt": (0.0, math.pi, "0 .. pi rad"),
     "bank_wobble": (0.0, 0.99, "0 .. 0.99"),
+    "glide_tilt": (0.0, 10.0, "0 .. 10"),
 }

@@ -217,6 +217,7 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
         release_tilt=params.release_tilt,
         bank_limit_tan=float(np.tan(params.bank_limit)) if params.bank_limit > 0 else 0.0,
         bank_wobble=params.bank_wobble,
+        glide_tilt=params.glide_tilt,
         settle_time=params.settle_time,
         settle_slide=params.settle_slide,
         settle_spin=params.settle_spin,

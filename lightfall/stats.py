@@ -63,6 +63,8 @@ Metrics (per emitter; ``n`` says how many bodies each number is over)
   the descent speed CV and the landing time spread.
 - ``landing_time_spread`` (%): the CV of the airborne times t_touch - t_rel of landed bodies
   (``airborne_time``, s, their mean; ``settle_time``, s, the mean of t_land - t_touch).
+- ``landing_scatter`` (m): for the largest same-point group, the std of its landed bodies'
+  rest points per horizontal axis, the mean of the two (a dropped coin's target spread).
 - ``landing_turn`` (deg per frame): per landed body, the largest rotation angle between two
   consecutive frames of its landing: the frames after touchdown up to rest, or, where it comes
   to rest in the touchdown frame itself, that one step (a one-frame snap); p95 and maximum over
@@ -604,6 +606,10 @@ def emitter_metrics(tr: Tracks, rest: float | None = None, ev: Events | None = N
     add("landing_time_spread", "landing time spread (CV of airborne time)", _cv(air), "%", len(air))
     add("settle_time_mean", "settle time mean (touchdown to rest)", _mean(ev.t_land[land] - ev.t_touch[land]), "s",
         len(land))
+    # where the largest same-point group lands: the std per horizontal axis of its rest points
+    down = g[ev.landed[g]] if len(g) else g
+    scatter = float(pos[ev.f_land[down], down, :2].std(axis=0).mean()) if len(down) >= 2 else None
+    add("landing_scatter", "landing scatter of a same-point group (std per axis)", scatter, "m", len(down))
     q = np.asarray(tr.orientation, dtype=np.float64)
     f = ev.f_land[land]
     # the pairs (g - 1, g) with g0 <= g <= f_land: g0 the frame after touchdown, or the touchdown

@@ -102,6 +102,18 @@ def test_spread_of_descent_and_landing():
     assert m["landing_time_spread"].value == pytest.approx(100 * T.std() / T.mean(), rel=0.02)
 
 
+def test_landing_scatter_of_a_same_point_group():
+    """Circles from one point at different phases rest at different points: the scatter is the
+    std per axis of those points (mean of x and y); one body alone has none."""
+    tr = circle_tracks(np.linspace(0.0, 2 * math.pi, 12, endpoint=False), freq=1.3)
+    _, m = metrics(tr)
+    rest = tr.position[-1, :, :2]
+    assert m["landing_scatter"].value == pytest.approx(rest.std(axis=0).mean(), rel=1e-9)
+    assert m["landing_scatter"].value > 0.02 and m["landing_scatter"].n == 12
+    _, m1 = metrics(circle_tracks([0.3]))
+    assert m1["landing_scatter"].value is None
+
+
 def test_landing_snap_tilt_and_sinking_outline():
     """A body tilted 30 deg that snaps flat, 150 deg about x, in its arrival frame: landing turn
     150, tilt 30 with no spread, and its outline sinks while the centre is near the ground."""

@@ -256,6 +256,37 @@ def helices(database, device):
     return out
 
 
+def test_slow_spiral_in_water_is_inclined(database, device):
+    """A slow spiral in water (the disk of scenes/disk_in_water.toml: U 4.4 cm/s, 5 cm) banks
+    centripetally by under a degree (A_e Omega^2 / g ~ 1e-3); its glide inclination (glide_tilt
+    0.5 x sideways / fall speed ~ 0.45 U) tilts it by about 13 deg, and the bank varies within
+    a fall: the wobble swings tan by 25 %, a sinusoid of about 3 deg whose robust std is about
+    its amplitude; held in PS alone (no flutter between spirals, as in the scene, where the
+    robust std is 5 deg) bodies of small bank factor swing less, so >= 2 deg on average.
+    Without it the same disks lie within 2 deg of flat."""
+    n, fps = 40, 30
+    init = np.zeros(6)
+    init[5] = 1.0
+    tilts = {}
+    for kappa in (0.5, 0.0):
+        model = build_model(speed=np.full(n, 0.044), chord=np.full(n, 0.05), regime=6, matrix=np.eye(6),
+                            initial=init, release_position=np.tile([0.0, 0.0, 100.0], (n, 1)), database=database,
+                            seed=4, device=device, params=MotionParams(glide_tilt=kappa))
+        sim = Simulator(model, fps=fps)
+        q = []
+        for _ in range(20 * fps):
+            sim.step()
+            q.append(sim.frame_arrays().orientation.astype(np.float64))
+        q = np.array(q)[5 * fps:]
+        nz = 1 - 2 * (q[..., 0] ** 2 + q[..., 1] ** 2)
+        tilts[kappa] = np.degrees(np.arccos(np.clip(np.abs(nz), 0, 1)))
+    med = np.median(tilts[0.5], axis=0)
+    robust = 1.4826 * np.median(np.abs(tilts[0.5] - med), axis=0)
+    assert 8.0 < np.median(med) < 20.0
+    assert robust.mean() >= 2.0
+    assert np.median(tilts[0.0]) < 2.0
+
+
 def test_helix_rotates_near_the_autorotation_rate(helices):
     """|omega| against 0.7 U / L (Smith 1970's autorotating plates): the median over bodies of
     each body's median is <= 1.5 (the goal; helical_rate 0.7 puts the circle's heading rate at
