@@ -14,8 +14,7 @@ derived from them that the kernels read.
 - bit 6 (:attr:`BodyFlags.SLERP`): the splice orientation offset of the last planar <-> Eq. 7
   splice is still turning out;
 - bit 7 (:attr:`BodyFlags.SETTLING`): touched the ground, settling flat (LANDED once at rest);
-- bits 8-10 (from :data:`CHAIN_SHIFT`): the body's Markov chain, 1..7 (its main regime k's
-  own chain, or 7: :data:`lightfall.markov.CHAOTIC_FLUTTER`).
+- bits 8-10 (from :data:`REGIME_SHIFT`): the main regime k, 1..6.
 """
 
 from enum import IntEnum, IntFlag
@@ -34,8 +33,8 @@ class BodyFlags(IntFlag):
     SETTLING = 128
 
 
-#: Shift of the Markov chain (bits 8-10) in ``State.flags``.
-CHAIN_SHIFT_BITS = 8
+#: Shift of the main regime k (bits 8-10) in ``State.flags``.
+REGIME_SHIFT_BITS = 8
 
 
 class SegmentKind(IntEnum):
@@ -52,6 +51,6 @@ FLAG_LANDED = wp.constant(int(BodyFlags.LANDED))
 FLAG_RELEASED = wp.constant(int(BodyFlags.RELEASED))
 FLAG_SLERP = wp.constant(int(BodyFlags.SLERP))
 FLAG_SETTLING = wp.constant(int(BodyFlags.SETTLING))
-CHAIN_SHIFT = wp.constant(CHAIN_SHIFT_BITS)
+REGIME_SHIFT = wp.constant(REGIME_SHIFT_BITS)
 KIND_FLUTTER = wp.constant(int(SegmentKind.FLUTTER))
 KIND_TUMBLE = wp.constant(int(SegmentKind.TUMBLE))

@@ -9,7 +9,7 @@ One thread per body. A body is always inside one *segment* of a primitive motion
   z = h - U t with psi = psi0 + spin tau, banking toward the centre, heading along the path.
 
 tau = Omega t is the segment's own time. At every segment boundary (tau >= duration) the body
-takes one Markov step (its chain, Model.body_chain: lightfall.markov) and the trajectory-search
+takes one Markov step (its main regime's chain, lightfall.markov) and the trajectory-search
 tree picks the next segment: PF alternates glide sides, PT keeps its side with tumbling
 half-turns, TC draws side, kind and scale r at random. Every body has its own motion: the
 Model's per-body U, Omega and factors (Model.body_variety: amplitude, bank, wind lean), and each
@@ -57,7 +57,7 @@ from lightfall.kernels.flags import (
     FLAG_STATE_MASK,
     KIND_FLUTTER,
     KIND_TUMBLE,
-    CHAIN_SHIFT,
+    REGIME_SHIFT,
 )
 from lightfall.kernels.landing import contact_fraction, heading_turn, outline_depth, settle_pose
 from lightfall.kernels.wind import height_scale, height_scale_slope, wind_bilinear, wind_bilinear_slopes, wind_cell
@@ -100,8 +100,8 @@ class MotionConstants:
     """Shared constants (lightfall.primitives.MotionParams plus the Markov tables)."""
 
     seed: int
-    markov_cdf: wp.array(dtype=float)  # (252,) [c-1][i-1][j-1] cumulative, chains c = 1..7
-    initial_cdf: wp.array(dtype=float)  # (42,) [c-1][j-1] cumulative
+    markov_cdf: wp.array(dtype=float)  # (216,) [k-1][i-1][j-1] cumulative
+    initial_cdf: wp.array(dtype=float)  # (36,) [k-1][j-1] cumulative
     deviation: wp.array(dtype=float)  # (7,) c_i by regime index (0 unused)
     helical_epsilon: float
     helical_k: float
@@ -230,8 +230,8 @@ def get_side(flags: int) -> float:
 
 
 @wp.func
-def get_chain(flags: int) -> int:
-    return (flags >> CHAIN_SHIFT) & 7
+def get_regime(flags: int) -> int:
+    return (flags >> REGIME_SHIFT) & 7
 
 
 @wp.func
@@ -460,26 +460,24 @@ def segment_variety(consts: MotionConstants, state: int, u5: float, u6: float, u
 
 
 @wp.func
-def markov_next(consts: MotionConstants, chain: int, state: int, u: float) -> int:
-    """Chain ``chain``'s next state from ``state`` for the uniform ``u`` in [0, 1): the first
-    column whose cumulative probability exceeds u (the rows are 1 from the chain's top state on,
-    0 below the diagonal), never below ``state``."""
-    base = ((chain - 1) * 6 + (state - 1)) * 6
-    nxt = int(0)
+def markov_next(consts: MotionConstants, k: int, state: int, u: float) -> int:
+    base = ((k - 1) * 6 + (state - 1)) * 6
+    nxt = k
     for j in range(6):
-        if nxt == 0 and u < consts.markov_cdf[base + j]:
-            nxt = j + 1
+        if nxt == k and j + 1 >= state and j + 1 <= k:
+            if u < consts.markov_cdf[base + j]:
+                nxt = j + 1
     return wp.max(nxt, state)
 
 
 @wp.func
-def initial_state(consts: MotionConstants, chain: int, u: float) -> int:
-    """Chain ``chain``'s initial state for the uniform ``u`` in [0, 1)."""
-    base = (chain - 1) * 6
-    s = int(0)
+def initial_state(consts: MotionConstants, k: int, u: float) -> int:
+    base = (k - 1) * 6
+    s = k
     for j in range(6):
-        if s == 0 and u < consts.initial_cdf[base + j]:
-            s = j + 1
+        if s == k and j + 1 <= k:
+            if u < consts.initial_cdf[base + j]:
+                s = j + 1
     return s
 
 
@@ -611,7 +609,7 @@ def begin_bodies(
     body_id: wp.array(dtype=wp.int32),
     body_speed: wp.array(dtype=float),
     body_omega: wp.array(dtype=float),
-    body_chain: wp.array(dtype=wp.int32),
+    body_regime: wp.array(dtype=wp.int32),
     body_release_position: wp.array(dtype=wp.vec3),
     body_variety: wp.array(dtype=wp.vec4),
     body_half_size: wp.array(dtype=wp.vec2),
@@ -641,13 +639,13 @@ def begin_bodies(
     orientation over the blend window (FLAG_SLERP)."""
     i = wp.tid()
     rng = wp.rand_init(consts.seed, body_id[i])
-    k = body_chain[i]
+    k = body_regime[i]
     phi = 2.0 * PI * wp.randf(rng)
     side = int(1)
     if wp.randf(rng) < 0.5:
         side = -1
     state = initial_state(consts, k, wp.randf(rng))
-    flags = state | (k << CHAIN_SHIFT)
+    flags = state | (k << REGIME_SHIFT)
     if side > 0:
         flags = flags | FLAG_SIDE
     U = body_speed[i]
@@ -848,7 +846,7 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
     if is_planar(s.state):
         theta_end = planar_theta_end(db, s.seg, s.angle)
     rng = s.rng
-    new_state = markov_next(consts, get_chain(s.flags), s.state, wp.randf(rng))
+    new_state = markov_next(consts, get_regime(s.flags), s.state, wp.randf(rng))
     u0 = wp.randf(rng)
     u1 = wp.randf(rng)
     u2 = wp.randf(rng)

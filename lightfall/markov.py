@@ -5,21 +5,14 @@ is non-decreasing (the paper's hypothesis, Sect. 5.1), so a transition matrix is
 triangular, and a body whose main regime is k only visits states <= k (state k absorbing). One
 step is taken at every segment boundary (a half period pi / Omega).
 
-Two sources of chains, one per main regime k, and a seventh, :data:`CHAOTIC_FLUTTER`, for the
-flutterers whose chaotic episodes come from the nearby PF / TC line (the kernels index a table
-per chain, ``Model.body_chain``):
+Two sources of chains, one per main regime k (the kernels index a table per k):
 
 - ``"regime"`` (the default, :data:`REGIME_CHAINS`): each regime's own chain over the motions a
   body of that regime shows in experiments: a short steady descent after release, then its
   regime's motion (PT, TC, PF), or for TH and PS the flutter that grows into the helix and the
-  helix / flutter that tightens into the spiral (Sect. 5.1's order). A flutterer never tumbles
-  first: in Table 1 restricted to <= 4 the SD row sends 38 % of the bodies into PT, so a
+  helix / flutter that tightens into the spiral (Sect. 5.1's order). A fluttering coin never
+  tumbles: in Table 1 restricted to <= 4 the SD row sends 38 % of the bodies into PT, so a
   fluttering coin would tumble for a third of its fall and land upside down half the time.
-  Only a flutterer close below the chaotic line (:func:`lightfall.phase.chaotic_flutter`) takes
-  chain 7: after its steady start, a few tumbles (flips that glide it sideways) before it
-  settles into flutter (Field et al. 1997: periodic motion turns chaotic
-  through intermittency as I* nears the line; docs/design.md §6); flutterers farther below
-  the line never tumble.
 - ``"paper"``: Table 1 restricted to <= k (each row renormalised over the columns <= k; a row
   with no mass left there jumps to k), or an explicit 6 x 6 matrix restricted the same way.
 """
@@ -56,21 +49,6 @@ REGIME_CHAINS = {
     6: [[0.2, 0, 0, 0.3, 0.2, 0.3], [0, 0, 0, 0, 0, 1.0], [0, 0, 0, 0, 0, 1.0], [0, 0, 0, 0.5, 0.2, 0.3],
         [0, 0, 0, 0, 0.6, 0.4], [0, 0, 0, 0, 0, 1.0]],
 }
-
-#: Chain 7: a flutterer near the PF / TC line (lightfall.phase.chaotic_flutter). After the
-#: steady start (SD stays 0.3) it tumbles (PT, stays 0.8: 5 half turns on average, gliding to
-#: one side as tumbling plates do) before it flutters (PF, absorbing): Field et al. (1997)
-#: describe chaotic disks as flutter broken by tumbles. The weights are chosen, like
-#: REGIME_CHAINS', here to give the landing scatter of 1-yen coins dropped 50 cm in water
-#: (9-11 cm per axis over seeds; docs/look.md). Its top state is PF.
-CHAOTIC_FLUTTER = 7
-CHAOTIC_FLUTTER_CHAIN = [[0.3, 0.7, 0, 0, 0, 0], [0, 0.8, 0, 0.2, 0, 0], [0, 0, 0, 1.0, 0, 0], [0, 0, 0, 1.0, 0, 0]]
-
-#: The number of chains (main regimes 1..6 and CHAOTIC_FLUTTER).
-CHAIN_COUNT = 7
-
-#: The highest state of each chain 1..7 (its absorbing state).
-CHAIN_TOP = {1: 1, 2: 2, 3: 3, 4: 4, 5: 5, 6: 6, CHAOTIC_FLUTTER: 4}
 
 #: Names of the built-in chains a scene's ``[markov] table`` may give.
 TABLE_NAMES = ("regime", "paper")
@@ -155,41 +133,39 @@ def restricted_initial(initial: np.ndarray, k: int) -> np.ndarray:
     return p
 
 
-def regime_chain(c: int) -> np.ndarray:
-    """The built-in chain ``c`` (1..6: :data:`REGIME_CHAINS`' chain of main regime c; 7:
-    :data:`CHAOTIC_FLUTTER_CHAIN`) as (6, 6); rows above its top state zero."""
+def regime_chain(k: int) -> np.ndarray:
+    """:data:`REGIME_CHAINS`' chain of main regime ``k`` as (6, 6); rows above k zero."""
     m = np.zeros((6, 6))
-    rows = np.asarray(CHAOTIC_FLUTTER_CHAIN if c == CHAOTIC_FLUTTER else REGIME_CHAINS[c], dtype=np.float64)
+    rows = np.asarray(REGIME_CHAINS[k], dtype=np.float64)
     m[:len(rows)] = rows
     return m
 
 
 def chains(table="regime") -> np.ndarray:
-    """Every chain 1..7, (7, 6, 6) indexed [c-1, i-1, j-1]: ``table`` is ``"regime"``
-    (:data:`REGIME_CHAINS` and :data:`CHAOTIC_FLUTTER_CHAIN`), ``"paper"`` (Table 1 restricted
-    to <= k) or a 6 x 6 matrix (validated, restricted to <= k); with a matrix, chain 7 is PF's."""
+    """The chain of every main regime, (6, 6, 6) indexed [k-1, i-1, j-1]: ``table`` is
+    ``"regime"`` (:data:`REGIME_CHAINS`), ``"paper"`` (Table 1 restricted to <= k) or a 6 x 6
+    matrix (validated, restricted to <= k)."""
     if isinstance(table, str):
         if table not in TABLE_NAMES:
             raise LightfallError(f"markov.table: {table!r} is not allowed; allowed: {', '.join(TABLE_NAMES)}")
         if table == "regime":
-            return np.stack([regime_chain(c) for c in range(1, CHAIN_COUNT + 1)])
+            return np.stack([regime_chain(k) for k in range(1, 7)])
         table = TABLE_1
     m = validate_matrix(table)
-    return np.stack([restricted(m, CHAIN_TOP[c]) for c in range(1, CHAIN_COUNT + 1)])
+    return np.stack([restricted(m, k) for k in range(1, 7)])
 
 
-def cdf_tables(per_chain: np.ndarray, initial: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cumulative tables for the device from the chains of :func:`chains` (7, 6, 6): transitions
-    (7, 6, 6) indexed [c-1, i-1, j-1] and initial states (7, 6) indexed [c-1, j-1], both
-    float32, from each chain's top state on 1 (a draw u < 1 finds the first column whose
-    cumulative probability exceeds it)."""
-    trans = np.zeros((CHAIN_COUNT, 6, 6))
-    init = np.zeros((CHAIN_COUNT, 6))
-    for c in range(1, CHAIN_COUNT + 1):
-        top = CHAIN_TOP[c]
-        trans[c - 1] = np.cumsum(per_chain[c - 1], axis=1)
-        init[c - 1] = np.cumsum(restricted_initial(initial, top))
-        # rows at or below the top end exactly at 1 so a draw u < 1 always finds a state
-        trans[c - 1, :top, top - 1:] = 1.0
-        init[c - 1, top - 1:] = 1.0
+def cdf_tables(per_regime: np.ndarray, initial: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Cumulative tables for the device from the chains of :func:`chains` (6, 6, 6): transitions
+    (6, 6, 6) indexed [k-1, i-1, j-1] and initial states (6, 6) indexed [k-1, j-1], both
+    float32, the last column of each row 1."""
+    trans = np.zeros((6, 6, 6))
+    init = np.zeros((6, 6))
+    for k in range(1, 7):
+        trans[k - 1] = np.cumsum(per_regime[k - 1], axis=1)
+        init[k - 1] = np.cumsum(restricted_initial(initial, k))
+    # rows at or below k end exactly at 1 so a draw u < 1 always finds a state
+    for k in range(1, 7):
+        trans[k - 1, :k, k - 1:] = 1.0
+        init[k - 1, k - 1:] = 1.0
     return trans.astype(np.float32), init.astype(np.float32)

@@ -242,31 +242,6 @@ def classify_many(re, i_star, diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarr
 BOUNDARY_WIDTH = 0.05
 
 
-#: Depth (decades of I*) below the chaotic line within which flutterers have chaotic episodes
-#: (docs/design.md §6). Periodic fluttering turns chaotic through intermittency (Field et al.
-#: 1997): near the line, regular flutter is broken by chaotic bursts that grow more frequent as
-#: I* nears it. A flutterer whose (jittered) log10 I* lies d decades below the line has them
-#: with probability 1 - d / INTERMITTENCY_DEPTH: a 1-yen coin (I* 1.0e-2, 0.1 decade below)
-#: four times in five, a flutterer at I* 4e-3 or less never. The onset is "about 1e-2" in the
-#: experiments; 0.5 decades (with lightfall.markov.CHAOTIC_FLUTTER_CHAIN) gives such coins the
-#: landing scatter they show (docs/look.md).
-INTERMITTENCY_DEPTH = 0.5
-
-
-def chaotic_flutter(regime, i_star, normal_i_star, uniform, width: float = BOUNDARY_WIDTH,
-                    depth: float = INTERMITTENCY_DEPTH, diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarray:
-    """Which flutterers (main regime PF) have chaotic episodes (bool (N,)): those whose log10
-    I* + ``width`` n2 (the jitter of :func:`classify_fuzzy`, ``normal_i_star`` its n2) lies d
-    decades below the chaotic line, with probability 1 - d / ``depth`` (``uniform`` the bodies'
-    own uniform draws in [0, 1))."""
-    y = np.log10(np.asarray(i_star, dtype=np.float64))
-    if width > 0.0:
-        y = y + width * np.asarray(normal_i_star, dtype=np.float64)
-    d = diagram.boundaries.log_i_chaos - y
-    p = np.clip(1.0 - d / depth, 0.0, 1.0) if depth > 0.0 else np.zeros_like(d)
-    return (np.asarray(regime) == int(Regime.PF)) & (np.asarray(uniform, dtype=np.float64) < p)
-
-
 def classify_fuzzy(re, i_star, normal_re, normal_i_star, width: float = BOUNDARY_WIDTH,
                    diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarray:
     """Main regimes (int32, 1..6) of bodies near the diagram's lines drawn at random:

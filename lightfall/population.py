@@ -51,7 +51,6 @@ STREAMS = {
     "prototype": 11,
     "regime_re": 12,  # the fuzzy phase-diagram boundary (lightfall.phase.classify_fuzzy)
     "regime_i_star": 13,
-    "intermittency": 14,  # chaotic episodes of flutterers near the chaotic line (phase.chaotic_flutter)
 }
 #: First stream other modules may use for their own per-body draws.
 FIRST_FREE_STREAM = 64

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lightfall.kernels.flags import CHAIN_SHIFT_BITS, BodyFlags, SegmentKind
+from lightfall.kernels.flags import REGIME_SHIFT_BITS, BodyFlags, SegmentKind
 from lightfall.primitives import MotionParams
 from lightfall.simulator import body_inputs, check_database, constant_values, database_arrays, pack_bodies
 
@@ -52,7 +52,7 @@ FLAG_SIDE = int(BodyFlags.SIDE)
 FLAG_LANDED = int(BodyFlags.LANDED)
 FLAG_RELEASED = int(BodyFlags.RELEASED)
 FLAG_SLERP = int(BodyFlags.SLERP)
-CHAIN_SHIFT = CHAIN_SHIFT_BITS
+REGIME_SHIFT = REGIME_SHIFT_BITS
 KIND_FLUTTER = int(SegmentKind.FLUTTER)
 KIND_TUMBLE = int(SegmentKind.TUMBLE)
 PI = F(3.14159265358979)
@@ -245,7 +245,7 @@ class NumpyStepper:
         self.body_id = bodies["body_id"]
         self.body_speed = bodies["body_speed"]
         self.body_omega = bodies["body_omega"]
-        self.body_chain = bodies["body_chain"]
+        self.body_regime = bodies["body_regime"]
         self.body_release_time = bodies["body_release_time"]
         self.body_release_position = bodies["body_release_position"]
 
@@ -576,19 +576,20 @@ class NumpyStepper:
         nrm = np.sqrt(F(-2.0) * np.log(u1 + F(1.0e-7))) * np.cos(F(2.0) * PI * u2)
         return np.clip(np.exp(self.chaos_sigma * nrm), self.chaos_min, self.chaos_max)
 
-    def _markov_next(self, chain, state, u):
-        base = ((chain - 1) * 6 + (state - 1)) * 6
-        nxt = np.zeros_like(state)
+    def _markov_next(self, k, state, u):
+        base = ((k - 1) * 6 + (state - 1)) * 6
+        nxt = k.copy()
         for j in range(6):
-            c = (nxt == 0) & (u < self.markov_cdf[base + j])
+            c = (nxt == k) & (j + 1 >= state) & (j + 1 <= k)
+            c &= u < self.markov_cdf[np.clip(base + j, 0, 215)]
             nxt[c] = j + 1
         return np.maximum(nxt, state)
 
-    def _initial_state(self, chain, u):
-        base = (chain - 1) * 6
-        s = np.zeros_like(chain)
+    def _initial_state(self, k, u):
+        base = (k - 1) * 6
+        s = k.copy()
         for j in range(6):
-            c = (s == 0) & (u < self.initial_cdf[base + j])
+            c = (s == k) & (j + 1 <= k) & (u < self.initial_cdf[np.clip(base + j, 0, 35)])
             s[c] = j + 1
         return s
 
@@ -614,14 +615,14 @@ class NumpyStepper:
     def _begin(self):
         n = self.body_count
         rng = rand_init(np.full(n, self.seed, dtype=np.int64), self.body_id)
-        k = self.body_chain.copy()
+        k = self.body_regime.copy()
         rng, u = randf(rng)
         phi = F(2.0) * PI * u
         rng, u = randf(rng)
         side = np.where(u < F(0.5), -1, 1).astype(np.int32)
         rng, u = randf(rng)
         state = self._initial_state(k, u)
-        flags = (state | (k << CHAIN_SHIFT)).astype(np.int32)
+        flags = (state | (k << REGIME_SHIFT)).astype(np.int32)
         flags = np.where(side > 0, flags | FLAG_SIDE, flags).astype(np.int32)
         p = self.body_release_position.copy()
         omega = self.body_omega
@@ -818,7 +819,7 @@ class NumpyStepper:
             theta_end = np.zeros(c.size, dtype=F)
             theta_end[pl] = ang[pl, 0] + self.sample_theta[sg[pl] * n + n - 1]
             # one Markov step, then the search tree picks the next segment
-            k = (fl >> CHAIN_SHIFT) & 7
+            k = (fl >> REGIME_SHIFT) & 7
             rg, u = randf(rg)
             new_state = self._markov_next(k, st, u)
             us = []

@@ -22,8 +22,7 @@ from scipy.special import ndtri
 
 from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
 from lightfall.errors import LightfallError
-from lightfall.markov import CHAOTIC_FLUTTER
-from lightfall.phase import chaotic_flutter, classify_fuzzy
+from lightfall.phase import classify_fuzzy
 from lightfall.population import STREAMS, uniform
 from lightfall.primitives import MotionParams
 from lightfall.scene import FRAMES_PER_CLIP
@@ -41,10 +40,6 @@ class SceneBodies:
     i_star: np.ndarray
     #: Main regime k (int32, 1..6): phase diagram, or the emitter's override.
     regime: np.ndarray
-    #: Markov chain (int32, 1..7): the main regime's own, or lightfall.markov.CHAOTIC_FLUTTER
-    #: for a flutterer with chaotic episodes (lightfall.phase.chaotic_flutter; none where the
-    #: emitter overrides the regime).
-    chain: np.ndarray
 
 
 def scene_bodies(scene, population) -> SceneBodies:
@@ -66,16 +61,12 @@ def scene_bodies(scene, population) -> SceneBodies:
             i_star[rows] = e.i_star
     # near a line of the phase diagram the main regime is drawn (docs/design.md §3)
     seed, ids = scene.seed, population.ids
-    n_re = ndtri(uniform(seed, ids, STREAMS["regime_re"]).clip(1e-16, 1 - 1e-16))
-    n_i = ndtri(uniform(seed, ids, STREAMS["regime_i_star"]).clip(1e-16, 1 - 1e-16))
-    regime = classify_fuzzy(re, i_star, n_re, n_i)
-    chain = np.where(chaotic_flutter(regime, i_star, n_i, uniform(seed, ids, STREAMS["intermittency"])),
-                     CHAOTIC_FLUTTER, regime)
+    regime = classify_fuzzy(re, i_star, ndtri(uniform(seed, ids, STREAMS["regime_re"]).clip(1e-16, 1 - 1e-16)),
+                            ndtri(uniform(seed, ids, STREAMS["regime_i_star"]).clip(1e-16, 1 - 1e-16)))
     for k, e in enumerate(scene.emitters):
         if e.regime is not None:
             regime[population.emitter == k] = int(e.regime)
-            chain[population.emitter == k] = int(e.regime)
-    return SceneBodies(speed, re, i_star, regime.astype(np.int32), chain.astype(np.int32))
+    return SceneBodies(speed, re, i_star, regime.astype(np.int32))
 
 
 def _scene_markov(scene):
@@ -168,7 +159,7 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     params = MotionParams(ground_height=scene.ground_height)
     outlines = [outline_extents(e) for e in scene.emitters]
     factors = np.array([f for _, f in outlines] or np.zeros((0, 2)), dtype=np.float64).reshape(-1, 2)
-    model = build_model(speed=bodies.speed, chord=population.chord, regime=bodies.regime, chain=bodies.chain,
+    model = build_model(speed=bodies.speed, chord=population.chord, regime=bodies.regime,
                         release_time=population.release_time, release_position=population.position,
                         body_id=population.ids,
                         half_size=np.column_stack([population.length, population.chord]) * factors[population.emitter],

@@ -83,12 +83,11 @@ def check_database(db) -> None:
                 raise LightfallError(f"database: no class of kind {kind} and side {side}; rebuild the database")
 
 
-def body_inputs(*, speed, omega=None, chord=None, regime, chain=None, release_time=None, release_position=None,
-                body_id=None, half_size=None, outline=None, params: MotionParams = MotionParams()) -> dict:
+def body_inputs(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
+                half_size=None, outline=None, params: MotionParams = MotionParams()) -> dict:
     """:func:`build_model`'s per-body arguments checked and broadcast to N bodies, in the order
     given: ``speed`` (N,) m/s, ``omega`` (N,) rad/s (from ``chord`` when not given), ``regime``
-    (N,) int32, ``chain`` (N,) int32 1..7 (lightfall.markov; default the main regime's own),
-    ``release_time`` (N,) s, ``release_position`` (N, 3) m (float64), ``body_id``,
+    (N,) int32, ``release_time`` (N,) s, ``release_position`` (N, 3) m (float64), ``body_id``,
     ``half_size`` (N, 2) m (default 0: a point), ``outline`` (N,)
     :class:`lightfall.kernels.landing.Outline` (default box)."""
     speed = np.asarray(speed, dtype=np.float64).reshape(-1)
@@ -105,9 +104,6 @@ def body_inputs(*, speed, omega=None, chord=None, regime, chain=None, release_ti
         raise LightfallError("bodies: speed and omega must be finite and > 0")
     if regime.min() < 1 or regime.max() > 6:
         raise LightfallError(f"bodies: regime {int(regime.min())}..{int(regime.max())} must be in 1..6")
-    chain = regime if chain is None else np.broadcast_to(np.asarray(chain, dtype=np.int32), (n,))
-    if chain.min() < 1 or chain.max() > markov.CHAIN_COUNT:
-        raise LightfallError(f"bodies: chain {int(chain.min())}..{int(chain.max())} must be in 1..{markov.CHAIN_COUNT}")
     release_time = np.zeros(n) if release_time is None else np.broadcast_to(np.asarray(release_time, float), (n,))
     release_position = (np.zeros((n, 3)) if release_position is None
                         else np.broadcast_to(np.asarray(release_position, float), (n, 3)))
@@ -122,7 +118,7 @@ def body_inputs(*, speed, omega=None, chord=None, regime, chain=None, release_ti
     if not np.all(np.isin(outline, kinds)):
         raise LightfallError(f"bodies: outline {sorted(set(np.unique(outline).tolist()) - set(kinds))} is not allowed; "
                              f"allowed: {', '.join(f'{int(k)} ({k.name.lower()})' for k in Outline)}")
-    return dict(speed=speed, omega=omega, regime=regime, chain=chain, release_time=release_time, release_position=release_position,
+    return dict(speed=speed, omega=omega, regime=regime, release_time=release_time, release_position=release_position,
                 body_id=body_id, half_size=half_size, outline=outline)
 
 
@@ -133,7 +129,7 @@ def pack_bodies(inputs: dict) -> dict:
         body_id=inputs["body_id"].astype(np.int32),
         body_speed=inputs["speed"].astype(np.float32),
         body_omega=inputs["omega"].astype(np.float32),
-        body_chain=inputs["chain"].astype(np.int32),
+        body_regime=inputs["regime"].astype(np.int32),
         body_release_time=inputs["release_time"].astype(np.float32),
         body_release_position=inputs["release_position"].astype(np.float32),
         body_variety=(inputs["variety"] if "variety" in inputs
@@ -225,14 +221,13 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
     )
 
 
-def build_model(*, speed, omega=None, chord=None, regime, chain=None, release_time=None, release_position=None, body_id=None,
+def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
                 half_size=None, outline=None, seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
                 device="cpu", group_bodies: bool | None = None) -> Model:
     """A :class:`Model` from per-body arrays (SI units).
 
     ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
-    Omega = C_Omega U / L; ``regime`` main regime k (N,) 1..6; ``chain`` the Markov chain (N,)
-    1..7 (default: the main regime's own, :mod:`lightfall.markov`); ``release_time`` (N,) s (default
+    Omega = C_Omega U / L; ``regime`` main regime k (N,) 1..6; ``release_time`` (N,) s (default
     0); ``release_position`` (N, 3) m z-up (default origin); ``body_id`` (N,) global ids (default
     0..N-1); ``matrix`` a 6 x 6 upper-triangular stochastic matrix or a built-in chain's name
     (``"regime"``, the default, or ``"paper"``: :func:`lightfall.markov.chains`);
@@ -240,19 +235,19 @@ def build_model(*, speed, omega=None, chord=None, regime, chain=None, release_ti
     outline's half extents along body x and y (default 0: a point) and ``outline`` (N,) its
     kind, :class:`lightfall.kernels.landing.Outline` (default box), for the ground contact.
     ``group_bodies`` (default: on
-    a GPU) stores the bodies grouped by Markov chain, then release time (stable), so that a
+    a GPU) stores the bodies grouped by main regime, then release time (stable), so that a
     warp's 32 bodies mostly run the same primitive's code and are released together; the
     Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
     given here. A body's path depends only on its id, never on its slot."""
     device = wp.get_device(device)
-    b = body_inputs(speed=speed, omega=omega, chord=chord, regime=regime, chain=chain, release_time=release_time,
+    b = body_inputs(speed=speed, omega=omega, chord=chord, regime=regime, release_time=release_time,
                     release_position=release_position, body_id=body_id, half_size=half_size, outline=outline,
                     params=params)
     b = body_variety(b, seed=seed, params=params)
     n = len(b["speed"])
     order = None
     if device.is_cuda if group_bodies is None else group_bodies:
-        order = np.lexsort((b["release_time"], b["chain"])).astype(np.int64)
+        order = np.lexsort((b["release_time"], b["regime"])).astype(np.int64)
         if np.all(order == np.arange(n)):
             order = None
         else:
@@ -404,7 +399,7 @@ class Simulator:
         self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
         s = self.state
         wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device, inputs=[
-            model.body_id, model.body_speed, model.body_omega, model.body_chain, model.body_release_position,
+            model.body_id, model.body_speed, model.body_omega, model.body_regime, model.body_release_position,
             model.body_variety, model.body_half_size, model.database, model.constants,
         ], outputs=[
             s.position, s.segment_origin, s.orientation, s.velocity, s.angular_velocity, s.segment_time,

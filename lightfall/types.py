@@ -18,7 +18,7 @@ from lightfall.kernels.motion import Database, MotionConstants
 
 #: dtypes of the Model's per-body arrays (for memory estimates).
 MODEL_BODY_FIELDS = {
-    "body_id": wp.int32, "body_speed": wp.float32, "body_omega": wp.float32, "body_chain": wp.int32,
+    "body_id": wp.int32, "body_speed": wp.float32, "body_omega": wp.float32, "body_regime": wp.int32,
     "body_release_time": wp.float32, "body_release_position": wp.vec3, "body_half_size": wp.vec2,
     "body_outline": wp.uint8, "body_variety": wp.vec4,
 }
@@ -39,9 +39,8 @@ class Model:
     body_speed: wp.array
     #: Angular frequency Omega = C_Omega U / L (N,) float32, rad/s.
     body_omega: wp.array
-    #: Markov chain (N,) int32, 1..7: the main regime k's own chain (1..6, phase diagram or
-    #: override), or 7 (lightfall.markov.CHAOTIC_FLUTTER) for a flutterer near the PF / TC line.
-    body_chain: wp.array
+    #: Main regime k (N,) int32, 1..6 (phase diagram or override).
+    body_regime: wp.array
     #: Release time (N,) float32, s.
     body_release_time: wp.array
     #: Release position (N,) vec3, m (z up).

@@ -99,7 +99,7 @@ def test_reference_follows_kernel(database, device, fps, substeps, initial):
     # the run exercises the kernel: splices, every state of every regime, landings, late releases
     assert ref.segment_count.sum() > 2 * n
     for k in range(1, 7):
-        assert set(np.unique(ref.markov_state()[ref.body_chain == k])) <= set(range(1, k + 1))
+        assert set(np.unique(ref.markov_state()[ref.body_regime == k])) <= set(range(1, k + 1))
     assert len(np.unique(ref.markov_state())) == 6
     assert 0 < ref.landed().sum() < n
     agree = same_seq & flags_same

@@ -33,53 +33,6 @@ def run(database, device, n, seconds, fps=30, regime=4, matrix=None, height=1e4,
 # 1. the order of motions per main regime
 
 
-def test_chaotic_flutterers_tumble_first_and_scatter(database, device):
-    """A flutterer near the chaotic line (chain 7, lightfall.markov.CHAOTIC_FLUTTER) tumbles
-    after its steady start, then flutters for good: of 200 such coins dropped 0.5 m in water
-    (the bundled coin), all pass through PT, none through TC, and most land fluttering (about 8
-    half periods of fall: P(still tumbling) = 0.8^6 ~ 0.26 at most). Their landing points scatter by 6-16 cm per axis: 1-yen coins dropped 50 cm into
-    water land with a scatter of about 11-13 cm (the issue's experiments); 200 coins estimate a
-    standard deviation to about 5 %, the heavy tail of long tumbles to about 20 % between seeds
-    (9-11 cm measured for 3 seeds), hence the band. Bodies of the flutter chain itself (the
-    same coins in chain 4) land within 4 cm."""
-    n = 200
-    kw = dict(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=4,
-              release_position=np.tile([0.0, 0.0, 0.5], (n, 1)), database=database, seed=15, device=device)
-    scatter = {}
-    for chain in (7, 4):
-        sim = Simulator(build_model(chain=chain, **kw), fps=30)
-        motion = []
-        for _ in range(150):
-            sim.step()
-            f = sim.frame_arrays()
-            motion.append(f.motion.copy())
-        motion = np.array(motion).astype(int)
-        p = f.position
-        scatter[chain] = p[:, :2].std(axis=0)
-        if chain == 7:
-            assert (motion == 2).any(axis=0).all() and not (motion == 3).any()
-            assert np.all(np.diff(motion, axis=0) >= 0)
-            assert (motion[-1] == 4).mean() > 0.5  # landed fluttering (the rest land mid-tumble)
-    assert np.all((0.06 < scatter[7]) & (scatter[7] < 0.16)), scatter
-    assert np.all(scatter[4] < 0.04), scatter
-
-
-def test_chaotic_episodes_only_near_the_line():
-    """Only flutterers within INTERMITTENCY_DEPTH below the chaotic line get chain 7, with the
-    probability falling linearly with the distance (binomial tolerance, 4000 bodies)."""
-    from lightfall.phase import INTERMITTENCY_DEPTH, PHASE_DIAGRAM, chaotic_flutter
-
-    n = 4000
-    line = PHASE_DIAGRAM.boundaries.log_i_chaos
-    rng = np.random.default_rng(3)
-    u = rng.random(n)
-    for d, p in ((0.1, 1 - 0.1 / INTERMITTENCY_DEPTH), (0.25, 1 - 0.25 / INTERMITTENCY_DEPTH), (0.6, 0.0)):
-        got = chaotic_flutter(np.full(n, 4), np.full(n, 10 ** (line - d)), np.zeros(n), u, width=0.0).mean()
-        assert abs(got - p) < 4 * np.sqrt(p * (1 - p) / n) + 1e-9, (d, got, p)
-    # never for other regimes
-    assert not chaotic_flutter(np.full(n, 3), np.full(n, 10 ** (line - 0.1)), np.zeros(n), u, width=0.0).any()
-
-
 def test_fluttering_coin_never_tumbles(database, device):
     """A PF coin's own chain is SD -> PF: no body of 200 enters PT or TC in 15 half periods (6 s,
     pi / Omega = 0.4 s); with Table 1 ("paper") the SD row sends 38 % of them to PT, so about 76

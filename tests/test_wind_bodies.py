@@ -205,7 +205,7 @@ def test_grouped_bodies_match_model_order(database, device):
         runs.append(frames)
     if grouped:
         assert np.array_equal(np.sort(model.body_order), np.arange(n))
-        assert np.all(np.diff(sim.model.body_chain.numpy()) >= 0)  # grouped by regime
+        assert np.all(np.diff(sim.model.body_regime.numpy()) >= 0)  # grouped by regime
     for (a0, c0, f0), (a1, c1, f1) in zip(*runs):
         assert np.array_equal(c0, c1) and np.array_equal(f0, f1)
         for name in ("position", "orientation", "velocity", "angular_velocity", "released", "landed", "motion"):
