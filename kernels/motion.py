@@ -155,6 +155,7 @@ class Bodies:
     omega: wp.array(dtype=float)  # (N,) angular frequency Omega, rad/s
     release_time: wp.array(dtype=float)  # (N,) s
     variety: wp.array(dtype=wp.vec4)  # (N,) per-body factors (amplitude, bank, wind lean W, lean axis offset rad)
+    drift: wp.array(dtype=float)  # (N,) m/s: the flutter's signed drift along its plane (PF)
     half_size: wp.array(dtype=wp.vec2)  # (N,) m: the outline's half extents along body x, y
     outline: wp.array(dtype=wp.uint8)  # (N,) lightfall.kernels.landing.Outline: box or ellipse
     # State in / out:
@@ -612,6 +613,7 @@ def begin_bodies(
     body_regime: wp.array(dtype=wp.int32),
     body_release_position: wp.array(dtype=wp.vec3),
     body_variety: wp.array(dtype=wp.vec4),
+    body_drift: wp.array(dtype=float),
     body_half_size: wp.array(dtype=wp.vec2),
     db: Database,
     consts: MotionConstants,
@@ -704,7 +706,7 @@ def begin_bodies(
     segment_angle_out[i] = angle
     amplitude_out[i] = amp
     # released from rest: blend from zero velocity to the segment's own
-    blend_velocity_out[i] = -start.velocity
+    blend_velocity_out[i] = -start.velocity - drift_velocity(state, phi, body_drift[i])
     splice_orientation_out[i] = tilt
     flags_out[i] = flags
     rng_out[i] = rng
@@ -747,7 +749,8 @@ class BodyStep:
     v_still: wp.vec3  # m/s: still-air velocity at the step's end (for the output)
     w_still: wp.vec3  # rad/s: the orientation's angular velocity there (for the output)
     e1: float  # exp(-tau / b_tau): the blend's factor at the step's end
-    u_wind: wp.vec3  # m/s: the wind the body followed
+    u_wind: wp.vec3  # m/s: the wind the body followed, and its flutter's drift
+    drift: float  # m/s: the body's signed flutter drift (Model.body_drift)
 
 
 @wp.func
@@ -784,6 +787,7 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.angle = bodies.segment_angle[i]
     s.amp = bodies.amplitude[i]
     s.dv = bodies.blend_velocity[i]
+    s.drift = bodies.drift[i]
     s.spin = get_side(flags)
     s.shift = wp.vec3(0.0, 0.0, 0.0)
     s.rel = wp.vec3(0.0, 0.0, 0.0)
@@ -841,7 +845,7 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
     offset of a planar <-> Eq. 7 splice, and the new segment started where the old one ended
     (its own offset and velocity at tau = 0, the velocity mismatch left to blend out)."""
     s.spliced = s.spliced + 1
-    v_actual = ev.velocity + s.dv * e_t
+    v_actual = ev.velocity + s.dv * e_t + drift_velocity(s.state, s.phi, s.drift)
     theta_end = float(0.0)
     if is_planar(s.state):
         theta_end = planar_theta_end(db, s.seg, s.angle)
@@ -900,7 +904,8 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
         s.q_splice = wp.quat_inverse(q_start) * ev.orientation
         s.new_splice_q = 1
     start = segment_start(db, consts, s.state, s.seg, s.phi, s.amp, s.spin, s.ell, s.omega)
-    s.dv = v_actual - start.velocity
+    # the drift's change (on or off, or turned with the plane) blends out with the rest
+    s.dv = v_actual - start.velocity - drift_velocity(s.state, s.phi, s.drift)
     s.shift = s.rel - start.offset
     s.tau = s.tau - s.dur
     if s.rate != rate_old:
@@ -1106,7 +1111,7 @@ def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> B
         return s
     # the rates of the angle and the axis along the body's path: the grids' blend in time and
     # the bilinear field's slopes along the body's velocity, its height through Eq. 18, the lag
-    v_body = s.v_still + s.dv * s.e1 + u
+    v_body = s.v_still + s.dv * s.e1 + s.u_wind  # the wind and the flutter's drift
     ug_rate = (ws.grid_next - ws.grid_now) / (launch.dt * float(launch.substeps)) + ws.slopes * wp.vec3(
         0.0, v_body[0], v_body[1])
     u_rate = wp.vec3(0.0)
@@ -1175,13 +1180,36 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
         bodies.velocity[i] = v_out
         bodies.angular_velocity[i] = w_out
     bodies.position[i] = p1
-    if s.spliced != 0 or wind.enabled != 0:
+    if s.spliced != 0 or wind.enabled != 0 or s.u_wind[0] != 0.0 or s.u_wind[1] != 0.0:
         bodies.segment_origin[i] = origin + s.shift
     bodies.orientation[i] = q
     bodies.segment_time[i] = s.tau
     if flags != flags_in:
         bodies.flags[i] = flags
     return SettleStart()
+
+
+@wp.func
+def drift_velocity(state: int, phi: float, drift: float) -> wp.vec3:
+    """The flutter's drift (m/s): ``drift`` along the plane of azimuth ``phi`` in PF, else 0."""
+    if state != 4 or drift == 0.0:
+        return wp.vec3(0.0, 0.0, 0.0)
+    plane = plane_of(phi)
+    return wp.vec3(plane[0] * drift, plane[1] * drift, 0.0)
+
+
+@wp.func
+def flutter_drift(s: BodyStep) -> BodyStep:
+    """A fluttering body drifts at its own speed (Model.body_drift, m/s) along its plane of
+    flutter: the drift moves the path (its origin with it), as the wind does; where it starts,
+    stops or turns at a splice, the change blends out (:func:`splice`)."""
+    if s.drift == 0.0:
+        return s
+    u = drift_velocity(s.state, s.phi, s.drift)
+    s.rel = s.rel + u * s.step
+    s.shift = s.shift + u * s.step
+    s.u_wind = s.u_wind + u
+    return s
 
 
 @wp.func
@@ -1274,12 +1302,14 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         if s.spliced != 0:
             store_splices(s, i, bodies)
         s = splice_orientation_blend(s, i, bodies, consts, launch)
+        if s.state == 4:
+            s = flutter_drift(s)
         if wind.enabled != 0:
             ws = wind_sample(i, s.step, bodies, wind, launch)
             # the wind's drift moves the path: its origin with it
             s.rel = s.rel + ws.u * s.step
             s.shift = s.shift + ws.u * s.step
-            s.u_wind = ws.u
+            s.u_wind = s.u_wind + ws.u
             if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
                 s = wind_tilt(s, ws, wind, launch)
         st = finish_step(s, i, flags_in, bodies, consts, wind, launch)

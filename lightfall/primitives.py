@@ -112,6 +112,12 @@ class MotionParams:
     lean_sigma: float = 0.35
     #: Per-body sigma (rad) of the lean axis' turn about z from the normal to the wind (Eq. 19).
     lean_axis_sigma: float = 0.5
+    #: Per-body sigma of the flutter's drift over U: a fluttering body (PF segments) drifts
+    #: along its plane of flutter at U sigma n (n a per-body normal; its sign the direction),
+    #: so that its landing point moves off linearly with the release height (the paper's Eq. 9,
+    #: D = c h). Real zigzags are not symmetric about a vertical line. 0.25: 1-yen coins dropped
+    #: 50 cm in water land about 11 cm (std per axis) apart, as observed (docs/design.md §6).
+    flutter_drift_sigma: float = 0.38
     #: Per-segment sigma of the segment's Omega factor: no two cycles alike.
     segment_rate_sigma: float = 0.1
     #: Per-segment sigma of the segment's amplitude factor.

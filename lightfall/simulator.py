@@ -134,6 +134,7 @@ def pack_bodies(inputs: dict) -> dict:
         body_release_position=inputs["release_position"].astype(np.float32),
         body_variety=(inputs["variety"] if "variety" in inputs
                       else np.tile(np.float32([1.0, 1.0, 1.0, 0.0]), (len(inputs["speed"]), 1))).astype(np.float32),
+        body_drift=(inputs["drift"] if "drift" in inputs else np.zeros(len(inputs["speed"]))).astype(np.float32),
         body_half_size=inputs["half_size"].astype(np.float32),
         body_outline=inputs["outline"].astype(np.uint8),
     )
@@ -150,8 +151,9 @@ def body_variety(inputs: dict, *, seed: int, params: MotionParams) -> dict:
     for main regimes PT and TC), Omega times that and
     one of ``omega_sigma`` (mean-1 factors, exp(sigma n - sigma^2 / 2)), and ``variety`` (N, 4)
     float32: the amplitude, bank and wind lean (W) factors and the lean axis offset (rad,
-    normal of sigma ``lean_axis_sigma``); all sigmas 0 leave U and Omega as they are and give
-    (1, 1, 1, 0)."""
+    normal of sigma ``lean_axis_sigma``), and ``drift`` (N,) m/s, the flutter's signed drift
+    speed (U times ``flutter_drift_sigma`` times a normal); all sigmas 0 leave U and Omega as
+    they are and give (1, 1, 1, 0) and no drift."""
     ids = np.asarray(inputs["body_id"]).astype(np.int64)
     n = len(ids)
     seed = int(seed) & 0x7FFFFFFF
@@ -173,6 +175,7 @@ def body_variety(inputs: dict, *, seed: int, params: MotionParams) -> dict:
         factor(2, params.amplitude_sigma), factor(3, params.bank_sigma), factor(4, params.lean_sigma),
         params.lean_axis_sigma * normal(5) if params.lean_axis_sigma else np.zeros(n),
     ]).astype(np.float32)
+    out["drift"] = out["speed"] * params.flutter_drift_sigma * normal(6) if params.flutter_drift_sigma else np.zeros(n)
     return out
 
 
@@ -400,7 +403,7 @@ class Simulator:
         s = self.state
         wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device, inputs=[
             model.body_id, model.body_speed, model.body_omega, model.body_regime, model.body_release_position,
-            model.body_variety, model.body_half_size, model.database, model.constants,
+            model.body_variety, model.body_drift, model.body_half_size, model.database, model.constants,
         ], outputs=[
             s.position, s.segment_origin, s.orientation, s.velocity, s.angular_velocity, s.segment_time,
             s.segment_index, s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,

@@ -20,7 +20,7 @@ from lightfall.kernels.motion import Database, MotionConstants
 MODEL_BODY_FIELDS = {
     "body_id": wp.int32, "body_speed": wp.float32, "body_omega": wp.float32, "body_regime": wp.int32,
     "body_release_time": wp.float32, "body_release_position": wp.vec3, "body_half_size": wp.vec2,
-    "body_outline": wp.uint8, "body_variety": wp.vec4,
+    "body_outline": wp.uint8, "body_variety": wp.vec4, "body_drift": wp.float32,
 }
 
 
@@ -56,6 +56,10 @@ class Model:
     #: factor (glide length, Eq. 7's A_e), bank factor (TH, PS), wind lean factor on W (Eq. 19),
     #: all dimensionless, and the lean axis' turn about z (rad); (1, 1, 1, 0) with variety off.
     body_variety: wp.array
+    #: The flutter's drift (N,) float32, m/s, signed: in PF segments the body drifts at this
+    #: speed along its plane of flutter (+ along the plane's azimuth), so its zigzag is not
+    #: symmetric about a vertical line (lightfall.simulator.body_variety; 0 with variety off).
+    body_drift: wp.array
     #: The packed trajectory database and the Markov tables, as the kernels receive them.
     database: Database
     constants: MotionConstants

@@ -33,6 +33,47 @@ def run(database, device, n, seconds, fps=30, regime=4, matrix=None, height=1e4,
 # 1. the order of motions per main regime
 
 
+@pytest.mark.slow
+def test_fluttering_coins_drift_and_scatter_face_up(database, device):
+    """The flutter's drift (flutter_drift_sigma): 200 coins dropped 0.5 m in water (the bundled
+    coin) land 7-15 cm apart (std per axis): 1-yen coins dropped 50 cm land about 11-13 cm apart
+    in experiments; 200 coins estimate a std to about 5 %, one seed's drifts and plane walks to
+    about 10 % (9.8-11 cm over three seeds), hence the band. They land face up (fluttering disks
+    do not flip; the release tilt and the landing tip a few): under 10 % upside down. Their
+    written velocities carry the drift: each body's mean horizontal velocity over its fall is
+    its displacement over the time (within 15 %: the frames' velocities sample the flutter's
+    swing). Without the drift they land within 4 cm."""
+    n, fps = 200, 30
+    scatter = {}
+    default = MotionParams().flutter_drift_sigma
+    for sigma in (default, 0.0):
+        model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=4,
+                            release_position=np.tile([0.0, 0.0, 0.5], (n, 1)), database=database, seed=15,
+                            device=device, params=MotionParams(flutter_drift_sigma=sigma))
+        sim = Simulator(model, fps=fps)
+        v, p = [], []
+        for _ in range(int(2.5 * fps)):  # before any lands (0.5 m at 0.158 m/s: 3.2 s)
+            sim.step()
+            f = sim.frame_arrays()
+            v.append(f.velocity.astype(np.float64))
+            p.append(f.position.astype(np.float64))
+        for _ in range(int(2.5 * fps)):
+            sim.step()
+        f = sim.frame_arrays()
+        scatter[sigma] = f.position[:, :2].std(axis=0)
+        if sigma > 0:
+            q = f.orientation
+            up = 1 - 2 * (q[:, 0] ** 2 + q[:, 1] ** 2)
+            assert (up < 0).mean() < 0.1
+            v, p = np.array(v), np.array(p)
+            moved = (p[-1, :, :2] - p[0, :, :2]) / ((len(p) - 1) / fps)
+            mean_v = v[1:, :, :2].mean(axis=0)
+            far = np.linalg.norm(moved, axis=1) > 0.02
+            assert np.median(np.linalg.norm(mean_v[far] - moved[far], axis=1) / np.linalg.norm(moved[far], axis=1)) < 0.15
+    assert np.all((0.07 < scatter[default]) & (scatter[default] < 0.15)), scatter
+    assert np.all(scatter[0.0] < 0.04), scatter
+
+
 def test_fluttering_coin_never_tumbles(database, device):
     """A PF coin's own chain is SD -> PF: no body of 200 enters PT or TC in 15 half periods (6 s,
     pi / Omega = 0.4 s); with Table 1 ("paper") the SD row sends 38 % of them to PT, so about 76
