@@ -1,9 +1,10 @@
 """The bodies of a scene: one row per body, every random value a pure function of its id.
 
 :func:`sample_population` turns a :class:`~lightfall.scene.Scene` into per-body numpy arrays
-over all emitters concatenated in file order: body ids ``0 .. N-1``, emitter e owning
-``scene.emitter_offsets[e] .. scene.emitter_offsets[e + 1] - 1`` (docs/design.md §1, identity and
-randomness).
+over all emitters concatenated in file order. Body i of emitter e has the id
+``e * ID_STRIDE + i`` (:meth:`lightfall.scene.Scene.emitter_ids`): it depends only on
+(emitter, index in emitter), so a body keeps its id, its draws and its path whatever the other
+emitters' counts and whatever ``--count-scale`` (docs/design.md §1, identity and randomness).
 
 Determinism. Every random draw of body ``i`` is ``uniform(seed, i, stream)``, a stateless
 counter-based hash of (scene seed, body id, stream) and nothing else, so a body keeps its
@@ -28,7 +29,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from lightfall.scene import Emitter, Scene, Variation
+from lightfall.scene import ID_STRIDE, Emitter, Scene, Variation
 
 _MASK = (1 << 64) - 1
 GOLDEN = 0x9E3779B97F4A7C15
@@ -101,7 +102,7 @@ def uniform(seed: int, ids, stream: int) -> np.ndarray:
 class Population:
     """Per-body values (one row per body, in the order of ``ids``)."""
 
-    #: Body ids (int64), unique across the scene.
+    #: Body ids (int64), unique across the scene: ``emitter * ID_STRIDE + index in emitter``.
     ids: np.ndarray
     #: Emitter index of each body (int32).
     emitter: np.ndarray
@@ -125,7 +126,7 @@ class Population:
     color: np.ndarray
     #: Prototype of each body within its emitter's prototypes (int32).
     proto_index: np.ndarray
-    #: Id ranges of the whole scene: emitter e owns ids offsets[e] .. offsets[e + 1] - 1.
+    #: Row ranges of the whole scene's population: emitter e owns rows offsets[e] .. offsets[e + 1] - 1.
     offsets: tuple[int, ...] = field(default=())
 
     @property
@@ -179,11 +180,8 @@ def _positions(e: Emitter, seed: int, ids: np.ndarray) -> np.ndarray:
 
 def _release_times(e: Emitter, seed: int, ids: np.ndarray, local: np.ndarray) -> np.ndarray:
     r = e.release
-    if r.kind == "at":
-        return np.full(len(ids), r.start)
-    if r.kind == "rate":
-        return r.start + local.astype(np.float64) / r.rate
-    return r.start + uniform(seed, ids, STREAMS["release_time"]) * (r.end - r.start)
+    times = r.times(local)
+    return times if times is not None else r.start + uniform(seed, ids, STREAMS["release_time"]) * (r.end - r.start)
 
 
 def _colors(e: Emitter, seed: int, ids: np.ndarray) -> np.ndarray:
@@ -222,21 +220,24 @@ def _sizes(e: Emitter, seed: int, ids: np.ndarray):
 
 
 def sample_population(scene: Scene, ids=None) -> Population:
-    """Per-body values of ``scene`` for every body (``ids=None``) or for the given body ids
-    (any order, each in 0 .. N-1); row i of the result is body ``ids[i]``."""
+    """Per-body values of ``scene`` for every body (``ids=None``: ``scene.body_ids``) or for the
+    given body ids (any order, each one of ``scene.body_ids``); row i of the result is body
+    ``ids[i]``."""
     offsets = np.asarray(scene.emitter_offsets, dtype=np.int64)
-    total = int(offsets[-1])
+    counts = np.diff(offsets)
     if ids is None:
-        ids = np.arange(total, dtype=np.int64)
+        ids = scene.body_ids
     else:
         ids = np.asarray(ids)
         if ids.ndim != 1 or (ids.size and not np.issubdtype(ids.dtype, np.integer)):
             raise ValueError("ids must be a 1-D array of integer body ids")
         ids = ids.astype(np.int64)
-        if ids.size and (ids.min() < 0 or ids.max() >= total):
-            raise ValueError(f"body ids must be in 0 .. {total - 1}")
+        e_of, i_of = np.divmod(ids, ID_STRIDE)
+        if ids.size and (ids.min() < 0 or e_of.max() >= len(counts) or np.any(i_of >= counts[np.minimum(
+                e_of, len(counts) - 1)])):
+            raise ValueError("body ids must be ids of the scene: emitter * ID_STRIDE + index < the emitter's count")
     n = len(ids)
-    emitter = (np.searchsorted(offsets, ids, side="right") - 1).astype(np.int32)
+    emitter = (ids // ID_STRIDE).astype(np.int32)
     out = dict(
         position=np.zeros((n, 3)), release_time=np.zeros(n), length=np.zeros(n), chord=np.zeros(n),
         thickness=np.zeros(n), area=np.zeros(n), volume=np.zeros(n), density=np.zeros(n),
@@ -248,7 +249,7 @@ def sample_population(scene: Scene, ids=None) -> Population:
         if rows.size == 0:
             continue
         eid = ids[rows]
-        local = eid - offsets[k]
+        local = eid - k * ID_STRIDE
         out["position"][rows] = _positions(e, seed, eid)
         out["release_time"][rows] = _release_times(e, seed, eid, local)
         length, chord, thickness, area, volume = _sizes(e, seed, eid)

@@ -39,7 +39,7 @@ def scene_paths(scene, bodies: int = 48, device="cpu", frames: int | None = None
     from lightfall.run import scene_simulator
 
     n = scene.total_count
-    ids = np.unique(np.linspace(0, n - 1, min(bodies, n)).round().astype(np.int64))
+    ids = scene.body_ids[np.unique(np.linspace(0, n - 1, min(bodies, n)).round().astype(np.int64))]
     pop = sample_population(scene, ids)
     sim = scene_simulator(scene, pop, device=device)
     frames = frames or scene.frames

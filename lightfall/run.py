@@ -82,30 +82,41 @@ def _scene_markov(scene):
     return matrix, initial
 
 
-def scene_wind_settings(scene, population):
+def release_bounds(scene) -> tuple[np.ndarray, np.ndarray]:
+    """The box (m, internal frame: lowest and highest corner) that holds every emitter's release
+    region: the scene's own numbers, not its bodies', so the same at any count."""
+    lo = np.min([np.subtract(e.region.center, e.region.half_extents) for e in scene.emitters], axis=0)
+    hi = np.max([np.add(e.region.center, e.region.half_extents) for e in scene.emitters], axis=0)
+    return lo, hi
+
+
+def scene_wind_settings(scene):
     """The :class:`lightfall.wind.WindSettings` of the scene's wind (None in still fluid). Unless
-    the scene says otherwise, the grid is centred on the release points and its Eq. 18 height h0
-    is the mean release height (or the wind's reference height, if that is higher)."""
+    the scene says otherwise, the grid is centred on the box of the release regions
+    (:func:`release_bounds`) and its Eq. 18 height h0 is that box's middle height (or the wind's
+    reference height, if that is higher): placed by the scene, never by the population, so a
+    body meets the same wind at any ``--count-scale``."""
     if scene.wind is None:
         return None
     settings = scene.wind.settings(scene.seed)
+    lo, hi = release_bounds(scene)
+    centre = 0.5 * (lo + hi)
     changes = {}
     if settings.release_height is None:
         # Eq. 18 scales the grid's wind by ln(z/z0) / ln(h0/z0): singular as h0 -> z0, so the grid
-        # holds the wind at the mean release height or at the reference height, whichever is higher
-        changes["release_height"] = max(float(population.position[:, 2].mean()), settings.reference_height)
+        # holds the wind at the release height or at the reference height, whichever is higher
+        changes["release_height"] = max(float(centre[2]), settings.reference_height)
     if settings.origin == (0.0, 0.0):
         nx, ny = settings.cells
-        centre = population.position[:, :2].mean(axis=0)
         changes["origin"] = (float(centre[0] - nx * settings.cell_size / 2),
                              float(centre[1] - ny * settings.cell_size / 2))
     return scene.wind.settings(scene.seed, **changes)
 
 
-def scene_wind(scene, population, device):
+def scene_wind(scene, device):
     """The scene's :class:`lightfall.wind.Wind` on ``device`` (None in still fluid), from
     :func:`scene_wind_settings`."""
-    settings = scene_wind_settings(scene, population)
+    settings = scene_wind_settings(scene)
     if settings is None:
         return None
     from lightfall.wind import Wind
@@ -166,7 +177,7 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
                         outline=np.array([k for k, _ in outlines], dtype=np.int64)[population.emitter],
                         seed=scene.seed, database=database, matrix=matrix, initial=initial,
                         params=params, device=device)
-    wind = scene_wind(scene, population, device)
+    wind = scene_wind(scene, device)
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
                      use_graph=use_graph)

@@ -53,10 +53,15 @@ from lightfall.validation import (Config, Integer, Number, Range, Text, Variatio
 from lightfall.wind import WindParameters, WindSettings
 
 __all__ = ["Scene", "SceneError", "Emitter", "Variation", "load_scene", "parse_scene", "scaled", "MAX_COUNT",
-           "MAX_WRITERS", "FRAMES_PER_CLIP"]
+           "MAX_WRITERS", "FRAMES_PER_CLIP", "ID_STRIDE", "MAX_EMITTERS"]
 
 #: Largest number of bodies of one emitter, and of a whole scene.
 MAX_COUNT = 50_000_000
+#: Body ids of emitter e are ``e * ID_STRIDE + i`` for its i-th body (i < count <= MAX_COUNT): a
+#: body's id depends only on (emitter, index in emitter), never on other emitters' counts.
+ID_STRIDE = 1 << 26
+#: Most emitters of a scene: every body id stays below 2^31 (the kernels' int32 body id).
+MAX_EMITTERS = (1 << 31) // ID_STRIDE
 #: Most USD writer processes (``[output] writers``, ``--writers``).
 MAX_WRITERS = 64
 #: Default frames per value clip when writing in parallel (``writers > 1``).
@@ -268,8 +273,11 @@ Region = Annotated[Union[PointRegion, BoxRegion, DiscRegion, EllipsoidRegion], F
 
 class Release(Config):
     """When an emitter's bodies are released (s from the scene start, t = 0 at the first frame):
-    ``at`` (all at once), ``start`` and ``end`` (uniform over the interval) or ``rate`` (body k
-    at start + k / rate). :attr:`kind` says which."""
+    ``at`` (all at once), ``start`` and ``end`` (uniform over the interval) or ``rate`` (``count``
+    bodies spread evenly over the span count / rate from ``start``: body k at
+    start + span frac(k / phi), the golden-ratio sequence, so every prefix of the bodies is
+    spread over the whole span and a body's time does not depend on how many there are, see
+    :func:`lightfall.scene.scaled`). :attr:`kind` says which."""
 
     at: NonNegative | None = None
     #: First release time (s).
@@ -279,6 +287,9 @@ class Release(Config):
     #: Bodies per second.
     rate: Positive | None = None
     _kind: str = PrivateAttr("at")
+    #: The time (s) over which a rate release spreads its bodies: count / rate of the emitter as
+    #: written (kept by :func:`scaled`, which scales the rate and the count together).
+    _span: float = PrivateAttr(0.0)
 
     @model_validator(mode="after")
     def _kind_of(self):
@@ -307,11 +318,21 @@ class Release(Config):
         """``at``, ``interval`` or ``rate``."""
         return self._kind
 
-    def last(self, count: int) -> float:
-        """Time (s) the last of ``count`` bodies is released."""
-        if self.kind == "rate":
-            return self.start + (count - 1) / self.rate
-        return self.end
+    @property
+    def span(self) -> float:
+        """Time (s) over which a rate release spreads its bodies (0 for ``at``; end - start for
+        an interval)."""
+        return self._span if self.kind == "rate" else self.end - self.start
+
+    def times(self, local: np.ndarray) -> np.ndarray | None:
+        """Release times (s, float64) of the bodies of index ``local`` in their emitter for
+        ``at`` and ``rate`` releases (None for ``interval``: those are drawn per body)."""
+        if self.kind == "at":
+            return np.full(len(local), self.start)
+        if self.kind == "interval":
+            return None
+        # frac(k / phi): the fractional part of k (sqrt(5) - 1) / 2 in float64, exact in k
+        return self.start + self._span * np.modf(np.asarray(local, dtype=np.float64) * GOLDEN_FRACTION)[0]
 
 
 def _assets(v, info: ValidationInfo) -> tuple[Path, ...]:
@@ -463,6 +484,10 @@ def _regime(v) -> Regime:
         raise fail(str(e).partition(": ")[2]) from None
 
 
+#: 1 / phi = (sqrt(5) - 1) / 2: the golden-ratio sequence of rate releases.
+GOLDEN_FRACTION = (math.sqrt(5.0) - 1.0) / 2.0
+
+
 @dataclass(frozen=True)
 class MeshFile:
     """An OBJ mesh read for a ``mesh`` emitter."""
@@ -565,6 +590,8 @@ class Emitter(Config):
 
     @model_validator(mode="after")
     def _nominal_body(self):
+        if self.release.kind == "rate":
+            self.release._span = self.count / self.release.rate
         if self.density is not None and self.mass is not None:
             raise fail("both density and mass given; give one of them", at="density")
         if self.density is None and self.mass is None:
@@ -744,6 +771,9 @@ class Scene(Config):
                 e.check_falls(self.fluid)
             except LightfallError as err:
                 lines.append(f"emitter[{i}].{err}")
+        if len(self.emitters) > MAX_EMITTERS:
+            lines.append(f"emitter: {len(self.emitters)} [[emitter]] tables; at most {MAX_EMITTERS} are allowed "
+                         "(every body id must fit the simulator's 32-bit ids)")
         if self.total_count > MAX_COUNT:
             lines.append(f"emitter: {self.total_count} bodies in all must be <= {MAX_COUNT} (the most lightfall "
                          "accepts per scene)")
@@ -787,11 +817,21 @@ class Scene(Config):
 
     @property
     def emitter_offsets(self) -> tuple[int, ...]:
-        """Body id ranges: emitter e holds ids ``offsets[e] .. offsets[e + 1] - 1``."""
+        """Row ranges of the whole population: emitter e's bodies are rows
+        ``offsets[e] .. offsets[e + 1] - 1`` (their ids are :meth:`emitter_ids`)."""
         out = [0]
         for e in self.emitters:
             out.append(out[-1] + e.count)
         return tuple(out)
+
+    def emitter_ids(self, e: int) -> np.ndarray:
+        """Body ids of emitter ``e`` (int64): ``e * ID_STRIDE + i`` for i = 0 .. count - 1."""
+        return e * ID_STRIDE + np.arange(self.emitters[e].count, dtype=np.int64)
+
+    @property
+    def body_ids(self) -> np.ndarray:
+        """Every body id of the scene (int64), emitters in file order."""
+        return np.concatenate([self.emitter_ids(e) for e in range(len(self.emitters))])
 
 
 # ----------------------------------------------------------------------------------------------
@@ -873,7 +913,9 @@ def load_scene(path: str | Path, overrides: dict | None = None, *, given_as: dic
 
 def scaled(scene: Scene, factor: float) -> Scene:
     """The scene with every emitter's count multiplied by ``factor`` (rounded, at least 1);
-    rate emitters scale their rate too, so their release spans the same time."""
+    rate emitters scale their rate too, so their release spans the same time. Body i of an
+    emitter keeps its id, its draws and its release time: the scaled scene's bodies are the
+    first ones of each emitter of the full scene, on the same paths."""
     if isinstance(factor, bool) or not isinstance(factor, (int, float)) or not math.isfinite(factor) or factor <= 0:
         raise LightfallError(f"count-scale: {factor!r} must be a finite number > 0")
     emitters = []

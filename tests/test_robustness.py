@@ -1,6 +1,7 @@
 """Robustness: fuzzed scenes, extreme parameters, faults, determinism across processes."""
 
 import math
+import tomllib
 import subprocess
 import sys
 from pathlib import Path
@@ -76,7 +77,7 @@ def sim_wind_settings(scene, pop):
     """The wind settings the run uses (lightfall.run.scene_wind's grid height and origin), or None."""
     from lightfall.run import scene_wind_settings
 
-    return scene_wind_settings(scene, pop)
+    return scene_wind_settings(scene)
 
 
 def simulate_doc(doc, device, database):
@@ -243,3 +244,82 @@ def test_same_scene_and_seed_in_two_processes_are_byte_identical(tmp_path):
         assert r.returncode == 0, r.stderr
     assert a.read_bytes() == b.read_bytes()
     assert a.read_bytes() != c.read_bytes()
+
+
+# ----------------------------------------------------------------------------------------------
+# Stable body identity: one id, one path, at any --count-scale
+
+IDENTITY_SCENE = """
+[scene]
+fps = 24
+frames = 30
+seed = 7
+[[emitter]]
+name = "maple"
+shape = "leaf"
+count = 40
+length = [0.05, 0.08]
+width = [0.03, 0.045]
+thickness = 3e-4
+density = 600
+region = { kind = "ellipsoid", center = [0, 0, 6], radii = [2, 2, 1] }
+release = { rate = 40, start = 0.0 }
+[[emitter]]
+name = "confetti"
+shape = "rectangle"
+count = 24
+length = 0.02
+width = 0.01
+thickness = 1e-4
+density = 900
+region = { kind = "box", center = [3, 1, 4], size = [1, 1, 0.5] }
+release = { start = 0.0, end = 0.5 }
+[[emitter]]
+name = "coins"
+shape = "disk"
+count = 12
+diameter = 0.02
+thickness = 1.5e-3
+density = 8900
+region = { kind = "disc", center = [-2, 0, 3], radius = 0.5 }
+[wind]
+speed = 3.0
+cells = 16
+"""
+
+
+def _paths_by_id(scene, device, database):
+    pop = sample_population(scene)
+    sim = scene_simulator(scene, pop, device=device, database=database)
+    frames = [sim.frame_arrays()]
+    for _ in range(scene.frames - 1):
+        sim.step()
+        frames.append(sim.frame_arrays())
+    pos = np.stack([f.position for f in frames], axis=1)  # (N, F, 3)
+    quat = np.stack([f.orientation for f in frames], axis=1)
+    return {int(i): (pos[k], quat[k], pop.release_time[k]) for k, i in enumerate(pop.ids)}
+
+
+def test_same_id_same_path_at_any_count_scale(device, database):
+    """A body's id depends on (emitter, index in emitter) only, and its path on its id only: with
+    wind (the grid placed by the scene), a rate release and several emitters, every body of the
+    scene at count scale 0.5 follows, bit for bit, the path of the body with its id at scale 1
+    (and at scale 2, where every emitter has more bodies before the next one's)."""
+    from lightfall.scene import ID_STRIDE, scaled
+
+    full = parse_scene(tomllib.loads(IDENTITY_SCENE), "<identity>")
+    runs = {f: _paths_by_id(scaled(full, f) if f != 1 else full, device, database) for f in (0.5, 1, 2)}
+    assert len(runs[0.5]) == 38 and len(runs[1]) == 76 and len(runs[2]) == 152
+    for e, n in enumerate((20, 12, 6)):  # the half scene's bodies are each emitter's first ones
+        assert {i for i in runs[0.5] if i // ID_STRIDE == e} == set(range(e * ID_STRIDE, e * ID_STRIDE + n))
+    moved = 0
+    for small, big in ((0.5, 1), (1, 2)):
+        for i, (p, q, t) in runs[small].items():
+            p2, q2, t2 = runs[big][i]
+            assert t == t2 and np.array_equal(p, p2) and np.array_equal(q, q2), f"body {i} at scale {small} vs {big}"
+            moved += np.linalg.norm(p[-1] - p[0]) > 0.05
+    assert moved > 60  # the bodies did fall (and were compared in motion, not at rest)
+    # the rate release still spreads each count over the same span: the half scene's 20 maple
+    # leaves are released over the 1 s span as the 40 are (no time gap wider than 3 / 20 s)
+    times = np.sort([t for i, (_, _, t) in runs[0.5].items() if i < ID_STRIDE])
+    assert times[0] == 0.0 and times[-1] < 1.0 and np.diff(np.r_[times, 1.0]).max() < 3 / 20

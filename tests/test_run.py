@@ -103,7 +103,7 @@ def test_read_back_equals_the_simulator(tmp_path, device, database, name, fps):
         w = np.degrees(f.angular_velocity)
         assert np.allclose(ang, np.column_stack([w[:, 0], w[:, 2], -w[:, 1]]), rtol=1e-5, atol=1e-3)
         hidden = set(np.concatenate([np.asarray(i.GetInvisibleIdsAttr().Get(t), dtype=np.int64) for i in instancers]).tolist())
-        assert hidden == set(np.flatnonzero(~f.released).tolist())
+        assert hidden == set(scene.body_ids[~f.released].tolist())
     if not fps:
         return
     # velocities (units/s) agree with central differences of the positions: the difference is

@@ -12,7 +12,7 @@ from lightfall.errors import LightfallError
 from lightfall.phase import Regime
 from lightfall.population import GOLDEN, _mix_int, hash_u64, sample_population, stream_key, uniform
 from lightfall.usd.prototypes import builtin_prototype, emitter_prototypes, plate_mesh, prototype_for_body
-from lightfall.scene import MAX_COUNT, SceneError, load_scene, parse_scene, scaled
+from lightfall.scene import ID_STRIDE, MAX_COUNT, SceneError, load_scene, parse_scene, scaled
 
 SCENES = sorted((Path(__file__).resolve().parent.parent / "scenes").glob("*.toml"))
 
@@ -252,7 +252,9 @@ def test_scaled(tmp_path):
     s = load_scene(write(tmp_path, GOOD.replace('count = 3\n', 'count = 3\nrelease = { rate = 6 }\n')))
     t = scaled(s, 4)
     assert [e.count for e in t.emitters] == [20, 12] and t.emitters[1].release.rate == 24.0
-    assert t.emitters[1].release.last(12) == s.emitters[1].release.last(3) * 11 / 8
+    # the release keeps its span (3 bodies at 6 per second: 0.5 s), and body k its time
+    assert t.emitters[1].release.span == s.emitters[1].release.span == 0.5
+    assert np.array_equal(t.emitters[1].release.times(np.arange(12))[:3], s.emitters[1].release.times(np.arange(3)))
     assert [e.count for e in scaled(s, 1e-6).emitters] == [1, 1]
     for bad in (0, -1, math.inf, math.nan, "2"):
         with pytest.raises(LightfallError, match="count-scale"):
@@ -498,7 +500,8 @@ def _fields(p, rows):
 def test_population_ranges(tmp_path):
     s = load_scene(write(tmp_path, MIXED.replace("COUNT", "3000")))
     p = sample_population(s)
-    assert p.count == 3450 and np.array_equal(p.ids, np.arange(3450)) and p.offsets == (0, 400, 3400, 3450)
+    assert p.count == 3450 and p.offsets == (0, 400, 3400, 3450)
+    assert np.array_equal(p.ids, np.concatenate([e * ID_STRIDE + np.arange(n) for e, n in enumerate((400, 3000, 50))]))
     assert p.position.dtype == np.float64 and p.color.dtype == np.float32 and p.emitter.dtype == np.int32
     assert p.proto_index.dtype == np.int32 and p.scales.dtype == np.float32 and p.scales.shape == (3450, 3)
     r0, r1, r2 = p.rows(0), p.rows(1), p.rows(2)
@@ -512,7 +515,12 @@ def test_population_ranges(tmp_path):
     assert np.all((p.color[r0] >= [0.1, 0.2, 0.3]) & (p.color[r0] <= np.float32([0.4, 0.5, 0.6]) + 1e-7))
     # disc at z = 3, rate release, mass given
     assert np.all(np.hypot(p.position[r1, 0], p.position[r1, 1]) <= 2) and np.all(p.position[r1, 2] == 3)
-    assert np.allclose(p.release_time[r1], 0.5 + np.arange(3000) / 100)
+    # 100 a second over the 30 s span (3000 / 100) from 0.5 s: the golden-ratio sequence's gaps
+    # are within a factor 2 of the mean 1 / rate (three-gap theorem: at most 3 sizes)
+    t = np.sort(p.release_time[r1])
+    assert t[0] == 0.5 and t[-1] < 30.5 and len(np.unique(t)) == 3000
+    gaps = np.diff(np.r_[t, 30.5])
+    assert gaps.max() < 2 / 100 and gaps.min() > 0.5 / 100 and len(np.unique(gaps.round(9))) <= 3
     assert np.array_equal(p.length[r1], p.chord[r1])
     assert np.allclose(p.area[r1], math.pi / 4 * p.length[r1] ** 2, rtol=1e-3)
     assert np.all((p.mass[r1] >= 1e-6 * (1 - 1e-12)) & (p.mass[r1] <= 2e-6 * (1 + 1e-12)))
@@ -531,24 +539,29 @@ def test_population_is_a_function_of_seed_and_id(tmp_path):
     a, b = _fields(p1, p1.rows(0)), _fields(p2, p2.rows(0))
     for k in a:
         assert np.array_equal(a[k], b[k]), k
-    # the changed emitter keeps the values of the ids both scenes have
-    common = np.arange(400, 1400)
-    a, b = _fields(p1, common), _fields(p2, common)
-    for k in a:
-        assert np.array_equal(a[k], b[k]), k
+    # the changed emitter keeps the values of the ids both scenes have, and the emitter after it
+    # keeps its ids and every value (an id is (emitter, index in emitter), not a running count)
+    for common in (ID_STRIDE + np.arange(1000), 2 * ID_STRIDE + np.arange(50)):
+        rows1, rows2 = np.searchsorted(p1.ids, common), np.searchsorted(p2.ids, common)
+        assert np.array_equal(p1.ids[rows1], common) and np.array_equal(p2.ids[rows2], common)
+        a, b = _fields(p1, rows1), _fields(p2, rows2)
+        for k in a:
+            # (emitter 1's rate release spreads the file's own count over count / rate s)
+            assert np.array_equal(a[k], b[k]) or (k == "release_time" and common[0] == ID_STRIDE), k
     # a subset of ids, in any order, gives the same rows
-    ids = np.array([3449, 0, 401, 1777, 3400, 5])
+    ids = np.array([2 * ID_STRIDE + 49, 0, ID_STRIDE + 1, ID_STRIDE + 1377, 2 * ID_STRIDE, 5])
     sub = sample_population(s1, ids=ids)
     assert np.array_equal(sub.ids, ids)
-    a, b = _fields(sub, np.arange(len(ids))), _fields(p1, ids)
+    a, b = _fields(sub, np.arange(len(ids))), _fields(p1, np.searchsorted(p1.ids, ids))
     for k in a:
         assert np.array_equal(a[k], b[k]), k
     # a different seed changes them; the same seed reproduces them
     s3 = load_scene(write(tmp_path, MIXED.replace("COUNT", "3000").replace("seed = 11", "seed = 12"), "z.toml"))
     assert not np.array_equal(sample_population(s3).position[:400], p1.position[:400])
     assert np.array_equal(sample_population(s1).position, p1.position)
-    with pytest.raises(ValueError):
-        sample_population(s1, ids=[3450])
+    for bad in (400, ID_STRIDE + 3000, 3 * ID_STRIDE, -1):  # past an emitter's count, or no emitter
+        with pytest.raises(ValueError):
+            sample_population(s1, ids=[bad])
 
 
 def test_population_prototypes_pick(tmp_path):

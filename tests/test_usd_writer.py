@@ -255,7 +255,7 @@ def test_from_scene(tmp_path):
     assert stage.GetRootLayer().customLayerData["lightfall:seed"] == s.seed
     pi = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/dots"))
     a, b = s.emitter_offsets[1], s.emitter_offsets[2]
-    assert np.array_equal(np.array(pi.GetIdsAttr().Get()), np.arange(a, b))
+    assert np.array_equal(np.array(pi.GetIdsAttr().Get()), s.emitter_ids(1))
     assert np.allclose(np.array(pi.GetScalesAttr().Get()), pop.scales[a:b])
     assert np.allclose(np.array(pi.GetPositionsAttr().Get(s.start_frame)), pop.position[a:b] @ C.T, atol=1e-6)
     assert np.allclose(np.array(UsdGeom.PrimvarsAPI(pi.GetPrim()).GetPrimvar("displayColor").Get()), pop.color[a:b])

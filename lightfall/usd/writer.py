@@ -123,8 +123,7 @@ class InstancerWriter:
                    start_frame: int | None = None, end_frame: int | None = None, **kwargs) -> "InstancerWriter":
         """A writer for every body of ``scene`` (``population`` from ``sample_population(scene)``,
         all ids in order); frames default to the scene's start_frame .. end_frame."""
-        if population.count != scene.total_count or not np.array_equal(
-                population.ids, np.arange(scene.total_count)):
+        if population.count != scene.total_count or not np.array_equal(population.ids, scene.body_ids):
             raise ValueError("population must hold every body of the scene, in id order")
         path = Path(path)
         if format is None and path.suffix.lower() == ".usd":
