@@ -223,12 +223,19 @@ def read_obj(path: str | Path, name: str = "mesh") -> tuple[np.ndarray, np.ndarr
     if not p.is_file():
         raise LightfallError(f"{name}: {str(path)!r} is not a readable file; an OBJ triangle mesh is required")
     verts, faces = [], []
-    for line_no, line in enumerate(p.read_text(errors="replace").splitlines(), 1):
+    try:
+        text = p.read_text(errors="replace")
+    except OSError as e:
+        raise LightfallError(f"{name}: {str(path)!r} cannot be read ({e.strerror or e}); an OBJ triangle mesh "
+                             "is required") from None
+    for line_no, line in enumerate(text.splitlines(), 1):
         parts = line.split()
         if not parts:
             continue
         try:
             if parts[0] == "v":
+                if len(parts) < 4:
+                    raise ValueError("a vertex needs x y z")
                 verts.append([float(s) for s in parts[1:4]])
             elif parts[0] == "f":
                 idx = [int(s.split("/")[0]) for s in parts[1:]]

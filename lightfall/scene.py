@@ -23,7 +23,7 @@ Validation reports every problem of a file at once: :func:`parse_scene` raises o
 problem, each naming the file, the key path (emitters are numbered from 0 in file order,
 ``emitter[1]`` is the second ``[[emitter]]`` table), the value and what is allowed::
 
-    scenes/x.toml: emitter[1].thickness: -0.0003 must be > 0
+    scenes/x.toml: emitter[1].thickness: -0.0003 must be in 1e-06 .. 10 m
     scenes/x.toml: emitter[0].thicknes: unknown key; did you mean 'thickness'?
 
 Rules that need several tables (a body heavier than the fluid, unique emitter names) are
@@ -48,8 +48,8 @@ from lightfall.bodies import (FLUIDS, SHAPES, Body, Fluid, check_heavier, check_
                               read_obj)
 from lightfall.errors import LightfallError
 from lightfall.phase import Regime
-from lightfall.validation import (Config, Integer, Number, Range, Text, Variation, Vector, choice, fail, fmt,
-                                  problems, vector_check)
+from lightfall.validation import (Config, Integer, Number, Range, StrictInteger, Text, Variation, Vector, choice,
+                                  fail, fmt, problems, vector_check)
 from lightfall.wind import WindParameters, WindSettings
 
 __all__ = ["Scene", "SceneError", "Emitter", "Variation", "load_scene", "parse_scene", "scaled", "MAX_COUNT",
@@ -62,6 +62,25 @@ MAX_COUNT = 50_000_000
 ID_STRIDE = 1 << 26
 #: Most emitters of a scene: every body id stays below 2^31 (the kernels' int32 body id).
 MAX_EMITTERS = (1 << 31) // ID_STRIDE
+
+# The bounds of a scene's numbers (SI units). Each keeps the float32 the simulator and the USD
+# output hold meaningful: a position to 1 cm at 100 km, a body between a micron and 10 m.
+#: Largest distance from the origin of any position or height (m).
+MAX_DISTANCE = 1e5
+#: Body sizes (diameter, length, width, thickness, a mesh body's extents) (m).
+MIN_SIZE, MAX_SIZE = 1e-6, 10.0
+#: Body density (kg/m^3): from aerogel to beyond osmium; mass (kg).
+MIN_DENSITY, MAX_DENSITY = 1e-2, 1e5
+MIN_MASS, MAX_MASS = 1e-15, 1e4
+#: Any time of a scene: a release, the duration (s).
+MAX_TIME = 1e6
+#: Most frames of a scene (``frames``, or round(duration fps) + 1), and simulator steps in all.
+MAX_FRAMES = 10_000_000
+MAX_STEPS = 100_000_000
+#: Largest USD time code magnitude of the first frame: every frame's time code stays exact.
+MAX_START_FRAME = 1_000_000_000
+#: Largest seed: a 64-bit signed integer, stored exactly in the output.
+MAX_SEED = 2**63 - 1
 #: Most USD writer processes (``[output] writers``, ``--writers``).
 MAX_WRITERS = 64
 #: Default frames per value clip when writing in parallel (``writers > 1``).
@@ -82,6 +101,13 @@ _PRIM_PATH = _re.compile(r"^/[A-Za-z_][A-Za-z0-9_]*(/[A-Za-z_][A-Za-z0-9_]*)*$")
 
 Positive = Annotated[Number, Field(gt=0.0)]
 NonNegative = Annotated[Number, Field(ge=0.0)]
+#: A time of the scene (s).
+Time = Annotated[Number, Field(ge=0.0, le=MAX_TIME)]
+#: A height or coordinate (m).
+Coordinate = Annotated[Number, Field(ge=-MAX_DISTANCE, le=MAX_DISTANCE)]
+Distance = Annotated[Number, Field(gt=0.0, le=MAX_DISTANCE)]
+#: A body size (m) and its per-body range.
+Size = Range(MIN_SIZE, MAX_SIZE, " m")
 #: A linear RGB colour, each channel in [0, 1].
 _rgb = vector_check(3, ge=0.0, le=1.0)
 RGB = Annotated[tuple[float, float, float], BeforeValidator(_rgb)]
@@ -116,23 +142,24 @@ class SceneTable(Config):
     #: Name (default: the file's stem).
     name: Text | None = None
     #: Frames per second.
-    fps: Positive = 24.0
+    fps: Number = Field(24.0, ge=1e-3, le=10_000.0)
     #: Number of frames written; frame k (0-based) is at t = k / fps (s). Or give ``duration``.
-    frames: Annotated[Integer, Field(ge=1, le=10_000_000)] | None = None
+    frames: Annotated[Integer, Field(ge=1, le=MAX_FRAMES)] | None = None
     #: Time of the last frame (s): frames = round(duration fps) + 1.
-    duration: NonNegative | None = None
+    duration: Time | None = None
     #: USD time code of frame k = 0 (frame k is written at start_frame + k).
-    start_frame: Integer = 1
+    start_frame: Integer = Field(1, ge=-MAX_START_FRAME, le=MAX_START_FRAME)
     #: Simulator steps per frame.
     substeps: Integer = Field(1, ge=1, le=10_000)
-    #: Seed of every random draw (docs/design.md §1, identity and randomness).
-    seed: Integer = Field(0, ge=0)
+    #: Seed of every random draw (docs/design.md §1, identity and randomness): an integer
+    #: 0 .. 2^63 - 1, written as one.
+    seed: StrictInteger = Field(0, ge=0, le=MAX_SEED)
     #: Up axis of the USD output; the simulation is always z-up.
     up_axis: choice("Y", "Z", case=str.upper) = "Y"
     #: Metres per USD unit of the output (0.01: centimetres).
-    meters_per_unit: Positive = 1.0
+    meters_per_unit: Number = Field(1.0, ge=1e-6, le=1e6)
     #: Height of the ground plane (m, internal z).
-    ground_height: Number = 0.0
+    ground_height: Coordinate = 0.0
 
     @model_validator(mode="after")
     def _frames(self, info: ValidationInfo):
@@ -142,7 +169,17 @@ class SceneTable(Config):
             raise fail(f"both scene.frames ({self.frames}) and scene.duration ({fmt(self.duration)}) given; give one",
                        at="frames")
         if self.frames is None:
-            self.frames = int(round(self.duration * self.fps)) + 1  # frames at t = 0 .. duration inclusive
+            frames = self.duration * self.fps
+            if frames + 1 > MAX_FRAMES:
+                raise fail(f"{fmt(self.duration)} s at {fmt(self.fps)} fps is {frames + 1:.3g} frames; at most "
+                           f"{MAX_FRAMES} frames are allowed (duration x fps + 1)", at="duration")
+            self.frames = int(round(frames)) + 1  # frames at t = 0 .. duration inclusive
+        if self.frames * self.substeps > MAX_STEPS:
+            raise fail(f"{self.substeps} x {self.frames} frames is {self.frames * self.substeps} simulator steps; "
+                       f"at most {MAX_STEPS} are allowed (frames x substeps)", at="substeps")
+        if self.start_frame + self.frames - 1 > MAX_START_FRAME:
+            raise fail(f"{self.start_frame} puts the last frame at time code {self.start_frame + self.frames - 1}; "
+                       f"time codes up to {MAX_START_FRAME} are allowed", at="start_frame")
         if self.name is None:
             source = (info.context or {}).get("source")
             self.name = Path(source).stem if source else "scene"
@@ -159,10 +196,10 @@ class FluidTable(Config):
     """A ``[fluid]`` table: a preset with its numbers replaced, or both numbers."""
 
     preset: choice(*FLUIDS) | None = None
-    #: Density rho_f (kg/m^3).
-    density: Positive | None = None
-    #: Kinematic viscosity nu (m^2/s).
-    viscosity: Positive | None = None
+    #: Density rho_f (kg/m^3): from a thin gas to beyond any liquid.
+    density: Annotated[Number, Field(ge=1e-3, le=3e4)] | None = None
+    #: Kinematic viscosity nu (m^2/s): from below any gas's to beyond honey's.
+    viscosity: Annotated[Number, Field(ge=1e-9, le=1e2)] | None = None
 
     @model_validator(mode="after")
     def _complete(self):
@@ -194,7 +231,7 @@ FluidSpec = Annotated[FluidTable, BeforeValidator(_fluid_name),
 
 class _Region(Config):
     #: Centre (m).
-    center: Vector(3)
+    center: Vector(3, ge=-MAX_DISTANCE, le=MAX_DISTANCE)
 
     @property
     def lowest(self) -> float:
@@ -217,7 +254,7 @@ class BoxRegion(_Region):
 
     kind: Literal["box"]
     #: Full sizes along x, y, z (m).
-    size: Vector(3, ge=0.0)
+    size: Vector(3, ge=0.0, le=MAX_DISTANCE)
 
     @property
     def half_extents(self) -> tuple[float, float, float]:
@@ -229,7 +266,7 @@ class DiscRegion(_Region):
 
     kind: Literal["disc"]
     #: Radius (m).
-    radius: Positive
+    radius: Distance
 
     @property
     def half_extents(self) -> tuple[float, float, float]:
@@ -240,8 +277,8 @@ class EllipsoidRegion(_Region):
     """An ellipsoid (a tree canopy): ``radii`` (m) along x, y, z, or one ``radius`` (a sphere)."""
 
     kind: Literal["ellipsoid"]
-    radius: Positive | None = None
-    radii: Vector(3, gt=0.0) | None = None
+    radius: Distance | None = None
+    radii: Vector(3, gt=0.0, le=MAX_DISTANCE) | None = None
 
     @model_validator(mode="after")
     def _one(self):
@@ -279,13 +316,13 @@ class Release(Config):
     spread over the whole span and a body's time does not depend on how many there are, see
     :func:`lightfall.scene.scaled`). :attr:`kind` says which."""
 
-    at: NonNegative | None = None
+    at: Time | None = None
     #: First release time (s).
-    start: NonNegative | None = None
+    start: Time | None = None
     #: Last release time (s) of ``interval``; equals ``start`` for ``at`` and ``rate``.
-    end: NonNegative | None = None
-    #: Bodies per second.
-    rate: Positive | None = None
+    end: Time | None = None
+    #: Bodies per second (count / rate is at most MAX_TIME s).
+    rate: Annotated[Number, Field(gt=0.0, le=1e12)] | None = None
     _kind: str = PrivateAttr("at")
     #: The time (s) over which a rate release spreads its bodies: count / rate of the emitter as
     #: written (kept by :func:`scaled`, which scales the rate and the count together).
@@ -366,7 +403,7 @@ class PrototypeConfig(Config):
     #: Prim path inside each asset (None: the asset's defaultPrim).
     prim: Annotated[Text, AfterValidator(_prim)] | None = None
     #: Scale applied to the asset so that it is unit-sized in the body frame (x span, y chord).
-    scale: Annotated[Vector(3, gt=0.0), BeforeValidator(lambda v: [v] * 3 if isinstance(v, (int, float))
+    scale: Annotated[Vector(3, ge=1e-6, le=1e6), BeforeValidator(lambda v: [v] * 3 if isinstance(v, (int, float))
                                                           and not isinstance(v, bool) else v)] = (1.0, 1.0, 1.0)
 
     @classmethod
@@ -406,7 +443,7 @@ class ColorConfig(Config):
     max: RGB | None = None
     palette: Annotated[tuple[RGB, ...], Field(min_length=1)] | None = None
     #: Palette weights, normalised to sum 1 (None: equal weights).
-    weights: tuple[NonNegative, ...] | None = None
+    weights: tuple[Annotated[Number, Field(ge=0.0, le=1e6)], ...] | None = None
 
     @model_validator(mode="after")
     def _kind_of(self):
@@ -472,9 +509,9 @@ class MarkovConfig(Config):
     #: "paper" (Table 1 restricted to <= k); a ``matrix`` replaces it.
     table: Literal["regime", "paper"] = "regime"
     #: 6 x 6 transition matrix, rows and columns L1..L6 (SD, PT, TC, PF, TH, PS).
-    matrix: Annotated[tuple[Vector(6), ...], BeforeValidator(_matrix)] | None = None
+    matrix: Annotated[tuple[Vector(6, ge=0.0, le=1.0), ...], BeforeValidator(_matrix)] | None = None
     #: Initial distribution over L1..L6.
-    initial: Vector(6) | None = None
+    initial: Vector(6, ge=0.0, le=1.0) | None = None
 
 
 def _regime(v) -> Regime:
@@ -527,21 +564,21 @@ class Emitter(Config):
     count: Integer = Field(1, ge=1, le=MAX_COUNT, json_schema_extra={"why": "the most bodies lightfall accepts "
                                                                             "per emitter"})
     #: Disk diameter (m).
-    diameter: Range | None = Field(None, validate_default=True)
+    diameter: Size | None = Field(None, validate_default=True)
     #: Long in-plane size (m) of ellipse, rectangle, leaf.
-    length: Range | None = Field(None, validate_default=True)
+    length: Size | None = Field(None, validate_default=True)
     #: Short in-plane size, the chord (m), of ellipse, rectangle, leaf.
-    width: Range | None = Field(None, validate_default=True)
+    width: Size | None = Field(None, validate_default=True)
     #: OBJ file of a mesh body (relative to the scene file).
     mesh: Annotated[MeshFile, PlainValidator(_mesh_file)] | None = Field(None, validate_default=True)
     #: Uniform scale of a mesh body (dimensionless, 1 = as modelled in metres).
-    scale: Range | None = Field(None, validate_default=True)
+    scale: Range(1e-6, 1e6) | None = Field(None, validate_default=True)
     #: Thickness h (m); None for a mesh (its V/S is used).
-    thickness: Range | None = Field(None, validate_default=True)
+    thickness: Size | None = Field(None, validate_default=True)
     #: Density (kg/m^3), or None when ``mass`` is given.
-    density: Range | None = None
+    density: Range(MIN_DENSITY, MAX_DENSITY, " kg/m^3") | None = None
     #: Mass per body (kg), or None when ``density`` is given.
-    mass: Range | None = None
+    mass: Range(MIN_MASS, MAX_MASS, " kg") | None = None
     #: Where the bodies start.
     region: Region
     #: When they are released.
@@ -552,9 +589,9 @@ class Emitter(Config):
     color: Annotated[ColorConfig, BeforeValidator(_color)] = Field(default_factory=lambda: ColorConfig(min=GREY,
                                                                                                        max=GREY))
     #: Override of the Reynolds number (Eq. 1), or None to compute it.
-    re: Positive | None = None
+    re: Annotated[Number, Field(ge=1e-3, le=1e9)] | None = None
     #: Override of I* in the classifier's (disk-equivalent) convention, or None.
-    i_star: Positive | None = None
+    i_star: Annotated[Number, Field(ge=1e-6, le=1e4)] | None = None
     #: Override of the main regime, or None to classify.
     regime: Annotated[Regime, PlainValidator(_regime)] | None = None
     #: Override of the Markov chain, or None for the default.
@@ -592,6 +629,10 @@ class Emitter(Config):
     def _nominal_body(self):
         if self.release.kind == "rate":
             self.release._span = self.count / self.release.rate
+            if self.release._span > MAX_TIME:
+                raise fail(f"{fmt(self.release.rate)} per second releases {self.count} bodies over "
+                           f"{self.release._span:.3g} s; at most {fmt(MAX_TIME)} s is allowed (rate >= count / "
+                           f"{fmt(MAX_TIME)})", at="release.rate")
         if self.density is not None and self.mass is not None:
             raise fail("both density and mass given; give one of them", at="density")
         if self.density is None and self.mass is None:
@@ -604,10 +645,16 @@ class Emitter(Config):
         # make_body checks each body: the nominal one and both corners of the ranges
         try:
             self._body = self._body_at(lambda v: v.nominal)
-            self._body_at(lambda v: v.lo)
-            self._body_at(lambda v: v.hi)
+            corners = (self._body_at(lambda v: v.lo), self._body_at(lambda v: v.hi))
         except LightfallError as e:
             raise _relative(e) from None
+        if self.shape == "mesh":  # the OBJ's own extents times the scale: a body's sizes in bounds
+            for b in corners:
+                for what, x in (("length", b.length), ("chord", b.chord), ("thickness", b.thickness)):
+                    if not MIN_SIZE <= x <= MAX_SIZE:
+                        raise fail(f"{fmt(self.scale.lo) if b is corners[0] else fmt(self.scale.hi)} makes a body "
+                                   f"{x:.3g} m in {what}; body sizes must be in {fmt(MIN_SIZE)} .. {fmt(MAX_SIZE)} m",
+                                   at="scale")
         return self
 
     def _body_at(self, pick) -> Body:
@@ -687,7 +734,7 @@ class WindTable(WindParameters):
     #: false: no wind (as if the table were absent).
     enabled: Annotated[bool, Field(strict=True)] = True
     #: Added to the scene seed for the wind field's random phases.
-    seed_offset: Integer = Field(0, ge=0)
+    seed_offset: StrictInteger = Field(0, ge=0, le=MAX_SEED)
 
     def settings(self, scene_seed: int, **changes) -> WindSettings:
         """The :class:`lightfall.wind.WindSettings` of this table for a scene seed, with
@@ -716,7 +763,7 @@ class OutputTable(Config):
     #: parallel into ``<stem>.clips.<tag>/`` beside the output (see :mod:`lightfall.usd`).
     writers: Integer = Field(1, ge=1, le=MAX_WRITERS)
     #: Frames per value clip when ``writers > 1``.
-    frames_per_clip: Integer = Field(FRAMES_PER_CLIP, ge=1)
+    frames_per_clip: Integer = Field(FRAMES_PER_CLIP, ge=1, le=10_000)
 
     @model_validator(mode="after")
     def _format_of_path(self):
@@ -854,6 +901,8 @@ def parse_scene(doc: dict, source: str = "<scene>", *, base_dir: str | Path | No
         return Scene.model_validate(doc, context={"source": source, "base_dir": Path(base_dir)})
     except ValidationError as e:
         raise SceneError(problems(e, Scene, source, overridden)) from None
+    except RecursionError:
+        raise SceneError([f"{source}: nested too deeply; a scene is a few levels of tables and lists"]) from None
 
 
 def _apply_overrides(doc: dict, overrides: dict) -> set[str]:
@@ -874,10 +923,15 @@ def _apply_overrides(doc: dict, overrides: dict) -> set[str]:
         parts = key.split(".")
         node = doc
         for part in parts[:-1]:
-            if not isinstance(node.get(part), dict):
+            if part not in node:
                 node[part] = {}
             node = node[part]
-        node[parts[-1]] = value
+            if not isinstance(node, dict):  # the file's own value is not a table: validation says so
+                break
+        else:
+            node[parts[-1]] = value
+        if not isinstance(node, dict):
+            continue
         done.add(key)
         if key == "scene.frames":
             node.pop("duration", None)
@@ -903,6 +957,9 @@ def load_scene(path: str | Path, overrides: dict | None = None, *, given_as: dic
         raise SceneError([f"{source}: not UTF-8 text ({e.reason} at byte {e.start}); a TOML file is required"]) from None
     except tomllib.TOMLDecodeError as e:
         raise SceneError([f"{source}: invalid TOML: {e}"]) from None
+    except RecursionError:
+        raise SceneError([f"{source}: invalid TOML: nested too deeply; a scene is a few levels of tables and "
+                          "lists"]) from None
     except OSError as e:
         raise SceneError([f"{source}: cannot be read: {e.strerror}"]) from None
     overridden = _apply_overrides(doc, overrides) if overrides else set()

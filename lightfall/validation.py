@@ -28,7 +28,7 @@ from pydantic_core import PydanticCustomError
 
 from lightfall.errors import LightfallError
 
-__all__ = ["Config", "Number", "Integer", "Text", "Vector", "Range", "Variation", "choice", "fail", "fmt",
+__all__ = ["Config", "Number", "Integer", "StrictInteger", "FLOAT32_MAX", "Text", "Vector", "Range", "Variation", "choice", "fail", "fmt",
            "problems", "vector_check"]
 
 
@@ -67,6 +67,12 @@ def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool)
 
 
+#: The largest float32 (about 3.4e38): the simulator and the USD output hold numbers as float32,
+#: so every number field of a configuration has bounds within it (its own, from physics: tests
+#: check that no float field of the scene is unbounded).
+FLOAT32_MAX = 3.4028234663852886e38
+
+
 def _finite(v) -> float:
     if not _is_number(v):
         raise fail(f"{fmt(v)} is not a number; a finite real number is required")
@@ -87,6 +93,13 @@ def _whole(v):
     return v
 
 
+def _strict_int(v):
+    if isinstance(v, bool) or not isinstance(v, int):
+        raise PydanticCustomError("lightfall_integer", "not an integer", {"value": repr(v) if isinstance(v, float)
+                                                                          else fmt(v)})
+    return v
+
+
 def _text(v):
     if not isinstance(v, str):
         raise fail(f"{fmt(v)} is not a string; a string is required")
@@ -97,6 +110,8 @@ def _text(v):
 Number = Annotated[float, BeforeValidator(_finite)]
 #: An integer (a whole float such as 3.0 is accepted).
 Integer = Annotated[int, BeforeValidator(_whole)]
+#: An integer written as one (a seed: 3.0 is refused, a float cannot hold every 64-bit seed).
+StrictInteger = Annotated[int, BeforeValidator(_strict_int)]
 #: A string, stripped.
 Text = Annotated[str, BeforeValidator(_text)]
 
@@ -157,28 +172,36 @@ class Variation:
         return Variation(self.lo * factor, self.hi * factor)
 
 
-def _variation(v) -> Variation:
+def _variation(v, ge: float, le: float, unit: str) -> Variation:
     if isinstance(v, Variation):
         return v
+    allowed = f"must be in {fmt(ge)} .. {fmt(le)}{unit}"
     if isinstance(v, list):
         if len(v) != 2 or not all(_is_number(x) for x in v):
             raise fail(f"{fmt(v)} is not a number or a [min, max] range of two numbers")
-        lo, hi = float(v[0]), float(v[1])
+        try:
+            lo, hi = float(v[0]), float(v[1])
+        except OverflowError:
+            lo = hi = math.inf
         if not (math.isfinite(lo) and math.isfinite(hi)):
             raise fail(f"{fmt(v)} contains a non-finite number; finite real numbers are required")
-        if not (lo > 0 and hi > 0):
-            raise fail(f"{fmt(v)} must be > 0 (both ends of the range)")
+        if not (ge <= lo <= le and ge <= hi <= le):
+            raise fail(f"{fmt(v)} {allowed} (both ends of the range)")
         if lo > hi:
             raise fail(f"{fmt(v)} is not a range; [min, max] with min <= max is required")
         return Variation(lo, hi)
     x = _finite(v)
-    if not x > 0:
-        raise fail(f"{fmt(v)} must be > 0")
+    if not ge <= x <= le:
+        raise fail(f"{fmt(v)} {allowed}")
     return Variation(x, x)
 
 
-#: A number > 0 or a ``[min, max]`` range of them, as a :class:`Variation`.
-Range = Annotated[Variation, PlainValidator(_variation)]
+def Range(ge: float, le: float, unit: str = ""):  # noqa: N802 (a type factory)
+    """A number in [ge, le] (ge > 0) or a ``[min, max]`` range of them, as a :class:`Variation`;
+    ``unit`` (" m", " kg") is named in messages."""
+    if not 0 < ge <= le <= FLOAT32_MAX:
+        raise ValueError(f"Range bounds {ge}, {le} must satisfy 0 < ge <= le <= FLOAT32_MAX")
+    return Annotated[Variation, PlainValidator(lambda v: _variation(v, ge, le, unit))]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -323,6 +346,11 @@ def _text_of(err: dict, where: str, info, holder, union, top_level) -> tuple[str
         op = {"greater_than": ">", "greater_than_equal": ">=", "less_than_equal": "<="}[kind]
         bound = next(iter(ctx.values()))
         why = (info.json_schema_extra or {}).get("why") if info is not None else None
+        gt, ge, le = (_bound(info, annotated_types.Gt, "gt"), _bound(info, annotated_types.Ge, "ge"),
+                      _bound(info, annotated_types.Le, "le"))
+        if le is not None and (gt is not None or ge is not None):  # both ends: say the whole range
+            low = f"> {fmt(gt)} and <= {fmt(le)}" if gt is not None else f"in {fmt(ge)} .. {fmt(le)}"
+            return where, f"{fmt(value)} must be {low}" + (f" ({why})" if why and op == "<=" else "")
         return where, f"{fmt(value)} must be {op} {fmt(bound)}" + (f" ({why})" if why and op == "<=" else "")
     if kind == "literal_error":
         allowed = typing.get_args(_strip(info.annotation)) if info is not None else ()

@@ -185,36 +185,36 @@ class WindParameters(Config):
     ``enabled`` / ``seed_offset``, with its default and range (the one place they are written)."""
 
     #: Mean wind speed U_ref at ``reference_height`` (m/s); 0 is still air (an all-zero grid).
-    speed: Number = Field(ge=0.0, json_schema_extra={"missing": "a number is required (m/s at wind.reference_height)"})
+    speed: Number = Field(ge=0.0, le=150.0, json_schema_extra={"missing": "a number is required (m/s at wind.reference_height)"})
     #: Roughness length z0 (m): the log law's U(z0) = 0 (Eq. 14); the wind is 0 at or below it.
     #: Typical values (Davenport-Wieringa classes): open water 0.0002, short grass 0.03 (the
     #: default), low crops 0.1, high crops and hedges 0.25, suburbs and forest 1.0; the paper's
     #: figures use 0.3.
-    z0: Number = Field(DEFAULT_Z0, gt=0.0)
+    z0: Number = Field(DEFAULT_Z0, ge=1e-6, le=10.0)
     #: Height h_ref (m) at which ``speed`` is given, > z0.
-    reference_height: Number = Field(2.0, gt=0.0)
+    reference_height: Number = Field(2.0, gt=0.0, le=1e5)
     #: Height h0 (m) the grid holds the wind at (Eq. 18), normally the release height, > z0;
     #: None = ``reference_height``.
-    release_height: Annotated[Number, Field(gt=0.0)] | None = None
+    release_height: Annotated[Number, Field(gt=0.0, le=1e5)] | None = None
     #: Direction the mean wind blows *towards*, in degrees counter-clockwise from world +x.
-    direction: Number = 0.0
+    direction: Number = Field(0.0, ge=-360.0, le=360.0)
     #: Grid nodes (nx, ny) of the periodic grid; a scene may give one integer for a square grid.
     cells: Annotated[tuple[int, int], BeforeValidator(_cells)] = (128, 128)
     #: Spacing of the grid nodes (m).
-    cell_size: Number = Field(0.5, gt=0.0)
+    cell_size: Number = Field(0.5, ge=1e-3, le=1e4)
     #: Eq. 19's maximum orientation angle W (rad): the body kernel tilts a body by W N(t).
     orientation_noise: Number = Field(0.0, ge=0.0, le=math.pi)
     #: Evolution period T (s): the turbulence (in the frame moving with the wind) repeats after T.
     #: None = 6 pi T_L, T_L = 0.5 h0 / sigma_w (see :attr:`WindSettings.period`); the rates at
     #: which the gusts change do not depend on T, only their rounding to whole cycles per T.
-    evolution_period: Annotated[Number, Field(gt=0.0)] | None = None
+    evolution_period: Annotated[Number, Field(ge=1e-3, le=1e6)] | None = None
     #: Time slices synthesised over one evolution period (device memory: slices x o^2 nx ny x 12 bytes).
     time_slices: Integer = Field(32, ge=8, le=1024)
     #: Fine nodes per grid cell of the stored slices, which the advection interpolates:
     #: 2 keeps the spectrum of every frame up to the grid's Nyquist frequency (memory x o^2).
     oversample: Integer = Field(2, ge=1, le=4)
     #: World position (x, y) of grid node (0, 0) (m).
-    origin: Vector(2) = (0.0, 0.0)
+    origin: Vector(2, ge=-1e5, le=1e5) = (0.0, 0.0)
 
     @field_validator("reference_height", "release_height")
     @classmethod

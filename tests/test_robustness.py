@@ -323,3 +323,177 @@ def test_same_id_same_path_at_any_count_scale(device, database):
     # leaves are released over the 1 s span as the 40 are (no time gap wider than 3 / 20 s)
     times = np.sort([t for i, (_, _, t) in runs[0.5].items() if i < ID_STRIDE])
     assert times[0] == 0.0 and times[-1] < 1.0 and np.diff(np.r_[times, 1.0]).max() < 3 / 20
+
+
+# ----------------------------------------------------------------------------------------------
+# Hostile scenes through `lightfall run`: each is refused with one line naming the key, or runs
+# to a finite output. The cases are the ones a farm meets: beyond float32, overflowing products,
+# absurd physics, malformed files.
+
+
+def toml_text(doc: dict) -> str:
+    """A scene document as TOML (tables, [[emitter]] arrays, inline values)."""
+
+    def value(v):
+        if isinstance(v, bool):
+            return "true" if v else "false"
+        if isinstance(v, float):
+            return "nan" if math.isnan(v) else ("inf" if v == math.inf else "-inf" if v == -math.inf else repr(v))
+        if isinstance(v, int):
+            return str(v)
+        if isinstance(v, str):
+            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+        if isinstance(v, (list, tuple)):
+            return "[" + ", ".join(value(x) for x in v) + "]"
+        return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
+
+    top = [f"{k} = {value(v)}" for k, v in doc.items() if not isinstance(v, (dict, list)) or
+           (isinstance(v, list) and not all(isinstance(x, dict) for x in v))]
+    out = top[:]
+    for k, v in doc.items():
+        if isinstance(v, dict):
+            out += [f"[{k}]"] + [f"{a} = {value(b)}" for a, b in v.items()]
+        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
+            for x in v:
+                out += [f"[[{k}]]"] + [f"{a} = {value(b)}" for a, b in x.items()]
+    return "\n".join(out) + "\n"
+
+
+TINY = {"scene": {"fps": 24, "frames": 3, "seed": 1}, "fluid": "air",
+        "emitter": [{"name": "e", "shape": "leaf", "length": 0.07, "width": 0.04, "thickness": 3e-4,
+                     "density": 600, "count": 4, "region": {"kind": "box", "center": [0, 0, 3], "size": [1, 1, 1]}}]}
+DISK = {"name": "e", "shape": "disk", "diameter": 0.02, "thickness": 1e-3, "density": 900, "count": 4,
+        "region": {"kind": "point", "center": [0, 0, 2]}}
+WIND = {"speed": 3.0, "cells": 16}
+
+
+def tiny(**changes):
+    """TINY with ``a__b__0__c`` keys set (a missing table is created); a value None removes the key."""
+    import copy
+
+    doc = copy.deepcopy(TINY)
+    for path, v in changes.items():
+        node = doc
+        keys = path.split("__")
+        for k in keys[:-1]:
+            node = node[int(k)] if k.isdigit() else node.setdefault(k, {})
+        if v is None:
+            node.pop(keys[-1], None)
+        else:
+            node[keys[-1]] = v
+    return doc
+
+
+#: (case, scene document or raw TOML text, extra `lightfall run` arguments, the key the one-line
+#: refusal names -- or None: the scene is legal and must run to a finite output).
+HOSTILE = [
+    ("wind speed beyond float32", tiny(wind={**WIND, "speed": 1e39}), [], "wind.speed"),
+    ("wind origin near float32 max", tiny(wind={**WIND, "origin": [3e38, 0]}), [], "wind.origin"),
+    ("wind cell size 1e300", tiny(wind={**WIND, "cell_size": 1e300}), [], "wind.cell_size"),
+    ("wind direction 1e300 degrees", tiny(wind={**WIND, "direction": 1e300}), [], "wind.direction"),
+    ("wind z0 1e300", tiny(wind={**WIND, "z0": 1e300}), [], "wind.z0"),
+    ("wind evolution period 1e-300", tiny(wind={**WIND, "evolution_period": 1e-300}), [], "wind.evolution_period"),
+    ("wind seed offset 2^64", tiny(wind={**WIND, "seed_offset": 2**64}), [], "wind.seed_offset"),
+    ("centre beyond float32", tiny(emitter__0__region__center=[1e39, 0, 5]), [], "emitter[0].region.center"),
+    ("centre 1e20 m", tiny(emitter__0__region__center=[1e20, 0, 5]), [], "emitter[0].region.center"),
+    ("box size 1e30 m", tiny(emitter__0__region__size=[1e30, 1, 1]), [], "emitter[0].region.size"),
+    ("sphere radius 1e300", tiny(emitter__0__region={"kind": "ellipsoid", "center": [0, 0, 3], "radius": 1e300}),
+     [], "emitter[0].region.radius"),
+    ("ground height 1e300", tiny(scene__ground_height=1e300), [], "scene.ground_height"),
+    ("density 1e300", tiny(emitter__0__density=1e300), [], "emitter[0].density"),
+    ("density 1e38", tiny(emitter__0__density=1e38), [], "emitter[0].density"),
+    ("density range to 1e300", tiny(emitter__0__density=[600, 1e300]), [], "emitter[0].density"),
+    ("thickness 1e-300", tiny(emitter__0__thickness=1e-300), [], "emitter[0].thickness"),
+    ("thickness 1e19", tiny(emitter__0__thickness=1e19), [], "emitter[0].thickness"),
+    ("length 1e300", tiny(emitter__0__length=1e300), [], "emitter[0].length"),
+    ("mass 1e300", tiny(emitter__0__density=None, emitter__0__mass=1e300), [], "emitter[0].mass"),
+    ("diameter 1e-300", tiny(emitter=[{**DISK, "diameter": 1e-300}]), [], "emitter[0].diameter"),
+    ("fluid density 1e-300", tiny(fluid={"density": 1e-300, "viscosity": 1.5e-5}), [], "fluid.density"),
+    ("fluid viscosity 1e300", tiny(fluid={"density": 1.2, "viscosity": 1e300}), [], "fluid.viscosity"),
+    ("Re 1e300", tiny(emitter__0__re=1e300), [], "emitter[0].re"),
+    ("I* 1e300", tiny(emitter__0__i_star=1e300), [], "emitter[0].i_star"),
+    ("fps and duration 1e200", tiny(scene__frames=None, scene__fps=1e200, scene__duration=1e200), [], "scene.fps"),
+    ("duration 1e9 s", tiny(scene__frames=None, scene__duration=1e9), [], "scene.duration"),
+    ("fps 1e300", tiny(scene__fps=1e300), [], "scene.fps"),
+    ("duration x fps beyond 1e7 frames", tiny(scene__frames=None, scene__fps=1000, scene__duration=1e5), [],
+     "scene.duration"),
+    ("frames x substeps beyond 1e8 steps", tiny(scene__frames=10_000_000, scene__substeps=100), [], "scene.substeps"),
+    ("start frame 1e17", tiny(scene__start_frame=1e17), [], "scene.start_frame"),
+    ("start frame 2^63", tiny(scene__start_frame=2**63), [], "scene.start_frame"),
+    ("start frame -2^63", tiny(scene__start_frame=-2**63), [], "scene.start_frame"),
+    ("meters per unit 1e-300", tiny(scene__meters_per_unit=1e-300), [], "scene.meters_per_unit"),
+    ("meters per unit 1e300", tiny(scene__meters_per_unit=1e300), [], "scene.meters_per_unit"),
+    ("seed 2^64 (would alias seed 0)", tiny(scene__seed=2**64), [], "scene.seed"),
+    ("seed 2^63", tiny(scene__seed=2**63), [], "scene.seed"),
+    ("float seed", tiny(scene__seed=3.0), [], "scene.seed"),
+    ("release rate 1e-300", tiny(emitter__0__release={"rate": 1e-300}), [], "emitter[0].release.rate"),
+    ("release at 1e300 s", tiny(emitter__0__release={"at": 1e300}), [], "emitter[0].release.at"),
+    ("release rate too slow for the count", tiny(emitter__0__release={"rate": 1e-6}), [], "emitter[0].release.rate"),
+    ("count 2^70", tiny(emitter__0__count=2**70), [], "emitter[0].count"),
+    ("prototype scale 1e300", tiny(emitter__0__prototype={"asset": "proto.usda", "scale": 1e300}), [],
+     "emitter[0].prototype.scale"),
+    ("palette weight 1e300", tiny(emitter__0__color={"palette": [[1, 0, 0], [0, 1, 0]], "weights": [1e300, 1]}), [],
+     "emitter[0].color.weights"),
+    ("frames per clip 1e12", tiny(output={"writers": 2, "frames_per_clip": 10**12}), [], "output.frames_per_clip"),
+    ("33 emitters", tiny(emitter=[{**DISK, "name": f"e{i}"} for i in range(33)]), [], "emitter"),
+    ("scene = 5 with --frames", 'scene = 5\n[[emitter]]\nshape = "disk"\ndiameter = 0.02\nthickness = 1e-3\ndensity = 900\n'
+     'region = { kind = "point", center = [0, 0, 2] }\n', ["--frames", "3"], "scene"),
+    ("3000-deep nesting", "x = " + "[" * 3000 + "]" * 3000 + "\n", [], "nested too deeply"),
+    ("prototype asset a symlink loop", tiny(emitter__0__prototype={"asset": "loop.usda"}), [], "emitter[0].prototype"),
+    ("OBJ with a 2-coordinate vertex", tiny(emitter=[{"name": "m", "shape": "mesh", "mesh": "bad.obj", "density": 500,
+                                                      "region": {"kind": "point", "center": [0, 0, 2]}}]), [],
+     "emitter[0].mesh"),
+    ("OBJ 1e30 m across", tiny(emitter=[{"name": "m", "shape": "mesh", "mesh": "huge.obj", "density": 500,
+                                         "region": {"kind": "point", "center": [0, 0, 2]}}]), [], "emitter[0].scale"),
+    # legal at the edges: must run, every written number finite
+    ("centre 99 km away, 1 km up", tiny(emitter__0__region__center=[99_000, -99_000, 1000], scene__ground_height=990),
+     [], None),
+    ("micron-thin, 10 m long", tiny(emitter__0__thickness=1e-6, emitter__0__length=10.0, emitter__0__width=5.0), [], None),
+    ("density 1e5, thickness 5 mm", tiny(emitter__0__density=1e5, emitter__0__thickness=5e-3), [], None),
+    ("wind at 150 m/s, 1 km cells", tiny(wind={"speed": 150.0, "cells": 8, "cell_size": 1000.0}), [], None),
+    ("seed 2^63 - 1, start frame -1e9", tiny(scene__seed=2**63 - 1, scene__start_frame=-1_000_000_000), [], None),
+    ("mm units, Z up", tiny(scene__meters_per_unit=1e-3, scene__up_axis="Z"), [], None),
+    ("fps 10000, 3 frames", tiny(scene__fps=10_000), [], None),
+    ("Re 1e9, I* 1e-6", tiny(emitter__0__re=1e9, emitter__0__i_star=1e-6), [], None),
+]
+
+HUGE_OBJ = "v -1e30 -1e30 -1 \nv 1e30 -1e30 -1\nv 0 1e30 -1\nv 0 0 1e30\nf 1 3 2\nf 1 2 4\nf 2 3 4\nf 3 1 4\n"
+
+
+def hostile_folder(tmp_path):
+    """The files the cases reference: a prototype asset, a symlink loop, two bad OBJs."""
+    (tmp_path / "proto.usda").write_text('#usda 1.0\n(defaultPrim = "L")\ndef Mesh "L" {\n'
+                                         '  point3f[] points = [(-0.5, -0.5, 0), (0.5, -0.5, 0), (0, 0.5, 0)]\n'
+                                         '  int[] faceVertexCounts = [3]\n  int[] faceVertexIndices = [0, 1, 2]\n}\n')
+    (tmp_path / "loop.usda").symlink_to(tmp_path / "loop2.usda")
+    (tmp_path / "loop2.usda").symlink_to(tmp_path / "loop.usda")
+    (tmp_path / "bad.obj").write_text("v 0 0\nv 1 0 0\nv 0 1 0\nv 0 0 1\nf 1 2 3\n")
+    (tmp_path / "huge.obj").write_text(HUGE_OBJ)
+
+
+@pytest.mark.parametrize("case, doc, args, key", HOSTILE, ids=[c[0] for c in HOSTILE])
+def test_hostile_scene_is_refused_in_one_line_or_runs_finite(case, doc, args, key, tmp_path, monkeypatch, capsys):
+    from pxr import Usd, UsdGeom
+
+    hostile_folder(tmp_path)
+    monkeypatch.chdir(tmp_path)
+    scene = tmp_path / "s.toml"
+    scene.write_text(doc if isinstance(doc, str) else toml_text(doc))
+    out = tmp_path / "out.usdc"
+    code = main(["run", str(scene), "-o", str(out), "--device", "cpu", "--no-progress", *args])
+    err = capsys.readouterr().err
+    if key is not None:
+        lines = err.strip().splitlines()  # one line per problem (both fps and duration: two)
+        assert code == 2 and 1 <= len(lines) <= 2 and lines[0].startswith("lightfall: error: "), (case, err)
+        assert key in lines[0] and "Traceback" not in err and all(len(x) < 300 for x in lines), (case, lines)
+        assert not out.exists()
+    else:
+        assert code == 0, (case, err)
+        stage = Usd.Stage.Open(str(out))
+        inst = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/e"))
+        for t in (stage.GetStartTimeCode(), stage.GetEndTimeCode()):
+            for attr in (inst.GetPositionsAttr(), inst.GetOrientationsfAttr(), inst.GetVelocitiesAttr()):
+                a = np.asarray(attr.Get(t), dtype=np.float64)
+                assert a.size and np.all(np.isfinite(a)), (case, attr.GetName(), t)
+    # nothing else left behind: no temporary file or folder
+    assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == [], case

@@ -222,7 +222,7 @@ def test_bad_scene_gives_the_validation_message(tmp_path, capsys):
     code = main(["run", str(bad), "-o", str(tmp_path / "x.usdc"), "--no-progress"])
     err = capsys.readouterr().err
     assert code == 2
-    assert "emitter[0].thickness: -0.0003 must be > 0" in err
+    assert "emitter[0].thickness: -0.0003 must be in 1e-06 .. 10 m" in err
     assert "did you mean 'color'" in err
     assert "Traceback" not in err and not (tmp_path / "x.usdc").exists()
 
@@ -243,12 +243,12 @@ def test_preview_of_a_scene_and_of_its_usd(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("flags, message", [
-    (["--writers", "0"], "tree.toml: output.writers: 0 must be >= 1 (given as --writers)\n"),
-    (["--writers", "65"], "tree.toml: output.writers: 65 must be <= 64 (given as --writers)\n"),
-    (["--writers", "2", "--frames-per-clip", "0"], "tree.toml: output.frames_per_clip: 0 must be >= 1 (given as "
+    (["--writers", "0"], "tree.toml: output.writers: 0 must be in 1 .. 64 (given as --writers)\n"),
+    (["--writers", "65"], "tree.toml: output.writers: 65 must be in 1 .. 64 (given as --writers)\n"),
+    (["--writers", "2", "--frames-per-clip", "0"], "tree.toml: output.frames_per_clip: 0 must be in 1 .. 10000 (given as "
                                                    "--frames-per-clip)\n"),
-    (["--frames", "0"], "tree.toml: scene.frames: 0 must be >= 1 (given as --frames)\n"),
-    (["--seed", "-3"], "tree.toml: scene.seed: -3 must be >= 0 (given as --seed)\n")])
+    (["--frames", "0"], "tree.toml: scene.frames: 0 must be in 1 .. 10000000 (given as --frames)\n"),
+    (["--seed", "-3"], "tree.toml: scene.seed: -3 must be in 0 .. 9223372036854775807 (given as --seed)\n")])
 def test_bad_writer_flags_are_named(tmp_path, capsys, flags, message):
     code = main(["run", str(ROOT / "scenes" / "tree.toml"), "-o", str(tmp_path / "x.usdc"), "--no-progress", *flags])
     err = capsys.readouterr().err

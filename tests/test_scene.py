@@ -12,7 +12,7 @@ from lightfall.errors import LightfallError
 from lightfall.phase import Regime
 from lightfall.population import GOLDEN, _mix_int, hash_u64, sample_population, stream_key, uniform
 from lightfall.usd.prototypes import builtin_prototype, emitter_prototypes, plate_mesh, prototype_for_body
-from lightfall.scene import ID_STRIDE, MAX_COUNT, SceneError, load_scene, parse_scene, scaled
+from lightfall.scene import ID_STRIDE, MAX_COUNT, Scene, SceneError, load_scene, parse_scene, scaled
 
 SCENES = sorted((Path(__file__).resolve().parent.parent / "scenes").glob("*.toml"))
 
@@ -245,7 +245,7 @@ def test_overrides(tmp_path):
     s = load_scene(p, {"scene": {"up_axis": "Z"}, "output.path": "o/out.usdc"})
     assert s.up_axis == "Z" and s.output.path == Path("o/out.usdc")
     (msg,) = problems(tmp_path, GOOD, {"scene.frames": 0})
-    assert msg == f"{tmp_path / 'x.toml'}: scene.frames: 0 must be >= 1 (given as an override)"
+    assert msg == f"{tmp_path / 'x.toml'}: scene.frames: 0 must be in 1 .. 10000000 (given as an override)"
 
 
 def test_scaled(tmp_path):
@@ -269,7 +269,7 @@ def test_scaled(tmp_path):
 
 def test_message_names_file_key_value(tmp_path):
     text = GOOD.replace("thickness = 0.0003\ndensity = 600\ncount = 3", "thickness = -0.0003\ndensity = 600\ncount = 3")
-    assert problems(tmp_path, text) == [f"{tmp_path / 'x.toml'}: emitter[1].thickness: -0.0003 must be > 0"]
+    assert problems(tmp_path, text) == [f"{tmp_path / 'x.toml'}: emitter[1].thickness: -0.0003 must be in 1e-06 .. 10 m"]
 
 
 def test_misspelt_key_suggests(tmp_path):
@@ -295,8 +295,8 @@ def test_all_problems_at_once(tmp_path):
     src = tmp_path / "x.toml"
     assert problems(tmp_path, text) == [
         f"{src}: wnd: unknown key; did you mean 'wind'?",
-        f"{src}: scene.fps: -24 must be > 0",
-        f"{src}: emitter[0].count: 0 must be >= 1",
+        f"{src}: scene.fps: -24 must be in 0.001 .. 10000",
+        f"{src}: emitter[0].count: 0 must be in 1 .. 50000000",
         f"{src}: emitter[1].diameter: [0.03, 0.01] is not a range; [min, max] with min <= max is required",
     ]
 
@@ -353,7 +353,7 @@ def test_body_checks_through_make_body(tmp_path):
     assert msg == (f"{src}: emitter[0].mass: 1e-07 kg in the largest body (6.028e-07 m^3) is a density of 0.1659 "
                    "kg/m^3; it must be > the fluid's density 1.204 kg/m^3 (air), or the body does not fall")
     (msg,) = problems(tmp_path, GOOD.replace("count = 5", f"count = {MAX_COUNT + 1}"))
-    assert msg == f"{src}: emitter[0].count: 50000001 must be <= 50000000 (the most bodies lightfall accepts per emitter)"
+    assert msg == f"{src}: emitter[0].count: 50000001 must be in 1 .. 50000000 (the most bodies lightfall accepts per emitter)"
     (msg,) = problems(tmp_path, GOOD.replace("shape = \"leaf\"", "shape = \"leaff\""))
     assert msg.endswith("emitter[0].shape: 'leaff' is not allowed (did you mean 'leaf'?); "
                         "allowed: disk, ellipse, rectangle, leaf, mesh")
@@ -397,7 +397,7 @@ def test_fluid_wind_output_problems(tmp_path):
     assert msg.startswith(f"{src}: fluid.viscosity: missing")
     text = GOOD + "\n[wind]\nspeed = -1\nreference_height = 0.02\ncells = 2\n\n[output]\nformat = 'usdz'\n"
     assert problems(tmp_path, text) == [
-        f"{src}: wind.speed: -1 must be >= 0",
+        f"{src}: wind.speed: -1 must be in 0 .. 150",
         f"{src}: wind.reference_height: 0.02 must be > wind.z0 (0.03): the log law is 0 at z0",
         f"{src}: wind.cells: 2 must be in 4 .. 8192 nodes",
         f"{src}: output.format: 'usdz' is not allowed (did you mean 'usdc'?); allowed: usdc, usda",
@@ -407,7 +407,7 @@ def test_fluid_wind_output_problems(tmp_path):
     (msg,) = problems(tmp_path, GOOD + "\n[output]\nformat = 'usdc'\npath = 'a.usda'\n")
     assert msg == f"{src}: output.path: 'a.usda' does not match output.format 'usdc'; use a .usdc or .usd file"
     assert problems(tmp_path, GOOD + "\n[output]\nwriters = 0\nframes_per_clip = 2.5\n") == [
-        f"{src}: output.writers: 0 must be >= 1",
+        f"{src}: output.writers: 0 must be in 1 .. 64",
         f"{src}: output.frames_per_clip: 2.5 is not an integer; an integer >= 1 is required",
     ]
     out = load_scene(write(tmp_path, GOOD + "\n[output]\nwriters = 6\nframes_per_clip = 3\n")).output
@@ -696,3 +696,43 @@ def test_wind_defaults_are_the_settings_defaults(tmp_path):
         f"{src}: wind.speed: missing; a number is required (m/s at wind.reference_height)"]
     assert problems(tmp_path, GOOD + "\n[wind]\nspeed = 3\nseed = 4\n") == [
         f"{src}: wind.seed: unknown key; did you mean 'speed'?"]
+
+
+def test_every_number_of_the_schema_is_bounded_within_float32():
+    """Every float field of the scene schema (scene, fluid, regions, release, emitter, prototype,
+    colour, wind, output) has a lower and an upper bound within the float32 range, written in
+    the schema itself: no number reaches the simulator or the USD output unbounded."""
+    import typing
+
+    import annotated_types
+    from pydantic import BaseModel
+
+    from lightfall.validation import FLOAT32_MAX, _constraints, _strip
+
+    def bounds(info):
+        found = {}
+        for m in (*info.metadata, *_constraints(info.annotation)):
+            for name in ("gt", "ge", "lt", "le"):
+                if isinstance(m, getattr(annotated_types, name.capitalize())):
+                    found[name] = getattr(m, name)
+        return found
+
+    seen, unbounded, models = set(), [], [Scene]
+    while models:
+        model = models.pop()
+        if model in seen:
+            continue
+        seen.add(model)
+        for name, info in model.model_fields.items():
+            tp = _strip(info.annotation)
+            for sub in tp if isinstance(tp, tuple) else (tp,):
+                if isinstance(sub, type) and issubclass(sub, BaseModel):
+                    models.append(sub)
+                elif typing.get_origin(sub) is tuple:
+                    models += [a for a in typing.get_args(sub) if isinstance(a, type) and issubclass(a, BaseModel)]
+            if tp in (float, int) and name not in ("cells",):
+                b = bounds(info)
+                lo, hi = b.get("gt", b.get("ge")), b.get("lt", b.get("le"))
+                if lo is None or hi is None or max(abs(lo), abs(hi)) > FLOAT32_MAX and tp is float:
+                    unbounded.append(f"{model.__name__}.{name}")
+    assert len(seen) >= 10 and unbounded == []
