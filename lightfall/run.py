@@ -16,6 +16,7 @@ import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.special import ndtri
@@ -198,27 +199,76 @@ def peak_host_bytes() -> int:
 
 
 class Interrupted(Exception):
-    """SIGINT or SIGTERM during a run."""
+    """SIGINT, SIGTERM or SIGHUP during a run, before the output was replaced."""
+
+    def __init__(self, signum: int):
+        super().__init__(signal.Signals(signum).name)
+        #: The signal's number: the command exits with 128 + signum.
+        self.signum = int(signum)
 
 
-@contextmanager
-def _signals_raise():
-    """Turn SIGINT / SIGTERM into :class:`Interrupted` so the writer can clean up."""
+#: The signals that stop a run with its clean-up (SIGHUP: the terminal or the farm's session went away).
+STOP_SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP")) if s is not None)
 
-    def handler(signum, frame):
-        raise Interrupted(signal.Signals(signum).name)
 
-    old = {}
-    try:
-        for s in (signal.SIGINT, signal.SIGTERM):
-            old[s] = signal.signal(s, handler)
-    except ValueError:  # not the main thread: leave signals alone
-        pass
-    try:
-        yield
-    finally:
-        for s, h in old.items():
-            signal.signal(s, h)
+class SignalGuard:
+    """While active (``with signal_guard():``, re-entrant), SIGINT / SIGTERM / SIGHUP raise
+    :class:`Interrupted` once, so the writer removes its temporaries and leaves the output as it
+    was; a later signal does not interrupt that clean-up (it is counted in ``ignored``). Once
+    :meth:`commit` is called (the output was replaced) no signal raises any more: the run has
+    succeeded and ends normally."""
+
+    def __init__(self):
+        self.depth = 0
+        self.raised = False
+        self.committed = False
+        self.ignored: list[int] = []
+        self._old: dict = {}
+
+    def _handler(self, signum, frame):
+        if self.raised or self.committed:
+            self.ignored.append(signum)
+            return
+        self.raised = True
+        raise Interrupted(signum)
+
+    def __enter__(self):
+        if self.depth == 0:
+            self.raised = self.committed = False
+            self.ignored = []
+            try:
+                for s in STOP_SIGNALS:
+                    self._old[s] = signal.signal(s, self._handler)
+            except ValueError:  # not the main thread: leave signals alone
+                pass
+        self.depth += 1
+        return self
+
+    def __exit__(self, *exc):
+        self.depth -= 1
+        if self.depth == 0:
+            for s, h in self._old.items():
+                signal.signal(s, h)
+            self._old = {}
+        return False
+
+    @contextmanager
+    def committing(self):
+        """The block that replaces the output (the writer's close): signals are held back while
+        it runs and delivered after; if it completed, they are then ignored."""
+        mask = getattr(signal, "pthread_sigmask", None)
+        if mask is not None:
+            mask(signal.SIG_BLOCK, STOP_SIGNALS)
+        try:
+            yield
+            self.committed = True
+        finally:
+            if mask is not None:
+                mask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+
+
+#: The one guard of this process (signal handlers are per process).
+signal_guard = SignalGuard()
 
 
 def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP,
@@ -302,11 +352,15 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     except ImportError:
         raise LightfallError("output: USD support (usd-core) is not installed; install lightfall[usd]") from None
 
+    from lightfall.usd import files
+
     device = wp.get_device(device)
     writers = scene.output.writers if writers is None else writers
     frames_per_clip = scene.output.frames_per_clip if frames_per_clip is None else frames_per_clip
     t_start = time.perf_counter()
     check_memory(scene.total_count, device, writers, frames_per_clip)
+    output = files.output_target(Path(output))
+    files.remove_stale(output)  # what killed runs into this output left behind
     population = sample_population(scene)
     n = scene.total_count
     t_sim = t_copy = t_write = 0.0
@@ -316,8 +370,8 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
 
         bar = tqdm(total=scene.frames, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
     try:
-        with _signals_raise(), InstancerWriter.from_scene(output, scene, population, format=format, writers=writers,
-                                                          frames_per_clip=frames_per_clip) as writer:
+        with signal_guard as guard, InstancerWriter.from_scene(output, scene, population, format=format,
+                                                               writers=writers, frames_per_clip=frames_per_clip) as writer:
             # the writer processes start while the simulator is built
             sim = scene_simulator(scene, population, device=device, database=database)
             t_setup = time.perf_counter()
@@ -340,7 +394,14 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                 if bar is not None:
                     bar.update(1)
             t4 = time.perf_counter()
-        t_write += time.perf_counter() - t4  # the final save and rename (and waiting for the writers)
+            with guard.committing():
+                writer.close()  # the final save and rename (and waiting for the writers)
+        t_write += time.perf_counter() - t4
+    except Exception as e:
+        text = files.failure_text(e)
+        if text is None or isinstance(e, OSError):  # an OSError is the caller's to report
+            raise
+        raise LightfallError(f"output: writing {str(output)!r} failed ({text}); nothing was written there") from None
     finally:
         if bar is not None:
             bar.close()

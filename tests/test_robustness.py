@@ -1,6 +1,8 @@
 """Robustness: fuzzed scenes, extreme parameters, faults, determinism across processes."""
 
 import math
+import os
+import signal
 import tomllib
 import subprocess
 import sys
@@ -497,3 +499,178 @@ def test_hostile_scene_is_refused_in_one_line_or_runs_finite(case, doc, args, ke
                 assert a.size and np.all(np.isfinite(a)), (case, attr.GetName(), t)
     # nothing else left behind: no temporary file or folder
     assert sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")) == [], case
+
+
+# ----------------------------------------------------------------------------------------------
+# Faults: signals, full disks, unwritable summaries, links, stale temporaries, where outputs go
+
+
+def leaf_scene(tmp_path, frames=6):
+    p = tmp_path / "leaf.toml"
+    p.write_text(toml_text(tiny(scene__frames=frames)))
+    return p
+
+
+def leftovers(folder):
+    return sorted(p.name for p in folder.iterdir() if p.name.startswith("."))
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGHUP, 129), (signal.SIGTERM, 143), (signal.SIGINT, 130)])
+def test_a_signal_mid_run_leaves_the_output_and_exits_128_plus_signal(sig, code, tmp_path, monkeypatch, capsys):
+    from lightfall.usd import writer as usd_writer
+
+    original = usd_writer.InstancerWriter.write_frame
+
+    def signalled(self, frame, *a):
+        original(self, frame, *a)
+        if self.frames_written == 3:
+            os.kill(os.getpid(), sig)
+
+    monkeypatch.setattr(usd_writer.InstancerWriter, "write_frame", signalled)
+    out = tmp_path / "out.usdc"
+    out.write_bytes(b"old")
+    assert main(["run", str(leaf_scene(tmp_path)), "-o", str(out), "--device", "cpu", "--no-progress"]) == code
+    assert "interrupted" in capsys.readouterr().err
+    assert out.read_bytes() == b"old" and leftovers(tmp_path) == []
+
+
+def test_a_second_sigint_during_clean_up_lets_it_finish(tmp_path, monkeypatch, capsys):
+    from lightfall.usd import writer as usd_writer
+
+    write, abort = usd_writer.InstancerWriter.write_frame, usd_writer.InstancerWriter.abort
+    seen = []
+
+    def signalled(self, frame, *a):
+        write(self, frame, *a)
+        if self.frames_written == 2:
+            os.kill(os.getpid(), signal.SIGINT)
+
+    def impatient_abort(self):
+        os.kill(os.getpid(), signal.SIGINT)  # the user presses ^C again while the writer cleans up
+        seen.append(sorted(p.name for p in tmp_path.iterdir() if p.name.startswith(".")))
+        abort(self)
+
+    monkeypatch.setattr(usd_writer.InstancerWriter, "write_frame", signalled)
+    monkeypatch.setattr(usd_writer.InstancerWriter, "abort", impatient_abort)
+    out = tmp_path / "out.usdc"
+    assert main(["run", str(leaf_scene(tmp_path)), "-o", str(out), "--device", "cpu", "--no-progress",
+                 "--writers", "2", "--frames-per-clip", "2"]) == 130
+    assert seen and seen[0] != []  # the temporaries were there when the second signal came
+    assert not out.exists() and leftovers(tmp_path) == [] and list(tmp_path.glob("*.clips.*")) == []
+
+
+def test_a_signal_after_the_output_was_replaced_exits_0(tmp_path, monkeypatch, capsys):
+    from lightfall.usd import writer as usd_writer
+
+    close = usd_writer.InstancerWriter.close
+
+    def close_then_signal(self):
+        path = close(self)
+        os.kill(os.getpid(), signal.SIGTERM)  # lands right after the rename
+        return path
+
+    monkeypatch.setattr(usd_writer.InstancerWriter, "close", close_then_signal)
+    out = tmp_path / "out.usda"
+    assert main(["run", str(leaf_scene(tmp_path)), "-o", str(out), "--device", "cpu", "--no-progress"]) == 0
+    assert out.read_text().startswith("#usda") and leftovers(tmp_path) == []
+
+
+def _limited(limit_bytes):
+    import resource
+
+    return lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (limit_bytes, limit_bytes))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("writers", [1, 2])
+def test_a_full_disk_gives_one_line_and_keeps_the_previous_output(writers, tmp_path):
+    """A file-size limit (``ulimit -f``: the write fails as on a full disk) stops the run with one
+    line (the first USD or OS error, no cascade, no traceback), the previous output intact and
+    no temporary left."""
+    out = tmp_path / "tree.usdc"
+    out.write_bytes(b"keep me")
+    r = subprocess.run([sys.executable, "-m", "lightfall", "run", str(ROOT / "scenes" / "tree.toml"), "-o", str(out),
+                        "--frames", "40", "--device", "cpu", "--no-progress", "--writers", str(writers)],
+                       capture_output=True, text=True, timeout=300, preexec_fn=_limited(300 * 1024))
+    err = [line for line in r.stderr.splitlines() if "CUDA" not in line]
+    assert r.returncode == 2 and len(err) == 1, r.stderr[-2000:]
+    assert err[0].startswith("lightfall: error: output: writing") and "File too large" in err[0]
+    assert out.read_bytes() == b"keep me" and leftovers(tmp_path) == []
+
+
+def test_unwritable_summary_json_is_refused_before_the_run(tmp_path, capsys):
+    out = tmp_path / "out.usda"
+    for bad, why in ((tmp_path / "no" / "such" / "s.json", "does not exist"), (tmp_path, "not a regular file")):
+        code = main(["run", str(leaf_scene(tmp_path)), "-o", str(out), "--device", "cpu", "--no-progress",
+                     "--summary-json", str(bad)])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and "--summary-json" in err[0] and why in err[0], err
+        assert not out.exists()
+
+
+def test_a_symlinked_output_is_written_through(tmp_path):
+    target = tmp_path / "store" / "shot_v3.usda"
+    target.parent.mkdir()
+    target.write_text("old")
+    link = tmp_path / "shot.usda"
+    link.symlink_to(target)
+    assert main(["run", str(leaf_scene(tmp_path)), "-o", str(link), "--device", "cpu", "--no-progress"]) == 0
+    assert link.is_symlink() and target.read_text().startswith("#usda")
+    loop = tmp_path / "loop.usda"
+    loop.symlink_to(tmp_path / "loop2.usda")
+    (tmp_path / "loop2.usda").symlink_to(loop)
+    with pytest.raises(LightfallError, match="symbolic link loop"):
+        main_raising(["run", str(leaf_scene(tmp_path)), "-o", str(loop), "--device", "cpu", "--no-progress"])
+
+
+def main_raising(argv):
+    """The run command itself (its LightfallError raised, not printed)."""
+    from lightfall.cli import build_parser
+
+    args = build_parser().parse_args(argv)
+    return args.func(args)
+
+
+def test_temporaries_of_killed_runs_are_removed_by_the_next_run(tmp_path):
+    """SIGKILL leaves a temporary file and clip folder named by the dead process's id; the next
+    run into the same output removes them, and keeps those of a live process and other files."""
+    dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
+                          text=True).stdout.strip()
+    live = str(os.getpid())
+    stale = [tmp_path / f".out.usdc.{dead}-1a2b3c4d.tmp.usdc", tmp_path / f".out.clips.0f0f0f0f.{dead}.tmp"]
+    kept = [tmp_path / f".out.usdc.{live}-99999999.tmp.usdc", tmp_path / f".other.usdc.{dead}-1a2b3c4d.tmp.usdc"]
+    stale[0].write_bytes(b"x")
+    stale[1].mkdir()
+    (stale[1] / "out.0000.usdc").write_bytes(b"x")
+    for k in kept:
+        k.write_bytes(b"x")
+    assert main(["run", str(leaf_scene(tmp_path)), "-o", str(tmp_path / "out.usdc"), "--device", "cpu",
+                 "--no-progress"]) == 0
+    assert not any(p.exists() for p in stale) and all(k.exists() for k in kept)
+
+
+@pytest.mark.parametrize("where", ['name = "../../escaped"', 'path = "ABS/escaped.usdc"'])
+def test_without_o_the_output_stays_in_the_working_directory_or_the_scene_folder(where, tmp_path, monkeypatch,
+                                                                                capsys):
+    outside = tmp_path / "outside"
+    work = tmp_path / "a" / "b"
+    work.mkdir(parents=True)
+    outside.mkdir()
+    monkeypatch.chdir(work)
+    doc = tiny()
+    if where.startswith("name"):
+        doc["scene"]["name"] = "../../escaped"
+    else:
+        doc["output"] = {"path": str(outside / "escaped.usdc")}
+    scene = work / "s.toml"
+    scene.write_text(toml_text(doc))
+    code = main(["run", str(scene), "--device", "cpu", "--no-progress"])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and len(err) == 1 and "outside the working directory" in err[0], err
+    assert list(tmp_path.rglob("escaped*")) == []
+    # inside the scene's folder (run from elsewhere) it writes; with -o, anywhere
+    (work / "renders").mkdir()
+    scene.write_text(toml_text(tiny(output={"path": str(work / "renders" / "ok.usda")})))
+    monkeypatch.chdir(outside)
+    assert main(["run", str(scene), "--device", "cpu", "--no-progress"]) == 0 and (work / "renders" / "ok.usda").exists()
+    assert main(["run", str(scene), "-o", str(tmp_path / "x.usda"), "--device", "cpu", "--no-progress"]) == 0

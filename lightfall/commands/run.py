@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import os
 import sys
 from pathlib import Path
 
@@ -59,19 +60,67 @@ def load(args):
     return scene
 
 
+def default_output(scene, scene_file) -> Path:
+    """The output of a run without ``-o``: the scene's ``[output] path`` (default
+    ``<name>.<format>``), relative to the working directory. It must lie inside the working
+    directory or the scene file's folder: a scene read from elsewhere (a name with ``..``, an
+    absolute path) cannot write, replace or delete files anywhere else."""
+    out = Path(scene.output.path)
+    where = Path(os.path.abspath(out))
+    roots = [Path.cwd().resolve(), Path(os.path.abspath(scene_file)).parent.resolve()]
+    if not any(where.parent == r or r in where.parent.parents for r in roots):
+        key = "output.path" if scene.output.path != Path(f"{scene.name}.{scene.output.format}") else "scene.name"
+        raise LightfallError(f"{key}: {str(out)!r} would write outside the working directory and the scene's "
+                             "folder; give -o to write there")
+    return out
+
+
+def check_summary_path(name: str | None) -> Path | None:
+    """``--summary-json``'s file, checked before the run: its folder exists and is writable, and
+    the file, if there, is a writable regular file."""
+    if name is None:
+        return None
+    p = Path(name)
+    folder = p.parent if str(p.parent) else Path(".")
+    why = None
+    if not folder.is_dir():
+        why = f"the folder {str(folder)!r} does not exist"
+    elif p.exists() and not p.is_file():
+        why = "it exists and is not a regular file"
+    elif not os.access(p if p.exists() else folder, os.W_OK):
+        why = "it is not writable here"
+    if why:
+        raise LightfallError(f"--summary-json: {name!r} cannot be written ({why}); nothing was run")
+    return p
+
+
 def run(args) -> int:
-    from lightfall.run import Interrupted, run_scene
+    from lightfall.run import Interrupted, run_scene, signal_guard
 
     scene = load(args)
-    out = Path(args.output) if args.output else Path(scene.output.path)
+    out = Path(args.output) if args.output else default_output(scene, args.scene)
+    summary_path = check_summary_path(args.summary_json)
     device = pick_device(args.device)
     try:
-        summary = run_scene(scene, out, device=device, format=args.format, progress=not args.no_progress)
+        with signal_guard:  # a signal after the output was replaced ends nothing: the run succeeded
+            summary = run_scene(scene, out, device=device, format=args.format, progress=not args.no_progress)
+            report(summary, out)
+            if summary_path is not None:
+                try:
+                    summary_path.write_text(json.dumps(summary, indent=1))
+                except OSError as e:
+                    raise LightfallError(f"--summary-json: writing {str(summary_path)!r} failed ({e.strerror or e}); "
+                                         f"the output {str(out)!r} was written") from None
     except Interrupted as e:
         print(f"lightfall: interrupted ({e}); nothing was written to {out}", file=sys.stderr)
-        return 130
+        return 128 + e.signum
     except OSError as e:
         raise LightfallError(f"output: writing {str(out)!r} failed ({e.strerror or e}); nothing was written there") from None
+    return 0
+
+
+def report(summary: dict, out: Path) -> None:
+    """Print a run's summary (a few lines)."""
     print(f"{summary['bodies']} bodies x {summary['frames']} frames in {summary['wall_s']:.2f} s "
           f"({summary['body_frames_per_s']:.3g} body-frames/s, {summary['frames_per_s']:.3g} frames/s) on {summary['device']}")
     print(f"  simulate {summary['simulate_s']:.2f} s, copy {summary['copy_s']:.2f} s, USD write {summary['write_s']:.2f} s, "
@@ -84,6 +133,3 @@ def run(args) -> int:
     print(f"  frame loop {summary['loop_frames_per_s']:.3g} frames/s ({summary['loop_body_frames_per_s']:.3g} body-frames/s)")
     print(f"  wrote {out}" + (f" + {Path(summary['clip_folder']).name}/" if summary["clip_folder"] else "")
           + f" ({summary['file_bytes'] / 2**20:.2f} MiB)")
-    if args.summary_json:
-        Path(args.summary_json).write_text(json.dumps(summary, indent=1))
-    return 0

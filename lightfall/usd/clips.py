@@ -30,6 +30,7 @@ import numpy as np
 from pxr import Sdf, Vt
 
 from lightfall.errors import LightfallError
+from lightfall.usd.files import failure_text
 from lightfall.usd.samples import SampleLayer, declare_sampled
 
 MANIFEST_NAME = "manifest.usda"
@@ -378,6 +379,7 @@ def _worker(data, results, ring_fd: int) -> None:
                 return
     except BaseException as e:  # noqa: BLE001 - reported to the parent, which aborts the output
         try:
-            results.send(("error", f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
+            text = failure_text(e)  # a full disk, a USD error: its one line; anything else with its traceback
+            results.send(("error", text if text is not None else f"{type(e).__name__}: {e}\n{traceback.format_exc()}"))
         finally:
             os._exit(1)

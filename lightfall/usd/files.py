@@ -1,7 +1,10 @@
 """Where the output is written, and how it replaces an earlier one in one step.
 
 A write goes to a temporary file beside the output, ``.<name>.<pid>-<random>.tmp<suffix>``
-(and, with parallel writers, a temporary clip folder ``.<stem>.clips.<random>.tmp``). Closing
+(and, with parallel writers, a temporary clip folder ``.<stem>.clips.<random>.<pid>.tmp``);
+the next write into the same output removes those of processes that no longer run
+(:func:`remove_stale`). An output path that is a symbolic link is written through to its
+target (:func:`output_target`). Closing
 renames the folder to ``<stem>.clips.<random>`` (a new name nothing reads yet) and then the
 file onto the output path (``os.replace``, atomic): the one step that changes the output. Each
 write has a clip folder of its own, named only by its file, so an earlier output keeps reading
@@ -17,7 +20,7 @@ import secrets
 import shutil
 from pathlib import Path
 
-from pxr import Sdf
+from pxr import Sdf, Tf
 
 from lightfall.errors import LightfallError
 
@@ -43,9 +46,82 @@ def temp_path(path: Path) -> Path:
 
 def clip_dirs(path: Path) -> tuple[Path, Path]:
     """A new clip folder for the output ``path`` (``<stem>.clips.<random>``) and the temporary
-    name it is written under until the output is closed."""
+    name it is written under until the output is closed (``.<folder>.<pid>.tmp``)."""
     clip_dir = path.parent / f"{path.stem}.clips.{secrets.token_hex(4)}"
-    return clip_dir, path.parent / f".{clip_dir.name}.tmp"
+    return clip_dir, path.parent / f".{clip_dir.name}.{os.getpid()}.tmp"
+
+
+#: The temporaries of a write into ``<name>``: ``.<name>.<pid>-<hex>.tmp<suffix>`` and
+#: ``.<stem>.clips.<hex>.<pid>.tmp``; group 1 is the pid of the process that made them.
+_TEMP_FILE = r"\.{name}\.(\d+)-[0-9a-f]+\.tmp{suffix}"
+_TEMP_CLIPS = r"\.{stem}\.clips\.[0-9a-f]+\.(\d+)\.tmp"
+
+
+def _alive(pid: int) -> bool:
+    if pid == os.getpid():
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except (PermissionError, OverflowError):
+        return True  # someone else's live process (or not a pid): not ours to judge
+    return True
+
+
+def remove_stale(path: Path) -> list[Path]:
+    """Remove the temporaries that runs writing into ``path`` left when they were killed
+    (SIGKILL, a crash, power loss): those named by a process id that no longer runs on this
+    machine. A live writer's are kept. Returns what was removed."""
+    import re
+
+    folder = path.parent if str(path.parent) else Path(".")
+    pattern = re.compile("|".join((_TEMP_FILE.format(name=re.escape(path.name), suffix=re.escape(path.suffix)),
+                                   _TEMP_CLIPS.format(stem=re.escape(path.stem)))))
+    removed = []
+    try:
+        entries = list(os.scandir(folder))
+    except OSError:
+        return removed
+    for entry in entries:
+        m = pattern.fullmatch(entry.name)
+        if m is None or _alive(int(m.group(1) or m.group(2))):
+            continue
+        try:
+            if entry.is_dir(follow_symlinks=False):
+                shutil.rmtree(entry.path)
+            else:
+                os.remove(entry.path)
+            removed.append(Path(entry.path))
+        except OSError:
+            pass
+    return removed
+
+
+def output_target(path: Path) -> Path:
+    """The file a write into ``path`` replaces: ``path`` itself, or where it leads when it is a
+    symbolic link (the link is kept and the file it names is written). Refuses a link loop and
+    anything that is not a regular file (a folder, a FIFO, a device)."""
+    path = Path(path)
+    if path.is_symlink():
+        try:
+            path = path.resolve(strict=False)
+        except (RuntimeError, OSError):
+            raise LightfallError(f"output: {str(path)!r} is a symbolic link loop; a file path is required") from None
+        if path.is_symlink():  # resolve() gives up on a loop on some Pythons instead of raising
+            raise LightfallError(f"output: {str(path)!r} is a symbolic link loop; a file path is required")
+    try:
+        st = path.stat()
+    except FileNotFoundError:
+        st = None
+    except OSError as e:
+        raise LightfallError(f"output: {str(path)!r} cannot be used ({e.strerror or e})") from None
+    import stat
+
+    if st is not None and not stat.S_ISREG(st.st_mode):
+        raise LightfallError(f"output: {str(path)!r} exists and is not a regular file; a .usdc / .usda file path "
+                             "is required")
+    return path
 
 
 def previous_clip_dir(path: Path) -> Path | None:
@@ -97,3 +173,16 @@ def bytes_on_disk(path: Path, folder: Path | None) -> int:
         except OSError:
             pass
     return total
+
+
+def failure_text(error: BaseException) -> str | None:
+    """One line saying why a write failed, for an error USD or the operating system raised (the
+    first USD error's own text: a full disk gives "Error occurred writing file: No space left
+    on device", the rest of the cascade it sets off is dropped); None for any other error."""
+    if isinstance(error, Tf.ErrorException):
+        texts = [a.commentary for a in error.args if getattr(a, "commentary", "")]
+        first = texts[0] if texts else (str(error).strip().splitlines() or ["USD error"])[0]
+        return " ".join(first.split())
+    if isinstance(error, OSError):
+        return error.strerror or str(error)
+    return None
