@@ -457,6 +457,8 @@ HOSTILE = [
     ("mm units, Z up", tiny(scene__meters_per_unit=1e-3, scene__up_axis="Z"), [], None),
     ("fps 10000, 3 frames", tiny(scene__fps=10_000), [], None),
     ("Re 1e9, I* 1e-6", tiny(emitter__0__re=1e9, emitter__0__i_star=1e-6), [], None),
+    ("a prototype asset whose root is a Mesh", tiny(emitter__0__prototype={"asset": "proto.usda", "scale": 0.5}), [],
+     None),
 ]
 
 HUGE_OBJ = "v -1e30 -1e30 -1 \nv 1e30 -1e30 -1\nv 0 1e30 -1\nv 0 0 1e30\nf 1 3 2\nf 1 2 4\nf 2 3 4\nf 3 1 4\n"
@@ -492,6 +494,8 @@ def test_hostile_scene_is_refused_in_one_line_or_runs_finite(case, doc, args, ke
     else:
         assert code == 0, (case, err)
         stage = Usd.Stage.Open(str(out))
+        seed = stage.GetRootLayer().customLayerData["lightfall:seed"]
+        assert isinstance(seed, int) and seed == parse_scene(tomllib.loads(scene.read_text()), "<s>").seed  # exactly
         inst = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/e"))
         for t in (stage.GetStartTimeCode(), stage.GetEndTimeCode()):
             for attr in (inst.GetPositionsAttr(), inst.GetOrientationsfAttr(), inst.GetVelocitiesAttr()):

@@ -193,7 +193,9 @@ def _define_mesh(stage, path: Sdf.Path, proto: ProtoMesh) -> None:
 def _define_asset(stage, path: Sdf.Path, proto: AssetPrototype, out_dir: Path) -> None:
     """An Xform referencing the asset by a path relative to the output's folder ``out_dir`` (so
     output and asset can move together), with the prototype's scale."""
-    xf = UsdGeom.Xform.Define(stage, path)
+    # a typeless prim: the referenced root gives the type (an Xform, or a Mesh itself); a root
+    # that cannot hold a transform (a Scope, no type) becomes an Xform for the scale
+    prim = stage.DefinePrim(path)
     asset = Path(proto.asset).resolve()
     try:
         rel = os.path.relpath(asset, out_dir)
@@ -202,11 +204,13 @@ def _define_asset(stage, path: Sdf.Path, proto: AssetPrototype, out_dir: Path) -
         ref = str(asset)
     ref = ref.replace(os.sep, "/")
     if proto.prim:
-        xf.GetPrim().GetReferences().AddReference(ref, Sdf.Path(proto.prim))
+        prim.GetReferences().AddReference(ref, Sdf.Path(proto.prim))
     else:
-        xf.GetPrim().GetReferences().AddReference(ref)
+        prim.GetReferences().AddReference(ref)
+    if not prim.IsA(UsdGeom.Xformable):
+        prim.SetTypeName("Xform")
     if tuple(proto.scale) != (1.0, 1.0, 1.0):
-        xf.AddScaleOp().Set(Gf.Vec3f(*[float(s) for s in proto.scale]))
+        UsdGeom.Xformable(prim).AddScaleOp().Set(Gf.Vec3f(*[float(s) for s in proto.scale]))
 
 
 def _primvar_type(arr: np.ndarray):
