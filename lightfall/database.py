@@ -50,6 +50,8 @@ import io
 import json
 import math
 import os
+import stat
+import sys
 import tempfile
 import warnings
 import zipfile
@@ -343,8 +345,63 @@ class TrajectoryDatabase:
             raise LightfallError("trajectory database: segment_sample_start is not i * samples_per_segment")
         if self.class_member_start[0] != 0 or self.class_member_start[-1] != S or np.any(np.diff(self.class_member_start) < 0):
             raise LightfallError("trajectory database: class_member_start is not a CSR offset array over all segments")
+        self._check_contents()
         if self.compute_hash() != self.content_hash:
             raise LightfallError("trajectory database: content hash does not match its arrays (corrupt or edited)")
+
+    def _check_contents(self) -> None:
+        """Every index in range and every value what the builder makes: the kernels index with
+        these arrays unchecked, and a hash anyone can recompute proves nothing about them. Each
+        segment starts at (0, 0), ends at its feature vector, lasts pi and descends pi (a rate of
+        1 L per rad, as built); mirrored twins are mirror images; Eq. 6 glides are recomputed
+        from their (A_x, A_y, U); each class's members are of its kind and side."""
+        S, C, n = self.num_segments, self.num_classes, self.samples_per_segment
+
+        def bad(what):
+            raise LightfallError(f"trajectory database: {what} (corrupt or edited)")
+
+        if S < 2 or C < 1 or not 2 <= n <= 4096:
+            bad(f"{S} segments, {C} classes, {n} samples per segment")
+        for name in ("class_members", "segment_mirror"):
+            a = getattr(self, name)
+            if a.min() < 0 or a.max() >= S:
+                bad(f"{name} holds {int(a.min())} .. {int(a.max())}; segment ids are 0 .. {S - 1}")
+        if not np.array_equal(np.sort(self.class_members), np.arange(S)):
+            bad("class_members does not list every segment once")
+        if self.segment_class.min() < 0 or self.segment_class.max() >= C:
+            bad(f"segment_class holds {int(self.segment_class.min())} .. {int(self.segment_class.max())}; classes are 0 .. {C - 1}")
+        for name, allowed in (("segment_kind", KIND_NAMES), ("class_kind", KIND_NAMES), ("segment_source", SOURCE_NAMES),
+                              ("segment_side", (SIDE_LEFT, SIDE_RIGHT)), ("class_side", (SIDE_LEFT, SIDE_RIGHT))):
+            if not np.all(np.isin(getattr(self, name), list(allowed))):
+                bad(f"{name} holds values other than {sorted(allowed)}")
+        for name in ("sample_pos", "sample_vel", "sample_theta", "sample_omega", "segment_duration",
+                     "segment_descent_rate", "segment_feature", "segment_model", "class_centroid"):
+            a = getattr(self, name)
+            if not np.all(np.isfinite(a)) or np.abs(a).max(initial=0.0) > 1e4:
+                bad(f"{name} holds non-finite or huge values")
+        pos = self.sample_pos.reshape(S, n, 2)
+        if np.any(pos[:, 0] != 0.0) or np.abs(pos[:, -1] - self.segment_feature).max() > 1e-5:
+            bad("a segment does not start at (0, 0) or end at its feature vector")
+        if np.abs(self.segment_duration - math.pi).max() > 1e-5 or np.abs(self.segment_descent_rate - 1.0).max() > 1e-5 \
+                or np.abs(pos[:, -1, 1] + math.pi).max() > 1e-4:
+            bad("a segment does not last pi and descend pi (a descent rate of 1 L per rad)")
+        m = self.segment_mirror
+        theta = self.sample_theta.reshape(S, n)
+        if not np.array_equal(m[m], np.arange(S)) or np.any(m == np.arange(S)) or \
+                np.abs(pos[m] * [-1.0, 1.0] - pos).max() > 1e-5 or np.abs(theta[m] + theta).max() > 1e-5:
+            bad("a segment and its mirror twin are not mirror images")
+        if np.any(self.class_kind[self.segment_class] != self.segment_kind) or \
+                np.any(self.class_side[self.segment_class] != self.segment_side):
+            bad("a class holds segments of another kind or side")
+        flutter = np.flatnonzero(self.segment_kind == KIND_FLUTTER)
+        eq6 = self.segment_eq6[flutter]
+        if not np.all(np.isfinite(eq6)) or np.any(eq6[:, 2] <= 0) or \
+                not np.all(np.isnan(self.segment_eq6[self.segment_kind == KIND_TUMBLE])):
+            bad("segment_eq6 is not finite with U > 0 for every flutter segment and NaN for tumbles")
+        for i, (ax, ay, u) in zip(flutter, eq6.astype(np.float64)):
+            expect, _ = harmonic_segment(ax / u, ay / u, int(self.segment_side[i]), n)
+            if np.abs(expect - pos[i]).max() > 1e-4:
+                bad(f"flutter segment {int(i)} is not the Eq. 6 glide of its (A_x, A_y, U)")
 
     # -- files ----------------------------------------------------------------------------
     def save(self, path: str | os.PathLike) -> Path:
@@ -377,12 +434,28 @@ class TrajectoryDatabase:
         """Read a file written by :meth:`save`; check its version, shapes and content hash."""
         path = Path(path)
         try:
-            with np.load(path, allow_pickle=False) as z:
-                data = {k: z[k] for k in z.files}
+            # only a regular file is opened (a FIFO would block, a device never end); the file
+            # is read by a descriptor checked to be that regular file
+            fd = os.open(path, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0))
+        except OSError as e:
+            raise LightfallError(f"trajectory database: {str(path)!r} cannot be read ({e.strerror or e})") from None
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            os.close(fd)
+            raise LightfallError(f"trajectory database: {str(path)!r} is not a regular file")
+        try:
+            with os.fdopen(fd, "rb") as f:
+                fd = None
+                with np.load(f, allow_pickle=False) as z:
+                    data = {k: z[k] for k in z.files}
         except (OSError, ValueError, zipfile.BadZipFile, EOFError) as e:
             raise LightfallError(f"trajectory database: {str(path)!r} cannot be read ({e})") from None
+        finally:
+            if fd is not None:
+                os.close(fd)
         try:
             meta = json.loads(bytes(data.pop("meta")).decode())
+            if not isinstance(meta, dict):
+                raise ValueError("not a record")
         except (KeyError, ValueError, UnicodeDecodeError):
             raise LightfallError(f"trajectory database: {str(path)!r} has no readable meta record") from None
         if meta.get("format") != "lightfall-trajectory-database" or meta.get("version") != VERSION:
@@ -391,9 +464,12 @@ class TrajectoryDatabase:
         missing = set(ARRAY_FIELDS) - set(data)
         if missing:
             raise LightfallError(f"trajectory database: {str(path)!r} lacks {', '.join(sorted(missing))}")
-        params = DatabaseParams.from_json(json.dumps(meta["build_params"]))
-        db = cls(version=int(meta["version"]), content_hash=str(meta["content_hash"]), build_params=params,
-                 samples_per_segment=int(meta["samples_per_segment"]), **{k: data[k] for k in ARRAY_FIELDS})
+        try:
+            params = DatabaseParams.from_json(json.dumps(meta["build_params"]))
+            db = cls(version=int(meta["version"]), content_hash=str(meta["content_hash"]), build_params=params,
+                     samples_per_segment=int(meta["samples_per_segment"]), **{k: data[k] for k in ARRAY_FIELDS})
+        except (KeyError, TypeError, ValueError, OverflowError) as e:  # (a LightfallError too: the params')
+            raise LightfallError(f"trajectory database: {str(path)!r} has a malformed meta record ({e})") from None
         db.validate()
         return db
 
@@ -831,7 +907,22 @@ def cache_path(params: DatabaseParams = DatabaseParams(), cache_dir: str | os.Pa
     """Where :func:`load_database` keeps the database of ``params``: a versioned file named by
     the parameters' hash."""
     d = Path(cache_dir).expanduser() if cache_dir is not None else default_cache_dir()
-    return d / f"trajdb-v{VERSION}-{params.key()[:20]}.npz"
+    return d / f"trajdb-v{VERSION}-{cache_key(params)[:20]}.npz"
+
+
+def cache_key(params: DatabaseParams = DatabaseParams()) -> str:
+    """sha256 hex of the code that builds the database (lightfall's version and this module's
+    source) and of the build parameters: a new lightfall, or any change of the builder, builds
+    its own cache file instead of reading one an older builder made."""
+    from lightfall import __version__
+
+    try:
+        source = Path(__file__).read_bytes()
+    except OSError:
+        source = b""
+    h = hashlib.sha256(f"lightfall {__version__}\0{params.key()}\0".encode())
+    h.update(source)
+    return h.hexdigest()
 
 
 def load_database(params: DatabaseParams = DatabaseParams(), cache_dir: str | os.PathLike | None = None, device="cpu",
@@ -840,13 +931,14 @@ def load_database(params: DatabaseParams = DatabaseParams(), cache_dir: str | os
     unreadable, of another version or of other parameters, or if ``rebuild``. The cache file is
     written atomically; rebuilding with the same parameters gives the same bytes."""
     path = cache_path(params, cache_dir)
-    if path.exists() and not rebuild:
+    if (path.exists() or path.is_symlink()) and not rebuild:
         try:
             db = TrajectoryDatabase.load(path)
-        except LightfallError:
-            db = None
-        if db is not None and db.build_params == params:
+            if db.build_params != params:
+                raise LightfallError(f"trajectory database: {str(path)!r} was built from other parameters")
             return db
+        except LightfallError as e:  # never trusted: rebuilt (and the file replaced)
+            print(f"lightfall: warning: {e}; rebuilding the trajectory database", file=sys.stderr)
     db = build_database(params, device=device, progress=progress)
     try:
         db.save(path)

@@ -266,7 +266,7 @@ def test_save_load_roundtrip_and_tamper(tmp_path, device):
     assert back.build_params == SMALL and back.content_hash == db.content_hash
     db.sample_theta[5] += 1.0
     db.content_hash = db.content_hash  # stale on purpose
-    with pytest.raises(LightfallError, match="hash"):
+    with pytest.raises(LightfallError, match="corrupt or edited"):
         db.validate()
 
 

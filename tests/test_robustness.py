@@ -678,3 +678,82 @@ def test_without_o_the_output_stays_in_the_working_directory_or_the_scene_folder
     monkeypatch.chdir(outside)
     assert main(["run", str(scene), "--device", "cpu", "--no-progress"]) == 0 and (work / "renders" / "ok.usda").exists()
     assert main(["run", str(scene), "-o", str(tmp_path / "x.usda"), "--device", "cpu", "--no-progress"]) == 0
+
+
+# ----------------------------------------------------------------------------------------------
+# The trajectory database cache: a crafted or damaged file is rebuilt with a warning, never
+# trusted, never crashes or hangs
+
+CACHE_PARAMS = dict(flutter_u=(0.2, 0.3), flutter_ax=(0.1, 0.3, 0.5), flutter_ay=(0.0, 0.1), eq4_flutter_lift=(3.0, 7.0),
+                    apw_flutter_i_star=(0.5,), eq4_tumble=((10.0, 630.0),), apw_tumble_i_star=(1.35,), t_window=40.0,
+                    flutter_classes=3, tumble_classes=2)
+
+
+def _rehashed(db, **changes):
+    """The database with arrays changed and its content hash recomputed (as an attacker can)."""
+    import dataclasses
+
+    out = dataclasses.replace(db, **{k: v for k, v in changes.items() if k != "meta"})
+    return dataclasses.replace(out, content_hash=out.compute_hash())
+
+
+def _crafted(db):
+    """name -> a function writing a bad cache file at a path."""
+    import json
+    import zipfile
+
+    def saved(**changes):
+        return lambda p: _rehashed(db, **changes).save(p)
+
+    def meta(edit):
+        def write(p):
+            db.save(p)
+            with zipfile.ZipFile(p) as z:
+                members = {n: z.read(n) for n in z.namelist()}
+            m = json.loads(np.load(p)["meta"].tobytes())
+            raw = json.dumps(edit(m)).encode()
+            buf = __import__("io").BytesIO()
+            np.save(buf, np.frombuffer(raw, dtype=np.uint8))
+            members["meta.npy"] = buf.getvalue()
+            with zipfile.ZipFile(p, "w") as z:
+                for n, b in members.items():
+                    z.writestr(n, b)
+        return write
+
+    S, n = db.num_segments, db.samples_per_segment
+    members = db.class_members.copy()
+    members[0] = 2**30
+    return {
+        "class_members 2^30": saved(class_members=members),
+        "NaN samples": saved(sample_theta=np.where(np.arange(S * n) == 7, np.float32(np.nan), db.sample_theta)),
+        "huge samples": saved(sample_pos=db.sample_pos * np.float32(1e30)),
+        "zero durations": saved(segment_duration=np.zeros(S, np.float32)),
+        "samples scaled 1.2x (rehashed)": saved(sample_pos=db.sample_pos * np.float32(1.2),
+                                                segment_feature=db.segment_feature * np.float32(1.2)),
+        "mirror out of range": saved(segment_mirror=np.full(S, S + 5, np.int32)),
+        "meta not a record": meta(lambda m: [1, 2]),
+        "meta without samples_per_segment": meta(lambda m: {k: v for k, v in m.items() if k != "samples_per_segment"}),
+        "meta with bad params": meta(lambda m: {**m, "build_params": {"flutter_u": "x"}}),
+        "truncated": lambda p: (db.save(p), p.write_bytes(p.read_bytes()[:1000])),
+        "a FIFO": lambda p: os.mkfifo(p),
+        "a device": lambda p: p.symlink_to("/dev/zero"),
+    }
+
+
+def test_a_crafted_cache_is_rebuilt_with_a_warning(tmp_path, device, capsys):
+    from lightfall.database import DatabaseParams, build_database, cache_path, load_database
+
+    params = DatabaseParams(**CACHE_PARAMS)
+    good = build_database(params, device=device)
+    path = cache_path(params, tmp_path)
+    for name, write in _crafted(good).items():
+        path.unlink(missing_ok=True)
+        write(path)
+        db = load_database(params, cache_dir=tmp_path, device=device)  # a FIFO would block here forever
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and err[0].startswith("lightfall: warning: trajectory database") and "rebuilding" in err[0], \
+            (name, err)
+        assert db.content_hash == good.content_hash, name
+        assert path.is_file() and not path.is_symlink(), name  # replaced by the rebuilt file
+    assert load_database(params, cache_dir=tmp_path, device=device).content_hash == good.content_hash
+    assert capsys.readouterr().err == ""  # a good cache is read silently
