@@ -271,14 +271,47 @@ class SignalGuard:
 signal_guard = SignalGuard()
 
 
+#: Bytes of output a body-frame takes (positions, orientations, velocities, angular velocities
+#: and the unreleased ids), measured by benchmarks/run_size.py (docs/performance.md): a crate
+#: 60-61 B (parallel writers' clips 53-66 B), text 163-205 B; the estimate is the upper end.
+OUTPUT_BYTES_PER_BODY_FRAME = {"usdc": 66, "usda": 210}
+#: Bytes of a file's own structure (stage, prototypes, metadata): a few KiB, rounded up.
+OUTPUT_FIXED_BYTES = 64 << 10
+#: Host bytes a body-frame holds in a single writer's process until the final save (the layer's
+#: samples; the same for both formats), measured 58-62 B; with parallel writers each clip is
+#: saved and freed after its frames.
+HELD_BYTES_PER_BODY_FRAME = 62
+#: Bytes a node of the wind's stored slices takes (3 float32), and how many copies of them the
+#: host holds while the wind is built (the synthesis, and on the CPU device Warp's own array):
+#: measured 2.0-2.1 on the CPU device.
+WIND_NODE_BYTES = 12
+WIND_HOST_COPIES = {"cpu": 2, "cuda": 1}
+#: And the synthesis's transient spectrum of one slice (2 complex128 fields a fine node).
+WIND_SYNTHESIS_BYTES_PER_NODE = 64
+#: Host bytes of the running process before any body (Python, Warp, USD, numpy), measured ~300 MiB.
+PROCESS_BYTES = 320 << 20
+
+
+def wind_slice_bytes(settings) -> int:
+    """Bytes of the wind's stored slices (:class:`lightfall.wind.WindSettings`): time_slices x
+    (oversample nx) x (oversample ny) nodes of 3 float32; 0 for no wind."""
+    if settings is None:
+        return 0
+    nx, ny = settings.cells
+    return WIND_NODE_BYTES * settings.time_slices * settings.oversample**2 * nx * ny
+
+
 def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP,
-                    cuda: bool = False) -> dict:
+                    cuda: bool = False, frames: int = 0, format: str = "usdc", wind=None) -> dict:
     """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
     Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 slots of the
-    grouped bodies and the frame gather's scratch), on
-    the host the population, one frame and the writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
-    of about 53 B per body, lightfall.usd.clips' slot layout) and each writer process's arrays and
-    unsaved samples."""
+    grouped bodies and the frame gather's scratch), on the host the population, one frame and
+    the writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1)
+    frames of about 53 B per body, lightfall.usd.clips' slot layout) and each writer process's
+    arrays and unsaved samples; with one writer the ``frames`` it holds until its final save
+    (:data:`HELD_BYTES_PER_BODY_FRAME`); the wind's slices (:func:`wind_slice_bytes`, ``wind``
+    its settings) on the device and, while built, on the host; and ``output_bytes``, the size of
+    the file (and clips) written in ``format``."""
     import warp as wp
 
     from lightfall.types import MODEL_BODY_FIELDS, State
@@ -304,33 +337,72 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
         slot_per_body = frame_layout(max(1, body_count))[1] / max(1, body_count)  # 53 B and the alignment
         host_per_body += slot_per_body * writers * (frames_per_clip + 1) + writers * (30 * 4 + 48)
         host_fixed = writers * SAVE_EVERY_BYTES
+    else:
+        host_per_body += HELD_BYTES_PER_BODY_FRAME * frames
+    grid = wind_slice_bytes(wind)
+    device_fixed += grid
+    host_fixed += grid * WIND_HOST_COPIES["cuda" if cuda else "cpu"]
+    if grid:
+        host_fixed += WIND_SYNTHESIS_BYTES_PER_NODE * grid // (WIND_NODE_BYTES * wind.time_slices)
+    # what the host holds in all: on the CPU device the device arrays too (the wind's slices are
+    # already among the host's copies)
+    need_per_body = host_per_body + (0 if cuda else device_per_body)
+    need_fixed = host_fixed + (0 if cuda else device_fixed - grid)
     return {"device_bytes": device_per_body * body_count + device_fixed, "host_bytes": host_per_body * body_count + host_fixed,
             "device_bytes_per_body": device_per_body, "host_bytes_per_body": host_per_body, "host_fixed_bytes": host_fixed,
-            "device_fixed_bytes": device_fixed}
+            "device_fixed_bytes": device_fixed, "wind_bytes": grid, "host_need_bytes_per_body": need_per_body,
+            "host_need_fixed_bytes": need_fixed, "host_need_bytes": need_per_body * body_count + need_fixed,
+            "output_bytes": (OUTPUT_BYTES_PER_BODY_FRAME[format] * body_count * frames + OUTPUT_FIXED_BYTES) if frames else 0}
 
 
-def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP) -> None:
-    """Refuse, before allocating, a run whose bodies would not fit the device or host memory,
-    with the estimate and the largest count that fits."""
-    est = estimate_memory(body_count, writers, frames_per_clip, cuda=device.is_cuda)
+def _gib(b: float) -> str:
+    return f"{b / 2**40:.2f} TiB" if b >= 2**40 else f"{b / 2**30:.2f} GiB"
+
+
+def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP, *,
+                 frames: int = 0, format: str = "usdc", wind=None, output: Path | None = None) -> dict:
+    """Refuse, before allocating, a run whose bodies, frames and wind grid would not fit the
+    device or host memory, or whose output would not fit the free space of ``output``'s
+    folder, with the estimate and what fits. Returns the estimate."""
+    est = estimate_memory(body_count, writers, frames_per_clip, cuda=device.is_cuda, frames=frames, format=format,
+                          wind=wind)
     limits = []
     try:
         avail_host = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
-        per = est["host_bytes_per_body"] + (0 if device.is_cuda else est["device_bytes_per_body"])
-        limits.append(("host", avail_host, per, est["host_fixed_bytes"]))
+        limits.append(("host", avail_host, est["host_need_bytes_per_body"], est["host_need_fixed_bytes"]))
     except (ValueError, OSError, AttributeError):
         pass
     if device.is_cuda:
         free_bytes = getattr(device, "free_memory", None) or device.total_memory
         limits.append((f"device {device}", free_bytes, est["device_bytes_per_body"], est["device_fixed_bytes"]))
     hint = "use --count-scale" + (", or fewer --writers / --frames-per-clip" if writers > 1 else "")
+    if frames and writers == 1:
+        hint += ", fewer frames, or --writers 2 or more (clips are saved as they fill)"
     for where, have, per_body, fixed in limits:
         need = per_body * body_count + fixed
         if need > 0.8 * have:
+            if fixed > 0.8 * have:
+                raise LightfallError(
+                    f"wind: the grid's {est['wind_bytes'] / 2**30:.2f} GiB of slices need about {_gib(fixed)} of "
+                    f"{where} memory, {_gib(have)} is free; use fewer wind.cells, wind.time_slices or wind.oversample")
             fits = max(0, int((0.8 * have - fixed) / per_body))
+            what = f"{body_count} bodies" + (f" x {frames} frames" if frames else "")
             raise LightfallError(
-                f"bodies: {body_count} bodies need about {need / 2**30:.2f} GiB of {where} memory, "
-                f"{have / 2**30:.2f} GiB is free; at most about {fits} bodies fit ({hint})")
+                f"bodies: {what} need about {_gib(need)} of {where} memory, {_gib(have)} is free; at most "
+                f"about {fits} bodies fit ({hint})")
+    if output is not None and est["output_bytes"]:
+        import shutil
+
+        folder = Path(output).parent
+        try:
+            free = shutil.disk_usage(folder if str(folder) else ".").free
+        except OSError:
+            free = None
+        if free is not None and est["output_bytes"] > free:
+            raise LightfallError(
+                f"output: {body_count} bodies x {frames} frames make about {_gib(est['output_bytes'])} of {format}, "
+                f"{_gib(free)} is free in {str(folder) or '.'!r}; use fewer frames, --count-scale or another disk")
+    return est
 
 
 def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True, database=None,
@@ -358,8 +430,11 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     writers = scene.output.writers if writers is None else writers
     frames_per_clip = scene.output.frames_per_clip if frames_per_clip is None else frames_per_clip
     t_start = time.perf_counter()
-    check_memory(scene.total_count, device, writers, frames_per_clip)
     output = files.output_target(Path(output))
+    check_memory(scene.total_count, device, writers, frames_per_clip, frames=scene.frames,
+                 format=files.output_format(output, format or (scene.output.format if output.suffix.lower() == ".usd"
+                                                               else None)),
+                 wind=scene_wind_settings(scene), output=output)
     files.remove_stale(output)  # what killed runs into this output left behind
     population = sample_population(scene)
     n = scene.total_count

@@ -42,6 +42,8 @@ def fmt(value) -> str:
     """A value as the user wrote it (TOML-ish): numbers plain, strings quoted."""
     if isinstance(value, bool):
         return "true" if value else "false"
+    if isinstance(value, int) and abs(value) >= 10**24:  # hundreds of digits say no more than this
+        return f"{float(value):.6g}" if abs(value) < 10**308 else f"an integer of {len(str(abs(value)))} digits"
     if isinstance(value, float):
         if math.isnan(value):
             return "nan"
@@ -86,7 +88,7 @@ def _finite(v) -> float:
 
 
 def _whole(v):
-    if isinstance(v, float) and math.isfinite(v) and v.is_integer():
+    if isinstance(v, float) and math.isfinite(v) and v.is_integer() and abs(v) <= 2**53:  # exactly that integer
         return int(v)
     if isinstance(v, bool) or not isinstance(v, int):
         raise PydanticCustomError("lightfall_integer", "not an integer", {"value": fmt(v)})
@@ -340,8 +342,9 @@ def _text_of(err: dict, where: str, info, holder, union, top_level) -> tuple[str
     if kind == "missing":
         return where, f"missing; {_allowed_text(info)}"
     if kind == "lightfall_integer":
-        ge = _bound(info, annotated_types.Ge, "ge")
-        return where, f"{ctx['value']} is not an integer; an integer{f' >= {ge}' if ge is not None else ''} is required"
+        ge, le = _bound(info, annotated_types.Ge, "ge"), _bound(info, annotated_types.Le, "le")
+        allowed = f" in {ge} .. {le}" if ge is not None and le is not None else f" >= {ge}" if ge is not None else ""
+        return where, f"{ctx['value']} is not an integer; an integer{allowed} is required"
     if kind in ("greater_than", "greater_than_equal", "less_than_equal"):
         op = {"greater_than": ">", "greater_than_equal": ">=", "less_than_equal": "<="}[kind]
         bound = next(iter(ctx.values()))

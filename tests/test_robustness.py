@@ -3,9 +3,10 @@
 import math
 import os
 import signal
-import tomllib
 import subprocess
 import sys
+import time
+import tomllib
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from benchmarks.fuzz_run import toml_text
 from lightfall.cli import main
 from lightfall.errors import LightfallError
 from lightfall.population import sample_population
@@ -333,34 +335,6 @@ def test_same_id_same_path_at_any_count_scale(device, database):
 # absurd physics, malformed files.
 
 
-def toml_text(doc: dict) -> str:
-    """A scene document as TOML (tables, [[emitter]] arrays, inline values)."""
-
-    def value(v):
-        if isinstance(v, bool):
-            return "true" if v else "false"
-        if isinstance(v, float):
-            return "nan" if math.isnan(v) else ("inf" if v == math.inf else "-inf" if v == -math.inf else repr(v))
-        if isinstance(v, int):
-            return str(v)
-        if isinstance(v, str):
-            return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
-        if isinstance(v, (list, tuple)):
-            return "[" + ", ".join(value(x) for x in v) + "]"
-        return "{ " + ", ".join(f"{k} = {value(x)}" for k, x in v.items()) + " }"
-
-    top = [f"{k} = {value(v)}" for k, v in doc.items() if not isinstance(v, (dict, list)) or
-           (isinstance(v, list) and not all(isinstance(x, dict) for x in v))]
-    out = top[:]
-    for k, v in doc.items():
-        if isinstance(v, dict):
-            out += [f"[{k}]"] + [f"{a} = {value(b)}" for a, b in v.items()]
-        elif isinstance(v, list) and v and all(isinstance(x, dict) for x in v):
-            for x in v:
-                out += [f"[[{k}]]"] + [f"{a} = {value(b)}" for a, b in x.items()]
-    return "\n".join(out) + "\n"
-
-
 TINY = {"scene": {"fps": 24, "frames": 3, "seed": 1}, "fluid": "air",
         "emitter": [{"name": "e", "shape": "leaf", "length": 0.07, "width": 0.04, "thickness": 3e-4,
                      "density": 600, "count": 4, "region": {"kind": "box", "center": [0, 0, 3], "size": [1, 1, 1]}}]}
@@ -432,6 +406,8 @@ HOSTILE = [
     ("release at 1e300 s", tiny(emitter__0__release={"at": 1e300}), [], "emitter[0].release.at"),
     ("release rate too slow for the count", tiny(emitter__0__release={"rate": 1e-6}), [], "emitter[0].release.rate"),
     ("count 2^70", tiny(emitter__0__count=2**70), [], "emitter[0].count"),
+    ("count 1e300 (a float of 301 digits)", tiny(emitter__0__count=1e300), [], "emitter[0].count"),
+    ("start frame -1e300", tiny(scene__start_frame=-1e300), [], "scene.start_frame"),
     ("prototype scale 1e300", tiny(emitter__0__prototype={"asset": "proto.usda", "scale": 1e300}), [],
      "emitter[0].prototype.scale"),
     ("palette weight 1e300", tiny(emitter__0__color={"palette": [[1, 0, 0], [0, 1, 0]], "weights": [1e300, 1]}), [],
@@ -757,3 +733,46 @@ def test_a_crafted_cache_is_rebuilt_with_a_warning(tmp_path, device, capsys):
         assert path.is_file() and not path.is_symlink(), name  # replaced by the rebuilt file
     assert load_database(params, cache_dir=tmp_path, device=device).content_hash == good.content_hash
     assert capsys.readouterr().err == ""  # a good cache is read silently
+
+
+# ----------------------------------------------------------------------------------------------
+# The size check: frames, format, writers and the wind grid counted before anything runs
+
+
+def test_runs_too_big_for_memory_or_disk_are_refused_before_they_start(tmp_path, monkeypatch, capsys):
+    import shutil
+    from collections import namedtuple
+
+    from lightfall.run import HELD_BYTES_PER_BODY_FRAME, OUTPUT_BYTES_PER_BODY_FRAME, estimate_memory
+
+    monkeypatch.setattr(os, "sysconf", lambda name: {"SC_AVPHYS_PAGES": 4 << 20, "SC_PAGE_SIZE": 4096}[name])  # 16 GiB
+    Usage = namedtuple("Usage", "total used free")
+    monkeypatch.setattr(shutil, "disk_usage", lambda p: Usage(2**40, 2**39, 100 * 2**30))  # 100 GiB free
+    confetti = str(ROOT / "scenes" / "confetti_burst.toml")
+    out = str(tmp_path / "c.usdc")
+
+    def refused(*args):
+        t = time.perf_counter()
+        code = main(["run", *args, "--device", "cpu", "--no-progress"])
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and time.perf_counter() - t < 20, err
+        return err[0]
+
+    # 10^5 bodies x 10^7 frames: one writer holds ~62 B a body-frame until its final save
+    line = refused(confetti, "-o", out, "--frames", "10000000")
+    assert "100000 bodies x 10000000 frames need about 56" in line and "TiB of host memory" in line
+    # parallel writers free their clips, but the output (~66 B a body-frame) does not fit the disk
+    line = refused(confetti, "-o", out, "--frames", "10000000", "--writers", "2")
+    assert line.startswith("lightfall: error: output: 100000 bodies x 10000000 frames make about 60.0") and \
+        "100.00 GiB is free" in line
+    # the wind grid: 2048^2 nodes x 64 slices x 4 (oversample 2) x 12 B = 12 GiB, twice on the host, and
+    # one slice's spectrum while it is synthesised (64 B a fine node: 1 GiB)
+    wind = tmp_path / "wind.toml"
+    wind.write_text(toml_text(tiny(wind={"speed": 3.0, "cells": 2048, "time_slices": 64})))
+    assert "wind: the grid's 12.00 GiB of slices need about 25.00 GiB of host memory" in refused(str(wind), "-o", out)
+    assert not list(tmp_path.glob("*.usdc")) and leftovers(tmp_path) == []
+    # text keeps more bytes a body-frame on disk than the crate; the same held in memory
+    a, b = (estimate_memory(1000, frames=100, format=f) for f in ("usdc", "usda"))
+    assert b["output_bytes"] > 3 * a["output_bytes"] and a["host_bytes"] == b["host_bytes"]
+    assert a["host_bytes"] - estimate_memory(1000, frames=0)["host_bytes"] == HELD_BYTES_PER_BODY_FRAME * 1000 * 100
+    assert OUTPUT_BYTES_PER_BODY_FRAME["usdc"] < OUTPUT_BYTES_PER_BODY_FRAME["usda"]

@@ -306,8 +306,8 @@ def test_types_missing_nonfinite(tmp_path):
     text = (GOOD.replace("count = 5", 'count = "many"').replace("density = 600\ncount = 3", "density = nan\ncount = 3")
             .replace("frames = 10", "frames = 2.5").replace("[0, 0, 2] }\n\n", "[0, 0] }\n\n", 1))
     assert problems(tmp_path, text) == [
-        f"{src}: scene.frames: 2.5 is not an integer; an integer >= 1 is required",
-        f"{src}: emitter[0].count: 'many' is not an integer; an integer >= 1 is required",
+        f"{src}: scene.frames: 2.5 is not an integer; an integer in 1 .. 10000000 is required",
+        f"{src}: emitter[0].count: 'many' is not an integer; an integer in 1 .. 50000000 is required",
         f"{src}: emitter[0].region.center: [0, 0] is not a list of 3 numbers; a list of 3 finite numbers is required",
         f"{src}: emitter[1].density: nan is not a finite number; a finite real number is required",
     ]
@@ -408,7 +408,7 @@ def test_fluid_wind_output_problems(tmp_path):
     assert msg == f"{src}: output.path: 'a.usda' does not match output.format 'usdc'; use a .usdc or .usd file"
     assert problems(tmp_path, GOOD + "\n[output]\nwriters = 0\nframes_per_clip = 2.5\n") == [
         f"{src}: output.writers: 0 must be in 1 .. 64",
-        f"{src}: output.frames_per_clip: 2.5 is not an integer; an integer >= 1 is required",
+        f"{src}: output.frames_per_clip: 2.5 is not an integer; an integer in 1 .. 10000 is required",
     ]
     out = load_scene(write(tmp_path, GOOD + "\n[output]\nwriters = 6\nframes_per_clip = 3\n")).output
     assert (out.writers, out.frames_per_clip) == (6, 3)
@@ -654,7 +654,7 @@ def test_one_schema_more_problems(tmp_path):
     """Problems the models catch, each one line naming the key, the value and what is allowed."""
     src = tmp_path / "x.toml"
     cases = {
-        ('count = 3\n', 'count = "3"\n'): "emitter[1].count: '3' is not an integer; an integer >= 1 is required",
+        ('count = 3\n', 'count = "3"\n'): "emitter[1].count: '3' is not an integer; an integer in 1 .. 50000000 is required",
         ('size = [1, 1, 1]', 'size = [1, 1, 1], radii = [1, 1, 1]'):
             "emitter[1].region.radii: not used by region kind 'box'; give size",
         ('kind = "point", center = [0, 0, 2]', 'kind = "point", center = [0, 0, 2], radius = 1'):
