@@ -199,7 +199,7 @@ def test_signal_mid_run_leaves_no_file(tmp_path, sig, writers):
     out = tmp_path / "big.usdc"
     out.write_bytes(b"old")
     proc = subprocess.Popen([sys.executable, "-m", "lightfall", "run", str(ROOT / "scenes" / "confetti_burst.toml"),
-                             "-o", str(out), "--frames", "100000", "--device", "cpu", "--no-progress",
+                             "-o", str(out), "--frames", "3000", "--count-scale", "0.1", "--device", "cpu", "--no-progress",
                              "--writers", str(writers)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
