@@ -222,11 +222,12 @@ class SignalGuard:
         self.depth = 0
         self.raised = False
         self.committed = False
+        self.holding = False
         self.ignored: list[int] = []
         self._old: dict = {}
 
     def _handler(self, signum, frame):
-        if self.raised or self.committed:
+        if self.raised or self.committed or self.holding:
             self.ignored.append(signum)
             return
         self.raised = True
@@ -234,7 +235,7 @@ class SignalGuard:
 
     def __enter__(self):
         if self.depth == 0:
-            self.raised = self.committed = False
+            self.raised = self.committed = self.holding = False
             self.ignored = []
             try:
                 for s in STOP_SIGNALS:
@@ -254,17 +255,16 @@ class SignalGuard:
 
     @contextmanager
     def committing(self):
-        """The block that replaces the output (the writer's close): signals are held back while
-        it runs and delivered after; if it completed, they are then ignored."""
-        mask = getattr(signal, "pthread_sigmask", None)
-        if mask is not None:
-            mask(signal.SIG_BLOCK, STOP_SIGNALS)
+        """The block that replaces the output (the writer's close): a signal while it runs does
+        not interrupt it (it is counted in ``ignored``); once it completed, none raises any more.
+        (The handler, not a signal mask, holds them: a mask is per thread, and a signal to the
+        process may be taken by any thread, the handler then running in the main one.)"""
+        self.holding = True
         try:
             yield
             self.committed = True
         finally:
-            if mask is not None:
-                mask(signal.SIG_UNBLOCK, STOP_SIGNALS)
+            self.holding = False
 
 
 #: The one guard of this process (signal handlers are per process).
