@@ -85,7 +85,11 @@ def sim_wind_settings(scene, pop):
 
 
 def simulate_doc(doc, device, database):
-    scene = parse_scene(doc, "<fuzz>")
+    return simulate_scene(parse_scene(doc, "<fuzz>"), device, database)
+
+
+def simulate_scene(scene, device, database):
+    """(scene, population, every frame's arrays) of a scene run in the simulator."""
     pop = sample_population(scene)
     sim = scene_simulator(scene, pop, device=device, database=database)
     frames = [sim.frame_arrays()]
@@ -293,12 +297,7 @@ cells = 16
 
 
 def _paths_by_id(scene, device, database):
-    pop = sample_population(scene)
-    sim = scene_simulator(scene, pop, device=device, database=database)
-    frames = [sim.frame_arrays()]
-    for _ in range(scene.frames - 1):
-        sim.step()
-        frames.append(sim.frame_arrays())
+    _, pop, frames = simulate_scene(scene, device, database)
     pos = np.stack([f.position for f in frames], axis=1)  # (N, F, 3)
     quat = np.stack([f.orientation for f in frames], axis=1)
     return {int(i): (pos[k], quat[k], pop.release_time[k]) for k, i in enumerate(pop.ids)}
