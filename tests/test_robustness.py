@@ -775,3 +775,24 @@ def test_runs_too_big_for_memory_or_disk_are_refused_before_they_start(tmp_path,
     assert b["output_bytes"] > 3 * a["output_bytes"] and a["host_bytes"] == b["host_bytes"]
     assert a["host_bytes"] - estimate_memory(1000, frames=0)["host_bytes"] == HELD_BYTES_PER_BODY_FRAME * 1000 * 100
     assert OUTPUT_BYTES_PER_BODY_FRAME["usdc"] < OUTPUT_BYTES_PER_BODY_FRAME["usda"]
+
+
+@pytest.mark.slow
+def test_sigkill_litter_is_removed_by_the_next_run(tmp_path):
+    """A run killed by SIGKILL (no clean-up possible) leaves its temporary file and clip folder;
+    the next run into the same output removes them and writes its own."""
+    out = tmp_path / "big.usdc"
+    cmd = [sys.executable, "-m", "lightfall", "run", str(ROOT / "scenes" / "confetti_burst.toml"), "-o", str(out),
+           "--count-scale", "0.1", "--device", "cpu", "--no-progress", "--writers", "2"]
+    proc = subprocess.Popen(cmd + ["--frames", "3000"], stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+    deadline = time.time() + 120
+    while time.time() < deadline and len(leftovers(tmp_path)) < 2:
+        time.sleep(0.2)
+    proc.kill()
+    proc.wait()
+    litter = leftovers(tmp_path)
+    assert len(litter) == 2 and any(f".{proc.pid}" in name for name in litter), litter
+    time.sleep(1.0)  # its writer processes notice and stop
+    r = subprocess.run(cmd + ["--frames", "4"], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0, r.stderr
+    assert leftovers(tmp_path) == [] and out.is_file()

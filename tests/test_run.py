@@ -194,7 +194,8 @@ def test_memory_refused_before_allocation(monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig, writers", [(signal.SIGINT, 1), (signal.SIGTERM, 1), (signal.SIGINT, 2)])
+@pytest.mark.parametrize("sig, writers", [(signal.SIGINT, 1), (signal.SIGTERM, 1), (signal.SIGINT, 2), (signal.SIGHUP, 1),
+                                         (signal.SIGHUP, 2)])
 def test_signal_mid_run_leaves_no_file(tmp_path, sig, writers):
     out = tmp_path / "big.usdc"
     out.write_bytes(b"old")
@@ -208,7 +209,7 @@ def test_signal_mid_run_leaves_no_file(tmp_path, sig, writers):
     time.sleep(1.0)  # some frames written
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode != 0
+    assert proc.returncode == 128 + sig  # the command's own exit, not a death by the signal
     assert "interrupted" in err and "nothing was written" in err and "Traceback" not in err
     assert out.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["big.usdc"]
