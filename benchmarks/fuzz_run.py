@@ -1,6 +1,6 @@
 """Hostile scenes through `lightfall run` (not only the parser): generated scene files, each
-legal (it must run to a finite output) or with one piece of nonsense (it must be refused with
-one line per problem, exit 2). Counted: tracebacks, crashes (a worker process killed by a
+legal (it must run to a finite output) or with one piece of nonsense in the file or on the
+command line (it must be refused with one line per problem, exit 2). Counted: tracebacks, crashes (a worker process killed by a
 signal), hangs (a run past its time limit), silent acceptances (nonsense that ran), false
 refusals (a legal scene refused) and stray files (temporaries or an output left by a refused
 run). Every figure must be 0.
@@ -132,11 +132,32 @@ def _set(doc: dict, path: str, value) -> None:
         node[last] = value
 
 
-def generate(rng: random.Random) -> tuple[str, str, bool]:
-    """(what, the scene file's text, whether it is legal)."""
+#: Command-line flags with values no run can mean.
+BAD_FLAGS = [("--frames", ["0", "-1", "1e3", "x", "10000001", "99999999999999999999"]),
+             ("--seed", ["-1", "1.5", "18446744073709551616", "9223372036854775808"]),
+             ("--count-scale", ["0", "-1", "nan", "inf", "1e300", "x"]),
+             ("--writers", ["0", "65", "1.5", "-3"]),
+             ("--frames-per-clip", ["0", "-2", "100001"]),
+             ("--format", ["usdz", "obj", ""]),
+             ("--device", ["cuda:7", "tpu", ""])]
+
+
+def generate(rng: random.Random) -> tuple[str, str, bool, list[str]]:
+    """(what, the scene file's text, whether it is legal, extra command-line arguments)."""
+    what, text, legal = _generate(rng)
+    if legal and rng.random() < 0.15:
+        flag, values = rng.choice(BAD_FLAGS)
+        value = rng.choice(values)
+        if flag == "--frames-per-clip":
+            return f"{flag} {value!r}", text, False, ["--writers", "2", flag, value]
+        return f"{flag} {value!r}", text, False, [flag, value]
+    return what, text, legal, []
+
+
+def _generate(rng: random.Random) -> tuple[str, str, bool]:
     doc = legal_scene(rng)
     r = rng.random()
-    if r < 0.3:
+    if r < 0.35:
         return "legal", toml_text(doc), True
     if r < 0.85:
         key = rng.choice(list(KEYS))
@@ -187,7 +208,7 @@ def run_case(i: int, seed: int, folder: Path) -> dict:
     from lightfall.cli import main
 
     rng = random.Random(seed * 1_000_003 + i)
-    what, text, legal = generate(rng)
+    what, text, legal, extra = generate(rng)
     case = folder / f"c{i}"
     case.mkdir()
     scene = case / "s.toml"
@@ -202,7 +223,7 @@ def run_case(i: int, seed: int, folder: Path) -> dict:
     t0 = time.perf_counter()
     try:
         with redirect_stderr(err), redirect_stdout(io.StringIO()):
-            res["rc"] = main(["run", str(scene), "-o", str(out), "--device", "cpu", "--no-progress"])
+            res["rc"] = main(["run", str(scene), "-o", str(out), "--device", "cpu", "--no-progress", *extra])
     except TimeoutError:
         res["hang"] = True
     except BaseException as e:  # noqa: BLE001 - what escaped the command line is what we count

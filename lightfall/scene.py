@@ -977,10 +977,11 @@ def scaled(scene: Scene, factor: float) -> Scene:
         raise LightfallError(f"count-scale: {factor!r} must be a finite number > 0")
     emitters = []
     for e in scene.emitters:
-        n = max(1, int(round(e.count * factor)))
-        if n > MAX_COUNT:
-            raise LightfallError(f"count-scale: {factor:g} makes emitter {e.name!r} {n} bodies; at most "
+        x = e.count * factor  # a float: inf past float64's range
+        if not x <= MAX_COUNT:
+            raise LightfallError(f"count-scale: {factor:g} makes emitter {e.name!r} {x:.6g} bodies; at most "
                                  f"{MAX_COUNT} per emitter are allowed")
+        n = max(1, int(round(x)))
         release = e.release
         if release.kind == "rate":
             release = release.model_copy(update={"rate": release.rate * n / e.count})

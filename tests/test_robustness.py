@@ -412,6 +412,9 @@ HOSTILE = [
     ("palette weight 1e300", tiny(emitter__0__color={"palette": [[1, 0, 0], [0, 1, 0]], "weights": [1e300, 1]}), [],
      "emitter[0].color.weights"),
     ("frames per clip 1e12", tiny(output={"writers": 2, "frames_per_clip": 10**12}), [], "output.frames_per_clip"),
+    ("count scale 1.7e308 (count x scale overflows)", tiny(), ["--count-scale", "1.7e308"], "count-scale"),
+    ("seed 2^64 given as --seed", tiny(), ["--seed", str(2**64)], "scene.seed"),
+    ("frames 10^7 + 1 given as --frames", tiny(), ["--frames", "10000001"], "scene.frames"),
     ("33 emitters", tiny(emitter=[{**DISK, "name": f"e{i}"} for i in range(33)]), [], "emitter"),
     ("scene = 5 with --frames", 'scene = 5\n[[emitter]]\nshape = "disk"\ndiameter = 0.02\nthickness = 1e-3\ndensity = 900\n'
      'region = { kind = "point", center = [0, 0, 2] }\n', ["--frames", "3"], "scene"),
