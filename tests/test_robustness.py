@@ -799,3 +799,16 @@ def test_sigkill_litter_is_removed_by_the_next_run(tmp_path):
     r = subprocess.run(cmd + ["--frames", "4"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
     assert leftovers(tmp_path) == [] and out.is_file()
+
+
+@pytest.mark.slow
+def test_generated_hostile_scenes_through_lightfall_run():
+    """A short run of benchmarks/fuzz_run.py (its full run: >= 1000 scenes, docs/performance.md):
+    legal scenes run finite, nonsense in the file or on the command line is refused in one line;
+    no traceback, crash, hang, silent acceptance or stray file."""
+    from benchmarks.fuzz_run import drive
+
+    report = drive(40, seed=11, workers=2)
+    f = report["figures"]
+    assert f["scenes"] == 40 and f["legal"] > 5 and f["nonsense"] > 15
+    assert report["failures"] == [], report["failures"][:3]
