@@ -103,7 +103,7 @@ def test_read_back_equals_the_simulator(tmp_path, device, database, name, fps):
         w = np.degrees(f.angular_velocity)
         assert np.allclose(ang, np.column_stack([w[:, 0], w[:, 2], -w[:, 1]]), rtol=1e-5, atol=1e-3)
         hidden = set(np.concatenate([np.asarray(i.GetInvisibleIdsAttr().Get(t), dtype=np.int64) for i in instancers]).tolist())
-        assert hidden == set(np.flatnonzero(~f.released).tolist())
+        assert hidden == set(scene.body_ids[~f.released].tolist())
     if not fps:
         return
     # velocities (units/s) agree with central differences of the positions: the difference is
@@ -194,12 +194,13 @@ def test_memory_refused_before_allocation(monkeypatch):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("sig, writers", [(signal.SIGINT, 1), (signal.SIGTERM, 1), (signal.SIGINT, 2)])
+@pytest.mark.parametrize("sig, writers", [(signal.SIGINT, 1), (signal.SIGTERM, 1), (signal.SIGINT, 2), (signal.SIGHUP, 1),
+                                         (signal.SIGHUP, 2)])
 def test_signal_mid_run_leaves_no_file(tmp_path, sig, writers):
     out = tmp_path / "big.usdc"
     out.write_bytes(b"old")
     proc = subprocess.Popen([sys.executable, "-m", "lightfall", "run", str(ROOT / "scenes" / "confetti_burst.toml"),
-                             "-o", str(out), "--frames", "100000", "--device", "cpu", "--no-progress",
+                             "-o", str(out), "--frames", "3000", "--count-scale", "0.1", "--device", "cpu", "--no-progress",
                              "--writers", str(writers)],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 120
@@ -208,7 +209,7 @@ def test_signal_mid_run_leaves_no_file(tmp_path, sig, writers):
     time.sleep(1.0)  # some frames written
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode != 0
+    assert proc.returncode == 128 + sig  # the command's own exit, not a death by the signal
     assert "interrupted" in err and "nothing was written" in err and "Traceback" not in err
     assert out.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["big.usdc"]
@@ -222,7 +223,7 @@ def test_bad_scene_gives_the_validation_message(tmp_path, capsys):
     code = main(["run", str(bad), "-o", str(tmp_path / "x.usdc"), "--no-progress"])
     err = capsys.readouterr().err
     assert code == 2
-    assert "emitter[0].thickness: -0.0003 must be > 0" in err
+    assert "emitter[0].thickness: -0.0003 must be in 1e-06 .. 10 m" in err
     assert "did you mean 'color'" in err
     assert "Traceback" not in err and not (tmp_path / "x.usdc").exists()
 
@@ -243,12 +244,12 @@ def test_preview_of_a_scene_and_of_its_usd(tmp_path, capsys):
 
 
 @pytest.mark.parametrize("flags, message", [
-    (["--writers", "0"], "tree.toml: output.writers: 0 must be >= 1 (given as --writers)\n"),
-    (["--writers", "65"], "tree.toml: output.writers: 65 must be <= 64 (given as --writers)\n"),
-    (["--writers", "2", "--frames-per-clip", "0"], "tree.toml: output.frames_per_clip: 0 must be >= 1 (given as "
+    (["--writers", "0"], "tree.toml: output.writers: 0 must be in 1 .. 64 (given as --writers)\n"),
+    (["--writers", "65"], "tree.toml: output.writers: 65 must be in 1 .. 64 (given as --writers)\n"),
+    (["--writers", "2", "--frames-per-clip", "0"], "tree.toml: output.frames_per_clip: 0 must be in 1 .. 10000 (given as "
                                                    "--frames-per-clip)\n"),
-    (["--frames", "0"], "tree.toml: scene.frames: 0 must be >= 1 (given as --frames)\n"),
-    (["--seed", "-3"], "tree.toml: scene.seed: -3 must be >= 0 (given as --seed)\n")])
+    (["--frames", "0"], "tree.toml: scene.frames: 0 must be in 1 .. 10000000 (given as --frames)\n"),
+    (["--seed", "-3"], "tree.toml: scene.seed: -3 must be in 0 .. 9223372036854775807 (given as --seed)\n")])
 def test_bad_writer_flags_are_named(tmp_path, capsys, flags, message):
     code = main(["run", str(ROOT / "scenes" / "tree.toml"), "-o", str(tmp_path / "x.usdc"), "--no-progress", *flags])
     err = capsys.readouterr().err

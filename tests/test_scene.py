@@ -12,7 +12,7 @@ from lightfall.errors import LightfallError
 from lightfall.phase import Regime
 from lightfall.population import GOLDEN, _mix_int, hash_u64, sample_population, stream_key, uniform
 from lightfall.usd.prototypes import builtin_prototype, emitter_prototypes, plate_mesh, prototype_for_body
-from lightfall.scene import MAX_COUNT, SceneError, load_scene, parse_scene, scaled
+from lightfall.scene import ID_STRIDE, MAX_COUNT, Scene, SceneError, load_scene, parse_scene, scaled
 
 SCENES = sorted((Path(__file__).resolve().parent.parent / "scenes").glob("*.toml"))
 
@@ -245,14 +245,16 @@ def test_overrides(tmp_path):
     s = load_scene(p, {"scene": {"up_axis": "Z"}, "output.path": "o/out.usdc"})
     assert s.up_axis == "Z" and s.output.path == Path("o/out.usdc")
     (msg,) = problems(tmp_path, GOOD, {"scene.frames": 0})
-    assert msg == f"{tmp_path / 'x.toml'}: scene.frames: 0 must be >= 1 (given as an override)"
+    assert msg == f"{tmp_path / 'x.toml'}: scene.frames: 0 must be in 1 .. 10000000 (given as an override)"
 
 
 def test_scaled(tmp_path):
     s = load_scene(write(tmp_path, GOOD.replace('count = 3\n', 'count = 3\nrelease = { rate = 6 }\n')))
     t = scaled(s, 4)
     assert [e.count for e in t.emitters] == [20, 12] and t.emitters[1].release.rate == 24.0
-    assert t.emitters[1].release.last(12) == s.emitters[1].release.last(3) * 11 / 8
+    # the release keeps its span (3 bodies at 6 per second: 0.5 s), and body k its time
+    assert t.emitters[1].release.span == s.emitters[1].release.span == 0.5
+    assert np.array_equal(t.emitters[1].release.times(np.arange(12))[:3], s.emitters[1].release.times(np.arange(3)))
     assert [e.count for e in scaled(s, 1e-6).emitters] == [1, 1]
     for bad in (0, -1, math.inf, math.nan, "2"):
         with pytest.raises(LightfallError, match="count-scale"):
@@ -267,7 +269,7 @@ def test_scaled(tmp_path):
 
 def test_message_names_file_key_value(tmp_path):
     text = GOOD.replace("thickness = 0.0003\ndensity = 600\ncount = 3", "thickness = -0.0003\ndensity = 600\ncount = 3")
-    assert problems(tmp_path, text) == [f"{tmp_path / 'x.toml'}: emitter[1].thickness: -0.0003 must be > 0"]
+    assert problems(tmp_path, text) == [f"{tmp_path / 'x.toml'}: emitter[1].thickness: -0.0003 must be in 1e-06 .. 10 m"]
 
 
 def test_misspelt_key_suggests(tmp_path):
@@ -293,8 +295,8 @@ def test_all_problems_at_once(tmp_path):
     src = tmp_path / "x.toml"
     assert problems(tmp_path, text) == [
         f"{src}: wnd: unknown key; did you mean 'wind'?",
-        f"{src}: scene.fps: -24 must be > 0",
-        f"{src}: emitter[0].count: 0 must be >= 1",
+        f"{src}: scene.fps: -24 must be in 0.001 .. 10000",
+        f"{src}: emitter[0].count: 0 must be in 1 .. 50000000",
         f"{src}: emitter[1].diameter: [0.03, 0.01] is not a range; [min, max] with min <= max is required",
     ]
 
@@ -304,8 +306,8 @@ def test_types_missing_nonfinite(tmp_path):
     text = (GOOD.replace("count = 5", 'count = "many"').replace("density = 600\ncount = 3", "density = nan\ncount = 3")
             .replace("frames = 10", "frames = 2.5").replace("[0, 0, 2] }\n\n", "[0, 0] }\n\n", 1))
     assert problems(tmp_path, text) == [
-        f"{src}: scene.frames: 2.5 is not an integer; an integer >= 1 is required",
-        f"{src}: emitter[0].count: 'many' is not an integer; an integer >= 1 is required",
+        f"{src}: scene.frames: 2.5 is not an integer; an integer in 1 .. 10000000 is required",
+        f"{src}: emitter[0].count: 'many' is not an integer; an integer in 1 .. 50000000 is required",
         f"{src}: emitter[0].region.center: [0, 0] is not a list of 3 numbers; a list of 3 finite numbers is required",
         f"{src}: emitter[1].density: nan is not a finite number; a finite real number is required",
     ]
@@ -351,7 +353,7 @@ def test_body_checks_through_make_body(tmp_path):
     assert msg == (f"{src}: emitter[0].mass: 1e-07 kg in the largest body (6.028e-07 m^3) is a density of 0.1659 "
                    "kg/m^3; it must be > the fluid's density 1.204 kg/m^3 (air), or the body does not fall")
     (msg,) = problems(tmp_path, GOOD.replace("count = 5", f"count = {MAX_COUNT + 1}"))
-    assert msg == f"{src}: emitter[0].count: 50000001 must be <= 50000000 (the most bodies lightfall accepts per emitter)"
+    assert msg == f"{src}: emitter[0].count: 50000001 must be in 1 .. 50000000 (the most bodies lightfall accepts per emitter)"
     (msg,) = problems(tmp_path, GOOD.replace("shape = \"leaf\"", "shape = \"leaff\""))
     assert msg.endswith("emitter[0].shape: 'leaff' is not allowed (did you mean 'leaf'?); "
                         "allowed: disk, ellipse, rectangle, leaf, mesh")
@@ -395,7 +397,7 @@ def test_fluid_wind_output_problems(tmp_path):
     assert msg.startswith(f"{src}: fluid.viscosity: missing")
     text = GOOD + "\n[wind]\nspeed = -1\nreference_height = 0.02\ncells = 2\n\n[output]\nformat = 'usdz'\n"
     assert problems(tmp_path, text) == [
-        f"{src}: wind.speed: -1 must be >= 0",
+        f"{src}: wind.speed: -1 must be in 0 .. 150",
         f"{src}: wind.reference_height: 0.02 must be > wind.z0 (0.03): the log law is 0 at z0",
         f"{src}: wind.cells: 2 must be in 4 .. 8192 nodes",
         f"{src}: output.format: 'usdz' is not allowed (did you mean 'usdc'?); allowed: usdc, usda",
@@ -405,8 +407,8 @@ def test_fluid_wind_output_problems(tmp_path):
     (msg,) = problems(tmp_path, GOOD + "\n[output]\nformat = 'usdc'\npath = 'a.usda'\n")
     assert msg == f"{src}: output.path: 'a.usda' does not match output.format 'usdc'; use a .usdc or .usd file"
     assert problems(tmp_path, GOOD + "\n[output]\nwriters = 0\nframes_per_clip = 2.5\n") == [
-        f"{src}: output.writers: 0 must be >= 1",
-        f"{src}: output.frames_per_clip: 2.5 is not an integer; an integer >= 1 is required",
+        f"{src}: output.writers: 0 must be in 1 .. 64",
+        f"{src}: output.frames_per_clip: 2.5 is not an integer; an integer in 1 .. 10000 is required",
     ]
     out = load_scene(write(tmp_path, GOOD + "\n[output]\nwriters = 6\nframes_per_clip = 3\n")).output
     assert (out.writers, out.frames_per_clip) == (6, 3)
@@ -498,7 +500,8 @@ def _fields(p, rows):
 def test_population_ranges(tmp_path):
     s = load_scene(write(tmp_path, MIXED.replace("COUNT", "3000")))
     p = sample_population(s)
-    assert p.count == 3450 and np.array_equal(p.ids, np.arange(3450)) and p.offsets == (0, 400, 3400, 3450)
+    assert p.count == 3450 and p.offsets == (0, 400, 3400, 3450)
+    assert np.array_equal(p.ids, np.concatenate([e * ID_STRIDE + np.arange(n) for e, n in enumerate((400, 3000, 50))]))
     assert p.position.dtype == np.float64 and p.color.dtype == np.float32 and p.emitter.dtype == np.int32
     assert p.proto_index.dtype == np.int32 and p.scales.dtype == np.float32 and p.scales.shape == (3450, 3)
     r0, r1, r2 = p.rows(0), p.rows(1), p.rows(2)
@@ -512,7 +515,12 @@ def test_population_ranges(tmp_path):
     assert np.all((p.color[r0] >= [0.1, 0.2, 0.3]) & (p.color[r0] <= np.float32([0.4, 0.5, 0.6]) + 1e-7))
     # disc at z = 3, rate release, mass given
     assert np.all(np.hypot(p.position[r1, 0], p.position[r1, 1]) <= 2) and np.all(p.position[r1, 2] == 3)
-    assert np.allclose(p.release_time[r1], 0.5 + np.arange(3000) / 100)
+    # 100 a second over the 30 s span (3000 / 100) from 0.5 s: the golden-ratio sequence's gaps
+    # are within a factor 2 of the mean 1 / rate (three-gap theorem: at most 3 sizes)
+    t = np.sort(p.release_time[r1])
+    assert t[0] == 0.5 and t[-1] < 30.5 and len(np.unique(t)) == 3000
+    gaps = np.diff(np.r_[t, 30.5])
+    assert gaps.max() < 2 / 100 and gaps.min() > 0.5 / 100 and len(np.unique(gaps.round(9))) <= 3
     assert np.array_equal(p.length[r1], p.chord[r1])
     assert np.allclose(p.area[r1], math.pi / 4 * p.length[r1] ** 2, rtol=1e-3)
     assert np.all((p.mass[r1] >= 1e-6 * (1 - 1e-12)) & (p.mass[r1] <= 2e-6 * (1 + 1e-12)))
@@ -531,24 +539,29 @@ def test_population_is_a_function_of_seed_and_id(tmp_path):
     a, b = _fields(p1, p1.rows(0)), _fields(p2, p2.rows(0))
     for k in a:
         assert np.array_equal(a[k], b[k]), k
-    # the changed emitter keeps the values of the ids both scenes have
-    common = np.arange(400, 1400)
-    a, b = _fields(p1, common), _fields(p2, common)
-    for k in a:
-        assert np.array_equal(a[k], b[k]), k
+    # the changed emitter keeps the values of the ids both scenes have, and the emitter after it
+    # keeps its ids and every value (an id is (emitter, index in emitter), not a running count)
+    for common in (ID_STRIDE + np.arange(1000), 2 * ID_STRIDE + np.arange(50)):
+        rows1, rows2 = np.searchsorted(p1.ids, common), np.searchsorted(p2.ids, common)
+        assert np.array_equal(p1.ids[rows1], common) and np.array_equal(p2.ids[rows2], common)
+        a, b = _fields(p1, rows1), _fields(p2, rows2)
+        for k in a:
+            # (emitter 1's rate release spreads the file's own count over count / rate s)
+            assert np.array_equal(a[k], b[k]) or (k == "release_time" and common[0] == ID_STRIDE), k
     # a subset of ids, in any order, gives the same rows
-    ids = np.array([3449, 0, 401, 1777, 3400, 5])
+    ids = np.array([2 * ID_STRIDE + 49, 0, ID_STRIDE + 1, ID_STRIDE + 1377, 2 * ID_STRIDE, 5])
     sub = sample_population(s1, ids=ids)
     assert np.array_equal(sub.ids, ids)
-    a, b = _fields(sub, np.arange(len(ids))), _fields(p1, ids)
+    a, b = _fields(sub, np.arange(len(ids))), _fields(p1, np.searchsorted(p1.ids, ids))
     for k in a:
         assert np.array_equal(a[k], b[k]), k
     # a different seed changes them; the same seed reproduces them
     s3 = load_scene(write(tmp_path, MIXED.replace("COUNT", "3000").replace("seed = 11", "seed = 12"), "z.toml"))
     assert not np.array_equal(sample_population(s3).position[:400], p1.position[:400])
     assert np.array_equal(sample_population(s1).position, p1.position)
-    with pytest.raises(ValueError):
-        sample_population(s1, ids=[3450])
+    for bad in (400, ID_STRIDE + 3000, 3 * ID_STRIDE, -1):  # past an emitter's count, or no emitter
+        with pytest.raises(ValueError):
+            sample_population(s1, ids=[bad])
 
 
 def test_population_prototypes_pick(tmp_path):
@@ -641,7 +654,7 @@ def test_one_schema_more_problems(tmp_path):
     """Problems the models catch, each one line naming the key, the value and what is allowed."""
     src = tmp_path / "x.toml"
     cases = {
-        ('count = 3\n', 'count = "3"\n'): "emitter[1].count: '3' is not an integer; an integer >= 1 is required",
+        ('count = 3\n', 'count = "3"\n'): "emitter[1].count: '3' is not an integer; an integer in 1 .. 50000000 is required",
         ('size = [1, 1, 1]', 'size = [1, 1, 1], radii = [1, 1, 1]'):
             "emitter[1].region.radii: not used by region kind 'box'; give size",
         ('kind = "point", center = [0, 0, 2]', 'kind = "point", center = [0, 0, 2], radius = 1'):
@@ -683,3 +696,43 @@ def test_wind_defaults_are_the_settings_defaults(tmp_path):
         f"{src}: wind.speed: missing; a number is required (m/s at wind.reference_height)"]
     assert problems(tmp_path, GOOD + "\n[wind]\nspeed = 3\nseed = 4\n") == [
         f"{src}: wind.seed: unknown key; did you mean 'speed'?"]
+
+
+def test_every_number_of_the_schema_is_bounded_within_float32():
+    """Every float field of the scene schema (scene, fluid, regions, release, emitter, prototype,
+    colour, wind, output) has a lower and an upper bound within the float32 range, written in
+    the schema itself: no number reaches the simulator or the USD output unbounded."""
+    import typing
+
+    import annotated_types
+    from pydantic import BaseModel
+
+    from lightfall.validation import FLOAT32_MAX, _constraints, _strip
+
+    def bounds(info):
+        found = {}
+        for m in (*info.metadata, *_constraints(info.annotation)):
+            for name in ("gt", "ge", "lt", "le"):
+                if isinstance(m, getattr(annotated_types, name.capitalize())):
+                    found[name] = getattr(m, name)
+        return found
+
+    seen, unbounded, models = set(), [], [Scene]
+    while models:
+        model = models.pop()
+        if model in seen:
+            continue
+        seen.add(model)
+        for name, info in model.model_fields.items():
+            tp = _strip(info.annotation)
+            for sub in tp if isinstance(tp, tuple) else (tp,):
+                if isinstance(sub, type) and issubclass(sub, BaseModel):
+                    models.append(sub)
+                elif typing.get_origin(sub) is tuple:
+                    models += [a for a in typing.get_args(sub) if isinstance(a, type) and issubclass(a, BaseModel)]
+            if tp in (float, int) and name not in ("cells",):
+                b = bounds(info)
+                lo, hi = b.get("gt", b.get("ge")), b.get("lt", b.get("le"))
+                if lo is None or hi is None or max(abs(lo), abs(hi)) > FLOAT32_MAX and tp is float:
+                    unbounded.append(f"{model.__name__}.{name}")
+    assert len(seen) >= 10 and unbounded == []
