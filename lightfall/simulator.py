@@ -145,6 +145,13 @@ def pack_bodies(inputs: dict) -> dict:
 VARIETY_STREAM = FIRST_FREE_STREAM
 
 
+def kernel_seed(seed: int) -> int:
+    """The scene's 64-bit seed folded to the 31 bits the kernels' ``wp.rand_init`` takes: every
+    bit counts (seeds s and s + 2^31 differ), and seeds below 2^31 stay as they are."""
+    s = int(seed) & 0xFFFFFFFFFFFFFFFF
+    return (s ^ (s >> 31) ^ (s >> 62)) & 0x7FFFFFFF
+
+
 def body_variety(inputs: dict, *, seed: int, params: MotionParams) -> dict:
     """``inputs`` (:func:`body_inputs`) with every body's own motion drawn from (scene seed,
     body id) only: U times a log-normal factor of sigma ``speed_sigma`` (``tumbling_speed_sigma``
@@ -156,7 +163,7 @@ def body_variety(inputs: dict, *, seed: int, params: MotionParams) -> dict:
     they are and give (1, 1, 1, 0) and no drift."""
     ids = np.asarray(inputs["body_id"]).astype(np.int64)
     n = len(ids)
-    seed = int(seed) & 0x7FFFFFFF
+    seed = kernel_seed(seed)
 
     def normal(j):
         u1 = uniform(seed, ids, VARIETY_STREAM + 2 * j)
@@ -193,7 +200,7 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
     for i, code in enumerate(REGIME_CODES, 1):
         dev[i] = params.deviation[code]
     return dict(
-        seed=int(seed) & 0x7FFFFFFF,
+        seed=kernel_seed(seed),
         markov_cdf=trans.reshape(-1).astype(np.float32),
         initial_cdf=init.reshape(-1).astype(np.float32),
         deviation=dev,

@@ -446,3 +446,16 @@ def test_bad_motion_params_are_refused_in_one_line(field, value):
         MotionParams(**{field: value})
     text = str(err.value)
     assert "\n" not in text and text.startswith(f"params.{field}: {value!r}") and "allowed" in text
+
+
+def test_every_bit_of_the_seed_reaches_the_kernels():
+    """The kernels' random streams take 31 bits: the scene's 64-bit seed is folded, so seeds
+    below 2^31 are kept and seeds 2^31 apart (which a mask would alias) differ."""
+    from lightfall.simulator import constant_values, kernel_seed
+
+    for s in (0, 1, 12345, 2**31 - 1):
+        assert kernel_seed(s) == s
+    for s in (0, 7, 2**40 + 3):
+        assert kernel_seed(s) != kernel_seed(s + 2**31)
+        assert 0 <= kernel_seed(s + 2**31) < 2**31
+    assert constant_values(seed=2**63 - 1)["seed"] == kernel_seed(2**63 - 1)
