@@ -272,8 +272,66 @@ def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int
                 f"{have / 2**30:.2f} GiB is free; at most about {fits} bodies fit ({hint})")
 
 
+def _derivative(f_minus, f_mid, f_plus, h1: float, h2: float) -> np.ndarray:
+    """The first derivative at the middle of three samples at t - h1, t, t + h2 (s): the
+    second-order finite difference on an uneven grid."""
+    return (h1 * h1 * f_plus - h2 * h2 * f_minus + (h2 * h2 - h1 * h1) * f_mid) / (h1 * h2 * (h1 + h2))
+
+
+class ShutterSampler:
+    """The samples of each frame across the shutter (docs/design.md §12), from the simulator:
+    frame k's state, and the states a quarter and three quarters of a frame on
+    (:meth:`~lightfall.simulator.Simulator.sample_ahead`), kept for the next frame's early
+    samples. Accelerations are the derivative of the simulated velocities over the
+    neighbouring quarter-frame samples. A body not released at a sample's time is marked so and
+    has zero rates (it waits at its release pose); before t = 0 everything is as at t = 0."""
+
+    def __init__(self, sim, offsets: tuple, accelerations: bool, release_time: np.ndarray):
+        self.sim = sim
+        self.offsets = offsets
+        self.accelerations = accelerations
+        self.probes = len(offsets) > 1 or accelerations
+        self.release_time = np.asarray(release_time, dtype=np.float64)
+        self._prev = None  # (k - 3/4, k - 1/4): the previous frame's probes
+
+    def frame(self, k: int, current) -> dict:
+        """write_frame's keyword arrays for frame k (``current``: the simulator's frame k)."""
+        fps = self.sim.fps
+        if not self.probes:
+            released = self.release_time <= current.time + 1e-9
+            out = dict(positions=current.position, orientations=current.orientation,
+                       velocities=np.where(released[:, None], current.velocity, 0.0),
+                       angular_velocities=np.where(released[:, None], current.angular_velocity, 0.0),
+                       released=released, landed=current.landed, motion=current.motion)
+            return out
+        ahead = self.sim.sample_ahead([0.25, 0.75])
+        if self._prev is None:  # before t = 0: everything waits where frame 0 has it
+            self._prev = (current, current)
+        times = [(k - 0.75) / fps, (k - 0.25) / fps, k / fps, (k + 0.25) / fps, (k + 0.75) / fps]
+        seq = [*self._prev, current, *ahead]
+        rel = [self.release_time <= max(t, 0.0) + 1e-9 for t in times]  # before t = 0: as at 0
+        vel = [np.where(r[:, None], f.velocity, np.float32(0)) for f, r in zip(seq, rel)]
+        ang = [np.where(r[:, None], f.angular_velocity, np.float32(0)) for f, r in zip(seq, rel)]
+        q = 0.25 / fps
+        pick = {-0.25: 1, 0.0: 2, 0.25: 3}
+        rows = [pick[o] for o in self.offsets]
+        out = dict(positions=np.stack([seq[i].position for i in rows]),
+                   orientations=np.stack([seq[i].orientation for i in rows]),
+                   velocities=np.stack([vel[i] for i in rows]), angular_velocities=np.stack([ang[i] for i in rows]),
+                   released=np.stack([rel[i] for i in rows]), landed=current.landed, motion=current.motion)
+        if self.accelerations:
+            h = {1: (2 * q, q), 2: (q, q), 3: (q, 2 * q)}  # neighbours: seq[i - 1], seq[i + 1]
+            acc = [np.where(rel[i][:, None], _derivative(vel[i - 1], vel[i], vel[i + 1], *h[i]), 0.0) for i in rows]
+            out["accelerations"] = np.stack(acc).astype(np.float32)
+        if len(self.offsets) == 1:
+            out = {name: (a[0] if name not in ("landed", "motion") else a) for name, a in out.items()}
+        self._prev = (ahead[0], ahead[1])
+        return out
+
+
 def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True, database=None,
-              writer_hook=None, writers: int | None = None, frames_per_clip: int | None = None) -> dict:
+              writer_hook=None, writers: int | None = None, frames_per_clip: int | None = None,
+              motion_samples: int | None = None) -> dict:
     """Simulate every frame of ``scene`` and stream it to ``output`` (.usdc / .usda).
 
     Frame k = 0 .. frames-1 is the state at t = k / fps, written at time code start_frame + k.
@@ -281,7 +339,8 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     split simulate / copy / write). On any failure or interruption the output path is left as
     it was and the temporary file is removed. ``writer_hook(writer, frame)`` is called after
     each frame (tests inject faults through it). ``writers`` / ``frames_per_clip`` (default:
-    the scene's [output]) > 1 write value clips in parallel processes."""
+    the scene's [output]) > 1 write value clips in parallel processes; ``motion_samples`` (default
+    the scene's) time samples per frame across the shutter (:class:`ShutterSampler`)."""
     import warp as wp
 
     from lightfall.population import sample_population
@@ -294,6 +353,9 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     device = wp.get_device(device)
     writers = scene.output.writers if writers is None else writers
     frames_per_clip = scene.output.frames_per_clip if frames_per_clip is None else frames_per_clip
+    motion_samples = scene.output.motion_samples if motion_samples is None else motion_samples
+    accelerations = scene.output.accelerations
+    accelerations = motion_samples > 1 if accelerations is None else accelerations
     t_start = time.perf_counter()
     check_memory(scene.total_count, device, writers, frames_per_clip)
     population = sample_population(scene)
@@ -305,10 +367,13 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
 
         bar = tqdm(total=scene.frames, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
     try:
-        with _signals_raise(), InstancerWriter.from_scene(output, scene, population, format=format, writers=writers,
-                                                          frames_per_clip=frames_per_clip) as writer:
+        with _signals_raise(), InstancerWriter.from_scene(
+                output, scene, population, format=format, writers=writers, frames_per_clip=frames_per_clip,
+                motion_samples=motion_samples, accelerations=accelerations,
+                metadata={"lightfall:device": str(device)}) as writer:
             # the writer processes start while the simulator is built
             sim = scene_simulator(scene, population, device=device, database=database)
+            shutter = ShutterSampler(sim, writer.offsets, accelerations, population.release_time)
             t_setup = time.perf_counter()
             for k in range(scene.frames):
                 t0 = time.perf_counter()
@@ -317,9 +382,9 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                     wp.synchronize_device(device)
                 t1 = time.perf_counter()
                 frame = sim.frame_to_host()  # reused (pinned) buffers: the writer copies them
+                samples = shutter.frame(k, frame)
                 t2 = time.perf_counter()
-                writer.write_frame(scene.start_frame + k, frame.position, frame.orientation, frame.velocity,
-                                   frame.angular_velocity, frame.released)
+                writer.write_frame(scene.start_frame + k, **samples)
                 if writer_hook is not None:
                     writer_hook(writer, k)
                 t3 = time.perf_counter()
@@ -343,6 +408,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         "loop_body_frames_per_s": n * scene.frames / frames_wall,
         "file_bytes": writer.bytes_on_disk, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
         "setup_s": wall - t_sim - t_copy - t_write, "writers": writers, "frames_per_clip": frames_per_clip,
+        "motion_samples": motion_samples, "accelerations": accelerations,
         "usd_write": writer.stats(), "clip_folder": str(writer.clip_dir) if writer.clip_dir is not None else None,
         "peak_host_bytes": peak_host_bytes(),
     }

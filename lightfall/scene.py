@@ -7,10 +7,12 @@ defaults and ranges (and the bundled ``scenes/*.toml`` show them in use)::
                  meters_per_unit, ground_height
     fluid        "air" | "water"  or  [fluid] FluidTable: preset, density, viscosity
     [[emitter]]  Emitter, one table per emitter (at least one): name, shape, sizes, thickness,
-                 density | mass, count, region, release, prototype, color, re, i_star, regime, markov
+                 density | mass, count, region, release, before_release, prototype, color,
+                 primvars, re, i_star, regime, markov
     [wind]       WindTable (optional; absent, "off" or enabled = false: no wind): the fields of
                  lightfall.wind.WindParameters and seed_offset
-    [output]     OutputTable: format, path, writers, frames_per_clip
+    [output]     OutputTable: format, path, writers, frames_per_clip, motion_samples, root, kind,
+                 primvars
 
 Coordinates in a scene file are lightfall's internal frame (docs/design.md §1, conventions):
 metres, **z up**, whatever ``up_axis`` says; ``up_axis`` and ``meters_per_unit`` only change
@@ -491,6 +493,35 @@ def _mesh_file(v, info: ValidationInfo) -> MeshFile:
 # [[emitter]]
 
 
+class PrimvarConfig(Config):
+    """A user per-instance primvar of an emitter (constant over time, one value per body from
+    (seed, body id, its name)): ``{range = [lo, hi]}`` (a float, uniform in [lo, hi]) or
+    ``{values = [...]}`` (a pick among the values, equal odds: whole numbers give an int
+    primvar, numbers a float one, [r, g, b] triples a float3 one)."""
+
+    range: tuple[Number, Number] | None = None
+    values: Annotated[tuple[Union[Number, tuple[Number, Number, Number]], ...], Field(min_length=1)] | None = None
+
+    @model_validator(mode="after")
+    def _one_kind(self):
+        if (self.range is None) == (self.values is None):
+            raise fail("give range = [lo, hi] or values = [...]")
+        if self.range is not None and self.range[0] > self.range[1]:
+            raise fail(f"{fmt(list(self.range))} is not a range; [lo, hi] with lo <= hi is required", at="range")
+        if self.values is not None and len({isinstance(v, tuple) for v in self.values}) > 1:
+            raise fail(f"{fmt(list(self.values))} mixes numbers and triples; one kind is required", at="values")
+        return self
+
+    def draw(self, u: np.ndarray) -> np.ndarray:
+        """Each body's value from its uniform u in [0, 1) (n,): (n,) float32 / int32 or (n, 3)."""
+        if self.range is not None:
+            return (self.range[0] + u * (self.range[1] - self.range[0])).astype(np.float32)
+        values = np.asarray(self.values)
+        pick = values[np.minimum((u * len(values)).astype(np.int64), len(values) - 1)]
+        whole = values.ndim == 1 and np.all(values == np.round(values)) and np.all(np.abs(values) < 2**31)
+        return pick.astype(np.int32) if whole else pick.astype(np.float32)
+
+
 class Emitter(Config):
     """One kind of body released from one region: an ``[[emitter]]`` table."""
 
@@ -521,6 +552,13 @@ class Emitter(Config):
     region: Region
     #: When they are released.
     release: Release = Field(default_factory=Release)
+    #: Until released, bodies wait at their release pose drawn ("wait": a leaf hangs on its
+    #: tree; the instance list never changes, so renderers pair instances right across the
+    #: shutter) or are hidden ("hidden": a cannon's confetti, invisibleIds until the burst).
+    before_release: choice("wait", "hidden") = "wait"
+    #: Per-instance primvars of the user (name -> PrimvarConfig), e.g. a hue or a texture index.
+    primvars: dict[Annotated[str, AfterValidator(lambda v: _primvar_name(v))], PrimvarConfig] = Field(
+        default_factory=dict)
     #: What each instance draws.
     prototype: Annotated[PrototypeConfig, BeforeValidator(_prototype)] = Field(default_factory=PrototypeConfig.builtin)
     #: Per-body display colour.
@@ -677,6 +715,24 @@ def _wind(v):
     return v
 
 
+#: The built-in per-instance primvars ``[output] primvars`` may ask for.
+BUILTIN_PRIMVARS = ("age", "landed", "random", "regime", "primitive", "size")
+
+
+def _primvar_name(v: str) -> str:
+    if not _IDENTIFIER.match(v) or v in BUILTIN_PRIMVARS + ("displayColor", "displayOpacity"):
+        raise fail(f"{fmt(v)} is not allowed as a primvar name; an identifier (letters, digits, underscores) "
+                   f"other than {', '.join(BUILTIN_PRIMVARS)}, displayColor, displayOpacity is required")
+    return v
+
+
+def _root_path(v: str) -> str:
+    parts = v.split("/")
+    if len(parts) < 2 or parts[0] != "" or not all(_IDENTIFIER.match(q) for q in parts[1:]):
+        raise fail(f"{fmt(v)} is not an absolute prim path; \"/Name\" or \"/a/b/c\" (identifiers) is required")
+    return v
+
+
 class OutputTable(Config):
     """Defaults for ``lightfall run`` (the command line overrides them): the ``[output]`` table."""
 
@@ -690,6 +746,19 @@ class OutputTable(Config):
     writers: Integer = Field(1, ge=1, le=MAX_WRITERS)
     #: Frames per value clip when ``writers > 1``.
     frames_per_clip: Integer = Field(FRAMES_PER_CLIP, ge=1)
+    #: Time samples per frame across the shutter, frame -1/4 .. +1/4 (1: the frame; 2: its
+    #: ends; 3: ends and middle), each simulated at its own time (docs/design.md §12).
+    motion_samples: Integer = Field(1, ge=1, le=3)
+    #: Write ``accelerations`` (from the velocities simulated a quarter frame either side of each
+    #: sample); default: with motion_samples > 1.
+    accelerations: bool | None = None
+    #: Prim path the instancers are written under (``<root>/<emitter>``); its first prim is the
+    #: layer's defaultPrim.
+    root: Annotated[str, AfterValidator(_root_path)] = "/World"
+    #: Model kind of the root prim (its ancestors are groups).
+    kind: choice("assembly", "group") = "assembly"
+    #: Built-in per-instance primvars written (of BUILTIN_PRIMVARS).
+    primvars: tuple[choice(*BUILTIN_PRIMVARS), ...] = ()
 
     @model_validator(mode="after")
     def _format_of_path(self):

@@ -394,6 +394,7 @@ class Simulator:
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order
         self._slot_array = None
+        self._probe = None  # the copy of the state that sample_ahead advances
         #: Frames advanced so far (1,) int32, on the device: the kernels' clock.
         self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
         s = self.state
@@ -420,9 +421,10 @@ class Simulator:
             wp.copy(self.wind_input.grid_now, self.wind.grid)
             self.wind.advance(1.0 / self.fps)  # device clock: graph-safe
 
-    def _bodies(self, a: int, b: int) -> kmotion.Bodies:
-        """The kernels' view of the bodies a .. b-1 (views of the per-body arrays)."""
-        m, s = self.model, self.state
+    def _bodies(self, a: int, b: int, state: State | None = None) -> kmotion.Bodies:
+        """The kernels' view of the bodies a .. b-1 (views of the per-body arrays; of ``state``,
+        default :attr:`state`)."""
+        m, s = self.model, state or self.state
         whole = a == 0 and b == m.body_count
         bodies = kmotion.Bodies()
         for name in kmotion.Bodies.vars:  # the Model's body_<name> arrays, else the State's <name>
@@ -430,24 +432,67 @@ class Simulator:
             setattr(bodies, name, arr if whole else arr[a:b])
         return bodies
 
-    def _advance_inputs(self, substep: int, bodies: kmotion.Bodies) -> list:
-        """The advance kernels' inputs for one substep."""
+    def _advance_inputs(self, substep: int, bodies: kmotion.Bodies, substeps: int | None = None,
+                        write_output: bool | None = None) -> list:
+        """The advance kernels' inputs for one substep (of ``substeps`` a frame, default the
+        simulator's; the output rates written on the frame's last one unless ``write_output``)."""
         m = self.model
+        substeps = self.substeps if substeps is None else substeps
         launch = kmotion.Launch()
-        launch.clock, launch.substep, launch.substeps, launch.dt = self.clock, int(substep), self.substeps, float(self.dt)
-        launch.write_output = int(substep == self.substeps - 1)
+        launch.clock, launch.substep, launch.substeps = self.clock, int(substep), int(substeps)
+        launch.dt = float(1.0 / (self.fps * substeps)) if substeps != self.substeps else float(self.dt)
+        launch.write_output = int(substep == substeps - 1 if write_output is None else write_output)
         return [bodies, m.database, m.constants, self.wind_input, launch]
 
-    def _launch_substep(self, substep: int) -> None:
+    def _launch_substep(self, substep: int, substeps: int | None = None, write_output: bool | None = None,
+                        probe: bool = False) -> None:
+        whole, parts = (self._probe_all, self._probe_ranges) if probe else (self._all_bodies, self._range_bodies)
         if self._pool is None:
             wp.launch(self._advance, dim=self.model.body_count, device=self.device,
-                      inputs=self._advance_inputs(substep, self._all_bodies), block_dim=self.options.block_dim)
+                      inputs=self._advance_inputs(substep, whole, substeps, write_output),
+                      block_dim=self.options.block_dim)
             return
         futures = [self._pool.submit(wp.launch, self._advance, dim=b - a, device=self.device,
-                                     inputs=self._advance_inputs(substep, bodies))
-                   for (a, b), bodies in zip(self._ranges, self._range_bodies)]
+                                     inputs=self._advance_inputs(substep, bodies, substeps, write_output))
+                   for (a, b), bodies in zip(self._ranges, parts)]
         for f in futures:
             f.result()
+
+    #: Steps per frame of the sub-frame probe: quarter frames at least (the shutter's offsets).
+    PROBE_DIVISIONS = 4
+
+    def sample_ahead(self, fractions) -> list["FrameArrays"]:
+        """The bodies simulated on from the current frame to the times frame + f for each
+        fraction ``f`` in ``fractions`` (increasing, in (0, 1), multiples of 1 / 4), without
+        moving the simulation: a copy of the state advances in steps of 1 / (M fps),
+        M = lcm(4, substeps) (the simulator's own steps where substeps is a multiple of 4), the
+        wind blended in time between the frame's grids as in the frame's own steps, the rates
+        output at each f. The frames come in the order given to build_model."""
+        import math
+
+        m = math.lcm(self.PROBE_DIVISIONS, self.substeps)
+        steps = [round(f * m) for f in fractions]
+        if any(not (0 < k < m) or abs(k - f * m) > 1e-9 for k, f in zip(steps, fractions)) or steps != sorted(steps):
+            raise LightfallError(f"sample_ahead: fractions {list(fractions)} must increase inside (0, 1) in "
+                                 f"multiples of 1/{self.PROBE_DIVISIONS}")
+        if self._probe is None:
+            self._probe = State.allocate(self.model.body_count, self.device)
+            self._probe_all = self._bodies(0, self.model.body_count, self._probe)
+            self._probe_ranges = [self._bodies(a, b, self._probe) for a, b in self._ranges]
+        for name, a in vars(self.state).items():
+            wp.copy(getattr(self._probe, name), a)
+        out, done = [], 0
+        for k in steps:
+            for j in range(done, k):
+                self._launch_substep(j, m, write_output=j == k - 1, probe=True)
+            done = k
+            host = self._host_arrays(pinned=False)
+            self._copy_frame(host, self._probe)
+            wp.synchronize_device(self.device)
+            frame = self._frame({name: a.numpy() for name, a in host.items()})
+            frame.time = (self.frame + k / m) / self.fps
+            out.append(frame)
+        return out
 
     def step(self) -> None:
         """Advance one frame (``substeps`` kernel steps)."""
@@ -468,11 +513,12 @@ class Simulator:
     #: The State fields a frame copies to the host.
     FRAME_FIELDS = ("position", "orientation", "velocity", "angular_velocity", "flags")
 
-    def _copy_frame(self, host: dict) -> None:
-        """Copy :attr:`FRAME_FIELDS` into the host arrays ``host`` (name -> wp.array), in the
-        order the bodies were given: a grouped model's frame is gathered on the device in
-        chunks of :attr:`GATHER_CHUNK` bodies (fixed scratch memory, whatever the count)."""
-        s = self.state
+    def _copy_frame(self, host: dict, state: State | None = None) -> None:
+        """Copy :attr:`FRAME_FIELDS` of ``state`` (default :attr:`state`) into the host arrays
+        ``host`` (name -> wp.array), in the order the bodies were given: a grouped model's frame
+        is gathered on the device in chunks of :attr:`GATHER_CHUNK` bodies (fixed scratch
+        memory, whatever the count)."""
+        s = state or self.state
         fields = {name: getattr(s, name) for name in self.FRAME_FIELDS}
         if self.body_slot is None:
             for name, a in fields.items():

@@ -103,7 +103,12 @@ def test_read_back_equals_the_simulator(tmp_path, device, database, name, fps):
         w = np.degrees(f.angular_velocity)
         assert np.allclose(ang, np.column_stack([w[:, 0], w[:, 2], -w[:, 1]]), rtol=1e-5, atol=1e-3)
         hidden = set(np.concatenate([np.asarray(i.GetInvisibleIdsAttr().Get(t), dtype=np.int64) for i in instancers]).tolist())
-        assert hidden == set(np.flatnonzero(~f.released).tolist())
+        # bodies wait drawn at their release pose by default; "hidden" emitters hide them until
+        # their release time (those released at t = 0 are drawn on the first frame)
+        release = read("lightfall:releaseTime", t)
+        assert np.all(release[~f.released] >= k / scene.fps - 1e-6) and np.all(release[f.released] <= k / scene.fps)
+        waits = np.concatenate([np.full(e.count, e.before_release == "hidden") for e in scene.emitters])
+        assert hidden == set(np.flatnonzero(waits & (release > k / scene.fps + 1e-6)).tolist())
     if not fps:
         return
     # velocities (units/s) agree with central differences of the positions: the difference is
@@ -134,9 +139,11 @@ def test_run_cli_summary_and_json(tmp_path, capsys):
     assert out.read_text().startswith("#usda")
 
 
-def test_parallel_writers_give_the_same_animation(tmp_path, capsys):
-    """`--writers 2` (value clips of 3 frames) reads back as the one-file run, frame by frame."""
-    from pxr import Usd
+@pytest.mark.parametrize("samples", [1, 3])
+def test_parallel_writers_give_the_same_animation(tmp_path, capsys, samples):
+    """`--writers 2` (value clips of 3 frames) reads back as the one-file run at every time
+    code, the motion samples across the shutter (frame -1/4, +1/4) included."""
+    from pxr import Usd, UsdGeom
 
     scene = ROOT / "scenes" / "confetti_burst.toml"
     outs = []
@@ -144,7 +151,8 @@ def test_parallel_writers_give_the_same_animation(tmp_path, capsys):
         out = tmp_path / f"w{writers}" / "confetti.usdc"
         js = tmp_path / f"w{writers}.json"
         code = main(["run", str(scene), "-o", str(out), "--frames", "8", "--device", "cpu", "--count-scale", "0.002",
-                     "--writers", str(writers), "--frames-per-clip", "3", "--summary-json", str(js), "--no-progress"])
+                     "--writers", str(writers), "--frames-per-clip", "3", "--summary-json", str(js), "--no-progress",
+                     "--motion-samples", str(samples)])
         assert code == 0, capsys.readouterr().err
         summary = json.loads(js.read_text())
         assert summary["writers"] == writers and summary["usd_write"]["writers"] == writers
@@ -154,12 +162,17 @@ def test_parallel_writers_give_the_same_animation(tmp_path, capsys):
     (folder,) = (tmp_path / "w2").glob("confetti.clips.*")
     assert sorted(p.name for p in folder.iterdir()) == [
         "confetti.0000.usdc", "confetti.0001.usdc", "confetti.0002.usdc", "manifest.usda"]
-    for prim in outs[0].GetPrimAtPath("/World").GetChildren():
+    codes = sorted(f + o for f in range(1, 9) for o in ((0.0,) if samples == 1 else (-0.25, 0.0, 0.25)))
+    names = ("positions", "orientationsf", "velocities", "invisibleIds", "extent") + (
+        ("accelerations",) if samples > 1 else ())
+    instancers = [p for p in outs[0].GetPrimAtPath("/World").GetChildren() if p.IsA(UsdGeom.PointInstancer)]
+    assert len(instancers) == 3
+    for prim in instancers:
         other = outs[1].GetPrimAtPath(prim.GetPath())
-        for name in ("positions", "orientationsf", "velocities", "invisibleIds", "extent"):
+        for name in names:
             a, b = prim.GetAttribute(name), other.GetAttribute(name)
-            assert a.GetTimeSamples() == b.GetTimeSamples() == list(range(1, 9))
-            assert all(a.Get(t) == b.Get(t) for t in range(1, 9)), name
+            assert a.GetTimeSamples() == b.GetTimeSamples() == codes, name
+            assert all(a.Get(t) == b.Get(t) for t in codes + [4.1, 6.9]), name
     assert "2 writer processes" in capsys.readouterr().out
 
 

@@ -73,7 +73,8 @@ def make_specs(tmp_path: Path, n_leaves: int = 5, n_pebbles: int = 4):
          AssetPrototype("stone", tmp_path / "assets" / "stone.usda", "/Stone")],
         n_pebbles, colors=rng.random((n_pebbles, 3), dtype=np.float32),
         proto_indices=np.arange(n_pebbles) % 2, scales=rng.uniform(0.01, 0.03, (n_pebbles, 3)),
-        ids=np.arange(100, 100 + n_pebbles), primvars={"regime": np.arange(n_pebbles, dtype=np.int32)})
+        ids=np.arange(100, 100 + n_pebbles), primvars={"regime": np.arange(n_pebbles, dtype=np.int32)},
+        before_release="hidden")
     return [leaves, pebbles]
 
 
@@ -155,14 +156,12 @@ def test_written_stage(tmp_path, fmt, up, mpu):
             assert np.allclose(np.linalg.norm(qh, axis=1), 1, atol=2e-3)
             assert np.allclose(qh, qf, atol=2e-3)
             assert np.allclose(rotation(qf), conv @ rotation(f["orientations"][rows].astype(np.float64)), atol=1e-6)
-            hidden = ids[~f["released"][rows]]
+            # leaves wait drawn at their release pose, pebbles are hidden until released
+            hidden = ids[~f["released"][rows]] if spec.before_release == "hidden" else ids[:0]
             assert np.array_equal(np.array(pi.GetInvisibleIdsAttr().Get(t)), hidden)
             ext = np.array(pi.GetExtentAttr().Get(t))
-            if len(hidden) < spec.count:
-                ref = np.array(pi.ComputeExtentAtTime(t, t))
-                assert np.allclose(ext, ref, rtol=1e-6, atol=1e-6), (ext, ref)
-            else:  # nothing visible yet: the box of all (hidden) instances
-                assert np.all(ext[0] <= p.min(axis=0)) and np.all(ext[1] >= p.max(axis=0))
+            ref = np.array(pi.ComputeExtentAtTime(t, t))  # with none visible: the empty box, as USD's
+            assert np.allclose(ext, ref, rtol=1e-6, atol=1e-6), (ext, ref)
         start += spec.count
     # built-in prototypes are double-sided unit plates; assets are references
     mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/leaves/Prototypes/leaf"))
@@ -250,7 +249,7 @@ def test_from_scene(tmp_path):
                           np.zeros((n, 3)), pop.release_time <= k / s.fps)
     assert validation_errors(out) == []
     stage = Usd.Stage.Open(str(out))
-    names = [p.GetName() for p in stage.GetPrimAtPath("/World").GetChildren()]
+    names = [p.GetName() for p in stage.GetPrimAtPath("/World").GetChildren() if p.IsA(UsdGeom.PointInstancer)]
     assert names == [e.name for e in s.emitters]
     assert stage.GetRootLayer().customLayerData["lightfall:seed"] == s.seed
     pi = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/dots"))
@@ -547,25 +546,42 @@ def _our_fds() -> list[str]:
 
 @pytest.mark.skipif(not Path("/proc/self/fd").exists(), reason="needs /proc")
 def test_clip_folders_are_replaced_with_the_file_and_nothing_leaks(tmp_path):
-    """Each parallel write has a clip folder of its own; the output changes with one rename of
-    the file, and the folder of the output it replaced goes (also when a one-file write
-    replaces it). An unclosed writer that is garbage-collected stops its processes, closes its
-    shared memory and leaves nothing behind."""
+    """A clip folder is named by what the output holds: the same output written again gets the
+    same name, a different one another. The output changes with one rename of the file, and the
+    folder of the output it replaced goes (also when a one-file write replaces it) unless a copy
+    of that output beside it still reads it. An unclosed writer that is garbage-collected stops
+    its processes, closes its shared memory and leaves nothing behind."""
     specs = make_specs(tmp_path)
-    frames = synthetic_frames(9, 3)
+    frames, other = synthetic_frames(9, 3), synthetic_frames(9, 3, seed=1)
     out = tmp_path / "o.usdc"
     folders = []
-    for writers in (2, 2, 1):
+
+    def positions(path):
+        stage = Usd.Stage.Open(str(path))
+        a = stage.GetPrimAtPath("/World/leaves").GetAttribute("positions")
+        return a.GetTimeSamples(), np.array(a.Get(2))
+
+    for writers, data in ((2, frames), (2, frames), (2, other), (1, frames)):
         with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=3, writers=writers,
                              frames_per_clip=1) as w:
-            for k, f in enumerate(frames):
+            for k, f in enumerate(data):
                 w.write_frame(1 + k, **f)
         folders.append(w.clip_dir)
-        left = sorted(p.name for p in tmp_path.iterdir() if p.name != "assets")
-        assert left == (["o.usdc"] if writers == 1 else sorted(["o.usdc", w.clip_dir.name])), left
-        assert Usd.Stage.Open(str(out)).GetPrimAtPath("/World/leaves").GetAttribute("positions").GetTimeSamples() == [
-            1, 2, 3]
-    assert folders[0] != folders[1]
+        left = sorted(p.name for p in tmp_path.iterdir() if p.name not in ("assets", "copy.usdc"))
+        kept = {folders[0].name} if (tmp_path / "copy.usdc").exists() else set()  # the copy reads it
+        assert left == sorted({"o.usdc"} | kept | ({w.clip_dir.name} if writers > 1 else set())), left
+        times, p2 = positions(out)
+        assert times == [1, 2, 3] and np.allclose(p2, data[1]["positions"][:5] @ C.T, atol=1e-5)
+        if len(folders) == 2:  # a copy of this output keeps reading its folder
+            (tmp_path / "copy.usdc").write_bytes(out.read_bytes())
+    assert folders[0] == folders[1] != folders[2]
+    # the copy still reads the first output's clips; the folder it reads was kept
+    assert folders[0].is_dir() and np.allclose(positions(tmp_path / "copy.usdc")[1], frames[1]["positions"][:5] @ C.T,
+                                                atol=1e-5)
+    (tmp_path / "copy.usdc").unlink()
+    import shutil
+
+    shutil.rmtree(folders[0])
     fds_before = _our_fds()
     w = InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=3, writers=2, frames_per_clip=1)
     w.write_frame(1, **frames[0])

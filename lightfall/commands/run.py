@@ -25,6 +25,8 @@ def register(sub) -> None:
     p.add_argument("--writers", type=int, help=f"USD writer processes, 1 .. {MAX_WRITERS}: 1 = one file (default: the scene's); "
                    "W > 1 writes value clips in parallel into <stem>.clips.<tag>/ beside the output")
     p.add_argument("--frames-per-clip", type=int, help=f"frames per value clip with --writers > 1 (default {FRAMES_PER_CLIP})")
+    p.add_argument("--motion-samples", type=int, help="time samples per frame across the shutter (frame -1/4 .. "
+                   "+1/4), 1 .. 3, each simulated at its time (default: the scene's [output] motion_samples)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -51,7 +53,8 @@ def load(args):
 
     flags = {"scene.frames": ("--frames", args.frames), "scene.seed": ("--seed", args.seed),
              "output.writers": ("--writers", args.writers),
-             "output.frames_per_clip": ("--frames-per-clip", args.frames_per_clip)}
+             "output.frames_per_clip": ("--frames-per-clip", args.frames_per_clip),
+             "output.motion_samples": ("--motion-samples", getattr(args, "motion_samples", None))}
     overrides = {key: value for key, (_, value) in flags.items() if value is not None}
     scene = load_scene(args.scene, overrides or None, given_as={key: flag for key, (flag, _) in flags.items()})
     if args.count_scale != 1.0:

@@ -53,6 +53,14 @@ def unit_quats(q: np.ndarray) -> np.ndarray:
     return q * (1.0 / np.sqrt(n2))[:, None].astype(q.dtype)
 
 
+def vector_to_stage(v: np.ndarray, up_axis: str, meters_per_unit: float) -> np.ndarray:
+    """Points or vectors (N, 3) float32 (z-up, metres or metres per s, s^2) in the stage's axes
+    and units, contiguous float32."""
+    if up_axis == "Y":
+        v = z_to_y(v)
+    return np.ascontiguousarray(v * np.float32(1.0 / meters_per_unit) if meters_per_unit != 1.0 else v)
+
+
 def frame_to_stage(positions: np.ndarray, orientations: np.ndarray, velocities: np.ndarray,
                    angular_velocities: np.ndarray, up_axis: str, meters_per_unit: float):
     """One frame's float32 simulator arrays (z-up; positions (N, 3) m, xyzw orientations (N, 4),
@@ -60,14 +68,12 @@ def frame_to_stage(positions: np.ndarray, orientations: np.ndarray, velocities: 
     float32 (positions in units, unit orientations, velocities in units/s, angular velocities in
     degrees/s), in that order."""
     q = unit_quats(orientations)
-    pos, vel, ang = positions, velocities, angular_velocities
+    ang = angular_velocities
     if up_axis == "Y":
-        pos, vel, ang, q = z_to_y(pos), z_to_y(vel), z_to_y(ang), quat_z_to_y(q)
-    k = np.float32(1.0 / meters_per_unit)
-    pos32 = np.ascontiguousarray(pos * k if meters_per_unit != 1.0 else pos)
-    vel32 = np.ascontiguousarray(vel * k if meters_per_unit != 1.0 else vel)
+        ang, q = z_to_y(ang), quat_z_to_y(q)
     ang32 = np.ascontiguousarray(ang * np.float32(180.0 / math.pi))
-    return pos32, np.ascontiguousarray(q), vel32, ang32
+    return (vector_to_stage(positions, up_axis, meters_per_unit), np.ascontiguousarray(q),
+            vector_to_stage(velocities, up_axis, meters_per_unit), ang32)
 
 
 def quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:

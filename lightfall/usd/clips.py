@@ -10,7 +10,8 @@ file. Frames reach the processes through a ring of shared-memory slots (copied o
 (frames_per_clip + 1) slots, so that each process can hold a whole chunk), announced over a
 pipe each; the caller blocks (and memory stays bounded) only when every slot is taken. At the
 end the caller waits for them, writes ``manifest.usda`` (the sampled attributes, so readers need
-not open every clip to find them) and authors the clip set on ``/World``: ``assetPaths``,
+not open every clip to find them) and authors the clip set on the root prim (``/World``):
+``assetPaths``,
 ``primPath``, ``active`` (each chunk from its first frame), ``times`` (identity over the frames
 written), ``manifestAssetPath``. Any failure (a bad frame, an exception, a process that dies)
 or a writer garbage-collected unclosed stops the processes.
@@ -30,7 +31,7 @@ import numpy as np
 from pxr import Sdf, Vt
 
 from lightfall.errors import LightfallError
-from lightfall.usd.samples import SampleLayer, declare_sampled
+from lightfall.usd.samples import Frame, SampleLayer, declare_sampled
 
 MANIFEST_NAME = "manifest.usda"
 
@@ -44,48 +45,90 @@ class WriterProcessError(LightfallError):
     """A clip writer process failed or exited."""
 
 
-def write_manifest(folder: Path, instancers, constants: bool) -> None:
+def write_manifest(folder: Path, instancers, constants: bool, accelerations: bool) -> None:
     """``manifest.usda`` in the clip folder: the attributes the clips sample, without values."""
     path = folder / MANIFEST_NAME
     manifest = Sdf.Layer.CreateNew(str(path))
-    declare_sampled(manifest, instancers, constants)
+    declare_sampled(manifest, instancers, constants, accelerations)
     if not manifest.Save():
         raise LightfallError(f"output: could not write {str(path)!r}")
 
 
-def author_clip_set(layer, folder_name: str, stem: str, chunks: list[tuple[int, float]], first: float,
+def author_clip_set(layer, root: str, folder_name: str, stem: str, chunks: list[tuple[int, float]], first: float,
                     last: float) -> None:
-    """The clip set on /World of ``layer``: one clip per chunk (index, time of its first frame)
+    """The clip set on the root prim ``root`` of ``layer``: one clip per chunk (index, time of its first frame)
     in ``./<folder_name>/``, active from that frame on, identity time mapping over the frames
     written (``first`` .. ``last``). Authored as layer metadata (no stage: the clip folder is
     not at its final place yet)."""
     folder = f"./{folder_name}"
     clip_set = {
         "assetPaths": Sdf.AssetPathArray([Sdf.AssetPath(f"{folder}/{clip_name(stem, c)}") for c, _ in chunks]),
-        "primPath": "/World",
+        "primPath": root,
         "active": Vt.Vec2dArray([(t, i) for i, (_, t) in enumerate(chunks)]),
         "times": Vt.Vec2dArray([(first, first)] if last == first else [(first, first), (last, last)]),
         "manifestAssetPath": Sdf.AssetPath(f"{folder}/{MANIFEST_NAME}"),
     }
-    layer.GetPrimAtPath("/World").SetInfo("clips", {"default": clip_set})
+    layer.GetPrimAtPath(root).SetInfo("clips", {"default": clip_set})
 
 
-def frame_layout(n: int) -> tuple[list[tuple[int, tuple, np.dtype]], int]:
-    """Byte offsets, shapes and dtypes of one frame's arrays in a ring slot, and its size (B)."""
-    fields = [((n, 3), np.float32), ((n, 4), np.float32), ((n, 3), np.float32), ((n, 3), np.float32),
-              ((n,), np.bool_)]
+def clip_folder_of(path: Path) -> Path | None:
+    """The clip folder (beside it) that the USD file ``path`` reads, or None: not there, not
+    USD, or no clips. Read from the clip sets on its root prims' hierarchy (metadata only)."""
+    if not path.is_file() or path.suffix.lower() not in (".usd", ".usda", ".usdc"):
+        return None
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path))
+        assets = []
+        stack = list(layer.rootPrims) if layer else []
+        while stack and not assets:
+            prim = stack.pop()
+            if prim.HasInfo("clips"):
+                for clip_set in prim.GetInfo("clips").values():
+                    assets += [a.path for a in clip_set.get("assetPaths", [])]
+            stack += list(prim.nameChildren)
+    except Exception:  # noqa: BLE001 - whatever is there, it is not a folder of ours
+        return None
+    parts = [q for q in Path(assets[0]).parts if q != "."] if assets else []
+    if len(parts) != 2 or ".clips." not in parts[0]:
+        return None
+    folder = path.parent / parts[0]
+    return folder if folder.is_dir() else None
+
+
+def clip_folder_in_use(folder: Path) -> bool:
+    """Whether a USD file beside ``folder`` (a copy of an output, say) reads its clips."""
+    for p in folder.parent.iterdir():
+        if not p.name.startswith(".") and clip_folder_of(p) == folder:
+            return True
+    return False
+
+
+def frame_layout(n: int, samples: int = 1, accelerations: bool = False,
+                 primvars: bool = False) -> tuple[list[tuple[str, int, tuple, np.dtype]], int]:
+    """Names, byte offsets, shapes and dtypes of one frame's arrays in a ring slot (``samples``
+    time samples of n bodies, with accelerations and the time-varying primvars' flags when
+    written), and its size (B)."""
+    s = samples
+    fields = [("position", (s, n, 3), np.float32), ("orientation", (s, n, 4), np.float32),
+              ("velocity", (s, n, 3), np.float32), ("angular_velocity", (s, n, 3), np.float32),
+              ("visible", (s, n), np.bool_)]
+    if accelerations:
+        fields.append(("acceleration", (s, n, 3), np.float32))
+    if primvars:
+        fields += [("landed", (n,), np.bool_), ("motion", (n,), np.int8)]
     out, offset = [], 0
-    for shape, dtype in fields:
-        out.append((offset, shape, np.dtype(dtype)))
+    for name, shape, dtype in fields:
+        out.append((name, offset, shape, np.dtype(dtype)))
         offset += int(np.prod(shape)) * np.dtype(dtype).itemsize
         offset = (offset + 63) // 64 * 64
     return out, offset
 
 
-def slot_arrays(ring: np.ndarray, slot: int, layout) -> list[np.ndarray]:
-    """Views of (positions, orientations, velocities, angular velocities, released) in a slot."""
+def slot_arrays(ring: np.ndarray, slot: int, layout) -> dict[str, np.ndarray]:
+    """Views of a frame's arrays in a slot, by :class:`~lightfall.usd.samples.Frame` field."""
     row = ring[slot]
-    return [row[o:o + int(np.prod(shape)) * dt.itemsize].view(dt).reshape(shape) for o, shape, dt in layout]
+    return {name: row[o:o + int(np.prod(shape)) * dt.itemsize].view(dt).reshape(shape)
+            for name, o, shape, dt in layout}
 
 
 def shared_buffer(size: int, folder: Path):
@@ -111,7 +154,8 @@ class ClipWriters:
     memory bounded: the ring is slots x 53 B per body)."""
 
     def __init__(self, workers: int, folder: Path, stem: str, instancers, up_axis: str, meters_per_unit: float,
-                 fps: float, constants: bool, save_every_bytes: int, frames_per_clip: int, end_frame: int):
+                 fps: float, constants: bool, save_every_bytes: int, frames_per_clip: int, end_frame: int,
+                 offsets: tuple = (0.0,), accelerations: bool = False):
         import mmap
         from collections import deque
         from multiprocessing.connection import Connection
@@ -123,7 +167,9 @@ class ClipWriters:
         self.frames_per_clip = frames_per_clip
         self.end_frame = end_frame
         self.count = sum(len(r.ids) for r in instancers)
-        self._layout, self._slot_bytes = frame_layout(self.count)
+        self.offsets = tuple(offsets)
+        primvars = any(r.frame_primvars for r in instancers)
+        self._layout, self._slot_bytes = frame_layout(self.count, len(self.offsets), accelerations, primvars)
         self.slots = workers * (frames_per_clip + 1)
         self._procs, self._data, self._results, self._started = [], [], [], []
         self._chunks: list[tuple[int, float]] = []  # (chunk, time of its first frame), in order
@@ -137,7 +183,8 @@ class ClipWriters:
         self._wait_s = self._copy_s = 0.0
         self._init = {"instancers": instancers, "up_axis": up_axis, "meters_per_unit": meters_per_unit,
                       "fps": fps, "constants": constants, "save_every_bytes": save_every_bytes,
-                      "count": self.count, "slots": self.slots, "slot_bytes": self._slot_bytes}
+                      "count": self.count, "slots": self.slots, "slot_bytes": self._slot_bytes,
+                      "offsets": self.offsets, "accelerations": accelerations, "primvars": primvars}
         self._fds: list[int] = []  # raw descriptors this side owns (the ring)
         self._mmap = None
         self._ring = None
@@ -227,19 +274,24 @@ class ClipWriters:
 
     # -- frames ---------------------------------------------------------------------------------
 
-    def write(self, t: float, pos, q, vel, ang, rel) -> None:
-        """Frame number i (0-based, in the order written) opens chunk i // frames_per_clip when
-        i is a multiple of it, and is then also the previous chunk's last frame (the overlap)."""
+    def write(self, frame) -> None:
+        """Frame number i (0-based, in the order written; a
+        :class:`~lightfall.usd.samples.Frame` with all its shutter's samples) opens chunk
+        i // frames_per_clip when i is a multiple of it, and is then also the previous chunk's
+        last frame (the overlap: its samples before the frame's time code belong to the previous
+        chunk's time range)."""
         slot = self._acquire()
         t0 = time.perf_counter()
-        for view, arr in zip(slot_arrays(self._ring, slot, self._layout), (pos, q, vel, ang, rel)):
-            np.copyto(view, arr)
+        for name, view in slot_arrays(self._ring, slot, self._layout).items():
+            np.copyto(view, getattr(frame, name))
         self._copy_s += time.perf_counter() - t0
+        t = frame.code
+        msg = ("frame", t, frame.time, slot)
         opens = self._written % self.frames_per_clip == 0
         if opens and self._open is not None:
             c, w = self._open
             self._refs[slot] += 1
-            self._send(w, ("frame", t, slot))  # the overlap frame
+            self._send(w, msg)  # the overlap frame
             self._send(w, ("end", c))
             self._open = None
             if t >= self.end_frame:  # the last frame: the previous clip, which holds it, stays active
@@ -252,16 +304,16 @@ class ClipWriters:
                 self._open = (chunk, w)
                 self._chunks.append((chunk, t))
             self._refs[slot] += 1
-            self._send(self._open[1], ("frame", t, slot))
+            self._send(self._open[1], msg)
         if self._refs[slot] == 0:
             self._free.append(slot)
         self._written += 1
-        self._first = t if self._first is None else self._first
-        self._last = t
+        self._first = t + min(self.offsets) if self._first is None else self._first
+        self._last = t + max(self.offsets)
 
     def finish(self) -> tuple[list[tuple[int, float]], float | None, float | None]:
         """End the open chunk, wait for every worker; returns the chunks written (index, time of
-        the first frame), in order, and the first and last frame times."""
+        the first frame), in order, and the first and last sample times."""
         if self._open is not None:
             self._send(self._open[1], ("end", self._open[0]))
             self._open = None
@@ -347,7 +399,8 @@ def _worker(data, results, ring_fd: int) -> None:
         return  # never used
     try:
         init = msg[1]
-        layout, slot_bytes = frame_layout(init["count"])
+        layout, slot_bytes = frame_layout(init["count"], len(init["offsets"]), init["accelerations"],
+                                          init["primvars"])
         assert slot_bytes == init["slot_bytes"]
         ring = np.frombuffer(mmap.mmap(ring_fd, init["slots"] * slot_bytes), dtype=np.uint8).reshape(
             init["slots"], slot_bytes)
@@ -363,12 +416,12 @@ def _worker(data, results, ring_fd: int) -> None:
                 if layer is None:
                     raise LightfallError(f"output: cannot create {path!r}")
                 layer.timeCodesPerSecond = layer.framesPerSecond = init["fps"]
-                declare_sampled(layer, init["instancers"], init["constants"])
+                declare_sampled(layer, init["instancers"], init["constants"], init["accelerations"])
                 writer = SampleLayer(layer, init["instancers"], init["up_axis"], init["meters_per_unit"],
                                       init["constants"], init["save_every_bytes"], path)
             elif m[0] == "frame":
-                writer.write(m[1], *slot_arrays(ring, m[2], layout))
-                results.send(("free", m[2]))
+                writer.write(Frame(code=m[1], time=m[2], **slot_arrays(ring, m[3], layout)), init["offsets"])
+                results.send(("free", m[3]))
             elif m[0] == "end":
                 writer.save()
                 results.send(("done", m[1], writer.stats()))

@@ -3,9 +3,11 @@ the animation in the simulator's frame (:func:`read_tracks`), for ``lightfall st
 ``lightfall preview``.
 
 :func:`read_tracks` reads every ``UsdGeom.PointInstancer`` of a stage at each time sample of its
-``positions``: ``positions`` (stage units), ``orientationsf`` (else ``orientations``),
+``positions`` (at each whole time code of the stage's range when they are motion samples across
+the shutter): ``positions`` (stage units), ``orientationsf`` (else ``orientations``),
 ``velocities`` (units/s, optional), ``angularVelocities`` (degrees/s, optional), ``ids``,
-``invisibleIds``, ``scales`` and ``protoIndices``, and the points of each prototype (every
+``invisibleIds`` (and ``lightfall:releaseTime``: a body waiting drawn before its release is not
+visible to the measures), ``scales`` and ``protoIndices``, and the points of each prototype (every
 point-based prim under it, in the prototype root's parent space, so the prototype's own
 transform counts, as it does for the instancer; its bounding box corners where it has no points).
 
@@ -176,6 +178,9 @@ def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool,
                              "(as lightfall writes them) can be measured")
     pos_attr = inst.GetPositionsAttr()
     codes = np.asarray(pos_attr.GetTimeSamples(), dtype=np.float64)
+    if len(codes) and np.any(np.abs(codes - np.round(codes)) > 1e-6) and stage.HasAuthoredTimeCodeRange():
+        # motion samples across the shutter: the frames are the whole time codes of the range
+        codes = np.arange(stage.GetStartTimeCode(), stage.GetEndTimeCode() + 0.5, dtype=np.float64)
     if not len(codes):
         if not pos_attr.HasAuthoredValue():
             raise LightfallError(f"{who}: {where} has no positions")
@@ -192,10 +197,17 @@ def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool,
         ids = _array(inst.GetIdsAttr().Get(first), np.int64, (), f"{where} ids", who)
         if len(ids) != n:
             raise LightfallError(f"{who}: {where} has {len(ids)} ids and {n} positions")
+    release = prim.GetAttribute("lightfall:releaseTime")
+    release = (np.asarray(release.Get(), dtype=np.float64) if release and release.HasAuthoredValue()
+               else None)
+    if release is not None and len(release) != n:
+        raise LightfallError(f"{who}: {where} has {len(release)} lightfall:releaseTime values and {n} positions")
     pick = slice(None)
     if max_bodies is not None and n > max_bodies:
         pick = np.unique(np.linspace(0, n - 1, max_bodies).round().astype(np.int64))
     ids = ids[pick]
+    release = None if release is None else release[pick]
+    base = start if start is not None else float(codes[0])
     P, Q, V, W, VIS = [], [], [], [], []
     for c in codes:
         tc = Usd.TimeCode(float(c))
@@ -211,7 +223,10 @@ def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool,
         if has_ang:
             W.append(_sized(ang_attr.Get(tc), (3,), n, f"{where} angularVelocities", c, who)[pick])
         hidden = np.asarray(inst.GetInvisibleIdsAttr().Get(tc) or [], dtype=np.int64)
-        VIS.append(~np.isin(ids, hidden))
+        vis = ~np.isin(ids, hidden)
+        if release is not None:  # bodies waiting drawn at their release pose are not released yet
+            vis &= release <= (c - base) / tcps + 1e-6
+        VIS.append(vis)
     pos = np.array(P) * mpu
     q = np.array(Q)
     q /= np.maximum(np.linalg.norm(q, axis=-1, keepdims=True), 1e-30)
@@ -231,7 +246,6 @@ def _read_instancer(stage, inst: UsdGeom.PointInstancer, label: str, y_up: bool,
     if len(pidx) != n or (n and (pidx.min() < 0 or pidx.max() >= len(outlines))):
         raise LightfallError(f"{who}: {where} protoIndices do not match its {n} positions and "
                              f"{len(outlines)} prototypes")
-    base = start if start is not None else float(codes[0])
     return Tracks(name=label, times=(codes - base) / tcps, position=pos, orientation=q, visible=np.array(VIS),
                   scale=scales[pick] * mpu, outlines=outlines, proto_index=pidx[pick], velocity=vel,
                   angular_velocity=ang, total=None if len(ids) == n else n), codes

@@ -1,5 +1,7 @@
-"""The scene part of the output: stage metadata, one PointInstancer per emitter, its
-prototypes and its constant per-instance attributes (docs/design.md §9).
+"""The scene part of the output: stage metadata, one PointInstancer per emitter under the
+output's root prim, its prototypes (with a ``UsdPreviewSurface`` material reading
+``displayColor`` on the built-in ones) and its constant per-instance attributes
+(docs/design.md §9, §12).
 
 What does not change over time is authored once, as default values: ``ids`` (int64, the body
 ids of the scene), ``protoIndices``, ``scales`` (each body's (length, chord, thickness) over
@@ -7,7 +9,12 @@ metres per unit; the built-in prototypes are unit-sized, see :mod:`lightfall.usd
 and ``primvars:displayColor`` (color3f[], ``vertex`` interpolation: one colour per instance,
 the PointInstancer rule for per-instance primvars). Stage metadata: ``upAxis``,
 ``metersPerUnit``, ``timeCodesPerSecond`` = ``framesPerSecond`` = fps, ``startTimeCode``,
-``endTimeCode``, ``defaultPrim`` = World.
+``endTimeCode``, ``defaultPrim`` = the root path's first prim (``World``; ``shot`` for a root
+``/shot/fx/leaves``), so that the layer can be referenced or sublayered into a shot. The root
+prim has the output's kind (``assembly`` by default), its ancestors ``group``, the instancers
+and their prototype scopes ``group``. Each instancer also has ``lightfall:releaseTime``
+(float[], s): when each body is released (a body waits at its release pose, visible or hidden,
+until then).
 """
 
 from __future__ import annotations
@@ -18,7 +25,7 @@ from pathlib import Path
 from typing import Sequence
 
 import numpy as np
-from pxr import Gf, Kind, Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from lightfall.errors import LightfallError
 from lightfall.usd.prototypes import AssetPrototype, ProtoMesh
@@ -45,6 +52,13 @@ class EmitterSpec:
     ids: np.ndarray | None = field(default=None, repr=False)
     #: Extra constant per-instance primvars (name -> (n,) or (n, k) array), vertex interpolation.
     primvars: dict = field(default_factory=dict, repr=False)
+    #: Per-body release time (float (n,), s), or None for 0.
+    release_time: np.ndarray | None = field(default=None, repr=False)
+    #: Whether bodies are hidden until released ("hidden") or wait visible at their release
+    #: pose ("wait").
+    before_release: str = "wait"
+    #: The time-varying built-in primvars written (of "age", "landed", "primitive").
+    frame_primvars: tuple = ()
 
 
 class Instancer:
@@ -53,8 +67,11 @@ class Instancer:
 
     def __init__(self, name: str, start: int, ids: np.ndarray, scales: np.ndarray,
                  proto_indices: np.ndarray, colors: np.ndarray | None, proto_lo: np.ndarray,
-                 proto_hi: np.ndarray):
+                 proto_hi: np.ndarray, root: str = "/World", release_time: np.ndarray | None = None,
+                 hidden_before_release: bool = False, frame_primvars: tuple = ()):
         self.name = name
+        #: The root prim the instancer is under.
+        self.root = root
         #: The emitter's bodies are rows start .. stop - 1 of a frame.
         self.start = start
         self.stop = start + len(ids)
@@ -66,10 +83,17 @@ class Instancer:
         #: The prototypes' boxes (P, 3), in their own units, as ComputeExtentAtTime sees them.
         self.proto_lo = proto_lo
         self.proto_hi = proto_hi
+        #: Release times (n,) float32, s.
+        self.release_time = (np.zeros(len(ids), np.float32) if release_time is None
+                              else np.ascontiguousarray(release_time, dtype=np.float32))
+        #: True: listed in invisibleIds until released; False: visible at the release pose.
+        self.hidden_before_release = bool(hidden_before_release)
+        #: The time-varying built-in primvars sampled each frame.
+        self.frame_primvars = tuple(frame_primvars)
 
     @property
     def path(self) -> Sdf.Path:
-        return Sdf.Path("/World").AppendChild(self.name)
+        return Sdf.Path(self.root).AppendChild(self.name)
 
     def attr(self, name: str) -> Sdf.Path:
         return self.path.AppendProperty(name)
@@ -77,7 +101,8 @@ class Instancer:
 
 def build_stage(layer, specs: Sequence[EmitterSpec], *, fps: float, start_frame: int, end_frame: int,
                 up_axis: str, meters_per_unit: float, metadata: dict, out_dir: Path,
-                defaults: bool) -> list[Instancer]:
+                defaults: bool, root: str = "/World", kind: str = "assembly",
+                accelerations: bool = False) -> list[Instancer]:
     """Author the stage metadata, ``/World`` and every emitter's PointInstancer with its
     prototypes and constants into ``layer``; the per-frame attributes are declared, not set.
     ``defaults=False`` leaves the constants without default values (they are then time-sampled
@@ -89,9 +114,11 @@ def build_stage(layer, specs: Sequence[EmitterSpec], *, fps: float, start_frame:
     stage.SetFramesPerSecond(fps)
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up_axis == "Y" else UsdGeom.Tokens.z)
     UsdGeom.SetStageMetersPerUnit(stage, meters_per_unit)
-    world = UsdGeom.Xform.Define(stage, "/World")
-    Usd.ModelAPI(world.GetPrim()).SetKind(Kind.Tokens.assembly)
-    stage.SetDefaultPrim(world.GetPrim())
+    root_path = Sdf.Path(root)
+    for p in root_path.GetPrefixes():
+        xf = UsdGeom.Xform.Define(stage, p)
+        Usd.ModelAPI(xf.GetPrim()).SetKind(kind if p == root_path else Kind.Tokens.group)
+    stage.SetDefaultPrim(stage.GetPrimAtPath(root_path.GetPrefixes()[0]))
     layer.documentation = "Falling lightweight bodies written by lightfall (Xie & Miyata 2013)."
     if metadata:
         layer.customLayerData = {str(k): v for k, v in metadata.items()}
@@ -114,7 +141,7 @@ def build_stage(layer, specs: Sequence[EmitterSpec], *, fps: float, start_frame:
         if pidx.size and (pidx.min() < 0 or pidx.max() >= len(spec.prototypes)):
             raise ValueError(f"emitter {spec.name!r}: proto indices must be in 0 .. {len(spec.prototypes) - 1}")
 
-        path = Sdf.Path("/World").AppendChild(spec.name)
+        path = root_path.AppendChild(spec.name)
         inst = UsdGeom.PointInstancer.Define(stage, path)
         Usd.ModelAPI(inst.GetPrim()).SetKind(Kind.Tokens.group)
         protos = UsdGeom.Scope.Define(stage, path.AppendChild("Prototypes"))
@@ -125,6 +152,8 @@ def build_stage(layer, specs: Sequence[EmitterSpec], *, fps: float, start_frame:
             ppath = protos.GetPath().AppendChild(proto.name)
             if isinstance(proto, ProtoMesh):
                 _define_mesh(stage, ppath, proto)
+                if colors is not None:
+                    _bind_display_color_material(stage, ppath, root_path.AppendChild("Looks"))
             else:
                 _define_asset(stage, ppath, proto, out_dir)
             rel.AddTarget(ppath)
@@ -144,13 +173,21 @@ def build_stage(layer, specs: Sequence[EmitterSpec], *, fps: float, start_frame:
                 raise ValueError(f"emitter {spec.name!r}: primvar {pname!r} has {len(parr)} rows, expected {n}")
             tname, vt, dt = _primvar_type(parr)
             pv.CreatePrimvar(pname, tname, UsdGeom.Tokens.vertex).Set(vt.FromNumpy(np.ascontiguousarray(parr, dt)))
+        release = (np.zeros(n, np.float32) if spec.release_time is None
+                   else np.ascontiguousarray(spec.release_time, dtype=np.float32))
+        inst.GetPrim().CreateAttribute("lightfall:releaseTime", Sdf.ValueTypeNames.FloatArray, custom=True).Set(
+            Vt.FloatArray.FromNumpy(release))
+        for name in spec.frame_primvars:
+            pv.CreatePrimvar(name, Sdf.ValueTypeNames.FloatArray if name == "age" else Sdf.ValueTypeNames.IntArray,
+                             UsdGeom.Tokens.vertex)
         for create in (inst.CreatePositionsAttr, inst.CreateOrientationsAttr, inst.CreateOrientationsfAttr,
                        inst.CreateVelocitiesAttr, inst.CreateAngularVelocitiesAttr, inst.CreateInvisibleIdsAttr,
-                       inst.CreateExtentAttr):
+                       inst.CreateExtentAttr) + ((inst.CreateAccelerationsAttr,) if accelerations else ()):
             create()
 
         lo, hi = _prototype_boxes(stage, spec, proto_paths)
-        instancers.append(Instancer(spec.name, start, ids, scales, pidx, colors, lo, hi))
+        instancers.append(Instancer(spec.name, start, ids, scales, pidx, colors, lo, hi, str(root_path), release,
+                                    spec.before_release == "hidden", spec.frame_primvars))
         start += n
     return instancers
 
@@ -188,6 +225,30 @@ def _define_mesh(stage, path: Sdf.Path, proto: ProtoMesh) -> None:
         UsdGeom.PrimvarsAPI(mesh.GetPrim()).CreatePrimvar(
             "st", Sdf.ValueTypeNames.TexCoord2fArray, UsdGeom.Tokens.vertex).Set(
             Vt.Vec2fArray.FromNumpy(np.ascontiguousarray(proto.st, np.float32)))
+
+
+def _bind_display_color_material(stage, mesh_path: Sdf.Path, looks: Sdf.Path) -> None:
+    """Bind to the prototype mesh the ``UsdPreviewSurface`` material ``<root>/Looks/DisplayColor``
+    (defined once) whose diffuse colour reads the ``displayColor`` primvar (a
+    ``UsdPrimvarReader_float3``: the instancer's per-instance primvar reaches it)."""
+    mpath = looks.AppendChild("DisplayColor")
+    if stage.GetPrimAtPath(mpath):
+        UsdShade.MaterialBindingAPI.Apply(stage.GetPrimAtPath(mesh_path)).Bind(UsdShade.Material.Get(stage, mpath))
+        return
+    UsdGeom.Scope.Define(stage, looks)
+    material = UsdShade.Material.Define(stage, mpath)
+    reader = UsdShade.Shader.Define(stage, mpath.AppendChild("displayColor"))
+    reader.CreateIdAttr("UsdPrimvarReader_float3")
+    reader.CreateInput("varname", Sdf.ValueTypeNames.String).Set("displayColor")
+    reader.CreateInput("fallback", Sdf.ValueTypeNames.Float3).Set(Gf.Vec3f(0.5, 0.5, 0.5))
+    surface = UsdShade.Shader.Define(stage, mpath.AppendChild("PreviewSurface"))
+    surface.CreateIdAttr("UsdPreviewSurface")
+    surface.CreateInput("diffuseColor", Sdf.ValueTypeNames.Color3f).ConnectToSource(
+        reader.ConnectableAPI(), "result", UsdShade.AttributeType.Output, Sdf.ValueTypeNames.Float3)
+    surface.CreateInput("roughness", Sdf.ValueTypeNames.Float).Set(0.6)
+    material.CreateSurfaceOutput().ConnectToSource(surface.ConnectableAPI(), "surface")
+    prim = stage.GetPrimAtPath(mesh_path)
+    UsdShade.MaterialBindingAPI.Apply(prim).Bind(material)
 
 
 def _define_asset(stage, path: Sdf.Path, proto: AssetPrototype, out_dir: Path) -> None:
