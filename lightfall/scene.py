@@ -726,6 +726,13 @@ def _primvar_name(v: str) -> str:
     return v
 
 
+def _builtin_primvars(v: tuple) -> tuple:
+    bad = [x for x in v if x not in BUILTIN_PRIMVARS]
+    if bad:
+        raise fail(f"{fmt(bad[0])} is not allowed; allowed: {', '.join(BUILTIN_PRIMVARS)}")
+    return tuple(dict.fromkeys(v))
+
+
 def _root_path(v: str) -> str:
     parts = v.split("/")
     if len(parts) < 2 or parts[0] != "" or not all(_IDENTIFIER.match(q) for q in parts[1:]):
@@ -758,7 +765,7 @@ class OutputTable(Config):
     #: Model kind of the root prim (its ancestors are groups).
     kind: choice("assembly", "group") = "assembly"
     #: Built-in per-instance primvars written (of BUILTIN_PRIMVARS).
-    primvars: tuple[choice(*BUILTIN_PRIMVARS), ...] = ()
+    primvars: Annotated[tuple[str, ...], AfterValidator(lambda v: _builtin_primvars(v))] = ()
 
     @model_validator(mode="after")
     def _format_of_path(self):
