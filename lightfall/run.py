@@ -297,32 +297,33 @@ class ShutterSampler:
     def frame(self, k: int, current) -> dict:
         """write_frame's keyword arrays for frame k (``current``: the simulator's frame k)."""
         fps = self.sim.fps
+        # (the simulator's rates of a body not yet released are 0: it waits)
         if not self.probes:
-            released = self.release_time <= current.time + 1e-9
-            out = dict(positions=current.position, orientations=current.orientation,
-                       velocities=np.where(released[:, None], current.velocity, 0.0),
-                       angular_velocities=np.where(released[:, None], current.angular_velocity, 0.0),
-                       released=released, landed=current.landed, motion=current.motion)
-            return out
+            return dict(positions=current.position, orientations=current.orientation, velocities=current.velocity,
+                        angular_velocities=current.angular_velocity,
+                        released=self.release_time <= current.time + 1e-9, landed=current.landed,
+                        motion=current.motion)
         ahead = self.sim.sample_ahead([0.25, 0.75])
         if self._prev is None:  # before t = 0: everything waits where frame 0 has it
             self._prev = (current, current)
         times = [(k - 0.75) / fps, (k - 0.25) / fps, k / fps, (k + 0.25) / fps, (k + 0.75) / fps]
         seq = [*self._prev, current, *ahead]
         rel = [self.release_time <= max(t, 0.0) + 1e-9 for t in times]  # before t = 0: as at 0
-        vel = [np.where(r[:, None], f.velocity, np.float32(0)) for f, r in zip(seq, rel)]
-        ang = [np.where(r[:, None], f.angular_velocity, np.float32(0)) for f, r in zip(seq, rel)]
+        vel = [f.velocity for f in seq]
         q = 0.25 / fps
         pick = {-0.25: 1, 0.0: 2, 0.25: 3}
         rows = [pick[o] for o in self.offsets]
         out = dict(positions=np.stack([seq[i].position for i in rows]),
                    orientations=np.stack([seq[i].orientation for i in rows]),
-                   velocities=np.stack([vel[i] for i in rows]), angular_velocities=np.stack([ang[i] for i in rows]),
+                   velocities=np.stack([vel[i] for i in rows]),
+                   angular_velocities=np.stack([seq[i].angular_velocity for i in rows]),
                    released=np.stack([rel[i] for i in rows]), landed=current.landed, motion=current.motion)
         if self.accelerations:
             h = {1: (2 * q, q), 2: (q, q), 3: (q, 2 * q)}  # neighbours: seq[i - 1], seq[i + 1]
-            acc = [np.where(rel[i][:, None], _derivative(vel[i - 1], vel[i], vel[i + 1], *h[i]), 0.0) for i in rows]
-            out["accelerations"] = np.stack(acc).astype(np.float32)
+            acc = [_derivative(vel[i - 1], vel[i], vel[i + 1], *h[i]) for i in rows]
+            for a, i in zip(acc, rows):
+                a[~rel[i]] = 0.0  # a body waiting does not accelerate yet
+            out["accelerations"] = np.stack(acc).astype(np.float32, copy=False)
         if len(self.offsets) == 1:
             out = {name: (a[0] if name not in ("landed", "motion") else a) for name, a in out.items()}
         self._prev = (ahead[0], ahead[1])

@@ -14,7 +14,7 @@ from lightfall.scene import FRAMES_PER_CLIP, MAX_WRITERS
 def register(sub) -> None:
     p = sub.add_parser("run", help="simulate a scene and write a USD PointInstancer animation",
                        description="Simulate every body of a scene file and stream the frames to a USD "
-                       "file (.usdc crate by default) that Houdini, Maya, Blender or Omniverse open.")
+                       "file (.usdc crate by default) for USD clients (Blender, Houdini, usdview; Maya through a maya-usd proxy shape).")
     p.add_argument("scene", help="scene file (.toml), e.g. scenes/leaf_in_air.toml")
     p.add_argument("-o", "--output", help="output .usdc / .usda (default: the scene's [output] path)")
     p.add_argument("--frames", type=int, help="number of frames (overrides the scene)")
