@@ -286,24 +286,31 @@ class ShutterSampler:
     neighbouring quarter-frame samples. A body not released at a sample's time is marked so and
     has zero rates (it waits at its release pose); before t = 0 everything is as at t = 0."""
 
-    def __init__(self, sim, offsets: tuple, accelerations: bool, release_time: np.ndarray):
+    def __init__(self, sim, offsets: tuple, accelerations: bool, release_time: np.ndarray, prep=None):
         self.sim = sim
+        #: The frames' preparation for the stage on the device (lightfall.usd.device.DeviceFrames).
+        self.prep = prep
         self.offsets = offsets
         self.accelerations = accelerations
         self.probes = len(offsets) > 1 or accelerations
         self.release_time = np.asarray(release_time, dtype=np.float64)
         self._prev = None  # (k - 3/4, k - 1/4): the previous frame's probes
 
-    def frame(self, k: int, current) -> dict:
-        """write_frame's keyword arrays for frame k (``current``: the simulator's frame k)."""
+    def frame(self, k: int) -> dict:
+        """write_frame's keyword arrays for frame k (the simulator's current frame)."""
         fps = self.sim.fps
+        # the samples ahead first: the frame's own arrays are reused buffers that they would overwrite
+        ahead = self.sim.sample_ahead([0.25, 0.75], self.prep) if self.probes else None
+        current = self.sim.frame_to_host(self.prep)  # reused (pinned) buffers: the writer copies them
+        prepared = {}
         # (the simulator's rates of a body not yet released are 0: it waits)
         if not self.probes:
+            if current.stage:
+                prepared = dict(orientations_h=current.orientation_h, extents=current.extent)
             return dict(positions=current.position, orientations=current.orientation, velocities=current.velocity,
                         angular_velocities=current.angular_velocity,
                         released=self.release_time <= current.time + 1e-9, landed=current.landed,
-                        motion=current.motion)
-        ahead = self.sim.sample_ahead([0.25, 0.75])
+                        motion=current.motion, **prepared)
         if self._prev is None:  # before t = 0: everything waits where frame 0 has it
             self._prev = (current, current)
         times = [(k - 0.75) / fps, (k - 0.25) / fps, k / fps, (k + 0.25) / fps, (k + 0.75) / fps]
@@ -318,6 +325,9 @@ class ShutterSampler:
                    velocities=np.stack([vel[i] for i in rows]),
                    angular_velocities=np.stack([seq[i].angular_velocity for i in rows]),
                    released=np.stack([rel[i] for i in rows]), landed=current.landed, motion=current.motion)
+        if current.stage:
+            out.update(orientations_h=np.stack([seq[i].orientation_h for i in rows]),
+                       extents=np.stack([seq[i].extent for i in rows]))
         if self.accelerations:
             h = {1: (2 * q, q), 2: (q, q), 3: (q, 2 * q)}  # neighbours: seq[i - 1], seq[i + 1]
             acc = [_derivative(vel[i - 1], vel[i], vel[i + 1], *h[i]) for i in rows]
@@ -348,6 +358,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
 
     try:
         from lightfall.usd import InstancerWriter
+        from lightfall.usd.device import DeviceFrames
     except ImportError:
         raise LightfallError("output: USD support (usd-core) is not installed; install lightfall[usd]") from None
 
@@ -370,11 +381,12 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     try:
         with _signals_raise(), InstancerWriter.from_scene(
                 output, scene, population, format=format, writers=writers, frames_per_clip=frames_per_clip,
-                motion_samples=motion_samples, accelerations=accelerations,
+                motion_samples=motion_samples, accelerations=accelerations, prepared=True,
                 metadata={"lightfall:device": str(device)}) as writer:
             # the writer processes start while the simulator is built
             sim = scene_simulator(scene, population, device=device, database=database)
-            shutter = ShutterSampler(sim, writer.offsets, accelerations, population.release_time)
+            prep = DeviceFrames(sim, writer.instancers, scene.up_axis, scene.meters_per_unit)
+            shutter = ShutterSampler(sim, writer.offsets, accelerations, population.release_time, prep)
             t_setup = time.perf_counter()
             for k in range(scene.frames):
                 t0 = time.perf_counter()
@@ -382,8 +394,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                     sim.step()
                     wp.synchronize_device(device)
                 t1 = time.perf_counter()
-                frame = sim.frame_to_host()  # reused (pinned) buffers: the writer copies them
-                samples = shutter.frame(k, frame)
+                samples = shutter.frame(k)
                 t2 = time.perf_counter()
                 writer.write_frame(scene.start_frame + k, **samples)
                 if writer_hook is not None:

@@ -319,6 +319,12 @@ class FrameArrays:
     released: np.ndarray  # (N,) bool
     landed: np.ndarray  # (N,) bool
     motion: np.ndarray  # (N,) int8, primitive motion 1..6
+    #: True: position, orientation and the rates are in a USD stage's axes and units (prepared on
+    #: the device for the writer, lightfall.usd.device), with orientation_h (N, 4) float16 and
+    #: extent (E, 2, 3) float32 of each instancer.
+    stage: bool = False
+    orientation_h: np.ndarray | None = None
+    extent: np.ndarray | None = None
 
 
 class Simulator:
@@ -461,13 +467,14 @@ class Simulator:
     #: Steps per frame of the sub-frame probe: quarter frames at least (the shutter's offsets).
     PROBE_DIVISIONS = 4
 
-    def sample_ahead(self, fractions) -> list["FrameArrays"]:
+    def sample_ahead(self, fractions, prep=None) -> list["FrameArrays"]:
         """The bodies simulated on from the current frame to the times frame + f for each
         fraction ``f`` in ``fractions`` (increasing, in (0, 1), multiples of 1 / 4), without
         moving the simulation: a copy of the state advances in steps of 1 / (M fps),
         M = lcm(4, substeps) (the simulator's own steps where substeps is a multiple of 4), the
         wind blended in time between the frame's grids as in the frame's own steps, the rates
-        output at each f. The frames come in the order given to build_model."""
+        output at each f. The frames come in the order given to build_model (prepared for a
+        stage by ``prep``, a :class:`lightfall.usd.device.DeviceFrames`, when given)."""
         import math
 
         m = math.lcm(self.PROBE_DIVISIONS, self.substeps)
@@ -486,10 +493,13 @@ class Simulator:
             for j in range(done, k):
                 self._launch_substep(j, m, write_output=j == k - 1, probe=True)
             done = k
-            host = self._host_arrays(pinned=False)
-            self._copy_frame(host, self._probe)
-            wp.synchronize_device(self.device)
-            frame = self._frame({name: a.numpy() for name, a in host.items()})
+            if prep is not None:
+                frame = self._stage_frame(prep.frame(self._probe, copy=True))
+            else:
+                host = self._host_arrays(pinned=False)
+                self._copy_frame(host, self._probe)
+                wp.synchronize_device(self.device)
+                frame = self._frame({name: a.numpy() for name, a in host.items()})
             frame.time = (self.frame + k / m) / self.fps
             out.append(frame)
         return out
@@ -542,13 +552,17 @@ class Simulator:
         return {name: wp.empty(getattr(s, name).shape, dtype=getattr(s, name).dtype, device="cpu", pinned=pinned)
                 for name in self.FRAME_FIELDS}
 
-    def frame_to_host(self) -> FrameArrays:
+    def frame_to_host(self, prep=None) -> FrameArrays:
         """The current frame in host buffers that the next call overwrites (pinned memory on a
         GPU, so the device-to-host copies run at the link's speed, not through pageable
         staging): for a loop that consumes each frame before the next, as the run loop's
         writer does (it copies them into USD arrays or its shared-memory ring). Position,
         orientation and velocities are views of those buffers; keep a frame with
-        :meth:`frame_arrays` instead. Bodies in the order given to build_model."""
+        :meth:`frame_arrays` instead. Bodies in the order given to build_model. With ``prep`` (a
+        :class:`lightfall.usd.device.DeviceFrames`) the frame is prepared for a stage on the
+        device and copied from there (FrameArrays.stage)."""
+        if prep is not None:
+            return self._stage_frame(prep.frame(self.state, copy=False))
         if self._staging is None:
             self._staging = self._host_arrays(pinned=self.device.is_cuda)
         self._copy_frame(self._staging)
@@ -568,6 +582,12 @@ class Simulator:
         build_model (:attr:`state` holds them in the model's slots)."""
         a = getattr(self.state, name).numpy()
         return a.copy() if self.body_slot is None else a[self.body_slot]
+
+    def _stage_frame(self, host: dict) -> FrameArrays:
+        """FrameArrays of a frame prepared for a stage (lightfall.usd.device.DeviceFrames)."""
+        frame = self._frame(host)
+        frame.stage, frame.orientation_h, frame.extent = True, host["orientation_h"], host["extent"]
+        return frame
 
     def _frame(self, host: dict) -> FrameArrays:
         """FrameArrays of the host copies of :attr:`FRAME_FIELDS` (flags decoded)."""

@@ -103,11 +103,12 @@ def clip_folder_in_use(folder: Path) -> bool:
     return False
 
 
-def frame_layout(n: int, samples: int = 1, accelerations: bool = False,
-                 primvars: bool = False) -> tuple[list[tuple[str, int, tuple, np.dtype]], int]:
+def frame_layout(n: int, samples: int = 1, accelerations: bool = False, primvars: bool = False,
+                 prepared: int = 0) -> tuple[list[tuple[str, int, tuple, np.dtype]], int]:
     """Names, byte offsets, shapes and dtypes of one frame's arrays in a ring slot (``samples``
     time samples of n bodies, with accelerations and the time-varying primvars' flags when
-    written), and its size (B)."""
+    written, and the half-precision orientations and the extents of ``prepared`` instancers
+    when the frames are prepared on the device), and its size (B)."""
     s = samples
     fields = [("position", (s, n, 3), np.float32), ("orientation", (s, n, 4), np.float32),
               ("velocity", (s, n, 3), np.float32), ("angular_velocity", (s, n, 3), np.float32),
@@ -116,6 +117,8 @@ def frame_layout(n: int, samples: int = 1, accelerations: bool = False,
         fields.append(("acceleration", (s, n, 3), np.float32))
     if primvars:
         fields += [("landed", (n,), np.bool_), ("motion", (n,), np.int8)]
+    if prepared:
+        fields += [("orientation_h", (s, n, 4), np.float16), ("extent", (s, prepared, 2, 3), np.float32)]
     out, offset = [], 0
     for name, shape, dtype in fields:
         out.append((name, offset, shape, np.dtype(dtype)))
@@ -155,7 +158,7 @@ class ClipWriters:
 
     def __init__(self, workers: int, folder: Path, stem: str, instancers, up_axis: str, meters_per_unit: float,
                  fps: float, constants: bool, save_every_bytes: int, frames_per_clip: int, end_frame: int,
-                 offsets: tuple = (0.0,), accelerations: bool = False):
+                 offsets: tuple = (0.0,), accelerations: bool = False, prepared: bool = False):
         import mmap
         from collections import deque
         from multiprocessing.connection import Connection
@@ -169,7 +172,8 @@ class ClipWriters:
         self.count = sum(len(r.ids) for r in instancers)
         self.offsets = tuple(offsets)
         primvars = any(r.frame_primvars for r in instancers)
-        self._layout, self._slot_bytes = frame_layout(self.count, len(self.offsets), accelerations, primvars)
+        self._layout, self._slot_bytes = frame_layout(self.count, len(self.offsets), accelerations, primvars,
+                                                      len(instancers) if prepared else 0)
         self.slots = workers * (frames_per_clip + 1)
         self._procs, self._data, self._results, self._started = [], [], [], []
         self._chunks: list[tuple[int, float]] = []  # (chunk, time of its first frame), in order
@@ -184,7 +188,8 @@ class ClipWriters:
         self._init = {"instancers": instancers, "up_axis": up_axis, "meters_per_unit": meters_per_unit,
                       "fps": fps, "constants": constants, "save_every_bytes": save_every_bytes,
                       "count": self.count, "slots": self.slots, "slot_bytes": self._slot_bytes,
-                      "offsets": self.offsets, "accelerations": accelerations, "primvars": primvars}
+                      "offsets": self.offsets, "accelerations": accelerations, "primvars": primvars,
+                      "prepared": len(instancers) if prepared else 0}
         self._fds: list[int] = []  # raw descriptors this side owns (the ring)
         self._mmap = None
         self._ring = None
@@ -400,7 +405,7 @@ def _worker(data, results, ring_fd: int) -> None:
     try:
         init = msg[1]
         layout, slot_bytes = frame_layout(init["count"], len(init["offsets"]), init["accelerations"],
-                                          init["primvars"])
+                                          init["primvars"], init["prepared"])
         assert slot_bytes == init["slot_bytes"]
         ring = np.frombuffer(mmap.mmap(ring_fd, init["slots"] * slot_bytes), dtype=np.uint8).reshape(
             init["slots"], slot_bytes)

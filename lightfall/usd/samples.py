@@ -98,24 +98,40 @@ class Frame:
     landed: np.ndarray | None = None
     #: (N,) int8, the current primitive motion 1..6 (with ``landed``).
     motion: np.ndarray | None = None
+    #: With these (prepared on the device, lightfall.usd.device), the arrays above are already
+    #: in the stage's axes and units (orientations unit, angular velocities in degrees/s):
+    #: (S, N, 4) float16 orientations and (S, E, 2, 3) float32 extents of each instancer with
+    #: all its instances drawn.
+    orientation_h: np.ndarray | None = None
+    extent: np.ndarray | None = None
 
 
 def frame_samples(instancers: Sequence[Instancer], up_axis: str, meters_per_unit: float, positions: np.ndarray,
                   orientations: np.ndarray, velocities: np.ndarray, angular_velocities: np.ndarray,
-                  visible: np.ndarray, constants: bool,
-                  accelerations: np.ndarray | None = None) -> list[list[tuple[str, object]]]:
+                  visible: np.ndarray, constants: bool, accelerations: np.ndarray | None = None,
+                  orientations_h: np.ndarray | None = None,
+                  extents: np.ndarray | None = None) -> list[list[tuple[str, object]]]:
     """The values of one time sample, per instancer a list of (attribute name, Vt array), from
-    checked float32 simulator arrays (z-up, metres, rad/s, m/s^2) and the visible flags."""
-    pos32, qf, vel32, ang32 = frame_to_stage(positions, orientations, velocities, angular_velocities, up_axis,
-                                             meters_per_unit)
-    acc32 = None if accelerations is None else vector_to_stage(accelerations, up_axis, meters_per_unit)
-    qh = qf.astype(np.float16)
+    checked float32 simulator arrays (z-up, metres, rad/s, m/s^2) and the visible flags; with
+    ``orientations_h`` and ``extents`` (prepared on the device) the arrays are the stage's
+    already and each instancer's extent with all its instances drawn is given."""
+    if orientations_h is None:
+        pos32, qf, vel32, ang32 = frame_to_stage(positions, orientations, velocities, angular_velocities, up_axis,
+                                                 meters_per_unit)
+        acc32 = None if accelerations is None else vector_to_stage(accelerations, up_axis, meters_per_unit)
+        qh = qf.astype(np.float16)
+    else:
+        pos32, qf, vel32, ang32, acc32, qh = (positions, orientations, velocities, angular_velocities,
+                                              accelerations, orientations_h)
     out = []
-    for r in instancers:
+    for e, r in enumerate(instancers):
         a, b = r.start, r.stop
         vis = visible[a:b]
-        ext = instance_extent(pos32[a:b], qf[a:b], r.scales, r.proto_indices, r.proto_lo, r.proto_hi,
-                              None if vis.all() else vis)
+        if extents is not None and vis.all():
+            ext = extents[e].astype(np.float64)
+        else:
+            ext = instance_extent(pos32[a:b], qf[a:b], r.scales, r.proto_indices, r.proto_lo, r.proto_hi,
+                                  None if vis.all() else vis)
         values = [
             ("positions", Vt.Vec3fArray.FromNumpy(pos32[a:b])),
             ("velocities", Vt.Vec3fArray.FromNumpy(vel32[a:b])),
@@ -212,7 +228,9 @@ class SampleLayer:
             per_time.append((frame.code + dt, frame_samples(
                 self.instancers, self.up_axis, self.meters_per_unit, frame.position[j], frame.orientation[j],
                 frame.velocity[j], frame.angular_velocity[j], frame.visible[j], self.constants and dt == offsets[0],
-                None if frame.acceleration is None else frame.acceleration[j])))
+                None if frame.acceleration is None else frame.acceleration[j],
+                None if frame.orientation_h is None else frame.orientation_h[j],
+                None if frame.extent is None else frame.extent[j])))
         if frame.landed is not None:
             per_time.append((frame.code, primvar_samples(self.instancers, frame.time, frame.landed,
                                                          frame.motion)))

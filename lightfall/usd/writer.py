@@ -101,7 +101,9 @@ class InstancerWriter:
     file name). ``time_sample_constants=True`` also writes the constant attributes at every
     frame (with ``writers > 1`` they are then only time-sampled: a default beside the clips
     would hide the clips' samples). ``save_every_bytes``: new sample data (B) after which a
-    crate layer is saved.
+    crate layer is saved. ``prepared=True``: every frame comes prepared for the stage on the
+    device (:class:`lightfall.usd.device.DeviceFrames`; :meth:`write_frame`'s ``orientations_h``
+    and ``extents``).
 
     ``writers=1`` writes one file. ``writers=W > 1`` writes the per-frame samples as value clips:
     chunks of ``frames_per_clip`` frames (each with the first frame of the next chunk too, so
@@ -119,7 +121,7 @@ class InstancerWriter:
                  save_every_bytes: int = SAVE_EVERY_BYTES, time_sample_constants: bool = False,
                  metadata: dict | None = None, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP,
                  motion_samples: int = 1, accelerations: bool = False, root: str = "/World",
-                 kind: str = "assembly"):
+                 kind: str = "assembly", prepared: bool = False):
         self.path = Path(path)
         self.format = files.output_format(self.path, format)
         if self.path.is_dir():
@@ -138,6 +140,8 @@ class InstancerWriter:
         self.offsets = shutter_offsets(motion_samples)
         self.accelerations = bool(accelerations)
         self.root = str(root)
+        #: Frames come prepared for the stage on the device (write_frame's orientations_h, extents).
+        self.prepared = bool(prepared)
         self.frames_written = 0
         self._last_frame: float | None = None
         self._closed = False
@@ -179,7 +183,7 @@ class InstancerWriter:
                 self._clips = ClipWriters(self.writers, self.temp_clip_dir, self.path.stem, self._instancers,
                                           self.up_axis, self.meters_per_unit, self.fps, self.time_sample_constants,
                                           self.save_every_bytes, self.frames_per_clip, self.end_frame,
-                                          self.offsets, self.accelerations)
+                                          self.offsets, self.accelerations, prepared)
                 self._workers_stop.append(self._clips.finalizer)
             else:
                 self._samples = SampleLayer(self._layer, self._instancers, self.up_axis, self.meters_per_unit,
@@ -246,7 +250,7 @@ class InstancerWriter:
         return a
 
     def write_frame(self, frame: int, positions, orientations, velocities, angular_velocities, released, *,
-                    accelerations=None, landed=None, motion=None) -> None:
+                    accelerations=None, landed=None, motion=None, orientations_h=None, extents=None) -> None:
         """Author the samples of one frame at time code ``frame`` (start_frame .. end_frame,
         increasing) for all N bodies, all in the simulator's z-up frame: positions (N, 3) m,
         orientations (N, 4) xyzw unit quaternions, velocities (N, 3) m/s, angular velocities
@@ -255,7 +259,10 @@ class InstancerWriter:
         emitter hides its bodies until release, else drawn); with S > 1 motion samples each
         has a leading axis of the S samples at frame + :attr:`offsets`. ``landed`` (N,) bool and
         ``motion`` (N,) int (primitive 1..6) at the frame time feed the time-varying primvars
-        (required when some are written)."""
+        (required when some are written). ``orientations_h`` ((N, 4) float16) and ``extents``
+        ((E, 2, 3): lo, hi per instancer, all instances drawn), each with the sample axis too
+        when S > 1, say that the arrays were prepared for the stage on the device
+        (:class:`lightfall.usd.device.DeviceFrames`): in its axes and units already."""
         if self._closed:
             raise ValueError("write_frame on a closed writer")
         t = float(frame)
@@ -280,11 +287,24 @@ class InstancerWriter:
             raise ValueError(f"frame {frame}: released has shape {rel.shape}, expected "
                              + (f"({self.count},)" if s == 1 else f"({s}, {self.count})"))
         extra = {}
+        if (orientations_h is not None) != self.prepared:
+            raise ValueError(f"frame {frame}: orientations_h and extents are " + (
+                "required (the writer was made for prepared frames)" if self.prepared else
+                "for a writer made with prepared=True"))
+        if orientations_h is not None:
+            qh = np.asarray(orientations_h, dtype=np.float16)
+            ext = np.asarray(extents, dtype=np.float32)
+            if s == 1 and qh.ndim == 2:
+                qh, ext = qh[None], ext[None]
+            if qh.shape != q.shape or ext.shape != (s, len(self._instancers), 2, 3):
+                raise ValueError(f"frame {frame}: orientations_h / extents have shapes {qh.shape} / {ext.shape}, "
+                                 f"expected {q.shape} / {(s, len(self._instancers), 2, 3)}")
+            extra.update(orientation_h=qh, extent=ext)
         if self._primvars:
             if landed is None or motion is None:
                 raise ValueError(f"frame {frame}: landed and motion are required (time-varying primvars)")
-            extra = {"landed": np.asarray(landed, dtype=bool).reshape(self.count),
-                     "motion": np.asarray(motion, dtype=np.int8).reshape(self.count)}
+            extra.update(landed=np.asarray(landed, dtype=bool).reshape(self.count),
+                         motion=np.asarray(motion, dtype=np.int8).reshape(self.count))
         out = Frame(code=t, time=(t - self.start_frame) / self.fps, position=pos, orientation=q, velocity=vel,
                     angular_velocity=ang, visible=rel | ~self._hidden, acceleration=acc, **extra)
         if self._clips is not None:
@@ -294,6 +314,11 @@ class InstancerWriter:
             self._samples.write(out, self.offsets)
         self._last_frame = t
         self.frames_written += 1
+
+    @property
+    def instancers(self) -> list:
+        """The stage's instancers (:class:`lightfall.usd.stage.Instancer`), in emitter order."""
+        return self._instancers
 
     def _save(self) -> None:
         if not self._layer.Save():
