@@ -215,3 +215,28 @@ def test_flatten_writes_one_self_contained_file(tmp_path, capsys):
     assert main(["flatten", str(tmp_path / "missing.usdc"), str(tmp_path / "x.usdc")]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "flatten:" in err and "missing.usdc" in err and not (tmp_path / "x.usdc").exists()
+
+
+def test_bad_output_keys_are_one_line_each(tmp_path, capsys):
+    """Each wrong key of the new [output] and emitter keys is one line naming it, the value and
+    what is allowed; exit 2, nothing written."""
+    bad = tmp_path / "bad.toml"
+    bad.write_text('[scene]\nframes = 2\n[[emitter]]\nshape = "disk"\ndiameter = 0.01\nthickness = 0.001\n'
+                   'density = 500\nregion = {kind = "point", center = [0, 0, 1]}\nbefore_release = "later"\n'
+                   'primvars.hue = {range = [1, 0]}\nprimvars.age = {values = [1]}\n'
+                   '[output]\nroot = "shot/x"\nprimvars = ["age", "colour"]\nkind = "model"\n')
+    out = tmp_path / "x.usdc"
+    assert main(["run", str(bad), "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    expect = ["emitter[0].before_release: 'later' is not allowed; allowed: wait, hidden",
+              "emitter[0].primvars.hue.range: [1, 0] is not a range",
+              "emitter[0].primvars.age",
+              "output.root: 'shot/x' is not an absolute prim path",
+              "output.primvars: 'colour' is not allowed; allowed: age, landed, random, regime, primitive, size",
+              "output.kind: 'model' is not allowed"]
+    assert len(err) == len(expect), err
+    for want in expect:
+        assert sum(want in line for line in err) == 1, (want, err)
+    assert main(["run", str(ROOT / "scenes" / "tree.toml"), "-o", str(out), "--motion-samples", "4"]) == 2
+    assert "output.motion_samples: 4 must be <= 3 (given as --motion-samples)" in capsys.readouterr().err
+    assert not out.exists()

@@ -49,12 +49,19 @@ class DeviceFrames:
         dtypes = {"position": wp.vec3, "orientation": wp.quat, "orientation_h": kout.vec4h, "velocity": wp.vec3,
                   "angular_velocity": wp.vec3, "flags": wp.int32}
         self._out = {name: wp.empty(n, dtype=dtypes[name], device=device) for name in self.FIELDS}
-        self._lo = wp.empty(self.groups, dtype=wp.vec3, device=device)
-        self._hi = wp.empty(self.groups, dtype=wp.vec3, device=device)
+        # on the CPU one launch a range of slots, on the simulator's threads, each with extents of
+        # its own (merged on the host): Warp's CPU launches run one thread each
+        self._ranges = sim._ranges if device.is_cpu else [(0, n)]
+        self._pool = sim._pool if len(self._ranges) > 1 else None
+        self._lo = [wp.empty(self.groups, dtype=wp.vec3, device=device) for _ in self._ranges]
+        self._hi = [wp.empty(self.groups, dtype=wp.vec3, device=device) for _ in self._ranges]
         pinned = device.is_cuda
-        self._host = {name: wp.empty(n, dtype=dtypes[name], device="cpu", pinned=pinned) for name in self.FIELDS}
-        self._host_lo = wp.empty(self.groups, dtype=wp.vec3, device="cpu", pinned=pinned)
-        self._host_hi = wp.empty(self.groups, dtype=wp.vec3, device="cpu", pinned=pinned)
+        if device.is_cpu:  # the results are in host memory already
+            self._host, self._host_lo, self._host_hi = self._out, self._lo, self._hi
+        else:
+            self._host = {name: wp.empty(n, dtype=dtypes[name], device="cpu", pinned=pinned) for name in self.FIELDS}
+            self._host_lo = [wp.empty(self.groups, dtype=wp.vec3, device="cpu", pinned=pinned) for _ in self._lo]
+            self._host_hi = [wp.empty(self.groups, dtype=wp.vec3, device="cpu", pinned=pinned) for _ in self._hi]
 
     def frame(self, state, copy: bool) -> dict:
         """The prepared arrays of ``state`` (a :class:`lightfall.types.State` of the simulator's
@@ -62,18 +69,32 @@ class DeviceFrames:
         ``extent`` (groups, 2, 3) float32 (lo, hi per instancer, all instances drawn); views of
         buffers the next call overwrites unless ``copy``."""
         big = float(np.finfo(np.float32).max)
-        self._lo.fill_(wp.vec3(big, big, big))
-        self._hi.fill_(wp.vec3(-big, -big, -big))
-        wp.launch(kout.stage_frame, dim=self.sim.model.body_count, device=self.device,
-                  inputs=[*self._model_inputs, state.position, state.orientation, state.velocity,
-                          state.angular_velocity, state.flags],
-                  outputs=[*self._out.values(), self._lo, self._hi])
-        for name, a in self._out.items():
-            wp.copy(self._host[name], a)
-        wp.copy(self._host_lo, self._lo)
-        wp.copy(self._host_hi, self._hi)
+        for lo, hi in zip(self._lo, self._hi):
+            lo.fill_(wp.vec3(big, big, big))
+            hi.fill_(wp.vec3(-big, -big, -big))
+        up_y, inv_mpu, index, *per_body = self._model_inputs
+        fields = (state.position, state.orientation, state.velocity, state.angular_velocity, state.flags)
+
+        def launch(r):
+            a, b = self._ranges[r]
+            wp.launch(kout.stage_frame, dim=b - a, device=self.device,
+                      inputs=[up_y, inv_mpu, index[a:b], *per_body, *(f[a:b] for f in fields)],
+                      outputs=[*self._out.values(), self._lo[r], self._hi[r]])
+
+        if self._pool is None:
+            launch(0)
+        else:
+            for f in [self._pool.submit(launch, r) for r in range(len(self._ranges))]:
+                f.result()
+        if self._host is not self._out:
+            for name, a in self._out.items():
+                wp.copy(self._host[name], a)
+            for r in range(len(self._ranges)):
+                wp.copy(self._host_lo[r], self._lo[r])
+                wp.copy(self._host_hi[r], self._hi[r])
         wp.synchronize_device(self.device)
         out = {name: a.numpy() for name, a in self._host.items()}
         out["orientation_h"] = out["orientation_h"].view(np.float16).reshape(-1, 4)
-        out["extent"] = np.stack([self._host_lo.numpy(), self._host_hi.numpy()], axis=1)
+        out["extent"] = np.stack([np.min([h.numpy() for h in self._host_lo], axis=0),
+                                  np.max([h.numpy() for h in self._host_hi], axis=0)], axis=1)
         return {name: a.copy() for name, a in out.items()} if copy else out
