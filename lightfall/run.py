@@ -211,13 +211,15 @@ def _signals_raise():
 
 
 def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP,
-                    cuda: bool = False) -> dict:
+                    cuda: bool = False, motion_samples: int = 1) -> dict:
     """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
     Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 slots of the
     grouped bodies and the frame gather's scratch), on
     the host the population, one frame and the writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1) frames
-    of about 53 B per body, lightfall.usd.clips' slot layout) and each writer process's arrays and
-    unsaved samples."""
+    of about 53 B per body and motion sample, lightfall.usd.clips' slot layout) and each writer
+    process's arrays and unsaved samples. The writer's arrays prepared on the device
+    (lightfall.usd.device) take about 60 B a body there; with motion samples (> 1) a copy of
+    the State (Simulator.sample_ahead) and the samples' host arrays are added."""
     import warp as wp
 
     from lightfall.types import MODEL_BODY_FIELDS, State
@@ -225,9 +227,12 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     probe = State.allocate(1, "cpu")
     state_bytes = sum(a.capacity for a in vars(probe).values() if isinstance(a, wp.array))
     device_per_body = state_bytes + sum(wp.types.type_size_in_bytes(t) for t in MODEL_BODY_FIELDS.values())
+    device_per_body += 12 + 16 + 8 + 12 + 12 + 4  # the prepared frame (lightfall.usd.device)
+    if motion_samples > 1:
+        device_per_body += state_bytes  # the copy that samples ahead
     device_fixed = 0
     # population (~16 float64 columns), one frame on the host (~17 float32), USD arrays (~30 float32)
-    host_per_body = 16 * 8 + 17 * 4 + 30 * 4
+    host_per_body = 16 * 8 + 17 * 4 + 30 * 4 + (motion_samples - 1) * 2 * 60  # + the samples kept
     if cuda:
         device_per_body += 4  # the frame gather's slots of a grouped model
         # the gather's scratch: one chunk of a frame's fields
@@ -240,7 +245,7 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     if writers > 1:
         from lightfall.usd import SAVE_EVERY_BYTES, frame_layout
 
-        slot_per_body = frame_layout(max(1, body_count))[1] / max(1, body_count)  # 53 B and the alignment
+        slot_per_body = frame_layout(max(1, body_count), motion_samples, motion_samples > 1)[1] / max(1, body_count)
         host_per_body += slot_per_body * writers * (frames_per_clip + 1) + writers * (30 * 4 + 48)
         host_fixed = writers * SAVE_EVERY_BYTES
     return {"device_bytes": device_per_body * body_count + device_fixed, "host_bytes": host_per_body * body_count + host_fixed,
@@ -248,10 +253,11 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
             "device_fixed_bytes": device_fixed}
 
 
-def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP) -> None:
+def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP,
+                 motion_samples: int = 1) -> None:
     """Refuse, before allocating, a run whose bodies would not fit the device or host memory,
     with the estimate and the largest count that fits."""
-    est = estimate_memory(body_count, writers, frames_per_clip, cuda=device.is_cuda)
+    est = estimate_memory(body_count, writers, frames_per_clip, cuda=device.is_cuda, motion_samples=motion_samples)
     limits = []
     try:
         avail_host = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
@@ -369,7 +375,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     accelerations = scene.output.accelerations
     accelerations = motion_samples > 1 if accelerations is None else accelerations
     t_start = time.perf_counter()
-    check_memory(scene.total_count, device, writers, frames_per_clip)
+    check_memory(scene.total_count, device, writers, frames_per_clip, motion_samples)
     population = sample_population(scene)
     n = scene.total_count
     t_sim = t_copy = t_write = 0.0
