@@ -13,7 +13,7 @@ from lightfall.types import LaunchOptions
 pytestmark = pytest.mark.slow
 
 
-@pytest.mark.parametrize("name", ["motion", "wind", "ode"])
+@pytest.mark.parametrize("name", ["motion", "wind", "ode", "output"])
 def test_kernels_compile_for_sm90(name, tmp_path):
     wp.init()
     module = importlib.import_module(f"lightfall.kernels.{name}")
