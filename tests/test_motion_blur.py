@@ -240,3 +240,31 @@ def test_bad_output_keys_are_one_line_each(tmp_path, capsys):
     assert main(["run", str(ROOT / "scenes" / "tree.toml"), "-o", str(out), "--motion-samples", "4"]) == 2
     assert "output.motion_samples: 4 must be <= 3 (given as --motion-samples)" in capsys.readouterr().err
     assert not out.exists()
+
+
+def test_landing_settle_is_in_the_samples_with_consistent_rates(tmp_path):
+    """Cards land and settle (0.3 s) within the run: near the ground the written velocity is the
+    rate of the simulated samples across the shutter (their central difference, whose error
+    over a settle of 0.3 s is O((h / 0.3 s)^2), h = 1/4 frame), and a body at rest has zero
+    rates and accelerations."""
+    scene = small("card_in_air", 40, 100)
+    out = tmp_path / "card.usdc"
+    run_scene(scene, out, progress=False, motion_samples=3)
+    stage = Usd.Stage.Open(str(out))
+    rel, n_settling = [], 0
+    for k in range(1, scene.frames - 1):
+        c = scene.start_frame + k
+        pa, pb = (read(stage, "positions", c + o) for o in (-0.25, 0.25))
+        v = read(stage, "velocities", c)
+        central = (pb - pa) * 2 * scene.fps
+        low = read(stage, "positions", c)[:, 1] < 0.05  # Y up: within 5 cm of the ground
+        moving = low & (np.linalg.norm(central, axis=1) > 0.01)
+        n_settling += int(moving.sum())
+        rel.append(np.linalg.norm(v - central, axis=1)[moving] / np.linalg.norm(central, axis=1)[moving])
+    assert n_settling > 100
+    assert np.median(np.concatenate(rel)) < 0.01  # (h / 0.3 s)^2 ~ 1e-3, ten times that
+    end = scene.end_frame
+    resting = np.all(read(stage, "velocities", end) == 0, axis=1)
+    assert resting.sum() > 20  # most have landed and rest
+    assert np.all(read(stage, "accelerations", end)[resting] == 0)
+    assert np.all(read(stage, "angularVelocities", end)[resting] == 0)
