@@ -24,7 +24,7 @@ def instances(t: float) -> list:
     return [list(i.matrix_world.translation) for i in graph.object_instances if i.is_instance]
 
 
-def render(frame: int, blur: bool, lo, hi, path: str) -> int:
+def render(frame: int, blur: bool, lo, hi, path: str, shutter: float = 0.5) -> int:
     scene = bpy.context.scene
     scene.frame_set(frame)
     scene.render.engine = "CYCLES"
@@ -34,7 +34,7 @@ def render(frame: int, blur: bool, lo, hi, path: str) -> int:
     scene.render.resolution_x = scene.render.resolution_y = 96
     scene.render.film_transparent = True
     scene.render.use_motion_blur = blur
-    scene.render.motion_blur_shutter = 0.5  # the output's shutter: frame -1/4 .. +1/4
+    scene.render.motion_blur_shutter = shutter  # 0.5: the output's shutter, frame -1/4 .. +1/4
     scene.render.filepath = path
     bpy.ops.render.render(write_still=True)
     image = bpy.data.images.load(path)

@@ -84,6 +84,10 @@ def run(args) -> int:
         print(f"  {summary['writers']} writer processes: prepare {w['prepare_s']:.2f} s, author {w['author_s']:.2f} s, "
               f"save {w['save_s']:.2f} s (summed over them); here: copy to shared memory {w['copy_s']:.2f} s, "
               f"waiting for a free slot or the end {w['wait_s']:.2f} s")
+    if summary["motion_samples"] > 1 or summary["accelerations"]:
+        print(f"  {summary['motion_samples']} motion sample(s) a frame (frame -1/4 .. +1/4), "
+              + ("with" if summary["accelerations"] else "without") + " accelerations; the sub-frame samples "
+              "are simulated in 'copy'")
     print(f"  frame loop {summary['loop_frames_per_s']:.3g} frames/s ({summary['loop_body_frames_per_s']:.3g} body-frames/s)")
     print(f"  wrote {out}" + (f" + {Path(summary['clip_folder']).name}/" if summary["clip_folder"] else "")
           + f" ({summary['file_bytes'] / 2**20:.2f} MiB)")
