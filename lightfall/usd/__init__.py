@@ -14,9 +14,12 @@ This package is the only one that imports ``pxr``. Its modules, by concern:
 - :mod:`~lightfall.usd.files`      temporary names, the atomic rename, clean-up
 - :mod:`~lightfall.usd.reader`     validation, and written stages read back into the simulator's
   frame (for stats and preview)
+- :mod:`~lightfall.usd.device`     the writer's per-frame arrays prepared on the simulator's device
+  (Warp, no pxr)
+- :mod:`~lightfall.usd.flatten`    one self-contained file from an output (``lightfall flatten``)
 
 The names below load on first use, so that the modules without pxr (prototypes, axes,
-extent) import where usd-core is not installed.
+extent, device) import where usd-core is not installed.
 """
 
 from __future__ import annotations
@@ -33,6 +36,7 @@ _API = {
     "instance_extent": "extent",
     "validation_errors": "reader",
     "read_tracks": "reader",
+    "flatten": "flatten",
 }
 
 __all__ = sorted(_API)

@@ -1,5 +1,5 @@
 """:class:`InstancerWriter`: a scene's frames streamed into a UsdGeom.PointInstancer stage,
-one file or value clips written in parallel (docs/design.md §9).
+one file or value clips written in parallel (docs/design.md §9, §12).
 
 The writer builds the stage (:mod:`lightfall.usd.stage`) in a temporary file beside the output
 (:mod:`lightfall.usd.files`), then authors each frame's samples (:mod:`lightfall.usd.samples`)
@@ -103,14 +103,18 @@ class InstancerWriter:
     would hide the clips' samples). ``save_every_bytes``: new sample data (B) after which a
     crate layer is saved. ``prepared=True``: every frame comes prepared for the stage on the
     device (:class:`lightfall.usd.device.DeviceFrames`; :meth:`write_frame`'s ``orientations_h``
-    and ``extents``).
+    and ``extents``). ``motion_samples`` (1..3) time samples a frame at frame +
+    :attr:`offsets` (:func:`shutter_offsets`: a shutter of +-1/4 frame), ``accelerations``
+    written with them; ``root`` the prim the instancers are under (its first prim the
+    defaultPrim) and ``kind`` the root's model kind (docs/design.md §12).
 
     ``writers=1`` writes one file. ``writers=W > 1`` writes the per-frame samples as value clips:
     chunks of ``frames_per_clip`` frames (each with the first frame of the next chunk too, so
     that values interpolate across the chunk boundary), written in parallel by W worker
-    processes into ``<stem>.clips.<tag>/`` beside the output; the output file holds the scene, the
-    constant attributes and the clip set on ``/World`` (with a manifest), and USD composes the
-    samples back: a reader sees the same values at every time as from one file.
+    processes into ``<stem>.clips.<digest>/`` beside the output (:func:`clip_stamp`); the output
+    file holds the scene, the constant attributes and the clip set on the root prim (with a
+    manifest), and USD composes the samples back: a reader sees the same values at every time
+    as from one file.
 
     The output path never holds a partial file: an exception inside the ``with`` block,
     :meth:`abort`, or a writer that is garbage-collected unclosed stops any worker processes and
