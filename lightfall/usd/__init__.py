@@ -36,7 +36,6 @@ _API = {
     "instance_extent": "extent",
     "validation_errors": "reader",
     "read_tracks": "reader",
-    "flatten": "flatten",
 }
 
 __all__ = sorted(_API)
