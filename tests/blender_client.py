@@ -4,8 +4,8 @@ a Python that has ``bpy`` (it bundles its own USD, so it runs in a process of it
     python blender_client.py REQUEST.json RESULT.json
 
 The request names the USD file, the time codes to evaluate and a frame to render; the result
-holds, at each time, the instances Blender draws (their count and positions, in Blender's
-z-up world, in its instance order), and for the render with and without motion blur the pixels
+holds, at each time, the instances Blender draws (their count, positions and xyzw
+orientations, in Blender's z-up world, in its instance order), and for the render with and without motion blur the pixels
 covered (alpha > 0) of a small Cycles image.
 """
 
@@ -21,7 +21,12 @@ def instances(t: float) -> list:
     whole = int(t // 1)
     scene.frame_set(whole, subframe=t - whole)
     graph = bpy.context.evaluated_depsgraph_get()
-    return [list(i.matrix_world.translation) for i in graph.object_instances if i.is_instance]
+    out = []
+    for i in graph.object_instances:
+        if i.is_instance:
+            loc, rot, _ = i.matrix_world.decompose()
+            out.append([*loc, rot.x, rot.y, rot.z, rot.w])
+    return out
 
 
 def render(frame: int, blur: bool, lo, hi, path: str, shutter: float = 0.5) -> int:
@@ -49,7 +54,7 @@ def main(request_path: str, result_path: str) -> None:
     out = {"times": {}, "objects": sorted(o.type for o in bpy.data.objects)}
     for t in req["times"]:
         out["times"][str(float(t))] = instances(t)
-    pts = out["times"][str(float(req["render_frame"]))]
+    pts = [p[:3] for p in out["times"][str(float(req["render_frame"]))]]
     lo = [min(p[i] for p in pts) for i in range(3)]
     hi = [max(p[i] for p in pts) for i in range(3)]
     centre = Vector([(a + b) / 2 for a, b in zip(lo, hi)])

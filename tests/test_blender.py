@@ -38,7 +38,7 @@ def test_blender_draws_each_leaf_where_the_file_says_and_blur_pairs_the_same_lea
     from lightfall.population import sample_population
     from lightfall.run import run_scene
     from lightfall.scene import load_scene, scaled
-    from lightfall.usd.axes import y_to_z
+    from lightfall.usd.axes import quat_y_to_z, y_to_z
 
     scene = scaled(load_scene(ROOT / "scenes" / "tree.toml", {"scene.frames": 56}), 0.15)
     pop = sample_population(scene)
@@ -64,8 +64,13 @@ def test_blender_draws_each_leaf_where_the_file_says_and_blur_pairs_the_same_lea
     (pi,) = [UsdGeom.PointInstancer(p) for p in stage.Traverse() if p.IsA(UsdGeom.PointInstancer)]
     expect = {t: y_to_z(np.asarray(pi.GetPositionsAttr().Get(t), dtype=np.float64)) for t in times}
     for t in times:
-        assert got[t].shape == (scene.total_count, 3), t
-        assert np.abs(got[t] - expect[t]).max() < 1e-5, t  # index i is body i, where the file puts it
+        assert got[t].shape == (scene.total_count, 7), t
+        assert np.abs(got[t][:, :3] - expect[t]).max() < 1e-5, t  # index i is body i, where the file puts it
+        # turned as the file says, to the half precision of `orientations` that Blender reads
+        q = quat_y_to_z(np.array([[*o.GetImaginary(), o.GetReal()] for o in pi.GetOrientationsfAttr().Get(t)]))
+        cos = np.abs(np.sum(q * got[t][:, 3:], axis=1)) / np.linalg.norm(got[t][:, 3:], axis=1)
+        assert np.degrees(2 * np.arccos(np.clip(cos, 0, 1))).max() < 0.5, t
+    got = {t: g[:, :3] for t, g in got.items()}
     # what the blur pairs across the shutter is one leaf: it moves at most as fast as leaves fall
     speed = np.linalg.norm(np.asarray(pi.GetVelocitiesAttr().Get(frame)), axis=1).max() + 1.0
     assert np.linalg.norm(got[times[2]] - got[times[0]], axis=1).max() <= speed * 0.5 / scene.fps
@@ -75,6 +80,7 @@ def test_blender_draws_each_leaf_where_the_file_says_and_blur_pairs_the_same_lea
     # leaves hidden until released: Blender's instance list changes inside the shutter and the
     # same index is another leaf, metres away (the streaks this default avoids)
     _, _, hidden = blender("hidden")
+    hidden = {t: h[:, :3] for t, h in hidden.items()}
     m = min(len(hidden[times[0]]), len(hidden[times[2]]))
     assert len(hidden[times[0]]) != len(hidden[times[2]])
     assert np.linalg.norm(hidden[times[2]][:m] - hidden[times[0]][:m], axis=1).max() > 20 * speed * 0.5 / scene.fps
