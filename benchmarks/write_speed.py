@@ -6,9 +6,12 @@ run so that they share the machine's state: the table of docs/performance.md ("W
         [--frames 12] [--repeat 2] [--device cpu] [--out DIR]
 
 Each case is ``python -m lightfall run SCENE --count-scale S --frames F --summary-json ...`` in
-a fresh process (the base's with PYTHONPATH at its checkout); the figure is the best of
-``--repeat`` runs of body-frames/s over the whole run and over the frame loop, with the split
-simulate / copy (the sub-frame samples are simulated in "copy") / USD write and the file size.
+a fresh process (the base's with PYTHONPATH at its checkout), the cases alternated ``--repeat``
+times; the figures are the medians (and the range) of body-frames/s over the whole run and over
+the frame loop, and the medians of the split simulate / copy (the sub-frame samples are
+simulated in "copy") / USD write, with the file size. ``--prepare`` also times, in this process,
+one frame's preparation for the writer at the scene's size: on the host (NumPy, as the writer
+did before) and on the device (lightfall.usd.device) with the Vt arrays made from it.
 """
 
 from __future__ import annotations
@@ -21,6 +24,8 @@ import subprocess
 import sys
 import tempfile
 from pathlib import Path
+
+import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -42,6 +47,53 @@ def run_case(checkout: Path | None, scene: str, scale: float, frames: int, sampl
     return summary
 
 
+def prepare_times(scene_name: str, scale: float, device: str, repeat: int = 15) -> str:
+    """One frame's preparation for the writer, host (NumPy) against device, alternated, median
+    (ms): the arrays every frame needs, as Vt arrays (lightfall.usd.samples.frame_samples)."""
+    import time
+
+    import warp as wp
+
+    from lightfall.population import sample_population
+    from lightfall.run import scene_simulator
+    from lightfall.scene import load_scene, scaled
+    from lightfall.usd import InstancerWriter
+    from lightfall.usd.device import DeviceFrames
+    from lightfall.usd.samples import frame_samples
+
+    scene = scaled(load_scene(ROOT / "scenes" / f"{scene_name}.toml", {"scene.frames": 2}), scale)
+    pop = sample_population(scene)
+    sim = scene_simulator(scene, pop, device=device)
+    sim.step()
+    with tempfile.TemporaryDirectory() as tmp:
+        w = InstancerWriter.from_scene(Path(tmp) / "x.usdc", scene, pop)
+        prep = DeviceFrames(sim, w.instancers, scene.up_axis, scene.meters_per_unit)
+        vis = np.ones(scene.total_count, dtype=bool)
+        up, mpu = scene.up_axis, scene.meters_per_unit
+
+        def host():
+            f = sim.frame_to_host()
+            return frame_samples(w.instancers, up, mpu, f.position, f.orientation, f.velocity, f.angular_velocity,
+                                 vis, False)
+
+        def dev():
+            f = sim.frame_to_host(prep)
+            return frame_samples(w.instancers, up, mpu, f.position, f.orientation, f.velocity, f.angular_velocity,
+                                 vis, False, None, f.orientation_h, f.extent)
+
+        times = {"host": [], "device": []}
+        for _ in range(repeat):
+            for name, fn in (("host", host), ("device", dev)):
+                wp.synchronize()
+                t0 = time.perf_counter()
+                fn()
+                times[name].append(time.perf_counter() - t0)
+        w.abort()
+    h, d = (1e3 * float(np.median(times[k])) for k in ("host", "device"))
+    return (f"One frame's copy and preparation for the writer ({scene.total_count} bodies, median of {repeat} "
+            f"alternated): on the host {h:.1f} ms, on the device {d:.1f} ms.")
+
+
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--base", required=True, help="checkout of the revision to compare with")
@@ -52,10 +104,11 @@ def main(argv=None) -> int:
     p.add_argument("--device", default="cpu")
     p.add_argument("--out", default=str(ROOT / "benchmarks" / "results"))
     p.add_argument("--name", default="write-speed-cpu")
+    p.add_argument("--prepare", action="store_true", help="also time one frame's preparation, host against device")
     args = p.parse_args(argv)
     cases = [("before (base)", Path(args.base), None), ("1 sample", None, 1), ("2 samples", None, 2),
              ("3 samples", None, 3)]
-    best: dict[str, dict] = {}
+    runs: dict[str, list[dict]] = {label: [] for label, _, _ in cases}
     with tempfile.TemporaryDirectory() as tmp:
         for _ in range(args.repeat):
             for label, checkout, samples in cases:
@@ -63,19 +116,29 @@ def main(argv=None) -> int:
                 print(label, json.dumps({k: s[k] for k in ("body_frames_per_s", "loop_body_frames_per_s",
                                                           "simulate_s", "copy_s", "write_s", "file_bytes")}),
                       flush=True)
-                if label not in best or s["body_frames_per_s"] > best[label]["body_frames_per_s"]:
-                    best[label] = s
-    lines = [f"# Write speed, {args.scene} x{args.count_scale:g} ({best['1 sample']['bodies']} bodies), "
+                runs[label].append(s)
+
+    def med(label, key):
+        return float(np.median([r[key] for r in runs[label]]))
+
+    def span(label, key):
+        v = [r[key] for r in runs[label]]
+        return f"{med(label, key):.3g} ({min(v):.2g}–{max(v):.2g})"
+
+    lines = [f"# Write speed, {args.scene} x{args.count_scale:g} ({runs['1 sample'][0]['bodies']} bodies), "
              f"{args.frames} frames, device {args.device} ({platform.processor() or platform.machine()}, "
-             f"{os.cpu_count()} cores), best of {args.repeat}",
+             f"{os.cpu_count()} cores), median (range) of {args.repeat} alternated runs",
              "", "| output | body-frames/s (run) | body-frames/s (frame loop) | simulate (s) | copy + sub-frame "
              "samples (s) | USD write (s) | file (MiB) |", "|---|---|---|---|---|---|---|"]
-    for label, s in best.items():
-        lines.append(f"| {label} | {s['body_frames_per_s']:.3g} | {s['loop_body_frames_per_s']:.3g} | "
-                     f"{s['simulate_s']:.2f} | {s['copy_s']:.2f} | {s['write_s']:.2f} | {s['file_bytes'] / 2**20:.1f} |")
+    for label in runs:
+        lines.append(f"| {label} | {span(label, 'body_frames_per_s')} | {span(label, 'loop_body_frames_per_s')} | "
+                     f"{med(label, 'simulate_s'):.2f} | {med(label, 'copy_s'):.2f} | {med(label, 'write_s'):.2f} | "
+                     f"{runs[label][0]['file_bytes'] / 2**20:.1f} |")
+    if args.prepare:
+        lines += ["", prepare_times(args.scene, args.count_scale, args.device)]
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    (out / f"{args.name}.json").write_text(json.dumps(best, indent=1))
+    (out / f"{args.name}.json").write_text(json.dumps(runs, indent=1))
     (out / f"{args.name}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return 0
