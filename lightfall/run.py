@@ -281,6 +281,10 @@ OUTPUT_FIXED_BYTES = 64 << 10
 #: samples; the same for both formats), measured 58-62 B; with parallel writers each clip is
 #: saved and freed after its frames.
 HELD_BYTES_PER_BODY_FRAME = 62
+#: How much more a body-frame takes with 2 and 3 motion samples (and accelerations) than with
+#: one, in the file and held until the save: measured 61, 144 and 213 B a body-frame
+#: (docs/performance.md, writing with motion samples).
+SAMPLE_BYTES_FACTOR = {1: 1.0, 2: 2.4, 3: 3.5}
 #: Bytes a node of the wind's stored slices takes (3 float32), and how many copies of them the
 #: host holds while the wind is built (the synthesis, and on the CPU device Warp's own array):
 #: measured 2.0-2.1 on the CPU device.
@@ -302,16 +306,20 @@ def wind_slice_bytes(settings) -> int:
 
 
 def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP,
-                    cuda: bool = False, frames: int = 0, format: str = "usdc", wind=None) -> dict:
+                    cuda: bool = False, frames: int = 0, format: str = "usdc", wind=None,
+                    motion_samples: int = 1) -> dict:
     """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
     Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 slots of the
     grouped bodies and the frame gather's scratch), on the host the population, one frame and
     the writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1)
-    frames of about 53 B per body, lightfall.usd.clips' slot layout) and each writer process's
-    arrays and unsaved samples; with one writer the ``frames`` it holds until its final save
-    (:data:`HELD_BYTES_PER_BODY_FRAME`); the wind's slices (:func:`wind_slice_bytes`, ``wind``
-    its settings) on the device and, while built, on the host; and ``output_bytes``, the size of
-    the file (and clips) written in ``format``."""
+    frames of about 53 B per body and motion sample, lightfall.usd.clips' slot layout) and each
+    writer process's arrays and unsaved samples; with one writer the ``frames`` it holds until
+    its final save (:data:`HELD_BYTES_PER_BODY_FRAME`, times :data:`SAMPLE_BYTES_FACTOR` of
+    ``motion_samples``); the wind's slices (:func:`wind_slice_bytes`, ``wind`` its settings) on
+    the device and, while built, on the host; and ``output_bytes``, the size of the file (and
+    clips) written in ``format``. The writer's arrays prepared on the device
+    (lightfall.usd.device) take about 60 B a body there; with motion samples (> 1) a copy of the
+    State (Simulator.sample_ahead) and the samples' host arrays are added."""
     import warp as wp
 
     from lightfall.types import MODEL_BODY_FIELDS, State
@@ -319,9 +327,12 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     probe = State.allocate(1, "cpu")
     state_bytes = sum(a.capacity for a in vars(probe).values() if isinstance(a, wp.array))
     device_per_body = state_bytes + sum(wp.types.type_size_in_bytes(t) for t in MODEL_BODY_FIELDS.values())
+    device_per_body += 12 + 16 + 8 + 12 + 12 + 4  # the prepared frame (lightfall.usd.device)
+    if motion_samples > 1:
+        device_per_body += state_bytes  # the copy that samples ahead
     device_fixed = 0
     # population (~16 float64 columns), one frame on the host (~17 float32), USD arrays (~30 float32)
-    host_per_body = 16 * 8 + 17 * 4 + 30 * 4
+    host_per_body = 16 * 8 + 17 * 4 + 30 * 4 + (motion_samples - 1) * 2 * 60  # + the samples kept
     if cuda:
         device_per_body += 4  # the frame gather's slots of a grouped model
         # the gather's scratch: one chunk of a frame's fields
@@ -334,11 +345,11 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     if writers > 1:
         from lightfall.usd import SAVE_EVERY_BYTES, frame_layout
 
-        slot_per_body = frame_layout(max(1, body_count))[1] / max(1, body_count)  # 53 B and the alignment
+        slot_per_body = frame_layout(max(1, body_count), motion_samples, motion_samples > 1)[1] / max(1, body_count)
         host_per_body += slot_per_body * writers * (frames_per_clip + 1) + writers * (30 * 4 + 48)
         host_fixed = writers * SAVE_EVERY_BYTES
     else:
-        host_per_body += HELD_BYTES_PER_BODY_FRAME * frames
+        host_per_body += HELD_BYTES_PER_BODY_FRAME * SAMPLE_BYTES_FACTOR[motion_samples] * frames
     grid = wind_slice_bytes(wind)
     device_fixed += grid
     host_fixed += grid * WIND_HOST_COPIES["cuda" if cuda else "cpu"]
@@ -352,7 +363,8 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
             "device_bytes_per_body": device_per_body, "host_bytes_per_body": host_per_body, "host_fixed_bytes": host_fixed,
             "device_fixed_bytes": device_fixed, "wind_bytes": grid, "host_need_bytes_per_body": need_per_body,
             "host_need_fixed_bytes": need_fixed, "host_need_bytes": need_per_body * body_count + need_fixed,
-            "output_bytes": (OUTPUT_BYTES_PER_BODY_FRAME[format] * body_count * frames + OUTPUT_FIXED_BYTES) if frames else 0}
+            "output_bytes": (OUTPUT_BYTES_PER_BODY_FRAME[format] * SAMPLE_BYTES_FACTOR[motion_samples] * body_count
+                             * frames + OUTPUT_FIXED_BYTES) if frames else 0}
 
 
 def _gib(b: float) -> str:
@@ -360,12 +372,13 @@ def _gib(b: float) -> str:
 
 
 def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP, *,
-                 frames: int = 0, format: str = "usdc", wind=None, output: Path | None = None) -> dict:
+                 frames: int = 0, format: str = "usdc", wind=None, output: Path | None = None,
+                 motion_samples: int = 1) -> dict:
     """Refuse, before allocating, a run whose bodies, frames and wind grid would not fit the
     device or host memory, or whose output would not fit the free space of ``output``'s
     folder, with the estimate and what fits. Returns the estimate."""
     est = estimate_memory(body_count, writers, frames_per_clip, cuda=device.is_cuda, frames=frames, format=format,
-                          wind=wind)
+                          wind=wind, motion_samples=motion_samples)
     limits = []
     try:
         avail_host = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
@@ -405,8 +418,77 @@ def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int
     return est
 
 
+def _derivative(f_minus, f_mid, f_plus, h1: float, h2: float) -> np.ndarray:
+    """The first derivative at the middle of three samples at t - h1, t, t + h2 (s): the
+    second-order finite difference on an uneven grid."""
+    return (h1 * h1 * f_plus - h2 * h2 * f_minus + (h2 * h2 - h1 * h1) * f_mid) / (h1 * h2 * (h1 + h2))
+
+
+class ShutterSampler:
+    """The samples of each frame across the shutter (docs/design.md §12), from the simulator:
+    frame k's state, and the states a quarter and three quarters of a frame on
+    (:meth:`~lightfall.simulator.Simulator.sample_ahead`), kept for the next frame's early
+    samples. Accelerations are the derivative of the simulated velocities over the
+    neighbouring quarter-frame samples. A body not released at a sample's time is marked so and
+    has zero rates (it waits at its release pose); before t = 0 everything is as at t = 0."""
+
+    def __init__(self, sim, offsets: tuple, accelerations: bool, release_time: np.ndarray, prep=None):
+        self.sim = sim
+        #: The frames' preparation for the stage on the device (lightfall.usd.device.DeviceFrames).
+        self.prep = prep
+        self.offsets = offsets
+        self.accelerations = accelerations
+        self.probes = len(offsets) > 1 or accelerations
+        self.release_time = np.asarray(release_time, dtype=np.float64)
+        self._prev = None  # (k - 3/4, k - 1/4): the previous frame's probes
+
+    def frame(self, k: int) -> dict:
+        """write_frame's keyword arrays for frame k (the simulator's current frame)."""
+        fps = self.sim.fps
+        # the samples ahead first: the frame's own arrays are reused buffers that they would overwrite
+        ahead = self.sim.sample_ahead([0.25, 0.75], self.prep) if self.probes else None
+        current = self.sim.frame_to_host(self.prep)  # reused (pinned) buffers: the writer copies them
+        prepared = {}
+        # (the simulator's rates of a body not yet released are 0: it waits)
+        if not self.probes:
+            if current.stage:
+                prepared = dict(orientations_h=current.orientation_h, extents=current.extent)
+            return dict(positions=current.position, orientations=current.orientation, velocities=current.velocity,
+                        angular_velocities=current.angular_velocity,
+                        released=self.release_time <= current.time + 1e-9, landed=current.landed,
+                        motion=current.motion, **prepared)
+        if self._prev is None:  # before t = 0: everything waits where frame 0 has it
+            self._prev = (current, current)
+        times = [(k - 0.75) / fps, (k - 0.25) / fps, k / fps, (k + 0.25) / fps, (k + 0.75) / fps]
+        seq = [*self._prev, current, *ahead]
+        rel = [self.release_time <= max(t, 0.0) + 1e-9 for t in times]  # before t = 0: as at 0
+        vel = [f.velocity for f in seq]
+        q = 0.25 / fps
+        pick = {-0.25: 1, 0.0: 2, 0.25: 3}
+        rows = [pick[o] for o in self.offsets]
+        out = dict(positions=np.stack([seq[i].position for i in rows]),
+                   orientations=np.stack([seq[i].orientation for i in rows]),
+                   velocities=np.stack([vel[i] for i in rows]),
+                   angular_velocities=np.stack([seq[i].angular_velocity for i in rows]),
+                   released=np.stack([rel[i] for i in rows]), landed=current.landed, motion=current.motion)
+        if current.stage:
+            out.update(orientations_h=np.stack([seq[i].orientation_h for i in rows]),
+                       extents=np.stack([seq[i].extent for i in rows]))
+        if self.accelerations:
+            h = {1: (2 * q, q), 2: (q, q), 3: (q, 2 * q)}  # neighbours: seq[i - 1], seq[i + 1]
+            acc = [_derivative(vel[i - 1], vel[i], vel[i + 1], *h[i]) for i in rows]
+            for a, i in zip(acc, rows):
+                a[~rel[i]] = 0.0  # a body waiting does not accelerate yet
+            out["accelerations"] = np.stack(acc).astype(np.float32, copy=False)
+        if len(self.offsets) == 1:
+            out = {name: (a[0] if name not in ("landed", "motion") else a) for name, a in out.items()}
+        self._prev = (ahead[0], ahead[1])
+        return out
+
+
 def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True, database=None,
-              writer_hook=None, writers: int | None = None, frames_per_clip: int | None = None) -> dict:
+              writer_hook=None, writers: int | None = None, frames_per_clip: int | None = None,
+              motion_samples: int | None = None) -> dict:
     """Simulate every frame of ``scene`` and stream it to ``output`` (.usdc / .usda).
 
     Frame k = 0 .. frames-1 is the state at t = k / fps, written at time code start_frame + k.
@@ -414,13 +496,15 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     split simulate / copy / write). On any failure or interruption the output path is left as
     it was and the temporary file is removed. ``writer_hook(writer, frame)`` is called after
     each frame (tests inject faults through it). ``writers`` / ``frames_per_clip`` (default:
-    the scene's [output]) > 1 write value clips in parallel processes."""
+    the scene's [output]) > 1 write value clips in parallel processes; ``motion_samples`` (default
+    the scene's) time samples per frame across the shutter (:class:`ShutterSampler`)."""
     import warp as wp
 
     from lightfall.population import sample_population
 
     try:
         from lightfall.usd import InstancerWriter
+        from lightfall.usd.device import DeviceFrames
     except ImportError:
         raise LightfallError("output: USD support (usd-core) is not installed; install lightfall[usd]") from None
 
@@ -429,12 +513,15 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     device = wp.get_device(device)
     writers = scene.output.writers if writers is None else writers
     frames_per_clip = scene.output.frames_per_clip if frames_per_clip is None else frames_per_clip
+    motion_samples = scene.output.motion_samples if motion_samples is None else motion_samples
+    accelerations = scene.output.accelerations
+    accelerations = motion_samples > 1 if accelerations is None else accelerations
     t_start = time.perf_counter()
     output = files.output_target(Path(output))
     check_memory(scene.total_count, device, writers, frames_per_clip, frames=scene.frames,
                  format=files.output_format(output, format or (scene.output.format if output.suffix.lower() == ".usd"
                                                                else None)),
-                 wind=scene_wind_settings(scene), output=output)
+                 wind=scene_wind_settings(scene), output=output, motion_samples=motion_samples)
     files.remove_stale(output)  # what killed runs into this output left behind
     population = sample_population(scene)
     n = scene.total_count
@@ -445,10 +532,14 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
 
         bar = tqdm(total=scene.frames, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
     try:
-        with signal_guard as guard, InstancerWriter.from_scene(output, scene, population, format=format,
-                                                               writers=writers, frames_per_clip=frames_per_clip) as writer:
+        with signal_guard as guard, InstancerWriter.from_scene(
+                output, scene, population, format=format, writers=writers, frames_per_clip=frames_per_clip,
+                motion_samples=motion_samples, accelerations=accelerations, prepared=True,
+                metadata={"lightfall:device": str(device)}) as writer:
             # the writer processes start while the simulator is built
             sim = scene_simulator(scene, population, device=device, database=database)
+            prep = DeviceFrames(sim, writer.instancers, scene.up_axis, scene.meters_per_unit)
+            shutter = ShutterSampler(sim, writer.offsets, accelerations, population.release_time, prep)
             t_setup = time.perf_counter()
             for k in range(scene.frames):
                 t0 = time.perf_counter()
@@ -456,10 +547,9 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                     sim.step()
                     wp.synchronize_device(device)
                 t1 = time.perf_counter()
-                frame = sim.frame_to_host()  # reused (pinned) buffers: the writer copies them
+                samples = shutter.frame(k)
                 t2 = time.perf_counter()
-                writer.write_frame(scene.start_frame + k, frame.position, frame.orientation, frame.velocity,
-                                   frame.angular_velocity, frame.released)
+                writer.write_frame(scene.start_frame + k, **samples)
                 if writer_hook is not None:
                     writer_hook(writer, k)
                 t3 = time.perf_counter()
@@ -490,6 +580,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         "loop_body_frames_per_s": n * scene.frames / frames_wall,
         "file_bytes": writer.bytes_on_disk, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
         "setup_s": wall - t_sim - t_copy - t_write, "writers": writers, "frames_per_clip": frames_per_clip,
+        "motion_samples": motion_samples, "accelerations": accelerations,
         "usd_write": writer.stats(), "clip_folder": str(writer.clip_dir) if writer.clip_dir is not None else None,
         "peak_host_bytes": peak_host_bytes(),
     }

@@ -503,8 +503,8 @@ def test_a_signal_mid_run_leaves_the_output_and_exits_128_plus_signal(sig, code,
 
     original = usd_writer.InstancerWriter.write_frame
 
-    def signalled(self, frame, *a):
-        original(self, frame, *a)
+    def signalled(self, frame, *a, **kw):
+        original(self, frame, *a, **kw)
         if self.frames_written == 3:
             os.kill(os.getpid(), sig)
 
@@ -522,8 +522,8 @@ def test_a_second_sigint_during_clean_up_lets_it_finish(tmp_path, monkeypatch, c
     write, abort = usd_writer.InstancerWriter.write_frame, usd_writer.InstancerWriter.abort
     seen = []
 
-    def signalled(self, frame, *a):
-        write(self, frame, *a)
+    def signalled(self, frame, *a, **kw):
+        write(self, frame, *a, **kw)
         if self.frames_written == 2:
             os.kill(os.getpid(), signal.SIGINT)
 

@@ -15,7 +15,7 @@ from lightfall.scene import FRAMES_PER_CLIP, MAX_WRITERS
 def register(sub) -> None:
     p = sub.add_parser("run", help="simulate a scene and write a USD PointInstancer animation",
                        description="Simulate every body of a scene file and stream the frames to a USD "
-                       "file (.usdc crate by default) that Houdini, Maya, Blender or Omniverse open.")
+                       "file (.usdc crate by default) for USD clients (Blender, Houdini, usdview; Maya through a maya-usd proxy shape).")
     p.add_argument("scene", help="scene file (.toml), e.g. scenes/leaf_in_air.toml")
     p.add_argument("-o", "--output", help="output .usdc / .usda (default: the scene's [output] path)")
     p.add_argument("--frames", type=int, help="number of frames (overrides the scene)")
@@ -26,6 +26,8 @@ def register(sub) -> None:
     p.add_argument("--writers", type=int, help=f"USD writer processes, 1 .. {MAX_WRITERS}: 1 = one file (default: the scene's); "
                    "W > 1 writes value clips in parallel into <stem>.clips.<tag>/ beside the output")
     p.add_argument("--frames-per-clip", type=int, help=f"frames per value clip with --writers > 1 (default {FRAMES_PER_CLIP})")
+    p.add_argument("--motion-samples", type=int, help="time samples per frame across the shutter (frame -1/4 .. "
+                   "+1/4), 1 .. 3, each simulated at its time (default: the scene's [output] motion_samples)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -52,7 +54,8 @@ def load(args):
 
     flags = {"scene.frames": ("--frames", args.frames), "scene.seed": ("--seed", args.seed),
              "output.writers": ("--writers", args.writers),
-             "output.frames_per_clip": ("--frames-per-clip", args.frames_per_clip)}
+             "output.frames_per_clip": ("--frames-per-clip", args.frames_per_clip),
+             "output.motion_samples": ("--motion-samples", getattr(args, "motion_samples", None))}
     overrides = {key: value for key, (_, value) in flags.items() if value is not None}
     scene = load_scene(args.scene, overrides or None, given_as={key: flag for key, (flag, _) in flags.items()})
     if args.count_scale != 1.0:
@@ -130,6 +133,10 @@ def report(summary: dict, out: Path) -> None:
         print(f"  {summary['writers']} writer processes: prepare {w['prepare_s']:.2f} s, author {w['author_s']:.2f} s, "
               f"save {w['save_s']:.2f} s (summed over them); here: copy to shared memory {w['copy_s']:.2f} s, "
               f"waiting for a free slot or the end {w['wait_s']:.2f} s")
+    if summary["motion_samples"] > 1 or summary["accelerations"]:
+        print(f"  {summary['motion_samples']} motion sample(s) a frame (frame -1/4 .. +1/4), "
+              + ("with" if summary["accelerations"] else "without") + " accelerations; the sub-frame samples "
+              "are simulated in 'copy'")
     print(f"  frame loop {summary['loop_frames_per_s']:.3g} frames/s ({summary['loop_body_frames_per_s']:.3g} body-frames/s)")
     print(f"  wrote {out}" + (f" + {Path(summary['clip_folder']).name}/" if summary["clip_folder"] else "")
           + f" ({summary['file_bytes'] / 2**20:.2f} MiB)")

@@ -20,7 +20,7 @@ import secrets
 import shutil
 from pathlib import Path
 
-from pxr import Sdf, Tf
+from pxr import Tf
 
 from lightfall.errors import LightfallError
 
@@ -122,28 +122,6 @@ def output_target(path: Path) -> Path:
         raise LightfallError(f"output: {str(path)!r} exists and is not a regular file; a .usdc / .usda file path "
                              "is required")
     return path
-
-
-def previous_clip_dir(path: Path) -> Path | None:
-    """The clip folder that the lightfall output now at ``path`` reads (to remove once it is
-    replaced), or None: not ours, not USD, or no clips."""
-    if not path.is_file():
-        return None
-    try:
-        layer = Sdf.Layer.OpenAsAnonymous(str(path), metadataOnly=False)
-        prim = layer.GetPrimAtPath("/World") if layer else None
-        clips = prim.GetInfo("clips") if prim and prim.HasInfo("clips") else None
-        assets = list(clips["default"]["assetPaths"]) if clips else []
-    except Exception:  # noqa: BLE001 - whatever is there, it is not a folder of ours to remove
-        return None
-    if not assets:
-        return None
-    parts = Path(assets[0].path).parts  # "./<stem>.clips.<tag>/<stem>.0000.usdc"
-    parts = [q for q in parts if q != "."]
-    if len(parts) != 2 or not parts[0].startswith(f"{path.stem}.clips."):
-        return None
-    folder = path.parent / parts[0]
-    return folder if folder.is_dir() else None
 
 
 def remove(path: str, folder: str | None = None) -> None:
