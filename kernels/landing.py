@@ -153,3 +153,269 @@ def settle_pose(elapsed: float, settle_time: float, contact: wp.vec3, slide: wp.
     out.velocity = wp.vec3(slide[0] * decay, slide[1] * decay, outline_depth_rate(q, w, half_size, outline))
     out.angular_velocity = w
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# Terrain and colliders (wp.Mesh): the landing above, generalised from the plane z = ground to a
+# surface's tangent plane at the contact (docs/design.md §12). Host side: lightfall.colliders.
+
+
+class Response(IntEnum):
+    """What a collider does to a body that touches it (``[[collider]] response``)."""
+
+    SETTLE = 0  # settle against the surface's normal; faces steeper than the friction angle slide it off
+    STICK = 1  # stop where the outline meets the surface, in the pose it arrives in
+    REMOVE = 2  # the body disappears (hidden from then on)
+
+
+RESPONSE_SETTLE = wp.constant(int(Response.SETTLE))
+RESPONSE_STICK = wp.constant(int(Response.STICK))
+RESPONSE_REMOVE = wp.constant(int(Response.REMOVE))
+
+
+@wp.struct
+class Colliders:
+    """The meshes bodies land on (lightfall.colliders.ColliderSet): ``count`` 0 keeps the flat
+    ground's own path (MotionConstants.ground_height), unchanged."""
+
+    count: int  # meshes
+    mesh: wp.array(dtype=wp.uint64)  # (count,) wp.Mesh ids, internal frame (m, z up)
+    response: wp.array(dtype=wp.int32)  # (count,) Response
+    slide_cos: wp.array(dtype=float)  # (count,) cos of the friction angle: a face whose normal's z is below it slides a body off
+    flat: int  # != 0: the flat ground plane z = ground_height acts as well (no terrain mesh given)
+
+
+@wp.func
+def outline_support(q: wp.quat, n: wp.vec3, half_size: wp.vec2, outline: int) -> float:
+    """How far (m, >= 0) the outline reaches below the reference point along -``n`` (a unit
+    normal) at orientation ``q``: :func:`outline_depth` with ``n`` for +z."""
+    zx = wp.dot(wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0)), n)
+    zy = wp.dot(wp.quat_rotate(q, wp.vec3(0.0, 1.0, 0.0)), n)
+    if outline == OUTLINE_ELLIPSE:
+        return wp.sqrt(half_size[0] * half_size[0] * zx * zx + half_size[1] * half_size[1] * zy * zy)
+    return half_size[0] * wp.abs(zx) + half_size[1] * wp.abs(zy)
+
+
+@wp.func
+def outline_support_rate(q: wp.quat, w: wp.vec3, n: wp.vec3, half_size: wp.vec2, outline: int) -> float:
+    """d/dt of :func:`outline_support` (m/s) under the world angular velocity ``w`` (rad/s)."""
+    ex = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+    ey = wp.quat_rotate(q, wp.vec3(0.0, 1.0, 0.0))
+    zx = wp.dot(ex, n)
+    zy = wp.dot(ey, n)
+    dzx = wp.dot(wp.cross(w, ex), n)
+    dzy = wp.dot(wp.cross(w, ey), n)
+    a = half_size[0]
+    b = half_size[1]
+    if outline == OUTLINE_ELLIPSE:
+        d = wp.sqrt(a * a * zx * zx + b * b * zy * zy)
+        if d < 1.0e-9:
+            return 0.0
+        return (a * a * zx * dzx + b * b * zy * dzy) / d
+    return a * wp.sign(zx) * dzx + b * wp.sign(zy) * dzy
+
+
+@wp.struct
+class Surface:
+    """The nearest point of a surface to a query point."""
+
+    found: int  # 0: no surface within the reach
+    point: wp.vec3  # m: the nearest surface point
+    normal: wp.vec3  # unit, pointing out of the collider (up out of a terrain)
+    distance: float  # m: signed distance of the query point along the normal (< 0: inside)
+
+
+@wp.func
+def mesh_surface(mesh: wp.uint64, p: wp.vec3, reach: float) -> Surface:
+    """The surface of ``mesh`` nearest to ``p`` within ``reach`` (m): the BVH's closest point,
+    its side from the angle-weighted pseudo normal (``mesh_query_point_sign_normal``), the
+    normal the direction from the closest point to ``p`` (the face's on the surface)."""
+    out = Surface()
+    out.found = 0
+    hit = wp.mesh_query_point_sign_normal(mesh, p, reach)
+    if not hit.result:
+        return out
+    cp = wp.mesh_eval_position(mesh, hit.face, hit.u, hit.v)
+    d = p - cp
+    dist = wp.length(d)
+    n = wp.mesh_eval_face_normal(mesh, hit.face)
+    side = float(1.0)
+    if hit.sign < 0.0:
+        side = -1.0
+    if dist > 1.0e-6:
+        n = d * (side / dist)
+    out.found = 1
+    out.point = cp
+    out.normal = n
+    out.distance = side * dist
+    return out
+
+
+@wp.struct
+class Contact:
+    """Where a step's outline first meets a surface: the tangent plane there (a point and the
+    unit normal), when in the step (``fraction`` 0..1), the collider's response and index (-1
+    the flat ground) and the outline's clearance from that plane at the step's end (m, <= 0)."""
+
+    hit: int
+    fraction: float
+    point: wp.vec3  # m
+    normal: wp.vec3
+    response: int
+    collider: int
+    clearance: float  # m
+
+
+@wp.func
+def find_contact(colliders: Colliders, ground: float, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1: wp.quat,
+                 half_size: wp.vec2, outline: int) -> Contact:
+    """The first contact of a body's outline moving from (``p0``, ``q0``) to (``p1``, ``q1``) in
+    one step with the flat ground (when ``colliders.flat``) and each collider mesh: the outline's
+    clearance from the nearest surface's tangent plane at the step's end (``mesh_query_point``)
+    <= 0, linear in between from its value at the start; or the reference point crossing a face
+    within the step (``mesh_query_ray`` along p0 -> p1, a collider thinner than a step)."""
+    best = Contact()
+    best.hit = 0
+    best.fraction = 2.0
+    travel = p1 - p0
+    length = wp.length(travel)
+    reach = half_size[0] + half_size[1] + length + 1.0e-3
+    if colliders.flat != 0:
+        c1 = p1[2] - ground - outline_depth(q1, half_size, outline)
+        if c1 <= 0.0:
+            best.hit = 1
+            best.fraction = contact_fraction(p0[2] - ground - outline_depth(q0, half_size, outline), c1)
+            best.point = wp.vec3(p1[0], p1[1], ground)
+            best.normal = wp.vec3(0.0, 0.0, 1.0)
+            best.response = RESPONSE_SETTLE
+            best.collider = -1
+            best.clearance = c1
+    for k in range(colliders.count):
+        mesh = colliders.mesh[k]
+        hit = int(0)
+        f = float(2.0)
+        point = wp.vec3(0.0)
+        n = wp.vec3(0.0, 0.0, 1.0)
+        c1 = float(0.0)
+        s1 = mesh_surface(mesh, p1, reach)
+        if s1.found != 0:
+            c1 = s1.distance - outline_support(q1, s1.normal, half_size, outline)
+        if s1.found != 0 and c1 <= 0.0:
+            c0 = float(1.0)
+            s0 = mesh_surface(mesh, p0, reach)
+            if s0.found != 0:
+                c0 = s0.distance - outline_support(q0, s0.normal, half_size, outline)
+            hit = 1
+            f = contact_fraction(c0, c1)
+            point = s1.point
+            n = s1.normal
+        elif length > 1.0e-9:
+            d = travel / length
+            ray = wp.mesh_query_ray(mesh, p0, d, length)
+            if ray.result and ray.sign > 0.0:
+                hit = 1
+                f = ray.t / length
+                point = p0 + d * ray.t
+                n = ray.normal
+                c1 = wp.dot(p1 - point, n) - outline_support(q1, n, half_size, outline)
+        if hit != 0 and f < best.fraction:
+            best.hit = 1
+            best.fraction = f
+            best.point = point
+            best.normal = n
+            best.response = colliders.response[k]
+            best.collider = k
+            best.clearance = c1
+    return best
+
+
+@wp.func
+def is_steep(colliders: Colliders, c: Contact) -> bool:
+    """A settle contact on a face steeper than its collider's friction angle (the body slides
+    off it); the flat ground never is."""
+    if c.collider < 0 or c.response != RESPONSE_SETTLE:
+        return False
+    return c.normal[2] < colliders.slide_cos[c.collider]
+
+
+@wp.func
+def push_out(colliders: Colliders, ground: float, p: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int) -> wp.vec3:
+    """``p`` moved out of every surface the outline at orientation ``q`` reaches into, along
+    each surface's normal by the depth (m): no outline ends below the terrain or inside a
+    collider (a surface's curvature under a settle on its tangent plane)."""
+    out = p
+    reach = half_size[0] + half_size[1] + 1.0e-3
+    if colliders.flat != 0:
+        c = out[2] - ground - outline_depth(q, half_size, outline)
+        if c < 0.0:
+            out = wp.vec3(out[0], out[1], out[2] - c)
+    for k in range(colliders.count):
+        s = mesh_surface(colliders.mesh[k], out, reach)
+        if s.found != 0:
+            c = s.distance - outline_support(q, s.normal, half_size, outline)
+            if c < 0.0:
+                out = out - s.normal * c
+    return out
+
+
+@wp.func
+def surface_turn(q: wp.quat, n: wp.vec3) -> wp.vec3:
+    """The rotation vector (rad, world frame) of the smallest turn that lays the body normal
+    (body z) of ``q`` along +``n`` or -``n``, whichever is nearer (:func:`flat_turn` for n = +z)."""
+    b = wp.quat_rotate(q, wp.vec3(0.0, 0.0, 1.0))
+    c = wp.dot(b, n)
+    target = n
+    if c < 0.0:
+        target = -n
+    axis = wp.cross(b, target)
+    s = wp.length(axis)
+    if s < 1.0e-9:
+        return wp.vec3(0.0, 0.0, 0.0)
+    return axis * (wp.atan2(s, wp.abs(c)) / s)
+
+
+@wp.func
+def pack_normal(n: wp.vec3) -> wp.vec2:
+    """A settle's surface normal (n_z > 0: never steeper than 90 degrees) as its (x, y)."""
+    return wp.vec2(n[0], n[1])
+
+
+@wp.func
+def unpack_normal(v: wp.vec2) -> wp.vec3:
+    return wp.vec3(v[0], v[1], wp.sqrt(wp.max(0.0, 1.0 - v[0] * v[0] - v[1] * v[1])))
+
+
+@wp.func
+def settle_pose_on(elapsed: float, settle_time: float, contact: wp.vec3, slide: wp.vec3, q_contact: wp.quat,
+                   half_size: wp.vec2, outline: int, normal: wp.vec3) -> SettlePose:
+    """:func:`settle_pose` on the plane through ``contact`` (m, the point of the plane under the
+    reference point at contact) with unit ``normal``: the body laid along +-normal, its yaw
+    about the normal, its slide the horizontal (v_x, v_y) of ``slide`` projected onto the
+    plane, its height along the normal keeping the lowest outline point on the plane."""
+    out = SettlePose()
+    x = wp.min(elapsed / settle_time, 1.0)
+    left = 1.0 - x
+    decay = left * left
+    travel = settle_time * (1.0 - decay * left) / 3.0
+    turn = surface_turn(q_contact, normal)
+    g = x * x * (3.0 - 2.0 * x)
+    q_yaw = wp.quat_from_axis_angle(normal, slide[2] * travel)
+    q_turn = wp.quat_identity()
+    a = wp.length(turn) * g
+    if a > 1.0e-12:
+        q_turn = wp.quat_from_axis_angle(turn / wp.length(turn), a)
+    q = q_yaw * q_turn * q_contact
+    w = normal * (slide[2] * decay) + wp.quat_rotate(q_yaw, turn * (6.0 * x * left / settle_time))
+    h = wp.vec3(slide[0], slide[1], 0.0)
+    v_t = h - normal * wp.dot(h, normal)
+    out.orientation = q
+    out.position = contact + v_t * travel + normal * outline_support(q, normal, half_size, outline)
+    out.at_rest = 0
+    if x >= 1.0:
+        out.at_rest = 1
+        out.velocity = wp.vec3(0.0, 0.0, 0.0)
+        out.angular_velocity = wp.vec3(0.0, 0.0, 0.0)
+        return out
+    out.velocity = v_t * decay + normal * outline_support_rate(q, w, normal, half_size, outline)
+    out.angular_velocity = w
+    return out

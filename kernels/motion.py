@@ -59,8 +59,11 @@ from lightfall.kernels.flags import (
     KIND_TUMBLE,
     REGIME_SHIFT,
 )
-from lightfall.kernels.landing import contact_fraction, heading_turn, outline_depth, settle_pose
-from lightfall.kernels.wind import height_scale, height_scale_slope, wind_bilinear, wind_bilinear_slopes, wind_cell
+from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Colliders, Contact, SettlePose, contact_fraction,
+                                       find_contact, heading_turn, is_steep, outline_depth, outline_support,
+                                       pack_normal, push_out, settle_pose, settle_pose_on, unpack_normal)
+from lightfall.kernels.wind import (VolumeWind, height_scale, height_scale_slope, volume_wind, wind_bilinear,
+                                    wind_bilinear_slopes, wind_cell)
 
 # forward only (no adjoints: nothing differentiates through motion synthesis): smaller, faster code
 wp.set_module_options({"enable_backward": False})
@@ -1137,7 +1140,7 @@ class SettleStart:
 
 @wp.func
 def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: MotionConstants, wind: WindInput,
-                launch: Launch) -> SettleStart:
+                launch: Launch, colliders: Colliders) -> SettleStart:
     """Write body ``i``'s step: on a frame's last substep the instantaneous velocity and angular
     velocity at the frame time (never a difference over the step, which would alias rotations
     beyond pi a step): still-air path, splice blend and wind. A body whose lowest outline point
@@ -1157,9 +1160,20 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
     else:
         half_size = bodies.half_size[i]
         outline = int(bodies.outline[i])
-        clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline)
-        if clearance <= 0.0:
-            return touch_down(s, i, flags, p1, q, clearance, half_size, outline, bodies, consts)
+        if colliders.count > 0:
+            c = find_contact(colliders, consts.ground_height, bodies.position[i], bodies.orientation[i], p1, q,
+                             half_size, outline)
+            if c.hit != 0:
+                if not is_steep(colliders, c):
+                    return touch_surface(s, i, flags, p1, q, c, half_size, outline, bodies, consts)
+                push = c.normal * (-c.clearance)
+                p1 = p1 + push
+                s.shift = s.shift + push
+                moved = 1
+        else:
+            clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline)
+            if clearance <= 0.0:
+                return touch_down(s, i, flags, p1, q, clearance, half_size, outline, bodies, consts)
     if launch.write_output != 0:
         v_out = wp.vec3(0.0, 0.0, 0.0)
         w_out = wp.vec3(0.0, 0.0, 0.0)
@@ -1169,7 +1183,7 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
         bodies.velocity[i] = v_out
         bodies.angular_velocity[i] = w_out
     bodies.position[i] = p1
-    if s.spliced != 0 or wind.enabled != 0:
+    if s.spliced != 0 or moved != 0:
         bodies.segment_origin[i] = origin + s.shift
     bodies.orientation[i] = q
     bodies.segment_time[i] = s.tau
@@ -1179,15 +1193,25 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
 
 
 @wp.func
+def settle_slide(step: float, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q: wp.quat, consts: MotionConstants) -> wp.vec3:
+    """The slide a settle starts with, (v_x, v_y (m/s), yaw rate (rad/s)): the kept shares of
+    the step's mean horizontal velocity and yaw rate (differences over the ``step`` s from
+    (``p0``, ``q0``) to (``p1``, ``q``): the still-air rates are only evaluated on output
+    substeps; the yaw rate is the span's heading change, which a tumble about the span leaves
+    alone, at most settle_spin_max)."""
+    v = (p1 - p0) / step
+    yaw_rate = heading_turn(q0, q) / step
+    spin = wp.clamp(yaw_rate * consts.settle_spin, -consts.settle_spin_max, consts.settle_spin_max)
+    return wp.vec3(v[0] * consts.settle_slide, v[1] * consts.settle_slide, spin)
+
+
+@wp.func
 def touch_down(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, clearance: float, half_size: wp.vec2,
                outline: int, bodies: Bodies, consts: MotionConstants) -> SettleStart:
     """Body ``i``'s lowest outline point reaches the ground in this step (``clearance`` <= 0 m
     at its end, at position ``p1`` and orientation ``q``): the contact where the clearance,
     linear over the step from its start, is 0; the settle (lightfall.kernels.landing) starts
-    there from ``q``, with the kept shares of the step's mean horizontal velocity and yaw rate
-    (differences over the step: the still-air rates are only evaluated on output substeps;
-    the yaw rate is the span's heading change, which a tumble about the span leaves alone, at
-    most settle_spin_max), and has run for the rest of the step. A body that starts the step
+    there from ``q``, with :func:`settle_slide`, and has run for the rest of the step. A body that starts the step
     on or below the ground settles from where it is. The settle's state is stored; its pose is
     the caller's to write."""
     ground = consts.ground_height
@@ -1195,10 +1219,7 @@ def touch_down(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, clearan
     q0 = bodies.orientation[i]
     f = contact_fraction(p0[2] - ground - outline_depth(q0, half_size, outline), clearance)
     contact = p0 + (p1 - p0) * f
-    v = (p1 - p0) / s.step
-    yaw_rate = heading_turn(q0, q) / s.step
-    spin = wp.clamp(yaw_rate * consts.settle_spin, -consts.settle_spin_max, consts.settle_spin_max)
-    slide = wp.vec3(v[0] * consts.settle_slide, v[1] * consts.settle_slide, spin)
+    slide = settle_slide(s.step, p0, q0, p1, q, consts)
     contact = wp.vec3(contact[0], contact[1], ground)
     bodies.segment_origin[i] = contact
     bodies.blend_velocity[i] = slide
@@ -1210,6 +1231,42 @@ def touch_down(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, clearan
     st.slide = slide
     st.q = q
     return st
+
+
+@wp.func
+def touch_surface(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, c: Contact, half_size: wp.vec2,
+                  outline: int, bodies: Bodies, consts: MotionConstants) -> SettleStart:
+    """:func:`touch_down` on a collider's or the terrain's tangent plane at contact ``c``
+    (lightfall.kernels.landing.find_contact): the reference point where the outline meets it,
+    then by the collider's response a settle against the plane's normal (its normal stored in
+    segment_angle), a stick (at rest in the pose it arrived in, the outline on the plane) or a
+    removal (hidden: no longer released, at rest)."""
+    p0 = bodies.position[i]
+    q0 = bodies.orientation[i]
+    pc = p0 + (p1 - p0) * c.fraction
+    contact = pc - c.normal * wp.dot(pc - c.point, c.normal)
+    if c.response == RESPONSE_SETTLE:
+        slide = settle_slide(s.step, p0, q0, p1, q, consts)
+        bodies.segment_origin[i] = contact
+        bodies.blend_velocity[i] = slide
+        bodies.splice_orientation[i] = q
+        bodies.segment_angle[i] = pack_normal(c.normal)
+        st = SettleStart()
+        st.flags = flags | FLAG_SETTLING
+        st.elapsed = (1.0 - c.fraction) * s.step
+        st.contact = contact
+        st.slide = slide
+        st.q = q
+        return st
+    landed = flags | FLAG_LANDED
+    if c.response == RESPONSE_REMOVE:
+        landed = landed - (landed & FLAG_RELEASED)
+    bodies.position[i] = contact + c.normal * outline_support(q, c.normal, half_size, outline)
+    bodies.orientation[i] = q
+    bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+    bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+    bodies.flags[i] = landed
+    return SettleStart()
 
 
 @wp.func
@@ -1228,11 +1285,20 @@ def settle_step(i: int, flags_in: int, bodies: Bodies, launch: Launch) -> Settle
 
 @wp.func
 def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.vec3, slide: wp.vec3,
-                 q_contact: wp.quat, bodies: Bodies, consts: MotionConstants, launch: Launch):
+                 q_contact: wp.quat, bodies: Bodies, consts: MotionConstants, launch: Launch, colliders: Colliders):
     """Body ``i``'s settle pose ``elapsed`` s after contact written (its rates on a frame's last
-    substep); once at rest the body is landed."""
-    pose = settle_pose(elapsed, consts.settle_time, contact, slide, q_contact, bodies.half_size[i],
-                       int(bodies.outline[i]), consts.ground_height)
+    substep); once at rest the body is landed. With collider meshes the settle is on the
+    contact's tangent plane (its normal in segment_angle), pushed out of every surface."""
+    half_size = bodies.half_size[i]
+    outline = int(bodies.outline[i])
+    pose = SettlePose()
+    if colliders.count > 0:
+        pose = settle_pose_on(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
+                              unpack_normal(bodies.segment_angle[i]))
+        pose.position = push_out(colliders, consts.ground_height, pose.position, pose.orientation, half_size, outline)
+    else:
+        pose = settle_pose(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
+                           consts.ground_height)
     bodies.position[i] = pose.position
     bodies.orientation[i] = pose.orientation
     bodies.segment_time[i] = elapsed
@@ -1246,10 +1312,12 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
 
 
 @wp.func
-def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
+def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                 colliders: Colliders, volume: VolumeWind):
     """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of the
     frame ``launch.clock[0]`` (landed and not yet released bodies do not move, settling ones
-    settle)."""
+    settle); ``colliders`` the meshes it lands on, ``volume`` the user's wind volume added to
+    the wind (lightfall.kernels.wind.volume_wind)."""
     flags_in = bodies.flags[i]
     if (flags_in & FLAG_LANDED) != 0:
         if launch.write_output != 0:
@@ -1270,28 +1338,33 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         s = splice_orientation_blend(s, i, bodies, consts, launch)
         if wind.enabled != 0:
             ws = wind_sample(i, s.step, bodies, wind, launch)
+            u = ws.u
+            if volume.enabled != 0:
+                t0 = float(launch.clock[0] * launch.substeps + launch.substep) * launch.dt
+                u = u + volume_wind(volume, bodies.position[i], t0)
             # the wind's drift moves the path: its origin with it
-            s.rel = s.rel + ws.u * s.step
-            s.shift = s.shift + ws.u * s.step
-            s.u_wind = ws.u
+            s.rel = s.rel + u * s.step
+            s.shift = s.shift + u * s.step
+            s.u_wind = u
             if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
                 s = wind_tilt(s, ws, wind, launch)
-        st = finish_step(s, i, flags_in, bodies, consts, wind, launch)
+        st = finish_step(s, i, flags_in, bodies, consts, wind, launch, colliders)
     # a settling body's pose, written at one place (the settle's code is inlined once)
     if st.flags != 0:
-        settle_write(i, flags_in, st.flags, st.elapsed, st.contact, st.slide, st.q, bodies, consts, launch)
+        settle_write(i, flags_in, st.flags, st.elapsed, st.contact, st.slide, st.q, bodies, consts, launch, colliders)
 
 
-def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
+def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                    colliders: Colliders, volume: VolumeWind):
     """Advance every body by one step (``launch``), splices inline; velocities written on a
     frame's last substep."""
-    advance_body(wp.tid(), bodies, db, consts, wind, launch)
+    advance_body(wp.tid(), bodies, db, consts, wind, launch, colliders, volume)
 
 
 @functools.cache
 def advance_kernel(fast_math: bool = True, max_registers: int = 0) -> wp.Kernel:
     """The advance kernel (``advance_bodies``, launched over the bodies with inputs (Bodies,
-    Database, MotionConstants, WindInput, Launch)) built for these CUDA options, in a Warp
+    Database, MotionConstants, WindInput, Launch, Colliders, VolumeWind)) built for these CUDA options, in a Warp
     module of its own (fast math is a module option), once per pair:
 
     - ``fast_math``: ``--use_fast_math`` on a GPU (hardware sin, cos, exp, log, approximate

@@ -365,3 +365,59 @@ def sample_wind_points(
         out[k] = wind_at(grid, origin, cell_size, h0, z0, p)
     else:
         out[k] = sample_wind(grid, origin, cell_size, p)
+
+
+# ----------------------------------------------------------------------------------------------
+# The user's wind volume (lightfall.wind.WindVolume): a velocity field from a file, sampled
+# trilinearly with Warp's own wp.Volume (NanoVDB) sampler.
+
+
+@wp.struct
+class VolumeWind:
+    """A velocity volume (vec3 wp.Volume grids), static or a time sequence, placed in the scene."""
+
+    enabled: int
+    volumes: wp.array(dtype=wp.uint64)  # (K,) wp.Volume ids, one per time sample (K = 1: static)
+    interval: float  # s between time samples (sample k at t = k interval); held after the last
+    offset: wp.vec3  # m: where the file's origin sits in the internal frame
+    to_file: wp.mat33  # internal axes (m) -> the file's (its units): up axis and units per metre
+    from_file: wp.mat33  # the file's velocity -> internal m/s: axes, metres per unit, scale
+
+
+@wp.func
+def volume_sample(volume: wp.uint64, x: wp.vec3) -> wp.vec3:
+    """The grid's velocity at world point ``x`` (the file's frame and units), trilinear; the
+    background (0 outside the grid's active voxels)."""
+    return wp.volume_sample_v(volume, wp.volume_world_to_index(volume, x), wp.Volume.LINEAR)
+
+
+@wp.func
+def volume_wind(vw: VolumeWind, p: wp.vec3, t: float) -> wp.vec3:
+    """The volume's wind (m/s, internal frame) at ``p`` (m) and time ``t`` (s): linear in time
+    between the sequence's two samples around ``t``."""
+    x = vw.to_file * (p - vw.offset)
+    k = vw.volumes.shape[0]
+    u = wp.vec3(0.0)
+    if k == 1 or vw.interval <= 0.0:
+        u = volume_sample(vw.volumes[0], x)
+    else:
+        s = wp.clamp(t / vw.interval, 0.0, float(k - 1))
+        k0 = wp.min(int(wp.floor(s)), k - 2)
+        w = s - float(k0)
+        u = volume_sample(vw.volumes[k0], x) * (1.0 - w) + volume_sample(vw.volumes[k0 + 1], x) * w
+    return vw.from_file * u
+
+
+@wp.kernel
+def sample_volume_points(
+    # Model:
+    vw: VolumeWind,
+    # Data in:
+    points: wp.array(dtype=wp.vec3),
+    time: float,
+    # Data out:
+    wind: wp.array(dtype=wp.vec3),
+):
+    """The volume's wind (m/s) at ``points`` (m) and ``time`` (s), for host checks."""
+    i = wp.tid()
+    wind[i] = volume_wind(vw, points[i], time)

@@ -86,7 +86,7 @@ def scene_wind_settings(scene, population):
     """The :class:`lightfall.wind.WindSettings` of the scene's wind (None in still fluid). Unless
     the scene says otherwise, the grid is centred on the release points and its Eq. 18 height h0
     is the mean release height (or the wind's reference height, if that is higher)."""
-    if scene.wind is None:
+    if scene.wind is None or (scene.wind.volume is not None and not scene.wind.volume.add_to_fbm):
         return None
     settings = scene.wind.settings(scene.seed)
     changes = {}
@@ -147,6 +147,7 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     """A :class:`~lightfall.simulator.Simulator` of ``population`` (default: every body)."""
     import warp as wp
 
+    from lightfall.colliders import scene_colliders
     from lightfall.database import load_database
     from lightfall.population import sample_population
     from lightfall.simulator import Simulator, build_model
@@ -169,7 +170,19 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     wind = scene_wind(scene, population, device)
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
-                     use_graph=use_graph)
+                     use_graph=use_graph, colliders=scene_colliders(scene, device),
+                     wind_volume=scene_wind_volume(scene, device))
+
+
+def scene_wind_volume(scene, device):
+    """The scene's :class:`lightfall.wind.WindVolume` (``[wind] volume``) on ``device``, or None."""
+    v = scene.wind.volume if scene.wind is not None else None
+    if v is None:
+        return None
+    from lightfall.wind import WindVolume
+
+    return WindVolume.from_files(v.file, "wind.volume", device, interval=v.interval, scale=v.scale, offset=v.offset,
+                                 up_axis=v.up_axis, meters_per_unit=v.meters_per_unit)
 
 
 def peak_host_bytes() -> int:

@@ -102,6 +102,61 @@ def _relative(e: LightfallError) -> PydanticCustomError:
 
 
 # ----------------------------------------------------------------------------------------------
+# Surfaces: the terrain ([scene] ground) and [[collider]] meshes (lightfall.colliders)
+
+
+def _file(v, info: ValidationInfo) -> Path:
+    if not isinstance(v, str) or not v.strip():
+        raise fail(f"{fmt(v)} is not a file name; a path (relative to the scene file) is required")
+    q = Path(v.strip()).expanduser()
+    return (q if q.is_absolute() else _base_dir(info) / q).resolve()
+
+
+#: A file path, relative to the scene file.
+FilePath = Annotated[Path, PlainValidator(_file)]
+
+
+def _surface_problem(e: LightfallError) -> PydanticCustomError:
+    """A ``<name>.<key>: message`` error of a surface reader as an error at that key."""
+    key, _, text = str(e).partition(": ")
+    return fail(text, at=key.rpartition(".")[2])
+
+
+class Surface(Config):
+    """A surface mesh: a USD ``Mesh`` prim, an OBJ (m, z up) or a height field ``.npz``
+    (``height`` (nx, ny) m, ``cell_size`` m, ``origin`` (x, y) m), read once (lightfall.colliders)."""
+
+    #: The file (.usd, .usda, .usdc, .usdz, .obj or .npz), relative to the scene file.
+    asset: FilePath = Field(json_schema_extra={"missing": "a surface file (.usd*, .obj, .npz) is required"})
+    #: The Mesh prim of a USD asset (None: its default prim).
+    prim: Annotated[Text, AfterValidator(_prim)] | None = None
+    #: Friction angle (degrees): a face steeper than it slides a settling body off.
+    friction_angle: Annotated[Number, Field(ge=0.0, le=90.0)] = 40.0
+    _vertices: np.ndarray = PrivateAttr()
+    _triangles: np.ndarray = PrivateAttr()
+
+    @model_validator(mode="after")
+    def _read(self):
+        from lightfall.colliders import read_surface
+
+        try:
+            self._vertices, self._triangles = read_surface(self.asset, self.prim, "surface")
+        except LightfallError as e:
+            raise _surface_problem(e) from None
+        return self
+
+    vertices = property(lambda self: self._vertices, doc="Vertices (V, 3) m, internal frame.")
+    triangles = property(lambda self: self._triangles, doc="Triangles (T, 3) int.")
+
+
+class ColliderConfig(Surface):
+    """A static collider mesh (a roof, a table, steps): a ``[[collider]]`` table."""
+
+    #: What it does to a body that touches it: settle against its normal, stick, or remove it.
+    response: choice("settle", "stick", "remove") = "settle"
+
+
+# ----------------------------------------------------------------------------------------------
 # [scene]
 
 
@@ -128,6 +183,8 @@ class SceneTable(Config):
     meters_per_unit: Positive = 1.0
     #: Height of the ground plane (m, internal z).
     ground_height: Number = 0.0
+    #: A terrain mesh replacing the ground plane: ``{ asset, prim, friction_angle }``.
+    ground: Surface | None = None
 
     @model_validator(mode="after")
     def _frames(self, info: ValidationInfo):
@@ -653,9 +710,47 @@ def _emitter_list(v):
 # [wind], [output]
 
 
+def _files(v):
+    return [v] if isinstance(v, str) else v
+
+
+class VolumeConfig(Config):
+    """The user's wind: a velocity volume (``[wind] volume``), lightfall.wind.WindVolume."""
+
+    #: A .nvdb (vec3 grids) or .npz file, or a list of them: a time sequence, ``interval`` apart.
+    file: Annotated[tuple[FilePath, ...], BeforeValidator(_files), Field(min_length=1)] = Field(
+        json_schema_extra={"missing": "a .nvdb or .npz file (or a list of them) is required"})
+    #: Factor on its velocities (dimensionless).
+    scale: Number = 1.0
+    #: Where the file's origin sits (m, internal frame).
+    offset: Vector(3) = (0.0, 0.0, 0.0)
+    #: Up axis of the file (Houdini: Y).
+    up_axis: choice("Y", "Z", case=str.upper) = "Z"
+    #: Metres per unit of the file's positions and velocities.
+    meters_per_unit: Positive = 1.0
+    #: Time between a sequence's samples (s); the last is held.
+    interval: NonNegative = 0.0
+    #: true: added to lightfall's own fBm wind (the [wind] keys); false: the volume alone.
+    add_to_fbm: Annotated[bool, Field(strict=True)] = False
+
+    @model_validator(mode="after")
+    def _exist(self):
+        from lightfall.wind import VOLUME_SUFFIXES
+
+        for f in self.file:
+            if not f.is_file():
+                raise fail(f"{str(f)!r} is not a readable file; a .nvdb or .npz velocity volume is required", at="file")
+            if f.suffix.lower() not in VOLUME_SUFFIXES:
+                raise fail(f"{f.name!r} is not a wind volume; allowed: .nvdb, .npz", at="file")
+        return self
+
+
 class WindTable(WindParameters):
     """The ``[wind]`` table: :class:`lightfall.wind.WindParameters` (the wind's every default
-    and range) plus ``enabled`` and ``seed_offset``."""
+    and range) plus ``enabled``, ``seed_offset`` and the user's ``volume``."""
+
+    #: A velocity volume from a file (None: lightfall's fBm wind only).
+    volume: VolumeConfig | None = None
 
     #: false: no wind (as if the table were absent).
     enabled: Annotated[bool, Field(strict=True)] = True
@@ -723,6 +818,8 @@ class Scene(Config):
         default_factory=tuple, alias="emitter", validate_default=True)
     #: The wind, or None for still fluid.
     wind: Annotated[WindTable | None, BeforeValidator(_wind)] = None
+    #: Static collider meshes, in file order.
+    colliders: tuple[ColliderConfig, ...] = Field(default_factory=tuple, alias="collider")
     #: Output defaults.
     output: OutputTable = Field(default_factory=dict, validate_default=True)
 

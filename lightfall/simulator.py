@@ -335,7 +335,10 @@ class Simulator:
     every body is computed the same way whatever the split, so results are bit-identical.
     ``options`` (keyword only) how the GPU builds and launches the advance kernel
     (:class:`~lightfall.types.LaunchOptions`: fast math, register cap, threads per block; the
-    CPU ignores them). Each step is one launch over all bodies, the splicing ones included.
+    CPU ignores them). ``colliders`` (keyword only) a :class:`lightfall.colliders.ColliderSet`:
+    the terrain and collider meshes bodies land on (None: the flat ground only);
+    ``wind_volume`` a :class:`lightfall.wind.WindVolume` added to the wind (None: none). Each
+    step is one launch over all bodies, the splicing ones included.
     Frames come in the order the bodies were given to :func:`build_model`, which may store them
     grouped (``model.body_order``); :attr:`state` is in the model's slots, and
     :meth:`body_values` reads one of its fields in the given order."""
@@ -347,7 +350,7 @@ class Simulator:
 
     def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
                  response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None, *,
-                 options: LaunchOptions = LaunchOptions()):
+                 options: LaunchOptions = LaunchOptions(), colliders=None, wind_volume=None):
         if not (fps > 0) or substeps < 1:
             raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
         if not isinstance(options, LaunchOptions):
@@ -365,6 +368,15 @@ class Simulator:
         self.dt = 1.0 / (self.fps * self.substeps)
         self.wind = wind
         self.wind_input = _still_air(self.device) if wind is None else wind_input(wind, noise_amplitude, response_time)
+        from lightfall.colliders import ColliderSet
+        from lightfall.wind import WindVolume
+
+        self.colliders = colliders
+        self._colliders = (colliders or ColliderSet.none()).kernel_view(self.device)
+        self.wind_volume = wind_volume
+        self._volume = WindVolume.kernel_off(self.device) if wind_volume is None else wind_volume.kernel_view(self.device)
+        if wind_volume is not None and wind is None:
+            self.wind_input.enabled = 1  # the still-air grid (zero) carries the volume's drift
         if wind is not None:
             wind.advance(1.0 / self.fps)  # the shared grid holds each frame's end; grid_now its start
         self.state = State.allocate(model.body_count, self.device)
@@ -436,7 +448,7 @@ class Simulator:
         launch = kmotion.Launch()
         launch.clock, launch.substep, launch.substeps, launch.dt = self.clock, int(substep), self.substeps, float(self.dt)
         launch.write_output = int(substep == self.substeps - 1)
-        return [bodies, m.database, m.constants, self.wind_input, launch]
+        return [bodies, m.database, m.constants, self.wind_input, launch, self._colliders, self._volume]
 
     def _launch_substep(self, substep: int) -> None:
         if self._pool is None:

@@ -70,9 +70,11 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Annotated
 
 import numpy as np
+import warp as wp
 from pydantic import BeforeValidator, ConfigDict, Field, ValidationError, field_validator
 
 from lightfall.errors import LightfallError
@@ -546,3 +548,126 @@ class Wind:
                   inputs=[self.grid, self.origin, self.cell_size, self.reference_height, self.z0,
                           int(bool(scale_height)), pts, out])
         return out.numpy()
+
+
+# ----------------------------------------------------------------------------------------------
+# The user's wind volume (``[wind] volume``): kernels in lightfall.kernels.wind (VolumeWind)
+
+#: Suffixes of a wind volume file.
+VOLUME_SUFFIXES = (".nvdb", ".npz")
+_FROM_Y_UP = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # (x, y, z)_Y -> (x, -z, y)
+
+
+def volume_from_grid(velocity: np.ndarray, origin, voxel_size, device="cpu"):
+    """A vec3 ``wp.Volume`` (NanoVDB, on ``device``) of a dense velocity grid ``velocity``
+    (nx, ny, nz, 3): voxel (i, j, k) centred at ``origin + (i, j, k) voxel_size`` (the file's
+    units); 0 outside (``wp.Volume.load_from_numpy``)."""
+    v = np.ascontiguousarray(velocity, dtype=np.float32)
+    return wp.Volume.load_from_numpy(v, min_world=tuple(float(x) for x in origin), voxel_size=voxel_size,
+                                     bg_value=(0.0, 0.0, 0.0), device=device)
+
+
+def load_volume(path: Path, name: str, device="cpu") -> list:
+    """The vec3 ``wp.Volume`` grids of one wind file: a NanoVDB file's every grid
+    (``wp.Volume.load_from_nvdb``), or an ``.npz`` with ``velocity`` (nx, ny, nz, 3), or a time
+    sequence (nt, nx, ny, nz, 3), ``origin`` (3,) and ``voxel_size`` (scalar or 3,) in its units."""
+    suffix = path.suffix.lower()
+    if not path.is_file():
+        raise LightfallError(f"{name}.file: {str(path)!r} is not a readable file; a .nvdb or .npz velocity volume "
+                             "is required")
+    if suffix == ".nvdb":
+        try:
+            with open(path, "rb") as fh:
+                first = wp.Volume.load_from_nvdb(fh, device=device)
+        except (RuntimeError, ValueError, OSError) as e:
+            raise LightfallError(f"{name}.file: {str(path)!r} is not a readable NanoVDB file ({e})") from None
+        grids = [first]
+        while (nxt := grids[-1].load_next_grid()) is not None:
+            grids.append(nxt)
+        for g in grids:
+            if g.dtype != wp.vec3:
+                info = g.get_grid_info()
+                raise LightfallError(f"{name}.file: {str(path)!r} grid {info.name!r} holds {g.dtype.__name__}, not a "
+                                     "velocity; a vec3f grid (Houdini: a vector 'vel' VDB) is required")
+        return grids
+    if suffix != ".npz":
+        raise LightfallError(f"{name}.file: {str(path)!r} is not a wind volume; allowed: .nvdb, .npz")
+    try:
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise LightfallError(f"{name}.file: {str(path)!r} cannot be read as .npz ({e})") from None
+    vel = data.get("velocity")
+    if vel is None or vel.ndim not in (4, 5) or vel.shape[-1] != 3 or min(vel.shape[-4:-1]) < 2:
+        raise LightfallError(f"{name}.file: {str(path)!r} has no 'velocity' array (nx, ny, nz, 3) or (nt, nx, ny, nz, "
+                             "3) of at least 2 nodes a side; a vector grid is required")
+    if not np.all(np.isfinite(vel)):
+        raise LightfallError(f"{name}.file: {str(path)!r} 'velocity' has non-finite values; finite m/s are required")
+    origin = np.asarray(data.get("origin", (0.0, 0.0, 0.0)), dtype=np.float64).reshape(-1)
+    voxel = np.asarray(data.get("voxel_size", np.nan), dtype=np.float64).reshape(-1)
+    if len(origin) != 3 or voxel.size not in (1, 3) or not np.all(voxel > 0):
+        raise LightfallError(f"{name}.file: {str(path)!r} needs 'origin' (3 numbers) and 'voxel_size' > 0 (a number "
+                             "or 3)")
+    size = float(voxel[0]) if voxel.size == 1 else tuple(float(x) for x in voxel)
+    frames = vel if vel.ndim == 5 else vel[None]
+    return [volume_from_grid(f, origin, size, device) for f in frames]
+
+
+@dataclass
+class WindVolume:
+    """A velocity volume placed in the scene: ``grids`` the vec3 ``wp.Volume`` time samples
+    (one: static), ``interval`` s between them, velocities times ``scale``, the file's origin at
+    ``offset`` (m, internal frame), its ``up_axis`` and ``meters_per_unit``."""
+
+    grids: list
+    interval: float = 0.0
+    scale: float = 1.0
+    offset: tuple = (0.0, 0.0, 0.0)
+    up_axis: str = "Z"
+    meters_per_unit: float = 1.0
+
+    @classmethod
+    def from_files(cls, files, name: str, device="cpu", **kw) -> "WindVolume":
+        grids = []
+        for f in files:
+            grids.extend(load_volume(Path(f), name, device))
+        return cls(grids, **kw)
+
+    def sample(self, points: np.ndarray, time: float = 0.0) -> np.ndarray:
+        """The volume's wind (N, 3) m/s at internal points (N, 3) m and ``time`` s (host check)."""
+        from lightfall.kernels.wind import sample_volume_points
+
+        dev = self.grids[0].device
+        p = wp.array(np.asarray(points, dtype=np.float32), dtype=wp.vec3, device=dev)
+        out = wp.zeros(len(p), dtype=wp.vec3, device=dev)
+        wp.launch(sample_volume_points, dim=len(p), inputs=[self.kernel_view(dev), p, float(time)], outputs=[out],
+                  device=dev)
+        return out.numpy()
+
+    def kernel_view(self, device):
+        """The kernels' :class:`lightfall.kernels.wind.VolumeWind`."""
+        from lightfall.kernels.wind import VolumeWind
+
+        axes = _FROM_Y_UP if self.up_axis.upper() == "Y" else np.eye(3)
+        v = VolumeWind()
+        v.enabled = 1
+        v.volumes = wp.array(np.array([g.id for g in self.grids], dtype=np.uint64), dtype=wp.uint64, device=device)
+        v.interval = float(self.interval)
+        v.offset = wp.vec3(*[float(x) for x in self.offset])
+        v.to_file = wp.mat33(*(axes.T / self.meters_per_unit).reshape(-1).tolist())
+        v.from_file = wp.mat33(*(axes * self.meters_per_unit * self.scale).reshape(-1).tolist())
+        return v
+
+    @staticmethod
+    def kernel_off(device):
+        """A disabled :class:`lightfall.kernels.wind.VolumeWind` (no volume)."""
+        from lightfall.kernels.wind import VolumeWind
+
+        v = VolumeWind()
+        v.enabled = 0
+        v.volumes = wp.zeros(1, dtype=wp.uint64, device=device)
+        v.interval = 0.0
+        v.offset = wp.vec3(0.0)
+        v.to_file = wp.mat33(np.eye(3).reshape(-1).tolist())
+        v.from_file = wp.mat33(np.eye(3).reshape(-1).tolist())
+        return v

@@ -1,0 +1,160 @@
+"""The terrain and collider meshes bodies land on (host side): triangles from a USD ``Mesh``
+prim, an OBJ file or a height field (``.npz``), oriented, built once into Warp's own
+``wp.Mesh`` (its BVH answers the kernels' ``mesh_query_point`` / ``mesh_query_ray``;
+lightfall.kernels.landing), and the kernels' :class:`~lightfall.kernels.landing.Colliders`
+view of them. docs/design.md §12.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from lightfall.errors import LightfallError
+from lightfall.kernels.landing import Colliders, Response
+
+#: Suffixes of the files a surface may come from.
+SURFACE_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz", ".obj", ".npz")
+
+
+def heightfield_triangles(height: np.ndarray, origin=(0.0, 0.0), cell_size: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A height field's surface: ``height`` (nx, ny) m at the nodes ``origin + (i, j)
+    cell_size`` (m), two triangles per cell (split along the (i, j) -> (i + 1, j + 1)
+    diagonal), counter-clockwise from above. Returns vertices (nx ny, 3) and triangles."""
+    h = np.asarray(height, dtype=np.float64)
+    nx, ny = h.shape
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    verts = np.column_stack([origin[0] + i.ravel() * cell_size, origin[1] + j.ravel() * cell_size, h.ravel()])
+    a = (i[:-1, :-1] * ny + j[:-1, :-1]).ravel()
+    b, c, d = a + ny, a + ny + 1, a + 1  # (i+1, j), (i+1, j+1), (i, j+1)
+    tris = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    return verts, tris
+
+
+def read_heightfield(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """A height field file (``.npz``): ``height`` (nx, ny) m, ``cell_size`` m and optional
+    ``origin`` (x, y) m of node (0, 0)."""
+    try:
+        with np.load(path) as z:
+            data = {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise LightfallError(f"{name}.asset: {str(path)!r} cannot be read as .npz ({e})") from None
+    h = data.get("height")
+    if h is None or h.ndim != 2 or min(h.shape) < 2 or not np.all(np.isfinite(h)):
+        raise LightfallError(f"{name}.asset: {str(path)!r} has no finite 'height' array of at least 2 x 2 nodes; "
+                             "a height field (nx, ny) in metres is required")
+    cell = float(np.asarray(data.get("cell_size", np.nan)).reshape(-1)[0])
+    if not (math.isfinite(cell) and cell > 0):
+        raise LightfallError(f"{name}.asset: {str(path)!r} has no 'cell_size' > 0 (m)")
+    origin = np.asarray(data.get("origin", (0.0, 0.0)), dtype=np.float64).reshape(-1)[:2]
+    return heightfield_triangles(h, origin, cell)
+
+
+def read_surface(path: str | Path, prim: str | None, name: str) -> tuple[np.ndarray, np.ndarray]:
+    """Triangles of a surface file in the internal frame (m, z up): a USD ``Mesh`` prim
+    (lightfall.usd.source.read_mesh), an OBJ (metres, z up) or a height field (``.npz``)."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    if suffix not in SURFACE_SUFFIXES:
+        raise LightfallError(f"{name}.asset: {str(path)!r} is not a surface file; allowed: "
+                             f"{', '.join(SURFACE_SUFFIXES)}")
+    if not p.is_file():
+        raise LightfallError(f"{name}.asset: {str(path)!r} is not a readable file")
+    if suffix in (".obj", ".npz") and prim is not None:
+        raise LightfallError(f"{name}.prim: {prim!r} is only used with a USD asset, not {p.name}")
+    if suffix == ".npz":
+        v, f = read_heightfield(p, name)
+    elif suffix == ".obj":
+        from lightfall.bodies import read_obj
+
+        v, f = read_obj(p, f"{name}.asset")
+    else:
+        from lightfall.usd.source import read_mesh
+
+        m = read_mesh(p, prim, name)
+        v, f = m.vertices, m.triangles
+    if len(f) == 0:
+        raise LightfallError(f"{name}.asset: {str(path)!r} has no faces; a mesh with at least one triangle is required")
+    if not np.all(np.isfinite(v)):
+        raise LightfallError(f"{name}.asset: {str(path)!r} has a non-finite vertex; every vertex must be finite")
+    return v, f
+
+
+def outward(vertices: np.ndarray, triangles: np.ndarray, terrain: bool) -> np.ndarray:
+    """Triangles wound so that their normals point out of the collider: a closed mesh's
+    enclosed signed volume made positive; a terrain's (an open surface) area-weighted mean
+    normal made to point up."""
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64)
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    if terrain:
+        flip = np.cross(b - a, c - a)[:, 2].sum() < 0
+    else:
+        flip = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() < 0
+    return t[:, ::-1] if flip else t
+
+
+@dataclass
+class ColliderSet:
+    """The meshes of a scene: each a ``wp.Mesh`` (kept alive here for as long as the kernels
+    use its id), its :class:`~lightfall.kernels.landing.Response` and friction angle; ``flat``
+    whether the flat ground plane acts too (no terrain given)."""
+
+    meshes: list = field(default_factory=list)
+    #: Response per mesh (lightfall.kernels.landing.Response).
+    responses: list = field(default_factory=list)
+    #: Friction angle per mesh (degrees): faces steeper than it slide a settling body off.
+    friction_angles: list = field(default_factory=list)
+    #: Triangles per mesh (for reports).
+    triangle_counts: list = field(default_factory=list)
+    flat: bool = True
+
+    @classmethod
+    def none(cls) -> "ColliderSet":
+        return cls()
+
+    def add(self, vertices, triangles, *, device, response: Response = Response.SETTLE, friction_angle: float = 40.0,
+            terrain: bool = False) -> None:
+        """Build a ``wp.Mesh`` of the triangles (internal frame, m) on ``device`` and add it."""
+        t = outward(vertices, triangles, terrain)
+        points = wp.array(np.ascontiguousarray(vertices, dtype=np.float32), dtype=wp.vec3, device=device)
+        indices = wp.array(np.ascontiguousarray(t.reshape(-1), dtype=np.int32), dtype=wp.int32, device=device)
+        self.meshes.append(wp.Mesh(points=points, indices=indices))
+        self.responses.append(int(response))
+        self.friction_angles.append(float(friction_angle))
+        self.triangle_counts.append(int(len(t)))
+        if terrain:
+            self.flat = False
+
+    def kernel_view(self, device) -> Colliders:
+        """The kernels' :class:`~lightfall.kernels.landing.Colliders` (count 0: the flat
+        ground's own path)."""
+        c = Colliders()
+        n = len(self.meshes)
+        c.count = n
+        c.mesh = wp.array(np.array([m.id for m in self.meshes] or [0], dtype=np.uint64), dtype=wp.uint64, device=device)
+        c.response = wp.array(np.array(self.responses or [0], dtype=np.int32), dtype=wp.int32, device=device)
+        c.slide_cos = wp.array(np.cos(np.radians(np.array(self.friction_angles or [90.0]))).astype(np.float32),
+                               dtype=float, device=device)
+        c.flat = int(self.flat)
+        return c
+
+
+def scene_colliders(scene, device) -> ColliderSet | None:
+    """The scene's terrain (``[scene] ground``) and ``[[collider]]`` meshes on ``device``, or
+    None when it has neither (the flat ground only)."""
+    device = wp.get_device(device)
+    ground = scene.table.ground
+    if ground is None and not scene.colliders:
+        return None
+    out = ColliderSet()
+    if ground is not None:
+        out.add(ground.vertices, ground.triangles, device=device, friction_angle=ground.friction_angle, terrain=True)
+    for c in scene.colliders:
+        out.add(c.vertices, c.triangles, device=device, response=Response[c.response.upper()],
+                friction_angle=c.friction_angle)
+    return out

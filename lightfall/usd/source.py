@@ -1,0 +1,250 @@
+"""The user's USD assets read into lightfall's internal frame (metres, z up), and the override
+layer that hides the instances that lightfall detaches from a source instancer.
+
+- :func:`read_mesh`: a ``UsdGeom.Mesh``'s triangles in world space (the prim's local-to-world
+  transform at a time code, the stage's ``metersPerUnit`` and ``upAxis`` honoured), with each
+  triangle's source face; optionally only the faces of a ``GeomSubset`` or where a uniform /
+  per-face primvar is non-zero. For terrains, colliders and emission from a surface.
+- :func:`read_points`: a ``UsdGeom.Points`` prim's points in world space.
+- :func:`read_instances`: a ``UsdGeom.PointInstancer``'s instances at a time code: world
+  positions, orientations (xyzw, internal frame), scales, prototype indices, ids and the
+  prototypes' prim paths.
+- :func:`write_detach_layer`: a layer over the source that adds each detached instance's id to
+  the instancer's ``invisibleIds`` from its release time on.
+
+Every problem is one :class:`~lightfall.errors.LightfallError` line naming the key, the value
+and what is allowed (``name`` is the key path used in messages).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+
+from lightfall.errors import LightfallError
+
+#: Prim types each reader accepts.
+MESH, POINTS, INSTANCER = "Mesh", "Points", "PointInstancer"
+
+
+def open_prim(path: str | Path, prim: str | None, name: str, kinds: tuple[str, ...]) -> tuple[Usd.Stage, Usd.Prim]:
+    """The stage of ``path`` and its prim ``prim`` (None: the default prim), which must be one
+    of the types ``kinds``."""
+    p = Path(path)
+    if not p.is_file():
+        raise LightfallError(f"{name}.asset: {str(path)!r} is not a readable file; a USD file is required")
+    try:
+        stage = Usd.Stage.Open(str(p), Usd.Stage.LoadAll)
+    except Exception as e:  # pxr raises Tf.ErrorException with a multi-line text
+        first = str(e).strip().splitlines()[-1] if str(e).strip() else type(e).__name__
+        raise LightfallError(f"{name}.asset: {str(path)!r} cannot be opened as USD ({first.strip()})") from None
+    if stage is None:
+        raise LightfallError(f"{name}.asset: {str(path)!r} cannot be opened as USD")
+    target = stage.GetPrimAtPath(prim) if prim else stage.GetDefaultPrim()
+    allowed = " or ".join(kinds)
+    if not target or not target.IsValid():
+        what = repr(prim) if prim else "(the default prim)"
+        raise LightfallError(f"{name}.prim: {what} is not a prim of {p.name}; the path of a {allowed} is required")
+    if target.GetTypeName() not in kinds:
+        raise LightfallError(f"{name}.prim: {str(target.GetPath())!r} is a {target.GetTypeName() or 'typeless prim'}, "
+                             f"not a {allowed}")
+    return stage, target
+
+
+def stage_to_internal(stage: Usd.Stage) -> np.ndarray:
+    """The 3 x 3 matrix taking the stage's points (its units, its up axis) to metres, z up."""
+    m = float(UsdGeom.GetStageMetersPerUnit(stage))
+    axes = np.eye(3)
+    if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y:
+        axes = np.array([[1.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]])  # (x, y, z)_Y -> (x, -z, y)
+    return axes * m
+
+
+def _world(prim: Usd.Prim, time) -> np.ndarray:
+    """The prim's local-to-world 4 x 4 (row vectors, USD's convention) at ``time``."""
+    return np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(time), dtype=np.float64)
+
+
+def _to_internal(points: np.ndarray, world: np.ndarray, axes: np.ndarray) -> np.ndarray:
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    return (p @ world[:3, :3] + world[3, :3]) @ axes.T
+
+
+@dataclass(frozen=True)
+class SourceMesh:
+    """A mesh's triangles in the internal frame."""
+
+    #: Vertices (V, 3) float64, m, z up.
+    vertices: np.ndarray
+    #: Triangles (T, 3) int64, counter-clockwise seen from the side the mesh's normals face.
+    triangles: np.ndarray
+    #: Source face of each triangle (T,) int64.
+    face: np.ndarray
+
+
+def read_mesh(path: str | Path, prim: str | None, name: str, *, time=Usd.TimeCode.Default(),
+              subset: str | None = None, primvar: str | None = None) -> SourceMesh:
+    """A ``UsdGeom.Mesh`` of ``path`` in the internal frame at ``time``: its polygons fanned into
+    triangles (a leftHanded mesh's winding reversed, so that every triangle turns
+    counter-clockwise about the mesh's own normals); only the faces of the ``GeomSubset``
+    child named ``subset`` or where the uniform (per-face) primvar ``primvar`` is non-zero."""
+    stage, target = open_prim(path, prim, name, (MESH,))
+    mesh = UsdGeom.Mesh(target)
+    points = mesh.GetPointsAttr().Get(time)
+    counts = mesh.GetFaceVertexCountsAttr().Get(time)
+    indices = mesh.GetFaceVertexIndicesAttr().Get(time)
+    where = f"{name}.prim: {str(target.GetPath())!r}"
+    if points is None or counts is None or indices is None or len(counts) == 0 or len(points) < 3:
+        raise LightfallError(f"{where} has no faces; a mesh with at least one polygon is required")
+    counts = np.asarray(counts, dtype=np.int64)
+    indices = np.asarray(indices, dtype=np.int64)
+    if np.any(counts < 3) or counts.sum() != len(indices) or indices.min() < 0 or indices.max() >= len(points):
+        raise LightfallError(f"{where} has malformed faces (faceVertexCounts / faceVertexIndices do not match its "
+                             f"{len(points)} points); a valid polygon mesh is required")
+    keep = np.ones(len(counts), dtype=bool)
+    if subset is not None:
+        subsets = {s.GetPrim().GetName(): s for s in UsdGeom.Subset.GetAllGeomSubsets(UsdGeom.Imageable(target))}
+        if subset not in subsets:
+            have = ", ".join(sorted(subsets)) or "none"
+            raise LightfallError(f"{name}.subset: {subset!r} is not a GeomSubset of {str(target.GetPath())!r}; "
+                                 f"it has: {have}")
+        keep[:] = False
+        faces = np.asarray(subsets[subset].GetIndicesAttr().Get(time) or [], dtype=np.int64)
+        keep[faces[(faces >= 0) & (faces < len(counts))]] = True
+    if primvar is not None:
+        pv = UsdGeom.PrimvarsAPI(target).GetPrimvar(primvar)
+        if not pv or not pv.HasValue() or pv.GetInterpolation() != UsdGeom.Tokens.uniform:
+            raise LightfallError(f"{name}.primvar: {primvar!r} is not a uniform (per-face) primvar of "
+                                 f"{str(target.GetPath())!r}; a primvar with one value per face is required")
+        values = np.asarray(pv.ComputeFlattened(time), dtype=np.float64).reshape(len(counts), -1)
+        keep &= np.any(values != 0.0, axis=1)
+    # fan each polygon: corners (start, start + k, start + k + 1)
+    start = np.concatenate([[0], np.cumsum(counts)[:-1]])
+    fans = counts - 2
+    face = np.repeat(np.arange(len(counts)), fans)
+    k = np.arange(fans.sum()) - np.repeat(np.cumsum(fans) - fans, fans)
+    s = start[face]
+    tri = np.stack([indices[s], indices[s + k + 1], indices[s + k + 2]], axis=1)
+    if mesh.GetOrientationAttr().Get() == UsdGeom.Tokens.leftHanded:
+        tri = tri[:, ::-1]
+    rows = keep[face]
+    tri, face = tri[rows], face[rows]
+    if len(tri) == 0:
+        raise LightfallError(f"{where} has no faces{' in the chosen subset / primvar' if not keep.all() else ''}; "
+                             "a mesh with at least one polygon is required")
+    verts = _to_internal(np.asarray(points), _world(target, time), stage_to_internal(stage))
+    if np.linalg.det(_world(target, time)[:3, :3]) < 0:  # a mirroring transform turns the winding
+        tri = tri[:, ::-1]
+    return SourceMesh(verts, tri, face)
+
+
+def read_points(path: str | Path, prim: str | None, name: str, *, time=Usd.TimeCode.Default()) -> np.ndarray:
+    """A ``UsdGeom.Points`` prim's points (N, 3) in the internal frame (m, z up) at ``time``."""
+    stage, target = open_prim(path, prim, name, (POINTS,))
+    points = UsdGeom.Points(target).GetPointsAttr().Get(time)
+    if points is None or len(points) == 0:
+        raise LightfallError(f"{name}.prim: {str(target.GetPath())!r} has no points; at least one is required")
+    return _to_internal(np.asarray(points), _world(target, time), stage_to_internal(stage))
+
+
+@dataclass(frozen=True)
+class SourceInstances:
+    """A PointInstancer's instances at one time, internal frame."""
+
+    #: The instancer's prim path in its file.
+    path: str
+    #: World positions (N, 3) float64, m, z up.
+    position: np.ndarray
+    #: World orientations (N, 4) float64, xyzw, unit (the instancer's and the axes' rotation applied).
+    orientation: np.ndarray
+    #: Scales (N, 3) float64 along the prototype's axes (the instancer's own scale and units folded in).
+    scale: np.ndarray
+    #: Prototype index (N,) int64 into :attr:`prototypes`.
+    proto_index: np.ndarray
+    #: Instance ids (N,) int64: the ``ids`` attribute, else the indices.
+    ids: np.ndarray
+    #: The prototypes' prim paths.
+    prototypes: tuple[str, ...]
+
+
+def _quat_xyzw(m: np.ndarray) -> np.ndarray:
+    """Unit quaternions (N, 4) xyzw of rotation matrices (N, 3, 3) acting on column vectors."""
+    out = np.empty((len(m), 4))
+    for i, r in enumerate(m):
+        q = Gf.Matrix3d(*r.T.reshape(-1).tolist()).ExtractRotationQuat()  # Gf takes row vectors
+        out[i] = (*q.GetImaginary(), q.GetReal())
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
+
+
+def read_instances(path: str | Path, prim: str | None, name: str, *, time=Usd.TimeCode.Default()) -> SourceInstances:
+    """A ``UsdGeom.PointInstancer``'s instances at ``time`` in the internal frame: each
+    instance's world pose (the instancer's local-to-world transform times the instance's own
+    translate / orient / scale; ``ComputeInstanceTransformsAtTime``) split into position,
+    rotation and scale (a shear-free transform), its prototype index and id."""
+    stage, target = open_prim(path, prim, name, (INSTANCER,))
+    inst = UsdGeom.PointInstancer(target)
+    protos = tuple(str(p) for p in inst.GetPrototypesRel().GetTargets())
+    idx = inst.GetProtoIndicesAttr().Get(time)
+    where = f"{name}.prim: {str(target.GetPath())!r}"
+    if idx is None or len(idx) == 0 or not protos:
+        raise LightfallError(f"{where} has no instances (protoIndices or prototypes empty); at least one is required")
+    xforms = inst.ComputeInstanceTransformsAtTime(time, time)
+    if not xforms or len(xforms) != len(idx):
+        raise LightfallError(f"{where}: its instance transforms cannot be computed (positions missing?); "
+                             "positions and protoIndices of equal length are required")
+    world = _world(target, time)
+    axes = stage_to_internal(stage)
+    m = np.array([np.array(x) for x in xforms], dtype=np.float64) @ world  # row-vector 4 x 4 each
+    lin = np.einsum("ij,njk->nik", axes, np.transpose(m[:, :3, :3], (0, 2, 1)))  # column-vector linear parts
+    pos = m[:, 3, :3] @ axes.T
+    scale = np.linalg.norm(lin, axis=1)  # column norms: the scale along each prototype axis
+    rot = lin / np.where(scale > 0, scale, 1.0)[:, None, :]
+    ids_attr = inst.GetIdsAttr().Get(time)
+    ids = np.asarray(ids_attr, dtype=np.int64) if ids_attr is not None and len(ids_attr) == len(idx) else np.arange(len(idx))
+    return SourceInstances(str(target.GetPath()), pos, _quat_xyzw(rot), scale, np.asarray(idx, dtype=np.int64), ids,
+                           protos)
+
+
+def write_detach_layer(path: str | Path, source: str | Path, instancer: str, ids: np.ndarray, release_time: np.ndarray,
+                       *, fps: float, start_frame: int, end_frame: int) -> Path:
+    """Write ``path``: a layer with the source file as its sublayer that makes the source
+    instancer's instances ``ids`` invisible from their ``release_time`` (s; time code
+    start_frame + t fps) on, the instancer's own invisibleIds kept: time samples at every frame
+    where the set changes (held between), so that composed with lightfall's output every leaf
+    is either on the tree or falling, never both, never neither. Written under a temporary name
+    and renamed."""
+    path = Path(path)
+    src_stage = Usd.Stage.Open(str(source))
+    own = UsdGeom.PointInstancer(src_stage.GetPrimAtPath(instancer)).GetInvisibleIdsAttr().Get() or []
+    own = np.asarray(own, dtype=np.int64)
+    ids = np.asarray(ids, dtype=np.int64)
+    # the frame at which each instance is first hidden: the first frame whose time is past the release
+    frame = np.maximum(np.ceil(np.asarray(release_time, dtype=np.float64) * fps - 1e-9).astype(np.int64), 0)
+    frame = start_frame + frame
+    order = np.argsort(frame, kind="stable")
+    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
+    layer = Sdf.Layer.CreateNew(str(tmp))
+    try:
+        layer.subLayerPaths.append(Path(source).resolve().as_posix())
+        stage = Usd.Stage.Open(layer)
+        stage.SetStartTimeCode(start_frame)
+        stage.SetEndTimeCode(end_frame)
+        stage.SetTimeCodesPerSecond(fps)
+        stage.SetFramesPerSecond(fps)
+        attr = UsdGeom.PointInstancer(stage.OverridePrim(instancer)).CreateInvisibleIdsAttr()
+        attr.Set(Vt.Int64Array(own.tolist()), Usd.TimeCode(start_frame))
+        hidden = list(own.tolist())
+        sorted_frames = frame[order]
+        for f in np.unique(sorted_frames):
+            if f > end_frame:
+                break
+            hidden.extend(ids[order][sorted_frames == f].tolist())
+            attr.Set(Vt.Int64Array(hidden), Usd.TimeCode(int(f)))
+        layer.Save()
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
