@@ -182,7 +182,7 @@ class Colliders:
     mesh: wp.array(dtype=wp.uint64)  # (count,) wp.Mesh ids, internal frame (m, z up)
     response: wp.array(dtype=wp.int32)  # (count,) Response
     slide_cos: wp.array(dtype=float)  # (count,) cos of the friction angle: a face whose normal's z is below it slides a body off
-    flat: int  # != 0: the flat ground plane z = ground_height acts as well (no terrain mesh given)
+    floor: float  # m: the flat ground plane under them all (ground_height, or below a terrain's lowest point)
 
 
 @wp.func
@@ -227,9 +227,11 @@ class Surface:
 
 @wp.func
 def mesh_surface(mesh: wp.uint64, p: wp.vec3, reach: float) -> Surface:
-    """The surface of ``mesh`` nearest to ``p`` within ``reach`` (m): the BVH's closest point,
-    its side from the angle-weighted pseudo normal (``mesh_query_point_sign_normal``), the
-    normal the direction from the closest point to ``p`` (the face's on the surface)."""
+    """The surface of ``mesh`` nearest to ``p`` within ``reach`` (m): the BVH's closest point
+    (``mesh_query_point_sign_normal``). Inside a face the normal is the face's (its winding
+    outward) and the distance is along it; on an edge or a vertex (a collider's corner) the
+    normal points from the closest point to ``p``, the side from the angle-weighted pseudo
+    normal (the face's again within 10 um, where that direction is float noise)."""
     out = Surface()
     out.found = 0
     hit = wp.mesh_query_point_sign_normal(mesh, p, reach)
@@ -237,17 +239,19 @@ def mesh_surface(mesh: wp.uint64, p: wp.vec3, reach: float) -> Surface:
         return out
     cp = wp.mesh_eval_position(mesh, hit.face, hit.u, hit.v)
     d = p - cp
-    dist = wp.length(d)
     n = wp.mesh_eval_face_normal(mesh, hit.face)
-    side = float(1.0)
-    if hit.sign < 0.0:
-        side = -1.0
-    if dist > 1.0e-6:
-        n = d * (side / dist)
     out.found = 1
     out.point = cp
     out.normal = n
-    out.distance = side * dist
+    out.distance = wp.dot(d, n)
+    w = 1.0 - hit.u - hit.v
+    dist = wp.length(d)
+    if (hit.u < 1.0e-4 or hit.v < 1.0e-4 or w < 1.0e-4) and dist > 1.0e-5:
+        side = float(1.0)
+        if hit.sign < 0.0:
+            side = -1.0
+        out.normal = d * (side / dist)
+        out.distance = side * dist
     return out
 
 
@@ -267,10 +271,10 @@ class Contact:
 
 
 @wp.func
-def find_contact(colliders: Colliders, ground: float, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1: wp.quat,
+def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1: wp.quat,
                  half_size: wp.vec2, outline: int) -> Contact:
     """The first contact of a body's outline moving from (``p0``, ``q0``) to (``p1``, ``q1``) in
-    one step with the flat ground (when ``colliders.flat``) and each collider mesh: the outline's
+    one step with the floor plane and each collider mesh: the outline's
     clearance from the nearest surface's tangent plane at the step's end (``mesh_query_point``)
     <= 0, linear in between from its value at the start; or the reference point crossing a face
     within the step (``mesh_query_ray`` along p0 -> p1, a collider thinner than a step)."""
@@ -280,16 +284,16 @@ def find_contact(colliders: Colliders, ground: float, p0: wp.vec3, q0: wp.quat, 
     travel = p1 - p0
     length = wp.length(travel)
     reach = half_size[0] + half_size[1] + length + 1.0e-3
-    if colliders.flat != 0:
-        c1 = p1[2] - ground - outline_depth(q1, half_size, outline)
-        if c1 <= 0.0:
-            best.hit = 1
-            best.fraction = contact_fraction(p0[2] - ground - outline_depth(q0, half_size, outline), c1)
-            best.point = wp.vec3(p1[0], p1[1], ground)
-            best.normal = wp.vec3(0.0, 0.0, 1.0)
-            best.response = RESPONSE_SETTLE
-            best.collider = -1
-            best.clearance = c1
+    ground = colliders.floor
+    c1 = p1[2] - ground - outline_depth(q1, half_size, outline)
+    if c1 <= 0.0:
+        best.hit = 1
+        best.fraction = contact_fraction(p0[2] - ground - outline_depth(q0, half_size, outline), c1)
+        best.point = wp.vec3(p1[0], p1[1], ground)
+        best.normal = wp.vec3(0.0, 0.0, 1.0)
+        best.response = RESPONSE_SETTLE
+        best.collider = -1
+        best.clearance = c1
     for k in range(colliders.count):
         mesh = colliders.mesh[k]
         hit = int(0)
@@ -338,23 +342,43 @@ def is_steep(colliders: Colliders, c: Contact) -> bool:
     return c.normal[2] < colliders.slide_cos[c.collider]
 
 
+#: Outline points push_out checks one by one (a box's corners; an ellipse's points every 30 deg).
+OUTLINE_SAMPLES = wp.constant(12)
+
+
 @wp.func
-def push_out(colliders: Colliders, ground: float, p: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int) -> wp.vec3:
-    """``p`` moved out of every surface the outline at orientation ``q`` reaches into, along
-    each surface's normal by the depth (m): no outline ends below the terrain or inside a
-    collider (a surface's curvature under a settle on its tangent plane)."""
+def push_out(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int) -> wp.vec3:
+    """``p`` moved out of every surface the outline at orientation ``q`` reaches into (m): the
+    nearest surface's tangent plane against the outline's support (exact on a plane), then
+    each outline point (a box's corners, an ellipse's 12 points) out along the normal of the
+    surface nearest to it (a crease of the terrain under a settle on its tangent plane): no
+    outline ends below the terrain or inside a collider."""
     out = p
     reach = half_size[0] + half_size[1] + 1.0e-3
-    if colliders.flat != 0:
-        c = out[2] - ground - outline_depth(q, half_size, outline)
-        if c < 0.0:
-            out = wp.vec3(out[0], out[1], out[2] - c)
+    c0 = out[2] - colliders.floor - outline_depth(q, half_size, outline)
+    if c0 < 0.0:
+        out = wp.vec3(out[0], out[1], out[2] - c0)
+    ex = wp.quat_rotate(q, wp.vec3(half_size[0], 0.0, 0.0))
+    ey = wp.quat_rotate(q, wp.vec3(0.0, half_size[1], 0.0))
     for k in range(colliders.count):
-        s = mesh_surface(colliders.mesh[k], out, reach)
+        mesh = colliders.mesh[k]
+        s = mesh_surface(mesh, out, reach)
         if s.found != 0:
             c = s.distance - outline_support(q, s.normal, half_size, outline)
             if c < 0.0:
                 out = out - s.normal * c
+        for j in range(OUTLINE_SAMPLES):
+            a = float(j) * (2.0 * 3.14159265358979 / float(OUTLINE_SAMPLES))
+            cx = wp.cos(a)
+            cy = wp.sin(a)
+            if outline != OUTLINE_ELLIPSE:
+                if j >= 4:
+                    break
+                cx = float(1 - 2 * (j % 2))
+                cy = float(1 - 2 * (j / 2))
+            e = mesh_surface(mesh, out + ex * cx + ey * cy, reach)
+            if e.found != 0 and e.distance < 0.0:
+                out = out - e.normal * e.distance
     return out
 
 

@@ -1161,7 +1161,7 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
         half_size = bodies.half_size[i]
         outline = int(bodies.outline[i])
         if colliders.count > 0:
-            c = find_contact(colliders, consts.ground_height, bodies.position[i], bodies.orientation[i], p1, q,
+            c = find_contact(colliders, bodies.position[i], bodies.orientation[i], p1, q,
                              half_size, outline)
             if c.hit != 0:
                 if not is_steep(colliders, c):
@@ -1295,7 +1295,7 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
     if colliders.count > 0:
         pose = settle_pose_on(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                               unpack_normal(bodies.segment_angle[i]))
-        pose.position = push_out(colliders, consts.ground_height, pose.position, pose.orientation, half_size, outline)
+        pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline)
     else:
         pose = settle_pose(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                            consts.ground_height)

@@ -101,8 +101,9 @@ def outward(vertices: np.ndarray, triangles: np.ndarray, terrain: bool) -> np.nd
 @dataclass
 class ColliderSet:
     """The meshes of a scene: each a ``wp.Mesh`` (kept alive here for as long as the kernels
-    use its id), its :class:`~lightfall.kernels.landing.Response` and friction angle; ``flat``
-    whether the flat ground plane acts too (no terrain given)."""
+    use its id), its :class:`~lightfall.kernels.landing.Response` and friction angle, over the
+    flat ``floor`` plane (m): the ground plane, lowered beneath a terrain's lowest point so that
+    it never cuts through the terrain and catches the bodies that leave its edges."""
 
     meshes: list = field(default_factory=list)
     #: Response per mesh (lightfall.kernels.landing.Response).
@@ -111,7 +112,7 @@ class ColliderSet:
     friction_angles: list = field(default_factory=list)
     #: Triangles per mesh (for reports).
     triangle_counts: list = field(default_factory=list)
-    flat: bool = True
+    floor: float = 0.0
 
     @classmethod
     def none(cls) -> "ColliderSet":
@@ -128,7 +129,7 @@ class ColliderSet:
         self.friction_angles.append(float(friction_angle))
         self.triangle_counts.append(int(len(t)))
         if terrain:
-            self.flat = False
+            self.floor = min(self.floor, float(np.min(np.asarray(vertices)[:, 2])))
 
     def kernel_view(self, device) -> Colliders:
         """The kernels' :class:`~lightfall.kernels.landing.Colliders` (count 0: the flat
@@ -140,7 +141,7 @@ class ColliderSet:
         c.response = wp.array(np.array(self.responses or [0], dtype=np.int32), dtype=wp.int32, device=device)
         c.slide_cos = wp.array(np.cos(np.radians(np.array(self.friction_angles or [90.0]))).astype(np.float32),
                                dtype=float, device=device)
-        c.flat = int(self.flat)
+        c.floor = float(self.floor)
         return c
 
 
@@ -151,7 +152,7 @@ def scene_colliders(scene, device) -> ColliderSet | None:
     ground = scene.table.ground
     if ground is None and not scene.colliders:
         return None
-    out = ColliderSet()
+    out = ColliderSet(floor=float(scene.ground_height))
     if ground is not None:
         out.add(ground.vertices, ground.triangles, device=device, friction_angle=ground.friction_angle, terrain=True)
     for c in scene.colliders:
