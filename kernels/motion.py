@@ -610,6 +610,7 @@ def begin_bodies(
     body_release_position: wp.array(dtype=wp.vec3),
     body_variety: wp.array(dtype=wp.vec4),
     body_half_size: wp.array(dtype=wp.vec2),
+    body_release_orientation: wp.array(dtype=wp.quat),
     db: Database,
     consts: MotionConstants,
     # State out:
@@ -633,7 +634,9 @@ def begin_bodies(
     the first segment at the release point (hidden until the release time); with variety the
     first segment's own factors (:func:`segment_variety`) and a random release pose, a tilt of
     up to release_tilt about a random horizontal axis that turns out into the segment's own
-    orientation over the blend window (FLAG_SLERP)."""
+    orientation over the blend window (FLAG_SLERP). A body with a release orientation (a
+    non-zero row of ``body_release_orientation``, which may be shorter than the bodies: the
+    rest have none) starts in it and turns out from it the same way."""
     i = wp.tid()
     rng = wp.rand_init(consts.seed, body_id[i])
     k = body_regime[i]
@@ -690,6 +693,11 @@ def begin_bodies(
     start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, bank, 1, 1, 0)
     position_out[i] = body_release_position[i]
     segment_origin_out[i] = body_release_position[i] - start.offset  # the blend is 0 at tau = 0
+    if i < body_release_orientation.shape[0]:
+        q_release = body_release_orientation[i]
+        if wp.dot(q_release, q_release) > 0.0:
+            tilt = wp.quat_inverse(start.orientation) * q_release
+            flags = flags | FLAG_SLERP
     orientation_out[i] = start.orientation
     if (flags & FLAG_SLERP) != 0:
         orientation_out[i] = start.orientation * tilt

@@ -51,6 +51,7 @@ STREAMS = {
     "prototype": 11,
     "regime_re": 12,  # the fuzzy phase-diagram boundary (lightfall.phase.classify_fuzzy)
     "regime_i_star": 13,
+    "surface_heading": 20,  # a body's heading about the normal of the surface it starts on (lightfall.sources)
 }
 #: First stream other modules may use for their own per-body draws.
 FIRST_FREE_STREAM = 64
@@ -127,6 +128,10 @@ class Population:
     proto_index: np.ndarray
     #: Id ranges of the whole scene: emitter e owns ids offsets[e] .. offsets[e + 1] - 1.
     offsets: tuple[int, ...] = field(default=())
+    #: Release orientation (float64 (N, 4) xyzw; NaN rows: the motion's own), from a USD source.
+    orientation: np.ndarray | None = None
+    #: Instance scales (float32 (N, 3); NaN rows: the body's sizes), from a source instancer.
+    instance_scale: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -140,8 +145,13 @@ class Population:
     @property
     def scales(self) -> np.ndarray:
         """Per-instance scales (float32 (N, 3), m) of the unit-size prototypes: (length, chord,
-        thickness) along the body axes x, y, z."""
-        return np.stack([self.length, self.chord, self.thickness], axis=1).astype(np.float32)
+        thickness) along the body axes x, y, z; a body detached from a source instancer keeps
+        its instance's scale (the source prototype at its modelled size)."""
+        out = np.stack([self.length, self.chord, self.thickness], axis=1).astype(np.float32)
+        if self.instance_scale is not None:
+            own = np.isfinite(self.instance_scale[:, 0])
+            out[own] = self.instance_scale[own]
+        return out
 
     def rows(self, emitter: int) -> np.ndarray:
         """Indices of the rows that belong to ``emitter``."""
@@ -243,13 +253,29 @@ def sample_population(scene: Scene, ids=None) -> Population:
         color=np.zeros((n, 3), dtype=np.float32), proto_index=np.zeros(n, dtype=np.int32),
     )
     seed = scene.seed
+    from_source = [k for k, e in enumerate(scene.emitters) if e.region.kind == "usd"]
+    if from_source:
+        out["orientation"] = np.full((n, 4), np.nan)
+        out["instance_scale"] = np.full((n, 3), np.nan, dtype=np.float32)
     for k, e in enumerate(scene.emitters):
         rows = np.flatnonzero(emitter == k)
         if rows.size == 0:
             continue
         eid = ids[rows]
         local = eid - offsets[k]
-        out["position"][rows] = _positions(e, seed, eid)
+        if k in from_source:
+            from lightfall.sources import source_bodies
+
+            u = [uniform(seed, eid, STREAMS[f"position_{j}"]) for j in range(3)] + [
+                uniform(seed, eid, STREAMS["surface_heading"])]
+            src = source_bodies(e.region.source, u, local)
+            out["position"][rows] = src.position
+            if src.orientation is not None:
+                out["orientation"][rows] = src.orientation
+            if src.scale is not None:
+                out["instance_scale"][rows] = src.scale
+        else:
+            out["position"][rows] = _positions(e, seed, eid)
         out["release_time"][rows] = _release_times(e, seed, eid, local)
         length, chord, thickness, area, volume = _sizes(e, seed, eid)
         out["length"][rows] = length
@@ -261,7 +287,9 @@ def sample_population(scene: Scene, ids=None) -> Population:
         out["density"][rows] = _lerp(e.density, ud) if e.density is not None else _lerp(e.mass, ud) / volume
         out["color"][rows] = _colors(e, seed, eid)
         nproto = e.prototype.count
-        if nproto > 1:
+        if k in from_source and src.proto_index is not None:
+            out["proto_index"][rows] = src.proto_index
+        elif nproto > 1:
             pi = np.floor(uniform(seed, eid, STREAMS["prototype"]) * nproto).astype(np.int32)
             out["proto_index"][rows] = np.minimum(pi, nproto - 1)
     return Population(ids=ids, emitter=emitter, offsets=tuple(int(o) for o in offsets), **out)

@@ -16,6 +16,7 @@ import sys
 import time
 from contextlib import contextmanager
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 from scipy.special import ndtri
@@ -166,7 +167,7 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
                         half_size=np.column_stack([population.length, population.chord]) * factors[population.emitter],
                         outline=np.array([k for k, _ in outlines], dtype=np.int64)[population.emitter],
                         seed=scene.seed, database=database, matrix=matrix, initial=initial,
-                        params=params, device=device)
+                        params=params, device=device, release_orientation=population.orientation)
     wind = scene_wind(scene, population, device)
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
@@ -322,6 +323,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                                                           frames_per_clip=frames_per_clip) as writer:
             # the writer processes start while the simulator is built
             sim = scene_simulator(scene, population, device=device, database=database)
+            detach = DetachTracker(scene, population)
             t_setup = time.perf_counter()
             for k in range(scene.frames):
                 t0 = time.perf_counter()
@@ -333,6 +335,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                 t2 = time.perf_counter()
                 writer.write_frame(scene.start_frame + k, frame.position, frame.orientation, frame.velocity,
                                    frame.angular_velocity, frame.released)
+                detach.frame(scene.start_frame + k, frame.released)
                 if writer_hook is not None:
                     writer_hook(writer, k)
                 t3 = time.perf_counter()
@@ -343,6 +346,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                     bar.update(1)
             t4 = time.perf_counter()
         t_write += time.perf_counter() - t4  # the final save and rename (and waiting for the writers)
+        layers = detach.write(output)
     finally:
         if bar is not None:
             bar.close()
@@ -357,5 +361,44 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         "file_bytes": writer.bytes_on_disk, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
         "setup_s": wall - t_sim - t_copy - t_write, "writers": writers, "frames_per_clip": frames_per_clip,
         "usd_write": writer.stats(), "clip_folder": str(writer.clip_dir) if writer.clip_dir is not None else None,
-        "peak_host_bytes": peak_host_bytes(),
+        "peak_host_bytes": peak_host_bytes(), "detach_layers": [str(p) for p in layers],
     }
+
+
+class DetachTracker:
+    """For each emitter whose bodies are a source instancer's instances (a ``usd`` region on a
+    PointInstancer): the first frame each body is shown in the output, so that the layer
+    written beside it (:func:`lightfall.usd.source.write_detach_layer`) hides the instance on
+    the source from exactly that frame on: never shown twice, never lost (a removed body is
+    hidden on both: it left the shot)."""
+
+    def __init__(self, scene, population):
+        self.scene = scene
+        self.emitters = [k for k, e in enumerate(scene.emitters) if e.region.kind == "usd"
+                         and getattr(e.region.source, "prototypes", None)]
+        self.rows = {k: population.rows(k) for k in self.emitters}
+        self.local = {k: population.ids[r] - population.offsets[k] for k, r in self.rows.items()}
+        self.first = {k: np.full(len(r), -1, dtype=np.int64) for k, r in self.rows.items()}
+        self.last_frame = scene.start_frame
+
+    def frame(self, time_code: int, released) -> None:
+        self.last_frame = time_code
+        for k, rows in self.rows.items():
+            first = self.first[k]
+            new = (first < 0) & np.asarray(released)[rows]
+            first[new] = time_code
+
+    def write(self, output) -> list:
+        """The layers ``<output stem>.<emitter>.detach.usda`` beside the output."""
+        from lightfall.usd.source import write_detach_layer
+
+        out = []
+        for k in self.emitters:
+            e = self.scene.emitters[k]
+            src = e.region.source
+            shown = self.first[k] >= 0
+            path = Path(output).with_name(f"{Path(output).stem}.{e.name}.detach.usda")
+            out.append(write_detach_layer(path, src.asset, src.path, src.ids[self.local[k][shown]], self.first[k][shown],
+                                          fps=self.scene.fps, start_frame=self.scene.start_frame,
+                                          end_frame=self.last_frame))
+        return out

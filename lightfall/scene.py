@@ -105,6 +105,12 @@ def _relative(e: LightfallError) -> PydanticCustomError:
 # Surfaces: the terrain ([scene] ground) and [[collider]] meshes (lightfall.colliders)
 
 
+def _prim(v):
+    if not _PRIM_PATH.match(v):
+        raise fail(f"{fmt(v)} is not an absolute prim path like \"/Leaf\"")
+    return v
+
+
 def _file(v, info: ValidationInfo) -> Path:
     if not isinstance(v, str) or not v.strip():
         raise fail(f"{fmt(v)} is not a file name; a path (relative to the scene file) is required")
@@ -308,6 +314,60 @@ class EllipsoidRegion(_Region):
         return (self.radius,) * 3 if self.radius is not None else self.radii
 
 
+class UsdRegion(Config):
+    """Bodies start on / from a prim of the user's USD asset (lightfall.usd.source): a ``Mesh``
+    (uniform by area on its surface, oriented to it; optionally only a ``subset`` (a GeomSubset)
+    or where a per-face ``primvar`` is non-zero), ``Points`` (body k at point k) or a
+    ``PointInstancer`` (body k *is* instance k: its pose, scale and prototype; the instances
+    detached are hidden on the source from their release by a layer written beside the output).
+    Read at the time code ``time`` (default: the earliest), the stage's units and up axis honoured."""
+
+    kind: Literal["usd"]
+    #: The USD file, relative to the scene file.
+    asset: FilePath = Field(json_schema_extra={"missing": "a USD file is required"})
+    #: The prim (None: the default prim).
+    prim: Annotated[Text, AfterValidator(_prim)] | None = None
+    #: A GeomSubset of a Mesh prim to emit from.
+    subset: Text | None = None
+    #: A uniform (per-face) primvar of a Mesh prim: emit only from faces where it is non-zero.
+    primvar: Text | None = None
+    #: USD time code the source is read at (None: its earliest time sample).
+    time: Number | None = None
+    _source: Any = PrivateAttr(None)
+
+    @model_validator(mode="after")
+    def _read(self):
+        from lightfall.usd import source
+
+        try:
+            if self.asset.suffix.lower() not in (".usd", ".usda", ".usdc", ".usdz"):
+                raise LightfallError(f"r.asset: {self.asset.name!r} is not a USD file; allowed: .usd, .usda, .usdc, .usdz")
+            self._source = source.read_source(self.asset, self.prim, "r", time=self.time, subset=self.subset,
+                                              primvar=self.primvar)
+        except LightfallError as e:
+            raise _surface_problem(e) from None
+        return self
+
+    @property
+    def source(self):
+        """The source read: a lightfall.usd.source.SourceMesh, SourcePoints or SourceInstances."""
+        return self._source
+
+    @property
+    def half_extents(self) -> tuple[float, float, float]:
+        lo, hi = self._source.bounds
+        return tuple(float(x) for x in (hi - lo) / 2)
+
+    @property
+    def center(self) -> tuple[float, float, float]:
+        lo, hi = self._source.bounds
+        return tuple(float(x) for x in (hi + lo) / 2)
+
+    @property
+    def lowest(self) -> float:
+        return float(self._source.bounds[0][2])
+
+
 def _region_kind(v):
     if not isinstance(v, dict):
         raise fail(f"{fmt(v)} is not a table; a table {{...}} of keys is required")
@@ -319,7 +379,7 @@ def _region_kind(v):
 
 
 #: Where an emitter's bodies start (internal frame: m, z up); ``kind`` picks the model.
-Region = Annotated[Union[PointRegion, BoxRegion, DiscRegion, EllipsoidRegion], Field(discriminator="kind"),
+Region = Annotated[Union[PointRegion, BoxRegion, DiscRegion, EllipsoidRegion, UsdRegion], Field(discriminator="kind"),
                    BeforeValidator(_region_kind)]
 
 
@@ -385,12 +445,6 @@ def _assets(v, info: ValidationInfo) -> tuple[Path, ...]:
             raise fail(f"{fmt(a)} is not a USD file; allowed: .usd, .usda, .usdc, .usdz")
         out.append(q.resolve())
     return tuple(out)
-
-
-def _prim(v):
-    if not _PRIM_PATH.match(v):
-        raise fail(f"{fmt(v)} is not an absolute prim path like \"/Leaf\"")
-    return v
 
 
 class PrototypeConfig(Config):
@@ -622,6 +676,9 @@ class Emitter(Config):
 
     @model_validator(mode="after")
     def _nominal_body(self):
+        if self.region.kind == "usd" and self.region.source.count is not None and self.count > self.region.source.count:
+            raise fail(f"{self.count} must be <= {self.region.source.count}, the {self.region.source.what} of "
+                       f"{self.region.prim or 'the default prim'} (each body is one of them)", at="count")
         if self.density is not None and self.mass is not None:
             raise fail("both density and mass given; give one of them", at="density")
         if self.density is None and self.mass is None:
@@ -749,8 +806,16 @@ class WindTable(WindParameters):
     """The ``[wind]`` table: :class:`lightfall.wind.WindParameters` (the wind's every default
     and range) plus ``enabled``, ``seed_offset`` and the user's ``volume``."""
 
-    #: A velocity volume from a file (None: lightfall's fBm wind only).
+    #: A velocity volume from a file (None: lightfall's fBm wind only); with one, ``speed``
+    #: defaults to 0 (the fBm field only where ``volume.add_to_fbm`` and a speed are given).
     volume: VolumeConfig | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _volume_alone(cls, v):
+        if isinstance(v, dict) and v.get("volume") is not None and "speed" not in v:
+            v = {**v, "speed": 0.0}
+        return v
 
     #: false: no wind (as if the table were absent).
     enabled: Annotated[bool, Field(strict=True)] = True

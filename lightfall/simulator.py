@@ -222,7 +222,7 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
 
 def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
                 half_size=None, outline=None, seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
-                device="cpu", group_bodies: bool | None = None) -> Model:
+                device="cpu", group_bodies: bool | None = None, release_orientation=None) -> Model:
     """A :class:`Model` from per-body arrays (SI units).
 
     ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
@@ -237,7 +237,9 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     a GPU) stores the bodies grouped by main regime, then release time (stable), so that a
     warp's 32 bodies mostly run the same primitive's code and are released together; the
     Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
-    given here. A body's path depends only on its id, never on its slot."""
+    given here. A body's path depends only on its id, never on its slot.
+    ``release_orientation`` (N, 4) xyzw (optional; NaN rows: the motion's own) is the pose a
+    body is released in (a source instance's, a surface's), turning out into its motion's."""
     device = wp.get_device(device)
     b = body_inputs(speed=speed, omega=omega, chord=chord, regime=regime, release_time=release_time,
                     release_position=release_position, body_id=body_id, half_size=half_size, outline=outline,
@@ -253,6 +255,17 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
             b = {name: a[order] for name, a in b.items()}
     values = constant_values(seed=seed, matrix=matrix, initial=initial, params=params)
     check_database(database)
+    pose = None
+    if release_orientation is not None:
+        q = np.broadcast_to(np.asarray(release_orientation, dtype=np.float64), (n, 4))
+        given = np.all(np.isfinite(q), axis=1)
+        if given.any():
+            norm = np.linalg.norm(np.where(given[:, None], q, 0.0), axis=1)
+            if np.any(given & ~(norm > 0.5)):
+                raise LightfallError("bodies: release_orientation has a row that is not a unit quaternion (x, y, z, w)")
+            q = np.where(given[:, None], q / np.where(norm > 0, norm, 1.0)[:, None], 0.0)
+            q = q if order is None else q[order]
+            pose = wp.array(np.ascontiguousarray(q, dtype=np.float32), dtype=wp.quat, device=device)
 
     c = kmotion.MotionConstants()
     for name, value in values.items():
@@ -265,6 +278,7 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
         constants=c,
         host_database=database,
         body_order=order,
+        body_release_orientation=pose,
     )
 
 
@@ -411,7 +425,9 @@ class Simulator:
         s = self.state
         wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device, inputs=[
             model.body_id, model.body_speed, model.body_omega, model.body_regime, model.body_release_position,
-            model.body_variety, model.body_half_size, model.database, model.constants,
+            model.body_variety, model.body_half_size,
+            model.body_release_orientation if model.body_release_orientation is not None
+            else wp.zeros(1, dtype=wp.quat, device=self.device), model.database, model.constants,
         ], outputs=[
             s.position, s.segment_origin, s.orientation, s.velocity, s.angular_velocity, s.segment_time,
             s.segment_index, s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,

@@ -64,6 +64,9 @@ class Model:
     #: Slot i holds the body given at index ``body_order[i]`` to build_model (N,) int64 (host),
     #: or None when the bodies keep the order they were given in.
     body_order: object = None
+    #: Release orientation (N,) quat (x, y, z, w) a body starts in (from a USD source), a zero
+    #: row for the motion's own; None: every body's own (build_model's release_orientation).
+    body_release_orientation: object = None
 
 
 @dataclass

@@ -279,12 +279,12 @@ def test_misspelt_key_suggests(tmp_path):
     ]
     (msg,) = problems(tmp_path, GOOD.replace("[scene]", "[scene]\ncolour_depth = 8"))
     assert msg.endswith("scene.colour_depth: unknown key; allowed: name, fps, frames, duration, start_frame, "
-                        "substeps, seed, up_axis, meters_per_unit, ground_height")
+                        "substeps, seed, up_axis, meters_per_unit, ground_height, ground")
     (msg,) = problems(tmp_path, GOOD.replace("[[emitter]]\nname = \"a\"", "[[emitter]]\nname = \"a\"\ncolour = [1, 0, 0]"))
     assert msg.endswith("emitter[0].colour: unknown key; did you mean 'color'?")
     (msg,) = problems(tmp_path, GOOD.replace('kind = "box"', 'kind = "bx"'))
     assert msg.endswith("emitter[1].region.kind: 'bx' is not allowed (did you mean 'box'?); "
-                        "allowed: point, box, disc, ellipsoid")
+                        "allowed: point, box, disc, ellipsoid, usd")
 
 
 def test_all_problems_at_once(tmp_path):

@@ -223,3 +223,326 @@ def test_colliders_batch_invariant(database, device):
     part, _ = drop(database, device, cs, n=40, ids=ids, seconds=3.0)
     np.testing.assert_array_equal(part.position, whole.position[ids])
     np.testing.assert_array_equal(part.orientation, whole.orientation[ids])
+
+
+# ----------------------------------------------------------------------------------------------
+# the user's wind volume
+
+
+def grid_points(n=(9, 8, 7), voxel=0.5, origin=(-2.0, -1.5, 0.0)):
+    """Node positions (nx, ny, nz, 3) of a dense grid."""
+    axes = [origin[k] + np.arange(n[k]) * voxel for k in range(3)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+
+def rotating(x, omega=0.8, centre=(0.0, 0.0)):
+    """Solid-body rotation about the vertical through ``centre``: u = omega z x (x - c) (m/s)."""
+    return np.stack([-omega * (x[..., 1] - centre[1]), omega * (x[..., 0] - centre[0]), np.zeros(x.shape[:-1])], -1)
+
+
+def save_npz(path, velocity, voxel=0.5, origin=(-2.0, -1.5, 0.0)):
+    np.savez(path, velocity=velocity.astype(np.float32), voxel_size=voxel, origin=np.asarray(origin))
+    return path
+
+
+@pytest.mark.parametrize("kind", ["npz", "nvdb"])
+def test_volume_reproduces_analytic_fields(tmp_path, device, kind):
+    """A uniform and a rotating field from an .npz grid and from a NanoVDB file (written by
+    Warp itself) sampled back within float32 interpolation error: trilinear interpolation of a
+    linear field is exact."""
+    from lightfall.wind import WindVolume, volume_from_grid
+
+    x = grid_points()
+    fields = {"uniform": np.broadcast_to([2.5, -1.0, 0.3], x.shape).copy(), "rotating": rotating(x)}
+    rng = np.random.default_rng(1)
+    probe = np.column_stack([rng.uniform(-1.9, 1.9, 200), rng.uniform(-1.4, 1.9, 200), rng.uniform(0.05, 2.9, 200)])
+    for name, u in fields.items():
+        path = save_npz(tmp_path / f"{name}.npz", u)
+        if kind == "nvdb":
+            vol = volume_from_grid(u, (-2.0, -1.5, 0.0), 0.5, "cpu")
+            path = tmp_path / f"{name}.nvdb"
+            vol.save_to_nvdb(str(path))
+        wv = WindVolume.from_files([path], "wind.volume", device)
+        want = fields[name][0, 0, 0] if name == "uniform" else rotating(probe)
+        np.testing.assert_allclose(wv.sample(probe), np.broadcast_to(want, probe.shape), atol=2e-5)
+
+
+def test_volume_axes_units_scale_offset_and_sequence(tmp_path, device):
+    """A Y-up file in centimetres, scaled and offset, and a two-sample time sequence blended
+    linearly in time (held after the last)."""
+    from lightfall.wind import WindVolume
+
+    x = grid_points()
+    up = np.broadcast_to([0.0, 100.0, 0.0], x.shape).copy()  # 1 m/s up, in cm/s, Y-up
+    a = save_npz(tmp_path / "a.npz", up)
+    wv = WindVolume.from_files([a], "w", device, up_axis="Y", meters_per_unit=0.01, scale=2.0, offset=(10.0, 0.0, 0.0))
+    p = np.array([[10.0, -0.01, 0.005]])  # the file's (0, 0.5, 1) cm: inside the grid
+    np.testing.assert_allclose(wv.sample(p), [[0.0, 0.0, 2.0]], atol=1e-5)
+    np.testing.assert_allclose(wv.sample(np.array([[0.0, 0.0, 0.5]])), [[0.0, 0.0, 0.0]], atol=1e-7)  # outside: 0
+    b = save_npz(tmp_path / "b.npz", np.broadcast_to([1.0, 0.0, 0.0], x.shape).copy())
+    c = save_npz(tmp_path / "c.npz", np.broadcast_to([3.0, 0.0, 0.0], x.shape).copy())
+    seq = WindVolume.from_files([b, c], "w", device, interval=2.0)
+    pt = np.array([[0.0, 0.0, 1.0]])
+    for t, want in [(0.0, 1.0), (0.5, 1.5), (2.0, 3.0), (9.0, 3.0)]:
+        assert seq.sample(pt, t)[0, 0] == pytest.approx(want, abs=1e-5)
+
+
+def test_volume_blows_bodies(tmp_path, database, device):
+    """Bodies in a uniform volume wind drift with it: their landing points are the still-air
+    ones moved by u t (the flight time), the same body in any batch."""
+    from lightfall.wind import WindVolume
+
+    x = grid_points(n=(20, 20, 12), voxel=1.0, origin=(-8.0, -8.0, -1.0))
+    path = save_npz(tmp_path / "u.npz", np.broadcast_to([0.5, 0.25, 0.0], x.shape).copy(), 1.0, (-8.0, -8.0, -1.0))
+    wv = WindVolume.from_files([path], "w", device)
+    still, s0 = drop(database, device, None, n=30, xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0)
+    blown, s1 = drop(database, device, None, n=30, xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0, wind_volume=wv)
+    assert still.landed.all() and blown.landed.all()
+    shift = blown.position[:, :2] - still.position[:, :2]
+    ratio = shift[:, 0] / 0.5
+    np.testing.assert_allclose(shift[:, 1] / 0.25, ratio, atol=0.2)  # along the wind
+    assert ratio.min() > 2.0 and ratio.max() < 4.5  # seconds of flight from 3 m at about 1 m/s
+    part, _ = drop(database, device, None, n=30, ids=np.arange(30)[::-4], xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0,
+                   wind_volume=wv)
+    np.testing.assert_array_equal(part.position, blown.position[::-4])
+
+
+def test_volume_of_the_wrong_type(tmp_path, device):
+    """A NanoVDB of scalars (a density) is refused with one line naming the grid."""
+    from lightfall.wind import load_volume
+
+    vol = wp.Volume.load_from_numpy(np.ones((8, 8, 8), dtype=np.float32), voxel_size=1.0, bg_value=0.0)
+    path = tmp_path / "density.nvdb"
+    vol.save_to_nvdb(str(path))
+    with pytest.raises(LightfallError) as e:
+        load_volume(path, "wind.volume", "cpu")
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith("wind.volume.file:") and "float32" in msg and "vec3" in msg
+
+
+# ----------------------------------------------------------------------------------------------
+# emitting from the user's USD assets
+
+LEAF_SCENE = """
+fluid = "air"
+[scene]
+fps = 24
+frames = {frames}
+seed = 4
+[[emitter]]
+name = "leaves"
+shape = "leaf"
+length = 0.06
+width = 0.035
+thickness = 0.0003
+density = 600
+count = {count}
+region = {{ kind = "usd", asset = "{asset}", prim = "{prim}"{extra} }}
+release = {{ start = 0.0, end = {end} }}
+"""
+
+
+def tree_asset(path, *, up="Z", mpu=1.0, count=30):
+    """A tree asset: a canopy Mesh (a big quad and a small triangle, a GeomSubset and a
+    per-face primvar) and a PointInstancer of two leaf prototypes with known instance poses
+    (z-up metres: position (0.1 k, 0.2, 3 + 0.01 k), a turn of 0.1 k rad about x, scale
+    (1 + 0.01 k) ...), written in the given up axis and units."""
+    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up == "Y" else UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, mpu)
+    tree = UsdGeom.Xform.Define(stage, "/Tree")
+    stage.SetDefaultPrim(tree.GetPrim())
+
+    def out(p):  # internal (z up, m) -> the file's frame
+        p = np.asarray(p, float) / mpu
+        return np.column_stack([p[:, 0], p[:, 2], -p[:, 1]]) if up == "Y" else p
+
+    canopy = UsdGeom.Mesh.Define(stage, "/Tree/Canopy")
+    pts = np.array([[0, 0, 2], [2, 0, 2], [2, 1, 2], [0, 1, 2], [3, 0, 2], [3.5, 0, 2.5]], float)  # quad 2 m2, triangle
+    canopy.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(out(pts).astype(np.float32)))
+    canopy.CreateFaceVertexCountsAttr([4, 3])
+    canopy.CreateFaceVertexIndicesAttr([0, 1, 2, 3, 1, 4, 5])
+    sub = UsdGeom.Subset.CreateGeomSubset(UsdGeom.Imageable(canopy), "tip", UsdGeom.Tokens.face, Vt.IntArray([1]))
+    pv = UsdGeom.PrimvarsAPI(canopy).CreatePrimvar("leafy", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.uniform)
+    pv.Set([0.0, 1.0])
+    assert sub
+    inst = UsdGeom.PointInstancer.Define(stage, "/Tree/Leaves")
+    for name in ("LeafA", "LeafB"):  # prototype roots are Xforms holding the geometry
+        UsdGeom.Xform.Define(stage, f"/Tree/Leaves/Prototypes/{name}")
+        m = UsdGeom.Mesh.Define(stage, f"/Tree/Leaves/Prototypes/{name}/Geom")
+        m.CreatePointsAttr([(-0.5, -0.5, 0), (0.5, -0.5, 0), (0.5, 0.5, 0), (-0.5, 0.5, 0)])
+        m.CreateFaceVertexCountsAttr([4])
+        m.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    inst.CreatePrototypesRel().SetTargets(["/Tree/Leaves/Prototypes/LeafA", "/Tree/Leaves/Prototypes/LeafB"])
+    k = np.arange(count)
+    pos = np.column_stack([0.1 * k, np.full(count, 0.2), 3.0 + 0.01 * k])
+    ang = 0.1 * k
+    q = np.column_stack([np.sin(ang / 2), np.zeros(count), np.zeros(count), np.cos(ang / 2)])  # about internal x
+    if up == "Y":  # the file's orientation: c q, c = -90 degrees about x (lightfall.usd.axes.quat_z_to_y)
+        c = np.array([-np.sin(np.pi / 4), 0, 0, np.cos(np.pi / 4)])
+        qf = np.column_stack([c[3] * q[:, :3] + q[:, 3:4] * c[:3] + np.cross(np.broadcast_to(c[:3], (count, 3)), q[:, :3]),
+                              c[3] * q[:, 3] - q[:, :3] @ c[:3]])
+    else:
+        qf = q
+    scale = np.column_stack([0.05 + 0.001 * k, np.full(count, 0.03), np.full(count, 0.001)])
+    inst.CreatePositionsAttr(Vt.Vec3fArray.FromNumpy(out(pos).astype(np.float32)))
+    inst.CreateOrientationsAttr(Vt.QuathArray([Gf.Quath(float(w), float(x), float(y), float(z)) for x, y, z, w in qf]))
+    inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy((scale / mpu).astype(np.float32)))
+    inst.CreateProtoIndicesAttr(Vt.IntArray((k % 2).tolist()))
+    inst.CreateIdsAttr(Vt.Int64Array((100 + k).tolist()))
+    inst.CreateInvisibleIdsAttr(Vt.Int64Array([100 + count + 5]))  # one the artist hid already
+    stage.GetRootLayer().Save()
+    return dict(position=pos, orientation=q, scale=scale, proto=k % 2, ids=100 + k)
+
+
+def write_scene(tmp_path, asset, prim, *, count, frames=30, end=0.8, extra=""):
+    from lightfall.scene import load_scene
+
+    p = tmp_path / "shot.toml"
+    p.write_text(LEAF_SCENE.format(frames=frames, count=count, asset=asset.name, prim=prim, extra=extra, end=end))
+    return load_scene(p)
+
+
+def test_mesh_emission_on_surface_by_area(tmp_path, device):
+    """Bodies emitted from a Mesh lie on it (<= 1 mm) with the density per area (the quad holds
+    2 / (2 + area of the triangle) of them), their normals along the face's; a subset or a
+    per-face primvar limits them to its faces."""
+    from lightfall.population import sample_population
+
+    tree_asset(tmp_path / "tree.usda", up="Y", mpu=0.01)
+    n = 4000
+    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Canopy", count=n)
+    pop = sample_population(scene)
+    p = pop.position
+    tri_area = 0.5 * np.linalg.norm(np.cross(np.array([1.0, 0, 0]), np.array([1.5, 0, 0.5])))
+    on_quad = np.abs(p[:, 2] - 2.0) < 1e-3
+    in_quad = on_quad & (p[:, 0] >= -1e-3) & (p[:, 0] <= 2 + 1e-3) & (p[:, 1] >= -1e-3) & (p[:, 1] <= 1 + 1e-3)
+    # the triangle (2, 0, 2), (3, 0, 2), (3.5, 0, 2.5) lies in the plane y = 0
+    on_tri = (np.abs(p[:, 1]) < 1e-3) & (p[:, 0] >= 2 - 1e-3) & ~in_quad
+    assert np.all(in_quad | on_tri)
+    share = 2.0 / (2.0 + tri_area)
+    assert abs(in_quad.mean() - share) < 4 * np.sqrt(share * (1 - share) / n)
+    # uniform within the quad: its two halves equally
+    half = (p[in_quad, 0] < 1.0).mean()
+    assert abs(half - 0.5) < 4 * np.sqrt(0.25 / in_quad.sum())
+    normal = quat_rotate(pop.orientation, np.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(np.abs(normal[in_quad, 2]), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.abs(normal[on_tri, 1]), 1.0, atol=1e-6)
+    for extra in (', subset = "tip"', ', primvar = "leafy"'):
+        only = sample_population(write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Canopy", count=200, extra=extra))
+        assert np.all(np.abs(only.position[:, 1]) < 1e-3) and np.all(only.position[:, 0] > 2 - 1e-3)
+
+
+@pytest.mark.parametrize("up, mpu", [("Z", 1.0), ("Y", 0.01)])
+def test_instancer_bodies_start_at_instance_poses(tmp_path, database, device, up, mpu):
+    """Bodies detached from a PointInstancer start exactly at the instance poses (position,
+    orientation, scale) with the instance's prototype, whatever the source's up axis and units."""
+    from lightfall.population import sample_population
+    from lightfall.run import scene_simulator
+
+    want = tree_asset(tmp_path / "tree.usda", up=up, mpu=mpu)
+    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=30)
+    pop = sample_population(scene)
+    np.testing.assert_allclose(pop.position, want["position"], atol=1e-6)
+    # orientations are stored as half-precision quaternions (quath): poses to that precision
+    np.testing.assert_allclose(pop.scales, want["scale"], rtol=2e-3)
+    np.testing.assert_array_equal(pop.proto_index, want["proto"])
+    sim = scene_simulator(scene, pop, device=device, database=database)
+    q0 = sim.body_values("orientation").astype(np.float64)
+    dots = np.abs(np.sum(q0 * want["orientation"], axis=1))
+    assert dots.min() > 1 - 1e-6  # within 3 mrad
+    np.testing.assert_allclose(np.abs(np.sum(q0 * pop.orientation, axis=1)), 1.0, atol=1e-6)  # exactly as read
+    np.testing.assert_allclose(sim.body_values("position"), want["position"], atol=1e-6)
+
+
+def test_composed_shot_never_shows_a_leaf_twice_or_loses_one(tmp_path, database, device):
+    """Source + detach layer + output composed: at every frame each instance is shown exactly
+    once, on the tree or falling; the output's prototypes are the source's."""
+    from pxr import Usd, UsdGeom
+
+    from lightfall.run import run_scene
+
+    tree_asset(tmp_path / "tree.usda", count=30)
+    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=24, frames=30, end=0.9)
+    out = tmp_path / "shot.usda"
+    summary = run_scene(scene, out, device=device, progress=False, database=database)
+    (layer,) = summary["detach_layers"]
+    shot = tmp_path / "composed.usda"
+    root = Usd.Stage.CreateNew(str(shot))
+    root.GetRootLayer().subLayerPaths = [layer, str(out)]
+    root.GetRootLayer().Save()
+    stage = Usd.Stage.Open(str(shot))
+    src = UsdGeom.PointInstancer(stage.GetPrimAtPath("/Tree/Leaves"))
+    bodies = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/leaves"))
+    src_ids = np.asarray(src.GetIdsAttr().Get())
+    body_ids = np.asarray(bodies.GetIdsAttr().Get(scene.start_frame))
+    seen_falling = 0
+    for f in range(scene.start_frame, scene.end_frame + 1):
+        hidden_src = set(np.asarray(src.GetInvisibleIdsAttr().Get(f)).tolist())
+        hidden_out = set(np.asarray(bodies.GetInvisibleIdsAttr().Get(f)).tolist())
+        on_tree = np.array([i not in hidden_src for i in src_ids])
+        falling = np.array([i not in hidden_out for i in body_ids])
+        # instances 0..23 detach (bodies 0..23), the rest stay on the tree
+        assert np.all(on_tree[:24] != falling), f"frame {f}"
+        assert on_tree[24:].all()
+        seen_falling = max(seen_falling, falling.sum())
+    assert seen_falling == 24
+    protos = bodies.GetPrototypesRel().GetTargets()
+    refs = [stage.GetPrimAtPath(p).GetPrimStack()[0].referenceList.prependedItems for p in protos]
+    assert [str(r[0].primPath) for r in refs] == ["/Tree/Leaves/Prototypes/LeafA", "/Tree/Leaves/Prototypes/LeafB"]
+    np.testing.assert_array_equal(np.asarray(bodies.GetProtoIndicesAttr().Get(scene.start_frame)), np.arange(24) % 2)
+
+
+# ----------------------------------------------------------------------------------------------
+# bad inputs: one line each
+
+
+def scene_problem(tmp_path, text):
+    from lightfall.scene import SceneError, load_scene
+
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(SceneError) as e:
+        load_scene(p)
+    (line,) = e.value.problems
+    return line.split(": ", 1)[1]
+
+
+BASE = LEAF_SCENE.format(frames=2, count=1, asset="tree.usda", prim="/Tree/Leaves", extra="", end=0.0)
+
+
+def test_bad_inputs_one_line_each(tmp_path):
+    from pxr import Usd, UsdGeom
+
+    tree_asset(tmp_path / "tree.usda")
+    stage = Usd.Stage.Open(str(tmp_path / "tree.usda"))
+    UsdGeom.Mesh.Define(stage, "/Tree/Empty")
+    stage.GetRootLayer().Save()
+    vol = wp.Volume.load_from_numpy(np.ones((8, 8, 8), dtype=np.float32), voxel_size=1.0, bg_value=0.0)
+    vol.save_to_nvdb(str(tmp_path / "density.nvdb"))
+    cases = {
+        '[[collider]]\nasset = "tree.usda"\nprim = "/Tree"': "collider[0].prim: '/Tree' is a Xform, not a Mesh",
+        '[[collider]]\nasset = "tree.usda"\nprim = "/Tree/Empty"': "collider[0].prim: '/Tree/Empty' has no faces",
+        '[[collider]]\nasset = "tree.usda"\nprim = "/Tree/Leaves"\nresponse = "bounce"': "collider[0].response:",
+        '[wind]\nvolume = { file = "missing.nvdb" }': "wind.volume.file: ",
+    }
+    for add, start in cases.items():
+        line = scene_problem(tmp_path, BASE + "\n" + add + "\n")
+        assert line.startswith(start), line
+    line = scene_problem(tmp_path, BASE.replace("seed = 4", 'seed = 4\nground = { asset = "nowhere.usda" }'))
+    assert line.startswith("scene.ground.asset: "), line
+    line = scene_problem(tmp_path, BASE.replace('prim = "/Tree/Leaves"', 'prim = "/Tree/Nope"'))
+    assert line.startswith("emitter[0].region.prim: '/Tree/Nope' is not a prim of tree.usda")
+    line = scene_problem(tmp_path, BASE.replace("count = 1", "count = 31"))
+    assert line.startswith("emitter[0].count: 31 must be <= 30, the instances of /Tree/Leaves")
+    # a volume of the wrong type: when the run loads it
+    from lightfall.run import scene_wind_volume
+    from lightfall.scene import load_scene
+
+    p = tmp_path / "vol.toml"
+    p.write_text(BASE + '\n[wind]\nvolume = { file = "density.nvdb" }\n')
+    with pytest.raises(LightfallError) as e:
+        scene_wind_volume(load_scene(p), "cpu")
+    assert "\n" not in str(e.value) and "not a velocity" in str(e.value)

@@ -158,8 +158,14 @@ def prototype_for_body(body: Body, resolution: int = PROTOTYPE_RESOLUTION, name:
 
 
 def emitter_prototypes(emitter) -> list[ProtoMesh | AssetPrototype]:
-    """The prototypes of a :class:`~lightfall.scene.Emitter`, in proto-index order."""
+    """The prototypes of a :class:`~lightfall.scene.Emitter`, in proto-index order; bodies
+    detached from a source instancer (a ``usd`` region) draw its own prototypes, referenced."""
     cfg = emitter.prototype
+    src = getattr(emitter.region, "source", None)
+    if cfg.kind == "builtin" and src is not None and getattr(src, "prototypes", None):
+        names = [p.rsplit("/", 1)[-1] for p in src.prototypes]
+        return [AssetPrototype(n if names.count(n) == 1 else f"{n}_{k}", src.asset, p)
+                for k, (n, p) in enumerate(zip(names, src.prototypes))]
     if cfg.kind == "asset":
         out, used = [], set()
         for k, path in enumerate(cfg.assets):

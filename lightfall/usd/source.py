@@ -22,7 +22,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+from pxr import Sdf, Usd, UsdGeom, Vt
 
 from lightfall.errors import LightfallError
 
@@ -83,6 +83,32 @@ class SourceMesh:
     triangles: np.ndarray
     #: Source face of each triangle (T,) int64.
     face: np.ndarray
+    #: Bodies it can give (None: any number) and what they are called in messages.
+    count = None
+    what = "faces"
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """Lowest and highest corner (m) of the triangles' vertices."""
+        v = self.vertices[np.unique(self.triangles)]
+        return v.min(axis=0), v.max(axis=0)
+
+
+@dataclass(frozen=True)
+class SourcePoints:
+    """A Points prim's points in the internal frame."""
+
+    #: Points (N, 3) float64, m, z up.
+    points: np.ndarray
+    what = "points"
+
+    @property
+    def count(self) -> int:
+        return len(self.points)
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.points.min(axis=0), self.points.max(axis=0)
 
 
 def read_mesh(path: str | Path, prim: str | None, name: str, *, time=Usd.TimeCode.Default(),
@@ -168,15 +194,24 @@ class SourceInstances:
     ids: np.ndarray
     #: The prototypes' prim paths.
     prototypes: tuple[str, ...]
+    #: The source file (absolute).
+    asset: Path = Path()
+    what = "instances"
+
+    @property
+    def count(self) -> int:
+        return len(self.ids)
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.position.min(axis=0), self.position.max(axis=0)
 
 
 def _quat_xyzw(m: np.ndarray) -> np.ndarray:
     """Unit quaternions (N, 4) xyzw of rotation matrices (N, 3, 3) acting on column vectors."""
-    out = np.empty((len(m), 4))
-    for i, r in enumerate(m):
-        q = Gf.Matrix3d(*r.T.reshape(-1).tolist()).ExtractRotationQuat()  # Gf takes row vectors
-        out[i] = (*q.GetImaginary(), q.GetReal())
-    return out / np.linalg.norm(out, axis=1, keepdims=True)
+    from scipy.spatial.transform import Rotation
+
+    return Rotation.from_matrix(m).as_quat()
 
 
 def read_instances(path: str | Path, prim: str | None, name: str, *, time=Usd.TimeCode.Default()) -> SourceInstances:
@@ -205,29 +240,46 @@ def read_instances(path: str | Path, prim: str | None, name: str, *, time=Usd.Ti
     ids_attr = inst.GetIdsAttr().Get(time)
     ids = np.asarray(ids_attr, dtype=np.int64) if ids_attr is not None and len(ids_attr) == len(idx) else np.arange(len(idx))
     return SourceInstances(str(target.GetPath()), pos, _quat_xyzw(rot), scale, np.asarray(idx, dtype=np.int64), ids,
-                           protos)
+                           protos, Path(path).resolve())
 
 
-def write_detach_layer(path: str | Path, source: str | Path, instancer: str, ids: np.ndarray, release_time: np.ndarray,
+def read_source(path: str | Path, prim: str | None, name: str, *, time=None, subset: str | None = None,
+                primvar: str | None = None):
+    """An emitter's source prim read at USD time code ``time`` (None: the earliest): a
+    :class:`SourceMesh`, :class:`SourcePoints` or :class:`SourceInstances` by the prim's type."""
+    _, target = open_prim(path, prim, name, (MESH, POINTS, INSTANCER))
+    t = Usd.TimeCode.EarliestTime() if time is None else Usd.TimeCode(float(time))
+    kind = target.GetTypeName()
+    prim = str(target.GetPath())
+    if kind != MESH and (subset is not None or primvar is not None):
+        raise LightfallError(f"{name}.{'subset' if subset is not None else 'primvar'}: only used with a Mesh prim, not "
+                             f"the {kind} {prim!r}")
+    if kind == MESH:
+        return read_mesh(path, prim, name, time=t, subset=subset, primvar=primvar)
+    if kind == POINTS:
+        return SourcePoints(read_points(path, prim, name, time=t))
+    return read_instances(path, prim, name, time=t)
+
+
+def write_detach_layer(path: str | Path, source: str | Path, instancer: str, ids: np.ndarray, frames: np.ndarray,
                        *, fps: float, start_frame: int, end_frame: int) -> Path:
-    """Write ``path``: a layer with the source file as its sublayer that makes the source
-    instancer's instances ``ids`` invisible from their ``release_time`` (s; time code
-    start_frame + t fps) on, the instancer's own invisibleIds kept: time samples at every frame
-    where the set changes (held between), so that composed with lightfall's output every leaf
-    is either on the tree or falling, never both, never neither. Written under a temporary name
-    and renamed."""
+    """Write ``path``: a layer with the source file as its sublayer that adds the source
+    instancer's instances ``ids`` to its ``invisibleIds`` from their time codes ``frames`` on
+    (the frames where lightfall's output first shows each one), the instancer's own
+    invisibleIds kept: a time sample at every frame where the set grows (held between), so
+    that composed with the output every leaf is either on the tree or falling, never both,
+    never neither. Written under a temporary name and renamed."""
     path = Path(path)
     src_stage = Usd.Stage.Open(str(source))
     own = UsdGeom.PointInstancer(src_stage.GetPrimAtPath(instancer)).GetInvisibleIdsAttr().Get() or []
-    own = np.asarray(own, dtype=np.int64)
+    hidden = [int(i) for i in own]
     ids = np.asarray(ids, dtype=np.int64)
-    # the frame at which each instance is first hidden: the first frame whose time is past the release
-    frame = np.maximum(np.ceil(np.asarray(release_time, dtype=np.float64) * fps - 1e-9).astype(np.int64), 0)
-    frame = start_frame + frame
-    order = np.argsort(frame, kind="stable")
+    frames = np.asarray(frames, dtype=np.int64)
+    order = np.argsort(frames, kind="stable")
+    ids, frames = ids[order], frames[order]
     tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
-    layer = Sdf.Layer.CreateNew(str(tmp))
     try:
+        layer = Sdf.Layer.CreateNew(str(tmp))
         layer.subLayerPaths.append(Path(source).resolve().as_posix())
         stage = Usd.Stage.Open(layer)
         stage.SetStartTimeCode(start_frame)
@@ -235,13 +287,9 @@ def write_detach_layer(path: str | Path, source: str | Path, instancer: str, ids
         stage.SetTimeCodesPerSecond(fps)
         stage.SetFramesPerSecond(fps)
         attr = UsdGeom.PointInstancer(stage.OverridePrim(instancer)).CreateInvisibleIdsAttr()
-        attr.Set(Vt.Int64Array(own.tolist()), Usd.TimeCode(start_frame))
-        hidden = list(own.tolist())
-        sorted_frames = frame[order]
-        for f in np.unique(sorted_frames):
-            if f > end_frame:
-                break
-            hidden.extend(ids[order][sorted_frames == f].tolist())
+        attr.Set(Vt.Int64Array(hidden), Usd.TimeCode(start_frame))
+        for f in np.unique(frames):
+            hidden.extend(ids[frames == f].tolist())
             attr.Set(Vt.Int64Array(hidden), Usd.TimeCode(int(f)))
         layer.Save()
         tmp.replace(path)
