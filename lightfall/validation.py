@@ -300,7 +300,8 @@ def _unknown_key(key: str, path: str, holder, union, top_level) -> str:
     if union is not None and any(key in _fields(m) for m in union):  # a key of another kind
         tag = _tag_field(union)
         kind = typing.get_args(_fields(holder)[tag].annotation)[0]
-        wants = [k for k in allowed if not all(k in _fields(m) for m in union)]
+        users = [m for m in union if key in _fields(m)]  # the kinds that take the key
+        wants = [k for k in allowed if not all(k in _fields(m) for m in users)]
         give = f"give {' or '.join(wants)}" if wants else f"a {kind} takes only {', '.join(allowed)}"
         return f"not used by {table.rsplit('.', 1)[-1].split('[')[0]} {tag} {kind!r}; {give}"
     close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.6)

@@ -1,0 +1,138 @@
+"""The step's rate inside a shot: a terrain of 1e5 and 1e6 triangles (wp.Mesh) and a wind
+volume (wp.Volume), side by side with the flat ground, in one run (body-steps/s).
+
+``python -m benchmarks.shot [--device cpu] [--bodies N] [--frames F] [--repeat R] [--out DIR]``
+
+The same bodies (mixed regimes and sizes, lightfall's benchmark population) are released from
+0.5 to 6 m above the ground over 100 m x 100 m at t = 0; each figure times frames 2 .. F + 2
+(24 fps, one substep; frames 0-1 compile and start), so the window holds bodies in flight near
+the surface, touching down, settling and at rest: the rate of a shot's landing. The terrain is a
+height field of the given triangles (1 m of relief, slopes under the friction angle); the wind
+volume a 100 x 100 x 12 m grid at 1 m voxels (a uniform and a rotating part), alone
+(``volume``) or on the terrain. Cases run interleaved ``repeat`` times; the median is kept.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import time
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+HERE = Path(__file__).resolve().parent
+
+
+def terrain(triangles: int):
+    """Vertices and triangles of a 100 m x 100 m height field of about ``triangles``."""
+    from lightfall.colliders import heightfield_triangles
+
+    n = int(round(np.sqrt(triangles / 2))) + 1
+    x = np.linspace(-50, 50, n)
+    X, Y = np.meshgrid(x, x, indexing="ij")
+    h = 0.5 * np.sin(0.31 * X) * np.cos(0.27 * Y) + 0.25 * np.sin(1.7 * X + 0.5) * np.sin(1.3 * Y)
+    return heightfield_triangles(h, (-50.0, -50.0), 100.0 / (n - 1))
+
+
+def wind_volume(device):
+    from lightfall.wind import WindVolume, volume_from_grid
+
+    ax = [np.arange(-50, 51, 1.0), np.arange(-50, 51, 1.0), np.arange(-1, 11, 1.0)]
+    X = np.stack(np.meshgrid(*ax, indexing="ij"), axis=-1)
+    u = np.zeros(X.shape)
+    u[..., 0] = 1.0 - 0.02 * X[..., 1]
+    u[..., 1] = 0.02 * X[..., 0]
+    return WindVolume([volume_from_grid(u, (-50.0, -50.0, -1.0), 1.0, device)])
+
+
+def make_simulator(n: int, database, device, colliders=None, volume=None):
+    from benchmarks.advance import population_arrays
+    from lightfall.simulator import Simulator, build_model
+
+    arrays = population_arrays(n)
+    rng = np.random.default_rng(2)
+    arrays["release_position"] = np.column_stack([rng.uniform(-48, 48, n), rng.uniform(-48, 48, n),
+                                                  rng.uniform(0.5, 6.0, n)])
+    arrays["half_size"] = np.column_stack([arrays["chord"], 0.6 * arrays["chord"]])
+    arrays["outline"] = np.ones(n, dtype=np.int64)
+    model = build_model(**arrays, database=database, seed=1, device=device)
+    extra = {}
+    if colliders is not None:
+        extra["colliders"] = colliders
+    if volume is not None:
+        extra["wind_volume"] = volume
+    return Simulator(model, fps=24.0, substeps=1, **extra)
+
+
+def time_case(sim, frames: int) -> float:
+    """Body-steps/s over ``frames`` frames after two."""
+    sim.run(2)
+    wp.synchronize_device(sim.device)
+    t0 = time.perf_counter()
+    sim.run(frames)
+    wp.synchronize_device(sim.device)
+    return sim.model.body_count * frames / (time.perf_counter() - t0)
+
+
+def main(argv=None) -> dict:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--bodies", type=int, default=100_000)
+    ap.add_argument("--frames", type=int, default=48)
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--out", default=str(HERE / "results"))
+    ap.add_argument("--name", default=None)
+    args = ap.parse_args(argv)
+
+    from lightfall.colliders import ColliderSet
+    from lightfall.database import load_database
+
+    device = wp.get_device(args.device)
+    database = load_database()
+    meshes = {}
+    t_build = {}
+    for tri in (100_000, 1_000_000):
+        v, t = terrain(tri)
+        t0 = time.perf_counter()
+        cs = ColliderSet(floor=-2.0)
+        cs.add(v, t, device=device, terrain=True)
+        t_build[tri] = time.perf_counter() - t0
+        meshes[tri] = cs
+    vol = wind_volume(device)
+    cases = {
+        "flat": dict(),
+        "terrain_1e5": dict(colliders=meshes[100_000]),
+        "terrain_1e6": dict(colliders=meshes[1_000_000]),
+        "volume": dict(volume=vol),
+        "terrain_1e6_volume": dict(colliders=meshes[1_000_000], volume=vol),
+    }
+    rates = {k: [] for k in cases}
+    for _ in range(args.repeat):
+        for name, kw in cases.items():
+            rates[name].append(time_case(make_simulator(args.bodies, database, device, **kw), args.frames))
+    med = {k: float(np.median(v)) for k, v in rates.items()}
+    result = {
+        "device": str(device), "cpu": platform.processor() or platform.machine(), "bodies": args.bodies,
+        "frames": args.frames, "repeat": args.repeat, "warp": wp.__version__,
+        "triangles": {k: int(m.triangle_counts[0]) for k, m in meshes.items()},
+        "mesh_build_s": t_build, "body_steps_per_s": rates, "median": med,
+        "relative_to_flat": {k: v / med["flat"] for k, v in med.items()},
+    }
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    stem = args.name or f"shot-{'cpu' if device.is_cpu else 'gpu'}"
+    (out / f"{stem}.json").write_text(json.dumps(result, indent=2))
+    lines = [f"# The step's rate in a shot ({device}, {args.bodies} bodies, {args.frames} frames, median of "
+             f"{args.repeat})", "", "| case | body-steps/s | vs flat |", "|---|---|---|"]
+    lines += [f"| {k} | {v:.3g} | {v / med['flat']:.2f} |" for k, v in med.items()]
+    lines += ["", "wp.Mesh build (BVH) s: " + ", ".join(f"{k:.0e} triangles {v:.2f}" for k, v in t_build.items())]
+    (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
+    print("\n".join(lines))
+    return result
+
+
+if __name__ == "__main__":
+    main()
