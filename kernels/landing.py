@@ -81,21 +81,6 @@ def contact_fraction(clearance_start: float, clearance_end: float) -> float:
 
 
 @wp.func
-def flat_turn(q: wp.quat) -> wp.vec3:
-    """The rotation vector (rad, world frame, horizontal) of the smallest turn that lays the body
-    normal (body z) of ``q`` along +z or -z, whichever is nearer: at most pi / 2."""
-    n = wp.quat_rotate(q, wp.vec3(0.0, 0.0, 1.0))
-    target = wp.vec3(0.0, 0.0, 1.0)
-    if n[2] < 0.0:
-        target = wp.vec3(0.0, 0.0, -1.0)
-    axis = wp.cross(n, target)
-    s = wp.length(axis)
-    if s < 1.0e-9:
-        return wp.vec3(0.0, 0.0, 0.0)
-    return axis * (wp.atan2(s, wp.abs(n[2])) / s)
-
-
-@wp.func
 def heading_turn(q0: wp.quat, q1: wp.quat) -> float:
     """The turn (rad, in (-pi, pi]) of the span's heading (body x projected on the ground) from
     ``q0`` to ``q1``; 0 while the span stands within about 6 deg of the vertical in either
@@ -125,34 +110,10 @@ def settle_pose(elapsed: float, settle_time: float, contact: wp.vec3, slide: wp.
                 half_size: wp.vec2, outline: int, ground: float) -> SettlePose:
     """The settle ``elapsed`` s after contact (module docstring): ``contact`` the reference
     point's horizontal position at contact (m; its z unused), ``slide`` (v_x, v_y (m/s), yaw
-    rate (rad/s)) at contact, ``q_contact`` the orientation then, ``settle_time`` T > 0 (s)."""
-    out = SettlePose()
-    x = wp.min(elapsed / settle_time, 1.0)
-    left = 1.0 - x
-    decay = left * left  # the speed's factor (1 - x)^2
-    travel = settle_time * (1.0 - decay * left) / 3.0  # its integral over t, s
-    turn = flat_turn(q_contact)
-    g = x * x * (3.0 - 2.0 * x)
-    psi = slide[2] * travel
-    q_yaw = wp.quat_from_axis_angle(wp.vec3(0.0, 0.0, 1.0), psi)
-    q_turn = wp.quat_identity()
-    a = wp.length(turn) * g
-    if a > 1.0e-12:
-        q_turn = wp.quat_from_axis_angle(turn / wp.length(turn), a)
-    q = q_yaw * q_turn * q_contact
-    w = wp.vec3(0.0, 0.0, slide[2] * decay) + wp.quat_rotate(q_yaw, turn * (6.0 * x * left / settle_time))
-    out.orientation = q
-    out.position = wp.vec3(contact[0] + slide[0] * travel, contact[1] + slide[1] * travel,
-                           ground + outline_depth(q, half_size, outline))
-    out.at_rest = 0
-    if x >= 1.0:
-        out.at_rest = 1
-        out.velocity = wp.vec3(0.0, 0.0, 0.0)
-        out.angular_velocity = wp.vec3(0.0, 0.0, 0.0)
-        return out
-    out.velocity = wp.vec3(slide[0] * decay, slide[1] * decay, outline_depth_rate(q, w, half_size, outline))
-    out.angular_velocity = w
-    return out
+    rate (rad/s)) at contact, ``q_contact`` the orientation then, ``settle_time`` T > 0 (s):
+    :func:`settle_pose_on` the plane z = ``ground``."""
+    return settle_pose_on(elapsed, settle_time, wp.vec3(contact[0], contact[1], ground), slide, q_contact, half_size,
+                          outline, wp.vec3(0.0, 0.0, 1.0))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -368,14 +329,14 @@ def push_out(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, o
             if c < 0.0:
                 out = out - s.normal * c
         for j in range(OUTLINE_SAMPLES):
-            a = float(j) * (2.0 * 3.14159265358979 / float(OUTLINE_SAMPLES))
+            a = float(j) * (2.0 * wp.pi / float(OUTLINE_SAMPLES))
             cx = wp.cos(a)
             cy = wp.sin(a)
             if outline != OUTLINE_ELLIPSE:
                 if j >= 4:
                     break
                 cx = float(1 - 2 * (j % 2))
-                cy = float(1 - 2 * (j / 2))
+                cy = float(1 - 2 * (j // 2))
             e = mesh_surface(mesh, out + ex * cx + ey * cy, reach)
             if e.found != 0 and e.distance < 0.0:
                 out = out - e.normal * e.distance
@@ -385,7 +346,7 @@ def push_out(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, o
 @wp.func
 def surface_turn(q: wp.quat, n: wp.vec3) -> wp.vec3:
     """The rotation vector (rad, world frame) of the smallest turn that lays the body normal
-    (body z) of ``q`` along +``n`` or -``n``, whichever is nearer (:func:`flat_turn` for n = +z)."""
+    (body z) of ``q`` along +``n`` or -``n``, whichever is nearer: at most pi / 2."""
     b = wp.quat_rotate(q, wp.vec3(0.0, 0.0, 1.0))
     c = wp.dot(b, n)
     target = n

@@ -35,14 +35,20 @@ def heightfield_triangles(height: np.ndarray, origin=(0.0, 0.0), cell_size: floa
     return verts, tris
 
 
+def read_npz(path: Path, key: str) -> dict:
+    """The arrays of a user's ``.npz`` file (a height field, a wind grid) by name; ``key`` (the
+    scene key naming the file) leads the message of a file that cannot be read."""
+    try:
+        with np.load(path) as z:
+            return {k: z[k] for k in z.files}
+    except (OSError, ValueError) as e:
+        raise LightfallError(f"{key}: {str(path)!r} cannot be read as .npz ({e})") from None
+
+
 def read_heightfield(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
     """A height field file (``.npz``): ``height`` (nx, ny) m, ``cell_size`` m and optional
     ``origin`` (x, y) m of node (0, 0)."""
-    try:
-        with np.load(path) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise LightfallError(f"{name}.asset: {str(path)!r} cannot be read as .npz ({e})") from None
+    data = read_npz(path, f"{name}.asset")
     h = data.get("height")
     if h is None or h.ndim != 2 or min(h.shape) < 2 or not np.all(np.isfinite(h)):
         raise LightfallError(f"{name}.asset: {str(path)!r} has no finite 'height' array of at least 2 x 2 nodes; "

@@ -592,11 +592,9 @@ def load_volume(path: Path, name: str, device="cpu") -> list:
         return grids
     if suffix != ".npz":
         raise LightfallError(f"{name}.file: {str(path)!r} is not a wind volume; allowed: .nvdb, .npz")
-    try:
-        with np.load(path) as z:
-            data = {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise LightfallError(f"{name}.file: {str(path)!r} cannot be read as .npz ({e})") from None
+    from lightfall.colliders import read_npz
+
+    data = read_npz(path, f"{name}.file")
     vel = data.get("velocity")
     if vel is None or vel.ndim not in (4, 5) or vel.shape[-1] != 3 or min(vel.shape[-4:-1]) < 2:
         raise LightfallError(f"{name}.file: {str(path)!r} has no 'velocity' array (nx, ny, nz, 3) or (nt, nx, ny, nz, "

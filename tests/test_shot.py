@@ -546,3 +546,39 @@ def test_bad_inputs_one_line_each(tmp_path):
     with pytest.raises(LightfallError) as e:
         scene_wind_volume(load_scene(p), "cpu")
     assert "\n" not in str(e.value) and "not a velocity" in str(e.value)
+
+
+@pytest.mark.slow
+def test_bundled_shot_example(tmp_path, database, device):
+    """scenes/shot: its generator builds the assets, the scene (the tree's instanced leaves, the
+    terrain, the bench, the NanoVDB wind) validates and runs; the leaves the wind blows leave
+    the tree downwind and rest on the terrain or the bench, none below the terrain."""
+    import importlib.util
+    import shutil
+
+    from lightfall.run import run_scene
+    from lightfall.scene import load_scene
+
+    root = __import__("pathlib").Path(__file__).resolve().parent.parent / "scenes" / "shot"
+    spec = importlib.util.spec_from_file_location("make_assets", root / "make_assets.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.make_assets(tmp_path)
+    shutil.copy(root / "shot.toml", tmp_path / "shot.toml")
+    scene = load_scene(tmp_path / "shot.toml", {"scene.frames": 150, "scene.duration": None})
+    assert scene.emitters[0].region.source.count == 1500 and len(scene.colliders) == 1
+    from lightfall.scene import scaled
+
+    scene = scaled(scene, 0.1)
+    summary = run_scene(scene, tmp_path / "shot.usdc", device=device, progress=False, database=database)
+    assert len(summary["detach_layers"]) == 1
+    from lightfall.run import scene_simulator
+
+    sim = scene_simulator(scene, device=device, database=database)
+    sim.run(scene.frames - 1)
+    f = sim.frame_arrays()
+    landed = f.landed
+    assert landed.sum() > 0.3 * len(landed)
+    p = f.position[landed]
+    assert np.all(p[:, 2] - mod.terrain_height(p[:, 0], p[:, 1]) > -0.005)  # the mesh is the terrain's triangulation
+    assert np.median(p[:, 0]) > 0.5  # blown downwind (+x)

@@ -84,6 +84,8 @@ def run(args) -> int:
     print(f"  frame loop {summary['loop_frames_per_s']:.3g} frames/s ({summary['loop_body_frames_per_s']:.3g} body-frames/s)")
     print(f"  wrote {out}" + (f" + {Path(summary['clip_folder']).name}/" if summary["clip_folder"] else "")
           + f" ({summary['file_bytes'] / 2**20:.2f} MiB)")
+    for layer in summary.get("detach_layers", []):
+        print(f"  wrote {layer} (hides the detached instances on the source: compose it with the output)")
     if args.summary_json:
         Path(args.summary_json).write_text(json.dumps(summary, indent=1))
     return 0
