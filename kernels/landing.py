@@ -143,6 +143,8 @@ class Colliders:
     mesh: wp.array(dtype=wp.uint64)  # (count,) wp.Mesh ids, internal frame (m, z up)
     response: wp.array(dtype=wp.int32)  # (count,) Response
     slide_cos: wp.array(dtype=float)  # (count,) cos of the friction angle: a face whose normal's z is below it slides a body off
+    lower: wp.array(dtype=wp.vec3)  # (count,) m: each mesh's bounding box (a step far from it skips its queries)
+    upper: wp.array(dtype=wp.vec3)  # (count,) m
     floor: float  # m: the flat ground plane under them all (ground_height, or below a terrain's lowest point)
 
 
@@ -238,7 +240,9 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
     one step with the floor plane and each collider mesh: the outline's
     clearance from the nearest surface's tangent plane at the step's end (``mesh_query_point``)
     <= 0, linear in between from its value at the start; or the reference point crossing a face
-    within the step (``mesh_query_ray`` along p0 -> p1, a collider thinner than a step)."""
+    within the step (``mesh_query_ray`` along p0 -> p1, a collider thinner than a step; only
+    where a surface lies within the reach of p1, which the path's every point is within). A step
+    whose box, grown by the reach, misses a mesh's bounding box queries nothing of it."""
     best = Contact()
     best.hit = 0
     best.fraction = 2.0
@@ -255,7 +259,15 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
         best.response = RESPONSE_SETTLE
         best.collider = -1
         best.clearance = c1
+    lo = wp.min(p0, p1) - wp.vec3(reach)
+    hi = wp.max(p0, p1) + wp.vec3(reach)
     for k in range(colliders.count):
+        box_lo = colliders.lower[k]
+        box_hi = colliders.upper[k]
+        if lo[0] > box_hi[0] or lo[1] > box_hi[1] or lo[2] > box_hi[2]:
+            continue
+        if hi[0] < box_lo[0] or hi[1] < box_lo[1] or hi[2] < box_lo[2]:
+            continue
         mesh = colliders.mesh[k]
         hit = int(0)
         f = float(2.0)
@@ -274,7 +286,7 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
             f = contact_fraction(c0, c1)
             point = s1.point
             n = s1.normal
-        elif length > 1.0e-9:
+        elif s1.found != 0 and length > 1.0e-9:
             d = travel / length
             ray = wp.mesh_query_ray(mesh, p0, d, length)
             if ray.result and ray.sign > 0.0:

@@ -118,6 +118,8 @@ class ColliderSet:
     friction_angles: list = field(default_factory=list)
     #: Triangles per mesh (for reports).
     triangle_counts: list = field(default_factory=list)
+    #: Bounding box corners per mesh (m).
+    boxes: list = field(default_factory=list)
     floor: float = 0.0
 
     @classmethod
@@ -134,6 +136,8 @@ class ColliderSet:
         self.responses.append(int(response))
         self.friction_angles.append(float(friction_angle))
         self.triangle_counts.append(int(len(t)))
+        used = np.asarray(vertices, dtype=np.float64)[np.unique(t)]
+        self.boxes.append((used.min(axis=0), used.max(axis=0)))
         if terrain:
             self.floor = min(self.floor, float(np.min(np.asarray(vertices)[:, 2])))
 
@@ -148,6 +152,9 @@ class ColliderSet:
         c.slide_cos = wp.array(np.cos(np.radians(np.array(self.friction_angles or [90.0]))).astype(np.float32),
                                dtype=float, device=device)
         c.floor = float(self.floor)
+        corners = np.array([b for b in self.boxes] or [(np.zeros(3), np.zeros(3))], dtype=np.float32)
+        c.lower = wp.array(np.ascontiguousarray(corners[:, 0]), dtype=wp.vec3, device=device)
+        c.upper = wp.array(np.ascontiguousarray(corners[:, 1]), dtype=wp.vec3, device=device)
         return c
 
 

@@ -906,6 +906,14 @@ class Scene(Config):
                 e.check_falls(self.fluid)
             except LightfallError as err:
                 lines.append(f"emitter[{i}].{err}")
+            src = e.region.source if e.region.kind == "usd" else None
+            if src is not None and getattr(src, "prototypes", None) and (
+                    src.up_axis != self.table.up_axis or not math.isclose(src.meters_per_unit, self.table.meters_per_unit)):
+                # the detach layer and the output compose in one stage: one up axis and unit
+                lines.append(f"emitter[{i}].region.asset: {src.asset.name} is {src.up_axis}-up at {fmt(src.meters_per_unit)} m "
+                             f"a unit, the output {self.table.up_axis}-up at {fmt(self.table.meters_per_unit)}; set "
+                             f"[scene] up_axis = \"{src.up_axis}\" and meters_per_unit = {fmt(src.meters_per_unit)} so "
+                             "that the output composes with the source")
         if self.total_count > MAX_COUNT:
             lines.append(f"emitter: {self.total_count} bodies in all must be <= {MAX_COUNT} (the most lightfall "
                          "accepts per scene)")

@@ -329,6 +329,8 @@ fluid = "air"
 fps = 24
 frames = {frames}
 seed = 4
+up_axis = "{up}"
+meters_per_unit = {mpu}
 [[emitter]]
 name = "leaves"
 shape = "leaf"
@@ -397,11 +399,12 @@ def tree_asset(path, *, up="Z", mpu=1.0, count=30):
     return dict(position=pos, orientation=q, scale=scale, proto=k % 2, ids=100 + k)
 
 
-def write_scene(tmp_path, asset, prim, *, count, frames=30, end=0.8, extra=""):
+def write_scene(tmp_path, asset, prim, *, count, frames=30, end=0.8, extra="", up="Z", mpu=1.0):
     from lightfall.scene import load_scene
 
     p = tmp_path / "shot.toml"
-    p.write_text(LEAF_SCENE.format(frames=frames, count=count, asset=asset.name, prim=prim, extra=extra, end=end))
+    p.write_text(LEAF_SCENE.format(frames=frames, count=count, asset=asset.name, prim=prim, extra=extra, end=end, up=up,
+                                   mpu=mpu))
     return load_scene(p)
 
 
@@ -443,7 +446,7 @@ def test_instancer_bodies_start_at_instance_poses(tmp_path, database, device, up
     from lightfall.run import scene_simulator
 
     want = tree_asset(tmp_path / "tree.usda", up=up, mpu=mpu)
-    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=30)
+    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=30, up=up, mpu=mpu)
     pop = sample_population(scene)
     np.testing.assert_allclose(pop.position, want["position"], atol=1e-6)
     # orientations are stored as half-precision quaternions (quath): poses to that precision
@@ -458,14 +461,16 @@ def test_instancer_bodies_start_at_instance_poses(tmp_path, database, device, up
 
 
 def test_composed_shot_never_shows_a_leaf_twice_or_loses_one(tmp_path, database, device):
-    """Source + detach layer + output composed: at every frame each instance is shown exactly
-    once, on the tree or falling; the output's prototypes are the source's."""
+    """Source + detach layer + output composed (a Y-up centimetre tree, the output in its units):
+    at every frame each instance is shown exactly once, on the tree or falling, a body where its
+    instance was when it appears; the output's prototypes are the source's."""
     from pxr import Usd, UsdGeom
 
     from lightfall.run import run_scene
 
-    tree_asset(tmp_path / "tree.usda", count=30)
-    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=24, frames=30, end=0.9)
+    tree_asset(tmp_path / "tree.usda", count=30, up="Y", mpu=0.01)
+    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=24, frames=30, end=0.9, up="Y",
+                        mpu=0.01)
     out = tmp_path / "shot.usda"
     summary = run_scene(scene, out, device=device, progress=False, database=database)
     (layer,) = summary["detach_layers"]
@@ -479,6 +484,8 @@ def test_composed_shot_never_shows_a_leaf_twice_or_loses_one(tmp_path, database,
     src_ids = np.asarray(src.GetIdsAttr().Get())
     body_ids = np.asarray(bodies.GetIdsAttr().Get(scene.start_frame))
     seen_falling = 0
+    src_pos = np.asarray(src.GetPositionsAttr().Get(scene.start_frame))
+    was_falling = np.zeros(len(body_ids), dtype=bool)
     for f in range(scene.start_frame, scene.end_frame + 1):
         hidden_src = set(np.asarray(src.GetInvisibleIdsAttr().Get(f)).tolist())
         hidden_out = set(np.asarray(bodies.GetInvisibleIdsAttr().Get(f)).tolist())
@@ -488,6 +495,10 @@ def test_composed_shot_never_shows_a_leaf_twice_or_loses_one(tmp_path, database,
         assert np.all(on_tree[:24] != falling), f"frame {f}"
         assert on_tree[24:].all()
         seen_falling = max(seen_falling, falling.sum())
+        new = falling & ~was_falling  # appearing: within a frame's fall (~1 m/s / 24) of its instance, in cm
+        pos = np.asarray(bodies.GetPositionsAttr().Get(f))
+        assert np.all(np.linalg.norm(pos[new] - src_pos[:24][new], axis=1) < 10.0)
+        was_falling = falling
     assert seen_falling == 24
     protos = bodies.GetPrototypesRel().GetTargets()
     refs = [stage.GetPrimAtPath(p).GetPrimStack()[0].referenceList.prependedItems for p in protos]
@@ -510,7 +521,7 @@ def scene_problem(tmp_path, text):
     return line.split(": ", 1)[1]
 
 
-BASE = LEAF_SCENE.format(frames=2, count=1, asset="tree.usda", prim="/Tree/Leaves", extra="", end=0.0)
+BASE = LEAF_SCENE.format(frames=2, count=1, asset="tree.usda", prim="/Tree/Leaves", extra="", end=0.0, up="Z", mpu=1.0)
 
 
 def test_bad_inputs_one_line_each(tmp_path):
@@ -535,6 +546,8 @@ def test_bad_inputs_one_line_each(tmp_path):
     assert line.startswith("scene.ground.asset: "), line
     line = scene_problem(tmp_path, BASE.replace('prim = "/Tree/Leaves"', 'prim = "/Tree/Nope"'))
     assert line.startswith("emitter[0].region.prim: '/Tree/Nope' is not a prim of tree.usda")
+    line = scene_problem(tmp_path, BASE.replace('up_axis = "Z"', 'up_axis = "Y"'))
+    assert line.startswith('emitter[0].region.asset: tree.usda is Z-up at 1 m a unit, the output Y-up at 1; set')
     line = scene_problem(tmp_path, BASE.replace("count = 1", "count = 31"))
     assert line.startswith("emitter[0].count: 31 must be <= 30, the instances of /Tree/Leaves")
     # a volume of the wrong type: when the run loads it

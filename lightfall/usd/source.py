@@ -196,6 +196,9 @@ class SourceInstances:
     prototypes: tuple[str, ...]
     #: The source file (absolute).
     asset: Path = Path()
+    #: The source stage's up axis ("Y" or "Z") and metres per unit.
+    up_axis: str = "Z"
+    meters_per_unit: float = 1.0
     what = "instances"
 
     @property
@@ -240,7 +243,8 @@ def read_instances(path: str | Path, prim: str | None, name: str, *, time=Usd.Ti
     ids_attr = inst.GetIdsAttr().Get(time)
     ids = np.asarray(ids_attr, dtype=np.int64) if ids_attr is not None and len(ids_attr) == len(idx) else np.arange(len(idx))
     return SourceInstances(str(target.GetPath()), pos, _quat_xyzw(rot), scale, np.asarray(idx, dtype=np.int64), ids,
-                           protos, Path(path).resolve())
+                           protos, Path(path).resolve(), str(UsdGeom.GetStageUpAxis(stage)).upper(),
+                           float(UsdGeom.GetStageMetersPerUnit(stage)))
 
 
 def read_source(path: str | Path, prim: str | None, name: str, *, time=None, subset: str | None = None,
