@@ -320,12 +320,13 @@ OUTLINE_SAMPLES = wp.constant(12)
 
 
 @wp.func
-def push_out(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int) -> wp.vec3:
+def push_out(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int, points: int) -> wp.vec3:
     """``p`` moved out of every surface the outline at orientation ``q`` reaches into (m): the
-    nearest surface's tangent plane against the outline's support (exact on a plane), then
-    each outline point (a box's corners, an ellipse's 12 points) out along the normal of the
-    surface nearest to it (a crease of the terrain under a settle on its tangent plane): no
-    outline ends below the terrain or inside a collider."""
+    nearest surface's tangent plane against the outline's support (exact on a plane), then,
+    where ``points`` != 0 (the settle's last step), each outline point (a box's corners, an
+    ellipse's 12 points) out along the normal of the surface nearest to it (a crease of the
+    terrain under a settle on its tangent plane, at most a millimetre or so while it settles):
+    no outline ends below the terrain or inside a collider."""
     out = p
     reach = half_size[0] + half_size[1] + 1.0e-3
     c0 = out[2] - colliders.floor - outline_depth(q, half_size, outline)
@@ -340,7 +341,7 @@ def push_out(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, o
             c = s.distance - outline_support(q, s.normal, half_size, outline)
             if c < 0.0:
                 out = out - s.normal * c
-        for j in range(OUTLINE_SAMPLES):
+        for j in range(OUTLINE_SAMPLES * points):
             a = float(j) * (2.0 * wp.pi / float(OUTLINE_SAMPLES))
             cx = wp.cos(a)
             cy = wp.sin(a)

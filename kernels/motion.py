@@ -1303,7 +1303,7 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
     if colliders.count > 0:
         pose = settle_pose_on(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                               unpack_normal(bodies.segment_angle[i]))
-        pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline)
+        pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
     else:
         pose = settle_pose(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                            consts.ground_height)
