@@ -1052,6 +1052,10 @@ def scaled(scene: Scene, factor: float) -> Scene:
         if n > MAX_COUNT:
             raise LightfallError(f"count-scale: {factor:g} makes emitter {e.name!r} {n} bodies; at most "
                                  f"{MAX_COUNT} per emitter are allowed")
+        have = e.region.source.count if e.region.kind == "usd" else None
+        if have is not None and n > have:
+            raise LightfallError(f"count-scale: {factor:g} makes emitter {e.name!r} {n} bodies; its source has "
+                                 f"{have} {e.region.source.what} (each body is one of them)")
         release = e.release
         if release.kind == "rate":
             release = release.model_copy(update={"rate": release.rate * n / e.count})

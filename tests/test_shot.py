@@ -370,6 +370,9 @@ def tree_asset(path, *, up="Z", mpu=1.0, count=30):
     pv = UsdGeom.PrimvarsAPI(canopy).CreatePrimvar("leafy", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.uniform)
     pv.Set([0.0, 1.0])
     assert sub
+    seeds = UsdGeom.Points.Define(stage, "/Tree/Seeds")
+    seeds.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(out(np.column_stack([np.arange(5.0), np.ones(5), np.full(5, 2.5)]))
+                                                   .astype(np.float32)))
     inst = UsdGeom.PointInstancer.Define(stage, "/Tree/Leaves")
     for name in ("LeafA", "LeafB"):  # prototype roots are Xforms holding the geometry
         UsdGeom.Xform.Define(stage, f"/Tree/Leaves/Prototypes/{name}")
@@ -433,6 +436,8 @@ def test_mesh_emission_on_surface_by_area(tmp_path, device):
     normal = quat_rotate(pop.orientation, np.array([0.0, 0.0, 1.0]))
     np.testing.assert_allclose(np.abs(normal[in_quad, 2]), 1.0, atol=1e-6)
     np.testing.assert_allclose(np.abs(normal[on_tri, 1]), 1.0, atol=1e-6)
+    seeds = sample_population(write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Seeds", count=5))
+    np.testing.assert_allclose(seeds.position, np.column_stack([np.arange(5.0), np.ones(5), np.full(5, 2.5)]), atol=1e-6)
     for extra in (', subset = "tip"', ', primvar = "leafy"'):
         only = sample_population(write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Canopy", count=200, extra=extra))
         assert np.all(np.abs(only.position[:, 1]) < 1e-3) and np.all(only.position[:, 0] > 2 - 1e-3)
@@ -550,6 +555,10 @@ def test_bad_inputs_one_line_each(tmp_path):
     assert line.startswith('emitter[0].region.asset: tree.usda is Z-up at 1 m a unit, the output Y-up at 1; set')
     line = scene_problem(tmp_path, BASE.replace("count = 1", "count = 31"))
     assert line.startswith("emitter[0].count: 31 must be <= 30, the instances of /Tree/Leaves")
+    from lightfall.scene import scaled
+
+    with pytest.raises(LightfallError, match="count-scale: 2 makes emitter 'leaves' 60 bodies; its source has 30 inst"):
+        scaled(write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=30), 2.0)
     # a volume of the wrong type: when the run loads it
     from lightfall.run import scene_wind_volume
     from lightfall.scene import load_scene
@@ -561,7 +570,6 @@ def test_bad_inputs_one_line_each(tmp_path):
     assert "\n" not in str(e.value) and "not a velocity" in str(e.value)
 
 
-@pytest.mark.slow
 def test_bundled_shot_example(tmp_path, database, device):
     """scenes/shot: its generator builds the assets, the scene (the tree's instanced leaves, the
     terrain, the bench, the NanoVDB wind) validates and runs; the leaves the wind blows leave
@@ -591,7 +599,7 @@ def test_bundled_shot_example(tmp_path, database, device):
     sim.run(scene.frames - 1)
     f = sim.frame_arrays()
     landed = f.landed
-    assert landed.sum() > 0.3 * len(landed)
+    assert landed.sum() > 0.15 * len(landed)  # released over 9 s, about 4 s of fall: a quarter down by 6 s
     p = f.position[landed]
     assert np.all(p[:, 2] - mod.terrain_height(p[:, 0], p[:, 1]) > -0.005)  # the mesh is the terrain's triangulation
     assert np.median(p[:, 0]) > 0.5  # blown downwind (+x)
