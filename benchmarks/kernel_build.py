@@ -48,14 +48,15 @@ def cubin_kernels(path: Path) -> dict:
     return out
 
 
-def build(options, arch: int = 90) -> dict:
+def build(options, arch: int = 90, shot: bool = False) -> dict:
     """{"registers", "local_bytes", "code_bytes"} of the advance kernel built for ``options``
-    (a :class:`lightfall.types.LaunchOptions`) and sm_<arch>."""
+    (a :class:`lightfall.types.LaunchOptions`) and sm_<arch>; ``shot``: its variant with the
+    user's meshes and wind volume."""
     import warp as wp
 
     from lightfall.kernels.motion import advance_kernel
 
-    kernel = advance_kernel(options.fast_math, options.max_registers)
+    kernel = advance_kernel(options.fast_math, options.max_registers, shot)
     with tempfile.TemporaryDirectory(prefix="lightfall-aot-") as tmp:
         wp.compile_aot_module(kernel.module, arch=arch, module_dir=tmp)
         found = {}
@@ -68,8 +69,9 @@ def build(options, arch: int = 90) -> dict:
     return {metric: float(found[name].get(metric, 0)) for metric in ("registers", "local_bytes", "code_bytes")}
 
 
-def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, repeat: int = 1) -> list[dict]:
-    """One row per metric and (cap, fast math) pair; ``repeat`` is ignored (a build is exact)."""
+def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, repeat: int = 1, shot=(0,)) -> list[dict]:
+    """One row per metric and (cap, fast math, shot) triple; ``repeat`` is ignored (a build is
+    exact). Names ``kernel_build.r<cap>[.fast][.shot].advance_bodies``."""
     import warp as wp
 
     from lightfall.types import LaunchOptions
@@ -79,11 +81,13 @@ def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, repeat: int = 1) -> list
     rows = []
     for cap in caps:
         for fast in fast_math:
-            options = LaunchOptions(fast_math=bool(fast), max_registers=int(cap))
-            tag = f"r{cap}{'.fast' if fast else ''}"
-            for metric, v in build(options, arch).items():
-                rows.append({"name": f"kernel_build.{tag}.advance_bodies", "metric": metric, "value": v, "min": v,
-                             "median": v, "max": v, "max_registers": cap, "fast_math": bool(fast), "arch": arch})
+            for with_shot in shot:
+                options = LaunchOptions(fast_math=bool(fast), max_registers=int(cap))
+                tag = f"r{cap}{'.fast' if fast else ''}{'.shot' if with_shot else ''}"
+                for metric, v in build(options, arch, bool(with_shot)).items():
+                    rows.append({"name": f"kernel_build.{tag}.advance_bodies", "metric": metric, "value": v, "min": v,
+                                 "median": v, "max": v, "max_registers": cap, "fast_math": bool(fast), "arch": arch,
+                                 "shot": bool(with_shot)})
     return rows
 
 

@@ -417,3 +417,44 @@ def settle_pose_on(elapsed: float, settle_time: float, contact: wp.vec3, slide: 
     out.velocity = v_t * decay + normal * outline_support_rate(q, w, normal, half_size, outline)
     out.angular_velocity = w
     return out
+
+
+# The flat ground's kernel (lightfall.kernels.motion.advance_kernel with meshes off) passes a
+# NoColliders: these overloads make its mesh code constant-false and dead, so the compiler drops
+# it (the flat step's registers and code stay the flat ground's own).
+
+
+@wp.struct
+class NoColliders:
+    """No meshes at all: the flat ground's kernel."""
+
+    unused: int
+
+
+@wp.func
+def mesh_count(colliders: Colliders) -> int:
+    """The meshes to query (0: the flat ground's own path)."""
+    return colliders.count
+
+
+@wp.func
+def mesh_count(colliders: NoColliders) -> int:
+    return 0
+
+
+@wp.func
+def find_contact(colliders: NoColliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1: wp.quat, half_size: wp.vec2,
+                 outline: int) -> Contact:
+    out = Contact()
+    out.hit = 0
+    return out
+
+
+@wp.func
+def is_steep(colliders: NoColliders, c: Contact) -> bool:
+    return False
+
+
+@wp.func
+def push_out(colliders: NoColliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int, points: int) -> wp.vec3:
+    return p

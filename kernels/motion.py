@@ -45,6 +45,7 @@ register cap) in a module of its own; the flag bits are :mod:`lightfall.kernels.
 """
 
 import functools
+from typing import Any
 
 import warp as wp
 
@@ -59,11 +60,12 @@ from lightfall.kernels.flags import (
     KIND_TUMBLE,
     REGIME_SHIFT,
 )
-from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Colliders, Contact, SettlePose, contact_fraction,
-                                       find_contact, heading_turn, is_steep, outline_depth, outline_support,
-                                       pack_normal, push_out, settle_pose, settle_pose_on, unpack_normal)
-from lightfall.kernels.wind import (VolumeWind, height_scale, height_scale_slope, volume_wind, wind_bilinear,
-                                    wind_bilinear_slopes, wind_cell)
+from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Colliders, Contact, NoColliders, SettlePose,
+                                       contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
+                                       outline_depth, outline_support, pack_normal, push_out, settle_pose,
+                                       settle_pose_on, unpack_normal)
+from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
+                                    volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
 # forward only (no adjoints: nothing differentiates through motion synthesis): smaller, faster code
 wp.set_module_options({"enable_backward": False})
@@ -1148,7 +1150,7 @@ class SettleStart:
 
 @wp.func
 def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: MotionConstants, wind: WindInput,
-                launch: Launch, colliders: Colliders) -> SettleStart:
+                launch: Launch, colliders: Any) -> SettleStart:
     """Write body ``i``'s step: on a frame's last substep the instantaneous velocity and angular
     velocity at the frame time (never a difference over the step, which would alias rotations
     beyond pi a step): still-air path, splice blend and wind. A body whose lowest outline point
@@ -1168,7 +1170,7 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
     else:
         half_size = bodies.half_size[i]
         outline = int(bodies.outline[i])
-        if colliders.count > 0:
+        if mesh_count(colliders) > 0:
             c = find_contact(colliders, bodies.position[i], bodies.orientation[i], p1, q,
                              half_size, outline)
             if c.hit != 0:
@@ -1293,14 +1295,14 @@ def settle_step(i: int, flags_in: int, bodies: Bodies, launch: Launch) -> Settle
 
 @wp.func
 def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.vec3, slide: wp.vec3,
-                 q_contact: wp.quat, bodies: Bodies, consts: MotionConstants, launch: Launch, colliders: Colliders):
+                 q_contact: wp.quat, bodies: Bodies, consts: MotionConstants, launch: Launch, colliders: Any):
     """Body ``i``'s settle pose ``elapsed`` s after contact written (its rates on a frame's last
     substep); once at rest the body is landed. With collider meshes the settle is on the
     contact's tangent plane (its normal in segment_angle), pushed out of every surface."""
     half_size = bodies.half_size[i]
     outline = int(bodies.outline[i])
     pose = SettlePose()
-    if colliders.count > 0:
+    if mesh_count(colliders) > 0:
         pose = settle_pose_on(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                               unpack_normal(bodies.segment_angle[i]))
         pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
@@ -1321,11 +1323,11 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
 
 @wp.func
 def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                 colliders: Colliders, volume: VolumeWind):
+                 colliders: Any, volume: Any):
     """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of the
     frame ``launch.clock[0]`` (landed and not yet released bodies do not move, settling ones
-    settle); ``colliders`` the meshes it lands on, ``volume`` the user's wind volume added to
-    the wind (lightfall.kernels.wind.volume_wind)."""
+    settle); ``colliders`` the meshes it lands on (a Colliders, or a NoColliders: the flat
+    ground), ``volume`` the user's wind volume added to the wind (a VolumeWind, or a NoVolume)."""
     flags_in = bodies.flags[i]
     if (flags_in & FLAG_LANDED) != 0:
         if launch.write_output != 0:
@@ -1347,7 +1349,7 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         if wind.enabled != 0:
             ws = wind_sample(i, s.step, bodies, wind, launch)
             u = ws.u
-            if volume.enabled != 0:
+            if volume_enabled(volume) != 0:
                 t0 = float(launch.clock[0] * launch.substeps + launch.substep) * launch.dt
                 u = u + volume_wind(volume, bodies.position[i], t0)
             # the wind's drift moves the path: its origin with it
@@ -1362,18 +1364,25 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         settle_write(i, flags_in, st.flags, st.elapsed, st.contact, st.slide, st.q, bodies, consts, launch, colliders)
 
 
-def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                    colliders: Colliders, volume: VolumeWind):
-    """Advance every body by one step (``launch``), splices inline; velocities written on a
-    frame's last substep."""
+def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
+    """Advance every body by one step (``launch``) over the flat ground, splices inline;
+    velocities written on a frame's last substep."""
+    advance_body(wp.tid(), bodies, db, consts, wind, launch, NoColliders(), NoVolume())
+
+
+def _advance_bodies_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                         colliders: Colliders, volume: VolumeWind):
+    """The same inside the user's shot: landing on the ``colliders`` meshes, blown by ``volume``."""
     advance_body(wp.tid(), bodies, db, consts, wind, launch, colliders, volume)
 
 
 @functools.cache
-def advance_kernel(fast_math: bool = True, max_registers: int = 0) -> wp.Kernel:
+def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = False) -> wp.Kernel:
     """The advance kernel (``advance_bodies``, launched over the bodies with inputs (Bodies,
-    Database, MotionConstants, WindInput, Launch, Colliders, VolumeWind)) built for these CUDA options, in a Warp
-    module of its own (fast math is a module option), once per pair:
+    Database, MotionConstants, WindInput, Launch), and with ``shot`` also (Colliders,
+    VolumeWind): the user's meshes and wind volume, lightfall.kernels.landing / wind; without,
+    the flat ground's step, none of their code compiled in) built for these CUDA options, in a
+    Warp module of its own (fast math is a module option), once per triple:
 
     - ``fast_math``: ``--use_fast_math`` on a GPU (hardware sin, cos, exp, log, approximate
       division and square root, denormals flushed). Nearly every warp runs the splice path for
@@ -1386,9 +1395,10 @@ def advance_kernel(fast_math: bool = True, max_registers: int = 0) -> wp.Kernel:
 
     ``lightfall.types.LaunchOptions`` validates and documents them; benchmarks/kernel_build.py
     shows what each pair compiles to."""
-    name = "advance_bodies" + ("" if fast_math else "_precise") + (f"_r{max_registers}" if max_registers else "")
+    name = ("advance_bodies" + ("_shot" if shot else "") + ("" if fast_math else "_precise")
+            + (f"_r{max_registers}" if max_registers else ""))
     caps = {"cuda_max_registers": int(max_registers)} if max_registers else {}
-    return wp.kernel(_advance_bodies, name=name, enable_backward=False, module="unique",
+    return wp.kernel(_advance_bodies_shot if shot else _advance_bodies, name=name, enable_backward=False, module="unique",
                      module_options={"fast_math": bool(fast_math), "enable_backward": False}, **caps)
 
 @wp.kernel

@@ -408,6 +408,28 @@ def volume_wind(vw: VolumeWind, p: wp.vec3, t: float) -> wp.vec3:
     return vw.from_file * u
 
 
+@wp.struct
+class NoVolume:
+    """No wind volume: the flat ground's kernel (its volume code constant-false, dropped)."""
+
+    unused: int
+
+
+@wp.func
+def volume_enabled(vw: VolumeWind) -> int:
+    return vw.enabled
+
+
+@wp.func
+def volume_enabled(vw: NoVolume) -> int:
+    return 0
+
+
+@wp.func
+def volume_wind(vw: NoVolume, p: wp.vec3, t: float) -> wp.vec3:
+    return wp.vec3(0.0)
+
+
 @wp.kernel
 def sample_volume_points(
     # Model:

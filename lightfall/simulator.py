@@ -23,6 +23,9 @@ from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
 
 REGIME_CODES = ("SD", "PT", "TC", "PF", "TH", "PS")
+#: Most threads per block of the uncapped advance kernel's shot variant (meshes, a wind volume):
+#: about 204 registers a thread (benchmarks/kernel_build.py), 256 x 208 within 65536.
+SHOT_BLOCK_DIM = 256
 
 
 def database_arrays(db) -> dict:
@@ -415,7 +418,13 @@ class Simulator:
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
         #: How the GPU builds and launches the advance kernel (fixed at construction).
         self.options = options
-        self._advance = kmotion.advance_kernel(options.fast_math, options.max_registers)
+        #: The user's meshes or wind volume: the advance kernel's shot variant (else the flat ground's).
+        self.shot = colliders is not None or wind_volume is not None
+        if self.shot and self.device.is_cuda and not options.max_registers and options.block_dim > SHOT_BLOCK_DIM:
+            raise LightfallError(f"options.block_dim: {options.block_dim} is not allowed with colliders or a wind "
+                                 f"volume and no register cap; allowed: at most {SHOT_BLOCK_DIM} (the shot kernel "
+                                 "takes about 204 registers a thread), or a max_registers cap")
+        self._advance = kmotion.advance_kernel(options.fast_math, options.max_registers, self.shot)
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order
@@ -464,7 +473,8 @@ class Simulator:
         launch = kmotion.Launch()
         launch.clock, launch.substep, launch.substeps, launch.dt = self.clock, int(substep), self.substeps, float(self.dt)
         launch.write_output = int(substep == self.substeps - 1)
-        return [bodies, m.database, m.constants, self.wind_input, launch, self._colliders, self._volume]
+        inputs = [bodies, m.database, m.constants, self.wind_input, launch]
+        return inputs + [self._colliders, self._volume] if self.shot else inputs
 
     def _launch_substep(self, substep: int) -> None:
         if self._pool is None:
