@@ -603,3 +603,16 @@ def test_bundled_shot_example(tmp_path, database, device):
     p = f.position[landed]
     assert np.all(p[:, 2] - mod.terrain_height(p[:, 0], p[:, 1]) > -0.005)  # the mesh is the terrain's triangulation
     assert np.median(p[:, 0]) > 0.5  # blown downwind (+x)
+
+
+@pytest.mark.slow
+def test_shot_kernel_compiles_for_sm90(tmp_path):
+    """The advance kernel's shot variant (meshes, a wind volume) is a module of its own apart from
+    the flat ground's, and compiles for CUDA (sm_90) through the wheel's NVRTC, without a GPU."""
+    from lightfall.kernels.motion import advance_kernel
+
+    wp.init()
+    shot = advance_kernel(True, 0, True)
+    assert shot is advance_kernel(True, 0, True) and shot.module is not advance_kernel(True, 0).module
+    wp.compile_aot_module(shot.module, arch=90, module_dir=str(tmp_path))
+    assert any(p.suffix == ".cubin" for p in tmp_path.iterdir())
