@@ -142,7 +142,7 @@ class Colliders:
     count: int  # meshes
     mesh: wp.array(dtype=wp.uint64)  # (count,) wp.Mesh ids, internal frame (m, z up)
     response: wp.array(dtype=wp.int32)  # (count,) Response
-    slide_cos: wp.array(dtype=float)  # (count,) cos of the friction angle: a face whose normal's z is below it slides a body off
+    slide_cos: wp.array(dtype=float)  # (count,) cos of the friction angle: a face of lower normal z slides a body off
     lower: wp.array(dtype=wp.vec3)  # (count,) m: each mesh's bounding box (a step far from it skips its queries)
     upper: wp.array(dtype=wp.vec3)  # (count,) m
     floor: float  # m: the flat ground plane under them all (ground_height, or below a terrain's lowest point)

@@ -34,14 +34,17 @@ bilinearly from the shared grid and scaled to the body's height by Eq. 18; the o
 turns by W N(t) (Eq. 19) about the horizontal axis normal to the local wind.
 
 Landing (lightfall.kernels.landing): the body touches down when the lowest point of its
-outline reaches the ground, found within the step, then settles flat on the side it lands on.
+outline reaches the ground, found within the step, then settles flat on the side it lands on;
+on the user's terrain and colliders the same against each surface's tangent plane
+(docs/design.md §12).
 
 Every random draw comes from the body's own PCG state, seeded by (seed, body id), or, for the
 Model's per-body factors, from the population's hash of (seed, body id): a body's path does not
 depend on the batch it is in or its place in the arrays.
 
 The step is one kernel, :func:`advance_kernel`, built per set of CUDA options (fast math, a
-register cap) in a module of its own; the flag bits are :mod:`lightfall.kernels.flags`.
+register cap) and for the flat ground or the user's shot (meshes, a wind volume) in a module of
+its own; the flag bits are :mod:`lightfall.kernels.flags`.
 """
 
 import functools
@@ -1221,8 +1224,8 @@ def touch_down(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, clearan
     """Body ``i``'s lowest outline point reaches the ground in this step (``clearance`` <= 0 m
     at its end, at position ``p1`` and orientation ``q``): the contact where the clearance,
     linear over the step from its start, is 0; the settle (lightfall.kernels.landing) starts
-    there from ``q``, with :func:`settle_slide`, and has run for the rest of the step. A body that starts the step
-    on or below the ground settles from where it is. The settle's state is stored; its pose is
+    there from ``q``, with :func:`settle_slide`, and has run for the rest of the step. A body
+    that starts the step on or below the ground settles from where it is. The settle's state is stored; its pose is
     the caller's to write."""
     ground = consts.ground_height
     p0 = bodies.position[i]
@@ -1398,7 +1401,8 @@ def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = 
     name = ("advance_bodies" + ("_shot" if shot else "") + ("" if fast_math else "_precise")
             + (f"_r{max_registers}" if max_registers else ""))
     caps = {"cuda_max_registers": int(max_registers)} if max_registers else {}
-    return wp.kernel(_advance_bodies_shot if shot else _advance_bodies, name=name, enable_backward=False, module="unique",
+    fn = _advance_bodies_shot if shot else _advance_bodies
+    return wp.kernel(fn, name=name, enable_backward=False, module="unique",
                      module_options={"fast_math": bool(fast_math), "enable_backward": False}, **caps)
 
 @wp.kernel
