@@ -9,7 +9,8 @@ The same bodies (mixed regimes and sizes, lightfall's benchmark population) are 
 the surface, touching down, settling and at rest: the rate of a shot's landing. The terrain is a
 height field of the given triangles (1 m of relief, slopes under the friction angle); the wind
 volume a 100 x 100 x 12 m grid at 1 m voxels (a uniform and a rotating part), alone
-(``volume``) or on the terrain. Cases run interleaved ``repeat`` times; the median is kept.
+(``volume``) or on the terrain; ``shot_kernel_empty`` runs the shot kernel with neither (the
+price of the variant itself). Cases run interleaved ``repeat`` times; the median is kept.
 """
 
 from __future__ import annotations
@@ -104,6 +105,7 @@ def main(argv=None) -> dict:
     vol = wind_volume(device)
     cases = {
         "flat": dict(),
+        "shot_kernel_empty": dict(colliders=ColliderSet(floor=0.0)),  # the shot variant, no mesh, no volume
         "terrain_1e5": dict(colliders=meshes[100_000]),
         "terrain_1e6": dict(colliders=meshes[1_000_000]),
         "volume": dict(volume=vol),
