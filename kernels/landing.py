@@ -135,16 +135,23 @@ RESPONSE_REMOVE = wp.constant(int(Response.REMOVE))
 
 
 @wp.struct
+class MeshRecord:
+    """One collider mesh as the kernels read it."""
+
+    mesh: wp.uint64  # the wp.Mesh id, internal frame (m, z up)
+    response: int  # Response
+    slide_cos: float  # cos of the friction angle: a face of lower normal z slides a body off
+    lower: wp.vec3  # m: the mesh's bounding box (a step far from it skips its queries)
+    upper: wp.vec3  # m
+
+
+@wp.struct
 class Colliders:
-    """The meshes bodies land on (lightfall.colliders.ColliderSet): ``count`` 0 keeps the flat
-    ground's own path (MotionConstants.ground_height), unchanged."""
+    """The meshes bodies land on (lightfall.colliders.ColliderSet), one record each (a small
+    struct: the CPU backend passes it to every thread by value)."""
 
     count: int  # meshes
-    mesh: wp.array(dtype=wp.uint64)  # (count,) wp.Mesh ids, internal frame (m, z up)
-    response: wp.array(dtype=wp.int32)  # (count,) Response
-    slide_cos: wp.array(dtype=float)  # (count,) cos of the friction angle: a face of lower normal z slides a body off
-    lower: wp.array(dtype=wp.vec3)  # (count,) m: each mesh's bounding box (a step far from it skips its queries)
-    upper: wp.array(dtype=wp.vec3)  # (count,) m
+    meshes: wp.array(dtype=MeshRecord)  # (count,)
     floor: float  # m: the flat ground plane under them all (ground_height, or below a terrain's lowest point)
 
 
@@ -262,13 +269,12 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
     lo = wp.min(p0, p1) - wp.vec3(reach)
     hi = wp.max(p0, p1) + wp.vec3(reach)
     for k in range(colliders.count):
-        box_lo = colliders.lower[k]
-        box_hi = colliders.upper[k]
-        if lo[0] > box_hi[0] or lo[1] > box_hi[1] or lo[2] > box_hi[2]:
+        rec = colliders.meshes[k]
+        if lo[0] > rec.upper[0] or lo[1] > rec.upper[1] or lo[2] > rec.upper[2]:
             continue
-        if hi[0] < box_lo[0] or hi[1] < box_lo[1] or hi[2] < box_lo[2]:
+        if hi[0] < rec.lower[0] or hi[1] < rec.lower[1] or hi[2] < rec.lower[2]:
             continue
-        mesh = colliders.mesh[k]
+        mesh = rec.mesh
         hit = int(0)
         f = float(2.0)
         point = wp.vec3(0.0)
@@ -300,7 +306,7 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
             best.fraction = f
             best.point = point
             best.normal = n
-            best.response = colliders.response[k]
+            best.response = rec.response
             best.collider = k
             best.clearance = c1
     return best
@@ -312,7 +318,7 @@ def is_steep(colliders: Colliders, c: Contact) -> bool:
     off it); the flat ground never is."""
     if c.collider < 0 or c.response != RESPONSE_SETTLE:
         return False
-    return c.normal[2] < colliders.slide_cos[c.collider]
+    return c.normal[2] < colliders.meshes[c.collider].slide_cos
 
 
 #: Outline points push_out checks one by one (a box's corners; an ellipse's points every 30 deg).
@@ -335,7 +341,7 @@ def push_out(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, o
     ex = wp.quat_rotate(q, wp.vec3(half_size[0], 0.0, 0.0))
     ey = wp.quat_rotate(q, wp.vec3(0.0, half_size[1], 0.0))
     for k in range(colliders.count):
-        mesh = colliders.mesh[k]
+        mesh = colliders.meshes[k].mesh
         s = mesh_surface(mesh, out, reach)
         if s.found != 0:
             c = s.distance - outline_support(q, s.normal, half_size, outline)

@@ -144,17 +144,21 @@ class ColliderSet:
     def kernel_view(self, device) -> Colliders:
         """The kernels' :class:`~lightfall.kernels.landing.Colliders` (count 0: the flat
         ground's own path)."""
+        from lightfall.kernels.landing import MeshRecord
+
         c = Colliders()
-        n = len(self.meshes)
-        c.count = n
-        c.mesh = wp.array(np.array([m.id for m in self.meshes] or [0], dtype=np.uint64), dtype=wp.uint64, device=device)
-        c.response = wp.array(np.array(self.responses or [0], dtype=np.int32), dtype=wp.int32, device=device)
-        c.slide_cos = wp.array(np.cos(np.radians(np.array(self.friction_angles or [90.0]))).astype(np.float32),
-                               dtype=float, device=device)
+        c.count = len(self.meshes)
+        records = []
+        for mesh, response, angle, (lo, hi) in zip(self.meshes, self.responses, self.friction_angles, self.boxes):
+            r = MeshRecord()
+            r.mesh = wp.uint64(mesh.id)
+            r.response = int(response)
+            r.slide_cos = float(np.cos(np.radians(angle)))
+            r.lower = wp.vec3(*[float(x) for x in lo])
+            r.upper = wp.vec3(*[float(x) for x in hi])
+            records.append(r)
+        c.meshes = wp.array(records or [MeshRecord()], dtype=MeshRecord, device=device)
         c.floor = float(self.floor)
-        corners = np.array([b for b in self.boxes] or [(np.zeros(3), np.zeros(3))], dtype=np.float32)
-        c.lower = wp.array(np.ascontiguousarray(corners[:, 0]), dtype=wp.vec3, device=device)
-        c.upper = wp.array(np.ascontiguousarray(corners[:, 1]), dtype=wp.vec3, device=device)
         return c
 
 
