@@ -143,6 +143,7 @@ class MeshRecord:
     slide_cos: float  # cos of the friction angle: a face of lower normal z slides a body off
     lower: wp.vec3  # m: the mesh's bounding box (a step far from it skips its queries)
     upper: wp.vec3  # m
+    shadow: int  # != 0: it shadows the wind (a body under it sees none)
 
 
 @wp.struct
@@ -313,6 +314,21 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
 
 
 @wp.func
+def wind_exposure(colliders: Colliders, p: wp.vec3) -> float:
+    """0 for a point (m) under a collider that shadows the wind (the vertical ray up from it
+    meets one: a roof, a canopy), else 1."""
+    for k in range(colliders.count):
+        rec = colliders.meshes[k]
+        if rec.shadow == 0 or p[2] > rec.upper[2]:
+            continue
+        if p[0] < rec.lower[0] or p[0] > rec.upper[0] or p[1] < rec.lower[1] or p[1] > rec.upper[1]:
+            continue
+        if wp.mesh_query_ray_anyhit(rec.mesh, p, wp.vec3(0.0, 0.0, 1.0), rec.upper[2] - p[2] + 1.0):
+            return 0.0
+    return 1.0
+
+
+@wp.func
 def is_steep(colliders: Colliders, c: Contact) -> bool:
     """A settle contact on a face steeper than its collider's friction angle (the body slides
     off it); the flat ground never is."""
@@ -454,6 +470,11 @@ def find_contact(colliders: NoColliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, 
     out = Contact()
     out.hit = 0
     return out
+
+
+@wp.func
+def wind_exposure(colliders: NoColliders, p: wp.vec3) -> float:
+    return 1.0
 
 
 @wp.func

@@ -66,7 +66,7 @@ from lightfall.kernels.flags import (
 from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Colliders, Contact, NoColliders, SettlePose,
                                        contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
                                        outline_depth, outline_support, pack_normal, push_out, settle_pose,
-                                       settle_pose_on, unpack_normal)
+                                       settle_pose_on, unpack_normal, wind_exposure)
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -1329,8 +1329,9 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
                  colliders: Any, volume: Any):
     """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of the
     frame ``launch.clock[0]`` (landed and not yet released bodies do not move, settling ones
-    settle); ``colliders`` the meshes it lands on (a Colliders, or a NoColliders: the flat
-    ground), ``volume`` the user's wind volume added to the wind (a VolumeWind, or a NoVolume)."""
+    settle); ``colliders`` the meshes it lands on and that may shadow the wind (a Colliders, or
+    a NoColliders: the flat ground), ``volume`` the user's wind volume added to the wind (a
+    VolumeWind, or a NoVolume)."""
     flags_in = bodies.flags[i]
     if (flags_in & FLAG_LANDED) != 0:
         if launch.write_output != 0:
@@ -1355,6 +1356,8 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
             if volume_enabled(volume) != 0:
                 t0 = float(launch.clock[0] * launch.substeps + launch.substep) * launch.dt
                 u = u + volume_wind(volume, bodies.position[i], t0)
+            if mesh_count(colliders) > 0:
+                u = u * wind_exposure(colliders, bodies.position[i])  # a roof's wind shadow
             # the wind's drift moves the path: its origin with it
             s.rel = s.rel + u * s.step
             s.shift = s.shift + u * s.step

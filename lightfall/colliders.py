@@ -120,6 +120,8 @@ class ColliderSet:
     triangle_counts: list = field(default_factory=list)
     #: Bounding box corners per mesh (m).
     boxes: list = field(default_factory=list)
+    #: Whether each mesh shadows the wind (a body under it sees none).
+    shadows: list = field(default_factory=list)
     floor: float = 0.0
 
     @classmethod
@@ -127,7 +129,7 @@ class ColliderSet:
         return cls()
 
     def add(self, vertices, triangles, *, device, response: Response = Response.SETTLE, friction_angle: float = 40.0,
-            terrain: bool = False) -> None:
+            terrain: bool = False, shadows_wind: bool = False) -> None:
         """Build a ``wp.Mesh`` of the triangles (internal frame, m) on ``device`` and add it."""
         t = outward(vertices, triangles, terrain)
         points = wp.array(np.ascontiguousarray(vertices, dtype=np.float32), dtype=wp.vec3, device=device)
@@ -138,6 +140,7 @@ class ColliderSet:
         self.triangle_counts.append(int(len(t)))
         used = np.asarray(vertices, dtype=np.float64)[np.unique(t)]
         self.boxes.append((used.min(axis=0), used.max(axis=0)))
+        self.shadows.append(bool(shadows_wind))
         if terrain:
             self.floor = min(self.floor, float(np.min(np.asarray(vertices)[:, 2])))
 
@@ -149,13 +152,15 @@ class ColliderSet:
         c = Colliders()
         c.count = len(self.meshes)
         records = []
-        for mesh, response, angle, (lo, hi) in zip(self.meshes, self.responses, self.friction_angles, self.boxes):
+        for mesh, response, angle, (lo, hi), shadow in zip(self.meshes, self.responses, self.friction_angles, self.boxes,
+                                                           self.shadows):
             r = MeshRecord()
             r.mesh = wp.uint64(mesh.id)
             r.response = int(response)
             r.slide_cos = float(np.cos(np.radians(angle)))
             r.lower = wp.vec3(*[float(x) for x in lo])
             r.upper = wp.vec3(*[float(x) for x in hi])
+            r.shadow = int(shadow)
             records.append(r)
         c.meshes = wp.array(records or [MeshRecord()], dtype=MeshRecord, device=device)
         c.floor = float(self.floor)
@@ -174,5 +179,5 @@ def scene_colliders(scene, device) -> ColliderSet | None:
         out.add(ground.vertices, ground.triangles, device=device, friction_angle=ground.friction_angle, terrain=True)
     for c in scene.colliders:
         out.add(c.vertices, c.triangles, device=device, response=Response[c.response.upper()],
-                friction_angle=c.friction_angle)
+                friction_angle=c.friction_angle, shadows_wind=c.shadows_wind)
     return out

@@ -160,6 +160,8 @@ class ColliderConfig(Surface):
 
     #: What it does to a body that touches it: settle against its normal, stick, or remove it.
     response: choice("settle", "stick", "remove") = "settle"
+    #: true: it shadows the wind (a body under it, a roof or a canopy, sees none).
+    shadows_wind: Annotated[bool, Field(strict=True)] = False
 
 
 # ----------------------------------------------------------------------------------------------

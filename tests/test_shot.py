@@ -616,3 +616,23 @@ def test_shot_kernel_compiles_for_sm90(tmp_path):
     assert shot is advance_kernel(True, 0, True) and shot.module is not advance_kernel(True, 0).module
     wp.compile_aot_module(shot.module, arch=90, module_dir=str(tmp_path))
     assert any(p.suffix == ".cubin" for p in tmp_path.iterdir())
+
+
+def test_roof_shadows_the_wind(tmp_path, database, device):
+    """Under a roof that shadows the wind the volume's wind does not blow: bodies released under
+    it land where they would in still air; a roof that does not shadow leaves them blown."""
+    from lightfall.wind import WindVolume
+
+    x = grid_points(n=(20, 20, 12), voxel=1.0, origin=(-8.0, -8.0, -1.0))
+    path = save_npz(tmp_path / "u.npz", np.broadcast_to([0.8, 0.0, 0.0], x.shape).copy(), 1.0, (-8.0, -8.0, -1.0))
+    wv = WindVolume.from_files([path], "w", device)
+    roof = box((-6.0, -6.0, 3.5), (6.0, 6.0, 3.6))
+    kw = dict(n=30, xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0)
+    still, _ = drop(database, device, None, **kw)
+    landed = {}
+    for shadow in (True, False):
+        cs = ColliderSet()
+        cs.add(*roof, device=device, shadows_wind=shadow)
+        landed[shadow], _ = drop(database, device, cs, wind_volume=wv, **kw)
+    np.testing.assert_allclose(landed[True].position[:, :2], still.position[:, :2], atol=1e-4)
+    assert np.all(landed[False].position[:, 0] - still.position[:, 0] > 1.5)
