@@ -24,7 +24,7 @@ from scipy.special import ndtri
 from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
 from lightfall.errors import LightfallError
 from lightfall.phase import classify_fuzzy
-from lightfall.population import STREAMS, uniform
+from lightfall.population import ID_STRIDE, STREAMS, uniform
 from lightfall.primitives import MotionParams
 from lightfall.scene import FRAMES_PER_CLIP
 
@@ -96,8 +96,9 @@ def scene_wind_settings(scene):
     the scene says otherwise, the grid is centred on the box of the release regions
     (:func:`release_bounds`) and its Eq. 18 height h0 is that box's middle height (or the wind's
     reference height, if that is higher): placed by the scene, never by the population, so a
-    body meets the same wind at any ``--count-scale``."""
-    if scene.wind is None:
+    body meets the same wind at any ``--count-scale``. A wind volume not added to the fBm
+    field replaces it: None then."""
+    if scene.wind is None or (scene.wind.volume is not None and not scene.wind.volume.add_to_fbm):
         return None
     settings = scene.wind.settings(scene.seed)
     lo, hi = release_bounds(scene)
@@ -159,6 +160,7 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     """A :class:`~lightfall.simulator.Simulator` of ``population`` (default: every body)."""
     import warp as wp
 
+    from lightfall.colliders import scene_colliders
     from lightfall.database import load_database
     from lightfall.population import sample_population
     from lightfall.simulator import Simulator, build_model
@@ -177,11 +179,23 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
                         half_size=np.column_stack([population.length, population.chord]) * factors[population.emitter],
                         outline=np.array([k for k, _ in outlines], dtype=np.int64)[population.emitter],
                         seed=scene.seed, database=database, matrix=matrix, initial=initial,
-                        params=params, device=device)
+                        params=params, device=device, release_orientation=population.orientation)
     wind = scene_wind(scene, device)
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
-                     use_graph=use_graph)
+                     use_graph=use_graph, colliders=scene_colliders(scene, device),
+                     wind_volume=scene_wind_volume(scene, device))
+
+
+def scene_wind_volume(scene, device):
+    """The scene's :class:`lightfall.wind.WindVolume` (``[wind] volume``) on ``device``, or None."""
+    v = scene.wind.volume if scene.wind is not None else None
+    if v is None:
+        return None
+    from lightfall.wind import WindVolume
+
+    return WindVolume.from_files(v.file, "wind.volume", device, interval=v.interval, scale=v.scale, offset=v.offset,
+                                 up_axis=v.up_axis, meters_per_unit=v.meters_per_unit)
 
 
 def peak_host_bytes() -> int:
@@ -540,6 +554,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
             sim = scene_simulator(scene, population, device=device, database=database)
             prep = DeviceFrames(sim, writer.instancers, scene.up_axis, scene.meters_per_unit)
             shutter = ShutterSampler(sim, writer.offsets, accelerations, population.release_time, prep)
+            detach = DetachTracker(scene, population)
             t_setup = time.perf_counter()
             for k in range(scene.frames):
                 t0 = time.perf_counter()
@@ -550,6 +565,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                 samples = shutter.frame(k)
                 t2 = time.perf_counter()
                 writer.write_frame(scene.start_frame + k, **samples)
+                detach.frame(scene.start_frame + k, population.release_time <= k / scene.fps + 1e-9)
                 if writer_hook is not None:
                     writer_hook(writer, k)
                 t3 = time.perf_counter()
@@ -562,6 +578,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
             with guard.committing():
                 writer.close()  # the final save and rename (and waiting for the writers)
         t_write += time.perf_counter() - t4
+        layers = detach.write(output)
     except Exception as e:
         text = files.failure_text(e)
         if text is None or isinstance(e, OSError):  # an OSError is the caller's to report
@@ -582,5 +599,46 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         "setup_s": wall - t_sim - t_copy - t_write, "writers": writers, "frames_per_clip": frames_per_clip,
         "motion_samples": motion_samples, "accelerations": accelerations,
         "usd_write": writer.stats(), "clip_folder": str(writer.clip_dir) if writer.clip_dir is not None else None,
-        "peak_host_bytes": peak_host_bytes(),
+        "peak_host_bytes": peak_host_bytes(), "detach_layers": [str(p) for p in layers],
     }
+
+
+class DetachTracker:
+    """For each emitter whose bodies are a source instancer's instances (a ``usd`` region on a
+    PointInstancer): the first frame each body is shown in the output, so that the layer
+    written beside it (:func:`lightfall.usd.source.write_detach_layer`) hides the instance on
+    the source from exactly that frame on: never shown twice, never lost (a removed body is
+    hidden on both: it left the shot)."""
+
+    def __init__(self, scene, population):
+        self.scene = scene
+        self.emitters = [k for k, e in enumerate(scene.emitters) if e.region.kind == "usd"
+                         and getattr(e.region.source, "prototypes", None)]
+        self.rows = {k: population.rows(k) for k in self.emitters}
+        self.local = {k: population.ids[r] - k * ID_STRIDE for k, r in self.rows.items()}
+        self.first = {k: np.full(len(r), -1, dtype=np.int64) for k, r in self.rows.items()}
+        # bodies that wait drawn at their release pose are shown from the first frame
+        self.waits = {k: scene.emitters[k].before_release == "wait" for k in self.emitters}
+        self.last_frame = scene.start_frame
+
+    def frame(self, time_code: int, released) -> None:
+        self.last_frame = time_code
+        for k, rows in self.rows.items():
+            first = self.first[k]
+            new = (first < 0) & (np.asarray(released)[rows] | self.waits[k])
+            first[new] = time_code
+
+    def write(self, output) -> list:
+        """The layers ``<output stem>.<emitter>.detach.usda`` beside the output."""
+        from lightfall.usd.source import write_detach_layer
+
+        out = []
+        for k in self.emitters:
+            e = self.scene.emitters[k]
+            src = e.region.source
+            shown = self.first[k] >= 0
+            path = Path(output).with_name(f"{Path(output).stem}.{e.name}.detach.usda")
+            out.append(write_detach_layer(path, src.asset, src.path, src.ids[self.local[k][shown]], self.first[k][shown],
+                                          fps=self.scene.fps, start_frame=self.scene.start_frame,
+                                          end_frame=self.last_frame))
+        return out

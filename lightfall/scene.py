@@ -135,6 +135,69 @@ def _relative(e: LightfallError) -> PydanticCustomError:
 
 
 # ----------------------------------------------------------------------------------------------
+# Surfaces: the terrain ([scene] ground) and [[collider]] meshes (lightfall.colliders)
+
+
+def _prim(v):
+    if not _PRIM_PATH.match(v):
+        raise fail(f"{fmt(v)} is not an absolute prim path like \"/Leaf\"")
+    return v
+
+
+def _file(v, info: ValidationInfo) -> Path:
+    if not isinstance(v, str) or not v.strip():
+        raise fail(f"{fmt(v)} is not a file name; a path (relative to the scene file) is required")
+    q = Path(v.strip()).expanduser()
+    return (q if q.is_absolute() else _base_dir(info) / q).resolve()
+
+
+#: A file path, relative to the scene file.
+FilePath = Annotated[Path, PlainValidator(_file)]
+
+
+def _surface_problem(e: LightfallError) -> PydanticCustomError:
+    """A ``<name>.<key>: message`` error of a surface reader as an error at that key."""
+    key, _, text = str(e).partition(": ")
+    return fail(text, at=key.rpartition(".")[2])
+
+
+class Surface(Config):
+    """A surface mesh: a USD ``Mesh`` prim, an OBJ (m, z up) or a height field ``.npz``
+    (``height`` (nx, ny) m, ``cell_size`` m, ``origin`` (x, y) m), read once (lightfall.colliders)."""
+
+    #: The file (.usd, .usda, .usdc, .usdz, .obj or .npz), relative to the scene file.
+    asset: FilePath = Field(json_schema_extra={"missing": "a surface file (.usd*, .obj, .npz) is required"})
+    #: The Mesh prim of a USD asset (None: its default prim).
+    prim: Annotated[Text, AfterValidator(_prim)] | None = None
+    #: Friction angle (degrees): a face steeper than it slides a settling body off.
+    friction_angle: Annotated[Number, Field(ge=0.0, le=90.0)] = 40.0
+    _vertices: np.ndarray = PrivateAttr()
+    _triangles: np.ndarray = PrivateAttr()
+
+    @model_validator(mode="after")
+    def _read(self):
+        from lightfall.colliders import read_surface
+
+        try:
+            self._vertices, self._triangles = read_surface(self.asset, self.prim, "surface")
+        except LightfallError as e:
+            raise _surface_problem(e) from None
+        return self
+
+    vertices = property(lambda self: self._vertices, doc="Vertices (V, 3) m, internal frame.")
+    triangles = property(lambda self: self._triangles, doc="Triangles (T, 3) int.")
+
+
+class ColliderConfig(Surface):
+    """A static collider mesh (a roof, a table, steps): a ``[[collider]]`` table."""
+
+    #: What it does to a body that touches it: settle against its normal, stick, or remove it.
+    response: choice("settle", "stick", "remove") = "settle"
+    #: true: it shadows the wind (a body under it, a roof or a canopy, sees none).
+    shadows_wind: Annotated[bool, Field(strict=True)] = False
+
+
+# ----------------------------------------------------------------------------------------------
 # [scene]
 
 
@@ -162,6 +225,8 @@ class SceneTable(Config):
     meters_per_unit: Number = Field(1.0, ge=1e-6, le=1e6)
     #: Height of the ground plane (m, internal z).
     ground_height: Coordinate = 0.0
+    #: A terrain mesh replacing the ground plane: ``{ asset, prim, friction_angle }``.
+    ground: Surface | None = None
 
     @model_validator(mode="after")
     def _frames(self, info: ValidationInfo):
@@ -295,6 +360,60 @@ class EllipsoidRegion(_Region):
         return (self.radius,) * 3 if self.radius is not None else self.radii
 
 
+class UsdRegion(Config):
+    """Bodies start on / from a prim of the user's USD asset (lightfall.usd.source): a ``Mesh``
+    (uniform by area on its surface, oriented to it; optionally only a ``subset`` (a GeomSubset)
+    or where a per-face ``primvar`` is non-zero), ``Points`` (body k at point k) or a
+    ``PointInstancer`` (body k *is* instance k: its pose, scale and prototype; the instances
+    detached are hidden on the source from their release by a layer written beside the output).
+    Read at the time code ``time`` (default: the earliest), the stage's units and up axis honoured."""
+
+    kind: Literal["usd"]
+    #: The USD file, relative to the scene file.
+    asset: FilePath = Field(json_schema_extra={"missing": "a USD file is required"})
+    #: The prim (None: the default prim).
+    prim: Annotated[Text, AfterValidator(_prim)] | None = None
+    #: A GeomSubset of a Mesh prim to emit from.
+    subset: Text | None = None
+    #: A uniform (per-face) primvar of a Mesh prim: emit only from faces where it is non-zero.
+    primvar: Text | None = None
+    #: USD time code the source is read at (None: its earliest time sample).
+    time: Annotated[Number, Field(ge=-MAX_START_FRAME, le=MAX_START_FRAME)] | None = None
+    _source: Any = PrivateAttr(None)
+
+    @model_validator(mode="after")
+    def _read(self):
+        from lightfall.usd import source
+
+        try:
+            if self.asset.suffix.lower() not in (".usd", ".usda", ".usdc", ".usdz"):
+                raise LightfallError(f"r.asset: {self.asset.name!r} is not a USD file; allowed: .usd, .usda, .usdc, .usdz")
+            self._source = source.read_source(self.asset, self.prim, "r", time=self.time, subset=self.subset,
+                                              primvar=self.primvar)
+        except LightfallError as e:
+            raise _surface_problem(e) from None
+        return self
+
+    @property
+    def source(self):
+        """The source read: a lightfall.usd.source.SourceMesh, SourcePoints or SourceInstances."""
+        return self._source
+
+    @property
+    def half_extents(self) -> tuple[float, float, float]:
+        lo, hi = self._source.bounds
+        return tuple(float(x) for x in (hi - lo) / 2)
+
+    @property
+    def center(self) -> tuple[float, float, float]:
+        lo, hi = self._source.bounds
+        return tuple(float(x) for x in (hi + lo) / 2)
+
+    @property
+    def lowest(self) -> float:
+        return float(self._source.bounds[0][2])
+
+
 def _region_kind(v):
     if not isinstance(v, dict):
         raise fail(f"{fmt(v)} is not a table; a table {{...}} of keys is required")
@@ -306,7 +425,7 @@ def _region_kind(v):
 
 
 #: Where an emitter's bodies start (internal frame: m, z up); ``kind`` picks the model.
-Region = Annotated[Union[PointRegion, BoxRegion, DiscRegion, EllipsoidRegion], Field(discriminator="kind"),
+Region = Annotated[Union[PointRegion, BoxRegion, DiscRegion, EllipsoidRegion, UsdRegion], Field(discriminator="kind"),
                    BeforeValidator(_region_kind)]
 
 
@@ -388,12 +507,6 @@ def _assets(v, info: ValidationInfo) -> tuple[Path, ...]:
             raise fail(f"{fmt(a)} is not a USD file; allowed: .usd, .usda, .usdc, .usdz")
         out.append(q.resolve())
     return tuple(out)
-
-
-def _prim(v):
-    if not _PRIM_PATH.match(v):
-        raise fail(f"{fmt(v)} is not an absolute prim path like \"/Leaf\"")
-    return v
 
 
 class PrototypeConfig(Config):
@@ -671,6 +784,9 @@ class Emitter(Config):
                 raise fail(f"{fmt(self.release.rate)} per second releases {self.count} bodies over "
                            f"{self.release._span:.3g} s; at most {fmt(MAX_TIME)} s is allowed (rate >= count / "
                            f"{fmt(MAX_TIME)})", at="release.rate")
+        if self.region.kind == "usd" and self.region.source.count is not None and self.count > self.region.source.count:
+            raise fail(f"{self.count} must be <= {self.region.source.count}, the {self.region.source.what} of "
+                       f"{self.region.prim or 'the default prim'} (each body is one of them)", at="count")
         if self.density is not None and self.mass is not None:
             raise fail("both density and mass given; give one of them", at="density")
         if self.density is None and self.mass is None:
@@ -765,9 +881,55 @@ def _emitter_list(v):
 # [wind], [output]
 
 
+def _files(v):
+    return [v] if isinstance(v, str) else v
+
+
+class VolumeConfig(Config):
+    """The user's wind: a velocity volume (``[wind] volume``), lightfall.wind.WindVolume."""
+
+    #: A .nvdb (vec3 grids) or .npz file, or a list of them: a time sequence, ``interval`` apart.
+    file: Annotated[tuple[FilePath, ...], BeforeValidator(_files), Field(min_length=1)] = Field(
+        json_schema_extra={"missing": "a .nvdb or .npz file (or a list of them) is required"})
+    #: Factor on its velocities (dimensionless; negative reverses them).
+    scale: Number = Field(1.0, ge=-1e3, le=1e3)
+    #: Where the file's origin sits (m, internal frame).
+    offset: Vector(3, ge=-MAX_DISTANCE, le=MAX_DISTANCE) = (0.0, 0.0, 0.0)
+    #: Up axis of the file (Houdini: Y).
+    up_axis: choice("Y", "Z", case=str.upper) = "Z"
+    #: Metres per unit of the file's positions and velocities.
+    meters_per_unit: Number = Field(1.0, ge=1e-6, le=1e6)
+    #: Time between a sequence's samples (s); the last is held.
+    interval: Number = Field(0.0, ge=0.0, le=MAX_TIME)
+    #: true: added to lightfall's own fBm wind (the [wind] keys); false: the volume alone.
+    add_to_fbm: Annotated[bool, Field(strict=True)] = False
+
+    @model_validator(mode="after")
+    def _exist(self):
+        from lightfall.wind import VOLUME_SUFFIXES
+
+        for f in self.file:
+            if not f.is_file():
+                raise fail(f"{str(f)!r} is not a readable file; a .nvdb or .npz velocity volume is required", at="file")
+            if f.suffix.lower() not in VOLUME_SUFFIXES:
+                raise fail(f"{f.name!r} is not a wind volume; allowed: .nvdb, .npz", at="file")
+        return self
+
+
 class WindTable(WindParameters):
     """The ``[wind]`` table: :class:`lightfall.wind.WindParameters` (the wind's every default
-    and range) plus ``enabled`` and ``seed_offset``."""
+    and range) plus ``enabled``, ``seed_offset`` and the user's ``volume``."""
+
+    #: A velocity volume from a file (None: lightfall's fBm wind only); with one, ``speed``
+    #: defaults to 0 (the fBm field only where ``volume.add_to_fbm`` and a speed are given).
+    volume: VolumeConfig | None = None
+
+    @model_validator(mode="before")
+    @classmethod
+    def _volume_alone(cls, v):
+        if isinstance(v, dict) and v.get("volume") is not None and "speed" not in v:
+            v = {**v, "speed": 0.0}
+        return v
 
     #: false: no wind (as if the table were absent).
     enabled: Annotated[bool, Field(strict=True)] = True
@@ -873,6 +1035,8 @@ class Scene(Config):
         default_factory=tuple, alias="emitter", validate_default=True)
     #: The wind, or None for still fluid.
     wind: Annotated[WindTable | None, BeforeValidator(_wind)] = None
+    #: Static collider meshes, in file order.
+    colliders: tuple[ColliderConfig, ...] = Field(default_factory=tuple, alias="collider")
     #: Output defaults.
     output: OutputTable = Field(default_factory=dict, validate_default=True)
 
@@ -894,6 +1058,14 @@ class Scene(Config):
                 e.check_falls(self.fluid)
             except LightfallError as err:
                 lines.append(f"emitter[{i}].{err}")
+            src = e.region.source if e.region.kind == "usd" else None
+            if src is not None and getattr(src, "prototypes", None) and (
+                    src.up_axis != self.table.up_axis or not math.isclose(src.meters_per_unit, self.table.meters_per_unit)):
+                # the detach layer and the output compose in one stage: one up axis and unit
+                lines.append(f"emitter[{i}].region.asset: {src.asset.name} is {src.up_axis}-up at {fmt(src.meters_per_unit)} m "
+                             f"a unit, the output {self.table.up_axis}-up at {fmt(self.table.meters_per_unit)}; set "
+                             f"[scene] up_axis = \"{src.up_axis}\" and meters_per_unit = {fmt(src.meters_per_unit)} so "
+                             "that the output composes with the source")
         if len(self.emitters) > MAX_EMITTERS:
             lines.append(f"emitter: {len(self.emitters)} [[emitter]] tables; at most {MAX_EMITTERS} are allowed "
                          "(every body id must fit the simulator's 32-bit ids)")
@@ -1058,6 +1230,10 @@ def scaled(scene: Scene, factor: float) -> Scene:
             raise LightfallError(f"count-scale: {factor:g} makes emitter {e.name!r} {x:.6g} bodies; at most "
                                  f"{MAX_COUNT} per emitter are allowed")
         n = max(1, int(round(x)))
+        have = e.region.source.count if e.region.kind == "usd" else None
+        if have is not None and n > have:
+            raise LightfallError(f"count-scale: {factor:g} makes emitter {e.name!r} {n} bodies; its source has "
+                                 f"{have} {e.region.source.what} (each body is one of them)")
         release = e.release
         if release.kind == "rate":
             release = release.model_copy(update={"rate": release.rate * n / e.count})

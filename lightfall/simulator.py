@@ -23,6 +23,9 @@ from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
 
 REGIME_CODES = ("SD", "PT", "TC", "PF", "TH", "PS")
+#: Most threads per block of the uncapped advance kernel's shot variant (meshes, a wind volume):
+#: about 204 registers a thread (benchmarks/kernel_build.py), 256 x 208 within 65536.
+SHOT_BLOCK_DIM = 256
 
 
 def database_arrays(db) -> dict:
@@ -233,7 +236,7 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
 
 def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
                 half_size=None, outline=None, seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
-                device="cpu", group_bodies: bool | None = None) -> Model:
+                device="cpu", group_bodies: bool | None = None, release_orientation=None) -> Model:
     """A :class:`Model` from per-body arrays (SI units).
 
     ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
@@ -248,7 +251,9 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     a GPU) stores the bodies grouped by main regime, then release time (stable), so that a
     warp's 32 bodies mostly run the same primitive's code and are released together; the
     Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
-    given here. A body's path depends only on its id, never on its slot."""
+    given here. A body's path depends only on its id, never on its slot.
+    ``release_orientation`` (N, 4) xyzw (optional; NaN rows: the motion's own) is the pose a
+    body is released in (a source instance's, a surface's), turning out into its motion's."""
     device = wp.get_device(device)
     b = body_inputs(speed=speed, omega=omega, chord=chord, regime=regime, release_time=release_time,
                     release_position=release_position, body_id=body_id, half_size=half_size, outline=outline,
@@ -264,6 +269,17 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
             b = {name: a[order] for name, a in b.items()}
     values = constant_values(seed=seed, matrix=matrix, initial=initial, params=params)
     check_database(database)
+    pose = None
+    if release_orientation is not None:
+        q = np.broadcast_to(np.asarray(release_orientation, dtype=np.float64), (n, 4))
+        given = np.all(np.isfinite(q), axis=1)
+        if given.any():
+            norm = np.linalg.norm(np.where(given[:, None], q, 0.0), axis=1)
+            if np.any(given & ~(norm > 0.5)):
+                raise LightfallError("bodies: release_orientation has a row that is not a unit quaternion (x, y, z, w)")
+            q = np.where(given[:, None], q / np.where(norm > 0, norm, 1.0)[:, None], 0.0)
+            q = q if order is None else q[order]
+            pose = wp.array(np.ascontiguousarray(q, dtype=np.float32), dtype=wp.quat, device=device)
 
     c = kmotion.MotionConstants()
     for name, value in values.items():
@@ -276,6 +292,7 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
         constants=c,
         host_database=database,
         body_order=order,
+        body_release_orientation=pose,
     )
 
 
@@ -352,7 +369,10 @@ class Simulator:
     every body is computed the same way whatever the split, so results are bit-identical.
     ``options`` (keyword only) how the GPU builds and launches the advance kernel
     (:class:`~lightfall.types.LaunchOptions`: fast math, register cap, threads per block; the
-    CPU ignores them). Each step is one launch over all bodies, the splicing ones included.
+    CPU ignores them). ``colliders`` (keyword only) a :class:`lightfall.colliders.ColliderSet`:
+    the terrain and collider meshes bodies land on (None: the flat ground only);
+    ``wind_volume`` a :class:`lightfall.wind.WindVolume` added to the wind (None: none). Each
+    step is one launch over all bodies, the splicing ones included.
     Frames come in the order the bodies were given to :func:`build_model`, which may store them
     grouped (``model.body_order``); :attr:`state` is in the model's slots, and
     :meth:`body_values` reads one of its fields in the given order."""
@@ -364,7 +384,7 @@ class Simulator:
 
     def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
                  response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None, *,
-                 options: LaunchOptions = LaunchOptions()):
+                 options: LaunchOptions = LaunchOptions(), colliders=None, wind_volume=None):
         if not (fps > 0) or substeps < 1:
             raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
         if not isinstance(options, LaunchOptions):
@@ -382,6 +402,15 @@ class Simulator:
         self.dt = 1.0 / (self.fps * self.substeps)
         self.wind = wind
         self.wind_input = _still_air(self.device) if wind is None else wind_input(wind, noise_amplitude, response_time)
+        from lightfall.colliders import ColliderSet
+        from lightfall.wind import WindVolume
+
+        self.colliders = colliders
+        self._colliders = (colliders or ColliderSet.none()).kernel_view(self.device)
+        self.wind_volume = wind_volume
+        self._volume = WindVolume.kernel_off(self.device) if wind_volume is None else wind_volume.kernel_view(self.device)
+        if wind_volume is not None and wind is None:
+            self.wind_input.enabled = 1  # the still-air grid (zero) carries the volume's drift
         if wind is not None:
             wind.advance(1.0 / self.fps)  # the shared grid holds each frame's end; grid_now its start
         self.state = State.allocate(model.body_count, self.device)
@@ -406,7 +435,13 @@ class Simulator:
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
         #: How the GPU builds and launches the advance kernel (fixed at construction).
         self.options = options
-        self._advance = kmotion.advance_kernel(options.fast_math, options.max_registers)
+        #: The user's meshes or wind volume: the advance kernel's shot variant (else the flat ground's).
+        self.shot = colliders is not None or wind_volume is not None
+        if self.shot and self.device.is_cuda and not options.max_registers and options.block_dim > SHOT_BLOCK_DIM:
+            raise LightfallError(f"options.block_dim: {options.block_dim} is not allowed with colliders or a wind "
+                                 f"volume and no register cap; allowed: at most {SHOT_BLOCK_DIM} (the shot kernel "
+                                 "takes about 204 registers a thread), or a max_registers cap")
+        self._advance = kmotion.advance_kernel(options.fast_math, options.max_registers, self.shot)
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order
@@ -417,7 +452,9 @@ class Simulator:
         s = self.state
         wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device, inputs=[
             model.body_id, model.body_speed, model.body_omega, model.body_regime, model.body_release_position,
-            model.body_variety, model.body_drift, model.body_half_size, model.database, model.constants,
+            model.body_variety, model.body_drift, model.body_half_size,
+            model.body_release_orientation if model.body_release_orientation is not None
+            else wp.zeros(1, dtype=wp.quat, device=self.device), model.database, model.constants,
         ], outputs=[
             s.position, s.segment_origin, s.orientation, s.velocity, s.angular_velocity, s.segment_time,
             s.segment_index, s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,
@@ -459,7 +496,8 @@ class Simulator:
         launch.clock, launch.substep, launch.substeps = self.clock, int(substep), int(substeps)
         launch.dt = float(1.0 / (self.fps * substeps)) if substeps != self.substeps else float(self.dt)
         launch.write_output = int(substep == substeps - 1 if write_output is None else write_output)
-        return [bodies, m.database, m.constants, self.wind_input, launch]
+        inputs = [bodies, m.database, m.constants, self.wind_input, launch]
+        return inputs + [self._colliders, self._volume] if self.shot else inputs
 
     def _launch_substep(self, substep: int, substeps: int | None = None, write_output: bool | None = None,
                         probe: bool = False) -> None:

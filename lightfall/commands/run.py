@@ -140,3 +140,5 @@ def report(summary: dict, out: Path) -> None:
     print(f"  frame loop {summary['loop_frames_per_s']:.3g} frames/s ({summary['loop_body_frames_per_s']:.3g} body-frames/s)")
     print(f"  wrote {out}" + (f" + {Path(summary['clip_folder']).name}/" if summary["clip_folder"] else "")
           + f" ({summary['file_bytes'] / 2**20:.2f} MiB)")
+    for layer in summary.get("detach_layers", []):
+        print(f"  wrote {layer} (hides the detached instances on the source: compose it with the output)")

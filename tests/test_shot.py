@@ -1,0 +1,642 @@
+"""Inside the shot: bodies land on a terrain and on collider meshes (wp.Mesh), blow with a
+user's velocity volume (wp.Volume) and start on / from the user's USD assets."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from lightfall.colliders import ColliderSet, heightfield_triangles
+from lightfall.errors import LightfallError
+from lightfall.kernels.flags import BodyFlags
+from lightfall.kernels.landing import Outline, Response
+from lightfall.simulator import Simulator, build_model
+from tests.test_landing import outline_points, quat_rotate
+
+LANDED = int(BodyFlags.LANDED)
+RELEASED = int(BodyFlags.RELEASED)
+
+
+# ----------------------------------------------------------------------------------------------
+# helpers
+
+
+def bumps(nx=61, ny=61, cell=0.1, origin=(-3.0, -3.0)):
+    """A bumpy height field (m): a gentle slope and two bumps, slopes under 25 degrees."""
+    x = origin[0] + np.arange(nx) * cell
+    y = origin[1] + np.arange(ny) * cell
+    X, Y = np.meshgrid(x, y, indexing="ij")
+    return 0.4 + 0.1 * X + 0.25 * np.sin(1.3 * X) * np.cos(1.1 * Y), origin, cell
+
+
+def heightfield_at(h, origin, cell, x, y):
+    """The piecewise-linear surface of heightfield_triangles at (x, y)."""
+    fx = (np.asarray(x) - origin[0]) / cell
+    fy = (np.asarray(y) - origin[1]) / cell
+    i = np.clip(np.floor(fx).astype(int), 0, h.shape[0] - 2)
+    j = np.clip(np.floor(fy).astype(int), 0, h.shape[1] - 2)
+    u, v = fx - i, fy - j
+    ha, hb, hc, hd = h[i, j], h[i + 1, j], h[i + 1, j + 1], h[i, j + 1]
+    return np.where(u >= v, ha + u * (hb - ha) + v * (hc - hb), ha + v * (hd - ha) + u * (hc - hd))
+
+
+def box(lo, hi):
+    """A closed box's vertices and outward triangles."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    v = np.array([[lo[0] if i & 1 == 0 else hi[0], lo[1] if i & 2 == 0 else hi[1], lo[2] if i & 4 == 0 else hi[2]]
+                  for i in range(8)])
+    t = np.array([[0, 2, 1], [1, 2, 3], [4, 5, 6], [5, 7, 6], [0, 1, 4], [1, 5, 4], [2, 6, 3], [3, 6, 7],
+                  [0, 4, 2], [2, 4, 6], [1, 3, 5], [3, 7, 5]])
+    return v, t
+
+
+def prism(section, width):
+    """A closed prism: the polygon ``section`` (K, 2) of (x, z) points, counter-clockwise,
+    extruded over y in [-width / 2, width / 2]."""
+    sec = np.asarray(section, float)
+    k = len(sec)
+    v = np.concatenate([np.column_stack([sec[:, 0], np.full(k, -width / 2), sec[:, 1]]),
+                        np.column_stack([sec[:, 0], np.full(k, width / 2), sec[:, 1]])])
+    t = [[0, i, i + 1] for i in range(1, k - 1)] + [[k, k + i + 1, k + i] for i in range(1, k - 1)]
+    for i in range(k):
+        j = (i + 1) % k
+        t += [[i, k + i, j], [j, k + i, k + j]]
+    return v, np.array(t)
+
+
+def wedge(angle_deg, run=1.0, width=2.0, sunk=0.05):
+    """A closed ramp rising along +x from z = 0 at x = 0 to run tan(angle) at x = run, y in
+    [-width / 2, width / 2], its base ``sunk`` m below the ground (as an asset standing on it)."""
+    top = run * np.tan(np.radians(angle_deg))
+    return prism([(0.0, -sunk), (run, -sunk), (run, top), (0.0, 0.0)], width)
+
+
+def drop(database, device, colliders=None, *, n=120, xy=((-1.5, 1.5), (-1.5, 1.5)), height=3.0, seconds=6.0,
+         regime=5, half=(0.04, 0.025), outline=Outline.ELLIPSE, speed=1.0, ids=None, wind_volume=None, seed=3):
+    """Bodies dropped over ``xy`` from ``height`` m; their last frame, the simulator and the
+    release points. ``ids`` (default 0..n-1) picks and orders the bodies."""
+    ids = np.arange(n) if ids is None else np.asarray(ids)
+    rng = np.random.default_rng(7)
+    all_xy = np.column_stack([rng.uniform(*xy[0], n), rng.uniform(*xy[1], n)])
+    regimes = np.where(np.arange(n) % 3 == 0, 2, regime)  # tumbling cards among the leaves
+    m = build_model(speed=np.full(len(ids), speed), chord=np.full(len(ids), 2 * half[1]), regime=regimes[ids],
+                    release_position=np.column_stack([all_xy[ids], np.full(len(ids), height)]),
+                    release_time=np.zeros(len(ids)), half_size=np.tile(half, (len(ids), 1)),
+                    outline=np.full(len(ids), int(outline)), body_id=ids, database=database, seed=seed, device=device)
+    sim = Simulator(m, fps=24.0, substeps=2, colliders=colliders, wind_volume=wind_volume)
+    sim.run(int(seconds * 24))
+    return sim.frame_arrays(), sim
+
+
+def outline_world(frame, half, outline):
+    """Each body's outline points in the world (N, M, 3)."""
+    pts = outline_points(np.tile(half, (len(frame.position), 1)), outline)
+    q = np.repeat(frame.orientation[:, None, :].astype(np.float64), pts.shape[1], axis=1)
+    return frame.position[:, None, :].astype(np.float64) + quat_rotate(q, pts)
+
+
+def body_normal(frame):
+    return quat_rotate(frame.orientation.astype(np.float64), np.array([0.0, 0.0, 1.0]))
+
+
+# ----------------------------------------------------------------------------------------------
+# terrain and colliders
+
+
+def test_terrain_bodies_land_on_it_never_below(database, device):
+    """Every body ends at rest on the bumpy terrain: no outline point below it (1 mm), the
+    lowest one on it (3 mm), the body laid against the surface's normal (within 8 degrees)."""
+    h, origin, cell = bumps()
+    cs = ColliderSet()
+    cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
+    half = np.array([0.04, 0.025])
+    frame, _ = drop(database, device, cs, half=half)
+    assert frame.landed.all()
+    on = np.all(np.abs(frame.position[:, :2]) < 2.9, axis=1)  # the rest landed on the floor beyond its edges
+    assert on.mean() > 0.95
+    frame.position, frame.orientation = frame.position[on], frame.orientation[on]
+    pts = outline_world(frame, half, Outline.ELLIPSE)
+    ground = heightfield_at(h, origin, cell, pts[..., 0], pts[..., 1])
+    gap = pts[..., 2] - ground
+    assert gap.min() > -1e-3
+    assert np.abs(gap.min(axis=1)).max() < 3e-3
+    # the surface normal under each body, from the height field's slopes there
+    x, y = frame.position[:, 0], frame.position[:, 1]
+    e = 1e-3
+    gx = (heightfield_at(h, origin, cell, x + e, y) - heightfield_at(h, origin, cell, x - e, y)) / (2 * e)
+    gy = (heightfield_at(h, origin, cell, x, y + e) - heightfield_at(h, origin, cell, x, y - e)) / (2 * e)
+    n = np.column_stack([-gx, -gy, np.ones_like(gx)])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    tilt = np.degrees(np.arccos(np.clip(np.abs(np.sum(body_normal(frame) * n, axis=1)), 0, 1)))
+    assert np.percentile(tilt, 90) < 8.0 and tilt.max() < 20.0
+
+
+def test_flat_terrain_mesh_lands_like_the_flat_ground(database, device):
+    """A terrain mesh that is the plane z = 0 gives the flat ground's rest poses (the landing
+    generalised, not changed): the same rest positions within 1 mm."""
+    cs = ColliderSet()
+    cs.add(*heightfield_triangles(np.zeros((5, 5)), (-3.0, -3.0), 1.5), device=device, terrain=True)
+    flat, _ = drop(database, device, None, n=60)
+    mesh, _ = drop(database, device, cs, n=60)
+    assert flat.landed.all() and mesh.landed.all()
+    assert np.abs(mesh.position - flat.position).max() < 1e-3
+
+
+def test_bench_never_inside_and_thin_seat_holds(database, device):
+    """A bench (a 2 cm thin seat on two legs) on the flat ground: no body ends inside it (its
+    outline, 1 mm), the ones over the seat rest on top of it (none falls through the thin seat)."""
+    cs = ColliderSet()
+    seat = box((-0.8, -0.3, 0.43), (0.8, 0.3, 0.45))
+    legs = [box((-0.75, -0.25, -0.05), (-0.65, 0.25, 0.43)), box((0.65, -0.25, -0.05), (0.75, 0.25, 0.43))]
+    for v, t in [seat, *legs]:
+        cs.add(v, t, device=device)
+    half = np.array([0.04, 0.025])
+    frame, _ = drop(database, device, cs, n=150, xy=((-1.2, 1.2), (-0.6, 0.6)), speed=1.5)
+    assert frame.landed.all()
+    pts = outline_world(frame, half, Outline.ELLIPSE)
+    for v, _ in [seat, *legs]:
+        lo, hi = v.min(axis=0) + 1e-3, v.max(axis=0) - 1e-3
+        inside = np.all((pts > lo) & (pts < hi), axis=-1)
+        assert not inside.any()
+    # bodies whose outline lies wholly over the seat's top rest on it
+    over = np.all((np.abs(pts[..., 0]) < 0.8) & (np.abs(pts[..., 1]) < 0.3), axis=1)
+    assert over.sum() > 5
+    assert np.all(frame.position[over, 2] > 0.449) and np.all(frame.position[over, 2] < 0.45 + 0.05)
+
+
+@pytest.mark.parametrize("angle, slides", [(60.0, True), (20.0, False)])
+def test_slope_steeper_than_friction_angle_slides_off(database, device, angle, slides):
+    """On a ramp steeper than its friction angle (40 degrees) no body stays: they slide down
+    onto the ground; on a gentle one they rest on it, against its normal."""
+    cs = ColliderSet()
+    cs.add(*wedge(angle), device=device, friction_angle=40.0)
+    half = np.array([0.04, 0.025])
+    frame, _ = drop(database, device, cs, n=60, xy=((0.25, 0.85), (-0.6, 0.6)), height=3.0, seconds=8.0)
+    assert frame.landed.all()
+    pts = outline_world(frame, half, Outline.ELLIPSE)
+    ramp = np.clip(pts[..., 0], 0, 1) * np.tan(np.radians(angle))
+    over = (pts[..., 0] > 0) & (pts[..., 0] < 1) & (np.abs(pts[..., 1]) < 1)
+    assert np.all(pts[..., 2][over] > ramp[over] - 1e-3 * (1 + np.tan(np.radians(angle))))  # never inside the ramp
+    lowest = frame.position[:, 2] - half.max()
+    if slides:
+        assert np.all(lowest < 0.06)  # all on the ground at its foot
+    else:
+        n = np.array([-np.sin(np.radians(angle)), 0.0, np.cos(np.radians(angle))])
+        on_ramp = (frame.position[:, 0] > 0.1) & (frame.position[:, 0] < 0.95) & (np.abs(frame.position[:, 1]) < 0.95)
+        assert on_ramp.sum() > 0.5 * len(on_ramp)  # the tumbling cards glide off it
+        tilt = np.degrees(np.arccos(np.clip(np.abs(body_normal(frame)[on_ramp] @ n), 0, 1)))
+        assert tilt.max() < 3.0
+
+
+@pytest.mark.parametrize("response", [Response.STICK, Response.REMOVE])
+def test_stick_and_remove(database, device, response):
+    """A stick collider holds a body where it touches, at rest, outline outside; a remove
+    collider hides it (no longer released); bodies that miss it land on the ground."""
+    cs = ColliderSet()
+    v, t = box((-0.5, -0.5, -0.05), (0.5, 0.5, 1.0))
+    cs.add(v, t, device=device, response=response)
+    half = np.array([0.04, 0.025])
+    frame, sim = drop(database, device, cs, n=80, xy=((-1.5, 1.5), (-0.4, 0.4)), seconds=6.5)
+    assert (sim.body_values("flags") & LANDED).all()
+    hit = frame.position[:, 2] > 0.5
+    assert hit.sum() > 5 and (~hit).sum() > 5
+    if response == Response.STICK:
+        assert frame.released.all()
+        pts = outline_world(frame, half, Outline.ELLIPSE)
+        inside = np.all((pts > v.min(axis=0) + 1e-3) & (pts < v.max(axis=0) - 1e-3), axis=-1)
+        assert not inside.any()
+        # stuck in the pose it arrived in: not laid flat (tumbling cards keep their tilt)
+        assert np.any(np.abs(body_normal(frame)[hit, 2]) < 0.95)
+        assert np.abs(frame.velocity[hit]).max() == 0.0
+    else:
+        # removed where they touched it (on top, or a few on its sides), the rest on the ground
+        removed = ~frame.released
+        near = np.all((frame.position > v.min(axis=0) - 0.05) & (frame.position < v.max(axis=0) + 0.05), axis=-1)
+        assert not frame.released[hit].any() and near[removed].all()
+        assert np.all(frame.position[~removed, 2] < 0.05)
+
+
+def test_colliders_batch_invariant(database, device):
+    """Same body, same path on a terrain, whatever the batch and order."""
+    h, origin, cell = bumps()
+    cs = ColliderSet()
+    cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
+    whole, _ = drop(database, device, cs, n=40, seconds=3.0)
+    ids = np.arange(40)[::-3]
+    part, _ = drop(database, device, cs, n=40, ids=ids, seconds=3.0)
+    np.testing.assert_array_equal(part.position, whole.position[ids])
+    np.testing.assert_array_equal(part.orientation, whole.orientation[ids])
+
+
+# ----------------------------------------------------------------------------------------------
+# the user's wind volume
+
+
+def grid_points(n=(9, 8, 7), voxel=0.5, origin=(-2.0, -1.5, 0.0)):
+    """Node positions (nx, ny, nz, 3) of a dense grid."""
+    axes = [origin[k] + np.arange(n[k]) * voxel for k in range(3)]
+    return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1)
+
+
+def rotating(x, omega=0.8, centre=(0.0, 0.0)):
+    """Solid-body rotation about the vertical through ``centre``: u = omega z x (x - c) (m/s)."""
+    return np.stack([-omega * (x[..., 1] - centre[1]), omega * (x[..., 0] - centre[0]), np.zeros(x.shape[:-1])], -1)
+
+
+def save_npz(path, velocity, voxel=0.5, origin=(-2.0, -1.5, 0.0)):
+    np.savez(path, velocity=velocity.astype(np.float32), voxel_size=voxel, origin=np.asarray(origin))
+    return path
+
+
+@pytest.mark.parametrize("kind", ["npz", "nvdb"])
+def test_volume_reproduces_analytic_fields(tmp_path, device, kind):
+    """A uniform and a rotating field from an .npz grid and from a NanoVDB file (written by
+    Warp itself) sampled back within float32 interpolation error: trilinear interpolation of a
+    linear field is exact."""
+    from lightfall.wind import WindVolume, volume_from_grid
+
+    x = grid_points()
+    fields = {"uniform": np.broadcast_to([2.5, -1.0, 0.3], x.shape).copy(), "rotating": rotating(x)}
+    rng = np.random.default_rng(1)
+    probe = np.column_stack([rng.uniform(-1.9, 1.9, 200), rng.uniform(-1.4, 1.9, 200), rng.uniform(0.05, 2.9, 200)])
+    for name, u in fields.items():
+        path = save_npz(tmp_path / f"{name}.npz", u)
+        if kind == "nvdb":
+            vol = volume_from_grid(u, (-2.0, -1.5, 0.0), 0.5, "cpu")
+            path = tmp_path / f"{name}.nvdb"
+            vol.save_to_nvdb(str(path))
+        wv = WindVolume.from_files([path], "wind.volume", device)
+        want = fields[name][0, 0, 0] if name == "uniform" else rotating(probe)
+        np.testing.assert_allclose(wv.sample(probe), np.broadcast_to(want, probe.shape), atol=2e-5)
+
+
+def test_volume_axes_units_scale_offset_and_sequence(tmp_path, device):
+    """A Y-up file in centimetres, scaled and offset, and a two-sample time sequence blended
+    linearly in time (held after the last)."""
+    from lightfall.wind import WindVolume
+
+    x = grid_points()
+    up = np.broadcast_to([0.0, 100.0, 0.0], x.shape).copy()  # 1 m/s up, in cm/s, Y-up
+    a = save_npz(tmp_path / "a.npz", up)
+    wv = WindVolume.from_files([a], "w", device, up_axis="Y", meters_per_unit=0.01, scale=2.0, offset=(10.0, 0.0, 0.0))
+    p = np.array([[10.0, -0.01, 0.005]])  # the file's (0, 0.5, 1) cm: inside the grid
+    np.testing.assert_allclose(wv.sample(p), [[0.0, 0.0, 2.0]], atol=1e-5)
+    np.testing.assert_allclose(wv.sample(np.array([[0.0, 0.0, 0.5]])), [[0.0, 0.0, 0.0]], atol=1e-7)  # outside: 0
+    b = save_npz(tmp_path / "b.npz", np.broadcast_to([1.0, 0.0, 0.0], x.shape).copy())
+    c = save_npz(tmp_path / "c.npz", np.broadcast_to([3.0, 0.0, 0.0], x.shape).copy())
+    seq = WindVolume.from_files([b, c], "w", device, interval=2.0)
+    pt = np.array([[0.0, 0.0, 1.0]])
+    for t, want in [(0.0, 1.0), (0.5, 1.5), (2.0, 3.0), (9.0, 3.0)]:
+        assert seq.sample(pt, t)[0, 0] == pytest.approx(want, abs=1e-5)
+
+
+def test_volume_blows_bodies(tmp_path, database, device):
+    """Bodies in a uniform volume wind drift with it: their landing points are the still-air
+    ones moved by u t (the flight time), the same body in any batch."""
+    from lightfall.wind import WindVolume
+
+    x = grid_points(n=(20, 20, 12), voxel=1.0, origin=(-8.0, -8.0, -1.0))
+    path = save_npz(tmp_path / "u.npz", np.broadcast_to([0.5, 0.25, 0.0], x.shape).copy(), 1.0, (-8.0, -8.0, -1.0))
+    wv = WindVolume.from_files([path], "w", device)
+    still, s0 = drop(database, device, None, n=30, xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0)
+    blown, s1 = drop(database, device, None, n=30, xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0, wind_volume=wv)
+    assert still.landed.all() and blown.landed.all()
+    shift = blown.position[:, :2] - still.position[:, :2]
+    ratio = shift[:, 0] / 0.5
+    np.testing.assert_allclose(shift[:, 1] / 0.25, ratio, atol=0.2)  # along the wind
+    assert ratio.min() > 2.0 and ratio.max() < 4.5  # seconds of flight from 3 m at about 1 m/s
+    part, _ = drop(database, device, None, n=30, ids=np.arange(30)[::-4], xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0,
+                   wind_volume=wv)
+    np.testing.assert_array_equal(part.position, blown.position[::-4])
+
+
+def test_volume_of_the_wrong_type(tmp_path, device):
+    """A NanoVDB of scalars (a density) is refused with one line naming the grid."""
+    from lightfall.wind import load_volume
+
+    vol = wp.Volume.load_from_numpy(np.ones((8, 8, 8), dtype=np.float32), voxel_size=1.0, bg_value=0.0)
+    path = tmp_path / "density.nvdb"
+    vol.save_to_nvdb(str(path))
+    with pytest.raises(LightfallError) as e:
+        load_volume(path, "wind.volume", "cpu")
+    msg = str(e.value)
+    assert "\n" not in msg and msg.startswith("wind.volume.file:") and "float32" in msg and "vec3" in msg
+
+
+# ----------------------------------------------------------------------------------------------
+# emitting from the user's USD assets
+
+LEAF_SCENE = """
+fluid = "air"
+[scene]
+fps = 24
+frames = {frames}
+seed = 4
+up_axis = "{up}"
+meters_per_unit = {mpu}
+[[emitter]]
+name = "leaves"
+shape = "leaf"
+length = 0.06
+width = 0.035
+thickness = 0.0003
+density = 600
+count = {count}
+region = {{ kind = "usd", asset = "{asset}", prim = "{prim}"{extra} }}
+release = {{ start = 0.0, end = {end} }}
+"""
+
+
+def tree_asset(path, *, up="Z", mpu=1.0, count=30):
+    """A tree asset: a canopy Mesh (a big quad and a small triangle, a GeomSubset and a
+    per-face primvar) and a PointInstancer of two leaf prototypes with known instance poses
+    (z-up metres: position (0.1 k, 0.2, 3 + 0.01 k), a turn of 0.1 k rad about x, scale
+    (1 + 0.01 k) ...), written in the given up axis and units."""
+    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if up == "Y" else UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, mpu)
+    tree = UsdGeom.Xform.Define(stage, "/Tree")
+    stage.SetDefaultPrim(tree.GetPrim())
+
+    def out(p):  # internal (z up, m) -> the file's frame
+        p = np.asarray(p, float) / mpu
+        return np.column_stack([p[:, 0], p[:, 2], -p[:, 1]]) if up == "Y" else p
+
+    canopy = UsdGeom.Mesh.Define(stage, "/Tree/Canopy")
+    pts = np.array([[0, 0, 2], [2, 0, 2], [2, 1, 2], [0, 1, 2], [3, 0, 2], [3.5, 0, 2.5]], float)  # quad 2 m2, triangle
+    canopy.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(out(pts).astype(np.float32)))
+    canopy.CreateFaceVertexCountsAttr([4, 3])
+    canopy.CreateFaceVertexIndicesAttr([0, 1, 2, 3, 1, 4, 5])
+    sub = UsdGeom.Subset.CreateGeomSubset(UsdGeom.Imageable(canopy), "tip", UsdGeom.Tokens.face, Vt.IntArray([1]))
+    pv = UsdGeom.PrimvarsAPI(canopy).CreatePrimvar("leafy", Sdf.ValueTypeNames.FloatArray, UsdGeom.Tokens.uniform)
+    pv.Set([0.0, 1.0])
+    assert sub
+    seeds = UsdGeom.Points.Define(stage, "/Tree/Seeds")
+    seeds.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(out(np.column_stack([np.arange(5.0), np.ones(5), np.full(5, 2.5)]))
+                                                   .astype(np.float32)))
+    inst = UsdGeom.PointInstancer.Define(stage, "/Tree/Leaves")
+    for name in ("LeafA", "LeafB"):  # prototype roots are Xforms holding the geometry
+        UsdGeom.Xform.Define(stage, f"/Tree/Leaves/Prototypes/{name}")
+        m = UsdGeom.Mesh.Define(stage, f"/Tree/Leaves/Prototypes/{name}/Geom")
+        m.CreatePointsAttr([(-0.5, -0.5, 0), (0.5, -0.5, 0), (0.5, 0.5, 0), (-0.5, 0.5, 0)])
+        m.CreateFaceVertexCountsAttr([4])
+        m.CreateFaceVertexIndicesAttr([0, 1, 2, 3])
+    inst.CreatePrototypesRel().SetTargets(["/Tree/Leaves/Prototypes/LeafA", "/Tree/Leaves/Prototypes/LeafB"])
+    k = np.arange(count)
+    pos = np.column_stack([0.1 * k, np.full(count, 0.2), 3.0 + 0.01 * k])
+    ang = 0.1 * k
+    q = np.column_stack([np.sin(ang / 2), np.zeros(count), np.zeros(count), np.cos(ang / 2)])  # about internal x
+    if up == "Y":  # the file's orientation: c q, c = -90 degrees about x (lightfall.usd.axes.quat_z_to_y)
+        c = np.array([-np.sin(np.pi / 4), 0, 0, np.cos(np.pi / 4)])
+        qf = np.column_stack([c[3] * q[:, :3] + q[:, 3:4] * c[:3] + np.cross(np.broadcast_to(c[:3], (count, 3)), q[:, :3]),
+                              c[3] * q[:, 3] - q[:, :3] @ c[:3]])
+    else:
+        qf = q
+    scale = np.column_stack([0.05 + 0.001 * k, np.full(count, 0.03), np.full(count, 0.001)])
+    inst.CreatePositionsAttr(Vt.Vec3fArray.FromNumpy(out(pos).astype(np.float32)))
+    inst.CreateOrientationsAttr(Vt.QuathArray([Gf.Quath(float(w), float(x), float(y), float(z)) for x, y, z, w in qf]))
+    inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy((scale / mpu).astype(np.float32)))
+    inst.CreateProtoIndicesAttr(Vt.IntArray((k % 2).tolist()))
+    inst.CreateIdsAttr(Vt.Int64Array((100 + k).tolist()))
+    inst.CreateInvisibleIdsAttr(Vt.Int64Array([100 + count + 5]))  # one the artist hid already
+    stage.GetRootLayer().Save()
+    return dict(position=pos, orientation=q, scale=scale, proto=k % 2, ids=100 + k)
+
+
+def write_scene(tmp_path, asset, prim, *, count, frames=30, end=0.8, extra="", up="Z", mpu=1.0):
+    from lightfall.scene import load_scene
+
+    p = tmp_path / "shot.toml"
+    p.write_text(LEAF_SCENE.format(frames=frames, count=count, asset=asset.name, prim=prim, extra=extra, end=end, up=up,
+                                   mpu=mpu))
+    return load_scene(p)
+
+
+def test_mesh_emission_on_surface_by_area(tmp_path, device):
+    """Bodies emitted from a Mesh lie on it (<= 1 mm) with the density per area (the quad holds
+    2 / (2 + area of the triangle) of them), their normals along the face's; a subset or a
+    per-face primvar limits them to its faces."""
+    from lightfall.population import sample_population
+
+    tree_asset(tmp_path / "tree.usda", up="Y", mpu=0.01)
+    n = 4000
+    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Canopy", count=n)
+    pop = sample_population(scene)
+    p = pop.position
+    tri_area = 0.5 * np.linalg.norm(np.cross(np.array([1.0, 0, 0]), np.array([1.5, 0, 0.5])))
+    on_quad = np.abs(p[:, 2] - 2.0) < 1e-3
+    in_quad = on_quad & (p[:, 0] >= -1e-3) & (p[:, 0] <= 2 + 1e-3) & (p[:, 1] >= -1e-3) & (p[:, 1] <= 1 + 1e-3)
+    # the triangle (2, 0, 2), (3, 0, 2), (3.5, 0, 2.5) lies in the plane y = 0
+    on_tri = (np.abs(p[:, 1]) < 1e-3) & (p[:, 0] >= 2 - 1e-3) & ~in_quad
+    assert np.all(in_quad | on_tri)
+    share = 2.0 / (2.0 + tri_area)
+    assert abs(in_quad.mean() - share) < 4 * np.sqrt(share * (1 - share) / n)
+    # uniform within the quad: its two halves equally
+    half = (p[in_quad, 0] < 1.0).mean()
+    assert abs(half - 0.5) < 4 * np.sqrt(0.25 / in_quad.sum())
+    normal = quat_rotate(pop.orientation, np.array([0.0, 0.0, 1.0]))
+    np.testing.assert_allclose(np.abs(normal[in_quad, 2]), 1.0, atol=1e-6)
+    np.testing.assert_allclose(np.abs(normal[on_tri, 1]), 1.0, atol=1e-6)
+    seeds = sample_population(write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Seeds", count=5))
+    np.testing.assert_allclose(seeds.position, np.column_stack([np.arange(5.0), np.ones(5), np.full(5, 2.5)]), atol=1e-6)
+    for extra in (', subset = "tip"', ', primvar = "leafy"'):
+        only = sample_population(write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Canopy", count=200, extra=extra))
+        assert np.all(np.abs(only.position[:, 1]) < 1e-3) and np.all(only.position[:, 0] > 2 - 1e-3)
+
+
+@pytest.mark.parametrize("up, mpu", [("Z", 1.0), ("Y", 0.01)])
+def test_instancer_bodies_start_at_instance_poses(tmp_path, database, device, up, mpu):
+    """Bodies detached from a PointInstancer start exactly at the instance poses (position,
+    orientation, scale) with the instance's prototype, whatever the source's up axis and units."""
+    from lightfall.population import sample_population
+    from lightfall.run import scene_simulator
+
+    want = tree_asset(tmp_path / "tree.usda", up=up, mpu=mpu)
+    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=30, up=up, mpu=mpu)
+    pop = sample_population(scene)
+    np.testing.assert_allclose(pop.position, want["position"], atol=1e-6)
+    # orientations are stored as half-precision quaternions (quath): poses to that precision
+    np.testing.assert_allclose(pop.scales, want["scale"], rtol=2e-3)
+    np.testing.assert_array_equal(pop.proto_index, want["proto"])
+    sim = scene_simulator(scene, pop, device=device, database=database)
+    q0 = sim.body_values("orientation").astype(np.float64)
+    dots = np.abs(np.sum(q0 * want["orientation"], axis=1))
+    assert dots.min() > 1 - 1e-6  # within 3 mrad
+    np.testing.assert_allclose(np.abs(np.sum(q0 * pop.orientation, axis=1)), 1.0, atol=1e-6)  # exactly as read
+    np.testing.assert_allclose(sim.body_values("position"), want["position"], atol=1e-6)
+
+
+def test_composed_shot_never_shows_a_leaf_twice_or_loses_one(tmp_path, database, device):
+    """Source + detach layer + output composed (a Y-up centimetre tree, the output in its units):
+    at every frame each instance is shown exactly once, on the tree or falling, a body where its
+    instance was when it appears; the output's prototypes are the source's."""
+    from pxr import Usd, UsdGeom
+
+    from lightfall.run import run_scene
+
+    tree_asset(tmp_path / "tree.usda", count=30, up="Y", mpu=0.01)
+    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=24, frames=30, end=0.9, up="Y",
+                        mpu=0.01)
+    out = tmp_path / "shot.usda"
+    summary = run_scene(scene, out, device=device, progress=False, database=database)
+    (layer,) = summary["detach_layers"]
+    shot = tmp_path / "composed.usda"
+    root = Usd.Stage.CreateNew(str(shot))
+    root.GetRootLayer().subLayerPaths = [layer, str(out)]
+    root.GetRootLayer().Save()
+    stage = Usd.Stage.Open(str(shot))
+    src = UsdGeom.PointInstancer(stage.GetPrimAtPath("/Tree/Leaves"))
+    bodies = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/leaves"))
+    src_ids = np.asarray(src.GetIdsAttr().Get())
+    body_ids = np.asarray(bodies.GetIdsAttr().Get(scene.start_frame))
+    seen_falling = 0
+    src_pos = np.asarray(src.GetPositionsAttr().Get(scene.start_frame))
+    was_falling = np.zeros(len(body_ids), dtype=bool)
+    for f in range(scene.start_frame, scene.end_frame + 1):
+        hidden_src = set(np.asarray(src.GetInvisibleIdsAttr().Get(f)).tolist())
+        hidden_out = set(np.asarray(bodies.GetInvisibleIdsAttr().Get(f)).tolist())
+        on_tree = np.array([i not in hidden_src for i in src_ids])
+        falling = np.array([i not in hidden_out for i in body_ids])
+        # instances 0..23 detach (bodies 0..23), the rest stay on the tree
+        assert np.all(on_tree[:24] != falling), f"frame {f}"
+        assert on_tree[24:].all()
+        seen_falling = max(seen_falling, falling.sum())
+        new = falling & ~was_falling  # appearing: within a frame's fall (~1 m/s / 24) of its instance, in cm
+        pos = np.asarray(bodies.GetPositionsAttr().Get(f))
+        assert np.all(np.linalg.norm(pos[new] - src_pos[:24][new], axis=1) < 10.0)
+        was_falling = falling
+    assert seen_falling == 24
+    protos = bodies.GetPrototypesRel().GetTargets()
+    refs = [stage.GetPrimAtPath(p).GetPrimStack()[0].referenceList.prependedItems for p in protos]
+    assert [str(r[0].primPath) for r in refs] == ["/Tree/Leaves/Prototypes/LeafA", "/Tree/Leaves/Prototypes/LeafB"]
+    np.testing.assert_array_equal(np.asarray(bodies.GetProtoIndicesAttr().Get(scene.start_frame)), np.arange(24) % 2)
+
+
+# ----------------------------------------------------------------------------------------------
+# bad inputs: one line each
+
+
+def scene_problem(tmp_path, text):
+    from lightfall.scene import SceneError, load_scene
+
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(SceneError) as e:
+        load_scene(p)
+    (line,) = e.value.problems
+    return line.split(": ", 1)[1]
+
+
+BASE = LEAF_SCENE.format(frames=2, count=1, asset="tree.usda", prim="/Tree/Leaves", extra="", end=0.0, up="Z", mpu=1.0)
+
+
+def test_bad_inputs_one_line_each(tmp_path):
+    from pxr import Usd, UsdGeom
+
+    tree_asset(tmp_path / "tree.usda")
+    stage = Usd.Stage.Open(str(tmp_path / "tree.usda"))
+    UsdGeom.Mesh.Define(stage, "/Tree/Empty")
+    stage.GetRootLayer().Save()
+    vol = wp.Volume.load_from_numpy(np.ones((8, 8, 8), dtype=np.float32), voxel_size=1.0, bg_value=0.0)
+    vol.save_to_nvdb(str(tmp_path / "density.nvdb"))
+    cases = {
+        '[[collider]]\nasset = "tree.usda"\nprim = "/Tree"': "collider[0].prim: '/Tree' is a Xform, not a Mesh",
+        '[[collider]]\nasset = "tree.usda"\nprim = "/Tree/Empty"': "collider[0].prim: '/Tree/Empty' has no faces",
+        '[[collider]]\nasset = "tree.usda"\nprim = "/Tree/Leaves"\nresponse = "bounce"': "collider[0].response:",
+        '[wind]\nvolume = { file = "missing.nvdb" }': "wind.volume.file: ",
+    }
+    for add, start in cases.items():
+        line = scene_problem(tmp_path, BASE + "\n" + add + "\n")
+        assert line.startswith(start), line
+    line = scene_problem(tmp_path, BASE.replace("seed = 4", 'seed = 4\nground = { asset = "nowhere.usda" }'))
+    assert line.startswith("scene.ground.asset: "), line
+    line = scene_problem(tmp_path, BASE.replace('prim = "/Tree/Leaves"', 'prim = "/Tree/Nope"'))
+    assert line.startswith("emitter[0].region.prim: '/Tree/Nope' is not a prim of tree.usda")
+    line = scene_problem(tmp_path, BASE.replace('up_axis = "Z"', 'up_axis = "Y"'))
+    assert line.startswith('emitter[0].region.asset: tree.usda is Z-up at 1 m a unit, the output Y-up at 1; set')
+    line = scene_problem(tmp_path, BASE.replace("count = 1", "count = 31"))
+    assert line.startswith("emitter[0].count: 31 must be <= 30, the instances of /Tree/Leaves")
+    from lightfall.scene import scaled
+
+    with pytest.raises(LightfallError, match="count-scale: 2 makes emitter 'leaves' 60 bodies; its source has 30 inst"):
+        scaled(write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=30), 2.0)
+    # a volume of the wrong type: when the run loads it
+    from lightfall.run import scene_wind_volume
+    from lightfall.scene import load_scene
+
+    p = tmp_path / "vol.toml"
+    p.write_text(BASE + '\n[wind]\nvolume = { file = "density.nvdb" }\n')
+    with pytest.raises(LightfallError) as e:
+        scene_wind_volume(load_scene(p), "cpu")
+    assert "\n" not in str(e.value) and "not a velocity" in str(e.value)
+
+
+def test_bundled_shot_example(tmp_path, database, device):
+    """scenes/shot: its generator builds the assets, the scene (the tree's instanced leaves, the
+    terrain, the bench, the NanoVDB wind) validates and runs; the leaves the wind blows leave
+    the tree downwind and rest on the terrain or the bench, none below the terrain."""
+    import importlib.util
+    import shutil
+
+    from lightfall.run import run_scene
+    from lightfall.scene import load_scene
+
+    root = __import__("pathlib").Path(__file__).resolve().parent.parent / "scenes" / "shot"
+    spec = importlib.util.spec_from_file_location("make_assets", root / "make_assets.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.make_assets(tmp_path)
+    shutil.copy(root / "shot.toml", tmp_path / "shot.toml")
+    scene = load_scene(tmp_path / "shot.toml", {"scene.frames": 150, "scene.duration": None})
+    assert scene.emitters[0].region.source.count == 1500 and len(scene.colliders) == 1
+    from lightfall.scene import scaled
+
+    scene = scaled(scene, 0.1)
+    summary = run_scene(scene, tmp_path / "shot.usdc", device=device, progress=False, database=database)
+    assert len(summary["detach_layers"]) == 1
+    from lightfall.run import scene_simulator
+
+    sim = scene_simulator(scene, device=device, database=database)
+    sim.run(scene.frames - 1)
+    f = sim.frame_arrays()
+    landed = f.landed
+    assert landed.sum() > 0.15 * len(landed)  # released over 9 s, about 4 s of fall: a quarter down by 6 s
+    p = f.position[landed]
+    assert np.all(p[:, 2] - mod.terrain_height(p[:, 0], p[:, 1]) > -0.005)  # the mesh is the terrain's triangulation
+    assert np.median(p[:, 0]) > 0.5  # blown downwind (+x)
+
+
+@pytest.mark.slow
+def test_shot_kernel_compiles_for_sm90(tmp_path):
+    """The advance kernel's shot variant (meshes, a wind volume) is a module of its own apart from
+    the flat ground's, and compiles for CUDA (sm_90) through the wheel's NVRTC, without a GPU."""
+    from lightfall.kernels.motion import advance_kernel
+
+    wp.init()
+    shot = advance_kernel(True, 0, True)
+    assert shot is advance_kernel(True, 0, True) and shot.module is not advance_kernel(True, 0).module
+    wp.compile_aot_module(shot.module, arch=90, module_dir=str(tmp_path))
+    assert any(p.suffix == ".cubin" for p in tmp_path.iterdir())
+
+
+def test_roof_shadows_the_wind(tmp_path, database, device):
+    """Under a roof that shadows the wind the volume's wind does not blow: bodies released under
+    it land where they would in still air; a roof that does not shadow leaves them blown."""
+    from lightfall.wind import WindVolume
+
+    x = grid_points(n=(20, 20, 12), voxel=1.0, origin=(-8.0, -8.0, -1.0))
+    path = save_npz(tmp_path / "u.npz", np.broadcast_to([0.8, 0.0, 0.0], x.shape).copy(), 1.0, (-8.0, -8.0, -1.0))
+    wv = WindVolume.from_files([path], "w", device)
+    roof = box((-6.0, -6.0, 3.5), (6.0, 6.0, 3.6))
+    kw = dict(n=30, xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0)
+    still, _ = drop(database, device, None, **kw)
+    landed = {}
+    for shadow in (True, False):
+        cs = ColliderSet()
+        cs.add(*roof, device=device, shadows_wind=shadow)
+        landed[shadow], _ = drop(database, device, cs, wind_volume=wv, **kw)
+    np.testing.assert_allclose(landed[True].position[:, :2], still.position[:, :2], atol=1e-4)
+    assert np.all(landed[False].position[:, 0] - still.position[:, 0] > 1.5)
