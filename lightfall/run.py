@@ -282,7 +282,8 @@ def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int
 
 
 def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True, database=None,
-              writer_hook=None, writers: int | None = None, frames_per_clip: int | None = None) -> dict:
+              writer_hook=None, writers: int | None = None, frames_per_clip: int | None = None,
+              frame_range=None) -> dict:
     """Simulate every frame of ``scene`` and stream it to ``output`` (.usdc / .usda).
 
     Frame k = 0 .. frames-1 is the state at t = k / fps, written at time code start_frame + k.
@@ -290,7 +291,9 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     split simulate / copy / write). On any failure or interruption the output path is left as
     it was and the temporary file is removed. ``writer_hook(writer, frame)`` is called after
     each frame (tests inject faults through it). ``writers`` / ``frames_per_clip`` (default:
-    the scene's [output]) > 1 write value clips in parallel processes."""
+    the scene's [output]) > 1 write value clips in parallel processes. ``frame_range``
+    (a :class:`lightfall.farm.FrameRange`, a farm task): simulate from the start but write only
+    its frames (and the next chunk's first) into ``output``, a chunk file with its stamp."""
     import warp as wp
 
     from lightfall.population import sample_population
@@ -303,28 +306,40 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     device = wp.get_device(device)
     writers = scene.output.writers if writers is None else writers
     frames_per_clip = scene.output.frames_per_clip if frames_per_clip is None else frames_per_clip
+    first, last, chunk = scene.start_frame, scene.end_frame, {}
+    if frame_range is not None:  # a farm task: one chunk file of these frames (docs/design.md §12)
+        from lightfall.farm import chunk_metadata
+
+        first, last = frame_range.first, frame_range.write_last
+        chunk = {"start_frame": first, "end_frame": last, "metadata": chunk_metadata(scene, frame_range)}
     t_start = time.perf_counter()
     check_memory(scene.total_count, device, writers, frames_per_clip)
     population = sample_population(scene)
     n = scene.total_count
-    t_sim = t_copy = t_write = 0.0
+    t_sim = t_copy = t_write = t_skip = 0.0
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=scene.frames, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
+        bar = tqdm(total=last - scene.start_frame + 1, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
     try:
         with _signals_raise(), InstancerWriter.from_scene(output, scene, population, format=format, writers=writers,
-                                                          frames_per_clip=frames_per_clip) as writer:
+                                                          frames_per_clip=frames_per_clip, **chunk) as writer:
             # the writer processes start while the simulator is built
             sim = scene_simulator(scene, population, device=device, database=database)
             t_setup = time.perf_counter()
-            for k in range(scene.frames):
+            for k in range(last - scene.start_frame + 1):
                 t0 = time.perf_counter()
                 if k > 0:
                     sim.step()
                     wp.synchronize_device(device)
                 t1 = time.perf_counter()
+                if scene.start_frame + k < first:  # before the task's frames: simulated, not written
+                    t_sim += t1 - t0
+                    t_skip += t1 - t0
+                    if bar is not None:
+                        bar.update(1)
+                    continue
                 frame = sim.frame_to_host()  # reused (pinned) buffers: the writer copies them
                 t2 = time.perf_counter()
                 writer.write_frame(scene.start_frame + k, frame.position, frame.orientation, frame.velocity,
@@ -344,14 +359,16 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
             bar.close()
     wall = time.perf_counter() - t_start
     frames_wall = wall - (t_setup - t_start)
+    frames = last - first + 1
     return {
-        "scene": scene.name, "output": str(output), "device": str(device), "bodies": n, "frames": scene.frames,
-        "wall_s": wall, "body_frames_per_s": n * scene.frames / wall, "frames_per_s": scene.frames / wall,
+        "scene": scene.name, "output": str(output), "device": str(device), "bodies": n, "frames": frames,
+        "wall_s": wall, "body_frames_per_s": n * frames / wall, "frames_per_s": frames / wall,
         # the frame loop alone (after set-up: population, simulator, writer processes started)
-        "loop_s": frames_wall, "loop_frames_per_s": scene.frames / frames_wall,
-        "loop_body_frames_per_s": n * scene.frames / frames_wall,
+        "loop_s": frames_wall, "loop_frames_per_s": frames / frames_wall,
+        "loop_body_frames_per_s": n * frames / frames_wall,
         "file_bytes": writer.bytes_on_disk, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
         "setup_s": wall - t_sim - t_copy - t_write, "writers": writers, "frames_per_clip": frames_per_clip,
+        "fast_forward_s": t_skip, "first_frame": first, "last_frame": last,  # (fast-forward: in simulate_s)
         "usd_write": writer.stats(), "clip_folder": str(writer.clip_dir) if writer.clip_dir is not None else None,
         "peak_host_bytes": peak_host_bytes(),
     }

@@ -25,6 +25,11 @@ def register(sub) -> None:
     p.add_argument("--writers", type=int, help=f"USD writer processes, 1 .. {MAX_WRITERS}: 1 = one file (default: the scene's); "
                    "W > 1 writes value clips in parallel into <stem>.clips.<tag>/ beside the output")
     p.add_argument("--frames-per-clip", type=int, help=f"frames per value clip with --writers > 1 (default {FRAMES_PER_CLIP})")
+    p.add_argument("--frame-range", metavar="A-B", help="a farm task: simulate from the start, write frames A..B "
+                   "(time codes) into their chunk file <stem>.clips.<suffix>/<stem>.<A>_<B>.usdc beside the output "
+                   "(then: lightfall assemble)")
+    p.add_argument("--resume", action="store_true", help="with --frame-range: skip the task if its chunk file is "
+                   "already complete and valid for this scene and version (a job's rerun)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -40,8 +45,8 @@ def pick_device(name):
     try:
         return wp.get_device(name)
     except (RuntimeError, ValueError) as e:
-        raise LightfallError(f"--device: {name!r} is not available here ({e}); allowed: cpu"
-                             + (", cuda:0" if wp.is_cuda_available() else "")) from None
+        raise LightfallError(f"--device: {name!r} is not available here ({e}); allowed: "
+                             + ", ".join(["cpu"] + [str(d) for d in wp.get_cuda_devices()])) from None
 
 
 def load(args):
@@ -64,9 +69,24 @@ def run(args) -> int:
 
     scene = load(args)
     out = Path(args.output) if args.output else Path(scene.output.path)
+    frame_range = None
+    if args.frame_range is not None:  # a farm task: its chunk file instead of the output (lightfall.farm)
+        from lightfall.farm import chunk_path, chunk_problem, parse_frame_range
+
+        if args.writers not in (None, 1):
+            raise LightfallError(f"--writers: {args.writers} with --frame-range; a task writes one chunk file, "
+                                 "allowed: 1 (run more tasks instead)")
+        frame_range = parse_frame_range(args.frame_range, scene)
+        out = chunk_path(out, frame_range)
+        if args.resume and chunk_problem(out, scene, frame_range) is None:
+            print(f"{out}: complete and valid for this scene; task skipped (--resume)")
+            return 0
+    elif args.resume:
+        raise LightfallError("--resume: only with --frame-range (a farm task)")
     device = pick_device(args.device)
     try:
-        summary = run_scene(scene, out, device=device, format=args.format, progress=not args.no_progress)
+        summary = run_scene(scene, out, device=device, format=args.format, progress=not args.no_progress,
+                            **({"frame_range": frame_range, "writers": 1} if frame_range else {}))
     except Interrupted as e:
         print(f"lightfall: interrupted ({e}); nothing was written to {out}", file=sys.stderr)
         return 130

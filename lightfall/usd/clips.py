@@ -54,14 +54,16 @@ def write_manifest(folder: Path, instancers, constants: bool) -> None:
 
 
 def author_clip_set(layer, folder_name: str, stem: str, chunks: list[tuple[int, float]], first: float,
-                    last: float) -> None:
+                    last: float, names: list[str] | None = None) -> None:
     """The clip set on /World of ``layer``: one clip per chunk (index, time of its first frame)
     in ``./<folder_name>/``, active from that frame on, identity time mapping over the frames
     written (``first`` .. ``last``). Authored as layer metadata (no stage: the clip folder is
-    not at its final place yet)."""
+    not at its final place yet). ``names``: the clips' file names (default: :func:`clip_name`
+    of each index; the farm's chunks are named by their frames, lightfall.farm)."""
     folder = f"./{folder_name}"
+    names = [clip_name(stem, c) for c, _ in chunks] if names is None else names
     clip_set = {
-        "assetPaths": Sdf.AssetPathArray([Sdf.AssetPath(f"{folder}/{clip_name(stem, c)}") for c, _ in chunks]),
+        "assetPaths": Sdf.AssetPathArray([Sdf.AssetPath(f"{folder}/{name}") for name in names]),
         "primPath": "/World",
         "active": Vt.Vec2dArray([(t, i) for i, (_, t) in enumerate(chunks)]),
         "times": Vt.Vec2dArray([(first, first)] if last == first else [(first, first), (last, last)]),

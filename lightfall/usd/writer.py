@@ -192,6 +192,11 @@ class InstancerWriter:
         self._main_saves += 1
 
     @property
+    def instancers(self):
+        """The :class:`~lightfall.usd.stage.Instancer` of each emitter, in order."""
+        return self._instancers
+
+    @property
     def saves(self) -> int:
         """How many times the output layer was saved (its structure, as samples accumulated,
         and at close)."""

@@ -1,0 +1,50 @@
+"""``lightfall assemble SCENE -o OUT``: the output stage of a farm job from its chunk files."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from lightfall.cli import positive_float
+
+
+def add_scene_arguments(p) -> None:
+    """The scene, the output and the overrides that a job's tasks and its assembly must share
+    (``lightfall run``'s meaning: see lightfall.commands.run.load)."""
+    p.add_argument("scene", help="scene file (.toml), the one the tasks ran")
+    p.add_argument("-o", "--output", help="output .usdc / .usda (default: the scene's [output] path)")
+    p.add_argument("--frames", type=int, help="number of frames (overrides the scene), as given to the tasks")
+    p.add_argument("--seed", type=int, help="random seed (overrides the scene), as given to the tasks")
+    p.add_argument("--count-scale", type=positive_float, default=1.0, help="multiply every emitter's count, "
+                   "as given to the tasks")
+    p.set_defaults(writers=None, frames_per_clip=None)
+
+
+def register(sub) -> None:
+    p = sub.add_parser("assemble", help="write a farm job's output from its chunk files",
+                       description="Write the output stage (the scene, its constants, the chunk files of "
+                       "`lightfall run --frame-range` as value clips, their manifest) after checking that every "
+                       "chunk is there, complete, and of this scene and lightfall version.")
+    add_scene_arguments(p)
+    p.add_argument("--chunk", type=int, help="frames per task of the job (default: the chunk files found tile "
+                   "the frames)")
+    p.add_argument("--partial", action="store_true", help="write the stage even if chunks are missing or invalid "
+                   "(their frames hold the nearest chunk's values)")
+    p.add_argument("--format", choices=("usdc", "usda"), help="USD encoding of the output (default: from its name)")
+    p.add_argument("--summary-json", metavar="FILE", help="also write the summary as JSON")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from lightfall.commands.run import load
+    from lightfall.farm import assemble
+
+    scene = load(args)
+    out = Path(args.output) if args.output else Path(scene.output.path)
+    summary = assemble(scene, out, chunk=args.chunk, partial=args.partial, format=args.format)
+    missing = f"; without {', '.join(summary['missing'])}" if summary["missing"] else ""
+    print(f"wrote {out} from {len(summary['chunks'])} chunks in {Path(summary['clip_folder']).name}/{missing} "
+          f"({summary['seconds']:.2f} s)")
+    if args.summary_json:
+        Path(args.summary_json).write_text(json.dumps(summary, indent=1))
+    return 0

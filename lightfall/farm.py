@@ -1,0 +1,231 @@
+"""On the farm: frame-chunked tasks, their chunk files, and the stage that stitches them
+(docs/design.md §12).
+
+A task (``lightfall run SCENE -o OUT --frame-range A-B``) simulates from the scene's start,
+writes nothing before frame A, then writes frames A .. B, plus frame B + 1 (the first frame of
+the next chunk, as the local value clips hold it, so that a reader interpolates across the
+boundary exactly as in one file), into one chunk file: a complete stage of its own, written
+under a temporary name and renamed into place (:class:`~lightfall.usd.InstancerWriter`), at
+``<stem>.clips.<suffix>/<stem>.<A>_<B>.usdc`` beside the output (:func:`chunk_path`): named
+only by the output and the range, so that every task of a job finds its place without being
+told, and a rerun of a task replaces only its own file. The chunk carries a stamp in its layer
+metadata (:func:`chunk_metadata`): the scene's hash (:func:`scene_hash`), lightfall's version
+and the range.
+
+:func:`assemble` writes the output: the scene and its constants (no samples), the chunks as
+one clip set on /World and the manifest, after checking every chunk (:func:`chunk_problem`):
+present, readable, of this scene and version, of its range, and holding every frame of it.
+A job rerun (``--resume``) skips a task whose chunk passes the same check.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+from lightfall.errors import LightfallError
+
+#: Layer metadata keys of a chunk's stamp (besides ``lightfall:version``, which every output has).
+HASH_KEY = "lightfall:scene_hash"
+RANGE_KEY = "lightfall:frame_range"
+#: Frames in a chunk file's name: ``<stem>.<A>_<B>.usdc``.
+_CHUNK_NAME = re.compile(r"^(?P<stem>.+)\.(?P<a>-?\d+)_(?P<b>-?\d+)\.usdc$")
+
+
+@dataclass(frozen=True)
+class FrameRange:
+    """The frames of one task: USD time codes ``first`` .. ``last`` (inclusive), of a scene whose
+    last frame is ``end``; the chunk file also holds ``last + 1`` unless it is the end."""
+
+    first: int
+    last: int
+    end: int
+
+    @property
+    def write_last(self) -> int:
+        """The last time code written into the chunk file (the next chunk's first frame)."""
+        return min(self.last + 1, self.end)
+
+    def __str__(self) -> str:
+        return f"{self.first}-{self.last}"
+
+
+def parse_frame_range(text: str, scene, *, flag: str = "--frame-range") -> FrameRange:
+    """``A-B`` (time codes, A <= B, inside the scene's start_frame .. end_frame) as a
+    :class:`FrameRange`; anything else is refused in one line naming ``flag``."""
+    m = re.fullmatch(r"\s*(-?\d+)\s*-\s*(-?\d+)\s*", str(text))
+    allowed = f"allowed: A-B with {scene.start_frame} <= A <= B <= {scene.end_frame} (the scene's frames)"
+    if m is None:
+        raise LightfallError(f"{flag}: {text!r} is not a frame range; {allowed}")
+    a, b = int(m.group(1)), int(m.group(2))
+    if not scene.start_frame <= a <= b <= scene.end_frame:
+        raise LightfallError(f"{flag}: {text!r} is outside the scene or reversed; {allowed}")
+    return FrameRange(a, b, scene.end_frame)
+
+
+def job_ranges(scene, chunk: int) -> list[FrameRange]:
+    """The frame ranges of a job of ``chunk`` frames a task (the last one may be shorter): what
+    an OpenJD ``CHUNK[INT]`` parameter with ``defaultTaskCount = chunk`` and a contiguous
+    range constraint hands out, and an OpenCue layer with ``chunk`` does."""
+    if chunk < 1:
+        raise LightfallError(f"--chunk: {chunk} must be >= 1 (frames per task)")
+    starts = range(scene.start_frame, scene.end_frame + 1, chunk)
+    return [FrameRange(a, min(a + chunk - 1, scene.end_frame), scene.end_frame) for a in starts]
+
+
+def scene_hash(scene) -> str:
+    """SHA-256 of the scene as validated (every key and default, the command line's overrides and
+    count scale applied), less ``[output]``, which changes where and how, not what, is written."""
+    doc = scene.model_dump(mode="json", warnings=False, exclude={"output"})
+    text = json.dumps(doc, sort_keys=True, separators=(",", ":"), default=str)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def chunk_dir(output: Path) -> Path:
+    """The folder of an output's chunk files, beside it: ``<stem>.clips.<suffix>`` (one per
+    output file name; the output replaced by a local run takes it along, as any clip folder)."""
+    output = Path(output)
+    return output.parent / f"{output.stem}.clips.{output.suffix.lstrip('.').lower() or 'usd'}"
+
+
+def chunk_path(output: Path, frames: FrameRange) -> Path:
+    """The chunk file of ``frames`` of ``output``: ``<chunk_dir>/<stem>.<A>_<B>.usdc``."""
+    output = Path(output)
+    return chunk_dir(output) / f"{output.stem}.{frames.first:04d}_{frames.last:04d}.usdc"
+
+
+def chunk_metadata(scene, frames: FrameRange) -> dict:
+    """The stamp of a chunk file (layer metadata): the scene's hash and the range; the writer adds
+    ``lightfall:version``."""
+    return {HASH_KEY: scene_hash(scene), RANGE_KEY: str(frames)}
+
+
+def chunk_problem(path: Path, scene, frames: FrameRange, digest: str | None = None) -> str | None:
+    """What is wrong with the chunk file ``path`` of ``frames`` (None: complete and valid):
+    missing, unreadable (truncated), stale (another scene hash or lightfall version), of another
+    range, or partial (a frame of the range, or the next chunk's first frame, without samples).
+    ``digest``: the scene's hash, if already computed."""
+    from lightfall import __version__
+    from lightfall.usd.samples import SAMPLED
+
+    from pxr import Sdf, Tf
+
+    path = Path(path)
+    if not path.is_file():
+        return "is missing"
+    try:
+        layer = Sdf.Layer.OpenAsAnonymous(str(path))  # not the registry's copy: what is on disk now
+    except Tf.ErrorException:
+        layer = None
+    if layer is None:
+        return "cannot be read (truncated or not a USD crate file)"
+    stamp = dict(layer.customLayerData)
+    if HASH_KEY not in stamp or RANGE_KEY not in stamp:
+        return "has no lightfall chunk stamp"
+    if stamp.get("lightfall:version") != __version__:
+        return f"is stale: written by lightfall {stamp.get('lightfall:version')}, this is {__version__}"
+    if stamp[HASH_KEY] != (digest or scene_hash(scene)):
+        return "is stale: written for another scene (its scene hash differs)"
+    if stamp[RANGE_KEY] != str(frames):
+        return f"holds frames {stamp[RANGE_KEY]}, not {frames}"
+    for e in scene.emitters:
+        prim = Sdf.Path("/World").AppendChild(e.name)
+        for name in SAMPLED:
+            times = layer.ListTimeSamplesForPath(prim.AppendProperty(name))
+            # every frame (with sub-frame samples: some sample within half a frame of it)
+            lacking = [f for f in range(frames.first, frames.write_last + 1)
+                       if not any(abs(t - f) < 0.5 for t in times)]
+            if lacking:
+                return f"is partial: {prim}.{name} has no samples at frames {lacking[0]}..{lacking[-1]}"
+    return None
+
+
+def _found_ranges(output: Path, scene) -> list[FrameRange]:
+    """The frame ranges of the chunk files of ``output`` there are, tiling the scene's frames
+    from its start: at each frame the longest chunk starting there (others are left alone)."""
+    folder = chunk_dir(output)
+    by_first: dict[int, int] = {}
+    if folder.is_dir():
+        for p in folder.iterdir():
+            m = _CHUNK_NAME.match(p.name)
+            if m and m.group("stem") == Path(output).stem:
+                a, b = int(m.group("a")), int(m.group("b"))
+                by_first[a] = max(b, by_first.get(a, b))
+    out, a = [], scene.start_frame
+    while a <= scene.end_frame:
+        if a in by_first:
+            out.append(FrameRange(a, min(by_first[a], scene.end_frame), scene.end_frame))
+            a = out[-1].last + 1
+        else:  # a gap: up to the next chunk found (or the end), reported missing
+            nxt = min([f for f in by_first if f > a], default=scene.end_frame + 1)
+            out.append(FrameRange(a, nxt - 1, scene.end_frame))
+            a = nxt
+    return out
+
+
+def assemble(scene, output, *, chunk: int | None = None, partial: bool = False, format: str | None = None) -> dict:
+    """Write ``output``: the scene's stage (constants, no samples) with its chunk files as value
+    clips on /World and their manifest, replacing any file there in one rename.
+
+    ``chunk``: the frames per task of the job (its ranges are then exactly
+    :func:`job_ranges`); None: the chunk files found tile the frames. Every chunk is checked
+    (:func:`chunk_problem`); a bad or missing one is refused in one line naming it, unless
+    ``partial``: then the stage is written from the valid chunks only (a frame without a chunk
+    holds the nearest chunk's values) and lists the missing ranges in its
+    ``lightfall:missing_frames`` metadata. Returns a summary (chunks used, missing, seconds)."""
+    import time
+
+    from pxr import Sdf
+
+    from lightfall.population import sample_population
+    from lightfall.usd import InstancerWriter, files
+    from lightfall.usd.clips import MANIFEST_NAME, author_clip_set, write_manifest
+
+    t0 = time.perf_counter()
+    output = Path(output)
+    ranges = job_ranges(scene, chunk) if chunk is not None else _found_ranges(output, scene)
+    digest = scene_hash(scene)
+    folder = chunk_dir(output)
+    good, bad = [], []
+    for r in ranges:
+        problem = chunk_problem(chunk_path(output, r), scene, r, digest)
+        (bad if problem else good).append((r, problem))
+    if bad and not partial:
+        r, problem = bad[0]
+        more = f" ({len(bad) - 1} more chunks are missing or invalid)" if len(bad) > 1 else ""
+        raise LightfallError(
+            f"assemble: chunk {str(chunk_path(output, r))!r} (frames {r}) {problem}{more}; run its task "
+            f"(lightfall run ... --frame-range {r}) or pass --partial to write the stage without it")
+    if not good:
+        raise LightfallError(f"assemble: no valid chunk of {str(output)!r} in {str(folder)!r}; nothing to assemble")
+
+    temp = files.temp_path(output)
+    manifest_dir = folder / f".manifest.{temp.name}"
+    try:
+        population = sample_population(scene)
+        meta = {HASH_KEY: digest}
+        if bad:
+            meta["lightfall:missing_frames"] = " ".join(str(r) for r, _ in bad)
+        # the scene and its constants, no samples: a whole stage of its own, at a temporary name
+        with InstancerWriter.from_scene(temp, scene, population, format=format, metadata=meta) as writer:
+            instancers = writer.instancers
+        # the manifest, written beside and renamed over the last one (same content for a scene)
+        manifest_dir.mkdir()
+        write_manifest(manifest_dir, instancers, False)
+        os.replace(manifest_dir / MANIFEST_NAME, folder / MANIFEST_NAME)
+        layer = Sdf.Layer.FindOrOpen(str(temp))
+        names = [chunk_path(output, r).name for r, _ in good]
+        author_clip_set(layer, folder.name, output.stem, [(i, r.first) for i, (r, _) in enumerate(good)],
+                        float(scene.start_frame), float(good[-1][0].write_last), names=names)
+        if not layer.Save():
+            raise LightfallError(f"output: could not write {str(temp)!r}")
+        del layer
+        os.replace(temp, output)  # the one step that changes the output
+    finally:
+        files.remove(str(temp), str(manifest_dir))
+    return {"output": str(output), "chunks": [str(r) for r, _ in good], "missing": [str(r) for r, _ in bad],
+            "clip_folder": str(folder), "seconds": time.perf_counter() - t0}
