@@ -55,26 +55,17 @@ class FrameRange:
 
 
 def parse_frame_range(text: str, scene, *, flag: str = "--frame-range") -> FrameRange:
-    """``A-B`` (time codes, A <= B, inside the scene's start_frame .. end_frame) as a
+    """``A-B`` or ``A`` (time codes, A <= B, inside the scene's start_frame .. end_frame) as a
     :class:`FrameRange`; anything else is refused in one line naming ``flag``."""
-    m = re.fullmatch(r"\s*(-?\d+)\s*-\s*(-?\d+)\s*", str(text))
-    allowed = f"allowed: A-B with {scene.start_frame} <= A <= B <= {scene.end_frame} (the scene's frames)"
+    m = re.fullmatch(r"\s*(-?\d+)\s*(?:-\s*(-?\d+)\s*)?", str(text))
+    allowed = f"allowed: A-B (or A) with {scene.start_frame} <= A <= B <= {scene.end_frame} (the scene's frames)"
     if m is None:
         raise LightfallError(f"{flag}: {text!r} is not a frame range; {allowed}")
-    a, b = int(m.group(1)), int(m.group(2))
+    a = int(m.group(1))
+    b = a if m.group(2) is None else int(m.group(2))
     if not scene.start_frame <= a <= b <= scene.end_frame:
         raise LightfallError(f"{flag}: {text!r} is outside the scene or reversed; {allowed}")
     return FrameRange(a, b, scene.end_frame)
-
-
-def job_ranges(scene, chunk: int) -> list[FrameRange]:
-    """The frame ranges of a job of ``chunk`` frames a task (the last one may be shorter): what
-    an OpenJD ``CHUNK[INT]`` parameter with ``defaultTaskCount = chunk`` and a contiguous
-    range constraint hands out, and an OpenCue layer with ``chunk`` does."""
-    if chunk < 1:
-        raise LightfallError(f"--chunk: {chunk} must be >= 1 (frames per task)")
-    starts = range(scene.start_frame, scene.end_frame + 1, chunk)
-    return [FrameRange(a, min(a + chunk - 1, scene.end_frame), scene.end_frame) for a in starts]
 
 
 def scene_hash(scene) -> str:
@@ -144,39 +135,44 @@ def chunk_problem(path: Path, scene, frames: FrameRange, digest: str | None = No
     return None
 
 
-def _found_ranges(output: Path, scene) -> list[FrameRange]:
-    """The frame ranges of the chunk files of ``output`` there are, tiling the scene's frames
-    from its start: at each frame the longest chunk starting there (others are left alone)."""
+def chunk_plan(output: Path, scene) -> list[tuple[FrameRange, str | None]]:
+    """The chunks that make ``output``, from the chunk files there are: from the scene's first
+    frame on, at each frame the longest valid chunk file starting there (the farm chose the
+    ranges: OpenJD evens them out, OpenCue cuts every N frames); each with its problem (None: valid).
+    Frames no chunk file starts at are a gap, "missing", up to the next chunk found."""
+    digest = scene_hash(scene)
     folder = chunk_dir(output)
-    by_first: dict[int, int] = {}
+    starts: dict[int, list[int]] = {}
     if folder.is_dir():
         for p in folder.iterdir():
             m = _CHUNK_NAME.match(p.name)
             if m and m.group("stem") == Path(output).stem:
-                a, b = int(m.group("a")), int(m.group("b"))
-                by_first[a] = max(b, by_first.get(a, b))
-    out, a = [], scene.start_frame
+                starts.setdefault(int(m.group("a")), []).append(int(m.group("b")))
+    plan, a = [], scene.start_frame
     while a <= scene.end_frame:
-        if a in by_first:
-            out.append(FrameRange(a, min(by_first[a], scene.end_frame), scene.end_frame))
-            a = out[-1].last + 1
-        else:  # a gap: up to the next chunk found (or the end), reported missing
-            nxt = min([f for f in by_first if f > a], default=scene.end_frame + 1)
-            out.append(FrameRange(a, nxt - 1, scene.end_frame))
-            a = nxt
-    return out
+        tried = []
+        for b in sorted((b for b in starts.get(a, []) if a <= b <= scene.end_frame), reverse=True):
+            r = FrameRange(a, b, scene.end_frame)
+            tried.append((r, chunk_problem(chunk_path(output, r), scene, r, digest)))
+            if tried[-1][1] is None:
+                break
+        if not tried:  # a gap, up to the next chunk found
+            nxt = min([f for f in starts if f > a], default=scene.end_frame + 1)
+            tried.append((FrameRange(a, nxt - 1, scene.end_frame), "is missing"))
+        plan.append(tried[-1] if tried[-1][1] is None else tried[0])
+        a = plan[-1][0].last + 1
+    return plan
 
 
-def assemble(scene, output, *, chunk: int | None = None, partial: bool = False, format: str | None = None) -> dict:
+def assemble(scene, output, *, partial: bool = False, format: str | None = None) -> dict:
     """Write ``output``: the scene's stage (constants, no samples) with its chunk files as value
     clips on /World and their manifest, replacing any file there in one rename.
 
-    ``chunk``: the frames per task of the job (its ranges are then exactly
-    :func:`job_ranges`); None: the chunk files found tile the frames. Every chunk is checked
-    (:func:`chunk_problem`); a bad or missing one is refused in one line naming it, unless
-    ``partial``: then the stage is written from the valid chunks only (a frame without a chunk
-    holds the nearest chunk's values) and lists the missing ranges in its
-    ``lightfall:missing_frames`` metadata. Returns a summary (chunks used, missing, seconds)."""
+    The chunks are those of :func:`chunk_plan`, each checked (:func:`chunk_problem`); a missing
+    or bad one is refused in one line naming it, unless ``partial``: then the stage is written
+    from the valid chunks only (frames without one hold the nearest chunk's values) and lists
+    the missing ranges in its ``lightfall:missing_frames`` metadata. Returns a summary (chunks
+    used, missing, seconds)."""
     import time
 
     from pxr import Sdf
@@ -187,21 +183,20 @@ def assemble(scene, output, *, chunk: int | None = None, partial: bool = False, 
 
     t0 = time.perf_counter()
     output = Path(output)
-    ranges = job_ranges(scene, chunk) if chunk is not None else _found_ranges(output, scene)
-    digest = scene_hash(scene)
     folder = chunk_dir(output)
-    good, bad = [], []
-    for r in ranges:
-        problem = chunk_problem(chunk_path(output, r), scene, r, digest)
-        (bad if problem else good).append((r, problem))
+    plan = chunk_plan(output, scene)
+    good = [(r, p) for r, p in plan if p is None]
+    bad = [(r, p) for r, p in plan if p is not None]
     if bad and not partial:
         r, problem = bad[0]
-        more = f" ({len(bad) - 1} more chunks are missing or invalid)" if len(bad) > 1 else ""
-        raise LightfallError(
-            f"assemble: chunk {str(chunk_path(output, r))!r} (frames {r}) {problem}{more}; run its task "
-            f"(lightfall run ... --frame-range {r}) or pass --partial to write the stage without it")
+        what = (f"no chunk file of frames {r} in {str(folder)!r}" if problem == "is missing"
+                else f"chunk {str(chunk_path(output, r))!r} (frames {r}) {problem}")
+        more = f" ({len(bad) - 1} more ranges are missing or invalid)" if len(bad) > 1 else ""
+        raise LightfallError(f"assemble: {what}{more}; run the task (lightfall run ... --frame-range {r}) "
+                             "or pass --partial to write the stage without it")
     if not good:
         raise LightfallError(f"assemble: no valid chunk of {str(output)!r} in {str(folder)!r}; nothing to assemble")
+    digest = scene_hash(scene)
 
     temp = files.temp_path(output)
     manifest_dir = folder / f".manifest.{temp.name}"

@@ -26,8 +26,6 @@ def register(sub) -> None:
                        "`lightfall run --frame-range` as value clips, their manifest) after checking that every "
                        "chunk is there, complete, and of this scene and lightfall version.")
     add_scene_arguments(p)
-    p.add_argument("--chunk", type=int, help="frames per task of the job (default: the chunk files found tile "
-                   "the frames)")
     p.add_argument("--partial", action="store_true", help="write the stage even if chunks are missing or invalid "
                    "(their frames hold the nearest chunk's values)")
     p.add_argument("--format", choices=("usdc", "usda"), help="USD encoding of the output (default: from its name)")
@@ -41,7 +39,7 @@ def run(args) -> int:
 
     scene = load(args)
     out = Path(args.output) if args.output else Path(scene.output.path)
-    summary = assemble(scene, out, chunk=args.chunk, partial=args.partial, format=args.format)
+    summary = assemble(scene, out, partial=args.partial, format=args.format)
     missing = f"; without {', '.join(summary['missing'])}" if summary["missing"] else ""
     print(f"wrote {out} from {len(summary['chunks'])} chunks in {Path(summary['clip_folder']).name}/{missing} "
           f"({summary['seconds']:.2f} s)")
