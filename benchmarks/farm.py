@@ -39,7 +39,7 @@ def run(device="cpu", scene: str = "autumn_forest", count_scale: float = 0.1, fr
     change of the machine's load falls on all of them."""
     rounds = repeat or rounds
     lf = [sys.executable, "-m", "lightfall"]
-    openjd = str(Path(sys.executable).parent / "openjd")
+    openjd = shutil.which("openjd") or str(Path(sys.executable).parent / "openjd")
     src = str(ROOT / "scenes" / f"{scene}.toml")
     common = ["--frames", str(frames), "--count-scale", str(count_scale)]
     half = frames // 2

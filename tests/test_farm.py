@@ -351,10 +351,8 @@ def test_opencue_outline_builds_the_same_two_layers(farm, tmp_path, monkeypatch)
     task of the same frames."""
     import runpy
 
-    import yaml
-
     scene, one, _ = farm
-    src, out = one.parent / "farm_test.toml", tmp_path / "farm.usdc"
+    src, out = (one.parent / "farm_test.toml").resolve(), (tmp_path / "farm.usdc").resolve()
     args = ["-o", str(out), "--chunk", "12", "--frames", "30"]
     assert main(["job", str(src), *args, "--format", "opencue", "--gpu", "--job-dir", str(tmp_path / "cue")]) == 0
     assert main(["job", str(src), *args, "--job-dir", str(tmp_path / "jd")]) == 0
@@ -364,7 +362,18 @@ def test_opencue_outline_builds_the_same_two_layers(farm, tmp_path, monkeypatch)
         (tmp_path / "stub" / rel).parent.mkdir(parents=True, exist_ok=True)
         (tmp_path / "stub" / rel).write_text(text)
     monkeypatch.syspath_prepend(str(tmp_path / "stub"))
-    ol = runpy.run_path(str(tmp_path / "cue" / "outline.py"))["build"]()
+    for name in [n for n in sys.modules if n == "outline" or n.startswith("outline.")]:
+        monkeypatch.delitem(sys.modules, name)  # (none: pyoutline is not installed)
+    try:
+        check_outline(runpy.run_path(str(tmp_path / "cue" / "outline.py"))["build"](), tmp_path, src, out)
+    finally:
+        for name in [n for n in sys.modules if n == "outline" or n.startswith("outline.")]:
+            del sys.modules[name]
+
+
+def check_outline(ol, tmp_path: Path, src: Path, out: Path) -> None:
+    import yaml
+
     chunks, assemble_layer = ol.layers
     assert (ol.frame_range, chunks.args["range"], chunks.args["chunk"], chunks.args["gpus"]) == ("1-30", "1-30", 12, 1)
     assert assemble_layer.depends == [chunks]
@@ -379,5 +388,3 @@ def test_opencue_outline_builds_the_same_two_layers(farm, tmp_path, monkeypatch)
     values = {"{{Param.SceneFile}}": str(src), "{{Param.OutputFile}}": str(out), "{{Task.Param.Frame}}": "13-24"}
     assert task == [sys.executable] + [values.get(a, a) for a in jd_task]
     assert asm == [sys.executable] + [values.get(a, a) for a in jd_asm]
-    for name in [n for n in sys.modules if n == "outline" or n.startswith("outline.")]:
-        monkeypatch.delitem(sys.modules, name)
