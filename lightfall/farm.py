@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import re
 from dataclasses import dataclass
@@ -126,21 +127,21 @@ def chunk_problem(path: Path, scene, frames: FrameRange, digest: str | None = No
     for e in scene.emitters:
         prim = Sdf.Path("/World").AppendChild(e.name)
         for name in SAMPLED:
-            times = layer.ListTimeSamplesForPath(prim.AppendProperty(name))
-            # every frame (with sub-frame samples: some sample within half a frame of it)
-            lacking = [f for f in range(frames.first, frames.write_last + 1)
-                       if not any(abs(t - f) < 0.5 for t in times)]
+            # every frame has a sample (with sub-frame samples: some sample within half a frame)
+            have = {math.floor(t + 0.5) for t in layer.ListTimeSamplesForPath(prim.AppendProperty(name))}
+            lacking = [f for f in range(frames.first, frames.write_last + 1) if f not in have]
             if lacking:
                 return f"is partial: {prim}.{name} has no samples at frames {lacking[0]}..{lacking[-1]}"
     return None
 
 
-def chunk_plan(output: Path, scene) -> list[tuple[FrameRange, str | None]]:
+def chunk_plan(output: Path, scene, digest: str | None = None) -> list[tuple[FrameRange, str | None]]:
     """The chunks that make ``output``, from the chunk files there are: from the scene's first
     frame on, at each frame the longest valid chunk file starting there (the farm chose the
     ranges: OpenJD evens them out, OpenCue cuts every N frames); each with its problem (None: valid).
-    Frames no chunk file starts at are a gap, "missing", up to the next chunk found."""
-    digest = scene_hash(scene)
+    Frames no chunk file starts at are a gap, "missing", up to the next chunk found. ``digest``:
+    the scene's hash, if already computed."""
+    digest = digest or scene_hash(scene)
     folder = chunk_dir(output)
     starts: dict[int, list[int]] = {}
     if folder.is_dir():
@@ -184,7 +185,8 @@ def assemble(scene, output, *, partial: bool = False, format: str | None = None)
     t0 = time.perf_counter()
     output = Path(output)
     folder = chunk_dir(output)
-    plan = chunk_plan(output, scene)
+    digest = scene_hash(scene)
+    plan = chunk_plan(output, scene, digest)
     good = [(r, p) for r, p in plan if p is None]
     bad = [(r, p) for r, p in plan if p is not None]
     if bad and not partial:
@@ -196,7 +198,6 @@ def assemble(scene, output, *, partial: bool = False, format: str | None = None)
                              "or pass --partial to write the stage without it")
     if not good:
         raise LightfallError(f"assemble: no valid chunk of {str(output)!r} in {str(folder)!r}; nothing to assemble")
-    digest = scene_hash(scene)
 
     temp = files.temp_path(output)
     manifest_dir = folder / f".manifest.{temp.name}"
