@@ -95,8 +95,8 @@ def openjd_template(scene, scene_file: Path, output: Path, chunk: int, shared: l
     }
 
 
-OUTLINE = '''"""OpenCue job of lightfall {name}: frames {start}-{end} in chunks of {chunk}, then assembled.
-Written by `lightfall job --format opencue`; launch it with `python outline.py` (needs pyoutline)."""
+OUTLINE = '''"""OpenCue job of a lightfall scene: its frames in chunks, then assembled. Written by
+`lightfall job --format opencue`; launch it with `python outline.py` (needs pyoutline)."""
 
 from outline import Outline, cuerun
 from outline.layer import Layer
@@ -118,8 +118,8 @@ class LightfallChunks(Layer):
 
 
 def build():
-    ol = Outline("lightfall-{name}", frame_range="{start}-{end}")
-    chunks = LightfallChunks("chunks", range="{start}-{end}", chunk={chunk}{gpu})
+    ol = Outline({job!r}, frame_range={frames!r})
+    chunks = LightfallChunks("chunks", range={frames!r}, chunk={chunk}{gpu})
     ol.add_layer(chunks)
     assemble = ShellCommand("assemble", command=LIGHTFALL + ["assemble", SCENE, "-o", OUTPUT] + SHARED)
     assemble.depend_all(chunks)
@@ -135,7 +135,7 @@ if __name__ == "__main__":
 def opencue_outline(scene, scene_file: Path, output: Path, chunk: int, shared: list[str], device: str | None,
                     gpu: bool) -> str:
     """The pyoutline script (Python source)."""
-    return OUTLINE.format(name=scene.name, start=scene.start_frame, end=scene.end_frame, chunk=chunk,
+    return OUTLINE.format(job=f"lightfall-{scene.name}", frames=f"{scene.start_frame}-{scene.end_frame}", chunk=chunk,
                           lightfall=[sys.executable, "-m", "lightfall"], scene=str(scene_file), output=str(output),
                           shared=shared, task_extra=["--device", device] if device else [],
                           gpu=", gpus=1" if gpu else "")
