@@ -238,6 +238,7 @@ class SignalGuard:
         self.committed = False
         self.holding = False
         self.ignored: list[int] = []
+        self.signum = 0
         self._old: dict = {}
 
     def _handler(self, signum, frame):
@@ -245,7 +246,15 @@ class SignalGuard:
             self.ignored.append(signum)
             return
         self.raised = True
+        self.signum = signum
         raise Interrupted(signum)
+
+    def check(self) -> None:
+        """Raise :class:`Interrupted` again if a signal came but its exception was lost (a
+        handler runs wherever Python is: inside a ``__del__`` or a library's ``except
+        Exception`` the exception is swallowed). Called where the run can stop cleanly."""
+        if self.raised and not self.committed:
+            raise Interrupted(self.signum)
 
     def __enter__(self):
         if self.depth == 0:
@@ -502,7 +511,7 @@ class ShutterSampler:
 
 def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True, database=None,
               writer_hook=None, writers: int | None = None, frames_per_clip: int | None = None,
-              motion_samples: int | None = None) -> dict:
+              motion_samples: int | None = None, frame_range=None) -> dict:
     """Simulate every frame of ``scene`` and stream it to ``output`` (.usdc / .usda).
 
     Frame k = 0 .. frames-1 is the state at t = k / fps, written at time code start_frame + k.
@@ -511,7 +520,10 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     it was and the temporary file is removed. ``writer_hook(writer, frame)`` is called after
     each frame (tests inject faults through it). ``writers`` / ``frames_per_clip`` (default:
     the scene's [output]) > 1 write value clips in parallel processes; ``motion_samples`` (default
-    the scene's) time samples per frame across the shutter (:class:`ShutterSampler`)."""
+    the scene's) time samples per frame across the shutter (:class:`ShutterSampler`).
+    ``frame_range`` (a :class:`lightfall.farm.FrameRange`, a farm task): simulate from the start
+    but write only its frames (and the next chunk's first) into ``output``, a chunk file with its
+    stamp."""
     import warp as wp
 
     from lightfall.population import sample_population
@@ -530,6 +542,12 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     motion_samples = scene.output.motion_samples if motion_samples is None else motion_samples
     accelerations = scene.output.accelerations
     accelerations = motion_samples > 1 if accelerations is None else accelerations
+    first, last, chunk = scene.start_frame, scene.end_frame, {}
+    if frame_range is not None:  # a farm task: one chunk file of these frames (docs/design.md §14)
+        from lightfall.farm import chunk_metadata
+
+        first, last = frame_range.first, frame_range.write_last
+        chunk = {"start_frame": first, "end_frame": last, "metadata": chunk_metadata(scene, frame_range)}
     t_start = time.perf_counter()
     output = files.output_target(Path(output))
     check_memory(scene.total_count, device, writers, frames_per_clip, frames=scene.frames,
@@ -539,29 +557,38 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     files.remove_stale(output)  # what killed runs into this output left behind
     population = sample_population(scene)
     n = scene.total_count
-    t_sim = t_copy = t_write = 0.0
+    t_sim = t_copy = t_write = t_skip = 0.0
     bar = None
     if progress:
         from tqdm import tqdm
 
-        bar = tqdm(total=scene.frames, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
+        bar = tqdm(total=last - scene.start_frame + 1, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
     try:
         with signal_guard as guard, InstancerWriter.from_scene(
                 output, scene, population, format=format, writers=writers, frames_per_clip=frames_per_clip,
                 motion_samples=motion_samples, accelerations=accelerations, prepared=True,
-                metadata={"lightfall:device": str(device)}) as writer:
+                metadata={"lightfall:device": str(device), **chunk.pop("metadata", {})}, **chunk) as writer:
             # the writer processes start while the simulator is built
             sim = scene_simulator(scene, population, device=device, database=database)
             prep = DeviceFrames(sim, writer.instancers, scene.up_axis, scene.meters_per_unit)
             shutter = ShutterSampler(sim, writer.offsets, accelerations, population.release_time, prep)
             detach = DetachTracker(scene, population)
             t_setup = time.perf_counter()
-            for k in range(scene.frames):
+            for k in range(last - scene.start_frame + 1):
+                guard.check()
                 t0 = time.perf_counter()
                 if k > 0:
                     sim.step()
                     wp.synchronize_device(device)
                 t1 = time.perf_counter()
+                if scene.start_frame + k < first:  # before the task's frames: simulated, not written
+                    t_sim += t1 - t0
+                    t_skip += t1 - t0
+                    if scene.start_frame + k == first - 1 and shutter.probes:
+                        shutter.frame(k)  # the samples after it are the first written frame's early ones
+                    if bar is not None:
+                        bar.update(1)
+                    continue
                 samples = shutter.frame(k)
                 t2 = time.perf_counter()
                 writer.write_frame(scene.start_frame + k, **samples)
@@ -575,10 +602,12 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                 if bar is not None:
                     bar.update(1)
             t4 = time.perf_counter()
+            guard.check()
             with guard.committing():
                 writer.close()  # the final save and rename (and waiting for the writers)
         t_write += time.perf_counter() - t4
-        layers = detach.write(output)
+        # a farm task's chunk has none: lightfall assemble writes the layers of the whole shot
+        layers = detach.write(output) if frame_range is None else []
     except Exception as e:
         text = files.failure_text(e)
         if text is None or isinstance(e, OSError):  # an OSError is the caller's to report
@@ -589,15 +618,17 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
             bar.close()
     wall = time.perf_counter() - t_start
     frames_wall = wall - (t_setup - t_start)
+    frames = last - first + 1
     return {
-        "scene": scene.name, "output": str(output), "device": str(device), "bodies": n, "frames": scene.frames,
-        "wall_s": wall, "body_frames_per_s": n * scene.frames / wall, "frames_per_s": scene.frames / wall,
+        "scene": scene.name, "output": str(output), "device": str(device), "bodies": n, "frames": frames,
+        "wall_s": wall, "body_frames_per_s": n * frames / wall, "frames_per_s": frames / wall,
         # the frame loop alone (after set-up: population, simulator, writer processes started)
-        "loop_s": frames_wall, "loop_frames_per_s": scene.frames / frames_wall,
-        "loop_body_frames_per_s": n * scene.frames / frames_wall,
+        "loop_s": frames_wall, "loop_frames_per_s": frames / frames_wall,
+        "loop_body_frames_per_s": n * frames / frames_wall,
         "file_bytes": writer.bytes_on_disk, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
         "setup_s": wall - t_sim - t_copy - t_write, "writers": writers, "frames_per_clip": frames_per_clip,
         "motion_samples": motion_samples, "accelerations": accelerations,
+        "fast_forward_s": t_skip, "first_frame": first, "last_frame": last,  # (fast-forward: in simulate_s)
         "usd_write": writer.stats(), "clip_folder": str(writer.clip_dir) if writer.clip_dir is not None else None,
         "peak_host_bytes": peak_host_bytes(), "detach_layers": [str(p) for p in layers],
     }

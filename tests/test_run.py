@@ -222,7 +222,7 @@ def test_signal_mid_run_leaves_no_file(tmp_path, sig, writers):
     time.sleep(1.0)  # some frames written
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=60)
-    assert proc.returncode == 128 + sig  # the command's own exit, not a death by the signal
+    assert proc.returncode == 128 + sig, err[-3000:]  # the command's own exit, not a death by the signal
     assert "interrupted" in err and "nothing was written" in err and "Traceback" not in err
     assert out.read_bytes() == b"old"
     assert [p.name for p in tmp_path.iterdir()] == ["big.usdc"]

@@ -28,6 +28,11 @@ def register(sub) -> None:
     p.add_argument("--frames-per-clip", type=int, help=f"frames per value clip with --writers > 1 (default {FRAMES_PER_CLIP})")
     p.add_argument("--motion-samples", type=int, help="time samples per frame across the shutter (frame -1/4 .. "
                    "+1/4), 1 .. 3, each simulated at its time (default: the scene's [output] motion_samples)")
+    p.add_argument("--frame-range", metavar="A-B", help="a farm task: simulate from the start, write frames A..B "
+                   "(time codes) into their chunk file <stem>.clips.<suffix>/<stem>.<A>_<B>.usdc beside the output "
+                   "(then: lightfall assemble)")
+    p.add_argument("--resume", action="store_true", help="with --frame-range: skip the task if its chunk file is "
+                   "already complete and valid for this scene and version (a job's rerun)")
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -43,8 +48,8 @@ def pick_device(name):
     try:
         return wp.get_device(name)
     except (RuntimeError, ValueError) as e:
-        raise LightfallError(f"--device: {name!r} is not available here ({e}); allowed: cpu"
-                             + (", cuda:0" if wp.is_cuda_available() else "")) from None
+        raise LightfallError(f"--device: {name!r} is not available here ({e}); allowed: "
+                             + ", ".join(["cpu"] + [str(d) for d in wp.get_cuda_devices()])) from None
 
 
 def load(args):
@@ -103,10 +108,25 @@ def run(args) -> int:
     scene = load(args)
     out = Path(args.output) if args.output else default_output(scene, args.scene)
     summary_path = check_summary_path(args.summary_json)
+    frame_range = None
+    if args.frame_range is not None:  # a farm task: its chunk file instead of the output (lightfall.farm)
+        from lightfall.farm import chunk_path, chunk_problem, parse_frame_range
+
+        if args.writers not in (None, 1):
+            raise LightfallError(f"--writers: {args.writers} with --frame-range; a task writes one chunk file, "
+                                 "allowed: 1 (run more tasks instead)")
+        frame_range = parse_frame_range(args.frame_range, scene)
+        out = chunk_path(out, frame_range)
+        if args.resume and chunk_problem(out, scene, frame_range) is None:
+            print(f"{out}: complete and valid for this scene; task skipped (--resume)")
+            return 0
+    elif args.resume:
+        raise LightfallError("--resume: only with --frame-range (a farm task)")
     device = pick_device(args.device)
     try:
         with signal_guard:  # a signal after the output was replaced ends nothing: the run succeeded
-            summary = run_scene(scene, out, device=device, format=args.format, progress=not args.no_progress)
+            summary = run_scene(scene, out, device=device, format=args.format, progress=not args.no_progress,
+                                **({"frame_range": frame_range, "writers": 1} if frame_range else {}))
             report(summary, out)
             if summary_path is not None:
                 try:
