@@ -212,8 +212,10 @@ def peak_host_bytes() -> int:
     return peak if sys.platform == "darwin" else peak * 1024  # bytes on macOS, KiB elsewhere
 
 
-class Interrupted(Exception):
-    """SIGINT, SIGTERM or SIGHUP during a run, before the output was replaced."""
+class Interrupted(BaseException):
+    """SIGINT, SIGTERM or SIGHUP during a run, before the output was replaced. A BaseException,
+    as KeyboardInterrupt is: a library's ``except Exception`` (Warp wraps any error of a value
+    conversion in a ValueError) must not catch it."""
 
     def __init__(self, signum: int):
         super().__init__(signal.Signals(signum).name)
@@ -609,6 +611,9 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         # a farm task's chunk has none: lightfall assemble writes the layers of the whole shot
         layers = detach.write(output) if frame_range is None else []
     except Exception as e:
+        if signal_guard.raised and not signal_guard.committed:
+            # the signal's exception turned into another one on its way (a library's wrapper)
+            raise Interrupted(signal_guard.signum) from None
         text = files.failure_text(e)
         if text is None or isinstance(e, OSError):  # an OSError is the caller's to report
             raise
