@@ -765,7 +765,7 @@ class BodyStep:
     v_still: wp.vec3  # m/s: still-air velocity at the step's end (for the output)
     w_still: wp.vec3  # rad/s: the orientation's angular velocity there (for the output)
     e1: float  # exp(-tau / b_tau): the blend's factor at the step's end
-    u_wind: wp.vec3  # m/s: the wind the body followed, and its flutter's drift
+    u_carry: wp.vec3  # m/s: what carried the path (:func:`carry`): the wind followed, the flutter's drift
     drift: float  # m/s: the body's signed flutter drift (Model.body_drift)
 
 
@@ -815,7 +815,7 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.v_still = wp.vec3(0.0, 0.0, 0.0)
     s.w_still = wp.vec3(0.0, 0.0, 0.0)
     s.e1 = 1.0
-    s.u_wind = wp.vec3(0.0, 0.0, 0.0)
+    s.u_carry = wp.vec3(0.0, 0.0, 0.0)
     return s
 
 
@@ -1127,7 +1127,7 @@ def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> B
         return s
     # the rates of the angle and the axis along the body's path: the grids' blend in time and
     # the bilinear field's slopes along the body's velocity, its height through Eq. 18, the lag
-    v_body = s.v_still + s.dv * s.e1 + s.u_wind  # the wind and the flutter's drift
+    v_body = s.v_still + s.dv * s.e1 + s.u_carry  # the wind and the flutter's drift
     ug_rate = (ws.grid_next - ws.grid_now) / (launch.dt * float(launch.substeps)) + ws.slopes * wp.vec3(
         0.0, v_body[0], v_body[1])
     u_rate = wp.vec3(0.0)
@@ -1203,13 +1203,13 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
         v_out = wp.vec3(0.0, 0.0, 0.0)
         w_out = wp.vec3(0.0, 0.0, 0.0)
         if (flags & FLAG_LANDED) == 0:
-            v_out = s.v_still + s.dv * s.e1 + s.u_wind
+            v_out = s.v_still + s.dv * s.e1 + s.u_carry
             w_out = s.w_still
         bodies.velocity[i] = v_out
         bodies.angular_velocity[i] = w_out
     bodies.position[i] = p1
-    # the origin moves with a splice, the wind or the flutter's drift (s.u_wind), a push out of a collider
-    if s.spliced != 0 or moved != 0 or s.u_wind[0] != 0.0 or s.u_wind[1] != 0.0 or s.u_wind[2] != 0.0:
+    # the origin moves with a splice, with what carried the path (s.u_carry) or a push out of a collider
+    if s.spliced != 0 or moved != 0 or s.u_carry[0] != 0.0 or s.u_carry[1] != 0.0 or s.u_carry[2] != 0.0:
         bodies.segment_origin[i] = origin + s.shift
     bodies.orientation[i] = q
     bodies.segment_time[i] = s.tau
@@ -1228,16 +1228,13 @@ def drift_velocity(state: int, phi: float, drift: float) -> wp.vec3:
 
 
 @wp.func
-def flutter_drift(s: BodyStep) -> BodyStep:
-    """A fluttering body drifts at its own speed (Model.body_drift, m/s) along its plane of
-    flutter: the drift moves the path (its origin with it), as the wind does; where it starts,
-    stops or turns at a splice, the change blends out (:func:`splice`)."""
-    if s.drift == 0.0:
-        return s
-    u = drift_velocity(s.state, s.phi, s.drift)
+def carry(s: BodyStep, u: wp.vec3) -> BodyStep:
+    """The path carried along at ``u`` (m/s) for the step, its origin with it: the wind the body
+    follows, or a fluttering body's own drift (Model.body_drift, along its plane of flutter;
+    where the drift starts, stops or turns at a splice, the change blends out: :func:`splice`)."""
     s.rel = s.rel + u * s.step
     s.shift = s.shift + u * s.step
-    s.u_wind = s.u_wind + u
+    s.u_carry = s.u_carry + u
     return s
 
 
@@ -1386,8 +1383,8 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         if s.spliced != 0:
             store_splices(s, i, bodies)
         s = splice_orientation_blend(s, i, bodies, consts, launch)
-        if s.state == 4:
-            s = flutter_drift(s)
+        if s.state == 4 and s.drift != 0.0:
+            s = carry(s, drift_velocity(s.state, s.phi, s.drift))
         if wind.enabled != 0:
             ws = wind_sample(i, s.step, bodies, wind, launch)
             u = ws.u
@@ -1396,10 +1393,7 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
                 u = u + volume_wind(volume, bodies.position[i], t0)
             if mesh_count(colliders) > 0:
                 u = u * wind_exposure(colliders, bodies.position[i])  # a roof's wind shadow
-            # the wind's drift moves the path: its origin with it
-            s.rel = s.rel + u * s.step
-            s.shift = s.shift + u * s.step
-            s.u_wind = s.u_wind + u
+            s = carry(s, u)
             if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
                 s = wind_tilt(s, ws, wind, launch)
         st = finish_step(s, i, flags_in, bodies, consts, wind, launch, colliders)

@@ -5,19 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from lightfall.cli import positive_float
-
-
-def add_scene_arguments(p) -> None:
-    """The scene, the output and the overrides that a job's tasks and its assembly must share
-    (``lightfall run``'s meaning: see lightfall.commands.run.load)."""
-    p.add_argument("scene", help="scene file (.toml), the one the tasks ran")
-    p.add_argument("-o", "--output", help="output .usdc / .usda (default: the scene's [output] path)")
-    p.add_argument("--frames", type=int, help="number of frames (overrides the scene), as given to the tasks")
-    p.add_argument("--seed", type=int, help="random seed (overrides the scene), as given to the tasks")
-    p.add_argument("--count-scale", type=positive_float, default=1.0, help="multiply every emitter's count, "
-                   "as given to the tasks")
-    p.set_defaults(writers=None, frames_per_clip=None)
+from lightfall.commands.run import add_scene_arguments
 
 
 def register(sub) -> None:
@@ -25,7 +13,8 @@ def register(sub) -> None:
                        description="Write the output stage (the scene, its constants, the chunk files of "
                        "`lightfall run --frame-range` as value clips, their manifest) after checking that every "
                        "chunk is there, complete, and of this scene and lightfall version.")
-    add_scene_arguments(p)
+    add_scene_arguments(p, of_tasks=True)
+    p.set_defaults(writers=None, frames_per_clip=None)
     p.add_argument("--partial", action="store_true", help="write the stage even if chunks are missing or invalid "
                    "(their frames hold the nearest chunk's values)")
     p.add_argument("--format", choices=("usdc", "usda"), help="USD encoding of the output (default: from its name)")

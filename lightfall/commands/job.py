@@ -21,7 +21,7 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from lightfall.commands.assemble import add_scene_arguments
+from lightfall.commands.run import add_scene_arguments
 from lightfall.errors import LightfallError
 
 
@@ -30,7 +30,8 @@ def register(sub) -> None:
                        description="Write a job whose tasks each run `lightfall run --frame-range A-B` for a "
                        "chunk of frames, then `lightfall assemble`: an Open Job Description bundle "
                        "(DIR/template.yaml) or an OpenCue pyoutline script (DIR/outline.py).")
-    add_scene_arguments(p)
+    add_scene_arguments(p, of_tasks=True)
+    p.set_defaults(writers=None, frames_per_clip=None)
     p.add_argument("--chunk", type=int, help="frames per task (default: the scene's [output] frames_per_clip)")
     p.add_argument("--format", choices=("openjd", "opencue"), default="openjd", help="the farm's job format")
     p.add_argument("--job-dir", required=True, metavar="DIR", help="folder to write the job into")

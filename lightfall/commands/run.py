@@ -16,12 +16,8 @@ def register(sub) -> None:
     p = sub.add_parser("run", help="simulate a scene and write a USD PointInstancer animation",
                        description="Simulate every body of a scene file and stream the frames to a USD "
                        "file (.usdc crate by default) for USD clients (Blender, Houdini, usdview; Maya through a maya-usd proxy shape).")
-    p.add_argument("scene", help="scene file (.toml), e.g. scenes/leaf_in_air.toml")
-    p.add_argument("-o", "--output", help="output .usdc / .usda (default: the scene's [output] path)")
-    p.add_argument("--frames", type=int, help="number of frames (overrides the scene)")
-    p.add_argument("--seed", type=int, help="random seed (overrides the scene)")
+    add_scene_arguments(p)
     p.add_argument("--device", help="cpu or cuda:0 (default: the GPU when there is one)")
-    p.add_argument("--count-scale", type=positive_float, default=1.0, help="multiply every emitter's count")
     p.add_argument("--format", choices=("usdc", "usda"), help="USD encoding (default: from the file name or scene)")
     p.add_argument("--writers", type=int, help=f"USD writer processes, 1 .. {MAX_WRITERS}: 1 = one file (default: the scene's); "
                    "W > 1 writes value clips in parallel into <stem>.clips.<tag>/ beside the output")
@@ -36,6 +32,18 @@ def register(sub) -> None:
     p.add_argument("--summary-json", metavar="FILE", help="also write the run summary as JSON")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
+
+
+def add_scene_arguments(p, *, of_tasks: bool = False) -> None:
+    """The scene, the output and the overrides :func:`load` reads: ``lightfall run``'s, and
+    (``of_tasks``) those a farm job's tasks and its assembly must share."""
+    given = ", as given to the tasks" if of_tasks else ""
+    p.add_argument("scene", help="scene file (.toml), " + ("the one the tasks ran" if of_tasks
+                                                            else "e.g. scenes/leaf_in_air.toml"))
+    p.add_argument("-o", "--output", help="output .usdc / .usda (default: the scene's [output] path)")
+    p.add_argument("--frames", type=int, help=f"number of frames (overrides the scene){given}")
+    p.add_argument("--seed", type=int, help=f"random seed (overrides the scene){given}")
+    p.add_argument("--count-scale", type=positive_float, default=1.0, help=f"multiply every emitter's count{given}")
 
 
 def pick_device(name):
