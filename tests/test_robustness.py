@@ -650,6 +650,12 @@ def test_without_o_the_output_stays_in_the_working_directory_or_the_scene_folder
     err = capsys.readouterr().err.strip().splitlines()
     assert code == 2 and len(err) == 1 and "outside the working directory" in err[0], err
     assert list(tmp_path.rglob("escaped*")) == []
+    # the farm's commands default to the same output, with the same check
+    for command in (["assemble", str(scene)], ["job", str(scene), "--job-dir", str(work / "job")]):
+        code = main(command)
+        err = capsys.readouterr().err.strip().splitlines()
+        assert code == 2 and len(err) == 1 and "outside the working directory" in err[0], (command, err)
+    assert list(tmp_path.rglob("escaped*")) == [] and not (work / "job").exists()
     # inside the scene's folder (run from elsewhere) it writes; with -o, anywhere
     (work / "renders").mkdir()
     scene.write_text(toml_text(tiny(output={"path": str(work / "renders" / "ok.usda")})))

@@ -23,11 +23,11 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from lightfall.commands.run import load
+    from lightfall.commands.run import default_output, load
     from lightfall.farm import assemble
 
     scene = load(args)
-    out = Path(args.output) if args.output else Path(scene.output.path)
+    out = Path(args.output) if args.output else default_output(scene, args.scene)
     summary = assemble(scene, out, partial=args.partial, format=args.format)
     missing = f"; without {', '.join(summary['missing'])}" if summary["missing"] else ""
     print(f"wrote {out} from {len(summary['chunks'])} chunks in {Path(summary['clip_folder']).name}/{missing} "

@@ -160,10 +160,10 @@ def bundle_link(link: Path, target: Path) -> None:
 def run(args) -> int:
     import yaml
 
-    from lightfall.commands.run import load
+    from lightfall.commands.run import default_output, load
 
     scene = load(args)
-    out = Path(args.output) if args.output else Path(scene.output.path)
+    out = Path(args.output) if args.output else default_output(scene, args.scene)
     chunk = scene.output.frames_per_clip if args.chunk is None else args.chunk
     if chunk < 1:
         raise LightfallError(f"--chunk: {chunk} is not allowed; allowed: an integer >= 1 (frames per task)")
