@@ -228,11 +228,8 @@ def assemble(scene, output, *, partial: bool = False, format: str | None = None)
     finally:
         files.remove(str(temp), str(manifest_dir))
     # the layers that hide detached instances on their source, for the whole shot (the tasks write none)
-    from lightfall.run import DetachTracker
+    from lightfall.run import write_detach_layers
 
-    detach = DetachTracker(scene, population)
-    for k in range(scene.frames):
-        detach.frame(scene.start_frame + k, population.release_time <= k / scene.fps + 1e-9)
-    layers = detach.write(output)
+    layers = write_detach_layers(scene, population, output)
     return {"output": str(output), "chunks": [str(r) for r, _ in good], "missing": [str(r) for r, _ in bad],
             "clip_folder": str(folder), "seconds": time.perf_counter() - t0, "detach_layers": [str(p) for p in layers]}

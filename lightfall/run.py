@@ -574,7 +574,6 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
             sim = scene_simulator(scene, population, device=device, database=database)
             prep = DeviceFrames(sim, writer.instancers, scene.up_axis, scene.meters_per_unit)
             shutter = ShutterSampler(sim, writer.offsets, accelerations, population.release_time, prep)
-            detach = DetachTracker(scene, population)
             t_setup = time.perf_counter()
             for k in range(last - scene.start_frame + 1):
                 guard.check()
@@ -594,7 +593,6 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                 samples = shutter.frame(k)
                 t2 = time.perf_counter()
                 writer.write_frame(scene.start_frame + k, **samples)
-                detach.frame(scene.start_frame + k, population.release_time <= k / scene.fps + 1e-9)
                 if writer_hook is not None:
                     writer_hook(writer, k)
                 t3 = time.perf_counter()
@@ -609,7 +607,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                 writer.close()  # the final save and rename (and waiting for the writers)
         t_write += time.perf_counter() - t4
         # a farm task's chunk has none: lightfall assemble writes the layers of the whole shot
-        layers = detach.write(output) if frame_range is None else []
+        layers = write_detach_layers(scene, population, output) if frame_range is None else []
     except Exception as e:
         if signal_guard.raised and not signal_guard.committed:
             # the signal's exception turned into another one on its way (a library's wrapper)
@@ -639,42 +637,29 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     }
 
 
-class DetachTracker:
+def write_detach_layers(scene, population, output) -> list:
     """For each emitter whose bodies are a source instancer's instances (a ``usd`` region on a
-    PointInstancer): the first frame each body is shown in the output, so that the layer
-    written beside it (:func:`lightfall.usd.source.write_detach_layer`) hides the instance on
-    the source from exactly that frame on: never shown twice, never lost (a removed body is
-    hidden on both: it left the shot)."""
+    PointInstancer), the layer ``<output stem>.<emitter>.detach.usda`` beside the output
+    (:func:`lightfall.usd.source.write_detach_layer`) that hides each instance on the source
+    from the first frame its body is drawn: its release frame, or the first frame for bodies
+    that wait drawn at their release pose. Never shown twice, never lost (a removed body is
+    hidden on both: it left the shot). Returns the layers' paths."""
+    from lightfall.usd.source import write_detach_layer
 
-    def __init__(self, scene, population):
-        self.scene = scene
-        self.emitters = [k for k, e in enumerate(scene.emitters) if e.region.kind == "usd"
-                         and getattr(e.region.source, "prototypes", None)]
-        self.rows = {k: population.rows(k) for k in self.emitters}
-        self.local = {k: population.ids[r] - k * ID_STRIDE for k, r in self.rows.items()}
-        self.first = {k: np.full(len(r), -1, dtype=np.int64) for k, r in self.rows.items()}
-        # bodies that wait drawn at their release pose are shown from the first frame
-        self.waits = {k: scene.emitters[k].before_release == "wait" for k in self.emitters}
-        self.last_frame = scene.start_frame
-
-    def frame(self, time_code: int, released) -> None:
-        self.last_frame = time_code
-        for k, rows in self.rows.items():
-            first = self.first[k]
-            new = (first < 0) & (np.asarray(released)[rows] | self.waits[k])
-            first[new] = time_code
-
-    def write(self, output) -> list:
-        """The layers ``<output stem>.<emitter>.detach.usda`` beside the output."""
-        from lightfall.usd.source import write_detach_layer
-
-        out = []
-        for k in self.emitters:
-            e = self.scene.emitters[k]
-            src = e.region.source
-            shown = self.first[k] >= 0
-            path = Path(output).with_name(f"{Path(output).stem}.{e.name}.detach.usda")
-            out.append(write_detach_layer(path, src.asset, src.path, src.ids[self.local[k][shown]], self.first[k][shown],
-                                          fps=self.scene.fps, start_frame=self.scene.start_frame,
-                                          end_frame=self.last_frame))
-        return out
+    # frame k draws a released body from release_time <= k / fps (the writer's test)
+    frame_times = np.arange(scene.frames) / scene.fps + 1e-9
+    out = []
+    for k, e in enumerate(scene.emitters):
+        src = e.region.source if e.region.kind == "usd" else None
+        if not getattr(src, "prototypes", None):
+            continue
+        rows = population.rows(k)
+        first = (np.zeros(len(rows), dtype=np.int64) if e.before_release == "wait"
+                 else np.searchsorted(frame_times, population.release_time[rows], side="left"))
+        shown = first < scene.frames
+        local = population.ids[rows] - k * ID_STRIDE
+        path = Path(output).with_name(f"{Path(output).stem}.{e.name}.detach.usda")
+        out.append(write_detach_layer(path, src.asset, src.path, src.ids[local[shown]],
+                                      scene.start_frame + first[shown], fps=scene.fps,
+                                      start_frame=scene.start_frame, end_frame=scene.end_frame))
+    return out
