@@ -472,37 +472,53 @@ def _share(mask) -> float | None:
     return 100.0 * float(np.mean(mask)) if len(mask) else None
 
 
-def emitter_metrics(tr: Tracks, rest: float | None = None, ev: Events | None = None) -> tuple[dict, list[Metric]]:
-    """The counts ({bodies, measured, released, landed}: the emitter's bodies, those measured, and
-    of those the released and landed ones) and the metrics of one emitter; ``rest`` is the rest
-    plane height (m) for the lowest outline point, None to skip that metric; ``ev`` its
-    :func:`events` when already found."""
+@dataclass
+class EmitterView:
+    """What every metric of one emitter reads: its tracks, events and the per-body quantities
+    over the airborne frames (computed once by :func:`emitter_view`; NaN where a body has none)."""
+
+    tr: Tracks
+    ev: Events
+    #: Frame times (F,), s.
+    t: np.ndarray
+    #: Positions (F, N, 3), m, float64.
+    pos: np.ndarray
+    #: Per body: chord (N,), m; thin axis (N,) int (see :func:`body_geometry`).
+    chord: np.ndarray
+    thin: np.ndarray
+    #: Indices of the released bodies.
+    rel: np.ndarray
+    #: Rest plane height (m) for the lowest outline point; None to skip that metric.
+    rest: float | None
+    #: Per body: descent speed (m/s), mean sideways speed (m/s), median rotation rate (rad/s),
+    #: median tilt, tilt std and robust tilt std (deg), heading change (deg).
+    U: np.ndarray
+    side: np.ndarray
+    rot: np.ndarray
+    tilt_mean: np.ndarray
+    tilt_std: np.ndarray
+    tilt_rob: np.ndarray
+    heading: np.ndarray
+    #: Lateral oscillation of each released body with airborne frames, by index.
+    oscs: dict
+    #: Same-point groups (see :func:`_same_point_groups`) and the largest of them.
+    groups: list
+    group: np.ndarray
+
+    @property
+    def frames(self) -> int:
+        return len(self.t)
+
+
+def emitter_view(tr: Tracks, rest: float | None, ev: Events) -> EmitterView:
+    """Per-body quantities of one emitter over its airborne frames (see the module docstring)."""
     t = np.asarray(tr.times, dtype=np.float64)
     F, N = tr.visible.shape
-    ev = events(tr) if ev is None else ev
     pos = np.asarray(tr.position, dtype=np.float64)
     chord, _, thin = body_geometry(tr)
     wabs = _angular_speed(tr)
     rel = np.flatnonzero(ev.released)
-    counts = {"bodies": int(N if tr.total is None else tr.total), "measured": int(N), "released": int(len(rel)),
-              "landed": int(ev.landed.sum())}
-    out: list[Metric] = []
-
-    def add(key, label, value, unit, n):
-        v = None if value is None or not np.isfinite(value) else float(value)
-        out.append(Metric(key, label, v, unit, int(n)))
-
-    add("chord_mean", "chord mean", _mean(chord[rel]), "m", len(rel))
-    add("chord_cv", "chord CV", _cv(chord[rel]) if len(rel) > 1 else None, "%", len(rel))
-
-    # per-body quantities over the airborne frames
-    U = np.full(N, np.nan)
-    side = np.full(N, np.nan)
-    rot = np.full(N, np.nan)
-    tilt_mean = np.full(N, np.nan)
-    tilt_std = np.full(N, np.nan)
-    tilt_rob = np.full(N, np.nan)
-    heading = np.full(N, np.nan)
+    U, side, rot, tilt_mean, tilt_std, tilt_rob, heading = (np.full(N, np.nan) for _ in range(7))
     oscs: dict[int, Oscillation] = {}
     # tilt (deg) of every body at every frame: the world z of its normal is z_row[thin]
     tilt_all = np.degrees(np.arccos(np.clip(np.abs(np.take_along_axis(
@@ -530,20 +546,36 @@ def emitter_metrics(tr: Tracks, rest: float | None = None, ev: Events | None = N
         h = heading_change(ts, pos[a:b, i, :2], float(np.mean(o.periods)) if len(o.periods) else HEADING_WINDOW)
         if h is not None:
             heading[i] = h
+    groups = _same_point_groups(pos, ev)
+    group = max(groups, key=len) if groups else np.zeros(0, dtype=np.int64)
+    return EmitterView(tr, ev, t, pos, chord, thin, rel, rest, U, side, rot, tilt_mean, tilt_std, tilt_rob,
+                       heading, oscs, groups, group)
 
-    ok = np.isfinite(U)
-    add("descent_speed_mean", "descent speed mean", _mean(U[ok]), "m/s", ok.sum())
-    add("descent_speed_cv", "descent speed CV (between bodies)", _cv(U[ok]), "%", ok.sum())
-    ok_s = np.isfinite(side)
-    add("sideways_speed_mean", "sideways speed mean", _mean(side[ok_s]), "m/s", ok_s.sum())
-    ok_r = ok_s & ok & (U > 0)
-    ratio = side[ok_r] / U[ok_r]
-    add("sideways_ratio_p95", "sideways / descent speed p95", _pct(ratio, 95), "", len(ratio))
-    add("sideways_ratio_over_1", "sideways faster than descent", _share(ratio > 1.0), "%", len(ratio))
 
-    # lateral oscillation
+#: A metric row: (key, label, value or None, unit, n).
+Row = tuple
+
+
+def chord_metrics(v: EmitterView) -> list[Row]:
+    c = v.chord[v.rel]
+    return [("chord_mean", "chord mean", _mean(c), "m", len(c)),
+            ("chord_cv", "chord CV", _cv(c) if len(c) > 1 else None, "%", len(c))]
+
+
+def descent_metrics(v: EmitterView) -> list[Row]:
+    ok, ok_s = np.isfinite(v.U), np.isfinite(v.side)
+    ok_r = ok_s & ok & (v.U > 0)
+    ratio = v.side[ok_r] / v.U[ok_r]
+    return [("descent_speed_mean", "descent speed mean", _mean(v.U[ok]), "m/s", ok.sum()),
+            ("descent_speed_cv", "descent speed CV (between bodies)", _cv(v.U[ok]), "%", ok.sum()),
+            ("sideways_speed_mean", "sideways speed mean", _mean(v.side[ok_s]), "m/s", ok_s.sum()),
+            ("sideways_ratio_p95", "sideways / descent speed p95", _pct(ratio, 95), "", len(ratio)),
+            ("sideways_ratio_over_1", "sideways faster than descent", _share(ratio > 1.0), "%", len(ratio))]
+
+
+def oscillation_metrics(v: EmitterView) -> list[Row]:
     per_b, per_cv, amp_b, amp_cv = [], [], [], []
-    for o in oscs.values():
+    for o in v.oscs.values():
         p, am = o.periods, o.amplitudes
         if len(p):
             per_b.append(np.mean(p))
@@ -555,62 +587,62 @@ def emitter_metrics(tr: Tracks, rest: float | None = None, ev: Events | None = N
                 amp_cv.append(_cv(am))
     per_cv = [c for c in per_cv if c is not None]
     amp_cv = [c for c in amp_cv if c is not None]
-    add("period_mean", "oscillation period mean", _mean(per_b), "s", len(per_b))
-    add("period_cv_bodies", "oscillation period CV between bodies", _cv(per_b), "%", len(per_b))
-    add("period_cv_cycles", "oscillation period CV between cycles", _mean(per_cv), "%", len(per_cv))
-    add("amplitude_mean", "oscillation amplitude mean", _mean(amp_b), "m", len(amp_b))
-    add("amplitude_cv_bodies", "oscillation amplitude CV between bodies", _cv(amp_b), "%", len(amp_b))
-    add("amplitude_cv_cycles", "oscillation amplitude CV between cycles", _mean(amp_cv), "%", len(amp_cv))
+    return [("period_mean", "oscillation period mean", _mean(per_b), "s", len(per_b)),
+            ("period_cv_bodies", "oscillation period CV between bodies", _cv(per_b), "%", len(per_b)),
+            ("period_cv_cycles", "oscillation period CV between cycles", _mean(per_cv), "%", len(per_cv)),
+            ("amplitude_mean", "oscillation amplitude mean", _mean(amp_b), "m", len(amp_b)),
+            ("amplitude_cv_bodies", "oscillation amplitude CV between bodies", _cv(amp_b), "%", len(amp_b)),
+            ("amplitude_cv_cycles", "oscillation amplitude CV between cycles", _mean(amp_cv), "%", len(amp_cv))]
 
-    # rotation against autorotation
-    ok_w = np.isfinite(rot)
-    add("rotation_rate_mean", "rotation rate mean (median |omega| a body)", _mean(rot[ok_w]), "rad/s", ok_w.sum())
-    ok_q = ok_w & ok & (U > 0) & (chord > 0)
-    rr = rot[ok_q] / (AUTOROTATION * U[ok_q] / chord[ok_q])
-    add("rotation_ratio_mean", "rotation / (0.7 U/L) mean", _mean(rr), "", len(rr))
-    add("rotation_ratio_median", "rotation / (0.7 U/L) median", _pct(rr, 50), "", len(rr))
-    add("rotation_ratio_p95", "rotation / (0.7 U/L) p95", _pct(rr, 95), "", len(rr))
-    dt = float(np.median(np.diff(t))) if F > 1 else 0.0
-    add("rotation_aliased", "bodies turning > 90 deg a frame (aliased)", _share(rot[ok_w] * dt > 0.5 * math.pi), "%",
-        ok_w.sum())
 
-    # tilt
-    ok_t = np.isfinite(tilt_mean)
-    add("tilt_mean", "tilt (median a body), mean", _mean(tilt_mean[ok_t]), "deg", ok_t.sum())
-    ok_ts = np.isfinite(tilt_std)
-    add("tilt_std_mean", "tilt std a body (whole fall), mean", _mean(tilt_std[ok_ts]), "deg", ok_ts.sum())
-    add("tilt_std_min", "tilt std a body (whole fall), min",
-        float(np.min(tilt_std[ok_ts])) if ok_ts.any() else None, "deg", ok_ts.sum())
-    add("tilt_robust_std_mean", "tilt robust std a body, mean", _mean(tilt_rob[ok_ts]), "deg", ok_ts.sum())
-    add("tilt_robust_std_min", "tilt robust std a body, min",
-        float(np.min(tilt_rob[ok_ts])) if ok_ts.any() else None, "deg", ok_ts.sum())
-    add("tilt_std_varied", f"bodies with tilt robust std >= {TILT_STD_VARIED:g} deg",
-        _share(tilt_rob[ok_ts] >= TILT_STD_VARIED), "%", ok_ts.sum())
+def rotation_metrics(v: EmitterView) -> list[Row]:
+    ok_w = np.isfinite(v.rot)
+    ok_q = ok_w & np.isfinite(v.U) & (v.U > 0) & (v.chord > 0)
+    rr = v.rot[ok_q] / (AUTOROTATION * v.U[ok_q] / v.chord[ok_q])
+    dt = float(np.median(np.diff(v.t))) if v.frames > 1 else 0.0
+    return [("rotation_rate_mean", "rotation rate mean (median |omega| a body)", _mean(v.rot[ok_w]), "rad/s",
+             ok_w.sum()),
+            ("rotation_ratio_mean", "rotation / (0.7 U/L) mean", _mean(rr), "", len(rr)),
+            ("rotation_ratio_median", "rotation / (0.7 U/L) median", _pct(rr, 50), "", len(rr)),
+            ("rotation_ratio_p95", "rotation / (0.7 U/L) p95", _pct(rr, 95), "", len(rr)),
+            ("rotation_aliased", "bodies turning > 90 deg a frame (aliased)",
+             _share(v.rot[ok_w] * dt > 0.5 * math.pi), "%", ok_w.sum())]
 
-    # phase coherence of the largest same-point group
-    groups = _same_point_groups(pos, ev)
-    add("same_point_groups", "same-point groups (>= 2 bodies)", len(groups), "", len(groups))
-    g = max(groups, key=len) if groups else np.zeros(0, dtype=np.int64)
-    add("same_point_group_size", "largest same-point group", len(g) if len(g) else None, "bodies", len(g))
-    periods = [np.mean(oscs[int(i)].periods) for i in g if int(i) in oscs and len(oscs[int(i)].periods)]
+
+def tilt_metrics(v: EmitterView) -> list[Row]:
+    ok_t, ok_ts = np.isfinite(v.tilt_mean), np.isfinite(v.tilt_std)
+    std, rob = v.tilt_std[ok_ts], v.tilt_rob[ok_ts]
+    n = ok_ts.sum()
+    return [("tilt_mean", "tilt (median a body), mean", _mean(v.tilt_mean[ok_t]), "deg", ok_t.sum()),
+            ("tilt_std_mean", "tilt std a body (whole fall), mean", _mean(std), "deg", n),
+            ("tilt_std_min", "tilt std a body (whole fall), min", float(np.min(std)) if n else None, "deg", n),
+            ("tilt_robust_std_mean", "tilt robust std a body, mean", _mean(rob), "deg", n),
+            ("tilt_robust_std_min", "tilt robust std a body, min", float(np.min(rob)) if n else None, "deg", n),
+            ("tilt_std_varied", f"bodies with tilt robust std >= {TILT_STD_VARIED:g} deg",
+             _share(rob >= TILT_STD_VARIED), "%", n)]
+
+
+def coherence_metrics(v: EmitterView) -> list[Row]:
+    g = v.group
+    rows = [("same_point_groups", "same-point groups (>= 2 bodies)", len(v.groups), "", len(v.groups)),
+            ("same_point_group_size", "largest same-point group", len(g) if len(g) else None, "bodies", len(g))]
+    periods = [np.mean(v.oscs[int(i)].periods) for i in g if int(i) in v.oscs and len(v.oscs[int(i)].periods)]
     P = float(np.median(periods)) if periods else None
-    add("coherence_period", "coherence period (group median)", P, "s", len(periods))
+    rows.append(("coherence_period", "coherence period (group median)", P, "s", len(periods)))
     for k in COHERENCE_PERIODS:
-        c, n = (None, 0) if P is None else _coherence(t, ev, oscs, g, k * P)
-        add(f"coherence_{k}p", f"phase coherence after {k} period{'s' if k > 1 else ''}", c, "", n)
+        c, n = (None, 0) if P is None else _coherence(v.t, v.ev, v.oscs, g, k * P)
+        rows.append((f"coherence_{k}p", f"phase coherence after {k} period{'s' if k > 1 else ''}", c, "", n))
+    return rows
 
-    # landing
+
+def landing_metrics(v: EmitterView) -> list[Row]:
+    ev, pos, g = v.ev, v.pos, v.group
     land = np.flatnonzero(ev.landed & (ev.f_land > ev.f_rel))
     air = ev.t_touch[land] - ev.t_rel[land]
-    add("airborne_time_mean", "airborne time mean (release to touchdown)", _mean(air), "s", len(air))
-    add("landing_time_spread", "landing time spread (CV of airborne time)", _cv(air), "%", len(air))
-    add("settle_time_mean", "settle time mean (touchdown to rest)", _mean(ev.t_land[land] - ev.t_touch[land]), "s",
-        len(land))
     # where the largest same-point group lands: the std per horizontal axis of its rest points
     down = g[ev.landed[g]] if len(g) else g
     scatter = float(pos[ev.f_land[down], down, :2].std(axis=0).mean()) if len(down) >= 2 else None
-    add("landing_scatter", "landing scatter of a same-point group (std per axis)", scatter, "m", len(down))
-    q = np.asarray(tr.orientation, dtype=np.float64)
+    q = np.asarray(v.tr.orientation, dtype=np.float64)
     f = ev.f_land[land]
     # the pairs (g - 1, g) with g0 <= g <= f_land: g0 the frame after touchdown, or the touchdown
     # frame itself for a body at rest there (a one-frame snap)
@@ -618,59 +650,92 @@ def emitter_metrics(tr: Tracks, rest: float | None = None, ev: Events | None = N
     g0 = np.maximum(ev.f_rel[land] + 1, np.where(ft < f, ft + 1, ft))
     turns = np.zeros(len(land))
     for j in range(int(np.max(f - g0)) + 1 if len(land) else 0):
-        g = f - j
-        on = g >= g0
-        turns[on] = np.maximum(turns[on], rotation_angle(q[g[on], land[on]], q[g[on] - 1, land[on]]))
+        gj = f - j
+        on = gj >= g0
+        turns[on] = np.maximum(turns[on], rotation_angle(q[gj[on], land[on]], q[gj[on] - 1, land[on]]))
     turns = np.degrees(turns)
     snaps = np.degrees(rotation_angle(q[f, land], q[f - 1, land])) if len(land) else np.zeros(0)
     plane = np.zeros(len(land))
     if len(land):
-        n0 = quat_rotate(q[f - 1, land], np.eye(3)[thin[land]])
-        n1 = quat_rotate(q[f, land], np.eye(3)[thin[land]])
+        n0 = quat_rotate(q[f - 1, land], np.eye(3)[v.thin[land]])
+        n1 = quat_rotate(q[f, land], np.eye(3)[v.thin[land]])
         plane = np.degrees(np.arccos(np.clip(np.abs(np.sum(n0 * n1, axis=1)), 0.0, 1.0)))
-    add("landing_turn_p95", "landing turn p95 (max a frame, touchdown to rest)", _pct(turns, 95), "deg/frame", len(turns))
-    add("landing_turn_max", "landing turn max", float(np.max(turns)) if len(turns) else None, "deg/frame",
-        len(turns))
-    add("landing_snap_p95", "landing snap p95 (the arrival frame)", _pct(snaps, 95), "deg", len(snaps))
-    add("landing_plane_snap_p95", "landing snap of the plane p95", _pct(plane, 95), "deg", len(plane))
+    return [("airborne_time_mean", "airborne time mean (release to touchdown)", _mean(air), "s", len(air)),
+            ("landing_time_spread", "landing time spread (CV of airborne time)", _cv(air), "%", len(air)),
+            ("settle_time_mean", "settle time mean (touchdown to rest)", _mean(ev.t_land[land] - ev.t_touch[land]),
+             "s", len(land)),
+            ("landing_scatter", "landing scatter of a same-point group (std per axis)", scatter, "m", len(down)),
+            ("landing_turn_p95", "landing turn p95 (max a frame, touchdown to rest)", _pct(turns, 95), "deg/frame",
+             len(turns)),
+            ("landing_turn_max", "landing turn max", float(np.max(turns)) if len(turns) else None, "deg/frame",
+             len(turns)),
+            ("landing_snap_p95", "landing snap p95 (the arrival frame)", _pct(snaps, 95), "deg", len(snaps)),
+            ("landing_plane_snap_p95", "landing snap of the plane p95", _pct(plane, 95), "deg", len(plane))]
 
-    # lowest outline point
-    if rest is not None and len(rel) and ev.low is not None:
-        low = np.where(tr.visible, ev.low, np.inf).min(axis=0)[rel] - rest
-        add("lowest_outline", "lowest outline point below rest plane", 1e3 * float(np.min(low)), "mm", len(rel))
-        add("lowest_outline_sunk", f"bodies ever > {SINK_DEPTH * 1e3:g} mm below", _share(low < -SINK_DEPTH), "%",
-            len(rel))
-    else:
-        add("lowest_outline", "lowest outline point below rest plane", None, "mm", 0)
-        add("lowest_outline_sunk", f"bodies ever > {SINK_DEPTH * 1e3:g} mm below", None, "%", 0)
 
-    # heading
-    ok_h = np.isfinite(heading)
-    add("heading_change_median", "heading change median", _pct(heading[ok_h], 50), "deg", ok_h.sum())
-    add("heading_turn_share", f"bodies turning heading > {HEADING_TURN:g} deg", _share(heading[ok_h] > HEADING_TURN),
-        "%", ok_h.sum())
+def outline_metrics(v: EmitterView) -> list[Row]:
+    sunk = f"bodies ever > {SINK_DEPTH * 1e3:g} mm below"
+    if v.rest is None or not len(v.rel) or v.ev.low is None:
+        return [("lowest_outline", "lowest outline point below rest plane", None, "mm", 0),
+                ("lowest_outline_sunk", sunk, None, "%", 0)]
+    low = np.where(v.tr.visible, v.ev.low, np.inf).min(axis=0)[v.rel] - v.rest
+    return [("lowest_outline", "lowest outline point below rest plane", 1e3 * float(np.min(low)), "mm", len(v.rel)),
+            ("lowest_outline_sunk", sunk, _share(low < -SINK_DEPTH), "%", len(v.rel))]
 
-    # cloud spread
-    zstd = {}
-    t0 = float(np.min(ev.t_rel[rel])) if len(rel) else None
+
+def heading_metrics(v: EmitterView) -> list[Row]:
+    h = v.heading[np.isfinite(v.heading)]
+    return [("heading_change_median", "heading change median", _pct(h, 50), "deg", len(h)),
+            ("heading_turn_share", f"bodies turning heading > {HEADING_TURN:g} deg", _share(h > HEADING_TURN), "%",
+             len(h))]
+
+
+def cloud_metrics(v: EmitterView) -> list[Row]:
+    ev, t, F = v.ev, v.t, v.frames
+    rows, zstd = [], {}
+    t0 = float(np.min(ev.t_rel[v.rel])) if len(v.rel) else None
     half = 0.5 * (t[1] - t[0]) if F > 1 else 0.0
     for tc in CLOUD_TIMES:
-        lab = f"{tc:g}s"
         zs = rs = None
         n = 0
         if t0 is not None and t0 + tc <= t[-1] + half:
             f = int(np.argmin(np.abs(t - (t0 + tc))))
-            p = pos[f, ev.released & (ev.f_rel <= f) & (f < ev.f_end)]
+            p = v.pos[f, ev.released & (ev.f_rel <= f) & (f < ev.f_end)]
             n = len(p)
             if n >= 2:
                 zs = float(np.std(p[:, 2]))
                 rs = float(np.sqrt(np.mean(np.sum((p[:, :2] - p[:, :2].mean(axis=0)) ** 2, axis=1))))
         zstd[tc] = zs
-        add(f"spread_z_{lab}", f"cloud height std at {tc:g} s", zs, "m", n)
-        add(f"spread_r_{lab}", f"cloud horizontal radius at {tc:g} s", rs, "m", n)
+        rows.append((f"spread_z_{tc:g}s", f"cloud height std at {tc:g} s", zs, "m", n))
+        rows.append((f"spread_r_{tc:g}s", f"cloud horizontal radius at {tc:g} s", rs, "m", n))
     z0, z3 = zstd.get(CLOUD_TIMES[0]), zstd.get(CLOUD_TIMES[-1])
-    add("spread_z_ratio", f"cloud height std {CLOUD_TIMES[-1]:g} s / {CLOUD_TIMES[0]:g} s",
-        z3 / z0 if z0 and z3 is not None else None, "", 2 if z0 and z3 is not None else 0)
+    both = bool(z0) and z3 is not None
+    rows.append(("spread_z_ratio", f"cloud height std {CLOUD_TIMES[-1]:g} s / {CLOUD_TIMES[0]:g} s",
+                 z3 / z0 if both else None, "", 2 if both else 0))
+    return rows
+
+
+#: The metric groups of ``lightfall stats``, in the order they are reported: each maps an
+#: :class:`EmitterView` to its rows. A new metric is one function here.
+METRICS = (chord_metrics, descent_metrics, oscillation_metrics, rotation_metrics, tilt_metrics, coherence_metrics,
+           landing_metrics, outline_metrics, heading_metrics, cloud_metrics)
+
+
+def emitter_metrics(tr: Tracks, rest: float | None = None, ev: Events | None = None) -> tuple[dict, list[Metric]]:
+    """The counts ({bodies, measured, released, landed}: the emitter's bodies, those measured, and
+    of those the released and landed ones) and the metrics (:data:`METRICS`) of one emitter;
+    ``rest`` is the rest plane height (m) for the lowest outline point, None to skip that metric;
+    ``ev`` its :func:`events` when already found."""
+    ev = events(tr) if ev is None else ev
+    view = emitter_view(tr, rest, ev)
+    N = tr.visible.shape[1]
+    counts = {"bodies": int(N if tr.total is None else tr.total), "measured": int(N),
+              "released": int(len(view.rel)), "landed": int(ev.landed.sum())}
+    out = []
+    for group in METRICS:
+        for key, label, value, unit, n in group(view):
+            v = None if value is None or not np.isfinite(value) else float(value)
+            out.append(Metric(key, label, v, unit, int(n)))
     return counts, out
 
 
