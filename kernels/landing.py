@@ -53,24 +53,6 @@ def outline_depth(q: wp.quat, half_size: wp.vec2, outline: int) -> float:
 
 
 @wp.func
-def outline_depth_rate(q: wp.quat, w: wp.vec3, half_size: wp.vec2, outline: int) -> float:
-    """d/dt of :func:`outline_depth` (m/s) under the world angular velocity ``w`` (rad/s): the
-    axes' heights change as (w x axis)_z."""
-    ex = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
-    ey = wp.quat_rotate(q, wp.vec3(0.0, 1.0, 0.0))
-    dzx = wp.cross(w, ex)[2]
-    dzy = wp.cross(w, ey)[2]
-    a = half_size[0]
-    b = half_size[1]
-    if outline == OUTLINE_ELLIPSE:
-        d = wp.sqrt(a * a * ex[2] * ex[2] + b * b * ey[2] * ey[2])
-        if d < 1.0e-9:
-            return 0.0
-        return (a * a * ex[2] * dzx + b * b * ey[2] * dzy) / d
-    return a * wp.sign(ex[2]) * dzx + b * wp.sign(ey[2]) * dzy
-
-
-@wp.func
 def contact_fraction(clearance_start: float, clearance_end: float) -> float:
     """Where in the step (0..1) the clearance of the lowest outline point, linear between its
     values at the step's start and end (m; the end's <= 0), reaches 0; 0 when the step starts

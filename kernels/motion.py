@@ -5,7 +5,7 @@ One thread per body. A body is always inside one *segment* of a primitive motion
 - planar motions (SD excepted: PT, TC, PF) play a trajectory-database segment in the vertical
   plane of azimuth phi: in-plane offset s -> s (cos phi, sin phi), tilt theta about the
   horizontal axis normal to that plane;
-- Eq. 7 motions (SD, TH, PS) follow x = A_e cos psi (1 + eps sin k psi), y = A_e sin psi (...),
+- rose motions (SD, TH, PS) follow Eq. 7, x = A_e cos psi (1 + eps sin k psi), y = A_e sin psi (...),
   z = h - U t with psi = psi0 + spin tau, banking toward the centre, heading along the path.
 
 tau = Omega t is the segment's own time. At every segment boundary (tau >= duration) the body
@@ -23,7 +23,7 @@ hands the point where it ended on as the next one's origin less that one's own o
 the old segment's end and the new one's start is blended out exponentially (blend_velocity). A
 step evaluates the path once per segment it meets (still_eval): the common step at its end, a
 splicing step also at the old segment's end. Orientation is continuous: a tilt offset that
-decays for planar -> planar splices, and for changes between planar and Eq. 7 motions a
+decays for planar -> planar splices, and for changes between planar and rose motions a
 rotation offset from the new segment's own orientation that turns out about a fixed axis over
 the blend window. A frame's angular velocity is the orientation's instantaneous rate, from the
 same formulas (never a difference over the step, which would alias rotations of more than pi a
@@ -54,6 +54,13 @@ import warp as wp
 
 from lightfall.kernels.flags import (
     FLAG_LANDED,
+    MOTION_COUNT,
+    MOTION_PF,
+    MOTION_PS,
+    MOTION_PT,
+    MOTION_SD,
+    MOTION_TC,
+    MOTION_TH,
     FLAG_RELEASED,
     FLAG_SETTLING,
     FLAG_SIDE,
@@ -108,9 +115,9 @@ class MotionConstants:
     """Shared constants (lightfall.primitives.MotionParams plus the Markov tables)."""
 
     seed: int
-    markov_cdf: wp.array(dtype=float)  # (216,) [k-1][i-1][j-1] cumulative
-    initial_cdf: wp.array(dtype=float)  # (36,) [k-1][j-1] cumulative
-    deviation: wp.array(dtype=float)  # (7,) c_i by regime index (0 unused)
+    markov_cdf: wp.array(dtype=float)  # (M^3,) [k-1][i-1][j-1] cumulative, M = MOTION_COUNT
+    initial_cdf: wp.array(dtype=float)  # (M^2,) [k-1][j-1] cumulative
+    deviation: wp.array(dtype=float)  # (M + 1,) c_i by the motion's value (0 unused)
     helical_epsilon: float
     helical_k: float
     max_bank: float
@@ -171,12 +178,12 @@ class Bodies:
     segment_origin: wp.array(dtype=wp.vec3)  # (N,) m: the position less the still-air offset and the blend
     orientation: wp.array(dtype=wp.quat)  # (N,) (x, y, z, w)
     segment_time: wp.array(dtype=float)  # (N,) tau = Omega t since the segment began
-    segment_index: wp.array(dtype=wp.int32)  # (N,) database segment; -1 in Eq. 7 motions
+    segment_index: wp.array(dtype=wp.int32)  # (N,) database segment; -1 in rose motions
     plane_azimuth: wp.array(dtype=float)  # (N,) rad: planar phi, Eq. 7's phase at the segment start
     segment_angle: wp.array(dtype=wp.vec2)  # (N,) rad: tilt base and decaying offset; (heading, 0) in Eq. 7
     amplitude: wp.array(dtype=float)  # (N,) m: r l (planar), A_e (Eq. 7)
     blend_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: splice velocity mismatch blending out
-    splice_orientation: wp.array(dtype=wp.quat)  # (N,) offset at the last planar <-> Eq. 7 splice
+    splice_orientation: wp.array(dtype=wp.quat)  # (N,) offset at the last planar <-> rose splice
     wind_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: the wind followed (response time > 0)
     flags: wp.array(dtype=wp.int32)  # (N,) bit field (FLAG_*)
     rng: wp.array(dtype=wp.uint32)  # (N,) PCG state
@@ -240,12 +247,20 @@ def get_side(flags: int) -> float:
 
 @wp.func
 def get_regime(flags: int) -> int:
-    return (flags >> REGIME_SHIFT) & 7
+    return (flags >> REGIME_SHIFT) & FLAG_STATE_MASK  # a Motion, as wide as the state's bits
 
 
 @wp.func
-def is_planar(state: int) -> bool:
-    return state == 2 or state == 3 or state == 4
+def is_planar(motion: int) -> bool:
+    """Whether ``motion`` plays database segments in a vertical plane (PT, TC, PF); the others
+    follow Eq. 7's rose."""
+    return motion == MOTION_PT or motion == MOTION_TC or motion == MOTION_PF
+
+
+@wp.func
+def is_helical(motion: int) -> bool:
+    """Whether ``motion``'s rose runs at the helical rate (TH, PS)."""
+    return motion == MOTION_TH or motion == MOTION_PS
 
 
 @wp.func
@@ -260,7 +275,7 @@ def segment_locate(db: Database, seg: int, tau: float) -> wp.vec3:
 
 
 @wp.func
-def eq7_point(psi: float, amplitude: float, eps: float, k: float) -> wp.vec4:
+def rose_point(psi: float, amplitude: float, eps: float, k: float) -> wp.vec4:
     """Eq. 7's horizontal path at psi: (x, y, dx/dpsi, dy/dpsi) about the centre."""
     c = wp.cos(psi)
     s = wp.sin(psi)
@@ -275,7 +290,7 @@ def eq7_point(psi: float, amplitude: float, eps: float, k: float) -> wp.vec4:
 
 
 @wp.func
-def eq7_turn_rate(psi: float, eps: float, k: float) -> float:
+def rose_turn_rate(psi: float, eps: float, k: float) -> float:
     """d(alpha)/d(psi) of the direction alpha of Eq. 7's tangent: (r^2 + 2 r'^2 - r r'') /
     (r^2 + r'^2) of the polar curve r = A_e (1 + eps sin k psi) (A_e cancels); 1 on a circle."""
     if eps == 0.0:
@@ -318,9 +333,9 @@ def rotation_quat(v: wp.vec3) -> wp.quat:
 
 
 @wp.func
-def eq7_shape(state: int, consts: MotionConstants) -> wp.vec2:
+def rose_shape(state: int, consts: MotionConstants) -> wp.vec2:
     """(epsilon_e, k) of Eq. 7 for SD, TH, PS (Eq. 8)."""
-    if state == 5:
+    if state == MOTION_TH:
         return wp.vec2(consts.helical_epsilon, consts.helical_k)
     return wp.vec2(0.0, 1.0)
 
@@ -358,7 +373,7 @@ def half_angle(c: float, sn: float) -> wp.vec2:
 
 
 @wp.func
-def eq7_bank(consts: MotionConstants, amp: float, omega: float, ell: float, psi: float, k: float,
+def rose_bank(consts: MotionConstants, amp: float, omega: float, ell: float, psi: float, k: float,
              bank: float) -> wp.vec2:
     """tan of Eq. 7's bank angle and its derivative d/dpsi: atan(A_e Omega^2 / g), at most
     max_bank (bank_limit_tan 0); else combined with the glide inclination (tan glide_tilt A_e /
@@ -379,11 +394,11 @@ def eq7_bank(consts: MotionConstants, amp: float, omega: float, ell: float, psi:
 
 
 @wp.func
-def eq7_orientation(state: int, heading: float, point: wp.vec4, spin: float, amp: float, omega: float,
+def rose_orientation(state: int, heading: float, point: wp.vec4, spin: float, amp: float, omega: float,
                     bank_tan: float, consts: MotionConstants) -> wp.quat:
     """Heading along Eq. 7's path (chord along the tangent), banked toward the centre by
-    atan(``bank_tan``) (:func:`eq7_bank`); steady descent lies flat at a steady heading."""
-    if state == 1:
+    atan(``bank_tan``) (:func:`rose_bank`); steady descent lies flat at a steady heading."""
+    if state == MOTION_SD:
         return yaw(heading + 0.5 * PI)
     tx = point[2] * spin
     ty = point[3] * spin
@@ -431,10 +446,10 @@ def search_tree_child(db: Database, consts: MotionConstants, state: int, side: i
     feature vector (side 2 c_i r, -pi); PT and PF glide by tumbling / fluttering segments, TC
     draws its kind and its Box-Muller scale r; a random member of the nearest class is taken."""
     kind = KIND_FLUTTER
-    if state == 2 or (state == 3 and u0 < consts.chaos_tumble_probability):
+    if state == MOTION_PT or (state == MOTION_TC and u0 < consts.chaos_tumble_probability):
         kind = KIND_TUMBLE
     r = float(1.0)
-    if state == 3:
+    if state == MOTION_TC:
         r = chaos_scale(u1, u2, consts)
     key = wp.vec2(float(side) * 2.0 * consts.deviation[state] * r, -PI)
     c = nearest_class(db, kind, side, key)
@@ -463,16 +478,18 @@ def segment_variety(consts: MotionConstants, state: int, u5: float, u6: float, u
         rate = wp.exp(consts.segment_rate_sigma * ra * wp.cos(2.0 * PI * u6))
         amp = wp.exp(consts.segment_amplitude_sigma * ra * wp.sin(2.0 * PI * u6))
         turn = consts.plane_walk * wp.sqrt(-2.0 * wp.log(u7 + 1.0e-7)) * wp.cos(2.0 * PI * u8)
-    if state == 5 or state == 6:
+    if is_helical(state):
         rate = rate * consts.helical_rate
     return wp.vec3(rate, amp, turn)
 
 
 @wp.func
 def markov_next(consts: MotionConstants, k: int, state: int, u: float) -> int:
-    base = ((k - 1) * 6 + (state - 1)) * 6
+    """The next motion of a body of main regime ``k`` in ``state``, from the uniform ``u`` and
+    the chain's cumulative row (never below ``state``, never above ``k``)."""
+    base = ((k - 1) * MOTION_COUNT + (state - 1)) * MOTION_COUNT
     nxt = k
-    for j in range(6):
+    for j in range(MOTION_COUNT):
         if nxt == k and j + 1 >= state and j + 1 <= k:
             if u < consts.markov_cdf[base + j]:
                 nxt = j + 1
@@ -481,9 +498,10 @@ def markov_next(consts: MotionConstants, k: int, state: int, u: float) -> int:
 
 @wp.func
 def initial_state(consts: MotionConstants, k: int, u: float) -> int:
-    base = (k - 1) * 6
+    """The first motion of a body of main regime ``k``, from the uniform ``u``."""
+    base = (k - 1) * MOTION_COUNT
     s = k
-    for j in range(6):
+    for j in range(MOTION_COUNT):
         if s == k and j + 1 <= k:
             if u < consts.initial_cdf[base + j]:
                 s = j + 1
@@ -511,17 +529,57 @@ def planar_theta(consts: MotionConstants, angle: wp.vec2, theta_seg: float, tau:
     return angle[0] + theta_seg + angle[1] * (1.0 - smoothstep(tau / window))
 
 
+@wp.struct
+class Segment:
+    """The segment of a primitive motion a body is in: everything its still-air path reads
+    (:func:`still_eval`) besides the segment time tau. Stored in the State as segment_index,
+    plane_azimuth, segment_angle, amplitude, the Markov state and side bits of flags and
+    segment_rate (omega and ell follow from the Model's U and Omega and that rate)."""
+
+    motion: int  # Motion (lightfall.kernels.flags) 1..6
+    index: int  # database segment (planar motions); -1 on Eq. 7's rose
+    phase: float  # rad: the plane azimuth phi (planar), the rose's phase psi0 at the segment start
+    angle: wp.vec2  # rad: tilt base and decaying splice offset (planar); (steady heading, 0) on the rose
+    amplitude: float  # m: r l (planar), A_e (rose)
+    spin: float  # glide side / spin direction, +-1
+    ell: float  # m: the length scale U / Omega
+    omega: float  # rad/s: the segment's Omega (the body's times the segment's rate)
+    bank: float  # the body's bank factor (Model.body_variety[1]; :func:`rose_bank`)
+
+
+@wp.struct
+class SegmentDraw:
+    """The uniforms a new segment is chosen with (:func:`draw_segment`), in the order of the
+    body's PCG stream."""
+
+    rng: wp.uint32  # the stream after the draws
+    child: wp.vec4  # the search tree's draws (:func:`search_tree_child`: TC's kind, Box-Muller r, member)
+    side: float  # TC's random glide side (a release draws it too and skips it: :func:`begin_bodies`)
+    variety: wp.vec3  # the segment's own (Omega factor, amplitude factor, plane turn): segment_variety
+
+
+#: What :func:`still_eval` is asked for besides the offset (bits of its ``want``).
+WANT_ORIENTATION = wp.constant(1)
+WANT_VELOCITY = wp.constant(2)
+WANT_ANGULAR_VELOCITY = wp.constant(4)
+
+
 @wp.func
-def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau: float, phi: float, amp: float,
-               angle: wp.vec2, spin: float, ell: float, omega: float, bank: float, want_orientation: int,
-               want_velocity: int, want_angular_velocity: int) -> StillPose:
-    """Still-air offset, and the orientation, the velocity and the angular velocity when asked
-    for, at tau, from one database lookup (planar) or one point of Eq. 7. The angular velocity
-    is the orientation's own rate: the tilt rate about the plane's normal (planar), the turn of
-    the heading along Eq. 7's path and the bank's own rate about the tangent (Eq. 7; ``bank``
-    the body's bank factor, :func:`eq7_bank`)."""
+def still_eval(db: Database, consts: MotionConstants, g: Segment, tau: float, want: int) -> StillPose:
+    """Still-air offset of segment ``g`` at ``tau``, and the orientation, the velocity and the
+    angular velocity when asked for (``want``: WANT_* bits), from one database lookup (planar)
+    or one point of Eq. 7's rose. The angular velocity is the orientation's own rate: the tilt
+    rate about the plane's normal (planar), the turn of the heading along the rose and the
+    bank's own rate about the tangent (rose; ``g.bank`` the body's bank factor,
+    :func:`rose_bank`)."""
     out = StillPose()
+    state = g.motion
+    amp = g.amplitude
+    ell = g.ell
+    omega = g.omega
+    angle = g.angle
     if is_planar(state):
+        seg = g.index
         loc = segment_locate(db, seg, tau)
         a = int(loc[0])
         f = loc[1]
@@ -535,16 +593,16 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
         s = hermite(pa[0], pb[0], va[0], vb[0], f)
         z = hermite(pa[1], pb[1], va[1], vb[1], f)
         th = hermite(ra[4], rb[4], ra[5] * h, rb[5] * h, f)
-        plane = plane_of(phi)
+        plane = plane_of(g.phase)
         scale_z = ell / db.segment_scale[seg][1]
         out.offset = wp.vec3(s * amp * plane[0], s * amp * plane[1], z * scale_z)
-        if want_orientation != 0:
+        if (want & WANT_ORIENTATION) != 0:
             out.orientation = planar_orientation(plane, planar_theta(consts, angle, th, tau))
-        if want_velocity != 0:
+        if (want & WANT_VELOCITY) != 0:
             ds = hermite_slope(pa[0], pb[0], va[0], vb[0], f) * amp * omega / h
             dz = hermite_slope(pa[1], pb[1], va[1], vb[1], f) * scale_z * omega / h
             out.velocity = wp.vec3(ds * plane[0], ds * plane[1], dz)
-        if want_angular_velocity != 0:
+        if (want & WANT_ANGULAR_VELOCITY) != 0:
             # d theta / d tau: the segment's tilt, and the splice offset decaying (planar_theta)
             dth = hermite_slope(ra[4], rb[4], ra[5] * h, rb[5] * h, f) / h
             window = 3.0 * consts.blend_fraction * PI
@@ -553,25 +611,26 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
                 dth = dth - angle[1] * 6.0 * x * (1.0 - x) / window
             out.angular_velocity = wp.vec3(-plane[1], plane[0], 0.0) * (dth * omega)
         return out
-    shape = eq7_shape(state, consts)
-    psi = phi + spin * tau
-    pt = eq7_point(psi, amp, shape[0], shape[1])
+    spin = g.spin
+    shape = rose_shape(state, consts)
+    psi = g.phase + spin * tau
+    pt = rose_point(psi, amp, shape[0], shape[1])
     out.offset = wp.vec3(pt[0], pt[1], -ell * tau)
     bk = wp.vec2(0.0, 0.0)
-    if state != 1 and (want_orientation != 0 or want_angular_velocity != 0):
-        bk = eq7_bank(consts, amp, omega, ell, psi, shape[1], bank)
-    if want_orientation != 0:
-        out.orientation = eq7_orientation(state, angle[0], pt, spin, amp, omega, bk[0], consts)
+    if state != MOTION_SD and (want & (WANT_ORIENTATION | WANT_ANGULAR_VELOCITY)) != 0:
+        bk = rose_bank(consts, amp, omega, ell, psi, shape[1], g.bank)
+    if (want & WANT_ORIENTATION) != 0:
+        out.orientation = rose_orientation(state, angle[0], pt, spin, amp, omega, bk[0], consts)
     out.velocity = wp.vec3(pt[2] * spin, pt[3] * spin, -ell) * omega
     tl = wp.sqrt(pt[2] * pt[2] + pt[3] * pt[3])
-    if want_angular_velocity != 0 and state != 1 and tl >= 1.0e-12:
+    if (want & WANT_ANGULAR_VELOCITY) != 0 and state != MOTION_SD and tl >= 1.0e-12:
         # q = yaw(Y) * bank about body y: the heading Y turns at the rate of the tangent's
         # direction (psi = psi0 + spin tau), the bank about the tangent at its own rate
-        out.angular_velocity = wp.vec3(0.0, 0.0, eq7_turn_rate(psi, shape[0], shape[1]) * spin * omega)
+        out.angular_velocity = wp.vec3(0.0, 0.0, rose_turn_rate(psi, shape[0], shape[1]) * spin * omega)
         if bk[1] != 0.0:
             tx = pt[2] * spin / tl
             ty = pt[3] * spin / tl
-            # the bank's sign as in eq7_orientation: the normal tilts toward the centre
+            # the bank's sign as in rose_orientation: the normal tilts toward the centre
             sgn = float(1.0)
             if ty * (-pt[0]) - tx * (-pt[1]) < 0.0:
                 sgn = -1.0
@@ -581,78 +640,138 @@ def still_eval(db: Database, consts: MotionConstants, state: int, seg: int, tau:
 
 
 @wp.func
-def segment_start(db: Database, consts: MotionConstants, state: int, seg: int, phi: float, amp: float, spin: float,
-                  ell: float, omega: float) -> StillPose:
-    """Offset and velocity at a segment's start (tau = 0), straight from its first sample or
-    Eq. 7's point at the phase phi (the orientation is not set)."""
+def start_pose(db: Database, consts: MotionConstants, g: Segment) -> StillPose:
+    """Offset and velocity at segment ``g``'s start (tau = 0), straight from its first sample or
+    the rose's point at its phase (the orientation is not set)."""
     out = StillPose()
-    if is_planar(state):
-        a = seg * db.samples_per_segment
+    amp = g.amplitude
+    omega = g.omega
+    if is_planar(g.motion):
+        a = g.index * db.samples_per_segment
         r = db.samples[a]
-        plane = plane_of(phi)
-        scale_z = ell / db.segment_scale[seg][1]
+        plane = plane_of(g.phase)
+        scale_z = g.ell / db.segment_scale[g.index][1]
         out.offset = wp.vec3(r[0] * amp * plane[0], r[0] * amp * plane[1], r[1] * scale_z)
         out.velocity = wp.vec3(r[2] * amp * plane[0], r[2] * amp * plane[1], r[3] * scale_z) * omega
         return out
-    shape = eq7_shape(state, consts)
-    pt = eq7_point(phi, amp, shape[0], shape[1])
+    shape = rose_shape(g.motion, consts)
+    pt = rose_point(g.phase, amp, shape[0], shape[1])
     out.offset = wp.vec3(pt[0], pt[1], 0.0)
-    out.velocity = wp.vec3(pt[2] * spin, pt[3] * spin, -ell) * omega
+    out.velocity = wp.vec3(pt[2] * g.spin, pt[3] * g.spin, -g.ell) * omega
     return out
 
 
 @wp.func
-def planar_theta_end(db: Database, seg: int, angle: wp.vec2) -> float:
-    """The tilt at the end of a planar segment (the offset has decayed)."""
+def planar_theta_end(db: Database, g: Segment) -> float:
+    """The tilt at the end of planar segment ``g`` (the offset has decayed)."""
     n = db.samples_per_segment
-    return angle[0] + db.samples[seg * n + n - 1][4]
+    return g.angle[0] + db.samples[g.index * n + n - 1][4]
+
+
+@wp.func
+def draw_segment(consts: MotionConstants, motion: int, rng: wp.uint32) -> SegmentDraw:
+    """The draws of a new segment of ``motion`` from the stream ``rng``: four for the search
+    tree's child, one for TC's side, and with variety four for the segment's own factors
+    (:func:`segment_variety`; without, (helical_rate or 1, 1, 0))."""
+    d = SegmentDraw()
+    u0 = wp.randf(rng)
+    u1 = wp.randf(rng)
+    u2 = wp.randf(rng)
+    u3 = wp.randf(rng)
+    d.child = wp.vec4(u0, u1, u2, u3)
+    d.side = wp.randf(rng)
+    d.variety = wp.vec3(1.0, 1.0, 0.0)
+    if consts.variety != 0:
+        d.variety = segment_variety(consts, motion, wp.randf(rng), wp.randf(rng), wp.randf(rng), wp.randf(rng))
+    elif is_helical(motion):
+        d.variety = segment_variety(consts, motion, 0.0, 0.0, 0.0, 0.0)
+    d.rng = rng
+    return d
+
+
+@wp.func
+def start_segment(db: Database, consts: MotionConstants, motion: int, side: int, d: SegmentDraw, omega: float,
+                  ell: float, body_variety: wp.vec4) -> Segment:
+    """A new segment of ``motion`` gliding / spinning to ``side`` (+-1) at ``omega`` (rad/s, the
+    segment's own) and length scale ``ell`` (m), from its draws ``d``: a planar motion's child
+    of the trajectory-search tree (Sect. 4.3.1) at in-plane amplitude r l, a rose's amplitude
+    A_e = c_i l; with variety times the segment's and the body's amplitude factors. Used by the
+    release (:func:`begin_bodies`) and every splice (:func:`splice`), which set the phase and
+    the angle (phase 0, angle 0 here)."""
+    g = Segment()
+    g.motion = motion
+    g.spin = float(side)
+    g.omega = omega
+    g.ell = ell
+    g.bank = body_variety[1]
+    g.index = -1
+    g.phase = 0.0
+    g.angle = wp.vec2(0.0, 0.0)
+    if is_planar(motion):
+        child = search_tree_child(db, consts, motion, side, d.child[0], d.child[1], d.child[2], d.child[3])
+        g.index = int(child[0])
+        g.amplitude = ell * child[1]
+    else:
+        g.amplitude = consts.deviation[motion] * ell
+    if consts.variety != 0:
+        g.amplitude = g.amplitude * d.variety[1] * body_variety[0]
+    return g
+
+
+@wp.func
+def store_segment(g: Segment, i: int, bodies: Bodies):
+    """Segment ``g``'s own fields of body ``i`` (the Markov state and side are in its flags,
+    omega and ell in its segment rate)."""
+    bodies.segment_index[i] = g.index
+    bodies.plane_azimuth[i] = g.phase
+    bodies.segment_angle[i] = g.angle
+    bodies.amplitude[i] = g.amplitude
+
+
+@wp.func
+def load_segment(i: int, flags: int, omega: float, bodies: Bodies) -> Segment:
+    """Body ``i``'s current segment (``omega``: its Omega times the segment's rate)."""
+    g = Segment()
+    g.motion = get_state(flags)
+    g.index = bodies.segment_index[i]
+    g.phase = bodies.plane_azimuth[i]
+    g.angle = bodies.segment_angle[i]
+    g.amplitude = bodies.amplitude[i]
+    g.spin = get_side(flags)
+    g.omega = omega
+    g.ell = bodies.speed[i] / omega
+    g.bank = bodies.variety[i][1]
+    return g
 
 
 # ----------------------------------------------------------------------------------------------
 # kernels
 
 
+@wp.struct
+class Release:
+    """What a release reads besides :class:`Bodies` (the Model's, lightfall.types), N bodies."""
+
+    body_id: wp.array(dtype=wp.int32)  # (N,) global id: the PCG stream's offset
+    regime: wp.array(dtype=wp.int32)  # (N,) main regime k, a Motion
+    position: wp.array(dtype=wp.vec3)  # (N,) m, z up: the release point
+    # (N,) or shorter, (x, y, z, w): a pose to be released in (a zero row, or none: the motion's own)
+    orientation: wp.array(dtype=wp.quat)
+
+
 @wp.kernel
-def begin_bodies(
-    # Model:
-    body_id: wp.array(dtype=wp.int32),
-    body_speed: wp.array(dtype=float),
-    body_omega: wp.array(dtype=float),
-    body_regime: wp.array(dtype=wp.int32),
-    body_release_position: wp.array(dtype=wp.vec3),
-    body_variety: wp.array(dtype=wp.vec4),
-    body_drift: wp.array(dtype=float),
-    body_half_size: wp.array(dtype=wp.vec2),
-    body_release_orientation: wp.array(dtype=wp.quat),
-    db: Database,
-    consts: MotionConstants,
-    # State out:
-    position_out: wp.array(dtype=wp.vec3),
-    segment_origin_out: wp.array(dtype=wp.vec3),
-    orientation_out: wp.array(dtype=wp.quat),
-    velocity_out: wp.array(dtype=wp.vec3),
-    angular_velocity_out: wp.array(dtype=wp.vec3),
-    segment_time_out: wp.array(dtype=float),
-    segment_index_out: wp.array(dtype=wp.int32),
-    plane_azimuth_out: wp.array(dtype=float),
-    segment_angle_out: wp.array(dtype=wp.vec2),
-    amplitude_out: wp.array(dtype=float),
-    blend_velocity_out: wp.array(dtype=wp.vec3),
-    splice_orientation_out: wp.array(dtype=wp.quat),
-    flags_out: wp.array(dtype=wp.int32),
-    rng_out: wp.array(dtype=wp.uint32),
-    segment_rate_out: wp.array(dtype=float),
-):
-    """Initial state: draw the plane azimuth, glide side and initial Markov state, and start
-    the first segment at the release point (hidden until the release time); with variety the
-    first segment's own factors (:func:`segment_variety`) and a random release pose, a tilt of
-    up to release_tilt about a random horizontal axis that turns out into the segment's own
-    orientation over the blend window (FLAG_SLERP). A body with a release orientation (a
-    non-zero row of ``body_release_orientation``, which may be shorter than the bodies: the
-    rest have none) starts in it and turns out from it the same way."""
+def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionConstants):
+    """Initial state (the State's fields of ``bodies``): draw the plane azimuth, glide side and
+    initial Markov state, and start the first segment (:func:`start_segment`, from the same
+    draws as a splice's) at the release point (hidden until the release time); with variety
+    the first segment's own factors and a random release pose, a tilt of up to release_tilt
+    about a random horizontal axis that turns out into the segment's own orientation over the
+    blend window (FLAG_SLERP). A body with a release orientation (a non-zero row of
+    ``release.orientation``, which may be shorter than the bodies: the rest have none) starts
+    in it and turns out from it the same way."""
     i = wp.tid()
-    rng = wp.rand_init(consts.seed, body_id[i])
-    k = body_regime[i]
+    rng = wp.rand_init(consts.seed, release.body_id[i])
+    k = release.regime[i]
     phi = 2.0 * PI * wp.randf(rng)
     side = int(1)
     if wp.randf(rng) < 0.5:
@@ -661,73 +780,51 @@ def begin_bodies(
     flags = state | (k << REGIME_SHIFT)
     if side > 0:
         flags = flags | FLAG_SIDE
-    U = body_speed[i]
-    # choose the first segment exactly as at a splice, from rest at the release point
-    u0 = wp.randf(rng)
-    u1 = wp.randf(rng)
-    u2 = wp.randf(rng)
-    u3 = wp.randf(rng)
-    # a splice's fifth draw (the TC side, drawn above here): drawn and dropped, as every body's
-    # stream has always been started; removing it would change every later random choice
-    wp.randf(rng)
-    var = wp.vec3(1.0, 1.0, 0.0)
+    # the first segment drawn exactly as at a splice, from rest at the release point; the
+    # splice's TC side draw (d.side) is skipped here: the side was drawn above, and keeping the
+    # draw keeps every later random choice of the body's stream where it has always been
+    d = draw_segment(consts, state, rng)
+    rng = d.rng
+    var = d.variety
+    p_release = release.position[i]
     tilt = wp.quat_identity()
-    if consts.variety != 0:
-        var = segment_variety(consts, state, wp.randf(rng), wp.randf(rng), wp.randf(rng), wp.randf(rng))
-        if consts.release_tilt > 0.0:
-            a = 2.0 * PI * wp.randf(rng)
-            angle_max = consts.release_tilt
-            # no lower than the ground: a body released near it tilts at most so far that its
-            # outline (half extent r) stays above it, sin(tilt) r <= z - ground
-            r = wp.max(body_half_size[i][0], body_half_size[i][1])
-            clearance = body_release_position[i][2] - consts.ground_height
-            if r * wp.sin(angle_max) > clearance:
-                angle_max = wp.asin(wp.clamp(clearance / r, 0.0, 1.0))
-            tilt = wp.quat_from_axis_angle(wp.vec3(wp.cos(a), wp.sin(a), 0.0), angle_max * wp.randf(rng))
-            flags = flags | FLAG_SLERP
-    elif state == 5 or state == 6:
-        var = segment_variety(consts, state, 0.0, 0.0, 0.0, 0.0)
-    omega = body_omega[i] * var[0]
-    ell = U / omega
-    bank = body_variety[i][1]
-    seg = int(-1)
-    amp = float(0.0)
-    angle = wp.vec2(0.0, 0.0)
-    if is_planar(state):
-        child = search_tree_child(db, consts, state, side, u0, u1, u2, u3)
-        seg = int(child[0])
-        amp = ell * child[1]
-    else:
-        amp = consts.deviation[state] * ell
-        angle = wp.vec2(phi, 0.0)
-    if consts.variety != 0:
-        amp = amp * var[1] * body_variety[i][0]
-    spin = float(side)
-    start = still_eval(db, consts, state, seg, 0.0, phi, amp, angle, spin, ell, omega, bank, 1, 1, 0)
-    position_out[i] = body_release_position[i]
-    segment_origin_out[i] = body_release_position[i] - start.offset  # the blend is 0 at tau = 0
-    if i < body_release_orientation.shape[0]:
-        q_release = body_release_orientation[i]
+    if consts.variety != 0 and consts.release_tilt > 0.0:
+        a = 2.0 * PI * wp.randf(rng)
+        angle_max = consts.release_tilt
+        # no lower than the ground: a body released near it tilts at most so far that its
+        # outline (half extent r) stays above it, sin(tilt) r <= z - ground
+        r = wp.max(bodies.half_size[i][0], bodies.half_size[i][1])
+        clearance = p_release[2] - consts.ground_height
+        if r * wp.sin(angle_max) > clearance:
+            angle_max = wp.asin(wp.clamp(clearance / r, 0.0, 1.0))
+        tilt = wp.quat_from_axis_angle(wp.vec3(wp.cos(a), wp.sin(a), 0.0), angle_max * wp.randf(rng))
+        flags = flags | FLAG_SLERP
+    omega = bodies.omega[i] * var[0]
+    g = start_segment(db, consts, state, side, d, omega, bodies.speed[i] / omega, bodies.variety[i])
+    g.phase = phi
+    if not is_planar(state):
+        g.angle = wp.vec2(phi, 0.0)
+    start = still_eval(db, consts, g, 0.0, WANT_ORIENTATION | WANT_VELOCITY)
+    bodies.position[i] = p_release
+    bodies.segment_origin[i] = p_release - start.offset  # the blend is 0 at tau = 0
+    if i < release.orientation.shape[0]:
+        q_release = release.orientation[i]
         if wp.dot(q_release, q_release) > 0.0:
             tilt = wp.quat_inverse(start.orientation) * q_release
             flags = flags | FLAG_SLERP
-    orientation_out[i] = start.orientation
+    bodies.orientation[i] = start.orientation
     if (flags & FLAG_SLERP) != 0:
-        orientation_out[i] = start.orientation * tilt
-    velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
-    angular_velocity_out[i] = wp.vec3(0.0, 0.0, 0.0)
-    segment_time_out[i] = 0.0
-    segment_index_out[i] = seg
-    plane_azimuth_out[i] = phi
-    segment_angle_out[i] = angle
-    amplitude_out[i] = amp
+        bodies.orientation[i] = start.orientation * tilt
+    bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+    bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+    bodies.segment_time[i] = 0.0
+    store_segment(g, i, bodies)
     # released from rest: blend from zero velocity to the segment's own
-    blend_velocity_out[i] = -start.velocity - drift_velocity(state, phi, body_drift[i])
-    splice_orientation_out[i] = tilt
-    flags_out[i] = flags
-    rng_out[i] = rng
-    segment_rate_out[i] = var[0]
-
+    bodies.blend_velocity[i] = -start.velocity - drift_velocity(state, phi, bodies.drift[i])
+    bodies.splice_orientation[i] = tilt
+    bodies.flags[i] = flags
+    bodies.rng[i] = rng
+    bodies.segment_rate[i] = var[0]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -740,26 +837,19 @@ class BodyStep:
     """What one body's step carries from one stage to the next (locals, never stored as such)."""
 
     flags: int  # State.flags as the step leaves them
-    state: int  # Markov state 1..6
-    seg: int  # database segment; -1 in Eq. 7 motions
+    segment: Segment  # the segment the body is in (after the step's splices)
     step: float  # s: the time advanced (the part after the release time in the release step)
     speed: float  # m/s: terminal descent speed U
-    omega: float  # rad/s: the segment's Omega (the body's times rate)
     rate: float  # the segment's Omega over the body's
     variety: wp.vec4  # the body's factors (Model.body_variety)
-    ell: float  # m: U / Omega
     tau: float  # segment time at the step's end
     dur: float  # the segment's duration in tau
-    phi: float  # rad: plane azimuth (planar), Eq. 7's phase at the segment start
-    angle: wp.vec2  # rad: tilt base and decaying offset (planar); (heading, 0) in Eq. 7
-    amp: float  # m: r l (planar), A_e (Eq. 7)
-    spin: float  # glide side / spin direction, +-1
     dv: wp.vec3  # m/s: splice velocity mismatch blending out
     shift: wp.vec3  # m: the step's new segment origin relative to the stored one
     rel: wp.vec3  # m: the position at the step's end relative to the stored origin
     spliced: int  # segments ended in this step
     rng: wp.uint32  # PCG state (loaded at the first splice)
-    q_splice: wp.quat  # orientation offset of a planar <-> Eq. 7 splice in this step
+    q_splice: wp.quat  # orientation offset of a planar <-> rose splice in this step
     new_splice_q: int  # != 0: q_splice was set in this step
     q: wp.quat  # orientation at the step's end
     v_still: wp.vec3  # m/s: still-air velocity at the step's end (for the output)
@@ -783,28 +873,28 @@ def release_step(i: int, flags: int, bodies: Bodies, launch: Launch) -> float:
 
 
 @wp.func
+def segment_duration(db: Database, g: Segment) -> float:
+    """Segment ``g``'s duration in tau: its database segment's (planar), pi (rose)."""
+    if is_planar(g.motion):
+        return db.segment_scale[g.index][0]
+    return PI
+
+
+@wp.func
 def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> BodyStep:
     """Body ``i``'s segment as the step starts, its segment time moved on by ``step``."""
     s = BodyStep()
     s.flags = flags
     s.step = step
     s.rate = bodies.segment_rate[i]
-    s.omega = bodies.omega[i] * s.rate
+    omega = bodies.omega[i] * s.rate
     s.variety = bodies.variety[i]
-    s.seg = bodies.segment_index[i]
-    s.state = get_state(flags)
-    s.tau = bodies.segment_time[i] + s.omega * step
-    s.dur = PI
-    if is_planar(s.state):
-        s.dur = db.segment_scale[s.seg][0]
+    s.tau = bodies.segment_time[i] + omega * step
     s.speed = bodies.speed[i]
-    s.ell = s.speed / s.omega
-    s.phi = bodies.plane_azimuth[i]
-    s.angle = bodies.segment_angle[i]
-    s.amp = bodies.amplitude[i]
+    s.segment = load_segment(i, flags, omega, bodies)
+    s.dur = segment_duration(db, s.segment)
     s.dv = bodies.blend_velocity[i]
     s.drift = bodies.drift[i]
-    s.spin = get_side(flags)
     s.shift = wp.vec3(0.0, 0.0, 0.0)
     s.rel = wp.vec3(0.0, 0.0, 0.0)
     s.spliced = 0
@@ -832,16 +922,15 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
     for it in range(wp.static(MAX_SPLICES_PER_STEP + 1)):
         ends = s.tau >= s.dur and it < MAX_SPLICES_PER_STEP
         t_eval = s.tau
-        want_v = launch.write_output
-        want_w = launch.write_output  # the angular velocity only for the frame's output
+        want = WANT_ORIENTATION
+        if launch.write_output != 0:
+            want = WANT_ORIENTATION | WANT_VELOCITY | WANT_ANGULAR_VELOCITY  # the rates only for the frame's output
         if ends:
             t_eval = s.dur
-            want_v = 1
-            want_w = 0
-        ev = still_eval(db, consts, s.state, s.seg, t_eval, s.phi, s.amp, s.angle, s.spin, s.ell, s.omega,
-                        s.variety[1], 1, want_v, want_w)
+            want = WANT_ORIENTATION | WANT_VELOCITY
+        ev = still_eval(db, consts, s.segment, t_eval, want)
         e_t = wp.exp(-t_eval / b_tau)
-        s.rel = s.shift + ev.offset + s.dv * (b_tau / s.omega) * (1.0 - e_t)
+        s.rel = s.shift + ev.offset + s.dv * (b_tau / s.segment.omega) * (1.0 - e_t)
         if not ends:
             s.q = ev.orientation
             s.v_still = ev.velocity
@@ -857,94 +946,82 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
 @wp.func
 def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionConstants) -> BodyStep:
     """The segment ends (``ev``: the path at its end, ``e_t`` the blend's factor there): one
-    Markov step, the trajectory-search tree's next segment (Sect. 4.3.1), the orientation
-    offset of a planar <-> Eq. 7 splice, and the new segment started where the old one ended
-    (its own offset and velocity at tau = 0, the velocity mismatch left to blend out)."""
+    Markov step, the next segment (:func:`start_segment`; the trajectory-search tree's child,
+    Sect. 4.3.1), the orientation offset of a planar <-> rose splice, and the new segment
+    started where the old one ended (its own offset and velocity at tau = 0, the velocity
+    mismatch left to blend out)."""
+    old = s.segment
     s.spliced = s.spliced + 1
-    v_actual = ev.velocity + s.dv * e_t + drift_velocity(s.state, s.phi, s.drift)
+    v_actual = ev.velocity + s.dv * e_t + drift_velocity(old.motion, old.phase, s.drift)
     theta_end = float(0.0)
-    if is_planar(s.state):
-        theta_end = planar_theta_end(db, s.seg, s.angle)
+    if is_planar(old.motion):
+        theta_end = planar_theta_end(db, old)
     rng = s.rng
-    new_state = markov_next(consts, get_regime(s.flags), s.state, wp.randf(rng))
-    u0 = wp.randf(rng)
-    u1 = wp.randf(rng)
-    u2 = wp.randf(rng)
-    u3 = wp.randf(rng)
-    u4 = wp.randf(rng)
-    var = wp.vec3(1.0, 1.0, 0.0)
-    if consts.variety != 0:
-        var = segment_variety(consts, new_state, wp.randf(rng), wp.randf(rng), wp.randf(rng), wp.randf(rng))
-    elif new_state == 5 or new_state == 6:
-        var = segment_variety(consts, new_state, 0.0, 0.0, 0.0, 0.0)
-    s.rng = rng
+    new_state = markov_next(consts, get_regime(s.flags), old.motion, wp.randf(rng))
+    d = draw_segment(consts, new_state, rng)
+    s.rng = d.rng
+    var = d.variety
     # the new segment's own Omega (its path scales with l = U / Omega: the descent keeps U)
     rate_old = s.rate
+    omega = old.omega
+    ell = old.ell
     if var[0] != rate_old:
-        s.omega = s.omega / rate_old * var[0]
-        s.ell = s.speed / s.omega
+        omega = omega / rate_old * var[0]
+        ell = s.speed / omega
         s.rate = var[0]
-    side = int(s.spin)
-    if new_state == 4:
+    side = int(old.spin)
+    if new_state == MOTION_PF:
         side = -side  # PF alternates gl, gr, gl, ...
-    elif new_state == 3:
+    elif new_state == MOTION_TC:
         side = 1
-        if u4 < 0.5:
+        if d.side < 0.5:
             side = -1  # TC: random child
-    # PT (and Eq. 7 spin) keep their side; the next-segment functions set FLAG_SLERP when the
-    # orientation is to turn out from an offset
+    # PT (and the rose's spin) keep their side; the next-segment functions set FLAG_SLERP when
+    # the orientation is to turn out from an offset
     s.flags = s.flags - (s.flags & (FLAG_STATE_MASK | FLAG_SIDE | FLAG_SLERP))
-    planar_before = is_planar(s.state)
+    g = start_segment(db, consts, new_state, side, d, omega, ell, s.variety)
     if is_planar(new_state):
-        s = next_planar_segment(s, new_state, side, theta_end, u0, u1, u2, u3, db, consts)
-        if planar_before and var[2] != 0.0:
+        s = next_planar_segment(s, g, theta_end, db)
+        if is_planar(old.motion) and var[2] != 0.0:
             # the vertical plane turns between segments (a random walk of its azimuth): tumbling
             # and fluttering in 3D; the orientation turns out from the old plane's
-            s.phi = s.phi + var[2]
-            s.phi = s.phi - 2.0 * PI * wp.floor((s.phi + PI) / (2.0 * PI))
+            phi = s.segment.phase + var[2]
+            s.segment.phase = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
             s.flags = s.flags | FLAG_SLERP
     else:
-        s = next_eq7_segment(s, new_state, side, v_actual, consts)
-    if consts.variety != 0:
-        s.amp = s.amp * var[1] * s.variety[0]
-    s.state = new_state
-    s.spin = float(side)
+        s = next_rose_segment(s, g, v_actual, consts)
     s.flags = s.flags | new_state
     if side > 0:
         s.flags = s.flags | FLAG_SIDE
     if (s.flags & FLAG_SLERP) != 0:
         # the orientation at the splice as an offset from the new segment's own orientation at
         # its start (body frame), turned back to nothing over the blend window
-        q_start = still_eval(db, consts, s.state, s.seg, 0.0, s.phi, s.amp, s.angle, s.spin, s.ell, s.omega,
-                             s.variety[1], 1, 0, 0).orientation
+        q_start = still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION).orientation
         s.q_splice = wp.quat_inverse(q_start) * ev.orientation
         s.new_splice_q = 1
-    start = segment_start(db, consts, s.state, s.seg, s.phi, s.amp, s.spin, s.ell, s.omega)
+    start = start_pose(db, consts, s.segment)
     # the drift's change (on or off, or turned with the plane) blends out with the rest
-    s.dv = v_actual - start.velocity - drift_velocity(s.state, s.phi, s.drift)
+    s.dv = v_actual - start.velocity - drift_velocity(new_state, s.segment.phase, s.drift)
     s.shift = s.rel - start.offset
     s.tau = s.tau - s.dur
     if s.rate != rate_old:
         s.tau = s.tau * (s.rate / rate_old)  # the step's rest in the new segment's own time
-    s.dur = PI
-    if is_planar(s.state):
-        s.dur = db.segment_scale[s.seg][0]
+    s.dur = segment_duration(db, s.segment)
     return s
 
 
 @wp.func
-def next_planar_segment(s: BodyStep, new_state: int, side: int, theta_end: float, u0: float, u1: float, u2: float,
-                        u3: float, db: Database, consts: MotionConstants) -> BodyStep:
-    """A splice into planar ``new_state``: the search tree's child (PF -> PF the mirrored glide,
-    PT -> PT the same half-turn), its tilt base continuing the old segment's end tilt
-    ``theta_end``; from an Eq. 7 motion the plane is along the steady heading (FLAG_SLERP)."""
-    heading_prev = s.angle[0]  # Eq. 7 motions keep their steady heading here
-    child = search_tree_child(db, consts, new_state, side, u0, u1, u2, u3)
-    new_seg = int(child[0])
-    if new_state == s.state and s.state == 4:
-        new_seg = db.segment_mirror[s.seg]  # periodic fluttering: the same glide, mirrored
-    elif new_state == s.state and s.state == 2:
-        new_seg = s.seg  # periodic tumbling: the same half-turn again
+def next_planar_segment(s: BodyStep, g: Segment, theta_end: float, db: Database) -> BodyStep:
+    """A splice from ``s.segment`` into planar segment ``g`` (:func:`start_segment`'s child):
+    PF -> PF plays the mirrored glide, PT -> PT the same half-turn, the tilt base continuing the
+    old segment's end tilt ``theta_end``, the plane kept; from a rose motion the plane is along
+    the steady heading (FLAG_SLERP)."""
+    old = s.segment
+    new_seg = g.index
+    if g.motion == old.motion and old.motion == MOTION_PF:
+        new_seg = db.segment_mirror[old.index]  # periodic fluttering: the same glide, mirrored
+    elif g.motion == old.motion and old.motion == MOTION_PT:
+        new_seg = old.index  # periodic tumbling: the same half-turn again
     th0 = db.samples[new_seg * db.samples_per_segment][4]
     angle = wp.vec2(0.0, 0.0)
     if db.segment_kind[new_seg] == KIND_TUMBLE:
@@ -955,60 +1032,61 @@ def next_planar_segment(s: BodyStep, new_state: int, side: int, theta_end: float
     # the tilt base wrapped to [-2 pi, 2 pi) (the same quaternion: its half angle moves by whole
     # turns), so that tumbling does not grow it without bound
     angle = wp.vec2(angle[0] - 4.0 * PI * wp.floor((angle[0] + 2.0 * PI) / (4.0 * PI)), angle[1])
-    if not is_planar(s.state):
-        # Eq. 7 (steady descent) -> planar: the plane is along the steady heading
+    g.phase = old.phase
+    if not is_planar(old.motion):
+        # rose (steady descent) -> planar: the plane is along the steady heading
         s.flags = s.flags | FLAG_SLERP
-        s.phi = heading_prev
+        g.phase = old.angle[0]
         angle = wp.vec2(0.0, 0.0)
-    s.angle = angle
-    s.seg = new_seg
-    s.amp = s.ell * child[1]
+    g.angle = angle
+    g.index = new_seg
+    s.segment = g
     return s
 
 
 @wp.func
-def next_eq7_segment(s: BodyStep, new_state: int, side: int, v_actual: wp.vec3, consts: MotionConstants) -> BodyStep:
-    """A splice into Eq. 7 motion ``new_state`` (SD, TH, PS): its phase, amplitude A_e and, for
-    a change of motion, FLAG_SLERP (the orientation turns out from an offset)."""
-    if is_planar(s.state):
+def next_rose_segment(s: BodyStep, g: Segment, v_actual: wp.vec3, consts: MotionConstants) -> BodyStep:
+    """A splice from ``s.segment`` into rose segment ``g`` (SD, TH, PS; :func:`start_segment`'s):
+    its phase, its steady heading and, for a change of motion, FLAG_SLERP (the orientation
+    turns out from an offset)."""
+    old = s.segment
+    g.phase = old.phase
+    g.angle = old.angle
+    if is_planar(old.motion):
         s.flags = s.flags | FLAG_SLERP
-        heading = s.phi
+        heading = old.phase
         # enter the circle moving the way the body moves: the tangent spin (-sin psi0, cos psi0)
         # along the horizontal velocity (or along the old plane from rest)
         vh = wp.vec2(v_actual[0], v_actual[1])
         if wp.length(vh) > 1.0e-6 * s.speed:
-            s.phi = wp.atan2(-float(side) * vh[0], float(side) * vh[1])
+            g.phase = wp.atan2(-g.spin * vh[0], g.spin * vh[1])
         else:
-            s.phi = s.phi + 0.5 * PI * float(side)
-        s.angle = wp.vec2(heading, 0.0)
-    elif s.state == 1 and new_state != 1:
+            g.phase = old.phase + 0.5 * PI * g.spin
+        g.angle = wp.vec2(heading, 0.0)
+    elif old.motion == MOTION_SD and g.motion != MOTION_SD:
         # steady descent -> TH / PS: the path starts with its tangent along the chord that
         # steady descent kept level (heading + pi), so that the blend only banks the body (from
         # the phase going on, half of them turned half a turn about a tilted axis)
-        phi = s.angle[0] + PI - s.spin * 0.5 * PI
-        s.phi = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
+        phi = old.angle[0] + PI - old.spin * 0.5 * PI
+        g.phase = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
         s.flags = s.flags | FLAG_SLERP
     else:
-        # the phase goes on; wrapped to [-pi, pi) (Eq. 7's rose repeats every turn for a whole
-        # k) so that float32 keeps it exact
-        phi = s.phi + s.spin * s.dur
+        # the phase goes on; wrapped to [-pi, pi) (the rose repeats every turn for a whole k)
+        # so that float32 keeps it exact
+        phi = old.phase + old.spin * s.dur
         if consts.helical_k == wp.floor(consts.helical_k):
             phi = phi - 2.0 * PI * wp.floor((phi + PI) / (2.0 * PI))
-        s.phi = phi
-        if new_state != s.state:
+        g.phase = phi
+        if g.motion != old.motion:
             s.flags = s.flags | FLAG_SLERP
-    s.amp = consts.deviation[new_state] * s.ell
-    s.seg = -1
+    s.segment = g
     return s
 
 
 @wp.func
 def store_splices(s: BodyStep, i: int, bodies: Bodies):
     """The segment the step's splices left body ``i`` in."""
-    bodies.segment_index[i] = s.seg
-    bodies.plane_azimuth[i] = s.phi
-    bodies.segment_angle[i] = s.angle
-    bodies.amplitude[i] = s.amp
+    store_segment(s.segment, i, bodies)
     bodies.blend_velocity[i] = s.dv
     bodies.rng[i] = s.rng
     bodies.segment_count[i] = bodies.segment_count[i] + s.spliced
@@ -1020,7 +1098,7 @@ def store_splices(s: BodyStep, i: int, bodies: Bodies):
 @wp.func
 def splice_orientation_blend(s: BodyStep, i: int, bodies: Bodies, consts: MotionConstants,
                              launch: Launch) -> BodyStep:
-    """Planar <-> Eq. 7: the segment's own orientation times the splice offset, its angle
+    """Planar <-> rose: the segment's own orientation times the splice offset, its angle
     shrinking as 1 - smoothstep over the blend window (a fixed axis: continuous however fast
     the segment's own orientation turns); FLAG_SLERP cleared once the window is over."""
     if (s.flags & FLAG_SLERP) == 0:
@@ -1039,7 +1117,7 @@ def splice_orientation_blend(s: BodyStep, i: int, bodies: Bodies, consts: Motion
     s.q = q_seg * rotation_quat(rv * (1.0 - w))
     if launch.write_output != 0:
         # its angular velocity: the segment's own, plus the offset's turn about its axis
-        s.w_still = s.w_still - wp.quat_rotate(q_seg, rv) * (6.0 * x * (1.0 - x) * s.omega / (3.0 * b_tau))
+        s.w_still = s.w_still - wp.quat_rotate(q_seg, rv) * (6.0 * x * (1.0 - x) * s.segment.omega / (3.0 * b_tau))
     return s
 
 
@@ -1221,7 +1299,7 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
 @wp.func
 def drift_velocity(state: int, phi: float, drift: float) -> wp.vec3:
     """The flutter's drift (m/s): ``drift`` along the plane of azimuth ``phi`` in PF, else 0."""
-    if state != 4 or drift == 0.0:
+    if state != MOTION_PF or drift == 0.0:
         return wp.vec3(0.0, 0.0, 0.0)
     plane = plane_of(phi)
     return wp.vec3(plane[0] * drift, plane[1] * drift, 0.0)
@@ -1383,8 +1461,8 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         if s.spliced != 0:
             store_splices(s, i, bodies)
         s = splice_orientation_blend(s, i, bodies, consts, launch)
-        if s.state == 4 and s.drift != 0.0:
-            s = carry(s, drift_velocity(s.state, s.phi, s.drift))
+        if s.segment.motion == MOTION_PF and s.drift != 0.0:
+            s = carry(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
         if wind.enabled != 0:
             ws = wind_sample(i, s.step, bodies, wind, launch)
             u = ws.u

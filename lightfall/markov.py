@@ -22,6 +22,10 @@ from __future__ import annotations
 import numpy as np
 
 from lightfall.errors import LightfallError
+from lightfall.kernels.flags import MOTION_COUNT, Motion
+from lightfall.primitives import MOTIONS
+
+M = MOTION_COUNT  # the number of states: every table here is M, M x M or M x M x M
 
 #: Table 1 of the paper: P[i, j] = probability of L(i+1) -> L(j+1).
 TABLE_1 = np.array([
@@ -33,22 +37,10 @@ TABLE_1 = np.array([
     [0.0, 0.0, 0.0, 0.0, 0.0, 1.0000],
 ])
 
-#: Per main regime k (key 1..6), its chain over L1..L6 (rows above k unused, zero). The first
-#: motion is short: SD stays with probability 0.3 a half period (mean 1.4 half periods of steady
-#: descent after release), then goes to the regime's motion. TH's bodies pass through a flutter
-#: that grows into the helix (PF stays 0.6, 2.5 half periods on average); PS's pass through
-#: flutter and helix before the spiral. The weights are chosen, not measured: Table 1 gives the
-#: order of motions, not their durations per regime.
-REGIME_CHAINS = {
-    1: [[1.0, 0, 0, 0, 0, 0]],
-    2: [[0.3, 0.7, 0, 0, 0, 0], [0, 1.0, 0, 0, 0, 0]],
-    3: [[0.3, 0, 0.7, 0, 0, 0], [0, 0, 1.0, 0, 0, 0], [0, 0, 1.0, 0, 0, 0]],
-    4: [[0.3, 0, 0, 0.7, 0, 0], [0, 0, 0, 1.0, 0, 0], [0, 0, 0, 1.0, 0, 0], [0, 0, 0, 1.0, 0, 0]],
-    5: [[0.2, 0, 0, 0.4, 0.4, 0], [0, 0, 0, 0, 1.0, 0], [0, 0, 0, 0, 1.0, 0], [0, 0, 0, 0.6, 0.4, 0],
-        [0, 0, 0, 0, 1.0, 0]],
-    6: [[0.2, 0, 0, 0.3, 0.2, 0.3], [0, 0, 0, 0, 0, 1.0], [0, 0, 0, 0, 0, 1.0], [0, 0, 0, 0.5, 0.2, 0.3],
-        [0, 0, 0, 0, 0.6, 0.4], [0, 0, 0, 0, 0, 1.0]],
-}
+#: Per main regime k (a :class:`~lightfall.kernels.flags.Motion`), its chain over L1..Lk: the
+#: ``chain`` of the regime's row of the motion table (:data:`lightfall.primitives.MOTIONS`, where
+#: the weights are explained).
+REGIME_CHAINS = {m: [list(row) for row in MOTIONS[m].chain] for m in Motion}
 
 #: Names of the built-in chains a scene's ``[markov] table`` may give.
 TABLE_NAMES = ("regime", "paper")
@@ -57,18 +49,18 @@ TABLE_NAMES = ("regime", "paper")
 ROW_SUM_TOLERANCE = 1e-3
 
 #: Released in SD (L1) unless the scene gives another initial distribution.
-DEFAULT_INITIAL = np.array([1.0, 0.0, 0.0, 0.0, 0.0, 0.0])
+DEFAULT_INITIAL = np.eye(M)[Motion.SD - 1]
 
 
 def validate_matrix(matrix, name: str = "markov.matrix") -> np.ndarray:
-    """Return ``matrix`` as a float64 (6, 6) upper-triangular stochastic matrix with rows
+    """Return ``matrix`` as a float64 (M, M) upper-triangular stochastic matrix with rows
     normalised exactly, or raise naming the first offending entry."""
     try:
         m = np.asarray(matrix, dtype=np.float64)
     except (TypeError, ValueError):
-        raise LightfallError(f"{name}: not a 6 x 6 table of numbers") from None
-    if m.shape != (6, 6):
-        raise LightfallError(f"{name}: shape {m.shape} must be (6, 6) (rows and columns L1..L6)")
+        raise LightfallError(f"{name}: not a {M} x {M} table of numbers") from None
+    if m.shape != (M, M):
+        raise LightfallError(f"{name}: shape {m.shape} must be ({M}, {M}) (rows and columns L1..L{M})")
     bad = ~np.isfinite(m)
     if bad.any():
         i, j = np.argwhere(bad)[0]
@@ -92,13 +84,13 @@ def validate_matrix(matrix, name: str = "markov.matrix") -> np.ndarray:
 
 
 def validate_initial(initial, name: str = "markov.initial") -> np.ndarray:
-    """Return an initial distribution over L1..L6 (6,), normalised, or raise."""
+    """Return an initial distribution over L1..LM (M,), normalised, or raise."""
     try:
         p = np.asarray(initial, dtype=np.float64)
     except (TypeError, ValueError):
-        raise LightfallError(f"{name}: not a list of 6 numbers") from None
-    if p.shape != (6,):
-        raise LightfallError(f"{name}: shape {p.shape} must be (6,) (probabilities of L1..L6)")
+        raise LightfallError(f"{name}: not a list of {M} numbers") from None
+    if p.shape != (M,):
+        raise LightfallError(f"{name}: shape {p.shape} must be ({M},) (probabilities of L1..L{M})")
     if not np.all(np.isfinite(p)) or (p < 0).any():
         raise LightfallError(f"{name}: {p.tolist()} must be finite probabilities >= 0")
     if abs(p.sum() - 1.0) > ROW_SUM_TOLERANCE:
@@ -109,8 +101,8 @@ def validate_initial(initial, name: str = "markov.initial") -> np.ndarray:
 def restricted(matrix: np.ndarray, k: int) -> np.ndarray:
     """The chain of a body of main regime ``k``: states <= k, rows renormalised over the
     columns <= k (state k absorbing). A row with no mass left at or below k jumps to k.
-    Returns (6, 6); rows and columns above k are zero."""
-    m = np.zeros((6, 6))
+    Returns (M, M); rows and columns above k are zero."""
+    m = np.zeros((M, M))
     for i in range(k):
         row = matrix[i, :k].copy()
         s = row.sum()
@@ -124,7 +116,7 @@ def restricted(matrix: np.ndarray, k: int) -> np.ndarray:
 def restricted_initial(initial: np.ndarray, k: int) -> np.ndarray:
     """The initial distribution of a body of main regime ``k``, renormalised over states <= k
     (a distribution with no mass there starts in k)."""
-    p = np.zeros(6)
+    p = np.zeros(M)
     s = initial[:k].sum()
     if s > 0:
         p[:k] = initial[:k] / s
@@ -134,38 +126,38 @@ def restricted_initial(initial: np.ndarray, k: int) -> np.ndarray:
 
 
 def regime_chain(k: int) -> np.ndarray:
-    """:data:`REGIME_CHAINS`' chain of main regime ``k`` as (6, 6); rows above k zero."""
-    m = np.zeros((6, 6))
+    """:data:`REGIME_CHAINS`' chain of main regime ``k`` as (M, M); rows above k zero."""
+    m = np.zeros((M, M))
     rows = np.asarray(REGIME_CHAINS[k], dtype=np.float64)
     m[:len(rows)] = rows
     return m
 
 
 def chains(table="regime") -> np.ndarray:
-    """The chain of every main regime, (6, 6, 6) indexed [k-1, i-1, j-1]: ``table`` is
-    ``"regime"`` (:data:`REGIME_CHAINS`), ``"paper"`` (Table 1 restricted to <= k) or a 6 x 6
+    """The chain of every main regime, (M, M, M) indexed [k-1, i-1, j-1]: ``table`` is
+    ``"regime"`` (:data:`REGIME_CHAINS`), ``"paper"`` (Table 1 restricted to <= k) or an M x M
     matrix (validated, restricted to <= k)."""
     if isinstance(table, str):
         if table not in TABLE_NAMES:
             raise LightfallError(f"markov.table: {table!r} is not allowed; allowed: {', '.join(TABLE_NAMES)}")
         if table == "regime":
-            return np.stack([regime_chain(k) for k in range(1, 7)])
+            return np.stack([regime_chain(k) for k in Motion])
         table = TABLE_1
     m = validate_matrix(table)
-    return np.stack([restricted(m, k) for k in range(1, 7)])
+    return np.stack([restricted(m, k) for k in Motion])
 
 
 def cdf_tables(per_regime: np.ndarray, initial: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Cumulative tables for the device from the chains of :func:`chains` (6, 6, 6): transitions
-    (6, 6, 6) indexed [k-1, i-1, j-1] and initial states (6, 6) indexed [k-1, j-1], both
+    """Cumulative tables for the device from the chains of :func:`chains` (M, M, M): transitions
+    (M, M, M) indexed [k-1, i-1, j-1] and initial states (M, M) indexed [k-1, j-1], both
     float32, the last column of each row 1."""
-    trans = np.zeros((6, 6, 6))
-    init = np.zeros((6, 6))
-    for k in range(1, 7):
+    trans = np.zeros((M, M, M))
+    init = np.zeros((M, M))
+    for k in Motion:
         trans[k - 1] = np.cumsum(per_regime[k - 1], axis=1)
         init[k - 1] = np.cumsum(restricted_initial(initial, k))
     # rows at or below k end exactly at 1 so a draw u < 1 always finds a state
-    for k in range(1, 7):
+    for k in Motion:
         trans[k - 1, :k, k - 1:] = 1.0
         init[k - 1, k - 1:] = 1.0
     return trans.astype(np.float32), init.astype(np.float32)

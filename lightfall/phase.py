@@ -11,56 +11,17 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from enum import IntEnum
 
 import numpy as np
 
 from lightfall.errors import LightfallError, require_positive
+from lightfall.kernels.flags import Motion
 
 
-class Regime(IntEnum):
-    """Primitive motions L1..L6 (paper Sect. 5.1), in the order of the Markov chain."""
-
-    SD = 1  #: steady descent
-    PT = 2  #: periodic tumbling
-    TC = 3  #: transitional chaotic
-    PF = 4  #: periodic fluttering
-    TH = 5  #: transitional helical
-    PS = 6  #: periodic spiral
-
-    @property
-    def long_name(self) -> str:
-        return REGIME_NAMES[self]
-
-    @classmethod
-    def parse(cls, value, name: str = "regime") -> "Regime":
-        """A regime from its code (``"PF"``), its index (4 or ``"L4"``) or its long name."""
-        if isinstance(value, Regime):
-            return value
-        if isinstance(value, (int, np.integer)) and not isinstance(value, bool):
-            if 1 <= int(value) <= 6:
-                return cls(int(value))
-        elif isinstance(value, str):
-            key = value.strip().upper().replace("-", " ").replace("_", " ")
-            if key in cls.__members__:
-                return cls[key]
-            if key.startswith("L") and key[1:].isdigit() and 1 <= int(key[1:]) <= 6:
-                return cls(int(key[1:]))
-            for r, long_name in REGIME_NAMES.items():
-                if key == long_name.upper():
-                    return r
-        allowed = ", ".join(f"{r.name} (L{r.value})" for r in cls)
-        raise LightfallError(f"{name}: {value!r} is not a regime; allowed: {allowed}")
-
-
-REGIME_NAMES = {
-    Regime.SD: "steady descent",
-    Regime.PT: "periodic tumbling",
-    Regime.TC: "transitional chaotic",
-    Regime.PF: "periodic fluttering",
-    Regime.TH: "transitional helical",
-    Regime.PS: "periodic spiral",
-}
+#: The main regime of a body: the primitive motion its chain settles into (paper Sect. 5.1),
+#: the one motion enum of host and kernels (:class:`lightfall.kernels.flags.Motion`, with its
+#: ``long_name`` and ``parse``).
+Regime = Motion
 
 
 @dataclass(frozen=True)

@@ -6,15 +6,10 @@ import os
 from pathlib import Path
 
 from lightfall.errors import LightfallError
+from lightfall.primitives import MOTIONS
 
-REGIME_COLOURS = {
-    "SD": "#d9d9d9",
-    "PT": "#f4a582",
-    "TC": "#fddbc7",
-    "PF": "#92c5de",
-    "TH": "#b2abd2",
-    "PS": "#5e3c99",
-}
+#: Each regime's region colour in the phase diagram, from the motion table.
+REGIME_COLOURS = {m.name: row.region_colour for m, row in MOTIONS.items()}
 
 
 def pyplot():

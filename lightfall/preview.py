@@ -11,12 +11,13 @@ from pathlib import Path
 import numpy as np
 
 from lightfall.errors import LightfallError
+from lightfall.primitives import MOTIONS
 from lightfall.stats import quat_rotate
 
-MOTION_COLOURS = {1: "#7f7f7f", 2: "#d62728", 3: "#ff7f0e", 4: "#1f77b4", 5: "#9467bd", 6: "#2ca02c"}
+#: Each motion's colour and legend label, from the motion table (0: a landed or unknown motion).
+MOTION_COLOURS = {int(m): row.colour for m, row in MOTIONS.items()}
 LANDED_COLOUR = "#bcbd22"
-MOTION_NAMES = {0: "landed / unknown", 1: "SD steady", 2: "PT tumble", 3: "TC chaotic", 4: "PF flutter", 5: "TH helical",
-                6: "PS spiral"}
+MOTION_NAMES = {0: "landed / unknown", **{int(m): row.label for m, row in MOTIONS.items()}}
 
 
 @dataclass
@@ -139,10 +140,10 @@ def draw(paths: Paths, output: str | Path, snapshots: int = 4, strobe: int = 2) 
     handles = [Line2D([], [], color=c, lw=2, label=MOTION_NAMES[k]) for k, c in MOTION_COLOURS.items()]
     handles.append(Line2D([], [], color=LANDED_COLOUR, lw=2, label=MOTION_NAMES[0]))
     ax_side.legend(handles=handles, fontsize=7, loc="lower left")
-    counts = np.array([(M[Vis] == k).sum() for k in range(1, 7)], dtype=float)
+    counts = np.array([(M[Vis] == k).sum() for k in MOTIONS], dtype=float)
     if counts.sum() > 0:
-        ax_bar.barh([MOTION_NAMES[k] for k in range(1, 7)], counts / counts.sum(),
-                    color=[MOTION_COLOURS[k] for k in range(1, 7)])
+        ax_bar.barh([MOTION_NAMES[k] for k in MOTIONS], counts / counts.sum(),
+                    color=[MOTION_COLOURS[k] for k in MOTIONS])
         ax_bar.set_xlabel("fraction of airborne time")
     else:
         ax_bar.text(0.5, 0.5, "primitive motions are not stored in USD;\npreview the scene file to see them",

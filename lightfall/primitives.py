@@ -9,25 +9,72 @@ import math
 from dataclasses import dataclass, field, fields
 
 from lightfall.errors import LightfallError
+from lightfall.kernels.flags import MOTION_COUNT, PLANAR_MOTIONS, Motion
 
-#: Deviation coefficients c_i of Eq. 9 (D_i = c_i h), per primitive L1..L6. With Eq. 10 the
-#: initial amplitude is A0 = D_i U / (h Omega) = c_i U / Omega = c_i l, l = U / Omega the body's
-#: length scale, so c_i is the amplitude in length scales: the Eq. 7 radius A_e of SD, TH and
-#: PS, and the glide length (the search key 2 c_i l) of PT, TC and PF. Calibrated to the paper's
-#: Figs. 1, 8, 15-17: a coin flutters over about its diameter (PF 0.5), tumbling cards glide
-#: farther (PT 0.8, TC 0.6), a steady descent barely moves (SD 0.05). A leaf's helix and
-#: spiral (TH 0.55, PS 0.45) move sideways at A_e Omega = c_i U, about half the fall speed, so
-#: that with the per-body and per-segment amplitude factors and the rose's swing the sideways
-#: speed stays below the fall speed; at helical_rate 0.7 their radius is c_i / 0.7 chords
-#: (0.8 and 0.65 L). (The paper's figures were read as TH 1.5, PS 1.2: sideways at 1.5 U.)
-DEVIATION_COEFFICIENTS = {
-    "SD": 0.05,
-    "PT": 0.8,
-    "TC": 0.6,
-    "PF": 0.5,
-    "TH": 0.55,
-    "PS": 0.45,
-}
+@dataclass(frozen=True)
+class MotionRow:
+    """One primitive motion's host-side constants: a row of :data:`MOTIONS`."""
+
+    #: The motion (its code ``motion.name``, its paper name ``motion.long_name``).
+    motion: Motion
+    #: Its legend label in pictures of paths ("PF flutter").
+    label: str
+    #: Its colour in pictures of paths (lightfall.preview; matplotlib colour).
+    colour: str
+    #: Its region's colour in the phase diagram (lightfall.plotting).
+    region_colour: str
+    #: Deviation coefficient c_i of Eq. 9 (see :data:`MOTIONS`).
+    deviation: float
+    #: The Markov chain of the bodies whose main regime is this motion (the ``"regime"`` chains,
+    #: lightfall.markov): rows L1 .. L(this motion) over columns L1..L6, each row summing to 1.
+    chain: tuple
+
+    @property
+    def planar(self) -> bool:
+        """Whether the motion plays trajectory-database segments (else Eq. 7's rose)."""
+        return self.motion in PLANAR_MOTIONS
+
+
+#: Every primitive motion's row, indexed by :class:`~lightfall.kernels.flags.Motion`: a new motion
+#: is a member of the enum, a row here and its kernel code.
+#:
+#: Deviation coefficients c_i of Eq. 9 (D_i = c_i h): with Eq. 10 the initial amplitude is
+#: A0 = D_i U / (h Omega) = c_i U / Omega = c_i l, l = U / Omega the body's length scale, so c_i
+#: is the amplitude in length scales: the Eq. 7 radius A_e of SD, TH and PS, and the glide length
+#: (the search key 2 c_i l) of PT, TC and PF. Calibrated to the paper's Figs. 1, 8, 15-17: a coin
+#: flutters over about its diameter (PF 0.5), tumbling cards glide farther (PT 0.8, TC 0.6), a
+#: steady descent barely moves (SD 0.05). A leaf's helix and spiral (TH 0.55, PS 0.45) move
+#: sideways at A_e Omega = c_i U, about half the fall speed, so that with the per-body and
+#: per-segment amplitude factors and the rose's swing the sideways speed stays below the fall
+#: speed; at helical_rate 0.7 their radius is c_i / 0.7 chords (0.8 and 0.65 L). (The paper's
+#: figures were read as TH 1.5, PS 1.2: sideways at 1.5 U.)
+#:
+#: Chains (docs/design.md §6): the first motion is short: SD stays with probability 0.3 a half
+#: period (mean 1.4 half periods of steady descent after release), then goes to the regime's
+#: motion. TH's bodies pass through a flutter that grows into the helix (PF stays 0.6, 2.5 half
+#: periods on average); PS's pass through flutter and helix before the spiral. The weights are
+#: chosen, not measured: Table 1 gives the order of motions, not their durations per regime.
+MOTIONS = {row.motion: row for row in (
+    MotionRow(Motion.SD, "SD steady", "#7f7f7f", "#d9d9d9", 0.05,
+              ((1.0, 0, 0, 0, 0, 0),)),
+    MotionRow(Motion.PT, "PT tumble", "#d62728", "#f4a582", 0.8,
+              ((0.3, 0.7, 0, 0, 0, 0), (0, 1.0, 0, 0, 0, 0))),
+    MotionRow(Motion.TC, "TC chaotic", "#ff7f0e", "#fddbc7", 0.6,
+              ((0.3, 0, 0.7, 0, 0, 0), (0, 0, 1.0, 0, 0, 0), (0, 0, 1.0, 0, 0, 0))),
+    MotionRow(Motion.PF, "PF flutter", "#1f77b4", "#92c5de", 0.5,
+              ((0.3, 0, 0, 0.7, 0, 0), (0, 0, 0, 1.0, 0, 0), (0, 0, 0, 1.0, 0, 0), (0, 0, 0, 1.0, 0, 0))),
+    MotionRow(Motion.TH, "TH helical", "#9467bd", "#b2abd2", 0.55,
+              ((0.2, 0, 0, 0.4, 0.4, 0), (0, 0, 0, 0, 1.0, 0), (0, 0, 0, 0, 1.0, 0), (0, 0, 0, 0.6, 0.4, 0),
+               (0, 0, 0, 0, 1.0, 0))),
+    MotionRow(Motion.PS, "PS spiral", "#2ca02c", "#5e3c99", 0.45,
+              ((0.2, 0, 0, 0.3, 0.2, 0.3), (0, 0, 0, 0, 0, 1.0), (0, 0, 0, 0, 0, 1.0), (0, 0, 0, 0.5, 0.2, 0.3),
+               (0, 0, 0, 0, 0.6, 0.4), (0, 0, 0, 0, 0, 1.0))),
+)}
+assert list(MOTIONS) == list(Motion) and all(len(r.chain) == r.motion and all(len(c) == MOTION_COUNT for c in r.chain)
+                                            for r in MOTIONS.values()), "MOTIONS: one row per Motion, in order"
+
+#: c_i per motion code (the default of :attr:`MotionParams.deviation`), from :data:`MOTIONS`.
+DEVIATION_COEFFICIENTS = {m.name: row.deviation for m, row in MOTIONS.items()}
 
 #: The coefficients before the helix was slowed to the autorotation rate (the paper's figures'
 #: reading), for ``MotionParams(deviation=...)`` with the variety knobs off.

@@ -16,13 +16,12 @@ import warp as wp
 from lightfall import markov
 from lightfall.errors import LightfallError
 from lightfall.kernels import motion as kmotion
-from lightfall.kernels.flags import BodyFlags
+from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
 from lightfall.population import FIRST_FREE_STREAM, uniform
 from lightfall.kernels.landing import Outline
 from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
 
-REGIME_CODES = ("SD", "PT", "TC", "PF", "TH", "PS")
 #: Most threads per block of the uncapped advance kernel's shot variant (meshes, a wind volume):
 #: about 204 registers a thread (benchmarks/kernel_build.py), 256 x 208 within 65536.
 SHOT_BLOCK_DIM = 256
@@ -105,8 +104,9 @@ def body_inputs(*, speed, omega=None, chord=None, regime, release_time=None, rel
     regime = np.broadcast_to(np.asarray(regime, dtype=np.int32), (n,))
     if not (np.all(np.isfinite(speed)) and np.all(speed > 0) and np.all(np.isfinite(omega)) and np.all(omega > 0)):
         raise LightfallError("bodies: speed and omega must be finite and > 0")
-    if regime.min() < 1 or regime.max() > 6:
-        raise LightfallError(f"bodies: regime {int(regime.min())}..{int(regime.max())} must be in 1..6")
+    if regime.min() < min(Motion) or regime.max() > max(Motion):
+        raise LightfallError(f"bodies: regime {int(regime.min())}..{int(regime.max())} must be in "
+                             f"{int(min(Motion))}..{int(max(Motion))} (a Motion)")
     release_time = np.zeros(n) if release_time is None else np.broadcast_to(np.asarray(release_time, float), (n,))
     release_position = (np.zeros((n, 3)) if release_position is None
                         else np.broadcast_to(np.asarray(release_position, float), (n, 3)))
@@ -191,17 +191,17 @@ def body_variety(inputs: dict, *, seed: int, params: MotionParams) -> dict:
 
 def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionParams = MotionParams()) -> dict:
     """The fields of the kernels' :class:`~lightfall.kernels.motion.MotionConstants` on the
-    host: ``seed`` (int), the Markov tables (``matrix``: a 6 x 6 upper-triangular stochastic
+    host: ``seed`` (int), the Markov tables (``matrix``: an M x M upper-triangular stochastic
     matrix restricted to <= k per regime, or the name of a built-in chain, ``"regime"`` (the
     default: each regime's own chain) or ``"paper"`` (Table 1), see :func:`lightfall.markov.chains`;
-    ``initial``: over L1..L6, default SD) as float32 cumulative tables, the deviations c_i by
-    regime index (float32, 0 unused) and ``params``' scalars (SI units)."""
+    ``initial``: over L1..LM, default SD; M = MOTION_COUNT) as float32 cumulative tables, the
+    deviations c_i by the motion's value (float32, 0 unused) and ``params``' scalars (SI units)."""
     per_regime = markov.chains("regime" if matrix is None else matrix)
     p0 = markov.validate_initial(markov.DEFAULT_INITIAL if initial is None else initial)
     trans, init = markov.cdf_tables(per_regime, p0)
-    dev = np.zeros(7, dtype=np.float32)
-    for i, code in enumerate(REGIME_CODES, 1):
-        dev[i] = params.deviation[code]
+    dev = np.zeros(MOTION_COUNT + 1, dtype=np.float32)
+    for m in Motion:
+        dev[m] = params.deviation[m.name]
     return dict(
         seed=kernel_seed(seed),
         markov_cdf=trans.reshape(-1).astype(np.float32),
@@ -449,17 +449,13 @@ class Simulator:
         self._probe = None  # the copy of the state that sample_ahead advances
         #: Frames advanced so far (1,) int32, on the device: the kernels' clock.
         self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
-        s = self.state
-        wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device, inputs=[
-            model.body_id, model.body_speed, model.body_omega, model.body_regime, model.body_release_position,
-            model.body_variety, model.body_drift, model.body_half_size,
-            model.body_release_orientation if model.body_release_orientation is not None
-            else wp.zeros(1, dtype=wp.quat, device=self.device), model.database, model.constants,
-        ], outputs=[
-            s.position, s.segment_origin, s.orientation, s.velocity, s.angular_velocity, s.segment_time,
-            s.segment_index, s.plane_azimuth, s.segment_angle, s.amplitude, s.blend_velocity,
-            s.splice_orientation, s.flags, s.rng, s.segment_rate,
-        ])
+        release = kmotion.Release()
+        release.body_id, release.regime = model.body_id, model.body_regime
+        release.position = model.body_release_position
+        release.orientation = (model.body_release_orientation if model.body_release_orientation is not None
+                               else wp.zeros(1, dtype=wp.quat, device=self.device))
+        wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device,
+                  inputs=[self._all_bodies, release, model.database, model.constants])
 
     @property
     def time(self) -> float:

@@ -5,7 +5,7 @@ import numpy as np
 import pytest
 
 from lightfall.errors import LightfallError
-from lightfall.kernels.flags import BodyFlags
+from lightfall.kernels.flags import BodyFlags, Motion
 from lightfall.kernels.landing import Outline
 from lightfall.primitives import MotionParams
 from lightfall.simulator import Simulator, build_model
@@ -78,8 +78,8 @@ def simulate(database, device, *, regime, half, outline, n=50, fps=24.0, substep
 
 CASES = {
     # a tumbling card (PT), box outline 8 x 3 cm; helical leaves (TH), ellipse 10 x 5 cm
-    "card": dict(regime=2, half=np.array([0.04, 0.015]), outline=Outline.BOX),
-    "leaf": dict(regime=5, half=np.array([0.05, 0.025]), outline=Outline.ELLIPSE),
+    "card": dict(regime=Motion.PT, half=np.array([0.04, 0.015]), outline=Outline.BOX),
+    "leaf": dict(regime=Motion.TH, half=np.array([0.05, 0.025]), outline=Outline.ELLIPSE),
 }
 
 

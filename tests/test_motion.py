@@ -6,7 +6,7 @@ from scipy import stats
 
 from lightfall import markov
 from lightfall.errors import LightfallError
-from lightfall.kernels.flags import BodyFlags
+from lightfall.kernels.flags import BodyFlags, Motion
 from lightfall.primitives import MotionParams
 from lightfall.simulator import Simulator, build_model
 
@@ -30,7 +30,7 @@ SHAPES = MotionParams(speed_sigma=0.0, tumbling_speed_sigma=0.0, segment_rate_si
                       plane_walk=0.0, release_tilt=0.0)
 
 
-def simulate(database, device, n, frames, fps=120, regime=4, matrix=None, initial=None, seed=7, height=5.0,
+def simulate(database, device, n, frames, fps=120, regime=Motion.PF, matrix=None, initial=None, seed=7, height=5.0,
              body_id=None, release_time=None, record=True, params=MotionParams()):
     model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=regime,
                         release_position=np.tile([0.0, 0.0, height], (n, 1)), release_time=release_time,
@@ -107,14 +107,14 @@ def test_markov_sequences_non_decreasing_and_bounded_by_main_regime(database, de
 ])
 def test_bad_matrices_are_refused(database, device, matrix, message):
     with pytest.raises(LightfallError, match="markov.matrix") as e:
-        build_model(speed=[U_COIN], chord=[L_COIN], regime=4, database=database, matrix=matrix, device=device)
+        build_model(speed=[U_COIN], chord=[L_COIN], regime=Motion.PF, database=database, matrix=matrix, device=device)
     assert message in str(e.value)
 
 
 def test_any_upper_triangular_stochastic_matrix_is_accepted(database, device):
     m = np.triu(np.random.default_rng(0).random((6, 6)))
     m /= m.sum(axis=1, keepdims=True)
-    _, rec = simulate(database, device, 200, frames=120, fps=30, regime=6, matrix=m, height=1e4)
+    _, rec = simulate(database, device, 200, frames=120, fps=30, regime=Motion.PS, matrix=m, height=1e4)
     assert np.all(np.diff(rec["motion"].astype(int), axis=0) >= 0)
 
 
@@ -236,7 +236,7 @@ def test_no_nan_after_long_runs_in_every_regime(database, device):
 
 
 def test_landing_stops_motion_and_lies_flat(database, device):
-    _, rec = simulate(database, device, 64, frames=240, fps=24, regime=6, height=0.5)
+    _, rec = simulate(database, device, 64, frames=240, fps=24, regime=Motion.PS, height=0.5)
     landed = rec["landed"]
     assert landed[-1].all()
     first = landed.argmax(axis=0)
@@ -378,8 +378,8 @@ def test_path_does_not_depend_on_the_release_height(database, device):
 
 def test_determinism_across_batches_and_orders(database, device):
     n = 64
-    _, ref = simulate(database, device, n, frames=96, fps=24, regime=6, seed=11)
-    _, again = simulate(database, device, n, frames=96, fps=24, regime=6, seed=11)
+    _, ref = simulate(database, device, n, frames=96, fps=24, regime=Motion.PS, seed=11)
+    _, again = simulate(database, device, n, frames=96, fps=24, regime=Motion.PS, seed=11)
     assert np.array_equal(ref["position"], again["position"])
     assert np.array_equal(ref["orientation"], again["orientation"])
     # the same ten bodies inside a shuffled batch of 500 others
@@ -388,9 +388,9 @@ def test_determinism_across_batches_and_orders(database, device):
     ids = np.concatenate([others, pick])
     order = np.random.default_rng(5).permutation(len(ids))
     ids = ids[order]
-    _, big = simulate(database, device, len(ids), frames=96, fps=24, regime=6, seed=11, body_id=ids)
+    _, big = simulate(database, device, len(ids), frames=96, fps=24, regime=Motion.PS, seed=11, body_id=ids)
     where = np.array([np.nonzero(ids == p)[0][0] for p in pick])
     assert np.array_equal(big["position"][:, where], ref["position"][:, pick])
     assert np.array_equal(big["orientation"][:, where], ref["orientation"][:, pick])
-    _, other_seed = simulate(database, device, n, frames=96, fps=24, regime=6, seed=12)
+    _, other_seed = simulate(database, device, n, frames=96, fps=24, regime=Motion.PS, seed=12)
     assert not np.array_equal(other_seed["position"], ref["position"])

@@ -6,13 +6,14 @@ import numpy as np
 import pytest
 
 from lightfall.errors import LightfallError
+from lightfall.kernels.flags import Motion
 from lightfall.primitives import MotionParams
 from lightfall.simulator import Simulator, build_model
 
 U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (docs/design.md, example bodies)
 
 
-def run(database, device, n, seconds, fps=30, regime=4, matrix=None, height=1e4, speed=U_COIN, chord=L_COIN,
+def run(database, device, n, seconds, fps=30, regime=Motion.PF, matrix=None, height=1e4, speed=U_COIN, chord=L_COIN,
         seed=7, params=None, record=("motion",)):
     """n identical bodies dropped from one point; the recorded frame fields stacked (frames, n, ...)."""
     kw = {} if params is None else {"params": params}
@@ -47,7 +48,7 @@ def test_fluttering_coins_drift_and_scatter_face_up(database, device):
     scatter = {}
     default = MotionParams().flutter_drift_sigma
     for sigma in (default, 0.0):
-        model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=4,
+        model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=Motion.PF,
                             release_position=np.tile([0.0, 0.0, 0.5], (n, 1)), database=database, seed=15,
                             device=device, params=MotionParams(flutter_drift_sigma=sigma))
         sim = Simulator(model, fps=fps)
@@ -79,13 +80,15 @@ def test_fluttering_coin_never_tumbles(database, device):
     pi / Omega = 0.4 s); with Table 1 ("paper") the SD row sends 38 % of them to PT, so about 76
     of 200 do (fewer than 40 has a binomial probability far below 1e-9)."""
     motion = run(database, device, 200, seconds=6.0)["motion"]
-    assert not np.isin(motion, (2, 3)).any()
-    assert (motion[-1] == 4).all()  # SD is short: P(still SD after 15 half periods) = 0.3^15
+    assert not np.isin(motion, (Motion.PT, Motion.TC)).any()
+    assert (motion[-1] == Motion.PF).all()  # SD is short: P(still SD after 15 half periods) = 0.3^15
     paper = run(database, device, 200, seconds=6.0, matrix="paper")["motion"]
-    assert np.isin(paper, (2, 3)).any(axis=0).sum() > 40
+    assert np.isin(paper, (Motion.PT, Motion.TC)).any(axis=0).sum() > 40
 
 
-@pytest.mark.parametrize("k, allowed", [(2, {1, 2}), (3, {1, 3}), (5, {1, 4, 5}), (6, {1, 4, 5, 6})])
+@pytest.mark.parametrize("k, allowed", [(Motion.PT, {Motion.SD, Motion.PT}), (Motion.TC, {Motion.SD, Motion.TC}),
+                                       (Motion.TH, {Motion.SD, Motion.PF, Motion.TH}),
+                                       (Motion.PS, {Motion.SD, Motion.PF, Motion.TH, Motion.PS})])
 def test_each_regime_shows_only_its_own_motions(database, device, k, allowed):
     """Each regime's chain visits only the states listed in lightfall.markov.REGIME_CHAINS and
     ends in its own (absorbing) state: after 30 half periods (12 s) all but a few of 100 bodies
@@ -101,7 +104,7 @@ def test_unknown_table_is_refused(database, device):
     from lightfall.errors import LightfallError
 
     with pytest.raises(LightfallError, match="markov.table: 'table1' is not allowed; allowed: regime, paper"):
-        build_model(speed=[U_COIN], chord=[L_COIN], regime=4, database=database, matrix="table1", device=device)
+        build_model(speed=[U_COIN], chord=[L_COIN], regime=Motion.PF, database=database, matrix="table1", device=device)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -115,7 +118,7 @@ def same_point(database, device):
     """100 identical PF coins dropped from one point, 12 s (about 30 half periods) at 60 fps:
     per frame the position, velocity, the segment count and the stored amplitude."""
     n, fps = N_SAME, 60
-    model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=4,
+    model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=Motion.PF,
                         release_position=np.tile([0.0, 0.0, 100.0], (n, 1)), database=database, seed=11,
                         device=device)
     sim = Simulator(model, fps=fps)
@@ -212,7 +215,7 @@ def test_variety_is_deterministic_whatever_the_batch(database, device):
     body 7 of a batch of 40 in another order."""
     def last(ids):
         n = len(ids)
-        model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=4,
+        model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=Motion.PF,
                             release_position=np.tile([0.0, 0.0, 10.0], (n, 1)), body_id=ids, database=database,
                             seed=3, device=device)
         sim = Simulator(model, fps=30)
@@ -236,7 +239,7 @@ def helices(database, device):
     n, fps = 40, 60
     init = np.zeros(6)
     init[4] = 1.0
-    model = build_model(speed=np.full(n, U_LEAF), chord=np.full(n, L_LEAF), regime=5, matrix=np.eye(6),
+    model = build_model(speed=np.full(n, U_LEAF), chord=np.full(n, L_LEAF), regime=Motion.TH, matrix=np.eye(6),
                         initial=init, release_position=np.tile([0.0, 0.0, 100.0], (n, 1)), database=database,
                         seed=4, device=device)
     sim = Simulator(model, fps=fps)
@@ -263,7 +266,7 @@ def test_slow_spiral_in_water_is_inclined(database, device):
     init[5] = 1.0
     tilts = {}
     for kappa in (0.5, 0.0):
-        model = build_model(speed=np.full(n, 0.044), chord=np.full(n, 0.05), regime=6, matrix=np.eye(6),
+        model = build_model(speed=np.full(n, 0.044), chord=np.full(n, 0.05), regime=Motion.PS, matrix=np.eye(6),
                             initial=init, release_position=np.tile([0.0, 0.0, 100.0], (n, 1)), database=database,
                             seed=4, device=device, params=MotionParams(glide_tilt=kappa))
         sim = Simulator(model, fps=fps)
@@ -323,7 +326,7 @@ def test_helix_angular_velocity_is_the_orientations_rate(database, device):
     n = 20
     init = np.zeros(6)
     init[4] = 1.0
-    model = build_model(speed=np.full(n, U_LEAF), chord=np.full(n, L_LEAF), regime=5, matrix=np.eye(6),
+    model = build_model(speed=np.full(n, U_LEAF), chord=np.full(n, L_LEAF), regime=Motion.TH, matrix=np.eye(6),
                         initial=init, release_position=np.tile([0.0, 0.0, 100.0], (n, 1)), database=database,
                         seed=4, device=device)
     omega = model.body_omega.numpy()
@@ -345,7 +348,7 @@ def test_tumbling_turns_its_plane(database, device):
     more than 60 deg (the walk's std is then 0.5 sqrt(20) = 2.2 rad: P(|turn| > 60 deg) ~ 0.63;
     without the walk no body turns)."""
     n = 100
-    for k in (2, 3):
+    for k in (Motion.PT, Motion.TC):
         init = np.zeros(6)
         init[k - 1] = 1.0
         model = build_model(speed=np.full(n, 0.65), chord=np.full(n, 0.005), regime=k, matrix=np.eye(6),
@@ -366,7 +369,7 @@ def test_tumbling_pieces_spread_in_height(database, device):
     (a spread from the speeds alone grows as t: 6 x) and more than 10 cm (0.18 x 0.65 m/s x
     3 s = 35 cm expected)."""
     n = 200
-    model = build_model(speed=np.full(n, 0.65), chord=np.full(n, 0.005), regime=3,
+    model = build_model(speed=np.full(n, 0.65), chord=np.full(n, 0.005), regime=Motion.TC,
                         release_position=np.tile([0.0, 0.0, 100.0], (n, 1)), database=database, seed=9,
                         device=device)
     sim = Simulator(model, fps=24)
@@ -393,7 +396,7 @@ def _leans(database, device, params):
     init[0] = 1.0
     wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=16, cell_size=0.5, seed=2, direction=30.0,
                              time_slices=8), device)
-    model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=1, matrix=np.eye(6),
+    model = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=Motion.SD, matrix=np.eye(6),
                         initial=init, release_position=np.tile([0.0, 0.0, 3.0], (n, 1)), database=database, seed=1,
                         params=MotionParams(**params), device=device)
     sim = Simulator(model, fps=30, wind=wind, noise_amplitude=0.5)
