@@ -5,7 +5,7 @@
 # kernel (advance_bodies), and the end-to-end
 # autumn_forest run into a .usdc on disk, one writer and W parallel clip writers side by side.
 # T_OLD / T_BENCH / T_TEST / T_NCU / T_RUN = 0 skip a part (T_OLD: the baseline revision staged by
-# benchmarks/stage_baseline.sh, if any). Results go under $OUT (7 files: log.txt, bench_stdout.txt, gpu.json, gpu.md, ncu.txt,
+# benchmarks/stage_baseline.sh, if any). Results go under $OUT (8 files: log.txt, cuda-tests.txt, bench_stdout.txt, gpu.json, gpu.md, ncu.txt,
 # autumn_w1.json, autumn_wW.json).
 set -u
 export LIGHTFALL_CACHE="$PWD/.gpu/dbcache"
@@ -14,7 +14,7 @@ export LIGHTFALL_CACHE="$PWD/.gpu/dbcache"
 # run outside the source tree, so that `lightfall` is the installed wheel (with lightfall.kernels)
 root=$PWD
 work=/tmp/lightfall-work && rm -rf "$work" && mkdir -p "$work"
-cp -r benchmarks tests scenes pyproject.toml "$work/" && cd "$work"
+cp -r benchmarks tests scenes docs pyproject.toml README.md "$work/" && cd "$work"
 log="$OUT/log.txt"
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; nproc; grep -m1 'model name' /proc/cpuinfo;
   df -h /tmp; free -g; echo "disk write /tmp (2 GiB, fdatasync):";
@@ -35,9 +35,14 @@ fi
   --filter "${BENCH_FILTER:-bandwidth|^advance|wind_update|rk4|^memory$|numpy|scalar}" \
   --out "$OUT" > "$OUT/bench_stdout.txt" 2>&1
 tail -50 "$OUT/bench_stdout.txt"
-echo "== pytest --device cuda:0" >> "$log"
-[ "${T_TEST:-90}" -gt 0 ] && timeout "${T_TEST:-90}" python3 -m pytest -q -p no:cacheprovider --device cuda:0 \
-  ${TESTS:-tests/test_motion.py tests/test_wind_bodies.py} >> "$log" 2>&1
+# the CUDA pass of the test suite, its log kept whole (committed beside the results as
+# benchmarks/results/<card>-<rev>-cuda-tests.txt)
+tests_log="$OUT/cuda-tests.txt"
+{ echo "pytest --device cuda:0 -m 'not slow' ${TESTS:-tests/}"; nvidia-smi --query-gpu=name --format=csv,noheader
+  [ -f "$root/.gpu/proj/REVISION" ] && echo "revision $(cat "$root/.gpu/proj/REVISION")"; } > "$tests_log"
+[ "${T_TEST:-240}" -gt 0 ] && timeout "${T_TEST:-240}" python3 -m pytest -q -p no:cacheprovider --device cuda:0 \
+  -m "not slow" ${TESTS:-tests/} >> "$tests_log" 2>&1
+echo "== pytest --device cuda:0: $(tail -1 "$tests_log")" >> "$log"
 tail -3 "$log"
 NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
 if [ "${T_NCU:-150}" -gt 0 ] && [ -n "$NCU" ]; then
