@@ -292,9 +292,14 @@ def test_angular_velocity_is_the_rate_of_the_orientation(database, device):
     """The angular velocity a frame reports is the orientation's instantaneous rate: the central
     difference of the orientations of the frames either side agrees with it, in every primitive
     and blend window, to the difference's own error, which falls as dt^2 (a rate that is not
-    the orientation's would leave an error that does not fall)."""
+    the orientation's would leave an error that does not fall).
+
+    The frame rates are chosen where that truncation error dominates the float32 rounding of the
+    written orientations, which is a floor of about 1e-5 Omega that grows as 1/dt (at 4000 fps the
+    99th percentile is about 50x that floor; at 8000 fps, on a GPU's fused multiply-adds, the floor
+    reached a third of it and the ratio fell to 2.6)."""
     errors = []
-    for fps in (4000, 8000):
+    for fps in (2000, 4000):
         sim = Simulator(mixed_bodies(database, device), fps=fps)
         # long enough for a splice of every kind
         diff, _, smooth, blend = rate_against_orientation(sim, fps, 0.15)
