@@ -14,6 +14,7 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
+from lightfall import assets
 from lightfall.errors import LightfallError
 from lightfall.kernels.landing import Colliders, Response
 
@@ -35,59 +36,72 @@ def heightfield_triangles(height: np.ndarray, origin=(0.0, 0.0), cell_size: floa
     return verts, tris
 
 
-def read_npz(path: Path, key: str) -> dict:
-    """The arrays of a user's ``.npz`` file (a height field, a wind grid) by name; ``key`` (the
-    scene key naming the file) leads the message of a file that cannot be read."""
-    try:
-        with np.load(path) as z:
-            return {k: z[k] for k in z.files}
-    except (OSError, ValueError) as e:
-        raise LightfallError(f"{key}: {str(path)!r} cannot be read as .npz ({e})") from None
+#: Host bytes a height field's node takes while it is made into a mesh: its vertex and two
+#: triangles (float64, int64), the index grids and temporaries, and Warp's mesh and BVH.
+HEIGHTFIELD_BYTES_PER_NODE = 320
 
 
-def read_heightfield(path: Path, name: str) -> tuple[np.ndarray, np.ndarray]:
-    """A height field file (``.npz``): ``height`` (nx, ny) m, ``cell_size`` m and optional
-    ``origin`` (x, y) m of node (0, 0)."""
-    data = read_npz(path, f"{name}.asset")
-    h = data.get("height")
-    if h is None or h.ndim != 2 or min(h.shape) < 2 or not np.all(np.isfinite(h)):
-        raise LightfallError(f"{name}.asset: {str(path)!r} has no finite 'height' array of at least 2 x 2 nodes; "
-                             "a height field (nx, ny) in metres is required")
-    cell = float(np.asarray(data.get("cell_size", np.nan)).reshape(-1)[0])
-    if not (math.isfinite(cell) and cell > 0):
-        raise LightfallError(f"{name}.asset: {str(path)!r} has no 'cell_size' > 0 (m)")
-    origin = np.asarray(data.get("origin", (0.0, 0.0)), dtype=np.float64).reshape(-1)[:2]
-    return heightfield_triangles(h, origin, cell)
+def read_heightfield(path: Path, name: str) -> tuple[np.ndarray, np.ndarray, str]:
+    """A height field file (``.npz``): ``height`` (nx, ny) m, ``cell_size`` m (one number) and
+    optional ``origin`` (x, y) m of node (0, 0), each checked before it is read
+    (lightfall.assets.read_npz); its triangles and the file's digest."""
+    key, what = f"{name}.asset", "a height field (height (nx, ny) m, cell_size m, origin (x, y) m)"
+
+    def cost(shapes):
+        return HEIGHTFIELD_BYTES_PER_NODE * int(np.prod(shapes.get("height", (0,)), dtype=object))
+
+    data = assets.read_npz(path, key, what, {"height": ((2,), True), "cell_size": ((0, 1), True),
+                                             "origin": ((1,), False)}, cost)
+    where = f"{key}: {str(path)!r}"
+    h = data["height"]
+    if min(h.shape) < 2:
+        raise LightfallError(f"{where} 'height' has shape {h.shape}; at least 2 x 2 nodes are required")
+    if np.abs(h).max() > assets.MAX_DISTANCE:
+        raise LightfallError(f"{where} 'height' reaches {np.abs(h).max():.3g} m; heights within "
+                             f"{assets.MAX_DISTANCE:g} m are required")
+    cell = float(assets.scalar(data["cell_size"], "cell_size", where, lo=1e-6, hi=assets.MAX_DISTANCE, unit=" m")[0])
+    origin = assets.scalar(data.get("origin"), "origin", where, np.zeros(2), lo=-assets.MAX_DISTANCE,
+                           hi=assets.MAX_DISTANCE, unit=" m", n=2)
+    far = np.abs(origin).max() + cell * (max(h.shape) - 1)
+    if far > assets.MAX_DISTANCE:
+        raise LightfallError(f"{where} reaches {far:.3g} m from the origin (origin + cell_size x nodes); at most "
+                             f"{assets.MAX_DISTANCE:g} m is allowed")
+    return (*heightfield_triangles(h, origin, cell), assets.digest_bytes(assets.read_bytes(path, key, what)))
 
 
-def read_surface(path: str | Path, prim: str | None, name: str) -> tuple[np.ndarray, np.ndarray]:
+def read_surface(path: str | Path, prim: str | None, name: str) -> tuple[np.ndarray, np.ndarray, list, str]:
     """Triangles of a surface file in the internal frame (m, z up): a USD ``Mesh`` prim
-    (lightfall.usd.source.read_mesh), an OBJ (metres, z up) or a height field (``.npz``)."""
+    (lightfall.usd.source.read_mesh, its composition checked first), an OBJ (metres, z up) or a
+    height field (``.npz``); every file read and the content digest."""
     p = Path(path)
     suffix = p.suffix.lower()
+    key = f"{name}.asset"
     if suffix not in SURFACE_SUFFIXES:
-        raise LightfallError(f"{name}.asset: {str(path)!r} is not a surface file; allowed: "
-                             f"{', '.join(SURFACE_SUFFIXES)}")
-    if not p.is_file():
-        raise LightfallError(f"{name}.asset: {str(path)!r} is not a readable file")
+        raise LightfallError(f"{key}: {str(path)!r} is not a surface file; allowed: {', '.join(SURFACE_SUFFIXES)}")
     if suffix in (".obj", ".npz") and prim is not None:
         raise LightfallError(f"{name}.prim: {prim!r} is only used with a USD asset, not {p.name}")
     if suffix == ".npz":
-        v, f = read_heightfield(p, name)
+        v, f, digest = read_heightfield(p, name)
+        files = [p]
     elif suffix == ".obj":
-        from lightfall.bodies import read_obj
-
-        v, f = read_obj(p, f"{name}.asset")
+        v, f, digest = assets.read_obj(p, key)
+        files = [p]
     else:
         from lightfall.usd.source import read_mesh
 
-        m = read_mesh(p, prim, name)
+        files = assets.usd_layers(p, key)
+        digest = assets.usd_digest(files, key)
+        try:
+            m = read_mesh(p, prim, name)
+        except LightfallError:
+            raise
+        except ValueError as e:  # numpy on a degenerate mesh
+            raise LightfallError(f"{key}: {str(path)!r} cannot be used ({' '.join(str(e).split())[:160]})") from None
         v, f = m.vertices, m.triangles
     if len(f) == 0:
-        raise LightfallError(f"{name}.asset: {str(path)!r} has no faces; a mesh with at least one triangle is required")
-    if not np.all(np.isfinite(v)):
-        raise LightfallError(f"{name}.asset: {str(path)!r} has a non-finite vertex; every vertex must be finite")
-    return v, f
+        raise LightfallError(f"{key}: {str(path)!r} has no faces; a mesh with at least one triangle is required")
+    assets.check_points(v, key, path, "surface")
+    return v, f, files, digest
 
 
 def outward(vertices: np.ndarray, triangles: np.ndarray, terrain: bool) -> np.ndarray:

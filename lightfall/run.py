@@ -194,8 +194,8 @@ def scene_wind_volume(scene, device):
         return None
     from lightfall.wind import WindVolume
 
-    return WindVolume.from_files(v.file, "wind.volume", device, interval=v.interval, scale=v.scale, offset=v.offset,
-                                 up_axis=v.up_axis, meters_per_unit=v.meters_per_unit)
+    return WindVolume.from_read(v.grids, device, interval=v.interval, scale=v.scale, offset=v.offset,
+                                up_axis=v.up_axis, meters_per_unit=v.meters_per_unit)
 
 
 def peak_host_bytes() -> int:

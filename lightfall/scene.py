@@ -35,6 +35,7 @@ checked once every table is valid.
 from __future__ import annotations
 
 import math
+import os
 import re as _re
 import tomllib
 from dataclasses import dataclass
@@ -46,8 +47,8 @@ from pydantic import (AfterValidator, BeforeValidator, Field, PlainValidator, Pr
                       ValidationInfo, field_validator, model_validator)
 from pydantic_core import PydanticCustomError
 
-from lightfall.bodies import (FLUIDS, SHAPES, Body, Fluid, check_heavier, check_heavier_mass, make_body, make_fluid,
-                              read_obj)
+from lightfall.bodies import FLUIDS, SHAPES, Body, Fluid, check_heavier, check_heavier_mass, make_body, make_fluid
+from lightfall.assets import check_points, usd_digest, usd_layers
 from lightfall.errors import LightfallError
 from lightfall.phase import Regime
 from lightfall.validation import (Config, Integer, Number, Range, StrictInteger, Text, Variation, Vector, choice,
@@ -55,7 +56,7 @@ from lightfall.validation import (Config, Integer, Number, Range, StrictInteger,
 from lightfall.wind import WindParameters, WindSettings
 
 __all__ = ["Scene", "SceneError", "Emitter", "Variation", "load_scene", "parse_scene", "scaled", "MAX_COUNT",
-           "MAX_WRITERS", "FRAMES_PER_CLIP", "ID_STRIDE", "MAX_EMITTERS"]
+           "MAX_WRITERS", "FRAMES_PER_CLIP", "ID_STRIDE", "MAX_EMITTERS", "resolve"]
 
 #: Largest number of bodies of one emitter, and of a whole scene.
 MAX_COUNT = 50_000_000
@@ -148,17 +149,15 @@ def _file(v, info: ValidationInfo) -> Path:
     if not isinstance(v, str) or not v.strip():
         raise fail(f"{fmt(v)} is not a file name; a path (relative to the scene file) is required")
     q = Path(v.strip()).expanduser()
-    return (q if q.is_absolute() else _base_dir(info) / q).resolve()
+    return Path(os.path.abspath(q if q.is_absolute() else _base_dir(info) / q))  # no file is looked at here
 
 
 #: A file path, relative to the scene file.
 FilePath = Annotated[Path, PlainValidator(_file)]
 
 
-def _surface_problem(e: LightfallError) -> PydanticCustomError:
-    """A ``<name>.<key>: message`` error of a surface reader as an error at that key."""
-    key, _, text = str(e).partition(": ")
-    return fail(text, at=key.rpartition(".")[2])
+#: Suffixes of a USD file.
+USD_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz")
 
 
 class Surface(Config):
@@ -171,21 +170,32 @@ class Surface(Config):
     prim: Annotated[Text, AfterValidator(_prim)] | None = None
     #: Friction angle (degrees): a face steeper than it slides a settling body off.
     friction_angle: Annotated[Number, Field(ge=0.0, le=90.0)] = 40.0
-    _vertices: np.ndarray = PrivateAttr()
-    _triangles: np.ndarray = PrivateAttr()
+    _vertices: np.ndarray | None = PrivateAttr(None)
+    _triangles: np.ndarray | None = PrivateAttr(None)
+
+    @field_validator("asset")
+    @classmethod
+    def _surface_suffix(cls, v):
+        from lightfall.colliders import SURFACE_SUFFIXES
+
+        if v.suffix.lower() not in SURFACE_SUFFIXES:
+            raise fail(f"{str(v)!r} is not a surface file; allowed: {', '.join(SURFACE_SUFFIXES)}")
+        return v
 
     @model_validator(mode="after")
-    def _read(self):
-        from lightfall.colliders import read_surface
-
-        try:
-            self._vertices, self._triangles = read_surface(self.asset, self.prim, "surface")
-        except LightfallError as e:
-            raise _surface_problem(e) from None
+    def _prim_of_usd(self):
+        if self.prim is not None and self.asset.suffix.lower() in (".obj", ".npz"):
+            raise fail(f"{self.prim!r} is only used with a USD asset, not {self.asset.name}", at="prim")
         return self
 
-    vertices = property(lambda self: self._vertices, doc="Vertices (V, 3) m, internal frame.")
-    triangles = property(lambda self: self._triangles, doc="Triangles (T, 3) int.")
+    def _resolve(self, key: str, found: "_Found") -> None:
+        from lightfall.colliders import read_surface
+
+        self._vertices, self._triangles, files, digest = read_surface(self.asset, self.prim, key)
+        found.add(self.asset, files, digest)
+
+    vertices = property(lambda self: _resolved(self, "_vertices"), doc="Vertices (V, 3) m, internal frame.")
+    triangles = property(lambda self: _resolved(self, "_triangles"), doc="Triangles (T, 3) int.")
 
 
 class ColliderConfig(Surface):
@@ -381,37 +391,44 @@ class UsdRegion(Config):
     time: Annotated[Number, Field(ge=-MAX_START_FRAME, le=MAX_START_FRAME)] | None = None
     _source: Any = PrivateAttr(None)
 
-    @model_validator(mode="after")
-    def _read(self):
+    @field_validator("asset")
+    @classmethod
+    def _usd_suffix(cls, v):
+        if v.suffix.lower() not in USD_SUFFIXES:
+            raise fail(f"{v.name!r} is not a USD file; allowed: {', '.join(USD_SUFFIXES)}")
+        return v
+
+    def _resolve(self, key: str, found: "_Found") -> None:
         from lightfall.usd import source
 
+        found.usd(self.asset, f"{key}.asset")
         try:
-            if self.asset.suffix.lower() not in (".usd", ".usda", ".usdc", ".usdz"):
-                raise LightfallError(f"r.asset: {self.asset.name!r} is not a USD file; allowed: .usd, .usda, .usdc, .usdz")
-            self._source = source.read_source(self.asset, self.prim, "r", time=self.time, subset=self.subset,
+            self._source = source.read_source(self.asset, self.prim, key, time=self.time, subset=self.subset,
                                               primvar=self.primvar)
-        except LightfallError as e:
-            raise _surface_problem(e) from None
-        return self
+        except LightfallError:
+            raise
+        except ValueError as e:  # numpy / scipy on a degenerate source
+            raise LightfallError(f"{key}.asset: {str(self.asset)!r} cannot be used ({' '.join(str(e).split())[:160]})") from None
+        check_source(self._source, f"{key}.asset", self.asset)
 
     @property
     def source(self):
         """The source read: a lightfall.usd.source.SourceMesh, SourcePoints or SourceInstances."""
-        return self._source
+        return _resolved(self, "_source")
 
     @property
     def half_extents(self) -> tuple[float, float, float]:
-        lo, hi = self._source.bounds
+        lo, hi = self.source.bounds
         return tuple(float(x) for x in (hi - lo) / 2)
 
     @property
     def center(self) -> tuple[float, float, float]:
-        lo, hi = self._source.bounds
+        lo, hi = self.source.bounds
         return tuple(float(x) for x in (hi + lo) / 2)
 
     @property
     def lowest(self) -> float:
-        return float(self._source.bounds[0][2])
+        return float(self.source.bounds[0][2])
 
 
 def _region_kind(v):
@@ -499,13 +516,10 @@ def _assets(v, info: ValidationInfo) -> tuple[Path, ...]:
         raise fail(f"{fmt(v)} is not a file name or a non-empty list of them")
     out = []
     for a in items:
-        q = Path(a).expanduser()
-        q = q if q.is_absolute() else _base_dir(info) / q
-        if not q.is_file():
-            raise fail(f"{fmt(a)} is not a readable file (looked for {str(q)!r})")
-        if q.suffix.lower() not in (".usd", ".usda", ".usdc", ".usdz"):
-            raise fail(f"{fmt(a)} is not a USD file; allowed: .usd, .usda, .usdc, .usdz")
-        out.append(q.resolve())
+        q = _file(a, info)
+        if q.suffix.lower() not in USD_SUFFIXES:
+            raise fail(f"{fmt(a)} is not a USD file; allowed: {', '.join(USD_SUFFIXES)}")
+        out.append(q)
     return tuple(out)
 
 
@@ -640,28 +654,10 @@ def _regime(v) -> Regime:
 GOLDEN_FRACTION = (math.sqrt(5.0) - 1.0) / 2.0
 
 
-@dataclass(frozen=True)
-class MeshFile:
-    """An OBJ mesh read for a ``mesh`` emitter."""
-
-    #: Absolute path.
-    path: Path
-    vertices: np.ndarray
-    faces: np.ndarray
-
-
-def _mesh_file(v, info: ValidationInfo) -> MeshFile:
-    if isinstance(v, MeshFile):
-        return v
+def _mesh_file(v, info: ValidationInfo) -> Path:
     if not isinstance(v, str):
         raise fail(f"{fmt(v)} is not a string; an OBJ file name is required")
-    q = Path(v.strip()).expanduser()
-    q = q if q.is_absolute() else _base_dir(info) / q
-    try:
-        vertices, faces = read_obj(q, "mesh")
-    except LightfallError as e:
-        raise fail(str(e).partition(": ")[2]) from None
-    return MeshFile(q.resolve(), vertices, faces)
+    return _file(v, info)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -714,7 +710,7 @@ class Emitter(Config):
     #: Short in-plane size, the chord (m), of ellipse, rectangle, leaf.
     width: Size | None = Field(None, validate_default=True)
     #: OBJ file of a mesh body (relative to the scene file).
-    mesh: Annotated[MeshFile, PlainValidator(_mesh_file)] | None = Field(None, validate_default=True)
+    mesh: Annotated[Path, PlainValidator(_mesh_file)] | None = Field(None, validate_default=True)
     #: Uniform scale of a mesh body (dimensionless, 1 = as modelled in metres).
     scale: Range(1e-6, 1e6) | None = Field(None, validate_default=True)
     #: Thickness h (m); None for a mesh (its V/S is used).
@@ -748,7 +744,8 @@ class Emitter(Config):
     #: Override of the Markov chain, or None for the default.
     markov: Annotated[MarkovConfig, BeforeValidator(lambda v: None if v == {} else v)] | None = None
 
-    _body: Body = PrivateAttr()
+    _body: Body | None = PrivateAttr(None)
+    _mesh: tuple | None = PrivateAttr(None)
 
     @field_validator("name")
     @classmethod
@@ -784,9 +781,6 @@ class Emitter(Config):
                 raise fail(f"{fmt(self.release.rate)} per second releases {self.count} bodies over "
                            f"{self.release._span:.3g} s; at most {fmt(MAX_TIME)} s is allowed (rate >= count / "
                            f"{fmt(MAX_TIME)})", at="release.rate")
-        if self.region.kind == "usd" and self.region.source.count is not None and self.count > self.region.source.count:
-            raise fail(f"{self.count} must be <= {self.region.source.count}, the {self.region.source.what} of "
-                       f"{self.region.prim or 'the default prim'} (each body is one of them)", at="count")
         if self.density is not None and self.mass is not None:
             raise fail("both density and mass given; give one of them", at="density")
         if self.density is None and self.mass is None:
@@ -796,25 +790,54 @@ class Emitter(Config):
             rng = lambda v: fmt(v.lo) if v.is_constant else fmt([v.lo, v.hi])  # noqa: E731
             raise fail(f"{rng(W)} must stay <= length ({rng(L)}) for every body: the width is the chord, the "
                        "short side; allowed: width max <= length min", at="width")
-        # make_body checks each body: the nominal one and both corners of the ranges
-        try:
-            self._body = self._body_at(lambda v: v.nominal)
-            corners = (self._body_at(lambda v: v.lo), self._body_at(lambda v: v.hi))
-        except LightfallError as e:
-            raise _relative(e) from None
-        if self.shape == "mesh":  # the OBJ's own extents times the scale: a body's sizes in bounds
+        if self.shape != "mesh":  # a mesh body is made once its file is read (resolve)
+            try:
+                self._make_bodies()
+            except LightfallError as e:
+                raise _relative(e) from None
+        return self
+
+    def _make_bodies(self) -> None:
+        """The nominal body; make_body checks each body: the nominal one and both corners of the
+        ranges (and a mesh body's sizes, its OBJ's extents times the scale)."""
+        self._body = self._body_at(lambda v: v.nominal)
+        corners = (self._body_at(lambda v: v.lo), self._body_at(lambda v: v.hi))
+        if self.shape == "mesh":
             for b in corners:
                 for what, x in (("length", b.length), ("chord", b.chord), ("thickness", b.thickness)):
                     if not MIN_SIZE <= x <= MAX_SIZE:
-                        raise fail(f"{fmt(self.scale.lo) if b is corners[0] else fmt(self.scale.hi)} makes a body "
-                                   f"{x:.3g} m in {what}; body sizes must be in {fmt(MIN_SIZE)} .. {fmt(MAX_SIZE)} m",
-                                   at="scale")
-        return self
+                        raise LightfallError(f"scale: {fmt(self.scale.lo) if b is corners[0] else fmt(self.scale.hi)} "
+                                             f"makes a body {x:.3g} m in {what}; body sizes must be in {fmt(MIN_SIZE)} "
+                                             f".. {fmt(MAX_SIZE)} m")
+
+    def _resolve(self, key: str, found: "_Found") -> None:
+        """Read the emitter's files (its OBJ, its USD region, its prototypes' assets) and check
+        what needs them."""
+        if self.shape == "mesh":
+            from lightfall.assets import read_obj
+
+            vertices, faces, digest = read_obj(self.mesh, f"{key}.mesh")
+            found.add(self.mesh, [self.mesh], digest)
+            self._mesh = (vertices, faces)
+            try:
+                self._make_bodies()
+            except LightfallError as e:
+                k, _, text = str(e).partition(": ")
+                raise LightfallError(f"{key}.{'mesh' if k == 'mesh' else k}: {text}") from None
+        if self.region.kind == "usd":
+            self.region._resolve(f"{key}.region", found)
+            have = self.region.source.count
+            if have is not None and self.count > have:
+                raise LightfallError(f"{key}.count: {self.count} must be <= {have}, the {self.region.source.what} of "
+                                     f"{self.region.prim or 'the default prim'} (each body is one of them)")
+        for i, a in enumerate(self.prototype.asset):
+            k = f"{key}.prototype.asset" + (f"[{i}]" if len(self.prototype.asset) > 1 else "")
+            found.usd(a, k)
 
     def _body_at(self, pick) -> Body:
         kw: dict[str, Any] = {}
         if self.shape == "mesh":
-            kw = dict(vertices=self.mesh.vertices * pick(self.scale), faces=self.mesh.faces)
+            kw = dict(vertices=self._mesh[0] * pick(self.scale), faces=self._mesh[1])
         else:
             for k in SHAPE_SIZES[self.shape]:
                 kw[k] = pick(getattr(self, k))
@@ -841,12 +864,12 @@ class Emitter(Config):
     @property
     def body(self) -> Body:
         """The nominal body (every size at the middle of its range)."""
-        return self._body
+        return _resolved(self, "_body")
 
     @property
     def mesh_path(self) -> Path | None:
         """The OBJ file of a mesh body (absolute), else None."""
-        return None if self.mesh is None else self.mesh.path
+        return self.mesh
 
     @property
     def chord(self) -> Variation:
@@ -904,16 +927,22 @@ class VolumeConfig(Config):
     #: true: added to lightfall's own fBm wind (the [wind] keys); false: the volume alone.
     add_to_fbm: Annotated[bool, Field(strict=True)] = False
 
-    @model_validator(mode="after")
-    def _exist(self):
+    _grids: list | None = PrivateAttr(None)
+
+    @field_validator("file")
+    @classmethod
+    def _suffixes(cls, v):
         from lightfall.wind import VOLUME_SUFFIXES
 
-        for f in self.file:
-            if not f.is_file():
-                raise fail(f"{str(f)!r} is not a readable file; a .nvdb or .npz velocity volume is required", at="file")
+        for f in v:
             if f.suffix.lower() not in VOLUME_SUFFIXES:
-                raise fail(f"{f.name!r} is not a wind volume; allowed: .nvdb, .npz", at="file")
-        return self
+                raise fail(f"{f.name!r} is not a wind volume; allowed: {', '.join(VOLUME_SUFFIXES)}")
+        return v
+
+    @property
+    def grids(self) -> list:
+        """The volume's time samples as read (lightfall.wind.VolumeGrid), after :func:`resolve`."""
+        return _resolved(self, "_grids")
 
 
 class WindTable(WindParameters):
@@ -1041,6 +1070,9 @@ class Scene(Config):
     output: OutputTable = Field(default_factory=dict, validate_default=True)
 
     _source: str = PrivateAttr("<scene>")
+    #: Asset file (absolute path) -> SHA-256 of its content, filled by :func:`resolve`.
+    _digests: dict | None = PrivateAttr(None)
+    _inputs: tuple | None = PrivateAttr(None)
 
     @model_validator(mode="after")
     def _whole_scene(self, info: ValidationInfo):
@@ -1054,18 +1086,11 @@ class Scene(Config):
                 lines.append(f"emitter[{i}].name: {e.name!r} is already the name of emitter[{seen[e.name]}]; "
                              "emitter names must be unique")
             seen.setdefault(e.name, i)
-            try:
-                e.check_falls(self.fluid)
-            except LightfallError as err:
-                lines.append(f"emitter[{i}].{err}")
-            src = e.region.source if e.region.kind == "usd" else None
-            if src is not None and getattr(src, "prototypes", None) and (
-                    src.up_axis != self.table.up_axis or not math.isclose(src.meters_per_unit, self.table.meters_per_unit)):
-                # the detach layer and the output compose in one stage: one up axis and unit
-                lines.append(f"emitter[{i}].region.asset: {src.asset.name} is {src.up_axis}-up at {fmt(src.meters_per_unit)} m "
-                             f"a unit, the output {self.table.up_axis}-up at {fmt(self.table.meters_per_unit)}; set "
-                             f"[scene] up_axis = \"{src.up_axis}\" and meters_per_unit = {fmt(src.meters_per_unit)} so "
-                             "that the output composes with the source")
+            if e.shape != "mesh":  # a mesh body's volume is known once its file is read (resolve)
+                try:
+                    e.check_falls(self.fluid)
+                except LightfallError as err:
+                    lines.append(f"emitter[{i}].{err}")
         if len(self.emitters) > MAX_EMITTERS:
             lines.append(f"emitter: {len(self.emitters)} [[emitter]] tables; at most {MAX_EMITTERS} are allowed "
                          "(every body id must fit the simulator's 32-bit ids)")
@@ -1080,6 +1105,15 @@ class Scene(Config):
         return self
 
     source = property(lambda self: self._source, doc="Where the scene was read from (for messages).")
+    resolved = property(lambda self: self._digests is not None, doc="Whether :func:`resolve` read its assets.")
+    asset_digests = property(lambda self: dict(_resolved(self, "_digests")),
+                             doc="Every asset file the scene reads (absolute path) -> SHA-256 of its content.")
+
+    @property
+    def input_files(self) -> tuple[Path, ...]:
+        """Every file the scene reads: its assets and every file their USD composition opens
+        (after :func:`resolve`); an output must never name one."""
+        return tuple(_resolved(self, "_inputs"))
     name = property(lambda self: self.table.name, doc="Name (default: the file's stem).")
     fps = property(lambda self: self.table.fps, doc="Frames per second.")
     frames = property(lambda self: self.table.frames, doc="Frames written; frame k is at t = k / fps (s).")
@@ -1130,27 +1164,138 @@ class Scene(Config):
 
 
 # ----------------------------------------------------------------------------------------------
+# Resolving: the one step that reads the scene's files
+
+
+def _resolved(model, attr: str):
+    value = getattr(model, attr)
+    if value is None:
+        raise LightfallError(f"{type(model).__name__}: its files are not read yet; lightfall.scene.resolve(scene) "
+                             "reads them")
+    return value
+
+
+def check_source(src, key: str, path: Path) -> None:
+    """What a body needs of a USD source it starts on: finite points within reach, a mesh with
+    area to draw points from."""
+    from lightfall.usd.source import SourceMesh
+
+    if isinstance(src, SourceMesh):
+        check_points(src.vertices, key, path, "mesh")
+        t = np.asarray(src.triangles, dtype=np.int64)
+        if not len(t):
+            raise LightfallError(f"{key}: {str(path)!r} mesh has no faces to emit from; a mesh with area is required")
+        v = src.vertices
+        area = 0.5 * np.linalg.norm(np.cross(v[t[:, 1]] - v[t[:, 0]], v[t[:, 2]] - v[t[:, 0]]), axis=1).sum()
+        if not area > 0:
+            raise LightfallError(f"{key}: {str(path)!r} mesh has zero area; a mesh with area is required to emit from")
+    elif hasattr(src, "points"):
+        check_points(src.points, key, path, "points")
+
+
+class _Found:
+    """What :func:`resolve` read: each asset's digest and every file the scene reads."""
+
+    def __init__(self):
+        self.digests: dict[Path, str] = {}
+        self.inputs: list[Path] = []
+
+    def add(self, asset: Path, files, digest: str) -> None:
+        self.digests[asset] = digest
+        self.inputs += [Path(f) for f in files]
+
+    def usd(self, asset: Path, key: str) -> None:
+        layers = usd_layers(asset, key)
+        self.add(asset, layers, usd_digest(layers, key))
+
+
+def resolve(scene: Scene) -> Scene:
+    """Read every file the (validated, pure-data) ``scene`` names, once, each bounded and
+    checked before it is allocated (lightfall.assets): the terrain and collider meshes, the
+    emitters' OBJ meshes, USD sources and prototype assets, the wind volume's grids; then
+    check what needs them (a mesh body's sizes and weight, a source's count and units). Each
+    asset's content digest is kept (:attr:`Scene.asset_digests`, the farm's stamps cover it).
+    Raises :class:`SceneError` listing the problems, one line each. Returns ``scene``."""
+    found, lines = _Found(), []
+
+    def attempt(key, fn):
+        try:
+            fn()
+        except LightfallError as e:
+            lines.append(f"{scene.source}: {e}" if not str(e).startswith(f"{scene.source}: ") else str(e))
+
+    if scene.table.ground is not None:
+        attempt("scene.ground", lambda: scene.table.ground._resolve("scene.ground", found))
+    for i, c in enumerate(scene.colliders):
+        attempt(f"collider[{i}]", lambda c=c, i=i: c._resolve(f"collider[{i}]", found))
+    for i, e in enumerate(scene.emitters):
+        key = f"emitter[{i}]"
+        before = len(lines)
+        attempt(key, lambda e=e, key=key: e._resolve(key, found))
+        if len(lines) > before:
+            continue
+        if e.shape == "mesh":
+            attempt(key, lambda e=e, key=key: _prefixed(key, lambda: e.check_falls(scene.fluid)))
+        src = e.region.source if e.region.kind == "usd" else None
+        if src is not None and getattr(src, "prototypes", None) and (
+                src.up_axis != scene.up_axis or not math.isclose(src.meters_per_unit, scene.meters_per_unit)):
+            # the detach layer and the output compose in one stage: one up axis and unit
+            lines.append(f"{scene.source}: {key}.region.asset: {src.asset.name} is {src.up_axis}-up at "
+                         f"{fmt(src.meters_per_unit)} m a unit, the output {scene.up_axis}-up at "
+                         f"{fmt(scene.meters_per_unit)}; set [scene] up_axis = \"{src.up_axis}\" and meters_per_unit "
+                         f"= {fmt(src.meters_per_unit)} so that the output composes with the source")
+    volume = scene.wind.volume if scene.wind is not None else None
+    if volume is not None:
+        def read_volume():
+            from lightfall.wind import read_volume_file
+
+            grids = []
+            for f in volume.file:
+                g, digest = read_volume_file(f, "wind.volume.file", scale=volume.scale,
+                                             meters_per_unit=volume.meters_per_unit)
+                found.add(f, [f], digest)
+                grids += g
+            volume._grids = grids
+
+        attempt("wind.volume", read_volume)
+    if lines:
+        raise SceneError(lines)
+    scene._digests = found.digests
+    scene._inputs = tuple(dict.fromkeys(found.inputs))
+    return scene
+
+
+def _prefixed(key: str, fn) -> None:
+    try:
+        fn()
+    except LightfallError as e:
+        raise LightfallError(f"{key}.{e}") from None
+
+
+# ----------------------------------------------------------------------------------------------
 # Reading
 
 
 def parse_scene(doc: dict, source: str = "<scene>", *, base_dir: str | Path | None = None,
-                overridden=()) -> Scene:
+                overridden=(), read_assets: bool = True) -> Scene:
     """Validate a parsed TOML document and build the :class:`Scene`.
 
     ``source`` names the file in messages; relative asset and mesh paths are resolved against
     ``base_dir`` (default: the directory of ``source``). Raises :class:`SceneError` listing
     every problem, one per line. ``overridden`` lists key paths that came from overrides, or
-    maps them to how they were given (``"--frames"``); their messages say so."""
+    maps them to how they were given (``"--frames"``); their messages say so. The scene is then
+    read by :func:`resolve` unless ``read_assets`` is false: pure data then."""
     if base_dir is None:
         base_dir = Path(source).parent if source and not source.startswith("<") else Path.cwd()
     if not isinstance(doc, dict):
         raise SceneError([f"{source}: not a table of sections"])
     try:
-        return Scene.model_validate(doc, context={"source": source, "base_dir": Path(base_dir)})
+        scene = Scene.model_validate(doc, context={"source": source, "base_dir": Path(base_dir)})
     except ValidationError as e:
         raise SceneError(problems(e, Scene, source, overridden)) from None
     except RecursionError:
         raise SceneError([f"{source}: nested too deeply; a scene is a few levels of tables and lists"]) from None
+    return resolve(scene) if read_assets else scene
 
 
 def _apply_overrides(doc: dict, overrides: dict) -> set[str]:

@@ -77,6 +77,7 @@ import numpy as np
 import warp as wp
 from pydantic import BeforeValidator, ConfigDict, Field, ValidationError, field_validator
 
+from lightfall import assets
 from lightfall.errors import LightfallError
 from lightfall.validation import Config, Integer, Number, Vector, fail, fmt, problems
 
@@ -567,48 +568,146 @@ def volume_from_grid(velocity: np.ndarray, origin, voxel_size, device="cpu"):
                                      bg_value=(0.0, 0.0, 0.0), device=device)
 
 
-def load_volume(path: Path, name: str, device="cpu") -> list:
-    """The vec3 ``wp.Volume`` grids of one wind file: a NanoVDB file's every grid
-    (``wp.Volume.load_from_nvdb``), or an ``.npz`` with ``velocity`` (nx, ny, nz, 3), or a time
-    sequence (nt, nx, ny, nz, 3), ``origin`` (3,) and ``voxel_size`` (scalar or 3,) in its units."""
-    suffix = path.suffix.lower()
-    if not path.is_file():
-        raise LightfallError(f"{name}.file: {str(path)!r} is not a readable file; a .nvdb or .npz velocity volume "
-                             "is required")
-    if suffix == ".nvdb":
-        try:
-            with open(path, "rb") as fh:
-                first = wp.Volume.load_from_nvdb(fh, device=device)
-        except (RuntimeError, ValueError, OSError) as e:
-            raise LightfallError(f"{name}.file: {str(path)!r} is not a readable NanoVDB file ({e})") from None
-        grids = [first]
+#: Host bytes a node of a dense wind grid takes while read (float64 for the checks, the float32
+#: copy kept, the NanoVDB volume built from it), per velocity component.
+VOLUME_BYTES_PER_VALUE = 40
+#: Most grids of one NanoVDB file.
+MAX_NVDB_GRIDS = 1024
+
+
+@dataclass(frozen=True)
+class VolumeFile:
+    """One wind file as read and checked (:func:`read_volume_file`): a dense ``.npz`` grid's
+    time samples ``frames`` (nt, nx, ny, nz, 3) float32 in the file's units, ``origin`` and
+    ``voxel_size``, or a NanoVDB file's bytes ``nvdb``; :meth:`volumes` builds its vec3
+    ``wp.Volume`` grids on a device."""
+
+    frames: np.ndarray | None = None
+    origin: tuple = (0.0, 0.0, 0.0)
+    voxel_size: float | tuple = 1.0
+    nvdb: bytes | None = None
+
+    def volumes(self, device) -> list:
+        if self.nvdb is None:
+            return [volume_from_grid(f, self.origin, self.voxel_size, device) for f in self.frames]
+        grids = [wp.Volume.load_from_nvdb(self.nvdb, device=device)]
         while (nxt := grids[-1].load_next_grid()) is not None:
             grids.append(nxt)
-        for g in grids:
-            if g.dtype != wp.vec3:
-                info = g.get_grid_info()
-                raise LightfallError(f"{name}.file: {str(path)!r} grid {info.name!r} holds {g.dtype.__name__}, not a "
-                                     "velocity; a vec3f grid (Houdini: a vector 'vel' VDB) is required")
         return grids
-    if suffix != ".npz":
-        raise LightfallError(f"{name}.file: {str(path)!r} is not a wind volume; allowed: .nvdb, .npz")
-    from lightfall.colliders import read_npz
 
-    data = read_npz(path, f"{name}.file")
-    vel = data.get("velocity")
-    if vel is None or vel.ndim not in (4, 5) or vel.shape[-1] != 3 or min(vel.shape[-4:-1]) < 2:
-        raise LightfallError(f"{name}.file: {str(path)!r} has no 'velocity' array (nx, ny, nz, 3) or (nt, nx, ny, nz, "
-                             "3) of at least 2 nodes a side; a vector grid is required")
-    if not np.all(np.isfinite(vel)):
-        raise LightfallError(f"{name}.file: {str(path)!r} 'velocity' has non-finite values; finite m/s are required")
-    origin = np.asarray(data.get("origin", (0.0, 0.0, 0.0)), dtype=np.float64).reshape(-1)
-    voxel = np.asarray(data.get("voxel_size", np.nan), dtype=np.float64).reshape(-1)
-    if len(origin) != 3 or voxel.size not in (1, 3) or not np.all(voxel > 0):
-        raise LightfallError(f"{name}.file: {str(path)!r} needs 'origin' (3 numbers) and 'voxel_size' > 0 (a number "
-                             "or 3)")
+
+def _check_speed(v: np.ndarray, where: str, scale: float, meters_per_unit: float) -> None:
+    if not np.all(np.isfinite(v)):
+        raise LightfallError(f"{where} has non-finite velocities (nan or inf); finite velocities are required")
+    top = float(np.abs(v).max(initial=0.0)) * abs(scale) * meters_per_unit
+    if not top <= assets.MAX_WIND_SPEED:
+        raise LightfallError(f"{where} holds a wind of {top:.3g} m/s (velocity x scale x meters_per_unit); at most "
+                             f"{assets.MAX_WIND_SPEED:g} m/s is allowed")
+
+
+def _read_nvdb(path: Path, key: str, scale: float, meters_per_unit: float) -> VolumeFile:
+    import struct
+    import zlib
+
+    what = "a NanoVDB file of vec3f grids"
+    data = assets.read_bytes(path, key, what)
+    where = f"{key}: {str(path)!r}"
+    try:
+        magic, version, count, codec = struct.unpack("<QIHH", data[:16])
+        if magic not in (0x304244566F6E614E, 0x324244566F6E614E) or version >> 21 != 32:
+            raise ValueError("no NanoVDB signature of version 32")
+        if not 1 <= count <= MAX_NVDB_GRIDS:
+            raise ValueError(f"{count} grids")
+        if codec not in (0, 1):
+            raise ValueError(f"codec {codec} (allowed: uncompressed or zip)")
+        at, total = 16, 0
+        for _ in range(count):
+            size = struct.unpack("<Q", data[at + 8:at + 16])[0]
+            name = struct.unpack("<I", data[at + 136:at + 140])[0]
+            total += size
+            at += 176 + name
+        if at > len(data):
+            raise ValueError("truncated metadata")
+        if codec == 0 and at + total > len(data):
+            raise ValueError(f"truncated: the grids need {at + total} bytes, the file has {len(data)}")
+        assets.check_memory(key, path, 3.0 * total, what)
+        if codec == 1:  # every zip chunk must inflate, and to no more than the grids' size
+            inflated = 0
+            while at < len(data) and inflated < total:
+                n = struct.unpack("<Q", data[at:at + 8])[0]
+                inflated += len(zlib.decompressobj().decompress(data[at + 8:at + 8 + n], total - inflated + 1))
+                at += 8 + n
+            if inflated != total:
+                raise ValueError("truncated or corrupt zip chunks")
+        grids = VolumeFile(nvdb=data).volumes("cpu")
+    except LightfallError:
+        raise
+    except Exception as e:  # noqa: BLE001 - struct, zlib and Warp's loader on bytes that are not a grid
+        text = " ".join(str(e).split())[:120] or type(e).__name__
+        raise LightfallError(f"{where} is not a readable NanoVDB file ({text}); {what} is required") from None
+    for g in grids:
+        if g.dtype != wp.vec3:
+            info = g.get_grid_info()
+            raise LightfallError(f"{key}: {str(path)!r} grid {info.name!r} holds {g.dtype.__name__}, not a "
+                                 "velocity; a vec3f grid (Houdini: a vector 'vel' VDB) is required")
+        info = g.get_grid_info()
+        ijk = g.get_voxels().numpy().astype(np.float64)
+        m = np.array(info.transform_matrix, dtype=np.float64).reshape(3, 3)
+        world = ijk @ m.T + np.array(info.translation, dtype=np.float64)
+        if not np.all(np.isfinite(world)) or (len(world) and np.abs(world).max() * meters_per_unit > assets.MAX_DISTANCE):
+            raise LightfallError(f"{where} grid {info.name!r} lies beyond {assets.MAX_DISTANCE:g} m of the origin or "
+                                 "has a non-finite transform; a grid within reach is required")
+        if len(world):
+            _check_speed(WindVolume([g]).sample(world), f"{where} grid {info.name!r}", scale, meters_per_unit)
+    return VolumeFile(nvdb=data)
+
+
+def read_volume_file(path: Path, key: str, *, scale: float = 1.0, meters_per_unit: float = 1.0
+                     ) -> tuple[list[VolumeFile], str]:
+    """One wind file read and checked before its grids are built (lightfall.assets): a NanoVDB
+    file (``.nvdb``, every grid a vec3f) or an ``.npz`` with ``velocity`` (nx, ny, nz, 3), or a
+    time sequence (nt >= 1, nx, ny, nz, 3), ``origin`` (3,) and ``voxel_size`` (one number or 3)
+    in its units; every velocity finite and, times ``scale`` and ``meters_per_unit``, at most
+    lightfall.assets.MAX_WIND_SPEED; every position within reach. Returns it and its digest."""
+    path = Path(path)
+    suffix = path.suffix.lower()
+    if suffix == ".nvdb":
+        f = _read_nvdb(path, key, scale, meters_per_unit)
+        return [f], assets.digest_bytes(f.nvdb)
+    if suffix != ".npz":
+        raise LightfallError(f"{key}: {str(path)!r} is not a wind volume; allowed: .nvdb, .npz")
+    what = "a velocity grid (velocity (nx, ny, nz, 3) or (nt, nx, ny, nz, 3), origin, voxel_size)"
+
+    def cost(shapes):
+        return VOLUME_BYTES_PER_VALUE * int(np.prod(shapes.get("velocity", (0,)), dtype=object))
+
+    data = assets.read_npz(path, key, what, {"velocity": ((4, 5), True), "origin": ((1,), False),
+                                             "voxel_size": ((0, 1), True)}, cost)
+    where = f"{key}: {str(path)!r}"
+    vel = data["velocity"]
+    if vel.shape[-1] != 3 or min(vel.shape[-4:-1]) < 2 or (vel.ndim == 5 and vel.shape[0] < 1):
+        raise LightfallError(f"{where} 'velocity' has shape {vel.shape}; (nx, ny, nz, 3) or (nt >= 1, nx, ny, nz, 3) "
+                             "with at least 2 nodes a side is required")
+    _check_speed(vel, f"{where} 'velocity'", scale, meters_per_unit)
+    far = assets.MAX_DISTANCE / meters_per_unit
+    origin = assets.scalar(data.get("origin"), "origin", where, np.zeros(3), lo=-far, hi=far, unit=" (file units)", n=3)
+    voxel = np.asarray(data["voxel_size"]).reshape(-1)
+    voxel = assets.scalar(voxel, "voxel_size", where, lo=1e-6 / meters_per_unit, hi=far, unit=" (file units)",
+                          n=3 if voxel.size == 3 else 1)
+    reach = np.abs(origin).max() + voxel.max() * max(vel.shape[-4:-1])
+    if reach > far:
+        raise LightfallError(f"{where} reaches {reach * meters_per_unit:.3g} m from the origin; at most "
+                             f"{assets.MAX_DISTANCE:g} m is allowed")
     size = float(voxel[0]) if voxel.size == 1 else tuple(float(x) for x in voxel)
-    frames = vel if vel.ndim == 5 else vel[None]
-    return [volume_from_grid(f, origin, size, device) for f in frames]
+    frames = np.ascontiguousarray(vel if vel.ndim == 5 else vel[None], dtype=np.float32)
+    return [VolumeFile(frames, tuple(float(x) for x in origin), size)], \
+        assets.digest_bytes(assets.read_bytes(path, key, what))
+
+
+def load_volume(path: Path, name: str, device="cpu") -> list:
+    """The vec3 ``wp.Volume`` grids of one wind file on ``device`` (:func:`read_volume_file`)."""
+    files, _ = read_volume_file(Path(path), f"{name}.file")
+    return [g for f in files for g in f.volumes(device)]
 
 
 @dataclass
@@ -630,6 +729,11 @@ class WindVolume:
         for f in files:
             grids.extend(load_volume(Path(f), name, device))
         return cls(grids, **kw)
+
+    @classmethod
+    def from_read(cls, files: list, device="cpu", **kw) -> "WindVolume":
+        """From the :class:`VolumeFile` list a scene's resolve read (``[wind] volume``)."""
+        return cls([g for f in files for g in f.volumes(device)], **kw)
 
     def sample(self, points: np.ndarray, time: float = 0.0) -> np.ndarray:
         """The volume's wind (N, 3) m/s at internal points (N, 3) m and ``time`` s (host check)."""

@@ -424,7 +424,7 @@ HOSTILE = [
                                                       "region": {"kind": "point", "center": [0, 0, 2]}}]), [],
      "emitter[0].mesh"),
     ("OBJ 1e30 m across", tiny(emitter=[{"name": "m", "shape": "mesh", "mesh": "huge.obj", "density": 500,
-                                         "region": {"kind": "point", "center": [0, 0, 2]}}]), [], "emitter[0].scale"),
+                                         "region": {"kind": "point", "center": [0, 0, 2]}}]), [], "emitter[0].mesh"),
     # legal at the edges: must run, every written number finite
     ("centre 99 km away, 1 km up", tiny(emitter__0__region__center=[99_000, -99_000, 1000], scene__ground_height=990),
      [], None),

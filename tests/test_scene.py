@@ -373,13 +373,16 @@ def test_region_release_color_prototype_problems(tmp_path):
         f"{src}: emitter[0].name: '9a' is not a USD prim name; letters, digits and underscores, not starting "
         "with a digit, are required",
         f"{src}: emitter[0].release.end: 1 must be >= release.start (3)",
-        f"{src}: emitter[0].prototype.asset: 'nope.usd' is not a readable file (looked for "
-        f"{str(tmp_path / 'nope.usd')!r})",
         f"{src}: emitter[0].color.min: [0, 0, 2]: every element must be <= 1",
         f"{src}: emitter[0].regime: 'wobble' is not a regime; allowed: SD (L1), PT (L2), TC (L3), PF (L4), "
         "TH (L5), PS (L6)",
         f"{src}: emitter[0].markov.initial: [1, 0] is not a list of 6 numbers; a list of 6 finite numbers is required",
     ]
+    # files are read once the scene's data is valid (resolve): a missing one is then reported
+    (msg,) = problems(tmp_path, GOOD.replace('{ kind = "point", center = [0, 0, 2] }',
+                                             '{ kind = "point", center = [0, 0, 2] }\nprototype = { asset = "nope.usd" }'))
+    assert msg == (f"{src}: emitter[0].prototype.asset: {str(tmp_path / 'nope.usd')!r} is not a readable file; a USD "
+                   "file is required")
     (msg,) = problems(tmp_path, GOOD.replace('name = "b"', 'name = "a"'))
     assert msg == f"{src}: emitter[1].name: 'a' is already the name of emitter[0]; emitter names must be unique"
     assert problems(tmp_path, GOOD.replace("size = [1, 1, 1]", "radius = 1")) == [
