@@ -24,13 +24,16 @@ import errno
 import hashlib
 import io
 import os
+import secrets
 import stat
 import zipfile
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
 from lightfall.errors import LightfallError
+from lightfall.signals import signal_guard
 
 #: Largest asset file read (bytes on disk).
 MAX_ASSET_BYTES = 4 << 30
@@ -122,6 +125,60 @@ def digest_bytes(*blobs: bytes) -> str:
     for b in blobs:
         h.update(hashlib.sha256(b).digest())
     return h.hexdigest()
+
+
+# ----------------------------------------------------------------------------------------------
+# What a command writes: never an input, always under a name of its own first
+
+
+def unique_temp(path: str | Path) -> Path:
+    """A temporary name beside ``path``, unique to this process and this write:
+    ``.<name>.<pid>-<random>.tmp<suffix>`` (the pattern lightfall.usd.files.remove_stale clears
+    once its process is gone). Two commands writing the same file never share one."""
+    path = Path(path)
+    return path.parent / f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}"
+
+
+@contextmanager
+def replacing(path: str | Path, key: str):
+    """Write ``path`` in one step: the block writes the temporary file it is given
+    (:func:`unique_temp`), which then replaces ``path`` (``os.replace``, never interrupted by a
+    signal: lightfall.signals); on any failure or signal the temporary is removed and ``path``
+    is left as it was. An OSError becomes one line naming ``key``."""
+    path = Path(path)
+    tmp = unique_temp(path)
+    try:
+        yield tmp
+        with signal_guard.holding():
+            os.replace(tmp, path)
+    except OSError as e:
+        raise LightfallError(f"{key}: writing {str(path)!r} failed ({e.strerror or e}); nothing was written "
+                             "there") from None
+    finally:
+        try:
+            os.remove(tmp)
+        except OSError:
+            pass
+
+
+def same_file(a: str | Path, b: str | Path) -> bool:
+    """Whether the paths ``a`` and ``b`` name one file (links followed; a path not there yet
+    is compared by its resolved name)."""
+    try:
+        sa, sb = os.stat(a), os.stat(b)
+        return (sa.st_dev, sa.st_ino) == (sb.st_dev, sb.st_ino)
+    except (OSError, ValueError):
+        return os.path.realpath(a) == os.path.realpath(b)
+
+
+def check_not_input(output: str | Path, inputs, key: str = "output") -> None:
+    """Refuse, in one line, an ``output`` that is one of the files a command reads
+    (``inputs``: a scene's assets and every file their USD composition opens, the scene file,
+    the file being flattened): writing it would destroy the user's own data."""
+    for f in inputs:
+        if same_file(output, f):
+            raise LightfallError(f"{key}: {str(output)!r} is an input of this command ({str(f)!r}); writing it would "
+                                 "replace it: name another output file")
 
 
 # ----------------------------------------------------------------------------------------------

@@ -12,10 +12,10 @@ import argparse
 import importlib
 import math
 import pkgutil
-import signal
 import sys
 
 from lightfall.errors import LightfallError
+from lightfall.signals import Interrupted, signal_guard
 
 #: The order subcommands are listed in ``--help``; any other module in commands/ follows.
 COMMAND_ORDER = ["run", "assemble", "job", "preview", "stats", "classify", "db", "wind"]
@@ -60,23 +60,21 @@ def build_parser() -> ArgumentParser:
     return parser
 
 
-#: Interrupts seen by :func:`_interrupted` (a library may turn the KeyboardInterrupt raised in
-#: its code into an error of its own: pydantic does while it builds the scene's validators).
-_INTERRUPTS: list[int] = []
-
-
-def _interrupted(signum, frame):
-    _INTERRUPTS.append(signum)
-    raise KeyboardInterrupt
-
-
 def main(argv: list[str] | None = None) -> int:
-    """Entry point of the ``lightfall`` console script."""
+    """Entry point of the ``lightfall`` console script: every command runs under the one
+    signal guard (lightfall.signals); a signal ends it with exit 128 + its number."""
     try:
-        if signal.getsignal(signal.SIGINT) is signal.default_int_handler:
-            signal.signal(signal.SIGINT, _interrupted)
-    except ValueError:  # not the main thread
-        pass
+        with signal_guard:
+            return _main(argv)
+    except Interrupted as e:
+        print(f"lightfall: interrupted ({e})", file=sys.stderr)
+        return 128 + e.signum
+    except KeyboardInterrupt:  # not the main thread: no guard, Python's own SIGINT
+        print("lightfall: interrupted", file=sys.stderr)
+        return 130
+
+
+def _main(argv) -> int:
     try:
         parser = build_parser()
         args = parser.parse_args(argv)
@@ -91,16 +89,12 @@ def main(argv: list[str] | None = None) -> int:
     except LightfallError as e:
         print(f"lightfall: error: {e}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print("lightfall: interrupted", file=sys.stderr)
-        return 130
-    except Exception:
-        if _INTERRUPTS:  # an interrupt another library reported as its own error
-            print("lightfall: interrupted", file=sys.stderr)
-            return 130
-        raise
     except BrokenPipeError:
         return 1
+    except Exception:
+        if signal_guard.raised and not signal_guard.committed:  # a library wrapped the signal's exception
+            raise Interrupted(signal_guard.signum) from None
+        raise
 
 
 if __name__ == "__main__":

@@ -25,10 +25,22 @@ import json
 import math
 import os
 import re
+import shutil
+import stat
+import time
 from dataclasses import dataclass
 from pathlib import Path
 
+from pxr import Sdf, Tf
+
+from lightfall import __version__
+from lightfall.assets import regular_file, unique_temp
 from lightfall.errors import LightfallError
+from lightfall.population import sample_population
+from lightfall.signals import signal_guard
+from lightfall.usd import InstancerWriter, files
+from lightfall.usd.clips import author_clip_set, clip_folder_in_use, clip_folder_of, write_manifest
+from lightfall.usd.samples import SAMPLED
 
 #: Layer metadata keys of a chunk's stamp (besides ``lightfall:version``, which every output has).
 HASH_KEY = "lightfall:scene_hash"
@@ -71,10 +83,22 @@ def parse_frame_range(text: str, scene, *, flag: str = "--frame-range") -> Frame
 
 def scene_hash(scene) -> str:
     """SHA-256 of the scene as validated (every key and default, the command line's overrides and
-    count scale applied), less ``[output]``, which changes where and how, not what, is written."""
-    doc = scene.model_dump(mode="json", warnings=False, exclude={"output"})
+    count scale applied), less ``[output]``, which changes where and how, not what, is written;
+    each asset file named by the content digest :func:`lightfall.scene.resolve` took of it (a
+    USD asset's: of every file its composition opens), not by its path: an edited asset changes
+    the hash, a job folder moved elsewhere keeps it."""
+    digests = {str(p): f"sha256:{d}" for p, d in scene.asset_digests.items()}
+    doc = _named_by_content(scene.model_dump(mode="json", warnings=False, exclude={"output"}), digests)
     text = json.dumps(doc, sort_keys=True, separators=(",", ":"), default=str)
     return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _named_by_content(doc, digests: dict):
+    if isinstance(doc, dict):
+        return {k: _named_by_content(v, digests) for k, v in doc.items()}
+    if isinstance(doc, list):
+        return [_named_by_content(v, digests) for v in doc]
+    return digests.get(doc, doc) if isinstance(doc, str) else doc
 
 
 def chunk_dir(output: Path) -> Path:
@@ -96,19 +120,91 @@ def chunk_metadata(scene, frames: FrameRange) -> dict:
     return {HASH_KEY: scene_hash(scene), RANGE_KEY: str(frames)}
 
 
-def chunk_problem(path: Path, scene, frames: FrameRange, digest: str | None = None) -> str | None:
+def stamp_path(chunk: Path) -> Path:
+    """The file beside a chunk that holds its stamp and its content digest: ``<chunk>.stamp``."""
+    chunk = Path(chunk)
+    return chunk.with_name(chunk.name + ".stamp")
+
+
+def seal_chunk(chunk: Path, scene, frames: FrameRange) -> Path:
+    """Write the stamp file of the chunk a task has just moved into place (:func:`stamp_path`):
+    the scene's hash, the range, lightfall's version and the SHA-256 and size of the chunk's
+    bytes, under a temporary name renamed into place. A chunk without one (its task was killed
+    between the two renames) is not valid; one whose bytes changed after is refused."""
+    chunk = Path(chunk)
+    digest, size, _ = file_digest(chunk)
+    body = {HASH_KEY: scene_hash(scene), RANGE_KEY: str(frames), "lightfall:version": __version__,
+            "sha256": digest, "bytes": size}
+    target = stamp_path(chunk)
+    tmp = unique_temp(target)
+    try:
+        tmp.write_text(json.dumps(body, indent=1))
+        os.replace(tmp, target)
+    except OSError as e:
+        raise LightfallError(f"output: writing the stamp {str(target)!r} of the chunk failed ({e.strerror or e}); "
+                             "the chunk is not valid until its task runs again") from None
+    finally:
+        tmp.unlink(missing_ok=True)
+    return target
+
+
+def file_digest(path: Path) -> tuple[str, int, tuple[int, int]]:
+    """SHA-256 (hex), size and identity (device, inode) of a regular file's bytes, read in
+    blocks from one open file (a file renamed over it meanwhile is not mixed in)."""
+    h, size = hashlib.sha256(), 0
+    with open(regular_file(path, "chunk", "a chunk file"), "rb") as fh:
+        st = os.fstat(fh.fileno())
+        while block := fh.read(1 << 24):
+            h.update(block)
+            size += len(block)
+    return h.hexdigest(), size, (st.st_dev, st.st_ino)
+
+
+def _stamp(chunk: Path) -> dict | None:
+    p = stamp_path(chunk)
+    try:
+        if not p.is_file() or p.stat().st_size > 1 << 16:
+            return None
+        doc = json.loads(p.read_text())
+    except (OSError, ValueError, UnicodeDecodeError):
+        return None
+    return doc if isinstance(doc, dict) else None
+
+
+def chunk_problem(path: Path, scene, frames: FrameRange, digest: str | None = None, *,
+                  checked: dict | None = None) -> str | None:
     """What is wrong with the chunk file ``path`` of ``frames`` (None: complete and valid):
-    missing, unreadable (truncated), stale (another scene hash or lightfall version), of another
-    range, or partial (a frame of the range, or the next chunk's first frame, without samples).
-    ``digest``: the scene's hash, if already computed."""
-    from lightfall import __version__
-    from lightfall.usd.samples import SAMPLED
-
-    from pxr import Sdf, Tf
-
+    missing or not a regular file, without its stamp file (its task did not finish), altered
+    since its task wrote it (its bytes differ from the stamp's digest: checked first, before
+    USD reads the bytes), unreadable (truncated), stale (another scene hash, asset contents
+    included, or lightfall version), of another range, or partial (a frame of the range, or the
+    next chunk's first frame, without samples). ``digest``: the scene's hash, if already
+    computed; ``checked``: filled with the identity (device, inode) of the file found valid."""
     path = Path(path)
-    if not path.is_file():
+    if not os.path.lexists(path):
         return "is missing"
+    try:
+        st = os.stat(path)
+    except OSError as e:
+        return f"cannot be read ({e.strerror})"
+    if not stat.S_ISREG(st.st_mode):
+        return "is not a regular file"
+    digest = digest or scene_hash(scene)
+    seal = _stamp(path)
+    if seal is None:
+        return f"has no stamp file {stamp_path(path).name!r} (its task did not finish)"
+    if seal.get("lightfall:version") != __version__:
+        return f"is stale: written by lightfall {seal.get('lightfall:version')}, this is {__version__}"
+    if seal.get(HASH_KEY) != digest:
+        return "is stale: written for another scene or other asset contents (its scene hash differs)"
+    if seal.get(RANGE_KEY) != str(frames):
+        return f"holds frames {seal.get(RANGE_KEY)}, not {frames}"
+    try:
+        sha, size, identity = file_digest(path)
+    except LightfallError:
+        return "cannot be read"
+    if (seal.get("sha256"), seal.get("bytes")) != (sha, size):
+        return "was altered after its task wrote it (its content digest differs from its stamp)"
     try:
         layer = Sdf.Layer.OpenAsAnonymous(str(path))  # not the registry's copy: what is on disk now
     except Tf.ErrorException:
@@ -116,14 +212,8 @@ def chunk_problem(path: Path, scene, frames: FrameRange, digest: str | None = No
     if layer is None:
         return "cannot be read (truncated or not a USD crate file)"
     stamp = dict(layer.customLayerData)
-    if HASH_KEY not in stamp or RANGE_KEY not in stamp:
-        return "has no lightfall chunk stamp"
-    if stamp.get("lightfall:version") != __version__:
-        return f"is stale: written by lightfall {stamp.get('lightfall:version')}, this is {__version__}"
-    if stamp[HASH_KEY] != (digest or scene_hash(scene)):
-        return "is stale: written for another scene (its scene hash differs)"
-    if stamp[RANGE_KEY] != str(frames):
-        return f"holds frames {stamp[RANGE_KEY]}, not {frames}"
+    if stamp.get(HASH_KEY) != digest or stamp.get(RANGE_KEY) != str(frames):
+        return "does not match its stamp file (its layer's stamp is of another scene or range)"
     for e in scene.emitters:
         prim = Sdf.Path("/World").AppendChild(e.name)
         for name in SAMPLED:
@@ -132,15 +222,18 @@ def chunk_problem(path: Path, scene, frames: FrameRange, digest: str | None = No
             lacking = [f for f in range(frames.first, frames.write_last + 1) if f not in have]
             if lacking:
                 return f"is partial: {prim}.{name} has no samples at frames {lacking[0]}..{lacking[-1]}"
+    if checked is not None:
+        checked[path] = identity
     return None
 
 
-def chunk_plan(output: Path, scene, digest: str | None = None) -> list[tuple[FrameRange, str | None]]:
+def chunk_plan(output: Path, scene, digest: str | None = None, *,
+               checked: dict | None = None) -> list[tuple[FrameRange, str | None]]:
     """The chunks that make ``output``, from the chunk files there are: from the scene's first
     frame on, at each frame the longest valid chunk file starting there (the farm chose the
     ranges: OpenJD evens them out, OpenCue cuts every N frames); each with its problem (None: valid).
     Frames no chunk file starts at are a gap, "missing", up to the next chunk found. ``digest``:
-    the scene's hash, if already computed."""
+    the scene's hash, if already computed; ``checked``: as for :func:`chunk_problem`."""
     digest = digest or scene_hash(scene)
     folder = chunk_dir(output)
     starts: dict[int, list[int]] = {}
@@ -154,7 +247,7 @@ def chunk_plan(output: Path, scene, digest: str | None = None) -> list[tuple[Fra
         tried = []
         for b in sorted((b for b in starts.get(a, []) if a <= b <= scene.end_frame), reverse=True):
             r = FrameRange(a, b, scene.end_frame)
-            tried.append((r, chunk_problem(chunk_path(output, r), scene, r, digest)))
+            tried.append((r, chunk_problem(chunk_path(output, r), scene, r, digest, checked=checked)))
             if tried[-1][1] is None:
                 break
         if not tried:  # a gap, up to the next chunk found
@@ -172,21 +265,20 @@ def assemble(scene, output, *, partial: bool = False, format: str | None = None)
     The chunks are those of :func:`chunk_plan`, each checked (:func:`chunk_problem`); a missing
     or bad one is refused in one line naming it, unless ``partial``: then the stage is written
     from the valid chunks only (frames without one hold the nearest chunk's values) and lists
-    the missing ranges in its ``lightfall:missing_frames`` metadata. Returns a summary (chunks
-    used, missing, seconds)."""
-    import time
-
-    from pxr import Sdf
-
-    from lightfall.population import sample_population
-    from lightfall.usd import InstancerWriter, files
-    from lightfall.usd.clips import MANIFEST_NAME, author_clip_set, write_manifest
+    the missing ranges in its ``lightfall:missing_frames`` metadata. The stage reads a folder
+    of its own, ``<stem>.clips.<random>`` (:func:`lightfall.usd.files.clip_dirs`), holding hard
+    links to (or copies of) the chunks checked and the manifest: a task run again later
+    replaces its file in the chunk folder and never alters an assembled output; the next
+    ``assemble`` switches to the new chunks in one rename. Returns a summary (chunks used,
+    missing, seconds)."""
+    from lightfall.run import write_detach_layers  # (run writes chunks with farm's stamps)
 
     t0 = time.perf_counter()
-    output = Path(output)
+    output = files.output_target(Path(output))
     folder = chunk_dir(output)
     digest = scene_hash(scene)
-    plan = chunk_plan(output, scene, digest)
+    checked: dict = {}
+    plan = chunk_plan(output, scene, digest, checked=checked)
     good = [(r, p) for r, p in plan if p is None]
     bad = [(r, p) for r, p in plan if p is not None]
     if bad and not partial:
@@ -198,38 +290,76 @@ def assemble(scene, output, *, partial: bool = False, format: str | None = None)
                              "or pass --partial to write the stage without it")
     if not good:
         raise LightfallError(f"assemble: no valid chunk of {str(output)!r} in {str(folder)!r}; nothing to assemble")
-
-    temp = files.temp_path(output)
-    manifest_dir = folder / f".manifest.{temp.name}"
+    files.remove_stale(output)  # what killed assemblies of this output left behind
+    previous = clip_folder_of(output)
+    snapshot, temp_snapshot = files.clip_dirs(output)
+    temp = unique_temp(output)
     try:
+        temp_snapshot.mkdir()
+        names = _link_chunks([r for r, _ in good], output, temp_snapshot, checked)
         population = sample_population(scene)
-        meta = {HASH_KEY: digest}
-        if bad:
-            meta["lightfall:missing_frames"] = " ".join(str(r) for r, _ in bad)
-        # the scene and its constants, no samples: a whole stage of its own, at a temporary name
-        # (the chunks' motion samples and accelerations: the scene's, as the tasks write them)
-        samples = scene.output.motion_samples
-        accelerations = samples > 1 if scene.output.accelerations is None else scene.output.accelerations
-        with InstancerWriter.from_scene(temp, scene, population, format=format, metadata=meta,
-                                        motion_samples=samples, accelerations=accelerations) as writer:
-            instancers, root, offsets = writer.instancers, writer.root, writer.offsets
-        # the manifest, written beside and renamed over the last one (same content for a scene)
-        manifest_dir.mkdir()
-        write_manifest(manifest_dir, instancers, False, accelerations)
-        os.replace(manifest_dir / MANIFEST_NAME, folder / MANIFEST_NAME)
-        layer = Sdf.Layer.FindOrOpen(str(temp))
-        names = [chunk_path(output, r).name for r, _ in good]
-        author_clip_set(layer, root, folder.name, output.stem, [(i, r.first) for i, (r, _) in enumerate(good)],
-                        scene.start_frame + min(offsets), good[-1][0].write_last + max(offsets), names=names)
-        if not layer.Save():
-            raise LightfallError(f"output: could not write {str(temp)!r}")
-        del layer
-        os.replace(temp, output)  # the one step that changes the output
+        _write_assembly(scene, population, temp, temp_snapshot, snapshot.name, [r for r, _ in good], names,
+                        {HASH_KEY: digest, **({"lightfall:missing_frames": " ".join(str(r) for r, _ in bad)}
+                                              if bad else {})}, format)
+        signal_guard.check()
+        with signal_guard.committing():  # the one step that changes the output
+            os.replace(temp_snapshot, snapshot)
+            try:
+                os.replace(temp, output)
+            except BaseException:
+                shutil.rmtree(snapshot, ignore_errors=True)
+                raise
+    except OSError as e:
+        raise LightfallError(f"output: writing {str(output)!r} failed ({e.strerror or e}); the output was left as "
+                             "it was") from None
     finally:
-        files.remove(str(temp), str(manifest_dir))
+        files.remove(str(temp), str(temp_snapshot))
+    if previous is not None and previous not in (folder, snapshot) and not clip_folder_in_use(previous):
+        shutil.rmtree(previous, ignore_errors=True)  # the replaced assembly's own folder, read by no other
     # the layers that hide detached instances on their source, for the whole shot (the tasks write none)
-    from lightfall.run import write_detach_layers
-
     layers = write_detach_layers(scene, population, output)
     return {"output": str(output), "chunks": [str(r) for r, _ in good], "missing": [str(r) for r, _ in bad],
-            "clip_folder": str(folder), "seconds": time.perf_counter() - t0, "detach_layers": [str(p) for p in layers]}
+            "clip_folder": str(folder), "assembled_folder": str(snapshot), "seconds": time.perf_counter() - t0,
+            "detach_layers": [str(p) for p in layers]}
+
+
+def _link_chunks(ranges: list[FrameRange], output: Path, into: Path, checked: dict) -> list[str]:
+    """Hard-link (where the file system cannot: copy) each chunk of ``ranges`` into the folder
+    ``into``; each link must be the very file :func:`chunk_problem` checked (``checked``), each
+    copy must have its stamp's digest: a task that replaced a chunk meanwhile is refused.
+    Returns the clips' names (relative to the folder)."""
+    names = []
+    for r in ranges:
+        src = chunk_path(output, r)
+        dst = into / src.name
+        try:
+            os.link(src, dst)
+            st = os.stat(dst)
+            same = (st.st_dev, st.st_ino) == checked.get(src)
+        except OSError:
+            shutil.copyfile(src, dst)
+            same = (_stamp(src) or {}).get("sha256") == file_digest(dst)[0]
+        if not same:
+            raise LightfallError(f"assemble: chunk {str(src)!r} (frames {r}) was replaced while it was assembled; "
+                                 "run assemble again once its task has finished")
+        names.append(src.name)
+    return names
+
+
+def _write_assembly(scene, population, temp: Path, clip_folder: Path, clip_name: str, ranges: list[FrameRange],
+                    names: list[str], meta: dict, format: str | None) -> None:
+    """The assembled stage at ``temp``: the scene and its constants, no samples (a whole stage
+    of its own), the clip set of the chunks ``names`` in ``./<clip_name>/`` and their manifest
+    written into ``clip_folder`` (the chunks' motion samples and accelerations: the scene's, as
+    the tasks write them)."""
+    samples = scene.output.motion_samples
+    accelerations = samples > 1 if scene.output.accelerations is None else scene.output.accelerations
+    with InstancerWriter.from_scene(temp, scene, population, format=format, metadata=meta,
+                                    motion_samples=samples, accelerations=accelerations) as writer:
+        instancers, root, offsets = writer.instancers, writer.root, writer.offsets
+    write_manifest(clip_folder, instancers, False, accelerations)
+    layer = Sdf.Layer.FindOrOpen(str(temp))
+    author_clip_set(layer, root, clip_name, temp.stem, [(i, r.first) for i, r in enumerate(ranges)],
+                    scene.start_frame + min(offsets), ranges[-1].write_last + max(offsets), names=names)
+    if not layer.Save():
+        raise LightfallError(f"output: could not write {str(temp)!r}")

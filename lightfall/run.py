@@ -11,10 +11,8 @@ from __future__ import annotations
 
 import os
 import resource
-import signal
 import sys
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,11 +20,13 @@ import numpy as np
 from scipy.special import ndtri
 
 from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
+from lightfall.assets import replacing
 from lightfall.errors import LightfallError
 from lightfall.phase import classify_fuzzy
 from lightfall.population import ID_STRIDE, STREAMS, uniform
 from lightfall.primitives import MotionParams
 from lightfall.scene import FRAMES_PER_CLIP
+from lightfall.signals import STOP_SIGNALS, Interrupted, SignalGuard, signal_guard  # noqa: F401 (re-exported)
 
 
 @dataclass(frozen=True)
@@ -210,90 +210,6 @@ def peak_host_bytes() -> int:
         pass
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak if sys.platform == "darwin" else peak * 1024  # bytes on macOS, KiB elsewhere
-
-
-class Interrupted(BaseException):
-    """SIGINT, SIGTERM or SIGHUP during a run, before the output was replaced. A BaseException,
-    as KeyboardInterrupt is: a library's ``except Exception`` (Warp wraps any error of a value
-    conversion in a ValueError) must not catch it."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        #: The signal's number: the command exits with 128 + signum.
-        self.signum = int(signum)
-
-
-#: The signals that stop a run with its clean-up (SIGHUP: the terminal or the farm's session went away).
-STOP_SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP")) if s is not None)
-
-
-class SignalGuard:
-    """While active (``with signal_guard():``, re-entrant), SIGINT / SIGTERM / SIGHUP raise
-    :class:`Interrupted` once, so the writer removes its temporaries and leaves the output as it
-    was; a later signal does not interrupt that clean-up (it is counted in ``ignored``). Once
-    :meth:`commit` is called (the output was replaced) no signal raises any more: the run has
-    succeeded and ends normally."""
-
-    def __init__(self):
-        self.depth = 0
-        self.raised = False
-        self.committed = False
-        self.holding = False
-        self.ignored: list[int] = []
-        self.signum = 0
-        self._old: dict = {}
-
-    def _handler(self, signum, frame):
-        if self.raised or self.committed or self.holding:
-            self.ignored.append(signum)
-            return
-        self.raised = True
-        self.signum = signum
-        raise Interrupted(signum)
-
-    def check(self) -> None:
-        """Raise :class:`Interrupted` again if a signal came but its exception was lost (a
-        handler runs wherever Python is: inside a ``__del__`` or a library's ``except
-        Exception`` the exception is swallowed). Called where the run can stop cleanly."""
-        if self.raised and not self.committed:
-            raise Interrupted(self.signum)
-
-    def __enter__(self):
-        if self.depth == 0:
-            self.raised = self.committed = self.holding = False
-            self.ignored = []
-            try:
-                for s in STOP_SIGNALS:
-                    self._old[s] = signal.signal(s, self._handler)
-            except ValueError:  # not the main thread: leave signals alone
-                pass
-        self.depth += 1
-        return self
-
-    def __exit__(self, *exc):
-        self.depth -= 1
-        if self.depth == 0:
-            for s, h in self._old.items():
-                signal.signal(s, h)
-            self._old = {}
-        return False
-
-    @contextmanager
-    def committing(self):
-        """The block that replaces the output (the writer's close): a signal while it runs does
-        not interrupt it (it is counted in ``ignored``); once it completed, none raises any more.
-        (The handler, not a signal mask, holds them: a mask is per thread, and a signal to the
-        process may be taken by any thread, the handler then running in the main one.)"""
-        self.holding = True
-        try:
-            yield
-            self.committed = True
-        finally:
-            self.holding = False
-
-
-#: The one guard of this process (signal handlers are per process).
-signal_guard = SignalGuard()
 
 
 #: Bytes of output a body-frame takes (positions, orientations, velocities, angular velocities
@@ -546,7 +462,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     accelerations = motion_samples > 1 if accelerations is None else accelerations
     first, last, chunk = scene.start_frame, scene.end_frame, {}
     if frame_range is not None:  # a farm task: one chunk file of these frames (docs/design.md §14)
-        from lightfall.farm import chunk_metadata
+        from lightfall.farm import chunk_metadata, seal_chunk
 
         first, last = frame_range.first, frame_range.write_last
         chunk = {"start_frame": first, "end_frame": last, "metadata": chunk_metadata(scene, frame_range)}
@@ -605,6 +521,8 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
             guard.check()
             with guard.committing():
                 writer.close()  # the final save and rename (and waiting for the writers)
+                if frame_range is not None:  # the chunk's stamp file: its content digest
+                    seal_chunk(output, scene, frame_range)
         t_write += time.perf_counter() - t4
         # a farm task's chunk has none: lightfall assemble writes the layers of the whole shot
         layers = write_detach_layers(scene, population, output) if frame_range is None else []
@@ -615,6 +533,8 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         text = files.failure_text(e)
         if text is None or isinstance(e, OSError):  # an OSError is the caller's to report
             raise
+        if signal_guard.committed:  # the output is in place: only what follows it failed
+            raise LightfallError(f"output: {str(output)!r} was written, but its detach layers were not ({text})") from None
         raise LightfallError(f"output: writing {str(output)!r} failed ({text}); nothing was written there") from None
     finally:
         if bar is not None:
@@ -659,7 +579,8 @@ def write_detach_layers(scene, population, output) -> list:
         shown = first < scene.frames
         local = population.ids[rows] - k * ID_STRIDE
         path = Path(output).with_name(f"{Path(output).stem}.{e.name}.detach.usda")
-        out.append(write_detach_layer(path, src.asset, src.path, src.ids[local[shown]],
-                                      scene.start_frame + first[shown], fps=scene.fps,
-                                      start_frame=scene.start_frame, end_frame=scene.end_frame))
+        with replacing(path, "output") as tmp:  # a temporary name of this process's own
+            write_detach_layer(tmp, src.asset, src.path, src.ids[local[shown]], scene.start_frame + first[shown],
+                               fps=scene.fps, start_frame=scene.start_frame, end_frame=scene.end_frame)
+        out.append(path)
     return out

@@ -21,7 +21,8 @@ from pxr import Sdf, Usd  # noqa: E402
 from lightfall import __version__  # noqa: E402
 from lightfall.cli import main  # noqa: E402
 from lightfall.errors import LightfallError  # noqa: E402
-from lightfall.farm import FrameRange, assemble, chunk_dir, chunk_path, chunk_problem, parse_frame_range  # noqa: E402
+from lightfall.farm import (FrameRange, assemble, chunk_dir, chunk_path, chunk_problem, parse_frame_range,  # noqa: E402
+                            seal_chunk, stamp_path)
 from lightfall.run import run_scene  # noqa: E402
 from lightfall.scene import load_scene  # noqa: E402
 
@@ -121,7 +122,8 @@ def test_chunked_run_is_the_single_run(farm, tmp_path, chunk):
     for r in rs:
         summary = task(out, r)
         assert summary["frames"] == r.write_last - r.first + 1
-    assert sorted(p.name for p in chunk_dir(out).iterdir()) == sorted(chunk_path(out, r).name for r in rs)
+    assert sorted(p.name for p in chunk_dir(out).iterdir()) == sorted(
+        n for r in rs for n in (chunk_path(out, r).name, chunk_path(out, r).name + ".stamp"))  # each with its stamp
     summary = assemble(scene, out)
     assert summary["chunks"] == [str(r) for r in rs] and summary["missing"] == []
     times = every_time(scene)
@@ -133,7 +135,10 @@ def test_chunked_run_is_the_single_run(farm, tmp_path, chunk):
     from lightfall.usd import validation_errors
 
     assert validation_errors(out) == []
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["farm.clips.usdc", "farm.usdc"]  # no temporaries
+    # no temporaries: the chunks, the assembly's own folder of links to them, the output
+    assembled = Path(summary["assembled_folder"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["farm.clips.usdc", assembled.name, "farm.usdc"])
+    assert sorted(p.name for p in assembled.iterdir()) == sorted([chunk_path(out, r).name for r in rs] + ["manifest.usda"])
 
 
 @pytest.mark.slow
@@ -191,20 +196,34 @@ def test_assemble_refuses_missing_stale_and_truncated_chunks(farm, chunked12, tm
 
     path.unlink()
     refused(r"no chunk file of frames 13-24 in .*farm\.clips\.usdc")
+    stamp = stamp_path(path)
+    sealed = stamp.read_text()
+    stamp.unlink()
+    refused(r"farm\.0013_0024\.usdc' \(frames 13-24\) has no stamp file 'farm\.0013_0024\.usdc\.stamp'")
+    stamp.write_text(sealed)
     path.write_bytes(saved[: len(saved) // 2])
+    refused(r"farm\.0013_0024\.usdc' \(frames 13-24\) was altered after its task wrote it")
+    flipped = bytearray(saved)  # edited by hand: same size, other bytes
+    flipped[len(saved) // 2] ^= 0x01
+    path.write_bytes(bytes(flipped))
+    refused(r"was altered after its task wrote it \(its content digest differs from its stamp\)")
+    path.write_bytes(saved[: len(saved) // 2])
+    seal_chunk(path, scene, mid)  # a task that wrote a truncated file (its own digest)
     refused(r"farm\.0013_0024\.usdc' \(frames 13-24\) cannot be read \(truncated")
+    stamp.write_text(sealed)
     other = load_scene(one.parent / "farm_test.toml", {"scene.seed": 6})
     task(out, mid, other)
     refused(r"farm\.0013_0024\.usdc' \(frames 13-24\) is stale: written for another scene")
-    layer = Sdf.Layer.FindOrOpen(str(path))
-    layer.customLayerData = {**dict(layer.customLayerData), "lightfall:version": "0.0.1"}
-    layer.Save()
+    stamp.write_text(sealed.replace(f'"{__version__}"', '"0.0.1"'))
     refused(rf"is stale: written by lightfall 0\.0\.1, this is {__version__}")
+    stamp.write_text(sealed)
     layer = Sdf.Layer.FindOrOpen(str(path))
     layer.Reload(force=True)
     layer.EraseTimeSample(Sdf.Path("/World/leaves.positions"), 20.0)
     layer.Save()
+    seal_chunk(path, scene, mid)
     refused(r"is partial: /World/leaves\.positions has no samples at frames 20\.\.20")
+    stamp.write_text(sealed)
 
     # on the command line: exit 2, one line; with --partial the stage lacks those frames
     path.unlink()
@@ -318,8 +337,8 @@ def test_openjd_bundle_checks_and_runs_to_the_single_run(farm, tmp_path):
     assert checked.returncode == 0, checked.stdout + checked.stderr
     ran = openjd("run", str(template), "--step", "Assemble", "--run-dependencies", cwd=tmp_path)
     assert ran.returncode == 0, ran.stdout + ran.stderr
-    assert sorted(p.name for p in chunk_dir(out).iterdir()) == ["farm.0001_0015.usdc", "farm.0016_0030.usdc",
-                                                                 "manifest.usda"]
+    assert sorted(p.name for p in chunk_dir(out).iterdir()) == ["farm.0001_0015.usdc", "farm.0001_0015.usdc.stamp",
+                                                                 "farm.0016_0030.usdc", "farm.0016_0030.usdc.stamp"]
     times = every_time(scene)
     assert all_values(out, times) == all_values(one, times)
     again = openjd("run", str(template), "--step", "Assemble", "--run-dependencies", cwd=tmp_path)
