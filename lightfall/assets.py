@@ -24,6 +24,7 @@ import errno
 import hashlib
 import io
 import os
+import re
 import secrets
 import stat
 import zipfile
@@ -360,8 +361,8 @@ def usd_layers(path: str | Path, key: str, what: str = "a USD file") -> list[Pat
         try:
             layer = Sdf.Layer.OpenAsAnonymous(str(p))
         except Tf.ErrorException as e:
-            text = " ".join(str(e).split())[:200]
-            raise LightfallError(f"{key}: {_name(p)} cannot be opened as USD ({text}); {what} is required") from None
+            raise LightfallError(f"{key}: {_name(p)} cannot be opened as USD ({usd_error_text(e)}); {what} is "
+                                 "required") from None
         if layer is None:
             raise LightfallError(f"{key}: {_name(p)} cannot be opened as USD; {what} is required")
         for ref in _dependencies(layer):
@@ -372,6 +373,14 @@ def usd_layers(path: str | Path, key: str, what: str = "a USD file") -> list[Pat
                 continue
             todo.append(regular_file(q, key, f"{what} (composed by {p.name})"))
     return order
+
+
+def usd_error_text(e: Exception) -> str:
+    """The message of a USD error without its C++ location ("Error in '...' at line N in file
+    ...: 'message'"), on one line, at most 160 characters."""
+    text = " ".join(str(e).split())
+    found = [m.group(1) for part in text.split("Error in ") if (m := re.search(r" : '(.*)'\s*-?\s*$", part))]
+    return (found[0] if found else text)[:160]
 
 
 def _dependencies(layer) -> list[str]:

@@ -91,6 +91,10 @@ def _main(argv) -> int:
         return 2
     except BrokenPipeError:
         return 1
+    except OSError as e:  # a file system's refusal no command foresaw (full, read-only): one line
+        where = f"{e.filename}: " if e.filename else ""
+        print(f"lightfall: error: {where}{e.strerror or e}", file=sys.stderr)
+        return 2
     except Exception:
         if signal_guard.raised and not signal_guard.committed:  # a library wrapped the signal's exception
             raise Interrupted(signal_guard.signum) from None

@@ -25,7 +25,7 @@ from lightfall.errors import LightfallError
 from lightfall.phase import classify_fuzzy
 from lightfall.population import ID_STRIDE, STREAMS, uniform
 from lightfall.primitives import MotionParams
-from lightfall.scene import FRAMES_PER_CLIP
+from lightfall.scene import FRAMES_PER_CLIP, detach_layer_path
 from lightfall.signals import STOP_SIGNALS, Interrupted, SignalGuard, signal_guard  # noqa: F401 (re-exported)
 
 
@@ -578,7 +578,7 @@ def write_detach_layers(scene, population, output) -> list:
                  else np.searchsorted(frame_times, population.release_time[rows], side="left"))
         shown = first < scene.frames
         local = population.ids[rows] - k * ID_STRIDE
-        path = Path(output).with_name(f"{Path(output).stem}.{e.name}.detach.usda")
+        path = detach_layer_path(output, e.name)
         with replacing(path, "output") as tmp:  # a temporary name of this process's own
             write_detach_layer(tmp, src.asset, src.path, src.ids[local[shown]], scene.start_frame + first[shown],
                                fps=scene.fps, start_frame=scene.start_frame, end_frame=scene.end_frame)

@@ -48,7 +48,7 @@ from pydantic import (AfterValidator, BeforeValidator, Field, PlainValidator, Pr
 from pydantic_core import PydanticCustomError
 
 from lightfall.bodies import FLUIDS, SHAPES, Body, Fluid, check_heavier, check_heavier_mass, make_body, make_fluid
-from lightfall.assets import check_points, usd_digest, usd_layers
+from lightfall.assets import check_not_input, check_points, usd_digest, usd_layers
 from lightfall.errors import LightfallError
 from lightfall.phase import Regime
 from lightfall.validation import (Config, Integer, Number, Range, StrictInteger, Text, Variation, Vector, choice,
@@ -1263,6 +1263,24 @@ def resolve(scene: Scene) -> Scene:
     scene._digests = found.digests
     scene._inputs = tuple(dict.fromkeys(found.inputs))
     return scene
+
+
+def detach_layer_path(output: str | Path, emitter: str) -> Path:
+    """The layer beside ``output`` that hides an emitter's detached source instances:
+    ``<output stem>.<emitter>.detach.usda``."""
+    output = Path(output)
+    return output.with_name(f"{output.stem}.{emitter}.detach.usda")
+
+
+def check_output(scene: Scene, output: str | Path, scene_file: str | Path | None = None, *,
+                 key: str = "output") -> None:
+    """Refuse, in one line, an ``output`` (or a detach layer written beside it) that is a file
+    the (resolved) ``scene`` reads, or the scene file itself: a write would destroy the user's
+    own data (lightfall.assets.check_not_input)."""
+    inputs = list(scene.input_files) + ([Path(scene_file)] if scene_file is not None else [])
+    written = [Path(output)] + [detach_layer_path(output, e.name) for e in scene.emitters if e.region.kind == "usd"]
+    for w in written:
+        check_not_input(w, inputs, key)
 
 
 def _prefixed(key: str, fn) -> None:

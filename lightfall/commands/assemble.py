@@ -5,7 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from lightfall.commands.run import add_scene_arguments
+from lightfall.assets import replacing
+from lightfall.commands.run import add_scene_arguments, check_summary_path, default_output, load
+from lightfall.scene import check_output
 
 
 def register(sub) -> None:
@@ -23,15 +25,17 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from lightfall.commands.run import default_output, load
-    from lightfall.farm import assemble
+    from lightfall.farm import assemble  # (USD: only when a job is assembled)
 
     scene = load(args)
     out = Path(args.output) if args.output else default_output(scene, args.scene)
+    check_output(scene, out, args.scene)
+    summary_path = check_summary_path(args.summary_json)
     summary = assemble(scene, out, partial=args.partial, format=args.format)
     missing = f"; without {', '.join(summary['missing'])}" if summary["missing"] else ""
     print(f"wrote {out} from {len(summary['chunks'])} chunks in {Path(summary['clip_folder']).name}/{missing} "
           f"({summary['seconds']:.2f} s)")
-    if args.summary_json:
-        Path(args.summary_json).write_text(json.dumps(summary, indent=1))
+    if summary_path is not None:
+        with replacing(summary_path, "--summary-json") as tmp:
+            tmp.write_text(json.dumps(summary, indent=1))
     return 0

@@ -21,8 +21,12 @@ from __future__ import annotations
 import sys
 from pathlib import Path
 
-from lightfall.commands.run import add_scene_arguments
+import yaml
+
+from lightfall.assets import check_not_input, replacing
+from lightfall.commands.run import add_scene_arguments, default_output, load
 from lightfall.errors import LightfallError
+from lightfall.scene import check_output
 
 
 def register(sub) -> None:
@@ -157,20 +161,8 @@ def bundle_link(link: Path, target: Path) -> None:
         raise LightfallError(f"--job-dir: cannot link {str(link)!r} to {str(target)!r} ({e.strerror})") from None
 
 
-def run(args) -> int:
-    import yaml
-
-    from lightfall.commands.run import default_output, load
-
-    scene = load(args)
-    out = Path(args.output) if args.output else default_output(scene, args.scene)
-    chunk = scene.output.frames_per_clip if args.chunk is None else args.chunk
-    if chunk < 1:
-        raise LightfallError(f"--chunk: {chunk} is not allowed; allowed: an integer >= 1 (frames per task)")
-    tasks = -(-scene.frames // chunk)
-    if out.suffix.lower() not in (".usd", ".usda", ".usdc"):
-        raise LightfallError(f"output: {str(out)!r} does not end in .usdc, .usda or .usd")
-    job_dir = Path(args.job_dir)
+def write_job(args, scene, out: Path, job_dir: Path, path: Path, chunk: int) -> None:
+    """The job file ``path`` in ``job_dir`` (and an OpenJD bundle's links), replaced in one step."""
     if job_dir.exists() and not job_dir.is_dir():
         raise LightfallError(f"--job-dir: {str(job_dir)!r} is a file; a folder is required")
     job_dir.mkdir(parents=True, exist_ok=True)
@@ -183,11 +175,29 @@ def run(args) -> int:
             bundle_link(job_dir / link, target)
     else:
         body = opencue_outline(scene, scene_file, output, chunk, shared, args.device, args.gpu)
-    path = job_dir / ("template.yaml" if args.format == "openjd" else "outline.py")
     text = yaml.safe_dump(body, sort_keys=False, width=120) if args.format == "openjd" else body
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(text)
-    tmp.replace(path)
+    with replacing(path, "--job-dir") as tmp:
+        tmp.write_text(text)
+
+
+def run(args) -> int:
+    scene = load(args)
+    out = Path(args.output) if args.output else default_output(scene, args.scene)
+    chunk = scene.output.frames_per_clip if args.chunk is None else args.chunk
+    if chunk < 1:
+        raise LightfallError(f"--chunk: {chunk} is not allowed; allowed: an integer >= 1 (frames per task)")
+    tasks = -(-scene.frames // chunk)
+    if out.suffix.lower() not in (".usd", ".usda", ".usdc"):
+        raise LightfallError(f"output: {str(out)!r} does not end in .usdc, .usda or .usd")
+    check_output(scene, out, args.scene)
+    job_dir = Path(args.job_dir)
+    path = job_dir / ("template.yaml" if args.format == "openjd" else "outline.py")
+    check_not_input(path, list(scene.input_files) + [Path(args.scene)], "--job-dir")
+    try:
+        write_job(args, scene, out, job_dir, path, chunk)
+    except OSError as e:
+        raise LightfallError(f"--job-dir: writing the job into {str(job_dir)!r} failed ({e.strerror or e}); a "
+                             "writable folder is required") from None
     print(f"wrote {path}: {tasks} tasks of up to {chunk} frames, then assemble"
           + (f" (openjd run {path} --step Assemble --run-dependencies)" if args.format == "openjd" else ""))
     return 0

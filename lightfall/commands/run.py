@@ -9,7 +9,7 @@ from pathlib import Path
 
 from lightfall.cli import positive_float
 from lightfall.errors import LightfallError
-from lightfall.scene import FRAMES_PER_CLIP, MAX_WRITERS
+from lightfall.scene import FRAMES_PER_CLIP, MAX_WRITERS, check_output
 
 
 def register(sub) -> None:
@@ -115,6 +115,7 @@ def run(args) -> int:
 
     scene = load(args)
     out = Path(args.output) if args.output else default_output(scene, args.scene)
+    check_output(scene, out, args.scene)
     summary_path = check_summary_path(args.summary_json)
     frame_range = None
     if args.frame_range is not None:  # a farm task: its chunk file instead of the output (lightfall.farm)

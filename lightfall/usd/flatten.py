@@ -9,38 +9,45 @@ file is written under a temporary name beside the destination and renamed into p
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
-from pxr import Sdf, Usd
+from pxr import Sdf, Tf, Usd
 
+from lightfall.assets import check_not_input, replacing, usd_error_text, usd_layers
 from lightfall.errors import LightfallError
 from lightfall.usd import files
 
 
 def flatten(source: str | Path, destination: str | Path, *, format: str | None = None) -> Path:
     """Write the composed stage of ``source`` into the one file ``destination`` (.usdc/.usda/.usd;
-    ``format`` as for ``lightfall run``); returns its path."""
+    ``format`` as for ``lightfall run``); returns its path. Every file the source's composition
+    opens is checked first as a regular USD file (lightfall.assets.usd_layers: no FIFO pulled in
+    by a sublayer blocks it), the destination must be none of them, and any problem (a file that
+    is not USD, a read-only or full file system) is one line; the destination is never partial."""
     source, destination = Path(source), Path(destination)
     fmt = files.output_format(destination, format)
-    if not source.is_file():
-        raise LightfallError(f"flatten: {str(source)!r} is not a file; a .usdc/.usda/.usd written by lightfall run "
-                             "is required")
-    if destination.resolve() == source.resolve():
-        raise LightfallError(f"flatten: the destination {str(destination)!r} is the source; name another file")
-    stage = Usd.Stage.Open(str(source))
+    destination = files.output_target(destination)
+    layers = usd_layers(source, "flatten", "a .usdc/.usda/.usd written by lightfall run")
+    check_not_input(destination, layers, "flatten")
+    try:
+        stage = Usd.Stage.Open(str(source))
+    except Tf.ErrorException as e:
+        raise LightfallError(f"flatten: {str(source)!r} could not be opened as USD ({usd_error_text(e)})") from None
     if stage is None:
         raise LightfallError(f"flatten: {str(source)!r} could not be opened as USD")
-    layer = stage.Flatten(addSourceFileComment=False)
-    layer.customLayerData = dict(stage.GetRootLayer().customLayerData, **{"lightfall:flattened_from": source.name})
-    tmp = files.temp_path(destination)
     try:
-        if not layer.Export(str(tmp), args={"format": fmt}):
-            raise LightfallError(f"flatten: could not write {str(tmp)!r}")
-        os.replace(tmp, destination)
-    except BaseException:
-        files.remove(str(tmp))
-        raise
+        layer = stage.Flatten(addSourceFileComment=False)
+    except Tf.ErrorException as e:
+        raise LightfallError(f"flatten: {str(source)!r} could not be flattened ({usd_error_text(e)})") from None
+    layer.customLayerData = dict(stage.GetRootLayer().customLayerData, **{"lightfall:flattened_from": source.name})
+    with replacing(destination, "flatten") as tmp:
+        try:
+            ok = layer.Export(str(tmp), args={"format": fmt})
+        except Tf.ErrorException as e:
+            raise LightfallError(f"flatten: could not write {str(destination)!r} ({usd_error_text(e)}); nothing was written "
+                                 "there") from None
+        if not ok:
+            raise LightfallError(f"flatten: could not write {str(destination)!r}; nothing was written there")
     return destination
 
 

@@ -236,10 +236,19 @@ def read_instances(path: str | Path, prim: str | None, name: str, *, time=Usd.Ti
     world = _world(target, time)
     axes = stage_to_internal(stage)
     m = np.array([np.array(x) for x in xforms], dtype=np.float64) @ world  # row-vector 4 x 4 each
+    bad = np.flatnonzero(~np.isfinite(m).all(axis=(1, 2)))
+    if len(bad):
+        raise LightfallError(f"{where}: instance {int(bad[0])} has a non-finite position, orientation or scale (nan "
+                             "or inf); finite instance data is required")
     lin = np.einsum("ij,njk->nik", axes, np.transpose(m[:, :3, :3], (0, 2, 1)))  # column-vector linear parts
     pos = m[:, 3, :3] @ axes.T
     scale = np.linalg.norm(lin, axis=1)  # column norms: the scale along each prototype axis
-    rot = lin / np.where(scale > 0, scale, 1.0)[:, None, :]
+    det = np.linalg.det(lin)
+    if np.any(det == 0) or np.any(scale == 0):
+        raise LightfallError(f"{where}: instance {int(np.flatnonzero((det == 0) | (scale == 0).any(axis=1))[0])} has "
+                             "a zero scale; a scale other than 0 along every axis is required")
+    scale[det < 0, 0] *= -1  # a mirrored instance (a negative scale): its rotation proper, its first axis negated
+    rot = lin / scale[:, None, :]
     ids_attr = inst.GetIdsAttr().Get(time)
     ids = np.asarray(ids_attr, dtype=np.int64) if ids_attr is not None and len(ids_attr) == len(idx) else np.arange(len(idx))
     return SourceInstances(str(target.GetPath()), pos, _quat_xyzw(rot), scale, np.asarray(idx, dtype=np.int64), ids,
