@@ -20,6 +20,7 @@ wrong>; <what is allowed>``.
 
 from __future__ import annotations
 
+import contextvars
 import errno
 import hashlib
 import io
@@ -112,13 +113,45 @@ def available_host_bytes() -> int | None:
         return None
 
 
+class MemoryBudget:
+    """The host memory the assets of one scene take once read (bytes): each reader adds what
+    it will allocate (:func:`check_memory`) before allocating it, and the sum must stay within
+    :data:`MEMORY_SHARE` of the memory free when the budget was opened."""
+
+    def __init__(self):
+        self.free = available_host_bytes()
+        self.used = 0.0
+
+
+_BUDGET: contextvars.ContextVar[MemoryBudget | None] = contextvars.ContextVar("lightfall_asset_budget", default=None)
+
+
+@contextmanager
+def memory_budget():
+    """The block reads one scene's assets (lightfall.scene.resolve): their memory adds up
+    (:class:`MemoryBudget`); yields the budget."""
+    budget = MemoryBudget()
+    token = _BUDGET.set(budget)
+    try:
+        yield budget
+    finally:
+        _BUDGET.reset(token)
+
+
 def check_memory(key: str, path, need: float, what: str) -> None:
     """Refuse, before allocating, an asset whose reading takes ``need`` bytes of host memory
-    (``what`` says what it is) when that is more than :data:`MEMORY_SHARE` of the free memory."""
-    have = available_host_bytes()
-    if have is not None and need > MEMORY_SHARE * have:
+    (``what`` says what it is) when that, with the scene's assets read before it (the open
+    :func:`memory_budget`), is more than :data:`MEMORY_SHARE` of the free memory."""
+    budget = _BUDGET.get()
+    before = budget.used if budget is not None else 0.0
+    have = budget.free if budget is not None else available_host_bytes()
+    if have is not None and before + need > MEMORY_SHARE * have:
+        also = f" (with the {before / 2**30:.2f} GiB of the scene's assets before it)" if before else ""
         raise LightfallError(f"{key}: {_name(path)} is {what}: reading it needs about {need / 2**30:.2f} GiB of "
-                             f"host memory, {have / 2**30:.2f} GiB is free; a smaller asset is required")
+                             f"host memory{also}, {have / 2**30:.2f} GiB is free; at most {MEMORY_SHARE:g} of the "
+                             "free memory is used for assets: a smaller asset is required")
+    if budget is not None:
+        budget.used += need
 
 
 def digest_bytes(*blobs: bytes) -> str:
@@ -195,13 +228,14 @@ def _npy_header(fp) -> tuple[tuple, bool, np.dtype]:
     raise ValueError(f"unsupported .npy version {version}")
 
 
-def read_npz(path: str | Path, key: str, what: str, specs: dict, cost) -> dict[str, np.ndarray]:
+def read_npz(path: str | Path, key: str, what: str, specs: dict, cost) -> tuple[dict[str, np.ndarray], str]:
     """The arrays ``specs`` names of the ``.npz`` at ``path`` as float64, each checked before it
     is read: ``specs[name] = (ndims allowed, required)``; a plain integer or float dtype, its
     bytes consistent with the archive (a header that asks for more than the member holds is
     refused), every value finite. ``cost(shapes)`` (name -> shape of the arrays present) is the
     host memory (bytes) the caller's use of them takes: refused first if it does not fit
-    (:func:`check_memory`). Unknown members are ignored."""
+    (:func:`check_memory`). Unknown members are ignored. Returns the arrays and the digest of
+    the bytes read (:func:`digest_bytes`)."""
     data = read_bytes(path, key, what)
     where = f"{key}: {_name(path)}"
     try:
@@ -254,7 +288,7 @@ def read_npz(path: str | Path, key: str, what: str, specs: dict, cost) -> dict[s
         if not np.all(np.isfinite(a)):
             raise LightfallError(f"{where} {name!r} has non-finite values (nan or inf); finite numbers are required")
         out[name] = a
-    return out
+    return out, digest_bytes(data)
 
 
 def scalar(a: np.ndarray | None, name: str, where: str, default=None, *, lo: float, hi: float, unit: str,

@@ -50,7 +50,7 @@ def read_heightfield(path: Path, name: str) -> tuple[np.ndarray, np.ndarray, str
     def cost(shapes):
         return HEIGHTFIELD_BYTES_PER_NODE * int(np.prod(shapes.get("height", (0,)), dtype=object))
 
-    data = assets.read_npz(path, key, what, {"height": ((2,), True), "cell_size": ((0, 1), True),
+    data, digest = assets.read_npz(path, key, what, {"height": ((2,), True), "cell_size": ((0, 1), True),
                                              "origin": ((1,), False)}, cost)
     where = f"{key}: {str(path)!r}"
     h = data["height"]
@@ -66,7 +66,7 @@ def read_heightfield(path: Path, name: str) -> tuple[np.ndarray, np.ndarray, str
     if far > assets.MAX_DISTANCE:
         raise LightfallError(f"{where} reaches {far:.3g} m from the origin (origin + cell_size x nodes); at most "
                              f"{assets.MAX_DISTANCE:g} m is allowed")
-    return (*heightfield_triangles(h, origin, cell), assets.digest_bytes(assets.read_bytes(path, key, what)))
+    return (*heightfield_triangles(h, origin, cell), digest)
 
 
 def read_surface(path: str | Path, prim: str | None, name: str) -> tuple[np.ndarray, np.ndarray, list, str]:

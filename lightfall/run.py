@@ -314,10 +314,12 @@ def _gib(b: float) -> str:
 
 def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP, *,
                  frames: int = 0, format: str = "usdc", wind=None, output: Path | None = None,
-                 motion_samples: int = 1) -> dict:
+                 motion_samples: int = 1, assets: int = 0) -> dict:
     """Refuse, before allocating, a run whose bodies, frames and wind grid would not fit the
-    device or host memory, or whose output would not fit the free space of ``output``'s
-    folder, with the estimate and what fits. Returns the estimate."""
+    device or host memory (on a GPU, with the ``assets``' bytes, lightfall.scene.Scene.asset_bytes,
+    which go there too; on the host they were counted as they were read), or whose output
+    would not fit the free space of ``output``'s folder, with the estimate and what fits.
+    Returns the estimate."""
     est = estimate_memory(body_count, writers, frames_per_clip, cuda=device.is_cuda, frames=frames, format=format,
                           wind=wind, motion_samples=motion_samples)
     limits = []
@@ -328,7 +330,7 @@ def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int
         pass
     if device.is_cuda:
         free_bytes = getattr(device, "free_memory", None) or device.total_memory
-        limits.append((f"device {device}", free_bytes, est["device_bytes_per_body"], est["device_fixed_bytes"]))
+        limits.append((f"device {device}", free_bytes, est["device_bytes_per_body"], est["device_fixed_bytes"] + assets))
     hint = "use --count-scale" + (", or fewer --writers / --frames-per-clip" if writers > 1 else "")
     if frames and writers == 1:
         hint += ", fewer frames, or --writers 2 or more (clips are saved as they fill)"
@@ -471,7 +473,8 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     check_memory(scene.total_count, device, writers, frames_per_clip, frames=scene.frames,
                  format=files.output_format(output, format or (scene.output.format if output.suffix.lower() == ".usd"
                                                                else None)),
-                 wind=scene_wind_settings(scene), output=output, motion_samples=motion_samples)
+                 wind=scene_wind_settings(scene), output=output, motion_samples=motion_samples,
+                 assets=scene.asset_bytes)
     files.remove_stale(output)  # what killed runs into this output left behind
     population = sample_population(scene)
     n = scene.total_count

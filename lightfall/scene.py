@@ -48,7 +48,7 @@ from pydantic import (AfterValidator, BeforeValidator, Field, PlainValidator, Pr
 from pydantic_core import PydanticCustomError
 
 from lightfall.bodies import FLUIDS, SHAPES, Body, Fluid, check_heavier, check_heavier_mass, make_body, make_fluid
-from lightfall.assets import check_not_input, check_points, usd_digest, usd_layers
+from lightfall.assets import check_not_input, check_points, memory_budget, usd_digest, usd_layers
 from lightfall.errors import LightfallError
 from lightfall.phase import Regime
 from lightfall.validation import (Config, Integer, Number, Range, StrictInteger, Text, Variation, Vector, choice,
@@ -403,8 +403,9 @@ class UsdRegion(Config):
 
         found.usd(self.asset, f"{key}.asset")
         try:
-            self._source = source.read_source(self.asset, self.prim, key, time=self.time, subset=self.subset,
-                                              primvar=self.primvar)
+            with np.errstate(invalid="ignore", over="ignore"):  # non-finite points: refused below, in one line
+                self._source = source.read_source(self.asset, self.prim, key, time=self.time, subset=self.subset,
+                                                  primvar=self.primvar)
         except LightfallError:
             raise
         except ValueError as e:  # numpy / scipy on a degenerate source
@@ -1073,6 +1074,7 @@ class Scene(Config):
     #: Asset file (absolute path) -> SHA-256 of its content, filled by :func:`resolve`.
     _digests: dict | None = PrivateAttr(None)
     _inputs: tuple | None = PrivateAttr(None)
+    _asset_bytes: int = PrivateAttr(0)
 
     @model_validator(mode="after")
     def _whole_scene(self, info: ValidationInfo):
@@ -1106,6 +1108,8 @@ class Scene(Config):
 
     source = property(lambda self: self._source, doc="Where the scene was read from (for messages).")
     resolved = property(lambda self: self._digests is not None, doc="Whether :func:`resolve` read its assets.")
+    asset_bytes = property(lambda self: self._asset_bytes,
+                           doc="Host memory (bytes) the assets :func:`resolve` read take (lightfall.assets.check_memory).")
     asset_digests = property(lambda self: dict(_resolved(self, "_digests")),
                              doc="Every asset file the scene reads (absolute path) -> SHA-256 of its content.")
 
@@ -1217,6 +1221,18 @@ def resolve(scene: Scene) -> Scene:
     asset's content digest is kept (:attr:`Scene.asset_digests`, the farm's stamps cover it).
     Raises :class:`SceneError` listing the problems, one line each. Returns ``scene``."""
     found, lines = _Found(), []
+    with memory_budget() as budget:
+        _resolve_into(scene, found, lines)
+    if lines:
+        raise SceneError(lines)
+    scene._digests = found.digests
+    scene._inputs = tuple(dict.fromkeys(found.inputs))
+    scene._asset_bytes = int(budget.used)
+    return scene
+
+
+def _resolve_into(scene: Scene, found: "_Found", lines: list[str]) -> None:
+    """Read each of the scene's assets into ``found``; each problem appended to ``lines``."""
 
     def attempt(key, fn):
         try:
@@ -1258,11 +1274,6 @@ def resolve(scene: Scene) -> Scene:
             volume._grids = grids
 
         attempt("wind.volume", read_volume)
-    if lines:
-        raise SceneError(lines)
-    scene._digests = found.digests
-    scene._inputs = tuple(dict.fromkeys(found.inputs))
-    return scene
 
 
 def detach_layer_path(output: str | Path, emitter: str) -> Path:

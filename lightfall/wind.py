@@ -681,7 +681,7 @@ def read_volume_file(path: Path, key: str, *, scale: float = 1.0, meters_per_uni
     def cost(shapes):
         return VOLUME_BYTES_PER_VALUE * int(np.prod(shapes.get("velocity", (0,)), dtype=object))
 
-    data = assets.read_npz(path, key, what, {"velocity": ((4, 5), True), "origin": ((1,), False),
+    data, digest = assets.read_npz(path, key, what, {"velocity": ((4, 5), True), "origin": ((1,), False),
                                              "voxel_size": ((0, 1), True)}, cost)
     where = f"{key}: {str(path)!r}"
     vel = data["velocity"]
@@ -700,8 +700,7 @@ def read_volume_file(path: Path, key: str, *, scale: float = 1.0, meters_per_uni
                              f"{assets.MAX_DISTANCE:g} m is allowed")
     size = float(voxel[0]) if voxel.size == 1 else tuple(float(x) for x in voxel)
     frames = np.ascontiguousarray(vel if vel.ndim == 5 else vel[None], dtype=np.float32)
-    return [VolumeFile(frames, tuple(float(x) for x in origin), size)], \
-        assets.digest_bytes(assets.read_bytes(path, key, what))
+    return [VolumeFile(frames, tuple(float(x) for x in origin), size)], digest
 
 
 def load_volume(path: Path, name: str, device="cpu") -> list:

@@ -818,3 +818,212 @@ def test_generated_hostile_scenes_through_lightfall_run():
     f = report["figures"]
     assert f["scenes"] == 40 and f["legal"] > 5 and f["nonsense"] > 15
     assert report["failures"] == [], report["failures"][:3]
+
+
+# ----------------------------------------------------------------------------------------------
+# The user's assets (benchmarks/fuzz_run.py builds them): each fault refused in one line naming
+# the key, before anything is allocated or written; legal variants run; inputs never changed
+
+#: The key each asset kind's refusal names.
+ASSET_KEY = {"ground": "scene.ground.asset", "volume": "wind.volume.file", "obj": "emitter[0].mesh",
+             "usd_mesh": "emitter[0].region", "usd_points": "emitter[0].region",
+             "usd_instancer": "emitter[0].region", "prototype": "emitter[0].prototype.asset"}
+#: (asset kind, fault): the reproductions of issue 34 and their neighbours.
+ASSET_FAULTS = [
+    ("volume", "zero-frame time sequence"), ("volume", "1e30 m/s"), ("volume", "200 m/s"),
+    ("volume", "velocity of strings"), ("volume", "voxel_size inf"), ("volume", "NaN origin"),
+    ("volume", "1e300 float64"), ("volume", "lying header"), ("volume", "truncated"), ("volume", "99 m/s"),
+    ("ground", "height of strings"), ("ground", "height structured dtype"), ("ground", "empty cell_size"),
+    ("ground", "1-element origin"), ("ground", "empty"), ("ground", "lying header 74.5 GiB"),
+    ("ground", "int16 heights"),
+    ("obj", "face index out of range"), ("obj", "face index overflowing"), ("obj", "negative indices"),
+    ("usd_mesh", "NaN mesh point"), ("usd_mesh", "inf mesh point"), ("usd_mesh", "zero-area mesh"),
+    ("usd_points", "NaN point"), ("usd_instancer", "NaN instance position"),
+    ("usd_instancer", "NaN instance orientation"), ("usd_instancer", "negative-scale instances"),
+    ("usd_mesh", "a sublayer that is a FIFO"), ("usd_instancer", "a reference that is a FIFO"),
+    ("prototype", "a payload that is a FIFO"), ("prototype", "a sublayer referencing a FIFO"),
+    ("usd_points", "a sublayer that is a symlink loop"), ("usd_mesh", "a legal sublayer"),
+    ("ground", "a symlink loop"), ("volume", "a FIFO"), ("obj", "a device (/dev/zero)"), ("prototype", "a folder"),
+]
+
+
+def _asset_case(kind, fault_name, folder):
+    import random
+
+    from benchmarks import fuzz_run as fz
+
+    fz.base_asset(kind, folder, random.Random(3))
+    (folder / "s.toml").write_text(toml_text(fz.asset_scene(kind, random.Random(4))))
+    faults = {n: (f, True if n not in dict(fz.FILE_FAULTS) else False) for n, f, _ in fz._faults_of(kind)}
+    faults.update({n: (f, False) for n, f in fz.FILE_FAULTS})
+    legal = {n: ok for n, _, ok in fz._faults_of(kind)}.get(fault_name, False)
+    faults[fault_name][0](folder, fz.ASSET_FILE[kind])
+    return legal
+
+
+def _inputs(folder):
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.is_file() and not p.is_symlink()}
+
+
+@pytest.fixture
+def no_hang():
+    """Fail (instead of waiting for ever) if a command blocks on a FIFO."""
+    def alarm(signum, frame):
+        raise TimeoutError("blocked: a FIFO was opened")
+
+    old = signal.signal(signal.SIGALRM, alarm)
+    signal.alarm(60)
+    yield
+    signal.alarm(0)
+    signal.signal(signal.SIGALRM, old)
+
+
+@pytest.mark.parametrize("kind, fault", ASSET_FAULTS, ids=[f"{k}: {f}" for k, f in ASSET_FAULTS])
+def test_a_faulty_asset_is_refused_in_one_line_or_a_legal_one_runs(kind, fault, tmp_path, capsys, no_hang):
+    legal = _asset_case(kind, fault, tmp_path)
+    before = _inputs(tmp_path)
+    out = tmp_path / "out.usdc"
+    code = main(["run", str(tmp_path / "s.toml"), "-o", str(out), "--device", "cpu", "--no-progress"])
+    err = capsys.readouterr().err.strip()
+    if legal:
+        assert code == 0, err
+    else:
+        lines = err.splitlines()
+        assert code == 2 and len(lines) == 1 and ASSET_KEY[kind] in lines[0], (fault, err)
+        assert "Traceback" not in err and len(lines[0]) < 400 and not out.exists()
+    after = _inputs(tmp_path)
+    assert {k: after.get(k) for k in before} == before and leftovers(tmp_path) == []
+
+
+def test_zero_frame_wind_names_the_allowed_shapes(tmp_path, capsys, no_hang):
+    _asset_case("volume", "zero-frame time sequence", tmp_path)
+    assert main(["run", str(tmp_path / "s.toml"), "-o", str(tmp_path / "o.usdc"), "--device", "cpu"]) == 2
+    assert "(nt >= 1, nx, ny, nz, 3)" in capsys.readouterr().err
+
+
+def test_a_too_fast_wind_volume_says_what_is_allowed(tmp_path, capsys, no_hang):
+    from lightfall.assets import MAX_WIND_SPEED
+
+    _asset_case("volume", "1e30 m/s", tmp_path)
+    assert main(["run", str(tmp_path / "s.toml"), "-o", str(tmp_path / "o.usdc"), "--device", "cpu"]) == 2
+    err = capsys.readouterr().err
+    assert "1e+30 m/s" in err and f"at most {MAX_WIND_SPEED:g} m/s is allowed" in err
+
+
+@pytest.mark.parametrize("kind", ["usd_mesh", "usd_instancer", "prototype"])
+def test_an_output_naming_an_input_is_refused_and_the_input_kept(kind, tmp_path, capsys):
+    from benchmarks import fuzz_run as fz
+
+    _asset_case(kind, "a legal sublayer", tmp_path)
+    before = _inputs(tmp_path)
+    for target in (fz.ASSET_FILE[kind], "mid.usda"):  # the asset, and a file its composition opens
+        assert main(["run", str(tmp_path / "s.toml"), "-o", str(tmp_path / target), "--device", "cpu"]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert line.startswith("lightfall: error: output: ") and "is an input of this command" in line
+    assert _inputs(tmp_path) == before and leftovers(tmp_path) == []
+
+
+def test_a_terrain_asset_cannot_be_the_output(tmp_path, capsys):
+    from benchmarks.fuzz_run import _usd
+
+    _usd(tmp_path / "terrain.usda", "usd_mesh")
+    (tmp_path / "s.toml").write_text(toml_text(tiny(scene__ground={"asset": "terrain.usda", "prim": "/S/M"})))
+    before = _inputs(tmp_path)
+    assert main(["run", str(tmp_path / "s.toml"), "-o", str(tmp_path / "terrain.usda"), "--device", "cpu"]) == 2
+    assert "is an input of this command" in capsys.readouterr().err
+    assert _inputs(tmp_path) == before
+
+
+def test_mirrored_instances_keep_their_pose(tmp_path):
+    """A negative scale is a mirror, legal USD: each instance's rotation x scale is its
+    transform as USD composes it."""
+    from pxr import Usd, UsdGeom
+    from scipy.spatial.transform import Rotation
+
+    from lightfall.scene import load_scene
+
+    _asset_case("usd_instancer", "negative-scale instances", tmp_path)
+    src = load_scene(tmp_path / "s.toml").emitters[0].region.source
+    stage = Usd.Stage.Open(str(tmp_path / "src.usda"))
+    xf = UsdGeom.PointInstancer(stage.GetPrimAtPath("/S/I")).ComputeInstanceTransformsAtTime(
+        Usd.TimeCode.Default(), Usd.TimeCode.Default())
+    linear = np.array([np.array(m) for m in xf])[:, :3, :3].transpose(0, 2, 1)  # column-vector linear parts
+    ours = Rotation.from_quat(src.orientation).as_matrix() * src.scale[:, None, :]
+    np.testing.assert_allclose(ours, linear, atol=1e-6)
+    assert (src.scale < 0).any()
+
+
+def test_an_asset_too_big_for_memory_is_refused_before_it_is_read(tmp_path, monkeypatch, capsys):
+    """A 300^3 wind grid (a few hundred KiB compressed, 3 GiB once read) against 1 GiB free:
+    refused from its header, nothing allocated; the assets' memory adds up across files."""
+    import tracemalloc
+    import zipfile
+
+    from lightfall import assets
+
+    from benchmarks.fuzz_run import _npy
+
+    with zipfile.ZipFile(tmp_path / "w.npz", "w", zipfile.ZIP_DEFLATED) as z:
+        z.writestr("velocity.npy", _npy(shape=(300, 300, 300, 3)) + bytes(300**3 * 3 * 8))
+        z.writestr("voxel_size.npy", _npy(np.float64(1.0)))
+    assert (tmp_path / "w.npz").stat().st_size < 2**20
+    (tmp_path / "s.toml").write_text(toml_text(tiny(wind={"volume": {"file": "w.npz"}})))
+    monkeypatch.setattr(assets, "available_host_bytes", lambda: 1 << 30)
+    tracemalloc.start()
+    code = main(["run", str(tmp_path / "s.toml"), "-o", str(tmp_path / "o.usdc"), "--device", "cpu"])
+    peak = tracemalloc.get_traced_memory()[1]
+    tracemalloc.stop()
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert code == 2 and "wind.volume.file" in line and "needs about" in line and "1.00 GiB is free" in line
+    assert peak < 200 << 20  # the archive's bytes, never the 3 GiB grid
+    with assets.memory_budget() as budget:  # two assets of 0.3 GiB each against 1 GiB: the second is refused
+        assets.check_memory("a", "a.npz", 0.3 * 2**30, "a grid")
+        with pytest.raises(LightfallError, match="with the 0.30 GiB of the scene's assets before it"):
+            assets.check_memory("b", "b.npz", 0.3 * 2**30, "a grid")
+    assert budget.used == 0.3 * 2**30
+
+
+def test_flatten_refuses_what_is_not_usd_a_fifo_and_its_own_source(tmp_path, capsys, no_hang):
+    from benchmarks.fuzz_run import _usd
+
+    (tmp_path / "text.usda").write_text("hello\n")
+    os.mkfifo(tmp_path / "fifo.usda")
+    _usd(tmp_path / "top.usda", "usd_mesh", sublayers=["fifo.usda"])
+    _usd(tmp_path / "ok.usda", "usd_mesh")
+    for args, says in ((["text.usda", "x.usdc"], "cannot be opened as USD"),
+                       (["top.usda", "x.usdc"], "fifo.usda' is a FIFO (named pipe), not a regular file"),
+                       (["ok.usda", "ok.usda"], "is an input of this command"),
+                       (["ok.usda", "nofolder/x.usdc"], "the folder"),
+                       (["ok.usda", "text.usda/x.usdc"], "cannot be used (Not a directory)")):
+        assert main(["flatten", *[str(tmp_path / a) for a in args]]) == 2
+        (line,) = capsys.readouterr().err.strip().splitlines()
+        assert line.startswith("lightfall: error: ") and says in line, line
+    assert leftovers(tmp_path) == [] and not (tmp_path / "x.usdc").exists()
+    assert main(["flatten", str(tmp_path / "ok.usda"), str(tmp_path / "flat.usdc")]) == 0
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_a_signal_stops_flatten_with_no_file_left(sig, code, tmp_path, monkeypatch, capsys):
+    from pxr import Sdf
+
+    from benchmarks.fuzz_run import _usd
+
+    _usd(tmp_path / "ok.usda", "usd_mesh")
+    original = Sdf.Layer.Export
+
+    def export(self, path, *a, **kw):
+        assert original(self, path, *a, **kw)
+        os.kill(os.getpid(), sig)  # after the temporary file is written, before the rename
+        return True
+
+    monkeypatch.setattr(Sdf.Layer, "Export", export)
+    assert main(["flatten", str(tmp_path / "ok.usda"), str(tmp_path / "flat.usdc")]) == code
+    assert "interrupted" in capsys.readouterr().err
+    assert not (tmp_path / "flat.usdc").exists() and leftovers(tmp_path) == []
+
+
+def test_two_writers_of_one_file_never_share_a_temporary_name():
+    from lightfall.assets import unique_temp
+
+    names = {unique_temp(Path("/x/out.leaves.detach.usda")) for _ in range(1000)}
+    assert len(names) == 1000 and all(n.name.startswith(f".out.leaves.detach.usda.{os.getpid()}-") for n in names)

@@ -27,6 +27,9 @@ def flatten(source: str | Path, destination: str | Path, *, format: str | None =
     source, destination = Path(source), Path(destination)
     fmt = files.output_format(destination, format)
     destination = files.output_target(destination)
+    if not destination.parent.is_dir():
+        raise LightfallError(f"flatten: {str(destination)!r} cannot be written: the folder {str(destination.parent)!r} "
+                             "does not exist")
     layers = usd_layers(source, "flatten", "a .usdc/.usda/.usd written by lightfall run")
     check_not_input(destination, layers, "flatten")
     try:
