@@ -19,8 +19,8 @@ from pathlib import Path
 import numpy as np
 from scipy.special import ndtri
 
-from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
 from lightfall.assets import replacing
+from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
 from lightfall.errors import LightfallError
 from lightfall.phase import classify_fuzzy
 from lightfall.population import ID_STRIDE, STREAMS, uniform

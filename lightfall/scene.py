@@ -47,13 +47,14 @@ from pydantic import (AfterValidator, BeforeValidator, Field, PlainValidator, Pr
                       ValidationInfo, field_validator, model_validator)
 from pydantic_core import PydanticCustomError
 
+from lightfall.assets import check_not_input, check_points, memory_budget, read_obj, usd_digest, usd_layers
 from lightfall.bodies import FLUIDS, SHAPES, Body, Fluid, check_heavier, check_heavier_mass, make_body, make_fluid
-from lightfall.assets import check_not_input, check_points, memory_budget, usd_digest, usd_layers
+from lightfall.colliders import SURFACE_SUFFIXES, read_surface
 from lightfall.errors import LightfallError
 from lightfall.phase import Regime
 from lightfall.validation import (Config, Integer, Number, Range, StrictInteger, Text, Variation, Vector, choice,
                                   fail, fmt, problems, vector_check)
-from lightfall.wind import WindParameters, WindSettings
+from lightfall.wind import VOLUME_SUFFIXES, WindParameters, WindSettings, read_volume_file
 
 __all__ = ["Scene", "SceneError", "Emitter", "Variation", "load_scene", "parse_scene", "scaled", "MAX_COUNT",
            "MAX_WRITERS", "FRAMES_PER_CLIP", "ID_STRIDE", "MAX_EMITTERS", "resolve"]
@@ -176,8 +177,6 @@ class Surface(Config):
     @field_validator("asset")
     @classmethod
     def _surface_suffix(cls, v):
-        from lightfall.colliders import SURFACE_SUFFIXES
-
         if v.suffix.lower() not in SURFACE_SUFFIXES:
             raise fail(f"{str(v)!r} is not a surface file; allowed: {', '.join(SURFACE_SUFFIXES)}")
         return v
@@ -189,8 +188,6 @@ class Surface(Config):
         return self
 
     def _resolve(self, key: str, found: "_Found") -> None:
-        from lightfall.colliders import read_surface
-
         self._vertices, self._triangles, files, digest = read_surface(self.asset, self.prim, key)
         found.add(self.asset, files, digest)
 
@@ -815,8 +812,6 @@ class Emitter(Config):
         """Read the emitter's files (its OBJ, its USD region, its prototypes' assets) and check
         what needs them."""
         if self.shape == "mesh":
-            from lightfall.assets import read_obj
-
             vertices, faces, digest = read_obj(self.mesh, f"{key}.mesh")
             found.add(self.mesh, [self.mesh], digest)
             self._mesh = (vertices, faces)
@@ -933,8 +928,6 @@ class VolumeConfig(Config):
     @field_validator("file")
     @classmethod
     def _suffixes(cls, v):
-        from lightfall.wind import VOLUME_SUFFIXES
-
         for f in v:
             if f.suffix.lower() not in VOLUME_SUFFIXES:
                 raise fail(f"{f.name!r} is not a wind volume; allowed: {', '.join(VOLUME_SUFFIXES)}")
@@ -1263,8 +1256,6 @@ def _resolve_into(scene: Scene, found: "_Found", lines: list[str]) -> None:
     volume = scene.wind.volume if scene.wind is not None else None
     if volume is not None:
         def read_volume():
-            from lightfall.wind import read_volume_file
-
             grids = []
             for f in volume.file:
                 g, digest = read_volume_file(f, "wind.volume.file", scale=volume.scale,

@@ -430,3 +430,144 @@ def check_outline(ol, tmp_path: Path, src: Path, out: Path) -> None:
     values = {"{{Param.SceneFile}}": str(src), "{{Param.OutputFile}}": str(out), "{{Task.Param.Frame}}": "13-24"}
     assert task == [sys.executable] + [values.get(a, a) for a in jd_task]
     assert asm == [sys.executable] + [values.get(a, a) for a in jd_asm]
+
+
+# ----------------------------------------------------------------------------------------------
+# Integrity: stamps that cover the assets' contents and the chunks' own bytes, assemblies that a
+# rerun never alters, and every failure in one line (issue reproductions)
+
+
+@pytest.fixture
+def wind_job(tmp_path):
+    """A tiny scene reading a wind volume (w.npz) and the run of a task of it."""
+    import random
+
+    from benchmarks.fuzz_run import asset_scene, toml_text, write_npz
+
+    job = tmp_path / "job"
+    job.mkdir()
+    write_npz(job / "w.npz", {"velocity": np.full((3, 3, 3, 3), 1.5), "voxel_size": np.float64(2.0),
+                              "origin": np.array([-3.0, -3.0, 0.0])})
+    doc = asset_scene("volume", random.Random(1))
+    doc["scene"]["frames"] = 6
+    (job / "s.toml").write_text(toml_text(doc))
+
+    def cli(*args, folder=None):
+        folder = folder or job
+        return main([args[0], str(folder / "s.toml"), "-o", str(folder / "out.usdc"), *args[1:]]
+                    + (["--device", "cpu", "--no-progress"] if args[0] == "run" else []))
+
+    return job, cli, write_npz
+
+
+def test_an_asset_edited_between_tasks_makes_the_earlier_chunk_stale(wind_job, capsys):
+    job, cli, write_npz = wind_job
+    assert cli("run", "--frame-range", "1-3") == 0
+    write_npz(job / "w.npz", {"velocity": np.full((3, 3, 3, 3), -4.0), "voxel_size": np.float64(2.0),
+                              "origin": np.array([-3.0, -3.0, 0.0])})
+    assert cli("run", "--frame-range", "4-6") == 0
+    capsys.readouterr()
+    assert cli("assemble") == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "out.0001_0003.usdc' (frames 1-3) is stale: written for another scene or other asset contents" in line
+    assert not (job / "out.usdc").exists()
+    assert cli("run", "--frame-range", "1-3", "--resume") == 0  # not "complete and valid": run again
+    assert "task skipped" not in capsys.readouterr().out
+    assert cli("assemble") == 0
+
+
+def test_a_rerun_task_never_alters_an_assembled_output(wind_job, capsys):
+    job, cli, _ = wind_job
+    assert cli("run", "--frame-range", "1-3") == 0 and cli("run", "--frame-range", "4-6") == 0
+    assert cli("assemble") == 0
+    out = job / "out.usdc"
+    times = list(range(1, 7))
+    before = (out.read_bytes(), all_values(out, times))
+    assert cli("run", "--frame-range", "4-6", "--seed", "99") == 0  # another seed into the same chunk folder
+    assert (out.read_bytes(), all_values(out, times)) == before
+    capsys.readouterr()
+    assert cli("assemble") == 2 and "is stale" in capsys.readouterr().err  # and assemble will not mix them
+    assert (out.read_bytes(), all_values(out, times)) == before
+
+
+def test_a_moved_job_folder_keeps_its_chunks_valid(wind_job, tmp_path):
+    job, cli, _ = wind_job
+    assert cli("run", "--frame-range", "1-3") == 0 and cli("run", "--frame-range", "4-6") == 0
+    moved = tmp_path / "elsewhere" / "job"
+    moved.parent.mkdir()
+    job.rename(moved)
+    assert cli("assemble", folder=moved) == 0
+    assert cli("run", "--frame-range", "1-3", "--resume", folder=moved) == 0
+
+
+def test_assemble_failures_are_one_line_and_keep_the_output(wind_job, monkeypatch, capsys):
+    import errno
+
+    from lightfall import farm
+
+    job, cli, _ = wind_job
+    assert cli("run", "--frame-range", "1-3") == 0 and cli("run", "--frame-range", "4-6") == 0
+    assert cli("assemble") == 0
+    out = job / "out.usdc"
+    good = out.read_bytes()
+    listing = sorted(p.name for p in job.iterdir())
+    capsys.readouterr()
+    assert cli("assemble", "--summary-json", str(job)) == 2  # a folder
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("lightfall: error: --summary-json: ") and "is not a regular file" in line
+    assert cli("assemble", "-o", str(job / "w.npz")) == 2
+    assert "is an input of this command" in capsys.readouterr().err
+
+    def full(*a, **kw):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(farm.os, "replace", full)  # the disk filled up
+    assert cli("assemble") == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "No space left on device" in line and "the output was left as it was" in line
+    monkeypatch.undo()
+    assert out.read_bytes() == good and sorted(p.name for p in job.iterdir()) == listing
+
+
+@pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
+def test_a_signal_stops_assemble_with_the_output_as_it_was(wind_job, monkeypatch, capsys, sig, code):
+    from lightfall import farm
+
+    job, cli, _ = wind_job
+    assert cli("run", "--frame-range", "1-3") == 0 and cli("run", "--frame-range", "4-6") == 0
+    assert cli("assemble") == 0
+    out = job / "out.usdc"
+    good = out.read_bytes()
+    listing = sorted(p.name for p in job.iterdir())
+    original = farm.write_manifest
+
+    def signalled(*a, **kw):
+        original(*a, **kw)
+        os.kill(os.getpid(), sig)
+
+    monkeypatch.setattr(farm, "write_manifest", signalled)
+    assert cli("assemble") == code
+    assert "interrupted" in capsys.readouterr().err
+    assert out.read_bytes() == good and sorted(p.name for p in job.iterdir()) == listing
+
+
+def test_job_onto_an_unwritable_folder_is_one_line(wind_job, monkeypatch, capsys):
+    import errno
+    import pathlib
+
+    job, cli, _ = wind_job
+
+    def read_only(self, *a, **kw):
+        raise OSError(errno.EROFS, "Read-only file system", str(self))
+
+    assert cli("job", "--job-dir", str(job / "s.toml" / "bundle")) == 2  # under a file
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("lightfall: error: --job-dir: ")
+    monkeypatch.setattr(pathlib.Path, "write_text", read_only)
+    assert cli("job", "--job-dir", str(job / "bundle"), "--format", "opencue") == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert line.startswith("lightfall: error: --job-dir: ") and "Read-only file system" in line
+    monkeypatch.undo()
+    assert [p.name for p in (job / "bundle").iterdir()] == []
+    assert cli("job", "--job-dir", str(job / "bundle"), "--format", "opencue") == 0
+    assert [p.name for p in (job / "bundle").iterdir()] == ["outline.py"]

@@ -1027,3 +1027,23 @@ def test_two_writers_of_one_file_never_share_a_temporary_name():
 
     names = {unique_temp(Path("/x/out.leaves.detach.usda")) for _ in range(1000)}
     assert len(names) == 1000 and all(n.name.startswith(f".out.leaves.detach.usda.{os.getpid()}-") for n in names)
+
+
+def test_a_failure_after_the_output_was_replaced_does_not_say_nothing_was_written(tmp_path, monkeypatch, capsys):
+    """The detach layer is written after the output's rename: its failure (a USD error) must
+    not claim the output was left untouched."""
+    from pxr import Tf
+
+    from lightfall.usd import source
+
+    _asset_case("usd_instancer", "a legal sublayer", tmp_path)
+
+    def fails(*a, **kw):
+        Tf.RaiseRuntimeError("disk quota exceeded")
+
+    monkeypatch.setattr(source, "write_detach_layer", fails)
+    out = tmp_path / "out.usdc"
+    assert main(["run", str(tmp_path / "s.toml"), "-o", str(out), "--device", "cpu", "--no-progress"]) == 2
+    (line,) = capsys.readouterr().err.strip().splitlines()
+    assert "was written, but its detach layers were not" in line and "nothing was written" not in line
+    assert out.is_file() and leftovers(tmp_path) == []

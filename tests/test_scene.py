@@ -739,3 +739,63 @@ def test_every_number_of_the_schema_is_bounded_within_float32():
                 if lo is None or hi is None or max(abs(lo), abs(hi)) > FLOAT32_MAX and tp is float:
                     unbounded.append(f"{model.__name__}.{name}")
     assert len(seen) >= 10 and unbounded == []
+
+
+# ----------------------------------------------------------------------------------------------
+# Configuration as pure data: validating a scene reads no file; resolve(scene) reads each asset once
+
+
+ASSET_DOC = {
+    "scene": {"frames": 3, "ground": {"asset": "ground.npz"}}, "fluid": "air",
+    "collider": [{"asset": "rock.obj"}],
+    "wind": {"volume": {"file": ["w0.npz", "w1.nvdb"]}},
+    "emitter": [{"name": "m", "shape": "mesh", "mesh": "card.obj", "density": 500, "count": 2,
+                 "region": {"kind": "usd", "asset": "tree.usda", "prim": "/T/M"},
+                 "prototype": {"asset": "leaf.usda"}}],
+}
+
+
+def test_validation_reads_no_file_and_resolve_reads_each_asset(tmp_path, monkeypatch):
+    import builtins
+    import os
+
+    from lightfall.scene import resolve
+
+    def no_disk(*a, **kw):
+        raise AssertionError(f"validation touched the disk: {a[:1]}")
+
+    with monkeypatch.context() as m:  # pure data: no open, stat or listing while validating
+        for mod, name in ((builtins, "open"), (os, "open"), (os, "stat"), (os, "lstat"), (os, "scandir")):
+            m.setattr(mod, name, no_disk)
+        scene = parse_scene(ASSET_DOC, str(tmp_path / "s.toml"), read_assets=False)
+    assert not scene.resolved
+    with pytest.raises(LightfallError, match="its files are not read yet"):
+        scene.emitters[0].body
+    with pytest.raises(SceneError) as e:
+        resolve(scene)
+    keys = [line.split(": ")[1] for line in e.value.problems]
+    assert keys == ["scene.ground.asset", "collider[0].asset", "emitter[0].mesh", "wind.volume.file"], keys
+
+
+def test_resolve_keeps_each_asset_digest_and_every_input(tmp_path):
+    from benchmarks.fuzz_run import TETRA, _usd
+
+    from lightfall.farm import scene_hash
+
+    (tmp_path / "card.obj").write_text(TETRA)
+    (tmp_path / "mid.usda").write_text("#usda 1.0\n")
+    _usd(tmp_path / "proto.usda", "prototype", sublayers=["mid.usda"])
+    doc = {"scene": {"frames": 3}, "fluid": "air",
+           "emitter": [{"name": "m", "shape": "mesh", "mesh": "card.obj", "density": 500, "count": 2,
+                        "region": {"kind": "point", "center": [0, 0, 2]}, "prototype": {"asset": "proto.usda"}}]}
+    scene = parse_scene(doc, str(tmp_path / "s.toml"))
+    assert set(scene.input_files) == {(tmp_path / n).resolve() for n in ("card.obj", "proto.usda", "mid.usda")}
+    first = scene_hash(scene)
+    (tmp_path / "mid.usda").write_text("#usda 1.0\n(\n    doc = \"edited\"\n)\n")  # a file the composition opens
+    assert scene_hash(parse_scene(doc, str(tmp_path / "s.toml"))) != first
+    moved = tmp_path / "moved"
+    moved.mkdir()
+    for n in ("card.obj", "proto.usda"):
+        (moved / n).write_bytes((tmp_path / n).read_bytes())
+    (moved / "mid.usda").write_text("#usda 1.0\n")
+    assert scene_hash(parse_scene(doc, str(moved / "s.toml"))) == first  # the same contents elsewhere

@@ -517,3 +517,72 @@ def test_cli_wind_plot(tmp_path, capsys, device):
     assert "u*" in text and "0.6325" in text
     assert main(["wind", "--speed", "-3"]) == 2
     assert "--speed" in capsys.readouterr().err
+
+
+# ----------------------------------------------------------------------------------------------
+# Wind volume files read safely (lightfall.wind.read_volume_file): each fault one line
+
+
+def _npz(path, **arrays):
+    from benchmarks.fuzz_run import write_npz
+
+    write_npz(path, arrays)
+    return path
+
+
+@pytest.mark.parametrize("arrays, says", [
+    ({"velocity": np.zeros((0, 3, 3, 3, 3))}, "(nt >= 1, nx, ny, nz, 3)"),  # a time sequence of no frame
+    ({"velocity": np.full((3, 3, 3, 3), 1e30)}, "holds a wind of 1e+30 m/s"),
+    ({"velocity": np.full((3, 3, 3, 3), 1e300)}, "holds a wind of 1e+300 m/s"),
+    ({"velocity": np.full((3, 3, 3, 3), np.nan)}, "non-finite values"),
+    ({"velocity": np.full((2, 2, 2, 3), "x")}, "numbers (an integer or float dtype) are required"),
+    ({"voxel_size": np.float64(np.inf)}, "'voxel_size' has non-finite values"),
+    ({"voxel_size": np.float64(0.0)}, "'voxel_size' is"),
+    ({"origin": np.array([np.nan, 0.0, 0.0])}, "'origin' has non-finite values"),
+])
+def test_a_faulty_wind_npz_is_refused_in_one_line(tmp_path, arrays, says):
+    from lightfall.errors import LightfallError
+    from lightfall.wind import read_volume_file
+
+    base = {"velocity": np.zeros((3, 3, 3, 3)), "voxel_size": np.float64(1.0)}
+    path = _npz(tmp_path / "w.npz", **{**base, **arrays})
+    with pytest.raises(LightfallError) as e:
+        read_volume_file(path, "wind.volume.file")
+    assert str(e.value).startswith("wind.volume.file: ") and says in str(e.value) and "\n" not in str(e.value)
+
+
+def test_the_wind_speed_limit_counts_scale_and_units(tmp_path):
+    from lightfall.assets import MAX_WIND_SPEED
+    from lightfall.errors import LightfallError
+    from lightfall.wind import read_volume_file
+
+    path = _npz(tmp_path / "w.npz", velocity=np.full((3, 3, 3, 3), 60.0), voxel_size=np.float64(1.0))
+    (f,), digest = read_volume_file(path, "k")  # 60 m/s: a storm, allowed
+    assert f.frames.shape == (1, 3, 3, 3, 3) and len(digest) == 64
+    with pytest.raises(LightfallError, match=rf"180 m/s .*; at most {MAX_WIND_SPEED:g} m/s is allowed"):
+        read_volume_file(path, "k", scale=-3.0, meters_per_unit=1.0)
+    with pytest.raises(LightfallError, match=r"6e\+03 m/s"):
+        read_volume_file(path, "k", meters_per_unit=100.0)
+
+
+@pytest.mark.parametrize("damage", ["truncated", "nan"])
+def test_a_damaged_nvdb_is_refused_in_one_line(tmp_path, device, damage):
+    import warp as wp
+
+    from lightfall.errors import LightfallError
+    from lightfall.wind import read_volume_file
+
+    good = np.zeros((4, 4, 4, 3), dtype=np.float32)
+    good[..., 0] = 2.0
+    if damage == "nan":
+        good[1, 1, 1, 0] = np.nan
+    vol = wp.Volume.load_from_numpy(good, min_world=(0.0, 0.0, 0.0), voxel_size=1.0, bg_value=(0.0, 0.0, 0.0),
+                                    device="cpu")
+    path = tmp_path / "w.nvdb"
+    vol.save_to_nvdb(str(path))
+    if damage == "truncated":
+        path.write_bytes(path.read_bytes()[: path.stat().st_size // 2])
+    with pytest.raises(LightfallError) as e:
+        read_volume_file(path, "wind.volume.file")
+    assert "\n" not in str(e.value)
+    assert ("not a readable NanoVDB file" if damage == "truncated" else "non-finite velocities") in str(e.value)
