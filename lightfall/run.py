@@ -11,22 +11,22 @@ from __future__ import annotations
 
 import os
 import resource
-import signal
 import sys
 import time
-from contextlib import contextmanager
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 from scipy.special import ndtri
 
+from lightfall.assets import replacing
 from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
 from lightfall.errors import LightfallError
 from lightfall.phase import classify_fuzzy
 from lightfall.population import ID_STRIDE, STREAMS, uniform
 from lightfall.primitives import MotionParams
-from lightfall.scene import FRAMES_PER_CLIP
+from lightfall.scene import FRAMES_PER_CLIP, detach_layer_path
+from lightfall.signals import STOP_SIGNALS, Interrupted, SignalGuard, signal_guard  # noqa: F401 (re-exported)
 
 
 @dataclass(frozen=True)
@@ -194,8 +194,8 @@ def scene_wind_volume(scene, device):
         return None
     from lightfall.wind import WindVolume
 
-    return WindVolume.from_files(v.file, "wind.volume", device, interval=v.interval, scale=v.scale, offset=v.offset,
-                                 up_axis=v.up_axis, meters_per_unit=v.meters_per_unit)
+    return WindVolume.from_read(v.grids, device, interval=v.interval, scale=v.scale, offset=v.offset,
+                                up_axis=v.up_axis, meters_per_unit=v.meters_per_unit)
 
 
 def peak_host_bytes() -> int:
@@ -210,90 +210,6 @@ def peak_host_bytes() -> int:
         pass
     peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return peak if sys.platform == "darwin" else peak * 1024  # bytes on macOS, KiB elsewhere
-
-
-class Interrupted(BaseException):
-    """SIGINT, SIGTERM or SIGHUP during a run, before the output was replaced. A BaseException,
-    as KeyboardInterrupt is: a library's ``except Exception`` (Warp wraps any error of a value
-    conversion in a ValueError) must not catch it."""
-
-    def __init__(self, signum: int):
-        super().__init__(signal.Signals(signum).name)
-        #: The signal's number: the command exits with 128 + signum.
-        self.signum = int(signum)
-
-
-#: The signals that stop a run with its clean-up (SIGHUP: the terminal or the farm's session went away).
-STOP_SIGNALS = tuple(s for s in (getattr(signal, n, None) for n in ("SIGINT", "SIGTERM", "SIGHUP")) if s is not None)
-
-
-class SignalGuard:
-    """While active (``with signal_guard():``, re-entrant), SIGINT / SIGTERM / SIGHUP raise
-    :class:`Interrupted` once, so the writer removes its temporaries and leaves the output as it
-    was; a later signal does not interrupt that clean-up (it is counted in ``ignored``). Once
-    :meth:`commit` is called (the output was replaced) no signal raises any more: the run has
-    succeeded and ends normally."""
-
-    def __init__(self):
-        self.depth = 0
-        self.raised = False
-        self.committed = False
-        self.holding = False
-        self.ignored: list[int] = []
-        self.signum = 0
-        self._old: dict = {}
-
-    def _handler(self, signum, frame):
-        if self.raised or self.committed or self.holding:
-            self.ignored.append(signum)
-            return
-        self.raised = True
-        self.signum = signum
-        raise Interrupted(signum)
-
-    def check(self) -> None:
-        """Raise :class:`Interrupted` again if a signal came but its exception was lost (a
-        handler runs wherever Python is: inside a ``__del__`` or a library's ``except
-        Exception`` the exception is swallowed). Called where the run can stop cleanly."""
-        if self.raised and not self.committed:
-            raise Interrupted(self.signum)
-
-    def __enter__(self):
-        if self.depth == 0:
-            self.raised = self.committed = self.holding = False
-            self.ignored = []
-            try:
-                for s in STOP_SIGNALS:
-                    self._old[s] = signal.signal(s, self._handler)
-            except ValueError:  # not the main thread: leave signals alone
-                pass
-        self.depth += 1
-        return self
-
-    def __exit__(self, *exc):
-        self.depth -= 1
-        if self.depth == 0:
-            for s, h in self._old.items():
-                signal.signal(s, h)
-            self._old = {}
-        return False
-
-    @contextmanager
-    def committing(self):
-        """The block that replaces the output (the writer's close): a signal while it runs does
-        not interrupt it (it is counted in ``ignored``); once it completed, none raises any more.
-        (The handler, not a signal mask, holds them: a mask is per thread, and a signal to the
-        process may be taken by any thread, the handler then running in the main one.)"""
-        self.holding = True
-        try:
-            yield
-            self.committed = True
-        finally:
-            self.holding = False
-
-
-#: The one guard of this process (signal handlers are per process).
-signal_guard = SignalGuard()
 
 
 #: Bytes of output a body-frame takes (positions, orientations, velocities, angular velocities
@@ -398,10 +314,12 @@ def _gib(b: float) -> str:
 
 def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP, *,
                  frames: int = 0, format: str = "usdc", wind=None, output: Path | None = None,
-                 motion_samples: int = 1) -> dict:
+                 motion_samples: int = 1, assets: int = 0) -> dict:
     """Refuse, before allocating, a run whose bodies, frames and wind grid would not fit the
-    device or host memory, or whose output would not fit the free space of ``output``'s
-    folder, with the estimate and what fits. Returns the estimate."""
+    device or host memory (on a GPU, with the ``assets``' bytes, lightfall.scene.Scene.asset_bytes,
+    which go there too; on the host they were counted as they were read), or whose output
+    would not fit the free space of ``output``'s folder, with the estimate and what fits.
+    Returns the estimate."""
     est = estimate_memory(body_count, writers, frames_per_clip, cuda=device.is_cuda, frames=frames, format=format,
                           wind=wind, motion_samples=motion_samples)
     limits = []
@@ -412,7 +330,7 @@ def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int
         pass
     if device.is_cuda:
         free_bytes = getattr(device, "free_memory", None) or device.total_memory
-        limits.append((f"device {device}", free_bytes, est["device_bytes_per_body"], est["device_fixed_bytes"]))
+        limits.append((f"device {device}", free_bytes, est["device_bytes_per_body"], est["device_fixed_bytes"] + assets))
     hint = "use --count-scale" + (", or fewer --writers / --frames-per-clip" if writers > 1 else "")
     if frames and writers == 1:
         hint += ", fewer frames, or --writers 2 or more (clips are saved as they fill)"
@@ -546,7 +464,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     accelerations = motion_samples > 1 if accelerations is None else accelerations
     first, last, chunk = scene.start_frame, scene.end_frame, {}
     if frame_range is not None:  # a farm task: one chunk file of these frames (docs/design.md §14)
-        from lightfall.farm import chunk_metadata
+        from lightfall.farm import chunk_metadata, seal_chunk
 
         first, last = frame_range.first, frame_range.write_last
         chunk = {"start_frame": first, "end_frame": last, "metadata": chunk_metadata(scene, frame_range)}
@@ -555,7 +473,8 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     check_memory(scene.total_count, device, writers, frames_per_clip, frames=scene.frames,
                  format=files.output_format(output, format or (scene.output.format if output.suffix.lower() == ".usd"
                                                                else None)),
-                 wind=scene_wind_settings(scene), output=output, motion_samples=motion_samples)
+                 wind=scene_wind_settings(scene), output=output, motion_samples=motion_samples,
+                 assets=scene.asset_bytes)
     files.remove_stale(output)  # what killed runs into this output left behind
     population = sample_population(scene)
     n = scene.total_count
@@ -605,6 +524,8 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
             guard.check()
             with guard.committing():
                 writer.close()  # the final save and rename (and waiting for the writers)
+                if frame_range is not None:  # the chunk's stamp file: its content digest
+                    seal_chunk(output, scene, frame_range)
         t_write += time.perf_counter() - t4
         # a farm task's chunk has none: lightfall assemble writes the layers of the whole shot
         layers = write_detach_layers(scene, population, output) if frame_range is None else []
@@ -615,6 +536,8 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         text = files.failure_text(e)
         if text is None or isinstance(e, OSError):  # an OSError is the caller's to report
             raise
+        if signal_guard.committed:  # the output is in place: only what follows it failed
+            raise LightfallError(f"output: {str(output)!r} was written, but its detach layers were not ({text})") from None
         raise LightfallError(f"output: writing {str(output)!r} failed ({text}); nothing was written there") from None
     finally:
         if bar is not None:
@@ -658,8 +581,9 @@ def write_detach_layers(scene, population, output) -> list:
                  else np.searchsorted(frame_times, population.release_time[rows], side="left"))
         shown = first < scene.frames
         local = population.ids[rows] - k * ID_STRIDE
-        path = Path(output).with_name(f"{Path(output).stem}.{e.name}.detach.usda")
-        out.append(write_detach_layer(path, src.asset, src.path, src.ids[local[shown]],
-                                      scene.start_frame + first[shown], fps=scene.fps,
-                                      start_frame=scene.start_frame, end_frame=scene.end_frame))
+        path = detach_layer_path(output, e.name)
+        with replacing(path, "output") as tmp:  # a temporary name of this process's own
+            write_detach_layer(tmp, src.asset, src.path, src.ids[local[shown]], scene.start_frame + first[shown],
+                               fps=scene.fps, start_frame=scene.start_frame, end_frame=scene.end_frame)
+        out.append(path)
     return out
