@@ -120,8 +120,6 @@ class MotionConstants:
     deviation: wp.array(dtype=float)  # (M + 1,) c_i by the motion's value (0 unused)
     helical_epsilon: float
     helical_k: float
-    max_bank: float
-    max_bank_tan: float  # tan(max_bank)
     blend_fraction: float
     chaos_sigma: float
     chaos_min: float
@@ -129,16 +127,15 @@ class MotionConstants:
     chaos_tumble_probability: float
     ground_height: float  # m
     gravity: float  # m/s^2
-    variety: int  # != 0: per-segment draws of the rate and amplitude factors and the plane walk
     segment_rate_sigma: float  # log-normal sigma of a segment's Omega factor
     segment_amplitude_sigma: float  # log-normal sigma of a segment's amplitude factor
     helical_rate: float  # Omega of TH / PS segments over the body's Omega
     plane_walk: float  # rad: sigma of the planar plane azimuth's turn per segment
     release_tilt: float  # rad: largest angle of the random release pose (0: released level)
-    bank_limit_tan: float  # tan of the soft bank limit (0: the hard max_bank cap)
+    bank_limit_tan: float  # tan of the soft bank limit (> 0)
     bank_wobble: float  # relative swing of the bank within a revolution of Eq. 7's path
     glide_tilt: float  # tan of the glide inclination over (sideways speed / fall speed)
-    settle_time: float  # s; 0: the reference point snaps flat on landing
+    settle_time: float  # s (> 0): from the outline's touchdown to rest
     settle_slide: float  # share of the contact's horizontal velocity the settle starts with
     settle_spin: float  # share of the contact's yaw rate the settle starts with
     settle_spin_max: float  # rad/s: the fastest spin a settle starts with
@@ -375,14 +372,12 @@ def half_angle(c: float, sn: float) -> wp.vec2:
 @wp.func
 def rose_bank(consts: MotionConstants, amp: float, omega: float, ell: float, psi: float, k: float,
              bank: float) -> wp.vec2:
-    """tan of Eq. 7's bank angle and its derivative d/dpsi: atan(A_e Omega^2 / g), at most
-    max_bank (bank_limit_tan 0); else combined with the glide inclination (tan glide_tilt A_e /
-    l, A_e Omega / U the sideways speed over the fall speed: hypot of the two), times the body's
-    bank factor, saturating softly at the bank limit (L tanh(x / L): bodies and segments keep
-    their own bank) and swinging by bank_wobble within the path's rose (1 + w sin k psi)."""
+    """tan of Eq. 7's bank angle and its derivative d/dpsi: the centripetal bank A_e Omega^2 / g
+    combined with the glide inclination (tan glide_tilt A_e / l, A_e Omega / U the sideways
+    speed over the fall speed: hypot of the two), times the body's bank factor, saturating
+    softly at the bank limit (L tanh(x / L): bodies and segments keep their own bank) and
+    swinging by bank_wobble within the path's rose (1 + w sin k psi)."""
     x = amp * omega * omega / consts.gravity
-    if consts.bank_limit_tan <= 0.0:
-        return wp.vec2(wp.min(x, consts.max_bank_tan), 0.0)
     if consts.glide_tilt > 0.0:
         glide = consts.glide_tilt * amp / ell
         x = wp.sqrt(x * x + glide * glide)
@@ -469,15 +464,11 @@ def chaos_scale(u1: float, u2: float, consts: MotionConstants) -> float:
 def segment_variety(consts: MotionConstants, state: int, u5: float, u6: float, u7: float, u8: float) -> wp.vec3:
     """A new segment's own (Omega factor, amplitude factor, plane turn in rad) from four
     uniforms: log-normal factors exp(sigma n) (median 1) and a normal turn plane_walk n, the
-    Omega factor times helical_rate in TH and PS; (helical_rate or 1, 1, 0) without variety."""
-    rate = float(1.0)
-    amp = float(1.0)
-    turn = float(0.0)
-    if consts.variety != 0:
-        ra = wp.sqrt(-2.0 * wp.log(u5 + 1.0e-7))
-        rate = wp.exp(consts.segment_rate_sigma * ra * wp.cos(2.0 * PI * u6))
-        amp = wp.exp(consts.segment_amplitude_sigma * ra * wp.sin(2.0 * PI * u6))
-        turn = consts.plane_walk * wp.sqrt(-2.0 * wp.log(u7 + 1.0e-7)) * wp.cos(2.0 * PI * u8)
+    Omega factor times helical_rate in TH and PS (a sigma of 0: a factor of exactly 1)."""
+    ra = wp.sqrt(-2.0 * wp.log(u5 + 1.0e-7))
+    rate = wp.exp(consts.segment_rate_sigma * ra * wp.cos(2.0 * PI * u6))
+    amp = wp.exp(consts.segment_amplitude_sigma * ra * wp.sin(2.0 * PI * u6))
+    turn = consts.plane_walk * wp.sqrt(-2.0 * wp.log(u7 + 1.0e-7)) * wp.cos(2.0 * PI * u8)
     if is_helical(state):
         rate = rate * consts.helical_rate
     return wp.vec3(rate, amp, turn)
@@ -671,8 +662,8 @@ def planar_theta_end(db: Database, g: Segment) -> float:
 @wp.func
 def draw_segment(consts: MotionConstants, motion: int, rng: wp.uint32) -> SegmentDraw:
     """The draws of a new segment of ``motion`` from the stream ``rng``: four for the search
-    tree's child, one for TC's side, and with variety four for the segment's own factors
-    (:func:`segment_variety`; without, (helical_rate or 1, 1, 0))."""
+    tree's child, one for TC's side and four for the segment's own factors
+    (:func:`segment_variety`)."""
     d = SegmentDraw()
     u0 = wp.randf(rng)
     u1 = wp.randf(rng)
@@ -680,11 +671,7 @@ def draw_segment(consts: MotionConstants, motion: int, rng: wp.uint32) -> Segmen
     u3 = wp.randf(rng)
     d.child = wp.vec4(u0, u1, u2, u3)
     d.side = wp.randf(rng)
-    d.variety = wp.vec3(1.0, 1.0, 0.0)
-    if consts.variety != 0:
-        d.variety = segment_variety(consts, motion, wp.randf(rng), wp.randf(rng), wp.randf(rng), wp.randf(rng))
-    elif is_helical(motion):
-        d.variety = segment_variety(consts, motion, 0.0, 0.0, 0.0, 0.0)
+    d.variety = segment_variety(consts, motion, wp.randf(rng), wp.randf(rng), wp.randf(rng), wp.randf(rng))
     d.rng = rng
     return d
 
@@ -695,7 +682,7 @@ def start_segment(db: Database, consts: MotionConstants, motion: int, side: int,
     """A new segment of ``motion`` gliding / spinning to ``side`` (+-1) at ``omega`` (rad/s, the
     segment's own) and length scale ``ell`` (m), from its draws ``d``: a planar motion's child
     of the trajectory-search tree (Sect. 4.3.1) at in-plane amplitude r l, a rose's amplitude
-    A_e = c_i l; with variety times the segment's and the body's amplitude factors. Used by the
+    A_e = c_i l, times the segment's and the body's amplitude factors. Used by the
     release (:func:`begin_bodies`) and every splice (:func:`splice`), which set the phase and
     the angle (phase 0, angle 0 here)."""
     g = Segment()
@@ -713,8 +700,7 @@ def start_segment(db: Database, consts: MotionConstants, motion: int, side: int,
         g.amplitude = ell * child[1]
     else:
         g.amplitude = consts.deviation[motion] * ell
-    if consts.variety != 0:
-        g.amplitude = g.amplitude * d.variety[1] * body_variety[0]
+    g.amplitude = g.amplitude * d.variety[1] * body_variety[0]
     return g
 
 
@@ -763,8 +749,8 @@ class Release:
 def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionConstants):
     """Initial state (the State's fields of ``bodies``): draw the plane azimuth, glide side and
     initial Markov state, and start the first segment (:func:`start_segment`, from the same
-    draws as a splice's) at the release point (hidden until the release time); with variety
-    the first segment's own factors and a random release pose, a tilt of up to release_tilt
+    draws as a splice's, its own factors included) at the release point (hidden until the
+    release time), in a random release pose: a tilt of up to release_tilt
     about a random horizontal axis that turns out into the segment's own orientation over the
     blend window (FLAG_SLERP). A body with a release orientation (a non-zero row of
     ``release.orientation``, which may be shorter than the bodies: the rest have none) starts
@@ -788,7 +774,7 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
     var = d.variety
     p_release = release.position[i]
     tilt = wp.quat_identity()
-    if consts.variety != 0 and consts.release_tilt > 0.0:
+    if consts.release_tilt > 0.0:
         a = 2.0 * PI * wp.randf(rng)
         angle_max = consts.release_tilt
         # no lower than the ground: a body released near it tilts at most so far that its
@@ -1247,36 +1233,27 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
     velocity at the frame time (never a difference over the step, which would alias rotations
     beyond pi a step): still-air path, splice blend and wind. A body whose lowest outline point
     reaches the ground in the step starts to settle (:func:`touch_down`: returned, for the
-    caller's :func:`settle_write`); with a settle time of 0 the reference point's reaching the
-    ground lands it at once, flat and face up, the heading kept, at rest."""
+    caller's :func:`settle_write`)."""
     origin = bodies.segment_origin[i]
     p1 = origin + s.rel
     q = s.q
     flags = s.flags
     moved = int(0)
-    if consts.settle_time <= 0.0:
-        if p1[2] <= consts.ground_height:
-            p1 = wp.vec3(p1[0], p1[1], consts.ground_height)
-            span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
-            q = yaw(wp.atan2(span[1], span[0]))
-            flags = flags | FLAG_LANDED
+    half_size = bodies.half_size[i]
+    outline = int(bodies.outline[i])
+    if mesh_count(colliders) > 0:
+        c = find_contact(colliders, bodies.position[i], bodies.orientation[i], p1, q, half_size, outline)
+        if c.hit != 0:
+            if not is_steep(colliders, c):
+                return touch_surface(s, i, flags, p1, q, c, half_size, outline, bodies, consts)
+            push = c.normal * (-c.clearance)
+            p1 = p1 + push
+            s.shift = s.shift + push
+            moved = 1
     else:
-        half_size = bodies.half_size[i]
-        outline = int(bodies.outline[i])
-        if mesh_count(colliders) > 0:
-            c = find_contact(colliders, bodies.position[i], bodies.orientation[i], p1, q,
-                             half_size, outline)
-            if c.hit != 0:
-                if not is_steep(colliders, c):
-                    return touch_surface(s, i, flags, p1, q, c, half_size, outline, bodies, consts)
-                push = c.normal * (-c.clearance)
-                p1 = p1 + push
-                s.shift = s.shift + push
-                moved = 1
-        else:
-            clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline)
-            if clearance <= 0.0:
-                return touch_down(s, i, flags, p1, q, clearance, half_size, outline, bodies, consts)
+        clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline)
+        if clearance <= 0.0:
+            return touch_down(s, i, flags, p1, q, clearance, half_size, outline, bodies, consts)
     if launch.write_output != 0:
         v_out = wp.vec3(0.0, 0.0, 0.0)
         w_out = wp.vec3(0.0, 0.0, 0.0)

@@ -76,9 +76,6 @@ assert list(MOTIONS) == list(Motion) and all(len(r.chain) == r.motion and all(le
 #: c_i per motion code (the default of :attr:`MotionParams.deviation`), from :data:`MOTIONS`.
 DEVIATION_COEFFICIENTS = {m.name: row.deviation for m, row in MOTIONS.items()}
 
-#: The coefficients before the helix was slowed to the autorotation rate (the paper's figures'
-#: reading), for ``MotionParams(deviation=...)`` with the variety knobs off.
-PAPER_DEVIATION_COEFFICIENTS = dict(DEVIATION_COEFFICIENTS, TH=1.5, PS=1.2)
 
 
 @dataclass(frozen=True)
@@ -96,9 +93,6 @@ class MotionParams:
     #: Eq. 7 ratio k of the helical rose (TH), a whole number (the phase is wrapped at splices);
     #: PS uses 1 (Eq. 8).
     helical_k: float = 2.0
-    #: Largest bank angle of PS / TH (rad) with the variety knobs off (the hard cap of 45
-    #: degrees); with them on, ``bank_limit`` is the soft limit (docs/design.md §5).
-    max_bank: float = 0.7853981633974483
     #: Splice blend time constant as a fraction of a half period pi / Omega (Sect. 5.3).
     blend_fraction: float = 0.12
     #: Box-Muller log-normal spread of the chaotic scale r (Sect. 4.3.3): r = exp(sigma n).
@@ -115,8 +109,7 @@ class MotionParams:
     #: (lightfall.kernels.landing). 0.3 s: a plate of a few centimetres toppling about its
     #: touching edge under gravity takes a few times sqrt(L / g) ~ 0.05-0.1 s, slowed by the air
     #: squeezed out beneath it; 0.3 s is 7 frames at 24 fps (a per-frame turn of at most about
-    #: 1.5 x 90 deg / 7). 0 snaps the reference point's landing flat and face up in the step
-    #: it reaches the ground, ignoring the outline (the behaviour of lightfall.reference).
+    #: 1.5 x 90 deg / 7).
     settle_time: float = 0.3
     #: Share of the contact's horizontal velocity the settle's slide starts with (0..1); the
     #: impact's friction takes the rest (Coulomb: about mu times the vertical speed).
@@ -179,14 +172,14 @@ class MotionParams:
     #: the autorotation rate, |omega| ~ 0.7 U / L (Smith 1970: Omega L / 2U ~ 0.35 for
     #: autorotating plates), which with Omega = U / L is 0.7.
     helical_rate: float = 0.7
-    #: Soft bank limit (rad): with variety the bank is L tanh(x / L) (L its tan) of x = A_e
-    #: Omega^2 / g times the body's factor, so that bodies and segments keep their own bank; 0
-    #: for the hard max_bank cap.
+    #: Soft bank limit (rad): the bank is L tanh(x / L) (L its tan) of x = A_e Omega^2 / g
+    #: (with the glide inclination) times the body's factor, so that bodies and segments keep
+    #: their own bank (docs/design.md §5).
     bank_limit: float = 1.0471975511965976
     #: Relative swing of the bank within a revolution: tan(bank) (1 + w sin k psi), its rate
     #: part of the angular velocity. 0: constant within a segment.
     bank_wobble: float = 0.25
-    #: Inclination of an Eq. 7 body along its path (TH, PS; with the soft bank limit only): a
+    #: Inclination of an Eq. 7 body along its path (TH, PS): a
     #: plate that moves sideways glides, inclined toward its motion, tan = glide_tilt x its
     #: sideways speed over its fall speed (A_e Omega / U), combined with the centripetal bank
     #: (tan = hypot of the two) before the body's factor and the soft limit. It is what tilts a
@@ -215,19 +208,14 @@ class MotionParams:
             raise LightfallError(f"params.chaos_min: {self.chaos_min!r} is not allowed; allowed: <= chaos_max "
                                  f"({self.chaos_max!r})")
 
-    @property
-    def variety(self) -> bool:
-        """Whether any per-segment draw is on (the splices then draw four more uniforms)."""
-        return bool(self.segment_rate_sigma or self.segment_amplitude_sigma or self.plane_walk or self.release_tilt)
-
 
 #: Allowed ranges (low, high, in words) of the MotionParams fields that are not "a finite number
 #: >= 0"; every field is checked against one of them.
 _RANGES = {
     "c_omega": (1e-6, math.inf, "a finite number > 0"),
     "helical_k": (1.0, math.inf, "a whole number >= 1"),
-    "max_bank": (0.0, math.pi / 2 - 1e-6, "0 .. pi/2 rad (exclusive)"),
-    "bank_limit": (0.0, math.pi / 2 - 1e-6, "0 .. pi/2 rad (exclusive; 0: the hard max_bank cap)"),
+    "bank_limit": (1e-6, math.pi / 2 - 1e-6, "0 .. pi/2 rad (exclusive)"),
+    "settle_time": (1e-6, math.inf, "a finite number > 0 (s)"),
     "blend_fraction": (1e-6, math.inf, "a finite number > 0"),
     "chaos_min": (1e-6, math.inf, "a finite number > 0"),
     "chaos_max": (1e-6, math.inf, "a finite number > 0"),

@@ -171,17 +171,6 @@ def test_settle_rates_match_central_differences(database, device):
         assert np.abs(v[inner][:, 2]).max() > 0.01 and np.linalg.norm(w[inner], axis=-1).max() > 1.0
 
 
-def test_settle_time_zero_snaps_as_before(database, device):
-    """settle_time = 0 lands the reference point in the step it reaches the ground: flat, face
-    up, at the ground height, the heading kept (the reference's behaviour)."""
-    r = simulate(database, device, **CASES["card"], n=20, params=MotionParams(settle_time=0.0))
-    assert not np.any(r["flags"] & SETTLING)
-    assert np.all(r["flags"][-1] & LANDED)
-    q = r["orientation"][-1]
-    assert np.allclose(q[:, :2], 0.0, atol=1e-6)  # a yaw only: face up
-    assert np.all(r["position"][-1, :, 2] == 0.0)
-
-
 @pytest.mark.parametrize("height", [0.0, -0.5, 0.01])
 def test_release_at_or_below_ground(database, device, height):
     """Bodies released at, below, or with their outline reaching below the ground (10 cm leaves
@@ -211,5 +200,6 @@ def test_bad_outline_refused(database):
         build_model(half_size=[[-0.01, 0.02]], **kw)
     with pytest.raises(LightfallError, match="outline"):
         build_model(half_size=[[0.01, 0.02]], outline=[7], **kw)
-    with pytest.raises(LightfallError, match="settle_time"):
-        build_model(params=MotionParams(settle_time=-1.0), **kw)
+    for settle_time in (-1.0, 0.0):  # a body always settles: there is no snapping mode
+        with pytest.raises(LightfallError, match="settle_time"):
+            build_model(params=MotionParams(settle_time=settle_time), **kw)

@@ -440,7 +440,8 @@ def test_scene_names_the_chain(tmp_path):
 
 
 @pytest.mark.parametrize("field, value", [("speed_sigma", -0.1), ("plane_walk", float("nan")), ("helical_rate", 0.0),
-                                          ("helical_k", 2.5), ("bank_limit", 3.0), ("bank_wobble", 1.5),
+                                          ("helical_k", 2.5), ("bank_limit", 3.0), ("bank_limit", 0.0),
+                                          ("bank_wobble", 1.5), ("settle_time", 0.0),
                                           ("chaos_tumble_probability", 1.2), ("settle_slide", -0.5)])
 def test_bad_motion_params_are_refused_in_one_line(field, value):
     """Every MotionParams knob is checked where it is made: one line naming the field, the
