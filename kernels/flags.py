@@ -89,9 +89,10 @@ _LONG_NAMES = {
 #: indexed by the motion's value).
 MOTION_COUNT = wp.constant(len(Motion))
 #: The motions that play trajectory-database segments in a vertical plane; the others follow
-#: Eq. 7's rose.
+#: Eq. 7's rose (the kernels' copy: lightfall.kernels.motion.is_planar, tested equal).
 PLANAR_MOTIONS = (Motion.PT, Motion.TC, Motion.PF)
-#: The motions whose path is Eq. 7's rose at the helical rate (Omega times helical_rate).
+#: The motions whose path is Eq. 7's rose at the helical rate (Omega times helical_rate; the
+#: kernels' copy: lightfall.kernels.motion.is_helical).
 HELICAL_MOTIONS = (Motion.TH, Motion.PS)
 
 

@@ -6,21 +6,38 @@ from scipy import stats
 
 from lightfall import markov
 from lightfall.errors import LightfallError
-from lightfall.kernels.flags import BodyFlags, Motion
-from lightfall.primitives import MotionParams
+from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
+from lightfall.primitives import MOTIONS, MotionParams
 from lightfall.simulator import Simulator, build_model
 
 from rotations import rate_against_orientation, rotation_between
 
 U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (docs/design.md, example bodies)
-NAMES = {1: "SD", 2: "PT", 3: "TC", 4: "PF", 5: "TH", 6: "PS"}
+NAMES = {int(m): m.name for m in Motion}
 
 
 def only(state):
     """A matrix and initial distribution that keep every body in one primitive motion."""
-    init = np.zeros(6)
+    init = np.zeros(MOTION_COUNT)
     init[state - 1] = 1.0
-    return np.eye(6), init
+    return np.eye(MOTION_COUNT), init
+
+
+def test_motion_table_has_one_row_per_motion_and_chains_the_markov_module_uses():
+    """The motion table (lightfall.primitives.MOTIONS) has a row per Motion; each regime's chain
+    is stochastic, never goes back and never above the regime, and is the chain the kernels'
+    tables are built from; the Eq. 9 coefficients are the MotionParams defaults."""
+    assert list(MOTIONS) == list(Motion) and len(Motion) == MOTION_COUNT
+    tables = markov.chains("regime")
+    for k, row in MOTIONS.items():
+        chain = np.array(row.chain, dtype=float)
+        assert chain.shape == (k, MOTION_COUNT)
+        np.testing.assert_allclose(chain.sum(axis=1), 1.0)
+        assert np.all(np.tril(chain[:, :k], -1) == 0) and np.all(chain[:, k:] == 0)
+        np.testing.assert_array_equal(tables[k - 1, :k], chain)
+        assert MotionParams().deviation[k.name] == row.deviation
+        assert row.planar == (k in (Motion.PT, Motion.TC, Motion.PF))
+    assert Motion.parse("L4") is Motion.parse("periodic fluttering") is Motion.parse(4) is Motion.PF
 
 
 #: The primitives' own shapes: no per-segment variety (each segment's own rate and amplitude,

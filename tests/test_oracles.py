@@ -13,7 +13,7 @@ from scipy import stats
 from lightfall.kernels import landing as klanding
 from lightfall.kernels import motion as kmotion
 from lightfall.kernels import wind as kwind
-from lightfall.kernels.flags import MOTION_COUNT, REGIME_SHIFT_BITS, BodyFlags, Motion
+from lightfall.kernels.flags import HELICAL_MOTIONS, MOTION_COUNT, PLANAR_MOTIONS, REGIME_SHIFT_BITS, BodyFlags, Motion
 from lightfall.primitives import MOTIONS, MotionParams
 from lightfall.simulator import Simulator, build_model, kernel_seed
 from pcg import draws, rand_init, randf
@@ -50,6 +50,13 @@ def _still(db: kmotion.Database, consts: kmotion.MotionConstants, segments: wp.a
         pose[i, 10 + j] = p.angular_velocity[j]
     for j in range(4):
         pose[i, 3 + j] = p.orientation[j]
+
+
+@wp.kernel
+def _families(motion: wp.array(dtype=int), out: wp.array2d(dtype=int)):
+    i = wp.tid()
+    out[i, 0] = int(kmotion.is_planar(motion[i]))
+    out[i, 1] = int(kmotion.is_helical(motion[i]))
 
 
 @wp.kernel
@@ -105,6 +112,15 @@ def test_pcg_replica_matches_warp(device):
         np.testing.assert_array_equal(st, r)
 
 
+def test_kernel_motion_families_are_the_hosts(device):
+    """The kernels' is_planar / is_helical are kernels/flags.py's PLANAR_MOTIONS and
+    HELICAL_MOTIONS."""
+    m = np.array(list(Motion))
+    (out,) = _launch(_families, len(m), device, [wp.array(m, dtype=int, device=device)], [((len(m), 2), int)])
+    np.testing.assert_array_equal(out[:, 0], np.isin(m, PLANAR_MOTIONS))
+    np.testing.assert_array_equal(out[:, 1], np.isin(m, HELICAL_MOTIONS))
+
+
 def test_release_takes_its_choices_from_the_body_stream_in_order(database, device):
     """begin_bodies draws, from the stream (seed, body id): the plane azimuth 2 pi u0, the side
     (u1 < 1/2: -1), the first motion (u2 on the initial distribution), the search tree's four
@@ -128,15 +144,16 @@ def test_release_takes_its_choices_from_the_body_stream_in_order(database, devic
     np.testing.assert_array_equal(flags & int(BodyFlags.STATE_MASK), state)
     normal = np.sqrt(-2.0 * np.log(u[:, 8] + 1e-7))
     rate = np.exp(params.segment_rate_sigma * normal * np.cos(2 * np.pi * u[:, 9]))
-    rate *= np.where(np.isin(state, (Motion.TH, Motion.PS)), params.helical_rate, 1.0)
+    rate *= np.where(np.isin(state, HELICAL_MOTIONS), params.helical_rate, 1.0)
     np.testing.assert_allclose(sim.body_values("segment_rate"), rate, rtol=1e-5)
     ell = model.body_speed.numpy() / (model.body_omega.numpy() * rate)
     r = np.where(state == Motion.TC, np.clip(np.exp(params.chaos_sigma * np.sqrt(-2.0 * np.log(u[:, 4] + 1e-7))
                                                     * np.cos(2 * np.pi * u[:, 5])), params.chaos_min, params.chaos_max),
                  1.0)
     c = np.array([params.deviation[Motion(s).name] for s in state])
-    amp = np.where(np.isin(state, (Motion.PT, Motion.TC, Motion.PF)), r, c) * ell
-    amp *= np.exp(params.segment_amplitude_sigma * normal * np.sin(2 * np.pi * u[:, 9])) * model.body_variety.numpy()[:, 0]
+    amp = np.where(np.isin(state, PLANAR_MOTIONS), r, c) * ell
+    amp *= np.exp(params.segment_amplitude_sigma * normal * np.sin(2 * np.pi * u[:, 9]))
+    amp *= model.body_variety.numpy()[:, 0]  # the body's own amplitude factor
     np.testing.assert_allclose(sim.body_values("amplitude"), amp, rtol=2e-5)
     assert len(set(state)) == MOTION_COUNT
 
@@ -157,13 +174,14 @@ def test_rose_point_and_turn_rate_are_eq_7(device):
         np.testing.assert_allclose(turn[1:-1], np.gradient(heading, psi)[1:-1], atol=2e-4)
 
 
-def _segments(database, model):
+def _segments(database):
     """Segments of every kind: a flutter and a tumble glide (splice offset decaying), SD, TH, PS."""
-    kinds = database.segment_kind
+    flutter, tumble = (int(np.flatnonzero(database.segment_kind == kind)[i]) for kind, i in ((0, 3), (1, 2)))
     out = []
-    for motion, index, phase, angle, spin in ((Motion.PF, int(np.flatnonzero(kinds == 0)[3]), 0.7, (0.1, 0.3), 1.0),
-                                              (Motion.PT, int(np.flatnonzero(kinds == 1)[2]), -2.0, (0.2, -0.2), -1.0),
-                                              (Motion.SD, -1, 0.4, (0.9, 0.0), 1.0), (Motion.TH, -1, 1.1, (0.3, 0.0), -1.0),
+    for motion, index, phase, angle, spin in ((Motion.PF, flutter, 0.7, (0.1, 0.3), 1.0),
+                                              (Motion.PT, tumble, -2.0, (0.2, -0.2), -1.0),
+                                              (Motion.SD, -1, 0.4, (0.9, 0.0), 1.0),
+                                              (Motion.TH, -1, 1.1, (0.3, 0.0), -1.0),
                                               (Motion.PS, -1, -0.5, (2.0, 0.0), 1.0)):
         g = kmotion.Segment()
         g.motion, g.index, g.phase, g.angle, g.spin = int(motion), index, phase, wp.vec2(*angle), spin
@@ -179,7 +197,7 @@ def test_still_eval_rates_are_the_derivatives_of_its_path(database, device):
     after it), for planar (Hermite database segments) and rose (Eq. 7) segments; the planar
     offset at a database sample is that sample scaled (s r l along the plane, z l / descent)."""
     model = _model(database, device)
-    segs = _segments(database, model)
+    segs = _segments(database)
     tau = np.linspace(0.05, 2.9, 40)
     dt = 1e-3
     taus = np.concatenate([tau - dt, tau, tau + dt])
@@ -303,5 +321,6 @@ def test_height_scale_is_the_log_law(device):
         above = z > z0
         want = np.where(above, np.log(np.maximum(z, z0) / z0) / np.log(h0 / z0), 0.0)
         np.testing.assert_allclose(out[:, 0], want, rtol=1e-5, atol=1e-6)
-        np.testing.assert_allclose(out[:, 1], np.where(above, 1.0 / (np.maximum(z, z0) * np.log(h0 / z0)), 0.0), rtol=1e-5)
+        slope = np.where(above, 1.0 / (np.maximum(z, z0) * np.log(h0 / z0)), 0.0)
+        np.testing.assert_allclose(out[:, 1], slope, rtol=1e-5)
         assert out[np.argmin(np.abs(z - h0)), 0] == pytest.approx(1.0, abs=1e-2)
