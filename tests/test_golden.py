@@ -8,6 +8,7 @@ fast-math transcendentals)."""
 import numpy as np
 import pytest
 
+from lightfall.kernels.flags import MOTION_COUNT, BodyFlags
 from tests import golden
 
 #: (absolute, relative) tolerance per field: m, unit quaternion, m/s, rad/s.
@@ -33,9 +34,9 @@ def test_golden_cases_exercise_the_kernels():
     default, shot = (dict(np.load(golden.path(c))) for c in golden.CASES)
     for d in (default, shot):
         flags = d["flags"].astype(int)
-        assert ((flags[-1] & 16) != 0).sum() >= 2  # landed
+        assert ((flags[-1] & int(BodyFlags.LANDED)) != 0).sum() >= 2
         assert len(np.unique(d["segment_index"][d["segment_index"] >= 0])) > 5  # splices into new segments
-    assert set(np.unique(default["flags"] & 7)) == set(range(1, 7))
+    assert set(np.unique(default["flags"] & int(BodyFlags.STATE_MASK))) == set(range(1, MOTION_COUNT + 1))
     drift = default["position"][-1, :, :2] - default["position"][0, :, :2]
     assert np.linalg.norm(drift, axis=1).min() > 1.0  # carried by the 3 m/s wind
     assert sum(golden.path(c).stat().st_size for c in golden.CASES) < 100_000
