@@ -38,8 +38,11 @@ from dataclasses import astuple, dataclass, field, fields
 from typing import Callable, Sequence
 
 import numpy as np
+import warp as wp
+from scipy.integrate import solve_ivp
 
 from lightfall.errors import LightfallError, require_finite, require_positive
+from lightfall.kernels import ode
 
 MODELS = ("eq4", "apw")
 
@@ -204,8 +207,6 @@ def rest_state(theta0: float) -> np.ndarray:
 def reference_solution(p: ModelParams, t_eval, state0=None, rtol: float = 1e-10, atol: float = 1e-12,
                        max_step: float = np.inf) -> np.ndarray:
     """An independent solution (scipy ``solve_ivp``, DOP853) at times ``t_eval``: lab ``[R, 6]``."""
-    from scipy.integrate import solve_ivp
-
     t_eval = np.asarray(t_eval, dtype=np.float64)
     y0 = rest_state(DEFAULT_RELEASE_THETA[p.model]) if state0 is None else np.asarray(state0, dtype=np.float64)
     sol = solve_ivp(rhs(p), (0.0, float(t_eval[-1])), y0, method="DOP853", t_eval=t_eval, rtol=rtol, atol=atol,
@@ -239,8 +240,6 @@ class Runs:
 
 
 def _warp():
-    import warp as wp
-
     wp.config.quiet = True
     wp.init()
     return wp
@@ -302,9 +301,7 @@ def integrate(
         except ValueError:
             raise LightfallError(f"state0: shape {np.shape(state0)} is not [6] or [{n}, 6]") from None
 
-    wp = _warp()
-    from lightfall.kernels import ode
-
+    _warp()
     kernel = ode.eq4_rk4 if model == "eq4" else ode.apw_rk4
     dev = warp_device(device)
     p_arr = wp.array(np.array([p.row() for p in params], dtype=np.float64), dtype=wp.float64, device=dev)

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lightfall.bodies import dimensionless
 from lightfall.errors import LightfallError, require_positive
 from lightfall.kernels.flags import Motion
 
@@ -151,8 +152,6 @@ def classify_body(body=None, fluid=None, *, re=None, i_star=None, regime=None,
                   diagram: PhaseDiagram = PHASE_DIAGRAM, prefix: str = "") -> Classification:
     """Classify a body in a fluid (or given numbers). ``re`` and ``i_star`` (disk convention)
     override the computed numbers; ``regime`` overrides the phase diagram altogether."""
-    from lightfall.bodies import dimensionless
-
     U = i_paper = chord = None
     re_used = None if re is None else require_positive(f"{prefix}re", re)
     i_used = None if i_star is None else require_positive(f"{prefix}i_star", i_star)

@@ -30,6 +30,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from lightfall.scene import ID_STRIDE, Emitter, Scene, Variation
+from lightfall.sources import source_bodies
 
 _MASK = (1 << 64) - 1
 GOLDEN = 0x9E3779B97F4A7C15
@@ -265,8 +266,6 @@ def sample_population(scene: Scene, ids=None) -> Population:
         eid = ids[rows]
         local = eid - k * ID_STRIDE
         if k in from_source:
-            from lightfall.sources import source_bodies
-
             u = [uniform(seed, eid, STREAMS[f"position_{j}"]) for j in range(3)] + [
                 uniform(seed, eid, STREAMS["surface_heading"])]
             src = source_bodies(e.region.source, u, local)

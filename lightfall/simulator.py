@@ -6,14 +6,17 @@ a GPU). Host code here only allocates and launches.
 
 from __future__ import annotations
 
+import math
 import os
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
 
 from lightfall import markov
+from lightfall.colliders import ColliderSet
 from lightfall.errors import LightfallError
 from lightfall.kernels import motion as kmotion
 from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
@@ -21,6 +24,7 @@ from lightfall.population import FIRST_FREE_STREAM, uniform
 from lightfall.kernels.landing import Outline
 from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
+from lightfall.wind import WindVolume
 
 #: Most threads per block of the uncapped advance kernel's shot variant (meshes, a wind volume):
 #: about 204 registers a thread (benchmarks/kernel_build.py), 256 x 208 within 65536.
@@ -399,9 +403,6 @@ class Simulator:
         self.dt = 1.0 / (self.fps * self.substeps)
         self.wind = wind
         self.wind_input = _still_air(self.device) if wind is None else wind_input(wind, noise_amplitude, response_time)
-        from lightfall.colliders import ColliderSet
-        from lightfall.wind import WindVolume
-
         self.colliders = colliders
         self._colliders = (colliders or ColliderSet.none()).kernel_view(self.device)
         self.wind_volume = wind_volume
@@ -420,8 +421,6 @@ class Simulator:
                 raise LightfallError(f"cpu_threads: {cpu_threads!r} must be >= 1")
             parts = max(1, min(threads, model.body_count // self.MIN_BODIES_PER_THREAD))
             if parts > 1:
-                from concurrent.futures import ThreadPoolExecutor
-
                 bounds = np.linspace(0, model.body_count, parts + 1).astype(int)
                 self._ranges = list(zip(bounds[:-1].tolist(), bounds[1:].tolist()))
                 self._pool = ThreadPoolExecutor(parts, thread_name_prefix="lightfall-cpu")
@@ -517,8 +516,6 @@ class Simulator:
         wind blended in time between the frame's grids as in the frame's own steps, the rates
         output at each f. The frames come in the order given to build_model (prepared for a
         stage by ``prep``, a :class:`lightfall.usd.device.DeviceFrames`, when given)."""
-        import math
-
         m = math.lcm(self.PROBE_DIVISIONS, self.substeps)
         steps = [round(f * m) for f in fractions]
         if any(not (0 < k < m) or abs(k - f * m) > 1e-9 for k, f in zip(steps, fractions)) or steps != sorted(steps):

@@ -22,8 +22,10 @@ from __future__ import annotations
 from pathlib import Path
 
 import numpy as np
+import warp as wp
 
 from lightfall.colliders import ColliderSet, heightfield_triangles
+from lightfall.database import load_database
 from lightfall.kernels.flags import MOTION_COUNT, Motion
 from lightfall.kernels.landing import Outline, Response
 from lightfall.simulator import Simulator, build_model
@@ -95,10 +97,6 @@ def path(case: str) -> Path:
 
 def regen(device: str = "cpu") -> list[Path]:
     """Write every case's golden file (CPU by default); returns the paths."""
-    import warp as wp
-
-    from lightfall.database import load_database
-
     wp.config.quiet = True
     wp.init()
     database = load_database()
