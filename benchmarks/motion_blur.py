@@ -121,7 +121,7 @@ def measure(name: str, bodies: int, frames: int, ref: dict, work: Path) -> list[
             return quat_y_to_z(q) if y_up else q
 
         def quats(t):
-            q = _read(stage, paths, "orientationsf", t)
+            q = _read(stage, paths, "orientations", t)
             return zq(q)
 
         errs = {o: ([], []) for o in OFFSETS}

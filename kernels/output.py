@@ -21,6 +21,16 @@ def to_stage(v: wp.vec3, up_y: int, scale: float) -> wp.vec3:
     return v * scale
 
 
+@wp.func
+def usd_rotation(x: float, y: float, z: float, w: float):
+    """The rotation (column-vector form) that USD builds from the quaternion xyzw as it is, not
+    normalised (``GfMatrix4d::SetRotate``): what ``ComputeExtentAtTime`` turns a prototype's
+    box by."""
+    return wp.mat33(1.0 - 2.0 * (y * y + z * z), 2.0 * (x * y - w * z), 2.0 * (x * z + w * y),
+                    2.0 * (x * y + w * z), 1.0 - 2.0 * (x * x + z * z), 2.0 * (y * z - w * x),
+                    2.0 * (x * z - w * y), 2.0 * (y * z + w * x), 1.0 - 2.0 * (x * x + y * y))
+
+
 @wp.kernel
 def stage_frame(
     # Model: the stage's axes (up_y != 0: Y-up) and 1 / metres per unit; the given index of
@@ -56,11 +66,13 @@ def stage_frame(
     p = to_stage(position[i], up_y, inv_mpu)
     position_out[j] = p
     orientation_out[j] = q
-    orientation_h_out[j] = vec4h(wp.float16(q[0]), wp.float16(q[1]), wp.float16(q[2]), wp.float16(q[3]))
+    qh = vec4h(wp.float16(q[0]), wp.float16(q[1]), wp.float16(q[2]), wp.float16(q[3]))
+    orientation_h_out[j] = qh
     velocity_out[j] = to_stage(velocity[i], up_y, inv_mpu)
     angular_velocity_out[j] = to_stage(angular_velocity[i], up_y, 57.295779513082323)
     flags_out[j] = flags[i]
-    r = wp.quat_to_matrix(q)
+    # the rotation readers build from the orientation written (half precision, USD's formula)
+    r = usd_rotation(wp.float32(qh[0]), wp.float32(qh[1]), wp.float32(qh[2]), wp.float32(qh[3]))
     c = p + r * box_centre[j]
     h = box_half[j]
     half = wp.vec3(wp.abs(r[0, 0]) * h[0] + wp.abs(r[0, 1]) * h[1] + wp.abs(r[0, 2]) * h[2],

@@ -18,7 +18,7 @@ import sys
 from lightfall.errors import LightfallError
 
 #: The order subcommands are listed in ``--help``; any other module in commands/ follows.
-COMMAND_ORDER = ["run", "assemble", "job", "preview", "stats", "classify", "db", "wind"]
+COMMAND_ORDER = ["run", "assemble", "job", "preview", "stats", "classify", "db", "wind", "blender_script"]
 
 
 class ArgumentParser(argparse.ArgumentParser):

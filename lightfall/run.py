@@ -24,7 +24,7 @@ from scipy.special import ndtri
 from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
 from lightfall.errors import LightfallError
 from lightfall.phase import classify_fuzzy
-from lightfall.population import ID_STRIDE, STREAMS, uniform
+from lightfall.population import STREAMS, uniform
 from lightfall.primitives import MotionParams
 from lightfall.scene import FRAMES_PER_CLIP
 
@@ -638,28 +638,8 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
 
 
 def write_detach_layers(scene, population, output) -> list:
-    """For each emitter whose bodies are a source instancer's instances (a ``usd`` region on a
-    PointInstancer), the layer ``<output stem>.<emitter>.detach.usda`` beside the output
-    (:func:`lightfall.usd.source.write_detach_layer`) that hides each instance on the source
-    from the first frame its body is drawn: its release frame, or the first frame for bodies
-    that wait drawn at their release pose. Never shown twice, never lost (a removed body is
-    hidden on both: it left the shot). Returns the layers' paths."""
-    from lightfall.usd.source import write_detach_layer
+    """The layers that hide detached instances on their source instancers
+    (:func:`lightfall.usd.detach.write_detach_layers`); returns their paths."""
+    from lightfall.usd.detach import write_detach_layers as write
 
-    # frame k draws a released body from release_time <= k / fps (the writer's test)
-    frame_times = np.arange(scene.frames) / scene.fps + 1e-9
-    out = []
-    for k, e in enumerate(scene.emitters):
-        src = e.region.source if e.region.kind == "usd" else None
-        if not getattr(src, "prototypes", None):
-            continue
-        rows = population.rows(k)
-        first = (np.zeros(len(rows), dtype=np.int64) if e.before_release == "wait"
-                 else np.searchsorted(frame_times, population.release_time[rows], side="left"))
-        shown = first < scene.frames
-        local = population.ids[rows] - k * ID_STRIDE
-        path = Path(output).with_name(f"{Path(output).stem}.{e.name}.detach.usda")
-        out.append(write_detach_layer(path, src.asset, src.path, src.ids[local[shown]],
-                                      scene.start_frame + first[shown], fps=scene.fps,
-                                      start_frame=scene.start_frame, end_frame=scene.end_frame))
-    return out
+    return write(scene, population, output)

@@ -778,6 +778,9 @@ class Emitter(Config):
 
     @model_validator(mode="after")
     def _nominal_body(self):
+        if self.region.kind == "usd" and "count" not in self.model_fields_set and \
+                getattr(self.region.source, "what", None) == "instances":
+            self.count = int(self.region.source.count)  # each body one instance: by default all of them
         if self.release.kind == "rate":
             self.release._span = self.count / self.release.rate
             if self.release._span > MAX_TIME:

@@ -53,8 +53,7 @@ def test_bundled_scene_runs_and_validates(path, tmp_path, device, database):
     for e in scene.emitters:
         inst = UsdGeom.PointInstancer(stage.GetPrimAtPath(f"/World/{e.name}"))
         assert inst
-        for name in ("positions", "orientations", "orientationsf", "velocities", "angularVelocities",
-                     "invisibleIds", "extent"):
+        for name in ("positions", "orientations", "velocities", "angularVelocities", "invisibleIds", "extent"):
             attr = inst.GetPrim().GetAttribute(name)
             assert attr.HasAuthoredValue(), name
             if name not in ("invisibleIds",):
@@ -97,8 +96,8 @@ def test_read_back_equals_the_simulator(tmp_path, device, database, name, fps):
         pos = read("positions", t) * mpu
         expect = np.column_stack([f.position[:, 0], f.position[:, 2], -f.position[:, 1]])  # z-up -> Y-up
         assert np.allclose(pos, expect, rtol=1e-6, atol=1e-6)
-        q = read("orientationsf", t)
-        assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-5)
+        q = read("orientations", t)  # half precision
+        assert np.allclose(np.linalg.norm(q, axis=1), 1.0, atol=2e-3)
         ang = read("angularVelocities", t)
         w = np.degrees(f.angular_velocity)
         assert np.allclose(ang, np.column_stack([w[:, 0], w[:, 2], -w[:, 1]]), rtol=1e-5, atol=1e-3)
@@ -163,7 +162,7 @@ def test_parallel_writers_give_the_same_animation(tmp_path, capsys, samples):
     assert sorted(p.name for p in folder.iterdir()) == [
         "confetti.0000.usdc", "confetti.0001.usdc", "confetti.0002.usdc", "manifest.usda"]
     codes = sorted(f + o for f in range(1, 9) for o in ((0.0,) if samples == 1 else (-0.25, 0.0, 0.25)))
-    names = ("positions", "orientationsf", "velocities", "invisibleIds", "extent") + (
+    names = ("positions", "orientations", "velocities", "invisibleIds", "extent") + (
         ("accelerations",) if samples > 1 else ())
     instancers = [p for p in outs[0].GetPrimAtPath("/World").GetChildren() if p.IsA(UsdGeom.PointInstancer)]
     assert len(instancers) == 3

@@ -135,12 +135,12 @@ def test_written_stage(tmp_path, fmt, up, mpu):
         assert color.GetInterpolation() == UsdGeom.Tokens.vertex
         assert np.allclose(np.array(color.Get()), spec.colors)
         # time samples at every frame, positions and velocities at the same times
-        for name in ("positions", "orientations", "orientationsf", "velocities", "angularVelocities",
-                     "invisibleIds", "extent"):
+        for name in ("positions", "orientations", "velocities", "angularVelocities", "invisibleIds", "extent"):
             assert prim.GetAttribute(name).GetTimeSamples() == [10, 11, 12, 13], name
         assert prim.GetAttribute("positions").GetTypeName() == Sdf.ValueTypeNames.Point3fArray
+        # one orientation attribute, the one every client reads (docs/design.md §9)
         assert prim.GetAttribute("orientations").GetTypeName() == Sdf.ValueTypeNames.QuathArray
-        assert prim.GetAttribute("orientationsf").GetTypeName() == Sdf.ValueTypeNames.QuatfArray
+        assert not prim.GetAttribute("orientationsf").HasAuthoredValue()
         assert prim.GetAttribute("velocities").GetTypeName() == Sdf.ValueTypeNames.Vector3fArray
         for k, f in enumerate(frames):
             t = 10 + k
@@ -150,12 +150,11 @@ def test_written_stage(tmp_path, fmt, up, mpu):
             assert np.allclose(v, f["velocities"][rows] @ conv.T / mpu, rtol=1e-6, atol=1e-6)
             av = np.array(pi.GetAngularVelocitiesAttr().Get(t))
             assert np.allclose(av, np.degrees(f["angular_velocities"][rows] @ conv.T), rtol=1e-6, atol=1e-4)
-            qf = quats(pi.GetOrientationsfAttr().Get(t))
             qh = quats(pi.GetOrientationsAttr().Get(t))
-            assert np.allclose(np.linalg.norm(qf, axis=1), 1, atol=1e-6)
             assert np.allclose(np.linalg.norm(qh, axis=1), 1, atol=2e-3)
-            assert np.allclose(qh, qf, atol=2e-3)
-            assert np.allclose(rotation(qf), conv @ rotation(f["orientations"][rows].astype(np.float64)), atol=1e-6)
+            qh /= np.linalg.norm(qh, axis=1)[:, None]
+            # to half precision (2^-11 a component): within 2e-3 of the simulated rotation
+            assert np.allclose(rotation(qh), conv @ rotation(f["orientations"][rows].astype(np.float64)), atol=2e-3)
             # leaves wait drawn at their release pose, pebbles are hidden until released
             hidden = ids[~f["released"][rows]] if spec.before_release == "hidden" else ids[:0]
             assert np.array_equal(np.array(pi.GetInvisibleIdsAttr().Get(t)), hidden)
@@ -212,14 +211,15 @@ def test_y_up_conversion_of_a_flat_body(tmp_path):
     stage = Usd.Stage.Open(str(out))
     pi = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/plate"))
     (m,) = pi.ComputeInstanceTransformsAtTime(1, 1)
-    m = np.array(m)  # row-vector convention: p' = p m
-    assert np.allclose(np.array([0, 0, 1, 0]) @ m, [0, 0.001, 0, 0], atol=1e-9)  # normal -> +Y
-    assert np.allclose(np.array([1, 0, 0, 0]) @ m, [0.2, 0, 0, 0], atol=1e-9)  # span stays +x
+    m = np.array(m)  # row-vector convention: p' = p m; the turn to half precision (2^-11 relative)
+    assert np.allclose(np.array([0, 0, 1, 0]) @ m, [0, 0.001, 0, 0], atol=1e-6)  # normal -> +Y
+    assert np.allclose(np.array([1, 0, 0, 0]) @ m, [0.2, 0, 0, 0], atol=2e-4)  # span stays +x
     assert np.allclose(m[3, :3], [1, 3, -2])
     assert np.allclose(np.array(pi.GetVelocitiesAttr().Get(1)), [[0, -1, 0]])  # falling is -Y
     assert np.allclose(np.array(pi.GetAngularVelocitiesAttr().Get(1)), [[0, math.degrees(1), 0]])
     ext = np.array(pi.GetExtentAttr().Get(1))
-    assert np.allclose(ext, [[0.9, 3.0, -2.05], [1.1, 3.0, -1.95]], atol=1e-6)
+    assert np.allclose(ext, [[0.9, 3.0, -2.05], [1.1, 3.0, -1.95]], atol=2e-4)
+    assert np.allclose(ext, np.array(pi.ComputeExtentAtTime(1, 1)), atol=1e-6)
 
 
 def test_axes_round_trip():
@@ -378,7 +378,7 @@ def test_streaming_saves_as_it_goes(tmp_path):
     rng = np.random.default_rng(0)
     sizes = []
     with InstancerWriter(out, emitters=[spec], fps=24, start_frame=1, end_frame=12,
-                         save_every_bytes=2 * n * 60) as w:
+                         save_every_bytes=2 * n * 44) as w:  # a frame: 44 B a body (3 x 12 + 8)
         for k in range(12):
             q = np.tile(np.float32([0, 0, 0, 1]), (n, 1))
             w.write_frame(1 + k, rng.random((n, 3), dtype=np.float32), q, rng.random((n, 3), dtype=np.float32),

@@ -5,7 +5,9 @@ frame + offset, offsets in frames: (0,), (-1/4, +1/4) or (-1/4, 0, +1/4)), each 
 
 - ``positions`` (point3f[], stage units), ``velocities`` (vector3f[], units/s) and, when
   written, ``accelerations`` (vector3f[], units/s^2), at the same times;
-- ``orientations`` (quath[]) and ``orientationsf`` (quatf[], which readers prefer), unit;
+- ``orientations`` (quath[], unit): the one orientation attribute, the schema's original that
+  every client reads (Blender reads it alone; ``orientationsf`` is not written: two attributes
+  could disagree, and pxr would prefer the one Blender never sees; docs/design.md §9);
 - ``angularVelocities`` (vector3f[], degrees/s, in the instancer's space);
 - ``invisibleIds`` (int64[]: the ids of bodies hidden at that time);
 - ``extent`` (float3[2]): what ``UsdGeomPointInstancer.ComputeExtentAtTime`` gives: the union
@@ -18,6 +20,10 @@ The time-varying per-instance primvars (``primvars:age``, ``primvars:landed``,
 ``constants=True`` (``time_sample_constants``) also samples ``ids``, ``protoIndices``,
 ``scales`` and ``primvars:displayColor`` at every frame, for readers that want every attribute
 sampled.
+
+A value that repeats an earlier one (every array of a frame where no body moves, an
+unchanged ``invisibleIds``) is stored once: crate deduplicates identical values, so such a
+sample costs its time-sample entry only.
 
 Frames are authored with ``Sdf.Layer.SetTimeSample`` inside ``Sdf.ChangeBlock`` from
 ``Vt.*Array.FromNumpy`` arrays. A crate (``usdc``) layer is saved whenever about
@@ -45,7 +51,6 @@ from lightfall.usd.stage import Instancer
 SAMPLED = {
     "positions": Sdf.ValueTypeNames.Point3fArray,
     "velocities": Sdf.ValueTypeNames.Vector3fArray,
-    "orientationsf": Sdf.ValueTypeNames.QuatfArray,
     "orientations": Sdf.ValueTypeNames.QuathArray,
     "angularVelocities": Sdf.ValueTypeNames.Vector3fArray,
     "invisibleIds": Sdf.ValueTypeNames.Int64Array,
@@ -130,12 +135,12 @@ def frame_samples(instancers: Sequence[Instancer], up_axis: str, meters_per_unit
         if extents is not None and vis.all():
             ext = extents[e].astype(np.float64)
         else:
-            ext = instance_extent(pos32[a:b], qf[a:b], r.scales, r.proto_indices, r.proto_lo, r.proto_hi,
-                                  None if vis.all() else vis)
+            # turned by the orientation written (half precision), as ComputeExtentAtTime turns it
+            ext = instance_extent(pos32[a:b], qh[a:b].astype(np.float32), r.scales, r.proto_indices, r.proto_lo,
+                                  r.proto_hi, None if vis.all() else vis)
         values = [
             ("positions", Vt.Vec3fArray.FromNumpy(pos32[a:b])),
             ("velocities", Vt.Vec3fArray.FromNumpy(vel32[a:b])),
-            ("orientationsf", Vt.QuatfArray.FromNumpy(qf[a:b])),
             ("orientations", Vt.QuathArray.FromNumpy(qh[a:b])),
             ("angularVelocities", Vt.Vec3fArray.FromNumpy(ang32[a:b])),
             ("invisibleIds", Vt.Int64Array.FromNumpy(np.ascontiguousarray(r.ids[~vis]))),

@@ -9,8 +9,6 @@ layer that hides the instances that lightfall detaches from a source instancer.
 - :func:`read_instances`: a ``UsdGeom.PointInstancer``'s instances at a time code: world
   positions, orientations (xyzw, internal frame), scales, prototype indices, ids and the
   prototypes' prim paths.
-- :func:`write_detach_layer`: a layer over the source that adds each detached instance's id to
-  the instancer's ``invisibleIds`` from its release time on.
 
 Every problem is one :class:`~lightfall.errors.LightfallError` line naming the key, the value
 and what is allowed (``name`` is the key path used in messages).
@@ -22,7 +20,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Sdf, Usd, UsdGeom, Vt
+from pxr import Usd, UsdGeom
 
 from lightfall.errors import LightfallError
 
@@ -217,11 +215,27 @@ def _quat_xyzw(m: np.ndarray) -> np.ndarray:
     return Rotation.from_matrix(m).as_quat()
 
 
+def _finite_rows(attr, time, n: int) -> np.ndarray | None:
+    """Rows (indices) of the array attribute ``attr`` at ``time`` with a non-finite component,
+    or None when it has no value."""
+    v = attr.Get(time) if attr else None
+    if v is None or len(v) == 0:
+        return None
+    a = np.asarray(v, dtype=np.float64).reshape(len(v), -1)[:n]
+    return np.nonzero(~np.all(np.isfinite(a), axis=1))[0]
+
+
 def read_instances(path: str | Path, prim: str | None, name: str, *, time=Usd.TimeCode.Default()) -> SourceInstances:
     """A ``UsdGeom.PointInstancer``'s instances at ``time`` in the internal frame: each
     instance's world pose (the instancer's local-to-world transform times the instance's own
     translate / orient / scale; ``ComputeInstanceTransformsAtTime``) split into position,
-    rotation and scale (a shear-free transform), its prototype index and id."""
+    rotation and scale (a shear-free transform), its prototype index and id.
+
+    Instances the source hides at ``time`` (its ``invisibleIds``) are not bodies: they are not
+    on the tree to fall from it (lightfall.usd.detach keeps them hidden). A mirrored instance
+    (a negative scale, or a mirroring instancer transform) is a rotation times a scale whose
+    z (the prototype's normal axis) is negative. Non-finite instance data and a zero scale are
+    refused, one line naming the attribute and the instance."""
     stage, target = open_prim(path, prim, name, (INSTANCER,))
     inst = UsdGeom.PointInstancer(target)
     protos = tuple(str(p) for p in inst.GetPrototypesRel().GetTargets())
@@ -229,22 +243,44 @@ def read_instances(path: str | Path, prim: str | None, name: str, *, time=Usd.Ti
     where = f"{name}.prim: {str(target.GetPath())!r}"
     if idx is None or len(idx) == 0 or not protos:
         raise LightfallError(f"{where} has no instances (protoIndices or prototypes empty); at least one is required")
-    xforms = inst.ComputeInstanceTransformsAtTime(time, time)
-    if not xforms or len(xforms) != len(idx):
+    n = len(idx)
+    ids_attr = inst.GetIdsAttr().Get(time)
+    ids = np.asarray(ids_attr, dtype=np.int64) if ids_attr is not None and len(ids_attr) == n else np.arange(n)
+    for attr in (inst.GetPositionsAttr(), inst.GetOrientationsfAttr(), inst.GetOrientationsAttr(),
+                 inst.GetScalesAttr()):
+        bad = _finite_rows(attr, time, n) if attr.HasAuthoredValue() else None
+        if bad is not None and len(bad):
+            raise LightfallError(f"{where}: {attr.GetName()} of instance id {int(ids[bad[0]])} (and {len(bad) - 1} "
+                                 f"more) is not finite; finite instance data is required")
+    xforms = inst.ComputeInstanceTransformsAtTime(time, time, UsdGeom.PointInstancer.IncludeProtoXform,
+                                                  UsdGeom.PointInstancer.IgnoreMask)
+    if not xforms or len(xforms) != n:
         raise LightfallError(f"{where}: its instance transforms cannot be computed (positions missing?); "
                              "positions and protoIndices of equal length are required")
     world = _world(target, time)
     axes = stage_to_internal(stage)
     m = np.array([np.array(x) for x in xforms], dtype=np.float64) @ world  # row-vector 4 x 4 each
+    if not np.all(np.isfinite(m)):
+        raise LightfallError(f"{where}: its transform (or a prototype's) is not finite; a finite transform is required")
+    mask = np.asarray(inst.ComputeMaskAtTime(time) or [True] * n, dtype=bool)
+    keep = np.nonzero(mask)[0]
+    if len(keep) == 0:
+        raise LightfallError(f"{where} hides all its {n} instances (invisibleIds); at least one shown is required")
+    m = m[keep]
     lin = np.einsum("ij,njk->nik", axes, np.transpose(m[:, :3, :3], (0, 2, 1)))  # column-vector linear parts
     pos = m[:, 3, :3] @ axes.T
     scale = np.linalg.norm(lin, axis=1)  # column norms: the scale along each prototype axis
-    rot = lin / np.where(scale > 0, scale, 1.0)[:, None, :]
-    ids_attr = inst.GetIdsAttr().Get(time)
-    ids = np.asarray(ids_attr, dtype=np.int64) if ids_attr is not None and len(ids_attr) == len(idx) else np.arange(len(idx))
-    return SourceInstances(str(target.GetPath()), pos, _quat_xyzw(rot), scale, np.asarray(idx, dtype=np.int64), ids,
-                           protos, Path(path).resolve(), str(UsdGeom.GetStageUpAxis(stage)).upper(),
-                           float(UsdGeom.GetStageMetersPerUnit(stage)))
+    zero = np.nonzero(~np.all(scale > 0, axis=1))[0]
+    if len(zero):
+        raise LightfallError(f"{where}: instance id {int(ids[keep[zero[0]]])} has a zero scale; a non-degenerate "
+                             "instance transform is required")
+    rot = lin / scale[:, None, :]
+    mirrored = np.linalg.det(rot) < 0  # a reflection: its normal axis (z) takes the sign
+    rot[mirrored, :, 2] *= -1.0
+    scale[mirrored, 2] *= -1.0
+    return SourceInstances(str(target.GetPath()), pos, _quat_xyzw(rot), scale,
+                           np.asarray(idx, dtype=np.int64)[keep], ids[keep], protos, Path(path).resolve(),
+                           str(UsdGeom.GetStageUpAxis(stage)).upper(), float(UsdGeom.GetStageMetersPerUnit(stage)))
 
 
 def read_source(path: str | Path, prim: str | None, name: str, *, time=None, subset: str | None = None,
@@ -263,40 +299,3 @@ def read_source(path: str | Path, prim: str | None, name: str, *, time=None, sub
     if kind == POINTS:
         return SourcePoints(read_points(path, prim, name, time=t))
     return read_instances(path, prim, name, time=t)
-
-
-def write_detach_layer(path: str | Path, source: str | Path, instancer: str, ids: np.ndarray, frames: np.ndarray,
-                       *, fps: float, start_frame: int, end_frame: int) -> Path:
-    """Write ``path``: a layer with the source file as its sublayer that adds the source
-    instancer's instances ``ids`` to its ``invisibleIds`` from their time codes ``frames`` on
-    (the frames where lightfall's output first shows each one), the instancer's own
-    invisibleIds kept: a time sample at every frame where the set grows (held between), so
-    that composed with the output every leaf is either on the tree or falling, never both,
-    never neither. Written under a temporary name and renamed."""
-    path = Path(path)
-    src_stage = Usd.Stage.Open(str(source))
-    own = UsdGeom.PointInstancer(src_stage.GetPrimAtPath(instancer)).GetInvisibleIdsAttr().Get() or []
-    hidden = [int(i) for i in own]
-    ids = np.asarray(ids, dtype=np.int64)
-    frames = np.asarray(frames, dtype=np.int64)
-    order = np.argsort(frames, kind="stable")
-    ids, frames = ids[order], frames[order]
-    tmp = path.with_name(f".{path.name}.tmp{path.suffix}")
-    try:
-        layer = Sdf.Layer.CreateNew(str(tmp))
-        layer.subLayerPaths.append(Path(source).resolve().as_posix())
-        stage = Usd.Stage.Open(layer)
-        stage.SetStartTimeCode(start_frame)
-        stage.SetEndTimeCode(end_frame)
-        stage.SetTimeCodesPerSecond(fps)
-        stage.SetFramesPerSecond(fps)
-        attr = UsdGeom.PointInstancer(stage.OverridePrim(instancer)).CreateInvisibleIdsAttr()
-        attr.Set(Vt.Int64Array(hidden), Usd.TimeCode(start_frame))
-        for f in np.unique(frames):
-            hidden.extend(ids[frames == f].tolist())
-            attr.Set(Vt.Int64Array(hidden), Usd.TimeCode(int(f)))
-        layer.Save()
-        tmp.replace(path)
-    finally:
-        tmp.unlink(missing_ok=True)
-    return path

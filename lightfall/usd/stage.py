@@ -180,7 +180,7 @@ def build_stage(layer, specs: Sequence[EmitterSpec], *, fps: float, start_frame:
         for name in spec.frame_primvars:
             pv.CreatePrimvar(name, Sdf.ValueTypeNames.FloatArray if name == "age" else Sdf.ValueTypeNames.IntArray,
                              UsdGeom.Tokens.vertex)
-        for create in (inst.CreatePositionsAttr, inst.CreateOrientationsAttr, inst.CreateOrientationsfAttr,
+        for create in (inst.CreatePositionsAttr, inst.CreateOrientationsAttr,
                        inst.CreateVelocitiesAttr, inst.CreateAngularVelocitiesAttr, inst.CreateInvisibleIdsAttr,
                        inst.CreateExtentAttr) + ((inst.CreateAccelerationsAttr,) if accelerations else ()):
             create()

@@ -226,7 +226,8 @@ class InstancerWriter:
         from lightfall import __version__
 
         meta = {"lightfall:version": __version__, "lightfall:scene": scene.name, "lightfall:seed": int(scene.seed),
-                "lightfall:source": str(scene.source),
+                # the scene file by name: the output carries no path of the machine it was written on
+                "lightfall:source": Path(scene.source).name if scene.source else "",
                 # where bodies rest (m, the simulator's z up): lightfall stats measures outlines against it
                 "lightfall:ground_height": float(scene.ground_height)}
         meta.update(kwargs.pop("metadata", None) or {})
@@ -317,11 +318,6 @@ class InstancerWriter:
             self._samples.write(out, self.offsets)
         self._last_frame = t
         self.frames_written += 1
-
-    @property
-    def instancers(self) -> list:
-        """The stage's instancers (:class:`lightfall.usd.stage.Instancer`), in emitter order."""
-        return self._instancers
 
     def _save(self) -> None:
         if not self._layer.Save():
