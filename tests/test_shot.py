@@ -3,6 +3,8 @@ user's velocity volume (wp.Volume) and start on / from the user's USD assets."""
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import numpy as np
 import pytest
 import warp as wp
@@ -348,11 +350,12 @@ release = {{ start = 0.0, end = {end} }}
 """
 
 
-def tree_asset(path, *, up="Z", mpu=1.0, count=30):
+def tree_asset(path, *, up="Z", mpu=1.0, count=30, hide=None, hide_from_10=None):
     """A tree asset: a canopy Mesh (a big quad and a small triangle, a GeomSubset and a
     per-face primvar) and a PointInstancer of two leaf prototypes with known instance poses
     (z-up metres: position (0.1 k, 0.2, 3 + 0.01 k), a turn of 0.1 k rad about x, scale
-    (1 + 0.01 k) ...), written in the given up axis and units."""
+    (1 + 0.01 k) ...), written in the given up axis and units; instance ``hide`` hidden by the
+    source itself (invisibleIds), ``hide_from_10`` too from time code 10 on (time-sampled)."""
     from pxr import Gf, Sdf, Usd, UsdGeom, Vt
 
     stage = Usd.Stage.CreateNew(str(path))
@@ -401,17 +404,23 @@ def tree_asset(path, *, up="Z", mpu=1.0, count=30):
     inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy((scale / mpu).astype(np.float32)))
     inst.CreateProtoIndicesAttr(Vt.IntArray((k % 2).tolist()))
     inst.CreateIdsAttr(Vt.Int64Array((100 + k).tolist()))
-    inst.CreateInvisibleIdsAttr(Vt.Int64Array([100 + count + 5]))  # one the artist hid already
+    hidden = [100 + count + 5] + ([] if hide is None else [100 + hide])  # the artist's own hiding (one no instance)
+    attr = inst.CreateInvisibleIdsAttr(Vt.Int64Array(hidden))
+    if hide_from_10 is not None:
+        attr.Set(Vt.Int64Array(hidden), 1)
+        attr.Set(Vt.Int64Array(hidden + [100 + hide_from_10]), 10)
     stage.GetRootLayer().Save()
     return dict(position=pos, orientation=q, scale=scale, proto=k % 2, ids=100 + k)
 
 
-def write_scene(tmp_path, asset, prim, *, count, frames=30, end=0.8, extra="", up="Z", mpu=1.0):
+def write_scene(tmp_path, asset, prim, *, count, frames=30, end=0.8, extra="", up="Z", mpu=1.0, before="wait"):
     from lightfall.scene import load_scene
 
     p = tmp_path / "shot.toml"
-    p.write_text(LEAF_SCENE.format(frames=frames, count=count, asset=asset.name, prim=prim, extra=extra, end=end, up=up,
-                                   mpu=mpu))
+    text = LEAF_SCENE.format(frames=frames, count=count, asset=asset.name, prim=prim, extra=extra, end=end, up=up,
+                             mpu=mpu)
+    text = text.replace("count = None\n", "").replace('shape = "leaf"', f'shape = "leaf"\nbefore_release = "{before}"')
+    p.write_text(text)
     return load_scene(p)
 
 
@@ -469,50 +478,104 @@ def test_instancer_bodies_start_at_instance_poses(tmp_path, database, device, up
     np.testing.assert_allclose(sim.body_values("position"), want["position"], atol=1e-6)
 
 
-def test_composed_shot_never_shows_a_leaf_twice_or_loses_one(tmp_path, database, device):
-    """Source + detach layer + output composed (a Y-up centimetre tree, the output in its units):
-    at every frame each instance is shown exactly once, on the tree or falling, a body where its
-    instance was when it appears; the output's prototypes are the source's."""
-    from pxr import Usd, UsdGeom
+def composed(tmp_path, layer, out) -> Path:
+    """A shot file that sublayers the detach layer over the output (both by relative paths)."""
+    from pxr import Usd
 
-    from lightfall.run import run_scene
-
-    tree_asset(tmp_path / "tree.usda", count=30, up="Y", mpu=0.01)
-    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=24, frames=30, end=0.9, up="Y",
-                        mpu=0.01)
-    out = tmp_path / "shot.usda"
-    summary = run_scene(scene, out, device=device, progress=False, database=database)
-    (layer,) = summary["detach_layers"]
     shot = tmp_path / "composed.usda"
     root = Usd.Stage.CreateNew(str(shot))
-    root.GetRootLayer().subLayerPaths = [layer, str(out)]
+    root.GetRootLayer().subLayerPaths = [f"./{Path(layer).name}", f"./{Path(out).name}"]
     root.GetRootLayer().Save()
+    return shot
+
+
+def drawn_once(shot, scene, n_bodies, own_hidden) -> int:
+    """Check the composed ``shot`` at every time sample of the output and every frame: each
+    instance of the source is drawn exactly once, on the tree or falling (instance k is body k
+    for k < n_bodies); instances the source hides itself (``own_hidden(t)``: their indices) stay
+    hidden. Returns how many sample times were checked."""
+    from pxr import Usd, UsdGeom
+
     stage = Usd.Stage.Open(str(shot))
     src = UsdGeom.PointInstancer(stage.GetPrimAtPath("/Tree/Leaves"))
     bodies = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/leaves"))
+    assert src and bodies
     src_ids = np.asarray(src.GetIdsAttr().Get())
     body_ids = np.asarray(bodies.GetIdsAttr().Get(scene.start_frame))
-    seen_falling = 0
+    codes = sorted(set(bodies.GetPositionsAttr().GetTimeSamples())
+                   | set(range(scene.start_frame, scene.end_frame + 1)))
     src_pos = np.asarray(src.GetPositionsAttr().Get(scene.start_frame))
     was_falling = np.zeros(len(body_ids), dtype=bool)
-    for f in range(scene.start_frame, scene.end_frame + 1):
-        hidden_src = set(np.asarray(src.GetInvisibleIdsAttr().Get(f)).tolist())
-        hidden_out = set(np.asarray(bodies.GetInvisibleIdsAttr().Get(f)).tolist())
-        on_tree = np.array([i not in hidden_src for i in src_ids])
-        falling = np.array([i not in hidden_out for i in body_ids])
-        # instances 0..23 detach (bodies 0..23), the rest stay on the tree
-        assert np.all(on_tree[:24] != falling), f"frame {f}"
-        assert on_tree[24:].all()
-        seen_falling = max(seen_falling, falling.sum())
+    seen = 0
+    for t in codes:
+        on_tree = np.asarray(src.ComputeMaskAtTime(t) or [True] * len(src_ids), dtype=bool)
+        falling = np.asarray(bodies.ComputeMaskAtTime(t) or [True] * len(body_ids), dtype=bool)
+        assert np.all(on_tree[:n_bodies] != falling), f"time {t}: a leaf drawn twice or missing"
+        mine = np.zeros(len(src_ids), dtype=bool)
+        mine[list(own_hidden(t))] = True
+        assert np.array_equal(on_tree[n_bodies:], ~mine[n_bodies:]), f"time {t}"
         new = falling & ~was_falling  # appearing: within a frame's fall (~1 m/s / 24) of its instance, in cm
-        pos = np.asarray(bodies.GetPositionsAttr().Get(f))
-        assert np.all(np.linalg.norm(pos[new] - src_pos[:24][new], axis=1) < 10.0)
+        pos = np.asarray(bodies.GetPositionsAttr().Get(t))
+        assert np.all(np.linalg.norm(pos[new] - src_pos[:n_bodies][new], axis=1) < 10.0)
         was_falling = falling
-    assert seen_falling == 24
+        seen = max(seen, falling.sum())
+    assert seen == n_bodies
+    return len(codes)
+
+
+@pytest.mark.parametrize("before, samples", [("hidden", 1), ("hidden", 3), ("wait", 3)])
+def test_composed_shot_never_shows_a_leaf_twice_or_loses_one(tmp_path, database, device, before, samples):
+    """Source + detach layer + output composed (a Y-up centimetre tree, the output in its units):
+    at every time sample of the output (each motion sample) each instance is shown exactly once,
+    on the tree or falling, a body where its instance was when it appears; the instances the
+    source hides itself (one always, one from frame 10: a time-sampled invisibleIds) stay hidden
+    and are no bodies; the output's prototypes are the source's. The shot folder moved elsewhere
+    composes the same."""
+    import shutil
+
+    from pxr import Sdf, Usd, UsdGeom
+
+    from lightfall.run import run_scene
+
+    tree_asset(tmp_path / "tree.usda", count=30, up="Y", mpu=0.01, hide=27, hide_from_10=28)
+    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=24, frames=30, end=0.9, up="Y",
+                        mpu=0.01, extra="", before=before)
+    out = tmp_path / "shot.usdc"
+    summary = run_scene(scene, out, device=device, progress=False, database=database, motion_samples=samples)
+    (layer,) = summary["detach_layers"]
+    detach = Usd.Stage.Open(layer)
+    assert detach.GetDefaultPrim().GetPath() == "/Tree"  # its own stage metadata: the source's
+    assert (UsdGeom.GetStageUpAxis(detach), UsdGeom.GetStageMetersPerUnit(detach)) == ("Y", 0.01)
+    assert Sdf.Layer.FindOrOpen(layer).subLayerPaths[0] == "./tree.usda"  # relative: the folder can move
+    assert "/" not in Sdf.Layer.FindOrOpen(str(out)).customLayerData["lightfall:source"]
+    shot = composed(tmp_path, layer, out)
+
+    def own_hidden(t):
+        return {27} | ({28} if t >= 10 else set())
+
+    checked = drawn_once(shot, scene, 24, own_hidden)
+    assert checked >= scene.frames * samples
+    stage = Usd.Stage.Open(str(shot))
+    bodies = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/leaves"))
     protos = bodies.GetPrototypesRel().GetTargets()
     refs = [stage.GetPrimAtPath(p).GetPrimStack()[0].referenceList.prependedItems for p in protos]
     assert [str(r[0].primPath) for r in refs] == ["/Tree/Leaves/Prototypes/LeafA", "/Tree/Leaves/Prototypes/LeafB"]
     np.testing.assert_array_equal(np.asarray(bodies.GetProtoIndicesAttr().Get(scene.start_frame)), np.arange(24) % 2)
+    # the whole folder handed to another machine: everything still composes
+    moved = tmp_path.parent / f"{tmp_path.name}-moved"
+    shutil.move(str(tmp_path), str(moved))
+    try:
+        assert drawn_once(moved / "composed.usda", scene, 24, own_hidden) == checked
+    finally:
+        shutil.move(str(moved), str(tmp_path))
+
+
+def test_instancer_emitter_without_count_emits_every_shown_instance(tmp_path):
+    """A usd region on a PointInstancer without ``count``: one body per instance the source shows
+    (the hidden one is none)."""
+    tree_asset(tmp_path / "tree.usda", count=30, hide=27)
+    scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=None)
+    assert scene.emitters[0].count == 29
 
 
 # ----------------------------------------------------------------------------------------------

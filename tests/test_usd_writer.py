@@ -593,3 +593,57 @@ def test_clip_folders_are_replaced_with_the_file_and_nothing_leaks(tmp_path):
     assert all(p.poll() is not None for p in procs)
     assert not any("lightfall-frames" in f for f in _our_fds()) and len(_our_fds()) <= len(fds_before)
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "assets") == ["o.usdc"]
+
+
+def test_every_body_at_every_time_code_is_the_run_and_the_file_is_sized_to_it(tmp_path, device, database):
+    """The tree (its leaves hidden until released here, so visibility changes too), every frame:
+    read back with pxr at every time code, each body (found by its id, in a shuffled emitter
+    order of the ids the file lists) has the simulated position, velocity and angular velocity
+    (float32, exactly as converted to the Y-up stage here), its orientation to the half precision
+    of the one orientation attribute (pxr's instance transform within 2e-3 of the simulated
+    rotation), and is drawn exactly when released. The file: one array entry per body, only the
+    motion and the visibility sampled per frame, at most 46 B a body-frame (the
+    PointInstancer's per-frame content: 3 x 12 B of float3 and 8 B of quath, the repeated
+    frames of waiting and landed leaves stored once by crate)."""
+    from lightfall.run import run_scene, scene_simulator
+
+    scene = load_scene(SCENES / "tree.toml")
+    scene = scaled(scene, 80 / scene.total_count)
+    scene.emitters[0].before_release = "hidden"
+    out = tmp_path / "tree.usdc"
+    run_scene(scene, out, device=device, progress=False, database=database)
+    sim = scene_simulator(scene, device=device, database=database)
+    frames = [sim.frame_arrays()]
+    for _ in range(scene.frames - 1):
+        sim.step()
+        frames.append(sim.frame_arrays())
+    stage = Usd.Stage.Open(str(out))
+    pi = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/leaves"))
+    codes = pi.GetPositionsAttr().GetTimeSamples()
+    assert codes == list(range(scene.start_frame, scene.end_frame + 1))
+    mpu = scene.meters_per_unit
+    body_ids = scene.body_ids
+    for k, t in enumerate(codes):
+        f = frames[k]
+        ids = np.asarray(pi.GetIdsAttr().Get(t))
+        row = np.searchsorted(body_ids, ids)  # the simulator's row of each instance, by id
+        assert len(ids) == scene.total_count and np.array_equal(body_ids[row], ids)
+        for name, want in (("positions", f.position @ C.T / mpu), ("velocities", f.velocity @ C.T / mpu),
+                           ("angularVelocities", np.degrees(f.angular_velocity.astype(np.float64)) @ C.T)):
+            got = np.asarray(pi.GetPrim().GetAttribute(name).Get(t), dtype=np.float64)
+            np.testing.assert_allclose(got, want[row], rtol=1e-6, atol=1e-6 if name != "angularVelocities" else 1e-4,
+                                       err_msg=f"{name} at {t}")
+        xf = np.array(pi.ComputeInstanceTransformsAtTime(t, t, UsdGeom.PointInstancer.IncludeProtoXform,
+                                                         UsdGeom.PointInstancer.IgnoreMask))
+        lin = np.transpose(xf[:, :3, :3], (0, 2, 1)) / np.asarray(pi.GetScalesAttr().Get(t))[:, None, :]
+        want = C @ rotation(f.orientation[row].astype(np.float64))
+        assert np.abs(lin - want).max() < 2e-3, t
+        mask = np.asarray(pi.ComputeMaskAtTime(t) or [True] * len(ids), dtype=bool)
+        np.testing.assert_array_equal(mask, f.released[row], err_msg=f"visibility at {t}")
+    layer = Sdf.Layer.FindOrOpen(str(out))
+    prim = layer.GetPrimAtPath("/World/leaves")
+    sampled = {a.name for a in prim.attributes if layer.GetNumTimeSamplesForPath(a.path)}
+    # nothing static per frame: what does not change is a default, one orientation attribute
+    assert sampled == {"positions", "velocities", "orientations", "angularVelocities", "invisibleIds", "extent"}
+    per_body_frame = out.stat().st_size / (scene.total_count * scene.frames)
+    assert per_body_frame <= 46, per_body_frame
