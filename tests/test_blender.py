@@ -84,3 +84,131 @@ def test_blender_draws_each_leaf_where_the_file_says_and_blur_pairs_the_same_lea
     m = min(len(hidden[times[0]]), len(hidden[times[2]]))
     assert len(hidden[times[0]]) != len(hidden[times[2]])
     assert np.linalg.norm(hidden[times[2]][:m] - hidden[times[0]][:m], axis=1).max() > 20 * speed * 0.5 / scene.fps
+
+
+def run_client(tmp_path, request: dict) -> dict:
+    """Run tests/blender_client.py on ``request`` in the Python that has bpy; its result."""
+    (tmp_path / "request.json").write_text(json.dumps(request))
+    subprocess.run([bpy_python(), str(HERE / "blender_client.py"), str(tmp_path / "request.json"),
+                    str(tmp_path / "result.json")], check=True, capture_output=True, text=True, timeout=600)
+    return json.loads((tmp_path / "result.json").read_text())
+
+
+def pxr_drawn(stage, t: float) -> dict:
+    """{instancer prim name: (m, 3) world positions (m, Blender's z up) of the instances pxr draws at t}."""
+    from pxr import UsdGeom
+
+    out = {}
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdGeom.PointInstancer):
+            continue
+        inst = UsdGeom.PointInstancer(prim)
+        xf = [np.array(m) for m in inst.ComputeInstanceTransformsAtTime(t, t)]  # masked: the drawn ones
+        world = np.array(UsdGeom.Xformable(prim).ComputeLocalToWorldTransform(t))
+        p = np.array([(m @ world)[3, :3] for m in xf]).reshape(-1, 3)
+        mpu = UsdGeom.GetStageMetersPerUnit(stage)
+        if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y:
+            p = np.column_stack([p[:, 0], -p[:, 2], p[:, 1]])
+        out[prim.GetName()] = p * mpu
+    return out
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(bpy_python() is None, reason="needs bpy (Blender as a Python module) or LIGHTFALL_BPY_PYTHON")
+@pytest.mark.parametrize("before", ["hidden", "wait"])
+def test_blender_draws_the_composed_shot_as_pxr_does(tmp_path, before):
+    """The bundled shot (the tree, its detach layer and the output composed in one file): at 4
+    frames Blender draws, per instancer, exactly the instances pxr draws (as many, each within
+    0.1 mm of one of pxr's): no leaf on the tree and falling at once, none lost."""
+    import importlib.util as iu
+    import shutil
+
+    from pxr import Usd
+    from scipy.spatial import cKDTree
+
+    from lightfall.run import run_scene
+    from lightfall.scene import load_scene, scaled
+
+    shot = ROOT / "scenes" / "shot"
+    spec = iu.spec_from_file_location("make_assets", shot / "make_assets.py")
+    mod = iu.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.make_assets(tmp_path)
+    shutil.copy(shot / "shot.toml", tmp_path / "shot.toml")
+    scene = scaled(load_scene(tmp_path / "shot.toml", {"scene.frames": 100, "scene.duration": None}), 0.1)
+    scene.emitters[0].before_release = before
+    out = tmp_path / "shot.usdc"
+    summary = run_scene(scene, out, progress=False)
+    (layer,) = summary["detach_layers"]
+    composed = tmp_path / "composed.usda"
+    root = Usd.Stage.CreateNew(str(composed))
+    root.GetRootLayer().subLayerPaths = [f"./{Path(layer).name}", f"./{out.name}"]
+    root.GetRootLayer().Save()
+    frames = [1, 30, 60, 100]
+    got = run_client(tmp_path, {"usd": str(composed), "times": frames, "by_object": True})
+    stage = Usd.Stage.Open(str(composed))
+    for t in frames:
+        want = pxr_drawn(stage, t)
+        drawn = {name: np.asarray(p, dtype=np.float64).reshape(-1, 3) for name, p in got[str(float(t))].items()}
+        assert sorted(drawn) == sorted(want) == ["Leaves", "leaves"], drawn.keys()
+        for name, p in want.items():
+            assert len(drawn[name]) == len(p), (t, name, len(drawn[name]), len(p))
+            if len(p):
+                dist, match = cKDTree(drawn[name]).query(p)
+                assert dist.max() < 1e-4 and len(set(match.tolist())) == len(p), (t, name, dist.max())
+        assert len(want["Leaves"]) + len(want["leaves"]) == 1500  # each leaf once: on the tree or falling
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(bpy_python() is None, reason="needs bpy (Blender as a Python module) or LIGHTFALL_BPY_PYTHON")
+def test_blender_script_gives_confetti_its_colours_and_primvars(tmp_path):
+    """``lightfall blender-script``'s script under Blender's Python: every [output] primvar and
+    the colour reach each point as an attribute with the file's values (the time-varying ones at
+    the frame shown), and its Cycles render of the confetti shows the colours (covered pixels
+    differ by >= 60 of 255 between their strongest and weakest channel; a grey render: ~0)."""
+    from PIL import Image
+    from pxr import Usd, UsdGeom
+
+    from lightfall.cli import main
+    from lightfall.run import run_scene
+    from lightfall.scene import load_scene, scaled
+
+    scene = load_scene(ROOT / "scenes" / "confetti_burst.toml",
+                       {"scene.frames": 24, "output.primvars": ["random", "regime", "size", "age", "landed"]})
+    scene = scaled(scene, 600 / scene.total_count)
+    out = tmp_path / "confetti.usdc"
+    run_scene(scene, out, progress=False)
+    import contextlib
+    import io
+
+    text = io.StringIO()
+    with contextlib.redirect_stdout(text):
+        assert main(["blender-script"]) == 0
+    script = Path(text.getvalue().strip())
+    assert script.is_file() and script.suffix == ".py"
+    frame = 4  # still bunched: each piece a few pixels wide
+    got = run_client(tmp_path, {"usd": str(out), "script": str(script), "frame": frame})
+    stage = Usd.Stage.Open(str(out))
+    for prim in stage.GetPrimAtPath("/World").GetChildren():
+        if not prim.IsA(UsdGeom.PointInstancer):
+            continue
+        attrs = got[prim.GetName()]
+        for pv in UsdGeom.PrimvarsAPI(prim).GetPrimvarsWithValues():
+            if pv.GetInterpolation() != UsdGeom.Tokens.vertex:
+                continue
+            want = np.asarray(pv.ComputeFlattened(frame), dtype=np.float64)
+            have = np.asarray(attrs[pv.GetPrimvarName()], dtype=np.float64)
+            if want.ndim == 2 and want.shape[1] == 3 and len(have) == 4 * len(want):  # colours: rgba
+                have = have.reshape(-1, 4)[:, :3]
+            np.testing.assert_allclose(have.reshape(want.shape), want, rtol=1e-6, atol=1e-6,
+                                       err_msg=f"{prim.GetName()}.{pv.GetPrimvarName()}")
+        assert {"displayColor", "random", "regime", "size", "age", "landed"} <= set(attrs)
+    png = tmp_path / "confetti.png"
+    run = subprocess.run([bpy_python(), str(script), str(out), str(png), "--frame", str(frame)],
+                         capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stderr[-2000:]
+    pixels = np.asarray(Image.open(png).convert("RGBA"), dtype=np.float64)
+    covered = pixels[pixels[..., 3] > 200][:, :3]
+    assert len(covered) > 20
+    spread = np.percentile(covered.max(axis=1) - covered.min(axis=1), 90)
+    assert spread >= 60, spread

@@ -183,24 +183,25 @@ def render(png: str, frame: int, *, size: int = 320, samples: int = 16) -> None:
     scene.frame_set(frame)
     stop_following()
     graph = bpy.context.evaluated_depsgraph_get()
-    pts = [i.matrix_world.translation.copy() for i in graph.object_instances if i.is_instance]
-    if not pts:
-        pts = [Vector((0.0, 0.0, 0.0))]
-    lo = Vector([min(p[k] for p in pts) for k in range(3)])
-    hi = Vector([max(p[k] for p in pts) for k in range(3)])
-    centre, extent = (lo + hi) / 2, max((hi - lo).length, 0.1)
+    pts = sorted((tuple(i.matrix_world.translation) for i in graph.object_instances if i.is_instance)) or [(0, 0, 0)]
+    # frame the bulk of the instances (5 % to 95 % along each axis): a few strays do not shrink the rest
+    lo = Vector([sorted(p[k] for p in pts)[int(0.05 * (len(pts) - 1))] for k in range(3)])
+    hi = Vector([sorted(p[k] for p in pts)[int(0.95 * (len(pts) - 1))] for k in range(3)])
+    centre, extent = (lo + hi) / 2, max((hi - lo).length, 0.05)
     cam = bpy.data.objects.new("lightfall_camera", bpy.data.cameras.new("lightfall_camera"))
     scene.collection.objects.link(cam)
-    cam.location = centre + Vector((0.0, -1.6 * extent, 0.35 * extent))
+    cam.location = centre + Vector((0.0, -1.2 * extent, 0.3 * extent))
     cam.rotation_euler = ((centre - cam.location).to_track_quat("-Z", "Y")).to_euler()
+    cam.data.clip_start = 1e-3 * extent
     scene.camera = cam
     sun = bpy.data.objects.new("lightfall_sun", bpy.data.lights.new("lightfall_sun", "SUN"))
     sun.rotation_euler = (math.radians(50), 0.0, math.radians(30))
-    sun.data.energy = 3.0
+    sun.data.energy = 2.0
     scene.collection.objects.link(sun)
     world = bpy.data.worlds.new("lightfall_world")
-    world.color = (0.6, 0.6, 0.6)
+    world.color = (0.25, 0.25, 0.25)
     scene.world = world
+    scene.view_settings.view_transform = "Standard"  # the colours as authored (AgX desaturates bright ones)
     scene.render.engine = "CYCLES"
     scene.cycles.device = "CPU"
     scene.cycles.samples = samples
