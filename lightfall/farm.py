@@ -6,7 +6,7 @@ writes nothing before frame A, then writes frames A .. B, plus frame B + 1 (the 
 the next chunk, as the local value clips hold it, so that a reader interpolates across the
 boundary exactly as in one file), into one chunk file: a complete stage of its own, written
 under a temporary name and renamed into place (:class:`~lightfall.usd.InstancerWriter`), at
-``<stem>.clips.<suffix>/<stem>.<A>_<B>.usdc`` beside the output (:func:`chunk_path`): named
+``<stem>.clips.<suffix>-chunks/<stem>.<A>_<B>.usdc`` beside the output (:func:`chunk_path`): named
 only by the output and the range, so that every task of a job finds its place without being
 told, and a rerun of a task replaces only its own file. The chunk carries a stamp in its layer
 metadata (:func:`chunk_metadata`): the scene's hash (:func:`scene_hash`), lightfall's version
@@ -78,10 +78,11 @@ def scene_hash(scene) -> str:
 
 
 def chunk_dir(output: Path) -> Path:
-    """The folder of an output's chunk files, beside it: ``<stem>.clips.<suffix>`` (one per
-    output file name; the output replaced by a local run takes it along, as any clip folder)."""
+    """The folder of an output's chunk files, beside it: ``<stem>.clips.<suffix>-chunks`` (one
+    per output file name, never named like a USD file: a glob for ``*.usdc`` does not take it;
+    the output replaced by a local run takes it along, as any clip folder)."""
     output = Path(output)
-    return output.parent / f"{output.stem}.clips.{output.suffix.lstrip('.').lower() or 'usd'}"
+    return output.parent / f"{output.stem}.clips.{output.suffix.lstrip('.').lower() or 'usd'}-chunks"
 
 
 def chunk_path(output: Path, frames: FrameRange) -> Path:

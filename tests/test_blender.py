@@ -4,7 +4,9 @@ too big for CI). Blender imports the tree's output (3 motion samples) as a point
 Geometry Nodes instancing; at a frame where leaves are released inside the shutter it must draw
 every instance where the file puts it at the shutter's open, middle and close, each index the
 same leaf at both ends (what its motion blur pairs), and a Cycles render with motion blur must
-cover about what the still frame covers (no streaks between different leaves)."""
+cover about what the still frame covers (no streaks between different leaves). The bundled shot
+composed (tree, detach layer, output) draws in Blender exactly what pxr draws, and lightfall's
+import script (``lightfall blender-script``) brings confetti its colours and every primvar."""
 
 from __future__ import annotations
 

@@ -133,7 +133,7 @@ def test_chunked_run_is_the_single_run(farm, tmp_path, chunk):
     from lightfall.usd import validation_errors
 
     assert validation_errors(out) == []
-    assert sorted(p.name for p in tmp_path.iterdir()) == ["farm.clips.usdc", "farm.usdc"]  # no temporaries
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["farm.clips.usdc-chunks", "farm.usdc"]  # no temporaries
 
 
 @pytest.mark.slow

@@ -25,7 +25,7 @@ def register(sub) -> None:
     p.add_argument("--motion-samples", type=int, help="time samples per frame across the shutter (frame -1/4 .. "
                    "+1/4), 1 .. 3, each simulated at its time (default: the scene's [output] motion_samples)")
     p.add_argument("--frame-range", metavar="A-B", help="a farm task: simulate from the start, write frames A..B "
-                   "(time codes) into their chunk file <stem>.clips.<suffix>/<stem>.<A>_<B>.usdc beside the output "
+                   "(time codes) into their chunk file <stem>.clips.<suffix>-chunks/<stem>.<A>_<B>.usdc beside the output "
                    "(then: lightfall assemble)")
     p.add_argument("--resume", action="store_true", help="with --frame-range: skip the task if its chunk file is "
                    "already complete and valid for this scene and version (a job's rerun)")

@@ -17,6 +17,10 @@ This package is the only one that imports ``pxr``. Its modules, by concern:
 - :mod:`~lightfall.usd.device`     the writer's per-frame arrays prepared on the simulator's device
   (Warp, no pxr)
 - :mod:`~lightfall.usd.flatten`    one self-contained file from an output (``lightfall flatten``)
+- :mod:`~lightfall.usd.source`     the user's Mesh, Points and PointInstancer prims read as sources
+- :mod:`~lightfall.usd.detach`     the layers that hide detached instances on their source
+- ``blender_import.py``            the import script for Blender (``lightfall blender-script``;
+  run under Blender's Python, never imported by lightfall)
 
 The names below load on first use, so that the modules without pxr (prototypes, axes,
 extent, device) import where usd-core is not installed.

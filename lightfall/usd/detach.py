@@ -35,6 +35,7 @@ import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, Vt
 
 from lightfall.errors import LightfallError
+from lightfall.scene import ID_STRIDE
 from lightfall.usd import files
 
 #: Seconds a body's release may precede its sample time and still count as drawn there: the
@@ -157,8 +158,6 @@ def write_detach_layers(scene, population, output) -> list[Path]:
     that hides each instance on the source from the first sample time its body is drawn in the
     output (its release, or the first time code for bodies that wait drawn at their release
     pose). Returns the layers' paths."""
-    from lightfall.population import ID_STRIDE
-
     output = Path(output)
     out = []
     for k, e in enumerate(scene.emitters):
