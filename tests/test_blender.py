@@ -214,3 +214,19 @@ def test_blender_script_gives_confetti_its_colours_and_primvars(tmp_path):
     assert len(covered) > 20
     spread = np.percentile(covered.max(axis=1) - covered.min(axis=1), 90)
     assert spread >= 60, spread
+
+
+def test_blender_script_command_prints_the_packaged_script(capsys):
+    """``lightfall blender-script`` prints the path of the import script inside the installed
+    package (a Python file that compiles; it needs bpy only when run)."""
+    import py_compile
+
+    import lightfall
+    from lightfall.cli import main
+
+    assert main(["blender-script"]) == 0
+    path = Path(capsys.readouterr().out.strip())
+    assert path.is_file() and path.suffix == ".py"
+    assert Path(lightfall.__file__).resolve().parent in path.resolve().parents
+    py_compile.compile(str(path), doraise=True)
+    assert "usage: python SCRIPT OUT.usdc [RENDER.png]" in path.read_text()

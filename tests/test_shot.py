@@ -703,3 +703,30 @@ def test_roof_shadows_the_wind(tmp_path, database, device):
         landed[shadow], _ = drop(database, device, cs, wind_volume=wv, **kw)
     np.testing.assert_allclose(landed[True].position[:, :2], still.position[:, :2], atol=1e-4)
     assert np.all(landed[False].position[:, 0] - still.position[:, 0] > 1.5)
+
+
+def test_source_instancer_problems_one_line_each(tmp_path):
+    """A source instancer that hides every instance, or with a non-finite position or a zero
+    scale, is refused in one line naming the prim and the instance."""
+    from pxr import Gf, Usd, UsdGeom, Vt
+
+    cases = {  # (the attribute spoilt, how, the message)
+        "hides": ("invisibleIds", lambda inst: inst.CreateInvisibleIdsAttr(Vt.Int64Array(list(range(100, 130)))),
+                  "hides all its 30 instances (invisibleIds); at least one shown is required"),
+        "nan": ("positions", lambda inst: inst.GetPositionsAttr().Set(Vt.Vec3fArray(
+            [Gf.Vec3f(float("nan"), 0, 0)] + list(inst.GetPositionsAttr().Get())[1:])),
+            "positions of instance id 100 (and 0 more) is not finite"),
+        "zero": ("scales", lambda inst: inst.GetScalesAttr().Set(Vt.Vec3fArray(
+            list(inst.GetScalesAttr().Get())[:3] + [Gf.Vec3f(0, 0, 0)] + list(inst.GetScalesAttr().Get())[4:])),
+            "instance id 103 has a zero scale"),
+    }
+    for name, (_, spoil, message) in cases.items():
+        folder = tmp_path / name
+        folder.mkdir()
+        tree_asset(folder / "tree.usda")
+        stage = Usd.Stage.Open(str(folder / "tree.usda"))
+        spoil(UsdGeom.PointInstancer(stage.GetPrimAtPath("/Tree/Leaves")))
+        stage.GetRootLayer().Save()
+        line = scene_problem(folder, BASE)
+        assert "\n" not in line and message in line, (name, line)
+        assert "'/Tree/Leaves'" in line, line
