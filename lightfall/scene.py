@@ -773,12 +773,7 @@ class Emitter(Config):
 
     @model_validator(mode="after")
     def _nominal_body(self):
-        if self.release.kind == "rate":
-            self.release._span = self.count / self.release.rate
-            if self.release._span > MAX_TIME:
-                raise fail(f"{fmt(self.release.rate)} per second releases {self.count} bodies over "
-                           f"{self.release._span:.3g} s; at most {fmt(MAX_TIME)} s is allowed (rate >= count / "
-                           f"{fmt(MAX_TIME)})", at="release.rate")
+        self._release_span(fail)
         if self.density is not None and self.mass is not None:
             raise fail("both density and mass given; give one of them", at="density")
         if self.density is None and self.mass is None:
@@ -808,9 +803,19 @@ class Emitter(Config):
                                              f"makes a body {x:.3g} m in {what}; body sizes must be in {fmt(MIN_SIZE)} "
                                              f".. {fmt(MAX_SIZE)} m")
 
+    def _release_span(self, fail) -> None:
+        """A rate release's span (count / rate, s), at most MAX_TIME; else ``fail``'s error."""
+        if self.release.kind == "rate":
+            self.release._span = self.count / self.release.rate
+            if self.release._span > MAX_TIME:
+                raise fail(f"{fmt(self.release.rate)} per second releases {self.count} bodies over "
+                           f"{self.release._span:.3g} s; at most {fmt(MAX_TIME)} s is allowed (rate >= count / "
+                           f"{fmt(MAX_TIME)})", at="release.rate")
+
     def _resolve(self, key: str, found: "_Found") -> None:
         """Read the emitter's files (its OBJ, its USD region, its prototypes' assets) and check
-        what needs them."""
+        what needs them. An emitter on a source instancer without a ``count`` emits every shown
+        instance (each body one instance)."""
         if self.shape == "mesh":
             vertices, faces, digest = read_obj(self.mesh, f"{key}.mesh")
             found.add(self.mesh, [self.mesh], digest)
@@ -823,6 +828,9 @@ class Emitter(Config):
         if self.region.kind == "usd":
             self.region._resolve(f"{key}.region", found)
             have = self.region.source.count
+            if have is not None and "count" not in self.model_fields_set and self.region.source.what == "instances":
+                self.count = int(have)
+                self._release_span(lambda text, at: LightfallError(f"{key}.{at}: {text}"))
             if have is not None and self.count > have:
                 raise LightfallError(f"{key}.count: {self.count} must be <= {have}, the {self.region.source.what} of "
                                      f"{self.region.prim or 'the default prim'} (each body is one of them)")

@@ -137,7 +137,7 @@ def test_chunked_run_is_the_single_run(farm, tmp_path, chunk):
     assert validation_errors(out) == []
     # no temporaries: the chunks, the assembly's own folder of links to them, the output
     assembled = Path(summary["assembled_folder"])
-    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["farm.clips.usdc", assembled.name, "farm.usdc"])
+    assert sorted(p.name for p in tmp_path.iterdir()) == sorted(["farm.clips.usdc-chunks", assembled.name, "farm.usdc"])
     assert sorted(p.name for p in assembled.iterdir()) == sorted([chunk_path(out, r).name for r in rs] + ["manifest.usda"])
 
 

@@ -476,7 +476,7 @@ def test_hostile_scene_is_refused_in_one_line_or_runs_finite(case, doc, args, ke
         assert isinstance(seed, int) and seed == parse_scene(tomllib.loads(scene.read_text()), "<s>").seed  # exactly
         inst = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/e"))
         for t in (stage.GetStartTimeCode(), stage.GetEndTimeCode()):
-            for attr in (inst.GetPositionsAttr(), inst.GetOrientationsfAttr(), inst.GetVelocitiesAttr()):
+            for attr in (inst.GetPositionsAttr(), inst.GetOrientationsAttr(), inst.GetVelocitiesAttr()):
                 a = np.asarray(attr.Get(t), dtype=np.float64)
                 assert a.size and np.all(np.isfinite(a)), (case, attr.GetName(), t)
     # nothing else left behind: no temporary file or folder
@@ -1034,14 +1034,14 @@ def test_a_failure_after_the_output_was_replaced_does_not_say_nothing_was_writte
     not claim the output was left untouched."""
     from pxr import Tf
 
-    from lightfall.usd import source
+    from lightfall.usd import detach
 
     _asset_case("usd_instancer", "a legal sublayer", tmp_path)
 
     def fails(*a, **kw):
         Tf.RaiseRuntimeError("disk quota exceeded")
 
-    monkeypatch.setattr(source, "write_detach_layer", fails)
+    monkeypatch.setattr(detach, "write_detach_layer", fails)
     out = tmp_path / "out.usdc"
     assert main(["run", str(tmp_path / "s.toml"), "-o", str(out), "--device", "cpu", "--no-progress"]) == 2
     (line,) = capsys.readouterr().err.strip().splitlines()
