@@ -18,7 +18,7 @@ import sys
 from lightfall.errors import LightfallError
 
 #: The order subcommands are listed in ``--help``; any other module in commands/ follows.
-COMMAND_ORDER = ["run", "assemble", "job", "preview", "stats", "classify", "db", "wind"]
+COMMAND_ORDER = ["run", "assemble", "job", "view", "preview", "stats", "classify", "db", "wind"]
 
 
 class ArgumentParser(argparse.ArgumentParser):

@@ -29,6 +29,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from lightfall.errors import LightfallError
+from lightfall.sinks import write_detach_layers
 
 #: Layer metadata keys of a chunk's stamp (besides ``lightfall:version``, which every output has).
 HASH_KEY = "lightfall:scene_hash"
@@ -228,8 +229,6 @@ def assemble(scene, output, *, partial: bool = False, format: str | None = None)
     finally:
         files.remove(str(temp), str(manifest_dir))
     # the layers that hide detached instances on their source, for the whole shot (the tasks write none)
-    from lightfall.run import write_detach_layers
-
     layers = write_detach_layers(scene, population, output)
     return {"output": str(output), "chunks": [str(r) for r, _ in good], "missing": [str(r) for r, _ in bad],
             "clip_folder": str(folder), "seconds": time.perf_counter() - t0, "detach_layers": [str(p) for p in layers]}

@@ -11,6 +11,9 @@ from pathlib import Path
 import numpy as np
 
 from lightfall.errors import LightfallError
+from lightfall.population import sample_population
+from lightfall.run import simulate
+from lightfall.sinks import PathsSink
 from lightfall.stats import quat_rotate
 
 MOTION_COLOURS = {1: "#7f7f7f", 2: "#d62728", 3: "#ff7f0e", 4: "#1f77b4", 5: "#9467bd", 6: "#2ca02c"}
@@ -34,26 +37,17 @@ class Paths:
 
 def scene_paths(scene, bodies: int = 48, device="cpu", frames: int | None = None) -> Paths:
     """Simulate ``bodies`` bodies of the scene spread over its ids (each follows exactly the
-    path it has in the full run: draws depend only on seed and id)."""
-    from lightfall.population import sample_population
-    from lightfall.run import scene_simulator
-
+    path it has in the full run: draws depend only on seed and id): the pipeline of every run
+    into a :class:`~lightfall.sinks.PathsSink`."""
     n = scene.total_count
     ids = scene.body_ids[np.unique(np.linspace(0, n - 1, min(bodies, n)).round().astype(np.int64))]
     pop = sample_population(scene, ids)
-    sim = scene_simulator(scene, pop, device=device)
-    frames = frames or scene.frames
-    P, Q, M, V = [], [], [], []
-    for k in range(frames):
-        if k:
-            sim.step()
-        f = sim.frame_arrays()
-        P.append(f.position)
-        Q.append(f.orientation)
-        M.append(np.where(f.landed, 0, f.motion))
-        V.append(f.released)
-    return Paths(np.arange(frames) / scene.fps, np.array(P), np.array(Q), np.array(M), np.array(V),
-                 np.stack([pop.length, pop.chord], axis=1), f"{scene.name}: {len(ids)} of {n} bodies")
+    sink = PathsSink(frames)
+    simulate(scene, [sink], device=device, population=pop)
+    frames = len(sink.position)
+    return Paths(np.arange(frames) / scene.fps, np.array(sink.position), np.array(sink.orientation),
+                 np.array(sink.motion), np.array(sink.visible), np.stack([pop.length, pop.chord], axis=1),
+                 f"{scene.name}: {len(ids)} of {n} bodies")
 
 
 def usd_paths(path: str | Path, bodies: int = 48) -> Paths:

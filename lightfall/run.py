@@ -1,16 +1,18 @@
-"""The main job: scene -> bodies -> model -> simulate -> streamed USD (``lightfall run``).
+"""The main job: scene -> simulator -> sinks (``lightfall run``, ``view``, ``preview``).
 
 :func:`scene_bodies` turns a scene's population into the per-body numbers of the paper
 (U, Re, I*, the main regime, with the emitters' overrides); :func:`scene_simulator` builds the
-:class:`~lightfall.simulator.Simulator` (and its wind); :func:`run_scene` streams every frame
-into a :class:`~lightfall.usd.InstancerWriter` and returns a summary with where the
-time went (simulate / copy to host / USD write).
+:class:`~lightfall.simulator.Simulator` (and its wind); :func:`simulate` is the one pipeline of
+every run, advancing it and handing each frame to the frame sinks (:mod:`lightfall.sinks`);
+:func:`run_scene` is that pipeline into the USD writer's sink, with a summary of where the
+time went (simulate / copy to host / USD write). docs/design.md §15.
 """
 
 from __future__ import annotations
 
 import os
 import resource
+import shutil
 import signal
 import sys
 import time
@@ -19,14 +21,25 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import warp as wp
 from scipy.special import ndtri
+from tqdm import tqdm
 
 from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
+from lightfall.colliders import scene_colliders
+from lightfall.database import load_database
 from lightfall.errors import LightfallError
+from lightfall.farm import chunk_metadata
+from lightfall.kernels.landing import Outline
 from lightfall.phase import classify_fuzzy
-from lightfall.population import ID_STRIDE, STREAMS, uniform
+from lightfall.population import STREAMS, sample_population, uniform
 from lightfall.primitives import MotionParams
 from lightfall.scene import FRAMES_PER_CLIP
+from lightfall.simulator import Simulator, build_model
+from lightfall.sinks import UsdSink
+from lightfall.types import MODEL_BODY_FIELDS, State
+from lightfall.usd.prototypes import AssetPrototype, emitter_prototypes
+from lightfall.wind import Wind, WindVolume
 
 
 @dataclass(frozen=True)
@@ -121,8 +134,6 @@ def scene_wind(scene, device):
     settings = scene_wind_settings(scene)
     if settings is None:
         return None
-    from lightfall.wind import Wind
-
     return Wind(settings, device)
 
 
@@ -138,9 +149,6 @@ def outline_extents(emitter) -> tuple[int, tuple[float, float]]:
     vertex (the leaf's pointed blade reaches beyond the ellipse of its own extents); others: the
     vertices' bounding box (exact for a rectangle, never inside any outline); a referenced asset:
     the unit box its scale brings to the body's size. The thickness is neglected."""
-    from lightfall.kernels.landing import Outline
-    from lightfall.usd.prototypes import AssetPrototype, emitter_prototypes
-
     protos = [p for p in emitter_prototypes(emitter) if not isinstance(p, AssetPrototype)]
     if not protos:
         return int(Outline.BOX), (0.5, 0.5)
@@ -158,13 +166,6 @@ def outline_extents(emitter) -> tuple[int, tuple[float, float]]:
 
 def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None):
     """A :class:`~lightfall.simulator.Simulator` of ``population`` (default: every body)."""
-    import warp as wp
-
-    from lightfall.colliders import scene_colliders
-    from lightfall.database import load_database
-    from lightfall.population import sample_population
-    from lightfall.simulator import Simulator, build_model
-
     device = wp.get_device(device)
     population = population if population is not None else sample_population(scene)
     bodies = scene_bodies(scene, population)
@@ -192,8 +193,6 @@ def scene_wind_volume(scene, device):
     v = scene.wind.volume if scene.wind is not None else None
     if v is None:
         return None
-    from lightfall.wind import WindVolume
-
     return WindVolume.from_files(v.file, "wind.volume", device, interval=v.interval, scale=v.scale, offset=v.offset,
                                  up_axis=v.up_axis, meters_per_unit=v.meters_per_unit)
 
@@ -345,10 +344,6 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     clips) written in ``format``. The writer's arrays prepared on the device
     (lightfall.usd.device) take about 60 B a body there; with motion samples (> 1) a copy of the
     State (Simulator.sample_ahead) and the samples' host arrays are added."""
-    import warp as wp
-
-    from lightfall.types import MODEL_BODY_FIELDS, State
-
     probe = State.allocate(1, "cpu")
     state_bytes = sum(a.capacity for a in vars(probe).values() if isinstance(a, wp.array))
     device_per_body = state_bytes + sum(wp.types.type_size_in_bytes(t) for t in MODEL_BODY_FIELDS.values())
@@ -361,8 +356,6 @@ def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FR
     if cuda:
         device_per_body += 4  # the frame gather's slots of a grouped model
         # the gather's scratch: one chunk of a frame's fields
-        from lightfall.simulator import Simulator
-
         device_fixed = min(body_count, Simulator.GATHER_CHUNK) * sum(
             getattr(probe, name).capacity for name in Simulator.FRAME_FIELDS)
         host_per_body += 8 + 8  # Model.body_order and Simulator.body_slot (int64)
@@ -429,8 +422,6 @@ def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int
                 f"bodies: {what} need about {_gib(need)} of {where} memory, {_gib(have)} is free; at most "
                 f"about {fits} bodies fit ({hint})")
     if output is not None and est["output_bytes"]:
-        import shutil
-
         folder = Path(output).parent
         try:
             free = shutil.disk_usage(folder if str(folder) else ".").free
@@ -443,78 +434,84 @@ def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int
     return est
 
 
-def _derivative(f_minus, f_mid, f_plus, h1: float, h2: float) -> np.ndarray:
-    """The first derivative at the middle of three samples at t - h1, t, t + h2 (s): the
-    second-order finite difference on an uneven grid."""
-    return (h1 * h1 * f_plus - h2 * h2 * f_minus + (h2 * h2 - h1 * h1) * f_mid) / (h1 * h2 * (h1 + h2))
+def simulate(scene, sinks, *, device="cpu", population=None, database=None, progress: bool = False) -> dict:
+    """The pipeline of every run: scene -> simulator -> ``sinks`` (docs/design.md §15).
 
-
-class ShutterSampler:
-    """The samples of each frame across the shutter (docs/design.md §12), from the simulator:
-    frame k's state, and the states a quarter and three quarters of a frame on
-    (:meth:`~lightfall.simulator.Simulator.sample_ahead`), kept for the next frame's early
-    samples. Accelerations are the derivative of the simulated velocities over the
-    neighbouring quarter-frame samples. A body not released at a sample's time is marked so and
-    has zero rates (it waits at its release pose); before t = 0 everything is as at t = 0."""
-
-    def __init__(self, sim, offsets: tuple, accelerations: bool, release_time: np.ndarray, prep=None):
-        self.sim = sim
-        #: The frames' preparation for the stage on the device (lightfall.usd.device.DeviceFrames).
-        self.prep = prep
-        self.offsets = offsets
-        self.accelerations = accelerations
-        self.probes = len(offsets) > 1 or accelerations
-        self.release_time = np.asarray(release_time, dtype=np.float64)
-        self._prev = None  # (k - 3/4, k - 1/4): the previous frame's probes
-
-    def frame(self, k: int) -> dict:
-        """write_frame's keyword arrays for frame k (the simulator's current frame)."""
-        fps = self.sim.fps
-        # the samples ahead first: the frame's own arrays are reused buffers that they would overwrite
-        ahead = self.sim.sample_ahead([0.25, 0.75], self.prep) if self.probes else None
-        current = self.sim.frame_to_host(self.prep)  # reused (pinned) buffers: the writer copies them
-        prepared = {}
-        # (the simulator's rates of a body not yet released are 0: it waits)
-        if not self.probes:
-            if current.stage:
-                prepared = dict(orientations_h=current.orientation_h, extents=current.extent)
-            return dict(positions=current.position, orientations=current.orientation, velocities=current.velocity,
-                        angular_velocities=current.angular_velocity,
-                        released=self.release_time <= current.time + 1e-9, landed=current.landed,
-                        motion=current.motion, **prepared)
-        if self._prev is None:  # before t = 0: everything waits where frame 0 has it
-            self._prev = (current, current)
-        times = [(k - 0.75) / fps, (k - 0.25) / fps, k / fps, (k + 0.25) / fps, (k + 0.75) / fps]
-        seq = [*self._prev, current, *ahead]
-        rel = [self.release_time <= max(t, 0.0) + 1e-9 for t in times]  # before t = 0: as at 0
-        vel = [f.velocity for f in seq]
-        q = 0.25 / fps
-        pick = {-0.25: 1, 0.0: 2, 0.25: 3}
-        rows = [pick[o] for o in self.offsets]
-        out = dict(positions=np.stack([seq[i].position for i in rows]),
-                   orientations=np.stack([seq[i].orientation for i in rows]),
-                   velocities=np.stack([vel[i] for i in rows]),
-                   angular_velocities=np.stack([seq[i].angular_velocity for i in rows]),
-                   released=np.stack([rel[i] for i in rows]), landed=current.landed, motion=current.motion)
-        if current.stage:
-            out.update(orientations_h=np.stack([seq[i].orientation_h for i in rows]),
-                       extents=np.stack([seq[i].extent for i in rows]))
-        if self.accelerations:
-            h = {1: (2 * q, q), 2: (q, q), 3: (q, 2 * q)}  # neighbours: seq[i - 1], seq[i + 1]
-            acc = [_derivative(vel[i - 1], vel[i], vel[i + 1], *h[i]) for i in rows]
-            for a, i in zip(acc, rows):
-                a[~rel[i]] = 0.0  # a body waiting does not accelerate yet
-            out["accelerations"] = np.stack(acc).astype(np.float32, copy=False)
-        if len(self.offsets) == 1:
-            out = {name: (a[0] if name not in ("landed", "motion") else a) for name, a in out.items()}
-        self._prev = (ahead[0], ahead[1])
-        return out
+    Samples the bodies (``population``, default every body of the scene), lets each
+    :class:`~lightfall.sinks.FrameSink` begin, builds the simulator, and advances it from the
+    scene's first frame to the last time code any sink takes, handing each frame to the sinks
+    that take it; then closes them (with the signal guard held: a signal while an output is
+    moved into place does not interrupt it). Any error or signal aborts every sink begun. Stops
+    early after a frame at which a sink is ``done``. Returns where the time went: ``setup_s``
+    (bodies, sinks begun, simulator built), ``simulate_s`` (steps), ``fast_forward_s`` (steps
+    before any sink's first frame, in simulate_s), ``sinks_s`` (take and close), ``loop_s``
+    (from the first frame to the sinks closed), ``steps`` and each sink's own summary
+    (``sinks``)."""
+    device = wp.get_device(device)
+    t_start = time.perf_counter()
+    population = population if population is not None else sample_population(scene)
+    start = scene.start_frame
+    t_sim = t_skip = t_sinks = 0.0
+    steps = 0
+    begun = []
+    bar = None
+    try:
+        with signal_guard as guard:
+            for s in sinks:
+                begun.append(s)
+                s.begin(scene, population, device)  # (a writer's processes start while the simulator is built)
+            sim = scene_simulator(scene, population, device=device, database=database)
+            for s in sinks:
+                s.attach(sim)
+            spans = [(start if s.first is None else s.first, scene.end_frame if s.last is None else s.last)
+                     for s in sinks]
+            first = min(a for a, _ in spans)
+            end = max(b for _, b in spans)
+            if progress:
+                bar = tqdm(total=end - start + 1, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
+            t_setup = time.perf_counter()
+            for code in range(start, end + 1):
+                guard.check()
+                t0 = time.perf_counter()
+                if code > start:
+                    sim.step()
+                    wp.synchronize_device(device)
+                    steps += 1
+                t1 = time.perf_counter()
+                t_sim += t1 - t0
+                if code < first:
+                    t_skip += t1 - t0
+                for s, (a, b) in zip(sinks, spans):
+                    if a <= code <= b:
+                        s.take(code, sim)
+                t_sinks += time.perf_counter() - t1
+                if bar is not None:
+                    bar.update(1)
+                if any(s.done for s in sinks):
+                    break
+            guard.check()
+            t0 = time.perf_counter()
+            with guard.committing():
+                summaries = [s.close() for s in sinks]
+            t_sinks += time.perf_counter() - t0
+    except BaseException:
+        for s in begun:
+            s.abort()
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    t_end = time.perf_counter()
+    return {"bodies": int(population.count), "steps": steps, "setup_s": t_setup - t_start, "simulate_s": t_sim,
+            "fast_forward_s": t_skip, "sinks_s": t_sinks, "loop_s": t_end - t_setup, "wall_s": t_end - t_start,
+            "sinks": summaries}
 
 
 def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True, database=None,
               writer_hook=None, writers: int | None = None, frames_per_clip: int | None = None,
               motion_samples: int | None = None, frame_range=None) -> dict:
-    """Simulate every frame of ``scene`` and stream it to ``output`` (.usdc / .usda).
+    """Simulate every frame of ``scene`` and stream it to ``output`` (.usdc / .usda): the
+    pipeline :func:`simulate` into one :class:`~lightfall.sinks.UsdSink`.
 
     Frame k = 0 .. frames-1 is the state at t = k / fps, written at time code start_frame + k.
     Returns the summary (bodies, frames, wall time, body-frames per second, file size and the
@@ -522,92 +519,29 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     it was and the temporary file is removed. ``writer_hook(writer, frame)`` is called after
     each frame (tests inject faults through it). ``writers`` / ``frames_per_clip`` (default:
     the scene's [output]) > 1 write value clips in parallel processes; ``motion_samples`` (default
-    the scene's) time samples per frame across the shutter (:class:`ShutterSampler`).
-    ``frame_range`` (a :class:`lightfall.farm.FrameRange`, a farm task): simulate from the start
-    but write only its frames (and the next chunk's first) into ``output``, a chunk file with its
-    stamp."""
-    import warp as wp
-
-    from lightfall.population import sample_population
-
-    try:
-        from lightfall.usd import InstancerWriter
-        from lightfall.usd.device import DeviceFrames
-    except ImportError:
-        raise LightfallError("output: USD support (usd-core) is not installed; install lightfall[usd]") from None
-
-    from lightfall.usd import files
-
+    the scene's) time samples per frame across the shutter (:class:`~lightfall.sinks.ShutterSampler`).
+    ``frame_range`` (a :class:`lightfall.farm.FrameRange`, a farm task): write only its frames
+    (and the next chunk's first) into ``output``, a chunk file with its stamp."""
     device = wp.get_device(device)
+    t_start = time.perf_counter()
     writers = scene.output.writers if writers is None else writers
     frames_per_clip = scene.output.frames_per_clip if frames_per_clip is None else frames_per_clip
     motion_samples = scene.output.motion_samples if motion_samples is None else motion_samples
     accelerations = scene.output.accelerations
     accelerations = motion_samples > 1 if accelerations is None else accelerations
-    first, last, chunk = scene.start_frame, scene.end_frame, {}
+    chunk = {}
     if frame_range is not None:  # a farm task: one chunk file of these frames (docs/design.md §14)
-        from lightfall.farm import chunk_metadata
-
-        first, last = frame_range.first, frame_range.write_last
-        chunk = {"start_frame": first, "end_frame": last, "metadata": chunk_metadata(scene, frame_range)}
-    t_start = time.perf_counter()
-    output = files.output_target(Path(output))
+        chunk = dict(first=frame_range.first, last=frame_range.write_last, metadata=chunk_metadata(scene, frame_range),
+                     detach_layers=False)  # lightfall assemble writes the layers of the whole shot
+    sink = UsdSink(output, format=format, writers=writers, frames_per_clip=frames_per_clip,
+                   motion_samples=motion_samples, accelerations=accelerations, hook=writer_hook, **chunk)
+    output, files = sink.output, sink.files
     check_memory(scene.total_count, device, writers, frames_per_clip, frames=scene.frames,
                  format=files.output_format(output, format or (scene.output.format if output.suffix.lower() == ".usd"
                                                                else None)),
                  wind=scene_wind_settings(scene), output=output, motion_samples=motion_samples)
-    files.remove_stale(output)  # what killed runs into this output left behind
-    population = sample_population(scene)
-    n = scene.total_count
-    t_sim = t_copy = t_write = t_skip = 0.0
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=last - scene.start_frame + 1, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
     try:
-        with signal_guard as guard, InstancerWriter.from_scene(
-                output, scene, population, format=format, writers=writers, frames_per_clip=frames_per_clip,
-                motion_samples=motion_samples, accelerations=accelerations, prepared=True,
-                metadata={"lightfall:device": str(device), **chunk.pop("metadata", {})}, **chunk) as writer:
-            # the writer processes start while the simulator is built
-            sim = scene_simulator(scene, population, device=device, database=database)
-            prep = DeviceFrames(sim, writer.instancers, scene.up_axis, scene.meters_per_unit)
-            shutter = ShutterSampler(sim, writer.offsets, accelerations, population.release_time, prep)
-            t_setup = time.perf_counter()
-            for k in range(last - scene.start_frame + 1):
-                guard.check()
-                t0 = time.perf_counter()
-                if k > 0:
-                    sim.step()
-                    wp.synchronize_device(device)
-                t1 = time.perf_counter()
-                if scene.start_frame + k < first:  # before the task's frames: simulated, not written
-                    t_sim += t1 - t0
-                    t_skip += t1 - t0
-                    if scene.start_frame + k == first - 1 and shutter.probes:
-                        shutter.frame(k)  # the samples after it are the first written frame's early ones
-                    if bar is not None:
-                        bar.update(1)
-                    continue
-                samples = shutter.frame(k)
-                t2 = time.perf_counter()
-                writer.write_frame(scene.start_frame + k, **samples)
-                if writer_hook is not None:
-                    writer_hook(writer, k)
-                t3 = time.perf_counter()
-                t_sim += t1 - t0
-                t_copy += t2 - t1
-                t_write += t3 - t2
-                if bar is not None:
-                    bar.update(1)
-            t4 = time.perf_counter()
-            guard.check()
-            with guard.committing():
-                writer.close()  # the final save and rename (and waiting for the writers)
-        t_write += time.perf_counter() - t4
-        # a farm task's chunk has none: lightfall assemble writes the layers of the whole shot
-        layers = write_detach_layers(scene, population, output) if frame_range is None else []
+        run = simulate(scene, [sink], device=device, database=database, progress=progress)
     except Exception as e:
         if signal_guard.raised and not signal_guard.committed:
             # the signal's exception turned into another one on its way (a library's wrapper)
@@ -616,50 +550,19 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         if text is None or isinstance(e, OSError):  # an OSError is the caller's to report
             raise
         raise LightfallError(f"output: writing {str(output)!r} failed ({text}); nothing was written there") from None
-    finally:
-        if bar is not None:
-            bar.close()
+    usd = run["sinks"][0]
+    n, frames = run["bodies"], usd["frames"]
     wall = time.perf_counter() - t_start
-    frames_wall = wall - (t_setup - t_start)
-    frames = last - first + 1
+    loop = run["loop_s"]
     return {
-        "scene": scene.name, "output": str(output), "device": str(device), "bodies": n, "frames": frames,
+        "scene": scene.name, "output": usd["output"], "device": str(device), "bodies": n, "frames": frames,
         "wall_s": wall, "body_frames_per_s": n * frames / wall, "frames_per_s": frames / wall,
         # the frame loop alone (after set-up: population, simulator, writer processes started)
-        "loop_s": frames_wall, "loop_frames_per_s": frames / frames_wall,
-        "loop_body_frames_per_s": n * frames / frames_wall,
-        "file_bytes": writer.bytes_on_disk, "simulate_s": t_sim, "copy_s": t_copy, "write_s": t_write,
-        "setup_s": wall - t_sim - t_copy - t_write, "writers": writers, "frames_per_clip": frames_per_clip,
-        "motion_samples": motion_samples, "accelerations": accelerations,
-        "fast_forward_s": t_skip, "first_frame": first, "last_frame": last,  # (fast-forward: in simulate_s)
-        "usd_write": writer.stats(), "clip_folder": str(writer.clip_dir) if writer.clip_dir is not None else None,
-        "peak_host_bytes": peak_host_bytes(), "detach_layers": [str(p) for p in layers],
+        "loop_s": loop, "loop_frames_per_s": frames / loop, "loop_body_frames_per_s": n * frames / loop,
+        "file_bytes": usd["file_bytes"], "simulate_s": run["simulate_s"], "copy_s": usd["copy_s"],
+        "write_s": usd["write_s"], "setup_s": wall - run["simulate_s"] - usd["copy_s"] - usd["write_s"],
+        "writers": writers, "frames_per_clip": frames_per_clip, "motion_samples": motion_samples,
+        "accelerations": accelerations, "fast_forward_s": run["fast_forward_s"],  # (fast-forward: in simulate_s)
+        "first_frame": usd["first_frame"], "last_frame": usd["last_frame"], "usd_write": usd["usd_write"],
+        "clip_folder": usd["clip_folder"], "peak_host_bytes": peak_host_bytes(), "detach_layers": usd["detach_layers"],
     }
-
-
-def write_detach_layers(scene, population, output) -> list:
-    """For each emitter whose bodies are a source instancer's instances (a ``usd`` region on a
-    PointInstancer), the layer ``<output stem>.<emitter>.detach.usda`` beside the output
-    (:func:`lightfall.usd.source.write_detach_layer`) that hides each instance on the source
-    from the first frame its body is drawn: its release frame, or the first frame for bodies
-    that wait drawn at their release pose. Never shown twice, never lost (a removed body is
-    hidden on both: it left the shot). Returns the layers' paths."""
-    from lightfall.usd.source import write_detach_layer
-
-    # frame k draws a released body from release_time <= k / fps (the writer's test)
-    frame_times = np.arange(scene.frames) / scene.fps + 1e-9
-    out = []
-    for k, e in enumerate(scene.emitters):
-        src = e.region.source if e.region.kind == "usd" else None
-        if not getattr(src, "prototypes", None):
-            continue
-        rows = population.rows(k)
-        first = (np.zeros(len(rows), dtype=np.int64) if e.before_release == "wait"
-                 else np.searchsorted(frame_times, population.release_time[rows], side="left"))
-        shown = first < scene.frames
-        local = population.ids[rows] - k * ID_STRIDE
-        path = Path(output).with_name(f"{Path(output).stem}.{e.name}.detach.usda")
-        out.append(write_detach_layer(path, src.asset, src.path, src.ids[local[shown]],
-                                      scene.start_frame + first[shown], fps=scene.fps,
-                                      start_frame=scene.start_frame, end_frame=scene.end_frame))
-    return out
