@@ -25,6 +25,7 @@ import numpy as np
 import viser
 from pxr import Sdf, Tf, Usd, UsdGeom
 
+from lightfall.database import load_database
 from lightfall.errors import LightfallError
 from lightfall.preview import LANDED_COLOUR, MOTION_COLOURS
 from lightfall.run import Interrupted, scene_bodies, simulate
@@ -86,7 +87,7 @@ class Page:
             raise LightfallError(f"--port: {port} is already in use on {host}; choose another (0: any free port)")
         self.host, self.port = host, bound
         self.server.scene.set_up_direction("+z")
-        self.bodies: list = []  # [(batched mesh handle, rows)]
+        self.bodies: list = []  # [(batched mesh handle, rows, vertices, triangles)]
         self.status = self.server.gui.add_markdown("starting")
 
     @property
@@ -101,21 +102,28 @@ class Page:
     def set_bodies(self, groups, positions, orientations, scales, colours) -> None:
         """One batched mesh a group: ``groups`` [(vertices (V, 3), triangles (T, 3), rows)]; the
         arrays (N, ...) hold every body (positions m, orientations xyzw, scales m, colours uint8)."""
-        for handle, _ in self.bodies:
+        same = len(groups) == len(self.bodies) and all(
+            len(rows) == len(r) and np.array_equal(vertices, v) and np.array_equal(tri, t)
+            for (vertices, tri, rows), (_, r, v, t) in zip(groups, self.bodies))
+        if same:  # the same meshes and counts (a new seed or wind): the instances' new values only
+            self.bodies = [(h, rows, v, t) for (h, _, v, t), (_, _, rows) in zip(self.bodies, groups)]
+            self.move(positions, orientations, scales, colours)
+            return
+        for handle, *_ in self.bodies:
             handle.remove()
         self.bodies = []
-        for k, (vertices, triangles, rows) in enumerate(groups):
+        for k, (vertices, tri, rows) in enumerate(groups):
             handle = self.server.scene.add_batched_meshes_simple(
-                f"/bodies/{k}", vertices, triangles, batched_wxyzs=orientations[rows][:, [3, 0, 1, 2]],
+                f"/bodies/{k}", vertices, tri, batched_wxyzs=orientations[rows][:, [3, 0, 1, 2]],
                 batched_positions=positions[rows], batched_scales=scales[rows], batched_colors=colours[rows],
                 side="double", lod="off", cast_shadow=False, receive_shadow=False)
-            self.bodies.append((handle, rows))
+            self.bodies.append((handle, rows, vertices, tri))
 
     def move(self, positions, orientations, scales=None, colours=None) -> None:
         """Every body to its new pose (and scale, colour where given), in one atomic update."""
         wxyz = orientations[:, [3, 0, 1, 2]]
         with self.server.atomic():
-            for handle, rows in self.bodies:
+            for handle, rows, *_ in self.bodies:
                 handle.batched_positions = positions[rows]
                 handle.batched_wxyzs = wxyz[rows]
                 if scales is not None:
@@ -277,6 +285,7 @@ class LiveView:
         self._deadline = None
         self._wind_arrows = None
         self.sink = None
+        self.database = load_database()  # once: a restart builds only the bodies and the simulator
         self._gui()
 
     def load_scene(self, *, count_scale: float | None = None):
@@ -364,11 +373,13 @@ class LiveView:
         if sink.t0 is None:
             sink.t0, sink.n0 = now, sink.frames
         due = sink.t0 + (sink.frames - sink.n0) / sink.fps
-        if due > now:
-            self._stop.wait(min(due - now, self._deadline - now if self._deadline else due - now))
-            if self._over():
+        while due > now:  # (a control's change wakes it: a restart does not wait for the frame's time)
+            self._wake.wait(due - now)
+            self._wake.clear()
+            if self._over() or c.restart_at is not None:
                 sink.done = True
                 return False
+            now = time.perf_counter()
         return True
 
     def shown_frame(self, sink: ViewSink, code: int) -> None:
@@ -410,6 +421,8 @@ class LiveView:
         t_start = time.perf_counter()
         self._deadline = None if self.duration is None else t_start + self.duration
         self._first_frame, self._pending, self._window, self._status_at = None, None, [], 0.0
+        self.frames, self.latencies = 0, []
+        self._stop.clear()
         try:
             while not self._over():
                 c = self.controls
@@ -420,7 +433,7 @@ class LiveView:
                     self._wind_arrows.remove()
                     self._wind_arrows = None
                 self.sink = ViewSink(self)
-                simulate(scene, [self.sink], device=self.device)
+                simulate(scene, [self.sink], device=self.device, database=self.database)
         except (Interrupted, KeyboardInterrupt):  # Ctrl-C ends a live view: the summary still comes
             pass
         pop = getattr(self.sink, "population", None)

@@ -148,7 +148,7 @@ def test_view_shows_the_positions_run_writes_and_restarts_on_a_control(tmp_path,
         summary = view.run()
         sink = view.sink
         shown = np.zeros((sink.population.count, 3))
-        for handle, rows in page.bodies:
+        for handle, rows, *_ in page.bodies:
             shown[rows] = handle.batched_positions
     finally:
         page.stop()
