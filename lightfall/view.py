@@ -273,6 +273,7 @@ class LiveView:
         self.overrides = dict(overrides or {})
         scene = self.load_scene(count_scale=count_scale)
         wind = scene.wind
+        self.has_wind = wind is not None
         self.controls = Controls(seed=int(scene.seed), count_scale=float(count_scale),
                                  wind_speed=float(wind.speed) if wind is not None else 0.0,
                                  wind_direction=float(wind.direction) if wind is not None else 0.0)
@@ -294,7 +295,7 @@ class LiveView:
         over = dict(self.overrides)
         if c is not None:
             over["scene.seed"] = c.seed
-            if c.wind_speed > 0 or over.get("wind.speed") is not None:
+            if c.wind_speed > 0 or self.has_wind:  # (0 on a scene with wind: still air)
                 over.update({"wind.speed": c.wind_speed, "wind.direction": c.wind_direction})
             count_scale = c.count_scale
         scene = load_scene(self.scene_file, over or None)

@@ -22,7 +22,7 @@ from pxr import Usd, UsdGeom  # noqa: E402
 from lightfall.cli import main  # noqa: E402
 from lightfall.run import run_scene  # noqa: E402
 from lightfall.scene import load_scene, scaled  # noqa: E402
-from lightfall.view import LiveView, Page  # noqa: E402
+from lightfall.view import STATE_RGB, LiveView, Page, Playback  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 LAST_LINE = re.compile(r"^view: (\d+) bodies, (\d+) frames, ([0-9.]+) frames/s$")
@@ -145,21 +145,50 @@ def test_view_shows_the_positions_run_writes_and_restarts_on_a_control(tmp_path,
     try:
         view = LiveView(scene_file, page, device=device, count_scale=0.02, duration=3.0, overrides=over)
         threading.Timer(1.2, view.change, kwargs={"seed": 7}).start()
+        threading.Timer(2.0, view.change, kwargs={"colour": "regime"}).start()
         summary = view.run()
         sink = view.sink
         shown = np.zeros((sink.population.count, 3))
+        colours = np.zeros((sink.population.count, 3), dtype=np.uint8)
         for handle, rows, *_ in page.bodies:
             shown[rows] = handle.batched_positions
+            colours[rows] = handle.batched_colors
     finally:
         page.stop()
     assert len(summary["restart_latency_s"]) == 1 and summary["restart_latency_s"][0] < 1.0
     assert sink.scene.seed == 7 and summary["frames"] > 10
+    np.testing.assert_array_equal(colours, STATE_RGB[sink.regime])  # colour by regime: no restart
     code = sink.last_code
     scene = scaled(load_scene(scene_file, {**over, "scene.seed": 7, "scene.frames": code - sink.scene.start_frame + 1}), 0.02)
     out = tmp_path / "run.usdc"
     run_scene(scene, out, device=device, progress=False)
     np.testing.assert_allclose(shown, _usd_positions(out, code), atol=1e-5)
     assert np.ptp(shown[:, 2]) > 0.01  # bodies at different heights: not all still at the release
+
+
+def test_playback_of_a_written_file(tmp_path, device):
+    """lightfall view OUT.usdc: every instance of a run's file, each frame as pxr reads it."""
+    scene = scaled(load_scene(ROOT / "scenes" / "tree.toml", {"scene.frames": 12, "output.motion_samples": 2}), 0.01)
+    out = tmp_path / "t.usdc"
+    run_scene(scene, out, device=device, progress=False)
+    page = Page(host="127.0.0.1", port=0)
+    try:
+        play = Playback(out, page, duration=0.3)
+        summary = play.run()
+        shown = np.zeros((scene.total_count, 3))
+        for handle, rows, *_ in page.bodies:
+            shown[rows] = handle.batched_positions
+        frame = play.frame
+    finally:
+        page.stop()
+    assert summary["bodies"] == scene.total_count and play.frames == 12 and 2 <= summary["frames"] <= 12
+    stage = Usd.Stage.Open(str(out))
+    mpu = UsdGeom.GetStageMetersPerUnit(stage)
+    inst = next(UsdGeom.PointInstancer(p) for p in stage.Traverse() if p.IsA(UsdGeom.PointInstancer))
+    p = np.asarray(inst.GetPositionsAttr().Get(scene.start_frame + frame), dtype=np.float64) * mpu
+    if UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.y:
+        p = np.column_stack([p[:, 0], -p[:, 2], p[:, 1]])  # y up -> z up
+    np.testing.assert_allclose(shown, p, atol=1e-5)
 
 
 @pytest.mark.slow
