@@ -57,10 +57,10 @@ def run(device="cpu", scene: str = "tree", count_scale: float = 5.0, seconds: fl
     where = "headless chromium on the page" if proc is not None else "no browser on the page"
     n = plain["bodies"]
     return [
-        {"name": f"view.{scene}.{n}", "metric": "frames_per_s", "value": plain["frames_per_s"],
+        {"name": f"view.{scene}.{n}" + (f".fps{fps:g}" if fps else ""), "metric": "frames_per_s", "value": plain["frames_per_s"],
          "min": plain["frames_per_s"], "median": plain["frames_per_s"], "max": plain["frames_per_s"],
          "frames": plain["frames"], "bodies": n, "note": f"{where}; the scene's fps {fps or 'its own'}"},
-        {"name": f"view.{scene}.{n}.restart", "metric": "latency_s", "value": lat[len(lat) // 2] if lat else float("nan"),
+        {"name": f"view.{scene}.{n}" + (f".fps{fps:g}" if fps else "") + ".restart", "metric": "latency_s", "value": lat[len(lat) // 2] if lat else float("nan"),
          "min": lat[0] if lat else float("nan"), "median": lat[len(lat) // 2] if lat else float("nan"),
          "max": lat[-1] if lat else float("nan"), "samples": lat,
          "note": "seed change to the restarted simulation's first frame sent"},
