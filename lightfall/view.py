@@ -208,7 +208,7 @@ class ViewSink(FrameSink):
     def __init__(self, view: "LiveView"):
         self.view = view
         self.frames = 0
-        self.last_position = None
+        self.last_code = None
 
     def begin(self, scene, population, device) -> None:
         v = self.view
@@ -251,7 +251,6 @@ class ViewSink(FrameSink):
             self.shown = shown.copy()
             scales = np.where(shown[:, None], self.scale, 0.0).astype(np.float32)
         v.page.move(f.position, f.orientation, scales, self._colours(f.motion, f.landed))
-        self.last_position = f.position.copy()
         self.last_code = code
         if self.wind is not None and self.frames % WIND_ARROW_EVERY == 0:
             v.draw_wind(self.wind)
@@ -429,7 +428,14 @@ class LiveView:
                 c = self.controls
                 with c.lock:
                     self._pending, c.restart_at = c.restart_at, None
-                scene = self.load_scene()
+                try:
+                    scene = self.load_scene()
+                except LightfallError as e:  # a control's value the scene refuses: said on the page
+                    self.page.status.content = f"**cannot restart:** {e}"
+                    while not self._over() and c.restart_at is None:
+                        self._wake.wait(0.1)
+                        self._wake.clear()
+                    continue
                 if self._wind_arrows is not None and scene.wind is None:
                     self._wind_arrows.remove()
                     self._wind_arrows = None
