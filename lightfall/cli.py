@@ -18,7 +18,7 @@ from lightfall.errors import LightfallError
 from lightfall.signals import Interrupted, signal_guard
 
 #: The order subcommands are listed in ``--help``; any other module in commands/ follows.
-COMMAND_ORDER = ["run", "assemble", "job", "preview", "stats", "classify", "db", "wind", "blender_script"]
+COMMAND_ORDER = ["run", "assemble", "job", "view", "preview", "stats", "classify", "db", "wind", "blender_script"]
 
 
 class ArgumentParser(argparse.ArgumentParser):

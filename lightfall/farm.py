@@ -41,6 +41,7 @@ from lightfall.signals import signal_guard
 from lightfall.usd import InstancerWriter, files
 from lightfall.usd.clips import author_clip_set, clip_folder_in_use, clip_folder_of, write_manifest
 from lightfall.usd.samples import SAMPLED
+from lightfall.sinks import write_detach_layers
 
 #: Layer metadata keys of a chunk's stamp (besides ``lightfall:version``, which every output has).
 HASH_KEY = "lightfall:scene_hash"
@@ -272,8 +273,6 @@ def assemble(scene, output, *, partial: bool = False, format: str | None = None)
     replaces its file in the chunk folder and never alters an assembled output; the next
     ``assemble`` switches to the new chunks in one rename. Returns a summary (chunks used,
     missing, seconds)."""
-    from lightfall.run import write_detach_layers  # (run writes chunks with farm's stamps)
-
     t0 = time.perf_counter()
     output = files.output_target(Path(output))
     folder = chunk_dir(output)
