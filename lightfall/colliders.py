@@ -37,8 +37,10 @@ def heightfield_triangles(height: np.ndarray, origin=(0.0, 0.0), cell_size: floa
 
 
 #: Host bytes a height field's node takes while it is made into a mesh: its vertex and two
-#: triangles (float64, int64), the index grids and temporaries, and Warp's mesh and BVH.
-HEIGHTFIELD_BYTES_PER_NODE = 320
+#: triangles (float64, int64), the index grids and temporaries, and Warp's mesh and BVH (peak
+#: resident memory of a run over a 1500 x 1500 field, less that of the run without it: 470 B
+#: a node, CPU).
+HEIGHTFIELD_BYTES_PER_NODE = 480
 
 
 def read_heightfield(path: Path, name: str) -> tuple[np.ndarray, np.ndarray, str]:

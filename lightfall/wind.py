@@ -569,8 +569,10 @@ def volume_from_grid(velocity: np.ndarray, origin, voxel_size, device="cpu"):
 
 
 #: Host bytes a node of a dense wind grid takes while read (float64 for the checks, the float32
-#: copy kept, the NanoVDB volume built from it), per velocity component.
-VOLUME_BYTES_PER_VALUE = 40
+#: copy kept, the NanoVDB volume built from it), per velocity component (peak resident memory
+#: of a run over a 2 x 120^3 grid of random velocities, less that of the run without it: 12 B a
+#: value, CPU; 20 B at 300^3 on another machine): 24, to spare.
+VOLUME_BYTES_PER_VALUE = 24
 #: Most grids of one NanoVDB file.
 MAX_NVDB_GRIDS = 1024
 

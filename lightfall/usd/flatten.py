@@ -32,6 +32,7 @@ def flatten(source: str | Path, destination: str | Path, *, format: str | None =
                              "does not exist")
     layers = usd_layers(source, "flatten", "a .usdc/.usda/.usd written by lightfall run")
     check_not_input(destination, layers, "flatten")
+    files.remove_stale(destination)  # what killed flattens into this file left behind
     try:
         stage = Usd.Stage.Open(str(source))
     except Tf.ErrorException as e:
