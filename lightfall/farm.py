@@ -309,15 +309,19 @@ def assemble(scene, output, *, partial: bool = False, format: str | None = None)
             except BaseException:
                 shutil.rmtree(snapshot, ignore_errors=True)
                 raise
-    except OSError as e:
-        raise LightfallError(f"output: writing {str(output)!r} failed ({e.strerror or e}); the output was left as "
-                             "it was") from None
+    except (OSError, Tf.ErrorException) as e:  # a full disk, a read-only folder: USD's or the system's word
+        raise LightfallError(f"output: writing {str(output)!r} failed ({files.failure_text(e)}); the output was "
+                             "left as it was") from None
     finally:
         files.remove(str(temp), str(temp_snapshot))
     if previous is not None and previous not in (folder, snapshot) and not clip_folder_in_use(previous):
         shutil.rmtree(previous, ignore_errors=True)  # the replaced assembly's own folder, read by no other
     # the layers that hide detached instances on their source, for the whole shot (the tasks write none)
-    layers = write_detach_layers(scene, population, output)
+    try:
+        layers = write_detach_layers(scene, population, output)
+    except Tf.ErrorException as e:
+        raise LightfallError(f"output: {str(output)!r} was written, but its detach layers were not "
+                             f"({files.failure_text(e)})") from None
     return {"output": str(output), "chunks": [str(r) for r, _ in good], "missing": [str(r) for r, _ in bad],
             "clip_folder": str(folder), "assembled_folder": str(snapshot), "seconds": time.perf_counter() - t0,
             "detach_layers": [str(p) for p in layers]}

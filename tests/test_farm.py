@@ -571,3 +571,21 @@ def test_job_onto_an_unwritable_folder_is_one_line(wind_job, monkeypatch, capsys
     assert [p.name for p in (job / "bundle").iterdir()] == []
     assert cli("job", "--job-dir", str(job / "bundle"), "--format", "opencue") == 0
     assert [p.name for p in (job / "bundle").iterdir()] == ["outline.py"]
+
+
+@pytest.mark.slow
+def test_assemble_onto_a_full_disk_is_one_line(wind_job):
+    """A file-size limit (``ulimit -f``: writes fail as on a full disk) stops assemble with one
+    line, the output and the folder as they were."""
+    import resource
+
+    job, cli, _ = wind_job
+    assert cli("run", "--frame-range", "1-3") == 0 and cli("run", "--frame-range", "4-6") == 0
+    listing = sorted(p.name for p in job.iterdir())
+    r = subprocess.run([sys.executable, "-m", "lightfall", "assemble", str(job / "s.toml"), "-o", str(job / "out.usdc")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120,
+                       preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024)))
+    err = [line for line in r.stderr.splitlines() if "CUDA" not in line]
+    assert r.returncode == 2 and len(err) == 1 and err[0].startswith("lightfall: error: "), r.stderr[-2000:]
+    assert "File too large" in err[0]
+    assert sorted(p.name for p in job.iterdir()) == listing
