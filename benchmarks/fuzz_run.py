@@ -616,8 +616,9 @@ def _values(out: Path):
 
 
 def run_asset_case(i: int, seed: int, folder: Path) -> dict:
-    """One asset case through ``lightfall run``: legal ones run to a finite output, faults are
-    refused in one line; the inputs are never changed and no temporary is left."""
+    """One asset case through ``lightfall run`` (or, for a USD file, ``lightfall flatten``; or a
+    farm job, :func:`run_farm_case`): legal ones run to a finite output, faults are refused in
+    one line; the inputs are never changed and no temporary is left."""
     import hashlib
 
     import numpy as np
@@ -631,6 +632,12 @@ def run_asset_case(i: int, seed: int, folder: Path) -> dict:
         return res
     what, legal, extra, out_name = generate_asset_case(rng, case)
     out = case / (out_name or "out.usdc")
+    usd = next((case / n for n in ("src.usda", "p.usda") if (case / n).exists() or (case / n).is_symlink()), None)
+    if usd is not None and rng.random() < FLATTEN_SHARE:  # the same file through lightfall flatten
+        what, legal = f"flatten {what}", legal or what.split(": ", 1)[1] in CONTENT_FAULTS
+        command = ["flatten", str(usd), str(out)]
+    else:
+        command = ["run", str(case / "s.toml"), "-o", str(out), "--device", "cpu", "--no-progress", *extra]
 
     def snapshot():
         return {p.name: hashlib.sha256(p.read_bytes()).hexdigest() for p in case.iterdir()
@@ -640,7 +647,7 @@ def run_asset_case(i: int, seed: int, folder: Path) -> dict:
     res = {"i": i, "what": what, "legal": legal}
 
     def one():
-        rc, err = _cli(["run", str(case / "s.toml"), "-o", str(out), "--device", "cpu", "--no-progress", *extra])
+        rc, err = _cli(command)
         return {"rc": rc, "stderr": err[:500]}
 
     res.update(_timed(one))
@@ -649,7 +656,9 @@ def run_asset_case(i: int, seed: int, folder: Path) -> dict:
     after = snapshot() if out_name is None else {**snapshot(), out.name: hashlib.sha256(out.read_bytes()).hexdigest()}
     res["data_loss"] = any(after.get(k) != v for k, v in inputs.items() if k != "out.usdc")
     res["stray"] = [p.name for p in case.iterdir() if p.name.startswith(".")]
-    if res.get("rc") == 0:
+    if res.get("rc") == 0 and command[0] == "flatten":  # a copy of what the file holds, NaN or not
+        res["finite"] = _values(out) is not None
+    elif res.get("rc") == 0:
         values = _values(out)
         res["finite"] = values is not None and all(np.all(np.isfinite(v)) for v in values)
     else:
@@ -661,6 +670,13 @@ def run_asset_case(i: int, seed: int, folder: Path) -> dict:
 
 #: Share of the asset family's cases that are farm jobs.
 FARM_SHARE = 0.35
+#: Share of the USD asset cases that go through ``lightfall flatten`` instead of ``run``.
+FLATTEN_SHARE = 0.25
+#: Faults in what a USD file holds, not in the file or its composition: a scene cannot use it,
+#: but flatten copies it (legal there).
+CONTENT_FAULTS = {"NaN mesh point", "inf mesh point", "zero-area mesh", "mesh 1e30 away", "NaN point", "inf point",
+                  "NaN instance position", "NaN instance orientation", "negative-scale instances",
+                  "zero-scale instance"}
 
 
 def _timed(fn) -> dict:

@@ -1047,3 +1047,17 @@ def test_a_failure_after_the_output_was_replaced_does_not_say_nothing_was_writte
     (line,) = capsys.readouterr().err.strip().splitlines()
     assert "was written, but its detach layers were not" in line and "nothing was written" not in line
     assert out.is_file() and leftovers(tmp_path) == []
+
+
+@pytest.mark.slow
+def test_generated_asset_and_farm_faults_through_the_commands():
+    """A short run of benchmarks/fuzz_run.py --family assets (its full run: >= 1000 cases,
+    docs/performance.md): faulty assets refused in one line by run and flatten, legal ones run,
+    farm jobs refuse stale or altered chunks; no traceback, crash, hang, silent acceptance,
+    data loss or stray file."""
+    from benchmarks.fuzz_run import drive
+
+    report = drive(60, seed=12, workers=1, family="assets")
+    f = report["figures"]
+    assert f["scenes"] == 60 and f["legal"] > 5 and f["nonsense"] > 15 and f["farm_cases"] > 5
+    assert report["failures"] == [], report["failures"][:3]
