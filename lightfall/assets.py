@@ -78,9 +78,10 @@ def regular_file(path: str | Path, key: str, what: str) -> Path:
     return Path(os.path.realpath(path))
 
 
-def read_bytes(path: str | Path, key: str, what: str) -> bytes:
-    """The whole content of the regular file ``path`` (:func:`regular_file`), opened without
-    blocking (a FIFO swapped in after the check is refused, never waited on)."""
+def _blocks(path: str | Path, key: str, what: str):
+    """The content of the regular file ``path`` (:func:`regular_file`) in blocks of at most 16
+    MiB, opened without blocking (a FIFO swapped in after the check is refused, never waited
+    on), and checked again on the open file; the first item is its ``os.stat_result``."""
     p = regular_file(path, key, what)
     try:
         fd = os.open(p, os.O_RDONLY | getattr(os, "O_NONBLOCK", 0) | getattr(os, "O_CLOEXEC", 0))
@@ -91,18 +92,37 @@ def read_bytes(path: str | Path, key: str, what: str) -> bytes:
         if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_ASSET_BYTES:
             raise LightfallError(f"{key}: {_name(path)} is not a regular file of at most {MAX_ASSET_BYTES >> 30} GiB; "
                                  f"{what} is required")
-        chunks, left = [], st.st_size
+        yield st
+        left = st.st_size
         while left > 0:
             b = os.read(fd, min(left, 1 << 24))
             if not b:
                 break
-            chunks.append(b)
+            yield b
             left -= len(b)
-        return b"".join(chunks)
     except OSError as e:
         raise LightfallError(f"{key}: {_name(path)} cannot be read ({e.strerror or e}); {what} is required") from None
     finally:
         os.close(fd)
+
+
+def read_bytes(path: str | Path, key: str, what: str) -> bytes:
+    """The whole content of the regular file ``path`` (:func:`_blocks`)."""
+    blocks = _blocks(path, key, what)
+    next(blocks)
+    return b"".join(blocks)
+
+
+def file_digest(path: str | Path, key: str, what: str) -> tuple[str, int, tuple[int, int]]:
+    """SHA-256 (hex), size and identity (device, inode) of the regular file ``path``, read in
+    blocks from one open file (a file renamed over it meanwhile is not mixed in)."""
+    blocks = _blocks(path, key, what)
+    st = next(blocks)
+    h, size = hashlib.sha256(), 0
+    for b in blocks:
+        h.update(b)
+        size += len(b)
+    return h.hexdigest(), size, (st.st_dev, st.st_ino)
 
 
 def available_host_bytes() -> int | None:
@@ -436,5 +456,9 @@ def _dependencies(layer) -> list[str]:
 
 
 def usd_digest(layers: list[Path], key: str) -> str:
-    """SHA-256 of a USD asset's content: every file of its composition (:func:`usd_layers`)."""
-    return digest_bytes(*(read_bytes(p, key, "a USD file") for p in layers))
+    """SHA-256 of a USD asset's content: every file of its composition (:func:`usd_layers`),
+    each hashed in blocks (as :func:`digest_bytes` of their bytes)."""
+    h = hashlib.sha256()
+    for p in layers:
+        h.update(bytes.fromhex(file_digest(p, key, "a USD file")[0]))
+    return h.hexdigest()

@@ -7,7 +7,6 @@ view of them. docs/design.md §13.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass, field
 from pathlib import Path
 

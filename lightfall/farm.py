@@ -34,7 +34,7 @@ from pathlib import Path
 from pxr import Sdf, Tf
 
 from lightfall import __version__
-from lightfall.assets import regular_file, unique_temp
+from lightfall.assets import file_digest, unique_temp
 from lightfall.errors import LightfallError
 from lightfall.population import sample_population
 from lightfall.signals import signal_guard
@@ -132,7 +132,7 @@ def seal_chunk(chunk: Path, scene, frames: FrameRange) -> Path:
     bytes, under a temporary name renamed into place. A chunk without one (its task was killed
     between the two renames) is not valid; one whose bytes changed after is refused."""
     chunk = Path(chunk)
-    digest, size, _ = file_digest(chunk)
+    digest, size, _ = chunk_digest(chunk)
     body = {HASH_KEY: scene_hash(scene), RANGE_KEY: str(frames), "lightfall:version": __version__,
             "sha256": digest, "bytes": size}
     target = stamp_path(chunk)
@@ -148,16 +148,9 @@ def seal_chunk(chunk: Path, scene, frames: FrameRange) -> Path:
     return target
 
 
-def file_digest(path: Path) -> tuple[str, int, tuple[int, int]]:
-    """SHA-256 (hex), size and identity (device, inode) of a regular file's bytes, read in
-    blocks from one open file (a file renamed over it meanwhile is not mixed in)."""
-    h, size = hashlib.sha256(), 0
-    with open(regular_file(path, "chunk", "a chunk file"), "rb") as fh:
-        st = os.fstat(fh.fileno())
-        while block := fh.read(1 << 24):
-            h.update(block)
-            size += len(block)
-    return h.hexdigest(), size, (st.st_dev, st.st_ino)
+def chunk_digest(path: Path) -> tuple[str, int, tuple[int, int]]:
+    """SHA-256 (hex), size and identity (device, inode) of a chunk file (lightfall.assets.file_digest)."""
+    return file_digest(path, "chunk", "a chunk file")
 
 
 def _stamp(chunk: Path) -> dict | None:
@@ -200,7 +193,7 @@ def chunk_problem(path: Path, scene, frames: FrameRange, digest: str | None = No
     if seal.get(RANGE_KEY) != str(frames):
         return f"holds frames {seal.get(RANGE_KEY)}, not {frames}"
     try:
-        sha, size, identity = file_digest(path)
+        sha, size, identity = chunk_digest(path)
     except LightfallError:
         return "cannot be read"
     if (seal.get("sha256"), seal.get("bytes")) != (sha, size):
@@ -342,7 +335,7 @@ def _link_chunks(ranges: list[FrameRange], output: Path, into: Path, checked: di
             same = (st.st_dev, st.st_ino) == checked.get(src)
         except OSError:
             shutil.copyfile(src, dst)
-            same = (_stamp(src) or {}).get("sha256") == file_digest(dst)[0]
+            same = (_stamp(src) or {}).get("sha256") == chunk_digest(dst)[0]
         if not same:
             raise LightfallError(f"assemble: chunk {str(src)!r} (frames {r}) was replaced while it was assembled; "
                                  "run assemble again once its task has finished")

@@ -26,7 +26,7 @@ from lightfall.phase import classify_fuzzy
 from lightfall.population import ID_STRIDE, STREAMS, uniform
 from lightfall.primitives import MotionParams
 from lightfall.scene import FRAMES_PER_CLIP, detach_layer_path
-from lightfall.signals import STOP_SIGNALS, Interrupted, SignalGuard, signal_guard  # noqa: F401 (re-exported)
+from lightfall.signals import Interrupted, signal_guard
 
 
 @dataclass(frozen=True)

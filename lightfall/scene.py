@@ -38,7 +38,6 @@ import math
 import os
 import re as _re
 import tomllib
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 

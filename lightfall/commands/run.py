@@ -10,6 +10,7 @@ from pathlib import Path
 from lightfall.cli import positive_float
 from lightfall.errors import LightfallError
 from lightfall.scene import FRAMES_PER_CLIP, MAX_WRITERS, check_output
+from lightfall.signals import Interrupted, signal_guard
 
 
 def register(sub) -> None:
@@ -111,7 +112,7 @@ def check_summary_path(name: str | None) -> Path | None:
 
 
 def run(args) -> int:
-    from lightfall.run import Interrupted, run_scene, signal_guard
+    from lightfall.run import run_scene
 
     scene = load(args)
     out = Path(args.output) if args.output else default_output(scene, args.scene)
