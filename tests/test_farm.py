@@ -589,3 +589,21 @@ def test_assemble_onto_a_full_disk_is_one_line(wind_job):
     assert r.returncode == 2 and len(err) == 1 and err[0].startswith("lightfall: error: "), r.stderr[-2000:]
     assert "File too large" in err[0]
     assert sorted(p.name for p in job.iterdir()) == listing
+
+
+def test_a_signal_stops_job_with_nothing_written(wind_job, monkeypatch, capsys):
+    from lightfall.commands import job as job_command
+
+    job, cli, _ = wind_job
+    original = job_command.yaml.safe_dump
+
+    def signalled(*a, **kw):
+        text = original(*a, **kw)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return text
+
+    monkeypatch.setattr(job_command.yaml, "safe_dump", signalled)
+    assert cli("job", "--job-dir", str(job / "bundle")) == 143
+    assert "interrupted" in capsys.readouterr().err
+    assert not (job / "bundle" / "template.yaml").exists()
+    assert [p.name for p in (job / "bundle").iterdir() if p.name.startswith(".")] == []
