@@ -34,7 +34,7 @@ from pathlib import Path
 from pxr import Sdf, Tf
 
 from lightfall import __version__
-from lightfall.assets import regular_file, unique_temp
+from lightfall.assets import file_digest, unique_temp
 from lightfall.errors import LightfallError
 from lightfall.population import sample_population
 from lightfall.signals import signal_guard
@@ -134,7 +134,7 @@ def seal_chunk(chunk: Path, scene, frames: FrameRange) -> Path:
     bytes, under a temporary name renamed into place. A chunk without one (its task was killed
     between the two renames) is not valid; one whose bytes changed after is refused."""
     chunk = Path(chunk)
-    digest, size, _ = file_digest(chunk)
+    digest, size, _ = chunk_digest(chunk)
     body = {HASH_KEY: scene_hash(scene), RANGE_KEY: str(frames), "lightfall:version": __version__,
             "sha256": digest, "bytes": size}
     target = stamp_path(chunk)
@@ -150,16 +150,9 @@ def seal_chunk(chunk: Path, scene, frames: FrameRange) -> Path:
     return target
 
 
-def file_digest(path: Path) -> tuple[str, int, tuple[int, int]]:
-    """SHA-256 (hex), size and identity (device, inode) of a regular file's bytes, read in
-    blocks from one open file (a file renamed over it meanwhile is not mixed in)."""
-    h, size = hashlib.sha256(), 0
-    with open(regular_file(path, "chunk", "a chunk file"), "rb") as fh:
-        st = os.fstat(fh.fileno())
-        while block := fh.read(1 << 24):
-            h.update(block)
-            size += len(block)
-    return h.hexdigest(), size, (st.st_dev, st.st_ino)
+def chunk_digest(path: Path) -> tuple[str, int, tuple[int, int]]:
+    """SHA-256 (hex), size and identity (device, inode) of a chunk file (lightfall.assets.file_digest)."""
+    return file_digest(path, "chunk", "a chunk file")
 
 
 def _stamp(chunk: Path) -> dict | None:
@@ -202,7 +195,7 @@ def chunk_problem(path: Path, scene, frames: FrameRange, digest: str | None = No
     if seal.get(RANGE_KEY) != str(frames):
         return f"holds frames {seal.get(RANGE_KEY)}, not {frames}"
     try:
-        sha, size, identity = file_digest(path)
+        sha, size, identity = chunk_digest(path)
     except LightfallError:
         return "cannot be read"
     if (seal.get("sha256"), seal.get("bytes")) != (sha, size):
@@ -309,15 +302,19 @@ def assemble(scene, output, *, partial: bool = False, format: str | None = None)
             except BaseException:
                 shutil.rmtree(snapshot, ignore_errors=True)
                 raise
-    except OSError as e:
-        raise LightfallError(f"output: writing {str(output)!r} failed ({e.strerror or e}); the output was left as "
-                             "it was") from None
+    except (OSError, Tf.ErrorException) as e:  # a full disk, a read-only folder: USD's or the system's word
+        raise LightfallError(f"output: writing {str(output)!r} failed ({files.failure_text(e)}); the output was "
+                             "left as it was") from None
     finally:
         files.remove(str(temp), str(temp_snapshot))
     if previous is not None and previous not in (folder, snapshot) and not clip_folder_in_use(previous):
         shutil.rmtree(previous, ignore_errors=True)  # the replaced assembly's own folder, read by no other
     # the layers that hide detached instances on their source, for the whole shot (the tasks write none)
-    layers = write_detach_layers(scene, population, output)
+    try:
+        layers = write_detach_layers(scene, population, output)
+    except Tf.ErrorException as e:
+        raise LightfallError(f"output: {str(output)!r} was written, but its detach layers were not "
+                             f"({files.failure_text(e)})") from None
     return {"output": str(output), "chunks": [str(r) for r, _ in good], "missing": [str(r) for r, _ in bad],
             "clip_folder": str(folder), "assembled_folder": str(snapshot), "seconds": time.perf_counter() - t0,
             "detach_layers": [str(p) for p in layers]}
@@ -338,7 +335,7 @@ def _link_chunks(ranges: list[FrameRange], output: Path, into: Path, checked: di
             same = (st.st_dev, st.st_ino) == checked.get(src)
         except OSError:
             shutil.copyfile(src, dst)
-            same = (_stamp(src) or {}).get("sha256") == file_digest(dst)[0]
+            same = (_stamp(src) or {}).get("sha256") == chunk_digest(dst)[0]
         if not same:
             raise LightfallError(f"assemble: chunk {str(src)!r} (frames {r}) was replaced while it was assembled; "
                                  "run assemble again once its task has finished")
