@@ -70,7 +70,8 @@ def test_blender_draws_each_leaf_where_the_file_says_and_blur_pairs_the_same_lea
         assert np.abs(got[t][:, :3] - expect[t]).max() < 1e-5, t  # index i is body i, where the file puts it
         # turned as the file says, to the half precision of `orientations` that Blender reads
         q = quat_y_to_z(np.array([[*o.GetImaginary(), o.GetReal()] for o in pi.GetOrientationsAttr().Get(t)]))
-        cos = np.abs(np.sum(q * got[t][:, 3:], axis=1)) / np.linalg.norm(got[t][:, 3:], axis=1)
+        cos = np.abs(np.sum(q * got[t][:, 3:], axis=1)) / np.linalg.norm(got[t][:, 3:], axis=1) \
+            / np.linalg.norm(q, axis=1)
         assert np.degrees(2 * np.arccos(np.clip(cos, 0, 1))).max() < 0.5, t
     got = {t: g[:, :3] for t, g in got.items()}
     # what the blur pairs across the shutter is one leaf: it moves at most as fast as leaves fall
