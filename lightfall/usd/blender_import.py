@@ -29,6 +29,7 @@ import os
 import sys
 
 import bpy
+from mathutils import Vector
 
 #: Point attribute type of a primvar, by its USD value type.
 ATTRIBUTE_TYPES = {"float[]": "FLOAT", "double[]": "FLOAT", "int[]": "INT", "int64[]": "INT", "bool[]": "BOOLEAN",
@@ -177,8 +178,6 @@ def stop_following() -> None:
 def render(png: str, frame: int, *, size: int = 320, samples: int = 16) -> None:
     """Render ``frame`` to ``png`` (Cycles, CPU) through a camera that frames the instances,
     the primvars at that frame (:func:`stop_following` after going there)."""
-    from mathutils import Vector
-
     scene = bpy.context.scene
     scene.frame_set(frame)
     stop_following()
