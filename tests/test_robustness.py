@@ -476,7 +476,7 @@ def test_hostile_scene_is_refused_in_one_line_or_runs_finite(case, doc, args, ke
         assert isinstance(seed, int) and seed == parse_scene(tomllib.loads(scene.read_text()), "<s>").seed  # exactly
         inst = UsdGeom.PointInstancer(stage.GetPrimAtPath("/World/e"))
         for t in (stage.GetStartTimeCode(), stage.GetEndTimeCode()):
-            for attr in (inst.GetPositionsAttr(), inst.GetOrientationsfAttr(), inst.GetVelocitiesAttr()):
+            for attr in (inst.GetPositionsAttr(), inst.GetOrientationsAttr(), inst.GetVelocitiesAttr()):
                 a = np.asarray(attr.Get(t), dtype=np.float64)
                 assert a.size and np.all(np.isfinite(a)), (case, attr.GetName(), t)
     # nothing else left behind: no temporary file or folder

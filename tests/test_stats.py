@@ -305,7 +305,8 @@ def test_locked_bank_has_no_robust_spread():
 
 def test_z_up_metres_and_y_up_centimetres_measure_the_same(tmp_path, capsys):
     """The coin written z-up in metres and (as bundled) Y-up in centimetres: the reader undoes
-    the writer's axes and units, so every metric agrees to float32 rounding of the file."""
+    the writer's axes and units, so every metric agrees to float32 rounding of the file (angles to
+    the half precision of its orientations)."""
     text = (ROOT / "scenes" / "coin_in_water.toml").read_text()
     z_scene = tmp_path / "coin_z.toml"
     z_scene.write_text(text.replace('up_axis = "Y"', 'up_axis = "Z"').replace(
@@ -325,5 +326,7 @@ def test_z_up_metres_and_y_up_centimetres_measure_the_same(tmp_path, capsys):
     for key in y:
         a, b = y[key]["value"], z[key]["value"]
         assert (a is None) == (b is None), key
-        if a is not None:
-            assert b == pytest.approx(a, rel=1e-3, abs=1e-6), key
+        if a is not None:  # from the half-float orientations, rounded in each frame's axes: <= 0.07 deg a
+            # sample, 12 um at the 1 cm radius of an outline
+            tol = {"deg": 0.1, "mm": 0.02}.get(y[key]["unit"].split("/")[0], 1e-6)
+            assert b == pytest.approx(a, rel=1e-3, abs=tol), key
