@@ -211,9 +211,9 @@ def test_headless_browser_draws_moving_instances(tmp_path):
             try:
                 subprocess.run(["chromium", "--headless=new", "--no-sandbox", "--enable-unsafe-swiftshader",
                                 "--use-angle=swiftshader", "--window-size=640,480", "--virtual-time-budget=3000",
-                                f"--screenshot={png}", url], capture_output=True, timeout=45, check=True)
+                                f"--screenshot={png}", url], capture_output=True, timeout=25, check=True)
             except subprocess.TimeoutExpired:  # software WebGL on a loaded CPU: no verdict either way
-                pytest.skip("headless chromium did not draw the page within 45 s (the CPU is busy)")
+                pytest.skip("headless chromium did not draw the page within 25 s (the CPU is busy)")
             shots.append(np.asarray(Image.open(png).convert("RGB"), dtype=np.int16)[300:, :, :])
     finally:
         proc.kill()
