@@ -25,7 +25,9 @@ is derived (:data:`MOTION_COUNT`). Two families of path (docs/design.md §5):
 - bit 6 (:attr:`BodyFlags.SLERP`): the splice orientation offset of the last planar <-> Eq. 7
   splice is still turning out;
 - bit 7 (:attr:`BodyFlags.SETTLING`): touched the ground, settling flat (LANDED once at rest);
-- bits 8-10 (from :data:`REGIME_SHIFT`): the main regime k, 1..6.
+- bits 8-10 (from :data:`REGIME_SHIFT`): the main regime k, 1..6;
+- bit 11 (:attr:`BodyFlags.TRANSIENT`): in its release transient, relaxing by drag from its
+  release velocity before the Markov synthesis takes over (lightfall.kernels.transient).
 """
 
 from enum import IntEnum, IntFlag
@@ -104,6 +106,7 @@ class BodyFlags(IntFlag):
     RELEASED = 32
     SLERP = 64
     SETTLING = 128
+    TRANSIENT = 2048  # above the regime's bits 8-10
 
 
 #: Shift of the main regime k (bits 8-10) in ``State.flags``.
@@ -132,6 +135,7 @@ FLAG_LANDED = wp.constant(int(BodyFlags.LANDED))
 FLAG_RELEASED = wp.constant(int(BodyFlags.RELEASED))
 FLAG_SLERP = wp.constant(int(BodyFlags.SLERP))
 FLAG_SETTLING = wp.constant(int(BodyFlags.SETTLING))
+FLAG_TRANSIENT = wp.constant(int(BodyFlags.TRANSIENT))
 REGIME_SHIFT = wp.constant(REGIME_SHIFT_BITS)
 KIND_FLUTTER = wp.constant(int(SegmentKind.FLUTTER))
 KIND_TUMBLE = wp.constant(int(SegmentKind.TUMBLE))

@@ -66,6 +66,7 @@ from lightfall.kernels.flags import (
     FLAG_SIDE,
     FLAG_SLERP,
     FLAG_STATE_MASK,
+    FLAG_TRANSIENT,
     KIND_FLUTTER,
     KIND_TUMBLE,
     REGIME_SHIFT,
@@ -74,6 +75,7 @@ from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Collide
                                        contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
                                        outline_depth, outline_support, pack_normal, push_out, settle_pose,
                                        settle_pose_on, unpack_normal, wind_exposure)
+from lightfall.kernels.transient import Jet, transient_begin, transient_step
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -142,6 +144,10 @@ class MotionConstants:
     settle_slide: float  # share of the contact's horizontal velocity the settle starts with
     settle_spin: float  # share of the contact's yaw rate the settle starts with
     settle_spin_max: float  # rad/s: the fastest spin a settle starts with
+    # the release transient (lightfall.kernels.transient):
+    transient: int  # != 0: released bodies start from their release velocity, relaxing by drag
+    transient_handover: float  # the transient ends within this share of U of the steady descent
+    jets: wp.array(dtype=Jet)  # round turbulent jets of the carrier air (may be empty)
 
 
 @wp.struct
@@ -757,6 +763,9 @@ class Release:
     position: wp.array(dtype=wp.vec3)  # (N,) m, z up: the release point
     # (N,) or shorter, (x, y, z, w): a pose to be released in (a zero row, or none: the motion's own)
     orientation: wp.array(dtype=wp.quat)
+    # the release transient (lightfall.kernels.transient), (N,) or shorter (the rest at rest):
+    velocity: wp.array(dtype=wp.vec3)  # m/s: the velocity a body is released with
+    spin: wp.array(dtype=wp.vec3)  # rad/s, world frame: the angular velocity it is released with
 
 
 @wp.kernel
@@ -825,6 +834,8 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
     bodies.flags[i] = flags
     bodies.rng[i] = rng
     bodies.segment_rate[i] = var[0]
+    if consts.transient != 0:  # from its release velocity (lightfall.kernels.transient)
+        transient_begin(i, release.velocity, release.spin, bodies)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1457,13 +1468,18 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         if step < 0.0:
             return
         s = load_step(i, flags_in | FLAG_RELEASED, step, bodies, db)
-        s = segment_step(s, i, bodies, db, consts, launch)
+        if (flags_in & FLAG_TRANSIENT) != 0:  # the release transient (lightfall.kernels.transient)
+            s = transient_step(s, i, bodies, consts, wind, launch, colliders, volume,
+                               still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION | WANT_VELOCITY),
+                               drift_velocity(s.segment.motion, s.segment.phase, s.drift))
+        else:
+            s = segment_step(s, i, bodies, db, consts, launch)
         if s.spliced != 0:
             store_splices(s, i, bodies)
         s = splice_orientation_blend(s, i, bodies, consts, launch)
         if s.segment.motion == MOTION_PF and s.drift != 0.0:
             s = carry(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
-        if wind.enabled != 0:
+        if wind.enabled != 0 and (flags_in & FLAG_TRANSIENT) == 0:
             ws = wind_sample(i, s.step, bodies, wind, launch)
             u = ws.u
             if volume_enabled(volume) != 0:

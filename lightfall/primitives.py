@@ -194,6 +194,15 @@ class MotionParams:
     #: in air banks by tens of degrees and barely changes. 0.5: a spiral moving sideways at half
     #: its fall speed is inclined by about 13 degrees (docs/design.md §5).
     glide_tilt: float = 0.5
+    #: The release transient (lightfall.kernels.transient): a released body starts with the
+    #: velocity it has (at rest, its launch, its source's) and relaxes by quadratic drag with
+    #: its own U toward the steady descent before the Markov synthesis takes over. False: the
+    #: synthesis from the release on (the paper's model).
+    transient: bool = True
+    #: The transient ends once the velocity relative to the air is within this share of U of
+    #: the steady descent (0, 0, -U) (dimensionless): 0.1, reached from rest after about
+    #: 1.5 U / g (atanh 0.9), when the drag has taken 90 % of gravity.
+    transient_handover: float = 0.1
 
     def __post_init__(self):
         """Refuse a value the kernels cannot use, with one line naming it (the only check)."""
@@ -229,6 +238,7 @@ _RANGES = {
     "max_bank": (0.0, math.pi / 2 - 1e-6, "0 .. pi/2 rad (exclusive)"),
     "bank_limit": (0.0, math.pi / 2 - 1e-6, "0 .. pi/2 rad (exclusive; 0: the hard max_bank cap)"),
     "blend_fraction": (1e-6, math.inf, "a finite number > 0"),
+    "transient_handover": (1e-3, 1.0, "0.001 .. 1 (a share of U)"),
     "chaos_min": (1e-6, math.inf, "a finite number > 0"),
     "chaos_max": (1e-6, math.inf, "a finite number > 0"),
     "chaos_tumble_probability": (0.0, 1.0, "0 .. 1"),

@@ -23,6 +23,7 @@ from scipy.special import ndtri
 
 from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
 from lightfall.errors import LightfallError
+from lightfall.launch import launch_values
 from lightfall.phase import classify_fuzzy
 from lightfall.population import ID_STRIDE, STREAMS, uniform
 from lightfall.primitives import MotionParams
@@ -173,13 +174,16 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     params = MotionParams(ground_height=scene.ground_height)
     outlines = [outline_extents(e) for e in scene.emitters]
     factors = np.array([f for _, f in outlines] or np.zeros((0, 2)), dtype=np.float64).reshape(-1, 2)
+    launched = launch_values(scene.emitters, population.emitter, population.ids, scene.seed)
     model = build_model(speed=bodies.speed, chord=population.chord, regime=bodies.regime,
                         release_time=population.release_time, release_position=population.position,
                         body_id=population.ids,
                         half_size=np.column_stack([population.length, population.chord]) * factors[population.emitter],
                         outline=np.array([k for k, _ in outlines], dtype=np.int64)[population.emitter],
                         seed=scene.seed, database=database, matrix=matrix, initial=initial,
-                        params=params, device=device, release_orientation=population.orientation)
+                        params=params, device=device, release_orientation=population.orientation,
+                        release_velocity=None if launched is None else launched[0],
+                        release_spin=None if launched is None else launched[1], jets=scene.jets)
     wind = scene_wind(scene, device)
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,

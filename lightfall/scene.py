@@ -49,6 +49,7 @@ from pydantic_core import PydanticCustomError
 from lightfall.bodies import (FLUIDS, SHAPES, Body, Fluid, check_heavier, check_heavier_mass, make_body, make_fluid,
                               read_obj)
 from lightfall.errors import LightfallError
+from lightfall.launch import JetConfig, LaunchConfig, check_jets
 from lightfall.phase import Regime
 from lightfall.validation import (Config, Integer, Number, Range, StrictInteger, Text, Variation, Vector, choice,
                                   fail, fmt, problems, vector_check)
@@ -747,6 +748,8 @@ class Emitter(Config):
     regime: Annotated[Regime, PlainValidator(_regime)] | None = None
     #: Override of the Markov chain, or None for the default.
     markov: Annotated[MarkovConfig, BeforeValidator(lambda v: None if v == {} else v)] | None = None
+    #: The velocity and spin the bodies are released with (lightfall.launch), or None: at rest.
+    launch: LaunchConfig | None = None
 
     _body: Body = PrivateAttr()
 
@@ -1039,6 +1042,8 @@ class Scene(Config):
     colliders: tuple[ColliderConfig, ...] = Field(default_factory=tuple, alias="collider")
     #: Output defaults.
     output: OutputTable = Field(default_factory=dict, validate_default=True)
+    #: Round turbulent jets of the carrier air (``[[jet]]`` tables, lightfall.launch), in file order.
+    jets: Annotated[tuple[JetConfig, ...], AfterValidator(check_jets)] = Field(default_factory=tuple, alias="jet")
 
     _source: str = PrivateAttr("<scene>")
 

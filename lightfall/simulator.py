@@ -19,6 +19,7 @@ from lightfall.kernels import motion as kmotion
 from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
 from lightfall.population import FIRST_FREE_STREAM, uniform
 from lightfall.kernels.landing import Outline
+from lightfall.kernels.transient import Jet
 from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
 
@@ -231,12 +232,15 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
         settle_slide=params.settle_slide,
         settle_spin=params.settle_spin,
         settle_spin_max=params.settle_spin_max,
+        transient=int(params.transient),
+        transient_handover=params.transient_handover,
     )
 
 
 def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
                 half_size=None, outline=None, seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
-                device="cpu", group_bodies: bool | None = None, release_orientation=None) -> Model:
+                device="cpu", group_bodies: bool | None = None, release_orientation=None, release_velocity=None,
+                release_spin=None, jets=()) -> Model:
     """A :class:`Model` from per-body arrays (SI units).
 
     ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
@@ -253,7 +257,10 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
     given here. A body's path depends only on its id, never on its slot.
     ``release_orientation`` (N, 4) xyzw (optional; NaN rows: the motion's own) is the pose a
-    body is released in (a source instance's, a surface's), turning out into its motion's."""
+    body is released in (a source instance's, a surface's), turning out into its motion's.
+    ``release_velocity`` (N, 3) m/s and ``release_spin`` (N, 3) rad/s (optional; default at
+    rest) are what a body starts its release transient with (lightfall.launch), ``jets`` the
+    carrier air's round jets (lightfall.launch.JetConfig, in SI units, z up)."""
     device = wp.get_device(device)
     b = body_inputs(speed=speed, omega=omega, chord=chord, regime=regime, release_time=release_time,
                     release_position=release_position, body_id=body_id, half_size=half_size, outline=outline,
@@ -284,6 +291,13 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     c = kmotion.MotionConstants()
     for name, value in values.items():
         setattr(c, name, wp.array(value, dtype=float, device=device) if isinstance(value, np.ndarray) else value)
+    c.jets = kernel_jets(jets, device)
+    moving = {}
+    for name, a in (("velocity", release_velocity), ("spin", release_spin)):
+        if a is not None:
+            a = np.broadcast_to(np.asarray(a, dtype=np.float32), (n, 3))
+            moving[name] = wp.array(np.ascontiguousarray(a if order is None else a[order]), dtype=wp.vec3,
+                                    device=device)
     return Model(
         body_count=n, device=device,
         **{name: wp.array(np.ascontiguousarray(a), dtype=MODEL_BODY_FIELDS[name], device=device)
@@ -293,7 +307,25 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
         host_database=database,
         body_order=order,
         body_release_orientation=pose,
+        body_release_velocity=moving.get("velocity"),
+        body_release_spin=moving.get("spin"),
     )
+
+
+def kernel_jets(jets, device) -> wp.array:
+    """The kernels' array of :class:`~lightfall.kernels.transient.Jet` from ``jets``
+    (lightfall.launch.JetConfig: origin and direction z up, speed m/s, diameter m, start and
+    duration s; may be empty)."""
+    out = []
+    for j in jets:
+        k = Jet()
+        k.origin = wp.vec3(*[float(x) for x in j.origin])
+        d = np.asarray(j.direction, dtype=np.float64)
+        k.direction = wp.vec3(*[float(x) for x in d / np.linalg.norm(d)])
+        k.speed, k.diameter, k.start = float(j.speed), float(j.diameter), float(j.start)
+        k.end = float(j.start + j.duration) if j.duration is not None else 3.0e38
+        out.append(k)
+    return wp.array(out, dtype=Jet, device=device) if out else wp.empty(0, dtype=Jet, device=device)
 
 
 def _still_air(device) -> kmotion.WindInput:
@@ -454,6 +486,9 @@ class Simulator:
         release.position = model.body_release_position
         release.orientation = (model.body_release_orientation if model.body_release_orientation is not None
                                else wp.zeros(1, dtype=wp.quat, device=self.device))
+        none = wp.zeros(0, dtype=wp.vec3, device=self.device)
+        release.velocity = model.body_release_velocity if model.body_release_velocity is not None else none
+        release.spin = model.body_release_spin if model.body_release_spin is not None else none
         wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device,
                   inputs=[self._all_bodies, release, model.database, model.constants])
 

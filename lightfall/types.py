@@ -71,6 +71,10 @@ class Model:
     #: Release orientation (N,) quat (x, y, z, w) a body starts in (from a USD source), a zero
     #: row for the motion's own; None: every body's own (build_model's release_orientation).
     body_release_orientation: object = None
+    #: Release velocity (N,) vec3, m/s, and angular velocity (N,) vec3, rad/s, world frame, a
+    #: body starts its transient with (lightfall.kernels.transient; lightfall.launch); None: at rest.
+    body_release_velocity: object = None
+    body_release_spin: object = None
 
 
 @dataclass

@@ -1,0 +1,224 @@
+"""The beginning of every fall: the release transient (docs/design.md, "Release transients:
+launch, jets and wind pick-up"); host side :mod:`lightfall.launch`.
+
+A released body starts with the velocity and angular velocity it has (zero, its emitter's
+launch, or its source's) and is a body in its *transient* (``FLAG_TRANSIENT``,
+:mod:`lightfall.kernels.flags`), a state of the one step kernel
+(:func:`lightfall.kernels.motion.advance_body` calls :func:`transient_step` for it instead of
+the segment's path). In its transient the body is a point under gravity and quadratic drag
+with its own terminal speed U (m/s, Eq. 3), relative to the local air u (the wind grid at its
+height, the wind volume, the jets: :func:`air_velocity`):
+
+    dv/dt = g - (g / U^2) |v - u| (v - u),      g = (0, 0, -g)
+
+so that it never falls faster than free fall from rest, reaches U in still air over a time of
+order U / g, takes the wind's speed with that lag and, thrown straight up at v0, peaks at
+(U^2 / 2g) ln(1 + v0^2 / U^2). Its angular velocity (a launch's spin) decays over the same
+time U / g; a body released from rest keeps its release pose (no snap in its release frame).
+Once the velocity relative to the air is within ``transient_handover`` U of the steady
+descent (0, 0, -U), and no jet blows harder than that where it is, the body hands over to the
+Markov synthesis exactly as at a splice: its first segment (drawn at the release) starts
+where the body is, the velocity mismatch blends out (``blend_velocity``) and the orientation
+turns out from the body's own into the segment's (``FLAG_SLERP``).
+
+A jet (:class:`Jet`) is a round turbulent jet, self-similar beyond its potential core (Pope
+2000, ch. 5; Hussein, Capp & George 1994): along its axis x from the nozzle, the centreline
+speed U_c = U_j min(1, B d / (x - x0)) with B = 5.8 and the virtual origin x0 = (6 - B) d (the
+core of about 6 d ends where the decay reaches U_j), the half-width r_1/2 = max(S (x - x0),
+d / 2) with S = 0.094, and a Gaussian radial profile u = U_c exp(-ln 2 (r / r_1/2)^2); zero
+behind the nozzle and outside its time [start, end).
+"""
+
+from typing import Any
+
+import warp as wp
+
+from lightfall.kernels.flags import FLAG_SLERP, FLAG_TRANSIENT
+from lightfall.kernels.landing import mesh_count, wind_exposure
+from lightfall.kernels.wind import height_scale, volume_enabled, volume_wind, wind_bilinear, wind_cell
+
+#: Centreline decay constant B of the round jet, U_c / U_j = B d / (x - x0) (Pope 2000, Table 5.1).
+JET_DECAY = wp.constant(5.8)
+#: Spreading rate S of the round jet, r_1/2 = S (x - x0) (Pope 2000, Table 5.1).
+JET_SPREAD = wp.constant(0.094)
+#: Potential core length over the nozzle diameter (the decay law meets U_j there).
+JET_CORE = wp.constant(6.0)
+#: ln 2: the Gaussian profile is half the centreline speed at r_1/2.
+LN2 = wp.constant(0.69314718)
+#: Most drag sub-steps of one step (each keeps the drag's rate times its length <= 1).
+MAX_DRAG_SUBSTEPS = wp.constant(32)
+
+
+@wp.struct
+class Jet:
+    """A round turbulent jet (lightfall.launch.JetConfig), as the kernels read it."""
+
+    origin: wp.vec3  # m, z up: the nozzle's centre
+    direction: wp.vec3  # unit vector along the jet's axis
+    speed: float  # m/s: U_j at the nozzle
+    diameter: float  # m: the nozzle's d
+    start: float  # s: the jet blows from this time ...
+    end: float  # s: ... until this one
+
+
+@wp.struct
+class Flight:
+    """The transient's state at a step's end (:func:`drag_flight`)."""
+
+    position: wp.vec3  # m
+    velocity: wp.vec3  # m/s
+    orientation: wp.quat
+    angular_velocity: wp.vec3  # rad/s, world frame
+
+
+@wp.func
+def jet_velocity(jet: Jet, p: wp.vec3, t: float) -> wp.vec3:
+    """The air velocity (m/s) of ``jet`` at point ``p`` (m) and time ``t`` (s)."""
+    if t < jet.start or t >= jet.end:
+        return wp.vec3(0.0, 0.0, 0.0)
+    rel = p - jet.origin
+    x = wp.dot(rel, jet.direction)
+    if x <= 0.0:
+        return wp.vec3(0.0, 0.0, 0.0)
+    d = jet.diameter
+    x0 = (JET_CORE - JET_DECAY) * d
+    uc = jet.speed
+    if x > JET_CORE * d:
+        uc = jet.speed * JET_DECAY * d / (x - x0)
+    half = wp.max(JET_SPREAD * (x - x0), 0.5 * d)
+    radial = rel - jet.direction * x
+    r2 = wp.dot(radial, radial) / (half * half)
+    return jet.direction * (uc * wp.exp(-LN2 * r2))
+
+
+@wp.func
+def jets_velocity(jets: wp.array(dtype=Jet), p: wp.vec3, t: float) -> wp.vec3:
+    """The sum of every jet's air velocity (m/s) at ``p`` (m), time ``t`` (s)."""
+    u = wp.vec3(0.0, 0.0, 0.0)
+    for j in range(jets.shape[0]):
+        u = u + jet_velocity(jets[j], p, t)
+    return u
+
+
+@wp.func
+def wind_air(p: wp.vec3, t: float, wind: Any, launch: Any, colliders: Any, volume: Any) -> wp.vec3:
+    """The wind (m/s) at ``p`` (m) at the step's start ``t`` (s): the grid's, blended in time
+    between the frame's two grids and scaled to the height (Eq. 18), plus the wind volume's;
+    zero under a collider that shadows the wind."""
+    u = wp.vec3(0.0, 0.0, 0.0)
+    if wind.enabled == 0:
+        return u
+    cell = wind_cell(wind.grid_now, wind.origin, wind.cell_size, p)
+    w_next = float(launch.substep) / float(launch.substeps)
+    u = wind_bilinear(wind.grid_now, cell)
+    if w_next > 0.0:
+        u = u * (1.0 - w_next) + wind_bilinear(wind.grid, cell) * w_next
+    u = u * height_scale(p[2], wind.reference_height, wind.z0)
+    if volume_enabled(volume) != 0:
+        u = u + volume_wind(volume, p, t)
+    if mesh_count(colliders) > 0:
+        u = u * wind_exposure(colliders, p)
+    return u
+
+
+@wp.func
+def drag_flight(p: wp.vec3, v: wp.vec3, q: wp.quat, w: wp.vec3, u: wp.vec3, speed: float, gravity: float,
+                step: float) -> Flight:
+    """Position ``p`` (m), velocity ``v`` (m/s), orientation ``q`` and angular velocity ``w``
+    (rad/s) moved on by ``step`` s under gravity and quadratic drag toward the air ``u`` (m/s)
+    with terminal speed ``speed`` U (m/s): sub-steps of gravity's half kicks around the exact
+    solution of the drag alone (w' = w / (1 + c h), distance w ln(1 + c h) / c, c = g |w| / U^2),
+    as many as keep c h <= 1 (at most MAX_DRAG_SUBSTEPS); the angular velocity decays as
+    exp(-t / (U / g)) about its axis."""
+    k = gravity / (speed * speed)
+    g = wp.vec3(0.0, 0.0, -gravity)
+    w0 = v - u
+    n = wp.clamp(int(wp.ceil(k * wp.length(w0) * step)), 1, MAX_DRAG_SUBSTEPS)
+    h = step / float(n)
+    for _j in range(n):
+        v = v + g * (0.5 * h)
+        rel = v - u
+        c = k * wp.length(rel) * h
+        dist = h
+        if c > 1.0e-6:
+            dist = h * wp.log(1.0 + c) / c
+        p = p + u * h + rel * dist
+        v = u + rel / (1.0 + c) + g * (0.5 * h)
+    out = Flight()
+    out.position = p
+    out.velocity = v
+    tau = speed / gravity
+    decay = wp.exp(-step / tau)
+    out.angular_velocity = w * decay
+    out.orientation = q
+    rate = wp.length(w)
+    if rate > 0.0:
+        out.orientation = wp.normalize(wp.quat_from_axis_angle(w / rate, rate * tau * (1.0 - decay)) * q)
+    return out
+
+
+@wp.func
+def transient_begin(i: int, velocity: wp.array(dtype=wp.vec3), spin: wp.array(dtype=wp.vec3), bodies: Any):
+    """Body ``i`` starts its fall in its transient, with its release ``velocity`` (m/s) and
+    ``spin`` (rad/s, world frame) where those arrays (which may be shorter than the bodies:
+    the rest start at rest) have a row for it."""
+    v = wp.vec3(0.0, 0.0, 0.0)
+    w = wp.vec3(0.0, 0.0, 0.0)
+    if i < velocity.shape[0]:
+        v = velocity[i]
+    if i < spin.shape[0]:
+        w = spin[i]
+    bodies.velocity[i] = v
+    bodies.angular_velocity[i] = w
+    bodies.flags[i] = bodies.flags[i] | FLAG_TRANSIENT
+
+
+@wp.func
+def transient_step(s: Any, i: int, bodies: Any, consts: Any, wind: Any, launch: Any, colliders: Any, volume: Any,
+                   start: Any, start_drift: wp.vec3):
+    """A step of body ``i`` in its transient: ``s`` (lightfall.kernels.motion.BodyStep, as
+    load_step made it) returned as the step's outcome for finish_step (position, orientation,
+    the rates for the output), the velocity and angular velocity stored as the transient's
+    state. ``start`` is the body's first segment's pose at tau = 0 (offset, velocity and
+    orientation; StillPose) and ``start_drift`` its flutter drift (m/s): where the transient
+    ends in this step, that segment starts at the body's position like a splice's next
+    segment, from the body's velocity (the mismatch left to blend out) and orientation."""
+    # the step's start: the release time in the step that releases the body
+    t0 = float(launch.clock[0] * launch.substeps + launch.substep + 1) * launch.dt - s.step
+    p0 = bodies.position[i]
+    u_wind = wind_air(p0, t0, wind, launch, colliders, volume)
+    u_jet = jets_velocity(consts.jets, p0, t0)
+    speed = s.speed
+    f = drag_flight(p0, bodies.velocity[i], bodies.orientation[i], bodies.angular_velocity[i], u_wind + u_jet,
+                    speed, consts.gravity, s.step)
+    origin = bodies.segment_origin[i]
+    s.drift = 0.0  # no flutter drift carried in a transient
+    s.flags = s.flags - (s.flags & FLAG_SLERP)
+    s.tau = 0.0
+    s.e1 = 1.0
+    s.dv = wp.vec3(0.0, 0.0, 0.0)
+    s.rel = f.position - origin
+    s.q = f.orientation
+    s.v_still = f.velocity
+    s.w_still = f.angular_velocity
+    bodies.velocity[i] = f.velocity
+    bodies.angular_velocity[i] = f.angular_velocity
+    settled = f.velocity - u_wind - u_jet + wp.vec3(0.0, 0.0, speed)
+    limit = consts.transient_handover * speed
+    if wp.length(settled) > limit or wp.length(u_jet) > limit:
+        return s
+    # the hand-over: the first segment starts here, as a splice's next segment would
+    new_origin = f.position - start.offset
+    bodies.segment_origin[i] = new_origin
+    s.rel = start.offset
+    u_follow = u_wind
+    if wind.response_time > 0.0:
+        bodies.wind_velocity[i] = u_wind
+    bodies.blend_velocity[i] = f.velocity - start.velocity - start_drift - u_follow
+    q_splice = wp.quat_inverse(start.orientation) * f.orientation
+    bodies.splice_orientation[i] = q_splice
+    s.q = start.orientation
+    s.q_splice = q_splice
+    s.new_splice_q = 1
+    s.flags = (s.flags - (s.flags & FLAG_TRANSIENT)) | FLAG_SLERP
+    return s
