@@ -75,7 +75,7 @@ from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Collide
                                        contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
                                        outline_depth, outline_support, pack_normal, push_out, settle_pose,
                                        settle_pose_on, unpack_normal, wind_exposure)
-from lightfall.kernels.transient import Jet, transient_begin, transient_step
+from lightfall.kernels.transient import Jet, transient_begin, transient_lag, transient_step
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -164,6 +164,7 @@ class WindInput:
     mean_speed: float  # |U| at h0 (m/s), Eq. 19's normaliser
     noise_amplitude: float  # W (rad), Eq. 19
     response_time: float  # s; 0 = instant response (the paper's model)
+    drag_lag: float  # 1/g (s^2/m): each body follows the wind at least with its own drag lag U / g (0: off)
 
 
 @wp.struct
@@ -1144,6 +1145,7 @@ class WindSample:
     grid_now: wp.vec3  # m/s: the field of the frame's start grid (with the slopes: for the tilt's rate)
     grid_next: wp.vec3  # m/s: the same of the frame's end grid
     slopes: wp.mat33  # (., du/dx, du/dy) of the field blended in time, 1/s (for the tilt's rate)
+    response_time: float  # s: the body's lag to the wind (0: none)
 
 
 @wp.func
@@ -1177,8 +1179,9 @@ def wind_sample(i: int, step: float, bodies: Bodies, wind: WindInput, launch: La
     out.height_scale = height_scale(p0[2], wind.reference_height, wind.z0)
     out.u_target = out.u_grid * out.height_scale
     out.u = out.u_target
-    if wind.response_time > 0.0:
-        a = 1.0 - wp.exp(-step / wind.response_time)
+    out.response_time = transient_lag(wind.response_time, wind.drag_lag, bodies.speed[i])
+    if out.response_time > 0.0:
+        a = 1.0 - wp.exp(-step / out.response_time)
         out.u = bodies.wind_velocity[i] + (out.u - bodies.wind_velocity[i]) * a
         bodies.wind_velocity[i] = out.u
     return out
@@ -1220,8 +1223,8 @@ def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> B
     ug_rate = (ws.grid_next - ws.grid_now) / (launch.dt * float(launch.substeps)) + ws.slopes * wp.vec3(
         0.0, v_body[0], v_body[1])
     u_rate = wp.vec3(0.0)
-    if wind.response_time > 0.0:
-        u_rate = (ws.u_target - u) / wind.response_time  # the lag's ODE
+    if ws.response_time > 0.0:
+        u_rate = (ws.u_target - u) / ws.response_time  # the lag's ODE
     else:
         u_rate = ug_rate * ws.height_scale + ws.u_grid * (
             height_scale_slope(ws.height, wind.reference_height, wind.z0) * v_body[2])

@@ -158,6 +158,15 @@ def drag_flight(p: wp.vec3, v: wp.vec3, q: wp.quat, w: wp.vec3, u: wp.vec3, spee
 
 
 @wp.func
+def transient_lag(response_time: float, drag_lag: float, speed: float) -> float:
+    """The response time (s) of a body of terminal speed ``speed`` U (m/s) to the wind after its
+    transient: the drag's own U / g (``drag_lag`` = 1 / g, s^2/m: a horizontal gust on a body
+    falling at U relaxes as exp(-t g / U), the linearised quadratic drag), at least the
+    scene's ``response_time`` (s); 0 with both off."""
+    return wp.max(response_time, drag_lag * speed)
+
+
+@wp.func
 def transient_begin(i: int, velocity: wp.array(dtype=wp.vec3), spin: wp.array(dtype=wp.vec3), bodies: Any):
     """Body ``i`` starts its fall in its transient, with its release ``velocity`` (m/s) and
     ``spin`` (rad/s, world frame) where those arrays (which may be shorter than the bodies:
@@ -211,10 +220,9 @@ def transient_step(s: Any, i: int, bodies: Any, consts: Any, wind: Any, launch: 
     new_origin = f.position - start.offset
     bodies.segment_origin[i] = new_origin
     s.rel = start.offset
-    u_follow = u_wind
-    if wind.response_time > 0.0:
-        bodies.wind_velocity[i] = u_wind
-    bodies.blend_velocity[i] = f.velocity - start.velocity - start_drift - u_follow
+    if wind.enabled != 0:
+        bodies.wind_velocity[i] = u_wind  # the wind it follows from here on, with its lag (wind_sample)
+    bodies.blend_velocity[i] = f.velocity - start.velocity - start_drift - u_wind
     q_splice = wp.quat_inverse(start.orientation) * f.orientation
     bodies.splice_orientation[i] = q_splice
     s.q = start.orientation

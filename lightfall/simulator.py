@@ -340,6 +340,7 @@ def _still_air(device) -> kmotion.WindInput:
     w.mean_speed = 0.0
     w.noise_amplitude = 0.0
     w.response_time = 0.0
+    w.drag_lag = 0.0
     return w
 
 
@@ -356,6 +357,7 @@ def wind_input(wind, noise_amplitude: float = 0.0, response_time: float = 0.0) -
     w.mean_speed = float(wind.mean_speed)
     w.noise_amplitude = float(noise_amplitude)
     w.response_time = float(response_time)
+    w.drag_lag = 0.0
     return w
 
 
@@ -443,6 +445,8 @@ class Simulator:
         self._volume = WindVolume.kernel_off(self.device) if wind_volume is None else wind_volume.kernel_view(self.device)
         if wind_volume is not None and wind is None:
             self.wind_input.enabled = 1  # the still-air grid (zero) carries the volume's drift
+        if model.constants.transient:
+            self.wind_input.drag_lag = 1.0 / model.constants.gravity  # each body's own lag U / g to the wind
         if wind is not None:
             wind.advance(1.0 / self.fps)  # the shared grid holds each frame's end; grid_now its start
         self.state = State.allocate(model.body_count, self.device)
