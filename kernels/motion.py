@@ -1450,6 +1450,18 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
 
 
 @wp.func
+def path_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+              launch: Launch, colliders: Any, volume: Any) -> BodyStep:
+    """The step's path: its segments' (:func:`segment_step`), or in its release transient the
+    drag's (lightfall.kernels.transient.transient_step, handed the first segment's start)."""
+    if (s.flags & FLAG_TRANSIENT) == 0:
+        return segment_step(s, i, bodies, db, consts, launch)
+    return transient_step(s, i, bodies, consts, wind, launch, colliders, volume,
+                          still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION | WANT_VELOCITY),
+                          drift_velocity(s.segment.motion, s.segment.phase, s.drift))
+
+
+@wp.func
 def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                  colliders: Any, volume: Any):
     """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of the
@@ -1471,12 +1483,7 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         if step < 0.0:
             return
         s = load_step(i, flags_in | FLAG_RELEASED, step, bodies, db)
-        if (flags_in & FLAG_TRANSIENT) != 0:  # the release transient (lightfall.kernels.transient)
-            s = transient_step(s, i, bodies, consts, wind, launch, colliders, volume,
-                               still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION | WANT_VELOCITY),
-                               drift_velocity(s.segment.motion, s.segment.phase, s.drift))
-        else:
-            s = segment_step(s, i, bodies, db, consts, launch)
+        s = path_step(s, i, bodies, db, consts, wind, launch, colliders, volume)
         if s.spliced != 0:
             store_splices(s, i, bodies)
         s = splice_orientation_blend(s, i, bodies, consts, launch)

@@ -133,6 +133,8 @@ class Population:
     orientation: np.ndarray | None = None
     #: Instance scales (float32 (N, 3); NaN rows: the body's sizes), from a source instancer.
     instance_scale: np.ndarray | None = None
+    #: Release velocity of a moving source (float64 (N, 3), m/s; zero rows: at rest), or None.
+    source_velocity: np.ndarray | None = None
 
     @property
     def count(self) -> int:
@@ -275,6 +277,8 @@ def sample_population(scene: Scene, ids=None) -> Population:
                 out["orientation"][rows] = src.orientation
             if src.scale is not None:
                 out["instance_scale"][rows] = src.scale
+            if src.velocity is not None:
+                out.setdefault("source_velocity", np.zeros((n, 3)))[rows] = src.velocity
         else:
             out["position"][rows] = _positions(e, seed, eid)
         out["release_time"][rows] = _release_times(e, seed, eid, local)

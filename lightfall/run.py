@@ -175,6 +175,9 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     outlines = [outline_extents(e) for e in scene.emitters]
     factors = np.array([f for _, f in outlines] or np.zeros((0, 2)), dtype=np.float64).reshape(-1, 2)
     launched = launch_values(scene.emitters, population.emitter, population.ids, scene.seed)
+    if population.source_velocity is not None:  # a moving source's velocity, with any launch
+        launched = ((population.source_velocity, np.zeros((population.count, 3))) if launched is None
+                    else (launched[0] + population.source_velocity, launched[1]))
     model = build_model(speed=bodies.speed, chord=population.chord, regime=bodies.regime,
                         release_time=population.release_time, release_position=population.position,
                         body_id=population.ids,

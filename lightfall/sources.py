@@ -28,6 +28,8 @@ class SourceBodies:
     scale: np.ndarray | None = None
     #: Prototype index (N,) of each body, or None.
     proto_index: np.ndarray | None = None
+    #: Release velocities (N, 3) m/s of a moving source (its points' or instances'), or None: at rest.
+    velocity: np.ndarray | None = None
 
 
 def _axis_angle(axis: np.ndarray, angle: np.ndarray) -> np.ndarray:
@@ -52,10 +54,11 @@ def onto_normal(n: np.ndarray) -> np.ndarray:
     return _axis_angle(axis, np.arctan2(s, c))
 
 
-def mesh_points(vertices: np.ndarray, triangles: np.ndarray, u: list[np.ndarray]) -> tuple[np.ndarray, np.ndarray]:
+def mesh_points(vertices: np.ndarray, triangles: np.ndarray, u: list[np.ndarray], values=None):
     """Points uniform by area on the triangles, from uniform draws ``u`` = [u0, u1, u2] (each
     (N,) in [0, 1)): u0 picks a triangle by its area, (u1, u2) the point in it (the square-root
-    map); and the unit normals (N, 3) of their triangles (by their winding)."""
+    map); and the unit normals (N, 3) of their triangles (by their winding); with per-vertex
+    ``values`` (V, 3) also those interpolated at the points."""
     a, b, c = (vertices[triangles[:, k]] for k in range(3))
     cross = np.cross(b - a, c - a)
     area = 0.5 * np.linalg.norm(cross, axis=1)
@@ -67,6 +70,9 @@ def mesh_points(vertices: np.ndarray, triangles: np.ndarray, u: list[np.ndarray]
     w = u[2][:, None]
     p = (1 - r) * a[t] + r * (1 - w) * b[t] + r * w * c[t]
     n = cross[t] / np.maximum(2 * area[t], 1e-300)[:, None]
+    if values is not None:
+        v = values
+        return p, n, (1 - r) * v[triangles[t, 0]] + r * (1 - w) * v[triangles[t, 1]] + r * w * v[triangles[t, 2]]
     return p, n
 
 
@@ -76,10 +82,14 @@ def source_bodies(source, u: list[np.ndarray], local: np.ndarray) -> SourceBodie
     from lightfall.usd.source import SourceInstances, SourceMesh
 
     if isinstance(source, SourceMesh):
-        p, n = mesh_points(source.vertices, source.triangles, u[:3])
+        if source.velocity is not None:
+            p, n, v = mesh_points(source.vertices, source.triangles, u[:3], source.velocity)
+        else:
+            (p, n), v = mesh_points(source.vertices, source.triangles, u[:3]), None
         q = _quat_mul(onto_normal(n), _axis_angle(np.tile([0.0, 0.0, 1.0], (len(p), 1)), 2 * np.pi * u[3]))
-        return SourceBodies(p, q)
+        return SourceBodies(p, q, velocity=v)
+    k = np.asarray(local, dtype=np.int64)
+    v = None if source.velocity is None else source.velocity[k]
     if isinstance(source, SourceInstances):
-        k = np.asarray(local, dtype=np.int64)
-        return SourceBodies(source.position[k], source.orientation[k], source.scale[k], source.proto_index[k])
-    return SourceBodies(source.points[np.asarray(local, dtype=np.int64)])
+        return SourceBodies(source.position[k], source.orientation[k], source.scale[k], source.proto_index[k], v)
+    return SourceBodies(source.points[k], velocity=v)

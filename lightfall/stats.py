@@ -88,6 +88,13 @@ Metrics (per emitter; ``n`` says how many bodies each number is over)
 - ``cloud_spread`` at 0.5, 1 and 3 s after the emitter's first release (the nearest frame): the
   std of the heights (m) and the horizontal radius (RMS distance from the horizontal centroid, m)
   of the bodies airborne then, and the ratio of the height std at 3 s to that at 0.5 s.
+- The beginning of the fall (from the frame a body leaves its release point: the last frame
+  there, t_0): ``first_drop`` (mm), its drop from t_0 to t_0 + 0.1 s (linear between frames),
+  median and max over bodies (free fall: 49 mm); ``launch_apex`` (m), the highest point above
+  the release point over its airborne frames, median and p90; ``wind_response_time`` (s): the
+  time after t_0 at which the bodies' mean horizontal velocity (at equal times since t_0) first
+  reaches 1 - 1/e of its mean from 1 s after t_0 on, along that mean's direction (none when
+  that mean is below 0.1 m/s: no wind to follow).
 """
 
 from __future__ import annotations
@@ -715,10 +722,65 @@ def cloud_metrics(v: EmitterView) -> list[Row]:
     return rows
 
 
+#: The first drop is measured over this long (s) after a body leaves its release point.
+FIRST_DROP_TIME = 0.1
+#: The wind response is against the mean horizontal velocity from this long (s) after release on.
+WIND_SETTLED_TIME = 1.0
+#: Below this mean horizontal speed (m/s) there is no wind response to measure.
+WIND_MIN_SPEED = 0.1
+
+
+def _leave_frames(v: EmitterView) -> np.ndarray:
+    """Per body the last frame at its release point before it moves (F for a body that never moves)."""
+    moved = np.linalg.norm(v.pos - v.ev.start[None], axis=2) > REST_STEP
+    moved &= np.asarray(v.tr.visible, dtype=bool)
+    return np.where(moved.any(axis=0), np.argmax(moved, axis=0) - 1, v.frames)
+
+
+def transient_metrics(v: EmitterView) -> list[Row]:
+    """The beginning of the fall: first drop, launch apex, wind response time (module docstring)."""
+    ev, t, F = v.ev, v.t, v.frames
+    f0 = _leave_frames(v)
+    ok = np.flatnonzero(ev.released & (f0 >= 0) & (f0 < F))
+    drops, apex = [], []
+    for i in ok:
+        t0 = t[f0[i]]
+        if t0 + FIRST_DROP_TIME <= t[-1]:
+            drops.append(ev.start[i, 2] - np.interp(t0 + FIRST_DROP_TIME, t, v.pos[:, i, 2]))
+        apex.append(float(np.max(v.pos[f0[i]:max(ev.f_end[i], f0[i] + 1), i, 2])) - ev.start[i, 2])
+    drops = 1e3 * np.asarray(drops)
+    # the mean horizontal velocity at equal frames since leaving the release point
+    k_max = int(np.max(F - f0[ok])) if len(ok) else 0
+    sums, counts = np.zeros((k_max, 2)), np.zeros(k_max)
+    for i in ok:
+        k = np.arange(min(ev.f_end[i], F) - f0[i])
+        sums[k] += ev.velocity[f0[i] + k, i, :2]
+        counts[k] += 1
+    response = None
+    dt = t[1] - t[0] if F > 1 else 0.0
+    late = (np.arange(k_max) * dt >= WIND_SETTLED_TIME) & (counts > 0)
+    if late.any():
+        mean = sums[counts > 0] / counts[counts > 0, None]
+        settled = (sums[late] / counts[late, None]).mean(axis=0)
+        speed = float(np.linalg.norm(settled))
+        if speed >= WIND_MIN_SPEED:
+            along = mean @ (settled / speed)
+            above = np.flatnonzero(along >= (1.0 - math.exp(-1.0)) * speed)
+            response = float(np.flatnonzero(counts > 0)[above[0]] * dt) if len(above) else None
+    return [("first_drop_median", f"drop in the first {FIRST_DROP_TIME:g} s median", _pct(drops, 50), "mm", len(drops)),
+            ("first_drop_max", f"drop in the first {FIRST_DROP_TIME:g} s max",
+             float(np.max(drops)) if len(drops) else None, "mm", len(drops)),
+            ("launch_apex_median", "highest point above the release point median", _pct(np.asarray(apex), 50), "m",
+             len(apex)),
+            ("launch_apex_p90", "highest point above the release point p90", _pct(np.asarray(apex), 90), "m",
+             len(apex)),
+            ("wind_response_time", "wind response time (1 - 1/e of the drift)", response, "s", len(ok))]
+
+
 #: The metric groups of ``lightfall stats``, in the order they are reported: each maps an
 #: :class:`EmitterView` to its rows. A new metric is one function here.
 METRICS = (chord_metrics, descent_metrics, oscillation_metrics, rotation_metrics, tilt_metrics, coherence_metrics,
-           landing_metrics, outline_metrics, heading_metrics, cloud_metrics)
+           landing_metrics, outline_metrics, heading_metrics, cloud_metrics, transient_metrics)
 
 
 def emitter_metrics(tr: Tracks, rest: float | None = None, ev: Events | None = None) -> tuple[dict, list[Metric]]:

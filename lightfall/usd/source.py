@@ -18,7 +18,7 @@ and what is allowed (``name`` is the key path used in messages).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -83,6 +83,8 @@ class SourceMesh:
     triangles: np.ndarray
     #: Source face of each triangle (T,) int64.
     face: np.ndarray
+    #: Vertex velocities (V, 3) float64, m/s, where the mesh moves at the time read, else None.
+    velocity: np.ndarray | None = None
     #: Bodies it can give (None: any number) and what they are called in messages.
     count = None
     what = "faces"
@@ -100,6 +102,8 @@ class SourcePoints:
 
     #: Points (N, 3) float64, m, z up.
     points: np.ndarray
+    #: Their velocities (N, 3) float64, m/s, where they move at the time read, else None.
+    velocity: np.ndarray | None = None
     what = "points"
 
     @property
@@ -199,6 +203,8 @@ class SourceInstances:
     #: The source stage's up axis ("Y" or "Z") and metres per unit.
     up_axis: str = "Z"
     meters_per_unit: float = 1.0
+    #: World velocities (N, 3) float64, m/s, where the instances move at the time read, else None.
+    velocity: np.ndarray | None = None
     what = "instances"
 
     @property
@@ -258,11 +264,52 @@ def read_source(path: str | Path, prim: str | None, name: str, *, time=None, sub
     if kind != MESH and (subset is not None or primvar is not None):
         raise LightfallError(f"{name}.{'subset' if subset is not None else 'primvar'}: only used with a Mesh prim, not "
                              f"the {kind} {prim!r}")
-    if kind == MESH:
-        return read_mesh(path, prim, name, time=t, subset=subset, primvar=primvar)
-    if kind == POINTS:
-        return SourcePoints(read_points(path, prim, name, time=t))
-    return read_instances(path, prim, name, time=t)
+
+    def read(at):
+        if kind == MESH:
+            return read_mesh(path, prim, name, time=at, subset=subset, primvar=primvar)
+        if kind == POINTS:
+            return SourcePoints(read_points(path, prim, name, time=at))
+        return read_instances(path, prim, name, time=at)
+
+    src = read(t)
+    first = _first_motion_sample(target, kind)
+    if first is None:
+        return src
+    # a moving source: its velocity at t, the difference over half a time code each way
+    # (forward from the earliest time: the source read at its first sample)
+    stage = target.GetStage()
+    lo = first if t.IsEarliestTime() else float(t.GetValue()) - SOURCE_VELOCITY_STEP
+    hi = lo + 2.0 * SOURCE_VELOCITY_STEP
+    a, b = read(Usd.TimeCode(lo)), read(Usd.TimeCode(hi))
+    field = {SourceMesh: "vertices", SourcePoints: "points", SourceInstances: "position"}[type(src)]
+    pa, pb = getattr(a, field), getattr(b, field)
+    if pa.shape != pb.shape:
+        return src  # the topology changes: no velocity to follow
+    return replace(src, velocity=(pb - pa) * (stage.GetTimeCodesPerSecond() / (hi - lo)))
+
+
+#: Half the time codes over which a moving source's velocity is differenced.
+SOURCE_VELOCITY_STEP = 0.5
+
+
+def _first_motion_sample(prim: Usd.Prim, kind: str) -> float | None:
+    """The first time code at which the source prim's points or instances, or a transform above
+    them, are time-sampled; None for a source that does not move."""
+    if kind == INSTANCER:
+        inst = UsdGeom.PointInstancer(prim)
+        attrs = [inst.GetPositionsAttr(), inst.GetOrientationsAttr()]
+    else:
+        attrs = [UsdGeom.PointBased(prim).GetPointsAttr()]
+    p = prim
+    while p and not p.IsPseudoRoot():
+        if p.IsA(UsdGeom.Xformable) and UsdGeom.Xformable(p).TransformMightBeTimeVarying():
+            attrs += UsdGeom.Xformable(p).GetOrderedXformOps()
+        p = p.GetParent()
+    samples = [float(x.GetTimeSamples()[0]) for x in attrs
+               if x and (x.ValueMightBeTimeVarying() if hasattr(x, "ValueMightBeTimeVarying") else True)
+               and x.GetTimeSamples()]
+    return min(samples) if samples else None
 
 
 def write_detach_layer(path: str | Path, source: str | Path, instancer: str, ids: np.ndarray, frames: np.ndarray,
