@@ -45,7 +45,7 @@ JET_SPREAD = wp.constant(0.094)
 JET_CORE = wp.constant(6.0)
 #: ln 2: the Gaussian profile is half the centreline speed at r_1/2.
 LN2 = wp.constant(0.69314718)
-#: Most drag sub-steps of one step (each keeps the drag's rate times its length <= 1).
+#: Most drag sub-steps of one step (as many as keep the drag's rate times their length <= 1).
 MAX_DRAG_SUBSTEPS = wp.constant(32)
 
 
@@ -126,24 +126,22 @@ def drag_flight(p: wp.vec3, v: wp.vec3, q: wp.quat, w: wp.vec3, u: wp.vec3, spee
                 step: float) -> Flight:
     """Position ``p`` (m), velocity ``v`` (m/s), orientation ``q`` and angular velocity ``w``
     (rad/s) moved on by ``step`` s under gravity and quadratic drag toward the air ``u`` (m/s)
-    with terminal speed ``speed`` U (m/s): sub-steps of gravity's half kicks around the exact
-    solution of the drag alone (w' = w / (1 + c h), distance w ln(1 + c h) / c, c = g |w| / U^2),
-    as many as keep c h <= 1 (at most MAX_DRAG_SUBSTEPS); the angular velocity decays as
-    exp(-t / (U / g)) about its axis."""
+    with terminal speed ``speed`` U (m/s). Sub-steps h of the drag taken implicitly in its rate,
+    w' = (w + g h) / (1 + c), c = g |w| h / U^2 (w = v - u): stable for any h, exactly the
+    solution of the drag alone along a line, at rest relative to the air exactly at the steady
+    descent |w| = U, never faster than free fall; as many sub-steps as keep c <= 1 at the step's
+    start speed and at U (at most MAX_DRAG_SUBSTEPS), the position by the trapezoid rule. The
+    angular velocity decays as exp(-t / (U / g)) about its axis."""
     k = gravity / (speed * speed)
     g = wp.vec3(0.0, 0.0, -gravity)
-    w0 = v - u
-    n = wp.clamp(int(wp.ceil(k * wp.length(w0) * step)), 1, MAX_DRAG_SUBSTEPS)
+    rate = k * wp.max(wp.length(v - u), speed)  # the drag's rate (1/s), at least the steady descent's g / U
+    n = wp.clamp(int(wp.ceil(rate * step)), 1, MAX_DRAG_SUBSTEPS)
     h = step / float(n)
     for _j in range(n):
-        v = v + g * (0.5 * h)
         rel = v - u
-        c = k * wp.length(rel) * h
-        dist = h
-        if c > 1.0e-6:
-            dist = h * wp.log(1.0 + c) / c
-        p = p + u * h + rel * dist
-        v = u + rel / (1.0 + c) + g * (0.5 * h)
+        rel_new = (rel + g * h) / (1.0 + k * wp.length(rel) * h)
+        p = p + (u + 0.5 * (rel + rel_new)) * h
+        v = u + rel_new
     out = Flight()
     out.position = p
     out.velocity = v
@@ -151,9 +149,9 @@ def drag_flight(p: wp.vec3, v: wp.vec3, q: wp.quat, w: wp.vec3, u: wp.vec3, spee
     decay = wp.exp(-step / tau)
     out.angular_velocity = w * decay
     out.orientation = q
-    rate = wp.length(w)
-    if rate > 0.0:
-        out.orientation = wp.normalize(wp.quat_from_axis_angle(w / rate, rate * tau * (1.0 - decay)) * q)
+    spin = wp.length(w)
+    if spin > 0.0:
+        out.orientation = wp.normalize(wp.quat_from_axis_angle(w / spin, spin * tau * (1.0 - decay)) * q)
     return out
 
 
@@ -169,7 +167,7 @@ def transient_lag(response_time: float, drag_lag: float, speed: float) -> float:
 @wp.func
 def transient_begin(i: int, velocity: wp.array(dtype=wp.vec3), spin: wp.array(dtype=wp.vec3), bodies: Any):
     """Body ``i`` starts its fall in its transient, with its release ``velocity`` (m/s) and
-    ``spin`` (rad/s, world frame) where those arrays (which may be shorter than the bodies:
+    ``spin`` (rad/s, world frame) at its release point where those arrays (which may be shorter than the bodies:
     the rest start at rest) have a row for it."""
     v = wp.vec3(0.0, 0.0, 0.0)
     w = wp.vec3(0.0, 0.0, 0.0)
@@ -179,6 +177,10 @@ def transient_begin(i: int, velocity: wp.array(dtype=wp.vec3), spin: wp.array(dt
         w = spin[i]
     bodies.velocity[i] = v
     bodies.angular_velocity[i] = w
+    # the transient's path is kept as its displacement from the release point (in blend_velocity,
+    # unused until the hand-over): float32 keeps a small displacement exact far from the origin
+    bodies.segment_origin[i] = bodies.position[i]
+    bodies.blend_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
     bodies.flags[i] = bodies.flags[i] | FLAG_TRANSIENT
 
 
@@ -194,31 +196,32 @@ def transient_step(s: Any, i: int, bodies: Any, consts: Any, wind: Any, launch: 
     segment, from the body's velocity (the mismatch left to blend out) and orientation."""
     # the step's start: the release time in the step that releases the body
     t0 = float(launch.clock[0] * launch.substeps + launch.substep + 1) * launch.dt - s.step
-    p0 = bodies.position[i]
+    p0 = bodies.position[i]  # where the air is sampled
     u_wind = wind_air(p0, t0, wind, launch, colliders, volume)
     u_jet = jets_velocity(consts.jets, p0, t0)
     speed = s.speed
-    f = drag_flight(p0, bodies.velocity[i], bodies.orientation[i], bodies.angular_velocity[i], u_wind + u_jet,
-                    speed, consts.gravity, s.step)
+    # the displacement from the release point (segment_origin) moved on: sampled at p0, integrated relative
+    f = drag_flight(bodies.blend_velocity[i], bodies.velocity[i], bodies.orientation[i], bodies.angular_velocity[i],
+                    u_wind + u_jet, speed, consts.gravity, s.step)
     origin = bodies.segment_origin[i]
     s.drift = 0.0  # no flutter drift carried in a transient
     s.flags = s.flags - (s.flags & FLAG_SLERP)
     s.tau = 0.0
     s.e1 = 1.0
     s.dv = wp.vec3(0.0, 0.0, 0.0)
-    s.rel = f.position - origin
+    s.rel = f.position
     s.q = f.orientation
     s.v_still = f.velocity
     s.w_still = f.angular_velocity
     bodies.velocity[i] = f.velocity
     bodies.angular_velocity[i] = f.angular_velocity
+    bodies.blend_velocity[i] = f.position
     settled = f.velocity - u_wind - u_jet + wp.vec3(0.0, 0.0, speed)
     limit = consts.transient_handover * speed
     if wp.length(settled) > limit or wp.length(u_jet) > limit:
         return s
     # the hand-over: the first segment starts here, as a splice's next segment would
-    new_origin = f.position - start.offset
-    bodies.segment_origin[i] = new_origin
+    bodies.segment_origin[i] = origin + (f.position - start.offset)
     s.rel = start.offset
     if wind.enabled != 0:
         bodies.wind_velocity[i] = u_wind  # the wind it follows from here on, with its lag (wind_sample)

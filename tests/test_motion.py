@@ -274,12 +274,14 @@ def test_splices_have_no_jumps(database, device, k):
 
 def mixed_bodies(database, device, n=300, seed=4, initial=True, speed=(0.3, 1.5), chord=(0.01, 0.06)):
     """Bodies of every regime and many sizes, started in every state (planar, Eq. 7 and the
-    blend windows between them within a fraction of a second)."""
+    blend windows between them within a fraction of a second), the synthesis from the release
+    on (no release transient, whose rates tests/test_transient.py checks: it would hold them
+    at rest for their first tenth of a second)."""
     rng = np.random.default_rng(seed)
     return build_model(speed=rng.uniform(*speed, n), chord=rng.uniform(*chord, n), regime=np.arange(n) % 6 + 1,
                        release_position=np.tile([0.0, 0.0, 100.0], (n, 1)),
                        initial=np.full(6, 1.0 / 6.0) if initial else None, database=database, seed=seed,
-                       device=device)
+                       device=device, params=MotionParams(transient=False))
 
 
 def body_omega(sim):

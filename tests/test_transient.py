@@ -129,7 +129,6 @@ def test_launch_directions_uniform_in_the_cone(tmp_path):
     assert ang.max() < 20.5
 
 
-@pytest.mark.slow
 def test_cannon_jet_carries_tissue_metres_up(tmp_path):
     """Tissue confetti thrown up at 20 m/s rises <= 0.4 m on its own (drag), 1.5-25 m (median)
     inside a 30 m/s, 6 cm, 0.4 s jet."""
@@ -193,3 +192,32 @@ def test_launch_and_jet_paths_do_not_depend_on_count_scale(tmp_path):
     assert two["p"].shape[1] == 40
     np.testing.assert_allclose(two["p"][:, :20], one["p"], atol=1e-5)
     np.testing.assert_allclose(np.abs(np.sum(two["q"][:, :20] * one["q"], axis=-1)), 1.0, atol=1e-5)
+
+
+def test_moving_source_gives_its_velocity(tmp_path):
+    """Leaves shaken off an instancer moving at 2 m/s (an animated transform) start at its
+    velocity: their first 1/240 s moves them 2 m/s x dt downwind, less the drag's little."""
+    from pxr import Gf, Vt
+
+    stage = Usd.Stage.CreateNew(str(tmp_path / "moving.usda"))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
+    stage.SetTimeCodesPerSecond(24)
+    op = UsdGeom.Xform.Define(stage, "/Tree").AddTranslateOp()
+    for f in (1, 48):
+        op.Set(Gf.Vec3d(2.0 * (f - 1) / 24, 0, 0), f)
+    inst = UsdGeom.PointInstancer.Define(stage, "/Tree/Leaves")
+    proto = UsdGeom.Mesh.Define(stage, "/Tree/Leaves/Prototypes/Leaf")
+    proto.CreatePointsAttr([(-0.5, -0.5, 0), (0.5, -0.5, 0), (0.5, 0.5, 0)])
+    proto.CreateFaceVertexCountsAttr([3])
+    proto.CreateFaceVertexIndicesAttr([0, 1, 2])
+    inst.CreatePrototypesRel().SetTargets([proto.GetPath()])
+    inst.CreatePositionsAttr(Vt.Vec3fArray([Gf.Vec3f(0, float(i), 3.0) for i in range(10)]))
+    inst.CreateProtoIndicesAttr(Vt.IntArray([0] * 10))
+    stage.GetRootLayer().Save()
+    region = 'region = { kind = "usd", asset = "moving.usda", prim = "/Tree/Leaves", time = 12 }'
+    p = scene(tmp_path, "moving", LEAF.replace("[0.05, 0.08]", "0.07"), count=10, z=0, fps=240, duration=0.01)
+    p.write_text(p.read_text().replace('region = { kind = "point", center = [0.0, 0.0, 0] }', region))
+    d = simulate(p, tmp_path)
+    v = (d["p"][1] - d["p"][0]) / d["t"][1]
+    assert np.all(np.abs(v[:, 0] / 2.0 - 1.0) < 0.1) and np.all(np.abs(v[:, 1]) < 0.05)

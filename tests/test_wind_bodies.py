@@ -8,6 +8,7 @@ import pytest
 import warp as wp
 
 from lightfall.errors import LightfallError
+from lightfall.primitives import MotionParams
 from lightfall.simulator import Simulator, build_model
 from lightfall.types import LaunchOptions
 from lightfall.wind import Wind, WindSettings, height_scale
@@ -31,9 +32,15 @@ class UniformWind:
         pass
 
 
+#: The synthesis from the release on: the paper's wind model (instant, or the scene's response
+#: time), without the release transient and its drag lag (tests/test_transient.py tests those).
+SYNTHESIS = MotionParams(transient=False)
+
+
 def bodies(database, device, n=32, regime=4, height=3.0, seed=3):
     return build_model(speed=np.full(n, U_BODY), chord=np.full(n, L_BODY), regime=regime,
-                       release_position=np.tile([0.0, 0.0, height], (n, 1)), database=database, seed=seed, device=device)
+                       release_position=np.tile([0.0, 0.0, height], (n, 1)), database=database, seed=seed, device=device,
+                       params=SYNTHESIS)
 
 
 def trajectory(sim, frames):
@@ -239,7 +246,8 @@ def test_angular_velocity_includes_the_wind_tilt_rate(database, device):
     for fps in (2000, 4000):
         n = 240
         model = build_model(speed=np.linspace(0.3, 1.5, n), chord=np.full(n, L_BODY), regime=np.arange(n) % 6 + 1,
-                            release_position=np.tile([0.0, 0.0, 3.0], (n, 1)), database=database, seed=9, device=device)
+                            release_position=np.tile([0.0, 0.0, 3.0], (n, 1)), database=database, seed=9, device=device,
+                            params=SYNTHESIS)
         wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=32, seed=4), device)
         sim = Simulator(model, fps=fps, wind=wind, noise_amplitude=0.3)
         diff, central, smooth, _ = rate_against_orientation(sim, fps, 0.15)
