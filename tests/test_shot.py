@@ -11,6 +11,7 @@ from lightfall.colliders import ColliderSet, heightfield_triangles
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags
 from lightfall.kernels.landing import Outline, Response
+from lightfall.primitives import MotionParams
 from lightfall.simulator import Simulator, build_model
 from tests.test_landing import outline_points, quat_rotate
 
@@ -73,7 +74,8 @@ def wedge(angle_deg, run=1.0, width=2.0, sunk=0.05):
 
 
 def drop(database, device, colliders=None, *, n=120, xy=((-1.5, 1.5), (-1.5, 1.5)), height=3.0, seconds=6.0,
-         regime=5, half=(0.04, 0.025), outline=Outline.ELLIPSE, speed=1.0, ids=None, wind_volume=None, seed=3):
+         regime=5, half=(0.04, 0.025), outline=Outline.ELLIPSE, speed=1.0, ids=None, wind_volume=None, seed=3,
+         params=MotionParams()):
     """Bodies dropped over ``xy`` from ``height`` m; their last frame, the simulator and the
     release points. ``ids`` (default 0..n-1) picks and orders the bodies."""
     ids = np.arange(n) if ids is None else np.asarray(ids)
@@ -83,7 +85,8 @@ def drop(database, device, colliders=None, *, n=120, xy=((-1.5, 1.5), (-1.5, 1.5
     m = build_model(speed=np.full(len(ids), speed), chord=np.full(len(ids), 2 * half[1]), regime=regimes[ids],
                     release_position=np.column_stack([all_xy[ids], np.full(len(ids), height)]),
                     release_time=np.zeros(len(ids)), half_size=np.tile(half, (len(ids), 1)),
-                    outline=np.full(len(ids), int(outline)), body_id=ids, database=database, seed=seed, device=device)
+                    outline=np.full(len(ids), int(outline)), body_id=ids, database=database, seed=seed, device=device,
+                    params=params)
     sim = Simulator(m, fps=24.0, substeps=2, colliders=colliders, wind_volume=wind_volume)
     sim.run(int(seconds * 24))
     return sim.frame_arrays(), sim
@@ -293,21 +296,26 @@ def test_volume_axes_units_scale_offset_and_sequence(tmp_path, device):
 
 def test_volume_blows_bodies(tmp_path, database, device):
     """Bodies in a uniform volume wind drift with it: their landing points are the still-air
-    ones moved by u t (the flight time), the same body in any batch."""
+    ones moved by u t (the flight time), the same body in any batch. The synthesis from the
+    release on (the paper's instant wind: the same still-air path underneath; with the release
+    transient the wind changes when each body hands over, tests/test_transient.py)."""
     from lightfall.wind import WindVolume
+
+    synthesis = MotionParams(transient=False)
 
     x = grid_points(n=(20, 20, 12), voxel=1.0, origin=(-8.0, -8.0, -1.0))
     path = save_npz(tmp_path / "u.npz", np.broadcast_to([0.5, 0.25, 0.0], x.shape).copy(), 1.0, (-8.0, -8.0, -1.0))
     wv = WindVolume.from_files([path], "w", device)
-    still, s0 = drop(database, device, None, n=30, xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0)
-    blown, s1 = drop(database, device, None, n=30, xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0, wind_volume=wv)
+    still, s0 = drop(database, device, None, n=30, xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0, params=synthesis)
+    blown, s1 = drop(database, device, None, n=30, xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0, wind_volume=wv,
+                     params=synthesis)
     assert still.landed.all() and blown.landed.all()
     shift = blown.position[:, :2] - still.position[:, :2]
     ratio = shift[:, 0] / 0.5
     np.testing.assert_allclose(shift[:, 1] / 0.25, ratio, atol=0.2)  # along the wind
     assert ratio.min() > 2.0 and ratio.max() < 4.5  # seconds of flight from 3 m at about 1 m/s
     part, _ = drop(database, device, None, n=30, ids=np.arange(30)[::-4], xy=((-0.5, 0.5), (-0.5, 0.5)), seconds=5.0,
-                   wind_volume=wv)
+                   wind_volume=wv, params=synthesis)
     np.testing.assert_array_equal(part.position, blown.position[::-4])
 
 
