@@ -42,6 +42,10 @@ Every random draw comes from the body's own PCG state, seeded by (seed, body id)
 Model's per-body factors, from the population's hash of (seed, body id): a body's path does not
 depend on the batch it is in or its place in the arrays.
 
+Release transient (lightfall.kernels.transient): a released body first relaxes by drag from
+the velocity it is released with, then its first segment starts where it is, like a splice's
+(:func:`path_step`: BodyFlags.TRANSIENT).
+
 The step is one kernel, :func:`advance_kernel`, built per set of CUDA options (fast math, a
 register cap) and for the flat ground or the user's shot (meshes, a wind volume) in a module of
 its own; the flag bits are :mod:`lightfall.kernels.flags`.

@@ -13,6 +13,7 @@ defaults and ranges (and the bundled ``scenes/*.toml`` show them in use)::
                  lightfall.wind.WindParameters and seed_offset
     [output]     OutputTable: format, path, writers, frames_per_clip, motion_samples, root, kind,
                  primvars
+    [[jet]]      lightfall.launch.JetConfig (optional, any number): round turbulent jets of the air
 
 Coordinates in a scene file are lightfall's internal frame (docs/design.md §1, conventions):
 metres, **z up**, whatever ``up_axis`` says; ``up_axis`` and ``meters_per_unit`` only change

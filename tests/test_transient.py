@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import pytest
 from pxr import Usd, UsdGeom
 
 from lightfall.cli import main
@@ -70,6 +71,20 @@ def read(path) -> dict:
     return {"t": (codes - codes[0]) / stage.GetTimeCodesPerSecond(), "p": pos, "q": q, "release": release}
 
 
+def lightfall_stats(path) -> dict:
+    """The first emitter's metrics of ``lightfall stats --json`` on ``path``, by key."""
+    import contextlib
+    import io
+    import json
+
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        assert main(["stats", str(path), "--json"]) == 0
+    doc = json.loads(out.getvalue())
+    metrics = next(iter(doc["emitters"].values()))["metrics"]
+    return {key: m["value"] for key, m in metrics.items()}
+
+
 def turn(q0, q1):
     return 2.0 * np.arccos(np.clip(np.abs(np.sum(q0 * q1, axis=-1)), 0.0, 1.0))
 
@@ -82,6 +97,9 @@ def test_drop_from_rest_never_faster_than_free_fall(tmp_path):
     drop = d["p"][0, :, 2] - d["p"][k, :, 2]
     assert drop.max() <= 0.5 * G * 0.1**2 + 0.003
     assert np.median(drop) < 0.5 * G * 0.1**2 and drop.min() > 0.03  # U ~ 1.2 m/s: about 44 mm
+    stats = lightfall_stats(tmp_path / "drop.usdc")  # lightfall stats reports the same
+    assert stats["first_drop_max"] == pytest.approx(1e3 * drop.max(), abs=1.0)
+    assert stats["launch_apex_median"] == pytest.approx(0.0, abs=1e-6) and stats["wind_response_time"] is None
 
 
 def test_coin_dropped_from_two_metres(tmp_path):
@@ -98,11 +116,13 @@ def test_wind_picked_up_with_the_drag_lag(tmp_path):
     """Leaves released in a 3 m/s wind move at <= 0.65 of it 0.042 s later and >= 0.6 after 0.5 s."""
     wind = ('[wind]\nspeed = 3.0\nreference_height = 3.0\ndirection = 0\nz0 = 0.03\ncells = 32\n'
             'cell_size = 1.0\n')
-    d = simulate(scene(tmp_path, "wind", LEAF, count=100, z=3.0, fps=48, duration=0.6, tail=wind), tmp_path)
+    d = simulate(scene(tmp_path, "wind", LEAF, count=100, z=3.0, fps=48, duration=1.6, tail=wind), tmp_path)
     x = d["p"][:, :, 0].mean(axis=1)
     v = np.gradient(x, d["t"])
     assert v[2] / 3.0 <= 0.65  # 0.042 s (quadratic drag: about 0.4-0.5)
     assert v[24] / 3.0 >= 0.6  # 0.5 s
+    # lightfall stats: the drift reaches 1 - 1/e of its later mean within the drag's time scale
+    assert 0.02 <= lightfall_stats(tmp_path / "wind.usdc")["wind_response_time"] <= 0.2
 
 
 def test_coin_thrown_up_peaks_as_quadratic_drag(tmp_path):
