@@ -1457,12 +1457,16 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
 def path_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
               launch: Launch, colliders: Any, volume: Any) -> BodyStep:
     """The step's path: its segments' (:func:`segment_step`), or in its release transient the
-    drag's (lightfall.kernels.transient.transient_step, handed the first segment's start)."""
+    drag's (lightfall.kernels.transient.transient_step, handed the first segment's start), and
+    where the transient ends within the step, the first segment's for the rest of it."""
     if (s.flags & FLAG_TRANSIENT) == 0:
         return segment_step(s, i, bodies, db, consts, launch)
-    return transient_step(s, i, bodies, consts, wind, launch, colliders, volume,
-                          still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION | WANT_VELOCITY),
-                          drift_velocity(s.segment.motion, s.segment.phase, s.drift))
+    t = transient_step(s, i, bodies, consts, wind, launch, colliders, volume,
+                       still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION | WANT_VELOCITY),
+                       drift_velocity(s.segment.motion, s.segment.phase, s.drift))
+    if (t.flags & FLAG_TRANSIENT) != 0:
+        return t
+    return segment_step(t, i, bodies, db, consts, launch)  # handed over: the rest of the step on its path
 
 
 @wp.func

@@ -45,7 +45,12 @@ JET_SPREAD = wp.constant(0.094)
 JET_CORE = wp.constant(6.0)
 #: ln 2: the Gaussian profile is half the centreline speed at r_1/2.
 LN2 = wp.constant(0.69314718)
-#: Most drag sub-steps of one step (as many as keep the drag's rate times their length <= 1).
+#: The transient's sub-step (s): a grid from each frame's start (1/960 s divides the steps of
+#: 24, 30, 48, 60, 96, 120 and 240 fps).
+TRANSIENT_GRID = wp.constant(1.0 / 960.0)
+#: Most sub-steps of the grid in one step; a longer step takes equal sub-steps instead.
+MAX_GRID_SUBSTEPS = wp.constant(256)
+#: Most equal drag sub-steps of a long step (as many as keep the drag's rate times their length <= 1).
 MAX_DRAG_SUBSTEPS = wp.constant(32)
 
 
@@ -69,6 +74,7 @@ class Flight:
     velocity: wp.vec3  # m/s
     orientation: wp.quat
     angular_velocity: wp.vec3  # rad/s, world frame
+    rest: float  # s: the step's time left after the hand-over; -1: still in the transient
 
 
 @wp.func
@@ -123,30 +129,56 @@ def wind_air(p: wp.vec3, t: float, wind: Any, launch: Any, colliders: Any, volum
 
 @wp.func
 def drag_flight(p: wp.vec3, v: wp.vec3, q: wp.quat, w: wp.vec3, u: wp.vec3, speed: float, gravity: float,
-                step: float) -> Flight:
+                start: float, step: float, limit: float) -> Flight:
     """Position ``p`` (m), velocity ``v`` (m/s), orientation ``q`` and angular velocity ``w``
-    (rad/s) moved on by ``step`` s under gravity and quadratic drag toward the air ``u`` (m/s)
-    with terminal speed ``speed`` U (m/s). Sub-steps h of the drag taken implicitly in its rate,
-    w' = (w + g h) / (1 + c), c = g |w| h / U^2 (w = v - u): stable for any h, exactly the
-    solution of the drag alone along a line, at rest relative to the air exactly at the steady
-    descent |w| = U, never faster than free fall; as many sub-steps as keep c <= 1 at the step's
-    start speed and at U (at most MAX_DRAG_SUBSTEPS), the position by the trapezoid rule. The
+    (rad/s) moved on by ``step`` s from ``start`` (s after the frame's start) under gravity and
+    quadratic drag toward the air ``u`` (m/s) with terminal speed ``speed`` U (m/s), until the
+    velocity relative to the air is within ``limit`` (m/s) of the steady descent (0, 0, -U)
+    (``Flight.rest``: the step's time left then; -1 if it is not).
+
+    Sub-steps of the frame's grid of TRANSIENT_GRID s (so that the path and the hand-over time do
+    not depend on the step: a frame's substeps and the shutter's samples meet the same grid),
+    or for a step of more than MAX_GRID_SUBSTEPS of them, as many equal ones as keep the drag's
+    rate times their length <= 1 (at most MAX_DRAG_SUBSTEPS). Each takes the drag implicitly in
+    its rate, w' = (w + g h) / (1 + c), c = g |w| h / U^2 (w = v - u): stable for any h,
+    exactly the solution of the drag alone along a line, at rest relative to the air exactly at
+    the steady descent, never faster than free fall; the position by the trapezoid rule. The
     angular velocity decays as exp(-t / (U / g)) about its axis."""
     k = gravity / (speed * speed)
     g = wp.vec3(0.0, 0.0, -gravity)
-    rate = k * wp.max(wp.length(v - u), speed)  # the drag's rate (1/s), at least the steady descent's g / U
-    n = wp.clamp(int(wp.ceil(rate * step)), 1, MAX_DRAG_SUBSTEPS)
-    h = step / float(n)
-    for _j in range(n):
-        rel = v - u
-        rel_new = (rel + g * h) / (1.0 + k * wp.length(rel) * h)
-        p = p + (u + 0.5 * (rel + rel_new)) * h
-        v = u + rel_new
+    end = start + step
+    first = int(wp.floor(start / TRANSIENT_GRID + 1.0e-3))
+    n = int(wp.ceil(end / TRANSIENT_GRID - 1.0e-3)) - first
+    grid = n <= MAX_GRID_SUBSTEPS
+    if not grid:
+        rate = k * wp.max(wp.length(v - u), speed)  # the drag's rate (1/s), at least the steady descent's g / U
+        n = wp.clamp(int(wp.ceil(rate * step)), 1, MAX_DRAG_SUBSTEPS)
+    n = wp.max(n, 1)
+    t = start
+    rest = float(-1.0)
+    up = wp.vec3(0.0, 0.0, speed)
+    for j in range(n):
+        t_next = start + step * float(j + 1) / float(n)
+        if grid:
+            t_next = wp.min(float(first + j + 1) * TRANSIENT_GRID, end)
+        if j == n - 1:
+            t_next = end
+        h = t_next - t
+        if h > 0.0:
+            rel = v - u
+            rel_new = (rel + g * h) / (1.0 + k * wp.length(rel) * h)
+            p = p + (u + 0.5 * (rel + rel_new)) * h
+            v = u + rel_new
+        t = t_next
+        if wp.length(v - u + up) <= limit:
+            rest = end - t
+            break
     out = Flight()
     out.position = p
     out.velocity = v
+    out.rest = rest
     tau = speed / gravity
-    decay = wp.exp(-step / tau)
+    decay = wp.exp(-(t - start) / tau)
     out.angular_velocity = w * decay
     out.orientation = q
     spin = wp.length(w)
@@ -194,15 +226,19 @@ def transient_step(s: Any, i: int, bodies: Any, consts: Any, wind: Any, launch: 
     orientation; StillPose) and ``start_drift`` its flutter drift (m/s): where the transient
     ends in this step, that segment starts at the body's position like a splice's next
     segment, from the body's velocity (the mismatch left to blend out) and orientation."""
-    # the step's start: the release time in the step that releases the body
-    t0 = float(launch.clock[0] * launch.substeps + launch.substep + 1) * launch.dt - s.step
+    # the step's start: the release time in the step that releases the body (s after the frame's start)
+    t_in = float(launch.substep + 1) * launch.dt - s.step
+    t0 = float(launch.clock[0] * launch.substeps) * launch.dt + t_in
     p0 = bodies.position[i]  # where the air is sampled
     u_wind = wind_air(p0, t0, wind, launch, colliders, volume)
     u_jet = jets_velocity(consts.jets, p0, t0)
     speed = s.speed
+    limit = consts.transient_handover * speed
+    if wp.length(u_jet) > limit:
+        limit = -1.0  # no hand-over in a jet
     # the displacement from the release point (segment_origin) moved on: sampled at p0, integrated relative
     f = drag_flight(bodies.blend_velocity[i], bodies.velocity[i], bodies.orientation[i], bodies.angular_velocity[i],
-                    u_wind + u_jet, speed, consts.gravity, s.step)
+                    u_wind + u_jet, speed, consts.gravity, t_in, s.step, limit)
     origin = bodies.segment_origin[i]
     s.drift = 0.0  # no flutter drift carried in a transient
     s.flags = s.flags - (s.flags & FLAG_SLERP)
@@ -216,19 +252,20 @@ def transient_step(s: Any, i: int, bodies: Any, consts: Any, wind: Any, launch: 
     bodies.velocity[i] = f.velocity
     bodies.angular_velocity[i] = f.angular_velocity
     bodies.blend_velocity[i] = f.position
-    settled = f.velocity - u_wind - u_jet + wp.vec3(0.0, 0.0, speed)
-    limit = consts.transient_handover * speed
-    if wp.length(settled) > limit or wp.length(u_jet) > limit:
+    if f.rest < 0.0:
         return s
-    # the hand-over: the first segment starts here, as a splice's next segment would
+    # the hand-over: the first segment starts here, as a splice's next segment would, and the
+    # rest of the step is on its path (the caller's segment_step), carried by the wind
     bodies.segment_origin[i] = origin + (f.position - start.offset)
-    s.rel = start.offset
     if wind.enabled != 0:
         bodies.wind_velocity[i] = u_wind  # the wind it follows from here on, with its lag (wind_sample)
-    bodies.blend_velocity[i] = f.velocity - start.velocity - start_drift - u_wind
+    s.dv = f.velocity - start.velocity - start_drift - u_wind
+    bodies.blend_velocity[i] = s.dv
+    s.u_carry = u_wind + start_drift
+    s.shift = s.u_carry * f.rest
+    s.tau = s.segment.omega * f.rest
     q_splice = wp.quat_inverse(start.orientation) * f.orientation
     bodies.splice_orientation[i] = q_splice
-    s.q = start.orientation
     s.q_splice = q_splice
     s.new_splice_q = 1
     s.flags = (s.flags - (s.flags & FLAG_TRANSIENT)) | FLAG_SLERP

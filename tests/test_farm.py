@@ -28,14 +28,14 @@ from lightfall.scene import load_scene  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 # 40 leaves released over frames 1..15 from 0.4-0.8 m: every body is released by frame 15 and
-# they land from frame 18 on, so chunks of 7 and 12 frames cut both a release and a landing
+# they land from frame 20 on, so chunks of 7 and 12 frames cut both a release and a landing
 SCENE = """
 fluid = "air"
 [scene]
 name = "farm_test"
 fps = 24
 frames = 30
-seed = 5
+seed = 7
 [[emitter]]
 name = "leaves"
 shape = "leaf"

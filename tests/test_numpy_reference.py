@@ -16,7 +16,7 @@ CLASSIC = MotionParams(
     speed_sigma=0.0, tumbling_speed_sigma=0.0, omega_sigma=0.0, amplitude_sigma=0.0, bank_sigma=0.0,
     lean_sigma=0.0, lean_axis_sigma=0.0, flutter_drift_sigma=0.0,
     segment_rate_sigma=0.0, segment_amplitude_sigma=0.0, plane_walk=0.0, release_tilt=0.0, helical_rate=1.0,
-    bank_limit=0.0, bank_wobble=0.0, helical_epsilon=0.3, helical_k=4.0, settle_time=0.0,
+    bank_limit=0.0, bank_wobble=0.0, helical_epsilon=0.3, helical_k=4.0, settle_time=0.0, transient=False,
     deviation=dict(PAPER_DEVIATION_COEFFICIENTS),
 )
 
