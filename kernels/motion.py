@@ -42,6 +42,10 @@ Every random draw comes from the body's own PCG state, seeded by (seed, body id)
 Model's per-body factors, from the population's hash of (seed, body id): a body's path does not
 depend on the batch it is in or its place in the arrays.
 
+Release transient (lightfall.kernels.transient): a released body first relaxes by drag from
+the velocity it is released with, then its first segment starts where it is, like a splice's
+(:func:`path_step`: BodyFlags.TRANSIENT).
+
 The step is one kernel, :func:`advance_kernel`, built per set of CUDA options (fast math, a
 register cap) and for the flat ground or the user's shot (meshes, a wind volume) in a module of
 its own; the flag bits are :mod:`lightfall.kernels.flags`.
@@ -66,6 +70,7 @@ from lightfall.kernels.flags import (
     FLAG_SIDE,
     FLAG_SLERP,
     FLAG_STATE_MASK,
+    FLAG_TRANSIENT,
     KIND_FLUTTER,
     KIND_TUMBLE,
     REGIME_SHIFT,
@@ -74,6 +79,7 @@ from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Collide
                                        contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
                                        outline_depth, outline_support, pack_normal, push_out, settle_pose,
                                        settle_pose_on, unpack_normal, wind_exposure)
+from lightfall.kernels.transient import Jet, transient_begin, transient_lag, transient_step
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -139,6 +145,10 @@ class MotionConstants:
     settle_slide: float  # share of the contact's horizontal velocity the settle starts with
     settle_spin: float  # share of the contact's yaw rate the settle starts with
     settle_spin_max: float  # rad/s: the fastest spin a settle starts with
+    # the release transient (lightfall.kernels.transient):
+    transient: int  # != 0: released bodies start from their release velocity, relaxing by drag
+    transient_handover: float  # the transient ends within this share of U of the steady descent
+    jets: wp.array(dtype=Jet)  # round turbulent jets of the carrier air (may be empty)
 
 
 @wp.struct
@@ -155,6 +165,7 @@ class WindInput:
     mean_speed: float  # |U| at h0 (m/s), Eq. 19's normaliser
     noise_amplitude: float  # W (rad), Eq. 19
     response_time: float  # s; 0 = instant response (the paper's model)
+    drag_lag: float  # 1/g (s^2/m): each body follows the wind at least with its own drag lag U / g (0: off)
 
 
 @wp.struct
@@ -743,6 +754,9 @@ class Release:
     position: wp.array(dtype=wp.vec3)  # (N,) m, z up: the release point
     # (N,) or shorter, (x, y, z, w): a pose to be released in (a zero row, or none: the motion's own)
     orientation: wp.array(dtype=wp.quat)
+    # the release transient (lightfall.kernels.transient), (N,) or shorter (the rest at rest):
+    velocity: wp.array(dtype=wp.vec3)  # m/s: the velocity a body is released with
+    spin: wp.array(dtype=wp.vec3)  # rad/s, world frame: the angular velocity it is released with
 
 
 @wp.kernel
@@ -811,6 +825,8 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
     bodies.flags[i] = flags
     bodies.rng[i] = rng
     bodies.segment_rate[i] = var[0]
+    if consts.transient != 0:  # from its release velocity (lightfall.kernels.transient)
+        transient_begin(i, release.velocity, release.spin, bodies)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1119,6 +1135,7 @@ class WindSample:
     grid_now: wp.vec3  # m/s: the field of the frame's start grid (with the slopes: for the tilt's rate)
     grid_next: wp.vec3  # m/s: the same of the frame's end grid
     slopes: wp.mat33  # (., du/dx, du/dy) of the field blended in time, 1/s (for the tilt's rate)
+    response_time: float  # s: the body's lag to the wind (0: none)
 
 
 @wp.func
@@ -1152,8 +1169,9 @@ def wind_sample(i: int, step: float, bodies: Bodies, wind: WindInput, launch: La
     out.height_scale = height_scale(p0[2], wind.reference_height, wind.z0)
     out.u_target = out.u_grid * out.height_scale
     out.u = out.u_target
-    if wind.response_time > 0.0:
-        a = 1.0 - wp.exp(-step / wind.response_time)
+    out.response_time = transient_lag(wind.response_time, wind.drag_lag, bodies.speed[i])
+    if out.response_time > 0.0:
+        a = 1.0 - wp.exp(-step / out.response_time)
         out.u = bodies.wind_velocity[i] + (out.u - bodies.wind_velocity[i]) * a
         bodies.wind_velocity[i] = out.u
     return out
@@ -1195,8 +1213,8 @@ def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> B
     ug_rate = (ws.grid_next - ws.grid_now) / (launch.dt * float(launch.substeps)) + ws.slopes * wp.vec3(
         0.0, v_body[0], v_body[1])
     u_rate = wp.vec3(0.0)
-    if wind.response_time > 0.0:
-        u_rate = (ws.u_target - u) / wind.response_time  # the lag's ODE
+    if ws.response_time > 0.0:
+        u_rate = (ws.u_target - u) / ws.response_time  # the lag's ODE
     else:
         u_rate = ug_rate * ws.height_scale + ws.u_grid * (
             height_scale_slope(ws.height, wind.reference_height, wind.z0) * v_body[2])
@@ -1413,6 +1431,22 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
 
 
 @wp.func
+def path_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+              launch: Launch, colliders: Any, volume: Any) -> BodyStep:
+    """The step's path: its segments' (:func:`segment_step`), or in its release transient the
+    drag's (lightfall.kernels.transient.transient_step, handed the first segment's start), and
+    where the transient ends within the step, the first segment's for the rest of it."""
+    if (s.flags & FLAG_TRANSIENT) == 0:
+        return segment_step(s, i, bodies, db, consts, launch)
+    t = transient_step(s, i, bodies, consts, wind, launch, colliders, volume,
+                       still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION | WANT_VELOCITY),
+                       drift_velocity(s.segment.motion, s.segment.phase, s.drift))
+    if (t.flags & FLAG_TRANSIENT) != 0:
+        return t
+    return segment_step(t, i, bodies, db, consts, launch)  # handed over: the rest of the step on its path
+
+
+@wp.func
 def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                  colliders: Any, volume: Any):
     """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of the
@@ -1434,13 +1468,13 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         if step < 0.0:
             return
         s = load_step(i, flags_in | FLAG_RELEASED, step, bodies, db)
-        s = segment_step(s, i, bodies, db, consts, launch)
+        s = path_step(s, i, bodies, db, consts, wind, launch, colliders, volume)
         if s.spliced != 0:
             store_splices(s, i, bodies)
         s = splice_orientation_blend(s, i, bodies, consts, launch)
         if s.segment.motion == MOTION_PF and s.drift != 0.0:
             s = carry(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
-        if wind.enabled != 0:
+        if wind.enabled != 0 and (flags_in & FLAG_TRANSIENT) == 0:
             ws = wind_sample(i, s.step, bodies, wind, launch)
             u = ws.u
             if volume_enabled(volume) != 0:
