@@ -210,7 +210,9 @@ def test_launch_and_jet_paths_do_not_depend_on_count_scale(tmp_path):
     two = simulate(p, tmp_path, "--count-scale", "2")
     assert two["p"].shape[1] == 40
     np.testing.assert_allclose(two["p"][:, :20], one["p"], atol=1e-5)
-    np.testing.assert_allclose(np.abs(np.sum(two["q"][:, :20] * one["q"], axis=-1)), 1.0, atol=1e-5)
+    a, b = two["q"][:, :20], one["q"]  # written as half-precision quaternions: compared as unit ones
+    a, b = a / np.linalg.norm(a, axis=-1, keepdims=True), b / np.linalg.norm(b, axis=-1, keepdims=True)
+    np.testing.assert_allclose(np.abs(np.sum(a * b, axis=-1)), 1.0, atol=1e-5)
 
 
 def test_moving_source_gives_its_velocity(tmp_path):
