@@ -275,6 +275,16 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
             f = contact_fraction(c0, c1)
             point = s1.point
             n = s1.normal
+            if s1.distance < 0.0 and length > 1.0e-9:
+                # the reference point ended inside: the face it entered through is the contact
+                # (the nearest face of a collider thinner than the step may be its far side)
+                d = travel / length
+                ray = wp.mesh_query_ray(mesh, p0, d, length)
+                if ray.result and ray.sign > 0.0:
+                    f = ray.t / length
+                    point = p0 + d * ray.t
+                    n = ray.normal
+                    c1 = wp.dot(p1 - point, n) - outline_support(q1, n, half_size, outline)
         elif s1.found != 0 and length > 1.0e-9:
             d = travel / length
             ray = wp.mesh_query_ray(mesh, p0, d, length)
