@@ -74,6 +74,7 @@ from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Collide
                                        contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
                                        outline_depth, outline_support, pack_normal, push_out, settle_pose,
                                        settle_pose_on, unpack_normal, wind_exposure)
+from lightfall.kernels.regime import episode_next, offset_pose, offset_rate
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -192,6 +193,9 @@ class Bodies:
     # State out (on a frame's last substep):
     velocity: wp.array(dtype=wp.vec3)  # (N,) m/s
     angular_velocity: wp.array(dtype=wp.vec3)  # (N,) rad/s
+    # intermittent regimes and smooth splices (lightfall.kernels.regime):
+    episode: wp.array(dtype=wp.vec2)  # (N,) Model: episode end probabilities (p_F, p_T); (0, 0) none
+    splice_rate: wp.array(dtype=wp.vec3)  # (N,) State: the splice offset's initial rate r1, rad per tau
 
 
 @wp.struct
@@ -321,15 +325,6 @@ def rotation_vector(dq: wp.quat) -> wp.vec3:
     if s > 1.0e-12:
         return vec * (2.0 * wp.atan2(s, dq[3]) / s)
     return wp.vec3(0.0, 0.0, 0.0)
-
-
-@wp.func
-def rotation_quat(v: wp.vec3) -> wp.quat:
-    """The rotation by |v| rad about v (identity for v = 0): the inverse of rotation_vector."""
-    a = wp.length(v)
-    if a > 1.0e-12:
-        return wp.quat_from_axis_angle(v / a, a)
-    return wp.quat_identity()
 
 
 @wp.func
@@ -804,7 +799,7 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
     g.phase = phi
     if not is_planar(state):
         g.angle = wp.vec2(phi, 0.0)
-    start = still_eval(db, consts, g, 0.0, WANT_ORIENTATION | WANT_VELOCITY)
+    start = still_eval(db, consts, g, 0.0, WANT_ORIENTATION | WANT_VELOCITY | WANT_ANGULAR_VELOCITY)
     bodies.position[i] = p_release
     bodies.segment_origin[i] = p_release - start.offset  # the blend is 0 at tau = 0
     if i < release.orientation.shape[0]:
@@ -822,6 +817,11 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
     # released from rest: blend from zero velocity to the segment's own
     bodies.blend_velocity[i] = -start.velocity - drift_velocity(state, phi, bodies.drift[i])
     bodies.splice_orientation[i] = tilt
+    r1 = wp.vec3(0.0, 0.0, 0.0)
+    if consts.variety != 0 and (flags & FLAG_SLERP) != 0:  # from rest in rotation too (kernels/regime.py)
+        r1 = offset_rate(start.orientation, start.angular_velocity, wp.vec3(0.0, 0.0, 0.0), rotation_vector(tilt),
+                         omega)
+    bodies.splice_rate[i] = r1
     bodies.flags[i] = flags
     bodies.rng[i] = rng
     bodies.segment_rate[i] = var[0]
@@ -857,6 +857,9 @@ class BodyStep:
     e1: float  # exp(-tau / b_tau): the blend's factor at the step's end
     u_carry: wp.vec3  # m/s: what carried the path (:func:`carry`): the wind followed, the flutter's drift
     drift: float  # m/s: the body's signed flutter drift (Model.body_drift)
+    # intermittent regimes and smooth splices (lightfall.kernels.regime):
+    episode: wp.vec2  # the body's episode end probabilities (loaded at the first splice)
+    r1: wp.vec3  # rad per tau: the splice offset's initial rate (with q_splice)
 
 
 @wp.func
@@ -906,6 +909,11 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.w_still = wp.vec3(0.0, 0.0, 0.0)
     s.e1 = 1.0
     s.u_carry = wp.vec3(0.0, 0.0, 0.0)
+    s.episode = wp.vec2(0.0, 0.0)
+    s.r1 = wp.vec3(0.0, 0.0, 0.0)
+    if (flags & FLAG_SLERP) != 0:
+        s.q_splice = bodies.splice_orientation[i]  # the offset still turning out
+        s.r1 = bodies.splice_rate[i]
     return s
 
 
@@ -928,7 +936,15 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
         if ends:
             t_eval = s.dur
             want = WANT_ORIENTATION | WANT_VELOCITY
+            if consts.variety != 0:
+                want = want | WANT_ANGULAR_VELOCITY  # the splice's rate match (kernels/regime.py)
         ev = still_eval(db, consts, s.segment, t_eval, want)
+        if ends and consts.variety != 0 and (s.flags & FLAG_SLERP) != 0:
+            # the old offset may not have turned out yet: the splice starts from the actual pose
+            op = offset_pose(ev.orientation, ev.angular_velocity, rotation_vector(s.q_splice), s.r1, t_eval,
+                             3.0 * b_tau, s.segment.omega, 1)
+            ev.orientation = op.orientation
+            ev.angular_velocity = op.angular_velocity
         e_t = wp.exp(-t_eval / b_tau)
         s.rel = s.shift + ev.offset + s.dv * (b_tau / s.segment.omega) * (1.0 - e_t)
         if not ends:
@@ -939,6 +955,7 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
             break
         if s.spliced == 0:
             s.rng = bodies.rng[i]
+            s.episode = bodies.episode[i]
         s = splice(s, ev, e_t, db, consts)
     return s
 
@@ -958,6 +975,8 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
         theta_end = planar_theta_end(db, old)
     rng = s.rng
     new_state = markov_next(consts, get_regime(s.flags), old.motion, wp.randf(rng))
+    if s.episode[0] > 0.0 or s.episode[1] > 0.0:
+        new_state = episode_next(s.episode, old.motion, new_state, wp.randf(rng))  # kernels/regime.py
     d = draw_segment(consts, new_state, rng)
     s.rng = d.rng
     var = d.variety
@@ -996,9 +1015,13 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
     if (s.flags & FLAG_SLERP) != 0:
         # the orientation at the splice as an offset from the new segment's own orientation at
         # its start (body frame), turned back to nothing over the blend window
-        q_start = still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION).orientation
-        s.q_splice = wp.quat_inverse(q_start) * ev.orientation
+        p_start = still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION | WANT_ANGULAR_VELOCITY)
+        s.q_splice = wp.quat_inverse(p_start.orientation) * ev.orientation
         s.new_splice_q = 1
+        s.r1 = wp.vec3(0.0, 0.0, 0.0)
+        if consts.variety != 0:  # the angular velocity continuous too (kernels/regime.py)
+            s.r1 = offset_rate(p_start.orientation, p_start.angular_velocity, ev.angular_velocity,
+                               rotation_vector(s.q_splice), s.segment.omega)
     start = start_pose(db, consts, s.segment)
     # the drift's change (on or off, or turned with the plane) blends out with the rest
     s.dv = v_actual - start.velocity - drift_velocity(new_state, s.segment.phase, s.drift)
@@ -1093,6 +1116,7 @@ def store_splices(s: BodyStep, i: int, bodies: Bodies):
     bodies.segment_rate[i] = s.rate
     if s.new_splice_q != 0:
         bodies.splice_orientation[i] = s.q_splice
+        bodies.splice_rate[i] = s.r1
 
 
 @wp.func
@@ -1108,16 +1132,11 @@ def splice_orientation_blend(s: BodyStep, i: int, bodies: Bodies, consts: Motion
     if x >= 1.0:
         s.flags = s.flags - (s.flags & FLAG_SLERP)
         return s
-    q_splice = s.q_splice
-    if s.new_splice_q == 0:
-        q_splice = bodies.splice_orientation[i]
-    rv = rotation_vector(q_splice)
-    w = smoothstep(x)
-    q_seg = s.q
-    s.q = q_seg * rotation_quat(rv * (1.0 - w))
-    if launch.write_output != 0:
-        # its angular velocity: the segment's own, plus the offset's turn about its axis
-        s.w_still = s.w_still - wp.quat_rotate(q_seg, rv) * (6.0 * x * (1.0 - x) * s.segment.omega / (3.0 * b_tau))
+    # the offset (r0 + r1 tau)(1 - S) and its rate (kernels/regime.py; r1 0 without variety)
+    op = offset_pose(s.q, s.w_still, rotation_vector(s.q_splice), s.r1, s.tau, 3.0 * b_tau, s.segment.omega,
+                     launch.write_output)
+    s.q = op.orientation
+    s.w_still = op.angular_velocity
     return s
 
 

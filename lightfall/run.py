@@ -23,7 +23,8 @@ from scipy.special import ndtri
 
 from lightfall.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
 from lightfall.errors import LightfallError
-from lightfall.phase import classify_fuzzy
+from lightfall.phase import BOUNDARY_WIDTH, classify_fuzzy
+from lightfall.regimes import intermittent
 from lightfall.population import ID_STRIDE, STREAMS, uniform
 from lightfall.primitives import MotionParams
 from lightfall.scene import FRAMES_PER_CLIP
@@ -41,6 +42,9 @@ class SceneBodies:
     i_star: np.ndarray
     #: Main regime k (int32, 1..6): phase diagram, or the emitter's override.
     regime: np.ndarray
+    #: Episode end probabilities (p_F, p_T) (N, 2) of intermittent bodies, 0 for the others
+    #: (lightfall.regimes.intermittent).
+    episode: np.ndarray
 
 
 def scene_bodies(scene, population) -> SceneBodies:
@@ -62,12 +66,16 @@ def scene_bodies(scene, population) -> SceneBodies:
             i_star[rows] = e.i_star
     # near a line of the phase diagram the main regime is drawn (docs/design.md §3)
     seed, ids = scene.seed, population.ids
+    n_i_star = ndtri(uniform(seed, ids, STREAMS["regime_i_star"]).clip(1e-16, 1 - 1e-16))
     regime = classify_fuzzy(re, i_star, ndtri(uniform(seed, ids, STREAMS["regime_re"]).clip(1e-16, 1 - 1e-16)),
-                            ndtri(uniform(seed, ids, STREAMS["regime_i_star"]).clip(1e-16, 1 - 1e-16)))
+                            n_i_star)
+    # near the flutter-tumble boundary: flutter and tumble episodes (docs/design.md §15)
+    regime, episode = intermittent(np.log10(i_star) + BOUNDARY_WIDTH * n_i_star, regime)
     for k, e in enumerate(scene.emitters):
         if e.regime is not None:
             regime[population.emitter == k] = int(e.regime)
-    return SceneBodies(speed, re, i_star, regime.astype(np.int32))
+            episode[population.emitter == k] = 0.0
+    return SceneBodies(speed, re, i_star, regime.astype(np.int32), episode)
 
 
 def _scene_markov(scene):
@@ -179,7 +187,8 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
                         half_size=np.column_stack([population.length, population.chord]) * factors[population.emitter],
                         outline=np.array([k for k, _ in outlines], dtype=np.int64)[population.emitter],
                         seed=scene.seed, database=database, matrix=matrix, initial=initial,
-                        params=params, device=device, release_orientation=population.orientation)
+                        params=params, device=device, release_orientation=population.orientation,
+                        episode=bodies.episode)
     wind = scene_wind(scene, device)
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,

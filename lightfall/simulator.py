@@ -140,6 +140,8 @@ def pack_bodies(inputs: dict) -> dict:
         body_drift=(inputs["drift"] if "drift" in inputs else np.zeros(len(inputs["speed"]))).astype(np.float32),
         body_half_size=inputs["half_size"].astype(np.float32),
         body_outline=inputs["outline"].astype(np.uint8),
+        body_episode=(inputs["episode"] if "episode" in inputs
+                      else np.zeros((len(inputs["speed"]), 2))).astype(np.float32),
     )
 
 
@@ -236,7 +238,7 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
 
 def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
                 half_size=None, outline=None, seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
-                device="cpu", group_bodies: bool | None = None, release_orientation=None) -> Model:
+                device="cpu", group_bodies: bool | None = None, release_orientation=None, episode=None) -> Model:
     """A :class:`Model` from per-body arrays (SI units).
 
     ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
@@ -253,11 +255,15 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
     given here. A body's path depends only on its id, never on its slot.
     ``release_orientation`` (N, 4) xyzw (optional; NaN rows: the motion's own) is the pose a
-    body is released in (a source instance's, a surface's), turning out into its motion's."""
+    body is released in (a source instance's, a surface's), turning out into its motion's.
+    ``episode`` (N, 2) the intermittent bodies' episode end probabilities (p_F, p_T)
+    (:func:`lightfall.regimes.intermittent`; default none: every body follows its chain)."""
     device = wp.get_device(device)
     b = body_inputs(speed=speed, omega=omega, chord=chord, regime=regime, release_time=release_time,
                     release_position=release_position, body_id=body_id, half_size=half_size, outline=outline,
                     params=params)
+    if episode is not None:
+        b["episode"] = np.broadcast_to(np.asarray(episode, dtype=np.float64), (len(b["speed"]), 2))
     b = body_variety(b, seed=seed, params=params)
     n = len(b["speed"])
     order = None

@@ -21,6 +21,7 @@ MODEL_BODY_FIELDS = {
     "body_id": wp.int32, "body_speed": wp.float32, "body_omega": wp.float32, "body_regime": wp.int32,
     "body_release_time": wp.float32, "body_release_position": wp.vec3, "body_half_size": wp.vec2,
     "body_outline": wp.uint8, "body_variety": wp.vec4, "body_drift": wp.float32,
+    "body_episode": wp.vec2,  # intermittent regimes (lightfall.regimes)
 }
 
 
@@ -71,6 +72,10 @@ class Model:
     #: Release orientation (N,) quat (x, y, z, w) a body starts in (from a USD source), a zero
     #: row for the motion's own; None: every body's own (build_model's release_orientation).
     body_release_orientation: object = None
+    #: Intermittent regimes (lightfall.regimes, docs/design.md §15): (p_F, p_T) (N,) vec2, the
+    #: probabilities, dimensionless, that a flutter / tumble episode ends at a segment boundary;
+    #: (0, 0) for a body that follows its main regime's chain.
+    body_episode: object = None
 
 
 @dataclass
@@ -119,6 +124,10 @@ class State:
     #: The current segment's Omega over the body's (N,) float32, dimensionless: its own rate
     #: (lightfall.primitives.MotionParams: segment_rate_sigma, helical_rate); 1 with both off.
     segment_rate: wp.array
+    #: Smooth splices (docs/design.md §15): the splice offset's initial rate r1 (N,) vec3, rad
+    #: per unit tau, body frame: the offset rotation vector is (r0 + r1 tau)(1 - S), r0 that of
+    #: splice_orientation, so that the angular velocity is continuous at the splice.
+    splice_rate: wp.array
 
     # While a body settles on the ground (the flags' settling bit; lightfall.kernels.landing)
     # its flight fields hold the settle instead, so that a body's state stays at its size:
@@ -137,7 +146,7 @@ class State:
             segment_time=z(float), segment_index=z(wp.int32), plane_azimuth=z(float),
             segment_angle=z(wp.vec2), amplitude=z(float), blend_velocity=z(wp.vec3), splice_orientation=z(wp.quat),
             wind_velocity=z(wp.vec3), flags=z(wp.int32), rng=z(wp.uint32), segment_count=z(wp.int32),
-            segment_rate=z(float),
+            segment_rate=z(float), splice_rate=z(wp.vec3),
         )
 
     # The helpers below read the bodies in the model's slots (Simulator.body_values reads a
