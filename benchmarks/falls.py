@@ -15,9 +15,10 @@ and velocities:
 - *fluttering*: neither, and the horizontal velocity reverses inside the window (its component
   along the window's mean direction of swing changes sign); other frames are *gliding*.
 
-Also: the lateral-velocity autocorrelation (horizontal velocity less the body's mean, pooled over
-bodies) at 5 and 10 of each body's own periods (twice the mean time between sign changes of its
-lateral velocity's main component); the drift angle atan(horizontal distance from release to the
+Also: the lateral-velocity autocorrelation (horizontal velocity less the body's mean; its largest
+value within half a period of 5 and 10 of the body's own periods, the period twice the median
+time between sign changes of its lateral velocity's main component less its running mean over
+PERIOD_SMOOTH s; the mean over bodies whose fall lasts that long); the drift angle atan(horizontal distance from release to the
 resting point / drop); the share landing face up; per body the shares of tumbling and
 fluttering; and pops: frames whose rotation (the angle between consecutive written
 orientations) exceeds 3 x the median of its 10 neighbours + 1 deg, with the largest miss of the
@@ -41,6 +42,7 @@ HELIX_SPEED = 0.3
 POP_FACTOR = 3.0
 POP_MARGIN_DEG = 1.0
 POP_NEIGHBOURS = 5
+PERIOD_SMOOTH = 1.0
 
 
 def qmul(a, b):
@@ -188,6 +190,35 @@ def pops(t, q, w):
     return count, tested, worst, float(miss.max())
 
 
+def autocorrelation(t, vh, periods=(5, 10)):
+    """{k: the largest normalised autocorrelation of the lateral velocity less its mean within
+    half a period of k of the body's own periods}: the period 1 / f of the strongest frequency of
+    v_x + i v_y (zero excluded); bodies whose fall is too short for 10.5 periods give nothing."""
+    d = vh - vh.mean(axis=0)
+    n = len(d)
+    if n < 16:
+        return {}
+    dt = float(np.median(np.diff(t)))
+    # the period: twice the median time between sign changes of the main component of the
+    # lateral velocity less its running mean over PERIOD_SMOOTH s
+    m = max(1, int(round(PERIOD_SMOOTH / dt)))
+    kernel = np.ones(m) / m
+    hp = d - np.stack([np.convolve(d[:, j], kernel, mode="same") for j in (0, 1)], axis=1)
+    comp = hp @ np.linalg.svd(hp, full_matrices=False)[2][0]
+    cross = np.flatnonzero(np.sign(comp[1:]) * np.sign(comp[:-1]) < 0)
+    if len(cross) < 3:
+        return {}
+    period = 2.0 * dt * float(np.median(np.diff(cross)))
+    out = {}
+    for k in periods:
+        lo, hi = int(round((k - 0.5) * period / dt)), int(round((k + 0.5) * period / dt))
+        if hi >= n - 8 or lo < 1:
+            continue
+        c = [np.sum(d[:-L] * d[L:]) / (0.5 * np.sum(d[:-L] ** 2 + d[L:] ** 2)) for L in range(lo, hi + 1)]
+        out[k] = float(max(c))
+    return out
+
+
 def measure(path):
     results = {}
     for name, t, pos, q, vel, ang, thin, release in read(path):
@@ -215,20 +246,10 @@ def measure(path):
             if drop > 0.5:
                 drift.append(np.degrees(np.arctan2(np.linalg.norm(end[:2] - start[:2]), drop)))
                 face_up.append(qrot(q[-1, i], np.eye(3)[thin[i]])[2] > 0)
-            # lateral autocorrelation at 5 and 10 own periods
-            d = vh - vh.mean(axis=0)
-            if len(d) > 10:
-                u, s, vt = np.linalg.svd(d, full_matrices=False)
-                comp = d @ vt[0]
-                zc = np.count_nonzero(np.sign(comp[1:]) * np.sign(comp[:-1]) < 0)
-                if zc >= 2:
-                    period = 2.0 * (t[b - 1] - t[a]) / zc
-                    dt = float(np.median(np.diff(t)))
-                    for k in (5, 10):
-                        lag = int(round(k * period / dt))
-                        if 0 < lag < len(d) - 5:
-                            num[k] += float(np.sum(d[:-lag] * d[lag:]))
-                            den[k] += float(np.sum(d[:-lag] ** 2 + d[lag:] ** 2) / 2)
+            # lateral autocorrelation's envelope at 5 and 10 own periods
+            for k, c in autocorrelation(t[a:b], vh).items():
+                num[k] += c
+                den[k] += 1
             pc, pt, pm, mm = pops(t[a:b], q[a:b, i], ang[a:b, i])
             pop_n += pc
             pop_t += pt
@@ -246,6 +267,7 @@ def measure(path):
             "both_flutter_and_tumble": float(np.mean((pb[:, 1] >= 0.1) & (pb[:, 3] >= 0.1))) if len(pb) else None,
             "autocorrelation_5": num[5] / den[5] if den[5] else None,
             "autocorrelation_10": num[10] / den[10] if den[10] else None,
+            "autocorrelation_bodies": den[5],
             "drift_median_deg": float(np.median(drift)) if drift else None,
             "drift_p90_deg": float(np.percentile(drift, 90)) if drift else None,
             "face_up": float(np.mean(face_up)) if face_up else None,

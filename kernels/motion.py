@@ -1012,6 +1012,8 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
     s.flags = s.flags | new_state
     if side > 0:
         s.flags = s.flags | FLAG_SIDE
+    if consts.variety != 0:
+        s.flags = s.flags | FLAG_SLERP  # with variety every splice turns out smoothly (kernels/regime.py)
     if (s.flags & FLAG_SLERP) != 0:
         # the orientation at the splice as an offset from the new segment's own orientation at
         # its start (body frame), turned back to nothing over the blend window
