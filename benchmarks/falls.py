@@ -201,7 +201,7 @@ def autocorrelation(t, vh, periods=(5, 10)):
     dt = float(np.median(np.diff(t)))
     # the period: twice the median time between sign changes of the main component of the
     # lateral velocity less its running mean over PERIOD_SMOOTH s
-    m = max(1, int(round(PERIOD_SMOOTH / dt)))
+    m = max(1, min(n, int(round(PERIOD_SMOOTH / dt))))
     kernel = np.ones(m) / m
     hp = d - np.stack([np.convolve(d[:, j], kernel, mode="same") for j in (0, 1)], axis=1)
     comp = hp @ np.linalg.svd(hp, full_matrices=False)[2][0]

@@ -88,6 +88,22 @@ Metrics (per emitter; ``n`` says how many bodies each number is over)
 - ``cloud_spread`` at 0.5, 1 and 3 s after the emitter's first release (the nearest frame): the
   std of the heights (m) and the horizontal radius (RMS distance from the horizontal centroid, m)
   of the bodies airborne then, and the ratio of the height std at 3 s to that at 0.5 s.
+- Regime mix (``regime_*``, % of airborne frames), each frame classed from the written
+  orientation and velocity alone: *tumbling* where the body turns over (the up component of its
+  normal changes sign) and does so again within ``TUMBLE_GAP`` s, the frames between two such
+  flips (a lone flip: ``LONE_FLIP`` s either side); else *helical* where, over +-``HELIX_WINDOW``
+  s, its horizontal velocity turns one way by >= ``HELIX_TURN`` deg without dropping below
+  ``HELIX_MIN_SPEED`` of its median there; else *fluttering* where in that window the horizontal
+  velocity's component along its main axis changes sign. ``regime_switching`` (%): the bodies
+  that both tumble and flutter for >= 10 % of their airborne frames.
+- ``lateral_autocorrelation_5p``: per body with an oscillation period P (above), the largest
+  normalised autocorrelation of its horizontal velocity less its mean within P / 2 of a lag of
+  5 P, the mean over bodies that fall that long (a periodic motion gives about 1, a chaotic one
+  decays towards 0).
+- ``pops``: airborne frames whose rotation (the angle between a body's consecutive
+  orientations) exceeds ``POP_FACTOR`` x the median of its ``2 POP_SIDE`` neighbours plus
+  ``POP_MARGIN`` deg; their count and the rate per body-second. Meaningful at frame rates well
+  above the motion's (240 fps and up).
 """
 
 from __future__ import annotations
@@ -122,6 +138,22 @@ CLOUD_TIMES = (0.5, 1.0, 3.0)
 TILT_STD_VARIED = 3.0
 #: An outline point more than this (m) below the rest plane counts as sinking into the ground.
 SINK_DEPTH = 5.0e-3
+#: Regime mix (see the module docstring): flips of the normal this close (s) are one tumble, a
+#: lone flip is tumbling this long (s) either side; the helical window (s either side), turn (deg)
+#: and least speed (of the window's median).
+TUMBLE_GAP = 0.6
+LONE_FLIP = 0.1
+HELIX_WINDOW = 0.25
+HELIX_TURN = 270.0
+HELIX_MIN_SPEED = 0.3
+#: A body both tumbles and flutters when each takes at least this share of its airborne frames.
+SWITCH_SHARE = 0.1
+#: Periods of lag at which the lateral velocity's autocorrelation is reported.
+AUTOCORRELATION_PERIODS = 5
+#: Pops: a frame's rotation above POP_FACTOR x the median of POP_SIDE neighbours each side + POP_MARGIN deg.
+POP_FACTOR = 3.0
+POP_SIDE = 5
+POP_MARGIN = 1.0
 
 
 @dataclass
@@ -715,10 +747,104 @@ def cloud_metrics(v: EmitterView) -> list[Row]:
     return rows
 
 
+def frame_regimes(t: np.ndarray, up: np.ndarray, vh: np.ndarray) -> np.ndarray:
+    """Per airborne frame of one body (times t (n,) s, the up component of its normal (n,),
+    horizontal velocity vh (n, 2) m/s): 3 tumbling, 2 helical, 1 fluttering, 0 neither (see the
+    module docstring)."""
+    n = len(t)
+    out = np.zeros(n, dtype=np.int8)
+    if n < 3:
+        return out
+    flips = np.flatnonzero(np.signbit(up[1:]) != np.signbit(up[:-1])) + 1
+    tumbling = np.zeros(n, dtype=bool)
+    gaps = np.diff(t[flips]) if len(flips) > 1 else np.zeros(0)
+    paired = np.zeros(len(flips), dtype=bool)
+    for j in np.flatnonzero(gaps <= TUMBLE_GAP):
+        tumbling[flips[j]:flips[j + 1] + 1] = True
+        paired[j] = paired[j + 1] = True
+    for f in flips[~paired]:
+        tumbling[(t >= t[f] - LONE_FLIP) & (t <= t[f] + LONE_FLIP)] = True
+    speed = np.linalg.norm(vh, axis=1)
+    heading = np.unwrap(np.arctan2(vh[:, 1], vh[:, 0]))
+    lo = np.searchsorted(t, t - HELIX_WINDOW)
+    hi = np.searchsorted(t, t + HELIX_WINDOW, side="right")
+    for k in np.flatnonzero(~tumbling):
+        a, b = lo[k], hi[k]
+        sp = speed[a:b]
+        med = float(np.median(sp))
+        if med > 0 and sp.min() >= HELIX_MIN_SPEED * med and abs(heading[b - 1] - heading[a]) >= math.radians(HELIX_TURN):
+            out[k] = 2
+        elif b - a >= 3:
+            w = vh[a:b]
+            axis = np.linalg.svd(w - w.mean(axis=0), full_matrices=False)[2][0]
+            c = w @ axis
+            out[k] = 1 if c.min() < 0.0 < c.max() else 0
+    out[tumbling] = 3
+    return out
+
+
+def _autocorrelation(t: np.ndarray, vh: np.ndarray, period: float, k: int) -> float | None:
+    """The largest normalised autocorrelation of vh (n, 2) less its mean at lags within
+    ``period`` / 2 of k ``period`` (s); None when the fall is too short."""
+    dt = float(np.median(np.diff(t)))
+    d = vh - vh.mean(axis=0)
+    lags = range(max(1, int(round((k - 0.5) * period / dt))), int(round((k + 0.5) * period / dt)) + 1)
+    if not len(lags) or lags[-1] >= len(d) - 4:
+        return None
+    return max(float(np.sum(d[:-L] * d[L:]) / (0.5 * np.sum(d[:-L] ** 2 + d[L:] ** 2))) for L in lags)
+
+
+def _pops(rot: np.ndarray) -> int:
+    """How many of the frame rotations ``rot`` (deg) stand out of their neighbours (POP_*)."""
+    m = POP_SIDE
+    if len(rot) < 2 * m + 1:
+        return 0
+    win = np.lib.stride_tricks.sliding_window_view(rot, 2 * m + 1)
+    med = np.median(np.delete(win, m, axis=1), axis=1)
+    return int(np.count_nonzero(rot[m:-m] > POP_FACTOR * med + POP_MARGIN))
+
+
+def regime_metrics(v: EmitterView) -> list[Row]:
+    """Regime mix, lateral autocorrelation after AUTOCORRELATION_PERIODS periods, pops."""
+    counts = np.zeros(4)
+    switching, corr = [], []
+    pops, seconds = 0, 0.0
+    up_all = np.take_along_axis(z_row(v.tr.orientation), v.thin[None, :, None], axis=2)[..., 0]
+    q = np.asarray(v.tr.orientation, dtype=np.float64)
+    for i in v.rel:
+        a, b = v.ev.f_rel[i], v.ev.f_end[i]
+        if b - a < 3:
+            continue
+        ts, vh = v.t[a:b], v.ev.velocity[a:b, i, :2]
+        c = np.bincount(frame_regimes(ts, up_all[a:b, i], vh), minlength=4)
+        counts += c
+        switching.append(c[3] >= SWITCH_SHARE * c.sum() and c[1] >= SWITCH_SHARE * c.sum())
+        o = v.oscs.get(int(i))
+        if o is not None and len(o.periods):
+            r = _autocorrelation(ts, vh, float(np.mean(o.periods)), AUTOCORRELATION_PERIODS)
+            if r is not None:
+                corr.append(r)
+        pops += _pops(np.degrees(rotation_angle(q[a + 1:b, i], q[a:b - 1, i])))
+        seconds += float(ts[-1] - ts[0])
+    total = counts.sum()
+    share = [100.0 * c / total if total else None for c in counts]
+    k = AUTOCORRELATION_PERIODS
+    return [("regime_tumbling", "tumbling (airborne frames)", share[3], "%", int(total)),
+            ("regime_fluttering", "fluttering (airborne frames)", share[1], "%", int(total)),
+            ("regime_helical", "helical (airborne frames)", share[2], "%", int(total)),
+            ("regime_switching", "bodies both tumbling and fluttering (>= 10 % each)", _share(switching), "%",
+             len(switching)),
+            (f"lateral_autocorrelation_{k}p", f"lateral velocity autocorrelation after {k} periods", _mean(corr), "",
+             len(corr)),
+            ("pops", "pops (frame rotations standing out of their neighbours)", float(pops), "frames", len(switching)),
+            ("pops_rate", "pops per body-second", pops / seconds if seconds > 0 else None, "1/s", len(switching))]
+
+
 #: The metric groups of ``lightfall stats``, in the order they are reported: each maps an
 #: :class:`EmitterView` to its rows. A new metric is one function here.
 METRICS = (chord_metrics, descent_metrics, oscillation_metrics, rotation_metrics, tilt_metrics, coherence_metrics,
-           landing_metrics, outline_metrics, heading_metrics, cloud_metrics)
+           landing_metrics, outline_metrics, heading_metrics, cloud_metrics,
+           regime_metrics)
 
 
 def emitter_metrics(tr: Tracks, rest: float | None = None, ev: Events | None = None) -> tuple[dict, list[Metric]]:
