@@ -74,7 +74,7 @@ from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Collide
                                        contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
                                        outline_depth, outline_support, pack_normal, push_out, settle_pose,
                                        settle_pose_on, unpack_normal, wind_exposure)
-from lightfall.kernels.regime import episode_next, offset_pose, offset_rate
+from lightfall.kernels.regime import episode_next, offset_negligible, offset_pose, offset_rate
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -1022,8 +1022,11 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
         s.new_splice_q = 1
         s.r1 = wp.vec3(0.0, 0.0, 0.0)
         if consts.variety != 0:  # the angular velocity continuous too (kernels/regime.py)
-            s.r1 = offset_rate(p_start.orientation, p_start.angular_velocity, ev.angular_velocity,
-                               rotation_vector(s.q_splice), s.segment.omega)
+            r0 = rotation_vector(s.q_splice)
+            s.r1 = offset_rate(p_start.orientation, p_start.angular_velocity, ev.angular_velocity, r0,
+                               s.segment.omega)
+            if offset_negligible(r0, s.r1):
+                s.flags = s.flags - (s.flags & FLAG_SLERP)  # nothing to turn out (steady descent goes on)
     start = start_pose(db, consts, s.segment)
     # the drift's change (on or off, or turned with the plane) blends out with the rest
     s.dv = v_actual - start.velocity - drift_velocity(new_state, s.segment.phase, s.drift)

@@ -89,6 +89,16 @@ def offset_rate(q_seg: wp.quat, w_seg: wp.vec3, w_target: wp.vec3, r0: wp.vec3, 
     return left_jacobian_inverse(r0) * d / omega
 
 
+#: An offset below this (rad, and rad per unit tau for its rate) is not turned out.
+OFFSET_NEGLIGIBLE = wp.constant(1.0e-4)
+
+
+@wp.func
+def offset_negligible(r0: wp.vec3, r1: wp.vec3) -> bool:
+    """Whether a splice offset (r0 rad, r1 rad per tau) is too small to be worth turning out."""
+    return wp.length(r0) < OFFSET_NEGLIGIBLE and wp.length(r1) < OFFSET_NEGLIGIBLE
+
+
 @wp.struct
 class OffsetPose:
     """The orientation with the splice offset turned out so far, and its angular velocity."""

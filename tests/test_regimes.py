@@ -113,3 +113,21 @@ def test_frame_regimes_of_known_motions():
     assert np.all(stats.frame_regimes(t, up_tumble, swing)[inner] == 3)
     assert np.all(stats.frame_regimes(t, up_flat, circle)[inner] == 2)
     assert np.all(stats.frame_regimes(t, up_flat, swing)[inner] == 1)
+
+
+def test_episodes_are_the_bodys_own_at_any_count_scale(tmp_path):
+    """An intermittent body's episodes come from its own (seed, id) stream: the first 12 sheets
+    of a scene of 24 written at count scale 0.5 follow the paths of the same 12 at scale 1."""
+    scene = tmp_path / "p.toml"
+    scene.write_text(PAPER.format(fps=24, duration=2.0, count=24))
+    paths = {}
+    for scale in ("1", "0.5"):
+        out = tmp_path / f"p{scale}.usdc"
+        assert main(["run", str(scene), "-o", str(out), "--no-progress", "--device", "cpu",
+                     "--count-scale", scale]) == 0
+        name, t, pos, q, *_ = falls.read(out)[0]
+        paths[scale] = (pos, q)
+    assert paths["0.5"][0].shape[1] == 12
+    assert np.array_equal(paths["0.5"][0], paths["1"][0][:, :12])
+    assert np.array_equal(paths["0.5"][1], paths["1"][1][:, :12])
+    assert np.ptp(paths["1"][0][:, :, 2], axis=0).min() > 1.0  # they fell while compared
