@@ -860,6 +860,7 @@ class BodyStep:
     # intermittent regimes and smooth splices (lightfall.kernels.regime):
     episode: wp.vec2  # the body's episode end probabilities (loaded at the first splice)
     r1: wp.vec3  # rad per tau: the splice offset's initial rate (with q_splice)
+    left: float  # s: the part of the step after its last splice (the flutter's drift: carry_drift)
 
 
 @wp.func
@@ -911,6 +912,7 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.u_carry = wp.vec3(0.0, 0.0, 0.0)
     s.episode = wp.vec2(0.0, 0.0)
     s.r1 = wp.vec3(0.0, 0.0, 0.0)
+    s.left = step
     if (flags & FLAG_SLERP) != 0:
         s.q_splice = bodies.splice_orientation[i]  # the offset still turning out
         s.r1 = bodies.splice_rate[i]
@@ -1031,6 +1033,11 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
     # the drift's change (on or off, or turned with the plane) blends out with the rest
     s.dv = v_actual - start.velocity - drift_velocity(new_state, s.segment.phase, s.drift)
     s.shift = s.rel - start.offset
+    # the old segment's share of the step drifts as it did (episodes switch PF on and off)
+    after = (s.tau - s.dur) / old.omega
+    if old.motion == MOTION_PF and s.drift != 0.0:
+        s.shift = s.shift + drift_velocity(old.motion, old.phase, s.drift) * (s.left - after)
+    s.left = after
     s.tau = s.tau - s.dur
     if s.rate != rate_old:
         s.tau = s.tau * (s.rate / rate_old)  # the step's rest in the new segment's own time
@@ -1341,6 +1348,16 @@ def carry(s: BodyStep, u: wp.vec3) -> BodyStep:
 
 
 @wp.func
+def carry_drift(s: BodyStep, u: wp.vec3) -> BodyStep:
+    """:func:`carry` for the flutter's drift ``u`` (m/s), over the part of the step in the current
+    segment (a splice adds the old segment's part), so that the path does not depend on the step."""
+    s.rel = s.rel + u * s.left
+    s.shift = s.shift + u * s.left
+    s.u_carry = s.u_carry + u
+    return s
+
+
+@wp.func
 def settle_slide(step: float, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q: wp.quat, consts: MotionConstants) -> wp.vec3:
     """The slide a settle starts with, (v_x, v_y (m/s), yaw rate (rad/s)): the kept shares of
     the step's mean horizontal velocity and yaw rate (differences over the ``step`` s from
@@ -1486,7 +1503,7 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
             store_splices(s, i, bodies)
         s = splice_orientation_blend(s, i, bodies, consts, launch)
         if s.segment.motion == MOTION_PF and s.drift != 0.0:
-            s = carry(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
+            s = carry_drift(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
         if wind.enabled != 0:
             ws = wind_sample(i, s.step, bodies, wind, launch)
             u = ws.u
