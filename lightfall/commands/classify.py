@@ -8,6 +8,8 @@ import numpy as np
 
 from lightfall.cli import finite_float
 from lightfall.errors import LightfallError
+from lightfall.kernels.flags import Motion
+from lightfall.regimes import intermittent, tumble_share
 
 
 def register(sub) -> None:
@@ -89,6 +91,11 @@ def run(args) -> int:
     print(f"I*        {fmt(result.i_star)}   (Eq. 2, the paper's convention for the shape)")
     print(f"I* disk   {fmt(result.i_star_disk)}   (disk-equivalent, what the phase diagram uses)")
     print(f"regime    L{int(result.regime)} {result.regime.name} ({result.regime.long_name}; from the {result.source})")
+    if result.source != "override" and result.i_star_disk:
+        regime, episode = intermittent(np.log10([result.i_star_disk]), [int(result.regime)])
+        if episode[0, 0] > 0:  # near the flutter-tumble line: episodes (docs/design.md §15)
+            print(f"episodes  flutter and tumble, about {100 * tumble_share(np.log10(result.i_star_disk)):.0f} % "
+                  f"of the fall tumbling (runs as L{int(Motion.TC)} TC)")
     if args.plot:
         print(f"plot      {args.plot}")
     return 0
