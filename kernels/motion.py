@@ -74,7 +74,7 @@ from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Collide
                                        contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
                                        outline_depth, outline_support, pack_normal, push_out, settle_pose,
                                        settle_pose_on, unpack_normal, wind_exposure)
-from lightfall.kernels.regime import episode_next, offset_negligible, offset_pose, offset_rate
+from lightfall.kernels.regime import episode_next, offset_negligible, offset_pose, offset_rate, offset_window
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -944,7 +944,7 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
         if ends and consts.variety != 0 and (s.flags & FLAG_SLERP) != 0:
             # the old offset may not have turned out yet: the splice starts from the actual pose
             op = offset_pose(ev.orientation, ev.angular_velocity, rotation_vector(s.q_splice), s.r1, t_eval,
-                             3.0 * b_tau, s.segment.omega, 1)
+                             offset_window(3.0 * b_tau, bodies.segment_count[i] + s.spliced), s.segment.omega, 1)
             ev.orientation = op.orientation
             ev.angular_velocity = op.angular_velocity
         e_t = wp.exp(-t_eval / b_tau)
@@ -1140,12 +1140,15 @@ def splice_orientation_blend(s: BodyStep, i: int, bodies: Bodies, consts: Motion
     if (s.flags & FLAG_SLERP) == 0:
         return s
     b_tau = consts.blend_fraction * PI
-    x = s.tau / (3.0 * b_tau)
+    window = 3.0 * b_tau
+    if consts.variety != 0:
+        window = offset_window(window, bodies.segment_count[i])  # the release's is longer (kernels/regime.py)
+    x = s.tau / window
     if x >= 1.0:
         s.flags = s.flags - (s.flags & FLAG_SLERP)
         return s
     # the offset (r0 + r1 tau)(1 - S) and its rate (kernels/regime.py; r1 0 without variety)
-    op = offset_pose(s.q, s.w_still, rotation_vector(s.q_splice), s.r1, s.tau, 3.0 * b_tau, s.segment.omega,
+    op = offset_pose(s.q, s.w_still, rotation_vector(s.q_splice), s.r1, s.tau, window, s.segment.omega,
                      launch.write_output)
     s.q = op.orientation
     s.w_still = op.angular_velocity

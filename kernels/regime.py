@@ -99,6 +99,20 @@ def offset_negligible(r0: wp.vec3, r1: wp.vec3) -> bool:
     return wp.length(r0) < OFFSET_NEGLIGIBLE and wp.length(r1) < OFFSET_NEGLIGIBLE
 
 
+#: The release's offset (the random release tilt, a source's pose) turns out over this many
+#: splice windows: a body starting from rest starts turning gently.
+RELEASE_WINDOW_FACTOR = wp.constant(3.0)
+
+
+@wp.func
+def offset_window(window: float, segments: int) -> float:
+    """The blend window (in tau) of an offset: ``window`` after a splice, RELEASE_WINDOW_FACTOR
+    times it in the first segment (``segments`` = 0 segments completed since the release)."""
+    if segments == 0:
+        return window * RELEASE_WINDOW_FACTOR
+    return window
+
+
 @wp.struct
 class OffsetPose:
     """The orientation with the splice offset turned out so far, and its angular velocity."""
