@@ -54,30 +54,23 @@ def episode_next(episode: wp.vec2, old: int, chain_next: int, u: float) -> int:
 
 
 @wp.func
-def skew(v: wp.vec3) -> wp.mat33:
-    """The cross-product matrix [v]x."""
-    return wp.mat33(0.0, -v[2], v[1], v[2], 0.0, -v[0], -v[1], v[0], 0.0)
+def left_jacobian_apply(r: wp.vec3, v: wp.vec3, c1: float, c2: float) -> wp.vec3:
+    """J_l(r) v of SO(3) (the world-frame angular velocity of exp(r) is J_l(r) dr/dt):
+    v + c1 r x v + c2 r x (r x v), c1 = (1 - cos a) / a^2, c2 = (a - sin a) / a^3, a = |r|."""
+    rv = wp.cross(r, v)
+    return v + rv * c1 + wp.cross(r, rv) * c2
 
 
 @wp.func
-def left_jacobian(r: wp.vec3) -> wp.mat33:
-    """J_l(r) of SO(3): the world-frame angular velocity of exp(r) is J_l(r) dr/dt."""
+def left_jacobian_inverse_apply(r: wp.vec3, v: wp.vec3) -> wp.vec3:
+    """J_l(r)^-1 v (|r| below 2 pi): v - r x v / 2 + c r x (r x v),
+    c = 1 / a^2 - (1 + cos a) / (2 a sin a)."""
     a = wp.length(r)
-    k = skew(r)
-    if a < 1.0e-4:
-        return wp.identity(n=3, dtype=float) + k * 0.5
-    return wp.identity(n=3, dtype=float) + k * ((1.0 - wp.cos(a)) / (a * a)) + (k * k) * ((a - wp.sin(a)) / (a * a * a))
-
-
-@wp.func
-def left_jacobian_inverse(r: wp.vec3) -> wp.mat33:
-    """J_l(r)^-1 (|r| below 2 pi)."""
-    a = wp.length(r)
-    k = skew(r)
-    if a < 1.0e-4:
-        return wp.identity(n=3, dtype=float) - k * 0.5
-    c = 1.0 / (a * a) - (1.0 + wp.cos(a)) / (2.0 * a * wp.sin(a))
-    return wp.identity(n=3, dtype=float) - k * 0.5 + (k * k) * c
+    rv = wp.cross(r, v)
+    c = float(1.0 / 12.0)  # the limit at a -> 0
+    if a >= 1.0e-3:
+        c = 1.0 / (a * a) - (1.0 + wp.cos(a)) / (2.0 * a * wp.sin(a))
+    return v - rv * 0.5 + wp.cross(r, rv) * c
 
 
 @wp.func
@@ -86,7 +79,7 @@ def offset_rate(q_seg: wp.quat, w_seg: wp.vec3, w_target: wp.vec3, r0: wp.vec3, 
     q_seg exp(r0 + r1 tau) turn at ``w_target`` (rad/s, world) at tau = 0, the new segment
     turning at ``w_seg`` there and its tau running at ``omega`` (rad/s)."""
     d = wp.quat_rotate_inv(q_seg, w_target - w_seg)
-    return left_jacobian_inverse(r0) * d / omega
+    return left_jacobian_inverse_apply(r0, d) / omega
 
 
 #: An offset below this (rad, and rad per unit tau for its rate) is not turned out.
@@ -132,12 +125,22 @@ def offset_pose(q_seg: wp.quat, w_seg: wp.vec3, r0: wp.vec3, r1: wp.vec3, tau: f
     base = r0 + r1 * tau
     r = base * keep
     a = wp.length(r)
-    e = wp.quat_identity()
-    if a > 1.0e-12:
-        e = wp.quat_from_axis_angle(r / a, a)
-    out.orientation = q_seg * e
+    sh = float(0.0)  # sin(a / 2) / a
+    ch = float(1.0)  # cos(a / 2)
+    c1 = float(0.5)  # (1 - cos a) / a^2
+    c2 = float(1.0 / 6.0)  # (a - sin a) / a^3
+    if a > 1.0e-3:
+        s2 = wp.sin(0.5 * a)
+        ch = wp.cos(0.5 * a)
+        sh = s2 / a
+        c1 = 2.0 * s2 * s2 / (a * a)
+        c2 = (a - 2.0 * s2 * ch) / (a * a * a)
+    else:
+        sh = 0.5 - a * a / 48.0
+        ch = 1.0 - a * a / 8.0
+    out.orientation = q_seg * wp.quat(r[0] * sh, r[1] * sh, r[2] * sh, ch)
     out.angular_velocity = w_seg
     if want_rate != 0:
         dr = r1 * keep - base * (6.0 * x * (1.0 - x) / window)
-        out.angular_velocity = w_seg + wp.quat_rotate(q_seg, left_jacobian(r) * dr) * omega
+        out.angular_velocity = w_seg + wp.quat_rotate(q_seg, left_jacobian_apply(r, dr, c1, c2)) * omega
     return out
