@@ -108,9 +108,10 @@ class State:
     amplitude: wp.array
     #: Splice velocity mismatch still blending out (N,) vec3, m/s (Sect. 5.3).
     blend_velocity: wp.array
-    #: Orientation offset at the last planar <-> Eq. 7 splice (N,) quat, body frame: the
-    #: orientation then, relative to the new segment's own at its start; its angle shrinks to 0
-    #: over the blend window (while the flags' slerp bit is set).
+    #: Orientation offset at the last planar <-> Eq. 7 splice (with variety: at every splice and
+    #: the release; docs/design.md §15) (N,) quat, body frame: the orientation then, relative to
+    #: the new segment's own at its start; its angle shrinks to 0 over the blend window (while
+    #: the flags' slerp bit is set).
     splice_orientation: wp.array
     #: Wind velocity the body follows (N,) vec3, m/s (used with a response time > 0).
     wind_velocity: wp.array
