@@ -80,6 +80,7 @@ from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Collide
                                        outline_depth, outline_support, pack_normal, push_out, settle_pose,
                                        settle_pose_on, unpack_normal, wind_exposure)
 from lightfall.kernels.transient import Jet, transient_begin, transient_lag, transient_step
+from lightfall.kernels.regime import episode_next, offset_negligible, offset_pose, offset_rate, offset_window
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -200,6 +201,9 @@ class Bodies:
     # State out (on a frame's last substep):
     velocity: wp.array(dtype=wp.vec3)  # (N,) m/s
     angular_velocity: wp.array(dtype=wp.vec3)  # (N,) rad/s
+    # intermittent regimes and smooth splices (lightfall.kernels.regime):
+    episode: wp.array(dtype=wp.vec2)  # (N,) Model: episode end probabilities (p_F, p_T); (0, 0) none
+    splice_rate: wp.array(dtype=wp.vec3)  # (N,) State: the splice offset's initial rate r1, rad per tau
 
 
 @wp.struct
@@ -329,15 +333,6 @@ def rotation_vector(dq: wp.quat) -> wp.vec3:
     if s > 1.0e-12:
         return vec * (2.0 * wp.atan2(s, dq[3]) / s)
     return wp.vec3(0.0, 0.0, 0.0)
-
-
-@wp.func
-def rotation_quat(v: wp.vec3) -> wp.quat:
-    """The rotation by |v| rad about v (identity for v = 0): the inverse of rotation_vector."""
-    a = wp.length(v)
-    if a > 1.0e-12:
-        return wp.quat_from_axis_angle(v / a, a)
-    return wp.quat_identity()
 
 
 @wp.func
@@ -804,7 +799,7 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
     g.phase = phi
     if not is_planar(state):
         g.angle = wp.vec2(phi, 0.0)
-    start = still_eval(db, consts, g, 0.0, WANT_ORIENTATION | WANT_VELOCITY)
+    start = still_eval(db, consts, g, 0.0, WANT_ORIENTATION | WANT_VELOCITY | WANT_ANGULAR_VELOCITY)
     bodies.position[i] = p_release
     bodies.segment_origin[i] = p_release - start.offset  # the blend is 0 at tau = 0
     if i < release.orientation.shape[0]:
@@ -822,6 +817,11 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
     # released from rest: blend from zero velocity to the segment's own
     bodies.blend_velocity[i] = -start.velocity - drift_velocity(state, phi, bodies.drift[i])
     bodies.splice_orientation[i] = tilt
+    r1 = wp.vec3(0.0, 0.0, 0.0)
+    if (flags & FLAG_SLERP) != 0:  # from rest in rotation too (kernels/regime.py)
+        r1 = offset_rate(start.orientation, start.angular_velocity, wp.vec3(0.0, 0.0, 0.0), rotation_vector(tilt),
+                         omega)
+    bodies.splice_rate[i] = r1
     bodies.flags[i] = flags
     bodies.rng[i] = rng
     bodies.segment_rate[i] = var[0]
@@ -859,6 +859,10 @@ class BodyStep:
     e1: float  # exp(-tau / b_tau): the blend's factor at the step's end
     u_carry: wp.vec3  # m/s: what carried the path (:func:`carry`): the wind followed, the flutter's drift
     drift: float  # m/s: the body's signed flutter drift (Model.body_drift)
+    # intermittent regimes and smooth splices (lightfall.kernels.regime):
+    episode: wp.vec2  # the body's episode end probabilities (loaded at the first splice)
+    r1: wp.vec3  # rad per tau: the splice offset's initial rate (with q_splice)
+    left: float  # s: the part of the step after its last splice (the flutter's drift: carry_drift)
 
 
 @wp.func
@@ -908,6 +912,12 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.w_still = wp.vec3(0.0, 0.0, 0.0)
     s.e1 = 1.0
     s.u_carry = wp.vec3(0.0, 0.0, 0.0)
+    s.episode = wp.vec2(0.0, 0.0)
+    s.r1 = wp.vec3(0.0, 0.0, 0.0)
+    s.left = step
+    if (flags & FLAG_SLERP) != 0:
+        s.q_splice = bodies.splice_orientation[i]  # the offset still turning out
+        s.r1 = bodies.splice_rate[i]
     return s
 
 
@@ -929,8 +939,14 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
             want = WANT_ORIENTATION | WANT_VELOCITY | WANT_ANGULAR_VELOCITY  # the rates only for the frame's output
         if ends:
             t_eval = s.dur
-            want = WANT_ORIENTATION | WANT_VELOCITY
+            want = WANT_ORIENTATION | WANT_VELOCITY | WANT_ANGULAR_VELOCITY  # the rate match (kernels/regime.py)
         ev = still_eval(db, consts, s.segment, t_eval, want)
+        if ends and (s.flags & FLAG_SLERP) != 0:
+            # the old offset may not have turned out yet: the splice starts from the actual pose
+            op = offset_pose(ev.orientation, ev.angular_velocity, rotation_vector(s.q_splice), s.r1, t_eval,
+                             offset_window(3.0 * b_tau, bodies.segment_count[i] + s.spliced), s.segment.omega, 1)
+            ev.orientation = op.orientation
+            ev.angular_velocity = op.angular_velocity
         e_t = wp.exp(-t_eval / b_tau)
         s.rel = s.shift + ev.offset + s.dv * (b_tau / s.segment.omega) * (1.0 - e_t)
         if not ends:
@@ -941,6 +957,7 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
             break
         if s.spliced == 0:
             s.rng = bodies.rng[i]
+            s.episode = bodies.episode[i]
         s = splice(s, ev, e_t, db, consts)
     return s
 
@@ -960,6 +977,8 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
         theta_end = planar_theta_end(db, old)
     rng = s.rng
     new_state = markov_next(consts, get_regime(s.flags), old.motion, wp.randf(rng))
+    if s.episode[0] > 0.0 or s.episode[1] > 0.0:
+        new_state = episode_next(s.episode, old.motion, new_state, wp.randf(rng))  # kernels/regime.py
     d = draw_segment(consts, new_state, rng)
     s.rng = d.rng
     var = d.variety
@@ -995,16 +1014,27 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
     s.flags = s.flags | new_state
     if side > 0:
         s.flags = s.flags | FLAG_SIDE
+    s.flags = s.flags | FLAG_SLERP  # every splice turns out smoothly (kernels/regime.py)
     if (s.flags & FLAG_SLERP) != 0:
         # the orientation at the splice as an offset from the new segment's own orientation at
         # its start (body frame), turned back to nothing over the blend window
-        q_start = still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION).orientation
-        s.q_splice = wp.quat_inverse(q_start) * ev.orientation
+        p_start = still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION | WANT_ANGULAR_VELOCITY)
+        s.q_splice = wp.quat_inverse(p_start.orientation) * ev.orientation
         s.new_splice_q = 1
+        # the angular velocity continuous too (kernels/regime.py)
+        r0 = rotation_vector(s.q_splice)
+        s.r1 = offset_rate(p_start.orientation, p_start.angular_velocity, ev.angular_velocity, r0, s.segment.omega)
+        if offset_negligible(r0, s.r1):
+            s.flags = s.flags - (s.flags & FLAG_SLERP)  # nothing to turn out (steady descent goes on)
     start = start_pose(db, consts, s.segment)
     # the drift's change (on or off, or turned with the plane) blends out with the rest
     s.dv = v_actual - start.velocity - drift_velocity(new_state, s.segment.phase, s.drift)
     s.shift = s.rel - start.offset
+    # the old segment's share of the step drifts as it did (episodes switch PF on and off)
+    after = (s.tau - s.dur) / old.omega
+    if old.motion == MOTION_PF and s.drift != 0.0:
+        s.shift = s.shift + drift_velocity(old.motion, old.phase, s.drift) * (s.left - after)
+    s.left = after
     s.tau = s.tau - s.dur
     if s.rate != rate_old:
         s.tau = s.tau * (s.rate / rate_old)  # the step's rest in the new segment's own time
@@ -1095,6 +1125,7 @@ def store_splices(s: BodyStep, i: int, bodies: Bodies):
     bodies.segment_rate[i] = s.rate
     if s.new_splice_q != 0:
         bodies.splice_orientation[i] = s.q_splice
+        bodies.splice_rate[i] = s.r1
 
 
 @wp.func
@@ -1106,20 +1137,16 @@ def splice_orientation_blend(s: BodyStep, i: int, bodies: Bodies, consts: Motion
     if (s.flags & FLAG_SLERP) == 0:
         return s
     b_tau = consts.blend_fraction * PI
-    x = s.tau / (3.0 * b_tau)
+    window = offset_window(3.0 * b_tau, bodies.segment_count[i])  # the release's is longer (kernels/regime.py)
+    x = s.tau / window
     if x >= 1.0:
         s.flags = s.flags - (s.flags & FLAG_SLERP)
         return s
-    q_splice = s.q_splice
-    if s.new_splice_q == 0:
-        q_splice = bodies.splice_orientation[i]
-    rv = rotation_vector(q_splice)
-    w = smoothstep(x)
-    q_seg = s.q
-    s.q = q_seg * rotation_quat(rv * (1.0 - w))
-    if launch.write_output != 0:
-        # its angular velocity: the segment's own, plus the offset's turn about its axis
-        s.w_still = s.w_still - wp.quat_rotate(q_seg, rv) * (6.0 * x * (1.0 - x) * s.segment.omega / (3.0 * b_tau))
+    # the offset (r0 + r1 tau)(1 - S) and its rate (kernels/regime.py)
+    op = offset_pose(s.q, s.w_still, rotation_vector(s.q_splice), s.r1, s.tau, window, s.segment.omega,
+                     launch.write_output)
+    s.q = op.orientation
+    s.w_still = op.angular_velocity
     return s
 
 
@@ -1312,6 +1339,16 @@ def carry(s: BodyStep, u: wp.vec3) -> BodyStep:
 
 
 @wp.func
+def carry_drift(s: BodyStep, u: wp.vec3) -> BodyStep:
+    """:func:`carry` for the flutter's drift ``u`` (m/s), over the part of the step in the current
+    segment (a splice adds the old segment's part), so that the path does not depend on the step."""
+    s.rel = s.rel + u * s.left
+    s.shift = s.shift + u * s.left
+    s.u_carry = s.u_carry + u
+    return s
+
+
+@wp.func
 def settle_slide(step: float, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q: wp.quat, consts: MotionConstants) -> wp.vec3:
     """The slide a settle starts with, (v_x, v_y (m/s), yaw rate (rad/s)): the kept shares of
     the step's mean horizontal velocity and yaw rate (differences over the ``step`` s from
@@ -1473,7 +1510,7 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
             store_splices(s, i, bodies)
         s = splice_orientation_blend(s, i, bodies, consts, launch)
         if s.segment.motion == MOTION_PF and s.drift != 0.0:
-            s = carry(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
+            s = carry_drift(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
         if wind.enabled != 0 and (flags_in & FLAG_TRANSIENT) == 0:
             ws = wind_sample(i, s.step, bodies, wind, launch)
             u = ws.u

@@ -1,4 +1,4 @@
-"""The user's asset files, read safely (docs/design.md §15): every read of a height field, a
+"""The user's asset files, read safely (docs/design.md §17): every read of a height field, a
 wind volume, an OBJ mesh or a USD layer goes through here.
 
 - :func:`regular_file`: the file a key names must be a regular file (not a folder, FIFO,

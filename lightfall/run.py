@@ -5,7 +5,7 @@
 :class:`~lightfall.simulator.Simulator` (and its wind); :func:`simulate` is the one pipeline of
 every run, advancing it and handing each frame to the frame sinks (:mod:`lightfall.sinks`);
 :func:`run_scene` is that pipeline into the USD writer's sink, with a summary of where the
-time went (simulate / copy to host / USD write). docs/design.md §15.
+time went (simulate / copy to host / USD write). docs/design.md §16.
 """
 
 from __future__ import annotations
@@ -30,8 +30,9 @@ from lightfall.errors import LightfallError
 from lightfall.farm import chunk_metadata, seal_chunk
 from lightfall.kernels.landing import Outline
 from lightfall.launch import launch_values
-from lightfall.phase import classify_fuzzy
+from lightfall.phase import BOUNDARY_WIDTH, classify_fuzzy
 from lightfall.population import STREAMS, sample_population, uniform
+from lightfall.regimes import intermittent
 from lightfall.primitives import MotionParams
 from lightfall.scene import FRAMES_PER_CLIP
 from lightfall.simulator import Simulator, build_model
@@ -54,6 +55,9 @@ class SceneBodies:
     i_star: np.ndarray
     #: Main regime k (int32, 1..6): phase diagram, or the emitter's override.
     regime: np.ndarray
+    #: Episode end probabilities (p_F, p_T) (N, 2) of intermittent bodies, 0 for the others
+    #: (lightfall.regimes.intermittent).
+    episode: np.ndarray
 
 
 def scene_bodies(scene, population) -> SceneBodies:
@@ -75,12 +79,16 @@ def scene_bodies(scene, population) -> SceneBodies:
             i_star[rows] = e.i_star
     # near a line of the phase diagram the main regime is drawn (docs/design.md §3)
     seed, ids = scene.seed, population.ids
+    n_i_star = ndtri(uniform(seed, ids, STREAMS["regime_i_star"]).clip(1e-16, 1 - 1e-16))
     regime = classify_fuzzy(re, i_star, ndtri(uniform(seed, ids, STREAMS["regime_re"]).clip(1e-16, 1 - 1e-16)),
-                            ndtri(uniform(seed, ids, STREAMS["regime_i_star"]).clip(1e-16, 1 - 1e-16)))
+                            n_i_star)
+    # near the flutter-tumble boundary: flutter and tumble episodes (docs/design.md §19)
+    regime, episode = intermittent(np.log10(i_star) + BOUNDARY_WIDTH * n_i_star, regime)
     for k, e in enumerate(scene.emitters):
         if e.regime is not None:
             regime[population.emitter == k] = int(e.regime)
-    return SceneBodies(speed, re, i_star, regime.astype(np.int32))
+            episode[population.emitter == k] = 0.0
+    return SceneBodies(speed, re, i_star, regime.astype(np.int32), episode)
 
 
 def _scene_markov(scene):
@@ -186,7 +194,8 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
                         seed=scene.seed, database=database, matrix=matrix, initial=initial,
                         params=params, device=device, release_orientation=population.orientation,
                         release_velocity=None if launched is None else launched[0],
-                        release_spin=None if launched is None else launched[1], jets=scene.jets)
+                        release_spin=None if launched is None else launched[1], jets=scene.jets,
+                        episode=bodies.episode)
     wind = scene_wind(scene, device)
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
@@ -359,7 +368,7 @@ def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int
 
 
 def simulate(scene, sinks, *, device="cpu", population=None, database=None, progress: bool = False) -> dict:
-    """The pipeline of every run: scene -> simulator -> ``sinks`` (docs/design.md §15).
+    """The pipeline of every run: scene -> simulator -> ``sinks`` (docs/design.md §16).
 
     Samples the bodies (``population``, default every body of the scene), lets each
     :class:`~lightfall.sinks.FrameSink` begin, builds the simulator, and advances it from the

@@ -1,4 +1,4 @@
-"""The one interrupt mechanism of every command (docs/design.md §15): while :data:`signal_guard`
+"""The one interrupt mechanism of every command (docs/design.md §17): while :data:`signal_guard`
 is active, SIGINT, SIGTERM and SIGHUP raise :class:`Interrupted` once, so a command removes
 its temporaries and leaves its output as it was; the block that replaces the output
 (:meth:`SignalGuard.committing`) is never interrupted, and after it no signal raises. The

@@ -1,4 +1,4 @@
-"""Frame sinks: where a run's frames go (docs/design.md §15).
+"""Frame sinks: where a run's frames go (docs/design.md §16).
 
 A run is one pipeline, scene -> simulator -> sinks (:func:`lightfall.run.simulate`): the
 simulator advances frame by frame, and at each frame every sink that takes it reads from the

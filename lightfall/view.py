@@ -1,7 +1,7 @@
 """``lightfall view``: a scene simulated live, or a written file played back, in the browser.
 
 The page is served by viser (a maintained Python library for 3D scenes in a web page, over a
-websocket; docs/design.md §15 says why): the bodies are its batched meshes, one per prototype
+websocket; docs/design.md §16 says why): the bodies are its batched meshes, one per prototype
 of an emitter, each instance at its body's position, orientation and (length, chord,
 thickness) scale, in the frame the simulator uses (z up, metres). The live view is a frame
 sink (:class:`ViewSink`) of the one pipeline of every run (:func:`lightfall.run.simulate`):
