@@ -67,13 +67,23 @@ def _mix_int(z: int) -> int:
     return z ^ (z >> 31)
 
 
-def _mix(z: np.ndarray) -> np.ndarray:
-    """splitmix64 finaliser, vectorised over a uint64 array (wraps mod 2^64)."""
-    z = z ^ (z >> np.uint64(30))
-    z = z * np.uint64(_M1)
-    z = z ^ (z >> np.uint64(27))
-    z = z * np.uint64(_M2)
-    return z ^ (z >> np.uint64(31))
+#: Bodies per block of the vectorised hash: a block's uint64 temporaries stay in cache and are
+#: reused, where a pass over all N bodies at once would allocate (and page in) each of them anew.
+HASH_BLOCK = 1 << 16
+
+
+def _mix(z: np.ndarray, tmp: np.ndarray) -> np.ndarray:
+    """splitmix64 finaliser, in place on a uint64 array (wraps mod 2^64); ``tmp`` is scratch of
+    the same shape."""
+    np.right_shift(z, np.uint64(30), out=tmp)
+    z ^= tmp
+    z *= np.uint64(_M1)
+    np.right_shift(z, np.uint64(27), out=tmp)
+    z ^= tmp
+    z *= np.uint64(_M2)
+    np.right_shift(z, np.uint64(31), out=tmp)
+    z ^= tmp
+    return z
 
 
 def stream_key(seed: int, stream: int) -> int:
@@ -83,21 +93,44 @@ def stream_key(seed: int, stream: int) -> int:
     return _mix_int(_mix_int(int(seed) + GOLDEN) + (int(stream) + 1) * GOLDEN)
 
 
-def hash_u64(seed: int, ids, stream: int) -> np.ndarray:
-    """64 random bits for each body id (uint64 array shaped like ``ids``)."""
+def _hash_blocks(seed: int, ids, stream: int):
+    """The 64 random bits of each body id, block by block (:data:`HASH_BLOCK`): yields (a, b, h),
+    h the uint64 hashes of ``ids.ravel()[a:b]`` in a scratch buffer the next block overwrites."""
     ids = np.asarray(ids)
     if ids.size and (not np.issubdtype(ids.dtype, np.integer) or ids.min() < 0):
         raise ValueError("body ids must be integers >= 0")
     key = np.uint64(stream_key(seed, stream))
+    flat = ids.reshape(-1)
+    z = np.empty(min(HASH_BLOCK, flat.size), dtype=np.uint64)
+    tmp = np.empty_like(z)
     with np.errstate(over="ignore"):
-        z = key + (ids.astype(np.uint64) + np.uint64(1)) * np.uint64(GOLDEN)
-        return _mix(np.atleast_1d(z)).reshape(ids.shape)
+        for a in range(0, flat.size, HASH_BLOCK):
+            b = min(a + HASH_BLOCK, flat.size)
+            h, t = z[:b - a], tmp[:b - a]
+            h[...] = flat[a:b]
+            h += np.uint64(1)
+            h *= np.uint64(GOLDEN)
+            h += key  # key + (id + 1) G
+            yield a, b, _mix(h, t)
+
+
+def hash_u64(seed: int, ids, stream: int) -> np.ndarray:
+    """64 random bits for each body id (uint64 array shaped like ``ids``)."""
+    ids = np.asarray(ids)
+    out = np.empty(ids.size, dtype=np.uint64)
+    for a, b, h in _hash_blocks(seed, ids, stream):
+        out[a:b] = h
+    return out.reshape(ids.shape)
 
 
 def uniform(seed: int, ids, stream: int) -> np.ndarray:
     """A uniform float64 in [0, 1) for each body id, from (seed, id, stream) only."""
-    h = hash_u64(seed, ids, stream)
-    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+    ids = np.asarray(ids)
+    out = np.empty(ids.size, dtype=np.float64)
+    for a, b, h in _hash_blocks(seed, ids, stream):
+        h >>= np.uint64(11)
+        np.multiply(h, 1.0 / 9007199254740992.0, out=out[a:b])  # 53 bits, exactly as float64
+    return out.reshape(ids.shape)
 
 
 @dataclass(frozen=True)

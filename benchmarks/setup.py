@@ -1,0 +1,125 @@
+"""Set-up of `lightfall run` (everything before the first frame: bodies sampled, simulator and
+wind built, writer started) at a given number of bodies, split by phase.
+
+Each timing is one :func:`lightfall.run.run_scene` of ``frames`` frames in this process (imports
+and the kernel cache warm: a first untimed run builds it). The phases are timed by wrapping the
+pipeline's own functions for the run, so the figures are those of the code users run; a nested
+phase (``build_model.body_variety``, ``wind.synthesize``) is part of its parent, ``other`` is the
+set-up less the top-level phases (the memory check, outlines, sums of small steps)."""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import statistics
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+
+#: (module, attribute, phase name): top-level phases of the set-up (run_scene -> simulate ->
+#: scene_simulator) and the nested ones reported inside them.
+PHASES = (
+    ("lightfall.run", "check_memory", "check_memory"),
+    ("lightfall.run", "sample_population", "sample_population"),
+    ("lightfall.sinks", "UsdSink.begin", "writer_begin"),
+    ("lightfall.run", "scene_bodies", "scene_bodies"),
+    ("lightfall.run", "load_database", "load_database"),
+    ("lightfall.run", "build_model", "build_model"),
+    ("lightfall.simulator", "body_variety", "build_model.body_variety"),
+    ("lightfall.run", "scene_wind", "scene_wind"),
+    ("lightfall.wind", "synthesize", "wind.synthesize"),
+    ("lightfall.run", "scene_colliders", "scene_colliders"),
+    ("lightfall.run", "Simulator", "simulator_init"),
+    ("lightfall.sinks", "UsdSink.attach", "writer_attach"),
+)
+
+
+@contextlib.contextmanager
+def phase_timers(totals: dict):
+    """Wrap each phase of :data:`PHASES` so that its seconds add up in ``totals[name]``."""
+    import importlib
+
+    undo = []
+    try:
+        for module, attr, name in PHASES:
+            owner = importlib.import_module(module)
+            *path, leaf = attr.split(".")
+            for part in path:
+                owner = getattr(owner, part)
+            original = getattr(owner, leaf)
+            if isinstance(original, type):
+                target = original
+
+                def timed(*a, _f=target, _n=name, **k):
+                    t0 = time.perf_counter()
+                    try:
+                        return _f(*a, **k)
+                    finally:
+                        totals[_n] = totals.get(_n, 0.0) + time.perf_counter() - t0
+            else:
+                @functools.wraps(original)
+                def timed(*a, _f=original, _n=name, **k):
+                    t0 = time.perf_counter()
+                    try:
+                        return _f(*a, **k)
+                    finally:
+                        totals[_n] = totals.get(_n, 0.0) + time.perf_counter() - t0
+            setattr(owner, leaf, timed)
+            undo.append((owner, leaf, original))
+        yield totals
+    finally:
+        for owner, leaf, original in reversed(undo):
+            setattr(owner, leaf, original)
+
+
+def setup_once(scene, device, out: Path) -> dict:
+    """One run of ``scene``: its set-up seconds (``setup_s`` of the run's summary) and each phase's."""
+    from lightfall.run import run_scene
+
+    totals: dict = {}
+    with phase_timers(totals):
+        s = run_scene(scene, out, device=device, progress=False, writers=1)
+    out.unlink(missing_ok=True)
+    top = [name for _, _, name in PHASES if "." not in name]
+    totals["other"] = s["setup_s"] - sum(totals.get(name, 0.0) for name in top)
+    return {"setup_s": s["setup_s"], "bodies": s["bodies"], **totals}
+
+
+def run(device="cpu", scene: str = "autumn_forest", n_values=(100_000, 1_000_000), frames: int = 2,
+        repeat: int = 3) -> list[dict]:
+    """Set-up seconds of ``scene`` scaled to each body count of ``n_values`` (median of
+    ``repeat`` runs), and the median seconds of each phase (``setup.<n>.<phase>``)."""
+    from lightfall.scene import load_scene, scaled
+
+    base = load_scene(ROOT / "scenes" / f"{scene}.toml", {"scene.frames": frames})
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "setup.usdc"
+        setup_once(scaled(base, 1000 / base.total_count), device, out)  # kernels built, caches warm
+        for n in n_values:
+            sc = scaled(base, n / base.total_count)
+            runs = [setup_once(sc, device, out) for _ in range(repeat)]
+            bodies = runs[0]["bodies"]
+            names = ["setup_s"] + [k for k in runs[0] if k not in ("setup_s", "bodies")]
+            for name in names:
+                v = [r.get(name, 0.0) for r in runs]
+                full = name == "setup_s"
+                rows.append({"name": f"setup.{n}" if full else f"setup.{n}.{name}", "metric": "s",
+                             "value": statistics.median(v), "min": min(v), "median": statistics.median(v),
+                             "max": max(v), "bodies": bodies, "frames": frames,
+                             **({"note": f"{scene}, {bodies} bodies, {frames} frames, 1 writer"} if full else {})})
+    return rows
+
+
+if __name__ == "__main__":
+    import argparse
+
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--device", default="cpu")
+    ap.add_argument("--n", type=int, nargs="+", default=[100_000, 1_000_000])
+    ap.add_argument("--repeat", type=int, default=3)
+    args = ap.parse_args()
+    for r in run(device=args.device, n_values=args.n, repeat=args.repeat):
+        print(f"{r['name']:40s} {r['median']:8.3f} s  (min {r['min']:.3f}, max {r['max']:.3f})")
