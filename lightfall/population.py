@@ -25,6 +25,8 @@ body (plane azimuth, Markov steps, ...) use streams >= :data:`FIRST_FREE_STREAM`
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -112,6 +114,29 @@ def _hash_blocks(seed: int, ids, stream: int):
             h *= np.uint64(GOLDEN)
             h += key  # key + (id + 1) G
             yield a, b, _mix(h, t)
+
+
+def available_cores() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def for_blocks(fn, n: int, block: int = HASH_BLOCK) -> None:
+    """``fn(a, b)`` for the consecutive ranges a..b-1 of ``block`` rows covering 0..n-1, on a
+    thread per core this process may use (numpy releases the GIL in its array loops): each range
+    is computed the same way whatever the others, so the result is the same on any machine."""
+    ranges = [(a, min(a + block, n)) for a in range(0, n, block)]
+    workers = min(available_cores(), len(ranges))
+    if workers <= 1:
+        for a, b in ranges:
+            fn(a, b)
+        return
+    with ThreadPoolExecutor(workers, thread_name_prefix="lightfall-blocks") as pool:
+        for f in [pool.submit(fn, a, b) for a, b in ranges]:
+            f.result()
 
 
 def hash_u64(seed: int, ids, stream: int) -> np.ndarray:

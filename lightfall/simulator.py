@@ -20,7 +20,7 @@ from lightfall.colliders import ColliderSet
 from lightfall.errors import LightfallError
 from lightfall.kernels import motion as kmotion
 from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
-from lightfall.population import FIRST_FREE_STREAM, uniform
+from lightfall.population import FIRST_FREE_STREAM, for_blocks, uniform
 from lightfall.kernels.landing import Outline
 from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
@@ -167,30 +167,54 @@ def body_variety(inputs: dict, *, seed: int, params: MotionParams) -> dict:
     float32: the amplitude, bank and wind lean (W) factors and the lean axis offset (rad,
     normal of sigma ``lean_axis_sigma``), and ``drift`` (N,) m/s, the flutter's signed drift
     speed (U times ``flutter_drift_sigma`` times a normal); all sigmas 0 leave U and Omega as
-    they are and give (1, 1, 1, 0) and no drift."""
+    they are and give (1, 1, 1, 0) and no drift. Computed in blocks of bodies on the cores
+    this process may use (:func:`lightfall.population.for_blocks`)."""
     ids = np.asarray(inputs["body_id"]).astype(np.int64)
     n = len(ids)
     seed = kernel_seed(seed)
+    tumbling = np.isin(inputs["regime"], (2, 3))
+    out = dict(inputs, speed=np.empty(n), omega=np.empty(n), variety=np.empty((n, 4), dtype=np.float32),
+               drift=np.empty(n))
+
+    def block(a, b):
+        out["speed"][a:b], out["omega"][a:b], out["variety"][a:b], out["drift"][a:b] = _variety_block(
+            ids[a:b], tumbling[a:b], inputs["speed"][a:b], inputs["omega"][a:b], seed=seed, params=params)
+
+    for_blocks(block, n)
+    return out
+
+
+def _variety_block(ids, tumbling, speed, omega, *, seed: int, params: MotionParams):
+    """:func:`body_variety` of some bodies (ids (n,), the folded ``seed``): their speed, omega,
+    variety and drift."""
+    n = len(ids)
 
     def normal(j):
         u1 = uniform(seed, ids, VARIETY_STREAM + 2 * j)
         u2 = uniform(seed, ids, VARIETY_STREAM + 2 * j + 1)
         return np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * np.pi * u2)
 
-    def factor(j, sigma):
-        return np.exp(sigma * normal(j) - 0.5 * sigma * sigma) if sigma else np.ones(n)
+    def lognormal(sigma, draw):
+        return np.exp(sigma * draw - 0.5 * sigma * sigma)
 
-    out = dict(inputs)
-    tumbling = np.isin(inputs["regime"], (2, 3))
-    f_speed = np.where(tumbling, factor(0, params.tumbling_speed_sigma), factor(0, params.speed_sigma))
-    out["speed"] = inputs["speed"] * f_speed
-    out["omega"] = inputs["omega"] * f_speed * factor(1, params.omega_sigma)
-    out["variety"] = np.column_stack([
+    def factor(j, sigma):
+        return lognormal(sigma, normal(j)) if sigma else np.ones(n)
+
+    f_speed = np.ones(n)  # one normal, each body's factor of its own sigma
+    sigmas = ((tumbling, params.tumbling_speed_sigma), (~tumbling, params.speed_sigma))
+    if any(sigma for _, sigma in sigmas):
+        draw = normal(0)
+        for rows, sigma in sigmas:
+            if sigma:
+                f_speed[rows] = lognormal(sigma, draw[rows])
+    speed = speed * f_speed
+    omega = omega * f_speed * factor(1, params.omega_sigma)
+    variety = np.column_stack([
         factor(2, params.amplitude_sigma), factor(3, params.bank_sigma), factor(4, params.lean_sigma),
         params.lean_axis_sigma * normal(5) if params.lean_axis_sigma else np.zeros(n),
     ]).astype(np.float32)
-    out["drift"] = out["speed"] * params.flutter_drift_sigma * normal(6) if params.flutter_drift_sigma else np.zeros(n)
-    return out
+    drift = speed * params.flutter_drift_sigma * normal(6) if params.flutter_drift_sigma else np.zeros(n)
+    return speed, omega, variety, drift
 
 
 def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionParams = MotionParams()) -> dict:
