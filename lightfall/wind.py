@@ -69,6 +69,8 @@ The body kernel reads :attr:`Wind.grid`, :attr:`Wind.origin`, :attr:`Wind.cell_s
 from __future__ import annotations
 
 import math
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -330,6 +332,18 @@ class Synthesis:
     oversample: int = 1
 
 
+#: Most threads of :func:`synthesize` (each holds about 50 MB of FFT buffers at 256^2 cells, oversample 2).
+SYNTHESIS_THREADS = 8
+
+
+def _cores() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
 def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int | None = None) -> Synthesis:
     """Synthesise the fluctuation slices of ``settings`` (deterministic from ``settings.seed``).
 
@@ -395,18 +409,30 @@ def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int |
         coef = amp * gain
         base_uv = coef * (np.exp(1j * phase[0]) + 1j * np.exp(1j * phase[1]))  # u + i v: two real fields at once
         base_w = coef * np.exp(1j * phase[2])
-        fi, fj = np.ix_(kx % mx, ky % my)  # where each mode sits on the fine lattice
-        spec = np.zeros((2, mx, my), dtype=np.complex128)
+        rows = kx % mx  # where each mode sits on the fine lattice
+        fj = ky % my
         scale = float(mx * my)
-        for k in range(ns):
+
+        def synthesize_slice(k):
             turn = np.exp(2j * np.pi * cycles * (k / ns))
-            spec[0][fi, fj] = base_uv * turn
-            spec[1][fi, fj] = base_w * turn
-            field = np.fft.ifft2(spec, axes=(1, 2)) * scale
+            # the inverse 2-D FFT along y, then x (as numpy's ifft2): the fine lattice's rows that
+            # hold no mode stay zero after the first pass, which runs on the others only
+            spec = np.zeros((2, nx, my), dtype=np.complex128)
+            spec[0][:, fj] = base_uv * turn
+            spec[1][:, fj] = base_w * turn
+            half = np.zeros((2, mx, my), dtype=np.complex128)
+            half[:, rows] = np.fft.ifft(spec, axis=2)
+            field = np.fft.ifft(half, axis=1) * scale
             u, v, w = su * field[0].real, sv * field[0].imag, sw * field[1].real
             slices[k, :, :, 0] = c * u - s * v
             slices[k, :, :, 1] = s * u + c * v
             slices[k, :, :, 2] = w
+
+        # slices are independent: one thread each on up to SYNTHESIS_THREADS cores (numpy's FFT
+        # and array loops release the GIL)
+        with ThreadPoolExecutor(max(1, min(_cores(), ns, SYNTHESIS_THREADS)), thread_name_prefix="lightfall-wind") as pool:
+            for f in [pool.submit(synthesize_slice, k) for k in range(ns)]:
+                f.result()
     return Synthesis(slices, lag_cov, lag_cov_next, cycles, o)
 
 
