@@ -321,6 +321,8 @@ def sample_population(scene: Scene, ids=None) -> Population:
         rows = np.flatnonzero(emitter == k)
         if rows.size == 0:
             continue
+        if rows[-1] - rows[0] + 1 == rows.size:  # the emitter's rows in one run (ids in order): a view
+            rows = slice(int(rows[0]), int(rows[-1]) + 1)
         eid = ids[rows]
         local = eid - k * ID_STRIDE
         if k in from_source:
