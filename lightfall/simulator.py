@@ -287,7 +287,10 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     n = len(b["speed"])
     order = None
     if device.is_cuda if group_bodies is None else group_bodies:
-        order = np.lexsort((b["release_time"], b["regime"])).astype(np.int64)
+        # (regime, release time) in order, ties by index: a stable sort by time, then a stable
+        # radix sort by the regime (1..6, as int8) of that order
+        order = np.argsort(b["release_time"], kind="stable")
+        order = order[np.argsort(b["regime"][order].astype(np.int8), kind="stable")].astype(np.int64)
         if np.all(order == np.arange(n)):
             order = None
         else:
