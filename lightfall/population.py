@@ -288,6 +288,42 @@ def _sizes(e: Emitter, seed: int, ids: np.ndarray):
     return length, chord, thickness, area, area * thickness
 
 
+def _emitter_rows(scene: Scene, k: int, ids: np.ndarray, rows, out: dict) -> None:
+    """Write the values of emitter ``k``'s bodies ``ids[rows]`` (all of them this emitter's)
+    into the rows ``rows`` of the arrays of ``out``."""
+    e, seed = scene.emitters[k], scene.seed
+    eid = ids[rows]
+    local = eid - k * ID_STRIDE
+    src = None
+    if e.region.kind == "usd":
+        u = [uniform(seed, eid, STREAMS[f"position_{j}"]) for j in range(3)] + [
+            uniform(seed, eid, STREAMS["surface_heading"])]
+        src = source_bodies(e.region.source, u, local)
+        out["position"][rows] = src.position
+        if src.orientation is not None:
+            out["orientation"][rows] = src.orientation
+        if src.scale is not None:
+            out["instance_scale"][rows] = src.scale
+    else:
+        out["position"][rows] = _positions(e, seed, eid)
+    out["release_time"][rows] = _release_times(e, seed, eid, local)
+    length, chord, thickness, area, volume = _sizes(e, seed, eid)
+    out["length"][rows] = length
+    out["chord"][rows] = chord
+    out["thickness"][rows] = thickness
+    out["area"][rows] = area
+    out["volume"][rows] = volume
+    ud = uniform(seed, eid, STREAMS["density"])
+    out["density"][rows] = _lerp(e.density, ud) if e.density is not None else _lerp(e.mass, ud) / volume
+    out["color"][rows] = _colors(e, seed, eid)
+    nproto = e.prototype.count
+    if src is not None and src.proto_index is not None:
+        out["proto_index"][rows] = src.proto_index
+    elif nproto > 1:
+        pi = np.floor(uniform(seed, eid, STREAMS["prototype"]) * nproto).astype(np.int32)
+        out["proto_index"][rows] = np.minimum(pi, nproto - 1)
+
+
 def sample_population(scene: Scene, ids=None) -> Population:
     """Per-body values of ``scene`` for every body (``ids=None``: ``scene.body_ids``) or for the
     given body ids (any order, each one of ``scene.body_ids``); row i of the result is body
@@ -312,7 +348,6 @@ def sample_population(scene: Scene, ids=None) -> Population:
         thickness=np.zeros(n), area=np.zeros(n), volume=np.zeros(n), density=np.zeros(n),
         color=np.zeros((n, 3), dtype=np.float32), proto_index=np.zeros(n, dtype=np.int32),
     )
-    seed = scene.seed
     from_source = [k for k, e in enumerate(scene.emitters) if e.region.kind == "usd"]
     if from_source:
         out["orientation"] = np.full((n, 4), np.nan)
@@ -323,33 +358,11 @@ def sample_population(scene: Scene, ids=None) -> Population:
             continue
         if rows[-1] - rows[0] + 1 == rows.size:  # the emitter's rows in one run (ids in order): a view
             rows = slice(int(rows[0]), int(rows[-1]) + 1)
-        eid = ids[rows]
-        local = eid - k * ID_STRIDE
-        if k in from_source:
-            u = [uniform(seed, eid, STREAMS[f"position_{j}"]) for j in range(3)] + [
-                uniform(seed, eid, STREAMS["surface_heading"])]
-            src = source_bodies(e.region.source, u, local)
-            out["position"][rows] = src.position
-            if src.orientation is not None:
-                out["orientation"][rows] = src.orientation
-            if src.scale is not None:
-                out["instance_scale"][rows] = src.scale
-        else:
-            out["position"][rows] = _positions(e, seed, eid)
-        out["release_time"][rows] = _release_times(e, seed, eid, local)
-        length, chord, thickness, area, volume = _sizes(e, seed, eid)
-        out["length"][rows] = length
-        out["chord"][rows] = chord
-        out["thickness"][rows] = thickness
-        out["area"][rows] = area
-        out["volume"][rows] = volume
-        ud = uniform(seed, eid, STREAMS["density"])
-        out["density"][rows] = _lerp(e.density, ud) if e.density is not None else _lerp(e.mass, ud) / volume
-        out["color"][rows] = _colors(e, seed, eid)
-        nproto = e.prototype.count
-        if k in from_source and src.proto_index is not None:
-            out["proto_index"][rows] = src.proto_index
-        elif nproto > 1:
-            pi = np.floor(uniform(seed, eid, STREAMS["prototype"]) * nproto).astype(np.int32)
-            out["proto_index"][rows] = np.minimum(pi, nproto - 1)
+        if k in from_source or not isinstance(rows, slice):
+            _emitter_rows(scene, k, ids, rows, out)
+        else:  # every draw is per body: blocks of the run on the cores this process may use
+            def block(a, b, k=k, start=rows.start):
+                _emitter_rows(scene, k, ids, slice(start + a, start + b), out)
+
+            for_blocks(block, rows.stop - rows.start)
     return Population(ids=ids, emitter=emitter, offsets=tuple(int(o) for o in offsets), **out)

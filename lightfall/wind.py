@@ -430,7 +430,8 @@ def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int |
 
         # slices are independent: one thread each on up to SYNTHESIS_THREADS cores (numpy's FFT
         # and array loops release the GIL)
-        with ThreadPoolExecutor(max(1, min(_cores(), ns, SYNTHESIS_THREADS)), thread_name_prefix="lightfall-wind") as pool:
+        threads = max(1, min(_cores(), ns, SYNTHESIS_THREADS))
+        with ThreadPoolExecutor(threads, thread_name_prefix="lightfall-wind") as pool:
             for f in [pool.submit(synthesize_slice, k) for k in range(ns)]:
                 f.result()
     return Synthesis(slices, lag_cov, lag_cov_next, cycles, o)
