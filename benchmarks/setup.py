@@ -38,7 +38,8 @@ PHASES = (
 
 @contextlib.contextmanager
 def phase_timers(totals: dict):
-    """Wrap each phase of :data:`PHASES` so that its seconds add up in ``totals[name]``."""
+    """Wrap each phase of :data:`PHASES` so that its wall seconds add up in ``totals[name]`` and
+    its process CPU seconds (all threads) in ``totals[name + ".cpu"]``."""
     import importlib
 
     undo = []
@@ -49,23 +50,17 @@ def phase_timers(totals: dict):
             for part in path:
                 owner = getattr(owner, part)
             original = getattr(owner, leaf)
-            if isinstance(original, type):
-                target = original
 
-                def timed(*a, _f=target, _n=name, **k):
-                    t0 = time.perf_counter()
-                    try:
-                        return _f(*a, **k)
-                    finally:
-                        totals[_n] = totals.get(_n, 0.0) + time.perf_counter() - t0
-            else:
-                @functools.wraps(original)
-                def timed(*a, _f=original, _n=name, **k):
-                    t0 = time.perf_counter()
-                    try:
-                        return _f(*a, **k)
-                    finally:
-                        totals[_n] = totals.get(_n, 0.0) + time.perf_counter() - t0
+            def timed(*a, _f=original, _n=name, **k):
+                t0, c0 = time.perf_counter(), time.process_time()
+                try:
+                    return _f(*a, **k)
+                finally:
+                    totals[_n] = totals.get(_n, 0.0) + time.perf_counter() - t0
+                    totals[_n + ".cpu"] = totals.get(_n + ".cpu", 0.0) + time.process_time() - c0
+
+            if not isinstance(original, type):
+                timed = functools.wraps(original)(timed)
             setattr(owner, leaf, timed)
             undo.append((owner, leaf, original))
         yield totals
@@ -84,6 +79,7 @@ def setup_once(scene, device, out: Path) -> dict:
     out.unlink(missing_ok=True)
     top = [name for _, _, name in PHASES if "." not in name]
     totals["other"] = s["setup_s"] - sum(totals.get(name, 0.0) for name in top)
+    totals["phases.cpu"] = sum(totals.get(name + ".cpu", 0.0) for name in top)
     return {"setup_s": s["setup_s"], "bodies": s["bodies"], **totals}
 
 
@@ -102,14 +98,16 @@ def run(device="cpu", scene: str = "autumn_forest", n_values=(100_000, 1_000_000
             sc = scaled(base, n / base.total_count)
             runs = [setup_once(sc, device, out) for _ in range(repeat)]
             bodies = runs[0]["bodies"]
-            names = ["setup_s"] + [k for k in runs[0] if k not in ("setup_s", "bodies")]
+            names = ["setup_s"] + [k for k in runs[0] if k not in ("setup_s", "bodies") and not k.endswith(".cpu")]
             for name in names:
                 v = [r.get(name, 0.0) for r in runs]
+                cpu = [r.get("phases.cpu" if name == "setup_s" else name + ".cpu", 0.0) for r in runs]
                 full = name == "setup_s"
                 rows.append({"name": f"setup.{n}" if full else f"setup.{n}.{name}", "metric": "s",
                              "value": statistics.median(v), "min": min(v), "median": statistics.median(v),
-                             "max": max(v), "bodies": bodies, "frames": frames,
-                             **({"note": f"{scene}, {bodies} bodies, {frames} frames, 1 writer"} if full else {})})
+                             "max": max(v), "cpu_s": statistics.median(cpu), "bodies": bodies, "frames": frames,
+                             **({"note": f"{scene}, {bodies} bodies, {frames} frames, 1 writer; cpu_s: process CPU "
+                                         "seconds of the phases (all threads)"} if full else {})})
     return rows
 
 
@@ -122,4 +120,4 @@ if __name__ == "__main__":
     ap.add_argument("--repeat", type=int, default=3)
     args = ap.parse_args()
     for r in run(device=args.device, n_values=args.n, repeat=args.repeat):
-        print(f"{r['name']:40s} {r['median']:8.3f} s  (min {r['min']:.3f}, max {r['max']:.3f})")
+        print(f"{r['name']:40s} {r['median']:8.3f} s  (min {r['min']:.3f}, max {r['max']:.3f})  cpu {r['cpu_s']:.3f} s")

@@ -413,8 +413,12 @@ def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int |
         fj = ky % my
         scale = float(mx * my)
 
+        # a mode's turn depends on its whole cycles only (a few values): the exponential of each
+        turning, which = np.unique(cycles, return_inverse=True)
+        which = which.reshape(cycles.shape)
+
         def synthesize_slice(k):
-            turn = np.exp(2j * np.pi * cycles * (k / ns))
+            turn = np.exp(2j * np.pi * turning * (k / ns))[which]
             # the inverse 2-D FFT along y, then x (as numpy's ifft2): the fine lattice's rows that
             # hold no mode stay zero after the first pass, which runs on the others only
             spec = np.zeros((2, nx, my), dtype=np.complex128)
@@ -422,7 +426,8 @@ def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int |
             spec[1][:, fj] = base_w * turn
             half = np.zeros((2, mx, my), dtype=np.complex128)
             half[:, rows] = np.fft.ifft(spec, axis=2)
-            field = np.fft.ifft(half, axis=1) * scale
+            field = np.fft.ifft(half, axis=1)
+            field *= scale
             u, v, w = su * field[0].real, sv * field[0].imag, sw * field[1].real
             slices[k, :, :, 0] = c * u - s * v
             slices[k, :, :, 1] = s * u + c * v
