@@ -135,8 +135,14 @@ def for_blocks(fn, n: int, block: int = HASH_BLOCK) -> None:
             fn(a, b)
         return
     with ThreadPoolExecutor(workers, thread_name_prefix="lightfall-blocks") as pool:
-        for f in [pool.submit(fn, a, b) for a, b in ranges]:
-            f.result()
+        futures = [pool.submit(fn, a, b) for a, b in ranges]
+        try:
+            for f in futures:
+                f.result()
+        except BaseException:  # an error or a signal: the blocks not begun are dropped
+            for f in futures:
+                f.cancel()
+            raise
 
 
 def hash_u64(seed: int, ids, stream: int) -> np.ndarray:

@@ -437,8 +437,14 @@ def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int |
         # and array loops release the GIL)
         threads = max(1, min(_cores(), ns, SYNTHESIS_THREADS))
         with ThreadPoolExecutor(threads, thread_name_prefix="lightfall-wind") as pool:
-            for f in [pool.submit(synthesize_slice, k) for k in range(ns)]:
-                f.result()
+            futures = [pool.submit(synthesize_slice, k) for k in range(ns)]
+            try:
+                for f in futures:
+                    f.result()
+            except BaseException:  # an error or a signal: the slices not begun are dropped
+                for f in futures:
+                    f.cancel()
+                raise
     return Synthesis(slices, lag_cov, lag_cov_next, cycles, o)
 
 
