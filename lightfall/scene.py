@@ -13,6 +13,7 @@ defaults and ranges (and the bundled ``scenes/*.toml`` show them in use)::
                  lightfall.wind.WindParameters and seed_offset
     [output]     OutputTable: format, path, writers, frames_per_clip, motion_samples, root, kind,
                  primvars
+    [[jet]]      lightfall.launch.JetConfig (optional, any number): round turbulent jets of the air
 
 Coordinates in a scene file are lightfall's internal frame (docs/design.md §1, conventions):
 metres, **z up**, whatever ``up_axis`` says; ``up_axis`` and ``meters_per_unit`` only change
@@ -38,7 +39,6 @@ import math
 import os
 import re as _re
 import tomllib
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
@@ -51,6 +51,7 @@ from lightfall.assets import check_not_input, check_points, memory_budget, read_
 from lightfall.bodies import FLUIDS, SHAPES, Body, Fluid, check_heavier, check_heavier_mass, make_body, make_fluid
 from lightfall.colliders import SURFACE_SUFFIXES, read_surface
 from lightfall.errors import LightfallError
+from lightfall.launch import JetConfig, LaunchConfig, check_jets
 from lightfall.phase import Regime
 from lightfall.validation import (Config, Integer, Number, Range, StrictInteger, Text, Variation, Vector, choice,
                                   fail, fmt, problems, vector_check)
@@ -741,6 +742,8 @@ class Emitter(Config):
     regime: Annotated[Regime, PlainValidator(_regime)] | None = None
     #: Override of the Markov chain, or None for the default.
     markov: Annotated[MarkovConfig, BeforeValidator(lambda v: None if v == {} else v)] | None = None
+    #: The velocity and spin the bodies are released with (lightfall.launch), or None: at rest.
+    launch: LaunchConfig | None = None
 
     _body: Body | None = PrivateAttr(None)
     _mesh: tuple | None = PrivateAttr(None)
@@ -1070,6 +1073,8 @@ class Scene(Config):
     colliders: tuple[ColliderConfig, ...] = Field(default_factory=tuple, alias="collider")
     #: Output defaults.
     output: OutputTable = Field(default_factory=dict, validate_default=True)
+    #: Round turbulent jets of the carrier air (``[[jet]]`` tables, lightfall.launch), in file order.
+    jets: Annotated[tuple[JetConfig, ...], AfterValidator(check_jets)] = Field(default_factory=tuple, alias="jet")
 
     _source: str = PrivateAttr("<scene>")
     #: Asset file (absolute path) -> SHA-256 of its content, filled by :func:`resolve`.

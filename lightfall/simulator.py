@@ -22,6 +22,7 @@ from lightfall.kernels import motion as kmotion
 from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
 from lightfall.population import FIRST_FREE_STREAM, for_blocks, uniform
 from lightfall.kernels.landing import Outline
+from lightfall.kernels.transient import Jet
 from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
 from lightfall.wind import WindVolume
@@ -256,12 +257,15 @@ def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionP
         settle_slide=params.settle_slide,
         settle_spin=params.settle_spin,
         settle_spin_max=params.settle_spin_max,
+        transient=int(params.transient),
+        transient_handover=params.transient_handover,
     )
 
 
 def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
                 half_size=None, outline=None, seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
-                device="cpu", group_bodies: bool | None = None, release_orientation=None) -> Model:
+                device="cpu", group_bodies: bool | None = None, release_orientation=None, release_velocity=None,
+                release_spin=None, jets=()) -> Model:
     """A :class:`Model` from per-body arrays (SI units).
 
     ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
@@ -278,7 +282,10 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
     given here. A body's path depends only on its id, never on its slot.
     ``release_orientation`` (N, 4) xyzw (optional; NaN rows: the motion's own) is the pose a
-    body is released in (a source instance's, a surface's), turning out into its motion's."""
+    body is released in (a source instance's, a surface's), turning out into its motion's.
+    ``release_velocity`` (N, 3) m/s and ``release_spin`` (N, 3) rad/s (optional; default at
+    rest) are what a body starts its release transient with (lightfall.launch), ``jets`` the
+    carrier air's round jets (lightfall.launch.JetConfig, in SI units, z up)."""
     device = wp.get_device(device)
     b = body_inputs(speed=speed, omega=omega, chord=chord, regime=regime, release_time=release_time,
                     release_position=release_position, body_id=body_id, half_size=half_size, outline=outline,
@@ -312,6 +319,13 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     c = kmotion.MotionConstants()
     for name, value in values.items():
         setattr(c, name, wp.array(value, dtype=float, device=device) if isinstance(value, np.ndarray) else value)
+    c.jets = kernel_jets(jets, device)
+    moving = {}
+    for name, a in (("velocity", release_velocity), ("spin", release_spin)):
+        if a is not None:
+            a = np.broadcast_to(np.asarray(a, dtype=np.float32), (n, 3))
+            moving[name] = wp.array(np.ascontiguousarray(a if order is None else a[order]), dtype=wp.vec3,
+                                    device=device)
     return Model(
         body_count=n, device=device,
         **{name: wp.array(np.ascontiguousarray(a), dtype=MODEL_BODY_FIELDS[name], device=device)
@@ -321,7 +335,25 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
         host_database=database,
         body_order=order,
         body_release_orientation=pose,
+        body_release_velocity=moving.get("velocity"),
+        body_release_spin=moving.get("spin"),
     )
+
+
+def kernel_jets(jets, device) -> wp.array:
+    """The kernels' array of :class:`~lightfall.kernels.transient.Jet` from ``jets``
+    (lightfall.launch.JetConfig: origin and direction z up, speed m/s, diameter m, start and
+    duration s; may be empty)."""
+    out = []
+    for j in jets:
+        k = Jet()
+        k.origin = wp.vec3(*[float(x) for x in j.origin])
+        d = np.asarray(j.direction, dtype=np.float64)
+        k.direction = wp.vec3(*[float(x) for x in d / np.linalg.norm(d)])
+        k.speed, k.diameter, k.start = float(j.speed), float(j.diameter), float(j.start)
+        k.end = float(j.start + j.duration) if j.duration is not None else 3.0e38
+        out.append(k)
+    return wp.array(out, dtype=Jet, device=device) if out else wp.empty(0, dtype=Jet, device=device)
 
 
 def _still_air(device) -> kmotion.WindInput:
@@ -336,6 +368,7 @@ def _still_air(device) -> kmotion.WindInput:
     w.mean_speed = 0.0
     w.noise_amplitude = 0.0
     w.response_time = 0.0
+    w.drag_lag = 0.0
     return w
 
 
@@ -352,6 +385,7 @@ def wind_input(wind, noise_amplitude: float = 0.0, response_time: float = 0.0) -
     w.mean_speed = float(wind.mean_speed)
     w.noise_amplitude = float(noise_amplitude)
     w.response_time = float(response_time)
+    w.drag_lag = 0.0
     return w
 
 
@@ -436,6 +470,8 @@ class Simulator:
         self._volume = WindVolume.kernel_off(self.device) if wind_volume is None else wind_volume.kernel_view(self.device)
         if wind_volume is not None and wind is None:
             self.wind_input.enabled = 1  # the still-air grid (zero) carries the volume's drift
+        if model.constants.transient:
+            self.wind_input.drag_lag = 1.0 / model.constants.gravity  # each body's own lag U / g to the wind
         if wind is not None:
             wind.advance(1.0 / self.fps)  # the shared grid holds each frame's end; grid_now its start
         self.state = State.allocate(model.body_count, self.device)
@@ -477,6 +513,9 @@ class Simulator:
         release.position = model.body_release_position
         release.orientation = (model.body_release_orientation if model.body_release_orientation is not None
                                else wp.zeros(1, dtype=wp.quat, device=self.device))
+        none = wp.zeros(0, dtype=wp.vec3, device=self.device)
+        release.velocity = model.body_release_velocity if model.body_release_velocity is not None else none
+        release.spin = model.body_release_spin if model.body_release_spin is not None else none
         wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device,
                   inputs=[self._all_bodies, release, model.database, model.constants])
 

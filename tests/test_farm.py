@@ -29,14 +29,14 @@ from lightfall.scene import load_scene  # noqa: E402
 ROOT = Path(__file__).resolve().parents[1]
 
 # 40 leaves released over frames 1..15 from 0.4-0.8 m: every body is released by frame 15 and
-# they land from frame 18 on, so chunks of 7 and 12 frames cut both a release and a landing
+# they land from frame 20 on, so chunks of 7 and 12 frames cut both a release and a landing
 SCENE = """
 fluid = "air"
 [scene]
 name = "farm_test"
 fps = 24
 frames = 30
-seed = 5
+seed = 7
 [[emitter]]
 name = "leaves"
 shape = "leaf"
@@ -571,3 +571,39 @@ def test_job_onto_an_unwritable_folder_is_one_line(wind_job, monkeypatch, capsys
     assert [p.name for p in (job / "bundle").iterdir()] == []
     assert cli("job", "--job-dir", str(job / "bundle"), "--format", "opencue") == 0
     assert [p.name for p in (job / "bundle").iterdir()] == ["outline.py"]
+
+
+@pytest.mark.slow
+def test_assemble_onto_a_full_disk_is_one_line(wind_job):
+    """A file-size limit (``ulimit -f``: writes fail as on a full disk) stops assemble with one
+    line, the output and the folder as they were."""
+    import resource
+
+    job, cli, _ = wind_job
+    assert cli("run", "--frame-range", "1-3") == 0 and cli("run", "--frame-range", "4-6") == 0
+    listing = sorted(p.name for p in job.iterdir())
+    r = subprocess.run([sys.executable, "-m", "lightfall", "assemble", str(job / "s.toml"), "-o", str(job / "out.usdc")],
+                       cwd=ROOT, capture_output=True, text=True, timeout=120,
+                       preexec_fn=lambda: resource.setrlimit(resource.RLIMIT_FSIZE, (1024, 1024)))
+    err = [line for line in r.stderr.splitlines() if "CUDA" not in line]
+    assert r.returncode == 2 and len(err) == 1 and err[0].startswith("lightfall: error: "), r.stderr[-2000:]
+    assert "File too large" in err[0]
+    assert sorted(p.name for p in job.iterdir()) == listing
+
+
+def test_a_signal_stops_job_with_nothing_written(wind_job, monkeypatch, capsys):
+    from lightfall.commands import job as job_command
+
+    job, cli, _ = wind_job
+    original = job_command.yaml.safe_dump
+
+    def signalled(*a, **kw):
+        text = original(*a, **kw)
+        os.kill(os.getpid(), signal.SIGTERM)
+        return text
+
+    monkeypatch.setattr(job_command.yaml, "safe_dump", signalled)
+    assert cli("job", "--job-dir", str(job / "bundle")) == 143
+    assert "interrupted" in capsys.readouterr().err
+    assert not (job / "bundle" / "template.yaml").exists()
+    assert [p.name for p in (job / "bundle").iterdir() if p.name.startswith(".")] == []
