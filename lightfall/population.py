@@ -25,6 +25,8 @@ body (plane azimuth, Markov steps, ...) use streams >= :data:`FIRST_FREE_STREAM`
 
 from __future__ import annotations
 
+import os
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -67,13 +69,23 @@ def _mix_int(z: int) -> int:
     return z ^ (z >> 31)
 
 
-def _mix(z: np.ndarray) -> np.ndarray:
-    """splitmix64 finaliser, vectorised over a uint64 array (wraps mod 2^64)."""
-    z = z ^ (z >> np.uint64(30))
-    z = z * np.uint64(_M1)
-    z = z ^ (z >> np.uint64(27))
-    z = z * np.uint64(_M2)
-    return z ^ (z >> np.uint64(31))
+#: Bodies per block of the vectorised hash: a block's uint64 temporaries stay in cache and are
+#: reused, where a pass over all N bodies at once would allocate (and page in) each of them anew.
+HASH_BLOCK = 1 << 16
+
+
+def _mix(z: np.ndarray, tmp: np.ndarray) -> np.ndarray:
+    """splitmix64 finaliser, in place on a uint64 array (wraps mod 2^64); ``tmp`` is scratch of
+    the same shape."""
+    np.right_shift(z, np.uint64(30), out=tmp)
+    z ^= tmp
+    z *= np.uint64(_M1)
+    np.right_shift(z, np.uint64(27), out=tmp)
+    z ^= tmp
+    z *= np.uint64(_M2)
+    np.right_shift(z, np.uint64(31), out=tmp)
+    z ^= tmp
+    return z
 
 
 def stream_key(seed: int, stream: int) -> int:
@@ -83,21 +95,73 @@ def stream_key(seed: int, stream: int) -> int:
     return _mix_int(_mix_int(int(seed) + GOLDEN) + (int(stream) + 1) * GOLDEN)
 
 
-def hash_u64(seed: int, ids, stream: int) -> np.ndarray:
-    """64 random bits for each body id (uint64 array shaped like ``ids``)."""
+def _hash_blocks(seed: int, ids, stream: int):
+    """The 64 random bits of each body id, block by block (:data:`HASH_BLOCK`): yields (a, b, h),
+    h the uint64 hashes of ``ids.ravel()[a:b]`` in a scratch buffer the next block overwrites."""
     ids = np.asarray(ids)
     if ids.size and (not np.issubdtype(ids.dtype, np.integer) or ids.min() < 0):
         raise ValueError("body ids must be integers >= 0")
     key = np.uint64(stream_key(seed, stream))
+    flat = ids.reshape(-1)
+    z = np.empty(min(HASH_BLOCK, flat.size), dtype=np.uint64)
+    tmp = np.empty_like(z)
     with np.errstate(over="ignore"):
-        z = key + (ids.astype(np.uint64) + np.uint64(1)) * np.uint64(GOLDEN)
-        return _mix(np.atleast_1d(z)).reshape(ids.shape)
+        for a in range(0, flat.size, HASH_BLOCK):
+            b = min(a + HASH_BLOCK, flat.size)
+            h, t = z[:b - a], tmp[:b - a]
+            h[...] = flat[a:b]
+            h += np.uint64(1)
+            h *= np.uint64(GOLDEN)
+            h += key  # key + (id + 1) G
+            yield a, b, _mix(h, t)
+
+
+def available_cores() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def for_blocks(fn, n: int, block: int = HASH_BLOCK) -> None:
+    """``fn(a, b)`` for the consecutive ranges a..b-1 of ``block`` rows covering 0..n-1, on a
+    thread per core this process may use (numpy releases the GIL in its array loops): each range
+    is computed the same way whatever the others, so the result is the same on any machine."""
+    ranges = [(a, min(a + block, n)) for a in range(0, n, block)]
+    workers = min(available_cores(), len(ranges))
+    if workers <= 1:
+        for a, b in ranges:
+            fn(a, b)
+        return
+    with ThreadPoolExecutor(workers, thread_name_prefix="lightfall-blocks") as pool:
+        futures = [pool.submit(fn, a, b) for a, b in ranges]
+        try:
+            for f in futures:
+                f.result()
+        except BaseException:  # an error or a signal: the blocks not begun are dropped
+            for f in futures:
+                f.cancel()
+            raise
+
+
+def hash_u64(seed: int, ids, stream: int) -> np.ndarray:
+    """64 random bits for each body id (uint64 array shaped like ``ids``)."""
+    ids = np.asarray(ids)
+    out = np.empty(ids.size, dtype=np.uint64)
+    for a, b, h in _hash_blocks(seed, ids, stream):
+        out[a:b] = h
+    return out.reshape(ids.shape)
 
 
 def uniform(seed: int, ids, stream: int) -> np.ndarray:
     """A uniform float64 in [0, 1) for each body id, from (seed, id, stream) only."""
-    h = hash_u64(seed, ids, stream)
-    return (h >> np.uint64(11)).astype(np.float64) * (1.0 / 9007199254740992.0)
+    ids = np.asarray(ids)
+    out = np.empty(ids.size, dtype=np.float64)
+    for a, b, h in _hash_blocks(seed, ids, stream):
+        h >>= np.uint64(11)
+        np.multiply(h, 1.0 / 9007199254740992.0, out=out[a:b])  # 53 bits, exactly as float64
+    return out.reshape(ids.shape)
 
 
 @dataclass(frozen=True)
@@ -232,6 +296,44 @@ def _sizes(e: Emitter, seed: int, ids: np.ndarray):
     return length, chord, thickness, area, area * thickness
 
 
+def _emitter_rows(scene: Scene, k: int, ids: np.ndarray, rows, out: dict) -> None:
+    """Write the values of emitter ``k``'s bodies ``ids[rows]`` (all of them this emitter's)
+    into the rows ``rows`` of the arrays of ``out``."""
+    e, seed = scene.emitters[k], scene.seed
+    eid = ids[rows]
+    local = eid - k * ID_STRIDE
+    src = None
+    if e.region.kind == "usd":
+        u = [uniform(seed, eid, STREAMS[f"position_{j}"]) for j in range(3)] + [
+            uniform(seed, eid, STREAMS["surface_heading"])]
+        src = source_bodies(e.region.source, u, local)
+        out["position"][rows] = src.position
+        if src.orientation is not None:
+            out["orientation"][rows] = src.orientation
+        if src.scale is not None:
+            out["instance_scale"][rows] = src.scale
+        if src.velocity is not None:
+            out.setdefault("source_velocity", np.zeros((len(ids), 3)))[rows] = src.velocity
+    else:
+        out["position"][rows] = _positions(e, seed, eid)
+    out["release_time"][rows] = _release_times(e, seed, eid, local)
+    length, chord, thickness, area, volume = _sizes(e, seed, eid)
+    out["length"][rows] = length
+    out["chord"][rows] = chord
+    out["thickness"][rows] = thickness
+    out["area"][rows] = area
+    out["volume"][rows] = volume
+    ud = uniform(seed, eid, STREAMS["density"])
+    out["density"][rows] = _lerp(e.density, ud) if e.density is not None else _lerp(e.mass, ud) / volume
+    out["color"][rows] = _colors(e, seed, eid)
+    nproto = e.prototype.count
+    if src is not None and src.proto_index is not None:
+        out["proto_index"][rows] = src.proto_index
+    elif nproto > 1:
+        pi = np.floor(uniform(seed, eid, STREAMS["prototype"]) * nproto).astype(np.int32)
+        out["proto_index"][rows] = np.minimum(pi, nproto - 1)
+
+
 def sample_population(scene: Scene, ids=None) -> Population:
     """Per-body values of ``scene`` for every body (``ids=None``: ``scene.body_ids``) or for the
     given body ids (any order, each one of ``scene.body_ids``); row i of the result is body
@@ -256,7 +358,6 @@ def sample_population(scene: Scene, ids=None) -> Population:
         thickness=np.zeros(n), area=np.zeros(n), volume=np.zeros(n), density=np.zeros(n),
         color=np.zeros((n, 3), dtype=np.float32), proto_index=np.zeros(n, dtype=np.int32),
     )
-    seed = scene.seed
     from_source = [k for k, e in enumerate(scene.emitters) if e.region.kind == "usd"]
     if from_source:
         out["orientation"] = np.full((n, 4), np.nan)
@@ -265,35 +366,13 @@ def sample_population(scene: Scene, ids=None) -> Population:
         rows = np.flatnonzero(emitter == k)
         if rows.size == 0:
             continue
-        eid = ids[rows]
-        local = eid - k * ID_STRIDE
-        if k in from_source:
-            u = [uniform(seed, eid, STREAMS[f"position_{j}"]) for j in range(3)] + [
-                uniform(seed, eid, STREAMS["surface_heading"])]
-            src = source_bodies(e.region.source, u, local)
-            out["position"][rows] = src.position
-            if src.orientation is not None:
-                out["orientation"][rows] = src.orientation
-            if src.scale is not None:
-                out["instance_scale"][rows] = src.scale
-            if src.velocity is not None:
-                out.setdefault("source_velocity", np.zeros((n, 3)))[rows] = src.velocity
-        else:
-            out["position"][rows] = _positions(e, seed, eid)
-        out["release_time"][rows] = _release_times(e, seed, eid, local)
-        length, chord, thickness, area, volume = _sizes(e, seed, eid)
-        out["length"][rows] = length
-        out["chord"][rows] = chord
-        out["thickness"][rows] = thickness
-        out["area"][rows] = area
-        out["volume"][rows] = volume
-        ud = uniform(seed, eid, STREAMS["density"])
-        out["density"][rows] = _lerp(e.density, ud) if e.density is not None else _lerp(e.mass, ud) / volume
-        out["color"][rows] = _colors(e, seed, eid)
-        nproto = e.prototype.count
-        if k in from_source and src.proto_index is not None:
-            out["proto_index"][rows] = src.proto_index
-        elif nproto > 1:
-            pi = np.floor(uniform(seed, eid, STREAMS["prototype"]) * nproto).astype(np.int32)
-            out["proto_index"][rows] = np.minimum(pi, nproto - 1)
+        if rows[-1] - rows[0] + 1 == rows.size:  # the emitter's rows in one run (ids in order): a view
+            rows = slice(int(rows[0]), int(rows[-1]) + 1)
+        if k in from_source or not isinstance(rows, slice):
+            _emitter_rows(scene, k, ids, rows, out)
+        else:  # every draw is per body: blocks of the run on the cores this process may use
+            def block(a, b, k=k, start=rows.start):
+                _emitter_rows(scene, k, ids, slice(start + a, start + b), out)
+
+            for_blocks(block, rows.stop - rows.start)
     return Population(ids=ids, emitter=emitter, offsets=tuple(int(o) for o in offsets), **out)
