@@ -34,15 +34,17 @@ What we found (docs/design.md §4, §10), and this module reproduces (``tests/te
 from __future__ import annotations
 
 import math
-from dataclasses import astuple, dataclass, field, fields
+from dataclasses import astuple, dataclass, field
 from typing import Callable, Sequence
 
 import numpy as np
 import warp as wp
+from pydantic import field_validator
 from scipy.integrate import solve_ivp
 
-from lightfall.errors import LightfallError, require_finite, require_positive
+from lightfall.errors import LightfallError, require_positive
 from lightfall.kernels import ode
+from lightfall.validation import config_dataclass, fail
 
 MODELS = ("eq4", "apw")
 
@@ -51,7 +53,7 @@ MODELS = ("eq4", "apw")
 DEFAULT_RELEASE_THETA = {"eq4": 0.8, "apw": 0.3}
 
 
-@dataclass(frozen=True)
+@config_dataclass("eq4.")
 class Eq4Params:
     """One parameter set of Eq. 4 (paper Sect. 4.2) in our nondimensional reading (docs/design.md §4).
 
@@ -73,17 +75,17 @@ class Eq4Params:
 
     model = "eq4"
 
-    def __post_init__(self):
-        for f in fields(self):
-            require_finite(f"eq4.{f.name}", getattr(self, f.name))
-        require_positive("eq4.gravity", self.gravity)
+    @field_validator("*", mode="before")
+    @classmethod
+    def _finite(cls, value, info):
+        return _real(value, positive=info.field_name == "gravity")
 
     def row(self) -> tuple[float, ...]:
         """The kernel's parameter row (see :mod:`lightfall.kernels.ode`)."""
         return tuple(float(x) for x in astuple(self))
 
 
-@dataclass(frozen=True)
+@config_dataclass("apw.")
 class APWParams:
     """One parameter set of the Andersen-Pesavento-Wang quasi-steady model (JFM 541, 2005).
 
@@ -110,12 +112,13 @@ class APWParams:
 
     model = "apw"
 
-    def __post_init__(self):
-        for f in fields(self):
-            require_finite(f"apw.{f.name}", getattr(self, f.name))
-        require_positive("apw.i_star", self.i_star)
-        if not 0.0 <= self.beta < 1.0:
-            raise LightfallError(f"apw.beta: {self.beta!r} must be in [0, 1)")
+    @field_validator("*", mode="before")
+    @classmethod
+    def _finite(cls, value, info):
+        x = _real(value, positive=info.field_name == "i_star")
+        if info.field_name == "beta" and not 0.0 <= x < 1.0:
+            raise fail(f"{value!r} must be in [0, 1)")
+        return x
 
     def row(self) -> tuple[float, ...]:
         """The kernel's parameter row (see :mod:`lightfall.kernels.ode`)."""
@@ -123,6 +126,17 @@ class APWParams:
 
 
 ModelParams = Eq4Params | APWParams
+
+
+def _real(value, *, positive: bool) -> float:
+    """``value`` as a float, or :func:`fail` if it is not a finite real number (> 0 if ``positive``)."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise fail(f"{value!r} is not a number; a finite real number is required")
+    if not math.isfinite(value):
+        raise fail(f"{value!r} is not a finite number; a finite real number is required")
+    if positive and value <= 0.0:
+        raise fail(f"{value!r} must be > 0")
+    return float(value)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -6,10 +6,12 @@ Each constant is a documented default; change it here and every body follows.
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field, fields
+from dataclasses import dataclass, field
 
-from lightfall.errors import LightfallError
+from pydantic import field_validator, model_validator
+
 from lightfall.kernels.flags import MOTION_COUNT, PLANAR_MOTIONS, Motion
+from lightfall.validation import config_dataclass, fail
 
 @dataclass(frozen=True)
 class MotionRow:
@@ -78,7 +80,7 @@ DEVIATION_COEFFICIENTS = {m.name: row.deviation for m, row in MOTIONS.items()}
 
 
 
-@dataclass(frozen=True)
+@config_dataclass("params.")
 class MotionParams:
     """Constants of motion synthesis shared by every body."""
 
@@ -188,25 +190,32 @@ class MotionParams:
     #: its fall speed is inclined by about 13 degrees (docs/design.md §5).
     glide_tilt: float = 0.5
 
-    def __post_init__(self):
+    @field_validator("*", mode="before")
+    @classmethod
+    def _allowed(cls, value, info):
         """Refuse a value the kernels cannot use, with one line naming it (the only check)."""
-        for f in fields(self):
-            value = getattr(self, f.name)
-            if f.name == "deviation":
-                if set(value) != set(DEVIATION_COEFFICIENTS) or not all(
-                        math.isfinite(v) and v >= 0 for v in value.values()):
-                    raise LightfallError(f"params.deviation: {value!r} is not allowed; allowed: a finite c_i >= 0 "
-                                         f"for each of {', '.join(DEVIATION_COEFFICIENTS)}")
-                continue
-            low, high, what = _RANGES.get(f.name, (0.0, math.inf, "a finite number >= 0"))
-            if not (isinstance(value, (int, float)) and math.isfinite(value) and low <= value <= high):
-                raise LightfallError(f"params.{f.name}: {value!r} is not allowed; allowed: {what}")
-        if self.helical_k != math.floor(self.helical_k):
-            raise LightfallError(f"params.helical_k: {self.helical_k!r} is not allowed; allowed: a whole number >= 1 "
-                                 "(Eq. 7's phase is wrapped at splices)")
+        if info.field_name == "deviation":
+            if not isinstance(value, dict) or set(value) != set(DEVIATION_COEFFICIENTS) or not all(
+                    _is_real(v) and math.isfinite(v) and v >= 0 for v in value.values()):
+                raise fail(f"{value!r} is not allowed; allowed: a finite c_i >= 0 "
+                           f"for each of {', '.join(DEVIATION_COEFFICIENTS)}")
+            return value
+        low, high, what = _RANGES.get(info.field_name, (0.0, math.inf, "a finite number >= 0"))
+        if not (_is_real(value) and math.isfinite(value) and low <= value <= high):
+            raise fail(f"{value!r} is not allowed; allowed: {what}")
+        if info.field_name == "helical_k" and value != math.floor(value):
+            raise fail(f"{value!r} is not allowed; allowed: a whole number >= 1 (Eq. 7's phase is wrapped at splices)")
+        return value
+
+    @model_validator(mode="after")
+    def _ordered(self):
         if self.chaos_min > self.chaos_max:
-            raise LightfallError(f"params.chaos_min: {self.chaos_min!r} is not allowed; allowed: <= chaos_max "
-                                 f"({self.chaos_max!r})")
+            raise fail(f"{self.chaos_min!r} is not allowed; allowed: <= chaos_max ({self.chaos_max!r})", at="chaos_min")
+        return self
+
+
+def _is_real(value) -> bool:
+    return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
 #: Allowed ranges (low, high, in words) of the MotionParams fields that are not "a finite number

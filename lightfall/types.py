@@ -10,10 +10,11 @@ from dataclasses import dataclass
 
 import numpy as np
 import warp as wp
+from pydantic import field_validator, model_validator
 
-from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags
 from lightfall.kernels.motion import Database, MotionConstants
+from lightfall.validation import config_dataclass, fail
 
 
 #: dtypes of the Model's per-body arrays (for memory estimates).
@@ -166,7 +167,7 @@ REGISTERS_PER_MULTIPROCESSOR = 65536
 UNCAPPED_REGISTERS = 128
 
 
-@dataclass(frozen=True)
+@config_dataclass("options.")
 class LaunchOptions:
     """How the GPU builds and launches the advance kernel
     (:func:`lightfall.kernels.motion.advance_kernel`). Each (fast math, register cap) pair is a
@@ -186,19 +187,33 @@ class LaunchOptions:
     #: multiprocessor's 65536.
     block_dim: int = 256
 
-    def __post_init__(self):
-        if not isinstance(self.fast_math, bool):
-            raise LightfallError(f"options.fast_math: {self.fast_math!r} is not allowed; allowed: True or False")
-        if isinstance(self.max_registers, bool) or not isinstance(self.max_registers, int) or not (
-                0 <= self.max_registers <= 255):
-            raise LightfallError(f"options.max_registers: {self.max_registers!r} is not allowed; "
-                                 "allowed: a whole number 0..255 (0: no cap)")
-        if isinstance(self.block_dim, bool) or self.block_dim not in BLOCK_DIMS:
-            raise LightfallError(f"options.block_dim: {self.block_dim!r} is not allowed; "
-                                 f"allowed: {', '.join(map(str, BLOCK_DIMS))}")
+    @field_validator("fast_math", mode="before")
+    @classmethod
+    def _flag(cls, value):
+        if not isinstance(value, bool):
+            raise fail(f"{value!r} is not allowed; allowed: True or False")
+        return value
+
+    @field_validator("max_registers", mode="before")
+    @classmethod
+    def _cap(cls, value):
+        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 255:
+            raise fail(f"{value!r} is not allowed; allowed: a whole number 0..255 (0: no cap)")
+        return value
+
+    @field_validator("block_dim", mode="before")
+    @classmethod
+    def _block(cls, value):
+        if isinstance(value, bool) or value not in BLOCK_DIMS:
+            raise fail(f"{value!r} is not allowed; allowed: {', '.join(map(str, BLOCK_DIMS))}")
+        return value
+
+    @model_validator(mode="after")
+    def _fits(self):
         registers = -(-(self.max_registers or UNCAPPED_REGISTERS) // 8) * 8
         fits = [b for b in BLOCK_DIMS if b * registers <= REGISTERS_PER_MULTIPROCESSOR]
         if self.block_dim not in fits:
-            raise LightfallError(f"options.block_dim: {self.block_dim} is not allowed with max_registers "
-                                 f"{self.max_registers}; allowed: {', '.join(map(str, fits))} (block_dim x "
-                                 f"{registers} registers at most {REGISTERS_PER_MULTIPROCESSOR})")
+            raise fail(f"{self.block_dim} is not allowed with max_registers {self.max_registers}; allowed: "
+                       f"{', '.join(map(str, fits))} (block_dim x {registers} registers at most "
+                       f"{REGISTERS_PER_MULTIPROCESSOR})", at="block_dim")
+        return self

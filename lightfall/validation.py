@@ -16,6 +16,7 @@ the same table uses (a disc's ``radius`` in a box region) says so.
 from __future__ import annotations
 
 import difflib
+import functools
 import math
 import types
 import typing
@@ -24,11 +25,12 @@ from typing import Annotated, Literal
 
 import annotated_types
 from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainValidator, ValidationError
+from pydantic.dataclasses import dataclass as pydantic_dataclass
 from pydantic_core import PydanticCustomError
 
 from lightfall.errors import LightfallError
 
-__all__ = ["Config", "Number", "Integer", "StrictInteger", "FLOAT32_MAX", "Text", "Vector", "Range", "Variation", "choice", "fail", "fmt",
+__all__ = ["Config", "config_dataclass", "Number", "Integer", "StrictInteger", "FLOAT32_MAX", "Text", "Vector", "Range", "Variation", "choice", "fail", "fmt",
            "problems", "vector_check"]
 
 
@@ -36,6 +38,29 @@ class Config(BaseModel):
     """Base of every configuration table: unknown keys are errors."""
 
     model_config = ConfigDict(extra="forbid")
+
+
+def config_dataclass(prefix: str):
+    """Make a class a frozen dataclass validated by pydantic on :class:`Config`'s settings (an
+    unknown field is an error). Its validators raise :func:`fail`; a bad value makes the
+    constructor (and :func:`dataclasses.replace`) raise :class:`LightfallError` with the first
+    problem in one line, ``<prefix><field>: <message>``."""
+
+    def wrap(cls):
+        cls = pydantic_dataclass(frozen=True, config=Config.model_config)(cls)
+        init = cls.__init__
+
+        @functools.wraps(init)
+        def __init__(self, *args, **kwargs):
+            try:
+                init(self, *args, **kwargs)
+            except ValidationError as e:
+                raise LightfallError(problems(e, cls, prefix=prefix)[0]) from None
+
+        cls.__init__ = __init__
+        return cls
+
+    return wrap
 
 
 def fmt(value) -> str:
@@ -222,8 +247,8 @@ def _strip(tp):
 
 
 def _fields(model) -> dict:
-    """The keys a model accepts (aliases where given) -> FieldInfo."""
-    return {(f.alias or name): f for name, f in model.model_fields.items()}
+    """The keys a model (or a pydantic dataclass) accepts (aliases where given) -> FieldInfo."""
+    return {(f.alias or name): f for name, f in getattr(model, "__pydantic_fields__", {}).items()}
 
 
 def _tag_field(members) -> str | None:
@@ -258,9 +283,9 @@ def _locate(root, loc):
                 union, cursor = cursor, member
                 continue
         path = f"{path}.{part}" if path else str(part)
-        if isinstance(cursor, type) and issubclass(cursor, BaseModel):
+        if isinstance(cursor, type) and hasattr(cursor, "__pydantic_fields__"):  # a model or a pydantic dataclass
             holder = cursor
-            info = _fields(cursor).get(part) or cursor.model_fields.get(part)
+            info = _fields(cursor).get(part) or cursor.__pydantic_fields__.get(part)
             if info is None:
                 return path, None, holder, union
             if info.alias and part != info.alias:  # a default's problem is reported under the field name
@@ -338,7 +363,7 @@ def _text_of(err: dict, where: str, info, holder, union, top_level) -> tuple[str
     if kind == "lightfall":
         at = ctx.get("at")
         return (f"{where}.{at}" if where and at else at or where), ctx["message"]
-    if kind == "extra_forbidden":
+    if kind in ("extra_forbidden", "unexpected_keyword_argument"):
         return where, _unknown_key(str(err["loc"][-1]), where, holder, union, top_level)
     if kind == "missing":
         return where, f"missing; {_allowed_text(info)}"
