@@ -24,7 +24,7 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import annotated_types
-from pydantic import BaseModel, BeforeValidator, ConfigDict, Field, PlainValidator, ValidationError
+from pydantic import BaseModel, BeforeValidator, ConfigDict, PlainValidator, ValidationError, model_validator
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 from pydantic_core import PydanticCustomError
 
@@ -34,12 +34,6 @@ __all__ = ["Config", "config_dataclass", "Number", "Integer", "StrictInteger", "
            "problems", "vector_check"]
 
 
-class Config(BaseModel):
-    """Base of every configuration table: unknown keys are errors."""
-
-    model_config = ConfigDict(extra="forbid")
-
-
 def config_dataclass(prefix: str):
     """Make a class a frozen dataclass validated by pydantic on :class:`Config`'s settings (an
     unknown field is an error). Its validators raise :func:`fail`; a bad value makes the
@@ -47,7 +41,8 @@ def config_dataclass(prefix: str):
     problem in one line, ``<prefix><field>: <message>``."""
 
     def wrap(cls):
-        cls = pydantic_dataclass(frozen=True, config=Config.model_config)(cls)
+        cls._table_problems = model_validator(mode="wrap")(classmethod(_table_problems))
+        cls = pydantic_dataclass(frozen=True, config=ConfigDict(extra="forbid"))(cls)
         init = cls.__init__
 
         @functools.wraps(init)
@@ -232,7 +227,9 @@ def Range(ge: float, le: float, unit: str = ""):  # noqa: N802 (a type factory)
 
 
 # ----------------------------------------------------------------------------------------------
-# ValidationError -> one line per problem
+# Problems in words where they arise: each field words its own, each table its missing and
+# unknown keys (the validators below, on Config and every config_dataclass); problems() joins
+# the key path.
 
 
 def _strip(tp):
@@ -251,6 +248,10 @@ def _fields(model) -> dict:
     return {(f.alias or name): f for name, f in getattr(model, "__pydantic_fields__", {}).items()}
 
 
+def _is_union(tp) -> bool:
+    return isinstance(tp, tuple) and all(isinstance(m, type) and issubclass(m, BaseModel) for m in tp)
+
+
 def _tag_field(members) -> str | None:
     """The discriminator key of a union of models (the field that is a Literal in every member)."""
     for name in _fields(members[0]):
@@ -259,42 +260,10 @@ def _tag_field(members) -> str | None:
     return None
 
 
-def _member(members, tag):
+def _tags(members) -> dict:
+    """A union's tags -> its members."""
     key = _tag_field(members)
-    for m in members:
-        if tag in typing.get_args(_fields(m)[key].annotation):
-            return m
-    return None
-
-
-def _locate(root, loc):
-    """Walk ``loc`` from the model ``root``: (key path, FieldInfo of the last key or None, the
-    model holding it, the union of models it was chosen from or None)."""
-    path, cursor, info, holder, union = "", root, None, None, None
-    for part in loc:
-        if isinstance(part, int):
-            path += f"[{part}]"
-            if typing.get_origin(cursor) in (list, tuple):
-                cursor = _strip(typing.get_args(cursor)[0])
-            continue
-        if isinstance(cursor, tuple) and all(isinstance(m, type) and issubclass(m, BaseModel) for m in cursor):
-            member = _member(cursor, part)
-            if member is not None:  # the tag pydantic puts in the path of a discriminated union
-                union, cursor = cursor, member
-                continue
-        path = f"{path}.{part}" if path else str(part)
-        if isinstance(cursor, type) and hasattr(cursor, "__pydantic_fields__"):  # a model or a pydantic dataclass
-            holder = cursor
-            info = _fields(cursor).get(part) or cursor.__pydantic_fields__.get(part)
-            if info is None:
-                return path, None, holder, union
-            if info.alias and part != info.alias:  # a default's problem is reported under the field name
-                path = path[: len(path) - len(part)] + info.alias
-            union = None
-            cursor = _strip(info.annotation)
-        else:
-            info, holder = None, None
-    return path, info, holder, union
+    return {t: m for m in members for t in typing.get_args(_fields(m)[key].annotation)}
 
 
 def _constraints(tp):
@@ -310,20 +279,19 @@ def _constraints(tp):
 
 
 def _bound(info, kind, name):
-    if info is not None:
-        for m in (*info.metadata, *_constraints(info.annotation)):
-            if isinstance(m, kind):
-                return getattr(m, name)
+    for m in (*info.metadata, *_constraints(info.annotation)):
+        if isinstance(m, kind):
+            return getattr(m, name)
     return None
 
 
 def _allowed_text(info) -> str:
     """What a missing value should be: the field's own ``json_schema_extra={"missing": ...}``
     text, else from its type."""
-    extra = (info.json_schema_extra or {}) if info is not None else {}
+    extra = info.json_schema_extra or {}
     if "missing" in extra:
         return extra["missing"]
-    tp = _strip(info.annotation) if info is not None else None
+    tp = _strip(info.annotation)
     if typing.get_origin(tp) is Literal:
         return "allowed: " + ", ".join(typing.get_args(tp))
     if typing.get_origin(tp) is tuple:
@@ -340,103 +308,149 @@ def _allowed_text(info) -> str:
     return "a value is required"
 
 
-def _unknown_key(key: str, path: str, holder, union, top_level) -> str:
-    table = path.rsplit(".", 1)[0] if "." in path else ""
-    if table and key in top_level:
-        return (f"unknown key; {key!r} is a top-level key: in TOML every key after a "
-                f"[{table.split('[')[0].split('.')[0]}] header belongs to that table, so write it "
-                "before the first [table] header (or as its own [table])")
-    allowed = list(_fields(holder)) if holder is not None else []
-    if union is not None and any(key in _fields(m) for m in union):  # a key of another kind
-        tag = _tag_field(union)
-        kind = typing.get_args(_fields(holder)[tag].annotation)[0]
-        users = [m for m in union if key in _fields(m)]  # the kinds that take the key
-        wants = [k for k in allowed if not all(k in _fields(m) for m in users)]
-        give = f"give {' or '.join(wants)}" if wants else f"a {kind} takes only {', '.join(allowed)}"
-        return f"not used by {table.rsplit('.', 1)[-1].split('[')[0]} {tag} {kind!r}; {give}"
-    close = difflib.get_close_matches(key, allowed, n=1, cutoff=0.6)
-    return f"unknown key; did you mean {close[0]!r}?" if close else f"unknown key; allowed: {', '.join(allowed)}"
+def _limits(value, info, kind: str) -> str:
+    """A number out of the field's bounds: the whole range where it has both ends."""
+    op = {"greater_than": ">", "greater_than_equal": ">=", "less_than_equal": "<="}[kind]
+    gt, ge, le = (_bound(info, annotated_types.Gt, "gt"), _bound(info, annotated_types.Ge, "ge"),
+                  _bound(info, annotated_types.Le, "le"))
+    why = (info.json_schema_extra or {}).get("why")
+    why = f" ({why})" if why and op == "<=" else ""
+    if le is not None and (gt is not None or ge is not None):
+        return f"{fmt(value)} must be " + (f"> {fmt(gt)} and <= {fmt(le)}" if gt is not None else
+                                           f"in {fmt(ge)} .. {fmt(le)}") + why
+    return f"{fmt(value)} must be {op} {fmt({'>': gt, '>=': ge, '<=': le}[op])}{why}"
 
 
-def _text_of(err: dict, where: str, info, holder, union, top_level) -> tuple[str, str]:
+def _choice(value, allowed) -> str:
+    close = difflib.get_close_matches(value, allowed, n=1, cutoff=0.6) if isinstance(value, str) else []
+    return f"{fmt(value)} is not allowed" + (f" (did you mean {close[0]!r}?)" if close else "") + \
+        f"; allowed: {', '.join(allowed)}"
+
+
+def _field_text(err: dict, info, cursor) -> tuple[tuple, str]:
+    """pydantic's error inside a field, in words: (key path to add, text)."""
     kind, value, ctx = err["type"], err.get("input"), err.get("ctx") or {}
-    if kind == "lightfall":
-        at = ctx.get("at")
-        return (f"{where}.{at}" if where and at else at or where), ctx["message"]
-    if kind in ("extra_forbidden", "unexpected_keyword_argument"):
-        return where, _unknown_key(str(err["loc"][-1]), where, holder, union, top_level)
-    if kind == "missing":
-        return where, f"missing; {_allowed_text(info)}"
     if kind == "lightfall_integer":
         ge, le = _bound(info, annotated_types.Ge, "ge"), _bound(info, annotated_types.Le, "le")
         allowed = f" in {ge} .. {le}" if ge is not None and le is not None else f" >= {ge}" if ge is not None else ""
-        return where, f"{ctx['value']} is not an integer; an integer{allowed} is required"
+        return (), f"{ctx['value']} is not an integer; an integer{allowed} is required"
     if kind in ("greater_than", "greater_than_equal", "less_than_equal"):
-        op = {"greater_than": ">", "greater_than_equal": ">=", "less_than_equal": "<="}[kind]
-        bound = next(iter(ctx.values()))
-        why = (info.json_schema_extra or {}).get("why") if info is not None else None
-        gt, ge, le = (_bound(info, annotated_types.Gt, "gt"), _bound(info, annotated_types.Ge, "ge"),
-                      _bound(info, annotated_types.Le, "le"))
-        if le is not None and (gt is not None or ge is not None):  # both ends: say the whole range
-            low = f"> {fmt(gt)} and <= {fmt(le)}" if gt is not None else f"in {fmt(ge)} .. {fmt(le)}"
-            return where, f"{fmt(value)} must be {low}" + (f" ({why})" if why and op == "<=" else "")
-        return where, f"{fmt(value)} must be {op} {fmt(bound)}" + (f" ({why})" if why and op == "<=" else "")
+        return (), _limits(value, info, kind)
     if kind == "literal_error":
-        allowed = typing.get_args(_strip(info.annotation)) if info is not None else ()
-        close = difflib.get_close_matches(str(value), allowed, n=1, cutoff=0.6) if isinstance(value, str) else []
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        return where, f"{fmt(value)} is not allowed{hint}; allowed: {', '.join(allowed)}"
-    if kind == "union_tag_invalid":
-        tag = _tag_field(union or _strip(info.annotation))
-        tags = [typing.get_args(_fields(m)[tag].annotation)[0] for m in (union or _strip(info.annotation))]
-        where = f"{where}.{tag}"
-        got = ctx.get("tag")
-        close = difflib.get_close_matches(got, tags, n=1, cutoff=0.6)
-        hint = f" (did you mean {close[0]!r}?)" if close else ""
-        return where, f"{fmt(value.get(tag) if isinstance(value, dict) else got)} is not allowed{hint}; " \
-                      f"allowed: {', '.join(tags)}"
-    if kind == "model_type":
-        return where, f"{fmt(value)} is not a table; a table {{...}} of keys is required"
+        return (), _choice(value, typing.get_args(_strip(info.annotation)))
+    if kind == "union_tag_invalid" and _is_union(cursor):
+        tag = _tag_field(cursor)
+        return (tag,), _choice(value.get(tag) if isinstance(value, dict) else ctx.get("tag"), list(_tags(cursor)))
     if kind == "too_short":
-        return where, f"{fmt(value)} has {ctx.get('actual_length')} items; at least {ctx.get('min_length')} are required"
+        return (), f"{fmt(value)} has {ctx.get('actual_length')} items; at least {ctx.get('min_length')} are required"
     if kind in ("list_type", "tuple_type"):
-        return where, f"{fmt(value)} is not a list; a list [...] is required"
+        return (), f"{fmt(value)} is not a list; a list [...] is required"
     if kind == "bool_type":
-        return where, f"{fmt(value)} is not allowed; allowed: true, false"
-    return where, f"{fmt(value)}: {err['msg']}"
+        return (), f"{fmt(value)} is not allowed; allowed: true, false"
+    return (), f"{fmt(value)}: {err['msg']}"
 
 
-def _reorder(errors: list[dict]) -> list[dict]:
-    """Unknown keys of a table first, before the other problems of that table (pydantic lists
-    them after the fields)."""
-    out: list[dict] = []
-    for e in errors:
-        if e["type"] == "extra_forbidden":
-            table = tuple(e["loc"][:-1])
-            k = next((i for i, o in enumerate(out) if tuple(o["loc"][:len(table)]) == table
-                      and o["type"] != "extra_forbidden"), len(out))
-            out.insert(k, e)
+def _said(message: str, loc, value, **ctx) -> dict:
+    """A worded problem at ``loc`` (pydantic's InitErrorDetails)."""
+    return {"type": PydanticCustomError("lightfall", "{message}", {"message": message, "at": None, **ctx}),
+            "loc": tuple(loc), "input": value}
+
+
+def _in_field(err: dict, name: str, info) -> dict:
+    """An error raised inside the field ``name`` (its key path from there): pydantic's own in words; one worded below
+    loses the tag pydantic puts in the path of a union member, and a key another member of the
+    union takes says so."""
+    loc, cursor, union = [], _strip(info.annotation), None
+    parts = list(err["loc"])
+    while parts:
+        part = parts[0]
+        if isinstance(part, int) and typing.get_origin(cursor) in (list, tuple):
+            cursor = _strip(typing.get_args(cursor)[0])
+        elif typing.get_origin(cursor) is dict:
+            cursor = _strip(typing.get_args(cursor)[1])
+        elif _is_union(cursor) and part in _tags(cursor):
+            union, cursor = cursor, _tags(cursor)[part]
+            parts.pop(0)
+            continue
         else:
-            out.append(e)
-    return out
+            break
+        loc.append(parts.pop(0))
+    ctx = err.get("ctx") or {}
+    if err["type"] != "lightfall":
+        extra, text = _field_text(err, info, cursor)
+        return _said(text, (*loc, *parts, *extra), err.get("input"))
+    if union is not None and parts == [ctx.get("unknown")] and any(parts[0] in _fields(m) for m in union):
+        holder, tag = _fields(cursor), _tag_field(union)
+        users = [m for m in union if parts[0] in _fields(m)]  # the kinds that take the key
+        wants = [k for k in holder if not all(k in _fields(m) for m in users)]
+        kind = typing.get_args(holder[tag].annotation)[0]
+        give = f"give {' or '.join(wants)}" if wants else f"a {kind} takes only {', '.join(holder)}"
+        return _said(f"not used by {info.alias or name} {tag} {kind!r}; {give}", (*loc, *parts), err.get("input"))
+    return {"type": PydanticCustomError("lightfall", "{message}", ctx), "loc": (*loc, *parts), "input": err.get("input")}
+
+
+def _in_table(err: dict, model) -> dict:
+    """An error of the table ``model``: its missing and unknown keys in words (unknown keys with
+    a "did you mean" from its own keys), a default's problem under the key the user writes."""
+    loc, value = list(err["loc"]), err.get("input")
+    fields = {**getattr(model, "__pydantic_fields__", {}), **_fields(model)}  # by name and by alias
+    if loc and loc[0] in fields:
+        info = fields[loc[0]]
+        loc[0] = info.alias or loc[0]
+        if len(loc) > 1 or err["type"] not in ("missing", "extra_forbidden", "unexpected_keyword_argument"):
+            inner = _in_field({**err, "loc": loc[1:]}, loc[0], info)
+            return {**inner, "loc": (loc[0], *inner["loc"])}
+    if err["type"] == "lightfall":
+        return {"type": PydanticCustomError("lightfall", "{message}", err["ctx"]), "loc": tuple(loc), "input": value}
+    if err["type"] in ("extra_forbidden", "unexpected_keyword_argument") and len(loc) == 1:
+        close = difflib.get_close_matches(str(loc[0]), list(_fields(model)), n=1, cutoff=0.6)
+        text = f"unknown key; did you mean {close[0]!r}?" if close else f"unknown key; allowed: {', '.join(_fields(model))}"
+        return _said(text, loc, value, unknown=str(loc[0]))
+    if err["type"] == "missing" and len(loc) == 1:
+        return _said(f"missing; {_allowed_text(fields[loc[0]])}", loc, value)
+    if err["type"] in ("model_type", "dataclass_type") and not loc:
+        return _said(f"{fmt(value)} is not a table; a table {{...}} of keys is required", loc, value)
+    return _said(f"{fmt(value)}: {err['msg']}", loc, value)
+
+
+def _worded(model, errors, word) -> ValidationError:
+    return ValidationError.from_exception_data(model.__name__, [word(e) for e in errors])
+
+
+def _table_problems(cls, data, handler):
+    """The table's problems in words (:func:`_in_table`), its unknown keys first."""
+    try:
+        return handler(data)
+    except ValidationError as e:
+        errors = sorted(e.errors(), key=lambda err: err["type"] not in ("extra_forbidden", "unexpected_keyword_argument"))
+        raise _worded(cls, errors, lambda err: _in_table(err, cls)) from None
+
+
+class Config(BaseModel):
+    """Base of every configuration table: unknown keys are errors; every problem is worded
+    where it arises (one line naming the key, the value and what is allowed)."""
+
+    model_config = ConfigDict(extra="forbid")
+
+    _table_problems = model_validator(mode="wrap")(classmethod(_table_problems))
 
 
 def problems(error: ValidationError, root, source: str = "", overridden=(), prefix: str = "") -> list[str]:
-    """One line per problem of ``error`` (raised validating the model ``root``):
-    ``<source>: <prefix><key path>: <message>``; ``overridden`` key paths (a set, or a dict
-    naming how each was given) are marked."""
+    """One line per problem of ``error`` (raised validating ``root``, a Config model or a
+    config_dataclass): ``<source>: <prefix><key path>: <message>``; ``overridden`` key paths
+    (a set, or a dict naming how each was given) are marked."""
     lines = []
-    top_level = set(_fields(root))
-    for err in _reorder(error.errors()):
-        where, info, holder, union = _locate(root, err["loc"])
-        if err["type"] == "lightfall" and (err.get("ctx") or {}).get("lines"):
-            lines += [f"{source}: {line}" if source else line for line in err["ctx"]["lines"]]
+    for err in error.errors():
+        ctx = err.get("ctx") or {}
+        if ctx.get("lines"):
+            lines += [f"{source}: {line}" if source else line for line in ctx["lines"]]
             continue
-        where, text = _text_of(err, where, info, holder, union, top_level)
-        where = prefix + where if where else prefix.rstrip(".")
-        note = ""
-        if where in overridden:
-            note = f" (given as {overridden[where] if isinstance(overridden, dict) else 'an override'})"
+        where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in err["loc"]).lstrip(".")
+        where = prefix + ".".join(p for p in (where, ctx.get("at")) if p) or prefix.rstrip(".")
+        text = ctx.get("message", err["msg"])
+        if len(err["loc"]) > 1 and ctx.get("unknown") in _fields(root):
+            text = (f"unknown key; {ctx['unknown']!r} is a top-level key: in TOML every key after a [{err['loc'][0]}] "
+                    "header belongs to that table, so write it before the first [table] header (or as its own [table])")
+        note = f" (given as {overridden[where] if isinstance(overridden, dict) else 'an override'})" if where in overridden else ""
         lines.append(": ".join(p for p in (source, where) if p) + f": {text}{note}")
     return lines
-
