@@ -60,9 +60,11 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from pydantic import field_validator, model_validator
 
-from lightfall.errors import LightfallError, require_finite, require_positive
+from lightfall.errors import LightfallError
 from lightfall.kernels.flags import SegmentKind
+from lightfall.validation import config_dataclass, fail, real
 
 #: Format version of the packed database (and of its cache file name). Bump on any change of
 #: meaning or layout. (Version 1 was a pre-release whose sample_theta had the opposite sign.)
@@ -89,21 +91,26 @@ SIDE_LEFT = -1
 CACHE_ENV = "LIGHTFALL_CACHE"
 
 
-def _floats(name: str, values, positive: bool = False, nonnegative: bool = False) -> tuple[float, ...]:
-    try:
-        seq = tuple(values)
-    except TypeError:
-        raise LightfallError(f"{name}: {values!r} is not a list of numbers") from None
-    out = []
-    for v in seq:
-        x = require_positive(name, v) if positive else require_finite(name, v)
+def _floats(values, positive: bool = False, nonnegative: bool = False) -> tuple[float, ...]:
+    if isinstance(values, (str, bytes, dict)) or not hasattr(values, "__iter__"):
+        raise fail(f"{values!r} is not a list of numbers")
+    out = tuple(real(v, positive=positive) for v in values)
+    for v, x in zip(values, out):
         if nonnegative and x < 0:
-            raise LightfallError(f"{name}: {v!r} must be >= 0")
-        out.append(x)
-    return tuple(out)
+            raise fail(f"{v!r} must be >= 0")
+    return out
 
 
-@dataclass(frozen=True)
+#: The lists of DatabaseParams: name -> (every value > 0, every value >= 0, at least one value).
+_LISTS = {"flutter_u": (True, False, True), "flutter_ax": (True, False, True), "flutter_ay": (False, True, True),
+          "eq4_flutter_lift": (True, False, False), "apw_flutter_i_star": (True, False, False),
+          "apw_tumble_i_star": (True, False, False)}
+#: The integers of DatabaseParams: name -> smallest allowed.
+_INTEGERS = {"tumble_segments_per_run": 1, "record_every": 1, "samples_per_segment": 3, "flutter_classes": 1,
+             "tumble_classes": 1, "kmeans_iter": 1, "kmeans_seed": 0}
+
+
+@config_dataclass("")
 class DatabaseParams:
     """Everything the database is built from; its hash (:meth:`key`) names the cache file.
 
@@ -157,40 +164,38 @@ class DatabaseParams:
     kmeans_seed: int = 2013
     kmeans_iter: int = 50
 
-    def __post_init__(self):
-        s = object.__setattr__
-        s(self, "omega", require_positive("omega", self.omega))
-        s(self, "flutter_u", _floats("flutter_u", self.flutter_u, positive=True))
-        s(self, "flutter_ax", _floats("flutter_ax", self.flutter_ax, positive=True))
-        s(self, "flutter_ay", _floats("flutter_ay", self.flutter_ay, nonnegative=True))
-        for name in ("flutter_u", "flutter_ax", "flutter_ay"):
-            if not getattr(self, name):
-                raise LightfallError(f"{name}: empty; the Eq. 6 sweep needs at least one value")
-        s(self, "eq4_flutter_lift", _floats("eq4_flutter_lift", self.eq4_flutter_lift, positive=True))
-        s(self, "apw_flutter_i_star", _floats("apw_flutter_i_star", self.apw_flutter_i_star, positive=True))
-        s(self, "apw_tumble_i_star", _floats("apw_tumble_i_star", self.apw_tumble_i_star, positive=True))
-        pairs = []
-        for pair in self.eq4_tumble:
-            p = _floats("eq4_tumble", pair, positive=True)
-            if len(p) != 2:
-                raise LightfallError(f"eq4_tumble: {pair!r} is not a (K, K_theta) pair")
-            pairs.append(p)
-        s(self, "eq4_tumble", tuple(pairs))
+    @field_validator("*", mode="before")
+    @classmethod
+    def _allowed(cls, value, info):
+        name = info.field_name
+        if name in _INTEGERS:
+            if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < _INTEGERS[name]:
+                raise fail(f"{value!r} must be an integer >= {_INTEGERS[name]}")
+            return int(value)
+        if name in _LISTS:
+            positive, nonnegative, needed = _LISTS[name]
+            out = _floats(value, positive=positive, nonnegative=nonnegative)
+            if needed and not out:
+                raise fail("empty; the Eq. 6 sweep needs at least one value")
+            return out
+        if name == "eq4_tumble":
+            if isinstance(value, (str, bytes, dict)) or not hasattr(value, "__iter__"):
+                raise fail(f"{value!r} is not a list of (K, K_theta) pairs")
+            pairs = []
+            for pair in value:
+                pairs.append(_floats(pair, positive=True))
+                if len(pairs[-1]) != 2:
+                    raise fail(f"{pair!r} is not a (K, K_theta) pair")
+            return tuple(pairs)
+        return real(value, positive=name not in ("eq4_release_theta", "apw_release_theta"))
+
+    @model_validator(mode="after")
+    def _sources(self):
         if not self.eq4_flutter_lift and not self.apw_flutter_i_star:
-            raise LightfallError("eq4_flutter_lift, apw_flutter_i_star: both empty; flutter segments need an orientation source")
+            raise fail("both empty; flutter segments need an orientation source", at="eq4_flutter_lift, apw_flutter_i_star")
         if not self.eq4_tumble and not self.apw_tumble_i_star:
-            raise LightfallError("eq4_tumble, apw_tumble_i_star: both empty; tumble segments need a source")
-        for name in ("eq4_flutter_torque_ratio", "eq4_a_perp", "eq4_a_par", "dt", "t_transient", "t_window",
-                     "periodic_tolerance"):
-            s(self, name, require_positive(name, getattr(self, name)))
-        for name in ("eq4_release_theta", "apw_release_theta"):
-            s(self, name, require_finite(name, getattr(self, name)))
-        for name, lo in (("tumble_segments_per_run", 1), ("record_every", 1), ("samples_per_segment", 3),
-                         ("flutter_classes", 1), ("tumble_classes", 1), ("kmeans_iter", 1), ("kmeans_seed", 0)):
-            v = getattr(self, name)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-                raise LightfallError(f"{name}: {v!r} must be an integer >= {lo}")
-            s(self, name, int(v))
+            raise fail("both empty; tumble segments need a source", at="eq4_tumble, apw_tumble_i_star")
+        return self
 
     def to_json(self) -> str:
         """Canonical JSON (sorted keys, no spaces): what the cache key and content hash read."""

@@ -44,7 +44,7 @@ from scipy.integrate import solve_ivp
 
 from lightfall.errors import LightfallError, require_positive
 from lightfall.kernels import ode
-from lightfall.validation import config_dataclass, fail
+from lightfall.validation import config_dataclass, fail, real
 
 MODELS = ("eq4", "apw")
 
@@ -78,7 +78,7 @@ class Eq4Params:
     @field_validator("*", mode="before")
     @classmethod
     def _finite(cls, value, info):
-        return _real(value, positive=info.field_name == "gravity")
+        return real(value, positive=info.field_name == "gravity")
 
     def row(self) -> tuple[float, ...]:
         """The kernel's parameter row (see :mod:`lightfall.kernels.ode`)."""
@@ -115,7 +115,7 @@ class APWParams:
     @field_validator("*", mode="before")
     @classmethod
     def _finite(cls, value, info):
-        x = _real(value, positive=info.field_name == "i_star")
+        x = real(value, positive=info.field_name == "i_star")
         if info.field_name == "beta" and not 0.0 <= x < 1.0:
             raise fail(f"{value!r} must be in [0, 1)")
         return x
@@ -126,17 +126,6 @@ class APWParams:
 
 
 ModelParams = Eq4Params | APWParams
-
-
-def _real(value, *, positive: bool) -> float:
-    """``value`` as a float, or :func:`fail` if it is not a finite real number (> 0 if ``positive``)."""
-    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
-        raise fail(f"{value!r} is not a number; a finite real number is required")
-    if not math.isfinite(value):
-        raise fail(f"{value!r} is not a finite number; a finite real number is required")
-    if positive and value <= 0.0:
-        raise fail(f"{value!r} must be > 0")
-    return float(value)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -24,6 +24,7 @@ from dataclasses import dataclass
 from typing import Annotated, Literal
 
 import annotated_types
+import numpy as np
 from pydantic import BaseModel, BeforeValidator, ConfigDict, PlainValidator, ValidationError, model_validator
 from pydantic.dataclasses import dataclass as pydantic_dataclass
 from pydantic_core import PydanticCustomError
@@ -31,7 +32,7 @@ from pydantic_core import PydanticCustomError
 from lightfall.errors import LightfallError
 
 __all__ = ["Config", "config_dataclass", "Number", "Integer", "StrictInteger", "FLOAT32_MAX", "Text", "Vector", "Range", "Variation", "choice", "fail", "fmt",
-           "problems", "vector_check"]
+           "problems", "real", "vector_check"]
 
 
 def config_dataclass(prefix: str):
@@ -104,6 +105,22 @@ def _finite(v) -> float:
         x = math.inf
     if not math.isfinite(x):
         raise fail(f"{fmt(v)} is not a finite number; a finite real number is required")
+    return x
+
+
+def real(value, *, positive: bool = False) -> float:
+    """``value`` (a Python or NumPy real) as a float, or :func:`fail` if it is not a finite
+    real number (or not > 0 where ``positive``); the value is shown as Python writes it."""
+    if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
+        raise fail(f"{value!r} is not a number; a finite real number is required")
+    try:
+        x = float(value)
+    except OverflowError:
+        x = math.inf
+    if not math.isfinite(x):
+        raise fail(f"{value!r} is not a finite number; a finite real number is required")
+    if positive and x <= 0.0:
+        raise fail(f"{value!r} must be > 0")
     return x
 
 
