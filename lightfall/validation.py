@@ -1,16 +1,18 @@
 """Typed configuration with lightfall's one-line messages (pydantic v2).
 
 The scene file (:mod:`lightfall.scene`) and the wind settings (:mod:`lightfall.wind`) are
-pydantic models built from :class:`Config`; their fields hold every default and range once
-(``Field(gt=..., ge=..., le=...)``, ``Literal`` choices). The value types here add what pydantic's
-lax mode does not check (a bool or a string is not a number, a whole float is an integer) and
-:func:`problems` turns a :class:`pydantic.ValidationError` into one line per problem::
+pydantic models built from :class:`Config`; the motion, launch, orientation-model and database
+parameters are frozen dataclasses made by :func:`config_dataclass` on the same settings. Their
+fields hold every default and range once (``Field(gt=..., ge=..., le=...)``, ``Literal``
+choices). The value types here add what pydantic's lax mode does not check (a bool or a string
+is not a number, a whole float is an integer). Every table words its own problems where they
+arise (a wrap validator), and :func:`problems` joins the key path, one line per problem::
 
     <source>: <key path>: <value> <what is allowed>
 
 where the key path numbers list items (``emitter[1].thickness``), an unknown key gets a
-"did you mean" suggestion from the model's own field names, and a key that another kind of
-the same table uses (a disc's ``radius`` in a box region) says so.
+"did you mean" suggestion from the table's own keys, and a key that another kind of the same
+table uses (a disc's ``radius`` in a box region) says so.
 """
 
 from __future__ import annotations
@@ -244,9 +246,9 @@ def Range(ge: float, le: float, unit: str = ""):  # noqa: N802 (a type factory)
 
 
 # ----------------------------------------------------------------------------------------------
-# Problems in words where they arise: each field words its own, each table its missing and
-# unknown keys (the validators below, on Config and every config_dataclass); problems() joins
-# the key path.
+# Problems in words where they arise: every table (a Config model, a config_dataclass) words
+# its own missing and unknown keys and its fields' problems in a wrap validator; a table below
+# has worded its own, and problems() only joins the key path.
 
 
 def _strip(tp):
@@ -374,8 +376,9 @@ def _said(message: str, loc, value, **ctx) -> dict:
 
 
 def _in_field(err: dict, name: str, info) -> dict:
-    """An error raised inside the field ``name`` (its key path from there): pydantic's own in words; one worded below
-    loses the tag pydantic puts in the path of a union member, and a key another member of the
+    """An error raised inside the field ``name`` (``err``'s key path starts there): pydantic's
+    own in words from the field's type and bounds; one a table below worded loses the tag
+    pydantic puts in the path of a union member, and an unknown key that another member of the
     union takes says so."""
     loc, cursor, union = [], _strip(info.annotation), None
     parts = list(err["loc"])
@@ -402,7 +405,8 @@ def _in_field(err: dict, name: str, info) -> dict:
         wants = [k for k in holder if not all(k in _fields(m) for m in users)]
         kind = typing.get_args(holder[tag].annotation)[0]
         give = f"give {' or '.join(wants)}" if wants else f"a {kind} takes only {', '.join(holder)}"
-        return _said(f"not used by {info.alias or name} {tag} {kind!r}; {give}", (*loc, *parts), err.get("input"))
+        return _said(f"not used by {info.alias or name} {tag} {kind!r}; {give}", (*loc, *parts), err.get("input"),
+                     unknown=parts[0])
     return {"type": PydanticCustomError("lightfall", "{message}", ctx), "loc": (*loc, *parts), "input": err.get("input")}
 
 
@@ -430,17 +434,13 @@ def _in_table(err: dict, model) -> dict:
     return _said(f"{fmt(value)}: {err['msg']}", loc, value)
 
 
-def _worded(model, errors, word) -> ValidationError:
-    return ValidationError.from_exception_data(model.__name__, [word(e) for e in errors])
-
-
 def _table_problems(cls, data, handler):
     """The table's problems in words (:func:`_in_table`), its unknown keys first."""
     try:
         return handler(data)
     except ValidationError as e:
         errors = sorted(e.errors(), key=lambda err: err["type"] not in ("extra_forbidden", "unexpected_keyword_argument"))
-        raise _worded(cls, errors, lambda err: _in_table(err, cls)) from None
+        raise ValidationError.from_exception_data(cls.__name__, [_in_table(err, cls) for err in errors]) from None
 
 
 class Config(BaseModel):
@@ -462,8 +462,9 @@ def problems(error: ValidationError, root, source: str = "", overridden=(), pref
         if ctx.get("lines"):
             lines += [f"{source}: {line}" if source else line for line in ctx["lines"]]
             continue
-        where = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in err["loc"]).lstrip(".")
-        where = prefix + ".".join(p for p in (where, ctx.get("at")) if p) or prefix.rstrip(".")
+        path = "".join(f"[{p}]" if isinstance(p, int) else f".{p}" for p in err["loc"]).lstrip(".")
+        path = ".".join(p for p in (path, ctx.get("at")) if p)
+        where = prefix + path if path else prefix.rstrip(".")
         text = ctx.get("message", err["msg"])
         if len(err["loc"]) > 1 and ctx.get("unknown") in _fields(root):
             text = (f"unknown key; {ctx['unknown']!r} is a top-level key: in TOML every key after a [{err['loc'][0]}] "
