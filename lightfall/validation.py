@@ -327,8 +327,8 @@ def _allowed_text(info) -> str:
     return "a value is required"
 
 
-def _limits(value, info, kind: str) -> str:
-    """A number out of the field's bounds: the whole range where it has both ends."""
+def _limits(value, info, kind: str, bound) -> str:
+    """A number out of ``bound`` (the one it broke): the field's whole range where it has both ends."""
     op = {"greater_than": ">", "greater_than_equal": ">=", "less_than_equal": "<="}[kind]
     gt, ge, le = (_bound(info, annotated_types.Gt, "gt"), _bound(info, annotated_types.Ge, "ge"),
                   _bound(info, annotated_types.Le, "le"))
@@ -337,7 +337,7 @@ def _limits(value, info, kind: str) -> str:
     if le is not None and (gt is not None or ge is not None):
         return f"{fmt(value)} must be " + (f"> {fmt(gt)} and <= {fmt(le)}" if gt is not None else
                                            f"in {fmt(ge)} .. {fmt(le)}") + why
-    return f"{fmt(value)} must be {op} {fmt({'>': gt, '>=': ge, '<=': le}[op])}{why}"
+    return f"{fmt(value)} must be {op} {fmt(bound)}{why}"
 
 
 def _choice(value, allowed) -> str:
@@ -354,7 +354,7 @@ def _field_text(err: dict, info, cursor) -> tuple[tuple, str]:
         allowed = f" in {ge} .. {le}" if ge is not None and le is not None else f" >= {ge}" if ge is not None else ""
         return (), f"{ctx['value']} is not an integer; an integer{allowed} is required"
     if kind in ("greater_than", "greater_than_equal", "less_than_equal"):
-        return (), _limits(value, info, kind)
+        return (), _limits(value, info, kind, next(iter(ctx.values())))
     if kind == "literal_error":
         return (), _choice(value, typing.get_args(_strip(info.annotation)))
     if kind == "union_tag_invalid" and _is_union(cursor):
