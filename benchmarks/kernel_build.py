@@ -56,7 +56,7 @@ def build(options, arch: int = 90, shot: bool = False) -> dict:
 
     from lightfall.kernels.motion import advance_kernel
 
-    kernel = advance_kernel(options.fast_math, options.max_registers, shot)
+    kernel = advance_kernel(options.fast_math, options.register_cap(shot), shot)
     with tempfile.TemporaryDirectory(prefix="lightfall-aot-") as tmp:
         wp.compile_aot_module(kernel.module, arch=arch, module_dir=tmp)
         found = {}

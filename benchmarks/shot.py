@@ -49,7 +49,7 @@ def wind_volume(device):
     return WindVolume([volume_from_grid(u, (-50.0, -50.0, -1.0), 1.0, device)])
 
 
-def make_simulator(n: int, database, device, colliders=None, volume=None):
+def make_simulator(n: int, database, device, colliders=None, volume=None, max_registers=None):
     from benchmarks.advance import population_arrays
     from lightfall.simulator import Simulator, build_model
 
@@ -65,7 +65,9 @@ def make_simulator(n: int, database, device, colliders=None, volume=None):
         extra["colliders"] = colliders
     if volume is not None:
         extra["wind_volume"] = volume
-    return Simulator(model, fps=24.0, substeps=1, **extra)
+    from lightfall.types import LaunchOptions
+
+    return Simulator(model, fps=24.0, substeps=1, options=LaunchOptions(max_registers=max_registers), **extra)
 
 
 def time_case(sim, frames: int) -> float:
@@ -86,6 +88,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--out", default=str(HERE / "results"))
     ap.add_argument("--name", default=None)
+    ap.add_argument("--max-registers", type=int, default=None,
+                    help="the advance kernels' register cap (LaunchOptions.max_registers; default: each variant's)")
     args = ap.parse_args(argv)
 
     from lightfall.colliders import ColliderSet
@@ -114,11 +118,12 @@ def main(argv=None) -> dict:
     rates = {k: [] for k in cases}
     for _ in range(args.repeat):
         for name, kw in cases.items():
-            rates[name].append(time_case(make_simulator(args.bodies, database, device, **kw), args.frames))
+            rates[name].append(time_case(make_simulator(args.bodies, database, device, max_registers=args.max_registers,
+                                                        **kw), args.frames))
     med = {k: float(np.median(v)) for k, v in rates.items()}
     result = {
         "device": str(device), "cpu": platform.processor() or platform.machine(), "bodies": args.bodies,
-        "frames": args.frames, "repeat": args.repeat, "warp": wp.__version__,
+        "frames": args.frames, "repeat": args.repeat, "warp": wp.__version__, "max_registers": args.max_registers,
         "triangles": {k: int(m.triangle_counts[0]) for k, m in meshes.items()},
         "mesh_build_s": t_build, "body_steps_per_s": rates, "median": med,
         "relative_to_flat": {k: v / med["flat"] for k, v in med.items()},

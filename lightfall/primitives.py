@@ -209,6 +209,10 @@ class MotionParams:
                 raise fail(f"{value!r} is not allowed; allowed: a finite c_i >= 0 "
                            f"for each of {', '.join(DEVIATION_COEFFICIENTS)}")
             return value
+        if info.field_name == "transient":
+            if not isinstance(value, bool):
+                raise fail(f"{value!r} is not allowed; allowed: True or False")
+            return value
         low, high, what = _RANGES.get(info.field_name, (0.0, math.inf, "a finite number >= 0"))
         if not (_is_real(value) and math.isfinite(value) and low <= value <= high):
             raise fail(f"{value!r} is not allowed; allowed: {what}")

@@ -502,11 +502,12 @@ class Simulator:
         self.options = options
         #: The user's meshes or wind volume: the advance kernel's shot variant (else the flat ground's).
         self.shot = colliders is not None or wind_volume is not None
-        if self.shot and self.device.is_cuda and not options.max_registers and options.block_dim > SHOT_BLOCK_DIM:
+        cap = options.register_cap(self.shot)
+        if self.shot and self.device.is_cuda and not cap and options.block_dim > SHOT_BLOCK_DIM:
             raise LightfallError(f"options.block_dim: {options.block_dim} is not allowed with colliders or a wind "
                                  f"volume and no register cap; allowed: at most {SHOT_BLOCK_DIM} (the shot kernel "
                                  "takes about 204 registers a thread), or a max_registers cap")
-        self._advance = kmotion.advance_kernel(options.fast_math, options.max_registers, self.shot)
+        self._advance = kmotion.advance_kernel(options.fast_math, cap, self.shot)
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order

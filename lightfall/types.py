@@ -179,6 +179,11 @@ REGISTERS_PER_MULTIPROCESSOR = 65536
 #: Registers per thread taken for an uncapped advance kernel when checking a block's size: the
 #: step compiles to fewer (benchmarks/kernel_build.py).
 UNCAPPED_REGISTERS = 128
+#: The register cap each advance variant is built with by default (False: the flat ground's,
+#: True: the shot's): the flat step capped at 64 ran 1.44x faster on an H200 than uncapped
+#: (benchmarks/advance_tuning.py, docs/performance.md); the shot variant keeps the compiler's
+#: choice (about 204 registers: a cap of 64 would spill most of them).
+DEFAULT_REGISTER_CAPS = {False: 64, True: 0}
 
 
 @config_dataclass("options.")
@@ -194,8 +199,9 @@ class LaunchOptions:
     #: denormals flushed); False for IEEE float32 arithmetic (slower: longer code).
     fast_math: bool = True
     #: Register cap per thread (CUDA ``__maxnreg__``), 0 for none (the compiler's choice); a cap
-    #: below what the step needs spills to local memory.
-    max_registers: int = 0
+    #: below what the step needs spills to local memory. None (the default): each variant's
+    #: measured best, :data:`DEFAULT_REGISTER_CAPS` (docs/performance.md, "Register cap").
+    max_registers: int | None = None
     #: Threads per block of the advance launch: 32, 64, 128, 256, 512 or 1024, with block_dim
     #: x registers (max_registers, or 128 uncapped; allocated in steps of 8) at most a
     #: multiprocessor's 65536.
@@ -211,9 +217,16 @@ class LaunchOptions:
     @field_validator("max_registers", mode="before")
     @classmethod
     def _cap(cls, value):
-        if isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 255:
-            raise fail(f"{value!r} is not allowed; allowed: a whole number 0..255 (0: no cap)")
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 255):
+            raise fail(f"{value!r} is not allowed; allowed: a whole number 0..255 (0: no cap), or None (the "
+                       "measured default)")
         return value
+
+    def register_cap(self, shot: bool) -> int:
+        """The cap the advance kernel is built with: ``max_registers``, or for None the
+        variant's default (:data:`DEFAULT_REGISTER_CAPS`; ``shot``: the variant with meshes or a
+        wind volume)."""
+        return DEFAULT_REGISTER_CAPS[bool(shot)] if self.max_registers is None else self.max_registers
 
     @field_validator("block_dim", mode="before")
     @classmethod
@@ -224,7 +237,7 @@ class LaunchOptions:
 
     @model_validator(mode="after")
     def _fits(self):
-        registers = -(-(self.max_registers or UNCAPPED_REGISTERS) // 8) * 8
+        registers = -(-(self.max_registers or UNCAPPED_REGISTERS) // 8) * 8  # None: as if uncapped
         fits = [b for b in BLOCK_DIMS if b * registers <= REGISTERS_PER_MULTIPROCESSOR]
         if self.block_dim not in fits:
             raise fail(f"{self.block_dim} is not allowed with max_registers {self.max_registers}; allowed: "

@@ -27,7 +27,7 @@ def test_advance_kernel_variants_compile_for_sm90(tmp_path):
     from lightfall.kernels.motion import advance_kernel
 
     wp.init()
-    kernels = [advance_kernel(o.fast_math, o.max_registers)
+    kernels = [advance_kernel(o.fast_math, o.register_cap(False))
                for o in (LaunchOptions(), LaunchOptions(fast_math=False, max_registers=64))]
     assert kernels[0] is advance_kernel(True, 0)
     assert kernels[0].module is not kernels[1].module

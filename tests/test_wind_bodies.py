@@ -274,7 +274,7 @@ def test_bad_launch_options_are_refused(field, value, allowed):
     with pytest.raises(LightfallError, match=r"^options\.block_dim: 1024 is not allowed with max_registers 0; "
                                              r"allowed: 32, 64, 128, 256, 512 \(block_dim x 128 registers at most "
                                              r"65536\)$"):
-        LaunchOptions(block_dim=1024)
+        LaunchOptions(block_dim=1024, max_registers=0)
     assert LaunchOptions(block_dim=1024, max_registers=64).block_dim == 1024
     assert LaunchOptions(block_dim=512, max_registers=127).block_dim == 512
 
