@@ -126,6 +126,7 @@ class MeshRecord:
     lower: wp.vec3  # m: the mesh's bounding box (a step far from it skips its queries)
     upper: wp.vec3  # m
     shadow: int  # != 0: it shadows the wind (a body under it sees none)
+    moving: int  # != 0: time-sampled, its points move (piles: lightfall.kernels.pile.collider_push)
 
 
 @wp.struct

@@ -74,6 +74,7 @@ from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Collide
                                        contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
                                        outline_depth, outline_support, pack_normal, push_out, settle_pose,
                                        settle_pose_on, unpack_normal, wind_exposure)
+from lightfall.kernels.pile import Pile, leave_pile, pile_settle, resting_step
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -1409,14 +1410,22 @@ def settle_step(i: int, flags_in: int, bodies: Bodies, launch: Launch) -> Settle
 
 @wp.func
 def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.vec3, slide: wp.vec3,
-                 q_contact: wp.quat, bodies: Bodies, consts: MotionConstants, launch: Launch, colliders: Any):
+                 q_contact: wp.quat, bodies: Bodies, consts: MotionConstants, launch: Launch, colliders: Any,
+                 pile: Pile):
     """Body ``i``'s settle pose ``elapsed`` s after contact written (its rates on a frame's last
     substep); once at rest the body is landed. With collider meshes the settle is on the
     contact's tangent plane (its normal in segment_angle), pushed out of every surface."""
     half_size = bodies.half_size[i]
     outline = int(bodies.outline[i])
     pose = SettlePose()
-    if mesh_count(colliders) > 0:
+    if pile.enabled != 0:  # the pile (lightfall.kernels.pile): on the bodies below it
+        base_normal = wp.vec3(0.0, 0.0, 1.0)
+        if mesh_count(colliders) > 0:
+            base_normal = unpack_normal(bodies.segment_angle[i])
+        pose = pile_settle(pile, i, elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
+                           base_normal, launch.substep)
+        pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
+    elif mesh_count(colliders) > 0:
         pose = settle_pose_on(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                               unpack_normal(bodies.segment_angle[i]))
         pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
@@ -1435,15 +1444,68 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
         bodies.flags[i] = flags
 
 
+# ----------------------------------------------------------------------------------------------
+# the pile (lightfall.kernels.pile): a resting body set moving again
+
+
+@wp.func
+def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db: Database, consts: MotionConstants,
+                   launch: Launch):
+    """Body ``i``, resting, flies again from its pose: a new first segment of its main regime
+    drawn as at release (:func:`begin_bodies`) from its own stream, its plane along the span's
+    heading, the velocity mismatch from ``velocity`` (m/s) blending out and the orientation
+    turning out from the resting one (FLAG_SLERP)."""
+    rng = bodies.rng[i]
+    k = get_regime(flags_in)
+    side = int(1)
+    if wp.randf(rng) < 0.5:
+        side = -1
+    state = initial_state(consts, k, wp.randf(rng))
+    d = draw_segment(consts, state, rng)
+    omega = bodies.omega[i] * d.variety[0]
+    g = start_segment(db, consts, state, side, d, omega, bodies.speed[i] / omega, bodies.variety[i])
+    q = bodies.orientation[i]
+    span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+    g.phase = wp.atan2(span[1], span[0])
+    if not is_planar(state):
+        g.angle = wp.vec2(g.phase, 0.0)
+    start = still_eval(db, consts, g, 0.0, WANT_ORIENTATION | WANT_VELOCITY)
+    bodies.segment_origin[i] = bodies.position[i] - start.offset
+    bodies.segment_time[i] = 0.0
+    store_segment(g, i, bodies)
+    bodies.blend_velocity[i] = velocity - start.velocity - drift_velocity(state, g.phase, bodies.drift[i])
+    bodies.splice_orientation[i] = wp.quat_inverse(start.orientation) * q
+    flags = state | (k << REGIME_SHIFT) | FLAG_RELEASED | FLAG_SLERP
+    if side > 0:
+        flags = flags | FLAG_SIDE
+    bodies.flags[i] = flags
+    bodies.rng[i] = d.rng
+    bodies.segment_rate[i] = d.variety[0]
+    if launch.write_output != 0:
+        bodies.velocity[i] = velocity
+        bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+
+
 @wp.func
 def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                 colliders: Any, volume: Any):
+                 colliders: Any, volume: Any, pile: Pile):
     """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of the
     frame ``launch.clock[0]`` (landed and not yet released bodies do not move, settling ones
     settle); ``colliders`` the meshes it lands on and that may shadow the wind (a Colliders, or
     a NoColliders: the flat ground), ``volume`` the user's wind volume added to the wind (a
     VolumeWind, or a NoVolume)."""
     flags_in = bodies.flags[i]
+    if pile.enabled != 0 and (flags_in & (FLAG_LANDED | FLAG_SETTLING)) != 0:
+        # the pile (lightfall.kernels.pile): a resting body pushed, carried or lifted again
+        r = resting_step(pile, i, bodies.position[i], bodies.orientation[i], bodies.omega[i], colliders, wind.enabled,
+                         wind.grid, wind.origin, wind.cell_size, launch.dt, consts.blend_fraction)
+        if r.moved != 0:
+            bodies.segment_origin[i] = bodies.segment_origin[i] + (r.point - bodies.position[i])
+            bodies.position[i] = r.point
+        if r.go != 0:
+            restart_flight(i, flags_in, r.velocity, bodies, db, consts, launch)
+            leave_pile(pile, i)
+            return
     if (flags_in & FLAG_LANDED) != 0:
         if launch.write_output != 0:
             bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
@@ -1477,19 +1539,21 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         st = finish_step(s, i, flags_in, bodies, consts, wind, launch, colliders)
     # a settling body's pose, written at one place (the settle's code is inlined once)
     if st.flags != 0:
-        settle_write(i, flags_in, st.flags, st.elapsed, st.contact, st.slide, st.q, bodies, consts, launch, colliders)
+        settle_write(i, flags_in, st.flags, st.elapsed, st.contact, st.slide, st.q, bodies, consts, launch, colliders,
+                     pile)
 
 
-def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
+def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                    pile: Pile):
     """Advance every body by one step (``launch``) over the flat ground, splices inline;
-    velocities written on a frame's last substep."""
-    advance_body(wp.tid(), bodies, db, consts, wind, launch, NoColliders(), NoVolume())
+    velocities written on a frame's last substep; ``pile`` the landed bodies' contact structure."""
+    advance_body(wp.tid(), bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
 
 
 def _advance_bodies_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                         colliders: Colliders, volume: VolumeWind):
+                         pile: Pile, colliders: Colliders, volume: VolumeWind):
     """The same inside the user's shot: landing on the ``colliders`` meshes, blown by ``volume``."""
-    advance_body(wp.tid(), bodies, db, consts, wind, launch, colliders, volume)
+    advance_body(wp.tid(), bodies, db, consts, wind, launch, colliders, volume, pile)
 
 
 @functools.cache
@@ -1509,6 +1573,7 @@ def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = 
       ignores it: CPU results are the same either way.
     - ``max_registers``: CUDA ``__maxnreg__`` of the kernel, 0 for the compiler's own choice.
 
+    Both take the pile's :class:`~lightfall.kernels.pile.Pile` after the Launch.
     ``lightfall.types.LaunchOptions`` validates and documents them; benchmarks/kernel_build.py
     shows what each pair compiles to."""
     name = ("advance_bodies" + ("_shot" if shot else "") + ("" if fast_math else "_precise")

@@ -123,18 +123,23 @@ class ColliderSet:
     #: Whether each mesh shadows the wind (a body under it sees none).
     shadows: list = field(default_factory=list)
     floor: float = 0.0
+    #: Per mesh its lightfall.pile.ColliderMotion (time samples), or None: static.
+    motions: list = field(default_factory=list)
 
     @classmethod
     def none(cls) -> "ColliderSet":
         return cls()
 
     def add(self, vertices, triangles, *, device, response: Response = Response.SETTLE, friction_angle: float = 40.0,
-            terrain: bool = False, shadows_wind: bool = False) -> None:
-        """Build a ``wp.Mesh`` of the triangles (internal frame, m) on ``device`` and add it."""
+            terrain: bool = False, shadows_wind: bool = False, motion=None) -> None:
+        """Build a ``wp.Mesh`` of the triangles (internal frame, m) on ``device`` and add it
+        (``motion``: its lightfall.pile.ColliderMotion, with vertex velocities)."""
         t = outward(vertices, triangles, terrain)
         points = wp.array(np.ascontiguousarray(vertices, dtype=np.float32), dtype=wp.vec3, device=device)
         indices = wp.array(np.ascontiguousarray(t.reshape(-1), dtype=np.int32), dtype=wp.int32, device=device)
-        self.meshes.append(wp.Mesh(points=points, indices=indices))
+        velocities = None if motion is None else wp.zeros(len(points), dtype=wp.vec3, device=device)
+        self.meshes.append(wp.Mesh(points=points, indices=indices, velocities=velocities))
+        self.motions.append(motion)
         self.responses.append(int(response))
         self.friction_angles.append(float(friction_angle))
         self.triangle_counts.append(int(len(t)))
@@ -152,8 +157,8 @@ class ColliderSet:
         c = Colliders()
         c.count = len(self.meshes)
         records = []
-        for mesh, response, angle, (lo, hi), shadow in zip(self.meshes, self.responses, self.friction_angles, self.boxes,
-                                                           self.shadows):
+        for mesh, response, angle, (lo, hi), shadow, motion in zip(self.meshes, self.responses, self.friction_angles,
+                                                                   self.boxes, self.shadows, self.motions):
             r = MeshRecord()
             r.mesh = wp.uint64(mesh.id)
             r.response = int(response)
@@ -161,6 +166,7 @@ class ColliderSet:
             r.lower = wp.vec3(*[float(x) for x in lo])
             r.upper = wp.vec3(*[float(x) for x in hi])
             r.shadow = int(shadow)
+            r.moving = int(motion is not None)
             records.append(r)
         c.meshes = wp.array(records or [MeshRecord()], dtype=MeshRecord, device=device)
         c.floor = float(self.floor)
@@ -179,5 +185,5 @@ def scene_colliders(scene, device) -> ColliderSet | None:
         out.add(ground.vertices, ground.triangles, device=device, friction_angle=ground.friction_angle, terrain=True)
     for c in scene.colliders:
         out.add(c.vertices, c.triangles, device=device, response=Response[c.response.upper()],
-                friction_angle=c.friction_angle, shadows_wind=c.shadows_wind)
+                friction_angle=c.friction_angle, shadows_wind=c.shadows_wind, motion=c.motion)
     return out

@@ -162,6 +162,7 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
 
     from lightfall.colliders import scene_colliders
     from lightfall.database import load_database
+    from lightfall.pile import scene_pile
     from lightfall.population import sample_population
     from lightfall.simulator import Simulator, build_model
 
@@ -184,7 +185,8 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
                      use_graph=use_graph, colliders=scene_colliders(scene, device),
-                     wind_volume=scene_wind_volume(scene, device))
+                     wind_volume=scene_wind_volume(scene, device),
+                     pile=scene_pile(scene, model, population, wind, device))
 
 
 def scene_wind_volume(scene, device):

@@ -50,6 +50,7 @@ from lightfall.bodies import (FLUIDS, SHAPES, Body, Fluid, check_heavier, check_
                               read_obj)
 from lightfall.errors import LightfallError
 from lightfall.phase import Regime
+from lightfall.pile import PileConfig, read_collider_motion
 from lightfall.validation import (Config, Integer, Number, Range, StrictInteger, Text, Variation, Vector, choice,
                                   fail, fmt, problems, vector_check)
 from lightfall.wind import WindParameters, WindSettings
@@ -195,6 +196,17 @@ class ColliderConfig(Surface):
     response: choice("settle", "stick", "remove") = "settle"
     #: true: it shadows the wind (a body under it, a roof or a canopy, sees none).
     shadows_wind: Annotated[bool, Field(strict=True)] = False
+    _motion: object = PrivateAttr(None)
+
+    @model_validator(mode="after")
+    def _read_motion(self):
+        try:  # a USD prim with time samples moves (lightfall.pile)
+            self._motion = read_collider_motion(self.asset, self.prim, "surface")
+        except LightfallError as e:
+            raise _surface_problem(e) from None
+        return self
+
+    motion = property(lambda self: self._motion, doc="Its lightfall.pile.ColliderMotion, or None: static.")
 
 
 # ----------------------------------------------------------------------------------------------
@@ -1037,6 +1049,8 @@ class Scene(Config):
     wind: Annotated[WindTable | None, BeforeValidator(_wind)] = None
     #: Static collider meshes, in file order.
     colliders: tuple[ColliderConfig, ...] = Field(default_factory=tuple, alias="collider")
+    #: How landed bodies pile up and move again (lightfall.pile).
+    pile: PileConfig = Field(default_factory=dict, validate_default=True)
     #: Output defaults.
     output: OutputTable = Field(default_factory=dict, validate_default=True)
 

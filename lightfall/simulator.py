@@ -19,6 +19,7 @@ from lightfall.kernels import motion as kmotion
 from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
 from lightfall.population import FIRST_FREE_STREAM, uniform
 from lightfall.kernels.landing import Outline
+from lightfall.pile import PileState, move_colliders
 from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
 
@@ -384,7 +385,7 @@ class Simulator:
 
     def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
                  response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None, *,
-                 options: LaunchOptions = LaunchOptions(), colliders=None, wind_volume=None):
+                 options: LaunchOptions = LaunchOptions(), colliders=None, wind_volume=None, pile=None):
         if not (fps > 0) or substeps < 1:
             raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
         if not isinstance(options, LaunchOptions):
@@ -408,6 +409,10 @@ class Simulator:
         self.colliders = colliders
         self._colliders = (colliders or ColliderSet.none()).kernel_view(self.device)
         self.wind_volume = wind_volume
+        #: The pile (lightfall.pile.PileState) or None: landed bodies rest alone.
+        self.pile = pile
+        self._pile_off = PileState.off(self.device) if pile is None else None
+        self._moving = colliders is not None and any(m is not None for m in colliders.motions)
         self._volume = WindVolume.kernel_off(self.device) if wind_volume is None else wind_volume.kernel_view(self.device)
         if wind_volume is not None and wind is None:
             self.wind_input.enabled = 1  # the still-air grid (zero) carries the volume's drift
@@ -433,6 +438,8 @@ class Simulator:
         self._all_bodies = self._bodies(0, model.body_count)
         self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
+        if pile is not None or self._moving:
+            self.use_graph = False  # the pile's grid and the moving meshes are rebuilt on the host
         #: How the GPU builds and launches the advance kernel (fixed at construction).
         self.options = options
         #: The user's meshes or wind volume: the advance kernel's shot variant (else the flat ground's).
@@ -463,8 +470,12 @@ class Simulator:
         return self.frame / self.fps
 
     def _launch_frame(self) -> None:
+        if self.pile is not None:
+            self.pile.build()
         for k in range(self.substeps):
             self._launch_substep(k)
+            if self.pile is not None:
+                self.pile.commit()
         wp.launch(kmotion.tick, dim=1, device=self.device, inputs=[self.clock])
         if self.wind is not None:
             # the frame's end becomes the next frame's start; the shared grid moves on a frame
@@ -483,31 +494,48 @@ class Simulator:
         return bodies
 
     def _advance_inputs(self, substep: int, bodies: kmotion.Bodies, substeps: int | None = None,
-                        write_output: bool | None = None) -> list:
+                        write_output: bool | None = None, first: int = 0, probe: bool = False) -> list:
         """The advance kernels' inputs for one substep (of ``substeps`` a frame, default the
-        simulator's; the output rates written on the frame's last one unless ``write_output``)."""
+        simulator's; the output rates written on the frame's last one unless ``write_output``)
+        of the bodies from slot ``first`` (``probe``: sample_ahead's, which leaves the pile alone)."""
         m = self.model
         substeps = self.substeps if substeps is None else substeps
         launch = kmotion.Launch()
         launch.clock, launch.substep, launch.substeps = self.clock, int(substep), int(substeps)
         launch.dt = float(1.0 / (self.fps * substeps)) if substeps != self.substeps else float(self.dt)
         launch.write_output = int(substep == substeps - 1 if write_output is None else write_output)
-        inputs = [bodies, m.database, m.constants, self.wind_input, launch]
+        pile = self._pile_off
+        if self.pile is not None:
+            pile = self.pile.view(first, self.frame * substeps, probe)
+        inputs = [bodies, m.database, m.constants, self.wind_input, launch, pile]
         return inputs + [self._colliders, self._volume] if self.shot else inputs
 
     def _launch_substep(self, substep: int, substeps: int | None = None, write_output: bool | None = None,
                         probe: bool = False) -> None:
         whole, parts = (self._probe_all, self._probe_ranges) if probe else (self._all_bodies, self._range_bodies)
+        if self._moving:
+            n = self.substeps if substeps is None else substeps
+            t_end = (self.frame + (substep + 1) / n) / self.fps
+            move_colliders(self.colliders, self._colliders, self.pile_time_code(t_end), self.fps)
         if self._pool is None:
             wp.launch(self._advance, dim=self.model.body_count, device=self.device,
-                      inputs=self._advance_inputs(substep, whole, substeps, write_output),
+                      inputs=self._advance_inputs(substep, whole, substeps, write_output, 0, probe),
                       block_dim=self.options.block_dim)
             return
         futures = [self._pool.submit(wp.launch, self._advance, dim=b - a, device=self.device,
-                                     inputs=self._advance_inputs(substep, bodies, substeps, write_output))
+                                     inputs=self._advance_inputs(substep, bodies, substeps, write_output, a, probe))
                    for (a, b), bodies in zip(self._ranges, parts)]
         for f in futures:
             f.result()
+
+    def pile_time_code(self, t: float) -> float:
+        """The USD time code of simulation time ``t`` (s): start frame + t fps (the written frames'
+        clock; the pile's, else frame 1)."""
+        start = self.pile.start_frame if self.pile is not None else self.collider_start_frame
+        return start + t * self.fps
+
+    #: USD time code of frame 0 for moving colliders without a pile.
+    collider_start_frame = 1.0
 
     #: Steps per frame of the sub-frame probe: quarter frames at least (the shutter's offsets).
     PROBE_DIVISIONS = 4
