@@ -237,7 +237,7 @@ def sweep(args) -> dict:
     folder = Path(tempfile.mkdtemp(prefix="lightfall-sweep-"))
     fps, t0, speed = 24.0, 2.0, 3.0
     box_asset(folder / "box.usda", speed=speed, t0=t0, fps=fps)
-    region = '{ kind = "box", min = [-1.0, -0.8, 0.05], max = [1.0, 0.8, 0.35] }'
+    region = '{ kind = "box", center = [0.0, 0.0, 0.2], size = [2.0, 1.6, 0.3] }'
     text = (f'fluid = "air"\n[scene]\nname = "sweep"\nfps = {fps}\nduration = 3.4\nsubsteps = 4\nseed = 5\n'
             + LEAF.format(count=args.count, region=region, release_end=0.2)
             + '\n[[collider]]\nasset = "box.usda"\nprim = "/Sweep/Box"\n')
@@ -268,7 +268,7 @@ def wind(args) -> dict:
     out = {}
     for speed in args.speeds:
         folder = Path(tempfile.mkdtemp(prefix="lightfall-wind-"))
-        region = '{ kind = "box", min = [-1.0, -1.0, 0.05], max = [1.0, 1.0, 0.25] }'
+        region = '{ kind = "box", center = [0.0, 0.0, 0.15], size = [2.0, 2.0, 0.2] }'
         text = (f'fluid = "air"\n[scene]\nname = "bed"\nfps = 24\nduration = 4.5\nsubsteps = 2\nseed = 9\n'
                 + LEAF.format(count=args.count, region=region, release_end=0.2)
                 + f'\n[wind]\nspeed = {speed}\nreference_height = 2.0\nstart = 1.5\n')
