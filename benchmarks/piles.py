@@ -84,7 +84,9 @@ def read_bodies(path, time=None) -> dict:
         pos = np.asarray(inst.GetPositionsAttr().Get(t), dtype=np.float64)
         if len(pos) == 0:
             continue
-        q = np.array([[o.GetReal(), *o.GetImaginary()] for o in inst.GetOrientationsAttr().Get(t)], dtype=np.float64)
+        full = prim.GetAttribute("orientationsf")  # float orientations where written (else the half ones)
+        quats = full.Get(t) if full and full.Get(t) is not None else inst.GetOrientationsAttr().Get(t)
+        q = np.array([[o.GetReal(), *o.GetImaginary()] for o in quats], dtype=np.float64)
         sc = np.asarray(inst.GetScalesAttr().Get(t), dtype=np.float64)
         vel = inst.GetVelocitiesAttr().Get(t)
         ang = inst.GetAngularVelocitiesAttr().Get(t)
@@ -173,8 +175,10 @@ def run_scene(text: str, folder: Path, name: str, python=sys.executable) -> Path
     scene = folder / f"{name}.toml"
     scene.write_text(text)
     out = folder / f"{name}.usdc"
-    subprocess.run([python, "-m", "lightfall", "run", str(scene), "-o", str(out)], check=True, cwd=ROOT,
-                   stdout=subprocess.DEVNULL)
+    r = subprocess.run([python, "-m", "lightfall", "run", str(scene), "-o", str(out)], cwd=ROOT, capture_output=True,
+                       text=True)
+    if r.returncode != 0:
+        raise SystemExit(f"{scene}: lightfall run failed:\n{r.stderr[-2000:]}")
     return out
 
 
@@ -263,15 +267,15 @@ def sweep(args) -> dict:
 
 
 def wind(args) -> dict:
-    """A bed of settled leaves in a steady wind (speed at 2 m, from t = 1.5 s): the share carried
-    more than 0.3 m by the end."""
+    """A bed of settled leaves in a steady wind (speed at 2 m): the share carried
+    more than 0.3 m from t = 1.5 s (the bed settled: released from at most 25 cm) to the end."""
     out = {}
     for speed in args.speeds:
         folder = Path(tempfile.mkdtemp(prefix="lightfall-wind-"))
         region = '{ kind = "box", center = [0.0, 0.0, 0.15], size = [2.0, 2.0, 0.2] }'
         text = (f'fluid = "air"\n[scene]\nname = "bed"\nfps = 24\nduration = 4.5\nsubsteps = 2\nseed = 9\n'
                 + LEAF.format(count=args.count, region=region, release_end=0.2)
-                + f'\n[wind]\nspeed = {speed}\nreference_height = 2.0\nstart = 1.5\n')
+                + f'\n[wind]\nspeed = {speed}\nreference_height = 2.0\n')
         usd = run_scene(text, folder, "bed")
         times, ids, c = positions_over_time(usd)
         before = c[int(1.5 * 24) - 1]

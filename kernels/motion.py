@@ -1411,19 +1411,19 @@ def settle_step(i: int, flags_in: int, bodies: Bodies, launch: Launch) -> Settle
 @wp.func
 def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.vec3, slide: wp.vec3,
                  q_contact: wp.quat, bodies: Bodies, consts: MotionConstants, launch: Launch, colliders: Any,
-                 pile: Pile):
+                 pile: wp.array(dtype=Pile)):
     """Body ``i``'s settle pose ``elapsed`` s after contact written (its rates on a frame's last
     substep); once at rest the body is landed. With collider meshes the settle is on the
     contact's tangent plane (its normal in segment_angle), pushed out of every surface."""
     half_size = bodies.half_size[i]
     outline = int(bodies.outline[i])
     pose = SettlePose()
-    if pile.enabled != 0:  # the pile (lightfall.kernels.pile): on the bodies below it
+    if pile.shape[0] > 0:  # the pile (lightfall.kernels.pile): on the bodies below it
         base_normal = wp.vec3(0.0, 0.0, 1.0)
         if mesh_count(colliders) > 0:
             base_normal = unpack_normal(bodies.segment_angle[i])
-        pose = pile_settle(pile, i, elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
-                           base_normal, launch.substep)
+        pose = pile_settle(pile[0], i, elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
+                           base_normal, launch.clock[0] * launch.substeps + launch.substep)
         pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
     elif mesh_count(colliders) > 0:
         pose = settle_pose_on(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
@@ -1488,23 +1488,23 @@ def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db:
 
 @wp.func
 def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                 colliders: Any, volume: Any, pile: Pile):
+                 colliders: Any, volume: Any, pile: wp.array(dtype=Pile)):
     """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of the
     frame ``launch.clock[0]`` (landed and not yet released bodies do not move, settling ones
     settle); ``colliders`` the meshes it lands on and that may shadow the wind (a Colliders, or
     a NoColliders: the flat ground), ``volume`` the user's wind volume added to the wind (a
     VolumeWind, or a NoVolume)."""
     flags_in = bodies.flags[i]
-    if pile.enabled != 0 and (flags_in & (FLAG_LANDED | FLAG_SETTLING)) != 0:
+    if (flags_in & (FLAG_LANDED | FLAG_SETTLING)) != 0 and pile.shape[0] > 0:
         # the pile (lightfall.kernels.pile): a resting body pushed, carried or lifted again
-        r = resting_step(pile, i, bodies.position[i], bodies.orientation[i], bodies.omega[i], colliders, wind.enabled,
+        r = resting_step(pile[0], i, bodies.position[i], bodies.orientation[i], bodies.omega[i], colliders, wind.enabled,
                          wind.grid, wind.origin, wind.cell_size, launch.dt, consts.blend_fraction)
         if r.moved != 0:
             bodies.segment_origin[i] = bodies.segment_origin[i] + (r.point - bodies.position[i])
             bodies.position[i] = r.point
         if r.go != 0:
             restart_flight(i, flags_in, r.velocity, bodies, db, consts, launch)
-            leave_pile(pile, i)
+            leave_pile(pile[0], i)
             return
     if (flags_in & FLAG_LANDED) != 0:
         if launch.write_output != 0:
@@ -1544,14 +1544,15 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
 
 
 def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                    pile: Pile):
+                    pile: wp.array(dtype=Pile)):
     """Advance every body by one step (``launch``) over the flat ground, splices inline;
-    velocities written on a frame's last substep; ``pile`` the landed bodies' contact structure."""
+    velocities written on a frame's last substep; ``pile`` the landed bodies' contact structure
+    (one record; none: no pile)."""
     advance_body(wp.tid(), bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
 
 
 def _advance_bodies_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                         pile: Pile, colliders: Colliders, volume: VolumeWind):
+                         pile: wp.array(dtype=Pile), colliders: Colliders, volume: VolumeWind):
     """The same inside the user's shot: landing on the ``colliders`` meshes, blown by ``volume``."""
     advance_body(wp.tid(), bodies, db, consts, wind, launch, colliders, volume, pile)
 
@@ -1573,7 +1574,9 @@ def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = 
       ignores it: CPU results are the same either way.
     - ``max_registers``: CUDA ``__maxnreg__`` of the kernel, 0 for the compiler's own choice.
 
-    Both take the pile's :class:`~lightfall.kernels.pile.Pile` after the Launch.
+    Both take the pile after the Launch: an array of one :class:`~lightfall.kernels.pile.Pile`
+    or of none (no pile; a struct of many arrays, it is read only by resting bodies, never
+    copied into a flying body's step).
     ``lightfall.types.LaunchOptions`` validates and documents them; benchmarks/kernel_build.py
     shows what each pair compiles to."""
     name = ("advance_bodies" + ("_shot" if shot else "") + ("" if fast_math else "_precise")

@@ -44,7 +44,6 @@ class Pile:
     grid: wp.uint64  # wp.HashGrid over compact_point
     radius: float  # m: the grid's query radius (the largest two outline reaches, plus slack)
     first: int  # the launch's first slot (a CPU range's start)
-    step: int  # the simulation step of the frame's first substep (the rank of a contact in it + substep)
     max_tilt_tan: float  # tan of the steepest rest plane on other bodies
     settle_extra: float  # s: rest-plane updates after the settle's own time
     ustar_per_speed: float  # kappa / ln(h0 / z0): the log law's u* per grid wind speed at h0
@@ -293,15 +292,16 @@ def rest_plane(pile: Pile, gi: int, rank: int, p: wp.vec3, q: wp.quat, base_poin
 
 @wp.func
 def pile_settle(pile: Pile, i: int, elapsed: float, settle_time: float, contact: wp.vec3, slide: wp.vec3,
-                q_contact: wp.quat, half_size: wp.vec2, outline: int, base_normal: wp.vec3, substep: int) -> SettlePose:
+                q_contact: wp.quat, half_size: wp.vec2, outline: int, base_normal: wp.vec3, step: int) -> SettlePose:
     """The settle of launch body ``i`` ``elapsed`` s after contact (lightfall.kernels.landing.
     settle_pose_on) on its rest plane over the base plane through ``contact`` with
-    ``base_normal`` and the bodies below it; its rest pose written to the pile's next arrays;
-    at rest once ``elapsed`` passes the settle time plus settle_extra."""
+    ``base_normal`` and the bodies below it (a body new to the pile ranks by ``step``, the
+    simulation's step count); its rest pose written to the pile's next arrays; at rest once
+    ``elapsed`` passes the settle time plus settle_extra."""
     gi = pile.first + i
     rank = pile.rest_rank[gi]
     if rank < 0:
-        rank = pile.step + substep
+        rank = step
     rest = settle_pose_on(settle_time, settle_time, contact, slide, q_contact, half_size, outline, base_normal)
     q_guess = rest.orientation
     if pile.rest_rank[gi] >= 0:

@@ -170,7 +170,6 @@ class PileState:
         v.grid = self.grid.id
         v.radius = self.radius
         v.first = 0
-        v.step = 0
         v.max_tilt_tan = math.tan(math.radians(config.max_tilt)) if config.stacking else 0.0
         v.settle_extra = float(config.settle_extra)
         v.ustar_per_speed = float(ustar_per_speed)
@@ -183,6 +182,7 @@ class PileState:
         v.threshold = arr(thr, float)
         self._probe_next = None
         self._bind(v, probe=False)
+        self._views = {}
         self.count = 0
 
     def _bind(self, v: Pile, probe: bool) -> None:
@@ -193,34 +193,29 @@ class PileState:
         else:
             v.next_point, v.next_quat, v.next_rank = self.next_point, self.next_quat, self.next_rank
 
-    @classmethod
-    def off(cls, device) -> Pile:
-        """The kernels' view of no pile (enabled 0; one-element arrays)."""
-        v = Pile()
-        v.enabled = 0
-        v.grid = 0
-        v.radius, v.first, v.step, v.max_tilt_tan, v.settle_extra, v.ustar_per_speed, v.hop = 0.0, 0, 0, 0.0, 0.0, 0.0, 0.0
-        for name, dtype in (("body_id", wp.int32), ("thickness", float), ("half_size", wp.vec2), ("outline", wp.uint8),
-                            ("threshold", float), ("rest_point", wp.vec3), ("rest_quat", wp.quat),
-                            ("rest_rank", wp.int32), ("compact_slot", wp.int32), ("next_point", wp.vec3),
-                            ("next_quat", wp.quat), ("next_rank", wp.int32)):
-            setattr(v, name, wp.zeros(1, dtype=dtype, device=device))
-        return v
+    @staticmethod
+    def off(device) -> wp.array:
+        """The kernels' pile input of no pile: an array of no record."""
+        return wp.empty(0, dtype=Pile, device=device)
 
-    def view(self, first: int, step: int, probe: bool = False) -> Pile:
-        """The kernels' view for a launch whose bodies start at slot ``first``, in the frame whose
-        first step is ``step`` (a probe's writes go to scratch arrays, never the pile's)."""
-        v = Pile()
-        for name in Pile.vars:
-            setattr(v, name, getattr(self._view, name))
-        v.first, v.step = int(first), int(step)
-        if probe:
-            if self._probe_next is None:
-                self._probe_next = (wp.zeros(self.n, dtype=wp.vec3, device=self.device),
-                                    wp.zeros(self.n, dtype=wp.quat, device=self.device),
-                                    wp.zeros(self.n, dtype=wp.int32, device=self.device))
-            self._bind(v, probe=True)
-        return v
+    def view(self, first: int, probe: bool = False) -> wp.array:
+        """The kernels' pile input for a launch whose bodies start at slot ``first``: an array of
+        one :class:`~lightfall.kernels.pile.Pile` (a probe's writes go to scratch arrays, never
+        the pile's)."""
+        key = (int(first), bool(probe))
+        if key not in self._views:
+            v = Pile()
+            for name in Pile.vars:
+                setattr(v, name, getattr(self._view, name))
+            v.first = int(first)
+            if probe:
+                if self._probe_next is None:
+                    self._probe_next = (wp.zeros(self.n, dtype=wp.vec3, device=self.device),
+                                        wp.zeros(self.n, dtype=wp.quat, device=self.device),
+                                        wp.zeros(self.n, dtype=wp.int32, device=self.device))
+                self._bind(v, probe=True)
+            self._views[key] = (v, wp.array([v], dtype=Pile, device=self.device))
+        return self._views[key][1]
 
     def build(self) -> None:
         """The hash grid over the rest points of the bodies in the pile (once a frame)."""
@@ -274,53 +269,72 @@ def scene_pile(scene, model, population, wind, device) -> PileState | None:
                      config=cfg, ustar_per_speed=ustar, start_frame=scene.start_frame, fps=scene.fps)
 
 
-def write_rest_instancer(path: Path, frame, population, scene) -> Path:
-    """The rest poses of the landed bodies of ``frame`` (a FrameArrays, bodies in the given
-    order) as a static PointInstancer at ``path`` (its prototypes referenced from the run's
-    output stage, ``scene.output.path``): set dressing for the settled pile."""
-    from pxr import Gf, Sdf, Usd, UsdGeom, Vt
-
-    landed = np.asarray(frame.landed, dtype=bool)
-    rows = np.flatnonzero(landed)
-    stage = Usd.Stage.CreateNew(str(path))
-    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.y if scene.up_axis == "Y" else UsdGeom.Tokens.z)
-    UsdGeom.SetStageMetersPerUnit(stage, scene.meters_per_unit)
-    root = UsdGeom.Xform.Define(stage, "/Pile")
-    stage.SetDefaultPrim(root.GetPrim())
-    inst = UsdGeom.PointInstancer.Define(stage, "/Pile/Bodies")
-    proto = stage.DefinePrim("/Pile/Bodies/Prototypes")
-    out = Path(scene.output.path)
-    ref = stage.DefinePrim("/Pile/Bodies/Prototypes/source")
-    ref.GetReferences().AddReference(str(out.name if out.parent == Path(path).parent else out), f"{scene.table.root if hasattr(scene.table, 'root') else scene.output.root}")
-    inst.CreatePrototypesRel().SetTargets([ref.GetPath()])
-    unit = 1.0 / scene.meters_per_unit
-    p = np.asarray(frame.position, dtype=np.float64)[rows]
-    q = np.asarray(frame.orientation, dtype=np.float64)[rows]
-    if scene.up_axis == "Y":
-        p = np.column_stack([p[:, 0], p[:, 2], -p[:, 1]])
-        s = math.sqrt(0.5)
-        # the internal frame's rotation to Y up, -90 deg about x, applied on the left
-        rx = np.array([-s, 0.0, 0.0, s])
-        q = _quat_mul(rx, q)
-    inst.CreatePositionsAttr(Vt.Vec3fArray.FromNumpy((p * unit).astype(np.float32)))
-    inst.CreateOrientationsAttr(Vt.QuathArray([Gf.Quath(float(w), float(x), float(y), float(z)) for x, y, z, w in q]))
-    inst.CreateProtoIndicesAttr(Vt.IntArray.FromNumpy(np.zeros(len(rows), dtype=np.int32)))
-    ids = np.asarray(population.ids, dtype=np.int64)[rows]
-    inst.CreateIdsAttr(Vt.Int64Array.FromNumpy(ids))
-    sizes = np.column_stack([population.length, population.chord, population.thickness])[rows] * unit
-    inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy(sizes.astype(np.float32)))
-    del proto
-    stage.GetRootLayer().Save()
-    return Path(path)
+def rest_layer_path(output: Path) -> Path:
+    """``<output stem>.pile.usda`` beside the output."""
+    output = Path(output)
+    return output.with_name(f"{output.stem}.pile.usda")
 
 
-def _quat_mul(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """a * b of (x, y, z, w) quaternions (a one, b (N, 4))."""
-    ax, ay, az, aw = a
-    bx, by, bz, bw = b[:, 0], b[:, 1], b[:, 2], b[:, 3]
-    return np.column_stack([aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
-                            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz])
+def write_rest_layer(output: Path) -> Path:
+    """The settled pile of the run's ``output`` as set dressing: for each PointInstancer of it, a
+    static one (``/Pile/<name>``) of the instances at rest in the last frame (zero velocity and
+    angular velocity) with their positions, orientations, scales, prototype indices, ids and
+    colours, its prototypes referenced from the output's own; the output's up axis and units.
+    Written to :func:`rest_layer_path` through a temporary file (never half-written)."""
+    from pxr import Sdf, Usd, UsdGeom
+
+    src = Usd.Stage.Open(str(output))
+    t = src.GetEndTimeCode()
+    path = rest_layer_path(output)
+    tmp = path.with_name(f".{path.name}.tmp.usda")
+    stage = Usd.Stage.CreateNew(str(tmp))
+    try:
+        UsdGeom.SetStageUpAxis(stage, UsdGeom.GetStageUpAxis(src))
+        UsdGeom.SetStageMetersPerUnit(stage, UsdGeom.GetStageMetersPerUnit(src))
+        root = UsdGeom.Xform.Define(stage, "/Pile")
+        stage.SetDefaultPrim(root.GetPrim())
+        for prim in src.Traverse():
+            if not prim.IsA(UsdGeom.PointInstancer):
+                continue
+            _rest_instancer(stage, UsdGeom.PointInstancer(prim), t, Path(output).name)
+        stage.GetRootLayer().Save()
+        del stage
+        tmp.replace(path)
+    finally:
+        tmp.unlink(missing_ok=True)
+    return path
 
 
-def landed_mask(flags: np.ndarray) -> np.ndarray:
-    return (np.asarray(flags) & int(BodyFlags.LANDED)) != 0
+def _rest_instancer(stage, inst, t, output_name: str) -> None:
+    """One output instancer's resting instances at time code ``t`` as a static instancer."""
+    from pxr import Sdf, UsdGeom
+
+    vel = np.asarray(inst.GetVelocitiesAttr().Get(t) or [], dtype=np.float64).reshape(-1, 3)
+    ang = np.asarray(inst.GetAngularVelocitiesAttr().Get(t) or [], dtype=np.float64).reshape(-1, 3)
+    pos = inst.GetPositionsAttr().Get(t)
+    n = len(pos or [])
+    rows = np.arange(n)
+    if len(vel) == n and len(ang) == n:
+        rows = np.flatnonzero((np.abs(vel).max(axis=1, initial=0) == 0) & (np.abs(ang).max(axis=1, initial=0) == 0))
+    hidden = set(inst.GetInvisibleIdsAttr().Get(t) or [])
+    ids = np.asarray(inst.GetIdsAttr().Get(t) or np.arange(n))
+    rows = np.array([r for r in rows if int(ids[r]) not in hidden], dtype=np.int64)
+    name = inst.GetPrim().GetName()
+    out = UsdGeom.PointInstancer.Define(stage, f"/Pile/{name}")
+    protos = stage.DefinePrim(f"/Pile/{name}/Prototypes")
+    src_protos = inst.GetPrim().GetPath().AppendChild("Prototypes")
+    protos.GetReferences().AddReference(output_name, src_protos)
+    out.CreatePrototypesRel().SetTargets([Sdf.Path(f"/Pile/{name}/Prototypes/{p.name}")
+                                          for p in inst.GetPrototypesRel().GetTargets()])
+    for attr in ("positions", "orientations", "orientationsf", "scales", "protoIndices", "ids",
+                 "primvars:displayColor"):
+        a = inst.GetPrim().GetAttribute(attr)
+        if not a or a.Get(t) is None:
+            continue
+        value = a.Get(t)
+        if len(value) == n:
+            value = type(value)([value[int(r)] for r in rows])
+        b = out.GetPrim().CreateAttribute(attr, a.GetTypeName())
+        if attr.startswith("primvars:"):
+            UsdGeom.Primvar(b).SetInterpolation(UsdGeom.Primvar(a).GetInterpolation())
+        b.Set(value)

@@ -530,6 +530,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
     stamp."""
     import warp as wp
 
+    from lightfall.pile import write_rest_layer
     from lightfall.population import sample_population
 
     try:
@@ -610,6 +611,8 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         t_write += time.perf_counter() - t4
         # a farm task's chunk has none: lightfall assemble writes the layers of the whole shot
         layers = write_detach_layers(scene, population, output) if frame_range is None else []
+        # the settled pile as set dressing (lightfall.pile)
+        rest_layer = write_rest_layer(output) if scene.pile.write_rest and frame_range is None else None
     except Exception as e:
         if signal_guard.raised and not signal_guard.committed:
             # the signal's exception turned into another one on its way (a library's wrapper)
@@ -636,6 +639,7 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         "fast_forward_s": t_skip, "first_frame": first, "last_frame": last,  # (fast-forward: in simulate_s)
         "usd_write": writer.stats(), "clip_folder": str(writer.clip_dir) if writer.clip_dir is not None else None,
         "peak_host_bytes": peak_host_bytes(), "detach_layers": [str(p) for p in layers],
+        "rest_layer": str(rest_layer) if rest_layer is not None else None,
     }
 
 

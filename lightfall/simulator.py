@@ -506,7 +506,7 @@ class Simulator:
         launch.write_output = int(substep == substeps - 1 if write_output is None else write_output)
         pile = self._pile_off
         if self.pile is not None:
-            pile = self.pile.view(first, self.frame * substeps, probe)
+            pile = self.pile.view(first, probe)
         inputs = [bodies, m.database, m.constants, self.wind_input, launch, pile]
         return inputs + [self._colliders, self._volume] if self.shot else inputs
 

@@ -715,10 +715,70 @@ def cloud_metrics(v: EmitterView) -> list[Row]:
     return rows
 
 
+def _outline_samples(outline: np.ndarray, scale: np.ndarray, thin: int) -> np.ndarray:
+    """Points (S, 2) m in a body's plane (its two long axes): its outline's hull vertices, a
+    7 x 7 grid of points inside the hull and the centre."""
+    from scipy.spatial import ConvexHull, Delaunay
+
+    axes = [k for k in range(3) if k != thin]
+    pts = np.asarray(outline, dtype=np.float64)[:, axes] * np.asarray(scale, dtype=np.float64)[axes]
+    hull = pts[ConvexHull(pts).vertices]
+    lo, hi = hull.min(axis=0), hull.max(axis=0)
+    g = np.stack(np.meshgrid(np.linspace(lo[0], hi[0], 7), np.linspace(lo[1], hi[1], 7)), -1).reshape(-1, 2)
+    return np.concatenate([hull, g[Delaunay(hull).find_simplex(g) >= 0], [[0.0, 0.0]]])
+
+
+def pile_metrics(v: EmitterView) -> list[Row]:
+    """The landed bodies of the last frame as a pile (docs/design.md §15): pairs
+    interpenetrating (a sample of one inside the other's outline, closer to its mid-surface than
+    a quarter of their summed thicknesses), pairs stacked (such a sample within four summed
+    thicknesses, not interpenetrating) and the spread (std) of the landed bodies' heights."""
+    from scipy.spatial import Delaunay, cKDTree
+
+    tr, ev = v.tr, v.ev
+    land = np.flatnonzero(ev.landed)
+    keys = (("pile_interpenetrating_pairs", "landed pairs interpenetrating", ""),
+            ("pile_stacked_pairs", "landed pairs lying one on the other", ""),
+            ("pile_height_spread", "landed height spread (std)", "mm"))
+    if len(land) < 2 or not tr.outlines:
+        return [(k, label, None, unit, 0) for k, label, unit in keys]
+    f = v.frames - 1
+    c = v.pos[f, land]
+    q = np.asarray(tr.orientation[f, land], dtype=np.float64)
+    proto = _proto_index(tr)[land]
+    thin = v.thin[land]
+    thick = np.asarray(tr.scale, dtype=np.float64)[land, thin]
+    axes = np.stack([quat_rotate(q, np.broadcast_to(np.eye(3)[k], (len(land), 3))) for k in range(3)], axis=2)
+    plane = [axes[j][:, [k for k in range(3) if k != thin[j]]] for j in range(len(land))]
+    normal = [axes[j][:, thin[j]] for j in range(len(land))]
+    samples = [_outline_samples(tr.outlines[proto[j]], tr.scale[i], int(thin[j])) for j, i in enumerate(land)]
+    world = [c[j] + samples[j] @ plane[j].T for j in range(len(land))]
+    reach = np.array([np.max(np.linalg.norm(s, axis=1)) for s in samples])
+    shapes = {}
+    bad = stacked = 0
+    for a, b in cKDTree(c[:, :2]).query_pairs(2.0 * float(reach.max()), output_type="ndarray"):
+        if np.linalg.norm(c[a, :2] - c[b, :2]) > reach[a] + reach[b]:
+            continue
+        t_sum = thick[a] + thick[b]
+        hit_bad = hit_stack = False
+        for x, y in ((a, b), (b, a)):
+            d = (world[x] - c[y]) @ normal[y]
+            local = (world[x] - d[:, None] * normal[y] - c[y]) @ plane[y]
+            if y not in shapes:
+                shapes[y] = Delaunay(samples[y])
+            inside = shapes[y].find_simplex(local) >= 0
+            hit_bad |= bool(np.any(inside & (np.abs(d) < 0.25 * t_sum)))
+            hit_stack |= bool(np.any(inside & (np.abs(d) < 4.0 * t_sum)))
+        bad += hit_bad
+        stacked += hit_stack and not hit_bad
+    values = (float(bad), float(stacked), 1e3 * float(np.std(c[:, 2])))
+    return [(k, label, value, unit, len(land)) for (k, label, unit), value in zip(keys, values)]
+
+
 #: The metric groups of ``lightfall stats``, in the order they are reported: each maps an
 #: :class:`EmitterView` to its rows. A new metric is one function here.
 METRICS = (chord_metrics, descent_metrics, oscillation_metrics, rotation_metrics, tilt_metrics, coherence_metrics,
-           landing_metrics, outline_metrics, heading_metrics, cloud_metrics)
+           landing_metrics, outline_metrics, heading_metrics, cloud_metrics, pile_metrics)
 
 
 def emitter_metrics(tr: Tracks, rest: float | None = None, ev: Events | None = None) -> tuple[dict, list[Metric]]:

@@ -170,3 +170,5 @@ def report(summary: dict, out: Path) -> None:
           + f" ({summary['file_bytes'] / 2**20:.2f} MiB)")
     for layer in summary.get("detach_layers", []):
         print(f"  wrote {layer} (hides the detached instances on the source: compose it with the output)")
+    if summary.get("rest_layer"):
+        print(f"  wrote {summary['rest_layer']} (the settled pile: a static PointInstancer)")
