@@ -74,7 +74,7 @@ from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Collide
                                        contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
                                        outline_depth, outline_support, pack_normal, push_out, settle_pose,
                                        settle_pose_on, unpack_normal, wind_exposure)
-from lightfall.kernels.pile import Pile, leave_pile, pile_settle, resting_step
+from lightfall.kernels.pile import PileInput, leave_pile, pile_settle, resting_step
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -1411,18 +1411,18 @@ def settle_step(i: int, flags_in: int, bodies: Bodies, launch: Launch) -> Settle
 @wp.func
 def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.vec3, slide: wp.vec3,
                  q_contact: wp.quat, bodies: Bodies, consts: MotionConstants, launch: Launch, colliders: Any,
-                 pile: wp.array(dtype=Pile)):
+                 pile: PileInput):
     """Body ``i``'s settle pose ``elapsed`` s after contact written (its rates on a frame's last
     substep); once at rest the body is landed. With collider meshes the settle is on the
     contact's tangent plane (its normal in segment_angle), pushed out of every surface."""
     half_size = bodies.half_size[i]
     outline = int(bodies.outline[i])
     pose = SettlePose()
-    if pile.shape[0] > 0:  # the pile (lightfall.kernels.pile): on the bodies below it
+    if pile.records.shape[0] > 0:  # the pile (lightfall.kernels.pile): on the bodies below it
         base_normal = wp.vec3(0.0, 0.0, 1.0)
         if mesh_count(colliders) > 0:
             base_normal = unpack_normal(bodies.segment_angle[i])
-        pose = pile_settle(pile[0], i, elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
+        pose = pile_settle(pile.records[0], i, elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                            base_normal, launch.clock[0] * launch.substeps + launch.substep)
         pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
     elif mesh_count(colliders) > 0:
@@ -1448,7 +1448,7 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
 # the pile (lightfall.kernels.pile): a resting body set moving again
 
 
-@wp.func
+@wp.func(inline=False)  # rare: kept out of the flying step's code
 def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db: Database, consts: MotionConstants,
                    launch: Launch):
     """Body ``i``, resting, flies again from its pose: a new first segment of its main regime
@@ -1488,23 +1488,23 @@ def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db:
 
 @wp.func
 def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                 colliders: Any, volume: Any, pile: wp.array(dtype=Pile)):
+                 colliders: Any, volume: Any, pile: PileInput):
     """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of the
     frame ``launch.clock[0]`` (landed and not yet released bodies do not move, settling ones
     settle); ``colliders`` the meshes it lands on and that may shadow the wind (a Colliders, or
     a NoColliders: the flat ground), ``volume`` the user's wind volume added to the wind (a
     VolumeWind, or a NoVolume)."""
     flags_in = bodies.flags[i]
-    if (flags_in & (FLAG_LANDED | FLAG_SETTLING)) != 0 and pile.shape[0] > 0:
+    if (flags_in & (FLAG_LANDED | FLAG_SETTLING)) != 0 and pile.records.shape[0] > 0:
         # the pile (lightfall.kernels.pile): a resting body pushed, carried or lifted again
-        r = resting_step(pile[0], i, bodies.position[i], bodies.orientation[i], bodies.omega[i], colliders, wind.enabled,
+        r = resting_step(pile.records[0], i, bodies.position[i], bodies.orientation[i], bodies.omega[i], colliders, wind.enabled,
                          wind.grid, wind.origin, wind.cell_size, launch.dt, consts.blend_fraction)
         if r.moved != 0:
             bodies.segment_origin[i] = bodies.segment_origin[i] + (r.point - bodies.position[i])
             bodies.position[i] = r.point
         if r.go != 0:
             restart_flight(i, flags_in, r.velocity, bodies, db, consts, launch)
-            leave_pile(pile[0], i)
+            leave_pile(pile.records[0], i)
             return
     if (flags_in & FLAG_LANDED) != 0:
         if launch.write_output != 0:
@@ -1544,7 +1544,7 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
 
 
 def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                    pile: wp.array(dtype=Pile)):
+                    pile: PileInput):
     """Advance every body by one step (``launch``) over the flat ground, splices inline;
     velocities written on a frame's last substep; ``pile`` the landed bodies' contact structure
     (one record; none: no pile)."""
@@ -1552,7 +1552,7 @@ def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind:
 
 
 def _advance_bodies_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                         pile: wp.array(dtype=Pile), colliders: Colliders, volume: VolumeWind):
+                         pile: PileInput, colliders: Colliders, volume: VolumeWind):
     """The same inside the user's shot: landing on the ``colliders`` meshes, blown by ``volume``."""
     advance_body(wp.tid(), bodies, db, consts, wind, launch, colliders, volume, pile)
 
@@ -1574,9 +1574,9 @@ def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = 
       ignores it: CPU results are the same either way.
     - ``max_registers``: CUDA ``__maxnreg__`` of the kernel, 0 for the compiler's own choice.
 
-    Both take the pile after the Launch: an array of one :class:`~lightfall.kernels.pile.Pile`
-    or of none (no pile; a struct of many arrays, it is read only by resting bodies, never
-    copied into a flying body's step).
+    Both take the pile after the Launch (:class:`~lightfall.kernels.pile.PileInput`: one record
+    or none; a struct of many arrays, read only by resting bodies, never copied into a flying
+    body's step).
     ``lightfall.types.LaunchOptions`` validates and documents them; benchmarks/kernel_build.py
     shows what each pair compiles to."""
     name = ("advance_bodies" + ("_shot" if shot else "") + ("" if fast_math else "_precise")

@@ -66,6 +66,15 @@ class Pile:
 
 
 @wp.struct
+class PileInput:
+    """The advance kernel's pile: one :class:`Pile` record, or none (no pile). A struct, not an
+    array parameter: the CPU backend would copy a kernel's whole argument block for every
+    body where a parameter is an array."""
+
+    records: wp.array(dtype=Pile)
+
+
+@wp.struct
 class RestPlane:
     """A body's rest plane: a point of it under the footprint's centre (m) and its unit normal."""
 
@@ -290,7 +299,7 @@ def rest_plane(pile: Pile, gi: int, rank: int, p: wp.vec3, q: wp.quat, base_poin
     return out
 
 
-@wp.func
+@wp.func(inline=False)  # rare: kept out of the flying step's code
 def pile_settle(pile: Pile, i: int, elapsed: float, settle_time: float, contact: wp.vec3, slide: wp.vec3,
                 q_contact: wp.quat, half_size: wp.vec2, outline: int, base_normal: wp.vec3, step: int) -> SettlePose:
     """The settle of launch body ``i`` ``elapsed`` s after contact (lightfall.kernels.landing.
@@ -356,7 +365,7 @@ class Disturb:
     point: wp.vec3
 
 
-@wp.func
+@wp.func(inline=False)  # rare: kept out of the flying step's code
 def resting_step(pile: Pile, i: int, p: wp.vec3, q: wp.quat, omega: float, colliders: Any, wind_enabled: int,
                  grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: float, dt: float,
                  blend_fraction: float) -> Disturb:
@@ -427,7 +436,8 @@ def collider_push(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.ve
             continue
         if x[0] > rec.upper[0] + reach or x[1] > rec.upper[1] + reach or x[2] > rec.upper[2] + reach:
             continue
-        hit = wp.mesh_query_point_sign_normal(rec.mesh, x, reach)
+        # the whole mesh within reach: it may have moved farther than the outline's reach this step
+        hit = wp.mesh_query_point_sign_normal(rec.mesh, x, wp.length(rec.upper - rec.lower) + reach)
         if not hit.result:
             continue
         cp = wp.mesh_eval_position(rec.mesh, hit.face, hit.u, hit.v)
@@ -441,13 +451,24 @@ def collider_push(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.ve
             if hit.sign < 0.0:
                 n = -n
                 signed = -dist
-        c = signed - outline_support(q, n, half_size, outline) - 0.5 * thickness
         v = wp.mesh_eval_velocity(rec.mesh, hit.face, hit.u, hit.v)
+        margin = 0.5 * thickness + 1.0e-4
+        c = signed - outline_support(q, n, half_size, outline) - margin
+        speed = wp.length(v)
+        if signed < 0.0 and n[2] < -0.5 and speed > 0.0:
+            # inside, nearest to a face looking down (its bottom): out through the face ahead of it instead
+            ahead = v / speed
+            ray = wp.mesh_query_ray(rec.mesh, x, ahead, wp.length(rec.upper - rec.lower) + reach)
+            if ray.result:
+                out.point = x + ahead * (ray.t + outline_support(q, ahead, half_size, outline) + margin)
+                out.hit = 1
+                out.velocity = v
+                continue
         if c < 0.0:
             out.point = x - n * c
             out.hit = 1
             out.velocity = v
-        elif c < 1.0e-3 and n[2] > 0.5 and wp.length(v) > 0.0:
+        elif c < 1.0e-3 and n[2] > 0.5 and speed > 0.0:
             out.ride = 1
             out.velocity = v
     return out

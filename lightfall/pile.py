@@ -18,7 +18,7 @@ from pydantic import Field
 
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags
-from lightfall.kernels.pile import Pile
+from lightfall.kernels.pile import Pile, PileInput
 from lightfall.validation import Config, Number
 
 #: von Karman's constant of the log law (docs/design.md §7).
@@ -194,14 +194,16 @@ class PileState:
             v.next_point, v.next_quat, v.next_rank = self.next_point, self.next_quat, self.next_rank
 
     @staticmethod
-    def off(device) -> wp.array:
-        """The kernels' pile input of no pile: an array of no record."""
-        return wp.empty(0, dtype=Pile, device=device)
+    def off(device) -> PileInput:
+        """The kernels' pile input of no pile: no record."""
+        v = PileInput()
+        v.records = wp.empty(0, dtype=Pile, device=device)
+        return v
 
-    def view(self, first: int, probe: bool = False) -> wp.array:
-        """The kernels' pile input for a launch whose bodies start at slot ``first``: an array of
-        one :class:`~lightfall.kernels.pile.Pile` (a probe's writes go to scratch arrays, never
-        the pile's)."""
+    def view(self, first: int, probe: bool = False) -> PileInput:
+        """The kernels' pile input for a launch whose bodies start at slot ``first``: one
+        :class:`~lightfall.kernels.pile.Pile` record (a probe's writes go to scratch arrays,
+        never the pile's)."""
         key = (int(first), bool(probe))
         if key not in self._views:
             v = Pile()
@@ -214,8 +216,10 @@ class PileState:
                                         wp.zeros(self.n, dtype=wp.quat, device=self.device),
                                         wp.zeros(self.n, dtype=wp.int32, device=self.device))
                 self._bind(v, probe=True)
-            self._views[key] = (v, wp.array([v], dtype=Pile, device=self.device))
-        return self._views[key][1]
+            ref = PileInput()
+            ref.records = wp.array([v], dtype=Pile, device=self.device)
+            self._views[key] = ref
+        return self._views[key]
 
     def build(self) -> None:
         """The hash grid over the rest points of the bodies in the pile (once a frame)."""

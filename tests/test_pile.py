@@ -1,0 +1,168 @@
+"""Piles (docs/design.md §15): landed bodies rest on each other, moving colliders push them,
+the wind lifts them again; measured from the written USD (lightfall.stats reads it back)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import tomllib
+
+import numpy as np
+import pytest
+
+from lightfall.run import run_scene
+from lightfall.scene import load_scene
+from lightfall.simulator import Simulator
+from lightfall.stats import emitter_metrics
+from lightfall.usd.reader import read_tracks
+
+SCENE = """fluid = "air"
+[scene]
+name = "{name}"
+fps = 24
+duration = {duration}
+substeps = 2
+seed = 4
+[[emitter]]
+name = "leaf"
+shape = "leaf"
+length = [0.06, 0.09]
+width = [0.035, 0.05]
+thickness = 0.0003
+density = 600
+count = {count}
+region = {region}
+release = {{ start = 0.0, end = {end} }}
+{extra}
+"""
+POINT = '{ kind = "disc", center = [0.0, 0.0, 0.6], radius = 0.03 }'
+BED = '{ kind = "box", center = [0.0, 0.0, 0.12], size = [1.2, 1.0, 0.14] }'
+
+
+def run(tmp_path, database, *, name="pile", count=120, duration=2.0, region=POINT, end=0.6, extra=""):
+    path = tmp_path / f"{name}.toml"
+    path.write_text(SCENE.format(name=name, count=count, duration=duration, region=region, end=end, extra=extra))
+    out = tmp_path / f"{name}.usdc"
+    run_scene(load_scene(path), out, progress=False, database=database)
+    return out
+
+
+def metrics(out):
+    tracks, _ = read_tracks(out)
+    _, rows = emitter_metrics(tracks[0])
+    return tracks[0], {m.key: m.value for m in rows}
+
+
+def test_drop_from_one_point_stacks_without_interpenetrating(tmp_path, database):
+    """120 leaves dropped over a 3 cm disc: no landed pair interpenetrates, many lie one on the
+    other, their heights spread over layers, every mid-plane at least half a thickness above
+    the ground; the settled pile written as a static instancer of the landed bodies."""
+    out = run(tmp_path, database, extra="[pile]\nwrite_rest = true\n")
+    tr, m = metrics(out)
+    assert m["pile_interpenetrating_pairs"] == 0
+    assert m["pile_stacked_pairs"] >= 20
+    assert m["pile_height_spread"] > 0.1  # mm: 0.3 mm leaves in layers (alone: 0)
+    z = tr.position[-1, :, 2]
+    assert z.min() >= 0.5 * 0.0003 - 2e-5
+    from pxr import Usd, UsdGeom
+
+    rest = Usd.Stage.Open(str(out.with_name("pile.pile.usda")))
+    inst = UsdGeom.PointInstancer(rest.GetPrimAtPath("/Pile/leaf"))
+    assert len(inst.GetPositionsAttr().Get()) >= 100
+    assert rest.GetPrimAtPath("/Pile/leaf/Prototypes/leaf").IsA(UsdGeom.Mesh)
+
+
+def test_pile_same_whatever_the_cpu_split(database, device, monkeypatch):
+    """The pile's rest poses do not depend on how the bodies are split into CPU launches."""
+    from lightfall.run import scene_simulator
+    from lightfall.scene import parse_scene
+
+    text = SCENE.format(name="split", count=96, duration=1.5, region=POINT, end=0.4, extra="")
+    scene = parse_scene(tomllib.loads(text), source="split.toml")
+    finals = []
+    for per_thread in (10**9, 16):  # one launch; one per CPU core
+        monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", per_thread)
+        sim = scene_simulator(scene, device=device, database=database)
+        sim_split = len(sim._ranges)
+        sim.run(36)
+        finals.append(sim.frame_arrays().position)
+    assert sim_split > 1  # (a machine of one core splits nothing: this test needs two)
+    assert np.array_equal(finals[0], finals[1])
+
+
+def box_asset(path, *, x0=-1.0, x1=1.0, speed=3.0, t0=1.0, fps=24.0):
+    """A 0.4 m wide (y), 0.15 m high box translated along x at ``speed`` from t0 (time code 1 + t fps)."""
+    from pxr import Gf, Usd, UsdGeom, Vt
+
+    from tests.test_shot import box
+
+    stage = Usd.Stage.CreateNew(str(path))
+    UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    v, t = box((-0.15, -0.2, -0.05), (0.15, 0.2, 0.15))
+    m = UsdGeom.Mesh.Define(stage, "/Box")
+    stage.SetDefaultPrim(m.GetPrim())
+    m.CreatePointsAttr(Vt.Vec3fArray.FromNumpy(v.astype(np.float32)))
+    m.CreateFaceVertexCountsAttr(Vt.IntArray([3] * len(t)))
+    m.CreateFaceVertexIndicesAttr(Vt.IntArray(t.reshape(-1).tolist()))
+    op = m.AddTranslateOp()
+    op.Set(Gf.Vec3d(x0, 0, 0), 1 + t0 * fps)
+    op.Set(Gf.Vec3d(x1, 0, 0), 1 + (t0 + (x1 - x0) / speed) * fps)
+    stage.GetRootLayer().Save()
+    return lambda t: np.clip(x0 + (t - t0) * speed, x0, x1)
+
+
+def test_moving_box_pushes_the_bed_aside(tmp_path, database):
+    """A box swept at 3 m/s through a settled bed: no leaf centre inside it at any frame, the
+    leaves in its path moved, those well beside it left where they lay."""
+    box_x = box_asset(tmp_path / "box.usda")
+    out = run(tmp_path, database, name="sweep", count=150, duration=1.8, region=BED, end=0.1,
+              extra='[[collider]]\nasset = "box.usda"\n')
+    tr, _ = metrics(out)
+    p = tr.position
+    for k, t in enumerate(tr.times):
+        depth = np.minimum.reduce([0.15 - np.abs(p[k, :, 0] - box_x(t)), 0.2 - np.abs(p[k, :, 1]), 0.15 - p[k, :, 2]])
+        assert depth.max() < 0.01, (t, depth.max())
+    before = p[int(0.95 * 24)]
+    moved = np.linalg.norm(p[-1] - before, axis=1)
+    path = (np.abs(before[:, 1]) < 0.2) & (np.abs(before[:, 0]) < 0.5)
+    beside = (np.abs(before[:, 1]) > 0.4) & (np.abs(before[:, 0]) < 0.5)
+    assert path.sum() >= 10 and beside.sum() >= 5
+    assert np.mean(moved[path] > 0.1) >= 0.3
+    assert np.median(moved[beside]) < 0.01
+
+
+@pytest.mark.parametrize("speed, carried", [(2.0, False), (9.0, True)])
+def test_wind_relifts_a_settled_bed_over_its_threshold(tmp_path, database, speed, carried):
+    """A bed settled by 0.5 s in a steady wind at 2 m: at 9 m/s (u* 0.86 m/s, over the leaves'
+    0.52 m/s) at least 10 % are carried more than 0.3 m in the next 1.5 s; at 2 m/s (u* 0.19
+    m/s) at most 2 %."""
+    out = run(tmp_path, database, name=f"bed{speed:g}", count=80, duration=2.0, region=BED, end=0.1,
+              extra=f"[wind]\nspeed = {speed}\nreference_height = 2.0\n")
+    tr, _ = metrics(out)
+    moved = np.linalg.norm((tr.position[-1] - tr.position[12])[:, :2], axis=1)
+    share = np.mean(moved > 0.3)
+    assert (share >= 0.10) if carried else (share <= 0.02)
+
+
+def test_broken_collider_time_samples_refused(tmp_path):
+    """A collider whose points change count between time samples: one line, exit 2, no output."""
+    from pxr import Gf, Usd, UsdGeom, Vt
+
+    stage = Usd.Stage.CreateNew(str(tmp_path / "bad.usda"))
+    m = UsdGeom.Mesh.Define(stage, "/Bad")
+    stage.SetDefaultPrim(m.GetPrim())
+    m.CreateFaceVertexCountsAttr(Vt.IntArray([3]))
+    m.CreateFaceVertexIndicesAttr(Vt.IntArray([0, 1, 2]))
+    pts = m.CreatePointsAttr()
+    pts.Set(Vt.Vec3fArray([Gf.Vec3f(0, 0, 0), Gf.Vec3f(1, 0, 0), Gf.Vec3f(0, 1, 0)]), 1)
+    pts.Set(Vt.Vec3fArray([Gf.Vec3f(0, 0, 0), Gf.Vec3f(1, 0, 0), Gf.Vec3f(0, 1, 0), Gf.Vec3f(1, 1, 0)]), 5)
+    stage.GetRootLayer().Save()
+    scene = tmp_path / "bad.toml"
+    scene.write_text(SCENE.format(name="bad", count=5, duration=0.5, region=POINT, end=0.1,
+                                  extra='[[collider]]\nasset = "bad.usda"\n'))
+    r = subprocess.run([sys.executable, "-m", "lightfall", "run", str(scene), "-o", str(tmp_path / "bad.usdc")],
+                       capture_output=True, text=True)
+    assert r.returncode == 2
+    lines = [x for x in r.stderr.splitlines() if x.strip() and "Warp" not in x]
+    assert len(lines) == 1 and "collider[0].asset" in lines[0] and "time code 5" in lines[0], r.stderr
+    assert not (tmp_path / "bad.usdc").exists()
