@@ -74,7 +74,7 @@ from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Collide
                                        contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
                                        outline_depth, outline_support, pack_normal, push_out, settle_pose,
                                        settle_pose_on, unpack_normal, wind_exposure)
-from lightfall.kernels.pile import PileInput, leave_pile, pile_settle, resting_step
+from lightfall.kernels.pile import PileInput, flying_push, leave_pile, near_moving, pile_settle, resting_step
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -1515,6 +1515,15 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
     if (flags_in & FLAG_SETTLING) != 0:
         st = settle_step(i, flags_in, bodies, launch)
     else:
+        if (flags_in & FLAG_RELEASED) != 0 and near_moving(colliders, bodies.position[i], 0.2) and pile.records.shape[0] > 0:
+            # the pile: a moving collider that moved into a flying body knocks it on (lightfall.kernels.pile)
+            r = flying_push(pile.records[0], i, bodies.position[i], bodies.orientation[i], bodies.omega[i], colliders,
+                            consts.blend_fraction)
+            if r.go != 0:
+                bodies.segment_origin[i] = bodies.segment_origin[i] + (r.point - bodies.position[i])
+                bodies.position[i] = r.point
+                restart_flight(i, flags_in, r.velocity, bodies, db, consts, launch)
+                return
         step = release_step(i, flags_in, bodies, launch)
         if step < 0.0:
             return

@@ -403,6 +403,55 @@ def resting_step(pile: Pile, i: int, p: wp.vec3, q: wp.quat, omega: float, colli
     return out
 
 
+@wp.func
+def near_moving(colliders: Colliders, p: wp.vec3, reach: float) -> bool:
+    """Whether ``p`` (m) lies within ``reach`` of a moving mesh's bounding box."""
+    for k in range(colliders.count):
+        rec = colliders.meshes[k]
+        if rec.moving == 0:
+            continue
+        if p[0] < rec.lower[0] - reach or p[1] < rec.lower[1] - reach or p[2] < rec.lower[2] - reach:
+            continue
+        if p[0] > rec.upper[0] + reach or p[1] > rec.upper[1] + reach or p[2] > rec.upper[2] + reach:
+            continue
+        return True
+    return False
+
+
+@wp.func
+def near_moving(colliders: NoColliders, p: wp.vec3, reach: float) -> bool:
+    return False
+
+
+@wp.func(inline=False)  # rare: kept out of the flying step's code
+def flying_push(pile: Pile, i: int, p: wp.vec3, q: wp.quat, omega: float, colliders: Colliders,
+                blend_fraction: float) -> Disturb:
+    """A moving mesh that has reached a flying body at the step's start (it moved into it):
+    pushed out, flying on with the mesh's velocity plus a hop (:func:`resting_step`'s push)."""
+    gi = pile.first + i
+    out = Disturb()
+    out.go = 0
+    out.moved = 0
+    out.point = p
+    half = pile.half_size[gi]
+    push = collider_push(colliders, p, q, half, int(pile.outline[gi]), pile.thickness[gi])
+    if push.hit != 0:
+        out.go = 1
+        out.moved = 1
+        out.point = push.point
+        out.velocity = push.velocity + wp.vec3(0.0, 0.0, 2.0 * half[0] * pile.hop * omega / (blend_fraction * wp.pi))
+    return out
+
+
+@wp.func
+def flying_push(pile: Pile, i: int, p: wp.vec3, q: wp.quat, omega: float, colliders: NoColliders,
+                blend_fraction: float) -> Disturb:
+    out = Disturb()
+    out.go = 0
+    out.moved = 0
+    return out
+
+
 @wp.struct
 class Push:
     """A moving collider meeting a resting body: hit != 0 it reaches into the outline (the

@@ -98,6 +98,7 @@ def box_asset(path, *, x0=-1.0, x1=1.0, speed=3.0, t0=1.0, fps=24.0):
 
     stage = Usd.Stage.CreateNew(str(path))
     UsdGeom.SetStageUpAxis(stage, UsdGeom.Tokens.z)
+    UsdGeom.SetStageMetersPerUnit(stage, 1.0)
     v, t = box((-0.15, -0.2, -0.05), (0.15, 0.2, 0.15))
     m = UsdGeom.Mesh.Define(stage, "/Box")
     stage.SetDefaultPrim(m.GetPrim())
