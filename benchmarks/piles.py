@@ -284,6 +284,65 @@ def wind(args) -> dict:
     return out
 
 
+def cost(args) -> dict:
+    """CPU time of a step of ``count`` leaves settling into and lying in a pile (the Simulator
+    API, 24 fps, one step a frame): dropped from 2-12 cm over a square holding about three
+    layers, timed while they settle and once all rest; the flat step of the same bodies without
+    a pile for reference (docs/performance.md)."""
+    import warp as wp
+
+    from lightfall.database import load_database
+    from lightfall.pile import PileConfig, PileState
+    from lightfall.simulator import Simulator, build_model
+
+    n = args.count
+    rng = np.random.default_rng(3)
+    side = float(np.sqrt(n * 0.0035 / 3.0))  # m: ~3 layers of 0.0035 m^2 leaves
+    half = np.column_stack([rng.uniform(0.03, 0.045, n), rng.uniform(0.018, 0.025, n)])
+    pos = np.column_stack([rng.uniform(-side / 2, side / 2, n), rng.uniform(-side / 2, side / 2, n),
+                           rng.uniform(0.02, 0.12, n)])
+    kw = dict(speed=rng.uniform(0.8, 1.2, n), chord=2 * half[:, 1], regime=rng.integers(2, 5, n), release_position=pos,
+              half_size=half, outline=np.ones(n, dtype=np.int64), database=load_database(), seed=3, device="cpu")
+    out = {"bodies": n, "side_m": round(side, 2)}
+    for with_pile in (False, True):
+        model = build_model(**kw)
+        pile = None
+        if with_pile:
+            order = model.body_order if model.body_order is not None else np.arange(n)
+            pile = PileState(n=n, device=model.device, body_id=model.body_id.numpy(), thickness=np.full(n, 3e-4),
+                             half_size=model.body_half_size.numpy(), outline=model.body_outline.numpy(),
+                             threshold=np.full(n, 0.52)[order], config=PileConfig(), ustar_per_speed=0.0)
+        sim = Simulator(model, fps=24.0, pile=pile)
+        times = []
+        for _ in range(36):  # 1.5 s: every body lands and settles
+            t = time.perf_counter()
+            sim.step()
+            wp.synchronize()
+            times.append(time.perf_counter() - t)
+        landed = float(np.mean(sim.frame_arrays().landed))
+        rest = []
+        for _ in range(5):
+            t = time.perf_counter()
+            sim.step()
+            wp.synchronize()
+            rest.append(time.perf_counter() - t)
+        key = "pile" if with_pile else "no_pile"
+        out[key] = {"settling_step_s_max": round(max(times[2:]), 3), "settling_step_s_median": round(float(np.median(times[2:])), 3),
+                    "resting_step_s_median": round(float(np.median(rest)), 3), "landed_share": round(landed, 3)}
+        if with_pile:
+            out[key]["grid_bodies"] = pile.count
+            out[key]["host_build_commit_s"] = _time_host(pile)
+        del sim, model
+    return out
+
+
+def _time_host(pile) -> float:
+    t = time.perf_counter()
+    pile.build()
+    pile.commit()
+    return round(time.perf_counter() - t, 3)
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.piles")
     sub = ap.add_subparsers(dest="cmd", required=True)
@@ -294,14 +353,18 @@ def main(argv=None) -> int:
     v = sub.add_parser("wind")
     v.add_argument("--count", type=int, default=400)
     v.add_argument("--speeds", type=float, nargs="+", default=[2.0, 9.0])
+    c = sub.add_parser("cost")
+    c.add_argument("--count", type=int, default=1_000_000)
     args = ap.parse_args(argv)
     t = time.perf_counter()
     if args.cmd == "stack":
         result = pair_stats(read_bodies(args.usd))
     elif args.cmd == "sweep":
         result = sweep(args)
-    else:
+    elif args.cmd == "wind":
         result = wind(args)
+    else:
+        result = cost(args)
     result["seconds"] = round(time.perf_counter() - t, 1)
     print(json.dumps(result, indent=1))
     return 0

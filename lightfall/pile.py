@@ -161,9 +161,9 @@ class PileState:
         self._mask = wp.zeros(n, dtype=wp.int32, device=device)
         self._offsets = wp.zeros(n, dtype=wp.int32, device=device)
         self.grid = wp.HashGrid(128, 128, 128, device=device)
-        reach = float(np.max(np.asarray(half_size, dtype=np.float64).sum(axis=1))) if n else 0.0
-        #: Query radius (m): two of the largest outline reaches, and the frame's slack.
-        self.radius = 2.0 * reach + 0.05
+        reach = float(np.max(np.asarray(half_size, dtype=np.float64))) if n else 0.0
+        #: Query radius (m): two of the largest outline reaches (half extents), and 2 cm of slack.
+        self.radius = 2.0 * reach + 0.02
         self._view = Pile()
         v = self._view
         v.enabled = 1 if config.stacking or config.relift else 0

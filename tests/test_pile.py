@@ -154,8 +154,9 @@ def test_broken_collider_time_samples_refused(tmp_path):
     stage.SetDefaultPrim(m.GetPrim())
     m.CreateFaceVertexCountsAttr(Vt.IntArray([3]))
     m.CreateFaceVertexIndicesAttr(Vt.IntArray([0, 1, 2]))
-    pts = m.CreatePointsAttr()
-    pts.Set(Vt.Vec3fArray([Gf.Vec3f(0, 0, 0), Gf.Vec3f(1, 0, 0), Gf.Vec3f(0, 1, 0)]), 1)
+    tri = Vt.Vec3fArray([Gf.Vec3f(0, 0, 0), Gf.Vec3f(1, 0, 0), Gf.Vec3f(0, 1, 0)])
+    pts = m.CreatePointsAttr(tri)  # a valid default (read statically), broken samples
+    pts.Set(tri, 1)
     pts.Set(Vt.Vec3fArray([Gf.Vec3f(0, 0, 0), Gf.Vec3f(1, 0, 0), Gf.Vec3f(0, 1, 0), Gf.Vec3f(1, 1, 0)]), 5)
     stage.GetRootLayer().Save()
     scene = tmp_path / "bad.toml"
@@ -167,3 +168,30 @@ def test_broken_collider_time_samples_refused(tmp_path):
     lines = [x for x in r.stderr.splitlines() if x.strip() and "Warp" not in x]
     assert len(lines) == 1 and "collider[0].asset" in lines[0] and "time code 5" in lines[0], r.stderr
     assert not (tmp_path / "bad.usdc").exists()
+
+
+def test_lawn_scene_builds_and_its_ball_moves(tmp_path, database):
+    """scenes/lawn: its asset script builds the ball, which the scene reads as a moving collider
+    (time-sampled), and a few frames of a tenth of the scene run."""
+    import importlib.util
+    import shutil
+    from pathlib import Path
+
+    from lightfall.scene import scaled
+
+    root = Path(__file__).resolve().parents[1] / "scenes" / "lawn"
+    spec = importlib.util.spec_from_file_location("make_assets", root / "make_assets.py")
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    mod.make_assets(tmp_path)
+    shutil.copy(root / "lawn.toml", tmp_path / "lawn.toml")
+    scene = scaled(load_scene(tmp_path / "lawn.toml", {"scene.frames": 4}), 0.05)
+    motion = scene.colliders[0].motion
+    assert motion is not None
+    at_start, _ = motion.at(1 + 4.0 * 24, 24.0)
+    at_end, v = motion.at(1 + 6.0 * 24, 24.0)
+    assert at_end[:, 0].mean() - at_start[:, 0].mean() == pytest.approx(5.0, abs=0.05)  # 2.5 m/s for 2 s
+    assert np.linalg.norm(v, axis=1).max() > 2.5  # the rolling ball's top moves faster than its centre
+    out = tmp_path / "lawn.usdc"
+    run_scene(scene, out, progress=False, database=database)
+    assert out.is_file() and out.with_name("lawn.pile.usda").is_file()
