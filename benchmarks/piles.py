@@ -4,6 +4,7 @@ reads the output stage back with pxr and shares no code with the simulator.
     python -m benchmarks.piles stack OUT.usdc            # resting pairs: interpenetrating, stacked; heights
     python -m benchmarks.piles sweep [--count 400]       # a box swept at 3 m/s through a settled bed
     python -m benchmarks.piles wind [--speeds 2 9]       # a settled bed in a steady wind
+    (sweep and wind: --python OTHER/.venv/bin/python runs another checkout's lightfall)
     python -m benchmarks.piles cost [--count 1000000]    # CPU time of a step of a 10^6-body pile
 
 Each body's outline is its prototype mesh's outline (the mesh's points in its x-y plane times
@@ -28,7 +29,6 @@ from pathlib import Path
 import numpy as np
 from matplotlib.path import Path as Polygon
 
-ROOT = Path(__file__).resolve().parents[1]
 
 
 # ----------------------------------------------------------------------------------------------
@@ -175,7 +175,7 @@ def run_scene(text: str, folder: Path, name: str, python=sys.executable) -> Path
     scene = folder / f"{name}.toml"
     scene.write_text(text)
     out = folder / f"{name}.usdc"
-    r = subprocess.run([python, "-m", "lightfall", "run", str(scene), "-o", str(out)], cwd=ROOT, capture_output=True,
+    r = subprocess.run([python, "-m", "lightfall", "run", str(scene), "-o", str(out)], cwd=folder, capture_output=True,
                        text=True)
     if r.returncode != 0:
         raise SystemExit(f"{scene}: lightfall run failed:\n{r.stderr[-2000:]}")
@@ -245,7 +245,7 @@ def sweep(args) -> dict:
     text = (f'fluid = "air"\n[scene]\nname = "sweep"\nfps = {fps}\nduration = 3.4\nsubsteps = 4\nseed = 5\n'
             + LEAF.format(count=args.count, region=region, release_end=0.2)
             + '\n[[collider]]\nasset = "box.usda"\nprim = "/Sweep/Box"\n')
-    out = run_scene(text, folder, "sweep")
+    out = run_scene(text, folder, "sweep", args.python)
     times, ids, c = positions_over_time(out)
     before = c[int(round(t0 * fps)) - 1]
     after = c[-1]
@@ -276,7 +276,7 @@ def wind(args) -> dict:
         text = (f'fluid = "air"\n[scene]\nname = "bed"\nfps = 24\nduration = 4.5\nsubsteps = 2\nseed = 9\n'
                 + LEAF.format(count=args.count, region=region, release_end=0.2)
                 + f'\n[wind]\nspeed = {speed}\nreference_height = 2.0\n')
-        usd = run_scene(text, folder, "bed")
+        usd = run_scene(text, folder, "bed", args.python)
         times, ids, c = positions_over_time(usd)
         before = c[int(1.5 * 24) - 1]
         moved = np.linalg.norm((c[-1] - before)[:, :2], axis=1)
@@ -353,6 +353,8 @@ def main(argv=None) -> int:
     v = sub.add_parser("wind")
     v.add_argument("--count", type=int, default=400)
     v.add_argument("--speeds", type=float, nargs="+", default=[2.0, 9.0])
+    for p in (w, v):  # another checkout's interpreter (its lightfall): the figures before a change
+        p.add_argument("--python", default=sys.executable)
     c = sub.add_parser("cost")
     c.add_argument("--count", type=int, default=1_000_000)
     args = ap.parse_args(argv)

@@ -193,6 +193,8 @@ class Bodies:
     # State out (on a frame's last substep):
     velocity: wp.array(dtype=wp.vec3)  # (N,) m/s
     angular_velocity: wp.array(dtype=wp.vec3)  # (N,) rad/s
+    # Model (piles, lightfall.kernels.pile):
+    thickness: wp.array(dtype=float)  # (N,) m: the outline touches down half of it above the ground (0: on it)
 
 
 @wp.struct
@@ -1275,7 +1277,7 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
                 s.shift = s.shift + push
                 moved = 1
         else:
-            clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline)
+            clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline) - 0.5 * bodies.thickness[i]
             if clearance <= 0.0:
                 return touch_down(s, i, flags, p1, q, clearance, half_size, outline, bodies, consts)
     if launch.write_output != 0:
@@ -1342,7 +1344,7 @@ def touch_down(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, clearan
     ground = consts.ground_height
     p0 = bodies.position[i]
     q0 = bodies.orientation[i]
-    f = contact_fraction(p0[2] - ground - outline_depth(q0, half_size, outline), clearance)
+    f = contact_fraction(p0[2] - ground - outline_depth(q0, half_size, outline) - 0.5 * bodies.thickness[i], clearance)
     contact = p0 + (p1 - p0) * f
     slide = settle_slide(s.step, p0, q0, p1, q, consts)
     contact = wp.vec3(contact[0], contact[1], ground)

@@ -178,6 +178,8 @@ class PileState:
         v.thickness = arr(np.asarray(thickness, dtype=f32), float)
         v.half_size = arr(np.asarray(half_size, dtype=f32).reshape(-1, 2), wp.vec2)
         v.outline = arr(np.asarray(outline, dtype=np.uint8), wp.uint8)
+        #: Thickness per slot (N,) float32, m (the flight's touchdown: half of it above the ground).
+        self.thickness = v.thickness
         thr = np.asarray(threshold, dtype=f32) if config.relift else np.zeros(n, dtype=f32)
         v.threshold = arr(thr, float)
         self._probe_next = None

@@ -372,7 +372,9 @@ class Simulator:
     (:class:`~lightfall.types.LaunchOptions`: fast math, register cap, threads per block; the
     CPU ignores them). ``colliders`` (keyword only) a :class:`lightfall.colliders.ColliderSet`:
     the terrain and collider meshes bodies land on (None: the flat ground only);
-    ``wind_volume`` a :class:`lightfall.wind.WindVolume` added to the wind (None: none). Each
+    ``wind_volume`` a :class:`lightfall.wind.WindVolume` added to the wind (None: none);
+    ``pile`` a :class:`lightfall.pile.PileState`: landed bodies stack, moving colliders push
+    them, the wind lifts them again (None: each rests alone; docs/design.md §15). Each
     step is one launch over all bodies, the splicing ones included.
     Frames come in the order the bodies were given to :func:`build_model`, which may store them
     grouped (``model.body_order``); :attr:`state` is in the model's slots, and
@@ -412,6 +414,8 @@ class Simulator:
         #: The pile (lightfall.pile.PileState) or None: landed bodies rest alone.
         self.pile = pile
         self._pile_off = PileState.off(self.device) if pile is None else None
+        self._thickness = (wp.zeros(model.body_count, dtype=float, device=self.device) if pile is None
+                           else pile.thickness)
         self._moving = colliders is not None and any(m is not None for m in colliders.motions)
         self._volume = WindVolume.kernel_off(self.device) if wind_volume is None else wind_volume.kernel_view(self.device)
         if wind_volume is not None and wind is None:
@@ -489,7 +493,10 @@ class Simulator:
         whole = a == 0 and b == m.body_count
         bodies = kmotion.Bodies()
         for name in kmotion.Bodies.vars:  # the Model's body_<name> arrays, else the State's <name>
-            arr = getattr(m, f"body_{name}") if hasattr(m, f"body_{name}") else getattr(s, name)
+            if name == "thickness":  # the pile's (its contact half a thickness above the ground), else 0
+                arr = self._thickness
+            else:
+                arr = getattr(m, f"body_{name}") if hasattr(m, f"body_{name}") else getattr(s, name)
             setattr(bodies, name, arr if whole else arr[a:b])
         return bodies
 

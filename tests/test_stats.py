@@ -251,21 +251,23 @@ def test_bad_input_is_one_line(tmp_path, capsys, name, content, message):
 
 
 def test_coin_in_water_end_to_end(tmp_path, capsys):
-    """The bundled coin (U = 0.158 m/s from the paper's formulas), 120 frames (4 s) so that it lands."""
+    """The bundled coin (U = 0.158 m/s from the paper's formulas), 135 frames (4.5 s) so that it
+    lands and settles (the pile's settle, docs/design.md §15), its mid-plane half its 1.5 mm
+    thickness above the ground."""
     out = tmp_path / "coin.usdc"
-    assert main(["run", str(ROOT / "scenes" / "coin_in_water.toml"), "-o", str(out), "--frames", "120",
+    assert main(["run", str(ROOT / "scenes" / "coin_in_water.toml"), "-o", str(out), "--frames", "135",
                  "--device", "cpu", "--count-scale", "3", "--no-progress"]) == 0
     capsys.readouterr()
     assert main(["stats", str(out), "--json"]) == 0
     report = json.loads(capsys.readouterr().out)
-    assert report["up_axis"] == "Y" and report["meters_per_unit"] == 0.01 and report["frames"] == 120
+    assert report["up_axis"] == "Y" and report["meters_per_unit"] == 0.01 and report["frames"] == 135
     coin = report["emitters"]["coin"]
     assert coin["bodies"] == coin["measured"] == coin["released"] == coin["landed"] == 3
     m = {k: v["value"] for k, v in coin["metrics"].items()}
     assert m["descent_speed_mean"] == pytest.approx(0.158, rel=0.15)
     assert m["airborne_time_mean"] == pytest.approx(0.5 / 0.158, rel=0.15)
     assert m["chord_mean"] == pytest.approx(0.02, rel=1e-6)
-    assert report["rest_height"] == pytest.approx(0.0, abs=1e-6)
+    assert report["rest_height"] == pytest.approx(0.0, abs=1e-6)  # the ground: the outline lies t/2 above it
     assert m["same_point_group_size"] == 3
     assert coin["metrics"]["descent_speed_mean"]["unit"] == "m/s"
     assert main(["stats", str(out)]) == 0
