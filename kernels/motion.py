@@ -194,7 +194,7 @@ class Bodies:
     velocity: wp.array(dtype=wp.vec3)  # (N,) m/s
     angular_velocity: wp.array(dtype=wp.vec3)  # (N,) rad/s
     # Model (piles, lightfall.kernels.pile):
-    thickness: wp.array(dtype=float)  # (N,) m: the outline touches down half of it above the ground (0: on it)
+    thickness: wp.array(dtype=float)  # (N,) m, at most 1: the outline touches down half of it above the ground (0: on it)
 
 
 @wp.struct
@@ -1277,7 +1277,9 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
                 s.shift = s.shift + push
                 moved = 1
         else:
-            clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline) - 0.5 * bodies.thickness[i]
+            clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline)
+            if clearance <= 0.5:  # near the ground: a pile's body touches down half its thickness above it
+                clearance = clearance - 0.5 * bodies.thickness[i]
             if clearance <= 0.0:
                 return touch_down(s, i, flags, p1, q, clearance, half_size, outline, bodies, consts)
     if launch.write_output != 0:
