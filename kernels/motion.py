@@ -81,6 +81,7 @@ from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Collide
                                        settle_pose_on, unpack_normal, wind_exposure)
 from lightfall.kernels.transient import Jet, transient_begin, transient_lag, transient_step
 from lightfall.kernels.regime import episode_next, offset_negligible, offset_pose, offset_rate, offset_window
+from lightfall.kernels.pile import PileInput, flying_push, leave_pile, near_moving, pile_settle, resting_step
 from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
                                     volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
 
@@ -204,6 +205,8 @@ class Bodies:
     # intermittent regimes and smooth splices (lightfall.kernels.regime):
     episode: wp.array(dtype=wp.vec2)  # (N,) Model: episode end probabilities (p_F, p_T); (0, 0) none
     splice_rate: wp.array(dtype=wp.vec3)  # (N,) State: the splice offset's initial rate r1, rad per tau
+    # Model (piles, lightfall.kernels.pile):
+    thickness: wp.array(dtype=float)  # (N,) m, at most 1: the outline touches down half of it above the ground (0: on it)
 
 
 @wp.struct
@@ -1297,6 +1300,8 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
             moved = 1
     else:
         clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline)
+        if clearance <= 0.5:  # near the ground: a pile's body touches down half its thickness above it
+            clearance = clearance - 0.5 * bodies.thickness[i]
         if clearance <= 0.0:
             return touch_down(s, i, flags, p1, q, clearance, half_size, outline, bodies, consts)
     if launch.write_output != 0:
@@ -1373,7 +1378,7 @@ def touch_down(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, clearan
     ground = consts.ground_height
     p0 = bodies.position[i]
     q0 = bodies.orientation[i]
-    f = contact_fraction(p0[2] - ground - outline_depth(q0, half_size, outline), clearance)
+    f = contact_fraction(p0[2] - ground - outline_depth(q0, half_size, outline) - 0.5 * bodies.thickness[i], clearance)
     contact = p0 + (p1 - p0) * f
     slide = settle_slide(s.step, p0, q0, p1, q, consts)
     contact = wp.vec3(contact[0], contact[1], ground)
@@ -1441,14 +1446,22 @@ def settle_step(i: int, flags_in: int, bodies: Bodies, launch: Launch) -> Settle
 
 @wp.func
 def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.vec3, slide: wp.vec3,
-                 q_contact: wp.quat, bodies: Bodies, consts: MotionConstants, launch: Launch, colliders: Any):
+                 q_contact: wp.quat, bodies: Bodies, consts: MotionConstants, launch: Launch, colliders: Any,
+                 pile: PileInput):
     """Body ``i``'s settle pose ``elapsed`` s after contact written (its rates on a frame's last
     substep); once at rest the body is landed. With collider meshes the settle is on the
     contact's tangent plane (its normal in segment_angle), pushed out of every surface."""
     half_size = bodies.half_size[i]
     outline = int(bodies.outline[i])
     pose = SettlePose()
-    if mesh_count(colliders) > 0:
+    if pile.records.shape[0] > 0:  # the pile (lightfall.kernels.pile): on the bodies below it
+        base_normal = wp.vec3(0.0, 0.0, 1.0)
+        if mesh_count(colliders) > 0:
+            base_normal = unpack_normal(bodies.segment_angle[i])
+        pose = pile_settle(pile.records[0], i, elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
+                           base_normal, launch.clock[0] * launch.substeps + launch.substep)
+        pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
+    elif mesh_count(colliders) > 0:
         pose = settle_pose_on(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                               unpack_normal(bodies.segment_angle[i]))
         pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
@@ -1465,6 +1478,48 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
         flags = (flags - (flags & FLAG_SETTLING)) | FLAG_LANDED
     if flags != flags_in:
         bodies.flags[i] = flags
+
+
+# ----------------------------------------------------------------------------------------------
+# the pile (lightfall.kernels.pile): a resting body set moving again
+
+
+@wp.func(inline=False)  # rare: kept out of the flying step's code
+def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db: Database, consts: MotionConstants,
+                   launch: Launch):
+    """Body ``i``, resting, flies again from its pose: a new first segment of its main regime
+    drawn as at release (:func:`begin_bodies`) from its own stream, its plane along the span's
+    heading, the velocity mismatch from ``velocity`` (m/s) blending out and the orientation
+    turning out from the resting one (FLAG_SLERP)."""
+    rng = bodies.rng[i]
+    k = get_regime(flags_in)
+    side = int(1)
+    if wp.randf(rng) < 0.5:
+        side = -1
+    state = initial_state(consts, k, wp.randf(rng))
+    d = draw_segment(consts, state, rng)
+    omega = bodies.omega[i] * d.variety[0]
+    g = start_segment(db, consts, state, side, d, omega, bodies.speed[i] / omega, bodies.variety[i])
+    q = bodies.orientation[i]
+    span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
+    g.phase = wp.atan2(span[1], span[0])
+    if not is_planar(state):
+        g.angle = wp.vec2(g.phase, 0.0)
+    start = still_eval(db, consts, g, 0.0, WANT_ORIENTATION | WANT_VELOCITY)
+    bodies.segment_origin[i] = bodies.position[i] - start.offset
+    bodies.segment_time[i] = 0.0
+    store_segment(g, i, bodies)
+    bodies.blend_velocity[i] = velocity - start.velocity - drift_velocity(state, g.phase, bodies.drift[i])
+    bodies.splice_orientation[i] = wp.quat_inverse(start.orientation) * q
+    flags = state | (k << REGIME_SHIFT) | FLAG_RELEASED | FLAG_SLERP
+    if side > 0:
+        flags = flags | FLAG_SIDE
+    bodies.flags[i] = flags
+    bodies.rng[i] = d.rng
+    bodies.segment_rate[i] = d.variety[0]
+    if launch.write_output != 0:
+        bodies.velocity[i] = velocity
+        bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
 
 
 @wp.func
@@ -1485,13 +1540,24 @@ def path_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: MotionC
 
 @wp.func
 def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                 colliders: Any, volume: Any):
+                 colliders: Any, volume: Any, pile: PileInput):
     """Advance body ``i`` by one step of ``launch.dt`` seconds: substep ``launch.substep`` of the
     frame ``launch.clock[0]`` (landed and not yet released bodies do not move, settling ones
     settle); ``colliders`` the meshes it lands on and that may shadow the wind (a Colliders, or
     a NoColliders: the flat ground), ``volume`` the user's wind volume added to the wind (a
     VolumeWind, or a NoVolume)."""
     flags_in = bodies.flags[i]
+    if (flags_in & (FLAG_LANDED | FLAG_SETTLING)) != 0 and pile.records.shape[0] > 0:
+        # the pile (lightfall.kernels.pile): a resting body pushed, carried or lifted again
+        r = resting_step(pile.records[0], i, bodies.position[i], bodies.orientation[i], bodies.omega[i], colliders, wind.enabled,
+                         wind.grid, wind.origin, wind.cell_size, launch.dt, consts.blend_fraction)
+        if r.moved != 0:
+            bodies.segment_origin[i] = bodies.segment_origin[i] + (r.point - bodies.position[i])
+            bodies.position[i] = r.point
+        if r.go != 0:
+            restart_flight(i, flags_in, r.velocity, bodies, db, consts, launch)
+            leave_pile(pile.records[0], i)
+            return
     if (flags_in & FLAG_LANDED) != 0:
         if launch.write_output != 0:
             bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
@@ -1501,6 +1567,15 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
     if (flags_in & FLAG_SETTLING) != 0:
         st = settle_step(i, flags_in, bodies, launch)
     else:
+        if (flags_in & FLAG_RELEASED) != 0 and near_moving(colliders, bodies.position[i], 0.2) and pile.records.shape[0] > 0:
+            # the pile: a moving collider that moved into a flying body knocks it on (lightfall.kernels.pile)
+            r = flying_push(pile.records[0], i, bodies.position[i], bodies.orientation[i], bodies.omega[i], colliders,
+                            consts.blend_fraction)
+            if r.go != 0:
+                bodies.segment_origin[i] = bodies.segment_origin[i] + (r.point - bodies.position[i])
+                bodies.position[i] = r.point
+                restart_flight(i, flags_in, r.velocity, bodies, db, consts, launch)
+                return
         step = release_step(i, flags_in, bodies, launch)
         if step < 0.0:
             return
@@ -1525,19 +1600,22 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         st = finish_step(s, i, flags_in, bodies, consts, wind, launch, colliders)
     # a settling body's pose, written at one place (the settle's code is inlined once)
     if st.flags != 0:
-        settle_write(i, flags_in, st.flags, st.elapsed, st.contact, st.slide, st.q, bodies, consts, launch, colliders)
+        settle_write(i, flags_in, st.flags, st.elapsed, st.contact, st.slide, st.q, bodies, consts, launch, colliders,
+                     pile)
 
 
-def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch):
+def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                    pile: PileInput):
     """Advance every body by one step (``launch``) over the flat ground, splices inline;
-    velocities written on a frame's last substep."""
-    advance_body(wp.tid(), bodies, db, consts, wind, launch, NoColliders(), NoVolume())
+    velocities written on a frame's last substep; ``pile`` the landed bodies' contact structure
+    (one record; none: no pile)."""
+    advance_body(wp.tid(), bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
 
 
 def _advance_bodies_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                         colliders: Colliders, volume: VolumeWind):
+                         pile: PileInput, colliders: Colliders, volume: VolumeWind):
     """The same inside the user's shot: landing on the ``colliders`` meshes, blown by ``volume``."""
-    advance_body(wp.tid(), bodies, db, consts, wind, launch, colliders, volume)
+    advance_body(wp.tid(), bodies, db, consts, wind, launch, colliders, volume, pile)
 
 
 @functools.cache
@@ -1557,6 +1635,9 @@ def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = 
       ignores it: CPU results are the same either way.
     - ``max_registers``: CUDA ``__maxnreg__`` of the kernel, 0 for the compiler's own choice.
 
+    Both take the pile after the Launch (:class:`~lightfall.kernels.pile.PileInput`: one record
+    or none; a struct of many arrays, read only by resting bodies, never copied into a flying
+    body's step).
     ``lightfall.types.LaunchOptions`` validates and documents them; benchmarks/kernel_build.py
     shows what each pair compiles to."""
     name = ("advance_bodies" + ("_shot" if shot else "") + ("" if fast_math else "_precise")

@@ -31,6 +31,7 @@ from lightfall.farm import chunk_metadata, seal_chunk
 from lightfall.kernels.landing import Outline
 from lightfall.launch import launch_values
 from lightfall.phase import BOUNDARY_WIDTH, classify_fuzzy
+from lightfall.pile import scene_pile, write_rest_layer
 from lightfall.population import STREAMS, sample_population, uniform
 from lightfall.regimes import intermittent
 from lightfall.primitives import MotionParams
@@ -200,7 +201,8 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
                      use_graph=use_graph, colliders=scene_colliders(scene, device),
-                     wind_volume=scene_wind_volume(scene, device))
+                     wind_volume=scene_wind_volume(scene, device),
+                     pile=scene_pile(scene, model, population, wind, device))
 
 
 def scene_wind_volume(scene, device):
@@ -477,6 +479,8 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
                  assets=scene.asset_bytes)
     try:
         run = simulate(scene, [sink], device=device, database=database, progress=progress)
+        # the settled pile as set dressing (lightfall.pile)
+        rest_layer = write_rest_layer(output) if scene.pile.write_rest and frame_range is None else None
     except Exception as e:
         if signal_guard.raised and not signal_guard.committed:
             # the signal's exception turned into another one on its way (a library's wrapper)
@@ -502,5 +506,6 @@ def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True
         "accelerations": accelerations, "fast_forward_s": run["fast_forward_s"],  # (fast-forward: in simulate_s)
         "first_frame": usd["first_frame"], "last_frame": usd["last_frame"], "usd_write": usd["usd_write"],
         "clip_folder": usd["clip_folder"], "peak_host_bytes": peak_host_bytes(), "detach_layers": usd["detach_layers"],
+        "rest_layer": str(rest_layer) if rest_layer is not None else None,
     }
 
