@@ -17,7 +17,6 @@ import warp as wp
 from pydantic import Field
 
 from lightfall.errors import LightfallError
-from lightfall.kernels.flags import BodyFlags
 from lightfall.kernels.pile import Pile, PileInput
 from lightfall.validation import Config, Number
 
