@@ -206,13 +206,9 @@ class ColliderConfig(Surface):
     shadows_wind: Annotated[bool, Field(strict=True)] = False
     _motion: object = PrivateAttr(None)
 
-    @model_validator(mode="after")
-    def _read_motion(self):
-        try:  # a USD prim with time samples moves (lightfall.pile)
-            self._motion = read_collider_motion(self.asset, self.prim, "surface")
-        except LightfallError as e:
-            raise _surface_problem(e) from None
-        return self
+    def _resolve(self, key: str, found: "_Found") -> None:
+        super()._resolve(key, found)
+        self._motion = read_collider_motion(self.asset, self.prim, key)  # time-sampled: it moves (lightfall.pile)
 
     motion = property(lambda self: self._motion, doc="Its lightfall.pile.ColliderMotion, or None: static.")
 
