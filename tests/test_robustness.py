@@ -209,7 +209,10 @@ def test_extreme_but_legal_parameters_stay_finite(name, doc, device, database):
         for a in (f.position, f.orientation, f.velocity, f.angular_velocity):
             assert np.all(np.isfinite(a)), name
     if name == "released below ground":
-        assert frames[-1].landed.all() and np.all(frames[-1].position[:, 2] == 0.0)
+        # all landed on the ground plane, piled: the lowest with its lower face on it (its mid-plane
+        # half its thickness up), none higher than the stack of them all
+        z, t = frames[-1].position[:, 2], scene.emitters[0].thickness.lo
+        assert frames[-1].landed.all() and abs(z.min() - 0.5 * t) < 1e-6 and z.max() <= len(z) * t
     if name == "30 m/s wind leaves the grid":
         assert np.ptp(frames[-1].position[:, 0]) > 0 and np.abs(frames[-1].position[:, :2]).max() > 8 * 0.5
 
