@@ -29,7 +29,7 @@ def test_advance_kernel_variants_compile_for_sm90(tmp_path):
     wp.init()
     kernels = [advance_kernel(o.fast_math, o.register_cap(False))
                for o in (LaunchOptions(), LaunchOptions(fast_math=False, max_registers=64))]
-    assert kernels[0] is advance_kernel(True, 0)
+    assert kernels[0] is advance_kernel(True, 64)  # the flat kernel's default cap (DEFAULT_REGISTER_CAPS)
     assert kernels[0].module is not kernels[1].module
     assert kernels[0].module.options["fast_math"] and not kernels[1].module.options["fast_math"]
     for i, kernel in enumerate(kernels):
