@@ -132,7 +132,8 @@ def test_stronger_wind_carries_the_leaf_farther_over_seeds(database, device):
     """The leaf of leaf_in_wind (released at 2 m) at 3 and 5 m/s, 16 seeds each (the same 16:
     the same phases, paired). A stronger wind must carry it farther on average: the mean of the
     paired differences more than 3 of its standard errors above 0 (a one-sided t-test, p < 0.5 %).
-    Each run stops once the leaf has landed (within the scene's 8 s)."""
+    Each run stops once the leaf is on the ground (within the scene's 8 s); at 5 m/s a landed
+    leaf may be lifted again and hop along (re-lift, docs/design.md §20): its place then."""
     from lightfall.run import scene_simulator
     from lightfall.scene import load_scene
 
@@ -147,7 +148,7 @@ def test_stronger_wind_carries_the_leaf_farther_over_seeds(database, device):
                 p = sim.state.position.numpy()[0]
                 if p[2] < 0.05:  # landed: it lies on the ground and stays
                     break
-            assert p[2] < 0.05, (speed, seed, p)
+            assert p[2] < 0.5, (speed, seed, p)  # on the ground, or hopping along it
             out.append(-p[0])  # the wind blows toward -x
         travel[speed] = np.array(out)
     d = travel[5] - travel[3]
