@@ -25,14 +25,13 @@ body (plane azimuth, Markov steps, ...) use streams >= :data:`FIRST_FREE_STREAM`
 
 from __future__ import annotations
 
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 
 import numpy as np
 
 from lightfall.scene import ID_STRIDE, Emitter, Scene, Variation
 from lightfall.sources import source_bodies
+from lightfall.threads import available_cores, run_all
 
 _MASK = (1 << 64) - 1
 GOLDEN = 0x9E3779B97F4A7C15
@@ -116,33 +115,12 @@ def _hash_blocks(seed: int, ids, stream: int):
             yield a, b, _mix(h, t)
 
 
-def available_cores() -> int:
-    """Cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
 def for_blocks(fn, n: int, block: int = HASH_BLOCK) -> None:
     """``fn(a, b)`` for the consecutive ranges a..b-1 of ``block`` rows covering 0..n-1, on a
     thread per core this process may use (numpy releases the GIL in its array loops): each range
     is computed the same way whatever the others, so the result is the same on any machine."""
     ranges = [(a, min(a + block, n)) for a in range(0, n, block)]
-    workers = min(available_cores(), len(ranges))
-    if workers <= 1:
-        for a, b in ranges:
-            fn(a, b)
-        return
-    with ThreadPoolExecutor(workers, thread_name_prefix="lightfall-blocks") as pool:
-        futures = [pool.submit(fn, a, b) for a, b in ranges]
-        try:
-            for f in futures:
-                f.result()
-        except BaseException:  # an error or a signal: the blocks not begun are dropped
-            for f in futures:
-                f.cancel()
-            raise
+    run_all(fn, ranges, min(available_cores(), len(ranges)), "lightfall-blocks")
 
 
 def hash_u64(seed: int, ids, stream: int) -> np.ndarray:

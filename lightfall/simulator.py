@@ -7,7 +7,6 @@ a GPU). Host code here only allocates and launches.
 from __future__ import annotations
 
 import math
-import os
 import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -27,6 +26,7 @@ from lightfall.pile import PileState, move_colliders
 from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
 from lightfall.wind import WindVolume
+from lightfall.threads import available_cores
 
 #: Most threads per block of the uncapped advance kernel's shot variant (meshes, a wind volume):
 #: about 204 registers a thread (benchmarks/kernel_build.py), 256 x 208 within 65536.
@@ -396,14 +396,6 @@ def wind_input(wind, noise_amplitude: float = 0.0, response_time: float = 0.0) -
     return w
 
 
-def _available_cores() -> int:
-    """Cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
 @dataclass
 class FrameArrays:
     """One frame on the host (numpy), SI units, z up."""
@@ -494,7 +486,7 @@ class Simulator:
         self._ranges = [(0, model.body_count)]
         self._pool = None
         if self.device.is_cpu:
-            threads = _available_cores() if cpu_threads is None else int(cpu_threads)
+            threads = available_cores() if cpu_threads is None else int(cpu_threads)
             if threads < 1:
                 raise LightfallError(f"cpu_threads: {cpu_threads!r} must be >= 1")
             parts = max(1, min(threads, model.body_count // self.MIN_BODIES_PER_THREAD))

@@ -69,8 +69,6 @@ The body kernel reads :attr:`Wind.grid`, :attr:`Wind.origin`, :attr:`Wind.cell_s
 from __future__ import annotations
 
 import math
-import os
-from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -82,6 +80,7 @@ from pydantic import BeforeValidator, ConfigDict, Field, ValidationError, field_
 from lightfall import assets
 from lightfall.errors import LightfallError
 from lightfall.validation import Config, Integer, Number, Vector, fail, fmt, problems
+from lightfall.threads import available_cores, run_all
 
 #: von Karman constant kappa (Eq. 14; the paper's k = 0.40).
 KARMAN = 0.40
@@ -336,14 +335,6 @@ class Synthesis:
 SYNTHESIS_THREADS = 8
 
 
-def _cores() -> int:
-    """Cores this process may run on."""
-    try:
-        return len(os.sched_getaffinity(0))
-    except (AttributeError, OSError):
-        return os.cpu_count() or 1
-
-
 def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int | None = None) -> Synthesis:
     """Synthesise the fluctuation slices of ``settings`` (deterministic from ``settings.seed``).
 
@@ -435,16 +426,8 @@ def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int |
 
         # slices are independent: one thread each on up to SYNTHESIS_THREADS cores (numpy's FFT
         # and array loops release the GIL)
-        threads = max(1, min(_cores(), ns, SYNTHESIS_THREADS))
-        with ThreadPoolExecutor(threads, thread_name_prefix="lightfall-wind") as pool:
-            futures = [pool.submit(synthesize_slice, k) for k in range(ns)]
-            try:
-                for f in futures:
-                    f.result()
-            except BaseException:  # an error or a signal: the slices not begun are dropped
-                for f in futures:
-                    f.cancel()
-                raise
+        run_all(synthesize_slice, [(k,) for k in range(ns)], min(available_cores(), ns, SYNTHESIS_THREADS),
+                "lightfall-wind")
     return Synthesis(slices, lag_cov, lag_cov_next, cycles, o)
 
 

@@ -25,7 +25,7 @@ ROOT = Path(__file__).resolve().parent.parent
 
 #: Each layer's modules, lowest first (a trailing ``.*``: the package and every module in it).
 LAYERS = {
-    "base": ["lightfall", "lightfall.errors", "lightfall.signals", "lightfall.validation", "lightfall.kernels.*",
+    "base": ["lightfall", "lightfall.errors", "lightfall.signals", "lightfall.threads", "lightfall.validation", "lightfall.kernels.*",
              "lightfall.usd"],  # lightfall.usd's __init__ only names its modules (loaded on first use)
     "physics": ["lightfall.bodies", "lightfall.primitives", "lightfall.markov", "lightfall.orientation",
                 "lightfall.phase", "lightfall.database", "lightfall.types", "lightfall.regimes"],

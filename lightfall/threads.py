@@ -1,0 +1,33 @@
+"""Host threads for the set-up's independent blocks of array work (numpy releases the GIL in its
+array loops and FFTs): how many cores this process may use, and one way to run the blocks."""
+
+from __future__ import annotations
+
+import os
+from concurrent.futures import ThreadPoolExecutor
+
+
+def available_cores() -> int:
+    """Cores this process may run on."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except (AttributeError, OSError):
+        return os.cpu_count() or 1
+
+
+def run_all(fn, args: list, workers: int, name: str) -> None:
+    """``fn(*a)`` for each ``a`` of ``args``, on ``workers`` threads (in order on this one when
+    ``workers`` <= 1); the first error or signal cancels the calls not begun and is raised."""
+    if workers <= 1:
+        for a in args:
+            fn(*a)
+        return
+    with ThreadPoolExecutor(workers, thread_name_prefix=name) as pool:
+        futures = [pool.submit(fn, *a) for a in args]
+        try:
+            for f in futures:
+                f.result()
+        except BaseException:
+            for f in futures:
+                f.cancel()
+            raise
