@@ -206,6 +206,27 @@ def overlaps(p_i: wp.vec3, q_i: wp.quat, half_i: wp.vec2, outline_i: int, n_i: w
 
 
 @wp.func
+def footprint_probe(p: wp.vec3, ex: wp.vec3, ey: wp.vec3, k: int) -> wp.vec3:
+    """Probe ``k`` of a body's footprint (m): 0 +x, 1 -x, 2 +y, 3 -y of its centre ``p`` by its
+    half extents ``ex``, ``ey`` (world)."""
+    if k == 0:
+        return p + ex
+    if k == 1:
+        return p - ex
+    if k == 2:
+        return p + ey
+    return p - ey
+
+
+@wp.func
+def lies_beneath(pile: Pile, j: int, gi: int, rank: int, id_i: int) -> bool:
+    """Whether resting slot ``j`` is one body slot ``gi`` (contact rank ``rank``, id ``id_i``)
+    can rest on: another body, at rest, landed before it (:func:`is_below`)."""
+    r_j = pile.rest_rank[j]
+    return j != gi and r_j >= 0 and is_below(r_j, pile.body_id[j], rank, id_i)
+
+
+@wp.func
 def rest_plane(pile: Pile, gi: int, rank: int, p: wp.vec3, q: wp.quat, base_point: wp.vec3,
                base_normal: wp.vec3) -> RestPlane:
     """The rest plane of body slot ``gi`` (contact rank ``rank``) whose rest pose would be
@@ -221,21 +242,14 @@ def rest_plane(pile: Pile, gi: int, rank: int, p: wp.vec3, q: wp.quat, base_poin
     h = wp.vec4(0.0)  # +x, -x, +y, -y probes
     hc = plane_height(base_point, base_normal, p[0], p[1]) + lift_base
     for k in range(4):
-        s = p + ex
-        if k == 1:
-            s = p - ex
-        elif k == 2:
-            s = p + ey
-        elif k == 3:
-            s = p - ey
+        s = footprint_probe(p, ex, ey, k)
         h[k] = plane_height(base_point, base_normal, s[0], s[1]) + lift_base
     n_i = up_normal(q)
     query = wp.hash_grid_query(pile.grid, p, pile.radius)
     idx = int(0)
     while wp.hash_grid_query_next(query, idx):
         j = pile.compact_slot[idx]
-        r_j = pile.rest_rank[j]
-        if j == gi or r_j < 0 or not is_below(r_j, pile.body_id[j], rank, id_i):
+        if not lies_beneath(pile, j, gi, rank, id_i):
             continue
         p_j = pile.rest_point[j]
         q_j = pile.rest_quat[j]
@@ -246,13 +260,7 @@ def rest_plane(pile: Pile, gi: int, rank: int, p: wp.vec3, q: wp.quat, base_poin
         if inside_outline(p_j, q_j, half_j, o_j, n_j, p[0], p[1]):
             hc = wp.max(hc, plane_height(p_j, n_j, p[0], p[1]) + gap)
         for k in range(4):
-            s = p + ex
-            if k == 1:
-                s = p - ex
-            elif k == 2:
-                s = p + ey
-            elif k == 3:
-                s = p - ey
+            s = footprint_probe(p, ex, ey, k)
             if inside_outline(p_j, q_j, half_j, o_j, n_j, s[0], s[1]):
                 h[k] = wp.max(h[k], plane_height(p_j, n_j, s[0], s[1]) + gap)
     # the fit: slopes along the footprint's axes, the height their mean
@@ -281,8 +289,7 @@ def rest_plane(pile: Pile, gi: int, rank: int, p: wp.vec3, q: wp.quat, base_poin
     query = wp.hash_grid_query(pile.grid, p, pile.radius)
     while wp.hash_grid_query_next(query, idx):
         j = pile.compact_slot[idx]
-        r_j = pile.rest_rank[j]
-        if j == gi or r_j < 0 or not is_below(r_j, pile.body_id[j], rank, id_i):
+        if not lies_beneath(pile, j, gi, rank, id_i):
             continue
         p_j = pile.rest_point[j]
         q_j = pile.rest_quat[j]
