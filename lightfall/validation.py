@@ -98,16 +98,21 @@ def _is_number(v) -> bool:
 FLOAT32_MAX = 3.4028234663852886e38
 
 
-def _finite(v) -> float:
-    if not _is_number(v):
-        raise fail(f"{fmt(v)} is not a number; a finite real number is required")
+def _as_finite(v, shown: str) -> float:
+    """A number ``v`` as a finite float, or :func:`fail` naming it as ``shown``."""
     try:
         x = float(v)
     except OverflowError:
         x = math.inf
     if not math.isfinite(x):
-        raise fail(f"{fmt(v)} is not a finite number; a finite real number is required")
+        raise fail(f"{shown} is not a finite number; a finite real number is required")
     return x
+
+
+def _finite(v) -> float:
+    if not _is_number(v):
+        raise fail(f"{fmt(v)} is not a number; a finite real number is required")
+    return _as_finite(v, fmt(v))
 
 
 def real(value, *, positive: bool = False) -> float:
@@ -115,12 +120,7 @@ def real(value, *, positive: bool = False) -> float:
     real number (or not > 0 where ``positive``); the value is shown as Python writes it."""
     if isinstance(value, bool) or not isinstance(value, (int, float, np.integer, np.floating)):
         raise fail(f"{value!r} is not a number; a finite real number is required")
-    try:
-        x = float(value)
-    except OverflowError:
-        x = math.inf
-    if not math.isfinite(x):
-        raise fail(f"{value!r} is not a finite number; a finite real number is required")
+    x = _as_finite(value, repr(value))
     if positive and x <= 0.0:
         raise fail(f"{value!r} must be > 0")
     return x
