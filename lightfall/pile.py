@@ -16,6 +16,7 @@ import numpy as np
 import warp as wp
 from pydantic import Field
 
+from lightfall.assets import unique_temp
 from lightfall.errors import LightfallError
 from lightfall.kernels.pile import Pile, PileInput
 from lightfall.validation import Config, Number
@@ -286,12 +287,12 @@ def write_rest_layer(output: Path) -> Path:
     angular velocity) with their positions, orientations, scales, prototype indices, ids and
     colours, its prototypes referenced from the output's own; the output's up axis and units.
     Written to :func:`rest_layer_path` through a temporary file (never half-written)."""
-    from pxr import Sdf, Usd, UsdGeom
+    from pxr import Usd, UsdGeom
 
     src = Usd.Stage.Open(str(output))
     t = src.GetEndTimeCode()
     path = rest_layer_path(output)
-    tmp = path.with_name(f".{path.name}.tmp.usda")
+    tmp = unique_temp(path)  # this process's own name (lightfall.usd.files.remove_stale clears it later)
     stage = Usd.Stage.CreateNew(str(tmp))
     try:
         UsdGeom.SetStageUpAxis(stage, UsdGeom.GetStageUpAxis(src))

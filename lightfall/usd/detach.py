@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, Vt
 
+from lightfall.assets import unique_temp
 from lightfall.errors import LightfallError
 from lightfall.scene import ID_STRIDE
 from lightfall.usd import files
@@ -108,7 +109,7 @@ def write_detach_layer(path: str | Path, source: str | Path, instancer: str, ids
         v = own_attr.Get(Usd.TimeCode(t)) if own_attr.HasAuthoredValue() else None
         return np.asarray(v if v is not None else [], dtype=np.int64)
 
-    tmp = files.temp_path(path)
+    tmp = unique_temp(path)
     try:
         layer = Sdf.Layer.CreateNew(str(tmp))
         if layer is None:

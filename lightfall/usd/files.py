@@ -39,11 +39,6 @@ def output_format(path: Path, fmt: str | None) -> str:
     return fmt
 
 
-def temp_path(path: Path) -> Path:
-    """A temporary file name beside ``path``, unique to this process and write."""
-    return path.parent / f".{path.name}.{os.getpid()}-{secrets.token_hex(4)}.tmp{path.suffix}"
-
-
 def clip_dirs(path: Path) -> tuple[Path, Path]:
     """A new clip folder for the output ``path`` (``<stem>.clips.<random>``) and the temporary
     name it is written under until the output is closed (``.<folder>.<pid>.tmp``)."""

@@ -22,6 +22,7 @@ from typing import Sequence
 import numpy as np
 from pxr import Sdf
 
+from lightfall.assets import unique_temp
 from lightfall.errors import LightfallError
 from lightfall.population import FIRST_FREE_STREAM, uniform
 from lightfall.scene import FRAMES_PER_CLIP
@@ -155,7 +156,7 @@ class InstancerWriter:
         self._clips: ClipWriters | None = None
 
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self.temp_path = tmp = files.temp_path(self.path)
+        self.temp_path = tmp = unique_temp(self.path)
         #: the clip folder (``writers > 1``): where it goes (named by the output's stem and a stamp
         #: of what it holds: :func:`clip_stamp`), and where it is written until close
         self.clip_dir = self.temp_clip_dir = None
