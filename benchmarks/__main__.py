@@ -42,7 +42,7 @@ def versions() -> dict:
 
     out = {"python": platform.python_version(), "warp": warp.config.version, "numpy": numpy.__version__}
     try:
-        from lightfall.usd import usd_version
+        from lightfall.output.stage import usd_version
 
         out["usd"] = usd_version()
     except ImportError:

@@ -8,7 +8,7 @@ still in SD and most of regimes 5-6 still planar (grouped by regime, 82 % of war
 both planar and Eq. 7 bodies); after 300 frames nearly all are in their main regime (8 %; the
 steady state of a long shot). The GPU cases warm up 300 frames (a third of a second), the CPU
 ones 30 (no warps there); ``graph`` replays each frame as one CUDA graph (GPU only);
-``options`` the Simulator's :class:`lightfall.types.LaunchOptions` (default: the defaults);
+``options`` the Simulator's :class:`lightfall.simulation.types.LaunchOptions` (default: the defaults);
 ``group_bodies=False`` keeps the bodies in their given (mixed) order on a GPU, where they are
 grouped by regime by default (names ``*_ungrouped``); ``fps`` other than 60 changes the step,
 and so how many bodies splice per step.
@@ -43,7 +43,7 @@ def bytes_per_step(substeps: int = 1, wind: bool = False) -> float:
 
 
 def population_arrays(n: int, seed: int = 1) -> dict:
-    """The benchmark's bodies as :func:`lightfall.simulator.build_model` keyword arguments:
+    """The benchmark's bodies as :func:`lightfall.simulation.simulator.build_model` keyword arguments:
     mixed regimes and sizes, released high enough not to land while timed."""
     rng = np.random.default_rng(seed)
     return dict(speed=rng.uniform(0.15, 1.5, n), chord=rng.uniform(0.01, 0.06, n), regime=rng.integers(1, 7, n),
@@ -51,7 +51,7 @@ def population_arrays(n: int, seed: int = 1) -> dict:
 
 
 def population(n: int, database, device, seed: int = 1, group_bodies: bool | None = None):
-    from lightfall.simulator import build_model
+    from lightfall.simulation.simulator import build_model
 
     return build_model(**population_arrays(n, seed), database=database, seed=seed, device=device,
                        group_bodies=group_bodies)
@@ -70,9 +70,9 @@ def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int 
         substeps: int = 1, wind: bool = False, graph: bool = True, database=None, warmup_frames: int = 30,
         fps: float = 60.0, options=None, group_bodies: bool | None = None,
         prefix: str = "advance") -> list[dict]:
-    from lightfall.database import load_database
-    from lightfall.simulator import Simulator
-    from lightfall.types import LaunchOptions
+    from lightfall.physics.database import load_database
+    from lightfall.simulation.simulator import Simulator
+    from lightfall.simulation.types import LaunchOptions
 
     options = LaunchOptions() if options is None else options
 
@@ -84,7 +84,7 @@ def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int 
         model = population(n, database, device, group_bodies=group_bodies)
         wind_obj = None
         if wind:
-            from lightfall.wind import Wind, WindSettings
+            from lightfall.shot.wind import Wind, WindSettings
 
             wind_obj = Wind(WindSettings(speed=5.0, reference_height=10.0, cells=128, seed=2), device)
         sim = Simulator(model, fps=fps, substeps=substeps, wind=wind_obj, noise_amplitude=0.3 if wind else 0.0,

@@ -1,6 +1,6 @@
 """The GPU's advance kernel under register caps, fast math, block sizes and bodies grouped or
 mixed, side by side: for each (cap, fast math, block) triple, a
-:class:`lightfall.types.LaunchOptions` (CUDA ``__maxnreg__``, 0 = the compiler's choice; each
+:class:`lightfall.simulation.types.LaunchOptions` (CUDA ``__maxnreg__``, 0 = the compiler's choice; each
 (cap, fast math) pair a kernel module of its own, built on first use), :mod:`benchmarks.advance`
 is timed for each step (``fps_values``) and grouping. Names:
 ``advance_tune.r<cap>[.fast].b<block>[.fps<f>].<grouped|mixed>.<n>`` (fps named when not 60).
@@ -18,7 +18,7 @@ def run(device="cuda:0", n_values=(4_000_000,), caps=(0, 64, 96), fast_math=(1, 
     import warp as wp
 
     from benchmarks.advance import run as advance
-    from lightfall.types import LaunchOptions
+    from lightfall.simulation.types import LaunchOptions
 
     device = wp.get_device(device)
     if not device.is_cuda:

@@ -7,7 +7,7 @@ import time
 
 
 def run(device="cpu", repeat: int = 2) -> list[dict]:
-    from lightfall.database import DatabaseParams, build_database
+    from lightfall.physics.database import DatabaseParams, build_database
 
     build_database(DatabaseParams(), device=device)  # compiles the RK4 kernels
     times = []

@@ -28,7 +28,7 @@ import time
 from contextlib import redirect_stderr, redirect_stdout
 from pathlib import Path
 
-from lightfall.farm import chunk_dir
+from lightfall.output.farm import chunk_dir
 
 ROOT = Path(__file__).resolve().parents[1]
 #: Seconds a single run may take before it counts as a hang.
@@ -550,7 +550,7 @@ def run_farm_case(rng: random.Random, case: Path) -> dict:
         write_npz(job / "w.npz", {"velocity": np.full((3, 3, 3, 3), 5.0), "voxel_size": np.float64(2.0),
                                   "origin": np.array([-3.0, -3.0, 0.0])})
     cli(run + ["--frame-range", "3-4"])
-    chunks = chunk_dir(job / "out.usdc")  # the chunk files' folder (lightfall.farm)
+    chunks = chunk_dir(job / "out.usdc")  # the chunk files' folder (lightfall.output.farm)
     first, second = chunks / "out.0001_0002.usdc", chunks / "out.0003_0004.usdc"
     if fault == "asset edited after the tasks":
         write_npz(job / "w.npz", {"velocity": np.zeros((3, 3, 3, 3)), "voxel_size": np.float64(2.0)})

@@ -3,7 +3,7 @@ local memory per thread (the stack frame: spilled registers and local arrays) an
 machine code, for sm_90 (H100 / H200) through the NVRTC that the warp-lang wheel ships.
 
 For each (register cap, fast math) pair the kernel variant of
-:class:`lightfall.types.LaunchOptions` (``lightfall.kernels.motion.advance_kernel``, a module
+:class:`lightfall.simulation.types.LaunchOptions` (``lightfall.kernels.motion.advance_kernel``, a module
 of its own) is compiled ahead of time (``wp.compile_aot_module``); the figures come from the
 cubin's ``.nv.info`` attributes (EIATTR_REGCOUNT, EIATTR_FRAME_SIZE) and its ``.text``
 sections, read with pyelftools. Names: ``kernel_build.r<cap>[.fast].advance_bodies``, metrics
@@ -50,7 +50,7 @@ def cubin_kernels(path: Path) -> dict:
 
 def build(options, arch: int = 90, shot: bool = False) -> dict:
     """{"registers", "local_bytes", "code_bytes"} of the advance kernel built for ``options``
-    (a :class:`lightfall.types.LaunchOptions`) and sm_<arch>; ``shot``: its variant with the
+    (a :class:`lightfall.simulation.types.LaunchOptions`) and sm_<arch>; ``shot``: its variant with the
     user's meshes and wind volume."""
     import warp as wp
 
@@ -74,7 +74,7 @@ def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, repeat: int = 1, shot=(0
     exact). Names ``kernel_build.r<cap>[.fast][.shot].advance_bodies``."""
     import warp as wp
 
-    from lightfall.types import LaunchOptions
+    from lightfall.simulation.types import LaunchOptions
 
     wp.config.quiet = True
     wp.init()

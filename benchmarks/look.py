@@ -6,7 +6,7 @@
 Each case runs ``lightfall run`` on a bundled scene (single-body scenes scaled to 200 drops from
 one point, the big ones scaled down), then ``lightfall stats --json`` on the file, and prints one
 Markdown row per emitter with the metrics the goals are stated in (``GOALS``; definitions in
-:mod:`lightfall.stats`). The JSON of every file goes to ``DIR/look-<scene>.json``.
+:mod:`lightfall.analysis.stats`). The JSON of every file goes to ``DIR/look-<scene>.json``.
 """
 
 from __future__ import annotations

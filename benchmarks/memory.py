@@ -16,8 +16,8 @@ def device_bytes(n: int, device: str) -> int:
     """Mempool high-water mark (bytes) of this process after building a Simulator of ``n``
     bench bodies on ``device`` and advancing it one frame."""
     from benchmarks.advance import population
-    from lightfall.database import load_database
-    from lightfall.simulator import Simulator
+    from lightfall.physics.database import load_database
+    from lightfall.simulation.simulator import Simulator
 
     wp.config.log_level = wp.LOG_WARNING
     device = wp.get_device(device)
@@ -29,7 +29,7 @@ def device_bytes(n: int, device: str) -> int:
 
 
 def run(device="cpu", n_values=(1_000_000,), repeat: int = 1) -> list[dict]:
-    from lightfall.run import estimate_memory
+    from lightfall.output.run import estimate_memory
 
     device = wp.get_device(device)
     out = []

@@ -59,7 +59,7 @@ def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
 
 
 def _scene(name: str, bodies: int, frames: int, **overrides):
-    from lightfall.scene import load_scene, scaled
+    from lightfall.scene.schema import load_scene, scaled
 
     scene = load_scene(ROOT / "scenes" / f"{name}.toml", {"scene.frames": frames, **overrides})
     return scaled(scene, bodies / scene.total_count) if scene.total_count != bodies else scene
@@ -67,7 +67,7 @@ def _scene(name: str, bodies: int, frames: int, **overrides):
 
 def reference(name: str, bodies: int, frames: int, offsets=OFFSETS) -> dict:
     """The 16x-fps run's states at every frame k + o (o in ``offsets`` and 0): {(k, o): frame}."""
-    from lightfall.run import scene_simulator
+    from lightfall.output.run import scene_simulator
 
     base = _scene(name, bodies, frames)
     fine = _scene(name, bodies, frames * FINE, **{"scene.fps": base.fps * FINE, "scene.substeps": 1})
@@ -97,9 +97,9 @@ def _read(stage, paths, attr, t) -> np.ndarray:
 def measure(name: str, bodies: int, frames: int, ref: dict, work: Path) -> list[dict]:
     from pxr import Usd
 
-    from lightfall.population import sample_population
-    from lightfall.run import run_scene
-    from lightfall.usd.axes import quat_mul, quat_y_to_z, y_to_z
+    from lightfall.scene.population import sample_population
+    from lightfall.output.run import run_scene
+    from lightfall.shot.axes import quat_mul, quat_y_to_z, y_to_z
 
     rows = []
     anchors = {}  # frame k: the simulated pose at the frame (positions, orientations), from a 1-sample run

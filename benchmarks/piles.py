@@ -291,9 +291,9 @@ def cost(args) -> dict:
     a pile for reference (docs/performance.md)."""
     import warp as wp
 
-    from lightfall.database import load_database
-    from lightfall.pile import PileConfig, PileState
-    from lightfall.simulator import Simulator, build_model
+    from lightfall.physics.database import load_database
+    from lightfall.scene.pile import PileConfig, PileState
+    from lightfall.simulation.simulator import Simulator, build_model
 
     n = args.count
     rng = np.random.default_rng(3)

@@ -3,7 +3,7 @@ bench population of N bodies, warms it up (``--warmup`` frames, 300) and advance
 more frames without a CUDA graph, so that a profiler (``ncu -k regex:advance --launch-skip
 ...``) sees each launch of ``advance_bodies`` by name. ``--mixed`` keeps the bodies ungrouped;
 ``--precise`` and ``--max-registers`` pick the kernel variant
-(:class:`lightfall.types.LaunchOptions`). Prints the share of bodies that spliced per step and
+(:class:`lightfall.simulation.types.LaunchOptions`). Prints the share of bodies that spliced per step and
 of warps (32 consecutive slots) that hold both planar and Eq. 7 bodies."""
 
 from __future__ import annotations
@@ -27,9 +27,9 @@ def main(argv=None) -> int:
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     from benchmarks.advance import population
-    from lightfall.database import load_database
-    from lightfall.simulator import Simulator
-    from lightfall.types import LaunchOptions
+    from lightfall.physics.database import load_database
+    from lightfall.simulation.simulator import Simulator
+    from lightfall.simulation.types import LaunchOptions
 
     device = wp.get_device(args.device)
     sim = Simulator(population(args.n, load_database(), device, group_bodies=not args.mixed), fps=60.0, use_graph=False,

@@ -3,7 +3,7 @@ instead of the trajectory database), in Warp on the same device, one thread per 
 
 Eq. 4 in its nondimensional reading (m = g = chord = 1) has the time unit sqrt(L / g); for the
 aluminium coin of docs/design.md's example bodies (L = 2 cm) that is 45 ms, so one 60 fps frame
-is 0.37 units and, at the step dt = 0.002 the database is built with (RK4 on Eq. 4 needs it: lightfall.database), 185 RK4
+is 0.37 units and, at the step dt = 0.002 the database is built with (RK4 on Eq. 4 needs it: lightfall.physics.database), 185 RK4
 steps. The figure is body-frames per second (one frame of pose per body), comparable to the
 advance kernel's body-steps at one step per frame.
 """
@@ -21,7 +21,7 @@ DT = 0.002  # model time units
 
 
 def run(device="cpu", n_values=(1_000, 100_000), frames: int = 2, repeat: int = 3) -> list[dict]:
-    from lightfall.orientation import Eq4Params, integrate
+    from lightfall.physics.orientation import Eq4Params, integrate
 
     device = wp.get_device(device)
     unit = math.sqrt(CHORD / 9.81)

@@ -1,4 +1,4 @@
-"""The size check of `lightfall run` (lightfall.run.check_memory) against real runs: each
+"""The size check of `lightfall run` (lightfall.output.run.check_memory) against real runs: each
 configuration (bodies x frames x format x writers x wind grid) runs in its own process; its
 peak host memory (VmHWM) and the bytes it wrote are compared with the estimate the run is
 checked against before it starts (PROCESS_BYTES + host + device arrays on the CPU device).
@@ -32,8 +32,8 @@ CONFIGS = [
 
 
 def measure(scene, scale, fmt, writers, frames, cells, slices, tmp: Path) -> dict:
-    from lightfall.run import PROCESS_BYTES, estimate_memory, scene_wind_settings
-    from lightfall.scene import load_scene, scaled
+    from lightfall.output.run import PROCESS_BYTES, estimate_memory, scene_wind_settings
+    from lightfall.scene.schema import load_scene, scaled
 
     path = ROOT / "scenes" / f"{scene}.toml"
     if cells is not None:
@@ -72,7 +72,7 @@ def main(argv=None) -> int:
     res = ROOT / "benchmarks" / "results"
     (res / "cpu-run-size.json").write_text(json.dumps(rows, indent=1))
     lines = ["# The size check against real runs (CPU)", "",
-             "Estimate = lightfall.run.estimate_memory + PROCESS_BYTES (host; on the CPU device the device arrays "
+             "Estimate = lightfall.output.run.estimate_memory + PROCESS_BYTES (host; on the CPU device the device arrays "
              "are host memory too) and its output_bytes; measured = the run's peak VmHWM and its bytes on disk. "
              "Error = estimate / measured - 1 (> 0: the check is on the safe side). With 2 writers the estimate "
              "also holds the writer processes' unsaved samples (W x 256 MiB at most), which the parent's VmHWM "

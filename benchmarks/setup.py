@@ -1,7 +1,7 @@
 """Set-up of `lightfall run` (everything before the first frame: bodies sampled, simulator and
 wind built, writer started) at a given number of bodies, split by phase.
 
-Each timing is one :func:`lightfall.run.run_scene` of ``frames`` frames in this process (imports
+Each timing is one :func:`lightfall.output.run.run_scene` of ``frames`` frames in this process (imports
 and the kernel cache warm: a first untimed run builds it). The phases are timed by wrapping the
 pipeline's own functions for the run, so the figures are those of the code users run; a nested
 phase (``build_model.body_variety``, ``wind.synthesize``) is part of its parent, ``other`` is the
@@ -21,18 +21,18 @@ ROOT = Path(__file__).resolve().parents[1]
 #: (module, attribute, phase name): top-level phases of the set-up (run_scene -> simulate ->
 #: scene_simulator) and the nested ones reported inside them.
 PHASES = (
-    ("lightfall.run", "check_memory", "check_memory"),
-    ("lightfall.run", "sample_population", "sample_population"),
-    ("lightfall.sinks", "UsdSink.begin", "writer_begin"),
-    ("lightfall.run", "scene_bodies", "scene_bodies"),
-    ("lightfall.run", "load_database", "load_database"),
-    ("lightfall.run", "build_model", "build_model"),
-    ("lightfall.simulator", "body_variety", "build_model.body_variety"),
-    ("lightfall.run", "scene_wind", "scene_wind"),
-    ("lightfall.wind", "synthesize", "wind.synthesize"),
-    ("lightfall.run", "scene_colliders", "scene_colliders"),
-    ("lightfall.run", "Simulator", "simulator_init"),
-    ("lightfall.sinks", "UsdSink.attach", "writer_attach"),
+    ("lightfall.output.run", "check_memory", "check_memory"),
+    ("lightfall.output.run", "sample_population", "sample_population"),
+    ("lightfall.output.sinks", "UsdSink.begin", "writer_begin"),
+    ("lightfall.output.run", "scene_bodies", "scene_bodies"),
+    ("lightfall.output.run", "load_database", "load_database"),
+    ("lightfall.output.run", "build_model", "build_model"),
+    ("lightfall.simulation.simulator", "body_variety", "build_model.body_variety"),
+    ("lightfall.output.run", "scene_wind", "scene_wind"),
+    ("lightfall.shot.wind", "synthesize", "wind.synthesize"),
+    ("lightfall.output.run", "scene_colliders", "scene_colliders"),
+    ("lightfall.output.run", "Simulator", "simulator_init"),
+    ("lightfall.output.sinks", "UsdSink.attach", "writer_attach"),
 )
 
 
@@ -71,7 +71,7 @@ def phase_timers(totals: dict):
 
 def setup_once(scene, device, out: Path) -> dict:
     """One run of ``scene``: its set-up seconds (``setup_s`` of the run's summary) and each phase's."""
-    from lightfall.run import run_scene
+    from lightfall.output.run import run_scene
 
     totals: dict = {}
     with phase_timers(totals):
@@ -87,7 +87,7 @@ def run(device="cpu", scene: str = "autumn_forest", n_values=(100_000, 1_000_000
         repeat: int = 3) -> list[dict]:
     """Set-up seconds of ``scene`` scaled to each body count of ``n_values`` (median of
     ``repeat`` runs), and the median seconds of each phase (``setup.<n>.<phase>``)."""
-    from lightfall.scene import load_scene, scaled
+    from lightfall.scene.schema import load_scene, scaled
 
     base = load_scene(ROOT / "scenes" / f"{scene}.toml", {"scene.frames": frames})
     rows = []

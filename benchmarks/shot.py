@@ -29,7 +29,7 @@ HERE = Path(__file__).resolve().parent
 
 def terrain(triangles: int):
     """Vertices and triangles of a 100 m x 100 m height field of about ``triangles``."""
-    from lightfall.colliders import heightfield_triangles
+    from lightfall.shot.colliders import heightfield_triangles
 
     n = int(round(np.sqrt(triangles / 2))) + 1
     x = np.linspace(-50, 50, n)
@@ -39,7 +39,7 @@ def terrain(triangles: int):
 
 
 def wind_volume(device):
-    from lightfall.wind import WindVolume, volume_from_grid
+    from lightfall.shot.wind import WindVolume, volume_from_grid
 
     ax = [np.arange(-50, 51, 1.0), np.arange(-50, 51, 1.0), np.arange(-1, 11, 1.0)]
     X = np.stack(np.meshgrid(*ax, indexing="ij"), axis=-1)
@@ -51,7 +51,7 @@ def wind_volume(device):
 
 def make_simulator(n: int, database, device, colliders=None, volume=None, max_registers=None):
     from benchmarks.advance import population_arrays
-    from lightfall.simulator import Simulator, build_model
+    from lightfall.simulation.simulator import Simulator, build_model
 
     arrays = population_arrays(n)
     rng = np.random.default_rng(2)
@@ -65,7 +65,7 @@ def make_simulator(n: int, database, device, colliders=None, volume=None, max_re
         extra["colliders"] = colliders
     if volume is not None:
         extra["wind_volume"] = volume
-    from lightfall.types import LaunchOptions
+    from lightfall.simulation.types import LaunchOptions
 
     return Simulator(model, fps=24.0, substeps=1, options=LaunchOptions(max_registers=max_registers), **extra)
 
@@ -92,8 +92,8 @@ def main(argv=None) -> dict:
                     help="the advance kernels' register cap (LaunchOptions.max_registers; default: each variant's)")
     args = ap.parse_args(argv)
 
-    from lightfall.colliders import ColliderSet
-    from lightfall.database import load_database
+    from lightfall.shot.colliders import ColliderSet
+    from lightfall.physics.database import load_database
 
     device = wp.get_device(args.device)
     database = load_database()

@@ -30,7 +30,7 @@ def run(device="cpu", scene: str = "tree", count_scale: float = 5.0, seconds: fl
     """One view of ``scene`` for ``seconds``: the first half plain, then ``restarts`` seed changes
     over a quarter and as many wind speed changes over the last (the wind's synthesis is part of
     those restarts), with ``fps`` overriding the scene's."""
-    from lightfall.view import LiveView, Page
+    from lightfall.analysis.view import LiveView, Page
 
     page = Page(host="127.0.0.1", port=0)
     over = {"scene.fps": fps} if fps else {}

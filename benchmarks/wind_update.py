@@ -1,6 +1,6 @@
 """Per-frame cost of the wind update: rewriting the shared grid, one thread per node,
-16 B-spline taps in each of two time slices (:meth:`lightfall.wind.Wind.update`, one launch;
-:meth:`~lightfall.wind.Wind.advance`, two launches with the clock kept on the device).
+16 B-spline taps in each of two time slices (:meth:`lightfall.shot.wind.Wind.update`, one launch;
+:meth:`~lightfall.shot.wind.Wind.advance`, two launches with the clock kept on the device).
 
 The paper's figure to compare with (Xie & Miyata 2013, Sect. 6.1): "the consumed time per
 timestep: a 2D grid, 100 x 100, required 8 ms; a 3D grid, 100 x 100 x 100, required 1,363 ms"
@@ -36,7 +36,7 @@ def run(device, sizes=(128, 256, 512), repeat: int = 100, warmup: int = 5) -> li
     ``repeat`` timed frames each (after ``warmup``). Returns one dict per size and mode."""
     import warp as wp
 
-    from lightfall.wind import Wind, WindSettings
+    from lightfall.shot.wind import Wind, WindSettings
 
     wp.init()
     device = wp.get_device(device)

@@ -11,7 +11,7 @@ times; the figures are the medians (and the range) of body-frames/s over the who
 the frame loop, and the medians of the split simulate / copy (the sub-frame samples are
 simulated in "copy") / USD write, with the file size. ``--prepare`` also times, in this process,
 one frame's preparation for the writer at the scene's size: on the host (NumPy, as the writer
-did before) and on the device (lightfall.usd.device) with the Vt arrays made from it.
+did before) and on the device (lightfall.output.device) with the Vt arrays made from it.
 """
 
 from __future__ import annotations
@@ -49,17 +49,17 @@ def run_case(checkout: Path | None, scene: str, scale: float, frames: int, sampl
 
 def prepare_times(scene_name: str, scale: float, device: str, repeat: int = 15) -> str:
     """One frame's preparation for the writer, host (NumPy) against device, alternated, median
-    (ms): the arrays every frame needs, as Vt arrays (lightfall.usd.samples.frame_samples)."""
+    (ms): the arrays every frame needs, as Vt arrays (lightfall.output.samples.frame_samples)."""
     import time
 
     import warp as wp
 
-    from lightfall.population import sample_population
-    from lightfall.run import scene_simulator
-    from lightfall.scene import load_scene, scaled
-    from lightfall.usd import InstancerWriter
-    from lightfall.usd.device import DeviceFrames
-    from lightfall.usd.samples import frame_samples
+    from lightfall.scene.population import sample_population
+    from lightfall.output.run import scene_simulator
+    from lightfall.scene.schema import load_scene, scaled
+    from lightfall.output.writer import InstancerWriter
+    from lightfall.output.device import DeviceFrames
+    from lightfall.output.samples import frame_samples
 
     scene = scaled(load_scene(ROOT / "scenes" / f"{scene_name}.toml", {"scene.frames": 2}), scale)
     pop = sample_population(scene)

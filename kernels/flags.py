@@ -1,12 +1,12 @@
 """The six primitive motions, the bit layout of ``State.flags`` and the segment kinds, shared
-by the host (:mod:`lightfall.primitives`' motion table, :mod:`lightfall.types`,
-:mod:`lightfall.simulator`) and the kernels: one definition, as Python enums, and the
+by the host (:mod:`lightfall.physics.primitives`' motion table, :mod:`lightfall.simulation.types`,
+:mod:`lightfall.simulation.simulator`) and the kernels: one definition, as Python enums, and the
 ``wp.constant`` copies derived from them that the kernels read (``MOTION_SD`` .. ``MOTION_PS``,
 ``FLAG_*``, ``KIND_*``).
 
 :class:`Motion` is the one name of a primitive motion everywhere: a body's Markov state, its
-main regime (:data:`lightfall.phase.Regime` is this enum), the rows and columns of the Markov
-tables, the keys of the host's motion table (:data:`lightfall.primitives.MOTIONS`: names,
+main regime (:data:`lightfall.physics.phase.Regime` is this enum), the rows and columns of the Markov
+tables, the keys of the host's motion table (:data:`lightfall.physics.primitives.MOTIONS`: names,
 colours, deviation coefficients, each regime's chain) from which every per-motion table shape
 is derived (:data:`MOTION_COUNT`). Two families of path (docs/design.md §5):
 

@@ -100,7 +100,7 @@ def settle_pose(elapsed: float, settle_time: float, contact: wp.vec3, slide: wp.
 
 # ----------------------------------------------------------------------------------------------
 # Terrain and colliders (wp.Mesh): the landing above, generalised from the plane z = ground to a
-# surface's tangent plane at the contact (docs/design.md §13). Host side: lightfall.colliders.
+# surface's tangent plane at the contact (docs/design.md §13). Host side: lightfall.shot.colliders.
 
 
 class Response(IntEnum):
@@ -131,7 +131,7 @@ class MeshRecord:
 
 @wp.struct
 class Colliders:
-    """The meshes bodies land on (lightfall.colliders.ColliderSet), one record each (a small
+    """The meshes bodies land on (lightfall.shot.colliders.ColliderSet), one record each (a small
     struct: the CPU backend passes it to every thread by value)."""
 
     count: int  # meshes

@@ -9,7 +9,7 @@ One thread per body. A body is always inside one *segment* of a primitive motion
   z = h - U t with psi = psi0 + spin tau, banking toward the centre, heading along the path.
 
 tau = Omega t is the segment's own time. At every segment boundary (tau >= duration) the body
-takes one Markov step (its main regime's chain, lightfall.markov) and the trajectory-search
+takes one Markov step (its main regime's chain, lightfall.physics.markov) and the trajectory-search
 tree picks the next segment: PF alternates glide sides, PT keeps its side with tumbling
 half-turns, TC draws side, kind and scale r at random. Every body has its own motion: the
 Model's per-body U, Omega and factors (Model.body_variety: amplitude, bank, wind lean), and each
@@ -99,7 +99,7 @@ SampleRecord = wp.types.vector(length=8, dtype=wp.float32)
 
 @wp.struct
 class Database:
-    """The packed trajectory database (lightfall.database), as the kernels receive it."""
+    """The packed trajectory database (lightfall.physics.database), as the kernels receive it."""
 
     samples_per_segment: int
     segment_count: int
@@ -120,7 +120,7 @@ class Database:
 
 @wp.struct
 class MotionConstants:
-    """Shared constants (lightfall.primitives.MotionParams plus the Markov tables)."""
+    """Shared constants (lightfall.physics.primitives.MotionParams plus the Markov tables)."""
 
     seed: int
     markov_cdf: wp.array(dtype=float)  # (M^3,) [k-1][i-1][j-1] cumulative, M = MOTION_COUNT
@@ -155,7 +155,7 @@ class MotionConstants:
 
 @wp.struct
 class WindInput:
-    """The shared 2D wind grid (lightfall.wind.Wind) and how bodies ride it."""
+    """The shared 2D wind grid (lightfall.shot.wind.Wind) and how bodies ride it."""
 
     enabled: int
     grid_now: wp.array2d(dtype=wp.vec3)  # m/s at the reference height, at the frame's start
@@ -173,7 +173,7 @@ class WindInput:
 @wp.struct
 class Bodies:
     """The per-body arrays a step reads and writes: the Model's, the State's and its outputs
-    (lightfall.types), N = body_count; each body reads and writes only its own entries."""
+    (lightfall.simulation.types), N = body_count; each body reads and writes only its own entries."""
 
     # Model:
     speed: wp.array(dtype=float)  # (N,) terminal descent speed U, m/s
@@ -745,7 +745,7 @@ def load_segment(i: int, flags: int, omega: float, bodies: Bodies) -> Segment:
 
 @wp.struct
 class Release:
-    """What a release reads besides :class:`Bodies` (the Model's, lightfall.types), N bodies."""
+    """What a release reads besides :class:`Bodies` (the Model's, lightfall.simulation.types), N bodies."""
 
     body_id: wp.array(dtype=wp.int32)  # (N,) global id: the PCG stream's offset
     regime: wp.array(dtype=wp.int32)  # (N,) main regime k, a Motion
@@ -1433,7 +1433,7 @@ def touch_surface(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, c: C
 @wp.func
 def settle_step(i: int, flags_in: int, bodies: Bodies, launch: Launch) -> SettleStart:
     """A step of body ``i``'s settle: its state in the fields the flight no longer uses
-    (lightfall.types.State: segment_origin, blend_velocity, splice_orientation, segment_time);
+    (lightfall.simulation.types.State: segment_origin, blend_velocity, splice_orientation, segment_time);
     no wind moves it."""
     st = SettleStart()
     st.flags = flags_in
@@ -1638,7 +1638,7 @@ def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = 
     Both take the pile after the Launch (:class:`~lightfall.kernels.pile.PileInput`: one record
     or none; a struct of many arrays, read only by resting bodies, never copied into a flying
     body's step).
-    ``lightfall.types.LaunchOptions`` validates and documents them; benchmarks/kernel_build.py
+    ``lightfall.simulation.types.LaunchOptions`` validates and documents them; benchmarks/kernel_build.py
     shows what each pair compiles to."""
     name = ("advance_bodies" + ("_shot" if shot else "") + ("" if fast_math else "_precise")
             + (f"_r{max_registers}" if max_registers else ""))

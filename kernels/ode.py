@@ -1,7 +1,7 @@
 """Classical fourth-order Runge-Kutta of the planar falling-plate ODEs, one thread per parameter set.
 
 Two models, both in float64 (the RK4 order test needs the round-off far below the truncation
-error). Host code (parameters, launching, analysis) is :mod:`lightfall.orientation`.
+error). Host code (parameters, launching, analysis) is :mod:`lightfall.physics.orientation`.
 
 **Eq. 4** of Xie & Miyata 2013 (the Tanabe-Kaneko form) in the nondimensional reading of
 docs/design.md (Eq. 4 conventions): mass, gravity and chord are 1, gravity ``-gravity`` is added to the vertical

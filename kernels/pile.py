@@ -1,11 +1,11 @@
 """Piles: landed bodies resting on each other, moving colliders pushing them, the wind lifting
-them again (Warp functions; docs/design.md §20, host side lightfall.pile).
+them again (Warp functions; docs/design.md §20, host side lightfall.scene.pile).
 
 A body in the pile has a *rest pose*: where its settle (lightfall.kernels.landing) ends. The
 rest poses of the previous step are the pile's contact structure: ``rest_point`` /
 ``rest_quat`` / ``rest_rank`` (the step of the body's contact, -1 for a body not in the pile),
 indexed by the model's slot, with a ``wp.HashGrid`` over the rest points of the bodies in the
-pile (rebuilt every frame; lightfall.pile.PileState). A settling body reads only those arrays
+pile (rebuilt every frame; lightfall.scene.pile.PileState). A settling body reads only those arrays
 and writes its own rest pose into the ``next_*`` arrays, which the host copies over the read
 ones after each step: every body reads the same data whatever the launch's split into CPU
 ranges or the order its threads run, and the result depends on no write order.

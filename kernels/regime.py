@@ -1,11 +1,11 @@
 """Intermittent regimes and smooth splices (docs/design.md §19), the kernels' side.
 
-- **Episodes.** A body near the flutter-tumble boundary (lightfall.regimes) is not of one
+- **Episodes.** A body near the flutter-tumble boundary (lightfall.physics.regimes) is not of one
   primitive motion: it flutters (PF) for a while, tumbles (PT) for a while, and passes from one
   to the other now and then through a chaotic segment (TC). Its main regime is TC and its
   ``Model.body_episode`` holds (p_F, p_T): the probabilities that a flutter / tumble episode
   ends at a segment boundary (one per half period: geometric episodes of mean 1 / p segments);
-  (0, 0) for every other body, which follows its regime's Markov chain (lightfall.markov).
+  (0, 0) for every other body, which follows its regime's Markov chain (lightfall.physics.markov).
 - **Smooth splices.** The orientation offset that turns out after a splice (or a release)
   starts with the rate mismatch between the old motion and the new one, so that the orientation
   and its rate are both continuous: the offset rotation vector is r(tau) = (r0 + r1 tau)

@@ -1,5 +1,5 @@
 """The beginning of every fall: the release transient (docs/design.md, "Release transients:
-launch, jets and wind pick-up"); host side :mod:`lightfall.launch`.
+launch, jets and wind pick-up"); host side :mod:`lightfall.scene.launch`.
 
 A released body starts with the velocity and angular velocity it has (zero, its emitter's
 launch, or its source's) and is a body in its *transient* (``FLAG_TRANSIENT``,
@@ -56,7 +56,7 @@ MAX_DRAG_SUBSTEPS = wp.constant(32)
 
 @wp.struct
 class Jet:
-    """A round turbulent jet (lightfall.launch.JetConfig), as the kernels read it."""
+    """A round turbulent jet (lightfall.scene.launch.JetConfig), as the kernels read it."""
 
     origin: wp.vec3  # m, z up: the nozzle's centre
     direction: wp.vec3  # unit vector along the jet's axis

@@ -1,4 +1,4 @@
-"""Warp kernels of the wind field (paper Sect. 6; docs/design.md, wind); host code is :mod:`lightfall.wind`.
+"""Warp kernels of the wind field (paper Sect. 6; docs/design.md, wind); host code is :mod:`lightfall.shot.wind`.
 
 Device layout (all float32 unless said):
 
@@ -48,7 +48,7 @@ class WindFrame:
 @wp.func
 def _bspline_weights(t: float) -> wp.vec4:
     """Uniform cubic B-spline weights of taps -1, 0, 1, 2 at fraction t in [0, 1) (sum 1).
-    Applied to prefiltered coefficients (see :mod:`lightfall.wind`), they interpolate the samples."""
+    Applied to prefiltered coefficients (see :mod:`lightfall.shot.wind`), they interpolate the samples."""
     s = 1.0 - t
     t2 = t * t
     t3 = t2 * t
@@ -368,7 +368,7 @@ def sample_wind_points(
 
 
 # ----------------------------------------------------------------------------------------------
-# The user's wind volume (lightfall.wind.WindVolume): a velocity field from a file, sampled
+# The user's wind volume (lightfall.shot.wind.WindVolume): a velocity field from a file, sampled
 # trilinearly with Warp's own wp.Volume (NanoVDB) sampler.
 
 

@@ -1,14 +1,15 @@
 """lightfall: GPU-parallel batch simulation of falling lightweight bodies for visual effects.
 
-The pipeline, one module each:
+The pipeline, one layer a package, lowest first (docs/design.md §21):
 
-- :mod:`lightfall.bodies`    body shape + fluid -> U, Re, I* (paper Sect. 4.1, Eqs. 1-3)
-- :mod:`lightfall.phase`     the Re-I* phase diagram -> main regime L1..L6 (Fig. 3)
-- :mod:`lightfall.database`  precomputed trajectory database (Sect. 4.2)
-- :mod:`lightfall.wind`      fBm spectral wind field on a shared 2D grid (Sect. 6)
-- :mod:`lightfall.simulator` Model / State / step: every body advanced in parallel (Sects. 4.3, 5)
-- :mod:`lightfall.scene`     scene files (TOML) -> emitters and bodies
-- :mod:`lightfall.usd`       streamed UsdGeom.PointInstancer output
+- :mod:`lightfall.physics`     bodies, the phase diagram, the six motions and their chains, the
+  trajectory database (paper Sects. 4.1-4.3)
+- :mod:`lightfall.shot`        the user's files: assets, terrain and colliders, wind, USD sources
+- :mod:`lightfall.scene`       the scene's schema and the bodies drawn from it
+- :mod:`lightfall.simulation`  Model / State / step: every body advanced in parallel (Sects. 4.3, 5)
+- :mod:`lightfall.output`      frame sinks: the streamed UsdGeom.PointInstancer, clips, farm chunks
+- :mod:`lightfall.analysis`    written files read back: stats, previews, the live view
+- :mod:`lightfall.cli`         the command line
 
 Warp kernels live in :mod:`lightfall.kernels` (the ``kernels/`` folder of the source tree).
 """

@@ -1,6 +1,6 @@
 """Typed configuration with lightfall's one-line messages (pydantic v2).
 
-The scene file (:mod:`lightfall.scene`) and the wind settings (:mod:`lightfall.wind`) are
+The scene file (:mod:`lightfall.scene.schema`) and the wind settings (:mod:`lightfall.shot.wind`) are
 pydantic models built from :class:`Config`; the motion, launch, orientation-model and database
 parameters are frozen dataclasses made by :func:`config_dataclass` on the same settings. Their
 fields hold every default and range once (``Field(gt=..., ge=..., le=...)``, ``Literal``

@@ -23,6 +23,6 @@ def device(request):
 @pytest.fixture(scope="session")
 def database():
     """The default trajectory database (built once, cached on disk by its parameters' hash)."""
-    from lightfall.database import load_database
+    from lightfall.physics.database import load_database
 
     return load_database()

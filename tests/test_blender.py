@@ -37,10 +37,10 @@ def bpy_python() -> str | None:
 def test_blender_draws_each_leaf_where_the_file_says_and_blur_pairs_the_same_leaf(tmp_path):
     from pxr import Usd, UsdGeom
 
-    from lightfall.population import sample_population
-    from lightfall.run import run_scene
-    from lightfall.scene import load_scene, scaled
-    from lightfall.usd.axes import quat_y_to_z, y_to_z
+    from lightfall.scene.population import sample_population
+    from lightfall.output.run import run_scene
+    from lightfall.scene.schema import load_scene, scaled
+    from lightfall.shot.axes import quat_y_to_z, y_to_z
 
     scene = scaled(load_scene(ROOT / "scenes" / "tree.toml", {"scene.frames": 56}), 0.15)
     pop = sample_population(scene)
@@ -129,8 +129,8 @@ def test_blender_draws_the_composed_shot_as_pxr_does(tmp_path, before):
     from pxr import Usd
     from scipy.spatial import cKDTree
 
-    from lightfall.run import run_scene
-    from lightfall.scene import load_scene, scaled
+    from lightfall.output.run import run_scene
+    from lightfall.scene.schema import load_scene, scaled
 
     shot = ROOT / "scenes" / "shot"
     spec = iu.spec_from_file_location("make_assets", shot / "make_assets.py")
@@ -173,8 +173,8 @@ def test_blender_script_gives_confetti_its_colours_and_primvars(tmp_path):
     from pxr import Usd, UsdGeom
 
     from lightfall.cli import main
-    from lightfall.run import run_scene
-    from lightfall.scene import load_scene, scaled
+    from lightfall.output.run import run_scene
+    from lightfall.scene.schema import load_scene, scaled
 
     scene = load_scene(ROOT / "scenes" / "confetti_burst.toml",
                        {"scene.frames": 24, "output.primvars": ["random", "regime", "size", "age", "landed"]})

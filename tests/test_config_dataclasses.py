@@ -7,11 +7,11 @@ import dataclasses
 
 import pytest
 
-from lightfall.database import DatabaseParams
+from lightfall.physics.database import DatabaseParams
 from lightfall.errors import LightfallError
-from lightfall.orientation import APWParams, Eq4Params
-from lightfall.primitives import MotionParams
-from lightfall.types import LaunchOptions
+from lightfall.physics.orientation import APWParams, Eq4Params
+from lightfall.physics.primitives import MotionParams
+from lightfall.simulation.types import LaunchOptions
 
 
 @pytest.mark.parametrize("make, message", [

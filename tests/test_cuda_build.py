@@ -7,7 +7,7 @@ import importlib
 import pytest
 import warp as wp
 
-from lightfall.types import LaunchOptions
+from lightfall.simulation.types import LaunchOptions
 
 #: An ahead-of-time build takes seconds a module: in the full suite, not the quick one.
 pytestmark = pytest.mark.slow

@@ -7,8 +7,8 @@ import math
 import numpy as np
 import pytest
 
-import lightfall.database as dbm
-from lightfall.database import (
+import lightfall.physics.database as dbm
+from lightfall.physics.database import (
     KIND_FLUTTER,
     KIND_TUMBLE,
     SIDE_LEFT,
@@ -180,7 +180,7 @@ def test_device_database_is_the_database_in_the_kernels_layout(db, device):
     """The one device copy the kernels read: each sample one (s, z, ds, dz, theta, dtheta) record,
     and the classes regrouped by (kind, side) with their members and centroids, so that the
     search tree's scan of one group finds the class the host's nearest-centroid rule finds."""
-    from lightfall.simulator import device_database
+    from lightfall.simulation.simulator import device_database
 
     d = device_database(db, device)
     assert d.samples_per_segment == db.samples_per_segment and d.segment_count == db.num_segments

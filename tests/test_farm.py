@@ -21,10 +21,10 @@ from pxr import Sdf, Usd  # noqa: E402
 from lightfall import __version__  # noqa: E402
 from lightfall.cli import main  # noqa: E402
 from lightfall.errors import LightfallError  # noqa: E402
-from lightfall.farm import (FrameRange, assemble, chunk_dir, chunk_path, chunk_problem, parse_frame_range,  # noqa: E402
+from lightfall.output.farm import (FrameRange, assemble, chunk_dir, chunk_path, chunk_problem, parse_frame_range,  # noqa: E402
                             seal_chunk, stamp_path)
-from lightfall.run import run_scene  # noqa: E402
-from lightfall.scene import load_scene  # noqa: E402
+from lightfall.output.run import run_scene  # noqa: E402
+from lightfall.scene.schema import load_scene  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -132,7 +132,7 @@ def test_chunked_run_is_the_single_run(farm, tmp_path, chunk):
     for name in single:
         assert single[name] == chunked[name], name
     assert single["/World/leaves.positions"][0] == list(range(1, 31))
-    from lightfall.usd import validation_errors
+    from lightfall.analysis.reader import validation_errors
 
     assert validation_errors(out) == []
     # no temporaries: the chunks, the assembly's own folder of links to them, the output
@@ -503,7 +503,7 @@ def test_a_moved_job_folder_keeps_its_chunks_valid(wind_job, tmp_path):
 def test_assemble_failures_are_one_line_and_keep_the_output(wind_job, monkeypatch, capsys):
     import errno
 
-    from lightfall import farm
+    from lightfall.output import farm
 
     job, cli, _ = wind_job
     assert cli("run", "--frame-range", "1-3") == 0 and cli("run", "--frame-range", "4-6") == 0
@@ -531,7 +531,7 @@ def test_assemble_failures_are_one_line_and_keep_the_output(wind_job, monkeypatc
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGTERM, 143), (signal.SIGHUP, 129)])
 def test_a_signal_stops_assemble_with_the_output_as_it_was(wind_job, monkeypatch, capsys, sig, code):
-    from lightfall import farm
+    from lightfall.output import farm
 
     job, cli, _ = wind_job
     assert cli("run", "--frame-range", "1-3") == 0 and cli("run", "--frame-range", "4-6") == 0
@@ -592,7 +592,7 @@ def test_assemble_onto_a_full_disk_is_one_line(wind_job):
 
 
 def test_a_signal_stops_job_with_nothing_written(wind_job, monkeypatch, capsys):
-    from lightfall.commands import job as job_command
+    from lightfall.cli import job as job_command
 
     job, cli, _ = wind_job
     original = job_command.yaml.safe_dump

@@ -7,8 +7,8 @@ import pytest
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags, Motion
 from lightfall.kernels.landing import Outline
-from lightfall.primitives import MotionParams
-from lightfall.simulator import Simulator, build_model
+from lightfall.physics.primitives import MotionParams
+from lightfall.simulation.simulator import Simulator, build_model
 
 SETTLING = int(BodyFlags.SETTLING)
 LANDED = int(BodyFlags.LANDED)
@@ -70,7 +70,7 @@ def simulate(database, device, *, regime, half, outline, n=50, fps=24.0, substep
         out["angular_velocity"].append(f.angular_velocity)
         out["flags"].append(sim.body_values("flags"))
     out = {k: np.asarray(v, dtype=np.float64 if k != "flags" else np.int64) for k, v in out.items()}
-    # a landed body's blend_velocity holds the settle's start (v_x, v_y, yaw rate): lightfall.types.State
+    # a landed body's blend_velocity holds the settle's start (v_x, v_y, yaw rate): lightfall.simulation.types.State
     out["slide"] = sim.body_values("blend_velocity").astype(np.float64)
     out["contact_orientation"] = sim.body_values("splice_orientation").astype(np.float64)  # the same: q at contact
     return out

@@ -27,19 +27,19 @@ ROOT = Path(__file__).resolve().parent.parent
 LAYERS = {
     "base": ["lightfall", "lightfall.errors", "lightfall.signals", "lightfall.threads", "lightfall.validation", "lightfall.kernels.*",
              "lightfall.usd"],  # lightfall.usd's __init__ only names its modules (loaded on first use)
-    "physics": ["lightfall.bodies", "lightfall.primitives", "lightfall.markov", "lightfall.orientation",
-                "lightfall.phase", "lightfall.database", "lightfall.types", "lightfall.regimes"],
-    "assets": ["lightfall.assets", "lightfall.usd.source", "lightfall.usd.axes", "lightfall.usd.extent",
-               "lightfall.colliders", "lightfall.wind", "lightfall.sources"],
-    "scene": ["lightfall.launch", "lightfall.pile", "lightfall.scene", "lightfall.population"],
-    "simulation": ["lightfall.simulator"],
-    "output": ["lightfall.usd.files", "lightfall.usd.prototypes", "lightfall.usd.stage", "lightfall.usd.samples",
-               "lightfall.usd.clips", "lightfall.usd.writer", "lightfall.usd.detach", "lightfall.usd.device",
-               "lightfall.usd.flatten", "lightfall.usd.blender_import", "lightfall.sinks", "lightfall.farm",
-               "lightfall.run"],
-    "analysis": ["lightfall.stats", "lightfall.usd.reader", "lightfall.plotting", "lightfall.preview",
-                 "lightfall.view"],
-    "cli": ["lightfall.cli", "lightfall.__main__", "lightfall.commands.*"],
+    "physics": ["lightfall.physics.bodies", "lightfall.physics.primitives", "lightfall.physics.markov", "lightfall.physics.orientation",
+                "lightfall.physics.phase", "lightfall.physics.database", "lightfall.simulation.types", "lightfall.physics.regimes"],
+    "assets": ["lightfall.shot.assets", "lightfall.shot.usd_source", "lightfall.shot.axes", "lightfall.shot.extent",
+               "lightfall.shot.colliders", "lightfall.shot.wind", "lightfall.shot.sources"],
+    "scene": ["lightfall.scene.launch", "lightfall.scene.pile", "lightfall.scene.schema", "lightfall.scene.population"],
+    "simulation": ["lightfall.simulation.simulator"],
+    "output": ["lightfall.output.files", "lightfall.scene.prototypes", "lightfall.output.stage", "lightfall.output.samples",
+               "lightfall.output.clips", "lightfall.output.writer", "lightfall.output.detach", "lightfall.output.device",
+               "lightfall.output.flatten", "lightfall.output.blender_import", "lightfall.output.sinks", "lightfall.output.farm",
+               "lightfall.output.run"],
+    "analysis": ["lightfall.analysis.stats", "lightfall.analysis.reader", "lightfall.analysis.plotting", "lightfall.analysis.preview",
+                 "lightfall.analysis.view"],
+    "cli": ["lightfall.cli", "lightfall.__main__", "lightfall.cli.*"],
 }
 
 

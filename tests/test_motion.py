@@ -4,11 +4,11 @@ import numpy as np
 import pytest
 from scipy import stats
 
-from lightfall import markov
+from lightfall.physics import markov
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
-from lightfall.primitives import MOTIONS, MotionParams
-from lightfall.simulator import Simulator, build_model
+from lightfall.physics.primitives import MOTIONS, MotionParams
+from lightfall.simulation.simulator import Simulator, build_model
 
 from rotations import rate_against_orientation, rotation_between
 
@@ -24,7 +24,7 @@ def only(state):
 
 
 def test_motion_table_has_one_row_per_motion_and_chains_the_markov_module_uses():
-    """The motion table (lightfall.primitives.MOTIONS) has a row per Motion; each regime's chain
+    """The motion table (lightfall.physics.primitives.MOTIONS) has a row per Motion; each regime's chain
     is stochastic, never goes back and never above the regime, and is the chain the kernels'
     tables are built from; the Eq. 9 coefficients are the MotionParams defaults."""
     assert list(MOTIONS) == list(Motion) and len(Motion) == MOTION_COUNT
@@ -190,7 +190,7 @@ def test_spiral_lies_on_a_circle(database, device):
 
 
 def test_helical_follows_the_rose_of_eq_7(database, device):
-    from lightfall.primitives import MotionParams
+    from lightfall.physics.primitives import MotionParams
 
     eps, k = MotionParams().helical_epsilon, MotionParams().helical_k
     _, rec = run_primitive(database, device, 5, seconds=6.0)

@@ -13,11 +13,11 @@ pytest.importorskip("pxr")
 from pxr import Sdf, Usd, UsdGeom, UsdShade  # noqa: E402
 
 from lightfall.cli import main  # noqa: E402
-from lightfall.population import sample_population  # noqa: E402
-from lightfall.run import run_scene, scene_simulator  # noqa: E402
-from lightfall.scene import PrimvarConfig, load_scene, scaled  # noqa: E402
-from lightfall.usd import validation_errors  # noqa: E402
-from lightfall.usd.axes import y_to_z  # noqa: E402
+from lightfall.scene.population import sample_population  # noqa: E402
+from lightfall.output.run import run_scene, scene_simulator  # noqa: E402
+from lightfall.scene.schema import PrimvarConfig, load_scene, scaled  # noqa: E402
+from lightfall.analysis.reader import validation_errors  # noqa: E402
+from lightfall.shot.axes import y_to_z  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -204,7 +204,7 @@ def test_flatten_writes_one_self_contained_file(tmp_path, capsys):
     del a
     for p in tmp_path.glob("c.clips.*"):
         shutil.rmtree(p)
-    from lightfall.usd.flatten import clip_free
+    from lightfall.output.flatten import clip_free
 
     assert clip_free(flat)
     b = Usd.Stage.Open(str(flat))

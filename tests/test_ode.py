@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from lightfall.errors import LightfallError
-from lightfall.orientation import (
+from lightfall.physics.orientation import (
     APWParams,
     Eq4Params,
     apw_rhs,
@@ -47,7 +47,7 @@ def test_kernel_is_the_numpy_rk4(device):
         r = integrate([p], 10.0, 0.01, device=device)
         ref = numpy_rk4(lambda t, y: rhs(t, y, p), rest_state(0.8 if p.model == "eq4" else 0.3), 0.01, 1000)
         if p.model == "apw":  # the kernel reports lab velocities
-            from lightfall.orientation import to_lab
+            from lightfall.physics.orientation import to_lab
 
             ref = to_lab("apw", ref)
         assert r.lab.shape == (1, 1001, 6)

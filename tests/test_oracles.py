@@ -14,8 +14,8 @@ from lightfall.kernels import landing as klanding
 from lightfall.kernels import motion as kmotion
 from lightfall.kernels import wind as kwind
 from lightfall.kernels.flags import HELICAL_MOTIONS, MOTION_COUNT, PLANAR_MOTIONS, REGIME_SHIFT_BITS, BodyFlags, Motion
-from lightfall.primitives import MOTIONS, MotionParams
-from lightfall.simulator import Simulator, build_model, kernel_seed
+from lightfall.physics.primitives import MOTIONS, MotionParams
+from lightfall.simulation.simulator import Simulator, build_model, kernel_seed
 from pcg import draws, rand_init, randf
 from rotations import rotation_between
 

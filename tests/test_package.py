@@ -29,7 +29,7 @@ def test_readme_scene_example_is_a_valid_scene(tmp_path):
     import re
     from pathlib import Path
 
-    from lightfall.scene import load_scene
+    from lightfall.scene.schema import load_scene
 
     readme = (Path(__file__).resolve().parent.parent / "README.md").read_text()
     block = re.search(r"```toml\n(.*?)```", readme, re.S)

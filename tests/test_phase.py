@@ -5,9 +5,9 @@ import itertools
 import numpy as np
 import pytest
 
-from lightfall.bodies import FLUIDS, make_body
+from lightfall.physics.bodies import FLUIDS, make_body
 from lightfall.errors import LightfallError
-from lightfall.phase import (PHASE_DIAGRAM, PhaseBoundaries, PhaseDiagram, Regime, classify, classify_body,
+from lightfall.physics.phase import (PHASE_DIAGRAM, PhaseBoundaries, PhaseDiagram, Regime, classify, classify_body,
                              classify_many)
 
 
@@ -113,7 +113,7 @@ def test_fuzzy_boundary_draws_the_regime_only_near_a_line():
     middle of the TH band (0.15 decades = 3 w from both lines) the expected share that crosses is
     2 P(n > 3) = 0.27 %, bounded here by 1 %; on the PF / TH line about half take each side (0.5
     within 4 binomial standard deviations, 0.032); width 0 is the sharp diagram."""
-    from lightfall.phase import BOUNDARY_WIDTH, classify_fuzzy
+    from lightfall.physics.phase import BOUNDARY_WIDTH, classify_fuzzy
 
     assert BOUNDARY_WIDTH == pytest.approx(0.05)
     rng = np.random.default_rng(3)

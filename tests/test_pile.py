@@ -1,5 +1,5 @@
 """Piles (docs/design.md §15): landed bodies rest on each other, moving colliders push them,
-the wind lifts them again; measured from the written USD (lightfall.stats reads it back)."""
+the wind lifts them again; measured from the written USD (lightfall.analysis.stats reads it back)."""
 
 from __future__ import annotations
 
@@ -10,11 +10,11 @@ import tomllib
 import numpy as np
 import pytest
 
-from lightfall.run import run_scene
-from lightfall.scene import load_scene
-from lightfall.simulator import Simulator
-from lightfall.stats import emitter_metrics
-from lightfall.usd.reader import read_tracks
+from lightfall.output.run import run_scene
+from lightfall.scene.schema import load_scene
+from lightfall.simulation.simulator import Simulator
+from lightfall.analysis.stats import emitter_metrics
+from lightfall.analysis.reader import read_tracks
 
 SCENE = """fluid = "air"
 [scene]
@@ -74,8 +74,8 @@ def test_drop_from_one_point_stacks_without_interpenetrating(tmp_path, database)
 
 def test_pile_same_whatever_the_cpu_split(database, device, monkeypatch):
     """The pile's rest poses do not depend on how the bodies are split into CPU launches."""
-    from lightfall.run import scene_simulator
-    from lightfall.scene import parse_scene
+    from lightfall.output.run import scene_simulator
+    from lightfall.scene.schema import parse_scene
 
     text = SCENE.format(name="split", count=96, duration=1.5, region=POINT, end=0.4, extra="")
     scene = parse_scene(tomllib.loads(text), source="split.toml")
@@ -177,7 +177,7 @@ def test_lawn_scene_builds_and_its_ball_moves(tmp_path, database):
     import shutil
     from pathlib import Path
 
-    from lightfall.scene import scaled
+    from lightfall.scene.schema import scaled
 
     root = Path(__file__).resolve().parents[1] / "scenes" / "lawn"
     spec = importlib.util.spec_from_file_location("make_assets", root / "make_assets.py")

@@ -1,4 +1,4 @@
-"""Intermittent regimes (lightfall.regimes, lightfall.kernels.regime; docs/design.md §15): bodies
+"""Intermittent regimes (lightfall.physics.regimes, lightfall.kernels.regime; docs/design.md §15): bodies
 near the flutter-tumble boundary flutter, tumble and switch; splices continuous in orientation
 and angular velocity. Measured from the written USD with benchmarks/falls.py, which reads the
 file with pxr alone."""
@@ -7,10 +7,10 @@ import numpy as np
 import pytest
 
 from benchmarks import falls
-from lightfall import stats
+from lightfall.analysis import stats
 from lightfall.cli import main
 from lightfall.kernels.flags import Motion
-from lightfall.regimes import INTERMITTENCY, intermittent, tumble_share
+from lightfall.physics.regimes import INTERMITTENCY, intermittent, tumble_share
 
 PAPER = """
 fluid = "air"

@@ -17,10 +17,10 @@ from hypothesis import strategies as st
 from benchmarks.fuzz_run import toml_text
 from lightfall.cli import main
 from lightfall.errors import LightfallError
-from lightfall.population import sample_population
-from lightfall.run import scene_simulator
-from lightfall.scene import SceneError, parse_scene
-from lightfall.wind import height_scale
+from lightfall.scene.population import sample_population
+from lightfall.output.run import scene_simulator
+from lightfall.scene.schema import SceneError, parse_scene
+from lightfall.shot.wind import height_scale
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {"valid": 0, "invalid": 0}
@@ -78,8 +78,8 @@ def valid_scenes(draw):
 
 
 def sim_wind_settings(scene, pop):
-    """The wind settings the run uses (lightfall.run.scene_wind's grid height and origin), or None."""
-    from lightfall.run import scene_wind_settings
+    """The wind settings the run uses (lightfall.output.run.scene_wind's grid height and origin), or None."""
+    from lightfall.output.run import scene_wind_settings
 
     return scene_wind_settings(scene)
 
@@ -219,7 +219,7 @@ def test_extreme_but_legal_parameters_stay_finite(name, doc, device, database):
 
 
 def test_full_disk_leaves_no_file(tmp_path, monkeypatch, capsys):
-    from lightfall.usd import writer as usd_writer
+    from lightfall.output import writer as usd_writer
 
     original = usd_writer.InstancerWriter.write_frame
     calls = {"n": 0}
@@ -312,7 +312,7 @@ def test_same_id_same_path_at_any_count_scale(device, database):
     wind (the grid placed by the scene), a rate release and several emitters, every body of the
     scene at count scale 0.5 follows, bit for bit, the path of the body with its id at scale 1
     (and at scale 2, where every emitter has more bodies before the next one's)."""
-    from lightfall.scene import ID_STRIDE, scaled
+    from lightfall.scene.schema import ID_STRIDE, scaled
 
     full = parse_scene(tomllib.loads(IDENTITY_SCENE), "<identity>")
     runs = {f: _paths_by_id(scaled(full, f) if f != 1 else full, device, database) for f in (0.5, 1, 2)}
@@ -503,7 +503,7 @@ def leftovers(folder):
 
 @pytest.mark.parametrize("sig, code", [(signal.SIGHUP, 129), (signal.SIGTERM, 143), (signal.SIGINT, 130)])
 def test_a_signal_mid_run_leaves_the_output_and_exits_128_plus_signal(sig, code, tmp_path, monkeypatch, capsys):
-    from lightfall.usd import writer as usd_writer
+    from lightfall.output import writer as usd_writer
 
     original = usd_writer.InstancerWriter.write_frame
 
@@ -521,7 +521,7 @@ def test_a_signal_mid_run_leaves_the_output_and_exits_128_plus_signal(sig, code,
 
 
 def test_a_second_sigint_during_clean_up_lets_it_finish(tmp_path, monkeypatch, capsys):
-    from lightfall.usd import writer as usd_writer
+    from lightfall.output import writer as usd_writer
 
     write, abort = usd_writer.InstancerWriter.write_frame, usd_writer.InstancerWriter.abort
     seen = []
@@ -546,7 +546,7 @@ def test_a_second_sigint_during_clean_up_lets_it_finish(tmp_path, monkeypatch, c
 
 
 def test_a_signal_after_the_output_was_replaced_exits_0(tmp_path, monkeypatch, capsys):
-    from lightfall.usd import writer as usd_writer
+    from lightfall.output import writer as usd_writer
 
     close = usd_writer.InstancerWriter.close
 
@@ -729,7 +729,7 @@ def _crafted(db):
 
 
 def test_a_crafted_cache_is_rebuilt_with_a_warning(tmp_path, device, capsys):
-    from lightfall.database import DatabaseParams, build_database, cache_path, load_database
+    from lightfall.physics.database import DatabaseParams, build_database, cache_path, load_database
 
     params = DatabaseParams(**CACHE_PARAMS)
     good = build_database(params, device=device)
@@ -755,7 +755,7 @@ def test_runs_too_big_for_memory_or_disk_are_refused_before_they_start(tmp_path,
     import shutil
     from collections import namedtuple
 
-    from lightfall.run import HELD_BYTES_PER_BODY_FRAME, OUTPUT_BYTES_PER_BODY_FRAME, estimate_memory
+    from lightfall.output.run import HELD_BYTES_PER_BODY_FRAME, OUTPUT_BYTES_PER_BODY_FRAME, estimate_memory
 
     monkeypatch.setattr(os, "sysconf", lambda name: {"SC_AVPHYS_PAGES": 4 << 20, "SC_PAGE_SIZE": 4096}[name])  # 16 GiB
     Usage = namedtuple("Usage", "total used free")
@@ -906,7 +906,7 @@ def test_zero_frame_wind_names_the_allowed_shapes(tmp_path, capsys, no_hang):
 
 
 def test_a_too_fast_wind_volume_says_what_is_allowed(tmp_path, capsys, no_hang):
-    from lightfall.assets import MAX_WIND_SPEED
+    from lightfall.shot.assets import MAX_WIND_SPEED
 
     _asset_case("volume", "1e30 m/s", tmp_path)
     assert main(["run", str(tmp_path / "s.toml"), "-o", str(tmp_path / "o.usdc"), "--device", "cpu"]) == 2
@@ -944,7 +944,7 @@ def test_mirrored_instances_keep_their_pose(tmp_path):
     from pxr import Usd, UsdGeom
     from scipy.spatial.transform import Rotation
 
-    from lightfall.scene import load_scene
+    from lightfall.scene.schema import load_scene
 
     _asset_case("usd_instancer", "negative-scale instances", tmp_path)
     src = load_scene(tmp_path / "s.toml").emitters[0].region.source
@@ -963,7 +963,7 @@ def test_an_asset_too_big_for_memory_is_refused_before_it_is_read(tmp_path, monk
     import tracemalloc
     import zipfile
 
-    from lightfall import assets
+    from lightfall.shot import assets
 
     from benchmarks.fuzz_run import _npy
 
@@ -1027,7 +1027,7 @@ def test_a_signal_stops_flatten_with_no_file_left(sig, code, tmp_path, monkeypat
 
 
 def test_two_writers_of_one_file_never_share_a_temporary_name():
-    from lightfall.assets import unique_temp
+    from lightfall.shot.assets import unique_temp
 
     names = {unique_temp(Path("/x/out.leaves.detach.usda")) for _ in range(1000)}
     assert len(names) == 1000 and all(n.name.startswith(f".out.leaves.detach.usda.{os.getpid()}-") for n in names)
@@ -1038,7 +1038,7 @@ def test_a_failure_after_the_output_was_replaced_does_not_say_nothing_was_writte
     not claim the output was left untouched."""
     from pxr import Tf
 
-    from lightfall.usd import detach
+    from lightfall.output import detach
 
     _asset_case("usd_instancer", "a legal sublayer", tmp_path)
 

@@ -14,8 +14,8 @@ import pytest
 
 from lightfall.cli import main
 from lightfall.errors import LightfallError
-from lightfall.run import check_memory, run_scene, scene_simulator
-from lightfall.scene import load_scene, scaled
+from lightfall.output.run import check_memory, run_scene, scene_simulator
+from lightfall.scene.schema import load_scene, scaled
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = sorted((ROOT / "scenes").glob("*.toml"))
@@ -38,7 +38,7 @@ def test_every_scene_is_bundled():
 def test_bundled_scene_runs_and_validates(path, tmp_path, device, database):
     from pxr import Usd, UsdGeom
 
-    from lightfall.usd import validation_errors
+    from lightfall.analysis.reader import validation_errors
 
     scene = small(path)
     out = tmp_path / f"{path.stem}.usdc"

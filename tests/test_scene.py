@@ -1,4 +1,4 @@
-"""Scene files (lightfall.scene), the population (lightfall.population) and the prototypes."""
+"""Scene files (lightfall.scene.schema), the population (lightfall.scene.population) and the prototypes."""
 
 from __future__ import annotations
 
@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 
 from lightfall.errors import LightfallError
-from lightfall.phase import Regime
-from lightfall.population import GOLDEN, _mix_int, hash_u64, sample_population, stream_key, uniform
-from lightfall.usd.prototypes import builtin_prototype, emitter_prototypes, plate_mesh, prototype_for_body
-from lightfall.scene import ID_STRIDE, MAX_COUNT, Scene, SceneError, load_scene, parse_scene, scaled
+from lightfall.physics.phase import Regime
+from lightfall.scene.population import GOLDEN, _mix_int, hash_u64, sample_population, stream_key, uniform
+from lightfall.scene.prototypes import builtin_prototype, emitter_prototypes, plate_mesh, prototype_for_body
+from lightfall.scene.schema import ID_STRIDE, MAX_COUNT, Scene, SceneError, load_scene, parse_scene, scaled
 
 SCENES = sorted((Path(__file__).resolve().parent.parent / "scenes").glob("*.toml"))
 
@@ -610,7 +610,7 @@ def test_concave_outline_is_ear_clipped():
 
 
 def test_prototype_for_body_is_unit_size():
-    from lightfall.bodies import make_body
+    from lightfall.physics.bodies import make_body
 
     b = make_body("leaf", length=0.08, width=0.05, thickness=3e-4, density=600)
     m = prototype_for_body(b)
@@ -686,7 +686,7 @@ def test_one_schema_more_problems(tmp_path):
 
 
 def test_wind_defaults_are_the_settings_defaults(tmp_path):
-    from lightfall.wind import WindParameters, WindSettings
+    from lightfall.shot.wind import WindParameters, WindSettings
 
     w = load_scene(write(tmp_path, GOOD + "\n[wind]\nspeed = 3\ncells = 64\n")).wind
     assert w.cells == (64, 64) and w.enabled and w.seed_offset == 0
@@ -759,7 +759,7 @@ def test_validation_reads_no_file_and_resolve_reads_each_asset(tmp_path, monkeyp
     import builtins
     import os
 
-    from lightfall.scene import resolve
+    from lightfall.scene.schema import resolve
 
     def no_disk(*a, **kw):
         raise AssertionError(f"validation touched the disk: {a[:1]}")
@@ -780,7 +780,7 @@ def test_validation_reads_no_file_and_resolve_reads_each_asset(tmp_path, monkeyp
 def test_resolve_keeps_each_asset_digest_and_every_input(tmp_path):
     from benchmarks.fuzz_run import TETRA, _usd
 
-    from lightfall.farm import scene_hash
+    from lightfall.output.farm import scene_hash
 
     (tmp_path / "card.obj").write_text(TETRA)
     (tmp_path / "mid.usda").write_text("#usda 1.0\n")

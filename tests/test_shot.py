@@ -9,12 +9,12 @@ import numpy as np
 import pytest
 import warp as wp
 
-from lightfall.colliders import ColliderSet, heightfield_triangles
+from lightfall.shot.colliders import ColliderSet, heightfield_triangles
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags
 from lightfall.kernels.landing import Outline, Response
-from lightfall.primitives import MotionParams
-from lightfall.simulator import Simulator, build_model
+from lightfall.physics.primitives import MotionParams
+from lightfall.simulation.simulator import Simulator, build_model
 from tests.test_landing import outline_points, quat_rotate
 
 LANDED = int(BodyFlags.LANDED)
@@ -259,7 +259,7 @@ def test_volume_reproduces_analytic_fields(tmp_path, device, kind):
     """A uniform and a rotating field from an .npz grid and from a NanoVDB file (written by
     Warp itself) sampled back within float32 interpolation error: trilinear interpolation of a
     linear field is exact."""
-    from lightfall.wind import WindVolume, volume_from_grid
+    from lightfall.shot.wind import WindVolume, volume_from_grid
 
     x = grid_points()
     fields = {"uniform": np.broadcast_to([2.5, -1.0, 0.3], x.shape).copy(), "rotating": rotating(x)}
@@ -279,7 +279,7 @@ def test_volume_reproduces_analytic_fields(tmp_path, device, kind):
 def test_volume_axes_units_scale_offset_and_sequence(tmp_path, device):
     """A Y-up file in centimetres, scaled and offset, and a two-sample time sequence blended
     linearly in time (held after the last)."""
-    from lightfall.wind import WindVolume
+    from lightfall.shot.wind import WindVolume
 
     x = grid_points()
     up = np.broadcast_to([0.0, 100.0, 0.0], x.shape).copy()  # 1 m/s up, in cm/s, Y-up
@@ -301,7 +301,7 @@ def test_volume_blows_bodies(tmp_path, database, device):
     ones moved by u t (the flight time), the same body in any batch. The synthesis from the
     release on (the paper's instant wind: the same still-air path underneath; with the release
     transient the wind changes when each body hands over, tests/test_transient.py)."""
-    from lightfall.wind import WindVolume
+    from lightfall.shot.wind import WindVolume
 
     synthesis = MotionParams(transient=False)
 
@@ -323,7 +323,7 @@ def test_volume_blows_bodies(tmp_path, database, device):
 
 def test_volume_of_the_wrong_type(tmp_path, device):
     """A NanoVDB of scalars (a density) is refused with one line naming the grid."""
-    from lightfall.wind import load_volume
+    from lightfall.shot.wind import load_volume
 
     vol = wp.Volume.load_from_numpy(np.ones((8, 8, 8), dtype=np.float32), voxel_size=1.0, bg_value=0.0)
     path = tmp_path / "density.nvdb"
@@ -400,7 +400,7 @@ def tree_asset(path, *, up="Z", mpu=1.0, count=30, hide=None, hide_from_10=None)
     pos = np.column_stack([0.1 * k, np.full(count, 0.2), 3.0 + 0.01 * k])
     ang = 0.1 * k
     q = np.column_stack([np.sin(ang / 2), np.zeros(count), np.zeros(count), np.cos(ang / 2)])  # about internal x
-    if up == "Y":  # the file's orientation: c q, c = -90 degrees about x (lightfall.usd.axes.quat_z_to_y)
+    if up == "Y":  # the file's orientation: c q, c = -90 degrees about x (lightfall.shot.axes.quat_z_to_y)
         c = np.array([-np.sin(np.pi / 4), 0, 0, np.cos(np.pi / 4)])
         qf = np.column_stack([c[3] * q[:, :3] + q[:, 3:4] * c[:3] + np.cross(np.broadcast_to(c[:3], (count, 3)), q[:, :3]),
                               c[3] * q[:, 3] - q[:, :3] @ c[:3]])
@@ -422,7 +422,7 @@ def tree_asset(path, *, up="Z", mpu=1.0, count=30, hide=None, hide_from_10=None)
 
 
 def write_scene(tmp_path, asset, prim, *, count, frames=30, end=0.8, extra="", up="Z", mpu=1.0, before="wait"):
-    from lightfall.scene import load_scene
+    from lightfall.scene.schema import load_scene
 
     p = tmp_path / "shot.toml"
     text = LEAF_SCENE.format(frames=frames, count=count, asset=asset.name, prim=prim, extra=extra, end=end, up=up,
@@ -436,7 +436,7 @@ def test_mesh_emission_on_surface_by_area(tmp_path, device):
     """Bodies emitted from a Mesh lie on it (<= 1 mm) with the density per area (the quad holds
     2 / (2 + area of the triangle) of them), their normals along the face's; a subset or a
     per-face primvar limits them to its faces."""
-    from lightfall.population import sample_population
+    from lightfall.scene.population import sample_population
 
     tree_asset(tmp_path / "tree.usda", up="Y", mpu=0.01)
     n = 4000
@@ -468,8 +468,8 @@ def test_mesh_emission_on_surface_by_area(tmp_path, device):
 def test_instancer_bodies_start_at_instance_poses(tmp_path, database, device, up, mpu):
     """Bodies detached from a PointInstancer start exactly at the instance poses (position,
     orientation, scale) with the instance's prototype, whatever the source's up axis and units."""
-    from lightfall.population import sample_population
-    from lightfall.run import scene_simulator
+    from lightfall.scene.population import sample_population
+    from lightfall.output.run import scene_simulator
 
     want = tree_asset(tmp_path / "tree.usda", up=up, mpu=mpu)
     scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=30, up=up, mpu=mpu)
@@ -543,7 +543,7 @@ def test_composed_shot_never_shows_a_leaf_twice_or_loses_one(tmp_path, database,
 
     from pxr import Sdf, Usd, UsdGeom
 
-    from lightfall.run import run_scene
+    from lightfall.output.run import run_scene
 
     tree_asset(tmp_path / "tree.usda", count=30, up="Y", mpu=0.01, hide=27, hide_from_10=28)
     scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=24, frames=30, end=0.9, up="Y",
@@ -591,7 +591,7 @@ def test_instancer_emitter_without_count_emits_every_shown_instance(tmp_path):
 
 
 def scene_problem(tmp_path, text):
-    from lightfall.scene import SceneError, load_scene
+    from lightfall.scene.schema import SceneError, load_scene
 
     p = tmp_path / "bad.toml"
     p.write_text(text)
@@ -630,13 +630,13 @@ def test_bad_inputs_one_line_each(tmp_path):
     assert line.startswith('emitter[0].region.asset: tree.usda is Z-up at 1 m a unit, the output Y-up at 1; set')
     line = scene_problem(tmp_path, BASE.replace("count = 1", "count = 31"))
     assert line.startswith("emitter[0].count: 31 must be <= 30, the instances of /Tree/Leaves")
-    from lightfall.scene import scaled
+    from lightfall.scene.schema import scaled
 
     with pytest.raises(LightfallError, match="count-scale: 2 makes emitter 'leaves' 60 bodies; its source has 30 inst"):
         scaled(write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=30), 2.0)
     # a volume of the wrong type: when the run loads it
-    from lightfall.run import scene_wind_volume
-    from lightfall.scene import load_scene
+    from lightfall.output.run import scene_wind_volume
+    from lightfall.scene.schema import load_scene
 
     p = tmp_path / "vol.toml"
     p.write_text(BASE + '\n[wind]\nvolume = { file = "density.nvdb" }\n')
@@ -652,8 +652,8 @@ def test_bundled_shot_example(tmp_path, database, device):
     import importlib.util
     import shutil
 
-    from lightfall.run import run_scene
-    from lightfall.scene import load_scene
+    from lightfall.output.run import run_scene
+    from lightfall.scene.schema import load_scene
 
     root = __import__("pathlib").Path(__file__).resolve().parent.parent / "scenes" / "shot"
     spec = importlib.util.spec_from_file_location("make_assets", root / "make_assets.py")
@@ -663,12 +663,12 @@ def test_bundled_shot_example(tmp_path, database, device):
     shutil.copy(root / "shot.toml", tmp_path / "shot.toml")
     scene = load_scene(tmp_path / "shot.toml", {"scene.frames": 150, "scene.duration": None})
     assert scene.emitters[0].region.source.count == 1500 and len(scene.colliders) == 1
-    from lightfall.scene import scaled
+    from lightfall.scene.schema import scaled
 
     scene = scaled(scene, 0.1)
     summary = run_scene(scene, tmp_path / "shot.usdc", device=device, progress=False, database=database)
     assert len(summary["detach_layers"]) == 1
-    from lightfall.run import scene_simulator
+    from lightfall.output.run import scene_simulator
 
     sim = scene_simulator(scene, device=device, database=database)
     sim.run(scene.frames - 1)
@@ -696,7 +696,7 @@ def test_shot_kernel_compiles_for_sm90(tmp_path):
 def test_roof_shadows_the_wind(tmp_path, database, device):
     """Under a roof that shadows the wind the volume's wind does not blow: bodies released under
     it land where they would in still air; a roof that does not shadow leaves them blown."""
-    from lightfall.wind import WindVolume
+    from lightfall.shot.wind import WindVolume
 
     x = grid_points(n=(20, 20, 12), voxel=1.0, origin=(-8.0, -8.0, -1.0))
     path = save_npz(tmp_path / "u.npz", np.broadcast_to([0.8, 0.0, 0.0], x.shape).copy(), 1.0, (-8.0, -8.0, -1.0))

@@ -1,4 +1,4 @@
-"""The frame-sink interface (lightfall.sinks) and the pipeline every run is (lightfall.run.simulate)."""
+"""The frame-sink interface (lightfall.output.sinks) and the pipeline every run is (lightfall.output.run.simulate)."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 from pxr import Usd, UsdGeom
 
-from lightfall.run import run_scene, simulate
-from lightfall.scene import load_scene, scaled
-from lightfall.sinks import FrameSink, NullSink, PathsSink
+from lightfall.output.run import run_scene, simulate
+from lightfall.scene.schema import load_scene, scaled
+from lightfall.output.sinks import FrameSink, NullSink, PathsSink
 
 ROOT = Path(__file__).resolve().parents[1]
 

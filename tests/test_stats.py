@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from lightfall import stats
+from lightfall.analysis import stats
 from lightfall.cli import main
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -178,7 +178,7 @@ def test_reader_undoes_y_up_and_units(tmp_path):
     q -> c q (c: -90 deg about x), reads back in z-up metres and rad/s."""
     from pxr import Gf, Usd, UsdGeom, Vt
 
-    from lightfall.usd.reader import read_tracks
+    from lightfall.analysis.reader import read_tracks
 
     rng = np.random.default_rng(5)
     n, frames = 3, 4

@@ -1,4 +1,4 @@
-"""The beginning of every fall (lightfall.kernels.transient, lightfall.launch): drops from rest,
+"""The beginning of every fall (lightfall.kernels.transient, lightfall.scene.launch): drops from rest,
 throws, launch cones, jets, wind pick-up, instancer sources; measured from the written USD,
 read back with pxr alone."""
 
@@ -164,7 +164,7 @@ def test_instancer_leaves_do_not_snap_at_release(tmp_path):
     tree_asset(tmp_path / "tree.usda")
     s = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=24, frames=40, end=0.3)
     out = tmp_path / "leaves.usdc"
-    from lightfall.run import run_scene
+    from lightfall.output.run import run_scene
 
     run_scene(s, out, device="cpu", progress=False)
     d = read(out)

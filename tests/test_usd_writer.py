@@ -14,10 +14,13 @@ pxr = pytest.importorskip("pxr")
 from pxr import Sdf, Usd, UsdGeom  # noqa: E402
 
 from lightfall.errors import LightfallError  # noqa: E402
-from lightfall.population import sample_population  # noqa: E402
-from lightfall.scene import load_scene, scaled  # noqa: E402
-from lightfall.usd import EmitterSpec, InstancerWriter, instance_extent, validation_errors  # noqa: E402
-from lightfall.usd.prototypes import AssetPrototype, builtin_prototype  # noqa: E402
+from lightfall.scene.population import sample_population  # noqa: E402
+from lightfall.scene.schema import load_scene, scaled  # noqa: E402
+from lightfall.output.stage import EmitterSpec  # noqa: E402
+from lightfall.output.writer import InstancerWriter  # noqa: E402
+from lightfall.shot.extent import instance_extent  # noqa: E402
+from lightfall.analysis.reader import validation_errors  # noqa: E402
+from lightfall.scene.prototypes import AssetPrototype, builtin_prototype  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
@@ -225,7 +228,7 @@ def test_y_up_conversion_of_a_flat_body(tmp_path):
 def test_axes_round_trip():
     """What the writer turns Y-up, the reader (preview) turns back: points exactly, orientations
     to float32 rounding, and the rotation the conversion applies is the matrix C."""
-    from lightfall.usd.axes import quat_y_to_z, quat_z_to_y, y_to_z, z_to_y
+    from lightfall.shot.axes import quat_y_to_z, quat_z_to_y, y_to_z, z_to_y
 
     rng = np.random.default_rng(5)
     p = rng.normal(size=(50, 3)).astype(np.float32)
@@ -502,7 +505,7 @@ def test_clip_writers_failures_leave_the_previous_output(tmp_path):
             w.write_frame(1, **frames[0])
             raise RuntimeError("injected")
     assert unchanged()
-    from lightfall.usd import WriterProcessError
+    from lightfall.output.clips import WriterProcessError
 
     with pytest.raises(WriterProcessError, match="writer process"):
         with InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=4, writers=2,
@@ -605,7 +608,7 @@ def test_every_body_at_every_time_code_is_the_run_and_the_file_is_sized_to_it(tm
     motion and the visibility sampled per frame, at most 46 B a body-frame (the
     PointInstancer's per-frame content: 3 x 12 B of float3 and 8 B of quath, the repeated
     frames of waiting and landed leaves stored once by crate)."""
-    from lightfall.run import run_scene, scene_simulator
+    from lightfall.output.run import run_scene, scene_simulator
 
     scene = load_scene(SCENES / "tree.toml")
     scene = scaled(scene, 80 / scene.total_count)

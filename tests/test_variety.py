@@ -1,5 +1,5 @@
-"""Believable motion: the order of motions per main regime (lightfall.markov), every body its own
-motion (lightfall.primitives.MotionParams' variety knobs), helices at physical rates, tumbling
+"""Believable motion: the order of motions per main regime (lightfall.physics.markov), every body its own
+motion (lightfall.physics.primitives.MotionParams' variety knobs), helices at physical rates, tumbling
 in 3D. Statistical tests on small body counts; each tolerance says why it is what it is."""
 
 import numpy as np
@@ -7,8 +7,8 @@ import pytest
 
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import Motion
-from lightfall.primitives import MotionParams
-from lightfall.simulator import Simulator, build_model
+from lightfall.physics.primitives import MotionParams
+from lightfall.simulation.simulator import Simulator, build_model
 
 U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (docs/design.md, example bodies)
 
@@ -90,7 +90,7 @@ def test_fluttering_coin_never_tumbles(database, device):
                                        (Motion.TH, {Motion.SD, Motion.PF, Motion.TH}),
                                        (Motion.PS, {Motion.SD, Motion.PF, Motion.TH, Motion.PS})])
 def test_each_regime_shows_only_its_own_motions(database, device, k, allowed):
-    """Each regime's chain visits only the states listed in lightfall.markov.REGIME_CHAINS and
+    """Each regime's chain visits only the states listed in lightfall.physics.markov.REGIME_CHAINS and
     ends in its own (absorbing) state: after 30 half periods (12 s) all but a few of 100 bodies
     are there (the slowest paths stay with probability <= 0.6 a half period: a body of PS is
     still short of it with probability below 1e-4)."""
@@ -388,8 +388,8 @@ def test_tumbling_pieces_spread_in_height(database, device):
 def _leans(database, device, params):
     """40 identical steady-descent bodies at one point in one wind (Eq. 19's tilt, W = 0.5 rad):
     per body the normal's tilt from vertical (rad) and its azimuth (rad) after 1 s."""
-    from lightfall.primitives import MotionParams
-    from lightfall.wind import Wind, WindSettings
+    from lightfall.physics.primitives import MotionParams
+    from lightfall.shot.wind import Wind, WindSettings
 
     n = 40
     init = np.zeros(6)
@@ -426,8 +426,8 @@ def test_bodies_lean_into_the_wind_each_their_own_way(database, device):
 def test_scene_names_the_chain(tmp_path):
     """A scene's ``[markov] table`` picks the built-in chain ("regime" by default, "paper" for
     Table 1); an explicit matrix replaces it."""
-    from lightfall.run import _scene_markov
-    from lightfall.scene import load_scene
+    from lightfall.output.run import _scene_markov
+    from lightfall.scene.schema import load_scene
 
     base = ('[scene]\nname = "t"\nfps = 24\nduration = 1.0\n[[emitter]]\nshape = "disk"\ndiameter = 0.02\n'
             'thickness = 0.001\ndensity = 2700\ncount = 1\nregion = { kind = "point", center = [0, 0, 1] }\n')
@@ -455,7 +455,7 @@ def test_bad_motion_params_are_refused_in_one_line(field, value):
 def test_every_bit_of_the_seed_reaches_the_kernels():
     """The kernels' random streams take 31 bits: the scene's 64-bit seed is folded, so seeds
     below 2^31 are kept and seeds 2^31 apart (which a mask would alias) differ."""
-    from lightfall.simulator import constant_values, kernel_seed
+    from lightfall.simulation.simulator import constant_values, kernel_seed
 
     for s in (0, 1, 12345, 2**31 - 1):
         assert kernel_seed(s) == s

@@ -4,7 +4,7 @@ Where the tolerances come from:
 
 - Mode amplitudes are exact (random phases only), so every synthesised slice has exactly the
   target deviations, and the frame's gain restores the variance lost to interpolation exactly
-  (lightfall.wind): sigma is checked to 1e-3 (float32 rounding is ~1e-6).
+  (lightfall.shot.wind): sigma is checked to 1e-3 (float32 rounding is ~1e-6).
 - The mean (f = 0) mode is zero and the interpolation weights sum to 1, so the spatial mean of a
   frame is the mean wind up to float32 rounding of the sums: 1e-4 m/s.
 - Spectrum slopes: the radially averaged spectrum of an exact |f|^-8/3 field, fitted over the
@@ -16,7 +16,7 @@ Where the tolerances come from:
 - Frame-to-frame correlation at 1/24 s and 3 m/s: a shift of 0.25 cell; from the spectrum the
   expected correlation is ~0.996; > 0.95 is required.
 - The gust a point moving with the mean wind meets: the modes' turning rates are normal with
-  integral time T_L (lightfall.wind.turning_rates), so its expected autocorrelation is
+  integral time T_L (lightfall.shot.wind.turning_rates), so its expected autocorrelation is
   exp(-(pi/4) (tau/T_L)^2): 0.5 at 0.94 T_L, 0.04 at 2 T_L. A few large modes hold most of the
   variance, so one seed's estimate scatters by ~0.2; averaged over 4 seeds, crossing 0.5
   between 0.5 T_L (R = 0.82 expected) and 2 T_L is asked for. (With the rates of the whole
@@ -31,7 +31,7 @@ import numpy as np
 import pytest
 
 from lightfall.errors import LightfallError
-from lightfall.wind import (
+from lightfall.shot.wind import (
     BETA,
     KARMAN,
     Wind,
@@ -520,7 +520,7 @@ def test_cli_wind_plot(tmp_path, capsys, device):
 
 
 # ----------------------------------------------------------------------------------------------
-# Wind volume files read safely (lightfall.wind.read_volume_file): each fault one line
+# Wind volume files read safely (lightfall.shot.wind.read_volume_file): each fault one line
 
 
 def _npz(path, **arrays):
@@ -542,7 +542,7 @@ def _npz(path, **arrays):
 ])
 def test_a_faulty_wind_npz_is_refused_in_one_line(tmp_path, arrays, says):
     from lightfall.errors import LightfallError
-    from lightfall.wind import read_volume_file
+    from lightfall.shot.wind import read_volume_file
 
     base = {"velocity": np.zeros((3, 3, 3, 3)), "voxel_size": np.float64(1.0)}
     path = _npz(tmp_path / "w.npz", **{**base, **arrays})
@@ -552,9 +552,9 @@ def test_a_faulty_wind_npz_is_refused_in_one_line(tmp_path, arrays, says):
 
 
 def test_the_wind_speed_limit_counts_scale_and_units(tmp_path):
-    from lightfall.assets import MAX_WIND_SPEED
+    from lightfall.shot.assets import MAX_WIND_SPEED
     from lightfall.errors import LightfallError
-    from lightfall.wind import read_volume_file
+    from lightfall.shot.wind import read_volume_file
 
     path = _npz(tmp_path / "w.npz", velocity=np.full((3, 3, 3, 3), 60.0), voxel_size=np.float64(1.0))
     (f,), digest = read_volume_file(path, "k")  # 60 m/s: a storm, allowed
@@ -570,7 +570,7 @@ def test_a_damaged_nvdb_is_refused_in_one_line(tmp_path, device, damage):
     import warp as wp
 
     from lightfall.errors import LightfallError
-    from lightfall.wind import read_volume_file
+    from lightfall.shot.wind import read_volume_file
 
     good = np.zeros((4, 4, 4, 3), dtype=np.float32)
     good[..., 0] = 2.0

@@ -8,17 +8,17 @@ import pytest
 import warp as wp
 
 from lightfall.errors import LightfallError
-from lightfall.primitives import MotionParams
-from lightfall.simulator import Simulator, build_model
-from lightfall.types import LaunchOptions
-from lightfall.wind import Wind, WindSettings, height_scale
+from lightfall.physics.primitives import MotionParams
+from lightfall.simulation.simulator import Simulator, build_model
+from lightfall.simulation.types import LaunchOptions
+from lightfall.shot.wind import Wind, WindSettings, height_scale
 
 U_BODY, L_BODY = 1.2, 0.04  # a leaf-like body in air
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
 
 class UniformWind:
-    """A wind of one constant velocity on the shared grid (duck-types lightfall.wind.Wind)."""
+    """A wind of one constant velocity on the shared grid (duck-types lightfall.shot.wind.Wind)."""
 
     def __init__(self, velocity, device, reference_height=3.0, z0=0.3, cells=8, cell_size=0.5):
         self.grid = wp.array(np.tile(np.asarray(velocity, np.float32), (cells, cells, 1)), dtype=wp.vec3, device=device)
@@ -134,8 +134,8 @@ def test_stronger_wind_carries_the_leaf_farther_over_seeds(database, device):
     paired differences more than 3 of its standard errors above 0 (a one-sided t-test, p < 0.5 %).
     Each run stops once the leaf is on the ground (within the scene's 8 s); at 5 m/s a landed
     leaf may be lifted again and hop along (re-lift, docs/design.md §20): its place then."""
-    from lightfall.run import scene_simulator
-    from lightfall.scene import load_scene
+    from lightfall.output.run import scene_simulator
+    from lightfall.scene.schema import load_scene
 
     travel = {}
     for speed in (3, 5):

@@ -47,7 +47,7 @@ def define_mesh(stage, path, vertices, triangles, color):
 def make_terrain(path: Path) -> None:
     from pxr import Usd, UsdGeom
 
-    from lightfall.colliders import heightfield_triangles
+    from lightfall.shot.colliders import heightfield_triangles
 
     n = 80
     x = np.linspace(-15, 15, n)
@@ -84,8 +84,8 @@ def leaf_outline(m=12):
 def make_tree(path: Path, leaves: int = 1500, seed: int = 5) -> None:
     from pxr import Gf, Usd, UsdGeom, Vt
 
-    from lightfall.sources import onto_normal
-    from lightfall.usd.axes import quat_z_to_y, z_to_y
+    from lightfall.shot.sources import onto_normal
+    from lightfall.shot.axes import quat_z_to_y, z_to_y
 
     cm = 0.01
     stage = Usd.Stage.CreateNew(str(path))
@@ -127,7 +127,7 @@ def make_tree(path: Path, leaves: int = 1500, seed: int = 5) -> None:
 def make_wind(path: Path) -> None:
     import warp as wp
 
-    from lightfall.wind import volume_from_grid
+    from lightfall.shot.wind import volume_from_grid
 
     wp.config.quiet = True
     ax = [np.arange(-15.0, 15.5, 1.0), np.arange(-15.0, 15.5, 1.0), np.arange(-1.0, 9.0, 1.0)]

@@ -1,1 +1,0 @@
-"""Subcommands of the ``lightfall`` command line, one module each (see :mod:`lightfall.cli`)."""

@@ -1,0 +1,512 @@
+"""The main job: scene -> simulator -> sinks (``lightfall run``, ``view``, ``preview``).
+
+:func:`scene_bodies` turns a scene's population into the per-body numbers of the paper
+(U, Re, I*, the main regime, with the emitters' overrides); :func:`scene_simulator` builds the
+:class:`~lightfall.simulation.simulator.Simulator` (and its wind); :func:`simulate` is the one pipeline of
+every run, advancing it and handing each frame to the frame sinks (:mod:`lightfall.output.sinks`);
+:func:`run_scene` is that pipeline into the USD writer's sink, with a summary of where the
+time went (simulate / copy to host / USD write). docs/design.md §16.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import shutil
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+from scipy.special import ndtri
+from tqdm import tqdm
+
+from lightfall.physics.bodies import check_heavier, i_star_disk_equivalent, reynolds, terminal_speed
+from lightfall.shot.colliders import scene_colliders
+from lightfall.physics.database import load_database
+from lightfall.errors import LightfallError
+from lightfall.output.farm import chunk_metadata, seal_chunk
+from lightfall.kernels.landing import Outline
+from lightfall.scene.launch import launch_values
+from lightfall.physics.phase import BOUNDARY_WIDTH, classify_fuzzy
+from lightfall.scene.pile import scene_pile, write_rest_layer
+from lightfall.scene.population import STREAMS, sample_population, uniform
+from lightfall.physics.regimes import intermittent
+from lightfall.physics.primitives import MotionParams
+from lightfall.scene.schema import FRAMES_PER_CLIP
+from lightfall.simulation.simulator import Simulator, build_model
+from lightfall.output.sinks import UsdSink
+from lightfall.simulation.types import MODEL_BODY_FIELDS, State
+from lightfall.scene.prototypes import AssetPrototype, emitter_prototypes
+from lightfall.shot.wind import Wind, WindVolume
+from lightfall.signals import Interrupted, signal_guard
+
+
+@dataclass(frozen=True)
+class SceneBodies:
+    """The paper's numbers for every body of a population (N,) float64 unless noted."""
+
+    #: Terminal descent speed U (m/s), Eq. 3.
+    speed: np.ndarray
+    #: Reynolds number U L / nu (Eq. 1).
+    re: np.ndarray
+    #: Disk-equivalent I* (the classifier's convention).
+    i_star: np.ndarray
+    #: Main regime k (int32, 1..6): phase diagram, or the emitter's override.
+    regime: np.ndarray
+    #: Episode end probabilities (p_F, p_T) (N, 2) of intermittent bodies, 0 for the others
+    #: (lightfall.physics.regimes.intermittent).
+    episode: np.ndarray
+
+
+def scene_bodies(scene, population) -> SceneBodies:
+    """U, Re, I* and the main regime of every body (Eqs. 1-3, Fig. 3), overrides applied."""
+    fluid = scene.fluid
+    rho_s = population.density
+    h = population.volume / population.area  # V / S
+    L = population.chord
+    for k in range(len(scene.emitters)):
+        check_heavier(rho_s[population.emitter == k], fluid, f"{scene.source}: emitter[{k}].")
+    speed = terminal_speed(h, rho_s, fluid)
+    re = reynolds(speed, L, fluid)
+    i_star = i_star_disk_equivalent(h, rho_s, L, fluid)
+    for k, e in enumerate(scene.emitters):
+        rows = population.emitter == k
+        if e.re is not None:
+            re[rows] = e.re
+        if e.i_star is not None:
+            i_star[rows] = e.i_star
+    # near a line of the phase diagram the main regime is drawn (docs/design.md §3)
+    seed, ids = scene.seed, population.ids
+    n_i_star = ndtri(uniform(seed, ids, STREAMS["regime_i_star"]).clip(1e-16, 1 - 1e-16))
+    regime = classify_fuzzy(re, i_star, ndtri(uniform(seed, ids, STREAMS["regime_re"]).clip(1e-16, 1 - 1e-16)),
+                            n_i_star)
+    # near the flutter-tumble boundary: flutter and tumble episodes (docs/design.md §19)
+    regime, episode = intermittent(np.log10(i_star) + BOUNDARY_WIDTH * n_i_star, regime)
+    for k, e in enumerate(scene.emitters):
+        if e.regime is not None:
+            regime[population.emitter == k] = int(e.regime)
+            episode[population.emitter == k] = 0.0
+    return SceneBodies(speed, re, i_star, regime.astype(np.int32), episode)
+
+
+def _scene_markov(scene):
+    """The scene's Markov chain (a 6 x 6 matrix, or a built-in chain's name: "regime" or
+    "paper", see lightfall.physics.markov.chains) and initial distribution (one for the whole scene)."""
+    configs = {(e.markov.matrix if e.markov.matrix is not None else e.markov.table, e.markov.initial)
+               for e in scene.emitters if e.markov is not None}
+    if len(configs) > 1:
+        raise LightfallError(f"{scene.source}: emitters give different [markov] tables; one table per scene is supported")
+    if not configs:
+        return None, None
+    matrix, initial = configs.pop()
+    return matrix, initial
+
+
+def release_bounds(scene) -> tuple[np.ndarray, np.ndarray]:
+    """The box (m, internal frame: lowest and highest corner) that holds every emitter's release
+    region: the scene's own numbers, not its bodies', so the same at any count."""
+    lo = np.min([np.subtract(e.region.center, e.region.half_extents) for e in scene.emitters], axis=0)
+    hi = np.max([np.add(e.region.center, e.region.half_extents) for e in scene.emitters], axis=0)
+    return lo, hi
+
+
+def scene_wind_settings(scene):
+    """The :class:`lightfall.shot.wind.WindSettings` of the scene's wind (None in still fluid). Unless
+    the scene says otherwise, the grid is centred on the box of the release regions
+    (:func:`release_bounds`) and its Eq. 18 height h0 is that box's middle height (or the wind's
+    reference height, if that is higher): placed by the scene, never by the population, so a
+    body meets the same wind at any ``--count-scale``. A wind volume not added to the fBm
+    field replaces it: None then."""
+    if scene.wind is None or (scene.wind.volume is not None and not scene.wind.volume.add_to_fbm):
+        return None
+    settings = scene.wind.settings(scene.seed)
+    lo, hi = release_bounds(scene)
+    centre = 0.5 * (lo + hi)
+    changes = {}
+    if settings.release_height is None:
+        # Eq. 18 scales the grid's wind by ln(z/z0) / ln(h0/z0): singular as h0 -> z0, so the grid
+        # holds the wind at the release height or at the reference height, whichever is higher
+        changes["release_height"] = max(float(centre[2]), settings.reference_height)
+    if settings.origin == (0.0, 0.0):
+        nx, ny = settings.cells
+        changes["origin"] = (float(centre[0] - nx * settings.cell_size / 2),
+                             float(centre[1] - ny * settings.cell_size / 2))
+    return scene.wind.settings(scene.seed, **changes)
+
+
+def scene_wind(scene, device):
+    """The scene's :class:`lightfall.shot.wind.Wind` on ``device`` (None in still fluid), from
+    :func:`scene_wind_settings`."""
+    settings = scene_wind_settings(scene)
+    if settings is None:
+        return None
+    return Wind(settings, device)
+
+
+#: Shapes whose drawn outline is round: contact with their enclosing ellipse.
+ROUND_SHAPES = ("disk", "ellipse", "leaf")
+
+
+def outline_extents(emitter) -> tuple[int, tuple[float, float]]:
+    """The ground-contact outline of an emitter's bodies, from the prototype that is drawn (unit
+    size; a body's half sizes are these factors times its (length, chord)): its
+    :class:`~lightfall.kernels.landing.Outline` kind and the half extents (f_x, f_y) along body
+    x and y. Round shapes: the smallest axis-aligned centred ellipse holding every outline
+    vertex (the leaf's pointed blade reaches beyond the ellipse of its own extents); others: the
+    vertices' bounding box (exact for a rectangle, never inside any outline); a referenced asset:
+    the unit box its scale brings to the body's size. The thickness is neglected."""
+    protos = [p for p in emitter_prototypes(emitter) if not isinstance(p, AssetPrototype)]
+    if not protos:
+        return int(Outline.BOX), (0.5, 0.5)
+    pts = np.concatenate([np.asarray(p.points, dtype=np.float64)[:, :2] for p in protos])
+    if emitter.shape not in ROUND_SHAPES:
+        fx, fy = np.abs(pts).max(axis=0)
+        return int(Outline.BOX), (float(fx), float(fy))
+    # the ellipse of aspect r holding every vertex has x half axis max sqrt(x^2 + (y / r)^2) and
+    # area pi r f_x^2: the least over a fine grid of r, its half axes 1e-4 larger (rounding)
+    r = np.exp(np.linspace(-2.0, 2.0, 8001))
+    fx = np.sqrt((pts[:, 0][None] ** 2 + (pts[:, 1][None] / r[:, None]) ** 2).max(axis=1))
+    k = int(np.argmin(r * fx * fx))
+    return int(Outline.ELLIPSE), (float(fx[k]) * 1.0001, float(fx[k] * r[k]) * 1.0001)
+
+
+def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None):
+    """A :class:`~lightfall.simulation.simulator.Simulator` of ``population`` (default: every body)."""
+    device = wp.get_device(device)
+    population = population if population is not None else sample_population(scene)
+    bodies = scene_bodies(scene, population)
+    database = database or load_database()
+    matrix, initial = _scene_markov(scene)
+    params = MotionParams(ground_height=scene.ground_height)
+    outlines = [outline_extents(e) for e in scene.emitters]
+    factors = np.array([f for _, f in outlines] or np.zeros((0, 2)), dtype=np.float64).reshape(-1, 2)
+    launched = launch_values(scene.emitters, population.emitter, population.ids, scene.seed)
+    if population.source_velocity is not None:  # a moving source's velocity, with any launch
+        launched = ((population.source_velocity, np.zeros((population.count, 3))) if launched is None
+                    else (launched[0] + population.source_velocity, launched[1]))
+    model = build_model(speed=bodies.speed, chord=population.chord, regime=bodies.regime,
+                        release_time=population.release_time, release_position=population.position,
+                        body_id=population.ids,
+                        half_size=np.column_stack([population.length, population.chord]) * factors[population.emitter],
+                        outline=np.array([k for k, _ in outlines], dtype=np.int64)[population.emitter],
+                        seed=scene.seed, database=database, matrix=matrix, initial=initial,
+                        params=params, device=device, release_orientation=population.orientation,
+                        release_velocity=None if launched is None else launched[0],
+                        release_spin=None if launched is None else launched[1], jets=scene.jets,
+                        episode=bodies.episode)
+    wind = scene_wind(scene, device)
+    noise = wind.orientation_noise if wind is not None else 0.0
+    return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
+                     use_graph=use_graph, colliders=scene_colliders(scene, device),
+                     wind_volume=scene_wind_volume(scene, device),
+                     pile=scene_pile(scene, model, population, wind, device))
+
+
+def scene_wind_volume(scene, device):
+    """The scene's :class:`lightfall.shot.wind.WindVolume` (``[wind] volume``) on ``device``, or None."""
+    v = scene.wind.volume if scene.wind is not None else None
+    if v is None:
+        return None
+    return WindVolume.from_read(v.grids, device, interval=v.interval, scale=v.scale, offset=v.offset,
+                                up_axis=v.up_axis, meters_per_unit=v.meters_per_unit)
+
+
+def peak_host_bytes() -> int:
+    """This process's peak resident memory (bytes): VmHWM of its own address space where /proc
+    has it (ru_maxrss would also count a parent's footprint inherited through fork + exec)."""
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
+    return peak if sys.platform == "darwin" else peak * 1024  # bytes on macOS, KiB elsewhere
+
+
+#: Bytes of output a body-frame takes (positions, orientations, velocities, angular velocities
+#: and the unreleased ids), measured by benchmarks/run_size.py (docs/performance.md): a crate
+#: 60-61 B (parallel writers' clips 53-66 B), text 163-205 B; the estimate is the upper end.
+OUTPUT_BYTES_PER_BODY_FRAME = {"usdc": 66, "usda": 210}
+#: Bytes of a file's own structure (stage, prototypes, metadata): a few KiB, rounded up.
+OUTPUT_FIXED_BYTES = 64 << 10
+#: Host bytes a body-frame holds in a single writer's process until the final save (the layer's
+#: samples; the same for both formats), measured 58-62 B; with parallel writers each clip is
+#: saved and freed after its frames.
+HELD_BYTES_PER_BODY_FRAME = 62
+#: How much more a body-frame takes with 2 and 3 motion samples (and accelerations) than with
+#: one, in the file and held until the save: measured 61, 144 and 213 B a body-frame
+#: (docs/performance.md, writing with motion samples).
+SAMPLE_BYTES_FACTOR = {1: 1.0, 2: 2.4, 3: 3.5}
+#: Bytes a node of the wind's stored slices takes (3 float32), and how many copies of them the
+#: host holds while the wind is built (the synthesis, and on the CPU device Warp's own array):
+#: measured 2.0-2.1 on the CPU device.
+WIND_NODE_BYTES = 12
+WIND_HOST_COPIES = {"cpu": 2, "cuda": 1}
+#: And the synthesis's transient spectrum of one slice (2 complex128 fields a fine node).
+WIND_SYNTHESIS_BYTES_PER_NODE = 64
+#: Host bytes of the running process before any body (Python, Warp, USD, numpy), measured ~300 MiB.
+PROCESS_BYTES = 320 << 20
+
+
+def wind_slice_bytes(settings) -> int:
+    """Bytes of the wind's stored slices (:class:`lightfall.shot.wind.WindSettings`): time_slices x
+    (oversample nx) x (oversample ny) nodes of 3 float32; 0 for no wind."""
+    if settings is None:
+        return 0
+    nx, ny = settings.cells
+    return WIND_NODE_BYTES * settings.time_slices * settings.oversample**2 * nx * ny
+
+
+def estimate_memory(body_count: int, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP,
+                    cuda: bool = False, frames: int = 0, format: str = "usdc", wind=None,
+                    motion_samples: int = 1) -> dict:
+    """Bytes a run of ``body_count`` bodies needs: on the device the State and the per-body
+    Model arrays (measured from their dtypes; on a GPU, ``cuda``, also the int32 slots of the
+    grouped bodies and the frame gather's scratch), on the host the population, one frame and
+    the writer's per-frame arrays; with ``writers`` > 1 also the shared frame ring (W (K + 1)
+    frames of about 53 B per body and motion sample, lightfall.output.clips' slot layout) and each
+    writer process's arrays and unsaved samples; with one writer the ``frames`` it holds until
+    its final save (:data:`HELD_BYTES_PER_BODY_FRAME`, times :data:`SAMPLE_BYTES_FACTOR` of
+    ``motion_samples``); the wind's slices (:func:`wind_slice_bytes`, ``wind`` its settings) on
+    the device and, while built, on the host; and ``output_bytes``, the size of the file (and
+    clips) written in ``format``. The writer's arrays prepared on the device
+    (lightfall.output.device) take about 60 B a body there; with motion samples (> 1) a copy of the
+    State (Simulator.sample_ahead) and the samples' host arrays are added."""
+    probe = State.allocate(1, "cpu")
+    state_bytes = sum(a.capacity for a in vars(probe).values() if isinstance(a, wp.array))
+    device_per_body = state_bytes + sum(wp.types.type_size_in_bytes(t) for t in MODEL_BODY_FIELDS.values())
+    device_per_body += 12 + 16 + 8 + 12 + 12 + 4  # the prepared frame (lightfall.output.device)
+    if motion_samples > 1:
+        device_per_body += state_bytes  # the copy that samples ahead
+    device_fixed = 0
+    # population (~16 float64 columns), one frame on the host (~17 float32), USD arrays (~30 float32)
+    host_per_body = 16 * 8 + 17 * 4 + 30 * 4 + (motion_samples - 1) * 2 * 60  # + the samples kept
+    if cuda:
+        device_per_body += 4  # the frame gather's slots of a grouped model
+        # the gather's scratch: one chunk of a frame's fields
+        device_fixed = min(body_count, Simulator.GATHER_CHUNK) * sum(
+            getattr(probe, name).capacity for name in Simulator.FRAME_FIELDS)
+        host_per_body += 8 + 8  # Model.body_order and Simulator.body_slot (int64)
+    host_fixed = 0
+    if writers > 1:
+        from lightfall.output.writer import SAVE_EVERY_BYTES
+        from lightfall.output.clips import frame_layout
+
+        slot_per_body = frame_layout(max(1, body_count), motion_samples, motion_samples > 1)[1] / max(1, body_count)
+        host_per_body += slot_per_body * writers * (frames_per_clip + 1) + writers * (30 * 4 + 48)
+        host_fixed = writers * SAVE_EVERY_BYTES
+    else:
+        host_per_body += HELD_BYTES_PER_BODY_FRAME * SAMPLE_BYTES_FACTOR[motion_samples] * frames
+    grid = wind_slice_bytes(wind)
+    device_fixed += grid
+    host_fixed += grid * WIND_HOST_COPIES["cuda" if cuda else "cpu"]
+    if grid:
+        host_fixed += WIND_SYNTHESIS_BYTES_PER_NODE * grid // (WIND_NODE_BYTES * wind.time_slices)
+    # what the host holds in all: on the CPU device the device arrays too (the wind's slices are
+    # already among the host's copies)
+    need_per_body = host_per_body + (0 if cuda else device_per_body)
+    need_fixed = host_fixed + (0 if cuda else device_fixed - grid)
+    return {"device_bytes": device_per_body * body_count + device_fixed, "host_bytes": host_per_body * body_count + host_fixed,
+            "device_bytes_per_body": device_per_body, "host_bytes_per_body": host_per_body, "host_fixed_bytes": host_fixed,
+            "device_fixed_bytes": device_fixed, "wind_bytes": grid, "host_need_bytes_per_body": need_per_body,
+            "host_need_fixed_bytes": need_fixed, "host_need_bytes": need_per_body * body_count + need_fixed,
+            "output_bytes": (OUTPUT_BYTES_PER_BODY_FRAME[format] * SAMPLE_BYTES_FACTOR[motion_samples] * body_count
+                             * frames + OUTPUT_FIXED_BYTES) if frames else 0}
+
+
+def _gib(b: float) -> str:
+    return f"{b / 2**40:.2f} TiB" if b >= 2**40 else f"{b / 2**30:.2f} GiB"
+
+
+def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int = FRAMES_PER_CLIP, *,
+                 frames: int = 0, format: str = "usdc", wind=None, output: Path | None = None,
+                 motion_samples: int = 1, assets: int = 0) -> dict:
+    """Refuse, before allocating, a run whose bodies, frames and wind grid would not fit the
+    device or host memory (on a GPU, with the ``assets``' bytes, lightfall.scene.schema.Scene.asset_bytes,
+    which go there too; on the host they were counted as they were read), or whose output
+    would not fit the free space of ``output``'s folder, with the estimate and what fits.
+    Returns the estimate."""
+    est = estimate_memory(body_count, writers, frames_per_clip, cuda=device.is_cuda, frames=frames, format=format,
+                          wind=wind, motion_samples=motion_samples)
+    limits = []
+    try:
+        avail_host = os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE")
+        limits.append(("host", avail_host, est["host_need_bytes_per_body"], est["host_need_fixed_bytes"]))
+    except (ValueError, OSError, AttributeError):
+        pass
+    if device.is_cuda:
+        free_bytes = getattr(device, "free_memory", None) or device.total_memory
+        limits.append((f"device {device}", free_bytes, est["device_bytes_per_body"], est["device_fixed_bytes"] + assets))
+    hint = "use --count-scale" + (", or fewer --writers / --frames-per-clip" if writers > 1 else "")
+    if frames and writers == 1:
+        hint += ", fewer frames, or --writers 2 or more (clips are saved as they fill)"
+    for where, have, per_body, fixed in limits:
+        need = per_body * body_count + fixed
+        if need > 0.8 * have:
+            if fixed > 0.8 * have:
+                raise LightfallError(
+                    f"wind: the grid's {est['wind_bytes'] / 2**30:.2f} GiB of slices need about {_gib(fixed)} of "
+                    f"{where} memory, {_gib(have)} is free; use fewer wind.cells, wind.time_slices or wind.oversample")
+            fits = max(0, int((0.8 * have - fixed) / per_body))
+            what = f"{body_count} bodies" + (f" x {frames} frames" if frames else "")
+            raise LightfallError(
+                f"bodies: {what} need about {_gib(need)} of {where} memory, {_gib(have)} is free; at most "
+                f"about {fits} bodies fit ({hint})")
+    if output is not None and est["output_bytes"]:
+        folder = Path(output).parent
+        try:
+            free = shutil.disk_usage(folder if str(folder) else ".").free
+        except OSError:
+            free = None
+        if free is not None and est["output_bytes"] > free:
+            raise LightfallError(
+                f"output: {body_count} bodies x {frames} frames make about {_gib(est['output_bytes'])} of {format}, "
+                f"{_gib(free)} is free in {str(folder) or '.'!r}; use fewer frames, --count-scale or another disk")
+    return est
+
+
+def simulate(scene, sinks, *, device="cpu", population=None, database=None, progress: bool = False) -> dict:
+    """The pipeline of every run: scene -> simulator -> ``sinks`` (docs/design.md §16).
+
+    Samples the bodies (``population``, default every body of the scene), lets each
+    :class:`~lightfall.output.sinks.FrameSink` begin, builds the simulator, and advances it from the
+    scene's first frame to the last time code any sink takes, handing each frame to the sinks
+    that take it; then closes them (with the signal guard held: a signal while an output is
+    moved into place does not interrupt it). Any error or signal aborts every sink begun. Stops
+    early after a frame at which a sink is ``done``. Returns where the time went: ``setup_s``
+    (bodies, sinks begun, simulator built), ``simulate_s`` (steps), ``fast_forward_s`` (steps
+    before any sink's first frame, in simulate_s), ``sinks_s`` (take and close), ``loop_s``
+    (from the first frame to the sinks closed), ``steps`` and each sink's own summary
+    (``sinks``)."""
+    device = wp.get_device(device)
+    t_start = time.perf_counter()
+    population = population if population is not None else sample_population(scene)
+    start = scene.start_frame
+    t_sim = t_skip = t_sinks = 0.0
+    steps = 0
+    begun = []
+    bar = None
+    try:
+        with signal_guard as guard:
+            for s in sinks:
+                begun.append(s)
+                s.begin(scene, population, device)  # (a writer's processes start while the simulator is built)
+            sim = scene_simulator(scene, population, device=device, database=database)
+            for s in sinks:
+                s.attach(sim)
+            spans = [(start if s.first is None else s.first, scene.end_frame if s.last is None else s.last)
+                     for s in sinks]
+            first = min(a for a, _ in spans)
+            end = max(b for _, b in spans)
+            if progress:
+                bar = tqdm(total=end - start + 1, unit="frame", desc=scene.name, dynamic_ncols=True, leave=False)
+            t_setup = time.perf_counter()
+            for code in range(start, end + 1):
+                guard.check()
+                t0 = time.perf_counter()
+                if code > start:
+                    sim.step()
+                    wp.synchronize_device(device)
+                    steps += 1
+                t1 = time.perf_counter()
+                t_sim += t1 - t0
+                if code < first:
+                    t_skip += t1 - t0
+                for s, (a, b) in zip(sinks, spans):
+                    if a <= code <= b:
+                        s.take(code, sim)
+                t_sinks += time.perf_counter() - t1
+                if bar is not None:
+                    bar.update(1)
+                if any(s.done for s in sinks):
+                    break
+            guard.check()
+            t0 = time.perf_counter()
+            with guard.committing():
+                summaries = [s.close() for s in sinks]
+            t_sinks += time.perf_counter() - t0
+    except BaseException:
+        for s in begun:
+            s.abort()
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    t_end = time.perf_counter()
+    return {"bodies": int(population.count), "steps": steps, "setup_s": t_setup - t_start, "simulate_s": t_sim,
+            "fast_forward_s": t_skip, "sinks_s": t_sinks, "loop_s": t_end - t_setup, "wall_s": t_end - t_start,
+            "sinks": summaries}
+
+
+def run_scene(scene, output, *, device="cpu", format=None, progress: bool = True, database=None,
+              writer_hook=None, writers: int | None = None, frames_per_clip: int | None = None,
+              motion_samples: int | None = None, frame_range=None) -> dict:
+    """Simulate every frame of ``scene`` and stream it to ``output`` (.usdc / .usda): the
+    pipeline :func:`simulate` into one :class:`~lightfall.output.sinks.UsdSink`.
+
+    Frame k = 0 .. frames-1 is the state at t = k / fps, written at time code start_frame + k.
+    Returns the summary (bodies, frames, wall time, body-frames per second, file size and the
+    split simulate / copy / write). On any failure or interruption the output path is left as
+    it was and the temporary file is removed. ``writer_hook(writer, frame)`` is called after
+    each frame (tests inject faults through it). ``writers`` / ``frames_per_clip`` (default:
+    the scene's [output]) > 1 write value clips in parallel processes; ``motion_samples`` (default
+    the scene's) time samples per frame across the shutter (:class:`~lightfall.output.sinks.ShutterSampler`).
+    ``frame_range`` (a :class:`lightfall.output.farm.FrameRange`, a farm task): write only its frames
+    (and the next chunk's first) into ``output``, a chunk file with its stamp."""
+    device = wp.get_device(device)
+    t_start = time.perf_counter()
+    writers = scene.output.writers if writers is None else writers
+    frames_per_clip = scene.output.frames_per_clip if frames_per_clip is None else frames_per_clip
+    motion_samples = scene.output.motion_samples if motion_samples is None else motion_samples
+    accelerations = scene.output.accelerations
+    accelerations = motion_samples > 1 if accelerations is None else accelerations
+    chunk = {}
+    if frame_range is not None:  # a farm task: one chunk file of these frames (docs/design.md §14)
+        chunk = dict(first=frame_range.first, last=frame_range.write_last, metadata=chunk_metadata(scene, frame_range),
+                     detach_layers=False)  # lightfall assemble writes the layers of the whole shot
+        chunk["seal"] = lambda path: seal_chunk(path, scene, frame_range)
+    sink = UsdSink(output, format=format, writers=writers, frames_per_clip=frames_per_clip,
+                   motion_samples=motion_samples, accelerations=accelerations, hook=writer_hook, **chunk)
+    output, files = sink.output, sink.files
+    check_memory(scene.total_count, device, writers, frames_per_clip, frames=scene.frames,
+                 format=files.output_format(output, format or (scene.output.format if output.suffix.lower() == ".usd"
+                                                               else None)),
+                 wind=scene_wind_settings(scene), output=output, motion_samples=motion_samples,
+                 assets=scene.asset_bytes)
+    try:
+        run = simulate(scene, [sink], device=device, database=database, progress=progress)
+        # the settled pile as set dressing (lightfall.scene.pile)
+        rest_layer = write_rest_layer(output) if scene.pile.write_rest and frame_range is None else None
+    except Exception as e:
+        if signal_guard.raised and not signal_guard.committed:
+            # the signal's exception turned into another one on its way (a library's wrapper)
+            raise Interrupted(signal_guard.signum) from None
+        text = files.failure_text(e)
+        if text is None or isinstance(e, OSError):  # an OSError is the caller's to report
+            raise
+        if sink.written:  # the output is in place: only what follows it failed
+            raise LightfallError(f"output: {str(output)!r} was written, but its detach layers were not ({text})") from None
+        raise LightfallError(f"output: writing {str(output)!r} failed ({text}); nothing was written there") from None
+    usd = run["sinks"][0]
+    n, frames = run["bodies"], usd["frames"]
+    wall = time.perf_counter() - t_start
+    loop = run["loop_s"]
+    return {
+        "scene": scene.name, "output": usd["output"], "device": str(device), "bodies": n, "frames": frames,
+        "wall_s": wall, "body_frames_per_s": n * frames / wall, "frames_per_s": frames / wall,
+        # the frame loop alone (after set-up: population, simulator, writer processes started)
+        "loop_s": loop, "loop_frames_per_s": frames / loop, "loop_body_frames_per_s": n * frames / loop,
+        "file_bytes": usd["file_bytes"], "simulate_s": run["simulate_s"], "copy_s": usd["copy_s"],
+        "write_s": usd["write_s"], "setup_s": wall - run["simulate_s"] - usd["copy_s"] - usd["write_s"],
+        "writers": writers, "frames_per_clip": frames_per_clip, "motion_samples": motion_samples,
+        "accelerations": accelerations, "fast_forward_s": run["fast_forward_s"],  # (fast-forward: in simulate_s)
+        "first_frame": usd["first_frame"], "last_frame": usd["last_frame"], "usd_write": usd["usd_write"],
+        "clip_folder": usd["clip_folder"], "peak_host_bytes": peak_host_bytes(), "detach_layers": usd["detach_layers"],
+        "rest_layer": str(rest_layer) if rest_layer is not None else None,
+    }
+

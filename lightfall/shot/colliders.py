@@ -1,0 +1,204 @@
+"""The terrain and collider meshes bodies land on (host side): triangles from a USD ``Mesh``
+prim, an OBJ file or a height field (``.npz``), oriented, built once into Warp's own
+``wp.Mesh`` (its BVH answers the kernels' ``mesh_query_point`` / ``mesh_query_ray``;
+lightfall.kernels.landing), and the kernels' :class:`~lightfall.kernels.landing.Colliders`
+view of them. docs/design.md §13.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+import warp as wp
+
+from lightfall.shot import assets
+from lightfall.errors import LightfallError
+from lightfall.kernels.landing import Colliders, Response
+
+#: Suffixes of the files a surface may come from.
+SURFACE_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz", ".obj", ".npz")
+
+
+def heightfield_triangles(height: np.ndarray, origin=(0.0, 0.0), cell_size: float = 1.0) -> tuple[np.ndarray, np.ndarray]:
+    """A height field's surface: ``height`` (nx, ny) m at the nodes ``origin + (i, j)
+    cell_size`` (m), two triangles per cell (split along the (i, j) -> (i + 1, j + 1)
+    diagonal), counter-clockwise from above. Returns vertices (nx ny, 3) and triangles."""
+    h = np.asarray(height, dtype=np.float64)
+    nx, ny = h.shape
+    i, j = np.meshgrid(np.arange(nx), np.arange(ny), indexing="ij")
+    verts = np.column_stack([origin[0] + i.ravel() * cell_size, origin[1] + j.ravel() * cell_size, h.ravel()])
+    a = (i[:-1, :-1] * ny + j[:-1, :-1]).ravel()
+    b, c, d = a + ny, a + ny + 1, a + 1  # (i+1, j), (i+1, j+1), (i, j+1)
+    tris = np.concatenate([np.column_stack([a, b, c]), np.column_stack([a, c, d])])
+    return verts, tris
+
+
+#: Host bytes a height field's node takes while it is made into a mesh: its vertex and two
+#: triangles (float64, int64), the index grids and temporaries, and Warp's mesh and BVH (peak
+#: resident memory of a run over a 1500 x 1500 field, less that of the run without it: 470 B
+#: a node, CPU).
+HEIGHTFIELD_BYTES_PER_NODE = 480
+
+
+def read_heightfield(path: Path, name: str) -> tuple[np.ndarray, np.ndarray, str]:
+    """A height field file (``.npz``): ``height`` (nx, ny) m, ``cell_size`` m (one number) and
+    optional ``origin`` (x, y) m of node (0, 0), each checked before it is read
+    (lightfall.shot.assets.read_npz); its triangles and the file's digest."""
+    key, what = f"{name}.asset", "a height field (height (nx, ny) m, cell_size m, origin (x, y) m)"
+
+    def cost(shapes):
+        return HEIGHTFIELD_BYTES_PER_NODE * int(np.prod(shapes.get("height", (0,)), dtype=object))
+
+    data, digest = assets.read_npz(path, key, what, {"height": ((2,), True), "cell_size": ((0, 1), True),
+                                             "origin": ((1,), False)}, cost)
+    where = f"{key}: {str(path)!r}"
+    h = data["height"]
+    if min(h.shape) < 2:
+        raise LightfallError(f"{where} 'height' has shape {h.shape}; at least 2 x 2 nodes are required")
+    if np.abs(h).max() > assets.MAX_DISTANCE:
+        raise LightfallError(f"{where} 'height' reaches {np.abs(h).max():.3g} m; heights within "
+                             f"{assets.MAX_DISTANCE:g} m are required")
+    cell = float(assets.scalar(data["cell_size"], "cell_size", where, lo=1e-6, hi=assets.MAX_DISTANCE, unit=" m")[0])
+    origin = assets.scalar(data.get("origin"), "origin", where, np.zeros(2), lo=-assets.MAX_DISTANCE,
+                           hi=assets.MAX_DISTANCE, unit=" m", n=2)
+    far = np.abs(origin).max() + cell * (max(h.shape) - 1)
+    if far > assets.MAX_DISTANCE:
+        raise LightfallError(f"{where} reaches {far:.3g} m from the origin (origin + cell_size x nodes); at most "
+                             f"{assets.MAX_DISTANCE:g} m is allowed")
+    return (*heightfield_triangles(h, origin, cell), digest)
+
+
+def read_surface(path: str | Path, prim: str | None, name: str) -> tuple[np.ndarray, np.ndarray, list, str]:
+    """Triangles of a surface file in the internal frame (m, z up): a USD ``Mesh`` prim
+    (lightfall.shot.usd_source.read_mesh, its composition checked first), an OBJ (metres, z up) or a
+    height field (``.npz``); every file read and the content digest."""
+    p = Path(path)
+    suffix = p.suffix.lower()
+    key = f"{name}.asset"
+    if suffix not in SURFACE_SUFFIXES:
+        raise LightfallError(f"{key}: {str(path)!r} is not a surface file; allowed: {', '.join(SURFACE_SUFFIXES)}")
+    if suffix in (".obj", ".npz") and prim is not None:
+        raise LightfallError(f"{name}.prim: {prim!r} is only used with a USD asset, not {p.name}")
+    if suffix == ".npz":
+        v, f, digest = read_heightfield(p, name)
+        files = [p]
+    elif suffix == ".obj":
+        v, f, digest = assets.read_obj(p, key)
+        files = [p]
+    else:
+        from lightfall.shot.usd_source import read_mesh
+
+        files = assets.usd_layers(p, key)
+        digest = assets.usd_digest(files, key)
+        try:
+            m = read_mesh(p, prim, name)
+        except LightfallError:
+            raise
+        except ValueError as e:  # numpy on a degenerate mesh
+            raise LightfallError(f"{key}: {str(path)!r} cannot be used ({' '.join(str(e).split())[:160]})") from None
+        v, f = m.vertices, m.triangles
+    if len(f) == 0:
+        raise LightfallError(f"{key}: {str(path)!r} has no faces; a mesh with at least one triangle is required")
+    assets.check_points(v, key, path, "surface")
+    return v, f, files, digest
+
+
+def outward(vertices: np.ndarray, triangles: np.ndarray, terrain: bool) -> np.ndarray:
+    """Triangles wound so that their normals point out of the collider: a closed mesh's
+    enclosed signed volume made positive; a terrain's (an open surface) area-weighted mean
+    normal made to point up."""
+    v = np.asarray(vertices, dtype=np.float64)
+    t = np.asarray(triangles, dtype=np.int64)
+    a, b, c = v[t[:, 0]], v[t[:, 1]], v[t[:, 2]]
+    if terrain:
+        flip = np.cross(b - a, c - a)[:, 2].sum() < 0
+    else:
+        flip = np.einsum("ij,ij->i", a, np.cross(b, c)).sum() < 0
+    return t[:, ::-1] if flip else t
+
+
+@dataclass
+class ColliderSet:
+    """The meshes of a scene: each a ``wp.Mesh`` (kept alive here for as long as the kernels
+    use its id), its :class:`~lightfall.kernels.landing.Response` and friction angle, over the
+    flat ``floor`` plane (m): the ground plane, lowered beneath a terrain's lowest point so that
+    it never cuts through the terrain and catches the bodies that leave its edges."""
+
+    meshes: list = field(default_factory=list)
+    #: Response per mesh (lightfall.kernels.landing.Response).
+    responses: list = field(default_factory=list)
+    #: Friction angle per mesh (degrees): faces steeper than it slide a settling body off.
+    friction_angles: list = field(default_factory=list)
+    #: Triangles per mesh (for reports).
+    triangle_counts: list = field(default_factory=list)
+    #: Bounding box corners per mesh (m).
+    boxes: list = field(default_factory=list)
+    #: Whether each mesh shadows the wind (a body under it sees none).
+    shadows: list = field(default_factory=list)
+    floor: float = 0.0
+    #: Per mesh its lightfall.scene.pile.ColliderMotion (time samples), or None: static.
+    motions: list = field(default_factory=list)
+
+    @classmethod
+    def none(cls) -> "ColliderSet":
+        return cls()
+
+    def add(self, vertices, triangles, *, device, response: Response = Response.SETTLE, friction_angle: float = 40.0,
+            terrain: bool = False, shadows_wind: bool = False, motion=None) -> None:
+        """Build a ``wp.Mesh`` of the triangles (internal frame, m) on ``device`` and add it
+        (``motion``: its lightfall.scene.pile.ColliderMotion, with vertex velocities)."""
+        t = outward(vertices, triangles, terrain)
+        points = wp.array(np.ascontiguousarray(vertices, dtype=np.float32), dtype=wp.vec3, device=device)
+        indices = wp.array(np.ascontiguousarray(t.reshape(-1), dtype=np.int32), dtype=wp.int32, device=device)
+        velocities = None if motion is None else wp.zeros(len(points), dtype=wp.vec3, device=device)
+        self.meshes.append(wp.Mesh(points=points, indices=indices, velocities=velocities))
+        self.motions.append(motion)
+        self.responses.append(int(response))
+        self.friction_angles.append(float(friction_angle))
+        self.triangle_counts.append(int(len(t)))
+        used = np.asarray(vertices, dtype=np.float64)[np.unique(t)]
+        self.boxes.append((used.min(axis=0), used.max(axis=0)))
+        self.shadows.append(bool(shadows_wind))
+        if terrain:
+            self.floor = min(self.floor, float(np.min(np.asarray(vertices)[:, 2])))
+
+    def kernel_view(self, device) -> Colliders:
+        """The kernels' :class:`~lightfall.kernels.landing.Colliders` (count 0: the flat
+        ground's own path)."""
+        from lightfall.kernels.landing import MeshRecord
+
+        c = Colliders()
+        c.count = len(self.meshes)
+        records = []
+        for mesh, response, angle, (lo, hi), shadow, motion in zip(self.meshes, self.responses, self.friction_angles,
+                                                                   self.boxes, self.shadows, self.motions):
+            r = MeshRecord()
+            r.mesh = wp.uint64(mesh.id)
+            r.response = int(response)
+            r.slide_cos = float(np.cos(np.radians(angle)))
+            r.lower = wp.vec3(*[float(x) for x in lo])
+            r.upper = wp.vec3(*[float(x) for x in hi])
+            r.shadow = int(shadow)
+            r.moving = int(motion is not None)
+            records.append(r)
+        c.meshes = wp.array(records or [MeshRecord()], dtype=MeshRecord, device=device)
+        c.floor = float(self.floor)
+        return c
+
+
+def scene_colliders(scene, device) -> ColliderSet | None:
+    """The scene's terrain (``[scene] ground``) and ``[[collider]]`` meshes on ``device``, or
+    None when it has neither (the flat ground only)."""
+    device = wp.get_device(device)
+    ground = scene.table.ground
+    if ground is None and not scene.colliders:
+        return None
+    out = ColliderSet(floor=float(scene.ground_height))
+    if ground is not None:
+        out.add(ground.vertices, ground.triangles, device=device, friction_angle=ground.friction_angle, terrain=True)
+    for c in scene.colliders:
+        out.add(c.vertices, c.triangles, device=device, response=Response[c.response.upper()],
+                friction_angle=c.friction_angle, shadows_wind=c.shadows_wind, motion=c.motion)
+    return out

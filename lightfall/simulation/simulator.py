@@ -1,0 +1,737 @@
+"""The simulator: per-body constants -> :class:`~lightfall.simulation.types.Model`, then ``step()`` per
+frame, each frame ``substeps`` launches of the advance kernel
+(:func:`lightfall.kernels.motion.advance_kernel`, splices inline; captured as one CUDA graph on
+a GPU). Host code here only allocates and launches.
+"""
+
+from __future__ import annotations
+
+import math
+import weakref
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+
+from lightfall.physics import markov
+from lightfall.shot.colliders import ColliderSet
+from lightfall.errors import LightfallError
+from lightfall.kernels import motion as kmotion
+from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
+from lightfall.scene.population import FIRST_FREE_STREAM, for_blocks, uniform
+from lightfall.kernels.landing import Outline
+from lightfall.kernels.transient import Jet
+from lightfall.scene.pile import PileState, move_colliders
+from lightfall.physics.primitives import MotionParams
+from lightfall.simulation.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
+from lightfall.shot.wind import WindVolume
+from lightfall.threads import available_cores
+
+#: Most threads per block of the uncapped advance kernel's shot variant (meshes, a wind volume):
+#: about 204 registers a thread (benchmarks/kernel_build.py), 256 x 208 within 65536.
+SHOT_BLOCK_DIM = 256
+
+
+def database_arrays(db) -> dict:
+    """The fields of the kernels' :class:`~lightfall.kernels.motion.Database` on the host (numpy)
+    from a :class:`lightfall.physics.database.TrajectoryDatabase` (or any object with its fields): each
+    sample one 32-byte record (s, z, ds, dz, theta, dtheta, 0, 0), the classes grouped by
+    (kind, side) in their order (class_group_start: group 2 kind + (side > 0)), so that the
+    search tree scans only the classes it may take."""
+    records = np.zeros((len(db.sample_theta), 8), dtype=np.float32)
+    records[:, 0:2] = np.asarray(db.sample_pos).reshape(-1, 2)
+    records[:, 2:4] = np.asarray(db.sample_vel).reshape(-1, 2)
+    records[:, 4] = np.asarray(db.sample_theta).reshape(-1)
+    records[:, 5] = np.asarray(db.sample_omega).reshape(-1)
+    kind = np.asarray(db.class_kind, dtype=np.int64)
+    side = np.asarray(db.class_side, dtype=np.int64)
+    group = 2 * kind + (side > 0)
+    order = np.argsort(group, kind="stable")
+    start = np.asarray(db.class_member_start)
+    members = [np.asarray(db.class_members[start[c]:start[c + 1]]) for c in order]
+    return dict(
+        samples_per_segment=int(db.samples_per_segment),
+        segment_count=int(len(db.segment_duration)),
+        class_count=int(len(db.class_centroid)),
+        samples=records,
+        segment_scale=np.column_stack([db.segment_duration, db.segment_descent_rate]).astype(np.float32),
+        segment_kind=np.asarray(db.segment_kind).astype(np.int32),
+        segment_mirror=np.asarray(db.segment_mirror).astype(np.int32),
+        class_member_start=np.concatenate([[0], np.cumsum([len(m) for m in members])]).astype(np.int32),
+        class_members=np.concatenate(members).astype(np.int32),
+        class_centroid=np.asarray(db.class_centroid)[order].astype(np.float32),
+        class_kind=kind[order].astype(np.int32),
+        class_side=side[order].astype(np.int32),
+        class_group_start=np.searchsorted(group[order], np.arange(5)).astype(np.int32),
+    )
+
+
+def device_database(db, device) -> kmotion.Database:
+    """The kernels' view of a :class:`lightfall.physics.database.TrajectoryDatabase` on ``device``, the
+    one device copy of it (:func:`database_arrays`)."""
+    d = kmotion.Database()
+    for name, value in database_arrays(db).items():
+        if isinstance(value, np.ndarray):
+            dtype = {"samples": kmotion.SampleRecord, "segment_scale": wp.vec2, "class_centroid": wp.vec2}.get(name, wp.int32)
+            value = wp.array(np.ascontiguousarray(value), dtype=dtype, device=device)
+        setattr(d, name, value)
+    return d
+
+
+def check_database(db) -> None:
+    """Refuse a database the search tree cannot use: a class without segments, or no class of
+    some (kind, side)."""
+    sizes = np.diff(np.asarray(db.class_member_start))
+    if np.any(sizes <= 0):
+        raise LightfallError(f"database: class {int(np.argmax(sizes <= 0))} has no segment; rebuild the database")
+    for kind in (0, 1):
+        for side in (-1, 1):
+            if not np.any((db.class_kind == kind) & (db.class_side == side)):
+                raise LightfallError(f"database: no class of kind {kind} and side {side}; rebuild the database")
+
+
+def body_inputs(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
+                half_size=None, outline=None, params: MotionParams = MotionParams()) -> dict:
+    """:func:`build_model`'s per-body arguments checked and broadcast to N bodies, in the order
+    given: ``speed`` (N,) m/s, ``omega`` (N,) rad/s (from ``chord`` when not given), ``regime``
+    (N,) int32, ``release_time`` (N,) s, ``release_position`` (N, 3) m (float64), ``body_id``,
+    ``half_size`` (N, 2) m (default 0: a point), ``outline`` (N,)
+    :class:`lightfall.kernels.landing.Outline` (default box)."""
+    speed = np.asarray(speed, dtype=np.float64).reshape(-1)
+    n = len(speed)
+    if n == 0:
+        raise LightfallError("bodies: none; at least one body is required")
+    if omega is None:
+        if chord is None:
+            raise LightfallError("bodies: give omega or chord")
+        omega = params.c_omega * speed / np.asarray(chord, dtype=np.float64).reshape(-1)
+    omega = np.broadcast_to(np.asarray(omega, dtype=np.float64), (n,))
+    regime = np.broadcast_to(np.asarray(regime, dtype=np.int32), (n,))
+    if not (np.all(np.isfinite(speed)) and np.all(speed > 0) and np.all(np.isfinite(omega)) and np.all(omega > 0)):
+        raise LightfallError("bodies: speed and omega must be finite and > 0")
+    if regime.min() < min(Motion) or regime.max() > max(Motion):
+        raise LightfallError(f"bodies: regime {int(regime.min())}..{int(regime.max())} must be in "
+                             f"{int(min(Motion))}..{int(max(Motion))} (a Motion)")
+    release_time = np.zeros(n) if release_time is None else np.broadcast_to(np.asarray(release_time, float), (n,))
+    release_position = (np.zeros((n, 3)) if release_position is None
+                        else np.broadcast_to(np.asarray(release_position, float), (n, 3)))
+    body_id = np.arange(n) if body_id is None else np.asarray(body_id).reshape(-1)
+    half_size = np.zeros((n, 2)) if half_size is None else np.broadcast_to(np.asarray(half_size, float), (n, 2))
+    if not np.all(np.isfinite(half_size) & (half_size >= 0)):
+        raise LightfallError(f"bodies: half_size {half_size.min()}..{half_size.max()} is not allowed; "
+                             "allowed: finite and >= 0 (m)")
+    outline = (np.zeros(n, dtype=np.int64) if outline is None
+               else np.broadcast_to(np.asarray(outline, dtype=np.int64), (n,)))
+    kinds = [int(k) for k in Outline]
+    if not np.all(np.isin(outline, kinds)):
+        raise LightfallError(f"bodies: outline {sorted(set(np.unique(outline).tolist()) - set(kinds))} is not allowed; "
+                             f"allowed: {', '.join(f'{int(k)} ({k.name.lower()})' for k in Outline)}")
+    return dict(speed=speed, omega=omega, regime=regime, release_time=release_time, release_position=release_position,
+                body_id=body_id, half_size=half_size, outline=outline)
+
+
+def pack_bodies(inputs: dict) -> dict:
+    """The Model's per-body arrays on the host from :func:`body_inputs`: ``body_<name>`` in the
+    dtypes of :data:`lightfall.simulation.types.MODEL_BODY_FIELDS` (float32, int32; positions (N, 3))."""
+    return dict(
+        body_id=inputs["body_id"].astype(np.int32),
+        body_speed=inputs["speed"].astype(np.float32),
+        body_omega=inputs["omega"].astype(np.float32),
+        body_regime=inputs["regime"].astype(np.int32),
+        body_release_time=inputs["release_time"].astype(np.float32),
+        body_release_position=inputs["release_position"].astype(np.float32),
+        body_variety=(inputs["variety"] if "variety" in inputs
+                      else np.tile(np.float32([1.0, 1.0, 1.0, 0.0]), (len(inputs["speed"]), 1))).astype(np.float32),
+        body_drift=(inputs["drift"] if "drift" in inputs else np.zeros(len(inputs["speed"]))).astype(np.float32),
+        body_half_size=inputs["half_size"].astype(np.float32),
+        body_outline=inputs["outline"].astype(np.uint8),
+        body_episode=(inputs["episode"] if "episode" in inputs
+                      else np.zeros((len(inputs["speed"]), 2))).astype(np.float32),
+    )
+
+
+#: The population hash streams (lightfall.scene.population) of the per-body variety draws: two
+#: uniforms per normal (Box-Muller), six normals.
+VARIETY_STREAM = FIRST_FREE_STREAM
+
+
+def kernel_seed(seed: int) -> int:
+    """The scene's 64-bit seed folded to the 31 bits the kernels' ``wp.rand_init`` takes: every
+    bit counts (seeds s and s + 2^31 differ), and seeds below 2^31 stay as they are."""
+    s = int(seed) & 0xFFFFFFFFFFFFFFFF
+    return (s ^ (s >> 31) ^ (s >> 62)) & 0x7FFFFFFF
+
+
+def body_variety(inputs: dict, *, seed: int, params: MotionParams) -> dict:
+    """``inputs`` (:func:`body_inputs`) with every body's own motion drawn from (scene seed,
+    body id) only: U times a log-normal factor of sigma ``speed_sigma`` (``tumbling_speed_sigma``
+    for main regimes PT and TC), Omega times that and
+    one of ``omega_sigma`` (mean-1 factors, exp(sigma n - sigma^2 / 2)), and ``variety`` (N, 4)
+    float32: the amplitude, bank and wind lean (W) factors and the lean axis offset (rad,
+    normal of sigma ``lean_axis_sigma``), and ``drift`` (N,) m/s, the flutter's signed drift
+    speed (U times ``flutter_drift_sigma`` times a normal); all sigmas 0 leave U and Omega as
+    they are and give (1, 1, 1, 0) and no drift. Computed in blocks of bodies on the cores
+    this process may use (:func:`lightfall.scene.population.for_blocks`)."""
+    ids = np.asarray(inputs["body_id"]).astype(np.int64)
+    n = len(ids)
+    seed = kernel_seed(seed)
+    tumbling = np.isin(inputs["regime"], (2, 3))
+    out = dict(inputs, speed=np.empty(n), omega=np.empty(n), variety=np.empty((n, 4), dtype=np.float32),
+               drift=np.empty(n))
+
+    def block(a, b):
+        out["speed"][a:b], out["omega"][a:b], out["variety"][a:b], out["drift"][a:b] = _variety_block(
+            ids[a:b], tumbling[a:b], inputs["speed"][a:b], inputs["omega"][a:b], seed=seed, params=params)
+
+    for_blocks(block, n)
+    return out
+
+
+def _variety_block(ids, tumbling, speed, omega, *, seed: int, params: MotionParams):
+    """:func:`body_variety` of some bodies (ids (n,), the folded ``seed``): their speed, omega,
+    variety and drift."""
+    n = len(ids)
+
+    def normal(j):
+        u1 = uniform(seed, ids, VARIETY_STREAM + 2 * j)
+        u2 = uniform(seed, ids, VARIETY_STREAM + 2 * j + 1)
+        return np.sqrt(-2.0 * np.log1p(-u1)) * np.cos(2.0 * np.pi * u2)
+
+    def lognormal(sigma, draw):
+        return np.exp(sigma * draw - 0.5 * sigma * sigma)
+
+    def factor(j, sigma):
+        return lognormal(sigma, normal(j)) if sigma else np.ones(n)
+
+    f_speed = np.ones(n)  # one normal, each body's factor of its own sigma
+    sigmas = ((tumbling, params.tumbling_speed_sigma), (~tumbling, params.speed_sigma))
+    if any(sigma for _, sigma in sigmas):
+        draw = normal(0)
+        for rows, sigma in sigmas:
+            if sigma:
+                f_speed[rows] = lognormal(sigma, draw[rows])
+    speed = speed * f_speed
+    omega = omega * f_speed * factor(1, params.omega_sigma)
+    variety = np.column_stack([
+        factor(2, params.amplitude_sigma), factor(3, params.bank_sigma), factor(4, params.lean_sigma),
+        params.lean_axis_sigma * normal(5) if params.lean_axis_sigma else np.zeros(n),
+    ]).astype(np.float32)
+    drift = speed * params.flutter_drift_sigma * normal(6) if params.flutter_drift_sigma else np.zeros(n)
+    return speed, omega, variety, drift
+
+
+def constant_values(*, seed: int = 0, matrix=None, initial=None, params: MotionParams = MotionParams()) -> dict:
+    """The fields of the kernels' :class:`~lightfall.kernels.motion.MotionConstants` on the
+    host: ``seed`` (int), the Markov tables (``matrix``: an M x M upper-triangular stochastic
+    matrix restricted to <= k per regime, or the name of a built-in chain, ``"regime"`` (the
+    default: each regime's own chain) or ``"paper"`` (Table 1), see :func:`lightfall.physics.markov.chains`;
+    ``initial``: over L1..LM, default SD; M = MOTION_COUNT) as float32 cumulative tables, the
+    deviations c_i by the motion's value (float32, 0 unused) and ``params``' scalars (SI units)."""
+    per_regime = markov.chains("regime" if matrix is None else matrix)
+    p0 = markov.validate_initial(markov.DEFAULT_INITIAL if initial is None else initial)
+    trans, init = markov.cdf_tables(per_regime, p0)
+    dev = np.zeros(MOTION_COUNT + 1, dtype=np.float32)
+    for m in Motion:
+        dev[m] = params.deviation[m.name]
+    return dict(
+        seed=kernel_seed(seed),
+        markov_cdf=trans.reshape(-1).astype(np.float32),
+        initial_cdf=init.reshape(-1).astype(np.float32),
+        deviation=dev,
+        helical_epsilon=params.helical_epsilon,
+        helical_k=params.helical_k,
+        blend_fraction=params.blend_fraction,
+        chaos_sigma=params.chaos_sigma,
+        chaos_min=params.chaos_min,
+        chaos_max=params.chaos_max,
+        chaos_tumble_probability=params.chaos_tumble_probability,
+        ground_height=params.ground_height,
+        gravity=params.gravity,
+        segment_rate_sigma=params.segment_rate_sigma,
+        segment_amplitude_sigma=params.segment_amplitude_sigma,
+        helical_rate=params.helical_rate,
+        plane_walk=params.plane_walk,
+        release_tilt=params.release_tilt,
+        bank_limit_tan=float(np.tan(params.bank_limit)),
+        bank_wobble=params.bank_wobble,
+        glide_tilt=params.glide_tilt,
+        settle_time=params.settle_time,
+        settle_slide=params.settle_slide,
+        settle_spin=params.settle_spin,
+        settle_spin_max=params.settle_spin_max,
+        transient=int(params.transient),
+        transient_handover=params.transient_handover,
+    )
+
+
+def build_model(*, speed, omega=None, chord=None, regime, release_time=None, release_position=None, body_id=None,
+                half_size=None, outline=None, seed: int = 0, database, matrix=None, initial=None, params: MotionParams = MotionParams(),
+                device="cpu", group_bodies: bool | None = None, release_orientation=None, release_velocity=None,
+                release_spin=None, jets=(), episode=None) -> Model:
+    """A :class:`Model` from per-body arrays (SI units).
+
+    ``speed`` U (N,) m/s; either ``omega`` (N,) rad/s or ``chord`` L (N,) m, with
+    Omega = C_Omega U / L; ``regime`` main regime k (N,) 1..6; ``release_time`` (N,) s (default
+    0); ``release_position`` (N, 3) m z-up (default origin); ``body_id`` (N,) global ids (default
+    0..N-1); ``matrix`` a 6 x 6 upper-triangular stochastic matrix or a built-in chain's name
+    (``"regime"``, the default, or ``"paper"``: :func:`lightfall.physics.markov.chains`);
+    ``initial`` the initial distribution over L1..L6 (default SD); ``half_size`` (N, 2) m the
+    outline's half extents along body x and y (default 0: a point) and ``outline`` (N,) its
+    kind, :class:`lightfall.kernels.landing.Outline` (default box), for the ground contact.
+    ``group_bodies`` (default: on
+    a GPU) stores the bodies grouped by main regime, then release time (stable), so that a
+    warp's 32 bodies mostly run the same primitive's code and are released together; the
+    Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
+    given here. A body's path depends only on its id, never on its slot.
+    ``release_orientation`` (N, 4) xyzw (optional; NaN rows: the motion's own) is the pose a
+    body is released in (a source instance's, a surface's), turning out into its motion's.
+    ``release_velocity`` (N, 3) m/s and ``release_spin`` (N, 3) rad/s (optional; default at
+    rest) are what a body starts its release transient with (lightfall.scene.launch), ``jets`` the
+    carrier air's round jets (lightfall.scene.launch.JetConfig, in SI units, z up);
+    ``episode`` (N, 2) the intermittent bodies' episode end probabilities (p_F, p_T)
+    (:func:`lightfall.physics.regimes.intermittent`; default none: every body follows its chain)."""
+    device = wp.get_device(device)
+    b = body_inputs(speed=speed, omega=omega, chord=chord, regime=regime, release_time=release_time,
+                    release_position=release_position, body_id=body_id, half_size=half_size, outline=outline,
+                    params=params)
+    if episode is not None:
+        b["episode"] = np.broadcast_to(np.asarray(episode, dtype=np.float64), (len(b["speed"]), 2))
+    b = body_variety(b, seed=seed, params=params)
+    n = len(b["speed"])
+    order = None
+    if device.is_cuda if group_bodies is None else group_bodies:
+        # (regime, release time) in order, ties by index: a stable sort by time, then a stable
+        # radix sort by the regime (1..6, as int8) of that order
+        order = np.argsort(b["release_time"], kind="stable")
+        order = order[np.argsort(b["regime"][order].astype(np.int8), kind="stable")].astype(np.int64)
+        if np.all(order == np.arange(n)):
+            order = None
+        else:
+            b = {name: a[order] for name, a in b.items()}
+    values = constant_values(seed=seed, matrix=matrix, initial=initial, params=params)
+    check_database(database)
+    pose = None
+    if release_orientation is not None:
+        q = np.broadcast_to(np.asarray(release_orientation, dtype=np.float64), (n, 4))
+        given = np.all(np.isfinite(q), axis=1)
+        if given.any():
+            norm = np.linalg.norm(np.where(given[:, None], q, 0.0), axis=1)
+            if np.any(given & ~(norm > 0.5)):
+                raise LightfallError("bodies: release_orientation has a row that is not a unit quaternion (x, y, z, w)")
+            q = np.where(given[:, None], q / np.where(norm > 0, norm, 1.0)[:, None], 0.0)
+            q = q if order is None else q[order]
+            pose = wp.array(np.ascontiguousarray(q, dtype=np.float32), dtype=wp.quat, device=device)
+
+    c = kmotion.MotionConstants()
+    for name, value in values.items():
+        setattr(c, name, wp.array(value, dtype=float, device=device) if isinstance(value, np.ndarray) else value)
+    c.jets = kernel_jets(jets, device)
+    moving = {}
+    for name, a in (("velocity", release_velocity), ("spin", release_spin)):
+        if a is not None:
+            a = np.broadcast_to(np.asarray(a, dtype=np.float32), (n, 3))
+            moving[name] = wp.array(np.ascontiguousarray(a if order is None else a[order]), dtype=wp.vec3,
+                                    device=device)
+    return Model(
+        body_count=n, device=device,
+        **{name: wp.array(np.ascontiguousarray(a), dtype=MODEL_BODY_FIELDS[name], device=device)
+           for name, a in pack_bodies(b).items()},
+        database=device_database(database, device),
+        constants=c,
+        host_database=database,
+        body_order=order,
+        body_release_orientation=pose,
+        body_release_velocity=moving.get("velocity"),
+        body_release_spin=moving.get("spin"),
+    )
+
+
+def kernel_jets(jets, device) -> wp.array:
+    """The kernels' array of :class:`~lightfall.kernels.transient.Jet` from ``jets``
+    (lightfall.scene.launch.JetConfig: origin and direction z up, speed m/s, diameter m, start and
+    duration s; may be empty)."""
+    out = []
+    for j in jets:
+        k = Jet()
+        k.origin = wp.vec3(*[float(x) for x in j.origin])
+        d = np.asarray(j.direction, dtype=np.float64)
+        k.direction = wp.vec3(*[float(x) for x in d / np.linalg.norm(d)])
+        k.speed, k.diameter, k.start = float(j.speed), float(j.diameter), float(j.start)
+        k.end = float(j.start + j.duration) if j.duration is not None else 3.0e38
+        out.append(k)
+    return wp.array(out, dtype=Jet, device=device) if out else wp.empty(0, dtype=Jet, device=device)
+
+
+def _still_air(device) -> kmotion.WindInput:
+    w = kmotion.WindInput()
+    w.enabled = 0
+    w.grid = wp.zeros((1, 1), dtype=wp.vec3, device=device)
+    w.grid_now = w.grid
+    w.origin = wp.vec2(0.0, 0.0)
+    w.cell_size = 1.0
+    w.reference_height = 1.0
+    w.z0 = 0.3
+    w.mean_speed = 0.0
+    w.noise_amplitude = 0.0
+    w.response_time = 0.0
+    w.drag_lag = 0.0
+    return w
+
+
+def wind_input(wind, noise_amplitude: float = 0.0, response_time: float = 0.0) -> kmotion.WindInput:
+    """The kernel's view of a :class:`lightfall.shot.wind.Wind` (its grid is shared, not copied)."""
+    w = kmotion.WindInput()
+    w.enabled = 1
+    w.grid = wind.grid
+    w.grid_now = wp.clone(wind.grid)
+    w.origin = wp.vec2(*[float(x) for x in wind.origin])
+    w.cell_size = float(wind.cell_size)
+    w.reference_height = float(wind.reference_height)
+    w.z0 = float(wind.z0)
+    w.mean_speed = float(wind.mean_speed)
+    w.noise_amplitude = float(noise_amplitude)
+    w.response_time = float(response_time)
+    w.drag_lag = 0.0
+    return w
+
+
+@dataclass
+class FrameArrays:
+    """One frame on the host (numpy), SI units, z up."""
+
+    time: float  # s
+    position: np.ndarray  # (N, 3) float32, m
+    orientation: np.ndarray  # (N, 4) float32, quaternion (x, y, z, w)
+    velocity: np.ndarray  # (N, 3) float32, m/s
+    angular_velocity: np.ndarray  # (N, 3) float32, rad/s
+    released: np.ndarray  # (N,) bool
+    landed: np.ndarray  # (N,) bool
+    motion: np.ndarray  # (N,) int8, primitive motion 1..6
+    #: True: position, orientation and the rates are in a USD stage's axes and units (prepared on
+    #: the device for the writer, lightfall.output.device), with orientation_h (N, 4) float16 and
+    #: extent (E, 2, 3) float32 of each instancer.
+    stage: bool = False
+    orientation_h: np.ndarray | None = None
+    extent: np.ndarray | None = None
+
+
+class Simulator:
+    """Advances every body of a :class:`Model`, one frame per :meth:`step`.
+
+    ``fps`` frames per second; ``substeps`` kernel steps per frame; ``wind`` an optional
+    :class:`lightfall.shot.wind.Wind` holding time 0 when given: the kernels blend linearly in time
+    between the grids of each frame's start and end, then the wind advances one frame;
+    ``noise_amplitude`` W (rad) of Eq. 19; ``response_time`` (s) of the optional lag of bodies
+    behind the wind (0: the paper's instant response). ``use_graph`` captures each frame's
+    launches as a CUDA graph (GPU only; default on there). ``cpu_threads`` (CPU only; default:
+    the cores this process may use) splits the bodies into that many contiguous ranges, each
+    launched from its own thread (Warp's CPU launches run one thread each and release the GIL);
+    every body is computed the same way whatever the split, so results are bit-identical.
+    ``options`` (keyword only) how the GPU builds and launches the advance kernel
+    (:class:`~lightfall.simulation.types.LaunchOptions`: fast math, register cap, threads per block; the
+    CPU ignores them). ``colliders`` (keyword only) a :class:`lightfall.shot.colliders.ColliderSet`:
+    the terrain and collider meshes bodies land on (None: the flat ground only);
+    ``wind_volume`` a :class:`lightfall.shot.wind.WindVolume` added to the wind (None: none);
+    ``pile`` a :class:`lightfall.scene.pile.PileState`: landed bodies stack, moving colliders push
+    them, the wind lifts them again (None: each rests alone; docs/design.md §15). Each
+    step is one launch over all bodies, the splicing ones included.
+    Frames come in the order the bodies were given to :func:`build_model`, which may store them
+    grouped (``model.body_order``); :attr:`state` is in the model's slots, and
+    :meth:`body_values` reads one of its fields in the given order."""
+
+    #: Fewest bodies per CPU thread worth a thread of its own.
+    MIN_BODIES_PER_THREAD = 32768
+    #: Bodies per launch of the gather of a grouped model's frame into the given order.
+    GATHER_CHUNK = 1 << 18
+
+    def __init__(self, model: Model, fps: float = 24.0, substeps: int = 1, wind=None, noise_amplitude: float = 0.0,
+                 response_time: float = 0.0, use_graph: bool | None = None, cpu_threads: int | None = None, *,
+                 options: LaunchOptions = LaunchOptions(), colliders=None, wind_volume=None, pile=None):
+        if not (fps > 0) or substeps < 1:
+            raise LightfallError(f"simulator: fps {fps} must be > 0 and substeps {substeps} >= 1")
+        if not isinstance(options, LaunchOptions):
+            raise LightfallError(f"simulator: options {options!r} is not allowed; allowed: a LaunchOptions")
+        self.model = model
+        #: Slot of each body in the order given to build_model (N,) int64 (the inverse of
+        #: ``model.body_order``), or None when the model keeps that order.
+        self.body_slot = None
+        if model.body_order is not None:
+            self.body_slot = np.empty_like(model.body_order)
+            self.body_slot[model.body_order] = np.arange(model.body_count)
+        self.device = model.device
+        self.fps = float(fps)
+        self.substeps = int(substeps)
+        self.dt = 1.0 / (self.fps * self.substeps)
+        self.wind = wind
+        self.wind_input = _still_air(self.device) if wind is None else wind_input(wind, noise_amplitude, response_time)
+        self.colliders = colliders
+        self._colliders = (colliders or ColliderSet.none()).kernel_view(self.device)
+        self.wind_volume = wind_volume
+        #: The pile (lightfall.scene.pile.PileState) or None: landed bodies rest alone.
+        self.pile = pile
+        self._pile_off = PileState.off(self.device) if pile is None else None
+        self._thickness = (wp.zeros(model.body_count, dtype=float, device=self.device) if pile is None
+                           else pile.thickness)
+        self._moving = colliders is not None and any(m is not None for m in colliders.motions)
+        self._volume = WindVolume.kernel_off(self.device) if wind_volume is None else wind_volume.kernel_view(self.device)
+        if wind_volume is not None and wind is None:
+            self.wind_input.enabled = 1  # the still-air grid (zero) carries the volume's drift
+        if model.constants.transient:
+            self.wind_input.drag_lag = 1.0 / model.constants.gravity  # each body's own lag U / g to the wind
+        if wind is not None:
+            wind.advance(1.0 / self.fps)  # the shared grid holds each frame's end; grid_now its start
+        self.state = State.allocate(model.body_count, self.device)
+        self.frame = 0
+        self._ranges = [(0, model.body_count)]
+        self._pool = None
+        if self.device.is_cpu:
+            threads = available_cores() if cpu_threads is None else int(cpu_threads)
+            if threads < 1:
+                raise LightfallError(f"cpu_threads: {cpu_threads!r} must be >= 1")
+            parts = max(1, min(threads, model.body_count // self.MIN_BODIES_PER_THREAD))
+            if parts > 1:
+                bounds = np.linspace(0, model.body_count, parts + 1).astype(int)
+                self._ranges = list(zip(bounds[:-1].tolist(), bounds[1:].tolist()))
+                self._pool = ThreadPoolExecutor(parts, thread_name_prefix="lightfall-cpu")
+                weakref.finalize(self, self._pool.shutdown, wait=False)
+        # the kernels' view of all bodies and of each CPU thread's range (views of the State)
+        self._all_bodies = self._bodies(0, model.body_count)
+        self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
+        self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
+        if pile is not None or self._moving:
+            self.use_graph = False  # the pile's grid and the moving meshes are rebuilt on the host
+        #: How the GPU builds and launches the advance kernel (fixed at construction).
+        self.options = options
+        #: The user's meshes or wind volume: the advance kernel's shot variant (else the flat ground's).
+        self.shot = colliders is not None or wind_volume is not None
+        cap = options.register_cap(self.shot)
+        if self.shot and self.device.is_cuda and not cap and options.block_dim > SHOT_BLOCK_DIM:
+            raise LightfallError(f"options.block_dim: {options.block_dim} is not allowed with colliders or a wind "
+                                 f"volume and no register cap; allowed: at most {SHOT_BLOCK_DIM} (the shot kernel "
+                                 "takes about 204 registers a thread), or a max_registers cap")
+        self._advance = kmotion.advance_kernel(options.fast_math, cap, self.shot)
+        self._graph = None
+        self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
+        self._gathered = None  # reused device buffers of a frame in the model's order
+        self._slot_array = None
+        self._probe = None  # the copy of the state that sample_ahead advances
+        #: Frames advanced so far (1,) int32, on the device: the kernels' clock.
+        self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
+        release = kmotion.Release()
+        release.body_id, release.regime = model.body_id, model.body_regime
+        release.position = model.body_release_position
+        release.orientation = (model.body_release_orientation if model.body_release_orientation is not None
+                               else wp.zeros(1, dtype=wp.quat, device=self.device))
+        none = wp.zeros(0, dtype=wp.vec3, device=self.device)
+        release.velocity = model.body_release_velocity if model.body_release_velocity is not None else none
+        release.spin = model.body_release_spin if model.body_release_spin is not None else none
+        wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device,
+                  inputs=[self._all_bodies, release, model.database, model.constants])
+
+    @property
+    def time(self) -> float:
+        """Simulated time (s) at the end of the last frame."""
+        return self.frame / self.fps
+
+    def _launch_frame(self) -> None:
+        if self.pile is not None:
+            self.pile.build()
+        for k in range(self.substeps):
+            self._launch_substep(k)
+            if self.pile is not None:
+                self.pile.commit()
+        wp.launch(kmotion.tick, dim=1, device=self.device, inputs=[self.clock])
+        if self.wind is not None:
+            # the frame's end becomes the next frame's start; the shared grid moves on a frame
+            wp.copy(self.wind_input.grid_now, self.wind.grid)
+            self.wind.advance(1.0 / self.fps)  # device clock: graph-safe
+
+    def _bodies(self, a: int, b: int, state: State | None = None) -> kmotion.Bodies:
+        """The kernels' view of the bodies a .. b-1 (views of the per-body arrays; of ``state``,
+        default :attr:`state`)."""
+        m, s = self.model, state or self.state
+        whole = a == 0 and b == m.body_count
+        bodies = kmotion.Bodies()
+        for name in kmotion.Bodies.vars:  # the Model's body_<name> arrays, else the State's <name>
+            if name == "thickness":  # the pile's (its contact half a thickness above the ground), else 0
+                arr = self._thickness
+            else:
+                arr = getattr(m, f"body_{name}") if hasattr(m, f"body_{name}") else getattr(s, name)
+            setattr(bodies, name, arr if whole else arr[a:b])
+        return bodies
+
+    def _advance_inputs(self, substep: int, bodies: kmotion.Bodies, substeps: int | None = None,
+                        write_output: bool | None = None, first: int = 0, probe: bool = False) -> list:
+        """The advance kernels' inputs for one substep (of ``substeps`` a frame, default the
+        simulator's; the output rates written on the frame's last one unless ``write_output``)
+        of the bodies from slot ``first`` (``probe``: sample_ahead's, which leaves the pile alone)."""
+        m = self.model
+        substeps = self.substeps if substeps is None else substeps
+        launch = kmotion.Launch()
+        launch.clock, launch.substep, launch.substeps = self.clock, int(substep), int(substeps)
+        launch.dt = float(1.0 / (self.fps * substeps)) if substeps != self.substeps else float(self.dt)
+        launch.write_output = int(substep == substeps - 1 if write_output is None else write_output)
+        pile = self._pile_off
+        if self.pile is not None:
+            pile = self.pile.view(first, probe)
+        inputs = [bodies, m.database, m.constants, self.wind_input, launch, pile]
+        return inputs + [self._colliders, self._volume] if self.shot else inputs
+
+    def _launch_substep(self, substep: int, substeps: int | None = None, write_output: bool | None = None,
+                        probe: bool = False) -> None:
+        whole, parts = (self._probe_all, self._probe_ranges) if probe else (self._all_bodies, self._range_bodies)
+        if self._moving:
+            n = self.substeps if substeps is None else substeps
+            t_end = (self.frame + (substep + 1) / n) / self.fps
+            move_colliders(self.colliders, self._colliders, self.pile_time_code(t_end), self.fps)
+        if self._pool is None:
+            wp.launch(self._advance, dim=self.model.body_count, device=self.device,
+                      inputs=self._advance_inputs(substep, whole, substeps, write_output, 0, probe),
+                      block_dim=self.options.block_dim)
+            return
+        futures = [self._pool.submit(wp.launch, self._advance, dim=b - a, device=self.device,
+                                     inputs=self._advance_inputs(substep, bodies, substeps, write_output, a, probe))
+                   for (a, b), bodies in zip(self._ranges, parts)]
+        for f in futures:
+            f.result()
+
+    def pile_time_code(self, t: float) -> float:
+        """The USD time code of simulation time ``t`` (s): start frame + t fps (the written frames'
+        clock; the pile's, else frame 1)."""
+        start = self.pile.start_frame if self.pile is not None else self.collider_start_frame
+        return start + t * self.fps
+
+    #: USD time code of frame 0 for moving colliders without a pile.
+    collider_start_frame = 1.0
+
+    #: Steps per frame of the sub-frame probe: quarter frames at least (the shutter's offsets).
+    PROBE_DIVISIONS = 4
+
+    def sample_ahead(self, fractions, prep=None) -> list["FrameArrays"]:
+        """The bodies simulated on from the current frame to the times frame + f for each
+        fraction ``f`` in ``fractions`` (increasing, in (0, 1), multiples of 1 / 4), without
+        moving the simulation: a copy of the state advances in steps of 1 / (M fps),
+        M = lcm(4, substeps) (the simulator's own steps where substeps is a multiple of 4), the
+        wind blended in time between the frame's grids as in the frame's own steps, the rates
+        output at each f. The frames come in the order given to build_model (prepared for a
+        stage by ``prep``, a :class:`lightfall.output.device.DeviceFrames`, when given)."""
+        m = math.lcm(self.PROBE_DIVISIONS, self.substeps)
+        steps = [round(f * m) for f in fractions]
+        if any(not (0 < k < m) or abs(k - f * m) > 1e-9 for k, f in zip(steps, fractions)) or steps != sorted(steps):
+            raise LightfallError(f"sample_ahead: fractions {list(fractions)} must increase inside (0, 1) in "
+                                 f"multiples of 1/{self.PROBE_DIVISIONS}")
+        if self._probe is None:
+            self._probe = State.allocate(self.model.body_count, self.device)
+            self._probe_all = self._bodies(0, self.model.body_count, self._probe)
+            self._probe_ranges = [self._bodies(a, b, self._probe) for a, b in self._ranges]
+        for name, a in vars(self.state).items():
+            wp.copy(getattr(self._probe, name), a)
+        out, done = [], 0
+        for k in steps:
+            for j in range(done, k):
+                self._launch_substep(j, m, write_output=j == k - 1, probe=True)
+            done = k
+            if prep is not None:
+                frame = self._stage_frame(prep.frame(self._probe, copy=True))
+            else:
+                host = self._host_arrays(pinned=False)
+                self._copy_frame(host, self._probe)
+                wp.synchronize_device(self.device)
+                frame = self._frame({name: a.numpy() for name, a in host.items()})
+            frame.time = (self.frame + k / m) / self.fps
+            out.append(frame)
+        return out
+
+    def step(self) -> None:
+        """Advance one frame (``substeps`` kernel steps)."""
+        if self.use_graph:
+            if self._graph is None:
+                with wp.ScopedCapture(device=self.device) as capture:
+                    self._launch_frame()
+                self._graph = capture.graph
+            wp.capture_launch(self._graph)
+        else:
+            self._launch_frame()
+        self.frame += 1
+
+    def run(self, frames: int) -> None:
+        for _ in range(frames):
+            self.step()
+
+    #: The State fields a frame copies to the host.
+    FRAME_FIELDS = ("position", "orientation", "velocity", "angular_velocity", "flags")
+
+    def _copy_frame(self, host: dict, state: State | None = None) -> None:
+        """Copy :attr:`FRAME_FIELDS` of ``state`` (default :attr:`state`) into the host arrays
+        ``host`` (name -> wp.array), in the order the bodies were given: a grouped model's frame
+        is gathered on the device in chunks of :attr:`GATHER_CHUNK` bodies (fixed scratch
+        memory, whatever the count)."""
+        s = state or self.state
+        fields = {name: getattr(s, name) for name in self.FRAME_FIELDS}
+        if self.body_slot is None:
+            for name, a in fields.items():
+                wp.copy(host[name], a)
+            return
+        n = self.model.body_count
+        if self._gathered is None:
+            chunk = min(n, self.GATHER_CHUNK)
+            self._gathered = {name: wp.empty(chunk, dtype=a.dtype, device=self.device) for name, a in fields.items()}
+            self._slot_array = wp.array(self.body_slot.astype(np.int32), dtype=wp.int32, device=self.device)
+        chunk = self._gathered["position"].shape[0]  # the scratch's size, whatever GATHER_CHUNK is now
+        for j0 in range(0, n, chunk):
+            m = min(chunk, n - j0)
+            wp.launch(kmotion.gather_frame, dim=m, device=self.device, inputs=[self._slot_array, j0, *fields.values()],
+                      outputs=list(self._gathered.values()))
+            for name, a in self._gathered.items():
+                wp.copy(host[name], a, dest_offset=j0, src_offset=0, count=m)
+
+    def _host_arrays(self, pinned: bool) -> dict:
+        s = self.state
+        return {name: wp.empty(getattr(s, name).shape, dtype=getattr(s, name).dtype, device="cpu", pinned=pinned)
+                for name in self.FRAME_FIELDS}
+
+    def frame_to_host(self, prep=None) -> FrameArrays:
+        """The current frame in host buffers that the next call overwrites (pinned memory on a
+        GPU, so the device-to-host copies run at the link's speed, not through pageable
+        staging): for a loop that consumes each frame before the next, as the run loop's
+        writer does (it copies them into USD arrays or its shared-memory ring). Position,
+        orientation and velocities are views of those buffers; keep a frame with
+        :meth:`frame_arrays` instead. Bodies in the order given to build_model. With ``prep`` (a
+        :class:`lightfall.output.device.DeviceFrames`) the frame is prepared for a stage on the
+        device and copied from there (FrameArrays.stage)."""
+        if prep is not None:
+            return self._stage_frame(prep.frame(self.state, copy=False))
+        if self._staging is None:
+            self._staging = self._host_arrays(pinned=self.device.is_cuda)
+        self._copy_frame(self._staging)
+        wp.synchronize_device(self.device)
+        return self._frame({name: a.numpy() for name, a in self._staging.items()})
+
+    def frame_arrays(self) -> FrameArrays:
+        """The current frame, copied to the host (never a view of device memory, which on the
+        CPU backend ``numpy()`` would return). Bodies in the order given to build_model."""
+        host = self._host_arrays(pinned=False)
+        self._copy_frame(host)
+        wp.synchronize_device(self.device)
+        return self._frame({name: a.numpy() for name, a in host.items()})
+
+    def body_values(self, name: str) -> np.ndarray:
+        """A copy of the :class:`State` field ``name`` on the host, bodies in the order given to
+        build_model (:attr:`state` holds them in the model's slots)."""
+        a = getattr(self.state, name).numpy()
+        return a.copy() if self.body_slot is None else a[self.body_slot]
+
+    def _stage_frame(self, host: dict) -> FrameArrays:
+        """FrameArrays of a frame prepared for a stage (lightfall.output.device.DeviceFrames)."""
+        frame = self._frame(host)
+        frame.stage, frame.orientation_h, frame.extent = True, host["orientation_h"], host["extent"]
+        return frame
+
+    def _frame(self, host: dict) -> FrameArrays:
+        """FrameArrays of the host copies of :attr:`FRAME_FIELDS` (flags decoded)."""
+        flags = host["flags"]
+        return FrameArrays(time=self.time, position=host["position"], orientation=host["orientation"],
+                           velocity=host["velocity"], angular_velocity=host["angular_velocity"],
+                           released=(flags & BodyFlags.RELEASED) != 0, landed=(flags & BodyFlags.LANDED) != 0,
+                           motion=(flags & BodyFlags.STATE_MASK).astype(np.int8))

@@ -1,0 +1,246 @@
+"""The simulator's data: a static :class:`Model` and a changing :class:`State`, structures of
+Warp arrays (shapes with N = body_count), and the GPU launch's :class:`LaunchOptions`. The
+shared wind grid is :class:`lightfall.shot.wind.Wind`; the bits of ``State.flags`` are
+:class:`lightfall.kernels.flags.BodyFlags`.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import warp as wp
+from pydantic import field_validator, model_validator
+
+from lightfall.kernels.flags import BodyFlags
+from lightfall.kernels.motion import Database, MotionConstants
+from lightfall.validation import config_dataclass, fail
+
+
+#: dtypes of the Model's per-body arrays (for memory estimates).
+MODEL_BODY_FIELDS = {
+    "body_id": wp.int32, "body_speed": wp.float32, "body_omega": wp.float32, "body_regime": wp.int32,
+    "body_release_time": wp.float32, "body_release_position": wp.vec3, "body_half_size": wp.vec2,
+    "body_outline": wp.uint8, "body_variety": wp.vec4, "body_drift": wp.float32,
+    "body_episode": wp.vec2,  # intermittent regimes (lightfall.physics.regimes)
+}
+
+
+@dataclass
+class Model:
+    """What does not change during a run. Per-body arrays are in the model's slots (see
+    ``body_order``)."""
+
+    #: Number of bodies N.
+    body_count: int
+    #: Warp device the arrays live on.
+    device: object
+    #: Global body id (N,) int32: seeds the body's random stream (scene seed, body id).
+    body_id: wp.array
+    #: Terminal descent speed U (N,) float32, m/s (Eq. 3).
+    body_speed: wp.array
+    #: Angular frequency Omega = C_Omega U / L (N,) float32, rad/s.
+    body_omega: wp.array
+    #: Main regime k (N,) int32, 1..6 (phase diagram or override).
+    body_regime: wp.array
+    #: Release time (N,) float32, s.
+    body_release_time: wp.array
+    #: Release position (N,) vec3, m (z up).
+    body_release_position: wp.array
+    #: Outline half extents (N,) vec2, m: half the body's extent along body x (the length) and
+    #: body y (the chord) of its flat outline (thickness neglected), for the ground contact at
+    #: its lowest point (lightfall.kernels.landing); (0, 0): a point, the reference point.
+    body_half_size: wp.array
+    #: Outline kind (N,) uint8, :class:`lightfall.kernels.landing.Outline`: 0 a box (rectangle;
+    #: the bounding box of an outline not known to be round), 1 an ellipse (disk, ellipse, leaf).
+    body_outline: wp.array
+    #: The body's own motion factors (N,) vec4 (lightfall.simulation.simulator.body_variety): amplitude
+    #: factor (glide length, Eq. 7's A_e), bank factor (TH, PS), wind lean factor on W (Eq. 19),
+    #: all dimensionless, and the lean axis' turn about z (rad); (1, 1, 1, 0) with variety off.
+    body_variety: wp.array
+    #: The flutter's drift (N,) float32, m/s, signed: in PF segments the body drifts at this
+    #: speed along its plane of flutter (+ along the plane's azimuth), so its zigzag is not
+    #: symmetric about a vertical line (lightfall.simulation.simulator.body_variety; 0 with variety off).
+    body_drift: wp.array
+    #: The packed trajectory database and the Markov tables, as the kernels receive them.
+    database: Database
+    constants: MotionConstants
+    #: Keeps the host-side database (lightfall.physics.database.TrajectoryDatabase) for reference.
+    host_database: object = None
+    #: Slot i holds the body given at index ``body_order[i]`` to build_model (N,) int64 (host),
+    #: or None when the bodies keep the order they were given in.
+    body_order: object = None
+    #: Release orientation (N,) quat (x, y, z, w) a body starts in (from a USD source), a zero
+    #: row for the motion's own; None: every body's own (build_model's release_orientation).
+    body_release_orientation: object = None
+    #: Release velocity (N,) vec3, m/s, and angular velocity (N,) vec3, rad/s, world frame, a
+    #: body starts its transient with (lightfall.kernels.transient; lightfall.scene.launch); None: at rest.
+    body_release_velocity: object = None
+    body_release_spin: object = None
+    #: Intermittent regimes (lightfall.physics.regimes, docs/design.md §19): (p_F, p_T) (N,) vec2, the
+    #: probabilities, dimensionless, that a flutter / tumble episode ends at a segment boundary;
+    #: (0, 0) for a body that follows its main regime's chain.
+    body_episode: object = None
+
+
+@dataclass
+class State:
+    """What changes every step. Each body reads and writes only its own entries."""
+
+    #: Position (N,) vec3, m (z up).
+    position: wp.array
+    #: Segment origin (N,) vec3, m (z up): the position less the still-air offset of the
+    #: segment's path at the segment time and the displacement of the splice blend; where a
+    #: segment ends, the next one starts; the wind's drift moves it.
+    segment_origin: wp.array
+    #: Orientation (N,) quat (x, y, z, w), body frame: span x, chord y, broadside normal z.
+    orientation: wp.array
+    #: Velocity (N,) vec3, m/s, written on each frame's last substep.
+    velocity: wp.array
+    #: Angular velocity (N,) vec3, rad/s, world frame, written on each frame's last substep:
+    #: the orientation's instantaneous rate at the frame time (as the velocity is).
+    angular_velocity: wp.array
+    #: Segment time tau = Omega t since the segment began (N,) float32, dimensionless.
+    segment_time: wp.array
+    #: Trajectory-database segment index (N,) int32; -1 in Eq. 7 motions (SD, TH, PS).
+    segment_index: wp.array
+    #: Plane azimuth phi (N,) float32, rad (planar motions); Eq. 7's phase psi0 at the
+    #: segment start.
+    plane_azimuth: wp.array
+    #: Tilt base and decaying offset (N,) vec2, rad (planar); (heading, 0) in Eq. 7 motions.
+    segment_angle: wp.array
+    #: In-plane scale (N,) float32, m: r l for planar segments, A_e for Eq. 7 motions.
+    amplitude: wp.array
+    #: Splice velocity mismatch still blending out (N,) vec3, m/s (Sect. 5.3).
+    blend_velocity: wp.array
+    #: Orientation offset at the last planar <-> Eq. 7 splice (with variety: at every splice and
+    #: the release; docs/design.md §19) (N,) quat, body frame: the orientation then, relative to
+    #: the new segment's own at its start; its angle shrinks to 0 over the blend window (while
+    #: the flags' slerp bit is set).
+    splice_orientation: wp.array
+    #: Wind velocity the body follows (N,) vec3, m/s (used with a response time > 0).
+    wind_velocity: wp.array
+    #: Bit field (N,) int32: Markov state (bits 0-2), glide side (3), landed (4), released (5),
+    #: orientation slerp (6), main regime (8-10); see lightfall.kernels.flags.
+    flags: wp.array
+    #: PCG random state (N,) uint32, seeded by (scene seed, body id).
+    rng: wp.array
+    #: Segments completed since release (N,) int32 (one Markov step each).
+    segment_count: wp.array
+    #: The current segment's Omega over the body's (N,) float32, dimensionless: its own rate
+    #: (lightfall.physics.primitives.MotionParams: segment_rate_sigma, helical_rate); 1 with both off.
+    segment_rate: wp.array
+    #: Smooth splices (docs/design.md §19): the splice offset's initial rate r1 (N,) vec3, rad
+    #: per unit tau, body frame: the offset rotation vector is (r0 + r1 tau)(1 - S), r0 that of
+    #: splice_orientation, so that the angular velocity is continuous at the splice.
+    splice_rate: wp.array
+
+    # While a body settles on the ground (the flags' settling bit; lightfall.kernels.landing)
+    # its flight fields hold the settle instead, so that a body's state stays at its size:
+    # segment_origin the reference point's position at contact (m; z unused), blend_velocity
+    # (v_x, v_y (m/s), yaw rate (rad/s)) the settle starts with, splice_orientation the
+    # orientation at contact, segment_time the time since contact (s, not tau).
+
+    @classmethod
+    def allocate(cls, body_count: int, device) -> "State":
+        def z(dtype):
+            return wp.zeros(body_count, dtype=dtype, device=device)
+
+        return cls(
+            position=z(wp.vec3), segment_origin=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3),
+            angular_velocity=z(wp.vec3),
+            segment_time=z(float), segment_index=z(wp.int32), plane_azimuth=z(float),
+            segment_angle=z(wp.vec2), amplitude=z(float), blend_velocity=z(wp.vec3), splice_orientation=z(wp.quat),
+            wind_velocity=z(wp.vec3), flags=z(wp.int32), rng=z(wp.uint32), segment_count=z(wp.int32),
+            segment_rate=z(float), splice_rate=z(wp.vec3),
+        )
+
+    # The helpers below read the bodies in the model's slots (Simulator.body_values reads a
+    # field in the order given to build_model).
+
+    def markov_state(self) -> np.ndarray:
+        """Current primitive motion per body (N,) int, 1..6."""
+        return self.flags.numpy() & BodyFlags.STATE_MASK
+
+    def landed(self) -> np.ndarray:
+        return (self.flags.numpy() & BodyFlags.LANDED) != 0
+
+    def released(self) -> np.ndarray:
+        return (self.flags.numpy() & BodyFlags.RELEASED) != 0
+
+    def side(self) -> np.ndarray:
+        return np.where((self.flags.numpy() & BodyFlags.SIDE) != 0, 1, -1)
+
+
+#: Threads per block a GPU launch may have: powers of two from one warp to CUDA's limit.
+BLOCK_DIMS = tuple(1 << b for b in range(5, 11))
+#: Registers of one multiprocessor (sm_70 .. sm_90): a block's threads x registers must fit.
+REGISTERS_PER_MULTIPROCESSOR = 65536
+#: Registers per thread taken for an uncapped advance kernel when checking a block's size: the
+#: step compiles to fewer (benchmarks/kernel_build.py).
+UNCAPPED_REGISTERS = 128
+#: The register cap each advance variant is built with by default (False: the flat ground's,
+#: True: the shot's): the flat step capped at 64 ran 1.44x faster on an H200 than uncapped
+#: (benchmarks/advance_tuning.py, docs/performance.md); the shot variant keeps the compiler's
+#: choice (about 204 registers: a cap of 64 would spill most of them).
+DEFAULT_REGISTER_CAPS = {False: 64, True: 0}
+
+
+@config_dataclass("options.")
+class LaunchOptions:
+    """How the GPU builds and launches the advance kernel
+    (:func:`lightfall.kernels.motion.advance_kernel`). Each (fast math, register cap) pair is a
+    kernel module of its own, built on first use. The CPU backend ignores all three: its results
+    do not depend on them. benchmarks/advance_tuning.py times the choices side by side
+    (docs/performance.md has the figures) and benchmarks/kernel_build.py shows what each
+    compiles to."""
+
+    #: CUDA fast math (hardware sin, cos, exp, log, approximate division and square root,
+    #: denormals flushed); False for IEEE float32 arithmetic (slower: longer code).
+    fast_math: bool = True
+    #: Register cap per thread (CUDA ``__maxnreg__``), 0 for none (the compiler's choice); a cap
+    #: below what the step needs spills to local memory. None (the default): each variant's
+    #: measured best, :data:`DEFAULT_REGISTER_CAPS` (docs/performance.md, "Register cap").
+    max_registers: int | None = None
+    #: Threads per block of the advance launch: 32, 64, 128, 256, 512 or 1024, with block_dim
+    #: x registers (max_registers, or 128 uncapped; allocated in steps of 8) at most a
+    #: multiprocessor's 65536.
+    block_dim: int = 256
+
+    @field_validator("fast_math", mode="before")
+    @classmethod
+    def _flag(cls, value):
+        if not isinstance(value, bool):
+            raise fail(f"{value!r} is not allowed; allowed: True or False")
+        return value
+
+    @field_validator("max_registers", mode="before")
+    @classmethod
+    def _cap(cls, value):
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 255):
+            raise fail(f"{value!r} is not allowed; allowed: a whole number 0..255 (0: no cap), or None (the "
+                       "measured default)")
+        return value
+
+    def register_cap(self, shot: bool) -> int:
+        """The cap the advance kernel is built with: ``max_registers``, or for None the
+        variant's default (:data:`DEFAULT_REGISTER_CAPS`; ``shot``: the variant with meshes or a
+        wind volume)."""
+        return DEFAULT_REGISTER_CAPS[bool(shot)] if self.max_registers is None else self.max_registers
+
+    @field_validator("block_dim", mode="before")
+    @classmethod
+    def _block(cls, value):
+        if isinstance(value, bool) or value not in BLOCK_DIMS:
+            raise fail(f"{value!r} is not allowed; allowed: {', '.join(map(str, BLOCK_DIMS))}")
+        return value
+
+    @model_validator(mode="after")
+    def _fits(self):
+        registers = -(-(self.max_registers or UNCAPPED_REGISTERS) // 8) * 8  # None: as if uncapped
+        fits = [b for b in BLOCK_DIMS if b * registers <= REGISTERS_PER_MULTIPROCESSOR]
+        if self.block_dim not in fits:
+            raise fail(f"{self.block_dim} is not allowed with max_registers {self.max_registers}; allowed: "
+                       f"{', '.join(map(str, fits))} (block_dim x {registers} registers at most "
+                       f"{REGISTERS_PER_MULTIPROCESSOR})", at="block_dim")
+        return self
