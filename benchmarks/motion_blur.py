@@ -67,7 +67,7 @@ def _scene(name: str, bodies: int, frames: int, **overrides):
 
 def reference(name: str, bodies: int, frames: int, offsets=OFFSETS) -> dict:
     """The 16x-fps run's states at every frame k + o (o in ``offsets`` and 0): {(k, o): frame}."""
-    from lightfall.output.run import scene_simulator
+    from lightfall.simulation.build import scene_simulator
 
     base = _scene(name, bodies, frames)
     fine = _scene(name, bodies, frames * FINE, **{"scene.fps": base.fps * FINE, "scene.substeps": 1})
@@ -97,8 +97,8 @@ def _read(stage, paths, attr, t) -> np.ndarray:
 def measure(name: str, bodies: int, frames: int, ref: dict, work: Path) -> list[dict]:
     from pxr import Usd
 
-    from lightfall.scene.population import sample_population
     from lightfall.output.run import run_scene
+    from lightfall.scene.population import sample_population
     from lightfall.shot.axes import quat_mul, quat_y_to_z, y_to_z
 
     rows = []

@@ -29,8 +29,6 @@ from pathlib import Path
 import numpy as np
 from matplotlib.path import Path as Polygon
 
-
-
 # ----------------------------------------------------------------------------------------------
 # reading the stage
 

@@ -14,7 +14,6 @@ import numpy as np
 import warp as wp
 
 
-
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(prog="python -m benchmarks.profile_advance")
     ap.add_argument("n", type=int)

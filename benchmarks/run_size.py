@@ -32,8 +32,9 @@ CONFIGS = [
 
 
 def measure(scene, scale, fmt, writers, frames, cells, slices, tmp: Path) -> dict:
-    from lightfall.output.run import PROCESS_BYTES, estimate_memory, scene_wind_settings
+    from lightfall.output.run import PROCESS_BYTES, estimate_memory
     from lightfall.scene.schema import load_scene, scaled
+    from lightfall.simulation.build import scene_wind_settings
 
     path = ROOT / "scenes" / f"{scene}.toml"
     if cells is not None:

@@ -92,8 +92,8 @@ def main(argv=None) -> dict:
                     help="the advance kernels' register cap (LaunchOptions.max_registers; default: each variant's)")
     args = ap.parse_args(argv)
 
-    from lightfall.shot.colliders import ColliderSet
     from lightfall.physics.database import load_database
+    from lightfall.shot.colliders import ColliderSet
 
     device = wp.get_device(args.device)
     database = load_database()

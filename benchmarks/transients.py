@@ -22,7 +22,7 @@ import tempfile
 from pathlib import Path
 
 import numpy as np
-from pxr import Gf, Sdf, Usd, UsdGeom, Vt
+from pxr import Gf, Usd, UsdGeom, Vt
 
 G = 9.81
 #: U of the 1-euro-sized coin in air (m/s): ``lightfall classify --shape disk --diameter

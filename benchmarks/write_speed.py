@@ -54,12 +54,12 @@ def prepare_times(scene_name: str, scale: float, device: str, repeat: int = 15) 
 
     import warp as wp
 
-    from lightfall.scene.population import sample_population
-    from lightfall.output.run import scene_simulator
-    from lightfall.scene.schema import load_scene, scaled
-    from lightfall.output.writer import InstancerWriter
     from lightfall.output.device import DeviceFrames
     from lightfall.output.samples import frame_samples
+    from lightfall.output.writer import InstancerWriter
+    from lightfall.scene.population import sample_population
+    from lightfall.scene.schema import load_scene, scaled
+    from lightfall.simulation.build import scene_simulator
 
     scene = scaled(load_scene(ROOT / "scenes" / f"{scene_name}.toml", {"scene.frames": 2}), scale)
     pop = sample_population(scene)

@@ -58,13 +58,6 @@ import warp as wp
 
 from lightfall.kernels.flags import (
     FLAG_LANDED,
-    MOTION_COUNT,
-    MOTION_PF,
-    MOTION_PS,
-    MOTION_PT,
-    MOTION_SD,
-    MOTION_TC,
-    MOTION_TH,
     FLAG_RELEASED,
     FLAG_SETTLING,
     FLAG_SIDE,
@@ -73,17 +66,50 @@ from lightfall.kernels.flags import (
     FLAG_TRANSIENT,
     KIND_FLUTTER,
     KIND_TUMBLE,
+    MOTION_COUNT,
+    MOTION_PF,
+    MOTION_PS,
+    MOTION_PT,
+    MOTION_SD,
+    MOTION_TC,
+    MOTION_TH,
     REGIME_SHIFT,
 )
-from lightfall.kernels.landing import (RESPONSE_REMOVE, RESPONSE_SETTLE, Colliders, Contact, NoColliders, SettlePose,
-                                       contact_fraction, find_contact, heading_turn, is_steep, mesh_count,
-                                       outline_depth, outline_support, pack_normal, push_out, settle_pose,
-                                       settle_pose_on, unpack_normal, wind_exposure)
-from lightfall.kernels.transient import Jet, transient_begin, transient_lag, transient_step
-from lightfall.kernels.regime import episode_next, offset_negligible, offset_pose, offset_rate, offset_window
+from lightfall.kernels.landing import (
+    RESPONSE_REMOVE,
+    RESPONSE_SETTLE,
+    Colliders,
+    Contact,
+    NoColliders,
+    SettlePose,
+    contact_fraction,
+    find_contact,
+    heading_turn,
+    is_steep,
+    mesh_count,
+    outline_depth,
+    outline_support,
+    pack_normal,
+    push_out,
+    settle_pose,
+    settle_pose_on,
+    unpack_normal,
+    wind_exposure,
+)
 from lightfall.kernels.pile import PileInput, flying_push, leave_pile, near_moving, pile_settle, resting_step
-from lightfall.kernels.wind import (NoVolume, VolumeWind, height_scale, height_scale_slope, volume_enabled,
-                                    volume_wind, wind_bilinear, wind_bilinear_slopes, wind_cell)
+from lightfall.kernels.regime import episode_next, offset_negligible, offset_pose, offset_rate, offset_window
+from lightfall.kernels.transient import Jet, transient_begin, transient_lag, transient_step
+from lightfall.kernels.wind import (
+    NoVolume,
+    VolumeWind,
+    height_scale,
+    height_scale_slope,
+    volume_enabled,
+    volume_wind,
+    wind_bilinear,
+    wind_bilinear_slopes,
+    wind_cell,
+)
 
 # forward only (no adjoints: nothing differentiates through motion synthesis): smaller, faster code
 wp.set_module_options({"enable_backward": False})

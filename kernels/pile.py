@@ -30,8 +30,14 @@ from typing import Any
 
 import warp as wp
 
-from lightfall.kernels.landing import (OUTLINE_ELLIPSE, Colliders, NoColliders, SettlePose, outline_support,
-                                       settle_pose_on)
+from lightfall.kernels.landing import (
+    OUTLINE_ELLIPSE,
+    Colliders,
+    NoColliders,
+    SettlePose,
+    outline_support,
+    settle_pose_on,
+)
 from lightfall.kernels.wind import wind_bilinear, wind_cell
 
 

@@ -37,8 +37,8 @@ def bpy_python() -> str | None:
 def test_blender_draws_each_leaf_where_the_file_says_and_blur_pairs_the_same_leaf(tmp_path):
     from pxr import Usd, UsdGeom
 
-    from lightfall.scene.population import sample_population
     from lightfall.output.run import run_scene
+    from lightfall.scene.population import sample_population
     from lightfall.scene.schema import load_scene, scaled
     from lightfall.shot.axes import quat_y_to_z, y_to_z
 

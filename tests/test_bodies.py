@@ -5,10 +5,21 @@ import math
 import numpy as np
 import pytest
 
-from lightfall.physics.bodies import (FLUIDS, Fluid, check_heavier, i_star_closed_form, i_star_disk_equivalent,
-                              i_star_numeric, make_body, make_fluid, reynolds, terminal_speed, validate_outline,
-                              dimensionless)
 from lightfall.errors import LightfallError
+from lightfall.physics.bodies import (
+    FLUIDS,
+    Fluid,
+    check_heavier,
+    dimensionless,
+    i_star_closed_form,
+    i_star_disk_equivalent,
+    i_star_numeric,
+    make_body,
+    make_fluid,
+    reynolds,
+    terminal_speed,
+    validate_outline,
+)
 
 WATER_089 = Fluid("water", 997.0, 0.89e-6)  # the paper's worked example uses nu = 0.89e-6
 
@@ -125,7 +136,7 @@ def test_body_lighter_than_fluid_is_refused():
 
 
 def test_array_numbers_equal_the_scalar_ones_bit_for_bit():
-    """The per-body arrays of a population (lightfall.output.run.scene_bodies) and one body's
+    """The per-body arrays of a population (lightfall.simulation.build.scene_bodies) and one body's
     dimensionless() use the same functions, so they agree exactly."""
     water = FLUIDS["water"]
     h = np.array([0.0015, 0.001, 3e-4])

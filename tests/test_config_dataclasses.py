@@ -7,8 +7,8 @@ import dataclasses
 
 import pytest
 
-from lightfall.physics.database import DatabaseParams
 from lightfall.errors import LightfallError
+from lightfall.physics.database import DatabaseParams
 from lightfall.physics.orientation import APWParams, Eq4Params
 from lightfall.physics.primitives import MotionParams
 from lightfall.simulation.types import LaunchOptions

@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 
 import lightfall.physics.database as dbm
+from lightfall.errors import LightfallError
 from lightfall.physics.database import (
     KIND_FLUTTER,
     KIND_TUMBLE,
@@ -23,7 +24,6 @@ from lightfall.physics.database import (
     harmonic_segment,
     load_database,
 )
-from lightfall.errors import LightfallError
 
 #: A small database for the cache tests (fewer runs and sweep values).
 SMALL = DatabaseParams(flutter_u=(0.2, 0.3), flutter_ax=(0.1, 0.3, 0.5), flutter_ay=(0.0, 0.1),

@@ -21,8 +21,16 @@ from pxr import Sdf, Usd  # noqa: E402
 from lightfall import __version__  # noqa: E402
 from lightfall.cli import main  # noqa: E402
 from lightfall.errors import LightfallError  # noqa: E402
-from lightfall.output.farm import (FrameRange, assemble, chunk_dir, chunk_path, chunk_problem, parse_frame_range,  # noqa: E402
-                            seal_chunk, stamp_path)
+from lightfall.output.farm import (  # noqa: E402
+    FrameRange,
+    assemble,
+    chunk_dir,
+    chunk_path,
+    chunk_problem,
+    parse_frame_range,
+    seal_chunk,
+    stamp_path,
+)
 from lightfall.output.run import run_scene  # noqa: E402
 from lightfall.scene.schema import load_scene  # noqa: E402
 

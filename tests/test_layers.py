@@ -1,18 +1,21 @@
-"""The package's layers (docs/design.md, "Layers"): a module imports only modules of its own
-layer or of layers below it, at module top or inside a function alike, and the imports at
-module top form no cycle. The layers, lowest first:
+"""The package's layers (docs/design.md §21): each layer is a sub-package of ``lightfall``
+(``kernels/`` stays a top-level folder, installed as ``lightfall.kernels``), and a module imports
+only modules of its own layer or of layers below it, at module top or inside a function alike;
+the imports at module top form no cycle, and imports stand at module top unless they load an
+optional library. The layers, lowest first:
 
-- base: the errors, the interrupt mechanism, the validation base, and the kernels
-  (``lightfall.kernels``, Warp only);
-- physics: bodies, the motion table and chains, the phase diagram, the trajectory database;
-- assets: the user's files read (bounded), terrain and colliders, wind, USD sources;
-- scene: the scene's schema and the population of bodies drawn from it;
-- simulation: the simulator (model, state, step);
-- output: the USD writer, clips, detach layers, frame sinks, farm chunks, the run pipeline;
-- analysis: written files read back, stats, plots, preview and the live view;
-- cli: the command line.
+- base: the package itself, errors, the interrupt mechanism, host threads, the validation base,
+  the per-body random streams, and the kernels (``lightfall.kernels``, Warp only);
+- physics (``lightfall/physics/``): bodies, the motion table and chains, the phase diagram, the
+  trajectory database, the regimes;
+- shot (``lightfall/shot/``): the user's files read (bounded), terrain and colliders, wind, USD sources;
+- scene (``lightfall/scene/``): the scene's schema, launches, the pile's settings, prototypes, the population;
+- simulation (``lightfall/simulation/``): Model / State, the scene's simulator and its step;
+- output (``lightfall/output/``): the USD writer, clips, detach layers, frame sinks, farm chunks, the run pipeline;
+- analysis (``lightfall/analysis/``): written files read back, stats, plots, preview and the live view;
+- cli (``lightfall/cli/``): the command line.
 
-A module no layer names fails the test: a new module says where it belongs here.
+A module no layer names fails the test: a new top-level module says where it belongs here.
 """
 
 from __future__ import annotations
@@ -25,22 +28,22 @@ ROOT = Path(__file__).resolve().parent.parent
 
 #: Each layer's modules, lowest first (a trailing ``.*``: the package and every module in it).
 LAYERS = {
-    "base": ["lightfall", "lightfall.errors", "lightfall.signals", "lightfall.threads", "lightfall.validation", "lightfall.kernels.*",
-             "lightfall.usd"],  # lightfall.usd's __init__ only names its modules (loaded on first use)
-    "physics": ["lightfall.physics.bodies", "lightfall.physics.primitives", "lightfall.physics.markov", "lightfall.physics.orientation",
-                "lightfall.physics.phase", "lightfall.physics.database", "lightfall.simulation.types", "lightfall.physics.regimes"],
-    "assets": ["lightfall.shot.assets", "lightfall.shot.usd_source", "lightfall.shot.axes", "lightfall.shot.extent",
-               "lightfall.shot.colliders", "lightfall.shot.wind", "lightfall.shot.sources"],
-    "scene": ["lightfall.scene.launch", "lightfall.scene.pile", "lightfall.scene.schema", "lightfall.scene.population"],
-    "simulation": ["lightfall.simulation.simulator"],
-    "output": ["lightfall.output.files", "lightfall.scene.prototypes", "lightfall.output.stage", "lightfall.output.samples",
-               "lightfall.output.clips", "lightfall.output.writer", "lightfall.output.detach", "lightfall.output.device",
-               "lightfall.output.flatten", "lightfall.output.blender_import", "lightfall.output.sinks", "lightfall.output.farm",
-               "lightfall.output.run"],
-    "analysis": ["lightfall.analysis.stats", "lightfall.analysis.reader", "lightfall.analysis.plotting", "lightfall.analysis.preview",
-                 "lightfall.analysis.view"],
-    "cli": ["lightfall.cli", "lightfall.__main__", "lightfall.cli.*"],
+    "base": ["lightfall", "lightfall.errors", "lightfall.signals", "lightfall.threads", "lightfall.validation",
+             "lightfall.streams", "lightfall.kernels.*"],
+    "physics": ["lightfall.physics.*"],
+    "shot": ["lightfall.shot.*"],
+    "scene": ["lightfall.scene.*"],
+    "simulation": ["lightfall.simulation.*"],
+    "output": ["lightfall.output.*"],
+    "analysis": ["lightfall.analysis.*"],
+    "cli": ["lightfall.cli.*", "lightfall.__main__"],
 }
+
+#: The only imports inside functions: optional libraries (plots: matplotlib; the live view:
+#: viser, through lightfall.analysis.view) and the Blender importer, which runs under
+#: Blender's own Python.
+DEFERRED_ALLOWED = {"matplotlib", "lightfall.analysis.view", "pxr"}
+DEFERRED_FILES = {"lightfall/output/blender_import.py"}
 
 
 def modules() -> dict[str, Path]:
@@ -110,3 +113,36 @@ def test_no_import_cycle_at_module_top():
     for name in graph:
         graph[name] = {d for d in graph[name] if not name.startswith(d + ".")}
     graphlib.TopologicalSorter(graph).prepare()  # raises CycleError naming the cycle
+
+
+def test_every_layer_is_a_folder():
+    """The file list shows the layers: every module of a layer above base lives in its folder."""
+    for layer, mods in list(LAYERS.items())[1:]:
+        for m in (m for m in mods if m.endswith(".*")):
+            folder = ROOT / Path(*m.removesuffix(".*").split("."))
+            assert (folder / "__init__.py").is_file(), f"layer {layer}: no package folder {folder}"
+    stray = sorted(p.name for p in (ROOT / "lightfall").glob("*.py")
+                   if layer_of("lightfall." + p.stem) not in (0, None) and p.stem != "__main__")
+    assert not stray, f"modules of an upper layer outside its folder: {stray}"
+
+
+def test_imports_stand_at_module_top():
+    """No import is deferred into a function to dodge a cycle: the only deferred imports load an
+    optional library (DEFERRED_ALLOWED)."""
+    wrong = []
+    for base in ("lightfall", "kernels"):
+        for p in sorted((ROOT / base).rglob("*.py")):
+            rel = p.relative_to(ROOT).as_posix()
+            if rel in DEFERRED_FILES:
+                continue
+            for fn in ast.walk(ast.parse(p.read_text())):
+                if not isinstance(fn, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                    continue
+                for n in ast.walk(fn):
+                    if isinstance(n, (ast.Import, ast.ImportFrom)):
+                        mods = ([f"{n.module}.{a.name}" for a in n.names] if isinstance(n, ast.ImportFrom)
+                                else [a.name for a in n.names])
+                        for mod in mods:
+                            if not any(mod == a or mod.startswith(a + ".") for a in DEFERRED_ALLOWED):
+                                wrong.append(f"{rel}:{n.lineno} imports {mod} inside {fn.name}()")
+    assert not wrong, "\n".join(sorted(set(wrong)))

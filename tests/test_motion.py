@@ -2,15 +2,14 @@
 
 import numpy as np
 import pytest
+from rotations import rate_against_orientation, rotation_between
 from scipy import stats
 
-from lightfall.physics import markov
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
+from lightfall.physics import markov
 from lightfall.physics.primitives import MOTIONS, MotionParams
 from lightfall.simulation.simulator import Simulator, build_model
-
-from rotations import rate_against_orientation, rotation_between
 
 U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (docs/design.md, example bodies)
 NAMES = {int(m): m.name for m in Motion}

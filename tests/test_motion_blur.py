@@ -12,12 +12,13 @@ import pytest
 pytest.importorskip("pxr")
 from pxr import Sdf, Usd, UsdGeom, UsdShade  # noqa: E402
 
-from lightfall.cli import main  # noqa: E402
-from lightfall.scene.population import sample_population  # noqa: E402
-from lightfall.output.run import run_scene, scene_simulator  # noqa: E402
-from lightfall.scene.schema import PrimvarConfig, load_scene, scaled  # noqa: E402
 from lightfall.analysis.reader import validation_errors  # noqa: E402
+from lightfall.cli import main  # noqa: E402
+from lightfall.output.run import run_scene  # noqa: E402
+from lightfall.scene.population import sample_population  # noqa: E402
+from lightfall.scene.schema import PrimvarConfig, load_scene, scaled  # noqa: E402
 from lightfall.shot.axes import y_to_z  # noqa: E402
+from lightfall.simulation.build import scene_simulator
 
 ROOT = Path(__file__).resolve().parent.parent
 

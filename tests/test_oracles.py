@@ -8,6 +8,8 @@ golden trajectories, tests/test_golden.py.)"""
 import numpy as np
 import pytest
 import warp as wp
+from pcg import draws, rand_init
+from rotations import rotation_between
 from scipy import stats
 
 from lightfall.kernels import landing as klanding
@@ -16,8 +18,6 @@ from lightfall.kernels import wind as kwind
 from lightfall.kernels.flags import HELICAL_MOTIONS, MOTION_COUNT, PLANAR_MOTIONS, REGIME_SHIFT_BITS, BodyFlags, Motion
 from lightfall.physics.primitives import MOTIONS, MotionParams
 from lightfall.simulation.simulator import Simulator, build_model, kernel_seed
-from pcg import draws, rand_init, randf
-from rotations import rotation_between
 
 WANT_ALL = kmotion.WANT_ORIENTATION | kmotion.WANT_VELOCITY | kmotion.WANT_ANGULAR_VELOCITY
 

@@ -5,10 +5,17 @@ import itertools
 import numpy as np
 import pytest
 
-from lightfall.physics.bodies import FLUIDS, make_body
 from lightfall.errors import LightfallError
-from lightfall.physics.phase import (PHASE_DIAGRAM, PhaseBoundaries, PhaseDiagram, Regime, classify, classify_body,
-                             classify_many)
+from lightfall.physics.bodies import FLUIDS, make_body
+from lightfall.physics.phase import (
+    PHASE_DIAGRAM,
+    PhaseBoundaries,
+    PhaseDiagram,
+    Regime,
+    classify,
+    classify_body,
+    classify_many,
+)
 
 
 def test_paper_examples_given_as_overrides():

@@ -10,11 +10,11 @@ import tomllib
 import numpy as np
 import pytest
 
+from lightfall.analysis.reader import read_tracks
+from lightfall.analysis.stats import emitter_metrics
 from lightfall.output.run import run_scene
 from lightfall.scene.schema import load_scene
 from lightfall.simulation.simulator import Simulator
-from lightfall.analysis.stats import emitter_metrics
-from lightfall.analysis.reader import read_tracks
 
 SCENE = """fluid = "air"
 [scene]
@@ -74,8 +74,8 @@ def test_drop_from_one_point_stacks_without_interpenetrating(tmp_path, database)
 
 def test_pile_same_whatever_the_cpu_split(database, device, monkeypatch):
     """The pile's rest poses do not depend on how the bodies are split into CPU launches."""
-    from lightfall.output.run import scene_simulator
     from lightfall.scene.schema import parse_scene
+    from lightfall.simulation.build import scene_simulator
 
     text = SCENE.format(name="split", count=96, duration=1.5, region=POINT, end=0.4, extra="")
     scene = parse_scene(tomllib.loads(text), source="split.toml")

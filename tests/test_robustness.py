@@ -18,9 +18,9 @@ from benchmarks.fuzz_run import toml_text
 from lightfall.cli import main
 from lightfall.errors import LightfallError
 from lightfall.scene.population import sample_population
-from lightfall.output.run import scene_simulator
 from lightfall.scene.schema import SceneError, parse_scene
 from lightfall.shot.wind import height_scale
+from lightfall.simulation.build import scene_simulator
 
 ROOT = Path(__file__).resolve().parents[1]
 CASES = {"valid": 0, "invalid": 0}
@@ -78,8 +78,8 @@ def valid_scenes(draw):
 
 
 def sim_wind_settings(scene, pop):
-    """The wind settings the run uses (lightfall.output.run.scene_wind's grid height and origin), or None."""
-    from lightfall.output.run import scene_wind_settings
+    """The wind settings the run uses (lightfall.simulation.build.scene_wind's grid height and origin), or None."""
+    from lightfall.simulation.build import scene_wind_settings
 
     return scene_wind_settings(scene)
 
@@ -963,9 +963,8 @@ def test_an_asset_too_big_for_memory_is_refused_before_it_is_read(tmp_path, monk
     import tracemalloc
     import zipfile
 
-    from lightfall.shot import assets
-
     from benchmarks.fuzz_run import _npy
+    from lightfall.shot import assets
 
     with zipfile.ZipFile(tmp_path / "w.npz", "w", zipfile.ZIP_DEFLATED) as z:
         z.writestr("velocity.npy", _npy(shape=(300, 300, 300, 3)) + bytes(300**3 * 3 * 8))

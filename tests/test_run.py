@@ -14,8 +14,9 @@ import pytest
 
 from lightfall.cli import main
 from lightfall.errors import LightfallError
-from lightfall.output.run import check_memory, run_scene, scene_simulator
+from lightfall.output.run import check_memory, run_scene
 from lightfall.scene.schema import load_scene, scaled
+from lightfall.simulation.build import scene_simulator
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENES = sorted((ROOT / "scenes").glob("*.toml"))

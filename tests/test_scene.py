@@ -10,9 +10,10 @@ import pytest
 
 from lightfall.errors import LightfallError
 from lightfall.physics.phase import Regime
-from lightfall.scene.population import GOLDEN, _mix_int, hash_u64, sample_population, stream_key, uniform
+from lightfall.scene.population import sample_population
 from lightfall.scene.prototypes import builtin_prototype, emitter_prototypes, plate_mesh, prototype_for_body
 from lightfall.scene.schema import ID_STRIDE, MAX_COUNT, Scene, SceneError, load_scene, parse_scene, scaled
+from lightfall.streams import GOLDEN, _mix_int, hash_u64, stream_key, uniform
 
 SCENES = sorted((Path(__file__).resolve().parent.parent / "scenes").glob("*.toml"))
 
@@ -779,7 +780,6 @@ def test_validation_reads_no_file_and_resolve_reads_each_asset(tmp_path, monkeyp
 
 def test_resolve_keeps_each_asset_digest_and_every_input(tmp_path):
     from benchmarks.fuzz_run import TETRA, _usd
-
     from lightfall.output.farm import scene_hash
 
     (tmp_path / "card.obj").write_text(TETRA)

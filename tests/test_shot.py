@@ -9,11 +9,11 @@ import numpy as np
 import pytest
 import warp as wp
 
-from lightfall.shot.colliders import ColliderSet, heightfield_triangles
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags
 from lightfall.kernels.landing import Outline, Response
 from lightfall.physics.primitives import MotionParams
+from lightfall.shot.colliders import ColliderSet, heightfield_triangles
 from lightfall.simulation.simulator import Simulator, build_model
 from tests.test_landing import outline_points, quat_rotate
 
@@ -469,7 +469,7 @@ def test_instancer_bodies_start_at_instance_poses(tmp_path, database, device, up
     """Bodies detached from a PointInstancer start exactly at the instance poses (position,
     orientation, scale) with the instance's prototype, whatever the source's up axis and units."""
     from lightfall.scene.population import sample_population
-    from lightfall.output.run import scene_simulator
+    from lightfall.simulation.build import scene_simulator
 
     want = tree_asset(tmp_path / "tree.usda", up=up, mpu=mpu)
     scene = write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=30, up=up, mpu=mpu)
@@ -635,8 +635,8 @@ def test_bad_inputs_one_line_each(tmp_path):
     with pytest.raises(LightfallError, match="count-scale: 2 makes emitter 'leaves' 60 bodies; its source has 30 inst"):
         scaled(write_scene(tmp_path, tmp_path / "tree.usda", "/Tree/Leaves", count=30), 2.0)
     # a volume of the wrong type: when the run loads it
-    from lightfall.output.run import scene_wind_volume
     from lightfall.scene.schema import load_scene
+    from lightfall.simulation.build import scene_wind_volume
 
     p = tmp_path / "vol.toml"
     p.write_text(BASE + '\n[wind]\nvolume = { file = "density.nvdb" }\n')
@@ -668,7 +668,7 @@ def test_bundled_shot_example(tmp_path, database, device):
     scene = scaled(scene, 0.1)
     summary = run_scene(scene, tmp_path / "shot.usdc", device=device, progress=False, database=database)
     assert len(summary["detach_layers"]) == 1
-    from lightfall.output.run import scene_simulator
+    from lightfall.simulation.build import scene_simulator
 
     sim = scene_simulator(scene, device=device, database=database)
     sim.run(scene.frames - 1)

@@ -9,8 +9,8 @@ import pytest
 from pxr import Usd, UsdGeom
 
 from lightfall.output.run import run_scene, simulate
-from lightfall.scene.schema import load_scene, scaled
 from lightfall.output.sinks import FrameSink, NullSink, PathsSink
+from lightfall.scene.schema import load_scene, scaled
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -13,14 +13,14 @@ import pytest
 pxr = pytest.importorskip("pxr")
 from pxr import Sdf, Usd, UsdGeom  # noqa: E402
 
+from lightfall.analysis.reader import validation_errors  # noqa: E402
 from lightfall.errors import LightfallError  # noqa: E402
-from lightfall.scene.population import sample_population  # noqa: E402
-from lightfall.scene.schema import load_scene, scaled  # noqa: E402
 from lightfall.output.stage import EmitterSpec  # noqa: E402
 from lightfall.output.writer import InstancerWriter  # noqa: E402
-from lightfall.shot.extent import instance_extent  # noqa: E402
-from lightfall.analysis.reader import validation_errors  # noqa: E402
+from lightfall.scene.population import sample_population  # noqa: E402
 from lightfall.scene.prototypes import AssetPrototype, builtin_prototype  # noqa: E402
+from lightfall.scene.schema import load_scene, scaled  # noqa: E402
+from lightfall.shot.extent import instance_extent  # noqa: E402
 
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
 
@@ -608,7 +608,8 @@ def test_every_body_at_every_time_code_is_the_run_and_the_file_is_sized_to_it(tm
     motion and the visibility sampled per frame, at most 46 B a body-frame (the
     PointInstancer's per-frame content: 3 x 12 B of float3 and 8 B of quath, the repeated
     frames of waiting and landed leaves stored once by crate)."""
-    from lightfall.output.run import run_scene, scene_simulator
+    from lightfall.output.run import run_scene
+    from lightfall.simulation.build import scene_simulator
 
     scene = load_scene(SCENES / "tree.toml")
     scene = scaled(scene, 80 / scene.total_count)

@@ -426,8 +426,8 @@ def test_bodies_lean_into_the_wind_each_their_own_way(database, device):
 def test_scene_names_the_chain(tmp_path):
     """A scene's ``[markov] table`` picks the built-in chain ("regime" by default, "paper" for
     Table 1); an explicit matrix replaces it."""
-    from lightfall.output.run import _scene_markov
     from lightfall.scene.schema import load_scene
+    from lightfall.simulation.build import _scene_markov
 
     base = ('[scene]\nname = "t"\nfps = 24\nduration = 1.0\n[[emitter]]\nshape = "disk"\ndiameter = 0.02\n'
             'thickness = 0.001\ndensity = 2700\ncount = 1\nregion = { kind = "point", center = [0, 0, 1] }\n')

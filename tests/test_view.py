@@ -19,10 +19,10 @@ viser = pytest.importorskip("viser")
 
 from pxr import Usd, UsdGeom  # noqa: E402
 
+from lightfall.analysis.view import STATE_RGB, LiveView, Page, Playback  # noqa: E402
 from lightfall.cli import main  # noqa: E402
 from lightfall.output.run import run_scene  # noqa: E402
 from lightfall.scene.schema import load_scene, scaled  # noqa: E402
-from lightfall.analysis.view import STATE_RGB, LiveView, Page, Playback  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 LAST_LINE = re.compile(r"^view: (\d+) bodies, (\d+) frames, ([0-9.]+) frames/s$")

@@ -552,8 +552,8 @@ def test_a_faulty_wind_npz_is_refused_in_one_line(tmp_path, arrays, says):
 
 
 def test_the_wind_speed_limit_counts_scale_and_units(tmp_path):
-    from lightfall.shot.assets import MAX_WIND_SPEED
     from lightfall.errors import LightfallError
+    from lightfall.shot.assets import MAX_WIND_SPEED
     from lightfall.shot.wind import read_volume_file
 
     path = _npz(tmp_path / "w.npz", velocity=np.full((3, 3, 3, 3), 60.0), voxel_size=np.float64(1.0))

@@ -9,9 +9,9 @@ import warp as wp
 
 from lightfall.errors import LightfallError
 from lightfall.physics.primitives import MotionParams
+from lightfall.shot.wind import Wind, WindSettings, height_scale
 from lightfall.simulation.simulator import Simulator, build_model
 from lightfall.simulation.types import LaunchOptions
-from lightfall.shot.wind import Wind, WindSettings, height_scale
 
 U_BODY, L_BODY = 1.2, 0.04  # a leaf-like body in air
 SCENES = Path(__file__).resolve().parent.parent / "scenes"
@@ -134,8 +134,8 @@ def test_stronger_wind_carries_the_leaf_farther_over_seeds(database, device):
     paired differences more than 3 of its standard errors above 0 (a one-sided t-test, p < 0.5 %).
     Each run stops once the leaf is on the ground (within the scene's 8 s); at 5 m/s a landed
     leaf may be lifted again and hop along (re-lift, docs/design.md §20): its place then."""
-    from lightfall.output.run import scene_simulator
     from lightfall.scene.schema import load_scene
+    from lightfall.simulation.build import scene_simulator
 
     travel = {}
     for speed in (3, 5):

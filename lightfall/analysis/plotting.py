@@ -2,10 +2,12 @@
 
 from __future__ import annotations
 
+import math
 import os
 from pathlib import Path
 
 from lightfall.errors import LightfallError
+from lightfall.physics.phase import PHASE_DIAGRAM
 from lightfall.physics.primitives import MOTIONS
 
 #: Each regime's region colour in the phase diagram, from the motion table.
@@ -41,9 +43,7 @@ def save_figure(fig, path: str | Path) -> Path:
 
 def plot_phase_diagram(path: str | Path, classification=None, label: str | None = None, diagram=None) -> Path:
     """Draw the Re-I* phase diagram with labelled regions; mark ``classification`` if given."""
-    import math
 
-    from lightfall.physics.phase import PHASE_DIAGRAM
 
     diagram = diagram or PHASE_DIAGRAM
     plt = pyplot()

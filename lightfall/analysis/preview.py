@@ -10,12 +10,13 @@ from pathlib import Path
 
 import numpy as np
 
-from lightfall.errors import LightfallError
-from lightfall.physics.primitives import MOTIONS
-from lightfall.scene.population import sample_population
+from lightfall.analysis.plotting import pyplot, save_figure
+from lightfall.analysis.reader import read_tracks
+from lightfall.analysis.stats import body_extent, quat_rotate
 from lightfall.output.run import simulate
 from lightfall.output.sinks import PathsSink
-from lightfall.analysis.stats import quat_rotate
+from lightfall.physics.primitives import MOTIONS
+from lightfall.scene.population import sample_population
 
 #: Each motion's colour and legend label, from the motion table (0: a landed or unknown motion).
 MOTION_COLOURS = {int(m): row.colour for m, row in MOTIONS.items()}
@@ -53,12 +54,6 @@ def scene_paths(scene, bodies: int = 48, device="cpu", frames: int | None = None
 
 def usd_paths(path: str | Path, bodies: int = 48) -> Paths:
     """Read a sample of instances' positions and orientations back from a lightfall USD file."""
-    try:
-        from lightfall.analysis.reader import read_tracks
-    except ImportError:
-        raise LightfallError("preview: reading USD needs usd-core; install lightfall[usd]") from None
-    from lightfall.analysis.stats import body_extent
-
     tracks, _ = read_tracks(path, max_bodies=bodies, who="preview")
     frames = max(len(t.times) for t in tracks)
     tracks = [t for t in tracks if len(t.times) == frames]  # the instancers sampled at every frame
@@ -103,7 +98,6 @@ def draw(paths: Paths, output: str | Path, snapshots: int = 4, strobe: int = 2) 
     from matplotlib.collections import LineCollection, PolyCollection
     from matplotlib.lines import Line2D
 
-    from lightfall.analysis.plotting import pyplot, save_figure
 
     plt = pyplot()
     P, M, Vis = paths.position, paths.motion, paths.visible

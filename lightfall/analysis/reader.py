@@ -30,12 +30,11 @@ from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
-from pxr import Tf, Usd, UsdGeom
+from pxr import Tf, Usd, UsdGeom, UsdValidation
 
-from lightfall.errors import LightfallError
 from lightfall.analysis.stats import Tracks
+from lightfall.errors import LightfallError
 from lightfall.shot.axes import quat_y_to_z, y_to_z
-
 
 #: File name endings read as USD.
 USD_SUFFIXES = (".usd", ".usda", ".usdc")
@@ -58,7 +57,6 @@ class StageInfo:
 def validation_errors(path: str | Path, include_warnings: bool = False) -> list[str]:
     """Run every registered ``pxr.UsdValidation`` validator on the stage at ``path``; return
     one line per error (and per warning when asked), empty when the stage is clean."""
-    from pxr import UsdValidation
 
     registry = UsdValidation.ValidationRegistry()
     context = UsdValidation.ValidationContext(registry.GetOrLoadAllValidators())

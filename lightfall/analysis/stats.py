@@ -119,6 +119,7 @@ import math
 from dataclasses import dataclass, field
 
 import numpy as np
+from scipy.spatial import ConvexHull, Delaunay, cKDTree
 
 #: Speed (m/s) at or below which a body counts as at rest.
 REST_SPEED = 1.0e-6
@@ -901,7 +902,6 @@ def regime_metrics(v: EmitterView) -> list[Row]:
 def _outline_samples(outline: np.ndarray, scale: np.ndarray, thin: int) -> np.ndarray:
     """Points (S, 2) m in a body's plane (its two long axes): its outline's hull vertices, a
     7 x 7 grid of points inside the hull and the centre."""
-    from scipy.spatial import ConvexHull, Delaunay
 
     axes = [k for k in range(3) if k != thin]
     pts = np.asarray(outline, dtype=np.float64)[:, axes] * np.asarray(scale, dtype=np.float64)[axes]
@@ -916,7 +916,6 @@ def pile_metrics(v: EmitterView) -> list[Row]:
     interpenetrating (a sample of one inside the other's outline, closer to its mid-surface than
     a quarter of their summed thicknesses), pairs stacked (such a sample within four summed
     thicknesses, not interpenetrating) and the spread (std) of the landed bodies' heights."""
-    from scipy.spatial import Delaunay, cKDTree
 
     tr, ev = v.tr, v.ev
     land = np.flatnonzero(ev.landed)

@@ -25,14 +25,15 @@ import numpy as np
 import viser
 from pxr import Sdf, Tf, Usd, UsdGeom
 
-from lightfall.physics.database import load_database
-from lightfall.errors import LightfallError
 from lightfall.analysis.preview import LANDED_COLOUR, MOTION_COLOURS
-from lightfall.output.run import Interrupted, scene_bodies, simulate
-from lightfall.scene.schema import load_scene, scaled
-from lightfall.output.sinks import FrameSink
 from lightfall.analysis.reader import USD_SUFFIXES, read_tracks
+from lightfall.errors import LightfallError
+from lightfall.output.run import Interrupted, simulate
+from lightfall.output.sinks import FrameSink
+from lightfall.physics.database import load_database
 from lightfall.scene.prototypes import AssetPrototype, builtin_prototype, emitter_prototypes
+from lightfall.scene.schema import load_scene, scaled
+from lightfall.simulation.build import scene_bodies
 
 #: How the bodies are coloured: their own colour, the main regime of each (phase diagram,
 #: Fig. 3) or their current primitive motion (the Markov chain's state).

@@ -14,6 +14,8 @@ import math
 import pkgutil
 import sys
 
+import warp as wp
+
 from lightfall import __version__
 from lightfall.errors import LightfallError
 from lightfall.signals import Interrupted, signal_guard
@@ -49,8 +51,6 @@ def positive_float(text: str) -> float:
 
 
 def build_parser() -> ArgumentParser:
-    from lightfall import __version__
-    from lightfall import cli as commands
 
     parser = ArgumentParser(prog="lightfall", description="Falling lightweight bodies for visual effects (Xie & Miyata 2013).")
     parser.add_argument("--version", action="version", version=f"lightfall {__version__}")
@@ -84,7 +84,6 @@ def _main(argv) -> int:
             parser.print_help()
             return 2
         if args.command not in ("classify", "stats"):  # the others run Warp kernels: keep its banner off stdout
-            import warp as wp
 
             wp.config.log_level = wp.LOG_WARNING
         return int(args.func(args) or 0)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from lightfall.shot.assets import replacing
 from lightfall.cli.run import add_scene_arguments, check_summary_path, default_output, load
+from lightfall.output.farm import assemble
 from lightfall.scene.schema import check_output
+from lightfall.shot.assets import replacing
 
 
 def register(sub) -> None:
@@ -25,7 +26,6 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from lightfall.output.farm import assemble  # (USD: only when a job is assembled)
 
     scene = load(args)
     out = Path(args.output) if args.output else default_output(scene, args.scene)

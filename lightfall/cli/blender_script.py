@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 #: The script, shipped in the package; lightfall never imports it (it needs ``bpy``).
-SCRIPT = Path(__file__).resolve().parent.parent / "usd" / "blender_import.py"
+SCRIPT = Path(__file__).resolve().parent.parent / "output" / "blender_import.py"
 
 
 def register(sub) -> None:

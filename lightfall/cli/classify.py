@@ -6,9 +6,12 @@ import json
 
 import numpy as np
 
+from lightfall.analysis.plotting import plot_phase_diagram
 from lightfall.cli import finite_float
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import Motion
+from lightfall.physics.bodies import make_body, make_fluid, read_obj
+from lightfall.physics.phase import classify_body
 from lightfall.physics.regimes import intermittent, tumble_share
 
 
@@ -47,8 +50,6 @@ def _load_outline(path: str) -> np.ndarray:
 
 
 def run(args) -> int:
-    from lightfall.physics.bodies import make_body, make_fluid, read_obj
-    from lightfall.physics.phase import classify_body
 
     body = fluid = None
     if args.shape is not None:
@@ -67,7 +68,6 @@ def run(args) -> int:
         raise LightfallError("--shape: missing; give a body (--shape ...), or --re and --i-star, or --regime")
     result = classify_body(body, fluid, re=args.re, i_star=args.i_star, regime=args.regime, prefix="--")
     if args.plot:
-        from lightfall.analysis.plotting import plot_phase_diagram
 
         plot_phase_diagram(args.plot, result)
     if args.json:

@@ -8,8 +8,11 @@ import sys
 import time
 
 import numpy as np
+import warp as wp
 
+from lightfall.analysis.plotting import pyplot, save_figure
 from lightfall.errors import LightfallError
+from lightfall.physics.database import KIND_FLUTTER, KIND_TUMBLE, SIDE_RIGHT, DatabaseParams, cache_path, load_database
 
 
 def register(sub) -> None:
@@ -46,19 +49,12 @@ def register(sub) -> None:
 
 
 def _quiet_warp():
-    try:
-        import warp as wp
-
-        wp.config.quiet = True
-        if hasattr(wp, "LOG_WARNING"):
-            wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
-    except ImportError:  # pragma: no cover - warp is a dependency
-        pass
+    wp.config.quiet = True
+    wp.config.log_level = max(wp.config.log_level, wp.LOG_WARNING)
 
 
 def _load(args, force=False, progress=True):
     """The default database from the cache (built and cached if missing); whether it was cached."""
-    from lightfall.physics.database import DatabaseParams, cache_path, load_database
 
     params = DatabaseParams()
     path = cache_path(params, args.cache_dir)
@@ -127,8 +123,6 @@ def run_info(args) -> int:
 def plot_database(db, path):
     """Four panels: flutter segments by class (Fig. 5), tumble segments by class, a few spliced
     glides with the plate drawn at its interpolated tilt (Fig. 6), and theta(tau) of a few segments."""
-    from lightfall.physics.database import KIND_FLUTTER, KIND_TUMBLE, SIDE_RIGHT
-    from lightfall.analysis.plotting import pyplot, save_figure
 
     plt = pyplot()
     n = db.samples_per_segment

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from lightfall.output.flatten import flatten
+
 
 def register(sub) -> None:
     p = sub.add_parser("flatten", help="write one self-contained USD file from an output (clips, assets inlined)",
@@ -15,7 +17,6 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from lightfall.output.flatten import flatten
 
     out = flatten(args.input, args.output, format=args.format)
     print(f"wrote {out}")

@@ -23,10 +23,10 @@ from pathlib import Path
 
 import yaml
 
-from lightfall.shot.assets import check_not_input, replacing
 from lightfall.cli.run import add_scene_arguments, default_output, load
 from lightfall.errors import LightfallError
 from lightfall.scene.schema import check_output
+from lightfall.shot.assets import check_not_input, replacing
 
 
 def register(sub) -> None:

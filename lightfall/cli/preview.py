@@ -4,7 +4,10 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from lightfall.analysis import preview
+from lightfall.cli.run import pick_device
 from lightfall.errors import LightfallError
+from lightfall.scene.schema import load_scene
 
 
 def register(sub) -> None:
@@ -23,7 +26,6 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from lightfall.analysis import preview
 
     src = Path(args.input)
     if not src.is_file():
@@ -33,8 +35,6 @@ def run(args) -> int:
     if args.strobe < 0:
         raise LightfallError(f"--strobe: {args.strobe} must be >= 0")
     if src.suffix.lower() == ".toml":
-        from lightfall.cli.run import pick_device
-        from lightfall.scene.schema import load_scene
 
         scene = load_scene(src, {"scene.frames": args.frames} if args.frames else None,
                            given_as={"scene.frames": "--frames"})

@@ -7,9 +7,13 @@ import os
 import sys
 from pathlib import Path
 
+import warp as wp
+
 from lightfall.cli import positive_float
 from lightfall.errors import LightfallError
-from lightfall.scene.schema import FRAMES_PER_CLIP, MAX_WRITERS, check_output
+from lightfall.output.farm import chunk_path, chunk_problem, parse_frame_range
+from lightfall.output.run import run_scene
+from lightfall.scene.schema import FRAMES_PER_CLIP, MAX_WRITERS, check_output, load_scene, scaled
 from lightfall.signals import Interrupted, signal_guard
 
 
@@ -48,7 +52,6 @@ def add_scene_arguments(p, *, of_tasks: bool = False) -> None:
 
 
 def pick_device(name):
-    import warp as wp
 
     wp.config.log_level = wp.LOG_WARNING
     wp.init()
@@ -64,7 +67,6 @@ def pick_device(name):
 def load(args):
     """The scene of ``args``: the command line's --frames, --seed, --writers and
     --frames-per-clip replace the file's keys and are validated with them."""
-    from lightfall.scene.schema import load_scene, scaled
 
     flags = {"scene.frames": ("--frames", args.frames), "scene.seed": ("--seed", args.seed),
              "output.writers": ("--writers", args.writers),
@@ -112,7 +114,6 @@ def check_summary_path(name: str | None) -> Path | None:
 
 
 def run(args) -> int:
-    from lightfall.output.run import run_scene
 
     scene = load(args)
     out = Path(args.output) if args.output else default_output(scene, args.scene)
@@ -120,7 +121,6 @@ def run(args) -> int:
     summary_path = check_summary_path(args.summary_json)
     frame_range = None
     if args.frame_range is not None:  # a farm task: its chunk file instead of the output (lightfall.output.farm)
-        from lightfall.output.farm import chunk_path, chunk_problem, parse_frame_range
 
         if args.writers not in (None, 1):
             raise LightfallError(f"--writers: {args.writers} with --frame-range; a task writes one chunk file, "

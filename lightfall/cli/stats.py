@@ -4,6 +4,10 @@ from __future__ import annotations
 
 import json
 
+from lightfall.analysis import stats
+from lightfall.analysis.reader import read_tracks
+from lightfall.errors import LightfallError
+
 #: Bodies measured per emitter unless --bodies says otherwise.
 DEFAULT_BODIES = 20000
 
@@ -23,13 +27,6 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from lightfall.analysis import stats
-    from lightfall.errors import LightfallError
-
-    try:
-        from lightfall.analysis.reader import read_tracks
-    except ImportError:
-        raise LightfallError("stats: reading USD needs usd-core; install lightfall[usd]") from None
     if args.bodies < 0:
         raise LightfallError(f"--bodies: {args.bodies} is not allowed; allowed: an integer >= 1, or 0 for all")
     tracks, info = read_tracks(args.input, args.bodies or None)

@@ -6,7 +6,9 @@ import sys
 from pathlib import Path
 
 from lightfall.cli import positive_float
+from lightfall.cli.run import pick_device
 from lightfall.errors import LightfallError
+from lightfall.scene.schema import load_scene, scaled
 
 
 def register(sub) -> None:
@@ -30,8 +32,6 @@ def run(args) -> int:
         from lightfall.analysis import view
     except ImportError as e:
         raise LightfallError(f"view: the viewer library is not installed ({e.name}); install lightfall[dev]") from None
-    from lightfall.cli.run import pick_device
-    from lightfall.scene.schema import load_scene, scaled
 
     src = Path(args.input)
     is_scene = src.suffix.lower() == ".toml"

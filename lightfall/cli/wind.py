@@ -3,12 +3,16 @@ paper's Fig. 12 (the speed relative to the mean wind in four classes, at two hei
 
 from __future__ import annotations
 
+import argparse
 import json
 import math
 
 import numpy as np
+import warp as wp
 
+from lightfall.analysis.plotting import pyplot, save_figure
 from lightfall.cli import finite_float, positive_float
+from lightfall.shot.wind import BETA, Wind, WindSettings, height_scale, radial_power_spectrum
 
 #: Fig. 12's colour classes of |V| / U: black <= 1/2 < blue <= 1 < pink <= 2 < red.
 CLASS_EDGES = (0.5, 1.0, 2.0)
@@ -17,7 +21,6 @@ CLASS_LABELS = ("V <= U/2", "U/2 < V <= U", "U < V <= 2U", "V > 2U")
 
 
 def _non_negative(text: str) -> float:
-    import argparse
 
     x = finite_float(text)
     if x < 0:
@@ -60,8 +63,6 @@ def plot_wind(path, wind, heights, time_s: float):
     from matplotlib.colors import BoundaryNorm, ListedColormap
     from matplotlib.patches import Patch
 
-    from lightfall.analysis.plotting import pyplot, save_figure
-    from lightfall.shot.wind import height_scale
 
     plt = pyplot()
     g = wind.numpy().astype(np.float64)
@@ -100,9 +101,7 @@ def plot_wind(path, wind, heights, time_s: float):
 
 
 def run(args) -> int:
-    import warp as wp
 
-    from lightfall.shot.wind import BETA, Wind, WindSettings, radial_power_spectrum
 
     settings = WindSettings(speed=args.speed, reference_height=args.height, direction=args.direction, z0=args.z0,
                             cells=args.cells, cell_size=args.cell_size, evolution_period=args.period, seed=args.seed)

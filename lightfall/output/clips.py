@@ -19,12 +19,17 @@ or a writer garbage-collected unclosed stops the processes.
 
 from __future__ import annotations
 
+import mmap
 import os
 import secrets
+import signal
 import subprocess
 import sys
 import time
+import traceback
 import weakref
+from collections import deque
+from multiprocessing.connection import Connection, wait
 from pathlib import Path
 
 import numpy as np
@@ -162,9 +167,6 @@ class ClipWriters:
     def __init__(self, workers: int, folder: Path, stem: str, instancers, up_axis: str, meters_per_unit: float,
                  fps: float, constants: bool, save_every_bytes: int, frames_per_clip: int, end_frame: int,
                  offsets: tuple = (0.0,), accelerations: bool = False, prepared: bool = False):
-        import mmap
-        from collections import deque
-        from multiprocessing.connection import Connection
 
         if os.name != "posix":
             raise LightfallError(f"writers: {workers} parallel writers need a POSIX system here; use writers = 1")
@@ -258,7 +260,6 @@ class ClipWriters:
 
     def _acquire(self) -> int:
         """A free ring slot, waiting for the workers to free one if none is."""
-        from multiprocessing.connection import wait
 
         self._check()
         if not self._free:
@@ -387,7 +388,6 @@ def _stop_writers(procs: list, data: list, results: list, fds: list) -> None:
 
 def worker_main(data_fd: int, results_fd: int, ring_fd: int) -> None:
     """Entry of a clip writer process: the two pipe ends and the shared ring it was given."""
-    from multiprocessing.connection import Connection
 
     _worker(Connection(data_fd, writable=False), Connection(results_fd, readable=False), ring_fd)
 
@@ -396,9 +396,6 @@ def _worker(data, results, ring_fd: int) -> None:
     """A clip writer process: receives ``init`` once, then ``begin`` / ``frame`` / ``end`` of
     its chunks and ``stop``; answers ``free`` per frame, ``done`` per chunk, ``stopped`` at the
     end, or ``error``."""
-    import mmap
-    import signal
-    import traceback
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
     try:

@@ -34,10 +34,10 @@ from pathlib import Path
 import numpy as np
 from pxr import Sdf, Tf, Usd, UsdGeom, Vt
 
-from lightfall.shot.assets import unique_temp
 from lightfall.errors import LightfallError
-from lightfall.scene.schema import ID_STRIDE
 from lightfall.output import files
+from lightfall.scene.schema import ID_STRIDE
+from lightfall.shot.assets import unique_temp
 
 #: Seconds a body's release may precede its sample time and still count as drawn there: the
 #: writer's own test (lightfall.output.run.ShutterSampler: release_time <= max(t, 0) + 1e-9).

@@ -34,15 +34,15 @@ from pathlib import Path
 from pxr import Sdf, Tf
 
 from lightfall import __version__
-from lightfall.shot.assets import file_digest, unique_temp
 from lightfall.errors import LightfallError
-from lightfall.scene.population import sample_population
-from lightfall.signals import signal_guard
-from lightfall.output.writer import InstancerWriter
 from lightfall.output import files
 from lightfall.output.clips import author_clip_set, clip_folder_in_use, clip_folder_of, write_manifest
+from lightfall.output.detach import write_detach_layers
 from lightfall.output.samples import SAMPLED
-from lightfall.output.sinks import write_detach_layers
+from lightfall.output.writer import InstancerWriter
+from lightfall.scene.population import sample_population
+from lightfall.shot.assets import file_digest, unique_temp
+from lightfall.signals import signal_guard
 
 #: Layer metadata keys of a chunk's stamp (besides ``lightfall:version``, which every output has).
 HASH_KEY = "lightfall:scene_hash"

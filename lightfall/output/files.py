@@ -16,8 +16,10 @@ already there is left untouched.
 from __future__ import annotations
 
 import os
+import re
 import secrets
 import shutil
+import stat
 from pathlib import Path
 
 from pxr import Tf
@@ -68,7 +70,6 @@ def remove_stale(path: Path) -> list[Path]:
     """Remove the temporaries that runs writing into ``path`` left when they were killed
     (SIGKILL, a crash, power loss): those named by a process id that no longer runs on this
     machine. A live writer's are kept. Returns what was removed."""
-    import re
 
     folder = path.parent if str(path.parent) else Path(".")
     pattern = re.compile("|".join((_TEMP_FILE.format(name=re.escape(path.name), suffix=re.escape(path.suffix)),
@@ -111,7 +112,6 @@ def output_target(path: Path) -> Path:
         st = None
     except OSError as e:
         raise LightfallError(f"output: {str(path)!r} cannot be used ({e.strerror or e})") from None
-    import stat
 
     if st is not None and not stat.S_ISREG(st.st_mode):
         raise LightfallError(f"output: {str(path)!r} exists and is not a regular file; a .usdc / .usda file path "

@@ -13,9 +13,9 @@ from pathlib import Path
 
 from pxr import Sdf, Tf, Usd
 
-from lightfall.shot.assets import check_not_input, replacing, usd_error_text, usd_layers
 from lightfall.errors import LightfallError
 from lightfall.output import files
+from lightfall.shot.assets import check_not_input, replacing, usd_error_text, usd_layers
 
 
 def flatten(source: str | Path, destination: str | Path, *, format: str | None = None) -> Path:

@@ -43,9 +43,9 @@ import numpy as np
 from pxr import Sdf, Vt
 
 from lightfall.errors import LightfallError
+from lightfall.output.stage import Instancer
 from lightfall.shot.axes import frame_to_stage, vector_to_stage
 from lightfall.shot.extent import instance_extent
-from lightfall.output.stage import Instancer
 
 #: The attributes sampled at every time sample, with their USD types.
 SAMPLED = {

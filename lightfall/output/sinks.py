@@ -25,7 +25,10 @@ from pathlib import Path
 
 import numpy as np
 
-from lightfall.errors import LightfallError
+from lightfall.output import files
+from lightfall.output.detach import write_detach_layers
+from lightfall.output.device import DeviceFrames
+from lightfall.output.writer import InstancerWriter
 
 
 class FrameSink:
@@ -198,12 +201,6 @@ class UsdSink(FrameSink):
                  motion_samples: int = 1, accelerations: bool = False, first: int | None = None,
                  last: int | None = None, metadata: dict | None = None, detach_layers: bool = True, hook=None,
                  seal=None):
-        try:
-            from lightfall.output.writer import InstancerWriter
-            from lightfall.output import files
-            from lightfall.output.device import DeviceFrames
-        except ImportError:
-            raise LightfallError("output: USD support (usd-core) is not installed; install lightfall[usd]") from None
         self._writer_class, self._device_frames, self.files = InstancerWriter, DeviceFrames, files
         self.output = files.output_target(Path(output))
         self.format, self.writers, self.frames_per_clip = format, writers, frames_per_clip
@@ -269,10 +266,3 @@ class UsdSink(FrameSink):
         if self.writer is not None:
             self.writer.abort()
 
-
-def write_detach_layers(scene, population, output) -> list:
-    """The layers that hide detached instances on their source instancers, beside ``output``
-    (:func:`lightfall.output.detach.write_detach_layers`); returns their paths."""
-    from lightfall.output.detach import write_detach_layers as write  # (pxr: only where USD is written)
-
-    return write(scene, population, output)

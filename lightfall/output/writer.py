@@ -22,15 +22,17 @@ from typing import Sequence
 import numpy as np
 from pxr import Sdf
 
-from lightfall.shot.assets import unique_temp
+from lightfall import __version__
 from lightfall.errors import LightfallError
-from lightfall.scene.population import FIRST_FREE_STREAM, uniform
-from lightfall.scene.schema import FRAMES_PER_CLIP
 from lightfall.output import files
 from lightfall.output.clips import ClipWriters, author_clip_set, clip_folder_in_use, clip_folder_of, write_manifest
-from lightfall.scene.prototypes import emitter_prototypes
 from lightfall.output.samples import FRAME_PRIMVARS, Frame, SampleLayer
 from lightfall.output.stage import EmitterSpec, build_stage
+from lightfall.scene.prototypes import emitter_prototypes
+from lightfall.scene.schema import FRAMES_PER_CLIP
+from lightfall.shot.assets import unique_temp
+from lightfall.simulation.build import scene_bodies
+from lightfall.streams import FIRST_FREE_STREAM, uniform
 
 #: Default amount of new sample data (bytes) after which a crate layer is saved.
 SAVE_EVERY_BYTES = 256 << 20
@@ -212,7 +214,6 @@ class InstancerWriter:
         scales = population.scales
         regime = None
         if "regime" in scene.output.primvars:
-            from lightfall.output.run import scene_bodies
 
             regime = scene_bodies(scene, population).regime
         specs = []
@@ -224,7 +225,6 @@ class InstancerWriter:
                                      release_time=population.release_time[a:b], before_release=e.before_release,
                                      frame_primvars=tuple(p for p in scene.output.primvars
                                                           if f"primvars:{p}" in FRAME_PRIMVARS)))
-        from lightfall import __version__
 
         meta = {"lightfall:version": __version__, "lightfall:scene": scene.name, "lightfall:seed": int(scene.seed),
                 # the scene file by name: the output carries no path of the machine it was written on

@@ -61,9 +61,14 @@ from typing import Callable
 
 import numpy as np
 from pydantic import field_validator, model_validator
+from scipy.cluster.vq import kmeans2
+from tqdm import tqdm
 
+from lightfall import __version__
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import SegmentKind
+from lightfall.physics import orientation as ori
+from lightfall.physics.orientation import summarize, zero_crossings
 from lightfall.validation import config_dataclass, fail, real
 
 #: Format version of the packed database (and of its cache file name). Bump on any change of
@@ -618,7 +623,6 @@ def _flutter_profile(t, lab, n, source, model_name, p, tol) -> _Profile:
     (theta -> -theta) of the left-moving half period that follows it, so the profile ends at
     exactly minus its start: a right glide and its mirrored left glide join in theta as well.
     """
-    from lightfall.physics.orientation import summarize, zero_crossings
 
     summ = summarize(t, lab)
     if summ.kind != "flutter" or not summ.period_spread <= tol:
@@ -650,7 +654,6 @@ def _flutter_profile(t, lab, n, source, model_name, p, tol) -> _Profile:
 
 def _tumble_segments(t, lab, n, count, source, model_name, p, tol) -> list[_Segment]:
     """The last ``count`` half-turns (theta from k pi to (k +- 1) pi), as right-drifting segments."""
-    from lightfall.physics.orientation import summarize, zero_crossings
 
     summ = summarize(t, lab)
     what = _describe(model_name, p)
@@ -705,7 +708,6 @@ def _tumble_segments(t, lab, n, count, source, model_name, p, tol) -> list[_Segm
 def _kmeans(features: np.ndarray, k: int, seed: int, iters: int) -> tuple[np.ndarray, np.ndarray]:
     """k-means labels and centroids of [n, 2] features, classes ordered by centroid (delta s, delta z);
     empty classes dropped. Deterministic for a given seed."""
-    from scipy.cluster.vq import kmeans2
 
     data = np.asarray(features, dtype=np.float64)
     k = max(1, min(k, len(np.unique(data, axis=0))))
@@ -728,7 +730,6 @@ def build_database(params: DatabaseParams = DatabaseParams(), device="cpu", prog
 
     ``progress``: True for a tqdm bar on stderr, or a callable ``progress(fraction, stage)``.
     """
-    from lightfall.physics import orientation as ori
 
     if not isinstance(params, DatabaseParams):
         raise LightfallError(f"database parameters: {type(params).__name__} is not DatabaseParams")
@@ -750,7 +751,6 @@ def build_database(params: DatabaseParams = DatabaseParams(), device="cpu", prog
     total = len(groups) * n_steps + n_steps // 4  # the rest of the build counts as a quarter run
     bar = None
     if progress is True:
-        from tqdm import tqdm
 
         bar = tqdm(total=total, desc="trajectory database", unit="step", unit_scale=True, leave=False)
 
@@ -919,7 +919,6 @@ def cache_key(params: DatabaseParams = DatabaseParams()) -> str:
     """sha256 hex of the code that builds the database (lightfall's version and this module's
     source) and of the build parameters: a new lightfall, or any change of the builder, builds
     its own cache file instead of reading one an older builder made."""
-    from lightfall import __version__
 
     try:
         source = Path(__file__).read_bytes()

@@ -14,10 +14,9 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from lightfall.physics.bodies import dimensionless
 from lightfall.errors import LightfallError, require_positive
 from lightfall.kernels.flags import Motion
-
+from lightfall.physics.bodies import dimensionless
 
 #: The main regime of a body: the primitive motion its chain settles into (paper Sect. 5.1),
 #: the one motion enum of host and kernels (:class:`lightfall.kernels.flags.Motion`, with its

@@ -13,6 +13,7 @@ from pydantic import field_validator, model_validator
 from lightfall.kernels.flags import MOTION_COUNT, PLANAR_MOTIONS, Motion
 from lightfall.validation import config_dataclass, fail
 
+
 @dataclass(frozen=True)
 class MotionRow:
     """One primitive motion's host-side constants: a row of :data:`MOTIONS`."""

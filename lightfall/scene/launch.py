@@ -23,6 +23,7 @@ import numpy as np
 from pydantic import Field, PlainValidator, ValidationInfo, model_validator
 from pydantic_core import PydanticCustomError
 
+from lightfall.streams import FIRST_FREE_STREAM, uniform
 from lightfall.validation import Config, Number, Variation, Vector, _variation, fail, fmt
 
 #: Fastest launch and jet speed (m/s): quadratic drag of an incompressible flow holds to about
@@ -127,7 +128,6 @@ def launch_values(emitters, emitter: np.ndarray, ids: np.ndarray, seed: int) -> 
     ``ids`` of emitters ``emitter`` (N,) (indices into ``emitters``), from (seed, body id)
     only; None when no emitter launches (every body at rest)."""
     # deferred: lightfall.scene.population imports the scene, whose emitters hold this module's models
-    from lightfall.scene.population import FIRST_FREE_STREAM, uniform
 
     if not any(e.launch is not None for e in emitters):
         return None

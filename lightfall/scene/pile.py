@@ -14,11 +14,13 @@ from typing import Annotated
 
 import numpy as np
 import warp as wp
+from pxr import Sdf, Usd, UsdGeom
 from pydantic import Field
 
-from lightfall.shot.assets import unique_temp
 from lightfall.errors import LightfallError
 from lightfall.kernels.pile import Pile, PileInput
+from lightfall.shot.assets import unique_temp
+from lightfall.shot.usd_source import MESH, open_prim, read_mesh
 from lightfall.validation import Config, Number
 
 #: von Karman's constant of the log law (docs/design.md §7).
@@ -75,9 +77,7 @@ def read_collider_motion(path: Path, prim: str | None, name: str) -> ColliderMot
     """The time samples of a USD collider prim (its points' and every transform's of it and its
     ancestors), None when it has none (a static collider) or is not USD. Broken samples (a
     changing point count or faces, a non-finite point) raise one LightfallError line."""
-    from pxr import UsdGeom
 
-    from lightfall.shot.usd_source import MESH, open_prim, read_mesh
 
     if Path(path).suffix.lower() not in (".usd", ".usda", ".usdc", ".usdz"):
         return None
@@ -287,7 +287,6 @@ def write_rest_layer(output: Path) -> Path:
     angular velocity) with their positions, orientations, scales, prototype indices, ids and
     colours, its prototypes referenced from the output's own; the output's up axis and units.
     Written to :func:`rest_layer_path` through a temporary file (never half-written)."""
-    from pxr import Usd, UsdGeom
 
     src = Usd.Stage.Open(str(output))
     t = src.GetEndTimeCode()
@@ -313,7 +312,6 @@ def write_rest_layer(output: Path) -> Path:
 
 def _rest_instancer(stage, inst, t, output_name: str) -> None:
     """One output instancer's resting instances at time code ``t`` as a static instancer."""
-    from pxr import Sdf, UsdGeom
 
     vel = np.asarray(inst.GetVelocitiesAttr().Get(t) or [], dtype=np.float64).reshape(-1, 3)
     ang = np.asarray(inst.GetAngularVelocitiesAttr().Get(t) or [], dtype=np.float64).reshape(-1, 3)

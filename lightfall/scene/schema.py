@@ -43,20 +43,53 @@ from pathlib import Path
 from typing import Annotated, Any, Literal, Union
 
 import numpy as np
-from pydantic import (AfterValidator, BeforeValidator, Field, PlainValidator, PrivateAttr, ValidationError,
-                      ValidationInfo, field_validator, model_validator)
+from pydantic import (
+    AfterValidator,
+    BeforeValidator,
+    Field,
+    PlainValidator,
+    PrivateAttr,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 from pydantic_core import PydanticCustomError
 
-from lightfall.shot.assets import check_not_input, check_points, memory_budget, read_obj, usd_digest, usd_layers
-from lightfall.physics.bodies import FLUIDS, SHAPES, Body, Fluid, check_heavier, check_heavier_mass, make_body, make_fluid
-from lightfall.shot.colliders import SURFACE_SUFFIXES, read_surface
 from lightfall.errors import LightfallError
-from lightfall.scene.launch import JetConfig, LaunchConfig, check_jets
+from lightfall.physics.bodies import (
+    FLUIDS,
+    SHAPES,
+    Body,
+    Fluid,
+    check_heavier,
+    check_heavier_mass,
+    make_body,
+    make_fluid,
+)
 from lightfall.physics.phase import Regime
+from lightfall.scene.launch import JetConfig, LaunchConfig, check_jets
 from lightfall.scene.pile import PileConfig, read_collider_motion
-from lightfall.validation import (Config, Integer, Number, Range, StrictInteger, Text, Variation, Vector, choice,
-                                  fail, fmt, problems, vector_check)
+from lightfall.shot import usd_source as source
+from lightfall.shot.assets import check_not_input, check_points, memory_budget, read_obj, usd_digest, usd_layers
+from lightfall.shot.colliders import SURFACE_SUFFIXES, read_surface
+from lightfall.shot.usd_source import SourceMesh
 from lightfall.shot.wind import VOLUME_SUFFIXES, WindParameters, WindSettings, read_volume_file
+from lightfall.validation import (
+    Config,
+    Integer,
+    Number,
+    Range,
+    StrictInteger,
+    Text,
+    Variation,
+    Vector,
+    choice,
+    fail,
+    fmt,
+    problems,
+    vector_check,
+)
 
 __all__ = ["Scene", "SceneError", "Emitter", "Variation", "load_scene", "parse_scene", "scaled", "MAX_COUNT",
            "MAX_WRITERS", "FRAMES_PER_CLIP", "ID_STRIDE", "MAX_EMITTERS", "resolve"]
@@ -405,7 +438,6 @@ class UsdRegion(Config):
         return v
 
     def _resolve(self, key: str, found: "_Found") -> None:
-        from lightfall.shot import usd_source as source
 
         found.usd(self.asset, f"{key}.asset")
         try:
@@ -1198,7 +1230,6 @@ def _resolved(model, attr: str):
 def check_source(src, key: str, path: Path) -> None:
     """What a body needs of a USD source it starts on: finite points within reach, a mesh with
     area to draw points from."""
-    from lightfall.shot.usd_source import SourceMesh
 
     if isinstance(src, SourceMesh):
         check_points(src.vertices, key, path, "mesh")

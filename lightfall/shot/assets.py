@@ -33,6 +33,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
+from pxr import Sdf, Tf
 
 from lightfall.errors import LightfallError
 from lightfall.signals import signal_guard
@@ -399,7 +400,6 @@ def usd_layers(path: str | Path, key: str, what: str = "a USD file") -> list[Pat
     value clips (assets and manifests), recursively; each checked as a regular file
     (:func:`regular_file`) before its layer is opened, so no stage ever waits on a FIFO or
     follows a link loop. Files inside a ``.usdz`` package are the package's own."""
-    from pxr import Sdf, Tf
 
     top = regular_file(path, key, what)
     seen, order, todo = set(), [], [top]

@@ -13,9 +13,10 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from lightfall.shot import assets
 from lightfall.errors import LightfallError
-from lightfall.kernels.landing import Colliders, Response
+from lightfall.kernels.landing import Colliders, MeshRecord, Response
+from lightfall.shot import assets
+from lightfall.shot.usd_source import read_mesh
 
 #: Suffixes of the files a surface may come from.
 SURFACE_SUFFIXES = (".usd", ".usda", ".usdc", ".usdz", ".obj", ".npz")
@@ -88,7 +89,6 @@ def read_surface(path: str | Path, prim: str | None, name: str) -> tuple[np.ndar
         v, f, digest = assets.read_obj(p, key)
         files = [p]
     else:
-        from lightfall.shot.usd_source import read_mesh
 
         files = assets.usd_layers(p, key)
         digest = assets.usd_digest(files, key)
@@ -167,7 +167,6 @@ class ColliderSet:
     def kernel_view(self, device) -> Colliders:
         """The kernels' :class:`~lightfall.kernels.landing.Colliders` (count 0: the flat
         ground's own path)."""
-        from lightfall.kernels.landing import MeshRecord
 
         c = Colliders()
         c.count = len(self.meshes)

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from lightfall.shot.usd_source import SourceInstances, SourceMesh
+
 
 @dataclass(frozen=True)
 class SourceBodies:
@@ -79,7 +81,6 @@ def mesh_points(vertices: np.ndarray, triangles: np.ndarray, u: list[np.ndarray]
 def source_bodies(source, u: list[np.ndarray], local: np.ndarray) -> SourceBodies:
     """The release values of an emitter's bodies of ``local`` index (N,) (0 .. count-1) from a
     lightfall.shot.usd_source prim: ``u`` four uniform draws per body (N,) (position, heading)."""
-    from lightfall.shot.usd_source import SourceInstances, SourceMesh
 
     if isinstance(source, SourceMesh):
         if source.velocity is not None:

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 from pxr import Usd, UsdGeom
+from scipy.spatial.transform import Rotation
 
 from lightfall.errors import LightfallError
 
@@ -216,7 +217,6 @@ class SourceInstances:
 
 def _quat_xyzw(m: np.ndarray) -> np.ndarray:
     """Unit quaternions (N, 4) xyzw of rotation matrices (N, 3, 3) acting on column vectors."""
-    from scipy.spatial.transform import Rotation
 
     return Rotation.from_matrix(m).as_quat()
 

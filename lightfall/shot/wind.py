@@ -69,6 +69,8 @@ The body kernel reads :attr:`Wind.grid`, :attr:`Wind.origin`, :attr:`Wind.cell_s
 from __future__ import annotations
 
 import math
+import struct
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Annotated
@@ -77,10 +79,12 @@ import numpy as np
 import warp as wp
 from pydantic import BeforeValidator, ConfigDict, Field, ValidationError, field_validator
 
-from lightfall.shot import assets
 from lightfall.errors import LightfallError
-from lightfall.validation import Config, Integer, Number, Vector, fail, fmt, problems
+from lightfall.kernels import wind as kw
+from lightfall.kernels.wind import VolumeWind, sample_volume_points
+from lightfall.shot import assets
 from lightfall.threads import available_cores, run_all
+from lightfall.validation import Config, Integer, Number, Vector, fail, fmt, problems
 
 #: von Karman constant kappa (Eq. 14; the paper's k = 0.40).
 KARMAN = 0.40
@@ -444,9 +448,7 @@ class Wind:
     grid holds time 0."""
 
     def __init__(self, settings: WindSettings, device):
-        import warp as wp
 
-        from lightfall.kernels import wind as kw
 
         self._wp = wp
         self._kw = kw
@@ -629,8 +631,6 @@ def _check_speed(v: np.ndarray, where: str, scale: float, meters_per_unit: float
 
 
 def _read_nvdb(path: Path, key: str, scale: float, meters_per_unit: float) -> VolumeFile:
-    import struct
-    import zlib
 
     what = "a NanoVDB file of vec3f grids"
     data = assets.read_bytes(path, key, what)
@@ -759,7 +759,6 @@ class WindVolume:
 
     def sample(self, points: np.ndarray, time: float = 0.0) -> np.ndarray:
         """The volume's wind (N, 3) m/s at internal points (N, 3) m and ``time`` s (host check)."""
-        from lightfall.kernels.wind import sample_volume_points
 
         dev = self.grids[0].device
         p = wp.array(np.asarray(points, dtype=np.float32), dtype=wp.vec3, device=dev)
@@ -770,7 +769,6 @@ class WindVolume:
 
     def kernel_view(self, device):
         """The kernels' :class:`lightfall.kernels.wind.VolumeWind`."""
-        from lightfall.kernels.wind import VolumeWind
 
         axes = _FROM_Y_UP if self.up_axis.upper() == "Y" else np.eye(3)
         v = VolumeWind()
@@ -785,7 +783,6 @@ class WindVolume:
     @staticmethod
     def kernel_off(device):
         """A disabled :class:`lightfall.kernels.wind.VolumeWind` (no volume)."""
-        from lightfall.kernels.wind import VolumeWind
 
         v = VolumeWind()
         v.enabled = 0

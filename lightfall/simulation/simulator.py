@@ -14,18 +14,18 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
-from lightfall.physics import markov
-from lightfall.shot.colliders import ColliderSet
 from lightfall.errors import LightfallError
 from lightfall.kernels import motion as kmotion
 from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
-from lightfall.scene.population import FIRST_FREE_STREAM, for_blocks, uniform
 from lightfall.kernels.landing import Outline
 from lightfall.kernels.transient import Jet
-from lightfall.scene.pile import PileState, move_colliders
+from lightfall.physics import markov
 from lightfall.physics.primitives import MotionParams
-from lightfall.simulation.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
+from lightfall.scene.pile import PileState, move_colliders
+from lightfall.shot.colliders import ColliderSet
 from lightfall.shot.wind import WindVolume
+from lightfall.simulation.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
+from lightfall.streams import FIRST_FREE_STREAM, for_blocks, uniform
 from lightfall.threads import available_cores
 
 #: Most threads per block of the uncapped advance kernel's shot variant (meshes, a wind volume):

@@ -16,7 +16,6 @@ from lightfall.kernels.flags import BodyFlags
 from lightfall.kernels.motion import Database, MotionConstants
 from lightfall.validation import config_dataclass, fail
 
-
 #: dtypes of the Model's per-body arrays (for memory estimates).
 MODEL_BODY_FIELDS = {
     "body_id": wp.int32, "body_speed": wp.float32, "body_omega": wp.float32, "body_regime": wp.int32,

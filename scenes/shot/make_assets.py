@@ -84,8 +84,8 @@ def leaf_outline(m=12):
 def make_tree(path: Path, leaves: int = 1500, seed: int = 5) -> None:
     from pxr import Gf, Usd, UsdGeom, Vt
 
-    from lightfall.shot.sources import onto_normal
     from lightfall.shot.axes import quat_z_to_y, z_to_y
+    from lightfall.shot.sources import onto_normal
 
     cm = 0.01
     stage = Usd.Stage.CreateNew(str(path))

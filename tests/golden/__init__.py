@@ -24,12 +24,12 @@ from pathlib import Path
 import numpy as np
 import warp as wp
 
-from lightfall.shot.colliders import ColliderSet, heightfield_triangles
-from lightfall.physics.database import load_database
 from lightfall.kernels.flags import MOTION_COUNT, Motion
 from lightfall.kernels.landing import Outline, Response
-from lightfall.simulation.simulator import Simulator, build_model
+from lightfall.physics.database import load_database
+from lightfall.shot.colliders import ColliderSet, heightfield_triangles
 from lightfall.shot.wind import Wind, WindSettings, WindVolume, volume_from_grid
+from lightfall.simulation.simulator import Simulator, build_model
 
 FOLDER = Path(__file__).resolve().parent
 CASES = ("default", "shot")
