@@ -5,15 +5,26 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
+
+import lightfall
+
 ROOT = Path(__file__).resolve().parents[1]
 
+#: These check the install of this checkout (``pip install -e``, the README's commands); a run
+#: against a wheel installed elsewhere (the GPU machine's, benchmarks/gpu_run.sh) skips them.
+from_checkout = pytest.mark.skipif(not Path(lightfall.__file__).resolve().is_relative_to(ROOT),
+                                   reason="lightfall is installed from a wheel, not from this checkout")
 
+
+@from_checkout
 def test_kernels_package_is_the_kernels_folder():
     import lightfall.kernels
 
     assert Path(lightfall.kernels.__file__).resolve().parent == (ROOT / "kernels").resolve()
 
 
+@from_checkout
 def test_console_script_and_module_entry_point():
     exe = shutil.which("lightfall", path=str(Path(sys.executable).parent))
     assert exe is not None, "the lightfall console script is not installed beside the interpreter"
