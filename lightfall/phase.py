@@ -172,13 +172,10 @@ def classify_body(body=None, fluid=None, *, re=None, i_star=None, regime=None,
 
 
 
-def classify_many(re, i_star, diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarray:
-    """Vectorised :func:`classify`: main regime indices (int32, 1..6) for arrays of Re and
-    disk-convention I* (both > 0), by the same polygon test as :meth:`PhaseDiagram.locate`."""
-    b = diagram.boundaries
-    x = np.clip(np.log10(np.asarray(re, dtype=np.float64)), b.x_min, b.x_max - 1e-9)
-    y = np.clip(np.log10(np.asarray(i_star, dtype=np.float64)), b.y_min, b.y_max - 1e-9)
-    x, y = np.broadcast_arrays(x, y)
+def _crossing_regimes(x: np.ndarray, y: np.ndarray, diagram: PhaseDiagram) -> np.ndarray:
+    """Main regime indices (int32, 0 outside every region) of the points (x, y) (log10 units,
+    already clamped to the frame) by the crossing-number test of :meth:`PhaseDiagram._inside`,
+    whole arrays at a time."""
     out = np.zeros(x.shape, dtype=np.int32)
     for regime, poly in diagram.regions.items():
         inside = np.zeros(x.shape, dtype=bool)
@@ -192,6 +189,92 @@ def classify_many(re, i_star, diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarr
     return out
 
 
+def _cell_table(diagram: PhaseDiagram):
+    """For a diagram whose edges are all horizontal or vertical (every built-in one): the
+    sorted distinct vertex coordinates ``xs``, ``ys`` and the regime of each cell between them,
+    (len(xs) + 1, len(ys) + 1) int32; None for a diagram with a slanted edge.
+
+    The crossing test then depends on a point only through ``x < v`` for the xs and ``v > y``
+    for the ys (a vertical edge's crossing is its own x, exactly; horizontal edges are
+    skipped), that is through the cell (searchsorted(xs, x, "right"), searchsorted(ys, y,
+    "right")): each cell is classified once, at a point of it (the coordinate at its lower
+    side, or below the first)."""
+    polys = list(diagram.regions.values())
+    if any(np.any((p[:, 0] != np.roll(p[:, 0], -1)) & (p[:, 1] != np.roll(p[:, 1], -1))) for p in polys):
+        return None
+    xs = np.unique(np.concatenate([p[:, 0] for p in polys]))
+    ys = np.unique(np.concatenate([p[:, 1] for p in polys]))
+    cx = np.concatenate([[xs[0] - 1.0], xs])
+    cy = np.concatenate([[ys[0] - 1.0], ys])
+    gx, gy = np.meshgrid(cx, cy, indexing="ij")
+    return xs, ys, _crossing_regimes(gx, gy, diagram)
+
+
+#: Points per block of :func:`_clamped_regimes`: a block's masks and indices stay in cache.
+CELL_BLOCK = 1 << 15
+
+
+def _clamped_regimes(x: np.ndarray, y: np.ndarray, diagram: PhaseDiagram, round_trip: bool = False) -> np.ndarray:
+    """Main regimes (int32) of log10 Re ``x`` and log10 I* ``y`` after clamping them onto the
+    frame as :meth:`PhaseDiagram.locate` does: by the cell table (:func:`_cell_table`) where the
+    diagram has one, else by the crossing test itself. ``round_trip``: classify log10(10^v)
+    for each coordinate v instead, computed only within :data:`ROUND_TRIP_MARGIN` of a vertex
+    coordinate or of the clamp (or beyond +-300 decades), where it could fall on the other
+    side: elsewhere it is a few ulps from v, in v's cell."""
+    b = diagram.boundaries
+    lo, hi = np.array([b.x_min, b.y_min]), np.array([b.x_max - 1e-9, b.y_max - 1e-9])
+    x, y = (np.ascontiguousarray(v, dtype=np.float64) for v in np.broadcast_arrays(x, y))
+    table = _cell_table(diagram)
+    if table is None:
+        if round_trip:
+            x, y = np.log10(10.0 ** x), np.log10(10.0 ** y)
+        return _crossing_regimes(np.clip(x, lo[0], hi[0]), np.clip(y, lo[1], hi[1]), diagram)
+    xs, ys, cells = table
+    flat = cells.reshape(-1)
+    width = len(ys) + 1
+    index_type = np.uint8 if flat.size <= 256 else np.int64
+    out = np.empty(x.shape, dtype=np.int32)
+    xf, yf, of = x.reshape(-1), y.reshape(-1), out.reshape(-1)
+    m = min(CELL_BLOCK, xf.size)
+    index, part, mask, other, value = (np.empty(m, dtype=t) for t in (index_type, index_type, bool, bool, np.float64))
+    for a in range(0, xf.size, CELL_BLOCK):
+        e = min(a + CELL_BLOCK, xf.size)
+        k = e - a
+        cell, mk = index[:k], mask[:k]
+        for axis, (src, verts) in enumerate(((xf, xs), (yf, ys))):
+            v = value[:k]
+            v[...] = src[a:e]
+            if round_trip:
+                near, ok = other[:k], mk
+                np.less(np.abs(v), 300.0, out=ok)
+                np.logical_not(ok, out=near)
+                for line in (*verts, lo[axis], hi[axis]):
+                    # within the margin of the line: v < line + margin but not v < line - margin
+                    np.less(v, line + ROUND_TRIP_MARGIN, out=ok)
+                    near |= ok & ~(v < line - ROUND_TRIP_MARGIN)
+                if near.any():
+                    v[near] = np.log10(10.0 ** v[near])
+            np.clip(v, lo[axis], hi[axis], out=v)
+            # the cell along this axis: how many vertex coordinates are <= v (NaN: all of them,
+            # as searchsorted has it)
+            c = cell if axis == 0 else part[:k]
+            c.fill(len(verts))
+            for w in verts:
+                np.less(v, w, out=mk)
+                c -= mk
+        cell *= index_type(width)
+        cell += part[:k]
+        np.take(flat, cell, out=of[a:e])
+    return out
+
+
+def classify_many(re, i_star, diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarray:
+    """Vectorised :func:`classify`: main regime indices (int32, 1..6) for arrays of Re and
+    disk-convention I* (both > 0), by the same polygon test as :meth:`PhaseDiagram.locate`."""
+    return _clamped_regimes(np.log10(np.asarray(re, dtype=np.float64)), np.log10(np.asarray(i_star, dtype=np.float64)),
+                            diagram)
+
+
 #: Width of the phase diagram's boundaries (decades, the standard deviation of a Gaussian jitter
 #: of log10 Re and log10 I* before classification; docs/design.md §3). Experiments show no sharp
 #: lines: a strip's flutter -> tumble transition sits at Fr = 0.67 +- 0.05 (Belmonte et al. 1998:
@@ -200,16 +283,22 @@ def classify_many(re, i_star, diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarr
 #: (+-12 %) makes bodies within about 0.1 decade of a line take either side, and leaves bodies
 #: farther away alone.
 BOUNDARY_WIDTH = 0.05
+#: Decades from a line of the diagram within which :func:`classify_fuzzy` classifies
+#: log10(10^x) rather than x: far above their difference (a few ulps, < 1e-14 for |x| < 300).
+ROUND_TRIP_MARGIN = 1e-9
 
 
 def classify_fuzzy(re, i_star, normal_re, normal_i_star, width: float = BOUNDARY_WIDTH,
                    diagram: PhaseDiagram = PHASE_DIAGRAM) -> np.ndarray:
     """Main regimes (int32, 1..6) of bodies near the diagram's lines drawn at random:
-    :func:`classify_many` of log10 Re + width n1 and log10 I* + width n2, with ``normal_re``,
-    ``normal_i_star`` the bodies' standard normal draws (n1, n2) and ``width`` in decades (0: the
-    sharp diagram)."""
+    :func:`classify_many` of 10^(log10 Re + width n1) and 10^(log10 I* + width n2), with
+    ``normal_re``, ``normal_i_star`` the bodies' standard normal draws (n1, n2) and ``width`` in
+    decades (0: the sharp diagram).
+
+    The powers are never formed where they cannot change a regime (:func:`_clamped_regimes`'
+    ``round_trip``): every regime is exactly that of classify_many of the powers."""
     if not width > 0.0:
         return classify_many(re, i_star, diagram)
     x = np.log10(np.asarray(re, dtype=np.float64)) + width * np.asarray(normal_re, dtype=np.float64)
     y = np.log10(np.asarray(i_star, dtype=np.float64)) + width * np.asarray(normal_i_star, dtype=np.float64)
-    return classify_many(10.0 ** x, 10.0 ** y, diagram)
+    return _clamped_regimes(x, y, diagram, round_trip=True)

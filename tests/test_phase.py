@@ -128,3 +128,60 @@ def test_fuzzy_boundary_draws_the_regime_only_near_a_line():
     assert abs(np.mean(on_line == Regime.PF) - 0.5) < 4 * np.sqrt(0.25 / n)
     assert np.array_equal(classify_fuzzy(re, np.full(n, 10 ** -2.15), n1, n2, width=0.0),
                           classify_many(re, np.full(n, 10 ** -2.15)))
+
+
+def _points_on_the_lines(rng, n, diagram=PHASE_DIAGRAM):
+    """log10 (Re, I*) points: a third anywhere (beyond the frame too), a third on a vertex
+    coordinate or its clamp in x, a third in y, each moved by 0 to 3 ulps either way."""
+    b = diagram.boundaries
+    xs = np.unique(np.concatenate([p[:, 0] for p in diagram.regions.values()] + [[b.x_max - 1e-9]]))
+    ys = np.unique(np.concatenate([p[:, 1] for p in diagram.regions.values()] + [[b.y_max - 1e-9]]))
+    x, y = rng.uniform(-14.0, 14.0, n), rng.uniform(-14.0, 8.0, n)
+    k = n // 3
+    x[:k] = rng.choice(xs, k)
+    y[k:2 * k] = rng.choice(ys, k)
+    ulps = rng.integers(-3, 4, n)
+    x = x + ulps * np.spacing(x)
+    y = y + ulps[::-1] * np.spacing(y)
+    return x, y
+
+
+@pytest.mark.parametrize("slanted", [False, True])
+def test_classify_many_is_the_point_test_on_and_beside_every_line(slanted):
+    """The vectorised classifier gives each point exactly the region of the scalar polygon test
+    (PhaseDiagram.locate), on the lines and an ulp or three beside them; also for a diagram
+    with a slanted edge (its own crossing test, no cell table)."""
+    diagram = PhaseDiagram()
+    if slanted:  # move one corner of PF and TH's shared edge: that edge is no longer vertical
+        pf, th = diagram.regions[Regime.PF], diagram.regions[Regime.TH]
+        pf[2] = th[3] = [3.5, diagram.boundaries.log_i_helix]
+    rng = np.random.default_rng(11)
+    x, y = _points_on_the_lines(rng, 3000, diagram)
+    many = classify_many(10.0**x, 10.0**y, diagram)
+    lx, ly = np.log10(10.0**x), np.log10(10.0**y)  # what classify_many takes the logarithms to be
+    assert [int(diagram.locate(float(a), float(c))) for a, c in zip(lx, ly)] == many.tolist()
+
+
+def test_classify_fuzzy_is_the_sharp_classifier_of_the_jittered_numbers():
+    """The fuzzy classifier is classify_many of 10^(log10 Re + w n1), 10^(log10 I* + w n2) for
+    every body, bit for bit, also where the jittered logarithm lands on a line or an ulp beside
+    it, where log10(10^y) and y may lie on either side: a diagram whose tumbling line is such a
+    y (the first of a fixed scan where the round trip moves it; |y| < 1 has many)."""
+    from lightfall.phase import BOUNDARY_WIDTH, classify_fuzzy
+
+    scan = -0.5 + np.arange(1, 20001) * 1e-6
+    line = float(scan[np.log10(10.0**scan) != scan][0])
+    diagram = PhaseDiagram(PhaseBoundaries(log_i_tumble=line))
+    rng = np.random.default_rng(12)
+    n = 30000
+    x, y = _points_on_the_lines(rng, n, diagram)
+    y[2 * n // 3:] = line + rng.integers(-3, 4, n - 2 * n // 3) * np.spacing(line)
+    n1, n2 = rng.standard_normal(n), rng.standard_normal(n)
+    # bodies whose jittered logarithm is (about) the point: log10 Re = x - w n1
+    re, i_star = 10.0 ** (x - BOUNDARY_WIDTH * n1), 10.0 ** (y - BOUNDARY_WIDTH * n2)
+    jx = np.log10(re) + BOUNDARY_WIDTH * n1
+    jy = np.log10(i_star) + BOUNDARY_WIDTH * n2
+    moved = np.log10(10.0**jy)
+    assert np.any((jy < line) != (moved < line))  # the round trip does take some across the line
+    assert np.array_equal(classify_fuzzy(re, i_star, n1, n2, diagram=diagram),
+                          classify_many(10.0**jx, 10.0**jy, diagram))
