@@ -4,8 +4,10 @@ wind built, writer started) at a given number of bodies, split by phase.
 Each timing is one :func:`lightfall.run.run_scene` of ``frames`` frames in this process (imports
 and the kernel cache warm: a first untimed run builds it). The phases are timed by wrapping the
 pipeline's own functions for the run, so the figures are those of the code users run; a nested
-phase (``build_model.body_variety``, ``wind.synthesize``) is part of its parent, ``other`` is the
-set-up less the top-level phases (the memory check, outlines, sums of small steps)."""
+phase (``build_model.body_variety``) is part of its parent, a ``beside.`` one runs on a thread of
+its own while the others run (``beside.wind_synthesis``, the wind's FFTs, beside the bodies and the
+model), ``other`` is the set-up less the top-level phases (the memory check, outlines, sums of
+small steps)."""
 
 from __future__ import annotations
 
@@ -29,7 +31,7 @@ PHASES = (
     ("lightfall.run", "build_model", "build_model"),
     ("lightfall.simulator", "body_variety", "build_model.body_variety"),
     ("lightfall.run", "scene_wind", "scene_wind"),
-    ("lightfall.wind", "synthesize", "wind.synthesize"),
+    ("lightfall.run", "scene_wind_synthesis", "beside.wind_synthesis"),
     ("lightfall.run", "scene_colliders", "scene_colliders"),
     ("lightfall.run", "Simulator", "simulator_init"),
     ("lightfall.sinks", "UsdSink.attach", "writer_attach"),

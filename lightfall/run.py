@@ -32,7 +32,7 @@ from lightfall.kernels.landing import Outline
 from lightfall.launch import launch_values
 from lightfall.phase import BOUNDARY_WIDTH, classify_fuzzy
 from lightfall.pile import scene_pile, write_rest_layer
-from lightfall.population import STREAMS, sample_population, uniform
+from lightfall.population import STREAMS, for_blocks, sample_population, uniform
 from lightfall.regimes import intermittent
 from lightfall.primitives import MotionParams
 from lightfall.scene import FRAMES_PER_CLIP
@@ -40,7 +40,8 @@ from lightfall.simulator import Simulator, build_model
 from lightfall.sinks import UsdSink
 from lightfall.types import MODEL_BODY_FIELDS, State
 from lightfall.usd.prototypes import AssetPrototype, emitter_prototypes
-from lightfall.wind import Wind, WindVolume
+from lightfall.threads import run_beside
+from lightfall.wind import Wind, WindVolume, synthesize
 from lightfall.signals import Interrupted, signal_guard
 
 
@@ -62,24 +63,40 @@ class SceneBodies:
 
 
 def scene_bodies(scene, population) -> SceneBodies:
-    """U, Re, I* and the main regime of every body (Eqs. 1-3, Fig. 3), overrides applied."""
-    fluid = scene.fluid
-    rho_s = population.density
-    h = population.volume / population.area  # V / S
-    L = population.chord
+    """U, Re, I* and the main regime of every body (Eqs. 1-3, Fig. 3), overrides applied.
+    Computed in blocks of bodies on the cores this process may use
+    (:func:`lightfall.population.for_blocks`): every value is its own body's alone."""
     for k in range(len(scene.emitters)):
-        check_heavier(rho_s[population.emitter == k], fluid, f"{scene.source}: emitter[{k}].")
+        check_heavier(population.density[population.emitter == k], scene.fluid, f"{scene.source}: emitter[{k}].")
+    n = population.count
+    speed, re, i_star = np.empty(n), np.empty(n), np.empty(n)
+    regime, episode = np.empty(n, dtype=np.int32), np.empty((n, 2))
+
+    def block(a, b):
+        speed[a:b], re[a:b], i_star[a:b], regime[a:b], episode[a:b] = _bodies_block(scene, population, a, b)
+
+    for_blocks(block, n)
+    return SceneBodies(speed, re, i_star, regime, episode)
+
+
+def _bodies_block(scene, population, a: int, b: int):
+    """:func:`scene_bodies` of the bodies a .. b-1: their U, Re, I*, regime and episode rows."""
+    fluid = scene.fluid
+    rho_s = population.density[a:b]
+    h = population.volume[a:b] / population.area[a:b]  # V / S
+    L = population.chord[a:b]
+    emitter = population.emitter[a:b]
     speed = terminal_speed(h, rho_s, fluid)
     re = reynolds(speed, L, fluid)
     i_star = i_star_disk_equivalent(h, rho_s, L, fluid)
     for k, e in enumerate(scene.emitters):
-        rows = population.emitter == k
+        rows = emitter == k
         if e.re is not None:
             re[rows] = e.re
         if e.i_star is not None:
             i_star[rows] = e.i_star
     # near a line of the phase diagram the main regime is drawn (docs/design.md §3)
-    seed, ids = scene.seed, population.ids
+    seed, ids = scene.seed, population.ids[a:b]
     n_i_star = ndtri(uniform(seed, ids, STREAMS["regime_i_star"]).clip(1e-16, 1 - 1e-16))
     regime = classify_fuzzy(re, i_star, ndtri(uniform(seed, ids, STREAMS["regime_re"]).clip(1e-16, 1 - 1e-16)),
                             n_i_star)
@@ -87,9 +104,9 @@ def scene_bodies(scene, population) -> SceneBodies:
     regime, episode = intermittent(np.log10(i_star) + BOUNDARY_WIDTH * n_i_star, regime)
     for k, e in enumerate(scene.emitters):
         if e.regime is not None:
-            regime[population.emitter == k] = int(e.regime)
-            episode[population.emitter == k] = 0.0
-    return SceneBodies(speed, re, i_star, regime.astype(np.int32), episode)
+            regime[emitter == k] = int(e.regime)
+            episode[emitter == k] = 0.0
+    return speed, re, i_star, regime, episode
 
 
 def _scene_markov(scene):
@@ -137,13 +154,21 @@ def scene_wind_settings(scene):
     return scene.wind.settings(scene.seed, **changes)
 
 
-def scene_wind(scene, device):
+def scene_wind(scene, device, synthesis=None):
     """The scene's :class:`lightfall.wind.Wind` on ``device`` (None in still fluid), from
-    :func:`scene_wind_settings`."""
+    :func:`scene_wind_settings` (and ``synthesis``, its :func:`lightfall.wind.synthesize`, when
+    made already)."""
     settings = scene_wind_settings(scene)
     if settings is None:
         return None
-    return Wind(settings, device)
+    return Wind(settings, device, synthesis=synthesis)
+
+
+def scene_wind_synthesis(scene):
+    """The :func:`lightfall.wind.synthesize` of the scene's wind (None in still fluid): host
+    work only (numpy), so that it can run beside the model's build."""
+    settings = scene_wind_settings(scene)
+    return None if settings is None else synthesize(settings)
 
 
 #: Shapes whose drawn outline is round: contact with their enclosing ellipse.
@@ -177,6 +202,20 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     """A :class:`~lightfall.simulator.Simulator` of ``population`` (default: every body)."""
     device = wp.get_device(device)
     population = population if population is not None else sample_population(scene)
+    # the wind's synthesis (FFTs) on a thread of its own while the bodies and the model are built
+    synthesis, model = run_beside(lambda: scene_wind_synthesis(scene),
+                                  lambda: scene_model(scene, population, device, database))
+    wind = scene_wind(scene, device, synthesis)
+    noise = wind.orientation_noise if wind is not None else 0.0
+    return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
+                     use_graph=use_graph, colliders=scene_colliders(scene, device),
+                     wind_volume=scene_wind_volume(scene, device),
+                     pile=scene_pile(scene, model, population, wind, device))
+
+
+def scene_model(scene, population, device, database=None):
+    """The :class:`~lightfall.types.Model` of ``population``'s bodies on ``device``: the paper's
+    numbers (:func:`scene_bodies`), sizes and outlines, launches and the scene's Markov chain."""
     bodies = scene_bodies(scene, population)
     database = database or load_database()
     matrix, initial = _scene_markov(scene)
@@ -187,22 +226,16 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     if population.source_velocity is not None:  # a moving source's velocity, with any launch
         launched = ((population.source_velocity, np.zeros((population.count, 3))) if launched is None
                     else (launched[0] + population.source_velocity, launched[1]))
-    model = build_model(speed=bodies.speed, chord=population.chord, regime=bodies.regime,
-                        release_time=population.release_time, release_position=population.position,
-                        body_id=population.ids,
-                        half_size=np.column_stack([population.length, population.chord]) * factors[population.emitter],
-                        outline=np.array([k for k, _ in outlines], dtype=np.int64)[population.emitter],
-                        seed=scene.seed, database=database, matrix=matrix, initial=initial,
-                        params=params, device=device, release_orientation=population.orientation,
-                        release_velocity=None if launched is None else launched[0],
-                        release_spin=None if launched is None else launched[1], jets=scene.jets,
-                        episode=bodies.episode)
-    wind = scene_wind(scene, device)
-    noise = wind.orientation_noise if wind is not None else 0.0
-    return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
-                     use_graph=use_graph, colliders=scene_colliders(scene, device),
-                     wind_volume=scene_wind_volume(scene, device),
-                     pile=scene_pile(scene, model, population, wind, device))
+    return build_model(speed=bodies.speed, chord=population.chord, regime=bodies.regime,
+                       release_time=population.release_time, release_position=population.position,
+                       body_id=population.ids,
+                       half_size=np.column_stack([population.length, population.chord]) * factors[population.emitter],
+                       outline=np.array([k for k, _ in outlines], dtype=np.int64)[population.emitter],
+                       seed=scene.seed, database=database, matrix=matrix, initial=initial,
+                       params=params, device=device, release_orientation=population.orientation,
+                       release_velocity=None if launched is None else launched[0],
+                       release_spin=None if launched is None else launched[1], jets=scene.jets,
+                       episode=bodies.episode)
 
 
 def scene_wind_volume(scene, device):

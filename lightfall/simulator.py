@@ -518,16 +518,36 @@ class Simulator:
         self._probe = None  # the copy of the state that sample_ahead advances
         #: Frames advanced so far (1,) int32, on the device: the kernels' clock.
         self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
+        # every body begins on its CPU thread's range (on a GPU in one launch), as it steps
+        begin = [(wp.launch, kmotion.begin_bodies, b - a, self._release(a, b), bodies)
+                 for (a, b), bodies in zip(self._ranges, self._range_bodies)]
+        if self._pool is None:
+            for launch, kernel, dim, release, bodies in begin:
+                launch(kernel, dim=dim, device=self.device, inputs=[bodies, release, model.database, model.constants])
+        else:
+            for f in [self._pool.submit(launch, kernel, dim=dim, device=self.device,
+                                        inputs=[bodies, release, model.database, model.constants])
+                      for launch, kernel, dim, release, bodies in begin]:
+                f.result()
+
+    def _release(self, a: int, b: int) -> kmotion.Release:
+        """The kernels' :class:`~lightfall.kernels.motion.Release` of the bodies a .. b-1 (views;
+        the optional arrays, which may be shorter than the bodies, cut to the rows they have)."""
+        m = self.model
+
+        def rows(arr, dtype, none: int = 0):
+            if arr is None:
+                return wp.zeros(none, dtype=dtype, device=self.device)
+            n = arr.shape[0]
+            return arr if (a, b) == (0, m.body_count) else arr[min(a, n):min(b, n)]
+
         release = kmotion.Release()
-        release.body_id, release.regime = model.body_id, model.body_regime
-        release.position = model.body_release_position
-        release.orientation = (model.body_release_orientation if model.body_release_orientation is not None
-                               else wp.zeros(1, dtype=wp.quat, device=self.device))
-        none = wp.zeros(0, dtype=wp.vec3, device=self.device)
-        release.velocity = model.body_release_velocity if model.body_release_velocity is not None else none
-        release.spin = model.body_release_spin if model.body_release_spin is not None else none
-        wp.launch(kmotion.begin_bodies, dim=model.body_count, device=self.device,
-                  inputs=[self._all_bodies, release, model.database, model.constants])
+        release.body_id, release.regime = rows(m.body_id, wp.int32), rows(m.body_regime, wp.int32)
+        release.position = rows(m.body_release_position, wp.vec3)
+        release.orientation = rows(m.body_release_orientation, wp.quat, 1)  # (a zero row: none)
+        release.velocity = rows(m.body_release_velocity, wp.vec3)
+        release.spin = rows(m.body_release_spin, wp.vec3)
+        return release
 
     @property
     def time(self) -> float:

@@ -31,3 +31,12 @@ def run_all(fn, args: list, workers: int, name: str) -> None:
             for f in futures:
                 f.cancel()
             raise
+
+
+def run_beside(background, foreground):
+    """``background()`` on a thread of its own while ``foreground()`` runs on this one; returns
+    (background's result, foreground's). An error of either is raised once both have ended."""
+    with ThreadPoolExecutor(1, thread_name_prefix="lightfall-beside") as pool:
+        future = pool.submit(background)
+        value = foreground()
+        return future.result(), value

@@ -438,12 +438,13 @@ def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int |
 class Wind:
     """The wind of one scene on one Warp device: the shared grid and its per-frame update.
 
-    ``Wind(settings, device)`` synthesises the field (numpy FFT) and uploads it; every frame,
+    ``Wind(settings, device)`` synthesises the field (numpy FFT; or takes ``synthesis``, that of
+    :func:`synthesize` of the same settings, made meanwhile on another thread) and uploads it; every frame,
     :meth:`update` (``time_s`` from the host) or :meth:`advance` (the clock kept on the device,
     so the frame can be captured in a CUDA graph) rewrites :attr:`grid`. After construction the
     grid holds time 0."""
 
-    def __init__(self, settings: WindSettings, device):
+    def __init__(self, settings: WindSettings, device, *, synthesis: Synthesis | None = None):
         import warp as wp
 
         from lightfall.kernels import wind as kw
@@ -486,7 +487,7 @@ class Wind:
         self.evolution_period = float(settings.period)
         self.time_slices = int(settings.time_slices)
 
-        syn = synthesize(settings)
+        syn = synthesize(settings) if synthesis is None else synthesis
         #: Fluctuation slices on the device, ``wp.array3d(dtype=wp.vec3)`` (n_slices, o nx, o ny), m/s,
         #: as cubic B-spline coefficients (see :func:`synthesize`).
         self.slices = wp.array(syn.slices, dtype=wp.vec3, device=self.device)

@@ -171,13 +171,20 @@ def test_response_time_lags_behind_the_wind(database, device):
 
 def test_cpu_thread_split_is_bit_identical(database, monkeypatch):
     """On the CPU backend the bodies are split over threads: 1, 2 or 3 ranges give the same
-    state bit for bit, in turbulent wind with substeps (every body computed the same way)."""
+    state bit for bit, in turbulent wind with substeps (every body computed the same way), the
+    release on each thread's range too (some bodies with a release pose, velocity and spin)."""
     monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", 50)
+    draws = np.random.default_rng(5)
+    pose = draws.normal(size=(300, 4))
+    pose /= np.linalg.norm(pose, axis=1, keepdims=True)
+    pose[::3] = np.nan  # these take the motion's own pose
+    velocity, spin = draws.normal(size=(300, 3)), draws.normal(size=(300, 3))
     runs = []
     for threads in (1, 2, 3):
         wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=32, seed=4), "cpu")
         model = build_model(speed=np.linspace(0.3, 1.5, 300), chord=np.full(300, L_BODY), regime=np.arange(300) % 6 + 1,
-                            release_position=np.tile([0.0, 0.0, 4.0], (300, 1)), database=database, seed=9, device="cpu")
+                            release_position=np.tile([0.0, 0.0, 4.0], (300, 1)), database=database, seed=9, device="cpu",
+                            release_orientation=pose, release_velocity=velocity, release_spin=spin)
         sim = Simulator(model, fps=24, substeps=2, wind=wind, noise_amplitude=0.3, cpu_threads=threads)
         assert len(sim._ranges) == threads
         runs.append(trajectory(sim, 60))
