@@ -19,10 +19,12 @@ or a writer garbage-collected unclosed stops the processes.
 
 from __future__ import annotations
 
+import ctypes
 import os
 import secrets
 import subprocess
 import sys
+import threading
 import time
 import weakref
 from pathlib import Path
@@ -111,11 +113,13 @@ def frame_layout(n: int, samples: int = 1, accelerations: bool = False, primvars
     """Names, byte offsets, shapes and dtypes of one frame's arrays in a ring slot (``samples``
     time samples of n bodies, with accelerations and the time-varying primvars' flags when
     written, and the half-precision orientations and the extents of ``prepared`` instancers
-    when the frames are prepared on the device), and its size (B)."""
+    when the frames are prepared on the device, then without the single-precision ones, which
+    are not written), and its size (B)."""
     s = samples
-    fields = [("position", (s, n, 3), np.float32), ("orientation", (s, n, 4), np.float32),
-              ("velocity", (s, n, 3), np.float32), ("angular_velocity", (s, n, 3), np.float32),
-              ("visible", (s, n), np.bool_)]
+    fields = [("position", (s, n, 3), np.float32), ("velocity", (s, n, 3), np.float32),
+              ("angular_velocity", (s, n, 3), np.float32), ("visible", (s, n), np.bool_)]
+    if not prepared:
+        fields.insert(1, ("orientation", (s, n, 4), np.float32))
     if accelerations:
         fields.append(("acceleration", (s, n, 3), np.float32))
     if primvars:
@@ -135,6 +139,36 @@ def slot_arrays(ring: np.ndarray, slot: int, layout) -> dict[str, np.ndarray]:
     row = ring[slot]
     return {name: row[o:o + int(np.prod(shape)) * dt.itemsize].view(dt).reshape(shape)
             for name, o, shape, dt in layout}
+
+
+#: Linux's madvise advice that faults every page of a range in, writable (since 5.14).
+MADV_POPULATE_WRITE = 23
+
+
+def prefetch(buffer) -> threading.Thread | None:
+    """Fault every page of the mapping ``buffer`` (an ``mmap.mmap``) in on a thread of its own,
+    with the GIL released (``madvise(MADV_POPULATE_WRITE)`` through ctypes, which releases it),
+    so that the set-up goes on meanwhile and no frame pays a slot's first touch; a hint only
+    (without it, or where it fails, pages fault in as they are first written). Returns the
+    thread (join it before the mapping is closed), or None where there is no such call."""
+    if not sys.platform.startswith("linux") or len(buffer) == 0:
+        return None
+    try:
+        madvise = ctypes.CDLL(None, use_errno=True).madvise
+    except (OSError, AttributeError):
+        return None
+    madvise.argtypes = (ctypes.c_void_p, ctypes.c_size_t, ctypes.c_int)
+    view = ctypes.c_char.from_buffer(buffer)
+    address = ctypes.addressof(view)
+    del view  # (an exported buffer would keep the mapping from closing)
+    size = len(buffer)
+
+    def touch(_keep=buffer):  # (the thread holds the mapping while it runs)
+        madvise(address, size, MADV_POPULATE_WRITE)
+
+    thread = threading.Thread(target=touch, name="lightfall-ring", daemon=True)
+    thread.start()
+    return thread
 
 
 def shared_buffer(size: int, folder: Path):
@@ -157,11 +191,13 @@ class ClipWriters:
     worker is told ("frame", t, slot) over its pipe and answers ("free", slot) once the frame is
     authored. The ring has W * (frames_per_clip + 1) slots, so every worker can hold a whole
     chunk while it writes; the caller blocks only when all slots are taken (back-pressure keeps
-    memory bounded: the ring is slots x 53 B per body)."""
+    memory bounded: the ring is slots x 53 B per body, 45 B with frames prepared on the device;
+    never more slots than the frames to write)."""
 
     def __init__(self, workers: int, folder: Path, stem: str, instancers, up_axis: str, meters_per_unit: float,
                  fps: float, constants: bool, save_every_bytes: int, frames_per_clip: int, end_frame: int,
-                 offsets: tuple = (0.0,), accelerations: bool = False, prepared: bool = False):
+                 offsets: tuple = (0.0,), accelerations: bool = False, prepared: bool = False,
+                 frames: int | None = None):
         import mmap
         from collections import deque
         from multiprocessing.connection import Connection
@@ -177,7 +213,8 @@ class ClipWriters:
         primvars = any(r.frame_primvars for r in instancers)
         self._layout, self._slot_bytes = frame_layout(self.count, len(self.offsets), accelerations, primvars,
                                                       len(instancers) if prepared else 0)
-        self.slots = workers * (frames_per_clip + 1)
+        # (never more slots than frames: a frame takes one slot, so that many never wait)
+        self.slots = max(1, min(workers * (frames_per_clip + 1), frames or workers * (frames_per_clip + 1)))
         self._procs, self._data, self._results, self._started = [], [], [], []
         self._chunks: list[tuple[int, float]] = []  # (chunk, time of its first frame), in order
         self._open: tuple[int, int] | None = None  # (chunk, worker) of the chunk being filled
@@ -196,15 +233,16 @@ class ClipWriters:
         self._fds: list[int] = []  # raw descriptors this side owns (the ring)
         self._mmap = None
         self._ring = None
+        self._prefetch = None
         # runs once: at terminate(), or when this object is garbage-collected unclosed
         self.finalizer = weakref.finalize(self, _stop_writers, self._procs, self._data, self._results, self._fds)
         try:
             ring_fd = shared_buffer(self.slots * self._slot_bytes, folder)
             self._fds.append(ring_fd)
-            # touch every page now (set-up), not at a slot's first frame
-            flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
-            self._mmap = mmap.mmap(ring_fd, self.slots * self._slot_bytes, flags=flags)
+            self._mmap = mmap.mmap(ring_fd, self.slots * self._slot_bytes, flags=mmap.MAP_SHARED)
             self._ring = np.frombuffer(self._mmap, dtype=np.uint8).reshape(self.slots, self._slot_bytes)
+            # its pages touched now, beside the set-up, not at a slot's first frame
+            self._prefetch = prefetch(self._mmap)
             # Plain child processes (not multiprocessing's spawn, which re-imports the caller's
             # __main__ in every child) running _worker over two pipes and the shared ring; the
             # folder that holds the lightfall package goes first on the child's sys.path.
@@ -352,6 +390,9 @@ class ClipWriters:
     def terminate(self) -> None:
         """Stop every worker (if still running) and release the pipes and the ring."""
         self._ring = None
+        if self._prefetch is not None:
+            self._prefetch.join()
+            self._prefetch = None
         if self._mmap is not None:
             try:
                 self._mmap.close()
@@ -428,7 +469,10 @@ def _worker(data, results, ring_fd: int) -> None:
                 writer = SampleLayer(layer, init["instancers"], init["up_axis"], init["meters_per_unit"],
                                       init["constants"], init["save_every_bytes"], path)
             elif m[0] == "frame":
-                writer.write(Frame(code=m[1], time=m[2], **slot_arrays(ring, m[3], layout)), init["offsets"])
+                arrays = slot_arrays(ring, m[3], layout)
+                # prepared frames carry only the half-precision orientations, the ones written
+                arrays.setdefault("orientation", arrays.get("orientation_h"))
+                writer.write(Frame(code=m[1], time=m[2], **arrays), init["offsets"])
                 results.send(("free", m[3]))
             elif m[0] == "end":
                 writer.save()

@@ -188,7 +188,8 @@ class InstancerWriter:
                 self._clips = ClipWriters(self.writers, self.temp_clip_dir, self.path.stem, self._instancers,
                                           self.up_axis, self.meters_per_unit, self.fps, self.time_sample_constants,
                                           self.save_every_bytes, self.frames_per_clip, self.end_frame,
-                                          self.offsets, self.accelerations, prepared)
+                                          self.offsets, self.accelerations, prepared,
+                                          frames=self.end_frame - self.start_frame + 1)
                 self._workers_stop.append(self._clips.finalizer)
             else:
                 self._samples = SampleLayer(self._layer, self._instancers, self.up_axis, self.meters_per_unit,
