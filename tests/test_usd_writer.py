@@ -647,3 +647,24 @@ def test_every_body_at_every_time_code_is_the_run_and_the_file_is_sized_to_it(tm
     assert sampled == {"positions", "velocities", "orientations", "angularVelocities", "invisibleIds", "extent"}
     per_body_frame = out.stat().st_size / (scene.total_count * scene.frames)
     assert per_body_frame <= 46, per_body_frame
+
+
+def test_vt_arrays_in_one_copy_are_from_numpy_bit_for_bit():
+    """The writer's Vt arrays (one memory copy into a new array) hold exactly the bytes
+    FromNumpy makes, for every element layout it writes, contiguous or strided, empty or not;
+    a layout of other dtype goes through FromNumpy's own conversion."""
+    from pxr import Vt
+
+    from lightfall.usd.stage import vt_array
+
+    rng = np.random.default_rng(7)
+    xyz = rng.normal(size=(1001, 3)).astype(np.float32)
+    cases = [(Vt.Vec3fArray, xyz), (Vt.Vec3fArray, xyz[::3]), (Vt.Vec3fArray, xyz[:0]),
+             (Vt.QuathArray, rng.normal(size=(517, 4)).astype(np.float16)),
+             (Vt.Int64Array, rng.integers(0, 1 << 40, 300)), (Vt.IntArray, rng.integers(-9, 9, 300).astype(np.int32)),
+             (Vt.FloatArray, rng.normal(size=300).astype(np.float32)), (Vt.Vec3fArray, xyz.astype(np.float64))]
+    for cls, a in cases:
+        made = vt_array(cls, a)
+        assert type(made) is cls
+        assert np.asarray(made).tobytes() == np.asarray(cls.FromNumpy(a)).tobytes(), (cls, a.shape, a.dtype)
+        assert len(made) == len(a)

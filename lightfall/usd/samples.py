@@ -25,9 +25,9 @@ A value that repeats an earlier one (every array of a frame where no body moves,
 unchanged ``invisibleIds``) is stored once: crate deduplicates identical values, so such a
 sample costs its time-sample entry only.
 
-Frames are authored with ``Sdf.Layer.SetTimeSample`` inside ``Sdf.ChangeBlock`` from
-``Vt.*Array.FromNumpy`` arrays. A crate (``usdc``) layer is saved whenever about
-``save_every_bytes`` of new samples have accumulated: crate saves are incremental (only new data
+Frames are authored with ``Sdf.Layer.SetTimeSample`` inside ``Sdf.ChangeBlock`` from Vt
+arrays made in one memory copy each (:func:`lightfall.usd.stage.vt_array`). A crate (``usdc``)
+layer is saved whenever about ``save_every_bytes`` of new samples have accumulated: crate saves are incremental (only new data
 is appended) and saved samples are no longer held in memory, so memory stays flat however many
 frames are written. Text (``usda``) layers cannot be appended to: they are held in memory and
 written when the output is closed.
@@ -45,7 +45,7 @@ from pxr import Sdf, Vt
 from lightfall.errors import LightfallError
 from lightfall.usd.axes import frame_to_stage, vector_to_stage
 from lightfall.usd.extent import instance_extent
-from lightfall.usd.stage import Instancer
+from lightfall.usd.stage import Instancer, vt_array
 
 #: The attributes sampled at every time sample, with their USD types.
 SAMPLED = {
@@ -139,21 +139,21 @@ def frame_samples(instancers: Sequence[Instancer], up_axis: str, meters_per_unit
             ext = instance_extent(pos32[a:b], qh[a:b].astype(np.float32), r.scales, r.proto_indices, r.proto_lo,
                                   r.proto_hi, None if vis.all() else vis)
         values = [
-            ("positions", Vt.Vec3fArray.FromNumpy(pos32[a:b])),
-            ("velocities", Vt.Vec3fArray.FromNumpy(vel32[a:b])),
-            ("orientations", Vt.QuathArray.FromNumpy(qh[a:b])),
-            ("angularVelocities", Vt.Vec3fArray.FromNumpy(ang32[a:b])),
-            ("invisibleIds", Vt.Int64Array.FromNumpy(np.ascontiguousarray(r.ids[~vis]))),
-            ("extent", Vt.Vec3fArray.FromNumpy(EMPTY_EXTENT if ext is None else ext.astype(np.float32))),
+            ("positions", vt_array(Vt.Vec3fArray, pos32[a:b])),
+            ("velocities", vt_array(Vt.Vec3fArray, vel32[a:b])),
+            ("orientations", vt_array(Vt.QuathArray, qh[a:b])),
+            ("angularVelocities", vt_array(Vt.Vec3fArray, ang32[a:b])),
+            ("invisibleIds", vt_array(Vt.Int64Array, np.ascontiguousarray(r.ids[~vis]))),
+            ("extent", vt_array(Vt.Vec3fArray, EMPTY_EXTENT if ext is None else ext.astype(np.float32))),
         ]
         if acc32 is not None:
-            values.append(("accelerations", Vt.Vec3fArray.FromNumpy(acc32[a:b])))
+            values.append(("accelerations", vt_array(Vt.Vec3fArray, acc32[a:b])))
         if constants:
-            values += [("ids", Vt.Int64Array.FromNumpy(r.ids)),
-                       ("protoIndices", Vt.IntArray.FromNumpy(r.proto_indices)),
-                       ("scales", Vt.Vec3fArray.FromNumpy(r.scales))]
+            values += [("ids", vt_array(Vt.Int64Array, r.ids)),
+                       ("protoIndices", vt_array(Vt.IntArray, r.proto_indices)),
+                       ("scales", vt_array(Vt.Vec3fArray, r.scales))]
             if r.colors is not None:
-                values.append(("primvars:displayColor", Vt.Vec3fArray.FromNumpy(r.colors)))
+                values.append(("primvars:displayColor", vt_array(Vt.Vec3fArray, r.colors)))
         out.append(values)
     return out
 
@@ -168,12 +168,12 @@ def primvar_samples(instancers: Sequence[Instancer], t: float, landed: np.ndarra
         a, b = r.start, r.stop
         values = []
         if "age" in r.frame_primvars:
-            values.append(("primvars:age", Vt.FloatArray.FromNumpy(
-                np.maximum(np.float32(t) - r.release_time, np.float32(0)).astype(np.float32))))
+            values.append(("primvars:age", vt_array(
+                Vt.FloatArray, np.maximum(np.float32(t) - r.release_time, np.float32(0)).astype(np.float32))))
         if "landed" in r.frame_primvars:
-            values.append(("primvars:landed", Vt.IntArray.FromNumpy(landed[a:b].astype(np.int32))))
+            values.append(("primvars:landed", vt_array(Vt.IntArray, landed[a:b].astype(np.int32))))
         if "primitive" in r.frame_primvars:
-            values.append(("primvars:primitive", Vt.IntArray.FromNumpy(motion[a:b].astype(np.int32))))
+            values.append(("primvars:primitive", vt_array(Vt.IntArray, motion[a:b].astype(np.int32))))
         out.append(values)
     return out
 

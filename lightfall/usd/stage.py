@@ -19,6 +19,7 @@ until then).
 
 from __future__ import annotations
 
+import ctypes
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -29,6 +30,31 @@ from pxr import Gf, Kind, Sdf, Usd, UsdGeom, UsdShade, Vt
 
 from lightfall.errors import LightfallError
 from lightfall.usd.prototypes import AssetPrototype, ProtoMesh
+
+
+#: Vt array classes whose Python buffer is a view of the array's own storage (checked once each).
+_BUFFER_IS_STORAGE: dict = {}
+
+
+def vt_array(cls, a):
+    """``cls.FromNumpy(a)`` (``cls`` a Vt array class, ``a`` an array of its element layout:
+    float32 (n, 3) for Vec3fArray, float16 (n, 4) for QuathArray, int64 (n,) for Int64Array,
+    ...), the same bytes, in one memory copy: FromNumpy converts scalar by scalar (about ten
+    times slower at 10^6 bodies), while a new array's storage, uniquely owned until it is
+    returned, is filled here through its buffer (read-only to Python, a view of that storage:
+    checked once per class). Any other layout goes through FromNumpy."""
+    a = np.ascontiguousarray(a)  # (held here: memmove reads it)
+    if cls not in _BUFFER_IS_STORAGE:
+        probe = cls(2)
+        one, two = np.asarray(probe), np.asarray(probe)  # (both alive: a copy's memory is not reused)
+        _BUFFER_IS_STORAGE[cls] = not one.flags.owndata and one.ctypes.data == two.ctypes.data
+    out = cls(len(a))
+    view = np.asarray(out)
+    if not _BUFFER_IS_STORAGE[cls] or view.shape != a.shape or view.dtype != a.dtype:
+        return cls.FromNumpy(a)
+    if a.nbytes:
+        ctypes.memmove(view.ctypes.data, a.ctypes.data, a.nbytes)
+    return out
 
 
 @dataclass(frozen=True)
@@ -159,24 +185,24 @@ def build_stage(layer, specs: Sequence[EmitterSpec], *, fps: float, start_frame:
             rel.AddTarget(ppath)
             proto_paths.append(ppath)
 
-        inst.CreateIdsAttr(Vt.Int64Array.FromNumpy(ids) if defaults else None)
-        inst.CreateProtoIndicesAttr(Vt.IntArray.FromNumpy(pidx) if defaults else None)
-        inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy(scales) if defaults else None)
+        inst.CreateIdsAttr(vt_array(Vt.Int64Array, ids) if defaults else None)
+        inst.CreateProtoIndicesAttr(vt_array(Vt.IntArray, pidx) if defaults else None)
+        inst.CreateScalesAttr(vt_array(Vt.Vec3fArray, scales) if defaults else None)
         pv = UsdGeom.PrimvarsAPI(inst.GetPrim())
         if colors is not None:
             color = pv.CreatePrimvar("displayColor", Sdf.ValueTypeNames.Color3fArray, UsdGeom.Tokens.vertex)
             if defaults:
-                color.Set(Vt.Vec3fArray.FromNumpy(colors))
+                color.Set(vt_array(Vt.Vec3fArray, colors))
         for pname, parr in spec.primvars.items():
             parr = np.asarray(parr)
             if len(parr) != n:
                 raise ValueError(f"emitter {spec.name!r}: primvar {pname!r} has {len(parr)} rows, expected {n}")
             tname, vt, dt = _primvar_type(parr)
-            pv.CreatePrimvar(pname, tname, UsdGeom.Tokens.vertex).Set(vt.FromNumpy(np.ascontiguousarray(parr, dt)))
+            pv.CreatePrimvar(pname, tname, UsdGeom.Tokens.vertex).Set(vt_array(vt, np.ascontiguousarray(parr, dt)))
         release = (np.zeros(n, np.float32) if spec.release_time is None
                    else np.ascontiguousarray(spec.release_time, dtype=np.float32))
         inst.GetPrim().CreateAttribute("lightfall:releaseTime", Sdf.ValueTypeNames.FloatArray, custom=True).Set(
-            Vt.FloatArray.FromNumpy(release))
+            vt_array(Vt.FloatArray, release))
         for name in spec.frame_primvars:
             pv.CreatePrimvar(name, Sdf.ValueTypeNames.FloatArray if name == "age" else Sdf.ValueTypeNames.IntArray,
                              UsdGeom.Tokens.vertex)
