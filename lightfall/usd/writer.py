@@ -16,6 +16,7 @@ import hashlib
 import os
 import shutil
 import weakref
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Sequence
 
@@ -161,11 +162,14 @@ class InstancerWriter:
         #: of what it holds: :func:`clip_stamp`), and where it is written until close
         self.clip_dir = self.temp_clip_dir = None
         self._stamp = None
+        self._stamp_pool = self._stamping = None
         if self.writers > 1:
             self._stamp = clip_stamp(self.path.stem, specs, metadata or {}, fps, start_frame, end_frame, self.offsets,
                                      self.root, up_axis, meters_per_unit, self.accelerations,
                                      self.time_sample_constants)
             self.temp_clip_dir = files.clip_dirs(self.path)[1]
+            self._stamp_pool = ThreadPoolExecutor(1, thread_name_prefix="lightfall-stamp")
+            weakref.finalize(self, self._stamp_pool.shutdown, wait=False)
         self._workers_stop: list = []  # the clip writers' own finalizer, run first
         self._finalizer = weakref.finalize(self, files.cleanup, self._workers_stop, str(tmp),
                                            self.temp_clip_dir and str(self.temp_clip_dir))
@@ -314,12 +318,29 @@ class InstancerWriter:
         out = Frame(code=t, time=(t - self.start_frame) / self.fps, position=pos, orientation=q, velocity=vel,
                     angular_velocity=ang, visible=rel | ~self._hidden, acceleration=acc, **extra)
         if self._clips is not None:
-            self._stamp.update(np.float64(t).tobytes() + pos.tobytes() + out.visible.tobytes())
+            self._stamp_frame(t, pos, out.visible)
             self._clips.write(out)
         else:
             self._samples.write(out, self.offsets)
         self._last_frame = t
         self.frames_written += 1
+
+    def _stamp_frame(self, t: float, pos: np.ndarray, visible: np.ndarray) -> None:
+        """Add a frame's time, positions and visibility to the clip folder's stamp
+        (:func:`clip_stamp`), hashed on a thread of its own (hashlib releases the GIL) from one
+        copy of them, at most one frame behind: the stamp's bytes and order are the frames'."""
+        data = bytearray(8 + pos.nbytes + visible.nbytes)
+        data[:8] = np.float64(t).tobytes()
+        np.copyto(np.frombuffer(data, dtype=pos.dtype, count=pos.size, offset=8).reshape(pos.shape), pos)
+        np.copyto(np.frombuffer(data, dtype=visible.dtype, offset=8 + pos.nbytes).reshape(visible.shape), visible)
+        self._stamp_done()
+        self._stamping = self._stamp_pool.submit(self._stamp.update, data)
+
+    def _stamp_done(self) -> None:
+        """Wait for the stamp's last frame (and raise its error, if any)."""
+        if self._stamping is not None:
+            self._stamping.result()
+            self._stamping = None
 
     def _save(self) -> None:
         if not self._layer.Save():
@@ -367,6 +388,8 @@ class InstancerWriter:
         old_same = None
         try:
             if self._clips is not None:
+                self._stamp_done()
+                self._stamp_pool.shutdown()
                 self.clip_dir = self.path.parent / f"{self.path.stem}.clips.{self._stamp.hexdigest()}"
                 chunks, first, last = self._clips.finish()
                 write_manifest(self.temp_clip_dir, self._instancers, self.time_sample_constants, self.accelerations)
@@ -404,6 +427,8 @@ class InstancerWriter:
         folder) removed, the output path untouched."""
         if self._clips is not None:
             self._clips.terminate()  # (once: a no-op after close)
+        if self._stamp_pool is not None:
+            self._stamp_pool.shutdown(cancel_futures=True)
         self._layer = None
         if self._samples is not None:
             self._samples.layer = None
