@@ -33,9 +33,18 @@ def run_all(fn, args: list, workers: int, name: str) -> None:
             raise
 
 
+#: Fewest cores on which :func:`run_beside` runs its two calls at once: the foreground's own
+#: blocks already take every core, so on fewer (or on a loaded machine, where a thread that
+#: holds the GIL is preempted and stalls the other) they run in turn.
+BESIDE_MIN_CORES = 4
+
+
 def run_beside(background, foreground):
-    """``background()`` on a thread of its own while ``foreground()`` runs on this one; returns
-    (background's result, foreground's). An error of either is raised once both have ended."""
+    """``background()`` on a thread of its own while ``foreground()`` runs on this one (in turn,
+    background first, on fewer than :data:`BESIDE_MIN_CORES` cores); returns (background's
+    result, foreground's). An error of either is raised once both have ended."""
+    if available_cores() < BESIDE_MIN_CORES:
+        return background(), foreground()
     with ThreadPoolExecutor(1, thread_name_prefix="lightfall-beside") as pool:
         future = pool.submit(background)
         value = foreground()

@@ -7,8 +7,8 @@ as value clips instead. The i-th frame written belongs to chunk i // frames_per_
 by process chunk mod W into ``<stem>.clips.<tag>/<stem>.<chunk>.usdc``; a chunk also holds the
 first frame of the next one, so a reader interpolates across the boundary exactly as in one
 file. Frames reach the processes through a ring of shared-memory slots (copied once; W x
-(frames_per_clip + 1) slots, so that each process can hold a whole chunk), announced over a
-pipe each; the caller blocks (and memory stays bounded) only when every slot is taken. At the
+(frames_per_clip + 1) slots, so that each process can hold a whole chunk, or one a frame when
+fewer frames are written; their pages faulted in beside the set-up), announced over a pipe each; the caller blocks (and memory stays bounded) only when every slot is taken. At the
 end the caller waits for them, writes ``manifest.usda`` (the sampled attributes, so readers need
 not open every clip to find them) and authors the clip set on the root prim (``/World``):
 ``assetPaths``,
