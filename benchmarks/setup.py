@@ -6,8 +6,9 @@ and the kernel cache warm: a first untimed run builds it). The phases are timed 
 pipeline's own functions for the run, so the figures are those of the code users run; a nested
 phase (``build_model.body_variety``) is part of its parent, a ``beside.`` one runs on a thread of
 its own while the others run (``beside.wind_synthesis``, the wind's FFTs, beside the bodies and the
-model), ``other`` is the set-up less the top-level phases (the memory check, outlines, sums of
-small steps)."""
+model; on fewer than lightfall.threads.BESIDE_MIN_CORES cores before them, its time then in
+``other``), ``other`` is the set-up less the top-level phases (the memory check, outlines, sums of
+small steps). The ``cpu`` figures are those of the top-level phases (``other`` has none)."""
 
 from __future__ import annotations
 

@@ -42,7 +42,8 @@ BESIDE_MIN_CORES = 4
 def run_beside(background, foreground):
     """``background()`` on a thread of its own while ``foreground()`` runs on this one (in turn,
     background first, on fewer than :data:`BESIDE_MIN_CORES` cores); returns (background's
-    result, foreground's). An error of either is raised once both have ended."""
+    result, foreground's). An error of either is raised: once both have ended when they run at
+    once, at once when in turn."""
     if available_cores() < BESIDE_MIN_CORES:
         return background(), foreground()
     with ThreadPoolExecutor(1, thread_name_prefix="lightfall-beside") as pool:

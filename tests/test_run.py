@@ -267,3 +267,31 @@ def test_bad_writer_flags_are_named(tmp_path, capsys, flags, message):
     err = capsys.readouterr().err
     assert code == 2 and message in err and "Traceback" not in err
     assert list(tmp_path.iterdir()) == []
+
+
+@pytest.mark.parametrize("cores", [1, 8])
+def test_run_beside_gives_both_results_and_the_background_error(monkeypatch, cores):
+    """The set-up's two blocks (the wind's synthesis beside the model): both results in order,
+    at once on a host of many cores (the background on another thread) or in turn on few; an
+    error of the background is raised (after the foreground ended, when they ran at once)."""
+    import threading
+
+    from lightfall import threads
+
+    monkeypatch.setattr(threads, "available_cores", lambda: cores)
+    where = {}
+
+    def background():
+        where["background"] = threading.current_thread() is threading.main_thread()
+        return "wind"
+
+    assert threads.run_beside(background, lambda: "model") == ("wind", "model")
+    assert where["background"] is (cores < threads.BESIDE_MIN_CORES)
+    done = []
+
+    def fails():
+        raise LightfallError("wind: failed")
+
+    with pytest.raises(LightfallError, match="wind: failed"):
+        threads.run_beside(fails, lambda: done.append(True))
+    assert done == ([True] if cores >= threads.BESIDE_MIN_CORES else [])
