@@ -4,8 +4,11 @@ wind built, writer started) at a given number of bodies, split by phase.
 Each timing is one :func:`lightfall.output.run.run_scene` of ``frames`` frames in this process (imports
 and the kernel cache warm: a first untimed run builds it). The phases are timed by wrapping the
 pipeline's own functions for the run, so the figures are those of the code users run; a nested
-phase (``build_model.body_variety``, ``wind.synthesize``) is part of its parent, ``other`` is the
-set-up less the top-level phases (the memory check, outlines, sums of small steps)."""
+phase (``build_model.body_variety``) is part of its parent, a ``beside.`` one runs on a thread of
+its own while the others run (``beside.wind_synthesis``, the wind's FFTs, beside the bodies and the
+model; on fewer than lightfall.threads.BESIDE_MIN_CORES cores before them, its time then in
+``other``), ``other`` is the set-up less the top-level phases (the memory check, outlines, sums of
+small steps). The ``cpu`` figures are those of the top-level phases (``other`` has none)."""
 
 from __future__ import annotations
 
@@ -24,14 +27,14 @@ PHASES = (
     ("lightfall.output.run", "check_memory", "check_memory"),
     ("lightfall.output.run", "sample_population", "sample_population"),
     ("lightfall.output.sinks", "UsdSink.begin", "writer_begin"),
-    ("lightfall.output.run", "scene_bodies", "scene_bodies"),
-    ("lightfall.output.run", "load_database", "load_database"),
-    ("lightfall.output.run", "build_model", "build_model"),
+    ("lightfall.simulation.build", "scene_bodies", "scene_bodies"),
+    ("lightfall.simulation.build", "load_database", "load_database"),
+    ("lightfall.simulation.build", "build_model", "build_model"),
     ("lightfall.simulation.simulator", "body_variety", "build_model.body_variety"),
-    ("lightfall.output.run", "scene_wind", "scene_wind"),
-    ("lightfall.shot.wind", "synthesize", "wind.synthesize"),
-    ("lightfall.output.run", "scene_colliders", "scene_colliders"),
-    ("lightfall.output.run", "Simulator", "simulator_init"),
+    ("lightfall.simulation.build", "scene_wind", "scene_wind"),
+    ("lightfall.simulation.build", "scene_wind_synthesis", "beside.wind_synthesis"),
+    ("lightfall.simulation.build", "scene_colliders", "scene_colliders"),
+    ("lightfall.simulation.build", "Simulator", "simulator_init"),
     ("lightfall.output.sinks", "UsdSink.attach", "writer_attach"),
 )
 
