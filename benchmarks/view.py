@@ -2,8 +2,9 @@
 page per second of wall time (from the first frame shown; the view never goes faster than the
 scene's fps), with a browser on the page where Debian's chromium is installed (headless, software
 WebGL on the same CPU: the worst case for the simulator's share of it), and the latency of a
-control change: from the seed's (or the wind speed's) change to the first frame of the
-restarted simulation sent to the page."""
+control change: from the seed's (or the wind's) change to the first frame of the
+restarted simulation sent to the page (a wind speed or direction change transforms the
+wind's field; the first switch from still air synthesises it)."""
 
 from __future__ import annotations
 
@@ -25,11 +26,28 @@ def _browser(url: str):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
+def _changes(view, control: str, values: list, seconds: float) -> dict:
+    """``values`` of ``control`` set over ``seconds`` of the view (the first after 1 s, then
+    evenly, each given time to show its first frame): the view's summary."""
+    view.duration = seconds
+    timers = [threading.Timer(1.0 + k * (seconds - 2.0) / len(values), view.change, kwargs={control: x})
+              for k, x in enumerate(values)]
+    for t in timers:
+        t.start()
+    try:
+        return view.run()
+    finally:
+        for t in timers:
+            t.cancel()
+
+
 def run(device="cpu", scene: str = "tree", count_scale: float = 5.0, seconds: float = 30.0, restarts: int = 5,
         fps: float | None = None, browser: bool = True, repeat: int | None = None) -> list[dict]:
-    """One view of ``scene`` for ``seconds``: the first half plain, then ``restarts`` seed changes
-    over a quarter and as many wind speed changes over the last (the wind's synthesis is part of
-    those restarts), with ``fps`` overriding the scene's."""
+    """One view of ``scene`` for ``seconds``: the first half plain, then ``restarts`` seed
+    changes over a quarter; then (on a scene in still air) the wind switched on, one change of
+    the speed from 0 (the wind's fBm synthesis is part of that restart), and ``restarts`` wind
+    speed changes and as many direction changes over a quarter each (the field transformed,
+    not synthesised again); ``fps`` overrides the scene's."""
     from lightfall.view import LiveView, Page
 
     page = Page(host="127.0.0.1", port=0)
@@ -39,18 +57,16 @@ def run(device="cpu", scene: str = "tree", count_scale: float = 5.0, seconds: fl
         view = LiveView(ROOT / "scenes" / f"{scene}.toml", page, device=device, count_scale=count_scale,
                         overrides=over, duration=seconds / 2)
         plain = view.run()  # the first half: no restart, the figure R
-        seed = view.controls.seed
-        restarted = {}
-        for control, values in (("seed", [seed + k + 1 for k in range(restarts)]),
-                                ("wind_speed", [1.0 + 0.5 * k for k in range(restarts)])):
-            view.duration = seconds / 4  # then a quarter each: seed changes, wind speed changes
-            timers = [threading.Timer(1.0 + k * (seconds / 4 - 2.0) / restarts, view.change, kwargs={control: x})
-                      for k, x in enumerate(values)]
-            for t in timers:
-                t.start()
-            restarted[control] = view.run()
-            for t in timers:
-                t.cancel()
+        c = view.controls
+        restarted = {"seed": _changes(view, "seed", [c.seed + k + 1 for k in range(restarts)], seconds / 4)}
+        if c.wind_speed == 0.0:
+            restarted["wind_on"] = _changes(view, "wind_speed", [2.0], 4.0)
+        speed = c.wind_speed
+        restarted["wind_speed"] = _changes(view, "wind_speed", [speed + 0.5 * (k + 1) for k in range(restarts)],
+                                           seconds / 4)
+        direction = c.wind_direction
+        restarted["wind_direction"] = _changes(view, "wind_direction",
+                                               [direction + 30.0 * (k + 1) for k in range(restarts)], seconds / 4)
     finally:
         if proc is not None:
             proc.kill()
@@ -62,11 +78,14 @@ def run(device="cpu", scene: str = "tree", count_scale: float = 5.0, seconds: fl
     rows = [{"name": stem, "metric": "frames_per_s", "value": plain["frames_per_s"], "min": plain["frames_per_s"],
              "median": plain["frames_per_s"], "max": plain["frames_per_s"], "frames": plain["frames"], "bodies": n,
              "note": f"{where}; the scene's fps {fps or 'its own'}"}]
+    what = {"seed": "seed change", "wind_on": "wind speed 0 -> 2 m/s (the fBm synthesis)",
+            "wind_speed": "wind speed change (the field rescaled)",
+            "wind_direction": "wind direction change (the field rotated)"}
     for control, summary in restarted.items():
         lat = sorted(summary["restart_latency_s"]) or [float("nan")]
         rows.append({"name": f"{stem}.restart_{control}", "metric": "latency_s", "value": lat[len(lat) // 2],
                      "min": lat[0], "median": lat[len(lat) // 2], "max": lat[-1], "samples": lat,
-                     "note": f"{control} change to the restarted simulation's first frame sent"})
+                     "note": f"{what[control]} to the restarted simulation's first frame sent"})
     return rows
 
 

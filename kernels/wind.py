@@ -367,6 +367,24 @@ def sample_wind_points(
         out[k] = sample_wind(grid, origin, cell_size, p)
 
 
+@wp.kernel
+def transform_slices(
+    # Model:
+    m: wp.mat33,
+    # Data in:
+    slices: wp.array3d(dtype=wp.vec3),
+    # Data out:
+    out: wp.array3d(dtype=wp.vec3),
+):
+    """One thread per row (slice k, fine row i) of stored nodes: ``out = m slices`` (m/s), the
+    slices of the same field at another mean speed and direction
+    (:func:`lightfall.wind.restyle_matrix` gives ``m``). A row a thread: on the CPU a thread
+    per node costs more in launch overhead than the product itself."""
+    k, i = wp.tid()
+    for j in range(slices.shape[2]):
+        out[k, i, j] = m * slices[k, i, j]
+
+
 # ----------------------------------------------------------------------------------------------
 # The user's wind volume (lightfall.wind.WindVolume): a velocity field from a file, sampled
 # trilinearly with Warp's own wp.Volume (NanoVDB) sampler.

@@ -137,13 +137,13 @@ def scene_wind_settings(scene):
     return scene.wind.settings(scene.seed, **changes)
 
 
-def scene_wind(scene, device):
+def scene_wind(scene, device, like=None):
     """The scene's :class:`lightfall.wind.Wind` on ``device`` (None in still fluid), from
-    :func:`scene_wind_settings`."""
+    :func:`scene_wind_settings`; ``like``: an earlier wind it may be derived from (Wind's ``like``)."""
     settings = scene_wind_settings(scene)
     if settings is None:
         return None
-    return Wind(settings, device)
+    return Wind(settings, device, like=like)
 
 
 #: Shapes whose drawn outline is round: contact with their enclosing ellipse.
@@ -173,8 +173,9 @@ def outline_extents(emitter) -> tuple[int, tuple[float, float]]:
     return int(Outline.ELLIPSE), (float(fx[k]) * 1.0001, float(fx[k] * r[k]) * 1.0001)
 
 
-def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None):
-    """A :class:`~lightfall.simulator.Simulator` of ``population`` (default: every body)."""
+def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None, wind_like=None):
+    """A :class:`~lightfall.simulator.Simulator` of ``population`` (default: every body); its
+    wind derived from ``wind_like`` where only speed and direction differ (:func:`scene_wind`)."""
     device = wp.get_device(device)
     population = population if population is not None else sample_population(scene)
     bodies = scene_bodies(scene, population)
@@ -197,7 +198,7 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
                         release_velocity=None if launched is None else launched[0],
                         release_spin=None if launched is None else launched[1], jets=scene.jets,
                         episode=bodies.episode)
-    wind = scene_wind(scene, device)
+    wind = scene_wind(scene, device, like=wind_like)
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
                      use_graph=use_graph, colliders=scene_colliders(scene, device),
@@ -369,7 +370,8 @@ def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int
     return est
 
 
-def simulate(scene, sinks, *, device="cpu", population=None, database=None, progress: bool = False) -> dict:
+def simulate(scene, sinks, *, device="cpu", population=None, database=None, progress: bool = False,
+             wind_like=None) -> dict:
     """The pipeline of every run: scene -> simulator -> ``sinks`` (docs/design.md §16).
 
     Samples the bodies (``population``, default every body of the scene), lets each
@@ -381,7 +383,8 @@ def simulate(scene, sinks, *, device="cpu", population=None, database=None, prog
     (bodies, sinks begun, simulator built), ``simulate_s`` (steps), ``fast_forward_s`` (steps
     before any sink's first frame, in simulate_s), ``sinks_s`` (take and close), ``loop_s``
     (from the first frame to the sinks closed), ``steps`` and each sink's own summary
-    (``sinks``)."""
+    (``sinks``). ``wind_like``: a wind of an earlier run the new one may be derived from
+    (:func:`scene_wind`; the live view's wind controls)."""
     device = wp.get_device(device)
     t_start = time.perf_counter()
     population = population if population is not None else sample_population(scene)
@@ -395,7 +398,7 @@ def simulate(scene, sinks, *, device="cpu", population=None, database=None, prog
             for s in sinks:
                 begun.append(s)
                 s.begin(scene, population, device)  # (a writer's processes start while the simulator is built)
-            sim = scene_simulator(scene, population, device=device, database=database)
+            sim = scene_simulator(scene, population, device=device, database=database, wind_like=wind_like)
             for s in sinks:
                 s.attach(sim)
             spans = [(start if s.first is None else s.first, scene.end_frame if s.last is None else s.last)

@@ -7,12 +7,15 @@ thickness) scale, in the frame the simulator uses (z up, metres). The live view 
 sink (:class:`ViewSink`) of the one pipeline of every run (:func:`lightfall.run.simulate`):
 the frames it shows are those ``lightfall run`` writes for the same scene and seed. A control
 that changes the scene (wind, count scale, seed) ends the pipeline after the current frame and
-starts it again from the scene's first frame.
+starts it again from the scene's first frame; a change of the wind's speed or direction keeps
+the bodies and the wind's synthesised turbulence, rescaled and rotated
+(:func:`lightfall.wind.restyle_matrix`), so that it shows within a frame or two.
 """
 
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import socket
 import threading
@@ -39,6 +42,8 @@ from lightfall.usd.prototypes import AssetPrototype, builtin_prototype, emitter_
 COLOUR_MODES = ("body", "regime", "motion")
 #: Wind arrows drawn (a square grid at the bodies' mean release height) and how often (frames).
 WIND_ARROWS, WIND_ARROW_EVERY = 8, 6
+#: The controls whose change keeps the bodies (the population): the wind's; its field is transformed.
+WIND_CONTROLS = frozenset({"wind_speed", "wind_direction"})
 #: Seconds the wind arrows stand for: an arrow is the distance the wind carries air in that time (m).
 WIND_ARROW_SECONDS = 0.25
 
@@ -165,11 +170,73 @@ def triangles(counts: np.ndarray, indices: np.ndarray) -> np.ndarray:
     return np.asarray(out, dtype=np.uint32).reshape(-1, 3)
 
 
+def prim_meshes(root, frame) -> tuple[np.ndarray, np.ndarray] | None:
+    """Every ``UsdGeom.Mesh`` at or under the prim ``root`` (instance proxies included) as one
+    (vertices, triangles), the vertices mapped by ``frame(mesh)`` (the mesh's 4 x 4 row-vector
+    transform to the space wanted) at the earliest time code; None where there is no face."""
+    at = Usd.TimeCode.EarliestTime()
+    verts, tris, base = [], [], 0
+    for prim in Usd.PrimRange(root, Usd.TraverseInstanceProxies()):
+        if not prim.IsA(UsdGeom.Mesh):
+            continue
+        m = UsdGeom.Mesh(prim)
+        points, counts, indices = (m.GetPointsAttr().Get(at), m.GetFaceVertexCountsAttr().Get(at),
+                                   m.GetFaceVertexIndicesAttr().Get(at))
+        if not points or not counts or not indices:
+            continue
+        v = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        t = triangles(np.asarray(counts), np.asarray(indices))
+        if len(t) == 0 or t.max() >= len(v):
+            continue
+        xf = frame(prim)
+        verts.append(v @ xf[:3, :3] + xf[3, :3])
+        tris.append(t + base)
+        base += len(v)
+    if not tris:
+        return None
+    return np.concatenate(verts).astype(np.float32), np.concatenate(tris).astype(np.uint32)
+
+
+@functools.lru_cache(maxsize=64)
+def _asset_geometry(asset: str, prim: str | None, scale: tuple, mtime_ns: int) -> tuple[np.ndarray, np.ndarray] | None:
+    try:
+        stage = Usd.Stage.Open(asset, Usd.Stage.LoadAll)
+    except Tf.ErrorException:
+        return None
+    root = stage.GetPrimAtPath(prim) if prim else stage.GetDefaultPrim()
+    if not root or not root.IsValid():
+        return None
+    cache = UsdGeom.XformCache(Usd.TimeCode.EarliestTime())
+    # the output's prototype prim references ``root`` and appends its scale op to root's own
+    # transform: a point p of a mesh goes to ((p M_mesh->root) * scale) M_root (row vectors)
+    local = (np.array(cache.GetLocalTransformation(root)[0], dtype=np.float64) if root.IsA(UsdGeom.Xformable)
+             else np.eye(4))
+
+    def frame(mesh):
+        rel = np.array(cache.ComputeRelativeTransform(mesh, root)[0], dtype=np.float64) if mesh != root else np.eye(4)
+        return rel @ np.diag([*scale, 1.0]) @ local
+
+    return prim_meshes(root, frame)
+
+
 def proto_geometry(proto) -> tuple[np.ndarray, np.ndarray]:
-    """Vertices and triangles of a prototype (unit size, body frame); a referenced asset is
-    drawn as the unit rectangle its scale brings to the body's size."""
-    mesh = builtin_prototype("rectangle") if isinstance(proto, AssetPrototype) else proto
-    return np.asarray(mesh.points, dtype=np.float32), triangles(mesh.face_vertex_counts, mesh.face_vertex_indices)
+    """Vertices and triangles of a prototype in the body frame, as the output draws it before
+    each instance's scale: a built-in or mesh prototype at unit size; a referenced USD asset's
+    meshes (every mesh under its prim, in the prim's parent space, the asset's own units, its
+    scale applied: an asset modelled at unit size, or a source instancer's prototype whose
+    instance scale takes it to metres). An asset that has no mesh to read: the unit rectangle."""
+    if isinstance(proto, AssetPrototype):
+        path = Path(proto.asset)
+        try:
+            mtime = path.stat().st_mtime_ns
+        except OSError:
+            mtime = -1
+        mesh = _asset_geometry(str(path), proto.prim, tuple(float(x) for x in proto.scale), mtime)
+        if mesh is not None:
+            return mesh
+        proto = builtin_prototype("rectangle")
+    return (np.asarray(proto.points, dtype=np.float32),
+            triangles(proto.face_vertex_counts, proto.face_vertex_indices))
 
 
 def scene_groups(scene, population) -> list:
@@ -197,6 +264,8 @@ class Controls:
     steps: int = 0
     #: Set when a control that changes the scene moved (time.perf_counter() of the change).
     restart_at: float | None = None
+    #: The controls moved since the last restart ("restart": the button).
+    changed: set = field(default_factory=set)
     lock: threading.Lock = field(default_factory=threading.Lock, repr=False)
 
 
@@ -214,7 +283,9 @@ class ViewSink(FrameSink):
         v = self.view
         self.scene, self.population = scene, population
         self.fps = float(scene.fps)
-        self.regime = scene_bodies(scene, population).regime
+        same = v.sink_regime is not None and v.sink_regime[0] is population
+        self.regime = v.sink_regime[1] if same else scene_bodies(scene, population).regime
+        v.sink_regime = (population, self.regime)
         self.colour = np.clip(np.asarray(population.color) * 255.0, 0, 255).astype(np.uint8)
         self.scale = np.asarray(population.scales, dtype=np.float32)
         self.wait = np.isin(population.emitter, [k for k, e in enumerate(scene.emitters)
@@ -284,7 +355,11 @@ class LiveView:
         self._wake = threading.Event()
         self._deadline = None
         self._wind_arrows = None
+        #: The last wind shown: a wind speed or direction change transforms its field (lightfall.wind.Wind's like).
+        self._wind = None
         self.sink = None
+        #: (population, its main regimes) of the last scene begun: reused by a wind change.
+        self.sink_regime = None
         self.database = load_database()  # once: a restart builds only the bodies and the simulator
         self._gui()
 
@@ -331,6 +406,7 @@ class LiveView:
                 c.playing, c.steps = False, c.steps + 1
             elif button == "restart":
                 c.restart_at = time.perf_counter()
+                c.changed.add("restart")
         self._wake.set()
 
     def change(self, **values) -> None:
@@ -341,6 +417,7 @@ class LiveView:
                 setattr(c, k, int(x) if k == "seed" else x)
             if set(values) - {"colour"}:
                 c.restart_at = time.perf_counter()
+                c.changed |= set(values) - {"colour"}
         self._wake.set()
 
     def stop(self) -> None:
@@ -428,6 +505,7 @@ class LiveView:
                 c = self.controls
                 with c.lock:
                     self._pending, c.restart_at = c.restart_at, None
+                    changed, c.changed = c.changed, set()
                 try:
                     scene = self.load_scene()
                 except LightfallError as e:  # a control's value the scene refuses: said on the page
@@ -439,8 +517,12 @@ class LiveView:
                 if self._wind_arrows is not None and scene.wind is None:
                     self._wind_arrows.remove()
                     self._wind_arrows = None
+                last = getattr(self.sink, "population", None)  # a change of the wind alone: the same bodies
+                same_bodies = last is not None and changed and changed <= WIND_CONTROLS
                 self.sink = ViewSink(self)
-                simulate(scene, [self.sink], device=self.device, database=self.database)
+                simulate(scene, [self.sink], device=self.device, database=self.database, wind_like=self._wind,
+                         population=last if same_bodies else None)
+                self._wind = getattr(self.sink, "wind", None) or self._wind
         except (Interrupted, KeyboardInterrupt):  # Ctrl-C ends a live view: the summary still comes
             pass
         pop = getattr(self.sink, "population", None)
@@ -481,7 +563,7 @@ def check_lightfall_output(path: Path) -> None:
 
 
 def instancer_meshes(path: Path) -> list[list[tuple[np.ndarray, np.ndarray]]]:
-    """For each PointInstancer of the stage (in read_tracks' order), each prototype's first mesh
+    """For each PointInstancer of the stage (in read_tracks' order), each prototype's meshes
     as (vertices, triangles), in the prototype root's parent space and stage units (a prototype
     without a mesh: the unit rectangle), and each instancer's displayColor per instance (uint8,
     or None)."""
@@ -495,15 +577,9 @@ def instancer_meshes(path: Path) -> list[list[tuple[np.ndarray, np.ndarray]]]:
         meshes = []
         for target in inst.GetPrototypesRel().GetTargets():
             root = stage.GetPrimAtPath(target)
-            mesh = next((p for p in Usd.PrimRange(root, Usd.TraverseInstanceProxies()) if p.IsA(UsdGeom.Mesh)), None)
-            if mesh is None:
-                meshes.append(proto_geometry(AssetPrototype("asset", Path(path))))
-                continue
-            m = UsdGeom.Mesh(mesh)
-            v = np.asarray(m.GetPointsAttr().Get(Usd.TimeCode.EarliestTime()), dtype=np.float64).reshape(-1, 3)
-            xf = np.array(cache.ComputeRelativeTransform(mesh, root.GetParent())[0], dtype=np.float64)
-            tri = triangles(np.asarray(m.GetFaceVertexCountsAttr().Get()), np.asarray(m.GetFaceVertexIndicesAttr().Get()))
-            meshes.append(((v @ xf[:3, :3] + xf[3, :3]).astype(np.float32), tri))
+            mesh = prim_meshes(root, lambda m, parent=root.GetParent(): np.array(
+                cache.ComputeRelativeTransform(m, parent)[0], dtype=np.float64))
+            meshes.append(mesh if mesh is not None else proto_geometry(builtin_prototype("rectangle")))
         colour = UsdGeom.PrimvarsAPI(prim).GetPrimvar("displayColor")
         rgb = np.asarray(colour.Get(), dtype=np.float64).reshape(-1, 3) if colour and colour.HasAuthoredValue() else None
         out.append((meshes, None if rgb is None else np.clip(rgb * 255.0, 0, 255).astype(np.uint8)))

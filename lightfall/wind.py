@@ -431,6 +431,26 @@ def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int |
     return Synthesis(slices, lag_cov, lag_cov_next, cycles, o)
 
 
+def restyle_matrix(old: WindSettings, new: WindSettings) -> np.ndarray | None:
+    """The 3 x 3 matrix M (float64) with synthesize(new).slices = M synthesize(old).slices, where
+    the two differ only in the mean wind's speed and direction, or None where no such M exists.
+
+    Every slice is linear in the reference speed (sigma_u, sigma_v, sigma_w are 2.5 u* times
+    fixed ratios and u* is kappa U_ref / ln(h_ref / z0), Eq. 14), and its (u, v) are rotated
+    into world (x, y) after the synthesis of the isotropic spectrum on the grid's own axes, so
+    M is (U_new / U_old) times the rotation about z by the change of direction. The random
+    phases and the modes' whole cycles per period must be the same: the same seed and grid,
+    and either the same speed or the default evolution period (6 pi T_L, T_L ~ 1 / U_ref,
+    which keeps each mode's cycles per period whatever the speed). Both speeds > 0."""
+    same = old.model_dump(exclude={"speed", "direction"}) == new.model_dump(exclude={"speed", "direction"})
+    cycles_kept = old.speed == new.speed or old.evolution_period is None
+    if not (same and cycles_kept and old.speed > 0 and new.speed > 0):
+        return None
+    turn = math.radians(new.direction - old.direction)
+    c, s = math.cos(turn), math.sin(turn)
+    return (new.speed / old.speed) * np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
 # ----------------------------------------------------------------------------------------------
 # The device wind
 
@@ -441,9 +461,12 @@ class Wind:
     ``Wind(settings, device)`` synthesises the field (numpy FFT) and uploads it; every frame,
     :meth:`update` (``time_s`` from the host) or :meth:`advance` (the clock kept on the device,
     so the frame can be captured in a CUDA graph) rewrites :attr:`grid`. After construction the
-    grid holds time 0."""
+    grid holds time 0. ``like``: a wind built earlier on the same device whose field differs
+    from this one's only in speed and direction (:func:`restyle_matrix`; the live view's
+    controls): the slices of its :attr:`source` are transformed on the device instead of
+    synthesised again (else ``like`` is ignored)."""
 
-    def __init__(self, settings: WindSettings, device):
+    def __init__(self, settings: WindSettings, device, *, like: "Wind | None" = None):
         import warp as wp
 
         from lightfall.kernels import wind as kw
@@ -486,20 +509,31 @@ class Wind:
         self.evolution_period = float(settings.period)
         self.time_slices = int(settings.time_slices)
 
-        syn = synthesize(settings)
-        #: Fluctuation slices on the device, ``wp.array3d(dtype=wp.vec3)`` (n_slices, o nx, o ny), m/s,
-        #: as cubic B-spline coefficients (see :func:`synthesize`).
-        self.slices = wp.array(syn.slices, dtype=wp.vec3, device=self.device)
+        base = None if like is None or like.device != self.device else like.source
+        m = None if base is None else restyle_matrix(base.settings, settings)
+        #: The synthesised wind this one's slices are transformed from (itself when synthesised):
+        #: a chain of control changes is one transform of one synthesis, never a product of roundings.
+        self.source = self if m is None else base
+        if m is None:
+            syn = synthesize(settings)
+            #: Fluctuation slices on the device, ``wp.array3d(dtype=wp.vec3)`` (n_slices, o nx, o ny),
+            #: m/s, as cubic B-spline coefficients (see :func:`synthesize`).
+            self.slices = wp.array(syn.slices, dtype=wp.vec3, device=self.device)
+            self._lag_cov = wp.mat44(*syn.lag_cov.astype(np.float32).ravel())
+            self._lag_cov_next = wp.mat44(*syn.lag_cov_next.astype(np.float32).ravel())
+            #: Fine nodes per grid cell of :attr:`slices`.
+            self.oversample = syn.oversample
+        else:  # the same field at another speed and direction: its covariance tables are the source's
+            self.slices = wp.empty_like(base.slices)
+            wp.launch(kw.transform_slices, dim=self.slices.shape[:2], device=self.device,
+                      inputs=[wp.mat33(*m.ravel().tolist()), base.slices, self.slices])
+            self._lag_cov, self._lag_cov_next, self.oversample = base._lag_cov, base._lag_cov_next, base.oversample
         #: The shared grid: ``wp.array2d(dtype=wp.vec3)`` (nx, ny), total wind at h0 (m/s, world frame).
         self.grid = wp.zeros((nx, ny), dtype=wp.vec3, device=self.device)
         #: The device clock, ``wp.array(dtype=wp.float64)`` of one element (s): the time the grid holds.
         self.time = wp.zeros(1, dtype=wp.float64, device=self.device)
         self._frame = wp.zeros(1, dtype=kw.WindFrame, device=self.device)
-        self._lag_cov = wp.mat44(*syn.lag_cov.astype(np.float32).ravel())
-        self._lag_cov_next = wp.mat44(*syn.lag_cov_next.astype(np.float32).ravel())
-        #: Fine nodes per grid cell of :attr:`slices`.
-        self.oversample = syn.oversample
-        self._vel_cells = (self.mean_speed * self.direction * syn.oversample / self.cell_size).astype(np.float64)
+        self._vel_cells = (self.mean_speed * self.direction * self.oversample / self.cell_size).astype(np.float64)
         #: Whether :meth:`update` is one fused launch (CUDA, where launches cost more than the
         #: per-thread arithmetic) or two (CPU, where the per-thread arithmetic costs more).
         self.fused_update = bool(self.device.is_cuda)

@@ -444,6 +444,53 @@ def test_zero_speed_gives_an_all_zero_grid(device):
     assert np.all(s == 0.0) and not np.any(np.signbit(s))
 
 
+def test_speed_and_direction_change_transforms_the_field_as_a_new_synthesis(device, monkeypatch):
+    """A wind built ``like`` an earlier one that differs in speed and direction only is the
+    field synthesised afresh at the new speed and direction (float32 rounding: 1e-6 of the
+    field's scale), at any time, without a synthesis; a change of anything else (the seed; the
+    speed under a fixed evolution period, which changes the modes' cycles) synthesises again."""
+    import lightfall.wind as lw
+
+    base = dict(cells=32, time_slices=8, seed=5, reference_height=2.0, release_height=4.0)
+    first = Wind(WindSettings(speed=2.0, direction=10.0, **base), device)
+    chain = [(3.5, 75.0), (0.8, -140.0), (6.0, 200.0)]  # (m/s, degrees): each derived from the one before
+    fresh = [Wind(WindSettings(speed=u, direction=d, **base), device) for u, d in chain]
+
+    def no_synthesis(*args, **kwargs):
+        raise AssertionError("synthesised again")
+
+    with monkeypatch.context() as m:
+        m.setattr(lw, "synthesize", no_synthesis)
+        derived, like = [], first
+        for u, d in chain:
+            like = Wind(WindSettings(speed=u, direction=d, **base), device, like=like)
+            derived.append(like)
+    for a, b in zip(derived, fresh):
+        assert a.source is first
+        assert (a.mean_speed, a.evolution_period) == pytest.approx((b.mean_speed, b.evolution_period), rel=1e-12)
+        tol = 1e-6 * float(np.abs(b.slices.numpy()).max())
+        for t in (0.0, 1.3, 0.37 * b.evolution_period):
+            a.update(t)
+            b.update(t)
+            np.testing.assert_allclose(a.numpy(), b.numpy(), rtol=0, atol=tol + 1e-6 * b.mean_speed)
+        mean = a.numpy()[..., :2].mean(axis=(0, 1))  # the mean wind turned to the new direction
+        np.testing.assert_allclose(mean, np.asarray(b.mean_velocity)[:2], atol=1e-3 * b.mean_speed)
+
+    def rebuilt(settings, like=first):
+        called = []
+        with monkeypatch.context() as m:
+            m.setattr(lw, "synthesize", lambda *a, **k: called.append(1) or synthesize(*a, **k))
+            Wind(settings, device, like=like)
+        return bool(called)
+
+    assert rebuilt(WindSettings(speed=2.0, direction=10.0, **{**base, "seed": 6}))
+    assert rebuilt(WindSettings(speed=0.0, direction=10.0, **base))
+    assert not rebuilt(WindSettings(speed=2.5, direction=40.0, **base))
+    fixed = Wind(WindSettings(speed=2.0, direction=10.0, evolution_period=30.0, **base), device)
+    assert rebuilt(WindSettings(speed=3.0, direction=10.0, evolution_period=30.0, **base), fixed)
+    assert not rebuilt(WindSettings(speed=2.0, direction=50.0, evolution_period=30.0, **base), fixed)
+
+
 def test_deterministic_from_seed(device):
     s = WindSettings(speed=2.0, cells=32, time_slices=8, seed=11)
     a, b = Wind(s, device), Wind(s, device)
