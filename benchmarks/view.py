@@ -26,11 +26,11 @@ def _browser(url: str):
                             stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
 
 
-def _changes(view, control: str, values: list, seconds: float) -> dict:
-    """``values`` of ``control`` set over ``seconds`` of the view (the first after 1 s, then
-    evenly, each given time to show its first frame): the view's summary."""
+def _changes(view, control: str, values: list, seconds: float, first: float = 1.0) -> dict:
+    """``values`` of ``control`` set over ``seconds`` of the view (the first after ``first`` s,
+    then evenly, each given time to show its first frame): the view's summary."""
     view.duration = seconds
-    timers = [threading.Timer(1.0 + k * (seconds - 2.0) / len(values), view.change, kwargs={control: x})
+    timers = [threading.Timer(first + k * (seconds - first - 1.0) / len(values), view.change, kwargs={control: x})
               for k, x in enumerate(values)]
     for t in timers:
         t.start()
@@ -44,10 +44,10 @@ def _changes(view, control: str, values: list, seconds: float) -> dict:
 def run(device="cpu", scene: str = "tree", count_scale: float = 5.0, seconds: float = 30.0, restarts: int = 5,
         fps: float | None = None, browser: bool = True, repeat: int | None = None) -> list[dict]:
     """One view of ``scene`` for ``seconds``: the first half plain, then ``restarts`` seed
-    changes over a quarter; then (on a scene in still air) the wind switched on, one change of
-    the speed from 0 (the wind's fBm synthesis is part of that restart), and ``restarts`` wind
-    speed changes and as many direction changes over a quarter each (the field transformed,
-    not synthesised again); ``fps`` overrides the scene's."""
+    changes over a quarter; then (on a scene in still air) the wind switched on 4 s after the
+    last seed change (the view synthesises that wind in the background after 2 s of a seed),
+    and ``restarts`` wind speed changes and as many direction changes over a quarter each (the
+    field transformed, not synthesised again); ``fps`` overrides the scene's."""
     from lightfall.view import LiveView, Page
 
     page = Page(host="127.0.0.1", port=0)
@@ -60,7 +60,8 @@ def run(device="cpu", scene: str = "tree", count_scale: float = 5.0, seconds: fl
         c = view.controls
         restarted = {"seed": _changes(view, "seed", [c.seed + k + 1 for k in range(restarts)], seconds / 4)}
         if c.wind_speed == 0.0:
-            restarted["wind_on"] = _changes(view, "wind_speed", [2.0], 4.0)
+            # after 4 s at one seed: the wind the control switches on was synthesised meanwhile
+            restarted["wind_on"] = _changes(view, "wind_speed", [2.0], 5.0, first=4.0)
         speed = c.wind_speed
         restarted["wind_speed"] = _changes(view, "wind_speed", [speed + 0.5 * (k + 1) for k in range(restarts)],
                                            seconds / 4)
@@ -78,7 +79,7 @@ def run(device="cpu", scene: str = "tree", count_scale: float = 5.0, seconds: fl
     rows = [{"name": stem, "metric": "frames_per_s", "value": plain["frames_per_s"], "min": plain["frames_per_s"],
              "median": plain["frames_per_s"], "max": plain["frames_per_s"], "frames": plain["frames"], "bodies": n,
              "note": f"{where}; the scene's fps {fps or 'its own'}"}]
-    what = {"seed": "seed change", "wind_on": "wind speed 0 -> 2 m/s (the fBm synthesis)",
+    what = {"seed": "seed change", "wind_on": "wind speed 0 -> 2 m/s (the field synthesised in the background)",
             "wind_speed": "wind speed change (the field rescaled)",
             "wind_direction": "wind direction change (the field rotated)"}
     for control, summary in restarted.items():

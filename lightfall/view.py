@@ -21,6 +21,7 @@ import socket
 import threading
 import time
 import webbrowser
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -31,11 +32,12 @@ from pxr import Sdf, Tf, Usd, UsdGeom
 from lightfall.database import load_database
 from lightfall.errors import LightfallError
 from lightfall.preview import LANDED_COLOUR, MOTION_COLOURS
-from lightfall.run import Interrupted, scene_bodies, simulate
+from lightfall.run import Interrupted, scene_bodies, scene_wind_settings, simulate
 from lightfall.scene import load_scene, scaled
 from lightfall.sinks import FrameSink
 from lightfall.usd.reader import USD_SUFFIXES, read_tracks
 from lightfall.usd.prototypes import AssetPrototype, builtin_prototype, emitter_prototypes
+from lightfall.wind import Wind, synthesize
 
 #: How the bodies are coloured: their own colour, the main regime of each (phase diagram,
 #: Fig. 3) or their current primitive motion (the Markov chain's state).
@@ -44,6 +46,9 @@ COLOUR_MODES = ("body", "regime", "motion")
 WIND_ARROWS, WIND_ARROW_EVERY = 8, 6
 #: The controls whose change keeps the bodies (the population): the wind's; its field is transformed.
 WIND_CONTROLS = frozenset({"wind_speed", "wind_direction"})
+#: Seconds of a still-air scene shown (no restart meanwhile) before the wind its speed control
+#: would switch on is synthesised in the background (a seed's restarts do not wait for it).
+WIND_PREPARE_AFTER_S = 2.0
 #: Seconds the wind arrows stand for: an arrow is the distance the wind carries air in that time (m).
 WIND_ARROW_SECONDS = 0.25
 
@@ -326,6 +331,8 @@ class ViewSink(FrameSink):
         if self.wind is not None and self.frames % WIND_ARROW_EVERY == 0:
             v.draw_wind(self.wind)
         self.frames += 1
+        if self.wind is None and self.frames == int(WIND_PREPARE_AFTER_S * self.fps) + 1:
+            v._prepare_wind()
         v.shown_frame(self, code)
 
     def close(self) -> dict:
@@ -360,6 +367,8 @@ class LiveView:
         self.sink = None
         #: (population, its main regimes) of the last scene begun: reused by a wind change.
         self.sink_regime = None
+        #: In still air: (settings, future synthesis) of the wind the speed control switches on.
+        self._prepared: tuple | None = None
         self.database = load_database()  # once: a restart builds only the bodies and the simulator
         self._gui()
 
@@ -374,6 +383,23 @@ class LiveView:
             count_scale = c.count_scale
         scene = load_scene(self.scene_file, over or None)
         return scaled(scene, count_scale) if count_scale != 1.0 else scene
+
+    def _prepare_wind(self) -> None:
+        """In still air, the wind the speed control would switch on, at 1 m/s (its speed and
+        direction are then the control's: lightfall.wind.restyle_matrix), synthesised on a
+        background thread while the view runs, once for each seed (``_prepared``)."""
+        if self._wind is not None:  # a wind shown before: the control transforms that one
+            return
+        try:
+            settings = scene_wind_settings(load_scene(self.scene_file, {
+                **self.overrides, "scene.seed": self.controls.seed, "wind.speed": 1.0, "wind.direction": 0.0}))
+        except LightfallError:  # a wind this scene refuses: the control says so when moved
+            settings = None
+        if settings is None or (self._prepared is not None and self._prepared[0] == settings):
+            return
+        pool = ThreadPoolExecutor(1, thread_name_prefix="lightfall-view-wind")
+        self._prepared = (settings, pool.submit(synthesize, settings))
+        pool.shutdown(wait=False)
 
     def _gui(self) -> None:
         gui, c = self.page.server.gui, self.controls
@@ -517,6 +543,10 @@ class LiveView:
                 if self._wind_arrows is not None and scene.wind is None:
                     self._wind_arrows.remove()
                     self._wind_arrows = None
+                if scene.wind is not None and self._wind is None and self._prepared is not None:
+                    settings, synthesis = self._prepared
+                    self._prepared = None
+                    self._wind = Wind(settings, self.device, synthesis=synthesis.result())
                 last = getattr(self.sink, "population", None)  # a change of the wind alone: the same bodies
                 same_bodies = last is not None and changed and changed <= WIND_CONTROLS
                 self.sink = ViewSink(self)

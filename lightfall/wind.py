@@ -464,9 +464,11 @@ class Wind:
     grid holds time 0. ``like``: a wind built earlier on the same device whose field differs
     from this one's only in speed and direction (:func:`restyle_matrix`; the live view's
     controls): the slices of its :attr:`source` are transformed on the device instead of
-    synthesised again (else ``like`` is ignored)."""
+    synthesised again (else ``like`` is ignored). ``synthesis``: :func:`synthesize` of
+    ``settings`` made beforehand (the live view makes one in the background)."""
 
-    def __init__(self, settings: WindSettings, device, *, like: "Wind | None" = None):
+    def __init__(self, settings: WindSettings, device, *, like: "Wind | None" = None,
+                 synthesis: Synthesis | None = None):
         import warp as wp
 
         from lightfall.kernels import wind as kw
@@ -515,7 +517,7 @@ class Wind:
         #: a chain of control changes is one transform of one synthesis, never a product of roundings.
         self.source = self if m is None else base
         if m is None:
-            syn = synthesize(settings)
+            syn = synthesize(settings) if synthesis is None else synthesis
             #: Fluctuation slices on the device, ``wp.array3d(dtype=wp.vec3)`` (n_slices, o nx, o ny),
             #: m/s, as cubic B-spline coefficients (see :func:`synthesize`).
             self.slices = wp.array(syn.slices, dtype=wp.vec3, device=self.device)

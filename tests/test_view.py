@@ -279,11 +279,12 @@ def _usd_instance_points(path: Path, code: int) -> np.ndarray:
 def test_bodies_of_a_usd_source_are_drawn_as_its_prototype_meshes(tmp_path, device):
     """Bodies detached from a USD PointInstancer (Y up, cm) are drawn with their prototypes'
     own meshes (a triangle; a pentagon under a turned Xform): every drawn vertex lies where the
-    written file puts it for the same frame, as pxr composes it (1e-5 m)."""
+    written file puts it for the same frame, as pxr composes it (1e-5 m, and the rounding of
+    the file's half-precision orientations across the prototype's size)."""
     from tests.test_shot import write_scene
 
     source_asset(tmp_path / "src.usda")
-    write_scene(tmp_path, tmp_path / "src.usda", "/Src/Leaves", count=6, frames=6, up="Y", mpu=0.01)
+    write_scene(tmp_path, tmp_path / "src.usda", "/Src/Leaves", count=6, frames=240, up="Y", mpu=0.01)
     page = Page(host="127.0.0.1", port=0)
     try:
         view = LiveView(tmp_path / "shot.toml", page, device=device, duration=1.0)
@@ -307,7 +308,8 @@ def test_bodies_of_a_usd_source_are_drawn_as_its_prototype_meshes(tmp_path, devi
     out = tmp_path / "run.usda"
     run_scene(scene, out, device=device, progress=False)
     for mine, theirs in zip(drawn, _usd_instance_points(out, code)):
-        np.testing.assert_allclose(mine, theirs, atol=1e-5)
+        # the file's orientations are half-precision quaternions (2^-11 a component: ~1e-3 rad)
+        np.testing.assert_allclose(mine, theirs, atol=1e-5 + 2e-3 * np.ptp(theirs, axis=0).max())
 
 
 def test_playback_of_a_written_file(tmp_path, device):
