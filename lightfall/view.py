@@ -362,7 +362,8 @@ class LiveView:
         self._wake = threading.Event()
         self._deadline = None
         self._wind_arrows = None
-        #: The last wind shown: a wind speed or direction change transforms its field (lightfall.wind.Wind's like).
+        #: The last wind shown that blew: a wind speed or direction change transforms its field
+        #: (lightfall.wind.Wind's ``like``).
         self._wind = None
         self.sink = None
         #: (population, its main regimes) of the last scene begun: reused by a wind change.
@@ -552,7 +553,9 @@ class LiveView:
                 self.sink = ViewSink(self)
                 simulate(scene, [self.sink], device=self.device, database=self.database, wind_like=self._wind,
                          population=last if same_bodies else None)
-                self._wind = getattr(self.sink, "wind", None) or self._wind
+                shown = getattr(self.sink, "wind", None)
+                if shown is not None and shown.settings.speed > 0:  # (still air has no field to transform)
+                    self._wind = shown
         except (Interrupted, KeyboardInterrupt):  # Ctrl-C ends a live view: the summary still comes
             pass
         pop = getattr(self.sink, "population", None)
