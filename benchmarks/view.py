@@ -61,7 +61,7 @@ def run(device="cpu", scene: str = "tree", count_scale: float = 5.0, seconds: fl
         restarted = {"seed": _changes(view, "seed", [c.seed + k + 1 for k in range(restarts)], seconds / 4)}
         if c.wind_speed == 0.0:
             # after 4 s at one seed: the wind the control switches on was synthesised meanwhile
-            restarted["wind_on"] = _changes(view, "wind_speed", [2.0], 5.0, first=4.0)
+            restarted["wind_on"] = _changes(view, "wind_speed", [2.0], 6.0, first=4.0)
         speed = c.wind_speed
         restarted["wind_speed"] = _changes(view, "wind_speed", [speed + 0.5 * (k + 1) for k in range(restarts)],
                                            seconds / 4)

@@ -288,6 +288,7 @@ class ViewSink(FrameSink):
         v = self.view
         self.scene, self.population = scene, population
         self.fps = float(scene.fps)
+        self.t_begin, self.prepared = time.perf_counter(), False  # (wall time: the still air's wind, later)
         same = v.sink_regime is not None and v.sink_regime[0] is population
         self.regime = v.sink_regime[1] if same else scene_bodies(scene, population).regime
         v.sink_regime = (population, self.regime)
@@ -331,7 +332,8 @@ class ViewSink(FrameSink):
         if self.wind is not None and self.frames % WIND_ARROW_EVERY == 0:
             v.draw_wind(self.wind)
         self.frames += 1
-        if self.wind is None and self.frames == int(WIND_PREPARE_AFTER_S * self.fps) + 1:
+        if self.wind is None and not self.prepared and time.perf_counter() - self.t_begin >= WIND_PREPARE_AFTER_S:
+            self.prepared = True
             v._prepare_wind()
         v.shown_frame(self, code)
 
