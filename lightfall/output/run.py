@@ -187,7 +187,8 @@ def check_memory(body_count: int, device, writers: int = 1, frames_per_clip: int
     return est
 
 
-def simulate(scene, sinks, *, device="cpu", population=None, database=None, progress: bool = False) -> dict:
+def simulate(scene, sinks, *, device="cpu", population=None, database=None, progress: bool = False,
+             wind_like=None) -> dict:
     """The pipeline of every run: scene -> simulator -> ``sinks`` (docs/design.md §16).
 
     Samples the bodies (``population``, default every body of the scene), lets each
@@ -199,7 +200,8 @@ def simulate(scene, sinks, *, device="cpu", population=None, database=None, prog
     (bodies, sinks begun, simulator built), ``simulate_s`` (steps), ``fast_forward_s`` (steps
     before any sink's first frame, in simulate_s), ``sinks_s`` (take and close), ``loop_s``
     (from the first frame to the sinks closed), ``steps`` and each sink's own summary
-    (``sinks``)."""
+    (``sinks``). ``wind_like``: a wind of an earlier run the new one may be derived from
+    (:func:`scene_wind`; the live view's wind controls)."""
     device = wp.get_device(device)
     t_start = time.perf_counter()
     population = population if population is not None else sample_population(scene)
@@ -213,7 +215,7 @@ def simulate(scene, sinks, *, device="cpu", population=None, database=None, prog
             for s in sinks:
                 begun.append(s)
                 s.begin(scene, population, device)  # (a writer's processes start while the simulator is built)
-            sim = scene_simulator(scene, population, device=device, database=database)
+            sim = scene_simulator(scene, population, device=device, database=database, wind_like=wind_like)
             for s in sinks:
                 s.attach(sim)
             spans = [(start if s.first is None else s.first, scene.end_frame if s.last is None else s.last)

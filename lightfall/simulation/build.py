@@ -139,14 +139,14 @@ def scene_wind_settings(scene):
     return scene.wind.settings(scene.seed, **changes)
 
 
-def scene_wind(scene, device, synthesis=None):
+def scene_wind(scene, device, synthesis=None, like=None):
     """The scene's :class:`lightfall.shot.wind.Wind` on ``device`` (None in still fluid), from
     :func:`scene_wind_settings` (and ``synthesis``, its :func:`lightfall.shot.wind.synthesize`, when
-    made already)."""
+    made already); ``like``: an earlier wind it may be derived from (Wind's ``like``)."""
     settings = scene_wind_settings(scene)
     if settings is None:
         return None
-    return Wind(settings, device, synthesis=synthesis)
+    return Wind(settings, device, like=like, synthesis=synthesis)
 
 
 def scene_wind_synthesis(scene):
@@ -183,14 +183,16 @@ def outline_extents(emitter) -> tuple[int, tuple[float, float]]:
     return int(Outline.ELLIPSE), (float(fx[k]) * 1.0001, float(fx[k] * r[k]) * 1.0001)
 
 
-def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None):
-    """A :class:`~lightfall.simulation.simulator.Simulator` of ``population`` (default: every body)."""
+def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None, wind_like=None):
+    """A :class:`~lightfall.simulation.simulator.Simulator` of ``population`` (default: every body); its
+    wind derived from ``wind_like`` where only speed and direction differ (:func:`scene_wind`)."""
     device = wp.get_device(device)
     population = population if population is not None else sample_population(scene)
     # the wind's synthesis (FFTs) on a thread of its own while the bodies and the model are built
-    synthesis, model = run_beside(lambda: scene_wind_synthesis(scene),
+    # (a wind derived from ``wind_like`` needs none: Wind synthesises one itself where it cannot be)
+    synthesis, model = run_beside(lambda: None if wind_like is not None else scene_wind_synthesis(scene),
                                   lambda: scene_model(scene, population, device, database))
-    wind = scene_wind(scene, device, synthesis)
+    wind = scene_wind(scene, device, synthesis, like=wind_like)
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
                      use_graph=use_graph, colliders=scene_colliders(scene, device),
