@@ -48,15 +48,16 @@ def cubin_kernels(path: Path) -> dict:
     return out
 
 
-def build(options, arch: int = 90, shot: bool = False) -> dict:
+def build(options, arch: int = 90, shot: bool = False, part: str = "step") -> dict:
     """{"registers", "local_bytes", "code_bytes"} of the advance kernel built for ``options``
     (a :class:`lightfall.types.LaunchOptions`) and sm_<arch>; ``shot``: its variant with the
-    user's meshes and wind volume."""
+    user's meshes and wind volume; ``part``: the whole step, or one launch of the split step
+    (``"flying"``, ``"deferred"``: lightfall.kernels.motion.advance_kernel)."""
     import warp as wp
 
     from lightfall.kernels.motion import advance_kernel
 
-    kernel = advance_kernel(options.fast_math, options.register_cap(shot), shot)
+    kernel = advance_kernel(options.fast_math, options.register_cap(shot), shot, part)
     with tempfile.TemporaryDirectory(prefix="lightfall-aot-") as tmp:
         wp.compile_aot_module(kernel.module, arch=arch, module_dir=tmp)
         found = {}
@@ -69,9 +70,10 @@ def build(options, arch: int = 90, shot: bool = False) -> dict:
     return {metric: float(found[name].get(metric, 0)) for metric in ("registers", "local_bytes", "code_bytes")}
 
 
-def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, repeat: int = 1, shot=(0,)) -> list[dict]:
-    """One row per metric and (cap, fast math, shot) triple; ``repeat`` is ignored (a build is
-    exact). Names ``kernel_build.r<cap>[.fast][.shot].advance_bodies``."""
+def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, repeat: int = 1, shot=(0,), parts=("step",)) -> list[dict]:
+    """One row per metric and (cap, fast math, shot, part); ``repeat`` is ignored (a build is
+    exact). Names ``kernel_build.r<cap>[.fast][.shot].advance_bodies`` for the whole step,
+    ``...advance_flying`` / ``...advance_deferred`` for the split step's launches (flat only)."""
     import warp as wp
 
     from lightfall.types import LaunchOptions
@@ -82,12 +84,16 @@ def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, repeat: int = 1, shot=(0
     for cap in caps:
         for fast in fast_math:
             for with_shot in shot:
-                options = LaunchOptions(fast_math=bool(fast), max_registers=int(cap))
-                tag = f"r{cap}{'.fast' if fast else ''}{'.shot' if with_shot else ''}"
-                for metric, v in build(options, arch, bool(with_shot)).items():
-                    rows.append({"name": f"kernel_build.{tag}.advance_bodies", "metric": metric, "value": v, "min": v,
-                                 "median": v, "max": v, "max_registers": cap, "fast_math": bool(fast), "arch": arch,
-                                 "shot": bool(with_shot)})
+                for part in parts:
+                    if with_shot and part != "step":
+                        continue
+                    options = LaunchOptions(fast_math=bool(fast), max_registers=int(cap))
+                    tag = f"r{cap}{'.fast' if fast else ''}{'.shot' if with_shot else ''}"
+                    kernel = "advance_bodies" if part == "step" else f"advance_{part}"
+                    for metric, v in build(options, arch, bool(with_shot), part).items():
+                        rows.append({"name": f"kernel_build.{tag}.{kernel}", "metric": metric, "value": v, "min": v,
+                                     "median": v, "max": v, "max_registers": cap, "fast_math": bool(fast),
+                                     "arch": arch, "shot": bool(with_shot), "part": part})
     return rows
 
 

@@ -27,7 +27,9 @@ is derived (:data:`MOTION_COUNT`). Two families of path (docs/design.md §5):
 - bit 7 (:attr:`BodyFlags.SETTLING`): touched the ground, settling flat (LANDED once at rest);
 - bits 8-10 (from :data:`REGIME_SHIFT`): the main regime k, 1..6;
 - bit 11 (:attr:`BodyFlags.TRANSIENT`): in its release transient, relaxing by drag from its
-  release velocity before the Markov synthesis takes over (lightfall.kernels.transient).
+  release velocity before the Markov synthesis takes over (lightfall.kernels.transient);
+- bit 12 (:attr:`BodyFlags.DEFERRED`): between the two launches of a split step only
+  (lightfall.types.LaunchOptions.split): the body's step is the second launch's.
 """
 
 from enum import IntEnum, IntFlag
@@ -108,6 +110,7 @@ class BodyFlags(IntFlag):
     SLERP = 64
     SETTLING = 128
     TRANSIENT = 2048  # above the regime's bits 8-10
+    DEFERRED = 4096  # within a split step only: the second launch's (never seen outside a step)
 
 
 #: Shift of the main regime k (bits 8-10) in ``State.flags``.
@@ -137,6 +140,7 @@ FLAG_RELEASED = wp.constant(int(BodyFlags.RELEASED))
 FLAG_SLERP = wp.constant(int(BodyFlags.SLERP))
 FLAG_SETTLING = wp.constant(int(BodyFlags.SETTLING))
 FLAG_TRANSIENT = wp.constant(int(BodyFlags.TRANSIENT))
+FLAG_DEFERRED = wp.constant(int(BodyFlags.DEFERRED))
 REGIME_SHIFT = wp.constant(REGIME_SHIFT_BITS)
 KIND_FLUTTER = wp.constant(int(SegmentKind.FLUTTER))
 KIND_TUMBLE = wp.constant(int(SegmentKind.TUMBLE))

@@ -71,6 +71,7 @@ from lightfall.kernels.flags import (
     FLAG_SLERP,
     FLAG_STATE_MASK,
     FLAG_TRANSIENT,
+    FLAG_DEFERRED,
     KIND_FLUTTER,
     KIND_TUMBLE,
     REGIME_SHIFT,
@@ -925,6 +926,17 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
 
 
 @wp.func
+def segment_end_pose(s: BodyStep, ev: StillPose, e_t: float) -> BodyStep:
+    """The step ends inside the segment: its orientation and rates there (``ev``, the path at
+    the step's end; ``e_t`` the blend's factor there)."""
+    s.q = ev.orientation
+    s.v_still = ev.velocity
+    s.w_still = ev.angular_velocity
+    s.e1 = e_t
+    return s
+
+
+@wp.func
 def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: MotionConstants,
                  launch: Launch) -> BodyStep:
     """The still-air path at the step's end: the segment's origin, its offset there and the
@@ -953,10 +965,7 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
         e_t = wp.exp(-t_eval / b_tau)
         s.rel = s.shift + ev.offset + s.dv * (b_tau / s.segment.omega) * (1.0 - e_t)
         if not ends:
-            s.q = ev.orientation
-            s.v_still = ev.velocity
-            s.w_still = ev.angular_velocity
-            s.e1 = e_t
+            s = segment_end_pose(s, ev, e_t)
             break
         if s.spliced == 0:
             s.rng = bodies.rng[i]
@@ -1299,11 +1308,31 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
             s.shift = s.shift + push
             moved = 1
     else:
-        clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline)
-        if clearance <= 0.5:  # near the ground: a pile's body touches down half its thickness above it
-            clearance = clearance - 0.5 * bodies.thickness[i]
+        clearance = ground_clearance(i, p1, q, half_size, outline, bodies, consts)
         if clearance <= 0.0:
             return touch_down(s, i, flags, p1, q, clearance, half_size, outline, bodies, consts)
+    write_flight(s, i, flags_in, origin, p1, moved, bodies, launch)
+    return SettleStart()
+
+
+@wp.func
+def ground_clearance(i: int, p1: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int, bodies: Bodies,
+                     consts: MotionConstants) -> float:
+    """How far (m) body ``i``'s lowest outline point is above the flat ground at ``p1``, ``q``
+    (<= 0: it touches down); a pile's body touches down half its thickness above it."""
+    clearance = p1[2] - consts.ground_height - outline_depth(q, half_size, outline)
+    if clearance <= 0.5:  # near the ground: a pile's body touches down half its thickness above it
+        clearance = clearance - 0.5 * bodies.thickness[i]
+    return clearance
+
+
+@wp.func
+def write_flight(s: BodyStep, i: int, flags_in: int, origin: wp.vec3, p1: wp.vec3, moved: int, bodies: Bodies,
+                 launch: Launch):
+    """Body ``i``'s flying step written: position ``p1``, its segment origin where it moved
+    (from the stored ``origin``), orientation, segment time and flags; on a frame's last substep
+    the instantaneous velocity and angular velocity at the frame time."""
+    flags = s.flags
     if launch.write_output != 0:
         v_out = wp.vec3(0.0, 0.0, 0.0)
         w_out = wp.vec3(0.0, 0.0, 0.0)
@@ -1316,11 +1345,10 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
     # the origin moves with a splice, with what carried the path (s.u_carry) or a push out of a collider
     if s.spliced != 0 or moved != 0 or s.u_carry[0] != 0.0 or s.u_carry[1] != 0.0 or s.u_carry[2] != 0.0:
         bodies.segment_origin[i] = origin + s.shift
-    bodies.orientation[i] = q
+    bodies.orientation[i] = s.q
     bodies.segment_time[i] = s.tau
     if flags != flags_in:
         bodies.flags[i] = flags
-    return SettleStart()
 
 
 @wp.func
@@ -1538,6 +1566,46 @@ def path_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: MotionC
     return segment_step(t, i, bodies, db, consts, launch)  # handed over: the rest of the step on its path
 
 
+#: The flags of a body :func:`flying_step` may take (of those under FLYING_MASK): released,
+#: neither in its transient, settling nor landed.
+FLYING_MASK = wp.constant(int(FLAG_RELEASED | FLAG_TRANSIENT | FLAG_SETTLING | FLAG_LANDED))
+
+
+@wp.func
+def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                launch: Launch, colliders: Any, volume: Any) -> int:
+    """The common step, on its own so that it stays small: a released body flying over the flat
+    ground in still air whose step ends inside its segment and above the ground (its segment's
+    path at the step's end, the splice offset turning out, the flutter's drift). Returns 1 with
+    the step written; 0, having written nothing, for every other step (a splice, a touchdown, a
+    transient, a settle, the wind, meshes, a volume: :func:`advance_rest`'s). The same
+    functions as advance_rest's path in the same order: the same results."""
+    if (flags_in & FLYING_MASK) != FLAG_RELEASED or wind.enabled != 0:
+        return 0
+    if mesh_count(colliders) > 0 or volume_enabled(volume) != 0:
+        return 0
+    s = load_step(i, flags_in, launch.dt, bodies, db)
+    if s.tau >= s.dur:
+        return 0  # a splice
+    b_tau = consts.blend_fraction * PI  # as segment_step's single pass
+    want = WANT_ORIENTATION
+    if launch.write_output != 0:
+        want = WANT_ORIENTATION | WANT_VELOCITY | WANT_ANGULAR_VELOCITY
+    ev = still_eval(db, consts, s.segment, s.tau, want)
+    e_t = wp.exp(-s.tau / b_tau)
+    s.rel = s.shift + ev.offset + s.dv * (b_tau / s.segment.omega) * (1.0 - e_t)
+    s = segment_end_pose(s, ev, e_t)
+    s = splice_orientation_blend(s, i, bodies, consts, launch)
+    if s.segment.motion == MOTION_PF and s.drift != 0.0:
+        s = carry_drift(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
+    origin = bodies.segment_origin[i]
+    p1 = origin + s.rel
+    if ground_clearance(i, p1, s.q, bodies.half_size[i], int(bodies.outline[i]), bodies, consts) <= 0.0:
+        return 0  # a touchdown
+    write_flight(s, i, flags_in, origin, p1, 0, bodies, launch)
+    return 1
+
+
 @wp.func
 def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                  colliders: Any, volume: Any, pile: PileInput):
@@ -1545,8 +1613,19 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
     frame ``launch.clock[0]`` (landed and not yet released bodies do not move, settling ones
     settle); ``colliders`` the meshes it lands on and that may shadow the wind (a Colliders, or
     a NoColliders: the flat ground), ``volume`` the user's wind volume added to the wind (a
-    VolumeWind, or a NoVolume)."""
+    VolumeWind, or a NoVolume). The common step first (:func:`flying_step`), the rest after."""
     flags_in = bodies.flags[i]
+    if flying_step(i, flags_in, bodies, db, consts, wind, launch, colliders, volume) != 0:
+        return
+    advance_rest(i, flags_in, bodies, db, consts, wind, launch, colliders, volume, pile)
+
+
+@wp.func
+def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                 launch: Launch, colliders: Any, volume: Any, pile: PileInput):
+    """Body ``i``'s step (flags ``flags_in`` as it starts) in every case :func:`flying_step`
+    leaves: the pile's resting bodies, the release, the transient, splices, wind, meshes, the
+    landing and the settle."""
     if (flags_in & (FLAG_LANDED | FLAG_SETTLING)) != 0 and pile.records.shape[0] > 0:
         # the pile (lightfall.kernels.pile): a resting body pushed, carried or lifted again
         r = resting_step(pile.records[0], i, bodies.position[i], bodies.orientation[i], bodies.omega[i], colliders, wind.enabled,
@@ -1618,8 +1697,37 @@ def _advance_bodies_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
     advance_body(wp.tid(), bodies, db, consts, wind, launch, colliders, volume, pile)
 
 
+def _advance_flying(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                    pile: PileInput):
+    """The split step's first launch over every body (flat ground): the common step
+    (:func:`flying_step`); every other body marked FLAG_DEFERRED for :func:`_advance_deferred`."""
+    i = wp.tid()
+    flags_in = bodies.flags[i]
+    if flying_step(i, flags_in, bodies, db, consts, wind, launch, NoColliders(), NoVolume()) == 0:
+        bodies.flags[i] = flags_in | FLAG_DEFERRED
+
+
+def _advance_deferred(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                      pile: PileInput):
+    """The split step's second launch: the bodies :func:`_advance_flying` deferred, their mark
+    cleared (:func:`advance_rest`)."""
+    i = wp.tid()
+    flags = bodies.flags[i]
+    if (flags & FLAG_DEFERRED) == 0:
+        return
+    flags_in = flags - FLAG_DEFERRED
+    bodies.flags[i] = flags_in
+    advance_rest(i, flags_in, bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
+
+
+#: The parts of the flat step a kernel of :func:`advance_kernel` runs: the whole step, or the
+#: split step's two launches (lightfall.types.LaunchOptions.split).
+ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred}
+
+
 @functools.cache
-def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = False) -> wp.Kernel:
+def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = False,
+                   part: str = "step") -> wp.Kernel:
     """The advance kernel (``advance_bodies``, launched over the bodies with inputs (Bodies,
     Database, MotionConstants, WindInput, Launch), and with ``shot`` also (Colliders,
     VolumeWind): the user's meshes and wind volume, lightfall.kernels.landing / wind; without,
@@ -1638,12 +1746,18 @@ def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = 
     Both take the pile after the Launch (:class:`~lightfall.kernels.pile.PileInput`: one record
     or none; a struct of many arrays, read only by resting bodies, never copied into a flying
     body's step).
+    ``part`` (flat ground only): ``"step"`` the whole step in one launch; ``"flying"`` and
+    ``"deferred"`` the split step's two launches, one after the other over every body (the
+    common step, then the rest: :func:`flying_step`, :func:`advance_rest`), so that the common
+    step's kernel is built without the rest's registers.
     ``lightfall.types.LaunchOptions`` validates and documents them; benchmarks/kernel_build.py
     shows what each pair compiles to."""
-    name = ("advance_bodies" + ("_shot" if shot else "") + ("" if fast_math else "_precise")
-            + (f"_r{max_registers}" if max_registers else ""))
+    if shot and part != "step":
+        raise ValueError(f"advance_kernel: part {part!r} is not allowed with shot; allowed: 'step'")
+    name = ("advance_bodies" + ("_shot" if shot else "") + ("" if part == "step" else f"_{part}")
+            + ("" if fast_math else "_precise") + (f"_r{max_registers}" if max_registers else ""))
     caps = {"cuda_max_registers": int(max_registers)} if max_registers else {}
-    fn = _advance_bodies_shot if shot else _advance_bodies
+    fn = _advance_bodies_shot if shot else ADVANCE_PARTS[part]
     return wp.kernel(fn, name=name, enable_backward=False, module="unique",
                      module_options={"fast_math": bool(fast_math), "enable_backward": False}, **caps)
 
