@@ -510,7 +510,9 @@ class Simulator:
             raise LightfallError(f"options.block_dim: {options.block_dim} is not allowed with colliders or a wind "
                                  f"volume and no register cap; allowed: at most {SHOT_BLOCK_DIM} (the shot kernel "
                                  "takes about 204 registers a thread), or a max_registers cap")
-        self._advance = kmotion.advance_kernel(options.fast_math, cap, self.shot)
+        # the step's kernels, launched one after the other (two: the split step, flat ground only)
+        parts = ("flying", "deferred") if options.split and not self.shot else ("step",)
+        self._advance = [kmotion.advance_kernel(options.fast_math, cap, self.shot, part) for part in parts]
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order
@@ -586,15 +588,19 @@ class Simulator:
             t_end = (self.frame + (substep + 1) / n) / self.fps
             move_colliders(self.colliders, self._colliders, self.pile_time_code(t_end), self.fps)
         if self._pool is None:
-            wp.launch(self._advance, dim=self.model.body_count, device=self.device,
-                      inputs=self._advance_inputs(substep, whole, substeps, write_output, 0, probe),
-                      block_dim=self.options.block_dim)
+            self._launch_advance(self.model.body_count, self._advance_inputs(substep, whole, substeps, write_output,
+                                                                             0, probe))
             return
-        futures = [self._pool.submit(wp.launch, self._advance, dim=b - a, device=self.device,
-                                     inputs=self._advance_inputs(substep, bodies, substeps, write_output, a, probe))
+        futures = [self._pool.submit(self._launch_advance, b - a,
+                                     self._advance_inputs(substep, bodies, substeps, write_output, a, probe))
                    for (a, b), bodies in zip(self._ranges, parts)]
         for f in futures:
             f.result()
+
+    def _launch_advance(self, count: int, inputs: list) -> None:
+        """The step's kernels over ``count`` bodies, one after the other."""
+        for kernel in self._advance:
+            wp.launch(kernel, dim=count, device=self.device, inputs=inputs, block_dim=self.options.block_dim)
 
     def pile_time_code(self, t: float) -> float:
         """The USD time code of simulation time ``t`` (s): start frame + t fps (the written frames'

@@ -190,8 +190,8 @@ DEFAULT_REGISTER_CAPS = {False: 64, True: 0}
 class LaunchOptions:
     """How the GPU builds and launches the advance kernel
     (:func:`lightfall.kernels.motion.advance_kernel`). Each (fast math, register cap) pair is a
-    kernel module of its own, built on first use. The CPU backend ignores all three: its results
-    do not depend on them. benchmarks/advance_tuning.py times the choices side by side
+    kernel module of its own, built on first use. The CPU backend ignores the first three, and
+    no option changes a result. benchmarks/advance_tuning.py times the choices side by side
     (docs/performance.md has the figures) and benchmarks/kernel_build.py shows what each
     compiles to."""
 
@@ -206,8 +206,15 @@ class LaunchOptions:
     #: x registers (max_registers, or 128 uncapped; allocated in steps of 8) at most a
     #: multiprocessor's 65536.
     block_dim: int = 256
+    #: The flat step as two launches over every body (lightfall.kernels.motion.advance_kernel's
+    #: parts): the common step (a flying body in still air whose step ends inside its segment)
+    #: in a kernel of its own, small enough to run at a high occupancy, then every other step
+    #: (splices, the release, transients, landing, settles, piles, wind) in a second; False: one
+    #: launch, the common step first. Same results either way (also on the CPU, which honours
+    #: it); the shot variant always takes one launch.
+    split: bool = False
 
-    @field_validator("fast_math", mode="before")
+    @field_validator("fast_math", "split", mode="before")
     @classmethod
     def _flag(cls, value):
         if not isinstance(value, bool):
