@@ -1720,9 +1720,34 @@ def _advance_deferred(bodies: Bodies, db: Database, consts: MotionConstants, win
     advance_rest(i, flags_in, bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
 
 
-#: The parts of the flat step a kernel of :func:`advance_kernel` runs: the whole step, or the
-#: split step's two launches (lightfall.types.LaunchOptions.split).
-ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred}
+def _advance_flying_queue(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                          pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
+    """The queued split step's first launch over every body (flat ground): the common step
+    (:func:`flying_step`); every other body's index appended to ``queue`` (``queued[0]``
+    entries, zero before the launch) for :func:`_advance_queued`."""
+    i = wp.tid()
+    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume()) == 0:
+        queue[wp.atomic_add(queued, 0, 1)] = i
+
+
+def _advance_queued(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                    pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
+    """The queued split step's second launch: thread j < ``queued[0]`` takes body ``queue[j]``
+    (:func:`advance_rest`; each body's step is its own, so the queue's order changes nothing)."""
+    j = wp.tid()
+    if j >= queued[0]:
+        return
+    i = queue[j]
+    advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
+
+
+#: The parts of the flat step a kernel of :func:`advance_kernel` runs: the whole step, or a
+#: split step's two launches (lightfall.types.LaunchOptions.split): marked in the flags, or
+#: queued.
+ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred,
+                 "flying_queue": _advance_flying_queue, "queued": _advance_queued}
+#: The kernels (parts) of each LaunchOptions.split, launched in this order.
+SPLIT_PARTS = {"none": ("step",), "mark": ("flying", "deferred"), "queue": ("flying_queue", "queued")}
 
 
 @functools.cache
@@ -1749,7 +1774,9 @@ def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = 
     ``part`` (flat ground only): ``"step"`` the whole step in one launch; ``"flying"`` and
     ``"deferred"`` the split step's two launches, one after the other over every body (the
     common step, then the rest: :func:`flying_step`, :func:`advance_rest`), so that the common
-    step's kernel is built without the rest's registers.
+    step's kernel is built without the rest's registers; ``"flying_queue"`` and ``"queued"`` the
+    same with the rest's bodies queued (the second launch's threads each take one queued body;
+    both take the queue and its length after the pile): :data:`SPLIT_PARTS`.
     ``lightfall.types.LaunchOptions`` validates and documents them; benchmarks/kernel_build.py
     shows what each pair compiles to."""
     if shot and part != "step":

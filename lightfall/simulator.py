@@ -511,8 +511,13 @@ class Simulator:
                                  f"volume and no register cap; allowed: at most {SHOT_BLOCK_DIM} (the shot kernel "
                                  "takes about 204 registers a thread), or a max_registers cap")
         # the step's kernels, launched one after the other (two: the split step, flat ground only)
-        parts = ("flying", "deferred") if options.split and not self.shot else ("step",)
+        parts = kmotion.SPLIT_PARTS["none" if self.shot else options.split]
         self._advance = [kmotion.advance_kernel(options.fast_math, cap, self.shot, part) for part in parts]
+        # the queued split's queue of body indices and its length (one a CPU range)
+        self._queue = self._queued = None
+        if parts == kmotion.SPLIT_PARTS["queue"]:
+            self._queue = wp.zeros(model.body_count, dtype=wp.int32, device=self.device)
+            self._queued = wp.zeros(max(len(self._ranges), 1), dtype=wp.int32, device=self.device)
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order
@@ -588,19 +593,23 @@ class Simulator:
             t_end = (self.frame + (substep + 1) / n) / self.fps
             move_colliders(self.colliders, self._colliders, self.pile_time_code(t_end), self.fps)
         if self._pool is None:
-            self._launch_advance(self.model.body_count, self._advance_inputs(substep, whole, substeps, write_output,
-                                                                             0, probe))
+            self._launch_advance(0, 0, self.model.body_count,
+                                 self._advance_inputs(substep, whole, substeps, write_output, 0, probe))
             return
-        futures = [self._pool.submit(self._launch_advance, b - a,
+        futures = [self._pool.submit(self._launch_advance, k, a, b,
                                      self._advance_inputs(substep, bodies, substeps, write_output, a, probe))
-                   for (a, b), bodies in zip(self._ranges, parts)]
+                   for k, ((a, b), bodies) in enumerate(zip(self._ranges, parts))]
         for f in futures:
             f.result()
 
-    def _launch_advance(self, count: int, inputs: list) -> None:
-        """The step's kernels over ``count`` bodies, one after the other."""
+    def _launch_advance(self, k: int, a: int, b: int, inputs: list) -> None:
+        """The step's kernels over the bodies a .. b-1 (CPU range ``k``), one after the other."""
+        if self._queue is not None:
+            queued = self._queued[k:k + 1]
+            queued.zero_()
+            inputs = inputs + [self._queue[a:b], queued]
         for kernel in self._advance:
-            wp.launch(kernel, dim=count, device=self.device, inputs=inputs, block_dim=self.options.block_dim)
+            wp.launch(kernel, dim=b - a, device=self.device, inputs=inputs, block_dim=self.options.block_dim)
 
     def pile_time_code(self, t: float) -> float:
         """The USD time code of simulation time ``t`` (s): start frame + t fps (the written frames'

@@ -184,6 +184,8 @@ UNCAPPED_REGISTERS = 128
 #: (benchmarks/advance_tuning.py, docs/performance.md); the shot variant keeps the compiler's
 #: choice (about 204 registers: a cap of 64 would spill most of them).
 DEFAULT_REGISTER_CAPS = {False: 64, True: 0}
+#: The ways of LaunchOptions.split.
+SPLITS = ("none", "mark", "queue")
 
 
 @config_dataclass("options.")
@@ -206,15 +208,23 @@ class LaunchOptions:
     #: x registers (max_registers, or 128 uncapped; allocated in steps of 8) at most a
     #: multiprocessor's 65536.
     block_dim: int = 256
-    #: The flat step as two launches over every body (lightfall.kernels.motion.advance_kernel's
-    #: parts): the common step (a flying body in still air whose step ends inside its segment)
-    #: in a kernel of its own, small enough to run at a high occupancy, then every other step
-    #: (splices, the release, transients, landing, settles, piles, wind) in a second; False: one
-    #: launch, the common step first. Same results either way (also on the CPU, which honours
+    #: The flat step as two launches (lightfall.kernels.motion.SPLIT_PARTS): the common step (a
+    #: flying body in still air whose step ends inside its segment) in a kernel of its own,
+    #: small enough to run at a high occupancy, then every other step (splices, the release,
+    #: transients, landing, settles, piles, wind) in a second: ``"mark"`` over every body (those
+    #: the first marked in their flags), ``"queue"`` over the bodies the first queued; ``"none"``
+    #: one launch, the common step first. Same results every way (also on the CPU, which honours
     #: it); the shot variant always takes one launch.
-    split: bool = False
+    split: str = "none"
 
-    @field_validator("fast_math", "split", mode="before")
+    @field_validator("split", mode="before")
+    @classmethod
+    def _split(cls, value):
+        if value not in SPLITS:
+            raise fail(f"{value!r} is not allowed; allowed: {', '.join(map(repr, SPLITS))}")
+        return value
+
+    @field_validator("fast_math", mode="before")
     @classmethod
     def _flag(cls, value):
         if not isinstance(value, bool):

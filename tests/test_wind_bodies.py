@@ -314,14 +314,14 @@ def test_launch_options_do_not_change_cpu_results(database, device):
 
 def test_split_step_gives_the_one_launch_results(database, device):
     """LaunchOptions.split runs the flat step as two launches (the common flying step, then every
-    other step): the same motion as one launch, bit for bit on the CPU, through splices,
+    other step, marked or queued): the same motion as one launch, bit for bit on the CPU, through splices,
     releases spread over the run, release transients, touchdowns and settles. On a GPU the two
     kernels are compiled apart (other FMA contractions): within float32 rounding accumulated
     over the run."""
     n = 240
     release_velocity = np.random.default_rng(5).normal(0.0, 1.0, (n, 3))
     runs, sims = [], []
-    for options in (LaunchOptions(), LaunchOptions(split=True)):
+    for options in (LaunchOptions(), LaunchOptions(split="mark"), LaunchOptions(split="queue")):
         model = build_model(speed=np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY), regime=np.arange(n) % 6 + 1,
                             release_time=np.linspace(0.0, 0.5, n),
                             release_position=np.column_stack([np.zeros(n), np.zeros(n), np.linspace(0.05, 2.0, n)]),
@@ -334,11 +334,12 @@ def test_split_step_gives_the_one_launch_results(database, device):
     assert (sims[0].body_values("segment_count") > 2).sum() > n // 2  # most bodies spliced
     exact = wp.get_device(device).is_cpu
     tolerance = {"position": 1e-4, "orientation": 1e-4, "velocity": 1e-3, "angular_velocity": 1e-2}  # m, 1, m/s, rad/s
-    for a, b in zip(*runs):
-        for name in ("motion", "landed", "released"):
-            assert np.array_equal(getattr(a, name), getattr(b, name)), name
-        for name, atol in tolerance.items():
-            if exact:
+    for a, *others in zip(*runs):
+        for b in others:
+            for name in ("motion", "landed", "released"):
                 assert np.array_equal(getattr(a, name), getattr(b, name)), name
-            else:
-                np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
+            for name, atol in tolerance.items():
+                if exact:
+                    assert np.array_equal(getattr(a, name), getattr(b, name)), name
+                else:
+                    np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
