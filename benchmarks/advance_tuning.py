@@ -1,9 +1,11 @@
 """The GPU's advance kernel under register caps, fast math, block sizes and bodies grouped or
-mixed, side by side: for each (cap, fast math, block) triple, a
+mixed, and the flat step in one launch or split, side by side: for each (cap, fast math, block,
+split) a
 :class:`lightfall.types.LaunchOptions` (CUDA ``__maxnreg__``, 0 = the compiler's choice; each
 (cap, fast math) pair a kernel module of its own, built on first use), :mod:`benchmarks.advance`
 is timed for each step (``fps_values``) and grouping. Names:
-``advance_tune.r<cap>[.fast].b<block>[.fps<f>].<grouped|mixed>.<n>`` (fps named when not 60).
+``advance_tune.r<cap>[.fast].b<block>[.split-<way>][.fps<f>].<grouped|mixed>.<n>`` (fps named when
+not 60, the split when not "none": LaunchOptions.split).
 GPU only."""
 
 from __future__ import annotations
@@ -13,8 +15,8 @@ import sys
 
 def run(device="cuda:0", n_values=(4_000_000,), caps=(0, 64, 96), fast_math=(1, 0), block_dims=(256,),
         frames: int = 50, repeat: int = 2, warmup_frames: int = 300, fps_values=(60.0,),
-        grouping=(True, False)) -> list[dict]:
-    """Every cap with every ``fast_math``, block size, fps and ``grouping`` (group_bodies)."""
+        grouping=(True, False), splits=("none",)) -> list[dict]:
+    """Every cap with every ``fast_math``, block size, split, fps and ``grouping`` (group_bodies)."""
     import warp as wp
 
     from benchmarks.advance import run as advance
@@ -27,15 +29,19 @@ def run(device="cuda:0", n_values=(4_000_000,), caps=(0, 64, 96), fast_math=(1, 
     for cap in caps:
         for fast in fast_math:
             for block in block_dims:
-                options = LaunchOptions(fast_math=bool(fast), max_registers=int(cap), block_dim=int(block))
-                for fps in fps_values:
-                    for grouped in grouping:
-                        prefix = (f"advance_tune.r{cap}{'.fast' if fast else ''}.b{block}"
-                                  f"{'' if fps == 60.0 else f'.fps{fps:g}'}.{'grouped' if grouped else 'mixed'}")
-                        for r in advance(device, n_values=n_values, frames=frames, repeat=repeat,
-                                         warmup_frames=warmup_frames, fps=float(fps), options=options,
-                                         group_bodies=bool(grouped), prefix=prefix):
-                            r["name"] = f"{prefix}.{r['n']}"  # named by the variant's own tags
-                            rows.append(r)
-                            print(f"{r['name']}.{r['metric']} {r['value']:.4g}", file=sys.stderr, flush=True)
+                for split in splits:
+                    options = LaunchOptions(fast_math=bool(fast), max_registers=int(cap), block_dim=int(block),
+                                            split=str(split))
+                    for fps in fps_values:
+                        for grouped in grouping:
+                            prefix = (f"advance_tune.r{cap}{'.fast' if fast else ''}.b{block}"
+                                      f"{'' if split == 'none' else f'.split-{split}'}"
+                                      f"{'' if fps == 60.0 else f'.fps{fps:g}'}.{'grouped' if grouped else 'mixed'}")
+                            for r in advance(device, n_values=n_values, frames=frames, repeat=repeat,
+                                             warmup_frames=warmup_frames, fps=float(fps), options=options,
+                                             group_bodies=bool(grouped), prefix=prefix):
+                                r["name"] = f"{prefix}.{r['n']}"  # named by the variant's own tags
+                                r["split"] = split
+                                rows.append(r)
+                                print(f"{r['name']}.{r['metric']} {r['value']:.4g}", file=sys.stderr, flush=True)
     return rows

@@ -1693,8 +1693,10 @@ def _advance_bodies(bodies: Bodies, db: Database, consts: MotionConstants, wind:
 
 def _advance_bodies_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                          pile: PileInput, colliders: Colliders, volume: VolumeWind):
-    """The same inside the user's shot: landing on the ``colliders`` meshes, blown by ``volume``."""
-    advance_body(wp.tid(), bodies, db, consts, wind, launch, colliders, volume, pile)
+    """The same inside the user's shot: landing on the ``colliders`` meshes, blown by ``volume``
+    (no common step of its own: :func:`flying_step` is the flat ground's)."""
+    i = wp.tid()
+    advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile)
 
 
 def _advance_flying(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
