@@ -216,6 +216,9 @@ class LaunchOptions:
     #: one launch, the common step first. Same results every way (also on the CPU, which honours
     #: it); the shot variant always takes one launch.
     split: str = "none"
+    #: Register cap of a split step's second launch (the rare steps), 0 for none; None: the
+    #: first launch's (:meth:`register_cap`).
+    rest_max_registers: int | None = None
 
     @field_validator("split", mode="before")
     @classmethod
@@ -231,7 +234,7 @@ class LaunchOptions:
             raise fail(f"{value!r} is not allowed; allowed: True or False")
         return value
 
-    @field_validator("max_registers", mode="before")
+    @field_validator("max_registers", "rest_max_registers", mode="before")
     @classmethod
     def _cap(cls, value):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 255):
@@ -244,6 +247,11 @@ class LaunchOptions:
         variant's default (:data:`DEFAULT_REGISTER_CAPS`; ``shot``: the variant with meshes or a
         wind volume)."""
         return DEFAULT_REGISTER_CAPS[bool(shot)] if self.max_registers is None else self.max_registers
+
+    def rest_register_cap(self, shot: bool) -> int:
+        """The cap of a split step's second launch: ``rest_max_registers``, or for None
+        :meth:`register_cap`'s."""
+        return self.register_cap(shot) if self.rest_max_registers is None else self.rest_max_registers
 
     @field_validator("block_dim", mode="before")
     @classmethod
