@@ -127,6 +127,14 @@ class MeshRecord:
     upper: wp.vec3  # m
     shadow: int  # != 0: it shadows the wind (a body under it sees none)
     moving: int  # != 0: time-sampled, its points move (piles: lightfall.kernels.pile.collider_push)
+    # its coarse height bound (lightfall.colliders.height_grid; :func:`clears_mesh`): the highest
+    # point (m) of its triangles over each cell of a grid over its box, Colliders.heights[start ..
+    # start + cells_x cells_y) row by row in y
+    height_origin: wp.vec2  # m: the grid's corner (the box's lower x, y)
+    height_cell: float  # m: the cells' size; 0: no grid (a moving mesh)
+    height_cells_x: int
+    height_cells_y: int
+    height_start: int
 
 
 @wp.struct
@@ -137,6 +145,40 @@ class Colliders:
     count: int  # meshes
     meshes: wp.array(dtype=MeshRecord)  # (count,)
     floor: float  # m: the flat ground plane under them all (ground_height, or below a terrain's lowest point)
+    heights: wp.array(dtype=float)  # m: the meshes' height grids (MeshRecord.height_start)
+
+
+#: Most height-grid cells :func:`clears_mesh` reads; a larger step queries the mesh.
+HEIGHT_CELLS_MAX = wp.constant(16)
+#: m: how far a step's box reaches past its cells' bound in :func:`clears_mesh` (float32 rounding
+#: of the cell index and of the BVH's distances).
+HEIGHT_MARGIN = wp.constant(1.0e-3)
+
+
+@wp.func
+def clears_mesh(colliders: Colliders, rec: MeshRecord, lo: wp.vec3, hi: wp.vec3) -> bool:
+    """Whether the box ``lo`` .. ``hi`` (m; a step's, grown by its reach) lies wholly above mesh
+    ``rec``: its bottom higher than every triangle under it, by the mesh's coarse height grid. Then
+    no point of the mesh lies within the reach of the step's end, and the closest-point query
+    would find nothing: the query is skipped (the same contact, for a fraction of its cost)."""
+    cell = rec.height_cell
+    if cell <= 0.0:
+        return False
+    o = rec.height_origin
+    nx = rec.height_cells_x
+    ny = rec.height_cells_y
+    i0 = wp.clamp(int(wp.floor((lo[0] - HEIGHT_MARGIN - o[0]) / cell)), 0, nx - 1)
+    i1 = wp.clamp(int(wp.floor((hi[0] + HEIGHT_MARGIN - o[0]) / cell)), 0, nx - 1)
+    j0 = wp.clamp(int(wp.floor((lo[1] - HEIGHT_MARGIN - o[1]) / cell)), 0, ny - 1)
+    j1 = wp.clamp(int(wp.floor((hi[1] + HEIGHT_MARGIN - o[1]) / cell)), 0, ny - 1)
+    if (i1 - i0 + 1) * (j1 - j0 + 1) > HEIGHT_CELLS_MAX:
+        return False
+    bottom = lo[2] - HEIGHT_MARGIN
+    for j in range(j0, j1 + 1):
+        for i in range(i0, i1 + 1):
+            if colliders.heights[rec.height_start + j * nx + i] >= bottom:
+                return False
+    return True
 
 
 @wp.func
@@ -233,7 +275,8 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
     <= 0, linear in between from its value at the start; or the reference point crossing a face
     within the step (``mesh_query_ray`` along p0 -> p1, a collider thinner than a step; only
     where a surface lies within the reach of p1, which the path's every point is within). A step
-    whose box, grown by the reach, misses a mesh's bounding box queries nothing of it."""
+    whose box, grown by the reach, misses a mesh's bounding box, or lies above the mesh's coarse
+    height bound there (:func:`clears_mesh`), queries nothing of it."""
     best = Contact()
     best.hit = 0
     best.fraction = 2.0
@@ -258,6 +301,8 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
             continue
         if hi[0] < rec.lower[0] or hi[1] < rec.lower[1] or hi[2] < rec.lower[2]:
             continue
+        if clears_mesh(colliders, rec, lo, hi):
+            continue  # high above the mesh where it is: nothing within the reach
         mesh = rec.mesh
         hit = int(0)
         f = float(2.0)

@@ -140,6 +140,8 @@ class ColliderSet:
     floor: float = 0.0
     #: Per mesh its lightfall.pile.ColliderMotion (time samples), or None: static.
     motions: list = field(default_factory=list)
+    #: Per mesh its coarse height bound (:func:`height_grid`: cell size, heights), None when moving.
+    height_grids: list = field(default_factory=list)
 
     @classmethod
     def none(cls) -> "ColliderSet":
@@ -160,6 +162,8 @@ class ColliderSet:
         self.triangle_counts.append(int(len(t)))
         used = np.asarray(vertices, dtype=np.float64)[np.unique(t)]
         self.boxes.append((used.min(axis=0), used.max(axis=0)))
+        # a moving mesh's points change every step: no height bound (it is queried wherever its box is)
+        self.height_grids.append(None if motion is not None else height_grid(vertices, t, *self.boxes[-1]))
         self.shadows.append(bool(shadows_wind))
         if terrain:
             self.floor = min(self.floor, float(np.min(np.asarray(vertices)[:, 2])))
@@ -172,9 +176,19 @@ class ColliderSet:
         c = Colliders()
         c.count = len(self.meshes)
         records = []
-        for mesh, response, angle, (lo, hi), shadow, motion in zip(self.meshes, self.responses, self.friction_angles,
-                                                                   self.boxes, self.shadows, self.motions):
+        heights = []
+        start = 0
+        for mesh, response, angle, (lo, hi), shadow, motion, grid in zip(
+                self.meshes, self.responses, self.friction_angles, self.boxes, self.shadows, self.motions,
+                self.height_grids):
             r = MeshRecord()
+            r.height_origin = wp.vec2(float(lo[0]), float(lo[1]))
+            r.height_cell, r.height_cells_x, r.height_cells_y, r.height_start = 0.0, 1, 1, 0
+            if grid is not None:
+                cell, h = grid
+                r.height_cell, r.height_cells_y, r.height_cells_x, r.height_start = float(cell), *h.shape, start
+                heights.append(h.reshape(-1))
+                start += h.size
             r.mesh = wp.uint64(mesh.id)
             r.response = int(response)
             r.slide_cos = float(np.cos(np.radians(angle)))
@@ -185,7 +199,50 @@ class ColliderSet:
             records.append(r)
         c.meshes = wp.array(records or [MeshRecord()], dtype=MeshRecord, device=device)
         c.floor = float(self.floor)
+        c.heights = wp.array(np.concatenate(heights) if heights else np.zeros(1, np.float32), dtype=float,
+                             device=device)
         return c
+
+
+#: Cells along the longer side of a mesh's height grid per square root of its triangles (at
+#: most HEIGHT_GRID_CELLS): a few triangles a cell.
+HEIGHT_GRID_DENSITY = 0.25
+HEIGHT_GRID_CELLS = 256
+
+
+def height_grid(vertices, triangles, lower, upper) -> tuple[float, np.ndarray]:
+    """A mesh's coarse height bound, built once: (cell size (m), heights (ny, nx) float32, m)
+    over a grid of square cells from the box corner ``lower`` (x, y) covering the box to
+    ``upper``, each cell the highest vertex of the triangles whose xy bounding box overlaps it
+    (rounded up to float32; -inf where none does): no point of the mesh above a cell lies higher
+    (lightfall.kernels.landing.clears_mesh skips the mesh's queries for a step above it)."""
+    v = np.asarray(vertices, dtype=np.float64)
+    tri = v[np.asarray(triangles, dtype=np.int64).reshape(-1, 3)]
+    extent = max(float(upper[0] - lower[0]), float(upper[1] - lower[1]), 1.0e-6)
+    n = int(np.clip(HEIGHT_GRID_DENSITY * np.sqrt(len(tri)), 1, HEIGHT_GRID_CELLS))
+    cell = extent / n
+    nx = int((upper[0] - lower[0]) // cell) + 1
+    ny = int((upper[1] - lower[1]) // cell) + 1
+    lo = tri[:, :, :2].min(axis=1)
+    hi = tri[:, :, :2].max(axis=1)
+    top = tri[:, :, 2].max(axis=1)
+    i0 = np.clip(np.floor((lo[:, 0] - lower[0]) / cell), 0, nx - 1).astype(np.int64)
+    i1 = np.clip(np.floor((hi[:, 0] - lower[0]) / cell), 0, nx - 1).astype(np.int64)
+    j0 = np.clip(np.floor((lo[:, 1] - lower[1]) / cell), 0, ny - 1).astype(np.int64)
+    j1 = np.clip(np.floor((hi[:, 1] - lower[1]) / cell), 0, ny - 1).astype(np.int64)
+    heights = np.full((ny, nx), -np.inf)
+    span = 3  # triangles over at most span + 1 cells a side at once; larger ones one by one
+    small = (i1 - i0 <= span) & (j1 - j0 <= span)
+    for di in range(span + 1):
+        for dj in range(span + 1):
+            m = small & (i0 + di <= i1) & (j0 + dj <= j1)
+            np.maximum.at(heights, (j0[m] + dj, i0[m] + di), top[m])
+    for k in np.flatnonzero(~small):
+        block = heights[j0[k]:j1[k] + 1, i0[k]:i1[k] + 1]
+        np.maximum(block, top[k], out=block)
+    h32 = heights.astype(np.float32)
+    h32 = np.where(h32.astype(np.float64) < heights, np.nextafter(h32, np.float32(np.inf)), h32)
+    return cell, h32
 
 
 def scene_colliders(scene, device) -> ColliderSet | None:

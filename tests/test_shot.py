@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from lightfall.colliders import ColliderSet, heightfield_triangles
+from lightfall.colliders import ColliderSet, height_grid, heightfield_triangles
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags
 from lightfall.kernels.landing import Outline, Response
@@ -738,3 +738,35 @@ def test_source_instancer_problems_one_line_each(tmp_path):
         line = scene_problem(folder, BASE)
         assert "\n" not in line and message in line, (name, line)
         assert "'/Tree/Leaves'" in line, line
+
+
+def test_height_grid_bounds_every_point_of_the_mesh():
+    """A mesh's coarse height grid (what lets a step high above it skip its queries) lies on or
+    above every point of every triangle over each cell, for a rough height field and for a few
+    large triangles spanning many cells, and it is not far above the surface where the
+    triangles are small."""
+    rng = np.random.default_rng(3)
+    n = 121
+    h = rng.normal(0.0, 0.3, (n, n)) + np.linspace(0.0, 2.0, n)[:, None]
+    v, t = heightfield_triangles(h, (-6.0, 3.0), 0.1)
+    big_v = np.array([[-6.0, 3.0, 5.0], [6.0, 3.0, 4.0], [-6.0, 15.0, 6.5]])
+    v = np.vstack([v, big_v])
+    t = np.vstack([t, [[len(v) - 3, len(v) - 2, len(v) - 1]]])
+    lo, hi = v.min(axis=0), v.max(axis=0)
+    cell, heights = height_grid(v, t, lo, hi)
+    ny, nx = heights.shape
+    assert heights.dtype == np.float32 and nx * cell >= hi[0] - lo[0] and ny * cell >= hi[1] - lo[1]
+    k = rng.integers(0, len(t) - 1, 100_000)  # the height field's triangles
+    k[:2000] = len(t) - 1  # the large triangle
+    w = rng.dirichlet([1.0, 1.0, 1.0], len(k))
+    p = np.einsum("kj,kjd->kd", w, v[t[k]])
+    i = np.clip(np.floor((p[:, 0] - lo[0]) / cell), 0, nx - 1).astype(int)
+    j = np.clip(np.floor((p[:, 1] - lo[1]) / cell), 0, ny - 1).astype(int)
+    assert np.all(p[:, 2] <= heights[j, i])
+    # without the large triangle the bound follows the field: within its roughness over a cell
+    cell, heights = height_grid(v[:-3], t[:-1], v[:-3].min(axis=0), v[:-3].max(axis=0))
+    small = np.arange(len(k)) >= 2000
+    i = np.clip(np.floor((p[small, 0] - lo[0]) / cell), 0, heights.shape[1] - 1).astype(int)
+    j = np.clip(np.floor((p[small, 1] - lo[1]) / cell), 0, heights.shape[0] - 1).astype(int)
+    gap = heights[j, i] - p[small, 2]
+    assert np.all(gap >= 0.0) and np.median(gap) < 4 * 0.3
