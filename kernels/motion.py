@@ -48,7 +48,10 @@ the velocity it is released with, then its first segment starts where it is, lik
 
 The step is one kernel, :func:`advance_kernel`, built per set of CUDA options (fast math, a
 register cap) and for the flat ground or the user's shot (meshes, a wind volume) in a module of
-its own; the flag bits are :mod:`lightfall.kernels.flags`.
+its own; the flag bits are :mod:`lightfall.kernels.flags`. The common step (a flying body whose
+step ends inside its segment: :func:`flying_step`) comes first, every other step
+(:func:`advance_rest`) after; on the flat ground the two may also run as two launches
+(lightfall.types.LaunchOptions.split), so that the common step's kernel stays small.
 """
 
 import functools
