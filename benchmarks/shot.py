@@ -1,7 +1,9 @@
 """The step's rate inside a shot: a terrain of 1e5 and 1e6 triangles (wp.Mesh) and a wind
 volume (wp.Volume), side by side with the flat ground, in one run (body-steps/s).
 
-``python -m benchmarks.shot [--device cpu] [--bodies N] [--frames F] [--repeat R] [--out DIR]``
+``python -m benchmarks.shot [--device cpu] [--bodies N] [--frames F] [--repeat R] [--out DIR]``;
+``python -m benchmarks.shot --queries``: how many of the window's flying steps query the terrain
+(:func:`query_share`).
 
 The same bodies (mixed regimes and sizes, lightfall's benchmark population) are released from
 0.5 to 6 m above the ground over 100 m x 100 m at t = 0; each figure times frames 2 .. F + 2
@@ -141,5 +143,61 @@ def main(argv=None) -> dict:
     return result
 
 
+def query_share(bodies: int = 20_000, frames: int = 24, triangles: int = 1_000_000, device="cpu") -> dict:
+    """How many of the shot's flying steps query the terrain: the window of :func:`main` (frames
+    2 .. frames + 2) over the height-field terrain, counted from the state after each step
+    (one substep a frame: a step runs from one frame's position to the next). A flying step
+    queries the mesh when its box, grown by the reach (the outline's half extents plus the
+    step's travel plus 1 mm, as lightfall.kernels.landing.find_contact), meets the mesh's
+    bounding box, unless it clears the mesh's height grid there (clears_mesh's test, redone
+    here in NumPy). ``python -m benchmarks.shot --queries``."""
+    from lightfall.colliders import ColliderSet
+    from lightfall.database import load_database
+    from lightfall.kernels.flags import BodyFlags
+
+    v, t = terrain(triangles)
+    cs = ColliderSet(floor=-2.0)
+    cs.add(v, t, device=device, terrain=True)
+    cell, heights = cs.height_grids[0]
+    box_lo, box_hi = cs.boxes[0]
+    ny, nx = heights.shape
+    sim = make_simulator(bodies, load_database(), device, colliders=cs)
+    half = sim.model.body_half_size.numpy()
+    margin = 1.0e-3  # lightfall.kernels.landing.HEIGHT_MARGIN
+    counts = {"flying": 0, "in_box": 0, "clears_grid": 0, "settling": 0}
+    p0, f0 = sim.state.position.numpy().copy(), sim.state.flags.numpy().copy()
+    for frame in range(frames + 2):
+        sim.step()
+        p1, f1 = sim.state.position.numpy().copy(), sim.state.flags.numpy().copy()
+        if frame >= 2:
+            flying = ((f0 & (BodyFlags.LANDED | BodyFlags.SETTLING)) == 0) & ((f0 & BodyFlags.RELEASED) != 0)
+            reach = half[:, 0] + half[:, 1] + np.linalg.norm(p1 - p0, axis=1) + 1.0e-3
+            lo = np.minimum(p0, p1) - reach[:, None]
+            hi = np.maximum(p0, p1) + reach[:, None]
+            in_box = np.all(lo <= box_hi, axis=1) & np.all(hi >= box_lo, axis=1)
+            i0, i1, j0, j1 = (np.clip(np.floor((x - o) / cell), 0, m - 1).astype(int) for x, o, m in (
+                (lo[:, 0] - margin, box_lo[0], nx), (hi[:, 0] + margin, box_lo[0], nx),
+                (lo[:, 1] - margin, box_lo[1], ny), (hi[:, 1] + margin, box_lo[1], ny)))
+            top = np.full(len(p1), -np.inf)
+            for di in range(4):
+                for dj in range(4):
+                    cover = (i0 + di <= i1) & (j0 + dj <= j1)
+                    top = np.where(cover, np.maximum(top, heights[np.minimum(j0 + dj, ny - 1), np.minimum(i0 + di, nx - 1)]),
+                                   top)
+            clears = ((i1 - i0 + 1) * (j1 - j0 + 1) <= 16) & (lo[:, 2] - margin > top)
+            counts["flying"] += int(flying.sum())
+            counts["in_box"] += int((flying & in_box).sum())
+            counts["clears_grid"] += int((flying & in_box & clears).sum())
+            counts["settling"] += int(((f0 & BodyFlags.SETTLING) != 0).sum())
+        p0, f0 = p1, f1
+    return dict(counts, bodies=bodies, frames=frames, triangles=int(cs.triangle_counts[0]), cells=[nx, ny],
+                cell_m=float(cell))
+
+
 if __name__ == "__main__":
-    main()
+    import sys
+
+    if "--queries" in sys.argv[1:]:
+        print(json.dumps(query_share(), indent=2))
+    else:
+        main()
