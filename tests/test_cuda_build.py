@@ -7,6 +7,8 @@ import importlib
 import pytest
 import warp as wp
 
+from benchmarks.kernel_build import build
+from lightfall.kernels.motion import SPLIT_PARTS
 from lightfall.types import LaunchOptions
 
 #: An ahead-of-time build takes seconds a module: in the full suite, not the quick one.
@@ -36,3 +38,16 @@ def test_advance_kernel_variants_compile_for_sm90(tmp_path):
         out = tmp_path / str(i)
         wp.compile_aot_module(kernel.module, arch=90, module_dir=str(out))
         assert any(p.suffix == ".cubin" for p in out.iterdir())
+
+
+def test_split_step_kernels_compile_for_sm90(tmp_path):
+    """The split step's kernels (LaunchOptions.split 'mark' and 'queue'), each a module of its
+    own: the common step's kernel fits the flat step's default cap of 64 registers with no local
+    memory (no spills: the point of running it on its own)."""
+    wp.init()
+    for split in ("mark", "queue"):
+        first, rest = SPLIT_PARTS[split]
+        options = LaunchOptions(split=split)
+        common = build(options, 90, False, first)
+        assert common["registers"] <= 64 and common["local_bytes"] == 0, (split, common)
+        assert build(options, 90, False, rest)["code_bytes"] > common["code_bytes"]
