@@ -1576,16 +1576,27 @@ FLYING_MASK = wp.constant(int(FLAG_RELEASED | FLAG_TRANSIENT | FLAG_SETTLING | F
 
 @wp.func
 def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
-                launch: Launch, colliders: Any, volume: Any) -> int:
+                launch: Launch, colliders: Any, volume: Any, pile: PileInput) -> int:
     """The common step, on its own so that it stays small: a released body flying over the flat
     ground in still air whose step ends inside its segment and above the ground (its segment's
-    path at the step's end, the splice offset turning out, the flutter's drift). Returns 1 with
-    the step written; 0, having written nothing, for every other step (a splice, a touchdown, a
-    transient, a settle, the wind, meshes, a volume: :func:`advance_rest`'s). The same
-    functions as advance_rest's path in the same order: the same results."""
-    if (flags_in & FLYING_MASK) != FLAG_RELEASED or wind.enabled != 0:
-        return 0
+    path at the step's end, the splice offset turning out, the flutter's drift); and the steps
+    in which nothing moves (a body not released yet, a landed one outside a pile). Returns 1
+    with the step written; 0, having written nothing, for every other step (a splice, a
+    touchdown, a transient, a settle, the wind, meshes, a volume, a pile's resting bodies:
+    :func:`advance_rest`'s). The same functions as advance_rest's path in the same order: the
+    same results."""
     if mesh_count(colliders) > 0 or volume_enabled(volume) != 0:
+        return 0
+    if (flags_in & (FLAG_RELEASED | FLAG_LANDED | FLAG_SETTLING)) == 0:
+        if release_step(i, flags_in, bodies, launch) < 0.0:
+            return 1  # not released by the step's end: nothing moves
+        return 0
+    if (flags_in & FLAG_LANDED) != 0 and pile.records.shape[0] == 0:
+        if launch.write_output != 0:
+            bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+            bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+        return 1  # at rest
+    if (flags_in & FLYING_MASK) != FLAG_RELEASED or wind.enabled != 0:
         return 0
     s = load_step(i, flags_in, launch.dt, bodies, db)
     if s.tau >= s.dur:
@@ -1618,7 +1629,7 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
     a NoColliders: the flat ground), ``volume`` the user's wind volume added to the wind (a
     VolumeWind, or a NoVolume). The common step first (:func:`flying_step`), the rest after."""
     flags_in = bodies.flags[i]
-    if flying_step(i, flags_in, bodies, db, consts, wind, launch, colliders, volume) != 0:
+    if flying_step(i, flags_in, bodies, db, consts, wind, launch, colliders, volume, pile) != 0:
         return
     advance_rest(i, flags_in, bodies, db, consts, wind, launch, colliders, volume, pile)
 
@@ -1708,7 +1719,7 @@ def _advance_flying(bodies: Bodies, db: Database, consts: MotionConstants, wind:
     (:func:`flying_step`); every other body marked FLAG_DEFERRED for :func:`_advance_deferred`."""
     i = wp.tid()
     flags_in = bodies.flags[i]
-    if flying_step(i, flags_in, bodies, db, consts, wind, launch, NoColliders(), NoVolume()) == 0:
+    if flying_step(i, flags_in, bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile) == 0:
         bodies.flags[i] = flags_in | FLAG_DEFERRED
 
 
@@ -1731,7 +1742,7 @@ def _advance_flying_queue(bodies: Bodies, db: Database, consts: MotionConstants,
     (:func:`flying_step`); every other body's index appended to ``queue`` (``queued[0]``
     entries, zero before the launch) for :func:`_advance_queued`."""
     i = wp.tid()
-    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume()) == 0:
+    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile) == 0:
         queue[wp.atomic_add(queued, 0, 1)] = i
 
 
