@@ -183,14 +183,16 @@ UNCAPPED_REGISTERS = 128
 #: (benchmarks/advance_tuning.py, docs/performance.md); the shot variant keeps the compiler's
 #: choice (about 204 registers: a cap of 64 would spill most of them).
 DEFAULT_REGISTER_CAPS = {False: 64, True: 0}
+#: The ways of LaunchOptions.split.
+SPLITS = ("none", "mark", "queue")
 
 
 @config_dataclass("options.")
 class LaunchOptions:
     """How the GPU builds and launches the advance kernel
     (:func:`lightfall.kernels.motion.advance_kernel`). Each (fast math, register cap) pair is a
-    kernel module of its own, built on first use. The CPU backend ignores all three: its results
-    do not depend on them. benchmarks/advance_tuning.py times the choices side by side
+    kernel module of its own, built on first use. The CPU backend ignores the first three, and
+    no option changes a result. benchmarks/advance_tuning.py times the choices side by side
     (docs/performance.md has the figures) and benchmarks/kernel_build.py shows what each
     compiles to."""
 
@@ -205,6 +207,24 @@ class LaunchOptions:
     #: x registers (max_registers, or 128 uncapped; allocated in steps of 8) at most a
     #: multiprocessor's 65536.
     block_dim: int = 256
+    #: The flat step as two launches (lightfall.kernels.motion.SPLIT_PARTS): the common step (a
+    #: flying body in still air whose step ends inside its segment) in a kernel of its own,
+    #: small enough to run at a high occupancy, then every other step (splices, the release,
+    #: transients, landing, settles, piles, wind) in a second: ``"mark"`` over every body (those
+    #: the first marked in their flags), ``"queue"`` over the bodies the first queued; ``"none"``
+    #: one launch, the common step first. Same results every way (also on the CPU, which honours
+    #: it); the shot variant always takes one launch.
+    split: str = "none"
+    #: Register cap of a split step's second launch (the rare steps), 0 for none; None: the
+    #: first launch's (:meth:`register_cap`).
+    rest_max_registers: int | None = None
+
+    @field_validator("split", mode="before")
+    @classmethod
+    def _split(cls, value):
+        if value not in SPLITS:
+            raise fail(f"{value!r} is not allowed; allowed: {', '.join(map(repr, SPLITS))}")
+        return value
 
     @field_validator("fast_math", mode="before")
     @classmethod
@@ -213,7 +233,7 @@ class LaunchOptions:
             raise fail(f"{value!r} is not allowed; allowed: True or False")
         return value
 
-    @field_validator("max_registers", mode="before")
+    @field_validator("max_registers", "rest_max_registers", mode="before")
     @classmethod
     def _cap(cls, value):
         if value is not None and (isinstance(value, bool) or not isinstance(value, int) or not 0 <= value <= 255):
@@ -226,6 +246,11 @@ class LaunchOptions:
         variant's default (:data:`DEFAULT_REGISTER_CAPS`; ``shot``: the variant with meshes or a
         wind volume)."""
         return DEFAULT_REGISTER_CAPS[bool(shot)] if self.max_registers is None else self.max_registers
+
+    def rest_register_cap(self, shot: bool) -> int:
+        """The cap of a split step's second launch: ``rest_max_registers``, or for None
+        :meth:`register_cap`'s."""
+        return self.register_cap(shot) if self.rest_max_registers is None else self.rest_max_registers
 
     @field_validator("block_dim", mode="before")
     @classmethod
