@@ -330,7 +330,7 @@ def cost(args) -> dict:
         out[key] = {"settling_step_s_max": round(max(times[2:]), 3), "settling_step_s_median": round(float(np.median(times[2:])), 3),
                     "resting_step_s_median": round(float(np.median(rest)), 3), "landed_share": round(landed, 3)}
         if with_pile:
-            out[key]["grid_bodies"] = pile.count
+            out[key]["grid_bodies"] = pile.resting()
             out[key]["host_build_commit_s"] = _time_host(pile)
         del sim, model
     return out

@@ -1549,8 +1549,11 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
     flags_in = bodies.flags[i]
     if (flags_in & (FLAG_LANDED | FLAG_SETTLING)) != 0 and pile.records.shape[0] > 0:
         # the pile (lightfall.kernels.pile): a resting body pushed, carried or lifted again
-        r = resting_step(pile.records[0], i, bodies.position[i], bodies.orientation[i], bodies.omega[i], colliders, wind.enabled,
-                         wind.grid, wind.origin, wind.cell_size, launch.dt, consts.blend_fraction)
+        r = resting_step(pile.records[0], i, int((flags_in & FLAG_LANDED) != 0), bodies.position[i],
+                         bodies.orientation[i], bodies.omega[i], colliders, wind.enabled, wind.grid, wind.origin,
+                         wind.cell_size, consts.jets,
+                         float(launch.clock[0] * launch.substeps + launch.substep) * launch.dt, launch.dt,
+                         consts.blend_fraction)
         if r.moved != 0:
             bodies.segment_origin[i] = bodies.segment_origin[i] + (r.point - bodies.position[i])
             bodies.position[i] = r.point

@@ -5,7 +5,7 @@ A body in the pile has a *rest pose*: where its settle (lightfall.kernels.landin
 rest poses of the previous step are the pile's contact structure: ``rest_point`` /
 ``rest_quat`` / ``rest_rank`` (the step of the body's contact, -1 for a body not in the pile),
 indexed by the model's slot, with a ``wp.HashGrid`` over the rest points of the bodies in the
-pile (rebuilt every frame; lightfall.pile.PileState). A settling body reads only those arrays
+pile (rebuilt on the device at a frame's start when a rest pose changed; lightfall.pile.PileState). A settling body reads only those arrays
 and writes its own rest pose into the ``next_*`` arrays, which the host copies over the read
 ones after each step: every body reads the same data whatever the launch's split into CPU
 ranges or the order its threads run, and the result depends on no write order.
@@ -32,7 +32,11 @@ import warp as wp
 
 from lightfall.kernels.landing import (OUTLINE_ELLIPSE, Colliders, NoColliders, SettlePose, outline_support,
                                        settle_pose_on)
+from lightfall.kernels.transient import Jet, jets_velocity
 from lightfall.kernels.wind import wind_bilinear, wind_cell
+
+#: The hash grid's group of the bodies in the pile (the others: group 1, never visited).
+PILE_GROUP = wp.constant(0)
 
 
 @wp.struct
@@ -41,7 +45,7 @@ class Pile:
     arrays in the model's slots, whole: a CPU range's launch reads every body's)."""
 
     enabled: int  # != 0: bodies stack, re-lift and are pushed by moving colliders
-    grid: wp.uint64  # wp.HashGrid over compact_point
+    grid: wp.uint64  # wp.HashGrid over rest_point, grouped: group 0 the bodies in the pile
     radius: float  # m: the grid's query radius (the largest two outline reaches, plus slack)
     first: int  # the launch's first slot (a CPU range's start)
     max_tilt_tan: float  # tan of the steepest rest plane on other bodies
@@ -54,15 +58,18 @@ class Pile:
     half_size: wp.array(dtype=wp.vec2)  # m
     outline: wp.array(dtype=wp.uint8)
     threshold: wp.array(dtype=float)  # m/s: the friction velocity u* that re-lifts the body (<= 0: never)
+    jet_ustar: float  # a jet's friction velocity per its air speed at the body (rest_step's jets)
     # Data in (the previous step's rest poses):
     rest_point: wp.array(dtype=wp.vec3)  # m: rest position (mid-surface centre)
     rest_quat: wp.array(dtype=wp.quat)
     rest_rank: wp.array(dtype=wp.int32)  # step of the contact; -1: not in the pile
-    compact_slot: wp.array(dtype=wp.int32)  # (M,) slot of each grid point
+    support: wp.array(dtype=wp.int32)  # slot of the body a body's rest plane lies on most (-1: its base)
     # Data out (this step's):
     next_point: wp.array(dtype=wp.vec3)
     next_quat: wp.array(dtype=wp.quat)
     next_rank: wp.array(dtype=wp.int32)
+    next_support: wp.array(dtype=wp.int32)  # each body's own support (support itself but in a probe)
+    changed: wp.array(dtype=wp.int32)  # (1,) set to 1 by a step that writes the next arrays
 
 
 @wp.struct
@@ -76,10 +83,13 @@ class PileInput:
 
 @wp.struct
 class RestPlane:
-    """A body's rest plane: a point of it under the footprint's centre (m) and its unit normal."""
+    """A body's rest plane: a point of it under the footprint's centre (m) and its unit normal;
+    ``support`` the slot of the body below that sets the highest of its probes' heights (-1:
+    none, the base)."""
 
     point: wp.vec3
     normal: wp.vec3
+    support: int
 
 
 @wp.struct
@@ -219,11 +229,20 @@ def footprint_probe(p: wp.vec3, ex: wp.vec3, ey: wp.vec3, k: int) -> wp.vec3:
 
 
 @wp.func
-def lies_beneath(pile: Pile, j: int, gi: int, rank: int, id_i: int) -> bool:
-    """Whether resting slot ``j`` is one body slot ``gi`` (contact rank ``rank``, id ``id_i``)
-    can rest on: another body, at rest, landed before it (:func:`is_below`)."""
+def lies_beneath(pile: Pile, j: int, gi: int, rank: int, id_i: int, p: wp.vec3, reach: float) -> bool:
+    """Whether resting slot ``j`` is one body slot ``gi`` (contact rank ``rank``, id ``id_i``,
+    its footprint's centre ``p`` and outline ``reach``, m) can rest on: another body, at rest,
+    landed before it (:func:`is_below`), near enough horizontally for the outlines to overlap
+    (their centres no farther apart than the two reaches: every other test would fail)."""
+    if j == gi:
+        return False
     r_j = pile.rest_rank[j]
-    return j != gi and r_j >= 0 and is_below(r_j, pile.body_id[j], rank, id_i)
+    if r_j < 0 or not is_below(r_j, pile.body_id[j], rank, id_i):
+        return False
+    d = pile.rest_point[j] - p
+    half_j = pile.half_size[j]
+    r = reach + wp.max(half_j[0], half_j[1])
+    return d[0] * d[0] + d[1] * d[1] <= r * r
 
 
 @wp.func
@@ -245,11 +264,13 @@ def rest_plane(pile: Pile, gi: int, rank: int, p: wp.vec3, q: wp.quat, base_poin
         s = footprint_probe(p, ex, ey, k)
         h[k] = plane_height(base_point, base_normal, s[0], s[1]) + lift_base
     n_i = up_normal(q)
-    query = wp.hash_grid_query(pile.grid, p, pile.radius)
-    idx = int(0)
-    while wp.hash_grid_query_next(query, idx):
-        j = pile.compact_slot[idx]
-        if not lies_beneath(pile, j, gi, rank, id_i):
+    reach = wp.max(half[0], half[1])
+    support = int(-1)
+    top = float(-1.0e30)  # the highest probe height a body below gave
+    query = wp.hash_grid_query(pile.grid, p, pile.radius, PILE_GROUP)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if not lies_beneath(pile, j, gi, rank, id_i, p, reach):
             continue
         p_j = pile.rest_point[j]
         q_j = pile.rest_quat[j]
@@ -257,12 +278,19 @@ def rest_plane(pile: Pile, gi: int, rank: int, p: wp.vec3, q: wp.quat, base_poin
         half_j = pile.half_size[j]
         o_j = int(pile.outline[j])
         gap = 0.5 * (t_i + pile.thickness[j]) / n_j[2]
+        best = float(-1.0e30)
         if inside_outline(p_j, q_j, half_j, o_j, n_j, p[0], p[1]):
-            hc = wp.max(hc, plane_height(p_j, n_j, p[0], p[1]) + gap)
+            best = plane_height(p_j, n_j, p[0], p[1]) + gap
+            hc = wp.max(hc, best)
         for k in range(4):
             s = footprint_probe(p, ex, ey, k)
             if inside_outline(p_j, q_j, half_j, o_j, n_j, s[0], s[1]):
-                h[k] = wp.max(h[k], plane_height(p_j, n_j, s[0], s[1]) + gap)
+                z = plane_height(p_j, n_j, s[0], s[1]) + gap
+                h[k] = wp.max(h[k], z)
+                best = wp.max(best, z)
+        if best > top or (best == top and j < support):
+            top = best
+            support = j
     # the fit: slopes along the footprint's axes, the height their mean
     ux = wp.vec2(ex[0], ex[1])
     uy = wp.vec2(ey[0], ey[1])
@@ -286,10 +314,9 @@ def rest_plane(pile: Pile, gi: int, rank: int, p: wp.vec3, q: wp.quat, base_poin
         up = wp.max(up, -ca)
     else:
         up = wp.max(up, plane_height(base_point, base_normal, p[0], p[1]) + lift_base - c0[2])
-    query = wp.hash_grid_query(pile.grid, p, pile.radius)
-    while wp.hash_grid_query_next(query, idx):
-        j = pile.compact_slot[idx]
-        if not lies_beneath(pile, j, gi, rank, id_i):
+    query = wp.hash_grid_query(pile.grid, p, pile.radius, PILE_GROUP)
+    while wp.hash_grid_query_next(query, j):
+        if not lies_beneath(pile, j, gi, rank, id_i, p, reach):
             continue
         p_j = pile.rest_point[j]
         q_j = pile.rest_quat[j]
@@ -303,6 +330,7 @@ def rest_plane(pile: Pile, gi: int, rank: int, p: wp.vec3, q: wp.quat, base_poin
     out = RestPlane()
     out.point = wp.vec3(c0[0], c0[1], c0[2] + up)
     out.normal = n
+    out.support = support
     return out
 
 
@@ -330,6 +358,8 @@ def pile_settle(pile: Pile, i: int, elapsed: float, settle_time: float, contact:
     pile.next_point[gi] = final.position
     pile.next_quat[gi] = final.orientation
     pile.next_rank[gi] = rank
+    pile.next_support[gi] = plane.support
+    pile.changed[0] = 1
     pose.at_rest = int(elapsed >= settle_time + pile.settle_extra)
     return pose
 
@@ -338,6 +368,7 @@ def pile_settle(pile: Pile, i: int, elapsed: float, settle_time: float, contact:
 def leave_pile(pile: Pile, i: int):
     """Launch body ``i`` leaves the pile (it moves again)."""
     pile.next_rank[pile.first + i] = -1
+    pile.changed[0] = 1
 
 
 @wp.func
@@ -373,23 +404,26 @@ class Disturb:
 
 
 @wp.func(inline=False)  # rare: kept out of the flying step's code
-def resting_step(pile: Pile, i: int, p: wp.vec3, q: wp.quat, omega: float, colliders: Any, wind_enabled: int,
-                 grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: float, dt: float,
-                 blend_fraction: float) -> Disturb:
-    """Launch body ``i`` resting at ``p``, ``q`` in one step of ``dt`` s: a moving collider that
-    reaches into it pushes it out and sets it moving at its velocity, plus a hop; one it lies on
-    carries it; a friction velocity above its threshold lifts it (:func:`wind_relift`). The
-    flight that follows starts with its splice blend, whose time constant blend_fraction pi /
-    ``omega`` (s) the hop's speed is set by."""
+def resting_step(pile: Pile, i: int, landed: int, p: wp.vec3, q: wp.quat, omega: float, colliders: Any,
+                 wind_enabled: int, grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: float,
+                 jets: wp.array(dtype=Jet), t: float, dt: float, blend_fraction: float) -> Disturb:
+    """Launch body ``i`` resting at ``p``, ``q`` (``landed`` != 0: at rest, else settling) in
+    one step of ``dt`` s from time ``t`` (s): a moving collider that reaches into it pushes it
+    out and sets it moving at its velocity, plus a hop; one it lies on carries it; a landed
+    body whose support left the pile falls again; a friction velocity above its threshold,
+    the wind's and the jets' (:func:`wind_relift`), lifts it. The flight that follows starts
+    with its splice blend, whose time constant blend_fraction pi / ``omega`` (s) the hop's
+    speed is set by."""
     gi = pile.first + i
     out = Disturb()
     out.go = 0
     out.moved = 0
     out.point = p
+    out.velocity = wp.vec3(0.0)
     half = pile.half_size[gi]
-    t = pile.thickness[gi]
+    t_i = pile.thickness[gi]
     flight_time = blend_fraction * wp.pi / omega
-    push = collider_push(colliders, p, q, half, int(pile.outline[gi]), t)
+    push = collider_push(colliders, p, q, half, int(pile.outline[gi]), t_i)
     if push.hit != 0:
         out.go = 1
         out.moved = 1
@@ -400,10 +434,22 @@ def resting_step(pile: Pile, i: int, p: wp.vec3, q: wp.quat, omega: float, colli
         out.moved = 1
         out.point = p + push.velocity * dt
         pile.next_point[gi] = pile.rest_point[gi] + push.velocity * dt
-    if wind_enabled != 0 and pile.threshold[gi] > 0.0:
-        u = wind_bilinear(grid, wind_cell(grid, origin, cell_size, p))
-        ustar = wp.length(wp.vec3(u[0], u[1], 0.0)) * pile.ustar_per_speed
-        r = wind_relift(pile, i, ustar, u, flight_time)
+        pile.changed[0] = 1
+    if landed != 0:
+        s = pile.support[gi]
+        if s >= 0:
+            if pile.rest_rank[s] < 0:  # what it lay on left: it falls (and lands again)
+                out.go = 1
+                return out
+    if pile.threshold[gi] > 0.0:
+        u = wp.vec3(0.0)
+        ustar = float(0.0)
+        if wind_enabled != 0:
+            u = wind_bilinear(grid, wind_cell(grid, origin, cell_size, p))
+            ustar = wp.length(wp.vec3(u[0], u[1], 0.0)) * pile.ustar_per_speed
+        u_jet = jets_velocity(jets, p, t)
+        ustar = ustar + wp.length(u_jet) * pile.jet_ustar
+        r = wind_relift(pile, i, ustar, u + u_jet, flight_time)
         if r.go != 0:
             out.go = 1
             out.velocity = r.velocity

@@ -1,8 +1,10 @@
 """Piles (host side; kernels in lightfall.kernels.pile, docs/design.md §20): the ``[pile]``
-table, the pile's device state (the rest poses, their hash grid, rebuilt each frame, and the
-double buffer a step reads and writes), the moving colliders (a ``[[collider]]`` whose USD prim
-has time-sampled points or transforms, read at every step's time code) and the settled pile
-written as a static PointInstancer.
+table, the pile's device state (the rest poses, their hash grid, rebuilt on the device when
+they changed, and the double buffer a step reads and writes), the moving colliders (a
+``[[collider]]`` whose USD prim has time-sampled points or transforms, brought on the device to
+every step's time code) and the settled pile written as a static PointInstancer. Every launch
+here reads its times and flags from device memory: a frame's launches, pile and moving
+colliders included, are captured as one CUDA graph.
 """
 
 from __future__ import annotations
@@ -18,6 +20,7 @@ from pydantic import Field
 
 from lightfall.assets import unique_temp
 from lightfall.errors import LightfallError
+from lightfall.kernels.landing import MeshRecord
 from lightfall.kernels.pile import Pile, PileInput
 from lightfall.validation import Config, Number
 
@@ -25,6 +28,10 @@ from lightfall.validation import Config, Number
 KARMAN = 0.40
 #: Gravity (m/s^2).
 GRAVITY = 9.81
+#: A jet's friction velocity on the ground per its air speed there: sqrt(c_f / 2) of a plane
+#: turbulent wall jet, c_f = 0.0315 Re^-0.182 (Launder & Rodi 1981) about 0.005 at Re 10^4-10^5
+#: (docs/design.md §20).
+JET_FRICTION = 0.05
 
 
 class PileConfig(Config):
@@ -108,23 +115,78 @@ def read_collider_motion(path: Path, prim: str | None, name: str) -> ColliderMot
     return ColliderMotion(np.asarray(times), np.stack(verts))
 
 
-def move_colliders(colliders, view, time_code: float, fps: float) -> None:
-    """Bring every moving mesh of ``colliders`` (a lightfall.colliders.ColliderSet) to
-    ``time_code``: its points and velocities updated in place and its BVH refit
-    (``wp.Mesh.refit``), its bounding box in the kernels' records (``view``, the Colliders)."""
-    moved = False
-    for k, motion in enumerate(colliders.motions):
-        if motion is None:
-            continue
-        mesh = colliders.meshes[k]
-        v, vel = motion.at(time_code, fps)
-        mesh.points.assign(np.ascontiguousarray(v, dtype=np.float32))
-        mesh.velocities.assign(np.ascontiguousarray(vel, dtype=np.float32))
-        mesh.refit()
-        colliders.boxes[k] = (v.min(axis=0), v.max(axis=0))
-        moved = True
-    if moved:
-        view.meshes = colliders.kernel_view(colliders.meshes[0].points.device).meshes
+class MovingColliders:
+    """The moving meshes of ``colliders`` (a lightfall.colliders.ColliderSet) on the device:
+    each one's time samples (times codes and vertices) uploaded once; :meth:`launch` brings
+    every one to a step's time code from the device clock, its points and velocities written,
+    its BVH refitted (``wp.Mesh.refit``) and its bounding box written into the kernels'
+    record (``view``, the Colliders, in place): graph-safe, no host value per step."""
+
+    def __init__(self, colliders, view, *, start_frame: float, fps: float):
+        self.view = view
+        self.start_frame, self.fps = float(start_frame), float(fps)
+        self.meshes = []
+        for k, motion in enumerate(colliders.motions):
+            if motion is None:
+                continue
+            mesh = colliders.meshes[k]
+            device = mesh.points.device
+            times = wp.array(np.asarray(motion.times, dtype=np.float32), dtype=float, device=device)
+            verts = wp.array(np.ascontiguousarray(motion.vertices.reshape(-1, 3), dtype=np.float32), dtype=wp.vec3,
+                             device=device)
+            self.meshes.append((k, mesh, times, verts, int(motion.vertices.shape[1])))
+
+    def launch(self, clock, substep: int, substeps: int) -> None:
+        """Every moving mesh at the end of substep ``substep`` of ``substeps`` of the frame
+        ``clock[0]`` (a device array): time code start_frame + clock + (substep + 1) / substeps."""
+        fraction = float((substep + 1) / substeps)
+        for k, mesh, times, verts, count in self.meshes:
+            wp.launch(_collider_at, dim=count, device=mesh.points.device,
+                      inputs=[times, verts, count, clock, fraction, self.start_frame, self.fps],
+                      outputs=[mesh.points, mesh.velocities])
+            mesh.refit()
+            wp.launch(_collider_box, dim=1, device=mesh.points.device, inputs=[mesh.points, k],
+                      outputs=[self.view.meshes])
+
+
+@wp.kernel
+def _collider_at(times: wp.array(dtype=float), verts: wp.array(dtype=wp.vec3), count: int,
+                 clock: wp.array(dtype=wp.int32), fraction: float, start_frame: float, fps: float,
+                 points: wp.array(dtype=wp.vec3), velocities: wp.array(dtype=wp.vec3)):
+    """Vertex v at the time code start_frame + clock + fraction (ColliderMotion.at on the device)."""
+    v = wp.tid()
+    tc = start_frame + float(clock[0]) + fraction
+    k_last = times.shape[0] - 1
+    if tc <= times[0]:
+        points[v] = verts[v]
+        velocities[v] = wp.vec3(0.0)
+        return
+    if tc >= times[k_last]:
+        points[v] = verts[k_last * count + v]
+        velocities[v] = wp.vec3(0.0)
+        return
+    k = int(0)
+    while k + 1 < k_last and times[k + 1] <= tc:
+        k += 1
+    w = (tc - times[k]) / (times[k + 1] - times[k])
+    a = verts[k * count + v]
+    b = verts[(k + 1) * count + v]
+    points[v] = a * (1.0 - w) + b * w
+    velocities[v] = (b - a) * (fps / (times[k + 1] - times[k]))
+
+
+@wp.kernel
+def _collider_box(points: wp.array(dtype=wp.vec3), k: int, records: wp.array(dtype=MeshRecord)):
+    """The bounding box of ``points`` into record ``k`` (one thread: a collider's few vertices)."""
+    lo = points[0]
+    hi = points[0]
+    for v in range(points.shape[0]):
+        lo = wp.min(lo, points[v])
+        hi = wp.max(hi, points[v])
+    rec = records[k]
+    rec.lower = lo
+    rec.upper = hi
+    records[k] = rec
 
 
 def threshold_friction_velocity(density, thickness, fluid_density: float, coefficient: float) -> np.ndarray:
@@ -134,14 +196,32 @@ def threshold_friction_velocity(density, thickness, fluid_density: float, coeffi
     return coefficient * np.sqrt(np.maximum(sigma, 0.0) * GRAVITY / fluid_density)
 
 
+def when(flag, work) -> None:
+    """Run ``work()`` where ``flag[0]`` (a (1,) int32 device array) is not 0: a conditional node
+    of the CUDA graph being captured (where the toolkit and driver have them), a read of host
+    memory on the CPU; else (a GPU launching without a graph, or no conditional nodes) always,
+    which every ``work`` here allows (the flag only saves work that would change nothing)."""
+    device = flag.device
+    if device.is_cpu or (device.is_capturing and wp.is_conditional_graph_supported()):
+        wp.capture_if(flag, on_true=work)
+    else:
+        work()
+
+
 class PileState:
     """The pile on the device for ``n`` bodies (arrays in the model's slots): the rest poses a
-    step reads (rest_*) and writes (next_*), the hash grid over the resting ones, rebuilt every
-    frame (:meth:`build`), and the kernels' :class:`~lightfall.kernels.pile.Pile` views."""
+    step reads (rest_*) and writes (next_*), the hash grid over the resting ones (grouped: the
+    bodies in the pile group 0), rebuilt at a frame's start when a rest pose changed since it
+    was built (:meth:`build`), the support each body rests on, and the kernels'
+    :class:`~lightfall.kernels.pile.Pile` views. Nothing is read back to the host: a run
+    whose bodies are all airborne launches nothing for the pile."""
+
+    #: Grid cells along z (the pile lies within a few of them; higher ones alias, filtered).
+    GRID_DIM_Z = 4
 
     def __init__(self, *, n: int, device, body_id, thickness, half_size, outline, threshold, config: PileConfig,
                  ustar_per_speed: float, start_frame: float = 1.0, fps: float = 24.0):
-        self.device = device
+        self.device = wp.get_device(device)
         self.n = n
         self.config = config
         self.start_frame, self.fps = float(start_frame), float(fps)
@@ -156,14 +236,21 @@ class PileState:
         self.next_point = wp.zeros(n, dtype=wp.vec3, device=device)
         self.next_quat = wp.zeros(n, dtype=wp.quat, device=device)
         self.next_rank = wp.full(n, -1, dtype=wp.int32, device=device)
-        self.compact_slot = wp.zeros(max(n, 1), dtype=wp.int32, device=device)
-        self.compact_point = wp.zeros(max(n, 1), dtype=wp.vec3, device=device)
-        self._mask = wp.zeros(n, dtype=wp.int32, device=device)
-        self._offsets = wp.zeros(n, dtype=wp.int32, device=device)
-        self.grid = wp.HashGrid(128, 128, 128, device=device)
+        self.support = wp.full(n, -1, dtype=wp.int32, device=device)
+        self._group = wp.ones(max(n, 1), dtype=wp.int32, device=device)
+        #: (1,) int32: a step wrote the next arrays (cleared by :meth:`commit`).
+        self.changed = wp.zeros(1, dtype=wp.int32, device=device)
+        #: (1,) int32: the rest poses changed since the grid was built (cleared by :meth:`build`).
+        self.stale = wp.zeros(1, dtype=wp.int32, device=device)
         reach = float(np.max(np.asarray(half_size, dtype=np.float64))) if n else 0.0
         #: Query radius (m): two of the largest outline reaches (half extents), and 2 cm of slack.
         self.radius = 2.0 * reach + 0.02
+        # cells along x and y: about one per body (a 10^6-body pile of 0.11 m cells over 110 m
+        # before it aliases), between 128 and 1024
+        dim = int(min(1024, max(128, 1 << max(0, math.ceil(math.log2(max(1.0, math.sqrt(n))))))))
+        self.grid = wp.HashGrid(dim, dim, self.GRID_DIM_Z, device=device)
+        self.grid.reserve(max(n, 1), with_groups=True)
+        self._build_grid()  # every body in group 1: a query finds nothing until one rests
         self._view = Pile()
         v = self._view
         v.enabled = 1 if config.stacking or config.relift else 0
@@ -173,6 +260,7 @@ class PileState:
         v.max_tilt_tan = math.tan(math.radians(config.max_tilt)) if config.stacking else 0.0
         v.settle_extra = float(config.settle_extra)
         v.ustar_per_speed = float(ustar_per_speed)
+        v.jet_ustar = JET_FRICTION if config.relift else 0.0
         v.hop = float(config.hop)
         v.body_id = arr(np.asarray(body_id, dtype=np.int32), wp.int32)
         v.thickness = arr(np.asarray(thickness, dtype=f32), float)
@@ -185,15 +273,15 @@ class PileState:
         self._probe_next = None
         self._bind(v, probe=False)
         self._views = {}
-        self.count = 0
 
     def _bind(self, v: Pile, probe: bool) -> None:
         v.rest_point, v.rest_quat, v.rest_rank = self.rest_point, self.rest_quat, self.rest_rank
-        v.compact_slot = self.compact_slot
+        v.support = self.support
         if probe:
-            v.next_point, v.next_quat, v.next_rank = self._probe_next
+            v.next_point, v.next_quat, v.next_rank, v.next_support, v.changed = self._probe_next
         else:
             v.next_point, v.next_quat, v.next_rank = self.next_point, self.next_quat, self.next_rank
+            v.next_support, v.changed = self.support, self.changed
 
     @staticmethod
     def off(device) -> PileInput:
@@ -216,7 +304,9 @@ class PileState:
                 if self._probe_next is None:
                     self._probe_next = (wp.zeros(self.n, dtype=wp.vec3, device=self.device),
                                         wp.zeros(self.n, dtype=wp.quat, device=self.device),
-                                        wp.zeros(self.n, dtype=wp.int32, device=self.device))
+                                        wp.zeros(self.n, dtype=wp.int32, device=self.device),
+                                        wp.zeros(self.n, dtype=wp.int32, device=self.device),
+                                        wp.zeros(1, dtype=wp.int32, device=self.device))
                 self._bind(v, probe=True)
             ref = PileInput()
             ref.records = wp.array([v], dtype=Pile, device=self.device)
@@ -224,35 +314,46 @@ class PileState:
         return self._views[key]
 
     def build(self) -> None:
-        """The hash grid over the rest points of the bodies in the pile (once a frame)."""
-        wp.launch(_pile_mask, dim=self.n, device=self.device, inputs=[self.rest_rank], outputs=[self._mask])
-        wp.utils.array_scan(self._mask, self._offsets, inclusive=False)
-        wp.launch(_pile_compact, dim=self.n, device=self.device,
-                  inputs=[self._mask, self._offsets, self.rest_point], outputs=[self.compact_slot, self.compact_point])
-        last = self._offsets[self.n - 1:].numpy()[0] + self._mask[self.n - 1:].numpy()[0]
-        self.count = int(last)
-        self.grid.build(self.compact_point[:max(self.count, 1)], self.radius)
+        """The hash grid over the rest points, the bodies in the pile its group 0 (at a frame's
+        start, where a rest pose changed since the last build)."""
+        when(self.stale, self._build_grid)
+
+    def _build_grid(self) -> None:
+        wp.launch(_pile_groups, dim=max(self.n, 1), device=self.device, inputs=[self.rest_rank, self.n],
+                  outputs=[self._group, self.stale])
+        points = self.rest_point if self.n else wp.zeros(1, dtype=wp.vec3, device=self.device)
+        self.grid.build(points, self.radius, groups=self._group)
 
     def commit(self) -> None:
-        """This step's rest poses become the next step's input."""
+        """This step's rest poses become the next step's input (where a step wrote them)."""
+        when(self.changed, self._commit)
+
+    def _commit(self) -> None:
         wp.copy(self.rest_point, self.next_point)
         wp.copy(self.rest_quat, self.next_quat)
         wp.copy(self.rest_rank, self.next_rank)
+        wp.launch(_pile_committed, dim=1, device=self.device, outputs=[self.changed, self.stale])
+
+    def resting(self) -> int:
+        """Bodies in the pile now (a host read: for reports and benchmarks, never the step)."""
+        return int(np.count_nonzero(self.rest_rank.numpy() >= 0))
 
 
 @wp.kernel
-def _pile_mask(rank: wp.array(dtype=wp.int32), mask: wp.array(dtype=wp.int32)):
+def _pile_groups(rank: wp.array(dtype=wp.int32), n: int, group: wp.array(dtype=wp.int32),
+                 stale: wp.array(dtype=wp.int32)):
+    """Group 0 for the bodies in the pile, 1 for the others; the grid no longer stale."""
     i = wp.tid()
-    mask[i] = wp.where(rank[i] >= 0, 1, 0)
+    if i == 0:
+        stale[0] = 0
+    if i < n:
+        group[i] = wp.where(rank[i] >= 0, 0, 1)
 
 
 @wp.kernel
-def _pile_compact(mask: wp.array(dtype=wp.int32), offsets: wp.array(dtype=wp.int32), point: wp.array(dtype=wp.vec3),
-                  slot: wp.array(dtype=wp.int32), compact: wp.array(dtype=wp.vec3)):
-    i = wp.tid()
-    if mask[i] != 0:
-        slot[offsets[i]] = i
-        compact[offsets[i]] = point[i]
+def _pile_committed(changed: wp.array(dtype=wp.int32), stale: wp.array(dtype=wp.int32)):
+    changed[0] = 0
+    stale[0] = 1
 
 
 def scene_pile(scene, model, population, wind, device) -> PileState | None:

@@ -22,7 +22,7 @@ from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
 from lightfall.population import FIRST_FREE_STREAM, for_blocks, uniform
 from lightfall.kernels.landing import Outline
 from lightfall.kernels.transient import Jet
-from lightfall.pile import PileState, move_colliders
+from lightfall.pile import MovingColliders, PileState
 from lightfall.primitives import MotionParams
 from lightfall.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
 from lightfall.wind import WindVolume
@@ -473,7 +473,10 @@ class Simulator:
         self._pile_off = PileState.off(self.device) if pile is None else None
         self._thickness = (wp.zeros(model.body_count, dtype=float, device=self.device) if pile is None
                            else pile.thickness)
-        self._moving = colliders is not None and any(m is not None for m in colliders.motions)
+        self._moving = None  # the moving meshes (lightfall.pile.MovingColliders), brought to each step's time
+        if colliders is not None and any(m is not None for m in colliders.motions):
+            start = pile.start_frame if pile is not None else self.collider_start_frame
+            self._moving = MovingColliders(colliders, self._colliders, start_frame=start, fps=self.fps)
         self._volume = WindVolume.kernel_off(self.device) if wind_volume is None else wind_volume.kernel_view(self.device)
         if wind_volume is not None and wind is None:
             self.wind_input.enabled = 1  # the still-air grid (zero) carries the volume's drift
@@ -499,8 +502,6 @@ class Simulator:
         self._all_bodies = self._bodies(0, model.body_count)
         self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
-        if pile is not None or self._moving:
-            self.use_graph = False  # the pile's grid and the moving meshes are rebuilt on the host
         #: How the GPU builds and launches the advance kernel (fixed at construction).
         self.options = options
         #: The user's meshes or wind volume: the advance kernel's shot variant (else the flat ground's).
@@ -581,10 +582,8 @@ class Simulator:
     def _launch_substep(self, substep: int, substeps: int | None = None, write_output: bool | None = None,
                         probe: bool = False) -> None:
         whole, parts = (self._probe_all, self._probe_ranges) if probe else (self._all_bodies, self._range_bodies)
-        if self._moving:
-            n = self.substeps if substeps is None else substeps
-            t_end = (self.frame + (substep + 1) / n) / self.fps
-            move_colliders(self.colliders, self._colliders, self.pile_time_code(t_end), self.fps)
+        if self._moving is not None:
+            self._moving.launch(self.clock, substep, self.substeps if substeps is None else substeps)
         if self._pool is None:
             wp.launch(self._advance, dim=self.model.body_count, device=self.device,
                       inputs=self._advance_inputs(substep, whole, substeps, write_output, 0, probe),
@@ -595,12 +594,6 @@ class Simulator:
                    for (a, b), bodies in zip(self._ranges, parts)]
         for f in futures:
             f.result()
-
-    def pile_time_code(self, t: float) -> float:
-        """The USD time code of simulation time ``t`` (s): start frame + t fps (the written frames'
-        clock; the pile's, else frame 1)."""
-        start = self.pile.start_frame if self.pile is not None else self.collider_start_frame
-        return start + t * self.fps
 
     #: USD time code of frame 0 for moving colliders without a pile.
     collider_start_frame = 1.0
