@@ -288,7 +288,8 @@ def cost(args) -> dict:
     """CPU time of a step of ``count`` leaves settling into and lying in a pile (the Simulator
     API, 24 fps, one step a frame): dropped from 2-12 cm over a square holding about three
     layers, timed while they settle and once all rest; the flat step of the same bodies without
-    a pile for reference (docs/performance.md)."""
+    a pile for reference; and both while every body is still airborne (dropped from 20 m)
+    (docs/performance.md)."""
     import warp as wp
 
     from lightfall.database import load_database
@@ -304,15 +305,32 @@ def cost(args) -> dict:
     kw = dict(speed=rng.uniform(0.8, 1.2, n), chord=2 * half[:, 1], regime=rng.integers(2, 5, n), release_position=pos,
               half_size=half, outline=np.ones(n, dtype=np.int64), database=load_database(), seed=3, device="cpu")
     out = {"bodies": n, "side_m": round(side, 2)}
-    for with_pile in (False, True):
-        model = build_model(**kw)
+
+    def simulator(model, with_pile):
         pile = None
         if with_pile:
             order = model.body_order if model.body_order is not None else np.arange(n)
             pile = PileState(n=n, device=model.device, body_id=model.body_id.numpy(), thickness=np.full(n, 3e-4),
                              half_size=model.body_half_size.numpy(), outline=model.body_outline.numpy(),
                              threshold=np.full(n, 0.52)[order], config=PileConfig(), ustar_per_speed=0.0)
-        sim = Simulator(model, fps=24.0, pile=pile)
+        return Simulator(model, fps=24.0, pile=pile), pile
+
+    # every body airborne (dropped from 20 m): what the pile costs before anything rests
+    high = dict(kw, release_position=pos + np.array([0.0, 0.0, 20.0]))
+    for with_pile in (False, True):
+        sim, _ = simulator(build_model(**high), with_pile)
+        airborne = []
+        for _ in range(12):
+            t = time.perf_counter()
+            sim.step()
+            wp.synchronize()
+            airborne.append(time.perf_counter() - t)
+        out["pile_airborne" if with_pile else "no_pile_airborne"] = {
+            "step_s_median": round(float(np.median(airborne[2:])), 3)}
+        del sim
+    for with_pile in (False, True):
+        model = build_model(**kw)
+        sim, pile = simulator(model, with_pile)
         times = []
         for _ in range(36):  # 1.5 s: every body lands and settles
             t = time.perf_counter()
