@@ -195,3 +195,89 @@ def test_lawn_scene_builds_and_its_ball_moves(tmp_path, database):
     out = tmp_path / "lawn.usdc"
     run_scene(scene, out, progress=False, database=database)
     assert out.is_file() and out.with_name("lawn.pile.usda").is_file()
+
+
+def test_frame_captured_as_a_graph_matches_stepping(tmp_path, database):
+    """A frame's launches with a pile, a moving collider and wind, captured once as a graph
+    (Warp's CPU capture, which records what a GPU's CUDA graph does) and replayed every frame,
+    give bit for bit the bodies of stepping: nothing of the pile or the moving mesh is a host
+    value fixed at capture."""
+    import warp as wp
+
+    from lightfall.run import scene_simulator
+    from lightfall.scene import parse_scene
+
+    box_asset(tmp_path / "box.usda", t0=0.5)
+    text = SCENE.format(name="graph", count=60, duration=1.5, region=BED, end=0.1,
+                        extra=f'[[collider]]\nasset = "{tmp_path / "box.usda"}"\n[wind]\nspeed = 3.0\n')
+    scene = parse_scene(tomllib.loads(text), source=str(tmp_path / "graph.toml"))
+    finals = []
+    for graph in (False, True):
+        sim = scene_simulator(scene, device="cpu", database=database)
+        assert len(sim._ranges) == 1  # one launch a step: a capture records one thread's launches
+        capture = None
+        for _ in range(30):
+            if not graph:
+                sim.step()
+                continue
+            if capture is None:
+                with wp.ScopedCapture(device="cpu") as capture:
+                    sim._launch_frame()
+            wp.capture_launch(capture.graph)
+            sim.frame += 1
+        finals.append(sim.frame_arrays())
+    assert finals[0].landed.sum() >= 20 and finals[0].position[:, 0].max() > 0.0  # a pile, the box through it
+    assert np.array_equal(finals[0].position, finals[1].position)
+
+
+def test_body_falls_when_its_support_leaves(database, device):
+    """Leaves stacked over a point; the bodies others rest on taken out of the pile (as a gust
+    or a collider takes them): the bodies that rested on them fall and land again, lower."""
+    from lightfall.run import scene_simulator
+    from lightfall.scene import parse_scene
+
+    text = SCENE.format(name="support", count=60, duration=2.0, region=POINT, end=0.3, extra="")
+    sim = scene_simulator(parse_scene(tomllib.loads(text), source="support.toml"), device=device, database=database)
+    sim.run(40)
+    pile = sim.pile
+    support = pile.support.numpy()
+    landed = (sim.state.flags.numpy() & 16) != 0
+    gone = np.unique(support[(support >= 0) & landed])
+    resting_on = landed & np.isin(support, gone) & ~np.isin(np.arange(len(support)), gone)
+    assert resting_on.sum() >= 5
+    z0 = sim.state.position.numpy()[:, 2].copy()
+    far = np.float32(50.0)
+    for a in (pile.rest_rank, pile.next_rank):
+        r = a.numpy()
+        r[gone] = -1
+        a.assign(r)
+    for a in (pile.rest_point, pile.next_point, sim.state.position):
+        p = a.numpy()
+        p[gone] = far  # away from the pile, for good
+        a.assign(p)
+    pile.stale.fill_(1)
+    sim.run(24)
+    z1 = sim.state.position.numpy()[:, 2]
+    back = (sim.state.flags.numpy() & 16) != 0
+    # most fell by at least a third of a thickness (a few land on a neighbour that stayed, ranked
+    # below them now); without the re-check every one would stay in the air where it lay
+    drop = z0[resting_on] - z1[resting_on]
+    assert np.mean(drop > 1e-4) >= 0.75 and np.median(drop) > 1e-4
+    assert np.mean(back[resting_on]) >= 0.9
+
+
+def test_leaf_blower_jet_relifts_a_settled_bed(tmp_path, database):
+    """A jet grazing a settled bed from 0.6 s (a leaf blower: 40 m/s from a 0.1 m nozzle, no
+    wind) sets at least half of the leaves where it meets the ground hopping on by more than
+    5 cm within a second, and leaves those well beside it where they lay (no wind: without
+    the jets in the threshold none moves)."""
+    jet = '[[jet]]\norigin = [-1.2, 0.0, 0.3]\ndirection = [1.0, 0.0, -0.25]\nspeed = 40.0\ndiameter = 0.1\nstart = 0.6\n'
+    out = run(tmp_path, database, name="blower", count=150, duration=1.6, region=BED, end=0.1, extra=jet)
+    tr, _ = metrics(out)
+    before = tr.position[int(0.55 * 24)]
+    moved = np.linalg.norm((tr.position[-1] - before)[:, :2], axis=1)
+    hit = (np.abs(before[:, 1]) < 0.08) & (np.abs(before[:, 0]) < 0.25)
+    beside = np.abs(before[:, 1]) > 0.35
+    assert hit.sum() >= 4 and beside.sum() >= 20
+    assert np.mean(moved[hit] > 0.05) >= 0.5
+    assert np.median(moved[beside]) < 0.01
