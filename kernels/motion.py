@@ -1490,7 +1490,8 @@ def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db:
     """Body ``i``, resting, flies again from its pose: a new first segment of its main regime
     drawn as at release (:func:`begin_bodies`) from its own stream, its plane along the span's
     heading, the velocity mismatch from ``velocity`` (m/s) blending out and the orientation
-    turning out from the resting one (FLAG_SLERP)."""
+    turning out from the resting one (FLAG_SLERP); with transients on, first its transient
+    from ``velocity``, as at release."""
     rng = bodies.rng[i]
     k = get_regime(flags_in)
     side = int(1)
@@ -1517,9 +1518,15 @@ def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db:
     bodies.flags[i] = flags
     bodies.rng[i] = d.rng
     bodies.segment_rate[i] = d.variety[0]
-    if launch.write_output != 0:
+    if launch.write_output != 0 or consts.transient != 0:
         bodies.velocity[i] = velocity
         bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+    if consts.transient != 0:
+        # in its transient, as at release (lightfall.kernels.transient): the air at its height
+        # (wind, jets) carries it until it hands over to the segment drawn here
+        bodies.segment_origin[i] = bodies.position[i]
+        bodies.blend_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+        bodies.flags[i] = flags | FLAG_TRANSIENT
 
 
 @wp.func
