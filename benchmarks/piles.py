@@ -5,7 +5,7 @@ reads the output stage back with pxr and shares no code with the simulator.
     python -m benchmarks.piles sweep [--count 400]       # a box swept at 3 m/s through a settled bed
     python -m benchmarks.piles wind [--speeds 2 9]       # a settled bed in a steady wind
     (sweep and wind: --python OTHER/.venv/bin/python runs another checkout's lightfall)
-    python -m benchmarks.piles cost [--count 1000000]    # CPU time of a step of a 10^6-body pile
+    python -m benchmarks.piles cost [--count 1000000] [--device cuda:0]  # a step of a 10^6-body pile
 
 Each body's outline is its prototype mesh's outline (the mesh's points in its x-y plane times
 the instance's scale), placed by the instance's position and orientation; its thickness the
@@ -284,12 +284,12 @@ def wind(args) -> dict:
     return out
 
 
-def cost(args) -> dict:
-    """CPU time of a step of ``count`` leaves settling into and lying in a pile (the Simulator
-    API, 24 fps, one step a frame): dropped from 2-12 cm over a square holding about three
-    layers, timed while they settle and once all rest; the flat step of the same bodies without
-    a pile for reference; and both while every body is still airborne (dropped from 20 m)
-    (docs/performance.md)."""
+def cost(args, device="cpu") -> dict:
+    """Time of a step of ``count`` leaves settling into and lying in a pile on ``device`` (the
+    Simulator API, 24 fps, one step a frame; a GPU's frames captured as CUDA graphs): dropped
+    from 2-12 cm over a square holding about three layers, timed while they settle and once
+    all rest; the flat step of the same bodies without a pile for reference; and both while
+    every body is still airborne (dropped from 20 m) (docs/performance.md)."""
     import warp as wp
 
     from lightfall.database import load_database
@@ -303,7 +303,7 @@ def cost(args) -> dict:
     pos = np.column_stack([rng.uniform(-side / 2, side / 2, n), rng.uniform(-side / 2, side / 2, n),
                            rng.uniform(0.02, 0.12, n)])
     kw = dict(speed=rng.uniform(0.8, 1.2, n), chord=2 * half[:, 1], regime=rng.integers(2, 5, n), release_position=pos,
-              half_size=half, outline=np.ones(n, dtype=np.int64), database=load_database(), seed=3, device="cpu")
+              half_size=half, outline=np.ones(n, dtype=np.int64), database=load_database(), seed=3, device=device)
     out = {"bodies": n, "side_m": round(side, 2)}
 
     def simulator(model, with_pile):
@@ -323,10 +323,10 @@ def cost(args) -> dict:
         for _ in range(12):
             t = time.perf_counter()
             sim.step()
-            wp.synchronize()
+            wp.synchronize_device(sim.device)
             airborne.append(time.perf_counter() - t)
         out["pile_airborne" if with_pile else "no_pile_airborne"] = {
-            "step_s_median": round(float(np.median(airborne[2:])), 3)}
+            "step_s_median": _s(np.median(airborne[2:]))}
         del sim
     for with_pile in (False, True):
         model = build_model(**kw)
@@ -335,30 +335,61 @@ def cost(args) -> dict:
         for _ in range(36):  # 1.5 s: every body lands and settles
             t = time.perf_counter()
             sim.step()
-            wp.synchronize()
+            wp.synchronize_device(sim.device)
             times.append(time.perf_counter() - t)
         landed = float(np.mean(sim.frame_arrays().landed))
         rest = []
         for _ in range(5):
             t = time.perf_counter()
             sim.step()
-            wp.synchronize()
+            wp.synchronize_device(sim.device)
             rest.append(time.perf_counter() - t)
         key = "pile" if with_pile else "no_pile"
-        out[key] = {"settling_step_s_max": round(max(times[2:]), 3), "settling_step_s_median": round(float(np.median(times[2:])), 3),
-                    "resting_step_s_median": round(float(np.median(rest)), 3), "landed_share": round(landed, 3)}
+        out[key] = {"settling_step_s_max": _s(max(times[2:])), "settling_step_s_median": _s(np.median(times[2:])),
+                    "resting_step_s_median": _s(np.median(rest)), "landed_share": round(landed, 3)}
         if with_pile:
             out[key]["grid_bodies"] = pile.resting()
-            out[key]["host_build_commit_s"] = _time_host(pile)
+            out[key]["grid_build_s"] = _time_grid(pile)
         del sim, model
     return out
 
 
-def _time_host(pile) -> float:
+def run(device="cpu", counts=(1_000_000,)) -> list[dict]:
+    """The benchmark cases' rows (benchmarks/cases.toml ``piles``): :func:`cost` of each count,
+    seconds a step (median; the settle's worst frame as its max)."""
+    rows = []
+    for n in counts:
+        r = cost(argparse.Namespace(count=int(n)), device=device)
+        for key, value in (("airborne", r["no_pile_airborne"]["step_s_median"]),
+                           ("airborne_pile", r["pile_airborne"]["step_s_median"])):
+            rows.append({"name": f"pile_step_{key}.{n}", "metric": "s", "value": value, "min": value,
+                         "median": value, "max": value, "n": int(n)})
+        for key in ("no_pile", "pile"):
+            m = r[key]
+            rows.append({"name": f"pile_step_settling_{key}.{n}", "metric": "s", "value": m["settling_step_s_median"],
+                         "min": m["settling_step_s_median"], "median": m["settling_step_s_median"],
+                         "max": m["settling_step_s_max"], "n": int(n)})
+            rows.append({"name": f"pile_step_resting_{key}.{n}", "metric": "s", "value": m["resting_step_s_median"],
+                         "min": m["resting_step_s_median"], "median": m["resting_step_s_median"],
+                         "max": m["resting_step_s_median"], "n": int(n)})
+    return rows
+
+
+def _s(seconds) -> float:
+    """Seconds to four significant digits (a CPU's seconds and a GPU's milliseconds alike)."""
+    return float(f"{float(seconds):.4g}")
+
+
+def _time_grid(pile) -> float:
+    """Seconds of one full rebuild of the pile's hash grid (what a frame pays after a rest pose
+    changed; an unchanged pile skips it)."""
+    import warp as wp
+
+    wp.synchronize_device(pile.device)
     t = time.perf_counter()
-    pile.build()
-    pile.commit()
-    return round(time.perf_counter() - t, 3)
+    pile._build_grid()
+    wp.synchronize_device(pile.device)
+    return _s(time.perf_counter() - t)
 
 
 def main(argv=None) -> int:
@@ -375,6 +406,7 @@ def main(argv=None) -> int:
         p.add_argument("--python", default=sys.executable)
     c = sub.add_parser("cost")
     c.add_argument("--count", type=int, default=1_000_000)
+    c.add_argument("--device", default="cpu")
     args = ap.parse_args(argv)
     t = time.perf_counter()
     if args.cmd == "stack":
@@ -384,7 +416,7 @@ def main(argv=None) -> int:
     elif args.cmd == "wind":
         result = wind(args)
     else:
-        result = cost(args)
+        result = cost(args, device=args.device)
     result["seconds"] = round(time.perf_counter() - t, 1)
     print(json.dumps(result, indent=1))
     return 0

@@ -4,11 +4,12 @@ them again (Warp functions; docs/design.md §20, host side lightfall.pile).
 A body in the pile has a *rest pose*: where its settle (lightfall.kernels.landing) ends. The
 rest poses of the previous step are the pile's contact structure: ``rest_point`` /
 ``rest_quat`` / ``rest_rank`` (the step of the body's contact, -1 for a body not in the pile),
-indexed by the model's slot, with a ``wp.HashGrid`` over the rest points of the bodies in the
-pile (rebuilt on the device at a frame's start when a rest pose changed; lightfall.pile.PileState). A settling body reads only those arrays
-and writes its own rest pose into the ``next_*`` arrays, which the host copies over the read
-ones after each step: every body reads the same data whatever the launch's split into CPU
-ranges or the order its threads run, and the result depends on no write order.
+indexed by the model's slot, with a grouped ``wp.HashGrid`` over the rest points (the bodies
+in the pile its group :data:`PILE_GROUP`), rebuilt on the device at a frame's start where a
+rest pose changed (lightfall.pile.PileState). A settling body reads only those arrays and
+writes its own rest pose into the ``next_*`` arrays, copied over the read ones after each step
+that wrote them (``changed``): every body reads the same data whatever the launch's split into
+CPU ranges or the order its threads run, and the result depends on no write order.
 
 A body rests on the bodies *below* it: those whose contact came first (lower rank), or in the
 same step and of lower body id (a strict order, so two bodies never climb on each other). Its
@@ -58,7 +59,7 @@ class Pile:
     half_size: wp.array(dtype=wp.vec2)  # m
     outline: wp.array(dtype=wp.uint8)
     threshold: wp.array(dtype=float)  # m/s: the friction velocity u* that re-lifts the body (<= 0: never)
-    jet_ustar: float  # a jet's friction velocity per its air speed at the body (rest_step's jets)
+    jet_ustar: float  # a jet's friction velocity on the ground per its air speed at the body (resting_step)
     # Data in (the previous step's rest poses):
     rest_point: wp.array(dtype=wp.vec3)  # m: rest position (mid-surface centre)
     rest_quat: wp.array(dtype=wp.quat)

@@ -501,8 +501,8 @@ class Simulator:
         # the kernels' view of all bodies and of each CPU thread's range (views of the State)
         self._all_bodies = self._bodies(0, model.body_count)
         self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
-        for a, _ in [(0, 0)] + self._ranges:  # the pile's records made now: none allocated in a graph's capture
-            if pile is not None:
+        if pile is not None:  # the pile's records made now: none allocated inside a graph's capture
+            for a in sorted({0, *(a for a, _ in self._ranges)}):
                 pile.view(a)
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
         #: How the GPU builds and launches the advance kernel (fixed at construction).
