@@ -268,9 +268,9 @@ def test_body_falls_when_its_support_leaves(database, device):
 
 def test_leaf_blower_jet_relifts_a_settled_bed(tmp_path, database):
     """A jet grazing a settled bed from 0.6 s (a leaf blower: 40 m/s from a 0.1 m nozzle, no
-    wind) sets at least half of the leaves where it meets the ground hopping on by more than
-    5 cm within a second, and leaves those well beside it where they lay (no wind: without
-    the jets in the threshold none moves)."""
+    wind) carries at least half of the leaves where it meets the ground more than 0.3 m within
+    a second (lifted, then blown on in their transient), and leaves those well beside it where
+    they lay (no wind: without the jets in the threshold none moves)."""
     jet = '[[jet]]\norigin = [-1.2, 0.0, 0.3]\ndirection = [1.0, 0.0, -0.25]\nspeed = 40.0\ndiameter = 0.1\nstart = 0.6\n'
     out = run(tmp_path, database, name="blower", count=150, duration=1.6, region=BED, end=0.1, extra=jet)
     tr, _ = metrics(out)
@@ -279,5 +279,5 @@ def test_leaf_blower_jet_relifts_a_settled_bed(tmp_path, database):
     hit = (np.abs(before[:, 1]) < 0.08) & (np.abs(before[:, 0]) < 0.25)
     beside = np.abs(before[:, 1]) > 0.35
     assert hit.sum() >= 4 and beside.sum() >= 20
-    assert np.mean(moved[hit] > 0.05) >= 0.5
+    assert np.mean(moved[hit] > 0.3) >= 0.5
     assert np.median(moved[beside]) < 0.01
