@@ -273,7 +273,7 @@ def test_leaf_blower_jet_relifts_a_settled_bed(tmp_path, database):
     they lay (no wind: without the jets in the threshold none moves)."""
     jet = '[[jet]]\norigin = [-1.2, 0.0, 0.3]\ndirection = [1.0, 0.0, -0.25]\nspeed = 40.0\ndiameter = 0.1\nstart = 0.6\n'
     out = run(tmp_path, database, name="blower", count=150, duration=1.6, region=BED, end=0.1, extra=jet)
-    tr, _ = metrics(out)
+    tr = read_tracks(out)[0][0]
     before = tr.position[int(0.55 * 24)]
     moved = np.linalg.norm((tr.position[-1] - before)[:, :2], axis=1)
     hit = (np.abs(before[:, 1]) < 0.08) & (np.abs(before[:, 0]) < 0.25)
