@@ -197,11 +197,11 @@ def test_lawn_scene_builds_and_its_ball_moves(tmp_path, database):
     assert out.is_file() and out.with_name("lawn.pile.usda").is_file()
 
 
-def test_frame_captured_as_a_graph_matches_stepping(tmp_path, database):
-    """A frame's launches with a pile, a moving collider and wind, captured once as a graph
-    (Warp's CPU capture, which records what a GPU's CUDA graph does) and replayed every frame,
-    give bit for bit the bodies of stepping: nothing of the pile or the moving mesh is a host
-    value fixed at capture."""
+def test_frame_captured_as_a_graph_matches_stepping(tmp_path, database, device):
+    """A frame's launches with a pile, a moving collider and wind, captured once as a graph and
+    replayed every frame, give bit for bit the bodies of stepping: nothing of the pile or the
+    moving mesh is a host value fixed at capture. On a GPU the Simulator's own CUDA graph
+    against none; on the CPU Warp's CPU capture (which records what a CUDA graph does)."""
     import warp as wp
 
     from lightfall.run import scene_simulator
@@ -213,7 +213,12 @@ def test_frame_captured_as_a_graph_matches_stepping(tmp_path, database):
     scene = parse_scene(tomllib.loads(text), source=str(tmp_path / "graph.toml"))
     finals = []
     for graph in (False, True):
-        sim = scene_simulator(scene, device="cpu", database=database)
+        sim = scene_simulator(scene, device=device, database=database, use_graph=graph)
+        if device.is_cuda:
+            assert sim.use_graph == graph
+            sim.run(30)
+            finals.append(sim.frame_arrays())
+            continue
         assert len(sim._ranges) == 1  # one launch a step: a capture records one thread's launches
         capture = None
         for _ in range(30):
@@ -271,7 +276,8 @@ def test_leaf_blower_jet_relifts_a_settled_bed(tmp_path, database):
     wind) carries at least half of the leaves where it meets the ground more than 0.3 m within
     a second (lifted, then blown on in their transient), and leaves those well beside it where
     they lay (no wind: without the jets in the threshold none moves)."""
-    jet = '[[jet]]\norigin = [-1.2, 0.0, 0.3]\ndirection = [1.0, 0.0, -0.25]\nspeed = 40.0\ndiameter = 0.1\nstart = 0.6\n'
+    jet = ('[[jet]]\norigin = [-1.2, 0.0, 0.3]\ndirection = [1.0, 0.0, -0.25]\nspeed = 40.0\ndiameter = 0.1\n'
+           'start = 0.6\n')
     out = run(tmp_path, database, name="blower", count=150, duration=1.6, region=BED, end=0.1, extra=jet)
     tr = read_tracks(out)[0][0]
     before = tr.position[int(0.55 * 24)]
