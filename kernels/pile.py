@@ -438,7 +438,7 @@ def resting_step(pile: Pile, i: int, landed: int, p: wp.vec3, q: wp.quat, omega:
         pile.changed[0] = 1
     if landed != 0:
         s = pile.support[gi]
-        if s >= 0:
+        if s >= 0:  # nested, not `and`: a kernel evaluates both sides, and rest_rank[-1] is out of bounds
             if pile.rest_rank[s] < 0:  # what it lay on left: it falls (and lands again)
                 out.go = 1
                 return out
