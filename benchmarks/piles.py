@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from matplotlib.path import Path as Polygon
 
 
 
@@ -112,6 +111,8 @@ def read_bodies(path, time=None) -> dict:
 
 def _samples(outline, scale, grid=7):
     """Sample points (S, 2) in body units (m) of an outline: its vertices and a grid inside."""
+    from matplotlib.path import Path as Polygon  # the analyses' only (the GPU machine's set has none)
+
     u = np.linspace(-0.5, 0.5, grid)
     g = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
     poly = Polygon(outline)
@@ -122,6 +123,8 @@ def _samples(outline, scale, grid=7):
 
 def pair_stats(b: dict) -> dict:
     """Interpenetrating and stacked resting pairs, and the resting mid-plane heights."""
+    from matplotlib.path import Path as Polygon  # as in _samples
+
     from scipy.spatial import cKDTree
 
     rest = np.flatnonzero(b["resting"])
@@ -354,24 +357,20 @@ def cost(args, device="cpu") -> dict:
     return out
 
 
-def run(device="cpu", counts=(1_000_000,)) -> list[dict]:
-    """The benchmark cases' rows (benchmarks/cases.toml ``piles``): :func:`cost` of each count,
-    seconds a step (median; the settle's worst frame as its max)."""
+def run(device="cpu", counts=(1_000_000,), repeat: int = 1) -> list[dict]:
+    """The benchmark cases' rows (benchmarks/cases.toml ``piles``): :func:`cost` of each count
+    ``repeat`` times, seconds a frame of each phase (value the median over the repeats; the
+    settle's worst frame its own row)."""
+    phases = {"airborne": ("no_pile_airborne", "step_s_median"), "airborne_pile": ("pile_airborne", "step_s_median"),
+              "settling_worst": ("no_pile", "settling_step_s_max"), "settling_worst_pile": ("pile", "settling_step_s_max"),
+              "resting": ("no_pile", "resting_step_s_median"), "resting_pile": ("pile", "resting_step_s_median")}
     rows = []
     for n in counts:
-        r = cost(argparse.Namespace(count=int(n)), device=device)
-        for key, value in (("airborne", r["no_pile_airborne"]["step_s_median"]),
-                           ("airborne_pile", r["pile_airborne"]["step_s_median"])):
-            rows.append({"name": f"pile_step_{key}.{n}", "metric": "s", "value": value, "min": value,
-                         "median": value, "max": value, "n": int(n)})
-        for key in ("no_pile", "pile"):
-            m = r[key]
-            rows.append({"name": f"pile_step_settling_{key}.{n}", "metric": "s", "value": m["settling_step_s_median"],
-                         "min": m["settling_step_s_median"], "median": m["settling_step_s_median"],
-                         "max": m["settling_step_s_max"], "n": int(n)})
-            rows.append({"name": f"pile_step_resting_{key}.{n}", "metric": "s", "value": m["resting_step_s_median"],
-                         "min": m["resting_step_s_median"], "median": m["resting_step_s_median"],
-                         "max": m["resting_step_s_median"], "n": int(n)})
+        runs = [cost(argparse.Namespace(count=int(n)), device=device) for _ in range(max(1, int(repeat)))]
+        for name, (part, field) in phases.items():
+            v = sorted(r[part][field] for r in runs)
+            rows.append({"name": f"pile_step_{name}.{n}", "metric": "s", "value": v[len(v) // 2], "min": v[0],
+                         "median": v[len(v) // 2], "max": v[-1], "n": int(n)})
     return rows
 
 
