@@ -5,7 +5,7 @@ reads the output stage back with pxr and shares no code with the simulator.
     python -m benchmarks.piles sweep [--count 400]       # a box swept at 3 m/s through a settled bed
     python -m benchmarks.piles wind [--speeds 2 9]       # a settled bed in a steady wind
     (sweep and wind: --python OTHER/.venv/bin/python runs another checkout's lightfall)
-    python -m benchmarks.piles cost [--count 1000000]    # CPU time of a step of a 10^6-body pile
+    python -m benchmarks.piles cost [--count 1000000] [--device cuda:0]  # a step of a 10^6-body pile
 
 Each body's outline is its prototype mesh's outline (the mesh's points in its x-y plane times
 the instance's scale), placed by the instance's position and orientation; its thickness the
@@ -27,7 +27,6 @@ import time
 from pathlib import Path
 
 import numpy as np
-from matplotlib.path import Path as Polygon
 
 # ----------------------------------------------------------------------------------------------
 # reading the stage
@@ -110,6 +109,8 @@ def read_bodies(path, time=None) -> dict:
 
 def _samples(outline, scale, grid=7):
     """Sample points (S, 2) in body units (m) of an outline: its vertices and a grid inside."""
+    from matplotlib.path import Path as Polygon  # the analyses' only (the GPU machine's set has none)
+
     u = np.linspace(-0.5, 0.5, grid)
     g = np.stack(np.meshgrid(u, u), -1).reshape(-1, 2)
     poly = Polygon(outline)
@@ -120,6 +121,7 @@ def _samples(outline, scale, grid=7):
 
 def pair_stats(b: dict) -> dict:
     """Interpenetrating and stacked resting pairs, and the resting mid-plane heights."""
+    from matplotlib.path import Path as Polygon  # as in _samples
     from scipy.spatial import cKDTree
 
     rest = np.flatnonzero(b["resting"])
@@ -282,11 +284,12 @@ def wind(args) -> dict:
     return out
 
 
-def cost(args) -> dict:
-    """CPU time of a step of ``count`` leaves settling into and lying in a pile (the Simulator
-    API, 24 fps, one step a frame): dropped from 2-12 cm over a square holding about three
-    layers, timed while they settle and once all rest; the flat step of the same bodies without
-    a pile for reference (docs/performance.md)."""
+def cost(args, device="cpu") -> dict:
+    """Time of a step of ``count`` leaves settling into and lying in a pile on ``device`` (the
+    Simulator API, 24 fps, one step a frame; a GPU's frames captured as CUDA graphs): dropped
+    from 2-12 cm over a square holding about three layers, timed while they settle and once
+    all rest; the flat step of the same bodies without a pile for reference; and both while
+    every body is still airborne (dropped from 20 m) (docs/performance.md)."""
     import warp as wp
 
     from lightfall.physics.database import load_database
@@ -300,45 +303,89 @@ def cost(args) -> dict:
     pos = np.column_stack([rng.uniform(-side / 2, side / 2, n), rng.uniform(-side / 2, side / 2, n),
                            rng.uniform(0.02, 0.12, n)])
     kw = dict(speed=rng.uniform(0.8, 1.2, n), chord=2 * half[:, 1], regime=rng.integers(2, 5, n), release_position=pos,
-              half_size=half, outline=np.ones(n, dtype=np.int64), database=load_database(), seed=3, device="cpu")
+              half_size=half, outline=np.ones(n, dtype=np.int64), database=load_database(), seed=3, device=device)
     out = {"bodies": n, "side_m": round(side, 2)}
-    for with_pile in (False, True):
-        model = build_model(**kw)
+
+    def simulator(model, with_pile):
         pile = None
         if with_pile:
             order = model.body_order if model.body_order is not None else np.arange(n)
             pile = PileState(n=n, device=model.device, body_id=model.body_id.numpy(), thickness=np.full(n, 3e-4),
                              half_size=model.body_half_size.numpy(), outline=model.body_outline.numpy(),
                              threshold=np.full(n, 0.52)[order], config=PileConfig(), ustar_per_speed=0.0)
-        sim = Simulator(model, fps=24.0, pile=pile)
+        return Simulator(model, fps=24.0, pile=pile), pile
+
+    # every body airborne (dropped from 20 m): what the pile costs before anything rests
+    high = dict(kw, release_position=pos + np.array([0.0, 0.0, 20.0]))
+    for with_pile in (False, True):
+        sim, _ = simulator(build_model(**high), with_pile)
+        airborne = []
+        for _ in range(12):
+            t = time.perf_counter()
+            sim.step()
+            wp.synchronize_device(sim.device)
+            airborne.append(time.perf_counter() - t)
+        out["pile_airborne" if with_pile else "no_pile_airborne"] = {
+            "step_s_median": _s(np.median(airborne[2:]))}
+        del sim
+    for with_pile in (False, True):
+        model = build_model(**kw)
+        sim, pile = simulator(model, with_pile)
         times = []
         for _ in range(36):  # 1.5 s: every body lands and settles
             t = time.perf_counter()
             sim.step()
-            wp.synchronize()
+            wp.synchronize_device(sim.device)
             times.append(time.perf_counter() - t)
         landed = float(np.mean(sim.frame_arrays().landed))
         rest = []
         for _ in range(5):
             t = time.perf_counter()
             sim.step()
-            wp.synchronize()
+            wp.synchronize_device(sim.device)
             rest.append(time.perf_counter() - t)
         key = "pile" if with_pile else "no_pile"
-        out[key] = {"settling_step_s_max": round(max(times[2:]), 3), "settling_step_s_median": round(float(np.median(times[2:])), 3),
-                    "resting_step_s_median": round(float(np.median(rest)), 3), "landed_share": round(landed, 3)}
+        out[key] = {"settling_step_s_max": _s(max(times[2:])), "settling_step_s_median": _s(np.median(times[2:])),
+                    "resting_step_s_median": _s(np.median(rest)), "landed_share": round(landed, 3)}
         if with_pile:
-            out[key]["grid_bodies"] = pile.count
-            out[key]["host_build_commit_s"] = _time_host(pile)
+            out[key]["grid_bodies"] = pile.resting()
+            out[key]["grid_build_s"] = _time_grid(pile)
         del sim, model
     return out
 
 
-def _time_host(pile) -> float:
+def run(device="cpu", counts=(1_000_000,), repeat: int = 1) -> list[dict]:
+    """The benchmark cases' rows (benchmarks/cases.toml ``piles``): :func:`cost` of each count
+    ``repeat`` times, seconds a frame of each phase (value the median over the repeats; the
+    settle's worst frame its own row)."""
+    phases = {"airborne": ("no_pile_airborne", "step_s_median"), "airborne_pile": ("pile_airborne", "step_s_median"),
+              "settling_worst": ("no_pile", "settling_step_s_max"), "settling_worst_pile": ("pile", "settling_step_s_max"),
+              "resting": ("no_pile", "resting_step_s_median"), "resting_pile": ("pile", "resting_step_s_median")}
+    rows = []
+    for n in counts:
+        runs = [cost(argparse.Namespace(count=int(n)), device=device) for _ in range(max(1, int(repeat)))]
+        for name, (part, field) in phases.items():
+            v = sorted(r[part][field] for r in runs)
+            rows.append({"name": f"pile_step_{name}.{n}", "metric": "s", "value": v[len(v) // 2], "min": v[0],
+                         "median": v[len(v) // 2], "max": v[-1], "n": int(n)})
+    return rows
+
+
+def _s(seconds) -> float:
+    """Seconds to four significant digits (a CPU's seconds and a GPU's milliseconds alike)."""
+    return float(f"{float(seconds):.4g}")
+
+
+def _time_grid(pile) -> float:
+    """Seconds of one full rebuild of the pile's hash grid (what a frame pays after a rest pose
+    changed; an unchanged pile skips it)."""
+    import warp as wp
+
+    wp.synchronize_device(pile.device)
     t = time.perf_counter()
-    pile.build()
-    pile.commit()
-    return round(time.perf_counter() - t, 3)
+    pile._build_grid()
+    wp.synchronize_device(pile.device)
+    return _s(time.perf_counter() - t)
 
 
 def main(argv=None) -> int:
@@ -355,6 +402,7 @@ def main(argv=None) -> int:
         p.add_argument("--python", default=sys.executable)
     c = sub.add_parser("cost")
     c.add_argument("--count", type=int, default=1_000_000)
+    c.add_argument("--device", default="cpu")
     args = ap.parse_args(argv)
     t = time.perf_counter()
     if args.cmd == "stack":
@@ -364,7 +412,7 @@ def main(argv=None) -> int:
     elif args.cmd == "wind":
         result = wind(args)
     else:
-        result = cost(args)
+        result = cost(args, device=args.device)
     result["seconds"] = round(time.perf_counter() - t, 1)
     print(json.dumps(result, indent=1))
     return 0
