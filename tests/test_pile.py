@@ -235,6 +235,43 @@ def test_frame_captured_as_a_graph_matches_stepping(tmp_path, database, device):
     assert np.array_equal(finals[0].position, finals[1].position)
 
 
+def test_a_frame_that_cannot_be_captured_steps_without_graphs(tmp_path, database, monkeypatch):
+    """Where a frame's capture as a CUDA graph fails (a driver without conditional nodes, a
+    library allocating inside the capture), the simulator says so once and steps without
+    graphs: the run goes on, its bodies those of a simulator that never tried."""
+    import warnings
+
+    import warp as wp
+
+    from lightfall.scene.schema import parse_scene
+    from lightfall.simulation.build import scene_simulator
+
+    text = SCENE.format(name="nograph", count=30, duration=1.0, region=BED, end=0.1, extra="")
+    scene = parse_scene(tomllib.loads(text), source=str(tmp_path / "nograph.toml"))
+    plain = scene_simulator(scene, device="cpu", database=database)
+    plain.run(20)
+    sim = scene_simulator(scene, device="cpu", database=database)
+    sim.use_graph = True  # as on a GPU
+
+    class Refused:
+        def __init__(self, **kw):
+            pass
+
+        def __enter__(self):
+            raise RuntimeError("capture refused")
+
+        def __exit__(self, *exc):
+            return False
+
+    monkeypatch.setattr(wp, "ScopedCapture", Refused)
+    with warnings.catch_warnings(record=True) as said:
+        warnings.simplefilter("always")
+        sim.run(20)
+    assert [str(w.message) for w in said if "CUDA graph" in str(w.message)][:1] and len(said) == 1
+    assert not sim.use_graph
+    assert np.array_equal(sim.frame_arrays().position, plain.frame_arrays().position)
+
+
 def test_body_falls_when_its_support_leaves(database, device):
     """Leaves stacked over a point; the bodies others rest on taken out of the pile (as a gust
     or a collider takes them): the bodies that rested on them fall and land again, lower."""

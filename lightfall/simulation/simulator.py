@@ -7,6 +7,7 @@ a GPU). Host code here only allocates and launches.
 from __future__ import annotations
 
 import math
+import warnings
 import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
@@ -677,11 +678,16 @@ class Simulator:
 
     def step(self) -> None:
         """Advance one frame (``substeps`` kernel steps)."""
-        if self.use_graph:
-            if self._graph is None:
+        if self.use_graph and self._graph is None:
+            try:
                 with wp.ScopedCapture(device=self.device) as capture:
                     self._launch_frame()
                 self._graph = capture.graph
+            except RuntimeError as e:  # a capture records and runs nothing: the frame is still to step
+                warnings.warn(f"lightfall: a frame could not be captured as a CUDA graph ({e}); "
+                              "stepping without graphs", RuntimeWarning, stacklevel=2)
+                self.use_graph = False
+        if self.use_graph:
             wp.capture_launch(self._graph)
         else:
             self._launch_frame()
