@@ -276,13 +276,15 @@ def test_angular_velocity_includes_the_wind_tilt_rate(database, device):
 def test_bad_launch_options_are_refused(field, value, allowed):
     """A launch option out of range is refused with one line naming the field, the value and
     what is allowed; so is a block whose registers do not fit a multiprocessor (1024 threads
-    need a cap of at most 64 registers)."""
+    need a cap of at most 64 registers; an uncapped kernel may take 255, so 256 threads at most)."""
     with pytest.raises(LightfallError, match=rf"^options\.{field}: {value!r} is not allowed; {allowed}"):
         LaunchOptions(**{field: value})
     with pytest.raises(LightfallError, match=r"^options\.block_dim: 1024 is not allowed with max_registers 0; "
-                                             r"allowed: 32, 64, 128, 256, 512 \(block_dim x 128 registers at most "
+                                             r"allowed: 32, 64, 128, 256 \(block_dim x 256 registers at most "
                                              r"65536\)$"):
         LaunchOptions(block_dim=1024, max_registers=0)
+    with pytest.raises(LightfallError, match=r"^options\.block_dim: 512 is not allowed with max_registers 0"):
+        LaunchOptions(block_dim=512, max_registers=0)
     assert LaunchOptions(block_dim=1024, max_registers=64).block_dim == 1024
     assert LaunchOptions(block_dim=512, max_registers=127).block_dim == 512
 

@@ -176,8 +176,9 @@ BLOCK_DIMS = tuple(1 << b for b in range(5, 11))
 #: Registers of one multiprocessor (sm_70 .. sm_90): a block's threads x registers must fit.
 REGISTERS_PER_MULTIPROCESSOR = 65536
 #: Registers per thread taken for an uncapped advance kernel when checking a block's size: the
-#: step compiles to fewer (benchmarks/kernel_build.py).
-UNCAPPED_REGISTERS = 128
+#: most a thread may have on sm_90, which the step's uncapped rest path takes (255,
+#: benchmarks/results/kernel-build-issue36.md).
+UNCAPPED_REGISTERS = 255
 #: The register cap each advance variant is built with by default (False: the flat ground's,
 #: True: the shot's): the flat step capped at 64 ran 1.44x faster on an H200 than uncapped
 #: (benchmarks/advance_tuning.py, docs/performance.md); the shot variant keeps the compiler's
