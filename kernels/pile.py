@@ -634,3 +634,25 @@ def collider_box(points: wp.array(dtype=wp.vec3), k: int, records: wp.array(dtyp
     rec.lower = lo
     rec.upper = hi
     records[k] = rec
+
+
+# The pile's grid and commit flags (lightfall.scene.pile.PileState).
+
+
+@wp.kernel
+def pile_groups(rank: wp.array(dtype=wp.int32), n: int, group: wp.array(dtype=wp.int32),
+                 stale: wp.array(dtype=wp.int32)):
+    """Group 0 for the bodies in the pile, 1 for the others; the grid no longer stale."""
+    i = wp.tid()
+    if i == 0:
+        stale[0] = 0
+    if i < n:
+        group[i] = wp.where(rank[i] >= 0, 0, 1)
+
+
+@wp.kernel
+def pile_committed(changed: wp.array(dtype=wp.int32), stale: wp.array(dtype=wp.int32)):
+    """The pile's rest poses committed (lightfall.scene.pile.PileState.commit): none changed since,
+    the grid stale."""
+    changed[0] = 0
+    stale[0] = 1

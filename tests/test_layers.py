@@ -146,3 +146,17 @@ def test_imports_stand_at_module_top():
                             if not any(mod == a or mod.startswith(a + ".") for a in DEFERRED_ALLOWED):
                                 wrong.append(f"{rel}:{n.lineno} imports {mod} inside {fn.name}()")
     assert not wrong, "\n".join(sorted(set(wrong)))
+
+
+def test_warp_kernels_live_in_kernels():
+    """Host code allocates and launches: every ``@wp.kernel``, ``@wp.func`` and ``@wp.struct`` is
+    in ``kernels/`` (``lightfall.kernels``)."""
+    wrong = []
+    for p in sorted((ROOT / "lightfall").rglob("*.py")):
+        for node in ast.walk(ast.parse(p.read_text())):
+            if isinstance(node, (ast.FunctionDef, ast.ClassDef)):
+                for d in node.decorator_list:
+                    f = d.func if isinstance(d, ast.Call) else d
+                    if isinstance(f, ast.Attribute) and f.attr in ("kernel", "func", "struct"):
+                        wrong.append(f"{p.relative_to(ROOT)}:{node.lineno} {node.name}")
+    assert not wrong, "Warp code outside kernels/: " + ", ".join(wrong)

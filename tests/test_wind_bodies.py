@@ -148,7 +148,10 @@ def test_stronger_wind_carries_the_leaf_farther_over_seeds(database, device):
                 p = sim.state.position.numpy()[0]
                 if p[2] < 0.05:  # landed: it lies on the ground and stays
                     break
-            assert p[2] < 0.5, (speed, seed, p)  # on the ground, or hopping along it
+            # on the ground, or hopping along it: a re-lifted leaf flies in its release transient
+            # with the air at its height (docs/design.md §20); at 5 m/s its hops reach about 0.7 m,
+            # never back up to the 2 m it fell from
+            assert p[2] < 1.0, (speed, seed, p)
             out.append(-p[0])  # the wind blows toward -x
         travel[speed] = np.array(out)
     d = travel[5] - travel[3]

@@ -281,7 +281,7 @@ class PileState:
         when(self.stale, self._build_grid)
 
     def _build_grid(self) -> None:
-        wp.launch(_pile_groups, dim=max(self.n, 1), device=self.device, inputs=[self.rest_rank, self.n],
+        wp.launch(kp.pile_groups, dim=max(self.n, 1), device=self.device, inputs=[self.rest_rank, self.n],
                   outputs=[self._group, self.stale])
         points = self.rest_point if self.n else wp.zeros(1, dtype=wp.vec3, device=self.device)
         self.grid.build(points, self.radius, groups=self._group)
@@ -294,28 +294,11 @@ class PileState:
         wp.copy(self.rest_point, self.next_point)
         wp.copy(self.rest_quat, self.next_quat)
         wp.copy(self.rest_rank, self.next_rank)
-        wp.launch(_pile_committed, dim=1, device=self.device, outputs=[self.changed, self.stale])
+        wp.launch(kp.pile_committed, dim=1, device=self.device, outputs=[self.changed, self.stale])
 
     def resting(self) -> int:
         """Bodies in the pile now (a host read: for reports and benchmarks, never the step)."""
         return int(np.count_nonzero(self.rest_rank.numpy() >= 0))
-
-
-@wp.kernel
-def _pile_groups(rank: wp.array(dtype=wp.int32), n: int, group: wp.array(dtype=wp.int32),
-                 stale: wp.array(dtype=wp.int32)):
-    """Group 0 for the bodies in the pile, 1 for the others; the grid no longer stale."""
-    i = wp.tid()
-    if i == 0:
-        stale[0] = 0
-    if i < n:
-        group[i] = wp.where(rank[i] >= 0, 0, 1)
-
-
-@wp.kernel
-def _pile_committed(changed: wp.array(dtype=wp.int32), stale: wp.array(dtype=wp.int32)):
-    changed[0] = 0
-    stale[0] = 1
 
 
 def scene_pile(scene, model, population, wind, device) -> PileState | None:
