@@ -50,3 +50,16 @@ def test_readme_scene_example_is_a_valid_scene(tmp_path):
     scene = load_scene(path)
     assert scene.total_count == 2000 and scene.emitters[0].name == "leaves"
     assert scene.wind is not None and scene.wind.speed == 3.0
+
+
+def test_a_command_loads_only_its_own_module():
+    """``lightfall <command>`` registers (imports) only that command's module, so a light command
+    (classify) does not load the writer, the farm or the live view; ``--help`` registers them all."""
+    code = ("import sys; from lightfall.cli import build_parser; build_parser(sys.argv[1:]); "
+            "print(' '.join(m for m in sys.modules if m.startswith('lightfall.')))")
+    one = subprocess.run([sys.executable, "-c", code, "classify", "--re", "1e4"], capture_output=True, text=True)
+    every = subprocess.run([sys.executable, "-c", code, "--help"], capture_output=True, text=True)
+    assert one.returncode == 0 and every.returncode == 0, one.stderr + every.stderr
+    loaded, all_loaded = set(one.stdout.split()), set(every.stdout.split())
+    assert "lightfall.cli.classify" in loaded and "lightfall.output.farm" not in loaded
+    assert {"lightfall.cli.run", "lightfall.cli.view", "lightfall.output.farm"} <= all_loaded

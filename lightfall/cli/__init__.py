@@ -50,13 +50,18 @@ def positive_float(text: str) -> float:
     return x
 
 
-def build_parser() -> ArgumentParser:
-
+def build_parser(argv: list[str] | None = None) -> ArgumentParser:
+    """The command line's parser. Each subcommand's module is imported to register it (and with
+    it what that command runs); for ``argv`` naming a subcommand only that one is, so that a
+    command loads only its own libraries; otherwise (``--help``, none, an unknown name) all."""
     parser = ArgumentParser(prog="lightfall", description="Falling lightweight bodies for visual effects (Xie & Miyata 2013).")
     parser.add_argument("--version", action="version", version=f"lightfall {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", parser_class=ArgumentParser)
     names = [m.name for m in pkgutil.iter_modules(__path__) if not m.name.startswith("_")]
     names.sort(key=lambda n: (COMMAND_ORDER.index(n) if n in COMMAND_ORDER else len(COMMAND_ORDER), n))
+    named = next((a.replace("-", "_") for a in argv or () if not a.startswith("-")), None)
+    if named in names:
+        names = [named]
     for name in names:
         importlib.import_module(f"lightfall.cli.{name}").register(sub)
     return parser
@@ -78,7 +83,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def _main(argv) -> int:
     try:
-        parser = build_parser()
+        parser = build_parser(sys.argv[1:] if argv is None else argv)
         args = parser.parse_args(argv)
         if not getattr(args, "func", None):
             parser.print_help()
