@@ -217,6 +217,7 @@ def test_frame_captured_as_a_graph_matches_stepping(tmp_path, database, device):
         if device.is_cuda:
             assert sim.use_graph == graph
             sim.run(30)
+            assert sim.use_graph == graph  # the graph was instantiated and replayed, not given up
             finals.append(sim.frame_arrays())
             continue
         assert len(sim._ranges) == 1  # one launch a step: a capture records one thread's launches
@@ -235,9 +236,11 @@ def test_frame_captured_as_a_graph_matches_stepping(tmp_path, database, device):
     assert np.array_equal(finals[0].position, finals[1].position)
 
 
-def test_a_frame_that_cannot_be_captured_steps_without_graphs(tmp_path, database, monkeypatch):
-    """Where a frame's capture as a CUDA graph fails (a driver without conditional nodes, a
-    library allocating inside the capture), the simulator says so once and steps without
+@pytest.mark.parametrize("refused", ["capture", "instantiate"])
+def test_a_frame_that_cannot_be_captured_steps_without_graphs(tmp_path, database, monkeypatch, refused):
+    """Where a frame's capture as a CUDA graph fails (a driver without conditional nodes), or
+    the driver refuses to instantiate the captured graph at its first launch (a library
+    allocating inside a conditional body), the simulator says so once and steps without
     graphs: the run goes on, its bodies those of a simulator that never tried."""
     import warnings
 
@@ -263,7 +266,14 @@ def test_a_frame_that_cannot_be_captured_steps_without_graphs(tmp_path, database
         def __exit__(self, *exc):
             return False
 
-    monkeypatch.setattr(wp, "ScopedCapture", Refused)
+    def launch(graph):  # the frame was captured (Warp's CPU capture records, runs nothing)
+        raise RuntimeError("Graph creation error: invalid argument")
+
+    if refused == "capture":
+        monkeypatch.setattr(wp, "ScopedCapture", Refused)
+    else:
+        assert len(sim._ranges) == 1  # one launch a step: a capture records one thread's launches
+        monkeypatch.setattr(wp, "capture_launch", launch)
     with warnings.catch_warnings(record=True) as said:
         warnings.simplefilter("always")
         sim.run(20)

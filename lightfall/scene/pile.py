@@ -158,13 +158,16 @@ def threshold_friction_velocity(density, thickness, fluid_density: float, coeffi
     return coefficient * np.sqrt(np.maximum(sigma, 0.0) * GRAVITY / fluid_density)
 
 
-def when(flag, work) -> None:
+def when(flag, work, *, allocates: bool = False) -> None:
     """Run ``work()`` where ``flag[0]`` (a (1,) int32 device array) is not 0: a conditional node
     of the CUDA graph being captured (where the toolkit and driver have them), a read of host
     memory on the CPU; else (a GPU launching without a graph, or no conditional nodes) always,
-    which every ``work`` here allows (the flag only saves work that would change nothing)."""
+    which every ``work`` here allows (the flag only saves work that would change nothing).
+    ``allocates``: ``work`` allocates device memory as it runs (the hash grid's radix sort takes
+    its scratch from the graph's memory pool): CUDA forbids allocation nodes in a conditional
+    body, whose graph then fails to instantiate, so a CUDA capture records such work always."""
     device = flag.device
-    if device.is_cpu or (device.is_capturing and wp.is_conditional_graph_supported()):
+    if device.is_cpu or (device.is_capturing and not allocates and wp.is_conditional_graph_supported()):
         wp.capture_if(flag, on_true=work)
     else:
         work()
@@ -200,6 +203,7 @@ class PileState:
         self.next_rank = wp.full(n, -1, dtype=wp.int32, device=device)
         self.support = wp.full(n, -1, dtype=wp.int32, device=device)
         self._group = wp.ones(max(n, 1), dtype=wp.int32, device=device)
+        self._grid_points = self.rest_point if n else wp.zeros(1, dtype=wp.vec3, device=device)
         #: (1,) int32: a step wrote the next arrays (cleared by :meth:`commit`).
         self.changed = wp.zeros(1, dtype=wp.int32, device=device)
         #: (1,) int32: the rest poses changed since the grid was built (cleared by :meth:`build`).
@@ -278,13 +282,12 @@ class PileState:
     def build(self) -> None:
         """The hash grid over the rest points, the bodies in the pile its group 0 (at a frame's
         start, where a rest pose changed since the last build)."""
-        when(self.stale, self._build_grid)
+        when(self.stale, self._build_grid, allocates=True)
 
     def _build_grid(self) -> None:
         wp.launch(kp.pile_groups, dim=max(self.n, 1), device=self.device, inputs=[self.rest_rank, self.n],
                   outputs=[self._group, self.stale])
-        points = self.rest_point if self.n else wp.zeros(1, dtype=wp.vec3, device=self.device)
-        self.grid.build(points, self.radius, groups=self._group)
+        self.grid.build(self._grid_points, self.radius, groups=self._group)
 
     def commit(self) -> None:
         """This step's rest poses become the next step's input (where a step wrote them)."""

@@ -678,20 +678,30 @@ class Simulator:
 
     def step(self) -> None:
         """Advance one frame (``substeps`` kernel steps)."""
-        if self.use_graph and self._graph is None:
+        first = self.use_graph and self._graph is None
+        if first:
             try:
                 with wp.ScopedCapture(device=self.device) as capture:
                     self._launch_frame()
                 self._graph = capture.graph
             except RuntimeError as e:  # a capture records and runs nothing: the frame is still to step
-                warnings.warn(f"lightfall: a frame could not be captured as a CUDA graph ({e}); "
-                              "stepping without graphs", RuntimeWarning, stacklevel=2)
-                self.use_graph = False
+                self._no_graphs(e)
         if self.use_graph:
-            wp.capture_launch(self._graph)
-        else:
+            try:
+                wp.capture_launch(self._graph)
+            except RuntimeError as e:
+                if not first:
+                    raise
+                # the first launch instantiates the graph; one the driver refuses ran nothing
+                self._no_graphs(e)
+        if not self.use_graph:
             self._launch_frame()
         self.frame += 1
+
+    def _no_graphs(self, error: Exception) -> None:
+        warnings.warn(f"lightfall: a frame could not be captured as a CUDA graph ({error}); "
+                      "stepping without graphs", RuntimeWarning, stacklevel=3)
+        self.use_graph, self._graph = False, None
 
     def run(self, frames: int) -> None:
         for _ in range(frames):
