@@ -40,9 +40,26 @@ tail -50 "$OUT/bench_stdout.txt"
 tests_log="$OUT/cuda-tests.txt"
 { echo "pytest --device cuda:0 -m 'not slow' ${TESTS:-tests/}"; nvidia-smi --query-gpu=name --format=csv,noheader
   [ -f "$root/.gpu/proj/REVISION" ] && echo "revision $(cat "$root/.gpu/proj/REVISION")"; } > "$tests_log"
-[ "${T_TEST:-240}" -gt 0 ] && timeout "${T_TEST:-240}" python3 -m pytest -q -p no:cacheprovider --device cuda:0 \
-  -m "not slow" ${TESTS:-tests/} >> "$tests_log" 2>&1
-echo "== pytest --device cuda:0: $(tail -1 "$tests_log")" >> "$log"
+# in SHARDS processes side by side (default 4: a fresh machine compiles every kernel variant the
+# tests use, on the host's cores), each over a share of the test files, their logs one after another
+if [ "${T_TEST:-240}" -gt 0 ]; then
+  shards=${SHARDS:-4}
+  files=$(ls ${TESTS:-tests/test_*.py})
+  k=0
+  while [ "$k" -lt "$shards" ]; do
+    mine=$(echo "$files" | awk -v k="$k" -v n="$shards" '(NR - 1) % n == k')
+    timeout "${T_TEST:-240}" python3 -m pytest -q -p no:cacheprovider --device cuda:0 -m "not slow" $mine \
+      > "/tmp/cuda-tests.$k.txt" 2>&1 &
+    k=$((k + 1))
+  done
+  wait
+  k=0
+  while [ "$k" -lt "$shards" ]; do
+    echo "== shard $((k + 1)) of $shards" >> "$tests_log"; cat "/tmp/cuda-tests.$k.txt" >> "$tests_log"
+    echo "== pytest --device cuda:0, shard $((k + 1)): $(tail -1 "/tmp/cuda-tests.$k.txt")" >> "$log"
+    k=$((k + 1))
+  done
+fi
 tail -3 "$log"
 NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
 if [ "${T_NCU:-150}" -gt 0 ] && [ -n "$NCU" ]; then

@@ -1541,7 +1541,7 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
 # the pile (lightfall.kernels.pile): a resting body set moving again
 
 
-@wp.func(inline=False)  # rare: kept out of the flying step's code
+@wp.func
 def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db: Database, consts: MotionConstants,
                    launch: Launch):
     """Body ``i``, resting, flies again from its pose: a new first segment of its main regime

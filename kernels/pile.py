@@ -342,7 +342,7 @@ def rest_plane(pile: Pile, gi: int, rank: int, p: wp.vec3, q: wp.quat, base_poin
     return out
 
 
-@wp.func(inline=False)  # rare: kept out of the flying step's code
+@wp.func
 def pile_settle(pile: Pile, i: int, elapsed: float, settle_time: float, contact: wp.vec3, slide: wp.vec3,
                 q_contact: wp.quat, half_size: wp.vec2, outline: int, base_normal: wp.vec3, step: int) -> SettlePose:
     """The settle of launch body ``i`` ``elapsed`` s after contact (lightfall.kernels.landing.
@@ -411,7 +411,7 @@ class Disturb:
     point: wp.vec3
 
 
-@wp.func(inline=False)  # rare: kept out of the flying step's code
+@wp.func
 def resting_step(pile: Pile, i: int, landed: int, p: wp.vec3, q: wp.quat, omega: float, colliders: Any,
                  wind_enabled: int, grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: float,
                  jets: wp.array(dtype=Jet), t: float, dt: float, blend_fraction: float) -> Disturb:
@@ -484,7 +484,7 @@ def near_moving(colliders: NoColliders, p: wp.vec3, reach: float) -> bool:
     return False
 
 
-@wp.func(inline=False)  # rare: kept out of the flying step's code
+@wp.func
 def flying_push(pile: Pile, i: int, p: wp.vec3, q: wp.quat, omega: float, colliders: Colliders,
                 blend_fraction: float) -> Disturb:
     """A moving mesh that has reached a flying body at the step's start (it moved into it):

@@ -31,7 +31,7 @@ def test_advance_kernel_variants_compile_for_sm90(tmp_path):
     wp.init()
     kernels = [advance_kernel(o.fast_math, o.register_cap(False))
                for o in (LaunchOptions(), LaunchOptions(fast_math=False, max_registers=64))]
-    assert kernels[0] is advance_kernel(True, 64)  # the flat kernel's default cap (DEFAULT_REGISTER_CAPS)
+    assert kernels[0] is advance_kernel(True, 0)  # the flat kernel's default: uncapped (DEFAULT_REGISTER_CAPS)
     assert kernels[0].module is not kernels[1].module
     assert kernels[0].module.options["fast_math"] and not kernels[1].module.options["fast_math"]
     for i, kernel in enumerate(kernels):
@@ -42,12 +42,15 @@ def test_advance_kernel_variants_compile_for_sm90(tmp_path):
 
 def test_split_step_kernels_compile_for_sm90(tmp_path):
     """The split step's kernels (LaunchOptions.split 'mark' and 'queue'), each a module of its
-    own: the common step's kernel fits the flat step's default cap of 64 registers with no local
-    memory (no spills: the point of running it on its own)."""
+    own: the common step's kernel fits a cap of 64 registers with no local memory (no spills:
+    the point of running it on its own); the rest, uncapped (the default), keeps no local
+    frame either (the rare functions inlined: a function of its own took Bodies, Database,
+    MotionConstants and Pile by value, a 7.4 KB stack frame copied at every call)."""
     wp.init()
     for split in ("mark", "queue"):
         first, rest = SPLIT_PARTS[split]
-        options = LaunchOptions(split=split)
-        common = build(options, 90, False, first)
+        common = build(LaunchOptions(split=split, max_registers=64), 90, False, first)
         assert common["registers"] <= 64 and common["local_bytes"] == 0, (split, common)
-        assert build(options, 90, False, rest)["code_bytes"] > common["code_bytes"]
+        rest_kernel = build(LaunchOptions(split=split), 90, False, rest)
+        assert rest_kernel["code_bytes"] > common["code_bytes"]
+        assert rest_kernel["local_bytes"] <= 64, (split, rest_kernel)

@@ -180,10 +180,13 @@ REGISTERS_PER_MULTIPROCESSOR = 65536
 #: benchmarks/results/kernel-build-issue36.md).
 UNCAPPED_REGISTERS = 255
 #: The register cap each advance variant is built with by default (False: the flat ground's,
-#: True: the shot's): the flat step capped at 64 ran 1.44x faster on an H200 than uncapped
-#: (benchmarks/advance_tuning.py, docs/performance.md); the shot variant keeps the compiler's
-#: choice (about 204 registers: a cap of 64 would spill most of them).
-DEFAULT_REGISTER_CAPS = {False: 64, True: 0}
+#: True: the shot's): none, the compiler's choice (docs/performance.md, "Register cap"): the
+#: split step's common kernel takes 69 registers on its own, and a cap on the rest spills.
+DEFAULT_REGISTER_CAPS = {False: 0, True: 0}
+#: LaunchOptions.split by default (False: the CPU, True: a GPU): the GPU runs the common step
+#: as a kernel of its own, then the rest over a queue (docs/performance.md, "The common step on
+#: its own"); the CPU's threads gain nothing from a second launch.
+DEFAULT_SPLITS = {False: "none", True: "queue"}
 #: The ways of LaunchOptions.split.
 SPLITS = ("none", "mark", "queue")
 
@@ -213,9 +216,10 @@ class LaunchOptions:
     #: small enough to run at a high occupancy, then every other step (splices, the release,
     #: transients, landing, settles, piles, wind) in a second: ``"mark"`` over every body (those
     #: the first marked in their flags), ``"queue"`` over the bodies the first queued; ``"none"``
-    #: one launch, the common step first. Same results every way (also on the CPU, which honours
-    #: it); the shot variant always takes one launch.
-    split: str = "none"
+    #: one launch, the common step first; None: the device's default (:data:`DEFAULT_SPLITS`).
+    #: Same results every way (also on the CPU, which honours it); the shot variant always
+    #: takes one launch.
+    split: str | None = None
     #: Register cap of a split step's second launch (the rare steps), 0 for none; None: the
     #: first launch's (:meth:`register_cap`).
     rest_max_registers: int | None = None
@@ -223,7 +227,7 @@ class LaunchOptions:
     @field_validator("split", mode="before")
     @classmethod
     def _split(cls, value):
-        if value not in SPLITS:
+        if value is not None and value not in SPLITS:
             raise fail(f"{value!r} is not allowed; allowed: {', '.join(map(repr, SPLITS))}")
         return value
 
@@ -247,6 +251,11 @@ class LaunchOptions:
         variant's default (:data:`DEFAULT_REGISTER_CAPS`; ``shot``: the variant with meshes or a
         wind volume)."""
         return DEFAULT_REGISTER_CAPS[bool(shot)] if self.max_registers is None else self.max_registers
+
+    def step_split(self, cuda: bool) -> str:
+        """The split the flat step takes on a GPU (``cuda``) or the CPU: ``split``, or for None
+        :data:`DEFAULT_SPLITS`'s."""
+        return DEFAULT_SPLITS[bool(cuda)] if self.split is None else self.split
 
     def rest_register_cap(self, shot: bool) -> int:
         """The cap of a split step's second launch: ``rest_max_registers``, or for None
