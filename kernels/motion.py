@@ -1783,14 +1783,20 @@ def _advance_flying_queue(bodies: Bodies, db: Database, consts: MotionConstants,
 
 
 def _advance_queued(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                    pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
-    """The queued split step's second launch: thread j < ``queued[0]`` takes body ``queue[j]``
-    (:func:`advance_rest`; each body's step is its own, so the queue's order changes nothing)."""
+                    pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
+                    stride: int):
+    """The queued split step's second launch, ``stride`` threads: thread j takes the bodies
+    ``queue[j]``, ``queue[j + stride]``, ... below ``queued[0]`` (:func:`advance_rest`; each
+    body's step is its own, so neither the queue's order nor the stride changes anything). On a
+    GPU the stride is the threads the multiprocessors hold at once: the queue's length is known
+    only on the device, and a launch over every body spent most of its time in blocks of
+    threads with nothing to do."""
     j = wp.tid()
-    if j >= queued[0]:
-        return
-    i = queue[j]
-    advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
+    count = queued[0]
+    while j < count:
+        i = queue[j]
+        advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
+        j += stride
 
 
 #: The parts of the flat step a kernel of :func:`advance_kernel` runs: the whole step, or a

@@ -326,19 +326,24 @@ def test_launch_options_do_not_change_cpu_results(database, device):
 
 def test_split_step_gives_the_one_launch_results(database, device):
     """LaunchOptions.split runs the flat step as two launches (the common flying step, then every
-    other step, marked or queued): the same motion as one launch, bit for bit on the CPU, through splices,
+    other step, marked or queued; the queue taken by as many threads as there are bodies or by a
+    few in turn): the same motion as one launch, bit for bit on the CPU, through splices,
     releases spread over the run, release transients, touchdowns and settles. On a GPU the two
     kernels are compiled apart (other FMA contractions): within float32 rounding accumulated
     over the run."""
     n = 240
     release_velocity = np.random.default_rng(5).normal(0.0, 1.0, (n, 3))
     runs, sims = [], []
-    for options in (LaunchOptions(), LaunchOptions(split="mark"), LaunchOptions(split="queue")):
+    variants = [(LaunchOptions(split="none"), None), (LaunchOptions(split="mark"), None),
+                (LaunchOptions(split="queue"), None), (LaunchOptions(split="queue"), 7)]
+    for options, threads in variants:
         model = build_model(speed=np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY), regime=np.arange(n) % 6 + 1,
                             release_time=np.linspace(0.0, 0.5, n),
                             release_position=np.column_stack([np.zeros(n), np.zeros(n), np.linspace(0.05, 2.0, n)]),
                             release_velocity=release_velocity, database=database, seed=11, device=device)
         sim = Simulator(model, fps=30, substeps=2, options=options)
+        if threads is not None:  # a few threads take the queue in turn (as a GPU's do at 10^6 bodies)
+            sim._queue_threads = threads
         runs.append(trajectory(sim, 75))
         sims.append(sim)
     landed = runs[0][-1].landed

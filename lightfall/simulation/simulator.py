@@ -25,7 +25,14 @@ from lightfall.physics.primitives import MotionParams
 from lightfall.scene.pile import MovingColliders, PileState
 from lightfall.shot.colliders import ColliderSet
 from lightfall.shot.wind import WindVolume
-from lightfall.simulation.types import MODEL_BODY_FIELDS, LaunchOptions, Model, State
+from lightfall.simulation.types import (
+    MODEL_BODY_FIELDS,
+    REGISTERS_PER_MULTIPROCESSOR,
+    UNCAPPED_REGISTERS,
+    LaunchOptions,
+    Model,
+    State,
+)
 from lightfall.streams import FIRST_FREE_STREAM, for_blocks, uniform
 from lightfall.threads import available_cores
 
@@ -524,6 +531,12 @@ class Simulator:
         if parts == kmotion.SPLIT_PARTS["queue"]:
             self._queue = wp.zeros(model.body_count, dtype=wp.int32, device=self.device)
             self._queued = wp.zeros(max(len(self._ranges), 1), dtype=wp.int32, device=self.device)
+            #: Threads of the queued launch: as many as a GPU's multiprocessors hold at once at
+            #: the rest kernel's registers (each thread then takes every stride-th queued body);
+            #: the CPU counts as one multiprocessor, which runs the same loop.
+            registers = -(-(options.rest_register_cap(self.shot) or UNCAPPED_REGISTERS) // 8) * 8
+            per_sm = max(REGISTERS_PER_MULTIPROCESSOR // (registers * options.block_dim), 1) * options.block_dim
+            self._queue_threads = per_sm * (self.device.sm_count if self.device.is_cuda else 1)
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order
@@ -628,12 +641,18 @@ class Simulator:
 
     def _launch_advance(self, k: int, a: int, b: int, inputs: list) -> None:
         """The step's kernels over the bodies a .. b-1 (CPU range ``k``), one after the other."""
-        if self._queue is not None:
-            queued = self._queued[k:k + 1]
-            queued.zero_()
-            inputs = inputs + [self._queue[a:b], queued]
-        for kernel in self._advance:
-            wp.launch(kernel, dim=b - a, device=self.device, inputs=inputs, block_dim=self.options.block_dim)
+        if self._queue is None:
+            for kernel in self._advance:
+                wp.launch(kernel, dim=b - a, device=self.device, inputs=inputs, block_dim=self.options.block_dim)
+            return
+        queued = self._queued[k:k + 1]
+        queued.zero_()
+        inputs = inputs + [self._queue[a:b], queued]
+        first, rest = self._advance
+        wp.launch(first, dim=b - a, device=self.device, inputs=inputs, block_dim=self.options.block_dim)
+        stride = min(b - a, self._queue_threads)
+        wp.launch(rest, dim=max(stride, 1), device=self.device, inputs=inputs + [max(stride, 1)],
+                  block_dim=self.options.block_dim)
 
     #: USD time code of frame 0 for moving colliders without a pile.
     collider_start_frame = 1.0
