@@ -24,7 +24,14 @@ import ast
 import graphlib
 from pathlib import Path
 
+import pytest
+
 ROOT = Path(__file__).resolve().parent.parent
+
+#: These read the checkout's source tree: a run against a wheel installed elsewhere (the GPU
+#: machine's, benchmarks/gpu_run.sh, which copies only tests/ and benchmarks/) skips them.
+pytestmark = pytest.mark.skipif(not (ROOT / "lightfall" / "__init__.py").is_file(),
+                                reason="no lightfall source tree beside the tests")
 
 #: Each layer's modules, lowest first (a trailing ``.*``: the package and every module in it).
 LAYERS = {

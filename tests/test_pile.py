@@ -72,8 +72,10 @@ def test_drop_from_one_point_stacks_without_interpenetrating(tmp_path, database)
     assert rest.GetPrimAtPath("/Pile/leaf/Prototypes/leaf").IsA(UsdGeom.Mesh)
 
 
-def test_pile_same_whatever_the_cpu_split(database, device, monkeypatch):
-    """The pile's rest poses do not depend on how the bodies are split into CPU launches."""
+def test_pile_same_whatever_the_cpu_split(database, monkeypatch):
+    """The pile's rest poses do not depend on how the bodies are split into CPU launches (the
+    CPU's: a GPU takes every body in one launch)."""
+    device = "cpu"
     from lightfall.scene.schema import parse_scene
     from lightfall.simulation.build import scene_simulator
 
