@@ -52,7 +52,7 @@ def build(options, arch: int = 90, shot: bool = False, part: str = "step") -> di
     """{"registers", "local_bytes", "code_bytes"} of the advance kernel built for ``options``
     (a :class:`lightfall.simulation.types.LaunchOptions`) and sm_<arch>; ``shot``: its variant with the
     user's meshes and wind volume; ``part``: the whole step, or one launch of the split step
-    (``"flying"``, ``"deferred"``: lightfall.kernels.motion.advance_kernel)."""
+    (``"flying"``, ``"deferred"``, ``"flying_queue"``, ``"queued"``: lightfall.kernels.motion.advance_kernel)."""
     import warp as wp
 
     from lightfall.kernels.motion import advance_kernel
@@ -73,9 +73,11 @@ def build(options, arch: int = 90, shot: bool = False, part: str = "step") -> di
 def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, repeat: int = 1, shot=(0,), parts=("step",)) -> list[dict]:
     """One row per metric and (cap, fast math, shot, part); ``repeat`` is ignored (a build is
     exact). Names ``kernel_build.r<cap>[.fast][.shot].advance_bodies`` for the whole step,
-    ``...advance_flying`` / ``...advance_deferred`` for the split step's launches (flat only)."""
+    ``...advance_<part>`` for a split step's launches (``flying`` / ``deferred`` marked, flat
+    only; ``flying_queue`` / ``queued``, flat or shot)."""
     import warp as wp
 
+    from lightfall.kernels.motion import SHOT_PARTS
     from lightfall.simulation.types import LaunchOptions
 
     wp.config.quiet = True
@@ -85,7 +87,7 @@ def run(caps=(0, 64), fast_math=(1, 0), arch: int = 90, repeat: int = 1, shot=(0
         for fast in fast_math:
             for with_shot in shot:
                 for part in parts:
-                    if with_shot and part != "step":
+                    if with_shot and part not in SHOT_PARTS:
                         continue
                     options = LaunchOptions(fast_math=bool(fast), max_registers=int(cap))
                     tag = f"r{cap}{'.fast' if fast else ''}{'.shot' if with_shot else ''}"

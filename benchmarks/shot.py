@@ -51,7 +51,7 @@ def wind_volume(device):
     return WindVolume([volume_from_grid(u, (-50.0, -50.0, -1.0), 1.0, device)])
 
 
-def make_simulator(n: int, database, device, colliders=None, volume=None, max_registers=None):
+def make_simulator(n: int, database, device, colliders=None, volume=None, max_registers=None, split=None):
     from benchmarks.advance import population_arrays
     from lightfall.simulation.simulator import Simulator, build_model
 
@@ -69,7 +69,8 @@ def make_simulator(n: int, database, device, colliders=None, volume=None, max_re
         extra["wind_volume"] = volume
     from lightfall.simulation.types import LaunchOptions
 
-    return Simulator(model, fps=24.0, substeps=1, options=LaunchOptions(max_registers=max_registers), **extra)
+    return Simulator(model, fps=24.0, substeps=1, options=LaunchOptions(max_registers=max_registers, split=split),
+                     **extra)
 
 
 def time_case(sim, frames: int) -> float:
@@ -92,8 +93,11 @@ def main(argv=None) -> dict:
     ap.add_argument("--name", default=None)
     ap.add_argument("--max-registers", type=int, default=None,
                     help="the advance kernels' register cap (LaunchOptions.max_registers; default: each variant's)")
+    ap.add_argument("--split", choices=("none", "queue"), default=None,
+                    help="LaunchOptions.split of every case (default: the device's, lightfall.simulation.types.DEFAULT_SPLITS)")
     args = ap.parse_args(argv)
 
+    from benchmarks.__main__ import git_revision
     from lightfall.physics.database import load_database
     from lightfall.shot.colliders import ColliderSet
 
@@ -121,10 +125,11 @@ def main(argv=None) -> dict:
     for _ in range(args.repeat):
         for name, kw in cases.items():
             rates[name].append(time_case(make_simulator(args.bodies, database, device, max_registers=args.max_registers,
-                                                        **kw), args.frames))
+                                                        split=args.split, **kw), args.frames))
     med = {k: float(np.median(v)) for k, v in rates.items()}
     result = {
-        "device": str(device), "cpu": platform.processor() or platform.machine(), "bodies": args.bodies,
+        "device": str(device), "device_name": device.name, "git": git_revision(),
+        "cpu": platform.processor() or platform.machine(), "bodies": args.bodies, "split": args.split,
         "frames": args.frames, "repeat": args.repeat, "warp": wp.__version__, "max_registers": args.max_registers,
         "triangles": {k: int(m.triangle_counts[0]) for k, m in meshes.items()},
         "mesh_build_s": t_build, "body_steps_per_s": rates, "median": med,

@@ -267,6 +267,31 @@ class Contact:
 
 
 @wp.func
+def clear_of_colliders(colliders: Colliders, p0: wp.vec3, p1: wp.vec3, q1: wp.quat, half_size: wp.vec2,
+                       outline: int) -> bool:
+    """Whether :func:`find_contact` of the same step (from ``p0`` to ``p1``, ``q1``) finds no
+    contact without a single mesh query: the outline above the floor at the step's end and,
+    for every mesh, the step's box (grown by the same reach) outside its bounding box or above
+    its height bound (:func:`clears_mesh`). False where a query would be needed (the step is
+    then find_contact's): the common flying step of a shot (lightfall.kernels.motion.flying_step)."""
+    if p1[2] - colliders.floor - outline_depth(q1, half_size, outline) <= 0.0:
+        return False
+    length = wp.length(p1 - p0)
+    reach = half_size[0] + half_size[1] + length + 1.0e-3
+    lo = wp.min(p0, p1) - wp.vec3(reach)
+    hi = wp.max(p0, p1) + wp.vec3(reach)
+    for k in range(colliders.count):
+        rec = colliders.meshes[k]
+        if lo[0] > rec.upper[0] or lo[1] > rec.upper[1] or lo[2] > rec.upper[2]:
+            continue
+        if hi[0] < rec.lower[0] or hi[1] < rec.lower[1] or hi[2] < rec.lower[2]:
+            continue
+        if not clears_mesh(colliders, rec, lo, hi):
+            return False
+    return True
+
+
+@wp.func
 def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1: wp.quat,
                  half_size: wp.vec2, outline: int) -> Contact:
     """The first contact of a body's outline moving from (``p0``, ``q0``) to (``p1``, ``q1``) in
@@ -500,6 +525,12 @@ def mesh_count(colliders: Colliders) -> int:
 @wp.func
 def mesh_count(colliders: NoColliders) -> int:
     return 0
+
+
+@wp.func
+def clear_of_colliders(colliders: NoColliders, p0: wp.vec3, p1: wp.vec3, q1: wp.quat, half_size: wp.vec2,
+                       outline: int) -> bool:
+    return True
 
 
 @wp.func

@@ -86,6 +86,7 @@ from lightfall.kernels.landing import (
     Contact,
     NoColliders,
     SettlePose,
+    clear_of_colliders,
     contact_fraction,
     find_contact,
     heading_turn,
@@ -1610,15 +1611,16 @@ FLYING_MASK = wp.constant(int(FLAG_RELEASED | FLAG_TRANSIENT | FLAG_SETTLING | F
 @wp.func
 def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
                 launch: Launch, colliders: Any, volume: Any, pile: PileInput) -> int:
-    """The common step, on its own so that it stays small: a released body flying over the flat
-    ground in still air whose step ends inside its segment and above the ground (its segment's
-    path at the step's end, the splice offset turning out, the flutter's drift); and the steps
-    in which nothing moves (a body not released yet, a landed one outside a pile). Returns 1
-    with the step written; 0, having written nothing, for every other step (a splice, a
-    touchdown, a transient, a settle, the wind, meshes, a volume, a pile's resting bodies:
-    :func:`advance_rest`'s). The same functions as advance_rest's path in the same order: the
-    same results."""
-    if mesh_count(colliders) > 0 or volume_enabled(volume) != 0:
+    """The common step, on its own so that it stays small: a released body flying in still air
+    whose step ends inside its segment and above the ground (its segment's path at the step's
+    end, the splice offset turning out, the flutter's drift), in a shot also clear of every
+    mesh by their bounding boxes and height bounds (lightfall.kernels.landing.clear_of_colliders);
+    and the steps in which nothing moves (a body not released yet, a landed one outside a pile).
+    Returns 1 with the step written; 0, having written nothing, for every other step (a splice,
+    a touchdown, a step near a mesh or a moving collider, a transient, a settle, the wind, a
+    volume, a pile's resting bodies: :func:`advance_rest`'s). The same functions as
+    advance_rest's path in the same order: the same results."""
+    if volume_enabled(volume) != 0:
         return 0
     if (flags_in & (FLAG_RELEASED | FLAG_LANDED | FLAG_SETTLING)) == 0:
         if release_step(i, flags_in, bodies, launch) < 0.0:
@@ -1631,6 +1633,9 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
         return 1  # at rest
     if (flags_in & FLYING_MASK) != FLAG_RELEASED or wind.enabled != 0:
         return 0
+    if mesh_count(colliders) > 0 and pile.records.shape[0] > 0:
+        if near_moving(colliders, bodies.position[i], 0.2):
+            return 0  # a moving collider may knock it on (advance_rest's flying_push)
     s = load_step(i, flags_in, launch.dt, bodies, db)
     if s.tau >= s.dur:
         return 0  # a splice
@@ -1647,7 +1652,11 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
         s = carry_drift(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
     origin = bodies.segment_origin[i]
     p1 = origin + s.rel
-    if ground_clearance(i, p1, s.q, bodies.half_size[i], int(bodies.outline[i]), bodies, consts) <= 0.0:
+    if mesh_count(colliders) > 0:
+        # the shot: no contact with the floor or a mesh, known without a mesh query
+        if not clear_of_colliders(colliders, bodies.position[i], p1, s.q, bodies.half_size[i], int(bodies.outline[i])):
+            return 0  # near a surface: find_contact's
+    elif ground_clearance(i, p1, s.q, bodies.half_size[i], int(bodies.outline[i]), bodies, consts) <= 0.0:
         return 0  # a touchdown
     write_flight(s, i, flags_in, origin, p1, 0, bodies, launch)
     return 1
@@ -1799,11 +1808,37 @@ def _advance_queued(bodies: Bodies, db: Database, consts: MotionConstants, wind:
         j += stride
 
 
+def _advance_flying_queue_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                               launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
+                               queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
+    """:func:`_advance_flying_queue` inside the user's shot: the common step of a body clear of
+    every mesh; every other body queued for :func:`_advance_queued_shot`."""
+    i = wp.tid()
+    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile) == 0:
+        queue[wp.atomic_add(queued, 0, 1)] = i
+
+
+def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                         pile: PileInput, colliders: Colliders, volume: VolumeWind, queue: wp.array(dtype=wp.int32),
+                         queued: wp.array(dtype=wp.int32), stride: int):
+    """:func:`_advance_queued` inside the user's shot (the steps near a mesh, the settles, the
+    splices, the wind: their mesh queries in dense warps)."""
+    j = wp.tid()
+    count = queued[0]
+    while j < count:
+        i = queue[j]
+        advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile)
+        j += stride
+
+
 #: The parts of the flat step a kernel of :func:`advance_kernel` runs: the whole step, or a
 #: split step's two launches (lightfall.simulation.types.LaunchOptions.split): marked in the flags, or
 #: queued.
 ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred,
                  "flying_queue": _advance_flying_queue, "queued": _advance_queued}
+#: The same inside the user's shot: the whole step, or queued.
+SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queue_shot,
+              "queued": _advance_queued_shot}
 #: The kernels (parts) of each LaunchOptions.split, launched in this order.
 SPLIT_PARTS = {"none": ("step",), "mark": ("flying", "deferred"), "queue": ("flying_queue", "queued")}
 
@@ -1829,20 +1864,22 @@ def advance_kernel(fast_math: bool = True, max_registers: int = 0, shot: bool = 
     Both take the pile after the Launch (:class:`~lightfall.kernels.pile.PileInput`: one record
     or none; a struct of many arrays, read only by resting bodies, never copied into a flying
     body's step).
-    ``part`` (flat ground only): ``"step"`` the whole step in one launch; ``"flying"`` and
+    ``part``: ``"step"`` the whole step in one launch; ``"flying"`` and
     ``"deferred"`` the split step's two launches, one after the other over every body (the
     common step, then the rest: :func:`flying_step`, :func:`advance_rest`), so that the common
     step's kernel is built without the rest's registers; ``"flying_queue"`` and ``"queued"`` the
     same with the rest's bodies queued (the second launch's threads each take one queued body;
-    both take the queue and its length after the pile): :data:`SPLIT_PARTS`.
+    both take the queue and its length after the pile, and in a shot after the colliders and
+    the volume): :data:`SPLIT_PARTS`; a shot has one launch or the queue (:data:`SHOT_PARTS`).
     ``lightfall.simulation.types.LaunchOptions`` validates and documents them; benchmarks/kernel_build.py
     shows what each pair compiles to."""
-    if shot and part != "step":
-        raise ValueError(f"advance_kernel: part {part!r} is not allowed with shot; allowed: 'step'")
+    if shot and part not in SHOT_PARTS:
+        raise ValueError(f"advance_kernel: part {part!r} is not allowed with shot; allowed: "
+                         f"{', '.join(map(repr, SHOT_PARTS))}")
     name = ("advance_bodies" + ("_shot" if shot else "") + ("" if part == "step" else f"_{part}")
             + ("" if fast_math else "_precise") + (f"_r{max_registers}" if max_registers else ""))
     caps = {"cuda_max_registers": int(max_registers)} if max_registers else {}
-    fn = _advance_bodies_shot if shot else ADVANCE_PARTS[part]
+    fn = SHOT_PARTS[part] if shot else ADVANCE_PARTS[part]
     return wp.kernel(fn, name=name, enable_backward=False, module="unique",
                      module_options={"fast_math": bool(fast_math), "enable_backward": False}, **caps)
 

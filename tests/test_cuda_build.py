@@ -54,3 +54,14 @@ def test_split_step_kernels_compile_for_sm90(tmp_path):
         rest_kernel = build(LaunchOptions(split=split), 90, False, rest)
         assert rest_kernel["code_bytes"] > common["code_bytes"]
         assert rest_kernel["local_bytes"] <= 64, (split, rest_kernel)
+
+
+def test_shot_common_step_kernel_is_small_for_sm90():
+    """The shot's queued split (the GPU's default): its common step (a body clear of every
+    mesh) compiles to a small kernel with no local memory, apart from the shot's whole step,
+    which keeps the mesh queries' stacks (local memory) and the compiler's most registers."""
+    wp.init()
+    common = build(LaunchOptions(split="queue"), 90, True, "flying_queue")
+    assert common["registers"] <= 96 and common["local_bytes"] == 0, common
+    rest = build(LaunchOptions(split="queue"), 90, True, "queued")
+    assert rest["local_bytes"] > 0 and rest["code_bytes"] > 4 * common["code_bytes"], rest

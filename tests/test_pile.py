@@ -9,6 +9,7 @@ import tomllib
 
 import numpy as np
 import pytest
+import warp as wp
 
 from lightfall.analysis.reader import read_tracks
 from lightfall.analysis.stats import emitter_metrics
@@ -134,6 +135,39 @@ def test_moving_box_pushes_the_bed_aside(tmp_path, database):
     assert np.median(moved[beside]) < 0.01
 
 
+def test_queued_step_with_a_pile_and_a_moving_box_gives_the_one_launch_pile(tmp_path, database, device, monkeypatch):
+    """The queued split step (the GPU's default) in a shot with a pile and a moving box: the
+    same bodies as one launch, frame by frame (bit for bit on the CPU; on a GPU within float32
+    rounding): a flying body near the moving box, the pile's resting ones and the settles all
+    take the queue."""
+    from lightfall.scene.schema import parse_scene
+    from lightfall.simulation import types
+    from lightfall.simulation.build import scene_simulator
+
+    box_asset(tmp_path / "box.usda", t0=0.5)
+    text = SCENE.format(name="queued", count=80, duration=1.5, region=BED, end=0.1,
+                        extra=f'[[collider]]\nasset = "{tmp_path / "box.usda"}"\n')
+    scene = parse_scene(tomllib.loads(text), source=str(tmp_path / "queued.toml"))
+    runs = []
+    for split in ("none", "queue"):
+        monkeypatch.setitem(types.DEFAULT_SPLITS, wp.get_device(device).is_cuda, split)
+        sim = scene_simulator(scene, device=device, database=database)
+        assert (len(sim._advance) == 2) == (split == "queue")
+        frames = []
+        for _ in range(36):
+            sim.step()
+            frames.append(sim.frame_arrays())
+        runs.append(frames)
+    assert runs[0][-1].landed.sum() >= 30  # a pile, the box through it
+    exact = wp.get_device(device).is_cpu
+    for a, b in zip(*runs):
+        assert np.array_equal(a.landed, b.landed)
+        if exact:
+            assert np.array_equal(a.position, b.position) and np.array_equal(a.orientation, b.orientation)
+        else:
+            np.testing.assert_allclose(b.position, a.position, rtol=0, atol=1e-4)
+
+
 @pytest.mark.parametrize("speed, carried", [(2.0, False), (9.0, True)])
 def test_wind_relifts_a_settled_bed_over_its_threshold(tmp_path, database, speed, carried):
     """A bed settled by 0.5 s in a steady wind at 2 m: at 9 m/s (u* 0.86 m/s, over the leaves'
@@ -204,8 +238,6 @@ def test_frame_captured_as_a_graph_matches_stepping(tmp_path, database, device):
     replayed every frame, give bit for bit the bodies of stepping: nothing of the pile or the
     moving mesh is a host value fixed at capture. On a GPU the Simulator's own CUDA graph
     against none; on the CPU Warp's CPU capture (which records what a CUDA graph does)."""
-    import warp as wp
-
     from lightfall.scene.schema import parse_scene
     from lightfall.simulation.build import scene_simulator
 
@@ -246,7 +278,6 @@ def test_a_frame_that_cannot_be_captured_steps_without_graphs(tmp_path, database
     graphs: the run goes on, its bodies those of a simulator that never tried."""
     import warnings
 
-    import warp as wp
 
     from lightfall.scene.schema import parse_scene
     from lightfall.simulation.build import scene_simulator

@@ -15,6 +15,7 @@ from lightfall.kernels.landing import Outline, Response
 from lightfall.physics.primitives import MotionParams
 from lightfall.shot.colliders import ColliderSet, height_grid, heightfield_triangles
 from lightfall.simulation.simulator import Simulator, build_model
+from lightfall.simulation.types import LaunchOptions
 from tests.test_landing import outline_points, quat_rotate
 
 LANDED = int(BodyFlags.LANDED)
@@ -77,7 +78,7 @@ def wedge(angle_deg, run=1.0, width=2.0, sunk=0.05):
 
 def drop(database, device, colliders=None, *, n=120, xy=((-1.5, 1.5), (-1.5, 1.5)), height=3.0, seconds=6.0,
          regime=5, half=(0.04, 0.025), outline=Outline.ELLIPSE, speed=1.0, ids=None, wind_volume=None, seed=3,
-         params=MotionParams()):
+         params=MotionParams(), options=None):
     """Bodies dropped over ``xy`` from ``height`` m; their last frame, the simulator and the
     release points. ``ids`` (default 0..n-1) picks and orders the bodies."""
     ids = np.arange(n) if ids is None else np.asarray(ids)
@@ -89,7 +90,8 @@ def drop(database, device, colliders=None, *, n=120, xy=((-1.5, 1.5), (-1.5, 1.5
                     release_time=np.zeros(len(ids)), half_size=np.tile(half, (len(ids), 1)),
                     outline=np.full(len(ids), int(outline)), body_id=ids, database=database, seed=seed, device=device,
                     params=params)
-    sim = Simulator(m, fps=24.0, substeps=2, colliders=colliders, wind_volume=wind_volume)
+    sim = Simulator(m, fps=24.0, substeps=2, colliders=colliders, wind_volume=wind_volume,
+                    **({} if options is None else {"options": options}))
     sim.run(int(seconds * 24))
     return sim.frame_arrays(), sim
 
@@ -232,6 +234,43 @@ def test_colliders_batch_invariant(database, device):
     part, _ = drop(database, device, cs, n=40, ids=ids, seconds=3.0)
     np.testing.assert_array_equal(part.position, whole.position[ids])
     np.testing.assert_array_equal(part.orientation, whole.orientation[ids])
+
+
+def test_queued_shot_step_gives_the_one_launch_results(database, device):
+    """A shot's step split in two (LaunchOptions.split "queue": the common step of the bodies
+    clear of every mesh by its bounding box and height bound, then the rest queued: near a
+    surface, touching down, settling) gives the one launch's bodies: bit for bit on the CPU,
+    with the queue taken by many threads or by seven in turn, through flight, touchdowns on
+    the terrain and the bench, settles and rest; on a GPU the kernels are compiled apart (other
+    FMA contractions): within float32 rounding. While the bodies fly high most of them take
+    the common step (the point of the split: their warps run no mesh query)."""
+    h, origin, cell = bumps()
+    cs = ColliderSet()
+    cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
+    cs.add(*box((-0.5, -0.5, 0.4), (0.5, 0.5, 0.8)), device=device)
+    runs, queued_high = [], []
+    for split, threads in (("none", None), ("queue", None), ("queue", 7)):
+        _, sim = drop(database, device, cs, n=90, seconds=0.0, options=LaunchOptions(split=split))
+        if threads is not None:
+            sim._queue_threads = threads
+        frames = []
+        for k in range(100):  # 4.2 s: they fall 2-3 m, touch down, settle and rest
+            sim.step()
+            if k == 6 and split == "queue":
+                queued_high.append(int(sim._queued.numpy().sum()))
+            frames.append(sim.frame_arrays())
+        runs.append(frames)
+    assert runs[0][-1].landed.mean() > 0.8 and not runs[0][24].landed.any()
+    assert max(queued_high) < 0.5 * 90, queued_high  # high in the air most bodies took the common step
+    exact = wp.get_device(device).is_cpu
+    for a, *others in zip(*runs):
+        for b in others:
+            assert np.array_equal(a.landed, b.landed) and np.array_equal(a.released, b.released)
+            for name, atol in (("position", 1e-4), ("orientation", 1e-4), ("velocity", 1e-3)):
+                if exact:
+                    assert np.array_equal(getattr(a, name), getattr(b, name)), name
+                else:
+                    np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
 
 
 # ----------------------------------------------------------------------------------------------

@@ -522,8 +522,10 @@ class Simulator:
             raise LightfallError(f"options.block_dim: {options.block_dim} is not allowed with colliders or a wind "
                                  f"volume and no register cap; allowed: at most {SHOT_BLOCK_DIM} (the shot kernel "
                                  "takes about 204 registers a thread), or a max_registers cap")
-        # the step's kernels, launched one after the other (two: the split step, flat ground only)
-        parts = kmotion.SPLIT_PARTS["none" if self.shot else options.step_split(self.device.is_cuda)]
+        # the step's kernels, launched one after the other (two: the split step; a shot's is
+        # queued or one launch)
+        split = options.step_split(self.device.is_cuda)
+        parts = kmotion.SPLIT_PARTS["none" if self.shot and split == "mark" else split]
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else options.rest_register_cap(self.shot),
                                                 self.shot, part) for k, part in enumerate(parts)]
         # the queued split's queue of body indices and its length (one a CPU range)

@@ -185,7 +185,9 @@ UNCAPPED_REGISTERS = 255
 DEFAULT_REGISTER_CAPS = {False: 0, True: 0}
 #: LaunchOptions.split by default (False: the CPU, True: a GPU): the GPU runs the common step
 #: as a kernel of its own, then the rest over a queue (docs/performance.md, "The common step on
-#: its own"); the CPU's threads gain nothing from a second launch.
+#: its own": 2.2x the one launch on an H100, flat ground); in a shot the common step is a body
+#: clear of every mesh, a 70-register kernel beside the shot's 255 with its query stacks; the
+#: CPU's threads gain nothing from a second launch.
 DEFAULT_SPLITS = {False: "none", True: "queue"}
 #: The ways of LaunchOptions.split.
 SPLITS = ("none", "mark", "queue")
@@ -211,14 +213,14 @@ class LaunchOptions:
     #: x registers (max_registers, or 128 uncapped; allocated in steps of 8) at most a
     #: multiprocessor's 65536.
     block_dim: int = 256
-    #: The flat step as two launches (lightfall.kernels.motion.SPLIT_PARTS): the common step (a
+    #: The step as two launches (lightfall.kernels.motion.SPLIT_PARTS): the common step (a
     #: flying body in still air whose step ends inside its segment) in a kernel of its own,
     #: small enough to run at a high occupancy, then every other step (splices, the release,
     #: transients, landing, settles, piles, wind) in a second: ``"mark"`` over every body (those
     #: the first marked in their flags), ``"queue"`` over the bodies the first queued; ``"none"``
     #: one launch, the common step first; None: the device's default (:data:`DEFAULT_SPLITS`).
-    #: Same results every way (also on the CPU, which honours it); the shot variant always
-    #: takes one launch.
+    #: Same results every way (also on the CPU, which honours it); in a shot (meshes or a wind
+    #: volume) the common step is a body clear of every mesh, and ``"mark"`` takes one launch.
     split: str | None = None
     #: Register cap of a split step's second launch (the rare steps), 0 for none; None: the
     #: first launch's (:meth:`register_cap`).
