@@ -392,6 +392,20 @@ def wind_exposure(colliders: Colliders, p: wp.vec3) -> float:
 
 
 @wp.func
+def under_shadow(colliders: Colliders, p: wp.vec3) -> bool:
+    """Whether a point (m) lies under the bounding box of a collider that shadows the wind: where
+    it does not, :func:`wind_exposure` is 1 without a ray."""
+    for k in range(colliders.count):
+        rec = colliders.meshes[k]
+        if rec.shadow == 0 or p[2] > rec.upper[2]:
+            continue
+        if p[0] < rec.lower[0] or p[0] > rec.upper[0] or p[1] < rec.lower[1] or p[1] > rec.upper[1]:
+            continue
+        return True
+    return False
+
+
+@wp.func
 def is_steep(colliders: Colliders, c: Contact) -> bool:
     """A settle contact on a face steeper than its collider's friction angle (the body slides
     off it); the flat ground never is."""
@@ -544,6 +558,11 @@ def find_contact(colliders: NoColliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, 
 @wp.func
 def wind_exposure(colliders: NoColliders, p: wp.vec3) -> float:
     return 1.0
+
+
+@wp.func
+def under_shadow(colliders: NoColliders, p: wp.vec3) -> bool:
+    return False
 
 
 @wp.func

@@ -98,6 +98,7 @@ from lightfall.kernels.landing import (
     push_out,
     settle_pose,
     settle_pose_on,
+    under_shadow,
     unpack_normal,
     wind_exposure,
 )
@@ -1603,22 +1604,80 @@ def path_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: MotionC
     return segment_step(t, i, bodies, db, consts, launch)  # handed over: the rest of the step on its path
 
 
+@wp.struct
+class NoWind:
+    """Still air for the common step's kernel (:func:`flying_step`): the wind's code not
+    compiled in (``wind_on`` constant 0, dropped), so that a scene without wind runs the
+    smallest kernel; a scene with wind passes its WindInput."""
+
+    unused: int
+
+
+@wp.func
+def wind_on(wind: NoWind) -> int:
+    return 0
+
+
+@wp.func
+def wind_on(wind: WindInput) -> int:
+    return wind.enabled
+
+
+@wp.func
+def flying_wind(s: BodyStep, i: int, bodies: Bodies, wind: NoWind, launch: Launch) -> BodyStep:
+    return s
+
+
+@wp.func
+def flying_wind(s: BodyStep, i: int, bodies: Bodies, wind: WindInput, launch: Launch) -> BodyStep:
+    """The wind carries the common step's path and tilts the body, as in advance_rest."""
+    ws = wind_sample(i, s.step, bodies, wind, launch)
+    s = carry(s, ws.u)
+    if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
+        s = wind_tilt(s, ws, wind, launch)
+    return s
+
+
+@wp.func
+def wind_lag(i: int, bodies: Bodies, wind: NoWind) -> wp.vec3:
+    return wp.vec3(0.0)
+
+
+@wp.func
+def wind_lag(i: int, bodies: Bodies, wind: WindInput) -> wp.vec3:
+    """Body ``i``'s wind response state (m/s), which :func:`wind_sample` moves on."""
+    return bodies.wind_velocity[i]
+
+
+@wp.func
+def restore_lag(i: int, bodies: Bodies, wind: NoWind, lag: wp.vec3):
+    return
+
+
+@wp.func
+def restore_lag(i: int, bodies: Bodies, wind: WindInput, lag: wp.vec3):
+    """Put body ``i``'s wind response state back (a step left to advance_rest, which samples
+    the wind again from it)."""
+    bodies.wind_velocity[i] = lag
+
+
 #: The flags of a body :func:`flying_step` may take (of those under FLYING_MASK): released,
 #: neither in its transient, settling nor landed.
 FLYING_MASK = wp.constant(int(FLAG_RELEASED | FLAG_TRANSIENT | FLAG_SETTLING | FLAG_LANDED))
 
 
 @wp.func
-def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: Any,
                 launch: Launch, colliders: Any, volume: Any, pile: PileInput) -> int:
-    """The common step, on its own so that it stays small: a released body flying in still air
-    whose step ends inside its segment and above the ground (its segment's path at the step's
-    end, the splice offset turning out, the flutter's drift), in a shot also clear of every
+    """The common step, on its own so that it stays small: a released body flying (in the grid's
+    wind, out of any roof's shadow) whose step ends inside its segment and above the ground
+    (its segment's path at the step's end, the splice offset turning out, the flutter's drift,
+    the wind's carry and tilt), in a shot also clear of every
     mesh by their bounding boxes and height bounds (lightfall.kernels.landing.clear_of_colliders);
     and the steps in which nothing moves (a body not released yet, a landed one outside a pile).
     Returns 1 with the step written; 0, having written nothing, for every other step (a splice,
-    a touchdown, a step near a mesh or a moving collider, a transient, a settle, the wind, a
-    volume, a pile's resting bodies: :func:`advance_rest`'s). The same functions as
+    a touchdown, a step near a mesh or a moving collider, a transient, a settle, a roof's wind
+    shadow, a volume, a pile's resting bodies: :func:`advance_rest`'s). The same functions as
     advance_rest's path in the same order: the same results."""
     if volume_enabled(volume) != 0:
         return 0
@@ -1631,11 +1690,13 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
             bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
             bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
         return 1  # at rest
-    if (flags_in & FLYING_MASK) != FLAG_RELEASED or wind.enabled != 0:
+    if (flags_in & FLYING_MASK) != FLAG_RELEASED:
         return 0
-    if mesh_count(colliders) > 0 and pile.records.shape[0] > 0:
-        if near_moving(colliders, bodies.position[i], 0.2):
+    if mesh_count(colliders) > 0:
+        if pile.records.shape[0] > 0 and near_moving(colliders, bodies.position[i], 0.2):
             return 0  # a moving collider may knock it on (advance_rest's flying_push)
+        if wind_on(wind) != 0 and under_shadow(colliders, bodies.position[i]):
+            return 0  # a roof's wind shadow: a ray (advance_rest's wind_exposure)
     s = load_step(i, flags_in, launch.dt, bodies, db)
     if s.tau >= s.dur:
         return 0  # a splice
@@ -1650,14 +1711,25 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
     s = splice_orientation_blend(s, i, bodies, consts, launch)
     if s.segment.motion == MOTION_PF and s.drift != 0.0:
         s = carry_drift(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
+    lag = wp.vec3(0.0)
+    if wind_on(wind) != 0:
+        # the wind carries the path and tilts the body, as in advance_rest (its response lag's
+        # state, which wind_sample moves on, put back where the step is left to advance_rest)
+        lag = wind_lag(i, bodies, wind)
+        s = flying_wind(s, i, bodies, wind, launch)
     origin = bodies.segment_origin[i]
     p1 = origin + s.rel
+    clear = True
     if mesh_count(colliders) > 0:
         # the shot: no contact with the floor or a mesh, known without a mesh query
-        if not clear_of_colliders(colliders, bodies.position[i], p1, s.q, bodies.half_size[i], int(bodies.outline[i])):
-            return 0  # near a surface: find_contact's
+        clear = clear_of_colliders(colliders, bodies.position[i], p1, s.q, bodies.half_size[i],
+                                   int(bodies.outline[i]))
     elif ground_clearance(i, p1, s.q, bodies.half_size[i], int(bodies.outline[i]), bodies, consts) <= 0.0:
-        return 0  # a touchdown
+        clear = False  # a touchdown
+    if not clear:  # near a surface or touching down: advance_rest's
+        if wind_on(wind) != 0:
+            restore_lag(i, bodies, wind, lag)
+        return 0
     write_flight(s, i, flags_in, origin, p1, 0, bodies, launch)
     return 1
 
@@ -1764,7 +1836,10 @@ def _advance_flying(bodies: Bodies, db: Database, consts: MotionConstants, wind:
     (:func:`flying_step`); every other body marked FLAG_DEFERRED for :func:`_advance_deferred`."""
     i = wp.tid()
     flags_in = bodies.flags[i]
-    if flying_step(i, flags_in, bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile) == 0:
+    done = int(0)
+    if wind.enabled == 0:  # (the wind's bodies all deferred: this kernel has no wind code)
+        done = flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile)
+    if done == 0:
         bodies.flags[i] = flags_in | FLAG_DEFERRED
 
 
@@ -1783,9 +1858,21 @@ def _advance_deferred(bodies: Bodies, db: Database, consts: MotionConstants, win
 
 def _advance_flying_queue(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                           pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
-    """The queued split step's first launch over every body (flat ground): the common step
-    (:func:`flying_step`); every other body's index appended to ``queue`` (``queued[0]``
-    entries, zero before the launch) for :func:`_advance_queued`."""
+    """The queued split step's first launch over every body (flat ground, still air): the
+    common step (:func:`flying_step`); every other body's index appended to ``queue``
+    (``queued[0]`` entries, zero before the launch) for :func:`_advance_queued`."""
+    i = wp.tid()
+    done = int(0)
+    if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
+        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile)
+    if done == 0:
+        queue[wp.atomic_add(queued, 0, 1)] = i
+
+
+def _advance_flying_queue_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                               launch: Launch, pile: PileInput, queue: wp.array(dtype=wp.int32),
+                               queued: wp.array(dtype=wp.int32)):
+    """The same in the grid's wind (the wind's code compiled in: a larger kernel)."""
     i = wp.tid()
     if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile) == 0:
         queue[wp.atomic_add(queued, 0, 1)] = i
@@ -1814,6 +1901,18 @@ def _advance_flying_queue_shot(bodies: Bodies, db: Database, consts: MotionConst
     """:func:`_advance_flying_queue` inside the user's shot: the common step of a body clear of
     every mesh; every other body queued for :func:`_advance_queued_shot`."""
     i = wp.tid()
+    done = int(0)
+    if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
+        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile)
+    if done == 0:
+        queue[wp.atomic_add(queued, 0, 1)] = i
+
+
+def _advance_flying_queue_shot_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                                    launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
+                                    queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
+    """The same in the grid's wind."""
+    i = wp.tid()
     if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile) == 0:
         queue[wp.atomic_add(queued, 0, 1)] = i
 
@@ -1833,12 +1932,13 @@ def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
 
 #: The parts of the flat step a kernel of :func:`advance_kernel` runs: the whole step, or a
 #: split step's two launches (lightfall.simulation.types.LaunchOptions.split): marked in the flags, or
-#: queued.
+#: queued (``"flying_queue_wind"``: the queued split's first launch in the grid's wind).
 ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred,
-                 "flying_queue": _advance_flying_queue, "queued": _advance_queued}
+                 "flying_queue": _advance_flying_queue, "flying_queue_wind": _advance_flying_queue_wind,
+                 "queued": _advance_queued}
 #: The same inside the user's shot: the whole step, or queued.
 SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queue_shot,
-              "queued": _advance_queued_shot}
+              "flying_queue_wind": _advance_flying_queue_shot_wind, "queued": _advance_queued_shot}
 #: The kernels (parts) of each LaunchOptions.split, launched in this order.
 SPLIT_PARTS = {"none": ("step",), "mark": ("flying", "deferred"), "queue": ("flying_queue", "queued")}
 

@@ -42,7 +42,7 @@ def test_advance_kernel_variants_compile_for_sm90(tmp_path):
 
 def test_split_step_kernels_compile_for_sm90(tmp_path):
     """The split step's kernels (LaunchOptions.split 'mark' and 'queue'), each a module of its
-    own: the common step's kernel fits a cap of 64 registers with no local memory (no spills:
+    own: the common step's kernel (still air) fits a cap of 64 registers with no local memory (no spills:
     the point of running it on its own); the rest, uncapped (the default), keeps no local
     frame either (the rare functions inlined: a function of its own took Bodies, Database,
     MotionConstants and Pile by value, a 7.4 KB stack frame copied at every call)."""
@@ -54,6 +54,10 @@ def test_split_step_kernels_compile_for_sm90(tmp_path):
         rest_kernel = build(LaunchOptions(split=split), 90, False, rest)
         assert rest_kernel["code_bytes"] > common["code_bytes"]
         assert rest_kernel["local_bytes"] <= 64, (split, rest_kernel)
+    # in the grid's wind the common step carries and tilts the body: still no local memory, and
+    # half the rest's registers at most (two blocks a multiprocessor where the rest has one)
+    windy = build(LaunchOptions(split="queue"), 90, False, "flying_queue_wind")
+    assert windy["local_bytes"] == 0 and windy["registers"] <= 128, windy
 
 
 def test_shot_common_step_kernel_is_small_for_sm90():

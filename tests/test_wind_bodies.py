@@ -324,10 +324,12 @@ def test_launch_options_do_not_change_cpu_results(database, device):
         Simulator(model, options="fast")
 
 
-def test_split_step_gives_the_one_launch_results(database, device):
+@pytest.mark.parametrize("windy", [False, True])
+def test_split_step_gives_the_one_launch_results(database, device, windy):
     """LaunchOptions.split runs the flat step as two launches (the common flying step, then every
     other step, marked or queued; the queue taken by as many threads as there are bodies or by a
-    few in turn): the same motion as one launch, bit for bit on the CPU, through splices,
+    few in turn): the same motion as one launch, bit for bit on the CPU, in still air and in a
+    gusty wind followed with a response lag and tilting the bodies (Eq. 19), through splices,
     releases spread over the run, release transients, touchdowns and settles. On a GPU the two
     kernels are compiled apart (other FMA contractions): within float32 rounding accumulated
     over the run."""
@@ -341,7 +343,11 @@ def test_split_step_gives_the_one_launch_results(database, device):
                             release_time=np.linspace(0.0, 0.5, n),
                             release_position=np.column_stack([np.zeros(n), np.zeros(n), np.linspace(0.05, 2.0, n)]),
                             release_velocity=release_velocity, database=database, seed=11, device=device)
-        sim = Simulator(model, fps=30, substeps=2, options=options)
+        wind = {}
+        if windy:
+            wind = dict(wind=Wind(WindSettings(speed=3.0, reference_height=2.0, cells=32, seed=4), device),
+                        noise_amplitude=0.3, response_time=0.2)
+        sim = Simulator(model, fps=30, substeps=2, options=options, **wind)
         if threads is not None:  # a few threads take the queue in turn (as a GPU's do at 10^6 bodies)
             sim._queue_threads = threads
         runs.append(trajectory(sim, 75))

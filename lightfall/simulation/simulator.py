@@ -526,11 +526,13 @@ class Simulator:
         # queued or one launch)
         split = options.step_split(self.device.is_cuda)
         parts = kmotion.SPLIT_PARTS["none" if self.shot and split == "mark" else split]
+        if wind is not None:  # the common step's kernel with the wind's code (without: the smaller one)
+            parts = tuple("flying_queue_wind" if part == "flying_queue" else part for part in parts)
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else options.rest_register_cap(self.shot),
                                                 self.shot, part) for k, part in enumerate(parts)]
         # the queued split's queue of body indices and its length (one a CPU range)
         self._queue = self._queued = None
-        if parts == kmotion.SPLIT_PARTS["queue"]:
+        if parts[-1] == "queued":
             self._queue = wp.zeros(model.body_count, dtype=wp.int32, device=self.device)
             self._queued = wp.zeros(max(len(self._ranges), 1), dtype=wp.int32, device=self.device)
             #: Threads of the queued launch: as many as a GPU's multiprocessors hold at once at
