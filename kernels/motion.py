@@ -1990,6 +1990,20 @@ def tick(clock: wp.array(dtype=wp.int32)):
 
 
 @wp.kernel
+def gather_rows(
+    # Data in: per-body rows in the order given, and each slot's body (Model.body_order)
+    rows_in: wp.array(dtype=Any),
+    order: wp.array(dtype=wp.int64),
+    # Data out: the rows in the slots' order
+    rows_out: wp.array(dtype=Any),
+):
+    """A Model's per-body array put in its slots' order on the device (build_model groups a
+    GPU's bodies by regime and release time: a gather of random rows, far slower on the host)."""
+    j = wp.tid()
+    rows_out[j] = rows_in[order[j]]
+
+
+@wp.kernel
 def gather_frame(
     # Model: the slot of each body in the order given (the inverse of Model.body_order), and
     # the first body of this chunk:

@@ -315,8 +315,6 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
         order = order[np.argsort(b["regime"][order].astype(np.int8), kind="stable")].astype(np.int64)
         if np.all(order == np.arange(n)):
             order = None
-        else:
-            b = {name: a[order] for name, a in b.items()}
     values = constant_values(seed=seed, matrix=matrix, initial=initial, params=params)
     check_database(database)
     pose = None
@@ -341,10 +339,17 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
             a = np.broadcast_to(np.asarray(a, dtype=np.float32), (n, 3))
             moving[name] = wp.array(np.ascontiguousarray(a if order is None else a[order]), dtype=wp.vec3,
                                     device=device)
+    fields = {name: wp.array(np.ascontiguousarray(a), dtype=MODEL_BODY_FIELDS[name], device=device)
+              for name, a in pack_bodies(b).items()}
+    if order is not None:  # the slots' order, gathered on the device
+        slots = wp.array(order, dtype=wp.int64, device=device)
+        for name, a in fields.items():
+            out = wp.empty_like(a)
+            wp.launch(kmotion.gather_rows, dim=n, inputs=[a, slots], outputs=[out], device=device)
+            fields[name] = out
     return Model(
         body_count=n, device=device,
-        **{name: wp.array(np.ascontiguousarray(a), dtype=MODEL_BODY_FIELDS[name], device=device)
-           for name, a in pack_bodies(b).items()},
+        **fields,
         database=device_database(database, device),
         constants=c,
         host_database=database,
