@@ -1741,10 +1741,12 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
     frame ``launch.clock[0]`` (landed and not yet released bodies do not move, settling ones
     settle); ``colliders`` the meshes it lands on and that may shadow the wind (a Colliders, or
     a NoColliders: the flat ground), ``volume`` the user's wind volume added to the wind (a
-    VolumeWind, or a NoVolume). The common step first (:func:`flying_step`), the rest after."""
+    VolumeWind, or a NoVolume). The common step first (:func:`flying_step`, in still air), the
+    rest after."""
     flags_in = bodies.flags[i]
-    if flying_step(i, flags_in, bodies, db, consts, wind, launch, colliders, volume, pile) != 0:
-        return
+    if wind.enabled == 0:  # the common step in still air only: in one launch the wind's is the rest's
+        if flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, colliders, volume, pile) != 0:
+            return
     advance_rest(i, flags_in, bodies, db, consts, wind, launch, colliders, volume, pile)
 
 
