@@ -2005,6 +2005,14 @@ def gather_rows(
     rows_out[j] = rows_in[order[j]]
 
 
+#: gather_rows for the dtypes of the Model's per-body arrays, declared with the module (an
+#: overload first made at a launch marks the module changed: rebuilt, and loaded again, once per dtype)
+GATHER_DTYPES = (wp.int32, wp.float32, wp.uint8, wp.vec2, wp.vec3, wp.vec4)
+for _dtype in GATHER_DTYPES:
+    wp.overload(gather_rows, {"rows_in": wp.array(dtype=_dtype), "order": wp.array(dtype=wp.int64),
+                              "rows_out": wp.array(dtype=_dtype)})
+
+
 @wp.kernel
 def gather_frame(
     # Model: the slot of each body in the order given (the inverse of Model.body_order), and

@@ -290,6 +290,11 @@ def test_bad_launch_options_are_refused(field, value, allowed):
         LaunchOptions(block_dim=512, max_registers=0)
     assert LaunchOptions(block_dim=1024, max_registers=64).block_dim == 1024
     assert LaunchOptions(block_dim=512, max_registers=127).block_dim == 512
+    # the split step's second launch takes the same blocks: its cap counts too
+    with pytest.raises(LightfallError, match=r"^options\.block_dim: 1024 is not allowed with max_registers 64 and "
+                                             r"rest_max_registers 0; allowed: 32, 64, 128, 256 "):
+        LaunchOptions(block_dim=1024, max_registers=64, rest_max_registers=0)
+    assert LaunchOptions(block_dim=1024, max_registers=64, rest_max_registers=64).block_dim == 1024
 
 
 def test_launch_options_do_not_change_cpu_results(database, device):

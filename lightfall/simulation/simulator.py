@@ -523,7 +523,8 @@ class Simulator:
         #: The user's meshes or wind volume: the advance kernel's shot variant (else the flat ground's).
         self.shot = colliders is not None or wind_volume is not None
         cap = options.register_cap(self.shot)
-        if self.shot and self.device.is_cuda and not cap and options.block_dim > SHOT_BLOCK_DIM:
+        uncapped = not cap or not options.rest_register_cap(self.shot)  # a launch of the step uncapped
+        if self.shot and self.device.is_cuda and uncapped and options.block_dim > SHOT_BLOCK_DIM:
             raise LightfallError(f"options.block_dim: {options.block_dim} is not allowed with colliders or a wind "
                                  f"volume and no register cap; allowed: at most {SHOT_BLOCK_DIM} (the shot kernel "
                                  "takes about 204 registers a thread), or a max_registers cap")

@@ -273,10 +273,15 @@ class LaunchOptions:
 
     @model_validator(mode="after")
     def _fits(self):
-        registers = -(-(self.max_registers or UNCAPPED_REGISTERS) // 8) * 8  # None: as if uncapped
+        # every launch of the step takes block_dim: the largest of its caps decides (None: as if
+        # uncapped; the rest's None: the first's)
+        caps = [self.max_registers] + ([] if self.rest_max_registers is None else [self.rest_max_registers])
+        registers = max(-(-(cap or UNCAPPED_REGISTERS) // 8) * 8 for cap in caps)
         fits = [b for b in BLOCK_DIMS if b * registers <= REGISTERS_PER_MULTIPROCESSOR]
         if self.block_dim not in fits:
-            raise fail(f"{self.block_dim} is not allowed with max_registers {self.max_registers}; allowed: "
+            given = f"max_registers {self.max_registers}" + (
+                "" if self.rest_max_registers is None else f" and rest_max_registers {self.rest_max_registers}")
+            raise fail(f"{self.block_dim} is not allowed with {given}; allowed: "
                        f"{', '.join(map(str, fits))} (block_dim x {registers} registers at most "
                        f"{REGISTERS_PER_MULTIPROCESSOR})", at="block_dim")
         return self
