@@ -21,19 +21,22 @@ import time
 import numpy as np
 import warp as wp
 
-#: Bytes the advance kernel really reads and writes per body-step in steady state (no splice,
-#: released, not landed): see the kernel's State in / State out lists; the tables (database,
-#: Markov) stay in the L2 cache. A frame's last substep also writes the outputs.
+#: Bytes the advance kernel's common step (lightfall.kernels.motion.flying_step: no splice,
+#: released, not landed, its splice offset turned out) reads and writes per body-step: the
+#: tables (database, Markov) stay in the L2 cache. A frame's last substep also writes the
+#: outputs. The per-body variety (amplitude, bank, lean, lean axis), the flutter's drift, the
+#: segment's rate and the outline (for the ground check) came with the believable motion.
 BYTES_READ = {
     "flags": 4, "body_speed": 4, "body_omega": 4, "segment_origin": 12, "segment_time": 4, "segment_index": 4,
     "plane_azimuth": 4, "segment_angle": 8, "amplitude": 4, "blend_velocity": 12,
+    "segment_rate": 4, "body_variety": 16, "body_drift": 4, "body_half_size": 8, "body_outline": 1,
 }
 BYTES_WRITTEN = {"position": 12, "orientation": 16, "segment_time": 4}
 #: The outputs of a frame's last substep (both instantaneous, from the state: nothing more is read).
 BYTES_OUTPUT = {"velocity": 12, "angular_velocity": 12}
 #: In wind: the step's start position read (the wind's sample point), the drifting origin written
-#: (the grid stays in the L2 cache; no response time: the followed wind is not kept).
-BYTES_WIND = {"position": 12, "segment_origin": 12}
+#: (the grid stays in the L2 cache), the followed wind read and written (its response lag's state).
+BYTES_WIND = {"position": 12, "segment_origin": 12, "wind_velocity": 24}
 
 
 def bytes_per_step(substeps: int = 1, wind: bool = False) -> float:
