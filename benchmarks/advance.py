@@ -24,12 +24,13 @@ import warp as wp
 #: Bytes the advance kernel's common step (lightfall.kernels.motion.flying_step: no splice,
 #: released, not landed, its splice offset turned out) reads and writes per body-step: the
 #: tables (database, Markov) stay in the L2 cache. A frame's last substep also writes the
-#: outputs. The per-body variety (amplitude, bank, lean, lean axis), the flutter's drift, the
-#: segment's rate and the outline (for the ground check) came with the believable motion.
+#: outputs. The per-body variety (amplitude, bank, lean, lean axis), the flutter's drift and the
+#: segment's rate came with the believable motion; the outline (half size and kind, 9 B) is read
+#: only within MotionConstants.reach_bound of the ground (the benchmark's bodies fly far above it).
 BYTES_READ = {
     "flags": 4, "body_speed": 4, "body_omega": 4, "segment_origin": 12, "segment_time": 4, "segment_index": 4,
     "plane_azimuth": 4, "segment_angle": 8, "amplitude": 4, "blend_velocity": 12,
-    "segment_rate": 4, "body_variety": 16, "body_drift": 4, "body_half_size": 8, "body_outline": 1,
+    "segment_rate": 4, "body_variety": 16, "body_drift": 4,
 }
 BYTES_WRITTEN = {"position": 12, "orientation": 16, "segment_time": 4}
 #: The outputs of a frame's last substep (both instantaneous, from the state: nothing more is read).

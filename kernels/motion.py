@@ -166,6 +166,7 @@ class MotionConstants:
     chaos_max: float
     chaos_tumble_probability: float
     ground_height: float  # m
+    reach_bound: float  # m: higher above the ground than this no outline reaches it (the largest a + b, plus 1 m)
     gravity: float  # m/s^2
     segment_rate_sigma: float  # log-normal sigma of a segment's Omega factor
     segment_amplitude_sigma: float  # log-normal sigma of a segment's amplitude factor
@@ -1724,8 +1725,9 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
         # the shot: no contact with the floor or a mesh, known without a mesh query
         clear = clear_of_colliders(colliders, bodies.position[i], p1, s.q, bodies.half_size[i],
                                    int(bodies.outline[i]))
-    elif ground_clearance(i, p1, s.q, bodies.half_size[i], int(bodies.outline[i]), bodies, consts) <= 0.0:
-        clear = False  # a touchdown
+    elif p1[2] - consts.ground_height <= consts.reach_bound:  # (higher: its outline is not read)
+        if ground_clearance(i, p1, s.q, bodies.half_size[i], int(bodies.outline[i]), bodies, consts) <= 0.0:
+            clear = False  # a touchdown
     if not clear:  # near a surface or touching down: advance_rest's
         if wind_on(wind) != 0:
             restore_lag(i, bodies, wind, lag)

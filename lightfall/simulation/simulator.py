@@ -332,6 +332,10 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     c = kmotion.MotionConstants()
     for name, value in values.items():
         setattr(c, name, wp.array(value, dtype=float, device=device) if isinstance(value, np.ndarray) else value)
+    # an outline reaches at most a + b below its reference point, a pile's body touches down at
+    # most half a metre higher (thickness <= 1 m): beyond that the common step reads no outline
+    reach = np.abs(np.asarray(b["half_size"], dtype=np.float64)).sum(axis=1) if n else np.zeros(1)
+    c.reach_bound = float(reach.max()) + 1.0
     c.jets = kernel_jets(jets, device)
     moving = {}
     for name, a in (("velocity", release_velocity), ("spin", release_spin)):
