@@ -186,7 +186,7 @@ DEFAULT_REGISTER_CAPS = {False: 0, True: 0}
 #: LaunchOptions.split by default (False: the CPU, True: a GPU): the GPU runs the common step
 #: as a kernel of its own, then the rest over a queue (docs/performance.md, "The common step on
 #: its own": 2.2x the one launch on an H100, flat ground); in a shot the common step is a body
-#: clear of every mesh, a 70-register kernel beside the shot's 255 with its query stacks; the
+#: clear of every mesh, a 72-register kernel beside the shot's 255 with its query stacks; the
 #: CPU's threads gain nothing from a second launch.
 DEFAULT_SPLITS = {False: "none", True: "queue"}
 #: The ways of LaunchOptions.split.
