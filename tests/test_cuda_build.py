@@ -42,15 +42,16 @@ def test_advance_kernel_variants_compile_for_sm90(tmp_path):
 
 def test_split_step_kernels_compile_for_sm90(tmp_path):
     """The split step's kernels (LaunchOptions.split 'mark' and 'queue'), each a module of its
-    own: the common step's kernel (still air) fits a cap of 64 registers with no local memory (no spills:
-    the point of running it on its own); the rest, uncapped (the default), keeps no local
+    own: the common step's kernel (still air), uncapped (the default), takes at most 80
+    registers and no local memory (the point of running it on its own); the rest keeps no local
     frame either (the rare functions inlined: a function of its own took Bodies, Database,
     MotionConstants and Pile by value, a 7.4 KB stack frame copied at every call)."""
     wp.init()
     for split in ("mark", "queue"):
         first, rest = SPLIT_PARTS[split]
-        common = build(LaunchOptions(split=split, max_registers=64), 90, False, first)
-        assert common["registers"] <= 64 and common["local_bytes"] == 0, (split, common)
+        common = build(LaunchOptions(split=split), 90, False, first)
+        # at most 80 registers: three blocks of 256 threads a multiprocessor (the rest: one)
+        assert common["registers"] <= 80 and common["local_bytes"] == 0, (split, common)
         rest_kernel = build(LaunchOptions(split=split), 90, False, rest)
         assert rest_kernel["code_bytes"] > common["code_bytes"]
         assert rest_kernel["local_bytes"] <= 64, (split, rest_kernel)
