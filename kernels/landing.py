@@ -267,13 +267,25 @@ class Contact:
 
 
 @wp.func
+def mesh_near(colliders: Colliders, rec: MeshRecord, lo: wp.vec3, hi: wp.vec3) -> bool:
+    """Whether a step's box ``lo`` .. ``hi`` (m, grown by its reach) must query mesh ``rec``: it
+    meets the mesh's bounding box and does not lie wholly above its height bound
+    (:func:`clears_mesh`)."""
+    if lo[0] > rec.upper[0] or lo[1] > rec.upper[1] or lo[2] > rec.upper[2]:
+        return False
+    if hi[0] < rec.lower[0] or hi[1] < rec.lower[1] or hi[2] < rec.lower[2]:
+        return False
+    return not clears_mesh(colliders, rec, lo, hi)
+
+
+@wp.func
 def clear_of_colliders(colliders: Colliders, p0: wp.vec3, p1: wp.vec3, q1: wp.quat, half_size: wp.vec2,
                        outline: int) -> bool:
     """Whether :func:`find_contact` of the same step (from ``p0`` to ``p1``, ``q1``) finds no
-    contact without a single mesh query: the outline above the floor at the step's end and,
-    for every mesh, the step's box (grown by the same reach) outside its bounding box or above
-    its height bound (:func:`clears_mesh`). False where a query would be needed (the step is
-    then find_contact's): the common flying step of a shot (lightfall.kernels.motion.flying_step)."""
+    contact without a single mesh query: the outline above the floor at the step's end and no
+    mesh near the step's box, grown by the same reach (:func:`mesh_near`). False where a query
+    would be needed (the step is then find_contact's): the common flying step of a shot
+    (lightfall.kernels.motion.flying_step)."""
     if p1[2] - colliders.floor - outline_depth(q1, half_size, outline) <= 0.0:
         return False
     length = wp.length(p1 - p0)
@@ -281,12 +293,7 @@ def clear_of_colliders(colliders: Colliders, p0: wp.vec3, p1: wp.vec3, q1: wp.qu
     lo = wp.min(p0, p1) - wp.vec3(reach)
     hi = wp.max(p0, p1) + wp.vec3(reach)
     for k in range(colliders.count):
-        rec = colliders.meshes[k]
-        if lo[0] > rec.upper[0] or lo[1] > rec.upper[1] or lo[2] > rec.upper[2]:
-            continue
-        if hi[0] < rec.lower[0] or hi[1] < rec.lower[1] or hi[2] < rec.lower[2]:
-            continue
-        if not clears_mesh(colliders, rec, lo, hi):
+        if mesh_near(colliders, colliders.meshes[k], lo, hi):
             return False
     return True
 
@@ -322,12 +329,8 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
     hi = wp.max(p0, p1) + wp.vec3(reach)
     for k in range(colliders.count):
         rec = colliders.meshes[k]
-        if lo[0] > rec.upper[0] or lo[1] > rec.upper[1] or lo[2] > rec.upper[2]:
-            continue
-        if hi[0] < rec.lower[0] or hi[1] < rec.lower[1] or hi[2] < rec.lower[2]:
-            continue
-        if clears_mesh(colliders, rec, lo, hi):
-            continue  # high above the mesh where it is: nothing within the reach
+        if not mesh_near(colliders, rec, lo, hi):
+            continue  # beside or high above the mesh: nothing within the reach
         mesh = rec.mesh
         hit = int(0)
         f = float(2.0)
