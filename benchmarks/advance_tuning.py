@@ -4,7 +4,7 @@ split) a
 :class:`lightfall.simulation.types.LaunchOptions` (CUDA ``__maxnreg__``, 0 = the compiler's choice; each
 (cap, fast math) pair a kernel module of its own, built on first use), :mod:`benchmarks.advance`
 is timed for each step (``fps_values``) and grouping. Names:
-``advance_tune.r<cap>[.fast].b<block>[.split-<way>[.rest-r<cap>]][.fps<f>].<grouped|mixed>.<n>`` (fps
+``advance_tune[_wind].r<cap>[.fast].b<block>[.split-<way>[.rest-r<cap>]][.fps<f>].<grouped|mixed>.<n>`` (fps
 named when not 60, the split when not "none": LaunchOptions.split, its second launch's cap when
 not the first's: rest_max_registers; a rest cap < 0 in ``rest_caps`` stands for None, TOML having no null).
 GPU only."""
@@ -16,10 +16,10 @@ import sys
 
 def run(device="cuda:0", n_values=(4_000_000,), caps=(0, 64, 96), fast_math=(1, 0), block_dims=(256,),
         frames: int = 50, repeat: int = 2, warmup_frames: int = 300, fps_values=(60.0,),
-        grouping=(True, False), splits=("none",), rest_caps=(None,)) -> list[dict]:
+        grouping=(True, False), splits=("none",), rest_caps=(None,), wind: bool = False) -> list[dict]:
     """Every cap with every ``fast_math``, block size, split, fps and ``grouping`` (group_bodies);
     a split with every ``rest_caps`` (its second launch's cap, LaunchOptions.rest_max_registers;
-    None: the first's)."""
+    None: the first's); ``wind``: in benchmarks.advance's gusty wind (names ``advance_tune_wind...``)."""
     import warp as wp
 
     from benchmarks.advance import run as advance
@@ -40,12 +40,12 @@ def run(device="cuda:0", n_values=(4_000_000,), caps=(0, 64, 96), fast_math=(1, 
                                             split=str(split), rest_max_registers=rest)
                     for fps in fps_values:
                         for grouped in grouping:
-                            prefix = (f"advance_tune.r{cap}{'.fast' if fast else ''}.b{block}"
+                            prefix = (f"advance_tune{'_wind' if wind else ''}.r{cap}{'.fast' if fast else ''}.b{block}"
                                       f"{'' if split == 'none' else f'.split-{split}'}"
                                       f"{'' if rest is None else f'.rest-r{rest}'}"
                                       f"{'' if fps == 60.0 else f'.fps{fps:g}'}.{'grouped' if grouped else 'mixed'}")
                             for r in advance(device, n_values=n_values, frames=frames, repeat=repeat,
-                                             warmup_frames=warmup_frames, fps=float(fps), options=options,
+                                             warmup_frames=warmup_frames, fps=float(fps), options=options, wind=wind,
                                              group_bodies=bool(grouped), prefix=prefix):
                                 r["name"] = f"{prefix}.{r['n']}"  # named by the variant's own tags
                                 r["split"] = split

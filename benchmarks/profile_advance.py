@@ -22,6 +22,7 @@ def main(argv=None) -> int:
     ap.add_argument("--mixed", action="store_true", help="keep the bodies in their mixed order (not grouped)")
     ap.add_argument("--precise", action="store_true", help="IEEE float32 arithmetic (no CUDA fast math)")
     ap.add_argument("--max-registers", type=int, default=0, help="register cap per thread (0: none)")
+    ap.add_argument("--split", default=None, help="LaunchOptions.split (default: the device's)")
     ap.add_argument("--device", default="cuda:0")
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
@@ -32,7 +33,8 @@ def main(argv=None) -> int:
 
     device = wp.get_device(args.device)
     sim = Simulator(population(args.n, load_database(), device, group_bodies=not args.mixed), fps=60.0, use_graph=False,
-                    options=LaunchOptions(fast_math=not args.precise, max_registers=args.max_registers))
+                    options=LaunchOptions(fast_math=not args.precise, max_registers=args.max_registers,
+                                          split=args.split))
     sim.run(args.warmup)
     before = sim.state.segment_count.numpy().astype(np.int64)
     sim.run(args.frames)

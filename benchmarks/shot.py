@@ -93,7 +93,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--name", default=None)
     ap.add_argument("--max-registers", type=int, default=None,
                     help="the advance kernels' register cap (LaunchOptions.max_registers; default: each variant's)")
-    ap.add_argument("--split", choices=("none", "queue"), default=None,
+    from lightfall.simulation.types import SPLITS
+
+    ap.add_argument("--split", choices=SPLITS, default=None,
                     help="LaunchOptions.split of every case (default: the device's, lightfall.simulation.types.DEFAULT_SPLITS)")
     args = ap.parse_args(argv)
 

@@ -1173,15 +1173,15 @@ def store_splices(s: BodyStep, i: int, bodies: Bodies):
 
 
 @wp.func
-def splice_orientation_blend(s: BodyStep, i: int, bodies: Bodies, consts: MotionConstants,
-                             launch: Launch) -> BodyStep:
+def splice_orientation_blend(s: BodyStep, segments: int, consts: MotionConstants, launch: Launch) -> BodyStep:
     """Planar <-> rose: the segment's own orientation times the splice offset, its angle
     shrinking as 1 - smoothstep over the blend window (a fixed axis: continuous however fast
-    the segment's own orientation turns); FLAG_SLERP cleared once the window is over."""
+    the segment's own orientation turns); FLAG_SLERP cleared once the window is over
+    (``segments``: the body's segments so far, its splices in this step counted)."""
     if (s.flags & FLAG_SLERP) == 0:
         return s
     b_tau = consts.blend_fraction * PI
-    window = offset_window(3.0 * b_tau, bodies.segment_count[i])  # the release's is longer (kernels/regime.py)
+    window = offset_window(3.0 * b_tau, segments)  # the release's is longer (kernels/regime.py)
     x = s.tau / window
     if x >= 1.0:
         s.flags = s.flags - (s.flags & FLAG_SLERP)
@@ -1662,6 +1662,33 @@ def restore_lag(i: int, bodies: Bodies, wind: WindInput, lag: wp.vec3):
     bodies.wind_velocity[i] = lag
 
 
+@wp.struct
+class SplicesQueued:
+    """The common step's kernel leaves a step with a splice to :func:`advance_rest` (its
+    segment's closed form evaluated once: the smallest kernel)."""
+
+    unused: int
+
+
+@wp.struct
+class SplicesInline:
+    """The common step's kernel splices too (:func:`segment_step`: the Markov step, the next
+    segment and the splice's offsets in it), so that a flying body's splice does not queue for
+    the rest's kernel; a larger kernel that every warp with a splicing body runs through."""
+
+    unused: int
+
+
+@wp.func
+def splices_inline(splices: SplicesQueued) -> int:
+    return 0
+
+
+@wp.func
+def splices_inline(splices: SplicesInline) -> int:
+    return 1
+
+
 #: The flags of a body :func:`flying_step` may take (of those under FLYING_MASK): released,
 #: neither in its transient, settling nor landed.
 FLYING_MASK = wp.constant(int(FLAG_RELEASED | FLAG_TRANSIENT | FLAG_SETTLING | FLAG_LANDED))
@@ -1669,15 +1696,16 @@ FLYING_MASK = wp.constant(int(FLAG_RELEASED | FLAG_TRANSIENT | FLAG_SETTLING | F
 
 @wp.func
 def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: Any,
-                launch: Launch, colliders: Any, volume: Any, pile: PileInput) -> int:
+                launch: Launch, colliders: Any, volume: Any, pile: PileInput, splices: Any) -> int:
     """The common step, on its own so that it stays small: a released body flying (in the grid's
     wind, out of any roof's shadow) whose step ends inside its segment and above the ground
     (its segment's path at the step's end, the splice offset turning out, the flutter's drift,
     the wind's carry and tilt), in a shot also clear of every
     mesh by their bounding boxes and height bounds (lightfall.kernels.landing.clear_of_colliders);
     and the steps in which nothing moves (a body not released yet, a landed one outside a pile).
-    Returns 1 with the step written; 0, having written nothing, for every other step (a splice,
-    a touchdown, a step near a mesh or a moving collider, a transient, a settle, a roof's wind
+    With ``splices`` a SplicesInline, also the steps in which its segment ends (the splices).
+    Returns 1 with the step written; 0, having written nothing, for every other step (a splice
+    under SplicesQueued, a touchdown, a step near a mesh or a moving collider, a transient, a settle, a roof's wind
     shadow, a volume, a pile's resting bodies: :func:`advance_rest`'s). The same functions as
     advance_rest's path in the same order: the same results."""
     if volume_enabled(volume) != 0:
@@ -1700,16 +1728,19 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
             return 0  # a roof's wind shadow: a ray (advance_rest's wind_exposure)
     s = load_step(i, flags_in, launch.dt, bodies, db)
     if s.tau >= s.dur:
-        return 0  # a splice
-    b_tau = consts.blend_fraction * PI  # as segment_step's single pass
-    want = WANT_ORIENTATION
-    if launch.write_output != 0:
-        want = WANT_ORIENTATION | WANT_VELOCITY | WANT_ANGULAR_VELOCITY
-    ev = still_eval(db, consts, s.segment, s.tau, want)
-    e_t = wp.exp(-s.tau / b_tau)
-    s.rel = s.shift + ev.offset + s.dv * (b_tau / s.segment.omega) * (1.0 - e_t)
-    s = segment_end_pose(s, ev, e_t)
-    s = splice_orientation_blend(s, i, bodies, consts, launch)
+        if splices_inline(splices) == 0:
+            return 0  # a splice
+        s = segment_step(s, i, bodies, db, consts, launch)  # the splices in this kernel
+    else:
+        b_tau = consts.blend_fraction * PI  # as segment_step's single pass
+        want = WANT_ORIENTATION
+        if launch.write_output != 0:
+            want = WANT_ORIENTATION | WANT_VELOCITY | WANT_ANGULAR_VELOCITY
+        ev = still_eval(db, consts, s.segment, s.tau, want)
+        e_t = wp.exp(-s.tau / b_tau)
+        s.rel = s.shift + ev.offset + s.dv * (b_tau / s.segment.omega) * (1.0 - e_t)
+        s = segment_end_pose(s, ev, e_t)
+    s = splice_orientation_blend(s, bodies.segment_count[i] + s.spliced, consts, launch)
     if s.segment.motion == MOTION_PF and s.drift != 0.0:
         s = carry_drift(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
     lag = wp.vec3(0.0)
@@ -1732,6 +1763,8 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
         if wind_on(wind) != 0:
             restore_lag(i, bodies, wind, lag)
         return 0
+    if s.spliced != 0:
+        store_splices(s, i, bodies)
     write_flight(s, i, flags_in, origin, p1, 0, bodies, launch)
     return 1
 
@@ -1747,7 +1780,7 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
     rest after."""
     flags_in = bodies.flags[i]
     if wind.enabled == 0:  # the common step in still air only: in one launch the wind's is the rest's
-        if flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, colliders, volume, pile) != 0:
+        if flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, colliders, volume, pile, SplicesQueued()) != 0:
             return
     advance_rest(i, flags_in, bodies, db, consts, wind, launch, colliders, volume, pile)
 
@@ -1797,7 +1830,7 @@ def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mo
         s = path_step(s, i, bodies, db, consts, wind, launch, colliders, volume)
         if s.spliced != 0:
             store_splices(s, i, bodies)
-        s = splice_orientation_blend(s, i, bodies, consts, launch)
+        s = splice_orientation_blend(s, bodies.segment_count[i], consts, launch)
         if s.segment.motion == MOTION_PF and s.drift != 0.0:
             s = carry_drift(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
         if wind.enabled != 0 and (flags_in & FLAG_TRANSIENT) == 0:
@@ -1842,7 +1875,8 @@ def _advance_flying(bodies: Bodies, db: Database, consts: MotionConstants, wind:
     flags_in = bodies.flags[i]
     done = int(0)
     if wind.enabled == 0:  # (the wind's bodies all deferred: this kernel has no wind code)
-        done = flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile)
+        done = flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
+                           SplicesQueued())
     if done == 0:
         bodies.flags[i] = flags_in | FLAG_DEFERRED
 
@@ -1868,7 +1902,8 @@ def _advance_flying_queue(bodies: Bodies, db: Database, consts: MotionConstants,
     i = wp.tid()
     done = int(0)
     if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
-        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile)
+        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
+                           SplicesQueued())
     if done == 0:
         queue[wp.atomic_add(queued, 0, 1)] = i
 
@@ -1878,7 +1913,32 @@ def _advance_flying_queue_wind(bodies: Bodies, db: Database, consts: MotionConst
                                queued: wp.array(dtype=wp.int32)):
     """The same in the grid's wind (the wind's code compiled in: a larger kernel)."""
     i = wp.tid()
-    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile) == 0:
+    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
+                   SplicesQueued()) == 0:
+        queue[wp.atomic_add(queued, 0, 1)] = i
+
+
+def _advance_flying_splice_queue(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                                 launch: Launch, pile: PileInput, queue: wp.array(dtype=wp.int32),
+                                 queued: wp.array(dtype=wp.int32)):
+    """:func:`_advance_flying_queue` with the flying bodies' splices in it (SplicesInline):
+    only the release, transients, landings, settles and piles queued."""
+    i = wp.tid()
+    done = int(0)
+    if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
+        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
+                           SplicesInline())
+    if done == 0:
+        queue[wp.atomic_add(queued, 0, 1)] = i
+
+
+def _advance_flying_splice_queue_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                                      launch: Launch, pile: PileInput, queue: wp.array(dtype=wp.int32),
+                                      queued: wp.array(dtype=wp.int32)):
+    """The same in the grid's wind."""
+    i = wp.tid()
+    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
+                   SplicesInline()) == 0:
         queue[wp.atomic_add(queued, 0, 1)] = i
 
 
@@ -1907,7 +1967,8 @@ def _advance_flying_queue_shot(bodies: Bodies, db: Database, consts: MotionConst
     i = wp.tid()
     done = int(0)
     if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
-        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile)
+        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
+                           SplicesQueued())
     if done == 0:
         queue[wp.atomic_add(queued, 0, 1)] = i
 
@@ -1917,7 +1978,32 @@ def _advance_flying_queue_shot_wind(bodies: Bodies, db: Database, consts: Motion
                                     queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
     """The same in the grid's wind."""
     i = wp.tid()
-    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile) == 0:
+    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
+                   SplicesQueued()) == 0:
+        queue[wp.atomic_add(queued, 0, 1)] = i
+
+
+def _advance_flying_splice_queue_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                                      launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
+                                      queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
+    """:func:`_advance_flying_queue_shot` with the splices of bodies clear of every mesh in it."""
+    i = wp.tid()
+    done = int(0)
+    if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
+        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
+                           SplicesInline())
+    if done == 0:
+        queue[wp.atomic_add(queued, 0, 1)] = i
+
+
+def _advance_flying_splice_queue_shot_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                                           launch: Launch, pile: PileInput, colliders: Colliders,
+                                           volume: VolumeWind, queue: wp.array(dtype=wp.int32),
+                                           queued: wp.array(dtype=wp.int32)):
+    """The same in the grid's wind."""
+    i = wp.tid()
+    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
+                   SplicesInline()) == 0:
         queue[wp.atomic_add(queued, 0, 1)] = i
 
 
@@ -1939,12 +2025,16 @@ def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
 #: queued (``"flying_queue_wind"``: the queued split's first launch in the grid's wind).
 ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred,
                  "flying_queue": _advance_flying_queue, "flying_queue_wind": _advance_flying_queue_wind,
-                 "queued": _advance_queued}
+                 "flying_splice_queue": _advance_flying_splice_queue,
+                 "flying_splice_queue_wind": _advance_flying_splice_queue_wind, "queued": _advance_queued}
 #: The same inside the user's shot: the whole step, or queued.
 SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queue_shot,
-              "flying_queue_wind": _advance_flying_queue_shot_wind, "queued": _advance_queued_shot}
+              "flying_queue_wind": _advance_flying_queue_shot_wind,
+              "flying_splice_queue": _advance_flying_splice_queue_shot,
+              "flying_splice_queue_wind": _advance_flying_splice_queue_shot_wind, "queued": _advance_queued_shot}
 #: The kernels (parts) of each LaunchOptions.split, launched in this order.
-SPLIT_PARTS = {"none": ("step",), "mark": ("flying", "deferred"), "queue": ("flying_queue", "queued")}
+SPLIT_PARTS = {"none": ("step",), "mark": ("flying", "deferred"), "queue": ("flying_queue", "queued"),
+               "splice": ("flying_splice_queue", "queued")}
 
 
 @functools.cache

@@ -149,10 +149,10 @@ def test_queued_step_with_a_pile_and_a_moving_box_gives_the_one_launch_pile(tmp_
                         extra=f'[[collider]]\nasset = "{tmp_path / "box.usda"}"\n')
     scene = parse_scene(tomllib.loads(text), source=str(tmp_path / "queued.toml"))
     runs = []
-    for split in ("none", "queue"):
+    for split in ("none", "queue", "splice"):
         monkeypatch.setitem(types.DEFAULT_SPLITS, wp.get_device(device).is_cuda, split)
         sim = scene_simulator(scene, device=device, database=database)
-        assert (len(sim._advance) == 2) == (split == "queue")
+        assert (len(sim._advance) == 2) == (split != "none")
         frames = []
         for _ in range(36):
             sim.step()
@@ -160,12 +160,13 @@ def test_queued_step_with_a_pile_and_a_moving_box_gives_the_one_launch_pile(tmp_
         runs.append(frames)
     assert runs[0][-1].landed.sum() >= 30  # a pile, the box through it
     exact = wp.get_device(device).is_cpu
-    for a, b in zip(*runs):
-        assert np.array_equal(a.landed, b.landed)
-        if exact:
-            assert np.array_equal(a.position, b.position) and np.array_equal(a.orientation, b.orientation)
-        else:
-            np.testing.assert_allclose(b.position, a.position, rtol=0, atol=1e-4)
+    for a, *others in zip(*runs):
+        for b in others:
+            assert np.array_equal(a.landed, b.landed)
+            if exact:
+                assert np.array_equal(a.position, b.position) and np.array_equal(a.orientation, b.orientation)
+            else:
+                np.testing.assert_allclose(b.position, a.position, rtol=0, atol=1e-4)
 
 
 @pytest.mark.parametrize("speed, carried", [(2.0, False), (9.0, True)])

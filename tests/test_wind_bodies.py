@@ -332,8 +332,8 @@ def test_launch_options_do_not_change_cpu_results(database, device):
 @pytest.mark.parametrize("windy", [False, True])
 def test_split_step_gives_the_one_launch_results(database, device, windy):
     """LaunchOptions.split runs the flat step as two launches (the common flying step, then every
-    other step, marked or queued; the queue taken by as many threads as there are bodies or by a
-    few in turn): the same motion as one launch, bit for bit on the CPU, in still air and in a
+    other step, marked or queued, or with the flying bodies' splices in the first launch; the
+    queue taken by as many threads as there are bodies or by a few in turn): the same motion as one launch, bit for bit on the CPU, in still air and in a
     gusty wind followed with a response lag and tilting the bodies (Eq. 19), through splices,
     releases spread over the run, release transients, touchdowns and settles. On a GPU the two
     kernels are compiled apart (other FMA contractions): within float32 rounding accumulated
@@ -342,7 +342,8 @@ def test_split_step_gives_the_one_launch_results(database, device, windy):
     release_velocity = np.random.default_rng(5).normal(0.0, 1.0, (n, 3))
     runs, sims = [], []
     variants = [(LaunchOptions(split="none"), None), (LaunchOptions(split="mark"), None),
-                (LaunchOptions(split="queue"), None), (LaunchOptions(split="queue"), 7)]
+                (LaunchOptions(split="queue"), None), (LaunchOptions(split="queue"), 7),
+                (LaunchOptions(split="splice"), None), (LaunchOptions(split="splice"), 7)]
     for options, threads in variants:
         model = build_model(speed=np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY), regime=np.arange(n) % 6 + 1,
                             release_time=np.linspace(0.0, 0.5, n),

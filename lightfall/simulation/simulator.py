@@ -537,7 +537,8 @@ class Simulator:
         split = options.step_split(self.device.is_cuda)
         parts = kmotion.SPLIT_PARTS["none" if self.shot and split == "mark" else split]
         if wind is not None:  # the common step's kernel with the wind's code (without: the smaller one)
-            parts = tuple("flying_queue_wind" if part == "flying_queue" else part for part in parts)
+            parts = tuple(part + "_wind" if part.startswith("flying_") and part.endswith("queue") else part
+                          for part in parts)
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else options.rest_register_cap(self.shot),
                                                 self.shot, part) for k, part in enumerate(parts)]
         # the queued split's queue of body indices and its length (one a CPU range)

@@ -190,7 +190,7 @@ DEFAULT_REGISTER_CAPS = {False: 0, True: 0}
 #: CPU's threads gain nothing from a second launch.
 DEFAULT_SPLITS = {False: "none", True: "queue"}
 #: The ways of LaunchOptions.split.
-SPLITS = ("none", "mark", "queue")
+SPLITS = ("none", "mark", "queue", "splice")
 
 
 @config_dataclass("options.")
@@ -217,7 +217,8 @@ class LaunchOptions:
     #: flying body in still air whose step ends inside its segment) in a kernel of its own,
     #: small enough to run at a high occupancy, then every other step (splices, the release,
     #: transients, landing, settles, piles, wind) in a second: ``"mark"`` over every body (those
-    #: the first marked in their flags), ``"queue"`` over the bodies the first queued; ``"none"``
+    #: the first marked in their flags), ``"queue"`` over the bodies the first queued,
+    #: ``"splice"`` the same with the flying bodies' splices in the first launch; ``"none"``
     #: one launch, the common step first; None: the device's default (:data:`DEFAULT_SPLITS`).
     #: Same results every way (also on the CPU, which honours it); in a shot (meshes or a wind
     #: volume) the common step is a body clear of every mesh, and ``"mark"`` takes one launch.
