@@ -1918,28 +1918,40 @@ def _advance_flying_queue_wind(bodies: Bodies, db: Database, consts: MotionConst
         queue[wp.atomic_add(queued, 0, 1)] = i
 
 
-def _advance_flying_splice_queue(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
-                                 launch: Launch, pile: PileInput, queue: wp.array(dtype=wp.int32),
-                                 queued: wp.array(dtype=wp.int32)):
-    """:func:`_advance_flying_queue` with the flying bodies' splices in it (SplicesInline):
-    only the release, transients, landings, settles and piles queued."""
-    i = wp.tid()
-    done = int(0)
-    if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
-        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
-                           SplicesInline())
-    if done == 0:
-        queue[wp.atomic_add(queued, 0, 1)] = i
+def _advance_spliced(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                     pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
+                     queue_rest: wp.array(dtype=wp.int32), queued_rest: wp.array(dtype=wp.int32), stride: int):
+    """The three-launch split's second launch (still air), ``stride`` threads over the bodies
+    the first queued (as :func:`_advance_queued`): a flying body's step with its splices
+    (:func:`flying_step` under SplicesInline), in warps of splicing bodies only; every other
+    body (the release, transients, touchdowns, settles, piles) appended to ``queue_rest``
+    (``queued_rest[0]`` entries) for :func:`_advance_queued`."""
+    j = wp.tid()
+    count = queued[0]
+    while j < count:
+        i = queue[j]
+        done = int(0)
+        if wind.enabled == 0:  # (the wind's bodies all queued on: this kernel has no wind code)
+            done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(),
+                               pile, SplicesInline())
+        if done == 0:
+            queue_rest[wp.atomic_add(queued_rest, 0, 1)] = i
+        j += stride
 
 
-def _advance_flying_splice_queue_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
-                                      launch: Launch, pile: PileInput, queue: wp.array(dtype=wp.int32),
-                                      queued: wp.array(dtype=wp.int32)):
+def _advance_spliced_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                          pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
+                          queue_rest: wp.array(dtype=wp.int32), queued_rest: wp.array(dtype=wp.int32),
+                          stride: int):
     """The same in the grid's wind."""
-    i = wp.tid()
-    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
-                   SplicesInline()) == 0:
-        queue[wp.atomic_add(queued, 0, 1)] = i
+    j = wp.tid()
+    count = queued[0]
+    while j < count:
+        i = queue[j]
+        if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
+                       SplicesInline()) == 0:
+            queue_rest[wp.atomic_add(queued_rest, 0, 1)] = i
+        j += stride
 
 
 def _advance_queued(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
@@ -1983,28 +1995,38 @@ def _advance_flying_queue_shot_wind(bodies: Bodies, db: Database, consts: Motion
         queue[wp.atomic_add(queued, 0, 1)] = i
 
 
-def _advance_flying_splice_queue_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
-                                      launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
-                                      queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
-    """:func:`_advance_flying_queue_shot` with the splices of bodies clear of every mesh in it."""
-    i = wp.tid()
-    done = int(0)
-    if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
-        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
-                           SplicesInline())
-    if done == 0:
-        queue[wp.atomic_add(queued, 0, 1)] = i
+def _advance_spliced_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                          pile: PileInput, colliders: Colliders, volume: VolumeWind, queue: wp.array(dtype=wp.int32),
+                          queued: wp.array(dtype=wp.int32), queue_rest: wp.array(dtype=wp.int32),
+                          queued_rest: wp.array(dtype=wp.int32), stride: int):
+    """:func:`_advance_spliced` inside the user's shot: the splices of bodies clear of every mesh."""
+    j = wp.tid()
+    count = queued[0]
+    while j < count:
+        i = queue[j]
+        done = int(0)
+        if wind.enabled == 0:  # (the wind's bodies all queued on: this kernel has no wind code)
+            done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
+                               SplicesInline())
+        if done == 0:
+            queue_rest[wp.atomic_add(queued_rest, 0, 1)] = i
+        j += stride
 
 
-def _advance_flying_splice_queue_shot_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
-                                           launch: Launch, pile: PileInput, colliders: Colliders,
-                                           volume: VolumeWind, queue: wp.array(dtype=wp.int32),
-                                           queued: wp.array(dtype=wp.int32)):
+def _advance_spliced_shot_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                               launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
+                               queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
+                               queue_rest: wp.array(dtype=wp.int32), queued_rest: wp.array(dtype=wp.int32),
+                               stride: int):
     """The same in the grid's wind."""
-    i = wp.tid()
-    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
-                   SplicesInline()) == 0:
-        queue[wp.atomic_add(queued, 0, 1)] = i
+    j = wp.tid()
+    count = queued[0]
+    while j < count:
+        i = queue[j]
+        if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
+                       SplicesInline()) == 0:
+            queue_rest[wp.atomic_add(queued_rest, 0, 1)] = i
+        j += stride
 
 
 def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
@@ -2021,20 +2043,20 @@ def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
 
 
 #: The parts of the flat step a kernel of :func:`advance_kernel` runs: the whole step, or a
-#: split step's two launches (lightfall.simulation.types.LaunchOptions.split): marked in the flags, or
-#: queued (``"flying_queue_wind"``: the queued split's first launch in the grid's wind).
+#: split step's launches (lightfall.simulation.types.LaunchOptions.split): marked in the flags,
+#: queued, or queued twice (the splices apart); ``"<part>_wind"`` a queued split's launch with the
+#: grid's wind compiled in.
 ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred,
                  "flying_queue": _advance_flying_queue, "flying_queue_wind": _advance_flying_queue_wind,
-                 "flying_splice_queue": _advance_flying_splice_queue,
-                 "flying_splice_queue_wind": _advance_flying_splice_queue_wind, "queued": _advance_queued}
+                 "spliced": _advance_spliced, "spliced_wind": _advance_spliced_wind, "queued": _advance_queued}
 #: The same inside the user's shot: the whole step, or queued.
 SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queue_shot,
               "flying_queue_wind": _advance_flying_queue_shot_wind,
-              "flying_splice_queue": _advance_flying_splice_queue_shot,
-              "flying_splice_queue_wind": _advance_flying_splice_queue_shot_wind, "queued": _advance_queued_shot}
+              "spliced": _advance_spliced_shot, "spliced_wind": _advance_spliced_shot_wind,
+              "queued": _advance_queued_shot}
 #: The kernels (parts) of each LaunchOptions.split, launched in this order.
 SPLIT_PARTS = {"none": ("step",), "mark": ("flying", "deferred"), "queue": ("flying_queue", "queued"),
-               "splice": ("flying_splice_queue", "queued")}
+               "splice": ("flying_queue", "spliced", "queued")}
 
 
 @functools.cache

@@ -9,7 +9,7 @@ import warp as wp
 
 from benchmarks.kernel_build import build
 from lightfall.kernels.motion import SPLIT_PARTS
-from lightfall.simulation.types import LaunchOptions
+from lightfall.simulation.types import QUEUED_REGISTERS, LaunchOptions
 
 #: An ahead-of-time build takes seconds a module: in the full suite, not the quick one.
 pytestmark = pytest.mark.slow
@@ -59,6 +59,12 @@ def test_split_step_kernels_compile_for_sm90(tmp_path):
     # half the rest's registers at most (two blocks a multiprocessor where the rest has one)
     windy = build(LaunchOptions(split="queue"), 90, False, "flying_queue_wind")
     assert windy["local_bytes"] == 0 and windy["registers"] <= 128, windy
+    # the splices' own launch ('splice': the flying bodies' splices apart from the rest): no
+    # local memory, and at most 128 registers in still air (two blocks a multiprocessor where
+    # the rest has one; QUEUED_REGISTERS sizes its launch from this build)
+    spliced = build(LaunchOptions(split="splice"), 90, False, SPLIT_PARTS["splice"][1])
+    assert spliced["local_bytes"] == 0 and spliced["registers"] <= 128, spliced
+    assert spliced["registers"] <= QUEUED_REGISTERS["spliced"], spliced
 
 
 def test_shot_common_step_kernel_is_small_for_sm90():

@@ -152,7 +152,7 @@ def test_queued_step_with_a_pile_and_a_moving_box_gives_the_one_launch_pile(tmp_
     for split in ("none", "queue", "splice"):
         monkeypatch.setitem(types.DEFAULT_SPLITS, wp.get_device(device).is_cuda, split)
         sim = scene_simulator(scene, device=device, database=database)
-        assert (len(sim._advance) == 2) == (split != "none")
+        assert (len(sim._advance) > 1) == (split != "none")
         frames = []
         for _ in range(36):
             sim.step()

@@ -239,7 +239,7 @@ def test_colliders_batch_invariant(database, device):
 def test_queued_shot_step_gives_the_one_launch_results(database, device):
     """A shot's step split in two (LaunchOptions.split "queue": the common step of the bodies
     clear of every mesh by its bounding box and height bound, then the rest queued: near a
-    surface, touching down, settling; "splice": the clear bodies' splices in the first launch) gives the one launch's bodies: bit for bit on the CPU,
+    surface, touching down, settling; "splice": the clear bodies' splices queued apart) gives the one launch's bodies: bit for bit on the CPU,
     with the queue taken by many threads or by seven in turn, through flight, touchdowns on
     the terrain and the bench, settles and rest; on a GPU the kernels are compiled apart (other
     FMA contractions): within float32 rounding. While the bodies fly high most of them take
@@ -249,15 +249,15 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
     cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
     cs.add(*box((-0.5, -0.5, 0.4), (0.5, 0.5, 0.8)), device=device)
     runs, queued_high = [], []
-    for split, threads in (("none", None), ("queue", None), ("queue", 7), ("splice", None)):
+    for split, threads in (("none", None), ("queue", None), ("queue", 7), ("splice", None), ("splice", 7)):
         _, sim = drop(database, device, cs, n=90, seconds=0.0, options=LaunchOptions(split=split))
         if threads is not None:
-            sim._queue_threads = threads
+            sim._queue_threads = [(block, threads) for block, _ in sim._queue_threads]
         frames = []
         for k in range(100):  # 4.2 s: they fall 2-3 m, touch down, settle and rest
             sim.step()
             if k == 6 and split != "none":
-                queued_high.append(int(sim._queued.numpy().sum()))
+                queued_high.append(int(sim._queues[0][1].numpy().sum()))
             frames.append(sim.frame_arrays())
         runs.append(frames)
     assert runs[0][-1].landed.mean() > 0.8 and not runs[0][24].landed.any()

@@ -297,6 +297,31 @@ def test_bad_launch_options_are_refused(field, value, allowed):
     assert LaunchOptions(block_dim=1024, max_registers=64, rest_max_registers=64).block_dim == 1024
 
 
+@pytest.mark.parametrize("windy", [False, True])
+def test_splice_split_takes_the_flying_splices_in_its_own_launch(database, device, windy):
+    """LaunchOptions.split "splice": of the bodies the common step's kernel queues, the flying
+    ones whose segment ends in the step splice in the second launch (a kernel half the rest's
+    size); none is left for the rest's while they fly high, in still air or wind, and they
+    splice (their segments move on)."""
+    n = 400
+    model = build_model(speed=np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY), regime=np.arange(n) % 6 + 1,
+                        release_position=np.tile([0.0, 0.0, 50.0], (n, 1)), database=database, seed=3, device=device)
+    wind = dict(wind=Wind(WindSettings(speed=3.0, reference_height=2.0, cells=32, seed=4), device),
+                noise_amplitude=0.3, response_time=0.2) if windy else {}
+    sim = Simulator(model, fps=60, options=LaunchOptions(split="splice"), **wind)
+    assert len(sim._advance) == 3
+    sim.run(150)  # past the release transients (in the gusty wind they take up to 2 s)
+    before = sim.body_values("segment_count").copy()
+    spliced, rest = 0, 0
+    for _ in range(20):
+        sim.step()
+        spliced += int(sim._queues[0][1].numpy().sum())
+        rest += int(sim._queues[1][1].numpy().sum())
+    assert spliced > n, spliced  # about a sixth of the bodies splice a step at 60 fps
+    assert rest == 0
+    assert (sim.body_values("segment_count") > before).mean() > 0.5
+
+
 def test_launch_options_do_not_change_cpu_results(database, device):
     """The Simulator takes its launch options keyword-only; every (fast math, register cap)
     pair is a kernel module of its own. The CPU backend ignores them: the same motion bit for
@@ -332,8 +357,8 @@ def test_launch_options_do_not_change_cpu_results(database, device):
 @pytest.mark.parametrize("windy", [False, True])
 def test_split_step_gives_the_one_launch_results(database, device, windy):
     """LaunchOptions.split runs the flat step as two launches (the common flying step, then every
-    other step, marked or queued, or with the flying bodies' splices in the first launch; the
-    queue taken by as many threads as there are bodies or by a few in turn): the same motion as one launch, bit for bit on the CPU, in still air and in a
+    other step, marked or queued, or queued twice with the flying bodies' splices apart; the
+    queues taken by as many threads as there are bodies or by a few in turn): the same motion as one launch, bit for bit on the CPU, in still air and in a
     gusty wind followed with a response lag and tilting the bodies (Eq. 19), through splices,
     releases spread over the run, release transients, touchdowns and settles. On a GPU the two
     kernels are compiled apart (other FMA contractions): within float32 rounding accumulated
@@ -355,7 +380,7 @@ def test_split_step_gives_the_one_launch_results(database, device, windy):
                         noise_amplitude=0.3, response_time=0.2)
         sim = Simulator(model, fps=30, substeps=2, options=options, **wind)
         if threads is not None:  # a few threads take the queue in turn (as a GPU's do at 10^6 bodies)
-            sim._queue_threads = threads
+            sim._queue_threads = [(block, threads) for block, _ in sim._queue_threads]
         runs.append(trajectory(sim, 75))
         sims.append(sim)
     landed = runs[0][-1].landed

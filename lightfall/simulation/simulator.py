@@ -27,11 +27,12 @@ from lightfall.shot.colliders import ColliderSet
 from lightfall.shot.wind import WindVolume
 from lightfall.simulation.types import (
     MODEL_BODY_FIELDS,
-    REGISTERS_PER_MULTIPROCESSOR,
+    QUEUED_REGISTERS,
     UNCAPPED_REGISTERS,
     LaunchOptions,
     Model,
     State,
+    queued_launch,
 )
 from lightfall.streams import FIRST_FREE_STREAM, for_blocks, uniform
 from lightfall.threads import available_cores
@@ -537,21 +538,26 @@ class Simulator:
         split = options.step_split(self.device.is_cuda)
         parts = kmotion.SPLIT_PARTS["none" if self.shot and split == "mark" else split]
         if wind is not None:  # the common step's kernel with the wind's code (without: the smaller one)
-            parts = tuple(part + "_wind" if part.startswith("flying_") and part.endswith("queue") else part
-                          for part in parts)
+            parts = tuple(part + "_wind" if part in ("flying_queue", "spliced") else part for part in parts)
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else options.rest_register_cap(self.shot),
                                                 self.shot, part) for k, part in enumerate(parts)]
-        # the queued split's queue of body indices and its length (one a CPU range)
-        self._queue = self._queued = None
+        # a queued split's queues of body indices and their lengths (one a CPU range): the first
+        # launch's, and with the splices apart the second's
+        self._queues = []
+        self._queue_threads = []
         if parts[-1] == "queued":
-            self._queue = wp.zeros(model.body_count, dtype=wp.int32, device=self.device)
-            self._queued = wp.zeros(max(len(self._ranges), 1), dtype=wp.int32, device=self.device)
-            #: Threads of the queued launch: as many as a GPU's multiprocessors hold at once at
-            #: the rest kernel's registers (each thread then takes every stride-th queued body);
-            #: the CPU counts as one multiprocessor, which runs the same loop.
-            registers = -(-(options.rest_register_cap(self.shot) or UNCAPPED_REGISTERS) // 8) * 8
-            per_sm = max(REGISTERS_PER_MULTIPROCESSOR // (registers * options.block_dim), 1) * options.block_dim
-            self._queue_threads = per_sm * (self.device.sm_count if self.device.is_cuda else 1)
+            for _ in parts[1:]:
+                self._queues.append((wp.zeros(model.body_count, dtype=wp.int32, device=self.device),
+                                     wp.zeros(max(len(self._ranges), 1), dtype=wp.int32, device=self.device)))
+            #: (threads per block, threads) of each queued launch: as many threads as a GPU's
+            #: multiprocessors hold at once at the kernel's registers (each thread then takes
+            #: every stride-th queued body); the CPU counts as one multiprocessor, which runs the
+            #: same loop.
+            rest_cap = options.rest_register_cap(self.shot)
+            for part in parts[1:]:
+                registers = QUEUED_REGISTERS.get(part, UNCAPPED_REGISTERS)
+                self._queue_threads.append(queued_launch(min(registers, rest_cap or registers), options.block_dim,
+                                                         self.device.sm_count if self.device.is_cuda else 1))
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order
@@ -656,18 +662,21 @@ class Simulator:
 
     def _launch_advance(self, k: int, a: int, b: int, inputs: list) -> None:
         """The step's kernels over the bodies a .. b-1 (CPU range ``k``), one after the other."""
-        if self._queue is None:
+        if not self._queues:
             for kernel in self._advance:
                 wp.launch(kernel, dim=b - a, device=self.device, inputs=inputs, block_dim=self.options.block_dim)
             return
-        queued = self._queued[k:k + 1]
-        queued.zero_()
-        inputs = inputs + [self._queue[a:b], queued]
-        first, rest = self._advance
-        wp.launch(first, dim=b - a, device=self.device, inputs=inputs, block_dim=self.options.block_dim)
-        stride = min(b - a, self._queue_threads)
-        wp.launch(rest, dim=max(stride, 1), device=self.device, inputs=inputs + [max(stride, 1)],
+        queues = [(queue[a:b], queued[k:k + 1]) for queue, queued in self._queues]
+        for _, queued in queues:
+            queued.zero_()
+        wp.launch(self._advance[0], dim=b - a, device=self.device, inputs=inputs + list(queues[0]),
                   block_dim=self.options.block_dim)
+        # each later launch takes the queue the one before it filled (the middle one fills the next)
+        for n, kernel in enumerate(self._advance[1:]):
+            block, threads = self._queue_threads[n]
+            stride = max(min(b - a, threads), 1)
+            wp.launch(kernel, dim=stride, device=self.device,
+                      inputs=inputs + [x for q in queues[n:n + 2] for x in q] + [stride], block_dim=block)
 
     #: USD time code of frame 0 for moving colliders without a pile.
     collider_start_frame = 1.0

@@ -179,6 +179,31 @@ REGISTERS_PER_MULTIPROCESSOR = 65536
 #: most a thread may have on sm_90, which the step's uncapped rest path takes (255,
 #: benchmarks/results/kernel-build-issue36.md).
 UNCAPPED_REGISTERS = 255
+#: Registers per thread of each queued launch's kernel, uncapped, on sm_90 (NVRTC, fast math;
+#: benchmarks/results/kernel-build-issue36-final.md): the splices' kernel in still air and in
+#: the grid's wind (flat or shot alike), the rest's at the compiler's limit. They size the
+#: queued launches (:func:`queued_launch`), which loop over a queue whose length only the
+#: device knows.
+QUEUED_REGISTERS = {"spliced": 123, "spliced_wind": 154, "queued": UNCAPPED_REGISTERS}
+
+
+def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple[int, int]:
+    """(threads per block, threads) of a launch that loops over a queue: as many threads as the
+    ``multiprocessors`` hold at once at ``registers`` a thread (allocated in steps of 8), in
+    blocks of ``block_dim`` or, where a smaller block fits more threads, the smallest power of
+    two down to 64 that fits the most (160 registers: 3 blocks of 128, not 1 of 256)."""
+    registers = -(-int(registers) // 8) * 8
+    best = (0, block_dim)
+    block = block_dim
+    while block >= min(64, block_dim):
+        resident = REGISTERS_PER_MULTIPROCESSOR // (registers * block) * block
+        if resident > best[0]:
+            best = (resident, block)
+        block //= 2
+    resident, block = best
+    return block, max(resident, block) * max(int(multiprocessors), 1)
+
+
 #: The register cap each advance variant is built with by default (False: the flat ground's,
 #: True: the shot's): none, the compiler's choice (docs/performance.md, "Register cap"): the
 #: split step's common kernel takes 69 registers on its own, and a cap on the rest spills.
@@ -213,17 +238,18 @@ class LaunchOptions:
     #: x registers (max_registers, or 128 uncapped; allocated in steps of 8) at most a
     #: multiprocessor's 65536.
     block_dim: int = 256
-    #: The step as two launches (lightfall.kernels.motion.SPLIT_PARTS): the common step (a
-    #: flying body in still air whose step ends inside its segment) in a kernel of its own,
-    #: small enough to run at a high occupancy, then every other step (splices, the release,
-    #: transients, landing, settles, piles, wind) in a second: ``"mark"`` over every body (those
+    #: The step as two or three launches (lightfall.kernels.motion.SPLIT_PARTS): the common step (a
+    #: flying body whose step ends inside its segment) in a kernel of its own, small enough to
+    #: run at a high occupancy, then every other step (splices, the release, transients,
+    #: landing, settles, piles) in a second: ``"mark"`` over every body (those
     #: the first marked in their flags), ``"queue"`` over the bodies the first queued,
-    #: ``"splice"`` the same with the flying bodies' splices in the first launch; ``"none"``
+    #: ``"splice"`` three launches: the queued flying bodies' splices in a kernel of their own
+    #: (half the rest's registers), the rest queued again; ``"none"``
     #: one launch, the common step first; None: the device's default (:data:`DEFAULT_SPLITS`).
     #: Same results every way (also on the CPU, which honours it); in a shot (meshes or a wind
     #: volume) the common step is a body clear of every mesh, and ``"mark"`` takes one launch.
     split: str | None = None
-    #: Register cap of a split step's second launch (the rare steps), 0 for none; None: the
+    #: Register cap of a split step's later launches (the rare steps), 0 for none; None: the
     #: first launch's (:meth:`register_cap`).
     rest_max_registers: int | None = None
 
