@@ -223,11 +223,37 @@ def test_grouped_bodies_match_model_order(database, device):
         runs.append(frames)
     if grouped:
         assert np.array_equal(np.sort(model.body_order), np.arange(n))
-        assert np.all(np.diff(sim.model.body_regime.numpy()) >= 0)  # grouped by regime
+        regime = sim.model.body_regime.numpy()
+        assert np.all(np.diff(regime) >= 0)  # grouped by regime
+        times = sim.model.body_release_time.numpy()  # then by release time (steps apart here)
+        assert all(np.all(np.diff(times[regime == k]) >= 0) for k in range(1, 7))
     for (a0, c0, f0), (a1, c1, f1) in zip(*runs):
         assert np.array_equal(c0, c1) and np.array_equal(f0, f1)
         for name in ("position", "orientation", "velocity", "angular_velocity", "released", "landed", "motion"):
             assert np.array_equal(getattr(a0, name), getattr(a1, name)), name
+
+
+def test_group_order_sorts_by_regime_then_release_step():
+    """The grouped slots' order: a permutation, by main regime, then by release time within a
+    step (1/240 s; ties by index), also for releases spread over far more steps than the 16-bit
+    key holds (coarser buckets: still in order of them), and None where nothing moves."""
+    from lightfall.simulation.simulator import GROUP_TIME_BUCKETS, GROUP_TIME_QUANTUM, group_order
+
+    rng = np.random.default_rng(2)
+    for span in (3.0, 600.0):
+        n = 20000
+        regime, times = rng.integers(1, 7, n), rng.uniform(0.0, span, n)
+        order = group_order(regime, times)
+        assert np.array_equal(np.sort(order), np.arange(n))
+        r, t = regime[order], times[order]
+        assert np.all(np.diff(r) >= 0)
+        quantum = max(GROUP_TIME_QUANTUM, (times.max() - times.min()) / (GROUP_TIME_BUCKETS - 1))
+        for k in range(1, 7):
+            bucket = np.floor((t[r == k] - times.min()) / quantum)
+            assert np.all(np.diff(bucket) >= 0)
+            same = np.diff(bucket) == 0
+            assert np.all(np.diff(order[r == k])[same] > 0)  # ties by index
+    assert group_order(np.repeat(np.arange(1, 7), 5), np.zeros(30)) is None
 
 
 def test_frame_to_host_matches_frame_arrays(database, device):

@@ -289,7 +289,7 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     outline's half extents along body x and y (default 0: a point) and ``outline`` (N,) its
     kind, :class:`lightfall.kernels.landing.Outline` (default box), for the ground contact.
     ``group_bodies`` (default: on
-    a GPU) stores the bodies grouped by main regime, then release time (stable), so that a
+    a GPU) stores the bodies grouped by main regime, then release time (:func:`group_order`), so that a
     warp's 32 bodies mostly run the same primitive's code and are released together; the
     Model's ``body_order`` maps its slots back, and the Simulator's frames come in the order
     given here. A body's path depends only on its id, never on its slot.
@@ -310,12 +310,7 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     n = len(b["speed"])
     order = None
     if device.is_cuda if group_bodies is None else group_bodies:
-        # (regime, release time) in order, ties by index: a stable sort by time, then a stable
-        # radix sort by the regime (1..6, as int8) of that order
-        order = np.argsort(b["release_time"], kind="stable")
-        order = order[np.argsort(b["regime"][order].astype(np.int8), kind="stable")].astype(np.int64)
-        if np.all(order == np.arange(n)):
-            order = None
+        order = group_order(b["regime"], b["release_time"])
     values = constant_values(seed=seed, matrix=matrix, initial=initial, params=params)
     check_database(database)
     pose = None
@@ -363,6 +358,30 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
         body_release_velocity=moving.get("velocity"),
         body_release_spin=moving.get("spin"),
     )
+
+
+#: Release-time buckets of :func:`group_order`: with the 6 regimes, a 16-bit key.
+GROUP_TIME_BUCKETS = 65536 // 6
+#: The finest release-time bucket of :func:`group_order` (s): one step at 240 steps a second.
+GROUP_TIME_QUANTUM = 1.0 / 240.0
+
+
+def group_order(regime: np.ndarray, release_time: np.ndarray) -> np.ndarray | None:
+    """The slots' order of bodies grouped (the GPU's default, :func:`build_model`): by main
+    regime (1..6), then by release time in buckets of GROUP_TIME_QUANTUM s (coarser where the
+    releases span more than GROUP_TIME_BUCKETS of them), ties by index; None where that is the
+    given order. Bodies released in the same step share a warp (its release path); one 16-bit
+    key, so that the sort is NumPy's radix sort (10^6 bodies in tens of ms, against a stable
+    sort of the float times)."""
+    n = len(regime)
+    t = np.asarray(release_time, dtype=np.float64)
+    t0 = float(t.min()) if n else 0.0
+    span = float(t.max()) - t0 if n else 0.0
+    quantum = max(GROUP_TIME_QUANTUM, span / (GROUP_TIME_BUCKETS - 1))
+    bucket = np.minimum((t - t0) / quantum, GROUP_TIME_BUCKETS - 1).astype(np.int32)
+    key = ((np.asarray(regime).astype(np.int32) - 1) * GROUP_TIME_BUCKETS + bucket).astype(np.uint16)
+    order = np.argsort(key, kind="stable").astype(np.int64)
+    return None if np.all(order == np.arange(n)) else order
 
 
 def kernel_jets(jets, device) -> wp.array:
