@@ -27,10 +27,10 @@ import warp as wp
 #: outputs. The per-body variety (amplitude, bank, lean, lean axis), the flutter's drift and the
 #: segment's rate came with the believable motion; the outline (half size and kind, 9 B) is read
 #: only within MotionConstants.reach_bound of the ground (the benchmark's bodies fly far above it).
+#: The segment's fields are one 32 B record (lightfall.kernels.motion.SegmentRecord), read whole.
 BYTES_READ = {
-    "flags": 4, "body_speed": 4, "body_omega": 4, "segment_origin": 12, "segment_time": 4, "segment_index": 4,
-    "plane_azimuth": 4, "segment_angle": 8, "amplitude": 4, "blend_velocity": 12,
-    "segment_rate": 4, "body_variety": 16, "body_drift": 4,
+    "flags": 4, "body_speed": 4, "body_omega": 4, "segment_origin": 12, "segment_time": 4, "segment": 32,
+    "blend_velocity": 12, "body_variety": 16, "body_drift": 4,
 }
 BYTES_WRITTEN = {"position": 12, "orientation": 16, "segment_time": 4}
 #: The outputs of a frame's last substep (both instantaneous, from the state: nothing more is read).

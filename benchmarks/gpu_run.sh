@@ -4,9 +4,10 @@
 # host's CPU), the CUDA pass of the kernel tests, an Nsight Compute profile of the advance
 # kernel (advance_bodies), and the end-to-end
 # autumn_forest run into a .usdc on disk, one writer and W parallel clip writers side by side.
-# T_OLD / T_BENCH / T_TEST / T_NCU / T_RUN = 0 skip a part (T_OLD: the baseline revision staged by
-# benchmarks/stage_baseline.sh, if any). Results go under $OUT (8 files: log.txt, cuda-tests.txt, bench_stdout.txt, gpu.json, gpu.md, ncu.txt,
-# autumn_w1.json, autumn_wW.json).
+# T_OLD / T_BENCH / T_TEST / T_NCU / T_RUN = 0 skip a part (T_OLD: each baseline revision staged by
+# benchmarks/stage_baseline.sh, if any); T_SHOT > 0 also times the shot kernel (benchmarks/shot.py)
+# under each split of SHOT_SPLITS. Results go under $OUT (8 files: log.txt, cuda-tests.txt, bench_stdout.txt, gpu.json, gpu.md, ncu.txt,
+# autumn_w1.json, autumn_wW.json; with T_SHOT shot-<split>.json).
 set -u
 export LIGHTFALL_CACHE="$PWD/.gpu/dbcache"
 # the commit the wheel was built from (written beside it: git rev-parse --short HEAD > .gpu/proj/REVISION)
@@ -20,17 +21,18 @@ log="$OUT/log.txt"
   df -h /tmp; free -g; echo "disk write /tmp (2 GiB, fdatasync):";
   dd if=/dev/zero of=/tmp/lightfall-dd bs=1M count=2048 conv=fdatasync 2>&1 | tail -1; rm -f /tmp/lightfall-dd
 } > "$log" 2>&1
-if [ -d "$root/.gpu/proj/old" ] && [ "${T_OLD:-60}" -gt 0 ]; then
-  # the staged baseline revision (benchmarks/stage_baseline.sh), on this card, in its own process
+for old in "$root"/.gpu/proj/old*; do
+  [ -d "$old" ] && [ "${T_OLD:-60}" -gt 0 ] || continue
+  # a staged baseline revision (benchmarks/stage_baseline.sh), on this card, in its own process
+  rm -rf /tmp/lightfall-old /tmp/lightfall-old-run && mkdir -p /tmp/lightfall-old-run
   python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/lightfall-old \
-    "$root"/.gpu/proj/old/*.whl && rm -rf /tmp/lightfall-old-run && mkdir -p /tmp/lightfall-old-run \
-    && cp -r "$root/.gpu/proj/old/benchmarks" /tmp/lightfall-old-run/ \
+    "$old"/*.whl && cp -r "$old/benchmarks" /tmp/lightfall-old-run/ \
     && (cd /tmp/lightfall-old-run && PYTHONPATH=/tmp/lightfall-old:/root/site timeout "${T_OLD:-60}" python3 -c \
       "import warp as wp; wp.config.log_level = wp.LOG_WARNING; from benchmarks.advance import run
-for r in run('cuda:0', n_values=(4_000_000,), frames=50, repeat=3, warmup_frames=300): print('baseline', '$(cat "$root/.gpu/proj/old/REVISION")', r['name'], r['value'])" \
+for r in run('cuda:0', n_values=(4_000_000,), frames=50, repeat=3, warmup_frames=300): print('baseline', '$(cat "$old/REVISION")', r['name'], r['value'])" \
       >> "$log" 2>&1)
-  grep '^baseline' "$log"
-fi
+done
+grep '^baseline' "$log"
 [ "${T_BENCH:-360}" -gt 0 ] && timeout "${T_BENCH:-360}" python3 -m benchmarks --device cuda:0 --repeat 2 \
   --filter "${BENCH_FILTER:-bandwidth|^advance|wind_update|rk4|^memory$|numpy|scalar}" \
   --out "$OUT" > "$OUT/bench_stdout.txt" 2>&1
@@ -82,6 +84,14 @@ if [ "${T_NCU:-150}" -gt 0 ] && [ -n "$NCU" ]; then
   done
   IFS=$IFS_OLD
   grep -E "^==|profile_advance|advance_|Duration|Registers Per|Achieved Occupancy|Branch Efficiency|Avg. Divergent|thread_inst_executed_per|Memory Throughput|DRAM Throughput|Local" "$OUT/ncu.txt" | head -80
+fi
+if [ "${T_SHOT:-0}" -gt 0 ]; then
+  # the shot kernel against the flat step of the same run, once for each split of SHOT_SPLITS
+  for split in ${SHOT_SPLITS:-queue none}; do
+    echo "== shot: split $split" >> "$log"
+    timeout "${T_SHOT}" python3 -m benchmarks.shot --device cuda:0 --bodies "${SHOT_BODIES:-1000000}" --frames 48 \
+      --repeat 3 --split "$split" --out "$OUT" --name "shot-$split" >> "$log" 2>&1
+  done
 fi
 W=${WRITERS:-12}
 if [ "${T_RUN:-90}" -gt 0 ]; then

@@ -36,9 +36,9 @@ def main(argv=None) -> int:
                     options=LaunchOptions(fast_math=not args.precise, max_registers=args.max_registers,
                                           split=args.split))
     sim.run(args.warmup)
-    before = sim.state.segment_count.numpy().astype(np.int64)
+    before = sim.state.values("segment_count").astype(np.int64)
     sim.run(args.frames)
-    spliced = (sim.state.segment_count.numpy() - before) / args.frames
+    spliced = (sim.state.values("segment_count") - before) / args.frames
     # warps of 32 consecutive slots that hold both planar (PT, TC, PF) and Eq. 7 (SD, TH, PS)
     # bodies: those run both branches of the still-air path
     state = sim.state.markov_state()

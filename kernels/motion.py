@@ -13,7 +13,7 @@ takes one Markov step (its main regime's chain, lightfall.physics.markov) and th
 tree picks the next segment: PF alternates glide sides, PT keeps its side with tumbling
 half-turns, TC draws side, kind and scale r at random. Every body has its own motion: the
 Model's per-body U, Omega and factors (Model.body_variety: amplitude, bank, wind lean), and each
-new segment draws its own Omega factor (State.segment_rate; TH and PS also run at
+new segment draws its own Omega factor (State.segment's segment_rate; TH and PS also run at
 helical_rate), its own amplitude factor and, between planar segments, a turn of the vertical
 plane (a random walk of phi); a body is released from a random tilt that turns out into its
 first segment (FLAG_SLERP). Splices are C1 in position: the position is the
@@ -204,6 +204,23 @@ class WindInput:
 
 
 @wp.struct
+class SegmentRecord:
+    """A body's current segment as a splice leaves it (lightfall.simulation.types.State.segment):
+    the fields only a splice, a release or a restart writes, side by side in one 32 B record, so
+    that a splicing body, scattered among bodies that do not splice, reads and writes one
+    sector of them, not one sector of each of seven arrays (docs/performance.md, "One record
+    a splice")."""
+
+    segment_index: wp.int32  # database segment; -1 in rose motions (SD, TH, PS)
+    segment_count: wp.int32  # segments completed since release
+    rng: wp.uint32  # PCG state
+    plane_azimuth: float  # rad: planar phi; Eq. 7's phase psi0 at the segment start
+    segment_angle: wp.vec2  # rad: tilt base and decaying offset; (heading, 0) in Eq. 7; a settle's packed normal
+    amplitude: float  # m: r l (planar), A_e (Eq. 7)
+    segment_rate: float  # dimensionless: the segment's Omega over the body's
+
+
+@wp.struct
 class Bodies:
     """The per-body arrays a step reads and writes: the Model's, the State's and its outputs
     (lightfall.simulation.types), N = body_count; each body reads and writes only its own entries."""
@@ -221,17 +238,11 @@ class Bodies:
     segment_origin: wp.array(dtype=wp.vec3)  # (N,) m: the position less the still-air offset and the blend
     orientation: wp.array(dtype=wp.quat)  # (N,) (x, y, z, w)
     segment_time: wp.array(dtype=float)  # (N,) tau = Omega t since the segment began
-    segment_index: wp.array(dtype=wp.int32)  # (N,) database segment; -1 in rose motions
-    plane_azimuth: wp.array(dtype=float)  # (N,) rad: planar phi, Eq. 7's phase at the segment start
-    segment_angle: wp.array(dtype=wp.vec2)  # (N,) rad: tilt base and decaying offset; (heading, 0) in Eq. 7
-    amplitude: wp.array(dtype=float)  # (N,) m: r l (planar), A_e (Eq. 7)
+    segment: wp.array(dtype=SegmentRecord)  # (N,) what a splice changes, one 32 B record a body
     blend_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: splice velocity mismatch blending out
     splice_orientation: wp.array(dtype=wp.quat)  # (N,) offset at the last planar <-> rose splice
     wind_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: the wind followed (response time > 0)
     flags: wp.array(dtype=wp.int32)  # (N,) bit field (FLAG_*)
-    rng: wp.array(dtype=wp.uint32)  # (N,) PCG state
-    segment_count: wp.array(dtype=wp.int32)  # (N,) segments completed since release
-    segment_rate: wp.array(dtype=float)  # (N,) the segment's Omega over the body's
     # State out (on a frame's last substep):
     velocity: wp.array(dtype=wp.vec3)  # (N,) m/s
     angular_velocity: wp.array(dtype=wp.vec3)  # (N,) rad/s
@@ -565,9 +576,10 @@ def planar_theta(consts: MotionConstants, angle: wp.vec2, theta_seg: float, tau:
 @wp.struct
 class Segment:
     """The segment of a primitive motion a body is in: everything its still-air path reads
-    (:func:`still_eval`) besides the segment time tau. Stored in the State as segment_index,
-    plane_azimuth, segment_angle, amplitude, the Markov state and side bits of flags and
-    segment_rate (omega and ell follow from the Model's U and Omega and that rate)."""
+    (:func:`still_eval`) besides the segment time tau. Stored in the State's segment record
+    (:class:`SegmentRecord`: segment_index, plane_azimuth, segment_angle, amplitude and
+    segment_rate) and the Markov state and side bits of flags (omega and ell follow from the
+    Model's U and Omega and that rate)."""
 
     motion: int  # Motion (lightfall.kernels.flags) 1..6
     index: int  # database segment (planar motions); -1 on Eq. 7's rose
@@ -747,24 +759,31 @@ def start_segment(db: Database, consts: MotionConstants, motion: int, side: int,
 
 
 @wp.func
-def store_segment(g: Segment, i: int, bodies: Bodies):
-    """Segment ``g``'s own fields of body ``i`` (the Markov state and side are in its flags,
-    omega and ell in its segment rate)."""
-    bodies.segment_index[i] = g.index
-    bodies.plane_azimuth[i] = g.phase
-    bodies.segment_angle[i] = g.angle
-    bodies.amplitude[i] = g.amplitude
+def store_segment(g: Segment, i: int, count: int, rng: wp.uint32, rate: float, bodies: Bodies):
+    """Body ``i``'s segment record (:class:`SegmentRecord`): segment ``g``'s own fields (the
+    Markov state and side are in its flags, omega and ell in its segment rate), ``count``
+    segments completed, the PCG state ``rng`` and the segment's rate ``rate``, in one store."""
+    r = SegmentRecord()
+    r.segment_index = g.index
+    r.segment_count = count
+    r.rng = rng
+    r.plane_azimuth = g.phase
+    r.segment_angle = g.angle
+    r.amplitude = g.amplitude
+    r.segment_rate = rate
+    bodies.segment[i] = r
 
 
 @wp.func
-def load_segment(i: int, flags: int, omega: float, bodies: Bodies) -> Segment:
-    """Body ``i``'s current segment (``omega``: its Omega times the segment's rate)."""
+def load_segment(i: int, flags: int, omega: float, r: SegmentRecord, bodies: Bodies) -> Segment:
+    """Body ``i``'s current segment from its record ``r`` (``omega``: its Omega times the
+    segment's rate)."""
     g = Segment()
     g.motion = get_state(flags)
-    g.index = bodies.segment_index[i]
-    g.phase = bodies.plane_azimuth[i]
-    g.angle = bodies.segment_angle[i]
-    g.amplitude = bodies.amplitude[i]
+    g.index = r.segment_index
+    g.phase = r.plane_azimuth
+    g.angle = r.segment_angle
+    g.amplitude = r.amplitude
     g.spin = get_side(flags)
     g.omega = omega
     g.ell = bodies.speed[i] / omega
@@ -849,7 +868,7 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
     bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
     bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
     bodies.segment_time[i] = 0.0
-    store_segment(g, i, bodies)
+    store_segment(g, i, 0, rng, var[0], bodies)
     # released from rest: blend from zero velocity to the segment's own
     bodies.blend_velocity[i] = -start.velocity - drift_velocity(state, phi, bodies.drift[i])
     bodies.splice_orientation[i] = tilt
@@ -859,8 +878,6 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
                          omega)
     bodies.splice_rate[i] = r1
     bodies.flags[i] = flags
-    bodies.rng[i] = rng
-    bodies.segment_rate[i] = var[0]
     if consts.transient != 0:  # from its release velocity (lightfall.kernels.transient)
         transient_begin(i, release.velocity, release.spin, bodies)
 
@@ -885,6 +902,7 @@ class BodyStep:
     dv: wp.vec3  # m/s: splice velocity mismatch blending out
     shift: wp.vec3  # m: the step's new segment origin relative to the stored one
     rel: wp.vec3  # m: the position at the step's end relative to the stored origin
+    count: int  # segments completed since release as the step starts (SegmentRecord.segment_count)
     spliced: int  # segments ended in this step
     rng: wp.uint32  # PCG state (loaded at the first splice)
     q_splice: wp.quat  # orientation offset of a planar <-> rose splice in this step
@@ -928,12 +946,14 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s = BodyStep()
     s.flags = flags
     s.step = step
-    s.rate = bodies.segment_rate[i]
+    r = bodies.segment[i]
+    s.rate = r.segment_rate
+    s.count = r.segment_count
     omega = bodies.omega[i] * s.rate
     s.variety = bodies.variety[i]
     s.tau = bodies.segment_time[i] + omega * step
     s.speed = bodies.speed[i]
-    s.segment = load_segment(i, flags, omega, bodies)
+    s.segment = load_segment(i, flags, omega, r, bodies)
     s.dur = segment_duration(db, s.segment)
     s.dv = bodies.blend_velocity[i]
     s.drift = bodies.drift[i]
@@ -991,7 +1011,7 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
         if ends and (s.flags & FLAG_SLERP) != 0:
             # the old offset may not have turned out yet: the splice starts from the actual pose
             op = offset_pose(ev.orientation, ev.angular_velocity, rotation_vector(s.q_splice), s.r1, t_eval,
-                             offset_window(3.0 * b_tau, bodies.segment_count[i] + s.spliced), s.segment.omega, 1)
+                             offset_window(3.0 * b_tau, s.count + s.spliced), s.segment.omega, 1)
             ev.orientation = op.orientation
             ev.angular_velocity = op.angular_velocity
         e_t = wp.exp(-t_eval / b_tau)
@@ -1000,7 +1020,7 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
             s = segment_end_pose(s, ev, e_t)
             break
         if s.spliced == 0:
-            s.rng = bodies.rng[i]
+            s.rng = bodies.segment[i].rng
             s.episode = bodies.episode[i]
         s = splice(s, ev, e_t, db, consts)
     return s
@@ -1162,11 +1182,8 @@ def next_rose_segment(s: BodyStep, g: Segment, v_actual: wp.vec3, consts: Motion
 @wp.func
 def store_splices(s: BodyStep, i: int, bodies: Bodies):
     """The segment the step's splices left body ``i`` in."""
-    store_segment(s.segment, i, bodies)
+    store_segment(s.segment, i, s.count + s.spliced, s.rng, s.rate, bodies)
     bodies.blend_velocity[i] = s.dv
-    bodies.rng[i] = s.rng
-    bodies.segment_count[i] = bodies.segment_count[i] + s.spliced
-    bodies.segment_rate[i] = s.rate
     if s.new_splice_q != 0:
         bodies.splice_orientation[i] = s.q_splice
         bodies.splice_rate[i] = s.r1
@@ -1471,7 +1488,9 @@ def touch_surface(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, c: C
         bodies.segment_origin[i] = contact
         bodies.blend_velocity[i] = slide
         bodies.splice_orientation[i] = q
-        bodies.segment_angle[i] = pack_normal(c.normal)
+        r = bodies.segment[i]
+        r.segment_angle = pack_normal(c.normal)
+        bodies.segment[i] = r
         st = SettleStart()
         st.flags = flags | FLAG_SETTLING
         st.elapsed = (1.0 - c.fraction) * s.step
@@ -1517,13 +1536,13 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
     if pile.records.shape[0] > 0:  # the pile (lightfall.kernels.pile): on the bodies below it
         base_normal = wp.vec3(0.0, 0.0, 1.0)
         if mesh_count(colliders) > 0:
-            base_normal = unpack_normal(bodies.segment_angle[i])
+            base_normal = unpack_normal(bodies.segment[i].segment_angle)
         pose = pile_settle(pile.records[0], i, elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                            base_normal, launch.clock[0] * launch.substeps + launch.substep)
         pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
     elif mesh_count(colliders) > 0:
         pose = settle_pose_on(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
-                              unpack_normal(bodies.segment_angle[i]))
+                              unpack_normal(bodies.segment[i].segment_angle))
         pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
     else:
         pose = settle_pose(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
@@ -1552,7 +1571,8 @@ def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db:
     heading, the velocity mismatch from ``velocity`` (m/s) blending out and the orientation
     turning out from the resting one (FLAG_SLERP); with transients on, first its transient
     from ``velocity``, as at release."""
-    rng = bodies.rng[i]
+    r = bodies.segment[i]
+    rng = r.rng
     k = get_regime(flags_in)
     side = int(1)
     if wp.randf(rng) < 0.5:
@@ -1569,15 +1589,13 @@ def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db:
     start = still_eval(db, consts, g, 0.0, WANT_ORIENTATION | WANT_VELOCITY)
     bodies.segment_origin[i] = bodies.position[i] - start.offset
     bodies.segment_time[i] = 0.0
-    store_segment(g, i, bodies)
+    store_segment(g, i, r.segment_count, d.rng, d.variety[0], bodies)
     bodies.blend_velocity[i] = velocity - start.velocity - drift_velocity(state, g.phase, bodies.drift[i])
     bodies.splice_orientation[i] = wp.quat_inverse(start.orientation) * q
     flags = state | (k << REGIME_SHIFT) | FLAG_RELEASED | FLAG_SLERP
     if side > 0:
         flags = flags | FLAG_SIDE
     bodies.flags[i] = flags
-    bodies.rng[i] = d.rng
-    bodies.segment_rate[i] = d.variety[0]
     if launch.write_output != 0 or consts.transient != 0:
         bodies.velocity[i] = velocity
         bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
@@ -1740,7 +1758,7 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
         e_t = wp.exp(-s.tau / b_tau)
         s.rel = s.shift + ev.offset + s.dv * (b_tau / s.segment.omega) * (1.0 - e_t)
         s = segment_end_pose(s, ev, e_t)
-    s = splice_orientation_blend(s, bodies.segment_count[i] + s.spliced, consts, launch)
+    s = splice_orientation_blend(s, s.count + s.spliced, consts, launch)
     if s.segment.motion == MOTION_PF and s.drift != 0.0:
         s = carry_drift(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
     lag = wp.vec3(0.0)
@@ -1830,7 +1848,7 @@ def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mo
         s = path_step(s, i, bodies, db, consts, wind, launch, colliders, volume)
         if s.spliced != 0:
             store_splices(s, i, bodies)
-        s = splice_orientation_blend(s, bodies.segment_count[i], consts, launch)
+        s = splice_orientation_blend(s, s.count + s.spliced, consts, launch)
         if s.segment.motion == MOTION_PF and s.drift != 0.0:
             s = carry_drift(s, drift_velocity(s.segment.motion, s.segment.phase, s.drift))
         if wind.enabled != 0 and (flags_in & FLAG_TRANSIENT) == 0:

@@ -827,9 +827,10 @@ class Simulator:
         return self._frame({name: a.numpy() for name, a in host.items()})
 
     def body_values(self, name: str) -> np.ndarray:
-        """A copy of the :class:`State` field ``name`` on the host, bodies in the order given to
-        build_model (:attr:`state` holds them in the model's slots)."""
-        a = getattr(self.state, name).numpy()
+        """A copy of the :class:`State` field ``name`` (or a field of its segment record:
+        State.values) on the host, bodies in the order given to build_model (:attr:`state`
+        holds them in the model's slots)."""
+        a = self.state.values(name)
         return a.copy() if self.body_slot is None else a[self.body_slot]
 
     def _stage_frame(self, host: dict) -> FrameArrays:

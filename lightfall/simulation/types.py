@@ -13,7 +13,7 @@ import warp as wp
 from pydantic import field_validator, model_validator
 
 from lightfall.kernels.flags import BodyFlags
-from lightfall.kernels.motion import Database, MotionConstants
+from lightfall.kernels.motion import Database, MotionConstants, SegmentRecord
 from lightfall.validation import config_dataclass, fail
 
 #: dtypes of the Model's per-body arrays (for memory estimates).
@@ -101,15 +101,17 @@ class State:
     angular_velocity: wp.array
     #: Segment time tau = Omega t since the segment began (N,) float32, dimensionless.
     segment_time: wp.array
-    #: Trajectory-database segment index (N,) int32; -1 in Eq. 7 motions (SD, TH, PS).
-    segment_index: wp.array
-    #: Plane azimuth phi (N,) float32, rad (planar motions); Eq. 7's phase psi0 at the
-    #: segment start.
-    plane_azimuth: wp.array
-    #: Tilt base and decaying offset (N,) vec2, rad (planar); (heading, 0) in Eq. 7 motions.
-    segment_angle: wp.array
-    #: In-plane scale (N,) float32, m: r l for planar segments, A_e for Eq. 7 motions.
-    amplitude: wp.array
+    #: The segment record (N,) lightfall.kernels.motion.SegmentRecord, 32 B a body: what only a
+    #: splice, a release or a restart writes, side by side (:meth:`values` reads one field):
+    #: segment_index (int32, the trajectory-database segment; -1 in Eq. 7 motions SD, TH, PS),
+    #: segment_count (int32, segments completed since release: one Markov step each), rng
+    #: (uint32, the PCG state, seeded by (scene seed, body id)), plane_azimuth (float32, rad:
+    #: planar phi; Eq. 7's phase psi0 at the segment start), segment_angle (vec2, rad: tilt base
+    #: and decaying offset (planar); (heading, 0) in Eq. 7 motions), amplitude (float32, m: r l
+    #: for planar segments, A_e for Eq. 7 motions) and segment_rate (float32, dimensionless: the
+    #: segment's Omega over the body's, its own rate (lightfall.physics.primitives.MotionParams:
+    #: segment_rate_sigma, helical_rate); 1 with both off).
+    segment: wp.array
     #: Splice velocity mismatch still blending out (N,) vec3, m/s (Sect. 5.3).
     blend_velocity: wp.array
     #: Orientation offset at the last planar <-> Eq. 7 splice (with variety: at every splice and
@@ -122,13 +124,6 @@ class State:
     #: Bit field (N,) int32: Markov state (bits 0-2), glide side (3), landed (4), released (5),
     #: orientation slerp (6), main regime (8-10); see lightfall.kernels.flags.
     flags: wp.array
-    #: PCG random state (N,) uint32, seeded by (scene seed, body id).
-    rng: wp.array
-    #: Segments completed since release (N,) int32 (one Markov step each).
-    segment_count: wp.array
-    #: The current segment's Omega over the body's (N,) float32, dimensionless: its own rate
-    #: (lightfall.physics.primitives.MotionParams: segment_rate_sigma, helical_rate); 1 with both off.
-    segment_rate: wp.array
     #: Smooth splices (docs/design.md §19): the splice offset's initial rate r1 (N,) vec3, rad
     #: per unit tau, body frame: the offset rotation vector is (r0 + r1 tau)(1 - S), r0 that of
     #: splice_orientation, so that the angular velocity is continuous at the splice.
@@ -138,7 +133,8 @@ class State:
     # its flight fields hold the settle instead, so that a body's state stays at its size:
     # segment_origin the reference point's position at contact (m; z unused), blend_velocity
     # (v_x, v_y (m/s), yaw rate (rad/s)) the settle starts with, splice_orientation the
-    # orientation at contact, segment_time the time since contact (s, not tau).
+    # orientation at contact, segment_time the time since contact (s, not tau), and with
+    # collider meshes the segment record's segment_angle the contact plane's packed normal.
 
     @classmethod
     def allocate(cls, body_count: int, device) -> "State":
@@ -148,11 +144,16 @@ class State:
         return cls(
             position=z(wp.vec3), segment_origin=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3),
             angular_velocity=z(wp.vec3),
-            segment_time=z(float), segment_index=z(wp.int32), plane_azimuth=z(float),
-            segment_angle=z(wp.vec2), amplitude=z(float), blend_velocity=z(wp.vec3), splice_orientation=z(wp.quat),
-            wind_velocity=z(wp.vec3), flags=z(wp.int32), rng=z(wp.uint32), segment_count=z(wp.int32),
-            segment_rate=z(float), splice_rate=z(wp.vec3),
+            segment_time=z(float), segment=z(SegmentRecord), blend_velocity=z(wp.vec3),
+            splice_orientation=z(wp.quat), wind_velocity=z(wp.vec3), flags=z(wp.int32), splice_rate=z(wp.vec3),
         )
+
+    def values(self, name: str) -> np.ndarray:
+        """Field ``name`` on the host, bodies in the model's slots: a State array, or a field of
+        the segment record (:attr:`segment`)."""
+        if name in SegmentRecord.vars:
+            return np.ascontiguousarray(self.segment.numpy()[name])
+        return getattr(self, name).numpy()
 
     # The helpers below read the bodies in the model's slots (Simulator.body_values reads a
     # field in the order given to build_model).
