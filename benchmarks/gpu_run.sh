@@ -6,8 +6,9 @@
 # autumn_forest run into a .usdc on disk, one writer and W parallel clip writers side by side.
 # T_OLD / T_BENCH / T_TEST / T_NCU / T_RUN = 0 skip a part (T_OLD: each baseline revision staged by
 # benchmarks/stage_baseline.sh, if any); T_SHOT > 0 also times the shot kernel (benchmarks/shot.py)
-# under each split of SHOT_SPLITS. Results go under $OUT (8 files: log.txt, cuda-tests.txt, bench_stdout.txt, gpu.json, gpu.md, ncu.txt,
-# autumn_w1.json, autumn_wW.json; with T_SHOT shot-<split>.json).
+# under each split of SHOT_SPLITS. Results go under $OUT (at most 8 files: log.txt, cuda-tests.txt,
+# bench_stdout.txt, gpu.json, gpu.md, ncu.txt, end-to-end.jsonl (a line a run: one writer, then W),
+# shot.jsonl (a line a split)).
 set -u
 export LIGHTFALL_CACHE="$PWD/.gpu/dbcache"
 # the commit the wheel was built from (written beside it: git rev-parse --short HEAD > .gpu/proj/REVISION)
@@ -90,7 +91,10 @@ if [ "${T_SHOT:-0}" -gt 0 ]; then
   for split in ${SHOT_SPLITS:-queue none}; do
     echo "== shot: split $split" >> "$log"
     timeout "${T_SHOT}" python3 -m benchmarks.shot --device cuda:0 --bodies "${SHOT_BODIES:-1000000}" --frames 48 \
-      --repeat 3 --split "$split" --out "$OUT" --name "shot-$split" >> "$log" 2>&1
+      --repeat 3 --split "$split" --out /tmp/lightfall-shot --name "shot-$split" >> "$log" 2>&1
+    # one line a split in shot.jsonl (a device call brings back few files)
+    [ -f "/tmp/lightfall-shot/shot-$split.json" ] && python3 -c "import json, sys; d = json.load(open(sys.argv[1]))
+d['split'] = sys.argv[2]; print(json.dumps(d))" "/tmp/lightfall-shot/shot-$split.json" "$split" >> "$OUT/shot.jsonl"
   done
 fi
 W=${WRITERS:-12}
@@ -102,9 +106,12 @@ if [ "${T_RUN:-90}" -gt 0 ]; then
     set -- $spec
     echo "== autumn_forest: $2 frames, writers $1, frames per clip $3" >> "$log"
     timeout "${T_RUN:-90}" python3 -m lightfall run scenes/autumn_forest.toml -o /tmp/af/autumn_forest.usdc \
-      --frames "$2" --writers "$1" --frames-per-clip "$3" --device cuda:0 --summary-json "$OUT/autumn_w$1.json" \
+      --frames "$2" --writers "$1" --frames-per-clip "$3" --device cuda:0 --summary-json "/tmp/autumn_w$1.json" \
       --no-progress >> "$log" 2>&1
-    rm -rf /tmp/af
+    # one line a run in end-to-end.jsonl
+    [ -f "/tmp/autumn_w$1.json" ] && python3 -c "import json, sys; print(json.dumps(json.load(open(sys.argv[1]))))" \
+      "/tmp/autumn_w$1.json" >> "$OUT/end-to-end.jsonl"
+    rm -rf /tmp/af "/tmp/autumn_w$1.json"
   done
 fi
 sed -n '/== autumn/,$p' "$log"
