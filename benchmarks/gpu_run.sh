@@ -1,9 +1,11 @@
 #!/bin/sh
 # One measuring run on a machine with a GPU, with lightfall and its dependencies importable
-# (here after `. .gpu/bin/env`, which installs the staged wheels): the GPU benchmark cases (with the NumPy and scalar baselines on the same
-# host's CPU), the CUDA pass of the kernel tests, an Nsight Compute profile of the advance
-# kernel (advance_bodies), and the end-to-end
-# autumn_forest run into a .usdc on disk, one writer and W parallel clip writers side by side.
+# (here after `. .gpu/bin/env`, which installs the staged wheels), in this order (what matters
+# most first: a call cut short keeps what it wrote): the staged baselines, the GPU benchmark
+# cases (with the NumPy and scalar baselines on the same host's CPU), the shot kernel
+# (T_SHOT), the CUDA pass of the kernel tests, the end-to-end autumn_forest run into a .usdc on
+# disk (one writer and W parallel clip writers side by side), and an Nsight Compute profile of
+# the advance launches.
 # T_OLD / T_BENCH / T_TEST / T_NCU / T_RUN = 0 skip a part (T_OLD: each baseline revision staged by
 # benchmarks/stage_baseline.sh, if any); T_SHOT > 0 also times the shot kernel (benchmarks/shot.py)
 # under each split of SHOT_SPLITS. Results go under $OUT (at most 8 files: log.txt, cuda-tests.txt,
@@ -38,6 +40,17 @@ grep '^baseline' "$log"
   --filter "${BENCH_FILTER:-bandwidth|^advance|wind_update|rk4|^memory$|numpy|scalar}" \
   --out "$OUT" > "$OUT/bench_stdout.txt" 2>&1
 tail -50 "$OUT/bench_stdout.txt"
+if [ "${T_SHOT:-0}" -gt 0 ]; then
+  # the shot kernel against the flat step of the same run, once for each split of SHOT_SPLITS
+  for split in ${SHOT_SPLITS:-queue none}; do
+    echo "== shot: split $split" >> "$log"
+    timeout "${T_SHOT}" python3 -m benchmarks.shot --device cuda:0 --bodies "${SHOT_BODIES:-1000000}" --frames 48 \
+      --repeat 3 --split "$split" --out /tmp/lightfall-shot --name "shot-$split" >> "$log" 2>&1
+    # one line a split in shot.jsonl (a device call brings back few files)
+    [ -f "/tmp/lightfall-shot/shot-$split.json" ] && python3 -c "import json, sys; d = json.load(open(sys.argv[1]))
+d['split'] = sys.argv[2]; print(json.dumps(d))" "/tmp/lightfall-shot/shot-$split.json" "$split" >> "$OUT/shot.jsonl"
+  done
+fi
 # the CUDA pass of the test suite, its log kept whole (committed beside the results as
 # benchmarks/results/<card>-<rev>-cuda-tests.txt)
 tests_log="$OUT/cuda-tests.txt"
@@ -64,6 +77,24 @@ if [ "${T_TEST:-240}" -gt 0 ]; then
   done
 fi
 tail -3 "$log"
+W=${WRITERS:-12}
+if [ "${T_RUN:-90}" -gt 0 ]; then
+  # compile the kernels first (a fresh machine has no kernel cache), so that set-up times are the run's own
+  python3 -m lightfall run scenes/autumn_forest.toml -o /tmp/af-warm.usdc --frames 2 --count-scale 0.001 \
+    --device cuda:0 --no-progress > /dev/null 2>&1; rm -f /tmp/af-warm.usdc
+  for spec in "1 ${FRAMES_1:-24} 8" "$W ${FRAMES_W:-96} 4"; do
+    set -- $spec
+    echo "== autumn_forest: $2 frames, writers $1, frames per clip $3" >> "$log"
+    timeout "${T_RUN:-90}" python3 -m lightfall run scenes/autumn_forest.toml -o /tmp/af/autumn_forest.usdc \
+      --frames "$2" --writers "$1" --frames-per-clip "$3" --device cuda:0 --summary-json "/tmp/autumn_w$1.json" \
+      --no-progress >> "$log" 2>&1
+    # one line a run in end-to-end.jsonl
+    [ -f "/tmp/autumn_w$1.json" ] && python3 -c "import json, sys; print(json.dumps(json.load(open(sys.argv[1]))))" \
+      "/tmp/autumn_w$1.json" >> "$OUT/end-to-end.jsonl"
+    rm -rf /tmp/af "/tmp/autumn_w$1.json"
+  done
+fi
+sed -n '/== autumn/,$p' "$log"
 NCU=$(command -v ncu || ls /usr/local/cuda/bin/ncu /opt/nvidia/nsight-compute/*/ncu 2>/dev/null | head -1)
 if [ "${T_NCU:-150}" -gt 0 ] && [ -n "$NCU" ]; then
   # after 300 warm-up frames (profile_advance's default): advance_bodies once per frame; a spec
@@ -86,32 +117,3 @@ if [ "${T_NCU:-150}" -gt 0 ] && [ -n "$NCU" ]; then
   IFS=$IFS_OLD
   grep -E "^==|profile_advance|advance_|Duration|Registers Per|Achieved Occupancy|Branch Efficiency|Avg. Divergent|thread_inst_executed_per|Memory Throughput|DRAM Throughput|Local" "$OUT/ncu.txt" | head -80
 fi
-if [ "${T_SHOT:-0}" -gt 0 ]; then
-  # the shot kernel against the flat step of the same run, once for each split of SHOT_SPLITS
-  for split in ${SHOT_SPLITS:-queue none}; do
-    echo "== shot: split $split" >> "$log"
-    timeout "${T_SHOT}" python3 -m benchmarks.shot --device cuda:0 --bodies "${SHOT_BODIES:-1000000}" --frames 48 \
-      --repeat 3 --split "$split" --out /tmp/lightfall-shot --name "shot-$split" >> "$log" 2>&1
-    # one line a split in shot.jsonl (a device call brings back few files)
-    [ -f "/tmp/lightfall-shot/shot-$split.json" ] && python3 -c "import json, sys; d = json.load(open(sys.argv[1]))
-d['split'] = sys.argv[2]; print(json.dumps(d))" "/tmp/lightfall-shot/shot-$split.json" "$split" >> "$OUT/shot.jsonl"
-  done
-fi
-W=${WRITERS:-12}
-if [ "${T_RUN:-90}" -gt 0 ]; then
-  # compile the kernels first (a fresh machine has no kernel cache), so that set-up times are the run's own
-  python3 -m lightfall run scenes/autumn_forest.toml -o /tmp/af-warm.usdc --frames 2 --count-scale 0.001 \
-    --device cuda:0 --no-progress > /dev/null 2>&1; rm -f /tmp/af-warm.usdc
-  for spec in "1 ${FRAMES_1:-24} 8" "$W ${FRAMES_W:-96} 4"; do
-    set -- $spec
-    echo "== autumn_forest: $2 frames, writers $1, frames per clip $3" >> "$log"
-    timeout "${T_RUN:-90}" python3 -m lightfall run scenes/autumn_forest.toml -o /tmp/af/autumn_forest.usdc \
-      --frames "$2" --writers "$1" --frames-per-clip "$3" --device cuda:0 --summary-json "/tmp/autumn_w$1.json" \
-      --no-progress >> "$log" 2>&1
-    # one line a run in end-to-end.jsonl
-    [ -f "/tmp/autumn_w$1.json" ] && python3 -c "import json, sys; print(json.dumps(json.load(open(sys.argv[1]))))" \
-      "/tmp/autumn_w$1.json" >> "$OUT/end-to-end.jsonl"
-    rm -rf /tmp/af "/tmp/autumn_w$1.json"
-  done
-fi
-sed -n '/== autumn/,$p' "$log"
