@@ -1643,15 +1643,21 @@ def wind_on(wind: WindInput) -> int:
 
 
 @wp.func
-def flying_wind(s: BodyStep, i: int, bodies: Bodies, wind: NoWind, launch: Launch) -> BodyStep:
+def flying_wind(s: BodyStep, i: int, bodies: Bodies, wind: NoWind, launch: Launch, volume: Any) -> BodyStep:
     return s
 
 
 @wp.func
-def flying_wind(s: BodyStep, i: int, bodies: Bodies, wind: WindInput, launch: Launch) -> BodyStep:
-    """The wind carries the common step's path and tilts the body, as in advance_rest."""
+def flying_wind(s: BodyStep, i: int, bodies: Bodies, wind: WindInput, launch: Launch, volume: Any) -> BodyStep:
+    """The wind carries the common step's path (the grid's, plus the user's wind ``volume``'s
+    where it has one) and tilts the body, as in advance_rest (out of any roof's shadow: the
+    exposure there is 1)."""
     ws = wind_sample(i, s.step, bodies, wind, launch)
-    s = carry(s, ws.u)
+    u = ws.u
+    if volume_enabled(volume) != 0:
+        t0 = float(launch.clock[0] * launch.substeps + launch.substep) * launch.dt
+        u = u + volume_wind(volume, bodies.position[i], t0)
+    s = carry(s, u)
     if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
         s = wind_tilt(s, ws, wind, launch)
     return s
@@ -1724,10 +1730,11 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
     With ``splices`` a SplicesInline, also the steps in which its segment ends (the splices).
     Returns 1 with the step written; 0, having written nothing, for every other step (a splice
     under SplicesQueued, a touchdown, a step near a mesh or a moving collider, a transient, a settle, a roof's wind
-    shadow, a volume, a pile's resting bodies: :func:`advance_rest`'s). The same functions as
+    shadow, a wind volume in a kernel without the wind's code (the volume is sampled with the
+    grid's wind: ``wind`` a WindInput), a pile's resting bodies: :func:`advance_rest`'s). The same functions as
     advance_rest's path in the same order: the same results."""
-    if volume_enabled(volume) != 0:
-        return 0
+    if volume_enabled(volume) != 0 and wind_on(wind) == 0:
+        return 0  # a volume's wind: the kernel with the wind's code (its volume sampled in flying_wind)
     if (flags_in & (FLAG_RELEASED | FLAG_LANDED | FLAG_SETTLING)) == 0:
         if release_step(i, flags_in, bodies, launch) < 0.0:
             return 1  # not released by the step's end: nothing moves
@@ -1766,7 +1773,7 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
         # the wind carries the path and tilts the body, as in advance_rest (its response lag's
         # state, which wind_sample moves on, put back where the step is left to advance_rest)
         lag = wind_lag(i, bodies, wind)
-        s = flying_wind(s, i, bodies, wind, launch)
+        s = flying_wind(s, i, bodies, wind, launch, volume)
     origin = bodies.segment_origin[i]
     p1 = origin + s.rel
     clear = True

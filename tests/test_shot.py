@@ -273,6 +273,43 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
                     np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
 
 
+def test_queued_shot_step_in_a_volume_gives_the_one_launch_results(tmp_path, database, device):
+    """In a wind volume over a terrain the split step gives the one launch's bodies (bit for
+    bit on the CPU, within float32 rounding on a GPU), and high in the air most bodies take the
+    common step, the volume's wind sampled there (lightfall.kernels.motion.flying_wind), not
+    all of them queued for the whole step's kernel."""
+    from lightfall.shot.wind import WindVolume
+
+    x = grid_points(n=(20, 20, 12), voxel=1.0, origin=(-8.0, -8.0, -1.0))
+    u = np.stack([0.4 + 0.05 * x[..., 1], 0.2 - 0.05 * x[..., 0], 0.02 * x[..., 2]], axis=-1)  # turning, varied
+    wv = WindVolume.from_files([save_npz(tmp_path / "u.npz", u, 1.0, (-8.0, -8.0, -1.0))], "w", device)
+    h, origin, cell = bumps()
+    cs = ColliderSet()
+    cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
+    runs, queued_high = [], []
+    for split in ("none", "queue", "splice"):
+        _, sim = drop(database, device, cs, n=60, height=4.0, seconds=0.0, wind_volume=wv,
+                      options=LaunchOptions(split=split))
+        frames = []
+        for k in range(120):  # 5 s: carried by the volume's wind, they fall 3-4 m and touch down
+            sim.step()
+            if k == 30 and split != "none":
+                queued_high.append(int(sim._queues[0][1].numpy().sum()))
+            frames.append(sim.frame_arrays())
+        runs.append(frames)
+    assert not runs[0][30].landed.any() and runs[0][-1].landed.mean() > 0.5
+    assert max(queued_high) < 0.5 * 60, queued_high  # high in the volume most bodies took the common step
+    exact = wp.get_device(device).is_cpu
+    for a, *others in zip(*runs):
+        for b in others:
+            assert np.array_equal(a.landed, b.landed) and np.array_equal(a.released, b.released)
+            for name, atol in (("position", 1e-4), ("orientation", 1e-4), ("velocity", 1e-3)):
+                if exact:
+                    assert np.array_equal(getattr(a, name), getattr(b, name)), name
+                else:
+                    np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
+
+
 # ----------------------------------------------------------------------------------------------
 # the user's wind volume
 

@@ -556,7 +556,9 @@ class Simulator:
         # queued or one launch)
         split = options.step_split(self.device.is_cuda)
         parts = kmotion.SPLIT_PARTS["none" if self.shot and split == "mark" else split]
-        if wind is not None:  # the common step's kernel with the wind's code (without: the smaller one)
+        if wind is not None or wind_volume is not None:
+            # the common step's kernel with the wind's code, which samples a wind volume too
+            # (without either: the smaller one)
             parts = tuple(part + "_wind" if part in ("flying_queue", "spliced") else part for part in parts)
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else options.rest_register_cap(self.shot),
                                                 self.shot, part) for k, part in enumerate(parts)]
