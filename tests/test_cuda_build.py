@@ -65,6 +65,11 @@ def test_split_step_kernels_compile_for_sm90(tmp_path):
     spliced = build(LaunchOptions(split="splice"), 90, False, SPLIT_PARTS["splice"][1])
     assert spliced["local_bytes"] == 0 and spliced["registers"] <= 128, spliced
     assert spliced["registers"] <= QUEUED_REGISTERS["spliced"], spliced
+    # in the grid's wind, on the flat ground and in a shot (which samples a wind volume there
+    # too): within what sizes its launch
+    for shot in (False, True):
+        windy_splices = build(LaunchOptions(split="splice"), 90, shot, "spliced_wind")
+        assert windy_splices["registers"] <= QUEUED_REGISTERS["spliced_wind"], (shot, windy_splices)
 
 
 def test_shot_common_step_kernel_is_small_for_sm90():

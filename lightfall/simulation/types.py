@@ -181,11 +181,11 @@ REGISTERS_PER_MULTIPROCESSOR = 65536
 #: benchmarks/results/kernel-build-issue36.md).
 UNCAPPED_REGISTERS = 255
 #: Registers per thread of each queued launch's kernel, uncapped, on sm_90 (NVRTC, fast math;
-#: benchmarks/results/kernel-build-issue36-final.md): the splices' kernel in still air and in
-#: the grid's wind (flat or shot alike), the rest's at the compiler's limit. They size the
-#: queued launches (:func:`queued_launch`), which loop over a queue whose length only the
-#: device knows.
-QUEUED_REGISTERS = {"spliced": 123, "spliced_wind": 154, "queued": UNCAPPED_REGISTERS}
+#: docs/performance.md, "What the kernels compile to"): the splices' kernel in still air and in
+#: the grid's wind (the larger of the flat ground's 156 and the shot's 162, which samples a wind
+#: volume too), the rest's at the compiler's limit. They size the queued launches
+#: (:func:`queued_launch`), which loop over a queue whose length only the device knows.
+QUEUED_REGISTERS = {"spliced": 121, "spliced_wind": 162, "queued": UNCAPPED_REGISTERS}
 
 
 def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple[int, int]:
