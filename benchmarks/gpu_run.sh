@@ -3,9 +3,9 @@
 # (here after `. .gpu/bin/env`, which installs the staged wheels), in this order (what matters
 # most first: a call cut short keeps what it wrote): the staged baselines, the GPU benchmark
 # cases (with the NumPy and scalar baselines on the same host's CPU), the shot kernel
-# (T_SHOT), the CUDA pass of the kernel tests, the end-to-end autumn_forest run into a .usdc on
-# disk (one writer and W parallel clip writers side by side), and an Nsight Compute profile of
-# the advance launches.
+# (T_SHOT), each kernel's time in the runs of TIMING_SPECS, the CUDA pass of the kernel tests,
+# the end-to-end autumn_forest run into a .usdc on disk (one writer and W parallel clip writers
+# side by side), and an Nsight Compute profile of the advance launches.
 # T_OLD / T_BENCH / T_TEST / T_NCU / T_RUN = 0 skip a part (T_OLD: each baseline revision staged by
 # benchmarks/stage_baseline.sh, if any); T_SHOT > 0 also times the shot kernel (benchmarks/shot.py)
 # under each split of SHOT_SPLITS. Results go under $OUT (at most 8 files: log.txt, cuda-tests.txt,
@@ -50,6 +50,18 @@ if [ "${T_SHOT:-0}" -gt 0 ]; then
     [ -f "/tmp/lightfall-shot/shot-$split.json" ] && python3 -c "import json, sys; d = json.load(open(sys.argv[1]))
 d['split'] = sys.argv[2]; print(json.dumps(d))" "/tmp/lightfall-shot/shot-$split.json" "$split" >> "$OUT/shot.jsonl"
   done
+fi
+if [ -n "${TIMING_SPECS:-}" ]; then
+  # where a step's time goes, kernel by kernel (benchmarks/profile_advance.py --timing), each spec
+  # "bodies [profile_advance options]", specs apart by commas: e.g. "1000000 --terrain 1000000"
+  IFS_OLD=$IFS; IFS=,
+  for spec in $TIMING_SPECS; do
+    IFS=$IFS_OLD
+    echo "== timing: $spec" >> "$log"
+    timeout 90 python3 -m benchmarks.profile_advance $spec --frames 8 --timing 2>&1 | grep '^profile_advance' >> "$log"
+    IFS=,
+  done
+  IFS=$IFS_OLD
 fi
 # the CUDA pass of the test suite, its log kept whole (committed beside the results as
 # benchmarks/results/<card>-<rev>-cuda-tests.txt)

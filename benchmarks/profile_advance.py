@@ -4,11 +4,18 @@ more frames without a CUDA graph, so that a profiler (``ncu -k regex:advance --l
 ...``) sees each launch of ``advance_bodies`` by name. ``--mixed`` keeps the bodies ungrouped;
 ``--precise`` and ``--max-registers`` pick the kernel variant
 (:class:`lightfall.simulation.types.LaunchOptions`). Prints the share of bodies that spliced per step and
-of warps (32 consecutive slots) that hold both planar and Eq. 7 bodies."""
+of warps (32 consecutive slots) that hold both planar and Eq. 7 bodies.
+
+``--terrain T`` profiles the shot instead: benchmarks/shot.py's window (its bodies released 0.5
+to 6 m above a height-field terrain of about T triangles, 24 fps; ``--volume`` adds its wind
+volume, ``--terrain 0 --volume`` the volume alone), after ``--warmup`` frames (2 there).
+``--timing`` also prints each kernel's GPU time over the profiled frames and their wall time
+(``wp.timing_begin``: CUDA activity timing, no profiler needed): where a step's time goes."""
 
 from __future__ import annotations
 
 import argparse
+import time
 
 import numpy as np
 import warp as wp
@@ -24,6 +31,9 @@ def main(argv=None) -> int:
     ap.add_argument("--max-registers", type=int, default=0, help="register cap per thread (0: none)")
     ap.add_argument("--split", default=None, help="LaunchOptions.split (default: the device's)")
     ap.add_argument("--device", default="cuda:0")
+    ap.add_argument("--terrain", type=int, default=None, help="the shot's window over a terrain of this many triangles")
+    ap.add_argument("--volume", action="store_true", help="the shot's window in its wind volume")
+    ap.add_argument("--timing", action="store_true", help="each kernel's GPU time over the profiled frames")
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     from benchmarks.advance import population
@@ -32,12 +42,42 @@ def main(argv=None) -> int:
     from lightfall.simulation.types import LaunchOptions
 
     device = wp.get_device(args.device)
-    sim = Simulator(population(args.n, load_database(), device, group_bodies=not args.mixed), fps=60.0, use_graph=False,
-                    options=LaunchOptions(fast_math=not args.precise, max_registers=args.max_registers,
-                                          split=args.split))
-    sim.run(args.warmup)
+    options = LaunchOptions(fast_math=not args.precise, max_registers=args.max_registers, split=args.split)
+    if args.terrain is not None or args.volume:
+        from benchmarks.shot import make_simulator, terrain, wind_volume
+        from lightfall.shot.colliders import ColliderSet
+
+        colliders = None
+        if args.terrain:
+            colliders = ColliderSet(floor=-2.0)
+            colliders.add(*terrain(args.terrain), device=device, terrain=True)
+        sim = make_simulator(args.n, load_database(), device, colliders=colliders,
+                             volume=wind_volume(device) if args.volume else None,
+                             max_registers=args.max_registers, split=args.split)
+        sim.use_graph = False
+        warmup = 2 if args.warmup == 300 else args.warmup
+    else:
+        sim = Simulator(population(args.n, load_database(), device, group_bodies=not args.mixed), fps=60.0,
+                        use_graph=False, options=options)
+        warmup = args.warmup
+    sim.run(warmup)
     before = sim.state.values("segment_count").astype(np.int64)
+    if args.timing:
+        wp.synchronize_device(device)
+        wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+        t0 = time.perf_counter()
     sim.run(args.frames)
+    if args.timing:
+        wp.synchronize_device(device)
+        wall = time.perf_counter() - t0
+        kernels = {}
+        for r in wp.timing_end():
+            n, total = kernels.get(r.name, (0, 0.0))
+            kernels[r.name] = (n + 1, total + r.elapsed)
+        for name, (n, total) in sorted(kernels.items(), key=lambda kv: -kv[1][1]):
+            print(f"profile_advance timing: {name}: {n} launches, {total / args.frames:.4f} ms a frame")
+        print(f"profile_advance timing: wall {1e3 * wall / args.frames:.4f} ms a frame, kernels "
+              f"{sum(t for _, t in kernels.values()) / args.frames:.4f} ms a frame")
     spliced = (sim.state.values("segment_count") - before) / args.frames
     # warps of 32 consecutive slots that hold both planar (PT, TC, PF) and Eq. 7 (SD, TH, PS)
     # bodies: those run both branches of the still-air path
@@ -45,6 +85,11 @@ def main(argv=None) -> int:
     m = len(state) // 32 * 32
     planar = ((state >= 2) & (state <= 4))[:m].reshape(-1, 32)
     mixed_warps = (planar.any(axis=1) & ~planar.all(axis=1)).mean()
+    flags = sim.state.flags.numpy()
+    from lightfall.kernels.flags import BodyFlags
+
+    landed, settling = (flags & BodyFlags.LANDED) != 0, (flags & BodyFlags.SETTLING) != 0
+    print(f"profile_advance: {landed.mean():.4f} of bodies landed, {settling.mean():.4f} settling at the end")
     print(f"profile_advance: {args.n} bodies, {'mixed' if args.mixed else 'grouped'}: {spliced.mean():.4f} splices per body-step, "
           f"{(spliced > 0).mean():.4f} of bodies spliced at least once in {args.frames} frames, "
           f"{mixed_warps:.4f} of warps hold planar and Eq. 7 bodies")
