@@ -348,6 +348,22 @@ def test_splice_split_takes_the_flying_splices_in_its_own_launch(database, devic
     assert (sim.body_values("segment_count") > before).mean() > 0.5
 
 
+def test_default_split_per_device_and_wind():
+    """The step's split by default: one launch on the CPU; on a GPU the common step apart and
+    the rest queued, in the grid's wind over the flat ground with the splices apart too
+    (DEFAULT_WIND_SPLIT), in a shot the queue; a split given is taken everywhere."""
+    from lightfall.simulation.types import DEFAULT_SPLITS, DEFAULT_WIND_SPLIT
+
+    o = LaunchOptions()
+    assert [o.step_split(False), o.step_split(False, wind=True), o.step_split(False, True, shot=True)] == ["none"] * 3
+    assert o.step_split(True) == DEFAULT_SPLITS[True] == "queue"
+    assert o.step_split(True, wind=True) == DEFAULT_WIND_SPLIT == "splice"
+    assert o.step_split(True, wind=True, shot=True) == "queue"
+    for split in ("none", "mark", "queue", "splice"):
+        given = LaunchOptions(split=split)
+        assert {given.step_split(c, w, s) for c in (False, True) for w in (False, True) for s in (False, True)} == {split}
+
+
 def test_launch_options_do_not_change_cpu_results(database, device):
     """The Simulator takes its launch options keyword-only; every (fast math, register cap)
     pair is a kernel module of its own. The CPU backend ignores them: the same motion bit for

@@ -554,7 +554,7 @@ class Simulator:
                                  "takes about 204 registers a thread), or a max_registers cap")
         # the step's kernels, launched one after the other (two: the split step; a shot's is
         # queued or one launch)
-        split = options.step_split(self.device.is_cuda)
+        split = options.step_split(self.device.is_cuda, wind is not None, self.shot)
         parts = kmotion.SPLIT_PARTS["none" if self.shot and split == "mark" else split]
         if wind is not None or wind_volume is not None:
             # the common step's kernel with the wind's code, which samples a wind volume too

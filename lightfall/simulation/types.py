@@ -215,6 +215,11 @@ DEFAULT_REGISTER_CAPS = {False: 0, True: 0}
 #: clear of every mesh, a 72-register kernel beside the shot's 255 with its query stacks; the
 #: CPU's threads gain nothing from a second launch.
 DEFAULT_SPLITS = {False: "none", True: "queue"}
+#: LaunchOptions.split by default on a GPU in the grid's wind over the flat ground: the
+#: splices in a launch of their own too (docs/performance.md, "The splices apart, and one record
+#: a splice": 5-6 % over "queue" on an H200 at two revisions, where in still air it is 1-2 %
+#: behind; the windy splices' kernel has 156 registers against the rest's 255).
+DEFAULT_WIND_SPLIT = "splice"
 #: The ways of LaunchOptions.split.
 SPLITS = ("none", "mark", "queue", "splice")
 
@@ -246,7 +251,8 @@ class LaunchOptions:
     #: the first marked in their flags), ``"queue"`` over the bodies the first queued,
     #: ``"splice"`` three launches: the queued flying bodies' splices in a kernel of their own
     #: (half the rest's registers), the rest queued again; ``"none"``
-    #: one launch, the common step first; None: the device's default (:data:`DEFAULT_SPLITS`).
+    #: one launch, the common step first; None: the device's default (:data:`DEFAULT_SPLITS`;
+    #: on a GPU in the grid's wind over the flat ground :data:`DEFAULT_WIND_SPLIT`).
     #: Same results every way (also on the CPU, which honours it); in a shot (meshes or a wind
     #: volume) the common step is a body clear of every mesh, and ``"mark"`` takes one launch.
     split: str | None = None
@@ -282,10 +288,16 @@ class LaunchOptions:
         wind volume)."""
         return DEFAULT_REGISTER_CAPS[bool(shot)] if self.max_registers is None else self.max_registers
 
-    def step_split(self, cuda: bool) -> str:
-        """The split the flat step takes on a GPU (``cuda``) or the CPU: ``split``, or for None
-        :data:`DEFAULT_SPLITS`'s."""
-        return DEFAULT_SPLITS[bool(cuda)] if self.split is None else self.split
+    def step_split(self, cuda: bool, wind: bool = False, shot: bool = False) -> str:
+        """The split the step takes on a GPU (``cuda``) or the CPU, in the grid's ``wind`` or
+        not, in a ``shot`` or over the flat ground: ``split``, or for None
+        :data:`DEFAULT_SPLITS`'s (:data:`DEFAULT_WIND_SPLIT` on a GPU in wind over the flat
+        ground)."""
+        if self.split is not None:
+            return self.split
+        if cuda and wind and not shot:
+            return DEFAULT_WIND_SPLIT
+        return DEFAULT_SPLITS[bool(cuda)]
 
     def rest_register_cap(self, shot: bool) -> int:
         """The cap of a split step's second launch: ``rest_max_registers``, or for None
