@@ -1716,6 +1716,12 @@ def splices_inline(splices: SplicesInline) -> int:
 #: The flags of a body :func:`flying_step` may take (of those under FLYING_MASK): released,
 #: neither in its transient, settling nor landed.
 FLYING_MASK = wp.constant(int(FLAG_RELEASED | FLAG_TRANSIENT | FLAG_SETTLING | FLAG_LANDED))
+#: What :func:`flying_step` did with a body's step: left it to :func:`advance_rest`, wrote it,
+#: or left it as a step near a mesh (a settle, or a step that reaches below a mesh's height
+#: bound: its mesh queries cost many times another step's; :func:`enqueue` puts it apart).
+STEP_LEFT = wp.constant(0)
+STEP_WRITTEN = wp.constant(1)
+STEP_LEFT_NEAR = wp.constant(2)
 
 
 @wp.func
@@ -1728,33 +1734,36 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
     mesh by their bounding boxes and height bounds (lightfall.kernels.landing.clear_of_colliders);
     and the steps in which nothing moves (a body not released yet, a landed one outside a pile).
     With ``splices`` a SplicesInline, also the steps in which its segment ends (the splices).
-    Returns 1 with the step written; 0, having written nothing, for every other step (a splice
+    Returns STEP_WRITTEN with the step written; STEP_LEFT (STEP_LEFT_NEAR: a settle or a step
+    near a mesh in a shot), having written nothing, for every other step (a splice
     under SplicesQueued, a touchdown, a step near a mesh or a moving collider, a transient, a settle, a roof's wind
     shadow, a wind volume in a kernel without the wind's code (the volume is sampled with the
     grid's wind: ``wind`` a WindInput), a pile's resting bodies: :func:`advance_rest`'s). The same functions as
     advance_rest's path in the same order: the same results."""
     if volume_enabled(volume) != 0 and wind_on(wind) == 0:
-        return 0  # a volume's wind: the kernel with the wind's code (its volume sampled in flying_wind)
+        return STEP_LEFT  # a volume's wind: the kernel with the wind's code (its volume sampled in flying_wind)
     if (flags_in & (FLAG_RELEASED | FLAG_LANDED | FLAG_SETTLING)) == 0:
         if release_step(i, flags_in, bodies, launch) < 0.0:
-            return 1  # not released by the step's end: nothing moves
-        return 0
+            return STEP_WRITTEN  # not released by the step's end: nothing moves
+        return STEP_LEFT
     if (flags_in & FLAG_LANDED) != 0 and pile.records.shape[0] == 0:
         if launch.write_output != 0:
             bodies.velocity[i] = wp.vec3(0.0, 0.0, 0.0)
             bodies.angular_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
-        return 1  # at rest
+        return STEP_WRITTEN  # at rest
     if (flags_in & FLYING_MASK) != FLAG_RELEASED:
-        return 0
+        if (flags_in & FLAG_SETTLING) != 0 and mesh_count(colliders) > 0:
+            return STEP_LEFT_NEAR  # a settle on a mesh: a query every step
+        return STEP_LEFT
     if mesh_count(colliders) > 0:
         if pile.records.shape[0] > 0 and near_moving(colliders, bodies.position[i], 0.2):
-            return 0  # a moving collider may knock it on (advance_rest's flying_push)
+            return STEP_LEFT  # a moving collider may knock it on (advance_rest's flying_push)
         if wind_on(wind) != 0 and under_shadow(colliders, bodies.position[i]):
-            return 0  # a roof's wind shadow: a ray (advance_rest's wind_exposure)
+            return STEP_LEFT  # a roof's wind shadow: a ray (advance_rest's wind_exposure)
     s = load_step(i, flags_in, launch.dt, bodies, db)
     if s.tau >= s.dur:
         if splices_inline(splices) == 0:
-            return 0  # a splice
+            return STEP_LEFT  # a splice
         s = segment_step(s, i, bodies, db, consts, launch)  # the splices in this kernel
     else:
         b_tau = consts.blend_fraction * PI  # as segment_step's single pass
@@ -1787,11 +1796,42 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
     if not clear:  # near a surface or touching down: advance_rest's
         if wind_on(wind) != 0:
             restore_lag(i, bodies, wind, lag)
-        return 0
+        if mesh_count(colliders) > 0:
+            return STEP_LEFT_NEAR  # its mesh queries
+        return STEP_LEFT
     if s.spliced != 0:
         store_splices(s, i, bodies)
     write_flight(s, i, flags_in, origin, p1, 0, bodies, launch)
-    return 1
+    return STEP_WRITTEN
+
+
+@wp.func
+def enqueue(queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), i: int, left: int):
+    """Queue body ``i`` for a later launch as :func:`flying_step` left it (``left``): a step
+    near a mesh from the queue's end (``queued[1]`` of them), any other from its start
+    (``queued[0]``); a written step not at all."""
+    if left == STEP_LEFT_NEAR:
+        queue[queue.shape[0] - 1 - wp.atomic_add(queued, 1, 1)] = i
+    elif left == STEP_LEFT:
+        queue[wp.atomic_add(queued, 0, 1)] = i
+
+
+@wp.func
+def queued_count(queued: wp.array(dtype=wp.int32)) -> int:
+    """The bodies in a queue (:func:`enqueue`)."""
+    return queued[0] + queued[1]
+
+
+@wp.func
+def queued_body(queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), j: int) -> int:
+    """The queue's ``j``-th body (j < :func:`queued_count`), the steps near a mesh first: a
+    launch's threads, each taking the bodies j, j + stride, ..., share those out one or two a
+    thread (placed among the rest by the order their warps queued them, a few threads would
+    take many: the launch lasts as long as its slowest thread)."""
+    near = queued[1]
+    if j < near:
+        return queue[queue.shape[0] - 1 - j]
+    return queue[j - near]
 
 
 @wp.func
@@ -1805,7 +1845,8 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
     rest after."""
     flags_in = bodies.flags[i]
     if wind.enabled == 0:  # the common step in still air only: in one launch the wind's is the rest's
-        if flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, colliders, volume, pile, SplicesQueued()) != 0:
+        if flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, colliders, volume, pile,
+                       SplicesQueued()) == STEP_WRITTEN:
             return
     advance_rest(i, flags_in, bodies, db, consts, wind, launch, colliders, volume, pile)
 
@@ -1893,16 +1934,16 @@ def _advance_bodies_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
 
 
 def _advance_flying(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                    pile: PileInput):
+                   pile: PileInput):
     """The split step's first launch over every body (flat ground): the common step
     (:func:`flying_step`); every other body marked FLAG_DEFERRED for :func:`_advance_deferred`."""
     i = wp.tid()
     flags_in = bodies.flags[i]
-    done = int(0)
+    done = STEP_LEFT
     if wind.enabled == 0:  # (the wind's bodies all deferred: this kernel has no wind code)
         done = flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
                            SplicesQueued())
-    if done == 0:
+    if done != STEP_WRITTEN:
         bodies.flags[i] = flags_in | FLAG_DEFERRED
 
 
@@ -1919,18 +1960,25 @@ def _advance_deferred(bodies: Bodies, db: Database, consts: MotionConstants, win
     advance_rest(i, flags_in, bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
 
 
+# The queued split's launches. The first queues what the common step leaves (:func:`enqueue`:
+# a queue and its two counts, zero before the launch); a later one loops ``stride`` threads over
+# the queue (thread j takes its bodies j, j + stride, ... below :func:`queued_count`, the steps
+# near a mesh first: :func:`queued_body`). On a GPU the stride is the threads the
+# multiprocessors hold at once: the queue's length is known only on the device, and a launch
+# over every body spent most of its time in blocks of threads with nothing to do. Each body's
+# step is its own, so neither the queue's order nor the stride changes anything.
+
+
 def _advance_flying_queue(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                           pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
     """The queued split step's first launch over every body (flat ground, still air): the
-    common step (:func:`flying_step`); every other body's index appended to ``queue``
-    (``queued[0]`` entries, zero before the launch) for :func:`_advance_queued`."""
+    common step (:func:`flying_step`); every other body queued for the next launch."""
     i = wp.tid()
-    done = int(0)
+    left = STEP_LEFT
     if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
-        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
+        left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
                            SplicesQueued())
-    if done == 0:
-        queue[wp.atomic_add(queued, 0, 1)] = i
+    enqueue(queue, queued, i, left)
 
 
 def _advance_flying_queue_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
@@ -1938,29 +1986,26 @@ def _advance_flying_queue_wind(bodies: Bodies, db: Database, consts: MotionConst
                                queued: wp.array(dtype=wp.int32)):
     """The same in the grid's wind (the wind's code compiled in: a larger kernel)."""
     i = wp.tid()
-    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
-                   SplicesQueued()) == 0:
-        queue[wp.atomic_add(queued, 0, 1)] = i
+    enqueue(queue, queued, i, flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(),
+                                          NoVolume(), pile, SplicesQueued()))
 
 
 def _advance_spliced(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                      pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
                      queue_rest: wp.array(dtype=wp.int32), queued_rest: wp.array(dtype=wp.int32), stride: int):
-    """The three-launch split's second launch (still air), ``stride`` threads over the bodies
-    the first queued (as :func:`_advance_queued`): a flying body's step with its splices
-    (:func:`flying_step` under SplicesInline), in warps of splicing bodies only; every other
-    body (the release, transients, touchdowns, settles, piles) appended to ``queue_rest``
-    (``queued_rest[0]`` entries) for :func:`_advance_queued`."""
+    """The three-launch split's second launch (still air) over the bodies the first queued: a
+    flying body's step with its splices (:func:`flying_step` under SplicesInline), in warps of
+    splicing bodies only; every other body (the release, transients, touchdowns, settles,
+    piles) queued again (``queue_rest``) for :func:`_advance_queued`."""
     j = wp.tid()
-    count = queued[0]
+    count = queued_count(queued)
     while j < count:
-        i = queue[j]
-        done = int(0)
+        i = queued_body(queue, queued, j)
+        left = STEP_LEFT
         if wind.enabled == 0:  # (the wind's bodies all queued on: this kernel has no wind code)
-            done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(),
+            left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(),
                                pile, SplicesInline())
-        if done == 0:
-            queue_rest[wp.atomic_add(queued_rest, 0, 1)] = i
+        enqueue(queue_rest, queued_rest, i, left)
         j += stride
 
 
@@ -1970,28 +2015,22 @@ def _advance_spliced_wind(bodies: Bodies, db: Database, consts: MotionConstants,
                           stride: int):
     """The same in the grid's wind."""
     j = wp.tid()
-    count = queued[0]
+    count = queued_count(queued)
     while j < count:
-        i = queue[j]
-        if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
-                       SplicesInline()) == 0:
-            queue_rest[wp.atomic_add(queued_rest, 0, 1)] = i
+        i = queued_body(queue, queued, j)
+        enqueue(queue_rest, queued_rest, i, flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch,
+                                                        NoColliders(), NoVolume(), pile, SplicesInline()))
         j += stride
 
 
 def _advance_queued(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                     pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
                     stride: int):
-    """The queued split step's second launch, ``stride`` threads: thread j takes the bodies
-    ``queue[j]``, ``queue[j + stride]``, ... below ``queued[0]`` (:func:`advance_rest`; each
-    body's step is its own, so neither the queue's order nor the stride changes anything). On a
-    GPU the stride is the threads the multiprocessors hold at once: the queue's length is known
-    only on the device, and a launch over every body spent most of its time in blocks of
-    threads with nothing to do."""
+    """The queued split step's last launch over the bodies queued before it (:func:`advance_rest`)."""
     j = wp.tid()
-    count = queued[0]
+    count = queued_count(queued)
     while j < count:
-        i = queue[j]
+        i = queued_body(queue, queued, j)
         advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
         j += stride
 
@@ -2000,41 +2039,42 @@ def _advance_flying_queue_shot(bodies: Bodies, db: Database, consts: MotionConst
                                launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
                                queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
     """:func:`_advance_flying_queue` inside the user's shot: the common step of a body clear of
-    every mesh; every other body queued for :func:`_advance_queued_shot`."""
+    every mesh; every other body queued (a settle or a step near a mesh apart: :func:`enqueue`)."""
     i = wp.tid()
-    done = int(0)
+    left = STEP_LEFT
     if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
-        done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
+        left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
                            SplicesQueued())
-    if done == 0:
-        queue[wp.atomic_add(queued, 0, 1)] = i
+    enqueue(queue, queued, i, left)
 
 
 def _advance_flying_queue_shot_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
                                     launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
                                     queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32)):
-    """The same in the grid's wind."""
+    """The same in the grid's wind (and a wind volume)."""
     i = wp.tid()
-    if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
-                   SplicesQueued()) == 0:
-        queue[wp.atomic_add(queued, 0, 1)] = i
+    enqueue(queue, queued, i, flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume,
+                                          pile, SplicesQueued()))
 
 
 def _advance_spliced_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                           pile: PileInput, colliders: Colliders, volume: VolumeWind, queue: wp.array(dtype=wp.int32),
                           queued: wp.array(dtype=wp.int32), queue_rest: wp.array(dtype=wp.int32),
                           queued_rest: wp.array(dtype=wp.int32), stride: int):
-    """:func:`_advance_spliced` inside the user's shot: the splices of bodies clear of every mesh."""
+    """:func:`_advance_spliced` inside the user's shot: the splices of bodies clear of every
+    mesh; the steps near a mesh passed on as they are."""
     j = wp.tid()
-    count = queued[0]
+    count = queued_count(queued)
+    near = queued[1]
     while j < count:
-        i = queue[j]
-        done = int(0)
-        if wind.enabled == 0:  # (the wind's bodies all queued on: this kernel has no wind code)
-            done = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
+        i = queued_body(queue, queued, j)
+        left = STEP_LEFT_NEAR
+        if j >= near and wind.enabled == 0:  # (the wind's bodies all queued on: no wind code here)
+            left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
                                SplicesInline())
-        if done == 0:
-            queue_rest[wp.atomic_add(queued_rest, 0, 1)] = i
+        elif j >= near:
+            left = STEP_LEFT
+        enqueue(queue_rest, queued_rest, i, left)
         j += stride
 
 
@@ -2043,14 +2083,17 @@ def _advance_spliced_shot_wind(bodies: Bodies, db: Database, consts: MotionConst
                                queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
                                queue_rest: wp.array(dtype=wp.int32), queued_rest: wp.array(dtype=wp.int32),
                                stride: int):
-    """The same in the grid's wind."""
+    """The same in the grid's wind (and a wind volume)."""
     j = wp.tid()
-    count = queued[0]
+    count = queued_count(queued)
+    near = queued[1]
     while j < count:
-        i = queue[j]
-        if flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
-                       SplicesInline()) == 0:
-            queue_rest[wp.atomic_add(queued_rest, 0, 1)] = i
+        i = queued_body(queue, queued, j)
+        left = STEP_LEFT_NEAR
+        if j >= near:
+            left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
+                               SplicesInline())
+        enqueue(queue_rest, queued_rest, i, left)
         j += stride
 
 
@@ -2058,11 +2101,11 @@ def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
                          pile: PileInput, colliders: Colliders, volume: VolumeWind, queue: wp.array(dtype=wp.int32),
                          queued: wp.array(dtype=wp.int32), stride: int):
     """:func:`_advance_queued` inside the user's shot (the steps near a mesh, the settles, the
-    splices, the wind: their mesh queries in dense warps)."""
+    splices, the wind: their mesh queries in dense warps, shared out over the threads first)."""
     j = wp.tid()
-    count = queued[0]
+    count = queued_count(queued)
     while j < count:
-        i = queue[j]
+        i = queued_body(queue, queued, j)
         advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile)
         j += stride
 

@@ -243,12 +243,13 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
     with the queue taken by many threads or by seven in turn, through flight, touchdowns on
     the terrain and the bench, settles and rest; on a GPU the kernels are compiled apart (other
     FMA contractions): within float32 rounding. While the bodies fly high most of them take
-    the common step (the point of the split: their warps run no mesh query)."""
+    the common step (the point of the split: their warps run no mesh query); the steps near a
+    mesh and the settles are queued apart, to be shared out over the threads first."""
     h, origin, cell = bumps()
     cs = ColliderSet()
     cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
     cs.add(*box((-0.5, -0.5, 0.4), (0.5, 0.5, 0.8)), device=device)
-    runs, queued_high = [], []
+    runs, queued_high, near = [], [], []
     for split, threads in (("none", None), ("queue", None), ("queue", 7), ("splice", None), ("splice", 7)):
         _, sim = drop(database, device, cs, n=90, seconds=0.0, options=LaunchOptions(split=split))
         if threads is not None:
@@ -258,10 +259,13 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
             sim.step()
             if k == 6 and split != "none":
                 queued_high.append(int(sim._queues[0][1].numpy().sum()))
+            if split != "none":  # the steps near a mesh and the settles, queued apart (taken first)
+                near.append(int(sim._queues[0][1].numpy()[1::2].sum()))
             frames.append(sim.frame_arrays())
         runs.append(frames)
     assert runs[0][-1].landed.mean() > 0.8 and not runs[0][24].landed.any()
     assert max(queued_high) < 0.5 * 90, queued_high  # high in the air most bodies took the common step
+    assert max(near) > 10 and near[6] == 0, near  # none near a mesh high in the air
     exact = wp.get_device(device).is_cpu
     for a, *others in zip(*runs):
         for b in others:

@@ -562,14 +562,15 @@ class Simulator:
             parts = tuple(part + "_wind" if part in ("flying_queue", "spliced") else part for part in parts)
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else options.rest_register_cap(self.shot),
                                                 self.shot, part) for k, part in enumerate(parts)]
-        # a queued split's queues of body indices and their lengths (one a CPU range): the first
-        # launch's, and with the splices apart the second's
+        # a queued split's queues of body indices and their two counts a CPU range (the steps
+        # near a mesh from the range's end, the rest from its start: lightfall.kernels.motion.enqueue):
+        # the first launch's, and with the splices apart the second's
         self._queues = []
         self._queue_threads = []
         if parts[-1] == "queued":
             for _ in parts[1:]:
                 self._queues.append((wp.zeros(model.body_count, dtype=wp.int32, device=self.device),
-                                     wp.zeros(max(len(self._ranges), 1), dtype=wp.int32, device=self.device)))
+                                     wp.zeros(2 * max(len(self._ranges), 1), dtype=wp.int32, device=self.device)))
             #: (threads per block, threads) of each queued launch: as many threads as a GPU's
             #: multiprocessors hold at once at the kernel's registers (each thread then takes
             #: every stride-th queued body); the CPU counts as one multiprocessor, which runs the
@@ -687,7 +688,7 @@ class Simulator:
             for kernel in self._advance:
                 wp.launch(kernel, dim=b - a, device=self.device, inputs=inputs, block_dim=self.options.block_dim)
             return
-        queues = [(queue[a:b], queued[k:k + 1]) for queue, queued in self._queues]
+        queues = [(queue[a:b], queued[2 * k:2 * k + 2]) for queue, queued in self._queues]
         for _, queued in queues:
             queued.zero_()
         wp.launch(self._advance[0], dim=b - a, device=self.device, inputs=inputs + list(queues[0]),
