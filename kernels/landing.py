@@ -380,14 +380,20 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
 
 
 @wp.func
+def under_shadow_box(rec: MeshRecord, p: wp.vec3) -> bool:
+    """Whether a point (m) lies under mesh ``rec``'s bounding box and the mesh shadows the wind."""
+    if rec.shadow == 0 or p[2] > rec.upper[2]:
+        return False
+    return not (p[0] < rec.lower[0] or p[0] > rec.upper[0] or p[1] < rec.lower[1] or p[1] > rec.upper[1])
+
+
+@wp.func
 def wind_exposure(colliders: Colliders, p: wp.vec3) -> float:
     """0 for a point (m) under a collider that shadows the wind (the vertical ray up from it
     meets one: a roof, a canopy), else 1."""
     for k in range(colliders.count):
         rec = colliders.meshes[k]
-        if rec.shadow == 0 or p[2] > rec.upper[2]:
-            continue
-        if p[0] < rec.lower[0] or p[0] > rec.upper[0] or p[1] < rec.lower[1] or p[1] > rec.upper[1]:
+        if not under_shadow_box(rec, p):
             continue
         if wp.mesh_query_ray_anyhit(rec.mesh, p, wp.vec3(0.0, 0.0, 1.0), rec.upper[2] - p[2] + 1.0):
             return 0.0
@@ -399,12 +405,8 @@ def under_shadow(colliders: Colliders, p: wp.vec3) -> bool:
     """Whether a point (m) lies under the bounding box of a collider that shadows the wind: where
     it does not, :func:`wind_exposure` is 1 without a ray."""
     for k in range(colliders.count):
-        rec = colliders.meshes[k]
-        if rec.shadow == 0 or p[2] > rec.upper[2]:
-            continue
-        if p[0] < rec.lower[0] or p[0] > rec.upper[0] or p[1] < rec.lower[1] or p[1] > rec.upper[1]:
-            continue
-        return True
+        if under_shadow_box(colliders.meshes[k], p):
+            return True
     return False
 
 

@@ -920,6 +920,12 @@ class BodyStep:
 
 
 @wp.func
+def step_start(launch: Launch) -> float:
+    """The time (s) the launch's step starts at."""
+    return float(launch.clock[0] * launch.substeps + launch.substep) * launch.dt
+
+
+@wp.func
 def release_step(i: int, flags: int, bodies: Bodies, launch: Launch) -> float:
     """The time (s) body ``i`` advances in this step: the whole step once released, the part
     after its release time in the step that releases it, -1 before that step."""
@@ -1655,7 +1661,7 @@ def flying_wind(s: BodyStep, i: int, bodies: Bodies, wind: WindInput, launch: La
     ws = wind_sample(i, s.step, bodies, wind, launch)
     u = ws.u
     if volume_enabled(volume) != 0:
-        t0 = float(launch.clock[0] * launch.substeps + launch.substep) * launch.dt
+        t0 = step_start(launch)
         u = u + volume_wind(volume, bodies.position[i], t0)
     s = carry(s, u)
     if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
@@ -1862,7 +1868,7 @@ def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mo
         r = resting_step(pile.records[0], i, int((flags_in & FLAG_LANDED) != 0), bodies.position[i],
                          bodies.orientation[i], bodies.omega[i], colliders, wind.enabled, wind.grid, wind.origin,
                          wind.cell_size, consts.jets,
-                         float(launch.clock[0] * launch.substeps + launch.substep) * launch.dt, launch.dt,
+                         step_start(launch), launch.dt,
                          consts.blend_fraction)
         if r.moved != 0:
             bodies.segment_origin[i] = bodies.segment_origin[i] + (r.point - bodies.position[i])
@@ -1903,7 +1909,7 @@ def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mo
             ws = wind_sample(i, s.step, bodies, wind, launch)
             u = ws.u
             if volume_enabled(volume) != 0:
-                t0 = float(launch.clock[0] * launch.substeps + launch.substep) * launch.dt
+                t0 = step_start(launch)
                 u = u + volume_wind(volume, bodies.position[i], t0)
             if mesh_count(colliders) > 0:
                 u = u * wind_exposure(colliders, bodies.position[i])  # a roof's wind shadow
@@ -2068,12 +2074,12 @@ def _advance_spliced_shot(bodies: Bodies, db: Database, consts: MotionConstants,
     near = queued[1]
     while j < count:
         i = queued_body(queue, queued, j)
-        left = STEP_LEFT_NEAR
-        if j >= near and wind.enabled == 0:  # (the wind's bodies all queued on: no wind code here)
-            left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
-                               SplicesInline())
-        elif j >= near:
+        left = STEP_LEFT_NEAR  # a step near a mesh: passed on as it is
+        if j >= near:
             left = STEP_LEFT
+            if wind.enabled == 0:  # (the wind's bodies all queued on: this kernel has no wind code)
+                left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume,
+                                   pile, SplicesInline())
         enqueue(queue_rest, queued_rest, i, left)
         j += stride
 
@@ -2089,7 +2095,7 @@ def _advance_spliced_shot_wind(bodies: Bodies, db: Database, consts: MotionConst
     near = queued[1]
     while j < count:
         i = queued_body(queue, queued, j)
-        left = STEP_LEFT_NEAR
+        left = STEP_LEFT_NEAR  # a step near a mesh: passed on as it is
         if j >= near:
             left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
                                SplicesInline())

@@ -236,6 +236,20 @@ def test_colliders_batch_invariant(database, device):
     np.testing.assert_array_equal(part.orientation, whole.orientation[ids])
 
 
+def assert_same_runs(runs, device):
+    """Every run's frames those of the first: bit for bit on the CPU; on a GPU (kernels compiled
+    apart: other FMA contractions) the same landings and poses within float32 rounding."""
+    exact = wp.get_device(device).is_cpu
+    for a, *others in zip(*runs):
+        for b in others:
+            assert np.array_equal(a.landed, b.landed) and np.array_equal(a.released, b.released)
+            for name, atol in (("position", 1e-4), ("orientation", 1e-4), ("velocity", 1e-3)):
+                if exact:
+                    assert np.array_equal(getattr(a, name), getattr(b, name)), name
+                else:
+                    np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
+
+
 def test_queued_shot_step_gives_the_one_launch_results(database, device):
     """A shot's step split in two (LaunchOptions.split "queue": the common step of the bodies
     clear of every mesh by its bounding box and height bound, then the rest queued: near a
@@ -266,15 +280,7 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
     assert runs[0][-1].landed.mean() > 0.8 and not runs[0][24].landed.any()
     assert max(queued_high) < 0.5 * 90, queued_high  # high in the air most bodies took the common step
     assert max(near) > 10 and near[6] == 0, near  # none near a mesh high in the air
-    exact = wp.get_device(device).is_cpu
-    for a, *others in zip(*runs):
-        for b in others:
-            assert np.array_equal(a.landed, b.landed) and np.array_equal(a.released, b.released)
-            for name, atol in (("position", 1e-4), ("orientation", 1e-4), ("velocity", 1e-3)):
-                if exact:
-                    assert np.array_equal(getattr(a, name), getattr(b, name)), name
-                else:
-                    np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
+    assert_same_runs(runs, device)
 
 
 def test_queued_shot_step_in_a_volume_gives_the_one_launch_results(tmp_path, database, device):
@@ -303,15 +309,7 @@ def test_queued_shot_step_in_a_volume_gives_the_one_launch_results(tmp_path, dat
         runs.append(frames)
     assert not runs[0][30].landed.any() and runs[0][-1].landed.mean() > 0.5
     assert max(queued_high) < 0.5 * 60, queued_high  # high in the volume most bodies took the common step
-    exact = wp.get_device(device).is_cpu
-    for a, *others in zip(*runs):
-        for b in others:
-            assert np.array_equal(a.landed, b.landed) and np.array_equal(a.released, b.released)
-            for name, atol in (("position", 1e-4), ("orientation", 1e-4), ("velocity", 1e-3)):
-                if exact:
-                    assert np.array_equal(getattr(a, name), getattr(b, name)), name
-                else:
-                    np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=atol, err_msg=name)
+    assert_same_runs(runs, device)
 
 
 # ----------------------------------------------------------------------------------------------
