@@ -34,6 +34,7 @@ def main(argv=None) -> int:
     ap.add_argument("--terrain", type=int, default=None, help="the shot's window over a terrain of this many triangles")
     ap.add_argument("--volume", action="store_true", help="the shot's window in its wind volume")
     ap.add_argument("--timing", action="store_true", help="each kernel's GPU time over the profiled frames")
+    ap.add_argument("--bvh", default=None, help="the terrain's BVH, CONSTRUCTOR[:LEAF] (benchmarks.shot --bvh)")
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
     from benchmarks.advance import population
@@ -44,12 +45,12 @@ def main(argv=None) -> int:
     device = wp.get_device(args.device)
     options = LaunchOptions(fast_math=not args.precise, max_registers=args.max_registers, split=args.split)
     if args.terrain is not None or args.volume:
-        from benchmarks.shot import make_simulator, terrain, wind_volume
+        from benchmarks.shot import bvh_options, make_simulator, terrain, wind_volume
         from lightfall.shot.colliders import ColliderSet
 
         colliders = None
         if args.terrain:
-            colliders = ColliderSet(floor=-2.0)
+            colliders = ColliderSet(floor=-2.0, **bvh_options(args.bvh))
             colliders.add(*terrain(args.terrain), device=device, terrain=True)
         sim = make_simulator(args.n, load_database(), device, colliders=colliders,
                              volume=wind_volume(device) if args.volume else None,
@@ -79,6 +80,15 @@ def main(argv=None) -> int:
         print(f"profile_advance timing: wall {1e3 * wall / args.frames:.4f} ms a frame, kernels "
               f"{sum(t for _, t in kernels.values()) / args.frames:.4f} ms a frame")
     spliced = (sim.state.values("segment_count") - before) / args.frames
+    if args.timing and sim._queues:
+        # what each queued launch takes a step: its two counts (lightfall.kernels.motion.enqueue:
+        # the steps near a mesh or settling, the rest), frame by frame over as many more frames
+        counts = []
+        for _ in range(args.frames):
+            sim.run(1)
+            counts.append([queued.numpy().reshape(-1, 2).sum(axis=0) for _, queued in sim._queues])
+        for k, c in enumerate(np.mean(counts, axis=0)):
+            print(f"profile_advance timing: queue {k + 1}: {c[0] + c[1]:.0f} bodies a step, {c[1]:.0f} of them near a mesh")
     # warps of 32 consecutive slots that hold both planar (PT, TC, PF) and Eq. 7 (SD, TH, PS)
     # bodies: those run both branches of the still-air path
     state = sim.state.markov_state()

@@ -51,6 +51,15 @@ def wind_volume(device):
     return WindVolume([volume_from_grid(u, (-50.0, -50.0, -1.0), 1.0, device)])
 
 
+def bvh_options(spec: str | None) -> dict:
+    """ColliderSet's BVH fields from ``--bvh CONSTRUCTOR[:LEAF]`` (e.g. ``sah``, ``lbvh:4``;
+    None: Warp's default for the device)."""
+    if not spec:
+        return {}
+    constructor, _, leaf = spec.partition(":")
+    return {"bvh_constructor": constructor or None, "bvh_leaf_size": int(leaf) if leaf else None}
+
+
 def make_simulator(n: int, database, device, colliders=None, volume=None, max_registers=None, split=None):
     from benchmarks.advance import population_arrays
     from lightfall.simulation.simulator import Simulator, build_model
@@ -97,6 +106,8 @@ def main(argv=None) -> dict:
 
     ap.add_argument("--split", choices=SPLITS, default=None,
                     help="LaunchOptions.split of every case (default: the device's, lightfall.simulation.types.DEFAULT_SPLITS)")
+    ap.add_argument("--bvh", default=None,
+                    help="the terrain's BVH, CONSTRUCTOR[:LEAF] (wp.Mesh bvh_constructor / bvh_leaf_size; default: Warp's)")
     args = ap.parse_args(argv)
 
     from benchmarks.__main__ import git_revision
@@ -110,7 +121,7 @@ def main(argv=None) -> dict:
     for tri in (100_000, 1_000_000):
         v, t = terrain(tri)
         t0 = time.perf_counter()
-        cs = ColliderSet(floor=-2.0)
+        cs = ColliderSet(floor=-2.0, **bvh_options(args.bvh))
         cs.add(v, t, device=device, terrain=True)
         t_build[tri] = time.perf_counter() - t0
         meshes[tri] = cs
@@ -131,7 +142,7 @@ def main(argv=None) -> dict:
     med = {k: float(np.median(v)) for k, v in rates.items()}
     result = {
         "device": str(device), "device_name": device.name, "git": git_revision(),
-        "cpu": platform.processor() or platform.machine(), "bodies": args.bodies, "split": args.split,
+        "cpu": platform.processor() or platform.machine(), "bodies": args.bodies, "split": args.split, "bvh": args.bvh,
         "frames": args.frames, "repeat": args.repeat, "warp": wp.__version__, "max_registers": args.max_registers,
         "triangles": {k: int(m.triangle_counts[0]) for k, m in meshes.items()},
         "mesh_build_s": t_build, "body_steps_per_s": rates, "median": med,

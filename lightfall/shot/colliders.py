@@ -142,6 +142,10 @@ class ColliderSet:
     motions: list = field(default_factory=list)
     #: Per mesh its coarse height bound (:func:`height_grid`: cell size, heights), None when moving.
     height_grids: list = field(default_factory=list)
+    #: How each ``wp.Mesh``'s BVH is built (``wp.Mesh(bvh_constructor=..., bvh_leaf_size=...)``):
+    #: None takes Warp's default for the device ("lbvh" on a GPU, "sah" on the CPU) and leaf size.
+    bvh_constructor: str | None = None
+    bvh_leaf_size: int | None = None
 
     @classmethod
     def none(cls) -> "ColliderSet":
@@ -155,7 +159,8 @@ class ColliderSet:
         points = wp.array(np.ascontiguousarray(vertices, dtype=np.float32), dtype=wp.vec3, device=device)
         indices = wp.array(np.ascontiguousarray(t.reshape(-1), dtype=np.int32), dtype=wp.int32, device=device)
         velocities = None if motion is None else wp.zeros(len(points), dtype=wp.vec3, device=device)
-        self.meshes.append(wp.Mesh(points=points, indices=indices, velocities=velocities))
+        self.meshes.append(wp.Mesh(points=points, indices=indices, velocities=velocities,
+                                   bvh_constructor=self.bvh_constructor, bvh_leaf_size=self.bvh_leaf_size))
         self.motions.append(motion)
         self.responses.append(int(response))
         self.friction_angles.append(float(friction_angle))
