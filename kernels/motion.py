@@ -221,34 +221,59 @@ class SegmentRecord:
 
 
 @wp.struct
+class BodyMotion:
+    """A body's own motion constants (lightfall.simulation.types.Model.body_motion), side by side
+    in one 32 B record: every step reads them all, and a splicing body, scattered among bodies
+    that do not splice, reads one sector, not one of each of four arrays (docs/performance.md,
+    "A record a body")."""
+
+    speed: float  # m/s: terminal descent speed U
+    omega: float  # rad/s: angular frequency Omega
+    drift: float  # m/s: the flutter's signed drift along its plane (PF)
+    unused: float  # (the record fills one 32 B sector)
+    variety: wp.vec4  # the body's own factors (amplitude, bank, wind lean W, lean axis offset rad)
+
+
+@wp.struct
+class SpliceRecord:
+    """Where a body's segment started and what still blends out of its last splice
+    (lightfall.simulation.types.State.splice): written where a segment starts (a splice, the
+    release, a restart, a touchdown) and where the wind or a push moves the origin; 64 B, two
+    sectors: the origin and the velocity mismatch, which every step reads, and the orientation
+    offset and its rate, which only a step in the offset's window (FLAG_SLERP) reads. While a
+    body settles the same fields hold the settle (State's note)."""
+
+    segment_origin: wp.vec3  # m: the position less the still-air offset and the blend
+    blend_velocity: wp.vec3  # m/s: splice velocity mismatch blending out
+    unused: wp.vec2  # (the orientation offset starts the second sector)
+    splice_orientation: wp.quat  # offset at the last splice, (x, y, z, w)
+    splice_rate: wp.vec3  # rad per tau: the splice offset's initial rate r1
+    unused_rate: float  # (the record fills two sectors)
+
+
+@wp.struct
 class Bodies:
     """The per-body arrays a step reads and writes: the Model's, the State's and its outputs
     (lightfall.simulation.types), N = body_count; each body reads and writes only its own entries."""
 
     # Model:
-    speed: wp.array(dtype=float)  # (N,) terminal descent speed U, m/s
-    omega: wp.array(dtype=float)  # (N,) angular frequency Omega, rad/s
+    motion: wp.array(dtype=BodyMotion)  # (N,) speed, Omega, drift, variety: one 32 B record a body
     release_time: wp.array(dtype=float)  # (N,) s
-    variety: wp.array(dtype=wp.vec4)  # (N,) per-body factors (amplitude, bank, wind lean W, lean axis offset rad)
-    drift: wp.array(dtype=float)  # (N,) m/s: the flutter's signed drift along its plane (PF)
     half_size: wp.array(dtype=wp.vec2)  # (N,) m: the outline's half extents along body x, y
     outline: wp.array(dtype=wp.uint8)  # (N,) lightfall.kernels.landing.Outline: box or ellipse
     # State in / out:
     position: wp.array(dtype=wp.vec3)  # (N,) m, z up (read only to sample the wind)
-    segment_origin: wp.array(dtype=wp.vec3)  # (N,) m: the position less the still-air offset and the blend
     orientation: wp.array(dtype=wp.quat)  # (N,) (x, y, z, w)
     segment_time: wp.array(dtype=float)  # (N,) tau = Omega t since the segment began
     segment: wp.array(dtype=SegmentRecord)  # (N,) what a splice changes, one 32 B record a body
-    blend_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: splice velocity mismatch blending out
-    splice_orientation: wp.array(dtype=wp.quat)  # (N,) offset at the last planar <-> rose splice
+    splice: wp.array(dtype=SpliceRecord)  # (N,) the segment's origin and what blends out, 64 B a body
     wind_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: the wind followed (response time > 0)
     flags: wp.array(dtype=wp.int32)  # (N,) bit field (FLAG_*)
     # State out (on a frame's last substep):
     velocity: wp.array(dtype=wp.vec3)  # (N,) m/s
     angular_velocity: wp.array(dtype=wp.vec3)  # (N,) rad/s
-    # intermittent regimes and smooth splices (lightfall.kernels.regime):
+    # intermittent regimes (lightfall.kernels.regime):
     episode: wp.array(dtype=wp.vec2)  # (N,) Model: episode end probabilities (p_F, p_T); (0, 0) none
-    splice_rate: wp.array(dtype=wp.vec3)  # (N,) State: the splice offset's initial rate r1, rad per tau
     # Model (piles, lightfall.kernels.pile):
     thickness: wp.array(dtype=float)  # (N,) m, at most 1: the outline touches down half of it above the ground (0: on it)
 
@@ -786,8 +811,8 @@ def load_segment(i: int, flags: int, omega: float, r: SegmentRecord, bodies: Bod
     g.amplitude = r.amplitude
     g.spin = get_side(flags)
     g.omega = omega
-    g.ell = bodies.speed[i] / omega
-    g.bank = bodies.variety[i][1]
+    g.ell = bodies.motion[i].speed / omega
+    g.bank = bodies.motion[i].variety[1]
     return g
 
 
@@ -849,14 +874,14 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
             angle_max = wp.asin(wp.clamp(clearance / r, 0.0, 1.0))
         tilt = wp.quat_from_axis_angle(wp.vec3(wp.cos(a), wp.sin(a), 0.0), angle_max * wp.randf(rng))
         flags = flags | FLAG_SLERP
-    omega = bodies.omega[i] * var[0]
-    g = start_segment(db, consts, state, side, d, omega, bodies.speed[i] / omega, bodies.variety[i])
+    omega = bodies.motion[i].omega * var[0]
+    g = start_segment(db, consts, state, side, d, omega, bodies.motion[i].speed / omega, bodies.motion[i].variety)
     g.phase = phi
     if not is_planar(state):
         g.angle = wp.vec2(phi, 0.0)
     start = still_eval(db, consts, g, 0.0, WANT_ORIENTATION | WANT_VELOCITY | WANT_ANGULAR_VELOCITY)
     bodies.position[i] = p_release
-    bodies.segment_origin[i] = p_release - start.offset  # the blend is 0 at tau = 0
+    bodies.splice[i].segment_origin = p_release - start.offset  # the blend is 0 at tau = 0
     if i < release.orientation.shape[0]:
         q_release = release.orientation[i]
         if wp.dot(q_release, q_release) > 0.0:
@@ -870,13 +895,13 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
     bodies.segment_time[i] = 0.0
     store_segment(g, i, 0, rng, var[0], bodies)
     # released from rest: blend from zero velocity to the segment's own
-    bodies.blend_velocity[i] = -start.velocity - drift_velocity(state, phi, bodies.drift[i])
-    bodies.splice_orientation[i] = tilt
+    bodies.splice[i].blend_velocity = -start.velocity - drift_velocity(state, phi, bodies.motion[i].drift)
+    bodies.splice[i].splice_orientation = tilt
     r1 = wp.vec3(0.0, 0.0, 0.0)
     if (flags & FLAG_SLERP) != 0:  # from rest in rotation too (kernels/regime.py)
         r1 = offset_rate(start.orientation, start.angular_velocity, wp.vec3(0.0, 0.0, 0.0), rotation_vector(tilt),
                          omega)
-    bodies.splice_rate[i] = r1
+    bodies.splice[i].splice_rate = r1
     bodies.flags[i] = flags
     if consts.transient != 0:  # from its release velocity (lightfall.kernels.transient)
         transient_begin(i, release.velocity, release.spin, bodies)
@@ -955,14 +980,14 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     r = bodies.segment[i]
     s.rate = r.segment_rate
     s.count = r.segment_count
-    omega = bodies.omega[i] * s.rate
-    s.variety = bodies.variety[i]
+    omega = bodies.motion[i].omega * s.rate
+    s.variety = bodies.motion[i].variety
     s.tau = bodies.segment_time[i] + omega * step
-    s.speed = bodies.speed[i]
+    s.speed = bodies.motion[i].speed
     s.segment = load_segment(i, flags, omega, r, bodies)
     s.dur = segment_duration(db, s.segment)
-    s.dv = bodies.blend_velocity[i]
-    s.drift = bodies.drift[i]
+    s.dv = bodies.splice[i].blend_velocity
+    s.drift = bodies.motion[i].drift
     s.shift = wp.vec3(0.0, 0.0, 0.0)
     s.rel = wp.vec3(0.0, 0.0, 0.0)
     s.spliced = 0
@@ -978,8 +1003,8 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.r1 = wp.vec3(0.0, 0.0, 0.0)
     s.left = step
     if (flags & FLAG_SLERP) != 0:
-        s.q_splice = bodies.splice_orientation[i]  # the offset still turning out
-        s.r1 = bodies.splice_rate[i]
+        s.q_splice = bodies.splice[i].splice_orientation  # the offset still turning out
+        s.r1 = bodies.splice[i].splice_rate
     return s
 
 
@@ -1189,10 +1214,10 @@ def next_rose_segment(s: BodyStep, g: Segment, v_actual: wp.vec3, consts: Motion
 def store_splices(s: BodyStep, i: int, bodies: Bodies):
     """The segment the step's splices left body ``i`` in."""
     store_segment(s.segment, i, s.count + s.spliced, s.rng, s.rate, bodies)
-    bodies.blend_velocity[i] = s.dv
+    bodies.splice[i].blend_velocity = s.dv
     if s.new_splice_q != 0:
-        bodies.splice_orientation[i] = s.q_splice
-        bodies.splice_rate[i] = s.r1
+        bodies.splice[i].splice_orientation = s.q_splice
+        bodies.splice[i].splice_rate = s.r1
 
 
 @wp.func
@@ -1263,7 +1288,7 @@ def wind_sample(i: int, step: float, bodies: Bodies, wind: WindInput, launch: La
     out.height_scale = height_scale(p0[2], wind.reference_height, wind.z0)
     out.u_target = out.u_grid * out.height_scale
     out.u = out.u_target
-    out.response_time = transient_lag(wind.response_time, wind.drag_lag, bodies.speed[i])
+    out.response_time = transient_lag(wind.response_time, wind.drag_lag, bodies.motion[i].speed)
     if out.response_time > 0.0:
         a = 1.0 - wp.exp(-step / out.response_time)
         out.u = bodies.wind_velocity[i] + (out.u - bodies.wind_velocity[i]) * a
@@ -1346,7 +1371,7 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
     beyond pi a step): still-air path, splice blend and wind. A body whose lowest outline point
     reaches the ground in the step starts to settle (:func:`touch_down`: returned, for the
     caller's :func:`settle_write`)."""
-    origin = bodies.segment_origin[i]
+    origin = bodies.splice[i].segment_origin
     p1 = origin + s.rel
     q = s.q
     flags = s.flags
@@ -1399,7 +1424,7 @@ def write_flight(s: BodyStep, i: int, flags_in: int, origin: wp.vec3, p1: wp.vec
     bodies.position[i] = p1
     # the origin moves with a splice, with what carried the path (s.u_carry) or a push out of a collider
     if s.spliced != 0 or moved != 0 or s.u_carry[0] != 0.0 or s.u_carry[1] != 0.0 or s.u_carry[2] != 0.0:
-        bodies.segment_origin[i] = origin + s.shift
+        bodies.splice[i].segment_origin = origin + s.shift
     bodies.orientation[i] = s.q
     bodies.segment_time[i] = s.tau
     if flags != flags_in:
@@ -1465,9 +1490,9 @@ def touch_down(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, clearan
     contact = p0 + (p1 - p0) * f
     slide = settle_slide(s.step, p0, q0, p1, q, consts)
     contact = wp.vec3(contact[0], contact[1], ground)
-    bodies.segment_origin[i] = contact
-    bodies.blend_velocity[i] = slide
-    bodies.splice_orientation[i] = q
+    bodies.splice[i].segment_origin = contact
+    bodies.splice[i].blend_velocity = slide
+    bodies.splice[i].splice_orientation = q
     st = SettleStart()
     st.flags = flags | FLAG_SETTLING
     st.elapsed = (1.0 - f) * s.step
@@ -1491,9 +1516,9 @@ def touch_surface(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, c: C
     contact = pc - c.normal * wp.dot(pc - c.point, c.normal)
     if c.response == RESPONSE_SETTLE:
         slide = settle_slide(s.step, p0, q0, p1, q, consts)
-        bodies.segment_origin[i] = contact
-        bodies.blend_velocity[i] = slide
-        bodies.splice_orientation[i] = q
+        bodies.splice[i].segment_origin = contact
+        bodies.splice[i].blend_velocity = slide
+        bodies.splice[i].splice_orientation = q
         r = bodies.segment[i]
         r.segment_angle = pack_normal(c.normal)
         bodies.segment[i] = r
@@ -1523,9 +1548,9 @@ def settle_step(i: int, flags_in: int, bodies: Bodies, launch: Launch) -> Settle
     st = SettleStart()
     st.flags = flags_in
     st.elapsed = bodies.segment_time[i] + launch.dt
-    st.contact = bodies.segment_origin[i]
-    st.slide = bodies.blend_velocity[i]
-    st.q = bodies.splice_orientation[i]
+    st.contact = bodies.splice[i].segment_origin
+    st.slide = bodies.splice[i].blend_velocity
+    st.q = bodies.splice[i].splice_orientation
     return st
 
 
@@ -1585,19 +1610,19 @@ def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db:
         side = -1
     state = initial_state(consts, k, wp.randf(rng))
     d = draw_segment(consts, state, rng)
-    omega = bodies.omega[i] * d.variety[0]
-    g = start_segment(db, consts, state, side, d, omega, bodies.speed[i] / omega, bodies.variety[i])
+    omega = bodies.motion[i].omega * d.variety[0]
+    g = start_segment(db, consts, state, side, d, omega, bodies.motion[i].speed / omega, bodies.motion[i].variety)
     q = bodies.orientation[i]
     span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
     g.phase = wp.atan2(span[1], span[0])
     if not is_planar(state):
         g.angle = wp.vec2(g.phase, 0.0)
     start = still_eval(db, consts, g, 0.0, WANT_ORIENTATION | WANT_VELOCITY)
-    bodies.segment_origin[i] = bodies.position[i] - start.offset
+    bodies.splice[i].segment_origin = bodies.position[i] - start.offset
     bodies.segment_time[i] = 0.0
     store_segment(g, i, r.segment_count, d.rng, d.variety[0], bodies)
-    bodies.blend_velocity[i] = velocity - start.velocity - drift_velocity(state, g.phase, bodies.drift[i])
-    bodies.splice_orientation[i] = wp.quat_inverse(start.orientation) * q
+    bodies.splice[i].blend_velocity = velocity - start.velocity - drift_velocity(state, g.phase, bodies.motion[i].drift)
+    bodies.splice[i].splice_orientation = wp.quat_inverse(start.orientation) * q
     flags = state | (k << REGIME_SHIFT) | FLAG_RELEASED | FLAG_SLERP
     if side > 0:
         flags = flags | FLAG_SIDE
@@ -1608,8 +1633,8 @@ def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db:
     if consts.transient != 0:
         # in its transient, as at release (lightfall.kernels.transient): the air at its height
         # (wind, jets) carries it until it hands over to the segment drawn here
-        bodies.segment_origin[i] = bodies.position[i]
-        bodies.blend_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+        bodies.splice[i].segment_origin = bodies.position[i]
+        bodies.splice[i].blend_velocity = wp.vec3(0.0, 0.0, 0.0)
         bodies.flags[i] = flags | FLAG_TRANSIENT
 
 
@@ -1789,7 +1814,7 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
         # state, which wind_sample moves on, put back where the step is left to advance_rest)
         lag = wind_lag(i, bodies, wind)
         s = flying_wind(s, i, bodies, wind, launch, volume)
-    origin = bodies.segment_origin[i]
+    origin = bodies.splice[i].segment_origin
     p1 = origin + s.rel
     clear = True
     if mesh_count(colliders) > 0:
@@ -1866,12 +1891,12 @@ def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mo
     if (flags_in & (FLAG_LANDED | FLAG_SETTLING)) != 0 and pile.records.shape[0] > 0:
         # the pile (lightfall.kernels.pile): a resting body pushed, carried or lifted again
         r = resting_step(pile.records[0], i, int((flags_in & FLAG_LANDED) != 0), bodies.position[i],
-                         bodies.orientation[i], bodies.omega[i], colliders, wind.enabled, wind.grid, wind.origin,
+                         bodies.orientation[i], bodies.motion[i].omega, colliders, wind.enabled, wind.grid, wind.origin,
                          wind.cell_size, consts.jets,
                          step_start(launch), launch.dt,
                          consts.blend_fraction)
         if r.moved != 0:
-            bodies.segment_origin[i] = bodies.segment_origin[i] + (r.point - bodies.position[i])
+            bodies.splice[i].segment_origin = bodies.splice[i].segment_origin + (r.point - bodies.position[i])
             bodies.position[i] = r.point
         if r.go != 0:
             restart_flight(i, flags_in, r.velocity, bodies, db, consts, launch)
@@ -1888,10 +1913,10 @@ def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mo
     else:
         if (flags_in & FLAG_RELEASED) != 0 and near_moving(colliders, bodies.position[i], 0.2) and pile.records.shape[0] > 0:
             # the pile: a moving collider that moved into a flying body knocks it on (lightfall.kernels.pile)
-            r = flying_push(pile.records[0], i, bodies.position[i], bodies.orientation[i], bodies.omega[i], colliders,
+            r = flying_push(pile.records[0], i, bodies.position[i], bodies.orientation[i], bodies.motion[i].omega, colliders,
                             consts.blend_fraction)
             if r.go != 0:
-                bodies.segment_origin[i] = bodies.segment_origin[i] + (r.point - bodies.position[i])
+                bodies.splice[i].segment_origin = bodies.splice[i].segment_origin + (r.point - bodies.position[i])
                 bodies.position[i] = r.point
                 restart_flight(i, flags_in, r.velocity, bodies, db, consts, launch)
                 return
@@ -2195,7 +2220,7 @@ def gather_rows(
 
 #: gather_rows for the dtypes of the Model's per-body arrays, declared with the module (an
 #: overload first made at a launch marks the module changed: rebuilt, and loaded again, once per dtype)
-GATHER_DTYPES = (wp.int32, wp.float32, wp.uint8, wp.vec2, wp.vec3, wp.vec4)
+GATHER_DTYPES = (wp.int32, wp.float32, wp.uint8, wp.vec2, wp.vec3, wp.vec4, BodyMotion)
 for _dtype in GATHER_DTYPES:
     wp.overload(gather_rows, {"rows_in": wp.array(dtype=_dtype), "order": wp.array(dtype=wp.int64),
                               "rows_out": wp.array(dtype=_dtype)})

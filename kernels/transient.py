@@ -211,8 +211,8 @@ def transient_begin(i: int, velocity: wp.array(dtype=wp.vec3), spin: wp.array(dt
     bodies.angular_velocity[i] = w
     # the transient's path is kept as its displacement from the release point (in blend_velocity,
     # unused until the hand-over): float32 keeps a small displacement exact far from the origin
-    bodies.segment_origin[i] = bodies.position[i]
-    bodies.blend_velocity[i] = wp.vec3(0.0, 0.0, 0.0)
+    bodies.splice[i].segment_origin = bodies.position[i]
+    bodies.splice[i].blend_velocity = wp.vec3(0.0, 0.0, 0.0)
     bodies.flags[i] = bodies.flags[i] | FLAG_TRANSIENT
 
 
@@ -237,9 +237,9 @@ def transient_step(s: Any, i: int, bodies: Any, consts: Any, wind: Any, launch: 
     if wp.length(u_jet) > limit:
         limit = -1.0  # no hand-over in a jet
     # the displacement from the release point (segment_origin) moved on: sampled at p0, integrated relative
-    f = drag_flight(bodies.blend_velocity[i], bodies.velocity[i], bodies.orientation[i], bodies.angular_velocity[i],
+    f = drag_flight(bodies.splice[i].blend_velocity, bodies.velocity[i], bodies.orientation[i], bodies.angular_velocity[i],
                     u_wind + u_jet, speed, consts.gravity, t_in, s.step, limit)
-    origin = bodies.segment_origin[i]
+    origin = bodies.splice[i].segment_origin
     s.drift = 0.0  # no flutter drift carried in a transient
     s.flags = s.flags - (s.flags & FLAG_SLERP)
     s.tau = 0.0
@@ -251,21 +251,21 @@ def transient_step(s: Any, i: int, bodies: Any, consts: Any, wind: Any, launch: 
     s.w_still = f.angular_velocity
     bodies.velocity[i] = f.velocity
     bodies.angular_velocity[i] = f.angular_velocity
-    bodies.blend_velocity[i] = f.position
+    bodies.splice[i].blend_velocity = f.position
     if f.rest < 0.0:
         return s
     # the hand-over: the first segment starts here, as a splice's next segment would, and the
     # rest of the step is on its path (the caller's segment_step), carried by the wind
-    bodies.segment_origin[i] = origin + (f.position - start.offset)
+    bodies.splice[i].segment_origin = origin + (f.position - start.offset)
     if wind.enabled != 0:
         bodies.wind_velocity[i] = u_wind  # the wind it follows from here on, with its lag (wind_sample)
     s.dv = f.velocity - start.velocity - start_drift - u_wind
-    bodies.blend_velocity[i] = s.dv
+    bodies.splice[i].blend_velocity = s.dv
     s.u_carry = u_wind + start_drift
     s.shift = s.u_carry * f.rest
     s.tau = s.segment.omega * f.rest
     q_splice = wp.quat_inverse(start.orientation) * f.orientation
-    bodies.splice_orientation[i] = q_splice
+    bodies.splice[i].splice_orientation = q_splice
     s.q_splice = q_splice
     s.new_splice_q = 1
     s.flags = (s.flags - (s.flags & FLAG_TRANSIENT)) | FLAG_SLERP

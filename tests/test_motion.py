@@ -302,7 +302,7 @@ def mixed_bodies(database, device, n=300, seed=4, initial=True, speed=(0.3, 1.5)
 
 def body_omega(sim):
     """Omega (rad/s) of the simulator's bodies in the order given to build_model."""
-    omega = sim.model.body_omega.numpy().astype(np.float64)
+    omega = sim.model.values("omega").astype(np.float64)
     return omega if sim.body_slot is None else omega[sim.body_slot]
 
 

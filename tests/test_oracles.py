@@ -146,14 +146,14 @@ def test_release_takes_its_choices_from_the_body_stream_in_order(database, devic
     rate = np.exp(params.segment_rate_sigma * normal * np.cos(2 * np.pi * u[:, 9]))
     rate *= np.where(np.isin(state, HELICAL_MOTIONS), params.helical_rate, 1.0)
     np.testing.assert_allclose(sim.body_values("segment_rate"), rate, rtol=1e-5)
-    ell = model.body_speed.numpy() / (model.body_omega.numpy() * rate)
+    ell = model.values("speed") / (model.values("omega") * rate)
     r = np.where(state == Motion.TC, np.clip(np.exp(params.chaos_sigma * np.sqrt(-2.0 * np.log(u[:, 4] + 1e-7))
                                                     * np.cos(2 * np.pi * u[:, 5])), params.chaos_min, params.chaos_max),
                  1.0)
     c = np.array([params.deviation[Motion(s).name] for s in state])
     amp = np.where(np.isin(state, PLANAR_MOTIONS), r, c) * ell
     amp *= np.exp(params.segment_amplitude_sigma * normal * np.sin(2 * np.pi * u[:, 9]))
-    amp *= model.body_variety.numpy()[:, 0]  # the body's own amplitude factor
+    amp *= model.values("variety")[:, 0]  # the body's own amplitude factor
     np.testing.assert_allclose(sim.body_values("amplitude"), amp, rtol=2e-5)
     assert len(set(state)) == MOTION_COUNT
 

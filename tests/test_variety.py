@@ -329,7 +329,7 @@ def test_helix_angular_velocity_is_the_orientations_rate(database, device):
     model = build_model(speed=np.full(n, U_LEAF), chord=np.full(n, L_LEAF), regime=Motion.TH, matrix=np.eye(6),
                         initial=init, release_position=np.tile([0.0, 0.0, 100.0], (n, 1)), database=database,
                         seed=4, device=device)
-    omega = model.body_omega.numpy()
+    omega = model.values("omega")
     sim = Simulator(model, fps=2000)
     diff, central, smooth, blend = rate_against_orientation(sim, 2000, 0.4)
     err = np.linalg.norm(diff, axis=-1) / omega

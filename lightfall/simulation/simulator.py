@@ -142,17 +142,20 @@ def body_inputs(*, speed, omega=None, chord=None, regime, release_time=None, rel
 
 def pack_bodies(inputs: dict) -> dict:
     """The Model's per-body arrays on the host from :func:`body_inputs`: ``body_<name>`` in the
-    dtypes of :data:`lightfall.simulation.types.MODEL_BODY_FIELDS` (float32, int32; positions (N, 3))."""
+    dtypes of :data:`lightfall.simulation.types.MODEL_BODY_FIELDS` (float32, int32; positions
+    (N, 3); the motion record a NumPy structured array of lightfall.kernels.motion.BodyMotion)."""
+    n = len(inputs["speed"])
+    motion = np.zeros(n, dtype=kmotion.BodyMotion.numpy_dtype())
+    motion["speed"] = inputs["speed"]
+    motion["omega"] = inputs["omega"]
+    motion["drift"] = inputs["drift"] if "drift" in inputs else 0.0
+    motion["variety"] = inputs["variety"] if "variety" in inputs else np.float32([1.0, 1.0, 1.0, 0.0])
     return dict(
         body_id=inputs["body_id"].astype(np.int32),
-        body_speed=inputs["speed"].astype(np.float32),
-        body_omega=inputs["omega"].astype(np.float32),
+        body_motion=motion,
         body_regime=inputs["regime"].astype(np.int32),
         body_release_time=inputs["release_time"].astype(np.float32),
         body_release_position=inputs["release_position"].astype(np.float32),
-        body_variety=(inputs["variety"] if "variety" in inputs
-                      else np.tile(np.float32([1.0, 1.0, 1.0, 0.0]), (len(inputs["speed"]), 1))).astype(np.float32),
-        body_drift=(inputs["drift"] if "drift" in inputs else np.zeros(len(inputs["speed"]))).astype(np.float32),
         body_half_size=inputs["half_size"].astype(np.float32),
         body_outline=inputs["outline"].astype(np.uint8),
         body_episode=(inputs["episode"] if "episode" in inputs

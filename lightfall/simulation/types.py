@@ -13,14 +13,14 @@ import warp as wp
 from pydantic import field_validator, model_validator
 
 from lightfall.kernels.flags import BodyFlags
-from lightfall.kernels.motion import Database, MotionConstants, SegmentRecord
+from lightfall.kernels.motion import BodyMotion, Database, MotionConstants, SegmentRecord, SpliceRecord
 from lightfall.validation import config_dataclass, fail
 
 #: dtypes of the Model's per-body arrays (for memory estimates).
 MODEL_BODY_FIELDS = {
-    "body_id": wp.int32, "body_speed": wp.float32, "body_omega": wp.float32, "body_regime": wp.int32,
+    "body_id": wp.int32, "body_motion": BodyMotion, "body_regime": wp.int32,
     "body_release_time": wp.float32, "body_release_position": wp.vec3, "body_half_size": wp.vec2,
-    "body_outline": wp.uint8, "body_variety": wp.vec4, "body_drift": wp.float32,
+    "body_outline": wp.uint8,
     "body_episode": wp.vec2,  # intermittent regimes (lightfall.physics.regimes)
 }
 
@@ -36,10 +36,16 @@ class Model:
     device: object
     #: Global body id (N,) int32: seeds the body's random stream (scene seed, body id).
     body_id: wp.array
-    #: Terminal descent speed U (N,) float32, m/s (Eq. 3).
-    body_speed: wp.array
-    #: Angular frequency Omega = C_Omega U / L (N,) float32, rad/s.
-    body_omega: wp.array
+    #: The body's motion constants (N,) lightfall.kernels.motion.BodyMotion, 32 B a body, one
+    #: record (:meth:`values` reads one field): speed (float32, m/s: the terminal descent speed
+    #: U, Eq. 3), omega (float32, rad/s: the angular frequency Omega = C_Omega U / L), drift
+    #: (float32, m/s, signed: in PF segments the body drifts at this speed along its plane of
+    #: flutter, + along the plane's azimuth, so that its zigzag is not symmetric about a vertical
+    #: line; 0 with variety off) and variety (vec4: the body's own motion factors, amplitude
+    #: (glide length, Eq. 7's A_e), bank (TH, PS) and wind lean on W (Eq. 19), dimensionless, and
+    #: the lean axis' turn about z, rad; (1, 1, 1, 0) with variety off;
+    #: lightfall.simulation.simulator.body_variety).
+    body_motion: wp.array
     #: Main regime k (N,) int32, 1..6 (phase diagram or override).
     body_regime: wp.array
     #: Release time (N,) float32, s.
@@ -53,14 +59,6 @@ class Model:
     #: Outline kind (N,) uint8, :class:`lightfall.kernels.landing.Outline`: 0 a box (rectangle;
     #: the bounding box of an outline not known to be round), 1 an ellipse (disk, ellipse, leaf).
     body_outline: wp.array
-    #: The body's own motion factors (N,) vec4 (lightfall.simulation.simulator.body_variety): amplitude
-    #: factor (glide length, Eq. 7's A_e), bank factor (TH, PS), wind lean factor on W (Eq. 19),
-    #: all dimensionless, and the lean axis' turn about z (rad); (1, 1, 1, 0) with variety off.
-    body_variety: wp.array
-    #: The flutter's drift (N,) float32, m/s, signed: in PF segments the body drifts at this
-    #: speed along its plane of flutter (+ along the plane's azimuth), so its zigzag is not
-    #: symmetric about a vertical line (lightfall.simulation.simulator.body_variety; 0 with variety off).
-    body_drift: wp.array
     #: The packed trajectory database and the Markov tables, as the kernels receive them.
     database: Database
     constants: MotionConstants
@@ -81,6 +79,13 @@ class Model:
     #: (0, 0) for a body that follows its main regime's chain.
     body_episode: object = None
 
+    def values(self, name: str) -> np.ndarray:
+        """Per-body field ``name`` on the host, bodies in the model's slots: a ``body_<name>``
+        array, or a field of the motion record (:attr:`body_motion`: speed, omega, drift, variety)."""
+        if name in BodyMotion.vars:
+            return np.ascontiguousarray(self.body_motion.numpy()[name])
+        return getattr(self, f"body_{name}").numpy()
+
 
 @dataclass
 class State:
@@ -88,10 +93,6 @@ class State:
 
     #: Position (N,) vec3, m (z up).
     position: wp.array
-    #: Segment origin (N,) vec3, m (z up): the position less the still-air offset of the
-    #: segment's path at the segment time and the displacement of the splice blend; where a
-    #: segment ends, the next one starts; the wind's drift moves it.
-    segment_origin: wp.array
     #: Orientation (N,) quat (x, y, z, w), body frame: span x, chord y, broadside normal z.
     orientation: wp.array
     #: Velocity (N,) vec3, m/s, written on each frame's last substep.
@@ -112,26 +113,26 @@ class State:
     #: segment's Omega over the body's, its own rate (lightfall.physics.primitives.MotionParams:
     #: segment_rate_sigma, helical_rate); 1 with both off).
     segment: wp.array
-    #: Splice velocity mismatch still blending out (N,) vec3, m/s (Sect. 5.3).
-    blend_velocity: wp.array
-    #: Orientation offset at the last planar <-> Eq. 7 splice (with variety: at every splice and
-    #: the release; docs/design.md §19) (N,) quat, body frame: the orientation then, relative to
-    #: the new segment's own at its start; its angle shrinks to 0 over the blend window (while
-    #: the flags' slerp bit is set).
-    splice_orientation: wp.array
+    #: Where the segment started and what blends out of the last splice (N,)
+    #: lightfall.kernels.motion.SpliceRecord, 64 B a body (:meth:`values` reads one field):
+    #: segment_origin (vec3, m, z up: the position less the still-air offset of the segment's
+    #: path at the segment time and the displacement of the splice blend; where a segment ends,
+    #: the next one starts; the wind's drift moves it), blend_velocity (vec3, m/s: the splice's
+    #: velocity mismatch still blending out, Sect. 5.3), splice_orientation (quat, body frame:
+    #: the orientation at the last splice or the release relative to the new segment's own at
+    #: its start, its angle shrinking to 0 over the blend window while the flags' slerp bit is
+    #: set; docs/design.md §19) and splice_rate (vec3, rad per unit tau, body frame: the
+    #: offset's initial rate r1, the offset rotation vector being (r0 + r1 tau)(1 - S), r0 that
+    #: of splice_orientation, so that the angular velocity is continuous at the splice).
+    splice: wp.array
     #: Wind velocity the body follows (N,) vec3, m/s (used with a response time > 0).
     wind_velocity: wp.array
     #: Bit field (N,) int32: Markov state (bits 0-2), glide side (3), landed (4), released (5),
     #: orientation slerp (6), main regime (8-10); see lightfall.kernels.flags.
     flags: wp.array
-    #: Smooth splices (docs/design.md §19): the splice offset's initial rate r1 (N,) vec3, rad
-    #: per unit tau, body frame: the offset rotation vector is (r0 + r1 tau)(1 - S), r0 that of
-    #: splice_orientation, so that the angular velocity is continuous at the splice.
-    splice_rate: wp.array
-
     # While a body settles on the ground (the flags' settling bit; lightfall.kernels.landing)
-    # its flight fields hold the settle instead, so that a body's state stays at its size:
-    # segment_origin the reference point's position at contact (m; z unused), blend_velocity
+    # its flight fields hold the settle instead, so that a body's state stays at its size: the
+    # splice record's segment_origin the reference point's position at contact (m; z unused), blend_velocity
     # (v_x, v_y (m/s), yaw rate (rad/s)) the settle starts with, splice_orientation the
     # orientation at contact, segment_time the time since contact (s, not tau), and with
     # collider meshes the segment record's segment_angle the contact plane's packed normal.
@@ -142,17 +143,17 @@ class State:
             return wp.zeros(body_count, dtype=dtype, device=device)
 
         return cls(
-            position=z(wp.vec3), segment_origin=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3),
-            angular_velocity=z(wp.vec3),
-            segment_time=z(float), segment=z(SegmentRecord), blend_velocity=z(wp.vec3),
-            splice_orientation=z(wp.quat), wind_velocity=z(wp.vec3), flags=z(wp.int32), splice_rate=z(wp.vec3),
+            position=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3), angular_velocity=z(wp.vec3),
+            segment_time=z(float), segment=z(SegmentRecord), splice=z(SpliceRecord), wind_velocity=z(wp.vec3),
+            flags=z(wp.int32),
         )
 
     def values(self, name: str) -> np.ndarray:
         """Field ``name`` on the host, bodies in the model's slots: a State array, or a field of
-        the segment record (:attr:`segment`)."""
-        if name in SegmentRecord.vars:
-            return np.ascontiguousarray(self.segment.numpy()[name])
+        the segment record (:attr:`segment`) or the splice record (:attr:`splice`)."""
+        for record, dtype in (("segment", SegmentRecord), ("splice", SpliceRecord)):
+            if name in dtype.vars:
+                return np.ascontiguousarray(getattr(self, record).numpy()[name])
         return getattr(self, name).numpy()
 
     # The helpers below read the bodies in the model's slots (Simulator.body_values reads a
