@@ -183,10 +183,10 @@ REGISTERS_PER_MULTIPROCESSOR = 65536
 UNCAPPED_REGISTERS = 255
 #: Registers per thread of each queued launch's kernel, uncapped, on sm_90 (NVRTC, fast math;
 #: docs/performance.md, "What the kernels compile to"): the splices' kernel in still air and in
-#: the grid's wind, the larger of the flat ground's and the shot's (123 / 121; 154 / 162: the
+#: the grid's wind, the larger of the flat ground's and the shot's (120 / 122; 153 / 162: the
 #: shot's samples a wind volume too), the rest's at the compiler's limit. They size the queued launches
 #: (:func:`queued_launch`), which loop over a queue whose length only the device knows.
-QUEUED_REGISTERS = {"spliced": 123, "spliced_wind": 162, "queued": UNCAPPED_REGISTERS}
+QUEUED_REGISTERS = {"spliced": 122, "spliced_wind": 162, "queued": UNCAPPED_REGISTERS}
 
 
 def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple[int, int]:
