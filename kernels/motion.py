@@ -236,19 +236,27 @@ class BodyMotion:
 
 @wp.struct
 class SpliceRecord:
-    """Where a body's segment started and what still blends out of its last splice
-    (lightfall.simulation.types.State.splice): written where a segment starts (a splice, the
-    release, a restart, a touchdown) and where the wind or a push moves the origin; 64 B, two
-    sectors: the origin and the velocity mismatch, which every step reads, and the orientation
-    offset and its rate, which only a step in the offset's window (FLAG_SLERP) reads. While a
-    body settles the same fields hold the settle (State's note)."""
+    """Where a body's segment started and the velocity mismatch of its last splice still
+    blending out (lightfall.simulation.types.State.splice), one 32 B record a body: every step
+    reads both, a splice, the release, a restart and a touchdown write them (the wind and a push
+    move the origin), so that a splicing body, scattered among bodies that do not splice, reads
+    and writes one sector, not one of each of two arrays. While a body settles they hold the
+    settle (State's note)."""
 
     segment_origin: wp.vec3  # m: the position less the still-air offset and the blend
     blend_velocity: wp.vec3  # m/s: splice velocity mismatch blending out
-    unused: wp.vec2  # (the orientation offset starts the second sector)
+    unused: wp.vec2  # (the record fills one 32 B sector)
+
+
+@wp.struct
+class OffsetRecord:
+    """The orientation offset of a body's last splice still turning out and its rate
+    (lightfall.simulation.types.State.splice_offset), one 32 B record a body: read only by a
+    step in the offset's window (FLAG_SLERP), written by the splices that start one."""
+
     splice_orientation: wp.quat  # offset at the last splice, (x, y, z, w)
     splice_rate: wp.vec3  # rad per tau: the splice offset's initial rate r1
-    unused_rate: float  # (the record fills two sectors)
+    unused: float  # (the record fills one 32 B sector)
 
 
 @wp.struct
@@ -266,7 +274,8 @@ class Bodies:
     orientation: wp.array(dtype=wp.quat)  # (N,) (x, y, z, w)
     segment_time: wp.array(dtype=float)  # (N,) tau = Omega t since the segment began
     segment: wp.array(dtype=SegmentRecord)  # (N,) what a splice changes, one 32 B record a body
-    splice: wp.array(dtype=SpliceRecord)  # (N,) the segment's origin and what blends out, 64 B a body
+    splice: wp.array(dtype=SpliceRecord)  # (N,) the segment's origin and the velocity mismatch, 32 B a body
+    splice_offset: wp.array(dtype=OffsetRecord)  # (N,) the orientation offset and its rate, 32 B a body
     wind_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: the wind followed (response time > 0)
     flags: wp.array(dtype=wp.int32)  # (N,) bit field (FLAG_*)
     # State out (on a frame's last substep):
@@ -800,9 +809,9 @@ def store_segment(g: Segment, i: int, count: int, rng: wp.uint32, rate: float, b
 
 
 @wp.func
-def load_segment(i: int, flags: int, omega: float, r: SegmentRecord, bodies: Bodies) -> Segment:
-    """Body ``i``'s current segment from its record ``r`` (``omega``: its Omega times the
-    segment's rate)."""
+def load_segment(flags: int, omega: float, r: SegmentRecord, m: BodyMotion) -> Segment:
+    """A body's current segment from its segment record ``r`` and motion record ``m``
+    (``omega``: its Omega times the segment's rate)."""
     g = Segment()
     g.motion = get_state(flags)
     g.index = r.segment_index
@@ -811,8 +820,8 @@ def load_segment(i: int, flags: int, omega: float, r: SegmentRecord, bodies: Bod
     g.amplitude = r.amplitude
     g.spin = get_side(flags)
     g.omega = omega
-    g.ell = bodies.motion[i].speed / omega
-    g.bank = bodies.motion[i].variety[1]
+    g.ell = m.speed / omega
+    g.bank = m.variety[1]
     return g
 
 
@@ -896,12 +905,12 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
     store_segment(g, i, 0, rng, var[0], bodies)
     # released from rest: blend from zero velocity to the segment's own
     bodies.splice[i].blend_velocity = -start.velocity - drift_velocity(state, phi, bodies.motion[i].drift)
-    bodies.splice[i].splice_orientation = tilt
+    bodies.splice_offset[i].splice_orientation = tilt
     r1 = wp.vec3(0.0, 0.0, 0.0)
     if (flags & FLAG_SLERP) != 0:  # from rest in rotation too (kernels/regime.py)
         r1 = offset_rate(start.orientation, start.angular_velocity, wp.vec3(0.0, 0.0, 0.0), rotation_vector(tilt),
                          omega)
-    bodies.splice[i].splice_rate = r1
+    bodies.splice_offset[i].splice_rate = r1
     bodies.flags[i] = flags
     if consts.transient != 0:  # from its release velocity (lightfall.kernels.transient)
         transient_begin(i, release.velocity, release.spin, bodies)
@@ -978,16 +987,18 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.flags = flags
     s.step = step
     r = bodies.segment[i]
+    m = bodies.motion[i]
     s.rate = r.segment_rate
     s.count = r.segment_count
-    omega = bodies.motion[i].omega * s.rate
-    s.variety = bodies.motion[i].variety
+    omega = m.omega * s.rate
+    s.variety = m.variety
     s.tau = bodies.segment_time[i] + omega * step
-    s.speed = bodies.motion[i].speed
-    s.segment = load_segment(i, flags, omega, r, bodies)
+    s.speed = m.speed
+    s.segment = load_segment(flags, omega, r, m)
     s.dur = segment_duration(db, s.segment)
-    s.dv = bodies.splice[i].blend_velocity
-    s.drift = bodies.motion[i].drift
+    sp = bodies.splice[i]
+    s.dv = sp.blend_velocity
+    s.drift = m.drift
     s.shift = wp.vec3(0.0, 0.0, 0.0)
     s.rel = wp.vec3(0.0, 0.0, 0.0)
     s.spliced = 0
@@ -1003,8 +1014,9 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.r1 = wp.vec3(0.0, 0.0, 0.0)
     s.left = step
     if (flags & FLAG_SLERP) != 0:
-        s.q_splice = bodies.splice[i].splice_orientation  # the offset still turning out
-        s.r1 = bodies.splice[i].splice_rate
+        o = bodies.splice_offset[i]  # the offset still turning out
+        s.q_splice = o.splice_orientation
+        s.r1 = o.splice_rate
     return s
 
 
@@ -1216,8 +1228,8 @@ def store_splices(s: BodyStep, i: int, bodies: Bodies):
     store_segment(s.segment, i, s.count + s.spliced, s.rng, s.rate, bodies)
     bodies.splice[i].blend_velocity = s.dv
     if s.new_splice_q != 0:
-        bodies.splice[i].splice_orientation = s.q_splice
-        bodies.splice[i].splice_rate = s.r1
+        bodies.splice_offset[i].splice_orientation = s.q_splice
+        bodies.splice_offset[i].splice_rate = s.r1
 
 
 @wp.func
@@ -1492,7 +1504,7 @@ def touch_down(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, clearan
     contact = wp.vec3(contact[0], contact[1], ground)
     bodies.splice[i].segment_origin = contact
     bodies.splice[i].blend_velocity = slide
-    bodies.splice[i].splice_orientation = q
+    bodies.splice_offset[i].splice_orientation = q
     st = SettleStart()
     st.flags = flags | FLAG_SETTLING
     st.elapsed = (1.0 - f) * s.step
@@ -1518,7 +1530,7 @@ def touch_surface(s: BodyStep, i: int, flags: int, p1: wp.vec3, q: wp.quat, c: C
         slide = settle_slide(s.step, p0, q0, p1, q, consts)
         bodies.splice[i].segment_origin = contact
         bodies.splice[i].blend_velocity = slide
-        bodies.splice[i].splice_orientation = q
+        bodies.splice_offset[i].splice_orientation = q
         r = bodies.segment[i]
         r.segment_angle = pack_normal(c.normal)
         bodies.segment[i] = r
@@ -1550,7 +1562,7 @@ def settle_step(i: int, flags_in: int, bodies: Bodies, launch: Launch) -> Settle
     st.elapsed = bodies.segment_time[i] + launch.dt
     st.contact = bodies.splice[i].segment_origin
     st.slide = bodies.splice[i].blend_velocity
-    st.q = bodies.splice[i].splice_orientation
+    st.q = bodies.splice_offset[i].splice_orientation
     return st
 
 
@@ -1622,7 +1634,7 @@ def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db:
     bodies.segment_time[i] = 0.0
     store_segment(g, i, r.segment_count, d.rng, d.variety[0], bodies)
     bodies.splice[i].blend_velocity = velocity - start.velocity - drift_velocity(state, g.phase, bodies.motion[i].drift)
-    bodies.splice[i].splice_orientation = wp.quat_inverse(start.orientation) * q
+    bodies.splice_offset[i].splice_orientation = wp.quat_inverse(start.orientation) * q
     flags = state | (k << REGIME_SHIFT) | FLAG_RELEASED | FLAG_SLERP
     if side > 0:
         flags = flags | FLAG_SIDE

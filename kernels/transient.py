@@ -265,7 +265,7 @@ def transient_step(s: Any, i: int, bodies: Any, consts: Any, wind: Any, launch: 
     s.shift = s.u_carry * f.rest
     s.tau = s.segment.omega * f.rest
     q_splice = wp.quat_inverse(start.orientation) * f.orientation
-    bodies.splice[i].splice_orientation = q_splice
+    bodies.splice_offset[i].splice_orientation = q_splice
     s.q_splice = q_splice
     s.new_splice_q = 1
     s.flags = (s.flags - (s.flags & FLAG_TRANSIENT)) | FLAG_SLERP

@@ -13,7 +13,7 @@ import warp as wp
 from pydantic import field_validator, model_validator
 
 from lightfall.kernels.flags import BodyFlags
-from lightfall.kernels.motion import BodyMotion, Database, MotionConstants, SegmentRecord, SpliceRecord
+from lightfall.kernels.motion import BodyMotion, Database, MotionConstants, OffsetRecord, SegmentRecord, SpliceRecord
 from lightfall.validation import config_dataclass, fail
 
 #: dtypes of the Model's per-body arrays (for memory estimates).
@@ -113,18 +113,21 @@ class State:
     #: segment's Omega over the body's, its own rate (lightfall.physics.primitives.MotionParams:
     #: segment_rate_sigma, helical_rate); 1 with both off).
     segment: wp.array
-    #: Where the segment started and what blends out of the last splice (N,)
-    #: lightfall.kernels.motion.SpliceRecord, 64 B a body (:meth:`values` reads one field):
+    #: Where the segment started and the last splice's velocity mismatch (N,)
+    #: lightfall.kernels.motion.SpliceRecord, 32 B a body (:meth:`values` reads one field):
     #: segment_origin (vec3, m, z up: the position less the still-air offset of the segment's
     #: path at the segment time and the displacement of the splice blend; where a segment ends,
-    #: the next one starts; the wind's drift moves it), blend_velocity (vec3, m/s: the splice's
-    #: velocity mismatch still blending out, Sect. 5.3), splice_orientation (quat, body frame:
-    #: the orientation at the last splice or the release relative to the new segment's own at
-    #: its start, its angle shrinking to 0 over the blend window while the flags' slerp bit is
-    #: set; docs/design.md §19) and splice_rate (vec3, rad per unit tau, body frame: the
+    #: the next one starts; the wind's drift moves it) and blend_velocity (vec3, m/s: the
+    #: splice's velocity mismatch still blending out, Sect. 5.3).
+    splice: wp.array
+    #: The last splice's orientation offset (N,) lightfall.kernels.motion.OffsetRecord, 32 B a
+    #: body, read only while the flags' slerp bit is set (:meth:`values` reads one field):
+    #: splice_orientation (quat, body frame: the orientation at the last splice or the release
+    #: relative to the new segment's own at its start, its angle shrinking to 0 over the blend
+    #: window; docs/design.md §19) and splice_rate (vec3, rad per unit tau, body frame: the
     #: offset's initial rate r1, the offset rotation vector being (r0 + r1 tau)(1 - S), r0 that
     #: of splice_orientation, so that the angular velocity is continuous at the splice).
-    splice: wp.array
+    splice_offset: wp.array
     #: Wind velocity the body follows (N,) vec3, m/s (used with a response time > 0).
     wind_velocity: wp.array
     #: Bit field (N,) int32: Markov state (bits 0-2), glide side (3), landed (4), released (5),
@@ -144,14 +147,16 @@ class State:
 
         return cls(
             position=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3), angular_velocity=z(wp.vec3),
-            segment_time=z(float), segment=z(SegmentRecord), splice=z(SpliceRecord), wind_velocity=z(wp.vec3),
+            segment_time=z(float), segment=z(SegmentRecord), splice=z(SpliceRecord), splice_offset=z(OffsetRecord),
+            wind_velocity=z(wp.vec3),
             flags=z(wp.int32),
         )
 
     def values(self, name: str) -> np.ndarray:
         """Field ``name`` on the host, bodies in the model's slots: a State array, or a field of
-        the segment record (:attr:`segment`) or the splice record (:attr:`splice`)."""
-        for record, dtype in (("segment", SegmentRecord), ("splice", SpliceRecord)):
+        the segment record (:attr:`segment`) or the splice records (:attr:`splice`,
+        :attr:`splice_offset`)."""
+        for record, dtype in (("segment", SegmentRecord), ("splice", SpliceRecord), ("splice_offset", OffsetRecord)):
             if name in dtype.vars:
                 return np.ascontiguousarray(getattr(self, record).numpy()[name])
         return getattr(self, name).numpy()
