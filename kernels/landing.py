@@ -340,6 +340,7 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
         s1 = mesh_surface(mesh, p1, reach)
         if s1.found != 0:
             c1 = s1.distance - outline_support(q1, s1.normal, half_size, outline)
+        crossing = s1.found != 0 and length > 1.0e-9  # (the ray below: a face crossed in the step)
         if s1.found != 0 and c1 <= 0.0:
             c0 = float(1.0)
             s0 = mesh_surface(mesh, p0, reach)
@@ -349,17 +350,11 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
             f = contact_fraction(c0, c1)
             point = s1.point
             n = s1.normal
-            if s1.distance < 0.0 and length > 1.0e-9:
-                # the reference point ended inside: the face it entered through is the contact
-                # (the nearest face of a collider thinner than the step may be its far side)
-                d = travel / length
-                ray = wp.mesh_query_ray(mesh, p0, d, length)
-                if ray.result and ray.sign > 0.0:
-                    f = ray.t / length
-                    point = p0 + d * ray.t
-                    n = ray.normal
-                    c1 = wp.dot(p1 - point, n) - outline_support(q1, n, half_size, outline)
-        elif s1.found != 0 and length > 1.0e-9:
+            # the reference point ended inside: the face it entered through is the contact
+            # (the nearest face of a collider thinner than the step may be its far side)
+            crossing = crossing and s1.distance < 0.0
+        if crossing:
+            # one ray in the code (a GPU kernel inlines each call of a query's traversal)
             d = travel / length
             ray = wp.mesh_query_ray(mesh, p0, d, length)
             if ray.result and ray.sign > 0.0:
@@ -440,23 +435,27 @@ def push_out(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, o
     ey = wp.quat_rotate(q, wp.vec3(0.0, half_size[1], 0.0))
     for k in range(colliders.count):
         mesh = colliders.meshes[k].mesh
-        s = mesh_surface(mesh, out, reach)
-        if s.found != 0:
-            c = s.distance - outline_support(q, s.normal, half_size, outline)
-            if c < 0.0:
-                out = out - s.normal * c
-        for j in range(OUTLINE_SAMPLES * points):
-            a = float(j) * (2.0 * wp.pi / float(OUTLINE_SAMPLES))
-            cx = wp.cos(a)
-            cy = wp.sin(a)
-            if outline != OUTLINE_ELLIPSE:
-                if j >= 4:
-                    break
-                cx = float(1 - 2 * (j % 2))
-                cy = float(1 - 2 * (j // 2))
-            e = mesh_surface(mesh, out + ex * cx + ey * cy, reach)
-            if e.found != 0 and e.distance < 0.0:
-                out = out - e.normal * e.distance
+        # j = -1: the reference point against the outline's support; then the outline's points
+        # (one query in the code: a GPU kernel inlines each call of a query's traversal)
+        for j in range(-1, OUTLINE_SAMPLES * points):
+            x = out
+            if j >= 0:
+                a = float(j) * (2.0 * wp.pi / float(OUTLINE_SAMPLES))
+                cx = wp.cos(a)
+                cy = wp.sin(a)
+                if outline != OUTLINE_ELLIPSE:
+                    if j >= 4:
+                        break
+                    cx = float(1 - 2 * (j % 2))
+                    cy = float(1 - 2 * (j // 2))
+                x = out + ex * cx + ey * cy
+            e = mesh_surface(mesh, x, reach)
+            if e.found != 0:
+                c = e.distance
+                if j < 0:
+                    c = e.distance - outline_support(q, e.normal, half_size, outline)
+                if c < 0.0:
+                    out = out - e.normal * c
     return out
 
 

@@ -1582,14 +1582,15 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
             base_normal = unpack_normal(bodies.segment[i].segment_angle)
         pose = pile_settle(pile.records[0], i, elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                            base_normal, launch.clock[0] * launch.substeps + launch.substep)
-        pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
     elif mesh_count(colliders) > 0:
         pose = settle_pose_on(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                               unpack_normal(bodies.segment[i].segment_angle))
-        pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
     else:
         pose = settle_pose(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                            consts.ground_height)
+    if pile.records.shape[0] > 0 or mesh_count(colliders) > 0:
+        # out of every surface (one place in the kernel: its mesh queries are inlined once)
+        pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
     bodies.position[i] = pose.position
     bodies.orientation[i] = pose.orientation
     bodies.segment_time[i] = elapsed
