@@ -183,6 +183,7 @@ class MotionConstants:
     # the release transient (lightfall.kernels.transient):
     transient: int  # != 0: released bodies start from their release velocity, relaxing by drag
     transient_handover: float  # the transient ends within this share of U of the steady descent
+    episodes: int  # != 0: some body has episode end probabilities (Bodies.episode; else none is read)
     jets: wp.array(dtype=Jet)  # round turbulent jets of the carrier air (may be empty)
 
 
@@ -1064,7 +1065,8 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
             break
         if s.spliced == 0:
             s.rng = bodies.segment[i].rng
-            s.episode = bodies.episode[i]
+            if consts.episodes != 0:
+                s.episode = bodies.episode[i]
         s = splice(s, ev, e_t, db, consts)
     return s
 

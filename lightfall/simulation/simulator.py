@@ -336,6 +336,8 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     reach = np.abs(np.asarray(b["half_size"], dtype=np.float64)).sum(axis=1) if n else np.zeros(1)
     c.reach_bound = float(reach.max()) + 1.0
     c.jets = kernel_jets(jets, device)
+    # the intermittent bodies' episodes: without any, a splice reads no episode probabilities
+    c.episodes = int("episode" in b and bool(np.any(np.asarray(b["episode"]) != 0)))
     moving = {}
     for name, a in (("velocity", release_velocity), ("spin", release_spin)):
         if a is not None:
