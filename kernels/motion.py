@@ -12,7 +12,7 @@ tau = Omega t is the segment's own time. At every segment boundary (tau >= durat
 takes one Markov step (its main regime's chain, lightfall.physics.markov) and the trajectory-search
 tree picks the next segment: PF alternates glide sides, PT keeps its side with tumbling
 half-turns, TC draws side, kind and scale r at random. Every body has its own motion: the
-Model's per-body U, Omega and factors (Model.body_variety: amplitude, bank, wind lean), and each
+Model's per-body U, Omega and factors (Model.body_motion's variety: amplitude, bank, wind lean), and each
 new segment draws its own Omega factor (State.segment's segment_rate; TH and PS also run at
 helical_rate), its own amplitude factor and, between planar segments, a turn of the vertical
 plane (a random walk of phi); a body is released from a random tilt that turns out into its
@@ -624,7 +624,7 @@ class Segment:
     spin: float  # glide side / spin direction, +-1
     ell: float  # m: the length scale U / Omega
     omega: float  # rad/s: the segment's Omega (the body's times the segment's rate)
-    bank: float  # the body's bank factor (Model.body_variety[1]; :func:`rose_bank`)
+    bank: float  # the body's bank factor (its motion record's variety[1]; :func:`rose_bank`)
 
 
 @wp.struct
@@ -931,7 +931,7 @@ class BodyStep:
     step: float  # s: the time advanced (the part after the release time in the release step)
     speed: float  # m/s: terminal descent speed U
     rate: float  # the segment's Omega over the body's
-    variety: wp.vec4  # the body's factors (Model.body_variety)
+    variety: wp.vec4  # the body's factors (its motion record's variety, Model.body_motion)
     tau: float  # segment time at the step's end
     dur: float  # the segment's duration in tau
     dv: wp.vec3  # m/s: splice velocity mismatch blending out
@@ -947,7 +947,7 @@ class BodyStep:
     w_still: wp.vec3  # rad/s: the orientation's angular velocity there (for the output)
     e1: float  # exp(-tau / b_tau): the blend's factor at the step's end
     u_carry: wp.vec3  # m/s: what carried the path (:func:`carry`): the wind followed, the flutter's drift
-    drift: float  # m/s: the body's signed flutter drift (Model.body_drift)
+    drift: float  # m/s: the body's signed flutter drift (Model.body_motion)
     # intermittent regimes and smooth splices (lightfall.kernels.regime):
     episode: wp.vec2  # the body's episode end probabilities (loaded at the first splice)
     r1: wp.vec3  # rad per tau: the splice offset's initial rate (with q_splice)
@@ -1314,7 +1314,7 @@ def wind_sample(i: int, step: float, bodies: Bodies, wind: WindInput, launch: La
 def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> BodyStep:
     """Eq. 19: the orientation turned by theta = W N(t), N = |u| / |U| (the grid's field over its
     mean: the height factor of Eq. 18 cancels), at most 1 so that W is the largest angle, about
-    the horizontal axis normal to the wind; W and the axis the body's own (Model.body_variety:
+    the horizontal axis normal to the wind; W and the axis the body's own (Model.body_motion's variety:
     W times its lean factor, the axis turned about z by its lean-axis offset); on a frame's last
     substep the angular velocity of q_noise * q_still: the still-air rate turned with the tilt,
     plus the tilt's own."""
@@ -1457,7 +1457,7 @@ def drift_velocity(state: int, phi: float, drift: float) -> wp.vec3:
 @wp.func
 def carry(s: BodyStep, u: wp.vec3) -> BodyStep:
     """The path carried along at ``u`` (m/s) for the step, its origin with it: the wind the body
-    follows, or a fluttering body's own drift (Model.body_drift, along its plane of flutter;
+    follows, or a fluttering body's own drift (Model.body_motion, along its plane of flutter;
     where the drift starts, stops or turns at a splice, the change blends out: :func:`splice`)."""
     s.rel = s.rel + u * s.step
     s.shift = s.shift + u * s.step
