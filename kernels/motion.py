@@ -232,7 +232,7 @@ class BodyMotion:
     omega: float  # rad/s: angular frequency Omega
     drift: float  # m/s: the flutter's signed drift along its plane (PF)
     unused: float  # (the record fills one 32 B sector)
-    variety: wp.vec4  # the body's own factors (amplitude, bank, wind lean W, lean axis offset rad)
+    variety: wp.vec4  # the body's own factors (amplitude, bank, wind lean on W, lean axis offset rad)
 
 
 @wp.struct
@@ -252,8 +252,9 @@ class SpliceRecord:
 @wp.struct
 class OffsetRecord:
     """The orientation offset of a body's last splice still turning out and its rate
-    (lightfall.simulation.types.State.splice_offset), one 32 B record a body: read only by a
-    step in the offset's window (FLAG_SLERP), written by the splices that start one."""
+    (lightfall.simulation.types.State.splice_offset), one 32 B record a body: a flying step
+    reads it only in the offset's window (FLAG_SLERP); the release, a splice, a restart and the
+    transient write it; a settle keeps its contact orientation in it."""
 
     splice_orientation: wp.quat  # offset at the last splice, (x, y, z, w)
     splice_rate: wp.vec3  # rad per tau: the splice offset's initial rate r1

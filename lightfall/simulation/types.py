@@ -121,7 +121,8 @@ class State:
     #: splice's velocity mismatch still blending out, Sect. 5.3).
     splice: wp.array
     #: The last splice's orientation offset (N,) lightfall.kernels.motion.OffsetRecord, 32 B a
-    #: body, read only while the flags' slerp bit is set (:meth:`values` reads one field):
+    #: body, which a flying step reads only while the flags' slerp bit is set (:meth:`values`
+    #: reads one field):
     #: splice_orientation (quat, body frame: the orientation at the last splice or the release
     #: relative to the new segment's own at its start, its angle shrinking to 0 over the blend
     #: window; docs/design.md §19) and splice_rate (vec3, rad per unit tau, body frame: the
@@ -136,8 +137,8 @@ class State:
     # While a body settles on the ground (the flags' settling bit; lightfall.kernels.landing)
     # its flight fields hold the settle instead, so that a body's state stays at its size: the
     # splice record's segment_origin the reference point's position at contact (m; z unused), blend_velocity
-    # (v_x, v_y (m/s), yaw rate (rad/s)) the settle starts with, splice_orientation the
-    # orientation at contact, segment_time the time since contact (s, not tau), and with
+    # (v_x, v_y (m/s), yaw rate (rad/s)) the settle starts with, the offset record's
+    # splice_orientation the orientation at contact, segment_time the time since contact (s, not tau), and with
     # collider meshes the segment record's segment_angle the contact plane's packed normal.
 
     @classmethod
