@@ -29,7 +29,10 @@ is derived (:data:`MOTION_COUNT`). Two families of path (docs/design.md §5):
 - bit 11 (:attr:`BodyFlags.TRANSIENT`): in its release transient, relaxing by drag from its
   release velocity before the Markov synthesis takes over (lightfall.kernels.transient);
 - bit 12 (:attr:`BodyFlags.DEFERRED`): between the two launches of a split step only
-  (lightfall.simulation.types.LaunchOptions.split): the body's step is the second launch's.
+  (lightfall.simulation.types.LaunchOptions.split): the body's step is the second launch's;
+- bit 13 (:attr:`BodyFlags.AHEAD`): within a step of the split "ahead" only: the step's splices
+  are committed to the records, the rest of the step waits in State.pending
+  (lightfall.kernels.motion.splice_ahead).
 """
 
 from enum import IntEnum, IntFlag
@@ -111,6 +114,7 @@ class BodyFlags(IntFlag):
     SETTLING = 128
     TRANSIENT = 2048  # above the regime's bits 8-10
     DEFERRED = 4096  # within a split step only: the second launch's (never seen outside a step)
+    AHEAD = 8192  # within a step only: its splices committed ahead (never seen outside a step)
 
 
 #: Shift of the main regime k (bits 8-10) in ``State.flags``.
@@ -141,6 +145,7 @@ FLAG_SLERP = wp.constant(int(BodyFlags.SLERP))
 FLAG_SETTLING = wp.constant(int(BodyFlags.SETTLING))
 FLAG_TRANSIENT = wp.constant(int(BodyFlags.TRANSIENT))
 FLAG_DEFERRED = wp.constant(int(BodyFlags.DEFERRED))
+FLAG_AHEAD = wp.constant(int(BodyFlags.AHEAD))
 REGIME_SHIFT = wp.constant(REGIME_SHIFT_BITS)
 KIND_FLUTTER = wp.constant(int(SegmentKind.FLUTTER))
 KIND_TUMBLE = wp.constant(int(SegmentKind.TUMBLE))

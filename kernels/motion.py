@@ -68,6 +68,7 @@ from lightfall.kernels.flags import (
     FLAG_STATE_MASK,
     FLAG_TRANSIENT,
     FLAG_DEFERRED,
+    FLAG_AHEAD,
     KIND_FLUTTER,
     KIND_TUMBLE,
     MOTION_COUNT,
@@ -262,6 +263,21 @@ class OffsetRecord:
 
 
 @wp.struct
+class PendingRecord:
+    """The rest of a step whose splices :func:`splice_ahead` committed at the step's start
+    (lightfall.simulation.types.State.pending; FLAG_AHEAD set): what :func:`segment_step`'s
+    splices leave in the step beside the records they store, so that the step's own launch
+    goes on from them exactly as if it had spliced itself. 32 B a body, one sector."""
+
+    shift: wp.vec3  # m: the new segment's origin relative to the stored one
+    tau: float  # the new segment's time at the step's end
+    left: float  # s: the part of the step after the last splice
+    omega: float  # rad/s: the new segment's Omega, as the splice made it
+    ell: float  # m: the new segment's length scale, as the splice made it
+    spliced: int  # segments ended in the step
+
+
+@wp.struct
 class Bodies:
     """The per-body arrays a step reads and writes: the Model's, the State's and its outputs
     (lightfall.simulation.types), N = body_count; each body reads and writes only its own entries."""
@@ -278,6 +294,7 @@ class Bodies:
     segment: wp.array(dtype=SegmentRecord)  # (N,) what a splice changes, one 32 B record a body
     splice: wp.array(dtype=SpliceRecord)  # (N,) the segment's origin and the velocity mismatch, 32 B a body
     splice_offset: wp.array(dtype=OffsetRecord)  # (N,) the orientation offset and its rate, 32 B a body
+    pending: wp.array(dtype=PendingRecord)  # (N,) the rest of a step whose splices were committed ahead
     wind_velocity: wp.array(dtype=wp.vec3)  # (N,) m/s: the wind followed (response time > 0)
     flags: wp.array(dtype=wp.int32)  # (N,) bit field (FLAG_*)
     # State out (on a frame's last substep):
@@ -953,6 +970,7 @@ class BodyStep:
     episode: wp.vec2  # the body's episode end probabilities (loaded at the first splice)
     r1: wp.vec3  # rad per tau: the splice offset's initial rate (with q_splice)
     left: float  # s: the part of the step after its last splice (the flutter's drift: carry_drift)
+    ahead: int  # != 0: the step's splices were committed ahead (:func:`splice_ahead`): nothing more to store
 
 
 @wp.func
@@ -1015,6 +1033,7 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.episode = wp.vec2(0.0, 0.0)
     s.r1 = wp.vec3(0.0, 0.0, 0.0)
     s.left = step
+    s.ahead = 0
     if (flags & FLAG_SLERP) != 0:
         o = bodies.splice_offset[i]  # the offset still turning out
         s.q_splice = o.splice_orientation
@@ -1035,16 +1054,19 @@ def segment_end_pose(s: BodyStep, ev: StillPose, e_t: float) -> BodyStep:
 
 @wp.func
 def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: MotionConstants,
-                 launch: Launch) -> BodyStep:
+                 launch: Launch, splices_only: int) -> BodyStep:
     """The still-air path at the step's end: the segment's origin, its offset there and the
     splice velocity mismatch dv blending out as exp(-tau / b_tau) (its integral); each segment
     that ends in the step splices (:func:`splice`), handing its end point on as the next one's
     origin. Summed relative to the stored origin (shift: the new origin's), which is moved once
     a step: one float32 rounding of the absolute position a step, however many splices (a path
-    that does not depend on where it is)."""
+    that does not depend on where it is). With ``splices_only`` != 0 only the splices
+    (:func:`splice_ahead`): the path at the step's end is left to the step's own launch."""
     b_tau = consts.blend_fraction * PI  # blend time constant in tau
     for it in range(wp.static(MAX_SPLICES_PER_STEP + 1)):
         ends = s.tau >= s.dur and it < MAX_SPLICES_PER_STEP
+        if splices_only != 0 and not ends:
+            break  # (splice_ahead: the path at the step's end is the step's own launch's)
         t_eval = s.tau
         want = WANT_ORIENTATION
         if launch.write_output != 0:
@@ -1227,7 +1249,10 @@ def next_rose_segment(s: BodyStep, g: Segment, v_actual: wp.vec3, consts: Motion
 
 @wp.func
 def store_splices(s: BodyStep, i: int, bodies: Bodies):
-    """The segment the step's splices left body ``i`` in."""
+    """The segment the step's splices left body ``i`` in (stored already where they were
+    committed ahead)."""
+    if s.ahead != 0:
+        return
     store_segment(s.segment, i, s.count + s.spliced, s.rng, s.rate, bodies)
     bodies.splice[i].blend_velocity = s.dv
     if s.new_splice_q != 0:
@@ -1661,13 +1686,13 @@ def path_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: MotionC
     drag's (lightfall.kernels.transient.transient_step, handed the first segment's start), and
     where the transient ends within the step, the first segment's for the rest of it."""
     if (s.flags & FLAG_TRANSIENT) == 0:
-        return segment_step(s, i, bodies, db, consts, launch)
+        return segment_step(s, i, bodies, db, consts, launch, 0)
     t = transient_step(s, i, bodies, consts, wind, launch, colliders, volume,
                        still_eval(db, consts, s.segment, 0.0, WANT_ORIENTATION | WANT_VELOCITY),
                        drift_velocity(s.segment.motion, s.segment.phase, s.drift))
     if (t.flags & FLAG_TRANSIENT) != 0:
         return t
-    return segment_step(t, i, bodies, db, consts, launch)  # handed over: the rest of the step on its path
+    return segment_step(t, i, bodies, db, consts, launch, 0)  # handed over: the rest of the step on its path
 
 
 @wp.struct
@@ -1750,6 +1775,15 @@ class SplicesInline:
     unused: int
 
 
+@wp.struct
+class SplicesAhead:
+    """As SplicesQueued, and a written step whose next step ends its segment is marked
+    STEP_WRITTEN_DUE: the split "ahead" commits that splice at the next step's start
+    (:func:`splice_ahead`), so that its step is the common kernel's too."""
+
+    unused: int
+
+
 @wp.func
 def splices_inline(splices: SplicesQueued) -> int:
     return 0
@@ -1758,6 +1792,56 @@ def splices_inline(splices: SplicesQueued) -> int:
 @wp.func
 def splices_inline(splices: SplicesInline) -> int:
     return 1
+
+
+@wp.func
+def splices_inline(splices: SplicesAhead) -> int:
+    return 0
+
+
+@wp.func
+def splices_ahead(splices: SplicesQueued) -> int:
+    return 0
+
+
+@wp.func
+def splices_ahead(splices: SplicesInline) -> int:
+    return 0
+
+
+@wp.func
+def splices_ahead(splices: SplicesAhead) -> int:
+    return 1
+
+
+@wp.func
+def resume_ahead(s: BodyStep, i: int, bodies: Bodies, splices: SplicesQueued) -> BodyStep:
+    return s
+
+
+@wp.func
+def resume_ahead(s: BodyStep, i: int, bodies: Bodies, splices: SplicesInline) -> BodyStep:
+    return s
+
+
+@wp.func
+def resume_ahead(s: BodyStep, i: int, bodies: Bodies, splices: SplicesAhead) -> BodyStep:
+    """Body ``i``'s step as :func:`load_step` loaded it, where its splices were committed ahead
+    (FLAG_AHEAD: :func:`splice_ahead`): going on where they left it (only the split "ahead"'s
+    kernels have this code: it costs the others' registers)."""
+    if (s.flags & FLAG_AHEAD) == 0:
+        return s
+    p = bodies.pending[i]
+    s.flags = s.flags - FLAG_AHEAD
+    s.shift = p.shift
+    s.tau = p.tau
+    s.left = p.left
+    s.segment.omega = p.omega
+    s.segment.ell = p.ell
+    s.spliced = p.spliced
+    s.count = s.count - p.spliced  # the record counts them already
+    s.ahead = 1
+    return s
 
 
 #: The flags of a body :func:`flying_step` may take (of those under FLYING_MASK): released,
@@ -1769,6 +1853,8 @@ FLYING_MASK = wp.constant(int(FLAG_RELEASED | FLAG_TRANSIENT | FLAG_SETTLING | F
 STEP_LEFT = wp.constant(0)
 STEP_WRITTEN = wp.constant(1)
 STEP_LEFT_NEAR = wp.constant(2)
+#: (under SplicesAhead) written, and the next step ends the segment: :func:`enqueue_ahead`.
+STEP_WRITTEN_DUE = wp.constant(3)
 
 
 @wp.func
@@ -1807,11 +1893,11 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
             return STEP_LEFT  # a moving collider may knock it on (advance_rest's flying_push)
         if wind_on(wind) != 0 and under_shadow(colliders, bodies.position[i]):
             return STEP_LEFT  # a roof's wind shadow: a ray (advance_rest's wind_exposure)
-    s = load_step(i, flags_in, launch.dt, bodies, db)
+    s = resume_ahead(load_step(i, flags_in, launch.dt, bodies, db), i, bodies, splices)
     if s.tau >= s.dur:
         if splices_inline(splices) == 0:
             return STEP_LEFT  # a splice
-        s = segment_step(s, i, bodies, db, consts, launch)  # the splices in this kernel
+        s = segment_step(s, i, bodies, db, consts, launch, 0)  # the splices in this kernel
     else:
         b_tau = consts.blend_fraction * PI  # as segment_step's single pass
         want = WANT_ORIENTATION
@@ -1849,6 +1935,8 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
     if s.spliced != 0:
         store_splices(s, i, bodies)
     write_flight(s, i, flags_in, origin, p1, 0, bodies, launch)
+    if splices_ahead(splices) != 0 and s.tau + s.segment.omega * launch.dt >= s.dur:
+        return STEP_WRITTEN_DUE  # (a hint: splice_ahead checks it again)
     return STEP_WRITTEN
 
 
@@ -1861,6 +1949,45 @@ def enqueue(queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), i
         queue[queue.shape[0] - 1 - wp.atomic_add(queued, 1, 1)] = i
     elif left == STEP_LEFT:
         queue[wp.atomic_add(queued, 0, 1)] = i
+
+
+@wp.func
+def enqueue_ahead(ahead: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), i: int, left: int):
+    """Queue body ``i`` for the next step's :func:`splice_ahead` where :func:`flying_step` wrote
+    its step and its next step ends its segment (STEP_WRITTEN_DUE; ``count[0]`` of them)."""
+    if left == STEP_WRITTEN_DUE:
+        ahead[wp.atomic_add(count, 0, 1)] = i
+
+
+@wp.func
+def splice_ahead(i: int, flags: int, bodies: Bodies, db: Database, consts: MotionConstants, launch: Launch):
+    """At the step's start, body ``i``'s splices in the step, committed (the split "ahead", flat
+    ground): a flying body whose segment ends in the step splices as :func:`segment_step` would
+    (the same code, the same order), stores the segment it is left in (:func:`store_splices`)
+    and what the step goes on from (PendingRecord; FLAG_AHEAD), so that the step's own launch
+    (:func:`load_step`) ends the step in the common kernel, written in order with every other
+    body's, and the splicing bodies, scattered, read and write only their records here: the
+    same results. A splice depends only on the segment that ends, never on the wind or the
+    ground. A body not flying, or whose segment does not end in the step, or with more
+    splices than a step takes (MAX_SPLICES_PER_STEP), is left as it is."""
+    if (flags & FLYING_MASK) != FLAG_RELEASED:
+        return
+    s = load_step(i, flags, launch.dt, bodies, db)
+    if s.tau < s.dur:
+        return
+    s = segment_step(s, i, bodies, db, consts, launch, 1)
+    if s.tau >= s.dur:
+        return  # (nothing stored: the step's own launch splices on)
+    store_splices(s, i, bodies)
+    p = PendingRecord()
+    p.shift = s.shift
+    p.tau = s.tau
+    p.left = s.left
+    p.omega = s.segment.omega
+    p.ell = s.segment.ell
+    p.spliced = s.spliced
+    bodies.pending[i] = p
+    bodies.flags[i] = s.flags | FLAG_AHEAD
 
 
 @wp.func
@@ -1895,12 +2022,12 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
         if flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, colliders, volume, pile,
                        SplicesQueued()) == STEP_WRITTEN:
             return
-    advance_rest(i, flags_in, bodies, db, consts, wind, launch, colliders, volume, pile)
+    advance_rest(i, flags_in, bodies, db, consts, wind, launch, colliders, volume, pile, SplicesQueued())
 
 
 @wp.func
 def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
-                 launch: Launch, colliders: Any, volume: Any, pile: PileInput):
+                 launch: Launch, colliders: Any, volume: Any, pile: PileInput, splices: Any):
     """Body ``i``'s step (flags ``flags_in`` as it starts) in every case :func:`flying_step`
     leaves: the pile's resting bodies, the release, the transient, splices, wind, meshes, the
     landing and the settle."""
@@ -1939,7 +2066,7 @@ def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mo
         step = release_step(i, flags_in, bodies, launch)
         if step < 0.0:
             return
-        s = load_step(i, flags_in | FLAG_RELEASED, step, bodies, db)
+        s = resume_ahead(load_step(i, flags_in | FLAG_RELEASED, step, bodies, db), i, bodies, splices)
         s = path_step(s, i, bodies, db, consts, wind, launch, colliders, volume)
         if s.spliced != 0:
             store_splices(s, i, bodies)
@@ -1977,7 +2104,7 @@ def _advance_bodies_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
     """The same inside the user's shot: landing on the ``colliders`` meshes, blown by ``volume``
     (no common step of its own: :func:`flying_step` is the flat ground's)."""
     i = wp.tid()
-    advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile)
+    advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile, SplicesQueued())
 
 
 def _advance_flying(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
@@ -2004,7 +2131,7 @@ def _advance_deferred(bodies: Bodies, db: Database, consts: MotionConstants, win
         return
     flags_in = flags - FLAG_DEFERRED
     bodies.flags[i] = flags_in
-    advance_rest(i, flags_in, bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
+    advance_rest(i, flags_in, bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile, SplicesQueued())
 
 
 # The queued split's launches. The first queues what the common step leaves (:func:`enqueue`:
@@ -2035,6 +2162,46 @@ def _advance_flying_queue_wind(bodies: Bodies, db: Database, consts: MotionConst
     i = wp.tid()
     enqueue(queue, queued, i, flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(),
                                           NoVolume(), pile, SplicesQueued()))
+
+
+def _advance_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                   pile: PileInput, ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32),
+                   stride: int):
+    """The split "ahead"'s first launch (flat ground): the splices the step before queued
+    (:func:`enqueue_ahead`), committed (:func:`splice_ahead`), ``stride`` threads in turn."""
+    j = wp.tid()
+    count = ahead_count[0]
+    while j < count:
+        i = ahead[j]
+        splice_ahead(i, bodies.flags[i], bodies, db, consts, launch)
+        j += stride
+
+
+def _advance_flying_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                          pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
+                          ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
+    """The split "ahead"'s common step (still air) over every body, the splices committed ahead
+    among them: every other body queued as :func:`_advance_flying_queue` queues it, and a body
+    whose next step ends its segment queued for the next step's :func:`_advance_ahead`."""
+    i = wp.tid()
+    left = STEP_LEFT
+    if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
+        left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
+                           SplicesAhead())
+    enqueue(queue, queued, i, left)
+    enqueue_ahead(ahead, ahead_count, i, left)
+
+
+def _advance_flying_ahead_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                               launch: Launch, pile: PileInput, queue: wp.array(dtype=wp.int32),
+                               queued: wp.array(dtype=wp.int32), ahead: wp.array(dtype=wp.int32),
+                               ahead_count: wp.array(dtype=wp.int32)):
+    """The same in the grid's wind."""
+    i = wp.tid()
+    left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
+                       SplicesAhead())
+    enqueue(queue, queued, i, left)
+    enqueue_ahead(ahead, ahead_count, i, left)
 
 
 def _advance_spliced(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
@@ -2078,7 +2245,29 @@ def _advance_queued(bodies: Bodies, db: Database, consts: MotionConstants, wind:
     count = queued_count(queued)
     while j < count:
         i = queued_body(queue, queued, j)
-        advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile)
+        advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
+                     SplicesQueued())
+        j += stride
+
+
+def _advance_queued_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                          pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
+                          stride: int, ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
+    """The split "ahead"'s last launch: :func:`_advance_queued`, a step whose splices were
+    committed ahead going on where they left it (:func:`resume_ahead`); a body flying on whose
+    next step ends its segment queued for the next step's :func:`_advance_ahead` (a body that
+    splices every step or two would else always be this kernel's)."""
+    j = wp.tid()
+    count = queued_count(queued)
+    while j < count:
+        i = queued_body(queue, queued, j)
+        advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
+                     SplicesAhead())
+        flags = bodies.flags[i]
+        if (flags & FLYING_MASK) == FLAG_RELEASED:
+            s = load_step(i, flags, launch.dt, bodies, db)  # (as the next step's splice_ahead loads it)
+            if s.tau >= s.dur:
+                enqueue_ahead(ahead, ahead_count, i, STEP_WRITTEN_DUE)
         j += stride
 
 
@@ -2153,7 +2342,7 @@ def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
     count = queued_count(queued)
     while j < count:
         i = queued_body(queue, queued, j)
-        advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile)
+        advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile, SplicesQueued())
         j += stride
 
 
@@ -2163,7 +2352,9 @@ def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
 #: grid's wind compiled in.
 ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred,
                  "flying_queue": _advance_flying_queue, "flying_queue_wind": _advance_flying_queue_wind,
-                 "spliced": _advance_spliced, "spliced_wind": _advance_spliced_wind, "queued": _advance_queued}
+                 "spliced": _advance_spliced, "spliced_wind": _advance_spliced_wind, "queued": _advance_queued,
+                 "ahead": _advance_ahead, "flying_ahead": _advance_flying_ahead,
+                 "flying_ahead_wind": _advance_flying_ahead_wind, "queued_ahead": _advance_queued_ahead}
 #: The same inside the user's shot: the whole step, or queued.
 SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queue_shot,
               "flying_queue_wind": _advance_flying_queue_shot_wind,
@@ -2171,7 +2362,7 @@ SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queu
               "queued": _advance_queued_shot}
 #: The kernels (parts) of each LaunchOptions.split, launched in this order.
 SPLIT_PARTS = {"none": ("step",), "mark": ("flying", "deferred"), "queue": ("flying_queue", "queued"),
-               "splice": ("flying_queue", "spliced", "queued")}
+               "splice": ("flying_queue", "spliced", "queued"), "ahead": ("ahead", "flying_ahead", "queued_ahead")}
 
 
 @functools.cache

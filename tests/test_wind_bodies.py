@@ -396,6 +396,43 @@ def test_launch_options_do_not_change_cpu_results(database, device):
         Simulator(model, options="fast")
 
 
+def test_splices_ahead_give_the_one_launch_results(database, device):
+    """LaunchOptions.split "ahead" commits the splices the step before found due at the step's
+    start (lightfall.kernels.motion.splice_ahead) and the common kernel ends their steps: the
+    one launch's bodies bit for bit on the CPU, through intermittent bodies' flutter and tumble
+    episodes, segments shorter than a step (a few splices in one), and motion samples between
+    frames (Simulator.sample_ahead, whose probe steps of another length take the same queue:
+    a hint, checked again). Almost every splice is committed ahead: the rest's queue keeps the
+    few other steps."""
+    n = 200
+    rng = np.random.default_rng(8)
+    episode = np.where(np.arange(n)[:, None] % 3 == 0, [[0.3, 0.4]], [[0.0, 0.0]])
+    runs, queued = [], []
+    for split in ("none", "ahead"):
+        model = build_model(speed=rng.uniform(0.4, 1.5, n) * 0 + np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY),
+                            regime=np.arange(n) % 6 + 1, release_position=np.tile([0.0, 0.0, 30.0], (n, 1)),
+                            episode=episode, database=database, seed=21, device=device)
+        sim = Simulator(model, fps=12, substeps=1, options=LaunchOptions(split=split))
+        frames, counts = [], []
+        for f in range(40):
+            sim.step()
+            frames.append(sim.frame_arrays())
+            if f % 5 == 4:
+                frames.extend(sim.sample_ahead([0.25, 0.5]))
+            if sim._queues:
+                counts.append(int(sim._queues[0][1].numpy()[:2].sum()))
+        runs.append(frames)
+        queued.append(counts)
+    for a, b in zip(*runs):
+        for name in ("position", "orientation", "velocity", "angular_velocity", "motion"):
+            if wp.get_device(device).is_cpu:
+                assert np.array_equal(getattr(a, name), getattr(b, name)), name
+            else:  # (other kernels: other FMA contractions)
+                np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=1e-2, err_msg=name)
+    # at 12 fps about a third of the bodies splice a step (some twice): all but a few ahead
+    assert np.mean(queued[1][5:]) < 0.05 * n, queued[1]
+
+
 @pytest.mark.parametrize("windy", [False, True])
 def test_split_step_gives_the_one_launch_results(database, device, windy):
     """LaunchOptions.split runs the flat step as two launches (the common flying step, then every
@@ -410,7 +447,8 @@ def test_split_step_gives_the_one_launch_results(database, device, windy):
     runs, sims = [], []
     variants = [(LaunchOptions(split="none"), None), (LaunchOptions(split="mark"), None),
                 (LaunchOptions(split="queue"), None), (LaunchOptions(split="queue"), 7),
-                (LaunchOptions(split="splice"), None), (LaunchOptions(split="splice"), 7)]
+                (LaunchOptions(split="splice"), None), (LaunchOptions(split="splice"), 7),
+                (LaunchOptions(split="ahead"), None), (LaunchOptions(split="ahead"), 7)]
     for options, threads in variants:
         model = build_model(speed=np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY), regime=np.arange(n) % 6 + 1,
                             release_time=np.linspace(0.0, 0.5, n),
@@ -423,6 +461,9 @@ def test_split_step_gives_the_one_launch_results(database, device, windy):
         sim = Simulator(model, fps=30, substeps=2, options=options, **wind)
         if threads is not None:  # a few threads take the queue in turn (as a GPU's do at 10^6 bodies)
             sim._queue_threads = [(block, threads) for block, _ in sim._queue_threads]
+            if sim._ahead is not None:
+                kernel, (block, _), queues = sim._ahead
+                sim._ahead = (kernel, (block, threads), queues)
         runs.append(trajectory(sim, 75))
         sims.append(sim)
     landed = runs[0][-1].landed

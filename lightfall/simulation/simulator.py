@@ -526,7 +526,10 @@ class Simulator:
             self.wind_input.drag_lag = 1.0 / model.constants.gravity  # each body's own lag U / g to the wind
         if wind is not None:
             wind.advance(1.0 / self.fps)  # the shared grid holds each frame's end; grid_now its start
-        self.state = State.allocate(model.body_count, self.device)
+        # the split "ahead" (flat ground only) keeps the rest of a step whose splices it committed
+        ahead = (colliders is None and wind_volume is None
+                 and options.step_split(self.device.is_cuda, wind is not None, False) == "ahead")
+        self.state = State.allocate(model.body_count, self.device, pending=ahead)
         self.frame = 0
         self._ranges = [(0, model.body_count)]
         self._pool = None
@@ -560,11 +563,28 @@ class Simulator:
         # the step's kernels, launched one after the other (two: the split step; a shot's is
         # queued or one launch)
         split = options.step_split(self.device.is_cuda, wind is not None, self.shot)
-        parts = kmotion.SPLIT_PARTS["none" if self.shot and split == "mark" else split]
+        if self.shot:  # (the marked split is the one launch in a shot; the splices ahead the queue)
+            split = {"mark": "none", "ahead": "queue"}.get(split, split)
+        parts = kmotion.SPLIT_PARTS[split]
         if wind is not None or wind_volume is not None:
             # the common step's kernel with the wind's code, which samples a wind volume too
             # (without either: the smaller one)
-            parts = tuple(part + "_wind" if part in ("flying_queue", "spliced") else part for part in parts)
+            parts = tuple(part + "_wind" if part in ("flying_queue", "spliced", "flying_ahead") else part
+                          for part in parts)
+        #: The split "ahead": its first launch (the splices committed ahead, over the bodies the
+        #: step before queued for it), (threads per block, threads) of it, and its queue and
+        #: count a CPU range, the frames' and the motion samples' probe's (sample_ahead: other
+        #: steps, other splices due); else None.
+        self._ahead = None
+        if parts[0] == "ahead":
+            self._ahead = (kmotion.advance_kernel(options.fast_math, options.rest_register_cap(self.shot), self.shot,
+                                                  "ahead"),
+                           queued_launch(QUEUED_REGISTERS["ahead"], options.block_dim,
+                                         self.device.sm_count if self.device.is_cuda else 1),
+                           {probe: (wp.zeros(model.body_count, dtype=wp.int32, device=self.device),
+                                    wp.zeros(2 * max(len(self._ranges), 1), dtype=wp.int32, device=self.device))
+                            for probe in (False, True)})
+            parts = parts[1:]
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else options.rest_register_cap(self.shot),
                                                 self.shot, part) for k, part in enumerate(parts)]
         # a queued split's queues of body indices and their two counts a CPU range (the steps
@@ -572,7 +592,7 @@ class Simulator:
         # the first launch's, and with the splices apart the second's
         self._queues = []
         self._queue_threads = []
-        if parts[-1] == "queued":
+        if parts[-1] in ("queued", "queued_ahead"):
             for _ in parts[1:]:
                 self._queues.append((wp.zeros(model.body_count, dtype=wp.int32, device=self.device),
                                      wp.zeros(2 * max(len(self._ranges), 1), dtype=wp.int32, device=self.device)))
@@ -652,7 +672,7 @@ class Simulator:
                 arr = self._thickness
             else:
                 arr = getattr(m, f"body_{name}") if hasattr(m, f"body_{name}") else getattr(s, name)
-            setattr(bodies, name, arr if whole else arr[a:b])
+            setattr(bodies, name, arr if whole or arr.shape[0] == 0 else arr[a:b])  # (no rows: unused)
         return bodies
 
     def _advance_inputs(self, substep: int, bodies: kmotion.Bodies, substeps: int | None = None,
@@ -679,16 +699,17 @@ class Simulator:
             self._moving.launch(self.clock, substep, self.substeps if substeps is None else substeps)
         if self._pool is None:
             self._launch_advance(0, 0, self.model.body_count,
-                                 self._advance_inputs(substep, whole, substeps, write_output, 0, probe))
+                                 self._advance_inputs(substep, whole, substeps, write_output, 0, probe), probe)
             return
         futures = [self._pool.submit(self._launch_advance, k, a, b,
-                                     self._advance_inputs(substep, bodies, substeps, write_output, a, probe))
+                                     self._advance_inputs(substep, bodies, substeps, write_output, a, probe), probe)
                    for k, ((a, b), bodies) in enumerate(zip(self._ranges, parts))]
         for f in futures:
             f.result()
 
-    def _launch_advance(self, k: int, a: int, b: int, inputs: list) -> None:
-        """The step's kernels over the bodies a .. b-1 (CPU range ``k``), one after the other."""
+    def _launch_advance(self, k: int, a: int, b: int, inputs: list, probe: bool = False) -> None:
+        """The step's kernels over the bodies a .. b-1 (CPU range ``k``; ``probe``: a step of
+        sample_ahead's), one after the other."""
         if not self._queues:
             for kernel in self._advance:
                 wp.launch(kernel, dim=b - a, device=self.device, inputs=inputs, block_dim=self.options.block_dim)
@@ -696,14 +717,23 @@ class Simulator:
         queues = [(queue[a:b], queued[2 * k:2 * k + 2]) for queue, queued in self._queues]
         for _, queued in queues:
             queued.zero_()
-        wp.launch(self._advance[0], dim=b - a, device=self.device, inputs=inputs + list(queues[0]),
+        ahead = []
+        if self._ahead is not None:
+            # the splices the step before queued, committed; then the step's launches queue the next ones
+            kernel, (block, threads), ahead_queues = self._ahead
+            queue, count = ahead_queues[probe]
+            ahead = [queue[a:b], count[2 * k:2 * k + 2]]
+            stride = max(min(b - a, threads), 1)
+            wp.launch(kernel, dim=stride, device=self.device, inputs=inputs + ahead + [stride], block_dim=block)
+            ahead[1].zero_()
+        wp.launch(self._advance[0], dim=b - a, device=self.device, inputs=inputs + list(queues[0]) + ahead,
                   block_dim=self.options.block_dim)
         # each later launch takes the queue the one before it filled (the middle one fills the next)
         for n, kernel in enumerate(self._advance[1:]):
             block, threads = self._queue_threads[n]
             stride = max(min(b - a, threads), 1)
             wp.launch(kernel, dim=stride, device=self.device,
-                      inputs=inputs + [x for q in queues[n:n + 2] for x in q] + [stride], block_dim=block)
+                      inputs=inputs + [x for q in queues[n:n + 2] for x in q] + [stride] + ahead, block_dim=block)
 
     #: USD time code of frame 0 for moving colliders without a pile.
     collider_start_frame = 1.0
@@ -725,11 +755,13 @@ class Simulator:
             raise LightfallError(f"sample_ahead: fractions {list(fractions)} must increase inside (0, 1) in "
                                  f"multiples of 1/{self.PROBE_DIVISIONS}")
         if self._probe is None:
-            self._probe = State.allocate(self.model.body_count, self.device)
+            self._probe = State.allocate(self.model.body_count, self.device, pending=self._ahead is not None)
             self._probe_all = self._bodies(0, self.model.body_count, self._probe)
             self._probe_ranges = [self._bodies(a, b, self._probe) for a, b in self._ranges]
         for name, a in vars(self.state).items():
             wp.copy(getattr(self._probe, name), a)
+        if self._ahead is not None:
+            self._ahead[2][True][1].zero_()  # (the probe's steps find their own splices due)
         out, done = [], 0
         for k in steps:
             for j in range(done, k):

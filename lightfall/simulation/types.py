@@ -13,7 +13,8 @@ import warp as wp
 from pydantic import field_validator, model_validator
 
 from lightfall.kernels.flags import BodyFlags
-from lightfall.kernels.motion import BodyMotion, Database, MotionConstants, OffsetRecord, SegmentRecord, SpliceRecord
+from lightfall.kernels.motion import (BodyMotion, Database, MotionConstants, OffsetRecord, PendingRecord, SegmentRecord,
+                                      SpliceRecord)
 from lightfall.validation import config_dataclass, fail
 
 #: dtypes of the Model's per-body arrays (for memory estimates).
@@ -129,6 +130,14 @@ class State:
     #: offset's initial rate r1, the offset rotation vector being (r0 + r1 tau)(1 - S), r0 that
     #: of splice_orientation, so that the angular velocity is continuous at the splice).
     splice_offset: wp.array
+    #: Within a step of the split "ahead" only (lightfall.simulation.types.LaunchOptions.split;
+    #: the flags' ahead bit): the rest of a step whose splices were committed at its start (N,)
+    #: lightfall.kernels.motion.PendingRecord, 32 B a body: shift (vec3, m: the new segment's
+    #: origin relative to the stored one), tau (float32: the new segment's time at the step's
+    #: end), left (float32, s: the step's part after its last splice), omega (float32, rad/s)
+    #: and ell (float32, m: the new segment's Omega and length scale), spliced (int32: segments
+    #: ended in the step). Nothing between steps; no rows under another split.
+    pending: wp.array
     #: Wind velocity the body follows (N,) vec3, m/s (used with a response time > 0).
     wind_velocity: wp.array
     #: Bit field (N,) int32: Markov state (bits 0-2), glide side (3), landed (4), released (5),
@@ -142,14 +151,16 @@ class State:
     # collider meshes the segment record's segment_angle the contact plane's packed normal.
 
     @classmethod
-    def allocate(cls, body_count: int, device) -> "State":
-        def z(dtype):
-            return wp.zeros(body_count, dtype=dtype, device=device)
+    def allocate(cls, body_count: int, device, pending: bool = False) -> "State":
+        """A zeroed State of ``body_count`` bodies (``pending``: with its :attr:`pending` rows,
+        the split "ahead"'s; else none)."""
+        def z(dtype, rows=body_count):
+            return wp.zeros(rows, dtype=dtype, device=device)
 
         return cls(
             position=z(wp.vec3), orientation=z(wp.quat), velocity=z(wp.vec3), angular_velocity=z(wp.vec3),
             segment_time=z(float), segment=z(SegmentRecord), splice=z(SpliceRecord), splice_offset=z(OffsetRecord),
-            wind_velocity=z(wp.vec3),
+            pending=z(PendingRecord, body_count if pending else 0), wind_velocity=z(wp.vec3),
             flags=z(wp.int32),
         )
 
@@ -192,7 +203,7 @@ UNCAPPED_REGISTERS = 255
 #: the grid's wind, the larger of the flat ground's and the shot's (120 / 122; 153 / 162: the
 #: shot's samples a wind volume too), the rest's at the compiler's limit. They size the queued launches
 #: (:func:`queued_launch`), which loop over a queue whose length only the device knows.
-QUEUED_REGISTERS = {"spliced": 122, "spliced_wind": 162, "queued": UNCAPPED_REGISTERS}
+QUEUED_REGISTERS = {"spliced": 122, "spliced_wind": 162, "queued": UNCAPPED_REGISTERS, "ahead": 96}
 
 
 def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple[int, int]:
@@ -228,7 +239,7 @@ DEFAULT_SPLITS = {False: "none", True: "queue"}
 #: behind; the windy splices' kernel has 156 registers against the rest's 255).
 DEFAULT_WIND_SPLIT = "splice"
 #: The ways of LaunchOptions.split.
-SPLITS = ("none", "mark", "queue", "splice")
+SPLITS = ("none", "mark", "queue", "splice", "ahead")
 
 
 @config_dataclass("options.")
@@ -257,11 +268,15 @@ class LaunchOptions:
     #: landing, settles, piles) in a second: ``"mark"`` over every body (those
     #: the first marked in their flags), ``"queue"`` over the bodies the first queued,
     #: ``"splice"`` three launches: the queued flying bodies' splices in a kernel of their own
-    #: (half the rest's registers), the rest queued again; ``"none"``
-    #: one launch, the common step first; None: the device's default (:data:`DEFAULT_SPLITS`;
-    #: on a GPU in the grid's wind over the flat ground :data:`DEFAULT_WIND_SPLIT`).
-    #: Same results every way (also on the CPU, which honours it); in a shot (meshes or a wind
-    #: volume) the common step is a body clear of every mesh, and ``"mark"`` takes one launch.
+    #: (half the rest's registers), the rest queued again; ``"ahead"`` three launches: the
+    #: splices the step before found due committed first (lightfall.kernels.motion.splice_ahead:
+    #: the splicing bodies read and write only their records), then the common step over every
+    #: body, the spliced ones among them, writing every flying body's step in order, then the
+    #: rest queued; ``"none"`` one launch, the common step first; None: the device's default
+    #: (:data:`DEFAULT_SPLITS`; on a GPU in the grid's wind over the flat ground
+    #: :data:`DEFAULT_WIND_SPLIT`). Same results every way (also on the CPU, which honours it);
+    #: in a shot (meshes or a wind volume) the common step is a body clear of every mesh,
+    #: ``"mark"`` takes one launch and ``"ahead"`` the queue.
     split: str | None = None
     #: Register cap of a split step's later launches (the rare steps), 0 for none; None: the
     #: first launch's (:meth:`register_cap`).
