@@ -6,8 +6,8 @@ split) a
 is timed for each step (``fps_values``) and grouping. Names:
 ``advance_tune[_wind].r<cap>[.fast].b<block>[.split-<way>[.rest-r<cap>]][.fps<f>].<grouped|mixed>.<n>`` (fps
 named when not 60, the split when not "none": LaunchOptions.split, its second launch's cap when
-not the first's: rest_max_registers; a rest cap < 0 in ``rest_caps`` stands for None, TOML having no null).
-GPU only."""
+not the first's: rest_max_registers; a cap < 0 in ``caps`` or ``rest_caps`` stands for None, TOML
+having no null: the defaults, named ``rdefault``). GPU only."""
 
 from __future__ import annotations
 
@@ -34,13 +34,15 @@ def run(device="cuda:0", n_values=(4_000_000,), caps=(0, 64, 96), fast_math=(1, 
             for block in block_dims:
                 for split, rest in [(s, r) for s in splits for r in (rest_caps if s != "none" else (None,))]:
                     rest = None if rest is None or rest < 0 else int(rest)
-                    if rest == cap:
+                    first = None if cap < 0 else int(cap)
+                    if rest is not None and rest == first:
                         continue  # the same kernels as rest None
-                    options = LaunchOptions(fast_math=bool(fast), max_registers=int(cap), block_dim=int(block),
+                    options = LaunchOptions(fast_math=bool(fast), max_registers=first, block_dim=int(block),
                                             split=str(split), rest_max_registers=rest)
                     for fps in fps_values:
                         for grouped in grouping:
-                            prefix = (f"advance_tune{'_wind' if wind else ''}.r{cap}{'.fast' if fast else ''}.b{block}"
+                            tag = "default" if first is None else first
+                            prefix = (f"advance_tune{'_wind' if wind else ''}.r{tag}{'.fast' if fast else ''}.b{block}"
                                       f"{'' if split == 'none' else f'.split-{split}'}"
                                       f"{'' if rest is None else f'.rest-r{rest}'}"
                                       f"{'' if fps == 60.0 else f'.fps{fps:g}'}.{'grouped' if grouped else 'mixed'}")

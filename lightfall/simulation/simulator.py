@@ -26,6 +26,7 @@ from lightfall.scene.pile import MovingColliders, PileState
 from lightfall.shot.colliders import ColliderSet
 from lightfall.shot.wind import WindVolume
 from lightfall.simulation.types import (
+    AHEAD_REGISTER_CAP,
     MODEL_BODY_FIELDS,
     QUEUED_REGISTERS,
     UNCAPPED_REGISTERS,
@@ -585,6 +586,8 @@ class Simulator:
                                     wp.zeros(2 * max(len(self._ranges), 1), dtype=wp.int32, device=self.device))
                             for probe in (False, True)})
             parts = parts[1:]
+            if options.max_registers is None and wind is None:
+                cap = AHEAD_REGISTER_CAP  # its common kernel in still air, where spliced bodies end their steps too
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else options.rest_register_cap(self.shot),
                                                 self.shot, part) for k, part in enumerate(parts)]
         # a queued split's queues of body indices and their two counts a CPU range (the steps

@@ -238,6 +238,12 @@ DEFAULT_SPLITS = {False: "none", True: "queue"}
 #: a splice": 5-6 % over "queue" on an H200 at two revisions, where in still air it is 1-2 %
 #: behind; the windy splices' kernel has 156 registers against the rest's 255).
 DEFAULT_WIND_SPLIT = "splice"
+#: The register cap of the split "ahead"'s common kernel in still air where
+#: LaunchOptions.max_registers is None: uncapped it takes 88 registers on sm_90 (two blocks of
+#: 256 threads a multiprocessor), at 80 three and no local memory (benchmarks/kernel_build.py;
+#: docs/performance.md, "Splices ahead"); in wind (115, two blocks either way) and the other
+#: launches uncapped.
+AHEAD_REGISTER_CAP = 80
 #: The ways of LaunchOptions.split.
 SPLITS = ("none", "mark", "queue", "splice", "ahead")
 
