@@ -24,19 +24,20 @@ import warp as wp
 #: Bytes the advance kernel's common step (lightfall.kernels.motion.flying_step: no splice,
 #: released, not landed, its splice offset turned out) reads and writes per body-step: the
 #: tables (database, Markov) stay in the L2 cache. A frame's last substep also writes the
-#: outputs. The body's motion constants are one 32 B record (lightfall.kernels.motion.BodyMotion),
-#: read whole; so are the segment (SegmentRecord, 32 B) and the splice record (SpliceRecord, 32 B:
+#: outputs. What it reads of the body's constants is one 16 B record (lightfall.kernels.motion.BodyMotion:
+#: U, Omega, drift, bank; the amplitude and lean factors, BodyVariety, only at a splice and in
+#: wind), read whole; so are the segment (SegmentRecord, 32 B) and the splice record (SpliceRecord, 32 B:
 #: the origin and the velocity mismatch; the orientation offset, OffsetRecord, only in the
 #: offset's window, about 30 % of the steps); the outline (half size and kind, 9 B) is read only within
 #: MotionConstants.reach_bound of the ground (the benchmark's bodies fly far above it).
-BYTES_READ = {"flags": 4, "body_motion": 32, "segment_time": 4, "segment": 32, "splice": 32}
+BYTES_READ = {"flags": 4, "body_motion": 16, "segment_time": 4, "segment": 32, "splice": 32}
 BYTES_WRITTEN = {"position": 12, "orientation": 16, "segment_time": 4}
 #: The outputs of a frame's last substep (both instantaneous, from the state: nothing more is read).
 BYTES_OUTPUT = {"velocity": 12, "angular_velocity": 12}
 #: In wind: the step's start position read (the wind's sample point), the drifting origin written
 #: (its splice record, read anyway, written back whole; the grid stays in the L2
-#: cache), the followed wind read and written (its response lag's state).
-BYTES_WIND = {"position": 12, "splice": 32, "wind_velocity": 24}
+#: cache), the followed wind read and written (its response lag's state), the lean factors read.
+BYTES_WIND = {"position": 12, "splice": 32, "wind_velocity": 24, "body_variety": 16}
 
 
 def bytes_per_step(substeps: int = 1, wind: bool = False) -> float:

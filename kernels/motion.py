@@ -12,7 +12,7 @@ tau = Omega t is the segment's own time. At every segment boundary (tau >= durat
 takes one Markov step (its main regime's chain, lightfall.physics.markov) and the trajectory-search
 tree picks the next segment: PF alternates glide sides, PT keeps its side with tumbling
 half-turns, TC draws side, kind and scale r at random. Every body has its own motion: the
-Model's per-body U, Omega and factors (Model.body_motion's variety: amplitude, bank, wind lean), and each
+Model's per-body U, Omega and factors (Model.body_motion, body_variety: amplitude, bank, wind lean), and each
 new segment draws its own Omega factor (State.segment's segment_rate; TH and PS also run at
 helical_rate), its own amplitude factor and, between planar segments, a turn of the vertical
 plane (a random walk of phi); a body is released from a random tilt that turns out into its
@@ -224,16 +224,26 @@ class SegmentRecord:
 
 @wp.struct
 class BodyMotion:
-    """A body's own motion constants (lightfall.simulation.types.Model.body_motion), side by side
-    in one 32 B record: every step reads them all, and a splicing body, scattered among bodies
-    that do not splice, reads one sector, not one of each of four arrays (docs/performance.md,
-    "A record a body")."""
+    """What every step reads of a body's own constants (lightfall.simulation.types.Model.body_motion),
+    side by side in one 16 B record: a splicing body, scattered among bodies that do not splice,
+    reads one sector, not one of each of four arrays (docs/performance.md, "A record a body")."""
 
     speed: float  # m/s: terminal descent speed U
     omega: float  # rad/s: angular frequency Omega
     drift: float  # m/s: the flutter's signed drift along its plane (PF)
-    unused: float  # (the record fills one 32 B sector)
-    variety: wp.vec4  # the body's own factors (amplitude, bank, wind lean on W, lean axis offset rad)
+    bank: float  # the body's bank factor (TH, PS: :func:`rose_bank`)
+
+
+@wp.struct
+class BodyVariety:
+    """The rest of a body's own factors (lightfall.simulation.types.Model.body_variety), one 16 B
+    record: read by a splice (the amplitude) and in the wind (the lean), not by the still-air
+    step between splices."""
+
+    amplitude: float  # the body's amplitude factor (glide length, Eq. 7's A_e)
+    lean: float  # the body's factor on the wind's lean W (Eq. 19)
+    lean_axis: float  # rad: the lean axis' turn about z
+    unused: float  # (the record fills 16 B)
 
 
 @wp.struct
@@ -283,7 +293,8 @@ class Bodies:
     (lightfall.simulation.types), N = body_count; each body reads and writes only its own entries."""
 
     # Model:
-    motion: wp.array(dtype=BodyMotion)  # (N,) speed, Omega, drift, variety: one 32 B record a body
+    motion: wp.array(dtype=BodyMotion)  # (N,) speed, Omega, drift, bank: one 16 B record a body
+    variety: wp.array(dtype=BodyVariety)  # (N,) amplitude, lean, lean axis: one 16 B record a body
     release_time: wp.array(dtype=float)  # (N,) s
     half_size: wp.array(dtype=wp.vec2)  # (N,) m: the outline's half extents along body x, y
     outline: wp.array(dtype=wp.uint8)  # (N,) lightfall.kernels.landing.Outline: box or ellipse
@@ -642,7 +653,7 @@ class Segment:
     spin: float  # glide side / spin direction, +-1
     ell: float  # m: the length scale U / Omega
     omega: float  # rad/s: the segment's Omega (the body's times the segment's rate)
-    bank: float  # the body's bank factor (its motion record's variety[1]; :func:`rose_bank`)
+    bank: float  # the body's bank factor (its motion record's; :func:`rose_bank`)
 
 
 @wp.struct
@@ -785,7 +796,7 @@ def draw_segment(consts: MotionConstants, motion: int, rng: wp.uint32) -> Segmen
 
 @wp.func
 def start_segment(db: Database, consts: MotionConstants, motion: int, side: int, d: SegmentDraw, omega: float,
-                  ell: float, body_variety: wp.vec4) -> Segment:
+                  ell: float, amplitude: float, bank: float) -> Segment:
     """A new segment of ``motion`` gliding / spinning to ``side`` (+-1) at ``omega`` (rad/s, the
     segment's own) and length scale ``ell`` (m), from its draws ``d``: a planar motion's child
     of the trajectory-search tree (Sect. 4.3.1) at in-plane amplitude r l, a rose's amplitude
@@ -797,7 +808,7 @@ def start_segment(db: Database, consts: MotionConstants, motion: int, side: int,
     g.spin = float(side)
     g.omega = omega
     g.ell = ell
-    g.bank = body_variety[1]
+    g.bank = bank
     g.index = -1
     g.phase = 0.0
     g.angle = wp.vec2(0.0, 0.0)
@@ -807,7 +818,7 @@ def start_segment(db: Database, consts: MotionConstants, motion: int, side: int,
         g.amplitude = ell * child[1]
     else:
         g.amplitude = consts.deviation[motion] * ell
-    g.amplitude = g.amplitude * d.variety[1] * body_variety[0]
+    g.amplitude = g.amplitude * d.variety[1] * amplitude
     return g
 
 
@@ -840,7 +851,7 @@ def load_segment(flags: int, omega: float, r: SegmentRecord, m: BodyMotion) -> S
     g.spin = get_side(flags)
     g.omega = omega
     g.ell = m.speed / omega
-    g.bank = m.variety[1]
+    g.bank = m.bank
     return g
 
 
@@ -903,7 +914,8 @@ def begin_bodies(bodies: Bodies, release: Release, db: Database, consts: MotionC
         tilt = wp.quat_from_axis_angle(wp.vec3(wp.cos(a), wp.sin(a), 0.0), angle_max * wp.randf(rng))
         flags = flags | FLAG_SLERP
     omega = bodies.motion[i].omega * var[0]
-    g = start_segment(db, consts, state, side, d, omega, bodies.motion[i].speed / omega, bodies.motion[i].variety)
+    g = start_segment(db, consts, state, side, d, omega, bodies.motion[i].speed / omega,
+                      bodies.variety[i].amplitude, bodies.motion[i].bank)
     g.phase = phi
     if not is_planar(state):
         g.angle = wp.vec2(phi, 0.0)
@@ -949,7 +961,7 @@ class BodyStep:
     step: float  # s: the time advanced (the part after the release time in the release step)
     speed: float  # m/s: terminal descent speed U
     rate: float  # the segment's Omega over the body's
-    variety: wp.vec4  # the body's factors (its motion record's variety, Model.body_motion)
+    amplitude: float  # the body's amplitude factor (BodyVariety; loaded at the first splice)
     tau: float  # segment time at the step's end
     dur: float  # the segment's duration in tau
     dv: wp.vec3  # m/s: splice velocity mismatch blending out
@@ -1011,7 +1023,7 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.rate = r.segment_rate
     s.count = r.segment_count
     omega = m.omega * s.rate
-    s.variety = m.variety
+    s.amplitude = 0.0
     s.tau = bodies.segment_time[i] + omega * step
     s.speed = m.speed
     s.segment = load_segment(flags, omega, r, m)
@@ -1088,6 +1100,7 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
             break
         if s.spliced == 0:
             s.rng = bodies.segment[i].rng
+            s.amplitude = bodies.variety[i].amplitude
             if consts.episodes != 0:
                 s.episode = bodies.episode[i]
         s = splice(s, ev, e_t, db, consts)
@@ -1132,7 +1145,7 @@ def splice(s: BodyStep, ev: StillPose, e_t: float, db: Database, consts: MotionC
     # PT (and the rose's spin) keep their side; the next-segment functions set FLAG_SLERP when
     # the orientation is to turn out from an offset
     s.flags = s.flags - (s.flags & (FLAG_STATE_MASK | FLAG_SIDE | FLAG_SLERP))
-    g = start_segment(db, consts, new_state, side, d, omega, ell, s.variety)
+    g = start_segment(db, consts, new_state, side, d, omega, ell, s.amplitude, old.bank)
     if is_planar(new_state):
         s = next_planar_segment(s, g, theta_end, db)
         if is_planar(old.motion) and var[2] != 0.0:
@@ -1337,11 +1350,11 @@ def wind_sample(i: int, step: float, bodies: Bodies, wind: WindInput, launch: La
 
 
 @wp.func
-def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> BodyStep:
+def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch, v: BodyVariety) -> BodyStep:
     """Eq. 19: the orientation turned by theta = W N(t), N = |u| / |U| (the grid's field over its
     mean: the height factor of Eq. 18 cancels), at most 1 so that W is the largest angle, about
-    the horizontal axis normal to the wind; W and the axis the body's own (Model.body_motion's variety:
-    W times its lean factor, the axis turned about z by its lean-axis offset); on a frame's last
+    the horizontal axis normal to the wind; W and the axis the body's own (``v``, its variety
+    record: W times its lean factor, the axis turned about z by its lean-axis offset); on a frame's last
     substep the angular velocity of q_noise * q_still: the still-air rate turned with the tilt,
     plus the tilt's own."""
     u = ws.u
@@ -1350,7 +1363,7 @@ def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> B
     if hl <= 1.0e-9:
         return s
     ug = wp.length(ws.u_grid)
-    lean = wind.noise_amplitude * s.variety[2]  # the body's own W
+    lean = wind.noise_amplitude * v.lean  # the body's own W
     theta = lean * wp.min(ug / wind.mean_speed, 1.0)
     h_dir = horiz / hl
     axis = wp.vec3(-h_dir[1], h_dir[0], 0.0)  # z x h_dir
@@ -1358,9 +1371,9 @@ def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> B
     # axis' rate below turns with it)
     ca = float(1.0)
     sa = float(0.0)
-    if s.variety[3] != 0.0:
-        ca = wp.cos(s.variety[3])
-        sa = wp.sin(s.variety[3])
+    if v.lean_axis != 0.0:
+        ca = wp.cos(v.lean_axis)
+        sa = wp.sin(v.lean_axis)
         axis = wp.vec3(ca * axis[0] - sa * axis[1], sa * axis[0] + ca * axis[1], 0.0)
     q_noise = wp.quat_from_axis_angle(axis, theta)
     s.q = q_noise * s.q
@@ -1383,7 +1396,7 @@ def wind_tilt(s: BodyStep, ws: WindSample, wind: WindInput, launch: Launch) -> B
     h_rate = wp.vec3(u_rate[0], u_rate[1], 0.0)
     dir_rate = (h_rate - h_dir * wp.dot(h_dir, h_rate)) / hl
     axis_rate = wp.vec3(-dir_rate[1], dir_rate[0], 0.0)
-    if s.variety[3] != 0.0:
+    if v.lean_axis != 0.0:
         axis_rate = wp.vec3(ca * axis_rate[0] - sa * axis_rate[1], sa * axis_rate[0] + ca * axis_rate[1], 0.0)
     s.w_still = (axis * theta_rate + axis_rate * wp.sin(theta)
                  + wp.cross(axis, axis_rate) * (1.0 - wp.cos(theta)) + wp.quat_rotate(q_noise, s.w_still))
@@ -1652,7 +1665,8 @@ def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db:
     state = initial_state(consts, k, wp.randf(rng))
     d = draw_segment(consts, state, rng)
     omega = bodies.motion[i].omega * d.variety[0]
-    g = start_segment(db, consts, state, side, d, omega, bodies.motion[i].speed / omega, bodies.motion[i].variety)
+    g = start_segment(db, consts, state, side, d, omega, bodies.motion[i].speed / omega,
+                      bodies.variety[i].amplitude, bodies.motion[i].bank)
     q = bodies.orientation[i]
     span = wp.quat_rotate(q, wp.vec3(1.0, 0.0, 0.0))
     g.phase = wp.atan2(span[1], span[0])
@@ -1731,7 +1745,7 @@ def flying_wind(s: BodyStep, i: int, bodies: Bodies, wind: WindInput, launch: La
         u = u + volume_wind(volume, bodies.position[i], t0)
     s = carry(s, u)
     if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
-        s = wind_tilt(s, ws, wind, launch)
+        s = wind_tilt(s, ws, wind, launch, bodies.variety[i])
     return s
 
 
@@ -2083,7 +2097,7 @@ def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mo
                 u = u * wind_exposure(colliders, bodies.position[i])  # a roof's wind shadow
             s = carry(s, u)
             if wind.mean_speed > 0.0 and wind.noise_amplitude != 0.0:
-                s = wind_tilt(s, ws, wind, launch)
+                s = wind_tilt(s, ws, wind, launch, bodies.variety[i])
         st = finish_step(s, i, flags_in, bodies, consts, wind, launch, colliders)
     # a settling body's pose, written at one place (the settle's code is inlined once)
     if st.flags != 0:
@@ -2427,7 +2441,7 @@ def gather_rows(
 
 #: gather_rows for the dtypes of the Model's per-body arrays, declared with the module (an
 #: overload first made at a launch marks the module changed: rebuilt, and loaded again, once per dtype)
-GATHER_DTYPES = (wp.int32, wp.float32, wp.uint8, wp.vec2, wp.vec3, wp.vec4, BodyMotion)
+GATHER_DTYPES = (wp.int32, wp.float32, wp.uint8, wp.vec2, wp.vec3, wp.vec4, BodyMotion, BodyVariety)
 for _dtype in GATHER_DTYPES:
     wp.overload(gather_rows, {"rows_in": wp.array(dtype=_dtype), "order": wp.array(dtype=wp.int64),
                               "rows_out": wp.array(dtype=_dtype)})

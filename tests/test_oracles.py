@@ -153,7 +153,7 @@ def test_release_takes_its_choices_from_the_body_stream_in_order(database, devic
     c = np.array([params.deviation[Motion(s).name] for s in state])
     amp = np.where(np.isin(state, PLANAR_MOTIONS), r, c) * ell
     amp *= np.exp(params.segment_amplitude_sigma * normal * np.sin(2 * np.pi * u[:, 9]))
-    amp *= model.values("variety")[:, 0]  # the body's own amplitude factor
+    amp *= model.values("amplitude")  # the body's own amplitude factor
     np.testing.assert_allclose(sim.body_values("amplitude"), amp, rtol=2e-5)
     assert len(set(state)) == MOTION_COUNT
 

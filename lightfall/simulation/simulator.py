@@ -144,16 +144,22 @@ def body_inputs(*, speed, omega=None, chord=None, regime, release_time=None, rel
 def pack_bodies(inputs: dict) -> dict:
     """The Model's per-body arrays on the host from :func:`body_inputs`: ``body_<name>`` in the
     dtypes of :data:`lightfall.simulation.types.MODEL_BODY_FIELDS` (float32, int32; positions
-    (N, 3); the motion record a NumPy structured array of lightfall.kernels.motion.BodyMotion)."""
+    (N, 3); the motion and variety records NumPy structured arrays of
+    lightfall.kernels.motion.BodyMotion, BodyVariety)."""
     n = len(inputs["speed"])
+    # the body's factors (amplitude, bank, lean, lean axis; body_variety), each in its record
+    variety = np.broadcast_to(inputs["variety"] if "variety" in inputs else np.float32([1.0, 1.0, 1.0, 0.0]), (n, 4))
     motion = np.zeros(n, dtype=kmotion.BodyMotion.numpy_dtype())
     motion["speed"] = inputs["speed"]
     motion["omega"] = inputs["omega"]
     motion["drift"] = inputs["drift"] if "drift" in inputs else 0.0
-    motion["variety"] = inputs["variety"] if "variety" in inputs else np.float32([1.0, 1.0, 1.0, 0.0])
+    motion["bank"] = variety[:, 1]
+    factors = np.zeros(n, dtype=kmotion.BodyVariety.numpy_dtype())
+    factors["amplitude"], factors["lean"], factors["lean_axis"] = variety[:, 0], variety[:, 2], variety[:, 3]
     return dict(
         body_id=inputs["body_id"].astype(np.int32),
         body_motion=motion,
+        body_variety=factors,
         body_regime=inputs["regime"].astype(np.int32),
         body_release_time=inputs["release_time"].astype(np.float32),
         body_release_position=inputs["release_position"].astype(np.float32),

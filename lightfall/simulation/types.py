@@ -13,13 +13,13 @@ import warp as wp
 from pydantic import field_validator, model_validator
 
 from lightfall.kernels.flags import BodyFlags
-from lightfall.kernels.motion import (BodyMotion, Database, MotionConstants, OffsetRecord, PendingRecord, SegmentRecord,
+from lightfall.kernels.motion import (BodyMotion, BodyVariety, Database, MotionConstants, OffsetRecord, PendingRecord, SegmentRecord,
                                       SpliceRecord)
 from lightfall.validation import config_dataclass, fail
 
 #: dtypes of the Model's per-body arrays (for memory estimates).
 MODEL_BODY_FIELDS = {
-    "body_id": wp.int32, "body_motion": BodyMotion, "body_regime": wp.int32,
+    "body_id": wp.int32, "body_motion": BodyMotion, "body_variety": BodyVariety, "body_regime": wp.int32,
     "body_release_time": wp.float32, "body_release_position": wp.vec3, "body_half_size": wp.vec2,
     "body_outline": wp.uint8,
     "body_episode": wp.vec2,  # intermittent regimes (lightfall.physics.regimes)
@@ -37,16 +37,20 @@ class Model:
     device: object
     #: Global body id (N,) int32: seeds the body's random stream (scene seed, body id).
     body_id: wp.array
-    #: The body's motion constants (N,) lightfall.kernels.motion.BodyMotion, 32 B a body, one
-    #: record (:meth:`values` reads one field): speed (float32, m/s: the terminal descent speed
-    #: U, Eq. 3), omega (float32, rad/s: the angular frequency Omega = C_Omega U / L), drift
-    #: (float32, m/s, signed: in PF segments the body drifts at this speed along its plane of
-    #: flutter, + along the plane's azimuth, so that its zigzag is not symmetric about a vertical
-    #: line; 0 with variety off) and variety (vec4: the body's own motion factors, amplitude
-    #: (glide length, Eq. 7's A_e), bank (TH, PS) and wind lean on W (Eq. 19), dimensionless, and
-    #: the lean axis' turn about z, rad; (1, 1, 1, 0) with variety off;
-    #: lightfall.simulation.simulator.body_variety).
+    #: What every step reads of the body's own constants (N,) lightfall.kernels.motion.BodyMotion,
+    #: 16 B a body, one record (:meth:`values` reads one field): speed (float32, m/s: the
+    #: terminal descent speed U, Eq. 3), omega (float32, rad/s: the angular frequency
+    #: Omega = C_Omega U / L), drift (float32, m/s, signed: in PF segments the body drifts at
+    #: this speed along its plane of flutter, + along the plane's azimuth, so that its zigzag is
+    #: not symmetric about a vertical line; 0 with variety off) and bank (float32: its bank
+    #: factor in TH and PS, dimensionless; 1 with variety off).
     body_motion: wp.array
+    #: The rest of the body's own factors (N,) lightfall.kernels.motion.BodyVariety, 16 B a body,
+    #: read by a splice and in the wind (:meth:`values` reads one field): amplitude (glide
+    #: length, Eq. 7's A_e) and lean (on the wind's lean W, Eq. 19), dimensionless, and
+    #: lean_axis (rad: the lean axis' turn about z); (1, 1, 0) with variety off
+    #: (lightfall.simulation.simulator.body_variety).
+    body_variety: wp.array
     #: Main regime k (N,) int32, 1..6 (phase diagram or override).
     body_regime: wp.array
     #: Release time (N,) float32, s.
@@ -82,9 +86,11 @@ class Model:
 
     def values(self, name: str) -> np.ndarray:
         """Per-body field ``name`` on the host, bodies in the model's slots: a ``body_<name>``
-        array, or a field of the motion record (:attr:`body_motion`: speed, omega, drift, variety)."""
-        if name in BodyMotion.vars:
-            return np.ascontiguousarray(self.body_motion.numpy()[name])
+        array, or a field of the motion record (:attr:`body_motion`: speed, omega, drift, bank)
+        or the variety record (:attr:`body_variety`: amplitude, lean, lean_axis)."""
+        for record, dtype in (("body_motion", BodyMotion), ("body_variety", BodyVariety)):
+            if name in dtype.vars:
+                return np.ascontiguousarray(getattr(self, record).numpy()[name])
         return getattr(self, f"body_{name}").numpy()
 
 
@@ -200,10 +206,11 @@ REGISTERS_PER_MULTIPROCESSOR = 65536
 UNCAPPED_REGISTERS = 255
 #: Registers per thread of each queued launch's kernel, uncapped, on sm_90 (NVRTC, fast math;
 #: docs/performance.md, "What the kernels compile to"): the splices' kernel in still air and in
-#: the grid's wind, the larger of the flat ground's and the shot's (120 / 122; 153 / 162: the
-#: shot's samples a wind volume too), the rest's at the compiler's limit. They size the queued launches
+#: the grid's wind, the larger of the flat ground's and the shot's (120 / 124; 156 / 160: the
+#: shot's samples a wind volume too), the rest's at the compiler's limit, the split "ahead"'s
+#: splices committed (104). They size the queued launches
 #: (:func:`queued_launch`), which loop over a queue whose length only the device knows.
-QUEUED_REGISTERS = {"spliced": 122, "spliced_wind": 162, "queued": UNCAPPED_REGISTERS, "ahead": 96}
+QUEUED_REGISTERS = {"spliced": 124, "spliced_wind": 160, "queued": UNCAPPED_REGISTERS, "ahead": 104}
 
 
 def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple[int, int]:
@@ -239,9 +246,9 @@ DEFAULT_SPLITS = {False: "none", True: "queue"}
 #: behind; the windy splices' kernel has 156 registers against the rest's 255).
 DEFAULT_WIND_SPLIT = "splice"
 #: The register cap of the split "ahead"'s common kernel in still air where
-#: LaunchOptions.max_registers is None: uncapped it takes 88 registers on sm_90 (two blocks of
+#: LaunchOptions.max_registers is None: uncapped it takes 90 registers on sm_90 (two blocks of
 #: 256 threads a multiprocessor), at 80 three and no local memory (benchmarks/kernel_build.py;
-#: docs/performance.md, "Splices ahead"); in wind (115, two blocks either way) and the other
+#: docs/performance.md, "Splices ahead"); in wind (122, two blocks either way) and the other
 #: launches uncapped.
 AHEAD_REGISTER_CAP = 80
 #: The ways of LaunchOptions.split.
