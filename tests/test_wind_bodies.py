@@ -396,23 +396,23 @@ def test_launch_options_do_not_change_cpu_results(database, device):
         Simulator(model, options="fast")
 
 
-def test_splices_ahead_give_the_one_launch_results(database, device):
+def test_splices_ahead_give_the_one_launch_results(database, device, monkeypatch):
     """LaunchOptions.split "ahead" commits the splices the step before found due at the step's
     start (lightfall.kernels.motion.splice_ahead) and the common kernel ends their steps: the
     one launch's bodies bit for bit on the CPU, through intermittent bodies' flutter and tumble
-    episodes, segments shorter than a step (a few splices in one), and motion samples between
-    frames (Simulator.sample_ahead, whose probe steps of another length take the same queue:
-    a hint, checked again). Almost every splice is committed ahead: the rest's queue keeps the
-    few other steps."""
+    episodes, segments shorter than a step (a few splices in one), motion samples between
+    frames (Simulator.sample_ahead: its probe's steps, of another length, queue their own due
+    splices) and the bodies split over three CPU threads. Almost every splice is committed
+    ahead: the rest's queue keeps the few other steps."""
     n = 200
-    rng = np.random.default_rng(8)
     episode = np.where(np.arange(n)[:, None] % 3 == 0, [[0.3, 0.4]], [[0.0, 0.0]])
+    monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", 50)  # (three ranges of the 200 on the CPU)
     runs, queued = [], []
-    for split in ("none", "ahead"):
-        model = build_model(speed=rng.uniform(0.4, 1.5, n) * 0 + np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY),
+    for split, threads in (("none", 1), ("ahead", 1), ("ahead", 3)):
+        model = build_model(speed=np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY),
                             regime=np.arange(n) % 6 + 1, release_position=np.tile([0.0, 0.0, 30.0], (n, 1)),
                             episode=episode, database=database, seed=21, device=device)
-        sim = Simulator(model, fps=12, substeps=1, options=LaunchOptions(split=split))
+        sim = Simulator(model, fps=12, substeps=1, options=LaunchOptions(split=split), cpu_threads=threads)
         frames, counts = [], []
         for f in range(40):
             sim.step()
@@ -420,15 +420,16 @@ def test_splices_ahead_give_the_one_launch_results(database, device):
             if f % 5 == 4:
                 frames.extend(sim.sample_ahead([0.25, 0.5]))
             if sim._queues:
-                counts.append(int(sim._queues[0][1].numpy()[:2].sum()))
+                counts.append(int(sim._queues[0][1].numpy().sum()))
         runs.append(frames)
         queued.append(counts)
-    for a, b in zip(*runs):
-        for name in ("position", "orientation", "velocity", "angular_velocity", "motion"):
-            if wp.get_device(device).is_cpu:
-                assert np.array_equal(getattr(a, name), getattr(b, name)), name
-            else:  # (other kernels: other FMA contractions)
-                np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=1e-2, err_msg=name)
+    for a, *others in zip(*runs):
+        for b in others:
+            for name in ("position", "orientation", "velocity", "angular_velocity", "motion"):
+                if wp.get_device(device).is_cpu:
+                    assert np.array_equal(getattr(a, name), getattr(b, name)), name
+                else:  # (other kernels: other FMA contractions)
+                    np.testing.assert_allclose(getattr(b, name), getattr(a, name), rtol=0, atol=1e-2, err_msg=name)
     # at 12 fps about a third of the bodies splice a step (some twice): all but a few ahead
     assert np.mean(queued[1][5:]) < 0.05 * n, queued[1]
 

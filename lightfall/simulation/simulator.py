@@ -586,7 +586,8 @@ class Simulator:
         if parts[0] == "ahead":
             self._ahead = (kmotion.advance_kernel(options.fast_math, options.rest_register_cap(self.shot), self.shot,
                                                   "ahead"),
-                           queued_launch(QUEUED_REGISTERS["ahead"], options.block_dim,
+                           queued_launch(min(QUEUED_REGISTERS["ahead"], options.rest_register_cap(self.shot)
+                                             or QUEUED_REGISTERS["ahead"]), options.block_dim,
                                          self.device.sm_count if self.device.is_cuda else 1),
                            {probe: (wp.zeros(model.body_count, dtype=wp.int32, device=self.device),
                                     wp.zeros(2 * max(len(self._ranges), 1), dtype=wp.int32, device=self.device))
