@@ -83,12 +83,16 @@ def main(argv=None) -> int:
     if args.timing and sim._queues:
         # what each queued launch takes a step: its two counts (lightfall.kernels.motion.enqueue:
         # the steps near a mesh or settling, the rest), frame by frame over as many more frames
-        counts = []
+        counts, ahead = [], []
         for _ in range(args.frames):
             sim.run(1)
             counts.append([queued.numpy().reshape(-1, 2).sum(axis=0) for _, queued in sim._queues])
+            if sim._ahead is not None:  # the split "ahead": the splices queued for the next step's start
+                ahead.append(sim._ahead[2][False][1].numpy().reshape(-1, 2)[:, 0].sum())
         for k, c in enumerate(np.mean(counts, axis=0)):
             print(f"profile_advance timing: queue {k + 1}: {c[0] + c[1]:.0f} bodies a step, {c[1]:.0f} of them near a mesh")
+        if ahead:
+            print(f"profile_advance timing: splices ahead: {np.mean(ahead):.0f} bodies a step")
     # warps of 32 consecutive slots that hold both planar (PT, TC, PF) and Eq. 7 (SD, TH, PS)
     # bodies: those run both branches of the still-air path
     state = sim.state.markov_state()
