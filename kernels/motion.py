@@ -1974,7 +1974,20 @@ def enqueue_ahead(ahead: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int3
 
 
 @wp.func
-def splice_ahead(i: int, flags: int, bodies: Bodies, db: Database, consts: MotionConstants, launch: Launch):
+def queue_due(i: int, bodies: Bodies, db: Database, launch: Launch, ahead: wp.array(dtype=wp.int32),
+              count: wp.array(dtype=wp.int32)):
+    """After its step in the rest's launch, body ``i`` queued for the next step's
+    :func:`splice_ahead` where it flies on and its next step ends its segment (as that loads it)."""
+    flags = bodies.flags[i]
+    if (flags & FLYING_MASK) == FLAG_RELEASED:
+        s = load_step(i, flags, launch.dt, bodies, db)
+        if s.tau >= s.dur:
+            enqueue_ahead(ahead, count, i, STEP_WRITTEN_DUE)
+
+
+@wp.func
+def splice_ahead(i: int, flags: int, bodies: Bodies, db: Database, consts: MotionConstants, launch: Launch,
+                 colliders: Any, pile: PileInput):
     """At the step's start, body ``i``'s splices in the step, committed (the split "ahead", flat
     ground): a flying body whose segment ends in the step splices as :func:`segment_step` would
     (the same code, the same order), stores the segment it is left in (:func:`store_splices`)
@@ -1982,9 +1995,12 @@ def splice_ahead(i: int, flags: int, bodies: Bodies, db: Database, consts: Motio
     (:func:`load_step`) ends the step in the common kernel, written in order with every other
     body's, and the splicing bodies, scattered, read and write only their records here: the
     same results. A splice depends only on the segment that ends, never on the wind or the
-    ground. A body not flying, or whose segment does not end in the step, or with more
+    ground. A body not flying, near a moving collider of a pile (which may knock it on before
+    its path: :func:`advance_rest`), whose segment does not end in the step, or with more
     splices than a step takes (MAX_SPLICES_PER_STEP), is left as it is."""
     if (flags & FLYING_MASK) != FLAG_RELEASED:
+        return
+    if pile.records.shape[0] > 0 and near_moving(colliders, bodies.position[i], 0.2):
         return
     s = load_step(i, flags, launch.dt, bodies, db)
     if s.tau < s.dur:
@@ -2181,13 +2197,13 @@ def _advance_flying_queue_wind(bodies: Bodies, db: Database, consts: MotionConst
 def _advance_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                    pile: PileInput, ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32),
                    stride: int):
-    """The split "ahead"'s first launch (flat ground): the splices the step before queued
+    """The split "ahead"'s first launch: the splices the step before queued
     (:func:`enqueue_ahead`), committed (:func:`splice_ahead`), ``stride`` threads in turn."""
     j = wp.tid()
     count = ahead_count[0]
     while j < count:
         i = ahead[j]
-        splice_ahead(i, bodies.flags[i], bodies, db, consts, launch)
+        splice_ahead(i, bodies.flags[i], bodies, db, consts, launch, NoColliders(), pile)
         j += stride
 
 
@@ -2277,11 +2293,7 @@ def _advance_queued_ahead(bodies: Bodies, db: Database, consts: MotionConstants,
         i = queued_body(queue, queued, j)
         advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
                      SplicesAhead())
-        flags = bodies.flags[i]
-        if (flags & FLYING_MASK) == FLAG_RELEASED:
-            s = load_step(i, flags, launch.dt, bodies, db)  # (as the next step's splice_ahead loads it)
-            if s.tau >= s.dur:
-                enqueue_ahead(ahead, ahead_count, i, STEP_WRITTEN_DUE)
+        queue_due(i, bodies, db, launch, ahead, ahead_count)
         j += stride
 
 
@@ -2360,6 +2372,58 @@ def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
         j += stride
 
 
+def _advance_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                        pile: PileInput, colliders: Colliders, volume: VolumeWind, ahead: wp.array(dtype=wp.int32),
+                        ahead_count: wp.array(dtype=wp.int32), stride: int):
+    """:func:`_advance_ahead` inside the user's shot (a splice needs no mesh: the same code)."""
+    j = wp.tid()
+    count = ahead_count[0]
+    while j < count:
+        i = ahead[j]
+        splice_ahead(i, bodies.flags[i], bodies, db, consts, launch, colliders, pile)
+        j += stride
+
+
+def _advance_flying_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                               launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
+                               queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
+                               ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
+    """:func:`_advance_flying_ahead` inside the user's shot (the common step of a body clear of
+    every mesh, the rest queued as :func:`_advance_flying_queue_shot` queues them)."""
+    i = wp.tid()
+    left = STEP_LEFT
+    if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
+        left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
+                           SplicesAhead())
+    enqueue(queue, queued, i, left)
+    enqueue_ahead(ahead, ahead_count, i, left)
+
+
+def _advance_flying_ahead_shot_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                                    launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
+                                    queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
+                                    ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
+    """The same in the grid's wind (and a wind volume)."""
+    i = wp.tid()
+    left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead())
+    enqueue(queue, queued, i, left)
+    enqueue_ahead(ahead, ahead_count, i, left)
+
+
+def _advance_queued_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                               launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
+                               queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), stride: int,
+                               ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
+    """:func:`_advance_queued_ahead` inside the user's shot."""
+    j = wp.tid()
+    count = queued_count(queued)
+    while j < count:
+        i = queued_body(queue, queued, j)
+        advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead())
+        queue_due(i, bodies, db, launch, ahead, ahead_count)
+        j += stride
+
+
 #: The parts of the flat step a kernel of :func:`advance_kernel` runs: the whole step, or a
 #: split step's launches (lightfall.simulation.types.LaunchOptions.split): marked in the flags,
 #: queued, or queued twice (the splices apart); ``"<part>_wind"`` a queued split's launch with the
@@ -2369,11 +2433,12 @@ ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred":
                  "spliced": _advance_spliced, "spliced_wind": _advance_spliced_wind, "queued": _advance_queued,
                  "ahead": _advance_ahead, "flying_ahead": _advance_flying_ahead,
                  "flying_ahead_wind": _advance_flying_ahead_wind, "queued_ahead": _advance_queued_ahead}
-#: The same inside the user's shot: the whole step, or queued.
+#: The same inside the user's shot: the whole step, or queued (the splices apart, or ahead).
 SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queue_shot,
               "flying_queue_wind": _advance_flying_queue_shot_wind,
               "spliced": _advance_spliced_shot, "spliced_wind": _advance_spliced_shot_wind,
-              "queued": _advance_queued_shot}
+              "queued": _advance_queued_shot, "ahead": _advance_ahead_shot, "flying_ahead": _advance_flying_ahead_shot,
+              "flying_ahead_wind": _advance_flying_ahead_shot_wind, "queued_ahead": _advance_queued_ahead_shot}
 #: The kernels (parts) of each LaunchOptions.split, launched in this order.
 SPLIT_PARTS = {"none": ("step",), "mark": ("flying", "deferred"), "queue": ("flying_queue", "queued"),
                "splice": ("flying_queue", "spliced", "queued"), "ahead": ("ahead", "flying_ahead", "queued_ahead")}

@@ -84,14 +84,16 @@ def test_shot_common_step_kernel_is_small_for_sm90():
 
 
 def test_splices_ahead_kernels_compile_small_for_sm90():
-    """The split "ahead" (LaunchOptions.split): its common kernel, where the bodies whose
-    splices were committed end their steps too, at AHEAD_REGISTER_CAP keeps no local memory
-    (three blocks of 256 threads a multiprocessor); its first launch, the splices committed,
-    keeps none either and stays within the registers that size its launch (QUEUED_REGISTERS)."""
+    """The split "ahead" (LaunchOptions.split): its common kernel on the flat ground, where the
+    bodies whose splices were committed end their steps too, at AHEAD_REGISTER_CAP keeps no
+    local memory (three blocks of 256 threads a multiprocessor); its first launch, the splices
+    committed, flat and in a shot, keeps none either and stays within the registers that size
+    its launch (QUEUED_REGISTERS)."""
     from lightfall.simulation.types import AHEAD_REGISTER_CAP
 
     wp.init()
     common = build(LaunchOptions(split="ahead", max_registers=AHEAD_REGISTER_CAP), 90, False, "flying_ahead")
     assert common["registers"] <= AHEAD_REGISTER_CAP and common["local_bytes"] == 0, common
-    first = build(LaunchOptions(split="ahead"), 90, False, "ahead")
-    assert first["local_bytes"] == 0 and first["registers"] <= QUEUED_REGISTERS["ahead"], first
+    for shot in (False, True):
+        first = build(LaunchOptions(split="ahead"), 90, shot, "ahead")
+        assert first["local_bytes"] == 0 and first["registers"] <= QUEUED_REGISTERS["ahead"], (shot, first)

@@ -149,7 +149,7 @@ def test_queued_step_with_a_pile_and_a_moving_box_gives_the_one_launch_pile(tmp_
                         extra=f'[[collider]]\nasset = "{tmp_path / "box.usda"}"\n')
     scene = parse_scene(tomllib.loads(text), source=str(tmp_path / "queued.toml"))
     runs = []
-    for split in ("none", "queue", "splice"):
+    for split in ("none", "queue", "splice", "ahead"):
         monkeypatch.setitem(types.DEFAULT_SPLITS, wp.get_device(device).is_cuda, split)
         sim = scene_simulator(scene, device=device, database=database)
         assert (len(sim._advance) > 1) == (split != "none")

@@ -253,7 +253,8 @@ def assert_same_runs(runs, device):
 def test_queued_shot_step_gives_the_one_launch_results(database, device):
     """A shot's step split in two (LaunchOptions.split "queue": the common step of the bodies
     clear of every mesh by its bounding box and height bound, then the rest queued: near a
-    surface, touching down, settling; "splice": the clear bodies' splices queued apart) gives the one launch's bodies: bit for bit on the CPU,
+    surface, touching down, settling; "splice": the clear bodies' splices queued apart;
+    "ahead": the splices committed at the step's start, the common step ending them) gives the one launch's bodies: bit for bit on the CPU,
     with the queue taken by many threads or by seven in turn, through flight, touchdowns on
     the terrain and the bench, settles and rest; on a GPU the kernels are compiled apart (other
     FMA contractions): within float32 rounding. While the bodies fly high most of them take
@@ -264,10 +265,14 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
     cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
     cs.add(*box((-0.5, -0.5, 0.4), (0.5, 0.5, 0.8)), device=device)
     runs, queued_high, near = [], [], []
-    for split, threads in (("none", None), ("queue", None), ("queue", 7), ("splice", None), ("splice", 7)):
+    for split, threads in (("none", None), ("queue", None), ("queue", 7), ("splice", None), ("splice", 7),
+                           ("ahead", None), ("ahead", 7)):
         _, sim = drop(database, device, cs, n=90, seconds=0.0, options=LaunchOptions(split=split))
         if threads is not None:
             sim._queue_threads = [(block, threads) for block, _ in sim._queue_threads]
+            if sim._ahead is not None:
+                kernel, (block, _), queues = sim._ahead
+                sim._ahead = (kernel, (block, threads), queues)
         frames = []
         for k in range(100):  # 4.2 s: they fall 2-3 m, touch down, settle and rest
             sim.step()
@@ -297,7 +302,7 @@ def test_queued_shot_step_in_a_volume_gives_the_one_launch_results(tmp_path, dat
     cs = ColliderSet()
     cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
     runs, queued_high = [], []
-    for split in ("none", "queue", "splice"):
+    for split in ("none", "queue", "splice", "ahead"):
         _, sim = drop(database, device, cs, n=60, height=4.0, seconds=0.0, wind_volume=wv,
                       options=LaunchOptions(split=split))
         frames = []

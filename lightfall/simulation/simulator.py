@@ -533,9 +533,9 @@ class Simulator:
             self.wind_input.drag_lag = 1.0 / model.constants.gravity  # each body's own lag U / g to the wind
         if wind is not None:
             wind.advance(1.0 / self.fps)  # the shared grid holds each frame's end; grid_now its start
-        # the split "ahead" (flat ground only) keeps the rest of a step whose splices it committed
-        ahead = (colliders is None and wind_volume is None
-                 and options.step_split(self.device.is_cuda, wind is not None, False) == "ahead")
+        # the split "ahead" keeps the rest of a step whose splices it committed
+        ahead = options.step_split(self.device.is_cuda, wind is not None,
+                                   colliders is not None or wind_volume is not None) == "ahead"
         self.state = State.allocate(model.body_count, self.device, pending=ahead)
         self.frame = 0
         self._ranges = [(0, model.body_count)]
@@ -570,8 +570,8 @@ class Simulator:
         # the step's kernels, launched one after the other (two: the split step; a shot's is
         # queued or one launch)
         split = options.step_split(self.device.is_cuda, wind is not None, self.shot)
-        if self.shot:  # (the marked split is the one launch in a shot; the splices ahead the queue)
-            split = {"mark": "none", "ahead": "queue"}.get(split, split)
+        if self.shot and split == "mark":  # (the marked split is the one launch in a shot)
+            split = "none"
         parts = kmotion.SPLIT_PARTS[split]
         if wind is not None or wind_volume is not None:
             # the common step's kernel with the wind's code, which samples a wind volume too
@@ -593,8 +593,8 @@ class Simulator:
                                     wp.zeros(2 * max(len(self._ranges), 1), dtype=wp.int32, device=self.device))
                             for probe in (False, True)})
             parts = parts[1:]
-            if options.max_registers is None and wind is None:
-                cap = AHEAD_REGISTER_CAP  # its common kernel in still air, where spliced bodies end their steps too
+            if options.max_registers is None and wind is None and not self.shot:
+                cap = AHEAD_REGISTER_CAP  # its common kernel on the flat ground in still air, where spliced bodies end their steps too
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else options.rest_register_cap(self.shot),
                                                 self.shot, part) for k, part in enumerate(parts)]
         # a queued split's queues of body indices and their two counts a CPU range (the steps

@@ -208,9 +208,9 @@ UNCAPPED_REGISTERS = 255
 #: docs/performance.md, "What the kernels compile to"): the splices' kernel in still air and in
 #: the grid's wind, the larger of the flat ground's and the shot's (120 / 124; 156 / 160: the
 #: shot's samples a wind volume too), the rest's at the compiler's limit, the split "ahead"'s
-#: splices committed (104). They size the queued launches
+#: splices committed (104 / 105). They size the queued launches
 #: (:func:`queued_launch`), which loop over a queue whose length only the device knows.
-QUEUED_REGISTERS = {"spliced": 124, "spliced_wind": 160, "queued": UNCAPPED_REGISTERS, "ahead": 104}
+QUEUED_REGISTERS = {"spliced": 124, "spliced_wind": 160, "queued": UNCAPPED_REGISTERS, "ahead": 105}
 
 
 def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple[int, int]:
@@ -245,11 +245,11 @@ DEFAULT_SPLITS = {False: "none", True: "queue"}
 #: a splice": 5-6 % over "queue" on an H200 at two revisions, where in still air it is 1-2 %
 #: behind; the windy splices' kernel has 156 registers against the rest's 255).
 DEFAULT_WIND_SPLIT = "splice"
-#: The register cap of the split "ahead"'s common kernel in still air where
+#: The register cap of the split "ahead"'s common kernel on the flat ground in still air where
 #: LaunchOptions.max_registers is None: uncapped it takes 90 registers on sm_90 (two blocks of
 #: 256 threads a multiprocessor), at 80 three and no local memory (benchmarks/kernel_build.py;
-#: docs/performance.md, "Splices ahead"); in wind (122, two blocks either way) and the other
-#: launches uncapped.
+#: docs/performance.md, "Splices ahead"); in wind (122, two blocks either way), in a shot (84;
+#: at 80 it would spill) and the other launches uncapped.
 AHEAD_REGISTER_CAP = 80
 #: The ways of LaunchOptions.split.
 SPLITS = ("none", "mark", "queue", "splice", "ahead")
@@ -288,8 +288,8 @@ class LaunchOptions:
     #: rest queued; ``"none"`` one launch, the common step first; None: the device's default
     #: (:data:`DEFAULT_SPLITS`; on a GPU in the grid's wind over the flat ground
     #: :data:`DEFAULT_WIND_SPLIT`). Same results every way (also on the CPU, which honours it);
-    #: in a shot (meshes or a wind volume) the common step is a body clear of every mesh,
-    #: ``"mark"`` takes one launch and ``"ahead"`` the queue.
+    #: in a shot (meshes or a wind volume) the common step is a body clear of every mesh and
+    #: ``"mark"`` takes one launch.
     split: str | None = None
     #: Register cap of a split step's later launches (the rare steps), 0 for none; None: the
     #: first launch's (:meth:`register_cap`).
