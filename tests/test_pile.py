@@ -150,7 +150,7 @@ def test_queued_step_with_a_pile_and_a_moving_box_gives_the_one_launch_pile(tmp_
     scene = parse_scene(tomllib.loads(text), source=str(tmp_path / "queued.toml"))
     runs = []
     for split in ("none", "queue", "splice", "ahead"):
-        monkeypatch.setitem(types.DEFAULT_SPLITS, wp.get_device(device).is_cuda, split)
+        monkeypatch.setitem(types.DEFAULT_SHOT_SPLITS, wp.get_device(device).is_cuda, split)  # (a collider: a shot)
         sim = scene_simulator(scene, device=device, database=database)
         assert (len(sim._advance) > 1) == (split != "none")
         frames = []

@@ -240,6 +240,12 @@ DEFAULT_REGISTER_CAPS = {False: 0, True: 0}
 #: clear of every mesh, a 72-register kernel beside the shot's 255 with its query stacks; the
 #: CPU's threads gain nothing from a second launch.
 DEFAULT_SPLITS = {False: "none", True: "queue"}
+#: LaunchOptions.split by default in a shot (meshes or a wind volume; False: the CPU, True: a
+#: GPU): the common step apart on the CPU too, where the one launch runs every body through the
+#: shot's whole step (over the shot benchmark's terrain, volume and neither, 20 000 bodies, the
+#: CPU takes 1.3-1.5x the one launch's body-steps a second under "queue":
+#: benchmarks/results/cpu-shot-splits.md).
+DEFAULT_SHOT_SPLITS = {False: "queue", True: "queue"}
 #: LaunchOptions.split by default on a GPU in the grid's wind over the flat ground: the
 #: splices in a launch of their own too (docs/performance.md, "The splices apart, and one record
 #: a splice": 5-6 % over "queue" on an H200 at two revisions, where in still air it is 1-2 %
@@ -286,8 +292,8 @@ class LaunchOptions:
     #: the splicing bodies read and write only their records), then the common step over every
     #: body, the spliced ones among them, writing every flying body's step in order, then the
     #: rest queued; ``"none"`` one launch, the common step first; None: the device's default
-    #: (:data:`DEFAULT_SPLITS`; on a GPU in the grid's wind over the flat ground
-    #: :data:`DEFAULT_WIND_SPLIT`). Same results every way (also on the CPU, which honours it);
+    #: (:data:`DEFAULT_SPLITS`; in a shot :data:`DEFAULT_SHOT_SPLITS`; on a GPU in the grid's
+    #: wind over the flat ground :data:`DEFAULT_WIND_SPLIT`). Same results every way (also on the CPU, which honours it);
     #: in a shot (meshes or a wind volume) the common step is a body clear of every mesh and
     #: ``"mark"`` takes one launch.
     split: str | None = None
@@ -326,11 +332,13 @@ class LaunchOptions:
     def step_split(self, cuda: bool, wind: bool = False, shot: bool = False) -> str:
         """The split the step takes on a GPU (``cuda``) or the CPU, in the grid's ``wind`` or
         not, in a ``shot`` or over the flat ground: ``split``, or for None
-        :data:`DEFAULT_SPLITS`'s (:data:`DEFAULT_WIND_SPLIT` on a GPU in wind over the flat
-        ground)."""
+        :data:`DEFAULT_SPLITS`'s (:data:`DEFAULT_SHOT_SPLITS`'s in a shot,
+        :data:`DEFAULT_WIND_SPLIT` on a GPU in wind over the flat ground)."""
         if self.split is not None:
             return self.split
-        if cuda and wind and not shot:
+        if shot:
+            return DEFAULT_SHOT_SPLITS[bool(cuda)]
+        if cuda and wind:
             return DEFAULT_WIND_SPLIT
         return DEFAULT_SPLITS[bool(cuda)]
 
