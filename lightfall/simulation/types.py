@@ -234,16 +234,16 @@ def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple
 #: True: the shot's): none, the compiler's choice (docs/performance.md, "Register cap"): the
 #: split step's common kernel takes 69 registers on its own, and a cap on the rest spills.
 DEFAULT_REGISTER_CAPS = {False: 0, True: 0}
-#: LaunchOptions.split by default (False: the CPU, True: a GPU): the GPU runs the common step
-#: as a kernel of its own, then the rest over a queue (docs/performance.md, "The common step on
-#: its own": 2.2x the one launch on an H100, flat ground); in a shot the common step is a body
-#: clear of every mesh, a 72-register kernel beside the shot's 255 with its query stacks; the
-#: CPU's threads gain nothing from a second launch.
+#: LaunchOptions.split by default over the flat ground (False: the CPU, True: a GPU): the GPU
+#: runs the common step as a kernel of its own, then the rest over a queue (docs/performance.md,
+#: "The common step on its own": 2.2x the one launch on an H100); the CPU's threads gain
+#: nothing from a second launch there.
 DEFAULT_SPLITS = {False: "none", True: "queue"}
 #: LaunchOptions.split by default in a shot (meshes or a wind volume; False: the CPU, True: a
-#: GPU): the common step apart on the CPU too, where the one launch runs every body through the
-#: shot's whole step (over the shot benchmark's terrain, volume and neither, 20 000 bodies, the
-#: CPU takes 1.3-1.5x the one launch's body-steps a second under "queue":
+#: GPU): the common step (a body clear of every mesh: a 72-register kernel beside the shot's 255
+#: with its query stacks) apart, on the CPU too, where the one launch runs every body through
+#: the shot's whole step (over the shot benchmark's terrain, volume and neither, 20 000 bodies,
+#: the CPU takes 1.3-1.5x the one launch's body-steps a second under "queue":
 #: benchmarks/results/cpu-shot-splits.md).
 DEFAULT_SHOT_SPLITS = {False: "queue", True: "queue"}
 #: LaunchOptions.split by default on a GPU in the grid's wind over the flat ground: the
