@@ -533,10 +533,15 @@ class Simulator:
             self.wind_input.drag_lag = 1.0 / model.constants.gravity  # each body's own lag U / g to the wind
         if wind is not None:
             wind.advance(1.0 / self.fps)  # the shared grid holds each frame's end; grid_now its start
-        # the split "ahead" keeps the rest of a step whose splices it committed
-        ahead = options.step_split(self.device.is_cuda, wind is not None,
-                                   colliders is not None or wind_volume is not None) == "ahead"
-        self.state = State.allocate(model.body_count, self.device, pending=ahead)
+        #: The user's meshes or wind volume: the advance kernel's shot variant (else the flat ground's).
+        self.shot = colliders is not None or wind_volume is not None
+        # the step's kernels, launched one after the other (two: the split step; a shot's is
+        # queued or one launch)
+        split = options.step_split(self.device.is_cuda, wind is not None, self.shot)
+        if self.shot and split == "mark":  # (the marked split is the one launch in a shot)
+            split = "none"
+        # (the split "ahead" keeps the rest of a step whose splices it committed)
+        self.state = State.allocate(model.body_count, self.device, pending=split == "ahead")
         self.frame = 0
         self._ranges = [(0, model.body_count)]
         self._pool = None
@@ -559,19 +564,12 @@ class Simulator:
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
         #: How the GPU builds and launches the advance kernel (fixed at construction).
         self.options = options
-        #: The user's meshes or wind volume: the advance kernel's shot variant (else the flat ground's).
-        self.shot = colliders is not None or wind_volume is not None
         cap = options.register_cap(self.shot)
         uncapped = not cap or not options.rest_register_cap(self.shot)  # a launch of the step uncapped
         if self.shot and self.device.is_cuda and uncapped and options.block_dim > SHOT_BLOCK_DIM:
             raise LightfallError(f"options.block_dim: {options.block_dim} is not allowed with colliders or a wind "
                                  f"volume and no register cap; allowed: at most {SHOT_BLOCK_DIM} (the shot kernel "
                                  "takes about 204 registers a thread), or a max_registers cap")
-        # the step's kernels, launched one after the other (two: the split step; a shot's is
-        # queued or one launch)
-        split = options.step_split(self.device.is_cuda, wind is not None, self.shot)
-        if self.shot and split == "mark":  # (the marked split is the one launch in a shot)
-            split = "none"
         parts = kmotion.SPLIT_PARTS[split]
         if wind is not None or wind_volume is not None:
             # the common step's kernel with the wind's code, which samples a wind volume too
@@ -583,38 +581,40 @@ class Simulator:
         #: count a CPU range, the frames' and the motion samples' probe's (sample_ahead: other
         #: steps, other splices due); else None.
         self._ahead = None
+        rest_cap = options.rest_register_cap(self.shot)
+
+        def queue_threads(part: str) -> tuple[int, int]:
+            # (threads per block, threads) of a launch over a queue (its kernel's registers, or the cap)
+            registers = QUEUED_REGISTERS.get(part, UNCAPPED_REGISTERS)
+            return queued_launch(min(registers, rest_cap or registers), options.block_dim,
+                                 self.device.sm_count if self.device.is_cuda else 1)
+
+        def queue() -> tuple[wp.array, wp.array]:
+            # a queue of body indices and its two counts a CPU range
+            return (wp.zeros(model.body_count, dtype=wp.int32, device=self.device),
+                    wp.zeros(2 * max(len(self._ranges), 1), dtype=wp.int32, device=self.device))
+
         if parts[0] == "ahead":
-            self._ahead = (kmotion.advance_kernel(options.fast_math, options.rest_register_cap(self.shot), self.shot,
-                                                  "ahead"),
-                           queued_launch(min(QUEUED_REGISTERS["ahead"], options.rest_register_cap(self.shot)
-                                             or QUEUED_REGISTERS["ahead"]), options.block_dim,
-                                         self.device.sm_count if self.device.is_cuda else 1),
-                           {probe: (wp.zeros(model.body_count, dtype=wp.int32, device=self.device),
-                                    wp.zeros(2 * max(len(self._ranges), 1), dtype=wp.int32, device=self.device))
-                            for probe in (False, True)})
+            self._ahead = (kmotion.advance_kernel(options.fast_math, rest_cap, self.shot, "ahead"),
+                           queue_threads("ahead"),
+                           {probe: queue() for probe in (False, True)})
             parts = parts[1:]
             if options.max_registers is None and wind is None and not self.shot:
                 cap = AHEAD_REGISTER_CAP  # its common kernel on the flat ground in still air, where spliced bodies end their steps too
-        self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else options.rest_register_cap(self.shot),
-                                                self.shot, part) for k, part in enumerate(parts)]
+        self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else rest_cap, self.shot, part)
+                         for k, part in enumerate(parts)]
         # a queued split's queues of body indices and their two counts a CPU range (the steps
         # near a mesh from the range's end, the rest from its start: lightfall.kernels.motion.enqueue):
         # the first launch's, and with the splices apart the second's
         self._queues = []
         self._queue_threads = []
         if parts[-1] in ("queued", "queued_ahead"):
-            for _ in parts[1:]:
-                self._queues.append((wp.zeros(model.body_count, dtype=wp.int32, device=self.device),
-                                     wp.zeros(2 * max(len(self._ranges), 1), dtype=wp.int32, device=self.device)))
+            self._queues = [queue() for _ in parts[1:]]
             #: (threads per block, threads) of each queued launch: as many threads as a GPU's
             #: multiprocessors hold at once at the kernel's registers (each thread then takes
             #: every stride-th queued body); the CPU counts as one multiprocessor, which runs the
             #: same loop.
-            rest_cap = options.rest_register_cap(self.shot)
-            for part in parts[1:]:
-                registers = QUEUED_REGISTERS.get(part, UNCAPPED_REGISTERS)
-                self._queue_threads.append(queued_launch(min(registers, rest_cap or registers), options.block_dim,
-                                                         self.device.sm_count if self.device.is_cuda else 1))
+            self._queue_threads = [queue_threads(part) for part in parts[1:]]
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order
