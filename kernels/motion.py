@@ -1798,34 +1798,25 @@ class SplicesAhead:
     unused: int
 
 
-@wp.func
-def splices_inline(splices: SplicesQueued) -> int:
-    return 0
+#: What :func:`flying_step` does with a splice (:func:`splice_mode` of its ``splices`` type).
+SPLICES_QUEUED = wp.constant(0)
+SPLICES_INLINE = wp.constant(1)
+SPLICES_AHEAD = wp.constant(2)
 
 
 @wp.func
-def splices_inline(splices: SplicesInline) -> int:
-    return 1
+def splice_mode(splices: SplicesQueued) -> int:
+    return SPLICES_QUEUED
 
 
 @wp.func
-def splices_inline(splices: SplicesAhead) -> int:
-    return 0
+def splice_mode(splices: SplicesInline) -> int:
+    return SPLICES_INLINE
 
 
 @wp.func
-def splices_ahead(splices: SplicesQueued) -> int:
-    return 0
-
-
-@wp.func
-def splices_ahead(splices: SplicesInline) -> int:
-    return 0
-
-
-@wp.func
-def splices_ahead(splices: SplicesAhead) -> int:
-    return 1
+def splice_mode(splices: SplicesAhead) -> int:
+    return SPLICES_AHEAD
 
 
 @wp.func
@@ -1909,7 +1900,7 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
             return STEP_LEFT  # a roof's wind shadow: a ray (advance_rest's wind_exposure)
     s = resume_ahead(load_step(i, flags_in, launch.dt, bodies, db), i, bodies, splices)
     if s.tau >= s.dur:
-        if splices_inline(splices) == 0:
+        if splice_mode(splices) != SPLICES_INLINE:
             return STEP_LEFT  # a splice
         s = segment_step(s, i, bodies, db, consts, launch, 0)  # the splices in this kernel
     else:
@@ -1949,7 +1940,7 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
     if s.spliced != 0:
         store_splices(s, i, bodies)
     write_flight(s, i, flags_in, origin, p1, 0, bodies, launch)
-    if splices_ahead(splices) != 0 and s.tau + s.segment.omega * launch.dt >= s.dur:
+    if splice_mode(splices) == SPLICES_AHEAD and s.tau + s.segment.omega * launch.dt >= s.dur:
         return STEP_WRITTEN_DUE  # (a hint: splice_ahead checks it again)
     return STEP_WRITTEN
 
