@@ -83,14 +83,19 @@ def main(argv=None) -> int:
     if args.timing and sim._queues:
         # what each queued launch takes a step: its two counts (lightfall.kernels.motion.enqueue:
         # the steps near a mesh or settling, the rest), frame by frame over as many more frames
-        counts, ahead = [], []
+        counts, ahead, written = [], [], []
         for _ in range(args.frames):
             sim.run(1)
             counts.append([queued.numpy().reshape(-1, 2).sum(axis=0) for _, queued in sim._queues])
             if sim._ahead is not None:  # the split "ahead": the splices queued for the next step's start
                 ahead.append(sim._ahead[2][False][1].numpy().reshape(-1, 2)[:, 0].sum())
+            # the steps near a mesh the near launch wrote (-1 in their places at a CPU range's end)
+            queue, queued = (x.numpy() for x in sim._queues[sim._queue_takes[-1][0]])
+            written.append(sum(int((queue[b - queued[2 * k + 1]:b] == -1).sum()) for k, (_, b) in enumerate(sim._ranges)))
         for k, c in enumerate(np.mean(counts, axis=0)):
             print(f"profile_advance timing: queue {k + 1}: {c[0] + c[1]:.0f} bodies a step, {c[1]:.0f} of them near a mesh")
+        if any(written):
+            print(f"profile_advance timing: near a mesh, written by the near launch: {np.mean(written):.0f} bodies a step")
         if ahead:
             print(f"profile_advance timing: splices ahead: {np.mean(ahead):.0f} bodies a step")
     # warps of 32 consecutive slots that hold both planar (PT, TC, PF) and Eq. 7 (SD, TH, PS)

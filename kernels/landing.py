@@ -279,13 +279,13 @@ def mesh_near(colliders: Colliders, rec: MeshRecord, lo: wp.vec3, hi: wp.vec3) -
 
 
 @wp.func
-def clear_of_colliders(colliders: Colliders, p0: wp.vec3, p1: wp.vec3, q1: wp.quat, half_size: wp.vec2,
-                       outline: int) -> bool:
-    """Whether :func:`find_contact` of the same step (from ``p0`` to ``p1``, ``q1``) finds no
-    contact without a single mesh query: the outline above the floor at the step's end and no
-    mesh near the step's box, grown by the same reach (:func:`mesh_near`). False where a query
-    would be needed (the step is then find_contact's): the common flying step of a shot
-    (lightfall.kernels.motion.flying_step)."""
+def clear_of_colliders(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1: wp.quat,
+                       half_size: wp.vec2, outline: int) -> bool:
+    """Whether :func:`find_contact` of the same step (from ``p0``, ``q0`` to ``p1``, ``q1``)
+    finds no contact without a single mesh query: the outline above the floor at the step's end
+    and no mesh near the step's box, grown by the same reach (:func:`mesh_near`). False where a
+    query would be needed (the step is then find_contact's): the common flying step of a shot
+    (lightfall.kernels.motion.flying_step; ``q0`` is not read)."""
     if p1[2] - colliders.floor - outline_depth(q1, half_size, outline) <= 0.0:
         return False
     length = wp.length(p1 - p0)
@@ -374,6 +374,28 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
     return best
 
 
+@wp.struct
+class QueryColliders:
+    """A shot's meshes as the launch of the steps near a mesh passes them to the common step
+    (lightfall.kernels.motion.near_step): there the step is clear where :func:`find_contact`
+    finds no contact (the meshes queried), not only where their bounds say so."""
+
+    meshes: Colliders
+
+
+@wp.func
+def mesh_count(colliders: QueryColliders) -> int:
+    return colliders.meshes.count
+
+
+@wp.func
+def clear_of_colliders(colliders: QueryColliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1: wp.quat,
+                       half_size: wp.vec2, outline: int) -> bool:
+    """Whether the step from (``p0``, ``q0``) to (``p1``, ``q1``) meets no surface: no contact
+    by :func:`find_contact` (its mesh queries), the step then written as in flight."""
+    return find_contact(colliders.meshes, p0, q0, p1, q1, half_size, outline).hit == 0
+
+
 @wp.func
 def under_shadow_box(rec: MeshRecord, p: wp.vec3) -> bool:
     """Whether a point (m) lies under mesh ``rec``'s bounding box and the mesh shadows the wind."""
@@ -403,6 +425,11 @@ def under_shadow(colliders: Colliders, p: wp.vec3) -> bool:
         if under_shadow_box(colliders.meshes[k], p):
             return True
     return False
+
+
+@wp.func
+def under_shadow(colliders: QueryColliders, p: wp.vec3) -> bool:
+    return under_shadow(colliders.meshes, p)
 
 
 @wp.func
@@ -546,8 +573,8 @@ def mesh_count(colliders: NoColliders) -> int:
 
 
 @wp.func
-def clear_of_colliders(colliders: NoColliders, p0: wp.vec3, p1: wp.vec3, q1: wp.quat, half_size: wp.vec2,
-                       outline: int) -> bool:
+def clear_of_colliders(colliders: NoColliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1: wp.quat,
+                       half_size: wp.vec2, outline: int) -> bool:
     return True
 
 

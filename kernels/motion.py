@@ -86,6 +86,7 @@ from lightfall.kernels.landing import (
     Colliders,
     Contact,
     NoColliders,
+    QueryColliders,
     SettlePose,
     clear_of_colliders,
     contact_fraction,
@@ -1926,8 +1927,9 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
     clear = True
     if mesh_count(colliders) > 0:
         # the shot: no contact with the floor or a mesh, known without a mesh query
-        clear = clear_of_colliders(colliders, bodies.position[i], p1, s.q, bodies.half_size[i],
-                                   int(bodies.outline[i]))
+        # (a QueryColliders: the meshes queried, lightfall.kernels.motion.near_step)
+        clear = clear_of_colliders(colliders, bodies.position[i], bodies.orientation[i], p1, s.q,
+                                   bodies.half_size[i], int(bodies.outline[i]))
     elif p1[2] - consts.ground_height <= consts.reach_bound:  # (higher: its outline is not read)
         if ground_clearance(i, p1, s.q, bodies.half_size[i], int(bodies.outline[i]), bodies, consts) <= 0.0:
             clear = False  # a touchdown
@@ -2027,6 +2029,35 @@ def queued_body(queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32
     if j < near:
         return queue[queue.shape[0] - 1 - j]
     return queue[j - near]
+
+
+@wp.func
+def near_step(i: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: Any, launch: Launch,
+              colliders: Colliders, volume: Any, pile: PileInput, splices: Any) -> int:
+    """Body ``i``'s step near a mesh (:func:`flying_step` left it STEP_LEFT_NEAR), taken apart
+    from the rest's kernel where it needs none of the rest's code: a settle on a mesh outside a
+    pile (:func:`settle_step`, :func:`settle_write`: a closest-point query a step, thirteen on
+    its last), or a flying body's common step whose outline meets no surface
+    (:func:`flying_step` with the meshes queried: a QueryColliders). Returns what flying_step
+    returns (STEP_WRITTEN, STEP_WRITTEN_DUE: written); any other step (a touchdown, a steep
+    face, a splice under SplicesQueued, a pile's settle) is left, having written nothing, to
+    :func:`advance_rest`. The same functions as advance_rest's in the same order: the same
+    results."""
+    flags = bodies.flags[i]
+    if (flags & (FLAG_SETTLING | FLAG_LANDED)) == FLAG_SETTLING and pile.records.shape[0] == 0:
+        st = settle_step(i, flags, bodies, launch)
+        settle_write(i, flags, st.flags, st.elapsed, st.contact, st.slide, st.q, bodies, consts, launch, colliders,
+                     pile)
+        return STEP_WRITTEN
+    meshes = QueryColliders()
+    meshes.meshes = colliders
+    return flying_step(i, flags, bodies, db, consts, wind, launch, meshes, volume, pile, splices)
+
+
+@wp.func
+def near_written(left: int) -> bool:
+    """Whether :func:`near_step` wrote the step."""
+    return left == STEP_WRITTEN or left == STEP_WRITTEN_DUE
 
 
 @wp.func
@@ -2350,16 +2381,95 @@ def _advance_spliced_shot_wind(bodies: Bodies, db: Database, consts: MotionConst
         j += stride
 
 
+# A shot's queued split launches the steps near a mesh (the queue's near part, :func:`enqueue`)
+# in a kernel of their own before the rest's (:func:`near_step`: the common step with the
+# meshes queried, or a settle's step): it holds none of the rest's code (the release, the
+# transient, the touchdown, the splices, the pile), so that more of its threads, each waiting
+# on its BVH queries, fit on a multiprocessor. A step it writes leaves its place in the queue
+# as -1; the rest's kernel takes the others.
+
+
+def _advance_near_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                       pile: PileInput, colliders: Colliders, volume: VolumeWind, queue: wp.array(dtype=wp.int32),
+                       queued: wp.array(dtype=wp.int32), stride: int):
+    """The steps near a mesh the common step queued (still air; ``stride`` threads in turn):
+    :func:`near_step`; a step written leaves -1 in its place in the queue."""
+    j = wp.tid()
+    near = queued[1]
+    while j < near:
+        k = queue.shape[0] - 1 - j
+        i = queue[k]
+        if wind.enabled == 0:  # (the wind's bodies all left to the rest: this kernel has no wind code)
+            if near_written(near_step(i, bodies, db, consts, NoWind(), launch, colliders, volume, pile,
+                                      SplicesQueued())):
+                queue[k] = -1
+        j += stride
+
+
+def _advance_near_shot_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                            launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
+                            queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), stride: int):
+    """The same in the grid's wind (and a wind volume)."""
+    j = wp.tid()
+    near = queued[1]
+    while j < near:
+        k = queue.shape[0] - 1 - j
+        i = queue[k]
+        if near_written(near_step(i, bodies, db, consts, wind, launch, colliders, volume, pile, SplicesQueued())):
+            queue[k] = -1
+        j += stride
+
+
+def _advance_near_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                             launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
+                             queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), stride: int,
+                             ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
+    """:func:`_advance_near_shot` under the split "ahead": a step whose splices were committed
+    ahead goes on where they left it; a body written whose next step ends its segment queued
+    for the next step's :func:`_advance_ahead_shot`."""
+    j = wp.tid()
+    near = queued[1]
+    while j < near:
+        k = queue.shape[0] - 1 - j
+        i = queue[k]
+        if wind.enabled == 0:  # (the wind's bodies all left to the rest: this kernel has no wind code)
+            left = near_step(i, bodies, db, consts, NoWind(), launch, colliders, volume, pile, SplicesAhead())
+            if near_written(left):
+                queue[k] = -1
+                enqueue_ahead(ahead, ahead_count, i, left)
+        j += stride
+
+
+def _advance_near_ahead_shot_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                                  launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
+                                  queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), stride: int,
+                                  ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
+    """The same in the grid's wind (and a wind volume)."""
+    j = wp.tid()
+    near = queued[1]
+    while j < near:
+        k = queue.shape[0] - 1 - j
+        i = queue[k]
+        left = near_step(i, bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead())
+        if near_written(left):
+            queue[k] = -1
+            enqueue_ahead(ahead, ahead_count, i, left)
+        j += stride
+
+
 def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                          pile: PileInput, colliders: Colliders, volume: VolumeWind, queue: wp.array(dtype=wp.int32),
                          queued: wp.array(dtype=wp.int32), stride: int):
-    """:func:`_advance_queued` inside the user's shot (the steps near a mesh, the settles, the
-    splices, the wind: their mesh queries in dense warps, shared out over the threads first)."""
+    """:func:`_advance_queued` inside the user's shot (the steps near a mesh the near launch
+    left, the settles, the splices, the wind: their mesh queries in dense warps, shared out over
+    the threads first; a place the near launch wrote, -1, skipped)."""
     j = wp.tid()
     count = queued_count(queued)
     while j < count:
         i = queued_body(queue, queued, j)
-        advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile, SplicesQueued())
+        if i >= 0:
+            advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
+                         SplicesQueued())
         j += stride
 
 
@@ -2410,8 +2520,10 @@ def _advance_queued_ahead_shot(bodies: Bodies, db: Database, consts: MotionConst
     count = queued_count(queued)
     while j < count:
         i = queued_body(queue, queued, j)
-        advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead())
-        queue_due(i, bodies, db, launch, ahead, ahead_count)
+        if i >= 0:  # (-1: the near launch wrote it)
+            advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
+                         SplicesAhead())
+            queue_due(i, bodies, db, launch, ahead, ahead_count)
         j += stride
 
 
@@ -2429,10 +2541,17 @@ SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queu
               "flying_queue_wind": _advance_flying_queue_shot_wind,
               "spliced": _advance_spliced_shot, "spliced_wind": _advance_spliced_shot_wind,
               "queued": _advance_queued_shot, "ahead": _advance_ahead_shot, "flying_ahead": _advance_flying_ahead_shot,
-              "flying_ahead_wind": _advance_flying_ahead_shot_wind, "queued_ahead": _advance_queued_ahead_shot}
+              "flying_ahead_wind": _advance_flying_ahead_shot_wind, "queued_ahead": _advance_queued_ahead_shot,
+              "near": _advance_near_shot, "near_wind": _advance_near_shot_wind, "near_ahead": _advance_near_ahead_shot,
+              "near_ahead_wind": _advance_near_ahead_shot_wind}
 #: The kernels (parts) of each LaunchOptions.split, launched in this order.
 SPLIT_PARTS = {"none": ("step",), "mark": ("flying", "deferred"), "queue": ("flying_queue", "queued"),
                "splice": ("flying_queue", "spliced", "queued"), "ahead": ("ahead", "flying_ahead", "queued_ahead")}
+#: In a shot with meshes, the launch of the steps near a mesh before a queued split's last one
+#: (that part's: the near launch's part).
+NEAR_PARTS = {"queued": "near", "queued_ahead": "near_ahead"}
+#: The parts built with the grid's wind compiled in as ``"<part>_wind"`` in wind or a wind volume.
+WIND_PARTS = ("flying_queue", "spliced", "flying_ahead", "near", "near_ahead")
 
 
 @functools.cache

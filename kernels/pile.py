@@ -36,6 +36,7 @@ from lightfall.kernels.landing import (
     Colliders,
     MeshRecord,
     NoColliders,
+    QueryColliders,
     SettlePose,
     outline_support,
     settle_pose_on,
@@ -482,6 +483,11 @@ def near_moving(colliders: Colliders, p: wp.vec3, reach: float) -> bool:
 @wp.func
 def near_moving(colliders: NoColliders, p: wp.vec3, reach: float) -> bool:
     return False
+
+
+@wp.func
+def near_moving(colliders: QueryColliders, p: wp.vec3, reach: float) -> bool:
+    return near_moving(colliders.meshes, p, reach)
 
 
 @wp.func

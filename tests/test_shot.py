@@ -264,7 +264,7 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
     cs = ColliderSet()
     cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
     cs.add(*box((-0.5, -0.5, 0.4), (0.5, 0.5, 0.8)), device=device)
-    runs, queued_high, near = [], [], []
+    runs, queued_high, near, near_written = [], [], [], []
     for split, threads in (("none", None), ("queue", None), ("queue", 7), ("splice", None), ("splice", 7),
                            ("ahead", None), ("ahead", 7)):
         _, sim = drop(database, device, cs, n=90, seconds=0.0, options=LaunchOptions(split=split))
@@ -279,12 +279,19 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
             if k == 6 and split != "none":
                 queued_high.append(int(sim._queues[0][1].numpy().sum()))
             if split != "none":  # the steps near a mesh and the settles, queued apart (taken first)
-                near.append(int(sim._queues[0][1].numpy()[1::2].sum()))
+                queue, queued = sim._queues[sim._queue_takes[-1][0]]
+                n_near = int(queued.numpy()[1])
+                near.append(n_near)
+                # the steps near a mesh the near launch wrote (-1 left in their places: the rest
+                # skips them), the others (touchdowns, steep faces) left to the rest's kernel
+                near_written.append(int((queue.numpy()[len(queue) - n_near:] == -1).sum()))
             frames.append(sim.frame_arrays())
         runs.append(frames)
     assert runs[0][-1].landed.mean() > 0.8 and not runs[0][24].landed.any()
     assert max(queued_high) < 0.5 * 90, queued_high  # high in the air most bodies took the common step
     assert max(near) > 10 and near[6] == 0, near  # none near a mesh high in the air
+    # most steps near a mesh are settles and flights clear of it: the near launch's, not the rest's
+    assert 0.8 * sum(near) < sum(near_written) < sum(near), (sum(near_written), sum(near))
     assert_same_runs(runs, device)
 
 

@@ -571,11 +571,13 @@ class Simulator:
                                  f"volume and no register cap; allowed: at most {SHOT_BLOCK_DIM} (the shot kernel "
                                  "takes about 204 registers a thread), or a max_registers cap")
         parts = kmotion.SPLIT_PARTS[split]
+        if colliders is not None and len(colliders.meshes) > 0 and parts[-1] in kmotion.NEAR_PARTS:
+            # the steps near a mesh in a launch of their own before the rest's
+            parts = parts[:-1] + (kmotion.NEAR_PARTS[parts[-1]], parts[-1])
         if wind is not None or wind_volume is not None:
             # the common step's kernel with the wind's code, which samples a wind volume too
             # (without either: the smaller one)
-            parts = tuple(part + "_wind" if part in ("flying_queue", "spliced", "flying_ahead") else part
-                          for part in parts)
+            parts = tuple(part + "_wind" if part in kmotion.WIND_PARTS else part for part in parts)
         #: The split "ahead": its first launch (the splices committed ahead, over the bodies the
         #: step before queued for it), (threads per block, threads) of it, and its queue and
         #: count a CPU range, the frames' and the motion samples' probe's (sample_ahead: other
@@ -605,11 +607,16 @@ class Simulator:
                          for k, part in enumerate(parts)]
         # a queued split's queues of body indices and their two counts a CPU range (the steps
         # near a mesh from the range's end, the rest from its start: lightfall.kernels.motion.enqueue):
-        # the first launch's, and with the splices apart the second's
+        # the first launch's, and with the splices apart the second's; each later launch takes
+        # one (and the splices' fills the next: _queue_takes)
         self._queues = []
         self._queue_threads = []
+        self._queue_takes = []
         if parts[-1] in ("queued", "queued_ahead"):
-            self._queues = [queue() for _ in parts[1:]]
+            for part in parts[1:]:
+                m = self._queue_takes[-1][-1] if self._queue_takes else 0
+                self._queue_takes.append((m, m + 1) if part.startswith("spliced") else (m,))
+            self._queues = [queue() for _ in range(self._queue_takes[-1][-1] + 1)]
             #: (threads per block, threads) of each queued launch: as many threads as a GPU's
             #: multiprocessors hold at once at the kernel's registers (each thread then takes
             #: every stride-th queued body); the CPU counts as one multiprocessor, which runs the
@@ -738,12 +745,13 @@ class Simulator:
             ahead[1].zero_()
         wp.launch(self._advance[0], dim=b - a, device=self.device, inputs=inputs + list(queues[0]) + ahead,
                   block_dim=self.options.block_dim)
-        # each later launch takes the queue the one before it filled (the middle one fills the next)
+        # each later launch takes the queue the one before it filled (the splices' fills the next)
         for n, kernel in enumerate(self._advance[1:]):
             block, threads = self._queue_threads[n]
             stride = max(min(b - a, threads), 1)
             wp.launch(kernel, dim=stride, device=self.device,
-                      inputs=inputs + [x for q in queues[n:n + 2] for x in q] + [stride] + ahead, block_dim=block)
+                      inputs=inputs + [x for m in self._queue_takes[n] for x in queues[m]] + [stride] + ahead,
+                      block_dim=block)
 
     #: USD time code of frame 0 for moving colliders without a pile.
     collider_start_frame = 1.0

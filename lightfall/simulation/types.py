@@ -208,9 +208,11 @@ UNCAPPED_REGISTERS = 255
 #: docs/performance.md, "What the kernels compile to"): the splices' kernel in still air and in
 #: the grid's wind, the larger of the flat ground's and the shot's (120 / 124; 156 / 160: the
 #: shot's samples a wind volume too), the rest's at the compiler's limit, the split "ahead"'s
-#: splices committed (104 / 105). They size the queued launches
+#: splices committed (104 / 105), a shot's steps near a mesh (lightfall.kernels.motion.near_step:
+#: 164 in still air, 154 in wind; under "ahead" 156 / 166). They size the queued launches
 #: (:func:`queued_launch`), which loop over a queue whose length only the device knows.
-QUEUED_REGISTERS = {"spliced": 124, "spliced_wind": 160, "queued": UNCAPPED_REGISTERS, "ahead": 105}
+QUEUED_REGISTERS = {"spliced": 124, "spliced_wind": 160, "queued": UNCAPPED_REGISTERS, "ahead": 105,
+                    "near": 164, "near_wind": 154, "near_ahead": 156, "near_ahead_wind": 166}
 
 
 def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple[int, int]:
@@ -294,8 +296,9 @@ class LaunchOptions:
     #: rest queued; ``"none"`` one launch, the common step first; None: the device's default
     #: (:data:`DEFAULT_SPLITS`; in a shot :data:`DEFAULT_SHOT_SPLITS`; on a GPU in the grid's
     #: wind over the flat ground :data:`DEFAULT_WIND_SPLIT`). Same results every way (also on the CPU, which honours it);
-    #: in a shot (meshes or a wind volume) the common step is a body clear of every mesh and
-    #: ``"mark"`` takes one launch.
+    #: in a shot (meshes or a wind volume) the common step is a body clear of every mesh,
+    #: ``"mark"`` takes one launch, and with meshes a queued split launches the steps near a
+    #: mesh apart before the rest (lightfall.kernels.motion.NEAR_PARTS).
     split: str | None = None
     #: Register cap of a split step's later launches (the rare steps), 0 for none; None: the
     #: first launch's (:meth:`register_cap`).
