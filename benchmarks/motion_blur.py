@@ -128,7 +128,7 @@ def measure(name: str, bodies: int, frames: int, ref: dict, work: Path) -> list[
         floor = ([], [])
         for k in range(1, frames - 1):
             code = scene.start_frame + k
-            t_open, t_close = (k - 0.25) / scene.fps, (k + 0.25) / scene.fps
+            t_close = (k + 0.25) / scene.fps
             moving = (pop.release_time <= t_close) & ~ref[(k, -0.25)].landed
             if not moving.any():
                 continue

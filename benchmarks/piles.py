@@ -273,7 +273,7 @@ def wind(args) -> dict:
     for speed in args.speeds:
         folder = Path(tempfile.mkdtemp(prefix="lightfall-wind-"))
         region = '{ kind = "box", center = [0.0, 0.0, 0.15], size = [2.0, 2.0, 0.2] }'
-        text = (f'fluid = "air"\n[scene]\nname = "bed"\nfps = 24\nduration = 4.5\nsubsteps = 2\nseed = 9\n'
+        text = ('fluid = "air"\n[scene]\nname = "bed"\nfps = 24\nduration = 4.5\nsubsteps = 2\nseed = 9\n'
                 + LEAF.format(count=args.count, region=region, release_end=0.2)
                 + f'\n[wind]\nspeed = {speed}\nreference_height = 2.0\n')
         usd = run_scene(text, folder, "bed", args.python)

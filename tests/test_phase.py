@@ -67,7 +67,6 @@ def test_boundaries_are_half_open_as_the_table():
 def test_regions_tile_the_plane_and_match_the_table():
     """Every point of a fine grid lies in exactly one region, the one the design's table names
     (docs/design.md §3)."""
-    b = PhaseBoundaries()
 
     def table(x, y):
         if x < 2:

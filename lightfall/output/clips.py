@@ -457,7 +457,7 @@ def _worker(data, results, ring_fd: int) -> None:
             except (EOFError, OSError):
                 return  # the parent is gone
             if m[0] == "begin":
-                chunk, path = m[1], m[2]
+                path = m[2]
                 layer = Sdf.Layer.CreateNew(path, {"format": "usdc"})
                 if layer is None:
                     raise LightfallError(f"output: cannot create {path!r}")
