@@ -83,19 +83,31 @@ def main(argv=None) -> int:
     if args.timing and sim._queues:
         # what each queued launch takes a step: its two counts (lightfall.kernels.motion.enqueue:
         # the steps near a mesh or settling, the rest), frame by frame over as many more frames
-        counts, ahead, written = [], [], []
+        counts, ahead, written, spans = [], [], [], []
         for _ in range(args.frames):
+            before = sim.state.position.numpy()
             sim.run(1)
             counts.append([queued.numpy().reshape(-1, 2).sum(axis=0) for _, queued in sim._queues])
             if sim._ahead is not None:  # the split "ahead": the splices queued for the next step's start
                 ahead.append(sim._ahead[2][False][1].numpy().reshape(-1, 2)[:, 0].sum())
-            # the steps near a mesh the near launch wrote (-1 in their places at a CPU range's end)
+            # the steps near a mesh the near launch wrote (-1 - i in their places at a CPU range's end)
             queue, queued = (x.numpy() for x in sim._queues[sim._queue_takes[-1][0]])
-            written.append(sum(int((queue[b - queued[2 * k + 1]:b] == -1).sum()) for k, (_, b) in enumerate(sim._ranges)))
+            written.append(sum(int((queue[b - queued[2 * k + 1]:b] < 0).sum()) for k, (_, b) in enumerate(sim._ranges)))
+            # how far apart (m, horizontally, at the step's start) the 32 bodies a warp of the
+            # near launch takes are: apart, each descends the BVH on a path of its own
+            for k, (a, b) in enumerate(sim._ranges):
+                near = queue[b - queued[2 * k + 1]:b][::-1]  # in the order the near launch takes them
+                near = a + np.where(near < 0, -1 - near, near)  # (-1 - i: the near launch wrote body i)
+                m = len(near) // 32 * 32
+                if m:
+                    spans.extend(np.ptp(before[near[:m], :2].reshape(-1, 32, 2), axis=1).max(axis=1).tolist())
         for k, c in enumerate(np.mean(counts, axis=0)):
             print(f"profile_advance timing: queue {k + 1}: {c[0] + c[1]:.0f} bodies a step, {c[1]:.0f} of them near a mesh")
         if any(written):
             print(f"profile_advance timing: near a mesh, written by the near launch: {np.mean(written):.0f} bodies a step")
+        if spans:
+            print(f"profile_advance timing: near a mesh, a warp's 32 bodies apart by {np.median(spans):.2f} m "
+                  f"(median of {len(spans)} warps; the wider of x, y)")
         if ahead:
             print(f"profile_advance timing: splices ahead: {np.mean(ahead):.0f} bodies a step")
     # warps of 32 consecutive slots that hold both planar (PT, TC, PF) and Eq. 7 (SD, TH, PS)

@@ -2385,15 +2385,15 @@ def _advance_spliced_shot_wind(bodies: Bodies, db: Database, consts: MotionConst
 # in a kernel of their own before the rest's (:func:`near_step`: the common step with the
 # meshes queried, or a settle's step): it holds none of the rest's code (the release, the
 # transient, the touchdown, the splices, the pile), so that more of its threads, each waiting
-# on its BVH queries, fit on a multiprocessor. A step it writes leaves its place in the queue
-# as -1; the rest's kernel takes the others.
+# on its BVH queries, fit on a multiprocessor. A step it writes of body i leaves -1 - i in its
+# place in the queue; the rest's kernel takes the others.
 
 
 def _advance_near_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
                        pile: PileInput, colliders: Colliders, volume: VolumeWind, queue: wp.array(dtype=wp.int32),
                        queued: wp.array(dtype=wp.int32), stride: int):
     """The steps near a mesh the common step queued (still air; ``stride`` threads in turn):
-    :func:`near_step`; a step written leaves -1 in its place in the queue."""
+    :func:`near_step`; a step of body i written leaves -1 - i in its place in the queue."""
     j = wp.tid()
     near = queued[1]
     while j < near:
@@ -2402,7 +2402,7 @@ def _advance_near_shot(bodies: Bodies, db: Database, consts: MotionConstants, wi
         if wind.enabled == 0:  # (the wind's bodies all left to the rest: this kernel has no wind code)
             if near_written(near_step(i, bodies, db, consts, NoWind(), launch, colliders, volume, pile,
                                       SplicesQueued())):
-                queue[k] = -1
+                queue[k] = -1 - i
         j += stride
 
 
@@ -2416,7 +2416,7 @@ def _advance_near_shot_wind(bodies: Bodies, db: Database, consts: MotionConstant
         k = queue.shape[0] - 1 - j
         i = queue[k]
         if near_written(near_step(i, bodies, db, consts, wind, launch, colliders, volume, pile, SplicesQueued())):
-            queue[k] = -1
+            queue[k] = -1 - i
         j += stride
 
 
@@ -2435,7 +2435,7 @@ def _advance_near_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstan
         if wind.enabled == 0:  # (the wind's bodies all left to the rest: this kernel has no wind code)
             left = near_step(i, bodies, db, consts, NoWind(), launch, colliders, volume, pile, SplicesAhead())
             if near_written(left):
-                queue[k] = -1
+                queue[k] = -1 - i
                 enqueue_ahead(ahead, ahead_count, i, left)
         j += stride
 
@@ -2452,7 +2452,7 @@ def _advance_near_ahead_shot_wind(bodies: Bodies, db: Database, consts: MotionCo
         i = queue[k]
         left = near_step(i, bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead())
         if near_written(left):
-            queue[k] = -1
+            queue[k] = -1 - i
             enqueue_ahead(ahead, ahead_count, i, left)
         j += stride
 
@@ -2462,7 +2462,7 @@ def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
                          queued: wp.array(dtype=wp.int32), stride: int):
     """:func:`_advance_queued` inside the user's shot (the steps near a mesh the near launch
     left, the settles, the splices, the wind: their mesh queries in dense warps, shared out over
-    the threads first; a place the near launch wrote, -1, skipped)."""
+    the threads first; a place the near launch wrote, -1 - i, skipped)."""
     j = wp.tid()
     count = queued_count(queued)
     while j < count:
@@ -2520,7 +2520,7 @@ def _advance_queued_ahead_shot(bodies: Bodies, db: Database, consts: MotionConst
     count = queued_count(queued)
     while j < count:
         i = queued_body(queue, queued, j)
-        if i >= 0:  # (-1: the near launch wrote it)
+        if i >= 0:  # (-1 - i: the near launch wrote it)
             advance_rest(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
                          SplicesAhead())
             queue_due(i, bodies, db, launch, ahead, ahead_count)

@@ -282,9 +282,9 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
                 queue, queued = sim._queues[sim._queue_takes[-1][0]]
                 n_near = int(queued.numpy()[1])
                 near.append(n_near)
-                # the steps near a mesh the near launch wrote (-1 left in their places: the rest
+                # the steps near a mesh the near launch wrote (-1 - i left in their places: the rest
                 # skips them), the others (touchdowns, steep faces) left to the rest's kernel
-                near_written.append(int((queue.numpy()[len(queue) - n_near:] == -1).sum()))
+                near_written.append(int((queue.numpy()[len(queue) - n_near:] < 0).sum()))
             frames.append(sim.frame_arrays())
         runs.append(frames)
     assert runs[0][-1].landed.mean() > 0.8 and not runs[0][24].landed.any()

@@ -235,25 +235,57 @@ def test_grouped_bodies_match_model_order(database, device):
 
 def test_group_order_sorts_by_regime_then_release_step():
     """The grouped slots' order: a permutation, by main regime, then by release time within a
-    step (1/240 s; ties by index), also for releases spread over far more steps than the 16-bit
-    key holds (coarser buckets: still in order of them), and None where nothing moves."""
-    from lightfall.simulation.simulator import GROUP_TIME_BUCKETS, GROUP_TIME_QUANTUM, group_order
+    step (1/240 s; ties by the release point's cell along a Z-order curve, then by index), also
+    for releases spread over far more steps than the 16-bit key holds (coarser buckets: still in
+    order of them), and None where nothing moves."""
+    from lightfall.simulation.simulator import GROUP_TIME_BUCKETS, GROUP_TIME_QUANTUM, group_order, release_cells
 
     rng = np.random.default_rng(2)
-    for span in (3.0, 600.0):
+    for span, spread in ((3.0, False), (600.0, False), (0.0, True), (600.0, True)):
         n = 20000
         regime, times = rng.integers(1, 7, n), rng.uniform(0.0, span, n)
-        order = group_order(regime, times)
+        position = rng.uniform(-40.0, 40.0, (n, 3)) * [1.0, 1.0, 0.1] if spread else None
+        order = group_order(regime, times, position)
         assert np.array_equal(np.sort(order), np.arange(n))
         r, t = regime[order], times[order]
+        cell = np.zeros(n) if position is None else release_cells(position)[order].astype(np.int64)
         assert np.all(np.diff(r) >= 0)
         quantum = max(GROUP_TIME_QUANTUM, (times.max() - times.min()) / (GROUP_TIME_BUCKETS - 1))
         for k in range(1, 7):
             bucket = np.floor((t[r == k] - times.min()) / quantum)
             assert np.all(np.diff(bucket) >= 0)
             same = np.diff(bucket) == 0
-            assert np.all(np.diff(order[r == k])[same] > 0)  # ties by index
+            assert np.all(np.diff(cell[r == k])[same] >= 0)  # ties by the release point's cell
+            same &= np.diff(cell[r == k]) == 0
+            assert np.all(np.diff(order[r == k])[same] > 0)  # then by index
     assert group_order(np.repeat(np.arange(1, 7), 5), np.zeros(30)) is None
+    assert group_order(np.repeat(np.arange(1, 7), 5), np.zeros(30), np.zeros((30, 3))) is None
+    # 2*10^5 bodies released at once over 80 x 80 x 8 m (64 x 64 x 16 cells, about half a body of
+    # a regime a cell): a warp's 32 from a few neighbouring cells along the curve, some metres
+    # across, not from all over the box (given in random order: 76 m)
+    n = 200_000
+    position = rng.uniform(-40.0, 40.0, (n, 3)) * [1.0, 1.0, 0.1]
+    order = group_order(rng.integers(1, 7, n), np.zeros(n), position)
+    width = np.median(np.ptp(position[order][: n // 32 * 32].reshape(-1, 32, 3)[:, :, :2], axis=1))
+    assert width < 0.15 * 80.0, width
+
+
+def test_release_cells_follow_the_z_order_curve():
+    """The release points' cells: 6, 6 and 4 bits along x, y, z over the points' box,
+    interleaved x, y, z from the lowest bit (z only in the four lowest levels); a box flat along
+    an axis puts every point in its first cell there."""
+    from lightfall.simulation.simulator import release_cells
+
+    corners = np.array([[0, 0, 0], [1, 0, 0], [0, 1, 0], [0, 0, 1], [1, 1, 1]], dtype=float)
+    x_bits = sum(1 << p for p in (0, 3, 6, 9, 12, 14))
+    y_bits = sum(1 << p for p in (1, 4, 7, 10, 13, 15))
+    z_bits = sum(1 << p for p in (2, 5, 8, 11))
+    assert release_cells(corners).tolist() == [0, x_bits, y_bits, z_bits, (1 << 16) - 1]
+    # the first cells along x: 0, 1, 8 (bit 0, then bit 3 of the key)
+    x = np.column_stack([np.array([0.0, 1.0, 2.0, 64.0]) + 0.5, np.zeros(4), np.zeros(4)])
+    assert release_cells(x).tolist()[:3] == [0, 1, 8]
+    assert release_cells(np.zeros((4, 3))).tolist() == [0, 0, 0, 0]
+    assert len(release_cells(np.zeros((0, 3)))) == 0
 
 
 def test_frame_to_host_matches_frame_arrays(database, device):

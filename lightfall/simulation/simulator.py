@@ -320,7 +320,7 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
     n = len(b["speed"])
     order = None
     if device.is_cuda if group_bodies is None else group_bodies:
-        order = group_order(b["regime"], b["release_time"])
+        order = group_order(b["regime"], b["release_time"], b["release_position"])
     values = constant_values(seed=seed, matrix=matrix, initial=initial, params=params)
     check_database(database)
     pose = None
@@ -378,13 +378,54 @@ GROUP_TIME_BUCKETS = 65536 // 6
 GROUP_TIME_QUANTUM = 1.0 / 240.0
 
 
-def group_order(regime: np.ndarray, release_time: np.ndarray) -> np.ndarray | None:
+#: Bits of :func:`release_cells`'s grid an axis (x, y, z): 64 x 64 x 16 cells over the release
+#: points' box, a 16-bit key.
+GROUP_CELL_BITS = (6, 6, 4)
+
+
+def _spread_tables(bits: tuple) -> list[np.ndarray]:
+    """Each axis's cell index -> its bits' places in the Z-order key: level by level from the
+    lowest, x, y, z at each level an axis has."""
+    places, k = [[] for _ in bits], 0
+    for level in range(max(bits)):
+        for axis, n in enumerate(bits):
+            if level < n:
+                places[axis].append(k)
+                k += 1
+    return [np.array([sum(((c >> b) & 1) << place for b, place in enumerate(places[axis]))
+                      for c in range(1 << bits[axis])], dtype=np.uint16) for axis in range(len(bits))]
+
+
+_SPREAD = _spread_tables(GROUP_CELL_BITS)
+
+
+def release_cells(position: np.ndarray) -> np.ndarray:
+    """Each release point's (N, 3 m) cell of a grid over the points' bounding box
+    (GROUP_CELL_BITS), in Z order (N,) uint16: points near each other mostly get near keys, the
+    horizontal finer than the vertical (where bodies land and what lies under them)."""
+    p = np.asarray(position, dtype=np.float64)
+    key = np.zeros(len(p), dtype=np.uint16)
+    for axis in range(3 if len(p) else 0):
+        x = p[:, axis]
+        lo, hi = float(x.min()), float(x.max())
+        if hi > lo:
+            top = (1 << GROUP_CELL_BITS[axis]) - 1
+            cell = ((x - lo) * ((top + 1) / (hi - lo))).astype(np.int32)
+            np.minimum(cell, top, out=cell)
+            key |= _SPREAD[axis][cell]
+    return key
+
+
+def group_order(regime: np.ndarray, release_time: np.ndarray, release_position=None) -> np.ndarray | None:
     """The slots' order of bodies grouped (the GPU's default, :func:`build_model`): by main
     regime (1..6), then by release time in buckets of GROUP_TIME_QUANTUM s (coarser where the
-    releases span more than GROUP_TIME_BUCKETS of them), ties by index; None where that is the
-    given order. Bodies released in the same step share a warp (its release path); one 16-bit
-    key, so that the sort is NumPy's radix sort (10^6 bodies in tens of ms, against a stable
-    sort of the float times)."""
+    releases span more than GROUP_TIME_BUCKETS of them), ties by the release point's cell
+    (``release_position`` (N, 3) m, :func:`release_cells`; none given: all one cell), then by
+    index; None where that is the given order. Bodies released in the same step share a warp
+    (its release path), and mostly bodies released near each other: they reach a terrain or a
+    collider about together and where its BVH has the same nodes, and read the same wind cells.
+    Two stable sorts of 16-bit keys, so that each is NumPy's radix sort (10^6 bodies in tens of
+    ms, against a stable sort of the float times)."""
     n = len(regime)
     t = np.asarray(release_time, dtype=np.float64)
     t0 = float(t.min()) if n else 0.0
@@ -392,7 +433,10 @@ def group_order(regime: np.ndarray, release_time: np.ndarray) -> np.ndarray | No
     quantum = max(GROUP_TIME_QUANTUM, span / (GROUP_TIME_BUCKETS - 1))
     bucket = np.minimum((t - t0) / quantum, GROUP_TIME_BUCKETS - 1).astype(np.int32)
     key = ((np.asarray(regime).astype(np.int32) - 1) * GROUP_TIME_BUCKETS + bucket).astype(np.uint16)
-    order = np.argsort(key, kind="stable").astype(np.int64)
+    order = np.arange(n, dtype=np.int64)
+    if release_position is not None:
+        order = np.argsort(release_cells(release_position), kind="stable").astype(np.int64)
+    order = order[np.argsort(key[order], kind="stable")]
     return None if np.all(order == np.arange(n)) else order
 
 
