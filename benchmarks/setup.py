@@ -27,6 +27,7 @@ PHASES = (
     ("lightfall.output.run", "check_memory", "check_memory"),
     ("lightfall.output.run", "sample_population", "sample_population"),
     ("lightfall.output.sinks", "UsdSink.begin", "writer_begin"),
+    ("lightfall.output.clips", "ClipWriters.__init__", "writer_begin.clip_writers"),
     ("lightfall.simulation.build", "scene_bodies", "scene_bodies"),
     ("lightfall.simulation.build", "load_database", "load_database"),
     ("lightfall.simulation.build", "build_model", "build_model"),
@@ -72,14 +73,19 @@ def phase_timers(totals: dict):
             setattr(owner, leaf, original)
 
 
-def setup_once(scene, device, out: Path) -> dict:
-    """One run of ``scene``: its set-up seconds (``setup_s`` of the run's summary) and each phase's."""
+def setup_once(scene, device, out: Path, writers: int = 1) -> dict:
+    """One run of ``scene`` with ``writers`` writer processes: its set-up seconds (``setup_s``
+    of the run's summary) and each phase's."""
+    import shutil
+
     from lightfall.output.run import run_scene
 
     totals: dict = {}
     with phase_timers(totals):
-        s = run_scene(scene, out, device=device, progress=False, writers=1)
+        s = run_scene(scene, out, device=device, progress=False, writers=writers)
     out.unlink(missing_ok=True)
+    if s.get("clip_folder"):
+        shutil.rmtree(s["clip_folder"], ignore_errors=True)
     top = [name for _, _, name in PHASES if "." not in name]
     totals["other"] = s["setup_s"] - sum(totals.get(name, 0.0) for name in top)
     totals["phases.cpu"] = sum(totals.get(name + ".cpu", 0.0) for name in top)
@@ -87,30 +93,32 @@ def setup_once(scene, device, out: Path) -> dict:
 
 
 def run(device="cpu", scene: str = "autumn_forest", n_values=(100_000, 1_000_000), frames: int = 2,
-        repeat: int = 3) -> list[dict]:
+        repeat: int = 3, writers: int = 1) -> list[dict]:
     """Set-up seconds of ``scene`` scaled to each body count of ``n_values`` (median of
-    ``repeat`` runs), and the median seconds of each phase (``setup.<n>.<phase>``)."""
+    ``repeat`` runs), and the median seconds of each phase (``setup.<n>.<phase>``); with
+    ``writers`` > 1 writer processes (value clips) ``setup_w<writers>.<n>...``."""
     from lightfall.scene.schema import load_scene, scaled
 
     base = load_scene(ROOT / "scenes" / f"{scene}.toml", {"scene.frames": frames})
     rows = []
     with tempfile.TemporaryDirectory() as tmp:
         out = Path(tmp) / "setup.usdc"
-        setup_once(scaled(base, 1000 / base.total_count), device, out)  # kernels built, caches warm
+        setup_once(scaled(base, 1000 / base.total_count), device, out, writers)  # kernels built, caches warm
+        prefix = "setup" if writers == 1 else f"setup_w{writers}"
         for n in n_values:
             sc = scaled(base, n / base.total_count)
-            runs = [setup_once(sc, device, out) for _ in range(repeat)]
+            runs = [setup_once(sc, device, out, writers) for _ in range(repeat)]
             bodies = runs[0]["bodies"]
             names = ["setup_s"] + [k for k in runs[0] if k not in ("setup_s", "bodies") and not k.endswith(".cpu")]
             for name in names:
                 v = [r.get(name, 0.0) for r in runs]
                 cpu = [r.get("phases.cpu" if name == "setup_s" else name + ".cpu", 0.0) for r in runs]
                 full = name == "setup_s"
-                rows.append({"name": f"setup.{n}" if full else f"setup.{n}.{name}", "metric": "s",
+                rows.append({"name": f"{prefix}.{n}" if full else f"{prefix}.{n}.{name}", "metric": "s",
                              "value": statistics.median(v), "min": min(v), "median": statistics.median(v),
                              "max": max(v), "cpu_s": statistics.median(cpu), "bodies": bodies, "frames": frames,
-                             **({"note": f"{scene}, {bodies} bodies, {frames} frames, 1 writer; cpu_s: process CPU "
-                                         "seconds of the phases (all threads)"} if full else {})})
+                             **({"note": f"{scene}, {bodies} bodies, {frames} frames, {writers} writer(s); cpu_s: "
+                                         "process CPU seconds of the phases (all threads)"} if full else {})})
     return rows
 
 
@@ -121,6 +129,7 @@ if __name__ == "__main__":
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--n", type=int, nargs="+", default=[100_000, 1_000_000])
     ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--writers", type=int, default=1)
     args = ap.parse_args()
-    for r in run(device=args.device, n_values=args.n, repeat=args.repeat):
+    for r in run(device=args.device, n_values=args.n, repeat=args.repeat, writers=args.writers):
         print(f"{r['name']:40s} {r['median']:8.3f} s  (min {r['min']:.3f}, max {r['max']:.3f})  cpu {r['cpu_s']:.3f} s")

@@ -197,7 +197,8 @@ class ClipWriters:
     authored. The ring has W * (frames_per_clip + 1) slots, so every worker can hold a whole
     chunk while it writes; the caller blocks only when all slots are taken (back-pressure keeps
     memory bounded: the ring is slots x 53 B per body, 45 B with frames prepared on the device;
-    never more slots than the frames to write)."""
+    never more slots than the frames to write). The ring is made (its pages faulted in on a
+    thread) when the writer is, the processes started at the first frame (:meth:`_start`)."""
 
     def __init__(self, workers: int, folder: Path, stem: str, instancers, up_axis: str, meters_per_unit: float,
                  fps: float, constants: bool, save_every_bytes: int, frames_per_clip: int, end_frame: int,
@@ -207,6 +208,7 @@ class ClipWriters:
         if os.name != "posix":
             raise LightfallError(f"writers: {workers} parallel writers need a POSIX system here; use writers = 1")
         self.folder = folder
+        self.workers = workers
         self.stem = stem
         self.frames_per_clip = frames_per_clip
         self.end_frame = end_frame
@@ -245,13 +247,23 @@ class ClipWriters:
             self._ring = np.frombuffer(self._mmap, dtype=np.uint8).reshape(self.slots, self._slot_bytes)
             # its pages touched now, beside the set-up, not at a slot's first frame
             self._prefetch = prefetch(self._mmap)
-            # Plain child processes (not multiprocessing's spawn, which re-imports the caller's
-            # __main__ in every child) running _worker over two pipes and the shared ring; the
-            # folder that holds the lightfall package goes first on the child's sys.path.
-            package_root = str(Path(__file__).resolve().parents[2])
-            code = ("import sys; sys.path.insert(0, sys.argv[1]); from lightfall.output.clips import worker_main; "
-                    "worker_main(*map(int, sys.argv[2:5]))")
-            for w in range(workers):
+        except BaseException:
+            self.terminate()
+            raise
+
+    def _start(self) -> None:
+        """Start the worker processes (at the first frame: their imports, some 0.3 s of a core
+        each, run beside the first frames, which the ring holds, instead of beside the set-up's
+        own threads, which they slowed by as much; docs/performance.md, "Set-up")."""
+        # Plain child processes (not multiprocessing's spawn, which re-imports the caller's
+        # __main__ in every child) running _worker over two pipes and the shared ring; the
+        # folder that holds the lightfall package goes first on the child's sys.path.
+        package_root = str(Path(__file__).resolve().parents[2])
+        code = ("import sys; sys.path.insert(0, sys.argv[1]); from lightfall.output.clips import worker_main; "
+                "worker_main(*map(int, sys.argv[2:5]))")
+        ring_fd = self._fds[0]
+        try:
+            for w in range(self.workers):
                 data_r, data_w = os.pipe()
                 res_r, res_w = os.pipe()
                 self._data.append(Connection(data_w, readable=False))
@@ -327,6 +339,8 @@ class ClipWriters:
         i // frames_per_clip when i is a multiple of it, and is then also the previous chunk's
         last frame (the overlap: its samples before the frame's time code belong to the previous
         chunk's time range)."""
+        if not self._procs:
+            self._start()
         slot = self._acquire()
         t0 = time.perf_counter()
         for name, view in slot_arrays(self._ring, slot, self._layout).items():
@@ -382,7 +396,7 @@ class ClipWriters:
         return list(self._chunks), self._first, self._last
 
     def stats(self) -> dict:
-        out = {"writers": len(self._procs), "clips": len(self._chunks), "ring_slots": self.slots,
+        out = {"writers": self.workers, "clips": len(self._chunks), "ring_slots": self.slots,
                "copy_s": self._copy_s, "wait_s": self._wait_s}
         for key in ("prepare_s", "author_s", "save_s", "saves"):
             out[key] = sum(d.get(key, 0) for d in self._done.values())
