@@ -295,6 +295,52 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
     assert_same_runs(runs, device)
 
 
+def test_queued_shot_step_in_the_grids_wind_gives_the_one_launch_results(database, device, monkeypatch):
+    """In the grid's gusty wind (its noise, tilt and response lag) over a terrain, with a bench
+    that shadows the wind, the split steps (the common step, the steps near a mesh in their own
+    launch with the wind's code, the rest) give the one launch's bodies: bit for bit on the CPU
+    over three CPU ranges and with the queues taken by seven threads in turn, within float32
+    rounding on a GPU; released over half a second, some thrown, they fly, touch down, settle
+    and rest, and the near launch takes steps of every split that queues."""
+    from lightfall.shot.wind import Wind, WindSettings
+
+    monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", 20)
+    h, origin, cell = bumps()
+    n = 150
+    rng = np.random.default_rng(7)
+    xy = rng.uniform(-1.5, 1.5, (n, 2))
+    runs, near_written = [], []
+    for split in ("none", "queue", "splice", "ahead"):
+        cs = ColliderSet()
+        cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
+        cs.add(*box((-0.5, -0.5, 0.4), (0.5, 0.5, 0.8)), device=device, shadows_wind=True)
+        m = build_model(speed=np.linspace(0.5, 1.3, n), chord=np.full(n, 0.05), regime=np.arange(n) % 6 + 1,
+                        release_position=np.column_stack([xy, np.linspace(0.9, 2.5, n)]),
+                        release_time=np.linspace(0.0, 0.5, n), half_size=np.tile((0.04, 0.025), (n, 1)),
+                        outline=np.full(n, int(Outline.ELLIPSE)), database=database, seed=3, device=device,
+                        release_velocity=np.random.default_rng(8).normal(0.0, 0.5, (n, 3)))
+        sim = Simulator(m, fps=24.0, substeps=2, colliders=cs, cpu_threads=3,
+                        wind=Wind(WindSettings(speed=2.0, reference_height=2.0, cells=32, seed=4), device),
+                        noise_amplitude=0.3, response_time=0.2, options=LaunchOptions(split=split))
+        if sim._queue_threads:
+            sim._queue_threads = [(block, 7) for block, _ in sim._queue_threads]
+            if sim._ahead is not None:
+                kernel, (block, _), queues = sim._ahead
+                sim._ahead = (kernel, (block, 7), queues)
+        frames, written = [], 0
+        for _ in range(96):  # 4 s
+            sim.step()
+            if split != "none":
+                queue, _ = sim._queues[sim._queue_takes[-1][0]]
+                written += int((queue.numpy() < 0).sum())  # (-1 - i: a step near a mesh the near launch wrote)
+            frames.append(sim.frame_arrays())
+        runs.append(frames)
+        near_written.append(written)
+    assert runs[0][-1].landed.mean() > 0.5 and not runs[0][0].landed.any()
+    assert min(near_written[1:]) > 100, near_written
+    assert_same_runs(runs, device)
+
+
 def test_queued_shot_step_in_a_volume_gives_the_one_launch_results(tmp_path, database, device):
     """In a wind volume over a terrain the split step gives the one launch's bodies (bit for
     bit on the CPU, within float32 rounding on a GPU), and high in the air most bodies take the
