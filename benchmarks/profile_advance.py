@@ -93,8 +93,9 @@ def main(argv=None) -> int:
             # the steps near a mesh the near launch wrote (-1 - i in their places at a CPU range's end)
             queue, queued = (x.numpy() for x in sim._queues[sim._queue_takes[-1][0]])
             written.append(sum(int((queue[b - queued[2 * k + 1]:b] < 0).sum()) for k, (_, b) in enumerate(sim._ranges)))
-            # how far apart (m, horizontally, at the frame's start: its one step in the shot benchmark) the 32 bodies a warp of the
-            # near launch takes are: apart, each descends the BVH on a path of its own
+            # how far apart (m, horizontally, at the frame's start: the shot benchmark's one step)
+            # the 32 bodies a warp of the near launch takes are: apart, each descends the BVH on
+            # a path of its own
             for k, (a, b) in enumerate(sim._ranges):
                 near = queue[b - queued[2 * k + 1]:b][::-1]  # in the order the near launch takes them
                 near = a + np.where(near < 0, -1 - near, near)  # (-1 - i: the near launch wrote body i)
