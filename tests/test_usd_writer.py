@@ -598,6 +598,34 @@ def test_clip_folders_are_replaced_with_the_file_and_nothing_leaks(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir() if p.name != "assets") == ["o.usdc"]
 
 
+def test_clip_writer_processes_start_at_the_first_frame(tmp_path):
+    """The clip writers' processes start at the first frame written, not with the writer (their
+    imports would run beside the run's set-up: docs/performance.md, "Set-up"): none before it,
+    all W after it, the frames written as ever; a writer aborted before any frame started none
+    and leaves nothing behind."""
+    specs = make_specs(tmp_path)
+    frames = synthetic_frames(9, 3)
+    out = tmp_path / "o.usdc"
+    w = InstancerWriter(out, emitters=specs, fps=24, start_frame=1, end_frame=3, writers=3, frames_per_clip=1)
+    assert w._clips._procs == []
+    w.write_frame(1, **frames[0])
+    procs = list(w._clips._procs)
+    assert len(procs) == 3 and all(p.poll() is None for p in procs)
+    for k, f in enumerate(frames[1:]):
+        w.write_frame(2 + k, **f)
+    w.close()
+    assert all(p.poll() is not None for p in procs)
+    stage = Usd.Stage.Open(str(out))
+    a = stage.GetPrimAtPath("/World/leaves").GetAttribute("positions")
+    assert a.GetTimeSamples() == [1, 2, 3]
+    assert np.allclose(np.array(a.Get(2)), frames[1]["positions"][:5] @ C.T, atol=1e-5)
+    kept = sorted(p.name for p in tmp_path.iterdir())
+    w = InstancerWriter(tmp_path / "aborted.usdc", emitters=specs, fps=24, start_frame=1, end_frame=3, writers=2,
+                        frames_per_clip=1)
+    w.abort()
+    assert w._clips._procs == [] and sorted(p.name for p in tmp_path.iterdir()) == kept
+
+
 def test_every_body_at_every_time_code_is_the_run_and_the_file_is_sized_to_it(tmp_path, device, database):
     """The tree (its leaves hidden until released here, so visibility changes too), every frame:
     read back with pxr at every time code, each body (found by its id, in a shuffled emitter
