@@ -339,6 +339,8 @@ class ClipWriters:
         i // frames_per_clip when i is a multiple of it, and is then also the previous chunk's
         last frame (the overlap: its samples before the frame's time code belong to the previous
         chunk's time range)."""
+        if self._ring is None:
+            raise WriterProcessError("output: the USD writer processes were stopped")
         if not self._procs:
             self._start()
         slot = self._acquire()
