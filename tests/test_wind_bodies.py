@@ -203,12 +203,15 @@ def test_grouped_bodies_match_model_order(database, device):
     body_values come back in the model's order, the same bit for bit as the ungrouped run."""
     n = 240
     speed = np.random.default_rng(3).uniform(0.3, 1.5, n)
+    # released over 6 x 6 x 1 m: within a release step the grouped slots go by the release
+    # point's cell (lightfall.simulation.simulator.release_cells), not by index
+    release = np.random.default_rng(4).uniform([-3.0, -3.0, 3.5], [3.0, 3.0, 4.5], (n, 3))
     runs = []
     for grouped in (False, True):
         wind = Wind(WindSettings(speed=3.0, reference_height=3.0, cells=32, seed=4), device)
         model = build_model(speed=speed, chord=np.full(n, L_BODY),
                             regime=(np.arange(n) * 7) % 6 + 1, release_time=(np.arange(n) % 5) * 0.05,
-                            release_position=np.tile([0.0, 0.0, 4.0], (n, 1)), database=database, seed=9, device=device,
+                            release_position=release, database=database, seed=9, device=device,
                             group_bodies=grouped)
         sim = Simulator(model, fps=24, substeps=2, wind=wind, noise_amplitude=0.3)
         sim.GATHER_CHUNK = 100  # three gathers a frame, the last one short
@@ -227,6 +230,9 @@ def test_grouped_bodies_match_model_order(database, device):
         assert np.all(np.diff(regime) >= 0)  # grouped by regime
         times = sim.model.body_release_time.numpy()  # then by release time (steps apart here)
         assert all(np.all(np.diff(times[regime == k]) >= 0) for k in range(1, 7))
+        ids = np.asarray(model.body_order)
+        assert any(np.any(np.diff(ids[(regime == k) & (times == t)]) < 0)  # within a step not by index
+                   for k in range(1, 7) for t in np.unique(times))
     for (a0, c0, f0), (a1, c1, f1) in zip(*runs):
         assert np.array_equal(c0, c1) and np.array_equal(f0, f1)
         for name in ("position", "orientation", "velocity", "angular_velocity", "released", "landed", "motion"):
