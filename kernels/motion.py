@@ -1948,12 +1948,19 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
 
 
 @wp.func
+def near_place(queue: wp.array(dtype=wp.int32), j: int) -> int:
+    """The place in ``queue`` of the j-th step near a mesh (:func:`enqueue` fills them from the
+    queue's end)."""
+    return queue.shape[0] - 1 - j
+
+
+@wp.func
 def enqueue(queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), i: int, left: int):
     """Queue body ``i`` for a later launch as :func:`flying_step` left it (``left``): a step
     near a mesh from the queue's end (``queued[1]`` of them), any other from its start
     (``queued[0]``); a written step not at all."""
     if left == STEP_LEFT_NEAR:
-        queue[queue.shape[0] - 1 - wp.atomic_add(queued, 1, 1)] = i
+        queue[near_place(queue, wp.atomic_add(queued, 1, 1))] = i
     elif left == STEP_LEFT:
         queue[wp.atomic_add(queued, 0, 1)] = i
 
@@ -2027,7 +2034,7 @@ def queued_body(queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32
     take many: the launch lasts as long as its slowest thread)."""
     near = queued[1]
     if j < near:
-        return queue[queue.shape[0] - 1 - j]
+        return queue[near_place(queue, j)]
     return queue[j - near]
 
 
@@ -2397,7 +2404,7 @@ def _advance_near_shot(bodies: Bodies, db: Database, consts: MotionConstants, wi
     j = wp.tid()
     near = queued[1]
     while j < near:
-        k = queue.shape[0] - 1 - j
+        k = near_place(queue, j)
         i = queue[k]
         if wind.enabled == 0:  # (the wind's bodies all left to the rest: this kernel has no wind code)
             if near_written(near_step(i, bodies, db, consts, NoWind(), launch, colliders, volume, pile,
@@ -2413,7 +2420,7 @@ def _advance_near_shot_wind(bodies: Bodies, db: Database, consts: MotionConstant
     j = wp.tid()
     near = queued[1]
     while j < near:
-        k = queue.shape[0] - 1 - j
+        k = near_place(queue, j)
         i = queue[k]
         if near_written(near_step(i, bodies, db, consts, wind, launch, colliders, volume, pile, SplicesQueued())):
             queue[k] = -1 - i
@@ -2430,7 +2437,7 @@ def _advance_near_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstan
     j = wp.tid()
     near = queued[1]
     while j < near:
-        k = queue.shape[0] - 1 - j
+        k = near_place(queue, j)
         i = queue[k]
         if wind.enabled == 0:  # (the wind's bodies all left to the rest: this kernel has no wind code)
             left = near_step(i, bodies, db, consts, NoWind(), launch, colliders, volume, pile, SplicesAhead())
@@ -2448,7 +2455,7 @@ def _advance_near_ahead_shot_wind(bodies: Bodies, db: Database, consts: MotionCo
     j = wp.tid()
     near = queued[1]
     while j < near:
-        k = queue.shape[0] - 1 - j
+        k = near_place(queue, j)
         i = queue[k]
         left = near_step(i, bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead())
         if near_written(left):
