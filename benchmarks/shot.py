@@ -52,8 +52,8 @@ def wind_volume(device):
 
 
 def bvh_options(spec: str | None) -> dict:
-    """ColliderSet's BVH fields from ``--bvh CONSTRUCTOR[:LEAF]`` (e.g. ``sah``, ``lbvh:4``;
-    None: Warp's default for the device)."""
+    """ColliderSet's BVH fields from ``--bvh CONSTRUCTOR[:LEAF]`` (e.g. ``sah``, ``lbvh:4``; no
+    LEAF: Warp's for that constructor; None: ColliderSet's defaults)."""
     if not spec:
         return {}
     constructor, _, leaf = spec.partition(":")
@@ -107,7 +107,8 @@ def main(argv=None) -> dict:
     ap.add_argument("--split", choices=SPLITS, default=None,
                     help="LaunchOptions.split of every case (default: the device's, lightfall.simulation.types.DEFAULT_SPLITS)")
     ap.add_argument("--bvh", default=None,
-                    help="the terrain's BVH, CONSTRUCTOR[:LEAF] (wp.Mesh bvh_constructor / bvh_leaf_size; default: Warp's)")
+                    help="the terrain's BVH, CONSTRUCTOR[:LEAF] (wp.Mesh bvh_constructor / bvh_leaf_size; "
+                         "default: ColliderSet's)")
     args = ap.parse_args(argv)
 
     from benchmarks.__main__ import git_revision

@@ -73,9 +73,9 @@ def test_split_step_kernels_compile_for_sm90(tmp_path):
 
 
 def test_shot_common_step_kernel_is_small_for_sm90():
-    """The shot's queued split (the GPU's default): its common step (a body clear of every
-    mesh) compiles to a small kernel with no local memory, apart from the shot's whole step,
-    which keeps the mesh queries' stacks (local memory) and the compiler's most registers."""
+    """The shot's queued split: its common step (a body clear of every mesh) compiles to a
+    small kernel with no local memory, apart from the shot's whole step, which keeps the mesh
+    queries' stacks (local memory) and the compiler's most registers."""
     wp.init()
     common = build(LaunchOptions(split="queue"), 90, True, "flying_queue")
     assert common["registers"] <= 96 and common["local_bytes"] == 0, common

@@ -142,10 +142,14 @@ class ColliderSet:
     motions: list = field(default_factory=list)
     #: Per mesh its coarse height bound (:func:`height_grid`: cell size, heights), None when moving.
     height_grids: list = field(default_factory=list)
-    #: How each ``wp.Mesh``'s BVH is built (``wp.Mesh(bvh_constructor=..., bvh_leaf_size=...)``):
-    #: None takes Warp's default for the device ("lbvh" on a GPU, "sah" on the CPU) and leaf size.
-    bvh_constructor: str | None = None
-    bvh_leaf_size: int | None = None
+    #: How each ``wp.Mesh``'s BVH is built (``wp.Mesh(bvh_constructor=..., bvh_leaf_size=...)``;
+    #: None: Warp's default for the device, "lbvh" on a GPU, "sah" on the CPU, and its leaf
+    #: size, 4). The surface-area heuristic with two triangles a leaf on every device: on an
+    #: H200 a 10⁶-triangle terrain's step took 2.7x Warp's GPU default's body-steps a second,
+    #: 1.1x leaves of four, for some 0.3 s more to build (docs/performance.md, "The terrain's
+    #: BVH").
+    bvh_constructor: str | None = "sah"
+    bvh_leaf_size: int | None = 2
 
     @classmethod
     def none(cls) -> "ColliderSet":

@@ -237,17 +237,20 @@ def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple
 #: split step's common kernel takes 69 registers on its own, and a cap on the rest spills.
 DEFAULT_REGISTER_CAPS = {False: 0, True: 0}
 #: LaunchOptions.split by default over the flat ground (False: the CPU, True: a GPU): the GPU
-#: runs the common step as a kernel of its own, then the rest over a queue (docs/performance.md,
-#: "The common step on its own": 2.2x the one launch on an H100); the CPU's threads gain
-#: nothing from a second launch there.
-DEFAULT_SPLITS = {False: "none", True: "queue"}
+#: commits the splices due ahead, runs the common step as a kernel of its own, then the rest
+#: over a queue (docs/performance.md, "Splices ahead": 1.14x "queue" at 4·10⁶ bodies on an
+#: H200, which was 2.2x the one launch on an H100); the CPU's threads gain nothing from a
+#: second launch there.
+DEFAULT_SPLITS = {False: "none", True: "ahead"}
 #: LaunchOptions.split by default in a shot (meshes or a wind volume; False: the CPU, True: a
 #: GPU): the common step (a body clear of every mesh: a 72-register kernel beside the shot's 255
 #: with its query stacks) apart, on the CPU too, where the one launch runs every body through
 #: the shot's whole step (over the shot benchmark's terrain, volume and neither, 20 000 bodies,
 #: the CPU takes 1.3-1.5x the one launch's body-steps a second under "queue":
-#: benchmarks/results/cpu-shot-splits.md).
-DEFAULT_SHOT_SPLITS = {False: "queue", True: "queue"}
+#: benchmarks/results/cpu-shot-splits.md); on a GPU the splices ahead too (over the shot
+#: benchmark's cases on an H200 "ahead" took 1.3-1.6x "queue"'s body-steps a second, with a
+#: terrain, a wind volume or neither: docs/performance.md, "Splices ahead").
+DEFAULT_SHOT_SPLITS = {False: "queue", True: "ahead"}
 #: LaunchOptions.split by default on a GPU in the grid's wind over the flat ground: the
 #: splices in a launch of their own too (docs/performance.md, "The splices apart, and one record
 #: a splice": 5-6 % over "queue" on an H200 at two revisions, where in still air it is 1-2 %
