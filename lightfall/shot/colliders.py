@@ -146,8 +146,8 @@ class ColliderSet:
     #: None: Warp's default for the device, "lbvh" on a GPU, "sah" on the CPU, and its leaf
     #: size, 4). The surface-area heuristic with two triangles a leaf on every device: on an
     #: H200 a 10⁶-triangle terrain's step took 2.7x Warp's GPU default's body-steps a second,
-    #: 1.1x leaves of four, for some 0.3 s more to build (docs/performance.md, "The terrain's
-    #: BVH").
+    #: 1.1x leaves of four, for 0.3-0.6 s more to build (docs/performance.md, "Splices ahead
+    #: and the terrain's BVH, timed").
     bvh_constructor: str | None = "sah"
     bvh_leaf_size: int | None = 2
 
