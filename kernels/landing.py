@@ -148,6 +148,10 @@ class Colliders:
     heights: wp.array(dtype=float)  # m: the meshes' height grids (MeshRecord.height_start)
 
 
+#: m: how much farther than a step's travel the surface nearest its end may lie for
+#: :func:`find_contact` still to cast the step's ray (float32 rounding of the closest point and
+#: of the ray's distance).
+CROSSING_MARGIN = wp.constant(1.0e-3)
 #: Most height-grid cells :func:`clears_mesh` reads; a larger step queries the mesh.
 HEIGHT_CELLS_MAX = wp.constant(16)
 #: m: how far a step's box reaches past its cells' bound in :func:`clears_mesh` (float32 rounding
@@ -340,7 +344,11 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
         s1 = mesh_surface(mesh, p1, reach)
         if s1.found != 0:
             c1 = s1.distance - outline_support(q1, s1.normal, half_size, outline)
-        crossing = s1.found != 0 and length > 1.0e-9  # (the ray below: a face crossed in the step)
+        # the ray below: a face crossed in the step. Every point of the step's path lies within
+        # ``length`` of p1, so a face it crosses does too: where the surface nearest p1 is farther
+        # (the most steps near a mesh, which come within the reach of it), no ray is cast
+        # (CROSSING_MARGIN: float32 rounding of the two queries)
+        crossing = s1.found != 0 and length > 1.0e-9 and wp.length(p1 - s1.point) <= length + CROSSING_MARGIN
         if s1.found != 0 and c1 <= 0.0:
             c0 = float(1.0)
             s0 = mesh_surface(mesh, p0, reach)
