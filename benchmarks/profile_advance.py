@@ -28,7 +28,12 @@ def main(argv=None) -> int:
     ap.add_argument("--warmup", type=int, default=300, help="frames before the profiled ones (as the GPU benchmarks)")
     ap.add_argument("--mixed", action="store_true", help="keep the bodies in their mixed order (not grouped)")
     ap.add_argument("--precise", action="store_true", help="IEEE float32 arithmetic (no CUDA fast math)")
-    ap.add_argument("--max-registers", type=int, default=0, help="register cap per thread (0: none)")
+    ap.add_argument("--max-registers", type=int, default=None,
+                    help="register cap per thread (0: none; default: each kernel's, LaunchOptions.max_registers None)")
+    ap.add_argument("--rest-max-registers", type=int, default=None,
+                    help="register cap of the later launches (LaunchOptions.rest_max_registers; default: the first's)")
+    ap.add_argument("--lineinfo", action="store_true",
+                    help="build the kernels with line information (wp.config.lineinfo): a profiler's stalls by source line")
     ap.add_argument("--split", default=None, help="LaunchOptions.split (default: the device's)")
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--terrain", type=int, default=None, help="the shot's window over a terrain of this many triangles")
@@ -37,13 +42,16 @@ def main(argv=None) -> int:
     ap.add_argument("--bvh", default=None, help="the terrain's BVH, CONSTRUCTOR[:LEAF] (benchmarks.shot --bvh)")
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
+    if args.lineinfo:
+        wp.config.lineinfo = True
     from benchmarks.advance import population
     from lightfall.physics.database import load_database
     from lightfall.simulation.simulator import Simulator
     from lightfall.simulation.types import LaunchOptions
 
     device = wp.get_device(args.device)
-    options = LaunchOptions(fast_math=not args.precise, max_registers=args.max_registers, split=args.split)
+    options = LaunchOptions(fast_math=not args.precise, max_registers=args.max_registers, split=args.split,
+                            rest_max_registers=args.rest_max_registers)
     if args.terrain is not None or args.volume:
         from benchmarks.shot import bvh_options, make_simulator, terrain, wind_volume
         from lightfall.shot.colliders import ColliderSet
