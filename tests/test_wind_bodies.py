@@ -389,15 +389,15 @@ def test_splice_split_takes_the_flying_splices_in_its_own_launch(database, devic
 def test_default_split_per_device_and_wind():
     """The step's split by default: one launch on the CPU over the flat ground, the queue in a
     shot (DEFAULT_SHOT_SPLITS); on a GPU the splices committed ahead, the common step apart
-    and the rest queued, in the grid's wind over the flat ground the splices apart instead
-    (DEFAULT_WIND_SPLIT), in a shot ahead too; a split given is taken everywhere."""
+    and the rest queued, in the grid's wind over the flat ground too (DEFAULT_WIND_SPLIT), in a
+    shot too; a split given is taken everywhere."""
     from lightfall.simulation.types import DEFAULT_SHOT_SPLITS, DEFAULT_SPLITS, DEFAULT_WIND_SPLIT
 
     o = LaunchOptions()
     assert [o.step_split(False), o.step_split(False, wind=True)] == ["none"] * 2
     assert o.step_split(False, shot=True) == o.step_split(False, True, shot=True) == DEFAULT_SHOT_SPLITS[False] == "queue"
     assert o.step_split(True) == DEFAULT_SPLITS[True] == "ahead"
-    assert o.step_split(True, wind=True) == DEFAULT_WIND_SPLIT == "splice"
+    assert o.step_split(True, wind=True) == DEFAULT_WIND_SPLIT == "ahead"
     assert o.step_split(True, shot=True) == o.step_split(True, wind=True, shot=True) == DEFAULT_SHOT_SPLITS[True] == "ahead"
     for split in ("none", "mark", "queue", "splice", "ahead"):
         given = LaunchOptions(split=split)

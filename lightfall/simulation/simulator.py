@@ -27,6 +27,7 @@ from lightfall.shot.colliders import ColliderSet
 from lightfall.shot.wind import WindVolume
 from lightfall.simulation.types import (
     AHEAD_REGISTER_CAP,
+    AHEAD_SPLICE_REGISTER_CAP,
     MODEL_BODY_FIELDS,
     QUEUED_REGISTERS,
     UNCAPPED_REGISTERS,
@@ -641,8 +642,12 @@ class Simulator:
                     wp.zeros(2 * max(len(self._ranges), 1), dtype=wp.int32, device=self.device))
 
         if parts[0] == "ahead":
-            self._ahead = (kmotion.advance_kernel(options.fast_math, rest_cap, self.shot, "ahead"),
-                           queue_threads("ahead"),
+            splice_cap = rest_cap
+            if options.rest_max_registers is None and not self.shot:
+                splice_cap = AHEAD_SPLICE_REGISTER_CAP  # the splices' kernel on the flat ground
+            self._ahead = (kmotion.advance_kernel(options.fast_math, splice_cap, self.shot, "ahead"),
+                           queued_launch(min(QUEUED_REGISTERS["ahead"], splice_cap or UNCAPPED_REGISTERS),
+                                         options.block_dim, self.device.sm_count if self.device.is_cuda else 1),
                            {probe: queue() for probe in (False, True)})
             parts = parts[1:]
             if options.max_registers is None and wind is None and not self.shot:

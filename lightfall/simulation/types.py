@@ -251,17 +251,23 @@ DEFAULT_SPLITS = {False: "none", True: "ahead"}
 #: benchmark's cases on an H200 "ahead" took 1.3-1.6x "queue"'s body-steps a second, with a
 #: terrain, a wind volume or neither: docs/performance.md, "Splices ahead").
 DEFAULT_SHOT_SPLITS = {False: "queue", True: "ahead"}
-#: LaunchOptions.split by default on a GPU in the grid's wind over the flat ground: the
-#: splices in a launch of their own too (docs/performance.md, "The splices apart, and one record
-#: a splice": 5-6 % over "queue" on an H200 at two revisions, where in still air it is 1-2 %
-#: behind; the windy splices' kernel has 156 registers against the rest's 255).
-DEFAULT_WIND_SPLIT = "splice"
+#: LaunchOptions.split by default on a GPU in the grid's wind over the flat ground: the splices
+#: committed ahead, as in still air (on an H200 at 4·10⁶ bodies 4.55·10⁹ body-steps/s against
+#: 4.19·10⁹ for "splice", the default before, and 3.97·10⁹ for "queue": docs/performance.md,
+#: "The splices' cap and the wind's split").
+DEFAULT_WIND_SPLIT = "ahead"
 #: The register cap of the split "ahead"'s common kernel on the flat ground in still air where
 #: LaunchOptions.max_registers is None: uncapped it takes 90 registers on sm_90 (two blocks of
 #: 256 threads a multiprocessor), at 80 three and no local memory (benchmarks/kernel_build.py;
 #: docs/performance.md, "Splices ahead"); in wind (122, two blocks either way), in a shot (84;
 #: at 80 it would spill) and the other launches uncapped.
 AHEAD_REGISTER_CAP = 80
+#: The register cap of the split "ahead"'s first launch (the splices committed ahead) on the flat
+#: ground where LaunchOptions.rest_max_registers is None: uncapped it takes 104 registers on
+#: sm_90 (18 warps a multiprocessor in blocks of 64), at 96 twenty with 8 B of local memory; the
+#: step at 4·10⁶ bodies on an H200 8.49·10⁹ body-steps/s against 8.09·10⁹ uncapped (80: 8.17,
+#: 64: 7.78·10⁹; docs/performance.md, "The splices' cap and the wind's split"). In a shot uncapped.
+AHEAD_SPLICE_REGISTER_CAP = 96
 #: The ways of LaunchOptions.split.
 SPLITS = ("none", "mark", "queue", "splice", "ahead")
 
