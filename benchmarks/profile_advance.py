@@ -39,6 +39,8 @@ def main(argv=None) -> int:
     ap.add_argument("--terrain", type=int, default=None, help="the shot's window over a terrain of this many triangles")
     ap.add_argument("--volume", action="store_true", help="the shot's window in its wind volume")
     ap.add_argument("--timing", action="store_true", help="each kernel's GPU time over the profiled frames")
+    ap.add_argument("--sort-near", choices=("on", "off"), default=None,
+                    help="sort the steps near a mesh by place (LaunchOptions.sort_near; default: on a GPU)")
     ap.add_argument("--bvh", default=None, help="the terrain's BVH, CONSTRUCTOR[:LEAF] (benchmarks.shot --bvh)")
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
@@ -62,7 +64,8 @@ def main(argv=None) -> int:
             colliders.add(*terrain(args.terrain), device=device, terrain=True)
         sim = make_simulator(args.n, load_database(), device, colliders=colliders,
                              volume=wind_volume(device) if args.volume else None,
-                             max_registers=args.max_registers, split=args.split)
+                             max_registers=args.max_registers, split=args.split,
+                             sort_near=None if args.sort_near is None else args.sort_near == "on")
         sim.use_graph = False
         warmup = 2 if args.warmup == 300 else args.warmup
     else:

@@ -1954,6 +1954,62 @@ def near_place(queue: wp.array(dtype=wp.int32), j: int) -> int:
     return queue.shape[0] - 1 - j
 
 
+#: Bits an axis of the grid the steps near a mesh are sorted by before their launch
+#: (:func:`near_cells`, :func:`near_scatter`): 64 x 64 cells over the meshes' box, in Z order.
+NEAR_SORT_BITS = 6
+NEAR_SORT_SIDE = wp.constant(1 << NEAR_SORT_BITS)
+#: The cells of that grid (the length of its counts: lightfall.simulation.simulator).
+NEAR_SORT_CELLS = (1 << NEAR_SORT_BITS) ** 2
+
+
+@wp.func
+def near_cell(p: wp.vec3, origin: wp.vec2, inv_cell: float) -> int:
+    """The cell of position ``p`` (m) in the grid of :data:`NEAR_SORT_SIDE` cells a side from
+    ``origin`` (m, x and y) at ``inv_cell`` cells a metre, outside it the nearest edge cell, its
+    index along a Z-order curve (cells near each other mostly get near indices)."""
+    top = float(NEAR_SORT_SIDE - 1)
+    cx = int(wp.clamp(wp.floor((p[0] - origin[0]) * inv_cell), 0.0, top))
+    cy = int(wp.clamp(wp.floor((p[1] - origin[1]) * inv_cell), 0.0, top))
+    key = int(0)
+    for b in range(wp.static(NEAR_SORT_BITS)):
+        key = key | (((cx >> b) & 1) << (2 * b)) | (((cy >> b) & 1) << (2 * b + 1))
+    return key
+
+
+@wp.kernel(enable_backward=False)
+def near_cells(bodies: Bodies, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), origin: wp.vec2,
+               inv_cell: float, cell_count: wp.array(dtype=wp.int32), body: wp.array(dtype=wp.int32),
+               rank: wp.array(dtype=wp.int32), stride: int):
+    """The first of the two launches that sort the steps near a mesh by where the bodies are
+    (``stride`` threads in turn over the queue's near part, :func:`enqueue`): each step's body
+    kept (``body``), its cell counted (``cell_count``, zero before) and its rank among the
+    cell's (``rank``). On a GPU the common step's warps queue them in whatever order they run,
+    so that a near launch's warp took 32 bodies tens of metres apart, each descending the BVH on
+    a path of its own; sorted, a warp's bodies mostly lie in one or two cells, their queries
+    reading the same nodes. Each body's step is its own: the order changes no result."""
+    j = wp.tid()
+    near = queued[1]
+    while j < near:
+        i = queue[near_place(queue, j)]
+        body[j] = i
+        rank[j] = wp.atomic_add(cell_count, near_cell(bodies.position[i], origin, inv_cell), 1)
+        j += stride
+
+
+@wp.kernel(enable_backward=False)
+def near_scatter(bodies: Bodies, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), origin: wp.vec2,
+                 inv_cell: float, cell_start: wp.array(dtype=wp.int32), body: wp.array(dtype=wp.int32),
+                 rank: wp.array(dtype=wp.int32), stride: int):
+    """The second: each kept body placed back into the queue's near part at its cell's start
+    (``cell_start``: the exclusive prefix sum of :func:`near_cells`' counts) plus its rank."""
+    j = wp.tid()
+    near = queued[1]
+    while j < near:
+        i = body[j]
+        queue[near_place(queue, cell_start[near_cell(bodies.position[i], origin, inv_cell)] + rank[j])] = i
+        j += stride
+
+
 @wp.func
 def enqueue(queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), i: int, left: int):
     """Queue body ``i`` for a later launch as :func:`flying_step` left it (``left``): a step

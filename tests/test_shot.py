@@ -295,6 +295,64 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
     assert_same_runs(runs, device)
 
 
+def near_cells_numpy(position, origin, inv_cell, bits):
+    """Each position's cell of the near steps' sort grid in Z order (NumPy, as documented in
+    lightfall.kernels.motion.near_cell): floor((p - origin) * inv_cell) clamped to the grid, x's
+    bit b at 2 b, y's at 2 b + 1."""
+    c = np.clip(np.floor((position[:, :2].astype(np.float64) - origin) * inv_cell), 0, (1 << bits) - 1).astype(int)
+    key = np.zeros(len(c), dtype=np.int64)
+    for b in range(bits):
+        key |= ((c[:, 0] >> b) & 1) << (2 * b) | ((c[:, 1] >> b) & 1) << (2 * b + 1)
+    return key
+
+
+@pytest.mark.parametrize("split", ["queue", "ahead"])
+def test_sorted_near_steps_give_the_same_bodies(database, device, split, monkeypatch):
+    """LaunchOptions.sort_near: the steps near a mesh sorted by where their bodies are before
+    the near launch (a counting sort over a 64 x 64 grid in Z order) give the unsorted run's
+    bodies (bit for bit on the CPU), with the sort's threads many or seven in turn, on the CPU
+    in three ranges of bodies (each its own queue and counts); the near launch then takes them
+    cell by cell along the Z-order curve, each cell's whole."""
+    from lightfall.kernels.motion import NEAR_SORT_BITS
+
+    monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", 50)  # (on the CPU: three threads' ranges)
+    monkeypatch.setattr("lightfall.simulation.simulator.available_cores", lambda: 3)
+
+    h, origin, cell = bumps()
+    cs = ColliderSet()
+    cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
+    cs.add(*box((-0.5, -0.5, 0.4), (0.5, 0.5, 0.8)), device=device)
+    runs = []
+    for sort, threads in ((False, None), (True, None), (True, 7)):
+        _, sim = drop(database, device, cs, n=150, seconds=0.0, options=LaunchOptions(split=split, sort_near=sort))
+        assert (sim._near_sort is not None) == sort
+        assert len(sim._ranges) == (3 if wp.get_device(device).is_cpu else 1)
+        if threads is not None:
+            *rest, (block, _) = sim._near_sort
+            sim._near_sort = (*rest, (block, threads))
+        frames = []
+        for _ in range(66):  # 2.75 s: most touch down or settle
+            sim.step()
+            frames.append(sim.frame_arrays())
+        runs.append(frames)
+    assert 0.1 < runs[0][-1].landed.mean() < 0.9
+    assert_same_runs(runs, device)
+    # one more step's first launches by hand: the near part of each CPU range's queue in cell order
+    _, origin_xy, inv_cell, *_ = sim._near_sort
+    position = sim.state.position.numpy()
+    sim._launch_substep(0)
+    queue, queued = (x.numpy() for x in sim._queues[sim._queue_takes[sim._near_sort[0]][0]])
+    sorted_steps = 0
+    for k, (a, b) in enumerate(sim._ranges):
+        near = queued[2 * k + 1]
+        local = queue[a:b][::-1][:near]  # near_place(j) = len - 1 - j
+        i = a + np.where(local < 0, -1 - local, local)
+        keys = near_cells_numpy(position[i], np.array([origin_xy[0], origin_xy[1]]), inv_cell, NEAR_SORT_BITS)
+        assert np.all(np.diff(keys) >= 0), keys
+        sorted_steps += near
+    assert sorted_steps > 30
+
+
 def test_queued_shot_step_in_the_grids_wind_gives_the_one_launch_results(database, device, monkeypatch):
     """In the grid's gusty wind (its noise, tilt and response lag) over a terrain, with a bench
     that shadows the wind, the split steps (the common step, the steps near a mesh in their own

@@ -339,6 +339,7 @@ def test_angular_velocity_includes_the_wind_tilt_rate(database, device):
     ("max_registers", -1, r"allowed: a whole number 0\.\.255 \(0: no cap\)"),
     ("max_registers", 300, r"allowed: a whole number 0\.\.255"),
     ("block_dim", 100, "allowed: 32, 64, 128, 256, 512, 1024$"),
+    ("sort_near", 1, r"allowed: True, False or None \(on a GPU\)$"),
 ])
 def test_bad_launch_options_are_refused(field, value, allowed):
     """A launch option out of range is refused with one line naming the field, the value and

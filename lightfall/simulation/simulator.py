@@ -42,6 +42,9 @@ from lightfall.threads import available_cores
 #: Most threads per block of the uncapped advance kernel's shot variant (meshes, a wind volume):
 #: about 204 registers a thread (benchmarks/kernel_build.py), 256 x 208 within 65536.
 SHOT_BLOCK_DIM = 256
+#: Registers a thread taken to size the launches that sort the steps near a mesh
+#: (lightfall.kernels.motion.near_cells, near_scatter: a few loads and an atomic).
+NEAR_SORT_REGISTERS = 32
 
 
 def database_arrays(db) -> dict:
@@ -671,6 +674,12 @@ class Simulator:
             #: every stride-th queued body); the CPU counts as one multiprocessor, which runs the
             #: same loop.
             self._queue_threads = [queue_threads(part) for part in parts[1:]]
+        #: The near launch's place among the later launches and what sorts its queue by place
+        #: (LaunchOptions.sort_near: _sort_near), else None.
+        self._near_sort = None
+        near = [n for n, part in enumerate(parts[1:]) if part.startswith("near")]
+        if near and options.sorts_near(self.device.is_cuda):
+            self._near_sort = self._near_sorter(near[0], model.body_count, options.block_dim)
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order
@@ -689,6 +698,39 @@ class Simulator:
                                         inputs=[bodies, release, model.database, model.constants])
                       for launch, kernel, dim, release, bodies in begin]:
                 f.result()
+
+    def _near_sorter(self, n: int, body_count: int, block_dim: int) -> tuple:
+        """(the near launch's index among the later launches, the grid's origin (m) and cells a
+        metre, the counts and their starts a CPU range, the kept bodies and their ranks, the
+        scan's storage, (threads per block, threads)) of :meth:`_sort_near`: a grid of
+        NEAR_SORT_SIDE cells a side over the box of the meshes."""
+        lower = np.min([lo[:2] for lo, _ in self.colliders.boxes], axis=0)
+        upper = np.max([hi[:2] for _, hi in self.colliders.boxes], axis=0)
+        extent = max(float(np.max(upper - lower)), 1.0e-3)
+        cells = kmotion.NEAR_SORT_CELLS * max(len(self._ranges), 1)
+        scratch = [wp.zeros(cells, dtype=wp.int32, device=self.device) for _ in range(2)]
+        scratch += [wp.zeros(body_count, dtype=wp.int32, device=self.device) for _ in range(2)]
+        temp = wp.empty(wp.utils.array_scan_temp_storage_size(kmotion.NEAR_SORT_CELLS, wp.int32, self.device),
+                        dtype=wp.uint8, device=self.device)
+        threads = queued_launch(NEAR_SORT_REGISTERS, block_dim, self.device.sm_count if self.device.is_cuda else 1)
+        return (n, wp.vec2(float(lower[0]), float(lower[1])), kmotion.NEAR_SORT_SIDE / extent, *scratch, temp,
+                threads)
+
+    def _sort_near(self, k: int, a: int, b: int, bodies, queue: tuple) -> None:
+        """The steps near a mesh in CPU range ``k`` (bodies a .. b-1; ``queue``, the near
+        launch's queue and its counts) sorted by the bodies' cells (a counting sort:
+        lightfall.kernels.motion.near_cells, a prefix sum, near_scatter)."""
+        _, origin, inv_cell, counts, starts, body, rank, temp, (block, threads) = self._near_sort
+        m = kmotion.NEAR_SORT_CELLS
+        count, start = counts[k * m:(k + 1) * m], starts[k * m:(k + 1) * m]
+        count.zero_()
+        stride = max(min(b - a, threads), 1)
+        inputs = [bodies, *queue, origin, inv_cell]
+        wp.launch(kmotion.near_cells, dim=stride, device=self.device,
+                  inputs=inputs + [count, body[a:b], rank[a:b], stride], block_dim=block)
+        wp.utils.array_scan(count, start, inclusive=False, temp_storage=temp)
+        wp.launch(kmotion.near_scatter, dim=stride, device=self.device,
+                  inputs=inputs + [start, body[a:b], rank[a:b], stride], block_dim=block)
 
     def _release(self, a: int, b: int) -> kmotion.Release:
         """The kernels' :class:`~lightfall.kernels.motion.Release` of the bodies a .. b-1 (views;
@@ -796,6 +838,8 @@ class Simulator:
                   block_dim=self.options.block_dim)
         # each later launch takes the queue the one before it filled (the splices' fills the next)
         for n, kernel in enumerate(self._advance[1:]):
+            if self._near_sort is not None and n == self._near_sort[0]:
+                self._sort_near(k, a, b, inputs[0], queues[self._queue_takes[n][0]])
             block, threads = self._queue_threads[n]
             stride = max(min(b - a, threads), 1)
             wp.launch(kernel, dim=stride, device=self.device,

@@ -312,6 +312,23 @@ class LaunchOptions:
     #: Register cap of a split step's later launches (the rare steps), 0 for none; None: the
     #: first launch's (:meth:`register_cap`).
     rest_max_registers: int | None = None
+    #: In a shot with meshes under a queued split: the steps near a mesh sorted by where the
+    #: bodies are (a 64 x 64 grid over the meshes' box, in Z order) before their launch, so that a
+    #: warp's 32 BVH queries read mostly the same nodes (lightfall.kernels.motion.near_cells);
+    #: None: on a GPU, whose common step queues them in the order its warps happen to run (the
+    #: CPU's threads queue them in their bodies' order already). No result changes.
+    sort_near: bool | None = None
+
+    def sorts_near(self, cuda: bool) -> bool:
+        """Whether the steps near a mesh are sorted (``sort_near``, or for None on a GPU)."""
+        return bool(cuda) if self.sort_near is None else self.sort_near
+
+    @field_validator("sort_near", mode="before")
+    @classmethod
+    def _sort_near(cls, value):
+        if value is not None and not isinstance(value, bool):
+            raise fail(f"{value!r} is not allowed; allowed: True, False or None (on a GPU)")
+        return value
 
     @field_validator("split", mode="before")
     @classmethod
