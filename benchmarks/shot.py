@@ -174,16 +174,17 @@ def query_share(bodies: int = 20_000, frames: int = 24, triangles: int = 1_000_0
     (one substep a frame: a step runs from one frame's position to the next). A flying step
     queries the mesh when its box, grown by the reach (the outline's half extents plus the
     step's travel plus 1 mm, as lightfall.kernels.landing.find_contact), meets the mesh's
-    bounding box, unless it clears the mesh's height grid there (clears_mesh's test, redone
-    here in NumPy). ``python -m benchmarks.shot --queries``."""
+    bounding box, unless it clears the mesh's height grid there (clears_mesh's test on the
+    grid's levels, redone here in NumPy). ``python -m benchmarks.shot --queries``."""
     from lightfall.kernels.flags import BodyFlags
     from lightfall.physics.database import load_database
-    from lightfall.shot.colliders import ColliderSet
+    from lightfall.shot.colliders import ColliderSet, height_levels
 
     v, t = terrain(triangles)
     cs = ColliderSet(floor=-2.0)
     cs.add(v, t, device=device, terrain=True)
     cell, heights = cs.height_grids[0]
+    levels = height_levels(heights)
     box_lo, box_hi = cs.boxes[0]
     ny, nx = heights.shape
     sim = make_simulator(bodies, load_database(), device, colliders=cs)
@@ -203,13 +204,17 @@ def query_share(bodies: int = 20_000, frames: int = 24, triangles: int = 1_000_0
             i0, i1, j0, j1 = (np.clip(np.floor((x - o) / cell), 0, m - 1).astype(int) for x, o, m in (
                 (lo[:, 0] - margin, box_lo[0], nx), (hi[:, 0] + margin, box_lo[0], nx),
                 (lo[:, 1] - margin, box_lo[1], ny), (hi[:, 1] + margin, box_lo[1], ny)))
-            top = np.full(len(p1), -np.inf)
-            for di in range(4):
-                for dj in range(4):
-                    cover = (i0 + di <= i1) & (j0 + dj <= j1)
-                    top = np.where(cover, np.maximum(top, heights[np.minimum(j0 + dj, ny - 1), np.minimum(i0 + di, nx - 1)]),
-                                   top)
-            clears = ((i1 - i0 + 1) * (j1 - j0 + 1) <= 16) & (lo[:, 2] - margin > top)
+            # the finest level on which the box covers at most 16 cells (a level's cell i the
+            # finest cells 2^k i .. 2^k (i + 1) - 1), its highest cell under the box
+            top = np.full(len(p1), np.inf)
+            todo = flying & in_box
+            for k, level in enumerate(levels):
+                a0, a1, b0, b1 = i0 >> k, i1 >> k, j0 >> k, j1 >> k
+                fits = todo & ((a1 - a0 + 1) * (b1 - b0 + 1) <= 16)
+                for b in np.flatnonzero(fits):
+                    top[b] = level[b0[b]:b1[b] + 1, a0[b]:a1[b] + 1].max()
+                todo &= ~fits
+            clears = lo[:, 2] - margin > top
             counts["flying"] += int(flying.sum())
             counts["in_box"] += int((flying & in_box).sum())
             counts["clears_grid"] += int((flying & in_box & clears).sum())

@@ -127,14 +127,17 @@ class MeshRecord:
     upper: wp.vec3  # m
     shadow: int  # != 0: it shadows the wind (a body under it sees none)
     moving: int  # != 0: time-sampled, its points move (piles: lightfall.kernels.pile.collider_push)
-    # its coarse height bound (lightfall.shot.colliders.height_grid; :func:`clears_mesh`): the highest
-    # point (m) of its triangles over each cell of a grid over its box, Colliders.heights[start ..
-    # start + cells_x cells_y) row by row in y
+    # its height bound (lightfall.shot.colliders.height_grid, height_levels; :func:`clears_mesh`):
+    # the highest point (m) of its triangles over each cell of a grid over its box,
+    # Colliders.heights[start .. start + cells_x cells_y) row by row in y, then the same grid's
+    # coarser levels one after another, each of half as many cells a side (rounded up: 2 x 2
+    # cells of the level before, the highest), to a single cell
     height_origin: wp.vec2  # m: the grid's corner (the box's lower x, y)
-    height_cell: float  # m: the cells' size; 0: no grid (a moving mesh)
-    height_cells_x: int
+    height_cell: float  # m: the finest level's cells' size; 0: no grid (a moving mesh)
+    height_cells_x: int  # the finest level's cells along x
     height_cells_y: int
     height_start: int
+    height_levels: int  # levels, the finest first (1: the finest alone)
 
 
 @wp.struct
@@ -152,7 +155,7 @@ class Colliders:
 #: :func:`find_contact` still to cast the step's ray (float32 rounding of the closest point and
 #: of the ray's distance).
 CROSSING_MARGIN = wp.constant(1.0e-3)
-#: Most height-grid cells :func:`clears_mesh` reads; a larger step queries the mesh.
+#: Most height-grid cells :func:`clears_mesh` reads: a larger step's box reads a coarser level.
 HEIGHT_CELLS_MAX = wp.constant(16)
 #: m: how far a step's box reaches past its cells' bound in :func:`clears_mesh` (float32 rounding
 #: of the cell index and of the BVH's distances).
@@ -164,23 +167,38 @@ def clears_mesh(colliders: Colliders, rec: MeshRecord, lo: wp.vec3, hi: wp.vec3)
     """Whether the box ``lo`` .. ``hi`` (m; a step's, grown by its reach) lies wholly above mesh
     ``rec``: its bottom higher than every triangle under it, by the mesh's coarse height grid. Then
     no point of the mesh lies within the reach of the step's end, and the closest-point query
-    would find nothing: the query is skipped (the same contact, for a fraction of its cost)."""
+    would find nothing: the query is skipped (the same contact, for a fraction of its cost).
+    The box reads the finest level of the grid on which it covers at most HEIGHT_CELLS_MAX cells
+    (a level's cell i covers the finest cells 2^k i .. 2^k (i + 1) - 1)."""
     cell = rec.height_cell
     if cell <= 0.0:
         return False
     o = rec.height_origin
     nx = rec.height_cells_x
     ny = rec.height_cells_y
-    i0 = wp.clamp(int(wp.floor((lo[0] - HEIGHT_MARGIN - o[0]) / cell)), 0, nx - 1)
-    i1 = wp.clamp(int(wp.floor((hi[0] + HEIGHT_MARGIN - o[0]) / cell)), 0, nx - 1)
-    j0 = wp.clamp(int(wp.floor((lo[1] - HEIGHT_MARGIN - o[1]) / cell)), 0, ny - 1)
-    j1 = wp.clamp(int(wp.floor((hi[1] + HEIGHT_MARGIN - o[1]) / cell)), 0, ny - 1)
-    if (i1 - i0 + 1) * (j1 - j0 + 1) > HEIGHT_CELLS_MAX:
-        return False
+    top_x = float(nx - 1)
+    top_y = float(ny - 1)
+    i0 = int(wp.clamp(wp.floor((lo[0] - HEIGHT_MARGIN - o[0]) / cell), 0.0, top_x))
+    i1 = int(wp.clamp(wp.floor((hi[0] + HEIGHT_MARGIN - o[0]) / cell), 0.0, top_x))
+    j0 = int(wp.clamp(wp.floor((lo[1] - HEIGHT_MARGIN - o[1]) / cell), 0.0, top_y))
+    j1 = int(wp.clamp(wp.floor((hi[1] + HEIGHT_MARGIN - o[1]) / cell), 0.0, top_y))
+    start = rec.height_start
+    level = int(1)
+    while (i1 - i0 + 1) * (j1 - j0 + 1) > HEIGHT_CELLS_MAX:
+        if level >= rec.height_levels:
+            return False
+        start = start + nx * ny
+        nx = (nx + 1) // 2
+        ny = (ny + 1) // 2
+        i0 = i0 // 2
+        i1 = i1 // 2
+        j0 = j0 // 2
+        j1 = j1 // 2
+        level = level + 1
     bottom = lo[2] - HEIGHT_MARGIN
     for j in range(j0, j1 + 1):
         for i in range(i0, i1 + 1):
-            if colliders.heights[rec.height_start + j * nx + i] >= bottom:
+            if colliders.heights[start + j * nx + i] >= bottom:
                 return False
     return True
 

@@ -11,7 +11,7 @@ import warp as wp
 
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags
-from lightfall.kernels.landing import Outline, Response
+from lightfall.kernels.landing import Colliders, Outline, Response, clears_mesh
 from lightfall.physics.primitives import MotionParams
 from lightfall.shot.colliders import ColliderSet, height_grid, heightfield_triangles
 from lightfall.simulation.simulator import Simulator, build_model
@@ -964,3 +964,62 @@ def test_height_grid_bounds_every_point_of_the_mesh():
     j = np.clip(np.floor((p[small, 1] - lo[1]) / cell), 0, heights.shape[0] - 1).astype(int)
     gap = heights[j, i] - p[small, 2]
     assert np.all(gap >= 0.0) and np.median(gap) < 4 * 0.3
+
+
+def test_height_levels_bound_the_mesh_and_let_boxes_above_it_skip(device):
+    """The height grid's coarser levels (lightfall.shot.colliders.height_levels) bound the
+    levels below them, and lightfall.kernels.landing.clears_mesh, reading the finest level on
+    which a box covers few cells, never calls a box clear that holds a point of the mesh (boxes
+    from 2 cm to 8 m wide, some reaching into the surface), while boxes of a falling leaf's size
+    a few centimetres above a rough terrain are nearly all clear."""
+    from lightfall.shot.colliders import height_levels
+
+    rng = np.random.default_rng(11)
+    n = 201
+    h = 0.2 * rng.normal(0.0, 1.0, (n, n)).cumsum(axis=0).cumsum(axis=1) / n + 0.05 * rng.normal(0.0, 1.0, (n, n))
+    v, t = heightfield_triangles(h, (-10.0, -10.0), 0.1)
+    cs = ColliderSet()
+    cs.add(v, t, device=device, terrain=True)
+    cell, grid = cs.height_grids[0]
+    levels = height_levels(grid)
+    assert levels[-1].shape == (1, 1) and np.isclose(levels[-1][0, 0], grid.max())
+    for fine, coarse in zip(levels, levels[1:]):
+        ny, nx = fine.shape
+        up = np.repeat(np.repeat(coarse, 2, axis=0), 2, axis=1)[:ny, :nx]
+        assert np.all(up >= fine)
+
+    @wp.kernel
+    def clear(colliders: Colliders, lo: wp.array(dtype=wp.vec3), hi: wp.array(dtype=wp.vec3),
+              out: wp.array(dtype=wp.int32)):
+        k = wp.tid()
+        out[k] = wp.where(clears_mesh(colliders, colliders.meshes[0], lo[k], hi[k]), 1, 0)
+
+    m = 20000
+    centre = np.column_stack([rng.uniform(-10.5, 10.5, m), rng.uniform(-10.5, 10.5, m), np.zeros(m)])
+    half = np.exp(rng.uniform(np.log(0.01), np.log(4.0), m))
+    # the surface under each centre (the node nearest it), and the box's bottom from 5 cm below to 20 cm above
+    ix = np.clip(np.rint((centre[:, 0] + 10.0) / 0.1), 0, n - 1).astype(int)
+    iy = np.clip(np.rint((centre[:, 1] + 10.0) / 0.1), 0, n - 1).astype(int)
+    bottom = h[ix, iy] + rng.uniform(-0.05, 0.2, m)
+    lo = np.column_stack([centre[:, 0] - half, centre[:, 1] - half, bottom])
+    hi = np.column_stack([centre[:, 0] + half, centre[:, 1] + half, bottom + 0.3])
+    out = wp.zeros(m, dtype=wp.int32, device=device)
+    wp.launch(clear, dim=m, inputs=[cs.kernel_view(device), wp.array(lo, dtype=wp.vec3, device=device),
+                                   wp.array(hi, dtype=wp.vec3, device=device), out], device=device)
+    is_clear = out.numpy() == 1
+    # no mesh point inside a box called clear: every vertex, and points inside the triangles
+    w = rng.dirichlet([1.0, 1.0, 1.0], 200_000)
+    k = rng.integers(0, len(t), len(w))
+    pts = np.vstack([v, np.einsum("kj,kjd->kd", w, v[t[k]])])
+    order = np.argsort(pts[:, 0])
+    xs = pts[order, 0]
+    for b in np.flatnonzero(is_clear):
+        a0, a1 = np.searchsorted(xs, [lo[b, 0], hi[b, 0]])
+        p = pts[order[a0:a1]]
+        inside = (p[:, 1] >= lo[b, 1]) & (p[:, 1] <= hi[b, 1]) & (p[:, 2] >= lo[b, 2]) & (p[:, 2] <= hi[b, 2])
+        assert not inside.any(), (lo[b], hi[b])
+    # a leaf's box (10-30 cm wide) whose bottom lies 3-20 cm above the highest node under it: clear
+    leafy = (half > 0.05) & (half < 0.15) & (np.abs(centre[:, :2]) < 9.5).all(axis=1)
+    top = np.array([h[max(ix[b] - 4, 0):ix[b] + 5, max(iy[b] - 4, 0):iy[b] + 5].max() for b in range(m)])
+    above = leafy & (bottom > top + 0.03)
+    assert above.sum() > 200 and is_clear[above].mean() > 0.9, (above.sum(), is_clear[above].mean())

@@ -191,12 +191,14 @@ class ColliderSet:
                 self.height_grids):
             r = MeshRecord()
             r.height_origin = wp.vec2(float(lo[0]), float(lo[1]))
-            r.height_cell, r.height_cells_x, r.height_cells_y, r.height_start = 0.0, 1, 1, 0
+            r.height_cell, r.height_cells_x, r.height_cells_y, r.height_start, r.height_levels = 0.0, 1, 1, 0, 0
             if grid is not None:
                 cell, h = grid
+                levels = height_levels(h)
                 r.height_cell, r.height_cells_y, r.height_cells_x, r.height_start = float(cell), *h.shape, start
-                heights.append(h.reshape(-1))
-                start += h.size
+                r.height_levels = len(levels)
+                heights.extend(level.reshape(-1) for level in levels)
+                start += sum(level.size for level in levels)
             r.mesh = wp.uint64(mesh.id)
             r.response = int(response)
             r.slide_cos = float(np.cos(np.radians(angle)))
@@ -213,9 +215,27 @@ class ColliderSet:
 
 
 #: Cells along the longer side of a mesh's height grid per square root of its triangles (at
-#: most HEIGHT_GRID_CELLS): a few triangles a cell.
-HEIGHT_GRID_DENSITY = 0.25
-HEIGHT_GRID_CELLS = 256
+#: most HEIGHT_GRID_CELLS): about a triangle a cell (a height field's square of two triangles
+#: spans about two), so that the bound lies within a triangle's relief of the surface; a step's
+#: box that covers more cells than lightfall.kernels.landing.HEIGHT_CELLS_MAX reads a coarser
+#: level (:func:`height_levels`).
+HEIGHT_GRID_DENSITY = 1.0
+HEIGHT_GRID_CELLS = 1024
+
+
+def height_levels(heights: np.ndarray) -> list[np.ndarray]:
+    """A height grid (ny, nx) float32 m and its coarser levels, the finest first: each level's
+    cell the highest of the 2 x 2 cells of the level before it covers (a last odd row or column
+    alone), to a single cell (lightfall.kernels.landing.clears_mesh reads the finest level on
+    which a step's box covers few cells)."""
+    levels = [np.asarray(heights, dtype=np.float32)]
+    while levels[-1].shape != (1, 1):
+        h = levels[-1]
+        ny, nx = h.shape
+        padded = np.full((ny + ny % 2, nx + nx % 2), -np.inf, dtype=np.float32)
+        padded[:ny, :nx] = h
+        levels.append(padded.reshape(padded.shape[0] // 2, 2, padded.shape[1] // 2, 2).max(axis=(1, 3)))
+    return levels
 
 
 def height_grid(vertices, triangles, lower, upper) -> tuple[float, np.ndarray]:
