@@ -486,8 +486,15 @@ def push_out(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, o
         out = wp.vec3(out[0], out[1], out[2] - c0)
     ex = wp.quat_rotate(q, wp.vec3(half_size[0], 0.0, 0.0))
     ey = wp.quat_rotate(q, wp.vec3(0.0, half_size[1], 0.0))
+    # every query below is within the reach of a point within a + b of ``out``: a mesh with no
+    # point in that box (its bounding box and height bound, :func:`mesh_near`) finds nothing,
+    # pushes nothing, and is not queried
+    span = wp.vec3(reach + half_size[0] + half_size[1])
     for k in range(colliders.count):
-        mesh = colliders.meshes[k].mesh
+        rec = colliders.meshes[k]
+        if not mesh_near(colliders, rec, out - span, out + span):
+            continue
+        mesh = rec.mesh
         # j = -1: the reference point against the outline's support; then the outline's points
         # (one query in the code: a GPU kernel inlines each call of a query's traversal)
         for j in range(-1, OUTLINE_SAMPLES * points):
