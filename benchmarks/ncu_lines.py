@@ -7,7 +7,7 @@ generated CUDA points at with ``#line``; built with line information: profile_ad
 profiles launches S .. S + C - 1 of ``advance*`` kernels in ``python -m benchmarks.profile_advance
 N ... --lineinfo`` and prints, per kernel, the K lines with the most samples (their share, the
 excess L2 sectors of their global accesses where Nsight reports them) with the line's text.
-``--out DIR`` keeps the source page (``ncu_source.csv.gz``). Needs ``ncu`` on the PATH (or in
+``--out DIR`` keeps the source pages (``ncu_source_<view>.csv.gz``, the views ``cuda,sass`` and ``sass``). Needs ``ncu`` on the PATH (or in
 /usr/local/cuda/bin) and a GPU.
 """
 
@@ -115,16 +115,24 @@ def main(argv=None) -> int:
         if not os.path.exists(rep + ".ncu-rep"):
             print(f"ncu_lines: no report ({run.returncode}): {run.stderr[-2000:]}")
             return 1
-        page = subprocess.run([ncu, "-i", rep + ".ncu-rep", "--page", "source", "--csv", "--print-source", "cuda"],
-                              capture_output=True, text=True)
-        if args.out:
-            Path(args.out).mkdir(parents=True, exist_ok=True)
-            with gzip.open(Path(args.out) / "ncu_source.csv.gz", "wt") as f:
-                f.write(page.stdout)
-        if page.returncode != 0 or not page.stdout.strip():
-            print(f"ncu_lines: no source page ({page.returncode}): {page.stderr[-2000:]}")
-            return 1
-        print("\n".join(summarize(page.stdout, args.top)))
+        # the source page with the metrics per line (cuda) and per instruction (sass, its
+        # source line beside it where the build kept line information)
+        found = 0
+        for view in ("cuda,sass", "sass"):
+            page = subprocess.run([ncu, "-i", rep + ".ncu-rep", "--page", "source", "--csv", "--print-source", view],
+                                  capture_output=True, text=True)
+            if args.out:
+                Path(args.out).mkdir(parents=True, exist_ok=True)
+                with gzip.open(Path(args.out) / f"ncu_source_{view.replace(',', '_')}.csv.gz", "wt") as f:
+                    f.write(page.stdout)
+            if page.returncode != 0 or not page.stdout.strip():
+                print(f"ncu_lines: no source page {view} ({page.returncode}): {page.stderr[-1000:]}")
+                continue
+            lines = summarize(page.stdout, args.top)
+            found += sum(line.startswith("==") for line in lines)
+            print(f"== view {view}")
+            print("\n".join(lines))
+        return 0 if found else 1
     return 0
 
 
