@@ -155,20 +155,27 @@ class Colliders:
 #: :func:`find_contact` still to cast the step's ray (float32 rounding of the closest point and
 #: of the ray's distance).
 CROSSING_MARGIN = wp.constant(1.0e-3)
-#: Most height-grid cells :func:`clears_mesh` reads: a larger step's box reads a coarser level.
+#: Most height-grid cells :func:`clears_mesh` reads where it decides whether to query a mesh
+#: (:func:`find_contact`, :func:`push_out`): a larger box reads a coarser level.
 HEIGHT_CELLS_MAX = wp.constant(16)
+#: Most cells it reads where a step only decides whether it is the common step's, which every
+#: flying body in a mesh's box takes (:func:`clear_of_colliders` under Colliders): a box of a
+#: leaf's size reads a few cells of 0.4 m there instead of up to sixteen of 0.1 m; a step that
+#: does not clear them goes to the near launch, whose :func:`find_contact` reads the finer
+#: cells before it queries (the same contacts either way).
+HEIGHT_CELLS_COMMON = wp.constant(4)
 #: m: how far a step's box reaches past its cells' bound in :func:`clears_mesh` (float32 rounding
 #: of the cell index and of the BVH's distances).
 HEIGHT_MARGIN = wp.constant(1.0e-3)
 
 
 @wp.func
-def clears_mesh(colliders: Colliders, rec: MeshRecord, lo: wp.vec3, hi: wp.vec3) -> bool:
+def clears_mesh(colliders: Colliders, rec: MeshRecord, lo: wp.vec3, hi: wp.vec3, cells_max: int) -> bool:
     """Whether the box ``lo`` .. ``hi`` (m; a step's, grown by its reach) lies wholly above mesh
     ``rec``: its bottom higher than every triangle under it, by the mesh's coarse height grid. Then
     no point of the mesh lies within the reach of the step's end, and the closest-point query
     would find nothing: the query is skipped (the same contact, for a fraction of its cost).
-    The box reads the finest level of the grid on which it covers at most HEIGHT_CELLS_MAX cells
+    The box reads the finest level of the grid on which it covers at most ``cells_max`` cells
     (a level's cell i covers the finest cells 2^k i .. 2^k (i + 1) - 1)."""
     cell = rec.height_cell
     if cell <= 0.0:
@@ -184,7 +191,7 @@ def clears_mesh(colliders: Colliders, rec: MeshRecord, lo: wp.vec3, hi: wp.vec3)
     j1 = int(wp.clamp(wp.floor((hi[1] + HEIGHT_MARGIN - o[1]) / cell), 0.0, top_y))
     start = rec.height_start
     level = int(1)
-    while (i1 - i0 + 1) * (j1 - j0 + 1) > HEIGHT_CELLS_MAX:
+    while (i1 - i0 + 1) * (j1 - j0 + 1) > cells_max:
         if level >= rec.height_levels:
             return False
         start = start + nx * ny
@@ -289,15 +296,15 @@ class Contact:
 
 
 @wp.func
-def mesh_near(colliders: Colliders, rec: MeshRecord, lo: wp.vec3, hi: wp.vec3) -> bool:
+def mesh_near(colliders: Colliders, rec: MeshRecord, lo: wp.vec3, hi: wp.vec3, cells_max: int) -> bool:
     """Whether a step's box ``lo`` .. ``hi`` (m, grown by its reach) must query mesh ``rec``: it
     meets the mesh's bounding box and does not lie wholly above its height bound
-    (:func:`clears_mesh`)."""
+    (:func:`clears_mesh`, reading at most ``cells_max`` of its cells)."""
     if lo[0] > rec.upper[0] or lo[1] > rec.upper[1] or lo[2] > rec.upper[2]:
         return False
     if hi[0] < rec.lower[0] or hi[1] < rec.lower[1] or hi[2] < rec.lower[2]:
         return False
-    return not clears_mesh(colliders, rec, lo, hi)
+    return not clears_mesh(colliders, rec, lo, hi, cells_max)
 
 
 @wp.func
@@ -315,7 +322,7 @@ def clear_of_colliders(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.ve
     lo = wp.min(p0, p1) - wp.vec3(reach)
     hi = wp.max(p0, p1) + wp.vec3(reach)
     for k in range(colliders.count):
-        if mesh_near(colliders, colliders.meshes[k], lo, hi):
+        if mesh_near(colliders, colliders.meshes[k], lo, hi, HEIGHT_CELLS_COMMON):
             return False
     return True
 
@@ -351,7 +358,7 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
     hi = wp.max(p0, p1) + wp.vec3(reach)
     for k in range(colliders.count):
         rec = colliders.meshes[k]
-        if not mesh_near(colliders, rec, lo, hi):
+        if not mesh_near(colliders, rec, lo, hi, HEIGHT_CELLS_MAX):
             continue  # beside or high above the mesh: nothing within the reach
         mesh = rec.mesh
         hit = int(0)
@@ -492,7 +499,7 @@ def push_out(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, o
     span = wp.vec3(reach + half_size[0] + half_size[1])
     for k in range(colliders.count):
         rec = colliders.meshes[k]
-        if not mesh_near(colliders, rec, out - span, out + span):
+        if not mesh_near(colliders, rec, out - span, out + span, HEIGHT_CELLS_MAX):
             continue
         mesh = rec.mesh
         # j = -1: the reference point against the outline's support; then the outline's points

@@ -1955,11 +1955,14 @@ def near_place(queue: wp.array(dtype=wp.int32), j: int) -> int:
 
 
 #: Bits an axis of the grid the steps near a mesh are sorted by before their launch
-#: (:func:`near_cells`, :func:`near_scatter`): 64 x 64 cells over the meshes' box, in Z order.
+#: (:func:`near_cells`, :func:`near_scatter`): 64 x 64 cells over the meshes' box, in Z order,
+#: the settles' cells first, then the flights' (:func:`near_key`).
 NEAR_SORT_BITS = 6
 NEAR_SORT_SIDE = wp.constant(1 << NEAR_SORT_BITS)
-#: The cells of that grid (the length of its counts: lightfall.simulation.simulator).
-NEAR_SORT_CELLS = (1 << NEAR_SORT_BITS) ** 2
+NEAR_SORT_GRID = wp.constant((1 << NEAR_SORT_BITS) ** 2)
+#: The sort's keys (the length of its counts: lightfall.simulation.simulator): a grid's cells
+#: for the settles and for the flights.
+NEAR_SORT_CELLS = 2 * (1 << NEAR_SORT_BITS) ** 2
 
 
 @wp.func
@@ -1976,23 +1979,35 @@ def near_cell(p: wp.vec3, origin: wp.vec2, inv_cell: float) -> int:
     return key
 
 
+@wp.func
+def near_key(i: int, bodies: Bodies, origin: wp.vec2, inv_cell: float) -> int:
+    """Body ``i``'s key in the sort of the steps near a mesh: a settle's cell (:func:`near_cell`),
+    a flight's after every settle's, so that a near launch's warp runs one of the two code
+    paths (a settle's push-out or a flight's contact search), not both one after the other."""
+    key = near_cell(bodies.position[i], origin, inv_cell)
+    if (bodies.flags[i] & FLAG_SETTLING) == 0:
+        key = key + NEAR_SORT_GRID
+    return key
+
+
 @wp.kernel(enable_backward=False)
 def near_cells(bodies: Bodies, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), origin: wp.vec2,
                inv_cell: float, cell_count: wp.array(dtype=wp.int32), body: wp.array(dtype=wp.int32),
                rank: wp.array(dtype=wp.int32), stride: int):
-    """The first of the two launches that sort the steps near a mesh by where the bodies are
+    """The first of the two launches that sort the steps near a mesh by kind and place
     (``stride`` threads in turn over the queue's near part, :func:`enqueue`): each step's body
-    kept (``body``), its cell counted (``cell_count``, zero before) and its rank among the
-    cell's (``rank``). On a GPU the common step's warps queue them in whatever order they run,
-    so that a near launch's warp took 32 bodies tens of metres apart, each descending the BVH on
-    a path of its own; sorted, a warp's bodies mostly lie in one or two cells, their queries
-    reading the same nodes. Each body's step is its own: the order changes no result."""
+    kept (``body``), its key (:func:`near_key`) counted (``cell_count``, zero before) and its
+    rank among the key's (``rank``). On a GPU the common step's warps queue them in whatever
+    order they run, so that a near launch's warp took settles and flights 37 m apart, mostly
+    running one code path at a time with a few of its lanes; sorted, a warp's bodies take one
+    path in one or two cells, their queries reading the same nodes. Each body's step is its
+    own: the order changes no result."""
     j = wp.tid()
     near = queued[1]
     while j < near:
         i = queue[near_place(queue, j)]
         body[j] = i
-        rank[j] = wp.atomic_add(cell_count, near_cell(bodies.position[i], origin, inv_cell), 1)
+        rank[j] = wp.atomic_add(cell_count, near_key(i, bodies, origin, inv_cell), 1)
         j += stride
 
 
@@ -2006,7 +2021,7 @@ def near_scatter(bodies: Bodies, queue: wp.array(dtype=wp.int32), queued: wp.arr
     near = queued[1]
     while j < near:
         i = body[j]
-        queue[near_place(queue, cell_start[near_cell(bodies.position[i], origin, inv_cell)] + rank[j])] = i
+        queue[near_place(queue, cell_start[near_key(i, bodies, origin, inv_cell)] + rank[j])] = i
         j += stride
 
 

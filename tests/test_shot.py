@@ -11,7 +11,7 @@ import warp as wp
 
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags
-from lightfall.kernels.landing import Colliders, Outline, Response, clears_mesh
+from lightfall.kernels.landing import HEIGHT_CELLS_COMMON, HEIGHT_CELLS_MAX, Colliders, Outline, Response, clears_mesh
 from lightfall.physics.primitives import MotionParams
 from lightfall.shot.colliders import ColliderSet, height_grid, heightfield_triangles
 from lightfall.simulation.simulator import Simulator, build_model
@@ -311,8 +311,8 @@ def test_sorted_near_steps_give_the_same_bodies(database, device, split, monkeyp
     """LaunchOptions.sort_near: the steps near a mesh sorted by where their bodies are before
     the near launch (a counting sort over a 64 x 64 grid in Z order) give the unsorted run's
     bodies (bit for bit on the CPU), with the sort's threads many or seven in turn, on the CPU
-    in three ranges of bodies (each its own queue and counts); the near launch then takes them
-    cell by cell along the Z-order curve, each cell's whole."""
+    in three ranges of bodies (each its own queue and counts); the near launch then takes the
+    settles, then the flights, each cell by cell along the Z-order curve, each cell's whole."""
     from lightfall.kernels.motion import NEAR_SORT_BITS
 
     monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", 50)  # (on the CPU: three threads' ranges)
@@ -337,20 +337,24 @@ def test_sorted_near_steps_give_the_same_bodies(database, device, split, monkeyp
         runs.append(frames)
     assert 0.1 < runs[0][-1].landed.mean() < 0.9
     assert_same_runs(runs, device)
-    # one more step's first launches by hand: the near part of each CPU range's queue in cell order
+    # one more step's first launches by hand: the near part of each CPU range's queue in key
+    # order, the settles' cells first, then the flights'
     _, origin_xy, inv_cell, *_ = sim._near_sort
     position = sim.state.position.numpy()
+    settling = (sim.state.flags.numpy() & int(BodyFlags.SETTLING)) != 0
     sim._launch_substep(0)
     queue, queued = (x.numpy() for x in sim._queues[sim._queue_takes[sim._near_sort[0]][0]])
-    sorted_steps = 0
+    sorted_steps, kinds = 0, []
     for k, (a, b) in enumerate(sim._ranges):
         near = queued[2 * k + 1]
         local = queue[a:b][::-1][:near]  # near_place(j) = len - 1 - j
         i = a + np.where(local < 0, -1 - local, local)
         keys = near_cells_numpy(position[i], np.array([origin_xy[0], origin_xy[1]]), inv_cell, NEAR_SORT_BITS)
+        keys = keys + np.where(settling[i], 0, 1 << (2 * NEAR_SORT_BITS))
         assert np.all(np.diff(keys) >= 0), keys
         sorted_steps += near
-    assert sorted_steps > 30
+        kinds += [settling[i].sum(), (~settling[i]).sum()]
+    assert sorted_steps > 30 and kinds[0::2] and sum(kinds[0::2]) > 5 and sum(kinds[1::2]) > 5, kinds
 
 
 def test_queued_shot_step_in_the_grids_wind_gives_the_one_launch_results(database, device, monkeypatch):
@@ -969,9 +973,10 @@ def test_height_grid_bounds_every_point_of_the_mesh():
 def test_height_levels_bound_the_mesh_and_let_boxes_above_it_skip(device):
     """The height grid's coarser levels (lightfall.shot.colliders.height_levels) bound the
     levels below them, and lightfall.kernels.landing.clears_mesh, reading the finest level on
-    which a box covers few cells, never calls a box clear that holds a point of the mesh (boxes
-    from 2 cm to 8 m wide, some reaching into the surface), while boxes of a falling leaf's size
-    a few centimetres above a rough terrain are nearly all clear."""
+    which a box covers few cells (at most 4 for the common step, 16 before a query), never
+    calls a box clear that holds a point of the mesh (boxes from 2 cm to 8 m wide, some
+    reaching into the surface), while boxes of a falling leaf's size a few centimetres above a
+    rough terrain are nearly all clear before a query, fewer of them by the common step's test."""
     from lightfall.shot.colliders import height_levels
 
     rng = np.random.default_rng(11)
@@ -989,10 +994,10 @@ def test_height_levels_bound_the_mesh_and_let_boxes_above_it_skip(device):
         assert np.all(up >= fine)
 
     @wp.kernel
-    def clear(colliders: Colliders, lo: wp.array(dtype=wp.vec3), hi: wp.array(dtype=wp.vec3),
+    def clear(colliders: Colliders, lo: wp.array(dtype=wp.vec3), hi: wp.array(dtype=wp.vec3), cells: int,
               out: wp.array(dtype=wp.int32)):
         k = wp.tid()
-        out[k] = wp.where(clears_mesh(colliders, colliders.meshes[0], lo[k], hi[k]), 1, 0)
+        out[k] = wp.where(clears_mesh(colliders, colliders.meshes[0], lo[k], hi[k], cells), 1, 0)
 
     m = 20000
     centre = np.column_stack([rng.uniform(-10.5, 10.5, m), rng.uniform(-10.5, 10.5, m), np.zeros(m)])
@@ -1004,9 +1009,14 @@ def test_height_levels_bound_the_mesh_and_let_boxes_above_it_skip(device):
     lo = np.column_stack([centre[:, 0] - half, centre[:, 1] - half, bottom])
     hi = np.column_stack([centre[:, 0] + half, centre[:, 1] + half, bottom + 0.3])
     out = wp.zeros(m, dtype=wp.int32, device=device)
-    wp.launch(clear, dim=m, inputs=[cs.kernel_view(device), wp.array(lo, dtype=wp.vec3, device=device),
-                                   wp.array(hi, dtype=wp.vec3, device=device), out], device=device)
-    is_clear = out.numpy() == 1
+    clear_at = {}
+    for cells in (HEIGHT_CELLS_COMMON, HEIGHT_CELLS_MAX):  # the common step's test, the near launch's
+        wp.launch(clear, dim=m, inputs=[cs.kernel_view(device), wp.array(lo, dtype=wp.vec3, device=device),
+                                       wp.array(hi, dtype=wp.vec3, device=device), cells, out], device=device)
+        clear_at[cells] = out.numpy() == 1
+    # the finer test clears every box the coarser one does, and more
+    assert np.all(clear_at[HEIGHT_CELLS_MAX] >= clear_at[HEIGHT_CELLS_COMMON])
+    is_clear = clear_at[HEIGHT_CELLS_MAX]
     # no mesh point inside a box called clear: every vertex, and points inside the triangles
     w = rng.dirichlet([1.0, 1.0, 1.0], 200_000)
     k = rng.integers(0, len(t), len(w))
@@ -1018,8 +1028,13 @@ def test_height_levels_bound_the_mesh_and_let_boxes_above_it_skip(device):
         p = pts[order[a0:a1]]
         inside = (p[:, 1] >= lo[b, 1]) & (p[:, 1] <= hi[b, 1]) & (p[:, 2] >= lo[b, 2]) & (p[:, 2] <= hi[b, 2])
         assert not inside.any(), (lo[b], hi[b])
-    # a leaf's box (10-30 cm wide) whose bottom lies 3-20 cm above the highest node under it: clear
+    # a leaf's box (10-30 cm wide) whose bottom lies 3 cm or more above the highest node under
+    # it (and those around it: a triangle's corner): clear
     leafy = (half > 0.05) & (half < 0.15) & (np.abs(centre[:, :2]) < 9.5).all(axis=1)
-    top = np.array([h[max(ix[b] - 4, 0):ix[b] + 5, max(iy[b] - 4, 0):iy[b] + 5].max() for b in range(m)])
+    top = np.full(m, np.inf)
+    for b in np.flatnonzero(leafy):
+        a0, a1 = np.floor((lo[b, :2] + 10.0) / 0.1).astype(int), np.ceil((hi[b, :2] + 10.0) / 0.1).astype(int)
+        top[b] = h[max(a0[0], 0):a1[0] + 1, max(a0[1], 0):a1[1] + 1].max()
     above = leafy & (bottom > top + 0.03)
     assert above.sum() > 200 and is_clear[above].mean() > 0.9, (above.sum(), is_clear[above].mean())
+    assert clear_at[HEIGHT_CELLS_COMMON][above].mean() < is_clear[above].mean()

@@ -290,8 +290,11 @@ class LaunchOptions:
     max_registers: int | None = None
     #: Threads per block of the advance launch: 32, 64, 128, 256, 512 or 1024, with block_dim
     #: x registers (max_registers, or 128 uncapped; allocated in steps of 8) at most a
-    #: multiprocessor's 65536.
-    block_dim: int = 256
+    #: multiprocessor's 65536 (a launch over a queue takes at most as many, fewer where that
+    #: fits more threads: :func:`queued_launch`). 128 by default: on an H200 at 4·10⁶ bodies the
+    #: step took 1.6-1.9 % more body-steps a second than at 256 at two revisions (docs/performance.md,
+    #: "The splices' cap and the wind's split"), the same resident threads in smaller steps.
+    block_dim: int = 128
     #: The step as two or three launches (lightfall.kernels.motion.SPLIT_PARTS): the common step (a
     #: flying body whose step ends inside its segment) in a kernel of its own, small enough to
     #: run at a high occupancy, then every other step (splices, the release, transients,
