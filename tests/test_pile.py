@@ -71,6 +71,15 @@ def test_drop_from_one_point_stacks_without_interpenetrating(tmp_path, database)
     inst = UsdGeom.PointInstancer(rest.GetPrimAtPath("/Pile/leaf"))
     assert len(inst.GetPositionsAttr().Get()) >= 100
     assert rest.GetPrimAtPath("/Pile/leaf/Prototypes/leaf").IsA(UsdGeom.Mesh)
+    # the prototypes keep the output's material (a target outside the referenced prototypes,
+    # which a reference drops, referenced into the pile layer too)
+    from pxr import UsdShade
+
+    bound, _ = UsdShade.MaterialBindingAPI(rest.GetPrimAtPath("/Pile/leaf/Prototypes/leaf")).ComputeBoundMaterial()
+    assert bound and bound.GetPrim().GetTypeName() == "Material" and bound.GetPath().HasPrefix("/Pile")
+    source = Usd.Stage.Open(str(out))
+    src_bound, _ = UsdShade.MaterialBindingAPI(source.GetPrimAtPath("/World/leaf/Prototypes/leaf")).ComputeBoundMaterial()
+    assert src_bound and bound.GetPath().name == src_bound.GetPath().name
 
 
 def test_pile_same_whatever_the_cpu_split(database, monkeypatch):

@@ -359,6 +359,34 @@ def write_rest_layer(output: Path) -> Path:
     return path
 
 
+def _rebind_outside(stage, src, src_protos: Sdf.Path, protos: Sdf.Path, output_name: str) -> None:
+    """The relationships of the referenced prototypes (``src_protos`` of ``src``, referenced at
+    ``protos``) that target prims outside them (a material under the output's ``/World/Looks``):
+    a reference does not carry such a target across (USD drops it with a warning, and the pile's
+    prototypes would lose their material), so each such prim is referenced into the pile layer
+    too (``/Pile/<its path below the output's root>``) and the relationship retargeted there."""
+    root = Sdf.Path("/Pile")
+    for prim in Usd.PrimRange(src.GetPrimAtPath(src_protos)):
+        for rel in prim.GetRelationships():
+            targets = rel.GetTargets()
+            if all(t.HasPrefix(src_protos) for t in targets):
+                continue
+            mapped = []
+            for t in targets:
+                if t.HasPrefix(src_protos):
+                    mapped.append(t.ReplacePrefix(src_protos, protos))
+                    continue
+                target = t.GetPrimPath()
+                top = target.GetPrefixes()[0]  # the output's root prim (/World)
+                local = root.AppendChild(target.name) if target == top else root.AppendPath(
+                    target.MakeRelativePath(top))
+                if not stage.GetPrimAtPath(local):
+                    stage.DefinePrim(local).GetReferences().AddReference(output_name, target)
+                mapped.append(t.ReplacePrefix(target, local))
+            stage.OverridePrim(prim.GetPath().ReplacePrefix(src_protos, protos)).CreateRelationship(
+                rel.GetName()).SetTargets(mapped)
+
+
 def _rest_instancer(stage, inst, t, output_name: str) -> None:
     """One output instancer's resting instances at time code ``t`` as a static instancer."""
 
@@ -377,6 +405,7 @@ def _rest_instancer(stage, inst, t, output_name: str) -> None:
     protos = stage.DefinePrim(f"/Pile/{name}/Prototypes")
     src_protos = inst.GetPrim().GetPath().AppendChild("Prototypes")
     protos.GetReferences().AddReference(output_name, src_protos)
+    _rebind_outside(stage, inst.GetPrim().GetStage(), src_protos, protos.GetPath(), output_name)
     out.CreatePrototypesRel().SetTargets([Sdf.Path(f"/Pile/{name}/Prototypes/{p.name}")
                                           for p in inst.GetPrototypesRel().GetTargets()])
     for attr in ("positions", "orientations", "orientationsf", "scales", "protoIndices", "ids",
