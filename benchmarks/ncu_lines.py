@@ -7,8 +7,8 @@ generated CUDA points at with ``#line``; built with line information: profile_ad
 profiles launches S .. S + C - 1 of ``advance*`` kernels in ``python -m benchmarks.profile_advance
 N ... --lineinfo`` and prints, per kernel, the K lines with the most samples (their share, the
 excess L2 sectors of their global accesses where Nsight reports them) with the line's text.
-``--out DIR`` keeps the source pages (``ncu_source_<view>.csv.gz``, the views ``cuda,sass`` and ``sass``). Needs ``ncu`` on the PATH (or in
-/usr/local/cuda/bin) and a GPU.
+``--out DIR`` keeps the source pages (``ncu_source_<view>.csv.gz``, the views ``cuda,sass`` and
+``sass``). Needs ``ncu`` on the PATH (or in /usr/local/cuda/bin) and a GPU.
 """
 
 from __future__ import annotations

@@ -33,7 +33,8 @@ def main(argv=None) -> int:
     ap.add_argument("--rest-max-registers", type=int, default=None,
                     help="register cap of the later launches (LaunchOptions.rest_max_registers; default: the first's)")
     ap.add_argument("--lineinfo", action="store_true",
-                    help="build the kernels with line information (wp.config.lineinfo): a profiler's stalls by source line")
+                    help="build the kernels with line information (wp.config.lineinfo): a profiler's stalls by "
+                         "source line")
     ap.add_argument("--split", default=None, help="LaunchOptions.split (default: the device's)")
     ap.add_argument("--device", default="cuda:0")
     ap.add_argument("--terrain", type=int, default=None, help="the shot's window over a terrain of this many triangles")

@@ -328,8 +328,7 @@ def test_sorted_near_steps_give_the_same_bodies(database, device, split, monkeyp
         assert (sim._near_sort is not None) == sort
         assert len(sim._ranges) == (3 if wp.get_device(device).is_cpu else 1)
         if threads is not None:
-            *rest, (block, _) = sim._near_sort
-            sim._near_sort = (*rest, (block, threads))
+            sim._near_sort.threads = threads
         frames = []
         for _ in range(66):  # 2.75 s: most touch down or settle
             sim.step()
@@ -339,11 +338,11 @@ def test_sorted_near_steps_give_the_same_bodies(database, device, split, monkeyp
     assert_same_runs(runs, device)
     # one more step's first launches by hand: the near part of each CPU range's queue in key
     # order, the settles' cells first, then the flights'
-    _, origin_xy, inv_cell, *_ = sim._near_sort
+    origin_xy, inv_cell = sim._near_sort.origin, sim._near_sort.inv_cell
     position = sim.state.position.numpy()
     settling = (sim.state.flags.numpy() & int(BodyFlags.SETTLING)) != 0
     sim._launch_substep(0)
-    queue, queued = (x.numpy() for x in sim._queues[sim._queue_takes[sim._near_sort[0]][0]])
+    queue, queued = (x.numpy() for x in sim._queues[sim._queue_takes[sim._near_sort.launch][0]])
     sorted_steps, kinds = 0, []
     for k, (a, b) in enumerate(sim._ranges):
         near = queued[2 * k + 1]

@@ -47,6 +47,23 @@ SHOT_BLOCK_DIM = 256
 NEAR_SORT_REGISTERS = 32
 
 
+@dataclass
+class NearSort:
+    """What sorts the steps near a mesh before their launch (LaunchOptions.sort_near;
+    :meth:`Simulator._sort_near`, lightfall.kernels.motion.near_cells / near_scatter)."""
+
+    launch: int  # the near launch's index among the step's later launches
+    origin: wp.vec2  # m: the grid's corner (the meshes' box's lower x, y)
+    inv_cell: float  # cells a metre
+    counts: wp.array  # (NEAR_SORT_CELLS x CPU ranges,) int32: the bodies of each key
+    starts: wp.array  # (NEAR_SORT_CELLS x CPU ranges,) int32: their exclusive prefix sum
+    body: wp.array  # (N,) int32: the near steps' bodies as queued, a range's from its first slot
+    rank: wp.array  # (N,) int32: each one's rank among its key's
+    temp: wp.array  # uint8: the prefix sum's storage on a GPU (none on the CPU; one range there)
+    block: int  # threads per block of the sort's launches
+    threads: int  # threads of each (each takes every threads-th near step)
+
+
 def database_arrays(db) -> dict:
     """The fields of the kernels' :class:`~lightfall.kernels.motion.Database` on the host (numpy)
     from a :class:`lightfall.physics.database.TrajectoryDatabase` (or any object with its fields): each
@@ -699,38 +716,39 @@ class Simulator:
                       for launch, kernel, dim, release, bodies in begin]:
                 f.result()
 
-    def _near_sorter(self, n: int, body_count: int, block_dim: int) -> tuple:
-        """(the near launch's index among the later launches, the grid's origin (m) and cells a
-        metre, the counts and their starts a CPU range, the kept bodies and their ranks, the
-        scan's storage, (threads per block, threads)) of :meth:`_sort_near`: a grid of
-        NEAR_SORT_SIDE cells a side over the box of the meshes."""
+    def _near_sorter(self, n: int, body_count: int, block_dim: int) -> "NearSort":
+        """What :meth:`_sort_near` sorts with: a grid of NEAR_SORT_SIDE cells a side over the
+        box of the meshes, its counts and their starts a CPU range, the kept bodies and ranks."""
         lower = np.min([lo[:2] for lo, _ in self.colliders.boxes], axis=0)
         upper = np.max([hi[:2] for _, hi in self.colliders.boxes], axis=0)
         extent = max(float(np.max(upper - lower)), 1.0e-3)
         cells = kmotion.NEAR_SORT_CELLS * max(len(self._ranges), 1)
-        scratch = [wp.zeros(cells, dtype=wp.int32, device=self.device) for _ in range(2)]
-        scratch += [wp.zeros(body_count, dtype=wp.int32, device=self.device) for _ in range(2)]
-        temp = wp.empty(wp.utils.array_scan_temp_storage_size(kmotion.NEAR_SORT_CELLS, wp.int32, self.device),
-                        dtype=wp.uint8, device=self.device)
-        threads = queued_launch(NEAR_SORT_REGISTERS, block_dim, self.device.sm_count if self.device.is_cuda else 1)
-        return (n, wp.vec2(float(lower[0]), float(lower[1])), kmotion.NEAR_SORT_SIDE / extent, *scratch, temp,
-                threads)
+        block, threads = queued_launch(NEAR_SORT_REGISTERS, block_dim,
+                                       self.device.sm_count if self.device.is_cuda else 1)
+        return NearSort(
+            launch=n, origin=wp.vec2(float(lower[0]), float(lower[1])), inv_cell=kmotion.NEAR_SORT_SIDE / extent,
+            counts=wp.zeros(cells, dtype=wp.int32, device=self.device),
+            starts=wp.zeros(cells, dtype=wp.int32, device=self.device),
+            body=wp.zeros(body_count, dtype=wp.int32, device=self.device),
+            rank=wp.zeros(body_count, dtype=wp.int32, device=self.device),
+            temp=wp.empty(wp.utils.array_scan_temp_storage_size(kmotion.NEAR_SORT_CELLS, wp.int32, self.device),
+                          dtype=wp.uint8, device=self.device),
+            block=block, threads=threads)
 
     def _sort_near(self, k: int, a: int, b: int, bodies, queue: tuple) -> None:
         """The steps near a mesh in CPU range ``k`` (bodies a .. b-1; ``queue``, the near
-        launch's queue and its counts) sorted by the bodies' cells (a counting sort:
+        launch's queue and its counts) sorted by kind and place (a counting sort:
         lightfall.kernels.motion.near_cells, a prefix sum, near_scatter)."""
-        _, origin, inv_cell, counts, starts, body, rank, temp, (block, threads) = self._near_sort
-        m = kmotion.NEAR_SORT_CELLS
-        count, start = counts[k * m:(k + 1) * m], starts[k * m:(k + 1) * m]
+        ns, m = self._near_sort, kmotion.NEAR_SORT_CELLS
+        count, start = ns.counts[k * m:(k + 1) * m], ns.starts[k * m:(k + 1) * m]
         count.zero_()
-        stride = max(min(b - a, threads), 1)
-        inputs = [bodies, *queue, origin, inv_cell]
+        stride = max(min(b - a, ns.threads), 1)
+        inputs = [bodies, *queue, ns.origin, ns.inv_cell]
         wp.launch(kmotion.near_cells, dim=stride, device=self.device,
-                  inputs=inputs + [count, body[a:b], rank[a:b], stride], block_dim=block)
-        wp.utils.array_scan(count, start, inclusive=False, temp_storage=temp)
+                  inputs=inputs + [count, ns.body[a:b], ns.rank[a:b], stride], block_dim=ns.block)
+        wp.utils.array_scan(count, start, inclusive=False, temp_storage=ns.temp)
         wp.launch(kmotion.near_scatter, dim=stride, device=self.device,
-                  inputs=inputs + [start, body[a:b], rank[a:b], stride], block_dim=block)
+                  inputs=inputs + [start, ns.body[a:b], ns.rank[a:b], stride], block_dim=ns.block)
 
     def _release(self, a: int, b: int) -> kmotion.Release:
         """The kernels' :class:`~lightfall.kernels.motion.Release` of the bodies a .. b-1 (views;
@@ -838,7 +856,7 @@ class Simulator:
                   block_dim=self.options.block_dim)
         # each later launch takes the queue the one before it filled (the splices' fills the next)
         for n, kernel in enumerate(self._advance[1:]):
-            if self._near_sort is not None and n == self._near_sort[0]:
+            if self._near_sort is not None and n == self._near_sort.launch:
                 self._sort_near(k, a, b, inputs[0], queues[self._queue_takes[n][0]])
             block, threads = self._queue_threads[n]
             stride = max(min(b - a, threads), 1)
