@@ -88,8 +88,8 @@ def test_splices_ahead_kernels_compile_small_for_sm90():
     bodies whose splices were committed end their steps too, at AHEAD_REGISTER_CAP keeps no
     local memory (three blocks of 256 threads a multiprocessor); its first launch, the splices
     committed, flat and in a shot, keeps none either and stays within the registers that size
-    its launch (QUEUED_REGISTERS); on the flat ground at AHEAD_SPLICE_REGISTER_CAP, its default
-    there, it spills at most two words a thread."""
+    its launch (QUEUED_REGISTERS); at AHEAD_SPLICE_REGISTER_CAP, its default, it spills at most
+    two words a thread, flat and in a shot."""
     from lightfall.simulation.types import AHEAD_REGISTER_CAP, AHEAD_SPLICE_REGISTER_CAP
 
     wp.init()
@@ -98,8 +98,9 @@ def test_splices_ahead_kernels_compile_small_for_sm90():
     for shot in (False, True):
         first = build(LaunchOptions(split="ahead"), 90, shot, "ahead")
         assert first["local_bytes"] == 0 and first["registers"] <= QUEUED_REGISTERS["ahead"], (shot, first)
-    capped = build(LaunchOptions(split="ahead", max_registers=AHEAD_SPLICE_REGISTER_CAP), 90, False, "ahead")
-    assert capped["registers"] <= AHEAD_SPLICE_REGISTER_CAP and capped["local_bytes"] <= 8, capped
+    for shot in (False, True):
+        capped = build(LaunchOptions(split="ahead", max_registers=AHEAD_SPLICE_REGISTER_CAP), 90, shot, "ahead")
+        assert capped["registers"] <= AHEAD_SPLICE_REGISTER_CAP and capped["local_bytes"] <= 8, (shot, capped)
 
 
 def test_shot_near_kernels_compile_small_for_sm90():

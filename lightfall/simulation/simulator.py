@@ -663,8 +663,8 @@ class Simulator:
 
         if parts[0] == "ahead":
             splice_cap = rest_cap
-            if options.rest_max_registers is None and not self.shot:
-                splice_cap = AHEAD_SPLICE_REGISTER_CAP  # the splices' kernel on the flat ground
+            if options.rest_max_registers is None:
+                splice_cap = AHEAD_SPLICE_REGISTER_CAP  # the splices' kernel (flat ground and shot)
             self._ahead = (kmotion.advance_kernel(options.fast_math, splice_cap, self.shot, "ahead"),
                            queued_launch(min(QUEUED_REGISTERS["ahead"], splice_cap or UNCAPPED_REGISTERS),
                                          options.block_dim, self.device.sm_count if self.device.is_cuda else 1),

@@ -262,11 +262,12 @@ DEFAULT_WIND_SPLIT = "ahead"
 #: docs/performance.md, "Splices ahead"); in wind (122, two blocks either way), in a shot (84;
 #: at 80 it would spill) and the other launches uncapped.
 AHEAD_REGISTER_CAP = 80
-#: The register cap of the split "ahead"'s first launch (the splices committed ahead) on the flat
-#: ground where LaunchOptions.rest_max_registers is None: uncapped it takes 104 registers on
-#: sm_90 (18 warps a multiprocessor in blocks of 64), at 96 twenty with 8 B of local memory; the
-#: step at 4·10⁶ bodies on an H200 8.49·10⁹ body-steps/s against 8.09·10⁹ uncapped (80: 8.17,
-#: 64: 7.78·10⁹; docs/performance.md, "The splices' cap and the wind's split"). In a shot uncapped.
+#: The register cap of the split "ahead"'s first launch (the splices committed ahead) where
+#: LaunchOptions.rest_max_registers is None: uncapped it takes 104 registers on sm_90 (18 warps
+#: a multiprocessor in blocks of 64), at 96 twenty with 8 B of local memory; the step at 4·10⁶
+#: bodies on an H200 8.49·10⁹ body-steps/s against 8.09·10⁹ uncapped (80: 8.17, 64: 7.78·10⁹;
+#: docs/performance.md, "The splices' cap and the wind's split"). A shot's variant of the kernel
+#: (105 registers uncapped) compiles to the same 96 and 8 B at the cap and takes it too.
 AHEAD_SPLICE_REGISTER_CAP = 96
 #: The ways of LaunchOptions.split.
 SPLITS = ("none", "mark", "queue", "splice", "ahead")
