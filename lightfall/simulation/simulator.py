@@ -42,9 +42,6 @@ from lightfall.threads import available_cores
 #: Most threads per block of the uncapped advance kernel's shot variant (meshes, a wind volume):
 #: about 204 registers a thread (benchmarks/kernel_build.py), 256 x 208 within 65536.
 SHOT_BLOCK_DIM = 256
-#: Registers a thread taken to size the launches that sort the steps near a mesh
-#: (lightfall.kernels.motion.near_cells, near_scatter: a few loads and an atomic).
-NEAR_SORT_REGISTERS = 32
 
 
 @dataclass
@@ -650,10 +647,10 @@ class Simulator:
         self._ahead = None
         rest_cap = options.rest_register_cap(self.shot)
 
-        def queue_threads(part: str) -> tuple[int, int]:
+        def queue_threads(part: str, cap: int = rest_cap) -> tuple[int, int]:
             # (threads per block, threads) of a launch over a queue (its kernel's registers, or the cap)
             registers = QUEUED_REGISTERS.get(part, UNCAPPED_REGISTERS)
-            return queued_launch(min(registers, rest_cap or registers), options.block_dim,
+            return queued_launch(min(registers, cap or registers), options.block_dim,
                                  self.device.sm_count if self.device.is_cuda else 1)
 
         def queue() -> tuple[wp.array, wp.array]:
@@ -666,9 +663,7 @@ class Simulator:
             if options.rest_max_registers is None:
                 splice_cap = AHEAD_SPLICE_REGISTER_CAP  # the splices' kernel (flat ground and shot)
             self._ahead = (kmotion.advance_kernel(options.fast_math, splice_cap, self.shot, "ahead"),
-                           queued_launch(min(QUEUED_REGISTERS["ahead"], splice_cap or UNCAPPED_REGISTERS),
-                                         options.block_dim, self.device.sm_count if self.device.is_cuda else 1),
-                           {probe: queue() for probe in (False, True)})
+                           queue_threads("ahead", splice_cap), {probe: queue() for probe in (False, True)})
             parts = parts[1:]
             if options.max_registers is None and wind is None and not self.shot:
                 cap = AHEAD_REGISTER_CAP  # its common kernel on the flat ground in still air, where spliced bodies end their steps too
@@ -696,7 +691,7 @@ class Simulator:
         self._near_sort = None
         near = [n for n, part in enumerate(parts[1:]) if part.startswith("near")]
         if near and options.sorts_near(self.device.is_cuda):
-            self._near_sort = self._near_sorter(near[0], model.body_count, options.block_dim)
+            self._near_sort = self._near_sorter(near[0], model.body_count, queue_threads("near_sort", 0))
         self._graph = None
         self._staging = None  # reused host buffers of frame_to_host (pinned on a GPU)
         self._gathered = None  # reused device buffers of a frame in the model's order
@@ -716,15 +711,14 @@ class Simulator:
                       for launch, kernel, dim, release, bodies in begin]:
                 f.result()
 
-    def _near_sorter(self, n: int, body_count: int, block_dim: int) -> "NearSort":
+    def _near_sorter(self, n: int, body_count: int, threads: tuple[int, int]) -> "NearSort":
         """What :meth:`_sort_near` sorts with: a grid of NEAR_SORT_SIDE cells a side over the
-        box of the meshes, its counts and their starts a CPU range, the kept bodies and ranks."""
+        box of the meshes, its counts and their starts a CPU range, the kept bodies and ranks,
+        its launches' (threads per block, threads)."""
         lower = np.min([lo[:2] for lo, _ in self.colliders.boxes], axis=0)
         upper = np.max([hi[:2] for _, hi in self.colliders.boxes], axis=0)
         extent = max(float(np.max(upper - lower)), 1.0e-3)
         cells = kmotion.NEAR_SORT_CELLS * max(len(self._ranges), 1)
-        block, threads = queued_launch(NEAR_SORT_REGISTERS, block_dim,
-                                       self.device.sm_count if self.device.is_cuda else 1)
         return NearSort(
             launch=n, origin=wp.vec2(float(lower[0]), float(lower[1])), inv_cell=kmotion.NEAR_SORT_SIDE / extent,
             counts=wp.zeros(cells, dtype=wp.int32, device=self.device),
@@ -733,7 +727,7 @@ class Simulator:
             rank=wp.zeros(body_count, dtype=wp.int32, device=self.device),
             temp=wp.empty(wp.utils.array_scan_temp_storage_size(kmotion.NEAR_SORT_CELLS, wp.int32, self.device),
                           dtype=wp.uint8, device=self.device),
-            block=block, threads=threads)
+            block=threads[0], threads=threads[1])
 
     def _sort_near(self, k: int, a: int, b: int, bodies, queue: tuple) -> None:
         """The steps near a mesh in CPU range ``k`` (bodies a .. b-1; ``queue``, the near

@@ -209,10 +209,12 @@ UNCAPPED_REGISTERS = 255
 #: the grid's wind, the larger of the flat ground's and the shot's (120 / 124; 156 / 160: the
 #: shot's samples a wind volume too), the rest's at the compiler's limit, the split "ahead"'s
 #: splices committed (104 / 105), a shot's steps near a mesh (lightfall.kernels.motion.near_step:
-#: 164 in still air, 154 in wind; under "ahead" 156 / 166). They size the queued launches
-#: (:func:`queued_launch`), which loop over a queue whose length only the device knows.
+#: 164 in still air, 154 in wind; under "ahead" 156 / 166), and the two small launches that sort
+#: the steps near a mesh (lightfall.kernels.motion.near_cells, near_scatter: a few loads and an
+#: atomic, taken as 32). They size the queued launches (:func:`queued_launch`), which loop over
+#: a queue whose length only the device knows.
 QUEUED_REGISTERS = {"spliced": 124, "spliced_wind": 160, "queued": UNCAPPED_REGISTERS, "ahead": 105,
-                    "near": 164, "near_wind": 154, "near_ahead": 156, "near_ahead_wind": 166}
+                    "near": 164, "near_wind": 154, "near_ahead": 156, "near_ahead_wind": 166, "near_sort": 32}
 
 
 def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple[int, int]:
