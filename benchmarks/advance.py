@@ -104,7 +104,8 @@ def run(device="cpu", n_values=(1_000, 10_000, 100_000, 1_000_000), repeat: int 
                         "min": rates[0], "median": rates[len(rates) // 2], "max": rates[-1],
                         "n": n, "substeps": substeps, "bytes_per_step": bytes_per_step(substeps, wind),
                         "grouped": model.body_order is not None, "fast_math": options.fast_math,
-                        "max_registers": options.max_registers, "block_dim": options.block_dim})
+                        "max_registers": options.max_registers, "block_dim": options.block_dim,
+                        "overlap": options.overlap})
         del sim, model
     return results
 

@@ -42,13 +42,15 @@ grep '^baseline' "$log"
 tail -50 "$OUT/bench_stdout.txt"
 if [ "${T_SHOT:-0}" -gt 0 ]; then
   # the shot kernel against the flat step of the same run, once for each split of SHOT_SPLITS
-  for split in ${SHOT_SPLITS:-queue none}; do
-    echo "== shot: split $split" >> "$log"
+  # (an entry SPLIT or SPLIT:K, K the body ranges of LaunchOptions.overlap)
+  for entry in ${SHOT_SPLITS:-queue none}; do
+    split=${entry%%:*}; overlap=1; [ "$entry" != "$split" ] && overlap=${entry#*:}
+    echo "== shot: split $split, overlap $overlap" >> "$log"
     timeout "${T_SHOT}" python3 -m benchmarks.shot --device cuda:0 --bodies "${SHOT_BODIES:-1000000}" --frames 48 \
-      --repeat 3 --split "$split" --out /tmp/lightfall-shot --name "shot-$split" >> "$log" 2>&1
+      --repeat 3 --split "$split" --overlap "$overlap" --out /tmp/lightfall-shot --name "shot-$entry" >> "$log" 2>&1
     # one line a split in shot.jsonl (a device call brings back few files)
-    [ -f "/tmp/lightfall-shot/shot-$split.json" ] && python3 -c "import json, sys; d = json.load(open(sys.argv[1]))
-d['split'] = sys.argv[2]; print(json.dumps(d))" "/tmp/lightfall-shot/shot-$split.json" "$split" >> "$OUT/shot.jsonl"
+    [ -f "/tmp/lightfall-shot/shot-$entry.json" ] && python3 -c "import json, sys; d = json.load(open(sys.argv[1]))
+d['split'] = sys.argv[2]; print(json.dumps(d))" "/tmp/lightfall-shot/shot-$entry.json" "$split" >> "$OUT/shot.jsonl"
   done
 fi
 if [ -n "${TIMING_SPECS:-}" ]; then

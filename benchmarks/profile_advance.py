@@ -42,6 +42,8 @@ def main(argv=None) -> int:
     ap.add_argument("--timing", action="store_true", help="each kernel's GPU time over the profiled frames")
     ap.add_argument("--sort-near", choices=("on", "off"), default=None,
                     help="sort the steps near a mesh by place (LaunchOptions.sort_near; default: on a GPU)")
+    ap.add_argument("--overlap", type=int, default=1,
+                    help="body ranges whose splices run beside the range before's step (LaunchOptions.overlap)")
     ap.add_argument("--bvh", default=None, help="the terrain's BVH, CONSTRUCTOR[:LEAF] (benchmarks.shot --bvh)")
     args = ap.parse_args(argv)
     wp.config.log_level = wp.LOG_WARNING
@@ -54,7 +56,7 @@ def main(argv=None) -> int:
 
     device = wp.get_device(args.device)
     options = LaunchOptions(fast_math=not args.precise, max_registers=args.max_registers, split=args.split,
-                            rest_max_registers=args.rest_max_registers)
+                            rest_max_registers=args.rest_max_registers, overlap=args.overlap)
     if args.terrain is not None or args.volume:
         from benchmarks.shot import bvh_options, make_simulator, terrain, wind_volume
         from lightfall.shot.colliders import ColliderSet
@@ -66,7 +68,8 @@ def main(argv=None) -> int:
         sim = make_simulator(args.n, load_database(), device, colliders=colliders,
                              volume=wind_volume(device) if args.volume else None,
                              max_registers=args.max_registers, split=args.split,
-                             sort_near=None if args.sort_near is None else args.sort_near == "on")
+                             sort_near=None if args.sort_near is None else args.sort_near == "on",
+                             overlap=args.overlap)
         sim.use_graph = False
         warmup = 2 if args.warmup == 300 else args.warmup
     else:

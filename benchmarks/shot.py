@@ -61,7 +61,7 @@ def bvh_options(spec: str | None) -> dict:
 
 
 def make_simulator(n: int, database, device, colliders=None, volume=None, max_registers=None, split=None,
-                   sort_near=None):
+                   sort_near=None, overlap: int = 1):
     from benchmarks.advance import population_arrays
     from lightfall.simulation.simulator import Simulator, build_model
 
@@ -80,7 +80,8 @@ def make_simulator(n: int, database, device, colliders=None, volume=None, max_re
     from lightfall.simulation.types import LaunchOptions
 
     return Simulator(model, fps=24.0, substeps=1,
-                     options=LaunchOptions(max_registers=max_registers, split=split, sort_near=sort_near),
+                     options=LaunchOptions(max_registers=max_registers, split=split, sort_near=sort_near,
+                                           overlap=overlap),
                      **extra)
 
 
@@ -110,6 +111,8 @@ def main(argv=None) -> dict:
                     help="LaunchOptions.split of every case (default: the device's, lightfall.simulation.types.DEFAULT_SPLITS)")
     ap.add_argument("--sort-near", choices=("on", "off"), default=None,
                     help="sort the steps near a mesh by place (LaunchOptions.sort_near; default: on a GPU)")
+    ap.add_argument("--overlap", type=int, default=1,
+                    help="body ranges whose splices run beside the range before's step (LaunchOptions.overlap)")
     ap.add_argument("--bvh", default=None,
                     help="the terrain's BVH, CONSTRUCTOR[:LEAF] (wp.Mesh bvh_constructor / bvh_leaf_size; "
                          "default: ColliderSet's)")
@@ -144,12 +147,13 @@ def main(argv=None) -> dict:
     for _ in range(args.repeat):
         for name, kw in cases.items():
             rates[name].append(time_case(make_simulator(args.bodies, database, device, max_registers=args.max_registers,
-                                                        split=args.split, sort_near=sort_near, **kw), args.frames))
+                                                        split=args.split, sort_near=sort_near, overlap=args.overlap,
+                                                        **kw), args.frames))
     med = {k: float(np.median(v)) for k, v in rates.items()}
     result = {
         "device": str(device), "device_name": device.name, "git": git_revision(),
         "cpu": platform.processor() or platform.machine(), "bodies": args.bodies, "split": args.split, "bvh": args.bvh,
-        "sort_near": args.sort_near,
+        "sort_near": args.sort_near, "overlap": args.overlap,
         "frames": args.frames, "repeat": args.repeat, "warp": wp.__version__, "max_registers": args.max_registers,
         "triangles": {k: int(m.triangle_counts[0]) for k, m in meshes.items()},
         "mesh_build_s": t_build, "body_steps_per_s": rates, "median": med,

@@ -23,6 +23,7 @@ from lightfall.simulation.types import LaunchOptions
      "params.deviation: {'SD': 0.1} is not allowed; allowed: a finite c_i >= 0 for each of SD, PT, TC, PF, TH, PS"),
     (lambda: MotionParams(gravity="9.81"), "params.gravity: '9.81' is not allowed; allowed: a finite number > 0 (m/s^2)"),
     (lambda: LaunchOptions(fast_math="yes"), "options.fast_math: 'yes' is not allowed; allowed: True or False"),
+    (lambda: LaunchOptions(overlap=0), "options.overlap: 0 is not allowed; allowed: a whole number 1..16 (1: one range)"),
     (lambda: Eq4Params(gravity=0.0), "eq4.gravity: 0.0 must be > 0"),
     (lambda: APWParams(beta=1.0), "apw.beta: 1.0 must be in [0, 1)"),
     (lambda: APWParams(mu1=True), "apw.mu1: True is not a number; a finite real number is required"),

@@ -360,8 +360,9 @@ def test_queued_shot_step_in_the_grids_wind_gives_the_one_launch_results(databas
     """In the grid's gusty wind (its noise, tilt and response lag) over a terrain, with a bench
     that shadows the wind, the split steps (the common step, the steps near a mesh in their own
     launch with the wind's code, the rest) give the one launch's bodies: bit for bit on the CPU
-    over three CPU ranges and with the queues taken by seven threads in turn, within float32
-    rounding on a GPU; released over half a second, some thrown, they fly, touch down, settle
+    over three CPU ranges and with the queues taken by seven threads in turn (under "ahead" also
+    on one thread over LaunchOptions.overlap's three ranges, on a GPU the splices of each on a
+    stream of their own), within float32 rounding on a GPU; released over half a second, some thrown, they fly, touch down, settle
     and rest, and the near launch takes steps of every split that queues."""
     from lightfall.shot.wind import Wind, WindSettings
 
@@ -371,7 +372,8 @@ def test_queued_shot_step_in_the_grids_wind_gives_the_one_launch_results(databas
     rng = np.random.default_rng(7)
     xy = rng.uniform(-1.5, 1.5, (n, 2))
     runs, near_written = [], []
-    for split in ("none", "queue", "splice", "ahead"):
+    for split, threads, overlap in (("none", 3, 1), ("queue", 3, 1), ("splice", 3, 1), ("ahead", 3, 1),
+                                    ("ahead", 1, 3)):
         cs = ColliderSet()
         cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
         cs.add(*box((-0.5, -0.5, 0.4), (0.5, 0.5, 0.8)), device=device, shadows_wind=True)
@@ -380,9 +382,9 @@ def test_queued_shot_step_in_the_grids_wind_gives_the_one_launch_results(databas
                         release_time=np.linspace(0.0, 0.5, n), half_size=np.tile((0.04, 0.025), (n, 1)),
                         outline=np.full(n, int(Outline.ELLIPSE)), database=database, seed=3, device=device,
                         release_velocity=np.random.default_rng(8).normal(0.0, 0.5, (n, 3)))
-        sim = Simulator(m, fps=24.0, substeps=2, colliders=cs, cpu_threads=3,
+        sim = Simulator(m, fps=24.0, substeps=2, colliders=cs, cpu_threads=threads,
                         wind=Wind(WindSettings(speed=2.0, reference_height=2.0, cells=32, seed=4), device),
-                        noise_amplitude=0.3, response_time=0.2, options=LaunchOptions(split=split))
+                        noise_amplitude=0.3, response_time=0.2, options=LaunchOptions(split=split, overlap=overlap))
         if sim._queue_threads:
             sim._queue_threads = [(block, 7) for block, _ in sim._queue_threads]
             if sim._ahead is not None:

@@ -479,7 +479,9 @@ def test_splices_ahead_give_the_one_launch_results(database, device, monkeypatch
 def test_split_step_gives_the_one_launch_results(database, device, windy):
     """LaunchOptions.split runs the flat step as two launches (the common flying step, then every
     other step, marked or queued, or queued twice with the flying bodies' splices apart; the
-    queues taken by as many threads as there are bodies or by a few in turn): the same motion as one launch, bit for bit on the CPU, in still air and in a
+    queues taken by as many threads as there are bodies or by a few in turn; under "ahead" also
+    the bodies in three ranges, on a GPU each range's splices on a stream of their own beside the
+    range before's common step: LaunchOptions.overlap): the same motion as one launch, bit for bit on the CPU, in still air and in a
     gusty wind followed with a response lag and tilting the bodies (Eq. 19), through splices,
     releases spread over the run, release transients, touchdowns and settles. On a GPU the two
     kernels are compiled apart (other FMA contractions): within float32 rounding accumulated
@@ -490,7 +492,8 @@ def test_split_step_gives_the_one_launch_results(database, device, windy):
     variants = [(LaunchOptions(split="none"), None), (LaunchOptions(split="mark"), None),
                 (LaunchOptions(split="queue"), None), (LaunchOptions(split="queue"), 7),
                 (LaunchOptions(split="splice"), None), (LaunchOptions(split="splice"), 7),
-                (LaunchOptions(split="ahead"), None), (LaunchOptions(split="ahead"), 7)]
+                (LaunchOptions(split="ahead"), None), (LaunchOptions(split="ahead"), 7),
+                (LaunchOptions(split="ahead", overlap=3), None)]
     for options, threads in variants:
         model = build_model(speed=np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY), regime=np.arange(n) % 6 + 1,
                             release_time=np.linspace(0.0, 0.5, n),

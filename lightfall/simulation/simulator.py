@@ -401,6 +401,15 @@ GROUP_TIME_QUANTUM = 1.0 / 240.0
 GROUP_CELL_BITS = (6, 6, 4)
 
 
+def body_ranges(n: int, parts: int, align: int = 1) -> list[tuple[int, int]]:
+    """``n`` bodies in at most ``parts`` contiguous ranges (a, b) of about the same size, every
+    bound but the last a multiple of ``align`` (a warp's 32 bodies on a GPU), none empty."""
+    bounds = (np.linspace(0, n, parts + 1) // align * align).astype(int)
+    bounds[-1] = n
+    bounds = np.unique(bounds)
+    return list(zip(bounds[:-1].tolist(), bounds[1:].tolist()))
+
+
 def _spread_tables(bits: tuple) -> list[np.ndarray]:
     """Each axis's cell index -> its bits' places in the Z-order key: level by level from the
     lowest, x, y, z at each level an axis has."""
@@ -613,10 +622,18 @@ class Simulator:
                 raise LightfallError(f"cpu_threads: {cpu_threads!r} must be >= 1")
             parts = max(1, min(threads, model.body_count // self.MIN_BODIES_PER_THREAD))
             if parts > 1:
-                bounds = np.linspace(0, model.body_count, parts + 1).astype(int)
-                self._ranges = list(zip(bounds[:-1].tolist(), bounds[1:].tolist()))
+                self._ranges = body_ranges(model.body_count, parts)
                 self._pool = ThreadPoolExecutor(parts, thread_name_prefix="lightfall-cpu")
                 weakref.finalize(self, self._pool.shutdown, wait=False)
+        #: LaunchOptions.overlap's two streams on a GPU (the splices', at a higher priority, and
+        #: the rest of the step's), else None: every launch on the device's stream.
+        self._streams = None
+        if split == "ahead" and options.overlap > 1 and self._pool is None:
+            # the splices of one range beside the common step of the range before (on a GPU; the
+            # CPU's one thread takes the ranges in turn)
+            self._ranges = body_ranges(model.body_count, options.overlap, 32 if self.device.is_cuda else 1)
+            if self.device.is_cuda and len(self._ranges) > 1:
+                self._streams = (wp.Stream(self.device, priority=-1), wp.Stream(self.device))
         # the kernels' view of all bodies and of each CPU thread's range (views of the State)
         self._all_bodies = self._bodies(0, model.body_count)
         self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
@@ -817,19 +834,58 @@ class Simulator:
         whole, parts = (self._probe_all, self._probe_ranges) if probe else (self._all_bodies, self._range_bodies)
         if self._moving is not None:
             self._moving.launch(self.clock, substep, self.substeps if substeps is None else substeps)
-        if self._pool is None:
+        if len(self._ranges) == 1:
             self._launch_advance(0, 0, self.model.body_count,
                                  self._advance_inputs(substep, whole, substeps, write_output, 0, probe), probe)
             return
-        futures = [self._pool.submit(self._launch_advance, k, a, b,
-                                     self._advance_inputs(substep, bodies, substeps, write_output, a, probe), probe)
-                   for k, ((a, b), bodies) in enumerate(zip(self._ranges, parts))]
-        for f in futures:
-            f.result()
+        inputs = [self._advance_inputs(substep, bodies, substeps, write_output, a, probe)
+                  for (a, _), bodies in zip(self._ranges, parts)]
+        if self._streams is not None:
+            self._launch_overlapped(inputs, probe)
+        elif self._pool is None:  # (LaunchOptions.overlap on the CPU's one thread: the ranges in turn)
+            for k, (a, b) in enumerate(self._ranges):
+                self._launch_advance(k, a, b, inputs[k], probe)
+        else:
+            for f in [self._pool.submit(self._launch_advance, k, a, b, inputs[k], probe)
+                      for k, (a, b) in enumerate(self._ranges)]:
+                f.result()
 
-    def _launch_advance(self, k: int, a: int, b: int, inputs: list, probe: bool = False) -> None:
-        """The step's kernels over the bodies a .. b-1 (CPU range ``k``; ``probe``: a step of
-        sample_ahead's), one after the other."""
+    def _launch_overlapped(self, inputs: list, probe: bool) -> None:
+        """The step over LaunchOptions.overlap's ranges (``inputs`` each one's) on two streams
+        forked from the device's and joined to it again: each range's splices on the first
+        (:meth:`_launch_splices`), the rest of its step on the second once they are done
+        (:meth:`_launch_advance`), so that the next range's splices run beside it. In a frame's
+        capture the two chains become branches of its graph."""
+        main = wp.get_stream(self.device)
+        splices, steps = self._streams
+        splices.wait_stream(main)
+        steps.wait_stream(main)
+        for k, (a, b) in enumerate(self._ranges):
+            with wp.ScopedStream(splices, sync_enter=False):
+                ahead = self._launch_splices(k, a, b, inputs[k], probe)
+            steps.wait_stream(splices)
+            with wp.ScopedStream(steps, sync_enter=False):
+                self._launch_advance(k, a, b, inputs[k], probe, ahead)
+        main.wait_stream(splices)
+        main.wait_stream(steps)
+
+    def _launch_splices(self, k: int, a: int, b: int, inputs: list, probe: bool) -> list:
+        """The split "ahead"'s first launch over the bodies a .. b-1 (range ``k``): the splices
+        the step before queued, committed; its queue and count zeroed for the step's launches
+        to queue the next ones. Returns the queue's views the later launches take."""
+        kernel, (block, threads), ahead_queues = self._ahead
+        queue, count = ahead_queues[probe]
+        ahead = [queue[a:b], count[2 * k:2 * k + 2]]
+        stride = max(min(b - a, threads), 1)
+        wp.launch(kernel, dim=stride, device=self.device, inputs=inputs + ahead + [stride], block_dim=block)
+        ahead[1].zero_()
+        return ahead
+
+    def _launch_advance(self, k: int, a: int, b: int, inputs: list, probe: bool = False,
+                        ahead: list | None = None) -> None:
+        """The step's kernels over the bodies a .. b-1 (range ``k``; ``probe``: a step of
+        sample_ahead's), one after the other; under the split "ahead" its splices first, unless
+        ``ahead`` (:meth:`_launch_splices`'s views) says they were launched already."""
         if not self._queues:
             for kernel in self._advance:
                 wp.launch(kernel, dim=b - a, device=self.device, inputs=inputs, block_dim=self.options.block_dim)
@@ -837,15 +893,8 @@ class Simulator:
         queues = [(queue[a:b], queued[2 * k:2 * k + 2]) for queue, queued in self._queues]
         for _, queued in queues:
             queued.zero_()
-        ahead = []
-        if self._ahead is not None:
-            # the splices the step before queued, committed; then the step's launches queue the next ones
-            kernel, (block, threads), ahead_queues = self._ahead
-            queue, count = ahead_queues[probe]
-            ahead = [queue[a:b], count[2 * k:2 * k + 2]]
-            stride = max(min(b - a, threads), 1)
-            wp.launch(kernel, dim=stride, device=self.device, inputs=inputs + ahead + [stride], block_dim=block)
-            ahead[1].zero_()
+        if ahead is None:
+            ahead = [] if self._ahead is None else self._launch_splices(k, a, b, inputs, probe)
         wp.launch(self._advance[0], dim=b - a, device=self.device, inputs=inputs + list(queues[0]) + ahead,
                   block_dim=self.options.block_dim)
         # each later launch takes the queue the one before it filled (the splices' fills the next)

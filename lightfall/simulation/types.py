@@ -273,6 +273,8 @@ AHEAD_REGISTER_CAP = 80
 AHEAD_SPLICE_REGISTER_CAP = 96
 #: The ways of LaunchOptions.split.
 SPLITS = ("none", "mark", "queue", "splice", "ahead")
+#: Most body ranges of LaunchOptions.overlap (each range a few launches of a frame's graph).
+MAX_OVERLAP = 16
 
 
 @config_dataclass("options.")
@@ -324,10 +326,25 @@ class LaunchOptions:
     #: None: on a GPU, whose common step queues them in the order its warps happen to run (the
     #: CPU's threads queue them in their bodies' order already). No result changes.
     sort_near: bool | None = None
+    #: On a GPU under the split ``"ahead"``: the bodies in this many contiguous ranges (1 to
+    #: :data:`MAX_OVERLAP`), each range's splices (a latency-bound kernel) launched on a stream of
+    #: their own, ahead of the range's common step (memory-bound) on a second stream, so that one
+    #: range's splices run beside the range before's common step (a frame's CUDA graph then holds
+    #: the two chains, joined at each step's end; docs/design.md §13, "Splices beside the common
+    #: step"). 1: one range, each launch after the one before. The CPU takes its ranges from its
+    #: threads (``cpu_threads``); with one thread it takes these ranges in turn. No result changes.
+    overlap: int = 1
 
     def sorts_near(self, cuda: bool) -> bool:
         """Whether the steps near a mesh are sorted (``sort_near``, or for None on a GPU)."""
         return bool(cuda) if self.sort_near is None else self.sort_near
+
+    @field_validator("overlap", mode="before")
+    @classmethod
+    def _overlap(cls, value):
+        if isinstance(value, bool) or not isinstance(value, int) or not 1 <= value <= MAX_OVERLAP:
+            raise fail(f"{value!r} is not allowed; allowed: a whole number 1..{MAX_OVERLAP} (1: one range)")
+        return value
 
     @field_validator("sort_near", mode="before")
     @classmethod
