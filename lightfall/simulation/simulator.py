@@ -625,15 +625,15 @@ class Simulator:
                 self._ranges = body_ranges(model.body_count, parts)
                 self._pool = ThreadPoolExecutor(parts, thread_name_prefix="lightfall-cpu")
                 weakref.finalize(self, self._pool.shutdown, wait=False)
-        #: LaunchOptions.overlap's two streams on a GPU (the splices', at a higher priority, and
-        #: the rest of the step's), else None: every launch on the device's stream.
+        #: LaunchOptions.overlap's streams on a GPU (the splices', at a higher priority, the
+        #: common step's and the queued launches'), else None: every launch on the device's stream.
         self._streams = None
         if split == "ahead" and options.overlap > 1 and self._pool is None:
             # the splices of one range beside the common step of the range before (on a GPU; the
             # CPU's one thread takes the ranges in turn)
             self._ranges = body_ranges(model.body_count, options.overlap, 32 if self.device.is_cuda else 1)
             if self.device.is_cuda and len(self._ranges) > 1:
-                self._streams = (wp.Stream(self.device, priority=-1), wp.Stream(self.device))
+                self._streams = (wp.Stream(self.device, priority=-1), wp.Stream(self.device), wp.Stream(self.device))
         # the kernels' view of all bodies and of each CPU thread's range (views of the State)
         self._all_bodies = self._bodies(0, model.body_count)
         self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
@@ -851,23 +851,24 @@ class Simulator:
                 f.result()
 
     def _launch_overlapped(self, inputs: list, probe: bool) -> None:
-        """The step over LaunchOptions.overlap's ranges (``inputs`` each one's) on two streams
+        """The step over LaunchOptions.overlap's ranges (``inputs`` each one's) on three streams
         forked from the device's and joined to it again: each range's splices on the first
-        (:meth:`_launch_splices`), the rest of its step on the second once they are done
-        (:meth:`_launch_advance`), so that the next range's splices run beside it. In a frame's
-        capture the two chains become branches of its graph."""
+        (:meth:`_launch_splices`), its common step on the second once they are done
+        (:meth:`_launch_advance`), its queued launches (the steps near a mesh, the rest) on the
+        third after that (:meth:`_launch_queued`), so that the next range's splices and common
+        step run beside them. In a frame's capture the three chains become branches of its graph."""
         main = wp.get_stream(self.device)
-        splices, steps = self._streams
-        splices.wait_stream(main)
-        steps.wait_stream(main)
+        splices, steps, _ = self._streams
+        for stream in self._streams:
+            stream.wait_stream(main)
         for k, (a, b) in enumerate(self._ranges):
             with wp.ScopedStream(splices, sync_enter=False):
                 ahead = self._launch_splices(k, a, b, inputs[k], probe)
             steps.wait_stream(splices)
             with wp.ScopedStream(steps, sync_enter=False):
                 self._launch_advance(k, a, b, inputs[k], probe, ahead)
-        main.wait_stream(splices)
-        main.wait_stream(steps)
+        for stream in self._streams:
+            main.wait_stream(stream)
 
     def _launch_splices(self, k: int, a: int, b: int, inputs: list, probe: bool) -> list:
         """The split "ahead"'s first launch over the bodies a .. b-1 (range ``k``): the splices
@@ -897,7 +898,18 @@ class Simulator:
             ahead = [] if self._ahead is None else self._launch_splices(k, a, b, inputs, probe)
         wp.launch(self._advance[0], dim=b - a, device=self.device, inputs=inputs + list(queues[0]) + ahead,
                   block_dim=self.options.block_dim)
-        # each later launch takes the queue the one before it filled (the splices' fills the next)
+        if self._streams is not None and len(self._advance) > 1:
+            # (LaunchOptions.overlap: the queued launches on a third stream, beside the next
+            # range's common step)
+            self._streams[2].wait_stream(self._streams[1])
+            with wp.ScopedStream(self._streams[2], sync_enter=False):
+                self._launch_queued(k, a, b, inputs, queues, ahead)
+            return
+        self._launch_queued(k, a, b, inputs, queues, ahead)
+
+    def _launch_queued(self, k: int, a: int, b: int, inputs: list, queues: list, ahead: list) -> None:
+        """The step's later launches over range ``k`` (bodies a .. b-1): each takes the queue the
+        one before it filled (the splices' fills the next), the near launch's sorted first."""
         for n, kernel in enumerate(self._advance[1:]):
             if self._near_sort is not None and n == self._near_sort.launch:
                 self._sort_near(k, a, b, inputs[0], queues[self._queue_takes[n][0]])
