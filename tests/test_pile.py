@@ -83,23 +83,28 @@ def test_drop_from_one_point_stacks_without_interpenetrating(tmp_path, database)
 
 
 def test_pile_same_whatever_the_cpu_split(database, monkeypatch):
-    """The pile's rest poses do not depend on how the bodies are split into CPU launches (the
-    CPU's: a GPU takes every body in one launch)."""
+    """The pile's rest poses do not depend on how the bodies are split into CPU launches, nor
+    on the split "ahead" over three ranges of bodies taken in turn (LaunchOptions.overlap, which
+    a GPU runs on streams side by side)."""
     device = "cpu"
     from lightfall.scene.schema import parse_scene
-    from lightfall.simulation.build import scene_simulator
+    from lightfall.simulation import build
+    from lightfall.simulation.types import LaunchOptions
 
     text = SCENE.format(name="split", count=96, duration=1.5, region=POINT, end=0.4, extra="")
     scene = parse_scene(tomllib.loads(text), source="split.toml")
-    finals = []
-    for per_thread in (10**9, 16):  # one launch; one per CPU core
+    finals, ranges = [], []
+    for per_thread, options in ((10**9, None), (16, None), (10**9, LaunchOptions(split="ahead", overlap=3))):
         monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", per_thread)
-        sim = scene_simulator(scene, device=device, database=database)
-        sim_split = len(sim._ranges)
+        if options is not None:
+            monkeypatch.setattr(build, "Simulator", lambda *a, **kw: Simulator(*a, options=options, **kw))
+        sim = build.scene_simulator(scene, device=device, database=database)
+        ranges.append(len(sim._ranges))
         sim.run(36)
         finals.append(sim.frame_arrays().position)
-    assert sim_split > 1  # (a machine of one core splits nothing: this test needs two)
-    assert np.array_equal(finals[0], finals[1])
+    assert ranges[1] > 1 and ranges[2] == 3  # (a machine of one core splits nothing: this test needs two)
+    assert (finals[0][:, 2] < 0.2).mean() > 0.5  # most of them rest in the pile
+    assert np.array_equal(finals[0], finals[1]) and np.array_equal(finals[0], finals[2])
 
 
 def box_asset(path, *, x0=-1.0, x1=1.0, speed=3.0, t0=1.0, fps=24.0):

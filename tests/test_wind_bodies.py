@@ -443,17 +443,19 @@ def test_splices_ahead_give_the_one_launch_results(database, device, monkeypatch
     one launch's bodies bit for bit on the CPU, through intermittent bodies' flutter and tumble
     episodes, segments shorter than a step (a few splices in one), motion samples between
     frames (Simulator.sample_ahead: its probe's steps, of another length, queue their own due
-    splices) and the bodies split over three CPU threads. Almost every splice is committed
+    splices), the bodies split over three CPU threads and over four ranges taken in turn
+    (LaunchOptions.overlap; on a GPU the ranges' launches on three streams). Almost every splice is committed
     ahead: the rest's queue keeps the few other steps."""
     n = 200
     episode = np.where(np.arange(n)[:, None] % 3 == 0, [[0.3, 0.4]], [[0.0, 0.0]])
     monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", 50)  # (three ranges of the 200 on the CPU)
     runs, queued = [], []
-    for split, threads in (("none", 1), ("ahead", 1), ("ahead", 3)):
+    for split, threads, overlap in (("none", 1, 1), ("ahead", 1, 1), ("ahead", 3, 1), ("ahead", 1, 4)):
         model = build_model(speed=np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY),
                             regime=np.arange(n) % 6 + 1, release_position=np.tile([0.0, 0.0, 30.0], (n, 1)),
                             episode=episode, database=database, seed=21, device=device)
-        sim = Simulator(model, fps=12, substeps=1, options=LaunchOptions(split=split), cpu_threads=threads)
+        sim = Simulator(model, fps=12, substeps=1, options=LaunchOptions(split=split, overlap=overlap),
+                        cpu_threads=threads)
         frames, counts = [], []
         for f in range(40):
             sim.step()
