@@ -104,7 +104,7 @@ def main(argv=None) -> int:
             sim.run(1)
             counts.append([queued.numpy().reshape(-1, 2).sum(axis=0) for _, queued in sim._queues])
             if sim._ahead is not None:  # the split "ahead": the splices queued for the next step's start
-                ahead.append(sim._ahead[2][False][1].numpy().reshape(-1, 2)[:, 0].sum())
+                ahead.append(sim._ahead[2][False][1].numpy().sum())  # (planar and rose)
             # the steps near a mesh the near launch wrote (-1 - i in their places at a CPU range's end)
             queue, queued = (x.numpy() for x in sim._queues[sim._queue_takes[-1][0]])
             written.append(sum(int((queue[b - queued[2 * k + 1]:b] < 0).sum()) for k, (_, b) in enumerate(sim._ranges)))

@@ -2037,11 +2037,20 @@ def enqueue(queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), i
 
 
 @wp.func
-def enqueue_ahead(ahead: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), i: int, left: int):
+def enqueue_ahead(ahead: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), i: int, left: int,
+                  bodies: Bodies):
     """Queue body ``i`` for the next step's :func:`splice_ahead` where :func:`flying_step` wrote
-    its step and its next step ends its segment (STEP_WRITTEN_DUE; ``count[0]`` of them)."""
+    its step and its next step ends its segment (STEP_WRITTEN_DUE): a planar motion's from the
+    queue's start (``count[0]`` of them), an Eq. 7 rose's from its end (``count[1]``), so that a
+    warp of the splices' kernel (:func:`queued_body`) mostly runs one of the two kinds' code
+    (their segment's path, its next segment's start) instead of both one after the other: the
+    queue's order comes from the common kernel's warps, each of which queues the few of its
+    bodies that are due, in whatever order the warps run. The order changes no result."""
     if left == STEP_WRITTEN_DUE:
-        ahead[wp.atomic_add(count, 0, 1)] = i
+        if is_planar(get_state(bodies.flags[i])):
+            ahead[wp.atomic_add(count, 0, 1)] = i
+        else:
+            ahead[near_place(ahead, wp.atomic_add(count, 1, 1))] = i
 
 
 @wp.func
@@ -2053,7 +2062,7 @@ def queue_due(i: int, bodies: Bodies, db: Database, launch: Launch, ahead: wp.ar
     if (flags & FLYING_MASK) == FLAG_RELEASED:
         s = load_step(i, flags, launch.dt, bodies, db)
         if s.tau >= s.dur:
-            enqueue_ahead(ahead, count, i, STEP_WRITTEN_DUE)
+            enqueue_ahead(ahead, count, i, STEP_WRITTEN_DUE, bodies)
 
 
 @wp.func
@@ -2099,7 +2108,8 @@ def queued_count(queued: wp.array(dtype=wp.int32)) -> int:
 
 @wp.func
 def queued_body(queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), j: int) -> int:
-    """The queue's ``j``-th body (j < :func:`queued_count`), the steps near a mesh first: a
+    """The queue's ``j``-th body (j < :func:`queued_count`), the steps near a mesh first (in the
+    splices' queue the roses: :func:`enqueue_ahead`): a
     launch's threads, each taking the bodies j, j + stride, ..., share those out one or two a
     thread (placed among the rest by the order their warps queued them, a few threads would
     take many: the launch lasts as long as its slowest thread)."""
@@ -2300,9 +2310,9 @@ def _advance_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: 
     """The split "ahead"'s first launch: the splices the step before queued
     (:func:`enqueue_ahead`), committed (:func:`splice_ahead`), ``stride`` threads in turn."""
     j = wp.tid()
-    count = ahead_count[0]
+    count = queued_count(ahead_count)
     while j < count:
-        i = ahead[j]
+        i = queued_body(ahead, ahead_count, j)
         splice_ahead(i, bodies.flags[i], bodies, db, consts, launch, NoColliders(), pile)
         j += stride
 
@@ -2319,7 +2329,7 @@ def _advance_flying_ahead(bodies: Bodies, db: Database, consts: MotionConstants,
         left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
                            SplicesAhead())
     enqueue(queue, queued, i, left)
-    enqueue_ahead(ahead, ahead_count, i, left)
+    enqueue_ahead(ahead, ahead_count, i, left, bodies)
 
 
 def _advance_flying_ahead_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
@@ -2331,7 +2341,7 @@ def _advance_flying_ahead_wind(bodies: Bodies, db: Database, consts: MotionConst
     left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
                        SplicesAhead())
     enqueue(queue, queued, i, left)
-    enqueue_ahead(ahead, ahead_count, i, left)
+    enqueue_ahead(ahead, ahead_count, i, left, bodies)
 
 
 def _advance_spliced(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
@@ -2514,7 +2524,7 @@ def _advance_near_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstan
             left = near_step(i, bodies, db, consts, NoWind(), launch, colliders, volume, pile, SplicesAhead())
             if near_written(left):
                 queue[k] = -1 - i
-                enqueue_ahead(ahead, ahead_count, i, left)
+                enqueue_ahead(ahead, ahead_count, i, left, bodies)
         j += stride
 
 
@@ -2531,7 +2541,7 @@ def _advance_near_ahead_shot_wind(bodies: Bodies, db: Database, consts: MotionCo
         left = near_step(i, bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead())
         if near_written(left):
             queue[k] = -1 - i
-            enqueue_ahead(ahead, ahead_count, i, left)
+            enqueue_ahead(ahead, ahead_count, i, left, bodies)
         j += stride
 
 
@@ -2556,9 +2566,9 @@ def _advance_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, w
                         ahead_count: wp.array(dtype=wp.int32), stride: int):
     """:func:`_advance_ahead` inside the user's shot (a splice needs no mesh: the same code)."""
     j = wp.tid()
-    count = ahead_count[0]
+    count = queued_count(ahead_count)
     while j < count:
-        i = ahead[j]
+        i = queued_body(ahead, ahead_count, j)
         splice_ahead(i, bodies.flags[i], bodies, db, consts, launch, colliders, pile)
         j += stride
 
@@ -2575,7 +2585,7 @@ def _advance_flying_ahead_shot(bodies: Bodies, db: Database, consts: MotionConst
         left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
                            SplicesAhead())
     enqueue(queue, queued, i, left)
-    enqueue_ahead(ahead, ahead_count, i, left)
+    enqueue_ahead(ahead, ahead_count, i, left, bodies)
 
 
 def _advance_flying_ahead_shot_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
@@ -2586,7 +2596,7 @@ def _advance_flying_ahead_shot_wind(bodies: Bodies, db: Database, consts: Motion
     i = wp.tid()
     left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead())
     enqueue(queue, queued, i, left)
-    enqueue_ahead(ahead, ahead_count, i, left)
+    enqueue_ahead(ahead, ahead_count, i, left, bodies)
 
 
 def _advance_queued_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
