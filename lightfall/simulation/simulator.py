@@ -56,7 +56,7 @@ class NearSort:
     starts: wp.array  # (NEAR_SORT_CELLS x CPU ranges,) int32: their exclusive prefix sum
     body: wp.array  # (N,) int32: the near steps' bodies as queued, a range's from its first slot
     rank: wp.array  # (N,) int32: each one's rank among its key's
-    temp: wp.array  # uint8: the prefix sum's storage on a GPU (none on the CPU; one range there)
+    temp: list  # uint8 arrays: each range's prefix sum's storage on a GPU (empty on the CPU)
     block: int  # threads per block of the sort's launches
     threads: int  # threads of each (each takes every threads-th near step)
 
@@ -626,14 +626,16 @@ class Simulator:
                 self._pool = ThreadPoolExecutor(parts, thread_name_prefix="lightfall-cpu")
                 weakref.finalize(self, self._pool.shutdown, wait=False)
         #: LaunchOptions.overlap's streams on a GPU (the splices', at a higher priority, the
-        #: common step's and the queued launches'), else None: every launch on the device's stream.
+        #: common step's, and each range's queued launches' one of its own), else None: every
+        #: launch on the device's stream.
         self._streams = None
         if split == "ahead" and options.overlap > 1 and self._pool is None:
             # the splices of one range beside the common step of the range before (on a GPU; the
             # CPU's one thread takes the ranges in turn)
             self._ranges = body_ranges(model.body_count, options.overlap, 32 if self.device.is_cuda else 1)
             if self.device.is_cuda and len(self._ranges) > 1:
-                self._streams = (wp.Stream(self.device, priority=-1), wp.Stream(self.device), wp.Stream(self.device))
+                self._streams = (wp.Stream(self.device, priority=-1), wp.Stream(self.device),
+                                 [wp.Stream(self.device) for _ in self._ranges])
         # the kernels' view of all bodies and of each CPU thread's range (views of the State)
         self._all_bodies = self._bodies(0, model.body_count)
         self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
@@ -742,8 +744,8 @@ class Simulator:
             starts=wp.zeros(cells, dtype=wp.int32, device=self.device),
             body=wp.zeros(body_count, dtype=wp.int32, device=self.device),
             rank=wp.zeros(body_count, dtype=wp.int32, device=self.device),
-            temp=wp.empty(wp.utils.array_scan_temp_storage_size(kmotion.NEAR_SORT_CELLS, wp.int32, self.device),
-                          dtype=wp.uint8, device=self.device),
+            temp=[wp.empty(wp.utils.array_scan_temp_storage_size(kmotion.NEAR_SORT_CELLS, wp.int32, self.device),
+                           dtype=wp.uint8, device=self.device) for _ in self._ranges],
             block=threads[0], threads=threads[1])
 
     def _sort_near(self, k: int, a: int, b: int, bodies, queue: tuple) -> None:
@@ -757,7 +759,7 @@ class Simulator:
         inputs = [bodies, *queue, ns.origin, ns.inv_cell]
         wp.launch(kmotion.near_cells, dim=stride, device=self.device,
                   inputs=inputs + [count, ns.body[a:b], ns.rank[a:b], stride], block_dim=ns.block)
-        wp.utils.array_scan(count, start, inclusive=False, temp_storage=ns.temp)
+        wp.utils.array_scan(count, start, inclusive=False, temp_storage=ns.temp[k])
         wp.launch(kmotion.near_scatter, dim=stride, device=self.device,
                   inputs=inputs + [start, ns.body[a:b], ns.rank[a:b], stride], block_dim=ns.block)
 
@@ -851,15 +853,17 @@ class Simulator:
                 f.result()
 
     def _launch_overlapped(self, inputs: list, probe: bool) -> None:
-        """The step over LaunchOptions.overlap's ranges (``inputs`` each one's) on three streams
+        """The step over LaunchOptions.overlap's ranges (``inputs`` each one's) on streams
         forked from the device's and joined to it again: each range's splices on the first
         (:meth:`_launch_splices`), its common step on the second once they are done
-        (:meth:`_launch_advance`), its queued launches (the steps near a mesh, the rest) on the
-        third after that (:meth:`_launch_queued`), so that the next range's splices and common
-        step run beside them. In a frame's capture the three chains become branches of its graph."""
+        (:meth:`_launch_advance`), its queued launches (the steps near a mesh, the rest:
+        latency-bound, whatever their count) on one of the range's own after that
+        (:meth:`_launch_queued`), so that the next ranges' splices and common steps and the
+        other ranges' queued launches run beside them. In a frame's capture the chains become
+        branches of its graph."""
         main = wp.get_stream(self.device)
-        splices, steps, _ = self._streams
-        for stream in self._streams:
+        splices, steps, queued = self._streams
+        for stream in (splices, steps, *queued):
             stream.wait_stream(main)
         for k, (a, b) in enumerate(self._ranges):
             with wp.ScopedStream(splices, sync_enter=False):
@@ -867,7 +871,7 @@ class Simulator:
             steps.wait_stream(splices)
             with wp.ScopedStream(steps, sync_enter=False):
                 self._launch_advance(k, a, b, inputs[k], probe, ahead)
-        for stream in self._streams:
+        for stream in (splices, steps, *queued):
             main.wait_stream(stream)
 
     def _launch_splices(self, k: int, a: int, b: int, inputs: list, probe: bool) -> list:
@@ -899,10 +903,10 @@ class Simulator:
         wp.launch(self._advance[0], dim=b - a, device=self.device, inputs=inputs + list(queues[0]) + ahead,
                   block_dim=self.options.block_dim)
         if self._streams is not None and len(self._advance) > 1:
-            # (LaunchOptions.overlap: the queued launches on a third stream, beside the next
-            # range's common step)
-            self._streams[2].wait_stream(self._streams[1])
-            with wp.ScopedStream(self._streams[2], sync_enter=False):
+            # (LaunchOptions.overlap: the queued launches on the range's own stream, beside the
+            # next ranges' common steps and the other ranges' queued launches)
+            self._streams[2][k].wait_stream(self._streams[1])
+            with wp.ScopedStream(self._streams[2][k], sync_enter=False):
                 self._launch_queued(k, a, b, inputs, queues, ahead)
             return
         self._launch_queued(k, a, b, inputs, queues, ahead)
