@@ -176,10 +176,11 @@ def query_share(bodies: int = 20_000, frames: int = 24, triangles: int = 1_000_0
     """How many of the shot's flying steps query the terrain: the window of :func:`main` (frames
     2 .. frames + 2) over the height-field terrain, counted from the state after each step
     (one substep a frame: a step runs from one frame's position to the next). A flying step
-    queries the mesh when its box, grown by the reach (the outline's half extents plus the
-    step's travel plus 1 mm, as lightfall.kernels.landing.find_contact), meets the mesh's
-    bounding box, unless it clears the mesh's height grid there (clears_mesh's test on the
-    grid's levels, redone here in NumPy). ``python -m benchmarks.shot --queries``."""
+    queries the mesh when the box about its end, grown by the reach (the larger of the
+    outline's half extents together and the step's travel, plus margins, as
+    lightfall.kernels.landing.query_reach), meets the mesh's bounding box, unless it clears the
+    mesh's height grid there (clears_mesh's test on the grid's levels, redone here in NumPy).
+    ``python -m benchmarks.shot --queries``."""
     from lightfall.kernels.flags import BodyFlags
     from lightfall.physics.database import load_database
     from lightfall.shot.colliders import ColliderSet, height_levels
@@ -201,9 +202,10 @@ def query_share(bodies: int = 20_000, frames: int = 24, triangles: int = 1_000_0
         p1, f1 = sim.state.position.numpy().copy(), sim.state.flags.numpy().copy()
         if frame >= 2:
             flying = ((f0 & (BodyFlags.LANDED | BodyFlags.SETTLING)) == 0) & ((f0 & BodyFlags.RELEASED) != 0)
-            reach = half[:, 0] + half[:, 1] + np.linalg.norm(p1 - p0, axis=1) + 1.0e-3
-            lo = np.minimum(p0, p1) - reach[:, None]
-            hi = np.maximum(p0, p1) + reach[:, None]
+            # lightfall.kernels.landing.query_reach (CROSSING_MARGIN 1 mm)
+            reach = np.maximum(half[:, 0] + half[:, 1], np.linalg.norm(p1 - p0, axis=1) + 1.0e-3) + 1.0e-3
+            lo = p1 - reach[:, None]
+            hi = p1 + reach[:, None]
             in_box = np.all(lo <= box_hi, axis=1) & np.all(hi >= box_lo, axis=1)
             i0, i1, j0, j1 = (np.clip(np.floor((x - o) / cell), 0, m - 1).astype(int) for x, o, m in (
                 (lo[:, 0] - margin, box_lo[0], nx), (hi[:, 0] + margin, box_lo[0], nx),

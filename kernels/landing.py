@@ -308,19 +308,30 @@ def mesh_near(colliders: Colliders, rec: MeshRecord, lo: wp.vec3, hi: wp.vec3, c
 
 
 @wp.func
+def query_reach(half_size: wp.vec2, length: float) -> float:
+    """How far (m) from a step's end :func:`find_contact` looks for a mesh's nearest surface:
+    a contact needs that surface within the outline's support (at most a + b: the nearest
+    point's signed distance is its distance, along the face's normal or from an edge), and a
+    face the step's path crossed lies within the step's travel ``length`` (m) of its end (the
+    path's every point does; CROSSING_MARGIN). The larger of the two, not their sum: a surface
+    nearest the end farther than both gives no contact either way, so it need not be found, and
+    a step whose box, grown by this much, lies above a mesh's height bound is clear of it."""
+    return wp.max(half_size[0] + half_size[1], length + CROSSING_MARGIN) + 1.0e-3
+
+
+@wp.func
 def clear_of_colliders(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1: wp.quat,
                        half_size: wp.vec2, outline: int) -> bool:
     """Whether :func:`find_contact` of the same step (from ``p0``, ``q0`` to ``p1``, ``q1``)
     finds no contact without a single mesh query: the outline above the floor at the step's end
-    and no mesh near the step's box, grown by the same reach (:func:`mesh_near`). False where a
-    query would be needed (the step is then find_contact's): the common flying step of a shot
-    (lightfall.kernels.motion.flying_step; ``q0`` is not read)."""
+    and no mesh near the box about the step's end, grown by the same reach (:func:`query_reach`,
+    :func:`mesh_near`). False where a query would be needed (the step is then find_contact's):
+    the common flying step of a shot (lightfall.kernels.motion.flying_step; ``q0`` is not read)."""
     if p1[2] - colliders.floor - outline_depth(q1, half_size, outline) <= 0.0:
         return False
-    length = wp.length(p1 - p0)
-    reach = half_size[0] + half_size[1] + length + 1.0e-3
-    lo = wp.min(p0, p1) - wp.vec3(reach)
-    hi = wp.max(p0, p1) + wp.vec3(reach)
+    reach = query_reach(half_size, wp.length(p1 - p0))
+    lo = p1 - wp.vec3(reach)
+    hi = p1 + wp.vec3(reach)
     for k in range(colliders.count):
         if mesh_near(colliders, colliders.meshes[k], lo, hi, HEIGHT_CELLS_COMMON):
             return False
@@ -335,15 +346,18 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
     clearance from the nearest surface's tangent plane at the step's end (``mesh_query_point``)
     <= 0, linear in between from its value at the start; or the reference point crossing a face
     within the step (``mesh_query_ray`` along p0 -> p1, a collider thinner than a step; only
-    where a surface lies within the reach of p1, which the path's every point is within). A step
-    whose box, grown by the reach, misses a mesh's bounding box, or lies above the mesh's coarse
-    height bound there (:func:`clears_mesh`), queries nothing of it."""
+    where the surface nearest p1 lies within the step's travel, as the path's every point does).
+    The nearest surface to p1 is looked for within :func:`query_reach` of it, the start's (for
+    the contact's fraction) within the outline's and the travel's reach together. A step whose
+    box about p1, grown by the query's reach, misses a mesh's bounding box, or lies above the
+    mesh's coarse height bound there (:func:`clears_mesh`), queries nothing of it."""
     best = Contact()
     best.hit = 0
     best.fraction = 2.0
     travel = p1 - p0
     length = wp.length(travel)
     reach = half_size[0] + half_size[1] + length + 1.0e-3
+    reach_end = query_reach(half_size, length)
     ground = colliders.floor
     c1 = p1[2] - ground - outline_depth(q1, half_size, outline)
     if c1 <= 0.0:
@@ -354,8 +368,8 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
         best.response = RESPONSE_SETTLE
         best.collider = -1
         best.clearance = c1
-    lo = wp.min(p0, p1) - wp.vec3(reach)
-    hi = wp.max(p0, p1) + wp.vec3(reach)
+    lo = p1 - wp.vec3(reach_end)
+    hi = p1 + wp.vec3(reach_end)
     for k in range(colliders.count):
         rec = colliders.meshes[k]
         if not mesh_near(colliders, rec, lo, hi, HEIGHT_CELLS_MAX):
@@ -366,7 +380,7 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
         point = wp.vec3(0.0)
         n = wp.vec3(0.0, 0.0, 1.0)
         c1 = float(0.0)
-        s1 = mesh_surface(mesh, p1, reach)
+        s1 = mesh_surface(mesh, p1, reach_end)
         if s1.found != 0:
             c1 = s1.distance - outline_support(q1, s1.normal, half_size, outline)
         # the ray below: a face crossed in the step. Every point of the step's path lies within
