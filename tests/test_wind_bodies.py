@@ -511,6 +511,8 @@ def test_split_step_gives_the_one_launch_results(database, device, windy):
             if sim._ahead is not None:
                 kernel, (block, _), queues = sim._ahead
                 sim._ahead = (kernel, (block, threads), queues)
+        if options.overlap > 1:  # three ranges, on a GPU each range's launches on streams of their own
+            assert len(sim._ranges) == 3 and (sim._streams is not None) == wp.get_device(device).is_cuda
         runs.append(trajectory(sim, 75))
         sims.append(sim)
     landed = runs[0][-1].landed
