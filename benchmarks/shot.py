@@ -179,8 +179,10 @@ def query_share(bodies: int = 20_000, frames: int = 24, triangles: int = 1_000_0
     queries the mesh when the box about its end, grown by the reach (the larger of the
     outline's half extents together and the step's travel, plus margins, as
     lightfall.kernels.landing.query_reach), meets the mesh's bounding box, unless it clears the
-    mesh's height grid there (clears_mesh's test on the grid's levels, redone here in NumPy).
-    ``python -m benchmarks.shot --queries``."""
+    mesh's height grid there (clears_mesh's test on the grid's levels, redone here in NumPy),
+    reading at most 16 of its cells (``clears_grid``), or 4 as the common step does before it
+    leaves a step to the near launch (``clears_common_test``). ``python -m benchmarks.shot
+    --queries``."""
     from lightfall.kernels.flags import BodyFlags
     from lightfall.physics.database import load_database
     from lightfall.shot.colliders import ColliderSet, height_levels
@@ -195,7 +197,7 @@ def query_share(bodies: int = 20_000, frames: int = 24, triangles: int = 1_000_0
     sim = make_simulator(bodies, load_database(), device, colliders=cs)
     half = sim.model.body_half_size.numpy()
     margin = 1.0e-3  # lightfall.kernels.landing.HEIGHT_MARGIN
-    counts = {"flying": 0, "in_box": 0, "clears_grid": 0, "settling": 0}
+    counts = {"flying": 0, "in_box": 0, "clears_grid": 0, "clears_common_test": 0, "settling": 0}
     p0, f0 = sim.state.position.numpy().copy(), sim.state.flags.numpy().copy()
     for frame in range(frames + 2):
         sim.step()
@@ -212,18 +214,22 @@ def query_share(bodies: int = 20_000, frames: int = 24, triangles: int = 1_000_0
                 (lo[:, 1] - margin, box_lo[1], ny), (hi[:, 1] + margin, box_lo[1], ny)))
             # the finest level on which the box covers at most 16 cells (a level's cell i the
             # finest cells 2^k i .. 2^k (i + 1) - 1), its highest cell under the box
-            top = np.full(len(p1), np.inf)
-            todo = flying & in_box
-            for k, level in enumerate(levels):
-                a0, a1, b0, b1 = i0 >> k, i1 >> k, j0 >> k, j1 >> k
-                fits = todo & ((a1 - a0 + 1) * (b1 - b0 + 1) <= 16)
-                for b in np.flatnonzero(fits):
-                    top[b] = level[b0[b]:b1[b] + 1, a0[b]:a1[b] + 1].max()
-                todo &= ~fits
-            clears = lo[:, 2] - margin > top
+            # (and on the finest level of at most 4 cells: the common step's test, HEIGHT_CELLS_COMMON)
+            clears = {}
+            for most in (16, 4):
+                top = np.full(len(p1), np.inf)
+                todo = flying & in_box
+                for k, level in enumerate(levels):
+                    a0, a1, b0, b1 = i0 >> k, i1 >> k, j0 >> k, j1 >> k
+                    fits = todo & ((a1 - a0 + 1) * (b1 - b0 + 1) <= most)
+                    for b in np.flatnonzero(fits):
+                        top[b] = level[b0[b]:b1[b] + 1, a0[b]:a1[b] + 1].max()
+                    todo &= ~fits
+                clears[most] = lo[:, 2] - margin > top
             counts["flying"] += int(flying.sum())
             counts["in_box"] += int((flying & in_box).sum())
-            counts["clears_grid"] += int((flying & in_box & clears).sum())
+            counts["clears_grid"] += int((flying & in_box & clears[16]).sum())
+            counts["clears_common_test"] += int((flying & in_box & clears[4]).sum())
             counts["settling"] += int(((f0 & BodyFlags.SETTLING) != 0).sum())
         p0, f0 = p1, f1
     return dict(counts, bodies=bodies, frames=frames, triangles=int(cs.triangle_counts[0]), cells=[nx, ny],
