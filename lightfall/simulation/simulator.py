@@ -1,7 +1,7 @@
 """The simulator: per-body constants -> :class:`~lightfall.simulation.types.Model`, then ``step()`` per
-frame, each frame ``substeps`` launches of the advance kernel
-(:func:`lightfall.kernels.motion.advance_kernel`, splices inline; captured as one CUDA graph on
-a GPU). Host code here only allocates and launches.
+frame, each frame ``substeps`` steps of the advance kernels
+(:func:`lightfall.kernels.motion.advance_kernel`: one launch, or the split step's launches;
+captured as one CUDA graph on a GPU). Host code here only allocates and launches.
 """
 
 from __future__ import annotations
@@ -554,8 +554,10 @@ class Simulator:
     the terrain and collider meshes bodies land on (None: the flat ground only);
     ``wind_volume`` a :class:`lightfall.shot.wind.WindVolume` added to the wind (None: none);
     ``pile`` a :class:`lightfall.scene.pile.PileState`: landed bodies stack, moving colliders push
-    them, the wind lifts them again (None: each rests alone; docs/design.md §15). Each
-    step is one launch over all bodies, the splicing ones included.
+    them, the wind lifts them again (None: each rests alone; docs/design.md §15). A step is one
+    launch over all bodies or, split (LaunchOptions.split), the common step's launch and the
+    queued ones after it, on a GPU over LaunchOptions.overlap's ranges of bodies on streams of
+    their own.
     Frames come in the order the bodies were given to :func:`build_model`, which may store them
     grouped (``model.body_order``); :attr:`state` is in the model's slots, and
     :meth:`body_values` reads one of its fields in the given order."""
