@@ -1793,7 +1793,7 @@ class SplicesInline:
 @wp.struct
 class SplicesAhead:
     """As SplicesQueued, and a written step whose next step ends its segment is marked
-    STEP_WRITTEN_DUE: the split "ahead" commits that splice at the next step's start
+    STEP_WRITTEN_DUE (_ROSE: :func:`written_due`): the split "ahead" commits that splice at the next step's start
     (:func:`splice_ahead`), so that its step is the common kernel's too."""
 
     unused: int
@@ -1861,6 +1861,17 @@ STEP_WRITTEN = wp.constant(1)
 STEP_LEFT_NEAR = wp.constant(2)
 #: (under SplicesAhead) written, and the next step ends the segment: :func:`enqueue_ahead`.
 STEP_WRITTEN_DUE = wp.constant(3)
+#: The same for a body on Eq. 7's rose (:func:`enqueue_ahead` queues the two kinds apart).
+STEP_WRITTEN_DUE_ROSE = wp.constant(5)
+
+
+@wp.func
+def written_due(motion: int) -> int:
+    """What :func:`flying_step` returns for a written step whose next step ends its segment of
+    ``motion``: STEP_WRITTEN_DUE for a planar motion, STEP_WRITTEN_DUE_ROSE for a rose."""
+    if is_planar(motion):
+        return STEP_WRITTEN_DUE
+    return STEP_WRITTEN_DUE_ROSE
 
 
 @wp.func
@@ -1943,7 +1954,7 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
         store_splices(s, i, bodies)
     write_flight(s, i, flags_in, origin, p1, 0, bodies, launch)
     if splice_mode(splices) == SPLICES_AHEAD and s.tau + s.segment.omega * launch.dt >= s.dur:
-        return STEP_WRITTEN_DUE  # (a hint: splice_ahead checks it again)
+        return written_due(s.segment.motion)  # (a hint: splice_ahead checks it again)
     return STEP_WRITTEN
 
 
@@ -2037,20 +2048,18 @@ def enqueue(queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32), i
 
 
 @wp.func
-def enqueue_ahead(ahead: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), i: int, left: int,
-                  bodies: Bodies):
+def enqueue_ahead(ahead: wp.array(dtype=wp.int32), count: wp.array(dtype=wp.int32), i: int, left: int):
     """Queue body ``i`` for the next step's :func:`splice_ahead` where :func:`flying_step` wrote
-    its step and its next step ends its segment (STEP_WRITTEN_DUE): a planar motion's from the
+    its step and its next step ends its segment (:func:`written_due`): a planar motion's from the
     queue's start (``count[0]`` of them), an Eq. 7 rose's from its end (``count[1]``), so that a
     warp of the splices' kernel (:func:`queued_body`) mostly runs one of the two kinds' code
     (their segment's path, its next segment's start) instead of both one after the other: the
     queue's order comes from the common kernel's warps, each of which queues the few of its
     bodies that are due, in whatever order the warps run. The order changes no result."""
     if left == STEP_WRITTEN_DUE:
-        if is_planar(get_state(bodies.flags[i])):
-            ahead[wp.atomic_add(count, 0, 1)] = i
-        else:
-            ahead[near_place(ahead, wp.atomic_add(count, 1, 1))] = i
+        ahead[wp.atomic_add(count, 0, 1)] = i
+    elif left == STEP_WRITTEN_DUE_ROSE:
+        ahead[near_place(ahead, wp.atomic_add(count, 1, 1))] = i
 
 
 @wp.func
@@ -2062,7 +2071,7 @@ def queue_due(i: int, bodies: Bodies, db: Database, launch: Launch, ahead: wp.ar
     if (flags & FLYING_MASK) == FLAG_RELEASED:
         s = load_step(i, flags, launch.dt, bodies, db)
         if s.tau >= s.dur:
-            enqueue_ahead(ahead, count, i, STEP_WRITTEN_DUE, bodies)
+            enqueue_ahead(ahead, count, i, written_due(s.segment.motion))
 
 
 @wp.func
@@ -2127,7 +2136,7 @@ def near_step(i: int, bodies: Bodies, db: Database, consts: MotionConstants, win
     pile (:func:`settle_step`, :func:`settle_write`: a closest-point query a step, thirteen on
     its last), or a flying body's common step whose outline meets no surface
     (:func:`flying_step` with the meshes queried: a QueryColliders). Returns what flying_step
-    returns (STEP_WRITTEN, STEP_WRITTEN_DUE: written); any other step (a touchdown, a steep
+    returns (STEP_WRITTEN, STEP_WRITTEN_DUE or _ROSE: written); any other step (a touchdown, a steep
     face, a splice under SplicesQueued, a pile's settle) is left, having written nothing, to
     :func:`advance_rest`. The same functions as advance_rest's in the same order: the same
     results."""
@@ -2145,7 +2154,7 @@ def near_step(i: int, bodies: Bodies, db: Database, consts: MotionConstants, win
 @wp.func
 def near_written(left: int) -> bool:
     """Whether :func:`near_step` wrote the step."""
-    return left == STEP_WRITTEN or left == STEP_WRITTEN_DUE
+    return left == STEP_WRITTEN or left == STEP_WRITTEN_DUE or left == STEP_WRITTEN_DUE_ROSE
 
 
 @wp.func
@@ -2329,7 +2338,7 @@ def _advance_flying_ahead(bodies: Bodies, db: Database, consts: MotionConstants,
         left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
                            SplicesAhead())
     enqueue(queue, queued, i, left)
-    enqueue_ahead(ahead, ahead_count, i, left, bodies)
+    enqueue_ahead(ahead, ahead_count, i, left)
 
 
 def _advance_flying_ahead_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
@@ -2341,7 +2350,7 @@ def _advance_flying_ahead_wind(bodies: Bodies, db: Database, consts: MotionConst
     left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
                        SplicesAhead())
     enqueue(queue, queued, i, left)
-    enqueue_ahead(ahead, ahead_count, i, left, bodies)
+    enqueue_ahead(ahead, ahead_count, i, left)
 
 
 def _advance_spliced(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
@@ -2524,7 +2533,7 @@ def _advance_near_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstan
             left = near_step(i, bodies, db, consts, NoWind(), launch, colliders, volume, pile, SplicesAhead())
             if near_written(left):
                 queue[k] = -1 - i
-                enqueue_ahead(ahead, ahead_count, i, left, bodies)
+                enqueue_ahead(ahead, ahead_count, i, left)
         j += stride
 
 
@@ -2541,7 +2550,7 @@ def _advance_near_ahead_shot_wind(bodies: Bodies, db: Database, consts: MotionCo
         left = near_step(i, bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead())
         if near_written(left):
             queue[k] = -1 - i
-            enqueue_ahead(ahead, ahead_count, i, left, bodies)
+            enqueue_ahead(ahead, ahead_count, i, left)
         j += stride
 
 
@@ -2585,7 +2594,7 @@ def _advance_flying_ahead_shot(bodies: Bodies, db: Database, consts: MotionConst
         left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
                            SplicesAhead())
     enqueue(queue, queued, i, left)
-    enqueue_ahead(ahead, ahead_count, i, left, bodies)
+    enqueue_ahead(ahead, ahead_count, i, left)
 
 
 def _advance_flying_ahead_shot_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
@@ -2596,7 +2605,7 @@ def _advance_flying_ahead_shot_wind(bodies: Bodies, db: Database, consts: Motion
     i = wp.tid()
     left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead())
     enqueue(queue, queued, i, left)
-    enqueue_ahead(ahead, ahead_count, i, left, bodies)
+    enqueue_ahead(ahead, ahead_count, i, left)
 
 
 def _advance_queued_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
