@@ -444,7 +444,7 @@ def test_splices_ahead_give_the_one_launch_results(database, device, monkeypatch
     episodes, segments shorter than a step (a few splices in one), motion samples between
     frames (Simulator.sample_ahead: its probe's steps, of another length, queue their own due
     splices), the bodies split over three CPU threads and over four ranges taken in turn
-    (LaunchOptions.overlap; on a GPU the ranges' launches on three streams). Almost every splice is committed
+    (LaunchOptions.overlap; on a GPU the ranges' launches on streams of their own). Almost every splice is committed
     ahead: the rest's queue keeps the few other steps."""
     n = 200
     episode = np.where(np.arange(n)[:, None] % 3 == 0, [[0.3, 0.4]], [[0.0, 0.0]])
