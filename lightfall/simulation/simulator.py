@@ -52,8 +52,8 @@ class NearSort:
     launch: int  # the near launch's index among the step's later launches
     origin: wp.vec2  # m: the grid's corner (the meshes' box's lower x, y)
     inv_cell: float  # cells a metre
-    counts: wp.array  # (NEAR_SORT_CELLS x CPU ranges,) int32: the bodies of each key
-    starts: wp.array  # (NEAR_SORT_CELLS x CPU ranges,) int32: their exclusive prefix sum
+    counts: wp.array  # (NEAR_SORT_CELLS x ranges,) int32: the bodies of each key
+    starts: wp.array  # (NEAR_SORT_CELLS x ranges,) int32: their exclusive prefix sum
     body: wp.array  # (N,) int32: the near steps' bodies as queued, a range's from its first slot
     rank: wp.array  # (N,) int32: each one's rank among its key's
     temp: list  # uint8 arrays: each range's prefix sum's storage on a GPU (empty on the CPU)
@@ -638,7 +638,8 @@ class Simulator:
             if self.device.is_cuda and len(self._ranges) > 1:
                 self._streams = (wp.Stream(self.device, priority=-1), wp.Stream(self.device),
                                  [wp.Stream(self.device) for _ in self._ranges])
-        # the kernels' view of all bodies and of each CPU thread's range (views of the State)
+        # the kernels' view of all bodies and of each range (a CPU thread's, or
+        # LaunchOptions.overlap's; views of the State)
         self._all_bodies = self._bodies(0, model.body_count)
         self._range_bodies = [self._bodies(a, b) for a, b in self._ranges]
         if pile is not None:  # the pile's records made now: none allocated inside a graph's capture
@@ -663,7 +664,7 @@ class Simulator:
             parts = tuple(part + "_wind" if part in kmotion.WIND_PARTS else part for part in parts)
         #: The split "ahead": its first launch (the splices committed ahead, over the bodies the
         #: step before queued for it), (threads per block, threads) of it, and its queue and
-        #: count a CPU range, the frames' and the motion samples' probe's (sample_ahead: other
+        #: count a range, the frames' and the motion samples' probe's (sample_ahead: other
         #: steps, other splices due); else None.
         self._ahead = None
         rest_cap = options.rest_register_cap(self.shot)
@@ -675,7 +676,7 @@ class Simulator:
                                  self.device.sm_count if self.device.is_cuda else 1)
 
         def queue() -> tuple[wp.array, wp.array]:
-            # a queue of body indices and its two counts a CPU range
+            # a queue of body indices and its two counts a range
             return (wp.zeros(model.body_count, dtype=wp.int32, device=self.device),
                     wp.zeros(2 * max(len(self._ranges), 1), dtype=wp.int32, device=self.device))
 
@@ -690,7 +691,7 @@ class Simulator:
                 cap = AHEAD_REGISTER_CAP  # its common kernel on the flat ground in still air, where spliced bodies end their steps too
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else rest_cap, self.shot, part)
                          for k, part in enumerate(parts)]
-        # a queued split's queues of body indices and their two counts a CPU range (the steps
+        # a queued split's queues of body indices and their two counts a range (the steps
         # near a mesh from the range's end, the rest from its start: lightfall.kernels.motion.enqueue):
         # the first launch's, and with the splices apart the second's; each later launch takes
         # one (and the splices' fills the next: _queue_takes)
@@ -734,7 +735,7 @@ class Simulator:
 
     def _near_sorter(self, n: int, body_count: int, threads: tuple[int, int]) -> "NearSort":
         """What :meth:`_sort_near` sorts with: a grid of NEAR_SORT_SIDE cells a side over the
-        box of the meshes, its counts and their starts a CPU range, the kept bodies and ranks,
+        box of the meshes, its counts and their starts a range, the kept bodies and ranks,
         its launches' (threads per block, threads)."""
         lower = np.min([lo[:2] for lo, _ in self.colliders.boxes], axis=0)
         upper = np.max([hi[:2] for _, hi in self.colliders.boxes], axis=0)
@@ -751,7 +752,7 @@ class Simulator:
             block=threads[0], threads=threads[1])
 
     def _sort_near(self, k: int, a: int, b: int, bodies, queue: tuple) -> None:
-        """The steps near a mesh in CPU range ``k`` (bodies a .. b-1; ``queue``, the near
+        """The steps near a mesh in range ``k`` (bodies a .. b-1; ``queue``, the near
         launch's queue and its counts) sorted by kind and place (a counting sort:
         lightfall.kernels.motion.near_cells, a prefix sum, near_scatter)."""
         ns, m = self._near_sort, kmotion.NEAR_SORT_CELLS

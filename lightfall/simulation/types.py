@@ -328,10 +328,11 @@ class LaunchOptions:
     #: CPU's threads queue them in their bodies' order already). No result changes.
     sort_near: bool | None = None
     #: On a GPU under the split ``"ahead"``: the bodies in this many contiguous ranges (1 to
-    #: :data:`MAX_OVERLAP`), each range's splices (a latency-bound kernel) launched on a stream of
-    #: their own, ahead of the range's common step (memory-bound) on a second stream, so that one
+    #: :data:`MAX_OVERLAP`), every range's splices (a latency-bound kernel) launched on one stream,
+    #: each range's common step (memory-bound) on a second once its splices are done, and its
+    #: queued launches (near sort, near launch, rest) on a stream of the range's own, so that one
     #: range's splices run beside the range before's common step (a frame's CUDA graph then holds
-    #: the two chains, joined at each step's end; docs/design.md §13, "Splices beside the common
+    #: K + 2 chains, joined at each step's end; docs/design.md §13, "Splices beside the common
     #: step"). 1: one range, each launch after the one before. The CPU takes its ranges from its
     #: threads (``cpu_threads``); with one thread it takes these ranges in turn. No result changes.
     overlap: int = 1
