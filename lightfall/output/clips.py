@@ -22,6 +22,7 @@ from __future__ import annotations
 import ctypes
 import mmap
 import os
+import pickle
 import secrets
 import signal
 import subprocess
@@ -254,15 +255,23 @@ class ClipWriters:
     def _start(self) -> None:
         """Start the worker processes (at the first frame: their imports, some 0.3 s of a core
         each, run beside the first frames, which the ring holds, instead of beside the set-up's
-        own threads, which they slowed by as much; docs/performance.md, "Set-up")."""
+        own threads, which they slowed by as much; docs/performance.md, "Set-up"). What every
+        worker needs first (the instancers, their constants: some 40 B a body) is pickled once
+        into a shared buffer each worker reads itself: sent over each worker's pipe, it held the
+        frame loop until that worker had imported and read it (docs/performance.md, "End to end")."""
         # Plain child processes (not multiprocessing's spawn, which re-imports the caller's
-        # __main__ in every child) running _worker over two pipes and the shared ring; the
-        # folder that holds the lightfall package goes first on the child's sys.path.
+        # __main__ in every child) running _worker over two pipes, the shared ring and the
+        # shared init; the folder that holds the lightfall package goes first on the child's sys.path.
         package_root = str(Path(__file__).resolve().parents[2])
         code = ("import sys; sys.path.insert(0, sys.argv[1]); from lightfall.output.clips import worker_main; "
-                "worker_main(*map(int, sys.argv[2:5]))")
+                "worker_main(*map(int, sys.argv[2:6]))")
         ring_fd = self._fds[0]
         try:
+            blob = pickle.dumps(self._init, protocol=pickle.HIGHEST_PROTOCOL)
+            init_fd = shared_buffer(len(blob), self.folder)
+            self._fds.append(init_fd)
+            os.pwrite(init_fd, blob, 0)
+            del blob
             for w in range(self.workers):
                 data_r, data_w = os.pipe()
                 res_r, res_w = os.pipe()
@@ -270,8 +279,8 @@ class ClipWriters:
                 self._results.append(Connection(res_r, writable=False))
                 try:
                     proc = subprocess.Popen(
-                        [sys.executable, "-c", code, package_root, str(data_r), str(res_w), str(ring_fd)],
-                        pass_fds=(data_r, res_w, ring_fd), stdin=subprocess.DEVNULL)
+                        [sys.executable, "-c", code, package_root, str(data_r), str(res_w), str(ring_fd), str(init_fd)],
+                        pass_fds=(data_r, res_w, ring_fd, init_fd), stdin=subprocess.DEVNULL)
                 finally:
                     os.close(data_r)
                     os.close(res_w)
@@ -323,9 +332,7 @@ class ClipWriters:
 
     def _send(self, w: int, message) -> None:
         try:
-            if not self._started[w]:
-                self._data[w].send(("init", self._init))
-                self._started[w] = True
+            self._started[w] = True
             self._data[w].send(message)
         except (BrokenPipeError, ConnectionResetError, EOFError):
             self._check()  # raises with the worker's own message, if it left one
@@ -443,24 +450,23 @@ def _stop_writers(procs: list, data: list, results: list, fds: list) -> None:
     fds.clear()
 
 
-def worker_main(data_fd: int, results_fd: int, ring_fd: int) -> None:
-    """Entry of a clip writer process: the two pipe ends and the shared ring it was given."""
+def worker_main(data_fd: int, results_fd: int, ring_fd: int, init_fd: int) -> None:
+    """Entry of a clip writer process: the two pipe ends, the shared ring and the shared init
+    (:meth:`ClipWriters._start`) it was given."""
 
-    _worker(Connection(data_fd, writable=False), Connection(results_fd, readable=False), ring_fd)
+    _worker(Connection(data_fd, writable=False), Connection(results_fd, readable=False), ring_fd, init_fd)
 
 
-def _worker(data, results, ring_fd: int) -> None:
-    """A clip writer process: receives ``init`` once, then ``begin`` / ``frame`` / ``end`` of
-    its chunks and ``stop``; answers ``free`` per frame, ``done`` per chunk, ``stopped`` at the
-    end, or ``error``."""
+def _worker(data, results, ring_fd: int, init_fd: int) -> None:
+    """A clip writer process: reads the init from its shared buffer, then receives ``begin`` /
+    ``frame`` / ``end`` of its chunks and ``stop``; answers ``free`` per frame, ``done`` per
+    chunk, ``stopped`` at the end, or ``error``."""
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and stops us
     try:
-        msg = data.recv()
-    except (EOFError, OSError):
-        return  # never used
-    try:
-        init = msg[1]
+        with mmap.mmap(init_fd, os.fstat(init_fd).st_size, prot=mmap.PROT_READ) as shared:
+            init = pickle.loads(shared)
+        os.close(init_fd)
         layout, slot_bytes = frame_layout(init["count"], len(init["offsets"]), init["accelerations"],
                                           init["primvars"], init["prepared"])
         assert slot_bytes == init["slot_bytes"]
