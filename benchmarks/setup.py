@@ -35,6 +35,7 @@ PHASES = (
     ("lightfall.simulation.build", "scene_wind", "scene_wind"),
     ("lightfall.simulation.build", "scene_wind_synthesis", "beside.wind_synthesis"),
     ("lightfall.simulation.build", "scene_colliders", "scene_colliders"),
+    ("lightfall.simulation.build", "scene_pile", "scene_pile"),
     ("lightfall.simulation.build", "Simulator", "simulator_init"),
     ("lightfall.output.sinks", "UsdSink.attach", "writer_attach"),
 )
