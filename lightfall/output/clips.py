@@ -388,6 +388,7 @@ class ClipWriters:
             self._send(self._open[1], ("end", self._open[0]))
             self._open = None
         t0 = time.perf_counter()
+        self._release_ring()
         for w in range(len(self._procs)):
             if self._started[w]:
                 self._send(w, ("stop",))
@@ -403,6 +404,23 @@ class ClipWriters:
             raise WriterProcessError(f"output: clip chunks {missing} were not written")
         self.terminate()
         return list(self._chunks), self._first, self._last
+
+    def _release_ring(self) -> None:
+        """Once every frame is authored (every slot free), give the ring's memory back while the
+        workers save their last chunks: its pages (some 2.7 GB with 12 writers at 10⁶ bodies)
+        took some 0.4 s to free after them otherwise (docs/performance.md, "End to end")."""
+        index = {conn: w for w, conn in enumerate(self._results)}
+        while len(self._free) < self.slots:
+            for conn in wait(list(index)):
+                self._take(index[conn], self._recv(index[conn]))
+        self._ring = None
+        if self._prefetch is not None:
+            self._prefetch.join()
+            self._prefetch = None
+        if self._mmap is not None:
+            self._mmap.close()
+            self._mmap = None
+        os.ftruncate(self._fds[0], 0)  # (the workers read no slot again: their mappings stay, unread)
 
     def stats(self) -> dict:
         out = {"writers": self.workers, "clips": len(self._chunks), "ring_slots": self.slots,
