@@ -323,12 +323,16 @@ class ClipWriters:
         self._check()
         if not self._free:
             t0 = time.perf_counter()
-            index = {conn: w for w, conn in enumerate(self._results)}
-            while not self._free:
-                for conn in wait(list(index)):
-                    self._take(index[conn], self._recv(index[conn]))
+            self._take_until(lambda: self._free)
             self._wait_s += time.perf_counter() - t0
         return self._free.popleft()
+
+    def _take_until(self, done) -> None:
+        """Take the workers' messages as they come until ``done()``."""
+        index = {conn: w for w, conn in enumerate(self._results)}
+        while not done():
+            for conn in wait(list(index)):
+                self._take(index[conn], self._recv(index[conn]))
 
     def _send(self, w: int, message) -> None:
         try:
@@ -409,17 +413,8 @@ class ClipWriters:
         """Once every frame is authored (every slot free), give the ring's memory back while the
         workers save their last chunks: its pages (some 2.7 GB with 12 writers at 10⁶ bodies)
         took some 0.4 s to free after them otherwise (docs/performance.md, "End to end")."""
-        index = {conn: w for w, conn in enumerate(self._results)}
-        while len(self._free) < self.slots:
-            for conn in wait(list(index)):
-                self._take(index[conn], self._recv(index[conn]))
-        self._ring = None
-        if self._prefetch is not None:
-            self._prefetch.join()
-            self._prefetch = None
-        if self._mmap is not None:
-            self._mmap.close()
-            self._mmap = None
+        self._take_until(lambda: len(self._free) == self.slots)
+        self._unmap_ring()
         os.ftruncate(self._fds[0], 0)  # (the workers read no slot again: their mappings stay, unread)
 
     def stats(self) -> dict:
@@ -429,8 +424,8 @@ class ClipWriters:
             out[key] = sum(d.get(key, 0) for d in self._done.values())
         return out
 
-    def terminate(self) -> None:
-        """Stop every worker (if still running) and release the pipes and the ring."""
+    def _unmap_ring(self) -> None:
+        """Drop this side's mapping of the ring (its prefetch joined first)."""
         self._ring = None
         if self._prefetch is not None:
             self._prefetch.join()
@@ -441,6 +436,10 @@ class ClipWriters:
             except BufferError:  # a view still alive: the mapping goes with it
                 pass
             self._mmap = None
+
+    def terminate(self) -> None:
+        """Stop every worker (if still running) and release the pipes and the ring."""
+        self._unmap_ring()
         self.finalizer()
 
 
