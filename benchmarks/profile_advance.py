@@ -10,7 +10,11 @@ of warps (32 consecutive slots) that hold both planar and Eq. 7 bodies.
 to 6 m above a height-field terrain of about T triangles, 24 fps; ``--volume`` adds its wind
 volume, ``--terrain 0 --volume`` the volume alone), after ``--warmup`` frames (2 there).
 ``--timing`` also prints each kernel's GPU time over the profiled frames and their wall time
-(``wp.timing_begin``: CUDA activity timing, no profiler needed): where a step's time goes."""
+(``wp.timing_begin``: CUDA activity timing, no profiler needed): where a step's time goes.
+``--outline-points off`` is a diagnostic: the settle's last step pushes out only its reference
+point, not each outline point (lightfall.kernels.landing.push_out; OUTLINE_SAMPLES set to 0 before
+the kernels build): what the twelve queries one thread makes there cost the launch that takes
+them. Its poses are not the product's."""
 
 from __future__ import annotations
 
@@ -45,11 +49,18 @@ def main(argv=None) -> int:
     ap.add_argument("--overlap", type=int, default=1,
                     help="body ranges whose splices run beside the range before's step (LaunchOptions.overlap)")
     ap.add_argument("--bvh", default=None, help="the terrain's BVH, CONSTRUCTOR[:LEAF] (benchmarks.shot --bvh)")
+    ap.add_argument("--outline-points", choices=("on", "off"), default="on",
+                    help="off: the settle's last step queries its reference point only (a diagnostic)")
     args = ap.parse_args(argv)
+    if args.outline_points == "off":
+        import lightfall.kernels.landing as landing
+
+        landing.OUTLINE_SAMPLES = wp.constant(0)  # read by push_out when its module is built
     wp.config.log_level = wp.LOG_WARNING
     if args.lineinfo:
         wp.config.lineinfo = True
     from benchmarks.advance import population
+    from lightfall.kernels.flags import BodyFlags
     from lightfall.physics.database import load_database
     from lightfall.simulation.simulator import Simulator
     from lightfall.simulation.types import LaunchOptions
@@ -98,10 +109,14 @@ def main(argv=None) -> int:
     if args.timing and sim._queues:
         # what each queued launch takes a step: its two counts (lightfall.kernels.motion.enqueue:
         # the steps near a mesh or settling, the rest), frame by frame over as many more frames
-        counts, ahead, written, spans = [], [], [], []
+        counts, ahead, written, spans, resting = [], [], [], [], []
         for _ in range(args.frames):
-            before = sim.state.position.numpy()
+            before = sim.state.position.numpy().copy()  # (on the CPU numpy() is a view)
+            flags_before = sim.state.flags.numpy().copy()
             sim.run(1)
+            # the settles that came to rest in the step: their last step queries the meshes
+            # thirteen times (an ellipse) or five (a box) in one thread
+            rests = ((flags_before & BodyFlags.SETTLING) != 0) & ((sim.state.flags.numpy() & BodyFlags.LANDED) != 0)
             counts.append([queued.numpy().reshape(-1, 2).sum(axis=0) for _, queued in sim._queues])
             if sim._ahead is not None:  # the split "ahead": the splices queued for the next step's start
                 ahead.append(sim._ahead[2][False][1].numpy().sum())  # (planar and rose)
@@ -117,6 +132,7 @@ def main(argv=None) -> int:
                 m = len(near) // 32 * 32
                 if m:
                     spans.extend(np.ptp(before[near[:m], :2].reshape(-1, 32, 2), axis=1).max(axis=1).tolist())
+                    resting.extend(rests[near[:m]].reshape(-1, 32).any(axis=1).tolist())
         for k, c in enumerate(np.mean(counts, axis=0)):
             print(f"profile_advance timing: queue {k + 1}: {c[0] + c[1]:.0f} bodies a step, {c[1]:.0f} of them near a mesh")
         if any(written):
@@ -124,6 +140,9 @@ def main(argv=None) -> int:
         if spans:
             print(f"profile_advance timing: near a mesh, a warp's 32 bodies apart by {np.median(spans):.2f} m "
                   f"(median of {len(spans)} warps; the wider of x, y)")
+        if resting:
+            print(f"profile_advance timing: near a mesh, {np.mean(resting):.3f} of the near launch's warps hold a settle's "
+                  f"last step (its outline points queried one after another)")
         if ahead:
             print(f"profile_advance timing: splices ahead: {np.mean(ahead):.0f} bodies a step")
     # warps of 32 consecutive slots that hold both planar (PT, TC, PF) and Eq. 7 (SD, TH, PS)
@@ -133,8 +152,6 @@ def main(argv=None) -> int:
     planar = ((state >= 2) & (state <= 4))[:m].reshape(-1, 32)
     mixed_warps = (planar.any(axis=1) & ~planar.all(axis=1)).mean()
     flags = sim.state.flags.numpy()
-    from lightfall.kernels.flags import BodyFlags
-
     landed, settling = (flags & BodyFlags.LANDED) != 0, (flags & BodyFlags.SETTLING) != 0
     print(f"profile_advance: {landed.mean():.4f} of bodies landed, {settling.mean():.4f} settling at the end")
     print(f"profile_advance: {args.n} bodies, {'mixed' if args.mixed else 'grouped'}: {spliced.mean():.4f} splices per body-step, "
