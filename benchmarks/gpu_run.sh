@@ -55,12 +55,13 @@ d['split'] = sys.argv[2]; print(json.dumps(d))" "/tmp/lightfall-shot/shot-$entry
 fi
 if [ -n "${TIMING_SPECS:-}" ]; then
   # where a step's time goes, kernel by kernel (benchmarks/profile_advance.py --timing), each spec
-  # "bodies [profile_advance options]", specs apart by commas: e.g. "1000000 --terrain 1000000"
+  # "bodies [profile_advance options]", specs apart by commas: e.g. "1000000 --terrain 1000000";
+  # T_TIMING s each (a variant whose kernels are not in the cache builds them first)
   IFS_OLD=$IFS; IFS=,
   for spec in $TIMING_SPECS; do
     IFS=$IFS_OLD
     echo "== timing: $spec" >> "$log"
-    timeout 90 python3 -m benchmarks.profile_advance $spec --frames 8 --timing 2>&1 | grep '^profile_advance' >> "$log"
+    timeout "${T_TIMING:-90}" python3 -m benchmarks.profile_advance $spec --frames 8 --timing 2>&1 | grep '^profile_advance' >> "$log"
     IFS=,
   done
   IFS=$IFS_OLD
