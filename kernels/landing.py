@@ -156,7 +156,7 @@ class Colliders:
 #: of the ray's distance).
 CROSSING_MARGIN = wp.constant(1.0e-3)
 #: Most height-grid cells :func:`clears_mesh` reads where it decides whether to query a mesh
-#: (:func:`find_contact`, :func:`push_out`): a larger box reads a coarser level.
+#: (:func:`find_contact`, :func:`push_out_from`): a larger box reads a coarser level.
 HEIGHT_CELLS_MAX = wp.constant(16)
 #: Most cells it reads where a step only decides whether it is the common step's, which every
 #: flying body in a mesh's box takes (:func:`clear_of_colliders` under Colliders): a box of a
@@ -488,56 +488,92 @@ def is_steep(colliders: Colliders, c: Contact) -> bool:
     return c.normal[2] < colliders.meshes[c.collider].slide_cos
 
 
-#: Outline points push_out checks one by one (a box's corners; an ellipse's points every 30 deg).
+#: Outline points push_out_from checks one by one (a box's corners; an ellipse's points every 30 deg).
 OUTLINE_SAMPLES = wp.constant(12)
+#: :attr:`PushProgress.next` of a push-out that has made every query.
+PUSH_DONE = wp.constant(1 << 30)
+#: Queries a settle's rest push-out makes in each of its steps before the rest
+#: (lightfall.kernels.motion.settle_write): an ellipse's thirteen over seven steps, not in one.
+REST_PUSH_QUERIES = wp.constant(2)
+
+
+@wp.struct
+class PushProgress:
+    """How far a push-out (:func:`push_out_from`) has come: the point pushed so far and where it
+    goes on."""
+
+    point: wp.vec3  # m
+    next: int  # 0: from the start (the floor first); 1 + k (1 + 12 points) + j + 1: mesh k's query j (-1 the reference point); PUSH_DONE: done
 
 
 @wp.func
-def push_out(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int, points: int) -> wp.vec3:
+def push_out_from(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int, points: int,
+                  resume: int, budget: int) -> PushProgress:
     """``p`` moved out of every surface the outline at orientation ``q`` reaches into (m): the
-    nearest surface's tangent plane against the outline's support (exact on a plane), then,
-    where ``points`` != 0 (the settle's last step), each outline point (a box's corners, an
-    ellipse's 12 points) out along the normal of the surface nearest to it (a crease of the
-    terrain under a settle on its tangent plane, at most a millimetre or so while it settles):
-    no outline ends below the terrain or inside a collider."""
+    floor; then for each mesh the nearest surface's tangent plane against the outline's support
+    (exact on a plane), and where ``points`` != 0 (a settle's rest pose) each outline point (a
+    box's corners, an ellipse's 12 points) out along the normal of the surface nearest to it (a
+    crease of the terrain under a settle on its tangent plane, a few millimetres): no outline
+    ends below the terrain or inside a collider. The queries one after another, each from the
+    point the ones before left: from ``resume`` (0: the start; a :class:`PushProgress`'s next,
+    with ``p`` its point) at most ``budget`` of them (< 0: all), so that a push-out split over
+    several calls, each going on from the last, ends where one call over all of it does, bit
+    for bit."""
     out = p
+    m = resume
+    if m == 0:
+        c0 = out[2] - colliders.floor - outline_depth(q, half_size, outline)
+        if c0 < 0.0:
+            out = wp.vec3(out[0], out[1], out[2] - c0)
+        m = 1
     reach = half_size[0] + half_size[1] + 1.0e-3
-    c0 = out[2] - colliders.floor - outline_depth(q, half_size, outline)
-    if c0 < 0.0:
-        out = wp.vec3(out[0], out[1], out[2] - c0)
     ex = wp.quat_rotate(q, wp.vec3(half_size[0], 0.0, 0.0))
     ey = wp.quat_rotate(q, wp.vec3(0.0, half_size[1], 0.0))
     # every query below is within the reach of a point within a + b of ``out``: a mesh with no
     # point in that box (its bounding box and height bound, :func:`mesh_near`) finds nothing,
     # pushes nothing, and is not queried
     span = wp.vec3(reach + half_size[0] + half_size[1])
-    for k in range(colliders.count):
+    items = 1 + OUTLINE_SAMPLES * points  # queries a mesh (j = -1 .. items - 2)
+    last = items - 1
+    if outline != OUTLINE_ELLIPSE:
+        last = wp.min(items - 1, 4)  # a box's four corners
+    k = (m - 1) // (1 + OUTLINE_SAMPLES)
+    j = (m - 1) % (1 + OUTLINE_SAMPLES) - 1
+    queries = int(0)
+    # j = -1: the reference point against the outline's support; then the outline's points
+    # (one query in the code: a GPU kernel inlines each call of a query's traversal)
+    while k < colliders.count and queries != budget:
         rec = colliders.meshes[k]
-        if not mesh_near(colliders, rec, out - span, out + span, HEIGHT_CELLS_MAX):
+        if j < 0 and not mesh_near(colliders, rec, out - span, out + span, HEIGHT_CELLS_MAX):
+            k += 1
             continue
-        mesh = rec.mesh
-        # j = -1: the reference point against the outline's support; then the outline's points
-        # (one query in the code: a GPU kernel inlines each call of a query's traversal)
-        for j in range(-1, OUTLINE_SAMPLES * points):
-            x = out
-            if j >= 0:
-                a = float(j) * (2.0 * wp.pi / float(OUTLINE_SAMPLES))
-                cx = wp.cos(a)
-                cy = wp.sin(a)
-                if outline != OUTLINE_ELLIPSE:
-                    if j >= 4:
-                        break
-                    cx = float(1 - 2 * (j % 2))
-                    cy = float(1 - 2 * (j // 2))
-                x = out + ex * cx + ey * cy
-            e = mesh_surface(mesh, x, reach)
-            if e.found != 0:
-                c = e.distance
-                if j < 0:
-                    c = e.distance - outline_support(q, e.normal, half_size, outline)
-                if c < 0.0:
-                    out = out - e.normal * c
-    return out
+        x = out
+        if j >= 0:
+            a = float(j) * (2.0 * wp.pi / float(OUTLINE_SAMPLES))
+            cx = wp.cos(a)
+            cy = wp.sin(a)
+            if outline != OUTLINE_ELLIPSE:
+                cx = float(1 - 2 * (j % 2))
+                cy = float(1 - 2 * (j // 2))
+            x = out + ex * cx + ey * cy
+        e = mesh_surface(rec.mesh, x, reach)
+        if e.found != 0:
+            c = e.distance
+            if j < 0:
+                c = e.distance - outline_support(q, e.normal, half_size, outline)
+            if c < 0.0:
+                out = out - e.normal * c
+        queries += 1
+        j += 1
+        if j >= last:
+            k += 1
+            j = -1
+    r = PushProgress()
+    r.point = out
+    r.next = PUSH_DONE
+    if k < colliders.count:
+        r.next = 1 + k * (1 + OUTLINE_SAMPLES) + j + 1
+    return r
 
 
 @wp.func
@@ -656,5 +692,9 @@ def is_steep(colliders: NoColliders, c: Contact) -> bool:
 
 
 @wp.func
-def push_out(colliders: NoColliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int, points: int) -> wp.vec3:
-    return p
+def push_out_from(colliders: NoColliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int, points: int,
+                  resume: int, budget: int) -> PushProgress:
+    r = PushProgress()
+    r.point = p
+    r.next = PUSH_DONE
+    return r

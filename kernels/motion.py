@@ -97,7 +97,10 @@ from lightfall.kernels.landing import (
     outline_depth,
     outline_support,
     pack_normal,
-    push_out,
+    PUSH_DONE,
+    REST_PUSH_QUERIES,
+    PushProgress,
+    push_out_from,
     settle_pose,
     settle_pose_on,
     under_shadow,
@@ -266,11 +269,12 @@ class OffsetRecord:
     """The orientation offset of a body's last splice still turning out and its rate
     (lightfall.simulation.types.State.splice_offset), one 32 B record a body: a flying step
     reads it only in the offset's window (FLAG_SLERP); the release, a splice, a restart and the
-    transient write it; a settle keeps its contact orientation in it."""
+    transient write it; a settle keeps its contact orientation in it and, on a collider mesh,
+    how far its rest pose's push-out has come (:func:`settle_write`)."""
 
-    splice_orientation: wp.quat  # offset at the last splice, (x, y, z, w)
-    splice_rate: wp.vec3  # rad per tau: the splice offset's initial rate r1
-    unused: float  # (the record fills one 32 B sector)
+    splice_orientation: wp.quat  # offset at the last splice, (x, y, z, w); a settle's orientation at contact
+    splice_rate: wp.vec3  # rad per tau: the splice offset's initial rate r1; a settle's rest point pushed so far (m)
+    rest_next: wp.int32  # a settle's PushProgress.next of its rest pose's push-out (0: not begun; unused in flight)
 
 
 @wp.struct
@@ -1614,31 +1618,89 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
                  pile: PileInput):
     """Body ``i``'s settle pose ``elapsed`` s after contact written (its rates on a frame's last
     substep); once at rest the body is landed. With collider meshes the settle is on the
-    contact's tangent plane (its normal in segment_angle), pushed out of every surface."""
+    contact's tangent plane (its normal in segment_angle), pushed out of every surface: each
+    step's pose by its reference point, the rest pose also by its outline points, that
+    push-out made REST_PUSH_QUERIES queries a step from the settle's second step on (so that no
+    thread makes thirteen queries in one step; docs/design.md §13) and written at rest."""
     half_size = bodies.half_size[i]
     outline = int(bodies.outline[i])
     pose = SettlePose()
+    normal = wp.vec3(0.0, 0.0, 1.0)
     if pile.records.shape[0] > 0:  # the pile (lightfall.kernels.pile): on the bodies below it
-        base_normal = wp.vec3(0.0, 0.0, 1.0)
         if mesh_count(colliders) > 0:
-            base_normal = unpack_normal(bodies.segment[i].segment_angle)
+            normal = unpack_normal(bodies.segment[i].segment_angle)
         pose = pile_settle(pile.records[0], i, elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
-                           base_normal, launch.clock[0] * launch.substeps + launch.substep)
+                           normal, launch.clock[0] * launch.substeps + launch.substep)
     elif mesh_count(colliders) > 0:
-        pose = settle_pose_on(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
-                              unpack_normal(bodies.segment[i].segment_angle))
+        normal = unpack_normal(bodies.segment[i].segment_angle)
+        pose = settle_pose_on(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline, normal)
     else:
         pose = settle_pose(elapsed, consts.settle_time, contact, slide, q_contact, half_size, outline,
                            consts.ground_height)
-    if pile.records.shape[0] > 0 or mesh_count(colliders) > 0:
-        # out of every surface (one place in the kernel: its mesh queries are inlined once)
-        pose.position = push_out(colliders, pose.position, pose.orientation, half_size, outline, pose.at_rest)
-    bodies.position[i] = pose.position
     bodies.orientation[i] = pose.orientation
     bodies.segment_time[i] = elapsed
     if launch.write_output != 0:
         bodies.velocity[i] = pose.velocity
         bodies.angular_velocity[i] = pose.angular_velocity
+    position = pose.position
+    if pile.records.shape[0] > 0 or mesh_count(colliders) > 0:
+        # the step's push-outs, in one call (its mesh queries inlined once): on a mesh outside
+        # a pile first the rest pose's (the settle's at x = 1, the same at rest bit for bit),
+        # whose outline points a thread made one after another at rest: REST_PUSH_QUERIES of
+        # them a step from the settle's second step on, the rest at rest; then this step's pose
+        # (its reference point; on a pile at rest its outline points too)
+        progress = PushProgress()
+        progress.next = PUSH_DONE
+        settling = (flags_in & FLAG_SETTLING) != 0
+        rest = SettlePose()
+        first = int(1)  # 0: the rest pose's push-out goes on
+        last = int(1)  # 1: this step's pose is pushed out
+        if pile.records.shape[0] == 0:
+            progress.next = 0
+            if settling:
+                r = bodies.splice_offset[i]
+                progress.next = int(r.rest_next)
+                progress.point = r.splice_rate
+            if pose.at_rest != 0:
+                first = 0
+                last = 0
+            elif settling and progress.next != PUSH_DONE:
+                first = 0
+            if pose.at_rest != 0:
+                rest = pose
+            elif first == 0:
+                rest = settle_pose_on(consts.settle_time, consts.settle_time, contact, slide, q_contact, half_size,
+                                      outline, normal)
+            if first == 0:
+                if progress.next == 0:
+                    progress.point = rest.position
+        for k in range(first, last + 1):
+            p = position
+            q = pose.orientation
+            points = pose.at_rest
+            resume = int(0)
+            budget = int(-1)
+            if k == 0:
+                p = progress.point
+                q = rest.orientation
+                points = 1
+                resume = progress.next
+                if pose.at_rest == 0:
+                    budget = REST_PUSH_QUERIES
+            pushed = push_out_from(colliders, p, q, half_size, outline, points, resume, budget)
+            if k == 0:
+                progress = pushed
+            else:
+                position = pushed.point
+        if pose.at_rest != 0 and pile.records.shape[0] == 0:
+            position = progress.point  # at rest: the rest pose pushed out
+        elif pile.records.shape[0] == 0 and (first == 0 or not settling):
+            # how far the rest pose's push-out has come (0 at the touchdown: not begun)
+            r = bodies.splice_offset[i]
+            r.splice_rate = progress.point
+            r.rest_next = progress.next
+            bodies.splice_offset[i] = r
+    bodies.position[i] = position
     if pose.at_rest != 0:
         flags = (flags - (flags & FLAG_SETTLING)) | FLAG_LANDED
     if flags != flags_in:
@@ -2133,8 +2195,8 @@ def near_step(i: int, bodies: Bodies, db: Database, consts: MotionConstants, win
               colliders: Colliders, volume: Any, pile: PileInput, splices: Any) -> int:
     """Body ``i``'s step near a mesh (:func:`flying_step` left it STEP_LEFT_NEAR), taken apart
     from the rest's kernel where it needs none of the rest's code: a settle on a mesh outside a
-    pile (:func:`settle_step`, :func:`settle_write`: a closest-point query a step, thirteen on
-    its last), or a flying body's common step whose outline meets no surface
+    pile (:func:`settle_step`, :func:`settle_write`: a closest-point query a step, and
+    REST_PUSH_QUERIES more of its rest pose's push-out until that is done), or a flying body's common step whose outline meets no surface
     (:func:`flying_step` with the meshes queried: a QueryColliders). Returns what flying_step
     returns (STEP_WRITTEN, STEP_WRITTEN_DUE or _ROSE: written); any other step (a touchdown, a steep
     face, a splice under SplicesQueued, a pile's settle) is left, having written nothing, to
