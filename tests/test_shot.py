@@ -1039,3 +1039,67 @@ def test_height_levels_bound_the_mesh_and_let_boxes_above_it_skip(device):
     above = leafy & (bottom > top + 0.03)
     assert above.sum() > 200 and is_clear[above].mean() > 0.9, (above.sum(), is_clear[above].mean())
     assert clear_at[HEIGHT_CELLS_COMMON][above].mean() < is_clear[above].mean()
+
+
+def test_rest_push_out_split_over_calls_ends_where_one_call_does(device):
+    """A settle's rest push-out (lightfall.kernels.landing.push_out_from) made a few queries a
+    call, each call going on from where the last left it, ends at the same point bit for bit
+    as one call over all of it, over a creased terrain and a box standing on it, for ellipses and
+    boxes of several sizes lying level on the terrain; and it moves the outlines out of the
+    terrain (the lowest of 64 points of each ellipse within 1 mm of it or above it)."""
+    from lightfall.kernels.landing import PUSH_DONE, PushProgress, push_out_from
+
+    rng = np.random.default_rng(5)
+    n = 81
+    x = np.linspace(-4, 4, n)
+    h = (0.1 * np.sin(1.3 * x)[:, None] * np.cos(1.1 * x)[None, :] + 0.004 * np.abs(np.sin(9.0 * x))[:, None]
+         + 0.002 * rng.normal(0.0, 1.0, (n, n)))
+    v, t = heightfield_triangles(h, (-4.0, -4.0), 0.1)
+    cs = ColliderSet()
+    cs.add(v, t, device=device, terrain=True)
+    cs.add(*box((-0.5, -0.5, -0.2), (0.5, 0.5, 0.3)), device=device)
+
+    @wp.kernel
+    def push(colliders: Colliders, p: wp.array(dtype=wp.vec3),
+             q: wp.array(dtype=wp.quat), half: wp.array(dtype=wp.vec2), outline: wp.array(dtype=wp.int32),
+             budget: int, out: wp.array(dtype=wp.vec3), calls: wp.array(dtype=wp.int32)):
+        k = wp.tid()
+        r = PushProgress()
+        r.point = p[k]
+        r.next = 0
+        c = int(0)
+        while r.next != PUSH_DONE and c < 100:
+            r = push_out_from(colliders, r.point, q[k], half[k], outline[k], 1, r.next, budget)
+            c += 1
+        out[k] = r.point
+        calls[k] = c
+
+    m = 3000
+    xy = np.column_stack([rng.uniform(-3.5, 3.5, m), rng.uniform(-3.5, 3.5, m)])
+    half = np.column_stack([rng.uniform(0.01, 0.08, m), rng.uniform(0.01, 0.05, m)])
+    outline = np.where(np.arange(m) % 3 == 0, int(Outline.BOX), int(Outline.ELLIPSE)).astype(np.int32)
+    # bodies lying level on the terrain at their centre (its slope and creases reach into their outlines)
+    p = np.column_stack([xy, heightfield_at(h, (-4.0, -4.0), 0.1, xy[:, 0], xy[:, 1])])
+    yaw = rng.uniform(0, 2 * np.pi, m)
+    q = np.column_stack([np.zeros(m), np.zeros(m), np.sin(yaw / 2), np.cos(yaw / 2)])
+    args = [wp.array(p, dtype=wp.vec3, device=device), wp.array(q, dtype=wp.quat, device=device),
+            wp.array(half, dtype=wp.vec2, device=device), wp.array(outline, dtype=wp.int32, device=device)]
+    results = {}
+    for budget in (-1, 1, 2, 5):
+        out = wp.zeros(m, dtype=wp.vec3, device=device)
+        calls = wp.zeros(m, dtype=wp.int32, device=device)
+        wp.launch(push, dim=m, inputs=[cs.kernel_view(device), *args, budget, out, calls], device=device)
+        results[budget] = (out.numpy(), calls.numpy())
+    whole, calls = results[-1]
+    assert np.all(calls == 1)
+    for budget in (1, 2, 5):
+        split, calls = results[budget]
+        assert np.array_equal(split, whole), budget
+        assert calls.max() > 1
+    assert np.abs(whole - p).max() > 1e-3  # the creases pushed some
+    # off the box, the ellipses' outlines rest on or above the terrain
+    ell = (outline == int(Outline.ELLIPSE)) & np.all(np.abs(xy) > 0.5 + 0.2, axis=1)
+    pts = outline_points(half[ell], Outline.ELLIPSE)
+    world = whole[ell][:, None, :] + quat_rotate(np.repeat(q[ell][:, None, :], pts.shape[1], axis=1), pts)
+    gap = world[..., 2] - heightfield_at(h, (-4.0, -4.0), 0.1, world[..., 0], world[..., 1])
+    assert gap.min() > -1e-3, gap.min()
