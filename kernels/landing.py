@@ -439,8 +439,34 @@ def mesh_count(colliders: QueryColliders) -> int:
 def clear_of_colliders(colliders: QueryColliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1: wp.quat,
                        half_size: wp.vec2, outline: int) -> bool:
     """Whether the step from (``p0``, ``q0``) to (``p1``, ``q1``) meets no surface: no contact
-    by :func:`find_contact` (its mesh queries), the step then written as in flight."""
-    return find_contact(colliders.meshes, p0, q0, p1, q1, half_size, outline).hit == 0
+    by :func:`find_contact` (the step then written as in flight), decided by its own tests
+    without the query that only places a contact: the floor, then on each mesh near the step's
+    end the surface nearest that end (a contact where the outline reaches it) and, where that
+    surface lies within the step's travel, the step's ray. The nearest surface to the step's
+    start (the contact's fraction) is left to the rest's launch, which takes every step with a
+    contact and finds it again (``q0`` is not read)."""
+    meshes = colliders.meshes
+    if p1[2] - meshes.floor - outline_depth(q1, half_size, outline) <= 0.0:
+        return False
+    travel = p1 - p0
+    length = wp.length(travel)
+    reach_end = query_reach(half_size, length)
+    lo = p1 - wp.vec3(reach_end)
+    hi = p1 + wp.vec3(reach_end)
+    for k in range(meshes.count):
+        rec = meshes.meshes[k]
+        if not mesh_near(meshes, rec, lo, hi, HEIGHT_CELLS_MAX):
+            continue
+        s1 = mesh_surface(rec.mesh, p1, reach_end)
+        if s1.found == 0:
+            continue
+        if s1.distance - outline_support(q1, s1.normal, half_size, outline) <= 0.0:
+            return False
+        if length > 1.0e-9 and wp.length(p1 - s1.point) <= length + CROSSING_MARGIN:
+            ray = wp.mesh_query_ray(rec.mesh, p0, travel / length, length)
+            if ray.result and ray.sign > 0.0:
+                return False
+    return True
 
 
 @wp.func

@@ -106,11 +106,9 @@ def test_splices_ahead_kernels_compile_small_for_sm90():
 def test_shot_near_kernels_compile_small_for_sm90():
     """A shot's steps near a mesh (lightfall.kernels.motion.near_step) have a launch of their
     own: its kernel, in still air and in wind, under "queue" and "ahead", holds under a third of
-    the rest's code and stays within the registers that size its launch (QUEUED_REGISTERS
-    uncapped); at its default cap (NEAR_REGISTER_CAP) it spills at most 64 B beside its BVH
-    stacks (the uncapped kernel's local memory) and a multiprocessor holds half again as many
-    of its threads as of the rest's (each waiting on its BVH queries)."""
-    from lightfall.simulation.types import NEAR_REGISTER_CAP, queued_launch
+    the rest's code and stays within the registers that size its launch (QUEUED_REGISTERS), well
+    below the rest's (more of its threads, each waiting on its BVH queries, on a multiprocessor)."""
+    from lightfall.simulation.types import queued_launch
 
     wp.init()
     rest = build(LaunchOptions(split="queue"), 90, True, "queued")
@@ -118,7 +116,5 @@ def test_shot_near_kernels_compile_small_for_sm90():
         near = build(LaunchOptions(split="queue"), 90, True, part)
         assert near["registers"] <= QUEUED_REGISTERS[part], (part, near)
         assert 3 * near["code_bytes"] < rest["code_bytes"], (part, near, rest)
-        capped = build(LaunchOptions(split="queue", max_registers=NEAR_REGISTER_CAP), 90, True, part)
-        assert capped["registers"] <= NEAR_REGISTER_CAP, (part, capped)
-        assert capped["local_bytes"] <= near["local_bytes"] + 64, (part, capped, near)
-        assert 2 * queued_launch(capped["registers"], 256, 1)[1] >= 3 * queued_launch(rest["registers"], 256, 1)[1]
+        # (threads a multiprocessor holds: at least half again the rest's)
+        assert 2 * queued_launch(near["registers"], 256, 1)[1] >= 3 * queued_launch(rest["registers"], 256, 1)[1]

@@ -29,7 +29,6 @@ from lightfall.simulation.types import (
     AHEAD_REGISTER_CAP,
     AHEAD_SPLICE_REGISTER_CAP,
     MODEL_BODY_FIELDS,
-    NEAR_REGISTER_CAP,
     QUEUED_REGISTERS,
     UNCAPPED_REGISTERS,
     LaunchOptions,
@@ -690,15 +689,7 @@ class Simulator:
             parts = parts[1:]
             if options.max_registers is None and wind is None and not self.shot:
                 cap = AHEAD_REGISTER_CAP  # its common kernel on the flat ground in still air, where spliced bodies end their steps too
-        def part_cap(k: int, part: str) -> int:
-            # the first launch's cap, the later ones' (the steps near a mesh: their own by default)
-            if k == 0:
-                return cap
-            if part.startswith("near") and options.rest_max_registers is None:
-                return NEAR_REGISTER_CAP
-            return rest_cap
-
-        self._advance = [kmotion.advance_kernel(options.fast_math, part_cap(k, part), self.shot, part)
+        self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else rest_cap, self.shot, part)
                          for k, part in enumerate(parts)]
         # a queued split's queues of body indices and their two counts a range (the steps
         # near a mesh from the range's end, the rest from its start: lightfall.kernels.motion.enqueue):
@@ -716,7 +707,7 @@ class Simulator:
             #: multiprocessors hold at once at the kernel's registers (each thread then takes
             #: every stride-th queued body); the CPU counts as one multiprocessor, which runs the
             #: same loop.
-            self._queue_threads = [queue_threads(part, part_cap(k, part)) for k, part in enumerate(parts[1:], 1)]
+            self._queue_threads = [queue_threads(part) for part in parts[1:]]
         #: The near launch's place among the later launches and what sorts its queue by place
         #: (LaunchOptions.sort_near: _sort_near), else None.
         self._near_sort = None

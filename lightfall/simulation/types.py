@@ -212,12 +212,12 @@ UNCAPPED_REGISTERS = 255
 #: the grid's wind, the larger of the flat ground's and the shot's (120 / 124; 156 / 160: the
 #: shot's samples a wind volume too), the rest's at the compiler's limit, the split "ahead"'s
 #: splices committed (110 / 108: its queue in two parts, planar and rose), a shot's steps near a mesh (lightfall.kernels.motion.near_step:
-#: 164 in still air, 168 in wind; under "ahead" 178 / 186; built at NEAR_REGISTER_CAP by default), and the two small launches that sort
+#: 150 in still air, 155 in wind; under "ahead" 157 / 166), and the two small launches that sort
 #: the steps near a mesh (lightfall.kernels.motion.near_cells, near_scatter: a few loads and an
 #: atomic, taken as 32). They size the queued launches (:func:`queued_launch`), which loop over
 #: a queue whose length only the device knows.
 QUEUED_REGISTERS = {"spliced": 124, "spliced_wind": 160, "queued": UNCAPPED_REGISTERS, "ahead": 110,
-                    "near": 164, "near_wind": 168, "near_ahead": 178, "near_ahead_wind": 186, "near_sort": 32}
+                    "near": 150, "near_wind": 155, "near_ahead": 157, "near_ahead_wind": 166, "near_sort": 32}
 
 
 def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple[int, int]:
@@ -275,13 +275,6 @@ AHEAD_REGISTER_CAP = 80
 #: wind's split"). A shot's variant of the kernel (108 registers uncapped) compiles to the same
 #: 96 and 8 B at the cap and takes it too.
 AHEAD_SPLICE_REGISTER_CAP = 96
-#: The register cap of a shot's launch of the steps near a mesh (lightfall.kernels.motion.near_step)
-#: where LaunchOptions.rest_max_registers is None: uncapped its kernel takes 164-186 registers on
-#: sm_90 (QUEUED_REGISTERS; since a settle's rest push-out goes on in its steps before the rest,
-#: the second settle pose that evaluates), two blocks of 128 threads a multiprocessor above 168;
-#: at 168 three, with 32-48 B of local memory more than the BVH stacks' 320 under "ahead"
-#: (benchmarks/results/kernel-build-rest-push.md).
-NEAR_REGISTER_CAP = 168
 #: The ways of LaunchOptions.split.
 SPLITS = ("none", "mark", "queue", "splice", "ahead")
 #: Most body ranges of LaunchOptions.overlap (each range a few launches of a frame's graph).
