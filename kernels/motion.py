@@ -2196,8 +2196,10 @@ def near_step(i: int, bodies: Bodies, db: Database, consts: MotionConstants, win
     """Body ``i``'s step near a mesh (:func:`flying_step` left it STEP_LEFT_NEAR), taken apart
     from the rest's kernel where it needs none of the rest's code: a settle on a mesh outside a
     pile (:func:`settle_step`, :func:`settle_write`: a closest-point query a step, and
-    REST_PUSH_QUERIES more of its rest pose's push-out until that is done), or a flying body's common step whose outline meets no surface
-    (:func:`flying_step` with the meshes queried: a QueryColliders). Returns what flying_step
+    REST_PUSH_QUERIES more of its rest pose's push-out until that is done), or a flying body's
+    common step whose outline meets no surface (:func:`flying_step` with the meshes queried: a
+    QueryColliders, one query where the outline reaches the surface, two where the step's ray
+    is cast). Returns what flying_step
     returns (STEP_WRITTEN, STEP_WRITTEN_DUE or _ROSE: written); any other step (a touchdown, a steep
     face, a splice under SplicesQueued, a pile's settle) is left, having written nothing, to
     :func:`advance_rest`. The same functions as advance_rest's in the same order: the same
