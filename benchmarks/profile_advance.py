@@ -11,10 +11,10 @@ to 6 m above a height-field terrain of about T triangles, 24 fps; ``--volume`` a
 volume, ``--terrain 0 --volume`` the volume alone), after ``--warmup`` frames (2 there).
 ``--timing`` also prints each kernel's GPU time over the profiled frames and their wall time
 (``wp.timing_begin``: CUDA activity timing, no profiler needed): where a step's time goes.
-``--outline-points off`` is a diagnostic: the settle's last step pushes out only its reference
-point, not each outline point (lightfall.kernels.landing.push_out; OUTLINE_SAMPLES set to 0 before
-the kernels build): what the twelve queries one thread makes there cost the launch that takes
-them. Its poses are not the product's."""
+``--outline-points off`` is a diagnostic: a settle's rest pose is pushed out by its reference
+point only, not by each outline point (lightfall.kernels.landing.push_out_from; OUTLINE_SAMPLES
+set to 0 before the kernels build): what those twelve queries a settle cost the launches that
+make them. Its poses are not the product's."""
 
 from __future__ import annotations
 
@@ -50,7 +50,7 @@ def main(argv=None) -> int:
                     help="body ranges whose splices run beside the range before's step (LaunchOptions.overlap)")
     ap.add_argument("--bvh", default=None, help="the terrain's BVH, CONSTRUCTOR[:LEAF] (benchmarks.shot --bvh)")
     ap.add_argument("--outline-points", choices=("on", "off"), default="on",
-                    help="off: the settle's last step queries its reference point only (a diagnostic)")
+                    help="off: a settle's rest pose pushed out by its reference point only (a diagnostic)")
     args = ap.parse_args(argv)
     if args.outline_points == "off":
         import lightfall.kernels.landing as landing
@@ -114,8 +114,7 @@ def main(argv=None) -> int:
             before = sim.state.position.numpy().copy()  # (on the CPU numpy() is a view)
             flags_before = sim.state.flags.numpy().copy()
             sim.run(1)
-            # the settles that came to rest in the step: their last step queries the meshes
-            # thirteen times (an ellipse) or five (a box) in one thread
+            # the settles that came to rest in the step (their rest push-out's last queries)
             rests = ((flags_before & BodyFlags.SETTLING) != 0) & ((sim.state.flags.numpy() & BodyFlags.LANDED) != 0)
             counts.append([queued.numpy().reshape(-1, 2).sum(axis=0) for _, queued in sim._queues])
             if sim._ahead is not None:  # the split "ahead": the splices queued for the next step's start
@@ -141,8 +140,8 @@ def main(argv=None) -> int:
             print(f"profile_advance timing: near a mesh, a warp's 32 bodies apart by {np.median(spans):.2f} m "
                   f"(median of {len(spans)} warps; the wider of x, y)")
         if resting:
-            print(f"profile_advance timing: near a mesh, {np.mean(resting):.3f} of the near launch's warps hold a settle's "
-                  f"last step (its outline points queried one after another)")
+            print(f"profile_advance timing: near a mesh, {np.mean(resting):.3f} of the near launch's warps hold a settle "
+                  f"coming to rest")
         if ahead:
             print(f"profile_advance timing: splices ahead: {np.mean(ahead):.0f} bodies a step")
     # warps of 32 consecutive slots that hold both planar (PT, TC, PF) and Eq. 7 (SD, TH, PS)
