@@ -518,9 +518,6 @@ def is_steep(colliders: Colliders, c: Contact) -> bool:
 OUTLINE_SAMPLES = wp.constant(12)
 #: :attr:`PushProgress.next` of a push-out that has made every query.
 PUSH_DONE = wp.constant(1 << 30)
-#: Queries a settle's rest push-out makes in each of its steps before the rest
-#: (lightfall.kernels.motion.settle_write): an ellipse's thirteen over seven steps, not in one.
-REST_PUSH_QUERIES = wp.constant(2)
 
 
 @wp.struct
@@ -530,6 +527,21 @@ class PushProgress:
 
     point: wp.vec3  # m
     next: int  # 0: from the start (the floor first); 1 + k (1 + 12 points) + j + 1: mesh k's query j (-1 the reference point); PUSH_DONE: done
+
+
+@wp.func
+def rest_push_budget(elapsed: float, settle_time: float, dt: float, outline: int) -> int:
+    """How many queries of a settle's rest push-out (:func:`push_out_from` over its rest pose,
+    the outline points too) a step before its rest makes (lightfall.kernels.motion.settle_write):
+    one mesh's (thirteen for an ellipse, five for a box) spread over this step, ``elapsed`` s
+    after the contact at its end, and the steps of ``dt`` s left to the rest, at least one (two
+    at 24 steps a second, one at 48 and more with the default settle of 0.3 s); the step at rest
+    makes what is left."""
+    items = 1 + OUTLINE_SAMPLES
+    if outline != OUTLINE_ELLIPSE:
+        items = 5
+    slots = 1 + int(wp.ceil((settle_time - elapsed) / dt))
+    return wp.max(1, (items + slots - 1) // slots)
 
 
 @wp.func

@@ -98,9 +98,9 @@ from lightfall.kernels.landing import (
     outline_support,
     pack_normal,
     PUSH_DONE,
-    REST_PUSH_QUERIES,
     PushProgress,
     push_out_from,
+    rest_push_budget,
     settle_pose,
     settle_pose_on,
     under_shadow,
@@ -1620,7 +1620,7 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
     substep); once at rest the body is landed. With collider meshes the settle is on the
     contact's tangent plane (its normal in segment_angle), pushed out of every surface: each
     step's pose by its reference point, the rest pose also by its outline points, that
-    push-out made REST_PUSH_QUERIES queries a step from the settle's second step on (so that no
+    push-out spread over the settle's steps from its second on (rest_push_budget: so that no
     thread makes thirteen queries in one step; docs/design.md §13) and written at rest."""
     half_size = bodies.half_size[i]
     outline = int(bodies.outline[i])
@@ -1646,7 +1646,7 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
     if pile.records.shape[0] > 0 or mesh_count(colliders) > 0:
         # the step's push-outs, in one call (its mesh queries inlined once): on a mesh outside
         # a pile first the rest pose's (the settle's at x = 1, the same at rest bit for bit),
-        # whose outline points a thread made one after another at rest: REST_PUSH_QUERIES of
+        # whose outline points a thread made one after another at rest: rest_push_budget of
         # them a step from the settle's second step on, the rest at rest; then this step's pose
         # (its reference point; on a pile at rest its outline points too)
         progress = PushProgress()
@@ -1686,7 +1686,7 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
                 points = 1
                 resume = progress.next
                 if pose.at_rest == 0:
-                    budget = REST_PUSH_QUERIES
+                    budget = rest_push_budget(elapsed, consts.settle_time, launch.dt, outline)
             pushed = push_out_from(colliders, p, q, half_size, outline, points, resume, budget)
             if k == 0:
                 progress = pushed
@@ -2195,8 +2195,8 @@ def near_step(i: int, bodies: Bodies, db: Database, consts: MotionConstants, win
               colliders: Colliders, volume: Any, pile: PileInput, splices: Any) -> int:
     """Body ``i``'s step near a mesh (:func:`flying_step` left it STEP_LEFT_NEAR), taken apart
     from the rest's kernel where it needs none of the rest's code: a settle on a mesh outside a
-    pile (:func:`settle_step`, :func:`settle_write`: a closest-point query a step, and
-    REST_PUSH_QUERIES more of its rest pose's push-out until that is done), or a flying body's
+    pile (:func:`settle_step`, :func:`settle_write`: a closest-point query a step, and one or
+    two more of its rest pose's push-out until that is done: rest_push_budget), or a flying body's
     common step whose outline meets no surface (:func:`flying_step` with the meshes queried: a
     QueryColliders, one query where the outline reaches the surface, two where the step's ray
     is cast). Returns what flying_step
