@@ -8,9 +8,9 @@
 # side by side), and an Nsight Compute profile of the advance launches.
 # T_OLD / T_BENCH / T_TEST / T_NCU / T_RUN = 0 skip a part (T_OLD: each baseline revision staged by
 # benchmarks/stage_baseline.sh, if any); T_SHOT > 0 also times the shot kernel (benchmarks/shot.py)
-# under each split of SHOT_SPLITS. Results go under $OUT (at most 8 files: log.txt, cuda-tests.txt,
-# bench_stdout.txt, gpu.json, gpu.md, ncu.txt, end-to-end.jsonl (a line a run: one writer, then W),
-# shot.jsonl (a line a split)).
+# under each split of SHOT_SPLITS, after the staged revisions of SHOT_OLD. Results go under $OUT
+# (at most 8 files: log.txt, cuda-tests.txt, bench_stdout.txt, gpu.json, gpu.md, ncu.txt,
+# end-to-end.jsonl (a line a run: one writer, then W), shot.jsonl (a line a split or baseline)).
 set -u
 export LIGHTFALL_CACHE="$PWD/.gpu/dbcache"
 # the commit the wheel was built from (written beside it: git rev-parse --short HEAD > .gpu/proj/REVISION)
@@ -41,6 +41,22 @@ grep '^baseline' "$log"
   --out "$OUT" > "$OUT/bench_stdout.txt" 2>&1
 tail -50 "$OUT/bench_stdout.txt"
 if [ "${T_SHOT:-0}" -gt 0 ]; then
+  # a staged baseline revision's shot kernel first (SHOT_OLD: revisions staged by
+  # benchmarks/stage_baseline.sh, under "ahead"), in its own process
+  for rev in ${SHOT_OLD:-}; do
+    old="$root/.gpu/proj/old-$rev"
+    [ -d "$old" ] || continue
+    rm -rf /tmp/lightfall-old /tmp/lightfall-old-run && mkdir -p /tmp/lightfall-old-run
+    echo "== shot: baseline $rev, split ahead" >> "$log"
+    python3 -m pip install -q --no-index --no-deps --no-compile --upgrade --target /tmp/lightfall-old \
+      "$old"/*.whl && cp -r "$old/benchmarks" /tmp/lightfall-old-run/ \
+      && (cd /tmp/lightfall-old-run && LIGHTFALL_GIT_REVISION="$rev" PYTHONPATH=/tmp/lightfall-old:/root/site \
+        timeout "${T_SHOT}" python3 -m benchmarks.shot --device cuda:0 --bodies "${SHOT_BODIES:-1000000}" --frames 48 \
+        --repeat 3 --split ahead --out /tmp/lightfall-shot --name "shot-old-$rev" >> "$log" 2>&1)
+    [ -f "/tmp/lightfall-shot/shot-old-$rev.json" ] && python3 -c "import json, sys; d = json.load(open(sys.argv[1]))
+d['split'] = 'ahead'; d['baseline'] = sys.argv[2]; print(json.dumps(d))" "/tmp/lightfall-shot/shot-old-$rev.json" "$rev" \
+      >> "$OUT/shot.jsonl"
+  done
   # the shot kernel against the flat step of the same run, once for each split of SHOT_SPLITS
   # (an entry SPLIT or SPLIT:K, K the body ranges of LaunchOptions.overlap)
   for entry in ${SHOT_SPLITS:-queue none}; do
