@@ -320,6 +320,23 @@ def query_reach(half_size: wp.vec2, length: float) -> float:
 
 
 @wp.func
+def floor_clearance(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.vec2, outline: int) -> float:
+    """How far (m) the outline at ``p``, ``q`` lies above the flat ground plane under the meshes
+    (<= 0: it touches or reaches below it)."""
+    return p[2] - colliders.floor - outline_depth(q, half_size, outline)
+
+
+@wp.func
+def path_reaches(p1: wp.vec3, s: Surface, length: float) -> bool:
+    """Whether a step of ``length`` m ending at ``p1`` may have crossed a face of the surface
+    ``s`` found nearest to p1: every point of the step's path lies within ``length`` of p1, so
+    a face it crosses does too; where the nearest surface is farther (most steps near a mesh,
+    which come within the reach of it) no ray need be cast (CROSSING_MARGIN: float32 rounding
+    of the two queries); a step that did not move crosses nothing."""
+    return s.found != 0 and length > 1.0e-9 and wp.length(p1 - s.point) <= length + CROSSING_MARGIN
+
+
+@wp.func
 def clear_of_colliders(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1: wp.quat,
                        half_size: wp.vec2, outline: int) -> bool:
     """Whether :func:`find_contact` of the same step (from ``p0``, ``q0`` to ``p1``, ``q1``)
@@ -327,7 +344,7 @@ def clear_of_colliders(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.ve
     and no mesh near the box about the step's end, grown by the same reach (:func:`query_reach`,
     :func:`mesh_near`). False where a query would be needed (the step is then find_contact's):
     the common flying step of a shot (lightfall.kernels.motion.flying_step; ``q0`` is not read)."""
-    if p1[2] - colliders.floor - outline_depth(q1, half_size, outline) <= 0.0:
+    if floor_clearance(colliders, p1, q1, half_size, outline) <= 0.0:
         return False
     reach = query_reach(half_size, wp.length(p1 - p0))
     lo = p1 - wp.vec3(reach)
@@ -358,12 +375,11 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
     length = wp.length(travel)
     reach = half_size[0] + half_size[1] + length + 1.0e-3
     reach_end = query_reach(half_size, length)
-    ground = colliders.floor
-    c1 = p1[2] - ground - outline_depth(q1, half_size, outline)
+    c1 = floor_clearance(colliders, p1, q1, half_size, outline)
     if c1 <= 0.0:
         best.hit = 1
-        best.fraction = contact_fraction(p0[2] - ground - outline_depth(q0, half_size, outline), c1)
-        best.point = wp.vec3(p1[0], p1[1], ground)
+        best.fraction = contact_fraction(floor_clearance(colliders, p0, q0, half_size, outline), c1)
+        best.point = wp.vec3(p1[0], p1[1], colliders.floor)
         best.normal = wp.vec3(0.0, 0.0, 1.0)
         best.response = RESPONSE_SETTLE
         best.collider = -1
@@ -383,11 +399,8 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
         s1 = mesh_surface(mesh, p1, reach_end)
         if s1.found != 0:
             c1 = s1.distance - outline_support(q1, s1.normal, half_size, outline)
-        # the ray below: a face crossed in the step. Every point of the step's path lies within
-        # ``length`` of p1, so a face it crosses does too: where the surface nearest p1 is farther
-        # (the most steps near a mesh, which come within the reach of it), no ray is cast
-        # (CROSSING_MARGIN: float32 rounding of the two queries)
-        crossing = s1.found != 0 and length > 1.0e-9 and wp.length(p1 - s1.point) <= length + CROSSING_MARGIN
+        # the ray below: a face crossed in the step
+        crossing = path_reaches(p1, s1, length)
         if s1.found != 0 and c1 <= 0.0:
             c0 = float(1.0)
             s0 = mesh_surface(mesh, p0, reach)
@@ -446,7 +459,7 @@ def clear_of_colliders(colliders: QueryColliders, p0: wp.vec3, q0: wp.quat, p1: 
     start (the contact's fraction) is left to the rest's launch, which takes every step with a
     contact and finds it again (``q0`` is not read)."""
     meshes = colliders.meshes
-    if p1[2] - meshes.floor - outline_depth(q1, half_size, outline) <= 0.0:
+    if floor_clearance(meshes, p1, q1, half_size, outline) <= 0.0:
         return False
     travel = p1 - p0
     length = wp.length(travel)
@@ -462,7 +475,7 @@ def clear_of_colliders(colliders: QueryColliders, p0: wp.vec3, q0: wp.quat, p1: 
             continue
         if s1.distance - outline_support(q1, s1.normal, half_size, outline) <= 0.0:
             return False
-        if length > 1.0e-9 and wp.length(p1 - s1.point) <= length + CROSSING_MARGIN:
+        if path_reaches(p1, s1, length):
             ray = wp.mesh_query_ray(rec.mesh, p0, travel / length, length)
             if ray.result and ray.sign > 0.0:
                 return False
@@ -530,6 +543,18 @@ class PushProgress:
 
 
 @wp.func
+def outline_queries(outline: int, points: int) -> int:
+    """Queries :func:`push_out_from` makes of each mesh it reaches: the reference point's, and
+    with ``points`` != 0 one for each outline point (a box's 4 corners, an ellipse's
+    OUTLINE_SAMPLES points)."""
+    if points == 0:
+        return 1
+    if outline != OUTLINE_ELLIPSE:
+        return 1 + wp.min(4, OUTLINE_SAMPLES)
+    return 1 + OUTLINE_SAMPLES
+
+
+@wp.func
 def rest_push_budget(elapsed: float, settle_time: float, dt: float, outline: int) -> int:
     """How many queries of a settle's rest push-out (:func:`push_out_from` over its rest pose,
     the outline points too) a step before its rest makes (lightfall.kernels.motion.settle_write):
@@ -537,9 +562,7 @@ def rest_push_budget(elapsed: float, settle_time: float, dt: float, outline: int
     after the contact at its end, and the steps of ``dt`` s left to the rest, at least one (two
     at 24 steps a second, one at 48 and more with the default settle of 0.3 s); the step at rest
     makes what is left."""
-    items = 1 + OUTLINE_SAMPLES
-    if outline != OUTLINE_ELLIPSE:
-        items = 5
+    items = outline_queries(outline, 1)
     slots = 1 + int(wp.ceil((settle_time - elapsed) / dt))
     return wp.max(1, (items + slots - 1) // slots)
 
@@ -560,7 +583,7 @@ def push_out_from(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.ve
     out = p
     m = resume
     if m == 0:
-        c0 = out[2] - colliders.floor - outline_depth(q, half_size, outline)
+        c0 = floor_clearance(colliders, out, q, half_size, outline)
         if c0 < 0.0:
             out = wp.vec3(out[0], out[1], out[2] - c0)
         m = 1
@@ -571,10 +594,7 @@ def push_out_from(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.ve
     # point in that box (its bounding box and height bound, :func:`mesh_near`) finds nothing,
     # pushes nothing, and is not queried
     span = wp.vec3(reach + half_size[0] + half_size[1])
-    items = 1 + OUTLINE_SAMPLES * points  # queries a mesh (j = -1 .. items - 2)
-    last = items - 1
-    if outline != OUTLINE_ELLIPSE:
-        last = wp.min(items - 1, 4)  # a box's four corners
+    last = outline_queries(outline, points) - 1  # a mesh's queries j = -1 .. last - 1
     k = (m - 1) // (1 + OUTLINE_SAMPLES)
     j = (m - 1) % (1 + OUTLINE_SAMPLES) - 1
     queries = int(0)

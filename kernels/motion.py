@@ -1664,16 +1664,13 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
             if pose.at_rest != 0:
                 first = 0
                 last = 0
+                rest = pose
             elif settling and progress.next != PUSH_DONE:
                 first = 0
-            if pose.at_rest != 0:
-                rest = pose
-            elif first == 0:
                 rest = settle_pose_on(consts.settle_time, consts.settle_time, contact, slide, q_contact, half_size,
                                       outline, normal)
-            if first == 0:
-                if progress.next == 0:
-                    progress.point = rest.position
+            if first == 0 and progress.next == 0:
+                progress.point = rest.position
         for k in range(first, last + 1):
             p = position
             q = pose.orientation
