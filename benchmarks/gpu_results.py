@@ -6,9 +6,11 @@ end-to-end.jsonl, cuda-tests.txt, ncu.txt; any of them may be missing: a call cu
 part skipped). The card and the revision are read from the files (``meta.device_name`` and
 ``meta.git`` of gpu.json, a shot line's, cuda-tests.txt's header), and the results written as
 
-- ``<card>-<rev><suffix>.json`` / ``.md``: the benchmark runner's figures (gpu.json / gpu.md);
+- ``<card>-<rev><suffix>.json`` / ``.md``: the benchmark runner's figures (gpu.json / gpu.md;
+  several calls' one after another, each call's command line in ``meta.calls``);
 - ``<card>-<rev><suffix>-shot-<split>.json``: one a line of shot.jsonl (``{"device_name",
-  "git", "body_steps_per_s": {case: [...]}, ...}``);
+  "git", "body_steps_per_s": {case: [...]}, ...}``), a staged baseline's line (``SHOT_OLD``)
+  as ``...-shot-<split>-baseline-<its rev>.json``;
 - ``<card>-<rev><suffix>-end-to-end.json``: ``{"device_name", "git", "runs": [...]}``;
 - ``<card>-<rev><suffix>-cuda-tests.txt``: the CUDA pass of the tests, whole;
 - ``<card>-<rev><suffix>-log.md``: every call's log.txt and the Nsight Compute summaries.
@@ -51,16 +53,27 @@ def collect(dirs: list[Path]) -> dict:
     for d in dirs:
         bench = d / "gpu.json"
         if bench.is_file():
-            got["bench"] = json.loads(bench.read_text())
-            meta = got["bench"].get("meta", {})
+            one = json.loads(bench.read_text())
+            meta = one.get("meta", {})
             got["device_name"] = got["device_name"] or meta.get("device_name")
             got["git"] = got["git"] or meta.get("git")
-            if (d / "gpu.md").is_file():
-                got["bench_md"] = (d / "gpu.md").read_text()
+            md = (d / "gpu.md").read_text() if (d / "gpu.md").is_file() else None
+            if got["bench"] is None:
+                got["bench"], got["bench_md"] = one, md
+            else:
+                # a later call's cases after the earlier's, each call's command line in meta.calls
+                first = got["bench"]["meta"]
+                first.setdefault("calls", [{"argv": first.get("argv"), "date": first.get("date")}])
+                first["calls"].append({"argv": meta.get("argv"), "date": meta.get("date")})
+                first["complete"] = bool(first.get("complete")) and bool(meta.get("complete"))
+                got["bench"]["results"] = got["bench"].get("results", []) + one.get("results", [])
+                if md:
+                    got["bench_md"] = (got["bench_md"] + "\n" if got["bench_md"] else "") + md
         for line in _lines(d / "shot.jsonl"):
             got["shot"].append(line)
             got["device_name"] = got["device_name"] or line.get("device_name")
-            got["git"] = got["git"] or line.get("git")
+            if not line.get("baseline"):  # a staged baseline's line carries its own revision
+                got["git"] = got["git"] or line.get("git")
         got["runs"].extend(_lines(d / "end-to-end.jsonl"))
         tests = d / "cuda-tests.txt"
         if tests.is_file() and "== shard" in tests.read_text():
@@ -90,7 +103,8 @@ def summary(got: dict) -> list[str]:
         rates = {k: sorted(v)[len(v) // 2] for k, v in line.get("body_steps_per_s", {}).items()}
         flat = rates.get("flat")
         cases = ", ".join(f"{k} {v:.3g} ({v / flat:.3f})" if flat else f"{k} {v:.3g}" for k, v in rates.items())
-        out.append(f"shot split {line.get('split')}: {cases}")
+        which = f" (baseline {line['baseline']})" if line.get("baseline") else ""
+        out.append(f"shot split {line.get('split')}{which}: {cases}")
     for run in got["runs"]:
         out.append(f"end to end: {run.get('frames')} frames, {run.get('writers')} writer(s): wall {run.get('wall_s', 0):.2f} s, "
                    f"set-up {run.get('wall_s', 0) - run.get('loop_s', 0):.2f} s, frame loop "
@@ -123,7 +137,10 @@ def write(got: dict, out: Path, suffix: str = "") -> list[Path]:
         if got["bench_md"]:
             put(f"{stem}.md", got["bench_md"])
     for line in got["shot"]:
-        put(f"{stem}-shot-{line.get('split', 'default')}.json", json.dumps(line, indent=1))
+        name = f"{stem}-shot-{line.get('split', 'default')}"
+        if line.get("baseline"):
+            name += f"-baseline-{line['baseline']}"
+        put(f"{name}.json", json.dumps(line, indent=1))
     if got["runs"]:
         put(f"{stem}-end-to-end.json", json.dumps({"device_name": got["device_name"], "git": got["git"],
                                                   "runs": got["runs"]}, indent=1))

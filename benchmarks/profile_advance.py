@@ -67,7 +67,8 @@ def main(argv=None) -> int:
 
     device = wp.get_device(args.device)
     options = LaunchOptions(fast_math=not args.precise, max_registers=args.max_registers, split=args.split,
-                            rest_max_registers=args.rest_max_registers, overlap=args.overlap)
+                            rest_max_registers=args.rest_max_registers, overlap=args.overlap,
+                            sort_near=None if args.sort_near is None else args.sort_near == "on")
     if args.terrain is not None or args.volume:
         from benchmarks.shot import bvh_options, make_simulator, terrain, wind_volume
         from lightfall.shot.colliders import ColliderSet
@@ -77,10 +78,7 @@ def main(argv=None) -> int:
             colliders = ColliderSet(floor=-2.0, **bvh_options(args.bvh))
             colliders.add(*terrain(args.terrain), device=device, terrain=True)
         sim = make_simulator(args.n, load_database(), device, colliders=colliders,
-                             volume=wind_volume(device) if args.volume else None,
-                             max_registers=args.max_registers, split=args.split,
-                             sort_near=None if args.sort_near is None else args.sort_near == "on",
-                             overlap=args.overlap)
+                             volume=wind_volume(device) if args.volume else None, options=options)
         sim.use_graph = False
         warmup = 2 if args.warmup == 300 else args.warmup
     else:

@@ -61,7 +61,9 @@ def bvh_options(spec: str | None) -> dict:
 
 
 def make_simulator(n: int, database, device, colliders=None, volume=None, max_registers=None, split=None,
-                   sort_near=None, overlap: int = 1):
+                   sort_near=None, overlap: int = 1, options=None):
+    """The benchmark's simulator of ``n`` bodies over the shot's window (24 fps); its
+    LaunchOptions from the keywords, or ``options`` whole where given (profile_advance's)."""
     from benchmarks.advance import population_arrays
     from lightfall.simulation.simulator import Simulator, build_model
 
@@ -79,10 +81,9 @@ def make_simulator(n: int, database, device, colliders=None, volume=None, max_re
         extra["wind_volume"] = volume
     from lightfall.simulation.types import LaunchOptions
 
-    return Simulator(model, fps=24.0, substeps=1,
-                     options=LaunchOptions(max_registers=max_registers, split=split, sort_near=sort_near,
-                                           overlap=overlap),
-                     **extra)
+    if options is None:
+        options = LaunchOptions(max_registers=max_registers, split=split, sort_near=sort_near, overlap=overlap)
+    return Simulator(model, fps=24.0, substeps=1, options=options, **extra)
 
 
 def time_case(sim, frames: int) -> float:

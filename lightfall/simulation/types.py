@@ -336,8 +336,10 @@ class LaunchOptions:
     #: queued launches (near sort, near launch, rest) on a stream of the range's own, so that one
     #: range's splices run beside the range before's common step (a frame's CUDA graph then holds
     #: K + 2 chains, joined at each step's end; docs/design.md §13, "Splices beside the common
-    #: step"). 1: one range, each launch after the one before. The CPU takes its ranges from its
-    #: threads (``cpu_threads``); with one thread it takes these ranges in turn. No result changes.
+    #: step"). 1: one range, each launch after the one before, the default: on an H200 at
+    #: 4·10⁶ bodies K = 2, 4, 8 were 3, 12 and 21 % slower than 1 (docs/performance.md). The
+    #: CPU takes its ranges from its threads (``cpu_threads``); with one thread it takes these
+    #: ranges in turn. No result changes.
     overlap: int = 1
 
     def sorts_near(self, cuda: bool) -> bool:
