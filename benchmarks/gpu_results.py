@@ -97,8 +97,9 @@ def summary(got: dict) -> list[str]:
     for log in got["logs"]:
         out += [line for line in log[1].splitlines() if line.startswith("baseline ")]
     for r in (got["bench"] or {}).get("results", []):
-        if r.get("name", "").startswith(("advance", "setup.", "setup_w", "terrain_query")) and \
-                r.get("metric") in ("body_steps_per_s", "s"):
+        name = r.get("name", "")
+        if (name.startswith(("advance", "setup.", "setup_w")) and r.get("metric") in ("body_steps_per_s", "s")) \
+                or name.startswith("terrain_query."):
             out.append(f"{r['name']} {r['metric']} {r['median']:.4g} (min {r['min']:.4g}, max {r['max']:.4g})")
     for line in got["shot"]:
         rates = {k: sorted(v)[len(v) // 2] for k, v in line.get("body_steps_per_s", {}).items()}
