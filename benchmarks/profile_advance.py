@@ -49,6 +49,9 @@ def main(argv=None) -> int:
     ap.add_argument("--overlap", type=int, default=1,
                     help="body ranges whose splices run beside the range before's step (LaunchOptions.overlap)")
     ap.add_argument("--bvh", default=None, help="the terrain's BVH, CONSTRUCTOR[:LEAF] (benchmarks.shot --bvh)")
+    ap.add_argument("--triangle-grid", choices=("on", "off"), default="on",
+                    help="the terrain's nearest surface from its triangles by cell (ColliderSet.use_triangle_grids), "
+                         "or off: its BVH's query, the kernels built without the grid's code")
     ap.add_argument("--outline-points", choices=("on", "off"), default="on",
                     help="off: a settle's rest pose pushed out by its reference point only (a diagnostic)")
     args = ap.parse_args(argv)
@@ -70,12 +73,12 @@ def main(argv=None) -> int:
                             rest_max_registers=args.rest_max_registers, overlap=args.overlap,
                             sort_near=None if args.sort_near is None else args.sort_near == "on")
     if args.terrain is not None or args.volume:
-        from benchmarks.shot import bvh_options, make_simulator, terrain, wind_volume
+        from benchmarks.shot import bvh_options, make_simulator, terrain, triangle_grids, wind_volume
         from lightfall.shot.colliders import ColliderSet
 
         colliders = None
         if args.terrain:
-            colliders = ColliderSet(floor=-2.0, **bvh_options(args.bvh))
+            colliders = ColliderSet(floor=-2.0, **triangle_grids(args.triangle_grid), **bvh_options(args.bvh))
             colliders.add(*terrain(args.terrain), device=device, terrain=True)
         sim = make_simulator(args.n, load_database(), device, colliders=colliders,
                              volume=wind_volume(device) if args.volume else None, options=options)

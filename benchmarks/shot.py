@@ -60,6 +60,18 @@ def bvh_options(spec: str | None) -> dict:
     return {"bvh_constructor": constructor or None, "bvh_leaf_size": int(leaf) if leaf else None}
 
 
+def triangle_grids(setting: str) -> dict:
+    """``--triangle-grid on|off``: ColliderSet's field for it; "off" also builds the kernels
+    without the triangles by cell (lightfall.kernels.landing.TRIANGLE_GRIDS, read when their
+    module is built: call before the first kernel is), so that the BVH's queries run in the
+    kernels as they were before them."""
+    if setting == "off":
+        import lightfall.kernels.landing as landing
+
+        landing.TRIANGLE_GRIDS = wp.constant(0)
+    return {"use_triangle_grids": setting == "on"}
+
+
 def make_simulator(n: int, database, device, colliders=None, volume=None, max_registers=None, split=None,
                    sort_near=None, overlap: int = 1, options=None):
     """The benchmark's simulator of ``n`` bodies over the shot's window (24 fps); its
@@ -117,12 +129,16 @@ def main(argv=None) -> dict:
     ap.add_argument("--bvh", default=None,
                     help="the terrain's BVH, CONSTRUCTOR[:LEAF] (wp.Mesh bvh_constructor / bvh_leaf_size; "
                          "default: ColliderSet's)")
+    ap.add_argument("--triangle-grid", choices=("on", "off"), default="on",
+                    help="the terrain's nearest surface from its triangles by cell (ColliderSet.use_triangle_grids), "
+                         "or off: its BVH's query, the kernels built without the grid's code")
     args = ap.parse_args(argv)
 
     from benchmarks.__main__ import git_revision
     from lightfall.physics.database import load_database
     from lightfall.shot.colliders import ColliderSet
 
+    grids = triangle_grids(args.triangle_grid)
     device = wp.get_device(args.device)
     sort_near = None if args.sort_near is None else args.sort_near == "on"
     database = load_database()
@@ -131,7 +147,7 @@ def main(argv=None) -> dict:
     for tri in (100_000, 1_000_000):
         v, t = terrain(tri)
         t0 = time.perf_counter()
-        cs = ColliderSet(floor=-2.0, **bvh_options(args.bvh))
+        cs = ColliderSet(floor=-2.0, **grids, **bvh_options(args.bvh))
         cs.add(v, t, device=device, terrain=True)
         t_build[tri] = time.perf_counter() - t0
         meshes[tri] = cs
@@ -154,7 +170,7 @@ def main(argv=None) -> dict:
     result = {
         "device": str(device), "device_name": device.name, "git": git_revision(),
         "cpu": platform.processor() or platform.machine(), "bodies": args.bodies, "split": args.split, "bvh": args.bvh,
-        "sort_near": args.sort_near, "overlap": args.overlap,
+        "sort_near": args.sort_near, "overlap": args.overlap, "triangle_grid": args.triangle_grid,
         "frames": args.frames, "repeat": args.repeat, "warp": wp.__version__, "max_registers": args.max_registers,
         "triangles": {k: int(m.triangle_counts[0]) for k, m in meshes.items()},
         "mesh_build_s": t_build, "body_steps_per_s": rates, "median": med,
@@ -167,7 +183,7 @@ def main(argv=None) -> dict:
     lines = [f"# The step's rate in a shot ({device}, {args.bodies} bodies, {args.frames} frames, median of "
              f"{args.repeat})", "", "| case | body-steps/s | vs flat |", "|---|---|---|"]
     lines += [f"| {k} | {v:.3g} | {v / med['flat']:.2f} |" for k, v in med.items()]
-    lines += ["", "wp.Mesh build (BVH) s: " + ", ".join(f"{k:.0e} triangles {v:.2f}" for k, v in t_build.items())]
+    lines += ["", f"wp.Mesh build (BVH, triangle grid {args.triangle_grid}) s: " + ", ".join(f"{k:.0e} triangles {v:.2f}" for k, v in t_build.items())]
     (out / f"{stem}.md").write_text("\n".join(lines) + "\n")
     print("\n".join(lines))
     return result

@@ -138,6 +138,20 @@ class MeshRecord:
     height_cells_y: int
     height_start: int
     height_levels: int  # levels, the finest first (1: the finest alone)
+    # its triangles by cell (lightfall.shot.colliders.triangle_grid; :func:`grid_nearest`): a
+    # static terrain's, whose nearest surface the kernels find there instead of in its BVH.
+    # Colliders.grid[grid_start + c], [.. + c + 1]: cell c's entries (row by row in y), entry e
+    # Colliders.grid[grid_entries + 3 e ..]: its triangle and the lowest cell x, y its box meets,
+    # and Colliders.corners[grid_corners + 3 e ..] the triangle's three corners (m): each entry
+    # read in one step, from its index alone
+    grid_origin: wp.vec2  # m: the grid's corner
+    grid_inv_cell: float  # 1/m
+    grid_cells_x: int  # 0: no grid (the BVH's query)
+    grid_cells_y: int
+    grid_start: int
+    grid_entries: int
+    grid_corners: int
+    grid_tie: float  # m: faces as near as this are equally near (Warp's: 1e-3 of the mean edge)
 
 
 @wp.struct
@@ -149,6 +163,8 @@ class Colliders:
     meshes: wp.array(dtype=MeshRecord)  # (count,)
     floor: float  # m: the flat ground plane under them all (ground_height, or below a terrain's lowest point)
     heights: wp.array(dtype=float)  # m: the meshes' height grids (MeshRecord.height_start)
+    grid: wp.array(dtype=wp.int32)  # the terrains' triangles by cell (MeshRecord.grid_start)
+    corners: wp.array(dtype=wp.vec3)  # m: their entries' corners (MeshRecord.grid_corners)
 
 
 #: m: how much farther than a step's travel the surface nearest its end may lie for
@@ -250,17 +266,232 @@ class Surface:
     distance: float  # m: signed distance of the query point along the normal (< 0: inside)
 
 
+#: m: how much wider than the reach :func:`grid_nearest` searches (float32 rounding of a cell's
+#: bounds against the float64 ones its triangles were listed by).
+GRID_MARGIN = wp.constant(1.0e-3)
+
+
+@wp.struct
+class NearestFace:
+    """A mesh's face nearest to a point: as ``mesh_query_point_sign_normal`` returns it."""
+
+    found: int
+    face: int
+    u: float  # barycentric weights of the face's first and second vertex
+    v: float
+    sign: float  # 1: the point outside (on the side its normal points to), -1 inside
+
+
 @wp.func
-def mesh_surface(mesh: wp.uint64, p: wp.vec3, reach: float) -> Surface:
-    """The surface of ``mesh`` nearest to ``p`` within ``reach`` (m): the BVH's closest point
-    (``mesh_query_point_sign_normal``). Inside a face the normal is the face's (its winding
+def closest_on_triangle(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3) -> wp.vec2:
+    """Barycentric weights (of a, of b) of the point of triangle a, b, c nearest to ``p``:
+    Warp's own ``closest_point_to_triangle`` (native/intersect.h, which its mesh queries use)
+    step by step, so that the nearest point is the BVH query's to the bit."""
+    ab = b - a
+    ac = c - a
+    ap = p - a
+    d1 = wp.dot(ab, ap)
+    d2 = wp.dot(ac, ap)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return wp.vec2(1.0, 0.0)
+    bp = p - b
+    d3 = wp.dot(ab, bp)
+    d4 = wp.dot(ac, bp)
+    if d3 >= 0.0 and d4 <= d3:
+        return wp.vec2(0.0, 1.0)
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        v = d1 / (d1 - d3)
+        return wp.vec2(1.0 - v, v)
+    cp = p - c
+    d5 = wp.dot(ab, cp)
+    d6 = wp.dot(ac, cp)
+    if d6 >= 0.0 and d5 <= d6:
+        return wp.vec2(0.0, 0.0)
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        w = d2 / (d2 - d6)
+        return wp.vec2(1.0 - w, 0.0)
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and (d4 - d3) >= 0.0 and (d5 - d6) >= 0.0:
+        w = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        v = 1.0 - w
+        return wp.vec2(1.0 - v - w, v)
+    denom = 1.0 / (va + vb + vc)
+    v = vb * denom
+    w = vc * denom
+    return wp.vec2(1.0 - v - w, v)
+
+
+@wp.func
+def grid_cell(x: float, origin: float, inv_cell: float, n: int) -> int:
+    return wp.clamp(int(wp.floor((x - origin) * inv_cell)), 0, n - 1)
+
+
+@wp.func
+def grid_range(rec: MeshRecord, p: wp.vec3, reach: float) -> wp.vec4i:
+    """The cells (x0, x1, y0, y1) of terrain ``rec`` that the square of half side ``reach``
+    (m, and GRID_MARGIN) about ``p`` meets."""
+    r = reach + GRID_MARGIN
+    return wp.vec4i(grid_cell(p[0] - r, rec.grid_origin[0], rec.grid_inv_cell, rec.grid_cells_x),
+                    grid_cell(p[0] + r, rec.grid_origin[0], rec.grid_inv_cell, rec.grid_cells_x),
+                    grid_cell(p[1] - r, rec.grid_origin[1], rec.grid_inv_cell, rec.grid_cells_y),
+                    grid_cell(p[1] + r, rec.grid_origin[1], rec.grid_inv_cell, rec.grid_cells_y))
+
+
+@wp.func
+def grid_triangle(colliders: Colliders, rec: MeshRecord, cells: wp.vec4i, cx: int, cy: int, e: int) -> int:
+    """The triangle of entry ``e`` of cell (cx, cy), or -1 where it was listed in a cell of
+    ``cells`` searched before (each triangle is tested in the lowest searched cell its box meets)."""
+    k = rec.grid_entries + 3 * e
+    if wp.max(colliders.grid[k + 1], cells[0]) != cx or wp.max(colliders.grid[k + 2], cells[2]) != cy:
+        return -1
+    return colliders.grid[k]
+
+
+@wp.func
+def grid_feature_normal(colliders: Colliders, rec: MeshRecord, cells: wp.vec4i, p: wp.vec3, within: float) -> wp.vec3:
+    """The angle-weighted normal of the faces of terrain ``rec`` nearer to ``p`` than ``within``
+    (m; the nearest one's edge or vertex), each face's unit normal by its angle at a vertex, pi
+    at an edge, 2 pi inside it (``mesh_query_point_sign_normal``'s weights)."""
+    tie = rec.grid_tie
+    tie_sq = tie * tie
+    normals = wp.vec3(0.0)
+    for cy in range(cells[2], cells[3] + 1):
+        row = rec.grid_start + cy * rec.grid_cells_x
+        for cx in range(cells[0], cells[1] + 1):
+            for e in range(colliders.grid[row + cx], colliders.grid[row + cx + 1]):
+                t = grid_triangle(colliders, rec, cells, cx, cy, e)
+                if t < 0:
+                    continue
+                a = colliders.corners[rec.grid_corners + 3 * e + 0]
+                b = colliders.corners[rec.grid_corners + 3 * e + 1]
+                c = colliders.corners[rec.grid_corners + 3 * e + 2]
+                e0 = b - a
+                e1 = c - a
+                e2 = c - b
+                normal = wp.cross(e0, e1)
+                e0_sq = wp.dot(e0, e0)
+                e1_sq = wp.dot(e1, e1)
+                e2_sq = wp.dot(e2, e2)
+                uv = closest_on_triangle(a, b, c, p)
+                q = uv[0] * a + uv[1] * b + (1.0 - uv[0] - uv[1]) * c
+                if wp.sqrt(wp.length_sq(q - p)) >= within:
+                    continue
+                weight = 2.0 * wp.pi
+                qa = q - a
+                qb = q - b
+                qa_sq = wp.length_sq(qa)
+                qb_sq = wp.length_sq(qb)
+                if qa_sq < tie_sq:
+                    weight = wp.acos(wp.dot(wp.normalize(e0), wp.normalize(e1)))
+                elif qb_sq < tie_sq:
+                    weight = wp.acos(wp.dot(wp.normalize(e2), wp.normalize(-e0)))
+                elif wp.length_sq(q - c) < tie_sq:
+                    weight = wp.acos(wp.dot(wp.normalize(-e1), wp.normalize(-e2)))
+                else:
+                    e0qa = wp.dot(e0, qa)
+                    e2qb = wp.dot(e2, qb)
+                    e1qa = wp.dot(e1, qa)
+                    if (qa_sq * e0_sq - e0qa * e0qa < tie_sq * e0_sq or qb_sq * e2_sq - e2qb * e2qb < tie_sq * e2_sq
+                            or qa_sq * e1_sq - e1qa * e1qa < tie_sq * e1_sq):
+                        weight = wp.pi
+                normals = normals + weight * wp.normalize(normal)
+    return normals
+
+
+@wp.func
+def grid_nearest(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float) -> NearestFace:
+    """The face of terrain ``rec`` nearest to ``p`` within ``reach`` (m), found from its
+    triangles by cell (the cells the square of half side ``reach`` about p meets, each
+    triangle once) instead of by a BVH descent, in ``mesh_query_point_sign_normal``'s own steps:
+    the same face and weights (slivers, which Warp's queries skip, are not listed; the first of
+    equally near faces); the side from the face's normal where the nearest point lies inside it,
+    else (an edge, a vertex) from the angle-weighted normal of the faces as near within
+    ``rec.grid_tie`` (m), found in a second pass over the same cells. A query here is a few
+    dependent loads, a BVH's some twenty (docs/design.md §13)."""
+    out = NearestFace()
+    out.found = 0
+    cells = grid_range(rec, p, reach)
+    best = reach
+    face = int(-1)
+    entry = int(0)
+    for cy in range(cells[2], cells[3] + 1):
+        row = rec.grid_start + cy * rec.grid_cells_x
+        for cx in range(cells[0], cells[1] + 1):
+            for e in range(colliders.grid[row + cx], colliders.grid[row + cx + 1]):
+                t = grid_triangle(colliders, rec, cells, cx, cy, e)
+                if t < 0:
+                    continue
+                a = colliders.corners[rec.grid_corners + 3 * e + 0]
+                b = colliders.corners[rec.grid_corners + 3 * e + 1]
+                c = colliders.corners[rec.grid_corners + 3 * e + 2]
+                uv = closest_on_triangle(a, b, c, p)
+                q = uv[0] * a + uv[1] * b + (1.0 - uv[0] - uv[1]) * c
+                dist = wp.sqrt(wp.length_sq(q - p))
+                if dist < best:
+                    best = dist
+                    face = t
+                    entry = e
+    if face < 0:
+        return out
+    a = colliders.corners[rec.grid_corners + 3 * entry + 0]
+    b = colliders.corners[rec.grid_corners + 3 * entry + 1]
+    c = colliders.corners[rec.grid_corners + 3 * entry + 2]
+    uv = closest_on_triangle(a, b, c, p)
+    w = 1.0 - uv[0] - uv[1]
+    out.found = 1
+    out.face = face
+    out.u = 1.0 - uv[1] - w
+    out.v = uv[1]
+    cp = a * out.u + b * out.v + c * w
+    normals = wp.cross(b - a, c - a)
+    if out.u < 1.0e-4 or out.v < 1.0e-4 or w < 1.0e-4:
+        normals = grid_feature_normal(colliders, rec, cells, p, best + rec.grid_tie)
+    out.sign = -1.0
+    if wp.dot(normals, p - cp) > 0.0:
+        out.sign = 1.0
+    return out
+
+
+#: 0: every mesh's nearest surface from its BVH, the triangles by cell not compiled in (a
+#: diagnostic of the benchmarks, ``--triangle-grid off``: the kernels as they were without them,
+#: read when their module is built).
+TRIANGLE_GRIDS = wp.constant(1)
+
+
+@wp.func
+def nearest_face(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float) -> NearestFace:
+    """The face of mesh ``rec`` nearest to ``p`` within ``reach`` (m): from its triangles by
+    cell on a static terrain (:func:`grid_nearest`), else its BVH's
+    (``mesh_query_point_sign_normal``)."""
+    if TRIANGLE_GRIDS != 0 and rec.grid_cells_x > 0:
+        return grid_nearest(colliders, rec, p, reach)
+    out = NearestFace()
+    out.found = 0
+    hit = wp.mesh_query_point_sign_normal(rec.mesh, p, reach)
+    if hit.result:
+        out.found = 1
+        out.face = hit.face
+        out.u = hit.u
+        out.v = hit.v
+        out.sign = hit.sign
+    return out
+
+
+@wp.func
+def mesh_surface(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float) -> Surface:
+    """The surface of mesh ``rec`` nearest to ``p`` within ``reach`` (m): its nearest face's
+    closest point (:func:`nearest_face`). Inside a face the normal is the face's (its winding
     outward) and the distance is along it; on an edge or a vertex (a collider's corner) the
     normal points from the closest point to ``p``, the side from the angle-weighted pseudo
-    normal (the face's again within 10 um, where that direction is float noise)."""
+    normal (on a terrain from the face's; the face's normal again within 10 um, where that
+    direction is float noise)."""
     out = Surface()
     out.found = 0
-    hit = wp.mesh_query_point_sign_normal(mesh, p, reach)
-    if not hit.result:
+    mesh = rec.mesh
+    hit = nearest_face(colliders, rec, p, reach)
+    if hit.found == 0:
         return out
     cp = wp.mesh_eval_position(mesh, hit.face, hit.u, hit.v)
     d = p - cp
@@ -396,14 +627,14 @@ def find_contact(colliders: Colliders, p0: wp.vec3, q0: wp.quat, p1: wp.vec3, q1
         point = wp.vec3(0.0)
         n = wp.vec3(0.0, 0.0, 1.0)
         c1 = float(0.0)
-        s1 = mesh_surface(mesh, p1, reach_end)
+        s1 = mesh_surface(colliders, rec, p1, reach_end)
         if s1.found != 0:
             c1 = s1.distance - outline_support(q1, s1.normal, half_size, outline)
         # the ray below: a face crossed in the step
         crossing = path_reaches(p1, s1, length)
         if s1.found != 0 and c1 <= 0.0:
             c0 = float(1.0)
-            s0 = mesh_surface(mesh, p0, reach)
+            s0 = mesh_surface(colliders, rec, p0, reach)
             if s0.found != 0:
                 c0 = s0.distance - outline_support(q0, s0.normal, half_size, outline)
             hit = 1
@@ -470,7 +701,7 @@ def clear_of_colliders(colliders: QueryColliders, p0: wp.vec3, q0: wp.quat, p1: 
         rec = meshes.meshes[k]
         if not mesh_near(meshes, rec, lo, hi, HEIGHT_CELLS_MAX):
             continue
-        s1 = mesh_surface(rec.mesh, p1, reach_end)
+        s1 = mesh_surface(meshes, rec, p1, reach_end)
         if s1.found == 0:
             continue
         if s1.distance - outline_support(q1, s1.normal, half_size, outline) <= 0.0:
@@ -614,7 +845,7 @@ def push_out_from(colliders: Colliders, p: wp.vec3, q: wp.quat, half_size: wp.ve
                 cx = float(1 - 2 * (j % 2))
                 cy = float(1 - 2 * (j // 2))
             x = out + ex * cx + ey * cy
-        e = mesh_surface(rec.mesh, x, reach)
+        e = mesh_surface(colliders, rec, x, reach)
         if e.found != 0:
             c = e.distance
             if j < 0:

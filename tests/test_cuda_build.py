@@ -105,9 +105,11 @@ def test_splices_ahead_kernels_compile_small_for_sm90():
 
 def test_shot_near_kernels_compile_small_for_sm90():
     """A shot's steps near a mesh (lightfall.kernels.motion.near_step) have a launch of their
-    own: its kernel, in still air and in wind, under "queue" and "ahead", holds under a third of
-    the rest's code and stays within the registers that size its launch (QUEUED_REGISTERS), well
-    below the rest's (more of its threads, each waiting on its BVH queries, on a multiprocessor)."""
+    own: its kernel, in still air and in wind, under "queue" and "ahead", holds under two fifths
+    of the rest's code and stays within the registers that size its launch (QUEUED_REGISTERS),
+    below the rest's (at least as many of its threads, each waiting on its queries, on a
+    multiprocessor; with a terrain's triangles by cell compiled in, two thirds of the threads
+    it held with the BVH's queries alone, each query a few loads instead of a descent)."""
     from lightfall.simulation.types import queued_launch
 
     wp.init()
@@ -115,6 +117,7 @@ def test_shot_near_kernels_compile_small_for_sm90():
     for part in ("near", "near_wind", "near_ahead", "near_ahead_wind"):
         near = build(LaunchOptions(split="queue"), 90, True, part)
         assert near["registers"] <= QUEUED_REGISTERS[part], (part, near)
-        assert 3 * near["code_bytes"] < rest["code_bytes"], (part, near, rest)
-        # (threads a multiprocessor holds: at least half again the rest's)
-        assert 2 * queued_launch(near["registers"], 256, 1)[1] >= 3 * queued_launch(rest["registers"], 256, 1)[1]
+        assert 5 * near["code_bytes"] < 2 * rest["code_bytes"], (part, near, rest)
+        # (threads a multiprocessor holds: at least the rest's, on fewer registers)
+        assert near["registers"] < rest["registers"]
+        assert queued_launch(near["registers"], 256, 1)[1] >= queued_launch(rest["registers"], 256, 1)[1]

@@ -1103,3 +1103,99 @@ def test_rest_push_out_split_over_calls_ends_where_one_call_does(device):
     world = whole[ell][:, None, :] + quat_rotate(np.repeat(q[ell][:, None, :], pts.shape[1], axis=1), pts)
     gap = world[..., 2] - heightfield_at(h, (-4.0, -4.0), 0.1, world[..., 0], world[..., 1])
     assert gap.min() > -1e-3, gap.min()
+
+
+def test_terrain_triangles_by_cell_find_the_bvhs_nearest_surface(device):
+    """A static terrain's nearest surface, found from its triangles by cell
+    (lightfall.kernels.landing.grid_nearest) instead of its BVH, is the BVH's: the same point,
+    normal and signed distance to the bit for nearly every point from 0.5 m below to 1 m above
+    the surface, within float32 rounding (1 um) for the rest (a point as near to two faces), and
+    a surface found exactly where the BVH finds one, at the reaches the kernels use and beyond,
+    on a height field on the grid's own spacing and on the same one turned by 30 degrees (its
+    triangles across cells)."""
+    from lightfall.kernels.landing import mesh_surface
+
+    @wp.kernel
+    def surface(colliders: Colliders, p: wp.array(dtype=wp.vec3), reach: float, found: wp.array(dtype=wp.int32),
+                out: wp.array(dtype=wp.vec4), normal: wp.array(dtype=wp.vec3)):
+        k = wp.tid()
+        s = mesh_surface(colliders, colliders.meshes[0], p[k], reach)
+        found[k] = s.found
+        out[k] = wp.vec4(s.point[0], s.point[1], s.point[2], s.distance)
+        normal[k] = s.normal
+
+    rng = np.random.default_rng(5)
+    n = 121
+    h = 0.3 * rng.normal(0.0, 1.0, (n, n)).cumsum(axis=0).cumsum(axis=1) / n + 0.03 * rng.normal(0.0, 1.0, (n, n))
+    v0, t = heightfield_triangles(h, (-6.0, -6.0), 0.1)
+    turn = np.radians(30.0)
+    rot = np.array([[np.cos(turn), -np.sin(turn), 0.0], [np.sin(turn), np.cos(turn), 0.0], [0.0, 0.0, 1.0]])
+    m = 6000
+    for v in (v0, v0 @ rot.T):
+        x = rng.uniform(-5.5, 5.5, (m, 2)) @ rot[:2, :2].T if v is not v0 else rng.uniform(-5.5, 5.5, (m, 2))
+        # the surface under each point (its nearest node), then from 0.5 m below to 1 m above it
+        local = x @ rot[:2, :2] if v is not v0 else x
+        ix = np.clip(np.rint((local[:, 0] + 6.0) / 0.1), 0, n - 1).astype(int)
+        iy = np.clip(np.rint((local[:, 1] + 6.0) / 0.1), 0, n - 1).astype(int)
+        p = np.column_stack([x, h[ix, iy] + rng.uniform(-0.5, 1.0, m)])
+        p_dev = wp.array(p, dtype=wp.vec3, device=device)
+        got = {}
+        for grid in (False, True):
+            cs = ColliderSet(use_triangle_grids=grid)
+            cs.add(v, t, device=device, terrain=True)
+            assert (cs.triangle_grids[0] is not None) == grid
+            view = cs.kernel_view(device)
+            for reach in (0.06, 0.3, 1.2):
+                found = wp.zeros(m, dtype=wp.int32, device=device)
+                out = wp.zeros(m, dtype=wp.vec4, device=device)
+                normal = wp.zeros(m, dtype=wp.vec3, device=device)
+                wp.launch(surface, dim=m, inputs=[view, p_dev, reach], outputs=[found, out, normal], device=device)
+                got[grid, reach] = (found.numpy(), out.numpy(), normal.numpy())
+        q = p.astype(np.float32).astype(np.float64)
+        for reach in (0.06, 0.3, 1.2):
+            (f0, o0, n0), (f1, o1, n1) = got[False, reach], got[True, reach]
+            assert np.array_equal(f0, f1), reach
+            hit = f0 == 1
+            assert hit.sum() > (0.05 if reach < 0.1 else 0.3) * m, (reach, hit.sum())
+            same = np.all(o0[hit] == o1[hit], axis=1) & np.all(n0[hit] == n1[hit], axis=1)
+            assert same.mean() > 0.95, (reach, same.mean())
+            # the rest: as near to another face within float32 rounding, on the same side
+            assert np.abs(o0[hit, 3] - o1[hit, 3]).max() < 1.0e-6, reach
+            near_bvh = np.linalg.norm(q[hit] - o0[hit, :3], axis=1)
+            near_grid = np.linalg.norm(q[hit] - o1[hit, :3], axis=1)
+            assert np.all(near_grid <= near_bvh + 1.0e-6), reach
+            assert np.all(np.sum(n0[hit] * n1[hit], axis=1) > 0.99), reach
+
+
+def test_triangle_grid_of_far_apart_triangles_and_a_sliver(device):
+    """A terrain of a few small triangles kilometres apart gets a grid of a few cells a triangle
+    (lightfall.shot.colliders.TRIANGLE_GRID_CELLS_PER_TRIANGLE), not one of its triangles' size
+    over the whole span; a sliver (which Warp's queries skip) is not listed; and the nearest
+    surface of each triangle is still found as the BVH finds it."""
+    from lightfall.kernels.landing import mesh_surface
+    from lightfall.shot.colliders import TRIANGLE_GRID_CELLS_PER_TRIANGLE, triangle_grid
+
+    v = np.array([[0, 0, 0], [0.5, 0, 0], [0, 0.5, 0],  # a small triangle here
+                  [3000, 2000, 1], [3000.5, 2000, 1], [3000, 2000.5, 1],  # one 3.6 km away
+                  [10, 10, 0], [11, 10, 0], [12, 10, 1.0e-9]], dtype=float)  # a sliver (collinear)
+    t = np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8]])
+    origin, cell, (nx, ny), starts, entries, corners, tie = triangle_grid(v, t)
+    assert nx * ny <= TRIANGLE_GRID_CELLS_PER_TRIANGLE * len(t) + nx + ny, (nx, ny)
+    assert sorted(set(entries[:, 0])) == [0, 1] and starts[-1] == len(entries)
+
+    @wp.kernel
+    def surface(colliders: Colliders, p: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec4)):
+        k = wp.tid()
+        s = mesh_surface(colliders, colliders.meshes[0], p[k], 0.3)
+        out[k] = wp.vec4(s.point[0], s.point[1], s.point[2], float(s.found))
+
+    p = wp.array([[0.1, 0.1, 0.05], [3000.1, 2000.1, 1.1], [3000.3, 2000.3, 0.9], [500.0, 500.0, 0.0]],
+                 dtype=wp.vec3, device=device)
+    got = []
+    for grid in (False, True):
+        cs = ColliderSet(use_triangle_grids=grid)
+        cs.add(v, t, device=device, terrain=True)
+        out = wp.zeros(4, dtype=wp.vec4, device=device)
+        wp.launch(surface, dim=4, inputs=[cs.kernel_view(device), p], outputs=[out], device=device)
+        got.append(out.numpy())
+    assert np.array_equal(got[0], got[1]) and list(got[1][:, 3]) == [1.0, 1.0, 1.0, 0.0], got

@@ -142,6 +142,12 @@ class ColliderSet:
     motions: list = field(default_factory=list)
     #: Per mesh its coarse height bound (:func:`height_grid`: cell size, heights), None when moving.
     height_grids: list = field(default_factory=list)
+    #: Per mesh its triangles by cell (:func:`triangle_grid`), a static terrain's; None: the
+    #: BVH's query (a moving mesh, any other mesh, or ``triangle_grids`` off).
+    triangle_grids: list = field(default_factory=list)
+    #: Whether a static terrain's nearest surface is found from its triangles by cell instead of
+    #: its BVH (lightfall.kernels.landing.grid_nearest: the same face and point; docs/design.md §13).
+    use_triangle_grids: bool = True
     #: How each ``wp.Mesh``'s BVH is built (``wp.Mesh(bvh_constructor=..., bvh_leaf_size=...)``;
     #: None: Warp's default for the device, "lbvh" on a GPU, "sah" on the CPU, and its leaf
     #: size, 4). The surface-area heuristic with two triangles a leaf on every device: on an
@@ -173,6 +179,8 @@ class ColliderSet:
         self.boxes.append((used.min(axis=0), used.max(axis=0)))
         # a moving mesh's points change every step: no height bound (it is queried wherever its box is)
         self.height_grids.append(None if motion is not None else height_grid(vertices, t, *self.boxes[-1]))
+        self.triangle_grids.append(triangle_grid(vertices, t) if terrain and motion is None
+                                   and self.use_triangle_grids else None)
         self.shadows.append(bool(shadows_wind))
         if terrain:
             self.floor = min(self.floor, float(np.min(np.asarray(vertices)[:, 2])))
@@ -186,10 +194,30 @@ class ColliderSet:
         records = []
         heights = []
         start = 0
-        for mesh, response, angle, (lo, hi), shadow, motion, grid in zip(
+        cells = [np.zeros(1, np.int32)]  # Colliders.grid (one entry where no mesh has one)
+        used = 1
+        corners = [np.zeros((1, 3), np.float32)]  # Colliders.corners
+        corners_used = 1
+        for mesh, response, angle, (lo, hi), shadow, motion, grid, tris in zip(
                 self.meshes, self.responses, self.friction_angles, self.boxes, self.shadows, self.motions,
-                self.height_grids):
+                self.height_grids, self.triangle_grids):
             r = MeshRecord()
+            r.grid_cells_x, r.grid_cells_y, r.grid_start, r.grid_entries, r.grid_corners = 0, 0, 0, 0, 0
+            if tris is not None:
+                origin, cell, (nx, ny), starts, entries, entry_corners, tie = tris
+                r.grid_origin = wp.vec2(float(origin[0]), float(origin[1]))
+                r.grid_tie = float(tie)
+                r.grid_inv_cell = float(1.0 / cell)
+                r.grid_cells_x, r.grid_cells_y = int(nx), int(ny)
+                r.grid_start = used
+                r.grid_entries = used + len(starts)
+                r.grid_corners = corners_used
+                cells += [starts.astype(np.int32), entries.reshape(-1).astype(np.int32)]
+                corners.append(entry_corners.reshape(-1, 3))
+                used = r.grid_entries + entries.size
+                corners_used += 3 * len(entries)
+                if used >= 2**31 or corners_used >= 2**31:
+                    raise ValueError("collider meshes: too many triangles to list by cell")
             r.height_origin = wp.vec2(float(lo[0]), float(lo[1]))
             r.height_cell, r.height_cells_x, r.height_cells_y, r.height_start, r.height_levels = 0.0, 1, 1, 0, 0
             if grid is not None:
@@ -211,7 +239,72 @@ class ColliderSet:
         c.floor = float(self.floor)
         c.heights = wp.array(np.concatenate(heights) if heights else np.zeros(1, np.float32), dtype=float,
                              device=device)
+        c.grid = wp.array(np.concatenate(cells), dtype=wp.int32, device=device)
+        c.corners = wp.array(np.concatenate(corners), dtype=wp.vec3, device=device)
         return c
+
+
+#: The most cells of a terrain's triangle grid a triangle (:func:`triangle_grid`).
+TRIANGLE_GRID_CELLS_PER_TRIANGLE = 4
+
+
+def triangle_grid(vertices, triangles):
+    """A static terrain's triangles by cell, built once (lightfall.kernels.landing.grid_nearest):
+    (origin (x, y) m, cell size m, (cells x, cells y), starts (cells + 1,) each cell's first
+    entry, entries (E, 3) int: each a triangle and the lowest cell x, y its box meets, cell after
+    cell, row by row in y, their corners (E, 3, 3) float32 m, as the wp.Mesh holds them, and the
+    tie distance m: a thousandth of the mean edge, as ``wp.Mesh``'s queries take it). A cell is
+    about a triangle's box, a whole number of them over the mesh's longer side; a box [lo, hi)
+    is listed in each cell it meets (a height field's triangle on the grid's own spacing in
+    one)."""
+    v32 = np.ascontiguousarray(vertices, dtype=np.float32)
+    v = v32.astype(np.float64)
+    t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
+    a, b, c = v32[t[:, 0]], v32[t[:, 1]], v32[t[:, 2]]  # float32, as the wp.Mesh holds them
+    e0, e1, e2 = b - a, c - a, c - b
+
+    def dot(x):
+        return x[:, 0] * x[:, 0] + x[:, 1] * x[:, 1] + x[:, 2] * x[:, 2]
+
+    def norm(x):
+        return np.sqrt(dot(x))
+
+    # slivers, which wp.Mesh's queries skip, are not listed (their test, in float32)
+    kept = norm(np.cross(e0, e1)) / (dot(e0) + dot(e1) + dot(e2)) >= np.float32(1.0e-6)
+    lo = np.minimum(np.minimum(a[:, :2], b[:, :2]), c[:, :2]).astype(np.float64)
+    hi = np.maximum(np.maximum(a[:, :2], b[:, :2]), c[:, :2]).astype(np.float64)
+    origin = v[:, :2].min(axis=0)
+    extent = max(float((v[:, :2].max(axis=0) - origin).max()), 1.0e-6)
+    # cells of about a triangle's box, a whole number of them over the mesh's longer side (a
+    # height field's lines on the cells' bounds)
+    cell = extent / max(round(extent / max(float(np.mean(hi - lo)), 1.0e-6)), 1)
+    # at most TRIANGLE_GRID_CELLS_PER_TRIANGLE cells a triangle (a few small triangles far apart:
+    # larger cells, not an endless grid)
+    span = np.maximum(v[:, :2].max(axis=0) - origin, 1.0e-6)
+    most = TRIANGLE_GRID_CELLS_PER_TRIANGLE * max(len(t), 1)
+    if float(np.prod(np.ceil(span / cell))) > most:
+        cell = float(np.sqrt(np.prod(span) / most))
+        cell = max(cell, float(span.max()) / most)
+    n = np.maximum(np.ceil((v[:, :2].max(axis=0) - origin) / cell - 1.0e-9).astype(np.int64), 1)
+    # within 0.1 mm (or a ten-thousandth of a cell) of a cell's bound a box is taken to stop there
+    # (float32 corners on the grid's lines): lightfall.kernels.landing.GRID_MARGIN (1 mm) widens
+    # every search by more
+    slack = min(1.0e-4, 1.0e-4 / cell)
+    c0 = np.clip(np.floor((lo - origin) / cell + slack).astype(np.int64), 0, n - 1)
+    c1 = np.clip(np.maximum(np.ceil((hi - origin) / cell - slack).astype(np.int64) - 1, c0), 0, n - 1)
+    wx, wy = c1[:, 0] - c0[:, 0] + 1, c1[:, 1] - c0[:, 1] + 1
+    count = np.where(kept, wx * wy, 0)
+    tri = np.repeat(np.arange(len(t)), count)
+    k = np.arange(len(tri)) - np.repeat(np.cumsum(count) - count, count)
+    cells = (c0[tri, 1] + k // wx[tri]) * n[0] + c0[tri, 0] + k % wx[tri]
+    order = np.argsort(cells, kind="stable")
+    starts = np.concatenate([[0], np.cumsum(np.bincount(cells, minlength=int(n[0] * n[1])))])
+    # faces as near as a thousandth of the mean edge are equally near (as wp.Mesh's queries)
+    tie = 1.0e-3 * float(norm(e0).sum(dtype=np.float64) + norm(e1).sum(dtype=np.float64)
+                         + norm(e2).sum(dtype=np.float64)) / (3 * max(len(t), 1))
+    ids = tri[order]
+    entries = np.column_stack([ids, c0[ids]])
+    return origin, cell, (int(n[0]), int(n[1])), starts, entries, np.stack([a[ids], b[ids], c[ids]], axis=1), tie
 
 
 #: Cells along the longer side of a mesh's height grid per square root of its triangles (at
