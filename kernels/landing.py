@@ -350,12 +350,39 @@ def grid_triangle(colliders: Colliders, rec: MeshRecord, cells: wp.vec4i, cx: in
 
 
 @wp.func
+def face_weight(a: wp.vec3, b: wp.vec3, c: wp.vec3, q: wp.vec3, tie_sq: float) -> float:
+    """Face a, b, c's share of the normal at its point ``q`` (``mesh_query_point_sign_normal``'s
+    weights): its angle at a vertex within sqrt(tie_sq) (m) of q, pi on an edge, 2 pi inside."""
+    e0 = b - a
+    e1 = c - a
+    e2 = c - b
+    qa = q - a
+    qb = q - b
+    qa_sq = wp.length_sq(qa)
+    qb_sq = wp.length_sq(qb)
+    if qa_sq < tie_sq:
+        return wp.acos(wp.dot(wp.normalize(e0), wp.normalize(e1)))
+    if qb_sq < tie_sq:
+        return wp.acos(wp.dot(wp.normalize(e2), wp.normalize(-e0)))
+    if wp.length_sq(q - c) < tie_sq:
+        return wp.acos(wp.dot(wp.normalize(-e1), wp.normalize(-e2)))
+    e0_sq = wp.dot(e0, e0)
+    e1_sq = wp.dot(e1, e1)
+    e2_sq = wp.dot(e2, e2)
+    e0qa = wp.dot(e0, qa)
+    e2qb = wp.dot(e2, qb)
+    e1qa = wp.dot(e1, qa)
+    if (qa_sq * e0_sq - e0qa * e0qa < tie_sq * e0_sq or qb_sq * e2_sq - e2qb * e2qb < tie_sq * e2_sq
+            or qa_sq * e1_sq - e1qa * e1qa < tie_sq * e1_sq):
+        return wp.pi
+    return 2.0 * wp.pi
+
+
+@wp.func
 def grid_feature_normal(colliders: Colliders, rec: MeshRecord, cells: wp.vec4i, p: wp.vec3, within: float) -> wp.vec3:
     """The angle-weighted normal of the faces of terrain ``rec`` nearer to ``p`` than ``within``
-    (m; the nearest one's edge or vertex), each face's unit normal by its angle at a vertex, pi
-    at an edge, 2 pi inside it (``mesh_query_point_sign_normal``'s weights)."""
-    tie = rec.grid_tie
-    tie_sq = tie * tie
+    (m; the nearest one's edge or vertex), each face's unit normal by :func:`face_weight`."""
+    tie_sq = rec.grid_tie * rec.grid_tie
     normals = wp.vec3(0.0)
     for cy in range(cells[2], cells[3] + 1):
         row = rec.grid_start + cy * rec.grid_cells_x
@@ -367,36 +394,11 @@ def grid_feature_normal(colliders: Colliders, rec: MeshRecord, cells: wp.vec4i, 
                 a = colliders.corners[rec.grid_corners + 3 * e + 0]
                 b = colliders.corners[rec.grid_corners + 3 * e + 1]
                 c = colliders.corners[rec.grid_corners + 3 * e + 2]
-                e0 = b - a
-                e1 = c - a
-                e2 = c - b
-                normal = wp.cross(e0, e1)
-                e0_sq = wp.dot(e0, e0)
-                e1_sq = wp.dot(e1, e1)
-                e2_sq = wp.dot(e2, e2)
                 uv = closest_on_triangle(a, b, c, p)
                 q = uv[0] * a + uv[1] * b + (1.0 - uv[0] - uv[1]) * c
                 if wp.sqrt(wp.length_sq(q - p)) >= within:
                     continue
-                weight = 2.0 * wp.pi
-                qa = q - a
-                qb = q - b
-                qa_sq = wp.length_sq(qa)
-                qb_sq = wp.length_sq(qb)
-                if qa_sq < tie_sq:
-                    weight = wp.acos(wp.dot(wp.normalize(e0), wp.normalize(e1)))
-                elif qb_sq < tie_sq:
-                    weight = wp.acos(wp.dot(wp.normalize(e2), wp.normalize(-e0)))
-                elif wp.length_sq(q - c) < tie_sq:
-                    weight = wp.acos(wp.dot(wp.normalize(-e1), wp.normalize(-e2)))
-                else:
-                    e0qa = wp.dot(e0, qa)
-                    e2qb = wp.dot(e2, qb)
-                    e1qa = wp.dot(e1, qa)
-                    if (qa_sq * e0_sq - e0qa * e0qa < tie_sq * e0_sq or qb_sq * e2_sq - e2qb * e2qb < tie_sq * e2_sq
-                            or qa_sq * e1_sq - e1qa * e1qa < tie_sq * e1_sq):
-                        weight = wp.pi
-                normals = normals + weight * wp.normalize(normal)
+                normals = normals + face_weight(a, b, c, q, tie_sq) * wp.normalize(wp.cross(b - a, c - a))
     return normals
 
 
