@@ -325,7 +325,36 @@ def closest_on_triangle(a: wp.vec3, b: wp.vec3, c: wp.vec3, p: wp.vec3) -> wp.ve
 
 @wp.func
 def grid_cell(x: float, origin: float, inv_cell: float, n: int) -> int:
-    return wp.clamp(int(wp.floor((x - origin) * inv_cell)), 0, n - 1)
+    """The cell 0 .. n - 1 of a grid's row holding ``x`` (m), clamped (in float, as
+    :func:`clears_mesh`'s: a point far off the grid stays a valid index)."""
+    return int(wp.clamp(wp.floor((x - origin) * inv_cell), 0.0, float(n - 1)))
+
+
+@wp.struct
+class Triangle:
+    """A triangle's corners (m)."""
+
+    a: wp.vec3
+    b: wp.vec3
+    c: wp.vec3
+
+
+@wp.func
+def grid_entry(colliders: Colliders, rec: MeshRecord, e: int) -> Triangle:
+    """The corners of terrain ``rec``'s entry ``e`` (Colliders.corners)."""
+    k = rec.grid_corners + 3 * e
+    t = Triangle()
+    t.a = colliders.corners[k + 0]
+    t.b = colliders.corners[k + 1]
+    t.c = colliders.corners[k + 2]
+    return t
+
+
+@wp.func
+def triangle_point(t: Triangle, uv: wp.vec2) -> wp.vec3:
+    """The point of barycentric weights ``uv`` (of a, of b) of triangle ``t``, in the order Warp's
+    mesh queries evaluate it."""
+    return uv[0] * t.a + uv[1] * t.b + (1.0 - uv[0] - uv[1]) * t.c
 
 
 @wp.func
@@ -391,14 +420,11 @@ def grid_feature_normal(colliders: Colliders, rec: MeshRecord, cells: wp.vec4i, 
                 t = grid_triangle(colliders, rec, cells, cx, cy, e)
                 if t < 0:
                     continue
-                a = colliders.corners[rec.grid_corners + 3 * e + 0]
-                b = colliders.corners[rec.grid_corners + 3 * e + 1]
-                c = colliders.corners[rec.grid_corners + 3 * e + 2]
-                uv = closest_on_triangle(a, b, c, p)
-                q = uv[0] * a + uv[1] * b + (1.0 - uv[0] - uv[1]) * c
+                f = grid_entry(colliders, rec, e)
+                q = triangle_point(f, closest_on_triangle(f.a, f.b, f.c, p))
                 if wp.sqrt(wp.length_sq(q - p)) >= within:
                     continue
-                normals = normals + face_weight(a, b, c, q, tie_sq) * wp.normalize(wp.cross(b - a, c - a))
+                normals = normals + face_weight(f.a, f.b, f.c, q, tie_sq) * wp.normalize(wp.cross(f.b - f.a, f.c - f.a))
     return normals
 
 
@@ -425,29 +451,23 @@ def grid_nearest(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float
                 t = grid_triangle(colliders, rec, cells, cx, cy, e)
                 if t < 0:
                     continue
-                a = colliders.corners[rec.grid_corners + 3 * e + 0]
-                b = colliders.corners[rec.grid_corners + 3 * e + 1]
-                c = colliders.corners[rec.grid_corners + 3 * e + 2]
-                uv = closest_on_triangle(a, b, c, p)
-                q = uv[0] * a + uv[1] * b + (1.0 - uv[0] - uv[1]) * c
-                dist = wp.sqrt(wp.length_sq(q - p))
+                f = grid_entry(colliders, rec, e)
+                dist = wp.sqrt(wp.length_sq(triangle_point(f, closest_on_triangle(f.a, f.b, f.c, p)) - p))
                 if dist < best:
                     best = dist
                     face = t
                     entry = e
     if face < 0:
         return out
-    a = colliders.corners[rec.grid_corners + 3 * entry + 0]
-    b = colliders.corners[rec.grid_corners + 3 * entry + 1]
-    c = colliders.corners[rec.grid_corners + 3 * entry + 2]
-    uv = closest_on_triangle(a, b, c, p)
+    f = grid_entry(colliders, rec, entry)
+    uv = closest_on_triangle(f.a, f.b, f.c, p)
     w = 1.0 - uv[0] - uv[1]
     out.found = 1
     out.face = face
-    out.u = 1.0 - uv[1] - w
+    out.u = 1.0 - uv[1] - w  # (Warp's weights, from v and w)
     out.v = uv[1]
-    cp = a * out.u + b * out.v + c * w
-    normals = wp.cross(b - a, c - a)
+    cp = f.a * out.u + f.b * out.v + f.c * w
+    normals = wp.cross(f.b - f.a, f.c - f.a)
     if out.u < 1.0e-4 or out.v < 1.0e-4 or w < 1.0e-4:
         normals = grid_feature_normal(colliders, rec, cells, p, best + rec.grid_tie)
     out.sign = -1.0

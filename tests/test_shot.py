@@ -11,7 +11,8 @@ import warp as wp
 
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags
-from lightfall.kernels.landing import HEIGHT_CELLS_COMMON, HEIGHT_CELLS_MAX, Colliders, Outline, Response, clears_mesh
+from lightfall.kernels.landing import (HEIGHT_CELLS_COMMON, HEIGHT_CELLS_MAX, Colliders, Outline, Response, clears_mesh,
+                                      mesh_surface)
 from lightfall.physics.primitives import MotionParams
 from lightfall.shot.colliders import ColliderSet, height_grid, heightfield_triangles
 from lightfall.simulation.simulator import Simulator, build_model
@@ -1105,6 +1106,29 @@ def test_rest_push_out_split_over_calls_ends_where_one_call_does(device):
     assert gap.min() > -1e-3, gap.min()
 
 
+@wp.kernel
+def _mesh_surfaces(colliders: Colliders, p: wp.array(dtype=wp.vec3), reach: float, found: wp.array(dtype=wp.int32),
+                   out: wp.array(dtype=wp.vec4), normal: wp.array(dtype=wp.vec3)):
+    """lightfall.kernels.landing.mesh_surface of the first mesh at each point: found, the point
+    and signed distance, the normal."""
+    k = wp.tid()
+    s = mesh_surface(colliders, colliders.meshes[0], p[k], reach)
+    found[k] = s.found
+    out[k] = wp.vec4(s.point[0], s.point[1], s.point[2], s.distance)
+    normal[k] = s.normal
+
+
+def mesh_surfaces(cs: ColliderSet, p, reach: float, device):
+    """(found, point and signed distance, normal) of :func:`_mesh_surfaces` on the host."""
+    m = len(p)
+    found = wp.zeros(m, dtype=wp.int32, device=device)
+    out = wp.zeros(m, dtype=wp.vec4, device=device)
+    normal = wp.zeros(m, dtype=wp.vec3, device=device)
+    wp.launch(_mesh_surfaces, dim=m, inputs=[cs.kernel_view(device), wp.array(p, dtype=wp.vec3, device=device), reach],
+              outputs=[found, out, normal], device=device)
+    return found.numpy(), out.numpy(), normal.numpy()
+
+
 def test_terrain_triangles_by_cell_find_the_bvhs_nearest_surface(device):
     """A static terrain's nearest surface, found from its triangles by cell
     (lightfall.kernels.landing.grid_nearest) instead of its BVH, is the BVH's: the same point,
@@ -1113,17 +1137,6 @@ def test_terrain_triangles_by_cell_find_the_bvhs_nearest_surface(device):
     a surface found exactly where the BVH finds one, at the reaches the kernels use and beyond,
     on a height field on the grid's own spacing and on the same one turned by 30 degrees (its
     triangles across cells)."""
-    from lightfall.kernels.landing import mesh_surface
-
-    @wp.kernel
-    def surface(colliders: Colliders, p: wp.array(dtype=wp.vec3), reach: float, found: wp.array(dtype=wp.int32),
-                out: wp.array(dtype=wp.vec4), normal: wp.array(dtype=wp.vec3)):
-        k = wp.tid()
-        s = mesh_surface(colliders, colliders.meshes[0], p[k], reach)
-        found[k] = s.found
-        out[k] = wp.vec4(s.point[0], s.point[1], s.point[2], s.distance)
-        normal[k] = s.normal
-
     rng = np.random.default_rng(5)
     n = 121
     h = 0.3 * rng.normal(0.0, 1.0, (n, n)).cumsum(axis=0).cumsum(axis=1) / n + 0.03 * rng.normal(0.0, 1.0, (n, n))
@@ -1138,19 +1151,13 @@ def test_terrain_triangles_by_cell_find_the_bvhs_nearest_surface(device):
         ix = np.clip(np.rint((local[:, 0] + 6.0) / 0.1), 0, n - 1).astype(int)
         iy = np.clip(np.rint((local[:, 1] + 6.0) / 0.1), 0, n - 1).astype(int)
         p = np.column_stack([x, h[ix, iy] + rng.uniform(-0.5, 1.0, m)])
-        p_dev = wp.array(p, dtype=wp.vec3, device=device)
         got = {}
         for grid in (False, True):
             cs = ColliderSet(use_triangle_grids=grid)
             cs.add(v, t, device=device, terrain=True)
             assert (cs.triangle_grids[0] is not None) == grid
-            view = cs.kernel_view(device)
             for reach in (0.06, 0.3, 1.2):
-                found = wp.zeros(m, dtype=wp.int32, device=device)
-                out = wp.zeros(m, dtype=wp.vec4, device=device)
-                normal = wp.zeros(m, dtype=wp.vec3, device=device)
-                wp.launch(surface, dim=m, inputs=[view, p_dev, reach], outputs=[found, out, normal], device=device)
-                got[grid, reach] = (found.numpy(), out.numpy(), normal.numpy())
+                got[grid, reach] = mesh_surfaces(cs, p, reach, device)
         q = p.astype(np.float32).astype(np.float64)
         for reach in (0.06, 0.3, 1.2):
             (f0, o0, n0), (f1, o1, n1) = got[False, reach], got[True, reach]
@@ -1172,7 +1179,6 @@ def test_triangle_grid_of_far_apart_triangles_and_a_sliver(device):
     (lightfall.shot.colliders.TRIANGLE_GRID_CELLS_PER_TRIANGLE), not one of its triangles' size
     over the whole span; a sliver (which Warp's queries skip) is not listed; and the nearest
     surface of each triangle is still found as the BVH finds it."""
-    from lightfall.kernels.landing import mesh_surface
     from lightfall.shot.colliders import TRIANGLE_GRID_CELLS_PER_TRIANGLE, triangle_grid
 
     v = np.array([[0, 0, 0], [0.5, 0, 0], [0, 0.5, 0],  # a small triangle here
@@ -1183,19 +1189,11 @@ def test_triangle_grid_of_far_apart_triangles_and_a_sliver(device):
     assert nx * ny <= TRIANGLE_GRID_CELLS_PER_TRIANGLE * len(t) + nx + ny, (nx, ny)
     assert sorted(set(entries[:, 0])) == [0, 1] and starts[-1] == len(entries)
 
-    @wp.kernel
-    def surface(colliders: Colliders, p: wp.array(dtype=wp.vec3), out: wp.array(dtype=wp.vec4)):
-        k = wp.tid()
-        s = mesh_surface(colliders, colliders.meshes[0], p[k], 0.3)
-        out[k] = wp.vec4(s.point[0], s.point[1], s.point[2], float(s.found))
-
-    p = wp.array([[0.1, 0.1, 0.05], [3000.1, 2000.1, 1.1], [3000.3, 2000.3, 0.9], [500.0, 500.0, 0.0]],
-                 dtype=wp.vec3, device=device)
+    p = np.array([[0.1, 0.1, 0.05], [3000.1, 2000.1, 1.1], [3000.3, 2000.3, 0.9], [500.0, 500.0, 0.0]])
     got = []
     for grid in (False, True):
         cs = ColliderSet(use_triangle_grids=grid)
         cs.add(v, t, device=device, terrain=True)
-        out = wp.zeros(4, dtype=wp.vec4, device=device)
-        wp.launch(surface, dim=4, inputs=[cs.kernel_view(device), p], outputs=[out], device=device)
-        got.append(out.numpy())
+        found, out, _ = mesh_surfaces(cs, p, 0.3, device)
+        got.append(np.column_stack([out[:, :3], found]))
     assert np.array_equal(got[0], got[1]) and list(got[1][:, 3]) == [1.0, 1.0, 1.0, 0.0], got

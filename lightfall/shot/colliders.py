@@ -274,18 +274,17 @@ def triangle_grid(vertices, triangles):
     lo = np.minimum(np.minimum(a[:, :2], b[:, :2]), c[:, :2]).astype(np.float64)
     hi = np.maximum(np.maximum(a[:, :2], b[:, :2]), c[:, :2]).astype(np.float64)
     origin = v[:, :2].min(axis=0)
-    extent = max(float((v[:, :2].max(axis=0) - origin).max()), 1.0e-6)
+    span = np.maximum(v[:, :2].max(axis=0) - origin, 1.0e-6)  # m: the mesh's x, y extents
+    extent = float(span.max())
     # cells of about a triangle's box, a whole number of them over the mesh's longer side (a
     # height field's lines on the cells' bounds)
     cell = extent / max(round(extent / max(float(np.mean(hi - lo)), 1.0e-6)), 1)
     # at most TRIANGLE_GRID_CELLS_PER_TRIANGLE cells a triangle (a few small triangles far apart:
     # larger cells, not an endless grid)
-    span = np.maximum(v[:, :2].max(axis=0) - origin, 1.0e-6)
     most = TRIANGLE_GRID_CELLS_PER_TRIANGLE * max(len(t), 1)
     if float(np.prod(np.ceil(span / cell))) > most:
-        cell = float(np.sqrt(np.prod(span) / most))
-        cell = max(cell, float(span.max()) / most)
-    n = np.maximum(np.ceil((v[:, :2].max(axis=0) - origin) / cell - 1.0e-9).astype(np.int64), 1)
+        cell = max(float(np.sqrt(np.prod(span) / most)), extent / most)
+    n = np.maximum(np.ceil(span / cell - 1.0e-9).astype(np.int64), 1)
     # within 0.1 mm (or a ten-thousandth of a cell) of a cell's bound a box is taken to stop there
     # (float32 corners on the grid's lines): lightfall.kernels.landing.GRID_MARGIN (1 mm) widens
     # every search by more
