@@ -106,6 +106,8 @@ def summary(got: dict) -> list[str]:
         flat = rates.get("flat")
         cases = ", ".join(f"{k} {v:.3g} ({v / flat:.3f})" if flat else f"{k} {v:.3g}" for k, v in rates.items())
         which = f" (baseline {line['baseline']})" if line.get("baseline") else ""
+        if line.get("triangle_grid", "on") != "on":
+            which += f" (triangle grid {line['triangle_grid']})"
         out.append(f"shot split {line.get('split')}{which}: {cases}")
     for run in got["runs"]:
         out.append(f"end to end: {run.get('frames')} frames, {run.get('writers')} writer(s): wall {run.get('wall_s', 0):.2f} s, "
@@ -140,6 +142,8 @@ def write(got: dict, out: Path, suffix: str = "") -> list[Path]:
             put(f"{stem}.md", got["bench_md"])
     for line in got["shot"]:
         name = f"{stem}-shot-{line.get('split', 'default')}"
+        if line.get("triangle_grid", "on") != "on":
+            name += f"-grid-{line['triangle_grid']}"
         if line.get("baseline"):
             name += f"-baseline-{line['baseline']}"
         put(f"{name}.json", json.dumps(line, indent=1))

@@ -101,11 +101,13 @@ KINDS = ("sign", "nosign", "grid")
 
 
 def run(device="cpu", triangles=(100_000, 1_000_000), n_values=(8_192,), chains=(1, 4), kinds=KINDS,
-        reach: float = 0.06, repeat: int = 5) -> list[dict]:
-    """One row per (triangles, n, chain, kind): seconds a query in the chain (the launch's time
+        reaches=(0.06,), repeat: int = 5) -> list[dict]:
+    """One row per (triangles, n, reach, chain, kind): seconds a query in the chain (the launch's time
     over ``chain``, median of ``repeat``) and queries a second; and a (triangles, n) the grid's
     agreement with the BVH (the share of start points with the same nearest face, the largest
-    distance between the two nearest points)."""
+    distance between the two nearest points). ``reaches`` (m): how far each query looks (a
+    step's query_reach: the outline's a + b or its travel; rows of a reach other than 6 cm
+    carry it in their name, ``.r0.3``)."""
     from benchmarks.shot import terrain
     from lightfall.shot.colliders import ColliderSet
 
@@ -127,48 +129,49 @@ def run(device="cpu", triangles=(100_000, 1_000_000), n_values=(8_192,), chains=
             start = wp.zeros(n, dtype=wp.vec3, device=device)
             out = wp.zeros(n, dtype=wp.vec3, device=device)
             wp.launch(_surface_below, dim=n, inputs=[mesh.id, xy_d], outputs=[start], device=device)
-            same = wp.zeros(n, dtype=wp.int32, device=device)
-            apart = wp.zeros(n, dtype=float, device=device)
-            side = wp.zeros(n, dtype=wp.int32, device=device)
-            wp.launch(_agreement, dim=n, inputs=[bvh, grid, start, float(reach)], outputs=[same, apart, side],
-                      device=device)
-            base = f"terrain_query.t{tri}.n{n}"
-            share = float(same.numpy().mean())
-            rows.append({"name": f"{base}.grid_same_face", "metric": "share", "value": share, "min": share,
-                         "median": share, "max": share,
-                         "notes": "start points whose nearest face the grid and the BVH agree on"})
-            sides = float(side.numpy().mean())
-            rows.append({"name": f"{base}.grid_same_side", "metric": "share", "value": sides, "min": sides,
-                         "median": sides, "max": sides,
-                         "notes": "start points on the side of the grid's face that the BVH's signed query gives"})
-            worst = float(apart.numpy().max())
-            rows.append({"name": f"{base}.grid_apart", "metric": "m", "value": worst, "min": worst, "median": worst,
-                         "max": worst, "notes": "the largest distance between the grid's and the BVH's nearest point"})
-            for chain in chains:
-                for kind in kinds:
-                    args = [bvh, grid, start, float(reach), int(chain), KINDS.index(kind)]
-                    wp.launch(_query_chain, dim=n, inputs=args, outputs=[out], device=device)  # built, warm
-                    times = []
-                    for _ in range(repeat):
-                        wp.synchronize_device(device)
-                        if device.is_cuda:
-                            wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
-                        t0 = time.perf_counter()
-                        wp.launch(_query_chain, dim=n, inputs=args, outputs=[out], device=device)
-                        wp.synchronize_device(device)
-                        elapsed = time.perf_counter() - t0
-                        if device.is_cuda:
-                            elapsed = sum(r.elapsed for r in wp.timing_end()) * 1e-3
-                        times.append(elapsed / chain)
-                    times.sort()
-                    name = f"{base}.chain{chain}.{kind}"
-                    mid = times[len(times) // 2]
-                    rows.append({"name": name, "metric": "s", "value": mid, "min": times[0], "median": mid,
-                                 "max": times[-1], "triangles": int(colliders.triangle_counts[0]), "n": n,
-                                 "chain": chain, "reach_m": reach,
-                                 "notes": "a query's share of a launch of n threads making chain queries each"})
-                    rows.append({"name": name, "metric": "queries_per_s", "value": n / mid,
-                                 "min": n / times[-1], "median": n / mid, "max": n / times[0]})
+            for reach in reaches:
+                same = wp.zeros(n, dtype=wp.int32, device=device)
+                apart = wp.zeros(n, dtype=float, device=device)
+                side = wp.zeros(n, dtype=wp.int32, device=device)
+                wp.launch(_agreement, dim=n, inputs=[bvh, grid, start, float(reach)], outputs=[same, apart, side],
+                          device=device)
+                base = f"terrain_query.t{tri}.n{n}" + ("" if reach == 0.06 else f".r{reach:g}")
+                share = float(same.numpy().mean())
+                rows.append({"name": f"{base}.grid_same_face", "metric": "share", "value": share, "min": share,
+                             "median": share, "max": share,
+                             "notes": "start points whose nearest face the grid and the BVH agree on"})
+                sides = float(side.numpy().mean())
+                rows.append({"name": f"{base}.grid_same_side", "metric": "share", "value": sides, "min": sides,
+                             "median": sides, "max": sides,
+                             "notes": "start points on the side of the grid's face that the BVH's signed query gives"})
+                worst = float(apart.numpy().max())
+                rows.append({"name": f"{base}.grid_apart", "metric": "m", "value": worst, "min": worst, "median": worst,
+                             "max": worst, "notes": "the largest distance between the grid's and the BVH's nearest point"})
+                for chain in chains:
+                    for kind in kinds:
+                        args = [bvh, grid, start, float(reach), int(chain), KINDS.index(kind)]
+                        wp.launch(_query_chain, dim=n, inputs=args, outputs=[out], device=device)  # built, warm
+                        times = []
+                        for _ in range(repeat):
+                            wp.synchronize_device(device)
+                            if device.is_cuda:
+                                wp.timing_begin(cuda_filter=wp.TIMING_KERNEL)
+                            t0 = time.perf_counter()
+                            wp.launch(_query_chain, dim=n, inputs=args, outputs=[out], device=device)
+                            wp.synchronize_device(device)
+                            elapsed = time.perf_counter() - t0
+                            if device.is_cuda:
+                                elapsed = sum(r.elapsed for r in wp.timing_end()) * 1e-3
+                            times.append(elapsed / chain)
+                        times.sort()
+                        name = f"{base}.chain{chain}.{kind}"
+                        mid = times[len(times) // 2]
+                        rows.append({"name": name, "metric": "s", "value": mid, "min": times[0], "median": mid,
+                                     "max": times[-1], "triangles": int(colliders.triangle_counts[0]), "n": n,
+                                     "chain": chain, "reach_m": reach,
+                                     "notes": "a query's share of a launch of n threads making chain queries each"})
+                        rows.append({"name": name, "metric": "queries_per_s", "value": n / mid,
+                                     "min": n / times[-1], "median": n / mid, "max": n / times[0]})
     return rows
 
 
@@ -178,10 +181,12 @@ def main(argv=None) -> int:
     ap.add_argument("--triangles", type=int, nargs="+", default=[100_000, 1_000_000])
     ap.add_argument("--n", type=int, nargs="+", default=[8_192])
     ap.add_argument("--chains", type=int, nargs="+", default=[1, 4])
+    ap.add_argument("--reaches", type=float, nargs="+", default=[0.06], help="m")
     ap.add_argument("--repeat", type=int, default=5)
     args = ap.parse_args(argv)
     wp.config.quiet = True
-    for r in run(args.device, tuple(args.triangles), tuple(args.n), tuple(args.chains), repeat=args.repeat):
+    for r in run(args.device, tuple(args.triangles), tuple(args.n), tuple(args.chains), reaches=tuple(args.reaches),
+                 repeat=args.repeat):
         print(f"{r['name']:<50} {r['median']:.4g} {r['metric']}")
     return 0
 

@@ -429,10 +429,27 @@ def grid_feature_normal(colliders: Colliders, rec: MeshRecord, cells: wp.vec4i, 
 
 
 @wp.func
+def grid_bound(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float) -> float:
+    """How far (m) from ``p`` the nearest face of terrain ``rec`` lies at most: the nearest of
+    the triangles listed in p's own cell, ``reach`` where none is nearer. The search for the
+    nearest face then spans the cells within this much (a point on or near a height field:
+    one to four cells, not the reach's)."""
+    cx = grid_cell(p[0], rec.grid_origin[0], rec.grid_inv_cell, rec.grid_cells_x)
+    cy = grid_cell(p[1], rec.grid_origin[1], rec.grid_inv_cell, rec.grid_cells_y)
+    cell = rec.grid_start + cy * rec.grid_cells_x + cx
+    best = reach
+    for e in range(colliders.grid[cell], colliders.grid[cell + 1]):
+        f = grid_entry(colliders, rec, e)
+        best = wp.min(best, wp.sqrt(wp.length_sq(triangle_point(f, closest_on_triangle(f.a, f.b, f.c, p)) - p)))
+    return best
+
+
+@wp.func
 def grid_nearest(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float) -> NearestFace:
     """The face of terrain ``rec`` nearest to ``p`` within ``reach`` (m), found from its
-    triangles by cell (the cells the square of half side ``reach`` about p meets, each
-    triangle once) instead of by a BVH descent, in ``mesh_query_point_sign_normal``'s own steps:
+    triangles by cell (the cells that the square about p meets whose half side is the nearest
+    face's bound, :func:`grid_bound`, at most ``reach``; each triangle once) instead of by a BVH
+    descent, in ``mesh_query_point_sign_normal``'s own steps:
     the same face and weights (slivers, which Warp's queries skip, are not listed; the first of
     equally near faces); the side from the face's normal where the nearest point lies inside it,
     else (an edge, a vertex) from the angle-weighted normal of the faces as near within
@@ -440,7 +457,8 @@ def grid_nearest(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float
     dependent loads, a BVH's some twenty (docs/design.md §13)."""
     out = NearestFace()
     out.found = 0
-    cells = grid_range(rec, p, reach)
+    # the cells within the nearest face's bound (and the tie distance: the edge pass's faces)
+    cells = grid_range(rec, p, wp.min(reach, grid_bound(colliders, rec, p, reach) + rec.grid_tie))
     best = reach
     face = int(-1)
     entry = int(0)
