@@ -49,9 +49,9 @@ def main(argv=None) -> int:
     ap.add_argument("--overlap", type=int, default=1,
                     help="body ranges whose splices run beside the range before's step (LaunchOptions.overlap)")
     ap.add_argument("--bvh", default=None, help="the terrain's BVH, CONSTRUCTOR[:LEAF] (benchmarks.shot --bvh)")
-    ap.add_argument("--triangle-grid", choices=("on", "off"), default="on",
-                    help="the terrain's nearest surface from its triangles by cell (ColliderSet.use_triangle_grids), "
-                         "or off: its BVH's query, the kernels built without the grid's code")
+    ap.add_argument("--triangle-grid", choices=("on", "off"), default="off",
+                    help="on: the terrain's nearest surface from its triangles by cell (ColliderSet.use_triangle_grids, "
+                         "the kernels built with landing.TRIANGLE_GRIDS); off (the default, as users get it): its BVH's")
     ap.add_argument("--outline-points", choices=("on", "off"), default="on",
                     help="off: a settle's rest pose pushed out by its reference point only (a diagnostic)")
     args = ap.parse_args(argv)

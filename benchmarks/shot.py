@@ -61,14 +61,17 @@ def bvh_options(spec: str | None) -> dict:
 
 
 def triangle_grids(setting: str) -> dict:
-    """``--triangle-grid on|off``: ColliderSet's field for it; "off" also builds the kernels
-    without the triangles by cell (lightfall.kernels.landing.TRIANGLE_GRIDS, read when their
-    module is built: call before the first kernel is), so that the BVH's queries run in the
-    kernels as they were before them."""
-    if setting == "off":
-        import lightfall.kernels.landing as landing
+    """``--triangle-grid on|off``: ColliderSet's field for it; "on" also builds the kernels with
+    the triangles by cell (lightfall.kernels.landing.TRIANGLE_GRIDS, read when their module is
+    built: call before the first kernel is); "off" (the default) leaves the kernels as users get
+    them, the BVH's queries alone."""
+    import lightfall.kernels.landing as landing
+    from lightfall.simulation.types import QUEUED_REGISTERS
 
-        landing.TRIANGLE_GRIDS = wp.constant(0)
+    landing.TRIANGLE_GRIDS = wp.constant(int(setting == "on"))
+    if setting == "on":
+        # the near kernels' registers with the grid's code (NVRTC sm_90), which size their launches
+        QUEUED_REGISTERS.update(near=154, near_wind=157, near_ahead=163, near_ahead_wind=179)
     return {"use_triangle_grids": setting == "on"}
 
 
@@ -129,9 +132,9 @@ def main(argv=None) -> dict:
     ap.add_argument("--bvh", default=None,
                     help="the terrain's BVH, CONSTRUCTOR[:LEAF] (wp.Mesh bvh_constructor / bvh_leaf_size; "
                          "default: ColliderSet's)")
-    ap.add_argument("--triangle-grid", choices=("on", "off"), default="on",
-                    help="the terrain's nearest surface from its triangles by cell (ColliderSet.use_triangle_grids), "
-                         "or off: its BVH's query, the kernels built without the grid's code")
+    ap.add_argument("--triangle-grid", choices=("on", "off"), default="off",
+                    help="on: the terrain's nearest surface from its triangles by cell (ColliderSet.use_triangle_grids, "
+                         "the kernels built with landing.TRIANGLE_GRIDS); off (the default, as users get it): its BVH's")
     args = ap.parse_args(argv)
 
     from benchmarks.__main__ import git_revision

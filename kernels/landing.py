@@ -143,7 +143,8 @@ class MeshRecord:
     # Colliders.grid[grid_start + c], [.. + c + 1]: cell c's entries (row by row in y), entry e
     # Colliders.grid[grid_entries + 3 e ..]: its triangle and the lowest cell x, y its box meets,
     # and Colliders.corners[grid_corners + 3 e ..] the triangle's three corners (m): each entry
-    # read in one step, from its index alone
+    # read in one step, from its index alone; Colliders.corners[grid_boxes + 2 c ..] cell c's
+    # box about the triangles listed in it (m, lowest and highest corner)
     grid_origin: wp.vec2  # m: the grid's corner
     grid_inv_cell: float  # 1/m
     grid_cells_x: int  # 0: no grid (the BVH's query)
@@ -151,6 +152,7 @@ class MeshRecord:
     grid_start: int
     grid_entries: int
     grid_corners: int
+    grid_boxes: int
     grid_tie: float  # m: faces as near as this are equally near (Warp's: 1e-3 of the mean edge)
 
 
@@ -164,7 +166,7 @@ class Colliders:
     floor: float  # m: the flat ground plane under them all (ground_height, or below a terrain's lowest point)
     heights: wp.array(dtype=float)  # m: the meshes' height grids (MeshRecord.height_start)
     grid: wp.array(dtype=wp.int32)  # the terrains' triangles by cell (MeshRecord.grid_start)
-    corners: wp.array(dtype=wp.vec3)  # m: their entries' corners (MeshRecord.grid_corners)
+    corners: wp.array(dtype=wp.vec3)  # m: their entries' corners and cells' boxes (MeshRecord.grid_corners, grid_boxes)
 
 
 #: m: how much farther than a step's travel the surface nearest its end may lie for
@@ -379,6 +381,16 @@ def grid_triangle(colliders: Colliders, rec: MeshRecord, cells: wp.vec4i, cx: in
 
 
 @wp.func
+def cell_gap_sq(colliders: Colliders, rec: MeshRecord, row: int, cx: int, p: wp.vec3) -> float:
+    """The squared distance (m^2) from ``p`` to the box of the triangles listed in cell
+    ``row + cx`` of terrain ``rec`` (row: the cell row's first cell, counted from grid_start):
+    none of them lies nearer."""
+    k = rec.grid_boxes + 2 * (row - rec.grid_start + cx)
+    gap = wp.max(wp.max(colliders.corners[k] - p, p - colliders.corners[k + 1]), wp.vec3(0.0))
+    return wp.length_sq(gap)
+
+
+@wp.func
 def face_weight(a: wp.vec3, b: wp.vec3, c: wp.vec3, q: wp.vec3, tie_sq: float) -> float:
     """Face a, b, c's share of the normal at its point ``q`` (``mesh_query_point_sign_normal``'s
     weights): its angle at a vertex within sqrt(tie_sq) (m) of q, pi on an edge, 2 pi inside."""
@@ -416,6 +428,8 @@ def grid_feature_normal(colliders: Colliders, rec: MeshRecord, cells: wp.vec4i, 
     for cy in range(cells[2], cells[3] + 1):
         row = rec.grid_start + cy * rec.grid_cells_x
         for cx in range(cells[0], cells[1] + 1):
+            if cell_gap_sq(colliders, rec, row, cx, p) >= within * within:
+                continue
             for e in range(colliders.grid[row + cx], colliders.grid[row + cx + 1]):
                 t = grid_triangle(colliders, rec, cells, cx, cy, e)
                 if t < 0:
@@ -457,14 +471,19 @@ def grid_nearest(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float
     dependent loads, a BVH's some twenty (docs/design.md §13)."""
     out = NearestFace()
     out.found = 0
-    # the cells within the nearest face's bound (and the tie distance: the edge pass's faces)
-    cells = grid_range(rec, p, wp.min(reach, grid_bound(colliders, rec, p, reach) + rec.grid_tie))
-    best = reach
+    # the cells within the nearest face's bound (and the tie distance: the edge pass's faces);
+    # a face nearer than the bound is found, one farther never wins, and a cell whose box lies
+    # no nearer than the best so far holds no nearer face
+    bound = wp.min(reach, grid_bound(colliders, rec, p, reach) + rec.grid_tie)
+    cells = grid_range(rec, p, bound)
+    best = bound
     face = int(-1)
     entry = int(0)
     for cy in range(cells[2], cells[3] + 1):
         row = rec.grid_start + cy * rec.grid_cells_x
         for cx in range(cells[0], cells[1] + 1):
+            if cell_gap_sq(colliders, rec, row, cx, p) >= best * best:
+                continue
             for e in range(colliders.grid[row + cx], colliders.grid[row + cx + 1]):
                 t = grid_triangle(colliders, rec, cells, cx, cy, e)
                 if t < 0:
@@ -494,10 +513,13 @@ def grid_nearest(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float
     return out
 
 
-#: 0: every mesh's nearest surface from its BVH, the triangles by cell not compiled in (a
-#: diagnostic of the benchmarks, ``--triangle-grid off``: the kernels as they were without them,
-#: read when their module is built).
-TRIANGLE_GRIDS = wp.constant(1)
+#: 1: a static terrain's nearest surface from its triangles by cell (:func:`grid_nearest`,
+#: where ColliderSet.use_triangle_grids listed them), compiled into the shot's kernels; 0 (the
+#: default): from its BVH, the grid's code not compiled in. Read when a kernel's module is
+#: built (benchmarks' ``--triangle-grid on`` sets it first). Off until it wins on a GPU: on an
+#: H200 it made the shot's step over a 10^6-triangle terrain slower (docs/performance.md, "A
+#: terrain's triangles by cell, timed").
+TRIANGLE_GRIDS = wp.constant(0)
 
 
 @wp.func
@@ -527,10 +549,15 @@ def mesh_surface(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float
     normal points from the closest point to ``p``, the side from the angle-weighted pseudo
     normal (on a terrain from the face's; the face's normal again within 10 um, where that
     direction is float noise)."""
+    return face_surface(rec, nearest_face(colliders, rec, p, reach), p)
+
+
+@wp.func
+def face_surface(rec: MeshRecord, hit: NearestFace, p: wp.vec3) -> Surface:
+    """The surface of mesh ``rec`` at its face ``hit`` nearest to ``p`` (:func:`mesh_surface`)."""
     out = Surface()
     out.found = 0
     mesh = rec.mesh
-    hit = nearest_face(colliders, rec, p, reach)
     if hit.found == 0:
         return out
     cp = wp.mesh_eval_position(mesh, hit.face, hit.u, hit.v)

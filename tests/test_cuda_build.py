@@ -108,8 +108,7 @@ def test_shot_near_kernels_compile_small_for_sm90():
     own: its kernel, in still air and in wind, under "queue" and "ahead", holds under two fifths
     of the rest's code and stays within the registers that size its launch (QUEUED_REGISTERS),
     below the rest's (at least as many of its threads, each waiting on its queries, on a
-    multiprocessor; with a terrain's triangles by cell compiled in, two thirds of the threads
-    it held with the BVH's queries alone, each query a few loads instead of a descent)."""
+    multiprocessor)."""
     from lightfall.simulation.types import queued_launch
 
     wp.init()

@@ -12,7 +12,7 @@ import warp as wp
 from lightfall.errors import LightfallError
 from lightfall.kernels.flags import BodyFlags
 from lightfall.kernels.landing import (HEIGHT_CELLS_COMMON, HEIGHT_CELLS_MAX, Colliders, Outline, Response, clears_mesh,
-                                      mesh_surface)
+                                      face_surface, grid_nearest, mesh_surface)
 from lightfall.physics.primitives import MotionParams
 from lightfall.shot.colliders import ColliderSet, height_grid, heightfield_triangles
 from lightfall.simulation.simulator import Simulator, build_model
@@ -1109,10 +1109,13 @@ def test_rest_push_out_split_over_calls_ends_where_one_call_does(device):
 @wp.kernel
 def _mesh_surfaces(colliders: Colliders, p: wp.array(dtype=wp.vec3), reach: float, found: wp.array(dtype=wp.int32),
                    out: wp.array(dtype=wp.vec4), normal: wp.array(dtype=wp.vec3)):
-    """lightfall.kernels.landing.mesh_surface of the first mesh at each point: found, the point
-    and signed distance, the normal."""
+    """lightfall.kernels.landing.mesh_surface of the first mesh at each point (on a terrain
+    listed by cell, from grid_nearest): found, the point and signed distance, the normal."""
     k = wp.tid()
-    s = mesh_surface(colliders, colliders.meshes[0], p[k], reach)
+    rec = colliders.meshes[0]
+    s = mesh_surface(colliders, rec, p[k], reach)
+    if rec.grid_cells_x > 0:  # listed by cell: the grid's query, whichever the kernels are built with
+        s = face_surface(rec, grid_nearest(colliders, rec, p[k], reach), p[k])
     found[k] = s.found
     out[k] = wp.vec4(s.point[0], s.point[1], s.point[2], s.distance)
     normal[k] = s.normal
@@ -1185,9 +1188,13 @@ def test_triangle_grid_of_far_apart_triangles_and_a_sliver(device):
                   [3000, 2000, 1], [3000.5, 2000, 1], [3000, 2000.5, 1],  # one 3.6 km away
                   [10, 10, 0], [11, 10, 0], [12, 10, 1.0e-9]], dtype=float)  # a sliver (collinear)
     t = np.array([[0, 1, 2], [3, 4, 5], [6, 7, 8]])
-    origin, cell, (nx, ny), starts, entries, corners, tie = triangle_grid(v, t)
+    origin, cell, (nx, ny), starts, entries, corners, tie, boxes = triangle_grid(v, t)
     assert nx * ny <= TRIANGLE_GRID_CELLS_PER_TRIANGLE * len(t) + nx + ny, (nx, ny)
     assert sorted(set(entries[:, 0])) == [0, 1] and starts[-1] == len(entries)
+    # each cell's box holds the triangles listed in it (the search passes over a cell by it)
+    listed = np.repeat(np.arange(nx * ny), np.diff(starts))
+    assert (corners.min(axis=1) >= boxes[listed, 0]).all() and (corners.max(axis=1) <= boxes[listed, 1]).all()
+    assert (boxes[np.diff(starts) == 0, 0] > boxes[np.diff(starts) == 0, 1]).all()
 
     p = np.array([[0.1, 0.1, 0.05], [3000.1, 2000.1, 1.1], [3000.3, 2000.3, 0.9], [500.0, 500.0, 0.0]])
     got = []

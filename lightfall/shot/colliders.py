@@ -145,9 +145,11 @@ class ColliderSet:
     #: Per mesh its triangles by cell (:func:`triangle_grid`), a static terrain's; None: the
     #: BVH's query (a moving mesh, any other mesh, or ``triangle_grids`` off).
     triangle_grids: list = field(default_factory=list)
-    #: Whether a static terrain's nearest surface is found from its triangles by cell instead of
-    #: its BVH (lightfall.kernels.landing.grid_nearest: the same face and point; docs/design.md §13).
-    use_triangle_grids: bool = True
+    #: Whether a static terrain's triangles are listed by cell, for kernels built to find its
+    #: nearest surface there instead of in its BVH (lightfall.kernels.landing.TRIANGLE_GRIDS,
+    #: off by default; grid_nearest: the same face and point; docs/design.md §13). Off: on a GPU
+    #: the BVH's query was faster over a 10^6-triangle terrain.
+    use_triangle_grids: bool = False
     #: How each ``wp.Mesh``'s BVH is built (``wp.Mesh(bvh_constructor=..., bvh_leaf_size=...)``;
     #: None: Warp's default for the device, "lbvh" on a GPU, "sah" on the CPU, and its leaf
     #: size, 4). The surface-area heuristic with two triangles a leaf on every device: on an
@@ -202,9 +204,9 @@ class ColliderSet:
                 self.meshes, self.responses, self.friction_angles, self.boxes, self.shadows, self.motions,
                 self.height_grids, self.triangle_grids):
             r = MeshRecord()
-            r.grid_cells_x, r.grid_cells_y, r.grid_start, r.grid_entries, r.grid_corners = 0, 0, 0, 0, 0
+            r.grid_cells_x, r.grid_cells_y, r.grid_start, r.grid_entries, r.grid_corners, r.grid_boxes = 0, 0, 0, 0, 0, 0
             if tris is not None:
-                origin, cell, (nx, ny), starts, entries, entry_corners, tie = tris
+                origin, cell, (nx, ny), starts, entries, entry_corners, tie, boxes = tris
                 r.grid_origin = wp.vec2(float(origin[0]), float(origin[1]))
                 r.grid_tie = float(tie)
                 r.grid_inv_cell = float(1.0 / cell)
@@ -212,10 +214,11 @@ class ColliderSet:
                 r.grid_start = used
                 r.grid_entries = used + len(starts)
                 r.grid_corners = corners_used
+                r.grid_boxes = corners_used + 3 * len(entries)
                 cells += [starts.astype(np.int32), entries.reshape(-1).astype(np.int32)]
-                corners.append(entry_corners.reshape(-1, 3))
+                corners += [entry_corners.reshape(-1, 3), boxes.reshape(-1, 3)]
                 used = r.grid_entries + entries.size
-                corners_used += 3 * len(entries)
+                corners_used = r.grid_boxes + 2 * len(boxes)
                 if used >= 2**31 or corners_used >= 2**31:
                     raise ValueError("collider meshes: too many triangles to list by cell")
             r.height_origin = wp.vec2(float(lo[0]), float(lo[1]))
@@ -244,6 +247,9 @@ class ColliderSet:
         return c
 
 
+#: m: an empty cell's box corners of :func:`triangle_grid` (-this, this inside out: its squared
+#: distance from any point some 1e36, within float32, never within a query's reach).
+CELL_BOX_FAR = 1.0e18
 #: The most cells of a terrain's triangle grid a triangle (:func:`triangle_grid`).
 TRIANGLE_GRID_CELLS_PER_TRIANGLE = 4
 
@@ -256,7 +262,8 @@ def triangle_grid(vertices, triangles):
     tie distance m: a thousandth of the mean edge, as ``wp.Mesh``'s queries take it). A cell is
     about a triangle's box, a whole number of them over the mesh's longer side; a box [lo, hi)
     is listed in each cell it meets (a height field's triangle on the grid's own spacing in
-    one)."""
+    one), and each cell's box (cells, 2, 3) float32 m: the lowest and highest corner of the
+    triangles listed in it."""
     v32 = np.ascontiguousarray(vertices, dtype=np.float32)
     v = v32.astype(np.float64)
     t = np.asarray(triangles, dtype=np.int64).reshape(-1, 3)
@@ -303,7 +310,15 @@ def triangle_grid(vertices, triangles):
                          + norm(e2).sum(dtype=np.float64)) / (3 * max(len(t), 1))
     ids = tri[order]
     entries = np.column_stack([ids, c0[ids]])
-    return origin, cell, (int(n[0]), int(n[1])), starts, entries, np.stack([a[ids], b[ids], c[ids]], axis=1), tie
+    # each cell's box about the triangles listed in it (an empty cell's turned inside out, far
+    # from any point): a cell nearer to no point than its box is passed over whole
+    boxes = np.empty((int(n[0] * n[1]), 2, 3), np.float32)
+    boxes[:, 0], boxes[:, 1] = CELL_BOX_FAR, -CELL_BOX_FAR
+    where = cells[order]
+    np.minimum.at(boxes[:, 0], where, np.minimum(np.minimum(a[ids], b[ids]), c[ids]))
+    np.maximum.at(boxes[:, 1], where, np.maximum(np.maximum(a[ids], b[ids]), c[ids]))
+    return (origin, cell, (int(n[0]), int(n[1])), starts, entries, np.stack([a[ids], b[ids], c[ids]], axis=1), tie,
+            boxes)
 
 
 #: Cells along the longer side of a mesh's height grid per square root of its triangles (at

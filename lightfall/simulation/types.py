@@ -212,13 +212,12 @@ UNCAPPED_REGISTERS = 255
 #: the grid's wind, the larger of the flat ground's and the shot's (120 / 124; 156 / 160: the
 #: shot's samples a wind volume too), the rest's at the compiler's limit, the split "ahead"'s
 #: splices committed (110 / 108: its queue in two parts, planar and rose), a shot's steps near a mesh (lightfall.kernels.motion.near_step:
-#: 153 in still air, 162 in wind; under "ahead" 167 / 178, with a terrain's triangles by cell
-#: compiled in: 150-168 without, lightfall.kernels.landing.TRIANGLE_GRIDS), and the two small launches that sort
+#: 150 in still air, 159 in wind; under "ahead" 162 / 168), and the two small launches that sort
 #: the steps near a mesh (lightfall.kernels.motion.near_cells, near_scatter: a few loads and an
 #: atomic, taken as 32). They size the queued launches (:func:`queued_launch`), which loop over
 #: a queue whose length only the device knows.
 QUEUED_REGISTERS = {"spliced": 124, "spliced_wind": 160, "queued": UNCAPPED_REGISTERS, "ahead": 110,
-                    "near": 153, "near_wind": 162, "near_ahead": 167, "near_ahead_wind": 178, "near_sort": 32}
+                    "near": 150, "near_wind": 159, "near_ahead": 162, "near_ahead_wind": 168, "near_sort": 32}
 
 
 def queued_launch(registers: int, block_dim: int, multiprocessors: int) -> tuple[int, int]:
