@@ -360,6 +360,12 @@ def triangle_point(t: Triangle, uv: wp.vec2) -> wp.vec3:
 
 
 @wp.func
+def entry_point(t: Triangle, p: wp.vec3) -> wp.vec3:
+    """The point (m) of triangle ``t`` nearest to ``p``, as Warp's mesh queries find it."""
+    return triangle_point(t, closest_on_triangle(t.a, t.b, t.c, p))
+
+
+@wp.func
 def grid_range(rec: MeshRecord, p: wp.vec3, reach: float) -> wp.vec4i:
     """The cells (x0, x1, y0, y1) of terrain ``rec`` that the square of half side ``reach``
     (m, and GRID_MARGIN) about ``p`` meets."""
@@ -435,7 +441,7 @@ def grid_feature_normal(colliders: Colliders, rec: MeshRecord, cells: wp.vec4i, 
                 if t < 0:
                     continue
                 f = grid_entry(colliders, rec, e)
-                q = triangle_point(f, closest_on_triangle(f.a, f.b, f.c, p))
+                q = entry_point(f, p)
                 if wp.sqrt(wp.length_sq(q - p)) >= within:
                     continue
                 normals = normals + face_weight(f.a, f.b, f.c, q, tie_sq) * wp.normalize(wp.cross(f.b - f.a, f.c - f.a))
@@ -454,7 +460,7 @@ def grid_bound(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float) 
     best = reach
     for e in range(colliders.grid[cell], colliders.grid[cell + 1]):
         f = grid_entry(colliders, rec, e)
-        best = wp.min(best, wp.sqrt(wp.length_sq(triangle_point(f, closest_on_triangle(f.a, f.b, f.c, p)) - p)))
+        best = wp.min(best, wp.sqrt(wp.length_sq(entry_point(f, p) - p)))
     return best
 
 
@@ -489,7 +495,7 @@ def grid_nearest(colliders: Colliders, rec: MeshRecord, p: wp.vec3, reach: float
                 if t < 0:
                     continue
                 f = grid_entry(colliders, rec, e)
-                dist = wp.sqrt(wp.length_sq(triangle_point(f, closest_on_triangle(f.a, f.b, f.c, p)) - p))
+                dist = wp.sqrt(wp.length_sq(entry_point(f, p) - p))
                 if dist < best:
                     best = dist
                     face = t
