@@ -2453,23 +2453,56 @@ def _advance_flying_queue_wind(bodies: Bodies, db: Database, consts: MotionConst
                                           NoVolume(), pile, SplicesQueued()))
 
 
-def _advance_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                   pile: PileInput, ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32),
-                   stride: int):
-    """The split "ahead"'s first launch: the splices the step before queued
-    (:func:`enqueue_ahead`), committed (:func:`splice_ahead`), ``stride`` threads in turn."""
-    j = wp.tid()
+@wp.func
+def splice_queue_prefetched(j: int, stride: int, ahead: wp.array(dtype=wp.int32),
+                            ahead_count: wp.array(dtype=wp.int32), bodies: Bodies, db: Database,
+                            consts: MotionConstants, launch: Launch, colliders: Any, pile: PileInput):
+    """A thread's splices of the queue ``ahead`` (the bodies j, j + stride, ...:
+    :func:`splice_ahead` each), the next one's records prefetched (:func:`prefetch_records`)
+    before the one in hand splices: a thread of the splices' launch takes several bodies one
+    after the other (the launch holds only as many threads as the multiprocessors do at once),
+    so the next body's first round trip to memory is made while this one's splice waits on
+    its own. The same splices, in the same order."""
     count = queued_count(ahead_count)
-    while j < count:
+    i = int(-1)
+    if j < count:
         i = queued_body(ahead, ahead_count, j)
-        splice_ahead(i, bodies, db, consts, launch, NoColliders(), pile)
+    while j < count:
+        following = int(-1)
+        if j + stride < count:
+            following = queued_body(ahead, ahead_count, j + stride)
+            prefetch_records(following, bodies)
+        splice_ahead(i, bodies, db, consts, launch, colliders, pile)
+        i = following
         j += stride
+
+
+def ahead_kernel(prefetch_next: bool):
+    """The split "ahead"'s first launch: the splices the step before queued
+    (:func:`enqueue_ahead`), committed (:func:`splice_ahead`), ``stride`` threads in turn;
+    with ``prefetch_next`` each thread's next body's records prefetched while it splices one
+    (LaunchOptions.prefetch_next, :func:`splice_queue_prefetched`). The same splices either way."""
+
+    def _advance_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                       pile: PileInput, ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32),
+                       stride: int):
+        j = wp.tid()
+        if wp.static(prefetch_next):
+            splice_queue_prefetched(j, stride, ahead, ahead_count, bodies, db, consts, launch, NoColliders(), pile)
+        else:
+            count = queued_count(ahead_count)
+            while j < count:
+                i = queued_body(ahead, ahead_count, j)
+                splice_ahead(i, bodies, db, consts, launch, NoColliders(), pile)
+                j += stride
+
+    return _advance_ahead
 
 
 def flying_ahead_kernel(prefetch: bool):
     """The split "ahead"'s common step (still air) over every body, the splices committed ahead
     among them: every other body queued as :func:`_advance_flying_queue` queues it, and a body
-    whose next step ends its segment queued for the next step's :func:`_advance_ahead`. With
+    whose next step ends its segment queued for the next step's :func:`ahead_kernel`. With
     ``prefetch`` each body's records prefetched beside its flags (LaunchOptions.prefetch_common,
     :func:`prefetch_records`): a flying body's step waits on one round trip to memory before its
     database reads, not two; a body not flying (not released yet, landed) has asked for them in
@@ -2555,7 +2588,7 @@ def _advance_queued_ahead(bodies: Bodies, db: Database, consts: MotionConstants,
                           stride: int, ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
     """The split "ahead"'s last launch: :func:`_advance_queued`, a step whose splices were
     committed ahead going on where they left it (:func:`resume_ahead`); a body flying on whose
-    next step ends its segment queued for the next step's :func:`_advance_ahead` (a body that
+    next step ends its segment queued for the next step's :func:`ahead_kernel` (a body that
     splices every step or two would else always be this kernel's)."""
     j = wp.tid()
     count = queued_count(queued)
@@ -2674,7 +2707,7 @@ def _advance_near_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstan
                              ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
     """:func:`_advance_near_shot` under the split "ahead": a step whose splices were committed
     ahead goes on where they left it; a body written whose next step ends its segment queued
-    for the next step's :func:`_advance_ahead_shot`."""
+    for the next step's :func:`ahead_shot_kernel`."""
     j = wp.tid()
     near = queued[1]
     while j < near:
@@ -2721,16 +2754,23 @@ def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
         j += stride
 
 
-def _advance_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                        pile: PileInput, colliders: Colliders, volume: VolumeWind, ahead: wp.array(dtype=wp.int32),
-                        ahead_count: wp.array(dtype=wp.int32), stride: int):
-    """:func:`_advance_ahead` inside the user's shot (a splice needs no mesh: the same code)."""
-    j = wp.tid()
-    count = queued_count(ahead_count)
-    while j < count:
-        i = queued_body(ahead, ahead_count, j)
-        splice_ahead(i, bodies, db, consts, launch, colliders, pile)
-        j += stride
+def ahead_shot_kernel(prefetch_next: bool):
+    """:func:`ahead_kernel`'s launch inside the user's shot (a splice needs no mesh: the same code)."""
+
+    def _advance_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                            pile: PileInput, colliders: Colliders, volume: VolumeWind, ahead: wp.array(dtype=wp.int32),
+                            ahead_count: wp.array(dtype=wp.int32), stride: int):
+        j = wp.tid()
+        if wp.static(prefetch_next):
+            splice_queue_prefetched(j, stride, ahead, ahead_count, bodies, db, consts, launch, colliders, pile)
+        else:
+            count = queued_count(ahead_count)
+            while j < count:
+                i = queued_body(ahead, ahead_count, j)
+                splice_ahead(i, bodies, db, consts, launch, colliders, pile)
+                j += stride
+
+    return _advance_ahead_shot
 
 
 def _advance_flying_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
@@ -2782,14 +2822,15 @@ def _advance_queued_ahead_shot(bodies: Bodies, db: Database, consts: MotionConst
 ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred,
                  "flying_queue": _advance_flying_queue, "flying_queue_wind": _advance_flying_queue_wind,
                  "spliced": _advance_spliced, "spliced_wind": _advance_spliced_wind, "queued": _advance_queued,
-                 "ahead": _advance_ahead, "flying_ahead": flying_ahead_kernel(False),
+                 "ahead": ahead_kernel(False), "ahead_next": ahead_kernel(True), "flying_ahead": flying_ahead_kernel(False),
                  "flying_ahead_prefetch": flying_ahead_kernel(True),
                  "flying_ahead_wind": _advance_flying_ahead_wind, "queued_ahead": _advance_queued_ahead}
 #: The same inside the user's shot: the whole step, or queued (the splices apart, or ahead).
 SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queue_shot,
               "flying_queue_wind": _advance_flying_queue_shot_wind,
               "spliced": _advance_spliced_shot, "spliced_wind": _advance_spliced_shot_wind,
-              "queued": _advance_queued_shot, "ahead": _advance_ahead_shot, "flying_ahead": _advance_flying_ahead_shot,
+              "queued": _advance_queued_shot, "ahead": ahead_shot_kernel(False), "ahead_next": ahead_shot_kernel(True),
+              "flying_ahead": _advance_flying_ahead_shot,
               "flying_ahead_wind": _advance_flying_ahead_shot_wind, "queued_ahead": _advance_queued_ahead_shot,
               "near": _advance_near_shot, "near_wind": _advance_near_shot_wind, "near_ahead": _advance_near_ahead_shot,
               "near_ahead_wind": _advance_near_ahead_shot_wind}

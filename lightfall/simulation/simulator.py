@@ -689,7 +689,8 @@ class Simulator:
             splice_cap = rest_cap
             if options.rest_max_registers is None:
                 splice_cap = AHEAD_SPLICE_REGISTER_CAP  # the splices' kernel (flat ground and shot)
-            self._ahead = (kmotion.advance_kernel(options.fast_math, splice_cap, self.shot, "ahead"),
+            first = "ahead_next" if options.prefetch_next else "ahead"  # the next body's records prefetched
+            self._ahead = (kmotion.advance_kernel(options.fast_math, splice_cap, self.shot, first),
                            queue_threads("ahead", splice_cap), {probe: queue() for probe in (False, True)})
             parts = parts[1:]
             if options.max_registers is None and wind is None and not self.shot:

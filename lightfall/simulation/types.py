@@ -362,6 +362,12 @@ class LaunchOptions:
     #: a body not flying (not released yet, landed) asks for them in vain. False by default: not
     #: yet timed on a GPU (benchmarks case ``advance_prefetch``). No result changes.
     prefetch_common: bool = False
+    #: Under the split ``"ahead"``: each thread of the splices' launch, which takes several queued
+    #: bodies one after the other, prefetches the next one's records while it splices the one
+    #: in hand (lightfall.kernels.motion.splice_queue_prefetched), so that the next splice's
+    #: first round trip to memory is made during this one's. False by default: not yet timed on
+    #: a GPU (benchmarks case ``advance_prefetch``). No result changes.
+    prefetch_next: bool = False
 
     def sorts_near(self, cuda: bool) -> bool:
         """Whether the steps near a mesh are sorted (``sort_near``, or for None on a GPU)."""
@@ -388,7 +394,7 @@ class LaunchOptions:
             raise fail(f"{value!r} is not allowed; allowed: {', '.join(map(repr, SPLITS))}")
         return value
 
-    @field_validator("fast_math", "prefetch_common", mode="before")
+    @field_validator("fast_math", "prefetch_common", "prefetch_next", mode="before")
     @classmethod
     def _flag(cls, value):
         if not isinstance(value, bool):
