@@ -1017,77 +1017,23 @@ def segment_duration(db: Database, g: Segment) -> float:
     return PI
 
 
-@wp.struct
-class StepRecords:
-    """What :func:`load_step` reads of a body whatever its flags (locals, never stored as such):
-    its segment and motion records, segment time and splice record."""
-
-    segment: SegmentRecord
-    motion: BodyMotion
-    segment_time: float
-    splice: SpliceRecord
-
-
-@wp.func
-def read_records(i: int, bodies: Bodies) -> StepRecords:
-    """Body ``i``'s :class:`StepRecords`: loads that depend on nothing but ``i``, so that a
-    caller may issue them before it reads the flags (:func:`splice_ahead`)."""
-    rec = StepRecords()
-    rec.segment = bodies.segment[i]
-    rec.motion = bodies.motion[i]
-    rec.segment_time = bodies.segment_time[i]
-    rec.splice = bodies.splice[i]
-    return rec
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-asm volatile("prefetch.global.L1 [%0];" :: "l"(wp::address(a, i)));
-#endif
-""")
-def prefetch(a: wp.array(dtype=Any), i: int):
-    """Entry ``i`` of ``a`` asked of memory now: on a GPU a prefetch into L1, which waits on
-    nothing, so that a load of it that follows (which the compiler may place after a branch)
-    finds it there; nothing on the CPU."""
-    ...
-
-
-@wp.func
-def prefetch_records(i: int, bodies: Bodies):
-    """Body ``i``'s :class:`StepRecords` prefetched (:func:`prefetch`): for a latency-bound
-    kernel whose bodies nearly all read them after a branch on their flags, so that the flags
-    and the records cost one round trip to memory, not two (:func:`splice_ahead`,
-    :func:`near_step`)."""
-    prefetch(bodies.segment, i)
-    prefetch(bodies.motion, i)
-    prefetch(bodies.segment_time, i)
-    prefetch(bodies.splice, i)
-
-
 @wp.func
 def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> BodyStep:
     """Body ``i``'s segment as the step starts, its segment time moved on by ``step``."""
-    return step_from_records(i, flags, step, read_records(i, bodies), bodies, db)
-
-
-@wp.func
-def step_from_records(i: int, flags: int, step: float, rec: StepRecords, bodies: Bodies, db: Database) -> BodyStep:
-    """:func:`load_step` from body ``i``'s records ``rec`` as :func:`read_records` read them
-    (the splice offset still turning out read here: only with FLAG_SLERP in ``flags``)."""
     s = BodyStep()
     s.flags = flags
     s.step = step
-    r = rec.segment
-    m = rec.motion
+    r = bodies.segment[i]
+    m = bodies.motion[i]
     s.rate = r.segment_rate
     s.count = r.segment_count
     omega = m.omega * s.rate
     s.amplitude = 0.0
-    s.tau = rec.segment_time + omega * step
+    s.tau = bodies.segment_time[i] + omega * step
     s.speed = m.speed
     s.segment = load_segment(flags, omega, r, m)
     s.dur = segment_duration(db, s.segment)
-    sp = rec.splice
+    sp = bodies.splice[i]
     s.dv = sp.blend_velocity
     s.drift = m.drift
     s.shift = wp.vec3(0.0, 0.0, 0.0)
@@ -1132,8 +1078,7 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
     origin. Summed relative to the stored origin (shift: the new origin's), which is moved once
     a step: one float32 rounding of the absolute position a step, however many splices (a path
     that does not depend on where it is). With ``splices_only`` != 0 only the splices
-    (:func:`splice_ahead`, which has read the body's random state, amplitude factor and episode
-    probabilities into ``s`` already): the path at the step's end is left to the step's own launch."""
+    (:func:`splice_ahead`): the path at the step's end is left to the step's own launch."""
     b_tau = consts.blend_fraction * PI  # blend time constant in tau
     for it in range(wp.static(MAX_SPLICES_PER_STEP + 1)):
         ends = s.tau >= s.dur and it < MAX_SPLICES_PER_STEP
@@ -1158,7 +1103,7 @@ def segment_step(s: BodyStep, i: int, bodies: Bodies, db: Database, consts: Moti
         if not ends:
             s = segment_end_pose(s, ev, e_t)
             break
-        if s.spliced == 0 and splices_only == 0:
+        if s.spliced == 0:
             s.rng = bodies.segment[i].rng
             s.amplitude = bodies.variety[i].amplitude
             if consts.episodes != 0:
@@ -2189,7 +2134,7 @@ def queue_due(i: int, bodies: Bodies, db: Database, launch: Launch, ahead: wp.ar
 
 
 @wp.func
-def splice_ahead(i: int, bodies: Bodies, db: Database, consts: MotionConstants, launch: Launch,
+def splice_ahead(i: int, flags: int, bodies: Bodies, db: Database, consts: MotionConstants, launch: Launch,
                  colliders: Any, pile: PileInput):
     """At the step's start, body ``i``'s splices in the step, committed (the split "ahead", flat
     ground): a flying body whose segment ends in the step splices as :func:`segment_step` would
@@ -2200,31 +2145,14 @@ def splice_ahead(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
     same results. A splice depends only on the segment that ends, never on the wind or the
     ground. A body not flying, near a moving collider of a pile (which may knock it on before
     its path: :func:`advance_rest`), whose segment does not end in the step, or with more
-    splices than a step takes (MAX_SPLICES_PER_STEP), is left as it is. The kernel waits on
-    its loads' latency (its bodies scattered, few warps) and nearly every queued body splices,
-    so every body record the splice reads is asked of memory first, beside the flags: its
-    segment, motion, segment time and splice records, the amplitude factor and the episode
-    probabilities read (:func:`read_records`) and the records also prefetched
-    (:func:`prefetch_records`: the compiler would otherwise issue most of their loads after the
-    flags' branch), so that the splice's database reads wait on one round trip to memory, not
-    three (the flags, then the records, then the factors the splice draws with)."""
-    prefetch_records(i, bodies)
-    rec = read_records(i, bodies)
-    amplitude = bodies.variety[i].amplitude
-    episode = wp.vec2(0.0, 0.0)
-    if consts.episodes != 0:
-        episode = bodies.episode[i]
-    flags = bodies.flags[i]
+    splices than a step takes (MAX_SPLICES_PER_STEP), is left as it is."""
     if (flags & FLYING_MASK) != FLAG_RELEASED:
         return
     if pile.records.shape[0] > 0 and near_moving(colliders, bodies.position[i], 0.2):
         return
-    s = step_from_records(i, flags, launch.dt, rec, bodies, db)
+    s = load_step(i, flags, launch.dt, bodies, db)
     if s.tau < s.dur:
         return
-    s.rng = rec.segment.rng
-    s.amplitude = amplitude
-    s.episode = episode
     s = segment_step(s, i, bodies, db, consts, launch, 1)
     if s.tau >= s.dur:
         return  # (nothing stored: the step's own launch splices on)
@@ -2272,14 +2200,7 @@ def near_step(i: int, bodies: Bodies, db: Database, consts: MotionConstants, win
     returns (STEP_WRITTEN, STEP_WRITTEN_DUE or _ROSE: written); any other step (a touchdown, a steep
     face, a splice under SplicesQueued, a pile's settle) is left, having written nothing, to
     :func:`advance_rest`. The same functions as advance_rest's in the same order: the same
-    results. Most of what either path reads of the body (its records, the splice offset, its
-    pose and outline's half extents) is prefetched beside its flags (a latency-bound launch:
-    each lane's chain of loads is what its warp waits on)."""
-    prefetch_records(i, bodies)
-    prefetch(bodies.splice_offset, i)
-    prefetch(bodies.position, i)
-    prefetch(bodies.orientation, i)
-    prefetch(bodies.half_size, i)
+    results."""
     flags = bodies.flags[i]
     if (flags & (FLAG_SETTLING | FLAG_LANDED)) == FLAG_SETTLING and pile.records.shape[0] == 0:
         st = settle_step(i, flags, bodies, launch)
@@ -2453,76 +2374,32 @@ def _advance_flying_queue_wind(bodies: Bodies, db: Database, consts: MotionConst
                                           NoVolume(), pile, SplicesQueued()))
 
 
-@wp.func
-def splice_queue_prefetched(j: int, stride: int, ahead: wp.array(dtype=wp.int32),
-                            ahead_count: wp.array(dtype=wp.int32), bodies: Bodies, db: Database,
-                            consts: MotionConstants, launch: Launch, colliders: Any, pile: PileInput):
-    """A thread's splices of the queue ``ahead`` (the bodies j, j + stride, ...:
-    :func:`splice_ahead` each), the next one's records prefetched (:func:`prefetch_records`)
-    before the one in hand splices: a thread of the splices' launch takes several bodies one
-    after the other (the launch holds only as many threads as the multiprocessors do at once),
-    so the next body's first round trip to memory is made while this one's splice waits on
-    its own. The same splices, in the same order."""
+def _advance_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                   pile: PileInput, ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32),
+                   stride: int):
+    """The split "ahead"'s first launch: the splices the step before queued
+    (:func:`enqueue_ahead`), committed (:func:`splice_ahead`), ``stride`` threads in turn."""
+    j = wp.tid()
     count = queued_count(ahead_count)
-    i = int(-1)
-    if j < count:
-        i = queued_body(ahead, ahead_count, j)
     while j < count:
-        following = int(-1)
-        if j + stride < count:
-            following = queued_body(ahead, ahead_count, j + stride)
-            prefetch_records(following, bodies)
-        splice_ahead(i, bodies, db, consts, launch, colliders, pile)
-        i = following
+        i = queued_body(ahead, ahead_count, j)
+        splice_ahead(i, bodies.flags[i], bodies, db, consts, launch, NoColliders(), pile)
         j += stride
 
 
-def ahead_kernel(prefetch_next: bool):
-    """The split "ahead"'s first launch: the splices the step before queued
-    (:func:`enqueue_ahead`), committed (:func:`splice_ahead`), ``stride`` threads in turn;
-    with ``prefetch_next`` each thread's next body's records prefetched while it splices one
-    (LaunchOptions.prefetch_next, :func:`splice_queue_prefetched`). The same splices either way."""
-
-    def _advance_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                       pile: PileInput, ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32),
-                       stride: int):
-        j = wp.tid()
-        if wp.static(prefetch_next):
-            splice_queue_prefetched(j, stride, ahead, ahead_count, bodies, db, consts, launch, NoColliders(), pile)
-        else:
-            count = queued_count(ahead_count)
-            while j < count:
-                i = queued_body(ahead, ahead_count, j)
-                splice_ahead(i, bodies, db, consts, launch, NoColliders(), pile)
-                j += stride
-
-    return _advance_ahead
-
-
-def flying_ahead_kernel(prefetch: bool):
+def _advance_flying_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                          pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
+                          ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
     """The split "ahead"'s common step (still air) over every body, the splices committed ahead
     among them: every other body queued as :func:`_advance_flying_queue` queues it, and a body
-    whose next step ends its segment queued for the next step's :func:`ahead_kernel`. With
-    ``prefetch`` each body's records prefetched beside its flags (LaunchOptions.prefetch_common,
-    :func:`prefetch_records`): a flying body's step waits on one round trip to memory before its
-    database reads, not two; a body not flying (not released yet, landed) has asked for them in
-    vain. The same steps either way."""
-
-    def _advance_flying_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
-                              launch: Launch, pile: PileInput, queue: wp.array(dtype=wp.int32),
-                              queued: wp.array(dtype=wp.int32), ahead: wp.array(dtype=wp.int32),
-                              ahead_count: wp.array(dtype=wp.int32)):
-        i = wp.tid()
-        if wp.static(prefetch):
-            prefetch_records(i, bodies)
-        left = STEP_LEFT
-        if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
-            left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(),
-                               pile, SplicesAhead())
-        enqueue(queue, queued, i, left)
-        enqueue_ahead(ahead, ahead_count, i, left)
-
-    return _advance_flying_ahead
+    whose next step ends its segment queued for the next step's :func:`_advance_ahead`."""
+    i = wp.tid()
+    left = STEP_LEFT
+    if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
+        left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
+                           SplicesAhead())
+    enqueue(queue, queued, i, left)
+    enqueue_ahead(ahead, ahead_count, i, left)
 
 
 def _advance_flying_ahead_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
@@ -2588,7 +2465,7 @@ def _advance_queued_ahead(bodies: Bodies, db: Database, consts: MotionConstants,
                           stride: int, ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
     """The split "ahead"'s last launch: :func:`_advance_queued`, a step whose splices were
     committed ahead going on where they left it (:func:`resume_ahead`); a body flying on whose
-    next step ends its segment queued for the next step's :func:`ahead_kernel` (a body that
+    next step ends its segment queued for the next step's :func:`_advance_ahead` (a body that
     splices every step or two would else always be this kernel's)."""
     j = wp.tid()
     count = queued_count(queued)
@@ -2707,7 +2584,7 @@ def _advance_near_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstan
                              ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
     """:func:`_advance_near_shot` under the split "ahead": a step whose splices were committed
     ahead goes on where they left it; a body written whose next step ends its segment queued
-    for the next step's :func:`ahead_shot_kernel`."""
+    for the next step's :func:`_advance_ahead_shot`."""
     j = wp.tid()
     near = queued[1]
     while j < near:
@@ -2754,30 +2631,23 @@ def _advance_queued_shot(bodies: Bodies, db: Database, consts: MotionConstants, 
         j += stride
 
 
-def ahead_shot_kernel(prefetch_next: bool):
-    """:func:`ahead_kernel`'s launch inside the user's shot (a splice needs no mesh: the same code)."""
-
-    def _advance_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
-                            pile: PileInput, colliders: Colliders, volume: VolumeWind, ahead: wp.array(dtype=wp.int32),
-                            ahead_count: wp.array(dtype=wp.int32), stride: int):
-        j = wp.tid()
-        if wp.static(prefetch_next):
-            splice_queue_prefetched(j, stride, ahead, ahead_count, bodies, db, consts, launch, colliders, pile)
-        else:
-            count = queued_count(ahead_count)
-            while j < count:
-                i = queued_body(ahead, ahead_count, j)
-                splice_ahead(i, bodies, db, consts, launch, colliders, pile)
-                j += stride
-
-    return _advance_ahead_shot
+def _advance_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                        pile: PileInput, colliders: Colliders, volume: VolumeWind, ahead: wp.array(dtype=wp.int32),
+                        ahead_count: wp.array(dtype=wp.int32), stride: int):
+    """:func:`_advance_ahead` inside the user's shot (a splice needs no mesh: the same code)."""
+    j = wp.tid()
+    count = queued_count(ahead_count)
+    while j < count:
+        i = queued_body(ahead, ahead_count, j)
+        splice_ahead(i, bodies.flags[i], bodies, db, consts, launch, colliders, pile)
+        j += stride
 
 
 def _advance_flying_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
                                launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
                                queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
                                ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
-    """:func:`flying_ahead_kernel`'s step inside the user's shot (the common step of a body clear of
+    """:func:`_advance_flying_ahead` inside the user's shot (the common step of a body clear of
     every mesh, the rest queued as :func:`_advance_flying_queue_shot` queues them)."""
     i = wp.tid()
     left = STEP_LEFT
@@ -2822,15 +2692,13 @@ def _advance_queued_ahead_shot(bodies: Bodies, db: Database, consts: MotionConst
 ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred,
                  "flying_queue": _advance_flying_queue, "flying_queue_wind": _advance_flying_queue_wind,
                  "spliced": _advance_spliced, "spliced_wind": _advance_spliced_wind, "queued": _advance_queued,
-                 "ahead": ahead_kernel(False), "ahead_next": ahead_kernel(True), "flying_ahead": flying_ahead_kernel(False),
-                 "flying_ahead_prefetch": flying_ahead_kernel(True),
+                 "ahead": _advance_ahead, "flying_ahead": _advance_flying_ahead,
                  "flying_ahead_wind": _advance_flying_ahead_wind, "queued_ahead": _advance_queued_ahead}
 #: The same inside the user's shot: the whole step, or queued (the splices apart, or ahead).
 SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queue_shot,
               "flying_queue_wind": _advance_flying_queue_shot_wind,
               "spliced": _advance_spliced_shot, "spliced_wind": _advance_spliced_shot_wind,
-              "queued": _advance_queued_shot, "ahead": ahead_shot_kernel(False), "ahead_next": ahead_shot_kernel(True),
-              "flying_ahead": _advance_flying_ahead_shot,
+              "queued": _advance_queued_shot, "ahead": _advance_ahead_shot, "flying_ahead": _advance_flying_ahead_shot,
               "flying_ahead_wind": _advance_flying_ahead_shot_wind, "queued_ahead": _advance_queued_ahead_shot,
               "near": _advance_near_shot, "near_wind": _advance_near_shot_wind, "near_ahead": _advance_near_ahead_shot,
               "near_ahead_wind": _advance_near_ahead_shot_wind}

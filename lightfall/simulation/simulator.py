@@ -689,14 +689,11 @@ class Simulator:
             splice_cap = rest_cap
             if options.rest_max_registers is None:
                 splice_cap = AHEAD_SPLICE_REGISTER_CAP  # the splices' kernel (flat ground and shot)
-            first = "ahead_next" if options.prefetch_next else "ahead"  # the next body's records prefetched
-            self._ahead = (kmotion.advance_kernel(options.fast_math, splice_cap, self.shot, first),
+            self._ahead = (kmotion.advance_kernel(options.fast_math, splice_cap, self.shot, "ahead"),
                            queue_threads("ahead", splice_cap), {probe: queue() for probe in (False, True)})
             parts = parts[1:]
             if options.max_registers is None and wind is None and not self.shot:
                 cap = AHEAD_REGISTER_CAP  # its common kernel on the flat ground in still air, where spliced bodies end their steps too
-            if options.prefetch_common and parts[0] == "flying_ahead" and not self.shot:
-                parts = ("flying_ahead_prefetch",) + parts[1:]  # its records prefetched beside the flags
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else part_cap(part), self.shot, part)
                          for k, part in enumerate(parts)]
         # a queued split's queues of body indices and their two counts a range (the steps

@@ -211,12 +211,12 @@ UNCAPPED_REGISTERS = 255
 #: docs/performance.md, "What the kernels compile to"): the splices' kernel in still air and in
 #: the grid's wind, the larger of the flat ground's and the shot's (120 / 124; 156 / 160: the
 #: shot's samples a wind volume too), the rest's at the compiler's limit, the split "ahead"'s
-#: splices committed (102 / 102, flat / shot, its records read first: splice_ahead), a shot's steps near a mesh (lightfall.kernels.motion.near_step, with a
+#: splices committed (110 / 108: its queue in two parts, planar and rose), a shot's steps near a mesh (lightfall.kernels.motion.near_step, with a
 #: terrain's triangles by cell compiled in: 154 in still air, 157 in wind; under "ahead" 163 / 179), and the two small launches that sort
 #: the steps near a mesh (lightfall.kernels.motion.near_cells, near_scatter: a few loads and an
 #: atomic, taken as 32). They size the queued launches (:func:`queued_launch`), which loop over
 #: a queue whose length only the device knows.
-QUEUED_REGISTERS = {"spliced": 124, "spliced_wind": 160, "queued": UNCAPPED_REGISTERS, "ahead": 102,
+QUEUED_REGISTERS = {"spliced": 124, "spliced_wind": 160, "queued": UNCAPPED_REGISTERS, "ahead": 110,
                     "near": 154, "near_wind": 157, "near_ahead": 163, "near_ahead_wind": 179, "near_sort": 32}
 
 
@@ -269,12 +269,11 @@ DEFAULT_WIND_SPLIT = "ahead"
 AHEAD_REGISTER_CAP = 80
 #: The register cap of the split "ahead"'s first launch (the splices committed ahead) where
 #: LaunchOptions.rest_max_registers is None: uncapped it took 104 registers on sm_90 (18 warps
-#: a multiprocessor in blocks of 64; 110 once its queue came in two parts, 102 since its records
-#: are read first), at 96 twenty with
+#: a multiprocessor in blocks of 64; 110 since its queue comes in two parts), at 96 twenty with
 #: 8 B of local memory; the step at 4·10⁶ bodies on an H200 8.49·10⁹ body-steps/s against
 #: 8.09·10⁹ uncapped (80: 8.17, 64: 7.78·10⁹; docs/performance.md, "The splices' cap and the
-#: wind's split"). A shot's variant of the kernel (102 registers uncapped, as the flat ground's)
-#: compiles to the same 96 and 8 B at the cap and takes it too.
+#: wind's split"). A shot's variant of the kernel (108 registers uncapped) compiles to the same
+#: 96 and 8 B at the cap and takes it too.
 AHEAD_SPLICE_REGISTER_CAP = 96
 #: The register cap of a shot's launch of the steps near a mesh where
 #: LaunchOptions.near_max_registers and rest_max_registers are None: uncapped it takes 163
@@ -355,19 +354,6 @@ class LaunchOptions:
     #: CPU takes its ranges from its threads (``cpu_threads``); with one thread it takes these
     #: ranges in turn. No result changes.
     overlap: int = 1
-    #: Under the split ``"ahead"`` over the flat ground in still air: the common kernel
-    #: prefetches each body's records (segment, motion, segment time, splice: 84 B) beside its
-    #: flags, which it reads before them (lightfall.kernels.motion.prefetch_records), so that a
-    #: flying body's step waits on one round trip to memory before its database reads, not two;
-    #: a body not flying (not released yet, landed) asks for them in vain. False by default: not
-    #: yet timed on a GPU (benchmarks case ``advance_prefetch``). No result changes.
-    prefetch_common: bool = False
-    #: Under the split ``"ahead"``: each thread of the splices' launch, which takes several queued
-    #: bodies one after the other, prefetches the next one's records while it splices the one
-    #: in hand (lightfall.kernels.motion.splice_queue_prefetched), so that the next splice's
-    #: first round trip to memory is made during this one's. False by default: not yet timed on
-    #: a GPU (benchmarks case ``advance_prefetch``). No result changes.
-    prefetch_next: bool = False
 
     def sorts_near(self, cuda: bool) -> bool:
         """Whether the steps near a mesh are sorted (``sort_near``, or for None on a GPU)."""
@@ -394,7 +380,7 @@ class LaunchOptions:
             raise fail(f"{value!r} is not allowed; allowed: {', '.join(map(repr, SPLITS))}")
         return value
 
-    @field_validator("fast_math", "prefetch_common", "prefetch_next", mode="before")
+    @field_validator("fast_math", mode="before")
     @classmethod
     def _flag(cls, value):
         if not isinstance(value, bool):
