@@ -341,6 +341,7 @@ def test_angular_velocity_includes_the_wind_tilt_rate(database, device):
     ("near_max_registers", 256, r"allowed: a whole number 0\.\.255 \(0: no cap\), or None"),
     ("block_dim", 100, "allowed: 32, 64, 128, 256, 512, 1024$"),
     ("sort_near", 1, r"allowed: True, False or None \(on a GPU\)$"),
+    ("warp_stores", "yes", "allowed: True or False$"),
 ])
 def test_bad_launch_options_are_refused(field, value, allowed):
     """A launch option out of range is refused with one line naming the field, the value and
@@ -447,18 +448,22 @@ def test_splices_ahead_give_the_one_launch_results(database, device, monkeypatch
     episodes, segments shorter than a step (a few splices in one), motion samples between
     frames (Simulator.sample_ahead: its probe's steps, of another length, queue their own due
     splices), the bodies split over three CPU threads and over four ranges taken in turn
-    (LaunchOptions.overlap; on a GPU the ranges' launches on streams of their own). Almost every splice is committed
+    (LaunchOptions.overlap; on a GPU the ranges' launches on streams of their own), the common kernel writing a
+    flight's vec3 outputs a warp at once (LaunchOptions.warp_stores; on the CPU lane by lane). Almost every splice is committed
     ahead: the rest's queue keeps the few other steps."""
     n = 200
     episode = np.where(np.arange(n)[:, None] % 3 == 0, [[0.3, 0.4]], [[0.0, 0.0]])
     monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", 50)  # (three ranges of the 200 on the CPU)
     runs, queued = [], []
-    for split, threads, overlap in (("none", 1, 1), ("ahead", 1, 1), ("ahead", 3, 1), ("ahead", 1, 4)):
+    for split, threads, overlap, warp_stores in (("none", 1, 1, False), ("ahead", 1, 1, False), ("ahead", 3, 1, False),
+                                                 ("ahead", 1, 4, False), ("ahead", 1, 1, True)):
         model = build_model(speed=np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY),
                             regime=np.arange(n) % 6 + 1, release_position=np.tile([0.0, 0.0, 30.0], (n, 1)),
                             episode=episode, database=database, seed=21, device=device)
         sim = Simulator(model, fps=12, substeps=1,
-                        options=LaunchOptions(split=split, overlap=overlap), cpu_threads=threads)
+                        options=LaunchOptions(split=split, overlap=overlap, warp_stores=warp_stores),
+                        cpu_threads=threads)
+        assert any(k.key.startswith("advance_bodies_flying_ahead_warp") for k in sim._advance) == warp_stores
         frames, counts = [], []
         for f in range(40):
             sim.step()
