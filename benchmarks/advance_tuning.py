@@ -22,8 +22,8 @@ def run(device="cuda:0", n_values=(4_000_000,), caps=(0, 64, 96), fast_math=(1, 
         overlaps=(1,), warp_stores=(False,)) -> list[dict]:
     """Every cap with every ``fast_math``, block size, split, fps and ``grouping`` (group_bodies);
     a split with every ``rest_caps`` (its second launch's cap, LaunchOptions.rest_max_registers;
-    None: the first's), "ahead" with every ``overlaps`` (LaunchOptions.overlap) and ``warp_stores``
-    (LaunchOptions.warp_stores); ``wind``: in
+    None: the first's), "ahead" with every ``overlaps`` (LaunchOptions.overlap) and in still air
+    every ``warp_stores`` (LaunchOptions.warp_stores: the wind's common kernel has no such variant); ``wind``: in
     benchmarks.advance's gusty wind (names ``advance_tune_wind...``)."""
     import warp as wp
 
@@ -40,7 +40,7 @@ def run(device="cuda:0", n_values=(4_000_000,), caps=(0, 64, 96), fast_math=(1, 
                 for split, rest, overlap, stores in [(s, r, k, w) for s in splits
                                                      for r in (rest_caps if s != "none" else (None,))
                                                      for k in (overlaps if s == "ahead" else (1,))
-                                                     for w in (warp_stores if s == "ahead" else (False,))]:
+                                                     for w in (warp_stores if s == "ahead" and not wind else (False,))]:
                     rest = None if rest is None or rest < 0 else int(rest)
                     first = None if cap < 0 else int(cap)
                     if rest is not None and rest == first:

@@ -1487,7 +1487,7 @@ int lane = threadIdx.x & 31;
 int first = i - lane;
 if (lanes == 0xffffffffu && a.ndim == 1 && a.strides[0] == (int)sizeof(wp::vec3)
         && __all_sync(lanes, first == __shfl_sync(lanes, first, 0))) {
-    float* row = reinterpret_cast<float*>(a.data) + 3 * first;
+    float* row = reinterpret_cast<float*>(a.data + first);
     for (int k = 0; k < 3; ++k) {
         int w = lane + 32 * k;
         int o = w / 3;
@@ -1506,10 +1506,11 @@ if (lanes == 0xffffffffu && a.ndim == 1 && a.strides[0] == (int)sizeof(wp::vec3)
 """)
 def store_vec3_warp(a: wp.array(dtype=wp.vec3), i: int, v: wp.vec3):
     """``a[i] = v``; on a GPU, where all 32 lanes of a warp store together and hold 32
-    consecutive entries of a contiguous ``a``, the warp's 384 B written as three contiguous
-    128 B rows, each lane's word taken from its owner by a shuffle, instead of each lane's
-    three 4 B stores 12 B apart (each store instruction a warp's twelve partial 32 B sectors in
-    L2's requests). The same values either way."""
+    consecutive entries of a contiguous ``a`` (the same array in every lane: one call site),
+    the warp's 384 B written as three contiguous 128 B rows, each lane's word taken from its
+    owner by a shuffle, instead of each lane's three 4 B stores 12 B apart (each store
+    instruction a warp's twelve partial 32 B sectors in L2's requests); a warp some of whose
+    lanes left before the call stores lane by lane. The same values either way."""
     ...
 
 

@@ -97,6 +97,9 @@ def test_splices_ahead_kernels_compile_small_for_sm90():
     for part in ("flying_ahead", "flying_ahead_warp"):  # (its vec3 outputs a warp at once: LaunchOptions.warp_stores)
         common = build(LaunchOptions(split="ahead", max_registers=AHEAD_REGISTER_CAP), 90, False, part)
         assert common["registers"] <= AHEAD_REGISTER_CAP and common["local_bytes"] == 0, (part, common)
+    # in a shot, uncapped, with and without the warp's stores: the same registers, no local memory
+    shot = [build(LaunchOptions(split="ahead"), 90, True, part) for part in ("flying_ahead", "flying_ahead_warp")]
+    assert shot[1]["registers"] <= shot[0]["registers"] and shot[1]["local_bytes"] == shot[0]["local_bytes"] == 0, shot
     for shot in (False, True):
         first = build(LaunchOptions(split="ahead"), 90, shot, "ahead")
         assert first["local_bytes"] == 0 and first["registers"] <= QUEUED_REGISTERS["ahead"], (shot, first)

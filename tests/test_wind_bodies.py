@@ -8,6 +8,7 @@ import pytest
 import warp as wp
 
 from lightfall.errors import LightfallError
+from lightfall.kernels.motion import store_vec3_warp
 from lightfall.physics.primitives import MotionParams
 from lightfall.shot.wind import Wind, WindSettings, height_scale
 from lightfall.simulation.simulator import Simulator, build_model
@@ -439,6 +440,40 @@ def test_launch_options_do_not_change_cpu_results(database, device):
         Simulator(model, 24.0, 1, None, 0.0, 0.0, None, None, LaunchOptions())  # keyword only
     with pytest.raises(LightfallError, match=r"^simulator: options 'fast' is not allowed; allowed: a LaunchOptions$"):
         Simulator(model, options="fast")
+
+
+@wp.kernel(enable_backward=False)
+def _store_probe(out: wp.array(dtype=wp.vec3), skip: int):
+    """Entry i of ``out`` written by store_vec3_warp, but where i % skip == 0 (skip > 0): those
+    lanes leave first, so their warps store lane by lane."""
+    i = wp.tid()
+    if skip > 0 and i % skip == 0:
+        return
+    store_vec3_warp(out, i, wp.vec3(float(i), float(i) + 0.25, -float(i) - 0.5))
+
+
+@pytest.mark.parametrize("skip", [0, 7])
+def test_warp_stores_write_each_lanes_own_entry(device, skip):
+    """lightfall.kernels.motion.store_vec3_warp (LaunchOptions.warp_stores): on a GPU a warp
+    whose 32 lanes all store writes their consecutive entries as three rows through shuffles,
+    any other warp lane by lane; either way each entry holds exactly its own lane's vector and
+    nothing else is written: over 1000 entries (the last warp partial), with some lanes leaving
+    before the store (skip), on a view that starts 32 entries in, and on a strided view (lane by
+    lane: not contiguous)."""
+    n = 1000
+    sentinel = np.float32(7.0)
+    for view in ("whole", "offset", "strided"):
+        base = wp.array(np.full((2 * n + 64, 3), sentinel, dtype=np.float32), dtype=wp.vec3, device=device)
+        out = {"whole": base[:n], "offset": base[32:32 + n], "strided": base[::2][:n]}[view]
+        wp.launch(_store_probe, dim=n, inputs=[out, skip], device=device)
+        got = base.numpy().copy()
+        first, step = {"whole": (0, 1), "offset": (32, 1), "strided": (0, 2)}[view]
+        want = np.full_like(got, sentinel)
+        i = np.arange(n)
+        stored = i if skip == 0 else i[i % skip != 0]
+        rows = first + step * stored
+        want[rows] = np.column_stack([stored, stored + 0.25, -stored - 0.5]).astype(np.float32)
+        np.testing.assert_array_equal(got, want, err_msg=view)
 
 
 def test_splices_ahead_give_the_one_launch_results(database, device, monkeypatch):
