@@ -2452,11 +2452,11 @@ def _advance_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: 
         j += stride
 
 
-def flying_ahead_kernel(warp_stores: bool):
+def flying_ahead_kernel(stores_type):
     """The split "ahead"'s common step (still air) over every body, the splices committed ahead
     among them: every other body queued as :func:`_advance_flying_queue` queues it, and a body
-    whose next step ends its segment queued for the next step's :func:`_advance_ahead`; with
-    ``warp_stores`` a flight's vec3 outputs written a warp at once (WarpStores:
+    whose next step ends its segment queued for the next step's :func:`_advance_ahead`; a
+    flight's vec3 outputs written by ``stores_type`` (PlainStores, or WarpStores: a warp at once,
     LaunchOptions.warp_stores). The same steps either way."""
 
     def _advance_flying_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
@@ -2466,12 +2466,8 @@ def flying_ahead_kernel(warp_stores: bool):
         i = wp.tid()
         left = STEP_LEFT
         if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
-            if wp.static(warp_stores):
-                left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(),
-                                   NoVolume(), pile, SplicesAhead(), WarpStores())
-            else:
-                left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(),
-                                   NoVolume(), pile, SplicesAhead(), PlainStores())
+            left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(),
+                               pile, SplicesAhead(), stores_type())
         enqueue(queue, queued, i, left)
         enqueue_ahead(ahead, ahead_count, i, left)
 
@@ -2719,7 +2715,7 @@ def _advance_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, w
         j += stride
 
 
-def flying_ahead_shot_kernel(warp_stores: bool):
+def flying_ahead_shot_kernel(stores_type):
     """:func:`flying_ahead_kernel`'s step inside the user's shot (the common step of a body clear
     of every mesh, the rest queued as :func:`_advance_flying_queue_shot` queues them)."""
 
@@ -2730,12 +2726,8 @@ def flying_ahead_shot_kernel(warp_stores: bool):
         i = wp.tid()
         left = STEP_LEFT
         if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
-            if wp.static(warp_stores):
-                left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume,
-                                   pile, SplicesAhead(), WarpStores())
-            else:
-                left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume,
-                                   pile, SplicesAhead(), PlainStores())
+            left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
+                               SplicesAhead(), stores_type())
         enqueue(queue, queued, i, left)
         enqueue_ahead(ahead, ahead_count, i, left)
 
@@ -2777,15 +2769,15 @@ def _advance_queued_ahead_shot(bodies: Bodies, db: Database, consts: MotionConst
 ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred,
                  "flying_queue": _advance_flying_queue, "flying_queue_wind": _advance_flying_queue_wind,
                  "spliced": _advance_spliced, "spliced_wind": _advance_spliced_wind, "queued": _advance_queued,
-                 "ahead": _advance_ahead, "flying_ahead": flying_ahead_kernel(False),
-                 "flying_ahead_warp": flying_ahead_kernel(True),
+                 "ahead": _advance_ahead, "flying_ahead": flying_ahead_kernel(PlainStores),
+                 "flying_ahead_warp": flying_ahead_kernel(WarpStores),
                  "flying_ahead_wind": _advance_flying_ahead_wind, "queued_ahead": _advance_queued_ahead}
 #: The same inside the user's shot: the whole step, or queued (the splices apart, or ahead).
 SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queue_shot,
               "flying_queue_wind": _advance_flying_queue_shot_wind,
               "spliced": _advance_spliced_shot, "spliced_wind": _advance_spliced_shot_wind,
-              "queued": _advance_queued_shot, "ahead": _advance_ahead_shot, "flying_ahead": flying_ahead_shot_kernel(False),
-              "flying_ahead_warp": flying_ahead_shot_kernel(True),
+              "queued": _advance_queued_shot, "ahead": _advance_ahead_shot, "flying_ahead": flying_ahead_shot_kernel(PlainStores),
+              "flying_ahead_warp": flying_ahead_shot_kernel(WarpStores),
               "flying_ahead_wind": _advance_flying_ahead_shot_wind, "queued_ahead": _advance_queued_ahead_shot,
               "near": _advance_near_shot, "near_wind": _advance_near_shot_wind, "near_ahead": _advance_near_ahead_shot,
               "near_ahead_wind": _advance_near_ahead_shot_wind}
