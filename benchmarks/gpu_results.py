@@ -8,7 +8,7 @@ part skipped). The card and the revision are read from the files (``meta.device_
 
 - ``<card>-<rev><suffix>.json`` / ``.md``: the benchmark runner's figures (gpu.json / gpu.md;
   several calls' one after another, each call's command line in ``meta.calls``);
-- ``<card>-<rev><suffix>-shot-<split>[-grid-off][-near-r<cap>][-warp-stores].json``: one a line of shot.jsonl (``{"device_name",
+- ``<card>-<rev><suffix>-shot-<split>.json``: one a line of shot.jsonl (``{"device_name",
   "git", "body_steps_per_s": {case: [...]}, ...}``), a staged baseline's line (``SHOT_OLD``)
   as ``...-shot-<split>-baseline-<its rev>.json``;
 - ``<card>-<rev><suffix>-end-to-end.json``: ``{"device_name", "git", "runs": [...]}``;
@@ -110,8 +110,6 @@ def summary(got: dict) -> list[str]:
             which += f" (triangle grid {line['triangle_grid']})"
         if line.get("near_max_registers") is not None:
             which += f" (near launch capped at {line['near_max_registers']})"
-        if line.get("warp_stores", "off") != "off":
-            which += " (warp stores)"
         out.append(f"shot split {line.get('split')}{which}: {cases}")
     for run in got["runs"]:
         out.append(f"end to end: {run.get('frames')} frames, {run.get('writers')} writer(s): wall {run.get('wall_s', 0):.2f} s, "
@@ -150,8 +148,6 @@ def write(got: dict, out: Path, suffix: str = "") -> list[Path]:
             name += f"-grid-{line['triangle_grid']}"
         if line.get("near_max_registers") is not None:
             name += f"-near-r{line['near_max_registers']}"
-        if line.get("warp_stores", "off") != "off":
-            name += "-warp-stores"  # (LaunchOptions.warp_stores: benchmarks.shot --warp-stores on)
         if line.get("baseline"):
             name += f"-baseline-{line['baseline']}"
         put(f"{name}.json", json.dumps(line, indent=1))

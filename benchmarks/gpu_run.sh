@@ -60,24 +60,20 @@ d['split'] = 'ahead'; d['baseline'] = sys.argv[2]; print(json.dumps(d))" "/tmp/l
   # the shot kernel against the flat step of the same run, once for each split of SHOT_SPLITS
   # (an entry SPLIT or SPLIT:K, K the body ranges of LaunchOptions.overlap)
   # (and for each of SHOT_GRIDS, on and/or off: --triangle-grid, a terrain's triangles by cell;
-  # and for each of SHOT_NEAR_CAPS, "default" or a cap: --near-max-registers; and for each of
-  # SHOT_WARP_STORES, off and/or on: --warp-stores, the common kernel's vec3 outputs a warp at once)
+  # and for each of SHOT_NEAR_CAPS, "default" or a cap: --near-max-registers)
   for entry in ${SHOT_SPLITS:-queue none}; do
     split=${entry%%:*}; overlap=1; [ "$entry" != "$split" ] && overlap=${entry#*:}
     for grid in ${SHOT_GRIDS:-on}; do
     for near in ${SHOT_NEAR_CAPS:-default}; do
-    for stores in ${SHOT_WARP_STORES:-off}; do
       name="shot-$entry"; [ "$grid" = on ] || name="$name-grid-$grid"
       near_arg=""; [ "$near" = default ] || { near_arg="--near-max-registers $near"; name="$name-near-r$near"; }
-      [ "$stores" = off ] || name="$name-warp-stores"
-      echo "== shot: split $split, overlap $overlap, triangle grid $grid, near cap $near, warp stores $stores" >> "$log"
+      echo "== shot: split $split, overlap $overlap, triangle grid $grid, near cap $near" >> "$log"
       timeout "${T_SHOT}" python3 -m benchmarks.shot --device cuda:0 --bodies "${SHOT_BODIES:-1000000}" --frames 48 \
-        --repeat 3 --split "$split" --overlap "$overlap" --triangle-grid "$grid" $near_arg --warp-stores "$stores" \
-        --out /tmp/lightfall-shot --name "$name" >> "$log" 2>&1
+        --repeat 3 --split "$split" --overlap "$overlap" --triangle-grid "$grid" $near_arg --out /tmp/lightfall-shot \
+        --name "$name" >> "$log" 2>&1
       # one line a run in shot.jsonl (a device call brings back few files)
       [ -f "/tmp/lightfall-shot/$name.json" ] && python3 -c "import json, sys; d = json.load(open(sys.argv[1]))
 d['split'] = sys.argv[2]; print(json.dumps(d))" "/tmp/lightfall-shot/$name.json" "$split" >> "$OUT/shot.jsonl"
-    done
     done
     done
   done

@@ -57,8 +57,6 @@ def main(argv=None) -> int:
                          "(ColliderSet.use_triangle_grids, the kernels built with landing.TRIANGLE_GRIDS); off: its BVH's")
     ap.add_argument("--outline-points", choices=("on", "off"), default="on",
                     help="off: a settle's rest pose pushed out by its reference point only (a diagnostic)")
-    ap.add_argument("--warp-stores", choices=("on", "off"), default="off",
-                    help="on: the common kernel writes a flight's vec3 outputs a warp at once (LaunchOptions.warp_stores)")
     args = ap.parse_args(argv)
     if args.outline_points == "off":
         import lightfall.kernels.landing as landing
@@ -76,7 +74,7 @@ def main(argv=None) -> int:
     device = wp.get_device(args.device)
     options = LaunchOptions(fast_math=not args.precise, max_registers=args.max_registers, split=args.split,
                             rest_max_registers=args.rest_max_registers, near_max_registers=args.near_max_registers,
-                            overlap=args.overlap, warp_stores=args.warp_stores == "on",
+                            overlap=args.overlap,
                             sort_near=None if args.sort_near is None else args.sort_near == "on")
     if args.terrain is not None or args.volume:
         from benchmarks.shot import bvh_options, make_simulator, terrain, triangle_grids, wind_volume

@@ -76,7 +76,7 @@ def triangle_grids(setting: str) -> dict:
 
 
 def make_simulator(n: int, database, device, colliders=None, volume=None, max_registers=None, split=None,
-                   sort_near=None, overlap: int = 1, options=None, near_max_registers=None, warp_stores=False):
+                   sort_near=None, overlap: int = 1, options=None, near_max_registers=None):
     """The benchmark's simulator of ``n`` bodies over the shot's window (24 fps); its
     LaunchOptions from the keywords, or ``options`` whole where given (profile_advance's)."""
     from benchmarks.advance import population_arrays
@@ -98,7 +98,7 @@ def make_simulator(n: int, database, device, colliders=None, volume=None, max_re
 
     if options is None:
         options = LaunchOptions(max_registers=max_registers, split=split, sort_near=sort_near, overlap=overlap,
-                                near_max_registers=near_max_registers, warp_stores=bool(warp_stores))
+                                near_max_registers=near_max_registers)
     return Simulator(model, fps=24.0, substeps=1, options=options, **extra)
 
 
@@ -139,9 +139,6 @@ def main(argv=None) -> dict:
     ap.add_argument("--triangle-grid", choices=("on", "off"), default="on",
                     help="on (the default, as users get it): the terrain's nearest surface from its triangles by cell "
                          "(ColliderSet.use_triangle_grids, the kernels built with landing.TRIANGLE_GRIDS); off: its BVH's")
-    ap.add_argument("--warp-stores", choices=("on", "off"), default="off",
-                    help="on: the common kernel writes a flight's vec3 outputs a warp at once "
-                         "(LaunchOptions.warp_stores); off (the default): lane by lane")
     args = ap.parse_args(argv)
 
     from benchmarks.__main__ import git_revision
@@ -175,8 +172,7 @@ def main(argv=None) -> dict:
         for name, kw in cases.items():
             rates[name].append(time_case(make_simulator(args.bodies, database, device, max_registers=args.max_registers,
                                                         split=args.split, sort_near=sort_near, overlap=args.overlap,
-                                                        near_max_registers=args.near_max_registers,
-                                                        warp_stores=args.warp_stores == "on", **kw),
+                                                        near_max_registers=args.near_max_registers, **kw),
                                          args.frames))
     med = {k: float(np.median(v)) for k, v in rates.items()}
     result = {
@@ -184,7 +180,7 @@ def main(argv=None) -> dict:
         "cpu": platform.processor() or platform.machine(), "bodies": args.bodies, "split": args.split, "bvh": args.bvh,
         "sort_near": args.sort_near, "overlap": args.overlap, "triangle_grid": args.triangle_grid,
         "frames": args.frames, "repeat": args.repeat, "warp": wp.__version__, "max_registers": args.max_registers,
-        "near_max_registers": args.near_max_registers, "warp_stores": args.warp_stores,
+        "near_max_registers": args.near_max_registers,
         "near_register_cap": LaunchOptions(max_registers=args.max_registers,
                                            near_max_registers=args.near_max_registers).near_register_cap(True),
         "triangles": {k: int(m.triangle_counts[0]) for k, m in meshes.items()},

@@ -1449,7 +1449,7 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
         clearance = ground_clearance(i, p1, q, half_size, outline, bodies, consts)
         if clearance <= 0.0:
             return touch_down(s, i, flags, p1, q, clearance, half_size, outline, bodies, consts)
-    write_flight(s, i, flags_in, origin, p1, moved, bodies, launch, PlainStores())
+    write_flight(s, i, flags_in, origin, p1, moved, bodies, launch)
     return SettleStart()
 
 
@@ -1464,75 +1464,12 @@ def ground_clearance(i: int, p1: wp.vec3, q: wp.quat, half_size: wp.vec2, outlin
     return clearance
 
 
-@wp.struct
-class PlainStores:
-    """A flight's vec3 outputs written lane by lane (:func:`store_vec3`): every kernel's but the
-    common kernel's variant with LaunchOptions.warp_stores."""
-
-    unused: int
-
-
-@wp.struct
-class WarpStores:
-    """A flight's vec3 outputs written a warp at once where its lanes hold consecutive bodies
-    (:func:`store_vec3_warp`): the common kernel's variant with LaunchOptions.warp_stores."""
-
-    unused: int
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-unsigned int lanes = __activemask();
-int lane = threadIdx.x & 31;
-int first = i - lane;
-if (lanes == 0xffffffffu && a.ndim == 1 && a.strides[0] == (int)sizeof(wp::vec3)
-        && __all_sync(lanes, first == __shfl_sync(lanes, first, 0))) {
-    float* row = reinterpret_cast<float*>(a.data + first);
-    for (int k = 0; k < 3; ++k) {
-        int w = lane + 32 * k;
-        int o = w / 3;
-        int c = w - 3 * o;
-        float x = __shfl_sync(lanes, v[0], o);
-        float y = __shfl_sync(lanes, v[1], o);
-        float z = __shfl_sync(lanes, v[2], o);
-        row[w] = c == 0 ? x : (c == 1 ? y : z);
-    }
-} else {
-    *wp::address(a, i) = v;
-}
-#else
-*wp::address(a, i) = v;
-#endif
-""")
-def store_vec3_warp(a: wp.array(dtype=wp.vec3), i: int, v: wp.vec3):
-    """``a[i] = v``; on a GPU, where all 32 lanes of a warp store together and hold 32
-    consecutive entries of a contiguous ``a`` (the same array in every lane: one call site),
-    the warp's 384 B written as three contiguous 128 B rows, each lane's word taken from its
-    owner by a shuffle, instead of each lane's three 4 B stores 12 B apart (each store
-    instruction a warp's twelve partial 32 B sectors in L2's requests); a warp some of whose
-    lanes left before the call stores lane by lane. The same values either way."""
-    ...
-
-
-@wp.func
-def store_vec3(stores: PlainStores, a: wp.array(dtype=wp.vec3), i: int, v: wp.vec3):
-    """``a[i] = v``."""
-    a[i] = v
-
-
-@wp.func
-def store_vec3(stores: WarpStores, a: wp.array(dtype=wp.vec3), i: int, v: wp.vec3):
-    """``a[i] = v`` by :func:`store_vec3_warp`."""
-    store_vec3_warp(a, i, v)
-
-
 @wp.func
 def write_flight(s: BodyStep, i: int, flags_in: int, origin: wp.vec3, p1: wp.vec3, moved: int, bodies: Bodies,
-                 launch: Launch, stores: Any):
+                 launch: Launch):
     """Body ``i``'s flying step written: position ``p1``, its segment origin where it moved
     (from the stored ``origin``), orientation, segment time and flags; on a frame's last substep
-    the instantaneous velocity and angular velocity at the frame time (the vec3s by ``stores``:
-    PlainStores or WarpStores)."""
+    the instantaneous velocity and angular velocity at the frame time."""
     flags = s.flags
     if launch.write_output != 0:
         v_out = wp.vec3(0.0, 0.0, 0.0)
@@ -1540,9 +1477,9 @@ def write_flight(s: BodyStep, i: int, flags_in: int, origin: wp.vec3, p1: wp.vec
         if (flags & FLAG_LANDED) == 0:
             v_out = s.v_still + s.dv * s.e1 + s.u_carry
             w_out = s.w_still
-        store_vec3(stores, bodies.velocity, i, v_out)
-        store_vec3(stores, bodies.angular_velocity, i, w_out)
-    store_vec3(stores, bodies.position, i, p1)
+        bodies.velocity[i] = v_out
+        bodies.angular_velocity[i] = w_out
+    bodies.position[i] = p1
     # the origin moves with a splice, with what carried the path (s.u_carry) or a push out of a collider
     if s.spliced != 0 or moved != 0 or s.u_carry[0] != 0.0 or s.u_carry[1] != 0.0 or s.u_carry[2] != 0.0:
         bodies.splice[i].segment_origin = origin + s.shift
@@ -1998,7 +1935,7 @@ def written_due(motion: int) -> int:
 
 @wp.func
 def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: MotionConstants, wind: Any,
-                launch: Launch, colliders: Any, volume: Any, pile: PileInput, splices: Any, stores: Any) -> int:
+                launch: Launch, colliders: Any, volume: Any, pile: PileInput, splices: Any) -> int:
     """The common step, on its own so that it stays small: a released body flying (in the grid's
     wind, out of any roof's shadow) whose step ends inside its segment and above the ground
     (its segment's path at the step's end, the splice offset turning out, the flutter's drift,
@@ -2011,9 +1948,7 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
     under SplicesQueued, a touchdown, a step near a mesh or a moving collider, a transient, a settle, a roof's wind
     shadow, a wind volume in a kernel without the wind's code (the volume is sampled with the
     grid's wind: ``wind`` a WindInput), a pile's resting bodies: :func:`advance_rest`'s). The same functions as
-    advance_rest's path in the same order: the same results. ``stores``: how a flight's vec3
-    outputs are written (PlainStores; WarpStores in the common kernel's variant of
-    LaunchOptions.warp_stores)."""
+    advance_rest's path in the same order: the same results."""
     if volume_enabled(volume) != 0 and wind_on(wind) == 0:
         return STEP_LEFT  # a volume's wind: the kernel with the wind's code (its volume sampled in flying_wind)
     if (flags_in & (FLAG_RELEASED | FLAG_LANDED | FLAG_SETTLING)) == 0:
@@ -2076,7 +2011,7 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
         return STEP_LEFT
     if s.spliced != 0:
         store_splices(s, i, bodies)
-    write_flight(s, i, flags_in, origin, p1, 0, bodies, launch, stores)
+    write_flight(s, i, flags_in, origin, p1, 0, bodies, launch)
     if splice_mode(splices) == SPLICES_AHEAD and s.tau + s.segment.omega * launch.dt >= s.dur:
         return written_due(s.segment.motion)  # (a hint: splice_ahead checks it again)
     return STEP_WRITTEN
@@ -2274,7 +2209,7 @@ def near_step(i: int, bodies: Bodies, db: Database, consts: MotionConstants, win
         return STEP_WRITTEN
     meshes = QueryColliders()
     meshes.meshes = colliders
-    return flying_step(i, flags, bodies, db, consts, wind, launch, meshes, volume, pile, splices, PlainStores())
+    return flying_step(i, flags, bodies, db, consts, wind, launch, meshes, volume, pile, splices)
 
 
 @wp.func
@@ -2295,7 +2230,7 @@ def advance_body(i: int, bodies: Bodies, db: Database, consts: MotionConstants, 
     flags_in = bodies.flags[i]
     if wind.enabled == 0:  # the common step in still air only: in one launch the wind's is the rest's
         if flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, colliders, volume, pile,
-                       SplicesQueued(), PlainStores()) == STEP_WRITTEN:
+                       SplicesQueued()) == STEP_WRITTEN:
             return
     advance_rest(i, flags_in, bodies, db, consts, wind, launch, colliders, volume, pile, SplicesQueued())
 
@@ -2391,7 +2326,7 @@ def _advance_flying(bodies: Bodies, db: Database, consts: MotionConstants, wind:
     done = STEP_LEFT
     if wind.enabled == 0:  # (the wind's bodies all deferred: this kernel has no wind code)
         done = flying_step(i, flags_in, bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
-                           SplicesQueued(), PlainStores())
+                           SplicesQueued())
     if done != STEP_WRITTEN:
         bodies.flags[i] = flags_in | FLAG_DEFERRED
 
@@ -2426,7 +2361,7 @@ def _advance_flying_queue(bodies: Bodies, db: Database, consts: MotionConstants,
     left = STEP_LEFT
     if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
         left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
-                           SplicesQueued(), PlainStores())
+                           SplicesQueued())
     enqueue(queue, queued, i, left)
 
 
@@ -2436,7 +2371,7 @@ def _advance_flying_queue_wind(bodies: Bodies, db: Database, consts: MotionConst
     """The same in the grid's wind (the wind's code compiled in: a larger kernel)."""
     i = wp.tid()
     enqueue(queue, queued, i, flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(),
-                                          NoVolume(), pile, SplicesQueued(), PlainStores()))
+                                          NoVolume(), pile, SplicesQueued()))
 
 
 def _advance_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
@@ -2452,26 +2387,19 @@ def _advance_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: 
         j += stride
 
 
-def flying_ahead_kernel(stores_type):
+def _advance_flying_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
+                          pile: PileInput, queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
+                          ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
     """The split "ahead"'s common step (still air) over every body, the splices committed ahead
     among them: every other body queued as :func:`_advance_flying_queue` queues it, and a body
-    whose next step ends its segment queued for the next step's :func:`_advance_ahead`; a
-    flight's vec3 outputs written by ``stores_type`` (PlainStores, or WarpStores: a warp at once,
-    LaunchOptions.warp_stores). The same steps either way."""
-
-    def _advance_flying_ahead(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
-                              launch: Launch, pile: PileInput, queue: wp.array(dtype=wp.int32),
-                              queued: wp.array(dtype=wp.int32), ahead: wp.array(dtype=wp.int32),
-                              ahead_count: wp.array(dtype=wp.int32)):
-        i = wp.tid()
-        left = STEP_LEFT
-        if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
-            left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(),
-                               pile, SplicesAhead(), stores_type())
-        enqueue(queue, queued, i, left)
-        enqueue_ahead(ahead, ahead_count, i, left)
-
-    return _advance_flying_ahead
+    whose next step ends its segment queued for the next step's :func:`_advance_ahead`."""
+    i = wp.tid()
+    left = STEP_LEFT
+    if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
+        left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(), pile,
+                           SplicesAhead())
+    enqueue(queue, queued, i, left)
+    enqueue_ahead(ahead, ahead_count, i, left)
 
 
 def _advance_flying_ahead_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
@@ -2481,7 +2409,7 @@ def _advance_flying_ahead_wind(bodies: Bodies, db: Database, consts: MotionConst
     """The same in the grid's wind."""
     i = wp.tid()
     left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, NoColliders(), NoVolume(), pile,
-                       SplicesAhead(), PlainStores())
+                       SplicesAhead())
     enqueue(queue, queued, i, left)
     enqueue_ahead(ahead, ahead_count, i, left)
 
@@ -2500,7 +2428,7 @@ def _advance_spliced(bodies: Bodies, db: Database, consts: MotionConstants, wind
         left = STEP_LEFT
         if wind.enabled == 0:  # (the wind's bodies all queued on: this kernel has no wind code)
             left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, NoColliders(), NoVolume(),
-                               pile, SplicesInline(), PlainStores())
+                               pile, SplicesInline())
         enqueue(queue_rest, queued_rest, i, left)
         j += stride
 
@@ -2515,7 +2443,7 @@ def _advance_spliced_wind(bodies: Bodies, db: Database, consts: MotionConstants,
     while j < count:
         i = queued_body(queue, queued, j)
         enqueue(queue_rest, queued_rest, i, flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch,
-                                                        NoColliders(), NoVolume(), pile, SplicesInline(), PlainStores()))
+                                                        NoColliders(), NoVolume(), pile, SplicesInline()))
         j += stride
 
 
@@ -2558,7 +2486,7 @@ def _advance_flying_queue_shot(bodies: Bodies, db: Database, consts: MotionConst
     left = STEP_LEFT
     if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
         left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
-                           SplicesQueued(), PlainStores())
+                           SplicesQueued())
     enqueue(queue, queued, i, left)
 
 
@@ -2568,7 +2496,7 @@ def _advance_flying_queue_shot_wind(bodies: Bodies, db: Database, consts: Motion
     """The same in the grid's wind (and a wind volume)."""
     i = wp.tid()
     enqueue(queue, queued, i, flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume,
-                                          pile, SplicesQueued(), PlainStores()))
+                                          pile, SplicesQueued()))
 
 
 def _advance_spliced_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput, launch: Launch,
@@ -2587,7 +2515,7 @@ def _advance_spliced_shot(bodies: Bodies, db: Database, consts: MotionConstants,
             left = STEP_LEFT
             if wind.enabled == 0:  # (the wind's bodies all queued on: this kernel has no wind code)
                 left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume,
-                                   pile, SplicesInline(), PlainStores())
+                                   pile, SplicesInline())
         enqueue(queue_rest, queued_rest, i, left)
         j += stride
 
@@ -2606,7 +2534,7 @@ def _advance_spliced_shot_wind(bodies: Bodies, db: Database, consts: MotionConst
         left = STEP_LEFT_NEAR  # a step near a mesh: passed on as it is
         if j >= near:
             left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile,
-                               SplicesInline(), PlainStores())
+                               SplicesInline())
         enqueue(queue_rest, queued_rest, i, left)
         j += stride
 
@@ -2715,23 +2643,19 @@ def _advance_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, w
         j += stride
 
 
-def flying_ahead_shot_kernel(stores_type):
-    """:func:`flying_ahead_kernel`'s step inside the user's shot (the common step of a body clear
-    of every mesh, the rest queued as :func:`_advance_flying_queue_shot` queues them)."""
-
-    def _advance_flying_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
-                                   launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
-                                   queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
-                                   ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
-        i = wp.tid()
-        left = STEP_LEFT
-        if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
-            left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
-                               SplicesAhead(), stores_type())
-        enqueue(queue, queued, i, left)
-        enqueue_ahead(ahead, ahead_count, i, left)
-
-    return _advance_flying_ahead_shot
+def _advance_flying_ahead_shot(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
+                               launch: Launch, pile: PileInput, colliders: Colliders, volume: VolumeWind,
+                               queue: wp.array(dtype=wp.int32), queued: wp.array(dtype=wp.int32),
+                               ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
+    """:func:`_advance_flying_ahead` inside the user's shot (the common step of a body clear of
+    every mesh, the rest queued as :func:`_advance_flying_queue_shot` queues them)."""
+    i = wp.tid()
+    left = STEP_LEFT
+    if wind.enabled == 0:  # (the wind's bodies all queued: this kernel has no wind code)
+        left = flying_step(i, bodies.flags[i], bodies, db, consts, NoWind(), launch, colliders, volume, pile,
+                           SplicesAhead())
+    enqueue(queue, queued, i, left)
+    enqueue_ahead(ahead, ahead_count, i, left)
 
 
 def _advance_flying_ahead_shot_wind(bodies: Bodies, db: Database, consts: MotionConstants, wind: WindInput,
@@ -2740,8 +2664,7 @@ def _advance_flying_ahead_shot_wind(bodies: Bodies, db: Database, consts: Motion
                                     ahead: wp.array(dtype=wp.int32), ahead_count: wp.array(dtype=wp.int32)):
     """The same in the grid's wind (and a wind volume)."""
     i = wp.tid()
-    left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead(),
-                       PlainStores())
+    left = flying_step(i, bodies.flags[i], bodies, db, consts, wind, launch, colliders, volume, pile, SplicesAhead())
     enqueue(queue, queued, i, left)
     enqueue_ahead(ahead, ahead_count, i, left)
 
@@ -2769,15 +2692,13 @@ def _advance_queued_ahead_shot(bodies: Bodies, db: Database, consts: MotionConst
 ADVANCE_PARTS = {"step": _advance_bodies, "flying": _advance_flying, "deferred": _advance_deferred,
                  "flying_queue": _advance_flying_queue, "flying_queue_wind": _advance_flying_queue_wind,
                  "spliced": _advance_spliced, "spliced_wind": _advance_spliced_wind, "queued": _advance_queued,
-                 "ahead": _advance_ahead, "flying_ahead": flying_ahead_kernel(PlainStores),
-                 "flying_ahead_warp": flying_ahead_kernel(WarpStores),
+                 "ahead": _advance_ahead, "flying_ahead": _advance_flying_ahead,
                  "flying_ahead_wind": _advance_flying_ahead_wind, "queued_ahead": _advance_queued_ahead}
 #: The same inside the user's shot: the whole step, or queued (the splices apart, or ahead).
 SHOT_PARTS = {"step": _advance_bodies_shot, "flying_queue": _advance_flying_queue_shot,
               "flying_queue_wind": _advance_flying_queue_shot_wind,
               "spliced": _advance_spliced_shot, "spliced_wind": _advance_spliced_shot_wind,
-              "queued": _advance_queued_shot, "ahead": _advance_ahead_shot, "flying_ahead": flying_ahead_shot_kernel(PlainStores),
-              "flying_ahead_warp": flying_ahead_shot_kernel(WarpStores),
+              "queued": _advance_queued_shot, "ahead": _advance_ahead_shot, "flying_ahead": _advance_flying_ahead_shot,
               "flying_ahead_wind": _advance_flying_ahead_shot_wind, "queued_ahead": _advance_queued_ahead_shot,
               "near": _advance_near_shot, "near_wind": _advance_near_shot_wind, "near_ahead": _advance_near_ahead_shot,
               "near_ahead_wind": _advance_near_ahead_shot_wind}

@@ -86,20 +86,15 @@ def test_shot_common_step_kernel_is_small_for_sm90():
 def test_splices_ahead_kernels_compile_small_for_sm90():
     """The split "ahead" (LaunchOptions.split): its common kernel on the flat ground, where the
     bodies whose splices were committed end their steps too, at AHEAD_REGISTER_CAP keeps no
-    local memory (three blocks of 256 threads a multiprocessor), also with its vec3 outputs
-    written a warp at once; its first launch, the splices
+    local memory (three blocks of 256 threads a multiprocessor); its first launch, the splices
     committed, flat and in a shot, keeps none either and stays within the registers that size
     its launch (QUEUED_REGISTERS); at AHEAD_SPLICE_REGISTER_CAP, its default, it spills at most
     two words a thread, flat and in a shot."""
     from lightfall.simulation.types import AHEAD_REGISTER_CAP, AHEAD_SPLICE_REGISTER_CAP
 
     wp.init()
-    for part in ("flying_ahead", "flying_ahead_warp"):  # (its vec3 outputs a warp at once: LaunchOptions.warp_stores)
-        common = build(LaunchOptions(split="ahead", max_registers=AHEAD_REGISTER_CAP), 90, False, part)
-        assert common["registers"] <= AHEAD_REGISTER_CAP and common["local_bytes"] == 0, (part, common)
-    # in a shot, uncapped, with and without the warp's stores: the same registers, no local memory
-    shot = [build(LaunchOptions(split="ahead"), 90, True, part) for part in ("flying_ahead", "flying_ahead_warp")]
-    assert shot[1]["registers"] <= shot[0]["registers"] and shot[1]["local_bytes"] == shot[0]["local_bytes"] == 0, shot
+    common = build(LaunchOptions(split="ahead", max_registers=AHEAD_REGISTER_CAP), 90, False, "flying_ahead")
+    assert common["registers"] <= AHEAD_REGISTER_CAP and common["local_bytes"] == 0, common
     for shot in (False, True):
         first = build(LaunchOptions(split="ahead"), 90, shot, "ahead")
         assert first["local_bytes"] == 0 and first["registers"] <= QUEUED_REGISTERS["ahead"], (shot, first)

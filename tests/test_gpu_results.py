@@ -55,8 +55,7 @@ def test_several_benchmark_calls_and_a_staged_shot_baseline_are_all_filed(tmp_pa
     """Two calls' gpu.json (the flat step's cases, then the set-up's) are filed as one
     <card>-<rev>.json holding both calls' cases and each call's command line; a shot line of a
     staged baseline (gpu_run.sh SHOT_OLD) is filed beside the revision's own line under the
-    same split, not over it, and does not name the revision of the files; so is a line with the
-    common kernel's warp stores (SHOT_WARP_STORES)."""
+    same split, not over it, and does not name the revision of the files."""
     one, two = tmp_path / "call1", tmp_path / "call2"
     one.mkdir()
     two.mkdir()
@@ -69,13 +68,12 @@ def test_several_benchmark_calls_and_a_staged_shot_baseline_are_all_filed(tmp_pa
     (two / "gpu.md").write_text("| setup.1000000 | 1.1 s |\n")
     own = json.loads((RESULTS / "h200-5f287a6-shot-queue.json").read_text())
     old = dict(own, git="0123abc", baseline="0123abc", body_steps_per_s={"flat": [2.0e9], "terrain_1e6": [5.0e8]})
-    stores = dict(own, warp_stores="on", body_steps_per_s={"flat": [3.0e9], "terrain_1e6": [6.0e8]})
-    (two / "shot.jsonl").write_text("".join(json.dumps(x) + "\n" for x in (old, own, stores)))
+    (two / "shot.jsonl").write_text(json.dumps(old) + "\n" + json.dumps(own) + "\n")
     out = tmp_path / "results"
     assert main([str(one), str(two), "--out", str(out)]) == 0
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["h200-5f287a6-shot-queue-baseline-0123abc.json", "h200-5f287a6-shot-queue-warp-stores.json",
-                     "h200-5f287a6-shot-queue.json", "h200-5f287a6.json", "h200-5f287a6.md"]
+    assert names == ["h200-5f287a6-shot-queue-baseline-0123abc.json", "h200-5f287a6-shot-queue.json",
+                     "h200-5f287a6.json", "h200-5f287a6.md"]
     filed = json.loads((out / "h200-5f287a6.json").read_text())
     assert filed["results"] == flat["results"] + later["results"]
     assert [c["argv"] for c in filed["meta"]["calls"]] == [flat["meta"]["argv"], ["--filter", "^setup$"]]
@@ -85,4 +83,3 @@ def test_several_benchmark_calls_and_a_staged_shot_baseline_are_all_filed(tmp_pa
     assert json.loads((out / "h200-5f287a6-shot-queue.json").read_text()) == own
     text = capsys.readouterr().out
     assert "setup.1000000 s 1.1" in text and "shot split queue (baseline 0123abc): flat 2e+09 (1.000)" in text
-    assert "shot split queue (warp stores): flat 3e+09 (1.000)" in text

@@ -255,8 +255,7 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
     """A shot's step split in two (LaunchOptions.split "queue": the common step of the bodies
     clear of every mesh by its bounding box and height bound, then the rest queued: near a
     surface, touching down, settling; "splice": the clear bodies' splices queued apart;
-    "ahead": the splices committed at the step's start, the common step ending them, its vec3 outputs
-    written a warp at once or not: LaunchOptions.warp_stores) gives the one launch's bodies: bit for bit on the CPU,
+    "ahead": the splices committed at the step's start, the common step ending them) gives the one launch's bodies: bit for bit on the CPU,
     with the queue taken by many threads or by seven in turn, through flight, touchdowns on
     the terrain and the bench, settles and rest; on a GPU the kernels are compiled apart (other
     FMA contractions): within float32 rounding. While the bodies fly high most of them take
@@ -267,12 +266,9 @@ def test_queued_shot_step_gives_the_one_launch_results(database, device):
     cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
     cs.add(*box((-0.5, -0.5, 0.4), (0.5, 0.5, 0.8)), device=device)
     runs, queued_high, near, near_written = [], [], [], []
-    for split, threads, warp_stores in (("none", None, False), ("queue", None, False), ("queue", 7, False),
-                                        ("splice", None, False), ("splice", 7, False), ("ahead", None, False),
-                                        ("ahead", 7, False), ("ahead", None, True)):
-        _, sim = drop(database, device, cs, n=90, seconds=0.0,
-                      options=LaunchOptions(split=split, warp_stores=warp_stores))
-        assert any("_flying_ahead_warp" in k.key for k in sim._advance) == warp_stores
+    for split, threads in (("none", None), ("queue", None), ("queue", 7), ("splice", None), ("splice", 7),
+                           ("ahead", None), ("ahead", 7)):
+        _, sim = drop(database, device, cs, n=90, seconds=0.0, options=LaunchOptions(split=split))
         if threads is not None:
             sim._queue_threads = [(block, threads) for block, _ in sim._queue_threads]
             if sim._ahead is not None:

@@ -8,7 +8,6 @@ import pytest
 import warp as wp
 
 from lightfall.errors import LightfallError
-from lightfall.kernels.motion import store_vec3_warp
 from lightfall.physics.primitives import MotionParams
 from lightfall.shot.wind import Wind, WindSettings, height_scale
 from lightfall.simulation.simulator import Simulator, build_model
@@ -342,7 +341,6 @@ def test_angular_velocity_includes_the_wind_tilt_rate(database, device):
     ("near_max_registers", 256, r"allowed: a whole number 0\.\.255 \(0: no cap\), or None"),
     ("block_dim", 100, "allowed: 32, 64, 128, 256, 512, 1024$"),
     ("sort_near", 1, r"allowed: True, False or None \(on a GPU\)$"),
-    ("warp_stores", "yes", "allowed: True or False$"),
 ])
 def test_bad_launch_options_are_refused(field, value, allowed):
     """A launch option out of range is refused with one line naming the field, the value and
@@ -442,40 +440,6 @@ def test_launch_options_do_not_change_cpu_results(database, device):
         Simulator(model, options="fast")
 
 
-@wp.kernel(enable_backward=False)
-def _store_probe(out: wp.array(dtype=wp.vec3), skip: int):
-    """Entry i of ``out`` written by store_vec3_warp, but where i % skip == 0 (skip > 0): those
-    lanes leave first, so their warps store lane by lane."""
-    i = wp.tid()
-    if skip > 0 and i % skip == 0:
-        return
-    store_vec3_warp(out, i, wp.vec3(float(i), float(i) + 0.25, -float(i) - 0.5))
-
-
-@pytest.mark.parametrize("skip", [0, 7])
-def test_warp_stores_write_each_lanes_own_entry(device, skip):
-    """lightfall.kernels.motion.store_vec3_warp (LaunchOptions.warp_stores): on a GPU a warp
-    whose 32 lanes all store writes their consecutive entries as three rows through shuffles,
-    any other warp lane by lane; either way each entry holds exactly its own lane's vector and
-    nothing else is written: over 1000 entries (the last warp partial), with some lanes leaving
-    before the store (skip), on a view that starts 32 entries in, and on a strided view (lane by
-    lane: not contiguous)."""
-    n = 1000
-    sentinel = np.float32(7.0)
-    for view in ("whole", "offset", "strided"):
-        base = wp.array(np.full((2 * n + 64, 3), sentinel, dtype=np.float32), dtype=wp.vec3, device=device)
-        out = {"whole": base[:n], "offset": base[32:32 + n], "strided": base[::2][:n]}[view]
-        wp.launch(_store_probe, dim=n, inputs=[out, skip], device=device)
-        got = base.numpy().copy()
-        first, step = {"whole": (0, 1), "offset": (32, 1), "strided": (0, 2)}[view]
-        want = np.full_like(got, sentinel)
-        i = np.arange(n)
-        stored = i if skip == 0 else i[i % skip != 0]
-        rows = first + step * stored
-        want[rows] = np.column_stack([stored, stored + 0.25, -stored - 0.5]).astype(np.float32)
-        np.testing.assert_array_equal(got, want, err_msg=view)
-
-
 def test_splices_ahead_give_the_one_launch_results(database, device, monkeypatch):
     """LaunchOptions.split "ahead" commits the splices the step before found due at the step's
     start (lightfall.kernels.motion.splice_ahead) and the common kernel ends their steps: the
@@ -483,22 +447,18 @@ def test_splices_ahead_give_the_one_launch_results(database, device, monkeypatch
     episodes, segments shorter than a step (a few splices in one), motion samples between
     frames (Simulator.sample_ahead: its probe's steps, of another length, queue their own due
     splices), the bodies split over three CPU threads and over four ranges taken in turn
-    (LaunchOptions.overlap; on a GPU the ranges' launches on streams of their own), the common kernel writing a
-    flight's vec3 outputs a warp at once (LaunchOptions.warp_stores; on the CPU lane by lane). Almost every splice is committed
+    (LaunchOptions.overlap; on a GPU the ranges' launches on streams of their own). Almost every splice is committed
     ahead: the rest's queue keeps the few other steps."""
     n = 200
     episode = np.where(np.arange(n)[:, None] % 3 == 0, [[0.3, 0.4]], [[0.0, 0.0]])
     monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", 50)  # (three ranges of the 200 on the CPU)
     runs, queued = [], []
-    for split, threads, overlap, warp_stores in (("none", 1, 1, False), ("ahead", 1, 1, False), ("ahead", 3, 1, False),
-                                                 ("ahead", 1, 4, False), ("ahead", 1, 1, True)):
+    for split, threads, overlap in (("none", 1, 1), ("ahead", 1, 1), ("ahead", 3, 1), ("ahead", 1, 4)):
         model = build_model(speed=np.linspace(0.4, 1.5, n), chord=np.full(n, L_BODY),
                             regime=np.arange(n) % 6 + 1, release_position=np.tile([0.0, 0.0, 30.0], (n, 1)),
                             episode=episode, database=database, seed=21, device=device)
         sim = Simulator(model, fps=12, substeps=1,
-                        options=LaunchOptions(split=split, overlap=overlap, warp_stores=warp_stores),
-                        cpu_threads=threads)
-        assert any(k.key.startswith("advance_bodies_flying_ahead_warp") for k in sim._advance) == warp_stores
+                        options=LaunchOptions(split=split, overlap=overlap), cpu_threads=threads)
         frames, counts = [], []
         for f in range(40):
             sim.step()

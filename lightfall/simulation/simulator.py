@@ -694,8 +694,6 @@ class Simulator:
             parts = parts[1:]
             if options.max_registers is None and wind is None and not self.shot:
                 cap = AHEAD_REGISTER_CAP  # its common kernel on the flat ground in still air, where spliced bodies end their steps too
-            if options.warp_stores and parts[0] == "flying_ahead":
-                parts = ("flying_ahead_warp",) + parts[1:]  # a flight's vec3 outputs written a warp at once
         self._advance = [kmotion.advance_kernel(options.fast_math, cap if k == 0 else part_cap(part), self.shot, part)
                          for k, part in enumerate(parts)]
         # a queued split's queues of body indices and their two counts a range (the steps

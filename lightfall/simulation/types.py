@@ -354,15 +354,6 @@ class LaunchOptions:
     #: CPU takes its ranges from its threads (``cpu_threads``); with one thread it takes these
     #: ranges in turn. No result changes.
     overlap: int = 1
-    #: Under the split ``"ahead"`` in still air (flat ground or shot): the common kernel writes a
-    #: flight's vec3 outputs (position, velocity, angular velocity) a warp at once where its 32
-    #: lanes store together and hold 32 consecutive bodies (lightfall.kernels.motion.WarpStores):
-    #: three contiguous 128 B rows a warp instead of three 4 B stores 12 B apart a lane, each
-    #: store instruction twelve partial 32 B sectors in the L2's requests (on an H200 the common
-    #: kernel's L2 was 72 % busy against 58 % for its DRAM: docs/performance.md, "Where the
-    #: step's kernels wait"). False by default: not yet timed on a GPU (benchmarks case ``advance_warp_stores``);
-    #: the CPU's kernel stores lane by lane either way. No result changes.
-    warp_stores: bool = False
 
     def sorts_near(self, cuda: bool) -> bool:
         """Whether the steps near a mesh are sorted (``sort_near``, or for None on a GPU)."""
@@ -389,7 +380,7 @@ class LaunchOptions:
             raise fail(f"{value!r} is not allowed; allowed: {', '.join(map(repr, SPLITS))}")
         return value
 
-    @field_validator("fast_math", "warp_stores", mode="before")
+    @field_validator("fast_math", mode="before")
     @classmethod
     def _flag(cls, value):
         if not isinstance(value, bool):
