@@ -324,6 +324,31 @@ def test_near_launch_takes_its_own_register_cap(database, device):
     assert threads[1][1] > threads[0][1], threads  # 512 threads a multiprocessor against 384
 
 
+def test_shot_common_kernel_takes_the_ahead_cap_in_still_air(tmp_path, database, device):
+    """Under "ahead" with no max_registers a shot's common kernel in still air is built at
+    AHEAD_REGISTER_CAP, as the flat ground's (six blocks of 128 threads a multiprocessor on
+    sm_90 instead of five); in a wind volume (its wind's code) it stays uncapped; the splices'
+    and the later launches keep their own caps either way; max_registers given: that cap."""
+    from lightfall.shot.wind import WindVolume
+    from lightfall.simulation.types import AHEAD_REGISTER_CAP
+
+    x = grid_points(n=(8, 8, 6), voxel=1.0, origin=(-4.0, -4.0, -1.0))
+    wv = WindVolume.from_files([save_npz(tmp_path / "u.npz", 0.1 * x, 1.0, (-4.0, -4.0, -1.0))], "w", device)
+    h, origin, cell = bumps()
+    cs = ColliderSet()
+    cs.add(*heightfield_triangles(h, origin, cell), device=device, terrain=True)
+    common = {}
+    for name, kw in (("still", {}), ("volume", {"wind_volume": wv}), ("capped", {"max_registers": 96})):
+        cap = kw.pop("max_registers", None)
+        _, sim = drop(database, device, cs, n=20, seconds=0.0, options=LaunchOptions(split="ahead", max_registers=cap),
+                      **kw)
+        common[name] = sim._advance[0].key
+        assert sim._ahead[0].key.endswith("_r96"), sim._ahead[0].key  # (AHEAD_SPLICE_REGISTER_CAP)
+    assert "_flying_ahead" in common["still"] and common["still"].endswith(f"_r{AHEAD_REGISTER_CAP}"), common
+    assert "_flying_ahead" in common["volume"] and "_r" not in common["volume"].split("_flying_ahead")[1], common
+    assert common["capped"].endswith("_r96"), common
+
+
 def near_cells_numpy(position, origin, inv_cell, bits):
     """Each position's cell of the near steps' sort grid in Z order (NumPy, as documented in
     lightfall.kernels.motion.near_cell): floor((p - origin) * inv_cell) clamped to the grid, x's

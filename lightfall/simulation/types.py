@@ -261,11 +261,14 @@ DEFAULT_SHOT_SPLITS = {False: "queue", True: "ahead"}
 #: 4.19·10⁹ for "splice", the default before, and 3.97·10⁹ for "queue": docs/performance.md,
 #: "The splices' cap and the wind's split").
 DEFAULT_WIND_SPLIT = "ahead"
-#: The register cap of the split "ahead"'s common kernel on the flat ground in still air where
-#: LaunchOptions.max_registers is None: uncapped it takes 90 registers on sm_90 (two blocks of
-#: 256 threads a multiprocessor), at 80 three and no local memory (benchmarks/kernel_build.py;
-#: docs/performance.md, "Splices ahead"); in wind (122, two blocks either way), in a shot (84;
-#: at 80 it would spill) and the other launches uncapped.
+#: The register cap of the split "ahead"'s common kernel in still air (the flat ground or a shot
+#: without a wind volume) where LaunchOptions.max_registers is None: uncapped it takes 90
+#: registers on sm_90 over the flat ground (two blocks of 256 threads a multiprocessor), at 80
+#: three and no local memory (benchmarks/kernel_build.py; docs/performance.md, "Splices ahead");
+#: a shot's 85 (five blocks of 128), at 80 six with 8 B of local memory: on an H200 its kernel
+#: took 0.100 against 0.111 ms a frame over the shot benchmark's 10^6-triangle terrain
+#: (docs/performance.md, "The warp stores and the shot's cap, timed"). In wind (122, two blocks
+#: either way), with a volume, and the other launches uncapped.
 AHEAD_REGISTER_CAP = 80
 #: The register cap of the split "ahead"'s first launch (the splices committed ahead) where
 #: LaunchOptions.rest_max_registers is None: uncapped it took 104 registers on sm_90 (18 warps
