@@ -144,10 +144,6 @@ class Database:
     # (T,) one 32-byte record (one memory sector) per sample: (s, z) over the length scale l,
     # d(s, z)/dtau, theta (rad), dtheta/dtau (rad per unit tau), 2 unused
     samples: wp.array(dtype=SampleRecord)
-    # (T,) views of each sample record's two 16 B halves (lightfall.simulation.simulator.device_database):
-    # Warp loads a 16 B element as one 16 B word, a 32 B one as eight 4 B words (:data:`RECORD_HALVES`)
-    sample_path: wp.array(dtype=wp.vec4)  # (s, z, ds, dz)
-    sample_tilt: wp.array(dtype=wp.vec4)  # (theta, dtheta, 0, 0)
     segment_scale: wp.array(dtype=wp.vec2)  # (S,) (duration in tau, descent rate -dz/dtau)
     segment_kind: wp.array(dtype=wp.int32)  # (S,) 0 flutter, 1 tumble
     segment_mirror: wp.array(dtype=wp.int32)  # (S,) the same glide to the other side
@@ -296,56 +292,6 @@ class PendingRecord:
     spliced: int  # segments ended in the step
 
 
-#: The 32 B records' halves as the kernels load them (Bodies.<record>_head / _tail, Database.sample_path /
-#: sample_tilt: views of the records' arrays at byte offsets 0 and 16 with the records' stride, built by
-#: lightfall.simulation.simulator.record_views). Warp loads an array element of 16 B as one 16 B word
-#: where its array is aligned to 16 B (every record array is), a larger element field by field: a
-#: record read whole through its halves (:func:`segment_record`, :func:`splice_record`, ...) is two
-#: 16 B loads a lane instead of eight of 4 B, the same sector. The same values bit for bit.
-@wp.struct
-class SegmentHead:
-    """SegmentRecord's first 16 B."""
-
-    segment_index: wp.int32
-    segment_count: wp.int32
-    rng: wp.uint32
-    plane_azimuth: float  # rad
-
-
-@wp.struct
-class SegmentTail:
-    """SegmentRecord's last 16 B."""
-
-    segment_angle: wp.vec2  # rad
-    amplitude: float  # m
-    segment_rate: float
-
-
-@wp.struct
-class PendingTail:
-    """PendingRecord's last 16 B (its first: shift, tau as a vec4)."""
-
-    left: float  # s
-    omega: float  # rad/s
-    ell: float  # m
-    spliced: int
-
-
-#: Bodies' and Database's half views: {view: (record array, byte offset, element dtype)}.
-RECORD_HALVES = {
-    "segment_head": ("segment", 0, SegmentHead),
-    "segment_tail": ("segment", 16, SegmentTail),
-    "splice_head": ("splice", 0, wp.vec4),  # segment_origin, blend_velocity x (m, m/s)
-    "splice_tail": ("splice", 16, wp.vec4),  # blend_velocity y, z (m/s), unused
-    "offset_head": ("splice_offset", 0, wp.quat),  # splice_orientation
-    "offset_tail": ("splice_offset", 16, wp.vec4),  # splice_rate (rad per tau), rest_next's bits
-    "pending_head": ("pending", 0, wp.vec4),  # shift (m), tau
-    "pending_tail": ("pending", 16, PendingTail),
-    "sample_path": ("samples", 0, wp.vec4),
-    "sample_tilt": ("samples", 16, wp.vec4),
-}
-
-
 @wp.struct
 class Bodies:
     """The per-body arrays a step reads and writes: the Model's, the State's and its outputs
@@ -374,46 +320,6 @@ class Bodies:
     episode: wp.array(dtype=wp.vec2)  # (N,) Model: episode end probabilities (p_F, p_T); (0, 0) none
     # Model (piles, lightfall.kernels.pile):
     thickness: wp.array(dtype=float)  # (N,) m, at most 1: the outline touches down half of it above the ground (0: on it)
-    # the records' 16 B halves, for whole-record loads (views of the arrays above: RECORD_HALVES):
-    segment_head: wp.array(dtype=SegmentHead)  # (N,)
-    segment_tail: wp.array(dtype=SegmentTail)  # (N,)
-    splice_head: wp.array(dtype=wp.vec4)  # (N,) segment_origin (m), blend_velocity x (m/s)
-    splice_tail: wp.array(dtype=wp.vec4)  # (N,) blend_velocity y, z (m/s), unused
-    offset_head: wp.array(dtype=wp.quat)  # (N,) splice_orientation
-    offset_tail: wp.array(dtype=wp.vec4)  # (N,) splice_rate (rad per tau), rest_next's bits
-    pending_head: wp.array(dtype=wp.vec4)  # (N,) shift (m), tau
-    pending_tail: wp.array(dtype=PendingTail)  # (N,)
-
-
-@wp.func
-def segment_record(bodies: Bodies, i: int) -> SegmentRecord:
-    """``bodies.segment[i]``, loaded as its two 16 B halves."""
-    h = bodies.segment_head[i]
-    t = bodies.segment_tail[i]
-    r = SegmentRecord()
-    r.segment_index = h.segment_index
-    r.segment_count = h.segment_count
-    r.rng = h.rng
-    r.plane_azimuth = h.plane_azimuth
-    r.segment_angle = t.segment_angle
-    r.amplitude = t.amplitude
-    r.segment_rate = t.segment_rate
-    return r
-
-
-@wp.func
-def splice_origin(bodies: Bodies, i: int) -> wp.vec3:
-    """``bodies.splice[i].segment_origin`` (m), one 16 B load."""
-    h = bodies.splice_head[i]
-    return wp.vec3(h[0], h[1], h[2])
-
-
-@wp.func
-def splice_blend(bodies: Bodies, i: int) -> wp.vec3:
-    """``bodies.splice[i].blend_velocity`` (m/s), two 16 B loads."""
-    h = bodies.splice_head[i]
-    t = bodies.splice_tail[i]
-    return wp.vec3(h[3], t[0], t[1])
 
 
 @wp.struct
@@ -792,17 +698,15 @@ def still_eval(db: Database, consts: MotionConstants, g: Segment, tau: float, wa
         a = int(loc[0])
         f = loc[1]
         h = loc[2]
-        ra = db.sample_path[a]  # (the sample records' halves: RECORD_HALVES)
-        rb = db.sample_path[a + 1]
-        ta = db.sample_tilt[a]
-        tb = db.sample_tilt[a + 1]
+        ra = db.samples[a]
+        rb = db.samples[a + 1]
         pa = wp.vec2(ra[0], ra[1])
         pb = wp.vec2(rb[0], rb[1])
         va = wp.vec2(ra[2], ra[3]) * h
         vb = wp.vec2(rb[2], rb[3]) * h
         s = hermite(pa[0], pb[0], va[0], vb[0], f)
         z = hermite(pa[1], pb[1], va[1], vb[1], f)
-        th = hermite(ta[0], tb[0], ta[1] * h, tb[1] * h, f)
+        th = hermite(ra[4], rb[4], ra[5] * h, rb[5] * h, f)
         plane = plane_of(g.phase)
         scale_z = ell / db.segment_scale[seg][1]
         out.offset = wp.vec3(s * amp * plane[0], s * amp * plane[1], z * scale_z)
@@ -814,7 +718,7 @@ def still_eval(db: Database, consts: MotionConstants, g: Segment, tau: float, wa
             out.velocity = wp.vec3(ds * plane[0], ds * plane[1], dz)
         if (want & WANT_ANGULAR_VELOCITY) != 0:
             # d theta / d tau: the segment's tilt, and the splice offset decaying (planar_theta)
-            dth = hermite_slope(ta[0], tb[0], ta[1] * h, tb[1] * h, f) / h
+            dth = hermite_slope(ra[4], rb[4], ra[5] * h, rb[5] * h, f) / h
             window = 3.0 * consts.blend_fraction * PI
             x = tau / window
             if x > 0.0 and x < 1.0:
@@ -858,7 +762,7 @@ def start_pose(db: Database, consts: MotionConstants, g: Segment) -> StillPose:
     omega = g.omega
     if is_planar(g.motion):
         a = g.index * db.samples_per_segment
-        r = db.sample_path[a]
+        r = db.samples[a]
         plane = plane_of(g.phase)
         scale_z = g.ell / db.segment_scale[g.index][1]
         out.offset = wp.vec3(r[0] * amp * plane[0], r[0] * amp * plane[1], r[1] * scale_z)
@@ -1119,7 +1023,7 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s = BodyStep()
     s.flags = flags
     s.step = step
-    r = segment_record(bodies, i)
+    r = bodies.segment[i]
     m = bodies.motion[i]
     s.rate = r.segment_rate
     s.count = r.segment_count
@@ -1129,7 +1033,8 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.speed = m.speed
     s.segment = load_segment(flags, omega, r, m)
     s.dur = segment_duration(db, s.segment)
-    s.dv = splice_blend(bodies, i)
+    sp = bodies.splice[i]
+    s.dv = sp.blend_velocity
     s.drift = m.drift
     s.shift = wp.vec3(0.0, 0.0, 0.0)
     s.rel = wp.vec3(0.0, 0.0, 0.0)
@@ -1147,9 +1052,9 @@ def load_step(i: int, flags: int, step: float, bodies: Bodies, db: Database) -> 
     s.left = step
     s.ahead = 0
     if (flags & FLAG_SLERP) != 0:
-        s.q_splice = bodies.offset_head[i]  # the offset still turning out
-        rate = bodies.offset_tail[i]
-        s.r1 = wp.vec3(rate[0], rate[1], rate[2])
+        o = bodies.splice_offset[i]  # the offset still turning out
+        s.q_splice = o.splice_orientation
+        s.r1 = o.splice_rate
     return s
 
 
@@ -1524,7 +1429,7 @@ def finish_step(s: BodyStep, i: int, flags_in: int, bodies: Bodies, consts: Moti
     beyond pi a step): still-air path, splice blend and wind. A body whose lowest outline point
     reaches the ground in the step starts to settle (:func:`touch_down`: returned, for the
     caller's :func:`settle_write`)."""
-    origin = splice_origin(bodies, i)
+    origin = bodies.splice[i].segment_origin
     p1 = origin + s.rel
     q = s.q
     flags = s.flags
@@ -1991,11 +1896,10 @@ def resume_ahead(s: BodyStep, i: int, bodies: Bodies, splices: SplicesAhead) -> 
     kernels have this code: it costs the others' registers)."""
     if (s.flags & FLAG_AHEAD) == 0:
         return s
-    h = bodies.pending_head[i]  # (the record's halves: RECORD_HALVES)
-    p = bodies.pending_tail[i]
+    p = bodies.pending[i]
     s.flags = s.flags - FLAG_AHEAD
-    s.shift = wp.vec3(h[0], h[1], h[2])
-    s.tau = h[3]
+    s.shift = p.shift
+    s.tau = p.tau
     s.left = p.left
     s.segment.omega = p.omega
     s.segment.ell = p.ell
@@ -2088,7 +1992,7 @@ def flying_step(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mot
         # state, which wind_sample moves on, put back where the step is left to advance_rest)
         lag = wind_lag(i, bodies, wind)
         s = flying_wind(s, i, bodies, wind, launch, volume)
-    origin = splice_origin(bodies, i)
+    origin = bodies.splice[i].segment_origin
     p1 = origin + s.rel
     clear = True
     if mesh_count(colliders) > 0:

@@ -2,17 +2,14 @@
 
 import numpy as np
 import pytest
-import warp as wp
 from rotations import rate_against_orientation, rotation_between
 from scipy import stats
 
 from lightfall.errors import LightfallError
-from lightfall.kernels import motion as kmotion
 from lightfall.kernels.flags import MOTION_COUNT, BodyFlags, Motion
 from lightfall.physics import markov
 from lightfall.physics.primitives import MOTIONS, MotionParams
 from lightfall.simulation.simulator import Simulator, build_model
-from lightfall.simulation.types import LaunchOptions
 
 U_COIN, L_COIN = 0.158, 0.02  # the aluminium coin in water (docs/design.md, example bodies)
 NAMES = {int(m): m.name for m in Motion}
@@ -420,66 +417,3 @@ def test_determinism_across_batches_and_orders(database, device):
     assert np.array_equal(big["orientation"][:, where], ref["orientation"][:, pick])
     _, other_seed = simulate(database, device, n, frames=96, fps=24, regime=Motion.PS, seed=12)
     assert not np.array_equal(other_seed["position"], ref["position"])
-
-
-@wp.kernel(enable_backward=False)
-def _read_halves(bodies: kmotion.Bodies, db: kmotion.Database, seg: wp.array(dtype=kmotion.SegmentRecord),
-                 words: wp.array2d(dtype=float), samples: wp.array(dtype=kmotion.SampleRecord)):
-    """Each body's records as the kernels read them through their 16 B halves (RECORD_HALVES)."""
-    i = wp.tid()
-    seg[i] = kmotion.segment_record(bodies, i)
-    o = kmotion.splice_origin(bodies, i)
-    v = kmotion.splice_blend(bodies, i)
-    q = bodies.offset_head[i]
-    r = bodies.offset_tail[i]
-    h = bodies.pending_head[i]
-    p = bodies.pending_tail[i]
-    row = wp.vector(o[0], o[1], o[2], v[0], v[1], v[2], q[0], q[1], q[2], q[3], r[0], r[1], r[2],
-                    h[0], h[1], h[2], h[3], p.left, p.omega, p.ell, float(p.spliced), length=21, dtype=float)
-    for k in range(21):
-        words[i, k] = row[k]
-    j = i % db.sample_path.shape[0]
-    a = db.sample_path[j]
-    b = db.sample_tilt[j]
-    samples[i] = kmotion.SampleRecord(a[0], a[1], a[2], a[3], b[0], b[1], b[2], b[3])
-
-
-def test_record_halves_read_the_records_exactly(database, device):
-    """The kernels read a body's 32 B records and the database's sample records through views of
-    their 16 B halves (lightfall.kernels.motion.RECORD_HALVES, Simulator._bodies,
-    device_database): every field of every record exactly as stored, ints and bit patterns
-    included, for the whole State and for a range's views that start part way in (on a GPU each
-    half one 16 B load); the views alias the State's arrays (what is written there reads back
-    through them)."""
-    rng = np.random.default_rng(5)
-    n = 67
-    m = build_model(speed=np.full(n, U_COIN), chord=np.full(n, L_COIN), regime=np.full(n, 4),
-                    release_position=np.tile([0.0, 0.0, 5.0], (n, 1)), database=database, seed=2, device=device)
-    sim = Simulator(m, fps=60.0, substeps=1, options=LaunchOptions(split="ahead"))
-    for _ in range(30):
-        sim.step()  # (records written by the kernels)
-    st = sim.state
-    seg = st.segment.numpy()
-    seg["rng"] = rng.integers(0, 2**32, n, dtype=np.uint64).astype(np.uint32)  # every bit of a word
-    seg["segment_index"] = rng.integers(-1, 300, n)
-    st.segment.assign(seg)
-    for name in ("splice", "splice_offset", "pending"):
-        rec = getattr(st, name).numpy()
-        for field in rec.dtype.names:
-            rec[field] = rng.normal(size=rec[field].shape) if rec[field].dtype.kind == "f" else rng.integers(0, 99, rec[field].shape)
-        getattr(st, name).assign(rec)
-    for a, b in ((0, n), (13, 50)):
-        bodies = sim._bodies(a, b)
-        k = b - a
-        got_seg = wp.zeros(k, dtype=kmotion.SegmentRecord, device=device)
-        words = wp.zeros((k, 21), dtype=float, device=device)
-        samples = wp.zeros(k, dtype=kmotion.SampleRecord, device=device)
-        wp.launch(_read_halves, dim=k, inputs=[bodies, m.database, got_seg, words, samples], device=device)
-        assert got_seg.numpy().tobytes() == seg[a:b].tobytes()
-        sp, off, pend = st.splice.numpy()[a:b], st.splice_offset.numpy()[a:b], st.pending.numpy()[a:b]
-        want = np.column_stack([sp["segment_origin"], sp["blend_velocity"], off["splice_orientation"], off["splice_rate"],
-                                pend["shift"], pend["tau"], pend["left"], pend["omega"], pend["ell"],
-                                pend["spliced"]]).astype(np.float32)
-        np.testing.assert_array_equal(words.numpy(), want)
-        db = m.database.samples.numpy()
-        np.testing.assert_array_equal(samples.numpy(), db[np.arange(k) % len(db)])

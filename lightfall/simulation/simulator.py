@@ -95,30 +95,15 @@ def database_arrays(db) -> dict:
     )
 
 
-def record_half(records: wp.array, name: str) -> wp.array:
-    """The kernels' view ``name`` of ``records`` (lightfall.kernels.motion.RECORD_HALVES: each 32 B
-    record's 16 B half at its byte offset, as that dtype, with the records' stride), so that
-    Warp loads each half as one 16 B word; the same memory, no copy (an empty array: an empty view)."""
-    _, offset, dtype = kmotion.RECORD_HALVES[name]
-    if records.shape[0] == 0:
-        return wp.empty(0, dtype=dtype, device=records.device)
-    if records.ndim != 1 or records.strides[0] % 16 or records.ptr % 16:
-        raise ValueError(f"{name}: the records must be a 1D array aligned to 16 B (stride {records.strides})")
-    return wp.array(ptr=records.ptr + offset, dtype=dtype, shape=records.shape, strides=records.strides,
-                    capacity=records.strides[0] * records.shape[0] - offset, device=records.device)
-
-
 def device_database(db, device) -> kmotion.Database:
     """The kernels' view of a :class:`lightfall.physics.database.TrajectoryDatabase` on ``device``, the
-    one device copy of it (:func:`database_arrays`; its sample records' halves: :func:`record_half`)."""
+    one device copy of it (:func:`database_arrays`)."""
     d = kmotion.Database()
     for name, value in database_arrays(db).items():
         if isinstance(value, np.ndarray):
             dtype = {"samples": kmotion.SampleRecord, "segment_scale": wp.vec2, "class_centroid": wp.vec2}.get(name, wp.int32)
             value = wp.array(np.ascontiguousarray(value), dtype=dtype, device=device)
         setattr(d, name, value)
-    d.sample_path = record_half(d.samples, "sample_path")
-    d.sample_tilt = record_half(d.samples, "sample_tilt")
     return d
 
 
@@ -830,16 +815,11 @@ class Simulator:
         whole = a == 0 and b == m.body_count
         bodies = kmotion.Bodies()
         for name in kmotion.Bodies.vars:  # the Model's body_<name> arrays, else the State's <name>
-            if name in kmotion.RECORD_HALVES:
-                continue  # (views of the records, below)
             if name == "thickness":  # the pile's (its contact half a thickness above the ground), else 0
                 arr = self._thickness
             else:
                 arr = getattr(m, f"body_{name}") if hasattr(m, f"body_{name}") else getattr(s, name)
             setattr(bodies, name, arr if whole or arr.shape[0] == 0 else arr[a:b])  # (no rows: unused)
-        for name in kmotion.Bodies.vars:
-            if name in kmotion.RECORD_HALVES:
-                setattr(bodies, name, record_half(getattr(bodies, kmotion.RECORD_HALVES[name][0]), name))
         return bodies
 
     def _advance_inputs(self, substep: int, bodies: kmotion.Bodies, substeps: int | None = None,
