@@ -86,7 +86,8 @@ def test_shot_common_step_kernel_is_small_for_sm90():
 def test_splices_ahead_kernels_compile_small_for_sm90():
     """The split "ahead" (LaunchOptions.split): its common kernel on the flat ground, where the
     bodies whose splices were committed end their steps too, at AHEAD_REGISTER_CAP keeps no
-    local memory (three blocks of 256 threads a multiprocessor); its first launch, the splices
+    local memory (three blocks of 256 threads a multiprocessor), a shot's (still air) at most
+    two words a thread (six blocks of 128 instead of five uncapped); its first launch, the splices
     committed, flat and in a shot, keeps none either and stays within the registers that size
     its launch (QUEUED_REGISTERS); at AHEAD_SPLICE_REGISTER_CAP, its default, it spills at most
     two words a thread, flat and in a shot."""
@@ -95,6 +96,8 @@ def test_splices_ahead_kernels_compile_small_for_sm90():
     wp.init()
     common = build(LaunchOptions(split="ahead", max_registers=AHEAD_REGISTER_CAP), 90, False, "flying_ahead")
     assert common["registers"] <= AHEAD_REGISTER_CAP and common["local_bytes"] == 0, common
+    shot_common = build(LaunchOptions(split="ahead", max_registers=AHEAD_REGISTER_CAP), 90, True, "flying_ahead")
+    assert shot_common["registers"] <= AHEAD_REGISTER_CAP and shot_common["local_bytes"] <= 8, shot_common
     for shot in (False, True):
         first = build(LaunchOptions(split="ahead"), 90, shot, "ahead")
         assert first["local_bytes"] == 0 and first["registers"] <= QUEUED_REGISTERS["ahead"], (shot, first)
