@@ -190,6 +190,9 @@ class MotionConstants:
     transient_handover: float  # the transient ends within this share of U of the steady descent
     episodes: int  # != 0: some body has episode end probabilities (Bodies.episode; else none is read)
     jets: wp.array(dtype=Jet)  # round turbulent jets of the carrier air (may be empty)
+    # (4,) the search tree's class for PT gliding to side -1, +1, then PF (:func:`fixed_classes`):
+    # their search key never changes, so a splice into them reads it instead of scanning the classes
+    fixed_class: wp.array(dtype=wp.int32)
 
 
 @wp.struct
@@ -556,23 +559,58 @@ def nearest_class(db: Database, kind: int, side: int, key: wp.vec2) -> int:
 
 
 @wp.func
+def fixed_class_slot(state: int, side: int) -> int:
+    """MotionConstants.fixed_class's entry of planar state PT or PF gliding to ``side`` (+-1)."""
+    slot = int(0)
+    if state == MOTION_PF:
+        slot = 2
+    if side > 0:
+        slot = slot + 1
+    return slot
+
+
+@wp.kernel(enable_backward=False)
+def fixed_classes(db: Database, consts: MotionConstants, out: wp.array(dtype=wp.int32)):
+    """The search tree's class (Sect. 4.3.1) of PT and PF gliding to either side, whose search key
+    (side 2 c_i r, -pi) has r = 1: :func:`nearest_class` of that key, by the function a splice
+    called for it before (the same class), into ``out`` at :func:`fixed_class_slot`."""
+    k = wp.tid()
+    state = MOTION_PT
+    kind = KIND_TUMBLE
+    if k >= 2:
+        state = MOTION_PF
+        kind = KIND_FLUTTER
+    side = int(-1)
+    if k % 2 == 1:
+        side = 1
+    r = float(1.0)
+    key = wp.vec2(float(side) * 2.0 * consts.deviation[state] * r, -PI)
+    out[fixed_class_slot(state, side)] = nearest_class(db, kind, side, key)
+
+
+@wp.func
 def search_tree_child(db: Database, consts: MotionConstants, state: int, side: int, u0: float, u1: float,
                       u2: float, u3: float) -> wp.vec2:
     """The trajectory-search tree's next child (Sect. 4.3.1) for planar state PT, TC or PF
     gliding to ``side``: (segment id as a float, in-plane scale r). The search key is the
     feature vector (side 2 c_i r, -pi); PT and PF glide by tumbling / fluttering segments, TC
     draws its kind and its Box-Muller scale r; a random member of the nearest class is taken."""
+    if state != MOTION_TC:  # PT, PF: r = 1, the same key every splice (MotionConstants.fixed_class)
+        return wp.vec2(float(class_member(db, consts.fixed_class[fixed_class_slot(state, side)], u3)), 1.0)
     kind = KIND_FLUTTER
-    if state == MOTION_PT or (state == MOTION_TC and u0 < consts.chaos_tumble_probability):
+    if u0 < consts.chaos_tumble_probability:
         kind = KIND_TUMBLE
-    r = float(1.0)
-    if state == MOTION_TC:
-        r = chaos_scale(u1, u2, consts)
+    r = chaos_scale(u1, u2, consts)
     key = wp.vec2(float(side) * 2.0 * consts.deviation[state] * r, -PI)
-    c = nearest_class(db, kind, side, key)
+    return wp.vec2(float(class_member(db, nearest_class(db, kind, side, key), u3)), r)
+
+
+@wp.func
+def class_member(db: Database, c: int, u: float) -> int:
+    """The database segment of class ``c`` taken by the uniform ``u``."""
     m0 = db.class_member_start[c]
     m1 = db.class_member_start[c + 1]
-    return wp.vec2(float(db.class_members[m0 + wp.min(int(u3 * float(m1 - m0)), m1 - m0 - 1)]), r)
+    return db.class_members[m0 + wp.min(int(u * float(m1 - m0)), m1 - m0 - 1)]
 
 
 @wp.func

@@ -417,3 +417,27 @@ def test_determinism_across_batches_and_orders(database, device):
     assert np.array_equal(big["orientation"][:, where], ref["orientation"][:, pick])
     _, other_seed = simulate(database, device, n, frames=96, fps=24, regime=Motion.PS, seed=12)
     assert not np.array_equal(other_seed["position"], ref["position"])
+
+
+def test_fixed_classes_are_the_nearest_to_pt_and_pf_keys(database, device):
+    """MotionConstants.fixed_class (lightfall.kernels.motion.fixed_classes): the search tree's
+    class for PT and PF gliding to each side, whose key (side 2 c_i, -pi) never changes, is the
+    class of their kind and side whose centroid is nearest that key (NumPy, float64, each a clear
+    winner), so that a splice into PT or PF may read it instead of scanning the classes."""
+    from lightfall.simulation.simulator import database_arrays
+
+    m = build_model(speed=np.full(4, U_COIN), chord=np.full(4, L_COIN), regime=np.full(4, 4),
+                    release_position=np.tile([0.0, 0.0, 5.0], (4, 1)), database=database, seed=2, device=device)
+    d = database_arrays(database)
+    got = m.constants.fixed_class.numpy()
+    params = MotionParams()
+    for slot, (motion, kind, side) in enumerate(((Motion.PT, 1, -1), (Motion.PT, 1, 1), (Motion.PF, 0, -1),
+                                                 (Motion.PF, 0, 1))):
+        g = 2 * kind + (side > 0)
+        first, last = d["class_group_start"][g], d["class_group_start"][g + 1]
+        key = np.array([side * 2.0 * params.deviation[motion.name], -np.pi])
+        dist = np.sum((d["class_centroid"][first:last].astype(np.float64) - key) ** 2, axis=1)
+        best = int(np.argmin(dist))
+        assert np.sort(dist)[1] - dist[best] > 1e-4 * dist[best]  # (no near tie for float32 to break otherwise)
+        assert got[slot] == first + best, (motion.name, side, got)
+        assert d["class_kind"][got[slot]] == kind and (d["class_side"][got[slot]] > 0) == (side > 0)

@@ -377,10 +377,13 @@ def build_model(*, speed, omega=None, chord=None, regime, release_time=None, rel
             out = wp.empty_like(a)
             wp.launch(kmotion.gather_rows, dim=n, inputs=[a, slots], outputs=[out], device=device)
             fields[name] = out
+    db = device_database(database, device)
+    c.fixed_class = wp.zeros(4, dtype=wp.int32, device=device)
+    wp.launch(kmotion.fixed_classes, dim=4, inputs=[db, c], outputs=[c.fixed_class], device=device)
     return Model(
         body_count=n, device=device,
         **fields,
-        database=device_database(database, device),
+        database=db,
         constants=c,
         host_database=database,
         body_order=order,
