@@ -265,7 +265,7 @@ DEFAULT_WIND_SPLIT = "ahead"
 #: without a wind volume) where LaunchOptions.max_registers is None: uncapped it takes 90
 #: registers on sm_90 over the flat ground (two blocks of 256 threads a multiprocessor), at 80
 #: three and no local memory (benchmarks/kernel_build.py; docs/performance.md, "Splices ahead");
-#: a shot's 85 (five blocks of 128), at 80 six with 8 B of local memory: on an H200 its kernel
+#: a shot's 84 (five blocks of 128), at 80 six with 8 B of local memory: on an H200 its kernel
 #: took 0.100 against 0.111 ms a frame over the shot benchmark's 10^6-triangle terrain
 #: (docs/performance.md, "The warp stores and the shot's cap, timed"). In wind (122, two blocks
 #: either way), with a volume, and the other launches uncapped.
