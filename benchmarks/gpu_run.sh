@@ -3,7 +3,8 @@
 # (here after `. .gpu/bin/env`, which installs the staged wheels), in this order (what matters
 # most first: a call cut short keeps what it wrote): the staged baselines, the GPU benchmark
 # cases (with the NumPy and scalar baselines on the same host's CPU), the shot kernel
-# (T_SHOT), each kernel's time in the runs of TIMING_SPECS, the CUDA pass of the kernel tests,
+# (T_SHOT), each kernel's time in the runs of TIMING_SPECS (a staged baseline's in those of
+# OLD_TIMING_SPECS, after its step), the CUDA pass of the kernel tests,
 # the end-to-end autumn_forest run into a .usdc on disk (one writer and W parallel clip writers
 # side by side), and an Nsight Compute profile of the advance launches.
 # T_OLD / T_BENCH / T_TEST / T_NCU / T_RUN = 0 skip a part (T_OLD: each baseline revision staged by
@@ -34,6 +35,17 @@ for old in "$root"/.gpu/proj/old*; do
       "import warp as wp; wp.config.log_level = wp.LOG_WARNING; from benchmarks.advance import run
 for r in run('cuda:0', n_values=(4_000_000,), frames=50, repeat=3, warmup_frames=300): print('baseline', '$(cat "$old/REVISION")', r['name'], r['value'])" \
       >> "$log" 2>&1)
+  # and its kernels' times in the runs of OLD_TIMING_SPECS (its own profile_advance), beside the
+  # current tree's TIMING_SPECS below
+  IFS_OLD=$IFS; IFS=,
+  for spec in ${OLD_TIMING_SPECS:-}; do
+    IFS=$IFS_OLD
+    echo "== timing (baseline $(cat "$old/REVISION")): $spec" >> "$log"
+    (cd /tmp/lightfall-old-run && PYTHONPATH=/tmp/lightfall-old:/root/site timeout "${T_TIMING:-90}" \
+      python3 -m benchmarks.profile_advance $spec --frames 8 --timing 2>&1 | grep '^profile_advance' >> "$log")
+    IFS=,
+  done
+  IFS=$IFS_OLD
 done
 grep '^baseline' "$log"
 [ "${T_BENCH:-360}" -gt 0 ] && timeout "${T_BENCH:-360}" python3 -m benchmarks --device cuda:0 --repeat 2 \
