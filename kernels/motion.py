@@ -559,6 +559,13 @@ def nearest_class(db: Database, kind: int, side: int, key: wp.vec2) -> int:
 
 
 @wp.func
+def search_key(consts: MotionConstants, state: int, side: int, r: float) -> wp.vec2:
+    """The trajectory-search tree's key of planar ``state`` gliding to ``side`` (+-1) at in-plane
+    scale ``r``: the feature vector (side 2 c_i r, -pi) over the length scale l (Sect. 4.3.1)."""
+    return wp.vec2(float(side) * 2.0 * consts.deviation[state] * r, -PI)
+
+
+@wp.func
 def fixed_class_slot(state: int, side: int) -> int:
     """MotionConstants.fixed_class's entry of planar state PT or PF gliding to ``side`` (+-1)."""
     slot = int(0)
@@ -583,9 +590,7 @@ def fixed_classes(db: Database, consts: MotionConstants, out: wp.array(dtype=wp.
     side = int(-1)
     if k % 2 == 1:
         side = 1
-    r = float(1.0)
-    key = wp.vec2(float(side) * 2.0 * consts.deviation[state] * r, -PI)
-    out[fixed_class_slot(state, side)] = nearest_class(db, kind, side, key)
+    out[fixed_class_slot(state, side)] = nearest_class(db, kind, side, search_key(consts, state, side, 1.0))
 
 
 @wp.func
@@ -601,8 +606,7 @@ def search_tree_child(db: Database, consts: MotionConstants, state: int, side: i
     if u0 < consts.chaos_tumble_probability:
         kind = KIND_TUMBLE
     r = chaos_scale(u1, u2, consts)
-    key = wp.vec2(float(side) * 2.0 * consts.deviation[state] * r, -PI)
-    return wp.vec2(float(class_member(db, nearest_class(db, kind, side, key), u3)), r)
+    return wp.vec2(float(class_member(db, nearest_class(db, kind, side, search_key(consts, state, side, r)), u3)), r)
 
 
 @wp.func
