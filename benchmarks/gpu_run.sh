@@ -21,6 +21,19 @@ root=$PWD
 work=/tmp/lightfall-work && rm -rf "$work" && mkdir -p "$work"
 cp -r benchmarks tests scenes docs pyproject.toml README.md "$work/" && cd "$work"
 log="$OUT/log.txt"
+# each kernel's time in the runs of $1 ("bodies [profile_advance options]", specs apart by commas:
+# e.g. "1000000 --terrain 1000000"), T_TIMING s each, the log's headings labelled $2; from the
+# current directory's benchmarks/ (a variant whose kernels are not in the cache builds them first)
+kernel_times() {
+  IFS_OLD=$IFS; IFS=,
+  for spec in $1; do
+    IFS=$IFS_OLD
+    echo "== timing$2: $spec" >> "$log"
+    timeout "${T_TIMING:-90}" python3 -m benchmarks.profile_advance $spec --frames 8 --timing 2>&1 | grep '^profile_advance' >> "$log"
+    IFS=,
+  done
+  IFS=$IFS_OLD
+}
 { nvidia-smi --query-gpu=name,memory.total,driver_version --format=csv; nproc; grep -m1 'model name' /proc/cpuinfo;
   df -h /tmp; free -g; echo "disk write /tmp (2 GiB, fdatasync):";
   dd if=/dev/zero of=/tmp/lightfall-dd bs=1M count=2048 conv=fdatasync 2>&1 | tail -1; rm -f /tmp/lightfall-dd
@@ -37,15 +50,8 @@ for r in run('cuda:0', n_values=(4_000_000,), frames=50, repeat=3, warmup_frames
       >> "$log" 2>&1)
   # and its kernels' times in the runs of OLD_TIMING_SPECS (its own profile_advance), beside the
   # current tree's TIMING_SPECS below
-  IFS_OLD=$IFS; IFS=,
-  for spec in ${OLD_TIMING_SPECS:-}; do
-    IFS=$IFS_OLD
-    echo "== timing (baseline $(cat "$old/REVISION")): $spec" >> "$log"
-    (cd /tmp/lightfall-old-run && PYTHONPATH=/tmp/lightfall-old:/root/site timeout "${T_TIMING:-90}" \
-      python3 -m benchmarks.profile_advance $spec --frames 8 --timing 2>&1 | grep '^profile_advance' >> "$log")
-    IFS=,
-  done
-  IFS=$IFS_OLD
+  [ -n "${OLD_TIMING_SPECS:-}" ] && (cd /tmp/lightfall-old-run && export PYTHONPATH=/tmp/lightfall-old:/root/site \
+    && kernel_times "$OLD_TIMING_SPECS" " (baseline $(cat "$old/REVISION"))")
 done
 grep '^baseline' "$log"
 [ "${T_BENCH:-360}" -gt 0 ] && timeout "${T_BENCH:-360}" python3 -m benchmarks --device cuda:0 --repeat 2 \
@@ -90,19 +96,8 @@ d['split'] = sys.argv[2]; print(json.dumps(d))" "/tmp/lightfall-shot/$name.json"
     done
   done
 fi
-if [ -n "${TIMING_SPECS:-}" ]; then
-  # where a step's time goes, kernel by kernel (benchmarks/profile_advance.py --timing), each spec
-  # "bodies [profile_advance options]", specs apart by commas: e.g. "1000000 --terrain 1000000";
-  # T_TIMING s each (a variant whose kernels are not in the cache builds them first)
-  IFS_OLD=$IFS; IFS=,
-  for spec in $TIMING_SPECS; do
-    IFS=$IFS_OLD
-    echo "== timing: $spec" >> "$log"
-    timeout "${T_TIMING:-90}" python3 -m benchmarks.profile_advance $spec --frames 8 --timing 2>&1 | grep '^profile_advance' >> "$log"
-    IFS=,
-  done
-  IFS=$IFS_OLD
-fi
+# where a step's time goes, kernel by kernel (benchmarks/profile_advance.py --timing)
+[ -n "${TIMING_SPECS:-}" ] && kernel_times "$TIMING_SPECS" ""
 # the CUDA pass of the test suite, its log kept whole (committed beside the results as
 # benchmarks/results/<card>-<rev>-cuda-tests.txt)
 tests_log="$OUT/cuda-tests.txt"
