@@ -129,6 +129,12 @@ def test_random_valid_scenes_run_finite(doc, device, database):
     below = last.position[:, 2] <= np.maximum(pop.position[:, 2], rise) + lift + 1e-6
     assert np.all(below | last.landed)
     assert np.all(last.position[last.released, 2] >= scene.ground_height - 1e-6)  # nothing falls through
+    # the GPU's slot order of the same bodies (grouped by release place, which the CPU does not
+    # take): every body once, whatever the release points' extent (a subnormal one included)
+    from lightfall.simulation.simulator import group_order
+
+    order = group_order(np.ones(len(pop.position), dtype=np.int64), pop.release_time, pop.position)
+    assert order is None or sorted(order.tolist()) == list(range(len(pop.position)))
 
 
 def mutate(doc, draw):

@@ -292,6 +292,12 @@ def test_release_cells_follow_the_z_order_curve():
     assert release_cells(x).tolist()[:3] == [0, 1, 8]
     assert release_cells(np.zeros((4, 3))).tolist() == [0, 0, 0, 0]
     assert len(release_cells(np.zeros((0, 3)))) == 0
+    # boxes whose reciprocal or whose extent overflows a float (a scene may release at 1e-313 m
+    # or span the float range): the same cells as a box of ordinary size, corner for corner
+    for scale in (2.2250738585e-313, 5e-324, 1.0e308):
+        assert release_cells(corners * scale).tolist() == [0, x_bits, y_bits, z_bits, (1 << 16) - 1], scale
+    wide = np.array([[-1.7e308, 0.0, 0.0], [1.7e308, 0.0, 0.0], [0.0, 0.0, 0.0]])
+    assert release_cells(wide).tolist() == [0, sum(1 << p for p in (0, 3, 6, 9, 12, 14)), 1 << 14]
 
 
 def test_frame_to_host_matches_frame_arrays(database, device):

@@ -440,8 +440,17 @@ def release_cells(position: np.ndarray) -> np.ndarray:
         lo, hi = float(x.min()), float(x.max())
         if hi > lo:
             top = (1 << GROUP_CELL_BITS[axis]) - 1
-            cell = ((x - lo) * ((top + 1) / (hi - lo))).astype(np.int32)
-            np.minimum(cell, top, out=cell)
+            span = hi - lo
+            if not np.isfinite(span):
+                # a box wider than a float's largest: halved, which nothing then overflows
+                f = (x / 2 - lo / 2) / (hi / 2 - lo / 2) * (top + 1)
+            elif not np.isfinite((top + 1) / span):
+                # a box narrower than a float's reciprocal (subnormal extents): each point's
+                # fraction of it first, in [0, 1]
+                f = (x - lo) / span * (top + 1)
+            else:
+                f = (x - lo) * ((top + 1) / span)
+            cell = np.clip(f, 0, top).astype(np.int32)
             key |= _SPREAD[axis][cell]
     return key
 
