@@ -88,10 +88,11 @@ def simulate_doc(doc, device, database):
     return simulate_scene(parse_scene(doc, "<fuzz>"), device, database)
 
 
-def simulate_scene(scene, device, database):
-    """(scene, population, every frame's arrays) of a scene run in the simulator."""
+def simulate_scene(scene, device, database, **how):
+    """(scene, population, every frame's arrays) of a scene run in the simulator (``how``:
+    scene_simulator's ``options`` and ``group_bodies``)."""
     pop = sample_population(scene)
-    sim = scene_simulator(scene, pop, device=device, database=database)
+    sim = scene_simulator(scene, pop, device=device, database=database, **how)
     frames = [sim.frame_arrays()]
     for _ in range(scene.frames - 1):
         sim.step()
@@ -129,12 +130,23 @@ def test_random_valid_scenes_run_finite(doc, device, database):
     below = last.position[:, 2] <= np.maximum(pop.position[:, 2], rise) + lift + 1e-6
     assert np.all(below | last.landed)
     assert np.all(last.position[last.released, 2] >= scene.ground_height - 1e-6)  # nothing falls through
-    # the GPU's slot order of the same bodies (grouped by release place, which the CPU does not
-    # take): every body once, whatever the release points' extent (a subnormal one included)
-    from lightfall.simulation.simulator import group_order
 
-    order = group_order(np.ones(len(pop.position), dtype=np.int64), pop.release_time, pop.position)
-    assert order is None or sorted(order.tolist()) == list(range(len(pop.position)))
+
+@settings(max_examples=25, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(doc=valid_scenes())
+def test_random_valid_scenes_run_the_gpus_way_alike(doc, device, database):
+    """A random valid scene run the way a GPU runs it by default (its bodies grouped into slots by
+    regime, release time and place; the splices committed ahead of the step in a launch of their
+    own) gives the same frames bit for bit as the CPU's way, whose CI would otherwise never run
+    the GPU's: the slots' order and the split choose how the step runs, never what it gives."""
+    from lightfall.simulation.types import LaunchOptions
+
+    scene = parse_scene(doc, "<fuzz>")
+    _, _, cpu = simulate_scene(scene, device, database)
+    _, _, gpu = simulate_scene(scene, device, database, options=LaunchOptions(split="ahead"), group_bodies=True)
+    for a, b in zip(cpu, gpu, strict=True):
+        for name in ("position", "orientation", "velocity", "angular_velocity", "released", "landed", "motion"):
+            assert np.array_equal(getattr(a, name), getattr(b, name)), name
 
 
 def mutate(doc, draw):

@@ -26,6 +26,7 @@ from lightfall.scene.prototypes import AssetPrototype, emitter_prototypes
 from lightfall.shot.colliders import scene_colliders
 from lightfall.shot.wind import Wind, WindVolume, synthesize
 from lightfall.simulation.simulator import Simulator, build_model
+from lightfall.simulation.types import LaunchOptions
 from lightfall.streams import STREAMS, for_blocks, uniform
 from lightfall.threads import run_beside
 
@@ -183,26 +184,32 @@ def outline_extents(emitter) -> tuple[int, tuple[float, float]]:
     return int(Outline.ELLIPSE), (float(fx[k]) * 1.0001, float(fx[k] * r[k]) * 1.0001)
 
 
-def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None, wind_like=None):
+def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None, wind_like=None, *,
+                    options=None, group_bodies=None):
     """A :class:`~lightfall.simulation.simulator.Simulator` of ``population`` (default: every body); its
-    wind derived from ``wind_like`` where only speed and direction differ (:func:`scene_wind`)."""
+    wind derived from ``wind_like`` where only speed and direction differ (:func:`scene_wind`).
+    ``options`` (a :class:`~lightfall.simulation.types.LaunchOptions`; default the device's) and
+    ``group_bodies`` (:func:`~lightfall.simulation.simulator.build_model`'s; default on a GPU
+    only) choose how the step runs, never what it gives: the CPU can run a GPU's way."""
     device = wp.get_device(device)
     population = population if population is not None else sample_population(scene)
     # the wind's synthesis (FFTs) on a thread of its own while the bodies and the model are built
     # (a wind derived from ``wind_like`` needs none: Wind synthesises one itself where it cannot be)
     synthesis, model = run_beside(lambda: None if wind_like is not None else scene_wind_synthesis(scene),
-                                  lambda: scene_model(scene, population, device, database))
+                                  lambda: scene_model(scene, population, device, database, group_bodies=group_bodies))
     wind = scene_wind(scene, device, synthesis, like=wind_like)
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
-                     use_graph=use_graph, colliders=scene_colliders(scene, device),
+                     use_graph=use_graph, options=options if options is not None else LaunchOptions(),
+                     colliders=scene_colliders(scene, device),
                      wind_volume=scene_wind_volume(scene, device),
                      pile=scene_pile(scene, model, population, wind, device))
 
 
-def scene_model(scene, population, device, database=None):
+def scene_model(scene, population, device, database=None, *, group_bodies=None):
     """The :class:`~lightfall.simulation.types.Model` of ``population``'s bodies on ``device``: the paper's
-    numbers (:func:`scene_bodies`), sizes and outlines, launches and the scene's Markov chain."""
+    numbers (:func:`scene_bodies`), sizes and outlines, launches and the scene's Markov chain
+    (``group_bodies``: :func:`~lightfall.simulation.simulator.build_model`'s)."""
     bodies = scene_bodies(scene, population)
     database = database or load_database()
     matrix, initial = _scene_markov(scene)
@@ -222,7 +229,7 @@ def scene_model(scene, population, device, database=None):
                        params=params, device=device, release_orientation=population.orientation,
                        release_velocity=None if launched is None else launched[0],
                        release_spin=None if launched is None else launched[1], jets=scene.jets,
-                       episode=bodies.episode)
+                       episode=bodies.episode, group_bodies=group_bodies)
 
 
 def scene_wind_volume(scene, device):
