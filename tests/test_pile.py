@@ -96,9 +96,7 @@ def test_pile_same_whatever_the_cpu_split(database, monkeypatch):
     finals, ranges = [], []
     for per_thread, options in ((10**9, None), (16, None), (10**9, LaunchOptions(split="ahead", overlap=3))):
         monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", per_thread)
-        if options is not None:
-            monkeypatch.setattr(build, "Simulator", lambda *a, **kw: Simulator(*a, options=options, **kw))
-        sim = build.scene_simulator(scene, device=device, database=database)
+        sim = build.scene_simulator(scene, device=device, database=database, options=options)
         ranges.append(len(sim._ranges))
         sim.run(36)
         finals.append(sim.frame_arrays().position)
