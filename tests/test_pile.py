@@ -94,7 +94,8 @@ def test_pile_same_whatever_the_cpu_split(database, monkeypatch):
     text = SCENE.format(name="split", count=96, duration=1.5, region=POINT, end=0.4, extra="")
     scene = parse_scene(tomllib.loads(text), source="split.toml")
     finals, ranges = [], []
-    for per_thread, options in ((10**9, None), (16, None), (10**9, LaunchOptions(split="ahead", overlap=3))):
+    for per_thread, options in ((10**9, LaunchOptions()), (16, LaunchOptions()),
+                                (10**9, LaunchOptions(split="ahead", overlap=3))):
         monkeypatch.setattr(Simulator, "MIN_BODIES_PER_THREAD", per_thread)
         sim = build.scene_simulator(scene, device=device, database=database, options=options)
         ranges.append(len(sim._ranges))

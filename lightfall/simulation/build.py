@@ -185,10 +185,10 @@ def outline_extents(emitter) -> tuple[int, tuple[float, float]]:
 
 
 def scene_simulator(scene, population=None, device="cpu", database=None, use_graph=None, wind_like=None, *,
-                    options=None, group_bodies=None):
+                    options: LaunchOptions = LaunchOptions(), group_bodies=None):
     """A :class:`~lightfall.simulation.simulator.Simulator` of ``population`` (default: every body); its
     wind derived from ``wind_like`` where only speed and direction differ (:func:`scene_wind`).
-    ``options`` (a :class:`~lightfall.simulation.types.LaunchOptions`; default the device's) and
+    ``options`` (a :class:`~lightfall.simulation.types.LaunchOptions`; by default the device's choices) and
     ``group_bodies`` (:func:`~lightfall.simulation.simulator.build_model`'s; default on a GPU
     only) choose how the step runs, never what it gives: the CPU can run a GPU's way."""
     device = wp.get_device(device)
@@ -200,8 +200,7 @@ def scene_simulator(scene, population=None, device="cpu", database=None, use_gra
     wind = scene_wind(scene, device, synthesis, like=wind_like)
     noise = wind.orientation_noise if wind is not None else 0.0
     return Simulator(model, fps=scene.fps, substeps=scene.substeps, wind=wind, noise_amplitude=noise,
-                     use_graph=use_graph, options=options if options is not None else LaunchOptions(),
-                     colliders=scene_colliders(scene, device),
+                     use_graph=use_graph, options=options, colliders=scene_colliders(scene, device),
                      wind_volume=scene_wind_volume(scene, device),
                      pile=scene_pile(scene, model, population, wind, device))
 
