@@ -93,6 +93,17 @@ def setup_once(scene, device, out: Path, writers: int = 1) -> dict:
     return {"setup_s": s["setup_s"], "bodies": s["bodies"], **totals}
 
 
+def cap_threads(k: int, most: int | None = None) -> None:
+    """The set-up as on a host of ``k`` cores (lightfall.threads.available_cores: whether the
+    wind runs beside the model, and the threads of each pool of blocks) with at most ``most``
+    threads a pool (lightfall.threads.SETUP_THREADS; None: as it is)."""
+    import lightfall.threads
+
+    lightfall.threads.available_cores = lambda: k
+    if most is not None:
+        lightfall.threads.SETUP_THREADS = most
+
+
 def run(device="cpu", scene: str = "autumn_forest", n_values=(100_000, 1_000_000), frames: int = 2,
         repeat: int = 3, writers: int = 1) -> list[dict]:
     """Set-up seconds of ``scene`` scaled to each body count of ``n_values`` (median of
@@ -131,6 +142,14 @@ if __name__ == "__main__":
     ap.add_argument("--n", type=int, nargs="+", default=[100_000, 1_000_000])
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--writers", type=int, default=1)
+    ap.add_argument("--cores", type=int, default=None,
+                    help="the set-up as on a host of this many cores (lightfall.threads.available_cores)")
+    ap.add_argument("--most-threads", type=int, default=None,
+                    help="at most this many threads a pool of the set-up's blocks (lightfall.threads.SETUP_THREADS)")
     args = ap.parse_args()
+    if args.cores is not None or args.most_threads is not None:
+        from lightfall.threads import available_cores
+
+        cap_threads(args.cores or available_cores(), args.most_threads)
     for r in run(device=args.device, n_values=args.n, repeat=args.repeat, writers=args.writers):
         print(f"{r['name']:40s} {r['median']:8.3f} s  (min {r['min']:.3f}, max {r['max']:.3f})  cpu {r['cpu_s']:.3f} s")

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from lightfall.threads import available_cores, run_all
+from lightfall.threads import run_all, setup_workers
 
 _MASK = (1 << 64) - 1
 GOLDEN = 0x9E3779B97F4A7C15
@@ -108,11 +108,12 @@ def _hash_blocks(seed: int, ids, stream: int):
 
 
 def for_blocks(fn, n: int, block: int = HASH_BLOCK) -> None:
-    """``fn(a, b)`` for the consecutive ranges a..b-1 of ``block`` rows covering 0..n-1, on a
-    thread per core this process may use (numpy releases the GIL in its array loops): each range
-    is computed the same way whatever the others, so the result is the same on any machine."""
+    """``fn(a, b)`` for the consecutive ranges a..b-1 of ``block`` rows covering 0..n-1, on the
+    set-up's threads (lightfall.threads.setup_workers; numpy releases the GIL in its array
+    loops): each range is computed the same way whatever the others, so the result is the same
+    on any machine."""
     ranges = [(a, min(a + block, n)) for a in range(0, n, block)]
-    run_all(fn, ranges, min(available_cores(), len(ranges)), "lightfall-blocks")
+    run_all(fn, ranges, setup_workers(len(ranges)), "lightfall-blocks")
 
 
 def hash_u64(seed: int, ids, stream: int) -> np.ndarray:

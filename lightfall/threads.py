@@ -15,6 +15,20 @@ def available_cores() -> int:
         return os.cpu_count() or 1
 
 
+#: Most threads the set-up gives one pool of blocks (the bodies' numbers, the wind's slices):
+#: its blocks hold the GIL between numpy's loops, so that more threads contend for it (and with
+#: the wind's pool beside them) instead of computing. On a 16-core GPU host at 10^6 bodies the
+#: set-up took 0.86-0.88 s with a thread a core, 0.74-0.76 s with 4 (and 4 for the wind), 1.1 s
+#: with 2 and 1.45 s with one (docs/performance.md, Set-up).
+SETUP_THREADS = 4
+
+
+def setup_workers(jobs: int) -> int:
+    """Threads for ``jobs`` independent blocks of the set-up: one a core this process may use, at
+    most :data:`SETUP_THREADS` and ``jobs``."""
+    return max(1, min(available_cores(), SETUP_THREADS, jobs))
+
+
 def run_all(fn, args: list, workers: int, name: str) -> None:
     """``fn(*a)`` for each ``a`` of ``args``, on ``workers`` threads (in order on this one when
     ``workers`` <= 1); the first error or signal cancels the calls not begun and is raised."""

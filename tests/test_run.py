@@ -296,3 +296,26 @@ def test_run_beside_gives_both_results_and_the_background_error(monkeypatch, cor
     with pytest.raises(LightfallError, match="wind: failed"):
         threads.run_beside(fails, lambda: done.append(True))
     assert done == ([True] if cores >= threads.BESIDE_MIN_CORES else [])
+
+
+def test_setup_pools_take_at_most_setup_threads(monkeypatch):
+    """On a host of many cores a pool of the set-up's blocks takes at most SETUP_THREADS threads
+    (more only contend for the GIL between numpy's loops), on a host of few one a core, and the
+    blocks give what one thread gives."""
+    import threading
+
+    from lightfall import streams, threads
+
+    n, block = 40_000, 1_000
+    for cores, most in ((64, threads.SETUP_THREADS), (2, 2), (1, 1)):
+        monkeypatch.setattr(threads, "available_cores", lambda cores=cores: cores)
+        assert threads.setup_workers(n // block) == most and threads.setup_workers(1) == 1
+        names, out = set(), np.empty(n)
+
+        def fill(a, b):
+            names.add(threading.current_thread().name)
+            out[a:b] = streams.uniform(7, np.arange(a, b), 3)
+
+        streams.for_blocks(fill, n, block)
+        assert 1 <= len(names) <= most
+        np.testing.assert_array_equal(out, streams.uniform(7, np.arange(n), 3))

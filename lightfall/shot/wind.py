@@ -83,7 +83,7 @@ from lightfall.errors import LightfallError
 from lightfall.kernels import wind as kw
 from lightfall.kernels.wind import VolumeWind, sample_volume_points
 from lightfall.shot import assets
-from lightfall.threads import available_cores, run_all
+from lightfall.threads import run_all, setup_workers
 from lightfall.validation import Config, Integer, Number, Vector, fail, fmt, problems
 
 #: von Karman constant kappa (Eq. 14; the paper's k = 0.40).
@@ -335,10 +335,6 @@ class Synthesis:
     oversample: int = 1
 
 
-#: Most threads of :func:`synthesize` (each holds about 50 MB of FFT buffers at 256^2 cells, oversample 2).
-SYNTHESIS_THREADS = 8
-
-
 def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int | None = None) -> Synthesis:
     """Synthesise the fluctuation slices of ``settings`` (deterministic from ``settings.seed``).
 
@@ -428,10 +424,9 @@ def synthesize(settings: WindSettings, prefilter: bool = True, oversample: int |
             slices[k, :, :, 1] = s * u + c * v
             slices[k, :, :, 2] = w
 
-        # slices are independent: one thread each on up to SYNTHESIS_THREADS cores (numpy's FFT
-        # and array loops release the GIL)
-        run_all(synthesize_slice, [(k,) for k in range(ns)], min(available_cores(), ns, SYNTHESIS_THREADS),
-                "lightfall-wind")
+        # slices are independent: on the set-up's threads (numpy's FFT and array loops release
+        # the GIL; each thread holds about 50 MB of FFT buffers at 256^2 cells, oversample 2)
+        run_all(synthesize_slice, [(k,) for k in range(ns)], setup_workers(ns), "lightfall-wind")
     return Synthesis(slices, lag_cov, lag_cov_next, cycles, o)
 
 
