@@ -107,7 +107,7 @@ from lightfall.kernels.landing import (
     unpack_normal,
     wind_exposure,
 )
-from lightfall.kernels.pile import PileInput, flying_push, leave_pile, near_moving, pile_settle, resting_step
+from lightfall.kernels.pile import Hop, PileInput, flying_push, leave_pile, near_moving, pile_settle, resting_step
 from lightfall.kernels.regime import episode_next, offset_negligible, offset_pose, offset_rate, offset_window
 from lightfall.kernels.transient import Jet, transient_begin, transient_lag, transient_step
 from lightfall.kernels.wind import (
@@ -1751,6 +1751,19 @@ def settle_write(i: int, flags_in: int, flags: int, elapsed: float, contact: wp.
 
 
 @wp.func
+def restart_hop(i: int, bodies: Bodies, consts: MotionConstants) -> Hop:
+    """How body ``i`` flies when :func:`restart_flight` sets it moving again (the pile's hops,
+    lightfall.kernels.pile.hop_speed): its transient when transients are on, else its first
+    segment with the splice blend's time constant blend_fraction pi / Omega (s)."""
+    h = Hop()
+    h.transient = consts.transient
+    h.speed = bodies.motion[i].speed
+    h.gravity = consts.gravity
+    h.flight_time = consts.blend_fraction * PI / bodies.motion[i].omega
+    return h
+
+
+@wp.func
 def restart_flight(i: int, flags_in: int, velocity: wp.vec3, bodies: Bodies, db: Database, consts: MotionConstants,
                    launch: Launch):
     """Body ``i``, resting, flies again from its pose: a new first segment of its main regime
@@ -2286,10 +2299,8 @@ def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mo
     if (flags_in & (FLAG_LANDED | FLAG_SETTLING)) != 0 and pile.records.shape[0] > 0:
         # the pile (lightfall.kernels.pile): a resting body pushed, carried or lifted again
         r = resting_step(pile.records[0], i, int((flags_in & FLAG_LANDED) != 0), bodies.position[i],
-                         bodies.orientation[i], bodies.motion[i].omega, colliders, wind.enabled, wind.grid, wind.origin,
-                         wind.cell_size, consts.jets,
-                         step_start(launch), launch.dt,
-                         consts.blend_fraction)
+                         bodies.orientation[i], restart_hop(i, bodies, consts), colliders, wind.enabled, wind.grid,
+                         wind.origin, wind.cell_size, consts.jets, step_start(launch), launch.dt)
         if r.moved != 0:
             bodies.splice[i].segment_origin = bodies.splice[i].segment_origin + (r.point - bodies.position[i])
             bodies.position[i] = r.point
@@ -2308,8 +2319,8 @@ def advance_rest(i: int, flags_in: int, bodies: Bodies, db: Database, consts: Mo
     else:
         if (flags_in & FLAG_RELEASED) != 0 and near_moving(colliders, bodies.position[i], 0.2) and pile.records.shape[0] > 0:
             # the pile: a moving collider that moved into a flying body knocks it on (lightfall.kernels.pile)
-            r = flying_push(pile.records[0], i, bodies.position[i], bodies.orientation[i], bodies.motion[i].omega, colliders,
-                            consts.blend_fraction)
+            r = flying_push(pile.records[0], i, bodies.position[i], bodies.orientation[i], restart_hop(i, bodies, consts),
+                            colliders)
             if r.go != 0:
                 bodies.splice[i].segment_origin = bodies.splice[i].segment_origin + (r.point - bodies.position[i])
                 bodies.position[i] = r.point

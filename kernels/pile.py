@@ -380,15 +380,44 @@ def leave_pile(pile: Pile, i: int):
     pile.changed[0] = 1
 
 
+@wp.struct
+class Hop:
+    """How a resting body set moving again flies (the same as its ``restart_flight``, in
+    lightfall.kernels.motion): ``transient`` != 0 its release transient (gravity and quadratic
+    drag at its terminal speed ``speed`` U, m/s, with ``gravity`` g, m/s^2: the default), else
+    its first segment from the start with the splice blend's mismatch, whose time constant is
+    ``flight_time`` (s)."""
+
+    transient: int
+    speed: float  # m/s
+    gravity: float  # m/s^2
+    flight_time: float  # s
+
+
 @wp.func
-def wind_relift(pile: Pile, i: int, ustar: float, u_ref: wp.vec3, flight_time: float) -> Relift:
+def hop_speed(height: float, hop: Hop, most: float) -> float:
+    """The upward start (m/s) that lifts a body by ``height`` (m), at most ``most`` (m/s: the
+    speed of what throws it). In its transient a body thrown up at v0 peaks at
+    (U^2 / 2g) ln(1 + v0^2 / U^2) (lightfall.kernels.transient), so v0 = U sqrt(exp(2 g H / U^2) - 1)
+    for the height H: a 3 mm disk of U = 5.6 m/s needs 0.8 m/s for a hop of 3 cm, where the
+    blend's rate (H over its time constant, a few ms at its fast Omega) asked for the air's
+    30 m/s and threw it 5 m up. Without transients the blend reaches H in about its time constant."""
+    if hop.transient == 0:
+        return wp.min(height / hop.flight_time, most)
+    x = 2.0 * hop.gravity * height / (hop.speed * hop.speed)
+    if x >= 80.0:  # (exp overflows float32 near 88: far above any cap)
+        return most
+    return wp.min(hop.speed * wp.sqrt(wp.exp(x) - 1.0), most)
+
+
+@wp.func
+def wind_relift(pile: Pile, i: int, ustar: float, u_ref: wp.vec3, hop: Hop) -> Relift:
     """Whether the friction velocity ``ustar`` (m/s) lifts launch body ``i``: above its
-    threshold u*_t it hops to a height L hop (u* / u*_t)^2 (L its length, at most 10 L), which
-    the flight's splice blend reaches in about ``flight_time`` s (the blend's time constant),
-    drifting with ``u_ref`` (m/s, the air at the reference height that lifts it) scaled by
-    u* / u*_t - 1. Its upward start is at most |u_ref|: the air throws nothing faster than it
-    moves (a body of a fast Omega, whose blend is short, would otherwise start at hundreds of
-    m/s: a needle in a current, Omega 365 rad/s, at 1.2 km/s)."""
+    threshold u*_t it hops to a height L hop (u* / u*_t)^2 (L its length, at most 10 L): its
+    upward start :func:`hop_speed`'s, drifting with ``u_ref`` (m/s, the air at the reference
+    height that lifts it) scaled by u* / u*_t - 1. Its upward start is at most |u_ref|: the air
+    throws nothing faster than it moves (a body of a fast Omega, whose blend is short, would
+    otherwise start at hundreds of m/s: a needle in a current, Omega 365 rad/s, at 1.2 km/s)."""
     out = Relift()
     out.go = 0
     gi = pile.first + i
@@ -399,7 +428,7 @@ def wind_relift(pile: Pile, i: int, ustar: float, u_ref: wp.vec3, flight_time: f
     height = wp.min(2.0 * pile.half_size[gi][0] * pile.hop * r * r, 20.0 * pile.half_size[gi][0])
     out.go = 1
     out.velocity = wp.vec3(u_ref[0], u_ref[1], 0.0) * wp.min(r - 1.0, 1.0) * 0.25 + wp.vec3(
-        0.0, 0.0, wp.min(height / flight_time, wp.length(u_ref)))
+        0.0, 0.0, hop_speed(height, hop, wp.length(u_ref)))
     return out
 
 
@@ -416,26 +445,25 @@ class Disturb:
 
 
 @wp.func
-def pushed_velocity(collider_velocity: wp.vec3, length: float, hop: float, flight_time: float) -> wp.vec3:
+def pushed_velocity(collider_velocity: wp.vec3, length: float, height: float, hop: Hop) -> wp.vec3:
     """The velocity (m/s) a body pushed out by a moving collider flies on with: the collider's
-    ``collider_velocity`` (m/s) plus a hop of ``hop`` times its ``length`` (m), which the flight's
-    splice blend reaches in about ``flight_time`` s, its upward start at most the collider's
-    speed: nothing throws it faster than it moves (a body of a fast Omega, whose blend is short,
-    would otherwise start at tens of m/s: a needle in water, Omega 365 rad/s, at 70 m/s)."""
-    return collider_velocity + wp.vec3(0.0, 0.0, wp.min(length * hop / flight_time, wp.length(collider_velocity)))
+    ``collider_velocity`` (m/s) plus a hop of ``height`` times its ``length`` (m) (:func:`hop_speed`),
+    its upward start at most the collider's speed: nothing throws it faster than it moves (a
+    body of a fast Omega, whose blend is short, would otherwise start at tens of m/s: a needle
+    in water, Omega 365 rad/s, at 70 m/s)."""
+    return collider_velocity + wp.vec3(0.0, 0.0, hop_speed(length * height, hop, wp.length(collider_velocity)))
 
 
 @wp.func
-def resting_step(pile: Pile, i: int, landed: int, p: wp.vec3, q: wp.quat, omega: float, colliders: Any,
+def resting_step(pile: Pile, i: int, landed: int, p: wp.vec3, q: wp.quat, hop: Hop, colliders: Any,
                  wind_enabled: int, grid: wp.array2d(dtype=wp.vec3), origin: wp.vec2, cell_size: float,
-                 jets: wp.array(dtype=Jet), t: float, dt: float, blend_fraction: float) -> Disturb:
+                 jets: wp.array(dtype=Jet), t: float, dt: float) -> Disturb:
     """Launch body ``i`` resting at ``p``, ``q`` (``landed`` != 0: at rest, else settling) in
     one step of ``dt`` s from time ``t`` (s): a moving collider that reaches into it pushes it
     out and sets it moving at its velocity, plus a hop; one it lies on carries it; a landed
     body whose support left the pile falls again; a friction velocity above its threshold,
-    the wind's and the jets' (:func:`wind_relift`), lifts it. The flight that follows starts
-    with its splice blend, whose time constant blend_fraction pi / ``omega`` (s) the hop's
-    speed is set by."""
+    the wind's and the jets' (:func:`wind_relift`), lifts it; ``hop``: how the flight that
+    follows flies, which sets a hop's upward start."""
     gi = pile.first + i
     out = Disturb()
     out.go = 0
@@ -444,13 +472,12 @@ def resting_step(pile: Pile, i: int, landed: int, p: wp.vec3, q: wp.quat, omega:
     out.velocity = wp.vec3(0.0)
     half = pile.half_size[gi]
     t_i = pile.thickness[gi]
-    flight_time = blend_fraction * wp.pi / omega
     push = collider_push(colliders, p, q, half, int(pile.outline[gi]), t_i)
     if push.hit != 0:
         out.go = 1
         out.moved = 1
         out.point = push.point
-        out.velocity = pushed_velocity(push.velocity, 2.0 * half[0], pile.hop, flight_time)
+        out.velocity = pushed_velocity(push.velocity, 2.0 * half[0], pile.hop, hop)
         return out
     if push.ride != 0:
         out.moved = 1
@@ -471,7 +498,7 @@ def resting_step(pile: Pile, i: int, landed: int, p: wp.vec3, q: wp.quat, omega:
             ustar = wp.length(wp.vec3(u[0], u[1], 0.0)) * pile.ustar_per_speed
         u_jet = jets_velocity(jets, p, t)
         ustar = ustar + wp.length(u_jet) * pile.jet_ustar
-        r = wind_relift(pile, i, ustar, u + u_jet, flight_time)
+        r = wind_relift(pile, i, ustar, u + u_jet, hop)
         if r.go != 0:
             out.go = 1
             out.velocity = r.velocity
@@ -504,8 +531,7 @@ def near_moving(colliders: QueryColliders, p: wp.vec3, reach: float) -> bool:
 
 
 @wp.func
-def flying_push(pile: Pile, i: int, p: wp.vec3, q: wp.quat, omega: float, colliders: Colliders,
-                blend_fraction: float) -> Disturb:
+def flying_push(pile: Pile, i: int, p: wp.vec3, q: wp.quat, hop: Hop, colliders: Colliders) -> Disturb:
     """A moving mesh that has reached a flying body at the step's start (it moved into it):
     pushed out, flying on with the mesh's velocity plus a hop (:func:`resting_step`'s push)."""
     gi = pile.first + i
@@ -519,13 +545,12 @@ def flying_push(pile: Pile, i: int, p: wp.vec3, q: wp.quat, omega: float, collid
         out.go = 1
         out.moved = 1
         out.point = push.point
-        out.velocity = pushed_velocity(push.velocity, 2.0 * half[0], pile.hop, blend_fraction * wp.pi / omega)
+        out.velocity = pushed_velocity(push.velocity, 2.0 * half[0], pile.hop, hop)
     return out
 
 
 @wp.func
-def flying_push(pile: Pile, i: int, p: wp.vec3, q: wp.quat, omega: float, colliders: NoColliders,
-                blend_fraction: float) -> Disturb:
+def flying_push(pile: Pile, i: int, p: wp.vec3, q: wp.quat, hop: Hop, colliders: NoColliders) -> Disturb:
     out = Disturb()
     out.go = 0
     out.moved = 0

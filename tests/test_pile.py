@@ -230,6 +230,41 @@ def test_relifted_fast_spinning_needles_start_no_faster_than_the_current(databas
     assert highest < 0.125, highest  # a hop of less than a length, not 0.4-0.6 m
 
 
+def test_relifted_small_dense_disks_hop_lengths_not_metres(database, device):
+    """3 mm disks of 482 kg/m^3 (U about 5 m/s, a fast Omega: a splice blend of a few ms) lying
+    on the ground in a 30 m/s wind are lifted again and skip along: in their transient (the
+    default) a hop's upward start is what makes its peak the hop's height (at most 10 lengths),
+    not that height over the blend's time constant capped at the air's speed, which threw
+    them 1.7 m up in two frames and 5 m at the peak (found by test_robustness's random scenes)."""
+    from lightfall.kernels.flags import BodyFlags
+    from lightfall.scene.population import sample_population
+    from lightfall.scene.schema import parse_scene
+    from lightfall.simulation.build import scene_simulator
+
+    doc = {"scene": {"fps": 24, "frames": 24, "substeps": 3, "seed": 1}, "fluid": "air",
+           "emitter": [{"name": "grit", "shape": "disk", "count": 8, "thickness": 0.0039, "density": 482.0,
+                        "diameter": 0.003, "region": {"kind": "box", "center": [0.0, 0.0, 0.0], "size": [1.0, 1.0, 0.0]},
+                        "release": {"at": 0.0}}],
+           "wind": {"speed": 30.0, "cells": 16, "direction": 0.0, "reference_height": 2.0}}
+    scene = parse_scene(doc, "<grit>")
+    pop = sample_population(scene)
+    sim = scene_simulator(scene, pop, device=device, database=database)
+    start = sim.frame_arrays().position.copy()
+    lifted, highest = 0, 0.0
+    for _ in range(scene.frames - 1):
+        was = sim.state.flags.numpy().copy()  # (on the CPU a view of the State)
+        sim.step()
+        now = sim.state.flags.numpy()
+        lifted += int(np.sum((was & int(BodyFlags.SETTLING | BodyFlags.LANDED) != 0)
+                             & (now & int(BodyFlags.SETTLING | BodyFlags.LANDED) == 0)))
+        highest = max(highest, float(sim.frame_arrays().position[:, 2].max()))
+    moved = np.linalg.norm((sim.frame_arrays().position - start)[:, :2], axis=1)
+    assert lifted > 0 and np.all(moved > 0.05), (lifted, moved)  # they skip along with the wind
+    # 10 lengths and the disk's own half thickness standing on its edge; the transient's
+    # implicit drag step and the gusts at a few cm (Eq. 18 near z0) within a quarter more
+    assert highest < 1.25 * (10.0 * 0.003 + 0.0039), highest
+
+
 def test_pushed_fast_spinning_needles_hop_no_faster_than_the_box(tmp_path, database, device):
     """Needles of a fast Omega (365 rad/s) lying on the bed of still water, a box swept through
     them at 3 m/s: the push sets them moving at the box's velocity and a hop whose upward start

@@ -125,8 +125,10 @@ def test_random_valid_scenes_run_finite(doc, device, database):
     # a body whose outline starts below the ground is lifted onto it while it settles: by at most
     # its outline's reach from its centre (the box's half diagonal, the leaf's enclosing ellipse:
     # < 0.75 x hypot(length, chord)), and up on the pile of the others where it lands on them
-    # (at most all of them beneath it, each its thickness)
-    rise = scene.ground_height + 0.75 * np.hypot(pop.length, pop.chord) + pop.thickness.sum()
+    # (at most all of them beneath it, each its thickness); the wind lifting it again throws it
+    # at most 10 lengths up (lightfall.kernels.pile.wind_relift: the peak of its transient)
+    rise = (scene.ground_height + 0.75 * np.hypot(pop.length, pop.chord) + pop.thickness.sum()
+            + 10.0 * np.maximum(pop.length, pop.chord))
     below = last.position[:, 2] <= np.maximum(pop.position[:, 2], rise) + lift + 1e-6
     assert np.all(below | last.landed)
     assert np.all(last.position[last.released, 2] >= scene.ground_height - 1e-6)  # nothing falls through
