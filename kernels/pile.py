@@ -399,9 +399,10 @@ def hop_speed(height: float, hop: Hop, most: float) -> float:
     """The upward start (m/s) that lifts a body by ``height`` (m), at most ``most`` (m/s: the
     speed of what throws it). In its transient a body thrown up at v0 peaks at
     (U^2 / 2g) ln(1 + v0^2 / U^2) (lightfall.kernels.transient), so v0 = U sqrt(exp(2 g H / U^2) - 1)
-    for the height H: a 3 mm disk of U = 5.6 m/s needs 0.8 m/s for a hop of 3 cm, where the
+    for the height H: a 3 mm disk of U = 3.9 m/s needs 0.8 m/s for a hop of 3 cm, where the
     blend's rate (H over its time constant, a few ms at its fast Omega) asked for the air's
-    30 m/s and threw it 5 m up. Without transients the blend reaches H in about its time constant."""
+    30 m/s and threw it 3.6 m up within a second. Without transients the blend reaches H in
+    about its time constant."""
     if hop.transient == 0:
         return wp.min(height / hop.flight_time, most)
     x = 2.0 * hop.gravity * height / (hop.speed * hop.speed)
@@ -445,13 +446,13 @@ class Disturb:
 
 
 @wp.func
-def pushed_velocity(collider_velocity: wp.vec3, length: float, height: float, hop: Hop) -> wp.vec3:
+def pushed_velocity(collider_velocity: wp.vec3, length: float, lengths: float, hop: Hop) -> wp.vec3:
     """The velocity (m/s) a body pushed out by a moving collider flies on with: the collider's
-    ``collider_velocity`` (m/s) plus a hop of ``height`` times its ``length`` (m) (:func:`hop_speed`),
+    ``collider_velocity`` (m/s) plus a hop of ``lengths`` times its ``length`` (m) (:func:`hop_speed`),
     its upward start at most the collider's speed: nothing throws it faster than it moves (a
     body of a fast Omega, whose blend is short, would otherwise start at tens of m/s: a needle
     in water, Omega 365 rad/s, at 70 m/s)."""
-    return collider_velocity + wp.vec3(0.0, 0.0, hop_speed(length * height, hop, wp.length(collider_velocity)))
+    return collider_velocity + wp.vec3(0.0, 0.0, hop_speed(length * lengths, hop, wp.length(collider_velocity)))
 
 
 @wp.func
